@@ -1,0 +1,163 @@
+//! Command-line grammar (clap) and dispatch to the subcommands.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "sos", version, about = "Second-order skills on a zero-copy message bus")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Sample, replay and render layouts of the two domains.
+    #[command(subcommand)]
+    Env(EnvCommand),
+    /// Evaluate the exact n-th order oracles on the composite tasks (paper Table 2).
+    Oracle(OracleArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum EnvCommand {
+    /// Print one sampled layout as a text map.
+    Sample(SampleArgs),
+    /// Replay actions from a layout, one line (or JSON object) per step.
+    Replay(ReplayArgs),
+    /// Render a layout in the terminal, or as a PNG with --png.
+    Render(RenderArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SampleArgs {
+    /// placement or crafting
+    #[arg(long)]
+    pub domain: String,
+    /// Task name: placement red|blue|both; crafting a skill (wood, …, factory) or a product.
+    #[arg(long)]
+    pub task: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Placement: the other ball starts in the zone with probability 1/2 (skill tasks).
+    #[arg(long)]
+    pub curriculum: bool,
+    /// Crafting: the distance bonus on skill rewards.
+    #[arg(long)]
+    pub dist_bonus: bool,
+    /// Crafting: objects anywhere, not only next to the wall.
+    #[arg(long)]
+    pub no_ring: bool,
+    /// Grid width (Placement; Crafting: width and height).
+    #[arg(long)]
+    pub size: Option<usize>,
+    /// Episode step limit.
+    #[arg(long)]
+    pub max_steps: Option<u32>,
+}
+
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    #[arg(long)]
+    pub map: PathBuf,
+    /// Comma-separated actions 0–6 (left, right, forward, pickup, drop, toggle, done).
+    #[arg(long, allow_hyphen_values = true)]
+    pub actions: String,
+    /// One JSON object per step.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct RenderArgs {
+    #[arg(long)]
+    pub map: PathBuf,
+    /// Write a PNG picture here instead of printing to the terminal.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct OracleArgs {
+    /// placement or crafting (not needed with --table2 or --map).
+    #[arg(long)]
+    pub domain: Option<String>,
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: u64,
+    /// Comma-separated orders: 1, 2, 3, 4, inf.
+    #[arg(long, default_value = "1,2,3,4,inf")]
+    pub orders: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Evaluate from this one layout (its task must be composite) instead of random layouts.
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// The paper's Table 2: both domains, 10 000 episodes each, orders 1–4 and ∞.
+    #[arg(long)]
+    pub table2: bool,
+    /// Only this composite task (crafting), instead of all tasks drawn uniformly.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Simulator steps per second per core and the wall time of Table 2.
+    Sim(BenchSimArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchSimArgs {
+    /// Seconds to step each domain for.
+    #[arg(long, default_value_t = 2.0)]
+    pub seconds: f64,
+    /// Skip the Table 2 timing.
+    #[arg(long)]
+    pub no_table2: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Env(EnvCommand::Sample(a)) => crate::env_cmd::sample(&a),
+        Command::Env(EnvCommand::Replay(a)) => crate::env_cmd::replay(&a),
+        Command::Env(EnvCommand::Render(a)) => crate::env_cmd::render(&a),
+        Command::Oracle(a) => crate::oracle_cmd::run(&a),
+        Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
+    }
+}
+
+/// Help and version print as usual; a usage error becomes one line on stderr and exit code 2.
+pub fn exit_on_clap_error(e: clap::Error) -> ExitCode {
+    use clap::error::ErrorKind;
+    match e.kind() {
+        ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+        ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+            let _ = e.print();
+            return ExitCode::from(2);
+        }
+        _ => {}
+    }
+    let text = e.render().to_string();
+    let line: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && !l.starts_with("For more information") && !l.starts_with("Usage:"))
+        .collect();
+    eprintln!("{}", line.join("; "));
+    ExitCode::from(2)
+}

@@ -1,0 +1,25 @@
+//! The `sos` command: simulators (`sos env`), exact oracles (`sos oracle`) and benchmarks
+//! (`sos bench`). Errors print as one line and exit non-zero.
+
+mod bench;
+mod cli;
+mod env_cmd;
+mod oracle_cmd;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let args = match cli::Cli::try_parse() {
+        Ok(a) => a,
+        Err(e) => return cli::exit_on_clap_error(e),
+    };
+    match cli::dispatch(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            ExitCode::from(1)
+        }
+    }
+}

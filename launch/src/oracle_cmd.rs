@@ -1,0 +1,200 @@
+//! `sos oracle`: the exact n-th order oracles on the composite tasks, and the paper's Table 2.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use sim::oracle::{evaluate, EvalSource, Order, OrderResult, Tally};
+use sim::{Domain, EnvConfig, Task};
+
+use crate::cli::OracleArgs;
+use crate::env_cmd::{load_map, parse_domain};
+
+pub const TABLE2_EPISODES: u64 = 10_000;
+pub const TABLE2_ORDERS: [Order; 5] = [Order::N(1), Order::N(2), Order::N(3), Order::N(4), Order::Inf];
+
+#[derive(Serialize, Debug)]
+pub struct TaskJson {
+    pub return_mean: f64,
+    pub success: f64,
+    pub episodes: u64,
+}
+
+#[derive(Serialize, Debug)]
+pub struct OrderJson {
+    pub order: String,
+    pub return_mean: f64,
+    pub return_se: f64,
+    pub success: f64,
+    pub steps_mean: f64,
+    pub per_task: BTreeMap<String, TaskJson>,
+}
+
+#[derive(Serialize, Debug)]
+pub struct DomainJson {
+    pub domain: String,
+    pub episodes: u64,
+    pub orders: Vec<OrderJson>,
+}
+
+fn tally_json(t: &Tally) -> TaskJson {
+    TaskJson { return_mean: t.return_mean(), success: t.success_rate(), episodes: t.episodes }
+}
+
+pub fn to_json(domain: Domain, episodes: u64, results: &[OrderResult]) -> DomainJson {
+    DomainJson {
+        domain: domain.name().into(),
+        episodes,
+        orders: results
+            .iter()
+            .map(|r| OrderJson {
+                order: r.order.map(Order::label).unwrap_or_default(),
+                return_mean: r.all.return_mean(),
+                return_se: r.all.return_se(),
+                success: r.all.success_rate(),
+                steps_mean: r.all.steps_mean(),
+                per_task: r.per_task.iter().map(|(k, v)| (k.to_string(), tally_json(v))).collect(),
+            })
+            .collect(),
+    }
+}
+
+pub fn parse_orders(s: &str) -> Result<Vec<Order>> {
+    let orders: Vec<Order> = s.split(',').filter(|t| !t.trim().is_empty()).map(Order::parse).collect::<Result<_, _>>().map_err(anyhow::Error::msg)?;
+    if orders.is_empty() {
+        bail!("--orders names no order");
+    }
+    Ok(orders)
+}
+
+pub fn threads(requested: Option<usize>) -> usize {
+    requested.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// The composite tasks of a domain with default settings, drawn uniformly per episode.
+pub fn composite_source(domain: Domain) -> EvalSource {
+    let tasks = Task::composite_tasks(domain);
+    EvalSource::Random { config: EnvConfig::new(tasks[0]), tasks }
+}
+
+/// Table 2 for both domains: what `sos oracle --table2` prints and `sos bench sim` times.
+pub fn table2(seed: u64, threads: usize) -> Vec<(Domain, Vec<OrderResult>)> {
+    [Domain::Placement, Domain::Crafting]
+        .into_iter()
+        .map(|d| (d, evaluate(&composite_source(d), &TABLE2_ORDERS, TABLE2_EPISODES, seed, threads)))
+        .collect()
+}
+
+pub fn run(a: &OracleArgs) -> Result<()> {
+    let threads = threads(a.threads);
+    if a.table2 {
+        if a.map.is_some() || a.domain.is_some() || a.task.is_some() {
+            bail!("--table2 runs both domains on random layouts: drop --domain, --task and --map");
+        }
+        let started = std::time::Instant::now();
+        let rows = table2(a.seed, threads);
+        let seconds = started.elapsed().as_secs_f64();
+        if a.json {
+            for (d, res) in &rows {
+                println!("{}", serde_json::to_string(&to_json(*d, TABLE2_EPISODES, res))?);
+            }
+        } else {
+            print_table2(&rows, seconds);
+        }
+        return Ok(());
+    }
+    let orders = parse_orders(&a.orders)?;
+    let (domain, source, episodes) = match &a.map {
+        Some(path) => {
+            let env = load_map(path)?;
+            if !env.task().is_composite() {
+                bail!("{}: task {} is a skill task; the oracle evaluates composite tasks", path.display(), env.task().name());
+            }
+            if let Some(d) = &a.domain {
+                if parse_domain(d)? != env.domain() {
+                    bail!("{} is a {} map, not {d}", path.display(), env.domain());
+                }
+            }
+            (env.domain(), EvalSource::Fixed(env), a.episodes)
+        }
+        None => {
+            let d = parse_domain(a.domain.as_deref().context("--domain is required (or --map, or --table2)")?)?;
+            let source = match &a.task {
+                Some(t) => {
+                    let task = Task::parse(d, t).map_err(anyhow::Error::msg)?;
+                    if !task.is_composite() {
+                        bail!("task {t} is a skill task; the oracle evaluates composite tasks");
+                    }
+                    EvalSource::Random { config: EnvConfig::new(task), tasks: vec![task] }
+                }
+                None => composite_source(d),
+            };
+            (d, source, a.episodes)
+        }
+    };
+    if episodes == 0 {
+        bail!("--episodes must be positive");
+    }
+    let results = evaluate(&source, &orders, episodes, a.seed, threads);
+    if a.json {
+        println!("{}", serde_json::to_string(&to_json(domain, episodes, &results))?);
+        return Ok(());
+    }
+    println!("{domain}: composite-task oracle, {episodes} episodes, seed {}", a.seed);
+    for r in &results {
+        let label = r.order.map(Order::label).unwrap_or_default();
+        println!(
+            "order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}",
+            r.all.return_mean(),
+            r.all.return_se(),
+            100.0 * r.all.success_rate(),
+            r.all.steps_mean()
+        );
+        if r.per_task.len() > 1 {
+            for (task, t) in &r.per_task {
+                println!("    {task:<8} return {:.3}  success {:5.1}%  ({} episodes)", t.return_mean(), 100.0 * t.success_rate(), t.episodes);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn print_table2(rows: &[(Domain, Vec<OrderResult>)], seconds: f64) {
+    println!("Table 2. n-th order HRL oracle return ({TABLE2_EPISODES} episodes per domain, mean ± standard error)");
+    println!("{:<10}{:>22}{:>22}", "order", "Placement", "Crafting");
+    for (i, order) in TABLE2_ORDERS.iter().enumerate() {
+        let label = match order {
+            Order::N(1) => "1st".to_string(),
+            Order::N(2) => "2nd".to_string(),
+            Order::N(3) => "3rd".to_string(),
+            Order::N(n) => format!("{n}th"),
+            Order::Inf => "∞".to_string(),
+        };
+        let cell = |d: usize| {
+            let t = &rows[d].1[i].all;
+            format!("{:.3} ± {:.3}", t.return_mean(), t.return_se())
+        };
+        println!("{label:<10}{:>22}{:>22}", cell(0), cell(1));
+    }
+    println!("\nsuccess rate");
+    for (i, order) in TABLE2_ORDERS.iter().enumerate() {
+        let s = |d: usize| format!("{:.1}%", 100.0 * rows[d].1[i].all.success_rate());
+        println!("{:<10}{:>22}{:>22}", order.label(), s(0), s(1));
+    }
+    println!("\nCrafting per task (return / success):");
+    let tasks: Vec<&str> = rows[1].1[0].per_task.keys().copied().collect();
+    print!("{:<10}", "order");
+    for t in &tasks {
+        print!("{t:>15}");
+    }
+    println!();
+    for r in &rows[1].1 {
+        print!("{:<10}", r.order.map(Order::label).unwrap_or_default());
+        for t in &tasks {
+            let x = &r.per_task[t];
+            print!("{:>15}", format!("{:.3} / {:.0}%", x.return_mean(), 100.0 * x.success_rate()));
+        }
+        println!();
+    }
+    println!("\n({seconds:.1} s)");
+}

@@ -1,0 +1,281 @@
+//! One type over both domains, and the vectorised form that steps K environments in lockstep
+//! without allocating (what the env node runs).
+
+use crate::core::*;
+use crate::crafting::{CraftTask, Crafting, CraftingConfig};
+use crate::placement::{Placement, PlacementConfig, PlacementTask};
+use crate::rng::Rng;
+
+/// A task of either domain.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Task {
+    Placement(PlacementTask),
+    Crafting(CraftTask),
+}
+
+impl Task {
+    pub fn parse(domain: Domain, name: &str) -> Result<Task, String> {
+        let task = match domain {
+            Domain::Placement => PlacementTask::parse(name).map(Task::Placement),
+            Domain::Crafting => CraftTask::parse(name).map(Task::Crafting),
+        };
+        task.ok_or_else(|| {
+            let known = match domain {
+                Domain::Placement => "red, blue, both".to_string(),
+                Domain::Crafting => {
+                    let mut v: Vec<&str> = crate::crafting::SKILL_NAMES.to_vec();
+                    v.extend(crate::crafting::PRODUCT_NAMES);
+                    v.join(", ")
+                }
+            };
+            format!("unknown {domain} task '{name}' (known: {known})")
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Placement(t) => t.name(),
+            Task::Crafting(t) => t.name(),
+        }
+    }
+
+    pub fn domain(self) -> Domain {
+        match self {
+            Task::Placement(_) => Domain::Placement,
+            Task::Crafting(_) => Domain::Crafting,
+        }
+    }
+
+    pub fn is_composite(self) -> bool {
+        match self {
+            Task::Placement(t) => t.is_composite(),
+            Task::Crafting(t) => t.is_composite(),
+        }
+    }
+
+    /// The skills that solve the task, in order (a skill task's sketch is the skill itself).
+    pub fn sketch(self) -> &'static [Skill] {
+        match self {
+            Task::Placement(t) => t.sketch(),
+            Task::Crafting(t) => t.sketch(),
+        }
+    }
+
+    /// All composite tasks of a domain.
+    pub fn composite_tasks(domain: Domain) -> Vec<Task> {
+        match domain {
+            Domain::Placement => vec![Task::Placement(PlacementTask::Both)],
+            Domain::Crafting => CraftTask::all_composite().map(Task::Crafting).collect(),
+        }
+    }
+}
+
+/// Everything needed to build an environment of either domain.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum EnvConfig {
+    Placement(PlacementConfig),
+    Crafting(CraftingConfig),
+}
+
+impl EnvConfig {
+    /// The default configuration of a domain with this task.
+    pub fn new(task: Task) -> EnvConfig {
+        match task {
+            Task::Placement(t) => EnvConfig::Placement(PlacementConfig { task: t, ..Default::default() }),
+            Task::Crafting(t) => EnvConfig::Crafting(CraftingConfig { task: t, ..Default::default() }),
+        }
+    }
+
+    pub fn domain(&self) -> Domain {
+        match self {
+            EnvConfig::Placement(_) => Domain::Placement,
+            EnvConfig::Crafting(_) => Domain::Crafting,
+        }
+    }
+
+    pub fn task(&self) -> Task {
+        match self {
+            EnvConfig::Placement(c) => Task::Placement(c.task),
+            EnvConfig::Crafting(c) => Task::Crafting(c.task),
+        }
+    }
+
+    pub fn set_task(&mut self, task: Task) -> Result<(), String> {
+        match (self, task) {
+            (EnvConfig::Placement(c), Task::Placement(t)) => c.task = t,
+            (EnvConfig::Crafting(c), Task::Crafting(t)) => c.task = t,
+            (me, t) => return Err(format!("task {} is not a {} task", t.name(), me.domain())),
+        }
+        Ok(())
+    }
+
+    pub fn max_steps(&self) -> u32 {
+        match self {
+            EnvConfig::Placement(c) => c.max_steps,
+            EnvConfig::Crafting(c) => c.max_steps,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        match self {
+            EnvConfig::Placement(c) => c.validate(),
+            EnvConfig::Crafting(c) => c.validate(),
+        }
+    }
+
+    /// The length of the observation buffer of an environment with this configuration.
+    pub fn obs_len(&self) -> usize {
+        match self {
+            EnvConfig::Placement(c) => c.width * crate::placement::HEIGHT + 2,
+            EnvConfig::Crafting(c) => c.width * c.height + 1 + crate::crafting::NUM_FLAGS + 5,
+        }
+    }
+}
+
+/// One environment of either domain.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Env {
+    Placement(Placement),
+    Crafting(Crafting),
+}
+
+impl Env {
+    /// A new environment with a freshly sampled layout. The config must be valid.
+    pub fn new(config: &EnvConfig, rng: &mut Rng) -> Env {
+        match config {
+            EnvConfig::Placement(c) => Env::Placement(Placement::new(*c, rng)),
+            EnvConfig::Crafting(c) => Env::Crafting(Crafting::new(*c, rng)),
+        }
+    }
+
+    pub fn reset(&mut self, rng: &mut Rng) {
+        match self {
+            Env::Placement(e) => e.reset(rng),
+            Env::Crafting(e) => e.reset(rng),
+        }
+    }
+
+    /// One step. Actions outside 0..7 act as `done` (callers validate what arrives).
+    #[inline]
+    pub fn step(&mut self, action: u8) -> StepResult {
+        match self {
+            Env::Placement(e) => e.step(action),
+            Env::Crafting(e) => e.step(action),
+        }
+    }
+
+    pub fn domain(&self) -> Domain {
+        match self {
+            Env::Placement(_) => Domain::Placement,
+            Env::Crafting(_) => Domain::Crafting,
+        }
+    }
+
+    pub fn config(&self) -> EnvConfig {
+        match self {
+            Env::Placement(e) => EnvConfig::Placement(e.config),
+            Env::Crafting(e) => EnvConfig::Crafting(e.config),
+        }
+    }
+
+    pub fn task(&self) -> Task {
+        self.config().task()
+    }
+
+    pub fn step_count(&self) -> u32 {
+        match self {
+            Env::Placement(e) => e.step_count,
+            Env::Crafting(e) => e.step_count,
+        }
+    }
+
+    /// Whether the skill's goal already holds / its item is already held.
+    pub fn skill_done(&self, skill: Skill) -> bool {
+        match self {
+            Env::Placement(e) => e.skill_done(skill),
+            Env::Crafting(e) => e.skill_done(skill),
+        }
+    }
+
+    pub fn obs_len(&self) -> usize {
+        match self {
+            Env::Placement(e) => e.obs_len(),
+            Env::Crafting(e) => e.obs_len(),
+        }
+    }
+
+    /// Writes the observation into `out[..obs_len()]`.
+    pub fn write_obs(&self, out: &mut [u8]) {
+        match self {
+            Env::Placement(e) => e.write_obs(out),
+            Env::Crafting(e) => e.write_obs(out),
+        }
+    }
+
+    /// Agent cell as (x, y) and direction.
+    pub fn agent(&self) -> (usize, usize, u8) {
+        match self {
+            Env::Placement(e) => {
+                let (x, y) = e.layout.xy(e.state.agent);
+                (x, y, e.state.dir)
+            }
+            Env::Crafting(e) => {
+                let (x, y) = e.xy(e.agent);
+                (x, y, e.dir)
+            }
+        }
+    }
+}
+
+/// K environments stepped in lockstep. A finished episode is reset at once and its observation
+/// is the new episode's first; the step's `StepResult` still reports how the old one ended.
+pub struct VecEnv {
+    pub envs: Vec<Env>,
+    rngs: Vec<Rng>,
+    /// Episode counter per environment (starts at 0, +1 on every reset).
+    pub episode: Vec<u64>,
+    obs_len: usize,
+}
+
+impl VecEnv {
+    pub fn new(config: &EnvConfig, k: usize, seed: u64) -> VecEnv {
+        let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
+        let envs = rngs.iter_mut().map(|r| Env::new(config, r)).collect();
+        VecEnv { envs, rngs, episode: vec![0; k], obs_len: config.obs_len() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    pub fn obs_len(&self) -> usize {
+        self.obs_len
+    }
+
+    /// Writes all K observations, back to back, into `obs` (`len() * obs_len()` bytes).
+    pub fn write_obs(&self, obs: &mut [u8]) {
+        for (env, out) in self.envs.iter().zip(obs.chunks_exact_mut(self.obs_len)) {
+            env.write_obs(out);
+        }
+    }
+
+    /// Steps every environment with its action, resets finished ones, and writes the results
+    /// and the next observations. No allocation.
+    pub fn step(&mut self, actions: &[u8], results: &mut [StepResult], obs: &mut [u8]) {
+        let it = self.envs.iter_mut().zip(self.rngs.iter_mut()).zip(self.episode.iter_mut());
+        for ((((env, rng), episode), (&a, r)), out) in
+            it.zip(actions.iter().zip(results.iter_mut())).zip(obs.chunks_exact_mut(self.obs_len))
+        {
+            *r = env.step(a);
+            if r.done() {
+                env.reset(rng);
+                *episode += 1;
+            }
+            env.write_obs(out);
+        }
+    }
+}

@@ -1,0 +1,54 @@
+//! The Placement search graph: every state of a layout (agent cell, direction, both balls),
+//! its transitions computed by the real dynamics (`PlacementLayout::step`), built once per
+//! layout and shared by every chain.
+
+use std::collections::HashMap;
+
+use super::solver::Graph;
+use crate::core::*;
+use crate::placement::{PlacementLayout, PlacementState, CARRIED};
+
+pub struct PlacementSpace {
+    pub layout: PlacementLayout,
+    pub graph: Graph,
+    index: HashMap<PlacementState, u32>,
+}
+
+impl PlacementSpace {
+    pub fn new(layout: &PlacementLayout) -> Self {
+        let free: Vec<u16> = (0..layout.walls.len() as u16).filter(|&c| !layout.walls[c as usize]).collect();
+        let mut ball_places: Vec<u16> = free.clone();
+        ball_places.push(CARRIED);
+        let mut states = Vec::new();
+        for &agent in &free {
+            for &red in &ball_places {
+                for &blue in &ball_places {
+                    let clash = red == agent || blue == agent || red == blue;
+                    if clash {
+                        continue;
+                    }
+                    for dir in 0..4 {
+                        states.push(PlacementState { agent, dir, balls: [red, blue] });
+                    }
+                }
+            }
+        }
+        let index: HashMap<PlacementState, u32> = states.iter().enumerate().map(|(i, s)| (*s, i as u32)).collect();
+        let mut graph = Graph::default();
+        graph.reset(states.len());
+        for (i, s) in states.iter().enumerate() {
+            for a in 0..NUM_ACTIONS as u8 {
+                let mut t = *s;
+                let ev = layout.step(&mut t, a);
+                graph.next[i][a as usize] = index[&t];
+                graph.events[i][a as usize] = ev;
+            }
+        }
+        graph.finish();
+        PlacementSpace { layout: layout.clone(), graph, index }
+    }
+
+    pub fn state_index(&self, s: &PlacementState) -> usize {
+        self.index[s] as usize
+    }
+}

@@ -175,6 +175,17 @@ impl CraftingConfig {
         if self.max_steps == 0 {
             return Err("max_steps must be positive".into());
         }
+        let objects: usize = OBJECT_COUNTS.iter().sum();
+        let cells = self.placement_cells().len();
+        let agent_elsewhere = !(self.ring && self.task.is_composite());
+        if cells < objects || (agent_elsewhere && (self.width - 2) * (self.height - 2) <= objects) {
+            return Err(format!(
+                "a {}x{} grid{} has {cells} cells for {objects} objects and the agent",
+                self.width,
+                self.height,
+                if self.ring { " with ring placement" } else { "" }
+            ));
+        }
         Ok(())
     }
 
@@ -279,8 +290,8 @@ impl Crafting {
         (cell as i32 + dx + dy * w) as u16
     }
 
-    /// Skill success bits of toggling the object `id` with the current flags, applying the
-    /// recipes (ENVIRONMENTS.md). Returns the new flags.
+    /// The flags after toggling an object of skill kind `kind` with flags `flags`: the kind's
+    /// flag, then the tool's recipes in order, each seeing the flags as already updated.
     pub fn apply_toggle(flags: u16, kind: u8) -> u16 {
         let mut f = flags | skill_bit(kind);
         let has = |f: u16, b: u16| f & b != 0;

@@ -4,6 +4,7 @@
 //!
 //! Beyond the options of ENVIRONMENTS.md the header may carry the state a grid cannot show:
 //! `step=N` (the step counter), `carrying=red|blue` (Placement), `inventory=wood,plank,…` and
+//! `used=toolshed,…` (Crafting: tools used on the last step, which the observation shows) and
 //! `under=w|g|i|T|W|F` (Crafting: the object the agent stands on). They are printed only when
 //! they differ from a fresh layout, so generated layouts print with the plain header.
 
@@ -142,6 +143,10 @@ pub fn header(env: &Env) -> String {
             let inv = e.inventory();
             if !inv.is_empty() {
                 h.push_str(&format!(" inventory={}", inv.join(",")));
+            }
+            let used: Vec<&str> = (3..6u8).filter(|&g| e.flags & crafting::skill_bit(g) != 0).map(|g| crafting::SKILL_NAMES[g as usize]).collect();
+            if !used.is_empty() {
+                h.push_str(&format!(" used={}", used.join(",")));
             }
             let under = e.grid[e.agent as usize];
             if under != OBS_EMPTY {
@@ -343,13 +348,21 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
                             }
                         }
                     }
+                    "used" => {
+                        for tool in v.split(',').filter(|s| !s.is_empty()) {
+                            match crafting::SKILL_NAMES[3..].iter().position(|n| *n == tool) {
+                                Some(t) => flags |= crafting::skill_bit(3 + t as u8),
+                                None => return err(1, c, format!("unknown tool '{tool}' (known: toolshed, workbench, factory)")),
+                            }
+                        }
+                    }
                     "under" => {
                         under = match v.chars().next().and_then(crafting_id) {
                             Some(id) if v.len() == 1 && id != OBS_WALL => id,
                             _ => return err(1, c, format!("under must be one of . w g i T W F, got '{v}'")),
                         }
                     }
-                    _ => return err(1, c, format!("unknown crafting option '{k}' (known: task, max_steps, ring, dist_bonus, step, inventory, under)")),
+                    _ => return err(1, c, format!("unknown crafting option '{k}' (known: task, max_steps, ring, dist_bonus, step, inventory, used, under)")),
                 }
             }
             if config.max_steps == 0 {

@@ -1,0 +1,171 @@
+//! End-to-end: the `sos` binary's env, oracle and bench commands, as scripts use them.
+
+use std::process::{Command, Output};
+
+fn sos(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sos")).args(args).output().expect("run sos")
+}
+
+fn stdout(o: &Output) -> String {
+    assert!(o.status.success(), "sos failed: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout.clone()).unwrap()
+}
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("sos-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn sample_then_replay_as_json() {
+    let dir = temp_dir("replay");
+    let map = stdout(&sos(&["env", "sample", "--domain", "crafting", "--task", "plank", "--seed", "4"]));
+    assert!(map.starts_with("crafting task=plank max_steps=50 ring=true dist_bonus=false\n"), "{map}");
+    let path = dir.join("plank.map");
+    std::fs::write(&path, &map).unwrap();
+    // The oracle's own solution (second order), replayed through the CLI, must make the plank.
+    let env = sim::textmap::parse(&map).unwrap();
+    let mut e = env.clone();
+    let mut oracle = sim::oracle::SkillOracle::new();
+    let mut rng = sim::Rng::new(0);
+    let mut follower = sim::oracle::SketchFollower::new(env.task().sketch(), sim::oracle::Order::N(2));
+    let mut actions = Vec::new();
+    let mut chain = Vec::new();
+    loop {
+        follower.chain(&e, &mut chain);
+        let a = oracle.act(&e, &chain, &mut rng).unwrap();
+        actions.push(a.to_string());
+        let r = e.step(a);
+        follower.observe(&r);
+        if r.done() {
+            break;
+        }
+    }
+    let out = stdout(&sos(&["env", "replay", "--map", path.to_str().unwrap(), "--actions", &actions.join(","), "--json"]));
+    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), actions.len());
+    let last = lines.last().unwrap();
+    assert_eq!(last["terminated"], true);
+    assert_eq!(last["truncated"], false);
+    assert_eq!(last["inventory"], serde_json::json!(["plank", "wood"]));
+    let t = last["step"].as_f64().unwrap();
+    let want = (-(t - 10.0) / 10.0).exp();
+    assert!((last["reward"].as_f64().unwrap() - want).abs() < 1e-12, "plank at step {t} earns exp(-(t-10)/10): {last}");
+    assert_eq!(last["carrying"], serde_json::Value::Null);
+    assert_eq!(last["map"].as_str().unwrap().lines().count(), 8);
+    assert_eq!(lines[0]["step"], 1);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn replay_stops_at_truncation_and_reports_carrying() {
+    let dir = temp_dir("trunc");
+    let path = dir.join("p.map");
+    std::fs::write(&path, "placement task=both max_steps=3\n########\n###.rb.#\n#...^..#\n########\n").unwrap();
+    let out = stdout(&sos(&["env", "replay", "--map", path.to_str().unwrap(), "--actions", "3,6,6,6,6", "--json"]));
+    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 3, "stops after the truncating step");
+    assert_eq!(lines[0]["carrying"], "red");
+    assert_eq!(lines[0]["agent"], serde_json::json!([4, 2, 3]));
+    assert_eq!(lines[2]["truncated"], true);
+    assert_eq!(lines[2]["terminated"], false);
+    assert_eq!(lines[2]["map"], "########\n###..b.#\n#...^..#\n########");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn bad_input_is_one_line_and_non_zero() {
+    let dir = temp_dir("bad");
+    let bad_map = dir.join("bad.map");
+    std::fs::write(&bad_map, "crafting task=bed\n#####\n#>x.#\n#...#\n#####\n").unwrap();
+    let good_map = dir.join("good.map");
+    std::fs::write(&good_map, "crafting task=bed\n#####\n#>..#\n#...#\n#####\n").unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["env", "sample", "--domain", "kitchen", "--task", "bed"], "unknown domain 'kitchen'"),
+        (vec!["env", "sample", "--domain", "crafting", "--task", "cake"], "unknown crafting task 'cake'"),
+        (vec!["env", "replay", "--map", bad_map.to_str().unwrap(), "--actions", "1"], "line 3, column 3"),
+        (vec!["env", "replay", "--map", good_map.to_str().unwrap(), "--actions", "1,7"], "actions are whole numbers 0–6"),
+        (vec!["env", "replay", "--map", good_map.to_str().unwrap(), "--actions", "-1"], "actions are whole numbers 0–6"),
+        (vec!["env", "render", "--map", "/nonexistent/x.map"], "cannot read map"),
+        (vec!["oracle", "--domain", "kitchen"], "unknown domain"),
+        (vec!["oracle", "--domain", "crafting", "--orders", "0"], "order must be"),
+        (vec!["env", "sample", "--domain", "placement"], "--task"),
+    ];
+    for (args, what) in cases {
+        let o = sos(&args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        let err = String::from_utf8(o.stderr).unwrap();
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains(what), "{args:?}: {err}");
+        assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
+    }
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn oracle_json_on_placement_and_on_one_map() {
+    let out = stdout(&sos(&["oracle", "--domain", "placement", "--episodes", "200", "--orders", "1,2,inf", "--json"]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["domain"], "placement");
+    assert_eq!(v["episodes"], 200);
+    let orders = v["orders"].as_array().unwrap();
+    assert_eq!(orders.iter().map(|o| o["order"].as_str().unwrap()).collect::<Vec<_>>(), ["1", "2", "inf"]);
+    assert_eq!(orders[0]["success"], 0.0);
+    assert_eq!(orders[1]["success"], 1.0);
+    assert_eq!(orders[1]["per_task"]["both"]["success"], 1.0);
+    assert!(orders[1]["return_se"].is_number() && orders[1]["steps_mean"].is_number());
+
+    let dir = temp_dir("oracle-map");
+    let path = dir.join("stick.map");
+    // Wood left (far from the workbench) and right (next to it): first order takes either,
+    // second order always the right one, so it is faster on average.
+    std::fs::write(&path, "crafting task=stick\n#######\n#w...w#\n#....W#\n#.....#\n#..^..#\n#.....#\n#######\n").unwrap();
+    let out = stdout(&sos(&["oracle", "--map", path.to_str().unwrap(), "--episodes", "300", "--orders", "1,2", "--json"]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let (first, second) = (v["orders"][0]["steps_mean"].as_f64().unwrap(), v["orders"][1]["steps_mean"].as_f64().unwrap());
+    assert!(second < first, "second order {second} steps vs first {first}");
+    assert!(v["orders"][1]["return_mean"].as_f64().unwrap() > v["orders"][0]["return_mean"].as_f64().unwrap());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn table2_json_has_both_domains() {
+    let out = stdout(&sos(&["oracle", "--table2", "--json"]));
+    let rows: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["domain"], "placement");
+    assert_eq!(rows[1]["domain"], "crafting");
+    for r in &rows {
+        assert_eq!(r["episodes"], 10_000);
+        assert_eq!(r["orders"].as_array().unwrap().len(), 5);
+    }
+    assert_eq!(rows[0]["orders"][0]["return_mean"], 0.0);
+    assert_eq!(rows[0]["orders"][1]["return_mean"], 1.0);
+    let crafting: Vec<f64> = rows[1]["orders"].as_array().unwrap().iter().map(|o| o["return_mean"].as_f64().unwrap()).collect();
+    assert!((crafting[0] - 0.911).abs() < 0.02 && (crafting[1] - 0.986).abs() < 0.02, "{crafting:?}");
+    assert_eq!(rows[1]["orders"][0]["per_task"].as_object().unwrap().len(), 8);
+}
+
+#[test]
+fn render_writes_a_png() {
+    let dir = temp_dir("png");
+    let map = dir.join("m.map");
+    std::fs::write(&map, stdout(&sos(&["env", "sample", "--domain", "placement", "--task", "both"]))).unwrap();
+    let png = dir.join("m.png");
+    stdout(&sos(&["env", "render", "--map", map.to_str().unwrap(), "--png", png.to_str().unwrap()]));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    let text = stdout(&sos(&["env", "render", "--map", map.to_str().unwrap()]));
+    assert!(text.starts_with("placement task=both"), "plain text when not a terminal");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn bench_sim_json() {
+    let out = stdout(&sos(&["bench", "sim", "--seconds", "0.2", "--no-table2", "--json"]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(v["placement_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(v["crafting_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(v["table2_seconds"].is_null());
+}

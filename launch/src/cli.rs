@@ -22,6 +22,64 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Start a node set from a config and supervise it until Ctrl-C or `sos stop`.
+    Run(RunArgs),
+    /// Stop a running node set (SIGTERM, grace period, SIGKILL).
+    Stop(RunSel),
+    /// The nodes of a running set: name, pid, alive, restarts.
+    Ps(PsArgs),
+    /// Replace one running node with a new process built from changed settings.
+    Swap(SwapArgs),
+    /// Attach to a running set and show how it does.
+    Monitor(MonitorArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    pub config: PathBuf,
+    /// The run's name (default: the config file's stem).
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct RunSel {
+    /// The run (default: the one running).
+    #[arg(long)]
+    pub run: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct PsArgs {
+    #[arg(long)]
+    pub run: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct SwapArgs {
+    /// env, planner or executor
+    pub node: String,
+    #[arg(long)]
+    pub run: Option<String>,
+    /// key=value settings of the node's section (e.g. order=2), or section.key=value.
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// Take the node's settings from this config file instead of the running one.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct MonitorArgs {
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Print one snapshot and exit.
+    #[arg(long)]
+    pub once: bool,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -135,6 +193,14 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Env(EnvCommand::Render(a)) => crate::env_cmd::render(&a),
         Command::Oracle(a) => crate::oracle_cmd::run(&a),
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
+        Command::Run(a) => crate::supervise::run(&a.config, a.name.as_deref()),
+        Command::Stop(a) => crate::control::stop(a.run.as_deref()),
+        Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
+        Command::Swap(a) => crate::control::swap(&a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
+        Command::Monitor(a) => {
+            let run = crate::runs::resolve_run(a.run.as_deref())?;
+            crate::monitor::monitor(&run, a.once, a.json)
+        }
     }
 }
 

@@ -3,8 +3,12 @@
 
 mod bench;
 mod cli;
+mod control;
 mod env_cmd;
+mod monitor;
 mod oracle_cmd;
+mod runs;
+mod supervise;
 
 use std::process::ExitCode;
 

@@ -279,3 +279,74 @@ impl VecEnv {
         }
     }
 }
+
+impl Env {
+    /// Bit g set when skill g's goal already holds (Placement: the ball is in the zone;
+    /// Crafting: the resource is held).
+    pub fn skills_done_mask(&self) -> u8 {
+        (0..self.domain().num_skills() as u8).filter(|&g| self.skill_done(Skill(g))).fold(0, |m, g| m | (1 << g))
+    }
+
+    /// The object id under the agent (Crafting; 1 = empty, and always 1 for Placement).
+    pub fn under_agent(&self) -> u8 {
+        match self {
+            Env::Placement(_) => OBS_EMPTY,
+            Env::Crafting(e) => e.grid[e.agent as usize],
+        }
+    }
+
+    /// Rebuilds the full state from an observation (`write_obs`), the step counter and the
+    /// object under the agent, with the options of `config`. Errors name what does not fit.
+    pub fn from_observation(config: &EnvConfig, obs: &[u8], step_count: u32, under: u8) -> Result<Env, String> {
+        if obs.len() != config.obs_len() {
+            return Err(format!("observation of {} bytes, expected {}", obs.len(), config.obs_len()));
+        }
+        match config {
+            EnvConfig::Placement(c) => {
+                use crate::placement::*;
+                let (w, h) = (c.width, HEIGHT);
+                let n = w * h;
+                let mut walls = vec![false; n];
+                let mut state = PlacementState { agent: u16::MAX, dir: obs[n] & 3, balls: [CARRIED, CARRIED] };
+                for (i, &id) in obs[..n].iter().enumerate() {
+                    match id {
+                        OBS_WALL => walls[i] = true,
+                        OBS_AGENT => state.agent = i as u16,
+                        OBS_RED => state.balls[RED] = i as u16,
+                        OBS_BLUE => state.balls[BLUE] = i as u16,
+                        OBS_EMPTY | OBS_ZONE => {}
+                        _ => return Err(format!("unknown placement object id {id} at cell {i}")),
+                    }
+                }
+                if state.agent == u16::MAX {
+                    return Err("no agent in the observation".into());
+                }
+                let carried = obs[n + 1];
+                for b in [RED, BLUE] {
+                    if (state.balls[b] == CARRIED) != (carried == b as u8 + 1) {
+                        return Err(format!("ball {b} neither on the grid nor carried"));
+                    }
+                }
+                let layout = PlacementLayout { width: w, height: h, walls, sticky: c.sticky };
+                Ok(Env::Placement(Placement { config: *c, layout, state, step_count }))
+            }
+            EnvConfig::Crafting(c) => {
+                use crate::crafting::*;
+                let n = c.width * c.height;
+                let mut grid = obs[..n].to_vec();
+                let agent = grid.iter().position(|&id| id == OBS_AGENT).ok_or("no agent in the observation")?;
+                if grid.iter().any(|&id| id == 0 || id > 9) {
+                    return Err("unknown crafting object id".into());
+                }
+                grid[agent] = under;
+                let mut flags = 0u16;
+                for i in 0..NUM_FLAGS {
+                    if obs[n + 1 + i] != 0 {
+                        flags |= 1 << i;
+                    }
+                }
+                Ok(Env::Crafting(Crafting::from_parts(*c, grid, agent as u16, obs[n] & 3, flags, step_count)))
+            }
+        }
+    }
+}

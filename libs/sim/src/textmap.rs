@@ -305,8 +305,8 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
                 }
             }
             let mut state = PlacementState { agent, dir, balls: [CARRIED, CARRIED] };
-            for b in 0..2 {
-                match (balls[b], carrying == Some(b)) {
+            for (b, &ball) in balls.iter().enumerate() {
+                match (ball, carrying == Some(b)) {
                     (Some(cell), false) => state.balls[b] = cell,
                     (None, true) => {}
                     (Some(cell), true) => {

@@ -75,3 +75,34 @@ fn errors_name_line_and_column() {
         assert!(e.message.contains(what), "{e}");
     }
 }
+
+#[test]
+fn observations_rebuild_the_state() {
+    for task in ["both", "red"] {
+        let config = EnvConfig::new(Task::parse(Domain::Placement, task).unwrap());
+        let mut env = Env::new(&config, &mut Rng::new(3));
+        let mut rng = Rng::new(4);
+        for _ in 0..40 {
+            let mut obs = vec![0u8; env.obs_len()];
+            env.write_obs(&mut obs);
+            let back = Env::from_observation(&config, &obs, env.step_count(), env.under_agent()).unwrap();
+            assert_eq!(back, env);
+            if env.step(rng.below(NUM_ACTIONS) as u8).done() {
+                break;
+            }
+        }
+    }
+    let config = EnvConfig::new(Task::parse(Domain::Crafting, "bed").unwrap());
+    let mut env = Env::new(&config, &mut Rng::new(3));
+    let mut rng = Rng::new(4);
+    for _ in 0..50 {
+        let mut obs = vec![0u8; env.obs_len()];
+        env.write_obs(&mut obs);
+        let back = Env::from_observation(&config, &obs, env.step_count(), env.under_agent()).unwrap();
+        assert_eq!(textmap::print(&back), textmap::print(&env));
+        if env.step(rng.below(NUM_ACTIONS) as u8).done() {
+            break;
+        }
+    }
+    assert!(Env::from_observation(&config, &[0u8; 3], 0, 1).is_err());
+}

@@ -117,7 +117,7 @@ fn run_range(source: &EvalSource, orders: &[Order], range: std::ops::Range<u64>,
         };
         for (k, (&order, res)) in orders.iter().zip(results.iter_mut()).enumerate() {
             let mut env = start.clone();
-            let mut tie_rng = Rng::derived(seed ^ 0x5EED_0F_0CA1E, i * 16 + k as u64);
+            let mut tie_rng = Rng::derived(seed ^ 0x05EE_D0F0_CA1E, i * 16 + k as u64);
             let ep = run_composite(&mut env, order, &mut oracle, &mut tie_rng);
             res.all.add(&ep);
             res.per_task.entry(start.task().name()).or_default().add(&ep);

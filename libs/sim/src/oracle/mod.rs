@@ -196,11 +196,18 @@ impl SketchFollower {
     /// The chain in force: the next n entries of the sketch, skipping skills whose item is
     /// already held. Empty when the sketch is used up.
     pub fn chain(&mut self, env: &Env, out: &mut Vec<Skill>) {
-        while self.position < self.sketch.len() && env.skill_done(self.sketch[self.position]) {
+        self.chain_from_mask(env.skills_done_mask(), out)
+    }
+
+    /// `chain` given which skills are already done (bit g: skill g's goal holds), as the
+    /// observation message carries it.
+    pub fn chain_from_mask(&mut self, done: u8, out: &mut Vec<Skill>) {
+        let is_done = |g: Skill| done & g.bit() != 0;
+        while self.position < self.sketch.len() && is_done(self.sketch[self.position]) {
             self.position += 1;
         }
         out.clear();
-        let rest = self.sketch[self.position..].iter().copied().filter(|&g| !env.skill_done(g));
+        let rest = self.sketch[self.position..].iter().copied().filter(|&g| !is_done(g));
         let remaining = rest.clone().count();
         out.extend(rest.take(self.order.len(remaining)));
     }

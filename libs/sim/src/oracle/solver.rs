@@ -165,15 +165,10 @@ fn stage_edge(graph: &Graph, p: usize, s: u32, bit: u8) -> bool {
 pub fn best_action(graph: &Graph, cv: &ChainValues, s: usize, rng: &mut Rng) -> Option<u8> {
     let bit = cv.chain[0].bit();
     let mut costs = [UNREACHABLE as u32; NUM_ACTIONS];
-    for a in 0..NUM_ACTIONS {
-        let t = graph.next[s][a] as usize;
-        let rest = if graph.events[s][a] & bit != 0 {
-            cv.values.get(1).map_or(0, |l| l[t])
-        } else {
-            cv.values[0][t]
-        };
+    for ((cost, &t), &ev) in costs.iter_mut().zip(&graph.next[s]).zip(&graph.events[s]) {
+        let rest = if ev & bit != 0 { cv.values.get(1).map_or(0, |l| l[t as usize]) } else { cv.values[0][t as usize] };
         if rest != UNREACHABLE {
-            costs[a] = rest as u32 + 1;
+            *cost = rest as u32 + 1;
         }
     }
     let best = *costs.iter().min().unwrap();
@@ -182,8 +177,8 @@ pub fn best_action(graph: &Graph, cv: &ChainValues, s: usize, rng: &mut Rng) -> 
     }
     let mut ties = [0u8; NUM_ACTIONS];
     let mut n = 0;
-    for a in 0..NUM_ACTIONS {
-        if costs[a] == best {
+    for (a, &c) in costs.iter().enumerate() {
+        if c == best {
             ties[n] = a as u8;
             n += 1;
         }

@@ -1,0 +1,76 @@
+//! `sos stop`, `sos ps` and `sos swap`: talk to a running launcher through its run folder.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use config::{parse_overrides, RunConfig, NODES};
+
+use crate::runs::{self, pid_alive, run_dir, write_atomic};
+use crate::supervise::{SwapReply, SwapRequest};
+
+pub fn stop(run: Option<&str>) -> Result<()> {
+    let run = runs::resolve_run(run)?;
+    let state = runs::live_state(&run)?;
+    let control = run_dir(&run).join("control");
+    std::fs::create_dir_all(&control)?;
+    std::fs::write(control.join("stop"), b"")?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while pid_alive(state.launcher_pid) {
+        if Instant::now() > deadline {
+            bail!("run '{run}' did not stop within 30 s (launcher pid {})", state.launcher_pid);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    println!("stopped run {run}");
+    Ok(())
+}
+
+pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
+    let run = runs::resolve_run(run)?;
+    let state = runs::live_state(&run)?;
+    if json {
+        println!("{}", serde_json::to_string(&state.nodes)?);
+    } else {
+        println!("run {run} (launcher pid {})", state.launcher_pid);
+        for n in &state.nodes {
+            println!("  {:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
+        }
+    }
+    Ok(())
+}
+
+pub fn swap(node: &str, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
+    let run = runs::resolve_run(run)?;
+    runs::live_state(&run)?;
+    if !NODES.contains(&node) {
+        bail!("run '{run}' has no node named '{node}' (nodes: {})", NODES.join(", "));
+    }
+    let overrides = parse_overrides(set, Some(node)).map_err(anyhow::Error::msg)?;
+    let dir = run_dir(&run);
+    let current = dir.join("nodes").join(format!("{node}.toml"));
+    let base = config_file.unwrap_or(&current);
+    let config = RunConfig::load(base, &overrides)?;
+    let old = RunConfig::load(&current, &[])?;
+    if config.env != old.env {
+        bail!("a swap keeps the [env] section of the running set; change only [{node}] settings");
+    }
+    let id = format!("{}-{}", std::process::id(), messages::unix_ms());
+    let req = dir.join("control").join(format!("swap-{id}.req"));
+    write_atomic(&req, &serde_json::to_string(&SwapRequest { node: node.into(), config: config.to_toml() })?)?;
+    let done = req.with_extension("done");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !done.exists() {
+        if Instant::now() > deadline {
+            let _ = std::fs::remove_file(&req);
+            bail!("the launcher of run '{run}' did not answer the swap within 30 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let reply: SwapReply = serde_json::from_str(&std::fs::read_to_string(&done)?).context("reading the swap reply")?;
+    let _ = std::fs::remove_file(&done);
+    if !reply.ok {
+        bail!("{}", reply.message);
+    }
+    println!("{}", reply.message);
+    Ok(())
+}

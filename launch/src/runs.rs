@@ -1,0 +1,86 @@
+//! The run folder `runs/<RUN>/`: resolved configs, logs, metrics, the launcher's node table and
+//! the monitor snapshot, and the control requests `sos swap` leaves for the launcher.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use nix::sys::signal::kill;
+use nix::unistd::Pid;
+use serde::{Deserialize, Serialize};
+
+pub const RUNS_DIR: &str = "runs";
+
+pub fn run_dir(run: &str) -> PathBuf {
+    Path::new(RUNS_DIR).join(run)
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct NodeEntry {
+    pub name: String,
+    pub pid: u32,
+    pub alive: bool,
+    pub restarts: u32,
+}
+
+/// What the launcher writes to `state.json` whenever a node starts, stops or is swapped.
+#[derive(Clone, Debug, Serialize, Deserialize, Default)]
+pub struct RunState {
+    pub run: String,
+    pub launcher_pid: u32,
+    pub nodes: Vec<NodeEntry>,
+    /// Unix ms of the newest swap or restart of any node (the monitor's window starts there).
+    pub last_change_ms: u64,
+}
+
+pub fn pid_alive(pid: u32) -> bool {
+    pid != 0 && kill(Pid::from_raw(pid as i32), None).is_ok() && !is_zombie(pid)
+}
+
+fn is_zombie(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z')))
+}
+
+/// Writes a file atomically (temp file + rename) so readers never see half of it.
+pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+pub fn read_state(run: &str) -> Result<RunState> {
+    let path = run_dir(run).join("state.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("no run named '{run}' (no {})", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not a run state", path.display()))
+}
+
+/// The state of a run whose launcher is alive, with each node's liveness checked now.
+pub fn live_state(run: &str) -> Result<RunState> {
+    let mut state = read_state(run)?;
+    if !pid_alive(state.launcher_pid) {
+        bail!("run '{run}' is not running");
+    }
+    for n in &mut state.nodes {
+        n.alive = n.alive && pid_alive(n.pid);
+    }
+    Ok(state)
+}
+
+/// `--run` if given; otherwise the one live run under runs/.
+pub fn resolve_run(run: Option<&str>) -> Result<String> {
+    if let Some(r) = run {
+        messages::check_run_name(r)?;
+        return Ok(r.to_string());
+    }
+    let mut live = Vec::new();
+    for e in std::fs::read_dir(RUNS_DIR).into_iter().flatten().flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if read_state(&name).is_ok_and(|s| pid_alive(s.launcher_pid)) {
+            live.push(name);
+        }
+    }
+    match live.len() {
+        1 => Ok(live.remove(0)),
+        0 => bail!("no run is running (start one with `sos run CONFIG`)"),
+        _ => bail!("several runs are running ({}): name one with --run", live.join(", ")),
+    }
+}

@@ -1,0 +1,341 @@
+//! The wire between the nodes: `#[repr(C)]` zero-copy payloads with pinned, versioned type
+//! names, the service names under a run's prefix, and one `open_*` helper per service that sets
+//! every QoS knob, so every process opens a service identically (iceoryx2 does not check the
+//! settings an opener leaves out).
+//!
+//! Flows (DESIGN.md): env →obs→ planner, executor; planner →command→ executor;
+//! executor →action→ env; executor →transition→ replay; every node →metrics→ launcher/monitor.
+//! Every data service has a wake-up event service per receiving node: a sender notifies the
+//! receiver's `wake/<node>` after sending, so idle nodes block instead of spinning.
+//!
+//! Isolation: each run gets its own iceoryx2 domain (config prefix `sos_<run>_`), so runs and
+//! tests never see each other.
+
+use std::time::Duration;
+
+use iceoryx2::config::Config;
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+pub type Ipc = ipc::Service;
+
+/// Limits of the fixed-size payload fields (checked by the config before any node starts).
+pub const MAX_ENVS: usize = 64;
+pub const MAX_OBS_LEN: usize = 256;
+pub const MAX_ORDER: usize = 4;
+pub const MAX_SKILLS: usize = 6;
+/// At most this many metric records travel in one sample.
+pub const METRICS_PER_SAMPLE: usize = 16;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("run name '{0}' must be 1–40 characters of a-z, A-Z, 0-9, - and _")]
+    BadRunName(String),
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+}
+
+fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> BusError + '_ {
+    move |e| BusError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// Carried by every data sample: the run's tick, the run id (a hash of its name) and, for
+/// anything learned, the policy version, so late joiners and restarted nodes resynchronise.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.TickHeader.v1")]
+pub struct TickHeader {
+    pub tick: u64,
+    pub run_id: u64,
+    pub policy_version: u64,
+    pub sender_pid: u32,
+    pub _pad: u32,
+}
+
+/// One environment's state after a tick.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.EnvObs.v1")]
+pub struct EnvObs {
+    /// Run-wide episode id (unique across the K environments).
+    pub episode: u64,
+    /// The environment's step counter (0 at an episode's first observation).
+    pub step: u32,
+    pub obs_len: u16,
+    /// Bit g: skill g's goal already holds / its item is held (the sketch follower skips it).
+    pub skills_done: u8,
+    /// Bit g: skill g succeeded on the step that led here.
+    pub skill_success: u8,
+    pub terminated: u8,
+    pub truncated: u8,
+    /// 1 on an episode's first observation.
+    pub first: u8,
+    /// The object id under the agent (Crafting), which the observation draws over: the oracle
+    /// executor needs it to search the real state; learned policies ignore it.
+    pub under: u8,
+    pub reward: f32,
+    pub skill_rewards: [f32; MAX_SKILLS],
+    pub obs: [u8; MAX_OBS_LEN],
+}
+
+/// The skill chain an environment runs (planner → executor), g1 first.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.EnvCommand.v1")]
+pub struct EnvCommand {
+    pub episode: u64,
+    pub chain: [u8; MAX_ORDER],
+    pub chain_len: u8,
+    /// The planner's order setting (0 = the whole remaining sketch).
+    pub order: u8,
+    pub _pad: [u8; 2],
+}
+
+/// One environment's action (executor → env), with the chain it served.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.EnvAction.v1")]
+pub struct EnvAction {
+    pub episode: u64,
+    pub action: u8,
+    pub order: u8,
+    pub chain_len: u8,
+    pub chain: [u8; MAX_ORDER],
+    pub _pad: u8,
+    pub policy_version: u32,
+}
+
+/// (s, a, every skill's reward, s', terminated, truncated, chain): all the SOS relabelling needs.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.Transition.v1")]
+pub struct Transition {
+    pub episode: u64,
+    pub policy_version: u32,
+    pub step: u32,
+    pub action: u8,
+    pub chain: [u8; MAX_ORDER],
+    pub chain_len: u8,
+    pub terminated: u8,
+    pub truncated: u8,
+    pub obs_len: u16,
+    pub _pad: [u8; 2],
+    pub reward: f32,
+    pub skill_rewards: [f32; MAX_SKILLS],
+    pub s: [u8; MAX_OBS_LEN],
+    pub s_next: [u8; MAX_OBS_LEN],
+}
+
+pub const METRIC_EPISODE: u8 = 1;
+pub const METRIC_NODE: u8 = 2;
+pub const NODE_ENV: u8 = 0;
+pub const NODE_PLANNER: u8 = 1;
+pub const NODE_EXECUTOR: u8 = 2;
+pub const NODE_NAMES: [&str; 3] = ["env", "planner", "executor"];
+
+/// Counters in `Metric::counters` for METRIC_NODE.
+pub const C_TICKS: usize = 0;
+pub const C_STALE: usize = 1;
+pub const C_INVALID: usize = 2;
+pub const C_FOREIGN: usize = 3;
+
+/// A metric record: an episode's end (from env) or a node's counters (every node, ~1/s).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.Metric.v1")]
+pub struct Metric {
+    pub kind: u8,
+    pub node: u8,
+    /// Episode: the order of the chains that ran it (0 = ∞).
+    pub order: u8,
+    pub success: u8,
+    pub pid: u32,
+    pub steps: u32,
+    pub ret: f32,
+    pub episode: u64,
+    pub tick: u64,
+    pub start_unix_ms: u64,
+    pub end_unix_ms: u64,
+    /// Node: ticks processed, stale dropped, invalid dropped, foreign-run dropped.
+    pub counters: [u64; 4],
+}
+
+/// Hash of a run name (FNV-1a): carried in every header to catch messages from other runs.
+pub fn run_id(run: &str) -> u64 {
+    run.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+pub fn check_run_name(run: &str) -> Result<(), BusError> {
+    let ok = !run.is_empty() && run.len() <= 40 && run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    if ok {
+        Ok(())
+    } else {
+        Err(BusError::BadRunName(run.to_string()))
+    }
+}
+
+/// The iceoryx2 domain of a run: its own file prefix, so nothing is shared with other runs.
+pub fn domain_config(run: &str) -> Result<Config, BusError> {
+    check_run_name(run)?;
+    let mut config = Config::default();
+    let prefix = format!("sos_{run}_");
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(ipc("prefix"))?;
+    Ok(config)
+}
+
+/// The shared-memory files of a run's domain (for cleanup after the last node is gone).
+pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
+    let prefix = format!("sos_{run}_");
+    std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect()
+}
+
+fn buffer_size(service: &str) -> usize {
+    if service == "metrics" {
+        256
+    } else {
+        4
+    }
+}
+
+pub type Pub<T> = Publisher<Ipc, [T], TickHeader>;
+pub type Sub<T> = Subscriber<Ipc, [T], TickHeader>;
+
+/// One process's connection to a run's bus.
+pub struct Bus {
+    pub node: Node<Ipc>,
+    pub run: String,
+    pub run_id: u64,
+}
+
+impl Bus {
+    pub fn open(run: &str, node_name: &str) -> Result<Bus, BusError> {
+        set_log_level(LogLevel::Error);
+        let config = domain_config(run)?;
+        let name = NodeName::new(node_name).map_err(ipc("node name"))?;
+        let node = NodeBuilder::new().name(&name).config(&config).create::<Ipc>().map_err(ipc("node"))?;
+        // Dead nodes of an earlier process (kill -9) leave resources behind: clean them now.
+        let _ = node.try_cleanup_dead_nodes();
+        Ok(Bus { node, run: run.to_string(), run_id: run_id(run) })
+    }
+
+    fn service_name(&self, what: &str) -> Result<ServiceName, BusError> {
+        ServiceName::new(&format!("sos/{}/{what}", self.run)).map_err(ipc("service name"))
+    }
+
+    /// The one place a data service's settings are chosen. Every data stream keeps the newest
+    /// sample as history for late joiners; the metrics stream buffers deeply so that a reader
+    /// polling a few times a second loses no episode record.
+    fn data<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [T], TickHeader>, BusError> {
+        self.node
+            .service_builder(&self.service_name(what)?)
+            .publish_subscribe::<[T]>()
+            .user_header::<TickHeader>()
+            .max_publishers(4)
+            .max_subscribers(8)
+            .history_size(1)
+            .subscriber_max_buffer_size(buffer_size(what))
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true)
+            .max_nodes(16)
+            .open_or_create()
+            .map_err(ipc(what))
+    }
+
+    fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str, max_len: usize) -> Result<Pub<T>, BusError> {
+        self.data::<T>(what)?.publisher_builder().initial_max_slice_len(max_len).max_loaned_samples(2).create().map_err(ipc(what))
+    }
+
+    fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<Sub<T>, BusError> {
+        self.data::<T>(what)?.subscriber_builder().buffer_size(buffer_size(what)).history_request(1).create().map_err(ipc(what))
+    }
+
+    pub fn obs_publisher(&self, k: usize) -> Result<Pub<EnvObs>, BusError> {
+        self.publisher("obs", k)
+    }
+    pub fn obs_subscriber(&self) -> Result<Sub<EnvObs>, BusError> {
+        self.subscriber("obs")
+    }
+    pub fn command_publisher(&self, k: usize) -> Result<Pub<EnvCommand>, BusError> {
+        self.publisher("command", k)
+    }
+    pub fn command_subscriber(&self) -> Result<Sub<EnvCommand>, BusError> {
+        self.subscriber("command")
+    }
+    pub fn action_publisher(&self, k: usize) -> Result<Pub<EnvAction>, BusError> {
+        self.publisher("action", k)
+    }
+    pub fn action_subscriber(&self) -> Result<Sub<EnvAction>, BusError> {
+        self.subscriber("action")
+    }
+    pub fn transition_publisher(&self, k: usize) -> Result<Pub<Transition>, BusError> {
+        self.publisher("transition", k)
+    }
+    pub fn transition_subscriber(&self) -> Result<Sub<Transition>, BusError> {
+        self.subscriber("transition")
+    }
+    pub fn metric_publisher(&self) -> Result<Pub<Metric>, BusError> {
+        self.publisher("metrics", METRICS_PER_SAMPLE)
+    }
+
+    pub fn metric_subscriber(&self) -> Result<Sub<Metric>, BusError> {
+        self.subscriber("metrics")
+    }
+
+    fn wake(&self, node: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
+        self.node
+            .service_builder(&self.service_name(&format!("wake/{node}"))?)
+            .event()
+            .max_notifiers(8)
+            .max_listeners(4)
+            .max_nodes(16)
+            .open_or_create()
+            .map_err(ipc("wake"))
+    }
+
+    /// The listener a node blocks on.
+    pub fn wake_listener(&self, node: &str) -> Result<Listener<Ipc>, BusError> {
+        self.wake(node)?.listener_builder().create().map_err(ipc("listener"))
+    }
+
+    /// Wakes `node` after sending it something.
+    pub fn wake_notifier(&self, node: &str) -> Result<Notifier<Ipc>, BusError> {
+        self.wake(node)?.notifier_builder().create().map_err(ipc("notifier"))
+    }
+
+    pub fn header(&self, tick: u64, policy_version: u64) -> TickHeader {
+        TickHeader { tick, run_id: self.run_id, policy_version, sender_pid: std::process::id(), _pad: 0 }
+    }
+
+    /// False once SIGTERM or SIGINT arrived (the node's shutdown path).
+    pub fn alive(&self) -> bool {
+        self.node.wait(Duration::ZERO).is_ok()
+    }
+}
+
+/// Sends `items` as one sample with `header`. Returns how many subscribers got it.
+pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(publisher: &Pub<T>, header: TickHeader, items: &[T]) -> Result<usize, BusError> {
+    let mut sample = publisher.loan_slice_uninit(items.len()).map_err(ipc("loan"))?;
+    *sample.user_header_mut() = header;
+    let sample = sample.write_from_slice(items);
+    sample.send().map_err(ipc("send"))
+}
+
+/// Blocks until a notification arrives or `timeout` passes, consuming every pending one.
+pub fn wait(listener: &Listener<Ipc>, timeout: Duration) {
+    let _ = listener.timed_wait(|_| {}, timeout);
+    let _ = listener.try_wait(|_| {});
+}
+
+pub fn unix_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}

@@ -1,0 +1,60 @@
+//! The env node's only iceoryx2 code: wait for actions, step, publish.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use config::RunConfig;
+use messages::{send, Bus, Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_NODE, NODE_ENV};
+
+use crate::EnvNode;
+
+pub fn run(run: &str, config: &RunConfig) -> Result<()> {
+    let env_config = config.env.env_config().map_err(anyhow::Error::msg)?;
+    let k = config.env.envs;
+    let bus = Bus::open(run, "env").context("opening the bus")?;
+    let obs_pub = bus.obs_publisher(k)?;
+    let metric_pub = bus.metric_publisher()?;
+    let actions = bus.action_subscriber()?;
+    let listener = bus.wake_listener("env")?;
+    let wake = [bus.wake_notifier("planner")?, bus.wake_notifier("executor")?];
+    let mut node = EnvNode::new(env_config, k, config.run.seed, bus.run_id);
+    let mut obs = Vec::with_capacity(k);
+    let mut publish = |node: &EnvNode| -> Result<()> {
+        obs.clear();
+        obs.extend((0..node.len()).map(|i| node.observation(i)));
+        send(&obs_pub, bus.header(node.tick, 0), &obs)?;
+        for w in &wake {
+            let _ = w.notify();
+        }
+        Ok(())
+    };
+    publish(&node)?;
+    let mut last_stats = Instant::now();
+    while bus.alive() {
+        messages::wait(&listener, Duration::from_millis(100));
+        let mut advanced = false;
+        while let Some(sample) = actions.receive()? {
+            advanced |= node.apply(sample.user_header(), sample.payload());
+        }
+        let finished: Vec<Metric> = node.take_finished().collect();
+        for chunk in finished.chunks(messages::METRICS_PER_SAMPLE) {
+            send(&metric_pub, bus.header(node.tick, 0), chunk)?;
+        }
+        if advanced {
+            publish(&node)?;
+        } else {
+            // Late joiners receive the newest observation from the history.
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&obs_pub);
+        }
+        if last_stats.elapsed() >= Duration::from_secs(1) {
+            last_stats = Instant::now();
+            let mut m = Metric { kind: METRIC_NODE, node: NODE_ENV, pid: std::process::id(), tick: node.tick, ..Default::default() };
+            m.counters[C_TICKS] = node.env_steps;
+            m.counters[C_STALE] = node.drops.stale;
+            m.counters[C_INVALID] = node.drops.invalid;
+            m.counters[C_FOREIGN] = node.drops.foreign;
+            send(&metric_pub, bus.header(node.tick, 0), &[m])?;
+        }
+    }
+    Ok(())
+}

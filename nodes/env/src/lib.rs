@@ -1,0 +1,223 @@
+//! The env node: steps K simulators in lockstep ticks. Subscribes to `action`; publishes `obs`
+//! (per env: observation, every skill's reward and success, task reward, terminated /
+//! truncated, episode id, step) and `metrics` (one record per finished episode, counters ~1/s).
+//!
+//! A finished episode is published as it ended (its terminal observation, which transitions
+//! need as s'); the environment resets on the next tick and publishes the new episode's first
+//! observation. An action for another tick or episode, or outside 0–6, is counted and dropped.
+
+pub mod io;
+
+use messages::{EnvAction, EnvObs, Metric, TickHeader, MAX_OBS_LEN, METRIC_EPISODE, NODE_ENV};
+use sim::{Env, EnvConfig, Rng, StepResult, NUM_ACTIONS};
+
+/// Why an incoming action message was (partly) dropped.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Drops {
+    pub stale: u64,
+    pub invalid: u64,
+    pub foreign: u64,
+}
+
+pub struct EnvNode {
+    pub config: EnvConfig,
+    envs: Vec<Env>,
+    rngs: Vec<Rng>,
+    episode: Vec<u64>,
+    next_episode: u64,
+    last: Vec<StepResult>,
+    pending_reset: Vec<bool>,
+    first: Vec<bool>,
+    ret: Vec<f64>,
+    order: Vec<u8>,
+    start_ms: Vec<u64>,
+    pub tick: u64,
+    pub run_id: u64,
+    pub env_steps: u64,
+    pub drops: Drops,
+    /// Episode ends since the last `take_finished`.
+    finished: Vec<Metric>,
+}
+
+impl EnvNode {
+    pub fn new(config: EnvConfig, k: usize, seed: u64, run_id: u64) -> Self {
+        let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
+        let envs = rngs.iter_mut().map(|r| Env::new(&config, r)).collect();
+        let now = messages::unix_ms();
+        EnvNode {
+            config,
+            envs,
+            rngs,
+            episode: (0..k as u64).collect(),
+            next_episode: k as u64,
+            last: vec![StepResult::default(); k],
+            pending_reset: vec![false; k],
+            first: vec![true; k],
+            ret: vec![0.0; k],
+            order: vec![0; k],
+            start_ms: vec![now; k],
+            tick: 0,
+            run_id,
+            env_steps: 0,
+            drops: Drops::default(),
+            finished: Vec::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    /// Applies one action message. Returns true when the tick advanced (some environment acted).
+    pub fn apply(&mut self, header: &TickHeader, actions: &[EnvAction]) -> bool {
+        if header.run_id != self.run_id {
+            self.drops.foreign += 1;
+            return false;
+        }
+        if header.tick != self.tick {
+            self.drops.stale += 1;
+            return false;
+        }
+        let mut acted = false;
+        for (i, a) in actions.iter().enumerate().take(self.envs.len()) {
+            if a.episode != self.episode[i] {
+                self.drops.stale += 1;
+                continue;
+            }
+            if a.action as usize >= NUM_ACTIONS {
+                self.drops.invalid += 1;
+                continue;
+            }
+            acted = true;
+            self.step_one(i, a);
+        }
+        if actions.len() > self.envs.len() {
+            self.drops.invalid += 1;
+        }
+        if acted {
+            self.tick += 1;
+        }
+        acted
+    }
+
+    fn step_one(&mut self, i: usize, a: &EnvAction) {
+        self.first[i] = false;
+        if self.pending_reset[i] {
+            self.envs[i].reset(&mut self.rngs[i]);
+            self.pending_reset[i] = false;
+            self.first[i] = true;
+            self.episode[i] = self.next_episode;
+            self.next_episode += 1;
+            self.ret[i] = 0.0;
+            self.last[i] = StepResult::default();
+            self.start_ms[i] = messages::unix_ms();
+            return;
+        }
+        if self.envs[i].step_count() == 0 {
+            self.order[i] = a.order;
+        }
+        let r = self.envs[i].step(a.action);
+        self.env_steps += 1;
+        self.ret[i] += r.reward;
+        self.last[i] = r;
+        if r.done() {
+            self.pending_reset[i] = true;
+            self.finished.push(Metric {
+                kind: METRIC_EPISODE,
+                node: NODE_ENV,
+                order: self.order[i],
+                success: r.terminated as u8,
+                pid: std::process::id(),
+                steps: self.envs[i].step_count(),
+                ret: self.ret[i] as f32,
+                episode: self.episode[i],
+                tick: self.tick,
+                start_unix_ms: self.start_ms[i],
+                end_unix_ms: messages::unix_ms(),
+                counters: [0; 4],
+            });
+        }
+    }
+
+    /// Episode-end records since the last call.
+    pub fn take_finished(&mut self) -> std::vec::Drain<'_, Metric> {
+        self.finished.drain(..)
+    }
+
+    /// The observation of environment `i` as it goes on the wire.
+    pub fn observation(&self, i: usize) -> EnvObs {
+        let env = &self.envs[i];
+        let r = &self.last[i];
+        let mut obs = [0u8; MAX_OBS_LEN];
+        let n = env.obs_len();
+        env.write_obs(&mut obs[..n]);
+        let mut skill_rewards = [0f32; messages::MAX_SKILLS];
+        for (d, s) in skill_rewards.iter_mut().zip(r.skill_rewards) {
+            *d = s as f32;
+        }
+        EnvObs {
+            episode: self.episode[i],
+            step: env.step_count(),
+            obs_len: n as u16,
+            skills_done: env.skills_done_mask(),
+            skill_success: r.skill_success,
+            terminated: r.terminated as u8,
+            truncated: r.truncated as u8,
+            first: self.first[i] as u8,
+            under: env.under_agent(),
+            reward: r.reward as f32,
+            skill_rewards,
+            obs,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn node() -> EnvNode {
+        EnvNode::new(EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap()), 2, 0, 7)
+    }
+
+    fn header(tick: u64, run_id: u64) -> TickHeader {
+        TickHeader { tick, run_id, ..Default::default() }
+    }
+
+    fn act(episode: u64, action: u8) -> EnvAction {
+        EnvAction { episode, action, ..Default::default() }
+    }
+
+    #[test]
+    fn stale_foreign_and_out_of_range_actions_are_dropped_and_counted() {
+        let mut n = node();
+        assert!(!n.apply(&header(5, 7), &[act(0, 2), act(1, 2)]), "stale tick");
+        assert!(!n.apply(&header(0, 8), &[act(0, 2), act(1, 2)]), "other run");
+        assert!(!n.apply(&header(0, 7), &[act(0, 9), act(1, 200)]), "out of range");
+        assert_eq!(n.drops, Drops { stale: 1, invalid: 2, foreign: 1 });
+        assert_eq!((n.tick, n.env_steps), (0, 0), "nothing acted on");
+        assert!(n.apply(&header(0, 7), &[act(0, 0), act(5, 0)]), "env 0 acts, env 1 has the wrong episode");
+        assert_eq!((n.tick, n.env_steps, n.drops.stale), (1, 1, 2));
+        assert_eq!(n.observation(0).step, 1);
+        assert_eq!(n.observation(1).step, 0);
+    }
+
+    #[test]
+    fn finished_episodes_publish_their_end_then_reset() {
+        let mut n = node();
+        for t in 0..50 {
+            assert!(n.apply(&header(t, 7), &[act(0, 6), act(1, 6)]));
+        }
+        let o = n.observation(0);
+        assert_eq!((o.truncated, o.step, o.first), (1, 50, 0));
+        assert_eq!(n.take_finished().count(), 2);
+        assert!(n.apply(&header(50, 7), &[act(0, 6), act(1, 6)]));
+        let o = n.observation(0);
+        assert_eq!((o.first, o.step, o.episode), (1, 0, 2));
+        assert_eq!(n.observation(1).episode, 3);
+    }
+}

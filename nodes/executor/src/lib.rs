@@ -1,0 +1,149 @@
+//! The executor node: the low-level policy π(a | s, g1 → … → gn). Subscribes to `obs` and
+//! `command`; publishes `action` (one per environment, tagged with the chain it served) and
+//! `transition` (s, a, every skill's reward, s', terminated, truncated, chain) for the replay
+//! server. Backends: the exact oracle (the n-th order skill for the chain) and uniform random.
+//! A skill ends when its reward exceeds ρ or after `skill_step_limit` steps; the counts are
+//! reported as metrics.
+
+pub mod io;
+
+use messages::{EnvAction, EnvCommand, EnvObs, Transition};
+use sim::oracle::SkillOracle;
+use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Oracle,
+    Random,
+}
+
+impl Backend {
+    pub fn parse(s: &str) -> Option<Backend> {
+        match s {
+            "oracle" => Some(Backend::Oracle),
+            "random" => Some(Backend::Random),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SkillStats {
+    pub succeeded: u64,
+    pub timed_out: u64,
+    pub stale_commands: u64,
+    pub bad_observations: u64,
+}
+
+pub struct Executor {
+    backend: Backend,
+    config: EnvConfig,
+    rho: f64,
+    skill_step_limit: u32,
+    oracles: Vec<SkillOracle>,
+    rngs: Vec<Rng>,
+    /// Per env: the previous observation, the action taken on it and its command.
+    previous: Vec<Option<(EnvObs, EnvAction)>>,
+    skill_steps: Vec<u32>,
+    pub stats: SkillStats,
+    chain: Vec<Skill>,
+}
+
+impl Executor {
+    pub fn new(backend: Backend, config: EnvConfig, rho: f64, skill_step_limit: u32, k: usize, seed: u64) -> Self {
+        Executor {
+            backend,
+            config,
+            rho,
+            skill_step_limit,
+            oracles: (0..k).map(|_| SkillOracle::new()).collect(),
+            rngs: (0..k as u64).map(|i| Rng::derived(seed ^ 0xE_C0DE, i)).collect(),
+            previous: vec![None; k],
+            skill_steps: vec![0; k],
+            stats: SkillStats::default(),
+            chain: Vec::new(),
+        }
+    }
+
+    /// Acts on one tick: `obs` and `commands` of the same tick. Writes the actions and the
+    /// transitions completed by these observations.
+    pub fn act(&mut self, obs: &[EnvObs], commands: &[EnvCommand], actions: &mut Vec<EnvAction>, transitions: &mut Vec<Transition>) {
+        actions.clear();
+        transitions.clear();
+        for (i, o) in obs.iter().enumerate().take(self.oracles.len()) {
+            if let Some((prev, a)) = self.previous[i].take() {
+                if prev.episode == o.episode && o.first == 0 {
+                    transitions.push(transition(&prev, a, o));
+                    self.track_skill(i, &a, o);
+                }
+            }
+            let cmd = commands.get(i).filter(|c| c.episode == o.episode);
+            if cmd.is_none() {
+                self.stats.stale_commands += 1;
+            }
+            let cmd = cmd.copied().unwrap_or_default();
+            let done = o.terminated != 0 || o.truncated != 0;
+            let action = if done { ACTION_DONE } else { self.choose(i, o, &cmd) };
+            let a = EnvAction { episode: o.episode, action, order: cmd.order, chain_len: cmd.chain_len, chain: cmd.chain, ..Default::default() };
+            actions.push(a);
+            if !done {
+                self.previous[i] = Some((*o, a));
+            }
+        }
+    }
+
+    fn track_skill(&mut self, i: usize, a: &EnvAction, o: &EnvObs) {
+        if a.chain_len == 0 {
+            return;
+        }
+        let g1 = a.chain[0] as usize;
+        self.skill_steps[i] += 1;
+        if o.skill_rewards.get(g1).is_some_and(|&r| r as f64 > self.rho) {
+            self.stats.succeeded += 1;
+            self.skill_steps[i] = 0;
+        } else if self.skill_steps[i] >= self.skill_step_limit {
+            self.stats.timed_out += 1;
+            self.skill_steps[i] = 0;
+        }
+    }
+
+    fn choose(&mut self, i: usize, o: &EnvObs, cmd: &EnvCommand) -> u8 {
+        match self.backend {
+            Backend::Random => self.rngs[i].below(NUM_ACTIONS) as u8,
+            Backend::Oracle => {
+                if cmd.chain_len == 0 {
+                    return ACTION_DONE;
+                }
+                self.chain.clear();
+                self.chain.extend(cmd.chain[..cmd.chain_len as usize].iter().map(|&g| Skill(g)));
+                let n = o.obs_len as usize;
+                match Env::from_observation(&self.config, &o.obs[..n.min(o.obs.len())], o.step, o.under) {
+                    Ok(env) => self.oracles[i].act(&env, &self.chain, &mut self.rngs[i]).unwrap_or(ACTION_DONE),
+                    Err(_) => {
+                        self.stats.bad_observations += 1;
+                        ACTION_DONE
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
+    Transition {
+        episode: o.episode,
+        policy_version: a.policy_version,
+        step: o.step,
+        action: a.action,
+        chain: a.chain,
+        chain_len: a.chain_len,
+        terminated: o.terminated,
+        truncated: o.truncated,
+        obs_len: o.obs_len,
+        _pad: [0; 2],
+        reward: o.reward,
+        skill_rewards: o.skill_rewards,
+        s: prev.obs,
+        s_next: o.obs,
+    }
+}

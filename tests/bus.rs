@@ -1,0 +1,243 @@
+//! End-to-end tests of the node set: real processes (`sos run` and its env, planner and
+//! executor nodes), each test in its own folder and iceoryx2 domain, so they run in parallel.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn sos_bin() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_BIN_EXE_sos"));
+    for n in ["env", "planner", "executor"] {
+        let node = p.with_file_name(format!("sos-{n}"));
+        assert!(node.exists(), "{} missing: build the node binaries first (cargo build --release --workspace --bins)", node.display());
+    }
+    p
+}
+
+struct Run {
+    name: String,
+    dir: PathBuf,
+    launcher: Child,
+}
+
+impl Run {
+    fn start(test: &str, config: &str) -> Run {
+        let name = format!("t{}-{test}", std::process::id());
+        let dir = std::env::temp_dir().join(format!("sos-e2e-{name}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("run.toml"), config).unwrap();
+        let launcher = Command::new(sos_bin())
+            .args(["run", "run.toml", "--name", &name])
+            .current_dir(&dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("launcher.log")).unwrap())
+            .spawn()
+            .unwrap();
+        let run = Run { name, dir, launcher };
+        run.wait_for("the first episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
+        run
+    }
+
+    fn sos(&self, args: &[&str]) -> Output {
+        Command::new(sos_bin()).args(args).current_dir(&self.dir).output().unwrap()
+    }
+
+    fn snapshot(&self) -> Option<Value> {
+        let o = self.sos(&["monitor", "--run", &self.name, "--once", "--json"]);
+        o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap())
+    }
+
+    fn wait_for(&self, what: &str, timeout: Duration, ok: impl Fn(&Value) -> bool) -> Value {
+        let start = Instant::now();
+        loop {
+            if let Some(s) = self.snapshot() {
+                if ok(&s) {
+                    return s;
+                }
+                if start.elapsed() > timeout {
+                    panic!("timed out waiting for {what}; last snapshot {s}\n{}", self.log());
+                }
+            } else if start.elapsed() > timeout {
+                panic!("timed out waiting for {what}: no snapshot\n{}", self.log());
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.join("launcher.log")).unwrap_or_default()
+    }
+
+    fn pid(s: &Value, node: &str) -> u64 {
+        s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == node).unwrap()["pid"].as_u64().unwrap()
+    }
+
+    /// `sos stop`, then checks that nothing is left: no launcher, no node, no shared memory.
+    fn stop(mut self) {
+        let s = self.snapshot().expect("running");
+        let pids: Vec<u64> = ["env", "planner", "executor"].iter().map(|n| Run::pid(&s, n)).collect();
+        let o = self.sos(&["stop", "--run", &self.name]);
+        assert!(o.status.success(), "stop: {}", String::from_utf8_lossy(&o.stderr));
+        let status = self.launcher.wait().unwrap();
+        assert!(status.success(), "launcher exit {status}\n{}", self.log());
+        for pid in pids {
+            assert!(!Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
+        }
+        assert!(messages::domain_files(&self.name).is_empty(), "shared memory left: {:?}", messages::domain_files(&self.name));
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+impl Drop for Run {
+    fn drop(&mut self) {
+        if let Ok(None) = self.launcher.try_wait() {
+            let _ = Command::new(sos_bin()).args(["stop", "--run", &self.name]).current_dir(&self.dir).output();
+            let _ = self.launcher.kill();
+            let _ = self.launcher.wait();
+        }
+    }
+}
+
+const SWAP_DEMO: &str = include_str!("../configs/swap-demo.toml");
+
+#[test]
+fn swapping_the_planner_to_order_two_solves_placement() {
+    let run = Run::start("swap", SWAP_DEMO);
+    let before = run.wait_for("50 first-order episodes", Duration::from_secs(60), |s| s["window"]["episodes"].as_u64() == Some(50));
+    assert!(before["window"]["success_rate"].as_f64().unwrap() <= 0.05, "first order: {before}");
+    assert_eq!(before["by_order"]["1"]["episodes"], 50);
+    let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", "order=2"]);
+    assert!(o.status.success(), "swap: {}", String::from_utf8_lossy(&o.stderr));
+    let swapped_at = before["last_change_ms"].as_u64().unwrap();
+    let after = run.wait_for("50 second-order episodes", Duration::from_secs(60), |s| {
+        s["last_change_ms"].as_u64() > Some(swapped_at) && s["window"]["episodes"].as_u64() == Some(50)
+    });
+    assert_eq!(after["window"]["success_rate"], 1.0, "second order: {after}");
+    assert_eq!(after["by_order"]["2"]["episodes"], 50, "{after}");
+    assert_ne!(Run::pid(&after, "planner"), Run::pid(&before, "planner"), "a new planner process");
+    for n in ["env", "executor"] {
+        assert_eq!(Run::pid(&after, n), Run::pid(&before, n), "{n} untouched");
+    }
+    run.stop();
+}
+
+#[test]
+fn killed_nodes_restart_and_episodes_keep_completing() {
+    let run = Run::start("kill", SWAP_DEMO);
+    for node in ["planner", "executor"] {
+        let s = run.snapshot().unwrap();
+        let (pid, episodes) = (Run::pid(&s, node), s["episodes"].as_u64().unwrap());
+        Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
+        let after = run.wait_for("the restart and more episodes", Duration::from_secs(60), |s| {
+            let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == node).unwrap().clone();
+            n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
+        });
+        assert_ne!(Run::pid(&after, node), pid);
+    }
+    assert!(run.log().contains("restarted as pid"), "the launcher says so:\n{}", run.log());
+    run.stop();
+}
+
+#[test]
+fn monitor_attaches_and_detaches_without_touching_the_run() {
+    let run = Run::start("monitor", SWAP_DEMO);
+    let a = run.snapshot().unwrap();
+    let mut live = Command::new(sos_bin()).args(["monitor", "--run", &run.name]).current_dir(&run.dir).stdout(Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    live.kill().unwrap();
+    let out = live.wait_with_output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("window"), "the live view printed");
+    let b = run.wait_for("more episodes", Duration::from_secs(30), |s| s["episodes"].as_u64() > a["episodes"].as_u64());
+    for n in ["env", "planner", "executor"] {
+        assert_eq!(Run::pid(&a, n), Run::pid(&b, n));
+    }
+    let ps = run.sos(&["ps", "--run", &run.name, "--json"]);
+    let nodes: Value = serde_json::from_slice(&ps.stdout).unwrap();
+    assert_eq!(nodes.as_array().unwrap().len(), 3);
+    assert_eq!(nodes[0]["alive"], true);
+    run.stop();
+}
+
+#[test]
+fn stale_and_out_of_range_actions_are_dropped_and_counted() {
+    let run = Run::start("intruder", SWAP_DEMO);
+    let bus = messages::Bus::open(&run.name, "intruder").unwrap();
+    let obs = bus.obs_subscriber().unwrap();
+    let actions = bus.action_publisher(16).unwrap();
+    let wake = bus.wake_notifier("env").unwrap();
+    let start = Instant::now();
+    let mut sent = 0;
+    while start.elapsed() < Duration::from_secs(5) && sent < 400 {
+        let mut newest = None;
+        while let Some(s) = obs.receive().unwrap() {
+            newest = Some((s.user_header().tick, s.payload().iter().map(|o| o.episode).collect::<Vec<_>>()));
+        }
+        if let Some((tick, episodes)) = newest {
+            let bad: Vec<messages::EnvAction> = episodes.iter().map(|&e| messages::EnvAction { episode: e, action: 200, ..Default::default() }).collect();
+            messages::send(&actions, bus.header(tick, 0), &bad).unwrap();
+            messages::send(&actions, bus.header(0, 0), &bad).unwrap();
+            let _ = wake.notify();
+            sent += 1;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop((obs, actions, wake, bus));
+    let s = run.wait_for("the env's counters", Duration::from_secs(30), |s| {
+        let d = &s["dropped"]["env"];
+        d["stale"].as_u64().unwrap_or(0) > 0 && d["invalid"].as_u64().unwrap_or(0) > 0
+    });
+    // Nothing of it was acted on: every episode is still a first-order failure, none crashed.
+    assert_eq!(s["window"]["success_rate"], 0.0);
+    assert!(s["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "{s}");
+    run.stop();
+}
+
+#[test]
+fn a_config_with_an_unknown_key_starts_nothing_and_names_the_key() {
+    let dir = std::env::temp_dir().join(format!("sos-e2e-badkey-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("bad.toml"), "[planner]\nkind = \"sketch\"\nordr = 2\n").unwrap();
+    let o = Command::new(sos_bin()).args(["run", "bad.toml", "--name", "badkey"]).current_dir(&dir).output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(err.contains("ordr") && err.contains("bad.toml"), "{err}");
+    assert!(!dir.join("runs").exists(), "no run folder, no node started");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn naming_a_run_or_node_that_does_not_exist_says_so() {
+    let dir = std::env::temp_dir().join(format!("sos-e2e-names-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for args in [
+        vec!["swap", "planner", "--run", "nosuchrun", "--set", "order=2"],
+        vec!["monitor", "--run", "nosuchrun", "--once", "--json"],
+        vec!["stop", "--run", "nosuchrun"],
+        vec!["ps", "--run", "nosuchrun"],
+    ] {
+        let o = Command::new(sos_bin()).args(&args).current_dir(&dir).output().unwrap();
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains("nosuchrun"), "{args:?}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn swapping_a_node_that_does_not_exist_says_so() {
+    let run = Run::start("badnode", SWAP_DEMO);
+    let o = run.sos(&["swap", "learner", "--run", &run.name, "--set", "order=2"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no node named 'learner'") && err.trim_end().lines().count() == 1, "{err}");
+    let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", "kind=psychic"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("planner.kind"));
+    run.stop();
+}

@@ -6,7 +6,7 @@ use anyhow::Result;
 use serde::Serialize;
 use sim::{Domain, EnvConfig, Rng, StepResult, Task, VecEnv, NUM_ACTIONS};
 
-use crate::cli::BenchSimArgs;
+use crate::cli::{BenchBusArgs, BenchSimArgs};
 
 #[derive(Serialize)]
 struct SimBench {
@@ -20,8 +20,13 @@ struct SimBench {
 /// Steps a VecEnv of 16 environments with uniformly random actions for `seconds`, one thread,
 /// including observation encoding and resets: the env node's inner loop.
 fn steps_per_second(domain: Domain, seconds: f64) -> f64 {
+    in_process(domain, 16, seconds)
+}
+
+/// The env node's and a random executor's work in one process: step K environments, encode
+/// the observations, draw K random actions.
+fn in_process(domain: Domain, k: usize, seconds: f64) -> f64 {
     let config = EnvConfig::new(Task::composite_tasks(domain)[0]);
-    let k = 16;
     let mut envs = VecEnv::new(&config, k, 1);
     let mut obs = vec![0u8; k * envs.obs_len()];
     let mut results = vec![StepResult::default(); k];
@@ -70,6 +75,68 @@ pub fn sim(a: &BenchSimArgs) -> Result<()> {
             "Table 2 (both domains, orders 1-4 and inf, 10 000 episodes each): {t:.1} s on {} threads (the authors' oracle: 214 s for crafting order 1 alone)",
             crate::oracle_cmd::threads(None)
         );
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct BusBench {
+    in_process_steps_per_s: std::collections::BTreeMap<String, f64>,
+    bus_steps_per_s: std::collections::BTreeMap<String, f64>,
+    tick_p50_us: std::collections::BTreeMap<String, u32>,
+    tick_p99_us: std::collections::BTreeMap<String, u32>,
+}
+
+/// Starts a real node set (Placement composite task, random executor) for each K, reads the
+/// env node's step counter and tick percentiles from the run's snapshot, and stops it.
+pub fn bus(a: &BenchBusArgs) -> Result<()> {
+    let ks: Vec<usize> = a.envs.split(',').map(|t| t.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--envs takes whole numbers like 1,16,64"))?;
+    let mut report = BusBench { in_process_steps_per_s: Default::default(), bus_steps_per_s: Default::default(), tick_p50_us: Default::default(), tick_p99_us: Default::default() };
+    let exe = std::env::current_exe()?;
+    for &k in &ks {
+        let inproc = in_process(Domain::Placement, k, a.seconds.min(2.0));
+        let dir = std::env::temp_dir().join(format!("sos-bench-bus-{}-{k}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        std::fs::write(dir.join("bench.toml"), format!("[env]\ndomain = \"placement\"\ntask = \"both\"\nenvs = {k}\n[executor]\nbackend = \"random\"\n"))?;
+        let name = format!("bench{}k{k}", std::process::id());
+        let mut launcher = std::process::Command::new(&exe)
+            .args(["run", "bench.toml", "--name", &name])
+            .current_dir(&dir)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()?;
+        let status = dir.join("runs").join(&name).join("status.json");
+        let read = || -> Option<serde_json::Value> { serde_json::from_str(&std::fs::read_to_string(&status).ok()?).ok() };
+        let steps = |v: &serde_json::Value| v["env_steps"].as_u64().unwrap_or(0);
+        let warm = Instant::now();
+        let mut first = None;
+        while warm.elapsed().as_secs_f64() < 30.0 {
+            if let Some(v) = read().filter(|v| steps(v) > 0 && v["tick_p50_us"].as_u64().unwrap_or(0) > 0) {
+                first = Some((Instant::now(), steps(&v)));
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let result = first.map(|(t0, s0)| {
+            std::thread::sleep(std::time::Duration::from_secs_f64(a.seconds));
+            let v = read().unwrap_or_default();
+            let rate = (steps(&v).saturating_sub(s0)) as f64 / t0.elapsed().as_secs_f64();
+            (rate, v["tick_p50_us"].as_u64().unwrap_or(0) as u32, v["tick_p99_us"].as_u64().unwrap_or(0) as u32)
+        });
+        let _ = std::process::Command::new(&exe).args(["stop", "--run", &name]).current_dir(&dir).output();
+        let _ = launcher.wait();
+        let _ = std::fs::remove_dir_all(&dir);
+        let (rate, p50, p99) = result.ok_or_else(|| anyhow::anyhow!("the node set for K = {k} produced no steps within 30 s"))?;
+        report.in_process_steps_per_s.insert(k.to_string(), inproc);
+        report.bus_steps_per_s.insert(k.to_string(), rate);
+        report.tick_p50_us.insert(k.to_string(), p50);
+        report.tick_p99_us.insert(k.to_string(), p99);
+        if !a.json {
+            println!("K = {k:>2}: bus {rate:>10.0} env steps/s, in one process {inproc:>12.0} (bus/in-process {:.4}); tick p50 {p50} µs, p99 {p99} µs", rate / inproc);
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
 }

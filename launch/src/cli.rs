@@ -172,6 +172,20 @@ pub struct OracleArgs {
 pub enum BenchCommand {
     /// Simulator steps per second per core and the wall time of Table 2.
     Sim(BenchSimArgs),
+    /// Env steps per second through the bus (random executor) against the same loop in one process.
+    Bus(BenchBusArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchBusArgs {
+    /// Seconds to measure each K for (after a warm-up).
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Comma-separated K values.
+    #[arg(long, default_value = "1,16,64")]
+    pub envs: String,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -193,6 +207,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Env(EnvCommand::Render(a)) => crate::env_cmd::render(&a),
         Command::Oracle(a) => crate::oracle_cmd::run(&a),
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
+        Command::Bench(BenchCommand::Bus(a)) => crate::bench::bus(&a),
         Command::Run(a) => crate::supervise::run(&a.config, a.name.as_deref()),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),

@@ -59,6 +59,9 @@ pub struct Snapshot {
     pub env_steps: u64,
     pub env_steps_per_s: f64,
     pub tick: u64,
+    /// Env tick round trip over the last second (µs).
+    pub tick_p50_us: u32,
+    pub tick_p99_us: u32,
     pub window: Stats,
     pub by_task: BTreeMap<String, Stats>,
     pub by_order: BTreeMap<String, Stats>,
@@ -74,6 +77,7 @@ pub struct Aggregator {
     rate: f64,
     last_rate_sample: Option<(u64, u64)>,
     tick: u64,
+    tick_us: (u32, u32),
     dropped: BTreeMap<String, Dropped>,
 }
 
@@ -87,7 +91,7 @@ fn order_label(o: u8) -> String {
 
 impl Aggregator {
     pub fn new(task: &str) -> Self {
-        Aggregator { task: task.into(), episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, dropped: BTreeMap::new() }
+        Aggregator { task: task.into(), episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new() }
     }
 
     pub fn add(&mut self, m: &Metric) {
@@ -113,6 +117,9 @@ impl Aggregator {
                     self.last_rate_sample = Some((now, steps));
                     self.env_steps = steps;
                     self.tick = m.tick;
+                    if m.tick_p50_us > 0 {
+                        self.tick_us = (m.tick_p50_us, m.tick_p99_us);
+                    }
                 }
             }
             _ => {}
@@ -134,6 +141,8 @@ impl Aggregator {
             env_steps: self.env_steps,
             env_steps_per_s: self.rate,
             tick: self.tick,
+            tick_p50_us: self.tick_us.0,
+            tick_p99_us: self.tick_us.1,
             window: Stats::of(window.iter().copied()),
             by_task: [(self.task.clone(), Stats::of(window.iter().copied()))].into_iter().collect(),
             by_order: by_order.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),

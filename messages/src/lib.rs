@@ -146,7 +146,7 @@ pub const C_FOREIGN: usize = 3;
 /// A metric record: an episode's end (from env) or a node's counters (every node, ~1/s).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.Metric.v1")]
+#[type_name("sos.Metric.v2")]
 pub struct Metric {
     pub kind: u8,
     pub node: u8,
@@ -162,6 +162,10 @@ pub struct Metric {
     pub end_unix_ms: u64,
     /// Node: ticks processed, stale dropped, invalid dropped, foreign-run dropped.
     pub counters: [u64; 4],
+    /// Env node: median and 99th percentile of the tick round trip (observation published →
+    /// next action accepted) over the last second, in µs.
+    pub tick_p50_us: u32,
+    pub tick_p99_us: u32,
 }
 
 /// Hash of a run name (FNV-1a): carried in every header to catch messages from other runs.

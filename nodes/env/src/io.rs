@@ -29,6 +29,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         Ok(())
     };
     publish(&node)?;
+    let mut published_at = Instant::now();
+    let mut tick_us: Vec<u32> = Vec::with_capacity(1 << 16);
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(100));
@@ -41,7 +43,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             send(&metric_pub, bus.header(node.tick, 0), chunk)?;
         }
         if advanced {
+            if tick_us.len() < 1 << 20 {
+                tick_us.push(published_at.elapsed().as_micros() as u32);
+            }
             publish(&node)?;
+            published_at = Instant::now();
         } else {
             // Late joiners receive the newest observation from the history.
             let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&obs_pub);
@@ -53,6 +59,12 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             m.counters[C_STALE] = node.drops.stale;
             m.counters[C_INVALID] = node.drops.invalid;
             m.counters[C_FOREIGN] = node.drops.foreign;
+            if !tick_us.is_empty() {
+                tick_us.sort_unstable();
+                m.tick_p50_us = tick_us[tick_us.len() / 2];
+                m.tick_p99_us = tick_us[(tick_us.len() * 99 / 100).min(tick_us.len() - 1)];
+                tick_us.clear();
+            }
             send(&metric_pub, bus.header(node.tick, 0), &[m])?;
         }
     }

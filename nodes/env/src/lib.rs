@@ -138,7 +138,7 @@ impl EnvNode {
                 tick: self.tick,
                 start_unix_ms: self.start_ms[i],
                 end_unix_ms: messages::unix_ms(),
-                counters: [0; 4],
+                ..Default::default()
             });
         }
     }

@@ -302,3 +302,25 @@ mod tests {
         assert_eq!(round, RunConfig::default());
     }
 }
+
+/// The whole `main` of a node binary: `sos-<name> --run RUN --config FILE` loads the config
+/// strictly and calls `run`; any error prints as one line and exits non-zero.
+pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunConfig) -> Result<(), E>) -> std::process::ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let (Some(run_name), Some(path)) = (value("--run"), value("--config")) else {
+        eprintln!("usage: sos-{name} --run RUN --config FILE (started by `sos run`)");
+        return std::process::ExitCode::from(2);
+    };
+    let result = match RunConfig::load(Path::new(&path), &[]) {
+        Ok(config) => run(&run_name, &config).map_err(|e| format!("{e:#}")),
+        Err(e) => Err(e.to_string()),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sos-{name}: error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

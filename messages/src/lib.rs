@@ -334,6 +334,22 @@ pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(publisher: &Pub<
     sample.send().map_err(ipc("send"))
 }
 
+/// Drains `sub`, keeping the newest sample of this run in `out`: returns its tick when one
+/// arrived, and counts samples of other runs in `foreign` (they are dropped).
+pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &Sub<T>, run_id: u64, out: &mut Vec<T>, foreign: &mut u64) -> Result<Option<u64>, BusError> {
+    let mut tick = None;
+    while let Some(s) = sub.receive().map_err(ipc("receive"))? {
+        if s.user_header().run_id != run_id {
+            *foreign += 1;
+            continue;
+        }
+        out.clear();
+        out.extend_from_slice(s.payload());
+        tick = Some(s.user_header().tick);
+    }
+    Ok(tick)
+}
+
 /// Blocks until a notification arrives or `timeout` passes, consuming every pending one.
 pub fn wait(listener: &Listener<Ipc>, timeout: Duration) {
     let _ = listener.timed_wait(|_| {}, timeout);

@@ -30,23 +30,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(100));
-        while let Some(s) = obs_sub.receive()? {
-            if s.user_header().run_id != bus.run_id {
-                foreign += 1;
-                continue;
-            }
-            obs.clear();
-            obs.extend_from_slice(s.payload());
-            obs_tick = Some(s.user_header().tick);
+        if let Some(t) = messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)? {
+            obs_tick = Some(t);
         }
-        while let Some(s) = cmd_sub.receive()? {
-            if s.user_header().run_id != bus.run_id {
-                foreign += 1;
-                continue;
-            }
-            cmds.clear();
-            cmds.extend_from_slice(s.payload());
-            cmd_tick = Some(s.user_header().tick);
+        if let Some(t) = messages::receive_newest(&cmd_sub, bus.run_id, &mut cmds, &mut foreign)? {
+            cmd_tick = Some(t);
         }
         // Commands of an older tick never serve a newer observation: wait for this tick's.
         let ready = obs_tick.is_some() && obs_tick != acted_tick && (!needs_commands || cmd_tick == obs_tick);

@@ -20,23 +20,14 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let wake_executor = bus.wake_notifier("executor")?;
     let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed);
     let mut commands = Vec::with_capacity(k);
+    let mut obs = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(100));
-        let mut newest = None;
-        while let Some(sample) = obs_sub.receive()? {
-            if sample.user_header().run_id != bus.run_id {
-                foreign += 1;
-                continue;
-            }
-            newest = Some(sample);
-        }
-        match newest {
-            Some(sample) if last_tick != Some(sample.user_header().tick) => {
-                let tick = sample.user_header().tick;
-                planner.plan(sample.payload(), &mut commands);
-                drop(sample);
+        match messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)? {
+            Some(tick) if last_tick != Some(tick) => {
+                planner.plan(&obs, &mut commands);
                 send(&cmd_pub, bus.header(tick, 0), &commands)?;
                 let _ = wake_executor.notify();
                 last_tick = Some(tick);

@@ -1,106 +1,13 @@
 //! End-to-end tests of the node set: real processes (`sos run` and its env, planner and
 //! executor nodes), each test in its own folder and iceoryx2 domain, so they run in parallel.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+mod common;
+
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use common::{sos_bin, Run};
 use serde_json::Value;
-
-fn sos_bin() -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_BIN_EXE_sos"));
-    for n in ["env", "planner", "executor"] {
-        let node = p.with_file_name(format!("sos-{n}"));
-        assert!(node.exists(), "{} missing: build the node binaries first (cargo build --release --workspace --bins)", node.display());
-    }
-    p
-}
-
-struct Run {
-    name: String,
-    dir: PathBuf,
-    launcher: Child,
-}
-
-impl Run {
-    fn start(test: &str, config: &str) -> Run {
-        let name = format!("t{}-{test}", std::process::id());
-        let dir = std::env::temp_dir().join(format!("sos-e2e-{name}"));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("run.toml"), config).unwrap();
-        let launcher = Command::new(sos_bin())
-            .args(["run", "run.toml", "--name", &name])
-            .current_dir(&dir)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.join("launcher.log")).unwrap())
-            .spawn()
-            .unwrap();
-        let run = Run { name, dir, launcher };
-        run.wait_for("the first episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
-        run
-    }
-
-    fn sos(&self, args: &[&str]) -> Output {
-        Command::new(sos_bin()).args(args).current_dir(&self.dir).output().unwrap()
-    }
-
-    fn snapshot(&self) -> Option<Value> {
-        let o = self.sos(&["monitor", "--run", &self.name, "--once", "--json"]);
-        o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap())
-    }
-
-    fn wait_for(&self, what: &str, timeout: Duration, ok: impl Fn(&Value) -> bool) -> Value {
-        let start = Instant::now();
-        loop {
-            if let Some(s) = self.snapshot() {
-                if ok(&s) {
-                    return s;
-                }
-                if start.elapsed() > timeout {
-                    panic!("timed out waiting for {what}; last snapshot {s}\n{}", self.log());
-                }
-            } else if start.elapsed() > timeout {
-                panic!("timed out waiting for {what}: no snapshot\n{}", self.log());
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(self.dir.join("launcher.log")).unwrap_or_default()
-    }
-
-    fn pid(s: &Value, node: &str) -> u64 {
-        s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == node).unwrap()["pid"].as_u64().unwrap()
-    }
-
-    /// `sos stop`, then checks that nothing is left: no launcher, no node, no shared memory.
-    fn stop(mut self) {
-        let s = self.snapshot().expect("running");
-        let pids: Vec<u64> = ["env", "planner", "executor"].iter().map(|n| Run::pid(&s, n)).collect();
-        let o = self.sos(&["stop", "--run", &self.name]);
-        assert!(o.status.success(), "stop: {}", String::from_utf8_lossy(&o.stderr));
-        let status = self.launcher.wait().unwrap();
-        assert!(status.success(), "launcher exit {status}\n{}", self.log());
-        for pid in pids {
-            assert!(!Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
-        }
-        assert!(messages::domain_files(&self.name).is_empty(), "shared memory left: {:?}", messages::domain_files(&self.name));
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-impl Drop for Run {
-    fn drop(&mut self) {
-        if let Ok(None) = self.launcher.try_wait() {
-            let _ = Command::new(sos_bin()).args(["stop", "--run", &self.name]).current_dir(&self.dir).output();
-            let _ = self.launcher.kill();
-            let _ = self.launcher.wait();
-        }
-    }
-}
 
 const SWAP_DEMO: &str = include_str!("../configs/swap-demo.toml");
 

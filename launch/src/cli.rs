@@ -32,6 +32,8 @@ pub enum Command {
     Swap(SwapArgs),
     /// Attach to a running set and show how it does.
     Monitor(MonitorArgs),
+    /// Compose the learned skills of a training run on its composite task, per order and arm.
+    Eval(EvalArgs),
 }
 
 #[derive(Args, Debug)]
@@ -69,6 +71,18 @@ pub struct SwapArgs {
     /// Take the node's settings from this config file instead of the running one.
     #[arg(long)]
     pub config: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// The training run (default: the only run in runs/).
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Episodes per arm and order (default: the config's train.eval_episodes).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -174,6 +188,20 @@ pub enum BenchCommand {
     Sim(BenchSimArgs),
     /// Env steps per second through the bus (random executor) against the same loop in one process.
     Bus(BenchBusArgs),
+    /// Learner updates per second (against PyTorch and the matmul bound) and replay speed.
+    Learner(BenchLearnerArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchLearnerArgs {
+    /// Seconds to measure each figure for (after a warm-up).
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Also run bench/torch_learner.py (installs torch into bench/.venv on first use).
+    #[arg(long)]
+    pub torch: bool,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -208,10 +236,15 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Oracle(a) => crate::oracle_cmd::run(&a),
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
         Command::Bench(BenchCommand::Bus(a)) => crate::bench::bus(&a),
+        Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
         Command::Run(a) => crate::supervise::run(&a.config, a.name.as_deref()),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
         Command::Swap(a) => crate::control::swap(&a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
+        Command::Eval(a) => {
+            let run = crate::runs::resolve_run(a.run.as_deref())?;
+            crate::eval_cmd::eval(&run, a.episodes, a.json)
+        }
         Command::Monitor(a) => {
             let run = crate::runs::resolve_run(a.run.as_deref())?;
             crate::monitor::monitor(&run, a.once, a.json)

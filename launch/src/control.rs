@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use config::{parse_overrides, RunConfig, NODES};
+use config::{parse_overrides, RunConfig};
 
 use crate::runs::{self, pid_alive, run_dir, write_atomic};
 use crate::supervise::{SwapReply, SwapRequest};
@@ -41,9 +41,10 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
 
 pub fn swap(node: &str, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
     let run = runs::resolve_run(run)?;
-    runs::live_state(&run)?;
-    if !NODES.contains(&node) {
-        bail!("run '{run}' has no node named '{node}' (nodes: {})", NODES.join(", "));
+    let state = runs::live_state(&run)?;
+    if !state.nodes.iter().any(|n| n.name == node) {
+        let names: Vec<&str> = state.nodes.iter().map(|n| n.name.as_str()).collect();
+        bail!("run '{run}' has no node named '{node}' (nodes: {})", names.join(", "));
     }
     let overrides = parse_overrides(set, Some(node)).map_err(anyhow::Error::msg)?;
     let dir = run_dir(&run);

@@ -1,7 +1,12 @@
-//! The `sos` command: simulators (`sos env`), exact oracles (`sos oracle`) and benchmarks
-//! (`sos bench`). Errors print as one line and exit non-zero.
+//! The `sos` command: simulators (`sos env`), exact oracles (`sos oracle`), node sets and
+//! training runs (`sos run | stop | ps | swap | monitor`), evaluation of learned skills
+//! (`sos eval`) and benchmarks (`sos bench`). Errors print as one line and exit non-zero.
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 mod bench;
+mod bench_learner;
 mod cli;
 mod control;
 mod env_cmd;
@@ -9,6 +14,8 @@ mod monitor;
 mod oracle_cmd;
 mod runs;
 mod supervise;
+mod train;
+mod eval_cmd;
 
 use std::process::ExitCode;
 

@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, VecDeque};
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use messages::{Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_EPISODE, METRIC_NODE, NODE_ENV, NODE_NAMES};
+use messages::{Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_EPISODE, METRIC_LEARNER, METRIC_NODE, METRIC_REPLAY, NODE_ENV, NODE_NAMES};
 use serde::Serialize;
 
 use crate::runs::{self, NodeEntry};
@@ -21,6 +21,7 @@ struct EpisodeRec {
     ret: f32,
     success: bool,
     order: u8,
+    task_skill: u8,
 }
 
 #[derive(Clone, Debug, Serialize, Default, PartialEq)]
@@ -67,10 +68,42 @@ pub struct Snapshot {
     pub by_order: BTreeMap<String, Stats>,
     pub dropped: BTreeMap<String, Dropped>,
     pub last_change_ms: u64,
+    /// The training arm this node set runs (training runs only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arm: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub learner: Option<LearnerStats>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replay: Option<ReplayStats>,
+}
+
+#[derive(Clone, Debug, Serialize, Default, PartialEq)]
+pub struct LearnerStats {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub policy_version: u64,
+    pub td_loss: f32,
+    pub mean_q: f32,
+    pub updates_per_s: f32,
+    pub sample_age: f32,
+}
+
+#[derive(Clone, Debug, Serialize, Default, PartialEq)]
+pub struct ReplayStats {
+    pub inserts: u64,
+    pub samples: u64,
+    pub size: u64,
+    pub inserts_per_s: f32,
+    pub samples_per_s: f32,
+    /// Fraction of the last second the rate limiter held the actors.
+    pub actor_blocked: f32,
 }
 
 pub struct Aggregator {
     task: String,
+    skill_names: &'static [&'static str],
+    learner: Option<LearnerStats>,
+    replay: Option<ReplayStats>,
     episodes: VecDeque<EpisodeRec>,
     total_episodes: usize,
     env_steps: u64,
@@ -90,15 +123,15 @@ fn order_label(o: u8) -> String {
 }
 
 impl Aggregator {
-    pub fn new(task: &str) -> Self {
-        Aggregator { task: task.into(), episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new() }
+    pub fn new(task: &str, domain: sim::Domain) -> Self {
+        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new() }
     }
 
     pub fn add(&mut self, m: &Metric) {
         match m.kind {
             METRIC_EPISODE => {
                 self.total_episodes += 1;
-                self.episodes.push_back(EpisodeRec { start_ms: m.start_unix_ms, ret: m.ret, success: m.success != 0, order: m.order });
+                self.episodes.push_back(EpisodeRec { start_ms: m.start_unix_ms, ret: m.ret, success: m.success != 0, order: m.order, task_skill: m.counters[0] as u8 });
                 if self.episodes.len() > 20_000 {
                     self.episodes.pop_front();
                 }
@@ -122,7 +155,20 @@ impl Aggregator {
                     }
                 }
             }
+            METRIC_LEARNER => {
+                self.learner = Some(LearnerStats { updates: m.counters[0], env_steps: m.counters[1], policy_version: m.counters[2], td_loss: m.values[0], mean_q: m.values[1], updates_per_s: m.values[2], sample_age: m.values[3] });
+            }
+            METRIC_REPLAY => {
+                self.replay = Some(ReplayStats { inserts: m.counters[0], samples: m.counters[1], size: m.counters[2], inserts_per_s: m.values[0], samples_per_s: m.values[1], actor_blocked: m.values[2] });
+            }
             _ => {}
+        }
+    }
+
+    fn task_of(&self, e: &EpisodeRec) -> String {
+        match self.skill_names.get(e.task_skill as usize) {
+            Some(name) if e.task_skill != messages::NO_SKILL => name.to_string(),
+            _ => self.task.clone(),
         }
     }
 
@@ -130,8 +176,10 @@ impl Aggregator {
         let recent: Vec<&EpisodeRec> = self.episodes.iter().filter(|e| e.start_ms > last_change_ms).collect();
         let window: Vec<&EpisodeRec> = recent[recent.len().saturating_sub(WINDOW)..].to_vec();
         let mut by_order: BTreeMap<String, Vec<&EpisodeRec>> = BTreeMap::new();
+        let mut by_task: BTreeMap<String, Vec<&EpisodeRec>> = BTreeMap::new();
         for e in &window {
             by_order.entry(order_label(e.order)).or_default().push(e);
+            by_task.entry(self.task_of(e)).or_default().push(e);
         }
         Snapshot {
             run: run.into(),
@@ -144,12 +192,30 @@ impl Aggregator {
             tick_p50_us: self.tick_us.0,
             tick_p99_us: self.tick_us.1,
             window: Stats::of(window.iter().copied()),
-            by_task: [(self.task.clone(), Stats::of(window.iter().copied()))].into_iter().collect(),
+            by_task: by_task.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
             by_order: by_order.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
             dropped: self.dropped.clone(),
             last_change_ms,
+            arm: None,
+            learner: self.learner.clone(),
+            replay: self.replay.clone(),
         }
     }
+}
+
+/// One line of training progress: env steps against the budget, episodes, recent success,
+/// the learner's loss, Q and speed.
+pub fn progress_line(s: &Snapshot, budget: u64) -> String {
+    let steps = s.learner.as_ref().map_or(s.env_steps, |l| l.env_steps.max(s.env_steps));
+    let pct = if budget > 0 { format!(" ({:.0}%)", 100.0 * steps as f64 / budget as f64) } else { String::new() };
+    let mut line = format!("{steps} env steps{pct}, {:.0}/s, {} episodes, success {:.2} (last {})", s.env_steps_per_s, s.episodes, s.window.success_rate, s.window.episodes);
+    if let Some(l) = &s.learner {
+        line += &format!(", {} updates ({:.0}/s), td loss {:.5}, mean Q {:.3}", l.updates, l.updates_per_s, l.td_loss, l.mean_q);
+    }
+    if let Some(r) = &s.replay {
+        line += &format!(", replay {} (actors held {:.0}%)", r.size, 100.0 * r.actor_blocked);
+    }
+    line
 }
 
 /// `sos monitor`: one JSON snapshot (`--once --json`), or a live view refreshed every second.

@@ -41,6 +41,10 @@ struct Managed {
     restarts: u32,
     policy: RestartPolicy,
     config_path: PathBuf,
+    started: Instant,
+    /// A node that keeps failing right after start is restarted after a growing delay.
+    quick_failures: u32,
+    respawn_at: Option<Instant>,
 }
 
 pub fn node_binary(name: &str) -> Result<PathBuf> {
@@ -69,10 +73,13 @@ fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
         .with_context(|| format!("starting node {}", m.name))?;
     m.pid = child.id();
     m.child = Some(child);
+    m.started = Instant::now();
+    m.respawn_at = None;
     Ok(())
 }
 
 fn terminate(m: &mut Managed, grace: Duration) -> Option<std::process::ExitStatus> {
+    m.respawn_at = None;
     let mut child = m.child.take()?;
     let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
     let deadline = Instant::now() + grace;
@@ -116,7 +123,9 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "run".into()),
     };
     messages::check_run_name(&run)?;
-    for n in NODES {
+    let training = !config.train.arms.is_empty();
+    let needed: Vec<&str> = if training { NODES.to_vec() } else { config.nodes() };
+    for n in &needed {
         node_binary(n)?;
     }
     if let Ok(state) = runs::read_state(&run) {
@@ -124,8 +133,45 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
             bail!("run '{run}' is already running (launcher pid {}); stop it with `sos stop --run {run}`", state.launcher_pid);
         }
     }
-    clean_stale(&run);
     let dir = run_dir(&run);
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    write_atomic(&dir.join("config.toml"), &config.to_toml())?;
+    if !training {
+        supervise(&run, &config, &dir, None)?;
+        return Ok(());
+    }
+    let started = Instant::now();
+    for arm in &config.train.arms {
+        let arm_config = crate::train::arm_config(&config, arm, &dir)?;
+        let state_dir = PathBuf::from(&arm_config.run.state_dir);
+        if state_dir.join("learner").join("finished.json").exists() {
+            eprintln!("[sos] {run}: arm {arm} already trained ({}); skipping", state_dir.display());
+            continue;
+        }
+        eprintln!("[sos] {run}: training arm {arm} (chains {}) for {} env steps", arm_config.planner.chains.join(", "), arm_config.learner.budget_env_steps);
+        match supervise(&run, &arm_config, &dir, Some(arm))? {
+            Outcome::Finished => {}
+            Outcome::Stopped => {
+                eprintln!("[sos] {run}: stopped during arm {arm}; `sos run` again resumes from its checkpoints");
+                return Ok(());
+            }
+        }
+    }
+    eprintln!("[sos] {run}: training done in {:.0} s; composing the learned skills", started.elapsed().as_secs_f64());
+    crate::eval_cmd::eval(&run, None, false)
+}
+
+pub enum Outcome {
+    /// The learner spent its budget (training arm) or the env-step budget ran out.
+    Finished,
+    /// Ctrl-C, SIGTERM or `sos stop`.
+    Stopped,
+}
+
+/// Runs one node set until it is stopped or its budget is spent.
+fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Result<Outcome> {
+    let run = run.to_string();
+    clean_stale(&run);
     for sub in ["logs", "nodes", "control"] {
         fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
     }
@@ -133,21 +179,23 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         let _ = fs::remove_file(e.path());
     }
     let resolved = config.to_toml();
-    write_atomic(&dir.join("config.toml"), &resolved)?;
     let mut nodes: Vec<Managed> = Vec::new();
-    for n in NODES {
+    for n in config.nodes() {
         let path = dir.join("nodes").join(format!("{n}.toml"));
         write_atomic(&path, &resolved)?;
-        nodes.push(Managed { name: n, child: None, pid: 0, restarts: 0, policy: config.restart_policy(n), config_path: path });
+        nodes.push(Managed { name: n, child: None, pid: 0, restarts: 0, policy: config.restart_policy(n), config_path: path, started: Instant::now(), quick_failures: 0, respawn_at: None });
     }
+    let state_dir = config.state_dir(&run);
+    fs::create_dir_all(&state_dir).with_context(|| format!("creating {}", state_dir.display()))?;
     let bus = Bus::open(&run, "launcher").context("opening the bus")?;
     let metrics = bus.metric_subscriber()?;
-    let mut metrics_file = OpenOptions::new().create(true).append(true).open(dir.join("metrics.jsonl"))?;
-    let mut agg = Aggregator::new(&config.env.task);
+    let mut metrics_file = OpenOptions::new().create(true).append(true).open(state_dir.join("metrics.jsonl"))?;
+    let domain = config.env.domain().map_err(anyhow::Error::msg)?;
+    let mut agg = Aggregator::new(&config.env.task, domain);
     let grace = Duration::from_secs_f64(config.run.grace_s);
     let mut last_change_ms = messages::unix_ms();
     for m in nodes.iter_mut() {
-        spawn(&run, m, &dir)?;
+        spawn(&run, m, dir)?;
         eprintln!("[sos] {run}: started {} (pid {})", m.name, m.pid);
     }
     let write_state = |nodes: &[Managed], last_change_ms: u64| -> Result<RunState> {
@@ -163,7 +211,10 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     write_state(&nodes, last_change_ms)?;
     eprintln!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
     let mut last_status = Instant::now();
+    let mut last_progress = Instant::now();
     let mut stop_reason = "stopped";
+    let mut outcome = Outcome::Stopped;
+    let finished_marker = state_dir.join("learner").join("finished.json");
     loop {
         if !bus.alive() || dir.join("control").join("stop").exists() {
             break;
@@ -177,19 +228,40 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         }
         // Supervision.
         let mut changed = false;
+        let mut learner_done = false;
         for m in nodes.iter_mut() {
+            if m.respawn_at.is_some_and(|t| Instant::now() >= t) {
+                m.restarts += 1;
+                spawn(&run, m, dir)?;
+                eprintln!("[sos] {run}: node {} restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                last_change_ms = messages::unix_ms();
+                changed = true;
+                continue;
+            }
             let Some(child) = m.child.as_mut() else { continue };
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;
+                if m.name == "learner" && status.success() && finished_marker.exists() {
+                    learner_done = true;
+                    continue;
+                }
                 let restart = match m.policy {
                     RestartPolicy::Always => true,
                     RestartPolicy::OnFailure => !status.success(),
                     RestartPolicy::Never => false,
                 };
                 if restart {
-                    m.restarts += 1;
-                    spawn(&run, m, &dir)?;
-                    eprintln!("[sos] {run}: node {} exited ({status}); restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                    // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts.
+                    m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) { m.quick_failures + 1 } else { 0 };
+                    let delay = Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
+                    if m.quick_failures == 0 {
+                        m.restarts += 1;
+                        spawn(&run, m, dir)?;
+                        eprintln!("[sos] {run}: node {} exited ({status}); restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                    } else {
+                        m.respawn_at = Some(Instant::now() + delay);
+                        eprintln!("[sos] {run}: node {} exited ({status}) {:.1} s after start; restarting in {:.1} s (see {})", m.name, m.started.elapsed().as_secs_f64(), delay.as_secs_f64(), dir.join("logs").join(format!("{}.log", m.name)).display());
+                    }
                 } else {
                     eprintln!("[sos] {run}: node {} exited ({status}); not restarted (policy {:?})", m.name, m.policy);
                 }
@@ -197,11 +269,16 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
                 changed = true;
             }
         }
+        if learner_done {
+            stop_reason = "finished its training budget";
+            outcome = Outcome::Finished;
+            break;
+        }
         // Swap requests.
         for e in fs::read_dir(dir.join("control"))?.flatten() {
             let path = e.path();
             if path.extension().is_some_and(|x| x == "req") {
-                let reply = serve_swap(&run, &path, &mut nodes, &dir, grace);
+                let reply = serve_swap(&run, &path, &mut nodes, dir, grace);
                 let _ = fs::remove_file(&path);
                 write_atomic(&path.with_extension("done"), &serde_json::to_string(&reply)?)?;
                 if reply.ok {
@@ -217,10 +294,16 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         if last_status.elapsed() >= Duration::from_millis(200) {
             last_status = Instant::now();
             let state = write_state(&nodes, last_change_ms)?;
-            let snap = agg.snapshot(&run, state.nodes, last_change_ms);
+            let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
+            snap.arm = arm.map(str::to_string);
             write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?)?;
+            if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
+                last_progress = Instant::now();
+                eprintln!("[sos] {run}/{}: {}", arm.unwrap_or(""), crate::monitor::progress_line(&snap, config.learner.budget_env_steps));
+            }
             if config.run.max_env_steps > 0 && snap.env_steps >= config.run.max_env_steps {
                 stop_reason = "finished its env-step budget";
+                outcome = Outcome::Finished;
                 break;
             }
         }
@@ -237,7 +320,7 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     remove_domain_files(&run);
     let _ = fs::remove_file(dir.join("control").join("stop"));
     eprintln!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
-    Ok(())
+    Ok(outcome)
 }
 
 fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, grace: Duration) -> SwapReply {
@@ -265,20 +348,25 @@ fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, gra
 }
 
 fn metric_json(m: &messages::Metric) -> String {
-    match m.kind {
-        messages::METRIC_EPISODE => format!(
-            "{{\"kind\":\"episode\",\"episode\":{},\"order\":{},\"success\":{},\"return\":{},\"steps\":{},\"tick\":{},\"start_unix_ms\":{},\"end_unix_ms\":{}}}",
-            m.episode, m.order, m.success != 0, m.ret, m.steps, m.tick, m.start_unix_ms, m.end_unix_ms
-        ),
-        _ => format!(
-            "{{\"kind\":\"node\",\"node\":\"{}\",\"pid\":{},\"tick\":{},\"counters\":{{\"ticks\":{},\"stale\":{},\"invalid\":{},\"foreign\":{}}}}}",
-            messages::NODE_NAMES.get(m.node as usize).copied().unwrap_or("?"),
-            m.pid,
-            m.tick,
-            m.counters[0],
-            m.counters[1],
-            m.counters[2],
-            m.counters[3]
-        ),
-    }
+    use serde_json::json;
+    let node = messages::NODE_NAMES.get(m.node as usize).copied().unwrap_or("?");
+    let v = match m.kind {
+        messages::METRIC_EPISODE => json!({
+            "kind": "episode", "episode": m.episode, "order": m.order, "task_skill": m.counters[0], "success": m.success != 0,
+            "return": m.ret, "steps": m.steps, "tick": m.tick, "start_unix_ms": m.start_unix_ms, "end_unix_ms": m.end_unix_ms,
+        }),
+        messages::METRIC_LEARNER => json!({
+            "kind": "learner", "unix_ms": messages::unix_ms(), "updates": m.counters[0], "env_steps": m.counters[1], "policy_version": m.counters[2],
+            "handovers": m.counters[3], "td_loss": m.values[0], "mean_q": m.values[1], "updates_per_s": m.values[2], "sample_age": m.values[3],
+        }),
+        messages::METRIC_REPLAY => json!({
+            "kind": "replay", "unix_ms": messages::unix_ms(), "inserts": m.counters[0], "samples": m.counters[1], "size": m.counters[2],
+            "inserts_per_s": m.values[0], "samples_per_s": m.values[1], "actor_blocked": m.values[2],
+        }),
+        _ => json!({
+            "kind": "node", "node": node, "pid": m.pid, "tick": m.tick,
+            "counters": {"ticks": m.counters[0], "stale": m.counters[1], "invalid": m.counters[2], "foreign": m.counters[3]},
+        }),
+    };
+    v.to_string()
 }

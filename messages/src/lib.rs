@@ -59,7 +59,7 @@ pub struct TickHeader {
 /// One environment's state after a tick.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.EnvObs.v1")]
+#[type_name("sos.EnvObs.v2")]
 pub struct EnvObs {
     /// Run-wide episode id (unique across the K environments).
     pub episode: u64,
@@ -77,10 +77,16 @@ pub struct EnvObs {
     /// The object id under the agent (Crafting), which the observation draws over: the oracle
     /// executor needs it to search the real state; learned policies ignore it.
     pub under: u8,
+    /// The skill of a skill-task episode (pre-training: the planner's chains start with it),
+    /// NO_SKILL for a composite task.
+    pub task_skill: u8,
+    pub _pad: [u8; 3],
     pub reward: f32,
     pub skill_rewards: [f32; MAX_SKILLS],
     pub obs: [u8; MAX_OBS_LEN],
 }
+
+pub const NO_SKILL: u8 = 0xFF;
 
 /// The skill chain an environment runs (planner → executor), g1 first.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -130,12 +136,75 @@ pub struct Transition {
     pub s_next: [u8; MAX_OBS_LEN],
 }
 
+/// The rate limiter's word to the actors (replay → executor), republished on every change and
+/// at least every 200 ms: the executor acts only while `accepting` is set and the status is
+/// fresh, so actors never run ahead of the configured updates per env step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.ReplayStatus.v1")]
+pub struct ReplayStatus {
+    pub inserts: u64,
+    pub samples: u64,
+    pub size: u64,
+    pub unix_ms: u64,
+    pub accepting: u8,
+    pub _pad: [u8; 7],
+}
+
+/// Most priority updates one sample request carries (the previous batch's).
+pub const MAX_BATCH: usize = 256;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.PriorityUpdate.v1")]
+pub struct PriorityUpdate {
+    pub key: u64,
+    pub slot: u32,
+    /// |TD error| (the server applies ε and α).
+    pub td_abs: f32,
+}
+
+/// learner → replay (request/response): the priorities of the previous batch and a request
+/// for the next one.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.SampleRequest.v1")]
+pub struct SampleRequest {
+    pub run_id: u64,
+    pub seq: u64,
+    pub batch: u32,
+    pub n_updates: u32,
+    pub beta: f32,
+    pub table: u8,
+    pub _pad: [u8; 3],
+    pub updates: [PriorityUpdate; MAX_BATCH],
+}
+
+/// replay → learner: one sampled transition, where it lives and its importance weight.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sos.SampledTransition.v1")]
+pub struct SampledTransition {
+    pub key: u64,
+    pub slot: u32,
+    pub weight: f32,
+    pub transition: Transition,
+}
+
 pub const METRIC_EPISODE: u8 = 1;
 pub const METRIC_NODE: u8 = 2;
+/// Learner progress: counters [updates, env steps seen by the replay, policy version,
+/// hand-over rows]; values [td loss, mean Q, updates per second, mean sample age in inserts].
+pub const METRIC_LEARNER: u8 = 3;
+/// Replay progress: counters [inserts, samples, size, inserts refused by the rate limiter
+/// window]; values [inserts per second, samples per second, blocked fraction of the actor, 0].
+pub const METRIC_REPLAY: u8 = 4;
 pub const NODE_ENV: u8 = 0;
 pub const NODE_PLANNER: u8 = 1;
 pub const NODE_EXECUTOR: u8 = 2;
-pub const NODE_NAMES: [&str; 3] = ["env", "planner", "executor"];
+pub const NODE_REPLAY: u8 = 3;
+pub const NODE_LEARNER: u8 = 4;
+pub const NODE_NAMES: [&str; 5] = ["env", "planner", "executor", "replay", "learner"];
 
 /// Counters in `Metric::counters` for METRIC_NODE.
 pub const C_TICKS: usize = 0;
@@ -146,7 +215,7 @@ pub const C_FOREIGN: usize = 3;
 /// A metric record: an episode's end (from env) or a node's counters (every node, ~1/s).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.Metric.v2")]
+#[type_name("sos.Metric.v3")]
 pub struct Metric {
     pub kind: u8,
     pub node: u8,
@@ -166,6 +235,15 @@ pub struct Metric {
     /// next action accepted) over the last second, in µs.
     pub tick_p50_us: u32,
     pub tick_p99_us: u32,
+    /// Learner and replay figures (see METRIC_LEARNER, METRIC_REPLAY).
+    pub values: [f32; 4],
+}
+
+impl Metric {
+    /// A node's counters record (~1/s from every node).
+    pub fn node_counters(node: u8, tick: u64, counters: [u64; 4]) -> Metric {
+        Metric { kind: METRIC_NODE, node, pid: std::process::id(), tick, counters, ..Default::default() }
+    }
 }
 
 /// Hash of a run name (FNV-1a): carried in every header to catch messages from other runs.
@@ -203,14 +281,23 @@ pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
         .collect()
 }
 
-fn buffer_size(service: &str) -> usize {
-    if service == "metrics" {
-        256
-    } else {
-        4
+/// Subscriber buffer and subscriber count per stream: metrics buffer deeply (a reader polling a
+/// few times a second loses no episode record), and so do transitions; weights keep only the
+/// newest (large samples: every slot is preallocated in shared memory).
+fn qos(service: &str) -> (usize, usize) {
+    match service {
+        "metrics" => (256, 8),
+        "weights" => (1, 4),
+        // The replay server must not lose transitions while it snapshots or serves a batch.
+        "transition" => (64, 4),
+        _ => (4, 8),
     }
 }
 
+pub type SampleClient = iceoryx2::port::client::Client<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
+pub type SampleServer = iceoryx2::port::server::Server<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
+pub type PendingSample = iceoryx2::pending_response::PendingResponse<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
+pub type ActiveSample = iceoryx2::active_request::ActiveRequest<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
 pub type Pub<T> = Publisher<Ipc, [T], TickHeader>;
 pub type Sub<T> = Subscriber<Ipc, [T], TickHeader>;
 
@@ -244,10 +331,10 @@ impl Bus {
             .service_builder(&self.service_name(what)?)
             .publish_subscribe::<[T]>()
             .user_header::<TickHeader>()
-            .max_publishers(4)
-            .max_subscribers(8)
+            .max_publishers(8)
+            .max_subscribers(qos(what).1)
             .history_size(1)
-            .subscriber_max_buffer_size(buffer_size(what))
+            .subscriber_max_buffer_size(qos(what).0)
             .subscriber_max_borrowed_samples(2)
             .enable_safe_overflow(true)
             .max_nodes(16)
@@ -260,7 +347,7 @@ impl Bus {
     }
 
     fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<Sub<T>, BusError> {
-        self.data::<T>(what)?.subscriber_builder().buffer_size(buffer_size(what)).history_request(1).create().map_err(ipc(what))
+        self.data::<T>(what)?.subscriber_builder().buffer_size(qos(what).0).history_request(1).create().map_err(ipc(what))
     }
 
     pub fn obs_publisher(&self, k: usize) -> Result<Pub<EnvObs>, BusError> {
@@ -293,6 +380,47 @@ impl Bus {
 
     pub fn metric_subscriber(&self) -> Result<Sub<Metric>, BusError> {
         self.subscriber("metrics")
+    }
+
+    /// Versioned weights (learner → executor): the flat parameter vector, header
+    /// `policy_version`; late joiners get the newest from history.
+    pub fn weights_publisher(&self, len: usize) -> Result<Pub<f32>, BusError> {
+        self.publisher("weights", len)
+    }
+    pub fn weights_subscriber(&self) -> Result<Sub<f32>, BusError> {
+        self.subscriber("weights")
+    }
+    pub fn replay_status_publisher(&self) -> Result<Pub<ReplayStatus>, BusError> {
+        self.publisher("replay_status", 1)
+    }
+    pub fn replay_status_subscriber(&self) -> Result<Sub<ReplayStatus>, BusError> {
+        self.subscriber("replay_status")
+    }
+
+    /// The one place the batch service's settings are chosen (learner ↔ replay, same host).
+    fn sampling(&self) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, SampleRequest, (), [SampledTransition], TickHeader>, BusError> {
+        self.node
+            .service_builder(&self.service_name("sample")?)
+            .request_response::<SampleRequest, [SampledTransition]>()
+            .response_user_header::<TickHeader>()
+            .max_clients(2)
+            .max_servers(2)
+            .max_active_requests_per_client(2)
+            .max_response_buffer_size(2)
+            .max_borrowed_responses_per_pending_response(2)
+            .enable_safe_overflow_for_requests(true)
+            .enable_safe_overflow_for_responses(true)
+            .max_nodes(16)
+            .open_or_create()
+            .map_err(ipc("sample"))
+    }
+
+    pub fn sample_client(&self) -> Result<SampleClient, BusError> {
+        self.sampling()?.client_builder().create().map_err(ipc("sample client"))
+    }
+
+    pub fn sample_server(&self) -> Result<SampleServer, BusError> {
+        self.sampling()?.server_builder().initial_max_slice_len(MAX_BATCH).create().map_err(ipc("sample server"))
     }
 
     fn wake(&self, node: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
@@ -334,10 +462,10 @@ pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(publisher: &Pub<
     sample.send().map_err(ipc("send"))
 }
 
-/// Drains `sub`, keeping the newest sample of this run in `out`: returns its tick when one
+/// Drains `sub`, keeping the newest sample of this run in `out`: returns its header when one
 /// arrived, and counts samples of other runs in `foreign` (they are dropped).
-pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &Sub<T>, run_id: u64, out: &mut Vec<T>, foreign: &mut u64) -> Result<Option<u64>, BusError> {
-    let mut tick = None;
+pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &Sub<T>, run_id: u64, out: &mut Vec<T>, foreign: &mut u64) -> Result<Option<TickHeader>, BusError> {
+    let mut header = None;
     while let Some(s) = sub.receive().map_err(ipc("receive"))? {
         if s.user_header().run_id != run_id {
             *foreign += 1;
@@ -345,9 +473,9 @@ pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &
         }
         out.clear();
         out.extend_from_slice(s.payload());
-        tick = Some(s.user_header().tick);
+        header = Some(*s.user_header());
     }
-    Ok(tick)
+    Ok(header)
 }
 
 /// Blocks until a notification arrives or `timeout` passes, consuming every pending one.
@@ -358,4 +486,91 @@ pub fn wait(listener: &Listener<Ipc>, timeout: Duration) {
 
 pub fn unix_ms() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+impl Transition {
+    /// Compact bytes for replay snapshots: the fixed fields, then `obs_len` bytes of s and s'.
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        let n = (self.obs_len as usize).min(MAX_OBS_LEN);
+        out.extend_from_slice(&self.episode.to_le_bytes());
+        out.extend_from_slice(&self.policy_version.to_le_bytes());
+        out.extend_from_slice(&self.step.to_le_bytes());
+        out.push(self.action);
+        out.extend_from_slice(&self.chain);
+        out.extend_from_slice(&[self.chain_len, self.terminated, self.truncated]);
+        out.extend_from_slice(&(n as u16).to_le_bytes());
+        out.extend_from_slice(&self.reward.to_le_bytes());
+        for r in &self.skill_rewards {
+            out.extend_from_slice(&r.to_le_bytes());
+        }
+        out.extend_from_slice(&self.s[..n]);
+        out.extend_from_slice(&self.s_next[..n]);
+    }
+
+    /// The inverse of `encode`; None for bytes that are not a whole transition.
+    pub fn decode(b: &[u8]) -> Option<Transition> {
+        const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 3 + 2 + 4 + 4 * MAX_SKILLS;
+        if b.len() < FIXED {
+            return None;
+        }
+        let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap());
+        let n = u16::from_le_bytes(b[FIXED - 4 - 4 * MAX_SKILLS - 2..FIXED - 4 - 4 * MAX_SKILLS].try_into().unwrap()) as usize;
+        if n > MAX_OBS_LEN || b.len() != FIXED + 2 * n {
+            return None;
+        }
+        let mut t = Transition {
+            episode: u64::from_le_bytes(b[0..8].try_into().unwrap()),
+            policy_version: u32_at(8),
+            step: u32_at(12),
+            action: b[16],
+            chain: b[17..17 + MAX_ORDER].try_into().unwrap(),
+            chain_len: b[17 + MAX_ORDER],
+            terminated: b[18 + MAX_ORDER],
+            truncated: b[19 + MAX_ORDER],
+            obs_len: n as u16,
+            _pad: [0; 2],
+            reward: f32::from_bits(u32_at(22 + MAX_ORDER)),
+            skill_rewards: [0.0; MAX_SKILLS],
+            s: [0; MAX_OBS_LEN],
+            s_next: [0; MAX_OBS_LEN],
+        };
+        for (g, r) in t.skill_rewards.iter_mut().enumerate() {
+            *r = f32::from_bits(u32_at(26 + MAX_ORDER + 4 * g));
+        }
+        t.s[..n].copy_from_slice(&b[FIXED..FIXED + n]);
+        t.s_next[..n].copy_from_slice(&b[FIXED + n..]);
+        Some(t)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transitions_round_trip_through_snapshot_bytes() {
+        let mut t = Transition {
+            episode: 77,
+            policy_version: 3,
+            step: 9,
+            action: 4,
+            chain: [1, 0, 0, 0],
+            chain_len: 2,
+            terminated: 1,
+            truncated: 0,
+            obs_len: 34,
+            _pad: [0; 2],
+            reward: 1.0,
+            skill_rewards: [1.0, 0.0, 0.25, 0.0, 0.0, 0.5],
+            s: [0; MAX_OBS_LEN],
+            s_next: [0; MAX_OBS_LEN],
+        };
+        t.s[..34].fill(6);
+        t.s_next[33] = 2;
+        let mut b = Vec::new();
+        t.encode(&mut b);
+        let r = Transition::decode(&b).unwrap();
+        assert_eq!((r.episode, r.action, r.chain, r.chain_len, r.skill_rewards, r.s, r.s_next), (t.episode, t.action, t.chain, t.chain_len, t.skill_rewards, t.s, t.s_next));
+        assert!(Transition::decode(&b[..b.len() - 1]).is_none());
+    }
 }

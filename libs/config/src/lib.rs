@@ -51,11 +51,14 @@ pub struct RunSection {
     pub grace_s: f64,
     /// Stop the run after this many env steps in all (0: run until stopped).
     pub max_env_steps: u64,
+    /// Where the learner's checkpoints and the replay's snapshots live ("" = the run folder;
+    /// `sos run` sets it for each training arm).
+    pub state_dir: String,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0 }
+        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new() }
     }
 }
 
@@ -64,7 +67,8 @@ impl Default for RunSection {
 pub struct EnvSection {
     /// placement or crafting
     pub domain: String,
-    /// The task every environment runs (a skill task for pre-training, a composite task).
+    /// The task every environment runs: a skill task, a composite task, or `skills` (skill
+    /// pre-training: each episode one of the domain's skill tasks, uniformly).
     pub task: String,
     /// K: environments stepped in lockstep per tick (1–64).
     pub envs: usize,
@@ -100,9 +104,21 @@ impl Default for EnvSection {
 }
 
 impl EnvSection {
+    pub fn domain(&self) -> Result<Domain, String> {
+        Domain::parse(&self.domain).ok_or_else(|| format!("env.domain: unknown domain '{}' (placement or crafting)", self.domain))
+    }
+
+    /// Skill pre-training: every episode draws one of the domain's skill tasks.
+    pub fn skill_tasks(&self) -> bool {
+        self.task == "skills"
+    }
+
+    /// The environment configuration (for `skills`, with the domain's first skill task; the env
+    /// node sets each episode's task).
     pub fn env_config(&self) -> Result<EnvConfig, String> {
-        let domain = Domain::parse(&self.domain).ok_or_else(|| format!("env.domain: unknown domain '{}' (placement or crafting)", self.domain))?;
-        let task = Task::parse(domain, &self.task).map_err(|e| format!("env.task: {e}"))?;
+        let domain = self.domain()?;
+        let name = if self.skill_tasks() { domain.skill_names()[0] } else { self.task.as_str() };
+        let task = Task::parse(domain, name).map_err(|e| format!("env.task: {e} (or 'skills')"))?;
         let config = match task {
             Task::Placement(t) => EnvConfig::Placement(PlacementConfig {
                 width: if self.size == 0 { 8 } else { self.size },
@@ -140,20 +156,32 @@ pub struct PlannerSection {
     pub kind: String,
     /// n: how many sketch entries each chain holds (0 = the whole remaining sketch, ∞ order).
     pub order: u8,
+    /// The sampler's chain set, e.g. ["red", "blue", "red>blue"]: each episode runs a chain
+    /// that starts with the episode's skill and whose later skills are not done yet (uniformly
+    /// among them). Empty: every single skill.
+    pub chains: Vec<String>,
     pub restart: RestartPolicy,
 }
 
 impl Default for PlannerSection {
     fn default() -> Self {
-        PlannerSection { kind: "sketch".into(), order: 1, restart: RestartPolicy::Always }
+        PlannerSection { kind: "sketch".into(), order: 1, chains: Vec::new(), restart: RestartPolicy::Always }
     }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExecutorSection {
-    /// oracle: the exact n-th order skill for the chain; random: uniform actions.
+    /// oracle: the exact n-th order skill for the chain; random: uniform actions; learned: the
+    /// Q-network (weights from the learner, or from `checkpoint`).
     pub backend: String,
+    /// Learned backend: ε of the ε-greedy policy (0 = greedy, for evaluation).
+    pub epsilon: f64,
+    /// Learned backend: a checkpoint file or folder to act from instead of the learner's weights.
+    pub checkpoint: String,
+    /// Learned backend: act uniformly at random until the learner's first update (the replay's
+    /// learn-start phase fills with random experience, as in DQN).
+    pub warmup_random: bool,
     /// A skill ends when its reward exceeds ρ.
     pub rho: f64,
     /// …or after this many steps.
@@ -163,7 +191,116 @@ pub struct ExecutorSection {
 
 impl Default for ExecutorSection {
     fn default() -> Self {
-        ExecutorSection { backend: "oracle".into(), rho: 0.0, skill_step_limit: 50, restart: RestartPolicy::Always }
+        ExecutorSection { backend: "oracle".into(), epsilon: 0.1, checkpoint: String::new(), warmup_random: true, rho: 0.0, skill_step_limit: 50, restart: RestartPolicy::Always }
+    }
+}
+
+/// The prioritized replay server (paper Tables 3/4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplaySection {
+    /// Max memory buffer size (FIFO eviction beyond it).
+    pub capacity: usize,
+    /// Prioritized replay exponent α.
+    pub alpha: f64,
+    /// Added to |δ| before α.
+    pub eps: f64,
+    /// Samples may start after this many inserts (learn start).
+    pub min_size: u64,
+    /// How far (in inserts) either side may run ahead of the samples-per-insert ratio before it
+    /// is blocked.
+    pub tolerance_inserts: u64,
+    /// Seconds between snapshots to disk (0: never).
+    pub snapshot_every_s: f64,
+    pub restart: RestartPolicy,
+}
+
+impl Default for ReplaySection {
+    fn default() -> Self {
+        ReplaySection { capacity: 1_000_000, alpha: 0.5, eps: 1e-6, min_size: 20_000, tolerance_inserts: 1000, snapshot_every_s: 30.0, restart: RestartPolicy::Always }
+    }
+}
+
+/// The learner: double DQN with PER and dueling heads, SOS relabelling (paper Tables 3/4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    /// Start the replay server and the learner with this node set.
+    pub enabled: bool,
+    pub batch: usize,
+    pub lr: f64,
+    /// Discount γ.
+    pub gamma: f64,
+    pub grad_clip: f64,
+    /// Env steps per update (the samples-per-insert ratio is batch / replay_frequency).
+    pub replay_frequency: u64,
+    /// Env steps between copies of the online network into the target network.
+    pub target_update: u64,
+    /// Prioritized replay weight β.
+    pub beta: f64,
+    /// paper: r ← 1[r_g1 > ρ]·ψ̄(s, a, rest); next_state: 1[r_g1 > ρ]·γ·max_a' ψ̄(s', a', rest).
+    pub reward_form: String,
+    /// collected: relabel each transition for the chain it was collected under (Algorithm 1);
+    /// all: for every chain of planner.chains at once.
+    pub relabel: String,
+    /// Longest chain the network takes (its chain slots).
+    pub max_order: usize,
+    pub embed: usize,
+    pub hidden: usize,
+    /// Publish weights to the executor every this many updates.
+    pub publish_every: u64,
+    /// Checkpoint every this many updates.
+    pub checkpoint_every: u64,
+    /// The run's training budget: the learner checkpoints and exits when the replay has seen
+    /// this many env steps (0: train until stopped).
+    pub budget_env_steps: u64,
+    pub restart: RestartPolicy,
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        LearnerSection {
+            enabled: false,
+            batch: 32,
+            lr: 1e-4,
+            gamma: 0.9,
+            grad_clip: 10.0,
+            replay_frequency: 4,
+            target_update: 4000,
+            beta: 0.4,
+            reward_form: "paper".into(),
+            relabel: "collected".into(),
+            max_order: 2,
+            embed: 8,
+            hidden: 256,
+            publish_every: 100,
+            checkpoint_every: 5000,
+            budget_env_steps: 0,
+            restart: RestartPolicy::OnFailure,
+        }
+    }
+}
+
+/// A training run (`sos run` of a config with arms): one node set per arm, trained in turn,
+/// then the learned skills composed on the composite task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// Arms trained in turn, each with its own chain set: first_order, sos.
+    pub arms: Vec<String>,
+    /// Chains of the first-order arm (empty: every single skill).
+    pub first_order_chains: Vec<String>,
+    /// Chains of the SOS arm (empty: every single skill and every consecutive pair of the
+    /// composite tasks' sketches).
+    pub sos_chains: Vec<String>,
+    /// The composite task the skills are composed on (empty: the domain's first).
+    pub eval_task: String,
+    pub eval_episodes: usize,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        TrainSection { arms: Vec::new(), first_order_chains: Vec::new(), sos_chains: Vec::new(), eval_task: String::new(), eval_episodes: 500 }
     }
 }
 
@@ -175,10 +312,13 @@ pub struct RunConfig {
     pub env: EnvSection,
     pub planner: PlannerSection,
     pub executor: ExecutorSection,
+    pub replay: ReplaySection,
+    pub learner: LearnerSection,
+    pub train: TrainSection,
 }
 
-/// The node kinds a run starts, in start order.
-pub const NODES: [&str; 3] = ["env", "planner", "executor"];
+/// The node kinds a run can start, in start order.
+pub const NODES: [&str; 5] = ["env", "planner", "executor", "replay", "learner"];
 
 impl RunConfig {
     /// Reads, applies `overrides` (`section.key=value`), parses strictly and validates.
@@ -211,8 +351,47 @@ impl RunConfig {
             return Err("planner.order above 1 needs a composite env.task".into());
         }
         match self.executor.backend.as_str() {
-            "oracle" | "random" => {}
-            b => return Err(format!("executor.backend: unknown backend '{b}' (oracle, random)")),
+            "oracle" | "random" | "learned" => {}
+            b => return Err(format!("executor.backend: unknown backend '{b}' (oracle, random, learned)")),
+        }
+        if self.env.skill_tasks() && self.planner.kind != "sampler" {
+            return Err("env.task 'skills' needs planner.kind 'sampler'".into());
+        }
+        self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?;
+        for arm in &self.train.arms {
+            let chains = match arm.as_str() {
+                "first_order" => &self.train.first_order_chains,
+                "sos" => &self.train.sos_chains,
+                a => return Err(format!("train.arms: unknown arm '{a}' (first_order, sos)")),
+            };
+            self.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
+        }
+        if !self.train.eval_task.is_empty() {
+            let t = Task::parse(self.env.domain()?, &self.train.eval_task).map_err(|e| format!("train.eval_task: {e}"))?;
+            if !t.is_composite() {
+                return Err(format!("train.eval_task: '{}' is not a composite task", self.train.eval_task));
+            }
+        }
+        let l = &self.learner;
+        match l.reward_form.as_str() {
+            "paper" | "next_state" => {}
+            f => return Err(format!("learner.reward_form: unknown form '{f}' (paper, next_state)")),
+        }
+        match l.relabel.as_str() {
+            "collected" | "all" => {}
+            r => return Err(format!("learner.relabel: unknown mode '{r}' (collected, all)")),
+        }
+        if !(1..=MAX_ORDER).contains(&l.max_order) {
+            return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
+        }
+        if l.batch == 0 || l.batch > 256 || l.replay_frequency == 0 || l.embed == 0 || l.hidden == 0 || l.publish_every == 0 || l.checkpoint_every == 0 {
+            return Err("learner: batch (1..=256), replay_frequency, embed, hidden, publish_every and checkpoint_every must be positive".into());
+        }
+        if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) {
+            return Err("learner: lr must be positive and gamma in [0, 1)".into());
+        }
+        if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
+            return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());
         }
         if self.executor.skill_step_limit == 0 {
             return Err("executor.skill_step_limit must be positive".into());
@@ -223,10 +402,50 @@ impl RunConfig {
         Ok(())
     }
 
+    /// Parses a chain set ("red>blue" …); empty means every single skill of the domain.
+    pub fn chain_set(&self, chains: &[String]) -> Result<Vec<Vec<u8>>, String> {
+        let domain = self.env.domain()?;
+        if chains.is_empty() {
+            return Ok((0..domain.num_skills() as u8).map(|g| vec![g]).collect());
+        }
+        chains
+            .iter()
+            .map(|text| {
+                let mut out: Vec<u8> = Vec::new();
+                for name in text.split('>') {
+                    let g = domain.skill(name.trim()).ok_or_else(|| format!("unknown {domain} skill '{}' in '{text}' (known: {})", name.trim(), domain.skill_names().join(", ")))?;
+                    if out.last() != Some(&g.0) {
+                        out.push(g.0);
+                    }
+                }
+                if out.len() > self.learner.max_order {
+                    return Err(format!("chain '{text}' is longer than learner.max_order = {}", self.learner.max_order));
+                }
+                Ok(out)
+            })
+            .collect()
+    }
+
+    /// Where the learner and the replay keep their files.
+    pub fn state_dir(&self, run: &str) -> std::path::PathBuf {
+        if self.run.state_dir.is_empty() {
+            std::path::PathBuf::from("runs").join(run)
+        } else {
+            std::path::PathBuf::from(&self.run.state_dir)
+        }
+    }
+
+    /// The nodes this config starts.
+    pub fn nodes(&self) -> Vec<&'static str> {
+        NODES.iter().copied().filter(|n| self.learner.enabled || !matches!(*n, "replay" | "learner")).collect()
+    }
+
     pub fn restart_policy(&self, node: &str) -> RestartPolicy {
         match node {
             "env" => self.env.restart,
             "planner" => self.planner.restart,
+            "replay" => self.replay.restart,
+            "learner" => self.learner.restart,
             _ => self.executor.restart,
         }
     }
@@ -312,6 +531,13 @@ pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunCo
         eprintln!("usage: sos-{name} --run RUN --config FILE (started by `sos run`)");
         return std::process::ExitCode::from(2);
     };
+    // A node outlives no launcher: if `sos run` dies, the kernel sends this node SIGTERM, its
+    // shutdown path. (A launcher that is already gone by now leaves us re-parented: exit.)
+    let _ = nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM);
+    if nix::unistd::getppid() == nix::unistd::Pid::from_raw(1) {
+        eprintln!("sos-{name}: the launcher is gone; exiting");
+        return std::process::ExitCode::FAILURE;
+    }
     let result = match RunConfig::load(Path::new(&path), &[]) {
         Ok(config) => run(&run_name, &config).map_err(|e| format!("{e:#}")),
         Err(e) => Err(e.to_string()),

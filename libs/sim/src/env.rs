@@ -148,6 +148,20 @@ impl Env {
         }
     }
 
+    /// Changes the task (takes effect from the next `reset`: Placement's curriculum places the
+    /// *other* ball by it).
+    pub fn set_task(&mut self, task: Task) -> Result<(), String> {
+        let mut config = self.config();
+        config.set_task(task)?;
+        config.validate()?;
+        match (self, config) {
+            (Env::Placement(e), EnvConfig::Placement(c)) => e.config = c,
+            (Env::Crafting(e), EnvConfig::Crafting(c)) => e.config = c,
+            _ => unreachable!("set_task keeps the domain"),
+        }
+        Ok(())
+    }
+
     pub fn reset(&mut self, rng: &mut Rng) {
         match self {
             Env::Placement(e) => e.reset(rng),

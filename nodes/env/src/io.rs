@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_NODE, NODE_ENV};
+use messages::{send, Bus, Metric, NODE_ENV};
 
 use crate::EnvNode;
 
@@ -17,7 +17,13 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let actions = bus.action_subscriber()?;
     let listener = bus.wake_listener("env")?;
     let wake = [bus.wake_notifier("planner")?, bus.wake_notifier("executor")?];
-    let mut node = EnvNode::new(env_config, k, config.run.seed, bus.run_id);
+    let skill_tasks = if config.env.skill_tasks() {
+        let d = env_config.domain();
+        d.skill_names().iter().map(|n| sim::Task::parse(d, n)).collect::<Result<Vec<_>, _>>().map_err(anyhow::Error::msg)?
+    } else {
+        Vec::new()
+    };
+    let mut node = EnvNode::with_tasks(env_config, skill_tasks, k, config.run.seed, bus.run_id);
     let mut obs = Vec::with_capacity(k);
     let mut publish = |node: &EnvNode| -> Result<()> {
         obs.clear();
@@ -54,11 +60,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric { kind: METRIC_NODE, node: NODE_ENV, pid: std::process::id(), tick: node.tick, ..Default::default() };
-            m.counters[C_TICKS] = node.env_steps;
-            m.counters[C_STALE] = node.drops.stale;
-            m.counters[C_INVALID] = node.drops.invalid;
-            m.counters[C_FOREIGN] = node.drops.foreign;
+            let mut m = Metric::node_counters(NODE_ENV, node.tick, [node.env_steps, node.drops.stale, node.drops.invalid, node.drops.foreign]);
             if !tick_us.is_empty() {
                 tick_us.sort_unstable();
                 m.tick_p50_us = tick_us[tick_us.len() / 2];

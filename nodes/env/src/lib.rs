@@ -9,7 +9,7 @@
 pub mod io;
 
 use messages::{EnvAction, EnvObs, Metric, TickHeader, MAX_OBS_LEN, METRIC_EPISODE, NODE_ENV};
-use sim::{Env, EnvConfig, Rng, StepResult, NUM_ACTIONS};
+use sim::{Env, EnvConfig, Rng, StepResult, Task, NUM_ACTIONS};
 
 /// Why an incoming action message was (partly) dropped.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -37,12 +37,30 @@ pub struct EnvNode {
     pub drops: Drops,
     /// Episode ends since the last `take_finished`.
     finished: Vec<Metric>,
+    /// Skill pre-training: each episode draws one of these tasks uniformly.
+    skill_tasks: Vec<Task>,
 }
 
 impl EnvNode {
     pub fn new(config: EnvConfig, k: usize, seed: u64, run_id: u64) -> Self {
+        Self::with_tasks(config, Vec::new(), k, seed, run_id)
+    }
+
+    /// An env node for skill pre-training: every episode runs one of `skill_tasks`, uniformly
+    /// (none: always the config's task).
+    pub fn with_tasks(config: EnvConfig, skill_tasks: Vec<Task>, k: usize, seed: u64, run_id: u64) -> Self {
         let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
-        let envs = rngs.iter_mut().map(|r| Env::new(&config, r)).collect();
+        let envs = rngs
+            .iter_mut()
+            .map(|r| {
+                let mut env = Env::new(&config, r);
+                if !skill_tasks.is_empty() {
+                    env.set_task(r.choose(&skill_tasks)).expect("skill tasks of the config's domain");
+                    env.reset(r);
+                }
+                env
+            })
+            .collect();
         let now = messages::unix_ms();
         EnvNode {
             config,
@@ -61,6 +79,7 @@ impl EnvNode {
             env_steps: 0,
             drops: Drops::default(),
             finished: Vec::new(),
+            skill_tasks,
         }
     }
 
@@ -107,6 +126,10 @@ impl EnvNode {
     fn step_one(&mut self, i: usize, a: &EnvAction) {
         self.first[i] = false;
         if self.pending_reset[i] {
+            if !self.skill_tasks.is_empty() {
+                let task = self.rngs[i].choose(&self.skill_tasks);
+                self.envs[i].set_task(task).expect("skill tasks of the config's domain");
+            }
             self.envs[i].reset(&mut self.rngs[i]);
             self.pending_reset[i] = false;
             self.first[i] = true;
@@ -138,6 +161,8 @@ impl EnvNode {
                 tick: self.tick,
                 start_unix_ms: self.start_ms[i],
                 end_unix_ms: messages::unix_ms(),
+                // The episode's skill task (NO_SKILL: composite), for the monitor's by_task.
+                counters: [self.observation_task_skill(i) as u64, 0, 0, 0],
                 ..Default::default()
             });
         }
@@ -146,6 +171,13 @@ impl EnvNode {
     /// Episode-end records since the last call.
     pub fn take_finished(&mut self) -> std::vec::Drain<'_, Metric> {
         self.finished.drain(..)
+    }
+
+    fn observation_task_skill(&self, i: usize) -> u8 {
+        match self.envs[i].task() {
+            t if t.is_composite() => messages::NO_SKILL,
+            t => t.sketch()[0].0,
+        }
     }
 
     /// The observation of environment `i` as it goes on the wire.
@@ -169,6 +201,8 @@ impl EnvNode {
             truncated: r.truncated as u8,
             first: self.first[i] as u8,
             under: env.under_agent(),
+            task_skill: self.observation_task_skill(i),
+            _pad: [0; 3],
             reward: r.reward as f32,
             skill_rewards,
             obs,
@@ -204,6 +238,25 @@ mod tests {
         assert_eq!((n.tick, n.env_steps, n.drops.stale), (1, 1, 2));
         assert_eq!(n.observation(0).step, 1);
         assert_eq!(n.observation(1).step, 0);
+    }
+
+    #[test]
+    fn skill_pretraining_draws_each_episodes_task() {
+        let d = sim::Domain::Placement;
+        let tasks = vec![sim::Task::parse(d, "red").unwrap(), sim::Task::parse(d, "blue").unwrap()];
+        let mut n = EnvNode::with_tasks(EnvConfig::new(tasks[0]), tasks, 8, 3, 7);
+        let mut seen = [0usize; 2];
+        for t in 0..400 {
+            for i in 0..8 {
+                let o = n.observation(i);
+                if o.first != 0 {
+                    seen[o.task_skill as usize] += 1;
+                }
+            }
+            let acts: Vec<EnvAction> = (0..8).map(|i| act(n.observation(i).episode, 6)).collect();
+            assert!(n.apply(&header(t, 7), &acts));
+        }
+        assert!(seen[0] > 20 && seen[1] > 20, "{seen:?}");
     }
 
     #[test]

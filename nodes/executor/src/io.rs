@@ -1,13 +1,18 @@
 //! The executor node's only iceoryx2 code: act when the observation and the command of the
-//! same tick are both in.
+//! same tick are both in (and, when a learner runs, while the replay's rate limiter accepts
+//! inserts); take the newest weights whenever they arrive.
 
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, EnvCommand, EnvObs, Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_NODE, NODE_EXECUTOR};
+use messages::{send, Bus, EnvCommand, EnvObs, Metric, ReplayStatus, NODE_EXECUTOR};
 
 use crate::{Backend, Executor};
+
+/// How old the replay's last word may be before the executor stops acting (the replay may have
+/// died: its transitions would be lost).
+const STATUS_FRESH_MS: u64 = 1000;
 
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let env_config = config.env.env_config().map_err(anyhow::Error::msg)?;
@@ -21,33 +26,71 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("executor")?;
     let wake_env = bus.wake_notifier("env")?;
+    let wake_replay = bus.wake_notifier("replay")?;
     let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, config.run.seed);
+    exec.epsilon = config.executor.epsilon;
+    exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
+    let l = &config.learner;
+    let spec = agent::Spec::new(&env_config, l.max_order, l.embed, l.hidden)?;
+    let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() { Some(bus.weights_subscriber()?) } else { None };
+    if backend == Backend::Learned && !config.executor.checkpoint.is_empty() {
+        let path = std::path::Path::new(&config.executor.checkpoint);
+        let params = agent::learner::load_policy(path, &spec).with_context(|| format!("executor.checkpoint {}", path.display()))?;
+        exec.policy = Some(agent::Policy::new(params, 1));
+    }
+    let status_sub = if config.learner.enabled { Some(bus.replay_status_subscriber()?) } else { None };
+    let mut status: Option<ReplayStatus> = None;
+    let mut statuses = Vec::new();
+    let mut weights = Vec::new();
+    let (mut bad_weights, mut held_ticks) = (0u64, 0u64);
     let (mut obs, mut obs_tick): (Vec<EnvObs>, Option<u64>) = (Vec::new(), None);
     let (mut cmds, mut cmd_tick): (Vec<EnvCommand>, Option<u64>) = (Vec::new(), None);
     let (mut actions, mut transitions) = (Vec::new(), Vec::new());
     let (mut acted_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
-    let needs_commands = backend == Backend::Oracle;
+    let needs_commands = backend != Backend::Random;
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(100));
-        if let Some(t) = messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)? {
+        if let Some(t) = messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
             obs_tick = Some(t);
         }
-        if let Some(t) = messages::receive_newest(&cmd_sub, bus.run_id, &mut cmds, &mut foreign)? {
+        if let Some(t) = messages::receive_newest(&cmd_sub, bus.run_id, &mut cmds, &mut foreign)?.map(|h| h.tick) {
             cmd_tick = Some(t);
         }
+        if let Some(sub) = &weights_sub {
+            if let Some(version) = messages::receive_newest(sub, bus.run_id, &mut weights, &mut foreign)?.map(|h| h.policy_version) {
+                if version > exec.policy_version() || exec.policy.is_none() {
+                    match agent::Params::from_flat(&spec, &weights) {
+                        Ok(p) => exec.policy = Some(agent::Policy::new(p, version)),
+                        Err(_) => bad_weights += 1,
+                    }
+                }
+            }
+        }
+        if let Some(sub) = &status_sub {
+            if messages::receive_newest(sub, bus.run_id, &mut statuses, &mut foreign)?.is_some() {
+                status = statuses.last().copied();
+            }
+        }
+        // With a learner, act only while the replay takes inserts (its rate limiter) and is alive.
+        let replay_ok = status_sub.is_none() || status.is_some_and(|s| s.accepting != 0 && messages::unix_ms().saturating_sub(s.unix_ms) < STATUS_FRESH_MS);
         // Commands of an older tick never serve a newer observation: wait for this tick's.
         let ready = obs_tick.is_some() && obs_tick != acted_tick && (!needs_commands || cmd_tick == obs_tick);
-        if ready {
+        if ready && !replay_ok {
+            held_ticks += 1;
+        }
+        if ready && replay_ok {
             if !needs_commands {
                 cmds.clear();
             }
             exec.act(&obs, &cmds, &mut actions, &mut transitions);
             let tick = obs_tick.unwrap();
-            send(&action_pub, bus.header(tick, 0), &actions)?;
+            let version = exec.policy_version();
+            send(&action_pub, bus.header(tick, version), &actions)?;
             let _ = wake_env.notify();
             if !transitions.is_empty() {
-                send(&transition_pub, bus.header(tick, 0), &transitions)?;
+                send(&transition_pub, bus.header(tick, version), &transitions)?;
+                let _ = wake_replay.notify();
             }
             acted_tick = obs_tick;
             ticks += 1;
@@ -56,14 +99,12 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric { kind: METRIC_NODE, node: NODE_EXECUTOR, pid: std::process::id(), tick: acted_tick.unwrap_or(0), ..Default::default() };
-            m.counters[C_TICKS] = ticks;
-            m.counters[C_STALE] = exec.stats.stale_commands;
-            m.counters[C_INVALID] = exec.stats.bad_observations;
-            m.counters[C_FOREIGN] = foreign;
+            let mut m = Metric::node_counters(NODE_EXECUTOR, acted_tick.unwrap_or(0), [ticks, exec.stats.stale_commands, exec.stats.bad_observations + bad_weights, foreign]);
             m.steps = exec.stats.timed_out as u32;
+            m.values = [exec.policy_version() as f32, held_ticks as f32, exec.stats.without_policy as f32, 0.0];
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
         }
     }
     Ok(())
 }
+

@@ -1,12 +1,14 @@
 //! The executor node: the low-level policy π(a | s, g1 → … → gn). Subscribes to `obs` and
 //! `command`; publishes `action` (one per environment, tagged with the chain it served) and
 //! `transition` (s, a, every skill's reward, s', terminated, truncated, chain) for the replay
-//! server. Backends: the exact oracle (the n-th order skill for the chain) and uniform random.
+//! server. Backends: the exact oracle (the n-th order skill for the chain), uniform random, and
+//! the learned Q-network (ε-greedy over the whole batch of K environments in one forward pass).
 //! A skill ends when its reward exceeds ρ or after `skill_step_limit` steps; the counts are
 //! reported as metrics.
 
 pub mod io;
 
+use agent::{Chain, Policy};
 use messages::{EnvAction, EnvCommand, EnvObs, Transition};
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
@@ -15,6 +17,7 @@ use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
 pub enum Backend {
     Oracle,
     Random,
+    Learned,
 }
 
 impl Backend {
@@ -22,6 +25,7 @@ impl Backend {
         match s {
             "oracle" => Some(Backend::Oracle),
             "random" => Some(Backend::Random),
+            "learned" => Some(Backend::Learned),
             _ => None,
         }
     }
@@ -33,6 +37,8 @@ pub struct SkillStats {
     pub timed_out: u64,
     pub stale_commands: u64,
     pub bad_observations: u64,
+    /// Learned backend: actions taken uniformly because no (trained) weights had arrived yet.
+    pub without_policy: u64,
 }
 
 pub struct Executor {
@@ -47,6 +53,14 @@ pub struct Executor {
     skill_steps: Vec<u32>,
     pub stats: SkillStats,
     chain: Vec<Skill>,
+    /// Learned backend: the policy in force and its ε.
+    pub policy: Option<Policy>,
+    pub epsilon: f64,
+    /// Act uniformly until the policy has been trained at least once (version > 1).
+    pub warmup_random: bool,
+    act_rng: Rng,
+    pending: Vec<(usize, Chain)>,
+    learned_actions: Vec<u8>,
 }
 
 impl Executor {
@@ -62,7 +76,18 @@ impl Executor {
             skill_steps: vec![0; k],
             stats: SkillStats::default(),
             chain: Vec::new(),
+            policy: None,
+            epsilon: 0.0,
+            warmup_random: false,
+            act_rng: Rng::derived(seed, 0xE95),
+            pending: Vec::new(),
+            learned_actions: Vec::new(),
         }
+    }
+
+    /// The version of the policy in force (0 without one).
+    pub fn policy_version(&self) -> u64 {
+        self.policy.as_ref().map_or(0, |p| p.version)
     }
 
     /// Acts on one tick: `obs` and `commands` of the same tick. Writes the actions and the
@@ -83,11 +108,38 @@ impl Executor {
             }
             let cmd = cmd.copied().unwrap_or_default();
             let done = o.terminated != 0 || o.truncated != 0;
-            let action = if done { ACTION_DONE } else { self.choose(i, o, &cmd) };
-            let a = EnvAction { episode: o.episode, action, order: cmd.order, chain_len: cmd.chain_len, chain: cmd.chain, ..Default::default() };
+            let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
+            let learned = self.backend == Backend::Learned && trained && !done;
+            let action = if done {
+                ACTION_DONE
+            } else if learned {
+                // Chosen below for the whole batch in one forward pass.
+                let chain = Chain::new(&cmd.chain[..(cmd.chain_len as usize).min(cmd.chain.len())]).unwrap_or_else(|| Chain::single(0));
+                self.pending.push((i, chain));
+                ACTION_DONE
+            } else {
+                self.choose(i, o, &cmd)
+            };
+            let version = self.policy_version() as u32;
+            let a = EnvAction { episode: o.episode, action, order: cmd.order, chain_len: cmd.chain_len, chain: cmd.chain, policy_version: version, ..Default::default() };
             actions.push(a);
-            if !done {
-                self.previous[i] = Some((*o, a));
+        }
+        if !self.pending.is_empty() {
+            let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c)).collect();
+            let policy = self.policy.as_mut().expect("pending implies a policy");
+            match policy.act(&batch, self.epsilon, &mut self.act_rng, &mut self.learned_actions) {
+                Ok(()) => {
+                    for (&(i, _), &a) in self.pending.iter().zip(&self.learned_actions) {
+                        actions[i].action = a;
+                    }
+                }
+                Err(_) => self.stats.bad_observations += self.pending.len() as u64,
+            }
+            self.pending.clear();
+        }
+        for (i, o) in obs.iter().enumerate().take(actions.len()) {
+            if o.terminated == 0 && o.truncated == 0 {
+                self.previous[i] = Some((*o, actions[i]));
             }
         }
     }
@@ -110,6 +162,10 @@ impl Executor {
     fn choose(&mut self, i: usize, o: &EnvObs, cmd: &EnvCommand) -> u8 {
         match self.backend {
             Backend::Random => self.rngs[i].below(NUM_ACTIONS) as u8,
+            Backend::Learned => {
+                self.stats.without_policy += 1;
+                self.rngs[i].below(NUM_ACTIONS) as u8
+            }
             Backend::Oracle => {
                 if cmd.chain_len == 0 {
                     return ACTION_DONE;

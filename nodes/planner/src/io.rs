@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, Metric, C_FOREIGN, C_TICKS, METRIC_NODE, NODE_PLANNER};
+use messages::{send, Bus, Metric, NODE_PLANNER};
 
 use crate::{order_from_config, Kind, Planner};
 
@@ -18,14 +18,15 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("planner")?;
     let wake_executor = bus.wake_notifier("executor")?;
-    let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed);
+    let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
+    let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains);
     let mut commands = Vec::with_capacity(k);
     let mut obs = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(100));
-        match messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)? {
+        match messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
             Some(tick) if last_tick != Some(tick) => {
                 planner.plan(&obs, &mut commands);
                 send(&cmd_pub, bus.header(tick, 0), &commands)?;
@@ -39,9 +40,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric { kind: METRIC_NODE, node: NODE_PLANNER, pid: std::process::id(), tick: last_tick.unwrap_or(0), ..Default::default() };
-            m.counters[C_TICKS] = ticks;
-            m.counters[C_FOREIGN] = foreign;
+            let m = Metric::node_counters(NODE_PLANNER, last_tick.unwrap_or(0), [ticks, 0, 0, foreign]);
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
         }
     }

@@ -2,8 +2,9 @@
 //! chain g1 → … → gn each environment runs, every tick.
 //!
 //! Kinds: `sketch` follows the task's sketch, `oracle` follows it as the exact oracle does
-//! (shears as wood, iron, workbench), `sampler` draws one skill of the domain per episode
-//! (skill pre-training, paper Algorithm 1 line 10). The order n chooses how many sketch entries
+//! (shears as wood, iron, workbench), `sampler` draws a chain per episode from its chain set
+//! (skill pre-training, paper Algorithm 1 line 10): one that starts with the episode's skill task
+//! and whose later skills are not done yet. The order n chooses how many sketch entries
 //! a chain holds: an order-2 planner following red, blue hands out red → blue, then blue.
 
 pub mod io;
@@ -46,6 +47,8 @@ pub struct Planner {
     episodes: Vec<Option<u64>>,
     rng: Rng,
     chain: Vec<Skill>,
+    /// The sampler's chain set (default: every single skill).
+    chains: Vec<Vec<u8>>,
 }
 
 impl Planner {
@@ -59,25 +62,51 @@ impl Planner {
             episodes: vec![None; k],
             rng: Rng::derived(seed, 0x9_1A77),
             chain: Vec::new(),
+            chains: (0..task.domain().num_skills() as u8).map(|g| vec![g]).collect(),
         }
+    }
+
+    /// The sampler's chain set.
+    pub fn with_chains(mut self, chains: Vec<Vec<u8>>) -> Self {
+        if !chains.is_empty() {
+            self.chains = chains;
+        }
+        if self.kind == Kind::Sampler {
+            for f in &mut self.followers {
+                f.set_order(Order::Inf);
+            }
+        }
+        self
+    }
+
+    /// A chain of the set for an episode of skill `g` (any skill when the episode is a
+    /// composite one), whose later skills are not already done.
+    fn sample_chain(&mut self, g: u8, done: u8) -> Vec<Skill> {
+        let fits = |c: &&Vec<u8>| (g == messages::NO_SKILL || c[0] == g) && c[1..].iter().all(|&h| done & (1 << h) == 0);
+        let candidates: Vec<&Vec<u8>> = self.chains.iter().filter(fits).collect();
+        if candidates.is_empty() {
+            let g = if g == messages::NO_SKILL { self.rng.below(self.task.domain().num_skills()) as u8 } else { g };
+            return vec![Skill(g)];
+        }
+        candidates[self.rng.below(candidates.len())].iter().map(|&h| Skill(h)).collect()
     }
 
     /// The chain of every environment for this tick's observations.
     pub fn plan(&mut self, obs: &[EnvObs], out: &mut Vec<EnvCommand>) {
         out.clear();
-        let domain = self.task.domain();
         for (i, o) in obs.iter().enumerate().take(self.followers.len()) {
-            let f = &mut self.followers[i];
             if o.first != 0 || self.episodes[i] != Some(o.episode) {
                 let sketch: Vec<Skill> = match self.kind {
-                    Kind::Sampler => vec![Skill(self.rng.below(domain.num_skills()) as u8)],
+                    Kind::Sampler => self.sample_chain(o.task_skill, o.skills_done),
                     k => self_sketch(k, self.task).to_vec(),
                 };
+                let f = &mut self.followers[i];
                 f.restart(&sketch);
                 self.episodes[i] = Some(o.episode);
             } else {
-                f.observe(&sim::StepResult { skill_success: o.skill_success, ..Default::default() });
+                self.followers[i].observe(&sim::StepResult { skill_success: o.skill_success, ..Default::default() });
             }
+            let f = &mut self.followers[i];
             f.chain_from_mask(o.skills_done, &mut self.chain);
             let mut cmd = EnvCommand { episode: o.episode, order: order_byte(self.order), ..Default::default() };
             for (slot, g) in cmd.chain.iter_mut().zip(self.chain.iter().take(MAX_ORDER)) {
@@ -118,6 +147,8 @@ mod tests {
             truncated: 0,
             first: first as u8,
             under: 1,
+            task_skill: messages::NO_SKILL,
+            _pad: [0; 3],
             reward: 0.0,
             skill_rewards: [0.0; 6],
             obs: [0; 256],
@@ -136,6 +167,32 @@ mod tests {
         let mut p = Planner::new(Kind::Sketch, task, Order::N(1), 1, 0);
         p.plan(&[obs(0, true, 0, 0)], &mut out);
         assert_eq!(out[0].chain_len, 1);
+    }
+
+    #[test]
+    fn sampler_chains_start_with_the_episodes_skill_and_skip_done_ones() {
+        let task = Task::parse(sim::Domain::Placement, "red").unwrap();
+        let mut p = Planner::new(Kind::Sampler, task, Order::N(1), 1, 0).with_chains(vec![vec![0], vec![1], vec![0, 1]]);
+        let mut out = Vec::new();
+        let (mut pairs, mut singles) = (0, 0);
+        for e in 0..200 {
+            let mut o = obs(e, true, 0, 0);
+            o.task_skill = 0;
+            p.plan(&[o], &mut out);
+            assert_eq!(out[0].chain[0], 0);
+            match out[0].chain_len {
+                2 => pairs += 1,
+                _ => singles += 1,
+            }
+        }
+        assert!(pairs > 60 && singles > 60, "{pairs} {singles}");
+        // Blue already in the zone: red → blue would value a finished skill; only red remains.
+        for e in 200..220 {
+            let mut o = obs(e, true, 0b10, 0);
+            o.task_skill = 0;
+            p.plan(&[o], &mut out);
+            assert_eq!((out[0].chain_len, out[0].chain[0]), (1, 0));
+        }
     }
 
     #[test]

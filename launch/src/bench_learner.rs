@@ -1,0 +1,152 @@
+//! `sos bench learner`: double-DQN updates per second of the paper's network (a 10×10 grid,
+//! per-cell embeddings of 8, 256 hidden units, dueling head) at batch 32 and 128, next to
+//! PyTorch running the same update on one thread (bench/torch_learner.py, with --torch) and the
+//! bound set by this CPU's single-core matrix-multiply speed; and the replay server's inserts
+//! per second and the time of a prioritized batch of 256.
+
+use std::time::Instant;
+
+use agent::learner::Item;
+use agent::replay::{ReplayConfig, Table};
+use agent::{Chain, Learner, LearnerConfig, Spec};
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+use sim::{Domain, EnvConfig, Rng, Task};
+
+use crate::cli::BenchLearnerArgs;
+
+#[derive(Serialize)]
+struct LearnerBench {
+    candle_updates_per_s: std::collections::BTreeMap<String, f64>,
+    torch_updates_per_s: Option<std::collections::BTreeMap<String, f64>>,
+    bound_updates_per_s: std::collections::BTreeMap<String, f64>,
+    matmul_gflops: f64,
+    replay_inserts_per_s: f64,
+    replay_sample_256_us: f64,
+    network: String,
+}
+
+fn paper_spec() -> Result<Spec> {
+    let mut config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
+    if let EnvConfig::Crafting(c) = &mut config {
+        c.width = 10;
+        c.height = 10;
+    }
+    Ok(Spec::new(&config, 2, 8, 256)?)
+}
+
+fn timed(seconds: f64, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    for _ in 0..10 {
+        f()?;
+    }
+    let (mut n, start) = (0u64, Instant::now());
+    while start.elapsed().as_secs_f64() < seconds {
+        f()?;
+        n += 1;
+    }
+    Ok(n as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Single-core f32 matrix-multiply speed on the first layer's shape (batch × input × hidden).
+fn matmul_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
+    let (m, k, n) = (128, spec.input_width(), spec.hidden);
+    let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), &Device::Cpu)?;
+    let rate = timed(seconds, || {
+        a.matmul(&b)?;
+        Ok(())
+    })?;
+    Ok(rate * 2.0 * (m * k * n) as f64 / 1e9)
+}
+
+/// FLOPs of one dense update (the flattened-embedding form): three forwards (online on s with
+/// gradients, online on s', target on s') and a backward pass of twice a forward.
+fn dense_update_flops(spec: &Spec, batch: usize) -> f64 {
+    let forward = 2.0 * (spec.input_width() * spec.hidden + spec.hidden * spec.hidden + spec.hidden * (sim::NUM_ACTIONS + 1)) as f64;
+    5.0 * forward * batch as f64
+}
+
+pub fn run(args: &BenchLearnerArgs) -> Result<()> {
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    let spec = paper_spec()?;
+    let mut rng = Rng::new(3);
+    let obs: Vec<Vec<u8>> = (0..256).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(10) as u8 } else { rng.below(2) as u8 }).collect()).collect();
+    let mut report = LearnerBench {
+        candle_updates_per_s: Default::default(),
+        torch_updates_per_s: None,
+        bound_updates_per_s: Default::default(),
+        matmul_gflops: matmul_gflops(&spec, args.seconds)?,
+        replay_inserts_per_s: 0.0,
+        replay_sample_256_us: 0.0,
+        network: format!("{} cells × embed {} + {} dense inputs = {} → {} → {} → dueling {}", spec.cells, spec.embed, spec.extra(), spec.input_width(), spec.hidden, spec.hidden, sim::NUM_ACTIONS),
+    };
+    for batch in [32usize, 128] {
+        let mut learner = Learner::new(spec, LearnerConfig::default(), 1)?;
+        let items: Vec<Item> = (0..batch)
+            .map(|i| {
+                let mut r = [0f32; 6];
+                r[0] = (i % 10 == 0) as u8 as f32;
+                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0 }
+            })
+            .collect();
+        let rate = timed(args.seconds, || {
+            learner.update(&items, &[])?;
+            Ok(())
+        })?;
+        report.candle_updates_per_s.insert(batch.to_string(), rate);
+        report.bound_updates_per_s.insert(batch.to_string(), report.matmul_gflops * 1e9 / dense_update_flops(&spec, batch));
+    }
+    if args.torch {
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_learner.py");
+        let out = std::process::Command::new("python3")
+            .arg(&script)
+            .args(["--cells", &spec.cells.to_string(), "--objects", "10", "--embed", &spec.embed.to_string(), "--extra", &spec.extra().to_string()])
+            .args(["--hidden", &spec.hidden.to_string(), "--batches", "32,128", "--seconds", &args.seconds.to_string()])
+            .env("OMP_NUM_THREADS", "1")
+            .output()
+            .with_context(|| format!("running {}", script.display()))?;
+        anyhow::ensure!(out.status.success(), "{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+        let v: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(b"{}")).context("torch script output")?;
+        report.torch_updates_per_s = serde_json::from_value(v["torch_updates_per_s"].clone()).ok();
+    }
+    // Replay: a full table of real-sized transitions.
+    let n = 1_000_000;
+    let mut table: Table<messages::Transition> = Table::new(ReplayConfig { capacity: n, alpha: 0.5, eps: 1e-6 });
+    let t = transition();
+    let start = Instant::now();
+    for _ in 0..n {
+        table.insert(t);
+    }
+    report.replay_inserts_per_s = n as f64 / start.elapsed().as_secs_f64();
+    for slot in 0..n {
+        table.update(slot, slot as u64, rng.unit_f64() * 2.0);
+    }
+    let mut out = Vec::new();
+    let rate = timed(args.seconds, || {
+        table.sample(256, 0.4, &mut rng, &mut out);
+        Ok(())
+    })?;
+    report.replay_sample_256_us = 1e6 / rate;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
+    println!("network: {}", report.network);
+    println!("single-core matmul: {:.1} GFLOP/s", report.matmul_gflops);
+    println!("{:<7} {:>16} {:>16} {:>12} {:>12} {:>12}", "batch", "candle upd/s", "torch upd/s", "bound upd/s", "× torch", "of bound");
+    for b in ["32", "128"] {
+        let c = report.candle_updates_per_s[b];
+        let bound = report.bound_updates_per_s[b];
+        let torch = report.torch_updates_per_s.as_ref().and_then(|t| t.get(b).copied());
+        let ratio = torch.map_or("-".to_string(), |t| format!("{:.2}×", c / t));
+        let torch = torch.map_or("(--torch)".to_string(), |t| format!("{t:.0}"));
+        println!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
+    }
+    println!("replay: {:.2} M inserts/s; prioritized batch of 256 in {:.1} µs (table of {n})", report.replay_inserts_per_s / 1e6, report.replay_sample_256_us);
+    Ok(())
+}
+
+fn transition() -> messages::Transition {
+    messages::Transition { episode: 1, policy_version: 0, step: 1, action: 2, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 120, _pad: [0; 2], reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [1; 256] }
+}

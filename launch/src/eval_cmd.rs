@@ -1,0 +1,102 @@
+//! `sos eval --run RUN`: composes the learned skills of each training arm on the composite task
+//! with the sketch-following high-level policy, at every chain order the arm's network takes.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context, Result};
+use config::RunConfig;
+use serde::Serialize;
+use sim::oracle::Order;
+use sim::EnvConfig;
+
+use crate::runs::{run_dir, write_atomic};
+
+#[derive(Serialize)]
+pub struct ArmReport {
+    /// At the arm's own order (first order: 1; SOS: its longest chain).
+    pub success: f64,
+    pub return_mean: f64,
+    pub return_se: f64,
+    pub order: usize,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub by_order: BTreeMap<String, agent::eval::Composed>,
+}
+
+#[derive(Serialize)]
+pub struct EvalReport {
+    pub run: String,
+    pub task: String,
+    pub episodes: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub first_order: Option<ArmReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sos: Option<ArmReport>,
+    /// Env steps of all arms together.
+    pub env_steps: u64,
+}
+
+pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
+    let dir = run_dir(run);
+    let path = dir.join("config.toml");
+    if !path.exists() {
+        bail!("no run named '{run}' here ({} is missing)", path.display());
+    }
+    let config = RunConfig::load(&path, &[])?;
+    if config.train.arms.is_empty() {
+        bail!("run '{run}' has no training arms ([train] arms in its config)");
+    }
+    let episodes = episodes.unwrap_or(config.train.eval_episodes).max(1);
+    let task = crate::train::eval_tasks(&config)?[0];
+    let mut env_config = config.env.env_config().map_err(anyhow::Error::msg)?;
+    env_config.set_task(task).map_err(anyhow::Error::msg)?;
+    if let EnvConfig::Placement(c) = &mut env_config {
+        c.curriculum = false;
+    }
+    let mut report = EvalReport { run: run.into(), task: task.name().into(), episodes, first_order: None, sos: None, env_steps: 0 };
+    for arm in &config.train.arms {
+        let arm_config = crate::train::arm_config(&config, arm, &dir)?;
+        let spec = node_spec(&arm_config)?;
+        let learner_dir = dir.join(arm).join("learner");
+        let params = agent::learner::load_policy(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
+        let meta = agent::learner::list_checkpoints(&learner_dir).into_iter().next().and_then(|p| std::fs::read_to_string(p).ok()).and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()).unwrap_or_default();
+        let env_steps = meta["extra"]["env_steps"].as_u64().unwrap_or(0);
+        let updates = meta["updates"].as_u64().unwrap_or(0);
+        let own_order = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(Vec::len).max().unwrap_or(1);
+        let mut by_order = BTreeMap::new();
+        for n in 1..=spec.max_order {
+            let r = agent::eval::compose(&params, &env_config, Order::N(n as u8), episodes, 16, config.run.seed ^ 0xE7A1)?;
+            by_order.insert(n.to_string(), r);
+        }
+        let own = by_order[&own_order.to_string()];
+        let arm_report = ArmReport { success: own.success, return_mean: own.return_mean, return_se: own.return_se, order: own_order, env_steps, updates, by_order };
+        report.env_steps += env_steps;
+        match arm.as_str() {
+            "first_order" => report.first_order = Some(arm_report),
+            _ => report.sos = Some(arm_report),
+        }
+    }
+    let text = serde_json::to_string_pretty(&report)?;
+    write_atomic(&dir.join("eval.json"), &text)?;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
+    println!("run {run}: learned skills composed on '{}' by the sketch follower, {episodes} episodes per row", report.task);
+    println!("{:<12} {:>6} {:>9} {:>16} {:>10} {:>8}", "skills", "order", "success", "return", "env steps", "updates");
+    for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {
+        let Some(a) = arm else { continue };
+        for (order, r) in &a.by_order {
+            let mark = if *order == a.order.to_string() { "*" } else { " " };
+            println!("{:<12} {:>5}{mark} {:>9.3} {:>9.3} ± {:.3} {:>10} {:>8}", name, order, r.success, r.return_mean, r.return_se, a.env_steps, a.updates);
+        }
+    }
+    println!("(* the arm's own order; written to {})", dir.join("eval.json").display());
+    Ok(())
+}
+
+fn node_spec(config: &RunConfig) -> Result<agent::Spec> {
+    let env = config.env.env_config().map_err(anyhow::Error::msg)?;
+    let l = &config.learner;
+    Ok(agent::Spec::new(&env, l.max_order, l.embed, l.hidden)?)
+}

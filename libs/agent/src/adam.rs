@@ -1,0 +1,88 @@
+//! Adam (Kingma & Ba), PyTorch's form, on host vectors: its moments are part of a checkpoint, so
+//! a resumed learner continues exactly where it stopped (candle's AdamW cannot save them).
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam {
+    pub config: AdamConfig,
+    pub t: u64,
+    pub m: Vec<Vec<f32>>,
+    pub v: Vec<Vec<f32>>,
+}
+
+impl Adam {
+    pub fn new(config: AdamConfig, sizes: &[usize]) -> Adam {
+        Adam { config, t: 0, m: sizes.iter().map(|&n| vec![0.0; n]).collect(), v: sizes.iter().map(|&n| vec![0.0; n]).collect() }
+    }
+
+    /// One step on every parameter: `grads` scaled by `scale` (gradient-norm clipping).
+    pub fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], scale: f32) {
+        self.t += 1;
+        let c = self.config;
+        let bc1 = 1.0 - c.beta1.powi(self.t as i32);
+        let bc2 = 1.0 - c.beta2.powi(self.t as i32);
+        let step = (c.lr / bc1) as f32;
+        let bc2_sqrt = bc2.sqrt() as f32;
+        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
+        let inv_bc2 = 1.0 / bc2_sqrt;
+        for (((p, g), m), v) in params.iter_mut().zip(grads).zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
+            for (((p, &g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
+                let g = g * scale;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= step * *m / (v.sqrt() * inv_bc2 + eps);
+            }
+        }
+    }
+}
+
+/// The factor that clips a gradient of this L2 norm to `max_norm` (PyTorch's clip_grad_norm_).
+pub fn clip_scale(norm: f64, max_norm: f64) -> f32 {
+    if max_norm > 0.0 && norm > max_norm {
+        (max_norm / (norm + 1e-6)) as f32
+    } else {
+        1.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_steps_match_pytorch() {
+        // torch.optim.Adam([p], lr=0.1) on p = [1.0, -2.0] with grads [0.5, -1.0] then [0.1, 0.3]:
+        // step 1 moves each coordinate by lr against the sign of its gradient: [0.9, -1.9].
+        let mut adam = Adam::new(AdamConfig { lr: 0.1, ..Default::default() }, &[2]);
+        let mut p = vec![vec![1.0f32, -2.0]];
+        adam.step(&mut p, &[vec![0.5, -1.0]], 1.0);
+        assert!((p[0][0] - 0.9).abs() < 1e-6 && (p[0][1] + 1.9).abs() < 1e-6, "{:?}", p);
+        adam.step(&mut p, &[vec![0.1, 0.3]], 1.0);
+        // Step 2 from the bias-corrected moments, written out independently of `step`:
+        let m0 = (0.9 * 0.05 + 0.01) / (1.0 - 0.81);
+        let v0 = (0.999 * 0.00025 + 0.00001) / (1.0 - 0.998001);
+        let expect0 = 0.9 - 0.1 * m0 / (f64::sqrt(v0) + 1e-8);
+        assert!((p[0][0] as f64 - expect0).abs() < 1e-5, "{} vs {expect0}", p[0][0]);
+    }
+
+    #[test]
+    fn clipping_scales_to_the_norm() {
+        assert_eq!(clip_scale(5.0, 10.0), 1.0);
+        assert!((clip_scale(20.0, 10.0) - 0.5).abs() < 1e-6);
+    }
+}

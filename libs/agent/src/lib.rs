@@ -1,0 +1,38 @@
+//! Learning second-order skills (paper §3, Algorithm 1; DESIGN.md "The method, precisely"):
+//!
+//! - [`spec`]: what the network sees — per-cell object ids, direction, the domain's flags and
+//!   one one-hot slot per chain position — and [`Chain`], a skill chain g1 → … → gn;
+//! - [`net`]: the UVFA Q-network ψ(s, a, chain) in candle: per-cell embeddings, a 3-layer MLP
+//!   and a dueling head, with the first layer computed exactly from per-(cell, object)
+//!   projections (NOTES.md) so that a batch costs a gather instead of a dense product;
+//! - [`relabel`]: the SOS reward r ← 1[r_g1 > ρ]·ψ̄(s, a, rest of chain), its next-state variant,
+//!   termination on success, n-th order by recursion, and the double-DQN target;
+//! - [`learner`]: one double-DQN step with PER importance weights, a host-side Huber gradient,
+//!   gradient-norm clipping and Adam; checkpoints in safetensors;
+//! - [`replay`]: prioritized replay tables (sum and min trees, FIFO eviction), the
+//!   samples-per-insert rate limiter, and checksummed snapshot framing.
+
+pub mod adam;
+pub mod eval;
+pub mod learner;
+pub mod net;
+pub mod relabel;
+pub mod replay;
+pub mod snapshot;
+pub mod spec;
+
+pub use learner::{Learner, LearnerConfig, UpdateStats};
+pub use net::{Params, Policy};
+pub use spec::{Chain, Spec};
+
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("{path}: {message}")]
+    File { path: String, message: String },
+}
+
+pub type Result<T> = std::result::Result<T, AgentError>;

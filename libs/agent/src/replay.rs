@@ -1,0 +1,338 @@
+//! Prioritized experience replay (Schaul et al. 2015): a table of fixed capacity with FIFO
+//! eviction, priorities p = (|δ| + ε)^α in a sum tree (proportional sampling, stratified) and a
+//! min tree (the largest importance weight), importance weights w = (N·P(i))^−β / max w; and the
+//! samples-per-insert rate limiter (Reverb's SampleToInsertRatio) that blocks whichever side runs
+//! ahead, so a run performs the configured number of updates per env step on any machine.
+
+use serde::{Deserialize, Serialize};
+use sim::Rng;
+
+use crate::snapshot::{self, SnapshotError};
+
+#[derive(Clone, Debug)]
+struct Tree {
+    cap: usize,
+    nodes: Vec<f64>,
+    min: bool,
+}
+
+impl Tree {
+    fn new(capacity: usize, min: bool) -> Tree {
+        let cap = capacity.next_power_of_two();
+        Tree { cap, nodes: vec![if min { f64::INFINITY } else { 0.0 }; 2 * cap], min }
+    }
+
+    fn set(&mut self, slot: usize, value: f64) {
+        let mut i = slot + self.cap;
+        self.nodes[i] = value;
+        while i > 1 {
+            i /= 2;
+            let (l, r) = (self.nodes[2 * i], self.nodes[2 * i + 1]);
+            self.nodes[i] = if self.min { l.min(r) } else { l + r };
+        }
+    }
+
+    fn get(&self, slot: usize) -> f64 {
+        self.nodes[slot + self.cap]
+    }
+
+    fn root(&self) -> f64 {
+        self.nodes[1]
+    }
+
+    /// The slot whose prefix sum interval holds `mass` (sum tree only).
+    fn find(&self, mut mass: f64) -> usize {
+        let mut i = 1;
+        while i < self.cap {
+            let l = self.nodes[2 * i];
+            if mass < l {
+                i *= 2;
+            } else {
+                mass -= l;
+                i = 2 * i + 1;
+            }
+        }
+        i - self.cap
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplayConfig {
+    pub capacity: usize,
+    /// Priority exponent α (paper: 0.5).
+    pub alpha: f64,
+    /// Added to |δ| so that no transition's priority is 0.
+    pub eps: f64,
+}
+
+/// One sampled entry.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sampled {
+    pub slot: usize,
+    /// The insert number of the item (unique for the table's life).
+    pub key: u64,
+    pub weight: f32,
+}
+
+#[derive(Clone, Debug)]
+pub struct Table<T> {
+    pub config: ReplayConfig,
+    items: Vec<T>,
+    keys: Vec<u64>,
+    sum: Tree,
+    min: Tree,
+    next: usize,
+    /// Items ever inserted.
+    pub inserts: u64,
+    /// Items ever handed out by `sample`.
+    pub samples: u64,
+    max_priority: f64,
+}
+
+impl<T: Clone> Table<T> {
+    pub fn new(config: ReplayConfig) -> Table<T> {
+        assert!(config.capacity > 0, "replay capacity must be positive");
+        Table { config, items: Vec::new(), keys: Vec::new(), sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0 }
+    }
+
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    /// Inserts at the highest priority seen so far, evicting the oldest item when full.
+    pub fn insert(&mut self, item: T) -> u64 {
+        let key = self.inserts;
+        let slot = self.next;
+        if slot == self.items.len() {
+            self.items.push(item);
+            self.keys.push(key);
+        } else {
+            self.items[slot] = item;
+            self.keys[slot] = key;
+        }
+        let p = self.max_priority;
+        self.sum.set(slot, p);
+        self.min.set(slot, p);
+        self.next = (slot + 1) % self.config.capacity;
+        self.inserts += 1;
+        key
+    }
+
+    pub fn item(&self, slot: usize) -> &T {
+        &self.items[slot]
+    }
+
+    /// `n` items, proportionally to priority, one from each of n equal slices of the total mass.
+    pub fn sample(&mut self, n: usize, beta: f64, rng: &mut Rng, out: &mut Vec<Sampled>) {
+        out.clear();
+        let len = self.items.len();
+        if len == 0 || n == 0 {
+            return;
+        }
+        let total = self.sum.root();
+        let segment = total / n as f64;
+        let max_w = (len as f64 * self.min.root() / total).powf(-beta);
+        for i in 0..n {
+            let mass = ((i as f64 + rng.unit_f64()) * segment).min(total * (1.0 - 1e-12));
+            let slot = self.sum.find(mass).min(len - 1);
+            let p = self.sum.get(slot);
+            let w = (len as f64 * p / total).powf(-beta) / max_w;
+            out.push(Sampled { slot, key: self.keys[slot], weight: w as f32 });
+        }
+        self.samples += n as u64;
+    }
+
+    /// Sets the priority of item `key` from its new |TD error|; false when it was evicted since.
+    pub fn update(&mut self, slot: usize, key: u64, td_abs: f64) -> bool {
+        if slot >= self.items.len() || self.keys[slot] != key || !td_abs.is_finite() {
+            return false;
+        }
+        let p = (td_abs + self.config.eps).powf(self.config.alpha);
+        self.max_priority = self.max_priority.max(p);
+        self.sum.set(slot, p);
+        self.min.set(slot, p);
+        true
+    }
+
+    pub fn priority(&self, slot: usize) -> f64 {
+        self.sum.get(slot)
+    }
+
+    /// The whole table as a checksummed snapshot; `encode` appends one item's bytes.
+    pub fn snapshot(&self, encode: impl Fn(&T, &mut Vec<u8>)) -> Vec<u8> {
+        let mut records = Vec::new();
+        let mut offsets = Vec::with_capacity(self.items.len());
+        for it in &self.items {
+            offsets.push(records.len() as u64);
+            encode(it, &mut records);
+        }
+        let state = TableState {
+            config: self.config,
+            next: self.next as u64,
+            inserts: self.inserts,
+            samples: self.samples,
+            max_priority: self.max_priority,
+            keys: self.keys.clone(),
+            priorities: (0..self.items.len()).map(|s| self.sum.get(s)).collect(),
+            offsets,
+            records,
+        };
+        let payload = bincode::serde::encode_to_vec(&state, bincode::config::standard()).expect("replay state encodes");
+        snapshot::frame(MAGIC, FORMAT, &payload)
+    }
+
+    /// Restores a snapshot; `decode` reads one item from its bytes.
+    pub fn restore(bytes: &[u8], decode: impl Fn(&[u8]) -> Option<T>) -> Result<Table<T>, SnapshotError> {
+        let payload = snapshot::unframe(MAGIC, FORMAT, bytes)?;
+        let (state, _): (TableState, usize) = bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(|e| SnapshotError::Decode(e.to_string()))?;
+        let n = state.keys.len();
+        if state.priorities.len() != n || state.offsets.len() != n || n > state.config.capacity {
+            return Err(SnapshotError::Decode("inconsistent table sizes".into()));
+        }
+        let mut t = Table::new(state.config);
+        for i in 0..n {
+            let start = state.offsets[i] as usize;
+            let end = state.offsets.get(i + 1).map_or(state.records.len(), |&e| e as usize);
+            let rec = state.records.get(start..end).ok_or_else(|| SnapshotError::Decode(format!("record {i} out of range")))?;
+            t.items.push(decode(rec).ok_or_else(|| SnapshotError::Decode(format!("record {i} undecodable")))?);
+            t.sum.set(i, state.priorities[i]);
+            t.min.set(i, state.priorities[i]);
+        }
+        t.keys = state.keys;
+        t.next = state.next as usize % state.config.capacity;
+        t.inserts = state.inserts;
+        t.samples = state.samples;
+        t.max_priority = state.max_priority;
+        Ok(t)
+    }
+}
+
+const MAGIC: &[u8; 8] = b"SOSRPLY\0";
+const FORMAT: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct TableState {
+    config: ReplayConfig,
+    next: u64,
+    inserts: u64,
+    samples: u64,
+    max_priority: f64,
+    keys: Vec<u64>,
+    priorities: Vec<f64>,
+    offsets: Vec<u64>,
+    records: Vec<u8>,
+}
+
+/// Samples per insert with a tolerance (Reverb's SampleToInsertRatio): below `min_size` inserts
+/// only inserting is allowed; after, the counted samples stay within `tolerance` of
+/// (inserts − min_size)·`samples_per_insert`, by blocking inserts when sampling lags and
+/// sampling when inserts lag.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RateLimiter {
+    pub samples_per_insert: f64,
+    pub min_size: u64,
+    /// In samples.
+    pub tolerance: f64,
+}
+
+impl RateLimiter {
+    fn diff(&self, inserts: u64, samples: u64) -> f64 {
+        inserts.saturating_sub(self.min_size) as f64 * self.samples_per_insert - samples as f64
+    }
+
+    pub fn can_insert(&self, inserts: u64, samples: u64) -> bool {
+        inserts < self.min_size || self.diff(inserts + 1, samples) <= self.tolerance
+    }
+
+    pub fn can_sample(&self, inserts: u64, samples: u64, n: u64) -> bool {
+        inserts >= self.min_size && self.diff(inserts, samples + n) >= -self.tolerance
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table(capacity: usize) -> Table<u32> {
+        Table::new(ReplayConfig { capacity, alpha: 0.5, eps: 1e-6 })
+    }
+
+    #[test]
+    fn sampling_follows_priorities_and_weights_correct_for_it() {
+        let mut t = table(4);
+        for i in 0..4 {
+            t.insert(i);
+        }
+        // priorities (|δ|+ε)^0.5: 1, 2, 3, 4 → probabilities 0.1 … 0.4.
+        for (slot, td) in [1.0f64, 4.0, 9.0, 16.0].iter().enumerate() {
+            assert!(t.update(slot, slot as u64, td - 1e-6));
+        }
+        let mut rng = Rng::new(7);
+        let mut counts = [0usize; 4];
+        let mut out = Vec::new();
+        for _ in 0..20_000 {
+            t.sample(4, 0.4, &mut rng, &mut out);
+            for s in &out {
+                counts[s.slot] += 1;
+                // w = (N·P)^-β / max w, max at the smallest priority.
+                let expect = ((4.0 * (s.slot as f64 + 1.0) / 10.0).powf(-0.4) / (0.4f64).powf(-0.4)) as f32;
+                assert!((s.weight - expect).abs() < 1e-4);
+            }
+        }
+        let total: usize = counts.iter().sum();
+        for (i, c) in counts.iter().enumerate() {
+            let p = *c as f64 / total as f64;
+            assert!((p - (i as f64 + 1.0) / 10.0).abs() < 0.01, "slot {i}: {p}");
+        }
+    }
+
+    #[test]
+    fn fifo_eviction_and_stale_updates() {
+        let mut t = table(3);
+        for i in 0..5 {
+            t.insert(i);
+        }
+        assert_eq!(t.len(), 3);
+        assert_eq!((*t.item(0), *t.item(1), *t.item(2)), (3, 4, 2), "the oldest went first");
+        assert!(!t.update(0, 0, 1.0), "item 0 was evicted: its update is dropped");
+        assert!(t.update(0, 3, 1.0));
+    }
+
+    #[test]
+    fn snapshots_round_trip() {
+        let mut t = table(8);
+        for i in 0..11u32 {
+            t.insert(i * 7);
+        }
+        t.update(2, 10, 3.0);
+        let bytes = t.snapshot(|x, out| out.extend_from_slice(&x.to_le_bytes()));
+        let r = Table::<u32>::restore(&bytes, |b| b.try_into().ok().map(u32::from_le_bytes)).unwrap();
+        assert_eq!((r.len(), r.inserts, r.priority(2), *r.item(2)), (8, 11, t.priority(2), 70));
+        assert!(Table::<u32>::restore(&bytes[..bytes.len() - 3], |_| Some(0)).is_err());
+    }
+
+    #[test]
+    fn rate_limiter_blocks_whichever_side_runs_ahead() {
+        let rl = RateLimiter { samples_per_insert: 8.0, min_size: 100, tolerance: 64.0 };
+        assert!(rl.can_insert(50, 0) && !rl.can_sample(50, 0, 32), "before min_size: inserts only");
+        assert!(rl.can_insert(100, 0) && rl.can_sample(100, 0, 32));
+        assert!(!rl.can_insert(120, 0), "20 inserts = 160 samples owed > tolerance: actors wait");
+        assert!(!rl.can_sample(104, 32 * 3, 32), "sampling ahead of inserts: learner waits");
+        // A whole run keeps the ratio: interleave greedily and count.
+        let (mut ins, mut smp) = (0u64, 0u64);
+        for _ in 0..100_000 {
+            if rl.can_sample(ins, smp, 32) {
+                smp += 32;
+            } else if rl.can_insert(ins, smp) {
+                ins += 1;
+            } else {
+                panic!("deadlock at {ins} / {smp}");
+            }
+        }
+        assert!(((smp as f64) / ((ins - 100) as f64) - 8.0).abs() < 0.1);
+    }
+}

@@ -1,0 +1,109 @@
+//! Golden values: a tiny network (7×4 Placement grid, embed 2, hidden 4, chains up to order 2)
+//! with weights given by a formula; its relabelled targets, TD errors, weighted Huber loss and
+//! gradients are checked against `golden_reference.py` next to this file, an independent PyTorch
+//! implementation of the dense (flattened-embedding) form with autograd, whose output was:
+//!
+//! ```text
+//! reward 0.0 y -0.675890492311051 delta 0.4299247461894472
+//! reward -1.1965697338059818 y -1.1965697338059818 delta -0.32578886025155285
+//! reward 0.0 y -0.25635328120813683 delta -0.5978066403233094
+//! loss 0.08730045024829627
+//! adv.b [-0.149357247, 0.010057857, 0.153366106, 0.010057857, -0.044240286, 0.010057857, 0.010057857]
+//! embed [0.0, 0.0, -0.006800254, 0.051100815, 0.005013814, -0.037981579, -0.007148051, -0.024680362, 0.039516414, 0.01445405, -0.025972487, -0.038791136, -0.033732402, -0.001786563, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+//! l1.b [0.052699985, -0.075351654, 0.0, 0.0]
+//! value.w [-0.012065384, 0.0, 0.0, -0.005672317]
+//! l1.cells[cell 17] [-0.013990356, 0.015117504, 0.0, 0.0, -0.021471136, 0.031577925, -0.0, -0.0]
+//! ```
+
+use agent::learner::Item;
+use agent::net::{param_count, shapes, Params, NAMES};
+use agent::{Chain, Learner, LearnerConfig, Spec};
+use sim::{Domain, EnvConfig, Task};
+
+fn spec() -> Spec {
+    let mut config = EnvConfig::new(Task::parse(Domain::Placement, "red").unwrap());
+    if let EnvConfig::Placement(c) = &mut config {
+        c.width = 7;
+    }
+    Spec::new(&config, 2, 2, 4).unwrap()
+}
+
+fn params(spec: &Spec, phase: f64) -> Params {
+    let flat: Vec<f32> = (0..param_count(spec)).map(|i| (0.5 * (1.3 * i as f64 + phase).sin()) as f32).collect();
+    Params::from_flat(spec, &flat).unwrap()
+}
+
+fn grid(agent: usize, red: usize, blue: usize, dir: u8, carry: u8) -> Vec<u8> {
+    let mut g: Vec<u8> = [[2u8; 7], [2, 2, 2, 1, 1, 1, 2], [2, 6, 6, 1, 1, 1, 2], [2; 7]].concat();
+    g[red] = 4;
+    g[blue] = 5;
+    g[agent] = 3;
+    g.extend([dir, carry]);
+    g
+}
+
+fn close(got: f64, want: f64, what: &str) {
+    assert!((got - want).abs() <= 2e-5 + 2e-4 * want.abs(), "{what}: got {got}, reference {want}");
+}
+
+#[test]
+fn loss_gradients_and_relabelled_targets_match_the_reference() {
+    let spec = spec();
+    let config = LearnerConfig { gamma: 0.9, rho: 0.0, ..Default::default() };
+    let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
+    let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
+    let red_blue = Chain::new(&[0, 1]).unwrap();
+    let items = [
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0 },
+        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 0.5 },
+        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8 },
+    ];
+    let (stats, grads) = learner.gradients(&items, &[]).unwrap();
+    close(stats.loss, 0.08730045024829627, "loss");
+    assert_eq!(stats.handovers, 1, "the red → blue row whose red succeeded takes ψ̄(s, a, blue)");
+    for (got, want) in stats.td_abs.iter().zip([0.4299247461894472, 0.32578886025155285, 0.5978066403233094]) {
+        close(*got as f64, want, "|TD error|");
+    }
+    let grad = |name: &str| &grads[NAMES.iter().position(|n| *n == name).unwrap()];
+    let reference: [(&str, Vec<f64>); 4] = [
+        ("adv.b", vec![-0.149357247, 0.010057857, 0.153366106, 0.010057857, -0.044240286, 0.010057857, 0.010057857]),
+        ("embed", vec![0.0, 0.0, -0.006800254, 0.051100815, 0.005013814, -0.037981579, -0.007148051, -0.024680362, 0.039516414, 0.01445405, -0.025972487, -0.038791136, -0.033732402, -0.001786563, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        ("l1.b", vec![0.052699985, -0.075351654, 0.0, 0.0]),
+        ("value.w", vec![-0.012065384, 0.0, 0.0, -0.005672317]),
+    ];
+    for (name, want) in &reference {
+        assert_eq!(grad(name).len(), want.len(), "{name}");
+        for (i, (g, w)) in grad(name).iter().zip(want).enumerate() {
+            close(*g as f64, *w, &format!("d loss / d {name}[{i}]"));
+        }
+    }
+    let per_cell = spec.embed * spec.hidden;
+    let cell17 = &grad("l1.cells")[17 * per_cell..18 * per_cell];
+    for (i, (g, w)) in cell17.iter().zip([-0.013990356, 0.015117504, 0.0, 0.0, -0.021471136, 0.031577925, -0.0, -0.0]).enumerate() {
+        close(*g as f64, w, &format!("d loss / d l1.cells[17][{i}]"));
+    }
+    assert_eq!(shapes(&spec)[4], vec![28, 2, 4]);
+}
+
+#[test]
+fn checkpoints_resume_exactly() {
+    let spec = spec();
+    let dir = std::env::temp_dir().join(format!("sos-golden-ckpt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
+    let obs = grid(17, 11, 12, 2, 0);
+    let items = [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0 }];
+    for _ in 0..3 {
+        a.update(&items, &[]).unwrap();
+    }
+    a.save_checkpoint(&dir, serde_json::json!({"env_steps": 12}), 2).unwrap();
+    let (mut b, meta) = Learner::resume(&dir, &spec, LearnerConfig::default()).unwrap().expect("a checkpoint");
+    assert_eq!((meta.updates, meta.extra["env_steps"].as_u64()), (3, Some(12)));
+    a.update(&items, &[]).unwrap();
+    b.update(&items, &[]).unwrap();
+    assert_eq!(a.flat_weights(), b.flat_weights(), "the resumed learner takes exactly the same next step");
+    // An incomplete checkpoint (tensors without metadata) is never picked.
+    std::fs::write(dir.join("ckpt-9999999999.safetensors"), b"partial").unwrap();
+    assert_eq!(Learner::resume(&dir, &spec, LearnerConfig::default()).unwrap().unwrap().1.updates, 3);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,151 @@
+//! The learner node's only iceoryx2 code.
+
+use std::time::{Duration, Instant};
+
+use agent::Learner;
+use anyhow::{anyhow, Context, Result};
+use config::RunConfig;
+use messages::{send, Bus, Metric, PendingSample, SampleRequest, SampledTransition, MAX_BATCH, METRIC_LEARNER, NODE_LEARNER};
+
+use crate::{learner_config, spec, LearnerNode};
+
+/// A request unanswered this long is sent again (the replay server may have restarted).
+const RESEND_AFTER: Duration = Duration::from_secs(2);
+
+pub fn run(run: &str, config: &RunConfig) -> Result<()> {
+    let spec = spec(config).map_err(anyhow::Error::msg)?;
+    let lc = learner_config(config).map_err(anyhow::Error::msg)?;
+    let dir = config.state_dir(run).join("learner");
+    let learner = match Learner::resume(&dir, &spec, lc)? {
+        Some((l, meta)) => {
+            eprintln!("sos-learner: resumed from update {} ({})", meta.updates, dir.display());
+            l
+        }
+        None => Learner::new(spec, lc, config.run.seed)?,
+    };
+    let mut node = LearnerNode::new(learner, config).map_err(anyhow::Error::msg)?;
+    let l = &config.learner;
+    let bus = Bus::open(run, "learner").context("opening the bus")?;
+    let client = bus.sample_client()?;
+    let weights_pub = bus.weights_publisher(agent::net::param_count(&spec))?;
+    let metric_pub = bus.metric_publisher()?;
+    let listener = bus.wake_listener("learner")?;
+    let wake_replay = bus.wake_notifier("replay")?;
+    let publish = |node: &LearnerNode| -> Result<()> {
+        let version = node.learner.updates + 1;
+        send(&weights_pub, bus.header(node.learner.updates, version), &node.learner.flat_weights())?;
+        let _ = bus.wake_notifier("executor").map(|n| n.notify());
+        Ok(())
+    };
+    publish(&node)?;
+    let (mut seq, mut inserts) = (0u64, 0u64);
+    let mut pending: Option<(PendingSample, Instant)> = None;
+    let mut batch: Vec<SampledTransition> = Vec::with_capacity(MAX_BATCH);
+    let mut window = Window::default();
+    let mut last_stats = Instant::now();
+    let mut last_publish_seen = Instant::now();
+    let mut finished = false;
+    while bus.alive() {
+        if pending.as_ref().is_none_or(|(_, at)| at.elapsed() >= RESEND_AFTER) {
+            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, l)?, Instant::now()));
+            let _ = wake_replay.notify();
+        }
+        messages::wait(&listener, Duration::from_millis(100));
+        let mut got = false;
+        if let Some((p, _)) = &pending {
+            while let Some(resp) = p.receive().map_err(|e| anyhow!("receiving a batch: {e:?}"))? {
+                batch.clear();
+                batch.extend_from_slice(resp.payload());
+                inserts = resp.user_header().tick;
+                got = true;
+            }
+        }
+        if got {
+            if l.budget_env_steps > 0 && inserts >= l.budget_env_steps {
+                finished = true;
+                break;
+            }
+            // Ask for the next batch before training on this one: the replay server samples
+            // while we compute (its priorities then lag one batch behind).
+            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, l)?, Instant::now()));
+            let _ = wake_replay.notify();
+            let stats = node.train(&batch)?;
+            window.add(&stats, &batch, inserts);
+            let updates = node.learner.updates;
+            if updates % l.publish_every == 0 {
+                publish(&node)?;
+                last_publish_seen = Instant::now();
+            }
+            if updates % l.checkpoint_every == 0 {
+                checkpoint(&node, &dir, inserts)?;
+            }
+        } else if last_publish_seen.elapsed() >= Duration::from_millis(500) {
+            // Late joiners (a restarted executor) get the newest weights from the history.
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&weights_pub);
+            last_publish_seen = Instant::now();
+        }
+        if last_stats.elapsed() >= Duration::from_secs(1) {
+            let dt = last_stats.elapsed().as_secs_f64();
+            last_stats = Instant::now();
+            let mut m = Metric::node_counters(NODE_LEARNER, inserts, [node.learner.updates, 0, 0, 0]);
+            send(&metric_pub, bus.header(inserts, 0), &[m])?;
+            m.kind = METRIC_LEARNER;
+            m.counters = [node.learner.updates, inserts, node.learner.updates + 1, window.handovers];
+            m.values = window.take(dt);
+            send(&metric_pub, bus.header(inserts, 0), &[m])?;
+        }
+    }
+    checkpoint(&node, &dir, inserts)?;
+    publish(&node)?;
+    if finished {
+        eprintln!("sos-learner: budget of {} env steps spent after {} updates; final checkpoint in {}", l.budget_env_steps, node.learner.updates, dir.display());
+        std::fs::write(dir.join("finished.json"), format!("{{\"updates\": {}, \"env_steps\": {inserts}}}\n", node.learner.updates)).context("writing finished.json")?;
+    }
+    Ok(())
+}
+
+
+fn checkpoint(node: &LearnerNode, dir: &std::path::Path, inserts: u64) -> Result<()> {
+    node.learner.save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2).with_context(|| format!("checkpointing to {}", dir.display()))?;
+    Ok(())
+}
+
+/// Learner figures over the last second.
+#[derive(Default)]
+struct Window {
+    updates: u64,
+    loss: f64,
+    q: f64,
+    age: f64,
+    handovers: u64,
+}
+
+impl Window {
+    fn add(&mut self, s: &agent::UpdateStats, batch: &[SampledTransition], inserts: u64) {
+        self.updates += 1;
+        self.loss += s.loss;
+        self.q += s.mean_q;
+        self.handovers += s.handovers as u64;
+        self.age += batch.iter().map(|b| inserts.saturating_sub(b.key) as f64).sum::<f64>() / batch.len().max(1) as f64;
+    }
+
+    /// [td loss, mean Q, updates per second, mean sample age], and starts over.
+    fn take(&mut self, dt: f64) -> [f32; 4] {
+        let n = self.updates.max(1) as f64;
+        let v = [(self.loss / n) as f32, (self.q / n) as f32, (self.updates as f64 / dt) as f32, (self.age / n) as f32];
+        let handovers = self.handovers;
+        *self = Window { handovers, ..Default::default() };
+        v
+    }
+}
+
+/// Sends a sample request carrying the priorities of the last trained batch.
+fn request(client: &messages::SampleClient, node: &mut LearnerNode, run_id: u64, seq: &mut u64, l: &config::LearnerSection) -> Result<PendingSample> {
+    let mut req = SampleRequest { run_id, seq: *seq, batch: l.batch as u32, n_updates: 0, beta: l.beta as f32, table: 0, _pad: [0; 3], updates: [Default::default(); MAX_BATCH] };
+    let n = node.updates_pending.len().min(MAX_BATCH);
+    req.n_updates = n as u32;
+    req.updates[..n].copy_from_slice(&node.updates_pending[..n]);
+    node.updates_pending.clear();
+    *seq += 1;
+    client.send_copy(req).map_err(|e| anyhow!("sending a sample request: {e:?}"))
+}

@@ -1,0 +1,64 @@
+//! The learner node: pulls prioritized batches from the replay server (request/response),
+//! applies the SOS relabelling and takes double-DQN steps, sends the new priorities back with
+//! its next request, publishes versioned weights every N updates, checkpoints atomically and
+//! resumes from the newest complete checkpoint, and reports td loss, mean Q, updates per second
+//! and sample age as metrics. With a budget it checkpoints and exits 0 once the replay has seen
+//! that many env steps: the training run is over.
+
+pub mod io;
+
+use agent::learner::Item;
+use agent::relabel::RewardForm;
+use agent::{Chain, Learner, LearnerConfig, Spec, UpdateStats};
+use config::RunConfig;
+use messages::{PriorityUpdate, SampledTransition, MAX_BATCH};
+
+pub struct LearnerNode {
+    pub learner: Learner,
+    /// Relabel every transition for all of these (empty: its own chain only).
+    pub relabel_chains: Vec<Chain>,
+    pub updates_pending: Vec<PriorityUpdate>,
+}
+
+pub fn learner_config(config: &RunConfig) -> Result<LearnerConfig, String> {
+    let l = &config.learner;
+    let form = RewardForm::parse(&l.reward_form).ok_or_else(|| format!("learner.reward_form: unknown '{}'", l.reward_form))?;
+    let mut c = LearnerConfig { gamma: l.gamma, rho: config.executor.rho, grad_clip: l.grad_clip, target_update: (l.target_update / l.replay_frequency).max(1), form, ..Default::default() };
+    c.adam.lr = l.lr;
+    Ok(c)
+}
+
+pub fn spec(config: &RunConfig) -> Result<Spec, String> {
+    let env = config.env.env_config()?;
+    let l = &config.learner;
+    Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())
+}
+
+impl LearnerNode {
+    pub fn new(learner: Learner, config: &RunConfig) -> Result<Self, String> {
+        let relabel_chains = if config.learner.relabel == "all" {
+            config.chain_set(&config.planner.chains)?.iter().map(|c| Chain::new(c).expect("validated chain")).collect()
+        } else {
+            Vec::new()
+        };
+        Ok(LearnerNode { learner, relabel_chains, updates_pending: Vec::new() })
+    }
+
+    /// One update on a batch as the replay served it; keeps its new priorities for the next
+    /// request.
+    pub fn train(&mut self, batch: &[SampledTransition]) -> agent::Result<UpdateStats> {
+        let items: Vec<Item> = batch
+            .iter()
+            .map(|b| {
+                let t = &b.transition;
+                let n = (t.obs_len as usize).min(t.s.len());
+                let chain = Chain::new(&t.chain[..(t.chain_len as usize).min(t.chain.len())]).unwrap_or_else(|| Chain::single(0));
+                Item { s: &t.s[..n], s_next: &t.s_next[..n], action: t.action, skill_rewards: t.skill_rewards, chain, weight: b.weight }
+            })
+            .collect();
+        let stats = self.learner.update(&items, &self.relabel_chains)?;
+        self.updates_pending.clear();
+        self.updates_pending.extend(batch.iter().zip(&stats.td_abs).take(MAX_BATCH).map(|(b, &td)| PriorityUpdate { key: b.key, slot: b.slot, td_abs: td }));
+        Ok(stats)
+    }
+}

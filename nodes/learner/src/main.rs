@@ -1,0 +1,9 @@
+//! `sos-learner --run RUN --config FILE`: started by `sos run`; see lib.rs for what it does.
+
+// Small-network training churns allocations; mimalloc measured 1.2–1.8× here (NOTES.md).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn main() -> std::process::ExitCode {
+    config::node_main("learner", learner_node::io::run)
+}

@@ -1,0 +1,148 @@
+//! End-to-end tests of learning on the bus: real processes (`sos run` with env, planner,
+//! learned executor, replay server and learner), each in its own folder and iceoryx2 domain.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use common::Run;
+use serde_json::Value;
+
+/// A small, fast node set: skill pre-training on Placement with a narrow network, learning
+/// from the first thousand transitions, checkpoints and snapshots every second or so.
+const FAST: &str = r#"
+[run]
+seed = 3
+[env]
+domain = "placement"
+task = "skills"
+envs = 16
+curriculum = true
+[planner]
+kind = "sampler"
+chains = ["red", "blue", "red>blue"]
+[executor]
+backend = "learned"
+[replay]
+capacity = 100000
+min_size = 1000
+snapshot_every_s = 1.0
+[learner]
+enabled = true
+hidden = 64
+publish_every = 20
+checkpoint_every = 100
+"#;
+
+fn learner(s: &Value) -> (u64, u64) {
+    (s["learner"]["updates"].as_u64().unwrap_or(0), s["learner"]["env_steps"].as_u64().unwrap_or(0))
+}
+
+fn node_log(run: &Run, node: &str) -> String {
+    std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("logs").join(format!("{node}.log"))).unwrap_or_default()
+}
+
+fn kill9(pid: u64) {
+    assert!(Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap().success());
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint() {
+    let run = Run::start("learner", FAST);
+    let s = run.wait_for("250 updates and a checkpoint", Duration::from_secs(120), |s| learner(s).0 >= 250);
+    let ckpt_dir = run.dir.join("runs").join(&run.name).join("learner");
+    assert!(!agent::learner::list_checkpoints(&ckpt_dir).is_empty(), "no checkpoint in {}", ckpt_dir.display());
+    let pid = Run::pid(&s, "learner");
+    let before = learner(&run.snapshot().unwrap()).0;
+    kill9(pid);
+    // Past the dead learner's last count: only the restarted one can report that.
+    let after = run.wait_for("a restarted learner that trains on", Duration::from_secs(120), |a| {
+        Run::pid(a, "learner") != pid && node_log(&run, "learner").contains("resumed from update") && learner(a).0 > before + 50
+    });
+    let log = node_log(&run, "learner");
+    let resumed: u64 = log.split("resumed from update ").nth(1).and_then(|t| t.split_whitespace().next()).and_then(|n| n.parse().ok()).expect("resume line");
+    assert!(resumed >= 100, "resumed at update {resumed}: the checkpoints were not used\n{log}");
+    assert!(learner(&after).0 > resumed, "updates go on from the checkpoint: {after}");
+    assert_eq!(after["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "learner").unwrap()["restarts"], 1);
+    run.stop();
+}
+
+#[test]
+fn a_killed_replay_server_restores_its_snapshot() {
+    let run = Run::start("replay", FAST);
+    let s = run.wait_for("3000 transitions in the replay", Duration::from_secs(120), |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 3000);
+    let snap = run.dir.join("runs").join(&run.name).join("replay").join("skills.snapshot");
+    let saved = wait_for_snapshot(&snap);
+    assert!(saved >= 1000, "the snapshot holds {saved} inserts");
+    let pid = Run::pid(&s, "replay");
+    kill9(pid);
+    let after = run.wait_for("a restarted replay server", Duration::from_secs(60), |a| Run::pid(a, "replay") != pid && node_log(&run, "replay").contains("restored"));
+    let log = node_log(&run, "replay");
+    let restored: u64 = log.split("restored ").nth(1).and_then(|t| t.split_whitespace().next()).and_then(|n| n.parse().ok()).expect("restore line");
+    assert!(restored >= saved.min(100_000), "restored {restored} transitions, the snapshot read before the kill had {saved}\n{log}");
+    // And the node set goes on: new transitions arrive and the learner keeps learning.
+    let (updates, _) = learner(&after);
+    run.wait_for("learning after the restart", Duration::from_secs(120), |a| learner(a).0 > updates + 50);
+    run.stop();
+}
+
+/// Reads the replay snapshot (retrying while it is being replaced) and returns its insert count.
+fn wait_for_snapshot(path: &Path) -> u64 {
+    for _ in 0..100 {
+        if let Ok(bytes) = std::fs::read(path) {
+            if let Ok(t) = agent::replay::Table::<messages::Transition>::restore(&bytes, messages::Transition::decode) {
+                return t.inserts;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("no readable snapshot at {}", path.display());
+}
+
+#[test]
+fn a_training_run_ends_by_itself_and_evaluates_both_arms() {
+    let config = r#"
+[run]
+seed = 5
+[env]
+domain = "placement"
+task = "skills"
+envs = 16
+curriculum = true
+[planner]
+kind = "sampler"
+[executor]
+backend = "learned"
+[replay]
+capacity = 50000
+min_size = 1000
+[learner]
+enabled = true
+hidden = 64
+budget_env_steps = 4000
+[train]
+arms = ["first_order", "sos"]
+eval_episodes = 40
+"#;
+    let mut run = Run::spawn("train", config);
+    let status = run.wait_exit(Duration::from_secs(300));
+    assert!(status.success(), "training run failed\n{}", run.log());
+    let dir = run.dir.join("runs").join(&run.name);
+    for arm in ["first_order", "sos"] {
+        let finished: Value = serde_json::from_str(&std::fs::read_to_string(dir.join(arm).join("learner").join("finished.json")).unwrap()).unwrap();
+        assert!(finished["env_steps"].as_u64().unwrap() >= 4000, "{arm}: {finished}");
+    }
+    let o = run.sos(&["eval", "--run", &run.name, "--episodes", "20", "--json"]);
+    assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+    let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+    for arm in ["first_order", "sos"] {
+        let success = report[arm]["success"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&success), "{report}");
+        assert!(report[arm]["return_mean"].is_number(), "{report}");
+    }
+    assert_eq!(report["sos"]["order"], 2, "the SOS arm composes at its own order: {report}");
+    assert!(report["env_steps"].as_u64().unwrap() >= 8000, "{report}");
+    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
+}

@@ -265,5 +265,21 @@ fn print_view(v: &serde_json::Value) {
     for (order, s) in v["by_order"].as_object().into_iter().flatten() {
         println!("    order {order:<4} {} episodes  success {:.1}%  return {:.3}", s["episodes"], 100.0 * f(&s["success_rate"]), f(&s["return_mean"]));
     }
+    if v["by_task"].as_object().is_some_and(|t| t.len() > 1) {
+        for (task, s) in v["by_task"].as_object().into_iter().flatten() {
+            println!("    task {task:<10} {} episodes  success {:.1}%  return {:.3}", s["episodes"], 100.0 * f(&s["success_rate"]), f(&s["return_mean"]));
+        }
+    }
+    if let Some(arm) = v["arm"].as_str() {
+        println!("  training arm {arm}");
+    }
+    let l = &v["learner"];
+    if l.is_object() {
+        println!("  learner: {} updates ({:.0}/s), policy v{}, td loss {:.5}, mean Q {:.3}, sample age {:.0} inserts", l["updates"], f(&l["updates_per_s"]), l["policy_version"], f(&l["td_loss"]), f(&l["mean_q"]), f(&l["sample_age"]));
+    }
+    let r = &v["replay"];
+    if r.is_object() {
+        println!("  replay: {} transitions, {:.0} inserts/s, {:.0} samples/s, actors held {:.0}% of the time", r["size"], f(&r["inserts_per_s"]), f(&r["samples_per_s"]), 100.0 * f(&r["actor_blocked"]));
+    }
     println!();
 }

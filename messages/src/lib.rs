@@ -281,6 +281,11 @@ pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
         .collect()
 }
 
+/// Streams whose every sample must arrive (the replay server learns from all of them).
+fn lossless(service: &str) -> bool {
+    service == "transition"
+}
+
 /// Subscriber buffer and subscriber count per stream: metrics buffer deeply (a reader polling a
 /// few times a second loses no episode record), and so do transitions; weights keep only the
 /// newest (large samples: every slot is preallocated in shared memory).
@@ -289,7 +294,7 @@ fn qos(service: &str) -> (usize, usize) {
         "metrics" => (256, 8),
         "weights" => (1, 4),
         // The replay server must not lose transitions while it snapshots or serves a batch.
-        "transition" => (64, 4),
+        "transition" => (256, 4),
         _ => (4, 8),
     }
 }
@@ -336,14 +341,18 @@ impl Bus {
             .history_size(1)
             .subscriber_max_buffer_size(qos(what).0)
             .subscriber_max_borrowed_samples(2)
-            .enable_safe_overflow(true)
+            // Transitions are never dropped: a full replay buffer blocks the executor instead.
+            .enable_safe_overflow(!lossless(what))
             .max_nodes(16)
             .open_or_create()
             .map_err(ipc(what))
     }
 
     fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str, max_len: usize) -> Result<Pub<T>, BusError> {
-        self.data::<T>(what)?.publisher_builder().initial_max_slice_len(max_len).max_loaned_samples(2).create().map_err(ipc(what))
+        use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
+        let strategy = if lossless(what) { BackpressureStrategy::RetryUntilDelivered } else { BackpressureStrategy::DiscardData };
+        let factory = self.data::<T>(what)?;
+        factory.publisher_builder().initial_max_slice_len(max_len).max_loaned_samples(2).backpressure_strategy(strategy).create().map_err(ipc(what))
     }
 
     fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<Sub<T>, BusError> {

@@ -42,7 +42,8 @@ fn main() {
         "fo" => vec![Chain::single(0), Chain::single(1)],
         _ => vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()],
     };
-    let spec = Spec::new(&cfg, 2, 8, 256).unwrap();
+    let hidden: usize = std::env::var("HIDDEN").ok().and_then(|s| s.parse().ok()).unwrap_or(256);
+    let spec = Spec::new(&cfg, 2, 8, hidden).unwrap();
     let mut lc = LearnerConfig { target_update: 4000 / freq, form, ..Default::default() };
     lc.adam.lr = lr;
     let mut learner = Learner::new(spec, lc, seed).unwrap();

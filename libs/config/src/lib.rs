@@ -175,8 +175,13 @@ pub struct ExecutorSection {
     /// oracle: the exact n-th order skill for the chain; random: uniform actions; learned: the
     /// Q-network (weights from the learner, or from `checkpoint`).
     pub backend: String,
-    /// Learned backend: ε of the ε-greedy policy (0 = greedy, for evaluation).
+    /// Learned backend: ε of the ε-greedy policy once annealed (0 = greedy, for evaluation).
     pub epsilon: f64,
+    /// Learned backend: ε at the first trained policy, annealed linearly to `epsilon` over
+    /// `epsilon_decay_steps` env steps (as counted by the replay server, so a restarted executor
+    /// continues the schedule). Equal to `epsilon` for a constant ε.
+    pub epsilon_start: f64,
+    pub epsilon_decay_steps: u64,
     /// Learned backend: a checkpoint file or folder to act from instead of the learner's weights.
     pub checkpoint: String,
     /// Learned backend: act uniformly at random until the learner's first update (the replay's
@@ -191,7 +196,7 @@ pub struct ExecutorSection {
 
 impl Default for ExecutorSection {
     fn default() -> Self {
-        ExecutorSection { backend: "oracle".into(), epsilon: 0.1, checkpoint: String::new(), warmup_random: true, rho: 0.0, skill_step_limit: 50, restart: RestartPolicy::Always }
+        ExecutorSection { backend: "oracle".into(), epsilon: 0.1, epsilon_start: 0.1, epsilon_decay_steps: 0, checkpoint: String::new(), warmup_random: true, rho: 0.0, skill_step_limit: 50, restart: RestartPolicy::Always }
     }
 }
 
@@ -353,6 +358,10 @@ impl RunConfig {
         match self.executor.backend.as_str() {
             "oracle" | "random" | "learned" => {}
             b => return Err(format!("executor.backend: unknown backend '{b}' (oracle, random, learned)")),
+        }
+        let e = &self.executor;
+        if !(0.0..=1.0).contains(&e.epsilon) || !(0.0..=1.0).contains(&e.epsilon_start) {
+            return Err("executor.epsilon and executor.epsilon_start must be in [0, 1]".into());
         }
         if self.env.skill_tasks() && self.planner.kind != "sampler" {
             return Err("env.task 'skills' needs planner.kind 'sampler'".into());

@@ -80,6 +80,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             held_ticks += 1;
         }
         if ready && replay_ok {
+            let steps = status.map_or(ticks * k as u64, |s| s.inserts);
+            exec.epsilon = annealed_epsilon(&config.executor, steps);
             if !needs_commands {
                 cmds.clear();
             }
@@ -88,7 +90,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             let version = exec.policy_version();
             send(&action_pub, bus.header(tick, version), &actions)?;
             let _ = wake_env.notify();
-            if !transitions.is_empty() {
+            // With a replay server, every acted tick sends its sample (empty when every env just
+            // started), so that the replay can count ticks it never received.
+            if !transitions.is_empty() || status_sub.is_some() {
                 send(&transition_pub, bus.header(tick, version), &transitions)?;
                 let _ = wake_replay.notify();
             }
@@ -108,3 +112,12 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     Ok(())
 }
 
+
+/// ε after `steps` env steps: linear from `epsilon_start` to `epsilon` over `epsilon_decay_steps`.
+pub fn annealed_epsilon(e: &config::ExecutorSection, steps: u64) -> f64 {
+    if e.epsilon_decay_steps == 0 || steps >= e.epsilon_decay_steps {
+        return e.epsilon;
+    }
+    let frac = steps as f64 / e.epsilon_decay_steps as f64;
+    e.epsilon_start + (e.epsilon - e.epsilon_start) * frac
+}

@@ -36,6 +36,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut last_snapshot = Instant::now();
     let mut last_stats = (Instant::now(), server.table.inserts, server.table.samples);
     let (mut held, mut polls) = (0u64, 0u64);
+    // Ticks whose transitions never arrived (the executor sends one sample per tick).
+    let (mut last_tick, mut missed_ticks, mut last_sender) = (None::<u64>, 0u64, 0u32);
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(50));
         while let Some(s) = transitions.receive()? {
@@ -43,6 +45,15 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 foreign += 1;
                 continue;
             }
+            let tick = s.user_header().tick;
+            if let Some(last) = last_tick {
+                if tick > last + 1 && s.user_header().sender_pid == last_sender {
+                    missed_ticks += tick - last - 1;
+                    eprintln!("sos-replay: transitions of ticks {}..{tick} never arrived", last + 1);
+                }
+            }
+            last_tick = Some(tick);
+            last_sender = s.user_header().sender_pid;
             for t in s.payload() {
                 server.insert(t);
             }
@@ -84,13 +95,18 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             last_status = Instant::now();
         }
         if config.replay.snapshot_every_s > 0.0 && last_snapshot.elapsed().as_secs_f64() >= config.replay.snapshot_every_s {
+            // Hold the actors while writing, so that no transition arrives faster than it is
+            // taken in (they resume on the next status).
+            let st = ReplayStatus { inserts: server.table.inserts, samples: server.table.samples, size: server.table.len() as u64, unix_ms: messages::unix_ms(), accepting: 0, _pad: [0; 7] };
+            send(&status_pub, bus.header(server.table.inserts, 0), &[st])?;
             write_snapshot(&server, &snap_path)?;
             last_snapshot = Instant::now();
+            last_accepting = None;
         }
         let (t0, i0, s0) = last_stats;
         if t0.elapsed() >= Duration::from_secs(1) {
             let dt = t0.elapsed().as_secs_f64();
-            let mut m = Metric::node_counters(NODE_REPLAY, server.table.inserts, [server.table.inserts, server.stale_updates, 0, foreign]);
+            let mut m = Metric::node_counters(NODE_REPLAY, server.table.inserts, [server.table.inserts, server.stale_updates, missed_ticks, foreign]);
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
             m.kind = METRIC_REPLAY;
             m.counters = [server.table.inserts, server.table.samples, server.table.len() as u64, server.over_inserts];

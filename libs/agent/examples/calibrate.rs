@@ -3,7 +3,8 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 // In-process calibration loop (no bus): trains skills on Placement and composes them, to
 // measure sample efficiency of the learning settings quickly.
-// cargo run --release -p sos-agent --example calibrate -- ARM STEPS [relabel_all] [next_state]
+// cargo run --release -p sos-agent --example calibrate -- fo|sos STEPS [relabel_all] [next_state]
+// (env: SEED, LR, FREQ, START, HIDDEN). One episode of a checkpoint: examples/trace.rs.
 
 use agent::learner::Item;
 use agent::replay::{ReplayConfig, Table};
@@ -120,9 +121,7 @@ fn main() {
             println!("{:>8} steps {:>6.0}s upd {:>7} loss {:.4} | red {:.2} blue {:.2} | order1 {:.2} order2 {:.2}", steps, t0.elapsed().as_secs_f64(), learner.updates, loss_acc / nloss.max(1) as f64, sr, sb, o1.success, o2.success);
             loss_acc = 0.0;
             nloss = 0;
-            if std::env::var("DIAG").is_ok() && steps > 100_000 {
-                trace(&p, &both);
-            }
+
         }
     }
 }
@@ -133,25 +132,3 @@ fn skill_success(p: &agent::Params, cfg: &EnvConfig, g: u8) -> f64 {
     agent::eval::compose(p, cfg, Order::N(1), 100, 16, 7).unwrap().success
 }
 
-fn trace(p: &agent::Params, both: &EnvConfig) {
-    let mut rng = Rng::new(5);
-    let mut env = Env::new(both, &mut rng);
-    let mut f = sim::oracle::SketchFollower::new(env.task().sketch(), Order::N(2));
-    let mut policy = Policy::new(p.clone(), 0);
-    let mut obs = vec![0u8; both.obs_len()];
-    let mut chain = Vec::new();
-    let mut acts = Vec::new();
-    for _ in 0..20 {
-        env.write_obs(&mut obs);
-        f.chain(&env, &mut chain);
-        let c = Chain::new(&chain.iter().map(|g| g.0).collect::<Vec<_>>()).unwrap();
-        let mut rows = agent::net::Rows::default();
-        rows.push(&p.spec, &obs, &c);
-        let q = agent::net::q_rows(p, &rows).unwrap();
-        policy.act(&[(&obs, c)], 0.0, &mut rng, &mut acts).unwrap();
-        println!("{}chain {:?} q {:?} -> {}", sim::textmap::print(&env), c.skills(), q[0].iter().map(|v| (v * 100.0).round() / 100.0).collect::<Vec<_>>(), acts[0]);
-        let r = env.step(acts[0]);
-        f.observe(&r);
-        if r.done() { println!("done {:?}", r); break; }
-    }
-}

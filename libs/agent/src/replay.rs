@@ -28,7 +28,12 @@ impl Tree {
         while i > 1 {
             i /= 2;
             let (l, r) = (self.nodes[2 * i], self.nodes[2 * i + 1]);
-            self.nodes[i] = if self.min { l.min(r) } else { l + r };
+            let v = if self.min { l.min(r) } else { l + r };
+            // A minimum that did not change changes nothing above it.
+            if self.min && self.nodes[i] == v {
+                break;
+            }
+            self.nodes[i] = v;
         }
     }
 
@@ -92,7 +97,9 @@ pub struct Table<T> {
 impl<T: Clone> Table<T> {
     pub fn new(config: ReplayConfig) -> Table<T> {
         assert!(config.capacity > 0, "replay capacity must be positive");
-        Table { config, items: Vec::new(), keys: Vec::new(), sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0 }
+        // Reserved up front (address space only until filled): growing by doubling would copy
+        // the whole table several times while it fills.
+        Table { config, items: Vec::with_capacity(config.capacity), keys: Vec::with_capacity(config.capacity), sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0 }
     }
 
     pub fn len(&self) -> usize {

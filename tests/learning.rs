@@ -12,19 +12,14 @@ use serde_json::Value;
 
 /// A small, fast node set: skill pre-training on Placement with a narrow network, learning
 /// from the first thousand transitions, checkpoints and snapshots every second or so.
-const FAST: &str = r#"
+fn fast() -> String {
+    with_skill_pretraining(
+        r#"
 [run]
 seed = 3
-[env]
-domain = "placement"
-task = "skills"
-envs = 16
-curriculum = true
 [planner]
 kind = "sampler"
 chains = ["red", "blue", "red>blue"]
-[executor]
-backend = "learned"
 [replay]
 capacity = 100000
 min_size = 1000
@@ -34,7 +29,25 @@ enabled = true
 hidden = 64
 publish_every = 20
 checkpoint_every = 100
-"#;
+"#,
+    )
+}
+
+/// `rest` plus what every node set here shares: Placement skill tasks with the curriculum and the
+/// learned executor.
+fn with_skill_pretraining(rest: &str) -> String {
+    format!(
+        r#"
+[env]
+domain = "placement"
+task = "skills"
+envs = 16
+curriculum = true
+[executor]
+backend = "learned"
+{rest}"#
+    )
+}
 
 fn learner(s: &Value) -> (u64, u64) {
     (s["learner"]["updates"].as_u64().unwrap_or(0), s["learner"]["env_steps"].as_u64().unwrap_or(0))
@@ -50,7 +63,7 @@ fn kill9(pid: u64) {
 
 #[test]
 fn a_killed_learner_resumes_from_its_checkpoint() {
-    let run = Run::start("learner", FAST);
+    let run = Run::start("learner", &fast());
     let s = run.wait_for("250 updates and a checkpoint", Duration::from_secs(120), |s| learner(s).0 >= 250);
     let ckpt_dir = run.dir.join("runs").join(&run.name).join("learner");
     assert!(!agent::learner::list_checkpoints(&ckpt_dir).is_empty(), "no checkpoint in {}", ckpt_dir.display());
@@ -71,7 +84,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
 
 #[test]
 fn a_killed_replay_server_restores_its_snapshot() {
-    let run = Run::start("replay", FAST);
+    let run = Run::start("replay", &fast());
     let s = run.wait_for("3000 transitions in the replay", Duration::from_secs(120), |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 3000);
     let snap = run.dir.join("runs").join(&run.name).join("replay").join("skills.snapshot");
     let saved = wait_for_snapshot(&snap);
@@ -103,18 +116,12 @@ fn wait_for_snapshot(path: &Path) -> u64 {
 
 #[test]
 fn a_training_run_ends_by_itself_and_evaluates_both_arms() {
-    let config = r#"
+    let config = with_skill_pretraining(
+        r#"
 [run]
 seed = 5
-[env]
-domain = "placement"
-task = "skills"
-envs = 16
-curriculum = true
 [planner]
 kind = "sampler"
-[executor]
-backend = "learned"
 [replay]
 capacity = 50000
 min_size = 1000
@@ -125,8 +132,9 @@ budget_env_steps = 4000
 [train]
 arms = ["first_order", "sos"]
 eval_episodes = 40
-"#;
-    let mut run = Run::spawn("train", config);
+"#,
+    );
+    let mut run = Run::spawn("train", &config);
     let status = run.wait_exit(Duration::from_secs(300));
     assert!(status.success(), "training run failed\n{}", run.log());
     let dir = run.dir.join("runs").join(&run.name);

@@ -58,10 +58,9 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         let arm_config = crate::train::arm_config(&config, arm, &dir)?;
         let spec = node_spec(&arm_config)?;
         let learner_dir = dir.join(arm).join("learner");
-        let params = agent::learner::load_policy(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
-        let meta = agent::learner::list_checkpoints(&learner_dir).into_iter().next().and_then(|p| std::fs::read_to_string(p).ok()).and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()).unwrap_or_default();
-        let env_steps = meta["extra"]["env_steps"].as_u64().unwrap_or(0);
-        let updates = meta["updates"].as_u64().unwrap_or(0);
+        let (params, meta) = agent::learner::load_policy_with_meta(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
+        let env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
+        let updates = meta.updates;
         let own_order = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(Vec::len).max().unwrap_or(1);
         let mut by_order = BTreeMap::new();
         for n in 1..=spec.max_order {

@@ -115,9 +115,9 @@ fn main() {
             let o2 = agent::eval::compose(&p, &both, Order::N(2), 100, 16, 99).unwrap();
             let mut rc = cfg;
             rc.set_task(red).unwrap();
-            let sr = skill_success(&p, &rc, 0);
+            let sr = skill_success(&p, &rc);
             rc.set_task(blue).unwrap();
-            let sb = skill_success(&p, &rc, 1);
+            let sb = skill_success(&p, &rc);
             println!("{:>8} steps {:>6.0}s upd {:>7} loss {:.4} | red {:.2} blue {:.2} | order1 {:.2} order2 {:.2}", steps, t0.elapsed().as_secs_f64(), learner.updates, loss_acc / nloss.max(1) as f64, sr, sb, o1.success, o2.success);
             loss_acc = 0.0;
             nloss = 0;
@@ -126,9 +126,8 @@ fn main() {
     }
 }
 
-fn skill_success(p: &agent::Params, cfg: &EnvConfig, g: u8) -> f64 {
-    // Single-skill episodes composed as a one-entry sketch: reuse compose on the skill task.
-    let _ = g;
+/// A skill task's sketch is the skill itself: composing it measures the skill alone.
+fn skill_success(p: &agent::Params, cfg: &EnvConfig) -> f64 {
     agent::eval::compose(p, cfg, Order::N(1), 100, 16, 7).unwrap().success
 }
 

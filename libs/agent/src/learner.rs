@@ -345,12 +345,19 @@ fn load_checkpoint(meta_path: &Path, spec: &Spec) -> Result<Loaded> {
 
 /// Loads just the online weights of a checkpoint (the executor's `checkpoint` option, `sos eval`).
 pub fn load_policy(path: &Path, spec: &Spec) -> Result<Params> {
+    Ok(load_policy_with_meta(path, spec)?.0)
+}
+
+/// The online weights of a checkpoint (a metadata file, or a folder: its newest complete one)
+/// and its metadata.
+pub fn load_policy_with_meta(path: &Path, spec: &Spec) -> Result<(Params, CheckpointMeta)> {
     let meta_path = if path.is_dir() {
         list_checkpoints(path).into_iter().next().ok_or_else(|| AgentError::File { path: path.display().to_string(), message: "no complete checkpoint here".into() })?
     } else {
         path.to_path_buf()
     };
-    Ok(load_checkpoint(&meta_path, spec)?.0)
+    let (online, _, _, _, meta) = load_checkpoint(&meta_path, spec)?;
+    Ok((online, meta))
 }
 
 fn deep_copy(p: &Params) -> Result<Params> {

@@ -31,10 +31,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("learner")?;
     let wake_replay = bus.wake_notifier("replay")?;
+    let wake_executor = bus.wake_notifier("executor")?;
     let publish = |node: &LearnerNode| -> Result<()> {
         let version = node.learner.updates + 1;
         send(&weights_pub, bus.header(node.learner.updates, version), &node.learner.flat_weights())?;
-        let _ = bus.wake_notifier("executor").map(|n| n.notify());
+        let _ = wake_executor.notify();
         Ok(())
     };
     publish(&node)?;

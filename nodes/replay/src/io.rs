@@ -86,8 +86,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             held += 1;
         }
         if last_accepting != Some(accepting) || last_status.elapsed() >= Duration::from_millis(200) {
-            let st = ReplayStatus { inserts: server.table.inserts, samples: server.table.samples, size: server.table.len() as u64, unix_ms: messages::unix_ms(), accepting: accepting as u8, _pad: [0; 7] };
-            send(&status_pub, bus.header(server.table.inserts, 0), &[st])?;
+            send(&status_pub, bus.header(server.table.inserts, 0), &[status(&server, accepting)])?;
             if accepting {
                 let _ = wake_executor.notify();
             }
@@ -97,8 +96,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if config.replay.snapshot_every_s > 0.0 && last_snapshot.elapsed().as_secs_f64() >= config.replay.snapshot_every_s {
             // Hold the actors while writing, so that no transition arrives faster than it is
             // taken in (they resume on the next status).
-            let st = ReplayStatus { inserts: server.table.inserts, samples: server.table.samples, size: server.table.len() as u64, unix_ms: messages::unix_ms(), accepting: 0, _pad: [0; 7] };
-            send(&status_pub, bus.header(server.table.inserts, 0), &[st])?;
+            send(&status_pub, bus.header(server.table.inserts, 0), &[status(&server, false)])?;
             write_snapshot(&server, &snap_path)?;
             last_snapshot = Instant::now();
             last_accepting = None;
@@ -120,6 +118,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         write_snapshot(&server, &snap_path)?;
     }
     Ok(())
+}
+
+fn status(server: &ReplayServer, accepting: bool) -> ReplayStatus {
+    let t = &server.table;
+    ReplayStatus { inserts: t.inserts, samples: t.samples, size: t.len() as u64, unix_ms: messages::unix_ms(), accepting: accepting as u8, _pad: [0; 7] }
 }
 
 fn write_snapshot(server: &ReplayServer, path: &std::path::Path) -> Result<()> {

@@ -153,4 +153,5 @@ eval_episodes = 40
     assert_eq!(report["sos"]["order"], 2, "the SOS arm composes at its own order: {report}");
     assert!(report["env_steps"].as_u64().unwrap() >= 8000, "{report}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
+    let _ = std::fs::remove_dir_all(&run.dir);
 }

@@ -23,6 +23,7 @@ struct LearnerBench {
     bound_updates_per_s: std::collections::BTreeMap<String, f64>,
     matmul_gflops: f64,
     replay_inserts_per_s: f64,
+    replay_first_fill_inserts_per_s: f64,
     replay_sample_256_us: f64,
     network: String,
 }
@@ -78,6 +79,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         bound_updates_per_s: Default::default(),
         matmul_gflops: matmul_gflops(&spec, args.seconds)?,
         replay_inserts_per_s: 0.0,
+        replay_first_fill_inserts_per_s: 0.0,
         replay_sample_256_us: 0.0,
         network: format!("{} cells × embed {} + {} dense inputs = {} → {} → {} → dueling {}", spec.cells, spec.embed, spec.extra(), spec.input_width(), spec.hidden, spec.hidden, sim::NUM_ACTIONS),
     };
@@ -110,7 +112,9 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         let v: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(b"{}")).context("torch script output")?;
         report.torch_updates_per_s = serde_json::from_value(v["torch_updates_per_s"].clone()).ok();
     }
-    // Replay: a full table of real-sized transitions.
+    // Replay: a table of a million real-sized transitions. The first fill also pays for the
+    // kernel zeroing fresh pages; the steady state (a full table, FIFO eviction) is where a
+    // server spends a long run.
     let n = 1_000_000;
     let mut table: Table<messages::Transition> = Table::new(ReplayConfig { capacity: n, alpha: 0.5, eps: 1e-6 });
     let t = transition();
@@ -118,9 +122,18 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     for _ in 0..n {
         table.insert(t);
     }
-    report.replay_inserts_per_s = n as f64 / start.elapsed().as_secs_f64();
+    report.replay_first_fill_inserts_per_s = n as f64 / start.elapsed().as_secs_f64();
+    report.replay_inserts_per_s = timed(args.seconds, || {
+        for _ in 0..1000 {
+            table.insert(t);
+        }
+        Ok(())
+    })? * 1000.0;
     for slot in 0..n {
-        table.update(slot, slot as u64, rng.unit_f64() * 2.0);
+        // Insert k went to slot k mod n; a slot holds the newest such insert.
+        let (s, n64) = (slot as u64, n as u64);
+        let key = s + n64 * ((table.inserts - 1 - s) / n64);
+        assert!(table.update(slot, key, rng.unit_f64() * 2.0), "slot {slot} holds insert {key}");
     }
     let mut out = Vec::new();
     let rate = timed(args.seconds, || {
@@ -143,7 +156,12 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         let torch = torch.map_or("(--torch)".to_string(), |t| format!("{t:.0}"));
         println!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
     }
-    println!("replay: {:.2} M inserts/s; prioritized batch of 256 in {:.1} µs (table of {n})", report.replay_inserts_per_s / 1e6, report.replay_sample_256_us);
+    println!(
+        "replay (table of {n}): {:.2} M inserts/s when full ({:.2} M/s on the first fill of fresh memory); prioritized batch of 256 in {:.1} µs",
+        report.replay_inserts_per_s / 1e6,
+        report.replay_first_fill_inserts_per_s / 1e6,
+        report.replay_sample_256_us
+    );
     Ok(())
 }
 

@@ -9,55 +9,111 @@ use sim::Rng;
 
 use crate::snapshot::{self, SnapshotError};
 
+/// Children per node of the priority trees: eight f64 are one cache line, so a descent or an
+/// update touches one line per level (7 levels for a million slots, against 20 for a binary tree).
+const FANOUT: usize = 8;
+
+/// Asks for a value's cache line ahead of its use.
+#[inline(always)]
+#[allow(unsafe_code)]
+fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint that reads nothing; the pointer comes from a live reference
+    // and SSE is part of the x86_64 baseline.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(value as *const T as *const i8)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
+}
+
+/// The FANOUT values under one parent, aligned to a cache line.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+struct Node([f64; FANOUT]);
+
+/// A sum or min tree of fan-out 8, stored level by level (`levels[0]` the slots, the last level
+/// the root), each level a run of whole nodes padded with the neutral element.
 #[derive(Clone, Debug)]
 struct Tree {
-    cap: usize,
-    nodes: Vec<f64>,
+    levels: Vec<Vec<Node>>,
     min: bool,
 }
 
 impl Tree {
     fn new(capacity: usize, min: bool) -> Tree {
-        let cap = capacity.next_power_of_two();
-        Tree { cap, nodes: vec![if min { f64::INFINITY } else { 0.0 }; 2 * cap], min }
+        let neutral = Node([if min { f64::INFINITY } else { 0.0 }; FANOUT]);
+        let mut levels = Vec::new();
+        let mut n = capacity.max(1);
+        loop {
+            n = n.div_ceil(FANOUT);
+            levels.push(vec![neutral; n]);
+            if n == 1 {
+                break;
+            }
+        }
+        Tree { levels, min }
+    }
+
+    fn combine(&self, node: &Node) -> f64 {
+        if self.min {
+            node.0.iter().copied().fold(f64::INFINITY, f64::min)
+        } else {
+            node.0.iter().sum()
+        }
     }
 
     fn set(&mut self, slot: usize, value: f64) {
-        let mut i = slot + self.cap;
-        self.nodes[i] = value;
-        while i > 1 {
-            i /= 2;
-            let (l, r) = (self.nodes[2 * i], self.nodes[2 * i + 1]);
-            let v = if self.min { l.min(r) } else { l + r };
-            // A minimum that did not change changes nothing above it.
-            if self.min && self.nodes[i] == v {
+        let mut i = slot;
+        self.levels[0][i / FANOUT].0[i % FANOUT] = value;
+        for l in 1..self.levels.len() {
+            let v = self.combine(&self.levels[l - 1][i / FANOUT]);
+            i /= FANOUT;
+            // Nothing above changes when this node does not (a minimum often stays put).
+            let cell = &mut self.levels[l][i / FANOUT].0[i % FANOUT];
+            if *cell == v {
                 break;
             }
-            self.nodes[i] = v;
+            *cell = v;
         }
     }
 
     fn get(&self, slot: usize) -> f64 {
-        self.nodes[slot + self.cap]
+        self.levels[0][slot / FANOUT].0[slot % FANOUT]
     }
 
     fn root(&self) -> f64 {
-        self.nodes[1]
+        self.combine(&self.levels[self.levels.len() - 1][0])
     }
 
-    /// The slot whose prefix sum interval holds `mass` (sum tree only).
-    fn find(&self, mut mass: f64) -> usize {
-        let mut i = 1;
-        while i < self.cap {
-            let l = self.nodes[2 * i];
-            if mass < l {
-                i *= 2;
-            } else {
-                mass -= l;
-                i = 2 * i + 1;
+    /// For each mass, the slot whose prefix-sum interval holds it (sum tree only). All descents
+    /// advance one level at a time, so the cache misses of different masses overlap.
+    fn find_many(&self, masses: &mut [f64], slots: &mut [usize]) {
+        slots.fill(0);
+        let depth = self.levels.len();
+        for l in (0..depth).rev() {
+            let level = &self.levels[l];
+            let below_level = if l > 0 { Some(&self.levels[l - 1]) } else { None };
+            for (mass, node) in masses.iter_mut().zip(slots.iter_mut()) {
+                let c = &level[*node].0;
+                // Prefix sums in a shallow tree of additions, then branch-free: the child is the
+                // number of inclusive prefix sums ≤ mass (a child of zero mass is never chosen
+                // unless the mass overshoots the whole node).
+                let (s01, s23, s45) = (c[0] + c[1], c[2] + c[3], c[4] + c[5]);
+                let s03 = s01 + s23;
+                let s05 = s03 + s45;
+                let prefix = [0.0, c[0], s01, s01 + c[2], s03, s03 + c[4], s05, s05 + c[6]];
+                let m = *mass;
+                let child = prefix[1..].iter().map(|&p| (m >= p) as usize).sum::<usize>();
+                let below = prefix[child];
+                *mass -= below;
+                *node = *node * FANOUT + child;
+                // The next level reads this node a whole pass later: ask for its line now.
+                if let Some(next) = below_level {
+                    prefetch(&next[*node]);
+                }
             }
         }
-        i - self.cap
     }
 }
 
@@ -92,6 +148,9 @@ pub struct Table<T> {
     /// Items ever handed out by `sample`.
     pub samples: u64,
     max_priority: f64,
+    /// Scratch of `sample`.
+    masses: Vec<f64>,
+    slots: Vec<usize>,
 }
 
 impl<T: Clone> Table<T> {
@@ -99,7 +158,7 @@ impl<T: Clone> Table<T> {
         assert!(config.capacity > 0, "replay capacity must be positive");
         // Reserved up front (address space only until filled): growing by doubling would copy
         // the whole table several times while it fills.
-        Table { config, items: Vec::with_capacity(config.capacity), keys: Vec::with_capacity(config.capacity), sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0 }
+        Table { config, items: Vec::with_capacity(config.capacity), keys: Vec::with_capacity(config.capacity), sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0, masses: Vec::new(), slots: Vec::new() }
     }
 
     pub fn len(&self) -> usize {
@@ -143,9 +202,15 @@ impl<T: Clone> Table<T> {
         let total = self.sum.root();
         let segment = total / n as f64;
         let max_w = (len as f64 * self.min.root() / total).powf(-beta);
-        for i in 0..n {
-            let mass = ((i as f64 + rng.unit_f64()) * segment).min(total * (1.0 - 1e-12));
-            let slot = self.sum.find(mass).min(len - 1);
+        self.masses.clear();
+        self.masses.extend((0..n).map(|i| ((i as f64 + rng.unit_f64()) * segment).min(total * (1.0 - 1e-12))));
+        self.slots.resize(n, 0);
+        self.sum.find_many(&mut self.masses, &mut self.slots);
+        for &slot in &self.slots {
+            prefetch(&self.keys[slot.min(len - 1)]);
+        }
+        for &slot in &self.slots {
+            let slot = slot.min(len - 1);
             let p = self.sum.get(slot);
             let w = (len as f64 * p / total).powf(-beta) / max_w;
             out.push(Sampled { slot, key: self.keys[slot], weight: w as f32 });
@@ -294,6 +359,47 @@ mod tests {
         for (i, c) in counts.iter().enumerate() {
             let p = *c as f64 / total as f64;
             assert!((p - (i as f64 + 1.0) / 10.0).abs() < 0.01, "slot {i}: {p}");
+        }
+    }
+
+    #[test]
+    fn tree_descents_and_minimum_match_a_linear_scan() {
+        let mut rng = Rng::new(11);
+        for capacity in [1usize, 7, 8, 9, 100, 1000, 4097] {
+            let mut sum = Tree::new(capacity, false);
+            let mut min = Tree::new(capacity, true);
+            let mut p: Vec<f64> = (0..capacity).map(|_| 0.0).collect();
+            for _ in 0..3 * capacity {
+                let slot = rng.below(capacity);
+                // Some zeros: a slot of no mass must never be drawn.
+                let v = if rng.below(5) == 0 { 0.0 } else { rng.unit_f64() * 3.0 };
+                p[slot] = v;
+                sum.set(slot, v);
+                min.set(slot, v);
+            }
+            let total: f64 = p.iter().sum();
+            assert!((sum.root() - total).abs() < 1e-9 * total.max(1.0), "capacity {capacity}");
+            assert_eq!(min.root(), p.iter().copied().fold(f64::INFINITY, f64::min));
+            if total == 0.0 {
+                continue;
+            }
+            let mut masses: Vec<f64> = (0..64).map(|_| rng.unit_f64() * total * (1.0 - 1e-12)).collect();
+            let expect: Vec<usize> = masses
+                .iter()
+                .map(|&m| {
+                    let mut acc = 0.0;
+                    p.iter().position(|&x| {
+                        acc += x;
+                        m < acc
+                    }).unwrap()
+                })
+                .collect();
+            let mut slots = vec![0; masses.len()];
+            sum.find_many(&mut masses, &mut slots);
+            for (got, want) in slots.iter().zip(&expect) {
+                assert!(got == want || (p[*got] > 0.0 && got.abs_diff(*want) <= 1), "capacity {capacity}: slot {got}, scan {want}");
+                assert!(p[*got] > 0.0, "a slot of no mass was drawn");
+            }
         }
     }
 

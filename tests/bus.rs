@@ -62,6 +62,24 @@ fn monitor_attaches_and_detaches_without_touching_the_run() {
     for n in ["env", "planner", "executor"] {
         assert_eq!(Run::pid(&a, n), Run::pid(&b, n));
     }
+    // The monitor node itself, attached late, counts the whole run once: what came before it
+    // attached (from the run's metrics file) and what came after (from the bus).
+    let launcher_status = || -> Value { serde_json::from_str(&std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("status.json")).unwrap()).unwrap() };
+    let launcher_before = launcher_status();
+    let o = Command::new(sos_bin().with_file_name("sos-monitor")).args(["--run", &run.name, "--once", "--json"]).current_dir(&run.dir).output().unwrap();
+    assert!(o.status.success(), "sos-monitor: {}", String::from_utf8_lossy(&o.stderr));
+    let m: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(m["episodes"].as_u64() >= launcher_before["episodes"].as_u64(), "nothing before the attach is lost: {m}");
+    assert_eq!(m["episode_records_missed"], 0, "{m}");
+    let start = Instant::now();
+    let later = loop {
+        let s = launcher_status();
+        if s["tick"].as_u64() > m["tick"].as_u64().map(|t| t + 100) || start.elapsed() > Duration::from_secs(30) {
+            break s;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(later["episodes"].as_u64() >= m["episodes"].as_u64(), "the monitor counted no episode twice: {m} / launcher later {later}");
     let ps = run.sos(&["ps", "--run", &run.name, "--json"]);
     let nodes: Value = serde_json::from_slice(&ps.stdout).unwrap();
     assert_eq!(nodes.as_array().unwrap().len(), 3);

@@ -247,7 +247,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Monitor(a) => {
             let run = crate::runs::resolve_run(a.run.as_deref())?;
-            crate::monitor::monitor(&run, a.once, a.json)
+            monitor::io::run(&run, a.once, a.json)
         }
     }
 }

@@ -10,12 +10,13 @@ mod bench_learner;
 mod cli;
 mod control;
 mod env_cmd;
-mod monitor;
 mod oracle_cmd;
-mod runs;
 mod supervise;
 mod train;
 mod eval_cmd;
+
+/// The run folder is the monitor's to read and the launcher's to write.
+use monitor::runs;
 
 use std::process::ExitCode;
 

@@ -16,7 +16,7 @@ use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use serde::{Deserialize, Serialize};
 
-use crate::monitor::Aggregator;
+use monitor::Aggregator;
 use crate::runs::{self, pid_alive, run_dir, write_atomic, NodeEntry, RunState};
 
 /// A swap request left in `control/` by `sos swap`.
@@ -189,7 +189,9 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
     fs::create_dir_all(&state_dir).with_context(|| format!("creating {}", state_dir.display()))?;
     let bus = Bus::open(&run, "launcher").context("opening the bus")?;
     let metrics = bus.metric_subscriber()?;
-    let mut metrics_file = OpenOptions::new().create(true).append(true).open(state_dir.join("metrics.jsonl"))?;
+    let metrics_path = std::env::current_dir()?.join(state_dir.join("metrics.jsonl"));
+    let mut metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path)?;
+    let metrics_from = metrics_file.metadata()?.len();
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     let mut agg = Aggregator::new(&config.env.task, domain);
     let grace = Duration::from_secs_f64(config.run.grace_s);
@@ -204,6 +206,11 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
             launcher_pid: std::process::id(),
             nodes: nodes.iter().map(|m| NodeEntry { name: m.name.into(), pid: m.pid, alive: m.child.is_some(), restarts: m.restarts }).collect(),
             last_change_ms,
+            domain: config.env.domain.clone(),
+            task: config.env.task.clone(),
+            arm: arm.map(str::to_string),
+            metrics_path: metrics_path.display().to_string(),
+            metrics_from,
         };
         write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?)?;
         Ok(state)
@@ -221,9 +228,10 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
         }
         // Metrics: into the run folder and the monitor's aggregate.
         while let Some(sample) = metrics.receive()? {
+            let now = messages::unix_ms();
             for m in sample.payload() {
-                agg.add(m);
-                writeln!(metrics_file, "{}", metric_json(m))?;
+                agg.add(m, now);
+                writeln!(metrics_file, "{}", monitor::record::to_json(m, now))?;
             }
         }
         // Supervision.
@@ -299,7 +307,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
             write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?)?;
             if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
                 last_progress = Instant::now();
-                eprintln!("[sos] {run}/{}: {}", arm.unwrap_or(""), crate::monitor::progress_line(&snap, config.learner.budget_env_steps));
+                eprintln!("[sos] {run}/{}: {}", arm.unwrap_or(""), monitor::progress_line(&snap, config.learner.budget_env_steps));
             }
             if config.run.max_env_steps > 0 && snap.env_steps >= config.run.max_env_steps {
                 stop_reason = "finished its env-step budget";
@@ -345,28 +353,4 @@ fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, gra
         return fail(format!("{e:#}"));
     }
     SwapReply { ok: true, message: format!("swapped {} (pid {old_pid} → {})", m.name, m.pid), old_pid, new_pid: m.pid }
-}
-
-fn metric_json(m: &messages::Metric) -> String {
-    use serde_json::json;
-    let node = messages::NODE_NAMES.get(m.node as usize).copied().unwrap_or("?");
-    let v = match m.kind {
-        messages::METRIC_EPISODE => json!({
-            "kind": "episode", "episode": m.episode, "order": m.order, "task_skill": m.counters[0], "success": m.success != 0,
-            "return": m.ret, "steps": m.steps, "tick": m.tick, "start_unix_ms": m.start_unix_ms, "end_unix_ms": m.end_unix_ms,
-        }),
-        messages::METRIC_LEARNER => json!({
-            "kind": "learner", "unix_ms": messages::unix_ms(), "updates": m.counters[0], "env_steps": m.counters[1], "policy_version": m.counters[2],
-            "handovers": m.counters[3], "td_loss": m.values[0], "mean_q": m.values[1], "updates_per_s": m.values[2], "sample_age": m.values[3],
-        }),
-        messages::METRIC_REPLAY => json!({
-            "kind": "replay", "unix_ms": messages::unix_ms(), "inserts": m.counters[0], "samples": m.counters[1], "size": m.counters[2],
-            "inserts_per_s": m.values[0], "samples_per_s": m.values[1], "actor_blocked": m.values[2],
-        }),
-        _ => json!({
-            "kind": "node", "node": node, "pid": m.pid, "tick": m.tick,
-            "counters": {"ticks": m.counters[0], "stale": m.counters[1], "invalid": m.counters[2], "foreign": m.counters[3]},
-        }),
-    };
-    v.to_string()
 }

@@ -225,6 +225,7 @@ pub struct Metric {
     pub pid: u32,
     pub steps: u32,
     pub ret: f32,
+    /// Episode: its id. Env node counters: the episodes it has ended since it started.
     pub episode: u64,
     pub tick: u64,
     pub start_unix_ms: u64,

@@ -38,6 +38,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut published_at = Instant::now();
     let mut tick_us: Vec<u32> = Vec::with_capacity(1 << 16);
     let mut last_stats = Instant::now();
+    let mut episodes_ended = 0u64;
     while bus.alive() {
         messages::wait(&listener, Duration::from_millis(100));
         let mut advanced = false;
@@ -45,6 +46,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             advanced |= node.apply(sample.user_header(), sample.payload());
         }
         let finished: Vec<Metric> = node.take_finished().collect();
+        episodes_ended += finished.len() as u64;
         for chunk in finished.chunks(messages::METRICS_PER_SAMPLE) {
             send(&metric_pub, bus.header(node.tick, 0), chunk)?;
         }
@@ -61,6 +63,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
             let mut m = Metric::node_counters(NODE_ENV, node.tick, [node.env_steps, node.drops.stale, node.drops.invalid, node.drops.foreign]);
+            // Readers compare it with the episode records they got: nothing lost goes unseen.
+            m.episode = episodes_ended;
             if !tick_us.is_empty() {
                 tick_us.sort_unstable();
                 m.tick_p50_us = tick_us[tick_us.len() / 2];

@@ -1,22 +1,22 @@
-//! The monitor: what runs and how it does. The launcher feeds every metric record into an
-//! `Aggregator` and writes its snapshot to `runs/<RUN>/status.json` a few times a second;
-//! `sos monitor` attaches to a run by name and reads it, so attaching or detaching changes
-//! nothing in the run.
+//! What runs and how it does, from the stream of metric records: episodes (per task and per
+//! order, over a window that starts at the newest swap or restart), env steps and their rate,
+//! tick latency, dropped messages, and the learner's and replay server's figures. The monitor
+//! node and the launcher (for `status.json` and its progress lines) both aggregate with this.
 
-use std::collections::{BTreeMap, VecDeque};
-use std::time::Duration;
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
-use anyhow::{bail, Context, Result};
 use messages::{Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_EPISODE, METRIC_LEARNER, METRIC_NODE, METRIC_REPLAY, NODE_ENV, NODE_NAMES};
 use serde::Serialize;
 
-use crate::runs::{self, NodeEntry};
+use crate::runs::NodeEntry;
 
 /// The monitor's window: the last this many episodes that started after the newest swap or restart.
 pub const WINDOW: usize = 50;
 
 #[derive(Clone, Copy, Debug)]
 struct EpisodeRec {
+    /// Episode id, start and end (unix ms): unique in a run.
+    key: (u64, u64, u64),
     start_ms: u64,
     ret: f32,
     success: bool,
@@ -68,6 +68,9 @@ pub struct Snapshot {
     pub by_order: BTreeMap<String, Stats>,
     pub dropped: BTreeMap<String, Dropped>,
     pub last_change_ms: u64,
+    /// Episodes the current env process says it ended that no record arrived for (the metrics
+    /// stream drops the oldest samples of a reader that falls 256 samples behind).
+    pub episode_records_missed: u64,
     /// The training arm this node set runs (training runs only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub arm: Option<String>,
@@ -112,6 +115,11 @@ pub struct Aggregator {
     tick: u64,
     tick_us: (u32, u32),
     dropped: BTreeMap<String, Dropped>,
+    /// Episodes already counted (a monitor reads the run's file and the bus, which overlap).
+    seen: HashSet<(u64, u64, u64)>,
+    /// Episode records received per env process, and what the current env says it ended.
+    received: HashMap<u32, u64>,
+    env_reported: (u32, u64),
 }
 
 fn order_label(o: u8) -> String {
@@ -124,30 +132,39 @@ fn order_label(o: u8) -> String {
 
 impl Aggregator {
     pub fn new(task: &str, domain: sim::Domain) -> Self {
-        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new() }
+        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0) }
     }
 
-    pub fn add(&mut self, m: &Metric) {
+    /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.
+    pub fn add(&mut self, m: &Metric, now_ms: u64) {
         match m.kind {
             METRIC_EPISODE => {
+                let key = (m.episode, m.start_unix_ms, m.end_unix_ms);
+                if !self.seen.insert(key) {
+                    return;
+                }
                 self.total_episodes += 1;
-                self.episodes.push_back(EpisodeRec { start_ms: m.start_unix_ms, ret: m.ret, success: m.success != 0, order: m.order, task_skill: m.counters[0] as u8 });
+                *self.received.entry(m.pid).or_default() += 1;
+                self.episodes.push_back(EpisodeRec { key, start_ms: m.start_unix_ms, ret: m.ret, success: m.success != 0, order: m.order, task_skill: m.counters[0] as u8 });
                 if self.episodes.len() > 20_000 {
-                    self.episodes.pop_front();
+                    if let Some(old) = self.episodes.pop_front() {
+                        self.seen.remove(&old.key);
+                    }
                 }
             }
             METRIC_NODE => {
                 let name = NODE_NAMES.get(m.node as usize).copied().unwrap_or("?");
                 self.dropped.insert(name.into(), Dropped { stale: m.counters[C_STALE], invalid: m.counters[C_INVALID], foreign: m.counters[C_FOREIGN] });
-                if m.node == NODE_ENV {
-                    let now = messages::unix_ms();
+                // Only a newer env record counts (the bus's history repeats the file's last).
+                if m.node == NODE_ENV && (m.tick > self.tick || self.last_rate_sample.is_none()) {
+                    self.env_reported = (m.pid, m.episode);
                     let steps = m.counters[C_TICKS];
                     if let Some((t0, s0)) = self.last_rate_sample {
-                        if now > t0 && steps >= s0 {
-                            self.rate = (steps - s0) as f64 * 1000.0 / (now - t0) as f64;
+                        if now_ms > t0 && steps >= s0 {
+                            self.rate = (steps - s0) as f64 * 1000.0 / (now_ms - t0) as f64;
                         }
                     }
-                    self.last_rate_sample = Some((now, steps));
+                    self.last_rate_sample = Some((now_ms, steps));
                     self.env_steps = steps;
                     self.tick = m.tick;
                     if m.tick_p50_us > 0 {
@@ -196,6 +213,7 @@ impl Aggregator {
             by_order: by_order.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
             dropped: self.dropped.clone(),
             last_change_ms,
+            episode_records_missed: self.env_reported.1.saturating_sub(self.received.get(&self.env_reported.0).copied().unwrap_or(0)),
             arm: None,
             learner: self.learner.clone(),
             replay: self.replay.clone(),
@@ -216,70 +234,4 @@ pub fn progress_line(s: &Snapshot, budget: u64) -> String {
         line += &format!(", replay {} (actors held {:.0}%)", r.size, 100.0 * r.actor_blocked);
     }
     line
-}
-
-/// `sos monitor`: one JSON snapshot (`--once --json`), or a live view refreshed every second.
-pub fn monitor(run: &str, once: bool, json: bool) -> Result<()> {
-    let state = runs::live_state(run)?;
-    let path = runs::run_dir(run).join("status.json");
-    loop {
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let mut v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not a snapshot", path.display()))?;
-        if let Ok(s) = runs::live_state(run) {
-            v["nodes"] = serde_json::to_value(&s.nodes)?;
-        } else if !once {
-            println!("run {run} has ended");
-            return Ok(());
-        }
-        if json {
-            println!("{}", serde_json::to_string(&v)?);
-        } else {
-            print_view(&v);
-        }
-        if once {
-            return Ok(());
-        }
-        std::thread::sleep(Duration::from_secs(1));
-        if !runs::pid_alive(state.launcher_pid) {
-            bail!("run {run} has ended");
-        }
-    }
-}
-
-fn print_view(v: &serde_json::Value) {
-    let f = |x: &serde_json::Value| x.as_f64().unwrap_or(0.0);
-    println!(
-        "run {}  task {}  tick {}  env steps {} ({:.0}/s)  episodes {}",
-        v["run"].as_str().unwrap_or("?"),
-        v["task"].as_str().unwrap_or("?"),
-        v["tick"],
-        v["env_steps"],
-        f(&v["env_steps_per_s"]),
-        v["episodes"]
-    );
-    for n in v["nodes"].as_array().into_iter().flatten() {
-        println!("  {:<9} pid {:<8} {}  restarts {}", n["name"].as_str().unwrap_or("?"), n["pid"], if n["alive"] == true { "alive" } else { "DEAD " }, n["restarts"]);
-    }
-    let w = &v["window"];
-    println!("  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}", w["episodes"], 100.0 * f(&w["success_rate"]), f(&w["return_mean"]));
-    for (order, s) in v["by_order"].as_object().into_iter().flatten() {
-        println!("    order {order:<4} {} episodes  success {:.1}%  return {:.3}", s["episodes"], 100.0 * f(&s["success_rate"]), f(&s["return_mean"]));
-    }
-    if v["by_task"].as_object().is_some_and(|t| t.len() > 1) {
-        for (task, s) in v["by_task"].as_object().into_iter().flatten() {
-            println!("    task {task:<10} {} episodes  success {:.1}%  return {:.3}", s["episodes"], 100.0 * f(&s["success_rate"]), f(&s["return_mean"]));
-        }
-    }
-    if let Some(arm) = v["arm"].as_str() {
-        println!("  training arm {arm}");
-    }
-    let l = &v["learner"];
-    if l.is_object() {
-        println!("  learner: {} updates ({:.0}/s), policy v{}, td loss {:.5}, mean Q {:.3}, sample age {:.0} inserts", l["updates"], f(&l["updates_per_s"]), l["policy_version"], f(&l["td_loss"]), f(&l["mean_q"]), f(&l["sample_age"]));
-    }
-    let r = &v["replay"];
-    if r.is_object() {
-        println!("  replay: {} transitions, {:.0} inserts/s, {:.0} samples/s, actors held {:.0}% of the time", r["size"], f(&r["inserts_per_s"]), f(&r["samples_per_s"]), 100.0 * f(&r["actor_blocked"]));
-    }
-    println!();
 }

@@ -1,5 +1,6 @@
 //! The run folder `runs/<RUN>/`: resolved configs, logs, metrics, the launcher's node table and
-//! the monitor snapshot, and the control requests `sos swap` leaves for the launcher.
+//! status snapshot, and the control requests `sos swap` leaves for the launcher. The launcher
+//! writes it; the monitor and the control commands read it.
 
 use std::path::{Path, PathBuf};
 
@@ -30,6 +31,20 @@ pub struct RunState {
     pub nodes: Vec<NodeEntry>,
     /// Unix ms of the newest swap or restart of any node (the monitor's window starts there).
     pub last_change_ms: u64,
+    /// The node set's domain and task (what a monitor needs to name tasks).
+    #[serde(default)]
+    pub domain: String,
+    #[serde(default)]
+    pub task: String,
+    /// The training arm the node set runs (training runs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arm: Option<String>,
+    /// The metrics file the launcher appends every record to, and where this launcher's
+    /// records start in it (a run started again under its name appends to the same file).
+    #[serde(default)]
+    pub metrics_path: String,
+    #[serde(default)]
+    pub metrics_from: u64,
 }
 
 pub fn pid_alive(pid: u32) -> bool {

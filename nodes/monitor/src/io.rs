@@ -1,0 +1,131 @@
+//! The attach loop: subscribe to the run's metrics first (nothing published from then on is
+//! missed), read what the run's metrics file already holds, then follow the bus, printing a
+//! snapshot every second (or one, with `--once`). The node table comes from the launcher's
+//! `state.json`, with every pid checked now.
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use messages::{Bus, Sub};
+
+use crate::aggregate::{Aggregator, Snapshot};
+use crate::{record, runs};
+
+/// How often the subscriber is drained: the metrics stream buffers 256 samples per subscriber.
+const POLL: Duration = Duration::from_millis(20);
+const REFRESH: Duration = Duration::from_secs(1);
+
+pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
+    let state = runs::live_state(run)?;
+    let domain = sim::Domain::parse(&state.domain).with_context(|| format!("run '{run}': its state.json names no domain (was it started by an older sos?)"))?;
+    let bus = Bus::open(run, &format!("monitor-{}", std::process::id())).with_context(|| format!("attaching to run '{run}'"))?;
+    let metrics = bus.metric_subscriber().context("subscribing to the run's metrics")?;
+    let mut agg = Aggregator::new(&state.task, domain);
+    read_metrics_file(&state.metrics_path, state.metrics_from, &mut agg)?;
+    let mut next_print = Instant::now();
+    loop {
+        drain(&metrics, &mut agg)?;
+        if Instant::now() >= next_print {
+            next_print += REFRESH;
+            let state = match runs::live_state(run) {
+                Ok(s) => s,
+                Err(_) if !once => {
+                    println!("run {run} has ended");
+                    return Ok(());
+                }
+                Err(e) => return Err(e),
+            };
+            let mut snap = agg.snapshot(run, state.nodes, state.last_change_ms);
+            snap.arm = state.arm;
+            if json {
+                println!("{}", serde_json::to_string(&snap)?);
+            } else {
+                print!("{}", view(&snap));
+            }
+            if once {
+                return Ok(());
+            }
+        }
+        // Returns early on SIGINT / SIGTERM: detach cleanly.
+        if bus.node.wait(POLL).is_err() {
+            return Ok(());
+        }
+    }
+}
+
+fn drain(metrics: &Sub<messages::Metric>, agg: &mut Aggregator) -> Result<()> {
+    while let Some(sample) = metrics.receive().context("receiving metrics")? {
+        let now = messages::unix_ms();
+        for m in sample.payload() {
+            agg.add(m, now);
+        }
+    }
+    Ok(())
+}
+
+/// Every complete line this launcher wrote to the metrics file (a line it is still writing is
+/// waited for briefly, then left to the bus).
+fn read_metrics_file(path: &str, from: u64, agg: &mut Aggregator) -> Result<()> {
+    if path.is_empty() {
+        return Ok(());
+    }
+    let mut file = File::open(path).with_context(|| format!("opening the run's metrics {path}"))?;
+    file.seek(SeekFrom::Start(from))?;
+    let mut text = Vec::new();
+    file.read_to_end(&mut text).with_context(|| format!("reading {path}"))?;
+    for _ in 0..10 {
+        if text.is_empty() || text.ends_with(b"\n") {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+        file.read_to_end(&mut text)?;
+    }
+    for line in text.split(|&b| b == b'\n') {
+        if let Some((m, at)) = std::str::from_utf8(line).ok().and_then(record::from_json) {
+            agg.add(&m, at);
+        }
+    }
+    Ok(())
+}
+
+/// The live text view.
+pub fn view(s: &Snapshot) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let _ = writeln!(out, "run {}  task {}  tick {}  env steps {} ({:.0}/s)  episodes {}", s.run, s.task, s.tick, s.env_steps, s.env_steps_per_s, s.episodes);
+    for n in &s.nodes {
+        let _ = writeln!(out, "  {:<9} pid {:<8} {}  restarts {}", n.name, n.pid, if n.alive { "alive" } else { "DEAD " }, n.restarts);
+    }
+    let w = &s.window;
+    let _ = writeln!(out, "  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}", w.episodes, 100.0 * w.success_rate, w.return_mean);
+    for (order, st) in &s.by_order {
+        let _ = writeln!(out, "    order {order:<4} {} episodes  success {:.1}%  return {:.3}", st.episodes, 100.0 * st.success_rate, st.return_mean);
+    }
+    if s.by_task.len() > 1 {
+        for (task, st) in &s.by_task {
+            let _ = writeln!(out, "    task {task:<10} {} episodes  success {:.1}%  return {:.3}", st.episodes, 100.0 * st.success_rate, st.return_mean);
+        }
+    }
+    if s.tick_p50_us > 0 {
+        let _ = writeln!(out, "  tick round trip: p50 {} µs, p99 {} µs", s.tick_p50_us, s.tick_p99_us);
+    }
+    for (node, d) in &s.dropped {
+        if d.stale + d.invalid + d.foreign > 0 {
+            let _ = writeln!(out, "  {node} dropped: {} stale, {} invalid, {} from another run", d.stale, d.invalid, d.foreign);
+        }
+    }
+    if let Some(arm) = &s.arm {
+        let _ = writeln!(out, "  training arm {arm}");
+    }
+    if let Some(l) = &s.learner {
+        let _ = writeln!(out, "  learner: {} updates ({:.0}/s), policy v{}, td loss {:.5}, mean Q {:.3}, sample age {:.0} inserts", l.updates, l.updates_per_s, l.policy_version, l.td_loss, l.mean_q, l.sample_age);
+    }
+    if let Some(r) = &s.replay {
+        let _ = writeln!(out, "  replay: {} transitions, {:.0} inserts/s, {:.0} samples/s, actors held {:.0}% of the time", r.size, r.inserts_per_s, r.samples_per_s, 100.0 * r.actor_blocked);
+    }
+    out.push('\n');
+    out
+}
+

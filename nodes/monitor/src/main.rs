@@ -1,0 +1,30 @@
+//! `sos-monitor [--run RUN] [--once] [--json]` (also `sos monitor`); see lib.rs.
+
+use clap::Parser;
+
+/// Attach to a running node set and show how it does.
+#[derive(Parser, Debug)]
+#[command(name = "sos-monitor")]
+struct Args {
+    /// The run (default: the one running under runs/).
+    #[arg(long)]
+    run: Option<String>,
+    /// Print one snapshot and exit.
+    #[arg(long)]
+    once: bool,
+    /// JSON instead of the text view.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    let result = monitor_node::runs::resolve_run(args.run.as_deref()).and_then(|run| monitor_node::io::run(&run, args.once, args.json));
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            std::process::ExitCode::from(1)
+        }
+    }
+}

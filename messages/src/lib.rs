@@ -488,8 +488,26 @@ pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &
     Ok(header)
 }
 
-/// Blocks until a notification arrives or `timeout` passes, consuming every pending one.
-pub fn wait(listener: &Listener<Ipc>, timeout: Duration) {
+/// Blocks until a notification arrives or `timeout` passes, consuming every pending one; polls
+/// for the first `spin` before it sleeps.
+pub fn wait(listener: &Listener<Ipc>, spin: Duration, timeout: Duration) {
+    // Polling first: waking a process that sleeps on the event costs ~40 µs on this kind of VM
+    // (the idle vCPU halts), more than a whole tick of work.
+    if !spin.is_zero() {
+        let start = std::time::Instant::now();
+        loop {
+            let mut got = false;
+            let _ = listener.try_wait(|_| got = true);
+            if got {
+                let _ = listener.try_wait(|_| {});
+                return;
+            }
+            if start.elapsed() >= spin {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+    }
     let _ = listener.timed_wait(|_| {}, timeout);
     let _ = listener.try_wait(|_| {});
 }

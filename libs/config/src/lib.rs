@@ -54,11 +54,18 @@ pub struct RunSection {
     /// Where the learner's checkpoints and the replay's snapshots live ("" = the run folder;
     /// `sos run` sets it for each training arm).
     pub state_dir: String,
+    /// Microseconds a node polls for its next message before it sleeps on the event (0: sleep
+    /// at once). A wake-up from sleep costs ~40 µs on a VM, more than a tick's work, so a short
+    /// poll doubles the bus's throughput; a node that polls in vain sleeps after it. Unset: 50
+    /// without a learner, 0 with one (the learner needs the CPU more than the actors need the
+    /// latency: its updates set the pace).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub spin_us: Option<u64>,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new() }
+        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None }
     }
 }
 
@@ -326,6 +333,12 @@ pub struct RunConfig {
 pub const NODES: [&str; 5] = ["env", "planner", "executor", "replay", "learner"];
 
 impl RunConfig {
+    /// How long a node polls before it sleeps (see `RunSection::spin_us`).
+    pub fn spin(&self) -> std::time::Duration {
+        let default = if self.learner.enabled { 0 } else { 50 };
+        std::time::Duration::from_micros(self.run.spin_us.unwrap_or(default))
+    }
+
     /// Reads, applies `overrides` (`section.key=value`), parses strictly and validates.
     pub fn load(path: &Path, overrides: &[(String, String)]) -> Result<RunConfig, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;

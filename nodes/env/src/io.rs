@@ -40,7 +40,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut last_stats = Instant::now();
     let mut episodes_ended = 0u64;
     while bus.alive() {
-        messages::wait(&listener, Duration::from_millis(100));
+        messages::wait(&listener, config.spin(), Duration::from_millis(100));
         let mut advanced = false;
         while let Some(sample) = actions.receive()? {
             advanced |= node.apply(sample.user_header(), sample.payload());

@@ -50,7 +50,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let needs_commands = backend != Backend::Random;
     let mut last_stats = Instant::now();
     while bus.alive() {
-        messages::wait(&listener, Duration::from_millis(100));
+        messages::wait(&listener, config.spin(), Duration::from_millis(100));
         if let Some(t) = messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
             obs_tick = Some(t);
         }

@@ -51,7 +51,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             pending = Some((request(&client, &mut node, bus.run_id, &mut seq, l)?, Instant::now()));
             let _ = wake_replay.notify();
         }
-        messages::wait(&listener, Duration::from_millis(100));
+        messages::wait(&listener, config.spin(), Duration::from_millis(100));
         let mut got = false;
         if let Some((p, _)) = &pending {
             while let Some(resp) = p.receive().map_err(|e| anyhow!("receiving a batch: {e:?}"))? {

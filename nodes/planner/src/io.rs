@@ -25,7 +25,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let mut last_stats = Instant::now();
     while bus.alive() {
-        messages::wait(&listener, Duration::from_millis(100));
+        messages::wait(&listener, config.spin(), Duration::from_millis(100));
         match messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
             Some(tick) if last_tick != Some(tick) => {
                 planner.plan(&obs, &mut commands);

@@ -39,7 +39,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     // Ticks whose transitions never arrived (the executor sends one sample per tick).
     let (mut last_tick, mut missed_ticks, mut last_sender) = (None::<u64>, 0u64, 0u32);
     while bus.alive() {
-        messages::wait(&listener, Duration::from_millis(50));
+        messages::wait(&listener, config.spin(), Duration::from_millis(50));
         while let Some(s) = transitions.receive()? {
             if s.user_header().run_id != bus.run_id {
                 foreign += 1;

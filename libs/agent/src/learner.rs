@@ -14,7 +14,7 @@ use candle_core::{Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::adam::{clip_scale, Adam, AdamConfig};
-use crate::net::{self, params_of, q_rows, Params, Rows, NAMES};
+use crate::net::{self, params_of, q_rows_with, Params, Rows, NAMES};
 use crate::relabel::{base, double_dqn_target, handover_reward, huber, huber_grad, Base, RewardForm};
 use crate::spec::{Chain, Spec, NUM_ACTIONS};
 use crate::{AgentError, Result};
@@ -69,7 +69,9 @@ pub struct Learner {
     vars: Vec<Var>,
     host: Vec<Vec<f32>>,
     shapes: Vec<Vec<usize>>,
-    pub target: Params,
+    target: Params,
+    /// The target network's first-layer projections: computed once per target sync.
+    target_proj: Option<Tensor>,
     pub adam: Adam,
     pub updates: u64,
     rows_s: Rows,
@@ -103,6 +105,7 @@ impl Learner {
             host,
             shapes,
             target,
+            target_proj: None,
             adam: adam.unwrap_or_else(|| Adam::new(config.adam, &sizes)),
             updates,
             rows_s: Rows::default(),
@@ -170,11 +173,16 @@ impl Learner {
             self.rows_t.push(&spec, obs, rest);
         }
         let online = self.online();
+        // One set of online projections serves s (with gradients) and s' (detached).
+        let proj = online.projections()?;
         let (cells, extra) = self.rows_s.tensors(&spec)?;
-        let q_s = online.forward(&cells, &extra)?;
+        let q_s = online.forward_with(&proj, &cells, &extra)?;
         let q_s_host: Vec<f32> = q_s.flatten_all()?.to_vec1()?;
-        let q_n = q_rows(&online.detach(), &self.rows_n)?;
-        let q_t = q_rows(&self.target, &self.rows_t)?;
+        let q_n = q_rows_with(&online.detach(), &proj.detach(), &self.rows_n)?;
+        if self.target_proj.is_none() {
+            self.target_proj = Some(self.target.projections()?);
+        }
+        let q_t = q_rows_with(&self.target, self.target_proj.as_ref().expect("just computed"), &self.rows_t)?;
 
         let n_rows = rows.len();
         let mut g = vec![0f32; n_rows * NUM_ACTIONS];
@@ -225,7 +233,13 @@ impl Learner {
 
     pub fn sync_target(&mut self) -> Result<()> {
         self.target = deep_copy(&self.online())?;
+        self.target_proj = None;
         Ok(())
+    }
+
+    /// The target network ψ̄.
+    pub fn target(&self) -> &Params {
+        &self.target
     }
 
     /// Writes a complete checkpoint (online and target weights, Adam's moments and step, the

@@ -104,9 +104,14 @@ impl Params {
     /// ψ(s, ·, chain) for a batch: `cells` holds `rows × spec.cells` gather indices and `extra`
     /// `rows × spec.extra()` dense inputs (both from [`Spec::encode`]). Returns [rows, 7].
     pub fn forward(&self, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
+        self.forward_with(&self.projections()?, cells, extra)
+    }
+
+    /// [`Params::forward`] with the first layer's projections already computed (they depend on
+    /// the weights only, so one set serves every batch until the weights change).
+    pub fn forward_with(&self, proj: &Tensor, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
         let s = &self.spec;
         let rows = extra.dim(0)?;
-        let proj = self.projections()?;
         let cells = cells.reshape((rows, s.cells))?;
         let gathered = proj.apply_op2(&cells, GatherSum)?;
         let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
@@ -118,7 +123,7 @@ impl Params {
     }
 
     /// P[p·NUM_OBJECTS + o] = W1_p · E[o]: [cells × objects, hidden].
-    fn projections(&self) -> Result<Tensor> {
+    pub fn projections(&self) -> Result<Tensor> {
         let s = &self.spec;
         let emb = self.get("embed").unsqueeze(0)?.broadcast_as((s.cells, NUM_OBJECTS, s.embed))?.contiguous()?;
         Ok(emb.matmul(self.get("l1.cells"))?.reshape((s.cells * NUM_OBJECTS, s.hidden))?)
@@ -166,8 +171,16 @@ pub fn q_rows(params: &Params, rows: &Rows) -> Result<Vec<[f32; NUM_ACTIONS]>> {
     if rows.n == 0 {
         return Ok(Vec::new());
     }
+    q_rows_with(params, &params.projections()?, rows)
+}
+
+/// [`q_rows`] with the projections of `params` given.
+pub fn q_rows_with(params: &Params, proj: &Tensor, rows: &Rows) -> Result<Vec<[f32; NUM_ACTIONS]>> {
+    if rows.n == 0 {
+        return Ok(Vec::new());
+    }
     let (cells, extra) = rows.tensors(&params.spec)?;
-    let q = params.forward(&cells, &extra)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let q = params.forward_with(proj, &cells, &extra)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     Ok(q.chunks_exact(NUM_ACTIONS).map(|c| c.try_into().unwrap()).collect())
 }
 

@@ -166,5 +166,5 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
 }
 
 fn transition() -> messages::Transition {
-    messages::Transition { episode: 1, policy_version: 0, step: 1, action: 2, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 120, _pad: [0; 2], reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [1; 256] }
+    messages::Transition { episode: 1, policy_version: 0, step: 1, action: 2, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 120, table: messages::TABLE_SKILLS, _pad: [0; 1], reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [1; 256] }
 }

@@ -118,7 +118,7 @@ pub struct EnvAction {
 /// (s, a, every skill's reward, s', terminated, truncated, chain): all the SOS relabelling needs.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.Transition.v1")]
+#[type_name("sos.Transition.v2")]
 pub struct Transition {
     pub episode: u64,
     pub policy_version: u32,
@@ -129,12 +129,20 @@ pub struct Transition {
     pub terminated: u8,
     pub truncated: u8,
     pub obs_len: u16,
-    pub _pad: [u8; 2],
+    /// The replay table it goes to (`TABLE_SKILLS`, `TABLE_HIGH`).
+    pub table: u8,
+    pub _pad: [u8; 1],
     pub reward: f32,
     pub skill_rewards: [f32; MAX_SKILLS],
     pub s: [u8; MAX_OBS_LEN],
     pub s_next: [u8; MAX_OBS_LEN],
 }
+
+/// Replay tables: the skills' transitions (the executor's), and the high-level policy's
+/// (s, chosen skill, reward until the skill ended, s'), which the high-level learner will use.
+pub const TABLE_SKILLS: u8 = 0;
+pub const TABLE_HIGH: u8 = 1;
+pub const TABLE_NAMES: [&str; 2] = ["skills", "high"];
 
 /// The rate limiter's word to the actors (replay → executor), republished on every change and
 /// at least every 200 ms: the executor acts only while `accepting` is set and the status is
@@ -196,8 +204,9 @@ pub const METRIC_NODE: u8 = 2;
 /// Learner progress: counters [updates, env steps seen by the replay, policy version,
 /// hand-over rows]; values [td loss, mean Q, updates per second, mean sample age in inserts].
 pub const METRIC_LEARNER: u8 = 3;
-/// Replay progress: counters [inserts, samples, size, inserts refused by the rate limiter
-/// window]; values [inserts per second, samples per second, blocked fraction of the actor, 0].
+/// Replay progress (the skills table): counters [inserts, samples, size, inserts that arrived
+/// while the rate limiter held the actors]; values [inserts per second, samples per second,
+/// blocked fraction of the actor, size of the high-level table].
 pub const METRIC_REPLAY: u8 = 4;
 pub const NODE_ENV: u8 = 0;
 pub const NODE_PLANNER: u8 = 1;
@@ -556,7 +565,8 @@ impl Transition {
             terminated: b[18 + MAX_ORDER],
             truncated: b[19 + MAX_ORDER],
             obs_len: n as u16,
-            _pad: [0; 2],
+            table: TABLE_SKILLS,
+            _pad: [0; 1],
             reward: f32::from_bits(u32_at(22 + MAX_ORDER)),
             skill_rewards: [0.0; MAX_SKILLS],
             s: [0; MAX_OBS_LEN],
@@ -587,7 +597,8 @@ mod tests {
             terminated: 1,
             truncated: 0,
             obs_len: 34,
-            _pad: [0; 2],
+            table: TABLE_SKILLS,
+            _pad: [0; 1],
             reward: 1.0,
             skill_rewards: [1.0, 0.0, 0.25, 0.0, 0.0, 0.5],
             s: [0; MAX_OBS_LEN],

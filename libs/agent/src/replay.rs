@@ -192,6 +192,11 @@ impl<T: Clone> Table<T> {
         &self.items[slot]
     }
 
+    /// An item to mend in place (its priority and key stay).
+    pub fn item_mut(&mut self, slot: usize) -> &mut T {
+        &mut self.items[slot]
+    }
+
     /// `n` items, proportionally to priority, one from each of n equal slices of the total mass.
     pub fn sample(&mut self, n: usize, beta: f64, rng: &mut Rng, out: &mut Vec<Sampled>) {
         out.clear();

@@ -225,11 +225,27 @@ pub struct ReplaySection {
     /// Seconds between snapshots to disk (0: never).
     pub snapshot_every_s: f64,
     pub restart: RestartPolicy,
+    /// The high-level table (the planner's decisions, for the high-level learner): its size,
+    /// its learn start and the samples per insert its rate limiter keeps. α and ε are shared.
+    pub high_capacity: usize,
+    pub high_min_size: u64,
+    pub high_samples_per_insert: f64,
 }
 
 impl Default for ReplaySection {
     fn default() -> Self {
-        ReplaySection { capacity: 1_000_000, alpha: 0.5, eps: 1e-6, min_size: 20_000, tolerance_inserts: 1000, snapshot_every_s: 30.0, restart: RestartPolicy::Always }
+        ReplaySection {
+            capacity: 1_000_000,
+            alpha: 0.5,
+            eps: 1e-6,
+            min_size: 20_000,
+            tolerance_inserts: 1000,
+            snapshot_every_s: 30.0,
+            restart: RestartPolicy::Always,
+            high_capacity: 100_000,
+            high_min_size: 1_000,
+            high_samples_per_insert: 8.0,
+        }
     }
 }
 
@@ -411,6 +427,9 @@ impl RunConfig {
         }
         if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) {
             return Err("learner: lr must be positive and gamma in [0, 1)".into());
+        }
+        if self.replay.high_capacity == 0 || !(self.replay.high_samples_per_insert > 0.0) {
+            return Err("replay: high_capacity and high_samples_per_insert must be positive".into());
         }
         if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
             return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());

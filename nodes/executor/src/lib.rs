@@ -196,7 +196,7 @@ fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
         terminated: o.terminated,
         truncated: o.truncated,
         obs_len: o.obs_len,
-        _pad: [0; 2],
+        table: messages::TABLE_SKILLS, _pad: [0; 1],
         reward: o.reward,
         skill_rewards: o.skill_rewards,
         s: prev.obs,

@@ -100,6 +100,8 @@ pub struct ReplayStats {
     pub samples_per_s: f32,
     /// Fraction of the last second the rate limiter held the actors.
     pub actor_blocked: f32,
+    /// Transitions in the high-level table.
+    pub high_size: u64,
 }
 
 pub struct Aggregator {
@@ -176,7 +178,7 @@ impl Aggregator {
                 self.learner = Some(LearnerStats { updates: m.counters[0], env_steps: m.counters[1], policy_version: m.counters[2], td_loss: m.values[0], mean_q: m.values[1], updates_per_s: m.values[2], sample_age: m.values[3] });
             }
             METRIC_REPLAY => {
-                self.replay = Some(ReplayStats { inserts: m.counters[0], samples: m.counters[1], size: m.counters[2], inserts_per_s: m.values[0], samples_per_s: m.values[1], actor_blocked: m.values[2] });
+                self.replay = Some(ReplayStats { inserts: m.counters[0], samples: m.counters[1], size: m.counters[2], inserts_per_s: m.values[0], samples_per_s: m.values[1], actor_blocked: m.values[2], high_size: m.values[3] as u64 });
             }
             _ => {}
         }

@@ -124,6 +124,9 @@ pub fn view(s: &Snapshot) -> String {
     }
     if let Some(r) = &s.replay {
         let _ = writeln!(out, "  replay: {} transitions, {:.0} inserts/s, {:.0} samples/s, actors held {:.0}% of the time", r.size, r.inserts_per_s, r.samples_per_s, 100.0 * r.actor_blocked);
+        if r.high_size > 0 {
+            let _ = writeln!(out, "  replay, high-level table: {} transitions", r.high_size);
+        }
     }
     out.push('\n');
     out

@@ -20,7 +20,7 @@ pub fn to_json(m: &Metric, unix_ms: u64) -> String {
         }),
         METRIC_REPLAY => json!({
             "kind": "replay", "unix_ms": unix_ms, "pid": m.pid, "inserts": m.counters[0], "samples": m.counters[1], "size": m.counters[2],
-            "inserts_per_s": m.values[0], "samples_per_s": m.values[1], "actor_blocked": m.values[2],
+            "inserts_per_s": m.values[0], "samples_per_s": m.values[1], "actor_blocked": m.values[2], "high_size": m.values[3],
         }),
         _ => json!({
             "kind": "node", "unix_ms": unix_ms, "node": node, "pid": m.pid, "tick": m.tick,
@@ -66,7 +66,7 @@ pub fn from_json(line: &str) -> Option<(Metric, u64)> {
             node: messages::NODE_REPLAY,
             pid,
             counters: [u("inserts"), u("samples"), u("size"), 0],
-            values: [f("inserts_per_s"), f("samples_per_s"), f("actor_blocked"), 0.0],
+            values: [f("inserts_per_s"), f("samples_per_s"), f("actor_blocked"), f("high_size")],
             ..Default::default()
         },
         "node" => {
@@ -97,7 +97,7 @@ mod tests {
         let records = [
             Metric { kind: METRIC_EPISODE, order: 2, success: 1, pid: 7, steps: 31, ret: 0.75, episode: 12, tick: 900, start_unix_ms: 5, end_unix_ms: 9, counters: [1, 0, 0, 0], ..Default::default() },
             Metric { kind: METRIC_LEARNER, node: messages::NODE_LEARNER, pid: 8, counters: [100, 4000, 11, 3], values: [0.5, 0.25, 300.0, 12.0], ..Default::default() },
-            Metric { kind: METRIC_REPLAY, node: messages::NODE_REPLAY, pid: 9, counters: [4000, 3200, 4000, 0], values: [50.0, 400.0, 0.125, 0.0], ..Default::default() },
+            Metric { kind: METRIC_REPLAY, node: messages::NODE_REPLAY, pid: 9, counters: [4000, 3200, 4000, 0], values: [50.0, 400.0, 0.125, 3.0], ..Default::default() },
             Metric { kind: METRIC_NODE, node: messages::NODE_EXECUTOR, pid: 10, tick: 77, counters: [70, 1, 2, 3], tick_p50_us: 40, tick_p99_us: 90, ..Default::default() },
         ];
         for m in records {

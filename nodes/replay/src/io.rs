@@ -13,13 +13,20 @@ use crate::{snapshot_path, ReplayServer};
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let rc = &config.replay;
     let l = &config.learner;
-    let limiter = RateLimiter { samples_per_insert: l.batch as f64 / l.replay_frequency as f64, min_size: rc.min_size, tolerance: rc.tolerance_inserts as f64 * l.batch as f64 / l.replay_frequency as f64 };
-    let mut server = ReplayServer::new(ReplayConfig { capacity: rc.capacity, alpha: rc.alpha, eps: rc.eps }, limiter, config.run.seed);
-    let snap_path = snapshot_path(&config.state_dir(run));
-    if snap_path.exists() {
-        let bytes = std::fs::read(&snap_path).with_context(|| format!("reading {}", snap_path.display()))?;
-        server.restore(&bytes).with_context(|| format!("restoring {}", snap_path.display()))?;
-        eprintln!("sos-replay: restored {} transitions ({} inserts, {} samples) from {}", server.table.len(), server.table.inserts, server.table.samples, snap_path.display());
+    let per_insert = l.batch as f64 / l.replay_frequency as f64;
+    let skills = RateLimiter { samples_per_insert: per_insert, min_size: rc.min_size, tolerance: rc.tolerance_inserts as f64 * per_insert };
+    let high = RateLimiter { samples_per_insert: rc.high_samples_per_insert, min_size: rc.high_min_size, tolerance: rc.tolerance_inserts as f64 * rc.high_samples_per_insert };
+    let tables = [(ReplayConfig { capacity: rc.capacity, alpha: rc.alpha, eps: rc.eps }, skills), (ReplayConfig { capacity: rc.high_capacity, alpha: rc.alpha, eps: rc.eps }, high)];
+    let mut server = ReplayServer::new(&tables, config.run.seed);
+    let state_dir = config.state_dir(run);
+    for table in 0..server.tables.len() {
+        let path = snapshot_path(&state_dir, table);
+        if path.exists() {
+            let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+            server.restore(table, &bytes).with_context(|| format!("restoring {}", path.display()))?;
+            let t = &server.tables[table].table;
+            eprintln!("sos-replay: restored {} transitions ({} inserts, {} samples) from {}", t.len(), t.inserts, t.samples, path.display());
+        }
     }
     let bus = Bus::open(run, "replay").context("opening the bus")?;
     let transitions = bus.transition_subscriber()?;
@@ -34,7 +41,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut foreign, mut last_accepting) = (0u64, None);
     let mut last_status = Instant::now() - Duration::from_secs(1);
     let mut last_snapshot = Instant::now();
-    let mut last_stats = (Instant::now(), server.table.inserts, server.table.samples);
+    let mut last_stats = (Instant::now(), server.skills().table.inserts, server.skills().table.samples);
     let (mut held, mut polls) = (0u64, 0u64);
     // Ticks whose transitions never arrived (the executor sends one sample per tick).
     let (mut last_tick, mut missed_ticks, mut last_sender) = (None::<u64>, 0u64, 0u32);
@@ -63,6 +70,10 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 foreign += 1;
                 continue;
             }
+            if !server.knows(req.payload()) {
+                eprintln!("sos-replay: a request for table {}, which this server does not have, was dropped", req.payload().table);
+                continue;
+            }
             server.apply_updates(req.payload());
             // The newest request wins: an older one's client has given up on it.
             pending = Some(req);
@@ -72,7 +83,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 // The learner went away (restart); its successor sends a new request.
             } else if server.try_sample(req.payload(), &mut batch) {
                 let mut resp = req.loan_slice_uninit(batch.len()).map_err(|e| anyhow::anyhow!("loaning a batch: {e:?}"))?;
-                *resp.user_header_mut() = bus.header(server.table.inserts, 0);
+                *resp.user_header_mut() = bus.header(server.tables[req.payload().table as usize].table.inserts, 0);
                 let resp = resp.write_from_slice(&batch);
                 resp.send().map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
                 let _ = wake_learner.notify();
@@ -86,7 +97,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             held += 1;
         }
         if last_accepting != Some(accepting) || last_status.elapsed() >= Duration::from_millis(200) {
-            send(&status_pub, bus.header(server.table.inserts, 0), &[status(&server, accepting)])?;
+            send(&status_pub, bus.header(server.skills().table.inserts, 0), &[status(&server, accepting)])?;
             if accepting {
                 let _ = wake_executor.notify();
             }
@@ -96,38 +107,47 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if config.replay.snapshot_every_s > 0.0 && last_snapshot.elapsed().as_secs_f64() >= config.replay.snapshot_every_s {
             // Hold the actors while writing, so that no transition arrives faster than it is
             // taken in (they resume on the next status).
-            send(&status_pub, bus.header(server.table.inserts, 0), &[status(&server, false)])?;
-            write_snapshot(&server, &snap_path)?;
+            send(&status_pub, bus.header(server.skills().table.inserts, 0), &[status(&server, false)])?;
+            write_snapshots(&server, &state_dir)?;
             last_snapshot = Instant::now();
             last_accepting = None;
         }
         let (t0, i0, s0) = last_stats;
         if t0.elapsed() >= Duration::from_secs(1) {
             let dt = t0.elapsed().as_secs_f64();
-            let mut m = Metric::node_counters(NODE_REPLAY, server.table.inserts, [server.table.inserts, server.stale_updates, missed_ticks, foreign]);
+            let s = server.skills();
+            let mut m = Metric::node_counters(NODE_REPLAY, s.table.inserts, [s.table.inserts, server.stale_updates, missed_ticks, foreign + server.unknown_table]);
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
             m.kind = METRIC_REPLAY;
-            m.counters = [server.table.inserts, server.table.samples, server.table.len() as u64, server.over_inserts];
-            m.values = [((server.table.inserts - i0) as f64 / dt) as f32, ((server.table.samples - s0) as f64 / dt) as f32, held as f32 / polls.max(1) as f32, 0.0];
+            m.counters = [s.table.inserts, s.table.samples, s.table.len() as u64, s.over_inserts];
+            m.values = [((s.table.inserts - i0) as f64 / dt) as f32, ((s.table.samples - s0) as f64 / dt) as f32, held as f32 / polls.max(1) as f32, server.tables[messages::TABLE_HIGH as usize].table.len() as f32];
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
-            last_stats = (Instant::now(), server.table.inserts, server.table.samples);
+            last_stats = (Instant::now(), s.table.inserts, s.table.samples);
             (held, polls) = (0, 0);
         }
     }
     if config.replay.snapshot_every_s > 0.0 {
-        write_snapshot(&server, &snap_path)?;
+        write_snapshots(&server, &state_dir)?;
     }
     Ok(())
 }
 
 fn status(server: &ReplayServer, accepting: bool) -> ReplayStatus {
-    let t = &server.table;
+    let t = &server.skills().table;
     ReplayStatus { inserts: t.inserts, samples: t.samples, size: t.len() as u64, unix_ms: messages::unix_ms(), accepting: accepting as u8, _pad: [0; 7] }
 }
 
-fn write_snapshot(server: &ReplayServer, path: &std::path::Path) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+/// Every table that holds something, each to its own file.
+fn write_snapshots(server: &ReplayServer, state_dir: &std::path::Path) -> Result<()> {
+    for (table, slot) in server.tables.iter().enumerate() {
+        if slot.table.is_empty() {
+            continue;
+        }
+        let path = snapshot_path(state_dir, table);
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        agent::snapshot::write_atomic(&path, &server.snapshot(table)).with_context(|| format!("writing {}", path.display()))?;
     }
-    agent::snapshot::write_atomic(path, &server.snapshot()).with_context(|| format!("writing {}", path.display()))
+    Ok(())
 }

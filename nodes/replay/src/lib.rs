@@ -1,88 +1,129 @@
 //! The replay node: the prioritized experience replay server (DESIGN.md "replay").
 //!
-//! Subscribes to `transition` (executor) and inserts every one into the skills table; serves the
-//! learner's `sample` requests (request/response): each request first applies the priorities of
-//! the previous batch, then waits until the samples-per-insert rate limiter allows a batch;
-//! publishes `replay_status` so the actors stop while sampling lags behind; snapshots the table
-//! to disk every few seconds and on shutdown, and restores the newest snapshot at start.
+//! Subscribes to `transition` and inserts every one into the table it names: the skills' table
+//! (the executor's transitions) or the high-level table (the planner's decisions, for the
+//! high-level learner). Each table has its own capacity and samples-per-insert rate limiter.
+//! Serves the learner's `sample` requests (request/response) from the table a request names:
+//! each request first applies the priorities of the previous batch, then waits until that
+//! table's limiter allows a batch. Publishes `replay_status` (the skills table's, which the
+//! executor obeys) so the actors stop while sampling lags behind; snapshots every table to disk
+//! every few seconds and on shutdown, and restores the newest snapshots at start.
 
 pub mod io;
 
 use std::path::{Path, PathBuf};
 
 use agent::replay::{RateLimiter, ReplayConfig, Sampled, Table};
-use messages::{SampleRequest, SampledTransition, Transition};
+use messages::{SampleRequest, SampledTransition, Transition, TABLE_NAMES, TABLE_SKILLS};
 use sim::Rng;
 
-/// Table ids carried by requests: skills now; a high-level table joins later.
-pub const TABLE_SKILLS: u8 = 0;
-
-pub struct ReplayServer {
+/// One table and the limiter that paces it.
+pub struct Slot {
     pub table: Table<Transition>,
     pub limiter: RateLimiter,
-    rng: Rng,
-    sampled: Vec<Sampled>,
-    /// Priority updates dropped because their item had been evicted.
-    pub stale_updates: u64,
     /// Inserts that arrived while the limiter asked actors to wait (actors stop within a tick).
     pub over_inserts: u64,
 }
 
+pub struct ReplayServer {
+    /// Indexed by table id (`messages::TABLE_*`).
+    pub tables: Vec<Slot>,
+    rng: Rng,
+    sampled: Vec<Sampled>,
+    /// Priority updates dropped because their item had been evicted.
+    pub stale_updates: u64,
+    /// Transitions and requests naming a table this server does not have (dropped).
+    pub unknown_table: u64,
+}
+
 impl ReplayServer {
-    pub fn new(config: ReplayConfig, limiter: RateLimiter, seed: u64) -> Self {
-        ReplayServer { table: Table::new(config), limiter, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, over_inserts: 0 }
+    /// One table per (config, limiter), in table-id order.
+    pub fn new(tables: &[(ReplayConfig, RateLimiter)], seed: u64) -> Self {
+        let tables = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
+        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0 }
+    }
+
+    /// The skills' table, whose limiter the executor obeys.
+    pub fn skills(&self) -> &Slot {
+        &self.tables[TABLE_SKILLS as usize]
     }
 
     pub fn insert(&mut self, t: &Transition) {
-        if !self.accepting() {
-            self.over_inserts += 1;
+        let Some(slot) = self.tables.get_mut(t.table as usize) else {
+            self.unknown_table += 1;
+            return;
+        };
+        if !slot.limiter.can_insert(slot.table.inserts, slot.table.samples) {
+            slot.over_inserts += 1;
         }
-        self.table.insert(*t);
+        slot.table.insert(*t);
     }
 
-    /// Whether actors may go on (the limiter allows the next insert).
+    /// Whether actors may go on (the skills table's limiter allows the next insert).
     pub fn accepting(&self) -> bool {
-        self.limiter.can_insert(self.table.inserts, self.table.samples)
+        let s = self.skills();
+        s.limiter.can_insert(s.table.inserts, s.table.samples)
     }
 
     pub fn apply_updates(&mut self, req: &SampleRequest) {
+        let Some(slot) = self.tables.get_mut(req.table as usize) else {
+            return;
+        };
         for u in req.updates.iter().take((req.n_updates as usize).min(req.updates.len())) {
-            if !self.table.update(u.slot as usize, u.key, u.td_abs as f64) {
+            if !slot.table.update(u.slot as usize, u.key, u.td_abs as f64) {
                 self.stale_updates += 1;
             }
         }
     }
 
-    /// A batch for `req` if the limiter allows it now.
+    /// Whether a request names a table of this server (one that does not is dropped, counted).
+    pub fn knows(&mut self, req: &SampleRequest) -> bool {
+        let known = (req.table as usize) < self.tables.len();
+        if !known {
+            self.unknown_table += 1;
+        }
+        known
+    }
+
+    /// A batch for `req` if its table's limiter allows it now.
     pub fn try_sample(&mut self, req: &SampleRequest, out: &mut Vec<SampledTransition>) -> bool {
         let n = (req.batch as usize).clamp(1, messages::MAX_BATCH);
-        if self.table.is_empty() || !self.limiter.can_sample(self.table.inserts, self.table.samples, n as u64) {
+        let Some(slot) = self.tables.get_mut(req.table as usize) else {
+            return false;
+        };
+        if slot.table.is_empty() || !slot.limiter.can_sample(slot.table.inserts, slot.table.samples, n as u64) {
             return false;
         }
-        self.table.sample(n, req.beta as f64, &mut self.rng, &mut self.sampled);
+        slot.table.sample(n, req.beta as f64, &mut self.rng, &mut self.sampled);
         out.clear();
-        out.extend(self.sampled.iter().map(|s| SampledTransition { key: s.key, slot: s.slot as u32, weight: s.weight, transition: *self.table.item(s.slot) }));
+        out.extend(self.sampled.iter().map(|s| SampledTransition { key: s.key, slot: s.slot as u32, weight: s.weight, transition: *slot.table.item(s.slot) }));
         true
     }
 
-    pub fn snapshot(&self) -> Vec<u8> {
-        self.table.snapshot(|t, out| t.encode(out))
+    pub fn snapshot(&self, table: usize) -> Vec<u8> {
+        self.tables[table].table.snapshot(|t, out| t.encode(out))
     }
 
-    /// Replaces the table with a snapshot's; a damaged or foreign file is an error, never
+    /// Replaces a table with a snapshot's; a damaged or foreign file is an error, never
     /// half-loaded.
-    pub fn restore(&mut self, bytes: &[u8]) -> Result<(), agent::snapshot::SnapshotError> {
-        let t = Table::restore(bytes, Transition::decode)?;
-        if t.config.capacity != self.table.config.capacity {
-            return Err(agent::snapshot::SnapshotError::Decode(format!("snapshot capacity {} differs from replay.capacity {}", t.config.capacity, self.table.config.capacity)));
+    pub fn restore(&mut self, table: usize, bytes: &[u8]) -> Result<(), agent::snapshot::SnapshotError> {
+        let mut t = Table::restore(bytes, Transition::decode)?;
+        let slot = &mut self.tables[table];
+        if t.config.capacity != slot.table.config.capacity {
+            return Err(agent::snapshot::SnapshotError::Decode(format!("snapshot capacity {} differs from the configured {}", t.config.capacity, slot.table.config.capacity)));
         }
-        self.table = t;
+        // Snapshot bytes do not carry the table id: it is the file's.
+        for i in 0..t.len() {
+            t.item_mut(i).table = table as u8;
+        }
+        slot.table = t;
         Ok(())
     }
 }
 
-pub fn snapshot_path(state_dir: &Path) -> PathBuf {
-    state_dir.join("replay").join("skills.snapshot")
+/// `<state dir>/replay/<table>.snapshot`.
+pub fn snapshot_path(state_dir: &Path, table: usize) -> PathBuf {
+    state_dir.join("replay").join(format!("{}.snapshot", TABLE_NAMES[table]))
 }
 
 #[cfg(test)]
@@ -90,7 +131,7 @@ mod tests {
     use super::*;
 
     fn transition(i: u64) -> Transition {
-        Transition { episode: i, policy_version: 0, step: 1, action: (i % 7) as u8, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 4, _pad: [0; 2], reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [2; 256] }
+        Transition { episode: i, policy_version: 0, step: 1, action: (i % 7) as u8, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 4, table: messages::TABLE_SKILLS, _pad: [0; 1], reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [2; 256] }
     }
 
     fn request(batch: u32) -> SampleRequest {
@@ -100,7 +141,8 @@ mod tests {
     #[test]
     fn serves_batches_at_the_configured_ratio_and_restores_snapshots() {
         let limiter = RateLimiter { samples_per_insert: 8.0, min_size: 10, tolerance: 32.0 };
-        let mut r = ReplayServer::new(ReplayConfig { capacity: 100, alpha: 0.5, eps: 1e-6 }, limiter, 1);
+        let tables = [(ReplayConfig { capacity: 100, alpha: 0.5, eps: 1e-6 }, limiter)];
+        let mut r = ReplayServer::new(&tables, 1);
         let mut out = Vec::new();
         for i in 0..10 {
             assert!(!r.try_sample(&request(32), &mut out), "nothing before min_size");
@@ -112,13 +154,48 @@ mod tests {
         req.n_updates = 1;
         req.updates[0] = messages::PriorityUpdate { key: out[0].key, slot: out[0].slot, td_abs: 5.0 };
         r.apply_updates(&req);
-        let bytes = r.snapshot();
-        let mut back = ReplayServer::new(ReplayConfig { capacity: 100, alpha: 0.5, eps: 1e-6 }, limiter, 2);
-        back.restore(&bytes).unwrap();
-        assert_eq!((back.table.len(), back.table.inserts, back.table.samples), (10, 10, 32));
+        let bytes = r.snapshot(0);
+        let mut back = ReplayServer::new(&tables, 2);
+        back.restore(0, &bytes).unwrap();
+        let (t, b) = (&r.skills().table, &back.skills().table);
+        assert_eq!((b.len(), b.inserts, b.samples), (10, 10, 32));
         let slot = out[0].slot as usize;
-        assert_eq!(back.table.priority(slot), r.table.priority(slot));
-        assert_eq!(back.table.item(slot).episode, r.table.item(slot).episode);
-        assert!(back.restore(&bytes[..bytes.len() / 2]).is_err(), "a truncated snapshot is refused");
+        assert_eq!(b.priority(slot), t.priority(slot));
+        assert_eq!(b.item(slot).episode, t.item(slot).episode);
+        assert!(back.restore(0, &bytes[..bytes.len() / 2]).is_err(), "a truncated snapshot is refused");
+    }
+
+    #[test]
+    fn each_table_takes_its_own_transitions_and_keeps_its_own_pace() {
+        let config = ReplayConfig { capacity: 100, alpha: 0.5, eps: 1e-6 };
+        let skills = RateLimiter { samples_per_insert: 8.0, min_size: 10, tolerance: 32.0 };
+        let high = RateLimiter { samples_per_insert: 1.0, min_size: 2, tolerance: 4.0 };
+        let mut r = ReplayServer::new(&[(config, skills), (config, high)], 1);
+        for i in 0..10 {
+            r.insert(&transition(i));
+        }
+        for i in 100..103 {
+            let mut t = transition(i);
+            t.table = messages::TABLE_HIGH;
+            r.insert(&t);
+        }
+        let mut bad = transition(999);
+        bad.table = 7;
+        r.insert(&bad);
+        assert_eq!((r.tables[0].table.len(), r.tables[1].table.len(), r.unknown_table), (10, 3, 1));
+        let mut out = Vec::new();
+        let mut req = request(4);
+        req.table = messages::TABLE_HIGH;
+        assert!(r.try_sample(&req, &mut out));
+        assert!(out.iter().all(|s| s.transition.episode >= 100), "a high-level batch holds only high-level transitions");
+        assert_eq!((r.tables[0].table.samples, r.tables[1].table.samples), (0, 4));
+        assert!(!r.try_sample(&req, &mut out), "the high table's limiter: 4 samples for 3 inserts past min_size 2 is its limit");
+        assert!(r.try_sample(&request(32), &mut out), "the skills table is paced on its own");
+        req.table = 9;
+        assert!(!r.knows(&req) && r.unknown_table == 2);
+        let bytes = r.snapshot(1);
+        let mut back = ReplayServer::new(&[(config, skills), (config, high)], 2);
+        back.restore(1, &bytes).unwrap();
+        assert!(back.tables[1].table.len() == 3 && back.tables[1].table.item(0).table == messages::TABLE_HIGH);
     }
 }

@@ -50,6 +50,30 @@ fn killed_nodes_restart_and_episodes_keep_completing() {
 }
 
 #[test]
+fn a_sigterm_followed_at_once_by_sigcont_still_stops_the_run() {
+    // GNU timeout sends exactly this; iceoryx2 alone keeps only the last signal it saw.
+    let mut run = Run::start("sigcont", SWAP_DEMO);
+    let s = run.snapshot().unwrap();
+    let pids: Vec<u64> = s["nodes"].as_array().unwrap().iter().map(|n| n["pid"].as_u64().unwrap()).collect();
+    let launcher = run.launcher.id().to_string();
+    Command::new("sh").args(["-c", &format!("kill -TERM {launcher}; kill -CONT {launcher}")]).status().unwrap();
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = run.launcher.try_wait().unwrap() {
+            break status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(20), "the launcher ignored SIGTERM + SIGCONT\n{}", run.log());
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "launcher exit {status}\n{}", run.log());
+    for pid in pids {
+        assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
+    }
+    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
+    let _ = std::fs::remove_dir_all(&run.dir);
+}
+
+#[test]
 fn monitor_attaches_and_detaches_without_touching_the_run() {
     let run = Run::start("monitor", SWAP_DEMO);
     let a = run.snapshot().unwrap();

@@ -11,6 +11,7 @@
 //! Isolation: each run gets its own iceoryx2 domain (config prefix `sos_<run>_`), so runs and
 //! tests never see each other.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::config::Config;
@@ -329,6 +330,11 @@ impl Bus {
         let config = domain_config(run)?;
         let name = NodeName::new(node_name).map_err(ipc("node name"))?;
         let node = NodeBuilder::new().name(&name).config(&config).create::<Ipc>().map_err(ipc("node"))?;
+        // iceoryx2 installs its signal capture on first use: let it, then chain ours after it.
+        if node.wait(Duration::ZERO).is_err() {
+            termination_flag().store(true, Ordering::Relaxed);
+        }
+        let _ = termination_flag();
         // Dead nodes of an earlier process (kill -9) leave resources behind: clean them now.
         let _ = node.try_cleanup_dead_nodes();
         Ok(Bus { node, run: run.to_string(), run_id: run_id(run) })
@@ -467,10 +473,39 @@ impl Bus {
         TickHeader { tick, run_id: self.run_id, policy_version, sender_pid: std::process::id(), _pad: 0 }
     }
 
-    /// False once SIGTERM or SIGINT arrived (the node's shutdown path).
+    /// False once SIGTERM or SIGINT arrived (the node's shutdown path), and from then on.
     pub fn alive(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_ok()
+        self.wait(Duration::ZERO)
     }
+
+    /// Sleeps up to `d` (less when a signal comes); false once SIGTERM or SIGINT arrived.
+    pub fn wait(&self, d: Duration) -> bool {
+        let flag = termination_flag();
+        if flag.load(Ordering::Relaxed) {
+            return false;
+        }
+        if self.node.wait(d).is_err() {
+            flag.store(true, Ordering::Relaxed);
+        }
+        !flag.load(Ordering::Relaxed)
+    }
+}
+
+/// Set for good by SIGINT or SIGTERM. iceoryx2 keeps only the *last* signal and clears it when
+/// read, so a SIGCONT right after a SIGTERM (GNU `timeout` sends exactly that) would erase the
+/// request to stop; this flag cannot be overwritten.
+fn termination_flag() -> &'static std::sync::Arc<AtomicBool> {
+    static FLAG: std::sync::OnceLock<std::sync::Arc<AtomicBool>> = std::sync::OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = std::sync::Arc::new(AtomicBool::new(false));
+        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            // Chains to the handler installed before (iceoryx2's), which keeps working.
+            if let Err(e) = signal_hook::flag::register(signal, flag.clone()) {
+                eprintln!("warning: cannot watch signal {signal}: {e}");
+            }
+        }
+        flag
+    })
 }
 
 /// Sends `items` as one sample with `header`. Returns how many subscribers got it.

@@ -49,7 +49,7 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
             }
         }
         // Returns early on SIGINT / SIGTERM: detach cleanly.
-        if bus.node.wait(POLL).is_err() {
+        if !bus.wait(POLL) {
             return Ok(());
         }
     }

@@ -42,12 +42,30 @@ impl Adam {
         let inv_bc2 = 1.0 / bc2_sqrt;
         for (((p, g), m), v) in params.iter_mut().zip(grads).zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
             for (((p, &g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
-                let g = g * scale;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
+                let g = flush(g * scale, TINY_GRAD);
+                *m = flush(b1 * *m + (1.0 - b1) * g, TINY_MOMENT);
+                *v = flush(b2 * *v + (1.0 - b2) * g * g, TINY_MOMENT);
                 *p -= step * *m / (v.sqrt() * inv_bc2 + eps);
             }
         }
+    }
+}
+
+/// Moments below this are 0. A parameter whose gradient stays 0 (a cell–object pair that never
+/// occurs) has its second moment decay by β2 per step into the subnormal floats after ~64 000
+/// updates, where x86 arithmetic is ~100× slower: the learner's updates per second halved in a
+/// training run. At 1e-30, √v is 1e-15 against ε = 1e-8, so the update changes by ~1e-7 of
+/// itself at most.
+const TINY_MOMENT: f32 = 1e-30;
+/// Gradients below this are 0 (their square would be subnormal).
+const TINY_GRAD: f32 = 1e-15;
+
+#[inline(always)]
+fn flush(x: f32, tiny: f32) -> f32 {
+    if x.abs() < tiny {
+        0.0
+    } else {
+        x
     }
 }
 
@@ -78,6 +96,22 @@ mod tests {
         let v0 = (0.999 * 0.00025 + 0.00001) / (1.0 - 0.998001);
         let expect0 = 0.9 - 0.1 * m0 / (f64::sqrt(v0) + 1e-8);
         assert!((p[0][0] as f64 - expect0).abs() < 1e-5, "{} vs {expect0}", p[0][0]);
+    }
+
+    #[test]
+    fn moments_of_a_parameter_without_gradient_reach_zero_not_subnormal_floats() {
+        let mut adam = Adam::new(AdamConfig::default(), &[1]);
+        let mut p = vec![vec![0.5f32]];
+        adam.step(&mut p, &[vec![1.0]], 1.0);
+        let moved = p[0][0];
+        // v decays by 0.999 a step: it would cross into the subnormals after ~70 000 steps.
+        for step in 0..100_000 {
+            adam.step(&mut p, &[vec![0.0]], 1.0);
+            let (m, v) = (adam.m[0][0], adam.v[0][0]);
+            assert!(!m.is_subnormal() && !v.is_subnormal(), "step {step}: m {m:e}, v {v:e}");
+        }
+        assert_eq!((adam.m[0][0], adam.v[0][0]), (0.0, 0.0));
+        assert!(p[0][0] < moved, "the momentum went on moving the parameter before it vanished");
     }
 
     #[test]

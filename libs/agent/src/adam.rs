@@ -41,12 +41,7 @@ impl Adam {
         let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
         let inv_bc2 = 1.0 / bc2_sqrt;
         for (((p, g), m), v) in params.iter_mut().zip(grads).zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
-            for (((p, &g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
-                let g = flush(g * scale, TINY_GRAD);
-                *m = flush(b1 * *m + (1.0 - b1) * g, TINY_MOMENT);
-                *v = flush(b2 * *v + (1.0 - b2) * g * g, TINY_MOMENT);
-                *p -= step * *m / (v.sqrt() * inv_bc2 + eps);
-            }
+            adam_update(p, g, m, v, [scale, b1, b2, step, inv_bc2, eps]);
         }
     }
 }
@@ -60,6 +55,20 @@ const TINY_MOMENT: f32 = 1e-30;
 /// Gradients below this are 0 (their square would be subnormal).
 const TINY_GRAD: f32 = 1e-15;
 
+/// One parameter's step, compiled for AVX2 + FMA and AVX-512 too (chosen at run time; the
+/// dispatch is multiversion's generated unsafe code). `k` = [scale, β1, β2, step, 1/√bc2, ε].
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+fn adam_update(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 6]) {
+    let [scale, b1, b2, step, inv_bc2, eps] = k;
+    for (((p, &g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let g = flush(g * scale, TINY_GRAD);
+        *m = flush(b1 * *m + (1.0 - b1) * g, TINY_MOMENT);
+        *v = flush(b2 * *v + (1.0 - b2) * g * g, TINY_MOMENT);
+        *p -= step * *m / (v.sqrt() * inv_bc2 + eps);
+    }
+}
+
 #[inline(always)]
 fn flush(x: f32, tiny: f32) -> f32 {
     if x.abs() < tiny {
@@ -67,6 +76,22 @@ fn flush(x: f32, tiny: f32) -> f32 {
     } else {
         x
     }
+}
+
+/// Σ x² in f64, over eight independent lanes so that it vectorises (one running sum is a chain
+/// of dependent additions: ~0.4 ms for the paper network's 292k gradients).
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+pub fn sum_squares(x: &[f32]) -> f64 {
+    let mut lanes = [0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += (v as f64) * (v as f64);
+        }
+    }
+    lanes.iter().sum::<f64>() + rest.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>()
 }
 
 /// The factor that clips a gradient of this L2 norm to `max_norm` (PyTorch's clip_grad_norm_).
@@ -112,6 +137,13 @@ mod tests {
         }
         assert_eq!((adam.m[0][0], adam.v[0][0]), (0.0, 0.0));
         assert!(p[0][0] < moved, "the momentum went on moving the parameter before it vanished");
+    }
+
+    #[test]
+    fn sum_of_squares_matches_the_plain_sum() {
+        let x: Vec<f32> = (0..1003).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.01).collect();
+        let plain: f64 = x.iter().map(|&v| (v as f64) * (v as f64)).sum();
+        assert!((sum_squares(&x) - plain).abs() < 1e-9 * plain);
     }
 
     #[test]

@@ -219,7 +219,7 @@ impl Learner {
                 Some(t) => t.flatten_all()?.to_vec1::<f32>()?,
                 None => vec![0.0; h.len()],
             };
-            sq += gv.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>();
+            sq += crate::adam::sum_squares(&gv);
             flat_grads.push(gv);
         }
         stats.grad_norm = sq.sqrt();

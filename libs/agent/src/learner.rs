@@ -173,12 +173,16 @@ impl Learner {
             self.rows_t.push(&spec, obs, rest);
         }
         let online = self.online();
-        // One set of online projections serves s (with gradients) and s' (detached).
-        let proj = online.projections()?;
+        let detached = online.detach();
+        // One set of online projections serves s and s'. The first layer's cell part stays out
+        // of autograd: backpropagation stops at the gathered sums, and the gradients of
+        // `l1.cells` and `embed` are formed from theirs by hand (`first_layer_grads`).
+        let proj = detached.projections()?;
         let (cells, extra) = self.rows_s.tensors(&spec)?;
-        let q_s = online.forward_with(&proj, &cells, &extra)?;
+        let gathered = Var::from_tensor(&detached.gather(&proj, &cells, self.rows_s.n)?)?;
+        let q_s = online.forward_gathered(gathered.as_tensor(), &extra)?;
         let q_s_host: Vec<f32> = q_s.flatten_all()?.to_vec1()?;
-        let q_n = q_rows_with(&online.detach(), &proj.detach(), &self.rows_n)?;
+        let q_n = q_rows_with(&detached, &proj, &self.rows_n)?;
         if self.target_proj.is_none() {
             self.target_proj = Some(self.target.projections()?);
         }
@@ -212,12 +216,24 @@ impl Learner {
         }
         let g = Tensor::from_slice(&g, (n_rows, NUM_ACTIONS), &Device::Cpu)?;
         let grads = (q_s * g)?.sum_all()?.backward()?;
+        let (i_embed, i_cells) = (name_index("embed"), name_index("l1.cells"));
+        let (mut d_embed, mut d_cells) = (vec![0f32; self.host[i_embed].len()], vec![0f32; self.host[i_cells].len()]);
+        if let Some(d_gathered) = grads.get(gathered.as_tensor()) {
+            let d_gathered = d_gathered.flatten_all()?.to_vec1::<f32>()?;
+            let rows_p = spec.cells * crate::spec::NUM_OBJECTS;
+            let mut d_proj = vec![0f32; rows_p * spec.hidden];
+            net::scatter_sum(&d_gathered, &self.rows_s.cells, rows_p, spec.hidden, spec.cells, &mut d_proj);
+            net::first_layer_grads(&d_proj, &self.host[i_embed], &self.host[i_cells], spec.cells, spec.embed, spec.hidden, &mut d_cells, &mut d_embed);
+        }
+        let mut manual = [(i_embed, Some(d_embed)), (i_cells, Some(d_cells))];
         let mut flat_grads = Vec::with_capacity(self.vars.len());
         let mut sq = 0f64;
-        for (v, h) in self.vars.iter().zip(&self.host) {
-            let gv = match grads.get(v.as_tensor()) {
-                Some(t) => t.flatten_all()?.to_vec1::<f32>()?,
-                None => vec![0.0; h.len()],
+        for (i, (v, h)) in self.vars.iter().zip(&self.host).enumerate() {
+            let by_hand = manual.iter_mut().find(|(j, _)| *j == i).and_then(|(_, g)| g.take());
+            let gv = match (by_hand, grads.get(v.as_tensor())) {
+                (Some(g), _) => g,
+                (None, Some(t)) => t.flatten_all()?.to_vec1::<f32>()?,
+                (None, None) => vec![0.0; h.len()],
             };
             sq += crate::adam::sum_squares(&gv);
             flat_grads.push(gv);
@@ -293,6 +309,10 @@ impl Learner {
         }
         Ok(None)
     }
+}
+
+fn name_index(name: &str) -> usize {
+    NAMES.iter().position(|n| *n == name).expect("parameter name")
 }
 
 pub const CHECKPOINT_FORMAT: u32 = 1;

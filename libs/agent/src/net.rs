@@ -110,10 +110,16 @@ impl Params {
     /// [`Params::forward`] with the first layer's projections already computed (they depend on
     /// the weights only, so one set serves every batch until the weights change).
     pub fn forward_with(&self, proj: &Tensor, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
-        let s = &self.spec;
-        let rows = extra.dim(0)?;
-        let cells = cells.reshape((rows, s.cells))?;
-        let gathered = proj.apply_op2(&cells, GatherSum)?;
+        self.forward_gathered(&self.gather(proj, cells, extra.dim(0)?)?, extra)
+    }
+
+    /// The first layer's cell part for `rows` rows: Σ_p P[idx[b, p]], [rows, hidden].
+    pub fn gather(&self, proj: &Tensor, cells: &Tensor, rows: usize) -> Result<Tensor> {
+        Ok(proj.apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?)
+    }
+
+    /// The network from the gathered cell sums on.
+    pub fn forward_gathered(&self, gathered: &Tensor, extra: &Tensor) -> Result<Tensor> {
         let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
         let h2 = h1.matmul(self.get("l2.w"))?.broadcast_add(self.get("l2.b"))?.relu()?;
         let value = h2.matmul(self.get("value.w"))?.broadcast_add(self.get("value.b"))?;
@@ -286,12 +292,47 @@ fn gather_sum(table: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize,
 /// grad_table[idx[b, p]] += grad[b]: the gather's backward.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-fn scatter_sum(grad: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, gt: &mut [f32]) {
+pub(crate) fn scatter_sum(grad: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, gt: &mut [f32]) {
     for (i, gi) in grad.chunks_exact(h).enumerate() {
         for &r in &idx[i * cells..(i + 1) * cells] {
             let r = (r as usize).min(rows_t - 1);
             for (acc, &v) in gt[r * h..(r + 1) * h].iter_mut().zip(gi) {
                 *acc += v;
+            }
+        }
+    }
+}
+
+/// The gradients of `l1.cells` (W1, [cells, embed, hidden]) and `embed` (E, [objects, embed])
+/// from the gradient of the projections dP ([cells × objects, hidden]), by hand: with
+/// P[p, o] = Σ_k E[o, k]·W1[p, k], dW1[p, k] = Σ_o E[o, k]·dP[p, o] and
+/// dE[o, k] = Σ_p ⟨dP[p, o], W1[p, k]⟩. Pairs (p, o) that no row of the batch holds have
+/// dP = 0 and are skipped.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn first_layer_grads(d_proj: &[f32], e: &[f32], w1: &[f32], cells: usize, embed: usize, h: usize, d_w1: &mut [f32], d_e: &mut [f32]) {
+    for p in 0..cells {
+        for o in 0..NUM_OBJECTS {
+            let dp = &d_proj[(p * NUM_OBJECTS + o) * h..(p * NUM_OBJECTS + o + 1) * h];
+            if dp.iter().all(|&x| x == 0.0) {
+                continue;
+            }
+            for k in 0..embed {
+                let at = (p * embed + k) * h;
+                let e_ok = e[o * embed + k];
+                for (dw, &d) in d_w1[at..at + h].iter_mut().zip(dp) {
+                    *dw += e_ok * d;
+                }
+                // Sixteen independent lanes: one running sum would not vectorise.
+                let mut lanes = [0f32; 16];
+                let (w_chunks, d_chunks) = (w1[at..at + h].chunks_exact(16), dp.chunks_exact(16));
+                let tail: f32 = w_chunks.remainder().iter().zip(d_chunks.remainder()).map(|(&w, &d)| w * d).sum();
+                for (wc, dc) in w_chunks.zip(d_chunks) {
+                    for ((l, &w), &d) in lanes.iter_mut().zip(wc).zip(dc) {
+                        *l += w * d;
+                    }
+                }
+                d_e[o * embed + k] += lanes.iter().sum::<f32>() + tail;
             }
         }
     }

@@ -331,10 +331,11 @@ impl Bus {
         let name = NodeName::new(node_name).map_err(ipc("node name"))?;
         let node = NodeBuilder::new().name(&name).config(&config).create::<Ipc>().map_err(ipc("node"))?;
         // iceoryx2 installs its signal capture on first use: let it, then chain ours after it.
-        if node.wait(Duration::ZERO).is_err() {
-            termination_flag().store(true, Ordering::Relaxed);
+        let interrupted = node.wait(Duration::ZERO).is_err();
+        let flag = termination_flag();
+        if interrupted {
+            flag.store(true, Ordering::Relaxed);
         }
-        let _ = termination_flag();
         // Dead nodes of an earlier process (kill -9) leave resources behind: clean them now.
         let _ = node.try_cleanup_dead_nodes();
         Ok(Bus { node, run: run.to_string(), run_id: run_id(run) })

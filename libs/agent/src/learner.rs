@@ -225,15 +225,18 @@ impl Learner {
             net::scatter_sum(&d_gathered, &self.rows_s.cells, rows_p, spec.hidden, spec.cells, &mut d_proj);
             net::first_layer_grads(&d_proj, &self.host[i_embed], &self.host[i_cells], spec.cells, spec.embed, spec.hidden, &mut d_cells, &mut d_embed);
         }
-        let mut manual = [(i_embed, Some(d_embed)), (i_cells, Some(d_cells))];
         let mut flat_grads = Vec::with_capacity(self.vars.len());
         let mut sq = 0f64;
         for (i, (v, h)) in self.vars.iter().zip(&self.host).enumerate() {
-            let by_hand = manual.iter_mut().find(|(j, _)| *j == i).and_then(|(_, g)| g.take());
-            let gv = match (by_hand, grads.get(v.as_tensor())) {
-                (Some(g), _) => g,
-                (None, Some(t)) => t.flatten_all()?.to_vec1::<f32>()?,
-                (None, None) => vec![0.0; h.len()],
+            let gv = if i == i_embed {
+                std::mem::take(&mut d_embed)
+            } else if i == i_cells {
+                std::mem::take(&mut d_cells)
+            } else {
+                match grads.get(v.as_tensor()) {
+                    Some(t) => t.flatten_all()?.to_vec1::<f32>()?,
+                    None => vec![0.0; h.len()],
+                }
             };
             sq += crate::adam::sum_squares(&gv);
             flat_grads.push(gv);
@@ -251,11 +254,6 @@ impl Learner {
         self.target = deep_copy(&self.online())?;
         self.target_proj = None;
         Ok(())
-    }
-
-    /// The target network ψ̄.
-    pub fn target(&self) -> &Params {
-        &self.target
     }
 
     /// Writes a complete checkpoint (online and target weights, Adam's moments and step, the

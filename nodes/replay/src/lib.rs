@@ -25,6 +25,13 @@ pub struct Slot {
     pub over_inserts: u64,
 }
 
+impl Slot {
+    /// Whether the limiter allows the next insert.
+    pub fn accepting(&self) -> bool {
+        self.limiter.can_insert(self.table.inserts, self.table.samples)
+    }
+}
+
 pub struct ReplayServer {
     /// Indexed by table id (`messages::TABLE_*`).
     pub tables: Vec<Slot>,
@@ -53,7 +60,7 @@ impl ReplayServer {
             self.unknown_table += 1;
             return;
         };
-        if !slot.limiter.can_insert(slot.table.inserts, slot.table.samples) {
+        if !slot.accepting() {
             slot.over_inserts += 1;
         }
         slot.table.insert(*t);
@@ -61,8 +68,7 @@ impl ReplayServer {
 
     /// Whether actors may go on (the skills table's limiter allows the next insert).
     pub fn accepting(&self) -> bool {
-        let s = self.skills();
-        s.limiter.can_insert(s.table.inserts, s.table.samples)
+        self.skills().accepting()
     }
 
     pub fn apply_updates(&mut self, req: &SampleRequest) {

@@ -32,19 +32,32 @@ impl Adam {
 
     /// One step on every parameter: `grads` scaled by `scale` (gradient-norm clipping).
     pub fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], scale: f32) {
+        let k = self.begin_step(scale);
+        for (i, (p, g)) in params.iter_mut().zip(grads).enumerate() {
+            self.update(i, p, g, k);
+        }
+    }
+
+    /// Starts a step: counts it and returns its constants for [`Adam::update`], which then
+    /// runs once per parameter (the learner updates each in place, in its tensor's storage).
+    pub fn begin_step(&mut self, scale: f32) -> StepConstants {
         self.t += 1;
         let c = self.config;
         let bc1 = 1.0 - c.beta1.powi(self.t as i32);
         let bc2 = 1.0 - c.beta2.powi(self.t as i32);
-        let step = (c.lr / bc1) as f32;
-        let bc2_sqrt = bc2.sqrt() as f32;
-        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
-        let inv_bc2 = 1.0 / bc2_sqrt;
-        for (((p, g), m), v) in params.iter_mut().zip(grads).zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
-            adam_update(p, g, m, v, [scale, b1, b2, step, inv_bc2, eps]);
-        }
+        StepConstants([scale, c.beta1 as f32, c.beta2 as f32, (c.lr / bc1) as f32, 1.0 / bc2.sqrt() as f32, c.eps as f32])
+    }
+
+    /// Parameter `i`'s part of the step begun by [`Adam::begin_step`].
+    pub fn update(&mut self, i: usize, p: &mut [f32], g: &[f32], k: StepConstants) {
+        assert!(p.len() == g.len() && p.len() == self.m[i].len(), "parameter {i}: {} values, {} gradients, {} moments", p.len(), g.len(), self.m[i].len());
+        adam_update(p, g, &mut self.m[i], &mut self.v[i], k.0);
     }
 }
+
+/// [scale, β1, β2, lr / bc1, 1/√bc2, ε] of one step.
+#[derive(Clone, Copy, Debug)]
+pub struct StepConstants([f32; 6]);
 
 /// Moments below this are 0. A parameter whose gradient stays 0 (a cell–object pair that never
 /// occurs) has its second moment decay by β2 per step into the subnormal floats after ~64 000

@@ -1,20 +1,24 @@
 //! One double-DQN update with PER importance weights and the SOS relabelling, and the
 //! learner's checkpoints.
 //!
-//! Per update: ψ(s, ·, c) with gradients; ψ(s', ·, c) on a detached view of the same weights
-//! (the double-DQN argmax); the target network ψ̄ on s' and on the rows that hand over to the
-//! rest of their chain, in one forward. The Huber loss, its PER weights and its derivative are
-//! host arithmetic; the graph backpropagates sum(ψ(s, ·, c) ⊙ G), G holding each row's
-//! derivative at its action — identical gradients to the weighted Huber loss, two graph ops.
+//! Per update: ψ(s, ·, c), keeping its activations; ψ(s', ·, c) with the same weights (the
+//! double-DQN argmax); the target network ψ̄ on s' and on the rows that hand over to the rest
+//! of their chain, in one forward. The Huber loss, its PER weights and its derivative G are host
+//! arithmetic, and the backward pass of sum(ψ(s, ·, c) ⊙ G) is written out by hand
+//! ([`Params::backward_host`], `net::first_layer_grads`): the matrix products are candle's,
+//! the rest is a few host loops where candle's autograd ran ~40 small tensor ops. The golden
+//! test checks every gradient against PyTorch's autograd, and a unit test against candle's.
+//! Adam then steps each parameter inside its tensor's storage.
 
+use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{CpuStorage, Device, InplaceOp1, Layout, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
-use crate::adam::{clip_scale, Adam, AdamConfig};
-use crate::net::{self, params_of, q_rows_with, Params, Rows, NAMES};
+use crate::adam::{clip_scale, Adam, AdamConfig, StepConstants};
+use crate::net::{self, params_of, Params, Rows, EMBED, L1_CELLS, L1_EXTRA, NAMES};
 use crate::relabel::{base, double_dqn_target, handover_reward, huber, huber_grad, Base, RewardForm};
 use crate::spec::{Chain, Spec, NUM_ACTIONS};
 use crate::{AgentError, Result};
@@ -66,23 +70,29 @@ pub struct UpdateStats {
 pub struct Learner {
     pub spec: Spec,
     pub config: LearnerConfig,
+    /// The online network. Adam updates these in place, in their tensors' storage.
     vars: Vec<Var>,
-    host: Vec<Vec<f32>>,
-    shapes: Vec<Vec<usize>>,
     target: Params,
     /// The target network's first-layer projections: computed once per target sync.
-    target_proj: Option<Tensor>,
+    target_proj: Option<Vec<f32>>,
+    /// The online network's, for the pairs (`want`) a batch holds.
+    proj: Vec<f32>,
+    want: Vec<bool>,
     pub adam: Adam,
     pub updates: u64,
     rows_s: Rows,
     rows_n: Rows,
     rows_t: Rows,
+    /// The gradients of the last backward pass (NAMES order), and Σ d(l1.cells)², formed with it.
+    grads: Vec<Vec<f32>>,
+    cells_sq: f64,
 }
 
 struct Row {
     item: usize,
     base: Base,
 }
+
 
 impl Learner {
     pub fn new(spec: Spec, config: LearnerConfig, seed: u64) -> Result<Learner> {
@@ -91,19 +101,16 @@ impl Learner {
 
     fn from_params(online: Params, target: Option<Params>, config: LearnerConfig, adam: Option<Adam>, updates: u64) -> Result<Learner> {
         let spec = online.spec;
-        let shapes: Vec<Vec<usize>> = net::shapes(&spec).to_vec();
-        let host: Vec<Vec<f32>> = online.tensors.iter().map(|t| t.flatten_all().and_then(|t| t.to_vec1::<f32>())).collect::<candle_core::Result<_>>()?;
-        let sizes: Vec<usize> = host.iter().map(|h| h.len()).collect();
+        let sizes: Vec<usize> = net::shapes(&spec).iter().map(|s| s.iter().product()).collect();
         let target = match target {
             Some(t) => t,
             None => deep_copy(&online)?,
         };
+        let rows_p = spec.cells * crate::spec::NUM_OBJECTS;
         Ok(Learner {
             spec,
             config,
             vars: net::vars(&online)?,
-            host,
-            shapes,
             target,
             target_proj: None,
             adam: adam.unwrap_or_else(|| Adam::new(config.adam, &sizes)),
@@ -111,6 +118,10 @@ impl Learner {
             rows_s: Rows::default(),
             rows_n: Rows::default(),
             rows_t: Rows::default(),
+            grads: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+            cells_sq: 0.0,
+            proj: vec![0.0; rows_p * spec.hidden],
+            want: vec![false; rows_p],
         })
     }
 
@@ -121,17 +132,22 @@ impl Learner {
 
     /// The online weights as one flat vector (what the weights message carries).
     pub fn flat_weights(&self) -> Vec<f32> {
-        self.host.concat()
+        let mut flat = Vec::with_capacity(net::param_count(&self.spec));
+        for v in &self.vars {
+            net::with_values(v, |x| flat.extend_from_slice(x)).expect("the online weights are f32 CPU tensors");
+        }
+        flat
     }
 
     /// One update on `items`. Each item trains on `chains` when given (relabelling every
     /// configured chain, like hindsight relabelling), else on the chain it was collected under.
+    /// Adam steps each parameter in place, in its tensor's storage.
     pub fn update(&mut self, items: &[Item], chains: &[Chain]) -> Result<UpdateStats> {
-        let (stats, flat_grads) = self.gradients(items, chains)?;
-        let scale = clip_scale(stats.grad_norm, self.config.grad_clip);
-        self.adam.step(&mut self.host, &flat_grads, scale);
-        for ((v, h), shape) in self.vars.iter().zip(&self.host).zip(&self.shapes) {
-            v.set(&Tensor::from_slice(h, shape.as_slice(), &Device::Cpu)?)?;
+        let mut stats = self.backward(items, chains)?;
+        stats.grad_norm = self.grad_norm();
+        let k = self.adam.begin_step(clip_scale(stats.grad_norm, self.config.grad_clip));
+        for (i, (var, g)) in self.vars.iter().zip(&self.grads).enumerate() {
+            var.inplace_op1(&AdamInPlace { adam: RefCell::new(&mut self.adam), i, g, k })?;
         }
         self.updates += 1;
         if self.config.target_update > 0 && self.updates % self.config.target_update == 0 {
@@ -143,13 +159,33 @@ impl Learner {
     /// The loss statistics and the gradient of every parameter (NAMES order, flat) for one
     /// batch, without changing anything.
     pub fn gradients(&mut self, items: &[Item], chains: &[Chain]) -> Result<(UpdateStats, Vec<Vec<f32>>)> {
+        let mut stats = self.backward(items, chains)?;
+        stats.grad_norm = self.grad_norm();
+        Ok((stats, self.grads.clone()))
+    }
+
+    /// The L2 norm of the last backward pass's gradients (that of `l1.cells` was summed as it
+    /// was formed).
+    fn grad_norm(&self) -> f64 {
+        self.grads.iter().enumerate().map(|(i, g)| if i == L1_CELLS { self.cells_sq } else { crate::adam::sum_squares(g) }).sum::<f64>().sqrt()
+    }
+
+    /// The forward and backward pass of one batch, by hand (the golden test checks every
+    /// gradient against PyTorch's autograd): the statistics (all but the gradient norm), and
+    /// the gradients in `grads`.
+    fn backward(&mut self, items: &[Item], chains: &[Chain]) -> Result<UpdateStats> {
         let spec = self.spec;
+        let (c, h) = (spec.cells, spec.hidden);
+        let rows_p = c * crate::spec::NUM_OBJECTS;
         let (form, rho, gamma) = (self.config.form, self.config.rho, self.config.gamma);
         self.rows_s.clear();
         self.rows_n.clear();
         self.rows_t.clear();
+        // The rows of one item share their cells, whatever the chain: its gathers (idx_s and
+        // idx_n, one row of indices per item) are computed once for all of them.
         let mut rows = Vec::new();
-        let mut handover_obs = Vec::new();
+        let mut handovers = Vec::new();
+        let (mut idx_s, mut idx_n) = (Vec::with_capacity(items.len() * c), Vec::with_capacity(items.len() * c));
         for (i, it) in items.iter().enumerate() {
             let own = [it.chain];
             for chain in if chains.is_empty() { &own[..] } else { chains } {
@@ -157,38 +193,61 @@ impl Learner {
                 self.rows_s.push(&spec, it.s, chain);
                 self.rows_n.push(&spec, it.s_next, chain);
                 if let Base::Handover { rest } = b {
-                    handover_obs.push((if form == RewardForm::Paper { it.s } else { it.s_next }, rest));
+                    handovers.push((i, rest));
                 }
                 rows.push(Row { item: i, base: b });
             }
+            idx_s.extend_from_slice(&self.rows_s.cells[self.rows_s.cells.len() - c..]);
+            idx_n.extend_from_slice(&self.rows_n.cells[self.rows_n.cells.len() - c..]);
         }
         if rows.is_empty() {
             return Err(AgentError::Invalid("an update needs at least one item".into()));
         }
-        // ψ̄ on s' for every row, then on the hand-over rows.
-        self.rows_t.cells.extend_from_slice(&self.rows_n.cells);
+        let n_rows = rows.len();
+        let group: Vec<usize> = rows.iter().map(|r| r.item).collect();
+        // ψ̄ on s' for every row, then on the hand-over rows (s' or, in the paper's form, s).
         self.rows_t.extra.extend_from_slice(&self.rows_n.extra);
         self.rows_t.n = self.rows_n.n;
-        for (obs, rest) in &handover_obs {
-            self.rows_t.push(&spec, obs, rest);
+        let (mut idx_t, mut group_t) = (idx_n.clone(), group.clone());
+        let mut s_group: Vec<Option<usize>> = vec![None; items.len()];
+        for &(i, rest) in &handovers {
+            let it = &items[i];
+            self.rows_t.push(&spec, if form == RewardForm::Paper { it.s } else { it.s_next }, &rest);
+            group_t.push(if form == RewardForm::Paper {
+                *s_group[i].get_or_insert_with(|| {
+                    idx_t.extend_from_slice(&idx_s[i * c..(i + 1) * c]);
+                    idx_t.len() / c - 1
+                })
+            } else {
+                i
+            });
         }
         let online = self.online();
-        let detached = online.detach();
-        // One set of online projections serves s and s'. The first layer's cell part stays out
-        // of autograd: backpropagation stops at the gathered sums, and the gradients of
-        // `l1.cells` and `embed` are formed from theirs by hand (`first_layer_grads`).
-        let proj = detached.projections()?;
-        let (cells, extra) = self.rows_s.tensors(&spec)?;
-        let gathered = Var::from_tensor(&detached.gather(&proj, &cells, self.rows_s.n)?)?;
-        let q_s = online.forward_gathered(gathered.as_tensor(), &extra)?;
-        let q_s_host: Vec<f32> = q_s.flatten_all()?.to_vec1()?;
-        let q_n = q_rows_with(&detached, &proj, &self.rows_n)?;
-        if self.target_proj.is_none() {
-            self.target_proj = Some(self.target.projections()?);
+        // One set of online projections, of the pairs s and s' hold, serves both.
+        let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
+        for r in idx_s.iter().chain(&idx_n) {
+            self.want[clamp(r)] = true;
         }
-        let q_t = q_rows_with(&self.target, self.target_proj.as_ref().expect("just computed"), &self.rows_t)?;
+        projections(&self.vars[EMBED], &self.vars[L1_CELLS], Some(&self.want), &spec, &mut self.proj)?;
+        for r in idx_s.iter().chain(&idx_n) {
+            self.want[clamp(r)] = false;
+        }
+        let mut g_s = net::gather_grouped(&self.proj, &idx_s, &group, rows_p, h, c);
+        let mut g_n = net::gather_grouped(&self.proj, &idx_n, &group, rows_p, h, c);
+        let x = spec.extra();
+        net::with_values(&self.vars[L1_EXTRA], |w| {
+            net::add_sparse_product(&self.rows_s.extra, x, w, h, &mut g_s);
+            net::add_sparse_product(&self.rows_n.extra, x, w, h, &mut g_n);
+        })?;
+        if self.target_proj.is_none() {
+            self.target_proj = Some(self.target.host_projections()?);
+        }
+        let mut g_t = net::gather_grouped(self.target_proj.as_ref().expect("just computed"), &idx_t, &group_t, rows_p, h, c);
+        net::with_values(&self.target.tensors[L1_EXTRA], |w| net::add_sparse_product(&self.rows_t.extra, x, w, h, &mut g_t))?;
+        let act = online.forward_host(g_s, n_rows)?;
+        let q_n = online.q_from_first_layer(g_n, n_rows)?;
+        let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
 
-        let n_rows = rows.len();
         let mut g = vec![0f32; n_rows * NUM_ACTIONS];
         let mut stats = UpdateStats { rows: n_rows, td_abs: vec![0.0; items.len()], ..Default::default() };
         let mut next_handover = n_rows;
@@ -206,7 +265,7 @@ impl Learner {
                 }
             };
             let y = double_dqn_target(reward, terminal, gamma, &q_n[j], &q_t[j]);
-            let q = q_s_host[j * NUM_ACTIONS + a];
+            let q = act.q[j][a];
             let delta = q - y;
             let w = it.weight / n_rows as f32;
             stats.loss += (w * huber(delta)) as f64;
@@ -214,35 +273,24 @@ impl Learner {
             g[j * NUM_ACTIONS + a] = w * huber_grad(delta);
             stats.td_abs[row.item] = stats.td_abs[row.item].max(delta.abs());
         }
-        let g = Tensor::from_slice(&g, (n_rows, NUM_ACTIONS), &Device::Cpu)?;
-        let grads = (q_s * g)?.sum_all()?.backward()?;
-        let (i_embed, i_cells) = (name_index("embed"), name_index("l1.cells"));
-        let (mut d_embed, mut d_cells) = (vec![0f32; self.host[i_embed].len()], vec![0f32; self.host[i_cells].len()]);
-        if let Some(d_gathered) = grads.get(gathered.as_tensor()) {
-            let d_gathered = d_gathered.flatten_all()?.to_vec1::<f32>()?;
-            let rows_p = spec.cells * crate::spec::NUM_OBJECTS;
-            let mut d_proj = vec![0f32; rows_p * spec.hidden];
-            net::scatter_sum(&d_gathered, &self.rows_s.cells, rows_p, spec.hidden, spec.cells, &mut d_proj);
-            net::first_layer_grads(&d_proj, &self.host[i_embed], &self.host[i_cells], spec.cells, spec.embed, spec.hidden, &mut d_cells, &mut d_embed);
+        let d_pre = online.backward_host(&act, &g, &mut self.grads)?;
+        // The first layer: its dense part's gradient, then the rows of an item add up and
+        // reach `l1.cells` and `embed` through its cells.
+        self.grads[L1_EXTRA].fill(0.0);
+        net::sparse_product_grad(&self.rows_s.extra, x, &d_pre, h, &mut self.grads[L1_EXTRA]);
+        let mut d_item = vec![0f32; items.len() * h];
+        for (j, &i) in group.iter().enumerate() {
+            for (a, &b) in d_item[i * h..(i + 1) * h].iter_mut().zip(&d_pre[j * h..(j + 1) * h]) {
+                *a += b;
+            }
         }
-        let mut flat_grads = Vec::with_capacity(self.vars.len());
-        let mut sq = 0f64;
-        for (i, (v, h)) in self.vars.iter().zip(&self.host).enumerate() {
-            let gv = if i == i_embed {
-                std::mem::take(&mut d_embed)
-            } else if i == i_cells {
-                std::mem::take(&mut d_cells)
-            } else {
-                match grads.get(v.as_tensor()) {
-                    Some(t) => t.flatten_all()?.to_vec1::<f32>()?,
-                    None => vec![0.0; h.len()],
-                }
-            };
-            sq += crate::adam::sum_squares(&gv);
-            flat_grads.push(gv);
-        }
-        stats.grad_norm = sq.sqrt();
-        Ok((stats, flat_grads))
+        let (low, high) = self.grads.split_at_mut(L1_CELLS);
+        let (d_embed, d_cells) = (&mut low[EMBED], &mut high[0]);
+        d_embed.fill(0.0);
+        self.cells_sq = net::with_values(&self.vars[EMBED], |e| {
+            net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, &idx_s, e, w1, c, spec.embed, h, d_cells, d_embed))
+        })??;
+        Ok(stats)
     }
 
     /// A learner with given online and target weights (tests, golden values).
@@ -268,7 +316,7 @@ impl Learner {
         let mut map: HashMap<String, Tensor> = HashMap::new();
         let online = self.online();
         for (i, name) in NAMES.iter().enumerate() {
-            let shape = self.shapes[i].as_slice();
+            let shape = online.tensors[i].dims();
             map.insert(format!("online.{name}"), online.tensors[i].clone());
             map.insert(format!("target.{name}"), self.target.tensors[i].clone());
             map.insert(format!("adam_m.{name}"), Tensor::from_slice(&self.adam.m[i], shape, &Device::Cpu)?);
@@ -309,8 +357,34 @@ impl Learner {
     }
 }
 
-fn name_index(name: &str) -> usize {
-    NAMES.iter().position(|n| *n == name).expect("parameter name")
+/// The first-layer projections of `embed` and `l1.cells` into `out`: the pairs `want` marks, or all.
+fn projections(embed: &Tensor, cells: &Tensor, want: Option<&[bool]>, spec: &Spec, out: &mut [f32]) -> Result<()> {
+    net::with_values(embed, |e| net::with_values(cells, |w1| net::projections_into(e, w1, want, spec.cells, spec.embed, spec.hidden, out)))?
+}
+
+/// Adam's step for one parameter, run inside its tensor's storage (no copy in or out).
+struct AdamInPlace<'a> {
+    adam: RefCell<&'a mut Adam>,
+    i: usize,
+    g: &'a [f32],
+    k: StepConstants,
+}
+
+impl InplaceOp1 for AdamInPlace<'_> {
+    fn name(&self) -> &'static str {
+        "adam"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("Adam needs a contiguous parameter".into()))?;
+        match storage {
+            CpuStorage::F32(p) => {
+                self.adam.borrow_mut().update(self.i, &mut p[start..end], self.g, self.k);
+                Ok(())
+            }
+            _ => Err(candle_core::Error::Msg("Adam runs on f32 parameters".into())),
+        }
+    }
 }
 
 pub const CHECKPOINT_FORMAT: u32 = 1;

@@ -8,7 +8,7 @@
 //! computed once per forward (cells × objects × embed × hidden, independent of the batch) and a
 //! batch gathers and sums its rows. Values and gradients are those of the dense form.
 
-use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor, Var};
 use sim::Rng;
 
 use crate::spec::{Spec, NUM_ACTIONS, NUM_OBJECTS};
@@ -16,6 +16,17 @@ use crate::{AgentError, Result};
 
 /// Parameter names, sorted (the order of every flat vector, checkpoint and weights message).
 pub const NAMES: [&str; 10] = ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w"];
+/// Positions in NAMES.
+pub const ADV_B: usize = 0;
+pub const ADV_W: usize = 1;
+pub const EMBED: usize = 2;
+pub const L1_B: usize = 3;
+pub const L1_CELLS: usize = 4;
+pub const L1_EXTRA: usize = 5;
+pub const L2_B: usize = 6;
+pub const L2_W: usize = 7;
+pub const VALUE_B: usize = 8;
+pub const VALUE_W: usize = 9;
 
 pub fn shapes(spec: &Spec) -> [Vec<usize>; 10] {
     let h = spec.hidden;
@@ -120,12 +131,108 @@ impl Params {
 
     /// The network from the gathered cell sums on.
     pub fn forward_gathered(&self, gathered: &Tensor, extra: &Tensor) -> Result<Tensor> {
-        let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
+        self.forward_first_layer(&(gathered + extra.matmul(self.get("l1.extra"))?)?)
+    }
+
+    /// The network from the first layer's product (before its bias) on.
+    pub fn forward_first_layer(&self, pre: &Tensor) -> Result<Tensor> {
+        let h1 = pre.broadcast_add(self.get("l1.b"))?.relu()?;
         let h2 = h1.matmul(self.get("l2.w"))?.broadcast_add(self.get("l2.b"))?.relu()?;
         let value = h2.matmul(self.get("value.w"))?.broadcast_add(self.get("value.b"))?;
         let adv = h2.matmul(self.get("adv.w"))?.broadcast_add(self.get("adv.b"))?;
         let q = adv.broadcast_sub(&adv.mean_keepdim(1)?)?.broadcast_add(&value)?;
         Ok(q)
+    }
+
+    /// ψ(s, ·, c) from the first layer's product `pre` ([rows, hidden], before its bias), with
+    /// the activations its backward needs ([`Params::backward_host`]): the same operations as
+    /// [`Params::forward_first_layer`], the matrix products in candle and the bias, ReLU and
+    /// dueling arithmetic on the host, without a graph of a dozen small tensor ops.
+    pub fn forward_host(&self, mut pre: Vec<f32>, rows: usize) -> Result<Activations> {
+        let h = self.spec.hidden;
+        with_values(&self.tensors[L1_B], |b| bias_relu(&mut pre, b))?;
+        let h1 = Tensor::from_vec(pre, (rows, h), &Device::Cpu)?;
+        let mut h2 = with_values(&h1.matmul(&self.tensors[L2_W])?, <[f32]>::to_vec)?;
+        with_values(&self.tensors[L2_B], |b| bias_relu(&mut h2, b))?;
+        let h2 = Tensor::from_vec(h2, (rows, h), &Device::Cpu)?;
+        // One product for both heads: [value.w | adv.w], [hidden, 1 + NUM_ACTIONS].
+        let heads = Tensor::cat(&[&self.tensors[VALUE_W], &self.tensors[ADV_W]], 1)?;
+        let (vb, ab) = (with_values(&self.tensors[VALUE_B], |b| b[0])?, with_values(&self.tensors[ADV_B], <[f32]>::to_vec)?);
+        let q = with_values(&h2.matmul(&heads)?, |o| {
+            o.chunks_exact(1 + NUM_ACTIONS)
+                .map(|r| {
+                    let mut adv = [0f32; NUM_ACTIONS];
+                    for ((a, &x), &b) in adv.iter_mut().zip(&r[1..]).zip(&ab) {
+                        *a = x + b;
+                    }
+                    let mean = adv.iter().sum::<f32>() / NUM_ACTIONS as f32;
+                    adv.map(|a| a - mean + (r[0] + vb))
+                })
+                .collect()
+        })?;
+        Ok(Activations { h1, h2, heads, q })
+    }
+
+    /// ψ(s, ·, c) without gradients from the first layer's product, as host rows.
+    pub fn q_from_first_layer(&self, pre: Vec<f32>, rows: usize) -> Result<Vec<[f32; NUM_ACTIONS]>> {
+        Ok(self.forward_host(pre, rows)?.q)
+    }
+
+    /// The backward pass of [`Params::forward_host`] for the loss gradient `g` = dL/dψ
+    /// ([rows, NUM_ACTIONS]), derived by hand: the gradients of `l1.b`, `l2.*`, `value.*` and
+    /// `adv.*` go into `grads` (NAMES order; the others are left alone), and dL/d`pre` is
+    /// returned. ReLU passes the gradient where its output is positive, as PyTorch's does.
+    pub fn backward_host(&self, act: &Activations, g: &[f32], grads: &mut [Vec<f32>]) -> Result<Vec<f32>> {
+        let (rows, h, k) = (act.q.len(), self.spec.hidden, 1 + NUM_ACTIONS);
+        // ψ = v + a − mean(a): dv = Σ_a g, da = g − mean(g).
+        let mut d_out = vec![0f32; rows * k];
+        let (mut d_vb, mut d_ab) = (0f32, [0f32; NUM_ACTIONS]);
+        for (gj, dj) in g.chunks_exact(NUM_ACTIONS).zip(d_out.chunks_exact_mut(k)) {
+            let dv: f32 = gj.iter().sum();
+            let mean = dv / NUM_ACTIONS as f32;
+            dj[0] = dv;
+            d_vb += dv;
+            for (a, &ga) in gj.iter().enumerate() {
+                dj[1 + a] = ga - mean;
+                d_ab[a] += ga - mean;
+            }
+        }
+        set(&mut grads[VALUE_B], &[d_vb]);
+        set(&mut grads[ADV_B], &d_ab);
+        let d_out = Tensor::from_vec(d_out, (rows, k), &Device::Cpu)?;
+        with_values(&act.h2.t()?.matmul(&d_out)?, |dh| {
+            set(&mut grads[VALUE_W], &dh.chunks_exact(k).map(|r| r[0]).collect::<Vec<_>>());
+            grads[ADV_W].clear();
+            grads[ADV_W].extend(dh.chunks_exact(k).flat_map(|r| r[1..].iter().copied()));
+        })?;
+        let mut dz2 = with_values(&d_out.matmul(&act.heads.t()?)?, <[f32]>::to_vec)?;
+        with_values(&act.h2, |y| relu_grad(&mut dz2, y))?;
+        set(&mut grads[L2_B], &column_sums(&dz2, h));
+        let dz2 = Tensor::from_vec(dz2, (rows, h), &Device::Cpu)?;
+        with_values(&act.h1.t()?.matmul(&dz2)?, |d| set(&mut grads[L2_W], d))?;
+        let mut d_pre = with_values(&dz2.matmul(&self.tensors[L2_W].t()?)?, <[f32]>::to_vec)?;
+        with_values(&act.h1, |y| relu_grad(&mut d_pre, y))?;
+        set(&mut grads[L1_B], &column_sums(&d_pre, h));
+        Ok(d_pre)
+    }
+
+    /// The first-layer projections of every (cell, object) pair as a host table (what
+    /// [`Params::projections`] computes, by hand).
+    pub fn host_projections(&self) -> Result<Vec<f32>> {
+        let s = &self.spec;
+        let mut out = vec![0f32; s.cells * NUM_OBJECTS * s.hidden];
+        with_values(&self.tensors[EMBED], |e| with_values(&self.tensors[L1_CELLS], |w1| projections_into(e, w1, None, s.cells, s.embed, s.hidden, &mut out)))??;
+        Ok(out)
+    }
+
+    /// The first layer's product (before its bias) for encoded rows, from host projections:
+    /// the gathered cell sums plus the dense inputs' part. [rows, hidden].
+    pub fn first_layer_host(&self, proj: &[f32], rows: &Rows) -> Result<Vec<f32>> {
+        let s = &self.spec;
+        let mut pre = vec![0f32; rows.n * s.hidden];
+        gather_sum(proj, &rows.cells, s.cells * NUM_OBJECTS, s.hidden, s.cells, &mut pre);
+        with_values(&self.tensors[L1_EXTRA], |w| add_sparse_product(&rows.extra, s.extra(), w, s.hidden, &mut pre))?;
+        Ok(pre)
     }
 
     /// P[p·NUM_OBJECTS + o] = W1_p · E[o]: [cells × objects, hidden].
@@ -177,17 +284,7 @@ pub fn q_rows(params: &Params, rows: &Rows) -> Result<Vec<[f32; NUM_ACTIONS]>> {
     if rows.n == 0 {
         return Ok(Vec::new());
     }
-    q_rows_with(params, &params.projections()?, rows)
-}
-
-/// [`q_rows`] with the projections of `params` given.
-pub fn q_rows_with(params: &Params, proj: &Tensor, rows: &Rows) -> Result<Vec<[f32; NUM_ACTIONS]>> {
-    if rows.n == 0 {
-        return Ok(Vec::new());
-    }
-    let (cells, extra) = rows.tensors(&params.spec)?;
-    let q = params.forward_with(proj, &cells, &extra)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    Ok(q.chunks_exact(NUM_ACTIONS).map(|c| c.try_into().unwrap()).collect())
+    params.q_from_first_layer(params.first_layer_host(&params.host_projections()?, rows)?, rows.n)
 }
 
 pub fn argmax(q: &[f32]) -> usize {
@@ -205,11 +302,13 @@ pub struct Policy {
     pub params: Params,
     pub version: u64,
     rows: Rows,
+    /// The first layer's projections of these weights, computed at the first forward.
+    proj: Option<Vec<f32>>,
 }
 
 impl Policy {
     pub fn new(params: Params, version: u64) -> Policy {
-        Policy { params, version, rows: Rows::default() }
+        Policy { params, version, rows: Rows::default(), proj: None }
     }
 
     /// One action per (observation, chain); with probability `epsilon` a uniform one.
@@ -219,7 +318,14 @@ impl Policy {
         for (obs, chain) in batch {
             self.rows.push(&self.params.spec, obs, chain);
         }
-        let q = q_rows(&self.params, &self.rows)?;
+        if self.rows.n == 0 {
+            return Ok(());
+        }
+        if self.proj.is_none() {
+            self.proj = Some(self.params.host_projections()?);
+        }
+        let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows)?;
+        let q = self.params.q_from_first_layer(pre, self.rows.n)?;
         for row in &q {
             let greedy = argmax(row) as u8;
             out.push(if epsilon > 0.0 && rng.chance(epsilon) { rng.below(NUM_ACTIONS) as u8 } else { greedy });
@@ -275,15 +381,35 @@ impl CustomOp2 for GatherSum {
 // and AVX-512 as well as the x86_64 baseline, and the best the CPU has is chosen at run time
 // (multiversion's dispatch is the only unsafe code, generated by the macro).
 
-/// out[b] += Σ_p table[idx[b, p]] (rows of width `h`).
+/// out[b] = Σ_p table[idx[b, p]] (rows of width `h`). The row is summed in blocks of 64 lanes
+/// held in registers across the cells, so each table value is loaded once and `out` written once.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-fn gather_sum(table: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, out: &mut [f32]) {
+pub(crate) fn gather_sum(table: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, out: &mut [f32]) {
+    const B: usize = 64;
     for (i, o) in out.chunks_exact_mut(h).enumerate() {
-        for &r in &idx[i * cells..(i + 1) * cells] {
-            let r = (r as usize).min(rows_t - 1);
-            for (acc, &v) in o.iter_mut().zip(&table[r * h..(r + 1) * h]) {
-                *acc += v;
+        let idx = &idx[i * cells..(i + 1) * cells];
+        let mut at = 0;
+        while at + B <= h {
+            let mut acc = [0f32; B];
+            for &r in idx {
+                let r = (r as usize).min(rows_t - 1);
+                let row: &[f32; B] = table[r * h + at..r * h + at + B].try_into().expect("block");
+                for (a, &v) in acc.iter_mut().zip(row) {
+                    *a += v;
+                }
+            }
+            o[at..at + B].copy_from_slice(&acc);
+            at += B;
+        }
+        if at < h {
+            let tail = &mut o[at..];
+            tail.fill(0.0);
+            for &r in idx {
+                let r = (r as usize).min(rows_t - 1);
+                for (a, &v) in tail.iter_mut().zip(&table[r * h + at..(r + 1) * h]) {
+                    *a += v;
+                }
             }
         }
     }
@@ -292,7 +418,7 @@ fn gather_sum(table: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize,
 /// grad_table[idx[b, p]] += grad[b]: the gather's backward.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn scatter_sum(grad: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, gt: &mut [f32]) {
+fn scatter_sum(grad: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, gt: &mut [f32]) {
     for (i, gi) in grad.chunks_exact(h).enumerate() {
         for &r in &idx[i * cells..(i + 1) * cells] {
             let r = (r as usize).min(rows_t - 1);
@@ -303,37 +429,343 @@ pub(crate) fn scatter_sum(grad: &[f32], idx: &[u32], rows_t: usize, h: usize, ce
     }
 }
 
-/// The gradients of `l1.cells` (W1, [cells, embed, hidden]) and `embed` (E, [objects, embed])
-/// from the gradient of the projections dP ([cells × objects, hidden]), by hand: with
-/// P[p, o] = Σ_k E[o, k]·W1[p, k], dW1[p, k] = Σ_o E[o, k]·dP[p, o] and
-/// dE[o, k] = Σ_p ⟨dP[p, o], W1[p, k]⟩. Pairs (p, o) that no row of the batch holds have
-/// dP = 0 and are skipped.
+// The first layer by hand, for the learner. With W1 split per cell (W1[p, k] the row of cell
+// p's embedding component k) and E the embedding table:
+//   projections  P[p, o]  = Σ_k E[o, k]·W1[p, k]
+//   gradients    dP[p, o] = Σ over rows b holding o in cell p of d[b],
+//                dW1[p, k] = Σ_o E[o, k]·dP[p, o],   dE[o, k] = Σ_p ⟨dP[p, o], W1[p, k]⟩.
+// Only the pairs (p, o) that some row of the batch holds matter: P elsewhere is never read and
+// dP elsewhere is 0. The loops run over blocks of 64 lanes (four independent vector
+// accumulators at AVX-512) held in registers, so each value is loaded once per block; with FMA
+// the multiply-adds are fused.
+
+const BLOCK: usize = 64;
+
+/// P[p·NUM_OBJECTS + o] = W1_p·E[o] for the pairs `want` marks, or every pair; other rows of
+/// `out` are left as they were.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn first_layer_grads(d_proj: &[f32], e: &[f32], w1: &[f32], cells: usize, embed: usize, h: usize, d_w1: &mut [f32], d_e: &mut [f32]) {
+pub(crate) fn projections_into(e: &[f32], w1: &[f32], want: Option<&[bool]>, cells: usize, embed: usize, h: usize, out: &mut [f32]) {
+    let fused = multiversion::target::target_cfg_f!(target_feature = "fma");
     for p in 0..cells {
+        let w1p = &w1[p * embed * h..(p + 1) * embed * h];
         for o in 0..NUM_OBJECTS {
-            let dp = &d_proj[(p * NUM_OBJECTS + o) * h..(p * NUM_OBJECTS + o + 1) * h];
-            if dp.iter().all(|&x| x == 0.0) {
+            if want.is_some_and(|m| !m[p * NUM_OBJECTS + o]) {
                 continue;
             }
-            for k in 0..embed {
-                let at = (p * embed + k) * h;
-                let e_ok = e[o * embed + k];
-                for (dw, &d) in d_w1[at..at + h].iter_mut().zip(dp) {
-                    *dw += e_ok * d;
-                }
-                // Sixteen independent lanes: one running sum would not vectorise.
-                let mut lanes = [0f32; 16];
-                let (w_chunks, d_chunks) = (w1[at..at + h].chunks_exact(16), dp.chunks_exact(16));
-                let tail: f32 = w_chunks.remainder().iter().zip(d_chunks.remainder()).map(|(&w, &d)| w * d).sum();
-                for (wc, dc) in w_chunks.zip(d_chunks) {
-                    for ((l, &w), &d) in lanes.iter_mut().zip(wc).zip(dc) {
-                        *l += w * d;
+            let eo = &e[o * embed..(o + 1) * embed];
+            let out = &mut out[(p * NUM_OBJECTS + o) * h..(p * NUM_OBJECTS + o + 1) * h];
+            blocks(h, |at, n| {
+                let mut acc = [0f32; BLOCK];
+                for (k, &ek) in eo.iter().enumerate() {
+                    for (a, &w) in acc[..n].iter_mut().zip(&w1p[k * h + at..k * h + at + n]) {
+                        *a = madd(fused, ek, w, *a);
                     }
                 }
-                d_e[o * embed + k] += lanes.iter().sum::<f32>() + tail;
+                out[at..at + n].copy_from_slice(&acc[..n]);
+            });
+        }
+    }
+}
+
+/// The gradients of `l1.cells` and `embed` from the gradient `d_rows` of the gathered sums of
+/// the rows whose gather indices are `idx` (one row of `cells` per row of `d_rows`). `d_w1` is
+/// written whole and `d_e` added to. Returns Σ dW1² (for the gradient norm).
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn first_layer_grads(d_rows: &[f32], idx: &[u32], e: &[f32], w1: &[f32], cells: usize, embed: usize, h: usize, d_w1: &mut [f32], d_e: &mut [f32]) -> f64 {
+    let fused = multiversion::target::target_cfg_f!(target_feature = "fma");
+    let rows = d_rows.len() / h;
+    let mut dp = vec![0f32; NUM_OBJECTS * h];
+    let mut sq = 0f64;
+    // dE's sums stay in lanes until the end (a horizontal sum per (p, o, k) would cost more
+    // than the products).
+    let mut de_lanes = vec![[0f32; BLOCK]; NUM_OBJECTS * embed];
+    let full = h / BLOCK * BLOCK;
+    for p in 0..cells {
+        // dP[p, ·] for this cell, in a buffer that stays in the L1 cache.
+        let mut objs = [0usize; NUM_OBJECTS];
+        let mut n_objs = 0;
+        let mut seen = [false; NUM_OBJECTS];
+        for b in 0..rows {
+            let o = idx[b * cells + p] as usize % NUM_OBJECTS;
+            let (row, d) = (&mut dp[o * h..(o + 1) * h], &d_rows[b * h..(b + 1) * h]);
+            if std::mem::replace(&mut seen[o], true) {
+                for (a, &x) in row.iter_mut().zip(d) {
+                    *a += x;
+                }
+            } else {
+                row.copy_from_slice(d);
+                objs[n_objs] = o;
+                n_objs += 1;
             }
         }
+        let objs = &objs[..n_objs];
+        let w1p = &w1[p * embed * h..(p + 1) * embed * h];
+        let mut sq_p = [0f32; BLOCK];
+        let mut sq_tail = 0f32;
+        for (k, dw) in d_w1[p * embed * h..(p + 1) * embed * h].chunks_exact_mut(h).enumerate() {
+            for at in (0..full).step_by(BLOCK) {
+                let mut acc = [0f32; BLOCK];
+                for &o in objs {
+                    let ek = e[o * embed + k];
+                    for (a, &d) in acc.iter_mut().zip(block(&dp, o * h + at)) {
+                        *a = madd(fused, ek, d, *a);
+                    }
+                }
+                for (q, &a) in sq_p.iter_mut().zip(&acc) {
+                    *q = madd(fused, a, a, *q);
+                }
+                dw[at..at + BLOCK].copy_from_slice(&acc);
+            }
+            for x in full..h {
+                let v: f32 = objs.iter().map(|&o| e[o * embed + k] * dp[o * h + x]).sum();
+                dw[x] = v;
+                sq_tail += v * v;
+            }
+        }
+        sq += (hsum(sq_p) + sq_tail) as f64;
+        for &o in objs {
+            let d = &dp[o * h..(o + 1) * h];
+            for k in 0..embed {
+                let w = &w1p[k * h..(k + 1) * h];
+                let mut acc = de_lanes[o * embed + k];
+                for (wb, db) in w[..full].chunks_exact(BLOCK).zip(d[..full].chunks_exact(BLOCK)) {
+                    for ((a, &w), &d) in acc.iter_mut().zip(wb).zip(db) {
+                        *a = madd(fused, w, d, *a);
+                    }
+                }
+                de_lanes[o * embed + k] = acc;
+                d_e[o * embed + k] += (full..h).map(|x| w[x] * d[x]).sum::<f32>();
+            }
+        }
+    }
+    for (de, lanes) in d_e.iter_mut().zip(de_lanes) {
+        *de += hsum(lanes);
+    }
+    sq
+}
+
+#[inline(always)]
+fn block(x: &[f32], at: usize) -> &[f32; BLOCK] {
+    x[at..at + BLOCK].try_into().expect("a block")
+}
+
+/// a·b + c, fused into one instruction where the CPU has FMA (`fused` is a constant of each
+/// compiled version; without FMA, `mul_add` would be a library call).
+#[inline(always)]
+fn madd(fused: bool, a: f32, b: f32, c: f32) -> f32 {
+    if fused {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// The sum of a block's lanes by halves (vector adds; a running sum would be 64 dependent ones).
+#[inline(always)]
+fn hsum(acc: [f32; BLOCK]) -> f32 {
+    let mut x = acc;
+    let mut n = BLOCK / 2;
+    while n > 0 {
+        for i in 0..n {
+            x[i] += x[i + n];
+        }
+        n /= 2;
+    }
+    x[0]
+}
+
+/// Calls `f(at, n)` for the blocks of a row of `h`: full blocks of BLOCK, then the rest.
+#[inline(always)]
+fn blocks(h: usize, mut f: impl FnMut(usize, usize)) {
+    let mut at = 0;
+    while at + BLOCK <= h {
+        f(at, BLOCK);
+        at += BLOCK;
+    }
+    if at < h {
+        f(at, h - at);
+    }
+}
+
+/// The activations of [`Params::forward_host`]: the two hidden layers, the heads' weights and ψ.
+pub struct Activations {
+    pub h1: Tensor,
+    pub h2: Tensor,
+    pub heads: Tensor,
+    pub q: Vec<[f32; NUM_ACTIONS]>,
+}
+
+fn set(v: &mut Vec<f32>, x: &[f32]) {
+    v.clear();
+    v.extend_from_slice(x);
+}
+
+/// d ← d where the ReLU's output y is positive, else 0.
+fn relu_grad(d: &mut [f32], y: &[f32]) {
+    for (d, &y) in d.iter_mut().zip(y) {
+        if y <= 0.0 {
+            *d = 0.0;
+        }
+    }
+}
+
+/// Σ over rows of a [rows, w] matrix.
+fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
+    let mut s = vec![0f32; w];
+    for row in x.chunks_exact(w) {
+        for (a, &v) in s.iter_mut().zip(row) {
+            *a += v;
+        }
+    }
+    s
+}
+
+/// x ← max(x + b, 0) row by row.
+fn bias_relu(x: &mut [f32], b: &[f32]) {
+    for row in x.chunks_exact_mut(b.len()) {
+        for (v, &b) in row.iter_mut().zip(b) {
+            *v = (*v + b).max(0.0);
+        }
+    }
+}
+
+/// out[j] += Σ_m x[j, m]·table[m] over the non-zero x[j, m]: the dense inputs' part of the
+/// first layer. They are one-hot codes and flags, a few non-zero per row, so this is a few
+/// row additions where a matrix product would multiply mostly zeros.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn add_sparse_product(x: &[f32], width: usize, table: &[f32], h: usize, out: &mut [f32]) {
+    for (xj, o) in x.chunks_exact(width).zip(out.chunks_exact_mut(h)) {
+        for (m, &v) in xj.iter().enumerate() {
+            if v != 0.0 {
+                for (a, &w) in o.iter_mut().zip(&table[m * h..(m + 1) * h]) {
+                    *a += v * w;
+                }
+            }
+        }
+    }
+}
+
+/// grad_table[m] += Σ_j x[j, m]·grad[j]: the backward of [`add_sparse_product`] for its table.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn sparse_product_grad(x: &[f32], width: usize, grad: &[f32], h: usize, grad_table: &mut [f32]) {
+    for (xj, g) in x.chunks_exact(width).zip(grad.chunks_exact(h)) {
+        for (m, &v) in xj.iter().enumerate() {
+            if v != 0.0 {
+                for (a, &d) in grad_table[m * h..(m + 1) * h].iter_mut().zip(g) {
+                    *a += v * d;
+                }
+            }
+        }
+    }
+}
+
+/// Runs `f` on the values of an f32 CPU tensor without copying them (a strided view is made
+/// contiguous first).
+pub fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    if !t.is_contiguous() {
+        return with_values(&t.contiguous()?, f);
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let (start, end) = layout.contiguous_offsets().ok_or_else(|| AgentError::Invalid("a contiguous tensor without contiguous offsets".into()))?;
+    match &*storage {
+        candle_core::Storage::Cpu(cpu) => Ok(f(&cpu.as_slice::<f32>()?[start..end])),
+        _ => Err(AgentError::Invalid("the learner runs on the CPU".into())),
+    }
+}
+
+/// The first layer's cell part for rows that come in groups sharing their cells (the rows of
+/// one transition, one per chain it is relabelled for): `idx` holds one row of gather indices
+/// per group and `group[j]` is row j's; each group is gathered once. Returns [rows, h].
+pub fn gather_grouped(table: &[f32], idx: &[u32], group: &[usize], rows_t: usize, h: usize, cells: usize) -> Vec<f32> {
+    let groups = idx.len() / cells;
+    let mut sums = vec![0f32; groups * h];
+    gather_sum(table, idx, rows_t, h, cells, &mut sums);
+    let mut out = Vec::with_capacity(group.len() * h);
+    for &g in group {
+        out.extend_from_slice(&sums[g * h..(g + 1) * h]);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Chain;
+    use sim::{Domain, EnvConfig, Task};
+
+    /// A Crafting network with a hidden width that is not a multiple of the 64-lane blocks and
+    /// an odd embedding width, so that every tail of the hand-written loops runs.
+    fn spec() -> Spec {
+        let mut config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap());
+        if let EnvConfig::Crafting(c) = &mut config {
+            c.width = 6;
+            c.height = 5;
+        }
+        Spec::new(&config, 2, 3, 70).unwrap()
+    }
+
+    fn batch(spec: &Spec, n: usize, rng: &mut Rng) -> Rows {
+        let mut rows = Rows::default();
+        for _ in 0..n {
+            let obs: Vec<u8> = (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(NUM_OBJECTS) as u8 } else { rng.below(3) as u8 }).collect();
+            let chain = Chain::new(&[rng.below(3) as u8, rng.below(3) as u8]).unwrap();
+            rows.push(spec, &obs, &chain);
+        }
+        rows
+    }
+
+    fn close(got: &[f32], want: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "{what}[{i}]: by hand {g}, candle {w}");
+        }
+    }
+
+    #[test]
+    fn the_hand_forward_and_backward_match_candle_autograd() {
+        let spec = spec();
+        let mut rng = Rng::new(11);
+        let params = Params::init(&spec, 5).unwrap();
+        let rows = batch(&spec, 9, &mut rng);
+        let n = rows.n;
+        // candle: the graph of `Params::forward` (GatherSum and its backward included).
+        let vars = vars(&params).unwrap();
+        let (cells, extra) = rows.tensors(&spec).unwrap();
+        let q = params_of(&spec, &vars).forward(&cells, &extra).unwrap();
+        let g: Vec<f32> = (0..n * NUM_ACTIONS).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
+        let store = (&q * Tensor::from_slice(&g, (n, NUM_ACTIONS), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        // By hand.
+        let pre = params.first_layer_host(&params.host_projections().unwrap(), &rows).unwrap();
+        let act = params.forward_host(pre, n).unwrap();
+        close(&act.q.concat(), &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "ψ");
+        let mut grads: Vec<Vec<f32>> = shapes(&spec).iter().map(|s| vec![0.0; s.iter().product()]).collect();
+        let d_pre = params.backward_host(&act, &g, &mut grads).unwrap();
+        sparse_product_grad(&rows.extra, spec.extra(), &d_pre, spec.hidden, &mut grads[L1_EXTRA]);
+        let (low, high) = grads.split_at_mut(L1_CELLS);
+        let e = params.tensors[EMBED].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
+        let plain: f64 = grads[L1_CELLS].iter().map(|&x| (x as f64) * (x as f64)).sum();
+        assert!((sq - plain).abs() <= 1e-4 * plain, "Σ dW1²: {sq} formed with it, {plain} after");
+        for (i, name) in NAMES.iter().enumerate() {
+            let want = store.get(vars[i].as_tensor()).expect("every parameter has a gradient").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            close(&grads[i], &want, &format!("d/d {name}"));
+        }
+    }
+
+    #[test]
+    fn the_policy_acts_on_the_candle_graphs_values() {
+        let spec = spec();
+        let mut rng = Rng::new(12);
+        let params = Params::init(&spec, 6).unwrap();
+        let rows = batch(&spec, 7, &mut rng);
+        let (cells, extra) = rows.tensors(&spec).unwrap();
+        let graph = params.forward(&cells, &extra).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        close(&q_rows(&params, &rows).unwrap().concat(), &graph, "ψ");
     }
 }

@@ -107,3 +107,55 @@ fn checkpoints_resume_exactly() {
     assert_eq!(Learner::resume(&dir, &spec, LearnerConfig::default()).unwrap().unwrap().1.updates, 3);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Relabelling every chain (`chains` given) gathers each transition's cells once for all its
+/// rows; the gradients must be those of the rows written out one item per chain.
+#[test]
+fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
+    use agent::relabel::RewardForm;
+    let spec = spec();
+    let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
+    let chains = [Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
+    let items = [
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0 },
+        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: chains[2], weight: 0.5 },
+    ];
+    let written_out: Vec<Item> = items.iter().flat_map(|it| chains.iter().map(move |&chain| Item { chain, ..*it })).collect();
+    for form in [RewardForm::Paper, RewardForm::NextState] {
+        let config = LearnerConfig { form, ..Default::default() };
+        let mut a = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
+        let mut b = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
+        let (sa, ga) = a.gradients(&items, &chains).unwrap();
+        let (sb, gb) = b.gradients(&written_out, &[]).unwrap();
+        assert_eq!((sa.rows, sa.handovers), (6, 1), "{form:?}");
+        assert_eq!((sb.rows, sb.handovers), (6, 1), "{form:?}");
+        close(sa.loss, sb.loss, &format!("{form:?} loss"));
+        for (name, (x, y)) in NAMES.iter().zip(ga.iter().zip(&gb)) {
+            for (i, (x, y)) in x.iter().zip(y).enumerate() {
+                close(*x as f64, *y as f64, &format!("{form:?} d/d {name}[{i}]"));
+            }
+        }
+    }
+}
+
+/// `update` steps Adam inside the parameters' storage: the result must be Adam's step on the
+/// host copy of the same gradients, clipped the same way.
+#[test]
+fn an_update_is_adams_step_on_the_clipped_gradients() {
+    let spec = spec();
+    let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0)];
+    let items = [Item { s: &obs[0], s_next: &obs[1], action: 3, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0 }];
+    // A small clip norm, so that the scale is not 1.
+    let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
+    let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
+    let mut adam = learner.adam.clone();
+    let mut host: Vec<Vec<f32>> = learner.online().tensors.iter().map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).collect();
+    for _ in 0..3 {
+        let (stats, grads) = learner.gradients(&items, &[]).unwrap();
+        assert!(stats.grad_norm > 0.01, "the clip must bite: norm {}", stats.grad_norm);
+        adam.step(&mut host, &grads, agent::adam::clip_scale(stats.grad_norm, 0.01));
+        let stats_update = learner.update(&items, &[]).unwrap();
+        assert_eq!(stats_update.grad_norm, stats.grad_norm);
+        assert_eq!(learner.flat_weights(), host.concat());
+    }
+}

@@ -24,6 +24,8 @@ struct LearnerBench {
     matmul_gflops: f64,
     replay_inserts_per_s: f64,
     replay_first_fill_inserts_per_s: f64,
+    /// Creating the table of a million, its memory committed.
+    replay_create_s: f64,
     replay_sample_256_us: f64,
     network: String,
 }
@@ -80,6 +82,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         matmul_gflops: matmul_gflops(&spec, args.seconds)?,
         replay_inserts_per_s: 0.0,
         replay_first_fill_inserts_per_s: 0.0,
+        replay_create_s: 0.0,
         replay_sample_256_us: 0.0,
         network: format!("{} cells × embed {} + {} dense inputs = {} → {} → {} → dueling {}", spec.cells, spec.embed, spec.extra(), spec.input_width(), spec.hidden, spec.hidden, sim::NUM_ACTIONS),
     };
@@ -112,11 +115,13 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         let v: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(b"{}")).context("torch script output")?;
         report.torch_updates_per_s = serde_json::from_value(v["torch_updates_per_s"].clone()).ok();
     }
-    // Replay: a table of a million real-sized transitions. The first fill also pays for the
-    // kernel zeroing fresh pages; the steady state (a full table, FIFO eviction) is where a
-    // server spends a long run.
+    // Replay: a table of a million real-sized transitions. Creating it commits its memory (the
+    // first touch of fresh pages is slow in a VM); then the first fill, and the steady state (a
+    // full table, FIFO eviction) where a server spends a long run.
     let n = 1_000_000;
+    let start = Instant::now();
     let mut table: Table<messages::Transition> = Table::new(ReplayConfig { capacity: n, alpha: 0.5, eps: 1e-6 });
+    report.replay_create_s = start.elapsed().as_secs_f64();
     let t = transition();
     let start = Instant::now();
     for _ in 0..n {
@@ -157,9 +162,10 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         println!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
     }
     println!(
-        "replay (table of {n}): {:.2} M inserts/s when full ({:.2} M/s on the first fill of fresh memory); prioritized batch of 256 in {:.1} µs",
-        report.replay_inserts_per_s / 1e6,
+        "replay (table of {n}, created with its memory committed in {:.2} s): {:.2} M inserts/s on the first fill, {:.2} M/s when full; prioritized batch of 256 in {:.1} µs",
+        report.replay_create_s,
         report.replay_first_fill_inserts_per_s / 1e6,
+        report.replay_inserts_per_s / 1e6,
         report.replay_sample_256_us
     );
     Ok(())

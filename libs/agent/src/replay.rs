@@ -156,9 +156,12 @@ pub struct Table<T> {
 impl<T: Clone> Table<T> {
     pub fn new(config: ReplayConfig) -> Table<T> {
         assert!(config.capacity > 0, "replay capacity must be positive");
-        // Reserved up front (address space only until filled): growing by doubling would copy
-        // the whole table several times while it fills.
-        Table { config, items: Vec::with_capacity(config.capacity), keys: Vec::with_capacity(config.capacity), sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0, masses: Vec::new(), slots: Vec::new() }
+        // Reserved and committed up front: growing by doubling would copy the whole table
+        // several times while it fills, and first touches of fresh pages would slow the fill.
+        let (mut items, mut keys) = (Vec::with_capacity(config.capacity), Vec::with_capacity(config.capacity));
+        commit_memory(&mut items);
+        commit_memory(&mut keys);
+        Table { config, items, keys, sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0, masses: Vec::new(), slots: Vec::new() }
     }
 
     pub fn len(&self) -> usize {
@@ -452,5 +455,17 @@ mod tests {
             }
         }
         assert!(((smp as f64) / ((ins - 100) as f64) - 8.0).abs() < 0.1);
+    }
+}
+
+/// Commits a vector's reserved memory now, writing one item per page of its spare capacity.
+/// The first write to a fresh page costs a page fault and, in this VM, ~1.4 ns per byte on the
+/// host side (measured: 0.84 s for 600 MB in 4 KiB pages, 1.4 s in 2 MiB ones): paid while the
+/// table first fills, it held inserts to ~0.7 M/s; paid here, at the server's start, inserts run
+/// at full speed from the first, and a table that does not fit fails at once, not mid-run.
+fn commit_memory<T>(v: &mut Vec<T>) {
+    let stride = (4096 / std::mem::size_of::<T>().max(1)).max(1);
+    for slot in v.spare_capacity_mut().iter_mut().step_by(stride) {
+        *slot = std::mem::MaybeUninit::zeroed();
     }
 }

@@ -129,9 +129,12 @@ min_size = 1000
 enabled = true
 hidden = 64
 budget_env_steps = 4000
+checkpoint_every = 200
 [train]
 arms = ["first_order", "sos"]
 eval_episodes = 40
+check_every_env_steps = 1500
+check_episodes = 10
 "#,
     );
     let mut run = Run::spawn("train", &config);
@@ -151,6 +154,18 @@ eval_episodes = 40
         assert!(report[arm]["return_mean"].is_number(), "{report}");
     }
     assert_eq!(report["sos"]["order"], 2, "the SOS arm composes at its own order: {report}");
+    // The composed checks during training (how many periodic ones fit depends on the
+    // machine's speed; the final checkpoint's is always there).
+    for (arm, order) in [("first_order", 1), ("sos", 2)] {
+        let checks = report[arm]["checks"].as_array().unwrap_or_else(|| panic!("{arm}: no checks in {report}"));
+        let steps: Vec<u64> = checks.iter().map(|c| c["env_steps"].as_u64().unwrap()).collect();
+        assert!(!steps.is_empty() && steps.windows(2).all(|w| w[0] < w[1]) && steps[0] >= 1500 && *steps.last().unwrap() >= 4000, "{arm}: checks at {steps:?}");
+        for c in checks {
+            assert_eq!((c["order"].as_u64(), c["episodes"].as_u64()), (Some(order), Some(10)), "{arm}: {c}");
+            assert!((0.0..=1.0).contains(&c["success"].as_f64().unwrap()), "{arm}: {c}");
+        }
+    }
+    assert!(run.log().contains("composed check at"), "the checks are printed as they run\n{}", run.log());
     assert!(report["env_steps"].as_u64().unwrap() >= 8000, "{report}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
     let _ = std::fs::remove_dir_all(&run.dir);

@@ -7,6 +7,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 mod bench;
 mod bench_learner;
+mod checks;
 mod cli;
 mod control;
 mod env_cmd;

@@ -17,6 +17,7 @@ use nix::unistd::Pid;
 use serde::{Deserialize, Serialize};
 
 use monitor::Aggregator;
+use crate::checks::{Check, Checks};
 use crate::runs::{self, pid_alive, run_dir, write_atomic, NodeEntry, RunState};
 
 /// A swap request left in `control/` by `sos swap`.
@@ -137,7 +138,7 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     write_atomic(&dir.join("config.toml"), &config.to_toml())?;
     if !training {
-        supervise(&run, &config, &dir, None)?;
+        supervise(&run, &config, &dir, None, None)?;
         return Ok(());
     }
     let started = Instant::now();
@@ -149,7 +150,8 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
             continue;
         }
         eprintln!("[sos] {run}: training arm {arm} (chains {}) for {} env steps", arm_config.planner.chains.join(", "), arm_config.learner.budget_env_steps);
-        match supervise(&run, &arm_config, &dir, Some(arm))? {
+        let checks = crate::checks::Checks::new(&config, &arm_config, &state_dir)?;
+        match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
             Outcome::Finished => {}
             Outcome::Stopped => {
                 eprintln!("[sos] {run}: stopped during arm {arm}; `sos run` again resumes from its checkpoints");
@@ -169,7 +171,7 @@ pub enum Outcome {
 }
 
 /// Runs one node set until it is stopped or its budget is spent.
-fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Result<Outcome> {
+fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut checks: Option<Checks>) -> Result<Outcome> {
     let run = run.to_string();
     clean_stale(&run);
     for sub in ["logs", "nodes", "control"] {
@@ -309,6 +311,9 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
                 last_progress = Instant::now();
                 eprintln!("[sos] {run}/{}: {}", arm.unwrap_or(""), monitor::progress_line(&snap, config.learner.budget_env_steps));
             }
+            if let Some(c) = checks.as_mut() {
+                report_check(&run, arm, c.poll(false));
+            }
             if config.run.max_env_steps > 0 && snap.env_steps >= config.run.max_env_steps {
                 stop_reason = "finished its env-step budget";
                 outcome = Outcome::Finished;
@@ -322,6 +327,9 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
             eprintln!("[sos] {run}: stopped {} ({status})", m.name);
         }
     }
+    if let (Some(c), Outcome::Finished) = (checks.as_mut(), &outcome) {
+        report_check(&run, arm, c.poll(true));
+    }
     write_state(&nodes, last_change_ms)?;
     drop(metrics);
     drop(bus);
@@ -329,6 +337,18 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>) -> Re
     let _ = fs::remove_file(dir.join("control").join("stop"));
     eprintln!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
     Ok(outcome)
+}
+
+fn report_check(run: &str, arm: Option<&str>, check: Result<Option<Check>>) {
+    let arm = arm.unwrap_or("");
+    match check {
+        Ok(Some(c)) => eprintln!(
+            "[sos] {run}/{arm}: composed check at {} env steps (update {}): success {:.2}, return {:.2} over {} episodes at order {} ({:.1} s)",
+            c.env_steps, c.updates, c.success, c.return_mean, c.episodes, c.order, c.seconds
+        ),
+        Ok(None) => {}
+        Err(e) => eprintln!("[sos] {run}/{arm}: composed check failed: {e:#}"),
+    }
 }
 
 fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, grace: Duration) -> SwapReply {

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 use config::RunConfig;
-use sim::Task;
+use sim::{EnvConfig, Task};
 
 /// The chain set of an arm: the configured one, or by default every single skill (first
 /// order) plus, for SOS, every consecutive pair of the composite tasks' sketches.
@@ -59,4 +59,26 @@ pub fn arm_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunCo
     c.run.state_dir = dir.display().to_string();
     c.validate().map_err(|e| anyhow::anyhow!("arm {arm}: {e}"))?;
     Ok(c)
+}
+
+/// The environment the skills are composed in: the first eval task, without the curriculum.
+pub fn composite_env(config: &RunConfig) -> Result<EnvConfig> {
+    let mut env = config.env.env_config().map_err(anyhow::Error::msg)?;
+    env.set_task(eval_tasks(config)?[0]).map_err(anyhow::Error::msg)?;
+    if let EnvConfig::Placement(c) = &mut env {
+        c.curriculum = false;
+    }
+    Ok(env)
+}
+
+/// The chain order an arm trains for: its longest chain (first order: 1; SOS: 2).
+pub fn own_order(arm_config: &RunConfig) -> Result<usize> {
+    Ok(arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(Vec::len).max().unwrap_or(1))
+}
+
+/// The network of a node set's learner.
+pub fn node_spec(config: &RunConfig) -> Result<agent::Spec> {
+    let env = config.env.env_config().map_err(anyhow::Error::msg)?;
+    let l = &config.learner;
+    Ok(agent::Spec::new(&env, l.max_order, l.embed, l.hidden)?)
 }

@@ -324,11 +324,16 @@ pub struct TrainSection {
     /// The composite task the skills are composed on (empty: the domain's first).
     pub eval_task: String,
     pub eval_episodes: usize,
+    /// While an arm trains, compose its newest checkpoint on the composite task every this many
+    /// env steps (0: never), to see when the composed skills start to work.
+    pub check_every_env_steps: u64,
+    /// Episodes per check.
+    pub check_episodes: usize,
 }
 
 impl Default for TrainSection {
     fn default() -> Self {
-        TrainSection { arms: Vec::new(), first_order_chains: Vec::new(), sos_chains: Vec::new(), eval_task: String::new(), eval_episodes: 500 }
+        TrainSection { arms: Vec::new(), first_order_chains: Vec::new(), sos_chains: Vec::new(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
     }
 }
 
@@ -403,6 +408,9 @@ impl RunConfig {
                 a => return Err(format!("train.arms: unknown arm '{a}' (first_order, sos)")),
             };
             self.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
+        }
+        if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
+            return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
         }
         if !self.train.eval_task.is_empty() {
             let t = Task::parse(self.env.domain()?, &self.train.eval_task).map_err(|e| format!("train.eval_task: {e}"))?;

@@ -1,0 +1,157 @@
+//! Composed checks while an arm trains: every `train.check_every_env_steps`, the launcher
+//! composes the arm's newest checkpoint on the composite task with the sketch follower (the
+//! composition of `sos eval`, with `train.check_episodes` episodes), prints the success and
+//! appends it to `<run>/<arm>/checks.jsonl`: the learning curve of the composed skills, and the
+//! env steps they needed.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use config::RunConfig;
+use serde::{Deserialize, Serialize};
+use sim::oracle::Order;
+use sim::EnvConfig;
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Check {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub order: usize,
+    pub episodes: usize,
+    pub success: f64,
+    pub return_mean: f64,
+    /// Wall time of the check itself.
+    pub seconds: f64,
+}
+
+pub struct Checks {
+    every: u64,
+    episodes: usize,
+    env: EnvConfig,
+    order: usize,
+    spec: agent::Spec,
+    seed: u64,
+    learner_dir: PathBuf,
+    path: PathBuf,
+    /// The next check runs on the first checkpoint at or past this many env steps.
+    next: u64,
+    last_look: Option<Instant>,
+    last_updates: Option<u64>,
+}
+
+pub fn path(arm_dir: &Path) -> PathBuf {
+    arm_dir.join("checks.jsonl")
+}
+
+/// The checks written so far (a run stopped and started again goes on appending).
+pub fn read(arm_dir: &Path) -> Vec<Check> {
+    std::fs::read_to_string(path(arm_dir)).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+/// The env steps of the first check that reached `level`.
+pub fn first_reaching(checks: &[Check], level: f64) -> Option<u64> {
+    checks.iter().find(|c| c.success >= level).map(|c| c.env_steps)
+}
+
+impl Checks {
+    /// The checks of one arm, or None when `train.check_every_env_steps` is 0.
+    pub fn new(config: &RunConfig, arm_config: &RunConfig, arm_dir: &Path) -> Result<Option<Checks>> {
+        let every = config.train.check_every_env_steps;
+        if every == 0 {
+            return Ok(None);
+        }
+        let done = read(arm_dir);
+        let next = done.last().map_or(every, |c| (c.env_steps / every + 1) * every);
+        Ok(Some(Checks {
+            every,
+            episodes: config.train.check_episodes,
+            env: crate::train::composite_env(config)?,
+            order: crate::train::own_order(arm_config)?,
+            spec: crate::train::node_spec(arm_config)?,
+            seed: config.run.seed ^ 0xC4EC,
+            learner_dir: PathBuf::from(&arm_config.run.state_dir).join("learner"),
+            path: path(arm_dir),
+            next,
+            last_look: None,
+            last_updates: done.last().map(|c| c.updates),
+        }))
+    }
+
+    /// Runs a check when the newest checkpoint has passed the next threshold (looking at most
+    /// every 0.5 s), or with `last` on the newest checkpoint not checked yet (the arm's final
+    /// one), and returns it.
+    pub fn poll(&mut self, last: bool) -> Result<Option<Check>> {
+        if !last && self.last_look.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
+            return Ok(None);
+        }
+        self.last_look = Some(Instant::now());
+        let Some(meta_path) = agent::learner::list_checkpoints(&self.learner_dir).into_iter().next() else { return Ok(None) };
+        let Ok(text) = std::fs::read(&meta_path) else { return Ok(None) };
+        let Ok(meta) = serde_json::from_slice::<agent::learner::CheckpointMeta>(&text) else { return Ok(None) };
+        let env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
+        if (!last && env_steps < self.next) || self.last_updates == Some(meta.updates) {
+            return Ok(None);
+        }
+        let start = Instant::now();
+        // The learner keeps its two newest checkpoints: one may go between listing and loading.
+        let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else { return Ok(None) };
+        let r = agent::eval::compose(&params, &self.env, Order::N(self.order as u8), self.episodes, 16, self.seed)?;
+        let check = Check { env_steps, updates: meta.updates, order: self.order, episodes: self.episodes, success: r.success, return_mean: r.return_mean, seconds: start.elapsed().as_secs_f64() };
+        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
+        writeln!(f, "{}", serde_json::to_string(&check)?)?;
+        self.next = (env_steps / self.every + 1) * self.every;
+        self.last_updates = Some(meta.updates);
+        Ok(Some(check))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_check_runs_once_per_threshold_on_the_newest_checkpoint_and_once_at_the_end() {
+        let root = std::env::temp_dir().join(format!("sos-checks-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let text = "[env]\ndomain = \"placement\"\ntask = \"skills\"\ncurriculum = true\n[planner]\nkind = \"sampler\"\n[learner]\nenabled = true\nhidden = 16\n[train]\narms = [\"sos\"]\ncheck_every_env_steps = 1000\ncheck_episodes = 4\n";
+        let path = root.join("config.toml");
+        std::fs::create_dir_all(&root).unwrap();
+        std::fs::write(&path, text).unwrap();
+        let config = RunConfig::load(&path, &[]).unwrap();
+        let arm_config = crate::train::arm_config(&config, "sos", &root).unwrap();
+        let arm_dir = PathBuf::from(&arm_config.run.state_dir);
+        let learner_dir = arm_dir.join("learner");
+        let spec = crate::train::node_spec(&arm_config).unwrap();
+        let mut learner = agent::Learner::new(spec, agent::LearnerConfig::default(), 1).unwrap();
+        let mut checks = Checks::new(&config, &arm_config, &arm_dir).unwrap().expect("checks are on");
+        let mut checkpoint = |learner: &mut agent::Learner, updates: u64, env_steps: u64| {
+            learner.updates = updates;
+            learner.save_checkpoint(&learner_dir, serde_json::json!({ "env_steps": env_steps }), 2).unwrap();
+        };
+        let mut poll = |checks: &mut Checks, last: bool| {
+            checks.last_look = None;
+            checks.poll(last).unwrap().map(|c| (c.env_steps, c.updates))
+        };
+        assert_eq!(poll(&mut checks, false), None, "no checkpoint yet");
+        checkpoint(&mut learner, 10, 900);
+        assert_eq!(poll(&mut checks, false), None, "below the first threshold");
+        checkpoint(&mut learner, 20, 1800);
+        assert_eq!(poll(&mut checks, false), Some((1800, 20)));
+        assert_eq!(poll(&mut checks, false), None, "the next threshold is 2000");
+        checkpoint(&mut learner, 30, 2500);
+        assert_eq!(poll(&mut checks, false), Some((2500, 30)));
+        checkpoint(&mut learner, 31, 2600);
+        assert_eq!(poll(&mut checks, false), None);
+        assert_eq!(poll(&mut checks, true), Some((2600, 31)), "the final checkpoint is checked");
+        assert_eq!(poll(&mut checks, true), None, "but only once");
+        let written = read(&arm_dir);
+        assert_eq!(written.iter().map(|c| c.env_steps).collect::<Vec<_>>(), [1800, 2500, 2600]);
+        assert!(written.iter().all(|c| c.order == 2 && c.episodes == 4 && (0.0..=1.0).contains(&c.success)));
+        // Started again, the checks go on from the file.
+        let again = Checks::new(&config, &arm_config, &arm_dir).unwrap().unwrap();
+        assert_eq!((again.next, again.last_updates), (3000, Some(31)));
+        let _ = std::fs::remove_dir_all(&root);
+    }
+}

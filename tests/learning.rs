@@ -130,6 +130,9 @@ enabled = true
 hidden = 64
 budget_env_steps = 4000
 checkpoint_every = 200
+# n-step transitions through the whole node set (executor windows, replay, learner).
+n_step = 3
+reward_form = "next_state"
 [train]
 arms = ["first_order", "sos"]
 eval_episodes = 40
@@ -167,6 +170,18 @@ check_episodes = 10
     }
     assert!(run.log().contains("composed check at"), "the checks are printed as they run\n{}", run.log());
     assert!(report["env_steps"].as_u64().unwrap() >= 8000, "{report}");
+    // The replay kept 3-step transitions, and shorter ones where a window was cut (a skill
+    // reward, a chain change, an episode's end), never longer.
+    let bytes = std::fs::read(dir.join("sos").join("replay").join("skills.snapshot")).expect("the replay's final snapshot");
+    let table = agent::replay::Table::restore(&bytes, messages::Transition::decode).unwrap();
+    let mut by_steps = [0usize; 4];
+    for slot in 0..table.len() {
+        let t = table.item(slot);
+        assert!((1..=3).contains(&t.steps), "a transition of {} steps", t.steps);
+        by_steps[t.steps as usize] += 1;
+    }
+    eprintln!("sos arm's replay, transitions by steps spanned: {by_steps:?}");
+    assert!(by_steps[3] > table.len() / 2 && by_steps[1] > 0, "transitions by steps: {by_steps:?}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
     let _ = std::fs::remove_dir_all(&run.dir);
 }

@@ -92,7 +92,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .map(|i| {
                 let mut r = [0f32; 6];
                 r[0] = (i % 10 == 0) as u8 as f32;
-                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0 }
+                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0, steps: 1 }
             })
             .collect();
         let rate = timed(args.seconds, || {
@@ -172,5 +172,5 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
 }
 
 fn transition() -> messages::Transition {
-    messages::Transition { episode: 1, policy_version: 0, step: 1, action: 2, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 120, table: messages::TABLE_SKILLS, _pad: [0; 1], reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [1; 256] }
+    messages::Transition { episode: 1, policy_version: 0, step: 1, action: 2, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 120, table: messages::TABLE_SKILLS, steps: 1, reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [1; 256] }
 }

@@ -116,10 +116,11 @@ pub struct EnvAction {
     pub policy_version: u32,
 }
 
-/// (s, a, every skill's reward, s', terminated, truncated, chain): all the SOS relabelling needs.
+/// (s, a, every skill's reward, s', terminated, truncated, chain, steps): all the SOS relabelling
+/// needs.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.Transition.v2")]
+#[type_name("sos.Transition.v3")]
 pub struct Transition {
     pub episode: u64,
     pub policy_version: u32,
@@ -132,7 +133,11 @@ pub struct Transition {
     pub obs_len: u16,
     /// The replay table it goes to (`TABLE_SKILLS`, `TABLE_HIGH`).
     pub table: u8,
-    pub _pad: [u8; 1],
+    /// How many env steps it spans (n-step returns, `learner.n_step`): s is the first step's
+    /// observation, `action` its action, s' the observation after the last step, and
+    /// `skill_rewards`, `reward`, `terminated` and `truncated` the last step's (every earlier
+    /// step of the window had all skill rewards 0). 0 reads as 1.
+    pub steps: u8,
     pub reward: f32,
     pub skill_rewards: [f32; MAX_SKILLS],
     pub s: [u8; MAX_OBS_LEN],
@@ -570,7 +575,7 @@ impl Transition {
         out.extend_from_slice(&self.step.to_le_bytes());
         out.push(self.action);
         out.extend_from_slice(&self.chain);
-        out.extend_from_slice(&[self.chain_len, self.terminated, self.truncated]);
+        out.extend_from_slice(&[self.chain_len, self.terminated, self.truncated, self.steps]);
         out.extend_from_slice(&(n as u16).to_le_bytes());
         out.extend_from_slice(&self.reward.to_le_bytes());
         for r in &self.skill_rewards {
@@ -582,7 +587,7 @@ impl Transition {
 
     /// The inverse of `encode`; None for bytes that are not a whole transition.
     pub fn decode(b: &[u8]) -> Option<Transition> {
-        const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 3 + 2 + 4 + 4 * MAX_SKILLS;
+        const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
         if b.len() < FIXED {
             return None;
         }
@@ -602,14 +607,14 @@ impl Transition {
             truncated: b[19 + MAX_ORDER],
             obs_len: n as u16,
             table: TABLE_SKILLS,
-            _pad: [0; 1],
-            reward: f32::from_bits(u32_at(22 + MAX_ORDER)),
+            steps: b[20 + MAX_ORDER],
+            reward: f32::from_bits(u32_at(23 + MAX_ORDER)),
             skill_rewards: [0.0; MAX_SKILLS],
             s: [0; MAX_OBS_LEN],
             s_next: [0; MAX_OBS_LEN],
         };
         for (g, r) in t.skill_rewards.iter_mut().enumerate() {
-            *r = f32::from_bits(u32_at(26 + MAX_ORDER + 4 * g));
+            *r = f32::from_bits(u32_at(27 + MAX_ORDER + 4 * g));
         }
         t.s[..n].copy_from_slice(&b[FIXED..FIXED + n]);
         t.s_next[..n].copy_from_slice(&b[FIXED + n..]);
@@ -634,7 +639,7 @@ mod tests {
             truncated: 0,
             obs_len: 34,
             table: TABLE_SKILLS,
-            _pad: [0; 1],
+            steps: 3,
             reward: 1.0,
             skill_rewards: [1.0, 0.0, 0.25, 0.0, 0.0, 0.5],
             s: [0; MAX_OBS_LEN],
@@ -646,6 +651,7 @@ mod tests {
         t.encode(&mut b);
         let r = Transition::decode(&b).unwrap();
         assert_eq!((r.episode, r.action, r.chain, r.chain_len, r.skill_rewards, r.s, r.s_next), (t.episode, t.action, t.chain, t.chain_len, t.skill_rewards, t.s, t.s_next));
+        assert_eq!((r.steps, r.reward, r.terminated, r.truncated, r.obs_len), (3, 1.0, 1, 0, 34));
         assert!(Transition::decode(&b[..b.len() - 1]).is_none());
     }
 }

@@ -91,7 +91,7 @@ fn main() {
                 table.sample(32, 0.4, &mut rng, &mut sampled);
                 let items: Vec<Item> = sampled.iter().map(|s| {
                     let t = table.item(s.slot);
-                    Item { s: &t.s, s_next: &t.s_next, action: t.action, skill_rewards: t.rewards, chain: t.chain, weight: s.weight }
+                    Item { s: &t.s, s_next: &t.s_next, action: t.action, skill_rewards: t.rewards, chain: t.chain, weight: s.weight, steps: 1 }
                 }).collect();
                 let st = learner.update(&items, if relabel_all { &chains } else { &[] }).unwrap();
                 loss_acc += st.loss;

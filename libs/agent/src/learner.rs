@@ -51,6 +51,9 @@ pub struct Item<'a> {
     pub chain: Chain,
     /// PER importance weight.
     pub weight: f32,
+    /// The env steps it spans (n-step returns; 0 reads as 1): every step before the last had
+    /// all skill rewards 0, `skill_rewards` are the last step's and s' the state after it.
+    pub steps: u8,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -65,6 +68,8 @@ pub struct UpdateStats {
     pub handovers: usize,
     /// Per item: the largest |TD error| over its rows (the new priority before ε and α).
     pub td_abs: Vec<f32>,
+    /// Per row: its target y (relabelled, double DQN, discounted for n-step rows).
+    pub targets: Vec<f32>,
 }
 
 pub struct Learner {
@@ -187,6 +192,11 @@ impl Learner {
         let mut handovers = Vec::new();
         let (mut idx_s, mut idx_n) = (Vec::with_capacity(items.len() * c), Vec::with_capacity(items.len() * c));
         for (i, it) in items.iter().enumerate() {
+            if it.steps > 1 && form == RewardForm::Paper {
+                // The paper's hand-over value ψ̄(s, a, rest) is taken at the success step, which
+                // an n-step transition does not keep.
+                return Err(AgentError::Invalid("n-step transitions need the next_state reward form".into()));
+            }
             let own = [it.chain];
             for chain in if chains.is_empty() { &own[..] } else { chains } {
                 let b = base(chain, &it.skill_rewards, rho);
@@ -264,8 +274,11 @@ impl Learner {
                     (r, true)
                 }
             };
-            let y = double_dqn_target(reward, terminal, gamma, &q_n[j], &q_t[j]);
+            // An n-step row: the rewards before its last step are 0, so its target is the
+            // one-step target of its last step, discounted by the steps before it.
+            let y = double_dqn_target(reward, terminal, gamma, &q_n[j], &q_t[j]) * gamma.powi(it.steps.max(1) as i32 - 1) as f32;
             let q = act.q[j][a];
+            stats.targets.push(y);
             let delta = q - y;
             let w = it.weight / n_rows as f32;
             stats.loss += (w * huber(delta)) as f64;

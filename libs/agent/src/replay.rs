@@ -292,7 +292,8 @@ impl<T: Clone> Table<T> {
 }
 
 const MAGIC: &[u8; 8] = b"SOSRPLY\0";
-const FORMAT: u32 = 1;
+/// 2: transitions carry how many env steps they span.
+const FORMAT: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
 struct TableState {

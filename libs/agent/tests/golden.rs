@@ -54,9 +54,9 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0 },
-        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 0.5 },
-        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8 },
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps: 1 },
+        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 0.5, steps: 1 },
+        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8, steps: 1 },
     ];
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();
     close(stats.loss, 0.08730045024829627, "loss");
@@ -92,7 +92,7 @@ fn checkpoints_resume_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
     let obs = grid(17, 11, 12, 2, 0);
-    let items = [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0 }];
+    let items = [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1 }];
     for _ in 0..3 {
         a.update(&items, &[]).unwrap();
     }
@@ -117,8 +117,8 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
     let chains = [Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0 },
-        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: chains[2], weight: 0.5 },
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0, steps: 1 },
+        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: chains[2], weight: 0.5, steps: 1 },
     ];
     let written_out: Vec<Item> = items.iter().flat_map(|it| chains.iter().map(move |&chain| Item { chain, ..*it })).collect();
     for form in [RewardForm::Paper, RewardForm::NextState] {
@@ -144,7 +144,7 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
 fn an_update_is_adams_step_on_the_clipped_gradients() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0)];
-    let items = [Item { s: &obs[0], s_next: &obs[1], action: 3, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0 }];
+    let items = [Item { s: &obs[0], s_next: &obs[1], action: 3, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1 }];
     // A small clip norm, so that the scale is not 1.
     let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
     let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
@@ -158,4 +158,35 @@ fn an_update_is_adams_step_on_the_clipped_gradients() {
         assert_eq!(stats_update.grad_norm, stats.grad_norm);
         assert_eq!(learner.flat_weights(), host.concat());
     }
+}
+
+/// n-step rows (`Item::steps`): every step before the last had all skill rewards 0, so the
+/// target is the last step's one-step target times γ per step before it — for a plain success,
+/// a hand-over and a pending row alike.
+#[test]
+fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
+    use agent::relabel::RewardForm;
+    let spec = spec();
+    let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
+    let red_blue = Chain::new(&[0, 1]).unwrap();
+    let items = |steps: u8| {
+        [
+            Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps },
+            Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 1.0, steps },
+            Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps },
+        ]
+    };
+    let config = LearnerConfig { form: RewardForm::NextState, ..Default::default() };
+    let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
+    let one = learner.gradients(&items(1), &[]).unwrap().0;
+    let three = learner.gradients(&items(3), &[]).unwrap().0;
+    assert_eq!(one.handovers, 1);
+    assert_eq!(one.targets[0], 1.0, "a plain success pays 1");
+    for (row, (y1, y3)) in one.targets.iter().zip(&three.targets).enumerate() {
+        close(*y3 as f64, 0.81 * *y1 as f64, &format!("row {row}: 3-step target against γ² × the one-step one"));
+    }
+    // The paper's form values the success step itself, which an n-step row does not keep.
+    let mut paper = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), LearnerConfig::default()).unwrap();
+    assert!(paper.gradients(&items(3), &[]).is_err());
+    assert!(paper.gradients(&items(1), &[]).is_ok());
 }

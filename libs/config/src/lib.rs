@@ -271,6 +271,11 @@ pub struct LearnerSection {
     /// collected: relabel each transition for the chain it was collected under (Algorithm 1);
     /// all: for every chain of planner.chains at once.
     pub relabel: String,
+    /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
+    /// at any skill reward, a chain change and the episode's end; the learner discounts their
+    /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
+    /// reward_form next_state.
+    pub n_step: usize,
     /// Longest chain the network takes (its chain slots).
     pub max_order: usize,
     pub embed: usize,
@@ -298,6 +303,7 @@ impl Default for LearnerSection {
             beta: 0.4,
             reward_form: "paper".into(),
             relabel: "collected".into(),
+            n_step: 1,
             max_order: 2,
             embed: 8,
             hidden: 256,
@@ -408,6 +414,13 @@ impl RunConfig {
                 a => return Err(format!("train.arms: unknown arm '{a}' (first_order, sos)")),
             };
             self.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
+        }
+        let l = &self.learner;
+        if !(1..=32).contains(&l.n_step) {
+            return Err(format!("learner.n_step: {} (1..=32)", l.n_step));
+        }
+        if l.n_step > 1 && l.reward_form != "next_state" {
+            return Err(format!("learner.n_step {} needs learner.reward_form \"next_state\" (the paper's form values the success step, which an n-step transition does not keep)", l.n_step));
         }
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
             return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
@@ -566,6 +579,11 @@ mod tests {
         let e = RunConfig::parse("[env]\nenvs = 65\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("env.envs"), "{e}");
         assert_eq!(parse_overrides(&["order=2".into()], Some("planner")).unwrap(), vec![("planner.order".to_string(), "2".to_string())]);
+        let e = RunConfig::parse("[learner]\nn_step = 3\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.n_step") && e.contains("next_state"), "{e}");
+        assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
+        let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.n_step"), "{e}");
         let round = RunConfig::parse(&RunConfig::default().to_toml(), "x", &[]).unwrap();
         assert_eq!(round, RunConfig::default());
     }

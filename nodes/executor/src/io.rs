@@ -22,13 +22,16 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let obs_sub = bus.obs_subscriber()?;
     let cmd_sub = bus.command_subscriber()?;
     let action_pub = bus.action_publisher(k)?;
-    let transition_pub = bus.transition_publisher(k)?;
+    // A tick closes at most n windows per env (n-step returns).
+    let n_step = config.learner.n_step.max(1);
+    let transition_pub = bus.transition_publisher(k * n_step)?;
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("executor")?;
     let wake_env = bus.wake_notifier("env")?;
     let wake_replay = bus.wake_notifier("replay")?;
     let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, config.run.seed);
     exec.epsilon = config.executor.epsilon;
+    exec.set_n_step(n_step);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
     let l = &config.learner;
     let spec = agent::Spec::new(&env_config, l.max_order, l.embed, l.hidden)?;

@@ -7,8 +7,10 @@
 //! reported as metrics.
 
 pub mod io;
+pub mod nstep;
 
 use agent::{Chain, Policy};
+use nstep::NStep;
 use messages::{EnvAction, EnvCommand, EnvObs, Transition};
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
@@ -61,6 +63,8 @@ pub struct Executor {
     act_rng: Rng,
     pending: Vec<(usize, Chain)>,
     learned_actions: Vec<u8>,
+    /// Per env: the n-step windows still open (`learner.n_step`).
+    windows: Vec<NStep>,
 }
 
 impl Executor {
@@ -82,7 +86,13 @@ impl Executor {
             act_rng: Rng::derived(seed, 0xE95),
             pending: Vec::new(),
             learned_actions: Vec::new(),
+            windows: (0..k).map(|_| NStep::new(1)).collect(),
         }
+    }
+
+    /// Sends transitions spanning up to `n` env steps (n-step returns; 1 by default).
+    pub fn set_n_step(&mut self, n: usize) {
+        self.windows = (0..self.oracles.len()).map(|_| NStep::new(n)).collect();
     }
 
     /// The version of the policy in force (0 without one).
@@ -98,7 +108,7 @@ impl Executor {
         for (i, o) in obs.iter().enumerate().take(self.oracles.len()) {
             if let Some((prev, a)) = self.previous[i].take() {
                 if prev.episode == o.episode && o.first == 0 {
-                    transitions.push(transition(&prev, a, o));
+                    self.windows[i].push(transition(&prev, a, o), transitions);
                     self.track_skill(i, &a, o);
                 }
             }
@@ -196,7 +206,7 @@ fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
         terminated: o.terminated,
         truncated: o.truncated,
         obs_len: o.obs_len,
-        table: messages::TABLE_SKILLS, _pad: [0; 1],
+        table: messages::TABLE_SKILLS, steps: 1,
         reward: o.reward,
         skill_rewards: o.skill_rewards,
         s: prev.obs,

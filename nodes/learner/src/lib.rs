@@ -53,7 +53,7 @@ impl LearnerNode {
                 let t = &b.transition;
                 let n = (t.obs_len as usize).min(t.s.len());
                 let chain = Chain::new(&t.chain[..(t.chain_len as usize).min(t.chain.len())]).unwrap_or_else(|| Chain::single(0));
-                Item { s: &t.s[..n], s_next: &t.s_next[..n], action: t.action, skill_rewards: t.skill_rewards, chain, weight: b.weight }
+                Item { s: &t.s[..n], s_next: &t.s_next[..n], action: t.action, skill_rewards: t.skill_rewards, chain, weight: b.weight, steps: t.steps }
             })
             .collect();
         let stats = self.learner.update(&items, &self.relabel_chains)?;

@@ -7,6 +7,12 @@
 //! the flattened-embedding product is Σ_p W1_p·E[o_p]; the projections P[p, o] = W1_p·E[o] are
 //! computed once per forward (cells × objects × embed × hidden, independent of the batch) and a
 //! batch gathers and sums its rows. Values and gradients are those of the dense form.
+//!
+//! Two ways through the same network: [`Params::forward`], a candle graph (autograd works
+//! through it), and the host path the learner and the policy take ([`Params::first_layer_host`],
+//! [`Params::forward_host`], [`Params::backward_host`] and the first layer's gradient loops),
+//! where only the matrix products are candle ops. A unit test holds the two to the same values
+//! and gradients.
 
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor, Var};
 use sim::Rng;

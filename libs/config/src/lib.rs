@@ -571,6 +571,24 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_config_loads() {
+        let mut dirs = vec![std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs")];
+        let mut seen = 0;
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).unwrap().flatten() {
+                let path = entry.path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else if path.extension().is_some_and(|x| x == "toml") {
+                    RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{e}"));
+                    seen += 1;
+                }
+            }
+        }
+        assert!(seen >= 4, "found {seen} configs");
+    }
+
+    #[test]
     fn overrides_and_validation() {
         let c = RunConfig::parse("[planner]\norder = 1\n", "x", &[("planner.order".into(), "2".into())]).unwrap();
         assert_eq!(c.planner.order, 2);

@@ -10,11 +10,14 @@
 //! - [`learner`]: one double-DQN step with PER importance weights, a host-side Huber gradient,
 //!   gradient-norm clipping and Adam; checkpoints in safetensors;
 //! - [`replay`]: prioritized replay tables (sum and min trees, FIFO eviction), the
-//!   samples-per-insert rate limiter, and checksummed snapshot framing.
+//!   samples-per-insert rate limiter, and checksummed snapshot framing;
+//! - [`local`]: the same pipeline in one deterministic process, without the bus (the learning
+//!   test, `examples/calibrate.rs`).
 
 pub mod adam;
 pub mod eval;
 pub mod learner;
+pub mod local;
 pub mod net;
 pub mod relabel;
 pub mod replay;

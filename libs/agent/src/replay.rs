@@ -334,6 +334,18 @@ impl RateLimiter {
     }
 }
 
+/// Commits a vector's reserved memory now, writing one item per page of its spare capacity.
+/// The first write to a fresh page costs a page fault and, in this VM, ~1.4 ns per byte on the
+/// host side (measured: 0.84 s for 600 MB in 4 KiB pages, 1.4 s in 2 MiB ones): paid while the
+/// table first fills, it held inserts to ~0.7 M/s; paid here, at the server's start, inserts run
+/// at full speed from the first, and a table that does not fit fails at once, not mid-run.
+fn commit_memory<T>(v: &mut Vec<T>) {
+    let stride = (4096 / std::mem::size_of::<T>().max(1)).max(1);
+    for slot in v.spare_capacity_mut().iter_mut().step_by(stride) {
+        *slot = std::mem::MaybeUninit::zeroed();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -456,17 +468,5 @@ mod tests {
             }
         }
         assert!(((smp as f64) / ((ins - 100) as f64) - 8.0).abs() < 0.1);
-    }
-}
-
-/// Commits a vector's reserved memory now, writing one item per page of its spare capacity.
-/// The first write to a fresh page costs a page fault and, in this VM, ~1.4 ns per byte on the
-/// host side (measured: 0.84 s for 600 MB in 4 KiB pages, 1.4 s in 2 MiB ones): paid while the
-/// table first fills, it held inserts to ~0.7 M/s; paid here, at the server's start, inserts run
-/// at full speed from the first, and a table that does not fit fails at once, not mid-run.
-fn commit_memory<T>(v: &mut Vec<T>) {
-    let stride = (4096 / std::mem::size_of::<T>().max(1)).max(1);
-    for slot in v.spare_capacity_mut().iter_mut().step_by(stride) {
-        *slot = std::mem::MaybeUninit::zeroed();
     }
 }

@@ -1,0 +1,189 @@
+//! Training skills in one process, without the bus: the nodes' learning pipeline (ε-greedy
+//! acting in one batched forward, a prioritized replay table, double-DQN updates with the SOS
+//! relabelling, composed checks) in a single deterministic loop. It is what the learning test
+//! and `examples/calibrate.rs` run: with a fixed seed a run repeats exactly, which the bus's
+//! interleaving of processes cannot promise.
+
+use sim::oracle::Order;
+use sim::{Env, EnvConfig, Rng, Task};
+
+use crate::eval::{compose, Composed};
+use crate::learner::Item;
+use crate::relabel::RewardForm;
+use crate::replay::{ReplayConfig, Table};
+use crate::{AgentError, Chain, Learner, LearnerConfig, Policy, Result, Spec};
+
+#[derive(Clone, Debug)]
+pub struct LocalConfig {
+    /// The skill-task environment (its task is replaced by one of `tasks` every episode).
+    pub env: EnvConfig,
+    /// Skill tasks, drawn uniformly per episode.
+    pub tasks: Vec<Task>,
+    /// The chains trained; an episode runs one that starts with its task's skill and whose later
+    /// skills are not done yet (the sampler planner's rule).
+    pub chains: Vec<Chain>,
+    /// Relabel every transition for every chain (else for the chain it ran under).
+    pub relabel_all: bool,
+    pub form: RewardForm,
+    pub seed: u64,
+    pub envs: usize,
+    pub budget_env_steps: u64,
+    pub hidden: usize,
+    pub max_order: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// Env steps per update.
+    pub replay_frequency: u64,
+    pub learn_start: u64,
+    /// Env steps between target copies.
+    pub target_update: u64,
+    pub capacity: usize,
+    /// ε: 1 until `learn_start`, then `epsilon_start` annealed to `epsilon` over
+    /// `epsilon_decay_steps`.
+    pub epsilon: f64,
+    pub epsilon_start: f64,
+    pub epsilon_decay_steps: u64,
+    /// Publish the weights to the acting policy every this many updates.
+    pub publish_every: u64,
+    /// Compose the network on `composite` at `check_order` every this many env steps.
+    pub check_every: u64,
+    pub composite: EnvConfig,
+    pub check_order: usize,
+    pub check_episodes: usize,
+}
+
+impl LocalConfig {
+    /// The quick config's settings (`configs/placement.toml`) for these chains.
+    pub fn placement(chains: Vec<Chain>, seed: u64, budget_env_steps: u64) -> Result<LocalConfig> {
+        let task = |name: &str| Task::parse(sim::Domain::Placement, name).map_err(AgentError::Invalid);
+        let mut env = EnvConfig::new(task("red")?);
+        if let EnvConfig::Placement(c) = &mut env {
+            c.curriculum = true;
+        }
+        let check_order = chains.iter().map(|c| c.skills().len()).max().unwrap_or(1);
+        Ok(LocalConfig {
+            env,
+            tasks: vec![task("red")?, task("blue")?],
+            chains,
+            relabel_all: true,
+            form: RewardForm::NextState,
+            seed,
+            envs: 16,
+            budget_env_steps,
+            hidden: 256,
+            max_order: 2,
+            batch: 32,
+            lr: 1e-4,
+            replay_frequency: 4,
+            learn_start: 20_000,
+            target_update: 4000,
+            capacity: 500_000,
+            epsilon: 0.1,
+            epsilon_start: 1.0,
+            epsilon_decay_steps: 100_000,
+            publish_every: 100,
+            check_every: 25_000,
+            composite: EnvConfig::new(task("both")?),
+            check_order,
+            check_episodes: 100,
+        })
+    }
+}
+
+/// One composed check during a local run.
+#[derive(Clone, Copy, Debug)]
+pub struct LocalCheck {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub composed: Composed,
+}
+
+#[derive(Clone)]
+struct Stored {
+    s: Vec<u8>,
+    s_next: Vec<u8>,
+    action: u8,
+    rewards: [f32; sim::MAX_SKILLS],
+    chain: Chain,
+}
+
+/// Trains to the budget; `on_check` sees every composed check and the weights it checked.
+/// Returns the learner.
+pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
+    let spec = Spec::new(&c.env, c.max_order, 8, c.hidden)?;
+    let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, ..Default::default() };
+    lc.adam.lr = c.lr;
+    let mut learner = Learner::new(spec, lc, c.seed)?;
+    let mut table: Table<Stored> = Table::new(ReplayConfig { capacity: c.capacity, alpha: 0.5, eps: 1e-6 });
+    let mut rng = Rng::new(c.seed);
+    let mut envs: Vec<Env> = (0..c.envs).map(|_| Env::new(&c.env, &mut rng)).collect();
+    let pick = |env: &mut Env, rng: &mut Rng| -> Result<Chain> {
+        let t = rng.choose(&c.tasks);
+        env.set_task(t).map_err(AgentError::Invalid)?;
+        env.reset(rng);
+        let g = t.sketch()[0].0;
+        let ok: Vec<Chain> = c.chains.iter().copied().filter(|ch| ch.first() == g && ch.skills()[1..].iter().all(|&h| !env.skill_done(sim::Skill(h)))).collect();
+        Ok(if ok.is_empty() { Chain::single(g) } else { rng.choose(&ok) })
+    };
+    let mut chains = Vec::with_capacity(c.envs);
+    for env in envs.iter_mut() {
+        chains.push(pick(env, &mut rng)?);
+    }
+    let relabel: &[Chain] = if c.relabel_all { &c.chains } else { &[] };
+    let mut policy = Policy::new(learner.online(), 0);
+    let obs_len = c.env.obs_len();
+    let mut obs = vec![vec![0u8; obs_len]; c.envs];
+    let (mut actions, mut sampled) = (Vec::new(), Vec::new());
+    let (mut steps, mut next_check) = (0u64, c.check_every);
+    while steps < c.budget_env_steps {
+        for (env, o) in envs.iter().zip(obs.iter_mut()) {
+            env.write_obs(o);
+        }
+        let epsilon = if steps < c.learn_start {
+            1.0
+        } else {
+            let f = ((steps - c.learn_start) as f64 / c.epsilon_decay_steps.max(1) as f64).min(1.0);
+            c.epsilon_start + (c.epsilon - c.epsilon_start) * f
+        };
+        let batch: Vec<(&[u8], Chain)> = obs.iter().zip(&chains).map(|(o, &ch)| (o.as_slice(), ch)).collect();
+        policy.act(&batch, epsilon, &mut rng, &mut actions)?;
+        for i in 0..c.envs {
+            let r = envs[i].step(actions[i]);
+            let mut next = vec![0u8; obs_len];
+            envs[i].write_obs(&mut next);
+            let mut rewards = [0f32; sim::MAX_SKILLS];
+            for (x, &y) in rewards.iter_mut().zip(r.skill_rewards.iter()) {
+                *x = y as f32;
+            }
+            table.insert(Stored { s: std::mem::replace(&mut obs[i], next), s_next: obs[i].clone(), action: actions[i], rewards, chain: chains[i] });
+            steps += 1;
+            if steps >= c.learn_start && steps % c.replay_frequency == 0 {
+                table.sample(c.batch, 0.4, &mut rng, &mut sampled);
+                let items: Vec<Item> = sampled
+                    .iter()
+                    .map(|s| {
+                        let t = table.item(s.slot);
+                        Item { s: &t.s, s_next: &t.s_next, action: t.action, skill_rewards: t.rewards, chain: t.chain, weight: s.weight, steps: 1 }
+                    })
+                    .collect();
+                let stats = learner.update(&items, relabel)?;
+                for (s, &td) in sampled.iter().zip(&stats.td_abs) {
+                    table.update(s.slot, s.key, td as f64);
+                }
+                if learner.updates % c.publish_every == 0 {
+                    policy = Policy::new(learner.online(), learner.updates);
+                }
+            }
+            if r.done() {
+                chains[i] = pick(&mut envs[i], &mut rng)?;
+            }
+        }
+        if steps >= next_check || steps >= c.budget_env_steps {
+            next_check += c.check_every;
+            let params = learner.online();
+            let composed = compose(&params, &c.composite, Order::N(c.check_order as u8), c.check_episodes, 16, c.seed ^ 0xC4EC)?;
+            on_check(&LocalCheck { env_steps: steps, updates: learner.updates, composed }, &params);
+        }
+    }
+    Ok(learner)
+}

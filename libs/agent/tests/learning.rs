@@ -1,0 +1,41 @@
+//! The method's claim, as a test: on Placement, skills learned with the SOS relabelling compose
+//! into the composite task, and first-order skills, learned as well, do not (paper Table 1: 1
+//! and 0). The quick config's settings and network, in one deterministic process
+//! (`agent::local`), both arms on their own thread: ~1.5 min on two cores.
+//!
+//! With seed 1 the SOS arm composes at 1.00 from 200k env steps on (and seed 2 too), so the
+//! 300k budget leaves room for the small differences in float rounding between CPUs (the hot
+//! loops pick AVX-512 or AVX2 at run time).
+
+use agent::local::{train, LocalConfig};
+use agent::Chain;
+use sim::oracle::Order;
+use sim::{Domain, EnvConfig, Task};
+
+fn task_env(base: &EnvConfig, name: &str) -> EnvConfig {
+    let mut e = *base;
+    e.set_task(Task::parse(Domain::Placement, name).unwrap()).unwrap();
+    e
+}
+
+#[test]
+fn skills_learned_with_sos_compose_and_first_order_skills_do_not() {
+    let budget = 300_000;
+    let fo = LocalConfig::placement(vec![Chain::single(0), Chain::single(1)], 1, budget).unwrap();
+    let sos = LocalConfig::placement(vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()], 1, budget).unwrap();
+    let (fo_net, sos_net) = std::thread::scope(|s| {
+        let a = s.spawn(|| train(&fo, |_, _| {}).unwrap().online());
+        let b = s.spawn(|| train(&sos, |_, _| {}).unwrap().online());
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    let both = EnvConfig::new(Task::parse(Domain::Placement, "both").unwrap());
+    let composed = |p: &agent::Params, order: u8| agent::eval::compose(p, &both, Order::N(order), 200, 16, 5).unwrap().success;
+    // A skill task's sketch is the skill itself: composing it measures the skill alone.
+    let alone = |p: &agent::Params, name: &str| agent::eval::compose(p, &task_env(&fo.env, name), Order::N(1), 200, 16, 6).unwrap().success;
+    let (fo_red, fo_blue, fo_both) = (alone(&fo_net, "red"), alone(&fo_net, "blue"), composed(&fo_net, 1));
+    let sos_both = composed(&sos_net, 2);
+    eprintln!("first order: red {fo_red:.2}, blue {fo_blue:.2}, composed {fo_both:.2}; SOS composed at order 2: {sos_both:.2}");
+    assert!(fo_red >= 0.6 && fo_blue >= 0.6, "the first-order skills must be learned for the comparison to mean anything: red {fo_red}, blue {fo_blue}");
+    assert!(fo_both <= 0.1, "first-order skills composed: {fo_both}");
+    assert!(sos_both >= 0.9, "second-order skills composed: {sos_both}");
+}

@@ -126,11 +126,11 @@ mod tests {
         let spec = crate::train::node_spec(&arm_config).unwrap();
         let mut learner = agent::Learner::new(spec, agent::LearnerConfig::default(), 1).unwrap();
         let mut checks = Checks::new(&config, &arm_config, &arm_dir).unwrap().expect("checks are on");
-        let mut checkpoint = |learner: &mut agent::Learner, updates: u64, env_steps: u64| {
+        let checkpoint = |learner: &mut agent::Learner, updates: u64, env_steps: u64| {
             learner.updates = updates;
             learner.save_checkpoint(&learner_dir, serde_json::json!({ "env_steps": env_steps }), 2).unwrap();
         };
-        let mut poll = |checks: &mut Checks, last: bool| {
+        let poll = |checks: &mut Checks, last: bool| {
             checks.last_look = None;
             checks.poll(last).unwrap().map(|c| (c.env_steps, c.updates))
         };

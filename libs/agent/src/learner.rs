@@ -98,7 +98,6 @@ struct Row {
     base: Base,
 }
 
-
 impl Learner {
     pub fn new(spec: Spec, config: LearnerConfig, seed: u64) -> Result<Learner> {
         Learner::from_params(Params::init(&spec, seed)?, None, config, None, 0)
@@ -238,22 +237,16 @@ impl Learner {
         for r in idx_s.iter().chain(&idx_n) {
             self.want[clamp(r)] = true;
         }
-        projections(&self.vars[EMBED], &self.vars[L1_CELLS], Some(&self.want), &spec, &mut self.proj)?;
+        online.host_projections_into(Some(&self.want), &mut self.proj)?;
         for r in idx_s.iter().chain(&idx_n) {
             self.want[clamp(r)] = false;
         }
-        let mut g_s = net::gather_grouped(&self.proj, &idx_s, &group, rows_p, h, c);
-        let mut g_n = net::gather_grouped(&self.proj, &idx_n, &group, rows_p, h, c);
-        let x = spec.extra();
-        net::with_values(&self.vars[L1_EXTRA], |w| {
-            net::add_sparse_product(&self.rows_s.extra, x, w, h, &mut g_s);
-            net::add_sparse_product(&self.rows_n.extra, x, w, h, &mut g_n);
-        })?;
+        let g_s = online.first_layer_host(&self.proj, &idx_s, Some(&group), &self.rows_s.extra)?;
+        let g_n = online.first_layer_host(&self.proj, &idx_n, Some(&group), &self.rows_n.extra)?;
         if self.target_proj.is_none() {
             self.target_proj = Some(self.target.host_projections()?);
         }
-        let mut g_t = net::gather_grouped(self.target_proj.as_ref().expect("just computed"), &idx_t, &group_t, rows_p, h, c);
-        net::with_values(&self.target.tensors[L1_EXTRA], |w| net::add_sparse_product(&self.rows_t.extra, x, w, h, &mut g_t))?;
+        let g_t = self.target.first_layer_host(self.target_proj.as_ref().expect("just computed"), &idx_t, Some(&group_t), &self.rows_t.extra)?;
         let act = online.forward_host(g_s, n_rows)?;
         let q_n = online.q_from_first_layer(g_n, n_rows)?;
         let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
@@ -290,7 +283,7 @@ impl Learner {
         // The first layer: its dense part's gradient, then the rows of an item add up and
         // reach `l1.cells` and `embed` through its cells.
         self.grads[L1_EXTRA].fill(0.0);
-        net::sparse_product_grad(&self.rows_s.extra, x, &d_pre, h, &mut self.grads[L1_EXTRA]);
+        net::sparse_product_grad(&self.rows_s.extra, spec.extra(), &d_pre, h, &mut self.grads[L1_EXTRA]);
         let mut d_item = vec![0f32; items.len() * h];
         for (j, &i) in group.iter().enumerate() {
             for (a, &b) in d_item[i * h..(i + 1) * h].iter_mut().zip(&d_pre[j * h..(j + 1) * h]) {
@@ -368,11 +361,6 @@ impl Learner {
         }
         Ok(None)
     }
-}
-
-/// The first-layer projections of `embed` and `l1.cells` into `out`: the pairs `want` marks, or all.
-fn projections(embed: &Tensor, cells: &Tensor, want: Option<&[bool]>, spec: &Spec, out: &mut [f32]) -> Result<()> {
-    net::with_values(embed, |e| net::with_values(cells, |w1| net::projections_into(e, w1, want, spec.cells, spec.embed, spec.hidden, out)))?
 }
 
 /// Adam's step for one parameter, run inside its tensor's storage (no copy in or out).

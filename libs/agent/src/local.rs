@@ -122,7 +122,8 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         env.set_task(t).map_err(AgentError::Invalid)?;
         env.reset(rng);
         let g = t.sketch()[0].0;
-        let ok: Vec<Chain> = c.chains.iter().copied().filter(|ch| ch.first() == g && ch.skills()[1..].iter().all(|&h| !env.skill_done(sim::Skill(h)))).collect();
+        let done = env.skills_done_mask();
+        let ok: Vec<Chain> = c.chains.iter().copied().filter(|ch| sim::chain_fits(ch.skills(), Some(g), done)).collect();
         Ok(if ok.is_empty() { Chain::single(g) } else { rng.choose(&ok) })
     };
     let mut chains = Vec::with_capacity(c.envs);

@@ -114,35 +114,11 @@ impl Params {
         &self.tensors[NAMES.iter().position(|n| *n == name).expect("parameter name")]
     }
 
-    pub fn detach(&self) -> Params {
-        Params { spec: self.spec, tensors: self.tensors.iter().map(|t| t.detach()).collect() }
-    }
-
     /// ψ(s, ·, chain) for a batch: `cells` holds `rows × spec.cells` gather indices and `extra`
     /// `rows × spec.extra()` dense inputs (both from [`Spec::encode`]). Returns [rows, 7].
     pub fn forward(&self, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
-        self.forward_with(&self.projections()?, cells, extra)
-    }
-
-    /// [`Params::forward`] with the first layer's projections already computed (they depend on
-    /// the weights only, so one set serves every batch until the weights change).
-    pub fn forward_with(&self, proj: &Tensor, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
-        self.forward_gathered(&self.gather(proj, cells, extra.dim(0)?)?, extra)
-    }
-
-    /// The first layer's cell part for `rows` rows: Σ_p P[idx[b, p]], [rows, hidden].
-    pub fn gather(&self, proj: &Tensor, cells: &Tensor, rows: usize) -> Result<Tensor> {
-        Ok(proj.apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?)
-    }
-
-    /// The network from the gathered cell sums on.
-    pub fn forward_gathered(&self, gathered: &Tensor, extra: &Tensor) -> Result<Tensor> {
-        self.forward_first_layer(&(gathered + extra.matmul(self.get("l1.extra"))?)?)
-    }
-
-    /// The network from the first layer's product (before its bias) on.
-    pub fn forward_first_layer(&self, pre: &Tensor) -> Result<Tensor> {
-        let h1 = pre.broadcast_add(self.get("l1.b"))?.relu()?;
+        let gathered = self.projections()?.apply_op2(&cells.reshape((extra.dim(0)?, self.spec.cells))?, GatherSum)?;
+        let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
         let h2 = h1.matmul(self.get("l2.w"))?.broadcast_add(self.get("l2.b"))?.relu()?;
         let value = h2.matmul(self.get("value.w"))?.broadcast_add(self.get("value.b"))?;
         let adv = h2.matmul(self.get("adv.w"))?.broadcast_add(self.get("adv.b"))?;
@@ -152,7 +128,7 @@ impl Params {
 
     /// ψ(s, ·, c) from the first layer's product `pre` ([rows, hidden], before its bias), with
     /// the activations its backward needs ([`Params::backward_host`]): the same operations as
-    /// [`Params::forward_first_layer`], the matrix products in candle and the bias, ReLU and
+    /// [`Params::forward`] from its first layer on, the matrix products in candle and the bias, ReLU and
     /// dueling arithmetic on the host, without a graph of a dozen small tensor ops.
     pub fn forward_host(&self, mut pre: Vec<f32>, rows: usize) -> Result<Activations> {
         let h = self.spec.hidden;
@@ -227,22 +203,36 @@ impl Params {
     pub fn host_projections(&self) -> Result<Vec<f32>> {
         let s = &self.spec;
         let mut out = vec![0f32; s.cells * NUM_OBJECTS * s.hidden];
-        with_values(&self.tensors[EMBED], |e| with_values(&self.tensors[L1_CELLS], |w1| projections_into(e, w1, None, s.cells, s.embed, s.hidden, &mut out)))??;
+        self.host_projections_into(None, &mut out)?;
         Ok(out)
     }
 
-    /// The first layer's product (before its bias) for encoded rows, from host projections:
-    /// the gathered cell sums plus the dense inputs' part. [rows, hidden].
-    pub fn first_layer_host(&self, proj: &[f32], rows: &Rows) -> Result<Vec<f32>> {
+    /// The projections of the (cell, object) pairs `want` marks (all without it) into `out`, a
+    /// table of [`Params::host_projections`]'s shape; other rows are left as they were.
+    pub fn host_projections_into(&self, want: Option<&[bool]>, out: &mut [f32]) -> Result<()> {
         let s = &self.spec;
-        let mut pre = vec![0f32; rows.n * s.hidden];
-        gather_sum(proj, &rows.cells, s.cells * NUM_OBJECTS, s.hidden, s.cells, &mut pre);
-        with_values(&self.tensors[L1_EXTRA], |w| add_sparse_product(&rows.extra, s.extra(), w, s.hidden, &mut pre))?;
+        with_values(&self.tensors[EMBED], |e| with_values(&self.tensors[L1_CELLS], |w1| projections_into(e, w1, want, s.cells, s.embed, s.hidden, out)))?
+    }
+
+    /// The first layer's product (before its bias) from host projections: the gathered cell
+    /// sums plus the dense inputs' part, [rows, hidden]. `idx` holds the gather indices of
+    /// `cells` per group of rows that share their cells (the rows of one transition, one per
+    /// chain it is relabelled for), `group[j]` is row j's group (None: a group per row), and
+    /// `extra` the rows' dense inputs; each group is gathered once.
+    pub fn first_layer_host(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<Vec<f32>> {
+        let s = &self.spec;
+        let (rows_p, h) = (s.cells * NUM_OBJECTS, s.hidden);
+        let mut pre = vec![0f32; (idx.len() / s.cells) * h];
+        gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
+        if let Some(group) = group {
+            pre = group.iter().flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied()).collect();
+        }
+        with_values(&self.tensors[L1_EXTRA], |w| add_sparse_product(extra, s.extra(), w, h, &mut pre))?;
         Ok(pre)
     }
 
     /// P[p·NUM_OBJECTS + o] = W1_p · E[o]: [cells × objects, hidden].
-    pub fn projections(&self) -> Result<Tensor> {
+    fn projections(&self) -> Result<Tensor> {
         let s = &self.spec;
         let emb = self.get("embed").unsqueeze(0)?.broadcast_as((s.cells, NUM_OBJECTS, s.embed))?.contiguous()?;
         Ok(emb.matmul(self.get("l1.cells"))?.reshape((s.cells * NUM_OBJECTS, s.hidden))?)
@@ -290,7 +280,7 @@ pub fn q_rows(params: &Params, rows: &Rows) -> Result<Vec<[f32; NUM_ACTIONS]>> {
     if rows.n == 0 {
         return Ok(Vec::new());
     }
-    params.q_from_first_layer(params.first_layer_host(&params.host_projections()?, rows)?, rows.n)
+    params.q_from_first_layer(params.first_layer_host(&params.host_projections()?, &rows.cells, None, &rows.extra)?, rows.n)
 }
 
 pub fn argmax(q: &[f32]) -> usize {
@@ -330,7 +320,7 @@ impl Policy {
         if self.proj.is_none() {
             self.proj = Some(self.params.host_projections()?);
         }
-        let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows)?;
+        let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
         let q = self.params.q_from_first_layer(pre, self.rows.n)?;
         for row in &q {
             let greedy = argmax(row) as u8;
@@ -684,20 +674,6 @@ pub fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     }
 }
 
-/// The first layer's cell part for rows that come in groups sharing their cells (the rows of
-/// one transition, one per chain it is relabelled for): `idx` holds one row of gather indices
-/// per group and `group[j]` is row j's; each group is gathered once. Returns [rows, h].
-pub fn gather_grouped(table: &[f32], idx: &[u32], group: &[usize], rows_t: usize, h: usize, cells: usize) -> Vec<f32> {
-    let groups = idx.len() / cells;
-    let mut sums = vec![0f32; groups * h];
-    gather_sum(table, idx, rows_t, h, cells, &mut sums);
-    let mut out = Vec::with_capacity(group.len() * h);
-    for &g in group {
-        out.extend_from_slice(&sums[g * h..(g + 1) * h]);
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -746,7 +722,7 @@ mod tests {
         let g: Vec<f32> = (0..n * NUM_ACTIONS).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
         let store = (&q * Tensor::from_slice(&g, (n, NUM_ACTIONS), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
         // By hand.
-        let pre = params.first_layer_host(&params.host_projections().unwrap(), &rows).unwrap();
+        let pre = params.first_layer_host(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap();
         let act = params.forward_host(pre, n).unwrap();
         close(&act.q.concat(), &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "ψ");
         let mut grads: Vec<Vec<f32>> = shapes(&spec).iter().map(|s| vec![0.0; s.iter().product()]).collect();

@@ -17,5 +17,5 @@ pub mod rng;
 pub mod textmap;
 
 pub use crate::core::*;
-pub use env::{Env, EnvConfig, Task, VecEnv};
+pub use env::{chain_fits, Env, EnvConfig, Task, VecEnv};
 pub use rng::Rng;

@@ -82,7 +82,8 @@ impl Planner {
     /// A chain of the set for an episode of skill `g` (any skill when the episode is a
     /// composite one), whose later skills are not already done.
     fn sample_chain(&mut self, g: u8, done: u8) -> Vec<Skill> {
-        let fits = |c: &&Vec<u8>| (g == messages::NO_SKILL || c[0] == g) && c[1..].iter().all(|&h| done & (1 << h) == 0);
+        let first = (g != messages::NO_SKILL).then_some(g);
+        let fits = |c: &&Vec<u8>| sim::chain_fits(c, first, done);
         let candidates: Vec<&Vec<u8>> = self.chains.iter().filter(fits).collect();
         if candidates.is_empty() {
             let g = if g == messages::NO_SKILL { self.rng.below(self.task.domain().num_skills()) as u8 } else { g };

@@ -92,7 +92,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .map(|i| {
                 let mut r = [0f32; 6];
                 r[0] = (i % 10 == 0) as u8 as f32;
-                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0, steps: 1 }
+                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0, steps: 1, reward: 0.0, terminated: false }
             })
             .collect();
         let rate = timed(args.seconds, || {

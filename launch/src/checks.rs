@@ -2,7 +2,10 @@
 //! composes the arm's newest checkpoint on the composite task with the sketch follower (the
 //! composition of `sos eval`, with `train.check_episodes` episodes), prints the success and
 //! appends it to `<run>/<arm>/checks.jsonl`: the learning curve of the composed skills, and the
-//! env steps they needed.
+//! env steps they needed. In the high-level stage, every `high.check_every_env_steps` the newest
+//! high-level checkpoint runs greedy over the arm's frozen skills (`agent::eval::compose_high`)
+//! into `<run>/<arm>/high/checks.jsonl`: the high-level return against env steps (the paper's
+//! Figure 3).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -26,10 +29,19 @@ pub struct Check {
     pub seconds: f64,
 }
 
+/// What a check composes.
+enum Composer {
+    /// The sketch follower over the newest skills at the arm's order.
+    Sketch { order: usize },
+    /// The newest high-level DQN over the frozen skills.
+    High { skills: Option<agent::Params>, chains: Vec<agent::Chain>, rule: agent::eval::ChainRule },
+}
+
 pub struct Checks {
     every: u64,
     episodes: usize,
     env: EnvConfig,
+    composer: Composer,
     order: usize,
     spec: agent::Spec,
     seed: u64,
@@ -45,6 +57,11 @@ pub fn path(arm_dir: &Path) -> PathBuf {
     arm_dir.join("checks.jsonl")
 }
 
+/// The high-level stage's checks live in `<arm>/high/`.
+pub fn high_dir(arm_dir: &Path) -> PathBuf {
+    arm_dir.join("high")
+}
+
 /// The checks written so far (a run stopped and started again goes on appending).
 pub fn read(arm_dir: &Path) -> Vec<Check> {
     std::fs::read_to_string(path(arm_dir)).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
@@ -55,24 +72,50 @@ pub fn first_reaching(checks: &[Check], level: f64) -> Option<u64> {
     checks.iter().find(|c| c.success >= level).map(|c| c.env_steps)
 }
 
+/// A node set's chain set as chains (the dqn planner's actions, in order).
+pub fn arm_chain_list(config: &RunConfig) -> Result<Vec<agent::Chain>> {
+    config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(|c| agent::Chain::new(c).context("a chain")).collect()
+}
+
 impl Checks {
     /// The checks of one arm, or None when `train.check_every_env_steps` is 0.
-    pub fn new(config: &RunConfig, arm_config: &RunConfig, arm_dir: &Path) -> Result<Option<Checks>> {
-        let every = config.train.check_every_env_steps;
+    pub fn new(config: &RunConfig, arm_config: &RunConfig, stage: crate::train::Stage, arm_dir: &Path) -> Result<Option<Checks>> {
+        let (every, episodes) = match stage {
+            crate::train::Stage::Skills => (config.train.check_every_env_steps, config.train.check_episodes),
+            crate::train::Stage::High => (config.high.check_every_env_steps, config.high.check_episodes),
+        };
         if every == 0 {
             return Ok(None);
         }
-        let done = read(arm_dir);
+        let dir = if stage.high() { high_dir(arm_dir) } else { arm_dir.to_path_buf() };
+        let done = read(&dir);
         let next = done.last().map_or(every, |c| (c.env_steps / every + 1) * every);
+        let order = crate::train::own_order(arm_config)?;
+        let (composer, spec) = match stage {
+            crate::train::Stage::Skills => (Composer::Sketch { order }, crate::train::node_spec(arm_config)?),
+            crate::train::Stage::High => {
+                let e = &arm_config.executor;
+                let skills = if e.backend == "oracle" {
+                    None
+                } else {
+                    let path = Path::new(&e.checkpoint);
+                    Some(agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?).with_context(|| format!("the arm's skills, {}", path.display()))?)
+                };
+                let chains = arm_chain_list(arm_config)?;
+                let rule = agent::eval::ChainRule { rho: e.rho, step_limit: e.skill_step_limit };
+                (Composer::High { skills, chains, rule }, crate::train::high_spec(arm_config)?)
+            }
+        };
         Ok(Some(Checks {
             every,
-            episodes: config.train.check_episodes,
+            episodes,
             env: crate::train::composite_env(config)?,
-            order: crate::train::own_order(arm_config)?,
-            spec: crate::train::node_spec(arm_config)?,
+            composer,
+            order,
+            spec,
             seed: config.run.seed ^ 0xC4EC,
-            learner_dir: PathBuf::from(&arm_config.run.state_dir).join("learner"),
-            path: path(arm_dir),
+            learner_dir: PathBuf::from(&arm_config.run.state_dir).join(stage.learner_node()),
+            path: path(&dir),
             next,
             last_look: None,
             last_updates: done.last().map(|c| c.updates),
@@ -97,8 +140,17 @@ impl Checks {
         let start = Instant::now();
         // The learner keeps its two newest checkpoints: one may go between listing and loading.
         let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else { return Ok(None) };
-        let r = agent::eval::compose(&params, &self.env, Order::N(self.order as u8), self.episodes, 16, self.seed)?;
+        let r = match &self.composer {
+            Composer::Sketch { order } => agent::eval::compose(&params, &self.env, Order::N(*order as u8), self.episodes, 16, self.seed)?,
+            Composer::High { skills, chains, rule } => {
+                let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
+                agent::eval::compose_high(skills, &params, chains, &self.env, *rule, self.episodes, 16, self.seed)?
+            }
+        };
         let check = Check { env_steps, updates: meta.updates, order: self.order, episodes: self.episodes, success: r.success, return_mean: r.return_mean, seconds: start.elapsed().as_secs_f64() };
+        if let Some(dir) = self.path.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
         let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
         writeln!(f, "{}", serde_json::to_string(&check)?)?;
         self.next = (env_steps / self.every + 1) * self.every;
@@ -125,7 +177,7 @@ mod tests {
         let learner_dir = arm_dir.join("learner");
         let spec = crate::train::node_spec(&arm_config).unwrap();
         let mut learner = agent::Learner::new(spec, agent::LearnerConfig::default(), 1).unwrap();
-        let mut checks = Checks::new(&config, &arm_config, &arm_dir).unwrap().expect("checks are on");
+        let mut checks = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir).unwrap().expect("checks are on");
         let checkpoint = |learner: &mut agent::Learner, updates: u64, env_steps: u64| {
             learner.updates = updates;
             learner.save_checkpoint(&learner_dir, serde_json::json!({ "env_steps": env_steps }), 2).unwrap();
@@ -150,7 +202,7 @@ mod tests {
         assert_eq!(written.iter().map(|c| c.env_steps).collect::<Vec<_>>(), [1800, 2500, 2600]);
         assert!(written.iter().all(|c| c.order == 2 && c.episodes == 4 && (0.0..=1.0).contains(&c.success)));
         // Started again, the checks go on from the file.
-        let again = Checks::new(&config, &arm_config, &arm_dir).unwrap().unwrap();
+        let again = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir).unwrap().unwrap();
         assert_eq!((again.next, again.last_updates), (3000, Some(31)));
         let _ = std::fs::remove_dir_all(&root);
     }

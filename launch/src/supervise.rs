@@ -48,9 +48,10 @@ struct Managed {
     respawn_at: Option<Instant>,
 }
 
+/// The program of node `name` (the high-level learner is `sos-learner --role high`).
 pub fn node_binary(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the sos binary")?;
-    let path = exe.with_file_name(format!("sos-{name}"));
+    let path = exe.with_file_name(config::node_program(name).0);
     if !path.exists() {
         bail!("node binary {} not found (build the workspace: cargo build --release)", path.display());
     }
@@ -60,6 +61,7 @@ pub fn node_binary(name: &str) -> Result<PathBuf> {
 fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
     let log = OpenOptions::new().create(true).append(true).open(dir.join("logs").join(format!("{}.log", m.name)))?;
     let child = Command::new(node_binary(m.name)?)
+        .args(config::node_program(m.name).1)
         .arg("--run")
         .arg(run)
         .arg("--config")
@@ -126,6 +128,7 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     messages::check_run_name(&run)?;
     let training = !config.train.arms.is_empty();
     let needed: Vec<&str> = if training { NODES.to_vec() } else { config.nodes() };
+    // (`high_learner` is the learner's binary again.)
     for n in &needed {
         node_binary(n)?;
     }
@@ -143,23 +146,27 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     }
     let started = Instant::now();
     for arm in &config.train.arms {
-        let arm_config = crate::train::arm_config(&config, arm, &dir)?;
-        let state_dir = PathBuf::from(&arm_config.run.state_dir);
-        if state_dir.join("learner").join("finished.json").exists() {
-            eprintln!("[sos] {run}: arm {arm} already trained ({}); skipping", state_dir.display());
-            continue;
-        }
-        eprintln!("[sos] {run}: training arm {arm} (chains {}) for {} env steps", arm_config.planner.chains.join(", "), arm_config.learner.budget_env_steps);
-        let checks = crate::checks::Checks::new(&config, &arm_config, &state_dir)?;
-        match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
-            Outcome::Finished => {}
-            Outcome::Stopped => {
-                eprintln!("[sos] {run}: stopped during arm {arm}; `sos run` again resumes from its checkpoints");
-                return Ok(());
+        for stage in crate::train::stages(&config) {
+            let arm_config = crate::train::stage_config(&config, arm, stage, &dir)?;
+            let state_dir = PathBuf::from(&arm_config.run.state_dir);
+            let learner = stage.learner_node();
+            if state_dir.join(learner).join("finished.json").exists() {
+                eprintln!("[sos] {run}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(learner).display());
+                continue;
+            }
+            let budget = arm_config.dqn(stage.high()).budget_env_steps;
+            eprintln!("[sos] {run}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
+            let checks = crate::checks::Checks::new(&config, &arm_config, stage, &state_dir)?;
+            match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
+                Outcome::Finished => {}
+                Outcome::Stopped => {
+                    eprintln!("[sos] {run}: stopped during arm {arm} ({}); `sos run` again resumes from its checkpoints", stage.name());
+                    return Ok(());
+                }
             }
         }
     }
-    eprintln!("[sos] {run}: training done in {:.0} s; composing the learned skills", started.elapsed().as_secs_f64());
+    eprintln!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
     crate::eval_cmd::eval(&run, None, false)
 }
 
@@ -223,7 +230,10 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     let mut last_progress = Instant::now();
     let mut stop_reason = "stopped";
     let mut outcome = Outcome::Stopped;
-    let finished_marker = state_dir.join("learner").join("finished.json");
+    // A node set with learners is finished when each of them has spent its budget.
+    let learners: Vec<&str> = config.nodes().into_iter().filter(|n| n.ends_with("learner")).collect();
+    let finished_marker = |node: &str| state_dir.join(node).join("finished.json");
+    let mut finished: Vec<&str> = Vec::new();
     loop {
         if !bus.alive() || dir.join("control").join("stop").exists() {
             break;
@@ -238,7 +248,6 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
         }
         // Supervision.
         let mut changed = false;
-        let mut learner_done = false;
         for m in nodes.iter_mut() {
             if m.respawn_at.is_some_and(|t| Instant::now() >= t) {
                 m.restarts += 1;
@@ -251,8 +260,9 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
             let Some(child) = m.child.as_mut() else { continue };
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;
-                if m.name == "learner" && status.success() && finished_marker.exists() {
-                    learner_done = true;
+                if learners.contains(&m.name) && status.success() && finished_marker(m.name).exists() {
+                    eprintln!("[sos] {run}: {} finished its budget", m.name);
+                    finished.push(m.name);
                     continue;
                 }
                 let restart = match m.policy {
@@ -279,7 +289,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                 changed = true;
             }
         }
-        if learner_done {
+        if !learners.is_empty() && learners.iter().all(|l| finished.contains(l)) {
             stop_reason = "finished its training budget";
             outcome = Outcome::Finished;
             break;

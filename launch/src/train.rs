@@ -1,5 +1,7 @@
-//! Training runs: a config with `[train] arms` trains one node set per arm in turn (skill
-//! pre-training with the arm's chain set), then composes the learned skills (`sos eval`).
+//! Training runs: a config with `[train] arms` trains each arm in two stages, one node set
+//! each: (1) skill pre-training with the arm's chain set, (2) the high-level DQN over the arm's
+//! chains on the composite task, with the arm's skills frozen (greedy from their checkpoint, or
+//! the exact oracle with `train.skills = "oracle"`, which skips stage 1). Then `sos eval`.
 
 use std::path::Path;
 
@@ -61,6 +63,76 @@ pub fn arm_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunCo
     Ok(c)
 }
 
+/// One stage of an arm's training.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    Skills,
+    High,
+}
+
+impl Stage {
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Skills => "skills",
+            Stage::High => "high level",
+        }
+    }
+
+    pub fn high(self) -> bool {
+        self == Stage::High
+    }
+
+    /// The learner node whose `finished.json` marks the stage done.
+    pub fn learner_node(self) -> &'static str {
+        match self {
+            Stage::Skills => "learner",
+            Stage::High => "high_learner",
+        }
+    }
+}
+
+/// The stages every arm of `config` runs, in order.
+pub fn stages(config: &RunConfig) -> Vec<Stage> {
+    let mut v = Vec::new();
+    if config.train.skills != "oracle" {
+        v.push(Stage::Skills);
+    }
+    if config.high.budget_env_steps > 0 {
+        v.push(Stage::High);
+    }
+    v
+}
+
+pub fn stage_config(config: &RunConfig, arm: &str, stage: Stage, run_dir: &Path) -> Result<RunConfig> {
+    match stage {
+        Stage::Skills => arm_config(config, arm, run_dir),
+        Stage::High => high_config(config, arm, run_dir),
+    }
+}
+
+/// The high-level stage's node set: the composite task, the dqn planner over the arm's chains
+/// with the high-level learner, and the arm's skills frozen: the greedy learned executor from
+/// the arm's newest checkpoint, or the oracle.
+pub fn high_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunConfig> {
+    let skills = arm_config(config, arm, run_dir)?;
+    let mut c = skills.clone();
+    c.env.task = eval_tasks(config)?[0].name().to_string();
+    c.env.curriculum = false;
+    c.planner.kind = "dqn".into();
+    c.planner.checkpoint.clear();
+    let e = &mut c.executor;
+    if config.train.skills == "oracle" {
+        e.backend = "oracle".into();
+    } else {
+        e.checkpoint = std::path::Path::new(&skills.run.state_dir).join("learner").display().to_string();
+    }
+    (e.epsilon, e.epsilon_start, e.epsilon_decay_steps, e.warmup_random) = (0.0, 0.0, 0, false);
+    c.learner.enabled = false;
+    c.high.enabled = true;
+    c.validate().map_err(|e| anyhow::anyhow!("arm {arm}, high level: {e}"))?;
+    Ok(c)
+}
+
 /// The environment the skills are composed in: the first eval task, without the curriculum.
 pub fn composite_env(config: &RunConfig) -> Result<EnvConfig> {
     let mut env = config.env.env_config().map_err(anyhow::Error::msg)?;
@@ -74,6 +146,13 @@ pub fn composite_env(config: &RunConfig) -> Result<EnvConfig> {
 /// The chain order an arm trains for: its longest chain (first order: 1; SOS: 2).
 pub fn own_order(arm_config: &RunConfig) -> Result<usize> {
     Ok(arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(Vec::len).max().unwrap_or(1))
+}
+
+/// The high-level network of a node set (its dqn planner's chains).
+pub fn high_spec(config: &RunConfig) -> Result<agent::Spec> {
+    let env = config.env.env_config().map_err(anyhow::Error::msg)?;
+    let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
+    Ok(agent::Spec::high(&env, chains.len(), config.high.embed, config.high.hidden)?)
 }
 
 /// The network of a node set's learner.

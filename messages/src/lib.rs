@@ -144,23 +144,29 @@ pub struct Transition {
     pub s_next: [u8; MAX_OBS_LEN],
 }
 
-/// Replay tables: the skills' transitions (the executor's), and the high-level policy's
-/// (s, chosen skill, reward until the skill ended, s'), which the high-level learner will use.
+/// Replay tables: the skills' transitions (the executor's), and the high-level policy's SMDP
+/// transitions (the planner's): s where a chain started, `action` = its index in the planner's
+/// chain set, `reward` = R = Σ γ^t r_task over its k = `steps` env steps, s' where it ended,
+/// `terminated`, `truncated`. The high-level learner trains on them.
 pub const TABLE_SKILLS: u8 = 0;
 pub const TABLE_HIGH: u8 = 1;
 pub const TABLE_NAMES: [&str; 2] = ["skills", "high"];
 
-/// The rate limiter's word to the actors (replay → executor), republished on every change and
-/// at least every 200 ms: the executor acts only while `accepting` is set and the status is
-/// fresh, so actors never run ahead of the configured updates per env step.
+/// The rate limiters' word to the actors (replay → executor, planner), republished on every
+/// change and at least every 200 ms: the executor acts only while `accepting` is set (every
+/// table with a learner takes inserts) and the status is fresh, so actors never run ahead of
+/// the configured updates per env step.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.ReplayStatus.v1")]
+#[type_name("sos.ReplayStatus.v2")]
 pub struct ReplayStatus {
+    /// The skills table's inserts (its env steps), samples and size.
     pub inserts: u64,
     pub samples: u64,
     pub size: u64,
     pub unix_ms: u64,
+    /// The env steps the high-level table's transitions span (the planner's ε schedule).
+    pub high_env_steps: u64,
     pub accepting: u8,
     pub _pad: [u8; 7],
 }
@@ -219,7 +225,8 @@ pub const NODE_PLANNER: u8 = 1;
 pub const NODE_EXECUTOR: u8 = 2;
 pub const NODE_REPLAY: u8 = 3;
 pub const NODE_LEARNER: u8 = 4;
-pub const NODE_NAMES: [&str; 5] = ["env", "planner", "executor", "replay", "learner"];
+pub const NODE_HIGH_LEARNER: u8 = 5;
+pub const NODE_NAMES: [&str; 6] = ["env", "planner", "executor", "replay", "learner", "high_learner"];
 
 /// Counters in `Metric::counters` for METRIC_NODE.
 pub const C_TICKS: usize = 0;
@@ -297,6 +304,14 @@ pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
         .collect()
 }
 
+fn weights_service(high: bool) -> &'static str {
+    if high {
+        "high_weights"
+    } else {
+        "weights"
+    }
+}
+
 /// Streams whose every sample must arrive (the replay server learns from all of them).
 fn lossless(service: &str) -> bool {
     service == "transition"
@@ -308,7 +323,7 @@ fn lossless(service: &str) -> bool {
 fn qos(service: &str) -> (usize, usize) {
     match service {
         "metrics" => (256, 8),
-        "weights" => (1, 4),
+        "weights" | "high_weights" => (1, 4),
         // The replay server must not lose transitions while it snapshots or serves a batch.
         "transition" => (256, 4),
         _ => (4, 8),
@@ -413,13 +428,13 @@ impl Bus {
         self.subscriber("metrics")
     }
 
-    /// Versioned weights (learner → executor): the flat parameter vector, header
-    /// `policy_version`; late joiners get the newest from history.
-    pub fn weights_publisher(&self, len: usize) -> Result<Pub<f32>, BusError> {
-        self.publisher("weights", len)
+    /// Versioned weights (learner → executor; with `high`, high-level learner → planner): the
+    /// flat parameter vector, header `policy_version`; late joiners get the newest from history.
+    pub fn weights_publisher(&self, high: bool, len: usize) -> Result<Pub<f32>, BusError> {
+        self.publisher(weights_service(high), len)
     }
-    pub fn weights_subscriber(&self) -> Result<Sub<f32>, BusError> {
-        self.subscriber("weights")
+    pub fn weights_subscriber(&self, high: bool) -> Result<Sub<f32>, BusError> {
+        self.subscriber(weights_service(high))
     }
     pub fn replay_status_publisher(&self) -> Result<Pub<ReplayStatus>, BusError> {
         self.publisher("replay_status", 1)

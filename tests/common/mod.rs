@@ -11,7 +11,7 @@ use serde_json::Value;
 pub fn sos_bin() -> PathBuf {
     let p = PathBuf::from(env!("CARGO_BIN_EXE_sos"));
     for n in config::NODES {
-        let node = p.with_file_name(format!("sos-{n}"));
+        let node = p.with_file_name(config::node_program(n).0);
         assert!(node.exists(), "{} missing: build the node binaries first (cargo build --release --workspace --bins)", node.display());
     }
     p

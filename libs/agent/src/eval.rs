@@ -1,8 +1,9 @@
-//! Composing learned skills on a composite task (paper Table 1): the sketch-following
-//! high-level policy hands the greedy learned policy the chain of the next n sketch entries,
-//! K environments in lockstep, one forward per step for all of them.
+//! Composing skills on a composite task (paper Table 1), K environments in lockstep, one
+//! forward per step for all of them: [`compose`], the sketch-following high-level policy
+//! handing the greedy learned skills the chain of the next n sketch entries; [`compose_high`],
+//! the learned high-level DQN choosing chains over learned or oracle skills (Table 1's figure).
 
-use sim::oracle::{Order, SketchFollower};
+use sim::oracle::{Order, SketchFollower, SkillOracle};
 use sim::{Env, EnvConfig, Rng, Skill};
 
 use crate::net::{Params, Policy};
@@ -76,8 +77,123 @@ pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usiz
             }
         }
     }
+    Ok(summary(&returns, successes, steps))
+}
+
+/// The chain-end rule of the high level: a chain ends when its first skill's reward `r1`
+/// exceeds ρ (the skill's termination, paper eq. 2), when the episode ends, or after
+/// `step_limit` steps. The planner node and [`compose_high`] both apply it.
+pub fn chain_ends(r1: f64, episode_done: bool, steps: u32, rho: f64, step_limit: u32) -> bool {
+    r1 > rho || episode_done || steps >= step_limit
+}
+
+/// The skills a high-level policy runs.
+#[derive(Clone, Copy)]
+pub enum Skills<'a> {
+    /// The learned UVFA, greedy.
+    Learned(&'a Params),
+    /// The exact n-th order oracle skill of each chain.
+    Oracle,
+}
+
+/// The chain-end settings of a composition: ρ and the per-chain step limit (the executor's).
+#[derive(Clone, Copy, Debug)]
+pub struct ChainRule {
+    pub rho: f64,
+    pub step_limit: u32,
+}
+
+/// Runs `episodes` episodes of `config`'s task with the greedy high-level DQN `high` choosing
+/// among `chains` whenever a chain ends ([`chain_ends`]) and `skills` executing the chain in
+/// force, `k` environments at a time, one forward per step for each network: Table 1's figure.
+#[allow(clippy::too_many_arguments)]
+pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &EnvConfig, rule: ChainRule, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+    if chains.len() != high.spec.actions {
+        return Err(crate::AgentError::Invalid(format!("the high-level network chooses among {} chains, {} given", high.spec.actions, chains.len())));
+    }
+    let mut high_policy = Policy::new(high.clone(), 0);
+    let mut low_policy = match skills {
+        Skills::Learned(p) => Some(Policy::new(p.clone(), 0)),
+        Skills::Oracle => None,
+    };
+    let mut oracles: Vec<SkillOracle> = (0..k).map(|_| SkillOracle::new()).collect();
+    let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
+    let mut envs: Vec<Env> = rngs.iter_mut().map(|r| Env::new(config, r)).collect();
+    let mut started = k.min(episodes);
+    let mut active: Vec<bool> = (0..k).map(|i| i < started).collect();
+    // Per env: the chain in force (None: choose one now) and its steps.
+    let mut current: Vec<Option<(Chain, u32)>> = vec![None; k];
+    let mut rets = vec![0.0f64; k];
+    let (mut returns, mut successes, mut steps) = (Vec::with_capacity(episodes), 0usize, 0u64);
+    let obs_len = config.obs_len();
+    let mut obs = vec![vec![0u8; obs_len]; k];
+    let (mut choose, mut act) = (Vec::with_capacity(k), Vec::with_capacity(k));
+    let (mut chosen, mut actions) = (Vec::with_capacity(k), Vec::with_capacity(k));
+    let mut act_rng = Rng::derived(seed, 0xAC7);
+    let mut skill_chain = Vec::new();
+    while returns.len() < episodes {
+        choose.clear();
+        for i in 0..k {
+            if active[i] {
+                envs[i].write_obs(&mut obs[i]);
+                if current[i].is_none() {
+                    choose.push(i);
+                }
+            }
+        }
+        let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
+        high_policy.act(&batch, 0.0, &mut act_rng, &mut chosen)?;
+        for (&i, &c) in choose.iter().zip(&chosen) {
+            current[i] = Some((chains[(c as usize).min(chains.len() - 1)], 0));
+        }
+        act.clear();
+        for i in 0..k {
+            if active[i] {
+                act.push(i);
+            }
+        }
+        match low_policy.as_mut() {
+            Some(p) => {
+                let batch: Vec<(&[u8], Chain)> = act.iter().map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0)).collect();
+                p.act(&batch, 0.0, &mut act_rng, &mut actions)?;
+            }
+            None => {
+                actions.clear();
+                for &i in &act {
+                    skill_chain.clear();
+                    skill_chain.extend(current[i].expect("chosen above").0.to_skills());
+                    actions.push(oracles[i].act(&envs[i], &skill_chain, &mut rngs[i]).unwrap_or(sim::ACTION_DONE));
+                }
+            }
+        }
+        for (&i, &a) in act.iter().zip(&actions) {
+            let r = envs[i].step(a);
+            rets[i] += r.reward;
+            steps += 1;
+            let (chain, n) = current[i].as_mut().expect("chosen above");
+            *n += 1;
+            if chain_ends(r.skill_rewards[chain.first() as usize], r.done(), *n, rule.rho, rule.step_limit) {
+                current[i] = None;
+            }
+            if r.done() {
+                returns.push(rets[i]);
+                successes += r.terminated as usize;
+                rets[i] = 0.0;
+                if started < episodes {
+                    started += 1;
+                    envs[i].reset(&mut rngs[i]);
+                } else {
+                    active[i] = false;
+                }
+            }
+        }
+    }
+    Ok(summary(&returns, successes, steps))
+}
+
+fn summary(returns: &[f64], successes: usize, steps: u64) -> Composed {
     let n = returns.len() as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    Ok(Composed { episodes: returns.len(), success: successes as f64 / n, return_mean: mean, return_se: (var / n).sqrt(), steps_mean: steps as f64 / n })
+    Composed { episodes: returns.len(), success: successes as f64 / n, return_mean: mean, return_se: (var / n).sqrt(), steps_mean: steps as f64 / n }
 }

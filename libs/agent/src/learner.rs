@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{clip_scale, Adam, AdamConfig, StepConstants};
 use crate::net::{self, params_of, Params, Rows, EMBED, L1_CELLS, L1_EXTRA, NAMES};
 use crate::relabel::{base, double_dqn_target, handover_reward, huber, huber_grad, Base, RewardForm};
-use crate::spec::{Chain, Spec, NUM_ACTIONS};
+use crate::spec::{Chain, Spec};
 use crate::{AgentError, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -32,11 +32,16 @@ pub struct LearnerConfig {
     pub target_update: u64,
     pub form: RewardForm,
     pub adam: AdamConfig,
+    /// The high level (paper §3, "nth-Order HRL"): items are SMDP transitions of a chain that
+    /// ran `steps` = k env steps for the task return `reward` = R = Σ γ^t r_t; the target is
+    /// R + γ^k(1 − terminated)·Q̄(s', argmax Q(s', ·)), with no relabelling.
+    #[serde(default)]
+    pub smdp: bool,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default() }
+        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default(), smdp: false }
     }
 }
 
@@ -45,14 +50,21 @@ impl Default for LearnerConfig {
 pub struct Item<'a> {
     pub s: &'a [u8],
     pub s_next: &'a [u8],
+    /// The action: a low-level action, or the high level's chain index.
     pub action: u8,
     pub skill_rewards: [f32; sim::MAX_SKILLS],
+    /// The task's reward (the high level's R over the chain's steps; skills do not read it).
+    pub reward: f32,
+    /// The task's goal held at s' (the high level's termination; skills terminate on their
+    /// own success instead).
+    pub terminated: bool,
     /// The chain it was collected under.
     pub chain: Chain,
     /// PER importance weight.
     pub weight: f32,
     /// The env steps it spans (n-step returns; 0 reads as 1): every step before the last had
-    /// all skill rewards 0, `skill_rewards` are the last step's and s' the state after it.
+    /// all skill rewards 0, `skill_rewards` are the last step's and s' the state after it. For
+    /// the high level, the chain's k.
     pub steps: u8,
 }
 
@@ -190,15 +202,19 @@ impl Learner {
         let mut rows = Vec::new();
         let mut handovers = Vec::new();
         let (mut idx_s, mut idx_n) = (Vec::with_capacity(items.len() * c), Vec::with_capacity(items.len() * c));
+        let smdp = self.config.smdp;
+        if smdp && !chains.is_empty() {
+            return Err(AgentError::Invalid("the high level relabels nothing: no chains to relabel for".into()));
+        }
         for (i, it) in items.iter().enumerate() {
-            if it.steps > 1 && form == RewardForm::Paper {
+            if it.steps > 1 && form == RewardForm::Paper && !smdp {
                 // The paper's hand-over value ψ̄(s, a, rest) is taken at the success step, which
                 // an n-step transition does not keep.
                 return Err(AgentError::Invalid("n-step transitions need the next_state reward form".into()));
             }
             let own = [it.chain];
             for chain in if chains.is_empty() { &own[..] } else { chains } {
-                let b = base(chain, &it.skill_rewards, rho);
+                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho) };
                 self.rows_s.push(&spec, it.s, chain);
                 self.rows_n.push(&spec, it.s_next, chain);
                 if let Base::Handover { rest } = b {
@@ -251,32 +267,39 @@ impl Learner {
         let q_n = online.q_from_first_layer(g_n, n_rows)?;
         let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
 
-        let mut g = vec![0f32; n_rows * NUM_ACTIONS];
+        let n_actions = spec.actions;
+        let mut g = vec![0f32; n_rows * n_actions];
         let mut stats = UpdateStats { rows: n_rows, td_abs: vec![0.0; items.len()], ..Default::default() };
         let mut next_handover = n_rows;
         for (j, row) in rows.iter().enumerate() {
             let it = &items[row.item];
-            let a = (it.action as usize).min(NUM_ACTIONS - 1);
+            let a = (it.action as usize).min(n_actions - 1);
             let (reward, terminal) = match row.base {
                 Base::Plain { reward, terminal } => (reward, terminal),
                 Base::Pending => (0.0, false),
                 Base::Handover { .. } => {
-                    let r = handover_reward(form, &q_t[next_handover], a, gamma);
+                    let r = handover_reward(form, q_t.row(next_handover), a, gamma);
                     next_handover += 1;
                     stats.handovers += 1;
                     (r, true)
                 }
             };
-            // An n-step row: the rewards before its last step are 0, so its target is the
-            // one-step target of its last step, discounted by the steps before it.
-            let y = double_dqn_target(reward, terminal, gamma, &q_n[j], &q_t[j]) * gamma.powi(it.steps.max(1) as i32 - 1) as f32;
-            let q = act.q[j][a];
+            let k = it.steps.max(1) as i32;
+            let y = if smdp {
+                // The SMDP target: the chain's return, then γ^k past its k steps.
+                double_dqn_target(reward, terminal, gamma.powi(k), q_n.row(j), q_t.row(j))
+            } else {
+                // An n-step row: the rewards before its last step are 0, so its target is the
+                // one-step target of its last step, discounted by the steps before it.
+                double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j)) * gamma.powi(k - 1) as f32
+            };
+            let q = act.q.row(j)[a];
             stats.targets.push(y);
             let delta = q - y;
             let w = it.weight / n_rows as f32;
             stats.loss += (w * huber(delta)) as f64;
             stats.mean_q += q as f64 / n_rows as f64;
-            g[j * NUM_ACTIONS + a] = w * huber_grad(delta);
+            g[j * n_actions + a] = w * huber_grad(delta);
             stats.td_abs[row.item] = stats.td_abs[row.item].max(delta.abs());
         }
         let d_pre = online.backward_host(&act, &g, &mut self.grads)?;

@@ -17,7 +17,7 @@
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor, Var};
 use sim::Rng;
 
-use crate::spec::{Spec, NUM_ACTIONS, NUM_OBJECTS};
+use crate::spec::{Spec, NUM_OBJECTS};
 use crate::{AgentError, Result};
 
 /// Parameter names, sorted (the order of every flat vector, checkpoint and weights message).
@@ -35,10 +35,10 @@ pub const VALUE_B: usize = 8;
 pub const VALUE_W: usize = 9;
 
 pub fn shapes(spec: &Spec) -> [Vec<usize>; 10] {
-    let h = spec.hidden;
+    let (h, a) = (spec.hidden, spec.actions);
     [
-        vec![NUM_ACTIONS],
-        vec![h, NUM_ACTIONS],
+        vec![a],
+        vec![h, a],
         vec![NUM_OBJECTS, spec.embed],
         vec![h],
         vec![spec.cells, spec.embed, h],
@@ -137,41 +137,43 @@ impl Params {
         let mut h2 = with_values(&h1.matmul(&self.tensors[L2_W])?, <[f32]>::to_vec)?;
         with_values(&self.tensors[L2_B], |b| bias_relu(&mut h2, b))?;
         let h2 = Tensor::from_vec(h2, (rows, h), &Device::Cpu)?;
-        // One product for both heads: [value.w | adv.w], [hidden, 1 + NUM_ACTIONS].
+        // One product for both heads: [value.w | adv.w], [hidden, 1 + actions].
         let heads = Tensor::cat(&[&self.tensors[VALUE_W], &self.tensors[ADV_W]], 1)?;
         let (vb, ab) = (with_values(&self.tensors[VALUE_B], |b| b[0])?, with_values(&self.tensors[ADV_B], <[f32]>::to_vec)?);
-        let q = with_values(&h2.matmul(&heads)?, |o| {
-            o.chunks_exact(1 + NUM_ACTIONS)
-                .map(|r| {
-                    let mut adv = [0f32; NUM_ACTIONS];
-                    for ((a, &x), &b) in adv.iter_mut().zip(&r[1..]).zip(&ab) {
-                        *a = x + b;
-                    }
-                    let mean = adv.iter().sum::<f32>() / NUM_ACTIONS as f32;
-                    adv.map(|a| a - mean + (r[0] + vb))
-                })
-                .collect()
+        let n = self.spec.actions;
+        let mut q = QRows { actions: n, values: Vec::with_capacity(rows * n) };
+        with_values(&h2.matmul(&heads)?, |o| {
+            for r in o.chunks_exact(1 + n) {
+                let at = q.values.len();
+                q.values.extend(r[1..].iter().zip(&ab).map(|(&x, &b)| x + b));
+                let adv = &mut q.values[at..];
+                let mean = adv.iter().sum::<f32>() / n as f32;
+                for a in adv.iter_mut() {
+                    *a += r[0] + vb - mean;
+                }
+            }
         })?;
         Ok(Activations { h1, h2, heads, q })
     }
 
     /// ψ(s, ·, c) without gradients from the first layer's product, as host rows.
-    pub fn q_from_first_layer(&self, pre: Vec<f32>, rows: usize) -> Result<Vec<[f32; NUM_ACTIONS]>> {
+    pub fn q_from_first_layer(&self, pre: Vec<f32>, rows: usize) -> Result<QRows> {
         Ok(self.forward_host(pre, rows)?.q)
     }
 
     /// The backward pass of [`Params::forward_host`] for the loss gradient `g` = dL/dψ
-    /// ([rows, NUM_ACTIONS]), derived by hand: the gradients of `l1.b`, `l2.*`, `value.*` and
+    /// ([rows, actions]), derived by hand: the gradients of `l1.b`, `l2.*`, `value.*` and
     /// `adv.*` go into `grads` (NAMES order; the others are left alone), and dL/d`pre` is
     /// returned. ReLU passes the gradient where its output is positive, as PyTorch's does.
     pub fn backward_host(&self, act: &Activations, g: &[f32], grads: &mut [Vec<f32>]) -> Result<Vec<f32>> {
-        let (rows, h, k) = (act.q.len(), self.spec.hidden, 1 + NUM_ACTIONS);
+        let (rows, h, n) = (act.q.len(), self.spec.hidden, self.spec.actions);
+        let k = 1 + n;
         // ψ = v + a − mean(a): dv = Σ_a g, da = g − mean(g).
         let mut d_out = vec![0f32; rows * k];
-        let (mut d_vb, mut d_ab) = (0f32, [0f32; NUM_ACTIONS]);
-        for (gj, dj) in g.chunks_exact(NUM_ACTIONS).zip(d_out.chunks_exact_mut(k)) {
+        let (mut d_vb, mut d_ab) = (0f32, vec![0f32; n]);
+        for (gj, dj) in g.chunks_exact(n).zip(d_out.chunks_exact_mut(k)) {
             let dv: f32 = gj.iter().sum();
-            let mean = dv / NUM_ACTIONS as f32;
+            let mean = dv / n as f32;
             dj[0] = dv;
             d_vb += dv;
             for (a, &ga) in gj.iter().enumerate() {
@@ -276,9 +278,9 @@ impl Rows {
 }
 
 /// Q values of a batch as host rows.
-pub fn q_rows(params: &Params, rows: &Rows) -> Result<Vec<[f32; NUM_ACTIONS]>> {
+pub fn q_rows(params: &Params, rows: &Rows) -> Result<QRows> {
     if rows.n == 0 {
-        return Ok(Vec::new());
+        return Ok(QRows { actions: params.spec.actions, values: Vec::new() });
     }
     params.q_from_first_layer(params.first_layer_host(&params.host_projections()?, &rows.cells, None, &rows.extra)?, rows.n)
 }
@@ -322,9 +324,9 @@ impl Policy {
         }
         let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
         let q = self.params.q_from_first_layer(pre, self.rows.n)?;
-        for row in &q {
+        for row in q.rows() {
             let greedy = argmax(row) as u8;
-            out.push(if epsilon > 0.0 && rng.chance(epsilon) { rng.below(NUM_ACTIONS) as u8 } else { greedy });
+            out.push(if epsilon > 0.0 && rng.chance(epsilon) { rng.below(q.actions) as u8 } else { greedy });
         }
         Ok(())
     }
@@ -591,7 +593,32 @@ pub struct Activations {
     pub h1: Tensor,
     pub h2: Tensor,
     pub heads: Tensor,
-    pub q: Vec<[f32; NUM_ACTIONS]>,
+    pub q: QRows,
+}
+
+/// ψ of a batch: `actions` values per row, rows one after another.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct QRows {
+    pub actions: usize,
+    pub values: Vec<f32>,
+}
+
+impl QRows {
+    pub fn len(&self) -> usize {
+        self.values.len() / self.actions.max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+
+    pub fn row(&self, j: usize) -> &[f32] {
+        &self.values[j * self.actions..(j + 1) * self.actions]
+    }
+
+    pub fn rows(&self) -> std::slice::ChunksExact<'_, f32> {
+        self.values.chunks_exact(self.actions.max(1))
+    }
 }
 
 fn set(v: &mut Vec<f32>, x: &[f32]) {
@@ -708,9 +735,21 @@ mod tests {
         }
     }
 
+    /// The high-level shape of the same domain: no chain slots, one output per chain (5, an
+    /// odd count).
+    fn high_spec() -> Spec {
+        let low = spec();
+        Spec { max_order: 0, actions: 5, ..low }
+    }
+
     #[test]
     fn the_hand_forward_and_backward_match_candle_autograd() {
-        let spec = spec();
+        for spec in [spec(), high_spec()] {
+            hand_against_candle(spec);
+        }
+    }
+
+    fn hand_against_candle(spec: Spec) {
         let mut rng = Rng::new(11);
         let params = Params::init(&spec, 5).unwrap();
         let rows = batch(&spec, 9, &mut rng);
@@ -719,12 +758,13 @@ mod tests {
         let vars = vars(&params).unwrap();
         let (cells, extra) = rows.tensors(&spec).unwrap();
         let q = params_of(&spec, &vars).forward(&cells, &extra).unwrap();
-        let g: Vec<f32> = (0..n * NUM_ACTIONS).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
-        let store = (&q * Tensor::from_slice(&g, (n, NUM_ACTIONS), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        let a = spec.actions;
+        let g: Vec<f32> = (0..n * a).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
+        let store = (&q * Tensor::from_slice(&g, (n, a), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
         // By hand.
         let pre = params.first_layer_host(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap();
         let act = params.forward_host(pre, n).unwrap();
-        close(&act.q.concat(), &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "ψ");
+        close(&act.q.values, &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "ψ");
         let mut grads: Vec<Vec<f32>> = shapes(&spec).iter().map(|s| vec![0.0; s.iter().product()]).collect();
         let d_pre = params.backward_host(&act, &g, &mut grads).unwrap();
         sparse_product_grad(&rows.extra, spec.extra(), &d_pre, spec.hidden, &mut grads[L1_EXTRA]);
@@ -748,6 +788,6 @@ mod tests {
         let rows = batch(&spec, 7, &mut rng);
         let (cells, extra) = rows.tensors(&spec).unwrap();
         let graph = params.forward(&cells, &extra).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        close(&q_rows(&params, &rows).unwrap().concat(), &graph, "ψ");
+        close(&q_rows(&params, &rows).unwrap().values, &graph, "ψ");
     }
 }

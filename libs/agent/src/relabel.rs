@@ -13,7 +13,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::spec::{Chain, NUM_ACTIONS};
+use crate::spec::Chain;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -58,15 +58,16 @@ pub fn base(chain: &Chain, skill_rewards: &[f32], rho: f64) -> Base {
 
 /// The relabelled reward of a hand-over row from ψ̄ of the rest of the chain: at (s, ·) for the
 /// paper's form (taken at the row's action), at (s', ·) for the next-state form.
-pub fn handover_reward(form: RewardForm, rest_q: &[f32; NUM_ACTIONS], action: usize, gamma: f64) -> f32 {
+pub fn handover_reward(form: RewardForm, rest_q: &[f32], action: usize, gamma: f64) -> f32 {
     match form {
-        RewardForm::Paper => rest_q[action.min(NUM_ACTIONS - 1)],
+        RewardForm::Paper => rest_q[action.min(rest_q.len() - 1)],
         RewardForm::NextState => (gamma * rest_q.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64) as f32,
     }
 }
 
-/// Double DQN: y = r + γ(1 − terminal)·ψ̄(s', argmax_a ψ(s', a, c), c).
-pub fn double_dqn_target(reward: f32, terminal: bool, gamma: f64, q_next_online: &[f32; NUM_ACTIONS], q_next_target: &[f32; NUM_ACTIONS]) -> f32 {
+/// Double DQN: y = r + γ(1 − terminal)·ψ̄(s', argmax_a ψ(s', a, c), c). The high level's SMDP
+/// target R + γ^k(1 − terminal)·Q̄(s', argmax Q(s', ·)) is this with γ^k for γ.
+pub fn double_dqn_target(reward: f32, terminal: bool, gamma: f64, q_next_online: &[f32], q_next_target: &[f32]) -> f32 {
     if terminal {
         return reward;
     }

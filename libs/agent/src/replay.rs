@@ -147,6 +147,9 @@ pub struct Table<T> {
     pub inserts: u64,
     /// Items ever handed out by `sample`.
     pub samples: u64,
+    /// Env steps the inserted items span (1 per item, except `insert_spanning`'s): what a
+    /// learner's budget, its learn start and the rate limiter count.
+    pub env_steps: u64,
     max_priority: f64,
     /// Scratch of `sample`.
     masses: Vec<f64>,
@@ -161,7 +164,7 @@ impl<T: Clone> Table<T> {
         let (mut items, mut keys) = (Vec::with_capacity(config.capacity), Vec::with_capacity(config.capacity));
         commit_memory(&mut items);
         commit_memory(&mut keys);
-        Table { config, items, keys, sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, max_priority: 1.0, masses: Vec::new(), slots: Vec::new() }
+        Table { config, items, keys, sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, env_steps: 0, max_priority: 1.0, masses: Vec::new(), slots: Vec::new() }
     }
 
     pub fn len(&self) -> usize {
@@ -174,6 +177,12 @@ impl<T: Clone> Table<T> {
 
     /// Inserts at the highest priority seen so far, evicting the oldest item when full.
     pub fn insert(&mut self, item: T) -> u64 {
+        self.insert_spanning(item, 1)
+    }
+
+    /// `insert` of an item that spans `env_steps` env steps (a high-level transition's k).
+    pub fn insert_spanning(&mut self, item: T, env_steps: u64) -> u64 {
+        self.env_steps += env_steps;
         let key = self.inserts;
         let slot = self.next;
         if slot == self.items.len() {
@@ -255,6 +264,7 @@ impl<T: Clone> Table<T> {
             next: self.next as u64,
             inserts: self.inserts,
             samples: self.samples,
+            env_steps: self.env_steps,
             max_priority: self.max_priority,
             keys: self.keys.clone(),
             priorities: (0..self.items.len()).map(|s| self.sum.get(s)).collect(),
@@ -267,8 +277,17 @@ impl<T: Clone> Table<T> {
 
     /// Restores a snapshot; `decode` reads one item from its bytes.
     pub fn restore(bytes: &[u8], decode: impl Fn(&[u8]) -> Option<T>) -> Result<Table<T>, SnapshotError> {
-        let payload = snapshot::unframe(MAGIC, FORMAT, bytes)?;
-        let (state, _): (TableState, usize) = bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(|e| SnapshotError::Decode(e.to_string()))?;
+        let decode_err = |e: bincode::error::DecodeError| SnapshotError::Decode(e.to_string());
+        let state: TableState = match snapshot::unframe(MAGIC, FORMAT, bytes) {
+            Ok(payload) => bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(decode_err)?.0,
+            // Format 2 had no env-step count: every item spanned one step then.
+            Err(SnapshotError::Version { found: 2, .. }) => {
+                let payload = snapshot::unframe(MAGIC, 2, bytes)?;
+                let (v2, _): (TableStateV2, usize) = bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(decode_err)?;
+                TableState { config: v2.config, next: v2.next, inserts: v2.inserts, samples: v2.samples, env_steps: v2.inserts, max_priority: v2.max_priority, keys: v2.keys, priorities: v2.priorities, offsets: v2.offsets, records: v2.records }
+            }
+            Err(e) => return Err(e),
+        };
         let n = state.keys.len();
         if state.priorities.len() != n || state.offsets.len() != n || n > state.config.capacity {
             return Err(SnapshotError::Decode("inconsistent table sizes".into()));
@@ -286,17 +305,33 @@ impl<T: Clone> Table<T> {
         t.next = state.next as usize % state.config.capacity;
         t.inserts = state.inserts;
         t.samples = state.samples;
+        t.env_steps = state.env_steps;
         t.max_priority = state.max_priority;
         Ok(t)
     }
 }
 
 const MAGIC: &[u8; 8] = b"SOSRPLY\0";
-/// 2: transitions carry how many env steps they span.
-const FORMAT: u32 = 2;
+/// 2: transitions carry how many env steps they span; 3: the table counts the env steps its
+/// items span (format 2 is still read, as one step per item).
+const FORMAT: u32 = 3;
 
 #[derive(Serialize, Deserialize)]
 struct TableState {
+    config: ReplayConfig,
+    next: u64,
+    inserts: u64,
+    samples: u64,
+    env_steps: u64,
+    max_priority: f64,
+    keys: Vec<u64>,
+    priorities: Vec<f64>,
+    offsets: Vec<u64>,
+    records: Vec<u8>,
+}
+
+#[derive(Deserialize)]
+struct TableStateV2 {
     config: ReplayConfig,
     next: u64,
     inserts: u64,
@@ -442,10 +477,11 @@ mod tests {
         for i in 0..11u32 {
             t.insert(i * 7);
         }
+        t.insert_spanning(77, 5);
         t.update(2, 10, 3.0);
         let bytes = t.snapshot(|x, out| out.extend_from_slice(&x.to_le_bytes()));
         let r = Table::<u32>::restore(&bytes, |b| b.try_into().ok().map(u32::from_le_bytes)).unwrap();
-        assert_eq!((r.len(), r.inserts, r.priority(2), *r.item(2)), (8, 11, t.priority(2), 70));
+        assert_eq!((r.len(), r.inserts, r.env_steps, r.priority(2), *r.item(2)), (8, 12, 16, t.priority(2), 70));
         assert!(Table::<u32>::restore(&bytes[..bytes.len() - 3], |_| Some(0)).is_err());
     }
 

@@ -15,6 +15,8 @@ pub const MAX_ORDER: usize = 4;
 /// Object ids 0–9 (ENVIRONMENTS.md "Observation"); larger ids are clamped, never indexed.
 pub const NUM_OBJECTS: usize = 10;
 pub const NUM_ACTIONS: usize = sim::NUM_ACTIONS;
+/// Most chains a high-level network chooses among.
+pub const MAX_HIGH_ACTIONS: usize = 64;
 
 /// A skill chain g1 → … → gn, stored without consecutive repeats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Default)]
@@ -95,9 +97,17 @@ pub struct Spec {
     /// Grid cells (W × H), the first `cells` bytes of an observation.
     pub cells: usize,
     pub num_skills: usize,
+    /// Chain slots of the input (0 for the high-level network, which sees no chain).
     pub max_order: usize,
     pub embed: usize,
     pub hidden: usize,
+    /// Outputs: one Q per low-level action (7) for skills, one per chain for the high level.
+    #[serde(default = "low_level_actions")]
+    pub actions: usize,
+}
+
+fn low_level_actions() -> usize {
+    NUM_ACTIONS
 }
 
 impl Spec {
@@ -112,7 +122,17 @@ impl Spec {
             EnvConfig::Placement(c) => (false, c.width * sim::placement::HEIGHT),
             EnvConfig::Crafting(c) => (true, c.width * c.height),
         };
-        Ok(Spec { domain_crafting: crafting, cells, num_skills: config.domain().num_skills(), max_order, embed, hidden })
+        Ok(Spec { domain_crafting: crafting, cells, num_skills: config.domain().num_skills(), max_order, embed, hidden, actions: NUM_ACTIONS })
+    }
+
+    /// The high-level network over `chains` chains (paper §3, "nth-Order HRL"): the skills'
+    /// observation encoding without chain slots, one output per chain.
+    pub fn high(config: &EnvConfig, chains: usize, embed: usize, hidden: usize) -> Result<Spec, AgentError> {
+        if chains == 0 || chains > MAX_HIGH_ACTIONS {
+            return Err(AgentError::Invalid(format!("the high level needs 1..={MAX_HIGH_ACTIONS} chains, got {chains}")));
+        }
+        let low = Spec::new(config, 1, embed, hidden)?;
+        Ok(Spec { max_order: 0, actions: chains, ..low })
     }
 
     pub fn domain(&self) -> Domain {

@@ -54,9 +54,9 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps: 1 },
-        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 0.5, steps: 1 },
-        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8, steps: 1 },
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false },
+        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 0.5, steps: 1, reward: 0.0, terminated: false },
+        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8, steps: 1, reward: 0.0, terminated: false },
     ];
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();
     close(stats.loss, 0.08730045024829627, "loss");
@@ -92,7 +92,7 @@ fn checkpoints_resume_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
     let obs = grid(17, 11, 12, 2, 0);
-    let items = [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1 }];
+    let items = [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false }];
     for _ in 0..3 {
         a.update(&items, &[]).unwrap();
     }
@@ -117,8 +117,8 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
     let chains = [Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0, steps: 1 },
-        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: chains[2], weight: 0.5, steps: 1 },
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0, steps: 1, reward: 0.0, terminated: false },
+        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: chains[2], weight: 0.5, steps: 1, reward: 0.0, terminated: false },
     ];
     let written_out: Vec<Item> = items.iter().flat_map(|it| chains.iter().map(move |&chain| Item { chain, ..*it })).collect();
     for form in [RewardForm::Paper, RewardForm::NextState] {
@@ -144,7 +144,7 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
 fn an_update_is_adams_step_on_the_clipped_gradients() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0)];
-    let items = [Item { s: &obs[0], s_next: &obs[1], action: 3, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1 }];
+    let items = [Item { s: &obs[0], s_next: &obs[1], action: 3, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false }];
     // A small clip norm, so that the scale is not 1.
     let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
     let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
@@ -171,9 +171,9 @@ fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = |steps: u8| {
         [
-            Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps },
-            Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 1.0, steps },
-            Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps },
+            Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps, reward: 0.0, terminated: false },
+            Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false },
+            Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false },
         ]
     };
     let config = LearnerConfig { form: RewardForm::NextState, ..Default::default() };
@@ -189,4 +189,67 @@ fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
     let mut paper = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), LearnerConfig::default()).unwrap();
     assert!(paper.gradients(&items(3), &[]).is_err());
     assert!(paper.gradients(&items(1), &[]).is_ok());
+}
+
+/// The high level's shape (no chain slots, one output per chain: 3 here) and its SMDP target
+/// y = R + γ^k(1 − terminated)·Q̄(s', argmax Q(s', ·)), against `golden_reference_high.py`, an
+/// independent implementation of the dense form in HIPS autograd, whose output was:
+///
+/// ```text
+/// y -0.260834907473559 delta 0.5600810039311639
+/// y 0.59049 delta -0.6251016469865243
+/// y 0.10234102661342301 delta 0.6342760772425098
+/// loss 0.13848527987114834
+/// adv.b [-0.188067057, 0.085256838, 0.102810219]
+/// embed [0.0, 0.0, 0.018545117, -0.103908726, 0.021098839, 0.077241041, -0.020023182, 0.042625713, -0.060295917, 0.000516489, 0.060779885, 0.05643629, 0.043851354, -0.020893841, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+/// l1.b [0.013801955, 0.023749541, 0.137765529, 0.014114545]
+/// value.w [0.0, 0.004819577, 0.164772374, 0.071838682]
+/// l1.cells[cell 17] [0.005709371, 0.008981802, 0.049040268, -0.000766678, -0.002207898, -0.004399605, -0.027702416, -0.006964932]
+/// ```
+#[test]
+fn the_high_levels_smdp_loss_and_gradients_match_the_reference() {
+    let low = spec();
+    let mut config = EnvConfig::new(Task::parse(Domain::Placement, "both").unwrap());
+    if let EnvConfig::Placement(c) = &mut config {
+        c.width = 7;
+    }
+    let spec = Spec::high(&config, 3, 2, 4).unwrap();
+    assert_eq!((spec.max_order, spec.actions, spec.extra(), spec.cells), (0, 3, 7, low.cells));
+    let config = LearnerConfig { gamma: 0.9, smdp: true, ..Default::default() };
+    let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
+    let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
+    // (s, s', chain index, R, k, terminated, PER weight), as in the reference.
+    let rows = [(0, 1, 2u8, 0.0f32, 3u8, false, 1.0f32), (2, 3, 0, 0.59049, 5, true, 0.5), (4, 5, 1, 0.25, 1, false, 0.8)];
+    let items: Vec<Item> = rows
+        .iter()
+        .map(|&(s, s2, action, reward, steps, terminated, weight)| Item { s: &obs[s], s_next: &obs[s2], action, skill_rewards: [0.0; 6], reward, terminated, chain: Chain::single(0), weight, steps })
+        .collect();
+    let (stats, grads) = learner.gradients(&items, &[]).unwrap();
+    close(stats.loss, 0.13848527987114834, "loss");
+    for (got, want) in stats.targets.iter().zip([-0.260834907473559, 0.59049, 0.10234102661342301]) {
+        close(*got as f64, want, "SMDP target");
+    }
+    for (got, want) in stats.td_abs.iter().zip([0.5600810039311639, 0.6251016469865243, 0.6342760772425098]) {
+        close(*got as f64, want, "|TD error|");
+    }
+    let grad = |name: &str| &grads[NAMES.iter().position(|n| *n == name).unwrap()];
+    let reference: [(&str, Vec<f64>); 4] = [
+        ("adv.b", vec![-0.188067057, 0.085256838, 0.102810219]),
+        ("embed", vec![0.0, 0.0, 0.018545117, -0.103908726, 0.021098839, 0.077241041, -0.020023182, 0.042625713, -0.060295917, 0.000516489, 0.060779885, 0.05643629, 0.043851354, -0.020893841, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        ("l1.b", vec![0.013801955, 0.023749541, 0.137765529, 0.014114545]),
+        ("value.w", vec![0.0, 0.004819577, 0.164772374, 0.071838682]),
+    ];
+    for (name, want) in &reference {
+        assert_eq!(grad(name).len(), want.len(), "{name}");
+        for (i, (g, w)) in grad(name).iter().zip(want).enumerate() {
+            close(*g as f64, *w, &format!("d loss / d {name}[{i}]"));
+        }
+    }
+    let per_cell = spec.embed * spec.hidden;
+    let cell17 = &grad("l1.cells")[17 * per_cell..18 * per_cell];
+    for (i, (g, w)) in cell17.iter().zip([0.005709371, 0.008981802, 0.049040268, -0.000766678, -0.002207898, -0.004399605, -0.027702416, -0.006964932]).enumerate() {
+        close(*g as f64, w, &format!("d loss / d l1.cells[17][{i}]"));
+    }
+    // The high level relabels nothing.
+    assert!(learner.gradients(&items, &[Chain::single(0)]).is_err());
 }

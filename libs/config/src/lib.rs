@@ -154,25 +154,32 @@ impl EnvSection {
 pub const MAX_ENVS: usize = 64;
 pub const MAX_OBS_LEN: usize = 256;
 pub const MAX_ORDER: usize = 4;
+/// Most chains the dqn planner chooses among (`agent::spec::MAX_HIGH_ACTIONS`).
+pub const MAX_HIGH_CHAINS: usize = 64;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlannerSection {
     /// sketch: follow the task's sketch; oracle: the sketch as the exact oracle runs it (shears
-    /// as wood, iron, workbench); sampler: one random skill of the domain per episode.
+    /// as wood, iron, workbench); sampler: one random skill of the domain per episode; dqn: the
+    /// learned high-level DQN over `chains` (ε-greedy per `[high]`, weights from the high-level
+    /// learner or from `checkpoint`).
     pub kind: String,
     /// n: how many sketch entries each chain holds (0 = the whole remaining sketch, ∞ order).
     pub order: u8,
     /// The sampler's chain set, e.g. ["red", "blue", "red>blue"]: each episode runs a chain
     /// that starts with the episode's skill and whose later skills are not done yet (uniformly
-    /// among them). Empty: every single skill.
+    /// among them). Empty: every single skill. The dqn planner's actions.
     pub chains: Vec<String>,
+    /// dqn: a high-level checkpoint file or folder to act from instead of the high-level
+    /// learner's weights.
+    pub checkpoint: String,
     pub restart: RestartPolicy,
 }
 
 impl Default for PlannerSection {
     fn default() -> Self {
-        PlannerSection { kind: "sketch".into(), order: 1, chains: Vec::new(), restart: RestartPolicy::Always }
+        PlannerSection { kind: "sketch".into(), order: 1, chains: Vec::new(), checkpoint: String::new(), restart: RestartPolicy::Always }
     }
 }
 
@@ -225,11 +232,6 @@ pub struct ReplaySection {
     /// Seconds between snapshots to disk (0: never).
     pub snapshot_every_s: f64,
     pub restart: RestartPolicy,
-    /// The high-level table (the planner's decisions, for the high-level learner): its size,
-    /// its learn start and the samples per insert its rate limiter keeps. α and ε are shared.
-    pub high_capacity: usize,
-    pub high_min_size: u64,
-    pub high_samples_per_insert: f64,
 }
 
 impl Default for ReplaySection {
@@ -242,9 +244,6 @@ impl Default for ReplaySection {
             tolerance_inserts: 1000,
             snapshot_every_s: 30.0,
             restart: RestartPolicy::Always,
-            high_capacity: 100_000,
-            high_min_size: 1_000,
-            high_samples_per_insert: 8.0,
         }
     }
 }
@@ -315,6 +314,97 @@ impl Default for LearnerSection {
     }
 }
 
+/// The high level (paper §3 "nth-Order HRL", §4.3): a DQN over the planner's chains, trained
+/// on the composite task with the skills frozen, from SMDP transitions (R = Σ γ^t r over a
+/// chain's k steps, then γ^k). Its learner, its replay table and its ε-greedy acting. Every
+/// count is in env steps, as the paper's Tables 3 and 4 count them; the defaults are Table 3's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HighSection {
+    /// Start the high-level learner (and the replay server) with this node set.
+    pub enabled: bool,
+    /// The stage's budget: the learner checkpoints and exits when the high-level transitions
+    /// have spanned this many env steps (0: train until stopped; in a training config, 0 skips
+    /// the high-level stage).
+    pub budget_env_steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    /// Discount γ (per env step: a chain of k steps is discounted by γ^k).
+    pub gamma: f64,
+    pub grad_clip: f64,
+    /// Env steps per update (samples per env step = batch / replay_frequency).
+    pub replay_frequency: u64,
+    /// Env steps between copies of the online network into the target network.
+    pub target_update: u64,
+    /// Prioritized replay weight β (α and ε are the replay's).
+    pub beta: f64,
+    pub embed: usize,
+    pub hidden: usize,
+    pub publish_every: u64,
+    pub checkpoint_every: u64,
+    /// The high-level table: capacity (transitions) and learn start (env steps).
+    pub capacity: usize,
+    pub min_size: u64,
+    /// ε-greedy over chains: `epsilon_start` annealed to `epsilon` over `epsilon_decay_steps`
+    /// env steps; uniformly random chains until the learner's first update when
+    /// `warmup_random` (0 and 0 for a greedy planner).
+    pub epsilon: f64,
+    pub epsilon_start: f64,
+    pub epsilon_decay_steps: u64,
+    pub warmup_random: bool,
+    /// In a training run: compose the newest high-level checkpoint every this many env steps
+    /// (0: never) into `<arm>/high/checks.jsonl`, over `check_episodes` episodes.
+    pub check_every_env_steps: u64,
+    pub check_episodes: usize,
+    pub restart: RestartPolicy,
+}
+
+impl Default for HighSection {
+    fn default() -> Self {
+        HighSection {
+            enabled: false,
+            budget_env_steps: 0,
+            batch: 32,
+            lr: 1e-4,
+            gamma: 0.9,
+            grad_clip: 10.0,
+            replay_frequency: 4,
+            target_update: 4000,
+            beta: 0.4,
+            embed: 8,
+            hidden: 256,
+            publish_every: 100,
+            checkpoint_every: 1000,
+            capacity: 100_000,
+            min_size: 20_000,
+            epsilon: 0.1,
+            epsilon_start: 0.1,
+            epsilon_decay_steps: 0,
+            warmup_random: true,
+            check_every_env_steps: 0,
+            check_episodes: 100,
+            restart: RestartPolicy::OnFailure,
+        }
+    }
+}
+
+/// The DQN settings a learner node runs with, from `[learner]` or `[high]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Dqn {
+    pub batch: usize,
+    pub lr: f64,
+    pub gamma: f64,
+    pub grad_clip: f64,
+    pub replay_frequency: u64,
+    pub target_update: u64,
+    pub beta: f64,
+    pub embed: usize,
+    pub hidden: usize,
+    pub publish_every: u64,
+    pub checkpoint_every: u64,
+    pub budget_env_steps: u64,
+}
+
 /// A training run (`sos run` of a config with arms): one node set per arm, trained in turn,
 /// then the learned skills composed on the composite task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -322,6 +412,9 @@ impl Default for LearnerSection {
 pub struct TrainSection {
     /// Arms trained in turn, each with its own chain set: first_order, sos.
     pub arms: Vec<String>,
+    /// The skills the high-level stage composes: "learned" (each arm's skill stage first) or
+    /// "oracle" (the exact n-th order skills at the arm's order; no skill stage).
+    pub skills: String,
     /// Chains of the first-order arm (empty: every single skill).
     pub first_order_chains: Vec<String>,
     /// Chains of the SOS arm (empty: every single skill and every consecutive pair of the
@@ -339,7 +432,7 @@ pub struct TrainSection {
 
 impl Default for TrainSection {
     fn default() -> Self {
-        TrainSection { arms: Vec::new(), first_order_chains: Vec::new(), sos_chains: Vec::new(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
+        TrainSection { arms: Vec::new(), skills: "learned".into(), first_order_chains: Vec::new(), sos_chains: Vec::new(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
     }
 }
 
@@ -353,11 +446,25 @@ pub struct RunConfig {
     pub executor: ExecutorSection,
     pub replay: ReplaySection,
     pub learner: LearnerSection,
+    pub high: HighSection,
     pub train: TrainSection,
 }
 
 /// The node kinds a run can start, in start order.
-pub const NODES: [&str; 5] = ["env", "planner", "executor", "replay", "learner"];
+pub const NODES: [&str; 6] = ["env", "planner", "executor", "replay", "learner", "high_learner"];
+
+/// The program a node runs and its role arguments: the high-level learner is the learner
+/// binary in its high role.
+pub fn node_program(node: &str) -> (&'static str, &'static [&'static str]) {
+    match node {
+        "env" => ("sos-env", &[]),
+        "planner" => ("sos-planner", &[]),
+        "executor" => ("sos-executor", &[]),
+        "replay" => ("sos-replay", &[]),
+        "high_learner" => ("sos-learner", &["--role", "high"]),
+        _ => ("sos-learner", &[]),
+    }
+}
 
 impl RunConfig {
     /// How long a node polls before it sleeps (see `RunSection::spin_us`).
@@ -386,11 +493,37 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), String> {
         let env = self.env.env_config()?;
         match self.planner.kind.as_str() {
-            "sketch" | "oracle" | "sampler" => {}
-            k => return Err(format!("planner.kind: unknown planner '{k}' (sketch, oracle, sampler)")),
+            "sketch" | "oracle" | "sampler" | "dqn" => {}
+            k => return Err(format!("planner.kind: unknown planner '{k}' (sketch, oracle, sampler, dqn)")),
         }
         if self.planner.order as usize > MAX_ORDER {
             return Err(format!("planner.order must be 0 (the whole sketch) or 1..={MAX_ORDER}, got {}", self.planner.order));
+        }
+        if self.planner.kind == "dqn" && self.executor.skill_step_limit > 255 {
+            return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
+        }
+        if self.high.enabled && self.planner.kind != "dqn" {
+            return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
+        }
+        let h = &self.high;
+        if h.batch == 0 || h.batch > 256 || h.replay_frequency == 0 || h.embed == 0 || h.hidden == 0 || h.publish_every == 0 || h.checkpoint_every == 0 || h.capacity == 0 || h.check_episodes == 0 {
+            return Err("high: batch (1..=256), replay_frequency, embed, hidden, publish_every, checkpoint_every, capacity and check_episodes must be positive".into());
+        }
+        if !(h.lr > 0.0) || !(0.0..1.0).contains(&h.gamma) || !(h.grad_clip > 0.0) || !(0.0..=1.0).contains(&h.beta) {
+            return Err("high: lr and grad_clip must be positive, gamma in [0, 1), beta in [0, 1]".into());
+        }
+        if !(0.0..=1.0).contains(&h.epsilon) || !(0.0..=1.0).contains(&h.epsilon_start) {
+            return Err("high.epsilon and high.epsilon_start must be in [0, 1]".into());
+        }
+        if self.planner.kind == "dqn" {
+            let n = self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?.len();
+            if n > MAX_HIGH_CHAINS {
+                return Err(format!("planner.chains: the dqn planner takes at most {MAX_HIGH_CHAINS} chains, got {n}"));
+            }
+        }
+        match self.train.skills.as_str() {
+            "learned" | "oracle" => {}
+            s => return Err(format!("train.skills: unknown '{s}' (learned, oracle)")),
         }
         if self.planner.kind != "sampler" && !env.task().is_composite() && self.planner.order > 1 {
             return Err("planner.order above 1 needs a composite env.task".into());
@@ -449,9 +582,6 @@ impl RunConfig {
         if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) {
             return Err("learner: lr must be positive and gamma in [0, 1)".into());
         }
-        if self.replay.high_capacity == 0 || !(self.replay.high_samples_per_insert > 0.0) {
-            return Err("replay: high_capacity and high_samples_per_insert must be positive".into());
-        }
         if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
             return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());
         }
@@ -499,7 +629,59 @@ impl RunConfig {
 
     /// The nodes this config starts.
     pub fn nodes(&self) -> Vec<&'static str> {
-        NODES.iter().copied().filter(|n| self.learner.enabled || !matches!(*n, "replay" | "learner")).collect()
+        let learning = self.learning();
+        NODES
+            .iter()
+            .copied()
+            .filter(|n| match *n {
+                "replay" => learning,
+                "learner" => self.learner.enabled,
+                "high_learner" => self.high.enabled,
+                _ => true,
+            })
+            .collect()
+    }
+
+    /// Whether a learner of either level runs (and so the replay server).
+    pub fn learning(&self) -> bool {
+        self.learner.enabled || self.high.enabled
+    }
+
+    /// The DQN settings of the skills' learner, or with `high` of the high level's.
+    pub fn dqn(&self, high: bool) -> Dqn {
+        if high {
+            let h = &self.high;
+            Dqn {
+                batch: h.batch,
+                lr: h.lr,
+                gamma: h.gamma,
+                grad_clip: h.grad_clip,
+                replay_frequency: h.replay_frequency,
+                target_update: h.target_update,
+                beta: h.beta,
+                embed: h.embed,
+                hidden: h.hidden,
+                publish_every: h.publish_every,
+                checkpoint_every: h.checkpoint_every,
+                budget_env_steps: h.budget_env_steps,
+            }
+        } else {
+            let l = &self.learner;
+            Dqn {
+                batch: l.batch,
+                lr: l.lr,
+                gamma: l.gamma,
+                grad_clip: l.grad_clip,
+                replay_frequency: l.replay_frequency,
+                target_update: l.target_update,
+                beta: l.beta,
+                embed: l.embed,
+                hidden: l.hidden,
+                publish_every: l.publish_every,
+                checkpoint_every: l.checkpoint_every,
+                budget_env_steps: l.budget_env_steps,
+            }
+        }
     }
 
     pub fn restart_policy(&self, node: &str) -> RestartPolicy {
@@ -508,6 +690,7 @@ impl RunConfig {
             "planner" => self.planner.restart,
             "replay" => self.replay.restart,
             "learner" => self.learner.restart,
+            "high_learner" => self.high.restart,
             _ => self.executor.restart,
         }
     }

@@ -35,13 +35,17 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
     let l = &config.learner;
     let spec = agent::Spec::new(&env_config, l.max_order, l.embed, l.hidden)?;
-    let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() { Some(bus.weights_subscriber()?) } else { None };
+    let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() { Some(bus.weights_subscriber(false)?) } else { None };
     if backend == Backend::Learned && !config.executor.checkpoint.is_empty() {
         let path = std::path::Path::new(&config.executor.checkpoint);
-        let params = agent::learner::load_policy(path, &spec).with_context(|| format!("executor.checkpoint {}", path.display()))?;
+        let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("executor.checkpoint {}", path.display()))?;
+        eprintln!("sos-executor: acting from checkpoint {} (update {})", path.display(), meta.updates);
         exec.policy = Some(agent::Policy::new(params, 1));
     }
-    let status_sub = if config.learner.enabled { Some(bus.replay_status_subscriber()?) } else { None };
+    // With a learner of either level the replay's rate limiter paces the actors; only the
+    // skills' learner takes the executor's transitions.
+    let status_sub = if config.learning() { Some(bus.replay_status_subscriber()?) } else { None };
+    let sends_transitions = config.learner.enabled;
     let mut status: Option<ReplayStatus> = None;
     let mut statuses = Vec::new();
     let mut weights = Vec::new();
@@ -95,7 +99,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             let _ = wake_env.notify();
             // With a replay server, every acted tick sends its sample (empty when every env just
             // started), so that the replay can count ticks it never received.
-            if !transitions.is_empty() || status_sub.is_some() {
+            if sends_transitions {
                 send(&transition_pub, bus.header(tick, version), &transitions)?;
                 let _ = wake_replay.notify();
             }

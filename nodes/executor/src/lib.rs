@@ -3,7 +3,8 @@
 //! `transition` (s, a, every skill's reward, s', terminated, truncated, chain) for the replay
 //! server. Backends: the exact oracle (the n-th order skill for the chain), uniform random, and
 //! the learned Q-network (ε-greedy over the whole batch of K environments in one forward pass).
-//! A skill ends when its reward exceeds ρ or after `skill_step_limit` steps; the counts are
+//! A skill ends when its reward exceeds ρ or after `skill_step_limit` steps of its chain (the
+//! planner ends the chain there too: the dqn planner then chooses again); the counts are
 //! reported as metrics.
 
 pub mod io;
@@ -52,7 +53,9 @@ pub struct Executor {
     rngs: Vec<Rng>,
     /// Per env: the previous observation, the action taken on it and its command.
     previous: Vec<Option<(EnvObs, EnvAction)>>,
+    /// Per env: steps of the chain in force, and which (episode, chain) they count.
     skill_steps: Vec<u32>,
+    skill_key: Vec<(u64, [u8; messages::MAX_ORDER], u8)>,
     pub stats: SkillStats,
     chain: Vec<Skill>,
     /// Learned backend: the policy in force and its ε.
@@ -78,6 +81,7 @@ impl Executor {
             rngs: (0..k as u64).map(|i| Rng::derived(seed ^ 0xE_C0DE, i)).collect(),
             previous: vec![None; k],
             skill_steps: vec![0; k],
+            skill_key: vec![(u64::MAX, [0; messages::MAX_ORDER], 0); k],
             stats: SkillStats::default(),
             chain: Vec::new(),
             policy: None,
@@ -159,6 +163,12 @@ impl Executor {
             return;
         }
         let g1 = a.chain[0] as usize;
+        let key = (a.episode, a.chain, a.chain_len);
+        if self.skill_key[i] != key {
+            // A new episode or a new chain: its steps count from 0.
+            self.skill_key[i] = key;
+            self.skill_steps[i] = 0;
+        }
         self.skill_steps[i] += 1;
         if o.skill_rewards.get(g1).is_some_and(|&r| r as f64 > self.rho) {
             self.stats.succeeded += 1;

@@ -5,17 +5,17 @@ use std::time::{Duration, Instant};
 use agent::Learner;
 use anyhow::{anyhow, Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, Metric, PendingSample, SampleRequest, SampledTransition, MAX_BATCH, METRIC_LEARNER, NODE_LEARNER};
+use messages::{send, Bus, Metric, PendingSample, SampleRequest, SampledTransition, MAX_BATCH, METRIC_LEARNER};
 
-use crate::{learner_config, spec, LearnerNode};
+use crate::{learner_config, spec, LearnerNode, Role};
 
 /// A request unanswered this long is sent again (the replay server may have restarted).
 const RESEND_AFTER: Duration = Duration::from_secs(2);
 
-pub fn run(run: &str, config: &RunConfig) -> Result<()> {
-    let spec = spec(config).map_err(anyhow::Error::msg)?;
-    let lc = learner_config(config).map_err(anyhow::Error::msg)?;
-    let dir = config.state_dir(run).join("learner");
+pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
+    let spec = spec(config, role).map_err(anyhow::Error::msg)?;
+    let lc = learner_config(config, role).map_err(anyhow::Error::msg)?;
+    let dir = config.state_dir(run).join(role.node());
     let learner = match Learner::resume(&dir, &spec, lc)? {
         Some((l, meta)) => {
             eprintln!("sos-learner: resumed from update {} ({})", meta.updates, dir.display());
@@ -23,23 +23,24 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         None => Learner::new(spec, lc, config.run.seed)?,
     };
-    let mut node = LearnerNode::new(learner, config).map_err(anyhow::Error::msg)?;
-    let l = &config.learner;
-    let bus = Bus::open(run, "learner").context("opening the bus")?;
+    let mut node = LearnerNode::new(learner, config, role).map_err(anyhow::Error::msg)?;
+    let l = config.dqn(role.high());
+    let bus = Bus::open(run, role.node()).context("opening the bus")?;
     let client = bus.sample_client()?;
-    let weights_pub = bus.weights_publisher(agent::net::param_count(&spec))?;
+    let weights_pub = bus.weights_publisher(role.high(), agent::net::param_count(&spec))?;
     let metric_pub = bus.metric_publisher()?;
-    let listener = bus.wake_listener("learner")?;
+    let listener = bus.wake_listener(role.node())?;
     let wake_replay = bus.wake_notifier("replay")?;
-    let wake_executor = bus.wake_notifier("executor")?;
+    let wake_actor = bus.wake_notifier(role.actor())?;
     let publish = |node: &LearnerNode| -> Result<()> {
         let version = node.learner.updates + 1;
         send(&weights_pub, bus.header(node.learner.updates, version), &node.learner.flat_weights())?;
-        let _ = wake_executor.notify();
+        let _ = wake_actor.notify();
         Ok(())
     };
     publish(&node)?;
-    let (mut seq, mut inserts) = (0u64, 0u64);
+    // The replay's counts with the last batch: env steps its table took in, and its inserts.
+    let (mut seq, mut inserts, mut table_inserts) = (0u64, 0u64, 0u64);
     let mut pending: Option<(PendingSample, Instant)> = None;
     let mut batch: Vec<SampledTransition> = Vec::with_capacity(MAX_BATCH);
     let mut window = Window::default();
@@ -48,7 +49,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut finished = false;
     while bus.alive() {
         if pending.as_ref().is_none_or(|(_, at)| at.elapsed() >= RESEND_AFTER) {
-            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, l)?, Instant::now()));
+            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, &l, role)?, Instant::now()));
             let _ = wake_replay.notify();
         }
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
@@ -58,6 +59,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 batch.clear();
                 batch.extend_from_slice(resp.payload());
                 inserts = resp.user_header().tick;
+                table_inserts = resp.user_header().policy_version;
                 got = true;
             }
         }
@@ -68,10 +70,10 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             }
             // Ask for the next batch before training on this one: the replay server samples
             // while we compute (its priorities then lag one batch behind).
-            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, l)?, Instant::now()));
+            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, &l, role)?, Instant::now()));
             let _ = wake_replay.notify();
             let stats = node.train(&batch)?;
-            window.add(&stats, &batch, inserts);
+            window.add(&stats, &batch, table_inserts);
             let updates = node.learner.updates;
             if updates % l.publish_every == 0 {
                 publish(&node)?;
@@ -88,7 +90,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if last_stats.elapsed() >= Duration::from_secs(1) {
             let dt = last_stats.elapsed().as_secs_f64();
             last_stats = Instant::now();
-            let mut m = Metric::node_counters(NODE_LEARNER, inserts, [node.learner.updates, 0, 0, 0]);
+            let mut m = Metric::node_counters(role.node_id(), inserts, [node.learner.updates, 0, 0, 0]);
             send(&metric_pub, bus.header(inserts, 0), &[m])?;
             m.kind = METRIC_LEARNER;
             m.counters = [node.learner.updates, inserts, node.learner.updates + 1, window.handovers];
@@ -141,8 +143,8 @@ impl Window {
 }
 
 /// Sends a sample request carrying the priorities of the last trained batch.
-fn request(client: &messages::SampleClient, node: &mut LearnerNode, run_id: u64, seq: &mut u64, l: &config::LearnerSection) -> Result<PendingSample> {
-    let mut req = SampleRequest { run_id, seq: *seq, batch: l.batch as u32, n_updates: 0, beta: l.beta as f32, table: 0, _pad: [0; 3], updates: [Default::default(); MAX_BATCH] };
+fn request(client: &messages::SampleClient, node: &mut LearnerNode, run_id: u64, seq: &mut u64, l: &config::Dqn, role: Role) -> Result<PendingSample> {
+    let mut req = SampleRequest { run_id, seq: *seq, batch: l.batch as u32, n_updates: 0, beta: l.beta as f32, table: role.table(), _pad: [0; 3], updates: [Default::default(); MAX_BATCH] };
     let n = node.updates_pending.len().min(MAX_BATCH);
     req.n_updates = n as u32;
     req.updates[..n].copy_from_slice(&node.updates_pending[..n]);

@@ -4,6 +4,11 @@
 //! resumes from the newest complete checkpoint, and reports td loss, mean Q, updates per second
 //! and sample age as metrics. With a budget it checkpoints and exits 0 once the replay has seen
 //! that many env steps: the training run is over.
+//!
+//! Two roles of one binary: the skills' learner (`[learner]`, the `skills` table, weights to the
+//! executor) and, with `--role high`, the high-level learner (`[high]`, the `high` table of the
+//! planner's SMDP transitions, the network over the planner's chains, weights to the planner,
+//! its files in `<state dir>/high_learner`).
 
 pub mod io;
 
@@ -13,6 +18,49 @@ use agent::{Chain, Learner, LearnerConfig, Spec, UpdateStats};
 use config::RunConfig;
 use messages::{PriorityUpdate, SampledTransition, MAX_BATCH};
 
+/// Which learner this process is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    Skills,
+    High,
+}
+
+impl Role {
+    pub fn high(self) -> bool {
+        self == Role::High
+    }
+
+    /// Its node name: its log, its wake-up service, its folder under the state dir.
+    pub fn node(self) -> &'static str {
+        match self {
+            Role::Skills => "learner",
+            Role::High => "high_learner",
+        }
+    }
+
+    pub fn node_id(self) -> u8 {
+        match self {
+            Role::Skills => messages::NODE_LEARNER,
+            Role::High => messages::NODE_HIGH_LEARNER,
+        }
+    }
+
+    pub fn table(self) -> u8 {
+        match self {
+            Role::Skills => messages::TABLE_SKILLS,
+            Role::High => messages::TABLE_HIGH,
+        }
+    }
+
+    /// The node acting with its weights.
+    pub fn actor(self) -> &'static str {
+        match self {
+            Role::Skills => "executor",
+            Role::High => "planner",
+        }
+    }
+}
+
 pub struct LearnerNode {
     pub learner: Learner,
     /// Relabel every transition for all of these (empty: its own chain only).
@@ -20,23 +68,33 @@ pub struct LearnerNode {
     pub updates_pending: Vec<PriorityUpdate>,
 }
 
-pub fn learner_config(config: &RunConfig) -> Result<LearnerConfig, String> {
+pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, String> {
     let l = &config.learner;
+    let d = config.dqn(role.high());
     let form = RewardForm::parse(&l.reward_form).ok_or_else(|| format!("learner.reward_form: unknown '{}'", l.reward_form))?;
-    let mut c = LearnerConfig { gamma: l.gamma, rho: config.executor.rho, grad_clip: l.grad_clip, target_update: (l.target_update / l.replay_frequency).max(1), form, ..Default::default() };
-    c.adam.lr = l.lr;
+    let mut c = LearnerConfig { gamma: d.gamma, rho: config.executor.rho, grad_clip: d.grad_clip, target_update: (d.target_update / d.replay_frequency).max(1), form, smdp: role.high(), ..Default::default() };
+    c.adam.lr = d.lr;
     Ok(c)
 }
 
-pub fn spec(config: &RunConfig) -> Result<Spec, String> {
+/// The network this role trains: the skills' UVFA, or the high level's over the planner's chains.
+pub fn spec(config: &RunConfig, role: Role) -> Result<Spec, String> {
     let env = config.env.env_config()?;
-    let l = &config.learner;
-    Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())
+    match role {
+        Role::Skills => {
+            let l = &config.learner;
+            Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())
+        }
+        Role::High => {
+            let chains = config.chain_set(&config.planner.chains)?.len();
+            Spec::high(&env, chains, config.high.embed, config.high.hidden).map_err(|e| e.to_string())
+        }
+    }
 }
 
 impl LearnerNode {
-    pub fn new(learner: Learner, config: &RunConfig) -> Result<Self, String> {
-        let relabel_chains = if config.learner.relabel == "all" {
+    pub fn new(learner: Learner, config: &RunConfig, role: Role) -> Result<Self, String> {
+        let relabel_chains = if config.learner.relabel == "all" && role == Role::Skills {
             config.chain_set(&config.planner.chains)?.iter().map(|c| Chain::new(c).expect("validated chain")).collect()
         } else {
             Vec::new()
@@ -53,7 +111,7 @@ impl LearnerNode {
                 let t = &b.transition;
                 let n = (t.obs_len as usize).min(t.s.len());
                 let chain = Chain::new(&t.chain[..(t.chain_len as usize).min(t.chain.len())]).unwrap_or_else(|| Chain::single(0));
-                Item { s: &t.s[..n], s_next: &t.s_next[..n], action: t.action, skill_rewards: t.skill_rewards, chain, weight: b.weight, steps: t.steps }
+                Item { s: &t.s[..n], s_next: &t.s_next[..n], action: t.action, skill_rewards: t.skill_rewards, chain, weight: b.weight, steps: t.steps, reward: t.reward, terminated: t.terminated != 0 }
             })
             .collect();
         let stats = self.learner.update(&items, &self.relabel_chains)?;

@@ -4,8 +4,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, Metric, NODE_PLANNER};
+use messages::{send, Bus, EnvObs, Metric, ReplayStatus, NODE_PLANNER};
 
+use crate::high::HighLevel;
 use crate::{order_from_config, Kind, Planner};
 
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
@@ -19,17 +20,24 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let listener = bus.wake_listener("planner")?;
     let wake_executor = bus.wake_notifier("executor")?;
     let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
-    let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains);
+    let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains.clone());
+    let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config, &env_config, &chains)?) } else { None };
     let mut commands = Vec::with_capacity(k);
-    let mut obs = Vec::with_capacity(k);
+    let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
+        if let Some(h) = high.as_mut() {
+            h.receive(&bus, &mut foreign)?;
+        }
         match messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
             Some(tick) if last_tick != Some(tick) => {
-                planner.plan(&obs, &mut commands);
-                send(&cmd_pub, bus.header(tick, 0), &commands)?;
+                match high.as_mut() {
+                    Some(h) => h.plan(&bus, tick, &obs, &mut commands)?,
+                    None => planner.plan(&obs, &mut commands),
+                }
+                send(&cmd_pub, bus.header(tick, high.as_ref().map_or(0, |h| h.level.policy_version())), &commands)?;
                 let _ = wake_executor.notify();
                 last_tick = Some(tick);
                 ticks += 1;
@@ -40,9 +48,110 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let m = Metric::node_counters(NODE_PLANNER, last_tick.unwrap_or(0), [ticks, 0, 0, foreign]);
+            let mut m = Metric::node_counters(NODE_PLANNER, last_tick.unwrap_or(0), [ticks, 0, high.as_ref().map_or(0, |h| h.bad_weights), foreign]);
+            if let Some(h) = &high {
+                let s = h.level.stats;
+                m.steps = s.timed_out as u32;
+                m.values = [h.level.policy_version() as f32, s.decisions as f32, s.random_decisions as f32, h.level.epsilon as f32];
+            }
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
         }
     }
     Ok(())
+}
+
+/// The dqn planner's ports: its weights (the high-level learner's, or a checkpoint), the
+/// replay's status (its ε schedule counts the high table's env steps) and its SMDP transitions.
+struct HighNode {
+    level: HighLevel,
+    spec: agent::Spec,
+    weights_sub: Option<messages::Sub<f32>>,
+    status_sub: Option<messages::Sub<ReplayStatus>>,
+    transition_pub: Option<messages::Pub<messages::Transition>>,
+    wake_replay: iceoryx2::port::notifier::Notifier<messages::Ipc>,
+    high: config::HighSection,
+    status: Option<ReplayStatus>,
+    weights: Vec<f32>,
+    statuses: Vec<ReplayStatus>,
+    transitions: Vec<messages::Transition>,
+    bad_weights: u64,
+}
+
+impl HighNode {
+    fn open(bus: &Bus, config: &RunConfig, env: &sim::EnvConfig, chains: &[Vec<u8>]) -> Result<HighNode> {
+        let h = &config.high;
+        let spec = agent::Spec::high(env, chains.len(), h.embed, h.hidden)?;
+        let chains: Vec<agent::Chain> = chains.iter().map(|c| agent::Chain::new(c).context("a chain of planner.chains")).collect::<Result<_>>()?;
+        let mut level = HighLevel::new(chains, h.gamma, config.executor.rho, config.executor.skill_step_limit, config.env.envs, config.run.seed);
+        level.epsilon = if h.enabled { annealed(h, 0) } else { h.epsilon };
+        let from_checkpoint = !config.planner.checkpoint.is_empty();
+        level.warmup_random = h.warmup_random && !from_checkpoint;
+        let weights_sub = if from_checkpoint {
+            let path = std::path::Path::new(&config.planner.checkpoint);
+            let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("planner.checkpoint {}", path.display()))?;
+            eprintln!("sos-planner: choosing chains from checkpoint {} (update {})", path.display(), meta.updates);
+            level.policy = Some(agent::Policy::new(params, 1));
+            None
+        } else {
+            Some(bus.weights_subscriber(true)?)
+        };
+        let learning = h.enabled;
+        Ok(HighNode {
+            level,
+            spec,
+            weights_sub,
+            status_sub: if learning { Some(bus.replay_status_subscriber()?) } else { None },
+            transition_pub: if learning { Some(bus.transition_publisher(config.env.envs)?) } else { None },
+            wake_replay: bus.wake_notifier("replay")?,
+            high: h.clone(),
+            status: None,
+            weights: Vec::new(),
+            statuses: Vec::new(),
+            transitions: Vec::new(),
+            bad_weights: 0,
+        })
+    }
+
+    /// The newest weights and replay status.
+    fn receive(&mut self, bus: &Bus, foreign: &mut u64) -> Result<()> {
+        if let Some(sub) = &self.weights_sub {
+            if let Some(version) = messages::receive_newest(sub, bus.run_id, &mut self.weights, foreign)?.map(|h| h.policy_version) {
+                if version > self.level.policy_version() || self.level.policy.is_none() {
+                    match agent::Params::from_flat(&self.spec, &self.weights) {
+                        Ok(p) => self.level.policy = Some(agent::Policy::new(p, version)),
+                        Err(_) => self.bad_weights += 1,
+                    }
+                }
+            }
+        }
+        if let Some(sub) = &self.status_sub {
+            if messages::receive_newest(sub, bus.run_id, &mut self.statuses, foreign)?.is_some() {
+                self.status = self.statuses.last().copied();
+            }
+        }
+        Ok(())
+    }
+
+    /// Plans one tick and sends its SMDP transitions (one sample every tick, empty or not, so
+    /// the replay can count ticks it never got).
+    fn plan(&mut self, bus: &Bus, tick: u64, obs: &[EnvObs], commands: &mut Vec<messages::EnvCommand>) -> Result<()> {
+        if let Some(s) = self.status {
+            self.level.epsilon = annealed(&self.high, s.high_env_steps);
+        }
+        self.level.plan(obs, commands, &mut self.transitions);
+        if let Some(p) = &self.transition_pub {
+            send(p, bus.header(tick, self.level.policy_version()), &self.transitions)?;
+            let _ = self.wake_replay.notify();
+        }
+        Ok(())
+    }
+}
+
+/// ε after `env_steps` of high-level experience: `epsilon_start` annealed linearly to
+/// `epsilon` over `epsilon_decay_steps`.
+pub fn annealed(h: &config::HighSection, env_steps: u64) -> f64 {
+    if h.epsilon_decay_steps == 0 || env_steps >= h.epsilon_decay_steps {
+        return h.epsilon;
+    }
+    h.epsilon_start + (h.epsilon - h.epsilon_start) * (env_steps as f64 / h.epsilon_decay_steps as f64)
 }

@@ -6,7 +6,10 @@
 //! (skill pre-training, paper Algorithm 1 line 10): one that starts with the episode's skill task
 //! and whose later skills are not done yet. The order n chooses how many sketch entries
 //! a chain holds: an order-2 planner following red, blue hands out red → blue, then blue.
+//! `dqn` is the learned high-level DQN over a chain set ([`high`]): it also publishes the SMDP
+//! transitions the high-level learner trains on.
 
+pub mod high;
 pub mod io;
 
 use messages::{EnvCommand, EnvObs, MAX_ORDER};
@@ -18,6 +21,7 @@ pub enum Kind {
     Sketch,
     Oracle,
     Sampler,
+    Dqn,
 }
 
 impl Kind {
@@ -26,6 +30,7 @@ impl Kind {
             "sketch" => Some(Kind::Sketch),
             "oracle" => Some(Kind::Oracle),
             "sampler" => Some(Kind::Sampler),
+            "dqn" => Some(Kind::Dqn),
             _ => None,
         }
     }

@@ -12,12 +12,17 @@ use crate::{snapshot_path, ReplayServer};
 
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let rc = &config.replay;
-    let l = &config.learner;
-    let per_insert = l.batch as f64 / l.replay_frequency as f64;
-    let skills = RateLimiter { samples_per_insert: per_insert, min_size: rc.min_size, tolerance: rc.tolerance_inserts as f64 * per_insert };
-    let high = RateLimiter { samples_per_insert: rc.high_samples_per_insert, min_size: rc.high_min_size, tolerance: rc.tolerance_inserts as f64 * rc.high_samples_per_insert };
-    let tables = [(ReplayConfig { capacity: rc.capacity, alpha: rc.alpha, eps: rc.eps }, skills), (ReplayConfig { capacity: rc.high_capacity, alpha: rc.alpha, eps: rc.eps }, high)];
-    let mut server = ReplayServer::new(&tables, config.run.seed);
+    let (l, h) = (&config.learner, &config.high);
+    // Samples per env step: batch / replay frequency, for either level.
+    let limiter = |batch: usize, frequency: u64, min_size: u64| {
+        let per_step = batch as f64 / frequency as f64;
+        RateLimiter { samples_per_insert: per_step, min_size, tolerance: rc.tolerance_inserts as f64 * per_step }
+    };
+    let tables = [
+        (ReplayConfig { capacity: rc.capacity, alpha: rc.alpha, eps: rc.eps }, limiter(l.batch, l.replay_frequency, rc.min_size)),
+        (ReplayConfig { capacity: h.capacity, alpha: rc.alpha, eps: rc.eps }, limiter(h.batch, h.replay_frequency, h.min_size)),
+    ];
+    let mut server = ReplayServer::new(&tables, config.run.seed).with_active(&[l.enabled, h.enabled]);
     let state_dir = config.state_dir(run);
     for table in 0..server.tables.len() {
         let path = snapshot_path(&state_dir, table);
@@ -34,17 +39,19 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let status_pub = bus.replay_status_publisher()?;
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("replay")?;
-    let wake_learner = bus.wake_notifier("learner")?;
+    // Indexed by table: who waits for its batches.
+    let wake_learners = [bus.wake_notifier("learner")?, bus.wake_notifier("high_learner")?];
     let wake_executor = bus.wake_notifier("executor")?;
-    let mut pending: Option<ActiveSample> = None;
+    let mut pending: Vec<Option<ActiveSample>> = (0..server.tables.len()).map(|_| None).collect();
     let mut batch = Vec::with_capacity(messages::MAX_BATCH);
     let (mut foreign, mut last_accepting) = (0u64, None);
     let mut last_status = Instant::now() - Duration::from_secs(1);
     let mut last_snapshot = Instant::now();
     let mut last_stats = (Instant::now(), server.skills().table.inserts, server.skills().table.samples);
     let (mut held, mut polls) = (0u64, 0u64);
-    // Ticks whose transitions never arrived (the executor sends one sample per tick).
-    let (mut last_tick, mut missed_ticks, mut last_sender) = (None::<u64>, 0u64, 0u32);
+    // Ticks whose transitions never arrived: each sender (the executor; the dqn planner) sends
+    // one sample per tick it acts on.
+    let (mut last_ticks, mut missed_ticks) = (std::collections::HashMap::<u32, u64>::new(), 0u64);
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(50));
         while let Some(s) = transitions.receive()? {
@@ -52,15 +59,18 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 foreign += 1;
                 continue;
             }
-            let tick = s.user_header().tick;
-            if let Some(last) = last_tick {
-                if tick > last + 1 && s.user_header().sender_pid == last_sender {
+            let (tick, sender) = (s.user_header().tick, s.user_header().sender_pid);
+            if let Some(&last) = last_ticks.get(&sender) {
+                if tick > last + 1 {
                     missed_ticks += tick - last - 1;
-                    eprintln!("sos-replay: transitions of ticks {}..{tick} never arrived", last + 1);
+                    eprintln!("sos-replay: transitions of ticks {}..{tick} from pid {sender} never arrived", last + 1);
                 }
             }
-            last_tick = Some(tick);
-            last_sender = s.user_header().sender_pid;
+            if last_ticks.len() > 64 {
+                // Senders come and go with restarts and swaps: forget the old ones.
+                last_ticks.clear();
+            }
+            last_ticks.insert(sender, tick);
             for t in s.payload() {
                 server.insert(t);
             }
@@ -75,20 +85,25 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 continue;
             }
             server.apply_updates(req.payload());
-            // The newest request wins: an older one's client has given up on it.
-            pending = Some(req);
+            // The newest request of a table wins: an older one's client has given up on it.
+            let table = req.payload().table as usize;
+            pending[table] = Some(req);
         }
-        if let Some(req) = pending.take() {
+        for (table, slot) in pending.iter_mut().enumerate() {
+            let Some(req) = slot.take() else { continue };
             if !req.is_connected() {
                 // The learner went away (restart); its successor sends a new request.
             } else if server.try_sample(req.payload(), &mut batch) {
                 let mut resp = req.loan_slice_uninit(batch.len()).map_err(|e| anyhow::anyhow!("loaning a batch: {e:?}"))?;
-                *resp.user_header_mut() = bus.header(server.tables[req.payload().table as usize].table.inserts, 0);
+                // tick: the env steps the table has taken in (what budgets count); policy
+                // version: its inserts (what sample ages count).
+                let t = &server.tables[table].table;
+                *resp.user_header_mut() = bus.header(t.env_steps, t.inserts);
                 let resp = resp.write_from_slice(&batch);
                 resp.send().map_err(|e| anyhow::anyhow!("sending a batch: {e:?}"))?;
-                let _ = wake_learner.notify();
+                let _ = wake_learners[table.min(wake_learners.len() - 1)].notify();
             } else {
-                pending = Some(req);
+                *slot = Some(req);
             }
         }
         let accepting = server.accepting();
@@ -134,7 +149,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
 
 fn status(server: &ReplayServer, accepting: bool) -> ReplayStatus {
     let t = &server.skills().table;
-    ReplayStatus { inserts: t.inserts, samples: t.samples, size: t.len() as u64, unix_ms: messages::unix_ms(), accepting: accepting as u8, _pad: [0; 7] }
+    let high_env_steps = server.tables[messages::TABLE_HIGH as usize].table.env_steps;
+    ReplayStatus { inserts: t.inserts, samples: t.samples, size: t.len() as u64, unix_ms: messages::unix_ms(), high_env_steps, accepting: accepting as u8, _pad: [0; 7] }
 }
 
 /// Every table that holds something, each to its own file.

@@ -5,8 +5,10 @@
 //! high-level learner). Each table has its own capacity and samples-per-insert rate limiter.
 //! Serves the learner's `sample` requests (request/response) from the table a request names:
 //! each request first applies the priorities of the previous batch, then waits until that
-//! table's limiter allows a batch. Publishes `replay_status` (the skills table's, which the
-//! executor obeys) so the actors stop while sampling lags behind; snapshots every table to disk
+//! table's limiter allows a batch; each table has its own pending request, so the skills'
+//! learner and the high-level learner are served side by side. Publishes `replay_status` (its
+//! `accepting` holds while every table that has a learner takes inserts; the executor obeys it)
+//! so the actors stop while sampling lags behind; snapshots every table to disk
 //! every few seconds and on shutdown, and restores the newest snapshots at start.
 
 pub mod io;
@@ -26,9 +28,9 @@ pub struct Slot {
 }
 
 impl Slot {
-    /// Whether the limiter allows the next insert.
+    /// Whether the limiter allows the next insert (limiters count env steps).
     pub fn accepting(&self) -> bool {
-        self.limiter.can_insert(self.table.inserts, self.table.samples)
+        self.limiter.can_insert(self.table.env_steps, self.table.samples)
     }
 }
 
@@ -41,13 +43,24 @@ pub struct ReplayServer {
     pub stale_updates: u64,
     /// Transitions and requests naming a table this server does not have (dropped).
     pub unknown_table: u64,
+    /// Per table: whether a learner samples it (only those tables hold the actors back).
+    pub active: Vec<bool>,
 }
 
 impl ReplayServer {
     /// One table per (config, limiter), in table-id order.
     pub fn new(tables: &[(ReplayConfig, RateLimiter)], seed: u64) -> Self {
-        let tables = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
-        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0 }
+        let tables: Vec<Slot> = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
+        let active = vec![true; tables.len()];
+        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0, active }
+    }
+
+    /// Marks which tables a learner samples (the default: every table).
+    pub fn with_active(mut self, active: &[bool]) -> Self {
+        for (a, &b) in self.active.iter_mut().zip(active) {
+            *a = b;
+        }
+        self
     }
 
     /// The skills' table, whose limiter the executor obeys.
@@ -63,12 +76,14 @@ impl ReplayServer {
         if !slot.accepting() {
             slot.over_inserts += 1;
         }
-        slot.table.insert(*t);
+        // A high-level transition spans the k env steps of its chain.
+        let span = if t.table == messages::TABLE_HIGH { t.steps.max(1) as u64 } else { 1 };
+        slot.table.insert_spanning(*t, span);
     }
 
-    /// Whether actors may go on (the skills table's limiter allows the next insert).
+    /// Whether actors may go on: every table a learner samples allows the next insert.
     pub fn accepting(&self) -> bool {
-        self.skills().accepting()
+        self.tables.iter().zip(&self.active).all(|(slot, &active)| !active || slot.accepting())
     }
 
     pub fn apply_updates(&mut self, req: &SampleRequest) {
@@ -97,7 +112,7 @@ impl ReplayServer {
         let Some(slot) = self.tables.get_mut(req.table as usize) else {
             return false;
         };
-        if slot.table.is_empty() || !slot.limiter.can_sample(slot.table.inserts, slot.table.samples, n as u64) {
+        if slot.table.is_empty() || !slot.limiter.can_sample(slot.table.env_steps, slot.table.samples, n as u64) {
             return false;
         }
         slot.table.sample(n, req.beta as f64, &mut self.rng, &mut self.sampled);

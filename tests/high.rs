@@ -1,0 +1,151 @@
+//! End-to-end tests of the high level: the dqn planner, its SMDP transitions through the replay
+//! server's `high` table and the high-level learner, as real processes (`sos run`).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use common::Run;
+use serde_json::Value;
+
+/// Table 1's experiment over the exact oracle skills on Placement: each arm's high-level DQN
+/// trains 60k env steps on `both` (about ten seconds an arm), then `sos eval` runs it greedy.
+/// Over first-order skills no choice of chains can place both balls; over second-order ones the
+/// DQN must learn to start with red → blue (red alone or blue alone block the deep cell).
+const ORACLE_TABLE1: &str = r#"
+[run]
+seed = 1
+[env]
+domain = "placement"
+task = "both"
+envs = 16
+[planner]
+kind = "sampler"
+[executor]
+backend = "oracle"
+[replay]
+snapshot_every_s = 5.0
+[high]
+budget_env_steps = 60000
+min_size = 2000
+hidden = 64
+replay_frequency = 1
+target_update = 2000
+epsilon = 0.1
+epsilon_start = 1.0
+epsilon_decay_steps = 20000
+checkpoint_every = 2000
+check_every_env_steps = 20000
+check_episodes = 50
+[train]
+arms = ["first_order", "sos"]
+skills = "oracle"
+first_order_chains = ["red", "blue"]
+sos_chains = ["red", "blue", "red>blue"]
+eval_task = "both"
+eval_episodes = 200
+"#;
+
+#[test]
+fn a_high_level_dqn_over_oracle_skills_solves_placement_at_order_two_only() {
+    let mut run = Run::spawn("table1", ORACLE_TABLE1);
+    let status = run.wait_exit(Duration::from_secs(300));
+    assert!(status.success(), "{}", run.log());
+    let o = run.sos(&["eval", "--run", &run.name, "--json"]);
+    assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+    let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (first, sos) = (&report["first_order"], &report["sos"]);
+    for arm in [first, sos] {
+        assert!(arm["high_env_steps"].as_u64().unwrap() >= 60_000, "{arm}");
+        assert_eq!(arm["skills"], "oracle");
+        assert!(!arm["high_checks"].as_array().unwrap().is_empty(), "the high-level checks: {arm}");
+    }
+    let hl = |a: &Value| a["hl_success"].as_f64().unwrap();
+    assert!(hl(first) <= 0.05, "first-order skills cannot place both balls: {first}");
+    assert!(hl(sos) >= 0.95, "the high level learns to run red → blue first: {sos}");
+    assert!(sos["per_task"]["both"]["hl_return_mean"].as_f64().unwrap() >= 0.95 * 0.9f64.powi(20), "{sos}");
+    // The SMDP transitions went through the replay server's high table (and its snapshot).
+    let arm_dir = run.dir.join("runs").join(&run.name).join("sos");
+    assert!(arm_dir.join("replay").join("high.snapshot").exists());
+    assert!(arm_dir.join("high_learner").join("finished.json").exists());
+    let _ = std::fs::remove_dir_all(&run.dir);
+}
+
+/// Skill checkpoints (two, as two arms would leave) and one high-level checkpoint, untrained:
+/// the swap itself is what is tested.
+fn checkpoints(root: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let env = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap());
+    let skills = agent::Spec::new(&env, 2, 8, 32).unwrap();
+    let high = agent::Spec::high(&env, 3, 8, 32).unwrap();
+    let save = |spec: agent::Spec, seed: u64, dir: &Path, updates: u64| {
+        let mut l = agent::Learner::new(spec, agent::LearnerConfig::default(), seed).unwrap();
+        l.updates = updates;
+        l.save_checkpoint(dir, serde_json::json!({ "env_steps": 0 }), 2).unwrap();
+        dir.to_path_buf()
+    };
+    (save(skills, 1, &root.join("a").join("learner"), 11), save(skills, 2, &root.join("b").join("learner"), 22), save(high, 3, &root.join("a").join("high_learner"), 33))
+}
+
+fn node_log(run: &Run, node: &str) -> String {
+    std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("logs").join(format!("{node}.log"))).unwrap_or_default()
+}
+
+fn episodes(s: &Value) -> u64 {
+    s["episodes"].as_u64().unwrap_or(0)
+}
+
+#[test]
+fn the_skills_and_the_planner_swap_under_a_running_high_level_policy() {
+    let root = std::env::temp_dir().join(format!("sos-e2e-high-ckpts-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (a, b, high) = checkpoints(&root);
+    let config = format!(
+        r#"
+[env]
+domain = "placement"
+task = "both"
+envs = 16
+[planner]
+kind = "dqn"
+chains = ["red", "blue", "red>blue"]
+checkpoint = "{}"
+[executor]
+backend = "learned"
+checkpoint = "{}"
+skill_step_limit = 10
+[learner]
+hidden = 32
+[high]
+hidden = 32
+epsilon = 0.0
+"#,
+        high.display(),
+        a.display()
+    );
+    let run = Run::start("hlswap", &config);
+    let before = run.snapshot().unwrap();
+    assert!(node_log(&run, "planner").contains("(update 33)"), "{}", node_log(&run, "planner"));
+    assert!(node_log(&run, "executor").contains("(update 11)"));
+    let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", &format!("checkpoint={}", b.display())]);
+    assert!(o.status.success(), "swap: {}", String::from_utf8_lossy(&o.stderr));
+    let swapped = run.snapshot().unwrap();
+    let after = run.wait_for("episodes after the swap", Duration::from_secs(60), |s| episodes(s) > episodes(&swapped) + 20);
+    assert_ne!(Run::pid(&after, "executor"), Run::pid(&before, "executor"), "a new executor");
+    for n in ["env", "planner"] {
+        assert_eq!(Run::pid(&after, n), Run::pid(&before, n), "{n} untouched");
+    }
+    assert!(node_log(&run, "executor").contains(&format!("acting from checkpoint {} (update 22)", b.display())), "{}", node_log(&run, "executor"));
+    // The planner: to the sketch follower and back to the high-level DQN, the env untouched.
+    for kind in ["sketch", "dqn"] {
+        let at = run.snapshot().unwrap();
+        let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", &format!("kind={kind}")]);
+        assert!(o.status.success(), "swap to {kind}: {}", String::from_utf8_lossy(&o.stderr));
+        let s = run.wait_for("episodes after the planner swap", Duration::from_secs(60), |s| episodes(s) > episodes(&at) + 20);
+        assert_eq!(Run::pid(&s, "env"), Run::pid(&before, "env"));
+        assert_ne!(Run::pid(&s, "planner"), Run::pid(&at, "planner"));
+    }
+    assert_eq!(node_log(&run, "planner").matches("(update 33)").count(), 2, "the dqn planner came back with its checkpoint");
+    run.stop();
+    let _ = std::fs::remove_dir_all(&root);
+}

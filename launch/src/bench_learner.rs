@@ -2,7 +2,9 @@
 //! per-cell embeddings of 8, 256 hidden units, dueling head) at batch 32 and 128, next to
 //! PyTorch running the same update on one thread (bench/torch_learner.py, with --torch) and the
 //! bound set by this CPU's single-core matrix-multiply speed; and the replay server's inserts
-//! per second and the time of a prioritized batch of 256.
+//! per second and the time of a prioritized batch of 256. Also the high-level network (the same
+//! grid, no chain slots, 17 outputs: Crafting's SOS chain set) on SMDP batches, against the skills'
+//! network in the same run.
 
 use std::time::Instant;
 
@@ -19,6 +21,9 @@ use crate::cli::BenchLearnerArgs;
 #[derive(Serialize)]
 struct LearnerBench {
     candle_updates_per_s: std::collections::BTreeMap<String, f64>,
+    /// The high-level network's updates per second (SMDP targets, no relabelling).
+    high_updates_per_s: std::collections::BTreeMap<String, f64>,
+    high_network: String,
     torch_updates_per_s: Option<std::collections::BTreeMap<String, f64>>,
     bound_updates_per_s: std::collections::BTreeMap<String, f64>,
     matmul_gflops: f64,
@@ -30,13 +35,20 @@ struct LearnerBench {
     network: String,
 }
 
-fn paper_spec() -> Result<Spec> {
+/// Crafting's SOS arm chooses among 11 chains and the 6 skills.
+const HIGH_CHAINS: usize = 17;
+
+fn paper_env() -> Result<EnvConfig> {
     let mut config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
     if let EnvConfig::Crafting(c) = &mut config {
         c.width = 10;
         c.height = 10;
     }
-    Ok(Spec::new(&config, 2, 8, 256)?)
+    Ok(config)
+}
+
+fn paper_spec() -> Result<Spec> {
+    Ok(Spec::new(&paper_env()?, 2, 8, 256)?)
 }
 
 fn timed(seconds: f64, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
@@ -75,8 +87,11 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     let spec = paper_spec()?;
     let mut rng = Rng::new(3);
     let obs: Vec<Vec<u8>> = (0..256).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(10) as u8 } else { rng.below(2) as u8 }).collect()).collect();
+    let high_spec = Spec::high(&paper_env()?, HIGH_CHAINS, spec.embed, spec.hidden)?;
     let mut report = LearnerBench {
         candle_updates_per_s: Default::default(),
+        high_updates_per_s: Default::default(),
+        high_network: format!("{} cells × embed {} + {} dense inputs → {} → {} → dueling {}", high_spec.cells, high_spec.embed, high_spec.extra(), high_spec.hidden, high_spec.hidden, high_spec.actions),
         torch_updates_per_s: None,
         bound_updates_per_s: Default::default(),
         matmul_gflops: matmul_gflops(&spec, args.seconds)?,
@@ -101,6 +116,19 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         })?;
         report.candle_updates_per_s.insert(batch.to_string(), rate);
         report.bound_updates_per_s.insert(batch.to_string(), report.matmul_gflops * 1e9 / dense_update_flops(&spec, batch));
+        let config = LearnerConfig { smdp: true, ..Default::default() };
+        let mut high = Learner::new(high_spec, config, 1)?;
+        let items: Vec<Item> = (0..batch)
+            .map(|i| {
+                let (reward, steps) = ((i % 5 == 0) as u8 as f32, (i % 9 + 1) as u8);
+                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % HIGH_CHAINS) as u8, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps, reward, terminated: i % 7 == 0 }
+            })
+            .collect();
+        let rate = timed(args.seconds, || {
+            high.update(&items, &[])?;
+            Ok(())
+        })?;
+        report.high_updates_per_s.insert(batch.to_string(), rate);
     }
     if args.torch {
         let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_learner.py");
@@ -160,6 +188,11 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         let ratio = torch.map_or("-".to_string(), |t| format!("{:.2}×", c / t));
         let torch = torch.map_or("(--torch)".to_string(), |t| format!("{t:.0}"));
         println!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
+    }
+    println!("high-level network: {}", report.high_network);
+    for b in ["32", "128"] {
+        let (h, c) = (report.high_updates_per_s[b], report.candle_updates_per_s[b]);
+        println!("  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)", h / c);
     }
     println!(
         "replay (table of {n}, created with its memory committed in {:.2} s): {:.2} M inserts/s on the first fill, {:.2} M/s when full; prioritized batch of 256 in {:.1} µs",

@@ -157,8 +157,9 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
             let budget = arm_config.dqn(stage.high()).budget_env_steps;
             eprintln!("[sos] {run}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
             let checks = crate::checks::Checks::new(&config, &arm_config, stage, &state_dir)?;
+            let stage_started = Instant::now();
             match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
-                Outcome::Finished => {}
+                Outcome::Finished => eprintln!("[sos] {run}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
                 Outcome::Stopped => {
                     eprintln!("[sos] {run}: stopped during arm {arm} ({}); `sos run` again resumes from its checkpoints", stage.name());
                     return Ok(());

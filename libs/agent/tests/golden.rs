@@ -42,6 +42,24 @@ fn grid(agent: usize, red: usize, blue: usize, dir: u8, carry: u8) -> Vec<u8> {
     g
 }
 
+/// The gradients of `grads` (NAMES order) against a reference's printout: whole parameters, and
+/// `l1.cells` of cell 17.
+fn check_gradients(spec: &Spec, grads: &[Vec<f32>], reference: &[(&str, Vec<f64>)], cell17_want: &[f64]) {
+    let grad = |name: &str| &grads[NAMES.iter().position(|n| *n == name).unwrap()];
+    for (name, want) in reference {
+        assert_eq!(grad(name).len(), want.len(), "{name}");
+        for (i, (g, w)) in grad(name).iter().zip(want).enumerate() {
+            close(*g as f64, *w, &format!("d loss / d {name}[{i}]"));
+        }
+    }
+    let per_cell = spec.embed * spec.hidden;
+    let cell17 = &grad("l1.cells")[17 * per_cell..18 * per_cell];
+    assert_eq!(cell17.len(), cell17_want.len());
+    for (i, (g, w)) in cell17.iter().zip(cell17_want).enumerate() {
+        close(*g as f64, *w, &format!("d loss / d l1.cells[17][{i}]"));
+    }
+}
+
 fn close(got: f64, want: f64, what: &str) {
     assert!((got - want).abs() <= 2e-5 + 2e-4 * want.abs(), "{what}: got {got}, reference {want}");
 }
@@ -64,24 +82,13 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     for (got, want) in stats.td_abs.iter().zip([0.4299247461894472, 0.32578886025155285, 0.5978066403233094]) {
         close(*got as f64, want, "|TD error|");
     }
-    let grad = |name: &str| &grads[NAMES.iter().position(|n| *n == name).unwrap()];
     let reference: [(&str, Vec<f64>); 4] = [
         ("adv.b", vec![-0.149357247, 0.010057857, 0.153366106, 0.010057857, -0.044240286, 0.010057857, 0.010057857]),
         ("embed", vec![0.0, 0.0, -0.006800254, 0.051100815, 0.005013814, -0.037981579, -0.007148051, -0.024680362, 0.039516414, 0.01445405, -0.025972487, -0.038791136, -0.033732402, -0.001786563, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
         ("l1.b", vec![0.052699985, -0.075351654, 0.0, 0.0]),
         ("value.w", vec![-0.012065384, 0.0, 0.0, -0.005672317]),
     ];
-    for (name, want) in &reference {
-        assert_eq!(grad(name).len(), want.len(), "{name}");
-        for (i, (g, w)) in grad(name).iter().zip(want).enumerate() {
-            close(*g as f64, *w, &format!("d loss / d {name}[{i}]"));
-        }
-    }
-    let per_cell = spec.embed * spec.hidden;
-    let cell17 = &grad("l1.cells")[17 * per_cell..18 * per_cell];
-    for (i, (g, w)) in cell17.iter().zip([-0.013990356, 0.015117504, 0.0, 0.0, -0.021471136, 0.031577925, -0.0, -0.0]).enumerate() {
-        close(*g as f64, w, &format!("d loss / d l1.cells[17][{i}]"));
-    }
+    check_gradients(&spec, &grads, &reference, &[-0.013990356, 0.015117504, 0.0, 0.0, -0.021471136, 0.031577925, -0.0, -0.0]);
     assert_eq!(shapes(&spec)[4], vec![28, 2, 4]);
 }
 
@@ -232,24 +239,13 @@ fn the_high_levels_smdp_loss_and_gradients_match_the_reference() {
     for (got, want) in stats.td_abs.iter().zip([0.5600810039311639, 0.6251016469865243, 0.6342760772425098]) {
         close(*got as f64, want, "|TD error|");
     }
-    let grad = |name: &str| &grads[NAMES.iter().position(|n| *n == name).unwrap()];
     let reference: [(&str, Vec<f64>); 4] = [
         ("adv.b", vec![-0.188067057, 0.085256838, 0.102810219]),
         ("embed", vec![0.0, 0.0, 0.018545117, -0.103908726, 0.021098839, 0.077241041, -0.020023182, 0.042625713, -0.060295917, 0.000516489, 0.060779885, 0.05643629, 0.043851354, -0.020893841, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
         ("l1.b", vec![0.013801955, 0.023749541, 0.137765529, 0.014114545]),
         ("value.w", vec![0.0, 0.004819577, 0.164772374, 0.071838682]),
     ];
-    for (name, want) in &reference {
-        assert_eq!(grad(name).len(), want.len(), "{name}");
-        for (i, (g, w)) in grad(name).iter().zip(want).enumerate() {
-            close(*g as f64, *w, &format!("d loss / d {name}[{i}]"));
-        }
-    }
-    let per_cell = spec.embed * spec.hidden;
-    let cell17 = &grad("l1.cells")[17 * per_cell..18 * per_cell];
-    for (i, (g, w)) in cell17.iter().zip([0.005709371, 0.008981802, 0.049040268, -0.000766678, -0.002207898, -0.004399605, -0.027702416, -0.006964932]).enumerate() {
-        close(*g as f64, w, &format!("d loss / d l1.cells[17][{i}]"));
-    }
+    check_gradients(&spec, &grads, &reference, &[0.005709371, 0.008981802, 0.049040268, -0.000766678, -0.002207898, -0.004399605, -0.027702416, -0.006964932]);
     // The high level relabels nothing.
     assert!(learner.gradients(&items, &[Chain::single(0)]).is_err());
 }

@@ -76,6 +76,9 @@ pub struct Snapshot {
     pub arm: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub learner: Option<LearnerStats>,
+    /// The high-level learner's figures (its env steps are those its SMDP transitions span).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub high_learner: Option<LearnerStats>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replay: Option<ReplayStats>,
 }
@@ -108,6 +111,7 @@ pub struct Aggregator {
     task: String,
     skill_names: &'static [&'static str],
     learner: Option<LearnerStats>,
+    high_learner: Option<LearnerStats>,
     replay: Option<ReplayStats>,
     episodes: VecDeque<EpisodeRec>,
     total_episodes: usize,
@@ -134,7 +138,7 @@ fn order_label(o: u8) -> String {
 
 impl Aggregator {
     pub fn new(task: &str, domain: sim::Domain) -> Self {
-        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0) }
+        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, high_learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0) }
     }
 
     /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.
@@ -175,7 +179,12 @@ impl Aggregator {
                 }
             }
             METRIC_LEARNER => {
-                self.learner = Some(LearnerStats { updates: m.counters[0], env_steps: m.counters[1], policy_version: m.counters[2], td_loss: m.values[0], mean_q: m.values[1], updates_per_s: m.values[2], sample_age: m.values[3] });
+                let stats = Some(LearnerStats { updates: m.counters[0], env_steps: m.counters[1], policy_version: m.counters[2], td_loss: m.values[0], mean_q: m.values[1], updates_per_s: m.values[2], sample_age: m.values[3] });
+                if m.node == messages::NODE_HIGH_LEARNER {
+                    self.high_learner = stats;
+                } else {
+                    self.learner = stats;
+                }
             }
             METRIC_REPLAY => {
                 self.replay = Some(ReplayStats { inserts: m.counters[0], samples: m.counters[1], size: m.counters[2], inserts_per_s: m.values[0], samples_per_s: m.values[1], actor_blocked: m.values[2], high_size: m.values[3] as u64 });
@@ -218,6 +227,7 @@ impl Aggregator {
             episode_records_missed: self.env_reported.1.saturating_sub(self.received.get(&self.env_reported.0).copied().unwrap_or(0)),
             arm: None,
             learner: self.learner.clone(),
+            high_learner: self.high_learner.clone(),
             replay: self.replay.clone(),
         }
     }
@@ -226,14 +236,20 @@ impl Aggregator {
 /// One line of training progress: env steps against the budget, episodes, recent success,
 /// the learner's loss, Q and speed.
 pub fn progress_line(s: &Snapshot, budget: u64) -> String {
-    let steps = s.learner.as_ref().map_or(s.env_steps, |l| l.env_steps.max(s.env_steps));
+    let learner = s.learner.as_ref().or(s.high_learner.as_ref());
+    let steps = learner.map_or(s.env_steps, |l| l.env_steps.max(s.env_steps));
     let pct = if budget > 0 { format!(" ({:.0}%)", 100.0 * steps as f64 / budget as f64) } else { String::new() };
-    let mut line = format!("{steps} env steps{pct}, {:.0}/s, {} episodes, success {:.2} (last {})", s.env_steps_per_s, s.episodes, s.window.success_rate, s.window.episodes);
-    if let Some(l) = &s.learner {
-        line += &format!(", {} updates ({:.0}/s), td loss {:.5}, mean Q {:.3}", l.updates, l.updates_per_s, l.td_loss, l.mean_q);
+    let mut line = format!("{steps} env steps{pct}, {:.0}/s, {} episodes, success {:.2}, return {:.2} (last {})", s.env_steps_per_s, s.episodes, s.window.success_rate, s.window.return_mean, s.window.episodes);
+    for (name, l) in [("", &s.learner), ("high level ", &s.high_learner)] {
+        if let Some(l) = l {
+            line += &format!(", {name}{} updates ({:.0}/s), td loss {:.5}, mean Q {:.3}", l.updates, l.updates_per_s, l.td_loss, l.mean_q);
+        }
     }
     if let Some(r) = &s.replay {
         line += &format!(", replay {} (actors held {:.0}%)", r.size, 100.0 * r.actor_blocked);
+        if r.high_size > 0 {
+            line += &format!(", high-level table {}", r.high_size);
+        }
     }
     line
 }

@@ -15,7 +15,7 @@ pub fn to_json(m: &Metric, unix_ms: u64) -> String {
             "return": m.ret, "steps": m.steps, "tick": m.tick, "pid": m.pid, "start_unix_ms": m.start_unix_ms, "end_unix_ms": m.end_unix_ms,
         }),
         METRIC_LEARNER => json!({
-            "kind": "learner", "unix_ms": unix_ms, "pid": m.pid, "updates": m.counters[0], "env_steps": m.counters[1], "policy_version": m.counters[2],
+            "kind": "learner", "node": node, "unix_ms": unix_ms, "pid": m.pid, "updates": m.counters[0], "env_steps": m.counters[1], "policy_version": m.counters[2],
             "handovers": m.counters[3], "td_loss": m.values[0], "mean_q": m.values[1], "updates_per_s": m.values[2], "sample_age": m.values[3],
         }),
         METRIC_REPLAY => json!({
@@ -55,7 +55,8 @@ pub fn from_json(line: &str) -> Option<(Metric, u64)> {
         },
         "learner" => Metric {
             kind: METRIC_LEARNER,
-            node: messages::NODE_LEARNER,
+            // Records written before there were two learners name none: the skills' one.
+            node: NODE_NAMES.iter().position(|n| Some(*n) == v["node"].as_str()).map_or(messages::NODE_LEARNER, |i| i as u8),
             pid,
             counters: [u("updates"), u("env_steps"), u("policy_version"), u("handovers")],
             values: [f("td_loss"), f("mean_q"), f("updates_per_s"), f("sample_age")],
@@ -97,6 +98,7 @@ mod tests {
         let records = [
             Metric { kind: METRIC_EPISODE, order: 2, success: 1, pid: 7, steps: 31, ret: 0.75, episode: 12, tick: 900, start_unix_ms: 5, end_unix_ms: 9, counters: [1, 0, 0, 0], ..Default::default() },
             Metric { kind: METRIC_LEARNER, node: messages::NODE_LEARNER, pid: 8, counters: [100, 4000, 11, 3], values: [0.5, 0.25, 300.0, 12.0], ..Default::default() },
+            Metric { kind: METRIC_LEARNER, node: messages::NODE_HIGH_LEARNER, pid: 11, counters: [50, 900, 51, 0], values: [0.1, 0.5, 900.0, 3.0], ..Default::default() },
             Metric { kind: METRIC_REPLAY, node: messages::NODE_REPLAY, pid: 9, counters: [4000, 3200, 4000, 0], values: [50.0, 400.0, 0.125, 3.0], ..Default::default() },
             Metric { kind: METRIC_NODE, node: messages::NODE_EXECUTOR, pid: 10, tick: 77, counters: [70, 1, 2, 3], tick_p50_us: 40, tick_p99_us: 90, ..Default::default() },
         ];

@@ -194,22 +194,7 @@ mod tests {
     use super::*;
 
     fn obs(episode: u64, step: u32, first: bool) -> EnvObs {
-        let mut o = EnvObs {
-            episode,
-            step,
-            obs_len: 4,
-            skills_done: 0,
-            skill_success: 0,
-            terminated: 0,
-            truncated: 0,
-            first: first as u8,
-            under: 1,
-            task_skill: messages::NO_SKILL,
-            _pad: [0; 3],
-            reward: 0.0,
-            skill_rewards: [0.0; 6],
-            obs: [0; MAX_OBS_LEN],
-        };
+        let mut o = EnvObs { obs_len: 4, ..crate::test_obs(episode, step, first) };
         o.obs[0] = step as u8;
         o
     }

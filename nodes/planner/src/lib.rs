@@ -138,27 +138,33 @@ fn self_sketch(kind: Kind, task: Task) -> &'static [Skill] {
     }
 }
 
+/// An observation for the planners' tests: nothing set but these.
+#[cfg(test)]
+pub(crate) fn test_obs(episode: u64, step: u32, first: bool) -> EnvObs {
+    EnvObs {
+        episode,
+        step,
+        obs_len: 0,
+        skills_done: 0,
+        skill_success: 0,
+        terminated: 0,
+        truncated: 0,
+        first: first as u8,
+        under: 1,
+        task_skill: messages::NO_SKILL,
+        _pad: [0; 3],
+        reward: 0.0,
+        skill_rewards: [0.0; 6],
+        obs: [0; 256],
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn obs(episode: u64, first: bool, done: u8, success: u8) -> EnvObs {
-        EnvObs {
-            episode,
-            step: 0,
-            obs_len: 0,
-            skills_done: done,
-            skill_success: success,
-            terminated: 0,
-            truncated: 0,
-            first: first as u8,
-            under: 1,
-            task_skill: messages::NO_SKILL,
-            _pad: [0; 3],
-            reward: 0.0,
-            skill_rewards: [0.0; 6],
-            obs: [0; 256],
-        }
+        EnvObs { skills_done: done, skill_success: success, ..test_obs(episode, 0, first) }
     }
 
     #[test]

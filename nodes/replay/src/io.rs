@@ -18,15 +18,19 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         let per_step = batch as f64 / frequency as f64;
         RateLimiter { samples_per_insert: per_step, min_size, tolerance: rc.tolerance_inserts as f64 * per_step }
     };
+    // A table without a learner stays empty: no memory committed, no snapshot read or written
+    // (the high-level stage of a training run shares its arm's folder with the skills' table).
+    let active = [l.enabled, h.enabled];
+    let capacity = |c: usize, on: bool| if on { c } else { 1 };
     let tables = [
-        (ReplayConfig { capacity: rc.capacity, alpha: rc.alpha, eps: rc.eps }, limiter(l.batch, l.replay_frequency, rc.min_size)),
-        (ReplayConfig { capacity: h.capacity, alpha: rc.alpha, eps: rc.eps }, limiter(h.batch, h.replay_frequency, h.min_size)),
+        (ReplayConfig { capacity: capacity(rc.capacity, active[0]), alpha: rc.alpha, eps: rc.eps }, limiter(l.batch, l.replay_frequency, rc.min_size)),
+        (ReplayConfig { capacity: capacity(h.capacity, active[1]), alpha: rc.alpha, eps: rc.eps }, limiter(h.batch, h.replay_frequency, h.min_size)),
     ];
-    let mut server = ReplayServer::new(&tables, config.run.seed).with_active(&[l.enabled, h.enabled]);
+    let mut server = ReplayServer::new(&tables, config.run.seed).with_active(&active);
     let state_dir = config.state_dir(run);
     for table in 0..server.tables.len() {
         let path = snapshot_path(&state_dir, table);
-        if path.exists() {
+        if server.active[table] && path.exists() {
             let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
             server.restore(table, &bytes).with_context(|| format!("restoring {}", path.display()))?;
             let t = &server.tables[table].table;
@@ -156,7 +160,7 @@ fn status(server: &ReplayServer, accepting: bool) -> ReplayStatus {
 /// Every table that holds something, each to its own file.
 fn write_snapshots(server: &ReplayServer, state_dir: &std::path::Path) -> Result<()> {
     for (table, slot) in server.tables.iter().enumerate() {
-        if slot.table.is_empty() {
+        if slot.table.is_empty() || !server.active[table] {
             continue;
         }
         let path = snapshot_path(state_dir, table);

@@ -331,14 +331,15 @@ impl Crafting {
         f
     }
 
-    /// Manhattan distance from `cell` to the nearest other cell holding an object of `kind`
-    /// (2W when there is none): the distance bonus's d.
-    pub fn distance_to_kind(&self, cell: u16, kind: u8) -> i32 {
+    /// Manhattan distance from `from` to the nearest cell holding an object of `kind`, leaving
+    /// out the cell `excluded` (2W when there is none): the distance bonus's d. The bonus measures
+    /// both distances against one target set, the grid after the step minus the agent's new cell.
+    pub fn distance_to_kind(&self, from: u16, kind: u8, excluded: u16) -> i32 {
         let id = object_id(kind);
-        let (ax, ay) = self.xy(cell);
+        let (ax, ay) = self.xy(from);
         let mut best = 2 * self.config.width as i32;
         for (c, &g) in self.grid.iter().enumerate() {
-            if g == id && c != cell as usize {
+            if g == id && c != excluded as usize {
                 let (x, y) = self.xy(c as u16);
                 let d = (x as i32 - ax as i32).abs() + (y as i32 - ay as i32).abs();
                 best = best.min(d);
@@ -379,8 +380,8 @@ impl Crafting {
         for g in 0..6u8 {
             let mut rg = if gained & skill_bit(g) != 0 { 1.0 } else { 0.0 };
             if self.config.dist_bonus {
-                let d_before = self.distance_to_kind(old_agent, g);
-                let d_after = self.distance_to_kind(self.agent, g);
+                let d_before = self.distance_to_kind(old_agent, g, self.agent);
+                let d_after = self.distance_to_kind(self.agent, g, self.agent);
                 rg += 0.025 * (d_before - d_after).max(0) as f64;
             }
             r.skill_rewards[g as usize] = rg;

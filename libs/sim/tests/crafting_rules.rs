@@ -154,6 +154,38 @@ fn distance_bonus() {
     assert_eq!(env.step(ACTION_FORWARD).reward, 0.0);
 }
 
+/// The three cases where measuring d_before against the previous step's targets would differ:
+/// both distances use the grid after the step minus the cell the agent now stands on.
+#[test]
+fn distance_bonus_target_set_is_the_grid_after_the_step_minus_the_agents_cell() {
+    // Onto a target: wood at (1,2) and (1,1), agent at (1,3) facing north. Stepping onto (1,2)
+    // leaves (1,1) as the only target: d_before = 2, d_after = 1, one step's bonus.
+    let mut env = map("crafting task=wood dist_bonus=true\n######\n#w...#\n#w...#\n#^...#\n#....#\n######\n");
+    let r = env.step(ACTION_FORWARD);
+    assert!((r.reward - 0.025).abs() < 1e-12, "onto a tree towards the next one: {r:?}");
+    // Off a target: from (1,2), standing on wood, step back south to (1,3) (turn twice, forward).
+    // The tree just left is a target again: d_before = 0, d_after = 1, no bonus.
+    env.step(ACTION_LEFT);
+    env.step(ACTION_LEFT);
+    let r = env.step(ACTION_FORWARD);
+    assert_eq!(r.reward, 0.0, "off a tree: {r:?}");
+
+    // Off the only target: walk onto the only workbench, then off it. d_before is 0 (the
+    // workbench just left), not 2W, so leaving pays nothing.
+    let mut env = map("crafting task=workbench dist_bonus=true\n######\n#....#\n#.>W.#\n#....#\n#....#\n######\n");
+    let r = env.step(ACTION_FORWARD);
+    assert_eq!(r.reward, 0.0, "onto the only workbench: no target left, d = 2W both ways: {r:?}");
+    let r = env.step(ACTION_FORWARD);
+    assert_eq!(r.reward, 0.0, "off the only workbench pays nothing: {r:?}");
+    assert!(!r.terminated);
+
+    // Collecting the last target: both distances are 2W on the grid after the step; only the
+    // success reward is paid.
+    let mut env = map("crafting task=grass dist_bonus=true\n######\n#....#\n#.>g.#\n#....#\n#....#\n######\n");
+    let r = env.step(ACTION_TOGGLE);
+    assert_eq!((r.reward, r.terminated), (1.0, true), "collecting the last grass: {r:?}");
+}
+
 #[test]
 fn truncation_at_max_steps_vs_termination() {
     let mut env = map("crafting task=plank max_steps=2\n#####\n#>w.#\n#...#\n#..T#\n#####\n");

@@ -22,6 +22,7 @@ pub struct Check {
     pub env_steps: u64,
     pub updates: u64,
     pub order: usize,
+    /// Episodes over all eval tasks (the figures are the mean over tasks).
     pub episodes: usize,
     pub success: f64,
     pub return_mean: f64,
@@ -40,7 +41,8 @@ enum Composer {
 pub struct Checks {
     every: u64,
     episodes: usize,
-    env: EnvConfig,
+    /// One per eval task; a check's figures are the mean over them.
+    envs: Vec<EnvConfig>,
     composer: Composer,
     order: usize,
     spec: agent::Spec,
@@ -109,7 +111,7 @@ impl Checks {
         Ok(Some(Checks {
             every,
             episodes,
-            env: crate::train::composite_env(config)?,
+            envs: crate::train::composite_envs(config)?,
             composer,
             order,
             spec,
@@ -140,14 +142,18 @@ impl Checks {
         let start = Instant::now();
         // The learner keeps its two newest checkpoints: one may go between listing and loading.
         let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else { return Ok(None) };
-        let r = match &self.composer {
-            Composer::Sketch { order } => agent::eval::compose(&params, &self.env, Order::N(*order as u8), self.episodes, 16, self.seed)?,
-            Composer::High { skills, chains, rule } => {
-                let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
-                agent::eval::compose_high(skills, &params, chains, &self.env, *rule, self.episodes, 16, self.seed)?
-            }
-        };
-        let check = Check { env_steps, updates: meta.updates, order: self.order, episodes: self.episodes, success: r.success, return_mean: r.return_mean, seconds: start.elapsed().as_secs_f64() };
+        let mut parts = Vec::with_capacity(self.envs.len());
+        for env in &self.envs {
+            parts.push(match &self.composer {
+                Composer::Sketch { order } => agent::eval::compose(&params, env, Order::N(*order as u8), self.episodes, 16, self.seed)?,
+                Composer::High { skills, chains, rule } => {
+                    let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
+                    agent::eval::compose_high(skills, &params, chains, env, *rule, self.episodes, 16, self.seed)?
+                }
+            });
+        }
+        let r = agent::eval::Composed::mean_over(&parts);
+        let check = Check { env_steps, updates: meta.updates, order: self.order, episodes: r.episodes, success: r.success, return_mean: r.return_mean, seconds: start.elapsed().as_secs_f64() };
         if let Some(dir) = self.path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }

@@ -12,14 +12,20 @@ use sim::oracle::Order;
 
 use crate::runs::{run_dir, write_atomic};
 
-/// The high-level DQN's figures on one composite task.
+/// One composite task's figures: the high-level DQN's (None before the high-level stage has a
+/// checkpoint), and for reference the sketch follower over the same skills and over the exact
+/// oracle skills, both at the arm's own order.
 #[derive(Serialize, Clone, Copy)]
 pub struct TaskReport {
-    pub hl_return_mean: f64,
-    pub hl_return_se: f64,
-    pub hl_success: f64,
-    pub hl_steps_mean: f64,
+    pub hl_return_mean: Option<f64>,
+    pub hl_return_se: Option<f64>,
+    pub hl_success: Option<f64>,
+    pub hl_steps_mean: Option<f64>,
     pub episodes: usize,
+    pub sketch_return_mean: f64,
+    pub sketch_success: f64,
+    pub oracle_sketch_return_mean: f64,
+    pub oracle_sketch_success: f64,
 }
 
 #[derive(Serialize)]
@@ -84,20 +90,23 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         bail!("run '{run}' has no training arms ([train] arms in its config)");
     }
     let episodes = episodes.unwrap_or(config.train.eval_episodes).max(1);
-    let task = crate::train::eval_tasks(&config)?[0];
-    let env_config = crate::train::composite_env(&config)?;
-    let mut report = EvalReport { run: run.into(), task: task.name().into(), episodes, first_order: None, sos: None, env_steps: 0 };
+    let tasks = crate::train::eval_tasks(&config)?;
+    let envs = crate::train::composite_envs(&config)?;
+    let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
+    let mut report = EvalReport { run: run.into(), task: names.join(","), episodes, first_order: None, sos: None, env_steps: 0 };
     let oracle_skills = config.train.skills == "oracle";
     let seed = config.run.seed ^ 0xE7A1;
     for arm in &config.train.arms {
         let arm_config = crate::train::arm_config(&config, arm, &dir)?;
         let spec = crate::train::node_spec(&arm_config)?;
         let own_order = crate::train::own_order(&arm_config)?;
-        let mut by_order = BTreeMap::new();
+        // Per order, per task: the sketch follower over the arm's skills.
+        let mut by_order_task: BTreeMap<usize, Vec<agent::eval::Composed>> = BTreeMap::new();
         let (mut skills, mut env_steps, mut updates) = (None, 0, 0);
+        let oracle_own: Vec<agent::eval::Composed> = envs.iter().map(|e| oracle_composition(e, own_order, episodes, seed)).collect();
         if oracle_skills {
             for n in 1..=own_order {
-                by_order.insert(n.to_string(), oracle_composition(&env_config, n, episodes, seed));
+                by_order_task.insert(n, if n == own_order { oracle_own.clone() } else { envs.iter().map(|e| oracle_composition(e, n, episodes, seed)).collect() });
             }
         } else {
             let learner_dir = dir.join(arm).join("learner");
@@ -105,16 +114,20 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             updates = meta.updates;
             for n in 1..=spec.max_order {
-                by_order.insert(n.to_string(), agent::eval::compose(&params, &env_config, Order::N(n as u8), episodes, 16, seed)?);
+                let parts = envs.iter().map(|e| agent::eval::compose(&params, e, Order::N(n as u8), episodes, 16, seed)).collect::<agent::Result<Vec<_>>>()?;
+                by_order_task.insert(n, parts);
             }
             skills = Some(params);
         }
+        let by_order: BTreeMap<String, agent::eval::Composed> = by_order_task.iter().map(|(n, parts)| (n.to_string(), agent::eval::Composed::mean_over(parts))).collect();
         let own = by_order[&own_order.to_string()];
+        let sketch_own = &by_order_task[&own_order];
         let checks = crate::checks::read(&dir.join(arm));
         let first_env_steps_at_0_9 = crate::checks::first_reaching(&checks, 0.9);
         let high = crate::train::high_config(&config, arm, &dir)?;
         let high_dir = dir.join(arm).join("high_learner");
-        let (mut hl, mut per_task, mut high_env_steps, mut high_updates) = (None, BTreeMap::new(), 0, 0);
+        let (mut hl, mut high_env_steps, mut high_updates) = (None, 0, 0);
+        let mut hl_parts: Vec<Option<agent::eval::Composed>> = vec![None; envs.len()];
         if !agent::learner::list_checkpoints(&high_dir).is_empty() {
             let (params, meta) = agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?).with_context(|| format!("arm {arm}: the high-level checkpoint in {}", high_dir.display()))?;
             high_env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
@@ -122,10 +135,33 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             let chains = crate::checks::arm_chain_list(&high)?;
             let rule = agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit };
             let with = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
-            let r = agent::eval::compose_high(with, &params, &chains, &env_config, rule, episodes, 16, seed)?;
-            per_task.insert(task.name().to_string(), TaskReport { hl_return_mean: r.return_mean, hl_return_se: r.return_se, hl_success: r.success, hl_steps_mean: r.steps_mean, episodes: r.episodes });
-            hl = Some(r);
+            let mut parts = Vec::with_capacity(envs.len());
+            for (e, slot) in envs.iter().zip(hl_parts.iter_mut()) {
+                let r = agent::eval::compose_high(with, &params, &chains, e, rule, episodes, 16, seed)?;
+                *slot = Some(r);
+                parts.push(r);
+            }
+            hl = Some(agent::eval::Composed::mean_over(&parts));
         }
+        let per_task: BTreeMap<String, TaskReport> = names
+            .iter()
+            .enumerate()
+            .map(|(i, name)| {
+                let h = hl_parts[i];
+                let report = TaskReport {
+                    hl_return_mean: h.map(|r| r.return_mean),
+                    hl_return_se: h.map(|r| r.return_se),
+                    hl_success: h.map(|r| r.success),
+                    hl_steps_mean: h.map(|r| r.steps_mean),
+                    episodes,
+                    sketch_return_mean: sketch_own[i].return_mean,
+                    sketch_success: sketch_own[i].success,
+                    oracle_sketch_return_mean: oracle_own[i].return_mean,
+                    oracle_sketch_success: oracle_own[i].success,
+                };
+                (name.to_string(), report)
+            })
+            .collect();
         let high_checks = crate::checks::read(&crate::checks::high_dir(&dir.join(arm)));
         let arm_report = ArmReport {
             hl_return_mean: hl.map(|r| r.return_mean),
@@ -159,13 +195,28 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
-    println!("run {run}: the high-level DQN over the {} skills on '{}' (Table 1), {episodes} episodes per row", config.train.skills, report.task);
+    let over = if names.len() > 1 { format!("the mean over {} tasks", names.len()) } else { format!("'{}'", report.task) };
+    println!("run {run}: the high-level DQN over the {} skills on {over} (Table 1), {episodes} episodes per task", config.train.skills);
     println!("{:<12} {:>9} {:>16} {:>12} {:>8}", "skills", "success", "return", "env steps", "updates");
     for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {
         let Some(a) = arm else { continue };
         match (a.hl_success, a.hl_return_mean, a.hl_return_se) {
             (Some(s), Some(r), Some(se)) => println!("{:<12} {:>9.3} {:>9.3} ± {:.3} {:>12} {:>8}", name, s, r, se, a.high_env_steps, a.high_updates),
             _ => println!("{name:<12} (no high-level checkpoint: the high-level stage has not run)"),
+        }
+    }
+    if names.len() > 1 {
+        println!("per task: high-level return (success, steps) | the sketch follower over the same skills | over the oracle skills");
+        for name in &names {
+            let cell = |arm: &Option<ArmReport>| -> String {
+                let Some(t) = arm.as_ref().and_then(|a| a.per_task.get(*name)) else { return String::new() };
+                let hl = match (t.hl_return_mean, t.hl_success, t.hl_steps_mean) {
+                    (Some(r), Some(s), Some(n)) => format!("{r:.3} ({s:.2}, {n:.1})"),
+                    _ => "-".into(),
+                };
+                format!("{hl:>20} | {:.3} | {:.3}", t.sketch_return_mean, t.oracle_sketch_return_mean)
+            };
+            println!("  {name:<9} first_order {}   sos {}", cell(&report.first_order), cell(&report.sos));
         }
     }
     for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {

@@ -23,27 +23,36 @@ pub fn arm_chains(config: &RunConfig, arm: &str) -> Result<Vec<String>> {
         return Ok(given.clone());
     }
     let mut chains: Vec<String> = names.iter().map(|n| n.to_string()).collect();
-    if pairs {
+    let mut add = |a: usize, b: usize| {
+        let c = format!("{}>{}", names[a], names[b]);
+        if a != b && !chains.contains(&c) {
+            chains.push(c);
+        }
+    };
+    if pairs && config.train.sos_pairs == "all" {
+        for a in 0..names.len() {
+            for b in 0..names.len() {
+                add(a, b);
+            }
+        }
+    } else if pairs {
         for task in eval_tasks(config)? {
             for w in task.sketch().windows(2) {
-                let c = format!("{}>{}", names[w[0].index()], names[w[1].index()]);
-                if w[0] != w[1] && !chains.contains(&c) {
-                    chains.push(c);
-                }
+                add(w[0].index(), w[1].index());
             }
         }
     }
     Ok(chains)
 }
 
-/// The composite tasks the skills are composed on.
+/// The composite tasks the skills are composed on: `train.eval_task` (one task or a comma
+/// list), or every composite task of the domain (Crafting's 8).
 pub fn eval_tasks(config: &RunConfig) -> Result<Vec<Task>> {
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     if config.train.eval_task.is_empty() {
-        Ok(Task::composite_tasks(domain).into_iter().take(1).collect())
-    } else {
-        Ok(vec![Task::parse(domain, &config.train.eval_task).map_err(anyhow::Error::msg)?])
+        return Ok(Task::composite_tasks(domain));
     }
+    config.train.eval_task.split(',').map(|n| Task::parse(domain, n.trim()).map_err(|e| anyhow::anyhow!("train.eval_task: {e}"))).collect()
 }
 
 /// The node set of one arm: skill tasks, the sampler over the arm's chains, the learned
@@ -116,8 +125,8 @@ pub fn stage_config(config: &RunConfig, arm: &str, stage: Stage, run_dir: &Path)
 pub fn high_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunConfig> {
     let skills = arm_config(config, arm, run_dir)?;
     let mut c = skills.clone();
-    c.env.task = eval_tasks(config)?[0].name().to_string();
-    c.env.curriculum = false;
+    c.env.task = eval_tasks(config)?.iter().map(|t| t.name()).collect::<Vec<_>>().join(",");
+    (c.env.curriculum, c.env.dist_bonus) = (false, false);
     c.planner.kind = "dqn".into();
     c.planner.checkpoint.clear();
     let e = &mut c.executor;
@@ -133,14 +142,22 @@ pub fn high_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunC
     Ok(c)
 }
 
-/// The environment the skills are composed in: the first eval task, without the curriculum.
-pub fn composite_env(config: &RunConfig) -> Result<EnvConfig> {
+/// The environments the skills are composed in, one per eval task, without the curriculum or
+/// the distance bonus (skill pre-training's options).
+pub fn composite_envs(config: &RunConfig) -> Result<Vec<EnvConfig>> {
     let mut env = config.env.env_config().map_err(anyhow::Error::msg)?;
-    env.set_task(eval_tasks(config)?[0]).map_err(anyhow::Error::msg)?;
-    if let EnvConfig::Placement(c) = &mut env {
-        c.curriculum = false;
+    match &mut env {
+        EnvConfig::Placement(c) => c.curriculum = false,
+        EnvConfig::Crafting(c) => c.dist_bonus = false,
     }
-    Ok(env)
+    eval_tasks(config)?
+        .into_iter()
+        .map(|t| {
+            let mut e = env.clone();
+            e.set_task(t).map_err(anyhow::Error::msg)?;
+            Ok(e)
+        })
+        .collect()
 }
 
 /// The chain order an arm trains for: its longest chain (first order: 1; SOS: 2).
@@ -150,14 +167,10 @@ pub fn own_order(arm_config: &RunConfig) -> Result<usize> {
 
 /// The high-level network of a node set (its dqn planner's chains).
 pub fn high_spec(config: &RunConfig) -> Result<agent::Spec> {
-    let env = config.env.env_config().map_err(anyhow::Error::msg)?;
-    let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
-    Ok(agent::Spec::high(&env, chains.len(), config.high.embed, config.high.hidden)?)
+    config.high_spec().map_err(anyhow::Error::msg)
 }
 
 /// The network of a node set's learner.
 pub fn node_spec(config: &RunConfig) -> Result<agent::Spec> {
-    let env = config.env.env_config().map_err(anyhow::Error::msg)?;
-    let l = &config.learner;
-    Ok(agent::Spec::new(&env, l.max_order, l.embed, l.hidden)?)
+    config.skills_spec().map_err(anyhow::Error::msg)
 }

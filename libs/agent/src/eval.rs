@@ -19,6 +19,22 @@ pub struct Composed {
     pub steps_mean: f64,
 }
 
+impl Composed {
+    /// The mean over tasks, each weighing the same (Table 1's mean over Crafting's 8 tasks):
+    /// means of the rates, returns and steps; the standard error of a mean of independent means.
+    pub fn mean_over(parts: &[Composed]) -> Composed {
+        let n = parts.len().max(1) as f64;
+        let mean = |f: fn(&Composed) -> f64| parts.iter().map(f).sum::<f64>() / n;
+        Composed {
+            episodes: parts.iter().map(|c| c.episodes).sum(),
+            success: mean(|c| c.success),
+            return_mean: mean(|c| c.return_mean),
+            return_se: parts.iter().map(|c| c.return_se * c.return_se).sum::<f64>().sqrt() / n,
+            steps_mean: mean(|c| c.steps_mean),
+        }
+    }
+}
+
 /// Runs `episodes` composite episodes of `config`'s task with the learned skills of `params`
 /// at chain order `order` (capped by the network's maximum order), `k` at a time.
 pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usize, k: usize, seed: u64) -> Result<Composed> {

@@ -37,11 +37,16 @@ pub struct LearnerConfig {
     /// R + γ^k(1 − terminated)·Q̄(s', argmax Q(s', ·)), with no relabelling.
     #[serde(default)]
     pub smdp: bool,
+    /// With chains to relabel for: each item trains on its own chain and this many − 1 others
+    /// drawn without replacement from them, afresh every update (0, or at least as many as
+    /// there are chains: all of them). A cheaper hindsight relabelling when chains are many.
+    #[serde(default)]
+    pub relabel_sample: usize,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default(), smdp: false }
+        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default(), smdp: false, relabel_sample: 0 }
     }
 }
 
@@ -141,9 +146,16 @@ impl Learner {
         })
     }
 
-    /// The online network's current values.
+    /// The online network's current values. The tensors are shared with the learner, whose
+    /// updates change them in place: an actor that must hold one version takes
+    /// [`Learner::online_copy`].
     pub fn online(&self) -> Params {
         params_of(&self.spec, &self.vars)
+    }
+
+    /// A copy of the online network that later updates leave alone.
+    pub fn online_copy(&self) -> Result<Params> {
+        deep_copy(&self.online())
     }
 
     /// The online weights as one flat vector (what the weights message carries).
@@ -213,7 +225,16 @@ impl Learner {
                 return Err(AgentError::Invalid("n-step transitions need the next_state reward form".into()));
             }
             let own = [it.chain];
-            for chain in if chains.is_empty() { &own[..] } else { chains } {
+            let sampled;
+            let row_chains = if chains.is_empty() {
+                &own[..]
+            } else if (1..chains.len()).contains(&self.config.relabel_sample) {
+                sampled = sample_chains(it.chain, chains, self.config.relabel_sample, self.updates, i);
+                &sampled[..]
+            } else {
+                chains
+            };
+            for chain in row_chains {
                 let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho) };
                 self.rows_s.push(&spec, it.s, chain);
                 self.rows_n.push(&spec, it.s_next, chain);
@@ -443,7 +464,11 @@ type Loaded = (Params, Params, Vec<Vec<f32>>, Vec<Vec<f32>>, CheckpointMeta);
 fn load_checkpoint(meta_path: &Path, spec: &Spec) -> Result<Loaded> {
     let err = |m: String| AgentError::File { path: meta_path.display().to_string(), message: m };
     let text = std::fs::read(meta_path).map_err(|e| err(e.to_string()))?;
-    let meta: CheckpointMeta = serde_json::from_slice(&text).map_err(|e| err(format!("bad metadata: {e}")))?;
+    let mut meta: CheckpointMeta = serde_json::from_slice(&text).map_err(|e| err(format!("bad metadata: {e}")))?;
+    if meta.spec.width == 0 && meta.spec.view == crate::View::Grid {
+        // Written before the spec named its layout: a grid view, whose cells are the layout's.
+        (meta.spec.width, meta.spec.height) = (spec.width, spec.height);
+    }
     if meta.format != CHECKPOINT_FORMAT {
         return Err(err(format!("checkpoint format {} (this build reads {CHECKPOINT_FORMAT})", meta.format)));
     }
@@ -488,6 +513,18 @@ pub fn load_policy_with_meta(path: &Path, spec: &Spec) -> Result<(Params, Checkp
     };
     let (online, _, _, _, meta) = load_checkpoint(&meta_path, spec)?;
     Ok((online, meta))
+}
+
+/// The item's own chain and `m` − 1 others of `chains`, drawn without replacement by a stream
+/// fixed by (update, item): an update repeats exactly, and nothing needs checkpointing.
+fn sample_chains(own: Chain, chains: &[Chain], m: usize, update: u64, item: usize) -> Vec<Chain> {
+    let mut rng = sim::Rng::derived(update ^ 0x5A3D_1E, item as u64);
+    let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| *c != own).collect();
+    let mut out = vec![own];
+    while out.len() < m && !rest.is_empty() {
+        out.push(rest.swap_remove(rng.below(rest.len())));
+    }
+    out
 }
 
 fn deep_copy(p: &Params) -> Result<Params> {

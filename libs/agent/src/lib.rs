@@ -26,7 +26,7 @@ pub mod spec;
 
 pub use learner::{Learner, LearnerConfig, UpdateStats};
 pub use net::{Params, Policy};
-pub use spec::{Chain, Spec};
+pub use spec::{Chain, Spec, View};
 
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {

@@ -11,7 +11,7 @@ use crate::eval::{compose, Composed};
 use crate::learner::Item;
 use crate::relabel::RewardForm;
 use crate::replay::{ReplayConfig, Table};
-use crate::{AgentError, Chain, Learner, LearnerConfig, Policy, Result, Spec};
+use crate::{AgentError, Chain, Learner, LearnerConfig, Policy, Result, Spec, View};
 
 #[derive(Clone, Debug)]
 pub struct LocalConfig {
@@ -24,14 +24,20 @@ pub struct LocalConfig {
     pub chains: Vec<Chain>,
     /// Relabel every transition for every chain (else for the chain it ran under).
     pub relabel_all: bool,
+    /// With `relabel_all`: chains per transition, its own included (0: every chain).
+    pub relabel_sample: usize,
     pub form: RewardForm,
     pub seed: u64,
     pub envs: usize,
     pub budget_env_steps: u64,
     pub hidden: usize,
+    /// How the network sees the grid.
+    pub view: View,
     pub max_order: usize,
     pub batch: usize,
     pub lr: f64,
+    /// A skill's reward above ρ is its success (the distance bonus pays less).
+    pub rho: f64,
     /// Env steps per update.
     pub replay_frequency: u64,
     pub learn_start: u64,
@@ -66,14 +72,17 @@ impl LocalConfig {
             tasks: vec![task("red")?, task("blue")?],
             chains,
             relabel_all: true,
+            relabel_sample: 0,
             form: RewardForm::NextState,
             seed,
             envs: 16,
             budget_env_steps,
             hidden: 256,
+            view: View::Grid,
             max_order: 2,
             batch: 32,
             lr: 1e-4,
+            rho: 0.0,
             replay_frequency: 4,
             learn_start: 20_000,
             target_update: 4000,
@@ -87,6 +96,25 @@ impl LocalConfig {
             check_order,
             check_episodes: 100,
         })
+    }
+}
+
+impl LocalConfig {
+    /// Crafting's skill stage (`configs/crafting.toml`): the six skill tasks with the distance
+    /// bonus and ring placement, ρ = 0.5, checked on `composite` (a composite task).
+    pub fn crafting(chains: Vec<Chain>, composite: &str, seed: u64, budget_env_steps: u64) -> Result<LocalConfig> {
+        let task = |name: &str| Task::parse(sim::Domain::Crafting, name).map_err(AgentError::Invalid);
+        let mut env = EnvConfig::new(task("wood")?);
+        if let EnvConfig::Crafting(c) = &mut env {
+            c.dist_bonus = true;
+        }
+        let tasks = sim::Domain::Crafting.skill_names().iter().map(|n| task(n)).collect::<Result<Vec<_>>>()?;
+        let mut c = LocalConfig::placement(chains, seed, budget_env_steps)?;
+        c.env = env;
+        c.tasks = tasks;
+        c.composite = EnvConfig::new(task(composite)?);
+        c.rho = 0.5;
+        Ok(c)
     }
 }
 
@@ -110,8 +138,8 @@ struct Stored {
 /// Trains to the budget; `on_check` sees every composed check and the weights it checked.
 /// Returns the learner.
 pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
-    let spec = Spec::new(&c.env, c.max_order, 8, c.hidden)?;
-    let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, ..Default::default() };
+    let spec = Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view);
+    let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, rho: c.rho, relabel_sample: c.relabel_sample, ..Default::default() };
     lc.adam.lr = c.lr;
     let mut learner = Learner::new(spec, lc, c.seed)?;
     let mut table: Table<Stored> = Table::new(ReplayConfig { capacity: c.capacity, alpha: 0.5, eps: 1e-6 });
@@ -131,7 +159,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         chains.push(pick(env, &mut rng)?);
     }
     let relabel: &[Chain] = if c.relabel_all { &c.chains } else { &[] };
-    let mut policy = Policy::new(learner.online(), 0);
+    let mut policy = Policy::new(learner.online_copy()?, 0);
     let obs_len = c.env.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; c.envs];
     let (mut actions, mut sampled) = (Vec::new(), Vec::new());
@@ -172,7 +200,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
                     table.update(s.slot, s.key, td as f64);
                 }
                 if learner.updates % c.publish_every == 0 {
-                    policy = Policy::new(learner.online(), learner.updates);
+                    policy = Policy::new(learner.online_copy()?, learner.updates);
                 }
             }
             if r.done() {

@@ -90,12 +90,69 @@ impl Chain {
     }
 }
 
+/// How the network sees the grid.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum View {
+    /// The paper's (A.5): one learned encoding per (cell, object) of the W × H grid.
+    #[default]
+    Grid,
+    /// The same per-(position, object) encodings over the grid seen from the agent: position
+    /// (f, r) holds what lies f cells ahead and r to the right, over a (2M−1)² window with
+    /// M = max(W, H), so the whole grid is in view from anywhere; cells beyond the grid read
+    /// as wall. "Facing wood" is one input wherever the agent stands, so what a skill learns in
+    /// one layout holds in every other. Nothing is lost: with the direction (still a dense
+    /// input) and the walls in view, the allocentric grid follows.
+    Egocentric,
+    /// The egocentric view plus, in the dense inputs, how many objects of each kind (ids 4–9)
+    /// lie in each quarter around the agent (ahead, right, behind, left: one-hot 1 or ≥ 2):
+    /// a summary that holds the same wherever in the window the objects are, which the
+    /// per-position encodings have to learn position by position.
+    EgocentricSectors,
+}
+
+/// Object ids the sector summary counts (Crafting's six kinds; Placement's balls and zone).
+const SECTOR_IDS: std::ops::Range<usize> = 4..NUM_OBJECTS;
+/// Dense inputs of the sector summary: per id and quarter, one-hot "1" or "2 or more".
+const SECTOR_INPUTS: usize = (NUM_OBJECTS - 4) * 4 * 2;
+
+impl View {
+    pub fn parse(text: &str) -> std::result::Result<View, String> {
+        match text {
+            "grid" => Ok(View::Grid),
+            "egocentric" => Ok(View::Egocentric),
+            "egocentric_sectors" => Ok(View::EgocentricSectors),
+            _ => Err(format!("unknown view '{text}' (known: grid, egocentric, egocentric_sectors)")),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            View::Grid => "grid",
+            View::Egocentric => "egocentric",
+            View::EgocentricSectors => "egocentric_sectors",
+        }
+    }
+
+    pub fn egocentric(self) -> bool {
+        self != View::Grid
+    }
+}
+
 /// The shape of the network for one domain and layout size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Spec {
     pub domain_crafting: bool,
-    /// Grid cells (W × H), the first `cells` bytes of an observation.
+    /// The network's grid positions: W × H for the grid view, (2M−1)² for the egocentric one.
     pub cells: usize,
+    /// The layout, W × H (the first W·H bytes of an observation). 0 in specs written before
+    /// views existed, which are grid views (their `cells` is W × H).
+    #[serde(default)]
+    pub width: usize,
+    #[serde(default)]
+    pub height: usize,
+    #[serde(default)]
+    pub view: View,
     pub num_skills: usize,
     /// Chain slots of the input (0 for the high-level network, which sees no chain).
     pub max_order: usize,
@@ -118,11 +175,31 @@ impl Spec {
         if embed == 0 || hidden == 0 {
             return Err(AgentError::Invalid("embed and hidden must be positive".into()));
         }
-        let (crafting, cells) = match config {
-            EnvConfig::Placement(c) => (false, c.width * sim::placement::HEIGHT),
-            EnvConfig::Crafting(c) => (true, c.width * c.height),
+        let (crafting, width, height) = match config {
+            EnvConfig::Placement(c) => (false, c.width, sim::placement::HEIGHT),
+            EnvConfig::Crafting(c) => (true, c.width, c.height),
         };
-        Ok(Spec { domain_crafting: crafting, cells, num_skills: config.domain().num_skills(), max_order, embed, hidden, actions: NUM_ACTIONS })
+        Ok(Spec { domain_crafting: crafting, cells: width * height, width, height, view: View::Grid, num_skills: config.domain().num_skills(), max_order, embed, hidden, actions: NUM_ACTIONS })
+    }
+
+    /// This network seeing the grid through `view`.
+    pub fn with_view(self, view: View) -> Spec {
+        let cells = match view {
+            View::Grid => self.grid_cells(),
+            View::Egocentric | View::EgocentricSectors => {
+                let side = 2 * self.width.max(self.height) - 1;
+                side * side
+            }
+        };
+        Spec { cells, view, ..self }
+    }
+
+    /// Grid cells of an observation (W × H).
+    pub fn grid_cells(&self) -> usize {
+        match self.view {
+            View::Grid => self.cells,
+            View::Egocentric | View::EgocentricSectors => self.width * self.height,
+        }
     }
 
     /// The high-level network over `chains` chains (paper §3, "nth-Order HRL"): the skills'
@@ -146,11 +223,8 @@ impl Spec {
     /// Dense inputs before the chain slots: direction, then carrying (Placement) or flags,
     /// sketch slots and task id (Crafting).
     fn state_extra(&self) -> usize {
-        if self.domain_crafting {
-            4 + sim::crafting::NUM_FLAGS + 4 * (sim::MAX_SKILLS + 1) + 16
-        } else {
-            4 + 3
-        }
+        let sectors = if self.view == View::EgocentricSectors { SECTOR_INPUTS } else { 0 };
+        sectors + if self.domain_crafting { 4 + sim::crafting::NUM_FLAGS + 4 * (sim::MAX_SKILLS + 1) + 16 } else { 4 + 3 }
     }
 
     /// All dense (non-grid) inputs.
@@ -166,9 +240,9 @@ impl Spec {
     /// Bytes of an observation the encoder reads.
     pub fn obs_len(&self) -> usize {
         if self.domain_crafting {
-            self.cells + 1 + sim::crafting::NUM_FLAGS + 5
+            self.grid_cells() + 1 + sim::crafting::NUM_FLAGS + 5
         } else {
-            self.cells + 2
+            self.grid_cells() + 2
         }
     }
 
@@ -176,13 +250,27 @@ impl Spec {
     /// and the dense inputs. Short observations and out-of-range ids are clamped, not trusted.
     pub fn encode(&self, obs: &[u8], chain: &Chain, cells_out: &mut Vec<u32>, extra_out: &mut Vec<f32>) {
         let byte = |i: usize| obs.get(i).copied().unwrap_or(0) as usize;
-        for p in 0..self.cells {
-            cells_out.push((p * NUM_OBJECTS + byte(p).min(NUM_OBJECTS - 1)) as u32);
+        let n = self.grid_cells();
+        let mut counts = [0u8; SECTOR_INPUTS / 2];
+        match self.view {
+            View::Grid => {
+                for p in 0..self.cells {
+                    cells_out.push((p * NUM_OBJECTS + byte(p).min(NUM_OBJECTS - 1)) as u32);
+                }
+            }
+            View::Egocentric | View::EgocentricSectors => self.encode_egocentric(obs, byte(n) & 3, cells_out, &mut counts),
         }
         let start = extra_out.len();
         extra_out.resize(start + self.extra(), 0.0);
-        let x = &mut extra_out[start..];
-        let n = self.cells;
+        let mut x = &mut extra_out[start..];
+        if self.view == View::EgocentricSectors {
+            for (i, &c) in counts.iter().enumerate() {
+                if c > 0 {
+                    x[2 * i + (c as usize).min(2) - 1] = 1.0;
+                }
+            }
+            x = &mut x[SECTOR_INPUTS..];
+        }
         x[byte(n).min(3)] = 1.0;
         let mut at = 4;
         if self.domain_crafting {
@@ -203,6 +291,40 @@ impl Spec {
         for slot in 0..self.max_order {
             let g = (chain.slot(slot) as usize).min(self.num_skills - 1);
             x[at + slot * self.num_skills + g] = 1.0;
+        }
+    }
+}
+
+impl Spec {
+    /// The egocentric view's gather indices: position (f, r), f ahead and r to the right of the
+    /// agent, at index (f + M − 1)·(2M − 1) + (r + M − 1); and into `counts` (per id of
+    /// SECTOR_IDS, then per quarter: ahead, right, behind, left) the objects around the agent.
+    fn encode_egocentric(&self, obs: &[u8], dir: usize, cells_out: &mut Vec<u32>, counts: &mut [u8; SECTOR_INPUTS / 2]) {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let grid = &obs[..(self.grid_cells()).min(obs.len())];
+        // The agent's cell (drawn over what lies under it); the centre if the bytes have none.
+        let at = grid.iter().position(|&id| id == sim::OBS_AGENT).unwrap_or((h / 2 * w + w / 2) as usize) as i64;
+        let (ax, ay) = (at % w, at / w);
+        let (fx, fy) = [(1, 0), (0, 1), (-1, 0), (0, -1)][dir];
+        let (rx, ry) = (-fy, fx);
+        let m = self.width.max(self.height) as i64;
+        for f in -(m - 1)..m {
+            for r in -(m - 1)..m {
+                let p = ((f + m - 1) * (2 * m - 1) + (r + m - 1)) as usize;
+                let (x, y) = (ax + f * fx + r * rx, ay + f * fy + r * ry);
+                let o = if (0..w).contains(&x) && (0..h).contains(&y) {
+                    grid.get((y * w + x) as usize).map_or(0, |&b| (b as usize).min(NUM_OBJECTS - 1))
+                } else {
+                    sim::OBS_WALL as usize
+                };
+                cells_out.push((p * NUM_OBJECTS + o) as u32);
+                if SECTOR_IDS.contains(&o) && (f, r) != (0, 0) {
+                    // Quarters by the larger offset; on a diagonal, ahead or behind.
+                    let quarter = if f.abs() >= r.abs() { if f > 0 { 0 } else { 2 } } else if r > 0 { 1 } else { 3 };
+                    let c = &mut counts[(o - SECTOR_IDS.start) * 4 + quarter];
+                    *c = c.saturating_add(1);
+                }
+            }
         }
     }
 }
@@ -238,5 +360,43 @@ mod tests {
         let (mut cells, mut extra) = (Vec::new(), Vec::new());
         spec.encode(&[255u8; 3], &Chain::single(1), &mut cells, &mut extra);
         assert!(cells.iter().all(|&i| (i as usize) < spec.cells * NUM_OBJECTS));
+    }
+
+    #[test]
+    fn egocentric_view_is_the_grid_from_the_agent() {
+        use sim::{Domain, Task};
+        // Agent at (2,3) facing north; wood at (2,2) (ahead), iron at (3,3) (right), factory at
+        // (1,1) (two ahead, one left).
+        let text = "crafting task=wood\n######\n#F...#\n#.w..#\n#.^i.#\n#....#\n######\n";
+        let env = sim::textmap::parse(text).unwrap();
+        let mut obs = vec![0u8; env.obs_len()];
+        env.write_obs(&mut obs);
+        let config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap());
+        let mut config = config;
+        if let EnvConfig::Crafting(c) = &mut config {
+            (c.width, c.height) = (6, 6);
+        }
+        let spec = Spec::new(&config, 1, 4, 8).unwrap().with_view(View::Egocentric);
+        assert_eq!((spec.cells, spec.grid_cells(), spec.obs_len()), (121, 36, obs.len()));
+        let (mut cells, mut extra) = (Vec::new(), Vec::new());
+        spec.encode(&obs, &Chain::single(0), &mut cells, &mut extra);
+        let at = |f: i64, r: i64| cells[((f + 5) * 11 + (r + 5)) as usize] as usize % NUM_OBJECTS;
+        assert_eq!(at(0, 0), sim::OBS_AGENT as usize);
+        assert_eq!((at(1, 0), at(0, 1), at(2, -1)), (4, 6, 9), "wood ahead, iron right, factory ahead-left");
+        assert_eq!((at(3, 0), at(5, 5), at(-1, 0)), (2, 2, 1), "the border, beyond the grid, and an empty cell behind");
+        assert!(cells.iter().enumerate().all(|(p, &i)| i as usize / NUM_OBJECTS == p));
+        // The dense inputs are the grid view's.
+        let (mut c2, mut e2) = (Vec::new(), Vec::new());
+        Spec::new(&config, 1, 4, 8).unwrap().encode(&obs, &Chain::single(0), &mut c2, &mut e2);
+        assert_eq!(extra, e2);
+        // The sector summary: wood (id 4) ahead, iron (6) to the right, the factory (9) ahead
+        // (two ahead, one left), one of each; then the grid view's dense inputs.
+        let sectors = Spec::new(&config, 1, 4, 8).unwrap().with_view(View::EgocentricSectors);
+        let (mut c3, mut e3) = (Vec::new(), Vec::new());
+        sectors.encode(&obs, &Chain::single(0), &mut c3, &mut e3);
+        assert_eq!(c3, cells);
+        let on: Vec<usize> = (0..SECTOR_INPUTS).filter(|&i| e3[i] == 1.0).collect();
+        assert_eq!(on, [0, 2 * (2 * 4 + 1), 2 * (5 * 4)]);
+        assert_eq!(&e3[SECTOR_INPUTS..], &e2[..]);
     }
 }

@@ -39,3 +39,23 @@ fn skills_learned_with_sos_compose_and_first_order_skills_do_not() {
     assert!(fo_both <= 0.1, "first-order skills composed: {fo_both}");
     assert!(sos_both >= 0.9, "second-order skills composed: {sos_both}");
 }
+
+/// Crafting's skills, learned across random layouts: "get wood" and "get grass" with the
+/// distance bonus and ring placement, ρ = 0.5, one network with the egocentric view (the quick
+/// config's lever; the paper's per-cell grid network is still at 0.05–0.09 for wood alone at
+/// 200k env steps). Seed 1 reaches 0.95 and 0.94 at 75k env steps and 0.99 and 1.00 at 100k; the
+/// test trains 120k (about a minute a core) and asks each skill, greedy and alone on its skill
+/// task over 200 random layouts, for 0.9 (random acting: about 0.2 for wood).
+#[test]
+fn crafting_skills_learn_across_random_layouts_with_the_egocentric_view() {
+    let chains = vec![Chain::single(0), Chain::single(1)];
+    let mut c = LocalConfig::crafting(chains, "plank", 1, 120_000).unwrap();
+    c.tasks = ["wood", "grass"].iter().map(|n| Task::parse(Domain::Crafting, n).unwrap()).collect();
+    c.view = agent::View::Egocentric;
+    c.check_every = u64::MAX / 2;
+    let net = train(&c, |_, _| {}).unwrap().online();
+    let alone = |name: &str| agent::eval::compose(&net, &EnvConfig::new(Task::parse(Domain::Crafting, name).unwrap()), Order::N(1), 200, 16, 6).unwrap().success;
+    let (wood, grass) = (alone("wood"), alone("grass"));
+    eprintln!("crafting, egocentric view, 120k env steps: wood {wood:.2}, grass {grass:.2}");
+    assert!(wood >= 0.9 && grass >= 0.9, "get wood {wood}, get grass {grass} (each ≥ 0.9)");
+}

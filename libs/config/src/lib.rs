@@ -74,8 +74,10 @@ impl Default for RunSection {
 pub struct EnvSection {
     /// placement or crafting
     pub domain: String,
-    /// The task every environment runs: a skill task, a composite task, or `skills` (skill
-    /// pre-training: each episode one of the domain's skill tasks, uniformly).
+    /// The task every environment runs: a skill task, a composite task, `skills` (skill
+    /// pre-training: each episode one of the domain's skill tasks, uniformly), `composites`
+    /// (each episode one of the domain's composite tasks, uniformly: the high level's
+    /// training on Crafting's 8), or a comma list of tasks drawn the same way.
     pub task: String,
     /// K: environments stepped in lockstep per tick (1–64).
     pub envs: usize,
@@ -120,12 +122,25 @@ impl EnvSection {
         self.task == "skills"
     }
 
-    /// The environment configuration (for `skills`, with the domain's first skill task; the env
-    /// node sets each episode's task).
-    pub fn env_config(&self) -> Result<EnvConfig, String> {
+    /// The tasks episodes draw from, uniformly, one per episode (one task: every episode
+    /// runs it). Skill and composite tasks do not mix.
+    pub fn tasks(&self) -> Result<Vec<Task>, String> {
         let domain = self.domain()?;
-        let name = if self.skill_tasks() { domain.skill_names()[0] } else { self.task.as_str() };
-        let task = Task::parse(domain, name).map_err(|e| format!("env.task: {e} (or 'skills')"))?;
+        let tasks = match self.task.as_str() {
+            "skills" => domain.skill_names().iter().map(|n| Task::parse(domain, n)).collect::<Result<Vec<_>, _>>()?,
+            "composites" => Task::composite_tasks(domain),
+            list => list.split(',').map(|n| Task::parse(domain, n.trim()).map_err(|e| format!("env.task: {e} (or 'skills', 'composites', or a comma list)"))).collect::<Result<Vec<_>, _>>()?,
+        };
+        if tasks.iter().any(|t| t.is_composite()) && tasks.iter().any(|t| !t.is_composite()) {
+            return Err(format!("env.task '{}' mixes skill and composite tasks", self.task));
+        }
+        Ok(tasks)
+    }
+
+    /// The environment configuration, with the first of [`EnvSection::tasks`] (the env node
+    /// sets each episode's task when there are several).
+    pub fn env_config(&self) -> Result<EnvConfig, String> {
+        let task = self.tasks()?[0];
         let config = match task {
             Task::Placement(t) => EnvConfig::Placement(PlacementConfig {
                 width: if self.size == 0 { 8 } else { self.size },
@@ -268,8 +283,11 @@ pub struct LearnerSection {
     /// paper: r ← 1[r_g1 > ρ]·ψ̄(s, a, rest); next_state: 1[r_g1 > ρ]·γ·max_a' ψ̄(s', a', rest).
     pub reward_form: String,
     /// collected: relabel each transition for the chain it was collected under (Algorithm 1);
-    /// all: for every chain of planner.chains at once.
+    /// all: for every chain of planner.chains at once; sampled: for its own chain and
+    /// `relabel_sample` − 1 others drawn afresh every update (all, at a fraction of the rows).
     pub relabel: String,
+    /// Chains per transition with `relabel = "sampled"`, its own included.
+    pub relabel_sample: usize,
     /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
     /// at any skill reward, a chain change and the episode's end; the learner discounts their
     /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
@@ -279,6 +297,9 @@ pub struct LearnerSection {
     pub max_order: usize,
     pub embed: usize,
     pub hidden: usize,
+    /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
+    /// (the same encodings over the grid seen from the agent; see `agent::View`).
+    pub view: agent::View,
     /// Publish weights to the executor every this many updates.
     pub publish_every: u64,
     /// Checkpoint every this many updates.
@@ -302,10 +323,12 @@ impl Default for LearnerSection {
             beta: 0.4,
             reward_form: "paper".into(),
             relabel: "collected".into(),
+            relabel_sample: 4,
             n_step: 1,
             max_order: 2,
             embed: 8,
             hidden: 256,
+            view: agent::View::Grid,
             publish_every: 100,
             checkpoint_every: 5000,
             budget_env_steps: 0,
@@ -340,6 +363,8 @@ pub struct HighSection {
     pub beta: f64,
     pub embed: usize,
     pub hidden: usize,
+    /// How the high-level network sees the grid (as `learner.view`).
+    pub view: agent::View,
     pub publish_every: u64,
     pub checkpoint_every: u64,
     /// The high-level table: capacity (transitions) and learn start (env steps).
@@ -353,7 +378,7 @@ pub struct HighSection {
     pub epsilon_decay_steps: u64,
     pub warmup_random: bool,
     /// In a training run: compose the newest high-level checkpoint every this many env steps
-    /// (0: never) into `<arm>/high/checks.jsonl`, over `check_episodes` episodes.
+    /// (0: never) into `<arm>/high/checks.jsonl`, over `check_episodes` episodes per eval task.
     pub check_every_env_steps: u64,
     pub check_episodes: usize,
     pub restart: RestartPolicy,
@@ -373,6 +398,7 @@ impl Default for HighSection {
             beta: 0.4,
             embed: 8,
             hidden: 256,
+            view: agent::View::Grid,
             publish_every: 100,
             checkpoint_every: 1000,
             capacity: 100_000,
@@ -417,22 +443,26 @@ pub struct TrainSection {
     pub skills: String,
     /// Chains of the first-order arm (empty: every single skill).
     pub first_order_chains: Vec<String>,
-    /// Chains of the SOS arm (empty: every single skill and every consecutive pair of the
-    /// composite tasks' sketches).
+    /// Chains of the SOS arm (empty: every single skill and the pairs `sos_pairs` names).
     pub sos_chains: Vec<String>,
-    /// The composite task the skills are composed on (empty: the domain's first).
+    /// The SOS arm's default pairs: "sketch" (every consecutive pair of the eval tasks'
+    /// sketches: Crafting's 11) or "all" (every ordered pair of distinct skills: 30).
+    pub sos_pairs: String,
+    /// The composite tasks the skills are composed on, and the high level trains on: one task
+    /// or a comma list (empty: every composite task of the domain). Checks and `sos eval`
+    /// report the mean over them, each task weighing the same, and each task's own figures.
     pub eval_task: String,
     pub eval_episodes: usize,
-    /// While an arm trains, compose its newest checkpoint on the composite task every this many
+    /// While an arm trains, compose its newest checkpoint on the composite tasks every this many
     /// env steps (0: never), to see when the composed skills start to work.
     pub check_every_env_steps: u64,
-    /// Episodes per check.
+    /// Episodes per check and eval task.
     pub check_episodes: usize,
 }
 
 impl Default for TrainSection {
     fn default() -> Self {
-        TrainSection { arms: Vec::new(), skills: "learned".into(), first_order_chains: Vec::new(), sos_chains: Vec::new(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
+        TrainSection { arms: Vec::new(), skills: "learned".into(), first_order_chains: Vec::new(), sos_chains: Vec::new(), sos_pairs: "sketch".into(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
     }
 }
 
@@ -559,10 +589,16 @@ impl RunConfig {
             return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
         }
         if !self.train.eval_task.is_empty() {
-            let t = Task::parse(self.env.domain()?, &self.train.eval_task).map_err(|e| format!("train.eval_task: {e}"))?;
-            if !t.is_composite() {
-                return Err(format!("train.eval_task: '{}' is not a composite task", self.train.eval_task));
+            for name in self.train.eval_task.split(',').map(str::trim) {
+                let t = Task::parse(self.env.domain()?, name).map_err(|e| format!("train.eval_task: {e}"))?;
+                if !t.is_composite() {
+                    return Err(format!("train.eval_task: '{name}' is not a composite task"));
+                }
             }
+        }
+        match self.train.sos_pairs.as_str() {
+            "sketch" | "all" => {}
+            p => return Err(format!("train.sos_pairs: unknown set '{p}' (sketch, all)")),
         }
         let l = &self.learner;
         match l.reward_form.as_str() {
@@ -571,7 +607,9 @@ impl RunConfig {
         }
         match l.relabel.as_str() {
             "collected" | "all" => {}
-            r => return Err(format!("learner.relabel: unknown mode '{r}' (collected, all)")),
+            "sampled" if l.relabel_sample >= 1 => {}
+            "sampled" => return Err("learner.relabel_sample must be at least 1".into()),
+            r => return Err(format!("learner.relabel: unknown mode '{r}' (collected, all, sampled)")),
         }
         if !(1..=MAX_ORDER).contains(&l.max_order) {
             return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
@@ -616,6 +654,21 @@ impl RunConfig {
                 Ok(out)
             })
             .collect()
+    }
+
+    /// The skills' network (`[learner]`).
+    pub fn skills_spec(&self) -> Result<agent::Spec, String> {
+        let env = self.env.env_config()?;
+        let l = &self.learner;
+        Ok(agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view))
+    }
+
+    /// The high-level network (`[high]`) over the planner's chains.
+    pub fn high_spec(&self) -> Result<agent::Spec, String> {
+        let env = self.env.env_config()?;
+        let chains = self.chain_set(&self.planner.chains)?.len();
+        let h = &self.high;
+        Ok(agent::Spec::high(&env, chains, h.embed, h.hidden).map_err(|e| e.to_string())?.with_view(h.view))
     }
 
     /// Where the learner and the replay keep their files.
@@ -785,6 +838,14 @@ mod tests {
         assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
         let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.n_step"), "{e}");
+        let e = RunConfig::parse("[learner]\nview = \"fisheye\"\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("view") && e.contains("fisheye") && e.contains("egocentric"), "{e}");
+        let e = RunConfig::parse("[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.relabel_sample"), "{e}");
+        let e = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"plank,wood\"\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("mixes"), "{e}");
+        let c = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"sketch\"\n", "x", &[]).unwrap();
+        assert_eq!(c.env.tasks().unwrap().len(), 8);
         let round = RunConfig::parse(&RunConfig::default().to_toml(), "x", &[]).unwrap();
         assert_eq!(round, RunConfig::default());
     }

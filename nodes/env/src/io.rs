@@ -17,13 +17,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let actions = bus.action_subscriber()?;
     let listener = bus.wake_listener("env")?;
     let wake = [bus.wake_notifier("planner")?, bus.wake_notifier("executor")?];
-    let skill_tasks = if config.env.skill_tasks() {
-        let d = env_config.domain();
-        d.skill_names().iter().map(|n| sim::Task::parse(d, n)).collect::<Result<Vec<_>, _>>().map_err(anyhow::Error::msg)?
-    } else {
-        Vec::new()
-    };
-    let mut node = EnvNode::with_tasks(env_config, skill_tasks, k, config.run.seed, bus.run_id);
+    let tasks = config.env.tasks().map_err(anyhow::Error::msg)?;
+    let tasks = if tasks.len() > 1 { tasks } else { Vec::new() };
+    let mut node = EnvNode::with_tasks(env_config, tasks, k, config.run.seed, bus.run_id);
     let mut obs = Vec::with_capacity(k);
     let mut publish = |node: &EnvNode| -> Result<()> {
         obs.clear();

@@ -37,8 +37,9 @@ pub struct EnvNode {
     pub drops: Drops,
     /// Episode ends since the last `take_finished`.
     finished: Vec<Metric>,
-    /// Skill pre-training: each episode draws one of these tasks uniformly.
-    skill_tasks: Vec<Task>,
+    /// Each episode draws one of these tasks uniformly (skill pre-training, or the high level over
+    /// several composite tasks); empty: always the config's task.
+    tasks: Vec<Task>,
 }
 
 impl EnvNode {
@@ -46,16 +47,16 @@ impl EnvNode {
         Self::with_tasks(config, Vec::new(), k, seed, run_id)
     }
 
-    /// An env node for skill pre-training: every episode runs one of `skill_tasks`, uniformly
-    /// (none: always the config's task).
-    pub fn with_tasks(config: EnvConfig, skill_tasks: Vec<Task>, k: usize, seed: u64, run_id: u64) -> Self {
+    /// An env node whose every episode runs one of `tasks`, uniformly (none: always the
+    /// config's task).
+    pub fn with_tasks(config: EnvConfig, tasks: Vec<Task>, k: usize, seed: u64, run_id: u64) -> Self {
         let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
         let envs = rngs
             .iter_mut()
             .map(|r| {
                 let mut env = Env::new(&config, r);
-                if !skill_tasks.is_empty() {
-                    env.set_task(r.choose(&skill_tasks)).expect("skill tasks of the config's domain");
+                if !tasks.is_empty() {
+                    env.set_task(r.choose(&tasks)).expect("tasks of the config's domain");
                     env.reset(r);
                 }
                 env
@@ -79,7 +80,7 @@ impl EnvNode {
             env_steps: 0,
             drops: Drops::default(),
             finished: Vec::new(),
-            skill_tasks,
+            tasks,
         }
     }
 
@@ -126,9 +127,9 @@ impl EnvNode {
     fn step_one(&mut self, i: usize, a: &EnvAction) {
         self.first[i] = false;
         if self.pending_reset[i] {
-            if !self.skill_tasks.is_empty() {
-                let task = self.rngs[i].choose(&self.skill_tasks);
-                self.envs[i].set_task(task).expect("skill tasks of the config's domain");
+            if !self.tasks.is_empty() {
+                let task = self.rngs[i].choose(&self.tasks);
+                self.envs[i].set_task(task).expect("tasks of the config's domain");
             }
             self.envs[i].reset(&mut self.rngs[i]);
             self.pending_reset[i] = false;

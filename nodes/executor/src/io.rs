@@ -33,8 +33,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     exec.epsilon = config.executor.epsilon;
     exec.set_n_step(n_step);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
-    let l = &config.learner;
-    let spec = agent::Spec::new(&env_config, l.max_order, l.embed, l.hidden)?;
+    let spec = config.skills_spec().map_err(anyhow::Error::msg)?;
     let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() { Some(bus.weights_subscriber(false)?) } else { None };
     if backend == Backend::Learned && !config.executor.checkpoint.is_empty() {
         let path = std::path::Path::new(&config.executor.checkpoint);

@@ -73,28 +73,24 @@ pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, S
     let d = config.dqn(role.high());
     let form = RewardForm::parse(&l.reward_form).ok_or_else(|| format!("learner.reward_form: unknown '{}'", l.reward_form))?;
     let mut c = LearnerConfig { gamma: d.gamma, rho: config.executor.rho, grad_clip: d.grad_clip, target_update: (d.target_update / d.replay_frequency).max(1), form, smdp: role.high(), ..Default::default() };
+    if l.relabel == "sampled" && !role.high() {
+        c.relabel_sample = l.relabel_sample;
+    }
     c.adam.lr = d.lr;
     Ok(c)
 }
 
 /// The network this role trains: the skills' UVFA, or the high level's over the planner's chains.
 pub fn spec(config: &RunConfig, role: Role) -> Result<Spec, String> {
-    let env = config.env.env_config()?;
     match role {
-        Role::Skills => {
-            let l = &config.learner;
-            Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())
-        }
-        Role::High => {
-            let chains = config.chain_set(&config.planner.chains)?.len();
-            Spec::high(&env, chains, config.high.embed, config.high.hidden).map_err(|e| e.to_string())
-        }
+        Role::Skills => config.skills_spec(),
+        Role::High => config.high_spec(),
     }
 }
 
 impl LearnerNode {
     pub fn new(learner: Learner, config: &RunConfig, role: Role) -> Result<Self, String> {
-        let relabel_chains = if config.learner.relabel == "all" && role == Role::Skills {
+        let relabel_chains = if matches!(config.learner.relabel.as_str(), "all" | "sampled") && role == Role::Skills {
             config.chain_set(&config.planner.chains)?.iter().map(|c| Chain::new(c).expect("validated chain")).collect()
         } else {
             Vec::new()

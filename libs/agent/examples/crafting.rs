@@ -1,0 +1,53 @@
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+// In-process training of Crafting skills (no bus; `agent::local` with the crafting skill stage's
+// settings): every check prints each skill's greedy success alone on its skill task, and the
+// composed success on a composite task, to measure what learns across random layouts.
+//   cargo run --release -p sos-agent --example crafting -- grid|egocentric STEPS [fo|sos]
+// (env: SEED, TASKS (comma list of skill tasks, default all six), BATCH, FREQ, LR, HIDDEN,
+// CHECK (env steps between checks), COMPOSITE (default plank), RELABEL_ALL (1: every chain, 0:
+// the collected one), SAMPLE (chains per transition, own included; 0: all)).
+
+use agent::local::{train, LocalConfig};
+use agent::{Chain, View};
+use sim::oracle::Order;
+use sim::{Domain, EnvConfig, Task};
+
+fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let view = View::parse(args.get(1).map(String::as_str).unwrap_or("egocentric")).unwrap();
+    let budget: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(300_000);
+    let sos = args.get(3).map(String::as_str) == Some("sos");
+    let names: Vec<String> = env("TASKS", Domain::Crafting.skill_names().join(",")).split(',').map(str::to_string).collect();
+    let skills: Vec<u8> = names.iter().map(|n| Domain::Crafting.skill(n).expect("a crafting skill").0).collect();
+    let mut chains: Vec<Chain> = skills.iter().map(|&g| Chain::single(g)).collect();
+    if sos {
+        for p in ["wood>toolshed", "wood>workbench", "grass>factory", "grass>toolshed", "iron>wood", "wood>factory", "toolshed>grass", "grass>workbench", "workbench>iron", "iron>toolshed", "iron>workbench"] {
+            chains.push(Chain::parse(Domain::Crafting, p).unwrap());
+        }
+    }
+    let composite: String = env("COMPOSITE", "plank".to_string());
+    let mut c = LocalConfig::crafting(chains, &composite, env("SEED", 1), budget).unwrap();
+    c.tasks = names.iter().map(|n| Task::parse(Domain::Crafting, n).unwrap()).collect();
+    c.view = view;
+    c.batch = env("BATCH", c.batch);
+    c.replay_frequency = env("FREQ", c.replay_frequency);
+    c.lr = env("LR", c.lr);
+    c.hidden = env("HIDDEN", c.hidden);
+    c.check_every = env("CHECK", 50_000);
+    c.relabel_sample = env("SAMPLE", 0);
+    c.relabel_all = env("RELABEL_ALL", 1) == 1;
+    c.check_order = if sos { 2 } else { 1 };
+    let t0 = std::time::Instant::now();
+    let alone: Vec<(String, EnvConfig)> = names.iter().map(|n| (n.clone(), EnvConfig::new(Task::parse(Domain::Crafting, n).unwrap()))).collect();
+    train(&c, |check, p| {
+        let line: Vec<String> = alone.iter().map(|(n, e)| format!("{n} {:.2}", agent::eval::compose(p, e, Order::N(1), 100, 16, 7).unwrap().success)).collect();
+        println!("{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2}", check.env_steps, t0.elapsed().as_secs_f64(), check.updates, line.join(" "), check.composed.success);
+    })
+    .unwrap();
+}

@@ -33,6 +33,77 @@ struct LearnerBench {
     replay_create_s: f64,
     replay_sample_256_us: f64,
     network: String,
+    /// The quick Crafting config's SOS arm: updates per second and rows per update by
+    /// relabelling mode ("collected", "sampled4", "all") and batch, on real observations.
+    crafting_sos_updates_per_s: std::collections::BTreeMap<String, std::collections::BTreeMap<String, f64>>,
+    crafting_sos_rows: std::collections::BTreeMap<String, std::collections::BTreeMap<String, usize>>,
+    crafting_network: String,
+}
+
+/// Crafting's SOS chain set: the 6 skills and the 11 consecutive pairs of the 8 sketches.
+fn crafting_sos_chains() -> Vec<Chain> {
+    let mut chains: Vec<Chain> = (0..6).map(Chain::single).collect();
+    for t in Task::composite_tasks(Domain::Crafting) {
+        for w in t.sketch().windows(2) {
+            let c = Chain::new(&[w[0].0, w[1].0]).expect("a pair");
+            if !chains.contains(&c) {
+                chains.push(c);
+            }
+        }
+    }
+    chains
+}
+
+/// The quick Crafting config's skill network on real transitions of random acting in the six
+/// skill tasks, relabelled three ways.
+fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()> {
+    let mut env_config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
+    if let EnvConfig::Crafting(c) = &mut env_config {
+        c.dist_bonus = true;
+    }
+    let spec = Spec::new(&env_config, 2, 8, 256)?.with_view(agent::View::EgocentricSectors);
+    report.crafting_network = format!("8×8 Crafting, egocentric_sectors: {} positions × embed {} + {} dense inputs → {} → {} → dueling 7, 17 chains", spec.cells, spec.embed, spec.extra(), spec.hidden, spec.hidden);
+    let chains = crafting_sos_chains();
+    let mut rng = Rng::new(5);
+    let mut env = sim::Env::new(&env_config, &mut rng);
+    let mut transitions = Vec::new();
+    for i in 0..512 {
+        let mut s = vec![0u8; env_config.obs_len()];
+        env.write_obs(&mut s);
+        let a = rng.below(7) as u8;
+        let r = env.step(a);
+        let mut s_next = vec![0u8; env_config.obs_len()];
+        env.write_obs(&mut s_next);
+        let mut rewards = [0f32; 6];
+        for (x, &y) in rewards.iter_mut().zip(r.skill_rewards.iter()) {
+            *x = y as f32;
+        }
+        transitions.push((s, s_next, a, rewards, chains[i % chains.len()]));
+        if r.done() {
+            env.reset(&mut rng);
+        }
+    }
+    for (mode, sample, all) in [("collected", 0, false), ("sampled4", 4, true), ("all", 0, true)] {
+        for batch in [32usize, 128] {
+            let config = LearnerConfig { rho: 0.5, relabel_sample: sample, ..Default::default() };
+            let mut learner = Learner::new(spec, config, 1)?;
+            let items: Vec<Item> = (0..batch)
+                .map(|i| {
+                    let (s, n, a, r, c) = &transitions[(i * 7) % transitions.len()];
+                    Item { s, s_next: n, action: *a, skill_rewards: *r, chain: *c, weight: 1.0, steps: 1, reward: 0.0, terminated: false }
+                })
+                .collect();
+            let relabel: &[Chain] = if all { &chains } else { &[] };
+            let rows = learner.update(&items, relabel)?.rows;
+            let rate = timed(args.seconds, || {
+                learner.update(&items, relabel)?;
+                Ok(())
+            })?;
+            report.crafting_sos_updates_per_s.entry(mode.to_string()).or_default().insert(batch.to_string(), rate);
+            report.crafting_sos_rows.entry(mode.to_string()).or_default().insert(batch.to_string(), rows);
+        }
+    }
+    Ok(())
 }
 
 /// Crafting's SOS arm chooses among 11 chains and the 6 skills.
@@ -100,6 +171,9 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         replay_create_s: 0.0,
         replay_sample_256_us: 0.0,
         network: format!("{} cells × embed {} + {} dense inputs = {} → {} → {} → dueling {}", spec.cells, spec.embed, spec.extra(), spec.input_width(), spec.hidden, spec.hidden, sim::NUM_ACTIONS),
+        crafting_sos_updates_per_s: Default::default(),
+        crafting_sos_rows: Default::default(),
+        crafting_network: String::new(),
     };
     for batch in [32usize, 128] {
         let mut learner = Learner::new(spec, LearnerConfig::default(), 1)?;
@@ -130,6 +204,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         })?;
         report.high_updates_per_s.insert(batch.to_string(), rate);
     }
+    crafting_sos(args, &mut report)?;
     if args.torch {
         let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_learner.py");
         let out = std::process::Command::new("python3")
@@ -193,6 +268,18 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     for b in ["32", "128"] {
         let (h, c) = (report.high_updates_per_s[b], report.candle_updates_per_s[b]);
         println!("  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)", h / c);
+    }
+    println!("{}", report.crafting_network);
+    for (mode, by_batch) in &report.crafting_sos_updates_per_s {
+        let line: Vec<String> = by_batch
+            .iter()
+            .map(|(b, u)| {
+                let rows = report.crafting_sos_rows[mode][b];
+                let base = report.crafting_sos_updates_per_s["collected"][b];
+                format!("batch {b}: {u:.0} updates/s ({rows} rows, {:.0} rows/s, {:.2}× collected's updates/s)", u * rows as f64, u / base)
+            })
+            .collect();
+        println!("  {mode:<10} {}", line.join("; "));
     }
     println!(
         "replay (table of {n}, created with its memory committed in {:.2} s): {:.2} M inserts/s on the first fill, {:.2} M/s when full; prioritized batch of 256 in {:.1} µs",

@@ -75,8 +75,17 @@ pub struct EvalReport {
     pub first_order: Option<ArmReport>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sos: Option<ArmReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub third_order: Option<ArmReport>,
     /// Env steps of all arms together.
     pub env_steps: u64,
+}
+
+impl EvalReport {
+    /// The arms trained, in table order.
+    fn arms(&self) -> Vec<(&'static str, &Option<ArmReport>)> {
+        [("first_order", &self.first_order), ("sos", &self.sos), ("third_order", &self.third_order)].into_iter().filter(|(_, a)| a.is_some()).collect()
+    }
 }
 
 pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
@@ -93,7 +102,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
     let tasks = crate::train::eval_tasks(&config)?;
     let envs = crate::train::composite_envs(&config)?;
     let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
-    let mut report = EvalReport { run: run.into(), task: names.join(","), episodes, first_order: None, sos: None, env_steps: 0 };
+    let mut report = EvalReport { run: run.into(), task: names.join(","), episodes, first_order: None, sos: None, third_order: None, env_steps: 0 };
     let oracle_skills = config.train.skills == "oracle";
     let seed = config.run.seed ^ 0xE7A1;
     for arm in &config.train.arms {
@@ -186,6 +195,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         report.env_steps += env_steps + high_env_steps;
         match arm.as_str() {
             "first_order" => report.first_order = Some(arm_report),
+            "third_order" => report.third_order = Some(arm_report),
             _ => report.sos = Some(arm_report),
         }
     }
@@ -198,7 +208,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
     let over = if names.len() > 1 { format!("the mean over {} tasks", names.len()) } else { format!("'{}'", report.task) };
     println!("run {run}: the high-level DQN over the {} skills on {over} (Table 1), {episodes} episodes per task", config.train.skills);
     println!("{:<12} {:>9} {:>16} {:>12} {:>8}", "skills", "success", "return", "env steps", "updates");
-    for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {
+    for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         match (a.hl_success, a.hl_return_mean, a.hl_return_se) {
             (Some(s), Some(r), Some(se)) => println!("{:<12} {:>9.3} {:>9.3} ± {:.3} {:>12} {:>8}", name, s, r, se, a.high_env_steps, a.high_updates),
@@ -216,10 +226,11 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
                 };
                 format!("{hl:>20} | {:.3} | {:.3}", t.sketch_return_mean, t.oracle_sketch_return_mean)
             };
-            println!("  {name:<9} first_order {}   sos {}", cell(&report.first_order), cell(&report.sos));
+            let cells: Vec<String> = report.arms().into_iter().map(|(arm, a)| format!("{arm} {}", cell(a))).collect();
+            println!("  {name:<9} {}", cells.join("   "));
         }
     }
-    for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {
+    for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         if a.high_checks.is_empty() {
             continue;
@@ -229,14 +240,14 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
     }
     println!("the {} skills composed by the sketch follower:", config.train.skills);
     println!("{:<12} {:>6} {:>9} {:>16} {:>10} {:>8}", "skills", "order", "success", "return", "env steps", "updates");
-    for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {
+    for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         for (order, r) in &a.by_order {
             let mark = if *order == a.order.to_string() { "*" } else { " " };
             println!("{:<12} {:>5}{mark} {:>9.3} {:>9.3} ± {:.3} {:>10} {:>8}", name, order, r.success, r.return_mean, r.return_se, a.env_steps, a.updates);
         }
     }
-    for (name, arm) in [("first_order", &report.first_order), ("sos", &report.sos)] {
+    for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         if a.checks.is_empty() {
             continue;

@@ -14,31 +14,39 @@ use sim::{EnvConfig, Task};
 pub fn arm_chains(config: &RunConfig, arm: &str) -> Result<Vec<String>> {
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     let names = domain.skill_names();
-    let (given, pairs) = match arm {
-        "first_order" => (&config.train.first_order_chains, false),
-        "sos" => (&config.train.sos_chains, true),
-        a => bail!("train.arms: unknown arm '{a}' (first_order, sos)"),
+    let (given, pairs, triples) = match arm {
+        "first_order" => (&config.train.first_order_chains, false, false),
+        "sos" => (&config.train.sos_chains, true, false),
+        "third_order" => (&config.train.third_order_chains, true, true),
+        a => bail!("train.arms: unknown arm '{a}' (first_order, sos, third_order)"),
     };
     if !given.is_empty() {
         return Ok(given.clone());
     }
     let mut chains: Vec<String> = names.iter().map(|n| n.to_string()).collect();
-    let mut add = |a: usize, b: usize| {
-        let c = format!("{}>{}", names[a], names[b]);
-        if a != b && !chains.contains(&c) {
+    let mut add = |skills: &[usize]| {
+        let c = skills.iter().map(|&g| names[g]).collect::<Vec<_>>().join(">");
+        if skills.windows(2).all(|w| w[0] != w[1]) && !chains.contains(&c) {
             chains.push(c);
         }
     };
     if pairs && config.train.sos_pairs == "all" {
         for a in 0..names.len() {
             for b in 0..names.len() {
-                add(a, b);
+                add(&[a, b]);
             }
         }
     } else if pairs {
         for task in eval_tasks(config)? {
             for w in task.sketch().windows(2) {
-                add(w[0].index(), w[1].index());
+                add(&[w[0].index(), w[1].index()]);
+            }
+        }
+    }
+    if triples {
+        for task in eval_tasks(config)? {
+            for w in task.sketch().windows(3) {
+                add(&[w[0].index(), w[1].index(), w[2].index()]);
             }
         }
     }
@@ -63,6 +71,9 @@ pub fn arm_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunCo
     c.env.task = "skills".into();
     c.planner.kind = "sampler".into();
     c.planner.chains = arm_chains(config, arm)?;
+    if arm == "third_order" {
+        c.learner.max_order = c.learner.max_order.max(3);
+    }
     c.executor.backend = "learned".into();
     c.executor.checkpoint.clear();
     c.learner.enabled = true;
@@ -126,7 +137,7 @@ pub fn high_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunC
     let skills = arm_config(config, arm, run_dir)?;
     let mut c = skills.clone();
     c.env.task = eval_tasks(config)?.iter().map(|t| t.name()).collect::<Vec<_>>().join(",");
-    (c.env.curriculum, c.env.dist_bonus) = (false, false);
+    (c.env.curriculum, c.env.dist_bonus, c.env.random_inventory) = (false, false, false);
     c.planner.kind = "dqn".into();
     c.planner.checkpoint.clear();
     let e = &mut c.executor;
@@ -148,7 +159,7 @@ pub fn composite_envs(config: &RunConfig) -> Result<Vec<EnvConfig>> {
     let mut env = config.env.env_config().map_err(anyhow::Error::msg)?;
     match &mut env {
         EnvConfig::Placement(c) => c.curriculum = false,
-        EnvConfig::Crafting(c) => c.dist_bonus = false,
+        EnvConfig::Crafting(c) => (c.dist_bonus, c.random_inventory) = (false, false),
     }
     eval_tasks(config)?
         .into_iter()
@@ -173,4 +184,31 @@ pub fn high_spec(config: &RunConfig) -> Result<agent::Spec> {
 /// The network of a node set's learner.
 pub fn node_spec(config: &RunConfig) -> Result<agent::Spec> {
     config.skills_spec().map_err(anyhow::Error::msg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crafting_arms_default_to_the_sketches_chains() {
+        let config = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\narms = [\"first_order\", \"sos\", \"third_order\"]\n", "x", &[]).unwrap();
+        assert_eq!(eval_tasks(&config).unwrap().len(), 8, "no eval_task: all 8 composite tasks");
+        let fo = arm_chains(&config, "first_order").unwrap();
+        assert_eq!(fo, ["wood", "grass", "iron", "toolshed", "workbench", "factory"]);
+        let sos = arm_chains(&config, "sos").unwrap();
+        let pairs = ["wood>toolshed", "wood>workbench", "grass>factory", "grass>toolshed", "iron>wood", "wood>factory", "toolshed>grass", "grass>workbench", "workbench>iron", "iron>toolshed", "iron>workbench"];
+        assert_eq!(sos.len(), 17);
+        assert!(pairs.iter().all(|p| sos.contains(&p.to_string())), "{sos:?}");
+        let third = arm_chains(&config, "third_order").unwrap();
+        assert_eq!(third.len(), 23, "{third:?}");
+        assert!(third.contains(&"workbench>iron>workbench".to_string()) && third.contains(&"iron>wood>factory".to_string()));
+        let dir = std::env::temp_dir().join(format!("sos-train-{}", std::process::id()));
+        assert_eq!(arm_config(&config, "third_order", &dir).unwrap().learner.max_order, 3);
+        let all = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\nsos_pairs = \"all\"\n", "x", &[]).unwrap();
+        assert_eq!(arm_chains(&all, "sos").unwrap().len(), 36, "6 skills and the 30 ordered pairs");
+        let high = high_config(&config, "sos", &dir).unwrap();
+        assert_eq!(high.env.tasks().unwrap().len(), 8);
+        assert!(!high.env.dist_bonus);
+    }
 }

@@ -7,7 +7,9 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 //   cargo run --release -p sos-agent --example crafting -- grid|egocentric STEPS [fo|sos]
 // (env: SEED, TASKS (comma list of skill tasks, default all six), BATCH, FREQ, LR, HIDDEN,
 // CHECK (env steps between checks), COMPOSITE (default plank), RELABEL_ALL (1: every chain, 0:
-// the collected one), SAMPLE (chains per transition, own included; 0: all)).
+// the collected one), SAMPLE (chains per transition, own included; 0: all), TASK_INPUTS (1: the
+// network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
+// holding random items)).
 
 use agent::local::{train, LocalConfig};
 use agent::{Chain, View};
@@ -42,12 +44,19 @@ fn main() {
     c.check_every = env("CHECK", 50_000);
     c.relabel_sample = env("SAMPLE", 0);
     c.relabel_all = env("RELABEL_ALL", 1) == 1;
+    c.task_inputs = env("TASK_INPUTS", 1) == 1;
+    if let EnvConfig::Crafting(e) = &mut c.env {
+        e.random_inventory = env("RANDOM_INV", 0) == 1;
+    }
+    let composites: Vec<EnvConfig> = Task::composite_tasks(Domain::Crafting).into_iter().map(EnvConfig::new).collect();
     c.check_order = if sos { 2 } else { 1 };
     let t0 = std::time::Instant::now();
     let alone: Vec<(String, EnvConfig)> = names.iter().map(|n| (n.clone(), EnvConfig::new(Task::parse(Domain::Crafting, n).unwrap()))).collect();
     train(&c, |check, p| {
         let line: Vec<String> = alone.iter().map(|(n, e)| format!("{n} {:.2}", agent::eval::compose(p, e, Order::N(1), 100, 16, 7).unwrap().success)).collect();
-        println!("{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2}", check.env_steps, t0.elapsed().as_secs_f64(), check.updates, line.join(" "), check.composed.success);
+        let mean8 = |n: u8| composites.iter().map(|e| agent::eval::compose(p, e, Order::N(n), 50, 16, 8).unwrap().return_mean).sum::<f64>() / 8.0;
+        let orders = if sos { format!("order 1 {:.3} order 2 {:.3}", mean8(1), mean8(2)) } else { format!("order 1 {:.3}", mean8(1)) };
+        println!("{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2} | 8 tasks, sketch follower return: {orders}", check.env_steps, t0.elapsed().as_secs_f64(), check.updates, line.join(" "), check.composed.success);
     })
     .unwrap();
 }

@@ -234,17 +234,24 @@ impl Learner {
             } else {
                 chains
             };
-            for chain in row_chains {
+            // Each observation is encoded once: its cells into the item's gather indices, its
+            // dense inputs into the first row; the item's other rows copy them under their chain.
+            let (first_s, first_n) = (self.rows_s.n, self.rows_n.n);
+            spec.encode(it.s, &row_chains[0], &mut idx_s, &mut self.rows_s.extra);
+            spec.encode(it.s_next, &row_chains[0], &mut idx_n, &mut self.rows_n.extra);
+            self.rows_s.n += 1;
+            self.rows_n.n += 1;
+            for (r, chain) in row_chains.iter().enumerate() {
+                if r > 0 {
+                    self.rows_s.push_like(&spec, first_s, chain);
+                    self.rows_n.push_like(&spec, first_n, chain);
+                }
                 let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho) };
-                self.rows_s.push(&spec, it.s, chain);
-                self.rows_n.push(&spec, it.s_next, chain);
                 if let Base::Handover { rest } = b {
-                    handovers.push((i, rest));
+                    handovers.push((i, rest, first_s, first_n));
                 }
                 rows.push(Row { item: i, base: b });
             }
-            idx_s.extend_from_slice(&self.rows_s.cells[self.rows_s.cells.len() - c..]);
-            idx_n.extend_from_slice(&self.rows_n.cells[self.rows_n.cells.len() - c..]);
         }
         if rows.is_empty() {
             return Err(AgentError::Invalid("an update needs at least one item".into()));
@@ -256,9 +263,12 @@ impl Learner {
         self.rows_t.n = self.rows_n.n;
         let (mut idx_t, mut group_t) = (idx_n.clone(), group.clone());
         let mut s_group: Vec<Option<usize>> = vec![None; items.len()];
-        for &(i, rest) in &handovers {
-            let it = &items[i];
-            self.rows_t.push(&spec, if form == RewardForm::Paper { it.s } else { it.s_next }, &rest);
+        for &(i, rest, row_s, row_n) in &handovers {
+            if form == RewardForm::Paper {
+                self.rows_t.push_from(&spec, &self.rows_s, row_s, &rest);
+            } else {
+                self.rows_t.push_from(&spec, &self.rows_n, row_n, &rest);
+            }
             group_t.push(if form == RewardForm::Paper {
                 *s_group[i].get_or_insert_with(|| {
                     idx_t.extend_from_slice(&idx_s[i * c..(i + 1) * c]);

@@ -33,6 +33,8 @@ pub struct LocalConfig {
     pub hidden: usize,
     /// How the network sees the grid.
     pub view: View,
+    /// Whether the network sees the composite task's sketch and id (see `Spec::task_inputs`).
+    pub task_inputs: bool,
     pub max_order: usize,
     pub batch: usize,
     pub lr: f64,
@@ -79,6 +81,7 @@ impl LocalConfig {
             budget_env_steps,
             hidden: 256,
             view: View::Grid,
+            task_inputs: true,
             max_order: 2,
             batch: 32,
             lr: 1e-4,
@@ -138,7 +141,7 @@ struct Stored {
 /// Trains to the budget; `on_check` sees every composed check and the weights it checked.
 /// Returns the learner.
 pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
-    let spec = Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view);
+    let spec = Spec { task_inputs: c.task_inputs, ..Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view) };
     let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, rho: c.rho, relabel_sample: c.relabel_sample, ..Default::default() };
     lc.adam.lr = c.lr;
     let mut learner = Learner::new(spec, lc, c.seed)?;

@@ -270,6 +270,26 @@ impl Rows {
         self.n += 1;
     }
 
+    /// Appends a row of the same observation as `row`'s (one of these rows) under `chain`: its
+    /// dense inputs with the chain slots rewritten, and no cells (the learner gathers the
+    /// cells once per observation).
+    pub fn push_like(&mut self, spec: &Spec, row: usize, chain: &crate::Chain) {
+        let e = spec.extra();
+        self.extra.extend_from_within(row * e..(row + 1) * e);
+        let at = self.extra.len() - e;
+        spec.set_chain(&mut self.extra[at..], chain);
+        self.n += 1;
+    }
+
+    /// Appends the dense inputs of another set's row `row` under `chain` (no cells).
+    pub fn push_from(&mut self, spec: &Spec, other: &Rows, row: usize, chain: &crate::Chain) {
+        let e = spec.extra();
+        self.extra.extend_from_slice(&other.extra[row * e..(row + 1) * e]);
+        let at = self.extra.len() - e;
+        spec.set_chain(&mut self.extra[at..], chain);
+        self.n += 1;
+    }
+
     pub fn tensors(&self, spec: &Spec) -> Result<(Tensor, Tensor)> {
         let cells = Tensor::from_slice(&self.cells, self.cells.len(), &Device::Cpu)?;
         let extra = Tensor::from_slice(&self.extra, (self.n, spec.extra()), &Device::Cpu)?;

@@ -153,6 +153,12 @@ pub struct Spec {
     pub height: usize,
     #[serde(default)]
     pub view: View,
+    /// Whether the network sees the composite task (Crafting's sketch slots and task id; the
+    /// paper's A.5 concatenates the sketch). Skills pre-trained on skill tasks only ever see an
+    /// empty sketch, so inside a composite task these inputs are new to them: a skill network
+    /// may leave them out (their inputs stay, always 0). The high level needs them.
+    #[serde(default = "yes")]
+    pub task_inputs: bool,
     pub num_skills: usize,
     /// Chain slots of the input (0 for the high-level network, which sees no chain).
     pub max_order: usize,
@@ -161,6 +167,10 @@ pub struct Spec {
     /// Outputs: one Q per low-level action (7) for skills, one per chain for the high level.
     #[serde(default = "low_level_actions")]
     pub actions: usize,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn low_level_actions() -> usize {
@@ -179,7 +189,7 @@ impl Spec {
             EnvConfig::Placement(c) => (false, c.width, sim::placement::HEIGHT),
             EnvConfig::Crafting(c) => (true, c.width, c.height),
         };
-        Ok(Spec { domain_crafting: crafting, cells: width * height, width, height, view: View::Grid, num_skills: config.domain().num_skills(), max_order, embed, hidden, actions: NUM_ACTIONS })
+        Ok(Spec { domain_crafting: crafting, cells: width * height, width, height, view: View::Grid, task_inputs: true, num_skills: config.domain().num_skills(), max_order, embed, hidden, actions: NUM_ACTIONS })
     }
 
     /// This network seeing the grid through `view`.
@@ -278,19 +288,31 @@ impl Spec {
                 x[at + f] = (byte(n + 1 + f) != 0) as u8 as f32;
             }
             at += sim::crafting::NUM_FLAGS;
-            for slot in 0..4 {
-                x[at + slot * (sim::MAX_SKILLS + 1) + byte(n + 1 + sim::crafting::NUM_FLAGS + slot).min(sim::MAX_SKILLS)] = 1.0;
+            if self.task_inputs {
+                for slot in 0..4 {
+                    x[at + slot * (sim::MAX_SKILLS + 1) + byte(n + 1 + sim::crafting::NUM_FLAGS + slot).min(sim::MAX_SKILLS)] = 1.0;
+                }
+                x[at + 4 * (sim::MAX_SKILLS + 1) + byte(n + 5 + sim::crafting::NUM_FLAGS).min(15)] = 1.0;
             }
-            at += 4 * (sim::MAX_SKILLS + 1);
-            x[at + byte(n + 5 + sim::crafting::NUM_FLAGS).min(15)] = 1.0;
-            at += 16;
+            at += 4 * (sim::MAX_SKILLS + 1) + 16;
         } else {
             x[at + byte(n + 1).min(2)] = 1.0;
             at += 3;
         }
+        self.set_chain(&mut x[at..], chain);
+    }
+
+    /// Writes `chain` into the chain slots, the last `max_order × num_skills` dense inputs of a
+    /// row (`slots`: that part of it, or the whole row's tail), clearing what was there: a row
+    /// of one observation serves every chain it is relabelled for.
+    pub fn set_chain(&self, slots: &mut [f32], chain: &Chain) {
+        let n = self.max_order * self.num_skills;
+        let len = slots.len();
+        let slots = &mut slots[len - n..];
+        slots.fill(0.0);
         for slot in 0..self.max_order {
             let g = (chain.slot(slot) as usize).min(self.num_skills - 1);
-            x[at + slot * self.num_skills + g] = 1.0;
+            slots[slot * self.num_skills + g] = 1.0;
         }
     }
 }

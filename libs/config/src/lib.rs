@@ -92,6 +92,9 @@ pub struct EnvSection {
     pub ring: bool,
     /// Crafting: the distance bonus on skill rewards.
     pub dist_bonus: bool,
+    /// Crafting skill tasks: episodes start holding random items (other resources with
+    /// probability 1/2, products with 1/4), as skills find themselves inside composite tasks.
+    pub random_inventory: bool,
     pub restart: RestartPolicy,
 }
 
@@ -107,6 +110,7 @@ impl Default for EnvSection {
             curriculum: false,
             ring: true,
             dist_bonus: false,
+            random_inventory: false,
             restart: RestartPolicy::Always,
         }
     }
@@ -151,7 +155,7 @@ impl EnvSection {
             }),
             Task::Crafting(t) => {
                 let size = if self.size == 0 { 8 } else { self.size };
-                EnvConfig::Crafting(CraftingConfig { width: size, height: size, max_steps: self.max_steps, ring: self.ring, dist_bonus: self.dist_bonus, task: t })
+                EnvConfig::Crafting(CraftingConfig { width: size, height: size, max_steps: self.max_steps, ring: self.ring, dist_bonus: self.dist_bonus, random_inventory: self.random_inventory, task: t })
             }
         };
         config.validate().map_err(|e| format!("env: {e}"))?;
@@ -300,6 +304,10 @@ pub struct LearnerSection {
     /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
     /// (the same encodings over the grid seen from the agent; see `agent::View`).
     pub view: agent::View,
+    /// Whether the skills' network sees the composite task (Crafting's sketch slots and task
+    /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
+    /// skills meet these inputs first inside a composite task; false leaves them at 0.
+    pub task_inputs: bool,
     /// Publish weights to the executor every this many updates.
     pub publish_every: u64,
     /// Checkpoint every this many updates.
@@ -329,6 +337,7 @@ impl Default for LearnerSection {
             embed: 8,
             hidden: 256,
             view: agent::View::Grid,
+            task_inputs: true,
             publish_every: 100,
             checkpoint_every: 5000,
             budget_env_steps: 0,
@@ -445,6 +454,10 @@ pub struct TrainSection {
     pub first_order_chains: Vec<String>,
     /// Chains of the SOS arm (empty: every single skill and the pairs `sos_pairs` names).
     pub sos_chains: Vec<String>,
+    /// Chains of the third-order arm (empty: every single skill, and every run of two and of
+    /// three consecutive entries of the eval tasks' sketches). Its network takes chains of
+    /// three whatever `learner.max_order` says.
+    pub third_order_chains: Vec<String>,
     /// The SOS arm's default pairs: "sketch" (every consecutive pair of the eval tasks'
     /// sketches: Crafting's 11) or "all" (every ordered pair of distinct skills: 30).
     pub sos_pairs: String,
@@ -462,7 +475,7 @@ pub struct TrainSection {
 
 impl Default for TrainSection {
     fn default() -> Self {
-        TrainSection { arms: Vec::new(), skills: "learned".into(), first_order_chains: Vec::new(), sos_chains: Vec::new(), sos_pairs: "sketch".into(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
+        TrainSection { arms: Vec::new(), skills: "learned".into(), first_order_chains: Vec::new(), sos_chains: Vec::new(), third_order_chains: Vec::new(), sos_pairs: "sketch".into(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
     }
 }
 
@@ -571,12 +584,15 @@ impl RunConfig {
         }
         self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?;
         for arm in &self.train.arms {
-            let chains = match arm.as_str() {
-                "first_order" => &self.train.first_order_chains,
-                "sos" => &self.train.sos_chains,
-                a => return Err(format!("train.arms: unknown arm '{a}' (first_order, sos)")),
+            let (chains, order) = match arm.as_str() {
+                "first_order" => (&self.train.first_order_chains, 0),
+                "sos" => (&self.train.sos_chains, 0),
+                "third_order" => (&self.train.third_order_chains, 3),
+                a => return Err(format!("train.arms: unknown arm '{a}' (first_order, sos, third_order)")),
             };
-            self.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
+            let mut c = self.clone();
+            c.learner.max_order = c.learner.max_order.max(order);
+            c.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
         }
         let l = &self.learner;
         if !(1..=32).contains(&l.n_step) {
@@ -660,7 +676,8 @@ impl RunConfig {
     pub fn skills_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
         let l = &self.learner;
-        Ok(agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view))
+        let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view);
+        Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
     }
 
     /// The high-level network (`[high]`) over the planner's chains.

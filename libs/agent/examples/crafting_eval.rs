@@ -1,0 +1,28 @@
+// Evaluates a Crafting skills checkpoint (its network read from the checkpoint's metadata):
+// each skill greedy alone on its skill task, and the sketch follower over the 8 composite
+// tasks at every order the network takes.
+//   cargo run --release -p sos-agent --example crafting_eval -- CHECKPOINT_DIR [EPISODES]
+use sim::oracle::Order;
+use sim::{Domain, EnvConfig, Task};
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let dir = std::path::Path::new(&a[1]);
+    let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(100);
+    let newest = agent::learner::list_checkpoints(dir).into_iter().next().expect("a checkpoint");
+    let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
+    let (p, meta) = agent::learner::load_policy_with_meta(&newest, &meta.spec).unwrap();
+    println!("{} (update {}, {} env steps), view {}", newest.display(), meta.updates, meta.extra["env_steps"], p.spec.view.name());
+    let alone: Vec<String> = Domain::Crafting
+        .skill_names()
+        .iter()
+        .map(|n| format!("{n} {:.2}", agent::eval::compose(&p, &EnvConfig::new(Task::parse(Domain::Crafting, n).unwrap()), Order::N(1), episodes, 16, 7).unwrap().success))
+        .collect();
+    println!("alone: {}", alone.join(" "));
+    for n in 1..=p.spec.max_order as u8 {
+        let per: Vec<(String, agent::eval::Composed)> = Task::composite_tasks(Domain::Crafting).into_iter().map(|t| (t.name().to_string(), agent::eval::compose(&p, &EnvConfig::new(t), Order::N(n), episodes, 16, 8).unwrap())).collect();
+        let mean = agent::eval::Composed::mean_over(&per.iter().map(|(_, c)| *c).collect::<Vec<_>>());
+        let line: Vec<String> = per.iter().map(|(t, c)| format!("{t} {:.2}", c.return_mean)).collect();
+        println!("order {n}: mean return {:.3} success {:.2} | {}", mean.return_mean, mean.success, line.join(" "));
+    }
+}

@@ -1,6 +1,3 @@
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 // In-process training (no bus; `agent::local`, the quick config's settings): trains skills on
 // Placement and composes them every 25 000 env steps, to measure the sample efficiency of the
 // learning settings quickly and repeatably.
@@ -14,9 +11,8 @@ use agent::{relabel::RewardForm, Chain};
 use sim::oracle::Order;
 use sim::{Domain, EnvConfig, Task};
 
-fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
-    std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
-}
+mod common;
+use common::env;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

@@ -1,6 +1,3 @@
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 // In-process training of Crafting skills (no bus; `agent::local` with the crafting skill stage's
 // settings): every check prints each skill's greedy success alone on its skill task, and the
 // composed success on a composite task, to measure what learns across random layouts.
@@ -16,9 +13,8 @@ use agent::{Chain, View};
 use sim::oracle::Order;
 use sim::{Domain, EnvConfig, Task};
 
-fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
-    std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
-}
+mod common;
+use common::env;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

@@ -540,3 +540,34 @@ fn sample_chains(own: Chain, chains: &[Chain], m: usize, update: u64, item: usiz
 fn deep_copy(p: &Params) -> Result<Params> {
     Ok(Params { spec: p.spec, tensors: p.tensors.iter().map(|t| t.copy()).collect::<candle_core::Result<_>>()? })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sampled_relabelling_takes_the_own_chain_and_distinct_others_repeatably() {
+        let chains: Vec<Chain> = (0..6).map(Chain::single).chain([Chain::new(&[0, 3]).unwrap(), Chain::new(&[1, 4]).unwrap()]).collect();
+        let own = Chain::new(&[0, 3]).unwrap();
+        let picked = sample_chains(own, &chains, 4, 17, 2);
+        assert_eq!(picked.len(), 4);
+        assert_eq!(picked[0], own);
+        let mut distinct = picked.clone();
+        distinct.sort();
+        distinct.dedup();
+        assert_eq!(distinct.len(), 4, "{picked:?}");
+        assert!(picked.iter().all(|c| chains.contains(c)));
+        assert_eq!(picked, sample_chains(own, &chains, 4, 17, 2), "fixed by (update, item)");
+        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50).map(|u| sample_chains(own, &chains, 4, u, 2)).collect();
+        assert!(draws.len() > 10, "drawn afresh every update");
+        // An update over these items trains 4 rows per item, not 8.
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let spec = Spec::new(&config, 2, 2, 8).unwrap();
+        let mut learner = Learner::new(spec, LearnerConfig { relabel_sample: 4, ..Default::default() }, 1).unwrap();
+        let obs = vec![1u8; spec.obs_len()];
+        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: own, weight: 1.0, steps: 1 };
+        assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 12);
+        learner.config.relabel_sample = 0;
+        assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 24);
+    }
+}

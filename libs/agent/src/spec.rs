@@ -111,7 +111,7 @@ pub enum View {
     EgocentricSectors,
 }
 
-/// Object ids the sector summary counts (Crafting's six kinds; Placement's balls and zone).
+/// Object ids the sector summary counts: 4–9, Crafting's six kinds.
 const SECTOR_IDS: std::ops::Range<usize> = 4..NUM_OBJECTS;
 /// Dense inputs of the sector summary: per id and quarter, one-hot "1" or "2 or more".
 const SECTOR_INPUTS: usize = (NUM_OBJECTS - 4) * 4 * 2;
@@ -132,10 +132,6 @@ impl View {
             View::Egocentric => "egocentric",
             View::EgocentricSectors => "egocentric_sectors",
         }
-    }
-
-    pub fn egocentric(self) -> bool {
-        self != View::Grid
     }
 }
 

@@ -6,7 +6,7 @@
 // CHECK (env steps between checks), COMPOSITE (default plank), RELABEL_ALL (1: every chain, 0:
 // the collected one), SAMPLE (chains per transition, own included; 0: all), TASK_INPUTS (1: the
 // network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
-// holding random items)).
+// holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus)).
 
 use agent::local::{train, LocalConfig};
 use agent::{Chain, View};
@@ -41,6 +41,7 @@ fn main() {
     c.relabel_sample = env("SAMPLE", 0);
     c.relabel_all = env("RELABEL_ALL", 1) == 1;
     c.task_inputs = env("TASK_INPUTS", 1) == 1;
+    c.priority_lag = env("PRIORITY_LAG", 0) == 1;
     if let EnvConfig::Crafting(e) = &mut c.env {
         e.random_inventory = env("RANDOM_INV", 0) == 1;
     }

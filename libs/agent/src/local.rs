@@ -51,6 +51,9 @@ pub struct LocalConfig {
     pub epsilon: f64,
     pub epsilon_start: f64,
     pub epsilon_decay_steps: u64,
+    /// Apply a batch's new priorities only after the next batch is sampled, as the bus does
+    /// (the learner asks for its next batch before training on this one).
+    pub priority_lag: bool,
     /// Publish the weights to the acting policy every this many updates.
     pub publish_every: u64,
     /// Compose the network on `composite` at `check_order` every this many env steps.
@@ -93,6 +96,7 @@ impl LocalConfig {
             epsilon: 0.1,
             epsilon_start: 1.0,
             epsilon_decay_steps: 100_000,
+            priority_lag: false,
             publish_every: 100,
             check_every: 25_000,
             composite: EnvConfig::new(task("both")?),
@@ -166,6 +170,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
     let obs_len = c.env.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; c.envs];
     let (mut actions, mut sampled) = (Vec::new(), Vec::new());
+    let mut lagged: Vec<(usize, u64, f64)> = Vec::new();
     let (mut steps, mut next_check) = (0u64, c.check_every);
     while steps < c.budget_env_steps {
         for (env, o) in envs.iter().zip(obs.iter_mut()) {
@@ -191,6 +196,9 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
             steps += 1;
             if steps >= c.learn_start && steps % c.replay_frequency == 0 {
                 table.sample(c.batch, 0.4, &mut rng, &mut sampled);
+                for (slot, key, td) in lagged.drain(..) {
+                    table.update(slot, key, td);
+                }
                 let items: Vec<Item> = sampled
                     .iter()
                     .map(|s| {
@@ -200,7 +208,11 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
                     .collect();
                 let stats = learner.update(&items, relabel)?;
                 for (s, &td) in sampled.iter().zip(&stats.td_abs) {
-                    table.update(s.slot, s.key, td as f64);
+                    if c.priority_lag {
+                        lagged.push((s.slot, s.key, td as f64));
+                    } else {
+                        table.update(s.slot, s.key, td as f64);
+                    }
                 }
                 if learner.updates % c.publish_every == 0 {
                     policy = Policy::new(learner.online_copy()?, learner.updates);

@@ -95,10 +95,7 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
                 .collect();
             let relabel: &[Chain] = if all { &chains } else { &[] };
             let rows = learner.update(&items, relabel)?.rows;
-            let rate = timed(args.seconds, || {
-                learner.update(&items, relabel)?;
-                Ok(())
-            })?;
+            let rate = updates_per_s(args.seconds, &mut learner, &items, relabel)?;
             report.crafting_sos_updates_per_s.entry(mode.to_string()).or_default().insert(batch.to_string(), rate);
             report.crafting_sos_rows.entry(mode.to_string()).or_default().insert(batch.to_string(), rows);
         }
@@ -132,6 +129,14 @@ fn timed(seconds: f64, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
         n += 1;
     }
     Ok(n as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Updates per second of `learner` on one batch, relabelled for `chains`.
+fn updates_per_s(seconds: f64, learner: &mut Learner, items: &[Item], chains: &[Chain]) -> Result<f64> {
+    timed(seconds, || {
+        learner.update(items, chains)?;
+        Ok(())
+    })
 }
 
 /// Single-core f32 matrix-multiply speed on the first layer's shape (batch × input × hidden).
@@ -184,10 +189,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
                 Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0, steps: 1, reward: 0.0, terminated: false }
             })
             .collect();
-        let rate = timed(args.seconds, || {
-            learner.update(&items, &[])?;
-            Ok(())
-        })?;
+        let rate = updates_per_s(args.seconds, &mut learner, &items, &[])?;
         report.candle_updates_per_s.insert(batch.to_string(), rate);
         report.bound_updates_per_s.insert(batch.to_string(), report.matmul_gflops * 1e9 / dense_update_flops(&spec, batch));
         let config = LearnerConfig { smdp: true, ..Default::default() };
@@ -198,10 +200,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
                 Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % HIGH_CHAINS) as u8, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps, reward, terminated: i % 7 == 0 }
             })
             .collect();
-        let rate = timed(args.seconds, || {
-            high.update(&items, &[])?;
-            Ok(())
-        })?;
+        let rate = updates_per_s(args.seconds, &mut high, &items, &[])?;
         report.high_updates_per_s.insert(batch.to_string(), rate);
     }
     crafting_sos(args, &mut report)?;

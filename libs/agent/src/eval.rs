@@ -48,20 +48,17 @@ pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usiz
     let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
     let mut envs: Vec<Env> = rngs.iter_mut().map(|r| Env::new(config, r)).collect();
     let mut followers: Vec<SketchFollower> = (0..k).map(|_| SketchFollower::new(task.sketch(), order)).collect();
-    let mut rets = vec![0.0f64; k];
-    let mut started = k.min(episodes);
-    let mut active: Vec<bool> = (0..k).map(|i| i < started).collect();
-    let (mut returns, mut successes, mut steps) = (Vec::with_capacity(episodes), 0usize, 0u64);
+    let mut tally = Tally::new(episodes, k);
     let obs_len = config.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; k];
     let mut chain = Vec::<Skill>::new();
     let mut batch_chains = Vec::with_capacity(k);
     let mut actions = Vec::with_capacity(k);
     let mut act_rng = Rng::derived(seed, 0xAC7);
-    while returns.len() < episodes {
+    while tally.running() {
         batch_chains.clear();
         for i in 0..k {
-            if !active[i] {
+            if !tally.active[i] {
                 continue;
             }
             envs[i].write_obs(&mut obs[i]);
@@ -77,23 +74,13 @@ pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usiz
         for (&(i, _), &a) in batch_chains.iter().zip(&actions) {
             let r = envs[i].step(a);
             followers[i].observe(&r);
-            rets[i] += r.reward;
-            steps += 1;
-            if r.done() {
-                returns.push(rets[i]);
-                successes += r.terminated as usize;
-                rets[i] = 0.0;
-                if started < episodes {
-                    started += 1;
-                    envs[i].reset(&mut rngs[i]);
-                    followers[i].restart(task.sketch());
-                } else {
-                    active[i] = false;
-                }
+            if tally.count(i, &r) {
+                envs[i].reset(&mut rngs[i]);
+                followers[i].restart(task.sketch());
             }
         }
     }
-    Ok(summary(&returns, successes, steps))
+    Ok(tally.summary())
 }
 
 /// The chain-end rule of the high level: a chain ends when its first skill's reward `r1`
@@ -135,22 +122,19 @@ pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &En
     let mut oracles: Vec<SkillOracle> = (0..k).map(|_| SkillOracle::new()).collect();
     let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
     let mut envs: Vec<Env> = rngs.iter_mut().map(|r| Env::new(config, r)).collect();
-    let mut started = k.min(episodes);
-    let mut active: Vec<bool> = (0..k).map(|i| i < started).collect();
+    let mut tally = Tally::new(episodes, k);
     // Per env: the chain in force (None: choose one now) and its steps.
     let mut current: Vec<Option<(Chain, u32)>> = vec![None; k];
-    let mut rets = vec![0.0f64; k];
-    let (mut returns, mut successes, mut steps) = (Vec::with_capacity(episodes), 0usize, 0u64);
     let obs_len = config.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; k];
     let (mut choose, mut act) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let (mut chosen, mut actions) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let mut act_rng = Rng::derived(seed, 0xAC7);
     let mut skill_chain = Vec::new();
-    while returns.len() < episodes {
+    while tally.running() {
         choose.clear();
         for i in 0..k {
-            if active[i] {
+            if tally.active[i] {
                 envs[i].write_obs(&mut obs[i]);
                 if current[i].is_none() {
                     choose.push(i);
@@ -163,11 +147,7 @@ pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &En
             current[i] = Some((chains[(c as usize).min(chains.len() - 1)], 0));
         }
         act.clear();
-        for i in 0..k {
-            if active[i] {
-                act.push(i);
-            }
-        }
+        act.extend((0..k).filter(|&i| tally.active[i]));
         match low_policy.as_mut() {
             Some(p) => {
                 let batch: Vec<(&[u8], Chain)> = act.iter().map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0)).collect();
@@ -184,32 +164,66 @@ pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &En
         }
         for (&i, &a) in act.iter().zip(&actions) {
             let r = envs[i].step(a);
-            rets[i] += r.reward;
-            steps += 1;
             let (chain, n) = current[i].as_mut().expect("chosen above");
             *n += 1;
             if chain_ends(r.skill_rewards[chain.first() as usize], r.done(), *n, rule.rho, rule.step_limit) {
                 current[i] = None;
             }
-            if r.done() {
-                returns.push(rets[i]);
-                successes += r.terminated as usize;
-                rets[i] = 0.0;
-                if started < episodes {
-                    started += 1;
-                    envs[i].reset(&mut rngs[i]);
-                } else {
-                    active[i] = false;
-                }
+            if tally.count(i, &r) {
+                envs[i].reset(&mut rngs[i]);
             }
         }
     }
-    Ok(summary(&returns, successes, steps))
+    Ok(tally.summary())
 }
 
-fn summary(returns: &[f64], successes: usize, steps: u64) -> Composed {
-    let n = returns.len() as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    Composed { episodes: returns.len(), success: successes as f64 / n, return_mean: mean, return_se: (var / n).sqrt(), steps_mean: steps as f64 / n }
+/// The episode bookkeeping of [`compose`] and [`compose_high`]: `episodes` episodes run on `k`
+/// environments, each env starting a new one when its episode ends until all have started.
+struct Tally {
+    episodes: usize,
+    started: usize,
+    /// Whether env i is still running an episode.
+    active: Vec<bool>,
+    /// The return so far of each env's episode.
+    rets: Vec<f64>,
+    returns: Vec<f64>,
+    successes: usize,
+    steps: u64,
+}
+
+impl Tally {
+    fn new(episodes: usize, k: usize) -> Tally {
+        let started = k.min(episodes);
+        Tally { episodes, started, active: (0..k).map(|i| i < started).collect(), rets: vec![0.0; k], returns: Vec::with_capacity(episodes), successes: 0, steps: 0 }
+    }
+
+    fn running(&self) -> bool {
+        self.returns.len() < self.episodes
+    }
+
+    /// Counts env i's step; true when its episode ended and it starts another (the caller
+    /// resets it), false otherwise (a finished env left over stays inactive).
+    fn count(&mut self, i: usize, r: &sim::StepResult) -> bool {
+        self.rets[i] += r.reward;
+        self.steps += 1;
+        if !r.done() {
+            return false;
+        }
+        self.returns.push(std::mem::take(&mut self.rets[i]));
+        self.successes += r.terminated as usize;
+        if self.started < self.episodes {
+            self.started += 1;
+            true
+        } else {
+            self.active[i] = false;
+            false
+        }
+    }
+
+    fn summary(&self) -> Composed {
+        let n = self.returns.len() as f64;
+        let mean = self.returns.iter().sum::<f64>() / n;
+        let var = self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        Composed { episodes: self.returns.len(), success: self.successes as f64 / n, return_mean: mean, return_se: (var / n).sqrt(), steps_mean: self.steps as f64 / n }
+    }
 }

@@ -264,7 +264,8 @@ impl Spec {
                     cells_out.push((p * NUM_OBJECTS + byte(p).min(NUM_OBJECTS - 1)) as u32);
                 }
             }
-            View::Egocentric | View::EgocentricSectors => self.encode_egocentric(obs, byte(n) & 3, cells_out, &mut counts),
+            View::Egocentric => self.encode_egocentric(obs, byte(n) & 3, cells_out, None),
+            View::EgocentricSectors => self.encode_egocentric(obs, byte(n) & 3, cells_out, Some(&mut counts)),
         }
         let start = extra_out.len();
         extra_out.resize(start + self.extra(), 0.0);
@@ -315,9 +316,9 @@ impl Spec {
 
 impl Spec {
     /// The egocentric view's gather indices: position (f, r), f ahead and r to the right of the
-    /// agent, at index (f + M − 1)·(2M − 1) + (r + M − 1); and into `counts` (per id of
+    /// agent, at index (f + M − 1)·(2M − 1) + (r + M − 1); and, when given, into `counts` (per id of
     /// SECTOR_IDS, then per quarter: ahead, right, behind, left) the objects around the agent.
-    fn encode_egocentric(&self, obs: &[u8], dir: usize, cells_out: &mut Vec<u32>, counts: &mut [u8; SECTOR_INPUTS / 2]) {
+    fn encode_egocentric(&self, obs: &[u8], dir: usize, cells_out: &mut Vec<u32>, mut counts: Option<&mut [u8; SECTOR_INPUTS / 2]>) {
         let (w, h) = (self.width as i64, self.height as i64);
         let grid = &obs[..(self.grid_cells()).min(obs.len())];
         // The agent's cell (drawn over what lies under it); the centre if the bytes have none.
@@ -336,7 +337,7 @@ impl Spec {
                     sim::OBS_WALL as usize
                 };
                 cells_out.push((p * NUM_OBJECTS + o) as u32);
-                if SECTOR_IDS.contains(&o) && (f, r) != (0, 0) {
+                if let Some(counts) = counts.as_deref_mut().filter(|_| SECTOR_IDS.contains(&o) && (f, r) != (0, 0)) {
                     // Quarters by the larger offset; on a diagonal, ahead or behind.
                     let quarter = if f.abs() >= r.abs() { if f > 0 { 0 } else { 2 } } else if r > 0 { 1 } else { 3 };
                     let c = &mut counts[(o - SECTOR_IDS.start) * 4 + quarter];

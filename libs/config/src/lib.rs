@@ -423,7 +423,17 @@ impl Default for HighSection {
     }
 }
 
-/// The DQN settings a learner node runs with, from `[learner]` or `[high]`.
+/// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
+/// steps: `end` throughout).
+pub fn anneal(start: f64, end: f64, over: u64, steps: u64) -> f64 {
+    if over == 0 || steps >= over {
+        return end;
+    }
+    start + (end - start) * (steps as f64 / over as f64)
+}
+
+/// The DQN settings a learner node runs with, from `[learner]` or `[high]` (the network's
+/// shape comes from [`RunConfig::skills_spec`] and [`RunConfig::high_spec`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Dqn {
     pub batch: usize,
@@ -433,8 +443,6 @@ pub struct Dqn {
     pub replay_frequency: u64,
     pub target_update: u64,
     pub beta: f64,
-    pub embed: usize,
-    pub hidden: usize,
     pub publish_every: u64,
     pub checkpoint_every: u64,
     pub budget_env_steps: u64,
@@ -729,8 +737,6 @@ impl RunConfig {
                 replay_frequency: h.replay_frequency,
                 target_update: h.target_update,
                 beta: h.beta,
-                embed: h.embed,
-                hidden: h.hidden,
                 publish_every: h.publish_every,
                 checkpoint_every: h.checkpoint_every,
                 budget_env_steps: h.budget_env_steps,
@@ -745,8 +751,6 @@ impl RunConfig {
                 replay_frequency: l.replay_frequency,
                 target_update: l.target_update,
                 beta: l.beta,
-                embed: l.embed,
-                hidden: l.hidden,
                 publish_every: l.publish_every,
                 checkpoint_every: l.checkpoint_every,
                 budget_env_steps: l.budget_env_steps,

@@ -121,9 +121,5 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
 
 /// ε after `steps` env steps: linear from `epsilon_start` to `epsilon` over `epsilon_decay_steps`.
 pub fn annealed_epsilon(e: &config::ExecutorSection, steps: u64) -> f64 {
-    if e.epsilon_decay_steps == 0 || steps >= e.epsilon_decay_steps {
-        return e.epsilon;
-    }
-    let frac = steps as f64 / e.epsilon_decay_steps as f64;
-    e.epsilon_start + (e.epsilon - e.epsilon_start) * frac
+    config::anneal(e.epsilon_start, e.epsilon, e.epsilon_decay_steps, steps)
 }

@@ -150,8 +150,5 @@ impl HighNode {
 /// ε after `env_steps` of high-level experience: `epsilon_start` annealed linearly to
 /// `epsilon` over `epsilon_decay_steps`.
 pub fn annealed(h: &config::HighSection, env_steps: u64) -> f64 {
-    if h.epsilon_decay_steps == 0 || env_steps >= h.epsilon_decay_steps {
-        return h.epsilon;
-    }
-    h.epsilon_start + (h.epsilon - h.epsilon_start) * (env_steps as f64 / h.epsilon_decay_steps as f64)
+    config::anneal(h.epsilon_start, h.epsilon, h.epsilon_decay_steps, env_steps)
 }

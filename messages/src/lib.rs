@@ -283,23 +283,31 @@ pub fn check_run_name(run: &str) -> Result<(), BusError> {
     }
 }
 
+/// The file prefix of a run's iceoryx2 domain. It ends in '.', which run names cannot hold, so
+/// no run's prefix begins another's: `sos_demo.` is not a prefix of `sos_demo_a.`.
+pub fn domain_prefix(run: &str) -> String {
+    format!("sos_{run}.")
+}
+
 /// The iceoryx2 domain of a run: its own file prefix, so nothing is shared with other runs.
 pub fn domain_config(run: &str) -> Result<Config, BusError> {
     check_run_name(run)?;
     let mut config = Config::default();
-    let prefix = format!("sos_{run}_");
-    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(ipc("prefix"))?;
+    config.global.prefix = FileName::new(domain_prefix(run).as_bytes()).map_err(ipc("prefix"))?;
     Ok(config)
 }
 
 /// The shared-memory files of a run's domain (for cleanup after the last node is gone).
 pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
-    let prefix = format!("sos_{run}_");
-    std::fs::read_dir("/dev/shm")
+    files_with_prefix(std::path::Path::new("/dev/shm"), &domain_prefix(run))
+}
+
+fn files_with_prefix(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {
+    std::fs::read_dir(dir)
         .into_iter()
         .flatten()
         .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
         .map(|e| e.path())
         .collect()
 }
@@ -640,6 +648,26 @@ impl Transition {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two live domains whose run names share a beginning (`d<pid>` and `d<pid>_a`): each
+    /// one's files are its own, so stopping one cannot remove the other's.
+    #[test]
+    fn a_runs_files_are_never_another_runs() {
+        let short = format!("prefix{}", std::process::id());
+        let long = format!("{short}_a");
+        let a = Bus::open(&short, "t").unwrap();
+        let b = Bus::open(&long, "t").unwrap();
+        let _pa = a.metric_publisher().unwrap();
+        let _pb = b.metric_publisher().unwrap();
+        let (fa, fb) = (domain_files(&short), domain_files(&long));
+        assert!(!fa.is_empty() && !fb.is_empty(), "each domain has shared memory: {fa:?} {fb:?}");
+        let overlap = fa.iter().any(|f| fb.contains(f));
+        drop((_pa, _pb, a, b));
+        for f in domain_files(&short).into_iter().chain(domain_files(&long)) {
+            let _ = std::fs::remove_file(f);
+        }
+        assert!(!overlap, "{fa:?} and {fb:?} overlap");
+    }
 
     #[test]
     fn transitions_round_trip_through_snapshot_bytes() {

@@ -49,7 +49,21 @@ eval_episodes = 200
 
 #[test]
 fn a_high_level_dqn_over_oracle_skills_solves_placement_at_order_two_only() {
-    let mut run = Run::spawn("table1", ORACLE_TABLE1);
+    solves_placement_at_order_two_only("table1", ORACLE_TABLE1);
+}
+
+/// The same over the next skill (`high.actions = "sketch_next"`): both arms choose between red
+/// and blue, and the planner reads the episode's task off each observation to hand the SOS
+/// arm's red its sketch successor, blue.
+#[test]
+fn over_the_next_skill_the_sketch_completes_the_chain_on_the_bus() {
+    let config = ORACLE_TABLE1.replace("[high]\n", "[high]\nactions = \"sketch_next\"\n");
+    assert!(config.contains("sketch_next"));
+    solves_placement_at_order_two_only("table1next", &config);
+}
+
+fn solves_placement_at_order_two_only(name: &str, config: &str) {
+    let mut run = Run::spawn(name, config);
     let status = run.wait_exit(Duration::from_secs(300));
     assert!(status.success(), "{}", run.log());
     let o = run.sos(&["eval", "--run", &run.name, "--json"]);

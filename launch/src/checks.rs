@@ -35,7 +35,7 @@ enum Composer {
     /// The sketch follower over the newest skills at the arm's order.
     Sketch { order: usize },
     /// The newest high-level DQN over the frozen skills.
-    High { skills: Option<agent::Params>, chains: Vec<agent::Chain>, rule: agent::eval::ChainRule },
+    High { skills: Option<agent::Params>, actions: agent::HighActions, rule: agent::eval::ChainRule },
 }
 
 pub struct Checks {
@@ -74,9 +74,9 @@ pub fn first_reaching(checks: &[Check], level: f64) -> Option<u64> {
     checks.iter().find(|c| c.success >= level).map(|c| c.env_steps)
 }
 
-/// A node set's chain set as chains (the dqn planner's actions, in order).
-pub fn arm_chain_list(config: &RunConfig) -> Result<Vec<agent::Chain>> {
-    config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(|c| agent::Chain::new(c).context("a chain")).collect()
+/// What a node set's dqn planner's actions stand for.
+pub fn high_actions(config: &RunConfig) -> Result<agent::HighActions> {
+    config.high_actions().map_err(anyhow::Error::msg)
 }
 
 impl Checks {
@@ -103,9 +103,9 @@ impl Checks {
                     let path = Path::new(&e.checkpoint);
                     Some(agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?).with_context(|| format!("the arm's skills, {}", path.display()))?)
                 };
-                let chains = arm_chain_list(arm_config)?;
+                let actions = high_actions(arm_config)?;
                 let rule = agent::eval::ChainRule { rho: e.rho, step_limit: e.skill_step_limit };
-                (Composer::High { skills, chains, rule }, crate::train::high_spec(arm_config)?)
+                (Composer::High { skills, actions, rule }, crate::train::high_spec(arm_config)?)
             }
         };
         Ok(Some(Checks {
@@ -146,9 +146,9 @@ impl Checks {
         for env in &self.envs {
             parts.push(match &self.composer {
                 Composer::Sketch { order } => agent::eval::compose(&params, env, Order::N(*order as u8), self.episodes, 16, self.seed)?,
-                Composer::High { skills, chains, rule } => {
+                Composer::High { skills, actions, rule } => {
                     let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
-                    agent::eval::compose_high(skills, &params, chains, env, *rule, self.episodes, 16, self.seed)?
+                    agent::eval::compose_high(skills, &params, actions, env, *rule, self.episodes, 16, self.seed)?
                 }
             });
         }

@@ -141,12 +141,12 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             let (params, meta) = agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?).with_context(|| format!("arm {arm}: the high-level checkpoint in {}", high_dir.display()))?;
             high_env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             high_updates = meta.updates;
-            let chains = crate::checks::arm_chain_list(&high)?;
+            let actions = crate::checks::high_actions(&high)?;
             let rule = agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit };
             let with = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
             let mut parts = Vec::with_capacity(envs.len());
             for (e, slot) in envs.iter().zip(hl_parts.iter_mut()) {
-                let r = agent::eval::compose_high(with, &params, &chains, e, rule, episodes, 16, seed)?;
+                let r = agent::eval::compose_high(with, &params, &actions, e, rule, episodes, 16, seed)?;
                 *slot = Some(r);
                 parts.push(r);
             }

@@ -60,7 +60,7 @@ pub struct TickHeader {
 /// One environment's state after a tick.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.EnvObs.v2")]
+#[type_name("sos.EnvObs.v3")]
 pub struct EnvObs {
     /// Run-wide episode id (unique across the K environments).
     pub episode: u64,
@@ -81,7 +81,10 @@ pub struct EnvObs {
     /// The skill of a skill-task episode (pre-training: the planner's chains start with it),
     /// NO_SKILL for a composite task.
     pub task_skill: u8,
-    pub _pad: [u8; 3],
+    /// The episode's task (`sim::Task::code`, within the run's domain): a planner that maps
+    /// its actions onto the task's sketch reads it when tasks are drawn per episode.
+    pub task: u8,
+    pub _pad: [u8; 2],
     pub reward: f32,
     pub skill_rewards: [f32; MAX_SKILLS],
     pub obs: [u8; MAX_OBS_LEN],

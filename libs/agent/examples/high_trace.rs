@@ -1,8 +1,10 @@
 // Prints the chains a high-level checkpoint chooses in composite Crafting episodes over the
-// exact oracle skills, with the Q of each chain at each choice.
-//   cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK CHAIN,CHAIN,... [EPISODES]
+// exact oracle skills, with the Q of each action at each choice. ACTIONS is the chain list of
+// `high.actions = "chains"` (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
+//   cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK ACTIONS [EPISODES]
 use agent::eval::chain_ends;
-use agent::{Chain, Policy};
+use agent::high::SketchPos;
+use agent::{Chain, HighActions, Policy};
 use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Task};
 
@@ -10,12 +12,19 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
-    let chains: Vec<Chain> = a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect();
+    let actions = match a[3].strip_prefix("next:") {
+        Some(n) => HighActions::SketchNext { skills: Domain::Crafting.num_skills(), order: n.parse().expect("next:N") },
+        None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
+    };
+    let labels: Vec<String> = match &actions {
+        HighActions::Chains(c) => c.iter().map(|c| c.label(Domain::Crafting)).collect(),
+        HighActions::SketchNext { .. } => Domain::Crafting.skill_names().iter().map(|n| format!("{n}…")).collect(),
+    };
     let episodes: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
     let newest = agent::learner::list_checkpoints(dir).into_iter().next().expect("a checkpoint");
     let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
     let high = agent::learner::load_policy(&newest, &meta.spec).unwrap();
-    assert_eq!(high.spec.actions, chains.len(), "the checkpoint's chain count");
+    assert_eq!(high.spec.actions, actions.len(), "the checkpoint's action count");
     let config = EnvConfig::new(task);
     let mut rng = Rng::new(11);
     let mut policy = Policy::new(high.clone(), 0);
@@ -25,6 +34,7 @@ fn main() {
     for e in 0..episodes {
         let mut env = Env::new(&config, &mut rng);
         let (mut ret, mut current, mut n) = (0.0, None::<Chain>, 0u32);
+        let mut progress = SketchPos::default();
         println!("episode {e}: {}", sim::textmap::print(&env));
         loop {
             env.write_obs(&mut obs);
@@ -33,12 +43,13 @@ fn main() {
                 rows.push(&high.spec, &obs, &Chain::single(0));
                 let q = agent::net::q_rows(&high, &rows).unwrap();
                 policy.act(&[(&obs, Chain::single(0))], 0.0, &mut rng, &mut out).unwrap();
-                let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&chains).map(|(&v, c)| (v, c.label(Domain::Crafting))).collect();
+                let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&labels).map(|(&v, c)| (v, c.clone())).collect();
                 ranked.sort_by(|x, y| y.0.total_cmp(&x.0));
                 let top: Vec<String> = ranked.iter().take(4).map(|(v, c)| format!("{c} {v:.3}")).collect();
                 let flags = match &env { Env::Crafting(c) => c.flags, _ => 0 };
-                println!("  step {:>2} flags {flags:014b}: chooses {} | top {}", env.step_count(), chains[out[0] as usize].label(Domain::Crafting), top.join(", "));
-                current = Some(chains[out[0] as usize]);
+                let chain = progress.start(&actions, out[0] as usize, task.sketch(), env.skills_done_mask());
+                println!("  step {:>2} flags {flags:014b}: chooses {} | top {}", env.step_count(), chain.label(Domain::Crafting), top.join(", "));
+                current = Some(chain);
                 n = 0;
             }
             let chain = current.unwrap();
@@ -48,6 +59,7 @@ fn main() {
             n += 1;
             if chain_ends(r.skill_rewards[chain.first() as usize], r.done(), n, 0.5, 50) {
                 current = None;
+                progress.ended(r.skill_rewards[chain.first() as usize] > 0.5);
             }
             if r.done() {
                 println!("  end at step {}: return {ret:.3}, terminated {}", env.step_count(), r.terminated);

@@ -6,6 +6,7 @@
 use sim::oracle::{Order, SketchFollower, SkillOracle};
 use sim::{Env, EnvConfig, Rng, Skill};
 
+use crate::high::{HighActions, SketchPos};
 use crate::net::{Params, Policy};
 use crate::spec::Chain;
 use crate::Result;
@@ -107,13 +108,15 @@ pub struct ChainRule {
 }
 
 /// Runs `episodes` episodes of `config`'s task with the greedy high-level DQN `high` choosing
-/// among `chains` whenever a chain ends ([`chain_ends`]) and `skills` executing the chain in
+/// one of `high_actions` whenever a chain ends ([`chain_ends`]) and `skills` executing the chain in
 /// force, `k` environments at a time, one forward per step for each network: Table 1's figure.
 #[allow(clippy::too_many_arguments)]
-pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &EnvConfig, rule: ChainRule, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
-    if chains.len() != high.spec.actions {
-        return Err(crate::AgentError::Invalid(format!("the high-level network chooses among {} chains, {} given", high.spec.actions, chains.len())));
+pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, config: &EnvConfig, rule: ChainRule, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+    if high_actions.len() != high.spec.actions {
+        return Err(crate::AgentError::Invalid(format!("the high-level network chooses among {} actions, {} given", high.spec.actions, high_actions.len())));
     }
+    let sketch = config.task().sketch();
+    let mut progress = vec![SketchPos::default(); k];
     let mut high_policy = Policy::new(high.clone(), 0);
     let mut low_policy = match skills {
         Skills::Learned(p) => Some(Policy::new(p.clone(), 0)),
@@ -144,7 +147,7 @@ pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &En
         let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
         high_policy.act(&batch, 0.0, &mut act_rng, &mut chosen)?;
         for (&i, &c) in choose.iter().zip(&chosen) {
-            current[i] = Some((chains[(c as usize).min(chains.len() - 1)], 0));
+            current[i] = Some((progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()), 0));
         }
         act.clear();
         act.extend((0..k).filter(|&i| tally.active[i]));
@@ -166,11 +169,14 @@ pub fn compose_high(skills: Skills, high: &Params, chains: &[Chain], config: &En
             let r = envs[i].step(a);
             let (chain, n) = current[i].as_mut().expect("chosen above");
             *n += 1;
-            if chain_ends(r.skill_rewards[chain.first() as usize], r.done(), *n, rule.rho, rule.step_limit) {
+            let r1 = r.skill_rewards[chain.first() as usize];
+            if chain_ends(r1, r.done(), *n, rule.rho, rule.step_limit) {
                 current[i] = None;
+                progress[i].ended(r1 > rule.rho);
             }
             if tally.count(i, &r) {
                 envs[i].reset(&mut rngs[i]);
+                progress[i].restart();
             }
         }
     }

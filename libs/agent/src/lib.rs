@@ -7,6 +7,8 @@
 //!   projections (NOTES.md) so that a batch costs a gather instead of a dense product;
 //! - [`relabel`]: the SOS reward r ← 1[r_g1 > ρ]·ψ̄(s, a, rest of chain), its next-state variant,
 //!   termination on success, n-th order by recursion, and the double-DQN target;
+//! - [`high`]: what the high level's actions stand for: chains, or the next skill with the
+//!   chain taken from the sketch;
 //! - [`learner`]: one double-DQN step with PER importance weights, a host-side Huber gradient,
 //!   gradient-norm clipping and Adam; checkpoints in safetensors;
 //! - [`replay`]: prioritized replay tables (sum and min trees, FIFO eviction), the
@@ -16,6 +18,7 @@
 
 pub mod adam;
 pub mod eval;
+pub mod high;
 pub mod learner;
 pub mod local;
 pub mod net;
@@ -24,6 +27,7 @@ pub mod replay;
 pub mod snapshot;
 pub mod spec;
 
+pub use high::HighActions;
 pub use learner::{Learner, LearnerConfig, UpdateStats};
 pub use net::{Params, Policy};
 pub use spec::{Chain, Spec, View};

@@ -374,6 +374,10 @@ pub struct HighSection {
     pub hidden: usize,
     /// How the high-level network sees the grid (as `learner.view`).
     pub view: agent::View,
+    /// What its actions stand for: `chains` (action i runs the i-th of `planner.chains`) or
+    /// `sketch_next` (action g runs skill g handed the sketch entries after it in the episode's
+    /// task, up to the longest of `planner.chains`: one action per skill at every order).
+    pub actions: HighActionKind,
     pub publish_every: u64,
     pub checkpoint_every: u64,
     /// The high-level table: capacity (transitions) and learn start (env steps).
@@ -408,6 +412,7 @@ impl Default for HighSection {
             embed: 8,
             hidden: 256,
             view: agent::View::Grid,
+            actions: HighActionKind::Chains,
             publish_every: 100,
             checkpoint_every: 1000,
             capacity: 100_000,
@@ -421,6 +426,15 @@ impl Default for HighSection {
             restart: RestartPolicy::OnFailure,
         }
     }
+}
+
+/// What the high level's actions stand for (`high.actions`; [`agent::HighActions`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HighActionKind {
+    #[default]
+    Chains,
+    SketchNext,
 }
 
 /// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
@@ -688,12 +702,21 @@ impl RunConfig {
         Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
     }
 
-    /// The high-level network (`[high]`) over the planner's chains.
+    /// The high-level network (`[high]`) over its actions.
     pub fn high_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
-        let chains = self.chain_set(&self.planner.chains)?.len();
+        let actions = self.high_actions()?.len();
         let h = &self.high;
-        Ok(agent::Spec::high(&env, chains, h.embed, h.hidden).map_err(|e| e.to_string())?.with_view(h.view))
+        Ok(agent::Spec::high(&env, actions, h.embed, h.hidden).map_err(|e| e.to_string())?.with_view(h.view))
+    }
+
+    /// What the high level's actions stand for, over the planner's chains (`high.actions`).
+    pub fn high_actions(&self) -> Result<agent::HighActions, String> {
+        let chains = self.chain_set(&self.planner.chains)?;
+        Ok(match self.high.actions {
+            HighActionKind::Chains => agent::HighActions::Chains(chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?),
+            HighActionKind::SketchNext => agent::HighActions::SketchNext { skills: self.env.domain()?.num_skills(), order: chains.iter().map(Vec::len).max().unwrap_or(1) },
+        })
     }
 
     /// Where the learner and the replay keep their files.
@@ -869,6 +892,20 @@ mod tests {
         assert_eq!(c.env.tasks().unwrap().len(), 8);
         let round = RunConfig::parse(&RunConfig::default().to_toml(), "x", &[]).unwrap();
         assert_eq!(round, RunConfig::default());
+    }
+
+    /// Over chains the high level has one action per chain; over the next skill one per skill,
+    /// at the order of the longest chain.
+    #[test]
+    fn the_high_levels_actions() {
+        let text = "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"dqn\"\nchains = [\"wood\", \"wood>toolshed\", \"iron\"]\n[learner]\nmax_order = 2\n";
+        let c = RunConfig::parse(text, "x", &[]).unwrap();
+        assert_eq!((c.high_actions().unwrap().len(), c.high_spec().unwrap().actions), (3, 3));
+        let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
+        assert_eq!(c.high_actions().unwrap(), agent::HighActions::SketchNext { skills: 6, order: 2 });
+        assert_eq!(c.high_spec().unwrap().actions, 6);
+        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())]).unwrap_err().to_string();
+        assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");
     }
 }
 

@@ -61,6 +61,24 @@ impl Task {
         }
     }
 
+    /// Every task of a domain, skill tasks first: the index of a task here is its [`Task::code`].
+    pub fn all(domain: Domain) -> Vec<Task> {
+        match domain {
+            Domain::Placement => vec![Task::Placement(PlacementTask::Ball(crate::placement::RED)), Task::Placement(PlacementTask::Ball(crate::placement::BLUE)), Task::Placement(PlacementTask::Both)],
+            Domain::Crafting => (0..crate::crafting::SKILL_NAMES.len() as u8).map(CraftTask::Skill).chain(CraftTask::all_composite()).map(Task::Crafting).collect(),
+        }
+    }
+
+    /// A one-byte name of the task within its domain (what an observation on the bus carries).
+    pub fn code(self) -> u8 {
+        Task::all(self.domain()).iter().position(|&t| t == self).expect("every task is listed") as u8
+    }
+
+    /// The task of a [`Task::code`], if the domain has one.
+    pub fn from_code(domain: Domain, code: u8) -> Option<Task> {
+        Task::all(domain).get(code as usize).copied()
+    }
+
     /// All composite tasks of a domain.
     pub fn composite_tasks(domain: Domain) -> Vec<Task> {
         match domain {
@@ -368,6 +386,23 @@ impl Env {
                 }
                 Ok(Env::Crafting(Crafting::from_parts(*c, grid, agent as u16, obs[n] & 3, flags, step_count)))
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_task_has_a_code_that_names_it_back() {
+        for domain in [Domain::Placement, Domain::Crafting] {
+            let all = Task::all(domain);
+            assert!(Task::composite_tasks(domain).iter().all(|t| all.contains(t)));
+            for t in all {
+                assert_eq!(Task::from_code(domain, t.code()), Some(t), "{}", t.name());
+            }
+            assert_eq!(Task::from_code(domain, 200), None);
         }
     }
 }

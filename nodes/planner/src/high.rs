@@ -1,6 +1,7 @@
 //! The `dqn` planner: the learned high-level policy π_HL(g1 → … → gn | s) over a configured set
-//! of chains (paper §3 "nth-Order HRL", §4.3), ε-greedy for all K environments in one forward
-//! pass, and the SMDP transitions it learns from.
+//! of chains, or over the next skill with the rest of the chain taken from the episode's sketch
+//! ([`agent::HighActions`]; paper §3 "nth-Order HRL", §4.3), ε-greedy for all K environments in
+//! one forward pass, and the SMDP transitions it learns from.
 //!
 //! A chain runs until it *ends*: its first skill's reward exceeds ρ (the skill's termination,
 //! paper eq. 2), the episode ends, or it has run `skill_step_limit` steps (the executor's limit,
@@ -9,7 +10,8 @@
 //! steps (the task's reward), s' where it ended, k, terminated, truncated; and, unless the
 //! episode is over, the planner chooses the next chain at s'.
 
-use agent::{Chain, Policy};
+use agent::high::SketchPos;
+use agent::{Chain, HighActions, Policy};
 use messages::{EnvCommand, EnvObs, Transition, MAX_OBS_LEN, MAX_ORDER, TABLE_HIGH};
 use sim::Rng;
 
@@ -24,7 +26,9 @@ pub fn chain_ends(chain: &Chain, o: &EnvObs, k: u32, rho: f64, step_limit: u32) 
 #[derive(Clone)]
 struct Running {
     episode: u64,
-    chain: usize,
+    /// The action chosen and the chain it stands for.
+    action: usize,
+    chain: Chain,
     /// The observation it started from.
     start: [u8; MAX_OBS_LEN],
     obs_len: u16,
@@ -49,7 +53,10 @@ pub struct HighStats {
 }
 
 pub struct HighLevel {
-    chains: Vec<Chain>,
+    actions: HighActions,
+    domain: sim::Domain,
+    /// Per env: the episode's progress through its sketch (for [`HighActions::SketchNext`]).
+    progress: Vec<SketchPos>,
     gamma: f64,
     rho: f64,
     step_limit: u32,
@@ -60,14 +67,18 @@ pub struct HighLevel {
     pub warmup_random: bool,
     rng: Rng,
     pending: Vec<usize>,
-    actions: Vec<u8>,
+    /// The actions chosen this tick, one per pending env.
+    chosen: Vec<u8>,
     pub stats: HighStats,
 }
 
 impl HighLevel {
-    pub fn new(chains: Vec<Chain>, gamma: f64, rho: f64, step_limit: u32, k: usize, seed: u64) -> HighLevel {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(actions: HighActions, domain: sim::Domain, gamma: f64, rho: f64, step_limit: u32, k: usize, seed: u64) -> HighLevel {
         HighLevel {
-            chains,
+            actions,
+            domain,
+            progress: vec![SketchPos::default(); k],
             gamma,
             rho,
             step_limit,
@@ -77,7 +88,7 @@ impl HighLevel {
             warmup_random: false,
             rng: Rng::derived(seed, 0x41_6E),
             pending: Vec::new(),
-            actions: Vec::new(),
+            chosen: Vec::new(),
             stats: HighStats::default(),
         }
     }
@@ -99,6 +110,7 @@ impl HighLevel {
                 if self.running[i].take().is_some() {
                     self.stats.abandoned += 1;
                 }
+                self.progress[i].restart();
                 if o.terminated == 0 && o.truncated == 0 {
                     self.pending.push(i);
                 }
@@ -108,13 +120,15 @@ impl HighLevel {
             r.ret += r.discount * o.reward as f64;
             r.discount *= self.gamma;
             r.steps += 1;
-            let chain = self.chains[r.chain];
+            let chain = r.chain;
             if chain_ends(&chain, o, r.steps, self.rho, self.step_limit) {
-                transitions.push(smdp_transition(r, &chain, o, version));
+                transitions.push(smdp_transition(r, o, version));
                 let done = o.terminated != 0 || o.truncated != 0;
+                let succeeded = o.skill_rewards.get(chain.first() as usize).is_some_and(|&x| x as f64 > self.rho);
+                self.progress[i].ended(succeeded);
                 if done {
                     self.stats.episode_ends += 1;
-                } else if o.skill_rewards.get(chain.first() as usize).is_some_and(|&x| x as f64 > self.rho) {
+                } else if succeeded {
                     self.stats.succeeded += 1;
                 } else {
                     self.stats.timed_out += 1;
@@ -129,7 +143,7 @@ impl HighLevel {
         for (i, o) in obs.iter().enumerate().take(self.running.len()) {
             let mut cmd = EnvCommand { episode: o.episode, order: 0, ..Default::default() };
             if let Some(r) = &self.running[i] {
-                let chain = self.chains[r.chain];
+                let chain = r.chain;
                 cmd.chain_len = chain.len;
                 cmd.chain[..chain.len as usize].copy_from_slice(chain.skills());
                 cmd.order = chain.len;
@@ -145,36 +159,40 @@ impl HighLevel {
             return;
         }
         let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
-        let n = self.chains.len();
+        let n = self.actions.len();
         let mut chosen = false;
         if trained {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&i| (&obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)], Chain::single(0))).collect();
             let policy = self.policy.as_mut().expect("trained implies a policy");
-            chosen = policy.act(&batch, self.epsilon, &mut self.rng, &mut self.actions).is_ok();
+            chosen = policy.act(&batch, self.epsilon, &mut self.rng, &mut self.chosen).is_ok();
         }
         if !chosen {
-            self.actions.clear();
+            self.chosen.clear();
             for _ in 0..self.pending.len() {
-                self.actions.push(self.rng.below(n) as u8);
+                self.chosen.push(self.rng.below(n) as u8);
             }
             self.stats.random_decisions += self.pending.len() as u64;
         }
-        for (&i, &a) in self.pending.iter().zip(&self.actions) {
+        for (&i, &a) in self.pending.iter().zip(&self.chosen) {
             let o = &obs[i];
-            self.running[i] = Some(Running { episode: o.episode, chain: (a as usize).min(n - 1), start: o.obs, obs_len: o.obs_len, ret: 0.0, discount: 1.0, steps: 0 });
+            let action = (a as usize).min(n - 1);
+            let sketch = sim::Task::from_code(self.domain, o.task).map_or(&[][..], |t| t.sketch());
+            let chain = self.progress[i].start(&self.actions, action, sketch, o.skills_done);
+            self.running[i] = Some(Running { episode: o.episode, action, chain, start: o.obs, obs_len: o.obs_len, ret: 0.0, discount: 1.0, steps: 0 });
         }
         self.stats.decisions += self.pending.len() as u64;
     }
 }
 
-fn smdp_transition(r: &Running, chain: &Chain, o: &EnvObs, version: u64) -> Transition {
+fn smdp_transition(r: &Running, o: &EnvObs, version: u64) -> Transition {
+    let chain = &r.chain;
     let mut skills = [0u8; MAX_ORDER];
     skills[..chain.len as usize].copy_from_slice(chain.skills());
     Transition {
         episode: o.episode,
         policy_version: version as u32,
         step: o.step,
-        action: r.chain as u8,
+        action: r.action as u8,
         chain: skills,
         chain_len: chain.len,
         terminated: o.terminated,
@@ -201,7 +219,7 @@ mod tests {
 
     fn planner(step_limit: u32) -> HighLevel {
         let chains = vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
-        HighLevel::new(chains, 0.9, 0.0, step_limit, 1, 7)
+        HighLevel::new(HighActions::Chains(chains), sim::Domain::Placement, 0.9, 0.0, step_limit, 1, 7)
     }
 
     #[test]
@@ -258,6 +276,30 @@ mod tests {
         // A new episode starts a new chain; no transition spans episodes.
         p.plan(&[obs(6, 0, true)], &mut cmds, &mut ts);
         assert!(ts.is_empty() && cmds[0].chain_len >= 1);
+    }
+
+    /// Over the next skill on Placement's `both` (sketch red, blue) at order 2: red runs red →
+    /// blue, blue runs blue alone; the transition names the skill chosen and the chain run.
+    #[test]
+    fn over_the_next_skill_the_episodes_sketch_completes_the_chain() {
+        let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
+        let actions = HighActions::SketchNext { skills: 2, order: 2 };
+        let mut seen = [false; 2];
+        for seed in 0..20 {
+            let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);
+            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
+            let first = EnvObs { task: both.code(), ..obs(1, 0, true) };
+            p.plan(&[first], &mut cmds, &mut ts);
+            let chain = cmds[0].chain[..cmds[0].chain_len as usize].to_vec();
+            let g = chain[0] as usize;
+            seen[g] = true;
+            assert_eq!(chain, if g == 0 { vec![0, 1] } else { vec![1] });
+            let mut o = EnvObs { task: both.code(), ..obs(1, 1, false) };
+            o.skill_rewards[g] = 1.0;
+            p.plan(&[o], &mut cmds, &mut ts);
+            assert_eq!((ts.len(), ts[0].action as usize, &ts[0].chain[..ts[0].chain_len as usize]), (1, g, &chain[..]));
+        }
+        assert!(seen[0] && seen[1], "both skills were drawn");
     }
 
     #[test]

@@ -21,7 +21,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let wake_executor = bus.wake_notifier("executor")?;
     let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
     let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains.clone());
-    let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config, &chains)?) } else { None };
+    let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config)?) } else { None };
     let mut commands = Vec::with_capacity(k);
     let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
@@ -78,11 +78,12 @@ struct HighNode {
 }
 
 impl HighNode {
-    fn open(bus: &Bus, config: &RunConfig, chains: &[Vec<u8>]) -> Result<HighNode> {
+    fn open(bus: &Bus, config: &RunConfig) -> Result<HighNode> {
         let h = &config.high;
         let spec = config.high_spec().map_err(anyhow::Error::msg)?;
-        let chains: Vec<agent::Chain> = chains.iter().map(|c| agent::Chain::new(c).context("a chain of planner.chains")).collect::<Result<_>>()?;
-        let mut level = HighLevel::new(chains, h.gamma, config.executor.rho, config.executor.skill_step_limit, config.env.envs, config.run.seed);
+        let actions = config.high_actions().map_err(anyhow::Error::msg)?;
+        let domain = config.env.domain().map_err(anyhow::Error::msg)?;
+        let mut level = HighLevel::new(actions, domain, h.gamma, config.executor.rho, config.executor.skill_step_limit, config.env.envs, config.run.seed);
         level.epsilon = if h.enabled { annealed(h, 0) } else { h.epsilon };
         let from_checkpoint = !config.planner.checkpoint.is_empty();
         level.warmup_random = h.warmup_random && !from_checkpoint;

@@ -1,0 +1,161 @@
+//! What the high level's actions stand for (DESIGN.md "High level": a DQN over chains, or over
+//! the next skill with the chain taken from the sketch).
+//!
+//! Over chains, action i runs the i-th chain of a fixed set: an SOS arm on Crafting chooses among
+//! 17 chains, most of them near-ties (chains that begin with the same skill differ by a step or
+//! two). Over the next skill, action g runs skill g handed the sketch entries that follow it in
+//! the episode's task, up to the arm's order: the same 6 choices as a first-order high level,
+//! executed by the arm's n-th order skills, so the two arms face the same decision problem and
+//! differ only in their skills.
+
+use crate::spec::Chain;
+use sim::Skill;
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum HighActions {
+    /// Action i runs `chains[i]`.
+    Chains(Vec<Chain>),
+    /// Action g runs skill g followed by the sketch entries after it, `order` skills at most.
+    SketchNext { skills: usize, order: usize },
+}
+
+impl HighActions {
+    /// How many actions the high-level network has.
+    pub fn len(&self) -> usize {
+        match self {
+            HighActions::Chains(c) => c.len(),
+            HighActions::SketchNext { skills, .. } => *skills,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The chain action `a` runs in an episode whose task has `sketch`, once the sketch
+    /// entries before `pos` are done ([`SketchPos`]) and with the skills of `done` already done
+    /// (bit g, as the observation carries it); and, over the next skill, the sketch entry it
+    /// stands for (None when g is not in the sketch: it runs alone).
+    ///
+    /// The entries after g skip done skills, as the sketch follower's chains do: an oracle
+    /// skill cannot hand over to an item already held.
+    ///
+    /// The entry is g's first occurrence at or after `pos`, else its last one before `pos` (a
+    /// skill chosen again): shears' sketch wood, workbench, iron, workbench hands workbench →
+    /// iron out at its first use and workbench alone at its second.
+    pub fn resolve(&self, a: usize, sketch: &[Skill], pos: usize, done: u8) -> (Chain, Option<usize>) {
+        match self {
+            HighActions::Chains(c) => (c[a.min(c.len() - 1)], None),
+            HighActions::SketchNext { skills, order } => {
+                let g = a.min(skills - 1) as u8;
+                let at = sketch.iter().enumerate().skip(pos).find(|(_, s)| s.0 == g).map(|(i, _)| i).or_else(|| sketch[..pos.min(sketch.len())].iter().rposition(|s| s.0 == g));
+                match at {
+                    Some(i) => {
+                        let rest = sketch[i + 1..].iter().filter(|s| done & s.bit() == 0).map(|s| s.0);
+                        let skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
+                        (Chain::new(&skills).unwrap_or(Chain::single(g)), Some(i))
+                    }
+                    None => (Chain::single(g), None),
+                }
+            }
+        }
+    }
+}
+
+/// One episode's progress through its sketch, as the high level's choices make it: the entry a
+/// chain stood for is done when the chain's first skill succeeds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SketchPos {
+    pos: usize,
+    running: Option<usize>,
+}
+
+impl SketchPos {
+    pub fn pos(&self) -> usize {
+        self.pos
+    }
+
+    /// A new episode.
+    pub fn restart(&mut self) {
+        *self = SketchPos::default();
+    }
+
+    /// The chain for action `a` ([`HighActions::resolve`]), remembered as running until
+    /// [`SketchPos::ended`].
+    pub fn start(&mut self, actions: &HighActions, a: usize, sketch: &[Skill], done: u8) -> Chain {
+        let (chain, entry) = actions.resolve(a, sketch, self.pos, done);
+        self.running = entry;
+        chain
+    }
+
+    /// The running chain ended; `succeeded` when by its first skill's success.
+    pub fn ended(&mut self, succeeded: bool) {
+        if let (true, Some(i)) = (succeeded, self.running.take()) {
+            self.pos = self.pos.max(i + 1);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sk(ids: &[u8]) -> Vec<Skill> {
+        ids.iter().map(|&g| Skill(g)).collect()
+    }
+
+    #[test]
+    fn over_chains_an_action_is_its_chain() {
+        let chains = vec![Chain::single(2), Chain::new(&[0, 3]).unwrap()];
+        let a = HighActions::Chains(chains.clone());
+        assert_eq!(a.len(), 2);
+        assert_eq!(a.resolve(1, &sk(&[5]), 0, 0), (chains[1], None));
+    }
+
+    /// Shears (wood, workbench, iron, workbench) at order 2: workbench → iron at its first use,
+    /// workbench alone at its second; a skill outside the sketch runs alone; order 1 is the
+    /// skill itself; order 3 takes up to three entries.
+    #[test]
+    fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
+        let shears = sk(&[0, 4, 2, 4]);
+        let two = HighActions::SketchNext { skills: 6, order: 2 };
+        assert_eq!(two.len(), 6);
+        assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
+        assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
+        assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
+        assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
+        assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
+        let one = HighActions::SketchNext { skills: 6, order: 1 };
+        assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
+        let three = HighActions::SketchNext { skills: 6, order: 3 };
+        assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
+        assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
+        // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
+        // to workbench, as the sketch follower would.
+        let bed = sk(&[0, 3, 1, 4]);
+        assert_eq!(two.resolve(3, &bed, 1, Skill(1).bit()), (Chain::new(&[3, 4]).unwrap(), Some(1)));
+        assert_eq!(two.resolve(3, &bed, 1, 0), (Chain::new(&[3, 1]).unwrap(), Some(1)));
+    }
+
+    #[test]
+    fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
+        let shears = sk(&[0, 4, 2, 4]);
+        let a = HighActions::SketchNext { skills: 6, order: 2 };
+        let mut p = SketchPos::default();
+        assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
+        p.ended(false);
+        assert_eq!(p.pos(), 0, "a workbench that failed (no wood yet) moves nothing");
+        p.start(&a, 0, &shears, 0);
+        p.ended(true);
+        p.start(&a, 4, &shears, 0);
+        p.ended(true);
+        p.start(&a, 2, &shears, 0);
+        p.ended(true);
+        assert_eq!((p.pos(), p.start(&a, 4, &shears, 0)), (3, Chain::single(4)));
+        p.start(&a, 1, &shears, 0);
+        p.ended(true);
+        assert_eq!(p.pos(), 3, "a skill outside the sketch moves nothing");
+        p.restart();
+        assert_eq!(p.pos(), 0);
+    }
+}

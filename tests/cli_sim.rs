@@ -81,7 +81,16 @@ fn bad_input_is_one_line_and_non_zero() {
     std::fs::write(&bad_map, "crafting task=bed\n#####\n#>x.#\n#...#\n#####\n").unwrap();
     let good_map = dir.join("good.map");
     std::fs::write(&good_map, "crafting task=bed\n#####\n#>..#\n#...#\n#####\n").unwrap();
+    // Within the 64-cell sides, but 38 × 38 free cells: the exact oracle's state space would
+    // be 1.2e10 states.
+    let big_map = dir.join("big.map");
+    let mut rows = vec!["#".repeat(40)];
+    rows.push(format!("#>rb{}#", ".".repeat(35)));
+    rows.extend((0..37).map(|_| format!("#{}#", ".".repeat(38))));
+    rows.push("#".repeat(40));
+    std::fs::write(&big_map, format!("placement task=both\n{}\n", rows.join("\n"))).unwrap();
     let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["oracle", "--map", big_map.to_str().unwrap()], "would search 12060432400 states"),
         (vec!["env", "sample", "--domain", "kitchen", "--task", "bed"], "unknown domain 'kitchen'"),
         (vec!["env", "sample", "--domain", "crafting", "--task", "cake"], "unknown crafting task 'cake'"),
         (vec!["env", "replay", "--map", bad_map.to_str().unwrap(), "--actions", "1"], "line 3, column 3"),

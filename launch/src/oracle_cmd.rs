@@ -10,6 +10,10 @@ use sim::{Domain, EnvConfig, Task};
 use crate::cli::OracleArgs;
 use crate::env_cmd::{load_map, parse_domain};
 
+/// The most states the exact Placement oracle may enumerate for a text map (the widest config,
+/// 64 × 4, needs 7.8 M).
+const MAX_ORACLE_STATES: u64 = 10_000_000;
+
 pub const TABLE2_EPISODES: u64 = 10_000;
 pub const TABLE2_ORDERS: [Order; 5] = [Order::N(1), Order::N(2), Order::N(3), Order::N(4), Order::Inf];
 
@@ -107,6 +111,12 @@ pub fn run(a: &OracleArgs) -> Result<()> {
     let (domain, source, episodes) = match &a.map {
         Some(path) => {
             let env = load_map(path)?;
+            if let sim::Env::Placement(p) = &env {
+                let states = sim::oracle::PlacementSpace::state_bound(&p.layout);
+                if states > MAX_ORACLE_STATES {
+                    bail!("{}: the exact Placement oracle would search {states} states on this map (at most {MAX_ORACLE_STATES}, a few GB); use fewer free cells", path.display());
+                }
+            }
             if !env.task().is_composite() {
                 bail!("{}: task {} is a skill task; the oracle evaluates composite tasks", path.display(), env.task().name());
             }

@@ -24,6 +24,9 @@ pub struct MapError {
     pub message: String,
 }
 
+/// The longest side of a text map, as of any environment a config builds.
+pub const MAX_SIDE: usize = 64;
+
 fn err<T>(line: usize, column: usize, message: impl Into<String>) -> Result<T, MapError> {
     Err(MapError { line, column, message: message.into() })
 }
@@ -235,6 +238,10 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
         return err(2, 1, "a map needs at least 3 columns");
     }
     let height = rows.len();
+    // The limits every config and `env sample` apply; a cell index must also fit in a u16.
+    if width > MAX_SIDE || height > MAX_SIDE {
+        return err(2, 1, format!("a map is at most {MAX_SIDE}×{MAX_SIDE} cells, this one is {width}×{height}"));
+    }
     let mut agent = None;
     let mut cells = Vec::with_capacity(width * height);
     for (y, r) in rows.iter().enumerate() {

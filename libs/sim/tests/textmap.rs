@@ -69,6 +69,11 @@ fn errors_name_line_and_column() {
         ("placement task=both\n########\n###.rw.#\n#..<...#\n########\n", 3, 6, "unknown placement cell 'w'"),
         ("crafting task=bed\n#####\n#...#\n#...#\n#####\n", 2, 1, "no agent"),
     ];
+    // Sides beyond 64 cells (a 300 × 4 Placement map grew the oracle to 8.5 GB; 2000 × 2000
+    // wraps the u16 cell index).
+    let wide = format!("placement task=both\n{w}\n#>rb{d}#\n#{e}#\n{w}\n", w = "#".repeat(300), d = ".".repeat(295), e = ".".repeat(298));
+    let e = textmap::parse(&wide).unwrap_err();
+    assert!(e.message.contains("at most 64×64") && e.message.contains("300×4"), "{e}");
     for (text, line, column, what) in cases {
         let e = textmap::parse(text).expect_err(text);
         assert_eq!((e.line, e.column), (line, column), "{e} for\n{text}");

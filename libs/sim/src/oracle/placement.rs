@@ -15,6 +15,14 @@ pub struct PlacementSpace {
 }
 
 impl PlacementSpace {
+    /// How many states [`PlacementSpace::new`] enumerates for this layout (each free cell for the
+    /// agent, times each free cell or the agent's hands for each ball, times 4 directions; an
+    /// upper bound, clashes included), before building anything.
+    pub fn state_bound(layout: &PlacementLayout) -> u64 {
+        let free = layout.walls.iter().filter(|&&w| !w).count() as u64;
+        free * (free + 1) * (free + 1) * 4
+    }
+
     pub fn new(layout: &PlacementLayout) -> Self {
         let free: Vec<u16> = (0..layout.walls.len() as u16).filter(|&c| !layout.walls[c as usize]).collect();
         let mut ball_places: Vec<u16> = free.clone();

@@ -190,3 +190,61 @@ fn swapping_a_node_that_does_not_exist_says_so() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("planner.kind"));
     run.stop();
 }
+
+/// Two `sos run --name d` started together: the run folder's lock lets one launcher run and
+/// the other exits non-zero saying the run is already running (both used to run on one bus).
+#[test]
+fn two_launchers_of_one_run_started_together_leave_one_running() {
+    let mut first = Run::spawn("twice", SWAP_DEMO);
+    let mut second = Command::new(sos_bin())
+        .args(["run", "run.toml", "--name", &first.name])
+        .current_dir(&first.dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(first.dir.join("second.log")).unwrap())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let (lost, won_first) = loop {
+        if let Some(status) = second.try_wait().unwrap() {
+            break (status, true);
+        }
+        if let Some(status) = first.launcher.try_wait().unwrap() {
+            break (status, false);
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "both launchers still running");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(!lost.success());
+    let log = if won_first { std::fs::read_to_string(first.dir.join("second.log")).unwrap() } else { first.log() };
+    assert!(log.contains("already running"), "{log}");
+    let s = first.wait_for("episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
+    assert_eq!(s["nodes"].as_array().unwrap().len(), 3, "one node set: {s}");
+    if won_first {
+        first.stop();
+    } else {
+        let o = first.sos(&["stop", "--run", &first.name]);
+        assert!(o.status.success());
+        assert!(second.wait().unwrap().success());
+    }
+}
+
+/// Stopping a run whose name begins another live run's name (`d` and `d_a`) leaves the other
+/// run's shared memory alone: it keeps going and survives a node restart.
+#[test]
+fn stopping_a_run_leaves_a_run_whose_name_it_prefixes_alone() {
+    let long = Run::start("pfx_a", SWAP_DEMO);
+    let short = Run::start("pfx", SWAP_DEMO);
+    assert!(long.name.starts_with(&short.name));
+    let files = messages::domain_files(&long.name);
+    short.stop();
+    assert!(files.iter().all(|f| f.exists()), "the other run's files are gone");
+    let s = long.snapshot().unwrap();
+    let (pid, episodes) = (Run::pid(&s, "executor"), s["episodes"].as_u64().unwrap());
+    Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
+    long.wait_for("the restart and more episodes", Duration::from_secs(60), |s| {
+        let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "executor").unwrap().clone();
+        n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
+    });
+    long.stop();
+}

@@ -118,6 +118,20 @@ pub fn remove_domain_files(run: &str) {
     }
 }
 
+/// Takes the run folder's launcher lock, or says which launcher holds it.
+fn lock_run(run: &str, dir: &Path) -> Result<nix::fcntl::Flock<fs::File>> {
+    let path = dir.join("launcher.lock");
+    let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
+    match nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock) {
+        Ok(lock) => Ok(lock),
+        Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
+            let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
+            bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
+        }
+        Err((_, e)) => Err(anyhow::anyhow!("locking {}: {e}", path.display())),
+    }
+}
+
 pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     // Every node's config is checked before any node starts.
     let config = RunConfig::load(config_path, &[])?;
@@ -132,13 +146,16 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     for n in &needed {
         node_binary(n)?;
     }
+    let dir = run_dir(&run);
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    // One launcher per run: an exclusive lock on the run folder, held until this process ends
+    // (the kernel drops it even on kill -9), so two launchers started together cannot both run.
+    let _lock = lock_run(&run, &dir)?;
     if let Ok(state) = runs::read_state(&run) {
         if pid_alive(state.launcher_pid) && state.launcher_pid != std::process::id() {
             bail!("run '{run}' is already running (launcher pid {}); stop it with `sos stop --run {run}`", state.launcher_pid);
         }
     }
-    let dir = run_dir(&run);
-    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     write_atomic(&dir.join("config.toml"), &config.to_toml())?;
     if !training {
         supervise(&run, &config, &dir, None, None)?;

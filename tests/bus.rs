@@ -188,6 +188,13 @@ fn swapping_a_node_that_does_not_exist_says_so() {
     let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", "kind=psychic"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("planner.kind"));
+    // A checkpoint the node could not start from: refused, and the old executor keeps running.
+    let before = Run::pid(&run.snapshot().unwrap(), "executor");
+    let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", "backend=learned", "--set", "checkpoint=/nonexistent"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("executor.checkpoint /nonexistent") && err.contains("keeps running"), "{err}");
+    assert_eq!(Run::pid(&run.snapshot().unwrap(), "executor"), before);
     run.stop();
 }
 

@@ -185,3 +185,32 @@ check_episodes = 10
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
     let _ = std::fs::remove_dir_all(&run.dir);
 }
+
+/// Every checkpoint damaged (tensors overwritten with 0xFF, i.e. NaN): the restarted learner
+/// refuses each by its checksum and will not start over from update 0; after five failures in
+/// a row the launcher stops the run with the learner's own error.
+#[test]
+fn a_learner_whose_checkpoints_are_all_damaged_stops_the_run_saying_why() {
+    let mut run = Run::start("damaged", &fast());
+    let s = run.wait_for("250 updates and a checkpoint", Duration::from_secs(120), |s| learner(s).0 >= 250);
+    let pid = Run::pid(&s, "learner");
+    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    let ckpt_dir = run.dir.join("runs").join(&run.name).join("learner");
+    let metas = agent::learner::list_checkpoints(&ckpt_dir);
+    assert!(!metas.is_empty());
+    for meta in &metas {
+        let tensors = meta.with_extension("safetensors");
+        let mut bytes = std::fs::read(&tensors).unwrap();
+        let n = bytes.len();
+        bytes[n / 2..].fill(0xFF);
+        std::fs::write(&tensors, bytes).unwrap();
+    }
+    kill9(pid);
+    let status = run.wait_exit(Duration::from_secs(60));
+    assert!(!status.success());
+    let log = run.log();
+    assert!(log.contains("node learner failed 5 times") && log.contains("can be resumed"), "{log}");
+    assert!(node_log(&run, "learner").contains("checksum"), "{}", node_log(&run, "learner"));
+    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
+    let _ = std::fs::remove_dir_all(&run.dir);
+}

@@ -158,6 +158,9 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     }
     write_atomic(&dir.join("config.toml"), &config.to_toml())?;
     if !training {
+        for n in config.nodes() {
+            preflight(n, &config)?;
+        }
         supervise(&run, &config, &dir, None, None)?;
         return Ok(());
     }
@@ -252,8 +255,10 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     let learners: Vec<&str> = config.nodes().into_iter().filter(|n| n.ends_with("learner")).collect();
     let finished_marker = |node: &str| state_dir.join(node).join("finished.json");
     let mut finished: Vec<&str> = Vec::new();
+    // A node that keeps failing at once stops the run with its error (set below).
+    let mut crash: Option<String> = None;
     loop {
-        if !bus.alive() || dir.join("control").join("stop").exists() {
+        if !bus.alive() || dir.join("control").join("stop").exists() || crash.is_some() {
             break;
         }
         // Metrics: into the run folder and the monitor's aggregate.
@@ -288,20 +293,26 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                     RestartPolicy::OnFailure => !status.success(),
                     RestartPolicy::Never => false,
                 };
+                let log = dir.join("logs").join(format!("{}.log", m.name));
+                let said = if status.success() { String::new() } else { last_line(&log).map(|l| format!(": {l}")).unwrap_or_default() };
                 if restart {
-                    // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts.
+                    // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts, and
+                    // end the run after CRASH_LOOP failures in a row within 5 s of starting.
                     m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) { m.quick_failures + 1 } else { 0 };
                     let delay = Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
-                    if m.quick_failures == 0 {
+                    if m.quick_failures >= CRASH_LOOP {
+                        crash = Some(format!("node {} failed {} times in a row within 5 s of starting; stopping the run{said}", m.name, m.quick_failures));
+                        eprintln!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
+                    } else if m.quick_failures == 0 {
                         m.restarts += 1;
                         spawn(&run, m, dir)?;
-                        eprintln!("[sos] {run}: node {} exited ({status}); restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                        eprintln!("[sos] {run}: node {} exited ({status}){said}; restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
                     } else {
                         m.respawn_at = Some(Instant::now() + delay);
-                        eprintln!("[sos] {run}: node {} exited ({status}) {:.1} s after start; restarting in {:.1} s (see {})", m.name, m.started.elapsed().as_secs_f64(), delay.as_secs_f64(), dir.join("logs").join(format!("{}.log", m.name)).display());
+                        eprintln!("[sos] {run}: node {} exited ({status}) {:.1} s after start{said}; restarting in {:.1} s (see {})", m.name, m.started.elapsed().as_secs_f64(), delay.as_secs_f64(), log.display());
                     }
                 } else {
-                    eprintln!("[sos] {run}: node {} exited ({status}); not restarted (policy {:?})", m.name, m.policy);
+                    eprintln!("[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})", m.name, m.policy);
                 }
                 last_change_ms = messages::unix_ms();
                 changed = true;
@@ -363,8 +374,34 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     drop(bus);
     remove_domain_files(&run);
     let _ = fs::remove_file(dir.join("control").join("stop"));
+    if let Some(why) = crash {
+        bail!("run '{run}': {why} (logs in {})", dir.join("logs").display());
+    }
     eprintln!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
     Ok(outcome)
+}
+
+/// What a node would refuse at start, checked by the launcher first: the checkpoint the
+/// learned executor or the dqn planner is told to act from must load into its network.
+pub fn preflight(node: &str, config: &RunConfig) -> Result<()> {
+    let (path, spec) = match node {
+        "executor" if config.executor.backend == "learned" && !config.executor.checkpoint.is_empty() => (&config.executor.checkpoint, config.skills_spec()),
+        "planner" if config.planner.kind == "dqn" && !config.planner.checkpoint.is_empty() => (&config.planner.checkpoint, config.high_spec()),
+        _ => return Ok(()),
+    };
+    let spec = spec.map_err(anyhow::Error::msg)?;
+    agent::learner::load_policy(Path::new(path), &spec).with_context(|| format!("{node}.checkpoint {path}"))?;
+    Ok(())
+}
+
+/// Failures in a row, each within 5 s of its start, after which a node stops its run.
+const CRASH_LOOP: u32 = 5;
+
+/// The last non-empty line of a node's log (its error, when it failed).
+fn last_line(path: &Path) -> Option<String> {
+    let text = fs::read(path).ok()?;
+    let tail = &text[text.len().saturating_sub(4096)..];
+    String::from_utf8_lossy(tail).lines().rev().map(str::trim).find(|l| !l.is_empty()).map(str::to_string)
 }
 
 fn report_check(run: &str, arm: Option<&str>, check: Result<Option<Check>>) {
@@ -388,8 +425,14 @@ fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, gra
     let Some(m) = nodes.iter_mut().find(|m| m.name == req.node) else {
         return fail(format!("run '{run}' has no node named '{}'", req.node));
     };
-    if let Err(e) = RunConfig::parse(&req.config, &format!("swap of {}", req.node), &[]) {
-        return fail(e.to_string());
+    match RunConfig::parse(&req.config, &format!("swap of {}", req.node), &[]) {
+        Err(e) => return fail(e.to_string()),
+        // A node that could not start with this config keeps the old one running.
+        Ok(c) => {
+            if let Err(e) = preflight(m.name, &c) {
+                return fail(format!("{e:#}; {} (pid {}) keeps running", m.name, m.pid));
+            }
+        }
     }
     if let Err(e) = write_atomic(&m.config_path, &req.config) {
         return fail(format!("{e:#}"));

@@ -170,9 +170,15 @@ impl Learner {
     /// One update on `items`. Each item trains on `chains` when given (relabelling every
     /// configured chain, like hindsight relabelling), else on the chain it was collected under.
     /// Adam steps each parameter in place, in its tensor's storage.
+    ///
+    /// A non-finite loss or gradient is an error, and nothing is changed: NaN weights must never
+    /// be trained on, published or checkpointed.
     pub fn update(&mut self, items: &[Item], chains: &[Chain]) -> Result<UpdateStats> {
         let mut stats = self.backward(items, chains)?;
         stats.grad_norm = self.grad_norm();
+        if !stats.loss.is_finite() || !stats.grad_norm.is_finite() {
+            return Err(AgentError::Invalid(format!("non-finite loss {} or gradient norm {} at update {}: the weights or the batch are damaged", stats.loss, stats.grad_norm, self.updates + 1)));
+        }
         let k = self.adam.begin_step(clip_scale(stats.grad_norm, self.config.grad_clip));
         for (i, (var, g)) in self.vars.iter().zip(&self.grads).enumerate() {
             var.inplace_op1(&AdamInPlace { adam: RefCell::new(&mut self.adam), i, g, k })?;
@@ -382,10 +388,25 @@ impl Learner {
             map.insert(format!("adam_m.{name}"), Tensor::from_slice(&self.adam.m[i], shape, &Device::Cpu)?);
             map.insert(format!("adam_v.{name}"), Tensor::from_slice(&self.adam.v[i], shape, &Device::Cpu)?);
         }
+        for (name, t) in &map {
+            if !all_finite(t)? {
+                return Err(AgentError::Invalid(format!("refusing to checkpoint non-finite weights ({name}) at update {}", self.updates)));
+            }
+        }
         let tmp = dir.join(format!("{stem}.safetensors.tmp"));
         candle_core::safetensors::save(&map, &tmp)?;
+        let bytes = std::fs::read(&tmp).map_err(|e| file_err(&tmp, &e))?;
         std::fs::rename(&tmp, &tensors_path).map_err(|e| file_err(&tensors_path, &e))?;
-        let meta = CheckpointMeta { format: CHECKPOINT_FORMAT, updates: self.updates, adam_t: self.adam.t, spec: self.spec, config: self.config, tensors: format!("{stem}.safetensors"), extra };
+        let meta = CheckpointMeta {
+            format: CHECKPOINT_FORMAT,
+            updates: self.updates,
+            adam_t: self.adam.t,
+            spec: self.spec,
+            config: self.config,
+            tensors: format!("{stem}.safetensors"),
+            tensors_crc32: Some(crc32fast::hash(&bytes)),
+            extra,
+        };
         let meta_path = dir.join(format!("{stem}.json"));
         let tmp = dir.join(format!("{stem}.json.tmp"));
         std::fs::write(&tmp, serde_json::to_vec_pretty(&meta).expect("metadata serialises")).map_err(|e| file_err(&tmp, &e))?;
@@ -452,6 +473,9 @@ pub struct CheckpointMeta {
     pub spec: Spec,
     pub config: LearnerConfig,
     pub tensors: String,
+    /// CRC-32 of the tensors file (absent in checkpoints written before it was kept).
+    #[serde(default)]
+    pub tensors_crc32: Option<u32>,
     pub extra: serde_json::Value,
 }
 
@@ -485,7 +509,14 @@ fn load_checkpoint(meta_path: &Path, spec: &Spec) -> Result<Loaded> {
     if meta.spec != *spec {
         return Err(err(format!("network {:?} does not fit this config's {:?}", meta.spec, spec)));
     }
-    let map = candle_core::safetensors::load(meta_path.with_file_name(&meta.tensors), &Device::Cpu)?;
+    let tensors_path = meta_path.with_file_name(&meta.tensors);
+    let bytes = std::fs::read(&tensors_path).map_err(|e| err(format!("{}: {e}", tensors_path.display())))?;
+    if let Some(crc) = meta.tensors_crc32 {
+        if crc32fast::hash(&bytes) != crc {
+            return Err(err(format!("{} does not match its checksum: the file is damaged", tensors_path.display())));
+        }
+    }
+    let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
     let shapes = net::shapes(spec);
     let take = |prefix: &str| -> Result<Vec<Tensor>> {
         NAMES
@@ -503,9 +534,20 @@ fn load_checkpoint(meta_path: &Path, spec: &Spec) -> Result<Loaded> {
     let host = |ts: Vec<Tensor>| -> Result<Vec<Vec<f32>>> { ts.iter().map(|t| Ok(t.flatten_all()?.to_vec1::<f32>()?)).collect() };
     let online = Params { spec: *spec, tensors: take("online")? };
     let target = Params { spec: *spec, tensors: take("target")? };
+    for (which, p) in [("online", &online), ("target", &target)] {
+        for (name, t) in NAMES.iter().zip(&p.tensors) {
+            if !all_finite(t)? {
+                return Err(err(format!("non-finite weights in {which}.{name}")));
+            }
+        }
+    }
     let m = host(take("adam_m")?)?;
     let v = host(take("adam_v")?)?;
     Ok((online, target, m, v, meta))
+}
+
+fn all_finite(t: &Tensor) -> Result<bool> {
+    Ok(t.flatten_all()?.to_vec1::<f32>()?.iter().all(|x| x.is_finite()))
 }
 
 /// Loads just the online weights of a checkpoint (the executor's `checkpoint` option, `sos eval`).
@@ -544,6 +586,44 @@ fn deep_copy(p: &Params) -> Result<Params> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A checkpoint whose tensors were overwritten (0xFF: NaN) is refused by its checksum and
+    /// resuming falls back to the previous one; with the checksum rewritten to match, its NaN
+    /// weights are refused instead; NaN weights are never checkpointed or trained on.
+    #[test]
+    fn damaged_checkpoints_are_refused_and_nan_never_saved() {
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap());
+        let spec = Spec::new(&config, 2, 2, 8).unwrap();
+        let dir = std::env::temp_dir().join(format!("sos-ckpt-damage-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut learner = Learner::new(spec, LearnerConfig::default(), 1).unwrap();
+        learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
+        let obs = vec![1u8; spec.obs_len()];
+        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: Chain::single(0), weight: 1.0, steps: 1 };
+        learner.update(&[item], &[]).unwrap();
+        let newest = learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
+        let tensors = newest.with_extension("safetensors");
+        let mut bytes = std::fs::read(&tensors).unwrap();
+        let n = bytes.len();
+        bytes[n - 256..].fill(0xFF);
+        std::fs::write(&tensors, &bytes).unwrap();
+        let e = load_policy(&newest, &spec).unwrap_err().to_string();
+        assert!(e.contains("checksum"), "{e}");
+        let (_, meta) = Learner::resume(&dir, &spec, LearnerConfig::default()).unwrap().expect("the older checkpoint");
+        assert_eq!(meta.updates, 0, "resumed from the previous, good checkpoint");
+        let mut meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
+        meta.tensors_crc32 = Some(crc32fast::hash(&bytes));
+        std::fs::write(&newest, serde_json::to_vec(&meta).unwrap()).unwrap();
+        let e = load_policy(&newest, &spec).unwrap_err().to_string();
+        assert!(e.contains("non-finite weights"), "{e}");
+        let nan = Params::from_flat(&spec, &vec![f32::NAN; crate::net::param_count(&spec)]).unwrap();
+        let mut bad = Learner::with_weights(nan.clone(), nan, LearnerConfig::default()).unwrap();
+        let e = bad.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap_err().to_string();
+        assert!(e.contains("non-finite"), "{e}");
+        let e = bad.update(&[item], &[]).unwrap_err().to_string();
+        assert!(e.contains("non-finite loss"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn sampled_relabelling_takes_the_own_chain_and_distinct_others_repeatably() {

@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use agent::Learner;
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use config::RunConfig;
 use messages::{send, Bus, Metric, PendingSample, SampleRequest, SampledTransition, MAX_BATCH, METRIC_LEARNER};
 
@@ -21,7 +21,14 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             eprintln!("sos-learner: resumed from update {} ({})", meta.updates, dir.display());
             l
         }
-        None => Learner::new(spec, lc, config.run.seed)?,
+        None => {
+            // A run that had checkpoints never starts over silently.
+            let found = agent::learner::list_checkpoints(&dir);
+            if !found.is_empty() {
+                bail!("none of the {} checkpoints in {} can be resumed (each is named above); move them away to train from scratch", found.len(), dir.display());
+            }
+            Learner::new(spec, lc, config.run.seed)?
+        }
     };
     let mut node = LearnerNode::new(learner, config, role).map_err(anyhow::Error::msg)?;
     let l = config.dqn(role.high());

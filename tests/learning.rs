@@ -214,3 +214,26 @@ fn a_learner_whose_checkpoints_are_all_damaged_stops_the_run_saying_why() {
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
     let _ = std::fs::remove_dir_all(&run.dir);
 }
+
+/// A damaged replay snapshot: the restarted replay server refuses it by its checksum each time,
+/// and the launcher stops the run with that message instead of restarting it forever.
+#[test]
+fn a_damaged_replay_snapshot_stops_the_run_saying_why() {
+    let mut run = Run::start("badsnap", &fast());
+    let s = run.wait_for("2000 transitions in the replay", Duration::from_secs(120), |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 2000);
+    let snap = run.dir.join("runs").join(&run.name).join("replay").join("skills.snapshot");
+    wait_for_snapshot(&snap);
+    let pid = Run::pid(&s, "replay");
+    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    let mut bytes = std::fs::read(&snap).unwrap();
+    let n = bytes.len();
+    bytes[n / 2] ^= 0xFF;
+    std::fs::write(&snap, bytes).unwrap();
+    kill9(pid);
+    let status = run.wait_exit(Duration::from_secs(60));
+    assert!(!status.success());
+    let log = run.log();
+    assert!(log.contains("node replay failed 5 times") && log.contains("skills.snapshot"), "{log}");
+    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
+    let _ = std::fs::remove_dir_all(&run.dir);
+}

@@ -109,6 +109,15 @@ fn bad_input_is_one_line_and_non_zero() {
         assert!(err.contains(what), "{args:?}: {err}");
         assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
     }
+    // A stdout that cannot be written: one error line, not a panic.
+    let o = Command::new(env!("CARGO_BIN_EXE_sos"))
+        .args(["env", "sample", "--domain", "placement", "--task", "both"])
+        .stdout(std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap())
+        .output()
+        .unwrap();
+    let err = String::from_utf8(o.stderr).unwrap();
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("No space left") && err.trim_end().lines().count() == 1 && !err.contains("panicked"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -51,6 +51,9 @@ fn in_process(domain: Domain, k: usize, seconds: f64) -> f64 {
 }
 
 pub fn sim(a: &BenchSimArgs) -> Result<()> {
+    if !(a.seconds > 0.0 && a.seconds.is_finite()) {
+        anyhow::bail!("--seconds must be a positive number, got {}", a.seconds);
+    }
     let placement = steps_per_second(Domain::Placement, a.seconds);
     let crafting = steps_per_second(Domain::Crafting, a.seconds);
     let table2 = if a.no_table2 {
@@ -91,6 +94,12 @@ struct BusBench {
 /// env node's step counter and tick percentiles from the run's snapshot, and stops it.
 pub fn bus(a: &BenchBusArgs) -> Result<()> {
     let ks: Vec<usize> = a.envs.split(',').map(|t| t.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--envs takes whole numbers like 1,16,64"))?;
+    if let Some(k) = ks.iter().find(|&&k| !(1..=messages::MAX_ENVS).contains(&k)) {
+        anyhow::bail!("--envs: {k} environments; each count must be in 1..={}", messages::MAX_ENVS);
+    }
+    if !(a.seconds > 0.0 && a.seconds.is_finite()) {
+        anyhow::bail!("--seconds must be a positive number, got {}", a.seconds);
+    }
     let mut report = BusBench { in_process_steps_per_s: Default::default(), bus_steps_per_s: Default::default(), tick_p50_us: Default::default(), tick_p99_us: Default::default() };
     let exe = std::env::current_exe()?;
     for &k in &ks {

@@ -98,6 +98,9 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
     if config.train.arms.is_empty() {
         bail!("run '{run}' has no training arms ([train] arms in its config)");
     }
+    if episodes == Some(0) {
+        anyhow::bail!("--episodes must be at least 1");
+    }
     let episodes = episodes.unwrap_or(config.train.eval_episodes).max(1);
     let tasks = crate::train::eval_tasks(&config)?;
     let envs = crate::train::composite_envs(&config)?;

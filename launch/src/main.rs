@@ -19,11 +19,13 @@ mod eval_cmd;
 /// The run folder is the monitor's to read and the launcher's to write.
 use monitor::runs;
 
+use std::io::Write;
 use std::process::ExitCode;
 
 use clap::Parser;
 
 fn main() -> ExitCode {
+    quiet_on_closed_stdout();
     let args = match cli::Cli::try_parse() {
         Ok(a) => a,
         Err(e) => return cli::exit_on_clap_error(e),
@@ -35,4 +37,22 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// A closed pipe (`sos … | head -0`) ends the command quietly with 141, the status of a Unix
+/// tool killed by SIGPIPE, and a stdout that cannot be written (`> /dev/full`) is one error line
+/// and exit 1, not a panic with a backtrace.
+fn quiet_on_closed_stdout() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let message = info.payload().downcast_ref::<String>().map(String::as_str).or_else(|| info.payload().downcast_ref::<&str>().copied()).unwrap_or("");
+        if message.starts_with("failed printing to stdout") {
+            if message.contains("Broken pipe") {
+                std::process::exit(141);
+            }
+            let _ = writeln!(std::io::stderr(), "error: {}", message.replace('\n', " "));
+            std::process::exit(1);
+        }
+        default(info);
+    }));
 }

@@ -655,11 +655,17 @@ impl RunConfig {
         if l.batch == 0 || l.batch > 256 || l.replay_frequency == 0 || l.embed == 0 || l.hidden == 0 || l.publish_every == 0 || l.checkpoint_every == 0 {
             return Err("learner: batch (1..=256), replay_frequency, embed, hidden, publish_every and checkpoint_every must be positive".into());
         }
-        if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) {
-            return Err("learner: lr must be positive and gamma in [0, 1)".into());
+        if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) || !(l.grad_clip > 0.0) {
+            return Err("learner: lr and grad_clip must be positive and gamma in [0, 1)".into());
+        }
+        if !(0.0..=1.0).contains(&l.beta) {
+            return Err(format!("learner.beta (the importance-sampling exponent) must be in [0, 1], got {}", l.beta));
         }
         if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
             return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());
+        }
+        if !(self.replay.snapshot_every_s >= 0.0) || !self.replay.snapshot_every_s.is_finite() {
+            return Err(format!("replay.snapshot_every_s must be 0 (never) or a positive number of seconds, got {}", self.replay.snapshot_every_s));
         }
         if self.executor.skill_step_limit == 0 {
             return Err("executor.skill_step_limit must be positive".into());
@@ -882,6 +888,10 @@ mod tests {
         assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
         let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.n_step"), "{e}");
+        let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.beta"), "{e}");
+        let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("replay.snapshot_every_s"), "{e}");
         let e = RunConfig::parse("[learner]\nview = \"fisheye\"\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("view") && e.contains("fisheye") && e.contains("egocentric"), "{e}");
         let e = RunConfig::parse("[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n", "x", &[]).unwrap_err().to_string();

@@ -247,15 +247,18 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
     for (y, r) in rows.iter().enumerate() {
         for (x, ch) in r.chars().enumerate() {
             let (line, column) = (y + 2, x + 1);
+            let border = x == 0 || y == 0 || x == width - 1 || y == height - 1;
             if let Some(dir) = AGENT_CHARS.iter().position(|&a| a == ch) {
                 if agent.is_some() {
                     return err(line, column, "a second agent");
+                }
+                if border {
+                    return err(line, column, "the agent stands on the border, which must be wall '#'");
                 }
                 agent = Some(((y * width + x) as u16, dir as u8));
                 cells.push('.');
                 continue;
             }
-            let border = x == 0 || y == 0 || x == width - 1 || y == height - 1;
             if border && ch != '#' {
                 return err(line, column, format!("the border must be wall '#', got '{ch}'"));
             }
@@ -291,8 +294,13 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
                     _ => return err(1, c, format!("unknown placement option '{k}' (known: task, max_steps, sticky, curriculum, step, carrying)")),
                 }
             }
+            // A map fixes its layout, so the smallest sizes random layouts need (ring
+            // placement, a start block) do not apply; the largest did, above.
             if config.max_steps == 0 {
                 return err(1, 1, "max_steps must be positive");
+            }
+            if step_count >= config.max_steps {
+                return err(1, 1, format!("step {step_count} is past the episode's end (max_steps {})", config.max_steps));
             }
             let mut walls = vec![false; width * height];
             let mut balls = [None, None];
@@ -372,8 +380,13 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
                     _ => return err(1, c, format!("unknown crafting option '{k}' (known: task, max_steps, ring, dist_bonus, step, inventory, used, under)")),
                 }
             }
+            // A map fixes its layout, so the smallest sizes random layouts need (ring
+            // placement, a start block) do not apply; the largest did, above.
             if config.max_steps == 0 {
                 return err(1, 1, "max_steps must be positive");
+            }
+            if step_count >= config.max_steps {
+                return err(1, 1, format!("step {step_count} is past the episode's end (max_steps {})", config.max_steps));
             }
             let mut grid = Vec::with_capacity(width * height);
             for (i, &ch) in cells.iter().enumerate() {

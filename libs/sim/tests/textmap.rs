@@ -68,6 +68,8 @@ fn errors_name_line_and_column() {
         ("placement task=both max_steps=x\n########\n###.rb.#\n#..<...#\n########\n", 1, 21, "expected a whole number"),
         ("placement task=both\n########\n###.rw.#\n#..<...#\n########\n", 3, 6, "unknown placement cell 'w'"),
         ("crafting task=bed\n#####\n#...#\n#...#\n#####\n", 2, 1, "no agent"),
+        ("crafting task=bed\n#####\n>...#\n#...#\n#####\n", 3, 1, "the agent stands on the border"),
+        ("placement task=both max_steps=10 step=10\n########\n###.rb.#\n#..<...#\n########\n", 1, 1, "past the episode's end"),
     ];
     // Sides beyond 64 cells (a 300 × 4 Placement map grew the oracle to 8.5 GB; 2000 × 2000
     // wraps the u16 cell index).

@@ -255,3 +255,22 @@ fn stopping_a_run_leaves_a_run_whose_name_it_prefixes_alone() {
     });
     long.stop();
 }
+
+/// A node that stops making progress but stays alive (SIGSTOP): its heartbeat goes silent, the
+/// launcher kills it after `run.hang_s` and restarts it, and episodes go on.
+#[test]
+fn a_hung_node_is_noticed_killed_and_restarted() {
+    let config = SWAP_DEMO.replacen("[run]\n", "[run]\nhang_s = 3.0\n", 1);
+    assert!(config.contains("hang_s"));
+    let run = Run::start("hung", &config);
+    let s = run.snapshot().unwrap();
+    let (pid, episodes) = (Run::pid(&s, "executor"), s["episodes"].as_u64().unwrap());
+    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    let after = run.wait_for("the hung executor replaced and more episodes", Duration::from_secs(60), |s| {
+        let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "executor").unwrap().clone();
+        n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
+    });
+    assert_ne!(Run::pid(&after, "executor"), pid);
+    assert!(run.log().contains("killing it as hung"), "{}", run.log());
+    run.stop();
+}

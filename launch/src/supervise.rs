@@ -46,6 +46,8 @@ struct Managed {
     /// A node that keeps failing right after start is restarted after a growing delay.
     quick_failures: u32,
     respawn_at: Option<Instant>,
+    /// The newest heartbeat of this process (None: none since it started).
+    last_beat: Option<Instant>,
 }
 
 /// The program of node `name` (the high-level learner is `sos-learner --role high`).
@@ -78,6 +80,7 @@ fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
     m.child = Some(child);
     m.started = Instant::now();
     m.respawn_at = None;
+    m.last_beat = None;
     Ok(())
 }
 
@@ -213,7 +216,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     for n in config.nodes() {
         let path = dir.join("nodes").join(format!("{n}.toml"));
         write_atomic(&path, &resolved)?;
-        nodes.push(Managed { name: n, child: None, pid: 0, restarts: 0, policy: config.restart_policy(n), config_path: path, started: Instant::now(), quick_failures: 0, respawn_at: None });
+        nodes.push(Managed { name: n, child: None, pid: 0, restarts: 0, policy: config.restart_policy(n), config_path: path, started: Instant::now(), quick_failures: 0, respawn_at: None, last_beat: None });
     }
     let state_dir = config.state_dir(&run);
     fs::create_dir_all(&state_dir).with_context(|| format!("creating {}", state_dir.display()))?;
@@ -265,6 +268,12 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
         while let Some(sample) = metrics.receive()? {
             let now = messages::unix_ms();
             for m in sample.payload() {
+                if m.kind == messages::METRIC_NODE {
+                    let name = messages::NODE_NAMES.get(m.node as usize).copied().unwrap_or("");
+                    if let Some(n) = nodes.iter_mut().find(|n| n.name == name && n.pid == m.pid) {
+                        n.last_beat = Some(Instant::now());
+                    }
+                }
                 agg.add(m, now);
                 writeln!(metrics_file, "{}", monitor::record::to_json(m, now))?;
             }
@@ -281,6 +290,12 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                 continue;
             }
             let Some(child) = m.child.as_mut() else { continue };
+            let silent = m.last_beat.unwrap_or(m.started).elapsed().as_secs_f64();
+            if config.run.hang_s > 0.0 && silent > config.run.hang_s {
+                // Hung (stopped, deadlocked): killed here, restarted below by its policy.
+                eprintln!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);
+                let _ = child.kill();
+            }
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;
                 if learners.contains(&m.name) && status.success() && finished_marker(m.name).exists() {

@@ -61,11 +61,15 @@ pub struct RunSection {
     /// latency: its updates set the pace).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub spin_us: Option<u64>,
+    /// Seconds without a node's heartbeat (every node reports once a second) after which the
+    /// launcher takes it for hung (SIGSTOP, a deadlock), kills it and restarts it by its restart
+    /// policy (0: never).
+    pub hang_s: f64,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None }
+        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0 }
     }
 }
 
@@ -672,6 +676,9 @@ impl RunConfig {
         }
         if self.run.grace_s.is_nan() || self.run.grace_s <= 0.0 {
             return Err("run.grace_s must be positive".into());
+        }
+        if !(self.run.hang_s >= 0.0 && self.run.hang_s.is_finite()) {
+            return Err(format!("run.hang_s must be 0 (never) or a positive number of seconds, got {}", self.run.hang_s));
         }
         Ok(())
     }

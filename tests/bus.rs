@@ -274,3 +274,26 @@ fn a_hung_node_is_noticed_killed_and_restarted() {
     assert!(run.log().contains("killing it as hung"), "{}", run.log());
     run.stop();
 }
+
+/// The launcher killed with `kill -9`: its nodes exit by themselves, and `sos run` of the same
+/// run starts cleanly, removing the shared memory the dead launcher left; its stop leaves none.
+#[test]
+fn a_run_whose_launcher_was_killed_starts_again_cleanly() {
+    let mut run = Run::start("relaunch", SWAP_DEMO);
+    let s = run.snapshot().unwrap();
+    let pids: Vec<u64> = s["nodes"].as_array().unwrap().iter().map(|n| n["pid"].as_u64().unwrap()).collect();
+    run.launcher.kill().unwrap();
+    run.launcher.wait().unwrap();
+    let start = Instant::now();
+    while pids.iter().any(|p| std::path::Path::new(&format!("/proc/{p}")).exists()) {
+        assert!(start.elapsed() < Duration::from_secs(10), "nodes outlived their launcher");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    run.relaunch();
+    let after = run.wait_for("a new node set with episodes", Duration::from_secs(60), |s| {
+        s["nodes"].as_array().unwrap().iter().all(|n| !pids.contains(&n["pid"].as_u64().unwrap())) && s["episodes"].as_u64().unwrap_or(0) > 0
+    });
+    assert_eq!(after["nodes"].as_array().unwrap().len(), 3);
+    assert!(run.log().contains("shared-memory files left by launcher pid"), "{}", run.log());
+    run.stop();
+}

@@ -121,6 +121,20 @@ pub fn remove_domain_files(run: &str) {
     }
 }
 
+/// What a launcher that died without stopping (`kill -9`) left: its nodes exit on their own
+/// (they get SIGTERM when the launcher dies), then its shared-memory files go.
+fn clean_up_after(run: &str, state: &RunState) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while state.nodes.iter().any(|n| pid_alive(n.pid)) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let files = messages::domain_files(run);
+    if !files.is_empty() {
+        remove_domain_files(run);
+        eprintln!("[sos] {run}: removed {} shared-memory files left by launcher pid {}, which did not stop", files.len(), state.launcher_pid);
+    }
+}
+
 /// Takes the run folder's launcher lock, or says which launcher holds it.
 fn lock_run(run: &str, dir: &Path) -> Result<nix::fcntl::Flock<fs::File>> {
     let path = dir.join("launcher.lock");
@@ -158,6 +172,7 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         if pid_alive(state.launcher_pid) && state.launcher_pid != std::process::id() {
             bail!("run '{run}' is already running (launcher pid {}); stop it with `sos stop --run {run}`", state.launcher_pid);
         }
+        clean_up_after(&run, &state);
     }
     write_atomic(&dir.join("config.toml"), &config.to_toml())?;
     if !training {

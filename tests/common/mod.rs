@@ -49,6 +49,18 @@ impl Run {
         Run { name, dir, launcher }
     }
 
+    /// Starts `sos run` of the same run again, in the same folder (after its launcher died).
+    pub fn relaunch(&mut self) {
+        self.launcher = Command::new(sos_bin())
+            .args(["run", "run.toml", "--name", &self.name])
+            .current_dir(&self.dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::OpenOptions::new().append(true).open(self.dir.join("launcher.log")).unwrap())
+            .spawn()
+            .unwrap();
+    }
+
     /// Waits for the launcher to end by itself.
     pub fn wait_exit(&mut self, timeout: Duration) -> std::process::ExitStatus {
         let start = Instant::now();

@@ -39,14 +39,19 @@ fn killed_nodes_restart_and_episodes_keep_completing() {
         let s = run.snapshot().unwrap();
         let (pid, episodes) = (Run::pid(&s, node), s["episodes"].as_u64().unwrap());
         Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
-        let after = run.wait_for("the restart and more episodes", Duration::from_secs(60), |s| {
-            let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == node).unwrap().clone();
-            n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
-        });
+        let after = restarted_and_going_on(&run, node, episodes);
         assert_ne!(Run::pid(&after, node), pid);
     }
     assert!(run.log().contains("restarted as pid"), "the launcher says so:\n{}", run.log());
     run.stop();
+}
+
+/// Waits until `node` has been restarted, is alive, and 100 more episodes than `episodes` ended.
+fn restarted_and_going_on(run: &Run, node: &str, episodes: u64) -> Value {
+    run.wait_for("the restart and more episodes", Duration::from_secs(60), |s| {
+        let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == node).unwrap().clone();
+        n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
+    })
 }
 
 #[test]
@@ -249,10 +254,7 @@ fn stopping_a_run_leaves_a_run_whose_name_it_prefixes_alone() {
     let s = long.snapshot().unwrap();
     let (pid, episodes) = (Run::pid(&s, "executor"), s["episodes"].as_u64().unwrap());
     Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
-    long.wait_for("the restart and more episodes", Duration::from_secs(60), |s| {
-        let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "executor").unwrap().clone();
-        n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
-    });
+    restarted_and_going_on(&long, "executor", episodes);
     long.stop();
 }
 
@@ -266,10 +268,7 @@ fn a_hung_node_is_noticed_killed_and_restarted() {
     let s = run.snapshot().unwrap();
     let (pid, episodes) = (Run::pid(&s, "executor"), s["episodes"].as_u64().unwrap());
     assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
-    let after = run.wait_for("the hung executor replaced and more episodes", Duration::from_secs(60), |s| {
-        let n = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "executor").unwrap().clone();
-        n["restarts"].as_u64() >= Some(1) && n["alive"] == true && s["episodes"].as_u64().unwrap() > episodes + 100
-    });
+    let after = restarted_and_going_on(&run, "executor", episodes);
     assert_ne!(Run::pid(&after, "executor"), pid);
     assert!(run.log().contains("killing it as hung"), "{}", run.log());
     run.stop();

@@ -193,26 +193,33 @@ check_episodes = 10
 fn a_learner_whose_checkpoints_are_all_damaged_stops_the_run_saying_why() {
     let mut run = Run::start("damaged", &fast());
     let s = run.wait_for("250 updates and a checkpoint", Duration::from_secs(120), |s| learner(s).0 >= 250);
-    let pid = Run::pid(&s, "learner");
-    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
     let ckpt_dir = run.dir.join("runs").join(&run.name).join("learner");
-    let metas = agent::learner::list_checkpoints(&ckpt_dir);
-    assert!(!metas.is_empty());
-    for meta in &metas {
-        let tensors = meta.with_extension("safetensors");
-        let mut bytes = std::fs::read(&tensors).unwrap();
-        let n = bytes.len();
-        bytes[n / 2..].fill(0xFF);
-        std::fs::write(&tensors, bytes).unwrap();
-    }
+    damaged_stops_the_run(&mut run, Run::pid(&s, "learner"), "learner", "can be resumed", || {
+        let metas = agent::learner::list_checkpoints(&ckpt_dir);
+        assert!(!metas.is_empty());
+        for meta in &metas {
+            let tensors = meta.with_extension("safetensors");
+            let mut bytes = std::fs::read(&tensors).unwrap();
+            let n = bytes.len();
+            bytes[n / 2..].fill(0xFF);
+            std::fs::write(&tensors, bytes).unwrap();
+        }
+    });
+    assert!(node_log(&run, "learner").contains("checksum"), "{}", node_log(&run, "learner"));
+    let _ = std::fs::remove_dir_all(&run.dir);
+}
+
+/// Stops `node` (SIGSTOP, so it writes nothing more), runs `damage` on its files, kills it, and
+/// checks that the launcher stops the run after its restarts fail, with `said` from its log.
+fn damaged_stops_the_run(run: &mut Run, pid: u64, node: &str, said: &str, damage: impl FnOnce()) {
+    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    damage();
     kill9(pid);
     let status = run.wait_exit(Duration::from_secs(60));
     assert!(!status.success());
     let log = run.log();
-    assert!(log.contains("node learner failed 5 times") && log.contains("can be resumed"), "{log}");
-    assert!(node_log(&run, "learner").contains("checksum"), "{}", node_log(&run, "learner"));
+    assert!(log.contains(&format!("node {node} failed 5 times")) && log.contains(said), "{log}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
-    let _ = std::fs::remove_dir_all(&run.dir);
 }
 
 /// A damaged replay snapshot: the restarted replay server refuses it by its checksum each time,
@@ -223,17 +230,11 @@ fn a_damaged_replay_snapshot_stops_the_run_saying_why() {
     let s = run.wait_for("2000 transitions in the replay", Duration::from_secs(120), |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 2000);
     let snap = run.dir.join("runs").join(&run.name).join("replay").join("skills.snapshot");
     wait_for_snapshot(&snap);
-    let pid = Run::pid(&s, "replay");
-    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
-    let mut bytes = std::fs::read(&snap).unwrap();
-    let n = bytes.len();
-    bytes[n / 2] ^= 0xFF;
-    std::fs::write(&snap, bytes).unwrap();
-    kill9(pid);
-    let status = run.wait_exit(Duration::from_secs(60));
-    assert!(!status.success());
-    let log = run.log();
-    assert!(log.contains("node replay failed 5 times") && log.contains("skills.snapshot"), "{log}");
-    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
+    damaged_stops_the_run(&mut run, Run::pid(&s, "replay"), "replay", "skills.snapshot", || {
+        let mut bytes = std::fs::read(&snap).unwrap();
+        let n = bytes.len();
+        bytes[n / 2] ^= 0xFF;
+        std::fs::write(&snap, bytes).unwrap();
+    });
     let _ = std::fs::remove_dir_all(&run.dir);
 }

@@ -262,12 +262,17 @@ fn stopping_a_run_leaves_a_run_whose_name_it_prefixes_alone() {
 /// launcher kills it after `run.hang_s` and restarts it, and episodes go on.
 #[test]
 fn a_hung_node_is_noticed_killed_and_restarted() {
-    let config = SWAP_DEMO.replacen("[run]\n", "[run]\nhang_s = 3.0\n", 1);
+    let config = SWAP_DEMO.replacen("[run]\n", "[run]\nhang_s = 8.0\n", 1);
     assert!(config.contains("hang_s"));
     let run = Run::start("hung", &config);
     let s = run.snapshot().unwrap();
     let (pid, episodes) = (Run::pid(&s, "executor"), s["episodes"].as_u64().unwrap());
     assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    // The monitor shows it silent (no heartbeat for over 3 s) and the env stepping nothing.
+    let silent = run.wait_for("the executor shown silent", Duration::from_secs(8), |s| {
+        s["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "executor" && n["pid"] == pid && n["silent_s"].as_f64() > Some(3.0))
+    });
+    assert_eq!(silent["env_steps_per_s"], 0.0, "{silent}");
     let after = restarted_and_going_on(&run, "executor", episodes);
     assert_ne!(Run::pid(&after, "executor"), pid);
     assert!(run.log().contains("killing it as hung"), "{}", run.log());

@@ -252,7 +252,13 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
         let state = RunState {
             run: run.clone(),
             launcher_pid: std::process::id(),
-            nodes: nodes.iter().map(|m| NodeEntry { name: m.name.into(), pid: m.pid, alive: m.child.is_some(), restarts: m.restarts }).collect(),
+            nodes: nodes.iter().map(|m| NodeEntry {
+                    name: m.name.into(),
+                    pid: m.pid,
+                    alive: m.child.is_some(),
+                    restarts: m.restarts,
+                    silent_s: Some(m.last_beat.unwrap_or(m.started).elapsed().as_secs_f64()).filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
+                }).collect(),
             last_change_ms,
             domain: config.env.domain.clone(),
             task: config.env.task.clone(),

@@ -126,6 +126,11 @@ pub struct Aggregator {
     /// Episode records received per env process, and what the current env says it ended.
     received: HashMap<u32, u64>,
     env_reported: (u32, u64),
+    /// The env process whose counters are current, and the steps of the processes before it
+    /// (a restarted env counts from 0 again).
+    env_pid: u32,
+    env_base: u64,
+    env_last: u64,
 }
 
 fn order_label(o: u8) -> String {
@@ -138,7 +143,7 @@ fn order_label(o: u8) -> String {
 
 impl Aggregator {
     pub fn new(task: &str, domain: sim::Domain) -> Self {
-        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, high_learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0) }
+        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, high_learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0), env_pid: 0, env_base: 0, env_last: 0 }
     }
 
     /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.
@@ -161,10 +166,18 @@ impl Aggregator {
             METRIC_NODE => {
                 let name = NODE_NAMES.get(m.node as usize).copied().unwrap_or("?");
                 self.dropped.insert(name.into(), Dropped { stale: m.counters[C_STALE], invalid: m.counters[C_INVALID], foreign: m.counters[C_FOREIGN] });
+                if m.node == NODE_ENV && m.pid != self.env_pid {
+                    // A restarted env: its steps and ticks count from 0 again.
+                    if self.env_pid != 0 {
+                        self.env_base += self.env_last;
+                    }
+                    (self.env_pid, self.env_last, self.tick, self.last_rate_sample) = (m.pid, 0, 0, None);
+                }
                 // Only a newer env record counts (the bus's history repeats the file's last).
                 if m.node == NODE_ENV && (m.tick > self.tick || self.last_rate_sample.is_none()) {
                     self.env_reported = (m.pid, m.episode);
-                    let steps = m.counters[C_TICKS];
+                    self.env_last = m.counters[C_TICKS];
+                    let steps = self.env_base + m.counters[C_TICKS];
                     if let Some((t0, s0)) = self.last_rate_sample {
                         if now_ms > t0 && steps >= s0 {
                             self.rate = (steps - s0) as f64 * 1000.0 / (now_ms - t0) as f64;
@@ -176,6 +189,9 @@ impl Aggregator {
                     if m.tick_p50_us > 0 {
                         self.tick_us = (m.tick_p50_us, m.tick_p99_us);
                     }
+                } else if m.node == NODE_ENV && m.tick == self.tick && self.last_rate_sample.is_some_and(|(t0, _)| now_ms >= t0 + 1500) {
+                    // The env reports, but its tick has not moved for 1.5 s: it steps nothing.
+                    self.rate = 0.0;
                 }
             }
             METRIC_LEARNER => {
@@ -201,6 +217,8 @@ impl Aggregator {
     }
 
     pub fn snapshot(&self, run: &str, nodes: Vec<NodeEntry>, last_change_ms: u64) -> Snapshot {
+        // A silent env (the launcher's heartbeat watch) steps nothing: its last rate is stale.
+        let env_silent = nodes.iter().any(|n| n.name == "env" && n.silent_s.is_some());
         let recent: Vec<&EpisodeRec> = self.episodes.iter().filter(|e| e.start_ms > last_change_ms).collect();
         let window: Vec<&EpisodeRec> = recent[recent.len().saturating_sub(WINDOW)..].to_vec();
         let mut by_order: BTreeMap<String, Vec<&EpisodeRec>> = BTreeMap::new();
@@ -215,7 +233,7 @@ impl Aggregator {
             nodes,
             episodes: self.total_episodes,
             env_steps: self.env_steps,
-            env_steps_per_s: self.rate,
+            env_steps_per_s: if env_silent { 0.0 } else { self.rate },
             tick: self.tick,
             tick_p50_us: self.tick_us.0,
             tick_p99_us: self.tick_us.1,
@@ -252,4 +270,31 @@ pub fn progress_line(s: &Snapshot, budget: u64) -> String {
         }
     }
     line
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env_record(pid: u32, tick: u64, steps: u64) -> Metric {
+        Metric { pid, ..Metric::node_counters(NODE_ENV, tick, [steps, 0, 0, 0]) }
+    }
+
+    /// A restarted env counts its steps and ticks from 0 again: the total goes on from the old
+    /// process's last count and the rate comes from the new one's records at once; an env whose
+    /// tick stops moving steps nothing.
+    #[test]
+    fn env_steps_and_rate_across_a_restart_and_a_stall() {
+        let mut a = Aggregator::new("both", sim::Domain::Placement);
+        a.add(&env_record(10, 100, 1000), 0);
+        a.add(&env_record(10, 200, 2000), 1000);
+        assert_eq!((a.env_steps, a.rate), (2000, 1000.0));
+        a.add(&env_record(11, 5, 50), 2000);
+        assert_eq!(a.env_steps, 2050, "the new process's steps add to the old one's");
+        a.add(&env_record(11, 105, 1050), 3000);
+        assert_eq!((a.env_steps, a.rate), (3050, 1000.0), "the rate of the new process, without waiting for its tick to pass the old one's");
+        a.add(&env_record(11, 105, 1050), 4000);
+        a.add(&env_record(11, 105, 1050), 4600);
+        assert_eq!(a.rate, 0.0, "no tick for 1.6 s");
+    }
 }

@@ -96,7 +96,12 @@ pub fn view(s: &Snapshot) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "run {}  task {}  tick {}  env steps {} ({:.0}/s)  episodes {}", s.run, s.task, s.tick, s.env_steps, s.env_steps_per_s, s.episodes);
     for n in &s.nodes {
-        let _ = writeln!(out, "  {:<9} pid {:<8} {}  restarts {}", n.name, n.pid, if n.alive { "alive" } else { "DEAD " }, n.restarts);
+        let life = match (n.alive, n.silent_s) {
+            (false, _) => "DEAD ".to_string(),
+            (true, Some(s)) => format!("SILENT {s:.0} s (stopped or hung)"),
+            (true, None) => "alive".to_string(),
+        };
+        let _ = writeln!(out, "  {:<9} pid {:<8} {life}  restarts {}", n.name, n.pid, n.restarts);
     }
     let w = &s.window;
     let _ = writeln!(out, "  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}", w.episodes, 100.0 * w.success_rate, w.return_mean);

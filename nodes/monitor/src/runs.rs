@@ -21,7 +21,14 @@ pub struct NodeEntry {
     pub pid: u32,
     pub alive: bool,
     pub restarts: u32,
+    /// Seconds since this process's last heartbeat (or its start), when longer than
+    /// [`SILENT_S`]: a stopped or hung node, alive but with stale figures. The launcher sets it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub silent_s: Option<f64>,
 }
+
+/// A node's heartbeat comes every second; after this long without one it is shown as silent.
+pub const SILENT_S: f64 = 3.0;
 
 /// What the launcher writes to `state.json` whenever a node starts, stops or is swapped.
 #[derive(Clone, Debug, Serialize, Deserialize, Default)]

@@ -301,3 +301,21 @@ fn a_run_whose_launcher_was_killed_starts_again_cleanly() {
     assert!(run.log().contains("shared-memory files left by launcher pid"), "{}", run.log());
     run.stop();
 }
+
+/// The metrics file is rotated at `run.metrics_rotate_mb`: the older records move to
+/// metrics.1.jsonl, and a monitor attaching afterwards still shows the run.
+#[test]
+fn the_metrics_file_is_rotated_and_the_monitor_still_attaches() {
+    let config = SWAP_DEMO.replacen("[run]\n", "[run]\nmetrics_rotate_mb = 1\n", 1);
+    let run = Run::start("rotate", &config);
+    let folder = run.dir.join("runs").join(&run.name);
+    let start = Instant::now();
+    while !folder.join("metrics.1.jsonl").exists() {
+        assert!(start.elapsed() < Duration::from_secs(60), "no rotation");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let s = run.wait_for("a snapshot after the rotation", Duration::from_secs(30), |s| s["window"]["episodes"] == 50);
+    assert!(s["episodes"].as_u64().unwrap() >= 50, "{s}");
+    assert!(std::fs::metadata(folder.join("metrics.jsonl")).unwrap().len() <= 2 << 20);
+    run.stop();
+}

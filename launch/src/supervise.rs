@@ -239,7 +239,9 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     let metrics = bus.metric_subscriber()?;
     let metrics_path = std::env::current_dir()?.join(state_dir.join("metrics.jsonl"));
     let mut metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    let metrics_from = metrics_file.metadata()?.len();
+    // Where this launcher's records start in the file (0 again after a rotation), and its size.
+    let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
+    let mut metrics_len = metrics_from.get();
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     let mut agg = Aggregator::new(&config.env.task, domain);
     let grace = Duration::from_secs_f64(config.run.grace_s);
@@ -264,7 +266,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
             task: config.env.task.clone(),
             arm: arm.map(str::to_string),
             metrics_path: metrics_path.display().to_string(),
-            metrics_from,
+            metrics_from: metrics_from.get(),
         };
         write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?)?;
         Ok(state)
@@ -296,7 +298,19 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                     }
                 }
                 agg.add(m, now);
-                writeln!(metrics_file, "{}", monitor::record::to_json(m, now))?;
+                let line = monitor::record::to_json(m, now);
+                writeln!(metrics_file, "{line}")?;
+                metrics_len += line.len() as u64 + 1;
+            }
+            if metrics_len > config.run.metrics_rotate_mb << 20 {
+                // The newest records stay in metrics.jsonl, the ones before in metrics.1.jsonl
+                // (replacing older ones): a long run at K = 64 writes ~1.6 MB/s.
+                let old = metrics_path.with_extension("1.jsonl");
+                fs::rename(&metrics_path, &old).with_context(|| format!("rotating {} to {}", metrics_path.display(), old.display()))?;
+                metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path).with_context(|| format!("opening {}", metrics_path.display()))?;
+                metrics_from.set(0);
+                metrics_len = 0;
+                write_state(&nodes, last_change_ms)?;
             }
         }
         // Supervision.

@@ -65,11 +65,14 @@ pub struct RunSection {
     /// launcher takes it for hung (SIGSTOP, a deadlock), kills it and restarts it by its restart
     /// policy (0: never).
     pub hang_s: f64,
+    /// Size in MiB at which the launcher moves `metrics.jsonl` to `metrics.1.jsonl` (replacing
+    /// the one before) and starts it afresh.
+    pub metrics_rotate_mb: u64,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0 }
+        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0, metrics_rotate_mb: 64 }
     }
 }
 
@@ -676,6 +679,9 @@ impl RunConfig {
         }
         if self.run.grace_s.is_nan() || self.run.grace_s <= 0.0 {
             return Err("run.grace_s must be positive".into());
+        }
+        if self.run.metrics_rotate_mb == 0 {
+            return Err("run.metrics_rotate_mb must be at least 1".into());
         }
         if !(self.run.hang_s >= 0.0 && self.run.hang_s.is_finite()) {
             return Err(format!("run.hang_s must be 0 (never) or a positive number of seconds, got {}", self.run.hang_s));

@@ -131,6 +131,10 @@ pub struct Aggregator {
     env_pid: u32,
     env_base: u64,
     env_last: u64,
+    /// Episodes the env processes before the current one said they ended.
+    env_episodes_base: u64,
+    /// The history before this monitor attached was read only in part (the file's tail).
+    pub partial_history: bool,
 }
 
 fn order_label(o: u8) -> String {
@@ -143,7 +147,7 @@ fn order_label(o: u8) -> String {
 
 impl Aggregator {
     pub fn new(task: &str, domain: sim::Domain) -> Self {
-        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, high_learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0), env_pid: 0, env_base: 0, env_last: 0 }
+        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, high_learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0), env_pid: 0, env_base: 0, env_last: 0, env_episodes_base: 0, partial_history: false }
     }
 
     /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.
@@ -170,6 +174,7 @@ impl Aggregator {
                     // A restarted env: its steps and ticks count from 0 again.
                     if self.env_pid != 0 {
                         self.env_base += self.env_last;
+                        self.env_episodes_base += self.env_reported.1;
                     }
                     (self.env_pid, self.env_last, self.tick, self.last_rate_sample) = (m.pid, 0, 0, None);
                 }
@@ -231,7 +236,8 @@ impl Aggregator {
             run: run.into(),
             task: self.task.clone(),
             nodes,
-            episodes: self.total_episodes,
+            // A monitor that read only the file's tail has seen fewer records than the env ended.
+            episodes: self.total_episodes.max((self.env_episodes_base + self.env_reported.1) as usize),
             env_steps: self.env_steps,
             env_steps_per_s: if env_silent { 0.0 } else { self.rate },
             tick: self.tick,
@@ -242,7 +248,8 @@ impl Aggregator {
             by_order: by_order.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
             dropped: self.dropped.clone(),
             last_change_ms,
-            episode_records_missed: self.env_reported.1.saturating_sub(self.received.get(&self.env_reported.0).copied().unwrap_or(0)),
+            // Unknown (0) when the history was read only in part.
+            episode_records_missed: if self.partial_history { 0 } else { self.env_reported.1.saturating_sub(self.received.get(&self.env_reported.0).copied().unwrap_or(0)) },
             arm: None,
             learner: self.learner.clone(),
             high_learner: self.high_learner.clone(),

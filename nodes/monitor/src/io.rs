@@ -65,6 +65,9 @@ fn drain(metrics: &Sub<messages::Metric>, agg: &mut Aggregator) -> Result<()> {
     Ok(())
 }
 
+/// How much of the run's metrics file a monitor reads when it attaches, from the end.
+const TAIL_BYTES: u64 = 16 << 20;
+
 /// Every complete line this launcher wrote to the metrics file (a line it is still writing is
 /// waited for briefly, then left to the bus).
 fn read_metrics_file(path: &str, from: u64, agg: &mut Aggregator) -> Result<()> {
@@ -72,9 +75,19 @@ fn read_metrics_file(path: &str, from: u64, agg: &mut Aggregator) -> Result<()> 
         return Ok(());
     }
     let mut file = File::open(path).with_context(|| format!("opening the run's metrics {path}"))?;
-    file.seek(SeekFrom::Start(from))?;
+    // At most the newest TAIL_BYTES: the window, the rates and the newest figures are there
+    // (the episode total then counts what was read, or the env's own count if larger).
+    let len = file.metadata()?.len();
+    let start = from.max(len.saturating_sub(TAIL_BYTES));
+    file.seek(SeekFrom::Start(start))?;
     let mut text = Vec::new();
     file.read_to_end(&mut text).with_context(|| format!("reading {path}"))?;
+    if start > from {
+        agg.partial_history = true;
+        // Begin at the first whole line.
+        let cut = text.iter().position(|&b| b == b'\n').map_or(text.len(), |i| i + 1);
+        text.drain(..cut);
+    }
     for _ in 0..10 {
         if text.is_empty() || text.ends_with(b"\n") {
             break;

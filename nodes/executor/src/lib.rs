@@ -39,6 +39,9 @@ pub struct SkillStats {
     pub succeeded: u64,
     pub timed_out: u64,
     pub stale_commands: u64,
+    /// Commands naming more than MAX_ORDER skills or a skill the domain does not have (dropped:
+    /// the env gets no chain for that tick).
+    pub bad_commands: u64,
     pub bad_observations: u64,
     /// Learned backend: actions taken uniformly because no (trained) weights had arrived yet.
     pub without_policy: u64,
@@ -120,15 +123,25 @@ impl Executor {
             if cmd.is_none() {
                 self.stats.stale_commands += 1;
             }
-            let cmd = cmd.copied().unwrap_or_default();
-            let done = o.terminated != 0 || o.truncated != 0;
+            let mut cmd = cmd.copied().unwrap_or_default();
+            let skills = self.config.domain().num_skills();
+            let len = cmd.chain_len as usize;
+            if len > cmd.chain.len() || cmd.chain[..len].iter().any(|&g| g as usize >= skills) {
+                self.stats.bad_commands += 1;
+                cmd = EnvCommand { episode: cmd.episode, ..Default::default() };
+            }
+            let bad_obs = o.obs_len as usize != self.config.obs_len();
+            if bad_obs {
+                self.stats.bad_observations += 1;
+            }
+            let done = o.terminated != 0 || o.truncated != 0 || bad_obs;
             let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
             let learned = self.backend == Backend::Learned && trained && !done;
             let action = if done {
                 ACTION_DONE
             } else if learned {
                 // Chosen below for the whole batch in one forward pass.
-                let chain = Chain::new(&cmd.chain[..(cmd.chain_len as usize).min(cmd.chain.len())]).unwrap_or_else(|| Chain::single(0));
+                let chain = Chain::new(&cmd.chain[..cmd.chain_len as usize]).unwrap_or_else(|| Chain::single(0));
                 self.pending.push((i, chain));
                 ACTION_DONE
             } else {
@@ -152,7 +165,7 @@ impl Executor {
             self.pending.clear();
         }
         for (i, o) in obs.iter().enumerate().take(actions.len()) {
-            if o.terminated == 0 && o.truncated == 0 {
+            if o.terminated == 0 && o.truncated == 0 && o.obs_len as usize == self.config.obs_len() {
                 self.previous[i] = Some((*o, actions[i]));
             }
         }
@@ -221,5 +234,49 @@ fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
         skill_rewards: o.skill_rewards,
         s: prev.obs,
         s_next: o.obs,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Whatever lengths and skill ids arrive, the executor neither panics nor acts on them: it
+    /// counts them and sends no chain for that env.
+    #[test]
+    fn malformed_commands_and_observations_are_counted_not_acted_on() {
+        let config = EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap());
+        for backend in [Backend::Oracle, Backend::Random, Backend::Learned] {
+            let mut exec = Executor::new(backend, config, 0.0, 50, 1, 3);
+            let env = Env::new(&config, &mut Rng::new(1));
+            let mut o = EnvObs {
+                episode: 1,
+                step: 0,
+                obs_len: config.obs_len() as u16,
+                skills_done: 0,
+                skill_success: 0,
+                terminated: 0,
+                truncated: 0,
+                first: 1,
+                under: 1,
+                task_skill: messages::NO_SKILL,
+                task: 2,
+                _pad: [0; 2],
+                reward: 0.0,
+                skill_rewards: [0.0; messages::MAX_SKILLS],
+                obs: [0; messages::MAX_OBS_LEN],
+            };
+            env.write_obs(&mut o.obs[..config.obs_len()]);
+            let (mut actions, mut transitions) = (Vec::new(), Vec::new());
+            for (len, skill) in [(9u8, 0u8), (1, 200), (4, 1)] {
+                let cmd = EnvCommand { episode: 1, chain: [skill; messages::MAX_ORDER], chain_len: len, order: 1, _pad: [0; 2] };
+                exec.act(&[o], &[cmd], &mut actions, &mut transitions);
+                assert_eq!(actions.len(), 1);
+            }
+            assert_eq!(exec.stats.bad_commands, 2, "{backend:?}");
+            o.obs_len = 999;
+            exec.act(&[o], &[EnvCommand { episode: 1, chain_len: 1, ..Default::default() }], &mut actions, &mut transitions);
+            assert_eq!((exec.stats.bad_observations, actions[0].action), (1, ACTION_DONE), "{backend:?}");
+        }
     }
 }

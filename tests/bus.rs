@@ -319,3 +319,40 @@ fn the_metrics_file_is_rotated_and_the_monitor_still_attaches() {
     assert!(std::fs::metadata(folder.join("metrics.jsonl")).unwrap().len() <= 2 << 20);
     run.stop();
 }
+
+/// A run's folder, its files and its shared memory are its owner's alone.
+#[test]
+fn a_runs_files_and_shared_memory_are_the_owners_alone() {
+    use std::os::unix::fs::PermissionsExt;
+    let run = Run::start("private", SWAP_DEMO);
+    let folder = run.dir.join("runs").join(&run.name);
+    let start = Instant::now();
+    loop {
+        let mut open: Vec<(String, u32)> = Vec::new();
+        let mut dirs = vec![folder.clone()];
+        while let Some(d) = dirs.pop() {
+            for e in std::fs::read_dir(&d).unwrap().flatten() {
+                let mode = e.metadata().unwrap().permissions().mode();
+                if mode & 0o077 != 0 {
+                    open.push((e.path().display().to_string(), mode & 0o777));
+                }
+                if e.path().is_dir() {
+                    dirs.push(e.path());
+                }
+            }
+        }
+        for f in messages::domain_files(&run.name) {
+            let mode = std::fs::metadata(&f).map(|m| m.permissions().mode()).unwrap_or(0);
+            if mode & 0o077 != 0 {
+                open.push((f.display().to_string(), mode & 0o777));
+            }
+        }
+        if open.is_empty() {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(5), "readable by others: {open:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(std::fs::metadata(&folder).unwrap().permissions().mode() & 0o777, 0o700);
+    run.stop();
+}

@@ -121,6 +121,19 @@ pub fn remove_domain_files(run: &str) {
     }
 }
 
+/// iceoryx2 creates one management file of a domain with mode 0666 whatever the umask: no
+/// other local user may open it (they could read or inject into the run's messages).
+fn owner_only_shared_memory(run: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    for f in messages::domain_files(run) {
+        if let Ok(meta) = fs::metadata(&f) {
+            if meta.permissions().mode() & 0o077 != 0 {
+                let _ = fs::set_permissions(&f, fs::Permissions::from_mode(0o600));
+            }
+        }
+    }
+}
+
 /// What a launcher that died without stopping (`kill -9`) left: its nodes exit on their own
 /// (they get SIGTERM when the launcher dies), then its shared-memory files go.
 fn clean_up_after(run: &str, state: &RunState) {
@@ -150,6 +163,9 @@ fn lock_run(run: &str, dir: &Path) -> Result<nix::fcntl::Flock<fs::File>> {
 }
 
 pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
+    // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
+    // nodes' shared memory are the owner's alone; the nodes inherit the mask.
+    nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
     // Every node's config is checked before any node starts.
     let config = RunConfig::load(config_path, &[])?;
     let run = match name {
@@ -392,6 +408,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
         }
         if last_status.elapsed() >= Duration::from_millis(200) {
             last_status = Instant::now();
+            owner_only_shared_memory(&run);
             let state = write_state(&nodes, last_change_ms)?;
             let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
             snap.arm = arm.map(str::to_string);

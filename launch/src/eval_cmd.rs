@@ -61,7 +61,7 @@ pub struct ArmReport {
 
 /// The exact oracle's sketch-following composition at order `n` (oracle skills' reference).
 fn oracle_composition(env: &sim::EnvConfig, n: usize, episodes: usize, seed: u64) -> agent::eval::Composed {
-    let source = sim::oracle::EvalSource::Random { config: env.clone(), tasks: vec![env.task()] };
+    let source = sim::oracle::EvalSource::Random { config: *env, tasks: vec![env.task()] };
     let r = sim::oracle::evaluate(&source, &[Order::N(n as u8)], episodes as u64, seed, 1).remove(0);
     agent::eval::Composed { episodes: episodes.max(1), success: r.all.success_rate(), return_mean: r.all.return_mean(), return_se: r.all.return_se(), steps_mean: r.all.steps_mean() }
 }

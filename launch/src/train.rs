@@ -164,7 +164,7 @@ pub fn composite_envs(config: &RunConfig) -> Result<Vec<EnvConfig>> {
     eval_tasks(config)?
         .into_iter()
         .map(|t| {
-            let mut e = env.clone();
+            let mut e = env;
             e.set_task(t).map_err(anyhow::Error::msg)?;
             Ok(e)
         })

@@ -570,7 +570,7 @@ pub fn load_policy_with_meta(path: &Path, spec: &Spec) -> Result<(Params, Checkp
 /// The item's own chain and `m` − 1 others of `chains`, drawn without replacement by a stream
 /// fixed by (update, item): an update repeats exactly, and nothing needs checkpointing.
 fn sample_chains(own: Chain, chains: &[Chain], m: usize, update: u64, item: usize) -> Vec<Chain> {
-    let mut rng = sim::Rng::derived(update ^ 0x5A3D_1E, item as u64);
+    let mut rng = sim::Rng::derived(update ^ 0x5A_3D_1E, item as u64);
     let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| *c != own).collect();
     let mut out = vec![own];
     while out.len() < m && !rest.is_empty() {

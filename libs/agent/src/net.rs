@@ -66,7 +66,7 @@ impl Params {
     /// PyTorch's default initialisation from a seeded RNG, in sorted-name order: Linear weights
     /// and biases uniform in ±1/√fan_in, embeddings standard normal.
     pub fn init(spec: &Spec, seed: u64) -> Result<Params> {
-        let mut rng = Rng::derived(seed, 0x5EED_0F_4E7);
+        let mut rng = Rng::derived(seed, 0x5_EE_D0_F4_E7);
         let fan_in_1 = spec.input_width() as f64;
         let h = spec.hidden as f64;
         let mut flat = Vec::with_capacity(param_count(spec));

@@ -562,6 +562,8 @@ impl RunConfig {
         Ok(config)
     }
 
+    // `!(x > 0.0)` on purpose: NaN must fail every check.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self) -> Result<(), String> {
         let env = self.env.env_config()?;
         match self.planner.kind.as_str() {
@@ -856,6 +858,35 @@ pub fn parse_overrides(words: &[String], section: Option<&str>) -> Result<Vec<(S
         .collect()
 }
 
+/// The whole `main` of a node binary: `sos-<name> --run RUN --config FILE` loads the config
+/// strictly and calls `run`; any error prints as one line and exits non-zero.
+pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunConfig) -> Result<(), E>) -> std::process::ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let (Some(run_name), Some(path)) = (value("--run"), value("--config")) else {
+        eprintln!("usage: sos-{name} --run RUN --config FILE (started by `sos run`)");
+        return std::process::ExitCode::from(2);
+    };
+    // A node outlives no launcher: if `sos run` dies, the kernel sends this node SIGTERM, its
+    // shutdown path. (A launcher that is already gone by now leaves us re-parented: exit.)
+    let _ = nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM);
+    if nix::unistd::getppid() == nix::unistd::Pid::from_raw(1) {
+        eprintln!("sos-{name}: the launcher is gone; exiting");
+        return std::process::ExitCode::FAILURE;
+    }
+    let result = match RunConfig::load(Path::new(&path), &[]) {
+        Ok(config) => run(&run_name, &config).map_err(|e| format!("{e:#}")),
+        Err(e) => Err(e.to_string()),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sos-{name}: error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -929,34 +960,5 @@ mod tests {
         assert_eq!(c.high_spec().unwrap().actions, 6);
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())]).unwrap_err().to_string();
         assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");
-    }
-}
-
-/// The whole `main` of a node binary: `sos-<name> --run RUN --config FILE` loads the config
-/// strictly and calls `run`; any error prints as one line and exits non-zero.
-pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunConfig) -> Result<(), E>) -> std::process::ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
-    let (Some(run_name), Some(path)) = (value("--run"), value("--config")) else {
-        eprintln!("usage: sos-{name} --run RUN --config FILE (started by `sos run`)");
-        return std::process::ExitCode::from(2);
-    };
-    // A node outlives no launcher: if `sos run` dies, the kernel sends this node SIGTERM, its
-    // shutdown path. (A launcher that is already gone by now leaves us re-parented: exit.)
-    let _ = nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM);
-    if nix::unistd::getppid() == nix::unistd::Pid::from_raw(1) {
-        eprintln!("sos-{name}: the launcher is gone; exiting");
-        return std::process::ExitCode::FAILURE;
-    }
-    let result = match RunConfig::load(Path::new(&path), &[]) {
-        Ok(config) => run(&run_name, &config).map_err(|e| format!("{e:#}")),
-        Err(e) => Err(e.to_string()),
-    };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("sos-{name}: error: {e}");
-            std::process::ExitCode::FAILURE
-        }
     }
 }

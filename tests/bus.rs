@@ -20,9 +20,8 @@ fn swapping_the_planner_to_order_two_solves_placement() {
     let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", "order=2"]);
     assert!(o.status.success(), "swap: {}", String::from_utf8_lossy(&o.stderr));
     let swapped_at = before["last_change_ms"].as_u64().unwrap();
-    let after = run.wait_for("50 second-order episodes", Duration::from_secs(60), |s| {
-        s["last_change_ms"].as_u64() > Some(swapped_at) && s["window"]["episodes"].as_u64() == Some(50)
-    });
+    let after =
+        run.wait_for("50 second-order episodes", Duration::from_secs(60), |s| s["last_change_ms"].as_u64() > Some(swapped_at) && s["window"]["episodes"].as_u64() == Some(50));
     assert_eq!(after["window"]["success_rate"], 1.0, "second order: {after}");
     assert_eq!(after["by_order"]["2"]["episodes"], 50, "{after}");
     assert_ne!(Run::pid(&after, "planner"), Run::pid(&before, "planner"), "a new planner process");

@@ -62,7 +62,14 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
         c.dist_bonus = true;
     }
     let spec = Spec::new(&env_config, 2, 8, 256)?.with_view(agent::View::EgocentricSectors);
-    report.crafting_network = format!("8×8 Crafting, egocentric_sectors: {} positions × embed {} + {} dense inputs → {} → {} → dueling 7, 17 chains", spec.cells, spec.embed, spec.extra(), spec.hidden, spec.hidden);
+    report.crafting_network = format!(
+        "8×8 Crafting, egocentric_sectors: {} positions × embed {} + {} dense inputs → {} → {} → dueling 7, 17 chains",
+        spec.cells,
+        spec.embed,
+        spec.extra(),
+        spec.hidden,
+        spec.hidden
+    );
     let chains = crafting_sos_chains();
     let mut rng = Rng::new(5);
     let mut env = sim::Env::new(&env_config, &mut rng);
@@ -167,7 +174,15 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     let mut report = LearnerBench {
         candle_updates_per_s: Default::default(),
         high_updates_per_s: Default::default(),
-        high_network: format!("{} cells × embed {} + {} dense inputs → {} → {} → dueling {}", high_spec.cells, high_spec.embed, high_spec.extra(), high_spec.hidden, high_spec.hidden, high_spec.actions),
+        high_network: format!(
+            "{} cells × embed {} + {} dense inputs → {} → {} → dueling {}",
+            high_spec.cells,
+            high_spec.embed,
+            high_spec.extra(),
+            high_spec.hidden,
+            high_spec.hidden,
+            high_spec.actions
+        ),
         torch_updates_per_s: None,
         bound_updates_per_s: Default::default(),
         matmul_gflops: matmul_gflops(&spec, args.seconds)?,
@@ -175,7 +190,16 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         replay_first_fill_inserts_per_s: 0.0,
         replay_create_s: 0.0,
         replay_sample_256_us: 0.0,
-        network: format!("{} cells × embed {} + {} dense inputs = {} → {} → {} → dueling {}", spec.cells, spec.embed, spec.extra(), spec.input_width(), spec.hidden, spec.hidden, sim::NUM_ACTIONS),
+        network: format!(
+            "{} cells × embed {} + {} dense inputs = {} → {} → {} → dueling {}",
+            spec.cells,
+            spec.embed,
+            spec.extra(),
+            spec.input_width(),
+            spec.hidden,
+            spec.hidden,
+            sim::NUM_ACTIONS
+        ),
         crafting_sos_updates_per_s: Default::default(),
         crafting_sos_rows: Default::default(),
         crafting_network: String::new(),
@@ -186,7 +210,17 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .map(|i| {
                 let mut r = [0f32; 6];
                 r[0] = (i % 10 == 0) as u8 as f32;
-                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % 7) as u8, skill_rewards: r, chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(), weight: 1.0, steps: 1, reward: 0.0, terminated: false }
+                Item {
+                    s: &obs[i % 256],
+                    s_next: &obs[(i + 1) % 256],
+                    action: (i % 7) as u8,
+                    skill_rewards: r,
+                    chain: Chain::new(&[0, (i % 2) as u8 + 1]).unwrap(),
+                    weight: 1.0,
+                    steps: 1,
+                    reward: 0.0,
+                    terminated: false,
+                }
             })
             .collect();
         let rate = updates_per_s(args.seconds, &mut learner, &items, &[])?;
@@ -197,7 +231,17 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         let items: Vec<Item> = (0..batch)
             .map(|i| {
                 let (reward, steps) = ((i % 5 == 0) as u8 as f32, (i % 9 + 1) as u8);
-                Item { s: &obs[i % 256], s_next: &obs[(i + 1) % 256], action: (i % HIGH_CHAINS) as u8, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps, reward, terminated: i % 7 == 0 }
+                Item {
+                    s: &obs[i % 256],
+                    s_next: &obs[(i + 1) % 256],
+                    action: (i % HIGH_CHAINS) as u8,
+                    skill_rewards: [0.0; 6],
+                    chain: Chain::single(0),
+                    weight: 1.0,
+                    steps,
+                    reward,
+                    terminated: i % 7 == 0,
+                }
             })
             .collect();
         let rate = updates_per_s(args.seconds, &mut high, &items, &[])?;
@@ -291,5 +335,21 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
 }
 
 fn transition() -> messages::Transition {
-    messages::Transition { episode: 1, policy_version: 0, step: 1, action: 2, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 120, table: messages::TABLE_SKILLS, steps: 1, reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [1; 256] }
+    messages::Transition {
+        episode: 1,
+        policy_version: 0,
+        step: 1,
+        action: 2,
+        chain: [0; 4],
+        chain_len: 1,
+        terminated: 0,
+        truncated: 0,
+        obs_len: 120,
+        table: messages::TABLE_SKILLS,
+        steps: 1,
+        reward: 0.0,
+        skill_rewards: [0.0; 6],
+        s: [1; 256],
+        s_next: [1; 256],
+    }
 }

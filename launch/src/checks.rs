@@ -153,7 +153,15 @@ impl Checks {
             });
         }
         let r = agent::eval::Composed::mean_over(&parts);
-        let check = Check { env_steps, updates: meta.updates, order: self.order, episodes: r.episodes, success: r.success, return_mean: r.return_mean, seconds: start.elapsed().as_secs_f64() };
+        let check = Check {
+            env_steps,
+            updates: meta.updates,
+            order: self.order,
+            episodes: r.episodes,
+            success: r.success,
+            return_mean: r.return_mean,
+            seconds: start.elapsed().as_secs_f64(),
+        };
         if let Some(dir) = self.path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }

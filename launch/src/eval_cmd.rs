@@ -63,7 +63,13 @@ pub struct ArmReport {
 fn oracle_composition(env: &sim::EnvConfig, n: usize, episodes: usize, seed: u64) -> agent::eval::Composed {
     let source = sim::oracle::EvalSource::Random { config: *env, tasks: vec![env.task()] };
     let r = sim::oracle::evaluate(&source, &[Order::N(n as u8)], episodes as u64, seed, 1).remove(0);
-    agent::eval::Composed { episodes: episodes.max(1), success: r.all.success_rate(), return_mean: r.all.return_mean(), return_se: r.all.return_se(), steps_mean: r.all.steps_mean() }
+    agent::eval::Composed {
+        episodes: episodes.max(1),
+        success: r.all.success_rate(),
+        return_mean: r.all.return_mean(),
+        return_se: r.all.return_se(),
+        steps_mean: r.all.steps_mean(),
+    }
 }
 
 #[derive(Serialize)]
@@ -122,7 +128,8 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             }
         } else {
             let learner_dir = dir.join(arm).join("learner");
-            let (params, meta) = agent::learner::load_policy_with_meta(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
+            let (params, meta) =
+                agent::learner::load_policy_with_meta(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
             env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             updates = meta.updates;
             for n in 1..=spec.max_order {
@@ -141,7 +148,8 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         let (mut hl, mut high_env_steps, mut high_updates) = (None, 0, 0);
         let mut hl_parts: Vec<Option<agent::eval::Composed>> = vec![None; envs.len()];
         if !agent::learner::list_checkpoints(&high_dir).is_empty() {
-            let (params, meta) = agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?).with_context(|| format!("arm {arm}: the high-level checkpoint in {}", high_dir.display()))?;
+            let (params, meta) = agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?)
+                .with_context(|| format!("arm {arm}: the high-level checkpoint in {}", high_dir.display()))?;
             high_env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             high_updates = meta.updates;
             let actions = crate::checks::high_actions(&high)?;

@@ -11,10 +11,10 @@ mod checks;
 mod cli;
 mod control;
 mod env_cmd;
+mod eval_cmd;
 mod oracle_cmd;
 mod supervise;
 mod train;
-mod eval_cmd;
 
 /// The run folder is the monitor's to read and the launcher's to write.
 use monitor::runs;

@@ -83,10 +83,7 @@ pub fn composite_source(domain: Domain) -> EvalSource {
 
 /// Table 2 for both domains: what `sos oracle --table2` prints and `sos bench sim` times.
 pub fn table2(seed: u64, threads: usize) -> Vec<(Domain, Vec<OrderResult>)> {
-    [Domain::Placement, Domain::Crafting]
-        .into_iter()
-        .map(|d| (d, evaluate(&composite_source(d), &TABLE2_ORDERS, TABLE2_EPISODES, seed, threads)))
-        .collect()
+    [Domain::Placement, Domain::Crafting].into_iter().map(|d| (d, evaluate(&composite_source(d), &TABLE2_ORDERS, TABLE2_EPISODES, seed, threads))).collect()
 }
 
 pub fn run(a: &OracleArgs) -> Result<()> {
@@ -153,13 +150,7 @@ pub fn run(a: &OracleArgs) -> Result<()> {
     println!("{domain}: composite-task oracle, {episodes} episodes, seed {}", a.seed);
     for r in &results {
         let label = r.order.map(Order::label).unwrap_or_default();
-        println!(
-            "order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}",
-            r.all.return_mean(),
-            r.all.return_se(),
-            100.0 * r.all.success_rate(),
-            r.all.steps_mean()
-        );
+        println!("order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}", r.all.return_mean(), r.all.return_se(), 100.0 * r.all.success_rate(), r.all.steps_mean());
         if r.per_task.len() > 1 {
             for (task, t) in &r.per_task {
                 println!("    {task:<8} return {:.3}  success {:5.1}%  ({} episodes)", t.return_mean(), 100.0 * t.success_rate(), t.episodes);

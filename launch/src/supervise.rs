@@ -16,9 +16,9 @@ use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use serde::{Deserialize, Serialize};
 
-use monitor::Aggregator;
 use crate::checks::{Check, Checks};
 use crate::runs::{self, pid_alive, run_dir, write_atomic, NodeEntry, RunState};
+use monitor::Aggregator;
 
 /// A swap request left in `control/` by `sos swap`.
 #[derive(Serialize, Deserialize, Debug)]
@@ -247,7 +247,18 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     for n in config.nodes() {
         let path = dir.join("nodes").join(format!("{n}.toml"));
         write_atomic(&path, &resolved)?;
-        nodes.push(Managed { name: n, child: None, pid: 0, restarts: 0, policy: config.restart_policy(n), config_path: path, started: Instant::now(), quick_failures: 0, respawn_at: None, last_beat: None });
+        nodes.push(Managed {
+            name: n,
+            child: None,
+            pid: 0,
+            restarts: 0,
+            policy: config.restart_policy(n),
+            config_path: path,
+            started: Instant::now(),
+            quick_failures: 0,
+            respawn_at: None,
+            last_beat: None,
+        });
     }
     let state_dir = config.state_dir(&run);
     fs::create_dir_all(&state_dir).with_context(|| format!("creating {}", state_dir.display()))?;
@@ -270,13 +281,16 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
         let state = RunState {
             run: run.clone(),
             launcher_pid: std::process::id(),
-            nodes: nodes.iter().map(|m| NodeEntry {
+            nodes: nodes
+                .iter()
+                .map(|m| NodeEntry {
                     name: m.name.into(),
                     pid: m.pid,
                     alive: m.child.is_some(),
                     restarts: m.restarts,
                     silent_s: Some(m.last_beat.unwrap_or(m.started).elapsed().as_secs_f64()).filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
-                }).collect(),
+                })
+                .collect(),
             last_change_ms,
             domain: config.env.domain.clone(),
             task: config.env.task.clone(),
@@ -375,7 +389,13 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                         eprintln!("[sos] {run}: node {} exited ({status}){said}; restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
                     } else {
                         m.respawn_at = Some(Instant::now() + delay);
-                        eprintln!("[sos] {run}: node {} exited ({status}) {:.1} s after start{said}; restarting in {:.1} s (see {})", m.name, m.started.elapsed().as_secs_f64(), delay.as_secs_f64(), log.display());
+                        eprintln!(
+                            "[sos] {run}: node {} exited ({status}) {:.1} s after start{said}; restarting in {:.1} s (see {})",
+                            m.name,
+                            m.started.elapsed().as_secs_f64(),
+                            delay.as_secs_f64(),
+                            log.display()
+                        );
                     }
                 } else {
                     eprintln!("[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})", m.name, m.policy);

@@ -192,12 +192,29 @@ mod tests {
 
     #[test]
     fn crafting_arms_default_to_the_sketches_chains() {
-        let config = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\narms = [\"first_order\", \"sos\", \"third_order\"]\n", "x", &[]).unwrap();
+        let config = RunConfig::parse(
+            "[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\narms = [\"first_order\", \"sos\", \"third_order\"]\n",
+            "x",
+            &[],
+        )
+        .unwrap();
         assert_eq!(eval_tasks(&config).unwrap().len(), 8, "no eval_task: all 8 composite tasks");
         let fo = arm_chains(&config, "first_order").unwrap();
         assert_eq!(fo, ["wood", "grass", "iron", "toolshed", "workbench", "factory"]);
         let sos = arm_chains(&config, "sos").unwrap();
-        let pairs = ["wood>toolshed", "wood>workbench", "grass>factory", "grass>toolshed", "iron>wood", "wood>factory", "toolshed>grass", "grass>workbench", "workbench>iron", "iron>toolshed", "iron>workbench"];
+        let pairs = [
+            "wood>toolshed",
+            "wood>workbench",
+            "grass>factory",
+            "grass>toolshed",
+            "iron>wood",
+            "wood>factory",
+            "toolshed>grass",
+            "grass>workbench",
+            "workbench>iron",
+            "iron>toolshed",
+            "iron>workbench",
+        ];
         assert_eq!(sos.len(), 17);
         assert!(pairs.iter().all(|p| sos.contains(&p.to_string())), "{sos:?}");
         let third = arm_chains(&config, "third_order").unwrap();

@@ -306,13 +306,7 @@ pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
 }
 
 fn files_with_prefix(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {
-    std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
-        .map(|e| e.path())
-        .collect()
+    std::fs::read_dir(dir).into_iter().flatten().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(prefix)).map(|e| e.path()).collect()
 }
 
 fn weights_service(high: bool) -> &'static str {
@@ -379,7 +373,10 @@ impl Bus {
     /// The one place a data service's settings are chosen. Every data stream keeps the newest
     /// sample as history for late joiners; the metrics stream buffers deeply so that a reader
     /// polling a few times a second loses no episode record.
-    fn data<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [T], TickHeader>, BusError> {
+    fn data<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        what: &str,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [T], TickHeader>, BusError> {
         self.node
             .service_builder(&self.service_name(what)?)
             .publish_subscribe::<[T]>()
@@ -481,14 +478,7 @@ impl Bus {
     }
 
     fn wake(&self, node: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
-        self.node
-            .service_builder(&self.service_name(&format!("wake/{node}"))?)
-            .event()
-            .max_notifiers(8)
-            .max_listeners(4)
-            .max_nodes(16)
-            .open_or_create()
-            .map_err(ipc("wake"))
+        self.node.service_builder(&self.service_name(&format!("wake/{node}"))?).event().max_notifiers(8).max_listeners(4).max_nodes(16).open_or_create().map_err(ipc("wake"))
     }
 
     /// The listener a node blocks on.

@@ -25,7 +25,19 @@ fn main() {
     let skills: Vec<u8> = names.iter().map(|n| Domain::Crafting.skill(n).expect("a crafting skill").0).collect();
     let mut chains: Vec<Chain> = skills.iter().map(|&g| Chain::single(g)).collect();
     if sos {
-        for p in ["wood>toolshed", "wood>workbench", "grass>factory", "grass>toolshed", "iron>wood", "wood>factory", "toolshed>grass", "grass>workbench", "workbench>iron", "iron>toolshed", "iron>workbench"] {
+        for p in [
+            "wood>toolshed",
+            "wood>workbench",
+            "grass>factory",
+            "grass>toolshed",
+            "iron>wood",
+            "wood>factory",
+            "toolshed>grass",
+            "grass>workbench",
+            "workbench>iron",
+            "iron>toolshed",
+            "iron>workbench",
+        ] {
             chains.push(Chain::parse(Domain::Crafting, p).unwrap());
         }
     }
@@ -53,7 +65,14 @@ fn main() {
         let line: Vec<String> = alone.iter().map(|(n, e)| format!("{n} {:.2}", agent::eval::compose(p, e, Order::N(1), 100, 16, 7).unwrap().success)).collect();
         let mean8 = |n: u8| composites.iter().map(|e| agent::eval::compose(p, e, Order::N(n), 50, 16, 8).unwrap().return_mean).sum::<f64>() / 8.0;
         let orders = if sos { format!("order 1 {:.3} order 2 {:.3}", mean8(1), mean8(2)) } else { format!("order 1 {:.3}", mean8(1)) };
-        println!("{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2} | 8 tasks, sketch follower return: {orders}", check.env_steps, t0.elapsed().as_secs_f64(), check.updates, line.join(" "), check.composed.success);
+        println!(
+            "{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2} | 8 tasks, sketch follower return: {orders}",
+            check.env_steps,
+            t0.elapsed().as_secs_f64(),
+            check.updates,
+            line.join(" "),
+            check.composed.success
+        );
     })
     .unwrap();
 }

@@ -25,7 +25,10 @@ fn main() {
         println!("alone, ε = {eps}: {}", line.join(" "));
     }
     for n in 1..=p.spec.max_order as u8 {
-        let per: Vec<(String, agent::eval::Composed)> = Task::composite_tasks(Domain::Crafting).into_iter().map(|t| (t.name().to_string(), agent::eval::compose(&p, &EnvConfig::new(t), Order::N(n), episodes, 16, 8).unwrap())).collect();
+        let per: Vec<(String, agent::eval::Composed)> = Task::composite_tasks(Domain::Crafting)
+            .into_iter()
+            .map(|t| (t.name().to_string(), agent::eval::compose(&p, &EnvConfig::new(t), Order::N(n), episodes, 16, 8).unwrap()))
+            .collect();
         let mean = agent::eval::Composed::mean_over(&per.iter().map(|(_, c)| *c).collect::<Vec<_>>());
         let line: Vec<String> = per.iter().map(|(t, c)| format!("{t} {:.2}", c.return_mean)).collect();
         println!("order {n}: mean return {:.3} success {:.2} | {}", mean.return_mean, mean.success, line.join(" "));

@@ -46,7 +46,10 @@ fn main() {
                 let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&labels).map(|(&v, c)| (v, c.clone())).collect();
                 ranked.sort_by(|x, y| y.0.total_cmp(&x.0));
                 let top: Vec<String> = ranked.iter().take(4).map(|(v, c)| format!("{c} {v:.3}")).collect();
-                let flags = match &env { Env::Crafting(c) => c.flags, _ => 0 };
+                let flags = match &env {
+                    Env::Crafting(c) => c.flags,
+                    _ => 0,
+                };
                 let chain = progress.start(&actions, out[0] as usize, task.sketch(), env.skills_done_mask());
                 println!("  step {:>2} flags {flags:014b}: chooses {} | top {}", env.step_count(), chain.label(Domain::Crafting), top.join(", "));
                 current = Some(chain);

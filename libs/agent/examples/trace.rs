@@ -26,6 +26,9 @@ fn main() {
         println!("{}chain {:?} q {:?} -> {}", sim::textmap::print(&env), c.skills(), q.row(0).iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>(), acts[0]);
         let r = env.step(acts[0]);
         f.observe(&r);
-        if r.done() { println!("done {:?}", r); break; }
+        if r.done() {
+            println!("done {:?}", r);
+            break;
+        }
     }
 }

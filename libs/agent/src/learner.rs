@@ -177,7 +177,12 @@ impl Learner {
         let mut stats = self.backward(items, chains)?;
         stats.grad_norm = self.grad_norm();
         if !stats.loss.is_finite() || !stats.grad_norm.is_finite() {
-            return Err(AgentError::Invalid(format!("non-finite loss {} or gradient norm {} at update {}: the weights or the batch are damaged", stats.loss, stats.grad_norm, self.updates + 1)));
+            return Err(AgentError::Invalid(format!(
+                "non-finite loss {} or gradient norm {} at update {}: the weights or the batch are damaged",
+                stats.loss,
+                stats.grad_norm,
+                self.updates + 1
+            )));
         }
         let k = self.adam.begin_step(clip_scale(stats.grad_norm, self.config.grad_clip));
         for (i, (var, g)) in self.vars.iter().zip(&self.grads).enumerate() {

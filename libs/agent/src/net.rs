@@ -36,18 +36,7 @@ pub const VALUE_W: usize = 9;
 
 pub fn shapes(spec: &Spec) -> [Vec<usize>; 10] {
     let (h, a) = (spec.hidden, spec.actions);
-    [
-        vec![a],
-        vec![h, a],
-        vec![NUM_OBJECTS, spec.embed],
-        vec![h],
-        vec![spec.cells, spec.embed, h],
-        vec![spec.extra(), h],
-        vec![h],
-        vec![h, h],
-        vec![1],
-        vec![h, 1],
-    ]
+    [vec![a], vec![h, a], vec![NUM_OBJECTS, spec.embed], vec![h], vec![spec.cells, spec.embed, h], vec![spec.extra(), h], vec![h], vec![h, h], vec![1], vec![h, 1]]
 }
 
 /// Number of parameters of the network of `spec`.

@@ -164,7 +164,20 @@ impl<T: Clone> Table<T> {
         let (mut items, mut keys) = (Vec::with_capacity(config.capacity), Vec::with_capacity(config.capacity));
         commit_memory(&mut items);
         commit_memory(&mut keys);
-        Table { config, items, keys, sum: Tree::new(config.capacity, false), min: Tree::new(config.capacity, true), next: 0, inserts: 0, samples: 0, env_steps: 0, max_priority: 1.0, masses: Vec::new(), slots: Vec::new() }
+        Table {
+            config,
+            items,
+            keys,
+            sum: Tree::new(config.capacity, false),
+            min: Tree::new(config.capacity, true),
+            next: 0,
+            inserts: 0,
+            samples: 0,
+            env_steps: 0,
+            max_priority: 1.0,
+            masses: Vec::new(),
+            slots: Vec::new(),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -284,7 +297,18 @@ impl<T: Clone> Table<T> {
             Err(SnapshotError::Version { found: 2, .. }) => {
                 let payload = snapshot::unframe(MAGIC, 2, bytes)?;
                 let (v2, _): (TableStateV2, usize) = bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(decode_err)?;
-                TableState { config: v2.config, next: v2.next, inserts: v2.inserts, samples: v2.samples, env_steps: v2.inserts, max_priority: v2.max_priority, keys: v2.keys, priorities: v2.priorities, offsets: v2.offsets, records: v2.records }
+                TableState {
+                    config: v2.config,
+                    next: v2.next,
+                    inserts: v2.inserts,
+                    samples: v2.samples,
+                    env_steps: v2.inserts,
+                    max_priority: v2.max_priority,
+                    keys: v2.keys,
+                    priorities: v2.priorities,
+                    offsets: v2.offsets,
+                    records: v2.records,
+                }
             }
             Err(e) => return Err(e),
         };
@@ -444,10 +468,12 @@ mod tests {
                 .iter()
                 .map(|&m| {
                     let mut acc = 0.0;
-                    p.iter().position(|&x| {
-                        acc += x;
-                        m < acc
-                    }).unwrap()
+                    p.iter()
+                        .position(|&x| {
+                            acc += x;
+                            m < acc
+                        })
+                        .unwrap()
                 })
                 .collect();
             let mut slots = vec![0; masses.len()];

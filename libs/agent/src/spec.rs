@@ -185,7 +185,19 @@ impl Spec {
             EnvConfig::Placement(c) => (false, c.width, sim::placement::HEIGHT),
             EnvConfig::Crafting(c) => (true, c.width, c.height),
         };
-        Ok(Spec { domain_crafting: crafting, cells: width * height, width, height, view: View::Grid, task_inputs: true, num_skills: config.domain().num_skills(), max_order, embed, hidden, actions: NUM_ACTIONS })
+        Ok(Spec {
+            domain_crafting: crafting,
+            cells: width * height,
+            width,
+            height,
+            view: View::Grid,
+            task_inputs: true,
+            num_skills: config.domain().num_skills(),
+            max_order,
+            embed,
+            hidden,
+            actions: NUM_ACTIONS,
+        })
     }
 
     /// This network seeing the grid through `view`.
@@ -339,7 +351,17 @@ impl Spec {
                 cells_out.push((p * NUM_OBJECTS + o) as u32);
                 if let Some(counts) = counts.as_deref_mut().filter(|_| SECTOR_IDS.contains(&o) && (f, r) != (0, 0)) {
                     // Quarters by the larger offset; on a diagonal, ahead or behind.
-                    let quarter = if f.abs() >= r.abs() { if f > 0 { 0 } else { 2 } } else if r > 0 { 1 } else { 3 };
+                    let quarter = if f.abs() >= r.abs() {
+                        if f > 0 {
+                            0
+                        } else {
+                            2
+                        }
+                    } else if r > 0 {
+                        1
+                    } else {
+                        3
+                    };
                     let c = &mut counts[(o - SECTOR_IDS.start) * 4 + quarter];
                     *c = c.saturating_add(1);
                 }

@@ -84,7 +84,31 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     }
     let reference: [(&str, Vec<f64>); 4] = [
         ("adv.b", vec![-0.149357247, 0.010057857, 0.153366106, 0.010057857, -0.044240286, 0.010057857, 0.010057857]),
-        ("embed", vec![0.0, 0.0, -0.006800254, 0.051100815, 0.005013814, -0.037981579, -0.007148051, -0.024680362, 0.039516414, 0.01445405, -0.025972487, -0.038791136, -0.033732402, -0.001786563, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        (
+            "embed",
+            vec![
+                0.0,
+                0.0,
+                -0.006800254,
+                0.051100815,
+                0.005013814,
+                -0.037981579,
+                -0.007148051,
+                -0.024680362,
+                0.039516414,
+                0.01445405,
+                -0.025972487,
+                -0.038791136,
+                -0.033732402,
+                -0.001786563,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ],
+        ),
         ("l1.b", vec![0.052699985, -0.075351654, 0.0, 0.0]),
         ("value.w", vec![-0.012065384, 0.0, 0.0, -0.005672317]),
     ];
@@ -99,7 +123,8 @@ fn checkpoints_resume_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
     let obs = grid(17, 11, 12, 2, 0);
-    let items = [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false }];
+    let items =
+        [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false }];
     for _ in 0..3 {
         a.update(&items, &[]).unwrap();
     }
@@ -151,7 +176,17 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
 fn an_update_is_adams_step_on_the_clipped_gradients() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0)];
-    let items = [Item { s: &obs[0], s_next: &obs[1], action: 3, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false }];
+    let items = [Item {
+        s: &obs[0],
+        s_next: &obs[1],
+        action: 3,
+        skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        chain: Chain::single(0),
+        weight: 1.0,
+        steps: 1,
+        reward: 0.0,
+        terminated: false,
+    }];
     // A small clip norm, so that the scale is not 1.
     let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
     let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
@@ -178,7 +213,17 @@ fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = |steps: u8| {
         [
-            Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps, reward: 0.0, terminated: false },
+            Item {
+                s: &obs[0],
+                s_next: &obs[1],
+                action: 2,
+                skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                chain: Chain::single(0),
+                weight: 1.0,
+                steps,
+                reward: 0.0,
+                terminated: false,
+            },
             Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false },
             Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false },
         ]
@@ -229,7 +274,17 @@ fn the_high_levels_smdp_loss_and_gradients_match_the_reference() {
     let rows = [(0, 1, 2u8, 0.0f32, 3u8, false, 1.0f32), (2, 3, 0, 0.59049, 5, true, 0.5), (4, 5, 1, 0.25, 1, false, 0.8)];
     let items: Vec<Item> = rows
         .iter()
-        .map(|&(s, s2, action, reward, steps, terminated, weight)| Item { s: &obs[s], s_next: &obs[s2], action, skill_rewards: [0.0; 6], reward, terminated, chain: Chain::single(0), weight, steps })
+        .map(|&(s, s2, action, reward, steps, terminated, weight)| Item {
+            s: &obs[s],
+            s_next: &obs[s2],
+            action,
+            skill_rewards: [0.0; 6],
+            reward,
+            terminated,
+            chain: Chain::single(0),
+            weight,
+            steps,
+        })
         .collect();
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();
     close(stats.loss, 0.13848527987114834, "loss");
@@ -241,7 +296,31 @@ fn the_high_levels_smdp_loss_and_gradients_match_the_reference() {
     }
     let reference: [(&str, Vec<f64>); 4] = [
         ("adv.b", vec![-0.188067057, 0.085256838, 0.102810219]),
-        ("embed", vec![0.0, 0.0, 0.018545117, -0.103908726, 0.021098839, 0.077241041, -0.020023182, 0.042625713, -0.060295917, 0.000516489, 0.060779885, 0.05643629, 0.043851354, -0.020893841, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        (
+            "embed",
+            vec![
+                0.0,
+                0.0,
+                0.018545117,
+                -0.103908726,
+                0.021098839,
+                0.077241041,
+                -0.020023182,
+                0.042625713,
+                -0.060295917,
+                0.000516489,
+                0.060779885,
+                0.05643629,
+                0.043851354,
+                -0.020893841,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ],
+        ),
         ("l1.b", vec![0.013801955, 0.023749541, 0.137765529, 0.014114545]),
         ("value.w", vec![0.0, 0.004819577, 0.164772374, 0.071838682]),
     ];

@@ -140,7 +140,10 @@ impl EnvSection {
         let tasks = match self.task.as_str() {
             "skills" => domain.skill_names().iter().map(|n| Task::parse(domain, n)).collect::<Result<Vec<_>, _>>()?,
             "composites" => Task::composite_tasks(domain),
-            list => list.split(',').map(|n| Task::parse(domain, n.trim()).map_err(|e| format!("env.task: {e} (or 'skills', 'composites', or a comma list)"))).collect::<Result<Vec<_>, _>>()?,
+            list => list
+                .split(',')
+                .map(|n| Task::parse(domain, n.trim()).map_err(|e| format!("env.task: {e} (or 'skills', 'composites', or a comma list)")))
+                .collect::<Result<Vec<_>, _>>()?,
         };
         if tasks.iter().any(|t| t.is_composite()) && tasks.iter().any(|t| !t.is_composite()) {
             return Err(format!("env.task '{}' mixes skill and composite tasks", self.task));
@@ -162,7 +165,15 @@ impl EnvSection {
             }),
             Task::Crafting(t) => {
                 let size = if self.size == 0 { 8 } else { self.size };
-                EnvConfig::Crafting(CraftingConfig { width: size, height: size, max_steps: self.max_steps, ring: self.ring, dist_bonus: self.dist_bonus, random_inventory: self.random_inventory, task: t })
+                EnvConfig::Crafting(CraftingConfig {
+                    width: size,
+                    height: size,
+                    max_steps: self.max_steps,
+                    ring: self.ring,
+                    dist_bonus: self.dist_bonus,
+                    random_inventory: self.random_inventory,
+                    task: t,
+                })
             }
         };
         config.validate().map_err(|e| format!("env: {e}"))?;
@@ -236,7 +247,17 @@ pub struct ExecutorSection {
 
 impl Default for ExecutorSection {
     fn default() -> Self {
-        ExecutorSection { backend: "oracle".into(), epsilon: 0.1, epsilon_start: 0.1, epsilon_decay_steps: 0, checkpoint: String::new(), warmup_random: true, rho: 0.0, skill_step_limit: 50, restart: RestartPolicy::Always }
+        ExecutorSection {
+            backend: "oracle".into(),
+            epsilon: 0.1,
+            epsilon_start: 0.1,
+            epsilon_decay_steps: 0,
+            checkpoint: String::new(),
+            warmup_random: true,
+            rho: 0.0,
+            skill_step_limit: 50,
+            restart: RestartPolicy::Always,
+        }
     }
 }
 
@@ -262,15 +283,7 @@ pub struct ReplaySection {
 
 impl Default for ReplaySection {
     fn default() -> Self {
-        ReplaySection {
-            capacity: 1_000_000,
-            alpha: 0.5,
-            eps: 1e-6,
-            min_size: 20_000,
-            tolerance_inserts: 1000,
-            snapshot_every_s: 30.0,
-            restart: RestartPolicy::Always,
-        }
+        ReplaySection { capacity: 1_000_000, alpha: 0.5, eps: 1e-6, min_size: 20_000, tolerance_inserts: 1000, snapshot_every_s: 30.0, restart: RestartPolicy::Always }
     }
 }
 
@@ -504,7 +517,18 @@ pub struct TrainSection {
 
 impl Default for TrainSection {
     fn default() -> Self {
-        TrainSection { arms: Vec::new(), skills: "learned".into(), first_order_chains: Vec::new(), sos_chains: Vec::new(), third_order_chains: Vec::new(), sos_pairs: "sketch".into(), eval_task: String::new(), eval_episodes: 500, check_every_env_steps: 25_000, check_episodes: 100 }
+        TrainSection {
+            arms: Vec::new(),
+            skills: "learned".into(),
+            first_order_chains: Vec::new(),
+            sos_chains: Vec::new(),
+            third_order_chains: Vec::new(),
+            sos_pairs: "sketch".into(),
+            eval_task: String::new(),
+            eval_episodes: 500,
+            check_every_env_steps: 25_000,
+            check_episodes: 100,
+        }
     }
 }
 
@@ -580,7 +604,16 @@ impl RunConfig {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
         }
         let h = &self.high;
-        if h.batch == 0 || h.batch > 256 || h.replay_frequency == 0 || h.embed == 0 || h.hidden == 0 || h.publish_every == 0 || h.checkpoint_every == 0 || h.capacity == 0 || h.check_episodes == 0 {
+        if h.batch == 0
+            || h.batch > 256
+            || h.replay_frequency == 0
+            || h.embed == 0
+            || h.hidden == 0
+            || h.publish_every == 0
+            || h.checkpoint_every == 0
+            || h.capacity == 0
+            || h.check_episodes == 0
+        {
             return Err("high: batch (1..=256), replay_frequency, embed, hidden, publish_every, checkpoint_every, capacity and check_episodes must be positive".into());
         }
         if !(h.lr > 0.0) || !(0.0..1.0).contains(&h.gamma) || !(h.grad_clip > 0.0) || !(0.0..=1.0).contains(&h.beta) {
@@ -630,7 +663,10 @@ impl RunConfig {
             return Err(format!("learner.n_step: {} (1..=32)", l.n_step));
         }
         if l.n_step > 1 && l.reward_form != "next_state" {
-            return Err(format!("learner.n_step {} needs learner.reward_form \"next_state\" (the paper's form values the success step, which an n-step transition does not keep)", l.n_step));
+            return Err(format!(
+                "learner.n_step {} needs learner.reward_form \"next_state\" (the paper's form values the success step, which an n-step transition does not keep)",
+                l.n_step
+            ));
         }
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
             return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
@@ -702,7 +738,8 @@ impl RunConfig {
             .map(|text| {
                 let mut out: Vec<u8> = Vec::new();
                 for name in text.split('>') {
-                    let g = domain.skill(name.trim()).ok_or_else(|| format!("unknown {domain} skill '{}' in '{text}' (known: {})", name.trim(), domain.skill_names().join(", ")))?;
+                    let g =
+                        domain.skill(name.trim()).ok_or_else(|| format!("unknown {domain} skill '{}' in '{text}' (known: {})", name.trim(), domain.skill_names().join(", ")))?;
                     if out.last() != Some(&g.0) {
                         out.push(g.0);
                     }
@@ -735,7 +772,9 @@ impl RunConfig {
     pub fn high_actions(&self) -> Result<agent::HighActions, String> {
         let chains = self.chain_set(&self.planner.chains)?;
         Ok(match self.high.actions {
-            HighActionKind::Chains => agent::HighActions::Chains(chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?),
+            HighActionKind::Chains => {
+                agent::HighActions::Chains(chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?)
+            }
             HighActionKind::SketchNext => agent::HighActions::SketchNext { skills: self.env.domain()?.num_skills(), order: chains.iter().map(Vec::len).max().unwrap_or(1) },
         })
     }
@@ -825,19 +864,12 @@ fn one_line(s: &str) -> String {
 /// Sets `section.key` (or `key` at the top) to `value`, read as a TOML value where it parses
 /// (numbers, booleans) and as a string otherwise.
 pub fn set_key(table: &mut toml::Table, key: &str, value: &str) -> Result<(), String> {
-    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
     let mut parts: Vec<&str> = key.split('.').collect();
     let last = parts.pop().filter(|k| !k.is_empty()).ok_or_else(|| format!("bad key '{key}'"))?;
     let mut t = table;
     for p in parts {
-        t = t
-            .entry(p.to_string())
-            .or_insert_with(|| toml::Value::Table(Default::default()))
-            .as_table_mut()
-            .ok_or_else(|| format!("'{p}' in '{key}' is not a section"))?;
+        t = t.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default())).as_table_mut().ok_or_else(|| format!("'{p}' in '{key}' is not a section"))?;
     }
     t.insert(last.to_string(), parsed);
     Ok(())

@@ -13,8 +13,7 @@ pub const WORKBENCH: u8 = 4;
 pub const FACTORY: u8 = 5;
 
 /// Product names in task-id order (task id = index + 1 in the observation).
-pub const PRODUCT_NAMES: [&str; 8] =
-    ["plank", "stick", "cloth", "rope", "bridge", "bed", "axe", "shears"];
+pub const PRODUCT_NAMES: [&str; 8] = ["plank", "stick", "cloth", "rope", "bridge", "bed", "axe", "shears"];
 pub const PLANK: u8 = 0;
 pub const STICK: u8 = 1;
 pub const CLOTH: u8 = 2;
@@ -77,18 +76,9 @@ pub const RECIPES: [Recipe; 8] = [
     Recipe { sketch: &[s(GRASS), s(FACTORY)], progress: skill_bit(GRASS) },
     Recipe { sketch: &[s(GRASS), s(TOOLSHED)], progress: skill_bit(GRASS) },
     Recipe { sketch: &[s(IRON), s(WOOD), s(FACTORY)], progress: skill_bit(IRON) | skill_bit(WOOD) },
-    Recipe {
-        sketch: &[s(WOOD), s(TOOLSHED), s(GRASS), s(WORKBENCH)],
-        progress: skill_bit(WOOD) | product_bit(PLANK) | skill_bit(GRASS),
-    },
-    Recipe {
-        sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(TOOLSHED)],
-        progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON),
-    },
-    Recipe {
-        sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(WORKBENCH)],
-        progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON),
-    },
+    Recipe { sketch: &[s(WOOD), s(TOOLSHED), s(GRASS), s(WORKBENCH)], progress: skill_bit(WOOD) | product_bit(PLANK) | skill_bit(GRASS) },
+    Recipe { sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(TOOLSHED)], progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON) },
+    Recipe { sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(WORKBENCH)], progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON) },
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -158,25 +148,14 @@ pub struct CraftingConfig {
 
 impl Default for CraftingConfig {
     fn default() -> Self {
-        CraftingConfig {
-            width: 8,
-            height: 8,
-            max_steps: 50,
-            ring: true,
-            dist_bonus: false,
-            random_inventory: false,
-            task: CraftTask::Make(PLANK),
-        }
+        CraftingConfig { width: 8, height: 8, max_steps: 50, ring: true, dist_bonus: false, random_inventory: false, task: CraftTask::Make(PLANK) }
     }
 }
 
 impl CraftingConfig {
     pub fn validate(&self) -> Result<(), String> {
         if !(6..=64).contains(&self.width) || !(6..=64).contains(&self.height) {
-            return Err(format!(
-                "crafting width and height must be in 6..=64, got {}x{}",
-                self.width, self.height
-            ));
+            return Err(format!("crafting width and height must be in 6..=64, got {}x{}", self.width, self.height));
         }
         if self.max_steps == 0 {
             return Err("max_steps must be positive".into());

@@ -64,7 +64,11 @@ impl Task {
     /// Every task of a domain, skill tasks first: the index of a task here is its [`Task::code`].
     pub fn all(domain: Domain) -> Vec<Task> {
         match domain {
-            Domain::Placement => vec![Task::Placement(PlacementTask::Ball(crate::placement::RED)), Task::Placement(PlacementTask::Ball(crate::placement::BLUE)), Task::Placement(PlacementTask::Both)],
+            Domain::Placement => vec![
+                Task::Placement(PlacementTask::Ball(crate::placement::RED)),
+                Task::Placement(PlacementTask::Ball(crate::placement::BLUE)),
+                Task::Placement(PlacementTask::Both),
+            ],
             Domain::Crafting => (0..crate::crafting::SKILL_NAMES.len() as u8).map(CraftTask::Skill).chain(CraftTask::all_composite()).map(Task::Crafting).collect(),
         }
     }
@@ -299,9 +303,7 @@ impl VecEnv {
     /// and the next observations. No allocation.
     pub fn step(&mut self, actions: &[u8], results: &mut [StepResult], obs: &mut [u8]) {
         let it = self.envs.iter_mut().zip(self.rngs.iter_mut()).zip(self.episode.iter_mut());
-        for ((((env, rng), episode), (&a, r)), out) in
-            it.zip(actions.iter().zip(results.iter_mut())).zip(obs.chunks_exact_mut(self.obs_len))
-        {
+        for ((((env, rng), episode), (&a, r)), out) in it.zip(actions.iter().zip(results.iter_mut())).zip(obs.chunks_exact_mut(self.obs_len)) {
             *r = env.step(a);
             if r.done() {
                 env.reset(rng);

@@ -97,18 +97,7 @@ pub fn rows(env: &Env) -> Vec<String> {
             e.grid
                 .chunks(w)
                 .enumerate()
-                .map(|(y, row)| {
-                    row.iter()
-                        .enumerate()
-                        .map(|(x, &id)| {
-                            if y * w + x == e.agent as usize {
-                                AGENT_CHARS[e.dir as usize]
-                            } else {
-                                crafting_char(id)
-                            }
-                        })
-                        .collect()
-                })
+                .map(|(y, row)| row.iter().enumerate().map(|(x, &id)| if y * w + x == e.agent as usize { AGENT_CHARS[e.dir as usize] } else { crafting_char(id) }).collect())
                 .collect()
         }
     }
@@ -133,13 +122,7 @@ pub fn header(env: &Env) -> String {
         }
         Env::Crafting(e) => {
             let c = &e.config;
-            let mut h = format!(
-                "crafting task={} max_steps={} ring={} dist_bonus={}",
-                c.task.name(),
-                c.max_steps,
-                c.ring,
-                c.dist_bonus
-            );
+            let mut h = format!("crafting task={} max_steps={} ring={} dist_bonus={}", c.task.name(), c.max_steps, c.ring, c.dist_bonus);
             if e.step_count > 0 {
                 h.push_str(&format!(" step={}", e.step_count));
             }
@@ -277,8 +260,8 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
             for &(k, v, c) in &header.options {
                 match k {
                     "task" => {
-                        config.task = PlacementTask::parse(v)
-                            .ok_or_else(|| MapError { line: 1, column: c, message: format!("unknown placement task '{v}' (known: red, blue, both)") })?
+                        config.task =
+                            PlacementTask::parse(v).ok_or_else(|| MapError { line: 1, column: c, message: format!("unknown placement task '{v}' (known: red, blue, both)") })?
                     }
                     "max_steps" => config.max_steps = parse_num(v, c)?,
                     "step" => step_count = parse_num(v, c)?,

@@ -109,7 +109,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric::node_counters(NODE_EXECUTOR, acted_tick.unwrap_or(0), [ticks, exec.stats.stale_commands, exec.stats.bad_observations + exec.stats.bad_commands + bad_weights, foreign]);
+            let mut m = Metric::node_counters(
+                NODE_EXECUTOR,
+                acted_tick.unwrap_or(0),
+                [ticks, exec.stats.stale_commands, exec.stats.bad_observations + exec.stats.bad_commands + bad_weights, foreign],
+            );
             m.steps = exec.stats.timed_out as u32;
             m.values = [exec.policy_version() as f32, held_ticks as f32, exec.stats.without_policy as f32, 0.0];
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
@@ -117,7 +121,6 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     }
     Ok(())
 }
-
 
 /// ε after `steps` env steps: linear from `epsilon_start` to `epsilon` over `epsilon_decay_steps`.
 pub fn annealed_epsilon(e: &config::ExecutorSection, steps: u64) -> f64 {

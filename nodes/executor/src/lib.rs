@@ -11,8 +11,8 @@ pub mod io;
 pub mod nstep;
 
 use agent::{Chain, Policy};
-use nstep::NStep;
 use messages::{EnvAction, EnvCommand, EnvObs, Transition};
+use nstep::NStep;
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
 
@@ -229,7 +229,8 @@ fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
         terminated: o.terminated,
         truncated: o.truncated,
         obs_len: o.obs_len,
-        table: messages::TABLE_SKILLS, steps: 1,
+        table: messages::TABLE_SKILLS,
+        steps: 1,
         reward: o.reward,
         skill_rewards: o.skill_rewards,
         s: prev.obs,

@@ -63,7 +63,23 @@ mod tests {
 
     /// Step `i` of an episode: s = [i], s' = [i + 1], chain [chain].
     fn step(episode: u64, i: u8, chain: u8, reward: f32, end: bool) -> Transition {
-        let mut t = Transition { episode, policy_version: 0, step: i as u32, action: i, chain: [chain, 0, 0, 0], chain_len: 1, terminated: end as u8, truncated: 0, obs_len: 1, table: messages::TABLE_SKILLS, steps: 1, reward, skill_rewards: [0.0; 6], s: [0; 256], s_next: [0; 256] };
+        let mut t = Transition {
+            episode,
+            policy_version: 0,
+            step: i as u32,
+            action: i,
+            chain: [chain, 0, 0, 0],
+            chain_len: 1,
+            terminated: end as u8,
+            truncated: 0,
+            obs_len: 1,
+            table: messages::TABLE_SKILLS,
+            steps: 1,
+            reward,
+            skill_rewards: [0.0; 6],
+            s: [0; 256],
+            s_next: [0; 256],
+        };
         t.skill_rewards[chain as usize] = reward;
         t.s[0] = i;
         t.s_next[0] = i + 1;

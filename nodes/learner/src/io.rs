@@ -114,7 +114,6 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     Ok(())
 }
 
-
 fn checkpoint(node: &LearnerNode, dir: &std::path::Path, inserts: u64) -> Result<()> {
     node.learner.save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2).with_context(|| format!("checkpointing to {}", dir.display()))?;
     Ok(())
@@ -151,7 +150,8 @@ impl Window {
 
 /// Sends a sample request carrying the priorities of the last trained batch.
 fn request(client: &messages::SampleClient, node: &mut LearnerNode, run_id: u64, seq: &mut u64, l: &config::Dqn, role: Role) -> Result<PendingSample> {
-    let mut req = SampleRequest { run_id, seq: *seq, batch: l.batch as u32, n_updates: 0, beta: l.beta as f32, table: role.table(), _pad: [0; 3], updates: [Default::default(); MAX_BATCH] };
+    let mut req =
+        SampleRequest { run_id, seq: *seq, batch: l.batch as u32, n_updates: 0, beta: l.beta as f32, table: role.table(), _pad: [0; 3], updates: [Default::default(); MAX_BATCH] };
     let n = node.updates_pending.len().min(MAX_BATCH);
     req.n_updates = n as u32;
     req.updates[..n].copy_from_slice(&node.updates_pending[..n]);

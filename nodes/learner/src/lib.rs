@@ -72,7 +72,15 @@ pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, S
     let l = &config.learner;
     let d = config.dqn(role.high());
     let form = RewardForm::parse(&l.reward_form).ok_or_else(|| format!("learner.reward_form: unknown '{}'", l.reward_form))?;
-    let mut c = LearnerConfig { gamma: d.gamma, rho: config.executor.rho, grad_clip: d.grad_clip, target_update: (d.target_update / d.replay_frequency).max(1), form, smdp: role.high(), ..Default::default() };
+    let mut c = LearnerConfig {
+        gamma: d.gamma,
+        rho: config.executor.rho,
+        grad_clip: d.grad_clip,
+        target_update: (d.target_update / d.replay_frequency).max(1),
+        form,
+        smdp: role.high(),
+        ..Default::default()
+    };
     if l.relabel == "sampled" && !role.high() {
         c.relabel_sample = l.relabel_sample;
     }
@@ -107,7 +115,17 @@ impl LearnerNode {
                 let t = &b.transition;
                 let n = (t.obs_len as usize).min(t.s.len());
                 let chain = Chain::new(&t.chain[..(t.chain_len as usize).min(t.chain.len())]).unwrap_or_else(|| Chain::single(0));
-                Item { s: &t.s[..n], s_next: &t.s_next[..n], action: t.action, skill_rewards: t.skill_rewards, chain, weight: b.weight, steps: t.steps, reward: t.reward, terminated: t.terminated != 0 }
+                Item {
+                    s: &t.s[..n],
+                    s_next: &t.s_next[..n],
+                    action: t.action,
+                    skill_rewards: t.skill_rewards,
+                    chain,
+                    weight: b.weight,
+                    steps: t.steps,
+                    reward: t.reward,
+                    terminated: t.terminated != 0,
+                }
             })
             .collect();
         let stats = self.learner.update(&items, &self.relabel_chains)?;

@@ -147,7 +147,29 @@ fn order_label(o: u8) -> String {
 
 impl Aggregator {
     pub fn new(task: &str, domain: sim::Domain) -> Self {
-        Aggregator { task: task.into(), skill_names: domain.skill_names(), learner: None, high_learner: None, replay: None, episodes: VecDeque::new(), total_episodes: 0, env_steps: 0, rate: 0.0, last_rate_sample: None, tick: 0, tick_us: (0, 0), dropped: BTreeMap::new(), seen: HashSet::new(), received: HashMap::new(), env_reported: (0, 0), env_pid: 0, env_base: 0, env_last: 0, env_episodes_base: 0, partial_history: false }
+        Aggregator {
+            task: task.into(),
+            skill_names: domain.skill_names(),
+            learner: None,
+            high_learner: None,
+            replay: None,
+            episodes: VecDeque::new(),
+            total_episodes: 0,
+            env_steps: 0,
+            rate: 0.0,
+            last_rate_sample: None,
+            tick: 0,
+            tick_us: (0, 0),
+            dropped: BTreeMap::new(),
+            seen: HashSet::new(),
+            received: HashMap::new(),
+            env_reported: (0, 0),
+            env_pid: 0,
+            env_base: 0,
+            env_last: 0,
+            env_episodes_base: 0,
+            partial_history: false,
+        }
     }
 
     /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.
@@ -200,7 +222,15 @@ impl Aggregator {
                 }
             }
             METRIC_LEARNER => {
-                let stats = Some(LearnerStats { updates: m.counters[0], env_steps: m.counters[1], policy_version: m.counters[2], td_loss: m.values[0], mean_q: m.values[1], updates_per_s: m.values[2], sample_age: m.values[3] });
+                let stats = Some(LearnerStats {
+                    updates: m.counters[0],
+                    env_steps: m.counters[1],
+                    policy_version: m.counters[2],
+                    td_loss: m.values[0],
+                    mean_q: m.values[1],
+                    updates_per_s: m.values[2],
+                    sample_age: m.values[3],
+                });
                 if m.node == messages::NODE_HIGH_LEARNER {
                     self.high_learner = stats;
                 } else {
@@ -208,7 +238,15 @@ impl Aggregator {
                 }
             }
             METRIC_REPLAY => {
-                self.replay = Some(ReplayStats { inserts: m.counters[0], samples: m.counters[1], size: m.counters[2], inserts_per_s: m.values[0], samples_per_s: m.values[1], actor_blocked: m.values[2], high_size: m.values[3] as u64 });
+                self.replay = Some(ReplayStats {
+                    inserts: m.counters[0],
+                    samples: m.counters[1],
+                    size: m.counters[2],
+                    inserts_per_s: m.values[0],
+                    samples_per_s: m.values[1],
+                    actor_blocked: m.values[2],
+                    high_size: m.values[3] as u64,
+                });
             }
             _ => {}
         }
@@ -264,7 +302,10 @@ pub fn progress_line(s: &Snapshot, budget: u64) -> String {
     let learner = s.learner.as_ref().or(s.high_learner.as_ref());
     let steps = learner.map_or(s.env_steps, |l| l.env_steps.max(s.env_steps));
     let pct = if budget > 0 { format!(" ({:.0}%)", 100.0 * steps as f64 / budget as f64) } else { String::new() };
-    let mut line = format!("{steps} env steps{pct}, {:.0}/s, {} episodes, success {:.2}, return {:.2} (last {})", s.env_steps_per_s, s.episodes, s.window.success_rate, s.window.return_mean, s.window.episodes);
+    let mut line = format!(
+        "{steps} env steps{pct}, {:.0}/s, {} episodes, success {:.2}, return {:.2} (last {})",
+        s.env_steps_per_s, s.episodes, s.window.success_rate, s.window.return_mean, s.window.episodes
+    );
     for (name, l) in [("", &s.learner), ("high level ", &s.high_learner)] {
         if let Some(l) = l {
             line += &format!(", {name}{} updates ({:.0}/s), td loss {:.5}, mean Q {:.3}", l.updates, l.updates_per_s, l.td_loss, l.mean_q);

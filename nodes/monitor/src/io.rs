@@ -138,14 +138,29 @@ pub fn view(s: &Snapshot) -> String {
         let _ = writeln!(out, "  training arm {arm}");
     }
     if let Some(l) = &s.learner {
-        let _ = writeln!(out, "  learner: {} updates ({:.0}/s), policy v{}, td loss {:.5}, mean Q {:.3}, sample age {:.0} inserts", l.updates, l.updates_per_s, l.policy_version, l.td_loss, l.mean_q, l.sample_age);
+        let _ = writeln!(
+            out,
+            "  learner: {} updates ({:.0}/s), policy v{}, td loss {:.5}, mean Q {:.3}, sample age {:.0} inserts",
+            l.updates, l.updates_per_s, l.policy_version, l.td_loss, l.mean_q, l.sample_age
+        );
     }
     if let Some(l) = &s.high_learner {
-        let _ = writeln!(out, "  high-level learner: {} updates ({:.0}/s) over {} env steps, policy v{}, td loss {:.5}, mean Q {:.3}", l.updates, l.updates_per_s, l.env_steps, l.policy_version, l.td_loss, l.mean_q);
+        let _ = writeln!(
+            out,
+            "  high-level learner: {} updates ({:.0}/s) over {} env steps, policy v{}, td loss {:.5}, mean Q {:.3}",
+            l.updates, l.updates_per_s, l.env_steps, l.policy_version, l.td_loss, l.mean_q
+        );
         let _ = writeln!(out, "  high-level return over the window: {:.3} (success {:.2}, {} episodes)", s.window.return_mean, s.window.success_rate, s.window.episodes);
     }
     if let Some(r) = &s.replay {
-        let _ = writeln!(out, "  replay: {} transitions, {:.0} inserts/s, {:.0} samples/s, actors held {:.0}% of the time", r.size, r.inserts_per_s, r.samples_per_s, 100.0 * r.actor_blocked);
+        let _ = writeln!(
+            out,
+            "  replay: {} transitions, {:.0} inserts/s, {:.0} samples/s, actors held {:.0}% of the time",
+            r.size,
+            r.inserts_per_s,
+            r.samples_per_s,
+            100.0 * r.actor_blocked
+        );
         if r.high_size > 0 {
             let _ = writeln!(out, "  replay, high-level table: {} transitions", r.high_size);
         }
@@ -153,4 +168,3 @@ pub fn view(s: &Snapshot) -> String {
     out.push('\n');
     out
 }
-

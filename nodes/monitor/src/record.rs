@@ -96,7 +96,20 @@ mod tests {
     #[test]
     fn every_kind_of_record_round_trips() {
         let records = [
-            Metric { kind: METRIC_EPISODE, order: 2, success: 1, pid: 7, steps: 31, ret: 0.75, episode: 12, tick: 900, start_unix_ms: 5, end_unix_ms: 9, counters: [1, 0, 0, 0], ..Default::default() },
+            Metric {
+                kind: METRIC_EPISODE,
+                order: 2,
+                success: 1,
+                pid: 7,
+                steps: 31,
+                ret: 0.75,
+                episode: 12,
+                tick: 900,
+                start_unix_ms: 5,
+                end_unix_ms: 9,
+                counters: [1, 0, 0, 0],
+                ..Default::default()
+            },
             Metric { kind: METRIC_LEARNER, node: messages::NODE_LEARNER, pid: 8, counters: [100, 4000, 11, 3], values: [0.5, 0.25, 300.0, 12.0], ..Default::default() },
             Metric { kind: METRIC_LEARNER, node: messages::NODE_HIGH_LEARNER, pid: 11, counters: [50, 900, 51, 0], values: [0.1, 0.5, 900.0, 3.0], ..Default::default() },
             Metric { kind: METRIC_REPLAY, node: messages::NODE_REPLAY, pid: 9, counters: [4000, 3200, 4000, 0], values: [50.0, 400.0, 0.125, 3.0], ..Default::default() },

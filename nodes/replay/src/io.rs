@@ -9,7 +9,6 @@ use messages::{send, ActiveSample, Bus, Metric, ReplayStatus, METRIC_REPLAY, NOD
 
 use crate::{snapshot_path, ReplayServer};
 
-
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let rc = &config.replay;
     let (l, h) = (&config.learner, &config.high);
@@ -139,7 +138,12 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
             m.kind = METRIC_REPLAY;
             m.counters = [s.table.inserts, s.table.samples, s.table.len() as u64, s.over_inserts];
-            m.values = [((s.table.inserts - i0) as f64 / dt) as f32, ((s.table.samples - s0) as f64 / dt) as f32, held as f32 / polls.max(1) as f32, server.tables[messages::TABLE_HIGH as usize].table.len() as f32];
+            m.values = [
+                ((s.table.inserts - i0) as f64 / dt) as f32,
+                ((s.table.samples - s0) as f64 / dt) as f32,
+                held as f32 / polls.max(1) as f32,
+                server.tables[messages::TABLE_HIGH as usize].table.len() as f32,
+            ];
             send(&metric_pub, bus.header(m.tick, 0), &[m])?;
             last_stats = (Instant::now(), s.table.inserts, s.table.samples);
             (held, polls) = (0, 0);

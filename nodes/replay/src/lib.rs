@@ -152,7 +152,23 @@ mod tests {
     use super::*;
 
     fn transition(i: u64) -> Transition {
-        Transition { episode: i, policy_version: 0, step: 1, action: (i % 7) as u8, chain: [0; 4], chain_len: 1, terminated: 0, truncated: 0, obs_len: 4, table: messages::TABLE_SKILLS, steps: 1, reward: 0.0, skill_rewards: [0.0; 6], s: [1; 256], s_next: [2; 256] }
+        Transition {
+            episode: i,
+            policy_version: 0,
+            step: 1,
+            action: (i % 7) as u8,
+            chain: [0; 4],
+            chain_len: 1,
+            terminated: 0,
+            truncated: 0,
+            obs_len: 4,
+            table: messages::TABLE_SKILLS,
+            steps: 1,
+            reward: 0.0,
+            skill_rewards: [0.0; 6],
+            s: [1; 256],
+            s_next: [2; 256],
+        }
     }
 
     fn request(batch: u32) -> SampleRequest {

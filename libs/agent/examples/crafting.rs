@@ -4,7 +4,9 @@
 //   cargo run --release -p sos-agent --example crafting -- grid|egocentric STEPS [fo|sos]
 // (env: SEED, TASKS (comma list of skill tasks, default all six), BATCH, FREQ, LR, HIDDEN,
 // CHECK (env steps between checks), COMPOSITE (default plank), RELABEL_ALL (1: every chain, 0:
-// the collected one), SAMPLE (chains per transition, own included; 0: all), TASK_INPUTS (1: the
+// the collected one), SAMPLE (chains per transition, own included; 0: all), SINGLES (1: every
+// single skill among them besides), BONUS (1: a pair's first skill keeps its distance bonus
+// before it succeeds), TASK_INPUTS (1: the
 // network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
 // holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus)).
 
@@ -51,6 +53,8 @@ fn main() {
     c.hidden = env("HIDDEN", c.hidden);
     c.check_every = env("CHECK", 50_000);
     c.relabel_sample = env("SAMPLE", 0);
+    c.relabel_singles = env("SINGLES", 0) == 1;
+    c.pending_bonus = env("BONUS", 0) == 1;
     c.relabel_all = env("RELABEL_ALL", 1) == 1;
     c.task_inputs = env("TASK_INPUTS", 1) == 1;
     c.priority_lag = env("PRIORITY_LAG", 0) == 1;

@@ -42,11 +42,21 @@ pub struct LearnerConfig {
     /// there are chains: all of them). A cheaper hindsight relabelling when chains are many.
     #[serde(default)]
     pub relabel_sample: usize,
+    /// With `relabel_sample`: every single-skill chain of the set is always among an item's
+    /// rows, beside its own chain and the others drawn. The singles are what every chain's
+    /// hand-over values come from; drawn among many pairs they would get a fraction of the rows.
+    #[serde(default)]
+    pub relabel_singles: bool,
+    /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
+    /// (Crafting's distance bonus) instead of 0: the pairs' first skills get the shaping the
+    /// single skills learn from. The paper's eq. 1 gives 0 (false).
+    #[serde(default)]
+    pub pending_bonus: bool,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default(), smdp: false, relabel_sample: 0 }
+        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default(), smdp: false, relabel_sample: 0, relabel_singles: false, pending_bonus: false }
     }
 }
 
@@ -240,7 +250,7 @@ impl Learner {
             let row_chains = if chains.is_empty() {
                 &own[..]
             } else if (1..chains.len()).contains(&self.config.relabel_sample) {
-                sampled = sample_chains(it.chain, chains, self.config.relabel_sample, self.updates, i);
+                sampled = sample_chains(it.chain, chains, self.config.relabel_sample, self.config.relabel_singles, self.updates, i);
                 &sampled[..]
             } else {
                 chains
@@ -257,7 +267,7 @@ impl Learner {
                     self.rows_s.push_like(&spec, first_s, chain);
                     self.rows_n.push_like(&spec, first_n, chain);
                 }
-                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho) };
+                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, self.config.pending_bonus) };
                 if let Base::Handover { rest } = b {
                     handovers.push((i, rest, first_s, first_n));
                 }
@@ -318,7 +328,7 @@ impl Learner {
             let a = (it.action as usize).min(n_actions - 1);
             let (reward, terminal) = match row.base {
                 Base::Plain { reward, terminal } => (reward, terminal),
-                Base::Pending => (0.0, false),
+                Base::Pending { reward } => (reward, false),
                 Base::Handover { .. } => {
                     let r = handover_reward(form, q_t.row(next_handover), a, gamma);
                     next_handover += 1;
@@ -573,12 +583,18 @@ pub fn load_policy_with_meta(path: &Path, spec: &Spec) -> Result<(Params, Checkp
 }
 
 /// The item's own chain and `m` − 1 others of `chains`, drawn without replacement by a stream
-/// fixed by (update, item): an update repeats exactly, and nothing needs checkpointing.
-fn sample_chains(own: Chain, chains: &[Chain], m: usize, update: u64, item: usize) -> Vec<Chain> {
+/// fixed by (update, item): an update repeats exactly, and nothing needs checkpointing. With
+/// `singles`, every single-skill chain of `chains` comes first after the own one, and the
+/// `m` − 1 others are drawn from the rest.
+fn sample_chains(own: Chain, chains: &[Chain], m: usize, singles: bool, update: u64, item: usize) -> Vec<Chain> {
     let mut rng = sim::Rng::derived(update ^ 0x5A_3D_1E, item as u64);
-    let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| *c != own).collect();
     let mut out = vec![own];
-    while out.len() < m && !rest.is_empty() {
+    if singles {
+        out.extend(chains.iter().copied().filter(|c| c.order() == 1 && *c != own));
+    }
+    let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| !out.contains(c)).collect();
+    let target = out.len() + m.saturating_sub(1);
+    while out.len() < target && !rest.is_empty() {
         out.push(rest.swap_remove(rng.below(rest.len())));
     }
     out
@@ -634,7 +650,7 @@ mod tests {
     fn sampled_relabelling_takes_the_own_chain_and_distinct_others_repeatably() {
         let chains: Vec<Chain> = (0..6).map(Chain::single).chain([Chain::new(&[0, 3]).unwrap(), Chain::new(&[1, 4]).unwrap()]).collect();
         let own = Chain::new(&[0, 3]).unwrap();
-        let picked = sample_chains(own, &chains, 4, 17, 2);
+        let picked = sample_chains(own, &chains, 4, false, 17, 2);
         assert_eq!(picked.len(), 4);
         assert_eq!(picked[0], own);
         let mut distinct = picked.clone();
@@ -642,8 +658,14 @@ mod tests {
         distinct.dedup();
         assert_eq!(distinct.len(), 4, "{picked:?}");
         assert!(picked.iter().all(|c| chains.contains(c)));
-        assert_eq!(picked, sample_chains(own, &chains, 4, 17, 2), "fixed by (update, item)");
-        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50).map(|u| sample_chains(own, &chains, 4, u, 2)).collect();
+        assert_eq!(picked, sample_chains(own, &chains, 4, false, 17, 2), "fixed by (update, item)");
+        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50).map(|u| sample_chains(own, &chains, 4, false, u, 2)).collect();
+        // With the singles: the own pair, all six singles, and one other pair.
+        let with = sample_chains(own, &chains, 2, true, 17, 2);
+        assert_eq!(with.len(), 8, "{with:?}");
+        assert_eq!(with[0], own);
+        assert!((0..6).all(|g| with.contains(&Chain::single(g))), "{with:?}");
+        assert_eq!(with.iter().filter(|c| c.order() == 2).count(), 2, "the own pair and one drawn: {with:?}");
         assert!(draws.len() > 10, "drawn afresh every update");
         // An update over these items trains 4 rows per item, not 8.
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());

@@ -26,6 +26,10 @@ pub struct LocalConfig {
     pub relabel_all: bool,
     /// With `relabel_all`: chains per transition, its own included (0: every chain).
     pub relabel_sample: usize,
+    /// With `relabel_sample`: every single-skill chain among each item's rows besides.
+    pub relabel_singles: bool,
+    /// Pending higher-order rows keep the first skill's reward below ρ (its distance bonus).
+    pub pending_bonus: bool,
     pub form: RewardForm,
     pub seed: u64,
     pub envs: usize,
@@ -78,6 +82,8 @@ impl LocalConfig {
             chains,
             relabel_all: true,
             relabel_sample: 0,
+            relabel_singles: false,
+            pending_bonus: false,
             form: RewardForm::NextState,
             seed,
             envs: 16,
@@ -146,7 +152,7 @@ struct Stored {
 /// Returns the learner.
 pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
     let spec = Spec { task_inputs: c.task_inputs, ..Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view) };
-    let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, rho: c.rho, relabel_sample: c.relabel_sample, ..Default::default() };
+    let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, rho: c.rho, relabel_sample: c.relabel_sample, relabel_singles: c.relabel_singles, pending_bonus: c.pending_bonus, ..Default::default() };
     lc.adam.lr = c.lr;
     let mut learner = Learner::new(spec, lc, c.seed)?;
     let mut table: Table<Stored> = Table::new(ReplayConfig { capacity: c.capacity, alpha: 0.5, eps: 1e-6 });

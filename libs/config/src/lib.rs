@@ -308,10 +308,15 @@ pub struct LearnerSection {
     pub reward_form: String,
     /// collected: relabel each transition for the chain it was collected under (Algorithm 1);
     /// all: for every chain of planner.chains at once; sampled: for its own chain and
-    /// `relabel_sample` − 1 others drawn afresh every update (all, at a fraction of the rows).
+    /// `relabel_sample` − 1 others drawn afresh every update (all, at a fraction of the rows);
+    /// singles: as sampled, with every single-skill chain always among the rows besides (the
+    /// hand-over values of every chain come from the singles).
     pub relabel: String,
     /// Chains per transition with `relabel = "sampled"`, its own included.
     pub relabel_sample: usize,
+    /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
+    /// (the distance bonus) instead of the paper's 0.
+    pub pending_bonus: bool,
     /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
     /// at any skill reward, a chain change and the episode's end; the learner discounts their
     /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
@@ -352,6 +357,7 @@ impl Default for LearnerSection {
             reward_form: "paper".into(),
             relabel: "collected".into(),
             relabel_sample: 4,
+            pending_bonus: false,
             n_step: 1,
             max_order: 2,
             embed: 8,
@@ -690,9 +696,9 @@ impl RunConfig {
         }
         match l.relabel.as_str() {
             "collected" | "all" => {}
-            "sampled" if l.relabel_sample >= 1 => {}
-            "sampled" => return Err("learner.relabel_sample must be at least 1".into()),
-            r => return Err(format!("learner.relabel: unknown mode '{r}' (collected, all, sampled)")),
+            "sampled" | "singles" if l.relabel_sample >= 1 => {}
+            "sampled" | "singles" => return Err("learner.relabel_sample must be at least 1".into()),
+            r => return Err(format!("learner.relabel: unknown mode '{r}' (collected, all, sampled, singles)")),
         }
         if !(1..=MAX_ORDER).contains(&l.max_order) {
             return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));

@@ -81,9 +81,11 @@ pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, S
         smdp: role.high(),
         ..Default::default()
     };
-    if l.relabel == "sampled" && !role.high() {
+    if matches!(l.relabel.as_str(), "sampled" | "singles") && !role.high() {
         c.relabel_sample = l.relabel_sample;
+        c.relabel_singles = l.relabel == "singles";
     }
+    c.pending_bonus = l.pending_bonus && !role.high();
     c.adam.lr = d.lr;
     Ok(c)
 }
@@ -98,7 +100,7 @@ pub fn spec(config: &RunConfig, role: Role) -> Result<Spec, String> {
 
 impl LearnerNode {
     pub fn new(learner: Learner, config: &RunConfig, role: Role) -> Result<Self, String> {
-        let relabel_chains = if matches!(config.learner.relabel.as_str(), "all" | "sampled") && role == Role::Skills {
+        let relabel_chains = if matches!(config.learner.relabel.as_str(), "all" | "sampled" | "singles") && role == Role::Skills {
             config.chain_set(&config.planner.chains)?.iter().map(|c| Chain::new(c).expect("validated chain")).collect()
         } else {
             Vec::new()

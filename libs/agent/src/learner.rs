@@ -56,7 +56,18 @@ pub struct LearnerConfig {
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        LearnerConfig { gamma: 0.9, rho: 0.0, grad_clip: 10.0, target_update: 1000, form: RewardForm::Paper, adam: AdamConfig::default(), smdp: false, relabel_sample: 0, relabel_singles: false, pending_bonus: false }
+        LearnerConfig {
+            gamma: 0.9,
+            rho: 0.0,
+            grad_clip: 10.0,
+            target_update: 1000,
+            form: RewardForm::Paper,
+            adam: AdamConfig::default(),
+            smdp: false,
+            relabel_sample: 0,
+            relabel_singles: false,
+            pending_bonus: false,
+        }
     }
 }
 

@@ -152,7 +152,15 @@ struct Stored {
 /// Returns the learner.
 pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
     let spec = Spec { task_inputs: c.task_inputs, ..Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view) };
-    let mut lc = LearnerConfig { target_update: (c.target_update / c.replay_frequency).max(1), form: c.form, rho: c.rho, relabel_sample: c.relabel_sample, relabel_singles: c.relabel_singles, pending_bonus: c.pending_bonus, ..Default::default() };
+    let mut lc = LearnerConfig {
+        target_update: (c.target_update / c.replay_frequency).max(1),
+        form: c.form,
+        rho: c.rho,
+        relabel_sample: c.relabel_sample,
+        relabel_singles: c.relabel_singles,
+        pending_bonus: c.pending_bonus,
+        ..Default::default()
+    };
     lc.adam.lr = c.lr;
     let mut learner = Learner::new(spec, lc, c.seed)?;
     let mut table: Table<Stored> = Table::new(ReplayConfig { capacity: c.capacity, alpha: 0.5, eps: 1e-6 });

@@ -355,3 +355,27 @@ fn a_runs_files_and_shared_memory_are_the_owners_alone() {
     assert_eq!(std::fs::metadata(&folder).unwrap().permissions().mode() & 0o777, 0o700);
     run.stop();
 }
+
+/// The metrics stream takes a bounded number of readers: the launcher and seven monitors. An
+/// eighth monitor is told so in one line, and the others and the run carry on.
+#[test]
+fn one_monitor_too_many_is_told_so() {
+    let run = Run::start("monitors", SWAP_DEMO);
+    let mut monitors: Vec<std::process::Child> =
+        (0..7).map(|_| Command::new(sos_bin()).args(["monitor", "--run", &run.name]).current_dir(&run.dir).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap()).collect();
+    // Each prints its first view once it has subscribed.
+    for m in &mut monitors {
+        let mut first = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(m.stdout.as_mut().unwrap()), &mut first).unwrap();
+        assert!(first.starts_with("run "), "{first}");
+    }
+    let o = run.sos(&["monitor", "--run", &run.name, "--once"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("readers already") && err.trim_end().lines().count() == 1, "{err}");
+    for m in &mut monitors {
+        let _ = m.kill();
+        let _ = m.wait();
+    }
+    run.wait_for("a monitor again after the others left", Duration::from_secs(30), |s| s["episodes"].as_u64() > Some(0));
+    run.stop();
+}

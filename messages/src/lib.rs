@@ -401,7 +401,13 @@ impl Bus {
     }
 
     fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<Sub<T>, BusError> {
-        self.data::<T>(what)?.subscriber_builder().buffer_size(qos(what).0).history_request(1).create().map_err(ipc(what))
+        self.data::<T>(what)?.subscriber_builder().buffer_size(qos(what).0).history_request(1).create().map_err(|e| {
+            if format!("{e:?}").contains("ExceedsMaxSupportedSubscribers") {
+                BusError::Ipc(format!("the run's {what} stream has its {} readers already (the launcher and attached monitors); detach one first", qos(what).1))
+            } else {
+                BusError::Ipc(format!("{what}: {e:?}"))
+            }
+        })
     }
 
     pub fn obs_publisher(&self, k: usize) -> Result<Pub<EnvObs>, BusError> {

@@ -199,6 +199,14 @@ fn swapping_a_node_that_does_not_exist_says_so() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("executor.checkpoint /nonexistent") && err.contains("keeps running"), "{err}");
     assert_eq!(Run::pid(&run.snapshot().unwrap(), "executor"), before);
+    // A swapped restart policy holds for the new process: killed, it stays down.
+    let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", "restart=never"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pid = Run::pid(&run.snapshot().unwrap(), "executor");
+    assert_ne!(pid, before);
+    assert!(Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap().success());
+    run.wait_for("the executor left down", Duration::from_secs(30), |s| s["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "executor" && n["alive"] == false));
+    assert!(run.log().contains("not restarted (policy Never)"), "{}", run.log());
     run.stop();
 }
 

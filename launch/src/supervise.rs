@@ -519,6 +519,8 @@ fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, gra
             if let Err(e) = preflight(m.name, &c) {
                 return fail(format!("{e:#}; {} (pid {}) keeps running", m.name, m.pid));
             }
+            // The swapped config's restart policy governs the new process.
+            m.policy = c.restart_policy(m.name);
         }
     }
     if let Err(e) = write_atomic(&m.config_path, &req.config) {

@@ -205,8 +205,9 @@ fn swapping_a_node_that_does_not_exist_says_so() {
     let pid = Run::pid(&run.snapshot().unwrap(), "executor");
     assert_ne!(pid, before);
     assert!(Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap().success());
-    run.wait_for("the executor left down", Duration::from_secs(30), |s| s["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "executor" && n["alive"] == false));
-    assert!(run.log().contains("not restarted (policy Never)"), "{}", run.log());
+    run.wait_for("the launcher leaving the executor down", Duration::from_secs(30), |_| run.log().contains("not restarted (policy Never)"));
+    let s = run.snapshot().unwrap();
+    assert!(s["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "executor" && n["alive"] == false), "{s}");
     run.stop();
 }
 

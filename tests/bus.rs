@@ -197,7 +197,8 @@ fn swapping_a_node_that_does_not_exist_says_so() {
     let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", "backend=learned", "--set", "checkpoint=/nonexistent"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("executor.checkpoint /nonexistent") && err.contains("keeps running"), "{err}");
+    assert!(err.contains("executor.checkpoint: /nonexistent: No such file") && err.contains("keeps running"), "{err}");
+    assert_eq!(err.matches("/nonexistent").count(), 1, "the cause once: {err}");
     assert_eq!(Run::pid(&run.snapshot().unwrap(), "executor"), before);
     // A swapped restart policy holds for the new process: killed, it stays down.
     let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", "restart=never"]);

@@ -477,7 +477,7 @@ pub fn preflight(node: &str, config: &RunConfig) -> Result<()> {
         _ => return Ok(()),
     };
     let spec = spec.map_err(anyhow::Error::msg)?;
-    agent::learner::load_policy(Path::new(path), &spec).with_context(|| format!("{node}.checkpoint {path}"))?;
+    agent::learner::load_policy(Path::new(path), &spec).with_context(|| format!("{node}.checkpoint"))?;
     Ok(())
 }
 

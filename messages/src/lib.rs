@@ -27,8 +27,8 @@ pub type Ipc = ipc::Service;
 /// Limits of the fixed-size payload fields (checked by the config before any node starts).
 pub const MAX_ENVS: usize = 64;
 pub const MAX_OBS_LEN: usize = 256;
-pub const MAX_ORDER: usize = 4;
-pub const MAX_SKILLS: usize = 6;
+/// The chain and per-skill fields are sized by what the simulators and networks take.
+pub use sim::{MAX_ORDER, MAX_SKILLS};
 /// At most this many metric records travel in one sample.
 pub const METRICS_PER_SAMPLE: usize = 16;
 
@@ -643,6 +643,22 @@ impl Transition {
         Some(t)
     }
 }
+
+// The payload layouts, pinned: a field added, removed or resized changes one of these, and the
+// type's `type_name` version must change with it (DESIGN.md "Conventions").
+const _: () = {
+    use std::mem::size_of;
+    assert!(size_of::<TickHeader>() == 32);
+    assert!(size_of::<EnvObs>() == 312);
+    assert!(size_of::<EnvCommand>() == 16);
+    assert!(size_of::<EnvAction>() == 24);
+    assert!(size_of::<Transition>() == 568);
+    assert!(size_of::<ReplayStatus>() == 48);
+    assert!(size_of::<PriorityUpdate>() == 16);
+    assert!(size_of::<SampleRequest>() == 4128);
+    assert!(size_of::<SampledTransition>() == 584);
+    assert!(size_of::<Metric>() == 104);
+};
 
 #[cfg(test)]
 mod tests {

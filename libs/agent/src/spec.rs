@@ -11,7 +11,7 @@ use sim::{Domain, EnvConfig, Skill};
 use crate::AgentError;
 
 /// Longest chain a network can take (the wire's limit too).
-pub const MAX_ORDER: usize = 4;
+pub use sim::MAX_ORDER;
 /// Object ids 0–9 (ENVIRONMENTS.md "Observation"); larger ids are clamped, never indexed.
 pub const NUM_OBJECTS: usize = 10;
 pub const NUM_ACTIONS: usize = sim::NUM_ACTIONS;

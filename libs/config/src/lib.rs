@@ -187,10 +187,8 @@ impl EnvSection {
     }
 }
 
-/// Limits shared with the message layouts.
-pub const MAX_ENVS: usize = 64;
-pub const MAX_OBS_LEN: usize = 256;
-pub const MAX_ORDER: usize = 4;
+/// Limits of the message layouts, defined there.
+pub use messages::{MAX_ENVS, MAX_OBS_LEN, MAX_ORDER};
 /// Most chains the dqn planner chooses among (`agent::spec::MAX_HIGH_ACTIONS`).
 pub const MAX_HIGH_CHAINS: usize = 64;
 

@@ -16,6 +16,9 @@ pub const ACTION_NAMES: [&str; NUM_ACTIONS] = ["left", "right", "forward", "pick
 
 /// The largest number of skills a domain has (Crafting: 6); sizes the per-skill reward vector.
 pub const MAX_SKILLS: usize = 6;
+/// The longest skill chain g1 → … → gn anything here takes: the networks' chain slots and the
+/// wire's chain fields (`messages` and `agent` use this one).
+pub const MAX_ORDER: usize = 4;
 
 /// Direction vectors for 0 = east, 1 = south, 2 = west, 3 = north (y grows downward).
 pub const DIR_VEC: [(i32, i32); 4] = [(1, 0), (0, 1), (-1, 0), (0, -1)];

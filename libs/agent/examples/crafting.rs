@@ -27,20 +27,14 @@ fn main() {
     let skills: Vec<u8> = names.iter().map(|n| Domain::Crafting.skill(n).expect("a crafting skill").0).collect();
     let mut chains: Vec<Chain> = skills.iter().map(|&g| Chain::single(g)).collect();
     if sos {
-        for p in [
-            "wood>toolshed",
-            "wood>workbench",
-            "grass>factory",
-            "grass>toolshed",
-            "iron>wood",
-            "wood>factory",
-            "toolshed>grass",
-            "grass>workbench",
-            "workbench>iron",
-            "iron>toolshed",
-            "iron>workbench",
-        ] {
-            chains.push(Chain::parse(Domain::Crafting, p).unwrap());
+        // The consecutive pairs of the 8 sketches, in order of first appearance (the SOS arm's 11).
+        for task in Task::composite_tasks(Domain::Crafting) {
+            for w in task.sketch().windows(2) {
+                let pair = Chain::new(&[w[0].0, w[1].0]).unwrap();
+                if !chains.contains(&pair) {
+                    chains.push(pair);
+                }
+            }
         }
     }
     let composite: String = env("COMPOSITE", "plank".to_string());

@@ -360,6 +360,8 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                 // Hung (stopped, deadlocked): killed here, restarted below by its policy.
                 eprintln!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);
                 let _ = child.kill();
+                // Once: the kill lands within a tick, and the restart below resets the watch.
+                m.last_beat = Some(Instant::now());
             }
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;

@@ -50,6 +50,14 @@ struct Managed {
     last_beat: Option<Instant>,
 }
 
+impl Managed {
+    /// Seconds since this process's last heartbeat, or since its start before its first one:
+    /// what the monitor shows as silent and the hang watch acts on.
+    fn silent_s(&self) -> f64 {
+        self.last_beat.unwrap_or(self.started).elapsed().as_secs_f64()
+    }
+}
+
 /// The program of node `name` (the high-level learner is `sos-learner --role high`).
 pub fn node_binary(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the sos binary")?;
@@ -288,7 +296,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                     pid: m.pid,
                     alive: m.child.is_some(),
                     restarts: m.restarts,
-                    silent_s: Some(m.last_beat.unwrap_or(m.started).elapsed().as_secs_f64()).filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
+                    silent_s: Some(m.silent_s()).filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
                 })
                 .collect(),
             last_change_ms,
@@ -354,8 +362,8 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                 changed = true;
                 continue;
             }
+            let silent = m.silent_s();
             let Some(child) = m.child.as_mut() else { continue };
-            let silent = m.last_beat.unwrap_or(m.started).elapsed().as_secs_f64();
             if config.run.hang_s > 0.0 && silent > config.run.hang_s {
                 // Hung (stopped, deadlocked): killed here, restarted below by its policy.
                 eprintln!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);

@@ -73,14 +73,31 @@ impl Task {
         }
     }
 
-    /// A one-byte name of the task within its domain (what an observation on the bus carries).
+    /// A one-byte name of the task within its domain (what an observation on the bus carries):
+    /// its index in [`Task::all`], computed without building the list (the env node writes it
+    /// into every observation).
     pub fn code(self) -> u8 {
-        Task::all(self.domain()).iter().position(|&t| t == self).expect("every task is listed") as u8
+        let skills = crate::crafting::SKILL_NAMES.len() as u8;
+        match self {
+            Task::Placement(PlacementTask::Ball(b)) => b as u8,
+            Task::Placement(PlacementTask::Both) => 2,
+            Task::Crafting(CraftTask::Skill(i)) => i,
+            Task::Crafting(CraftTask::Make(p)) => skills + p,
+        }
     }
 
     /// The task of a [`Task::code`], if the domain has one.
     pub fn from_code(domain: Domain, code: u8) -> Option<Task> {
-        Task::all(domain).get(code as usize).copied()
+        let skills = crate::crafting::SKILL_NAMES.len() as u8;
+        match domain {
+            Domain::Placement => match code {
+                0 | 1 => Some(Task::Placement(PlacementTask::Ball(code as usize))),
+                2 => Some(Task::Placement(PlacementTask::Both)),
+                _ => None,
+            },
+            Domain::Crafting if code < skills => Some(Task::Crafting(CraftTask::Skill(code))),
+            Domain::Crafting => CraftTask::all_composite().nth((code - skills) as usize).map(Task::Crafting),
+        }
     }
 
     /// All composite tasks of a domain.
@@ -401,9 +418,11 @@ mod tests {
         for domain in [Domain::Placement, Domain::Crafting] {
             let all = Task::all(domain);
             assert!(Task::composite_tasks(domain).iter().all(|t| all.contains(t)));
-            for t in all {
+            for (i, &t) in all.iter().enumerate() {
+                assert_eq!(t.code() as usize, i, "{}: its index in Task::all", t.name());
                 assert_eq!(Task::from_code(domain, t.code()), Some(t), "{}", t.name());
             }
+            assert_eq!(Task::from_code(domain, all.len() as u8), None);
             assert_eq!(Task::from_code(domain, 200), None);
         }
     }

@@ -126,11 +126,9 @@ pub struct Aggregator {
     /// Episode records received per env process, and what the current env says it ended.
     received: HashMap<u32, u64>,
     env_reported: (u32, u64),
-    /// The env process whose counters are current, and the steps of the processes before it
-    /// (a restarted env counts from 0 again).
-    env_pid: u32,
+    /// The steps of the env processes before the current one (`env_reported.0`): a restarted
+    /// env counts from 0 again.
     env_base: u64,
-    env_last: u64,
     /// Episodes the env processes before the current one said they ended.
     env_episodes_base: u64,
     /// The history before this monitor attached was read only in part (the file's tail).
@@ -164,9 +162,7 @@ impl Aggregator {
             seen: HashSet::new(),
             received: HashMap::new(),
             env_reported: (0, 0),
-            env_pid: 0,
             env_base: 0,
-            env_last: 0,
             env_episodes_base: 0,
             partial_history: false,
         }
@@ -192,18 +188,17 @@ impl Aggregator {
             METRIC_NODE => {
                 let name = NODE_NAMES.get(m.node as usize).copied().unwrap_or("?");
                 self.dropped.insert(name.into(), Dropped { stale: m.counters[C_STALE], invalid: m.counters[C_INVALID], foreign: m.counters[C_FOREIGN] });
-                if m.node == NODE_ENV && m.pid != self.env_pid {
+                if m.node == NODE_ENV && m.pid != self.env_reported.0 {
                     // A restarted env: its steps and ticks count from 0 again.
-                    if self.env_pid != 0 {
-                        self.env_base += self.env_last;
+                    if self.env_reported.0 != 0 {
+                        self.env_base = self.env_steps;
                         self.env_episodes_base += self.env_reported.1;
                     }
-                    (self.env_pid, self.env_last, self.tick, self.last_rate_sample) = (m.pid, 0, 0, None);
+                    (self.tick, self.last_rate_sample) = (0, None);
                 }
                 // Only a newer env record counts (the bus's history repeats the file's last).
                 if m.node == NODE_ENV && (m.tick > self.tick || self.last_rate_sample.is_none()) {
                     self.env_reported = (m.pid, m.episode);
-                    self.env_last = m.counters[C_TICKS];
                     let steps = self.env_base + m.counters[C_TICKS];
                     if let Some((t0, s0)) = self.last_rate_sample {
                         if now_ms > t0 && steps >= s0 {

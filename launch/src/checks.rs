@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use config::RunConfig;
+use config::{Backend, RunConfig};
 use serde::{Deserialize, Serialize};
 use sim::oracle::Order;
 use sim::EnvConfig;
@@ -97,7 +97,7 @@ impl Checks {
             crate::train::Stage::Skills => (Composer::Sketch { order }, crate::train::node_spec(arm_config)?),
             crate::train::Stage::High => {
                 let e = &arm_config.executor;
-                let skills = if e.backend == "oracle" {
+                let skills = if e.backend == Backend::Oracle {
                     None
                 } else {
                     let path = Path::new(&e.checkpoint);
@@ -186,7 +186,7 @@ mod tests {
         std::fs::create_dir_all(&root).unwrap();
         std::fs::write(&path, text).unwrap();
         let config = RunConfig::load(&path, &[]).unwrap();
-        let arm_config = crate::train::arm_config(&config, "sos", &root).unwrap();
+        let arm_config = crate::train::arm_config(&config, config::Arm::Sos, &root).unwrap();
         let arm_dir = PathBuf::from(&arm_config.run.state_dir);
         let learner_dir = arm_dir.join("learner");
         let spec = crate::train::node_spec(&arm_config).unwrap();

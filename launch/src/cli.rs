@@ -61,8 +61,9 @@ pub struct PsArgs {
 
 #[derive(Args, Debug)]
 pub struct SwapArgs {
-    /// env, planner or executor
-    pub node: String,
+    /// The node to replace with a new process (its settings from `--set` or `--config`).
+    #[arg(value_enum)]
+    pub node: config::Node,
     #[arg(long)]
     pub run: Option<String>,
     /// key=value settings of the node's section (e.g. order=2), or section.key=value.
@@ -240,7 +241,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Run(a) => crate::supervise::run(&a.config, a.name.as_deref()),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
-        Command::Swap(a) => crate::control::swap(&a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
+        Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
         Command::Eval(a) => {
             let run = crate::runs::resolve_run(a.run.as_deref())?;
             crate::eval_cmd::eval(&run, a.episodes, a.json)

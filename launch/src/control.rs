@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use config::{parse_overrides, RunConfig};
 
 use crate::runs::{self, pid_alive, run_dir, write_atomic};
-use crate::supervise::{SwapReply, SwapRequest};
+use crate::swap::{SwapReply, SwapRequest};
 
 pub fn stop(run: Option<&str>) -> Result<()> {
     let run = runs::resolve_run(run)?;
@@ -39,25 +39,25 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
     Ok(())
 }
 
-pub fn swap(node: &str, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
+pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
     let run = runs::resolve_run(run)?;
     let state = runs::live_state(&run)?;
-    if !state.nodes.iter().any(|n| n.name == node) {
+    if !state.nodes.iter().any(|n| n.name == node.name()) {
         let names: Vec<&str> = state.nodes.iter().map(|n| n.name.as_str()).collect();
         bail!("run '{run}' has no node named '{node}' (nodes: {})", names.join(", "));
     }
-    let overrides = parse_overrides(set, Some(node)).map_err(anyhow::Error::msg)?;
+    let overrides = parse_overrides(set, Some(node.section())).map_err(anyhow::Error::msg)?;
     let dir = run_dir(&run);
     let current = dir.join("nodes").join(format!("{node}.toml"));
     let base = config_file.unwrap_or(&current);
     let config = RunConfig::load(base, &overrides)?;
     let old = RunConfig::load(&current, &[])?;
     if config.env != old.env {
-        bail!("a swap keeps the [env] section of the running set; change only [{node}] settings");
+        bail!("a swap keeps the [env] section of the running set; change only [{}] settings", node.section());
     }
     let id = format!("{}-{}", std::process::id(), messages::unix_ms());
     let req = dir.join("control").join(format!("swap-{id}.req"));
-    write_atomic(&req, &serde_json::to_string(&SwapRequest { node: node.into(), config: config.to_toml() })?)?;
+    write_atomic(&req, &serde_json::to_string(&SwapRequest { node: node.name().into(), config: config.to_toml() })?)?;
     let done = req.with_extension("done");
     let deadline = Instant::now() + Duration::from_secs(30);
     while !done.exists() {

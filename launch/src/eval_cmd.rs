@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 
 use anyhow::{bail, Context, Result};
-use config::RunConfig;
+use config::{Arm, RunConfig, SkillSource};
 use serde::Serialize;
 use sim::oracle::Order;
 
@@ -90,7 +90,7 @@ pub struct EvalReport {
 impl EvalReport {
     /// The arms trained, in table order.
     fn arms(&self) -> Vec<(&'static str, &Option<ArmReport>)> {
-        [("first_order", &self.first_order), ("sos", &self.sos), ("third_order", &self.third_order)].into_iter().filter(|(_, a)| a.is_some()).collect()
+        [(Arm::FirstOrder.name(), &self.first_order), (Arm::Sos.name(), &self.sos), (Arm::ThirdOrder.name(), &self.third_order)].into_iter().filter(|(_, a)| a.is_some()).collect()
     }
 }
 
@@ -101,7 +101,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         bail!("no run named '{run}' here ({} is missing)", path.display());
     }
     let config = RunConfig::load(&path, &[])?;
-    if config.train.arms.is_empty() {
+    if config.train.arms().is_empty() {
         bail!("run '{run}' has no training arms ([train] arms in its config)");
     }
     if episodes == Some(0) {
@@ -112,9 +112,9 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
     let envs = crate::train::composite_envs(&config)?;
     let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
     let mut report = EvalReport { run: run.into(), task: names.join(","), episodes, first_order: None, sos: None, third_order: None, env_steps: 0 };
-    let oracle_skills = config.train.skills == "oracle";
+    let oracle_skills = config.train.skills == SkillSource::Oracle;
     let seed = config.run.seed ^ 0xE7A1;
-    for arm in &config.train.arms {
+    for &arm in config.train.arms() {
         let arm_config = crate::train::arm_config(&config, arm, &dir)?;
         let spec = crate::train::node_spec(&arm_config)?;
         let own_order = crate::train::own_order(&arm_config)?;
@@ -127,7 +127,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
                 by_order_task.insert(n, if n == own_order { oracle_own.clone() } else { envs.iter().map(|e| oracle_composition(e, n, episodes, seed)).collect() });
             }
         } else {
-            let learner_dir = dir.join(arm).join("learner");
+            let learner_dir = dir.join(arm.name()).join("learner");
             let (params, meta) =
                 agent::learner::load_policy_with_meta(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
             env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
@@ -141,10 +141,10 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         let by_order: BTreeMap<String, agent::eval::Composed> = by_order_task.iter().map(|(n, parts)| (n.to_string(), agent::eval::Composed::mean_over(parts))).collect();
         let own = by_order[&own_order.to_string()];
         let sketch_own = &by_order_task[&own_order];
-        let checks = crate::checks::read(&dir.join(arm));
+        let checks = crate::checks::read(&dir.join(arm.name()));
         let first_env_steps_at_0_9 = crate::checks::first_reaching(&checks, 0.9);
         let high = crate::train::high_config(&config, arm, &dir)?;
-        let high_dir = dir.join(arm).join("high_learner");
+        let high_dir = dir.join(arm.name()).join("high_learner");
         let (mut hl, mut high_env_steps, mut high_updates) = (None, 0, 0);
         let mut hl_parts: Vec<Option<agent::eval::Composed>> = vec![None; envs.len()];
         if !agent::learner::list_checkpoints(&high_dir).is_empty() {
@@ -182,7 +182,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
                 (name.to_string(), report)
             })
             .collect();
-        let high_checks = crate::checks::read(&crate::checks::high_dir(&dir.join(arm)));
+        let high_checks = crate::checks::read(&crate::checks::high_dir(&dir.join(arm.name())));
         let arm_report = ArmReport {
             hl_return_mean: hl.map(|r| r.return_mean),
             hl_return_se: hl.map(|r| r.return_se),
@@ -191,7 +191,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             high_env_steps,
             high_updates,
             high_checks,
-            skills: config.train.skills.clone(),
+            skills: config.train.skills.name().to_string(),
             sketch_success: own.success,
             success: own.success,
             return_mean: own.return_mean,
@@ -204,11 +204,11 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             checks,
         };
         report.env_steps += env_steps + high_env_steps;
-        match arm.as_str() {
-            "first_order" => report.first_order = Some(arm_report),
-            "third_order" => report.third_order = Some(arm_report),
-            _ => report.sos = Some(arm_report),
-        }
+        *match arm {
+            Arm::FirstOrder => &mut report.first_order,
+            Arm::Sos => &mut report.sos,
+            Arm::ThirdOrder => &mut report.third_order,
+        } = Some(arm_report);
     }
     let text = serde_json::to_string_pretty(&report)?;
     write_atomic(&dir.join("eval.json"), &text)?;

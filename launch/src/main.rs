@@ -13,7 +13,9 @@ mod control;
 mod env_cmd;
 mod eval_cmd;
 mod oracle_cmd;
+mod process;
 mod supervise;
+mod swap;
 mod train;
 
 /// The run folder is the monitor's to read and the launcher's to write.

@@ -4,171 +4,20 @@
 
 use std::fs::{self, OpenOptions};
 use std::io::Write;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use config::{RestartPolicy, RunConfig, NODES};
+use config::{Arm, Node, RestartPolicy, RunConfig, NODES};
 use messages::Bus;
-use nix::sys::signal::{kill, Signal};
-use nix::unistd::Pid;
-use serde::{Deserialize, Serialize};
-
-use crate::checks::{Check, Checks};
-use crate::runs::{self, pid_alive, run_dir, write_atomic, NodeEntry, RunState};
 use monitor::Aggregator;
 
-/// A swap request left in `control/` by `sos swap`.
-#[derive(Serialize, Deserialize, Debug)]
-pub struct SwapRequest {
-    pub node: String,
-    pub config: String,
-}
-
-#[derive(Serialize, Deserialize, Debug)]
-pub struct SwapReply {
-    pub ok: bool,
-    pub message: String,
-    pub old_pid: u32,
-    pub new_pid: u32,
-}
-
-struct Managed {
-    name: &'static str,
-    child: Option<Child>,
-    pid: u32,
-    restarts: u32,
-    policy: RestartPolicy,
-    config_path: PathBuf,
-    started: Instant,
-    /// A node that keeps failing right after start is restarted after a growing delay.
-    quick_failures: u32,
-    respawn_at: Option<Instant>,
-    /// The newest heartbeat of this process (None: none since it started).
-    last_beat: Option<Instant>,
-}
-
-impl Managed {
-    /// Seconds since this process's last heartbeat, or since its start before its first one:
-    /// what the monitor shows as silent and the hang watch acts on.
-    fn silent_s(&self) -> f64 {
-        self.last_beat.unwrap_or(self.started).elapsed().as_secs_f64()
-    }
-}
-
-/// The program of node `name` (the high-level learner is `sos-learner --role high`).
-pub fn node_binary(name: &str) -> Result<PathBuf> {
-    let exe = std::env::current_exe().context("locating the sos binary")?;
-    let path = exe.with_file_name(config::node_program(name).0);
-    if !path.exists() {
-        bail!("node binary {} not found (build the workspace: cargo build --release)", path.display());
-    }
-    Ok(path)
-}
-
-fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
-    let log = OpenOptions::new().create(true).append(true).open(dir.join("logs").join(format!("{}.log", m.name)))?;
-    let child = Command::new(node_binary(m.name)?)
-        .args(config::node_program(m.name).1)
-        .arg("--run")
-        .arg(run)
-        .arg("--config")
-        .arg(&m.config_path)
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .env("RAYON_NUM_THREADS", "1")
-        // Own process group: a terminal's Ctrl-C reaches the launcher, which stops the nodes in order.
-        .process_group(0)
-        .spawn()
-        .with_context(|| format!("starting node {}", m.name))?;
-    m.pid = child.id();
-    m.child = Some(child);
-    m.started = Instant::now();
-    m.respawn_at = None;
-    m.last_beat = None;
-    Ok(())
-}
-
-fn terminate(m: &mut Managed, grace: Duration) -> Option<std::process::ExitStatus> {
-    m.respawn_at = None;
-    let mut child = m.child.take()?;
-    let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
-    let deadline = Instant::now() + grace;
-    loop {
-        if let Ok(Some(status)) = child.try_wait() {
-            return Some(status);
-        }
-        if Instant::now() >= deadline {
-            let _ = child.kill();
-            return child.wait().ok();
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-/// Removes what dead processes of an earlier run with this name left behind.
-fn clean_stale(run: &str) {
-    if let Ok(state) = runs::read_state(run) {
-        for n in &state.nodes {
-            let cmdline = fs::read(format!("/proc/{}/cmdline", n.pid)).unwrap_or_default();
-            let ours = String::from_utf8_lossy(&cmdline).contains(&format!("sos-{}", n.name));
-            if ours && pid_alive(n.pid) {
-                let _ = kill(Pid::from_raw(n.pid as i32), Signal::SIGKILL);
-            }
-        }
-    }
-    remove_domain_files(run);
-}
-
-pub fn remove_domain_files(run: &str) {
-    for f in messages::domain_files(run) {
-        let _ = fs::remove_file(f);
-    }
-}
-
-/// iceoryx2 creates one management file of a domain with mode 0666 whatever the umask: no
-/// other local user may open it (they could read or inject into the run's messages).
-fn owner_only_shared_memory(run: &str) {
-    use std::os::unix::fs::PermissionsExt;
-    for f in messages::domain_files(run) {
-        if let Ok(meta) = fs::metadata(&f) {
-            if meta.permissions().mode() & 0o077 != 0 {
-                let _ = fs::set_permissions(&f, fs::Permissions::from_mode(0o600));
-            }
-        }
-    }
-}
-
-/// What a launcher that died without stopping (`kill -9`) left: its nodes exit on their own
-/// (they get SIGTERM when the launcher dies), then its shared-memory files go.
-fn clean_up_after(run: &str, state: &RunState) {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while state.nodes.iter().any(|n| pid_alive(n.pid)) && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let files = messages::domain_files(run);
-    if !files.is_empty() {
-        remove_domain_files(run);
-        eprintln!("[sos] {run}: removed {} shared-memory files left by launcher pid {}, which did not stop", files.len(), state.launcher_pid);
-    }
-}
-
-/// Takes the run folder's launcher lock, or says which launcher holds it.
-fn lock_run(run: &str, dir: &Path) -> Result<nix::fcntl::Flock<fs::File>> {
-    let path = dir.join("launcher.lock");
-    let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
-    match nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock) {
-        Ok(lock) => Ok(lock),
-        Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
-            let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
-            bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
-        }
-        Err((_, e)) => Err(anyhow::anyhow!("locking {}: {e}", path.display())),
-    }
-}
+use crate::checks::{Check, Checks};
+use crate::process::{
+    clean_stale, clean_up_after, last_line, lock_run, node_binary, owner_only_shared_memory, preflight, remove_domain_files, spawn, terminate, Managed, CRASH_LOOP,
+};
+use crate::runs::{self, pid_alive, run_dir, write_atomic, NodeEntry, RunState};
+use crate::swap::serve_swap;
 
 pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
     // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
@@ -181,10 +30,10 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "run".into()),
     };
     messages::check_run_name(&run)?;
-    let training = !config.train.arms.is_empty();
-    let needed: Vec<&str> = if training { NODES.to_vec() } else { config.nodes() };
+    let training = !config.train.arms().is_empty();
+    let needed: Vec<Node> = if training { NODES.to_vec() } else { config.nodes() };
     // (`high_learner` is the learner's binary again.)
-    for n in &needed {
+    for &n in &needed {
         node_binary(n)?;
     }
     let dir = run_dir(&run);
@@ -207,7 +56,7 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         return Ok(());
     }
     let started = Instant::now();
-    for arm in &config.train.arms {
+    for &arm in config.train.arms() {
         for stage in crate::train::stages(&config) {
             let arm_config = crate::train::stage_config(&config, arm, stage, &dir)?;
             let state_dir = PathBuf::from(&arm_config.run.state_dir);
@@ -241,7 +90,7 @@ pub enum Outcome {
 }
 
 /// Runs one node set until it is stopped or its budget is spent.
-fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut checks: Option<Checks>) -> Result<Outcome> {
+fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut checks: Option<Checks>) -> Result<Outcome> {
     let run = run.to_string();
     clean_stale(&run);
     for sub in ["logs", "nodes", "control"] {
@@ -256,7 +105,8 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
         let path = dir.join("nodes").join(format!("{n}.toml"));
         write_atomic(&path, &resolved)?;
         nodes.push(Managed {
-            name: n,
+            node: n,
+            name: n.name(),
             child: None,
             pid: 0,
             restarts: 0,
@@ -300,9 +150,9 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
                 })
                 .collect(),
             last_change_ms,
-            domain: config.env.domain.clone(),
+            domain: config.env.domain.name().into(),
             task: config.env.task.clone(),
-            arm: arm.map(str::to_string),
+            arm: arm.map(|a| a.name().to_string()),
             metrics_path: metrics_path.display().to_string(),
             metrics_from: metrics_from.get(),
         };
@@ -316,7 +166,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     let mut stop_reason = "stopped";
     let mut outcome = Outcome::Stopped;
     // A node set with learners is finished when each of them has spent its budget.
-    let learners: Vec<&str> = config.nodes().into_iter().filter(|n| n.ends_with("learner")).collect();
+    let learners: Vec<&str> = config.nodes().into_iter().filter(|n| matches!(n, Node::Learner | Node::HighLearner)).map(Node::name).collect();
     let finished_marker = |node: &str| state_dir.join(node).join("finished.json");
     let mut finished: Vec<&str> = Vec::new();
     // A node that keeps failing at once stops the run with its error (set below).
@@ -441,11 +291,11 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
             owner_only_shared_memory(&run);
             let state = write_state(&nodes, last_change_ms)?;
             let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
-            snap.arm = arm.map(str::to_string);
+            snap.arm = arm.map(|a| a.name().to_string());
             write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?)?;
             if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
                 last_progress = Instant::now();
-                eprintln!("[sos] {run}/{}: {}", arm.unwrap_or(""), monitor::progress_line(&snap, config.learner.budget_env_steps));
+                eprintln!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.learner.budget_env_steps));
             }
             if let Some(c) = checks.as_mut() {
                 report_check(&run, arm, c.poll(false));
@@ -478,31 +328,8 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<&str>, mut c
     Ok(outcome)
 }
 
-/// What a node would refuse at start, checked by the launcher first: the checkpoint the
-/// learned executor or the dqn planner is told to act from must load into its network.
-pub fn preflight(node: &str, config: &RunConfig) -> Result<()> {
-    let (path, spec) = match node {
-        "executor" if config.executor.backend == "learned" && !config.executor.checkpoint.is_empty() => (&config.executor.checkpoint, config.skills_spec()),
-        "planner" if config.planner.kind == "dqn" && !config.planner.checkpoint.is_empty() => (&config.planner.checkpoint, config.high_spec()),
-        _ => return Ok(()),
-    };
-    let spec = spec.map_err(anyhow::Error::msg)?;
-    agent::learner::load_policy(Path::new(path), &spec).with_context(|| format!("{node}.checkpoint"))?;
-    Ok(())
-}
-
-/// Failures in a row, each within 5 s of its start, after which a node stops its run.
-const CRASH_LOOP: u32 = 5;
-
-/// The last non-empty line of a node's log (its error, when it failed).
-fn last_line(path: &Path) -> Option<String> {
-    let text = fs::read(path).ok()?;
-    let tail = &text[text.len().saturating_sub(4096)..];
-    String::from_utf8_lossy(tail).lines().rev().map(str::trim).find(|l| !l.is_empty()).map(str::to_string)
-}
-
-fn report_check(run: &str, arm: Option<&str>, check: Result<Option<Check>>) {
-    let arm = arm.unwrap_or("");
+fn report_check(run: &str, arm: Option<Arm>, check: Result<Option<Check>>) {
+    let arm = arm.map_or("", Arm::name);
     match check {
         Ok(Some(c)) => eprintln!(
             "[sos] {run}/{arm}: composed check at {} env steps (update {}): success {:.2}, return {:.2} over {} episodes at order {} ({:.1} s)",
@@ -511,36 +338,4 @@ fn report_check(run: &str, arm: Option<&str>, check: Result<Option<Check>>) {
         Ok(None) => {}
         Err(e) => eprintln!("[sos] {run}/{arm}: composed check failed: {e:#}"),
     }
-}
-
-fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, grace: Duration) -> SwapReply {
-    let fail = |message: String| SwapReply { ok: false, message, old_pid: 0, new_pid: 0 };
-    let req: SwapRequest = match fs::read_to_string(req_path).ok().and_then(|t| serde_json::from_str(&t).ok()) {
-        Some(r) => r,
-        None => return fail("unreadable swap request".into()),
-    };
-    let Some(m) = nodes.iter_mut().find(|m| m.name == req.node) else {
-        return fail(format!("run '{run}' has no node named '{}'", req.node));
-    };
-    match RunConfig::parse(&req.config, &format!("swap of {}", req.node), &[]) {
-        Err(e) => return fail(e.to_string()),
-        // A node that could not start with this config keeps the old one running.
-        Ok(c) => {
-            if let Err(e) = preflight(m.name, &c) {
-                return fail(format!("{e:#}; {} (pid {}) keeps running", m.name, m.pid));
-            }
-            // The swapped config's restart policy governs the new process.
-            m.policy = c.restart_policy(m.name);
-        }
-    }
-    if let Err(e) = write_atomic(&m.config_path, &req.config) {
-        return fail(format!("{e:#}"));
-    }
-    let old_pid = m.pid;
-    // The old process goes first, so two planners never answer the same tick.
-    terminate(m, grace);
-    if let Err(e) = spawn(run, m, dir) {
-        return fail(format!("{e:#}"));
-    }
-    SwapReply { ok: true, message: format!("swapped {} (pid {old_pid} → {})", m.name, m.pid), old_pid, new_pid: m.pid }
 }

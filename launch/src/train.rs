@@ -5,21 +5,17 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
-use config::RunConfig;
+use anyhow::Result;
+use config::{Arm, Backend, PlannerKind, RunConfig, SkillSource, SosPairs};
 use sim::{EnvConfig, Task};
 
 /// The chain set of an arm: the configured one, or by default every single skill (first
 /// order) plus, for SOS, every consecutive pair of the composite tasks' sketches.
-pub fn arm_chains(config: &RunConfig, arm: &str) -> Result<Vec<String>> {
+pub fn arm_chains(config: &RunConfig, arm: Arm) -> Result<Vec<String>> {
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     let names = domain.skill_names();
-    let (given, pairs, triples) = match arm {
-        "first_order" => (&config.train.first_order_chains, false, false),
-        "sos" => (&config.train.sos_chains, true, false),
-        "third_order" => (&config.train.third_order_chains, true, true),
-        a => bail!("train.arms: unknown arm '{a}' (first_order, sos, third_order)"),
-    };
+    let given = config.train.chains(arm);
+    let (pairs, triples) = (arm != Arm::FirstOrder, arm == Arm::ThirdOrder);
     if !given.is_empty() {
         return Ok(given.clone());
     }
@@ -30,7 +26,7 @@ pub fn arm_chains(config: &RunConfig, arm: &str) -> Result<Vec<String>> {
             chains.push(c);
         }
     };
-    if pairs && config.train.sos_pairs == "all" {
+    if pairs && config.train.sos_pairs == SosPairs::All {
         for a in 0..names.len() {
             for b in 0..names.len() {
                 add(&[a, b]);
@@ -65,19 +61,17 @@ pub fn eval_tasks(config: &RunConfig) -> Result<Vec<Task>> {
 
 /// The node set of one arm: skill tasks, the sampler over the arm's chains, the learned
 /// executor, and the replay server and learner, keeping their files in `<run dir>/<arm>`.
-pub fn arm_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunConfig> {
+pub fn arm_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunConfig> {
     let mut c = config.clone();
     c.train = Default::default();
     c.env.task = "skills".into();
-    c.planner.kind = "sampler".into();
+    c.planner.kind = PlannerKind::Sampler;
     c.planner.chains = arm_chains(config, arm)?;
-    if arm == "third_order" {
-        c.learner.max_order = c.learner.max_order.max(3);
-    }
-    c.executor.backend = "learned".into();
+    c.learner.max_order = c.learner.max_order.max(arm.min_order());
+    c.executor.backend = Backend::Learned;
     c.executor.checkpoint.clear();
     c.learner.enabled = true;
-    let dir = std::env::current_dir()?.join(run_dir).join(arm);
+    let dir = std::env::current_dir()?.join(run_dir).join(arm.name());
     c.run.state_dir = dir.display().to_string();
     c.validate().map_err(|e| anyhow::anyhow!("arm {arm}: {e}"))?;
     Ok(c)
@@ -114,7 +108,7 @@ impl Stage {
 /// The stages every arm of `config` runs, in order.
 pub fn stages(config: &RunConfig) -> Vec<Stage> {
     let mut v = Vec::new();
-    if config.train.skills != "oracle" {
+    if config.train.skills != SkillSource::Oracle {
         v.push(Stage::Skills);
     }
     if config.high.budget_env_steps > 0 {
@@ -123,7 +117,7 @@ pub fn stages(config: &RunConfig) -> Vec<Stage> {
     v
 }
 
-pub fn stage_config(config: &RunConfig, arm: &str, stage: Stage, run_dir: &Path) -> Result<RunConfig> {
+pub fn stage_config(config: &RunConfig, arm: Arm, stage: Stage, run_dir: &Path) -> Result<RunConfig> {
     match stage {
         Stage::Skills => arm_config(config, arm, run_dir),
         Stage::High => high_config(config, arm, run_dir),
@@ -133,16 +127,16 @@ pub fn stage_config(config: &RunConfig, arm: &str, stage: Stage, run_dir: &Path)
 /// The high-level stage's node set: the composite task, the dqn planner over the arm's chains
 /// with the high-level learner, and the arm's skills frozen: the greedy learned executor from
 /// the arm's newest checkpoint, or the oracle.
-pub fn high_config(config: &RunConfig, arm: &str, run_dir: &Path) -> Result<RunConfig> {
+pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunConfig> {
     let skills = arm_config(config, arm, run_dir)?;
     let mut c = skills.clone();
     c.env.task = eval_tasks(config)?.iter().map(|t| t.name()).collect::<Vec<_>>().join(",");
     (c.env.curriculum, c.env.dist_bonus, c.env.random_inventory) = (false, false, false);
-    c.planner.kind = "dqn".into();
+    c.planner.kind = PlannerKind::Dqn;
     c.planner.checkpoint.clear();
     let e = &mut c.executor;
-    if config.train.skills == "oracle" {
-        e.backend = "oracle".into();
+    if config.train.skills == SkillSource::Oracle {
+        e.backend = Backend::Oracle;
     } else {
         e.checkpoint = std::path::Path::new(&skills.run.state_dir).join("learner").display().to_string();
     }
@@ -199,9 +193,9 @@ mod tests {
         )
         .unwrap();
         assert_eq!(eval_tasks(&config).unwrap().len(), 8, "no eval_task: all 8 composite tasks");
-        let fo = arm_chains(&config, "first_order").unwrap();
+        let fo = arm_chains(&config, Arm::FirstOrder).unwrap();
         assert_eq!(fo, ["wood", "grass", "iron", "toolshed", "workbench", "factory"]);
-        let sos = arm_chains(&config, "sos").unwrap();
+        let sos = arm_chains(&config, Arm::Sos).unwrap();
         let pairs = [
             "wood>toolshed",
             "wood>workbench",
@@ -217,14 +211,14 @@ mod tests {
         ];
         assert_eq!(sos.len(), 17);
         assert!(pairs.iter().all(|p| sos.contains(&p.to_string())), "{sos:?}");
-        let third = arm_chains(&config, "third_order").unwrap();
+        let third = arm_chains(&config, Arm::ThirdOrder).unwrap();
         assert_eq!(third.len(), 23, "{third:?}");
         assert!(third.contains(&"workbench>iron>workbench".to_string()) && third.contains(&"iron>wood>factory".to_string()));
         let dir = std::env::temp_dir().join(format!("sos-train-{}", std::process::id()));
-        assert_eq!(arm_config(&config, "third_order", &dir).unwrap().learner.max_order, 3);
+        assert_eq!(arm_config(&config, Arm::ThirdOrder, &dir).unwrap().learner.max_order, 3);
         let all = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\nsos_pairs = \"all\"\n", "x", &[]).unwrap();
-        assert_eq!(arm_chains(&all, "sos").unwrap().len(), 36, "6 skills and the 30 ordered pairs");
-        let high = high_config(&config, "sos", &dir).unwrap();
+        assert_eq!(arm_chains(&all, Arm::Sos).unwrap().len(), 36, "6 skills and the 30 ordered pairs");
+        let high = high_config(&config, Arm::Sos, &dir).unwrap();
         assert_eq!(high.env.tasks().unwrap().len(), 8);
         assert!(!high.env.dist_bonus);
     }

@@ -22,12 +22,148 @@ use sim::crafting::CraftingConfig;
 use sim::placement::PlacementConfig;
 use sim::{Domain, EnvConfig, Task};
 
+pub use agent::relabel::RewardForm;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read {path}: {source}")]
     Read { path: String, source: std::io::Error },
     #[error("{path}: {message}")]
     Invalid { path: String, message: String },
+}
+
+/// A string setting with a fixed set of values: a serde enum (snake_case in the file) and a clap
+/// value, named the same in both, with `name()` for messages and paths.
+macro_rules! setting {
+    ($(#[$meta:meta])* $name:ident { $($(#[$vmeta:meta])* $variant:ident => $text:literal),+ $(,)? }) => {
+        $(#[$meta])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+        #[serde(rename_all = "snake_case")]
+        #[value(rename_all = "snake_case")]
+        pub enum $name {
+            $($(#[$vmeta])* $variant),+
+        }
+
+        impl $name {
+            pub const ALL: &'static [$name] = &[$($name::$variant),+];
+
+            pub fn name(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text),+
+                }
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = String;
+
+            fn from_str(s: &str) -> Result<Self, String> {
+                $name::ALL.iter().copied().find(|v| v.name() == s).ok_or_else(|| {
+                    format!("unknown {} '{s}' (expected one of: {})", stringify!($name), $name::ALL.iter().map(|v| v.name()).collect::<Vec<_>>().join(", "))
+                })
+            }
+        }
+    };
+}
+
+setting! {
+    /// What a run's planner node does (`planner.kind`).
+    PlannerKind {
+        /// Follow the task's sketch.
+        Sketch => "sketch",
+        /// The sketch as the exact oracle runs it (shears as wood, iron, workbench).
+        Oracle => "oracle",
+        /// One random chain of the domain per episode.
+        Sampler => "sampler",
+        /// The learned high-level DQN.
+        Dqn => "dqn",
+    }
+}
+
+setting! {
+    /// How the executor acts (`executor.backend`).
+    Backend {
+        Oracle => "oracle",
+        Random => "random",
+        Learned => "learned",
+    }
+}
+
+setting! {
+    /// Which chains a transition trains (`learner.relabel`).
+    Relabel {
+        Collected => "collected",
+        All => "all",
+        Sampled => "sampled",
+        Singles => "singles",
+    }
+}
+
+setting! {
+    /// A training arm (`train.arms`): which chain set its skills learn.
+    Arm {
+        FirstOrder => "first_order",
+        Sos => "sos",
+        ThirdOrder => "third_order",
+    }
+}
+
+setting! {
+    /// The skills a training run's high level composes (`train.skills`).
+    SkillSource {
+        /// Each arm's own skill stage first.
+        Learned => "learned",
+        /// The exact n-th order skills at the arm's order (no skill stage).
+        Oracle => "oracle",
+    }
+}
+
+setting! {
+    /// The SOS arm's default pairs (`train.sos_pairs`).
+    SosPairs {
+        /// Every consecutive pair of the eval tasks' sketches (Crafting's 11).
+        Sketch => "sketch",
+        /// Every ordered pair of distinct skills (Crafting's 30).
+        All => "all",
+    }
+}
+
+setting! {
+    /// A node a run starts, in start order (`NODES`).
+    Node {
+        Env => "env",
+        Planner => "planner",
+        Executor => "executor",
+        Replay => "replay",
+        Learner => "learner",
+        HighLearner => "high_learner",
+    }
+}
+
+impl Node {
+    /// The config section holding this node's settings.
+    pub fn section(self) -> &'static str {
+        match self {
+            Node::HighLearner => "high",
+            n => n.name(),
+        }
+    }
+}
+
+impl Arm {
+    /// The longest chain the arm's network must take, whatever `learner.max_order` says.
+    pub fn min_order(self) -> usize {
+        match self {
+            Arm::ThirdOrder => 3,
+            _ => 0,
+        }
+    }
 }
 
 /// What a node does when its process exits.
@@ -79,8 +215,7 @@ impl Default for RunSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvSection {
-    /// placement or crafting
-    pub domain: String,
+    pub domain: Domain,
     /// The task every environment runs: a skill task, a composite task, `skills` (skill
     /// pre-training: each episode one of the domain's skill tasks, uniformly), `composites`
     /// (each episode one of the domain's composite tasks, uniformly: the high level's
@@ -108,7 +243,7 @@ pub struct EnvSection {
 impl Default for EnvSection {
     fn default() -> Self {
         EnvSection {
-            domain: "placement".into(),
+            domain: Domain::Placement,
             task: "both".into(),
             envs: 16,
             size: 0,
@@ -125,7 +260,7 @@ impl Default for EnvSection {
 
 impl EnvSection {
     pub fn domain(&self) -> Result<Domain, String> {
-        Domain::parse(&self.domain).ok_or_else(|| format!("env.domain: unknown domain '{}' (placement or crafting)", self.domain))
+        Ok(self.domain)
     }
 
     /// Skill pre-training: every episode draws one of the domain's skill tasks.
@@ -199,7 +334,7 @@ pub struct PlannerSection {
     /// as wood, iron, workbench); sampler: one random skill of the domain per episode; dqn: the
     /// learned high-level DQN over `chains` (ε-greedy per `[high]`, weights from the high-level
     /// learner or from `checkpoint`).
-    pub kind: String,
+    pub kind: PlannerKind,
     /// n: how many sketch entries each chain holds (0 = the whole remaining sketch, ∞ order).
     pub order: u8,
     /// The sampler's chain set, e.g. ["red", "blue", "red>blue"]: each episode runs a chain
@@ -214,7 +349,7 @@ pub struct PlannerSection {
 
 impl Default for PlannerSection {
     fn default() -> Self {
-        PlannerSection { kind: "sketch".into(), order: 1, chains: Vec::new(), checkpoint: String::new(), restart: RestartPolicy::Always }
+        PlannerSection { kind: PlannerKind::Sketch, order: 1, chains: Vec::new(), checkpoint: String::new(), restart: RestartPolicy::Always }
     }
 }
 
@@ -223,7 +358,7 @@ impl Default for PlannerSection {
 pub struct ExecutorSection {
     /// oracle: the exact n-th order skill for the chain; random: uniform actions; learned: the
     /// Q-network (weights from the learner, or from `checkpoint`).
-    pub backend: String,
+    pub backend: Backend,
     /// Learned backend: ε of the ε-greedy policy once annealed (0 = greedy, for evaluation).
     pub epsilon: f64,
     /// Learned backend: ε at the first trained policy, annealed linearly to `epsilon` over
@@ -246,7 +381,7 @@ pub struct ExecutorSection {
 impl Default for ExecutorSection {
     fn default() -> Self {
         ExecutorSection {
-            backend: "oracle".into(),
+            backend: Backend::Oracle,
             epsilon: 0.1,
             epsilon_start: 0.1,
             epsilon_decay_steps: 0,
@@ -303,13 +438,13 @@ pub struct LearnerSection {
     /// Prioritized replay weight β.
     pub beta: f64,
     /// paper: r ← 1[r_g1 > ρ]·ψ̄(s, a, rest); next_state: 1[r_g1 > ρ]·γ·max_a' ψ̄(s', a', rest).
-    pub reward_form: String,
+    pub reward_form: RewardForm,
     /// collected: relabel each transition for the chain it was collected under (Algorithm 1);
     /// all: for every chain of planner.chains at once; sampled: for its own chain and
     /// `relabel_sample` − 1 others drawn afresh every update (all, at a fraction of the rows);
     /// singles: as sampled, with every single-skill chain always among the rows besides (the
     /// hand-over values of every chain come from the singles).
-    pub relabel: String,
+    pub relabel: Relabel,
     /// Chains per transition with `relabel = "sampled"`, its own included.
     pub relabel_sample: usize,
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
@@ -352,8 +487,8 @@ impl Default for LearnerSection {
             replay_frequency: 4,
             target_update: 4000,
             beta: 0.4,
-            reward_form: "paper".into(),
-            relabel: "collected".into(),
+            reward_form: RewardForm::Paper,
+            relabel: Relabel::Collected,
             relabel_sample: 4,
             pending_bonus: false,
             n_step: 1,
@@ -491,11 +626,13 @@ pub struct Dqn {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainSection {
-    /// Arms trained in turn, each with its own chain set: first_order, sos.
-    pub arms: Vec<String>,
+    /// Arms trained in turn, each with its own chain set: first_order, sos, third_order. Unset:
+    /// no training, a plain node set; set, at least one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arms: Option<Vec<Arm>>,
     /// The skills the high-level stage composes: "learned" (each arm's skill stage first) or
     /// "oracle" (the exact n-th order skills at the arm's order; no skill stage).
-    pub skills: String,
+    pub skills: SkillSource,
     /// Chains of the first-order arm (empty: every single skill).
     pub first_order_chains: Vec<String>,
     /// Chains of the SOS arm (empty: every single skill and the pairs `sos_pairs` names).
@@ -506,7 +643,7 @@ pub struct TrainSection {
     pub third_order_chains: Vec<String>,
     /// The SOS arm's default pairs: "sketch" (every consecutive pair of the eval tasks'
     /// sketches: Crafting's 11) or "all" (every ordered pair of distinct skills: 30).
-    pub sos_pairs: String,
+    pub sos_pairs: SosPairs,
     /// The composite tasks the skills are composed on, and the high level trains on: one task
     /// or a comma list (empty: every composite task of the domain). Checks and `sos eval`
     /// report the mean over them, each task weighing the same, and each task's own figures.
@@ -519,15 +656,31 @@ pub struct TrainSection {
     pub check_episodes: usize,
 }
 
+impl TrainSection {
+    /// The arms a training run trains (none: the config is a plain node set).
+    pub fn arms(&self) -> &[Arm] {
+        self.arms.as_deref().unwrap_or(&[])
+    }
+
+    /// The configured chain set of an arm (empty: the arm's default).
+    pub fn chains(&self, arm: Arm) -> &Vec<String> {
+        match arm {
+            Arm::FirstOrder => &self.first_order_chains,
+            Arm::Sos => &self.sos_chains,
+            Arm::ThirdOrder => &self.third_order_chains,
+        }
+    }
+}
+
 impl Default for TrainSection {
     fn default() -> Self {
         TrainSection {
-            arms: Vec::new(),
-            skills: "learned".into(),
+            arms: None,
+            skills: SkillSource::Learned,
             first_order_chains: Vec::new(),
             sos_chains: Vec::new(),
             third_order_chains: Vec::new(),
-            sos_pairs: "sketch".into(),
+            sos_pairs: SosPairs::Sketch,
             eval_task: String::new(),
             eval_episodes: 500,
             check_every_env_steps: 25_000,
@@ -551,18 +704,18 @@ pub struct RunConfig {
 }
 
 /// The node kinds a run can start, in start order.
-pub const NODES: [&str; 6] = ["env", "planner", "executor", "replay", "learner", "high_learner"];
+pub const NODES: [Node; 6] = [Node::Env, Node::Planner, Node::Executor, Node::Replay, Node::Learner, Node::HighLearner];
 
 /// The program a node runs and its role arguments: the high-level learner is the learner
 /// binary in its high role.
-pub fn node_program(node: &str) -> (&'static str, &'static [&'static str]) {
+pub fn node_program(node: Node) -> (&'static str, &'static [&'static str]) {
     match node {
-        "env" => ("sos-env", &[]),
-        "planner" => ("sos-planner", &[]),
-        "executor" => ("sos-executor", &[]),
-        "replay" => ("sos-replay", &[]),
-        "high_learner" => ("sos-learner", &["--role", "high"]),
-        _ => ("sos-learner", &[]),
+        Node::Env => ("sos-env", &[]),
+        Node::Planner => ("sos-planner", &[]),
+        Node::Executor => ("sos-executor", &[]),
+        Node::Replay => ("sos-replay", &[]),
+        Node::Learner => ("sos-learner", &[]),
+        Node::HighLearner => ("sos-learner", &["--role", "high"]),
     }
 }
 
@@ -594,17 +747,13 @@ impl RunConfig {
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self) -> Result<(), String> {
         let env = self.env.env_config()?;
-        match self.planner.kind.as_str() {
-            "sketch" | "oracle" | "sampler" | "dqn" => {}
-            k => return Err(format!("planner.kind: unknown planner '{k}' (sketch, oracle, sampler, dqn)")),
-        }
         if self.planner.order as usize > MAX_ORDER {
             return Err(format!("planner.order must be 0 (the whole sketch) or 1..={MAX_ORDER}, got {}", self.planner.order));
         }
-        if self.planner.kind == "dqn" && self.executor.skill_step_limit > 255 {
+        if self.planner.kind == PlannerKind::Dqn && self.executor.skill_step_limit > 255 {
             return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
         }
-        if self.high.enabled && self.planner.kind != "dqn" {
+        if self.high.enabled && self.planner.kind != PlannerKind::Dqn {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
         }
         let h = &self.high;
@@ -626,47 +775,37 @@ impl RunConfig {
         if !(0.0..=1.0).contains(&h.epsilon) || !(0.0..=1.0).contains(&h.epsilon_start) {
             return Err("high.epsilon and high.epsilon_start must be in [0, 1]".into());
         }
-        if self.planner.kind == "dqn" {
+        if self.planner.kind == PlannerKind::Dqn {
             let n = self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?.len();
             if n > MAX_HIGH_CHAINS {
                 return Err(format!("planner.chains: the dqn planner takes at most {MAX_HIGH_CHAINS} chains, got {n}"));
             }
         }
-        match self.train.skills.as_str() {
-            "learned" | "oracle" => {}
-            s => return Err(format!("train.skills: unknown '{s}' (learned, oracle)")),
-        }
-        if self.planner.kind != "sampler" && !env.task().is_composite() && self.planner.order > 1 {
+        if self.planner.kind != PlannerKind::Sampler && !env.task().is_composite() && self.planner.order > 1 {
             return Err("planner.order above 1 needs a composite env.task".into());
-        }
-        match self.executor.backend.as_str() {
-            "oracle" | "random" | "learned" => {}
-            b => return Err(format!("executor.backend: unknown backend '{b}' (oracle, random, learned)")),
         }
         let e = &self.executor;
         if !(0.0..=1.0).contains(&e.epsilon) || !(0.0..=1.0).contains(&e.epsilon_start) {
             return Err("executor.epsilon and executor.epsilon_start must be in [0, 1]".into());
         }
-        if self.env.skill_tasks() && self.planner.kind != "sampler" {
+        if self.env.skill_tasks() && self.planner.kind != PlannerKind::Sampler {
             return Err("env.task 'skills' needs planner.kind 'sampler'".into());
         }
         self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?;
-        for arm in &self.train.arms {
-            let (chains, order) = match arm.as_str() {
-                "first_order" => (&self.train.first_order_chains, 0),
-                "sos" => (&self.train.sos_chains, 0),
-                "third_order" => (&self.train.third_order_chains, 3),
-                a => return Err(format!("train.arms: unknown arm '{a}' (first_order, sos, third_order)")),
-            };
+        if self.train.arms.as_ref().is_some_and(Vec::is_empty) {
+            return Err("train.arms is empty: name at least one arm (first_order, sos, third_order), or leave the key out for a plain node set".into());
+        }
+        for &arm in self.train.arms() {
+            let chains = self.train.chains(arm);
             let mut c = self.clone();
-            c.learner.max_order = c.learner.max_order.max(order);
+            c.learner.max_order = c.learner.max_order.max(arm.min_order());
             c.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
         }
         let l = &self.learner;
         if !(1..=32).contains(&l.n_step) {
             return Err(format!("learner.n_step: {} (1..=32)", l.n_step));
         }
-        if l.n_step > 1 && l.reward_form != "next_state" {
+        if l.n_step > 1 && l.reward_form != RewardForm::NextState {
             return Err(format!(
                 "learner.n_step {} needs learner.reward_form \"next_state\" (the paper's form values the success step, which an n-step transition does not keep)",
                 l.n_step
@@ -683,20 +822,9 @@ impl RunConfig {
                 }
             }
         }
-        match self.train.sos_pairs.as_str() {
-            "sketch" | "all" => {}
-            p => return Err(format!("train.sos_pairs: unknown set '{p}' (sketch, all)")),
-        }
         let l = &self.learner;
-        match l.reward_form.as_str() {
-            "paper" | "next_state" => {}
-            f => return Err(format!("learner.reward_form: unknown form '{f}' (paper, next_state)")),
-        }
-        match l.relabel.as_str() {
-            "collected" | "all" => {}
-            "sampled" | "singles" if l.relabel_sample >= 1 => {}
-            "sampled" | "singles" => return Err("learner.relabel_sample must be at least 1".into()),
-            r => return Err(format!("learner.relabel: unknown mode '{r}' (collected, all, sampled, singles)")),
+        if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && l.relabel_sample == 0 {
+            return Err("learner.relabel_sample must be at least 1".into());
         }
         if !(1..=MAX_ORDER).contains(&l.max_order) {
             return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
@@ -793,15 +921,15 @@ impl RunConfig {
     }
 
     /// The nodes this config starts.
-    pub fn nodes(&self) -> Vec<&'static str> {
+    pub fn nodes(&self) -> Vec<Node> {
         let learning = self.learning();
         NODES
             .iter()
             .copied()
             .filter(|n| match *n {
-                "replay" => learning,
-                "learner" => self.learner.enabled,
-                "high_learner" => self.high.enabled,
+                Node::Replay => learning,
+                Node::Learner => self.learner.enabled,
+                Node::HighLearner => self.high.enabled,
                 _ => true,
             })
             .collect()
@@ -845,14 +973,14 @@ impl RunConfig {
         }
     }
 
-    pub fn restart_policy(&self, node: &str) -> RestartPolicy {
+    pub fn restart_policy(&self, node: Node) -> RestartPolicy {
         match node {
-            "env" => self.env.restart,
-            "planner" => self.planner.restart,
-            "replay" => self.replay.restart,
-            "learner" => self.learner.restart,
-            "high_learner" => self.high.restart,
-            _ => self.executor.restart,
+            Node::Env => self.env.restart,
+            Node::Planner => self.planner.restart,
+            Node::Executor => self.executor.restart,
+            Node::Replay => self.replay.restart,
+            Node::Learner => self.learner.restart,
+            Node::HighLearner => self.high.restart,
         }
     }
 
@@ -982,6 +1110,37 @@ mod tests {
         assert_eq!(c.env.tasks().unwrap().len(), 8);
         let round = RunConfig::parse(&RunConfig::default().to_toml(), "x", &[]).unwrap();
         assert_eq!(round, RunConfig::default());
+    }
+
+    /// Every setting with a fixed set of values is an enum: a wrong value names its key and the
+    /// values it takes; `arms = []` is not a plain node set in disguise.
+    #[test]
+    fn typed_settings_name_the_key_and_the_choices() {
+        for (key, bad, choice) in [
+            ("planner.kind", "psychic", "sampler"),
+            ("executor.backend", "magic", "learned"),
+            ("learner.relabel", "some", "singles"),
+            ("learner.reward_form", "mine", "next_state"),
+            ("train.skills", "borrowed", "oracle"),
+            ("train.sos_pairs", "few", "sketch"),
+            ("env.domain", "kitchen", "crafting"),
+            ("env.restart", "sometimes", "on-failure"),
+        ] {
+            let e = RunConfig::parse("", "x.toml", &[(key.into(), bad.into())]).unwrap_err().to_string();
+            let field = key.split('.').nth(1).unwrap();
+            assert!(e.contains(field) && e.contains(bad) && e.contains(choice), "{key}: {e}");
+        }
+        let e = RunConfig::parse("[train]\narms = [\"second\"]\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(e.contains("arms") && e.contains("second") && e.contains("third_order"), "{e}");
+        let e = RunConfig::parse("[train]\narms = []\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(e.contains("train.arms is empty"), "{e}");
+        let c = RunConfig::parse("[train]\narms = [\"sos\", \"first_order\"]\n", "x.toml", &[]).unwrap();
+        assert_eq!(c.train.arms(), [Arm::Sos, Arm::FirstOrder]);
+        assert_eq!(RunConfig::parse(&c.to_toml(), "x", &[]).unwrap(), c);
+        assert_eq!("high_learner".parse::<Node>().unwrap().section(), "high");
+        let e = "exec".parse::<Node>().unwrap_err();
+        assert!(e.contains("exec") && e.contains("executor, replay"), "{e}");
+        assert!(NODES.iter().all(|&n| n.name().parse::<Node>() == Ok(n)));
     }
 
     /// Over chains the high level has one action per chain; over the next skill one per skill,

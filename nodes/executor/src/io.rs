@@ -16,7 +16,7 @@ const STATUS_FRESH_MS: u64 = 1000;
 
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let env_config = config.env.env_config().map_err(anyhow::Error::msg)?;
-    let backend = Backend::parse(&config.executor.backend).context("executor.backend")?;
+    let backend = config.executor.backend;
     let k = config.env.envs;
     let bus = Bus::open(run, "executor").context("opening the bus")?;
     let obs_sub = bus.obs_subscriber()?;

@@ -16,23 +16,7 @@ use nstep::NStep;
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Backend {
-    Oracle,
-    Random,
-    Learned,
-}
-
-impl Backend {
-    pub fn parse(s: &str) -> Option<Backend> {
-        match s {
-            "oracle" => Some(Backend::Oracle),
-            "random" => Some(Backend::Random),
-            "learned" => Some(Backend::Learned),
-            _ => None,
-        }
-    }
-}
+pub use config::Backend;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SkillStats {

@@ -13,9 +13,8 @@
 pub mod io;
 
 use agent::learner::Item;
-use agent::relabel::RewardForm;
 use agent::{Chain, Learner, LearnerConfig, Spec, UpdateStats};
-use config::RunConfig;
+use config::{Relabel, RunConfig};
 use messages::{PriorityUpdate, SampledTransition, MAX_BATCH};
 
 /// Which learner this process is.
@@ -71,7 +70,7 @@ pub struct LearnerNode {
 pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, String> {
     let l = &config.learner;
     let d = config.dqn(role.high());
-    let form = RewardForm::parse(&l.reward_form).ok_or_else(|| format!("learner.reward_form: unknown '{}'", l.reward_form))?;
+    let form = l.reward_form;
     let mut c = LearnerConfig {
         gamma: d.gamma,
         rho: config.executor.rho,
@@ -81,9 +80,9 @@ pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, S
         smdp: role.high(),
         ..Default::default()
     };
-    if matches!(l.relabel.as_str(), "sampled" | "singles") && !role.high() {
+    if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && !role.high() {
         c.relabel_sample = l.relabel_sample;
-        c.relabel_singles = l.relabel == "singles";
+        c.relabel_singles = l.relabel == Relabel::Singles;
     }
     c.pending_bonus = l.pending_bonus && !role.high();
     c.adam.lr = d.lr;
@@ -100,7 +99,7 @@ pub fn spec(config: &RunConfig, role: Role) -> Result<Spec, String> {
 
 impl LearnerNode {
     pub fn new(learner: Learner, config: &RunConfig, role: Role) -> Result<Self, String> {
-        let relabel_chains = if matches!(config.learner.relabel.as_str(), "all" | "sampled" | "singles") && role == Role::Skills {
+        let relabel_chains = if config.learner.relabel != Relabel::Collected && role == Role::Skills {
             config.chain_set(&config.planner.chains)?.iter().map(|c| Chain::new(c).expect("validated chain")).collect()
         } else {
             Vec::new()

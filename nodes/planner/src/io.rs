@@ -11,7 +11,7 @@ use crate::{order_from_config, Kind, Planner};
 
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let env_config = config.env.env_config().map_err(anyhow::Error::msg)?;
-    let kind = Kind::parse(&config.planner.kind).context("planner.kind")?;
+    let kind = config.planner.kind;
     let k = config.env.envs;
     let bus = Bus::open(run, "planner").context("opening the bus")?;
     let obs_sub = bus.obs_subscriber()?;

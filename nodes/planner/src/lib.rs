@@ -16,25 +16,7 @@ use messages::{EnvCommand, EnvObs, MAX_ORDER};
 use sim::oracle::{oracle_sketch, Order, SketchFollower};
 use sim::{Rng, Skill, Task};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kind {
-    Sketch,
-    Oracle,
-    Sampler,
-    Dqn,
-}
-
-impl Kind {
-    pub fn parse(s: &str) -> Option<Kind> {
-        match s {
-            "sketch" => Some(Kind::Sketch),
-            "oracle" => Some(Kind::Oracle),
-            "sampler" => Some(Kind::Sampler),
-            "dqn" => Some(Kind::Dqn),
-            _ => None,
-        }
-    }
-}
+pub use config::PlannerKind as Kind;
 
 pub fn order_from_config(n: u8) -> Order {
     if n == 0 {

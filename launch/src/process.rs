@@ -1,0 +1,175 @@
+//! The launcher's processes: starting a node (its binary, log and config), stopping it (SIGTERM,
+//! a grace period, SIGKILL), what a node must pass before it starts, and the shared memory and
+//! lock a run holds.
+
+use std::fs::{self, OpenOptions};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use config::{Backend, Node, PlannerKind, RestartPolicy, RunConfig};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+
+use crate::runs::{self, pid_alive, RunState};
+
+pub(crate) struct Managed {
+    pub node: Node,
+    pub name: &'static str,
+    pub child: Option<Child>,
+    pub pid: u32,
+    pub restarts: u32,
+    pub policy: RestartPolicy,
+    pub config_path: PathBuf,
+    pub started: Instant,
+    /// A node that keeps failing right after start is restarted after a growing delay.
+    pub quick_failures: u32,
+    pub respawn_at: Option<Instant>,
+    /// The newest heartbeat of this process (None: none since it started).
+    pub last_beat: Option<Instant>,
+}
+
+impl Managed {
+    /// Seconds since this process's last heartbeat, or since its start before its first one:
+    /// what the monitor shows as silent and the hang watch acts on.
+    pub(crate) fn silent_s(&self) -> f64 {
+        self.last_beat.unwrap_or(self.started).elapsed().as_secs_f64()
+    }
+}
+
+/// The program of a node (the high-level learner is `sos-learner --role high`).
+pub fn node_binary(node: Node) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the sos binary")?;
+    let path = exe.with_file_name(config::node_program(node).0);
+    if !path.exists() {
+        bail!("node binary {} not found (build the workspace: cargo build --release)", path.display());
+    }
+    Ok(path)
+}
+
+pub(crate) fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
+    let log = OpenOptions::new().create(true).append(true).open(dir.join("logs").join(format!("{}.log", m.name)))?;
+    let child = Command::new(node_binary(m.node)?)
+        .args(config::node_program(m.node).1)
+        .arg("--run")
+        .arg(run)
+        .arg("--config")
+        .arg(&m.config_path)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .env("RAYON_NUM_THREADS", "1")
+        // Own process group: a terminal's Ctrl-C reaches the launcher, which stops the nodes in order.
+        .process_group(0)
+        .spawn()
+        .with_context(|| format!("starting node {}", m.name))?;
+    m.pid = child.id();
+    m.child = Some(child);
+    m.started = Instant::now();
+    m.respawn_at = None;
+    m.last_beat = None;
+    Ok(())
+}
+
+pub(crate) fn terminate(m: &mut Managed, grace: Duration) -> Option<std::process::ExitStatus> {
+    m.respawn_at = None;
+    let mut child = m.child.take()?;
+    let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
+    let deadline = Instant::now() + grace;
+    loop {
+        if let Ok(Some(status)) = child.try_wait() {
+            return Some(status);
+        }
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            return child.wait().ok();
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Removes what dead processes of an earlier run with this name left behind.
+pub(crate) fn clean_stale(run: &str) {
+    if let Ok(state) = runs::read_state(run) {
+        for n in &state.nodes {
+            let cmdline = fs::read(format!("/proc/{}/cmdline", n.pid)).unwrap_or_default();
+            let ours = String::from_utf8_lossy(&cmdline).contains(&format!("sos-{}", n.name));
+            if ours && pid_alive(n.pid) {
+                let _ = kill(Pid::from_raw(n.pid as i32), Signal::SIGKILL);
+            }
+        }
+    }
+    remove_domain_files(run);
+}
+
+pub fn remove_domain_files(run: &str) {
+    for f in messages::domain_files(run) {
+        let _ = fs::remove_file(f);
+    }
+}
+
+/// iceoryx2 creates one management file of a domain with mode 0666 whatever the umask: no
+/// other local user may open it (they could read or inject into the run's messages).
+pub(crate) fn owner_only_shared_memory(run: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    for f in messages::domain_files(run) {
+        if let Ok(meta) = fs::metadata(&f) {
+            if meta.permissions().mode() & 0o077 != 0 {
+                let _ = fs::set_permissions(&f, fs::Permissions::from_mode(0o600));
+            }
+        }
+    }
+}
+
+/// What a launcher that died without stopping (`kill -9`) left: its nodes exit on their own
+/// (they get SIGTERM when the launcher dies), then its shared-memory files go.
+pub(crate) fn clean_up_after(run: &str, state: &RunState) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while state.nodes.iter().any(|n| pid_alive(n.pid)) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let files = messages::domain_files(run);
+    if !files.is_empty() {
+        remove_domain_files(run);
+        eprintln!("[sos] {run}: removed {} shared-memory files left by launcher pid {}, which did not stop", files.len(), state.launcher_pid);
+    }
+}
+
+/// Takes the run folder's launcher lock, or says which launcher holds it.
+pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<nix::fcntl::Flock<fs::File>> {
+    let path = dir.join("launcher.lock");
+    let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
+    match nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock) {
+        Ok(lock) => Ok(lock),
+        Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
+            let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
+            bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
+        }
+        Err((_, e)) => Err(anyhow::anyhow!("locking {}: {e}", path.display())),
+    }
+}
+
+/// What a node would refuse at start, checked by the launcher first: the checkpoint the
+/// learned executor or the dqn planner is told to act from must load into its network.
+pub fn preflight(node: Node, config: &RunConfig) -> Result<()> {
+    let (path, spec) = match node {
+        Node::Executor if config.executor.backend == Backend::Learned && !config.executor.checkpoint.is_empty() => (&config.executor.checkpoint, config.skills_spec()),
+        Node::Planner if config.planner.kind == PlannerKind::Dqn && !config.planner.checkpoint.is_empty() => (&config.planner.checkpoint, config.high_spec()),
+        _ => return Ok(()),
+    };
+    let spec = spec.map_err(anyhow::Error::msg)?;
+    agent::learner::load_policy(Path::new(path), &spec).with_context(|| format!("{node}.checkpoint"))?;
+    Ok(())
+}
+
+/// Failures in a row, each within 5 s of its start, after which a node stops its run.
+pub(crate) const CRASH_LOOP: u32 = 5;
+
+/// The last non-empty line of a node's log (its error, when it failed).
+pub(crate) fn last_line(path: &Path) -> Option<String> {
+    let text = fs::read(path).ok()?;
+    let tail = &text[text.len().saturating_sub(4096)..];
+    String::from_utf8_lossy(tail).lines().rev().map(str::trim).find(|l| !l.is_empty()).map(str::to_string)
+}

@@ -82,6 +82,53 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     run.stop();
 }
 
+/// A disk that fills up. The first three checkpoints' metadata and the first replay snapshot
+/// are links to /dev/full, where every write fails with ENOSPC, as on a full disk. Each writer
+/// says which file, once; keeps its last good file and nothing half-written; tries again and
+/// says when it writes again; and the run goes on meanwhile.
+#[test]
+fn a_full_disk_pauses_the_files_not_the_run() {
+    let full = |path: std::path::PathBuf| {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::os::unix::fs::symlink("/dev/full", path).unwrap();
+    };
+    let run = Run::start_prepared("fulldisk", &fast(), |dir| {
+        for updates in [100, 200, 300] {
+            // (The tensors go through a temporary file of the safetensors crate's own.)
+            full(dir.join("learner").join(format!("ckpt-{updates:010}.json.tmp")));
+        }
+        full(dir.join("replay").join("skills.tmp"));
+    });
+    let said = |node: &str, what: &str| node_log(&run, node).contains(what);
+    let s = run.wait_for("the writers to fail and recover", Duration::from_secs(120), |s| {
+        learner(s).0 >= 400 && said("learner", "checkpoints written again") && said("replay", "replay snapshots written again")
+    });
+    let log = node_log(&run, "learner");
+    assert_eq!(log.matches("cannot write checkpoint").count(), 1, "said once per run of failures:\n{log}");
+    assert!(log.contains("ckpt-0000000100.json.tmp") && log.contains("No space left on device"), "names the file and the cause:\n{log}");
+    assert!(node_log(&run, "replay").contains("skills.snapshot: No space left on device"), "{}", node_log(&run, "replay"));
+    let dir = run.dir.join("runs").join(&run.name);
+    assert!(!dir.join("learner").join("ckpt-0000000100.safetensors").exists(), "no tensors without their metadata");
+    let ckpts = agent::learner::list_checkpoints(&dir.join("learner"));
+    assert!(!ckpts.is_empty() && ckpts.iter().all(|c| !c.to_string_lossy().contains("0000000100")), "{ckpts:?}");
+    let (updates, episodes) = (learner(&s).0, s["episodes"].as_u64().unwrap());
+    let after = run.wait_for("learning and acting on", Duration::from_secs(120), |a| learner(a).0 > updates + 100 && a["episodes"].as_u64().unwrap() > episodes + 50);
+    assert!(after["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "no node died: {after}\n{}", run.log());
+    let mut left = Vec::new();
+    let mut dirs = vec![dir];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            if e.path().is_dir() {
+                dirs.push(e.path());
+            } else if e.path().to_string_lossy().ends_with(".tmp") {
+                left.push(e.path());
+            }
+        }
+    }
+    assert!(left.is_empty(), "half-written files left: {left:?}");
+    run.stop();
+}
+
 #[test]
 fn a_killed_replay_server_restores_its_snapshot() {
     let run = Run::start("replay", &fast());

@@ -127,6 +127,8 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
     // Where this launcher's records start in the file (0 again after a rotation), and its size.
     let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
     let mut metrics_len = metrics_from.get();
+    let soft = SoftWrites::new(&run);
+    let mut metrics_lost = 0u64;
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     let mut agg = Aggregator::new(&config.env.task, domain);
     let grace = Duration::from_secs_f64(config.run.grace_s);
@@ -156,7 +158,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
             metrics_path: metrics_path.display().to_string(),
             metrics_from: metrics_from.get(),
         };
-        write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?)?;
+        soft.check(&dir.join("state.json"), write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?));
         Ok(state)
     };
     write_state(&nodes, last_change_ms)?;
@@ -187,8 +189,20 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
                 }
                 agg.add(m, now);
                 let line = monitor::record::to_json(m, now);
-                writeln!(metrics_file, "{line}")?;
-                metrics_len += line.len() as u64 + 1;
+                // A full disk loses records from the file (counted), not the run.
+                match writeln!(metrics_file, "{line}") {
+                    Ok(()) => metrics_len += line.len() as u64 + 1,
+                    Err(e) => {
+                        metrics_lost += 1;
+                        soft.check(&metrics_path, Err(anyhow::Error::from(e).context(format!("{metrics_lost} metric records not written so far"))));
+                        continue;
+                    }
+                }
+                if metrics_lost > 0 {
+                    soft.check(&metrics_path, Ok(()));
+                    eprintln!("[sos] {run}: {metrics_lost} metric records could not be written to {} (the monitor counted them)", metrics_path.display());
+                    metrics_lost = 0;
+                }
             }
             if metrics_len > config.run.metrics_rotate_mb << 20 {
                 // The newest records stay in metrics.jsonl, the ones before in metrics.1.jsonl
@@ -292,7 +306,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
             let state = write_state(&nodes, last_change_ms)?;
             let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
             snap.arm = arm.map(|a| a.name().to_string());
-            write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?)?;
+            soft.check(&dir.join("status.json"), write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?));
             if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
                 last_progress = Instant::now();
                 eprintln!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.learner.budget_env_steps));
@@ -326,6 +340,33 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
     }
     eprintln!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
     Ok(outcome)
+}
+
+/// The files the launcher keeps writing while it supervises (state, status, metrics). One that
+/// cannot be written (a full disk) is said once, with its path, and again when it is written
+/// again; the run goes on, with the previous whole file in place.
+struct SoftWrites {
+    run: String,
+    failing: std::cell::RefCell<std::collections::BTreeSet<PathBuf>>,
+}
+
+impl SoftWrites {
+    fn new(run: &str) -> Self {
+        SoftWrites { run: run.into(), failing: Default::default() }
+    }
+
+    fn check(&self, path: &Path, result: Result<()>) {
+        let mut failing = self.failing.borrow_mut();
+        match result {
+            Ok(()) if failing.remove(path) => eprintln!("[sos] {}: writing {} again", self.run, path.display()),
+            Ok(()) => {}
+            Err(e) => {
+                if failing.insert(path.to_path_buf()) {
+                    eprintln!("[sos] {}: cannot write {}: {e:#}; the run goes on, the file keeps its last good contents", self.run, path.display());
+                }
+            }
+        }
+    }
 }
 
 fn report_check(run: &str, arm: Option<Arm>, check: Result<Option<Check>>) {

@@ -529,7 +529,7 @@ fn termination_flag() -> &'static std::sync::Arc<AtomicBool> {
         for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
             // Chains to the handler installed before (iceoryx2's), which keeps working.
             if let Err(e) = signal_hook::flag::register(signal, flag.clone()) {
-                eprintln!("warning: cannot watch signal {signal}: {e}");
+                tracing::warn!("cannot watch signal {signal}: {e}");
             }
         }
         flag

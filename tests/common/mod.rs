@@ -33,9 +33,15 @@ impl Run {
 
     /// Starts `sos run` in a fresh folder.
     pub fn spawn(test: &str, config: &str) -> Run {
+        let dir = std::env::temp_dir().join(format!("sos-e2e-t{}-{test}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        Run::spawn_keeping(test, config)
+    }
+
+    /// Starts `sos run` in the test's folder, keeping what is in it.
+    fn spawn_keeping(test: &str, config: &str) -> Run {
         let name = format!("t{}-{test}", std::process::id());
         let dir = std::env::temp_dir().join(format!("sos-e2e-{name}"));
-        let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("run.toml"), config).unwrap();
         let launcher = Command::new(sos_bin())
@@ -47,6 +53,23 @@ impl Run {
             .spawn()
             .unwrap();
         Run { name, dir, launcher }
+    }
+
+    /// Starts `sos run` in a fresh folder after `prepare` has had the run's folder
+    /// (`runs/<name>`, created empty), and waits for the first episodes.
+    pub fn start_prepared(test: &str, config: &str, prepare: impl FnOnce(&Path)) -> Run {
+        let name = format!("t{}-{test}", std::process::id());
+        let run_dir = std::env::temp_dir().join(format!("sos-e2e-{name}")).join("runs").join(&name);
+        let _ = std::fs::remove_dir_all(run_dir.parent().unwrap().parent().unwrap());
+        std::fs::create_dir_all(&run_dir).unwrap();
+        prepare(&run_dir);
+        Run::start_in_place(test, config)
+    }
+
+    fn start_in_place(test: &str, config: &str) -> Run {
+        let run = Run::spawn_keeping(test, config);
+        run.wait_for("the first episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
+        run
     }
 
     /// Starts `sos run` of the same run again, in the same folder (after its launcher died).

@@ -420,23 +420,33 @@ impl Learner {
             }
         }
         let tmp = dir.join(format!("{stem}.safetensors.tmp"));
-        candle_core::safetensors::save(&map, &tmp)?;
-        let bytes = std::fs::read(&tmp).map_err(|e| file_err(&tmp, &e))?;
-        std::fs::rename(&tmp, &tensors_path).map_err(|e| file_err(&tensors_path, &e))?;
-        let meta = CheckpointMeta {
-            format: CHECKPOINT_FORMAT,
-            updates: self.updates,
-            adam_t: self.adam.t,
-            spec: self.spec,
-            config: self.config,
-            tensors: format!("{stem}.safetensors"),
-            tensors_crc32: Some(crc32fast::hash(&bytes)),
-            extra,
-        };
         let meta_path = dir.join(format!("{stem}.json"));
-        let tmp = dir.join(format!("{stem}.json.tmp"));
-        std::fs::write(&tmp, serde_json::to_vec_pretty(&meta).expect("metadata serialises")).map_err(|e| file_err(&tmp, &e))?;
-        std::fs::rename(&tmp, &meta_path).map_err(|e| file_err(&meta_path, &e))?;
+        let meta_tmp = dir.join(format!("{stem}.json.tmp"));
+        let write = || -> Result<()> {
+            candle_core::safetensors::save(&map, &tmp).map_err(|e| file_err(&tmp, &e))?;
+            let bytes = std::fs::read(&tmp).map_err(|e| file_err(&tmp, &e))?;
+            std::fs::rename(&tmp, &tensors_path).map_err(|e| file_err(&tensors_path, &e))?;
+            let meta = CheckpointMeta {
+                format: CHECKPOINT_FORMAT,
+                updates: self.updates,
+                adam_t: self.adam.t,
+                spec: self.spec,
+                config: self.config,
+                tensors: format!("{stem}.safetensors"),
+                tensors_crc32: Some(crc32fast::hash(&bytes)),
+                extra: extra.clone(),
+            };
+            std::fs::write(&meta_tmp, serde_json::to_vec_pretty(&meta).expect("metadata serialises")).map_err(|e| file_err(&meta_tmp, &e))?;
+            std::fs::rename(&meta_tmp, &meta_path).map_err(|e| file_err(&meta_path, &e))
+        };
+        if let Err(e) = write() {
+            // A full disk: the older checkpoints stay the newest complete ones; nothing of this
+            // one is left (its tensors without metadata would only be skipped at resume).
+            for p in [&tmp, &meta_tmp, &tensors_path] {
+                let _ = std::fs::remove_file(p);
+            }
+            return Err(e);
+        }
         for old in list_checkpoints(dir).into_iter().skip(keep.max(1)) {
             let _ = std::fs::remove_file(old.with_extension("safetensors"));
             let _ = std::fs::remove_file(old);
@@ -457,7 +467,7 @@ impl Learner {
                     let learner = Learner::from_params(online, Some(target), config, Some(adam), meta.updates)?;
                     return Ok(Some((learner, meta)));
                 }
-                Err(e) => eprintln!("skipping checkpoint {}: {e}", meta_path.display()),
+                Err(e) => tracing::warn!("skipping checkpoint {}: {e}", meta_path.display()),
             }
         }
         Ok(None)

@@ -34,12 +34,19 @@ pub use spec::{Chain, Spec, View};
 
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
+    /// (Not a `source`: a cause chain would print the message twice.)
     #[error("candle: {0}")]
-    Candle(#[from] candle_core::Error),
+    Candle(candle_core::Error),
     #[error("{0}")]
     Invalid(String),
     #[error("{path}: {message}")]
     File { path: String, message: String },
+}
+
+impl From<candle_core::Error> for AgentError {
+    fn from(e: candle_core::Error) -> Self {
+        AgentError::Candle(e)
+    }
 }
 
 pub type Result<T> = std::result::Result<T, AgentError>;

@@ -50,15 +50,34 @@ pub fn unframe<'a>(magic: &[u8; 8], version: u32, bytes: &'a [u8]) -> Result<&'a
     Ok(payload)
 }
 
+/// On failure (a full disk) the previous file stays as it was and no temporary file is left.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
+    let result = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A write that fails keeps the last good file and leaves nothing half-written behind.
+    #[test]
+    fn a_failed_write_keeps_the_old_file() {
+        let dir = std::env::temp_dir().join(format!("sos-snapshot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.snapshot");
+        write_atomic(&path, b"good").unwrap();
+        assert!(write_atomic(Path::new("/dev/full/t.snapshot"), b"x").is_err());
+        // /dev/full takes no files; a directory in place of the temporary file fails the write.
+        std::fs::create_dir_all(path.with_extension("tmp").join("blocker")).unwrap();
+        assert!(write_atomic(&path, b"newer").is_err());
+        assert_eq!(std::fs::read(&path).unwrap(), b"good");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn damaged_files_are_refused() {

@@ -26,8 +26,9 @@ pub use agent::relabel::RewardForm;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    /// (The io error is in the message, not a `source`: a cause chain would print it twice.)
+    #[error("cannot read {path}: {error}")]
+    Read { path: String, error: std::io::Error },
     #[error("{path}: {message}")]
     Invalid { path: String, message: String },
 }
@@ -728,7 +729,7 @@ impl RunConfig {
 
     /// Reads, applies `overrides` (`section.key=value`), parses strictly and validates.
     pub fn load(path: &Path, overrides: &[(String, String)]) -> Result<RunConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read { path: path.display().to_string(), error })?;
         Self::parse(&text, &path.display().to_string(), overrides)
     }
 
@@ -1020,35 +1021,6 @@ pub fn parse_overrides(words: &[String], section: Option<&str>) -> Result<Vec<(S
             Ok((k, v.to_string()))
         })
         .collect()
-}
-
-/// The whole `main` of a node binary: `sos-<name> --run RUN --config FILE` loads the config
-/// strictly and calls `run`; any error prints as one line and exits non-zero.
-pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunConfig) -> Result<(), E>) -> std::process::ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
-    let (Some(run_name), Some(path)) = (value("--run"), value("--config")) else {
-        eprintln!("usage: sos-{name} --run RUN --config FILE (started by `sos run`)");
-        return std::process::ExitCode::from(2);
-    };
-    // A node outlives no launcher: if `sos run` dies, the kernel sends this node SIGTERM, its
-    // shutdown path. (A launcher that is already gone by now leaves us re-parented: exit.)
-    let _ = nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM);
-    if nix::unistd::getppid() == nix::unistd::Pid::from_raw(1) {
-        eprintln!("sos-{name}: the launcher is gone; exiting");
-        return std::process::ExitCode::FAILURE;
-    }
-    let result = match RunConfig::load(Path::new(&path), &[]) {
-        Ok(config) => run(&run_name, &config).map_err(|e| format!("{e:#}")),
-        Err(e) => Err(e.to_string()),
-    };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("sos-{name}: error: {e}");
-            std::process::ExitCode::FAILURE
-        }
-    }
 }
 
 #[cfg(test)]

@@ -1,5 +1,5 @@
 //! `sos-env --run RUN --config FILE`: started by `sos run`; see lib.rs for what it does.
 
 fn main() -> std::process::ExitCode {
-    config::node_main("env", env_node::io::run)
+    nodekit::node_main("env", env_node::io::run)
 }

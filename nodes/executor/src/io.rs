@@ -38,7 +38,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     if backend == Backend::Learned && !config.executor.checkpoint.is_empty() {
         let path = std::path::Path::new(&config.executor.checkpoint);
         let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("executor.checkpoint {}", path.display()))?;
-        eprintln!("sos-executor: acting from checkpoint {} (update {})", path.display(), meta.updates);
+        tracing::info!("acting from checkpoint {} (update {})", path.display(), meta.updates);
         exec.policy = Some(agent::Policy::new(params, 1));
     }
     // With a learner of either level the replay's rate limiter paces the actors; only the

@@ -18,7 +18,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let dir = config.state_dir(run).join(role.node());
     let learner = match Learner::resume(&dir, &spec, lc)? {
         Some((l, meta)) => {
-            eprintln!("sos-learner: resumed from update {} ({})", meta.updates, dir.display());
+            tracing::info!("resumed from update {} ({})", meta.updates, dir.display());
             l
         }
         None => {
@@ -48,6 +48,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     publish(&node)?;
     // The replay's counts with the last batch: env steps its table took in, and its inserts.
     let (mut seq, mut inserts, mut table_inserts) = (0u64, 0u64, 0u64);
+    let mut failing = false;
     let mut pending: Option<(PendingSample, Instant)> = None;
     let mut batch: Vec<SampledTransition> = Vec::with_capacity(MAX_BATCH);
     let mut window = Window::default();
@@ -87,7 +88,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
                 last_publish_seen = Instant::now();
             }
             if updates % l.checkpoint_every == 0 {
-                checkpoint(&node, &dir, inserts)?;
+                checkpoint(&node, &dir, inserts, &mut failing)?;
             }
         } else if last_publish_seen.elapsed() >= Duration::from_millis(500) {
             // Late joiners (a restarted executor) get the newest weights from the history.
@@ -105,18 +106,48 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             send(&metric_pub, bus.header(inserts, 0), &[m])?;
         }
     }
-    checkpoint(&node, &dir, inserts)?;
+    // The last checkpoint must land: a full disk gets a few more tries before the node fails
+    // (with the path in its error; the previous checkpoints stay whole).
+    let mut tries = 0;
+    while !checkpoint(&node, &dir, inserts, &mut failing)? {
+        tries += 1;
+        if tries >= FINAL_TRIES {
+            bail!("the final checkpoint could not be written to {} after {tries} tries (is the disk full?); the newest complete one is kept", dir.display());
+        }
+        std::thread::sleep(Duration::from_secs(2));
+    }
     publish(&node)?;
     if finished {
-        eprintln!("sos-learner: budget of {} env steps spent after {} updates; final checkpoint in {}", l.budget_env_steps, node.learner.updates, dir.display());
-        std::fs::write(dir.join("finished.json"), format!("{{\"updates\": {}, \"env_steps\": {inserts}}}\n", node.learner.updates)).context("writing finished.json")?;
+        tracing::info!("budget of {} env steps spent after {} updates; final checkpoint in {}", l.budget_env_steps, node.learner.updates, dir.display());
+        let path = dir.join("finished.json");
+        agent::snapshot::write_atomic(&path, format!("{{\"updates\": {}, \"env_steps\": {inserts}}}\n", node.learner.updates).as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
 
-fn checkpoint(node: &LearnerNode, dir: &std::path::Path, inserts: u64) -> Result<()> {
-    node.learner.save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2).with_context(|| format!("checkpointing to {}", dir.display()))?;
-    Ok(())
+/// Tries of the final checkpoint, 2 s apart.
+const FINAL_TRIES: u32 = 5;
+
+/// Writes a checkpoint. One that cannot be written (a full disk: the error names the file) is
+/// skipped, said once per run of failures, and training goes on: the next one tries again.
+/// Non-finite weights are an error. Returns whether it was written.
+fn checkpoint(node: &LearnerNode, dir: &std::path::Path, inserts: u64, failing: &mut bool) -> Result<bool> {
+    match node.learner.save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2) {
+        Ok(_) => {
+            if std::mem::take(failing) {
+                tracing::info!("checkpoints written again (update {})", node.learner.updates);
+            }
+            Ok(true)
+        }
+        Err(agent::AgentError::File { path, message }) => {
+            if !std::mem::replace(failing, true) {
+                tracing::warn!("cannot write checkpoint {path}: {message}; checkpoints are paused, training goes on, the newest complete checkpoint is kept");
+            }
+            Ok(false)
+        }
+        Err(e) => Err(e).with_context(|| format!("checkpointing to {}", dir.display())),
+    }
 }
 
 /// Learner figures over the last second.

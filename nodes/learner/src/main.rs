@@ -9,5 +9,5 @@ fn main() -> std::process::ExitCode {
     let args: Vec<String> = std::env::args().collect();
     let high = args.windows(2).any(|w| w[0] == "--role" && w[1] == "high");
     let role = if high { learner_node::Role::High } else { learner_node::Role::Skills };
-    config::node_main(role.node(), |run, config| learner_node::io::run(run, config, role))
+    nodekit::node_main(role.node(), |run, config| learner_node::io::run(run, config, role))
 }

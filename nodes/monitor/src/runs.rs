@@ -65,13 +65,23 @@ fn is_zombie(pid: u32) -> bool {
 /// Writes a file atomically (temp file + rename) so readers never see half of it.
 pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+    let result = std::fs::write(&tmp, text)
+        .with_context(|| format!("writing {}", tmp.display()))
+        .and_then(|()| std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display())));
+    if result.is_err() {
+        // The last good file stays; no half-written one is left.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
 }
 
 pub fn read_state(run: &str) -> Result<RunState> {
     let path = run_dir(run).join("state.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("no run named '{run}' (no {})", path.display()))?;
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => anyhow::bail!("no run named '{run}' (no {})", path.display()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
     serde_json::from_str(&text).with_context(|| format!("{} is not a run state", path.display()))
 }
 

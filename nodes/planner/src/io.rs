@@ -90,7 +90,7 @@ impl HighNode {
         let weights_sub = if from_checkpoint {
             let path = std::path::Path::new(&config.planner.checkpoint);
             let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("planner.checkpoint {}", path.display()))?;
-            eprintln!("sos-planner: choosing chains from checkpoint {} (update {})", path.display(), meta.updates);
+            tracing::info!("choosing chains from checkpoint {} (update {})", path.display(), meta.updates);
             level.policy = Some(agent::Policy::new(params, 1));
             None
         } else {

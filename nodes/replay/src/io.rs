@@ -33,7 +33,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
             server.restore(table, &bytes).with_context(|| format!("restoring {}", path.display()))?;
             let t = &server.tables[table].table;
-            eprintln!("sos-replay: restored {} transitions ({} inserts, {} samples) from {}", t.len(), t.inserts, t.samples, path.display());
+            tracing::info!("restored {} transitions ({} inserts, {} samples) from {}", t.len(), t.inserts, t.samples, path.display());
         }
     }
     let bus = Bus::open(run, "replay").context("opening the bus")?;
@@ -49,7 +49,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut batch = Vec::with_capacity(messages::MAX_BATCH);
     let (mut foreign, mut last_accepting) = (0u64, None);
     let mut last_status = Instant::now() - Duration::from_secs(1);
-    let mut last_snapshot = Instant::now();
+    let (mut last_snapshot, mut snapshot_failing) = (Instant::now(), false);
     let mut last_stats = (Instant::now(), server.skills().table.inserts, server.skills().table.samples);
     let (mut held, mut polls) = (0u64, 0u64);
     // Ticks whose transitions never arrived: each sender (the executor; the dqn planner) sends
@@ -66,7 +66,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             if let Some(&last) = last_ticks.get(&sender) {
                 if tick > last + 1 {
                     missed_ticks += tick - last - 1;
-                    eprintln!("sos-replay: transitions of ticks {}..{tick} from pid {sender} never arrived", last + 1);
+                    tracing::warn!("transitions of ticks {}..{tick} from pid {sender} never arrived", last + 1);
                 }
             }
             if last_ticks.len() > 64 {
@@ -84,7 +84,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 continue;
             }
             if !server.knows(req.payload()) {
-                eprintln!("sos-replay: a request for table {}, which this server does not have, was dropped", req.payload().table);
+                tracing::warn!("a request for table {}, which this server does not have, was dropped", req.payload().table);
                 continue;
             }
             server.apply_updates(req.payload());
@@ -126,7 +126,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             // Hold the actors while writing, so that no transition arrives faster than it is
             // taken in (they resume on the next status).
             send(&status_pub, bus.header(server.skills().table.inserts, 0), &[status(&server, false)])?;
-            write_snapshots(&server, &state_dir)?;
+            snapshot_failing = write_snapshots(&server, &state_dir, snapshot_failing);
             last_snapshot = Instant::now();
             last_accepting = None;
         }
@@ -149,8 +149,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             (held, polls) = (0, 0);
         }
     }
-    if config.replay.snapshot_every_s > 0.0 {
-        write_snapshots(&server, &state_dir)?;
+    if config.replay.snapshot_every_s > 0.0 && write_snapshots(&server, &state_dir, snapshot_failing) {
+        anyhow::bail!("the final replay snapshot could not be written to {} (is the disk full?); the previous snapshot is kept", state_dir.display());
     }
     Ok(())
 }
@@ -161,17 +161,27 @@ fn status(server: &ReplayServer, accepting: bool) -> ReplayStatus {
     ReplayStatus { inserts: t.inserts, samples: t.samples, size: t.len() as u64, unix_ms: messages::unix_ms(), high_env_steps, accepting: accepting as u8, _pad: [0; 7] }
 }
 
-/// Every table that holds something, each to its own file.
-fn write_snapshots(server: &ReplayServer, state_dir: &std::path::Path) -> Result<()> {
+/// Every table that holds something, each to its own file. A snapshot that cannot be written
+/// (a full disk) keeps the previous one whole and is tried again at the next interval, while the
+/// table goes on taking and serving transitions: said once per run of failures. Returns whether
+/// a write failed.
+fn write_snapshots(server: &ReplayServer, state_dir: &std::path::Path, was_failing: bool) -> bool {
+    let mut failed = false;
     for (table, slot) in server.tables.iter().enumerate() {
         if slot.table.is_empty() || !server.active[table] {
             continue;
         }
         let path = snapshot_path(state_dir, table);
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let written = path.parent().map_or(Ok(()), std::fs::create_dir_all).and_then(|()| agent::snapshot::write_atomic(&path, &server.snapshot(table)));
+        if let Err(e) = written {
+            if !was_failing {
+                tracing::warn!("cannot write the replay snapshot {}: {e}; the previous one is kept, the next try is in replay.snapshot_every_s", path.display());
+            }
+            failed = true;
         }
-        agent::snapshot::write_atomic(&path, &server.snapshot(table)).with_context(|| format!("writing {}", path.display()))?;
     }
-    Ok(())
+    if was_failing && !failed {
+        tracing::info!("replay snapshots written again");
+    }
+    failed
 }

@@ -5,5 +5,5 @@
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> std::process::ExitCode {
-    config::node_main("replay", replay_node::io::run)
+    nodekit::node_main("replay", replay_node::io::run)
 }

@@ -129,6 +129,143 @@ fn a_full_disk_pauses_the_files_not_the_run() {
     run.stop();
 }
 
+/// A small deterministic stream of random bits for the malformed payloads.
+struct Bits(u64);
+
+impl Bits {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+
+    fn byte(&mut self) -> u8 {
+        self.next() as u8
+    }
+
+    /// Any f32 bit pattern: NaN, infinities and huge values among them.
+    fn float(&mut self) -> f32 {
+        f32::from_bits(self.next() as u32)
+    }
+
+    fn bytes<const N: usize>(&mut self) -> [u8; N] {
+        std::array::from_fn(|_| self.byte())
+    }
+}
+
+/// What a damaged or foreign sender would publish: random lengths, indices, values, ticks and
+/// run ids on every service of a live run with a learner (observations, commands, actions,
+/// transitions, replay statuses, weights, metrics and sample requests). Nothing panics and
+/// nothing malformed is acted or trained on: every node stays up, the learner keeps learning,
+/// and the monitor shows what each node dropped.
+#[test]
+fn malformed_payloads_on_every_service_are_dropped_and_counted() {
+    use messages::*;
+    let run = Run::start("malformed", &fast());
+    run.wait_for("learning", Duration::from_secs(120), |s| learner(s).0 >= 100);
+    let bus = Bus::open(&run.name, "intruder").unwrap();
+    let (obs, cmds, acts, trans) = (bus.obs_publisher(64).unwrap(), bus.command_publisher(64).unwrap(), bus.action_publisher(64).unwrap(), bus.transition_publisher(64).unwrap());
+    let (status, weights, metrics, client) =
+        (bus.replay_status_publisher().unwrap(), bus.weights_publisher(false, 4096).unwrap(), bus.metric_publisher().unwrap(), bus.sample_client().unwrap());
+    let wake: Vec<_> = ["env", "planner", "executor", "replay"].iter().map(|n| bus.wake_notifier(n).unwrap()).collect();
+    let mut r = Bits(0x9E37_79B9_7F4A_7C15);
+    for _ in 0..400 {
+        let run_id = if r.next() % 4 == 0 { r.next() } else { bus.run_id };
+        let header = TickHeader { tick: r.next() % 4 * (r.next() >> 8), run_id, policy_version: r.next(), sender_pid: r.next() as u32, _pad: 0 };
+        let n = 1 + (r.next() % 64) as usize;
+        let o: Vec<EnvObs> = (0..n)
+            .map(|_| EnvObs {
+                episode: r.next(),
+                step: r.next() as u32,
+                obs_len: r.next() as u16,
+                skills_done: r.byte(),
+                skill_success: r.byte(),
+                terminated: r.byte(),
+                truncated: r.byte(),
+                first: r.byte(),
+                under: r.byte(),
+                task_skill: r.byte() | 0x10,
+                task: r.byte(),
+                _pad: [0; 2],
+                reward: r.float(),
+                skill_rewards: std::array::from_fn(|_| r.float()),
+                obs: r.bytes(),
+            })
+            .collect();
+        send(&obs, header, &o).unwrap();
+        let c: Vec<EnvCommand> = (0..n).map(|_| EnvCommand { episode: r.next(), chain: r.bytes(), chain_len: r.byte(), order: r.byte(), _pad: [0; 2] }).collect();
+        send(&cmds, header, &c).unwrap();
+        let a: Vec<EnvAction> = (0..n)
+            .map(|_| EnvAction { episode: r.next(), action: r.byte(), order: r.byte(), chain_len: r.byte(), chain: r.bytes(), _pad: 0, policy_version: r.next() as u32 })
+            .collect();
+        send(&acts, header, &a).unwrap();
+        let t: Vec<Transition> = (0..n)
+            .map(|_| Transition {
+                episode: r.next(),
+                policy_version: r.next() as u32,
+                step: r.next() as u32,
+                action: r.byte(),
+                chain: r.bytes(),
+                chain_len: r.byte(),
+                terminated: r.byte(),
+                truncated: r.byte(),
+                obs_len: r.next() as u16,
+                table: r.byte() % 3,
+                steps: r.byte(),
+                reward: r.float(),
+                skill_rewards: std::array::from_fn(|_| r.float()),
+                s: r.bytes(),
+                s_next: r.bytes(),
+            })
+            .collect();
+        send(&trans, header, &t).unwrap();
+        let st = ReplayStatus { inserts: r.next(), samples: r.next(), size: r.next(), unix_ms: r.next(), high_env_steps: r.next(), accepting: r.byte() | 2, _pad: [0; 7] };
+        send(&status, header, &[st]).unwrap();
+        let w: Vec<f32> = (0..(r.next() % 4096) as usize).map(|_| r.float()).collect();
+        send(&weights, TickHeader { policy_version: u64::MAX, ..header }, &w).unwrap();
+        // Kinds and node ids no node sends.
+        let m =
+            Metric { kind: r.byte() % 8, node: 6 + r.byte() % 200, pid: r.next() as u32, tick: r.next(), counters: [r.next(); 4], values: [r.float(); 4], ..Default::default() };
+        send(&metrics, header, &[m]).unwrap();
+        let mut req = SampleRequest {
+            run_id,
+            seq: r.next(),
+            batch: r.next() as u32,
+            n_updates: r.next() as u32,
+            beta: r.float(),
+            table: r.byte() % 3,
+            _pad: [0; 3],
+            updates: [Default::default(); MAX_BATCH],
+        };
+        for u in req.updates.iter_mut() {
+            *u = PriorityUpdate { key: r.next(), slot: r.next() as u32 % 128, td_abs: -r.float().abs() };
+        }
+        let _pending = client.send_copy(req).unwrap();
+        for w in &wake {
+            let _ = w.notify();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop((obs, cmds, acts, trans, status, weights, metrics, client, wake, bus));
+    let s = run.snapshot().unwrap();
+    let (updates, episodes) = (learner(&s).0, s["episodes"].as_u64().unwrap());
+    let after = run.wait_for("the drops shown and the run going on", Duration::from_secs(120), |a| {
+        let d = |n: &str, k: &str| a["dropped"][n][k].as_u64().unwrap_or(0);
+        learner(a).0 > updates + 200
+            && a["episodes"].as_u64().unwrap() > episodes + 100
+            && d("env", "invalid") + d("env", "stale") > 0
+            && d("planner", "invalid") > 0
+            && d("executor", "invalid") > 0
+            && d("replay", "invalid") > 0
+            && d("replay", "foreign") > 0
+            && d("metrics", "invalid") > 0
+    });
+    assert!(after["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "every node stayed up: {after}\n{}", run.log());
+    assert!(after["learner"]["td_loss"].as_f64().is_some_and(f64::is_finite), "nothing non-finite was trained on: {after}");
+    run.stop();
+}
+
 #[test]
 fn a_killed_replay_server_restores_its_snapshot() {
     let run = Run::start("replay", &fast());

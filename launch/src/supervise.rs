@@ -126,6 +126,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
     let mut metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     // Where this launcher's records start in the file (0 again after a rotation), and its size.
     let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
+    let metrics_dropped = std::cell::Cell::new(0u64);
     let mut metrics_len = metrics_from.get();
     let soft = SoftWrites::new(&run);
     let mut metrics_lost = 0u64;
@@ -157,6 +158,7 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
             arm: arm.map(|a| a.name().to_string()),
             metrics_path: metrics_path.display().to_string(),
             metrics_from: metrics_from.get(),
+            metrics_dropped: metrics_dropped.get(),
         };
         soft.check(&dir.join("state.json"), write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?));
         Ok(state)
@@ -181,14 +183,20 @@ fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut ch
         while let Some(sample) = metrics.receive()? {
             let now = messages::unix_ms();
             for m in sample.payload() {
-                if m.kind == messages::METRIC_NODE {
-                    let name = messages::NODE_NAMES.get(m.node as usize).copied().unwrap_or("");
-                    if let Some(n) = nodes.iter_mut().find(|n| n.name == name && n.pid == m.pid) {
+                // A sample no node sends is counted by the aggregate and not written.
+                let Some(record) = messages::Record::decode(m) else {
+                    agg.add_metric(m, now);
+                    metrics_dropped.set(agg.bad_records);
+                    continue;
+                };
+                if let messages::Record::Node(beat) = &record {
+                    let name = messages::NODE_NAMES[beat.detail.node() as usize];
+                    if let Some(n) = nodes.iter_mut().find(|n| n.name == name && n.pid == beat.pid) {
                         n.last_beat = Some(Instant::now());
                     }
                 }
-                agg.add(m, now);
-                let line = monitor::record::to_json(m, now);
+                agg.add(&record, now);
+                let line = monitor::record::to_json(&record, now);
                 // A full disk loses records from the file (counted), not the run.
                 match writeln!(metrics_file, "{line}") {
                     Ok(()) => metrics_len += line.len() as u64 + 1,

@@ -273,10 +273,29 @@ pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(publisher: &Pub<
 /// Drains `sub`, keeping the newest sample of this run in `out`: returns its header when one
 /// arrived, and counts samples of other runs in `foreign` (they are dropped).
 pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &Sub<T>, run_id: u64, out: &mut Vec<T>, foreign: &mut u64) -> Result<Option<TickHeader>, BusError> {
+    let mut invalid = 0;
+    receive_newest_valid(sub, run_id, out, foreign, &mut invalid, |_| true)
+}
+
+/// As [`receive_newest`], keeping only samples whose payload passes `valid`: a malformed sample
+/// that arrives after a good one (a damaged or foreign sender) is counted in `invalid` and
+/// never hides the good one.
+pub fn receive_newest_valid<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    sub: &Sub<T>,
+    run_id: u64,
+    out: &mut Vec<T>,
+    foreign: &mut u64,
+    invalid: &mut u64,
+    valid: impl Fn(&[T]) -> bool,
+) -> Result<Option<TickHeader>, BusError> {
     let mut header = None;
     while let Some(s) = sub.receive().map_err(ipc("receive"))? {
         if s.user_header().run_id != run_id {
             *foreign += 1;
+            continue;
+        }
+        if !valid(s.payload()) {
+            *invalid += 1;
             continue;
         }
         out.clear();

@@ -38,3 +38,11 @@ pub struct EnvObs {
 }
 
 pub const NO_SKILL: u8 = 0xFF;
+
+impl EnvObs {
+    /// Whether a sample is one tick of this run's env: one observation per environment, each of
+    /// the env's length.
+    pub fn tick_fits(items: &[EnvObs], envs: usize, obs_len: usize) -> bool {
+        items.len() == envs && items.iter().all(|o| o.obs_len as usize == obs_len)
+    }
+}

@@ -62,3 +62,11 @@ pub struct SampledTransition {
     pub weight: f32,
     pub transition: Transition,
 }
+
+impl ReplayStatus {
+    /// Whether a sample is one the replay sends: one status, a 0/1 flag and a time no later
+    /// than a minute from now (a later one would pass the freshness test for good).
+    pub fn plausible(items: &[ReplayStatus]) -> bool {
+        matches!(items, [s] if s.accepting <= 1 && s.unix_ms <= crate::unix_ms() + 60_000)
+    }
+}

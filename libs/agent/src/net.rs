@@ -81,6 +81,9 @@ impl Params {
         if flat.len() != param_count(spec) {
             return Err(AgentError::Invalid(format!("weights have {} values, the network of this config needs {}", flat.len(), param_count(spec))));
         }
+        if let Some(i) = flat.iter().position(|w| !w.is_finite()) {
+            return Err(AgentError::Invalid(format!("weight {i} is {}: non-finite weights are refused", flat[i])));
+        }
         let mut tensors = Vec::with_capacity(NAMES.len());
         let mut at = 0;
         for shape in shapes(spec) {

@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, Metric, NODE_ENV};
+use messages::{send, Bus, Metric, NodeDetail, NodeRecord, Record};
 
 use crate::EnvNode;
 
@@ -58,16 +58,26 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric::node_counters(NODE_ENV, node.tick, [node.env_steps, node.drops.stale, node.drops.invalid, node.drops.foreign]);
-            // Readers compare it with the episode records they got: nothing lost goes unseen.
-            m.episode = episodes_ended;
+            let (mut tick_p50_us, mut tick_p99_us) = (0, 0);
             if !tick_us.is_empty() {
                 tick_us.sort_unstable();
-                m.tick_p50_us = tick_us[tick_us.len() / 2];
-                m.tick_p99_us = tick_us[(tick_us.len() * 99 / 100).min(tick_us.len() - 1)];
+                tick_p50_us = tick_us[tick_us.len() / 2];
+                tick_p99_us = tick_us[(tick_us.len() * 99 / 100).min(tick_us.len() - 1)];
                 tick_us.clear();
             }
-            send(&metric_pub, bus.header(node.tick, 0), &[m])?;
+            let d = node.drops;
+            // `episodes`: readers compare it with the episode records they got, so nothing lost
+            // goes unseen.
+            let m = Record::Node(NodeRecord {
+                pid: std::process::id(),
+                tick: node.tick,
+                ticks: node.env_steps,
+                stale: d.stale,
+                invalid: d.invalid,
+                foreign: d.foreign,
+                detail: NodeDetail::Env { episodes: episodes_ended, tick_p50_us, tick_p99_us },
+            });
+            send(&metric_pub, bus.header(node.tick, 0), &[m.encode()])?;
         }
     }
     Ok(())

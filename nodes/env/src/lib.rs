@@ -8,7 +8,7 @@
 
 pub mod io;
 
-use messages::{EnvAction, EnvObs, Metric, TickHeader, MAX_OBS_LEN, METRIC_EPISODE, NODE_ENV};
+use messages::{EnvAction, EnvObs, EpisodeRecord, Metric, Record, TickHeader, MAX_OBS_LEN};
 use sim::{Env, EnvConfig, Rng, StepResult, Task, NUM_ACTIONS};
 
 /// Why an incoming action message was (partly) dropped.
@@ -150,22 +150,20 @@ impl EnvNode {
         self.last[i] = r;
         if r.done() {
             self.pending_reset[i] = true;
-            self.finished.push(Metric {
-                kind: METRIC_EPISODE,
-                node: NODE_ENV,
-                order: self.order[i],
-                success: r.terminated as u8,
+            let record = Record::Episode(EpisodeRecord {
                 pid: std::process::id(),
-                steps: self.envs[i].step_count(),
-                ret: self.ret[i] as f32,
                 episode: self.episode[i],
+                order: self.order[i],
+                // The episode's skill task (NO_SKILL: composite), for the monitor's by_task.
+                task_skill: self.observation_task_skill(i),
+                success: r.terminated,
+                ret: self.ret[i] as f32,
+                steps: self.envs[i].step_count(),
                 tick: self.tick,
                 start_unix_ms: self.start_ms[i],
                 end_unix_ms: messages::unix_ms(),
-                // The episode's skill task (NO_SKILL: composite), for the monitor's by_task.
-                counters: [self.observation_task_skill(i) as u64, 0, 0, 0],
-                ..Default::default()
             });
+            self.finished.push(record.encode());
         }
     }
 

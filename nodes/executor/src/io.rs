@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, EnvCommand, EnvObs, Metric, ReplayStatus, NODE_EXECUTOR};
+use messages::{send, Bus, EnvCommand, EnvObs, NodeDetail, NodeRecord, Record, ReplayStatus};
 
 use crate::{Backend, Executor};
 
@@ -48,7 +48,10 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut status: Option<ReplayStatus> = None;
     let mut statuses = Vec::new();
     let mut weights = Vec::new();
-    let (mut bad_weights, mut held_ticks) = (0u64, 0u64);
+    // Samples dropped as malformed before they could hide a good one of the same stream.
+    let (mut bad_weights, mut bad_samples, mut held_ticks) = (0u64, 0u64, 0u64);
+    let (obs_len, skills) = (env_config.obs_len(), env_config.domain().num_skills());
+    let weights_len = agent::net::param_count(&spec);
     let (mut obs, mut obs_tick): (Vec<EnvObs>, Option<u64>) = (Vec::new(), None);
     let (mut cmds, mut cmd_tick): (Vec<EnvCommand>, Option<u64>) = (Vec::new(), None);
     let (mut actions, mut transitions) = (Vec::new(), Vec::new());
@@ -57,14 +60,17 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut last_stats = Instant::now();
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
-        if let Some(t) = messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
+        let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, obs_len);
+        if let Some(t) = messages::receive_newest_valid(&obs_sub, bus.run_id, &mut obs, &mut foreign, &mut bad_samples, fits)?.map(|h| h.tick) {
             obs_tick = Some(t);
         }
-        if let Some(t) = messages::receive_newest(&cmd_sub, bus.run_id, &mut cmds, &mut foreign)?.map(|h| h.tick) {
+        let fits = |c: &[EnvCommand]| EnvCommand::tick_fits(c, k, skills);
+        if let Some(t) = messages::receive_newest_valid(&cmd_sub, bus.run_id, &mut cmds, &mut foreign, &mut bad_samples, fits)?.map(|h| h.tick) {
             cmd_tick = Some(t);
         }
         if let Some(sub) = &weights_sub {
-            if let Some(version) = messages::receive_newest(sub, bus.run_id, &mut weights, &mut foreign)?.map(|h| h.policy_version) {
+            let fits = |w: &[f32]| w.len() == weights_len;
+            if let Some(version) = messages::receive_newest_valid(sub, bus.run_id, &mut weights, &mut foreign, &mut bad_weights, fits)?.map(|h| h.policy_version) {
                 if version > exec.policy_version() || exec.policy.is_none() {
                     match agent::Params::from_flat(&spec, &weights) {
                         Ok(p) => exec.policy = Some(agent::Policy::new(p, version)),
@@ -74,7 +80,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             }
         }
         if let Some(sub) = &status_sub {
-            if messages::receive_newest(sub, bus.run_id, &mut statuses, &mut foreign)?.is_some() {
+            if messages::receive_newest_valid(sub, bus.run_id, &mut statuses, &mut foreign, &mut bad_samples, ReplayStatus::plausible)?.is_some() {
                 status = statuses.last().copied();
             }
         }
@@ -109,14 +115,17 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric::node_counters(
-                NODE_EXECUTOR,
-                acted_tick.unwrap_or(0),
-                [ticks, exec.stats.stale_commands, exec.stats.bad_observations + exec.stats.bad_commands + bad_weights, foreign],
-            );
-            m.steps = exec.stats.timed_out as u32;
-            m.values = [exec.policy_version() as f32, held_ticks as f32, exec.stats.without_policy as f32, 0.0];
-            send(&metric_pub, bus.header(m.tick, 0), &[m])?;
+            let st = exec.stats;
+            let m = Record::Node(NodeRecord {
+                pid: std::process::id(),
+                tick: acted_tick.unwrap_or(0),
+                ticks,
+                stale: st.stale_commands,
+                invalid: st.bad_observations + st.bad_commands + bad_weights + bad_samples,
+                foreign,
+                detail: NodeDetail::Executor { timed_out: st.timed_out as u32, policy_version: exec.policy_version(), held_ticks, without_policy: st.without_policy },
+            });
+            send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[m.encode()])?;
         }
     }
     Ok(())

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 use agent::Learner;
 use anyhow::{anyhow, bail, Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, Metric, PendingSample, SampleRequest, SampledTransition, MAX_BATCH, METRIC_LEARNER};
+use messages::{send, Bus, LearnerRecord, NodeDetail, NodeRecord, PendingSample, Record, SampleRequest, SampledTransition, MAX_BATCH};
 
 use crate::{learner_config, spec, LearnerNode, Role};
 
@@ -98,12 +98,22 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
         if last_stats.elapsed() >= Duration::from_secs(1) {
             let dt = last_stats.elapsed().as_secs_f64();
             last_stats = Instant::now();
-            let mut m = Metric::node_counters(role.node_id(), inserts, [node.learner.updates, 0, 0, 0]);
-            send(&metric_pub, bus.header(inserts, 0), &[m])?;
-            m.kind = METRIC_LEARNER;
-            m.counters = [node.learner.updates, inserts, node.learner.updates + 1, window.handovers];
-            m.values = window.take(dt);
-            send(&metric_pub, bus.header(inserts, 0), &[m])?;
+            let detail = if role.high() { NodeDetail::HighLearner } else { NodeDetail::Learner };
+            let beat = Record::Node(NodeRecord { pid: std::process::id(), tick: inserts, ticks: node.learner.updates, stale: 0, invalid: 0, foreign: 0, detail });
+            let [td_loss, mean_q, updates_per_s, sample_age] = window.take(dt);
+            let progress = Record::Learner(LearnerRecord {
+                node: if role.high() { messages::LearnerNode::HighLearner } else { messages::LearnerNode::Learner },
+                pid: std::process::id(),
+                updates: node.learner.updates,
+                env_steps: inserts,
+                policy_version: node.learner.updates + 1,
+                handovers: window.handovers,
+                td_loss,
+                mean_q,
+                updates_per_s,
+                sample_age,
+            });
+            send(&metric_pub, bus.header(inserts, 0), &[beat.encode(), progress.encode()])?;
         }
     }
     // The last checkpoint must land: a full disk gets a few more tries before the node fails

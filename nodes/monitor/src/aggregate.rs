@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
-use messages::{Metric, C_FOREIGN, C_INVALID, C_STALE, C_TICKS, METRIC_EPISODE, METRIC_LEARNER, METRIC_NODE, METRIC_REPLAY, NODE_ENV, NODE_NAMES};
+use messages::{LearnerNode, Metric, NodeDetail, Record, NODE_NAMES};
 use serde::Serialize;
 
 use crate::runs::NodeEntry;
@@ -133,6 +133,8 @@ pub struct Aggregator {
     env_episodes_base: u64,
     /// The history before this monitor attached was read only in part (the file's tail).
     pub partial_history: bool,
+    /// Metric samples that decode to no record (dropped).
+    pub bad_records: u64,
 }
 
 fn order_label(o: u8) -> String {
@@ -165,30 +167,41 @@ impl Aggregator {
             env_base: 0,
             env_episodes_base: 0,
             partial_history: false,
+            bad_records: 0,
+        }
+    }
+
+    /// Adds one wire sample that arrived at `now_ms`; one that no node sends is dropped and
+    /// counted (`dropped.metrics.invalid`).
+    pub fn add_metric(&mut self, m: &Metric, now_ms: u64) {
+        match Record::decode(m) {
+            Some(r) => self.add(&r, now_ms),
+            None => self.bad_records += 1,
         }
     }
 
     /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.
-    pub fn add(&mut self, m: &Metric, now_ms: u64) {
-        match m.kind {
-            METRIC_EPISODE => {
-                let key = (m.episode, m.start_unix_ms, m.end_unix_ms);
+    pub fn add(&mut self, r: &Record, now_ms: u64) {
+        match r {
+            Record::Episode(e) => {
+                let key = (e.episode, e.start_unix_ms, e.end_unix_ms);
                 if !self.seen.insert(key) {
                     return;
                 }
                 self.total_episodes += 1;
-                *self.received.entry(m.pid).or_default() += 1;
-                self.episodes.push_back(EpisodeRec { key, start_ms: m.start_unix_ms, ret: m.ret, success: m.success != 0, order: m.order, task_skill: m.counters[0] as u8 });
+                *self.received.entry(e.pid).or_default() += 1;
+                self.episodes.push_back(EpisodeRec { key, start_ms: e.start_unix_ms, ret: e.ret, success: e.success, order: e.order, task_skill: e.task_skill });
                 if self.episodes.len() > 20_000 {
                     if let Some(old) = self.episodes.pop_front() {
                         self.seen.remove(&old.key);
                     }
                 }
             }
-            METRIC_NODE => {
-                let name = NODE_NAMES.get(m.node as usize).copied().unwrap_or("?");
-                self.dropped.insert(name.into(), Dropped { stale: m.counters[C_STALE], invalid: m.counters[C_INVALID], foreign: m.counters[C_FOREIGN] });
-                if m.node == NODE_ENV && m.pid != self.env_reported.0 {
+            Record::Node(n) => {
+                let name = NODE_NAMES[n.detail.node() as usize];
+                self.dropped.insert(name.into(), Dropped { stale: n.stale, invalid: n.invalid, foreign: n.foreign });
+                let NodeDetail::Env { episodes, tick_p50_us, tick_p99_us } = n.detail else { return };
+                if n.pid != self.env_reported.0 {
                     // A restarted env: its steps and ticks count from 0 again.
                     if self.env_reported.0 != 0 {
                         self.env_base = self.env_steps;
@@ -197,9 +210,9 @@ impl Aggregator {
                     (self.tick, self.last_rate_sample) = (0, None);
                 }
                 // Only a newer env record counts (the bus's history repeats the file's last).
-                if m.node == NODE_ENV && (m.tick > self.tick || self.last_rate_sample.is_none()) {
-                    self.env_reported = (m.pid, m.episode);
-                    let steps = self.env_base + m.counters[C_TICKS];
+                if n.tick > self.tick || self.last_rate_sample.is_none() {
+                    self.env_reported = (n.pid, episodes);
+                    let steps = self.env_base + n.ticks;
                     if let Some((t0, s0)) = self.last_rate_sample {
                         if now_ms > t0 && steps >= s0 {
                             self.rate = (steps - s0) as f64 * 1000.0 / (now_ms - t0) as f64;
@@ -207,43 +220,41 @@ impl Aggregator {
                     }
                     self.last_rate_sample = Some((now_ms, steps));
                     self.env_steps = steps;
-                    self.tick = m.tick;
-                    if m.tick_p50_us > 0 {
-                        self.tick_us = (m.tick_p50_us, m.tick_p99_us);
+                    self.tick = n.tick;
+                    if tick_p50_us > 0 {
+                        self.tick_us = (tick_p50_us, tick_p99_us);
                     }
-                } else if m.node == NODE_ENV && m.tick == self.tick && self.last_rate_sample.is_some_and(|(t0, _)| now_ms >= t0 + 1500) {
+                } else if n.tick == self.tick && self.last_rate_sample.is_some_and(|(t0, _)| now_ms >= t0 + 1500) {
                     // The env reports, but its tick has not moved for 1.5 s: it steps nothing.
                     self.rate = 0.0;
                 }
             }
-            METRIC_LEARNER => {
+            Record::Learner(l) => {
                 let stats = Some(LearnerStats {
-                    updates: m.counters[0],
-                    env_steps: m.counters[1],
-                    policy_version: m.counters[2],
-                    td_loss: m.values[0],
-                    mean_q: m.values[1],
-                    updates_per_s: m.values[2],
-                    sample_age: m.values[3],
+                    updates: l.updates,
+                    env_steps: l.env_steps,
+                    policy_version: l.policy_version,
+                    td_loss: l.td_loss,
+                    mean_q: l.mean_q,
+                    updates_per_s: l.updates_per_s,
+                    sample_age: l.sample_age,
                 });
-                if m.node == messages::NODE_HIGH_LEARNER {
-                    self.high_learner = stats;
-                } else {
-                    self.learner = stats;
+                match l.node {
+                    LearnerNode::HighLearner => self.high_learner = stats,
+                    LearnerNode::Learner => self.learner = stats,
                 }
             }
-            METRIC_REPLAY => {
+            Record::Replay(r) => {
                 self.replay = Some(ReplayStats {
-                    inserts: m.counters[0],
-                    samples: m.counters[1],
-                    size: m.counters[2],
-                    inserts_per_s: m.values[0],
-                    samples_per_s: m.values[1],
-                    actor_blocked: m.values[2],
-                    high_size: m.values[3] as u64,
+                    inserts: r.inserts,
+                    samples: r.samples,
+                    size: r.size,
+                    inserts_per_s: r.inserts_per_s,
+                    samples_per_s: r.samples_per_s,
+                    actor_blocked: r.actor_blocked,
+                    high_size: r.high_size,
                 });
             }
-            _ => {}
         }
     }
 
@@ -279,7 +290,13 @@ impl Aggregator {
             window: Stats::of(window.iter().copied()),
             by_task: by_task.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
             by_order: by_order.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
-            dropped: self.dropped.clone(),
+            dropped: {
+                let mut d = self.dropped.clone();
+                if self.bad_records > 0 {
+                    d.insert("metrics".into(), Dropped { invalid: self.bad_records, ..Default::default() });
+                }
+                d
+            },
             last_change_ms,
             // Unknown (0) when the history was read only in part.
             episode_records_missed: if self.partial_history { 0 } else { self.env_reported.1.saturating_sub(self.received.get(&self.env_reported.0).copied().unwrap_or(0)) },
@@ -318,9 +335,10 @@ pub fn progress_line(s: &Snapshot, budget: u64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use messages::NodeRecord;
 
-    fn env_record(pid: u32, tick: u64, steps: u64) -> Metric {
-        Metric { pid, ..Metric::node_counters(NODE_ENV, tick, [steps, 0, 0, 0]) }
+    fn env_record(pid: u32, tick: u64, steps: u64) -> Record {
+        Record::Node(NodeRecord { pid, tick, ticks: steps, stale: 0, invalid: 0, foreign: 0, detail: NodeDetail::Env { episodes: 0, tick_p50_us: 0, tick_p99_us: 0 } })
     }
 
     /// A restarted env counts its steps and ticks from 0 again: the total goes on from the old

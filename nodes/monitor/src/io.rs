@@ -37,6 +37,8 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
                 }
                 Err(e) => return Err(e),
             };
+            // What the launcher dropped before this monitor attached, or while it was attached.
+            agg.bad_records = agg.bad_records.max(state.metrics_dropped);
             let mut snap = agg.snapshot(run, state.nodes, state.last_change_ms);
             snap.arm = state.arm;
             if json {
@@ -59,7 +61,7 @@ fn drain(metrics: &Sub<messages::Metric>, agg: &mut Aggregator) -> Result<()> {
     while let Some(sample) = metrics.receive().context("receiving metrics")? {
         let now = messages::unix_ms();
         for m in sample.payload() {
-            agg.add(m, now);
+            agg.add_metric(m, now);
         }
     }
     Ok(())

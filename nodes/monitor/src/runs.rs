@@ -52,6 +52,9 @@ pub struct RunState {
     pub metrics_path: String,
     #[serde(default)]
     pub metrics_from: u64,
+    /// Metric samples the launcher dropped as malformed (they are not in the file).
+    #[serde(default)]
+    pub metrics_dropped: u64,
 }
 
 pub fn pid_alive(pid: u32) -> bool {

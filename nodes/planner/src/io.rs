@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, EnvObs, Metric, ReplayStatus, NODE_PLANNER};
+use messages::{send, Bus, EnvObs, NodeDetail, NodeRecord, Record, ReplayStatus};
 
 use crate::high::HighLevel;
 use crate::{order_from_config, Kind, Planner};
@@ -21,6 +21,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let wake_executor = bus.wake_notifier("executor")?;
     let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
     let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains.clone());
+    planner.obs_len = Some(env_config.obs_len());
     let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config)?) } else { None };
     let mut commands = Vec::with_capacity(k);
     let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
@@ -31,7 +32,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if let Some(h) = high.as_mut() {
             h.receive(&bus, &mut foreign)?;
         }
-        match messages::receive_newest(&obs_sub, bus.run_id, &mut obs, &mut foreign)?.map(|h| h.tick) {
+        let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, env_config.obs_len());
+        match messages::receive_newest_valid(&obs_sub, bus.run_id, &mut obs, &mut foreign, &mut planner.invalid_obs, fits)?.map(|h| h.tick) {
             Some(tick) if last_tick != Some(tick) => {
                 match high.as_mut() {
                     Some(h) => h.plan(&bus, tick, &obs, &mut commands)?,
@@ -48,13 +50,23 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let mut m = Metric::node_counters(NODE_PLANNER, last_tick.unwrap_or(0), [ticks, 0, high.as_ref().map_or(0, |h| h.bad_weights), foreign]);
-            if let Some(h) = &high {
-                let s = h.level.stats;
-                m.steps = s.timed_out as u32;
-                m.values = [h.level.policy_version() as f32, s.decisions as f32, s.random_decisions as f32, h.level.epsilon as f32];
-            }
-            send(&metric_pub, bus.header(m.tick, 0), &[m])?;
+            let (s, version, epsilon) = high.as_ref().map_or((Default::default(), 0, 0.0), |h| (h.level.stats, h.level.policy_version(), h.level.epsilon));
+            let m = Record::Node(NodeRecord {
+                pid: std::process::id(),
+                tick: last_tick.unwrap_or(0),
+                ticks,
+                stale: 0,
+                invalid: planner.invalid_obs + high.as_ref().map_or(0, |h| h.bad_weights),
+                foreign,
+                detail: NodeDetail::Planner {
+                    timed_out: s.timed_out as u32,
+                    policy_version: version,
+                    decisions: s.decisions,
+                    random_decisions: s.random_decisions,
+                    epsilon: epsilon as f32,
+                },
+            });
+            send(&metric_pub, bus.header(last_tick.unwrap_or(0), 0), &[m.encode()])?;
         }
     }
     Ok(())
@@ -74,6 +86,7 @@ struct HighNode {
     weights: Vec<f32>,
     statuses: Vec<ReplayStatus>,
     transitions: Vec<messages::Transition>,
+    /// Weights and statuses dropped as malformed.
     bad_weights: u64,
 }
 
@@ -116,7 +129,8 @@ impl HighNode {
     /// The newest weights and replay status.
     fn receive(&mut self, bus: &Bus, foreign: &mut u64) -> Result<()> {
         if let Some(sub) = &self.weights_sub {
-            if let Some(version) = messages::receive_newest(sub, bus.run_id, &mut self.weights, foreign)?.map(|h| h.policy_version) {
+            let n = agent::net::param_count(&self.spec);
+            if let Some(version) = messages::receive_newest_valid(sub, bus.run_id, &mut self.weights, foreign, &mut self.bad_weights, |w| w.len() == n)?.map(|h| h.policy_version) {
                 if version > self.level.policy_version() || self.level.policy.is_none() {
                     match agent::Params::from_flat(&self.spec, &self.weights) {
                         Ok(p) => self.level.policy = Some(agent::Policy::new(p, version)),
@@ -126,7 +140,7 @@ impl HighNode {
             }
         }
         if let Some(sub) = &self.status_sub {
-            if messages::receive_newest(sub, bus.run_id, &mut self.statuses, foreign)?.is_some() {
+            if messages::receive_newest_valid(sub, bus.run_id, &mut self.statuses, foreign, &mut self.bad_weights, ReplayStatus::plausible)?.is_some() {
                 self.status = self.statuses.last().copied();
             }
         }

@@ -36,6 +36,10 @@ pub struct Planner {
     chain: Vec<Skill>,
     /// The sampler's chain set (default: every single skill).
     chains: Vec<Vec<u8>>,
+    /// The observation length the env sends (None: not checked).
+    pub obs_len: Option<usize>,
+    /// Observations dropped as malformed.
+    pub invalid_obs: u64,
 }
 
 impl Planner {
@@ -50,6 +54,8 @@ impl Planner {
             rng: Rng::derived(seed, 0x9_1A77),
             chain: Vec::new(),
             chains: (0..task.domain().num_skills() as u8).map(|g| vec![g]).collect(),
+            obs_len: None,
+            invalid_obs: 0,
         }
     }
 
@@ -79,10 +85,23 @@ impl Planner {
         candidates[self.rng.below(candidates.len())].iter().map(|&h| Skill(h)).collect()
     }
 
+    /// Whether an observation is one the env sends: its length, and its skill task within the
+    /// domain (a malformed one gets an empty chain and is counted).
+    fn valid(&self, o: &EnvObs) -> bool {
+        let skills = self.task.domain().num_skills();
+        self.obs_len.is_none_or(|n| o.obs_len as usize == n) && (o.task_skill == messages::NO_SKILL || (o.task_skill as usize) < skills)
+    }
+
     /// The chain of every environment for this tick's observations.
     pub fn plan(&mut self, obs: &[EnvObs], out: &mut Vec<EnvCommand>) {
         out.clear();
         for (i, o) in obs.iter().enumerate().take(self.followers.len()) {
+            if !self.valid(o) {
+                self.invalid_obs += 1;
+                self.episodes[i] = None;
+                out.push(EnvCommand { episode: o.episode, ..Default::default() });
+                continue;
+            }
             if o.first != 0 || self.episodes[i] != Some(o.episode) {
                 let sketch: Vec<Skill> = match self.kind {
                     Kind::Sampler => self.sample_chain(o.task_skill, o.skills_done),

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 use agent::replay::{RateLimiter, ReplayConfig};
 use anyhow::{Context, Result};
 use config::RunConfig;
-use messages::{send, ActiveSample, Bus, Metric, ReplayStatus, METRIC_REPLAY, NODE_REPLAY};
+use messages::{send, ActiveSample, Bus, NodeDetail, NodeRecord, Record, ReplayRecord, ReplayStatus};
 
 use crate::{snapshot_path, ReplayServer};
 
@@ -26,6 +26,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         (ReplayConfig { capacity: capacity(h.capacity, active[1]), alpha: rc.alpha, eps: rc.eps }, limiter(h.batch, h.replay_frequency, h.min_size)),
     ];
     let mut server = ReplayServer::new(&tables, config.run.seed).with_active(&active);
+    let env = config.env.env_config().map_err(anyhow::Error::msg)?;
+    let high_actions = if config.planner.kind == config::PlannerKind::Dqn { config.high_actions().map_err(anyhow::Error::msg)?.len() } else { 0 };
+    server.shape = Some(crate::Shape { obs_len: env.obs_len(), skills: env.domain().num_skills(), high_actions });
     let state_dir = config.state_dir(run);
     for table in 0..server.tables.len() {
         let path = snapshot_path(&state_dir, table);
@@ -134,17 +137,27 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if t0.elapsed() >= Duration::from_secs(1) {
             let dt = t0.elapsed().as_secs_f64();
             let s = server.skills();
-            let mut m = Metric::node_counters(NODE_REPLAY, s.table.inserts, [s.table.inserts, server.stale_updates, missed_ticks, foreign + server.unknown_table]);
-            send(&metric_pub, bus.header(m.tick, 0), &[m])?;
-            m.kind = METRIC_REPLAY;
-            m.counters = [s.table.inserts, s.table.samples, s.table.len() as u64, s.over_inserts];
-            m.values = [
-                ((s.table.inserts - i0) as f64 / dt) as f32,
-                ((s.table.samples - s0) as f64 / dt) as f32,
-                held as f32 / polls.max(1) as f32,
-                server.tables[messages::TABLE_HIGH as usize].table.len() as f32,
-            ];
-            send(&metric_pub, bus.header(m.tick, 0), &[m])?;
+            let beat = Record::Node(NodeRecord {
+                pid: std::process::id(),
+                tick: s.table.inserts,
+                ticks: s.table.inserts,
+                stale: server.stale_updates,
+                invalid: server.invalid(),
+                foreign,
+                detail: NodeDetail::Replay { missed_ticks },
+            });
+            let figures = Record::Replay(ReplayRecord {
+                pid: std::process::id(),
+                inserts: s.table.inserts,
+                samples: s.table.samples,
+                size: s.table.len() as u64,
+                over_inserts: s.over_inserts,
+                inserts_per_s: ((s.table.inserts - i0) as f64 / dt) as f32,
+                samples_per_s: ((s.table.samples - s0) as f64 / dt) as f32,
+                actor_blocked: held as f32 / polls.max(1) as f32,
+                high_size: server.tables[messages::TABLE_HIGH as usize].table.len() as u64,
+            });
+            send(&metric_pub, bus.header(s.table.inserts, 0), &[beat.encode(), figures.encode()])?;
             last_stats = (Instant::now(), s.table.inserts, s.table.samples);
             (held, polls) = (0, 0);
         }

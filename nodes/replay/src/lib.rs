@@ -34,6 +34,31 @@ impl Slot {
     }
 }
 
+/// What this run's transitions look like: a transition from elsewhere (a damaged or foreign
+/// sender) whose lengths, indices or values fall outside it is dropped and counted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shape {
+    pub obs_len: usize,
+    pub skills: usize,
+    /// The high level's actions (0: no high-level table in use).
+    pub high_actions: usize,
+}
+
+impl Shape {
+    pub fn fits(&self, t: &Transition) -> bool {
+        let len = t.chain_len as usize;
+        let actions = if t.table == messages::TABLE_HIGH { self.high_actions } else { sim::NUM_ACTIONS };
+        t.obs_len as usize == self.obs_len
+            && (1..=t.chain.len()).contains(&len)
+            && t.chain[..len].iter().all(|&g| (g as usize) < self.skills)
+            && (t.action as usize) < actions
+            && t.terminated <= 1
+            && t.truncated <= 1
+            && t.reward.is_finite()
+            && t.skill_rewards.iter().all(|r| r.is_finite())
+    }
+}
+
 pub struct ReplayServer {
     /// Indexed by table id (`messages::TABLE_*`).
     pub tables: Vec<Slot>,
@@ -43,6 +68,11 @@ pub struct ReplayServer {
     pub stale_updates: u64,
     /// Transitions and requests naming a table this server does not have (dropped).
     pub unknown_table: u64,
+    /// What a well-formed transition looks like (None: not checked).
+    pub shape: Option<Shape>,
+    /// Malformed transitions and priority updates (dropped): counted with `unknown_table` as the
+    /// node's `invalid`.
+    pub malformed: u64,
     /// Per table: whether a learner samples it (only those tables hold the actors back).
     pub active: Vec<bool>,
 }
@@ -52,7 +82,7 @@ impl ReplayServer {
     pub fn new(tables: &[(ReplayConfig, RateLimiter)], seed: u64) -> Self {
         let tables: Vec<Slot> = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
         let active = vec![true; tables.len()];
-        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0, active }
+        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0, shape: None, malformed: 0, active }
     }
 
     /// Marks which tables a learner samples (the default: every table).
@@ -68,11 +98,21 @@ impl ReplayServer {
         &self.tables[TABLE_SKILLS as usize]
     }
 
+    /// Everything dropped as malformed.
+    pub fn invalid(&self) -> u64 {
+        self.unknown_table + self.malformed
+    }
+
     pub fn insert(&mut self, t: &Transition) {
         let Some(slot) = self.tables.get_mut(t.table as usize) else {
             self.unknown_table += 1;
             return;
         };
+        if self.shape.is_some_and(|s| !s.fits(t)) {
+            // The learner would index with it, or train on NaN: it never enters a table.
+            self.malformed += 1;
+            return;
+        }
         if !slot.accepting() {
             slot.over_inserts += 1;
         }
@@ -91,7 +131,9 @@ impl ReplayServer {
             return;
         };
         for u in req.updates.iter().take((req.n_updates as usize).min(req.updates.len())) {
-            if !slot.table.update(u.slot as usize, u.key, u.td_abs as f64) {
+            if !(u.td_abs >= 0.0 && u.td_abs.is_finite()) {
+                self.malformed += 1;
+            } else if !slot.table.update(u.slot as usize, u.key, u.td_abs as f64) {
                 self.stale_updates += 1;
             }
         }

@@ -658,7 +658,11 @@ mod tests {
         std::fs::write(&newest, serde_json::to_vec(&meta).unwrap()).unwrap();
         let e = load_policy(&newest, &spec).unwrap_err().to_string();
         assert!(e.contains("non-finite weights"), "{e}");
-        let nan = Params::from_flat(&spec, &vec![f32::NAN; crate::net::param_count(&spec)]).unwrap();
+        let n = crate::net::param_count(&spec);
+        let e = Params::from_flat(&spec, &vec![f32::NAN; n]).unwrap_err().to_string();
+        assert!(e.contains("non-finite weights are refused"), "weights arriving on the bus: {e}");
+        let mut nan = Params::from_flat(&spec, &vec![0.0; n]).unwrap();
+        nan.tensors[0] = nan.tensors[0].affine(0.0, f64::NAN).unwrap();
         let mut bad = Learner::with_weights(nan.clone(), nan, LearnerConfig::default()).unwrap();
         let e = bad.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap_err().to_string();
         assert!(e.contains("non-finite"), "{e}");

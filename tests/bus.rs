@@ -74,7 +74,6 @@ fn a_sigterm_followed_at_once_by_sigcont_still_stops_the_run() {
         assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
     }
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
-    let _ = std::fs::remove_dir_all(&run.dir);
 }
 
 #[test]
@@ -82,10 +81,14 @@ fn monitor_attaches_and_detaches_without_touching_the_run() {
     let run = Run::start("monitor", SWAP_DEMO);
     let a = run.snapshot().unwrap();
     let mut live = Command::new(sos_bin()).args(["monitor", "--run", &run.name]).current_dir(&run.dir).stdout(Stdio::piped()).spawn().unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    // The live view's first screen: read until it shows the window (the pipe ends with the kill).
+    let mut stdout = std::io::BufReader::new(live.stdout.take().unwrap());
+    let mut seen = String::new();
+    while !seen.contains("window") {
+        assert!(std::io::BufRead::read_line(&mut stdout, &mut seen).unwrap() > 0, "the live view ended without a window: {seen}");
+    }
     live.kill().unwrap();
-    let out = live.wait_with_output().unwrap();
-    assert!(String::from_utf8_lossy(&out.stdout).contains("window"), "the live view printed");
+    live.wait().unwrap();
     let b = run.wait_for("more episodes", Duration::from_secs(30), |s| s["episodes"].as_u64() > a["episodes"].as_u64());
     for n in ["env", "planner", "executor"] {
         assert_eq!(Run::pid(&a, n), Run::pid(&b, n));
@@ -102,9 +105,10 @@ fn monitor_attaches_and_detaches_without_touching_the_run() {
     let start = Instant::now();
     let later = loop {
         let s = launcher_status();
-        if s["tick"].as_u64() > m["tick"].as_u64().map(|t| t + 100) || start.elapsed() > Duration::from_secs(30) {
+        if s["tick"].as_u64() > m["tick"].as_u64().map(|t| t + 100) {
             break s;
         }
+        assert!(start.elapsed() < Duration::from_secs(30), "the run did not go 100 ticks past the monitor's: {s}");
         std::thread::sleep(Duration::from_millis(100));
     };
     assert!(later["episodes"].as_u64() >= m["episodes"].as_u64(), "the monitor counted no episode twice: {m} / launcher later {later}");
@@ -115,14 +119,19 @@ fn monitor_attaches_and_detaches_without_touching_the_run() {
     run.stop();
 }
 
+/// At order 2, where every episode succeeds: actions of an old tick (valid moves, which would
+/// wreck the episodes if taken) and out-of-range actions of the current tick are dropped and
+/// counted, and every episode still succeeds.
 #[test]
 fn stale_and_out_of_range_actions_are_dropped_and_counted() {
-    let run = Run::start("intruder", SWAP_DEMO);
+    let run = Run::start("intruder", &SWAP_DEMO.replace("order = 1", "order = 2"));
+    let before = run.wait_for("50 second-order episodes", Duration::from_secs(60), |s| s["window"]["episodes"] == 50);
+    assert_eq!(before["window"]["success_rate"], 1.0, "order 2 solves Placement: {before}");
     let bus = messages::Bus::open(&run.name, "intruder").unwrap();
     let obs = bus.obs_subscriber().unwrap();
     let actions = bus.action_publisher(16).unwrap();
     let wake = bus.wake_notifier("env").unwrap();
-    let start = Instant::now();
+    let (start, from_ms) = (Instant::now(), messages::unix_ms());
     let mut sent = 0;
     while start.elapsed() < Duration::from_secs(5) && sent < 400 {
         let mut newest = None;
@@ -132,27 +141,39 @@ fn stale_and_out_of_range_actions_are_dropped_and_counted() {
         if let Some((tick, episodes)) = newest {
             let bad: Vec<messages::EnvAction> = episodes.iter().map(|&e| messages::EnvAction { episode: e, action: 200, ..Default::default() }).collect();
             messages::send(&actions, bus.header(tick, 0), &bad).unwrap();
-            messages::send(&actions, bus.header(0, 0), &bad).unwrap();
+            // Turning left, for the right episodes, one tick late.
+            let late: Vec<messages::EnvAction> = episodes.iter().map(|&e| messages::EnvAction { episode: e, action: 1, ..Default::default() }).collect();
+            messages::send(&actions, bus.header(tick.saturating_sub(1), 0), &late).unwrap();
             let _ = wake.notify();
             sent += 1;
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    let to_ms = messages::unix_ms();
     drop((obs, actions, wake, bus));
     let s = run.wait_for("the env's counters", Duration::from_secs(30), |s| {
         let d = &s["dropped"]["env"];
         d["stale"].as_u64().unwrap_or(0) > 0 && d["invalid"].as_u64().unwrap_or(0) > 0
     });
-    // Nothing of it was acted on: every episode is still a first-order failure, none crashed.
-    assert_eq!(s["window"]["success_rate"], 0.0);
+    // Nothing of it was acted on: every episode that ran while it came succeeded (the run's
+    // metrics file has each one), and no node crashed.
+    let metrics = std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("metrics.jsonl")).unwrap();
+    let during: Vec<Value> = metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|r| r["kind"] == "episode" && r["start_unix_ms"].as_u64() >= Some(from_ms) && r["end_unix_ms"].as_u64() <= Some(to_ms))
+        .collect();
+    assert!(during.len() >= 100, "{} episodes ran under the intruder", during.len());
+    let failed = during.iter().filter(|r| r["success"] != true).count();
+    assert_eq!(failed, 0, "{failed} of {} episodes failed under the intruder", during.len());
     assert!(s["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "{s}");
     run.stop();
 }
 
 #[test]
 fn a_config_with_an_unknown_key_starts_nothing_and_names_the_key() {
-    let dir = std::env::temp_dir().join(format!("sos-e2e-badkey-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let folder = common::test_folder("badkey");
+    let dir = folder.path();
     std::fs::write(dir.join("bad.toml"), "[planner]\nkind = \"sketch\"\nordr = 2\n").unwrap();
     let o = Command::new(sos_bin()).args(["run", "bad.toml", "--name", "badkey"]).current_dir(&dir).output().unwrap();
     assert!(!o.status.success());
@@ -160,13 +181,12 @@ fn a_config_with_an_unknown_key_starts_nothing_and_names_the_key() {
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     assert!(err.contains("ordr") && err.contains("bad.toml"), "{err}");
     assert!(!dir.join("runs").exists(), "no run folder, no node started");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn naming_a_run_or_node_that_does_not_exist_says_so() {
-    let dir = std::env::temp_dir().join(format!("sos-e2e-names-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let folder = common::test_folder("names");
+    let dir = folder.path();
     for args in [
         vec!["swap", "planner", "--run", "nosuchrun", "--set", "order=2"],
         vec!["monitor", "--run", "nosuchrun", "--once", "--json"],
@@ -179,7 +199,6 @@ fn naming_a_run_or_node_that_does_not_exist_says_so() {
         assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
         assert!(err.contains("nosuchrun"), "{args:?}: {err}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

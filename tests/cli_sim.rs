@@ -11,15 +11,15 @@ fn stdout(o: &Output) -> String {
     String::from_utf8(o.stdout.clone()).unwrap()
 }
 
-fn temp_dir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("sos-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh folder, removed when the guard goes (a test that panics included).
+fn temp_dir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("sos-cli-{name}-")).tempdir().unwrap()
 }
 
 #[test]
 fn sample_then_replay_as_json() {
-    let dir = temp_dir("replay");
+    let folder = temp_dir("replay");
+    let dir = folder.path();
     let map = stdout(&sos(&["env", "sample", "--domain", "crafting", "--task", "plank", "--seed", "4"]));
     assert!(map.starts_with("crafting task=plank max_steps=50 ring=true dist_bonus=false\n"), "{map}");
     let path = dir.join("plank.map");
@@ -55,12 +55,12 @@ fn sample_then_replay_as_json() {
     assert_eq!(last["carrying"], serde_json::Value::Null);
     assert_eq!(last["map"].as_str().unwrap().lines().count(), 8);
     assert_eq!(lines[0]["step"], 1);
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
 fn replay_stops_at_truncation_and_reports_carrying() {
-    let dir = temp_dir("trunc");
+    let folder = temp_dir("trunc");
+    let dir = folder.path();
     let path = dir.join("p.map");
     std::fs::write(&path, "placement task=both max_steps=3\n########\n###.rb.#\n#...^..#\n########\n").unwrap();
     let out = stdout(&sos(&["env", "replay", "--map", path.to_str().unwrap(), "--actions", "3,6,6,6,6", "--json"]));
@@ -71,12 +71,12 @@ fn replay_stops_at_truncation_and_reports_carrying() {
     assert_eq!(lines[2]["truncated"], true);
     assert_eq!(lines[2]["terminated"], false);
     assert_eq!(lines[2]["map"], "########\n###..b.#\n#...^..#\n########");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
 fn bad_input_is_one_line_and_non_zero() {
-    let dir = temp_dir("bad");
+    let folder = temp_dir("bad");
+    let dir = folder.path();
     let bad_map = dir.join("bad.map");
     std::fs::write(&bad_map, "crafting task=bed\n#####\n#>x.#\n#...#\n#####\n").unwrap();
     let good_map = dir.join("good.map");
@@ -118,7 +118,6 @@ fn bad_input_is_one_line_and_non_zero() {
     let err = String::from_utf8(o.stderr).unwrap();
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("No space left") && err.trim_end().lines().count() == 1 && !err.contains("panicked"), "{err}");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -134,7 +133,8 @@ fn oracle_json_on_placement_and_on_one_map() {
     assert_eq!(orders[1]["per_task"]["both"]["success"], 1.0);
     assert!(orders[1]["return_se"].is_number() && orders[1]["steps_mean"].is_number());
 
-    let dir = temp_dir("oracle-map");
+    let folder = temp_dir("oracle-map");
+    let dir = folder.path();
     let path = dir.join("stick.map");
     // Wood left (far from the workbench) and right (next to it): first order takes either,
     // second order always the right one, so it is faster on average.
@@ -144,7 +144,6 @@ fn oracle_json_on_placement_and_on_one_map() {
     let (first, second) = (v["orders"][0]["steps_mean"].as_f64().unwrap(), v["orders"][1]["steps_mean"].as_f64().unwrap());
     assert!(second < first, "second order {second} steps vs first {first}");
     assert!(v["orders"][1]["return_mean"].as_f64().unwrap() > v["orders"][0]["return_mean"].as_f64().unwrap());
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -167,7 +166,8 @@ fn table2_json_has_both_domains() {
 
 #[test]
 fn render_writes_a_png() {
-    let dir = temp_dir("png");
+    let folder = temp_dir("png");
+    let dir = folder.path();
     let map = dir.join("m.map");
     std::fs::write(&map, stdout(&sos(&["env", "sample", "--domain", "placement", "--task", "both"]))).unwrap();
     let png = dir.join("m.png");
@@ -176,7 +176,6 @@ fn render_writes_a_png() {
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
     let text = stdout(&sos(&["env", "render", "--map", map.to_str().unwrap()]));
     assert!(text.starts_with("placement task=both"), "plain text when not a terminal");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]

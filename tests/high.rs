@@ -83,7 +83,6 @@ fn solves_placement_at_order_two_only(name: &str, config: &str) {
     let arm_dir = run.dir.join("runs").join(&run.name).join("sos");
     assert!(arm_dir.join("replay").join("high.snapshot").exists());
     assert!(arm_dir.join("high_learner").join("finished.json").exists());
-    let _ = std::fs::remove_dir_all(&run.dir);
 }
 
 /// Skill checkpoints (two, as two arms would leave) and one high-level checkpoint, untrained:
@@ -111,8 +110,8 @@ fn episodes(s: &Value) -> u64 {
 
 #[test]
 fn the_skills_and_the_planner_swap_under_a_running_high_level_policy() {
-    let root = std::env::temp_dir().join(format!("sos-e2e-high-ckpts-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let folder = common::test_folder("high-ckpts");
+    let root = folder.path().to_path_buf();
     let (a, b, high) = checkpoints(&root);
     let config = format!(
         r#"
@@ -161,5 +160,4 @@ epsilon = 0.0
     }
     assert_eq!(node_log(&run, "planner").matches("(update 33)").count(), 2, "the dqn planner came back with its checkpoint");
     run.stop();
-    let _ = std::fs::remove_dir_all(&root);
 }

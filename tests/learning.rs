@@ -367,7 +367,6 @@ check_episodes = 10
     eprintln!("sos arm's replay, transitions by steps spanned: {by_steps:?}");
     assert!(by_steps[3] > table.len() / 2 && by_steps[1] > 0, "transitions by steps: {by_steps:?}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
-    let _ = std::fs::remove_dir_all(&run.dir);
 }
 
 /// Every checkpoint damaged (tensors overwritten with 0xFF, i.e. NaN): the restarted learner
@@ -390,7 +389,6 @@ fn a_learner_whose_checkpoints_are_all_damaged_stops_the_run_saying_why() {
         }
     });
     assert!(node_log(&run, "learner").contains("checksum"), "{}", node_log(&run, "learner"));
-    let _ = std::fs::remove_dir_all(&run.dir);
 }
 
 /// Stops `node` (SIGSTOP, so it writes nothing more), runs `damage` on its files, kills it, and
@@ -420,5 +418,4 @@ fn a_damaged_replay_snapshot_stops_the_run_saying_why() {
         bytes[n / 2] ^= 0xFF;
         std::fs::write(&snap, bytes).unwrap();
     });
-    let _ = std::fs::remove_dir_all(&run.dir);
 }

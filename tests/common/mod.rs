@@ -21,6 +21,13 @@ pub struct Run {
     pub name: String,
     pub dir: PathBuf,
     pub launcher: Child,
+    /// The test's folder: removed when the Run goes, a test that panics included.
+    _folder: tempfile::TempDir,
+}
+
+/// A fresh folder for a test, removed when the returned guard goes (also on a panic).
+pub fn test_folder(test: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("sos-e2e-{test}-")).tempdir().expect("a temporary folder")
 }
 
 impl Run {
@@ -33,16 +40,13 @@ impl Run {
 
     /// Starts `sos run` in a fresh folder.
     pub fn spawn(test: &str, config: &str) -> Run {
-        let dir = std::env::temp_dir().join(format!("sos-e2e-t{}-{test}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        Run::spawn_keeping(test, config)
+        Run::spawn_in(test_folder(test), test, config)
     }
 
-    /// Starts `sos run` in the test's folder, keeping what is in it.
-    fn spawn_keeping(test: &str, config: &str) -> Run {
+    /// Starts `sos run` in `folder`, keeping what is in it.
+    fn spawn_in(folder: tempfile::TempDir, test: &str, config: &str) -> Run {
         let name = format!("t{}-{test}", std::process::id());
-        let dir = std::env::temp_dir().join(format!("sos-e2e-{name}"));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = folder.path().to_path_buf();
         std::fs::write(dir.join("run.toml"), config).unwrap();
         let launcher = Command::new(sos_bin())
             .args(["run", "run.toml", "--name", &name])
@@ -52,22 +56,17 @@ impl Run {
             .stderr(std::fs::File::create(dir.join("launcher.log")).unwrap())
             .spawn()
             .unwrap();
-        Run { name, dir, launcher }
+        Run { name, dir, launcher, _folder: folder }
     }
 
     /// Starts `sos run` in a fresh folder after `prepare` has had the run's folder
     /// (`runs/<name>`, created empty), and waits for the first episodes.
     pub fn start_prepared(test: &str, config: &str, prepare: impl FnOnce(&Path)) -> Run {
-        let name = format!("t{}-{test}", std::process::id());
-        let run_dir = std::env::temp_dir().join(format!("sos-e2e-{name}")).join("runs").join(&name);
-        let _ = std::fs::remove_dir_all(run_dir.parent().unwrap().parent().unwrap());
+        let folder = test_folder(test);
+        let run_dir = folder.path().join("runs").join(format!("t{}-{test}", std::process::id()));
         std::fs::create_dir_all(&run_dir).unwrap();
         prepare(&run_dir);
-        Run::start_in_place(test, config)
-    }
-
-    fn start_in_place(test: &str, config: &str) -> Run {
-        let run = Run::spawn_keeping(test, config);
+        let run = Run::spawn_in(folder, test, config);
         run.wait_for("the first episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
         run
     }
@@ -144,7 +143,6 @@ impl Run {
             assert!(!Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
         }
         assert!(messages::domain_files(&self.name).is_empty(), "shared memory left: {:?}", messages::domain_files(&self.name));
-        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 

@@ -175,7 +175,7 @@ fn a_config_with_an_unknown_key_starts_nothing_and_names_the_key() {
     let folder = common::test_folder("badkey");
     let dir = folder.path();
     std::fs::write(dir.join("bad.toml"), "[planner]\nkind = \"sketch\"\nordr = 2\n").unwrap();
-    let o = Command::new(sos_bin()).args(["run", "bad.toml", "--name", "badkey"]).current_dir(&dir).output().unwrap();
+    let o = Command::new(sos_bin()).args(["run", "bad.toml", "--name", "badkey"]).current_dir(dir).output().unwrap();
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
@@ -193,7 +193,7 @@ fn naming_a_run_or_node_that_does_not_exist_says_so() {
         vec!["stop", "--run", "nosuchrun"],
         vec!["ps", "--run", "nosuchrun"],
     ] {
-        let o = Command::new(sos_bin()).args(&args).current_dir(&dir).output().unwrap();
+        let o = Command::new(sos_bin()).args(&args).current_dir(dir).output().unwrap();
         assert!(!o.status.success(), "{args:?}");
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");

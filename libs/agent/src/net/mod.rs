@@ -1,0 +1,241 @@
+//! The UVFA Q-network ψ(s, a, g1 → … → gn) in candle (paper A.5, DESIGN.md).
+//!
+//! Input: the flattened per-cell object embeddings, then the dense inputs of [`Spec::encode`].
+//! A 3-layer MLP: input → hidden → hidden → dueling head (value + advantage − mean advantage).
+//!
+//! The first layer is computed exactly but cheaply (NOTES.md): with W1 split per cell as W1_p,
+//! the flattened-embedding product is Σ_p W1_p·E[o_p]; the projections P[p, o] = W1_p·E[o] are
+//! computed once per forward (cells × objects × embed × hidden, independent of the batch) and a
+//! batch gathers and sums its rows. Values and gradients are those of the dense form.
+//!
+//! Two ways through the same network: [`Params::forward`], a candle graph (autograd works
+//! through it), and the host path the learner and the policy take ([`Params::first_layer_host`],
+//! [`Params::forward_host`], [`Params::backward_host`] and the first layer's gradient loops),
+//! where only the matrix products are candle ops. A unit test holds the two to the same values
+//! and gradients.
+
+mod graph;
+mod host;
+mod kernels;
+mod policy;
+mod rows;
+
+pub use host::{Activations, QRows};
+pub(crate) use kernels::{add_sparse_product, projections_into};
+pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
+pub use policy::Policy;
+pub use rows::{argmax, q_rows, Rows};
+
+use candle_core::{Device, Tensor, Var};
+use sim::Rng;
+
+use crate::spec::{Spec, NUM_OBJECTS};
+use crate::{AgentError, Result};
+
+/// Parameter names, sorted (the order of every flat vector, checkpoint and weights message).
+pub const NAMES: [&str; 10] = ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w"];
+/// Positions in NAMES.
+pub const ADV_B: usize = 0;
+pub const ADV_W: usize = 1;
+pub const EMBED: usize = 2;
+pub const L1_B: usize = 3;
+pub const L1_CELLS: usize = 4;
+pub const L1_EXTRA: usize = 5;
+pub const L2_B: usize = 6;
+pub const L2_W: usize = 7;
+pub const VALUE_B: usize = 8;
+pub const VALUE_W: usize = 9;
+
+pub fn shapes(spec: &Spec) -> [Vec<usize>; 10] {
+    let (h, a) = (spec.hidden, spec.actions);
+    [vec![a], vec![h, a], vec![NUM_OBJECTS, spec.embed], vec![h], vec![spec.cells, spec.embed, h], vec![spec.extra(), h], vec![h], vec![h, h], vec![1], vec![h, 1]]
+}
+
+/// Number of parameters of the network of `spec`.
+pub fn param_count(spec: &Spec) -> usize {
+    shapes(spec).iter().map(|s| s.iter().product::<usize>()).sum()
+}
+
+/// A full set of parameter values (online, target or a received policy), in NAMES order.
+#[derive(Clone, Debug)]
+pub struct Params {
+    pub spec: Spec,
+    pub tensors: Vec<Tensor>,
+}
+
+impl Params {
+    /// PyTorch's default initialisation from a seeded RNG, in sorted-name order: Linear weights
+    /// and biases uniform in ±1/√fan_in, embeddings standard normal.
+    pub fn init(spec: &Spec, seed: u64) -> Result<Params> {
+        let mut rng = Rng::derived(seed, 0x5_EE_D0_F4_E7);
+        let fan_in_1 = spec.input_width() as f64;
+        let h = spec.hidden as f64;
+        let mut flat = Vec::with_capacity(param_count(spec));
+        for (name, shape) in NAMES.iter().zip(shapes(spec)) {
+            let n: usize = shape.iter().product();
+            match *name {
+                "embed" => flat.extend((0..n).map(|_| normal(&mut rng) as f32)),
+                _ => {
+                    let fan_in = match *name {
+                        "l1.b" | "l1.cells" | "l1.extra" => fan_in_1,
+                        _ => h,
+                    };
+                    let bound = 1.0 / fan_in.sqrt();
+                    flat.extend((0..n).map(|_| ((rng.unit_f64() * 2.0 - 1.0) * bound) as f32));
+                }
+            }
+        }
+        Params::from_flat(spec, &flat)
+    }
+
+    /// Builds the tensors from a flat vector in NAMES order; a wrong length is an error.
+    pub fn from_flat(spec: &Spec, flat: &[f32]) -> Result<Params> {
+        if flat.len() != param_count(spec) {
+            return Err(AgentError::Invalid(format!("weights have {} values, the network of this config needs {}", flat.len(), param_count(spec))));
+        }
+        if let Some(i) = flat.iter().position(|w| !w.is_finite()) {
+            return Err(AgentError::Invalid(format!("weight {i} is {}: non-finite weights are refused", flat[i])));
+        }
+        let mut tensors = Vec::with_capacity(NAMES.len());
+        let mut at = 0;
+        for shape in shapes(spec) {
+            let n: usize = shape.iter().product();
+            tensors.push(Tensor::from_slice(&flat[at..at + n], shape, &Device::Cpu)?);
+            at += n;
+        }
+        Ok(Params { spec: *spec, tensors })
+    }
+
+    pub fn to_flat(&self) -> Result<Vec<f32>> {
+        let mut flat = Vec::with_capacity(param_count(&self.spec));
+        for t in &self.tensors {
+            flat.extend(t.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(flat)
+    }
+
+    pub fn get(&self, name: &str) -> &Tensor {
+        &self.tensors[NAMES.iter().position(|n| *n == name).expect("parameter name")]
+    }
+}
+
+/// Trainable copies of a parameter set.
+pub fn vars(params: &Params) -> Result<Vec<Var>> {
+    Ok(params.tensors.iter().map(Var::from_tensor).collect::<candle_core::Result<Vec<_>>>()?)
+}
+
+pub fn params_of(spec: &Spec, vars: &[Var]) -> Params {
+    Params { spec: *spec, tensors: vars.iter().map(|v| v.as_tensor().clone()).collect() }
+}
+
+fn normal(rng: &mut Rng) -> f64 {
+    // Box–Muller.
+    let u1 = rng.unit_f64().max(1e-300);
+    let u2 = rng.unit_f64();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// Runs `f` on the values of an f32 CPU tensor without copying them (a strided view is made
+/// contiguous first).
+pub fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    if !t.is_contiguous() {
+        return with_values(&t.contiguous()?, f);
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let (start, end) = layout.contiguous_offsets().ok_or_else(|| AgentError::Invalid("a contiguous tensor without contiguous offsets".into()))?;
+    match &*storage {
+        candle_core::Storage::Cpu(cpu) => Ok(f(&cpu.as_slice::<f32>()?[start..end])),
+        _ => Err(AgentError::Invalid("the learner runs on the CPU".into())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Chain;
+    use sim::{Domain, EnvConfig, Task};
+
+    /// A Crafting network with a hidden width that is not a multiple of the 64-lane blocks and
+    /// an odd embedding width, so that every tail of the hand-written loops runs.
+    fn spec() -> Spec {
+        let mut config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap());
+        if let EnvConfig::Crafting(c) = &mut config {
+            c.width = 6;
+            c.height = 5;
+        }
+        Spec::new(&config, 2, 3, 70).unwrap()
+    }
+
+    fn batch(spec: &Spec, n: usize, rng: &mut Rng) -> Rows {
+        let mut rows = Rows::default();
+        for _ in 0..n {
+            let obs: Vec<u8> = (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(NUM_OBJECTS) as u8 } else { rng.below(3) as u8 }).collect();
+            let chain = Chain::new(&[rng.below(3) as u8, rng.below(3) as u8]).unwrap();
+            rows.push(spec, &obs, &chain);
+        }
+        rows
+    }
+
+    fn close(got: &[f32], want: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "{what}[{i}]: by hand {g}, candle {w}");
+        }
+    }
+
+    /// The high-level shape of the same domain: no chain slots, one output per chain (5, an
+    /// odd count).
+    fn high_spec() -> Spec {
+        let low = spec();
+        Spec { max_order: 0, actions: 5, ..low }
+    }
+
+    #[test]
+    fn the_hand_forward_and_backward_match_candle_autograd() {
+        for spec in [spec(), high_spec()] {
+            hand_against_candle(spec);
+        }
+    }
+
+    fn hand_against_candle(spec: Spec) {
+        let mut rng = Rng::new(11);
+        let params = Params::init(&spec, 5).unwrap();
+        let rows = batch(&spec, 9, &mut rng);
+        let n = rows.n;
+        // candle: the graph of `Params::forward` (GatherSum and its backward included).
+        let vars = vars(&params).unwrap();
+        let (cells, extra) = rows.tensors(&spec).unwrap();
+        let q = params_of(&spec, &vars).forward(&cells, &extra).unwrap();
+        let a = spec.actions;
+        let g: Vec<f32> = (0..n * a).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
+        let store = (&q * Tensor::from_slice(&g, (n, a), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        // By hand.
+        let pre = params.first_layer_host(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap();
+        let act = params.forward_host(pre, n).unwrap();
+        close(&act.q.values, &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "ψ");
+        let mut grads: Vec<Vec<f32>> = shapes(&spec).iter().map(|s| vec![0.0; s.iter().product()]).collect();
+        let d_pre = params.backward_host(&act, &g, &mut grads).unwrap();
+        sparse_product_grad(&rows.extra, spec.extra(), &d_pre, spec.hidden, &mut grads[L1_EXTRA]);
+        let (low, high) = grads.split_at_mut(L1_CELLS);
+        let e = params.tensors[EMBED].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
+        let plain: f64 = grads[L1_CELLS].iter().map(|&x| (x as f64) * (x as f64)).sum();
+        assert!((sq - plain).abs() <= 1e-4 * plain, "Σ dW1²: {sq} formed with it, {plain} after");
+        for (i, name) in NAMES.iter().enumerate() {
+            let want = store.get(vars[i].as_tensor()).expect("every parameter has a gradient").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            close(&grads[i], &want, &format!("d/d {name}"));
+        }
+    }
+
+    #[test]
+    fn the_policy_acts_on_the_candle_graphs_values() {
+        let spec = spec();
+        let mut rng = Rng::new(12);
+        let params = Params::init(&spec, 6).unwrap();
+        let rows = batch(&spec, 7, &mut rng);
+        let (cells, extra) = rows.tensors(&spec).unwrap();
+        let graph = params.forward(&cells, &extra).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        close(&q_rows(&params, &rows).unwrap().values, &graph, "ψ");
+    }
+}

@@ -1,0 +1,485 @@
+//! The sections of a run config, one struct each: every field documented, its default in code.
+
+use serde::{Deserialize, Serialize};
+use sim::crafting::CraftingConfig;
+use sim::placement::PlacementConfig;
+use sim::{Domain, EnvConfig, Task};
+
+use crate::*;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Base seed; each node derives its own streams from it.
+    pub seed: u64,
+    /// Seconds a node gets to exit after SIGTERM before SIGKILL.
+    pub grace_s: f64,
+    /// Stop the run after this many env steps in all (0: run until stopped).
+    pub max_env_steps: u64,
+    /// Where the learner's checkpoints and the replay's snapshots live ("" = the run folder;
+    /// `sos run` sets it for each training arm).
+    pub state_dir: String,
+    /// Microseconds a node polls for its next message before it sleeps on the event (0: sleep
+    /// at once). A wake-up from sleep costs ~40 µs on a VM, more than a tick's work, so a short
+    /// poll doubles the bus's throughput; a node that polls in vain sleeps after it. Unset: 50
+    /// without a learner, 0 with one (the learner needs the CPU more than the actors need the
+    /// latency: its updates set the pace).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub spin_us: Option<u64>,
+    /// Seconds without a node's heartbeat (every node reports once a second) after which the
+    /// launcher takes it for hung (SIGSTOP, a deadlock), kills it and restarts it by its restart
+    /// policy (0: never).
+    pub hang_s: f64,
+    /// Size in MiB at which the launcher moves `metrics.jsonl` to `metrics.1.jsonl` (replacing
+    /// the one before) and starts it afresh.
+    pub metrics_rotate_mb: u64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0, metrics_rotate_mb: 64 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvSection {
+    pub domain: Domain,
+    /// The task every environment runs: a skill task, a composite task, `skills` (skill
+    /// pre-training: each episode one of the domain's skill tasks, uniformly), `composites`
+    /// (each episode one of the domain's composite tasks, uniformly: the high level's
+    /// training on Crafting's 8), or a comma list of tasks drawn the same way.
+    pub task: String,
+    /// K: environments stepped in lockstep per tick (1–64).
+    pub envs: usize,
+    /// Grid width (Crafting: width and height); 0 = the domain's default (8).
+    pub size: usize,
+    pub max_steps: u32,
+    /// Placement: balls in the zone cannot be picked up again.
+    pub sticky: bool,
+    /// Placement skill tasks: the other ball starts in the zone with probability 1/2.
+    pub curriculum: bool,
+    /// Crafting: objects only next to the wall.
+    pub ring: bool,
+    /// Crafting: the distance bonus on skill rewards.
+    pub dist_bonus: bool,
+    /// Crafting skill tasks: episodes start holding random items (other resources with
+    /// probability 1/2, products with 1/4), as skills find themselves inside composite tasks.
+    pub random_inventory: bool,
+    pub restart: RestartPolicy,
+}
+
+impl Default for EnvSection {
+    fn default() -> Self {
+        EnvSection {
+            domain: Domain::Placement,
+            task: "both".into(),
+            envs: 16,
+            size: 0,
+            max_steps: 50,
+            sticky: true,
+            curriculum: false,
+            ring: true,
+            dist_bonus: false,
+            random_inventory: false,
+            restart: RestartPolicy::Always,
+        }
+    }
+}
+
+impl EnvSection {
+    pub fn domain(&self) -> Result<Domain, String> {
+        Ok(self.domain)
+    }
+
+    /// Skill pre-training: every episode draws one of the domain's skill tasks.
+    pub fn skill_tasks(&self) -> bool {
+        self.task == "skills"
+    }
+
+    /// The tasks episodes draw from, uniformly, one per episode (one task: every episode
+    /// runs it). Skill and composite tasks do not mix.
+    pub fn tasks(&self) -> Result<Vec<Task>, String> {
+        let domain = self.domain()?;
+        let tasks = match self.task.as_str() {
+            "skills" => domain.skill_names().iter().map(|n| Task::parse(domain, n)).collect::<Result<Vec<_>, _>>()?,
+            "composites" => Task::composite_tasks(domain),
+            list => list
+                .split(',')
+                .map(|n| Task::parse(domain, n.trim()).map_err(|e| format!("env.task: {e} (or 'skills', 'composites', or a comma list)")))
+                .collect::<Result<Vec<_>, _>>()?,
+        };
+        if tasks.iter().any(|t| t.is_composite()) && tasks.iter().any(|t| !t.is_composite()) {
+            return Err(format!("env.task '{}' mixes skill and composite tasks", self.task));
+        }
+        Ok(tasks)
+    }
+
+    /// The environment configuration, with the first of [`EnvSection::tasks`] (the env node
+    /// sets each episode's task when there are several).
+    pub fn env_config(&self) -> Result<EnvConfig, String> {
+        let task = self.tasks()?[0];
+        let config = match task {
+            Task::Placement(t) => EnvConfig::Placement(PlacementConfig {
+                width: if self.size == 0 { 8 } else { self.size },
+                max_steps: self.max_steps,
+                sticky: self.sticky,
+                curriculum: self.curriculum,
+                task: t,
+            }),
+            Task::Crafting(t) => {
+                let size = if self.size == 0 { 8 } else { self.size };
+                EnvConfig::Crafting(CraftingConfig {
+                    width: size,
+                    height: size,
+                    max_steps: self.max_steps,
+                    ring: self.ring,
+                    dist_bonus: self.dist_bonus,
+                    random_inventory: self.random_inventory,
+                    task: t,
+                })
+            }
+        };
+        config.validate().map_err(|e| format!("env: {e}"))?;
+        if config.obs_len() > MAX_OBS_LEN {
+            return Err(format!("env: observations of {} bytes exceed the bus limit of {MAX_OBS_LEN}", config.obs_len()));
+        }
+        if !(1..=MAX_ENVS).contains(&self.envs) {
+            return Err(format!("env.envs must be in 1..={MAX_ENVS}, got {}", self.envs));
+        }
+        Ok(config)
+    }
+}
+
+/// Limits of the message layouts, defined there.
+pub use messages::{MAX_ENVS, MAX_OBS_LEN, MAX_ORDER};
+/// Most chains the dqn planner chooses among (`agent::spec::MAX_HIGH_ACTIONS`).
+pub const MAX_HIGH_CHAINS: usize = 64;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerSection {
+    /// sketch: follow the task's sketch; oracle: the sketch as the exact oracle runs it (shears
+    /// as wood, iron, workbench); sampler: one random skill of the domain per episode; dqn: the
+    /// learned high-level DQN over `chains` (ε-greedy per `[high]`, weights from the high-level
+    /// learner or from `checkpoint`).
+    pub kind: PlannerKind,
+    /// n: how many sketch entries each chain holds (0 = the whole remaining sketch, ∞ order).
+    pub order: u8,
+    /// The sampler's chain set, e.g. ["red", "blue", "red>blue"]: each episode runs a chain
+    /// that starts with the episode's skill and whose later skills are not done yet (uniformly
+    /// among them). Empty: every single skill. The dqn planner's actions.
+    pub chains: Vec<String>,
+    /// dqn: a high-level checkpoint file or folder to act from instead of the high-level
+    /// learner's weights.
+    pub checkpoint: String,
+    pub restart: RestartPolicy,
+}
+
+impl Default for PlannerSection {
+    fn default() -> Self {
+        PlannerSection { kind: PlannerKind::Sketch, order: 1, chains: Vec::new(), checkpoint: String::new(), restart: RestartPolicy::Always }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExecutorSection {
+    /// oracle: the exact n-th order skill for the chain; random: uniform actions; learned: the
+    /// Q-network (weights from the learner, or from `checkpoint`).
+    pub backend: Backend,
+    /// Learned backend: ε of the ε-greedy policy once annealed (0 = greedy, for evaluation).
+    pub epsilon: f64,
+    /// Learned backend: ε at the first trained policy, annealed linearly to `epsilon` over
+    /// `epsilon_decay_steps` env steps (as counted by the replay server, so a restarted executor
+    /// continues the schedule). Equal to `epsilon` for a constant ε.
+    pub epsilon_start: f64,
+    pub epsilon_decay_steps: u64,
+    /// Learned backend: a checkpoint file or folder to act from instead of the learner's weights.
+    pub checkpoint: String,
+    /// Learned backend: act uniformly at random until the learner's first update (the replay's
+    /// learn-start phase fills with random experience, as in DQN).
+    pub warmup_random: bool,
+    /// A skill ends when its reward exceeds ρ.
+    pub rho: f64,
+    /// …or after this many steps.
+    pub skill_step_limit: u32,
+    pub restart: RestartPolicy,
+}
+
+impl Default for ExecutorSection {
+    fn default() -> Self {
+        ExecutorSection {
+            backend: Backend::Oracle,
+            epsilon: 0.1,
+            epsilon_start: 0.1,
+            epsilon_decay_steps: 0,
+            checkpoint: String::new(),
+            warmup_random: true,
+            rho: 0.0,
+            skill_step_limit: 50,
+            restart: RestartPolicy::Always,
+        }
+    }
+}
+
+/// The prioritized replay server (paper Tables 3/4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplaySection {
+    /// Max memory buffer size (FIFO eviction beyond it).
+    pub capacity: usize,
+    /// Prioritized replay exponent α.
+    pub alpha: f64,
+    /// Added to |δ| before α.
+    pub eps: f64,
+    /// Samples may start after this many inserts (learn start).
+    pub min_size: u64,
+    /// How far (in inserts) either side may run ahead of the samples-per-insert ratio before it
+    /// is blocked.
+    pub tolerance_inserts: u64,
+    /// Seconds between snapshots to disk (0: never).
+    pub snapshot_every_s: f64,
+    pub restart: RestartPolicy,
+}
+
+impl Default for ReplaySection {
+    fn default() -> Self {
+        ReplaySection { capacity: 1_000_000, alpha: 0.5, eps: 1e-6, min_size: 20_000, tolerance_inserts: 1000, snapshot_every_s: 30.0, restart: RestartPolicy::Always }
+    }
+}
+
+/// The learner: double DQN with PER and dueling heads, SOS relabelling (paper Tables 3/4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    /// Start the replay server and the learner with this node set.
+    pub enabled: bool,
+    pub batch: usize,
+    pub lr: f64,
+    /// Discount γ.
+    pub gamma: f64,
+    pub grad_clip: f64,
+    /// Env steps per update (the samples-per-insert ratio is batch / replay_frequency).
+    pub replay_frequency: u64,
+    /// Env steps between copies of the online network into the target network.
+    pub target_update: u64,
+    /// Prioritized replay weight β.
+    pub beta: f64,
+    /// paper: r ← 1[r_g1 > ρ]·ψ̄(s, a, rest); next_state: 1[r_g1 > ρ]·γ·max_a' ψ̄(s', a', rest).
+    pub reward_form: RewardForm,
+    /// collected: relabel each transition for the chain it was collected under (Algorithm 1);
+    /// all: for every chain of planner.chains at once; sampled: for its own chain and
+    /// `relabel_sample` − 1 others drawn afresh every update (all, at a fraction of the rows);
+    /// singles: as sampled, with every single-skill chain always among the rows besides (the
+    /// hand-over values of every chain come from the singles).
+    pub relabel: Relabel,
+    /// Chains per transition with `relabel = "sampled"`, its own included.
+    pub relabel_sample: usize,
+    /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
+    /// (the distance bonus) instead of the paper's 0.
+    pub pending_bonus: bool,
+    /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
+    /// at any skill reward, a chain change and the episode's end; the learner discounts their
+    /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
+    /// reward_form next_state.
+    pub n_step: usize,
+    /// Longest chain the network takes (its chain slots).
+    pub max_order: usize,
+    pub embed: usize,
+    pub hidden: usize,
+    /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
+    /// (the same encodings over the grid seen from the agent; see `agent::View`).
+    pub view: agent::View,
+    /// Whether the skills' network sees the composite task (Crafting's sketch slots and task
+    /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
+    /// skills meet these inputs first inside a composite task; false leaves them at 0.
+    pub task_inputs: bool,
+    /// Publish weights to the executor every this many updates.
+    pub publish_every: u64,
+    /// Checkpoint every this many updates.
+    pub checkpoint_every: u64,
+    /// The run's training budget: the learner checkpoints and exits when the replay has seen
+    /// this many env steps (0: train until stopped).
+    pub budget_env_steps: u64,
+    pub restart: RestartPolicy,
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        LearnerSection {
+            enabled: false,
+            batch: 32,
+            lr: 1e-4,
+            gamma: 0.9,
+            grad_clip: 10.0,
+            replay_frequency: 4,
+            target_update: 4000,
+            beta: 0.4,
+            reward_form: RewardForm::Paper,
+            relabel: Relabel::Collected,
+            relabel_sample: 4,
+            pending_bonus: false,
+            n_step: 1,
+            max_order: 2,
+            embed: 8,
+            hidden: 256,
+            view: agent::View::Grid,
+            task_inputs: true,
+            publish_every: 100,
+            checkpoint_every: 5000,
+            budget_env_steps: 0,
+            restart: RestartPolicy::OnFailure,
+        }
+    }
+}
+
+/// The high level (paper §3 "nth-Order HRL", §4.3): a DQN over the planner's chains, trained
+/// on the composite task with the skills frozen, from SMDP transitions (R = Σ γ^t r over a
+/// chain's k steps, then γ^k). Its learner, its replay table and its ε-greedy acting. Every
+/// count is in env steps, as the paper's Tables 3 and 4 count them; the defaults are Table 3's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HighSection {
+    /// Start the high-level learner (and the replay server) with this node set.
+    pub enabled: bool,
+    /// The stage's budget: the learner checkpoints and exits when the high-level transitions
+    /// have spanned this many env steps (0: train until stopped; in a training config, 0 skips
+    /// the high-level stage).
+    pub budget_env_steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    /// Discount γ (per env step: a chain of k steps is discounted by γ^k).
+    pub gamma: f64,
+    pub grad_clip: f64,
+    /// Env steps per update (samples per env step = batch / replay_frequency).
+    pub replay_frequency: u64,
+    /// Env steps between copies of the online network into the target network.
+    pub target_update: u64,
+    /// Prioritized replay weight β (α and ε are the replay's).
+    pub beta: f64,
+    pub embed: usize,
+    pub hidden: usize,
+    /// How the high-level network sees the grid (as `learner.view`).
+    pub view: agent::View,
+    /// What its actions stand for: `chains` (action i runs the i-th of `planner.chains`) or
+    /// `sketch_next` (action g runs skill g handed the sketch entries after it in the episode's
+    /// task, up to the longest of `planner.chains`: one action per skill at every order).
+    pub actions: HighActionKind,
+    pub publish_every: u64,
+    pub checkpoint_every: u64,
+    /// The high-level table: capacity (transitions) and learn start (env steps).
+    pub capacity: usize,
+    pub min_size: u64,
+    /// ε-greedy over chains: `epsilon_start` annealed to `epsilon` over `epsilon_decay_steps`
+    /// env steps; uniformly random chains until the learner's first update when
+    /// `warmup_random` (0 and 0 for a greedy planner).
+    pub epsilon: f64,
+    pub epsilon_start: f64,
+    pub epsilon_decay_steps: u64,
+    pub warmup_random: bool,
+    /// In a training run: compose the newest high-level checkpoint every this many env steps
+    /// (0: never) into `<arm>/high/checks.jsonl`, over `check_episodes` episodes per eval task.
+    pub check_every_env_steps: u64,
+    pub check_episodes: usize,
+    pub restart: RestartPolicy,
+}
+
+impl Default for HighSection {
+    fn default() -> Self {
+        HighSection {
+            enabled: false,
+            budget_env_steps: 0,
+            batch: 32,
+            lr: 1e-4,
+            gamma: 0.9,
+            grad_clip: 10.0,
+            replay_frequency: 4,
+            target_update: 4000,
+            beta: 0.4,
+            embed: 8,
+            hidden: 256,
+            view: agent::View::Grid,
+            actions: HighActionKind::Chains,
+            publish_every: 100,
+            checkpoint_every: 1000,
+            capacity: 100_000,
+            min_size: 20_000,
+            epsilon: 0.1,
+            epsilon_start: 0.1,
+            epsilon_decay_steps: 0,
+            warmup_random: true,
+            check_every_env_steps: 0,
+            check_episodes: 100,
+            restart: RestartPolicy::OnFailure,
+        }
+    }
+}
+
+/// A training run (`sos run` of a config with arms): one node set per arm, trained in turn,
+/// then the learned skills composed on the composite task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// Arms trained in turn, each with its own chain set: first_order, sos, third_order. Unset:
+    /// no training, a plain node set; set, at least one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arms: Option<Vec<Arm>>,
+    /// The skills the high-level stage composes: "learned" (each arm's skill stage first) or
+    /// "oracle" (the exact n-th order skills at the arm's order; no skill stage).
+    pub skills: SkillSource,
+    /// Chains of the first-order arm (empty: every single skill).
+    pub first_order_chains: Vec<String>,
+    /// Chains of the SOS arm (empty: every single skill and the pairs `sos_pairs` names).
+    pub sos_chains: Vec<String>,
+    /// Chains of the third-order arm (empty: every single skill, and every run of two and of
+    /// three consecutive entries of the eval tasks' sketches). Its network takes chains of
+    /// three whatever `learner.max_order` says.
+    pub third_order_chains: Vec<String>,
+    /// The SOS arm's default pairs: "sketch" (every consecutive pair of the eval tasks'
+    /// sketches: Crafting's 11) or "all" (every ordered pair of distinct skills: 30).
+    pub sos_pairs: SosPairs,
+    /// The composite tasks the skills are composed on, and the high level trains on: one task
+    /// or a comma list (empty: every composite task of the domain). Checks and `sos eval`
+    /// report the mean over them, each task weighing the same, and each task's own figures.
+    pub eval_task: String,
+    pub eval_episodes: usize,
+    /// While an arm trains, compose its newest checkpoint on the composite tasks every this many
+    /// env steps (0: never), to see when the composed skills start to work.
+    pub check_every_env_steps: u64,
+    /// Episodes per check and eval task.
+    pub check_episodes: usize,
+}
+
+impl TrainSection {
+    /// The arms a training run trains (none: the config is a plain node set).
+    pub fn arms(&self) -> &[Arm] {
+        self.arms.as_deref().unwrap_or(&[])
+    }
+
+    /// The configured chain set of an arm (empty: the arm's default).
+    pub fn chains(&self, arm: Arm) -> &Vec<String> {
+        match arm {
+            Arm::FirstOrder => &self.first_order_chains,
+            Arm::Sos => &self.sos_chains,
+            Arm::ThirdOrder => &self.third_order_chains,
+        }
+    }
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        TrainSection {
+            arms: None,
+            skills: SkillSource::Learned,
+            first_order_chains: Vec::new(),
+            sos_chains: Vec::new(),
+            third_order_chains: Vec::new(),
+            sos_pairs: SosPairs::Sketch,
+            eval_task: String::new(),
+            eval_episodes: 500,
+            check_every_env_steps: 25_000,
+            check_episodes: 100,
+        }
+    }
+}

@@ -1,0 +1,159 @@
+//! The settings that take one of a fixed set of values: serde enums (snake_case in a file) and
+//! clap values, each defined once.
+
+use serde::{Deserialize, Serialize};
+
+/// A string setting with a fixed set of values: a serde enum (snake_case in the file) and a clap
+/// value, named the same in both, with `name()` for messages and paths.
+macro_rules! setting {
+    ($(#[$meta:meta])* $name:ident { $($(#[$vmeta:meta])* $variant:ident => $text:literal),+ $(,)? }) => {
+        $(#[$meta])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+        #[serde(rename_all = "snake_case")]
+        #[value(rename_all = "snake_case")]
+        pub enum $name {
+            $($(#[$vmeta])* $variant),+
+        }
+
+        impl $name {
+            pub const ALL: &'static [$name] = &[$($name::$variant),+];
+
+            pub fn name(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text),+
+                }
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = String;
+
+            fn from_str(s: &str) -> Result<Self, String> {
+                $name::ALL.iter().copied().find(|v| v.name() == s).ok_or_else(|| {
+                    format!("unknown {} '{s}' (expected one of: {})", stringify!($name), $name::ALL.iter().map(|v| v.name()).collect::<Vec<_>>().join(", "))
+                })
+            }
+        }
+    };
+}
+
+setting! {
+    /// What a run's planner node does (`planner.kind`).
+    PlannerKind {
+        /// Follow the task's sketch.
+        Sketch => "sketch",
+        /// The sketch as the exact oracle runs it (shears as wood, iron, workbench).
+        Oracle => "oracle",
+        /// One random chain of the domain per episode.
+        Sampler => "sampler",
+        /// The learned high-level DQN.
+        Dqn => "dqn",
+    }
+}
+
+setting! {
+    /// How the executor acts (`executor.backend`).
+    Backend {
+        Oracle => "oracle",
+        Random => "random",
+        Learned => "learned",
+    }
+}
+
+setting! {
+    /// Which chains a transition trains (`learner.relabel`).
+    Relabel {
+        Collected => "collected",
+        All => "all",
+        Sampled => "sampled",
+        Singles => "singles",
+    }
+}
+
+setting! {
+    /// A training arm (`train.arms`): which chain set its skills learn.
+    Arm {
+        FirstOrder => "first_order",
+        Sos => "sos",
+        ThirdOrder => "third_order",
+    }
+}
+
+setting! {
+    /// The skills a training run's high level composes (`train.skills`).
+    SkillSource {
+        /// Each arm's own skill stage first.
+        Learned => "learned",
+        /// The exact n-th order skills at the arm's order (no skill stage).
+        Oracle => "oracle",
+    }
+}
+
+setting! {
+    /// The SOS arm's default pairs (`train.sos_pairs`).
+    SosPairs {
+        /// Every consecutive pair of the eval tasks' sketches (Crafting's 11).
+        Sketch => "sketch",
+        /// Every ordered pair of distinct skills (Crafting's 30).
+        All => "all",
+    }
+}
+
+setting! {
+    /// A node a run starts, in start order (`NODES`).
+    Node {
+        Env => "env",
+        Planner => "planner",
+        Executor => "executor",
+        Replay => "replay",
+        Learner => "learner",
+        HighLearner => "high_learner",
+    }
+}
+
+impl Node {
+    /// The config section holding this node's settings.
+    pub fn section(self) -> &'static str {
+        match self {
+            Node::HighLearner => "high",
+            n => n.name(),
+        }
+    }
+}
+
+impl Arm {
+    /// The longest chain the arm's network must take, whatever `learner.max_order` says.
+    pub fn min_order(self) -> usize {
+        match self {
+            Arm::ThirdOrder => 3,
+            _ => 0,
+        }
+    }
+}
+
+/// What a node does when its process exits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// Restart whenever it exits, except when the run is stopping.
+    #[default]
+    Always,
+    /// Restart only when it exits non-zero or by a signal.
+    OnFailure,
+    Never,
+}
+
+/// What the high level's actions stand for (`high.actions`; [`agent::HighActions`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HighActionKind {
+    #[default]
+    Chains,
+    SketchNext,
+}

@@ -17,6 +17,7 @@
 //!   test, `examples/calibrate.rs`).
 
 pub mod adam;
+pub mod checkpoint;
 pub mod eval;
 pub mod high;
 pub mod learner;

@@ -3,6 +3,7 @@
 
 use crate::core::*;
 use crate::rng::Rng;
+use crate::textmap::{bad_bool, check_steps, err, parse_bool, parse_num, MapError, MapParts};
 
 pub const SKILL_NAMES: [&str; 6] = ["wood", "grass", "iron", "toolshed", "workbench", "factory"];
 pub const WOOD: u8 = 0;
@@ -438,4 +439,129 @@ impl Crafting {
         items.sort_unstable();
         items
     }
+}
+
+/// Text maps of Crafting (`textmap`): its rows, its header and its parser.
+impl Crafting {
+    /// The rows, agent drawn as `>v<^` over what it stands on.
+    pub(crate) fn map_rows(&self) -> Vec<String> {
+        let w = self.width();
+        self.grid
+            .chunks(w)
+            .enumerate()
+            .map(|(y, row)| row.iter().enumerate().map(|(x, &id)| if y * w + x == self.agent as usize { AGENT_CHARS[self.dir as usize] } else { crafting_char(id) }).collect())
+            .collect()
+    }
+
+    /// The header line: the options, and the state the grid cannot show.
+    pub(crate) fn map_header(&self) -> String {
+        let c = &self.config;
+        let mut h = format!("crafting task={} max_steps={} ring={} dist_bonus={}", c.task.name(), c.max_steps, c.ring, c.dist_bonus);
+        if self.step_count > 0 {
+            h.push_str(&format!(" step={}", self.step_count));
+        }
+        let inv = self.inventory();
+        if !inv.is_empty() {
+            h.push_str(&format!(" inventory={}", inv.join(",")));
+        }
+        let used: Vec<&str> = (3..6u8).filter(|&g| self.flags & skill_bit(g) != 0).map(|g| SKILL_NAMES[g as usize]).collect();
+        if !used.is_empty() {
+            h.push_str(&format!(" used={}", used.join(",")));
+        }
+        let under = self.grid[self.agent as usize];
+        if under != OBS_EMPTY {
+            h.push_str(&format!(" under={}", crafting_char(under)));
+        }
+        h
+    }
+
+    /// The environment a map's cells and options describe.
+    pub(crate) fn from_map(m: &MapParts) -> Result<Crafting, MapError> {
+        let (width, height, agent, dir, cells) = (m.width, m.height, m.agent, m.dir, &m.cells);
+        let at = |cell: usize| m.at(cell);
+        let mut config = CraftingConfig { width, height, ..Default::default() };
+        let mut step_count = 0;
+        let mut flags = 0u16;
+        let mut under = OBS_EMPTY;
+        for &(k, v, c) in m.options {
+            match k {
+                "task" => {
+                    config.task = CraftTask::parse(v).ok_or_else(|| MapError {
+                        line: 1,
+                        column: c,
+                        message: format!("unknown crafting task '{v}' (known: {}, {})", SKILL_NAMES.join(", "), PRODUCT_NAMES.join(", ")),
+                    })?
+                }
+                "max_steps" => config.max_steps = parse_num(v, c)?,
+                "step" => step_count = parse_num(v, c)?,
+                "ring" => config.ring = parse_bool(v).ok_or_else(|| bad_bool(k, v, c))?,
+                "dist_bonus" => config.dist_bonus = parse_bool(v).ok_or_else(|| bad_bool(k, v, c))?,
+                "inventory" => {
+                    for item in v.split(',').filter(|s| !s.is_empty()) {
+                        if let Some(g) = SKILL_NAMES[..3].iter().position(|n| *n == item) {
+                            flags |= skill_bit(g as u8);
+                        } else if let Some(p) = PRODUCT_NAMES.iter().position(|n| *n == item) {
+                            flags |= product_bit(p as u8);
+                        } else {
+                            return err(1, c, format!("unknown inventory item '{item}'"));
+                        }
+                    }
+                }
+                "used" => {
+                    for tool in v.split(',').filter(|s| !s.is_empty()) {
+                        match SKILL_NAMES[3..].iter().position(|n| *n == tool) {
+                            Some(t) => flags |= skill_bit(3 + t as u8),
+                            None => return err(1, c, format!("unknown tool '{tool}' (known: toolshed, workbench, factory)")),
+                        }
+                    }
+                }
+                "under" => {
+                    under = match v.chars().next().and_then(crafting_id) {
+                        Some(id) if v.len() == 1 && id != OBS_WALL => id,
+                        _ => return err(1, c, format!("under must be one of . w g i T W F, got '{v}'")),
+                    }
+                }
+                _ => return err(1, c, format!("unknown crafting option '{k}' (known: task, max_steps, ring, dist_bonus, step, inventory, used, under)")),
+            }
+        }
+        check_steps(config.max_steps, step_count)?;
+        let mut grid = Vec::with_capacity(width * height);
+        for (i, &ch) in cells.iter().enumerate() {
+            let (line, column) = at(i);
+            match crafting_id(ch) {
+                Some(id) => grid.push(id),
+                None => return err(line, column, format!("unknown crafting cell '{ch}' (expected # . w g i T W F or > v < ^)")),
+            }
+        }
+        grid[agent as usize] = under;
+        Ok(Crafting::from_parts(config, grid, agent, dir, flags, step_count))
+    }
+}
+
+/// A map's character for an object id, and back.
+pub(crate) fn crafting_char(id: u8) -> char {
+    match id {
+        OBS_WALL => '#',
+        4 => 'w',
+        5 => 'g',
+        6 => 'i',
+        7 => 'T',
+        8 => 'W',
+        9 => 'F',
+        _ => '.',
+    }
+}
+
+pub(crate) fn crafting_id(c: char) -> Option<u8> {
+    Some(match c {
+        '#' => OBS_WALL,
+        '.' => OBS_EMPTY,
+        'w' => 4,
+        'g' => 5,
+        'i' => 6,
+        'T' => 7,
+        'W' => 8,
+        'F' => 9,
+        _ => return None,
+    })
 }

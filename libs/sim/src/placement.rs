@@ -4,6 +4,7 @@
 
 use crate::core::*;
 use crate::rng::Rng;
+use crate::textmap::{bad_bool, check_steps, err, parse_bool, parse_num, MapError, MapParts};
 
 pub const SKILL_NAMES: [&str; 2] = ["red", "blue"];
 pub const RED: usize = 0;
@@ -310,5 +311,110 @@ impl Placement {
         grid[self.state.agent as usize] = OBS_AGENT;
         out[n] = self.state.dir;
         out[n + 1] = self.state.carrying().map_or(0, |b| b as u8 + 1);
+    }
+}
+
+/// Text maps of Placement (`textmap`): its rows, its header and its parser.
+impl Placement {
+    /// The rows, agent drawn as `>v<^`.
+    pub(crate) fn map_rows(&self) -> Vec<String> {
+        let l = &self.layout;
+        (0..l.height)
+            .map(|y| {
+                (0..l.width)
+                    .map(|x| {
+                        let c = l.cell(x, y);
+                        if c == self.state.agent {
+                            AGENT_CHARS[self.state.dir as usize]
+                        } else if l.walls[c as usize] {
+                            '#'
+                        } else {
+                            match self.state.ball_at(c) {
+                                Some(RED) => 'r',
+                                Some(_) => 'b',
+                                None => '.',
+                            }
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// The header line: the options, and the state the grid cannot show.
+    pub(crate) fn map_header(&self) -> String {
+        let c = &self.config;
+        let mut h = format!("placement task={} max_steps={} sticky={}", c.task.name(), c.max_steps, c.sticky);
+        if c.curriculum {
+            h.push_str(" curriculum=true");
+        }
+        if self.step_count > 0 {
+            h.push_str(&format!(" step={}", self.step_count));
+        }
+        if let Some(b) = self.state.carrying() {
+            h.push_str(&format!(" carrying={}", SKILL_NAMES[b]));
+        }
+        h
+    }
+
+    /// The environment a map's cells and options describe.
+    pub(crate) fn from_map(m: &MapParts) -> Result<Placement, MapError> {
+        let (width, height, agent, dir, cells) = (m.width, m.height, m.agent, m.dir, &m.cells);
+        let at = |cell: usize| m.at(cell);
+        let mut config = PlacementConfig { width, ..Default::default() };
+        let mut step_count = 0;
+        let mut carrying = None;
+        for &(k, v, c) in m.options {
+            match k {
+                "task" => {
+                    config.task =
+                        PlacementTask::parse(v).ok_or_else(|| MapError { line: 1, column: c, message: format!("unknown placement task '{v}' (known: red, blue, both)") })?
+                }
+                "max_steps" => config.max_steps = parse_num(v, c)?,
+                "step" => step_count = parse_num(v, c)?,
+                "sticky" => config.sticky = parse_bool(v).ok_or_else(|| bad_bool(k, v, c))?,
+                "curriculum" => config.curriculum = parse_bool(v).ok_or_else(|| bad_bool(k, v, c))?,
+                "carrying" => {
+                    carrying = Some(match v {
+                        "red" => RED,
+                        "blue" => BLUE,
+                        _ => return err(1, c, format!("carrying must be red or blue, got '{v}'")),
+                    })
+                }
+                _ => return err(1, c, format!("unknown placement option '{k}' (known: task, max_steps, sticky, curriculum, step, carrying)")),
+            }
+        }
+        check_steps(config.max_steps, step_count)?;
+        let mut walls = vec![false; width * height];
+        let mut balls = [None, None];
+        for (i, &ch) in cells.iter().enumerate() {
+            let (line, column) = at(i);
+            match ch {
+                '#' => walls[i] = true,
+                '.' => {}
+                'r' | 'b' => {
+                    let b = if ch == 'r' { RED } else { BLUE };
+                    if balls[b].is_some() {
+                        return err(line, column, format!("a second {} ball", SKILL_NAMES[b]));
+                    }
+                    balls[b] = Some(i as u16);
+                }
+                _ => return err(line, column, format!("unknown placement cell '{ch}' (expected # . r b or > v < ^)")),
+            }
+        }
+        let mut state = PlacementState { agent, dir, balls: [CARRIED, CARRIED] };
+        for (b, &ball) in balls.iter().enumerate() {
+            match (ball, carrying == Some(b)) {
+                (Some(cell), false) => state.balls[b] = cell,
+                (None, true) => {}
+                (Some(cell), true) => {
+                    let (line, column) = at(cell as usize);
+                    return err(line, column, format!("the {} ball is on the grid and carried", SKILL_NAMES[b]));
+                }
+                (None, false) => return err(2, 1, format!("no {} ball ('{}')", SKILL_NAMES[b], if b == 0 { 'r' } else { 'b' })),
+            }
+        }
+        let layout = PlacementLayout { width, height, walls, sticky: config.sticky };
+        Ok(Placement { config, layout, state, step_count })
     }
 }

@@ -100,6 +100,8 @@ fn bad_input_is_one_line_and_non_zero() {
         (vec!["oracle", "--domain", "kitchen"], "unknown domain"),
         (vec!["oracle", "--domain", "crafting", "--orders", "0"], "order must be"),
         (vec!["env", "sample", "--domain", "placement"], "--task"),
+        (vec!["run", "/nonexistent/x.toml"], "cannot read /nonexistent/x.toml"),
+        (vec!["swap", "exec", "--run", "x"], "invalid value 'exec'"),
     ];
     for (args, what) in cases {
         let o = sos(&args);
@@ -108,6 +110,8 @@ fn bad_input_is_one_line_and_non_zero() {
         assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
         assert!(err.contains(what), "{args:?}: {err}");
         assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
+        // Its cause once: an io error is not printed again as the cause of its own message.
+        assert!(err.matches("(os error").count() <= 1, "{args:?}: {err}");
     }
     // A stdout that cannot be written: one error line, not a panic.
     let o = Command::new(env!("CARGO_BIN_EXE_sos"))

@@ -81,10 +81,13 @@ impl SketchPos {
     }
 
     /// The chain for action `a` ([`HighActions::resolve`]), remembered as running until
-    /// [`SketchPos::ended`].
+    /// [`SketchPos::ended`]. It stands for its sketch entry only when every entry before it from
+    /// the current position is done (an item held): a tool used ahead of its ingredients
+    /// "succeeds" as a skill but makes nothing, and must not move the position past them.
     pub fn start(&mut self, actions: &HighActions, a: usize, sketch: &[Skill], done: u8) -> Chain {
         let (chain, entry) = actions.resolve(a, sketch, self.pos, done);
-        self.running = entry;
+        let pos = self.pos.min(sketch.len());
+        self.running = entry.filter(|&i| i < pos || sketch[pos..i].iter().all(|s| done & s.bit() != 0));
         chain
     }
 
@@ -157,5 +160,14 @@ mod tests {
         assert_eq!(p.pos(), 3, "a skill outside the sketch moves nothing");
         p.restart();
         assert_eq!(p.pos(), 0);
+        // Bed (wood, toolshed, grass, workbench): the toolshed used before any wood succeeds as a
+        // skill and moves nothing; with the wood held it stands for its entry.
+        let bed = sk(&[0, 3, 1, 4]);
+        p.start(&a, 3, &bed, 0);
+        p.ended(true);
+        assert_eq!(p.pos(), 0, "a tool ahead of its ingredients");
+        p.start(&a, 3, &bed, Skill(0).bit());
+        p.ended(true);
+        assert_eq!(p.pos(), 2, "the wood was held: wood and toolshed are done");
     }
 }

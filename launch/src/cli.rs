@@ -238,7 +238,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
         Command::Bench(BenchCommand::Bus(a)) => crate::bench::bus(&a),
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
-        Command::Run(a) => crate::supervise::run(&a.config, a.name.as_deref()),
+        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref()),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
         Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),

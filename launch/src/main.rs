@@ -14,6 +14,7 @@ mod env_cmd;
 mod eval_cmd;
 mod oracle_cmd;
 mod process;
+mod run_cmd;
 mod supervise;
 mod swap;
 mod train;

@@ -1,6 +1,6 @@
-//! `sos run CONFIG`: check every node's config, start the node set, supervise it (restart per
-//! policy, serve swap requests), collect metrics into the run folder, and stop cleanly on
-//! Ctrl-C or `sos stop`: SIGTERM, a grace period, SIGKILL, and no shared-memory file left.
+//! One node set under supervision: start it, restart its nodes per policy and watch them for
+//! hangs, serve swap requests, collect metrics into the run folder, and stop cleanly on Ctrl-C
+//! or `sos stop` (SIGTERM, a grace period, SIGKILL, and no shared-memory file left).
 
 use std::fs::{self, OpenOptions};
 use std::io::Write;
@@ -8,80 +8,16 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use config::{Arm, Node, RestartPolicy, RunConfig, NODES};
+use config::{Arm, Node, RestartPolicy, RunConfig};
 use messages::Bus;
 use monitor::Aggregator;
 
 use crate::checks::{Check, Checks};
-use crate::process::{
-    clean_stale, clean_up_after, last_line, lock_run, node_binary, owner_only_shared_memory, preflight, remove_domain_files, spawn, terminate, Managed, CRASH_LOOP,
-};
-use crate::runs::{self, pid_alive, run_dir, write_atomic, NodeEntry, RunState};
+use crate::process::{clean_stale, last_line, owner_only_shared_memory, remove_domain_files, spawn, terminate, Managed, CRASH_LOOP};
+use crate::runs::{write_atomic, NodeEntry, RunState};
 use crate::swap::serve_swap;
 
-pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
-    // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
-    // nodes' shared memory are the owner's alone; the nodes inherit the mask.
-    nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
-    // Every node's config is checked before any node starts.
-    let config = RunConfig::load(config_path, &[])?;
-    let run = match name {
-        Some(n) => n.to_string(),
-        None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "run".into()),
-    };
-    messages::check_run_name(&run)?;
-    let training = !config.train.arms().is_empty();
-    let needed: Vec<Node> = if training { NODES.to_vec() } else { config.nodes() };
-    // (`high_learner` is the learner's binary again.)
-    for &n in &needed {
-        node_binary(n)?;
-    }
-    let dir = run_dir(&run);
-    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    // One launcher per run: an exclusive lock on the run folder, held until this process ends
-    // (the kernel drops it even on kill -9), so two launchers started together cannot both run.
-    let _lock = lock_run(&run, &dir)?;
-    if let Ok(state) = runs::read_state(&run) {
-        if pid_alive(state.launcher_pid) && state.launcher_pid != std::process::id() {
-            bail!("run '{run}' is already running (launcher pid {}); stop it with `sos stop --run {run}`", state.launcher_pid);
-        }
-        clean_up_after(&run, &state);
-    }
-    write_atomic(&dir.join("config.toml"), &config.to_toml())?;
-    if !training {
-        for n in config.nodes() {
-            preflight(n, &config)?;
-        }
-        supervise(&run, &config, &dir, None, None)?;
-        return Ok(());
-    }
-    let started = Instant::now();
-    for &arm in config.train.arms() {
-        for stage in crate::train::stages(&config) {
-            let arm_config = crate::train::stage_config(&config, arm, stage, &dir)?;
-            let state_dir = PathBuf::from(&arm_config.run.state_dir);
-            let learner = stage.learner_node();
-            if state_dir.join(learner).join("finished.json").exists() {
-                eprintln!("[sos] {run}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(learner).display());
-                continue;
-            }
-            let budget = arm_config.dqn(stage.high()).budget_env_steps;
-            eprintln!("[sos] {run}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
-            let checks = crate::checks::Checks::new(&config, &arm_config, stage, &state_dir)?;
-            let stage_started = Instant::now();
-            match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
-                Outcome::Finished => eprintln!("[sos] {run}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
-                Outcome::Stopped => {
-                    eprintln!("[sos] {run}: stopped during arm {arm} ({}); `sos run` again resumes from its checkpoints", stage.name());
-                    return Ok(());
-                }
-            }
-        }
-    }
-    eprintln!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
-    crate::eval_cmd::eval(&run, None, false)
-}
-
+/// How a node set ended.
 pub enum Outcome {
     /// The learner spent its budget (training arm) or the env-step budget ran out.
     Finished,
@@ -90,7 +26,7 @@ pub enum Outcome {
 }
 
 /// Runs one node set until it is stopped or its budget is spent.
-fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut checks: Option<Checks>) -> Result<Outcome> {
+pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut checks: Option<Checks>) -> Result<Outcome> {
     let run = run.to_string();
     clean_stale(&run);
     for sub in ["logs", "nodes", "control"] {

@@ -1,0 +1,76 @@
+//! `sos run CONFIG`: check every node's config, then run one node set, or a training run's arms
+//! and stages in turn (each a node set, `supervise`), resuming what is already trained.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use config::{Node, RunConfig, NODES};
+
+use crate::process::{clean_up_after, lock_run, node_binary, preflight};
+use crate::runs::{self, pid_alive, run_dir, write_atomic};
+use crate::supervise::{supervise, Outcome};
+
+pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
+    // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
+    // nodes' shared memory are the owner's alone; the nodes inherit the mask.
+    nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
+    // Every node's config is checked before any node starts.
+    let config = RunConfig::load(config_path, &[])?;
+    let run = match name {
+        Some(n) => n.to_string(),
+        None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "run".into()),
+    };
+    messages::check_run_name(&run)?;
+    let training = !config.train.arms().is_empty();
+    let needed: Vec<Node> = if training { NODES.to_vec() } else { config.nodes() };
+    // (`high_learner` is the learner's binary again.)
+    for &n in &needed {
+        node_binary(n)?;
+    }
+    let dir = run_dir(&run);
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    // One launcher per run: an exclusive lock on the run folder, held until this process ends
+    // (the kernel drops it even on kill -9), so two launchers started together cannot both run.
+    let _lock = lock_run(&run, &dir)?;
+    if let Ok(state) = runs::read_state(&run) {
+        if pid_alive(state.launcher_pid) && state.launcher_pid != std::process::id() {
+            bail!("run '{run}' is already running (launcher pid {}); stop it with `sos stop --run {run}`", state.launcher_pid);
+        }
+        clean_up_after(&run, &state);
+    }
+    write_atomic(&dir.join("config.toml"), &config.to_toml())?;
+    if !training {
+        for n in config.nodes() {
+            preflight(n, &config)?;
+        }
+        supervise(&run, &config, &dir, None, None)?;
+        return Ok(());
+    }
+    let started = Instant::now();
+    for &arm in config.train.arms() {
+        for stage in crate::train::stages(&config) {
+            let arm_config = crate::train::stage_config(&config, arm, stage, &dir)?;
+            let state_dir = PathBuf::from(&arm_config.run.state_dir);
+            let learner = stage.learner_node();
+            if state_dir.join(learner).join("finished.json").exists() {
+                eprintln!("[sos] {run}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(learner).display());
+                continue;
+            }
+            let budget = arm_config.dqn(stage.high()).budget_env_steps;
+            eprintln!("[sos] {run}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
+            let checks = crate::checks::Checks::new(&config, &arm_config, stage, &state_dir)?;
+            let stage_started = Instant::now();
+            match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
+                Outcome::Finished => eprintln!("[sos] {run}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
+                Outcome::Stopped => {
+                    eprintln!("[sos] {run}: stopped during arm {arm} ({}); `sos run` again resumes from its checkpoints", stage.name());
+                    return Ok(());
+                }
+            }
+        }
+    }
+    eprintln!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
+    crate::eval_cmd::eval(&run, None, false)
+}

@@ -30,6 +30,7 @@ fn main() {
     let mut policy = Policy::new(high.clone(), 0);
     let mut oracle = SkillOracle::new();
     let mut obs = vec![0u8; config.obs_len()];
+    let mut started = Vec::new();
     let mut out = Vec::new();
     for e in 0..episodes {
         let mut env = Env::new(&config, &mut rng);
@@ -42,7 +43,8 @@ fn main() {
                 let mut rows = agent::net::Rows::default();
                 rows.push(&high.spec, &obs, &Chain::single(0));
                 let q = agent::net::q_rows(&high, &rows).unwrap();
-                policy.act(&[(&obs, Chain::single(0))], 0.0, &mut rng, &mut out).unwrap();
+                policy.act_masked(&[(&obs, Chain::single(0))], &[progress.blocked()], 0.0, &mut rng, &mut out).unwrap();
+                started.clone_from(&obs);
                 let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&labels).map(|(&v, c)| (v, c.clone())).collect();
                 ranked.sort_by(|x, y| y.0.total_cmp(&x.0));
                 let top: Vec<String> = ranked.iter().take(4).map(|(v, c)| format!("{c} {v:.3}")).collect();
@@ -62,7 +64,8 @@ fn main() {
             n += 1;
             if chain_ends(r.skill_rewards[chain.first() as usize], r.done(), n, 0.5, 50) {
                 current = None;
-                progress.ended(r.skill_rewards[chain.first() as usize] > 0.5);
+                env.write_obs(&mut obs);
+                progress.ended(r.skill_rewards[chain.first() as usize] > 0.5, obs == started);
             }
             if r.done() {
                 println!("  end at step {}: return {ret:.3}, terminated {}", env.step_count(), r.terminated);

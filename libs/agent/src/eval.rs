@@ -128,6 +128,10 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
     let mut tally = Tally::new(episodes, k);
     // Per env: the chain in force (None: choose one now) and its steps.
     let mut current: Vec<Option<(Chain, u32)>> = vec![None; k];
+    // Per env: the observation its chain started from (a chain that changes nothing is not
+    // offered again until something changes: `SketchPos::blocked`).
+    let mut started: Vec<Vec<u8>> = vec![Vec::new(); k];
+    let mut masks = Vec::with_capacity(k);
     let obs_len = config.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; k];
     let (mut choose, mut act) = (Vec::with_capacity(k), Vec::with_capacity(k));
@@ -145,9 +149,12 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
             }
         }
         let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
-        high_policy.act(&batch, 0.0, &mut act_rng, &mut chosen)?;
+        masks.clear();
+        masks.extend(choose.iter().map(|&i| progress[i].blocked()));
+        high_policy.act_masked(&batch, &masks, 0.0, &mut act_rng, &mut chosen)?;
         for (&i, &c) in choose.iter().zip(&chosen) {
             current[i] = Some((progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()), 0));
+            started[i].clone_from(&obs[i]);
         }
         act.clear();
         act.extend((0..k).filter(|&i| tally.active[i]));
@@ -172,7 +179,8 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
             let r1 = r.skill_rewards[chain.first() as usize];
             if chain_ends(r1, r.done(), *n, rule.rho, rule.step_limit) {
                 current[i] = None;
-                progress[i].ended(r1 > rule.rho);
+                envs[i].write_obs(&mut obs[i]);
+                progress[i].ended(r1 > rule.rho, obs[i] == started[i]);
             }
             if tally.count(i, &r) {
                 envs[i].reset(&mut rngs[i]);

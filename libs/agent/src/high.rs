@@ -63,11 +63,16 @@ impl HighActions {
 }
 
 /// One episode's progress through its sketch, as the high level's choices make it: the entry a
-/// chain stood for is done when the chain's first skill succeeds.
+/// chain stood for is done when the chain's first skill succeeds. It also keeps which actions
+/// changed nothing: a chain that ends with the observation as it began (a tool used again with
+/// nothing to make: it "succeeds" at once, in place) is not offered again until the observation
+/// changes, so a greedy high level cannot loop on it for the rest of the episode.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SketchPos {
     pos: usize,
     running: Option<usize>,
+    action: usize,
+    blocked: u64,
 }
 
 impl SketchPos {
@@ -88,14 +93,26 @@ impl SketchPos {
         let (chain, entry) = actions.resolve(a, sketch, self.pos, done);
         let pos = self.pos.min(sketch.len());
         self.running = entry.filter(|&i| i < pos || sketch[pos..i].iter().all(|s| done & s.bit() != 0));
+        self.action = a;
         chain
     }
 
-    /// The running chain ended; `succeeded` when by its first skill's success.
-    pub fn ended(&mut self, succeeded: bool) {
+    /// The running chain ended; `succeeded` when by its first skill's success, `unchanged` when
+    /// the observation is the one it started from.
+    pub fn ended(&mut self, succeeded: bool, unchanged: bool) {
         if let (true, Some(i)) = (succeeded, self.running.take()) {
             self.pos = self.pos.max(i + 1);
         }
+        if unchanged {
+            self.blocked |= 1u64.checked_shl(self.action as u32).unwrap_or(0);
+        } else {
+            self.blocked = 0;
+        }
+    }
+
+    /// Bit a: action a changed nothing since the observation last changed (not to be chosen).
+    pub fn blocked(&self) -> u64 {
+        self.blocked
     }
 }
 
@@ -146,17 +163,17 @@ mod tests {
         let a = HighActions::SketchNext { skills: 6, order: 2 };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
-        p.ended(false);
+        p.ended(false, false);
         assert_eq!(p.pos(), 0, "a workbench that failed (no wood yet) moves nothing");
         p.start(&a, 0, &shears, 0);
-        p.ended(true);
+        p.ended(true, false);
         p.start(&a, 4, &shears, 0);
-        p.ended(true);
+        p.ended(true, false);
         p.start(&a, 2, &shears, 0);
-        p.ended(true);
+        p.ended(true, false);
         assert_eq!((p.pos(), p.start(&a, 4, &shears, 0)), (3, Chain::single(4)));
         p.start(&a, 1, &shears, 0);
-        p.ended(true);
+        p.ended(true, false);
         assert_eq!(p.pos(), 3, "a skill outside the sketch moves nothing");
         p.restart();
         assert_eq!(p.pos(), 0);
@@ -164,10 +181,22 @@ mod tests {
         // skill and moves nothing; with the wood held it stands for its entry.
         let bed = sk(&[0, 3, 1, 4]);
         p.start(&a, 3, &bed, 0);
-        p.ended(true);
+        p.ended(true, false);
         assert_eq!(p.pos(), 0, "a tool ahead of its ingredients");
         p.start(&a, 3, &bed, Skill(0).bit());
-        p.ended(true);
+        p.ended(true, false);
         assert_eq!(p.pos(), 2, "the wood was held: wood and toolshed are done");
+        // A workbench used again in place changes nothing: blocked until something changes.
+        p.start(&a, 4, &bed, 0);
+        p.ended(true, true);
+        assert_eq!(p.blocked(), 1 << 4);
+        p.start(&a, 3, &bed, 0);
+        p.ended(true, true);
+        assert_eq!(p.blocked(), 1 << 4 | 1 << 3);
+        p.start(&a, 1, &bed, 0);
+        p.ended(true, false);
+        assert_eq!(p.blocked(), 0, "the grass changed the observation");
+        p.restart();
+        assert_eq!(p.blocked(), 0);
     }
 }

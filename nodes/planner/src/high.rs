@@ -125,7 +125,8 @@ impl HighLevel {
                 transitions.push(smdp_transition(r, o, version));
                 let done = o.terminated != 0 || o.truncated != 0;
                 let succeeded = o.skill_rewards.get(chain.first() as usize).is_some_and(|&x| x as f64 > self.rho);
-                self.progress[i].ended(succeeded);
+                let n = (r.obs_len.min(o.obs_len) as usize).min(MAX_OBS_LEN);
+                self.progress[i].ended(succeeded, r.start[..n] == o.obs[..n]);
                 if done {
                     self.stats.episode_ends += 1;
                 } else if succeeded {
@@ -164,12 +165,17 @@ impl HighLevel {
         if trained {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&i| (&obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)], Chain::single(0))).collect();
             let policy = self.policy.as_mut().expect("trained implies a policy");
-            chosen = policy.act(&batch, self.epsilon, &mut self.rng, &mut self.chosen).is_ok();
+            let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].blocked()).collect();
+            chosen = policy.act_masked(&batch, &masks, self.epsilon, &mut self.rng, &mut self.chosen).is_ok();
         }
         if !chosen {
             self.chosen.clear();
-            for _ in 0..self.pending.len() {
-                self.chosen.push(self.rng.below(n) as u8);
+            for &i in &self.pending {
+                // Uniform among the actions not blocked (all of them when every one is).
+                let blocked = self.progress[i].blocked();
+                let open: Vec<usize> = (0..n).filter(|&a| a >= 64 || blocked & (1 << a) == 0).collect();
+                let open = if open.is_empty() { (0..n).collect() } else { open };
+                self.chosen.push(open[self.rng.below(open.len())] as u8);
             }
             self.stats.random_decisions += self.pending.len() as u64;
         }

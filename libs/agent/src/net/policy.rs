@@ -18,6 +18,12 @@ impl Policy {
 
     /// One action per (observation, chain); with probability `epsilon` a uniform one.
     pub fn act(&mut self, batch: &[(&[u8], crate::Chain)], epsilon: f64, rng: &mut Rng, out: &mut Vec<u8>) -> Result<()> {
+        self.act_masked(batch, &[], epsilon, rng, out)
+    }
+
+    /// As [`Policy::act`], never choosing an action whose bit is set in the row's mask (`masks`
+    /// shorter than the batch: no mask for the rest; a mask of every action: no mask).
+    pub fn act_masked(&mut self, batch: &[(&[u8], crate::Chain)], masks: &[u64], epsilon: f64, rng: &mut Rng, out: &mut Vec<u8>) -> Result<()> {
         out.clear();
         self.rows.clear();
         for (obs, chain) in batch {
@@ -31,9 +37,18 @@ impl Policy {
         }
         let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
         let q = self.params.q_from_first_layer(pre, self.rows.n)?;
-        for row in q.rows() {
-            let greedy = argmax(row) as u8;
-            out.push(if epsilon > 0.0 && rng.chance(epsilon) { rng.below(q.actions) as u8 } else { greedy });
+        for (j, row) in q.rows().enumerate() {
+            let all = if q.actions >= 64 { u64::MAX } else { (1u64 << q.actions) - 1 };
+            let mask = masks.get(j).copied().unwrap_or(0) & all;
+            let mask = if mask == all { 0 } else { mask };
+            let open = |a: usize| a >= 64 || mask & (1 << a) == 0;
+            let a = if epsilon > 0.0 && rng.chance(epsilon) {
+                let k = rng.below((0..q.actions).filter(|&a| open(a)).count());
+                (0..q.actions).filter(|&a| open(a)).nth(k).unwrap_or(0)
+            } else {
+                (0..q.actions).filter(|&a| open(a)).fold(None, |best: Option<usize>, a| if best.is_none_or(|b| row[a] > row[b]) { Some(a) } else { best }).unwrap_or(0)
+            };
+            out.push(a as u8);
         }
         Ok(())
     }

@@ -1,7 +1,8 @@
 // Prints the chains a high-level checkpoint chooses in composite Crafting episodes over the
-// exact oracle skills, with the Q of each action at each choice. ACTIONS is the chain list of
-// `high.actions = "chains"` (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
-//   cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK ACTIONS [EPISODES]
+// exact oracle skills (or, with SKILLS=DIR, the learned skills of that checkpoint folder), with
+// the Q of each action at each choice. ACTIONS is the chain list of `high.actions = "chains"`
+// (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
+//   [SKILLS=ARM_DIR/learner] cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK ACTIONS [EPISODES]
 use agent::eval::chain_ends;
 use agent::high::SketchPos;
 use agent::{Chain, HighActions, Policy};
@@ -13,7 +14,14 @@ fn main() {
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
     let actions = match a[3].strip_prefix("next:") {
-        Some(n) => HighActions::SketchNext { skills: Domain::Crafting.num_skills(), order: n.parse().expect("next:N") },
+        // Over learned skills, pass their chain set as TRAINED=wood>workbench,... (else any chain).
+        Some(n) => HighActions::SketchNext {
+            skills: Domain::Crafting.num_skills(),
+            order: n.parse().expect("next:N"),
+            trained: std::env::var("TRAINED")
+                .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
+                .unwrap_or_default(),
+        },
         None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
     };
     let labels: Vec<String> = match &actions {
@@ -29,6 +37,13 @@ fn main() {
     let mut rng = Rng::new(11);
     let mut policy = Policy::new(high.clone(), 0);
     let mut oracle = SkillOracle::new();
+    // The learned skills: greedy, from the newest checkpoint of SKILLS.
+    let mut skills = std::env::var("SKILLS").ok().map(|d| {
+        let newest = agent::learner::list_checkpoints(std::path::Path::new(&d)).into_iter().next().expect("a skills checkpoint");
+        let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
+        Policy::new(agent::learner::load_policy(&newest, &meta.spec).unwrap(), 0)
+    });
+    let mut low = Vec::new();
     let mut obs = vec![0u8; config.obs_len()];
     let mut started = Vec::new();
     let mut out = Vec::new();
@@ -58,7 +73,14 @@ fn main() {
                 n = 0;
             }
             let chain = current.unwrap();
-            let action = oracle.act(&env, &chain.to_skills(), &mut rng).unwrap_or(sim::ACTION_DONE);
+            env.write_obs(&mut obs);
+            let action = match skills.as_mut() {
+                Some(p) => {
+                    p.act(&[(&obs, chain)], 0.0, &mut rng, &mut low).unwrap();
+                    low[0]
+                }
+                None => oracle.act(&env, &chain.to_skills(), &mut rng).unwrap_or(sim::ACTION_DONE),
+            };
             let r = env.step(action);
             ret += r.reward;
             n += 1;

@@ -15,8 +15,12 @@ use sim::Skill;
 pub enum HighActions {
     /// Action i runs `chains[i]`.
     Chains(Vec<Chain>),
-    /// Action g runs skill g followed by the sketch entries after it, `order` skills at most.
-    SketchNext { skills: usize, order: usize },
+    /// Action g runs skill g followed by the sketch entries after it, `order` skills at most,
+    /// cut to its longest beginning among `trained` (the chains the skills learned; empty: any
+    /// chain, as the exact oracle runs every one). Learned skills know only their chain set: a
+    /// pair the sketch hands on around a skill already done (axe's workbench → toolshed, with
+    /// the iron held) was never trained and would wander to the step limit.
+    SketchNext { skills: usize, order: usize, trained: Vec<Chain> },
 }
 
 impl HighActions {
@@ -46,13 +50,16 @@ impl HighActions {
     pub fn resolve(&self, a: usize, sketch: &[Skill], pos: usize, done: u8) -> (Chain, Option<usize>) {
         match self {
             HighActions::Chains(c) => (c[a.min(c.len() - 1)], None),
-            HighActions::SketchNext { skills, order } => {
+            HighActions::SketchNext { skills, order, trained } => {
                 let g = a.min(skills - 1) as u8;
                 let at = sketch.iter().enumerate().skip(pos).find(|(_, s)| s.0 == g).map(|(i, _)| i).or_else(|| sketch[..pos.min(sketch.len())].iter().rposition(|s| s.0 == g));
                 match at {
                     Some(i) => {
                         let rest = sketch[i + 1..].iter().filter(|s| done & s.bit() == 0).map(|s| s.0);
-                        let skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
+                        let mut skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
+                        while skills.len() > 1 && !trained.is_empty() && !Chain::new(&skills).is_some_and(|c| trained.contains(&c)) {
+                            skills.pop();
+                        }
                         (Chain::new(&skills).unwrap_or(Chain::single(g)), Some(i))
                     }
                     None => (Chain::single(g), None),
@@ -138,16 +145,16 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
         let shears = sk(&[0, 4, 2, 4]);
-        let two = HighActions::SketchNext { skills: 6, order: 2 };
+        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new() };
         assert_eq!(two.len(), 6);
         assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
         assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
         assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
         assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
         assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
-        let one = HighActions::SketchNext { skills: 6, order: 1 };
+        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new() };
         assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
-        let three = HighActions::SketchNext { skills: 6, order: 3 };
+        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new() };
         assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
         assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
         // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
@@ -155,12 +162,21 @@ mod tests {
         let bed = sk(&[0, 3, 1, 4]);
         assert_eq!(two.resolve(3, &bed, 1, Skill(1).bit()), (Chain::new(&[3, 4]).unwrap(), Some(1)));
         assert_eq!(two.resolve(3, &bed, 1, 0), (Chain::new(&[3, 1]).unwrap(), Some(1)));
+        // Learned skills run only the chains they trained: axe (wood, workbench, iron,
+        // toolshed) with the iron held hands workbench → toolshed, which the sketches' pairs do
+        // not hold, so the workbench runs alone.
+        let axe = sk(&[0, 4, 2, 3]);
+        let pairs = [Chain::new(&[0, 4]).unwrap(), Chain::new(&[4, 2]).unwrap(), Chain::new(&[2, 3]).unwrap()];
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect() };
+        assert_eq!(two.resolve(4, &axe, 1, Skill(2).bit()), (Chain::new(&[4, 3]).unwrap(), Some(1)), "the oracle runs any chain");
+        assert_eq!(learned.resolve(4, &axe, 1, Skill(2).bit()), (Chain::single(4), Some(1)));
+        assert_eq!(learned.resolve(4, &axe, 1, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
     }
 
     #[test]
     fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
         let shears = sk(&[0, 4, 2, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2 };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new() };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
         p.ended(false, false);

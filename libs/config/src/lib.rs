@@ -280,7 +280,12 @@ impl RunConfig {
             HighActionKind::Chains => {
                 agent::HighActions::Chains(chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?)
             }
-            HighActionKind::SketchNext => agent::HighActions::SketchNext { skills: self.env.domain()?.num_skills(), order: chains.iter().map(Vec::len).max().unwrap_or(1) },
+            HighActionKind::SketchNext => agent::HighActions::SketchNext {
+                skills: self.env.domain()?.num_skills(),
+                order: chains.iter().map(Vec::len).max().unwrap_or(1),
+                // The exact oracle runs any chain; learned skills only their own.
+                trained: if self.executor.backend == Backend::Oracle { Vec::new() } else { chains.iter().filter_map(|c| agent::Chain::new(c)).collect() },
+            },
         })
     }
 
@@ -495,7 +500,10 @@ mod tests {
         let c = RunConfig::parse(text, "x", &[]).unwrap();
         assert_eq!((c.high_actions().unwrap().len(), c.high_spec().unwrap().actions), (3, 3));
         let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
-        assert_eq!(c.high_actions().unwrap(), agent::HighActions::SketchNext { skills: 6, order: 2 });
+        assert_eq!(c.high_actions().unwrap(), agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new() }, "over the oracle, any chain");
+        let learned = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("executor.backend".into(), "learned".into())]).unwrap();
+        let agent::HighActions::SketchNext { trained, .. } = learned.high_actions().unwrap() else { panic!("sketch_next") };
+        assert_eq!(trained.len(), 3, "the learned skills' own chains");
         assert_eq!(c.high_spec().unwrap().actions, 6);
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())]).unwrap_err().to_string();
         assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");

@@ -32,8 +32,9 @@ pub struct Check {
 
 /// What a check composes.
 enum Composer {
-    /// The sketch follower over the newest skills at the arm's order.
-    Sketch { order: usize },
+    /// The sketch follower over the newest skills at the arm's order, over the chains they
+    /// learned.
+    Sketch { order: usize, trained: Vec<agent::Chain> },
     /// The newest high-level DQN over the frozen skills.
     High { skills: Option<agent::Params>, actions: agent::HighActions, rule: agent::eval::ChainRule },
 }
@@ -94,7 +95,10 @@ impl Checks {
         let next = done.last().map_or(every, |c| (c.env_steps / every + 1) * every);
         let order = crate::train::own_order(arm_config)?;
         let (composer, spec) = match stage {
-            crate::train::Stage::Skills => (Composer::Sketch { order }, crate::train::node_spec(arm_config)?),
+            crate::train::Stage::Skills => {
+                let trained = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().filter_map(|c| agent::Chain::new(c)).collect();
+                (Composer::Sketch { order, trained }, crate::train::node_spec(arm_config)?)
+            }
             crate::train::Stage::High => {
                 let e = &arm_config.executor;
                 let skills = if e.backend == Backend::Oracle {
@@ -145,7 +149,7 @@ impl Checks {
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
             parts.push(match &self.composer {
-                Composer::Sketch { order } => agent::eval::compose(&params, env, Order::N(*order as u8), self.episodes, 16, self.seed)?,
+                Composer::Sketch { order, trained } => agent::eval::compose_trained(&params, env, Order::N(*order as u8), trained, self.episodes, 16, self.seed)?,
                 Composer::High { skills, actions, rule } => {
                     let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
                     agent::eval::compose_high(skills, &params, actions, env, *rule, self.episodes, 16, self.seed)?

@@ -118,6 +118,8 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         let arm_config = crate::train::arm_config(&config, arm, &dir)?;
         let spec = crate::train::node_spec(&arm_config)?;
         let own_order = crate::train::own_order(&arm_config)?;
+        // The chains the arm's skills learned: the sketch follower runs no other.
+        let trained: Vec<agent::Chain> = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().filter_map(|c| agent::Chain::new(c)).collect();
         // Per order, per task: the sketch follower over the arm's skills.
         let mut by_order_task: BTreeMap<usize, Vec<agent::eval::Composed>> = BTreeMap::new();
         let (mut skills, mut env_steps, mut updates) = (None, 0, 0);
@@ -133,7 +135,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             updates = meta.updates;
             for n in 1..=spec.max_order {
-                let parts = envs.iter().map(|e| agent::eval::compose(&params, e, Order::N(n as u8), episodes, 16, seed)).collect::<agent::Result<Vec<_>>>()?;
+                let parts = envs.iter().map(|e| agent::eval::compose_trained(&params, e, Order::N(n as u8), &trained, episodes, 16, seed)).collect::<agent::Result<Vec<_>>>()?;
                 by_order_task.insert(n, parts);
             }
             skills = Some(params);

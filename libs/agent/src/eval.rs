@@ -39,6 +39,14 @@ impl Composed {
 /// Runs `episodes` composite episodes of `config`'s task with the learned skills of `params`
 /// at chain order `order` (capped by the network's maximum order), `k` at a time.
 pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+    compose_trained(params, config, order, &[], episodes, k, seed)
+}
+
+/// As [`compose`], with every chain cut to its longest beginning among `trained` (the chains
+/// the skills learned; empty: none cut). The sketch follower skips entries already done, which
+/// can join two skills the arm never trained together (axe's workbench → toolshed with the
+/// iron held).
+pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, trained: &[Chain], episodes: usize, k: usize, seed: u64) -> Result<Composed> {
     let task = config.task();
     let max = params.spec.max_order as u8;
     let order = match order {
@@ -64,7 +72,10 @@ pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usiz
             }
             envs[i].write_obs(&mut obs[i]);
             followers[i].chain(&envs[i], &mut chain);
-            let skills: Vec<u8> = chain.iter().map(|g| g.0).collect();
+            let mut skills: Vec<u8> = chain.iter().map(|g| g.0).collect();
+            while skills.len() > 1 && !trained.is_empty() && !Chain::new(&skills).is_some_and(|c| trained.contains(&c)) {
+                skills.pop();
+            }
             // An empty chain (sketch used up) cannot happen before termination; fall back to
             // the last sketch skill all the same.
             let c = Chain::new(&skills).unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));

@@ -81,7 +81,21 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 server.insert(t);
             }
         }
-        while let Some(req) = sampling.receive()? {
+        loop {
+            let req = match sampling.receive() {
+                Ok(Some(req)) => req,
+                Ok(None) => break,
+                Err(e) => {
+                    // More requests in flight than the service lends out (a client flooding it):
+                    // the rest wait for the next round; counted with the malformed.
+                    if server.refused_requests == 0 {
+                        tracing::warn!("sample requests refused for now ({e:?}): a client sends more than the service holds");
+                    }
+                    server.refused_requests += 1;
+                    server.malformed += 1;
+                    break;
+                }
+            };
             if req.payload().run_id != bus.run_id {
                 foreign += 1;
                 continue;

@@ -73,6 +73,8 @@ pub struct ReplayServer {
     /// Malformed transitions and priority updates (dropped): counted with `unknown_table` as the
     /// node's `invalid`.
     pub malformed: u64,
+    /// Rounds in which the sample service refused to lend more requests (a flooding client).
+    pub refused_requests: u64,
     /// Per table: whether a learner samples it (only those tables hold the actors back).
     pub active: Vec<bool>,
 }
@@ -82,7 +84,7 @@ impl ReplayServer {
     pub fn new(tables: &[(ReplayConfig, RateLimiter)], seed: u64) -> Self {
         let tables: Vec<Slot> = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
         let active = vec![true; tables.len()];
-        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0, shape: None, malformed: 0, active }
+        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0, shape: None, malformed: 0, refused_requests: 0, active }
     }
 
     /// Marks which tables a learner samples (the default: every table).

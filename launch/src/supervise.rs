@@ -62,7 +62,6 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     let mut metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     // Where this launcher's records start in the file (0 again after a rotation), and its size.
     let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
-    let metrics_dropped = std::cell::Cell::new(0u64);
     let mut metrics_len = metrics_from.get();
     let soft = SoftWrites::new(&run);
     let mut metrics_lost = 0u64;
@@ -74,7 +73,8 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
         spawn(&run, m, dir)?;
         eprintln!("[sos] {run}: started {} (pid {})", m.name, m.pid);
     }
-    let write_state = |nodes: &[Managed], last_change_ms: u64| -> Result<RunState> {
+    // `metrics_dropped`: the aggregate's count of metric samples no node sends.
+    let write_state = |nodes: &[Managed], last_change_ms: u64, metrics_dropped: u64| -> Result<RunState> {
         let state = RunState {
             run: run.clone(),
             launcher_pid: std::process::id(),
@@ -94,12 +94,12 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             arm: arm.map(|a| a.name().to_string()),
             metrics_path: metrics_path.display().to_string(),
             metrics_from: metrics_from.get(),
-            metrics_dropped: metrics_dropped.get(),
+            metrics_dropped,
         };
         soft.check(&dir.join("state.json"), write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?));
         Ok(state)
     };
-    write_state(&nodes, last_change_ms)?;
+    write_state(&nodes, last_change_ms, agg.bad_records)?;
     eprintln!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
     let mut last_status = Instant::now();
     let mut last_progress = Instant::now();
@@ -120,18 +120,13 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             let now = messages::unix_ms();
             for m in sample.payload() {
                 // A sample no node sends is counted by the aggregate and not written.
-                let Some(record) = messages::Record::decode(m) else {
-                    agg.add_metric(m, now);
-                    metrics_dropped.set(agg.bad_records);
-                    continue;
-                };
+                let Some(record) = agg.add_metric(m, now) else { continue };
                 if let messages::Record::Node(beat) = &record {
                     let name = messages::NODE_NAMES[beat.detail.node() as usize];
                     if let Some(n) = nodes.iter_mut().find(|n| n.name == name && n.pid == beat.pid) {
                         n.last_beat = Some(Instant::now());
                     }
                 }
-                agg.add(&record, now);
                 let line = monitor::record::to_json(&record, now);
                 // A full disk loses records from the file (counted), not the run.
                 match writeln!(metrics_file, "{line}") {
@@ -156,7 +151,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                 metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path).with_context(|| format!("opening {}", metrics_path.display()))?;
                 metrics_from.set(0);
                 metrics_len = 0;
-                write_state(&nodes, last_change_ms)?;
+                write_state(&nodes, last_change_ms, agg.bad_records)?;
             }
         }
         // Supervision.
@@ -242,12 +237,12 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             }
         }
         if changed {
-            write_state(&nodes, last_change_ms)?;
+            write_state(&nodes, last_change_ms, agg.bad_records)?;
         }
         if last_status.elapsed() >= Duration::from_millis(200) {
             last_status = Instant::now();
             owner_only_shared_memory(&run);
-            let state = write_state(&nodes, last_change_ms)?;
+            let state = write_state(&nodes, last_change_ms, agg.bad_records)?;
             let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
             snap.arm = arm.map(|a| a.name().to_string());
             soft.check(&dir.join("status.json"), write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?));
@@ -274,7 +269,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     if let (Some(c), Outcome::Finished) = (checks.as_mut(), &outcome) {
         report_check(&run, arm, c.poll(true));
     }
-    write_state(&nodes, last_change_ms)?;
+    write_state(&nodes, last_change_ms, agg.bad_records)?;
     drop(metrics);
     drop(bus);
     remove_domain_files(&run);

@@ -309,16 +309,6 @@ impl Record {
             _ => return None,
         })
     }
-
-    /// The sender's pid.
-    pub fn pid(&self) -> u32 {
-        match self {
-            Record::Episode(e) => e.pid,
-            Record::Node(n) => n.pid,
-            Record::Learner(l) => l.pid,
-            Record::Replay(r) => r.pid,
-        }
-    }
 }
 
 /// A line of `metrics.jsonl`: a record and when it arrived (unix ms; the rate of env steps is

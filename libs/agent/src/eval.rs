@@ -72,13 +72,10 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
             }
             envs[i].write_obs(&mut obs[i]);
             followers[i].chain(&envs[i], &mut chain);
-            let mut skills: Vec<u8> = chain.iter().map(|g| g.0).collect();
-            while skills.len() > 1 && !trained.is_empty() && !Chain::new(&skills).is_some_and(|c| trained.contains(&c)) {
-                skills.pop();
-            }
+            let skills: Vec<u8> = chain.iter().map(|g| g.0).collect();
             // An empty chain (sketch used up) cannot happen before termination; fall back to
             // the last sketch skill all the same.
-            let c = Chain::new(&skills).unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
+            let c = Chain::longest_trained(&skills, trained).unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
             batch_chains.push((i, c));
         }
         let batch: Vec<(&[u8], Chain)> = batch_chains.iter().map(|(i, c)| (obs[*i].as_slice(), *c)).collect();

@@ -56,11 +56,8 @@ impl HighActions {
                 match at {
                     Some(i) => {
                         let rest = sketch[i + 1..].iter().filter(|s| done & s.bit() == 0).map(|s| s.0);
-                        let mut skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
-                        while skills.len() > 1 && !trained.is_empty() && !Chain::new(&skills).is_some_and(|c| trained.contains(&c)) {
-                            skills.pop();
-                        }
-                        (Chain::new(&skills).unwrap_or(Chain::single(g)), Some(i))
+                        let skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
+                        (Chain::longest_trained(&skills, trained).unwrap_or(Chain::single(g)), Some(i))
                     }
                     None => (Chain::single(g), None),
                 }

@@ -26,6 +26,12 @@ pub struct Chain {
 }
 
 impl Chain {
+    /// The longest beginning of `skills` that is among `trained` (the chains a set of learned
+    /// skills knows; empty: any chain), at least its first skill. None for no skills.
+    pub fn longest_trained(skills: &[u8], trained: &[Chain]) -> Option<Chain> {
+        (1..=skills.len()).rev().filter_map(|n| Chain::new(&skills[..n])).find(|c| c.len == 1 || trained.is_empty() || trained.contains(c))
+    }
+
     /// The chain of these skills with consecutive repeats removed (g → g is g); `None` when
     /// empty or longer than MAX_ORDER after normalising.
     pub fn new(skills: &[u8]) -> Option<Chain> {

@@ -486,10 +486,22 @@ mod tests {
         let c = RunConfig::parse("[train]\narms = [\"sos\", \"first_order\"]\n", "x.toml", &[]).unwrap();
         assert_eq!(c.train.arms(), [Arm::Sos, Arm::FirstOrder]);
         assert_eq!(RunConfig::parse(&c.to_toml(), "x", &[]).unwrap(), c);
-        assert_eq!("high_learner".parse::<Node>().unwrap().section(), "high");
-        let e = "exec".parse::<Node>().unwrap_err();
-        assert!(e.contains("exec") && e.contains("executor, replay"), "{e}");
-        assert!(NODES.iter().all(|&n| n.name().parse::<Node>() == Ok(n)));
+        assert_eq!(Node::HighLearner.section(), "high");
+        // `name()` is the name clap and serde take (both derive it from the variant).
+        fn named_as_clap<T: clap::ValueEnum + Serialize + PartialEq + std::fmt::Debug + Copy>(name: fn(T) -> &'static str) {
+            for &v in T::value_variants() {
+                assert_eq!(T::from_str(name(v), false), Ok(v), "{}", name(v));
+                assert_eq!(toml::Value::try_from(v).unwrap().as_str(), Some(name(v)));
+            }
+        }
+        named_as_clap(PlannerKind::name);
+        named_as_clap(Backend::name);
+        named_as_clap(Relabel::name);
+        named_as_clap(Arm::name);
+        named_as_clap(SkillSource::name);
+        named_as_clap(SosPairs::name);
+        named_as_clap(Node::name);
+        assert!(NODES.iter().all(|n| <Node as clap::ValueEnum>::value_variants().contains(n)));
     }
 
     /// Over chains the high level has one action per chain; over the next skill one per skill,

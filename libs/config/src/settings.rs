@@ -16,8 +16,6 @@ macro_rules! setting {
         }
 
         impl $name {
-            pub const ALL: &'static [$name] = &[$($name::$variant),+];
-
             pub fn name(self) -> &'static str {
                 match self {
                     $($name::$variant => $text),+
@@ -28,16 +26,6 @@ macro_rules! setting {
         impl std::fmt::Display for $name {
             fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
                 f.write_str(self.name())
-            }
-        }
-
-        impl std::str::FromStr for $name {
-            type Err = String;
-
-            fn from_str(s: &str) -> Result<Self, String> {
-                $name::ALL.iter().copied().find(|v| v.name() == s).ok_or_else(|| {
-                    format!("unknown {} '{s}' (expected one of: {})", stringify!($name), $name::ALL.iter().map(|v| v.name()).collect::<Vec<_>>().join(", "))
-                })
             }
         }
     };

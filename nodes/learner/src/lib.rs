@@ -37,13 +37,6 @@ impl Role {
         }
     }
 
-    pub fn node_id(self) -> u8 {
-        match self {
-            Role::Skills => messages::NODE_LEARNER,
-            Role::High => messages::NODE_HIGH_LEARNER,
-        }
-    }
-
     pub fn table(self) -> u8 {
         match self {
             Role::Skills => messages::TABLE_SKILLS,

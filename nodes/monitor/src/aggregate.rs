@@ -171,13 +171,15 @@ impl Aggregator {
         }
     }
 
-    /// Adds one wire sample that arrived at `now_ms`; one that no node sends is dropped and
-    /// counted (`dropped.metrics.invalid`).
-    pub fn add_metric(&mut self, m: &Metric, now_ms: u64) {
-        match Record::decode(m) {
-            Some(r) => self.add(&r, now_ms),
+    /// Adds one wire sample that arrived at `now_ms` and returns its record; one that no node
+    /// sends is dropped and counted (`dropped.metrics.invalid`).
+    pub fn add_metric(&mut self, m: &Metric, now_ms: u64) -> Option<Record> {
+        let record = Record::decode(m);
+        match &record {
+            Some(r) => self.add(r, now_ms),
             None => self.bad_records += 1,
         }
+        record
     }
 
     /// Adds one record that arrived at `now_ms`; a record seen before changes nothing.

@@ -61,7 +61,7 @@ fn drain(metrics: &Sub<messages::Metric>, agg: &mut Aggregator) -> Result<()> {
     while let Some(sample) = metrics.receive().context("receiving metrics")? {
         let now = messages::unix_ms();
         for m in sample.payload() {
-            agg.add_metric(m, now);
+            let _ = agg.add_metric(m, now);
         }
     }
     Ok(())

@@ -172,10 +172,7 @@ impl HighLevel {
             self.chosen.clear();
             for &i in &self.pending {
                 // Uniform among the actions not blocked (all of them when every one is).
-                let blocked = self.progress[i].blocked();
-                let open: Vec<usize> = (0..n).filter(|&a| a >= 64 || blocked & (1 << a) == 0).collect();
-                let open = if open.is_empty() { (0..n).collect() } else { open };
-                self.chosen.push(open[self.rng.below(open.len())] as u8);
+                self.chosen.push(agent::net::uniform_open(n, self.progress[i].blocked(), &mut self.rng) as u8);
             }
             self.stats.random_decisions += self.pending.len() as u64;
         }

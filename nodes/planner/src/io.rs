@@ -21,7 +21,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let wake_executor = bus.wake_notifier("executor")?;
     let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
     let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains.clone());
-    planner.obs_len = Some(env_config.obs_len());
+    let obs_len = env_config.obs_len();
     let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config)?) } else { None };
     let mut commands = Vec::with_capacity(k);
     let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
@@ -32,7 +32,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         if let Some(h) = high.as_mut() {
             h.receive(&bus, &mut foreign)?;
         }
-        let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, env_config.obs_len());
+        let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, obs_len);
         match messages::receive_newest_valid(&obs_sub, bus.run_id, &mut obs, &mut foreign, &mut planner.invalid_obs, fits)?.map(|h| h.tick) {
             Some(tick) if last_tick != Some(tick) => {
                 match high.as_mut() {

@@ -36,9 +36,8 @@ pub struct Planner {
     chain: Vec<Skill>,
     /// The sampler's chain set (default: every single skill).
     chains: Vec<Vec<u8>>,
-    /// The observation length the env sends (None: not checked).
-    pub obs_len: Option<usize>,
-    /// Observations dropped as malformed.
+    /// Observations dropped as malformed (here: a skill task outside the domain; the node drops
+    /// samples of the wrong shape before they reach `plan`, `EnvObs::tick_fits`).
     pub invalid_obs: u64,
 }
 
@@ -54,7 +53,6 @@ impl Planner {
             rng: Rng::derived(seed, 0x9_1A77),
             chain: Vec::new(),
             chains: (0..task.domain().num_skills() as u8).map(|g| vec![g]).collect(),
-            obs_len: None,
             invalid_obs: 0,
         }
     }
@@ -85,11 +83,10 @@ impl Planner {
         candidates[self.rng.below(candidates.len())].iter().map(|&h| Skill(h)).collect()
     }
 
-    /// Whether an observation is one the env sends: its length, and its skill task within the
-    /// domain (a malformed one gets an empty chain and is counted).
+    /// Whether an observation's skill task is within the domain (a malformed one gets an empty
+    /// chain and is counted).
     fn valid(&self, o: &EnvObs) -> bool {
-        let skills = self.task.domain().num_skills();
-        self.obs_len.is_none_or(|n| o.obs_len as usize == n) && (o.task_skill == messages::NO_SKILL || (o.task_skill as usize) < skills)
+        o.task_skill == messages::NO_SKILL || (o.task_skill as usize) < self.task.domain().num_skills()
     }
 
     /// The chain of every environment for this tick's observations.

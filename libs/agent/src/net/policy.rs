@@ -38,18 +38,28 @@ impl Policy {
         let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
         let q = self.params.q_from_first_layer(pre, self.rows.n)?;
         for (j, row) in q.rows().enumerate() {
-            let all = if q.actions >= 64 { u64::MAX } else { (1u64 << q.actions) - 1 };
-            let mask = masks.get(j).copied().unwrap_or(0) & all;
-            let mask = if mask == all { 0 } else { mask };
-            let open = |a: usize| a >= 64 || mask & (1 << a) == 0;
+            let mask = masks.get(j).copied().unwrap_or(0);
             let a = if epsilon > 0.0 && rng.chance(epsilon) {
-                let k = rng.below((0..q.actions).filter(|&a| open(a)).count());
-                (0..q.actions).filter(|&a| open(a)).nth(k).unwrap_or(0)
+                uniform_open(q.actions, mask, rng)
             } else {
-                (0..q.actions).filter(|&a| open(a)).fold(None, |best: Option<usize>, a| if best.is_none_or(|b| row[a] > row[b]) { Some(a) } else { best }).unwrap_or(0)
+                open_actions(q.actions, mask).fold(None, |best: Option<usize>, a| if best.is_none_or(|b| row[a] > row[b]) { Some(a) } else { best }).unwrap_or(0)
             };
             out.push(a as u8);
         }
         Ok(())
     }
+}
+
+/// The actions of `0..n` whose bit `mask` does not set; every one when it sets them all.
+pub fn open_actions(n: usize, mask: u64) -> impl Iterator<Item = usize> + Clone {
+    let all = if n >= 64 { u64::MAX } else { (1u64 << n) - 1 };
+    let mask = if mask & all == all { 0 } else { mask };
+    (0..n).filter(move |&a| a >= 64 || mask & (1 << a) == 0)
+}
+
+/// A uniform draw among [`open_actions`].
+pub fn uniform_open(n: usize, mask: u64, rng: &mut Rng) -> usize {
+    let open = open_actions(n, mask);
+    let k = rng.below(open.clone().count());
+    open.clone().nth(k).unwrap_or(0)
 }

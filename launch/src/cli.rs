@@ -34,6 +34,28 @@ pub enum Command {
     Monitor(MonitorArgs),
     /// Compose the learned skills of a training run on its composite task, per order and arm.
     Eval(EvalArgs),
+    /// Train every seed of every domain of an experiment config, then write Table 1 and the
+    /// paper's Figures 3, 4 and 5 (resumable: started again, it skips finished runs).
+    Experiment(ExperimentArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ExperimentArgs {
+    /// An experiment config (configs/experiments/*.toml).
+    pub config: PathBuf,
+    /// Seeds per domain (default: the config's experiment.seeds).
+    #[arg(long)]
+    pub seeds: Option<u32>,
+    /// Runs training at once (default: the config's experiment.jobs).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// The experiment's name: its folder experiments/<NAME>/ and its runs' prefix (default:
+    /// the config file's stem).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Only gather the finished runs' results and draw the table and figures again.
+    #[arg(long)]
+    pub redraw: bool,
 }
 
 #[derive(Args, Debug)]
@@ -42,6 +64,10 @@ pub struct RunArgs {
     /// The run's name (default: the config file's stem).
     #[arg(long)]
     pub name: Option<String>,
+    /// (Internal: `sos experiment` passes its pid.) The run stops, as on SIGTERM, when the
+    /// process that started it ends.
+    #[arg(long, hide = true)]
+    pub parent_pid: Option<u32>,
 }
 
 #[derive(Args, Debug)]
@@ -238,7 +264,8 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
         Command::Bench(BenchCommand::Bus(a)) => crate::bench::bus(&a),
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
-        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref()),
+        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.parent_pid),
+        Command::Experiment(a) => crate::experiment::experiment(&a),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
         Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),

@@ -85,6 +85,8 @@ pub struct EvalReport {
     pub third_order: Option<ArmReport>,
     /// Env steps of all arms together.
     pub env_steps: u64,
+    /// The commit of the `sos` that evaluated (and, in an experiment, trained) the run.
+    pub code_version: String,
 }
 
 impl EvalReport {
@@ -111,7 +113,16 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
     let tasks = crate::train::eval_tasks(&config)?;
     let envs = crate::train::composite_envs(&config)?;
     let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
-    let mut report = EvalReport { run: run.into(), task: names.join(","), episodes, first_order: None, sos: None, third_order: None, env_steps: 0 };
+    let mut report = EvalReport {
+        run: run.into(),
+        task: names.join(","),
+        episodes,
+        first_order: None,
+        sos: None,
+        third_order: None,
+        env_steps: 0,
+        code_version: env!("SOS_CODE_VERSION").into(),
+    };
     let oracle_skills = config.train.skills == SkillSource::Oracle;
     let seed = config.run.seed ^ 0xE7A1;
     for &arm in config.train.arms() {

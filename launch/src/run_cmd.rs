@@ -12,7 +12,15 @@ use crate::process::{clean_up_after, lock_run, node_binary, preflight};
 use crate::runs::{self, pid_alive, run_dir, write_atomic};
 use crate::supervise::{supervise, Outcome};
 
-pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
+pub fn run(config_path: &Path, name: Option<&str>, parent_pid: Option<u32>) -> Result<()> {
+    if let Some(parent) = parent_pid {
+        // Started by `sos experiment`: its end (even kill -9) stops this run as SIGTERM does,
+        // from its checkpoints. A parent already gone leaves us re-parented: stop at once.
+        nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM).context("asking for the parent's end")?;
+        if nix::unistd::getppid().as_raw() as u32 != parent {
+            bail!("the experiment that started this run (pid {parent}) is gone");
+        }
+    }
     // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
     // nodes' shared memory are the owner's alone; the nodes inherit the mask.
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
@@ -53,16 +61,17 @@ pub fn run(config_path: &Path, name: Option<&str>) -> Result<()> {
         for stage in crate::train::stages(&config) {
             let arm_config = crate::train::stage_config(&config, arm, stage, &dir)?;
             let state_dir = PathBuf::from(&arm_config.run.state_dir);
-            let learner = stage.learner_node();
-            if state_dir.join(learner).join("finished.json").exists() {
-                eprintln!("[sos] {run}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(learner).display());
+            if crate::train::stage_done(&arm_config, stage) {
+                eprintln!("[sos] {run}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(stage.learner_node()).display());
                 continue;
             }
             let budget = arm_config.dqn(stage.high()).budget_env_steps;
             eprintln!("[sos] {run}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
             let checks = crate::checks::Checks::new(&config, &arm_config, stage, &state_dir)?;
             let stage_started = Instant::now();
-            match supervise(&run, &arm_config, &dir, Some(arm), checks)? {
+            let outcome = supervise(&run, &arm_config, &dir, Some(arm), checks);
+            crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
+            match outcome? {
                 Outcome::Finished => eprintln!("[sos] {run}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
                 Outcome::Stopped => {
                     eprintln!("[sos] {run}: stopped during arm {arm} ({}); `sos run` again resumes from its checkpoints", stage.name());

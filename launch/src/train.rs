@@ -117,6 +117,28 @@ pub fn stages(config: &RunConfig) -> Vec<Stage> {
     v
 }
 
+/// Whether an arm's stage has spent its budget (its learner wrote `finished.json`).
+pub fn stage_done(stage_config: &RunConfig, stage: Stage) -> bool {
+    Path::new(&stage_config.run.state_dir).join(stage.learner_node()).join("finished.json").exists()
+}
+
+/// The wall seconds an arm's stages took, summed over the starts of the run
+/// (`<arm>/wall.json`: {"skills": s, "high": s}).
+pub fn wall_time(arm_dir: &Path) -> serde_json::Map<String, serde_json::Value> {
+    std::fs::read_to_string(arm_dir.join("wall.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default()
+}
+
+/// Adds `seconds` to the stage's wall time (a failure to write is said, never fatal).
+pub fn add_wall_time(arm_dir: &Path, stage: Stage, seconds: f64) {
+    let mut wall = wall_time(arm_dir);
+    let key = if stage.high() { "high" } else { "skills" };
+    let total = wall.get(key).and_then(|v| v.as_f64()).unwrap_or(0.0) + seconds;
+    wall.insert(key.into(), total.into());
+    if let Err(e) = crate::runs::write_atomic(&arm_dir.join("wall.json"), &serde_json::Value::Object(wall).to_string()) {
+        eprintln!("[sos] the stage's wall time is not recorded: {e:#}");
+    }
+}
+
 pub fn stage_config(config: &RunConfig, arm: Arm, stage: Stage, run_dir: &Path) -> Result<RunConfig> {
     match stage {
         Stage::Skills => arm_config(config, arm, run_dir),

@@ -20,9 +20,11 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use sim::Task;
 
+mod experiment;
 mod sections;
 mod settings;
 
+pub use experiment::*;
 pub use sections::*;
 pub use settings::*;
 
@@ -422,6 +424,11 @@ mod tests {
                 let path = entry.path();
                 if path.is_dir() {
                     dirs.push(path);
+                } else if path.extension().is_some_and(|x| x == "toml") && dir.ends_with("experiments") {
+                    // An experiment: its own format, and every domain's run config loads.
+                    let e = ExperimentConfig::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                    e.domains(&path).unwrap_or_else(|e| panic!("{e}"));
+                    seen += 1;
                 } else if path.extension().is_some_and(|x| x == "toml") {
                     RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{e}"));
                     seen += 1;

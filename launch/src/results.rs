@@ -1,0 +1,287 @@
+//! An experiment's results from its finished runs (their `eval.json`, checks and wall times):
+//! `results.csv`, `table1.md`, `fig3.png`, `fig5.png` and `fig4.png` in `experiments/<EXP>/`.
+//! `sos experiment CONFIG --redraw` writes them again without training.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use config::Arm;
+use report::{ArmRow, Curve, Heatmap, OracleRow, Panel};
+use serde_json::Value;
+use sim::oracle::{Order, SkillOracle};
+use sim::{Env, EnvConfig, Skill};
+
+use crate::experiment::{Experiment, Job};
+use crate::runs::{run_dir, write_atomic};
+
+/// A finished run's evaluation, and its checks per arm.
+struct Evaluated<'a> {
+    job: &'a Job,
+    eval: Value,
+}
+
+fn read_eval(job: &Job) -> Option<Value> {
+    let text = std::fs::read_to_string(run_dir(&job.run).join("eval.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// The arms of a run's eval, in table order.
+fn arms(eval: &Value) -> Vec<(Arm, &Value)> {
+    [Arm::FirstOrder, Arm::Sos, Arm::ThirdOrder].into_iter().filter_map(|a| eval.get(a.name()).filter(|v| v.is_object()).map(|v| (a, v))).collect()
+}
+
+fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
+    let mut out = Vec::new();
+    for e in done {
+        for (arm, a) in arms(&e.eval) {
+            let f = |k: &str| a.get(k).and_then(Value::as_f64);
+            let order: Vec<String> = crate::train::eval_tasks(&e.job.config).map(|t| t.iter().map(|t| t.name().to_string()).collect()).unwrap_or_default();
+            let per_task = order.into_iter().filter_map(|t| Some((t.clone(), a["per_task"][&t]["hl_return_mean"].as_f64()?))).collect();
+            let wall = crate::train::wall_time(&run_dir(&e.job.run).join(arm.name()));
+            out.push(ArmRow {
+                domain: e.job.domain.clone(),
+                arm: arm.name().into(),
+                seed: e.job.seed,
+                env_steps: a["env_steps"].as_u64().unwrap_or(0) + a["high_env_steps"].as_u64().unwrap_or(0),
+                hl_return: f("hl_return_mean"),
+                hl_success: f("hl_success"),
+                sketch_success: f("sketch_success").unwrap_or(0.0),
+                per_task,
+                wall_s: wall.values().filter_map(Value::as_f64).sum(),
+                code_version: e.eval["code_version"].as_str().unwrap_or("unknown").into(),
+            });
+        }
+    }
+    out
+}
+
+/// The ∞-order oracle's return on each domain's composite tasks (cached in `oracle.json`).
+fn oracle_rows(exp: &Experiment) -> Result<Vec<OracleRow>> {
+    let path = exp.dir.join("oracle.json");
+    let mut cache: BTreeMap<String, f64> = std::fs::read_to_string(&path).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
+    let mut out = Vec::new();
+    for job in &exp.jobs {
+        if out.iter().any(|o: &OracleRow| o.domain == job.domain) {
+            continue;
+        }
+        if !cache.contains_key(&job.domain) {
+            let envs = crate::train::composite_envs(&job.config)?;
+            let tasks = crate::train::eval_tasks(&job.config)?;
+            let source = sim::oracle::EvalSource::Random { config: envs[0], tasks };
+            let r = sim::oracle::evaluate(&source, &[Order::Inf], 2000, 0x0AC1E, 2).remove(0);
+            cache.insert(job.domain.clone(), r.all.return_mean());
+        }
+        out.push(OracleRow { domain: job.domain.clone(), return_mean: cache[&job.domain] });
+    }
+    write_atomic(&path, &serde_json::to_string_pretty(&cache)?)?;
+    Ok(out)
+}
+
+/// Figure 3's panels: per domain, per arm, every seed's high-level checks.
+fn fig3_panels(done: &[Evaluated]) -> Vec<Panel> {
+    let mut panels: Vec<Panel> = Vec::new();
+    for e in done {
+        let title = capitalised(&e.job.domain);
+        if !panels.iter().any(|p| p.title == title) {
+            panels.push(Panel { title: title.clone(), curves: Vec::new() });
+        }
+        let panel = panels.iter_mut().find(|p| p.title == title).unwrap();
+        for (arm, a) in arms(&e.eval) {
+            let label = report::arm_label(arm.name());
+            let points: Vec<(f64, f64)> =
+                a["high_checks"].as_array().map(|v| v.iter().filter_map(|c| Some((c["env_steps"].as_f64()?, c["return_mean"].as_f64()?))).collect()).unwrap_or_default();
+            match panel.curves.iter_mut().find(|c| c.label == label) {
+                Some(c) => c.seeds.push(points),
+                None => panel.curves.push(Curve { label, seeds: vec![points] }),
+            }
+        }
+    }
+    panels
+}
+
+fn capitalised(s: &str) -> String {
+    let mut c = s.chars();
+    c.next().map(|f| f.to_uppercase().collect::<String>() + c.as_str()).unwrap_or_default()
+}
+
+/// Writes everything the finished runs allow, and says what it wrote and what is missing.
+pub fn write(exp: &Experiment) -> Result<()> {
+    std::fs::create_dir_all(&exp.dir).with_context(|| format!("creating {}", exp.dir.display()))?;
+    let done: Vec<Evaluated> = exp.jobs.iter().filter_map(|job| Some(Evaluated { job, eval: read_eval(job)? })).collect();
+    let missing: Vec<&str> = exp.jobs.iter().filter(|j| !done.iter().any(|d| d.job.run == j.run)).map(|j| j.run.as_str()).collect();
+    let rows = rows(&done);
+    write_atomic(&exp.dir.join("results.csv"), &report::csv(&rows))?;
+    let oracle = oracle_rows(exp)?;
+    let mut table = report::table1(&format!("Table 1, experiment {} ({} of {} runs)", exp.name, done.len(), exp.jobs.len()), &rows, &oracle);
+    if !missing.is_empty() {
+        table += &format!("\nNot finished yet: {}.\n", missing.join(", "));
+    }
+    write_atomic(&exp.dir.join("table1.md"), &table)?;
+    let mut wrote = vec!["results.csv", "table1.md"];
+    let panels = fig3_panels(&done);
+    match report::fig3(&panels) {
+        Ok(png) => {
+            std::fs::write(exp.dir.join("fig3.png"), png).context("writing fig3.png")?;
+            wrote.push("fig3.png");
+        }
+        Err(report::PlotError::Empty(_)) => {}
+        Err(e) => return Err(e.into()),
+    }
+    if let Some(png) = fig5(&done, &rows)? {
+        std::fs::write(exp.dir.join("fig5.png"), png).context("writing fig5.png")?;
+        wrote.push("fig5.png");
+    }
+    match fig4(exp)? {
+        Some(png) => {
+            std::fs::write(exp.dir.join("fig4.png"), png).context("writing fig4.png")?;
+            wrote.push("fig4.png");
+        }
+        None => eprintln!("[experiment] fig4.png needs a Crafting run's SOS checkpoint; none yet"),
+    }
+    print!("{table}");
+    println!("wrote {} in {}", wrote.join(", "), exp.dir.display());
+    Ok(())
+}
+
+/// Figure 5: per-task high-level returns of the domains with more than one composite task.
+fn fig5(done: &[Evaluated], rows: &[ArmRow]) -> Result<Option<Vec<u8>>> {
+    let Some(e) = done.iter().find(|e| crate::train::eval_tasks(&e.job.config).is_ok_and(|t| t.len() > 1)) else { return Ok(None) };
+    let domain = &e.job.domain;
+    let tasks: Vec<String> = crate::train::eval_tasks(&e.job.config)?.iter().map(|t| t.name().to_string()).collect();
+    let mut arms: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for arm in [Arm::FirstOrder, Arm::Sos, Arm::ThirdOrder] {
+        let of_arm: Vec<&ArmRow> = rows.iter().filter(|r| r.domain == *domain && r.arm == arm.name()).collect();
+        if of_arm.is_empty() {
+            continue;
+        }
+        let bars = tasks
+            .iter()
+            .map(|t| {
+                let xs: Vec<f64> = of_arm.iter().filter_map(|r| r.task(t)).collect();
+                report::mean_std(&xs).map_or((0.0, 0.0), |m| (m.mean, m.std))
+            })
+            .collect();
+        arms.push((format!("{} ({} seeds)", report::arm_label(arm.name()), of_arm.len()), bars));
+    }
+    Ok(Some(report::fig5(&format!("{} per-task high-level return", capitalised(domain)), &tasks, &arms)?))
+}
+
+/// Figure 4's map: an 8×8 Crafting room with wood (α) on two cells and the workbench (β),
+/// α2 next to β and α1 across the room.
+pub fn fig4_map(config: &EnvConfig) -> Option<(sim::crafting::Crafting, [(usize, usize); 3])> {
+    use sim::crafting::{object_id, Crafting, WOOD, WORKBENCH};
+    let EnvConfig::Crafting(mut c) = *config else { return None };
+    if (c.width, c.height) != (8, 8) {
+        return None;
+    }
+    c.task = sim::crafting::CraftTask::Skill(WOOD);
+    let mut env = Crafting::new(c, &mut sim::Rng::new(0));
+    for id in env.grid.iter_mut() {
+        if *id != sim::OBS_WALL {
+            *id = sim::OBS_EMPTY;
+        }
+    }
+    let cells = [(2, 2), (5, 5), (6, 6)];
+    for (&(x, y), kind) in cells.iter().zip([WOOD, WOOD, WORKBENCH]) {
+        env.grid[y * 8 + x] = object_id(kind);
+    }
+    env.flags = 0;
+    Some((Crafting::from_parts(c, env.grid.clone(), 9, 0, 0, 0), cells))
+}
+
+/// The value of each agent cell of `env` (the best of its 4 directions) under `value`.
+fn value_map(env: &sim::crafting::Crafting, title: &str, cells: &[(usize, usize); 3], mut value: impl FnMut(&Env) -> Result<f64>) -> Result<Heatmap> {
+    let (w, h) = (env.config.width, env.config.height);
+    let mut values = vec![None; w * h];
+    for (i, slot) in values.iter_mut().enumerate() {
+        if env.grid[i] == sim::OBS_WALL {
+            continue;
+        }
+        let mut best = f64::NEG_INFINITY;
+        for dir in 0..4 {
+            let e = Env::Crafting(sim::crafting::Crafting::from_parts(env.config, env.grid.clone(), i as u16, dir, 0, 0));
+            best = best.max(value(&e)?);
+        }
+        *slot = Some(best);
+    }
+    let labels = cells.iter().zip(["α1", "α2", "β"]).map(|(&(x, y), l)| (x, y, l.to_string())).collect();
+    Ok(Heatmap { title: title.into(), width: w, height: h, values, labels })
+}
+
+/// Figure 4 from the first Crafting run with an SOS checkpoint: the oracle's optimal values
+/// γ^(steps−1) for α, β and α→β, and the learned network's max_a ψ for the same chains.
+fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
+    use sim::crafting::{WOOD, WORKBENCH};
+    let Some(job) = exp.jobs.iter().find(|j| j.domain == "crafting" && j.config.train.arms().contains(&Arm::Sos)) else { return Ok(None) };
+    let arm_config = crate::train::arm_config(&job.config, Arm::Sos, &run_dir(&job.run))?;
+    let learner_dir = Path::new(&arm_config.run.state_dir).join("learner");
+    if agent::learner::list_checkpoints(&learner_dir).is_empty() {
+        return Ok(None);
+    }
+    let env_config = arm_config.env.env_config().map_err(anyhow::Error::msg)?;
+    let Some((env, cells)) = fig4_map(&env_config) else {
+        eprintln!("[experiment] fig4.png draws the 8×8 Crafting room; {} trains another size", job.run);
+        return Ok(None);
+    };
+    let gamma = job.config.learner.gamma;
+    let chains: [(&str, Vec<Skill>); 3] = [("V_α (wood)", vec![Skill(WOOD)]), ("V_β (workbench)", vec![Skill(WORKBENCH)]), ("V_α→β", vec![Skill(WOOD), Skill(WORKBENCH)])];
+    let mut oracle = SkillOracle::new();
+    let mut optimal = Vec::new();
+    for (title, chain) in &chains {
+        optimal.push(value_map(&env, title, &cells, |e| Ok(oracle.chain_cost(e, chain).map_or(0.0, |n| gamma.powi(n as i32 - 1))))?);
+    }
+    let spec = crate::train::node_spec(&arm_config)?;
+    let params = agent::learner::load_policy(&learner_dir, &spec)?;
+    let mut learned = Vec::new();
+    let mut obs = vec![0u8; env_config.obs_len()];
+    for (_, chain) in &chains {
+        let skills: Vec<u8> = chain.iter().map(|g| g.0).collect();
+        let c = agent::Chain::new(&skills).context("a chain of one or two skills")?;
+        let name = if chain.len() == 1 {
+            if chain[0].0 == WOOD {
+                "α"
+            } else {
+                "β"
+            }
+        } else {
+            "α→β"
+        };
+        learned.push(value_map(&env, &format!("max_a ψ(s, a, {name})"), &cells, |e| {
+            e.write_obs(&mut obs);
+            let mut rows = agent::net::Rows::default();
+            rows.push(&spec, &obs, &c);
+            let q = agent::net::q_rows(&params, &rows)?;
+            Ok(q.row(0).iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64)
+        })?);
+    }
+    let title = format!("α = wood on two cells, β = the workbench; values at each agent cell, γ = {gamma}");
+    let rows = vec![("the oracle's optimal values γ^(steps−1)".to_string(), optimal), (format!("the learned SOS network ({}, its newest checkpoint)", job.run), learned)];
+    Ok(Some(report::fig4(&title, &rows)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn figure_4s_room_prefers_the_wood_next_to_the_workbench() {
+        let config = sim::EnvConfig::Crafting(sim::crafting::CraftingConfig::default());
+        let (env, cells) = fig4_map(&config).unwrap();
+        let mut oracle = SkillOracle::new();
+        let at = |x: usize, y: usize, dir: u8| Env::Crafting(sim::crafting::Crafting::from_parts(env.config, env.grid.clone(), (y * 8 + x) as u16, dir, 0, 0));
+        let wood = [Skill(sim::crafting::WOOD)];
+        let pair = [Skill(sim::crafting::WOOD), Skill(sim::crafting::WORKBENCH)];
+        // Halfway between the two woods, wood alone is as near either way; the pair is nearer
+        // through α2, next to β.
+        let (a1, a2) = (cells[0], cells[1]);
+        assert_eq!((a1, a2), ((2, 2), (5, 5)));
+        let alone = oracle.chain_cost(&at(3, 4, 0), &wood).unwrap();
+        let through = oracle.chain_cost(&at(3, 4, 0), &pair).unwrap();
+        assert!(through > alone);
+        let map = value_map(&env, "V", &cells, |e| Ok(oracle.chain_cost(e, &pair).map_or(0.0, |n| 0.9f64.powi(n as i32 - 1)))).unwrap();
+        assert_eq!(map.values.iter().filter(|v| v.is_none()).count(), 28, "the 28 border walls");
+        let v = |x: usize, y: usize| map.values[y * 8 + x].unwrap();
+        assert!(v(4, 5) > v(3, 2), "next to α2 the pair is worth more than next to α1: {} vs {}", v(4, 5), v(3, 2));
+    }
+}

@@ -1,0 +1,240 @@
+//! `results.csv` and `table1.md`.
+
+use std::fmt::Write;
+
+/// One (domain, seed, arm) of an experiment: what `sos eval` measured on the run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ArmRow {
+    pub domain: String,
+    pub arm: String,
+    pub seed: u64,
+    /// Env steps of the arm's two stages together.
+    pub env_steps: u64,
+    /// The greedy high-level DQN over the greedy skills (Table 1); None without a high level.
+    pub hl_return: Option<f64>,
+    pub hl_success: Option<f64>,
+    /// The sketch follower over the same skills at the arm's own order.
+    pub sketch_success: f64,
+    /// The high-level return per composite task, in the domain's task order.
+    pub per_task: Vec<(String, f64)>,
+    pub wall_s: f64,
+    pub code_version: String,
+}
+
+impl ArmRow {
+    /// The high-level return on `task`.
+    pub fn task(&self, task: &str) -> Option<f64> {
+        self.per_task.iter().find(|(t, _)| t == task).map(|(_, r)| *r)
+    }
+}
+
+/// The ∞-order oracle's return on a domain's composite tasks (`sos oracle`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct OracleRow {
+    pub domain: String,
+    pub return_mean: f64,
+}
+
+/// The name Table 1 gives an arm.
+pub fn arm_label(arm: &str) -> String {
+    match arm {
+        "first_order" => "DQN 1st-order".into(),
+        "sos" => "DQN 2nd-order".into(),
+        "third_order" => "DQN 3rd-order".into(),
+        other => other.to_string(),
+    }
+}
+
+fn opt(x: Option<f64>) -> String {
+    x.map_or(String::new(), |v| format!("{v:.4}"))
+}
+
+/// The CSV: a header, then one row per (domain, seed, arm) in the order given. Every task any
+/// row has gets a `return_<task>` column; a row without that task leaves it empty.
+pub fn csv(rows: &[ArmRow]) -> String {
+    let mut tasks: Vec<&str> = Vec::new();
+    for r in rows {
+        for (t, _) in &r.per_task {
+            if !tasks.contains(&t.as_str()) {
+                tasks.push(t);
+            }
+        }
+    }
+    let mut out = String::from("domain,arm,seed,env_steps,hl_return,hl_success,sketch_success");
+    for t in &tasks {
+        let _ = write!(out, ",return_{t}");
+    }
+    out.push_str(",wall_s,code_version\n");
+    for r in rows {
+        let _ = write!(out, "{},{},{},{},{},{},{:.4}", r.domain, r.arm, r.seed, r.env_steps, opt(r.hl_return), opt(r.hl_success), r.sketch_success);
+        for t in &tasks {
+            let _ = write!(out, ",{}", opt(r.task(t)));
+        }
+        let _ = writeln!(out, ",{:.0},{}", r.wall_s, r.code_version.replace(',', ";"));
+    }
+    out
+}
+
+/// Mean and (population) standard deviation over seeds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+    pub n: usize,
+}
+
+impl std::fmt::Display for MeanStd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:.2} ± {:.2}", self.mean, self.std)
+    }
+}
+
+pub fn mean_std(xs: &[f64]) -> Option<MeanStd> {
+    if xs.is_empty() {
+        return None;
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    Some(MeanStd { mean, std: var.sqrt(), n: xs.len() })
+}
+
+/// The paper's Table 1 (8 seeds), by arm and domain.
+fn paper(arm: &str, domain: &str) -> Option<&'static str> {
+    Some(match (arm, domain) {
+        ("first_order", "placement") => "0 ± 0",
+        ("sos", "placement") => "1 ± 0",
+        ("first_order", "crafting") => "0.67 ± 0.04",
+        ("sos", "crafting") => "0.82 ± 0.03",
+        ("oracle", "placement") => "1",
+        ("oracle", "crafting") => "1.02",
+        _ => return None,
+    })
+}
+
+/// Table 1 in the paper's layout: rows by arm (then the ∞-order oracle), a column pair per
+/// domain (ours, mean ± std over seeds, and the paper's). `title` heads the file.
+pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
+    let mut domains: Vec<&str> = Vec::new();
+    let mut arms: Vec<&str> = Vec::new();
+    for r in rows {
+        if !domains.contains(&r.domain.as_str()) {
+            domains.push(&r.domain);
+        }
+        if !arms.contains(&r.arm.as_str()) {
+            arms.push(&r.arm);
+        }
+    }
+    for o in oracle {
+        if !domains.contains(&o.domain.as_str()) {
+            domains.push(&o.domain);
+        }
+    }
+    let mut out = format!("# {title}\n\nThe high-level DQN's return over the greedy skills (mean ± std over seeds; seeds in brackets), beside the paper's Table 1 (8 seeds).\n\n");
+    out.push_str("| |");
+    for d in &domains {
+        let _ = write!(out, " {d} | {d} (paper) |");
+    }
+    out.push_str("\n|---|");
+    for _ in &domains {
+        out.push_str("---|---|");
+    }
+    out.push('\n');
+    for arm in &arms {
+        let _ = write!(out, "| {} |", arm_label(arm));
+        for d in &domains {
+            let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.domain == *d).filter_map(|r| r.hl_return).collect();
+            let ours = mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n));
+            let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
+        }
+        out.push('\n');
+    }
+    if !oracle.is_empty() {
+        out.push_str("| Oracle ∞-order |");
+        for d in &domains {
+            let ours = oracle.iter().find(|o| o.domain == *d).map_or("–".to_string(), |o| format!("{:.2}", o.return_mean));
+            let _ = write!(out, " {ours} | {} |", paper("oracle", d).unwrap_or("–"));
+        }
+        out.push('\n');
+    }
+    let mut tasks: Vec<(&str, &str)> = Vec::new();
+    for r in rows {
+        for (t, _) in &r.per_task {
+            if r.per_task.len() > 1 && !tasks.contains(&(r.domain.as_str(), t.as_str())) {
+                tasks.push((&r.domain, t));
+            }
+        }
+    }
+    if !tasks.is_empty() {
+        out.push_str("\nPer task (Figure 5), the high-level return:\n\n| task |");
+        for arm in &arms {
+            let _ = write!(out, " {} |", arm_label(arm));
+        }
+        out.push_str("\n|---|");
+        for _ in &arms {
+            out.push_str("---|");
+        }
+        out.push('\n');
+        for (d, t) in &tasks {
+            let _ = write!(out, "| {d} {t} |");
+            for arm in &arms {
+                let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.domain == *d).filter_map(|r| r.task(t)).collect();
+                let _ = write!(out, " {} |", mean_std(&xs).map_or("–".to_string(), |m| m.to_string()));
+            }
+            out.push('\n');
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(domain: &str, arm: &str, seed: u64, ret: f64, tasks: &[(&str, f64)]) -> ArmRow {
+        ArmRow {
+            domain: domain.into(),
+            arm: arm.into(),
+            seed,
+            env_steps: 500_000,
+            hl_return: Some(ret),
+            hl_success: Some(ret.min(1.0)),
+            sketch_success: 0.5,
+            per_task: tasks.iter().map(|(t, r)| (t.to_string(), *r)).collect(),
+            wall_s: 60.4,
+            code_version: "abc123".into(),
+        }
+    }
+
+    #[test]
+    fn the_csv_has_one_column_per_task_and_leaves_missing_ones_empty() {
+        let rows = [row("placement", "sos", 1, 1.0, &[("both", 1.0)]), row("crafting", "sos", 1, 0.8, &[("axe", 0.5), ("bed", 0.25)])];
+        let text = csv(&rows);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "domain,arm,seed,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
+        assert_eq!(lines[1], "placement,sos,1,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123");
+        assert_eq!(lines[2], "crafting,sos,1,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123");
+        assert_eq!(lines.len(), 3);
+        assert!(lines.iter().all(|l| l.split(',').count() == 12));
+    }
+
+    #[test]
+    fn table1_gives_mean_and_std_over_seeds_beside_the_paper() {
+        let rows = [
+            row("placement", "first_order", 1, 0.0, &[("both", 0.0)]),
+            row("placement", "first_order", 2, 0.0, &[("both", 0.0)]),
+            row("placement", "sos", 1, 1.0, &[("both", 1.0)]),
+            row("placement", "sos", 2, 1.0, &[("both", 1.0)]),
+            row("crafting", "sos", 1, 0.7, &[("axe", 0.4), ("bed", 0.6)]),
+            row("crafting", "sos", 2, 0.9, &[("axe", 0.6), ("bed", 0.6)]),
+        ];
+        let oracle = [OracleRow { domain: "placement".into(), return_mean: 1.0 }, OracleRow { domain: "crafting".into(), return_mean: 1.0188 }];
+        let t = table1("Table 1", &rows, &oracle);
+        assert!(t.contains("| DQN 1st-order | 0.00 ± 0.00 (2) | 0 ± 0 | – | 0.67 ± 0.04 |"), "{t}");
+        assert!(t.contains("| DQN 2nd-order | 1.00 ± 0.00 (2) | 1 ± 0 | 0.80 ± 0.10 (2) | 0.82 ± 0.03 |"), "{t}");
+        assert!(t.contains("| Oracle ∞-order | 1.00 | 1 | 1.02 | 1.02 |"), "{t}");
+        assert!(t.contains("| crafting axe | – | 0.50 ± 0.10 |"), "{t}");
+        assert!(!t.contains("placement both"), "a one-task domain has no per-task rows: {t}");
+        assert_eq!(mean_std(&[]), None);
+    }
+}

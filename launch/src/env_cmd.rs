@@ -11,41 +11,31 @@ use sim::{textmap, Domain, Env, EnvConfig, Rng, Task, NUM_ACTIONS};
 use crate::cli::{RenderArgs, ReplayArgs, SampleArgs};
 
 pub fn parse_domain(name: &str) -> Result<Domain> {
-    Domain::parse(name).with_context(|| format!("unknown domain '{name}' (expected placement or crafting)"))
+    Domain::parse(name).with_context(|| format!("unknown domain '{name}' (expected one of {})", Domain::names()))
 }
 
 pub fn sample(a: &SampleArgs) -> Result<()> {
     let domain = parse_domain(&a.domain)?;
     let task = Task::parse(domain, &a.task).map_err(anyhow::Error::msg)?;
-    let mut config = EnvConfig::new(task);
-    match &mut config {
-        EnvConfig::Placement(c) => {
-            if a.dist_bonus || a.no_ring {
-                bail!("--dist-bonus and --no-ring are crafting options");
-            }
-            c.curriculum = a.curriculum;
-            if let Some(w) = a.size {
-                c.width = w;
-            }
-            if let Some(m) = a.max_steps {
-                c.max_steps = m;
-            }
-        }
-        EnvConfig::Crafting(c) => {
-            if a.curriculum {
-                bail!("--curriculum is a placement option");
-            }
-            c.dist_bonus = a.dist_bonus;
-            c.ring = !a.no_ring;
-            if let Some(w) = a.size {
-                c.width = w;
-                c.height = w;
-            }
-            if let Some(m) = a.max_steps {
-                c.max_steps = m;
-            }
+    let given = [("curriculum", a.curriculum, "--curriculum"), ("dist_bonus", a.dist_bonus, "--dist-bonus"), ("ring", a.no_ring, "--no-ring")];
+    for (option, set, flag) in given {
+        if set && !domain.options().contains(&option) {
+            bail!("{flag} is not a {domain} option ({domain} takes: {})", domain.options().join(", "));
         }
     }
+    if a.size == Some(0) {
+        bail!("--size must be positive");
+    }
+    let defaults = sim::domain::EnvOptions::default();
+    let options = sim::domain::EnvOptions {
+        size: a.size.unwrap_or(0),
+        max_steps: a.max_steps.unwrap_or(defaults.max_steps),
+        curriculum: a.curriculum,
+        dist_bonus: a.dist_bonus,
+        ring: !a.no_ring,
+        ..defaults
+    };
+    let config = EnvConfig::configure(task, &options);
     config.validate().map_err(anyhow::Error::msg)?;
     let env = Env::new(&config, &mut Rng::new(a.seed));
     print!("{}", textmap::print(&env));
@@ -94,10 +84,7 @@ pub fn replay(a: &ReplayArgs) -> Result<()> {
     for &action in &actions {
         let r = env.step(action);
         let (x, y, dir) = env.agent();
-        let (carrying, inventory) = match &env {
-            Env::Placement(e) => (e.state.carrying().map(|b| sim::placement::SKILL_NAMES[b]), Vec::new()),
-            Env::Crafting(e) => (None, e.inventory()),
-        };
+        let (carrying, inventory) = (env.carrying(), env.inventory());
         if a.json {
             let map = textmap::rows(&env).join("\n");
             let line = StepJson {

@@ -83,7 +83,7 @@ pub fn composite_source(domain: Domain) -> EvalSource {
 
 /// Table 2 for both domains: what `sos oracle --table2` prints and `sos bench sim` times.
 pub fn table2(seed: u64, threads: usize) -> Vec<(Domain, Vec<OrderResult>)> {
-    [Domain::Placement, Domain::Crafting].into_iter().map(|d| (d, evaluate(&composite_source(d), &TABLE2_ORDERS, TABLE2_EPISODES, seed, threads))).collect()
+    Domain::ALL.iter().copied().map(|d| (d, evaluate(&composite_source(d), &TABLE2_ORDERS, TABLE2_EPISODES, seed, threads))).collect()
 }
 
 pub fn run(a: &OracleArgs) -> Result<()> {

@@ -173,10 +173,7 @@ pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCo
 /// the distance bonus (skill pre-training's options).
 pub fn composite_envs(config: &RunConfig) -> Result<Vec<EnvConfig>> {
     let mut env = config.env.env_config().map_err(anyhow::Error::msg)?;
-    match &mut env {
-        EnvConfig::Placement(c) => c.curriculum = false,
-        EnvConfig::Crafting(c) => (c.dist_bonus, c.random_inventory) = (false, false),
-    }
+    env.for_composing();
     eval_tasks(config)?
         .into_iter()
         .map(|t| {

@@ -6,6 +6,8 @@
 //! one one-hot slot per chain position up to the maximum order (a shorter chain repeats its last
 //! skill, so order 1 is the chain g → g).
 
+use serde::Deserialize;
+use sim::domain::Dense;
 use sim::{Domain, EnvConfig, Skill};
 
 use crate::AgentError;
@@ -144,7 +146,10 @@ impl View {
 /// The shape of the network for one domain and layout size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Spec {
-    pub domain_crafting: bool,
+    /// The domain, whose `Domain::dense` layout the observation's tail follows. (Checkpoints
+    /// written before domains were registered say `domain_crafting: true|false`.)
+    #[serde(alias = "domain_crafting", deserialize_with = "domain_or_flag")]
+    pub domain: Domain,
     /// The network's grid positions: W × H for the grid view, (2M−1)² for the egocentric one.
     pub cells: usize,
     /// The layout, W × H (the first W·H bytes of an observation). 0 in specs written before
@@ -171,6 +176,21 @@ pub struct Spec {
     pub actions: usize,
 }
 
+/// A domain's name, or the flag older checkpoints wrote (true: Crafting, false: Placement).
+fn domain_or_flag<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Domain, D::Error> {
+    #[derive(serde::Deserialize)]
+    #[serde(untagged)]
+    enum Written {
+        Flag(bool),
+        Name(Domain),
+    }
+    Ok(match Written::deserialize(d)? {
+        Written::Flag(true) => Domain::Crafting,
+        Written::Flag(false) => Domain::Placement,
+        Written::Name(domain) => domain,
+    })
+}
+
 fn yes() -> bool {
     true
 }
@@ -187,12 +207,9 @@ impl Spec {
         if embed == 0 || hidden == 0 {
             return Err(AgentError::Invalid("embed and hidden must be positive".into()));
         }
-        let (crafting, width, height) = match config {
-            EnvConfig::Placement(c) => (false, c.width, sim::placement::HEIGHT),
-            EnvConfig::Crafting(c) => (true, c.width, c.height),
-        };
+        let (width, height) = config.grid_size();
         Ok(Spec {
-            domain_crafting: crafting,
+            domain: config.domain(),
             cells: width * height,
             width,
             height,
@@ -237,18 +254,14 @@ impl Spec {
     }
 
     pub fn domain(&self) -> Domain {
-        if self.domain_crafting {
-            Domain::Crafting
-        } else {
-            Domain::Placement
-        }
+        self.domain
     }
 
-    /// Dense inputs before the chain slots: direction, then carrying (Placement) or flags,
-    /// sketch slots and task id (Crafting).
+    /// Dense inputs before the chain slots: the domain's `Domain::dense` layout (direction, then
+    /// carrying on Placement; flags, sketch slots and task id on Crafting).
     fn state_extra(&self) -> usize {
         let sectors = if self.view == View::EgocentricSectors { SECTOR_INPUTS } else { 0 };
-        sectors + if self.domain_crafting { 4 + sim::crafting::NUM_FLAGS + 4 * (sim::MAX_SKILLS + 1) + 16 } else { 4 + 3 }
+        sectors + self.domain.dense().iter().map(|d| d.width()).sum::<usize>()
     }
 
     /// All dense (non-grid) inputs.
@@ -263,11 +276,7 @@ impl Spec {
 
     /// Bytes of an observation the encoder reads.
     pub fn obs_len(&self) -> usize {
-        if self.domain_crafting {
-            self.grid_cells() + 1 + sim::crafting::NUM_FLAGS + 5
-        } else {
-            self.grid_cells() + 2
-        }
+        self.grid_cells() + self.domain.dense().len()
     }
 
     /// Appends one row: the grid's gather indices (cell p holding object o → p·NUM_OBJECTS + o)
@@ -296,23 +305,16 @@ impl Spec {
             }
             x = &mut x[SECTOR_INPUTS..];
         }
-        x[byte(n).min(3)] = 1.0;
-        let mut at = 4;
-        if self.domain_crafting {
-            for f in 0..sim::crafting::NUM_FLAGS {
-                x[at + f] = (byte(n + 1 + f) != 0) as u8 as f32;
+        let mut at = 0;
+        for (i, &d) in self.domain.dense().iter().enumerate() {
+            let b = byte(n + i);
+            match d {
+                Dense::OneHot(k) => x[at + b.min(k - 1)] = 1.0,
+                Dense::Task(k) if self.task_inputs => x[at + b.min(k - 1)] = 1.0,
+                Dense::Task(_) => {}
+                Dense::Flag => x[at] = (b != 0) as u8 as f32,
             }
-            at += sim::crafting::NUM_FLAGS;
-            if self.task_inputs {
-                for slot in 0..4 {
-                    x[at + slot * (sim::MAX_SKILLS + 1) + byte(n + 1 + sim::crafting::NUM_FLAGS + slot).min(sim::MAX_SKILLS)] = 1.0;
-                }
-                x[at + 4 * (sim::MAX_SKILLS + 1) + byte(n + 5 + sim::crafting::NUM_FLAGS).min(15)] = 1.0;
-            }
-            at += 4 * (sim::MAX_SKILLS + 1) + 16;
-        } else {
-            x[at + byte(n + 1).min(2)] = 1.0;
-            at += 3;
+            at += d.width();
         }
         self.set_chain(&mut x[at..], chain);
     }
@@ -379,6 +381,24 @@ impl Spec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_spec_names_its_domain_and_older_checkpoints_still_load() {
+        let config = EnvConfig::new(sim::Task::parse(Domain::Crafting, "wood").unwrap());
+        let spec = Spec::new(&config, 2, 8, 64).unwrap();
+        let json = serde_json::to_value(spec).unwrap();
+        assert_eq!(json["domain"], "crafting");
+        let mut old = json.as_object().unwrap().clone();
+        old.remove("domain");
+        old.insert("domain_crafting".into(), true.into());
+        assert_eq!(serde_json::from_value::<Spec>(old.clone().into()).unwrap(), spec, "domain_crafting: true is Crafting");
+        old.insert("domain_crafting".into(), false.into());
+        assert_eq!(serde_json::from_value::<Spec>(old.into()).unwrap().domain, Domain::Placement);
+        // The dense inputs follow the domain's layout: direction, 14 flags, 4 sketch slots of 7
+        // and a task id of 16.
+        assert_eq!(spec.extra(), 4 + 14 + 4 * 7 + 16 + 2 * 6);
+        assert_eq!(spec.obs_len(), config.obs_len());
+    }
 
     #[test]
     fn chains_normalise_and_parse() {

@@ -1,8 +1,6 @@
 //! The sections of a run config, one struct each: every field documented, its default in code.
 
 use serde::{Deserialize, Serialize};
-use sim::crafting::CraftingConfig;
-use sim::placement::PlacementConfig;
 use sim::{Domain, EnvConfig, Task};
 
 use crate::*;
@@ -119,27 +117,16 @@ impl EnvSection {
     /// sets each episode's task when there are several).
     pub fn env_config(&self) -> Result<EnvConfig, String> {
         let task = self.tasks()?[0];
-        let config = match task {
-            Task::Placement(t) => EnvConfig::Placement(PlacementConfig {
-                width: if self.size == 0 { 8 } else { self.size },
-                max_steps: self.max_steps,
-                sticky: self.sticky,
-                curriculum: self.curriculum,
-                task: t,
-            }),
-            Task::Crafting(t) => {
-                let size = if self.size == 0 { 8 } else { self.size };
-                EnvConfig::Crafting(CraftingConfig {
-                    width: size,
-                    height: size,
-                    max_steps: self.max_steps,
-                    ring: self.ring,
-                    dist_bonus: self.dist_bonus,
-                    random_inventory: self.random_inventory,
-                    task: t,
-                })
-            }
+        let options = sim::domain::EnvOptions {
+            size: self.size,
+            max_steps: self.max_steps,
+            sticky: self.sticky,
+            curriculum: self.curriculum,
+            ring: self.ring,
+            dist_bonus: self.dist_bonus,
+            random_inventory: self.random_inventory,
         };
+        let config = EnvConfig::configure(task, &options);
         config.validate().map_err(|e| format!("env: {e}"))?;
         if config.obs_len() > MAX_OBS_LEN {
             return Err(format!("env: observations of {} bytes exceed the bus limit of {MAX_OBS_LEN}", config.obs_len()));

@@ -1,7 +1,5 @@
 //! What both domains share: Minigrid's actions and directions, a step's outcome, object ids.
 
-use std::fmt;
-
 /// Minigrid's action numbering (ENVIRONMENTS.md, "Shared Minigrid mechanics").
 pub const NUM_ACTIONS: usize = 7;
 pub const ACTION_LEFT: u8 = 0;
@@ -41,52 +39,7 @@ pub fn turn_right(dir: u8) -> u8 {
     (dir + 1) & 3
 }
 
-/// Which domain a layout, task or config belongs to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Domain {
-    Placement,
-    Crafting,
-}
-
-impl Domain {
-    pub fn name(self) -> &'static str {
-        match self {
-            Domain::Placement => "placement",
-            Domain::Crafting => "crafting",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Domain> {
-        match s {
-            "placement" => Some(Domain::Placement),
-            "crafting" => Some(Domain::Crafting),
-            _ => None,
-        }
-    }
-
-    pub fn skill_names(self) -> &'static [&'static str] {
-        match self {
-            Domain::Placement => &crate::placement::SKILL_NAMES,
-            Domain::Crafting => &crate::crafting::SKILL_NAMES,
-        }
-    }
-
-    pub fn num_skills(self) -> usize {
-        self.skill_names().len()
-    }
-
-    /// The skill with this name in this domain.
-    pub fn skill(self, name: &str) -> Option<Skill> {
-        self.skill_names().iter().position(|n| *n == name).map(|i| Skill(i as u8))
-    }
-}
-
-impl fmt::Display for Domain {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
+pub use crate::registry::Domain;
 
 /// A low-level skill, as an index into its domain's skill list
 /// (Placement: red, blue; Crafting: wood, grass, iron, toolshed, workbench, factory).

@@ -1,24 +1,19 @@
 //! Rendering a state: coloured text for the terminal, and a PNG picture (Minigrid's look:
-//! black floor, grey walls, the agent as a red triangle pointing where it faces).
+//! black floor, grey walls, the agent as a red triangle pointing where it faces; each domain's
+//! objects as its `DomainModel::glyph` says).
 
 use std::io::Write;
 
+use crate::domain::{Glyph, Rgb};
 use crate::env::Env;
 use crate::textmap;
-
-type Rgb = [u8; 3];
 
 const FLOOR: Rgb = [0, 0, 0];
 const GRID_LINE: Rgb = [60, 60, 60];
 const WALL: Rgb = [100, 100, 100];
 const ZONE: Rgb = [20, 80, 20];
+const ZONE_TEXT: Rgb = [80, 200, 80];
 const AGENT: Rgb = [255, 40, 40];
-const RED: Rgb = [230, 30, 30];
-const BLUE: Rgb = [40, 80, 240];
-/// Wood, grass, iron, toolshed, workbench, factory.
-const CRAFT: [Rgb; 6] = [[139, 90, 43], [60, 200, 60], [190, 190, 200], [230, 140, 30], [150, 70, 200], [210, 200, 40]];
-/// Products, for the inventory strip.
-const PRODUCT: Rgb = [240, 240, 240];
 
 fn ansi(rgb: Rgb, text: &str) -> String {
     format!("\x1b[38;2;{};{};{}m{}\x1b[0m", rgb[0], rgb[1], rgb[2], text)
@@ -35,18 +30,11 @@ pub fn terminal(env: &Env, color: bool) -> String {
     for (y, row) in textmap::rows(env).iter().enumerate() {
         for (x, ch) in row.chars().enumerate() {
             let s = ch.to_string();
-            let colored = match ch {
-                '#' => ansi(WALL, "#"),
-                '>' | 'v' | '<' | '^' => ansi(AGENT, &s),
-                'r' => ansi(RED, "r"),
-                'b' => ansi(BLUE, "b"),
-                'w' => ansi(CRAFT[0], "w"),
-                'g' => ansi(CRAFT[1], "g"),
-                'i' => ansi(CRAFT[2], "i"),
-                'T' => ansi(CRAFT[3], "T"),
-                'W' => ansi(CRAFT[4], "W"),
-                'F' => ansi(CRAFT[5], "F"),
-                '.' if matches!(env, Env::Placement(_)) && x <= crate::placement::ZONE_MAX_X && y > 0 => ansi([80, 200, 80], "."),
+            let colored = match (ch, env.glyph(ch, x, y)) {
+                ('>' | 'v' | '<' | '^', _) => ansi(AGENT, &s),
+                (_, Glyph::Wall) => ansi(WALL, &s),
+                (_, Glyph::Disc(c) | Glyph::Item(c) | Glyph::Block(c)) => ansi(c, &s),
+                ('.', Glyph::Floor) if env.is_zone(x, y) => ansi(ZONE_TEXT, "."),
                 _ => s,
             };
             out.push_str(&colored);
@@ -123,56 +111,29 @@ pub fn png<W: Write>(env: &Env, out: W) -> Result<(), png::EncodingError> {
     for (y, row) in rows.iter().enumerate() {
         for (x, ch) in row.chars().enumerate() {
             let (x0, y0) = (x * S, y * S);
-            let zone = matches!(env, Env::Placement(_)) && x <= crate::placement::ZONE_MAX_X;
+            let glyph = env.glyph(ch, x, y);
+            let zone = glyph != Glyph::Wall && env.is_zone(x, y);
             cv.rect(x0, y0, S, S, GRID_LINE);
-            cv.rect(x0 + 1, y0 + 1, S - 1, S - 1, if zone && ch != '#' { ZONE } else { FLOOR });
-            match ch {
-                '#' => cv.rect(x0, y0, S, S, WALL),
-                'r' => cv.circle(x0, y0, S, 0.3, RED),
-                'b' => cv.circle(x0, y0, S, 0.3, BLUE),
-                'w' | 'g' | 'i' => {
-                    let k = "wgi".find(ch).unwrap();
-                    cv.circle(x0, y0, S, 0.25, CRAFT[k]);
-                }
-                'T' | 'W' | 'F' => {
-                    let k = 3 + "TWF".find(ch).unwrap();
-                    cv.rect(x0 + S / 5, y0 + S / 5, S * 3 / 5, S * 3 / 5, CRAFT[k]);
-                }
-                _ => {}
+            cv.rect(x0 + 1, y0 + 1, S - 1, S - 1, if zone { ZONE } else { FLOOR });
+            match glyph {
+                Glyph::Wall => cv.rect(x0, y0, S, S, WALL),
+                Glyph::Disc(c) => cv.circle(x0, y0, S, 0.3, c),
+                Glyph::Item(c) => cv.circle(x0, y0, S, 0.25, c),
+                Glyph::Block(c) => cv.rect(x0 + S / 5, y0 + S / 5, S * 3 / 5, S * 3 / 5, c),
+                Glyph::Floor => {}
             }
         }
     }
     let (ax, ay, dir) = env.agent();
-    if let Env::Crafting(e) = env {
-        // An object under the agent shows as a small mark in the corner.
-        if let Some(k) = crate::crafting::object_kind(e.grid[e.agent as usize]) {
-            cv.rect(ax * S + 2, ay * S + 2, S / 4, S / 4, CRAFT[k as usize]);
-        }
+    // An object under the agent shows as a small mark in the corner.
+    if let Some(c) = env.under_agent_color() {
+        cv.rect(ax * S + 2, ay * S + 2, S / 4, S / 4, c);
     }
     cv.agent(ax * S, ay * S, S, dir);
     // Inventory strip: carried ball (Placement) or held items (Crafting).
     let y0 = gh * S + 2;
     let side = S / 2;
-    let mut colors: Vec<Rgb> = Vec::new();
-    match env {
-        Env::Placement(e) => {
-            if let Some(b) = e.state.carrying() {
-                colors.push(if b == 0 { RED } else { BLUE });
-            }
-        }
-        Env::Crafting(e) => {
-            for g in 0..3u8 {
-                if e.flags & crate::crafting::skill_bit(g) != 0 {
-                    colors.push(CRAFT[g as usize]);
-                }
-            }
-            for p in 0..8u8 {
-                if e.flags & crate::crafting::product_bit(p) != 0 {
-                    colors.push(PRODUCT);
-                }
-            }
-        }
-    }
+    let colors = env.inventory_colors();
     for (i, c) in colors.into_iter().enumerate() {
         cv.rect(2 + i * (side + 2), y0, side, side, c);
     }

@@ -11,9 +11,7 @@
 use std::fmt;
 
 use crate::core::*;
-use crate::crafting::Crafting;
 use crate::env::Env;
-use crate::placement::Placement;
 
 /// A malformed map, located by 1-based line and column.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -41,18 +39,12 @@ pub(crate) fn parse_bool(v: &str) -> Option<bool> {
 
 /// The rows of a state, agent drawn as `>v<^` over whatever lies under it.
 pub fn rows(env: &Env) -> Vec<String> {
-    match env {
-        Env::Placement(e) => e.map_rows(),
-        Env::Crafting(e) => e.map_rows(),
-    }
+    env.map_rows()
 }
 
 /// The header line: domain, options, and whatever state the grid cannot show.
 pub fn header(env: &Env) -> String {
-    match env {
-        Env::Placement(e) => e.map_header(),
-        Env::Crafting(e) => e.map_header(),
-    }
+    env.map_header()
 }
 
 /// The whole map: header line, then the rows, each line ending in a newline.
@@ -74,7 +66,7 @@ impl fmt::Display for Env {
 
 /// What the shared part of the parser hands a domain's: the grid's size, its cells (the
 /// agent's as '.'), the agent, and the header's options.
-pub(crate) struct MapParts<'a> {
+pub struct MapParts<'a> {
     pub width: usize,
     pub height: usize,
     pub cells: Vec<char>,
@@ -123,10 +115,10 @@ fn parse_header(line: &str) -> Result<Header<'_>, MapError> {
         }
     }
     let Some(&(first, _)) = words.first() else {
-        return err(1, 1, "empty header: expected 'placement' or 'crafting' and options");
+        return err(1, 1, format!("empty header: expected a domain ({}) and options", Domain::names()));
     };
     let Some(domain) = Domain::parse(first) else {
-        return err(1, 1, format!("unknown domain '{first}' (expected placement or crafting)"));
+        return err(1, 1, format!("unknown domain '{first}' (expected one of {})", Domain::names()));
     };
     let mut options = Vec::new();
     for &(w, c) in &words[1..] {
@@ -195,10 +187,7 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
         return err(2, 1, "no agent (one of > v < ^)");
     };
     let parts = MapParts { width, height, cells, agent, dir, options: &header.options };
-    match header.domain {
-        Domain::Placement => Ok(Env::Placement(Placement::from_map(&parts)?)),
-        Domain::Crafting => Ok(Env::Crafting(Crafting::from_map(&parts)?)),
-    }
+    Env::from_map(header.domain, &parts)
 }
 
 pub(crate) fn parse_num<T: std::str::FromStr>(v: &str, column: usize) -> Result<T, MapError> {

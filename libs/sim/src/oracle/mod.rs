@@ -6,19 +6,12 @@
 //! what makes first-order composition lose. The composite oracle follows the task's sketch and
 //! runs, at each point, the skill whose chain is the next n sketch entries.
 
-mod crafting;
-mod placement;
 pub mod solver;
 
-use std::collections::HashMap;
-
 use crate::core::*;
-use crate::crafting::CraftTask;
 use crate::env::{Env, Task};
+pub use crate::placement::oracle::PlacementSpace;
 use crate::rng::Rng;
-use solver::{ChainValues, Graph, Solver};
-
-pub use placement::PlacementSpace;
 
 /// How far a skill looks ahead: n sketch entries, or the whole remaining sketch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -65,33 +58,21 @@ pub fn normalize_chain(chain: &[Skill], out: &mut Vec<Skill>) {
     }
 }
 
-/// The sketch the composite oracle follows: the task's, except shears, which the authors'
-/// oracle runs as wood, iron, workbench (one workbench use then makes stick and shears).
+/// The sketch the composite oracle follows: the task's, except where the authors' oracle runs
+/// another (Crafting's shears: wood, iron, workbench; one workbench use then makes stick and
+/// shears).
 pub fn oracle_sketch(task: Task) -> &'static [Skill] {
-    use crate::crafting::{IRON, SHEARS, WOOD, WORKBENCH};
-    const SHEARS_SKETCH: [Skill; 3] = [Skill(WOOD), Skill(IRON), Skill(WORKBENCH)];
-    match task {
-        Task::Crafting(CraftTask::Make(SHEARS)) => &SHEARS_SKETCH,
-        t => t.sketch(),
-    }
+    task.oracle_sketch()
 }
 
-/// The exact n-th order skill oracle. Plans are cached: Placement's state graph once per layout
-/// and its values once per chain; Crafting's values once per (grid, held items, chain), i.e.
-/// once per skill execution.
+/// The exact n-th order skill oracle. Plans are cached per domain (`DomainModel::Oracle`):
+/// Placement's state graph once per layout and its values once per chain; Crafting's values
+/// once per (grid, held items, chain), i.e. once per skill execution.
 #[derive(Default)]
 pub struct SkillOracle {
-    solver: Solver,
+    scratch: crate::domain::OracleScratch,
     chain: Vec<Skill>,
-    impossible: Vec<bool>,
-    placement: Option<PlacementSpace>,
-    placement_values: HashMap<Vec<Skill>, ChainValues>,
-    crafting_graph: Graph,
-    crafting_values: ChainValues,
-    /// (grid, flags without tool bits) the Crafting plan was made for.
-    crafting_key: (Vec<u8>, u16),
-    /// Plans computed so far (for benchmarks and tests).
-    pub plans: u64,
+    caches: crate::registry::OracleCaches,
 }
 
 impl SkillOracle {
@@ -99,68 +80,26 @@ impl SkillOracle {
         Self::default()
     }
 
+    /// Plans computed so far (for benchmarks and tests).
+    pub fn plans(&self) -> u64 {
+        self.scratch.plans
+    }
+
     /// The oracle's action for the chain `chain` (g1 first) in the state of `env`, or None
     /// when g1 cannot be completed from here (callers then act as they see fit, e.g. `done`).
     pub fn act(&mut self, env: &Env, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
         let mut c = std::mem::take(&mut self.chain);
         normalize_chain(chain, &mut c);
-        let action = if c.is_empty() {
-            None
-        } else {
-            match env {
-                Env::Placement(e) => self.act_placement(e, &c, rng),
-                Env::Crafting(e) => self.act_crafting(e, &c, rng),
-            }
-        };
+        let action = if c.is_empty() { None } else { self.caches.act(&mut self.scratch, env, &c, rng) };
         self.chain = c;
         action
-    }
-
-    fn act_placement(&mut self, env: &crate::placement::Placement, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
-        if self.placement.as_ref().is_none_or(|p| p.layout != env.layout) {
-            self.placement = Some(PlacementSpace::new(&env.layout));
-            self.placement_values.clear();
-        }
-        let space = self.placement.as_ref().unwrap();
-        if !self.placement_values.contains_key(chain) {
-            let mut cv = ChainValues::default();
-            self.impossible.clear();
-            self.impossible.resize(chain.len(), false);
-            self.solver.solve(&space.graph, chain, &self.impossible, &mut cv);
-            self.plans += 1;
-            self.placement_values.insert(chain.to_vec(), cv);
-        }
-        let cv = &self.placement_values[chain];
-        solver::best_action(&space.graph, cv, space.state_index(&env.state), rng)
-    }
-
-    fn act_crafting(&mut self, env: &crate::crafting::Crafting, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
-        let flags = env.flags & !crate::crafting::TOOL_BITS;
-        let fresh = self.crafting_values.chain == chain && self.crafting_key.1 == flags && self.crafting_key.0 == env.grid;
-        if !fresh {
-            crafting::build_graph(env, &mut self.crafting_graph);
-            crafting::impossible_stages(env, chain, &mut self.impossible);
-            self.solver.solve(&self.crafting_graph, chain, &self.impossible, &mut self.crafting_values);
-            self.crafting_key.0.clear();
-            self.crafting_key.0.extend_from_slice(&env.grid);
-            self.crafting_key.1 = flags;
-            self.plans += 1;
-        }
-        solver::best_action(&self.crafting_graph, &self.crafting_values, crafting::state_index(env), rng)
     }
 
     /// The exact number of steps the chain needs from this state (None: impossible).
     pub fn chain_cost(&mut self, env: &Env, chain: &[Skill]) -> Option<u32> {
         let mut rng = Rng::new(0);
         self.act(env, chain, &mut rng)?;
-        let v = match env {
-            Env::Placement(e) => {
-                let space = self.placement.as_ref().unwrap();
-                self.placement_values[&self.chain].values[0][space.state_index(&e.state)]
-            }
-            Env::Crafting(e) => self.crafting_values.values[0][crafting::state_index(e)],
-        };
-        Some(v as u32)
+        Some(self.caches.steps(env, &self.chain))
     }
 }
 

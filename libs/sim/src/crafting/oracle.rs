@@ -7,9 +7,11 @@
 //! become newly true), so a graph over agent states with the plan-time grid is exact: the step
 //! that completes a resource stage removes an object that no later stage can use.
 
-use super::solver::Graph;
+use super::{is_resource, object_kind, skill_bit, Crafting, TOOL_BITS};
 use crate::core::*;
-use crate::crafting::{is_resource, object_kind, skill_bit, Crafting};
+use crate::domain::OracleScratch;
+use crate::oracle::solver::{self, ChainValues, Graph};
+use crate::rng::Rng;
 
 /// Rebuilds `graph` for the grid of `env`: state `cell * 4 + dir`, events = the skill whose
 /// goal toggling the front object completes.
@@ -59,4 +61,32 @@ pub fn impossible_stages(env: &Crafting, chain: &[Skill], out: &mut Vec<bool>) {
 #[inline]
 pub fn state_index(env: &Crafting) -> usize {
     env.agent as usize * 4 + env.dir as usize
+}
+
+/// Crafting's oracle cache: the graph and values of the newest plan, and the (grid, held items
+/// without tools) it was made for.
+#[derive(Default)]
+pub struct CraftingOracle {
+    graph: Graph,
+    values: ChainValues,
+    key: (Vec<u8>, u16),
+}
+
+pub fn act(cache: &mut CraftingOracle, scratch: &mut OracleScratch, env: &Crafting, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
+    let flags = env.flags & !TOOL_BITS;
+    let fresh = cache.values.chain == chain && cache.key.1 == flags && cache.key.0 == env.grid;
+    if !fresh {
+        build_graph(env, &mut cache.graph);
+        impossible_stages(env, chain, &mut scratch.impossible);
+        scratch.solver.solve(&cache.graph, chain, &scratch.impossible, &mut cache.values);
+        cache.key.0.clear();
+        cache.key.0.extend_from_slice(&env.grid);
+        cache.key.1 = flags;
+        scratch.plans += 1;
+    }
+    solver::best_action(&cache.graph, &cache.values, state_index(env), rng)
+}
+
+pub fn steps(cache: &CraftingOracle, env: &Crafting, _chain: &[Skill]) -> u32 {
+    cache.values.values[0][state_index(env)] as u32
 }

@@ -1,6 +1,9 @@
 //! Crafting (Andreas et al. 2016 recipes in Minigrid): collect wood, grass and iron, use the
 //! toolshed, workbench and factory, and make the 8 products of the composite tasks.
 
+mod model;
+pub mod oracle;
+
 use crate::core::*;
 use crate::rng::Rng;
 use crate::textmap::{bad_bool, check_steps, err, parse_bool, parse_num, MapError, MapParts};

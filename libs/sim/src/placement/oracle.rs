@@ -4,9 +4,11 @@
 
 use std::collections::HashMap;
 
-use super::solver::Graph;
+use super::{Placement, PlacementLayout, PlacementState, CARRIED};
 use crate::core::*;
-use crate::placement::{PlacementLayout, PlacementState, CARRIED};
+use crate::domain::OracleScratch;
+use crate::oracle::solver::{self, ChainValues, Graph};
+use crate::rng::Rng;
 
 pub struct PlacementSpace {
     pub layout: PlacementLayout,
@@ -59,4 +61,33 @@ impl PlacementSpace {
     pub fn state_index(&self, s: &PlacementState) -> usize {
         self.index[s] as usize
     }
+}
+
+/// Placement's oracle cache: the state graph of the newest layout, and its values per chain.
+#[derive(Default)]
+pub struct PlacementOracle {
+    space: Option<PlacementSpace>,
+    values: HashMap<Vec<Skill>, ChainValues>,
+}
+
+pub fn act(cache: &mut PlacementOracle, scratch: &mut OracleScratch, env: &Placement, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
+    if cache.space.as_ref().is_none_or(|p| p.layout != env.layout) {
+        cache.space = Some(PlacementSpace::new(&env.layout));
+        cache.values.clear();
+    }
+    let space = cache.space.as_ref().unwrap();
+    if !cache.values.contains_key(chain) {
+        let mut cv = ChainValues::default();
+        scratch.impossible.clear();
+        scratch.impossible.resize(chain.len(), false);
+        scratch.solver.solve(&space.graph, chain, &scratch.impossible, &mut cv);
+        scratch.plans += 1;
+        cache.values.insert(chain.to_vec(), cv);
+    }
+    solver::best_action(&space.graph, &cache.values[chain], space.state_index(&env.state), rng)
+}
+
+pub fn steps(cache: &PlacementOracle, env: &Placement, chain: &[Skill]) -> u32 {
+    let space = cache.space.as_ref().expect("act planned first");
+    cache.values[chain].values[0][space.state_index(&env.state)] as u32
 }

@@ -2,6 +2,9 @@
 //! (x ≤ 2). A ball dropped at the entrance (2,2) first blocks the deep cell (1,2) for ever, so
 //! only a skill that looks ahead to the next ball solves the composite task.
 
+mod model;
+pub mod oracle;
+
 use crate::core::*;
 use crate::rng::Rng;
 use crate::textmap::{bad_bool, check_steps, err, parse_bool, parse_num, MapError, MapParts};

@@ -8,41 +8,13 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// Each arm's high-level DQN trains 30k env steps on `both` over the oracle skills, with a
-/// checkpoint every 2000 updates.
-const PLACEMENT: &str = r#"
-[run]
-seed = 1
-[env]
-domain = "placement"
-task = "both"
-envs = 16
-[planner]
-kind = "sampler"
-[executor]
-backend = "oracle"
-[replay]
-snapshot_every_s = 5.0
-[high]
-budget_env_steps = 30000
-min_size = 2000
-hidden = 64
-replay_frequency = 1
-target_update = 2000
-epsilon = 0.1
-epsilon_start = 1.0
-epsilon_decay_steps = 10000
-checkpoint_every = 2000
-check_every_env_steps = 10000
-check_episodes = 50
-[train]
-arms = ["first_order", "sos"]
-skills = "oracle"
-first_order_chains = ["red", "blue"]
-sos_chains = ["red", "blue", "red>blue"]
-eval_task = "both"
-eval_episodes = 200
-"#;
+/// Each arm's high-level DQN trains 30k env steps on `both` over the oracle skills (the high
+/// level's Table 1 config, shorter).
+fn placement() -> String {
+    let c = common::ORACLE_TABLE1.replace("budget_env_steps = 60000", "budget_env_steps = 30000").replace("check_every_env_steps = 20000", "check_every_env_steps = 10000");
+    assert!(c.contains("budget_env_steps = 30000") && c.contains("check_every_env_steps = 10000"));
+    c
+}
 
 const EXPERIMENT: &str = "[experiment]\nseeds = 2\njobs = 1\n[[domain]]\nconfig = \"placement.toml\"\n";
 
@@ -113,7 +85,7 @@ fn alive(pid: i32) -> bool {
 fn a_killed_experiment_resumes_and_ends_with_every_row_once() {
     let folder = common::test_folder("experiment");
     let dir = folder.path().to_path_buf();
-    std::fs::write(dir.join("placement.toml"), PLACEMENT).unwrap();
+    std::fs::write(dir.join("placement.toml"), placement()).unwrap();
     std::fs::write(dir.join("exp.toml"), EXPERIMENT).unwrap();
     let mut exp = Experiment { dir: dir.clone(), name: format!("t{}x", std::process::id()), child: None };
     exp.start("first.log");
@@ -171,7 +143,7 @@ fn a_killed_experiment_resumes_and_ends_with_every_row_once() {
     assert_eq!(exp.read(&format!("experiments/{}/results.csv", exp.name)), csv);
 
     // A changed experiment does not mix its runs with the old ones.
-    std::fs::write(dir.join("placement.toml"), PLACEMENT.replace("eval_episodes = 200", "eval_episodes = 100")).unwrap();
+    std::fs::write(dir.join("placement.toml"), placement().replace("eval_episodes = 200", "eval_episodes = 100")).unwrap();
     exp.start("fourth.log");
     assert!(!exp.wait(Duration::from_secs(60), "fourth.log").success());
     let said = exp.read("fourth.log");

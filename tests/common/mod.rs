@@ -8,6 +8,42 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// Table 1's experiment over the exact oracle skills on Placement: each arm's high-level DQN
+/// trains 60k env steps on `both` (about ten seconds an arm), then `sos eval` runs it greedy.
+pub const ORACLE_TABLE1: &str = r#"
+[run]
+seed = 1
+[env]
+domain = "placement"
+task = "both"
+envs = 16
+[planner]
+kind = "sampler"
+[executor]
+backend = "oracle"
+[replay]
+snapshot_every_s = 5.0
+[high]
+budget_env_steps = 60000
+min_size = 2000
+hidden = 64
+replay_frequency = 1
+target_update = 2000
+epsilon = 0.1
+epsilon_start = 1.0
+epsilon_decay_steps = 20000
+checkpoint_every = 2000
+check_every_env_steps = 20000
+check_episodes = 50
+[train]
+arms = ["first_order", "sos"]
+skills = "oracle"
+first_order_chains = ["red", "blue"]
+sos_chains = ["red", "blue", "red>blue"]
+eval_task = "both"
+eval_episodes = 200
+"#;
+
 pub fn sos_bin() -> PathBuf {
     let p = PathBuf::from(env!("CARGO_BIN_EXE_sos"));
     for n in config::NODES {

@@ -61,6 +61,13 @@ fn err<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
 
+type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+/// The series' legend, boxed, at `at`.
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, at: SeriesLabelPosition) -> Result<(), String> {
+    chart.configure_series_labels().position(at).label_font((SANS, 15)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(err)
+}
+
 /// One arm's curve over seeds: each seed's (env steps, value) points in order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Curve {
@@ -138,14 +145,7 @@ pub fn fig3(panels: &[Panel]) -> Result<Vec<u8>, PlotError> {
                     .label(format!("{} ({seeds} seed{})", curve.label, if seeds == 1 { "" } else { "s" }))
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], c.stroke_width(3)));
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .label_font((SANS, 15))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()
-                .map_err(err)?;
+            legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
         Ok(())
     })
@@ -199,14 +199,7 @@ pub fn fig5(title: &str, tasks: &[String], arms: &[(String, Vec<(f64, f64)>)]) -
             let (x, y) = chart.backend_coord(&(i as f64 + 0.5, 0.0));
             root.draw(&Text::new(t.clone(), (x, y + 8), (SANS, 15).into_font().color(&BLACK).pos(below))).map_err(err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((SANS, 15))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }

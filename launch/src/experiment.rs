@@ -29,7 +29,9 @@ pub const EXPERIMENTS_DIR: &str = "experiments";
 /// One (domain, seed) of the experiment.
 #[derive(Clone, Debug)]
 pub struct Job {
-    pub domain: String,
+    /// The experiment entry (its domain's name unless it names itself).
+    pub entry: String,
+    pub domain: sim::Domain,
     pub seed: u64,
     pub run: String,
     pub config_path: PathBuf,
@@ -130,7 +132,14 @@ impl Experiment {
                 messages::check_run_name(&run)
                     .map_err(|_| anyhow::anyhow!("experiment name '{name}' makes the run name '{run}': names take letters, digits, '-' and '_', 40 at most"))?;
                 let c = d.run_config(seed)?;
-                jobs.push(Job { domain: d.name.clone(), seed, config_path: Path::new(EXPERIMENTS_DIR).join(&name).join("configs").join(format!("{run}.toml")), run, config: c });
+                jobs.push(Job {
+                    entry: d.name.clone(),
+                    domain: d.domain,
+                    seed,
+                    config_path: Path::new(EXPERIMENTS_DIR).join(&name).join("configs").join(format!("{run}.toml")),
+                    run,
+                    config: c,
+                });
             }
         }
         Ok(Experiment { dir: Path::new(EXPERIMENTS_DIR).join(&name), name, config, jobs })
@@ -176,10 +185,10 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
     let started = Instant::now();
     let out = Progress::new(&exp, &todo);
     out.line(&format!(
-        "experiment {}: {} runs ({} domains × {} seeds), {} to train, {jobs} at a time; logs in {}",
+        "experiment {}: {} runs ({} configs × {} seeds), {} to train, {jobs} at a time; logs in {}",
         exp.name,
         exp.jobs.len(),
-        exp.jobs.iter().map(|j| &j.domain).collect::<std::collections::BTreeSet<_>>().len(),
+        exp.jobs.iter().map(|j| &j.entry).collect::<std::collections::BTreeSet<_>>().len(),
         exp.config.seeds(args.seeds).len(),
         todo.len(),
         exp.dir.join("logs").display()

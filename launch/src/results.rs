@@ -1,5 +1,6 @@
 //! An experiment's results from its finished runs (their `eval.json`, checks and wall times):
-//! `results.csv`, `table1.md`, `fig3.png`, `fig5.png` and `fig4.png` in `experiments/<EXP>/`.
+//! `results.csv`, `table1.md`, `fig3.png`, `fig5.png`, `fig4.png` and `skill_checks.png` (the
+//! skills' composed checks during pre-training) in `experiments/<EXP>/`.
 //! `sos experiment CONFIG --redraw` writes them again without training.
 
 use std::collections::BTreeMap;
@@ -40,7 +41,8 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
             let per_task = order.into_iter().filter_map(|t| Some((t.clone(), a["per_task"][&t]["hl_return_mean"].as_f64()?))).collect();
             let wall = crate::train::wall_time(&run_dir(&e.job.run).join(arm.name()));
             out.push(ArmRow {
-                domain: e.job.domain.clone(),
+                config: e.job.entry.clone(),
+                domain: e.job.domain.name().into(),
                 arm: arm.name().into(),
                 seed: e.job.seed,
                 env_steps: a["env_steps"].as_u64().unwrap_or(0) + a["high_env_steps"].as_u64().unwrap_or(0),
@@ -56,41 +58,41 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
     out
 }
 
-/// The ∞-order oracle's return on each domain's composite tasks (cached in `oracle.json`).
+/// The ∞-order oracle's return on each entry's composite tasks (cached in `oracle.json`).
 fn oracle_rows(exp: &Experiment) -> Result<Vec<OracleRow>> {
     let path = exp.dir.join("oracle.json");
     let mut cache: BTreeMap<String, f64> = std::fs::read_to_string(&path).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
     let mut out = Vec::new();
     for job in &exp.jobs {
-        if out.iter().any(|o: &OracleRow| o.domain == job.domain) {
+        if out.iter().any(|o: &OracleRow| o.config == job.entry) {
             continue;
         }
-        if !cache.contains_key(&job.domain) {
+        if !cache.contains_key(&job.entry) {
             let envs = crate::train::composite_envs(&job.config)?;
             let tasks = crate::train::eval_tasks(&job.config)?;
             let source = sim::oracle::EvalSource::Random { config: envs[0], tasks };
             let r = sim::oracle::evaluate(&source, &[Order::Inf], 2000, 0x0AC1E, 2).remove(0);
-            cache.insert(job.domain.clone(), r.all.return_mean());
+            cache.insert(job.entry.clone(), r.all.return_mean());
         }
-        out.push(OracleRow { domain: job.domain.clone(), return_mean: cache[&job.domain] });
+        out.push(OracleRow { config: job.entry.clone(), domain: job.domain.name().into(), return_mean: cache[&job.entry] });
     }
     write_atomic(&path, &serde_json::to_string_pretty(&cache)?)?;
     Ok(out)
 }
 
-/// Figure 3's panels: per domain, per arm, every seed's high-level checks.
-fn fig3_panels(done: &[Evaluated]) -> Vec<Panel> {
+/// Curves per experiment entry, per arm, every seed's checks: the high level's (`high_checks`,
+/// its return: Figure 3) or the skills' (`checks`, their composed success).
+fn check_panels(done: &[Evaluated], checks: &str, value: &str) -> Vec<Panel> {
     let mut panels: Vec<Panel> = Vec::new();
     for e in done {
-        let title = capitalised(&e.job.domain);
+        let title = capitalised(&e.job.entry);
         if !panels.iter().any(|p| p.title == title) {
             panels.push(Panel { title: title.clone(), curves: Vec::new() });
         }
         let panel = panels.iter_mut().find(|p| p.title == title).unwrap();
         for (arm, a) in arms(&e.eval) {
             let label = report::arm_label(arm.name());
-            let points: Vec<(f64, f64)> =
-                a["high_checks"].as_array().map(|v| v.iter().filter_map(|c| Some((c["env_steps"].as_f64()?, c["return_mean"].as_f64()?))).collect()).unwrap_or_default();
+            let points: Vec<(f64, f64)> = a[checks].as_array().map(|v| v.iter().filter_map(|c| Some((c["env_steps"].as_f64()?, c[value].as_f64()?))).collect()).unwrap_or_default();
             match panel.curves.iter_mut().find(|c| c.label == label) {
                 Some(c) => c.seeds.push(points),
                 None => panel.curves.push(Curve { label, seeds: vec![points] }),
@@ -119,14 +121,17 @@ pub fn write(exp: &Experiment) -> Result<()> {
     }
     write_atomic(&exp.dir.join("table1.md"), &table)?;
     let mut wrote = vec!["results.csv", "table1.md"];
-    let panels = fig3_panels(&done);
-    match report::fig3(&panels) {
-        Ok(png) => {
-            std::fs::write(exp.dir.join("fig3.png"), png).context("writing fig3.png")?;
-            wrote.push("fig3.png");
+    let figures =
+        [("fig3.png", report::fig3(&check_panels(&done, "high_checks", "return_mean"))), ("skill_checks.png", report::skill_checks(&check_panels(&done, "checks", "success")))];
+    for (name, figure) in figures {
+        match figure {
+            Ok(png) => {
+                std::fs::write(exp.dir.join(name), png).with_context(|| format!("writing {name}"))?;
+                wrote.push(name);
+            }
+            Err(report::PlotError::Empty(_)) => {}
+            Err(e) => return Err(e.into()),
         }
-        Err(report::PlotError::Empty(_)) => {}
-        Err(e) => return Err(e.into()),
     }
     if let Some(png) = fig5(&done, &rows)? {
         std::fs::write(exp.dir.join("fig5.png"), png).context("writing fig5.png")?;
@@ -144,14 +149,14 @@ pub fn write(exp: &Experiment) -> Result<()> {
     Ok(())
 }
 
-/// Figure 5: per-task high-level returns of the domains with more than one composite task.
+/// Figure 5: per-task high-level returns of the first entry with more than one composite task.
 fn fig5(done: &[Evaluated], rows: &[ArmRow]) -> Result<Option<Vec<u8>>> {
     let Some(e) = done.iter().find(|e| crate::train::eval_tasks(&e.job.config).is_ok_and(|t| t.len() > 1)) else { return Ok(None) };
-    let domain = &e.job.domain;
+    let entry = &e.job.entry;
     let tasks: Vec<String> = crate::train::eval_tasks(&e.job.config)?.iter().map(|t| t.name().to_string()).collect();
     let mut arms: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for arm in [Arm::FirstOrder, Arm::Sos, Arm::ThirdOrder] {
-        let of_arm: Vec<&ArmRow> = rows.iter().filter(|r| r.domain == *domain && r.arm == arm.name()).collect();
+        let of_arm: Vec<&ArmRow> = rows.iter().filter(|r| r.config == *entry && r.arm == arm.name()).collect();
         if of_arm.is_empty() {
             continue;
         }
@@ -164,7 +169,7 @@ fn fig5(done: &[Evaluated], rows: &[ArmRow]) -> Result<Option<Vec<u8>>> {
             .collect();
         arms.push((format!("{} ({} seeds)", report::arm_label(arm.name()), of_arm.len()), bars));
     }
-    Ok(Some(report::fig5(&format!("{} per-task high-level return", capitalised(domain)), &tasks, &arms)?))
+    Ok(Some(report::fig5(&format!("{} per-task high-level return", capitalised(entry)), &tasks, &arms)?))
 }
 
 /// Figure 4's map: an 8×8 Crafting room with wood (α) on two cells and the workbench (β),
@@ -216,7 +221,7 @@ fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
     // The Crafting run whose SOS skills compose best (the sketch follower at order 2, from its
     // eval), else the first with an SOS checkpoint.
     let with_checkpoint = |j: &&Job| {
-        j.domain == "crafting"
+        j.domain == sim::Domain::Crafting
             && j.config.train.arms().contains(&Arm::Sos)
             && crate::train::arm_config(&j.config, Arm::Sos, &run_dir(&j.run))
                 .is_ok_and(|c| !agent::learner::list_checkpoints(&Path::new(&c.run.state_dir).join("learner")).is_empty())

@@ -14,6 +14,10 @@
 //!
 //! [[domain]]
 //! config = "../crafting.toml"
+//!
+//! [[domain]]                         # a second Placement entry, compared side by side
+//! name = "placement-paper"
+//! config = "../paper/placement.toml"
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -42,6 +46,10 @@ impl Default for ExperimentSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DomainEntry {
+    /// The entry's name in run names and the table (default: its domain's name). Two entries
+    /// of one domain (two configs compared side by side) need names of their own.
+    #[serde(default)]
+    pub name: Option<String>,
     /// The domain's run config, relative to the experiment file.
     pub config: PathBuf,
     /// Overrides of the run config, `section.key=value`.
@@ -58,10 +66,12 @@ pub struct ExperimentConfig {
     pub domain: Vec<DomainEntry>,
 }
 
-/// One domain of an experiment, its run config loaded (without a seed).
+/// One entry of an experiment, its run config loaded (without a seed).
 #[derive(Clone, Debug)]
 pub struct ExperimentDomain {
+    /// The entry's name (its domain's by default).
     pub name: String,
+    pub domain: sim::Domain,
     pub config_path: PathBuf,
     pub overrides: Vec<(String, String)>,
 }
@@ -112,16 +122,20 @@ impl ExperimentConfig {
         for (i, d) in self.domain.iter().enumerate() {
             let config_path = base.join(&d.config);
             let overrides = parse_overrides(&d.set, None).map_err(|e| invalid(format!("domain[{i}].set: {e}")))?;
-            let entry = ExperimentDomain { name: String::new(), config_path, overrides };
+            let entry = ExperimentDomain { name: String::new(), domain: sim::Domain::ALL[0], config_path, overrides };
             let config = entry.run_config(self.experiment.first_seed)?;
             if config.train.arms().is_empty() {
                 return Err(invalid(format!("domain[{i}]: {} has no training arms ([train] arms)", d.config.display())));
             }
-            let name = config.env.domain().map_err(|e| invalid(format!("domain[{i}]: {e}")))?.name().to_string();
-            if out.iter().any(|o| o.name == name) {
-                return Err(invalid(format!("domain[{i}]: {name} is in the experiment twice")));
+            let domain = config.env.domain().map_err(|e| invalid(format!("domain[{i}]: {e}")))?;
+            let name = d.name.clone().unwrap_or_else(|| domain.name().to_string());
+            if name.is_empty() || !name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
+                return Err(invalid(format!("domain[{i}].name '{name}': letters, digits, '-' and '_' only")));
             }
-            out.push(ExperimentDomain { name, ..entry });
+            if out.iter().any(|o| o.name == name) {
+                return Err(invalid(format!("domain[{i}]: '{name}' is in the experiment twice (give each entry of one domain its own name)")));
+            }
+            out.push(ExperimentDomain { name, domain, ..entry });
         }
         Ok(out)
     }
@@ -149,5 +163,12 @@ mod tests {
         let bad = ExperimentConfig::parse("[[domain]]\nconfig = \"placement.toml\"\nset = [\"learner.bacth=3\"]\n", "e.toml").unwrap();
         let e = bad.domains(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/e.toml")).unwrap_err().to_string();
         assert!(e.contains("bacth"), "{e}");
+        let twice = "[[domain]]\nconfig = \"placement.toml\"\n[[domain]]\nconfig = \"placement.toml\"\n";
+        let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/e.toml");
+        let e = ExperimentConfig::parse(twice, "e.toml").unwrap().domains(&base).unwrap_err().to_string();
+        assert!(e.contains("twice") && e.contains("own name"), "{e}");
+        let named = twice.replacen("[[domain]]\nconfig", "[[domain]]\nname = \"placement-b\"\nconfig", 1);
+        let both = ExperimentConfig::parse(&named, "e.toml").unwrap().domains(&base).unwrap();
+        assert_eq!(both.iter().map(|d| (d.name.as_str(), d.domain)).collect::<Vec<_>>(), [("placement-b", sim::Domain::Placement), ("placement", sim::Domain::Placement)]);
     }
 }

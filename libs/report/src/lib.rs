@@ -6,5 +6,5 @@
 mod plot;
 mod table;
 
-pub use plot::{fig3, fig4, fig5, Curve, Heatmap, Panel, PlotError};
+pub use plot::{fig3, fig4, fig5, skill_checks, Curve, Heatmap, Panel, PlotError};
 pub use table::{arm_label, csv, mean_std, table1, ArmRow, MeanStd, OracleRow};

@@ -103,18 +103,29 @@ pub struct Panel {
 /// Figure 3: the high-level return against the high-level stage's env steps, the mean over
 /// seeds with a ± std band, one panel per domain.
 pub fn fig3(panels: &[Panel]) -> Result<Vec<u8>, PlotError> {
+    curves("Figure 3", "high-level env steps (thousands)", "high-level return", panels)
+}
+
+/// The skills' composed checks during pre-training (the sketch follower at the arm's own
+/// order), the mean over seeds with a ± std band, one panel per experiment entry.
+pub fn skill_checks(panels: &[Panel]) -> Result<Vec<u8>, PlotError> {
+    curves("Composed skills", "skill pre-training env steps (thousands)", "composed success", panels)
+}
+
+/// Curves over env steps, mean ± std over seeds per arm, a panel each, titled `figure: panel`.
+fn curves(figure: &'static str, x_desc: &str, y_desc: &str, panels: &[Panel]) -> Result<Vec<u8>, PlotError> {
     if panels.is_empty() || panels.iter().all(|p| p.curves.iter().all(|c| c.seeds.iter().all(Vec::is_empty))) {
-        return Err(PlotError::Empty("Figure 3"));
+        return Err(PlotError::Empty(figure));
     }
     let (pw, h) = (560u32, 440u32);
-    render("Figure 3", pw * panels.len() as u32, h, |root| {
+    render(figure, pw * panels.len() as u32, h, |root| {
         let areas = root.split_evenly((1, panels.len()));
         for (panel, area) in panels.iter().zip(areas) {
             let bands: Vec<Vec<(f64, f64, f64)>> = panel.curves.iter().map(Curve::band).collect();
             let x_max = bands.iter().flatten().map(|b| b.0).fold(1.0, f64::max) / 1000.0;
             let y_max = bands.iter().flatten().map(|b| b.1 + b.2).fold(1.05, f64::max);
             let mut chart = ChartBuilder::on(&area)
-                .caption(format!("Figure 3: {}", panel.title), (SANS, 20))
+                .caption(format!("{figure}: {}", panel.title), (SANS, 20))
                 .margin(12)
                 .x_label_area_size(44)
                 .y_label_area_size(56)
@@ -122,8 +133,8 @@ pub fn fig3(panels: &[Panel]) -> Result<Vec<u8>, PlotError> {
                 .map_err(err)?;
             chart
                 .configure_mesh()
-                .x_desc("high-level env steps (thousands)")
-                .y_desc("high-level return")
+                .x_desc(x_desc)
+                .y_desc(y_desc)
                 .label_style((SANS, 14))
                 .axis_desc_style((SANS, 15))
                 .light_line_style(RGBColor(235, 235, 235))

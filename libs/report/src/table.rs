@@ -5,6 +5,8 @@ use std::fmt::Write;
 /// One (domain, seed, arm) of an experiment: what `sos eval` measured on the run.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ArmRow {
+    /// The experiment entry (its domain's name unless it has one of its own).
+    pub config: String,
     pub domain: String,
     pub arm: String,
     pub seed: u64,
@@ -31,6 +33,7 @@ impl ArmRow {
 /// The ∞-order oracle's return on a domain's composite tasks (`sos oracle`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct OracleRow {
+    pub config: String,
     pub domain: String,
     pub return_mean: f64,
 }
@@ -60,13 +63,13 @@ pub fn csv(rows: &[ArmRow]) -> String {
             }
         }
     }
-    let mut out = String::from("domain,arm,seed,env_steps,hl_return,hl_success,sketch_success");
+    let mut out = String::from("domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success");
     for t in &tasks {
         let _ = write!(out, ",return_{t}");
     }
     out.push_str(",wall_s,code_version\n");
     for r in rows {
-        let _ = write!(out, "{},{},{},{},{},{},{:.4}", r.domain, r.arm, r.seed, r.env_steps, opt(r.hl_return), opt(r.hl_success), r.sketch_success);
+        let _ = write!(out, "{},{},{},{},{},{},{},{:.4}", r.domain, r.config, r.arm, r.seed, r.env_steps, opt(r.hl_return), opt(r.hl_success), r.sketch_success);
         for t in &tasks {
             let _ = write!(out, ",{}", opt(r.task(t)));
         }
@@ -115,35 +118,33 @@ fn paper(arm: &str, domain: &str) -> Option<&'static str> {
 /// Table 1 in the paper's layout: rows by arm (then the ∞-order oracle), a column pair per
 /// domain (ours, mean ± std over seeds, and the paper's). `title` heads the file.
 pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
-    let mut domains: Vec<&str> = Vec::new();
+    // A column pair per experiment entry: (entry, its domain).
+    let mut columns: Vec<(&str, &str)> = Vec::new();
     let mut arms: Vec<&str> = Vec::new();
-    for r in rows {
-        if !domains.contains(&r.domain.as_str()) {
-            domains.push(&r.domain);
+    for (config, domain) in rows.iter().map(|r| (&r.config, &r.domain)).chain(oracle.iter().map(|o| (&o.config, &o.domain))) {
+        if !columns.iter().any(|c| c.0 == config.as_str()) {
+            columns.push((config, domain));
         }
+    }
+    for r in rows {
         if !arms.contains(&r.arm.as_str()) {
             arms.push(&r.arm);
         }
     }
-    for o in oracle {
-        if !domains.contains(&o.domain.as_str()) {
-            domains.push(&o.domain);
-        }
-    }
     let mut out = format!("# {title}\n\nThe high-level DQN's return over the greedy skills (mean ± std over seeds; seeds in brackets), beside the paper's Table 1 (8 seeds).\n\n");
     out.push_str("| |");
-    for d in &domains {
-        let _ = write!(out, " {d} | {d} (paper) |");
+    for (c, d) in &columns {
+        let _ = write!(out, " {c} | {d} (paper) |");
     }
     out.push_str("\n|---|");
-    for _ in &domains {
+    for _ in &columns {
         out.push_str("---|---|");
     }
     out.push('\n');
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
-        for d in &domains {
-            let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.domain == *d).filter_map(|r| r.hl_return).collect();
+        for (c, d) in &columns {
+            let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.config == *c).filter_map(|r| r.hl_return).collect();
             let ours = mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n));
             let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
         }
@@ -151,17 +152,35 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
     }
     if !oracle.is_empty() {
         out.push_str("| Oracle ∞-order |");
-        for d in &domains {
-            let ours = oracle.iter().find(|o| o.domain == *d).map_or("–".to_string(), |o| format!("{:.2}", o.return_mean));
+        for (c, d) in &columns {
+            let ours = oracle.iter().find(|o| o.config == *c).map_or("–".to_string(), |o| format!("{:.2}", o.return_mean));
             let _ = write!(out, " {ours} | {} |", paper("oracle", d).unwrap_or("–"));
+        }
+        out.push('\n');
+    }
+    // The sketch follower over the same skills (what a run without a high level reports).
+    out.push_str("\nThe sketch follower over the same skills at the arm's own order (success, mean ± std over seeds):\n\n| |");
+    for (c, _) in &columns {
+        let _ = write!(out, " {c} |");
+    }
+    out.push_str("\n|---|");
+    for _ in &columns {
+        out.push_str("---|");
+    }
+    out.push('\n');
+    for arm in &arms {
+        let _ = write!(out, "| {} |", arm_label(arm));
+        for (c, _) in &columns {
+            let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.config == *c).map(|r| r.sketch_success).collect();
+            let _ = write!(out, " {} |", mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n)));
         }
         out.push('\n');
     }
     let mut tasks: Vec<(&str, &str)> = Vec::new();
     for r in rows {
         for (t, _) in &r.per_task {
-            if r.per_task.len() > 1 && !tasks.contains(&(r.domain.as_str(), t.as_str())) {
-                tasks.push((&r.domain, t));
+            if r.per_task.len() > 1 && !tasks.contains(&(r.config.as_str(), t.as_str())) {
+                tasks.push((&r.config, t));
             }
         }
     }
@@ -175,10 +194,10 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
             out.push_str("---|");
         }
         out.push('\n');
-        for (d, t) in &tasks {
-            let _ = write!(out, "| {d} {t} |");
+        for (c, t) in &tasks {
+            let _ = write!(out, "| {c} {t} |");
             for arm in &arms {
-                let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.domain == *d).filter_map(|r| r.task(t)).collect();
+                let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.config == *c).filter_map(|r| r.task(t)).collect();
                 let _ = write!(out, " {} |", mean_std(&xs).map_or("–".to_string(), |m| m.to_string()));
             }
             out.push('\n');
@@ -193,6 +212,7 @@ mod tests {
 
     fn row(domain: &str, arm: &str, seed: u64, ret: f64, tasks: &[(&str, f64)]) -> ArmRow {
         ArmRow {
+            config: domain.into(),
             domain: domain.into(),
             arm: arm.into(),
             seed,
@@ -211,11 +231,11 @@ mod tests {
         let rows = [row("placement", "sos", 1, 1.0, &[("both", 1.0)]), row("crafting", "sos", 1, 0.8, &[("axe", 0.5), ("bed", 0.25)])];
         let text = csv(&rows);
         let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines[0], "domain,arm,seed,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
-        assert_eq!(lines[1], "placement,sos,1,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123");
-        assert_eq!(lines[2], "crafting,sos,1,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123");
+        assert_eq!(lines[0], "domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
+        assert_eq!(lines[1], "placement,placement,sos,1,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123");
+        assert_eq!(lines[2], "crafting,crafting,sos,1,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123");
         assert_eq!(lines.len(), 3);
-        assert!(lines.iter().all(|l| l.split(',').count() == 12));
+        assert!(lines.iter().all(|l| l.split(',').count() == 13));
     }
 
     #[test]
@@ -228,13 +248,23 @@ mod tests {
             row("crafting", "sos", 1, 0.7, &[("axe", 0.4), ("bed", 0.6)]),
             row("crafting", "sos", 2, 0.9, &[("axe", 0.6), ("bed", 0.6)]),
         ];
-        let oracle = [OracleRow { domain: "placement".into(), return_mean: 1.0 }, OracleRow { domain: "crafting".into(), return_mean: 1.0188 }];
+        let oracle = [
+            OracleRow { config: "placement".into(), domain: "placement".into(), return_mean: 1.0 },
+            OracleRow { config: "crafting".into(), domain: "crafting".into(), return_mean: 1.0188 },
+        ];
         let t = table1("Table 1", &rows, &oracle);
         assert!(t.contains("| DQN 1st-order | 0.00 ± 0.00 (2) | 0 ± 0 | – | 0.67 ± 0.04 |"), "{t}");
         assert!(t.contains("| DQN 2nd-order | 1.00 ± 0.00 (2) | 1 ± 0 | 0.80 ± 0.10 (2) | 0.82 ± 0.03 |"), "{t}");
         assert!(t.contains("| Oracle ∞-order | 1.00 | 1 | 1.02 | 1.02 |"), "{t}");
         assert!(t.contains("| crafting axe | – | 0.50 ± 0.10 |"), "{t}");
+        assert!(t.contains("| DQN 2nd-order | 0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) |"), "the sketch follower's block: {t}");
         assert!(!t.contains("placement both"), "a one-task domain has no per-task rows: {t}");
+        // Two configs of one domain side by side, each beside the paper's figure.
+        let mut paper_settings = rows[2].clone();
+        (paper_settings.config, paper_settings.hl_return) = ("placement-paper".into(), Some(0.0));
+        let t = table1("Table 1", &[rows[2].clone(), paper_settings], &[]);
+        assert!(t.contains("| | placement | placement (paper) | placement-paper | placement (paper) |"), "{t}");
+        assert!(t.contains("| DQN 2nd-order | 1.00 ± 0.00 (1) | 1 ± 0 | 0.00 ± 0.00 (1) | 1 ± 0 |"), "{t}");
         assert_eq!(mean_std(&[]), None);
     }
 }

@@ -35,10 +35,10 @@ fn arms(eval: &Value) -> Vec<(Arm, &Value)> {
 fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
     let mut out = Vec::new();
     for e in done {
+        let order: Vec<String> = crate::train::eval_tasks(&e.job.config).map(|t| t.iter().map(|t| t.name().to_string()).collect()).unwrap_or_default();
         for (arm, a) in arms(&e.eval) {
             let f = |k: &str| a.get(k).and_then(Value::as_f64);
-            let order: Vec<String> = crate::train::eval_tasks(&e.job.config).map(|t| t.iter().map(|t| t.name().to_string()).collect()).unwrap_or_default();
-            let per_task = order.into_iter().filter_map(|t| Some((t.clone(), a["per_task"][&t]["hl_return_mean"].as_f64()?))).collect();
+            let per_task = order.iter().filter_map(|t| Some((t.clone(), a["per_task"][&t]["hl_return_mean"].as_f64()?))).collect();
             let wall = crate::train::wall_time(&run_dir(&e.job.run).join(arm.name()));
             out.push(ArmRow {
                 config: e.job.entry.clone(),
@@ -181,18 +181,14 @@ pub fn fig4_map(config: &EnvConfig) -> Option<(sim::crafting::Crafting, [(usize,
         return None;
     }
     c.task = sim::crafting::CraftTask::Skill(WOOD);
-    let mut env = Crafting::new(c, &mut sim::Rng::new(0));
-    for id in env.grid.iter_mut() {
-        if *id != sim::OBS_WALL {
-            *id = sim::OBS_EMPTY;
-        }
-    }
+    // Walls on the border, the floor empty but for the three objects.
+    let border = |i: usize| i % 8 == 0 || i % 8 == 7 || i / 8 == 0 || i / 8 == 7;
+    let mut grid: Vec<u8> = (0..64).map(|i| if border(i) { sim::OBS_WALL } else { sim::OBS_EMPTY }).collect();
     let cells = [(2, 2), (5, 5), (6, 6)];
     for (&(x, y), kind) in cells.iter().zip([WOOD, WOOD, WORKBENCH]) {
-        env.grid[y * 8 + x] = object_id(kind);
+        grid[y * 8 + x] = object_id(kind);
     }
-    env.flags = 0;
-    Some((Crafting::from_parts(c, env.grid.clone(), 9, 0, 0, 0), cells))
+    Some((Crafting::from_parts(c, grid, 9, 0, 0, 0), cells))
 }
 
 /// The value of each agent cell of `env` (the best of its 4 directions) under `value`.

@@ -79,10 +79,15 @@ pub struct ExperimentDomain {
 impl ExperimentDomain {
     /// The run config of this domain's run with `seed`.
     pub fn run_config(&self, seed: u64) -> Result<RunConfig, ConfigError> {
-        let mut overrides = self.overrides.clone();
-        overrides.push(("run.seed".into(), seed.to_string()));
-        RunConfig::load(&self.config_path, &overrides)
+        seeded(&self.config_path, &self.overrides, seed)
     }
+}
+
+/// The run config at `path` with `overrides` and `run.seed` set to `seed`.
+fn seeded(path: &Path, overrides: &[(String, String)], seed: u64) -> Result<RunConfig, ConfigError> {
+    let mut overrides = overrides.to_vec();
+    overrides.push(("run.seed".into(), seed.to_string()));
+    RunConfig::load(path, &overrides)
 }
 
 impl ExperimentConfig {
@@ -122,20 +127,19 @@ impl ExperimentConfig {
         for (i, d) in self.domain.iter().enumerate() {
             let config_path = base.join(&d.config);
             let overrides = parse_overrides(&d.set, None).map_err(|e| invalid(format!("domain[{i}].set: {e}")))?;
-            let entry = ExperimentDomain { name: String::new(), domain: sim::Domain::ALL[0], config_path, overrides };
-            let config = entry.run_config(self.experiment.first_seed)?;
+            let config = seeded(&config_path, &overrides, self.experiment.first_seed)?;
             if config.train.arms().is_empty() {
                 return Err(invalid(format!("domain[{i}]: {} has no training arms ([train] arms)", d.config.display())));
             }
             let domain = config.env.domain().map_err(|e| invalid(format!("domain[{i}]: {e}")))?;
             let name = d.name.clone().unwrap_or_else(|| domain.name().to_string());
-            if name.is_empty() || !name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
-                return Err(invalid(format!("domain[{i}].name '{name}': letters, digits, '-' and '_' only")));
+            if messages::check_run_name(&name).is_err() {
+                return Err(invalid(format!("domain[{i}].name '{name}': letters, digits, '-' and '_' only, 40 at most")));
             }
             if out.iter().any(|o| o.name == name) {
                 return Err(invalid(format!("domain[{i}]: '{name}' is in the experiment twice (give each entry of one domain its own name)")));
             }
-            out.push(ExperimentDomain { name, domain, ..entry });
+            out.push(ExperimentDomain { name, domain, config_path, overrides });
         }
         Ok(out)
     }

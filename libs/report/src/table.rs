@@ -115,6 +115,19 @@ fn paper(arm: &str, domain: &str) -> Option<&'static str> {
     })
 }
 
+/// A markdown table's head: `first` (the row-label cell), one cell per name, the rule below.
+fn header(out: &mut String, first: &str, cells: impl IntoIterator<Item = String>) {
+    out.push_str(first);
+    let mut n = 1;
+    for c in cells {
+        let _ = write!(out, " {c} |");
+        n += 1;
+    }
+    out.push('\n');
+    out.push_str(&"|---".repeat(n));
+    out.push_str("|\n");
+}
+
 /// Table 1 in the paper's layout: rows by arm (then the ∞-order oracle), a column pair per
 /// domain (ours, mean ± std over seeds, and the paper's). `title` heads the file.
 pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
@@ -132,15 +145,7 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         }
     }
     let mut out = format!("# {title}\n\nThe high-level DQN's return over the greedy skills (mean ± std over seeds; seeds in brackets), beside the paper's Table 1 (8 seeds).\n\n");
-    out.push_str("| |");
-    for (c, d) in &columns {
-        let _ = write!(out, " {c} | {d} (paper) |");
-    }
-    out.push_str("\n|---|");
-    for _ in &columns {
-        out.push_str("---|---|");
-    }
-    out.push('\n');
+    header(&mut out, "| |", columns.iter().flat_map(|(c, d)| [c.to_string(), format!("{d} (paper)")]));
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
         for (c, d) in &columns {
@@ -159,15 +164,8 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         out.push('\n');
     }
     // The sketch follower over the same skills (what a run without a high level reports).
-    out.push_str("\nThe sketch follower over the same skills at the arm's own order (success, mean ± std over seeds):\n\n| |");
-    for (c, _) in &columns {
-        let _ = write!(out, " {c} |");
-    }
-    out.push_str("\n|---|");
-    for _ in &columns {
-        out.push_str("---|");
-    }
-    out.push('\n');
+    out.push_str("\nThe sketch follower over the same skills at the arm's own order (success, mean ± std over seeds):\n\n");
+    header(&mut out, "| |", columns.iter().map(|(c, _)| c.to_string()));
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
         for (c, _) in &columns {
@@ -185,15 +183,8 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         }
     }
     if !tasks.is_empty() {
-        out.push_str("\nPer task (Figure 5), the high-level return:\n\n| task |");
-        for arm in &arms {
-            let _ = write!(out, " {} |", arm_label(arm));
-        }
-        out.push_str("\n|---|");
-        for _ in &arms {
-            out.push_str("---|");
-        }
-        out.push('\n');
+        out.push_str("\nPer task (Figure 5), the high-level return:\n\n");
+        header(&mut out, "| task |", arms.iter().map(|a| arm_label(a)));
         for (c, t) in &tasks {
             let _ = write!(out, "| {c} {t} |");
             for arm in &arms {

@@ -79,7 +79,8 @@ macro_rules! domains {
                 }
             }
 
-            /// The sketch the composite oracle follows.
+            /// The sketch the composite oracle follows: the task's, except where the authors'
+            /// oracle runs another (Crafting's shears: wood, iron, workbench).
             pub fn oracle_sketch(self) -> &'static [Skill] {
                 match self {
                     $(Task::$name(t) => <$model as DomainModel>::oracle_sketch(t)),+

@@ -13,7 +13,7 @@ pub mod high;
 pub mod io;
 
 use messages::{EnvCommand, EnvObs, MAX_ORDER};
-use sim::oracle::{oracle_sketch, Order, SketchFollower};
+use sim::oracle::{Order, SketchFollower};
 use sim::{Rng, Skill, Task};
 
 pub use config::PlannerKind as Kind;
@@ -131,7 +131,7 @@ pub fn order_byte(order: Order) -> u8 {
 
 fn self_sketch(kind: Kind, task: Task) -> &'static [Skill] {
     match kind {
-        Kind::Oracle => oracle_sketch(task),
+        Kind::Oracle => task.oracle_sketch(),
         _ => task.sketch(),
     }
 }

@@ -9,7 +9,7 @@
 pub mod solver;
 
 use crate::core::*;
-use crate::env::{Env, Task};
+use crate::env::Env;
 pub use crate::placement::oracle::PlacementSpace;
 use crate::rng::Rng;
 
@@ -56,13 +56,6 @@ pub fn normalize_chain(chain: &[Skill], out: &mut Vec<Skill>) {
             out.push(g);
         }
     }
-}
-
-/// The sketch the composite oracle follows: the task's, except where the authors' oracle runs
-/// another (Crafting's shears: wood, iron, workbench; one workbench use then makes stick and
-/// shears).
-pub fn oracle_sketch(task: Task) -> &'static [Skill] {
-    task.oracle_sketch()
 }
 
 /// The exact n-th order skill oracle. Plans are cached per domain (`DomainModel::Oracle`):
@@ -171,7 +164,7 @@ pub struct Episode {
 
 /// Runs the composite oracle of `order` on `env` from its current state to the episode's end.
 pub fn run_composite(env: &mut Env, order: Order, oracle: &mut SkillOracle, rng: &mut Rng) -> Episode {
-    let mut follower = SketchFollower::new(oracle_sketch(env.task()), order);
+    let mut follower = SketchFollower::new(env.task().oracle_sketch(), order);
     let mut chain = Vec::new();
     let mut ep = Episode::default();
     loop {

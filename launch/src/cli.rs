@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(name = "sos", version, about = "Second-order skills on a zero-copy message bus")]
+#[command(name = "sos", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("SOS_CODE_VERSION"), ")"), about = "Second-order skills on a zero-copy message bus")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

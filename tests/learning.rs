@@ -172,7 +172,7 @@ fn malformed_payloads_on_every_service_are_dropped_and_counted() {
     let mut r = Bits(0x9E37_79B9_7F4A_7C15);
     for _ in 0..400 {
         let run_id = if r.next() % 4 == 0 { r.next() } else { bus.run_id };
-        let header = TickHeader { tick: r.next() % 4 * (r.next() >> 8), run_id, policy_version: r.next(), sender_pid: r.next() as u32, _pad: 0 };
+        let header = TickHeader { tick: r.next() % 4 * (r.next() >> 8), run_id, policy_version: r.next(), sender_pid: r.next() as u32, origin: 0 };
         let n = 1 + (r.next() % 64) as usize;
         let o: Vec<EnvObs> = (0..n)
             .map(|_| EnvObs {

@@ -64,6 +64,10 @@ pub struct RunArgs {
     /// The run's name (default: the config file's stem).
     #[arg(long)]
     pub name: Option<String>,
+    /// Start only this host's part of a run split over hosts (`[hosts.NAME]`): its nodes and
+    /// its bridge, as the part `RUN@NAME` (its run folder, `sos monitor --run RUN@NAME`).
+    #[arg(long)]
+    pub host: Option<String>,
     /// (Internal: `sos experiment` passes its pid.) The run stops, as on SIGTERM, when the
     /// process that started it ends.
     #[arg(long, hide = true)]
@@ -239,6 +243,10 @@ pub struct BenchBusArgs {
     /// Comma-separated K values.
     #[arg(long, default_value = "1,16,64")]
     pub envs: String,
+    /// 2: transitions per second and the weights' latency across the bridge between two host
+    /// parts on loopback, against the local bus (1: env steps through one host's bus).
+    #[arg(long, default_value_t = 1)]
+    pub hosts: usize,
     #[arg(long)]
     pub json: bool,
 }
@@ -262,9 +270,13 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Env(EnvCommand::Render(a)) => crate::env_cmd::render(&a),
         Command::Oracle(a) => crate::oracle_cmd::run(&a),
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
-        Command::Bench(BenchCommand::Bus(a)) => crate::bench::bus(&a),
+        Command::Bench(BenchCommand::Bus(a)) => match a.hosts {
+            1 => crate::bench::bus(&a),
+            2 => crate::bench_bridge::run(&a),
+            n => anyhow::bail!("--hosts {n}: the bench runs on one host (1) or two host parts on loopback (2)"),
+        },
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
-        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.parent_pid),
+        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.host.as_deref(), a.parent_pid),
         Command::Experiment(a) => crate::experiment::experiment(&a),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),

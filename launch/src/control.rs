@@ -35,6 +35,15 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
         for n in &state.nodes {
             println!("  {:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
         }
+        // A run split over hosts: the nodes and links the launcher hears of (its status file).
+        let status: serde_json::Value = std::fs::read(run_dir(&run).join("status.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        for n in status["remote_nodes"].as_array().into_iter().flatten() {
+            println!("  {:<9} pid {:<8} on another host (heard {:.0} s ago)", n["name"].as_str().unwrap_or("?"), n["pid"], n["silent_s"].as_f64().unwrap_or(0.0));
+        }
+        for b in status["bridges"].as_array().into_iter().flatten() {
+            let up = if b["link_up"].as_bool() == Some(true) { "up" } else { "DOWN" };
+            println!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing", b["pid"], b["sent"], b["received"], b["gaps"]);
+        }
     }
     Ok(())
 }

@@ -12,7 +12,7 @@ use crate::process::{clean_up_after, lock_run, node_binary, preflight};
 use crate::runs::{self, pid_alive, run_dir, write_atomic};
 use crate::supervise::{supervise, Outcome};
 
-pub fn run(config_path: &Path, name: Option<&str>, parent_pid: Option<u32>) -> Result<()> {
+pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pid: Option<u32>) -> Result<()> {
     if let Some(parent) = parent_pid {
         // Started by `sos experiment`: its end (even kill -9) stops this run as SIGTERM does,
         // from its checkpoints. A parent already gone leaves us re-parented: stop at once.
@@ -25,13 +25,26 @@ pub fn run(config_path: &Path, name: Option<&str>, parent_pid: Option<u32>) -> R
     // nodes' shared memory are the owner's alone; the nodes inherit the mask.
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
     // Every node's config is checked before any node starts.
-    let config = RunConfig::load(config_path, &[])?;
-    let run = match name {
+    let overrides: Vec<(String, String)> = host.map(|h| vec![("run.host".to_string(), format!("\"{h}\""))]).unwrap_or_default();
+    let config = RunConfig::load(config_path, &overrides)?;
+    let mut run = match name {
         Some(n) => n.to_string(),
         None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "run".into()),
     };
     messages::check_run_name(&run)?;
     let training = !config.train.arms().is_empty();
+    if let Some(host) = host {
+        if training {
+            bail!("--host starts one host's part of a node set; a training run's arms and stages (train.arms) do not split over hosts yet: run it on one host");
+        }
+        // This host's part: its own run folder and shared-memory domain, the run's id.
+        run = messages::part_name(&run, host);
+    } else if !config.hosts.is_empty() {
+        eprintln!(
+            "[sos] {run}: the config splits the run over hosts ({}); without --host every node runs here, with no bridge",
+            config.hosts.keys().cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
     let needed: Vec<Node> = if training { NODES.to_vec() } else { config.nodes() };
     // (`high_learner` is the learner's binary again.)
     for &n in &needed {

@@ -29,15 +29,71 @@ pub fn check_run_name(run: &str) -> Result<(), BusError> {
     }
 }
 
-/// The file prefix of a run's iceoryx2 domain. It ends in '.', which run names cannot hold, so
-/// no run's prefix begins another's: `sos_demo.` is not a prefix of `sos_demo_a.`.
-pub fn domain_prefix(run: &str) -> String {
-    format!("sos_{run}.")
+/// A host name (`[hosts.NAME]`, `sos run --host NAME`): the characters of a run name.
+pub fn check_host_name(host: &str) -> Result<(), BusError> {
+    check_run_name(host).map_err(|_| BusError::BadHostName(host.to_string()))
 }
 
-/// The iceoryx2 domain of a run: its own file prefix, so nothing is shared with other runs.
+/// The part of run `run` on host `host`: what its launcher, run folder and nodes are named.
+pub fn part_name(run: &str, host: &str) -> String {
+    format!("{run}@{host}")
+}
+
+/// A run's name and, for a part of a run split over hosts (`RUN@HOST`), its host.
+pub fn split_part(name: &str) -> (&str, Option<&str>) {
+    match name.split_once('@') {
+        Some((run, host)) => (run, Some(host)),
+        None => (name, None),
+    }
+}
+
+/// A run name, or a part name `RUN@HOST`.
+pub fn check_part_name(name: &str) -> Result<(), BusError> {
+    match split_part(name) {
+        (run, Some(host)) => check_run_name(run).and_then(|()| check_host_name(host)),
+        (run, None) => check_run_name(run),
+    }
+}
+
+/// Which host part a sender runs in, as its headers say (`TickHeader::origin`): 0 on one host.
+pub fn origin(part: &str) -> u32 {
+    match split_part(part).1 {
+        Some(host) => (run_id(host) as u32).max(1),
+        None => 0,
+    }
+}
+
+/// The seed of a host part's actors: the run's own on one host, a different one on each actor
+/// host, so that two hosts never play the same episodes.
+pub fn part_seed(seed: u64, origin: u32) -> u64 {
+    if origin == 0 {
+        seed
+    } else {
+        seed ^ ((origin as u64) << 32 | origin as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+    }
+}
+
+/// The first episode id of a host part's env: its origin in the high half, so that episode ids
+/// are unique across the hosts of a run.
+pub fn first_episode(origin: u32) -> u64 {
+    (origin as u64) << 32
+}
+
+/// The file prefix of a run's iceoryx2 domain, or of one host part's (`sos-<host>.<run>.`). It
+/// ends in '.', which names cannot hold, so no run's prefix begins another's: `sos_demo.` is
+/// not a prefix of `sos_demo_a.`, nor of a part's (those begin `sos-`), and `sos-a.b_c.` is
+/// not `sos-a_b.c.`.
+pub fn domain_prefix(part: &str) -> String {
+    match split_part(part) {
+        (run, Some(host)) => format!("sos-{host}.{run}."),
+        (run, None) => format!("sos_{run}."),
+    }
+}
+
+/// The iceoryx2 domain of a run (or of a host part): its own file prefix, so nothing is shared
+/// with other runs or parts.
 pub fn domain_config(run: &str) -> Result<Config, BusError> {
-    check_run_name(run)?;
+    check_part_name(run)?;
     let mut config = Config::default();
     config.global.prefix = FileName::new(domain_prefix(run).as_bytes()).map_err(ipc("prefix"))?;
     Ok(config)
@@ -85,14 +141,19 @@ pub type ActiveSample = iceoryx2::active_request::ActiveRequest<Ipc, SampleReque
 pub type Pub<T> = Publisher<Ipc, [T], TickHeader>;
 pub type Sub<T> = Subscriber<Ipc, [T], TickHeader>;
 
-/// One process's connection to a run's bus.
+/// One process's connection to a run's bus (on a run split over hosts, to its host part's).
 pub struct Bus {
     pub node: Node<Ipc>,
+    /// The run's name (without the host of a part).
     pub run: String,
+    /// The hash of the run's name: the same on every host part.
     pub run_id: u64,
+    /// This host part (`TickHeader::origin`).
+    pub origin: u32,
 }
 
 impl Bus {
+    /// Opens `run`'s bus, or a host part's (`RUN@HOST`) as node `node_name`.
     pub fn open(run: &str, node_name: &str) -> Result<Bus, BusError> {
         set_log_level(LogLevel::Error);
         let config = domain_config(run)?;
@@ -106,7 +167,8 @@ impl Bus {
         }
         // Dead nodes of an earlier process (kill -9) leave resources behind: clean them now.
         let _ = node.try_cleanup_dead_nodes();
-        Ok(Bus { node, run: run.to_string(), run_id: run_id(run) })
+        let name = split_part(run).0;
+        Ok(Bus { node, run: name.to_string(), run_id: run_id(name), origin: origin(run) })
     }
 
     fn service_name(&self, what: &str) -> Result<ServiceName, BusError> {
@@ -144,7 +206,10 @@ impl Bus {
     }
 
     fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<Sub<T>, BusError> {
-        self.data::<T>(what)?.subscriber_builder().buffer_size(qos(what).0).history_request(1).create().map_err(|e| {
+        // A lossless stream's history is a sample its readers already had (or another reader
+        // took): a new reader starts with what comes next.
+        let history = if lossless(what) { 0 } else { 1 };
+        self.data::<T>(what)?.subscriber_builder().buffer_size(qos(what).0).history_request(history).create().map_err(|e| {
             if format!("{e:?}").contains("ExceedsMaxSupportedSubscribers") {
                 BusError::Ipc(format!("the run's {what} stream has its {} readers already (the launcher and attached monitors); detach one first", qos(what).1))
             } else {
@@ -241,7 +306,7 @@ impl Bus {
     }
 
     pub fn header(&self, tick: u64, policy_version: u64) -> TickHeader {
-        TickHeader { tick, run_id: self.run_id, policy_version, sender_pid: std::process::id(), _pad: 0 }
+        TickHeader { tick, run_id: self.run_id, policy_version, sender_pid: std::process::id(), origin: self.origin }
     }
 
     /// False once SIGTERM or SIGINT arrived (the node's shutdown path), and from then on.

@@ -8,14 +8,16 @@
 //! Every data service has a wake-up event service per receiving node: a sender notifies the
 //! receiver's `wake/<node>` after sending, so idle nodes block instead of spinning.
 //!
-//! Isolation: each run gets its own iceoryx2 domain (config prefix `sos_<run>_`), so runs and
-//! tests never see each other.
+//! Isolation: each run gets its own iceoryx2 domain (config prefix `sos_<run>.`), so runs and
+//! tests never see each other. A run split over hosts has one part per host, named `RUN@HOST`,
+//! each with its own domain (`sos-<host>.<run>.`); the bridge node joins them over Zenoh.
 
 use iceoryx2::prelude::*;
 
 mod action;
 mod bus;
 mod command;
+pub mod frame;
 mod metric;
 mod obs;
 mod replay;
@@ -44,6 +46,8 @@ pub const METRICS_PER_SAMPLE: usize = 16;
 pub enum BusError {
     #[error("run name '{0}' must be 1–40 characters of a-z, A-Z, 0-9, - and _")]
     BadRunName(String),
+    #[error("host name '{0}' must be 1–40 characters of a-z, A-Z, 0-9, - and _")]
+    BadHostName(String),
     #[error("iceoryx2: {0}")]
     Ipc(String),
 }
@@ -54,15 +58,24 @@ fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> BusError + '_ {
 
 /// Carried by every data sample: the run's tick, the run id (a hash of its name) and, for
 /// anything learned, the policy version, so late joiners and restarted nodes resynchronise.
+/// `origin` names the host part the sender runs in (a hash of its host name; 0 in a run on one
+/// host), so that (origin, sender_pid) names one sender across hosts.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.TickHeader.v1")]
+#[type_name("sos.TickHeader.v2")]
 pub struct TickHeader {
     pub tick: u64,
     pub run_id: u64,
     pub policy_version: u64,
     pub sender_pid: u32,
-    pub _pad: u32,
+    pub origin: u32,
+}
+
+impl TickHeader {
+    /// One sender across every host of a run.
+    pub fn sender(&self) -> u64 {
+        (self.origin as u64) << 32 | self.sender_pid as u64
+    }
 }
 
 // The payload layouts, pinned: a field added, removed or resized changes one of these, and the

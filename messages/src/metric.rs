@@ -18,7 +18,8 @@ pub const NODE_EXECUTOR: u8 = 2;
 pub const NODE_REPLAY: u8 = 3;
 pub const NODE_LEARNER: u8 = 4;
 pub const NODE_HIGH_LEARNER: u8 = 5;
-pub const NODE_NAMES: [&str; 6] = ["env", "planner", "executor", "replay", "learner", "high_learner"];
+pub const NODE_BRIDGE: u8 = 6;
+pub const NODE_NAMES: [&str; 7] = ["env", "planner", "executor", "replay", "learner", "high_learner", "bridge"];
 
 /// A metric record on the wire: an episode's end (from env) or a node's figures (every node,
 /// ~1/s). Its slots mean different things by kind: nodes write and readers read a [`Record`],
@@ -88,7 +89,8 @@ pub struct NodeRecord {
     pub tick: u64,
     /// Ticks processed (env: env steps; replay: inserts; learners: updates).
     pub ticks: u64,
-    /// Dropped as stale (old ticks or episodes; replay: priority updates of evicted items).
+    /// Dropped as stale (old ticks or episodes; replay: priority updates of evicted items, and
+    /// transition samples of a tick it had already).
     pub stale: u64,
     /// Dropped as malformed: lengths, indices or values out of range.
     pub invalid: u64,
@@ -128,11 +130,29 @@ pub enum NodeDetail {
         without_policy: u64,
     },
     Replay {
-        /// Ticks whose transitions never arrived.
+        /// Ticks whose transitions never arrived (a sender's later tick did).
         missed_ticks: u64,
+        /// Ticks whose transitions arrived (one sample each, empty or not), from every sender.
+        received_ticks: u64,
     },
     Learner,
     HighLearner,
+    /// A host part's bridge (runs split over hosts): what crossed, and what went wrong.
+    Bridge {
+        /// The other side is connected (Zenoh sees a peer).
+        link_up: bool,
+        /// Times the link was lost since the bridge started.
+        outages: u32,
+        /// Messages sent to the other side.
+        sent: u64,
+        /// Messages received from the other side and published here.
+        received: u64,
+        /// Messages the sequence numbers say never arrived.
+        gaps: u64,
+        /// Messages that arrived twice (dropped) or after a later one (published).
+        duplicates: u32,
+        reorders: u32,
+    },
 }
 
 impl NodeDetail {
@@ -145,6 +165,7 @@ impl NodeDetail {
             NodeDetail::Replay { .. } => NODE_REPLAY,
             NodeDetail::Learner => NODE_LEARNER,
             NodeDetail::HighLearner => NODE_HIGH_LEARNER,
+            NodeDetail::Bridge { .. } => NODE_BRIDGE,
         }
     }
 }
@@ -221,8 +242,12 @@ impl Record {
                     NodeDetail::Executor { timed_out, policy_version, held_ticks, without_policy } => {
                         (m.steps, m.episode, m.start_unix_ms, m.end_unix_ms) = (timed_out, policy_version, held_ticks, without_policy)
                     }
-                    NodeDetail::Replay { missed_ticks } => m.episode = missed_ticks,
+                    NodeDetail::Replay { missed_ticks, received_ticks } => (m.episode, m.start_unix_ms) = (missed_ticks, received_ticks),
                     NodeDetail::Learner | NodeDetail::HighLearner => {}
+                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders } => {
+                        (m.success, m.steps, m.episode, m.start_unix_ms, m.end_unix_ms, m.tick_p50_us, m.tick_p99_us) =
+                            (link_up as u8, outages, sent, received, gaps, duplicates, reorders)
+                    }
                 }
                 m
             }
@@ -272,9 +297,18 @@ impl Record {
                         NodeDetail::Planner { timed_out: m.steps, policy_version: m.episode, decisions: m.start_unix_ms, random_decisions: m.end_unix_ms, epsilon: m.values[0] }
                     }
                     NODE_EXECUTOR => NodeDetail::Executor { timed_out: m.steps, policy_version: m.episode, held_ticks: m.start_unix_ms, without_policy: m.end_unix_ms },
-                    NODE_REPLAY => NodeDetail::Replay { missed_ticks: m.episode },
+                    NODE_REPLAY => NodeDetail::Replay { missed_ticks: m.episode, received_ticks: m.start_unix_ms },
                     NODE_LEARNER => NodeDetail::Learner,
                     NODE_HIGH_LEARNER => NodeDetail::HighLearner,
+                    NODE_BRIDGE => NodeDetail::Bridge {
+                        link_up: m.success != 0,
+                        outages: m.steps,
+                        sent: m.episode,
+                        received: m.start_unix_ms,
+                        gaps: m.end_unix_ms,
+                        duplicates: m.tick_p50_us,
+                        reorders: m.tick_p99_us,
+                    },
                     _ => return None,
                 };
                 Record::Node(NodeRecord { pid: m.pid, tick: m.tick, ticks: c0, stale: c1, invalid: c2, foreign: c3, detail })
@@ -334,9 +368,10 @@ mod tests {
             node(NodeDetail::Env { episodes: 40, tick_p50_us: 40, tick_p99_us: 90 }),
             node(NodeDetail::Planner { timed_out: 4, policy_version: 1 << 40, decisions: 900, random_decisions: 80, epsilon: 0.25 }),
             node(NodeDetail::Executor { timed_out: 5, policy_version: 123_456_789, held_ticks: 17, without_policy: 3 }),
-            node(NodeDetail::Replay { missed_ticks: 6 }),
+            node(NodeDetail::Replay { missed_ticks: 6, received_ticks: 60 }),
             node(NodeDetail::Learner),
             node(NodeDetail::HighLearner),
+            node(NodeDetail::Bridge { link_up: true, outages: 2, sent: 1 << 40, received: 77, gaps: 3, duplicates: 4, reorders: 5 }),
             Record::Learner(LearnerRecord {
                 node: LearnerNode::HighLearner,
                 pid: 11,

@@ -57,8 +57,9 @@ pub struct Run {
     pub name: String,
     pub dir: PathBuf,
     pub launcher: Child,
-    /// The test's folder: removed when the Run goes, a test that panics included.
-    _folder: tempfile::TempDir,
+    /// The test's folder: removed when the Run goes, a test that panics included (None: a
+    /// host part in a folder the test holds).
+    _folder: Option<tempfile::TempDir>,
 }
 
 /// A fresh folder for a test, removed when the returned guard goes (also on a panic).
@@ -92,7 +93,21 @@ impl Run {
             .stderr(std::fs::File::create(dir.join("launcher.log")).unwrap())
             .spawn()
             .unwrap();
-        Run { name, dir, launcher, _folder: folder }
+        Run { name, dir, launcher, _folder: Some(folder) }
+    }
+
+    /// Starts host `host`'s part of run `run` (`sos run run.toml --name RUN --host HOST`) in
+    /// `dir`, which holds `run.toml`: the Run is the part `RUN@HOST`.
+    pub fn spawn_part(dir: &Path, run: &str, host: &str) -> Run {
+        let launcher = Command::new(sos_bin())
+            .args(["run", "run.toml", "--name", run, "--host", host])
+            .current_dir(dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join(format!("launcher-{host}.log"))).unwrap())
+            .spawn()
+            .unwrap();
+        Run { name: messages::part_name(run, host), dir: dir.to_path_buf(), launcher, _folder: None }
     }
 
     /// Starts `sos run` in a fresh folder after `prepare` has had the run's folder
@@ -160,7 +175,17 @@ impl Run {
     }
 
     pub fn log(&self) -> String {
-        std::fs::read_to_string(self.dir.join("launcher.log")).unwrap_or_default()
+        let file = match messages::split_part(&self.name).1 {
+            Some(host) => format!("launcher-{host}.log"),
+            None => "launcher.log".into(),
+        };
+        std::fs::read_to_string(self.dir.join(file)).unwrap_or_default()
+    }
+
+    /// The newest record of `node` (`kind` "node") in the run's metrics file.
+    pub fn last_node_record(&self, node: &str) -> Option<Value> {
+        let text = std::fs::read_to_string(self.dir.join("runs").join(&self.name).join("metrics.jsonl")).ok()?;
+        text.lines().rev().filter_map(|l| serde_json::from_str::<Value>(l).ok()).find(|v| v["kind"] == "node" && v["node"] == node)
     }
 
     pub fn pid(s: &Value, node: &str) -> u64 {

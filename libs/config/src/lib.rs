@@ -76,10 +76,15 @@ pub struct RunConfig {
     pub learner: LearnerSection,
     pub high: HighSection,
     pub train: TrainSection,
+    /// A run split over hosts: each host's nodes by host name (`sos run CONFIG --host NAME`
+    /// starts one host's part). Empty: every node runs here.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub hosts: std::collections::BTreeMap<String, HostSection>,
+    pub bridge: BridgeSection,
 }
 
-/// The node kinds a run can start, in start order.
-pub const NODES: [Node; 6] = [Node::Env, Node::Planner, Node::Executor, Node::Replay, Node::Learner, Node::HighLearner];
+/// The node kinds a run can start, in start order (the bridge first: it stops last).
+pub const NODES: [Node; 7] = [Node::Bridge, Node::Env, Node::Planner, Node::Executor, Node::Replay, Node::Learner, Node::HighLearner];
 
 /// The program a node runs and its role arguments: the high-level learner is the learner
 /// binary in its high role.
@@ -91,6 +96,7 @@ pub fn node_program(node: Node) -> (&'static str, &'static [&'static str]) {
         Node::Replay => ("sos-replay", &[]),
         Node::Learner => ("sos-learner", &[]),
         Node::HighLearner => ("sos-learner", &["--role", "high"]),
+        Node::Bridge => ("sos-bridge", &[]),
     }
 }
 
@@ -231,7 +237,7 @@ impl RunConfig {
         if !(self.run.hang_s >= 0.0 && self.run.hang_s.is_finite()) {
             return Err(format!("run.hang_s must be 0 (never) or a positive number of seconds, got {}", self.run.hang_s));
         }
-        Ok(())
+        self.validate_hosts()
     }
 
     /// Parses a chain set ("red>blue" …); empty means every single skill of the domain.
@@ -300,9 +306,10 @@ impl RunConfig {
         }
     }
 
-    /// The nodes this config starts.
+    /// The nodes this config starts: on a host part (`run.host`), that host's and its bridge.
     pub fn nodes(&self) -> Vec<Node> {
         let learning = self.learning();
+        let here = self.hosts.get(&self.run.host);
         NODES
             .iter()
             .copied()
@@ -310,9 +317,64 @@ impl RunConfig {
                 Node::Replay => learning,
                 Node::Learner => self.learner.enabled,
                 Node::HighLearner => self.high.enabled,
+                Node::Bridge => here.is_some(),
                 _ => true,
             })
+            .filter(|n| here.is_none_or(|h| *n == Node::Bridge || h.nodes.contains(n)))
             .collect()
+    }
+
+    /// The host whose part runs the replay server (and the learners): None on one host.
+    pub fn learner_host(&self) -> Option<&str> {
+        self.hosts.iter().find(|(_, h)| h.nodes.contains(&Node::Replay)).map(|(name, _)| name.as_str())
+    }
+
+    /// The host parts' checks: names, every node on exactly one host, the replay with the
+    /// learners, an explicit endpoint.
+    fn validate_hosts(&self) -> Result<(), String> {
+        if self.hosts.is_empty() {
+            return if self.run.host.is_empty() { Ok(()) } else { Err(format!("run.host '{}' needs a [hosts] section naming it", self.run.host)) };
+        }
+        for (name, host) in &self.hosts {
+            messages::check_host_name(name).map_err(|e| format!("hosts.{name}: {e}"))?;
+            if host.nodes.contains(&Node::Bridge) {
+                return Err(format!("hosts.{name}.nodes: the bridge is started on every host; leave it out"));
+            }
+        }
+        if !self.run.host.is_empty() && !self.hosts.contains_key(&self.run.host) {
+            return Err(format!("run.host '{}' is not one of [hosts]: {}", self.run.host, self.hosts.keys().cloned().collect::<Vec<_>>().join(", ")));
+        }
+        let all = RunConfig { hosts: Default::default(), run: RunSection { host: String::new(), ..self.run.clone() }, ..self.clone() }.nodes();
+        for n in &all {
+            let on: Vec<&str> = self.hosts.iter().filter(|(_, h)| h.nodes.contains(n)).map(|(k, _)| k.as_str()).collect();
+            if on.len() != 1 {
+                return Err(format!("hosts: node {n} must run on exactly one host, found on {}", if on.is_empty() { "none".into() } else { on.join(" and ") }));
+            }
+        }
+        for (name, host) in &self.hosts {
+            if let Some(n) = host.nodes.iter().find(|n| !all.contains(n)) {
+                return Err(format!("hosts.{name}.nodes: {n} does not run in this config"));
+            }
+        }
+        if !self.learning() {
+            return Err("hosts: a run split over hosts carries transitions to a learner; enable learner or high".into());
+        }
+        let learner_host = self.learner_host().unwrap_or_default();
+        for n in [Node::Learner, Node::HighLearner] {
+            if all.contains(&n) && !self.hosts[learner_host].nodes.contains(&n) {
+                return Err(format!("hosts: {n} must run on the replay's host '{learner_host}' (it asks the replay for batches, which never cross hosts)"));
+            }
+        }
+        let e = &self.bridge.endpoint;
+        let explicit =
+            e.split_once('/').is_some_and(|(proto, addr)| !proto.is_empty() && addr.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok_and(|p| p > 0)));
+        if !explicit {
+            return Err(format!("bridge.endpoint '{e}' must be an explicit Zenoh endpoint PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"));
+        }
+        if self.bridge.queue == 0 || self.bridge.cache == 0 {
+            return Err("bridge.queue and bridge.cache must be positive".into());
+        }
+        Ok(())
     }
 
     /// Whether a learner of either level runs (and so the replay server).
@@ -361,6 +423,7 @@ impl RunConfig {
             Node::Replay => self.replay.restart,
             Node::Learner => self.learner.restart,
             Node::HighLearner => self.high.restart,
+            Node::Bridge => self.bridge.restart,
         }
     }
 

@@ -31,11 +31,48 @@ pub struct RunSection {
     /// Size in MiB at which the launcher moves `metrics.jsonl` to `metrics.1.jsonl` (replacing
     /// the one before) and starts it afresh.
     pub metrics_rotate_mb: u64,
+    /// The host part this node set is (`[hosts]`; set by `sos run --host`): "" runs every node
+    /// on this host.
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub host: String,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0, metrics_rotate_mb: 64 }
+        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0, metrics_rotate_mb: 64, host: String::new() }
+    }
+}
+
+/// One host of a run split over hosts (`[hosts.NAME]`): the nodes it runs. The host with the
+/// replay server (and so the learners, which ask it for batches on the same host) is the
+/// learner host; the others are actor hosts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct HostSection {
+    pub nodes: Vec<Node>,
+}
+
+/// The link between the hosts of a run split over hosts (`[hosts]`): each host part runs a bridge
+/// node, which carries the actors' transitions and metrics to the learner host and the
+/// learners' weights and the replay's status back, over Zenoh.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BridgeSection {
+    /// The Zenoh endpoint the learner host's bridge listens on and the actor hosts' bridges
+    /// connect to, e.g. "tcp/127.0.0.1:7447" (explicit: multicast scouting and gossip are off).
+    pub endpoint: String,
+    /// Messages of one stream the bridge buffers towards the link before it holds its senders
+    /// back (transitions: the executor then waits; weights and status keep only the newest).
+    pub queue: usize,
+    /// Samples the actor side's publisher keeps for the learner side to recover what a broken
+    /// link lost (Zenoh's advanced publisher cache).
+    pub cache: usize,
+    pub restart: RestartPolicy,
+}
+
+impl Default for BridgeSection {
+    fn default() -> Self {
+        BridgeSection { endpoint: "tcp/127.0.0.1:7447".into(), queue: 256, cache: 4096, restart: RestartPolicy::Always }
     }
 }
 

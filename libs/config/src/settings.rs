@@ -102,6 +102,8 @@ setting! {
         Replay => "replay",
         Learner => "learner",
         HighLearner => "high_learner",
+        /// A host part's link to the run's other hosts (runs split over hosts only).
+        Bridge => "bridge",
     }
 }
 

@@ -19,7 +19,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let wake = [bus.wake_notifier("planner")?, bus.wake_notifier("executor")?];
     let tasks = config.env.tasks().map_err(anyhow::Error::msg)?;
     let tasks = if tasks.len() > 1 { tasks } else { Vec::new() };
-    let mut node = EnvNode::with_tasks(env_config, tasks, k, config.run.seed, bus.run_id);
+    // On a host part of a run split over hosts: its own seed and its own range of episode ids.
+    let mut node = EnvNode::with_tasks(env_config, tasks, k, messages::part_seed(config.run.seed, bus.origin), bus.run_id);
+    node.number_episodes_from(messages::first_episode(bus.origin));
     let mut obs = Vec::with_capacity(k);
     let mut publish = |node: &EnvNode| -> Result<()> {
         obs.clear();

@@ -47,6 +47,13 @@ impl EnvNode {
         Self::with_tasks(config, Vec::new(), k, seed, run_id)
     }
 
+    /// Numbers the episodes from `first` on (the current ones included).
+    pub fn number_episodes_from(&mut self, first: u64) {
+        let k = self.episode.len() as u64;
+        self.episode = (first..first + k).collect();
+        self.next_episode = first + k;
+    }
+
     /// An env node whose every episode runs one of `tasks`, uniformly (none: always the
     /// config's task).
     pub fn with_tasks(config: EnvConfig, tasks: Vec<Task>, k: usize, seed: u64, run_id: u64) -> Self {

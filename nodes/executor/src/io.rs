@@ -10,9 +10,11 @@ use messages::{send, Bus, EnvCommand, EnvObs, NodeDetail, NodeRecord, Record, Re
 
 use crate::{Backend, Executor};
 
-/// How old the replay's last word may be before the executor stops acting (the replay may have
-/// died: its transitions would be lost).
-const STATUS_FRESH_MS: u64 = 1000;
+/// How long ago the replay's word may have last changed before the executor stops acting (the
+/// replay, or the link to its host, may be gone: its transitions would be lost). Measured by
+/// this host's clock when each new word arrives, never by the replay's: across hosts the two
+/// clocks need not agree.
+const STATUS_FRESH: Duration = Duration::from_secs(1);
 
 pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let env_config = config.env.env_config().map_err(anyhow::Error::msg)?;
@@ -29,7 +31,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let listener = bus.wake_listener("executor")?;
     let wake_env = bus.wake_notifier("env")?;
     let wake_replay = bus.wake_notifier("replay")?;
-    let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, config.run.seed);
+    let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, messages::part_seed(config.run.seed, bus.origin));
     exec.epsilon = config.executor.epsilon;
     exec.set_n_step(n_step);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
@@ -46,6 +48,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let status_sub = if config.learning() { Some(bus.replay_status_subscriber()?) } else { None };
     let sends_transitions = config.learner.enabled;
     let mut status: Option<ReplayStatus> = None;
+    // When the replay's word last changed here (None until a second word: the first one a new
+    // subscriber gets is the stream's history, which a dead replay leaves behind).
+    let mut status_changed: Option<Instant> = None;
     let mut statuses = Vec::new();
     let mut weights = Vec::new();
     // Samples dropped as malformed before they could hide a good one of the same stream.
@@ -81,11 +86,16 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if let Some(sub) = &status_sub {
             if messages::receive_newest_valid(sub, bus.run_id, &mut statuses, &mut foreign, &mut bad_samples, ReplayStatus::plausible)?.is_some() {
-                status = statuses.last().copied();
+                let new = statuses.last().copied();
+                if status.is_some() && new != status {
+                    status_changed = Some(Instant::now());
+                }
+                status = new;
             }
         }
-        // With a learner, act only while the replay takes inserts (its rate limiter) and is alive.
-        let replay_ok = status_sub.is_none() || status.is_some_and(|s| s.accepting != 0 && messages::unix_ms().saturating_sub(s.unix_ms) < STATUS_FRESH_MS);
+        // With a learner, act only while the replay takes inserts (its rate limiter) and is alive
+        // (it republishes its word, with its own time in it, at least every 200 ms).
+        let replay_ok = status_sub.is_none() || (status.is_some_and(|s| s.accepting != 0) && status_changed.is_some_and(|t| t.elapsed() < STATUS_FRESH));
         // Commands of an older tick never serve a newer observation: wait for this tick's.
         let ready = obs_tick.is_some() && obs_tick != acted_tick && (!needs_commands || cmd_tick == obs_tick);
         if ready && !replay_ok {
@@ -115,20 +125,26 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let st = exec.stats;
-            let m = Record::Node(NodeRecord {
-                pid: std::process::id(),
-                tick: acted_tick.unwrap_or(0),
-                ticks,
-                stale: st.stale_commands,
-                invalid: st.bad_observations + st.bad_commands + bad_weights + bad_samples,
-                foreign,
-                detail: NodeDetail::Executor { timed_out: st.timed_out as u32, policy_version: exec.policy_version(), held_ticks, without_policy: st.without_policy },
-            });
-            send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[m.encode()])?;
+            send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks).encode()])?;
         }
     }
+    // The last word: every tick acted on is counted (the replay's tally of the ticks it received
+    // and missed is checked against it).
+    send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks).encode()])?;
     Ok(())
+}
+
+fn heartbeat(exec: &Executor, acted_tick: Option<u64>, ticks: u64, bad: u64, foreign: u64, held_ticks: u64) -> Record {
+    let st = exec.stats;
+    Record::Node(NodeRecord {
+        pid: std::process::id(),
+        tick: acted_tick.unwrap_or(0),
+        ticks,
+        stale: st.stale_commands,
+        invalid: st.bad_observations + st.bad_commands + bad,
+        foreign,
+        detail: NodeDetail::Executor { timed_out: st.timed_out as u32, policy_version: exec.policy_version(), held_ticks, without_policy: st.without_policy },
+    })
 }
 
 /// ε after `steps` env steps: linear from `epsilon_start` to `epsilon` over `epsilon_decay_steps`.

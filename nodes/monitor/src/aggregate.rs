@@ -81,6 +81,36 @@ pub struct Snapshot {
     pub high_learner: Option<LearnerStats>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replay: Option<ReplayStats>,
+    /// Nodes whose heartbeats arrive but that this launcher does not run: on a run split over
+    /// hosts, the other hosts' nodes (their records cross the bridge).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub remote_nodes: Vec<RemoteNode>,
+    /// The bridges heard from (this host's and, on the learner host, the actor hosts').
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub bridges: Vec<BridgeStats>,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct RemoteNode {
+    pub name: String,
+    pub pid: u32,
+    /// Seconds since its last heartbeat arrived.
+    pub silent_s: f64,
+}
+
+/// A bridge's link, as its newest heartbeat says.
+#[derive(Clone, Debug, Serialize, Default, PartialEq)]
+pub struct BridgeStats {
+    pub pid: u32,
+    pub link_up: bool,
+    pub outages: u32,
+    pub sent: u64,
+    pub received: u64,
+    pub gaps: u64,
+    pub duplicates: u32,
+    pub reorders: u32,
+    /// Seconds since its last heartbeat arrived.
+    pub silent_s: f64,
 }
 
 #[derive(Clone, Debug, Serialize, Default, PartialEq)]
@@ -135,6 +165,9 @@ pub struct Aggregator {
     pub partial_history: bool,
     /// Metric samples that decode to no record (dropped).
     pub bad_records: u64,
+    /// Every node heard (name, pid): when its newest heartbeat arrived (unix ms), and a
+    /// bridge's figures.
+    heard: BTreeMap<(&'static str, u32), (u64, Option<BridgeStats>)>,
 }
 
 fn order_label(o: u8) -> String {
@@ -168,6 +201,7 @@ impl Aggregator {
             env_episodes_base: 0,
             partial_history: false,
             bad_records: 0,
+            heard: BTreeMap::new(),
         }
     }
 
@@ -202,6 +236,18 @@ impl Aggregator {
             Record::Node(n) => {
                 let name = NODE_NAMES[n.detail.node() as usize];
                 self.dropped.insert(name.into(), Dropped { stale: n.stale, invalid: n.invalid, foreign: n.foreign });
+                let bridge = match n.detail {
+                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders } => {
+                        Some(BridgeStats { pid: n.pid, link_up, outages, sent, received, gaps, duplicates, reorders, silent_s: 0.0 })
+                    }
+                    _ => None,
+                };
+                if self.heard.len() > 256 {
+                    // Restarts leave old pids behind: keep the recent ones.
+                    let cutoff = now_ms.saturating_sub(60_000);
+                    self.heard.retain(|_, (t, _)| *t >= cutoff);
+                }
+                self.heard.insert((name, n.pid), (now_ms, bridge));
                 let NodeDetail::Env { episodes, tick_p50_us, tick_p99_us } = n.detail else { return };
                 if n.pid != self.env_reported.0 {
                     // A restarted env: its steps and ticks count from 0 again.
@@ -268,6 +314,17 @@ impl Aggregator {
     }
 
     pub fn snapshot(&self, run: &str, nodes: Vec<NodeEntry>, last_change_ms: u64) -> Snapshot {
+        // Heard within the last 10 s: a node gone longer than that is not listed.
+        let now = messages::unix_ms();
+        let recent = |t: u64| now.saturating_sub(t) <= 10_000;
+        let silent = |t: u64| now.saturating_sub(t) as f64 / 1000.0;
+        let remote_nodes = self
+            .heard
+            .iter()
+            .filter(|((name, pid), (t, _))| recent(*t) && !nodes.iter().any(|n| n.name == *name && n.pid == *pid))
+            .map(|((name, pid), (t, _))| RemoteNode { name: name.to_string(), pid: *pid, silent_s: silent(*t) })
+            .collect();
+        let bridges = self.heard.values().filter(|(t, _)| recent(*t)).filter_map(|(t, b)| b.clone().map(|b| BridgeStats { silent_s: silent(*t), ..b })).collect();
         // A silent env (the launcher's heartbeat watch) steps nothing: its last rate is stale.
         let env_silent = nodes.iter().any(|n| n.name == "env" && n.silent_s.is_some());
         let recent: Vec<&EpisodeRec> = self.episodes.iter().filter(|e| e.start_ms > last_change_ms).collect();
@@ -306,6 +363,8 @@ impl Aggregator {
             learner: self.learner.clone(),
             high_learner: self.high_learner.clone(),
             replay: self.replay.clone(),
+            remote_nodes,
+            bridges,
         }
     }
 }

@@ -118,6 +118,23 @@ pub fn view(s: &Snapshot) -> String {
         };
         let _ = writeln!(out, "  {:<9} pid {:<8} {life}  restarts {}", n.name, n.pid, n.restarts);
     }
+    for n in &s.remote_nodes {
+        let _ = writeln!(out, "  {:<9} pid {:<8} on another host, heard {:.0} s ago", n.name, n.pid, n.silent_s);
+    }
+    for b in &s.bridges {
+        let _ = writeln!(
+            out,
+            "  link (bridge pid {}): {}, {} outages; {} messages sent, {} received; {} missing, {} duplicates, {} late",
+            b.pid,
+            if b.link_up { "up" } else { "DOWN" },
+            b.outages,
+            b.sent,
+            b.received,
+            b.gaps,
+            b.duplicates,
+            b.reorders
+        );
+    }
     let w = &s.window;
     let _ = writeln!(out, "  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}", w.episodes, 100.0 * w.success_rate, w.return_mean);
     for (order, st) in &s.by_order {

@@ -103,7 +103,7 @@ pub fn live_state(run: &str) -> Result<RunState> {
 /// `--run` if given; otherwise the one live run under runs/.
 pub fn resolve_run(run: Option<&str>) -> Result<String> {
     if let Some(r) = run {
-        messages::check_run_name(r)?;
+        messages::check_part_name(r)?;
         return Ok(r.to_string());
     }
     let mut live = Vec::new();

@@ -20,7 +20,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let listener = bus.wake_listener("planner")?;
     let wake_executor = bus.wake_notifier("executor")?;
     let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
-    let mut planner = Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, config.run.seed).with_chains(chains.clone());
+    let mut planner =
+        Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, messages::part_seed(config.run.seed, bus.origin)).with_chains(chains.clone());
     let obs_len = env_config.obs_len();
     let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config)?) } else { None };
     let mut commands = Vec::with_capacity(k);
@@ -96,7 +97,8 @@ impl HighNode {
         let spec = config.high_spec().map_err(anyhow::Error::msg)?;
         let actions = config.high_actions().map_err(anyhow::Error::msg)?;
         let domain = config.env.domain().map_err(anyhow::Error::msg)?;
-        let mut level = HighLevel::new(actions, domain, h.gamma, config.executor.rho, config.executor.skill_step_limit, config.env.envs, config.run.seed);
+        let mut level =
+            HighLevel::new(actions, domain, h.gamma, config.executor.rho, config.executor.skill_step_limit, config.env.envs, messages::part_seed(config.run.seed, bus.origin));
         level.epsilon = if h.enabled { annealed(h, 0) } else { h.epsilon };
         let from_checkpoint = !config.planner.checkpoint.is_empty();
         level.warmup_random = h.warmup_random && !from_checkpoint;

@@ -57,7 +57,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut held, mut polls) = (0u64, 0u64);
     // Ticks whose transitions never arrived: each sender (the executor; the dqn planner) sends
     // one sample per tick it acts on.
-    let (mut last_ticks, mut missed_ticks) = (std::collections::HashMap::<u32, u64>::new(), 0u64);
+    let (mut last_ticks, mut missed_ticks, mut received_ticks, mut duplicate_ticks) = (std::collections::HashMap::<u64, u64>::new(), 0u64, 0u64, 0u64);
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(50));
         while let Some(s) = transitions.receive()? {
@@ -65,11 +65,18 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 foreign += 1;
                 continue;
             }
-            let (tick, sender) = (s.user_header().tick, s.user_header().sender_pid);
+            // (Across hosts a sender is its host part and pid: pids repeat between hosts.)
+            let (tick, sender) = (s.user_header().tick, s.user_header().sender());
             if let Some(&last) = last_ticks.get(&sender) {
+                if tick == last {
+                    // The same tick again (a sender's sample repeated): inserted once only.
+                    duplicate_ticks += 1;
+                    continue;
+                }
                 if tick > last + 1 {
                     missed_ticks += tick - last - 1;
-                    tracing::warn!("transitions of ticks {}..{tick} from pid {sender} never arrived", last + 1);
+                    let (origin, pid) = (sender >> 32, sender as u32);
+                    tracing::warn!("transitions of ticks {}..{tick} from pid {pid} (host part {origin:#x}) never arrived", last + 1);
                 }
             }
             if last_ticks.len() > 64 {
@@ -77,6 +84,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 last_ticks.clear();
             }
             last_ticks.insert(sender, tick);
+            received_ticks += 1;
             for t in s.payload() {
                 server.insert(t);
             }
@@ -155,10 +163,10 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 pid: std::process::id(),
                 tick: s.table.inserts,
                 ticks: s.table.inserts,
-                stale: server.stale_updates,
+                stale: server.stale_updates + duplicate_ticks,
                 invalid: server.invalid(),
                 foreign,
-                detail: NodeDetail::Replay { missed_ticks },
+                detail: NodeDetail::Replay { missed_ticks, received_ticks },
             });
             let figures = Record::Replay(ReplayRecord {
                 pid: std::process::id(),

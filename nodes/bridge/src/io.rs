@@ -1,0 +1,446 @@
+//! The bridge node's iceoryx2 and Zenoh code. One loop: samples of the outbound streams are read
+//! off the local bus and put on Zenoh as frames; frames of the inbound streams are taken off
+//! Zenoh, checked (run, sequence) and published on the local bus as if their sender were here.
+//!
+//! - Zenoh keys: `sos/<run>/<host>/<stream>` for what actor hosts send (so the learner host's
+//!   bridge tells the senders apart), `sos/<run>/<stream>` for what the learner host sends.
+//! - Transitions and metrics go out through Zenoh's advanced publisher: reliable, blocking
+//!   congestion control, a cache of the newest `bridge.cache` samples and sample-miss
+//!   heartbeats, so the learner host's advanced subscriber recovers what a broken link lost. While
+//!   the learner host's bridge is not there to receive them (the link is down, or it is
+//!   restarting), they stay on the local bus: the executor's lossless publisher then holds
+//!   the executor back, as does the replay status that stops arriving.
+//! - Weights and the replay status go out with drop congestion control and arrive into a
+//!   one-slot ring: only the newest counts.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use config::RunConfig;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use messages::{send, Bus, Ipc, Metric, NodeDetail, NodeRecord, Pub, Record, ReplayStatus, Sub, TickHeader, Transition};
+use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::sample::Sample;
+use zenoh::Wait;
+use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, AdvancedSubscriber, AdvancedSubscriberBuilderExt, CacheConfig, MissDetectionConfig, RecoveryConfig};
+
+use messages::frame::{self as wire, Arrival, Item, Sequence, Stream};
+
+/// The Zenoh session of one side: peer mode, the learner host listening on the endpoint and the
+/// actor hosts connecting to it, retrying for ever. Nothing else: no multicast scouting, no
+/// gossip, no listening on any other address.
+pub fn zenoh_config(endpoint: &str, listen: bool) -> Result<zenoh::Config> {
+    let mut c = zenoh::Config::default();
+    let endpoints = format!("[\"{endpoint}\"]");
+    let (listen_on, connect_to) = if listen { (endpoints.as_str(), "[]") } else { ("[]", endpoints.as_str()) };
+    for (key, value) in
+        [("mode", "\"peer\""), ("listen/endpoints", listen_on), ("connect/endpoints", connect_to), ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")]
+    {
+        c.insert_json5(key, value).map_err(|e| anyhow!("Zenoh setting {key} = {value}: {e}"))?;
+    }
+    Ok(c)
+}
+
+/// The key of a stream: under the sending host for what actor hosts send.
+fn key(run: &str, stream: Stream, host: Option<&str>) -> String {
+    match host {
+        Some(h) => format!("sos/{run}/{h}/{}", stream.name()),
+        None => format!("sos/{run}/{}", stream.name()),
+    }
+}
+
+enum ZPub {
+    Advanced(AdvancedPublisher<'static>),
+    Plain(Publisher<'static>),
+}
+
+impl ZPub {
+    fn put(&self, bytes: Vec<u8>) -> Result<()> {
+        match self {
+            ZPub::Advanced(p) => p.put(bytes).wait(),
+            ZPub::Plain(p) => p.put(bytes).wait(),
+        }
+        .map_err(|e| anyhow!("putting on Zenoh: {e}"))
+    }
+
+    /// Whether a subscriber on the other side is there to receive.
+    fn matching(&self) -> bool {
+        match self {
+            ZPub::Advanced(p) => p.matching_status().wait(),
+            ZPub::Plain(p) => p.matching_status().wait(),
+        }
+        .is_ok_and(|m| m.matching())
+    }
+}
+
+enum ZSub {
+    Advanced(AdvancedSubscriber<FifoChannelHandler<Sample>>),
+    Ring(Subscriber<RingChannelHandler<Sample>>),
+}
+
+impl ZSub {
+    fn try_recv(&self) -> Option<Sample> {
+        match self {
+            ZSub::Advanced(s) => s.try_recv().ok().flatten(),
+            ZSub::Ring(s) => s.try_recv().ok().flatten(),
+        }
+    }
+
+    fn recv_timeout(&self, d: Duration) -> Option<Sample> {
+        match self {
+            ZSub::Advanced(s) => s.recv_timeout(d).ok().flatten(),
+            ZSub::Ring(s) => s.recv_timeout(d).ok().flatten(),
+        }
+    }
+}
+
+/// Counts of one bridge, for its heartbeat.
+#[derive(Default)]
+struct Counts {
+    sent: u64,
+    received: u64,
+    bad_frames: u64,
+    foreign: u64,
+    /// Frames whose items do not fit the local stream (another config on the other side).
+    oversized: u64,
+}
+
+/// One outbound stream: local subscriber → Zenoh.
+struct Out<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> {
+    stream: Stream,
+    local: Sub<T>,
+    zpub: ZPub,
+    seq: u64,
+    /// Whether the other side was there at the last look, and when that was.
+    matching: (bool, Instant),
+}
+
+impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<T> {
+    /// Forwards what the local stream holds; a lossless stream waits on the bus while nobody
+    /// on the other side listens. Returns how many frames went out.
+    fn pump(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<usize> {
+        if self.stream.lossless() {
+            if self.matching.1.elapsed() >= Duration::from_millis(50) {
+                self.matching = (self.zpub.matching(), Instant::now());
+            }
+            if !self.matching.0 {
+                return Ok(0);
+            }
+        }
+        let mut n = 0;
+        // A bounded batch per turn, so inbound streams and heartbeats are served too.
+        while n < 256 {
+            let Some(s) = self.local.receive().map_err(|e| anyhow!("receiving {}: {e:?}", self.stream.name()))? else { break };
+            let header: TickHeader = *s.user_header();
+            if header.run_id != run_id {
+                counts.foreign += 1;
+                continue;
+            }
+            self.seq += 1;
+            wire::encode(buf, self.stream, epoch, self.seq, &header, s.payload());
+            drop(s);
+            self.zpub.put(std::mem::take(buf))?;
+            counts.sent += 1;
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+/// One inbound stream: Zenoh → local publisher.
+struct In<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> {
+    stream: Stream,
+    zsub: ZSub,
+    local: Pub<T>,
+    max_len: usize,
+    /// Per sending host (the key the frame came on).
+    sequences: HashMap<String, Sequence>,
+    items: Vec<T>,
+    wake: Vec<Notifier<Ipc>>,
+}
+
+impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> In<T> {
+    fn deliver(&mut self, sample: Sample, run_id: u64, counts: &mut Counts) -> Result<()> {
+        let bytes = sample.payload().to_bytes();
+        let head = match wire::decode(&bytes, self.stream, &mut self.items) {
+            Ok(h) => h,
+            Err(e) => {
+                counts.bad_frames += 1;
+                tracing::warn!("dropped a {} frame from {}: {e}", self.stream.name(), sample.key_expr());
+                return Ok(());
+            }
+        };
+        if head.header.run_id != run_id {
+            counts.foreign += 1;
+            return Ok(());
+        }
+        if self.stream.lossless() {
+            let seq = self.sequences.entry(sample.key_expr().to_string()).or_default();
+            let joined = seq.epoch() != Some(head.epoch);
+            match seq.arrive(head.epoch, head.seq) {
+                Arrival::Duplicate => return Ok(()),
+                Arrival::Late => tracing::info!("{} frame {} from {} arrived late (recovered)", self.stream.name(), head.seq, sample.key_expr()),
+                Arrival::InOrder if joined => {
+                    tracing::info!("receiving {} from {} (its bridge's epoch {}, from frame {})", self.stream.name(), sample.key_expr(), head.epoch, head.seq)
+                }
+                Arrival::InOrder => {}
+            }
+        }
+        if self.items.len() > self.max_len {
+            counts.oversized += 1;
+            tracing::warn!(
+                "a {} frame of {} items does not fit this host's stream ({} at most): is the other host's config this one?",
+                self.stream.name(),
+                self.items.len(),
+                self.max_len
+            );
+            return Ok(());
+        }
+        send(&self.local, head.header, &self.items).map_err(|e| anyhow!("publishing {}: {e}", self.stream.name()))?;
+        for w in &self.wake {
+            let _ = w.notify();
+        }
+        counts.received += 1;
+        Ok(())
+    }
+
+    fn drain(&mut self, run_id: u64, counts: &mut Counts) -> Result<usize> {
+        let mut n = 0;
+        while n < 256 {
+            let Some(sample) = self.zsub.try_recv() else { break };
+            self.deliver(sample, run_id, counts)?;
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    fn gaps(&self) -> (u64, u64, u64) {
+        self.sequences.values().fold((0, 0, 0), |(g, d, r), s| (g + s.gaps, d + s.duplicates + s.stale, r + s.reorders))
+    }
+}
+
+pub fn run(part: &str, config: &RunConfig) -> Result<()> {
+    let (run, Some(host)) = messages::split_part(part) else {
+        bail!("the bridge runs in one host's part of a run split over hosts (--run RUN@HOST), not in '{part}'");
+    };
+    let learner_host = config.learner_host().context("no host of [hosts] runs the replay")?;
+    let learner_side = host == learner_host;
+    let endpoint = &config.bridge.endpoint;
+    let bus = Bus::open(part, "bridge").context("opening the bus")?;
+    let session = zenoh::open(zenoh_config(endpoint, learner_side)?).wait().map_err(|e| anyhow!("opening Zenoh on {endpoint}: {e}"))?;
+    tracing::info!("{} host '{host}': Zenoh {} {endpoint}", if learner_side { "learner" } else { "actor" }, if learner_side { "listening on" } else { "connecting to" });
+    // This incarnation: a restarted bridge's frames are told from its predecessor's.
+    let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+    let k = config.env.envs;
+    let transitions_max = k * config.learner.n_step.max(1);
+    let (queue, cache) = (config.bridge.queue, config.bridge.cache);
+    let skills_len = if config.learner.enabled { agent::net::param_count(&config.skills_spec().map_err(anyhow::Error::msg)?) } else { 0 };
+    let high_len = if config.high.enabled { agent::net::param_count(&config.high_spec().map_err(anyhow::Error::msg)?) } else { 0 };
+
+    let lossless_pub = |stream: Stream| -> Result<ZPub> {
+        let p = session
+            .declare_publisher(key(run, stream, Some(host)))
+            .congestion_control(CongestionControl::Block)
+            .cache(CacheConfig::default().max_samples(cache))
+            .sample_miss_detection(MissDetectionConfig::default().heartbeat(Duration::from_millis(100)))
+            .wait()
+            .map_err(|e| anyhow!("declaring the {} publisher: {e}", stream.name()))?;
+        Ok(ZPub::Advanced(p))
+    };
+    let newest_pub = |stream: Stream| -> Result<ZPub> {
+        let p = session
+            .declare_publisher(key(run, stream, None))
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(|e| anyhow!("declaring the {} publisher: {e}", stream.name()))?;
+        Ok(ZPub::Plain(p))
+    };
+    let lossless_sub = |stream: Stream| -> Result<ZSub> {
+        let s = session
+            .declare_subscriber(key(run, stream, Some("*")))
+            .with(FifoChannel::new(queue))
+            .advanced()
+            .recovery(RecoveryConfig::default().heartbeat())
+            .wait()
+            .map_err(|e| anyhow!("declaring the {} subscriber: {e}", stream.name()))?;
+        Ok(ZSub::Advanced(s))
+    };
+    let newest_sub = |stream: Stream| -> Result<ZSub> {
+        let s = session.declare_subscriber(key(run, stream, None)).with(RingChannel::new(1)).wait().map_err(|e| anyhow!("declaring the {} subscriber: {e}", stream.name()))?;
+        Ok(ZSub::Ring(s))
+    };
+    let mut counts = Counts::default();
+    let metric_pub = bus.metric_publisher()?;
+    let mut buf = Vec::with_capacity(1 << 16);
+    let (mut link_up, mut outages) = (false, 0u32);
+    let mut last_beat = Instant::now();
+    let mut frames = 0u64;
+    if learner_side {
+        // Out: weights and the replay's status. In: transitions (woken: the replay) and metrics.
+        let mut weights = (config.learner.enabled)
+            .then(|| -> Result<Out<f32>> {
+                Ok(Out { stream: Stream::Weights, local: bus.weights_subscriber(false)?, zpub: newest_pub(Stream::Weights)?, seq: 0, matching: (true, Instant::now()) })
+            })
+            .transpose()?;
+        let mut high_weights = (config.high.enabled)
+            .then(|| -> Result<Out<f32>> {
+                Ok(Out { stream: Stream::HighWeights, local: bus.weights_subscriber(true)?, zpub: newest_pub(Stream::HighWeights)?, seq: 0, matching: (true, Instant::now()) })
+            })
+            .transpose()?;
+        let mut status = Out::<ReplayStatus> {
+            stream: Stream::ReplayStatus,
+            local: bus.replay_status_subscriber()?,
+            zpub: newest_pub(Stream::ReplayStatus)?,
+            seq: 0,
+            matching: (true, Instant::now()),
+        };
+        let mut transitions = In::<Transition> {
+            stream: Stream::Transition,
+            zsub: lossless_sub(Stream::Transition)?,
+            local: bus.transition_publisher(transitions_max)?,
+            max_len: transitions_max,
+            sequences: HashMap::new(),
+            items: Vec::new(),
+            wake: vec![bus.wake_notifier("replay")?],
+        };
+        let mut metrics = In::<Metric> {
+            stream: Stream::Metrics,
+            zsub: lossless_sub(Stream::Metrics)?,
+            local: bus.metric_publisher()?,
+            max_len: messages::METRICS_PER_SAMPLE,
+            sequences: HashMap::new(),
+            items: Vec::new(),
+            wake: Vec::new(),
+        };
+        while bus.alive() {
+            // Block briefly on the busiest stream: transitions.
+            if let Some(s) = transitions.zsub.recv_timeout(Duration::from_millis(2)) {
+                transitions.deliver(s, bus.run_id, &mut counts)?;
+            }
+            frames += transitions.drain(bus.run_id, &mut counts)? as u64;
+            frames += metrics.drain(bus.run_id, &mut counts)? as u64;
+            for out in [weights.as_mut(), high_weights.as_mut()].into_iter().flatten() {
+                frames += out.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
+            }
+            frames += status.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
+            if last_beat.elapsed() >= Duration::from_secs(1) {
+                last_beat = Instant::now();
+                let (g1, d1, r1) = transitions.gaps();
+                let (g2, d2, r2) = metrics.gaps();
+                check_link(&session, &mut link_up, &mut outages, host);
+                beat(&bus, &metric_pub, &counts, frames, link_up, outages, (g1 + g2, d1 + d2, r1 + r2))?;
+            }
+        }
+    } else {
+        // Out: transitions (woken as the replay would be) and metrics. In: weights, status.
+        let listener: Listener<Ipc> = bus.wake_listener("replay")?;
+        let mut transitions = Out::<Transition> {
+            stream: Stream::Transition,
+            local: bus.transition_subscriber()?,
+            zpub: lossless_pub(Stream::Transition)?,
+            seq: 0,
+            matching: (false, Instant::now() - Duration::from_secs(1)),
+        };
+        let mut metrics = Out::<Metric> {
+            stream: Stream::Metrics,
+            local: bus.metric_subscriber()?,
+            zpub: lossless_pub(Stream::Metrics)?,
+            seq: 0,
+            matching: (false, Instant::now() - Duration::from_secs(1)),
+        };
+        let mut inbound_f32 = Vec::new();
+        if config.learner.enabled {
+            inbound_f32.push(In::<f32> {
+                stream: Stream::Weights,
+                zsub: newest_sub(Stream::Weights)?,
+                local: bus.weights_publisher(false, skills_len)?,
+                max_len: skills_len,
+                sequences: HashMap::new(),
+                items: Vec::new(),
+                wake: vec![],
+            });
+        }
+        if config.high.enabled {
+            inbound_f32.push(In::<f32> {
+                stream: Stream::HighWeights,
+                zsub: newest_sub(Stream::HighWeights)?,
+                local: bus.weights_publisher(true, high_len)?,
+                max_len: high_len,
+                sequences: HashMap::new(),
+                items: Vec::new(),
+                wake: vec![],
+            });
+        }
+        let mut status = In::<ReplayStatus> {
+            stream: Stream::ReplayStatus,
+            zsub: newest_sub(Stream::ReplayStatus)?,
+            local: bus.replay_status_publisher()?,
+            max_len: 1,
+            sequences: HashMap::new(),
+            items: Vec::new(),
+            wake: vec![bus.wake_notifier("executor")?, bus.wake_notifier("planner")?],
+        };
+        while bus.alive() {
+            messages::wait(&listener, Duration::ZERO, Duration::from_millis(2));
+            frames += transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
+            frames += metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
+            for i in inbound_f32.iter_mut() {
+                frames += i.drain(bus.run_id, &mut counts)? as u64;
+            }
+            frames += status.drain(bus.run_id, &mut counts)? as u64;
+            if last_beat.elapsed() >= Duration::from_secs(1) {
+                last_beat = Instant::now();
+                check_link(&session, &mut link_up, &mut outages, host);
+                beat(&bus, &metric_pub, &counts, frames, link_up, outages, (0, 0, 0))?;
+            }
+        }
+        // Stopping (the launcher stops the bridge last): what the actors sent before they
+        // stopped, their last heartbeats included, still goes out.
+        let deadline = Instant::now() + Duration::from_secs(2);
+        beat(&bus, &metric_pub, &counts, frames, link_up, outages, (0, 0, 0))?;
+        while Instant::now() < deadline {
+            let n = transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? + metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)?;
+            if n == 0 {
+                break;
+            }
+        }
+        tracing::info!("stopping: {} messages sent, {} received", counts.sent, counts.received);
+        // Puts return once queued: give the link's queue a moment to empty before the session goes.
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// Notes the link's state: up while Zenoh sees a peer.
+fn check_link(session: &zenoh::Session, up: &mut bool, outages: &mut u32, host: &str) {
+    let now = session.info().peers_zid().wait().next().is_some();
+    if now != *up {
+        if now {
+            tracing::info!("host '{host}': link up");
+        } else {
+            *outages += 1;
+            tracing::warn!("host '{host}': link down (outage {})", outages);
+        }
+        *up = now;
+    }
+}
+
+/// The bridge's heartbeat: what crossed and what went wrong.
+fn beat(bus: &Bus, metric_pub: &Pub<Metric>, c: &Counts, frames: u64, link_up: bool, outages: u32, (gaps, duplicates, reorders): (u64, u64, u64)) -> Result<()> {
+    let m = Record::Node(NodeRecord {
+        pid: std::process::id(),
+        tick: 0,
+        ticks: frames,
+        stale: duplicates,
+        invalid: c.bad_frames + c.oversized,
+        foreign: c.foreign,
+        detail: NodeDetail::Bridge { link_up, outages, sent: c.sent, received: c.received, gaps, duplicates: duplicates as u32, reorders: reorders as u32 },
+    });
+    send(metric_pub, bus.header(0, 0), &[m.encode()])?;
+    Ok(())
+}

@@ -341,7 +341,7 @@ mod tests {
             policy_version: 2,
             step: 9,
             action: 4,
-            chain: [1, 2, 0],
+            chain: [1, 2, 0, 0],
             chain_len: 2,
             terminated: 1,
             truncated: 0,

@@ -120,6 +120,11 @@ struct Out<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static
 }
 
 impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<T> {
+    /// A stream from frame 1 whose other side is looked for at the first pump.
+    fn new(stream: Stream, local: Sub<T>, zpub: ZPub) -> Self {
+        Out { stream, local, zpub, seq: 0, matching: (false, Instant::now() - Duration::from_secs(1)) }
+    }
+
     /// Forwards what the local stream holds; a lossless stream waits on the bus while nobody
     /// on the other side listens. Returns how many frames went out.
     fn pump(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<usize> {
@@ -164,6 +169,10 @@ struct In<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>
 }
 
 impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> In<T> {
+    fn new(stream: Stream, zsub: ZSub, local: Pub<T>, max_len: usize, wake: Vec<Notifier<Ipc>>) -> Self {
+        In { stream, zsub, local, max_len, sequences: HashMap::new(), items: Vec::new(), wake }
+    }
+
     fn deliver(&mut self, sample: Sample, run_id: u64, counts: &mut Counts) -> Result<()> {
         let bytes = sample.payload().to_bytes();
         let head = match wire::decode(&bytes, self.stream, &mut self.items) {
@@ -281,41 +290,19 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     let mut frames = 0u64;
     if learner_side {
         // Out: weights and the replay's status. In: transitions (woken: the replay) and metrics.
-        let mut weights = (config.learner.enabled)
-            .then(|| -> Result<Out<f32>> {
-                Ok(Out { stream: Stream::Weights, local: bus.weights_subscriber(false)?, zpub: newest_pub(Stream::Weights)?, seq: 0, matching: (true, Instant::now()) })
-            })
-            .transpose()?;
-        let mut high_weights = (config.high.enabled)
-            .then(|| -> Result<Out<f32>> {
-                Ok(Out { stream: Stream::HighWeights, local: bus.weights_subscriber(true)?, zpub: newest_pub(Stream::HighWeights)?, seq: 0, matching: (true, Instant::now()) })
-            })
-            .transpose()?;
-        let mut status = Out::<ReplayStatus> {
-            stream: Stream::ReplayStatus,
-            local: bus.replay_status_subscriber()?,
-            zpub: newest_pub(Stream::ReplayStatus)?,
-            seq: 0,
-            matching: (true, Instant::now()),
-        };
-        let mut transitions = In::<Transition> {
-            stream: Stream::Transition,
-            zsub: lossless_sub(Stream::Transition)?,
-            local: bus.transition_publisher(transitions_max)?,
-            max_len: transitions_max,
-            sequences: HashMap::new(),
-            items: Vec::new(),
-            wake: vec![bus.wake_notifier("replay")?],
-        };
-        let mut metrics = In::<Metric> {
-            stream: Stream::Metrics,
-            zsub: lossless_sub(Stream::Metrics)?,
-            local: bus.metric_publisher()?,
-            max_len: messages::METRICS_PER_SAMPLE,
-            sequences: HashMap::new(),
-            items: Vec::new(),
-            wake: Vec::new(),
-        };
+        let mut weights =
+            config.learner.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::Weights, bus.weights_subscriber(false)?, newest_pub(Stream::Weights)?))).transpose()?;
+        let mut high_weights =
+            config.high.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::HighWeights, bus.weights_subscriber(true)?, newest_pub(Stream::HighWeights)?))).transpose()?;
+        let mut status = Out::<ReplayStatus>::new(Stream::ReplayStatus, bus.replay_status_subscriber()?, newest_pub(Stream::ReplayStatus)?);
+        let mut transitions = In::<Transition>::new(
+            Stream::Transition,
+            lossless_sub(Stream::Transition)?,
+            bus.transition_publisher(transitions_max)?,
+            transitions_max,
+            vec![bus.wake_notifier("replay")?],
+        );
+        let mut metrics = In::<Metric>::new(Stream::Metrics, lossless_sub(Stream::Metrics)?, bus.metric_publisher()?, messages::METRICS_PER_SAMPLE, Vec::new());
         while bus.alive() {
             // Block briefly on the busiest stream: transitions.
             if let Some(s) = transitions.zsub.recv_timeout(Duration::from_millis(2)) {
@@ -338,52 +325,17 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     } else {
         // Out: transitions (woken as the replay would be) and metrics. In: weights, status.
         let listener: Listener<Ipc> = bus.wake_listener("replay")?;
-        let mut transitions = Out::<Transition> {
-            stream: Stream::Transition,
-            local: bus.transition_subscriber()?,
-            zpub: lossless_pub(Stream::Transition)?,
-            seq: 0,
-            matching: (false, Instant::now() - Duration::from_secs(1)),
-        };
-        let mut metrics = Out::<Metric> {
-            stream: Stream::Metrics,
-            local: bus.metric_subscriber()?,
-            zpub: lossless_pub(Stream::Metrics)?,
-            seq: 0,
-            matching: (false, Instant::now() - Duration::from_secs(1)),
-        };
+        let mut transitions = Out::<Transition>::new(Stream::Transition, bus.transition_subscriber()?, lossless_pub(Stream::Transition)?);
+        let mut metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, lossless_pub(Stream::Metrics)?);
         let mut inbound_f32 = Vec::new();
         if config.learner.enabled {
-            inbound_f32.push(In::<f32> {
-                stream: Stream::Weights,
-                zsub: newest_sub(Stream::Weights)?,
-                local: bus.weights_publisher(false, skills_len)?,
-                max_len: skills_len,
-                sequences: HashMap::new(),
-                items: Vec::new(),
-                wake: vec![],
-            });
+            inbound_f32.push(In::<f32>::new(Stream::Weights, newest_sub(Stream::Weights)?, bus.weights_publisher(false, skills_len)?, skills_len, Vec::new()));
         }
         if config.high.enabled {
-            inbound_f32.push(In::<f32> {
-                stream: Stream::HighWeights,
-                zsub: newest_sub(Stream::HighWeights)?,
-                local: bus.weights_publisher(true, high_len)?,
-                max_len: high_len,
-                sequences: HashMap::new(),
-                items: Vec::new(),
-                wake: vec![],
-            });
+            inbound_f32.push(In::<f32>::new(Stream::HighWeights, newest_sub(Stream::HighWeights)?, bus.weights_publisher(true, high_len)?, high_len, Vec::new()));
         }
-        let mut status = In::<ReplayStatus> {
-            stream: Stream::ReplayStatus,
-            zsub: newest_sub(Stream::ReplayStatus)?,
-            local: bus.replay_status_publisher()?,
-            max_len: 1,
-            sequences: HashMap::new(),
-            items: Vec::new(),
-            wake: vec![bus.wake_notifier("executor")?, bus.wake_notifier("planner")?],
-        };
+        let wake_actors = vec![bus.wake_notifier("executor")?, bus.wake_notifier("planner")?];
+        let mut status = In::<ReplayStatus>::new(Stream::ReplayStatus, newest_sub(Stream::ReplayStatus)?, bus.replay_status_publisher()?, 1, wake_actors);
         while bus.alive() {
             messages::wait(&listener, Duration::ZERO, Duration::from_millis(2));
             frames += transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;

@@ -5,8 +5,12 @@
 
 mod common;
 
+use std::io::ErrorKind;
+use std::net::{Shutdown, TcpListener, TcpStream};
 use std::process::Command;
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use common::{test_folder, Run};
 use serde_json::Value;
@@ -41,6 +45,62 @@ nodes = ["replay", "learner"]
 [hosts.actors]
 nodes = ["env", "planner", "executor"]
 "#;
+
+/// A TCP relay on 127.0.0.1 standing for the network between an actor host and the learner
+/// host: `cut` breaks every connection through it and refuses new ones until `restore`.
+struct Relay {
+    port: u16,
+    cut: Arc<AtomicBool>,
+    open: Arc<Mutex<Vec<TcpStream>>>,
+}
+
+impl Relay {
+    fn start(to: u16) -> Relay {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let (cut, open) = (Arc::new(AtomicBool::new(false)), Arc::new(Mutex::new(Vec::new())));
+        let (c, o) = (cut.clone(), open.clone());
+        std::thread::spawn(move || {
+            for a in listener.incoming() {
+                let Ok(a) = a else { continue };
+                if c.load(Ordering::SeqCst) {
+                    let _ = a.shutdown(Shutdown::Both);
+                    continue;
+                }
+                let Ok(b) = TcpStream::connect(("127.0.0.1", to)) else { continue };
+                o.lock().unwrap().extend([a.try_clone().unwrap(), b.try_clone().unwrap()]);
+                let (a2, b2) = (a.try_clone().unwrap(), b.try_clone().unwrap());
+                std::thread::spawn(move || pipe(a, b));
+                std::thread::spawn(move || pipe(b2, a2));
+            }
+        });
+        Relay { port, cut, open }
+    }
+
+    fn cut(&self) {
+        self.cut.store(true, Ordering::SeqCst);
+        for s in self.open.lock().unwrap().drain(..) {
+            let _ = s.shutdown(Shutdown::Both);
+        }
+    }
+
+    fn restore(&self) {
+        self.cut.store(false, Ordering::SeqCst);
+    }
+}
+
+fn pipe(mut from: TcpStream, mut to: TcpStream) {
+    if let Err(e) = std::io::copy(&mut from, &mut to) {
+        assert!(matches!(e.kind(), ErrorKind::NotConnected | ErrorKind::ConnectionReset | ErrorKind::BrokenPipe), "relay: {e}");
+    }
+    let _ = to.shutdown(Shutdown::Both);
+}
+
+/// The actor host's bridge as its part's monitor hears it.
+fn own_bridge(s: &Value) -> Value {
+    let pid = Run::pid(s, "bridge");
+    bridge(s, pid).unwrap_or_else(|| panic!("no heartbeat of the bridge {pid}: {s}"))
+}
 
 /// A port free on 127.0.0.1 now.
 fn free_port() -> u16 {
@@ -109,6 +169,65 @@ fn skills_train_across_two_hosts_and_every_transition_is_accounted_for() {
     learner.stop();
 }
 
+/// The link breaks for 8 s and comes back. With `on_link_loss = "continue"` the actors' episodes
+/// go on into the bridge's spool; no node restarts; both sides count the outage; once the link is
+/// back the spool drains in order, training goes on, and every tick the executor sent reaches
+/// the replay or is counted missing.
+#[test]
+fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
+    let folder = test_folder("splitcut");
+    let dir = folder.path();
+    let port = free_port();
+    let relay = Relay::start(port);
+    let config = SPLIT
+        .replace("PORT", &port.to_string())
+        .replace("[hosts.actors]\n", &format!("[hosts.actors]\nconnect = \"tcp/127.0.0.1:{}\"\n", relay.port))
+        .replace("[bridge]\n", "[bridge]\non_link_loss = \"continue\"\n");
+    std::fs::write(dir.join("run.toml"), config).unwrap();
+    let name = format!("t{}-cut", std::process::id());
+    let learner = Run::spawn_part(dir, &name, "learner");
+    let actors = Run::spawn_part(dir, &name, "actors");
+    learner.wait_for("transitions across the relay", Duration::from_secs(120), |s| s["replay"]["inserts"].as_u64() > Some(10_000));
+
+    relay.cut();
+    let down = actors.wait_for("the actor host to see the link down", Duration::from_secs(20), |s| own_bridge(s)["link_up"] == false);
+    let (steps0, t0) = (counter(&down, "env_steps"), Instant::now());
+    // The episodes go on into the spool while the link is down.
+    let during =
+        actors.wait_for("episodes during the outage", Duration::from_secs(20), |s| counter(s, "env_steps") > steps0 + 5_000 && own_bridge(s)["spooled"].as_u64() > Some(0));
+    assert!(own_bridge(&during)["link_up"] == false, "still cut: {during}");
+    // What was on its way when the link broke has reached the replay by now; nothing more does.
+    let inserts0 = counter(&learner.snapshot().unwrap()["replay"], "inserts");
+    while t0.elapsed() < Duration::from_secs(8) {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let inserts1 = counter(&learner.snapshot().unwrap()["replay"], "inserts");
+    assert_eq!(inserts1, inserts0, "nothing crosses a cut link");
+
+    relay.restore();
+    learner.wait_for("inserts after the link is back", Duration::from_secs(60), |s| s["replay"]["inserts"].as_u64() > Some(inserts1 + 20_000));
+    let a = actors.wait_for("the spool drained", Duration::from_secs(30), |s| own_bridge(s)["link_up"] == true && own_bridge(s)["spooled"] == 0);
+    assert!(own_bridge(&a)["outages"].as_u64() >= Some(1), "the actor host counts the outage: {a}");
+    let back = learner.wait_for("the learner host to see the link up again", Duration::from_secs(20), |s| own_bridge(s)["link_up"] == true);
+    assert!(own_bridge(&back)["outages"].as_u64() >= Some(1), "the learner host counts the outage: {back}");
+    for part in [&back, &a] {
+        for n in part["nodes"].as_array().unwrap() {
+            assert_eq!(n["restarts"], 0, "no node restarted: {part}");
+        }
+    }
+    let learner_bridge = own_bridge(&back);
+    assert_eq!(learner_bridge["duplicates"], 0, "{learner_bridge}");
+
+    actors.stop();
+    std::thread::sleep(Duration::from_secs(3));
+    let executor = learner.last_node_record("executor").expect("the executor's records crossed");
+    let replay = learner.last_node_record("replay").expect("replay records");
+    let (sent, received, missed) = (counter(&executor, "ticks"), counter(&replay, "received_ticks"), counter(&replay, "missed_ticks"));
+    eprintln!("executor ticks {sent}, replay received {received}, missed {missed}; learner bridge {learner_bridge}");
+    assert_eq!(received + missed, sent, "every tick the executor sent arrived or is counted missing: executor {executor}, replay {replay}");
+    learner.stop();
+}
+
 /// A host part's config names what is wrong before any node starts.
 #[test]
 fn a_bad_split_config_names_the_problem() {
@@ -124,6 +243,14 @@ fn a_bad_split_config_names_the_problem() {
         (
             "[bridge]\nendpoint = \"127.0.0.1\"\n[hosts.actors]\nnodes = [\"env\", \"planner\", \"executor\"]\n[hosts.learner]\nnodes = [\"replay\", \"learner\"]\n",
             "bridge.endpoint '127.0.0.1' must be an explicit Zenoh endpoint",
+        ),
+        (
+            "[hosts.actors]\nnodes = [\"env\", \"planner\", \"executor\"]\nconnect = \"localhost\"\n[hosts.learner]\nnodes = [\"replay\", \"learner\"]\n",
+            "hosts.actors.connect 'localhost' must be an explicit Zenoh endpoint",
+        ),
+        (
+            "[hosts.actors]\nnodes = [\"env\", \"planner\", \"executor\"]\n[hosts.learner]\nnodes = [\"replay\", \"learner\"]\nconnect = \"tcp/127.0.0.1:9\"\n",
+            "hosts.learner.connect: the learner host listens on bridge.endpoint",
         ),
     ];
     let base = SPLIT.split("[bridge]").next().unwrap();

@@ -152,6 +152,9 @@ pub enum NodeDetail {
         /// Messages that arrived twice (dropped) or after a later one (published).
         duplicates: u32,
         reorders: u32,
+        /// An actor host's bridge: frames it holds while the link is down
+        /// (`bridge.on_link_loss = "continue"`).
+        spooled: u32,
     },
 }
 
@@ -244,9 +247,11 @@ impl Record {
                     }
                     NodeDetail::Replay { missed_ticks, received_ticks } => (m.episode, m.start_unix_ms) = (missed_ticks, received_ticks),
                     NodeDetail::Learner | NodeDetail::HighLearner => {}
-                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders } => {
+                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders, spooled } => {
                         (m.success, m.steps, m.episode, m.start_unix_ms, m.end_unix_ms, m.tick_p50_us, m.tick_p99_us) =
-                            (link_up as u8, outages, sent, received, gaps, duplicates, reorders)
+                            (link_up as u8, outages, sent, received, gaps, duplicates, reorders);
+                        // A spool holds far fewer than 2^24 frames: exact in an f32.
+                        m.values[0] = spooled as f32;
                     }
                 }
                 m
@@ -308,6 +313,7 @@ impl Record {
                         gaps: m.end_unix_ms,
                         duplicates: m.tick_p50_us,
                         reorders: m.tick_p99_us,
+                        spooled: m.values[0] as u32,
                     },
                     _ => return None,
                 };
@@ -371,7 +377,7 @@ mod tests {
             node(NodeDetail::Replay { missed_ticks: 6, received_ticks: 60 }),
             node(NodeDetail::Learner),
             node(NodeDetail::HighLearner),
-            node(NodeDetail::Bridge { link_up: true, outages: 2, sent: 1 << 40, received: 77, gaps: 3, duplicates: 4, reorders: 5 }),
+            node(NodeDetail::Bridge { link_up: true, outages: 2, sent: 1 << 40, received: 77, gaps: 3, duplicates: 4, reorders: 5, spooled: 8192 }),
             Record::Learner(LearnerRecord {
                 node: LearnerNode::HighLearner,
                 pid: 11,

@@ -324,6 +324,14 @@ impl RunConfig {
             .collect()
     }
 
+    /// The endpoint `host`'s bridge connects to (an actor host), or listens on (the learner host).
+    pub fn bridge_endpoint(&self, host: &str) -> &str {
+        match self.hosts.get(host) {
+            Some(h) if !h.connect.is_empty() => &h.connect,
+            _ => &self.bridge.endpoint,
+        }
+    }
+
     /// The host whose part runs the replay server (and the learners): None on one host.
     pub fn learner_host(&self) -> Option<&str> {
         self.hosts.iter().find(|(_, h)| h.nodes.contains(&Node::Replay)).map(|(name, _)| name.as_str())
@@ -365,14 +373,28 @@ impl RunConfig {
                 return Err(format!("hosts: {n} must run on the replay's host '{learner_host}' (it asks the replay for batches, which never cross hosts)"));
             }
         }
-        let e = &self.bridge.endpoint;
-        let explicit =
-            e.split_once('/').is_some_and(|(proto, addr)| !proto.is_empty() && addr.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok_and(|p| p > 0)));
-        if !explicit {
-            return Err(format!("bridge.endpoint '{e}' must be an explicit Zenoh endpoint PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"));
+        let explicit = |key: &str, e: &str| {
+            let ok = e
+                .split_once('/')
+                .is_some_and(|(proto, addr)| !proto.is_empty() && addr.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok_and(|p| p > 0)));
+            if ok {
+                Ok(())
+            } else {
+                Err(format!("{key} '{e}' must be an explicit Zenoh endpoint PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"))
+            }
+        };
+        explicit("bridge.endpoint", &self.bridge.endpoint)?;
+        for (name, host) in &self.hosts {
+            if host.connect.is_empty() {
+                continue;
+            }
+            if name == learner_host {
+                return Err(format!("hosts.{name}.connect: the learner host listens on bridge.endpoint; connect is an actor host's way to it"));
+            }
+            explicit(&format!("hosts.{name}.connect"), &host.connect)?;
         }
-        if self.bridge.queue == 0 || self.bridge.cache == 0 {
-            return Err("bridge.queue and bridge.cache must be positive".into());
+        if self.bridge.queue == 0 || self.bridge.cache == 0 || self.bridge.spool == 0 {
+            return Err("bridge.queue, bridge.cache and bridge.spool must be positive".into());
         }
         Ok(())
     }

@@ -50,6 +50,9 @@ impl Default for RunSection {
 #[serde(deny_unknown_fields, default)]
 pub struct HostSection {
     pub nodes: Vec<Node>,
+    /// An actor host's way to the learner host's bridge when it is not `bridge.endpoint` (a
+    /// forwarded port, a tunnel); empty: `bridge.endpoint`.
+    pub connect: String,
 }
 
 /// The link between the hosts of a run split over hosts (`[hosts]`): each host part runs a bridge
@@ -67,12 +70,18 @@ pub struct BridgeSection {
     /// Samples the actor side's publisher keeps for the learner side to recover what a broken
     /// link lost (Zenoh's advanced publisher cache).
     pub cache: usize,
+    /// What an actor host does while its link is down: `pause` its actors, or let them
+    /// `continue` into the bridge's spool.
+    pub on_link_loss: LinkLoss,
+    /// Frames per stream an actor host's bridge holds while the link is down
+    /// (`on_link_loss = "continue"`); full, the actors wait.
+    pub spool: usize,
     pub restart: RestartPolicy,
 }
 
 impl Default for BridgeSection {
     fn default() -> Self {
-        BridgeSection { endpoint: "tcp/127.0.0.1:7447".into(), queue: 256, cache: 4096, restart: RestartPolicy::Always }
+        BridgeSection { endpoint: "tcp/127.0.0.1:7447".into(), queue: 256, cache: 4096, on_link_loss: LinkLoss::Pause, spool: 8192, restart: RestartPolicy::Always }
     }
 }
 

@@ -107,6 +107,18 @@ setting! {
     }
 }
 
+setting! {
+    /// What an actor host's nodes do while its link to the learner host is down
+    /// (`bridge.on_link_loss`).
+    LinkLoss {
+        /// Hold the actors: without the replay's status the executor acts no further.
+        Pause => "pause",
+        /// Keep the episodes going: the bridge holds what the actors send (up to
+        /// `bridge.spool` frames per stream) and sends it in order once the link is back.
+        Continue => "continue",
+    }
+}
+
 impl Node {
     /// The config section holding this node's settings.
     pub fn section(self) -> &'static str {

@@ -5,19 +5,28 @@
 //! - Zenoh keys: `sos/<run>/<host>/<stream>` for what actor hosts send (so the learner host's
 //!   bridge tells the senders apart), `sos/<run>/<stream>` for what the learner host sends.
 //! - Transitions and metrics go out through Zenoh's advanced publisher: reliable, blocking
-//!   congestion control, a cache of the newest `bridge.cache` samples and sample-miss
-//!   heartbeats, so the learner host's advanced subscriber recovers what a broken link lost. While
-//!   the learner host's bridge is not there to receive them (the link is down, or it is
-//!   restarting), they stay on the local bus: the executor's lossless publisher then holds
-//!   the executor back, as does the replay status that stops arriving.
+//!   congestion control, sequenced, a cache of the newest `bridge.cache` samples, so the learner
+//!   host's advanced subscriber recovers what a broken link lost (it asks the cache for what its
+//!   sequence numbers say is missing, and every 500 ms for anything newer). No publisher
+//!   heartbeat: zenoh-ext puts it from Zenoh's own runtime with the link's congestion control,
+//!   and while blocking puts fill the link that put waits on the link's queue and the link stalls
+//!   until Zenoh closes it (measured: `sos bench bus --hosts 2` carried nothing after its first
+//!   second with the heartbeat on).
+//! - While the learner host's bridge is not there to receive (the link is down, or it is
+//!   restarting), `bridge.on_link_loss` says what the actors do. `pause`: what they send stays on
+//!   the local bus, the executor's lossless publisher holds it back, and so does the replay
+//!   status that stops arriving. `continue`: the bridge takes it off the bus into a spool of
+//!   `bridge.spool` frames per stream, sends it in order when the link is back, and meanwhile
+//!   stands in for the replay's status (accepting while the spool has room), so the episodes go
+//!   on.
 //! - Weights and the replay status go out with drop congestion control and arrive into a
 //!   one-slot ring: only the newest counts.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use config::RunConfig;
+use config::{LinkLoss, RunConfig};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use messages::{send, Bus, Ipc, Metric, NodeDetail, NodeRecord, Pub, Record, ReplayStatus, Sub, TickHeader, Transition};
@@ -117,29 +126,41 @@ struct Out<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static
     seq: u64,
     /// Whether the other side was there at the last look, and when that was.
     matching: (bool, Instant),
+    /// Frames taken off the bus while the other side is away, oldest first, and the items they
+    /// hold; at most `spool_max` frames (0: a lossless stream waits on the bus instead).
+    spool: VecDeque<Vec<u8>>,
+    spool_items: u64,
+    spool_max: usize,
 }
 
+/// A bounded batch per turn, so inbound streams and heartbeats are served too.
+const BATCH: usize = 256;
+
 impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<T> {
-    /// A stream from frame 1 whose other side is looked for at the first pump.
-    fn new(stream: Stream, local: Sub<T>, zpub: ZPub) -> Self {
-        Out { stream, local, zpub, seq: 0, matching: (false, Instant::now() - Duration::from_secs(1)) }
+    /// A stream from frame 1 whose other side is looked for at the first pump; a lossless one
+    /// spools up to `spool_max` frames while the other side is away.
+    fn new(stream: Stream, local: Sub<T>, zpub: ZPub, spool_max: usize) -> Self {
+        Out { stream, local, zpub, seq: 0, matching: (false, Instant::now() - Duration::from_secs(1)), spool: VecDeque::new(), spool_items: 0, spool_max }
     }
 
-    /// Forwards what the local stream holds; a lossless stream waits on the bus while nobody
-    /// on the other side listens. Returns how many frames went out.
-    fn pump(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<usize> {
-        if self.stream.lossless() {
-            if self.matching.1.elapsed() >= Duration::from_millis(50) {
-                self.matching = (self.zpub.matching(), Instant::now());
-            }
-            if !self.matching.0 {
-                return Ok(0);
-            }
+    /// Whether the other side of a lossless stream is there (looked at every 50 ms).
+    fn other_side(&mut self) -> bool {
+        if self.matching.1.elapsed() >= Duration::from_millis(50) {
+            self.matching = (self.zpub.matching(), Instant::now());
         }
-        let mut n = 0;
-        // A bounded batch per turn, so inbound streams and heartbeats are served too.
-        while n < 256 {
-            let Some(s) = self.local.receive().map_err(|e| anyhow!("receiving {}: {e:?}", self.stream.name()))? else { break };
+        self.matching.0
+    }
+
+    /// Whether the spool takes another frame (never with `on_link_loss = "pause"`).
+    fn spool_has_room(&self) -> bool {
+        self.spool.len() < self.spool_max
+    }
+
+    /// The next sample of this run on the local stream, encoded as the next frame into `buf`,
+    /// with its item count.
+    fn next_frame(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<Option<usize>> {
+        loop {
+            let Some(s) = self.local.receive().map_err(|e| anyhow!("receiving {}: {e:?}", self.stream.name()))? else { return Ok(None) };
             let header: TickHeader = *s.user_header();
             if header.run_id != run_id {
                 counts.foreign += 1;
@@ -147,7 +168,42 @@ impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<
             }
             self.seq += 1;
             wire::encode(buf, self.stream, epoch, self.seq, &header, s.payload());
-            drop(s);
+            return Ok(Some(s.payload().len()));
+        }
+    }
+
+    /// Forwards what the local stream holds. While nobody on the other side of a lossless
+    /// stream listens, its samples wait on the bus, or go to the spool while it has room; the
+    /// spool goes out first once the other side is back. Returns how many frames were handled.
+    fn pump(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<usize> {
+        let mut n = 0;
+        if self.stream.lossless() {
+            if !self.other_side() {
+                while n < BATCH && self.spool_has_room() {
+                    let Some(items) = self.next_frame(run_id, epoch, buf, counts)? else { break };
+                    self.spool.push_back(std::mem::take(buf));
+                    self.spool_items += items as u64;
+                    n += 1;
+                }
+                return Ok(n);
+            }
+            while n < BATCH {
+                let Some(frame) = self.spool.pop_front() else {
+                    self.spool_items = 0;
+                    break;
+                };
+                self.zpub.put(frame)?;
+                counts.sent += 1;
+                n += 1;
+            }
+            if !self.spool.is_empty() {
+                return Ok(n);
+            }
+        }
+        while n < BATCH {
+            if self.next_frame(run_id, epoch, buf, counts)?.is_none() {
+                break;
+            }
             self.zpub.put(std::mem::take(buf))?;
             counts.sent += 1;
             n += 1;
@@ -165,12 +221,14 @@ struct In<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>
     /// Per sending host (the key the frame came on).
     sequences: HashMap<String, Sequence>,
     items: Vec<T>,
+    /// The last item published here.
+    newest: Option<T>,
     wake: Vec<Notifier<Ipc>>,
 }
 
 impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> In<T> {
     fn new(stream: Stream, zsub: ZSub, local: Pub<T>, max_len: usize, wake: Vec<Notifier<Ipc>>) -> Self {
-        In { stream, zsub, local, max_len, sequences: HashMap::new(), items: Vec::new(), wake }
+        In { stream, zsub, local, max_len, sequences: HashMap::new(), items: Vec::new(), newest: None, wake }
     }
 
     fn deliver(&mut self, sample: Sample, run_id: u64, counts: &mut Counts) -> Result<()> {
@@ -210,6 +268,7 @@ impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'stati
             return Ok(());
         }
         send(&self.local, head.header, &self.items).map_err(|e| anyhow!("publishing {}: {e}", self.stream.name()))?;
+        self.newest = self.items.last().copied().or(self.newest);
         for w in &self.wake {
             let _ = w.notify();
         }
@@ -238,7 +297,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     };
     let learner_host = config.learner_host().context("no host of [hosts] runs the replay")?;
     let learner_side = host == learner_host;
-    let endpoint = &config.bridge.endpoint;
+    let endpoint = config.bridge_endpoint(host);
     let bus = Bus::open(part, "bridge").context("opening the bus")?;
     let session = zenoh::open(zenoh_config(endpoint, learner_side)?).wait().map_err(|e| anyhow!("opening Zenoh on {endpoint}: {e}"))?;
     tracing::info!("{} host '{host}': Zenoh {} {endpoint}", if learner_side { "learner" } else { "actor" }, if learner_side { "listening on" } else { "connecting to" });
@@ -255,7 +314,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             .declare_publisher(key(run, stream, Some(host)))
             .congestion_control(CongestionControl::Block)
             .cache(CacheConfig::default().max_samples(cache))
-            .sample_miss_detection(MissDetectionConfig::default().heartbeat(Duration::from_millis(100)))
+            .sample_miss_detection(MissDetectionConfig::default())
             .wait()
             .map_err(|e| anyhow!("declaring the {} publisher: {e}", stream.name()))?;
         Ok(ZPub::Advanced(p))
@@ -273,7 +332,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             .declare_subscriber(key(run, stream, Some("*")))
             .with(FifoChannel::new(queue))
             .advanced()
-            .recovery(RecoveryConfig::default().heartbeat())
+            .recovery(RecoveryConfig::default().periodic_queries(Duration::from_millis(500)))
             .wait()
             .map_err(|e| anyhow!("declaring the {} subscriber: {e}", stream.name()))?;
         Ok(ZSub::Advanced(s))
@@ -291,10 +350,10 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     if learner_side {
         // Out: weights and the replay's status. In: transitions (woken: the replay) and metrics.
         let mut weights =
-            config.learner.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::Weights, bus.weights_subscriber(false)?, newest_pub(Stream::Weights)?))).transpose()?;
+            config.learner.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::Weights, bus.weights_subscriber(false)?, newest_pub(Stream::Weights)?, 0))).transpose()?;
         let mut high_weights =
-            config.high.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::HighWeights, bus.weights_subscriber(true)?, newest_pub(Stream::HighWeights)?))).transpose()?;
-        let mut status = Out::<ReplayStatus>::new(Stream::ReplayStatus, bus.replay_status_subscriber()?, newest_pub(Stream::ReplayStatus)?);
+            config.high.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::HighWeights, bus.weights_subscriber(true)?, newest_pub(Stream::HighWeights)?, 0))).transpose()?;
+        let mut status = Out::<ReplayStatus>::new(Stream::ReplayStatus, bus.replay_status_subscriber()?, newest_pub(Stream::ReplayStatus)?, 0);
         let mut transitions = In::<Transition>::new(
             Stream::Transition,
             lossless_sub(Stream::Transition)?,
@@ -319,14 +378,15 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 let (g1, d1, r1) = transitions.gaps();
                 let (g2, d2, r2) = metrics.gaps();
                 check_link(&session, &mut link_up, &mut outages, host);
-                beat(&bus, &metric_pub, &counts, frames, link_up, outages, (g1 + g2, d1 + d2, r1 + r2))?;
+                beat(&bus, &metric_pub, &counts, frames, (link_up, outages, 0), (g1 + g2, d1 + d2, r1 + r2))?;
             }
         }
     } else {
         // Out: transitions (woken as the replay would be) and metrics. In: weights, status.
         let listener: Listener<Ipc> = bus.wake_listener("replay")?;
-        let mut transitions = Out::<Transition>::new(Stream::Transition, bus.transition_subscriber()?, lossless_pub(Stream::Transition)?);
-        let mut metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, lossless_pub(Stream::Metrics)?);
+        let spool = if config.bridge.on_link_loss == LinkLoss::Continue { config.bridge.spool } else { 0 };
+        let mut transitions = Out::<Transition>::new(Stream::Transition, bus.transition_subscriber()?, lossless_pub(Stream::Transition)?, spool);
+        let mut metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, lossless_pub(Stream::Metrics)?, spool);
         let mut inbound_f32 = Vec::new();
         if config.learner.enabled {
             inbound_f32.push(In::<f32>::new(Stream::Weights, newest_sub(Stream::Weights)?, bus.weights_publisher(false, skills_len)?, skills_len, Vec::new()));
@@ -336,6 +396,8 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         }
         let wake_actors = vec![bus.wake_notifier("executor")?, bus.wake_notifier("planner")?];
         let mut status = In::<ReplayStatus>::new(Stream::ReplayStatus, newest_sub(Stream::ReplayStatus)?, bus.replay_status_publisher()?, 1, wake_actors);
+        // The replay's newest word, and when this bridge last stood in for it.
+        let (mut replay_said, mut stood_in): (Option<ReplayStatus>, Instant) = (None, Instant::now());
         while bus.alive() {
             messages::wait(&listener, Duration::ZERO, Duration::from_millis(2));
             frames += transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
@@ -344,21 +406,39 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 frames += i.drain(bus.run_id, &mut counts)? as u64;
             }
             frames += status.drain(bus.run_id, &mut counts)? as u64;
+            replay_said = status.newest.or(replay_said);
+            // Continuing through an outage: the replay's status, as this bridge's spool allows.
+            if spool > 0 && !transitions.matching.0 && stood_in.elapsed() >= Duration::from_millis(100) {
+                if let Some(said) = replay_said {
+                    stood_in = Instant::now();
+                    let accepting = transitions.spool_has_room() && metrics.spool_has_room();
+                    let word = ReplayStatus { inserts: said.inserts + transitions.spool_items, unix_ms: messages::unix_ms(), accepting: accepting as u8, ..said };
+                    send(&status.local, bus.header(word.inserts, 0), &[word])?;
+                    for w in &status.wake {
+                        let _ = w.notify();
+                    }
+                }
+            }
             if last_beat.elapsed() >= Duration::from_secs(1) {
                 last_beat = Instant::now();
                 check_link(&session, &mut link_up, &mut outages, host);
-                beat(&bus, &metric_pub, &counts, frames, link_up, outages, (0, 0, 0))?;
+                let spooled = (transitions.spool.len() + metrics.spool.len()) as u32;
+                beat(&bus, &metric_pub, &counts, frames, (link_up, outages, spooled), (0, 0, 0))?;
             }
         }
         // Stopping (the launcher stops the bridge last): what the actors sent before they
         // stopped, their last heartbeats included, still goes out.
         let deadline = Instant::now() + Duration::from_secs(2);
-        beat(&bus, &metric_pub, &counts, frames, link_up, outages, (0, 0, 0))?;
-        while Instant::now() < deadline {
+        beat(&bus, &metric_pub, &counts, frames, (link_up, outages, 0), (0, 0, 0))?;
+        while Instant::now() < deadline && transitions.other_side() {
             let n = transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? + metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)?;
             if n == 0 {
                 break;
             }
+        }
+        let unsent = transitions.spool.len() + metrics.spool.len();
+        if unsent > 0 {
+            tracing::warn!("stopping with the link down: {unsent} spooled frames ({} transitions) never went out", transitions.spool_items);
         }
         tracing::info!("stopping: {} messages sent, {} received", counts.sent, counts.received);
         // Puts return once queued: give the link's queue a moment to empty before the session goes.
@@ -383,7 +463,7 @@ fn check_link(session: &zenoh::Session, up: &mut bool, outages: &mut u32, host: 
 }
 
 /// The bridge's heartbeat: what crossed and what went wrong.
-fn beat(bus: &Bus, metric_pub: &Pub<Metric>, c: &Counts, frames: u64, link_up: bool, outages: u32, (gaps, duplicates, reorders): (u64, u64, u64)) -> Result<()> {
+fn beat(bus: &Bus, metric_pub: &Pub<Metric>, c: &Counts, frames: u64, (link_up, outages, spooled): (bool, u32, u32), (gaps, duplicates, reorders): (u64, u64, u64)) -> Result<()> {
     let m = Record::Node(NodeRecord {
         pid: std::process::id(),
         tick: 0,
@@ -391,7 +471,7 @@ fn beat(bus: &Bus, metric_pub: &Pub<Metric>, c: &Counts, frames: u64, link_up: b
         stale: duplicates,
         invalid: c.bad_frames + c.oversized,
         foreign: c.foreign,
-        detail: NodeDetail::Bridge { link_up, outages, sent: c.sent, received: c.received, gaps, duplicates: duplicates as u32, reorders: reorders as u32 },
+        detail: NodeDetail::Bridge { link_up, outages, sent: c.sent, received: c.received, gaps, duplicates: duplicates as u32, reorders: reorders as u32, spooled },
     });
     send(metric_pub, bus.header(0, 0), &[m.encode()])?;
     Ok(())

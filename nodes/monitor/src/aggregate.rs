@@ -109,6 +109,8 @@ pub struct BridgeStats {
     pub gaps: u64,
     pub duplicates: u32,
     pub reorders: u32,
+    /// Frames an actor host's bridge holds while its link is down.
+    pub spooled: u32,
     /// Seconds since its last heartbeat arrived.
     pub silent_s: f64,
 }
@@ -237,8 +239,8 @@ impl Aggregator {
                 let name = NODE_NAMES[n.detail.node() as usize];
                 self.dropped.insert(name.into(), Dropped { stale: n.stale, invalid: n.invalid, foreign: n.foreign });
                 let bridge = match n.detail {
-                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders } => {
-                        Some(BridgeStats { pid: n.pid, link_up, outages, sent, received, gaps, duplicates, reorders, silent_s: 0.0 })
+                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders, spooled } => {
+                        Some(BridgeStats { pid: n.pid, link_up, outages, sent, received, gaps, duplicates, reorders, spooled, silent_s: 0.0 })
                     }
                     _ => None,
                 };

@@ -134,6 +134,9 @@ pub fn view(s: &Snapshot) -> String {
             b.duplicates,
             b.reorders
         );
+        if b.spooled > 0 {
+            let _ = writeln!(out, "    holding {} frames until the link is back", b.spooled);
+        }
     }
     let w = &s.window;
     let _ = writeln!(out, "  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}", w.episodes, 100.0 * w.success_rate, w.return_mean);

@@ -140,6 +140,12 @@ fn skills_train_across_two_hosts_and_every_transition_is_accounted_for() {
     let actor_nodes: Vec<&str> = a["nodes"].as_array().unwrap().iter().filter_map(|n| n["name"].as_str()).collect();
     assert_eq!(actor_nodes, ["bridge", "env", "planner", "executor"], "{a}");
     assert!(a["env_steps"].as_u64() > Some(10_000), "{a}");
+    // And the actor host hears the learner host's nodes and its training figures.
+    let a = actors.wait_for("the learner host's nodes on the actor host", Duration::from_secs(10), |s| {
+        let remote: Vec<&str> = s["remote_nodes"].as_array().unwrap().iter().filter_map(|n| n["name"].as_str()).collect();
+        ["replay", "learner", "bridge"].iter().all(|n| remote.contains(n)) && s["learner"]["updates"].as_u64() > Some(0)
+    });
+    assert_eq!(a["bridges"].as_array().unwrap().len(), 2, "both ends of the link: {a}");
     let replay = learner.last_node_record("replay").expect("replay records");
     assert_eq!(counter(&replay, "missed_ticks"), 0, "nothing lost across a healthy link: {replay}");
 

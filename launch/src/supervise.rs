@@ -118,10 +118,12 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
         // Metrics: into the run folder and the monitor's aggregate.
         while let Some(sample) = metrics.receive()? {
             let now = messages::unix_ms();
+            // Another host's node may have a local node's name and pid: only this part's count.
+            let here = sample.user_header().origin == bus.origin;
             for m in sample.payload() {
                 // A sample no node sends is counted by the aggregate and not written.
                 let Some(record) = agg.add_metric(m, now) else { continue };
-                if let messages::Record::Node(beat) = &record {
+                if let (true, messages::Record::Node(beat)) = (here, &record) {
                     let name = messages::NODE_NAMES[beat.detail.node() as usize];
                     if let Some(n) = nodes.iter_mut().find(|n| n.name == name && n.pid == beat.pid) {
                         n.last_beat = Some(Instant::now());

@@ -89,6 +89,7 @@ impl ZPub {
 enum ZSub {
     Advanced(AdvancedSubscriber<FifoChannelHandler<Sample>>),
     Ring(Subscriber<RingChannelHandler<Sample>>),
+    Fifo(Subscriber<FifoChannelHandler<Sample>>),
 }
 
 impl ZSub {
@@ -96,6 +97,7 @@ impl ZSub {
         match self {
             ZSub::Advanced(s) => s.try_recv().ok().flatten(),
             ZSub::Ring(s) => s.try_recv().ok().flatten(),
+            ZSub::Fifo(s) => s.try_recv().ok().flatten(),
         }
     }
 
@@ -103,6 +105,7 @@ impl ZSub {
         match self {
             ZSub::Advanced(s) => s.recv_timeout(d).ok().flatten(),
             ZSub::Ring(s) => s.recv_timeout(d).ok().flatten(),
+            ZSub::Fifo(s) => s.recv_timeout(d).ok().flatten(),
         }
     }
 }
@@ -131,6 +134,9 @@ struct Out<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static
     spool: VecDeque<Vec<u8>>,
     spool_items: u64,
     spool_max: usize,
+    /// Forward only what this host part's nodes sent (`TickHeader::origin`), not what another
+    /// bridge brought here: metrics cross both ways.
+    origin: Option<u32>,
 }
 
 /// A bounded batch per turn, so inbound streams and heartbeats are served too.
@@ -140,7 +146,12 @@ impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<
     /// A stream from frame 1 whose other side is looked for at the first pump; a lossless one
     /// spools up to `spool_max` frames while the other side is away.
     fn new(stream: Stream, local: Sub<T>, zpub: ZPub, spool_max: usize) -> Self {
-        Out { stream, local, zpub, seq: 0, matching: (false, Instant::now() - Duration::from_secs(1)), spool: VecDeque::new(), spool_items: 0, spool_max }
+        Out { stream, local, zpub, seq: 0, matching: (false, Instant::now() - Duration::from_secs(1)), spool: VecDeque::new(), spool_items: 0, spool_max, origin: None }
+    }
+
+    /// The same, forwarding only the samples of this host part's own nodes.
+    fn own(self, origin: u32) -> Self {
+        Out { origin: Some(origin), ..self }
     }
 
     /// Whether the other side of a lossless stream is there (looked at every 50 ms).
@@ -164,6 +175,9 @@ impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<
             let header: TickHeader = *s.user_header();
             if header.run_id != run_id {
                 counts.foreign += 1;
+                continue;
+            }
+            if self.origin.is_some_and(|o| o != header.origin) {
                 continue;
             }
             self.seq += 1;
@@ -354,6 +368,9 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         let mut high_weights =
             config.high.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::HighWeights, bus.weights_subscriber(true)?, newest_pub(Stream::HighWeights)?, 0))).transpose()?;
         let mut status = Out::<ReplayStatus>::new(Stream::ReplayStatus, bus.replay_status_subscriber()?, newest_pub(Stream::ReplayStatus)?, 0);
+        // This host's nodes' metrics go to the actor hosts too (their monitors show every host),
+        // dropping rather than holding this bridge when a link is slow.
+        let mut own_metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, newest_pub(Stream::Metrics)?, 0).own(bus.origin);
         let mut transitions = In::<Transition>::new(
             Stream::Transition,
             lossless_sub(Stream::Transition)?,
@@ -373,6 +390,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 frames += out.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
             }
             frames += status.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
+            frames += own_metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
             if last_beat.elapsed() >= Duration::from_secs(1) {
                 last_beat = Instant::now();
                 let (g1, d1, r1) = transitions.gaps();
@@ -386,7 +404,13 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         let listener: Listener<Ipc> = bus.wake_listener("replay")?;
         let spool = if config.bridge.on_link_loss == LinkLoss::Continue { config.bridge.spool } else { 0 };
         let mut transitions = Out::<Transition>::new(Stream::Transition, bus.transition_subscriber()?, lossless_pub(Stream::Transition)?, spool);
-        let mut metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, lossless_pub(Stream::Metrics)?, spool);
+        let mut metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, lossless_pub(Stream::Metrics)?, spool).own(bus.origin);
+        let learner_metrics = session
+            .declare_subscriber(key(run, Stream::Metrics, None))
+            .with(FifoChannel::new(queue))
+            .wait()
+            .map_err(|e| anyhow!("declaring the learner host's metrics subscriber: {e}"))?;
+        let mut learner_metrics = In::<Metric>::new(Stream::Metrics, ZSub::Fifo(learner_metrics), bus.metric_publisher()?, messages::METRICS_PER_SAMPLE, Vec::new());
         let mut inbound_f32 = Vec::new();
         if config.learner.enabled {
             inbound_f32.push(In::<f32>::new(Stream::Weights, newest_sub(Stream::Weights)?, bus.weights_publisher(false, skills_len)?, skills_len, Vec::new()));
@@ -406,6 +430,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 frames += i.drain(bus.run_id, &mut counts)? as u64;
             }
             frames += status.drain(bus.run_id, &mut counts)? as u64;
+            frames += learner_metrics.drain(bus.run_id, &mut counts)? as u64;
             replay_said = status.newest.or(replay_said);
             // Continuing through an outage: the replay's status, as this bridge's spool allows.
             if spool > 0 && !transitions.matching.0 && stood_in.elapsed() >= Duration::from_millis(100) {
@@ -423,7 +448,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 last_beat = Instant::now();
                 check_link(&session, &mut link_up, &mut outages, host);
                 let spooled = (transitions.spool.len() + metrics.spool.len()) as u32;
-                beat(&bus, &metric_pub, &counts, frames, (link_up, outages, spooled), (0, 0, 0))?;
+                beat(&bus, &metric_pub, &counts, frames, (link_up, outages, spooled), learner_metrics.gaps())?;
             }
         }
         // Stopping (the launcher stops the bridge last): what the actors sent before they

@@ -102,6 +102,21 @@ fn own_bridge(s: &Value) -> Value {
     bridge(s, pid).unwrap_or_else(|| panic!("no heartbeat of the bridge {pid}: {s}"))
 }
 
+/// Stops the actor part, then the learner part: the executor's last word and its last
+/// transitions still cross. Every tick the executor sent arrived at the replay or is counted
+/// missing; returns (sent, received, missed).
+fn stop_and_account(actors: Run, learner: Run) -> (u64, u64, u64) {
+    actors.stop();
+    std::thread::sleep(Duration::from_secs(3));
+    let executor = learner.last_node_record("executor").expect("the executor's records crossed");
+    let replay = learner.last_node_record("replay").expect("replay records");
+    let (sent, received, missed) = (counter(&executor, "ticks"), counter(&replay, "received_ticks"), counter(&replay, "missed_ticks"));
+    eprintln!("executor ticks {sent}, replay received {received}, missed {missed}");
+    assert_eq!(received + missed, sent, "every tick the executor sent arrived or is counted missing: executor {executor}, replay {replay}");
+    learner.stop();
+    (sent, received, missed)
+}
+
 /// A port free on 127.0.0.1 now.
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -163,16 +178,8 @@ fn skills_train_across_two_hosts_and_every_transition_is_accounted_for() {
     let link = learner.wait_for("the new bridge's link", Duration::from_secs(10), |s| bridge(s, new_bridge).is_some_and(|b| b["link_up"] == true));
     assert!(bridge(&link, new_bridge).is_some(), "{s}");
 
-    // Stop the actors: the executor's last word and its last transitions still cross.
-    actors.stop();
-    std::thread::sleep(Duration::from_secs(3));
-    let executor = learner.last_node_record("executor").expect("the executor's records crossed");
-    let replay = learner.last_node_record("replay").expect("replay records");
-    let (sent, received, missed) = (counter(&executor, "ticks"), counter(&replay, "received_ticks"), counter(&replay, "missed_ticks"));
-    eprintln!("executor ticks {sent}, replay received {received}, missed {missed}");
-    assert!(received > 1000, "{replay}");
-    assert_eq!(received + missed, sent, "every tick the executor sent arrived or is counted missing: executor {executor}, replay {replay}");
-    learner.stop();
+    let (_, received, _) = stop_and_account(actors, learner);
+    assert!(received > 1000, "received {received}");
 }
 
 /// The link breaks for 8 s and comes back. With `on_link_loss = "continue"` the actors' episodes
@@ -224,14 +231,8 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
     let learner_bridge = own_bridge(&back);
     assert_eq!(learner_bridge["duplicates"], 0, "{learner_bridge}");
 
-    actors.stop();
-    std::thread::sleep(Duration::from_secs(3));
-    let executor = learner.last_node_record("executor").expect("the executor's records crossed");
-    let replay = learner.last_node_record("replay").expect("replay records");
-    let (sent, received, missed) = (counter(&executor, "ticks"), counter(&replay, "received_ticks"), counter(&replay, "missed_ticks"));
-    eprintln!("executor ticks {sent}, replay received {received}, missed {missed}; learner bridge {learner_bridge}");
-    assert_eq!(received + missed, sent, "every tick the executor sent arrived or is counted missing: executor {executor}, replay {replay}");
-    learner.stop();
+    let (sent, received, missed) = stop_and_account(actors, learner);
+    assert_eq!((received, missed), (sent, 0), "the link's break lost nothing");
 }
 
 /// A host part's config names what is wrong before any node starts.

@@ -72,7 +72,7 @@ fn flood(from: String, obs_len: usize, stop: Arc<AtomicBool>, sent: Arc<std::syn
     let wake = bus.wake_notifier("replay")?;
     let items: Vec<Transition> = (0..PER_SAMPLE as u64).map(|i| transition(obs_len, i)).collect();
     let mut tick = 0u64;
-    while !stop.load(Ordering::Relaxed) {
+    while !stop.load(Ordering::Relaxed) && bus.alive() {
         tick += 1;
         send(&publisher, bus.header(tick, 0), &items)?;
         let _ = wake.notify();
@@ -94,6 +94,10 @@ fn throughput(from: &str, to: &str, obs_len: usize, seconds: f64) -> Result<(f64
     };
     let mut received = 0u64;
     let drain = |received: &mut u64| -> Result<()> {
+        // iceoryx2 catches SIGTERM and SIGINT for the bus: without this the bench would not stop.
+        if !bus.alive() {
+            bail!("interrupted");
+        }
         while let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("receiving: {e:?}"))? {
             *received += s.payload().len() as u64;
         }
@@ -168,6 +172,11 @@ fn serialise_ns(obs_len: usize) -> f64 {
     started.elapsed().as_nanos() as f64 / (rounds * PER_SAMPLE as u64) as f64
 }
 
+/// The run whose one domain, without a bridge, is the local baseline.
+fn baseline(run: &str) -> String {
+    format!("{run}local")
+}
+
 struct Bridges(Vec<Child>, String);
 
 impl Drop for Bridges {
@@ -181,6 +190,8 @@ impl Drop for Bridges {
         for part in ["learner", "actors"] {
             crate::process::remove_domain_files(&messages::part_name(&self.1, part));
         }
+        // The local baseline's domain too, however the bench ended.
+        crate::process::remove_domain_files(&baseline(&self.1));
     }
 }
 
@@ -216,7 +227,7 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
         bridges.0.push(child);
     }
     let (learner, actors) = (messages::part_name(&run, "learner"), messages::part_name(&run, "actors"));
-    let local = format!("{run}local");
+    let local = baseline(&run);
     // The link is up once transitions cross (Zenoh's session start and connect take seconds).
     let up = Instant::now();
     loop {
@@ -240,7 +251,6 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
     r.local_bus_ns = 1e9 / local_rate;
     r.zenoh_and_rest_ns = (1e9 / bridge_rate - r.serialise_ns - r.local_bus_ns).max(0.0);
     drop(bridges);
-    crate::process::remove_domain_files(&local);
     let _ = std::fs::remove_dir_all(&dir);
     if a.json {
         println!("{}", serde_json::to_string(&r)?);

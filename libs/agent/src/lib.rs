@@ -51,3 +51,17 @@ impl From<candle_core::Error> for AgentError {
 }
 
 pub type Result<T> = std::result::Result<T, AgentError>;
+
+/// Asks for a value's cache line ahead of its use.
+#[inline(always)]
+#[allow(unsafe_code)]
+pub(crate) fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint that reads nothing; the pointer comes from a live reference
+    // and SSE is part of the x86_64 baseline.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(value as *const T as *const i8)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
+}

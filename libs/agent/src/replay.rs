@@ -7,25 +7,12 @@
 use serde::{Deserialize, Serialize};
 use sim::Rng;
 
+use crate::prefetch;
 use crate::snapshot::{self, SnapshotError};
 
 /// Children per node of the priority trees: eight f64 are one cache line, so a descent or an
 /// update touches one line per level (7 levels for a million slots, against 20 for a binary tree).
 const FANOUT: usize = 8;
-
-/// Asks for a value's cache line ahead of its use.
-#[inline(always)]
-#[allow(unsafe_code)]
-fn prefetch<T>(value: &T) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: a prefetch is a hint that reads nothing; the pointer comes from a live reference
-    // and SSE is part of the x86_64 baseline.
-    unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(value as *const T as *const i8)
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = value;
-}
 
 /// The FANOUT values under one parent, aligned to a cache line.
 #[derive(Clone, Copy, Debug)]

@@ -154,16 +154,19 @@ fn set(v: &mut Vec<f32>, x: &[f32]) {
     v.extend_from_slice(x);
 }
 
-/// d ← d where the ReLU's output y is positive, else 0.
+/// d ← d where the ReLU's output y is positive, else 0. A select, not a branch: the signs are
+/// random, and the branch's mispredictions cost more than the rest of the backward's host loops.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
 fn relu_grad(d: &mut [f32], y: &[f32]) {
     for (d, &y) in d.iter_mut().zip(y) {
-        if y <= 0.0 {
-            *d = 0.0;
-        }
+        *d = if y > 0.0 { *d } else { 0.0 };
     }
 }
 
 /// Σ over rows of a [rows, w] matrix.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
 fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
     let mut s = vec![0f32; w];
     for row in x.chunks_exact(w) {
@@ -175,6 +178,8 @@ fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
 }
 
 /// x ← max(x + b, 0) row by row.
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
 fn bias_relu(x: &mut [f32], b: &[f32]) {
     for row in x.chunks_exact_mut(b.len()) {
         for (v, &b) in row.iter_mut().zip(b) {

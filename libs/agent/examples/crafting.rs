@@ -8,7 +8,9 @@
 // single skill among them besides), BONUS (1: a pair's first skill keeps its distance bonus
 // before it succeeds), TASK_INPUTS (1: the
 // network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
-// holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus)).
+// holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus),
+// SINGLE_SHARE (the share of episodes that run their skill alone; default: every chain that
+// fits alike)).
 
 use agent::local::{train, LocalConfig};
 use agent::{Chain, View};
@@ -52,6 +54,7 @@ fn main() {
     c.relabel_all = env("RELABEL_ALL", 1) == 1;
     c.task_inputs = env("TASK_INPUTS", 1) == 1;
     c.priority_lag = env("PRIORITY_LAG", 0) == 1;
+    c.single_share = env("SINGLE_SHARE", -1.0);
     if let EnvConfig::Crafting(e) = &mut c.env {
         e.random_inventory = env("RANDOM_INV", 0) == 1;
     }

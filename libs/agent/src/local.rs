@@ -58,6 +58,9 @@ pub struct LocalConfig {
     /// Apply a batch's new priorities only after the next batch is sampled, as the bus does
     /// (the learner asks for its next batch before training on this one).
     pub priority_lag: bool,
+    /// The share of episodes that run their skill alone, the other chains that fit sharing the
+    /// rest; negative: every chain that fits alike (the sampler's default).
+    pub single_share: f64,
     /// Publish the weights to the acting policy every this many updates.
     pub publish_every: u64,
     /// Compose the network on `composite` at `check_order` every this many env steps.
@@ -103,6 +106,7 @@ impl LocalConfig {
             epsilon_start: 1.0,
             epsilon_decay_steps: 100_000,
             priority_lag: false,
+            single_share: -1.0,
             publish_every: 100,
             check_every: 25_000,
             composite: EnvConfig::new(task("both")?),
@@ -173,7 +177,15 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         let g = t.sketch()[0].0;
         let done = env.skills_done_mask();
         let ok: Vec<Chain> = c.chains.iter().copied().filter(|ch| sim::chain_fits(ch.skills(), Some(g), done)).collect();
-        Ok(if ok.is_empty() { Chain::single(g) } else { rng.choose(&ok) })
+        let single = Chain::single(g);
+        if c.single_share >= 0.0 && ok.contains(&single) && ok.len() > 1 {
+            if rng.unit_f64() < c.single_share {
+                return Ok(single);
+            }
+            let others: Vec<Chain> = ok.iter().copied().filter(|ch| *ch != single).collect();
+            return Ok(rng.choose(&others));
+        }
+        Ok(if ok.is_empty() { single } else { rng.choose(&ok) })
     };
     let mut chains = Vec::with_capacity(c.envs);
     for env in envs.iter_mut() {

@@ -36,12 +36,7 @@ fn over_the_next_skill_the_sketch_completes_the_chain_on_the_bus() {
 /// order in both arms; order two must then score above order one, task by task.
 #[test]
 fn a_high_level_dqn_over_oracle_skills_on_crafting_gains_from_order_two() {
-    let mut run = Run::spawn("craftinghigh", CRAFTING_ORACLE_HIGH);
-    let status = run.wait_exit(Duration::from_secs(600));
-    assert!(status.success(), "{}", run.log());
-    let o = run.sos(&["eval", "--run", &run.name, "--json"]);
-    assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
-    let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (_, report) = trained_and_evaluated("craftinghigh", CRAFTING_ORACLE_HIGH, 600);
     let (first, sos) = (&report["first_order"], &report["sos"]);
     let f = |a: &Value, k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k}: {a}"));
     for arm in [first, sos] {
@@ -96,13 +91,18 @@ eval_task = "plank,stick,cloth,rope"
 eval_episodes = 100
 "#;
 
-fn solves_placement_at_order_two_only(name: &str, config: &str) {
+/// A training run to its end (within `timeout_s`), then `sos eval --json` of it.
+fn trained_and_evaluated(name: &str, config: &str, timeout_s: u64) -> (Run, Value) {
     let mut run = Run::spawn(name, config);
-    let status = run.wait_exit(Duration::from_secs(300));
+    let status = run.wait_exit(Duration::from_secs(timeout_s));
     assert!(status.success(), "{}", run.log());
     let o = run.sos(&["eval", "--run", &run.name, "--json"]);
     assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
-    let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+    (run, serde_json::from_slice(&o.stdout).unwrap())
+}
+
+fn solves_placement_at_order_two_only(name: &str, config: &str) {
+    let (run, report) = trained_and_evaluated(name, config, 300);
     let (first, sos) = (&report["first_order"], &report["sos"]);
     for arm in [first, sos] {
         assert!(arm["high_env_steps"].as_u64().unwrap() >= 60_000, "{arm}");

@@ -10,7 +10,8 @@
 // network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
 // holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus),
 // SINGLE_SHARE (the share of episodes that run their skill alone; default: every chain that
-// fits alike)).
+// fits alike), SUCCESS_SHARE (the share of each batch drawn uniformly from transitions where a
+// skill succeeded; default 0)).
 
 use agent::local::{train, LocalConfig};
 use agent::{Chain, View};
@@ -55,6 +56,7 @@ fn main() {
     c.task_inputs = env("TASK_INPUTS", 1) == 1;
     c.priority_lag = env("PRIORITY_LAG", 0) == 1;
     c.single_share = env("SINGLE_SHARE", -1.0);
+    c.success_share = env("SUCCESS_SHARE", 0.0);
     if let EnvConfig::Crafting(e) = &mut c.env {
         e.random_inventory = env("RANDOM_INV", 0) == 1;
     }

@@ -61,6 +61,9 @@ pub struct LocalConfig {
     /// The share of episodes that run their skill alone, the other chains that fit sharing the
     /// rest; negative: every chain that fits alike (the sampler's default).
     pub single_share: f64,
+    /// The share of each batch drawn uniformly from the transitions where some skill succeeded
+    /// (a reward above ρ), the rest by priority as usual (0: none).
+    pub success_share: f64,
     /// Publish the weights to the acting policy every this many updates.
     pub publish_every: u64,
     /// Compose the network on `composite` at `check_order` every this many env steps.
@@ -107,6 +110,7 @@ impl LocalConfig {
             epsilon_decay_steps: 100_000,
             priority_lag: false,
             single_share: -1.0,
+            success_share: 0.0,
             publish_every: 100,
             check_every: 25_000,
             composite: EnvConfig::new(task("both")?),
@@ -218,10 +222,11 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
             for (x, &y) in rewards.iter_mut().zip(r.skill_rewards.iter()) {
                 *x = y as f32;
             }
-            table.insert(Stored { s: std::mem::replace(&mut obs[i], next), s_next: obs[i].clone(), action: actions[i], rewards, chain: chains[i] });
+            let success = rewards.iter().any(|&r| r as f64 > c.rho);
+            table.insert_marked(Stored { s: std::mem::replace(&mut obs[i], next), s_next: obs[i].clone(), action: actions[i], rewards, chain: chains[i] }, 1, success);
             steps += 1;
             if steps >= c.learn_start && steps % c.replay_frequency == 0 {
-                table.sample(c.batch, 0.4, &mut rng, &mut sampled);
+                table.sample_mixed(c.batch, c.success_share, 0.4, &mut rng, &mut sampled);
                 for (slot, key, td) in lagged.drain(..) {
                     table.update(slot, key, td);
                 }

@@ -138,6 +138,9 @@ pub struct Table<T> {
     /// learner's budget, its learn start and the rate limiter count.
     pub env_steps: u64,
     max_priority: f64,
+    /// Keys of the items inserted marked ([`Table::insert_marked`]), oldest first; the evicted
+    /// ones are dropped from the front as sampling meets them.
+    marked: std::collections::VecDeque<u64>,
     /// Scratch of `sample`.
     masses: Vec<f64>,
     slots: Vec<usize>,
@@ -162,6 +165,7 @@ impl<T: Clone> Table<T> {
             samples: 0,
             env_steps: 0,
             max_priority: 1.0,
+            marked: Default::default(),
             masses: Vec::new(),
             slots: Vec::new(),
         }
@@ -202,6 +206,49 @@ impl<T: Clone> Table<T> {
 
     pub fn item(&self, slot: usize) -> &T {
         &self.items[slot]
+    }
+
+    /// As [`Table::insert_spanning`], the item marked when `marked` (for [`Table::sample_mixed`]).
+    pub fn insert_marked(&mut self, item: T, env_steps: u64, marked: bool) -> u64 {
+        let key = self.insert_spanning(item, env_steps);
+        if marked {
+            self.marked.push_back(key);
+        }
+        key
+    }
+
+    /// Marks every item `pred` holds for, in key order (after a restore: marks are not part of
+    /// the snapshot, they follow from the items).
+    pub fn mark_where(&mut self, pred: impl Fn(&T) -> bool) {
+        let mut keys: Vec<u64> = self.items.iter().zip(&self.keys).filter(|(it, _)| pred(it)).map(|(_, &k)| k).collect();
+        keys.sort_unstable();
+        self.marked = keys.into();
+    }
+
+    /// Marked items still in the table.
+    pub fn marked(&mut self) -> usize {
+        let (inserts, capacity) = (self.inserts, self.config.capacity as u64);
+        while self.marked.front().is_some_and(|&k| inserts - k > capacity) {
+            self.marked.pop_front();
+        }
+        self.marked.len()
+    }
+
+    /// `n` items: round(n·`share`) uniformly among the marked ones (when there are any), with
+    /// importance weight 1, the largest `sample` gives; the rest by priority, as `sample` draws.
+    /// A stratum of rare items (a skill's successes) then reaches every batch, whatever their
+    /// priorities.
+    pub fn sample_mixed(&mut self, n: usize, share: f64, beta: f64, rng: &mut Rng, out: &mut Vec<Sampled>) {
+        let marked = self.marked();
+        let k = if marked == 0 { 0 } else { ((n as f64 * share).round() as usize).min(n) };
+        self.sample(n - k, beta, rng, out);
+        for _ in 0..k {
+            let key = self.marked[rng.below(marked)];
+            let slot = (key % self.config.capacity as u64) as usize;
+            debug_assert_eq!(self.keys[slot], key, "a live key sits at its insert number modulo the capacity");
+            out.push(Sampled { slot, key, weight: 1.0 });
+        }
+        self.samples += k as u64;
     }
 
     /// An item to mend in place (its priority and key stay).
@@ -398,6 +445,47 @@ mod tests {
 
     fn table(capacity: usize) -> Table<u32> {
         Table::new(ReplayConfig { capacity, alpha: 0.5, eps: 1e-6 })
+    }
+
+    #[test]
+    fn a_mixed_batch_draws_its_share_from_the_marked_items_and_forgets_evicted_ones() {
+        let mut t = table(100);
+        // Items 0..250 into a table of 100; every tenth marked.
+        for i in 0..250u32 {
+            t.insert_marked(i, 1, i % 10 == 0);
+        }
+        assert_eq!(t.marked(), 10, "the marks of the 150 evicted items are gone");
+        let mut rng = Rng::new(9);
+        let mut out = Vec::new();
+        let mut from_marked = 0;
+        for _ in 0..1000 {
+            t.sample_mixed(32, 0.25, 0.4, &mut rng, &mut out);
+            assert_eq!(out.len(), 32);
+            for (j, s) in out.iter().enumerate() {
+                assert_eq!(t.keys[s.slot], s.key);
+                if j >= 24 {
+                    assert!(*t.item(s.slot) % 10 == 0 && s.weight == 1.0, "the last 8 are marked: {s:?}");
+                    from_marked += 1;
+                }
+            }
+        }
+        assert_eq!(from_marked, 8000);
+        assert_eq!(t.samples, 32_000);
+        // Restored, the table marks its items again from what they are.
+        let bytes = t.snapshot(|it, out| out.extend_from_slice(&it.to_le_bytes()));
+        let mut r: Table<u32> = Table::restore(&bytes, |b| Some(u32::from_le_bytes(b.try_into().ok()?))).unwrap();
+        assert_eq!(r.marked(), 0);
+        r.mark_where(|it| it % 10 == 0);
+        assert_eq!(r.marked(), 10);
+        r.sample_mixed(8, 0.5, 0.4, &mut rng, &mut out);
+        assert!(out[4..].iter().all(|s| *r.item(s.slot) % 10 == 0));
+        // Nothing marked: the whole batch by priority.
+        let mut plain = table(10);
+        for i in 0..10u32 {
+            plain.insert(i);
+        }
+        plain.sample_mixed(8, 0.5, 0.4, &mut rng, &mut out);
+        assert_eq!(out.len(), 8);
     }
 
     #[test]

@@ -222,6 +222,9 @@ impl RunConfig {
         if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
             return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());
         }
+        if !(0.0..1.0).contains(&self.replay.success_share) {
+            return Err(format!("replay.success_share (the share of a batch drawn from skill successes) must be in [0, 1), got {}", self.replay.success_share));
+        }
         if !(self.replay.snapshot_every_s >= 0.0) || !self.replay.snapshot_every_s.is_finite() {
             return Err(format!("replay.snapshot_every_s must be 0 (never) or a positive number of seconds, got {}", self.replay.snapshot_every_s));
         }
@@ -541,6 +544,8 @@ mod tests {
         assert!(e.contains("learner.beta"), "{e}");
         let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("replay.snapshot_every_s"), "{e}");
+        let e = RunConfig::parse("[replay]\nsuccess_share = 1.0\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("replay.success_share"), "{e}");
         let e = RunConfig::parse("[learner]\nview = \"fisheye\"\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("view") && e.contains("fisheye") && e.contains("egocentric"), "{e}");
         let e = RunConfig::parse("[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n", "x", &[]).unwrap_err().to_string();

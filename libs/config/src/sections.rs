@@ -273,12 +273,25 @@ pub struct ReplaySection {
     pub tolerance_inserts: u64,
     /// Seconds between snapshots to disk (0: never).
     pub snapshot_every_s: f64,
+    /// The share of each skills' batch drawn uniformly from the transitions where some skill
+    /// succeeded (a skill reward above `executor.rho`), with importance weight 1; the rest by
+    /// priority (0: all by priority, as the paper's PER).
+    pub success_share: f64,
     pub restart: RestartPolicy,
 }
 
 impl Default for ReplaySection {
     fn default() -> Self {
-        ReplaySection { capacity: 1_000_000, alpha: 0.5, eps: 1e-6, min_size: 20_000, tolerance_inserts: 1000, snapshot_every_s: 30.0, restart: RestartPolicy::Always }
+        ReplaySection {
+            capacity: 1_000_000,
+            alpha: 0.5,
+            eps: 1e-6,
+            min_size: 20_000,
+            tolerance_inserts: 1000,
+            snapshot_every_s: 30.0,
+            success_share: 0.0,
+            restart: RestartPolicy::Always,
+        }
     }
 }
 

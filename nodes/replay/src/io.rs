@@ -25,7 +25,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         (ReplayConfig { capacity: capacity(rc.capacity, active[0]), alpha: rc.alpha, eps: rc.eps }, limiter(l.batch, l.replay_frequency, rc.min_size)),
         (ReplayConfig { capacity: capacity(h.capacity, active[1]), alpha: rc.alpha, eps: rc.eps }, limiter(h.batch, h.replay_frequency, h.min_size)),
     ];
-    let mut server = ReplayServer::new(&tables, config.run.seed).with_active(&active);
+    let mut server = ReplayServer::new(&tables, config.run.seed).with_active(&active).with_success_share(rc.success_share, config.executor.rho as f32);
     let env = config.env.env_config().map_err(anyhow::Error::msg)?;
     let high_actions = if config.planner.kind == config::PlannerKind::Dqn { config.high_actions().map_err(anyhow::Error::msg)?.len() } else { 0 };
     server.shape = Some(crate::Shape { obs_len: env.obs_len(), skills: env.domain().num_skills(), high_actions });

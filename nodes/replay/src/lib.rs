@@ -77,6 +77,10 @@ pub struct ReplayServer {
     pub refused_requests: u64,
     /// Per table: whether a learner samples it (only those tables hold the actors back).
     pub active: Vec<bool>,
+    /// The share of each skills' batch drawn from the transitions where a skill succeeded
+    /// (`replay.success_share`), and the reward a success passes (`executor.rho`).
+    pub success_share: f64,
+    pub rho: f32,
 }
 
 impl ReplayServer {
@@ -84,7 +88,32 @@ impl ReplayServer {
     pub fn new(tables: &[(ReplayConfig, RateLimiter)], seed: u64) -> Self {
         let tables: Vec<Slot> = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
         let active = vec![true; tables.len()];
-        ReplayServer { tables, rng: Rng::derived(seed, 0x4E9), sampled: Vec::new(), stale_updates: 0, unknown_table: 0, shape: None, malformed: 0, refused_requests: 0, active }
+        ReplayServer {
+            tables,
+            rng: Rng::derived(seed, 0x4E9),
+            sampled: Vec::new(),
+            stale_updates: 0,
+            unknown_table: 0,
+            shape: None,
+            malformed: 0,
+            refused_requests: 0,
+            active,
+            success_share: 0.0,
+            rho: 0.5,
+        }
+    }
+
+    /// Batches of the skills' table draw `share` of their items from its skill successes, those
+    /// transitions whose skill rewards pass `rho` (marked as they arrive, and again on restore).
+    pub fn with_success_share(mut self, share: f64, rho: f32) -> Self {
+        self.success_share = share;
+        self.rho = rho;
+        self
+    }
+
+    /// Whether `t` is a skill success, for the skills' table's stratum.
+    fn success(&self, t: &Transition) -> bool {
+        self.success_share > 0.0 && t.table == TABLE_SKILLS && t.skill_rewards.iter().any(|&r| r > self.rho)
     }
 
     /// Marks which tables a learner samples (the default: every table).
@@ -120,7 +149,8 @@ impl ReplayServer {
         }
         // A high-level transition spans the k env steps of its chain.
         let span = if t.table == messages::TABLE_HIGH { t.steps.max(1) as u64 } else { 1 };
-        slot.table.insert_spanning(*t, span);
+        let success = self.success(t);
+        self.tables[t.table as usize].table.insert_marked(*t, span, success);
     }
 
     /// Whether actors may go on: every table a learner samples allows the next insert.
@@ -159,7 +189,11 @@ impl ReplayServer {
         if slot.table.is_empty() || !slot.limiter.can_sample(slot.table.env_steps, slot.table.samples, n as u64) {
             return false;
         }
-        slot.table.sample(n, req.beta as f64, &mut self.rng, &mut self.sampled);
+        if req.table == TABLE_SKILLS && self.success_share > 0.0 {
+            slot.table.sample_mixed(n, self.success_share, req.beta as f64, &mut self.rng, &mut self.sampled);
+        } else {
+            slot.table.sample(n, req.beta as f64, &mut self.rng, &mut self.sampled);
+        }
         out.clear();
         out.extend(self.sampled.iter().map(|s| SampledTransition { key: s.key, slot: s.slot as u32, weight: s.weight, transition: *slot.table.item(s.slot) }));
         true
@@ -181,7 +215,8 @@ impl ReplayServer {
         for i in 0..t.len() {
             t.item_mut(i).table = table as u8;
         }
-        slot.table = t;
+        t.mark_where(|x| self.success(x));
+        self.tables[table].table = t;
         Ok(())
     }
 }
@@ -244,6 +279,37 @@ mod tests {
         assert_eq!(b.priority(slot), t.priority(slot));
         assert_eq!(b.item(slot).episode, t.item(slot).episode);
         assert!(back.restore(0, &bytes[..bytes.len() / 2]).is_err(), "a truncated snapshot is refused");
+    }
+
+    #[test]
+    fn skill_successes_reach_every_batch_at_their_share_and_after_a_restore() {
+        let limiter = RateLimiter { samples_per_insert: 100.0, min_size: 10, tolerance: 1e9 };
+        let tables = [(ReplayConfig { capacity: 1000, alpha: 0.5, eps: 1e-6 }, limiter)];
+        let mut r = ReplayServer::new(&tables, 1).with_success_share(0.25, 0.5);
+        for i in 0..200 {
+            let mut t = transition(i);
+            // One success in 50; a distance bonus (0.025) is no success.
+            t.skill_rewards[3] = if i % 50 == 7 { 1.0 } else { 0.025 };
+            r.insert(&t);
+        }
+        let mut out = Vec::new();
+        let success = |o: &[SampledTransition]| o.iter().filter(|s| s.transition.skill_rewards[3] > 0.5).count();
+        assert!(r.try_sample(&request(32), &mut out));
+        assert!(success(&out) >= 8, "8 of 32 from the 4 successes, besides any by priority: {}", success(&out));
+        let bytes = r.snapshot(0);
+        let mut back = ReplayServer::new(&tables, 2).with_success_share(0.25, 0.5);
+        back.restore(0, &bytes).unwrap();
+        assert!(back.try_sample(&request(32), &mut out));
+        assert!(success(&out) >= 8, "the restored table finds its successes again");
+        // Without the share, successes come by priority alone: about 2 % of a batch here.
+        let mut plain = ReplayServer::new(&tables, 3);
+        plain.restore(0, &bytes).unwrap();
+        let mut n = 0;
+        for _ in 0..20 {
+            assert!(plain.try_sample(&request(32), &mut out));
+            n += success(&out);
+        }
+        assert!(n < 8 * 20 / 2, "{n} successes in 20 batches of 32 by priority");
     }
 
     #[test]

@@ -296,11 +296,11 @@ fn a_hung_node_is_noticed_killed_and_restarted() {
     let s = run.snapshot().unwrap();
     let (pid, episodes) = (Run::pid(&s, "executor"), s["episodes"].as_u64().unwrap());
     assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
-    // The monitor shows it silent (no heartbeat for over 3 s) and the env stepping nothing.
-    let silent = run.wait_for("the executor shown silent", Duration::from_secs(8), |s| {
-        s["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "executor" && n["pid"] == pid && n["silent_s"].as_f64() > Some(3.0))
-    });
-    assert_eq!(silent["env_steps_per_s"], 0.0, "{silent}");
+    // The monitor shows it silent (no heartbeat for over 3 s) and the env stepping nothing. Both
+    // are awaited: on a loaded machine the env's last records before the stop can reach the
+    // monitor late, and its rate falls to 0 once the env's tick has stood still for 1.5 s.
+    let silent = |s: &Value| s["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "executor" && n["pid"] == pid && n["silent_s"].as_f64() > Some(3.0));
+    run.wait_for("the executor shown silent and the env stepping nothing", Duration::from_secs(8), |s| silent(s) && s["env_steps_per_s"] == 0.0);
     let after = restarted_and_going_on(&run, "executor", episodes);
     assert_ne!(Run::pid(&after, "executor"), pid);
     assert!(run.log().contains("killing it as hung"), "{}", run.log());

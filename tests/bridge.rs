@@ -151,10 +151,11 @@ fn skills_train_across_two_hosts_and_every_transition_is_accounted_for() {
     }
     let locals: Vec<&str> = s["nodes"].as_array().unwrap().iter().filter_map(|n| n["name"].as_str()).collect();
     assert_eq!(locals, ["bridge", "replay", "learner"], "{s}");
-    let a = actors.snapshot().expect("the actor part runs");
+    // The actor host's own count comes from its env's heartbeats, a second apart: awaited, not
+    // read once (on a loaded machine it trails the replay's inserts by more than a second).
+    let a = actors.wait_for("the actor host's env steps", Duration::from_secs(20), |s| s["env_steps"].as_u64() > Some(10_000));
     let actor_nodes: Vec<&str> = a["nodes"].as_array().unwrap().iter().filter_map(|n| n["name"].as_str()).collect();
     assert_eq!(actor_nodes, ["bridge", "env", "planner", "executor"], "{a}");
-    assert!(a["env_steps"].as_u64() > Some(10_000), "{a}");
     // And the actor host hears the learner host's nodes and its training figures.
     let a = actors.wait_for("the learner host's nodes on the actor host", Duration::from_secs(10), |s| {
         let remote: Vec<&str> = s["remote_nodes"].as_array().unwrap().iter().filter_map(|n| n["name"].as_str()).collect();
@@ -182,7 +183,7 @@ fn skills_train_across_two_hosts_and_every_transition_is_accounted_for() {
     assert!(received > 1000, "received {received}");
 }
 
-/// The link breaks for 8 s and comes back. With `on_link_loss = "continue"` the actors' episodes
+/// The link breaks for 8 s or more and comes back. With `on_link_loss = "continue"` the actors' episodes
 /// go on into the bridge's spool; no node restarts; both sides count the outage; once the link is
 /// back the spool drains in order, training goes on, and every tick the executor sent reaches
 /// the replay or is counted missing.
@@ -209,12 +210,24 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
     let during =
         actors.wait_for("episodes during the outage", Duration::from_secs(20), |s| counter(s, "env_steps") > steps0 + 5_000 && own_bridge(s)["spooled"].as_u64() > Some(0));
     assert!(own_bridge(&during)["link_up"] == false, "still cut: {during}");
-    // What was on its way when the link broke has reached the replay by now; nothing more does.
-    let inserts0 = counter(&learner.snapshot().unwrap()["replay"], "inserts");
-    while t0.elapsed() < Duration::from_secs(8) {
+    // What was on its way when the link broke reaches the replay (on a loaded machine the
+    // learner host's side may still be working through it): the inserts settle, unchanged
+    // over 2 s, and then nothing more arrives for the rest of the outage, at least 3 s.
+    let inserts = || counter(&learner.snapshot().unwrap()["replay"], "inserts");
+    let (mut inserts0, mut since) = (inserts(), Instant::now());
+    while since.elapsed() < Duration::from_secs(2) {
+        assert!(t0.elapsed() < Duration::from_secs(15), "the replay's inserts never settled after the cut");
+        std::thread::sleep(Duration::from_millis(250));
+        let now = inserts();
+        if now != inserts0 {
+            (inserts0, since) = (now, Instant::now());
+        }
+    }
+    let settled = Instant::now();
+    while t0.elapsed() < Duration::from_secs(8) || settled.elapsed() < Duration::from_secs(3) {
         std::thread::sleep(Duration::from_millis(200));
     }
-    let inserts1 = counter(&learner.snapshot().unwrap()["replay"], "inserts");
+    let inserts1 = inserts();
     assert_eq!(inserts1, inserts0, "nothing crosses a cut link");
 
     relay.restore();

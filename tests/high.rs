@@ -40,7 +40,7 @@ fn a_high_level_dqn_over_oracle_skills_on_crafting_gains_from_order_two() {
     let (first, sos) = (&report["first_order"], &report["sos"]);
     let f = |a: &Value, k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k}: {a}"));
     for arm in [first, sos] {
-        assert!(arm["high_env_steps"].as_u64().unwrap() >= 100_000, "{arm}");
+        assert!(arm["high_env_steps"].as_u64().unwrap() >= 150_000, "{arm}");
         assert_eq!(arm["skills"], "oracle");
         assert!(f(arm, "hl_success") >= 0.9, "the high level completes the sketches: {arm}");
     }
@@ -54,8 +54,12 @@ fn a_high_level_dqn_over_oracle_skills_on_crafting_gains_from_order_two() {
     assert!(ahead >= 3, "SOS ahead on {ahead} of the 4 tasks: {sos} against {first}");
 }
 
-/// The high level over the exact oracle skills on four of Crafting's composite tasks, 100k env
-/// steps an arm (about 50 s each).
+/// The high level over the exact oracle skills on four of Crafting's composite tasks, 150k env
+/// steps an arm at an update every 2 (about 1 min each). At 100k steps and an update every step,
+/// one CI run left the SOS arm 0.06 below its oracle's composition while the first-order arm
+/// reached its own, and the margin fell to 0.044; at these settings both arms end within 0.01 of
+/// their oracles (four runs, two at a time: margins 0.097, 0.095, 0.101, and 0.103 at 150k steps
+/// with an update every step).
 const CRAFTING_ORACLE_HIGH: &str = r#"
 [run]
 seed = 1
@@ -71,24 +75,24 @@ rho = 0.5
 [replay]
 snapshot_every_s = 5.0
 [high]
-budget_env_steps = 100000
+budget_env_steps = 150000
 min_size = 2000
 hidden = 64
 view = "egocentric"
-replay_frequency = 1
+replay_frequency = 2
 target_update = 2000
 epsilon = 0.1
 epsilon_start = 1.0
 epsilon_decay_steps = 15000
 checkpoint_every = 2000
 actions = "sketch_next"
-check_every_env_steps = 50000
+check_every_env_steps = 75000
 check_episodes = 20
 [train]
 arms = ["first_order", "sos"]
 skills = "oracle"
 eval_task = "plank,stick,cloth,rope"
-eval_episodes = 100
+eval_episodes = 200
 "#;
 
 /// A training run to its end (within `timeout_s`), then `sos eval --json` of it.

@@ -222,7 +222,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
             for (x, &y) in rewards.iter_mut().zip(r.skill_rewards.iter()) {
                 *x = y as f32;
             }
-            let success = rewards.iter().any(|&r| r as f64 > c.rho);
+            let success = c.success_share > 0.0 && rewards.iter().any(|&r| r as f64 > c.rho);
             table.insert_marked(Stored { s: std::mem::replace(&mut obs[i], next), s_next: obs[i].clone(), action: actions[i], rewards, chain: chains[i] }, 1, success);
             steps += 1;
             if steps >= c.learn_start && steps % c.replay_frequency == 0 {

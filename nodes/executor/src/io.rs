@@ -63,6 +63,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut acted_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let needs_commands = backend != Backend::Random;
     let mut last_stats = Instant::now();
+    let send_heartbeat = |exec: &Executor, acted_tick: Option<u64>, ticks, bad, foreign, held_ticks| {
+        send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[heartbeat(exec, acted_tick, ticks, bad, foreign, held_ticks).encode()])
+    };
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
         let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, obs_len);
@@ -125,12 +128,12 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks).encode()])?;
+            send_heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks)?;
         }
     }
     // The last word: every tick acted on is counted (the replay's tally of the ticks it received
     // and missed is checked against it).
-    send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks).encode()])?;
+    send_heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks)?;
     Ok(())
 }
 

@@ -189,11 +189,8 @@ impl ReplayServer {
         if slot.table.is_empty() || !slot.limiter.can_sample(slot.table.env_steps, slot.table.samples, n as u64) {
             return false;
         }
-        if req.table == TABLE_SKILLS && self.success_share > 0.0 {
-            slot.table.sample_mixed(n, self.success_share, req.beta as f64, &mut self.rng, &mut self.sampled);
-        } else {
-            slot.table.sample(n, req.beta as f64, &mut self.rng, &mut self.sampled);
-        }
+        // Only the skills table holds marked items (`success`), and with none marked this is `sample`.
+        slot.table.sample_mixed(n, self.success_share, req.beta as f64, &mut self.rng, &mut self.sampled);
         out.clear();
         out.extend(self.sampled.iter().map(|s| SampledTransition { key: s.key, slot: s.slot as u32, weight: s.weight, transition: *slot.table.item(s.slot) }));
         true

@@ -68,8 +68,25 @@ fn main() {
         let line: Vec<String> = alone.iter().map(|(n, e)| format!("{n} {:.2}", agent::eval::compose(p, e, Order::N(1), 100, 16, 7).unwrap().success)).collect();
         let mean8 = |n: u8| composites.iter().map(|e| agent::eval::compose(p, e, Order::N(n), 50, 16, 8).unwrap().return_mean).sum::<f64>() / 8.0;
         let orders = if sos { format!("order 1 {:.3} order 2 {:.3}", mean8(1), mean8(2)) } else { format!("order 1 {:.3}", mean8(1)) };
+        // The pairs' look-ahead over the 8 tasks' first pairs (`agent::eval::lookahead`): steps
+        // of g1 then g2, learned single and pair, and the share of the oracle's gain captured.
+        let ahead = if sos {
+            let l: Vec<agent::eval::Lookahead> = composites.iter().map(|e| agent::eval::lookahead(agent::eval::Skills::Learned(p), e, 100, 11).unwrap()).collect();
+            let m = |f: fn(&agent::eval::Lookahead) -> f64| l.iter().map(f).sum::<f64>() / 8.0;
+            let failed: usize = l.iter().map(|x| x.pair_failed).sum();
+            format!(
+                " | look-ahead: single {:.2} pair {:.2} steps (oracle {:.2} / {:.2}), captured {:.2}, pair failed {failed}/800",
+                m(|x| x.single),
+                m(|x| x.pair),
+                m(|x| x.oracle_single),
+                m(|x| x.optimum),
+                (m(|x| x.single) - m(|x| x.pair)) / (m(|x| x.oracle_single) - m(|x| x.optimum))
+            )
+        } else {
+            String::new()
+        };
         println!(
-            "{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2} | 8 tasks, sketch follower return: {orders}",
+            "{:>8} steps {:>6.0}s upd {:>7} | {} | {composite} {:.2} | 8 tasks, sketch follower return: {orders}{ahead}",
             check.env_steps,
             t0.elapsed().as_secs_f64(),
             check.updates,

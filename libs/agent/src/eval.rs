@@ -249,3 +249,150 @@ impl Tally {
         Composed { episodes: self.returns.len(), success: self.successes as f64 / n, return_mean: mean, return_se: (var / n).sqrt(), steps_mean: self.steps as f64 / n }
     }
 }
+
+/// Whether second-order skills look ahead, on one composite task: from the task's start, its
+/// sketch's first skill g1 runs greedily until it succeeds, as the single skill and as the pair
+/// g1 → g2 (the sketch's next entry), and the exact oracle counts the steps g2 then needs. The
+/// oracle's own first-order g1 and its pair (the optimum of the sum) run from the same layouts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Lookahead {
+    /// Layouts where every runner finished g1 (the means are over these).
+    pub layouts: usize,
+    /// Mean steps of g1, then g2 as the oracle runs it: the oracle's pair (optimal), the
+    /// oracle's single, the learned single, the learned pair.
+    pub optimum: f64,
+    pub oracle_single: f64,
+    pub single: f64,
+    pub pair: f64,
+    /// The share of layouts where the oracle's single is not optimal (where looking ahead pays),
+    /// and on those, how often the learned single and pair reach the optimum.
+    pub decide: f64,
+    pub single_optimal: f64,
+    pub pair_optimal: f64,
+    /// Layouts where the learned single or pair did not finish g1 within the episode.
+    pub single_failed: usize,
+    pub pair_failed: usize,
+}
+
+impl Lookahead {
+    /// The share of the oracle's look-ahead gain (its single's steps minus its pair's) the
+    /// learned pair gets over the learned single.
+    pub fn captured(&self) -> f64 {
+        (self.single - self.pair) / (self.oracle_single - self.optimum).max(1e-9)
+    }
+}
+
+/// [`Lookahead`] of `skills` on `config`'s composite task over `episodes` layouts. Over the
+/// oracle skills the "learned" single and pair are the oracle's own first- and second-order g1.
+pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
+    let sketch = config.task().sketch();
+    let order = match skills {
+        Skills::Learned(p) => p.spec.max_order,
+        Skills::Oracle => 2,
+    };
+    if sketch.len() < 2 || order < 2 {
+        return Err(crate::AgentError::Invalid(format!("look-ahead needs a sketch of two entries or more and second-order skills ({} entries, order {order})", sketch.len())));
+    }
+    let (g1, g2) = (sketch[0], sketch[1]);
+    let mut policy = match skills {
+        Skills::Learned(p) => Some(Policy::new(p.clone(), 0)),
+        Skills::Oracle => None,
+    };
+    let (mut oracle, mut finisher) = (SkillOracle::new(), SkillOracle::new());
+    let mut rng = Rng::new(seed);
+    let (single, pair) = (Chain::single(g1.0), Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"));
+    let mut run = |env: Env, chain: Chain, rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
+        let runner = match policy.as_mut() {
+            Some(p) => G1::Learned(p, chain),
+            None => G1::Oracle(oracle, chain.skills().iter().map(|&g| Skill(g)).collect()),
+        };
+        g1_then_g2(env, g1, g2, runner, rng, finisher)
+    };
+    let mut sums = [0u64; 4];
+    let (mut decide, mut single_optimal, mut pair_optimal) = (0usize, 0usize, 0usize);
+    let mut out = Lookahead::default();
+    for _ in 0..episodes {
+        let env = Env::new(config, &mut rng);
+        let optimum = finisher.chain_cost(&env, &[g1, g2]);
+        let o1 = g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, vec![g1]), &mut rng, &mut finisher)?;
+        let s = run(env.clone(), single, &mut rng, &mut oracle, &mut finisher)?;
+        let p = run(env, pair, &mut rng, &mut oracle, &mut finisher)?;
+        out.single_failed += s.is_none() as usize;
+        out.pair_failed += p.is_none() as usize;
+        let (Some(opt), Some(o1), Some(s), Some(p)) = (optimum, o1, s, p) else {
+            continue;
+        };
+        for (sum, x) in sums.iter_mut().zip([opt, o1, s, p]) {
+            *sum += x as u64;
+        }
+        out.layouts += 1;
+        if o1 > opt {
+            decide += 1;
+            single_optimal += (s == opt) as usize;
+            pair_optimal += (p == opt) as usize;
+        }
+    }
+    let n = out.layouts.max(1) as f64;
+    [out.optimum, out.oracle_single, out.single, out.pair] = sums.map(|x| x as f64 / n);
+    out.decide = decide as f64 / n;
+    out.single_optimal = single_optimal as f64 / decide.max(1) as f64;
+    out.pair_optimal = pair_optimal as f64 / decide.max(1) as f64;
+    Ok(out)
+}
+
+/// How [`lookahead`] runs g1: a learned chain, or the oracle's skill of a chain.
+enum G1<'a> {
+    Learned(&'a mut Policy, Chain),
+    Oracle(&'a mut SkillOracle, Vec<Skill>),
+}
+
+/// The steps until g1 succeeds plus the exact steps g2 needs from there; None when g1 did not
+/// succeed within the episode, or g2 became impossible.
+fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng, finisher: &mut SkillOracle) -> Result<Option<u32>> {
+    let mut obs = vec![0u8; env.config().obs_len()];
+    let mut out = Vec::new();
+    for steps in 1.. {
+        let a = match &mut runner {
+            G1::Learned(p, chain) => {
+                env.write_obs(&mut obs);
+                p.act(&[(&obs, *chain)], 0.0, rng, &mut out)?;
+                out[0]
+            }
+            G1::Oracle(o, chain) => match o.act(&env, chain, rng) {
+                Some(a) => a,
+                None => return Ok(None),
+            },
+        };
+        let r = env.step(a);
+        if r.skill_success & (1 << g1.0) != 0 {
+            return Ok(finisher.chain_cost(&env, &[g2]).map(|c| steps + c));
+        }
+        if r.done() {
+            return Ok(None);
+        }
+    }
+    unreachable!("an episode ends")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sim::{Domain, Task};
+
+    /// Over the oracle skills the pair is the optimum, layout by layout, and the single is not
+    /// where the next skill's target decides: on plank (wood, then the toolshed) it pays in
+    /// about four layouts in ten.
+    #[test]
+    fn over_the_oracle_the_pair_captures_the_whole_look_ahead() {
+        let config = EnvConfig::new(Task::parse(Domain::Crafting, "plank").unwrap());
+        let l = lookahead(Skills::Oracle, &config, 200, 3).unwrap();
+        assert_eq!((l.single_failed, l.pair_failed), (0, 0), "{l:?}");
+        assert!(l.layouts >= 190, "{l:?}");
+        assert_eq!(l.pair, l.optimum, "{l:?}");
+        assert_eq!(l.pair_optimal, 1.0, "{l:?}");
+        assert!(l.optimum + 0.5 < l.oracle_single && l.decide > 0.25, "looking ahead pays on plank: {l:?}");
+        assert!((l.captured() - 1.0).abs() < 0.2, "{l:?}");
+        // One sketch entry: nothing to look ahead to.
+        assert!(lookahead(Skills::Oracle, &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 1, 3).is_err());
+    }
+}

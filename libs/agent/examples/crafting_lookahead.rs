@@ -1,0 +1,48 @@
+// Whether a Crafting checkpoint's second-order skills look ahead (`agent::eval::lookahead`): from
+// the start of each composite task, the sketch's first skill g1 runs greedily to its success,
+// as the single skill and as the pair g1 → g2; the exact oracle then counts the steps g2 needs
+// from where g1 left the agent. The oracle's own first-order g1 and its pair (the optimum of the
+// sum) run from the same layouts.
+//   cargo run --release -p sos-agent --example crafting_lookahead -- CHECKPOINT_DIR [EPISODES]
+// Per task: the mean steps of g1 then g2 for the oracle's pair (optimal), the oracle's single,
+// the learned single and the learned pair; the share of the oracle's gain the learned pair gets
+// over the learned single; and, over the layouts where the oracle's single is not optimal
+// (where looking ahead pays), how often each learned skill reaches the optimum.
+use agent::eval::{lookahead, Skills};
+use sim::{Domain, EnvConfig, Task};
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let dir = std::path::Path::new(&a[1]);
+    let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
+    let newest = agent::learner::list_checkpoints(dir).into_iter().next().expect("a checkpoint");
+    let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
+    let (p, meta) = agent::learner::load_policy_with_meta(&newest, &meta.spec).unwrap();
+    println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
+    println!("{:<8} {:>9} {:>8} {:>8} {:>8} {:>9} | {:>6} {:>8} {:>8}", "task", "pair", "oracle 1", "single", "pair", "captured", "decide", "single", "pair");
+    println!("{:<8} {:>9} {:>8} {:>8} {:>8} {:>9} | {:>6} {:>8} {:>8}", "", "(optimum)", "", "learned", "learned", "", "share", "optimal", "optimal");
+    let mut all = Vec::new();
+    for task in Task::composite_tasks(Domain::Crafting) {
+        let l = lookahead(Skills::Learned(&p), &EnvConfig::new(task), episodes, 11).unwrap();
+        println!(
+            "{:<8} {:>9.2} {:>8.2} {:>8.2} {:>8.2} {:>9.2} | {:>6.2} {:>8.2} {:>8.2}   ({} layouts; g1 failed: single {}, pair {})",
+            task.name(),
+            l.optimum,
+            l.oracle_single,
+            l.single,
+            l.pair,
+            l.captured(),
+            l.decide,
+            l.single_optimal,
+            l.pair_optimal,
+            l.layouts,
+            l.single_failed,
+            l.pair_failed
+        );
+        all.push(l);
+    }
+    let n = all.len() as f64;
+    let mean = |f: fn(&agent::eval::Lookahead) -> f64| all.iter().map(f).sum::<f64>() / n;
+    let (opt, o1, s, pr) = (mean(|l| l.optimum), mean(|l| l.oracle_single), mean(|l| l.single), mean(|l| l.pair));
+    println!("mean     {opt:>9.2} {o1:>8.2} {s:>8.2} {pr:>8.2} {:>9.2}", (s - pr) / (o1 - opt));
+}

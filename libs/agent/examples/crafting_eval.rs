@@ -10,9 +10,7 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let dir = std::path::Path::new(&a[1]);
     let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(100);
-    let newest = agent::learner::list_checkpoints(dir).into_iter().next().expect("a checkpoint");
-    let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
-    let (p, meta) = agent::learner::load_policy_with_meta(&newest, &meta.spec).unwrap();
+    let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
     println!("{} (update {}, {} env steps), view {}", newest.display(), meta.updates, meta.extra["env_steps"], p.spec.view.name());
     let alone: Vec<String> = Domain::Crafting
         .skill_names()

@@ -15,9 +15,7 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let dir = std::path::Path::new(&a[1]);
     let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
-    let newest = agent::learner::list_checkpoints(dir).into_iter().next().expect("a checkpoint");
-    let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
-    let (p, meta) = agent::learner::load_policy_with_meta(&newest, &meta.spec).unwrap();
+    let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
     println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
     println!("{:<8} {:>9} {:>8} {:>8} {:>8} {:>9} | {:>6} {:>8} {:>8}", "task", "pair", "oracle 1", "single", "pair", "captured", "decide", "single", "pair");
     println!("{:<8} {:>9} {:>8} {:>8} {:>8} {:>9} | {:>6} {:>8} {:>8}", "", "(optimum)", "", "learned", "learned", "", "share", "optimal", "optimal");

@@ -197,6 +197,16 @@ pub fn load_policy_with_meta(path: &Path, spec: &Spec) -> Result<(Params, Checkp
     Ok((online, meta))
 }
 
+/// The newest complete checkpoint in `dir`, its online weights read with the network its own
+/// metadata describes (for tools that take any checkpoint: the examples' evaluations).
+pub fn load_newest_as_saved(dir: &Path) -> Result<(PathBuf, Params, CheckpointMeta)> {
+    let newest = list_checkpoints(dir).into_iter().next().ok_or_else(|| AgentError::File { path: dir.display().to_string(), message: "no complete checkpoint here".into() })?;
+    let text = std::fs::read(&newest).map_err(|e| AgentError::File { path: newest.display().to_string(), message: e.to_string() })?;
+    let meta: CheckpointMeta = serde_json::from_slice(&text).map_err(|e| AgentError::File { path: newest.display().to_string(), message: e.to_string() })?;
+    let (params, meta) = load_policy_with_meta(&newest, &meta.spec)?;
+    Ok((newest, params, meta))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -29,9 +29,7 @@ fn main() {
         HighActions::SketchNext { .. } => Domain::Crafting.skill_names().iter().map(|n| format!("{n}…")).collect(),
     };
     let episodes: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
-    let newest = agent::learner::list_checkpoints(dir).into_iter().next().expect("a checkpoint");
-    let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
-    let high = agent::learner::load_policy(&newest, &meta.spec).unwrap();
+    let (_, high, _) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(high.spec.actions, actions.len(), "the checkpoint's action count");
     let config = EnvConfig::new(task);
     let mut rng = Rng::new(11);
@@ -39,9 +37,8 @@ fn main() {
     let mut oracle = SkillOracle::new();
     // The learned skills: greedy, from the newest checkpoint of SKILLS.
     let mut skills = std::env::var("SKILLS").ok().map(|d| {
-        let newest = agent::learner::list_checkpoints(std::path::Path::new(&d)).into_iter().next().expect("a skills checkpoint");
-        let meta: agent::learner::CheckpointMeta = serde_json::from_slice(&std::fs::read(&newest).unwrap()).unwrap();
-        Policy::new(agent::learner::load_policy(&newest, &meta.spec).unwrap(), 0)
+        let (_, skills, _) = agent::checkpoint::load_newest_as_saved(std::path::Path::new(&d)).unwrap_or_else(|e| panic!("skills: {e}"));
+        Policy::new(skills, 0)
     });
     let mut low = Vec::new();
     let mut obs = vec![0u8; config.obs_len()];

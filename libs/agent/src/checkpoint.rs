@@ -125,10 +125,20 @@ pub fn list_checkpoints(dir: &Path) -> Vec<PathBuf> {
 
 type Loaded = (Params, Params, Vec<Vec<f32>>, Vec<Vec<f32>>, CheckpointMeta);
 
-fn load_checkpoint(meta_path: &Path, spec: &Spec) -> Result<Loaded> {
+/// A checkpoint's metadata file, parsed.
+fn read_meta(meta_path: &Path) -> Result<CheckpointMeta> {
     let err = |m: String| AgentError::File { path: meta_path.display().to_string(), message: m };
     let text = std::fs::read(meta_path).map_err(|e| err(e.to_string()))?;
-    let mut meta: CheckpointMeta = serde_json::from_slice(&text).map_err(|e| err(format!("bad metadata: {e}")))?;
+    serde_json::from_slice(&text).map_err(|e| err(format!("bad metadata: {e}")))
+}
+
+fn load_checkpoint(meta_path: &Path, spec: &Spec) -> Result<Loaded> {
+    load_checkpoint_with(meta_path, read_meta(meta_path)?, spec)
+}
+
+/// [`load_checkpoint`] with its metadata already read.
+fn load_checkpoint_with(meta_path: &Path, mut meta: CheckpointMeta, spec: &Spec) -> Result<Loaded> {
+    let err = |m: String| AgentError::File { path: meta_path.display().to_string(), message: m };
     if meta.spec.width == 0 && meta.spec.view == crate::View::Grid {
         // Written before the spec named its layout: a grid view, whose cells are the layout's.
         (meta.spec.width, meta.spec.height) = (spec.width, spec.height);
@@ -201,10 +211,10 @@ pub fn load_policy_with_meta(path: &Path, spec: &Spec) -> Result<(Params, Checkp
 /// metadata describes (for tools that take any checkpoint: the examples' evaluations).
 pub fn load_newest_as_saved(dir: &Path) -> Result<(PathBuf, Params, CheckpointMeta)> {
     let newest = list_checkpoints(dir).into_iter().next().ok_or_else(|| AgentError::File { path: dir.display().to_string(), message: "no complete checkpoint here".into() })?;
-    let text = std::fs::read(&newest).map_err(|e| AgentError::File { path: newest.display().to_string(), message: e.to_string() })?;
-    let meta: CheckpointMeta = serde_json::from_slice(&text).map_err(|e| AgentError::File { path: newest.display().to_string(), message: e.to_string() })?;
-    let (params, meta) = load_policy_with_meta(&newest, &meta.spec)?;
-    Ok((newest, params, meta))
+    let meta = read_meta(&newest)?;
+    let spec = meta.spec;
+    let (online, _, _, _, meta) = load_checkpoint_with(&newest, meta, &spec)?;
+    Ok((newest, online, meta))
 }
 
 #[cfg(test)]

@@ -72,15 +72,16 @@ fn main() {
         // of g1 then g2, learned single and pair, and the share of the oracle's gain captured.
         let ahead = if sos {
             let l: Vec<agent::eval::Lookahead> = composites.iter().map(|e| agent::eval::lookahead(agent::eval::Skills::Learned(p), e, 100, 11).unwrap()).collect();
-            let m = |f: fn(&agent::eval::Lookahead) -> f64| l.iter().map(f).sum::<f64>() / 8.0;
-            let failed: usize = l.iter().map(|x| x.pair_failed).sum();
+            let m = agent::eval::Lookahead::mean_over(&l);
             format!(
-                " | look-ahead: single {:.2} pair {:.2} steps (oracle {:.2} / {:.2}), captured {:.2}, pair failed {failed}/800",
-                m(|x| x.single),
-                m(|x| x.pair),
-                m(|x| x.oracle_single),
-                m(|x| x.optimum),
-                (m(|x| x.single) - m(|x| x.pair)) / (m(|x| x.oracle_single) - m(|x| x.optimum))
+                " | look-ahead: single {:.2} pair {:.2} steps (oracle {:.2} / {:.2}), captured {:.2}, pair failed {}/{}",
+                m.single,
+                m.pair,
+                m.oracle_single,
+                m.optimum,
+                m.captured(),
+                m.pair_failed,
+                100 * l.len()
             )
         } else {
             String::new()

@@ -39,8 +39,6 @@ fn main() {
         );
         all.push(l);
     }
-    let n = all.len() as f64;
-    let mean = |f: fn(&agent::eval::Lookahead) -> f64| all.iter().map(f).sum::<f64>() / n;
-    let (opt, o1, s, pr) = (mean(|l| l.optimum), mean(|l| l.oracle_single), mean(|l| l.single), mean(|l| l.pair));
-    println!("mean     {opt:>9.2} {o1:>8.2} {s:>8.2} {pr:>8.2} {:>9.2}", (s - pr) / (o1 - opt));
+    let m = agent::eval::Lookahead::mean_over(&all);
+    println!("mean     {:>9.2} {:>8.2} {:>8.2} {:>8.2} {:>9.2}", m.optimum, m.oracle_single, m.single, m.pair, m.captured());
 }

@@ -275,6 +275,26 @@ pub struct Lookahead {
 }
 
 impl Lookahead {
+    /// The mean over tasks, each weighing the same (as [`Composed::mean_over`]): means of the
+    /// steps and rates; the layouts and unfinished counts summed.
+    pub fn mean_over(parts: &[Lookahead]) -> Lookahead {
+        let n = parts.len().max(1) as f64;
+        let mean = |f: fn(&Lookahead) -> f64| parts.iter().map(f).sum::<f64>() / n;
+        let sum = |f: fn(&Lookahead) -> usize| parts.iter().map(f).sum::<usize>();
+        Lookahead {
+            layouts: sum(|l| l.layouts),
+            optimum: mean(|l| l.optimum),
+            oracle_single: mean(|l| l.oracle_single),
+            single: mean(|l| l.single),
+            pair: mean(|l| l.pair),
+            decide: mean(|l| l.decide),
+            single_optimal: mean(|l| l.single_optimal),
+            pair_optimal: mean(|l| l.pair_optimal),
+            single_failed: sum(|l| l.single_failed),
+            pair_failed: sum(|l| l.pair_failed),
+        }
+    }
+
     /// The share of the oracle's look-ahead gain (its single's steps minus its pair's) the
     /// learned pair gets over the learned single.
     pub fn captured(&self) -> f64 {
@@ -300,11 +320,13 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     };
     let (mut oracle, mut finisher) = (SkillOracle::new(), SkillOracle::new());
     let mut rng = Rng::new(seed);
-    let (single, pair) = (Chain::single(g1.0), Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"));
-    let mut run = |env: Env, chain: Chain, rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
+    // Each chain as the learned network takes it and as the oracle does.
+    let single = (Chain::single(g1.0), &[g1][..]);
+    let pair = (Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"), &[g1, g2][..]);
+    let mut run = |env: Env, (chain, skills): (Chain, &[Skill]), rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
         let runner = match policy.as_mut() {
             Some(p) => G1::Learned(p, chain),
-            None => G1::Oracle(oracle, chain.skills().iter().map(|&g| Skill(g)).collect()),
+            None => G1::Oracle(oracle, skills),
         };
         g1_then_g2(env, g1, g2, runner, rng, finisher)
     };
@@ -314,7 +336,7 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     for _ in 0..episodes {
         let env = Env::new(config, &mut rng);
         let optimum = finisher.chain_cost(&env, &[g1, g2]);
-        let o1 = g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, vec![g1]), &mut rng, &mut finisher)?;
+        let o1 = g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, single.1), &mut rng, &mut finisher)?;
         let s = run(env.clone(), single, &mut rng, &mut oracle, &mut finisher)?;
         let p = run(env, pair, &mut rng, &mut oracle, &mut finisher)?;
         out.single_failed += s.is_none() as usize;
@@ -343,7 +365,7 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
 /// How [`lookahead`] runs g1: a learned chain, or the oracle's skill of a chain.
 enum G1<'a> {
     Learned(&'a mut Policy, Chain),
-    Oracle(&'a mut SkillOracle, Vec<Skill>),
+    Oracle(&'a mut SkillOracle, &'a [Skill]),
 }
 
 /// The steps until g1 succeeds plus the exact steps g2 needs from there; None when g1 did not

@@ -52,6 +52,14 @@ pub struct LearnerConfig {
     /// single skills learn from. The paper's eq. 1 gives 0 (false).
     #[serde(default)]
     pub pending_bonus: bool,
+    /// With `pending_bonus`: the share of the bonus kept, set by the caller as training goes
+    /// (`relabel::fade`); 1 keeps it all, 0 is the paper's eq. 1.
+    #[serde(default = "one")]
+    pub pending_bonus_scale: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 impl Default for LearnerConfig {
@@ -67,6 +75,7 @@ impl Default for LearnerConfig {
             relabel_sample: 0,
             relabel_singles: false,
             pending_bonus: false,
+            pending_bonus_scale: 1.0,
         }
     }
 }
@@ -174,6 +183,15 @@ impl Learner {
         params_of(&self.spec, &self.vars)
     }
 
+    /// The share of a pending row's first-skill bonus its reward keeps (0 without `pending_bonus`).
+    fn pending_bonus(&self) -> f32 {
+        if self.config.pending_bonus {
+            self.config.pending_bonus_scale.clamp(0.0, 1.0)
+        } else {
+            0.0
+        }
+    }
+
     /// A copy of the online network that later updates leave alone.
     pub fn online_copy(&self) -> Result<Params> {
         deep_copy(&self.online())
@@ -278,7 +296,7 @@ impl Learner {
                     self.rows_s.push_like(&spec, first_s, chain);
                     self.rows_n.push_like(&spec, first_n, chain);
                 }
-                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, self.config.pending_bonus) };
+                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, self.pending_bonus()) };
                 if let Base::Handover { rest } = b {
                     handovers.push((i, rest, first_s, first_n));
                 }

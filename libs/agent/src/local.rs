@@ -30,6 +30,8 @@ pub struct LocalConfig {
     pub relabel_singles: bool,
     /// Pending higher-order rows keep the first skill's reward below ρ (its distance bonus).
     pub pending_bonus: bool,
+    /// With `pending_bonus`: the env steps over which it fades to 0 (`relabel::fade`).
+    pub pending_bonus_fade: [u64; 2],
     pub form: RewardForm,
     pub seed: u64,
     pub envs: usize,
@@ -90,6 +92,7 @@ impl LocalConfig {
             relabel_sample: 0,
             relabel_singles: false,
             pending_bonus: false,
+            pending_bonus_fade: [0, 0],
             form: RewardForm::NextState,
             seed,
             envs: 16,
@@ -237,6 +240,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
                         Item { s: &t.s, s_next: &t.s_next, action: t.action, skill_rewards: t.rewards, chain: t.chain, weight: s.weight, steps: 1, reward: 0.0, terminated: false }
                     })
                     .collect();
+                learner.config.pending_bonus_scale = crate::relabel::fade(c.pending_bonus_fade, steps);
                 let stats = learner.update(&items, relabel)?;
                 for (s, &td) in sampled.iter().zip(&stats.td_abs) {
                     if c.priority_lag {

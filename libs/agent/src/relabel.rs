@@ -40,20 +40,35 @@ pub enum Base {
     /// A first-order row: the skill's own reward.
     Plain { reward: f32, terminal: bool },
     /// A higher-order row whose first skill did not succeed: not terminal; reward 0 (the
-    /// paper's eq. 1), or with `pending_bonus` the first skill's reward below ρ (its shaping).
+    /// paper's eq. 1), or with `pending_bonus` (a share of) the first skill's reward below ρ
+    /// (its shaping).
     Pending { reward: f32 },
     /// A higher-order row whose first skill succeeded: reward from ψ̄(·, ·, rest), terminal.
     Handover { rest: Chain },
 }
 
-/// Classifies a row of chain `chain` for a transition with these per-skill rewards.
-pub fn base(chain: &Chain, skill_rewards: &[f32], rho: f64, pending_bonus: bool) -> Base {
+/// Classifies a row of chain `chain` for a transition with these per-skill rewards. A pending
+/// row keeps `pending_bonus` × its first skill's reward (0: the paper's eq. 1).
+pub fn base(chain: &Chain, skill_rewards: &[f32], rho: f64, pending_bonus: f32) -> Base {
     let r1 = skill_rewards.get(chain.first() as usize).copied().unwrap_or(0.0);
     let success = r1 as f64 > rho;
     match chain.rest() {
         None => Base::Plain { reward: r1, terminal: success },
         Some(rest) if success => Base::Handover { rest },
-        Some(_) => Base::Pending { reward: if pending_bonus { r1 } else { 0.0 } },
+        Some(_) => Base::Pending { reward: pending_bonus * r1 },
+    }
+}
+
+/// The share of the pending bonus kept after `env_steps`, for a fade over `[start, end]` env
+/// steps: all of it until `start`, none from `end`, linear between (`[0, 0]`: no fade).
+pub fn fade(window: [u64; 2], env_steps: u64) -> f32 {
+    let [start, end] = window;
+    if end == 0 || env_steps <= start {
+        1.0
+    } else if env_steps >= end {
+        0.0
+    } else {
+        1.0 - (env_steps - start) as f32 / (end - start) as f32
     }
 }
 
@@ -96,17 +111,30 @@ mod tests {
     #[test]
     fn rows_are_classified_by_the_first_skill() {
         let rb = Chain::new(&[0, 1]).unwrap();
-        assert_eq!(base(&rb, &[0.0, 1.0], 0.0, false), Base::Pending { reward: 0.0 }, "blue's reward does not finish red → blue");
+        assert_eq!(base(&rb, &[0.0, 1.0], 0.0, 0.0), Base::Pending { reward: 0.0 }, "blue's reward does not finish red → blue");
         // The first skill's distance bonus (under ρ) is 0 in the paper's form, kept with pending_bonus.
         let wt = Chain::new(&[0, 3]).unwrap();
-        assert_eq!(base(&wt, &[0.025], 0.5, false), Base::Pending { reward: 0.0 });
-        assert_eq!(base(&wt, &[0.025], 0.5, true), Base::Pending { reward: 0.025 });
-        assert_eq!(base(&rb, &[1.0, 0.0], 0.0, false), Base::Handover { rest: Chain::single(1) });
-        assert_eq!(base(&Chain::single(1), &[1.0, 0.0], 0.0, false), Base::Plain { reward: 0.0, terminal: false });
-        // Crafting's distance bonus is reward but not success under ρ = 0.5.
-        assert_eq!(base(&Chain::single(0), &[0.025], 0.5, false), Base::Plain { reward: 0.025, terminal: false });
+        assert_eq!(base(&wt, &[0.025], 0.5, 0.0), Base::Pending { reward: 0.0 });
+        assert_eq!(base(&wt, &[0.025], 0.5, 1.0), Base::Pending { reward: 0.025 });
+        assert_eq!(base(&wt, &[0.025], 0.5, 0.5), Base::Pending { reward: 0.0125 });
+        assert_eq!(base(&rb, &[1.0, 0.0], 0.0, 1.0), Base::Handover { rest: Chain::single(1) }, "a success hands over whatever the bonus");
+        assert_eq!(base(&Chain::single(1), &[1.0, 0.0], 0.0, 0.0), Base::Plain { reward: 0.0, terminal: false });
+        // Crafting's distance bonus is reward but not success under ρ = 0.5, and a single
+        // skill keeps all of it whatever the pending share.
+        assert_eq!(base(&Chain::single(0), &[0.025], 0.5, 0.0), Base::Plain { reward: 0.025, terminal: false });
         // Third order hands over to a second-order chain.
-        assert_eq!(base(&Chain::new(&[0, 1, 2]).unwrap(), &[1.0], 0.5, false), Base::Handover { rest: Chain::new(&[1, 2]).unwrap() });
+        assert_eq!(base(&Chain::new(&[0, 1, 2]).unwrap(), &[1.0], 0.5, 0.0), Base::Handover { rest: Chain::new(&[1, 2]).unwrap() });
+    }
+
+    #[test]
+    fn the_pending_bonus_fades_over_its_window() {
+        assert_eq!(fade([0, 0], 10_000_000), 1.0, "no window: no fade");
+        assert_eq!(fade([100, 300], 0), 1.0);
+        assert_eq!(fade([100, 300], 100), 1.0);
+        assert_eq!(fade([100, 300], 200), 0.5);
+        assert_eq!(fade([100, 300], 300), 0.0);
+        assert_eq!(fade([100, 300], 5000), 0.0);
+        assert_eq!(fade([0, 400], 100), 0.75);
     }
 
     #[test]

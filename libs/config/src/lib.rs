@@ -207,6 +207,10 @@ impl RunConfig {
         if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && l.relabel_sample == 0 {
             return Err("learner.relabel_sample must be at least 1".into());
         }
+        let [fade_start, fade_end] = l.pending_bonus_fade;
+        if fade_end > 0 && (!l.pending_bonus || fade_start > fade_end) {
+            return Err(format!("learner.pending_bonus_fade = [{fade_start}, {fade_end}] needs learner.pending_bonus = true and start ≤ end ([0, 0]: no fade)"));
+        }
         if !(1..=MAX_ORDER).contains(&l.max_order) {
             return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
         }
@@ -550,6 +554,11 @@ mod tests {
         assert!(e.contains("view") && e.contains("fisheye") && e.contains("egocentric"), "{e}");
         let e = RunConfig::parse("[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.relabel_sample"), "{e}");
+        assert!(RunConfig::parse("[learner]\npending_bonus = true\npending_bonus_fade = [100, 200]\n", "x", &[]).is_ok());
+        for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {
+            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
+            assert!(e.contains("learner.pending_bonus_fade"), "{e}");
+        }
         let e = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"plank,wood\"\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("mixes"), "{e}");
         let c = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"sketch\"\n", "x", &[]).unwrap();

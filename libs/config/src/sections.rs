@@ -325,6 +325,9 @@ pub struct LearnerSection {
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
     /// (the distance bonus) instead of the paper's 0.
     pub pending_bonus: bool,
+    /// With `pending_bonus`: [start, end] in env steps over which that bonus fades linearly to
+    /// 0, the paper's eq. 1 from `end` on; [0, 0] keeps it throughout.
+    pub pending_bonus_fade: [u64; 2],
     /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
     /// at any skill reward, a chain change and the episode's end; the learner discounts their
     /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
@@ -366,6 +369,7 @@ impl Default for LearnerSection {
             relabel: Relabel::Collected,
             relabel_sample: 4,
             pending_bonus: false,
+            pending_bonus_fade: [0, 0],
             n_step: 1,
             max_order: 2,
             embed: 8,

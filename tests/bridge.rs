@@ -210,6 +210,10 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
     let during =
         actors.wait_for("episodes during the outage", Duration::from_secs(20), |s| counter(s, "env_steps") > steps0 + 5_000 && own_bridge(s)["spooled"].as_u64() > Some(0));
     assert!(own_bridge(&during)["link_up"] == false, "still cut: {during}");
+    // `sos ps` on the actor host says so: the link down and the frames held.
+    let ps = actors.sos(&["ps", "--run", &actors.name]);
+    let ps = String::from_utf8_lossy(&ps.stdout);
+    assert!(ps.contains(": DOWN,") && ps.contains("frames until the link is back"), "sos ps during the outage:\n{ps}");
     // What was on its way when the link broke reaches the replay (on a loaded machine the
     // learner host's side may still be working through it): the inserts settle, unchanged
     // over 2 s, and then nothing more arrives for the rest of the outage, at least 3 s.

@@ -42,7 +42,9 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
         }
         for b in status["bridges"].as_array().into_iter().flatten() {
             let up = if b["link_up"].as_bool() == Some(true) { "up" } else { "DOWN" };
-            println!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing", b["pid"], b["sent"], b["received"], b["gaps"]);
+            let spooled = b["spooled"].as_u64().unwrap_or(0);
+            let held = if spooled > 0 { format!(", holding {spooled} frames until the link is back") } else { String::new() };
+            println!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}", b["pid"], b["sent"], b["received"], b["gaps"], b["outages"]);
         }
     }
     Ok(())

@@ -7,15 +7,30 @@
 use std::path::Path;
 
 use config::RunConfig;
+use tracing_subscriber::filter::Targets;
 use tracing_subscriber::fmt::format::Writer;
 use tracing_subscriber::fmt::{FmtContext, FormatEvent, FormatFields};
+use tracing_subscriber::layer::SubscriberExt;
 use tracing_subscriber::registry::LookupSpan;
+use tracing_subscriber::util::SubscriberInitExt;
+use tracing_subscriber::Layer;
 
 /// Log lines go to stderr as `<UTC time> <LEVEL> sos-<node>: <message>`; `SOS_LOG` sets the
-/// most verbose level shown (error, warn, info, debug, trace; info by default).
+/// most verbose level shown (error, warn, info, debug, trace; info by default). The bridge's
+/// Zenoh session logs its own start-up and links at info: those lines show only at debug and
+/// trace, its warnings and errors always.
 pub fn init_logging(name: &str) {
     let level = std::env::var("SOS_LOG").ok().and_then(|l| l.parse::<tracing::Level>().ok()).unwrap_or(tracing::Level::INFO);
-    let _ = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(false).with_max_level(level).event_format(NodeFormat { name: format!("sos-{name}") }).try_init();
+    let layer =
+        tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_ansi(false).event_format(NodeFormat { name: format!("sos-{name}") }).with_filter(log_filter(level));
+    let _ = tracing_subscriber::registry().with(layer).try_init();
+}
+
+/// What shows at `level`: everything up to it, Zenoh's crates (targets `zenoh…`) up to warn
+/// unless `level` is debug or trace.
+fn log_filter(level: tracing::Level) -> Targets {
+    let zenoh = if level > tracing::Level::INFO { level } else { level.min(tracing::Level::WARN) };
+    Targets::new().with_default(level).with_target("zenoh", zenoh)
 }
 
 /// One line per event: the time, the level, the node, the message and its fields.
@@ -65,5 +80,27 @@ pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunCo
             tracing::error!("{e}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use tracing::Level;
+
+    use super::log_filter;
+
+    #[test]
+    fn zenoh_info_lines_show_only_when_asked_for() {
+        let info = log_filter(Level::INFO);
+        assert!(info.would_enable("sos_node_bridge::io", &Level::INFO));
+        assert!(!info.would_enable("zenoh::net::runtime", &Level::INFO), "zenoh's start-up lines");
+        assert!(!info.would_enable("zenoh_transport::unicast", &Level::INFO));
+        assert!(info.would_enable("zenoh_transport::unicast", &Level::WARN), "zenoh's warnings always");
+        let debug = log_filter(Level::DEBUG);
+        assert!(debug.would_enable("zenoh::net::runtime", &Level::DEBUG));
+        assert!(!debug.would_enable("zenoh::net::runtime", &Level::TRACE));
+        let error = log_filter(Level::ERROR);
+        assert!(!error.would_enable("zenoh::net::runtime", &Level::WARN), "never more than asked for");
+        assert!(!error.would_enable("sos_node_bridge::io", &Level::WARN));
     }
 }

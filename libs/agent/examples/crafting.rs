@@ -5,7 +5,8 @@
 // (env: SEED, TASKS (comma list of skill tasks, default all six), BATCH, FREQ, LR, HIDDEN,
 // CHECK (env steps between checks), COMPOSITE (default plank), RELABEL_ALL (1: every chain, 0:
 // the collected one), SAMPLE (chains per transition, own included; 0: all), SINGLES (1: every
-// single skill among them besides), BONUS (1: a pair's first skill keeps its distance bonus
+// single skill among them besides), HANDOVERS (1: a transition that finished a skill takes
+// every pair starting with it among the drawn chains), BONUS (1: a pair's first skill keeps its distance bonus
 // before it succeeds), BONUS_FADE_START and BONUS_FADE_END (env steps over which that bonus
 // fades to 0; default none), TASK_INPUTS (1: the
 // network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
@@ -52,6 +53,7 @@ fn main() {
     c.check_every = env("CHECK", 50_000);
     c.relabel_sample = env("SAMPLE", 0);
     c.relabel_singles = env("SINGLES", 0) == 1;
+    c.relabel_handovers = env("HANDOVERS", 0) == 1;
     c.pending_bonus = env("BONUS", 0) == 1;
     c.pending_bonus_fade = [env("BONUS_FADE_START", 0), env("BONUS_FADE_END", 0)];
     c.relabel_all = env("RELABEL_ALL", 1) == 1;

@@ -47,6 +47,12 @@ pub struct LearnerConfig {
     /// hand-over values come from; drawn among many pairs they would get a fraction of the rows.
     #[serde(default)]
     pub relabel_singles: bool,
+    /// With `relabel_sample`: an item whose transition finished a skill (its reward above ρ)
+    /// takes every chain that starts with that skill, its hand-over rows, before the others are
+    /// drawn; they count among the `relabel_sample` − 1. Drawn uniformly, a pair's hand-over
+    /// meets the few transitions that finish its first skill only by chance.
+    #[serde(default)]
+    pub relabel_handovers: bool,
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
     /// (Crafting's distance bonus) instead of 0: the pairs' first skills get the shaping the
     /// single skills learn from. The paper's eq. 1 gives 0 (false).
@@ -74,6 +80,7 @@ impl Default for LearnerConfig {
             smdp: false,
             relabel_sample: 0,
             relabel_singles: false,
+            relabel_handovers: false,
             pending_bonus: false,
             pending_bonus_scale: 1.0,
         }
@@ -279,7 +286,8 @@ impl Learner {
             let row_chains = if chains.is_empty() {
                 &own[..]
             } else if (1..chains.len()).contains(&self.config.relabel_sample) {
-                sampled = sample_chains(it.chain, chains, self.config.relabel_sample, self.config.relabel_singles, self.updates, i);
+                let finished = if self.config.relabel_handovers { succeeded(&it.skill_rewards, rho) } else { 0 };
+                sampled = sample_chains(it.chain, chains, self.config.relabel_sample, self.config.relabel_singles, finished, self.updates, i);
                 &sampled[..]
             } else {
                 chains
@@ -440,18 +448,28 @@ impl InplaceOp1 for AdamInPlace<'_> {
     }
 }
 
+/// The skills whose reward passed ρ on this transition, as a bit mask.
+fn succeeded(skill_rewards: &[f32], rho: f64) -> u32 {
+    skill_rewards.iter().take(32).enumerate().filter(|(_, &r)| r as f64 > rho).fold(0, |m, (g, _)| m | 1 << g)
+}
+
 /// The item's own chain and `m` − 1 others of `chains`, drawn without replacement by a stream
 /// fixed by (update, item): an update repeats exactly, and nothing needs checkpointing. With
 /// `singles`, every single-skill chain of `chains` comes first after the own one, and the
-/// `m` − 1 others are drawn from the rest.
-fn sample_chains(own: Chain, chains: &[Chain], m: usize, singles: bool, update: u64, item: usize) -> Vec<Chain> {
+/// `m` − 1 others are drawn from the rest. Every higher-order chain whose first skill is in
+/// `finished` (a bit mask) is taken before the draw, as one of the `m` − 1 (all of them, even
+/// when they are more).
+fn sample_chains(own: Chain, chains: &[Chain], m: usize, singles: bool, finished: u32, update: u64, item: usize) -> Vec<Chain> {
     let mut rng = sim::Rng::derived(update ^ 0x5A_3D_1E, item as u64);
     let mut out = vec![own];
     if singles {
         out.extend(chains.iter().copied().filter(|c| c.order() == 1 && *c != own));
     }
-    let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| !out.contains(c)).collect();
     let target = out.len() + m.saturating_sub(1);
+    if finished != 0 {
+        out.extend(chains.iter().copied().filter(|c| c.order() > 1 && finished >> c.first() & 1 == 1 && *c != own));
+    }
+    let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| !out.contains(c)).collect();
     while out.len() < target && !rest.is_empty() {
         out.push(rest.swap_remove(rng.below(rest.len())));
     }
@@ -470,7 +488,7 @@ mod tests {
     fn sampled_relabelling_takes_the_own_chain_and_distinct_others_repeatably() {
         let chains: Vec<Chain> = (0..6).map(Chain::single).chain([Chain::new(&[0, 3]).unwrap(), Chain::new(&[1, 4]).unwrap()]).collect();
         let own = Chain::new(&[0, 3]).unwrap();
-        let picked = sample_chains(own, &chains, 4, false, 17, 2);
+        let picked = sample_chains(own, &chains, 4, false, 0, 17, 2);
         assert_eq!(picked.len(), 4);
         assert_eq!(picked[0], own);
         let mut distinct = picked.clone();
@@ -478,10 +496,10 @@ mod tests {
         distinct.dedup();
         assert_eq!(distinct.len(), 4, "{picked:?}");
         assert!(picked.iter().all(|c| chains.contains(c)));
-        assert_eq!(picked, sample_chains(own, &chains, 4, false, 17, 2), "fixed by (update, item)");
-        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50).map(|u| sample_chains(own, &chains, 4, false, u, 2)).collect();
+        assert_eq!(picked, sample_chains(own, &chains, 4, false, 0, 17, 2), "fixed by (update, item)");
+        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50).map(|u| sample_chains(own, &chains, 4, false, 0, u, 2)).collect();
         // With the singles: the own pair, all six singles, and one other pair.
-        let with = sample_chains(own, &chains, 2, true, 17, 2);
+        let with = sample_chains(own, &chains, 2, true, 0, 17, 2);
         assert_eq!(with.len(), 8, "{with:?}");
         assert_eq!(with[0], own);
         assert!((0..6).all(|g| with.contains(&Chain::single(g))), "{with:?}");
@@ -496,5 +514,33 @@ mod tests {
         assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 12);
         learner.config.relabel_sample = 0;
         assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 24);
+    }
+
+    #[test]
+    fn a_finished_skill_takes_every_pair_it_starts_before_the_draw() {
+        let pair = |a, b| Chain::new(&[a, b]).unwrap();
+        let chains: Vec<Chain> = (0..6).map(Chain::single).chain([pair(0, 3), pair(0, 4), pair(1, 4)]).collect();
+        let own = Chain::single(0);
+        assert_eq!(succeeded(&[1.0, 0.025, 0.0, 1.0, 0.0, 0.0], 0.5), 0b1001, "the bonus is no success");
+        // Two hand-over pairs for one draw: both, nothing drawn.
+        let with = sample_chains(own, &chains, 2, true, 0b1, 17, 2);
+        assert_eq!(with.len(), 8, "{with:?}");
+        assert!(with.contains(&pair(0, 3)) && with.contains(&pair(0, 4)) && !with.contains(&pair(1, 4)), "{with:?}");
+        // They count among the draws: three draws, two taken, one drawn from the rest.
+        let with = sample_chains(own, &chains, 4, true, 0b1, 17, 2);
+        assert_eq!(with.len(), 9, "{with:?}");
+        assert!(with.contains(&pair(1, 4)), "{with:?}");
+        // Without a finished skill the draw is as before.
+        assert_eq!(sample_chains(own, &chains, 2, true, 0, 5, 1).len(), 7);
+        // Through an update: a wood success trains both wood pairs' hand-overs.
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let spec = Spec::new(&config, 2, 2, 8).unwrap();
+        let lc = LearnerConfig { relabel_sample: 2, relabel_singles: true, relabel_handovers: true, rho: 0.5, ..Default::default() };
+        let mut learner = Learner::new(spec, lc, 1).unwrap();
+        let obs = vec![1u8; spec.obs_len()];
+        let mut item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], reward: 0.0, terminated: false, chain: own, weight: 1.0, steps: 1 };
+        assert_eq!(learner.update(&[item], &chains).unwrap().rows, 8);
+        item.skill_rewards[0] = 0.025;
+        assert_eq!(learner.update(&[item], &chains).unwrap().rows, 7);
     }
 }

@@ -28,6 +28,8 @@ pub struct LocalConfig {
     pub relabel_sample: usize,
     /// With `relabel_sample`: every single-skill chain among each item's rows besides.
     pub relabel_singles: bool,
+    /// With `relabel_sample`: a transition that finished a skill takes every chain starting with it.
+    pub relabel_handovers: bool,
     /// Pending higher-order rows keep the first skill's reward below ρ (its distance bonus).
     pub pending_bonus: bool,
     /// With `pending_bonus`: the env steps over which it fades to 0 (`relabel::fade`).
@@ -91,6 +93,7 @@ impl LocalConfig {
             relabel_all: true,
             relabel_sample: 0,
             relabel_singles: false,
+            relabel_handovers: false,
             pending_bonus: false,
             pending_bonus_fade: [0, 0],
             form: RewardForm::NextState,
@@ -169,6 +172,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         rho: c.rho,
         relabel_sample: c.relabel_sample,
         relabel_singles: c.relabel_singles,
+        relabel_handovers: c.relabel_handovers,
         pending_bonus: c.pending_bonus,
         ..Default::default()
     };

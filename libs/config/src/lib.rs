@@ -207,6 +207,9 @@ impl RunConfig {
         if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && l.relabel_sample == 0 {
             return Err("learner.relabel_sample must be at least 1".into());
         }
+        if l.relabel_handovers && !matches!(l.relabel, Relabel::Sampled | Relabel::Singles) {
+            return Err("learner.relabel_handovers needs learner.relabel = \"sampled\" or \"singles\" (the others relabel every chain or none)".into());
+        }
         let [fade_start, fade_end] = l.pending_bonus_fade;
         if fade_end > 0 && (!l.pending_bonus || fade_start > fade_end) {
             return Err(format!("learner.pending_bonus_fade = [{fade_start}, {fade_end}] needs learner.pending_bonus = true and start ≤ end ([0, 0]: no fade)"));
@@ -554,6 +557,9 @@ mod tests {
         assert!(e.contains("view") && e.contains("fisheye") && e.contains("egocentric"), "{e}");
         let e = RunConfig::parse("[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.relabel_sample"), "{e}");
+        let e = RunConfig::parse("[learner]\nrelabel_handovers = true\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.relabel_handovers"), "{e}");
+        assert!(RunConfig::parse("[learner]\nrelabel = \"singles\"\nrelabel_handovers = true\n", "x", &[]).is_ok());
         assert!(RunConfig::parse("[learner]\npending_bonus = true\npending_bonus_fade = [100, 200]\n", "x", &[]).is_ok());
         for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();

@@ -322,6 +322,9 @@ pub struct LearnerSection {
     pub relabel: Relabel,
     /// Chains per transition with `relabel = "sampled"`, its own included.
     pub relabel_sample: usize,
+    /// With `sampled` or `singles`: a transition that finished a skill takes every chain
+    /// starting with that skill (their hand-over rows) among its drawn chains, before the draw.
+    pub relabel_handovers: bool,
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
     /// (the distance bonus) instead of the paper's 0.
     pub pending_bonus: bool,
@@ -368,6 +371,7 @@ impl Default for LearnerSection {
             reward_form: RewardForm::Paper,
             relabel: Relabel::Collected,
             relabel_sample: 4,
+            relabel_handovers: false,
             pending_bonus: false,
             pending_bonus_fade: [0, 0],
             n_step: 1,

@@ -76,6 +76,7 @@ pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, S
     if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && !role.high() {
         c.relabel_sample = l.relabel_sample;
         c.relabel_singles = l.relabel == Relabel::Singles;
+        c.relabel_handovers = l.relabel_handovers;
     }
     c.pending_bonus = l.pending_bonus && !role.high();
     c.adam.lr = d.lr;

@@ -142,6 +142,19 @@ fn node_log(run: &Run, node: &str) -> String {
     std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("logs").join(format!("{node}.log"))).unwrap_or_default()
 }
 
+/// A node's log once `ok` holds of it, or after 60 s: a swapped-in node logs its checkpoint when
+/// it has loaded it, and on a loaded machine the episodes a test waits for may pass before that.
+fn log_when(run: &Run, node: &str, ok: impl Fn(&str) -> bool) -> String {
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        let log = node_log(run, node);
+        if ok(&log) || std::time::Instant::now() > deadline {
+            return log;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
 fn episodes(s: &Value) -> u64 {
     s["episodes"].as_u64().unwrap_or(0)
 }
@@ -186,7 +199,9 @@ epsilon = 0.0
     for n in ["env", "planner"] {
         assert_eq!(Run::pid(&after, n), Run::pid(&before, n), "{n} untouched");
     }
-    assert!(node_log(&run, "executor").contains(&format!("acting from checkpoint {} (update 22)", b.display())), "{}", node_log(&run, "executor"));
+    let line = format!("acting from checkpoint {} (update 22)", b.display());
+    let log = log_when(&run, "executor", |l| l.contains(&line));
+    assert!(log.contains(&line), "{log}");
     // The planner: to the sketch follower and back to the high-level DQN, the env untouched.
     for kind in ["sketch", "dqn"] {
         let at = run.snapshot().unwrap();
@@ -196,6 +211,7 @@ epsilon = 0.0
         assert_eq!(Run::pid(&s, "env"), Run::pid(&before, "env"));
         assert_ne!(Run::pid(&s, "planner"), Run::pid(&at, "planner"));
     }
-    assert_eq!(node_log(&run, "planner").matches("(update 33)").count(), 2, "the dqn planner came back with its checkpoint");
+    let log = log_when(&run, "planner", |l| l.matches("(update 33)").count() >= 2);
+    assert_eq!(log.matches("(update 33)").count(), 2, "the dqn planner came back with its checkpoint:\n{log}");
     run.stop();
 }

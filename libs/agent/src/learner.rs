@@ -59,8 +59,9 @@ pub struct LearnerConfig {
     #[serde(default)]
     pub pending_bonus: bool,
     /// With `pending_bonus`: the share of the bonus kept, set by the caller as training goes
-    /// (`relabel::fade`); 1 keeps it all, 0 is the paper's eq. 1.
-    #[serde(default = "one")]
+    /// (`relabel::fade`); 1 keeps it all, 0 is the paper's eq. 1. Derived from the env steps, so
+    /// not saved with a checkpoint.
+    #[serde(skip, default = "one")]
     pub pending_bonus_scale: f32,
 }
 

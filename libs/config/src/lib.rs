@@ -204,10 +204,10 @@ impl RunConfig {
             }
         }
         let l = &self.learner;
-        if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && l.relabel_sample == 0 {
+        if l.relabel.draws() && l.relabel_sample == 0 {
             return Err("learner.relabel_sample must be at least 1".into());
         }
-        if l.relabel_handovers && !matches!(l.relabel, Relabel::Sampled | Relabel::Singles) {
+        if l.relabel_handovers && !l.relabel.draws() {
             return Err("learner.relabel_handovers needs learner.relabel = \"sampled\" or \"singles\" (the others relabel every chain or none)".into());
         }
         let [fade_start, fade_end] = l.pending_bonus_fade;

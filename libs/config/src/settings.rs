@@ -64,6 +64,13 @@ setting! {
     }
 }
 
+impl Relabel {
+    /// Whether a transition's chains are drawn (`relabel_sample` of them), not all or its own.
+    pub fn draws(self) -> bool {
+        matches!(self, Relabel::Sampled | Relabel::Singles)
+    }
+}
+
 setting! {
     /// A training arm (`train.arms`): which chain set its skills learn.
     Arm {

@@ -73,7 +73,7 @@ pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, S
         smdp: role.high(),
         ..Default::default()
     };
-    if matches!(l.relabel, Relabel::Sampled | Relabel::Singles) && !role.high() {
+    if l.relabel.draws() && !role.high() {
         c.relabel_sample = l.relabel_sample;
         c.relabel_singles = l.relabel == Relabel::Singles;
         c.relabel_handovers = l.relabel_handovers;

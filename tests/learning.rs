@@ -319,6 +319,8 @@ n_step = 3
 reward_form = "next_state"
 [train]
 arms = ["first_order", "sos"]
+# Both arms at once, each its own node set (run RUN-ARM).
+jobs = 2
 eval_episodes = 40
 check_every_env_steps = 1500
 check_episodes = 10
@@ -328,6 +330,15 @@ check_episodes = 10
     let status = run.wait_exit(Duration::from_secs(300));
     assert!(status.success(), "training run failed\n{}", run.log());
     let dir = run.dir.join("runs").join(&run.name);
+    // The two arms' skill stages overlapped: both learners started before either stage ended.
+    let log = run.log();
+    let at = |what: String| log.find(&what).unwrap_or_else(|| panic!("no '{what}' in the launcher's log\n{log}"));
+    let first_done = at(format!("{}-first_order: arm first_order, skills done", run.name)).min(at(format!("{}-sos: arm sos, skills done", run.name)));
+    for arm in ["first_order", "sos"] {
+        assert!(at(format!("{}-{arm}: started learner", run.name)) < first_done, "arm {arm} started after the other ended\n{log}");
+        let part = format!("{}-{arm}", run.name);
+        assert!(messages::domain_files(&part).is_empty(), "shared memory of {part} left behind");
+    }
     for arm in ["first_order", "sos"] {
         let finished: Value = serde_json::from_str(&std::fs::read_to_string(dir.join(arm).join("learner").join("finished.json")).unwrap()).unwrap();
         assert!(finished["env_steps"].as_u64().unwrap() >= 4000, "{arm}: {finished}");
@@ -367,6 +378,74 @@ check_episodes = 10
     eprintln!("sos arm's replay, transitions by steps spanned: {by_steps:?}");
     assert!(by_steps[3] > table.len() / 2 && by_steps[1] > 0, "transitions by steps: {by_steps:?}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
+}
+
+/// Arms trained at once (`train.jobs = 2`) run as two runs under one launcher: `sos ps` of the
+/// training run shows both node sets, `sos stop` of the training run stops both, each from its
+/// checkpoints, and stopping one arm's run stops the other too; `sos run` again resumes both.
+#[test]
+fn arms_trained_at_once_stop_together_and_resume_together() {
+    let config = with_skill_pretraining(
+        r#"
+[run]
+seed = 6
+[planner]
+kind = "sampler"
+[replay]
+capacity = 50000
+min_size = 500
+[learner]
+enabled = true
+hidden = 64
+budget_env_steps = 10000000
+checkpoint_every = 50
+[train]
+arms = ["first_order", "sos"]
+jobs = 2
+check_every_env_steps = 0
+"#,
+    );
+    let mut run = Run::spawn("jobs", &config);
+    let parts = [format!("{}-first_order", run.name), format!("{}-sos", run.name)];
+    let arm_dir = run.dir.join("runs").join(&run.name);
+    let both_learning = |run: &Run, least: u64| {
+        for part in &parts {
+            let deadline = std::time::Instant::now() + Duration::from_secs(120);
+            loop {
+                let o = run.sos(&["monitor", "--run", part, "--once", "--json"]);
+                let s: Option<Value> = o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap());
+                if s.as_ref().is_some_and(|s| learner(s).0 > least) {
+                    break;
+                }
+                assert!(std::time::Instant::now() < deadline, "{part} did not pass {least} updates: {s:?}\n{}", run.log());
+                std::thread::sleep(Duration::from_millis(300));
+            }
+        }
+    };
+    both_learning(&run, 100);
+    let ps = run.sos(&["ps", "--run", &run.name]);
+    let text = String::from_utf8_lossy(&ps.stdout);
+    assert!(ps.status.success() && parts.iter().all(|p| text.contains(&format!("run {p}"))) && text.matches("learner").count() >= 2, "ps:\n{text}");
+    let o = run.sos(&["monitor", "--run", &run.name, "--once"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains(&parts[1]), "the training run's monitor names its arms' runs");
+    let o = run.sos(&["stop", "--run", &run.name]);
+    assert!(o.status.success(), "stop: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(run.wait_exit(Duration::from_secs(30)).success(), "{}", run.log());
+    for (part, arm) in parts.iter().zip(["first_order", "sos"]) {
+        assert!(messages::domain_files(part).is_empty(), "shared memory of {part} left behind");
+        assert!(!agent::learner::list_checkpoints(&arm_dir.join(arm).join("learner")).is_empty(), "arm {arm} stopped with no checkpoint");
+    }
+    run.relaunch();
+    both_learning(&run, 0);
+    for arm in ["first_order", "sos"] {
+        let log = std::fs::read_to_string(run.dir.join("runs").join(format!("{}-{arm}", run.name)).join("logs").join("learner.log")).unwrap_or_default();
+        assert!(log.contains("resumed from update"), "arm {arm}'s learner started over\n{log}");
+    }
+    // One arm's run stopped: the other stops with it, and the launcher ends.
+    let o = run.sos(&["stop", "--run", &parts[1]]);
+    assert!(o.status.success(), "stop {}: {}", parts[1], String::from_utf8_lossy(&o.stderr));
+    assert!(run.wait_exit(Duration::from_secs(30)).success(), "{}", run.log());
+    assert!(parts.iter().all(|p| messages::domain_files(p).is_empty()), "shared memory left behind");
 }
 
 /// Every checkpoint damaged (tensors overwritten with 0xFF, i.e. NaN): the restarted learner

@@ -35,6 +35,18 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
         for n in &state.nodes {
             println!("  {:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
         }
+        // Arms trained at once (`train.jobs`): each arm's node set is a run of its own.
+        for part in &state.parts {
+            match runs::live_state(part) {
+                Ok(p) => {
+                    println!("  run {part} (arm {}):", p.arm.as_deref().unwrap_or("?"));
+                    for n in &p.nodes {
+                        println!("    {:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
+                    }
+                }
+                Err(_) => println!("  run {part}: not running (its arm is done, or waits for a free job)"),
+            }
+        }
         // A run split over hosts: the nodes and links the launcher hears of (its status file).
         let status: serde_json::Value = std::fs::read(run_dir(&run).join("status.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
         for n in status["remote_nodes"].as_array().into_iter().flatten() {
@@ -53,6 +65,9 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
 pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
     let run = runs::resolve_run(run)?;
     let state = runs::live_state(&run)?;
+    if !state.parts.is_empty() {
+        bail!("run '{run}' trains its arms at once, each as a run of its own ({}): name one with --run", state.parts.join(", "));
+    }
     if !state.nodes.iter().any(|n| n.name == node.name()) {
         let names: Vec<&str> = state.nodes.iter().map(|n| n.name.as_str()).collect();
         bail!("run '{run}' has no node named '{node}' (nodes: {})", names.join(", "));

@@ -41,17 +41,17 @@ pub struct Job {
 impl Job {
     /// Every stage of every arm trained, and `sos eval` written.
     pub fn finished(&self) -> bool {
-        run_dir(&self.run).join("eval.json").exists() && self.stages().iter().all(|(c, s)| stage_done(c, *s))
+        run_dir(&self.run).join("eval.json").exists() && self.stages().iter().all(|(_, c, s)| stage_done(c, *s))
     }
 
-    /// (stage config, stage) of every arm, in training order.
-    fn stages(&self) -> Vec<(RunConfig, crate::train::Stage)> {
+    /// (arm, stage config, stage) of every arm, in training order.
+    fn stages(&self) -> Vec<(config::Arm, RunConfig, crate::train::Stage)> {
         let dir = run_dir(&self.run);
         let mut out = Vec::new();
         for &arm in self.config.train.arms() {
             for stage in stages(&self.config) {
                 if let Ok(c) = stage_config(&self.config, arm, stage, &dir) {
-                    out.push((c, stage));
+                    out.push((arm, c, stage));
                 }
             }
         }
@@ -61,7 +61,7 @@ impl Job {
     /// Env steps done and budgeted over all stages, and what the run is doing now.
     fn progress(&self) -> (u64, u64, String) {
         let (mut done, mut total, mut now) = (0, 0, String::new());
-        for (c, stage) in self.stages() {
+        for (arm, c, stage) in self.stages() {
             let budget = c.dqn(stage.high()).budget_env_steps;
             total += budget;
             if stage_done(&c, stage) {
@@ -69,7 +69,8 @@ impl Job {
                 continue;
             }
             let learner_dir = Path::new(&c.run.state_dir).join(stage.learner_node());
-            let steps = newest_checkpoint_steps(&learner_dir).max(live_steps(&self.run, &c, stage));
+            let live = live_steps(&crate::train::arm_run(&self.run, &self.config, arm), &c, stage);
+            let steps = newest_checkpoint_steps(&learner_dir).max(live);
             done += steps.min(budget);
             if now.is_empty() {
                 let arm = Path::new(&c.run.state_dir).file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
@@ -94,7 +95,8 @@ fn newest_checkpoint_steps(learner_dir: &Path) -> u64 {
     fs::read(&meta).ok().and_then(|t| serde_json::from_slice::<agent::learner::CheckpointMeta>(&t).ok()).and_then(|m| m.extra["env_steps"].as_u64()).unwrap_or(0)
 }
 
-/// The env steps of the stage now running, from the launcher's status (0 if another runs).
+/// The env steps of the stage now running, from the launcher's status of the run its arm runs
+/// as (0 if another stage runs there).
 fn live_steps(run: &str, stage_config: &RunConfig, stage: crate::train::Stage) -> u64 {
     let Ok(text) = fs::read_to_string(run_dir(run).join("status.json")) else { return 0 };
     let Ok(snap) = serde_json::from_str::<serde_json::Value>(&text) else { return 0 };

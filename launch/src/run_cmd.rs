@@ -1,12 +1,15 @@
 //! `sos run CONFIG`: check every node's config, then run one node set, or a training run's arms
 //! and stages in turn (each a node set, `supervise`), resuming what is already trained.
 
+use std::collections::VecDeque;
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use config::{Node, RunConfig, NODES};
+use config::{Arm, Node, RunConfig, NODES};
 
 use crate::process::{clean_up_after, lock_run, node_binary, preflight};
 use crate::runs::{self, pid_alive, run_dir, write_atomic};
@@ -70,29 +73,128 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pi
         return Ok(());
     }
     let started = Instant::now();
-    for &arm in config.train.arms() {
-        for stage in crate::train::stages(&config) {
-            let arm_config = crate::train::stage_config(&config, arm, stage, &dir)?;
-            let state_dir = PathBuf::from(&arm_config.run.state_dir);
-            if crate::train::stage_done(&arm_config, stage) {
-                eprintln!("[sos] {run}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(stage.learner_node()).display());
-                continue;
-            }
-            let budget = arm_config.dqn(stage.high()).budget_env_steps;
-            eprintln!("[sos] {run}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
-            let checks = crate::checks::Checks::new(&config, &arm_config, stage, &state_dir)?;
-            let stage_started = Instant::now();
-            let outcome = supervise(&run, &arm_config, &dir, Some(arm), checks);
-            crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
-            match outcome? {
-                Outcome::Finished => eprintln!("[sos] {run}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
-                Outcome::Stopped => {
-                    eprintln!("[sos] {run}: stopped during arm {arm} ({}); `sos run` again resumes from its checkpoints", stage.name());
-                    return Ok(());
-                }
+    let stopped = if crate::train::arm_run(&run, &config, config.train.arms()[0]) == run {
+        let mut stopped = false;
+        for &arm in config.train.arms() {
+            if train_arm(&run, &config, arm, &dir, &dir)? {
+                stopped = true;
+                break;
             }
         }
+        stopped
+    } else {
+        train_arms_at_once(&run, &config, &dir)?
+    };
+    if stopped {
+        eprintln!("[sos] {run}: stopped; `sos run` again resumes from its checkpoints");
+        return Ok(());
     }
     eprintln!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
     crate::eval_cmd::eval(&run, None, false)
+}
+
+/// Trains one arm's stages in turn, skipping those already trained: its node sets run as
+/// `part` in folder `part_dir`, its checkpoints go to `<run dir>/<arm>`. True if it was stopped.
+fn train_arm(part: &str, config: &RunConfig, arm: Arm, dir: &Path, part_dir: &Path) -> Result<bool> {
+    for stage in crate::train::stages(config) {
+        let arm_config = crate::train::stage_config(config, arm, stage, dir)?;
+        let state_dir = PathBuf::from(&arm_config.run.state_dir);
+        if crate::train::stage_done(&arm_config, stage) {
+            eprintln!("[sos] {part}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(stage.learner_node()).display());
+            continue;
+        }
+        let budget = arm_config.dqn(stage.high()).budget_env_steps;
+        eprintln!("[sos] {part}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
+        let checks = crate::checks::Checks::new(config, &arm_config, stage, &state_dir)?;
+        let stage_started = Instant::now();
+        let outcome = supervise(part, &arm_config, part_dir, Some(arm), checks);
+        crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
+        match outcome? {
+            Outcome::Finished => eprintln!("[sos] {part}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
+            Outcome::Stopped => {
+                eprintln!("[sos] {part}: stopped during arm {arm} ({})", stage.name());
+                return Ok(true);
+            }
+        }
+    }
+    Ok(false)
+}
+
+/// `train.jobs` above 1: up to that many arms train at once, each as its own run `RUN-ARM`
+/// (`train::arm_run`). The training run's own state names them and has no nodes. Stopping it
+/// (`sos stop --run RUN`), stopping any arm's run, or an arm's failure stops every arm, each from
+/// its checkpoints. True if stopped.
+fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool> {
+    let arms = config.train.arms();
+    let parts: Vec<String> = arms.iter().map(|&a| crate::train::arm_run(run, config, a)).collect();
+    let mut locks = Vec::new();
+    for part in &parts {
+        messages::check_run_name(part).with_context(|| format!("train.jobs = {}: each arm runs as RUN-ARM, so the run's name must be shorter", config.train.jobs))?;
+        let part_dir = run_dir(part);
+        fs::create_dir_all(&part_dir).with_context(|| format!("creating {}", part_dir.display()))?;
+        locks.push(lock_run(part, &part_dir)?);
+        if let Ok(state) = runs::read_state(part) {
+            clean_up_after(part, &state);
+        }
+    }
+    let state = runs::RunState {
+        run: run.to_string(),
+        launcher_pid: std::process::id(),
+        domain: config.env.domain.name().into(),
+        task: config.env.task.clone(),
+        parts: parts.clone(),
+        ..Default::default()
+    };
+    write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?)?;
+    let stop_file = dir.join("control").join("stop");
+    fs::create_dir_all(dir.join("control"))?;
+    let _ = fs::remove_file(&stop_file);
+    eprintln!("[sos] {run}: training {} arms at once, as runs {}; `sos stop --run {run}` stops them all", config.train.jobs.min(arms.len()), parts.join(", "));
+    let queue = Mutex::new(arms.iter().copied().zip(parts.iter().cloned()).collect::<VecDeque<_>>());
+    let stop = AtomicBool::new(false);
+    let outcomes: Vec<Result<bool>> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..config.train.jobs.min(arms.len()))
+            .map(|_| {
+                s.spawn(|| -> Result<bool> {
+                    loop {
+                        if stop.load(Ordering::SeqCst) {
+                            return Ok(true);
+                        }
+                        let Some((arm, part)) = queue.lock().unwrap().pop_front() else { return Ok(false) };
+                        let outcome = train_arm(&part, config, arm, dir, &run_dir(&part));
+                        if !matches!(outcome, Ok(false)) {
+                            stop.store(true, Ordering::SeqCst);
+                            return outcome.with_context(|| format!("arm {arm} (run {part})"));
+                        }
+                    }
+                })
+            })
+            .collect();
+        while !workers.iter().all(|w| w.is_finished()) {
+            if stop_file.exists() || !messages::running() {
+                stop.store(true, Ordering::SeqCst);
+            }
+            if stop.load(Ordering::SeqCst) {
+                // Again every tick: an arm that starts a stage after this sees it too.
+                for part in &parts {
+                    let control = run_dir(part).join("control");
+                    if fs::create_dir_all(&control).is_ok() {
+                        let _ = fs::write(control.join("stop"), b"");
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        workers.into_iter().map(|w| w.join().unwrap_or_else(|_| Err(anyhow::anyhow!("an arm's thread panicked")))).collect()
+    });
+    let _ = fs::remove_file(&stop_file);
+    for part in &parts {
+        let _ = fs::remove_file(run_dir(part).join("control").join("stop"));
+    }
+    drop(locks);
+    let mut stopped = false;
+    for o in outcomes {
+        stopped |= o?;
+    }
+    Ok(stopped)
 }

@@ -95,6 +95,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             metrics_path: metrics_path.display().to_string(),
             metrics_from: metrics_from.get(),
             metrics_dropped,
+            parts: Vec::new(),
         };
         soft.check(&dir.join("state.json"), write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?));
         Ok(state)

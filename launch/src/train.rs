@@ -77,6 +77,17 @@ pub fn arm_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCon
     Ok(c)
 }
 
+/// The run an arm's node sets run as: the training run itself when its arms train one after
+/// another, `RUN-ARM` when they train at once (`train.jobs` above 1), each with its own bus,
+/// run folder (logs, state, control requests) and launcher lock.
+pub fn arm_run(run: &str, config: &RunConfig, arm: Arm) -> String {
+    if config.train.jobs > 1 && config.train.arms().len() > 1 {
+        format!("{run}-{}", arm.name())
+    } else {
+        run.to_string()
+    }
+}
+
 /// One stage of an arm's training.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {

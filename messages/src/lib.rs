@@ -22,6 +22,7 @@ mod metric;
 mod obs;
 mod replay;
 mod shutdown;
+pub use shutdown::running;
 mod transition;
 
 pub use action::*;

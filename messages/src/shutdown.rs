@@ -18,3 +18,9 @@ pub(crate) fn termination_flag() -> &'static std::sync::Arc<AtomicBool> {
         flag
     })
 }
+
+/// False once SIGINT or SIGTERM arrived, for a process that waits on no bus node of its own
+/// (the first call starts watching the signals).
+pub fn running() -> bool {
+    !termination_flag().load(std::sync::atomic::Ordering::Relaxed)
+}

@@ -192,6 +192,9 @@ impl RunConfig {
                 l.n_step
             ));
         }
+        if self.train.jobs == 0 {
+            return Err("train.jobs must be at least 1 (arms trained at once)".into());
+        }
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
             return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
         }
@@ -595,6 +598,8 @@ mod tests {
         assert!(e.contains("arms") && e.contains("second") && e.contains("third_order"), "{e}");
         let e = RunConfig::parse("[train]\narms = []\n", "x.toml", &[]).unwrap_err().to_string();
         assert!(e.contains("train.arms is empty"), "{e}");
+        let e = RunConfig::parse("[train]\narms = [\"sos\"]\njobs = 0\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(e.contains("train.jobs"), "{e}");
         let c = RunConfig::parse("[train]\narms = [\"sos\", \"first_order\"]\n", "x.toml", &[]).unwrap();
         assert_eq!(c.train.arms(), [Arm::Sos, Arm::FirstOrder]);
         assert_eq!(RunConfig::parse(&c.to_toml(), "x", &[]).unwrap(), c);

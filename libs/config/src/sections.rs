@@ -503,6 +503,10 @@ pub struct TrainSection {
     pub check_every_env_steps: u64,
     /// Episodes per check and eval task.
     pub check_episodes: usize,
+    /// Arms trained at once, each its own node set (1: one after another). Above 1, arm ARM's
+    /// node sets run as run `RUN-ARM` (its bus, logs, `sos ps`/`monitor`/`swap`/`stop`); its
+    /// checkpoints stay in `runs/RUN/ARM`, and `sos stop --run RUN` stops every arm.
+    pub jobs: usize,
 }
 
 impl TrainSection {
@@ -534,6 +538,7 @@ impl Default for TrainSection {
             eval_episodes: 500,
             check_every_env_steps: 25_000,
             check_episodes: 100,
+            jobs: 1,
         }
     }
 }

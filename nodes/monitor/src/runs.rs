@@ -55,6 +55,10 @@ pub struct RunState {
     /// Metric samples the launcher dropped as malformed (they are not in the file).
     #[serde(default)]
     pub metrics_dropped: u64,
+    /// A training run whose arms train at once (`train.jobs`): the runs its arms' node sets run
+    /// as (`RUN-ARM`). Such a run has no nodes of its own.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub parts: Vec<String>,
 }
 
 pub fn pid_alive(pid: u32) -> bool {

@@ -114,17 +114,26 @@ fn a_full_disk_pauses_the_files_not_the_run() {
     let (updates, episodes) = (learner(&s).0, s["episodes"].as_u64().unwrap());
     let after = run.wait_for("learning and acting on", Duration::from_secs(120), |a| learner(a).0 > updates + 100 && a["episodes"].as_u64().unwrap() > episodes + 50);
     assert!(after["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "no node died: {after}\n{}", run.log());
-    let mut left = Vec::new();
-    let mut dirs = vec![dir];
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).unwrap().flatten() {
-            if e.path().is_dir() {
-                dirs.push(e.path());
-            } else if e.path().to_string_lossy().ends_with(".tmp") {
-                left.push(e.path());
+    let temporary = || {
+        let mut found = Vec::new();
+        let mut dirs = vec![dir.clone()];
+        while let Some(d) = dirs.pop() {
+            for e in std::fs::read_dir(&d).unwrap().flatten() {
+                if e.path().is_dir() {
+                    dirs.push(e.path());
+                } else if e.path().to_string_lossy().ends_with(".tmp") {
+                    found.push((e.path(), e.metadata().and_then(|m| m.modified()).ok()));
+                }
             }
         }
-    }
+        found
+    };
+    // A checkpoint or snapshot being written right now has its temporary file for a moment
+    // (one CI run caught one); a half-written file left behind is still there a second later,
+    // unchanged (a snapshot's next write reuses its name, with a newer time).
+    let first = temporary();
+    std::thread::sleep(Duration::from_secs(1));
+    let left: Vec<_> = temporary().into_iter().filter(|p| first.contains(p)).collect();
     assert!(left.is_empty(), "half-written files left: {left:?}");
     run.stop();
 }

@@ -32,17 +32,18 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string(&state.nodes)?);
     } else {
         println!("run {run} (launcher pid {})", state.launcher_pid);
-        for n in &state.nodes {
-            println!("  {:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
-        }
+        let print_nodes = |indent: &str, nodes: &[runs::NodeEntry]| {
+            for n in nodes {
+                println!("{indent}{:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
+            }
+        };
+        print_nodes("  ", &state.nodes);
         // Arms trained at once (`train.jobs`): each arm's node set is a run of its own.
         for part in &state.parts {
             match runs::live_state(part) {
                 Ok(p) => {
                     println!("  run {part} (arm {}):", p.arm.as_deref().unwrap_or("?"));
-                    for n in &p.nodes {
-                        println!("    {:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
-                    }
+                    print_nodes("    ", &p.nodes);
                 }
                 Err(_) => println!("  run {part}: not running (its arm is done, or waits for a free job)"),
             }
@@ -65,9 +66,7 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
 pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
     let run = runs::resolve_run(run)?;
     let state = runs::live_state(&run)?;
-    if !state.parts.is_empty() {
-        bail!("run '{run}' trains its arms at once, each as a run of its own ({}): name one with --run", state.parts.join(", "));
-    }
+    state.has_own_nodes()?;
     if !state.nodes.iter().any(|n| n.name == node.name()) {
         let names: Vec<&str> = state.nodes.iter().map(|n| n.name.as_str()).collect();
         bail!("run '{run}' has no node named '{node}' (nodes: {})", names.join(", "));

@@ -69,11 +69,10 @@ impl Job {
                 continue;
             }
             let learner_dir = Path::new(&c.run.state_dir).join(stage.learner_node());
-            let live = live_steps(&crate::train::arm_run(&self.run, &self.config, arm), &c, stage);
+            let live = live_steps(&crate::train::arm_run(&self.run, &self.config, arm), arm, stage);
             let steps = newest_checkpoint_steps(&learner_dir).max(live);
             done += steps.min(budget);
             if now.is_empty() {
-                let arm = Path::new(&c.run.state_dir).file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
                 let arm_dir = Path::new(&c.run.state_dir);
                 let checks = crate::checks::read(&if stage.high() { crate::checks::high_dir(arm_dir) } else { arm_dir.to_path_buf() });
                 now = match checks.last() {
@@ -97,11 +96,10 @@ fn newest_checkpoint_steps(learner_dir: &Path) -> u64 {
 
 /// The env steps of the stage now running, from the launcher's status of the run its arm runs
 /// as (0 if another stage runs there).
-fn live_steps(run: &str, stage_config: &RunConfig, stage: crate::train::Stage) -> u64 {
+fn live_steps(run: &str, arm: config::Arm, stage: crate::train::Stage) -> u64 {
     let Ok(text) = fs::read_to_string(run_dir(run).join("status.json")) else { return 0 };
     let Ok(snap) = serde_json::from_str::<serde_json::Value>(&text) else { return 0 };
-    let arm = Path::new(&stage_config.run.state_dir).file_name().map(|s| s.to_string_lossy().to_string());
-    if snap["arm"].as_str() != arm.as_deref() {
+    if snap["arm"].as_str() != Some(arm.name()) {
         return 0;
     }
     snap[if stage.high() { "high_learner" } else { "learner" }]["env_steps"].as_u64().unwrap_or(0)

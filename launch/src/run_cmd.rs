@@ -73,7 +73,9 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pi
         return Ok(());
     }
     let started = Instant::now();
-    let stopped = if crate::train::arm_run(&run, &config, config.train.arms()[0]) == run {
+    let stopped = if crate::train::arms_at_once(&config) {
+        train_arms_at_once(&run, &config, &dir)?
+    } else {
         let mut stopped = false;
         for &arm in config.train.arms() {
             if train_arm(&run, &config, arm, &dir, &dir)? {
@@ -82,8 +84,6 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pi
             }
         }
         stopped
-    } else {
-        train_arms_at_once(&run, &config, &dir)?
     };
     if stopped {
         eprintln!("[sos] {run}: stopped; `sos run` again resumes from its checkpoints");

@@ -81,11 +81,16 @@ pub fn arm_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCon
 /// another, `RUN-ARM` when they train at once (`train.jobs` above 1), each with its own bus,
 /// run folder (logs, state, control requests) and launcher lock.
 pub fn arm_run(run: &str, config: &RunConfig, arm: Arm) -> String {
-    if config.train.jobs > 1 && config.train.arms().len() > 1 {
+    if arms_at_once(config) {
         format!("{run}-{}", arm.name())
     } else {
         run.to_string()
     }
+}
+
+/// Whether a training run trains its arms at once (`train.jobs` above 1, and more than one arm).
+pub fn arms_at_once(config: &RunConfig) -> bool {
+    config.train.jobs > 1 && config.train.arms().len() > 1
 }
 
 /// One stage of an arm's training.

@@ -19,9 +19,7 @@ const REFRESH: Duration = Duration::from_secs(1);
 
 pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
     let state = runs::live_state(run)?;
-    if !state.parts.is_empty() {
-        anyhow::bail!("run '{run}' trains its arms at once, each as a run of its own ({}): watch one with --run", state.parts.join(", "));
-    }
+    state.has_own_nodes()?;
     let domain = sim::Domain::parse(&state.domain).with_context(|| format!("run '{run}': its state.json names no domain (was it started by an older sos?)"))?;
     let bus = Bus::open(run, &format!("monitor-{}", std::process::id())).with_context(|| format!("attaching to run '{run}'"))?;
     let metrics = bus.metric_subscriber().context("subscribing to the run's metrics")?;

@@ -61,6 +61,17 @@ pub struct RunState {
     pub parts: Vec<String>,
 }
 
+impl RunState {
+    /// Refuses a training run whose arms train at once: it has no nodes of its own, so the
+    /// error names its arms' runs to use instead.
+    pub fn has_own_nodes(&self) -> Result<()> {
+        if !self.parts.is_empty() {
+            bail!("run '{}' trains its arms at once, each as a run of its own ({}): name one with --run", self.run, self.parts.join(", "));
+        }
+        Ok(())
+    }
+}
+
 pub fn pid_alive(pid: u32) -> bool {
     pid != 0 && kill(Pid::from_raw(pid as i32), None).is_ok() && !is_zombie(pid)
 }

@@ -435,8 +435,14 @@ check_every_env_steps = 0
     let ps = run.sos(&["ps", "--run", &run.name]);
     let text = String::from_utf8_lossy(&ps.stdout);
     assert!(ps.status.success() && parts.iter().all(|p| text.contains(&format!("run {p}"))) && text.matches("learner").count() >= 2, "ps:\n{text}");
-    let o = run.sos(&["monitor", "--run", &run.name, "--once"]);
-    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains(&parts[1]), "the training run's monitor names its arms' runs");
+    // The training run's monitor, named or found alone, shows both arms' runs.
+    for args in [&["monitor", "--run", &run.name, "--once", "--json"][..], &["monitor", "--once", "--json"]] {
+        let o = run.sos(args);
+        let text = String::from_utf8_lossy(&o.stdout);
+        let snaps: Vec<Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        let arms: Vec<&str> = snaps.iter().filter_map(|s| s["arm"].as_str()).collect();
+        assert!(o.status.success() && arms == ["first_order", "sos"] && snaps.iter().all(|s| learner(s).0 > 0), "{args:?}: {text}{}", String::from_utf8_lossy(&o.stderr));
+    }
     let o = run.sos(&["stop", "--run", &run.name]);
     assert!(o.status.success(), "stop: {}", String::from_utf8_lossy(&o.stderr));
     assert!(run.wait_exit(Duration::from_secs(30)).success(), "{}", run.log());

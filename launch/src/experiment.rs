@@ -58,9 +58,12 @@ impl Job {
         out
     }
 
-    /// Env steps done and budgeted over all stages, and what the run is doing now.
+    /// Env steps done and budgeted over all stages, and what the run is doing now: the first
+    /// unfinished stage, or each arm's when the arms train at once.
     fn progress(&self) -> (u64, u64, String) {
-        let (mut done, mut total, mut now) = (0, 0, String::new());
+        let (mut done, mut total, mut now) = (0, 0, Vec::<String>::new());
+        let at_once = crate::train::arms_at_once(&self.config);
+        let mut arms_now = Vec::new();
         for (arm, c, stage) in self.stages() {
             let budget = c.dqn(stage.high()).budget_env_steps;
             total += budget;
@@ -72,19 +75,22 @@ impl Job {
             let live = live_steps(&crate::train::arm_run(&self.run, &self.config, arm), arm, stage);
             let steps = newest_checkpoint_steps(&learner_dir).max(live);
             done += steps.min(budget);
-            if now.is_empty() {
+            if now.is_empty() || (at_once && !arms_now.contains(&arm) && arms_now.len() < self.config.train.jobs) {
+                arms_now.push(arm);
                 let arm_dir = Path::new(&c.run.state_dir);
                 let checks = crate::checks::read(&if stage.high() { crate::checks::high_dir(arm_dir) } else { arm_dir.to_path_buf() });
-                now = match checks.last() {
+                now.push(match checks.last() {
                     Some(k) if stage.high() => format!("{arm} high level, return {:.2}", k.return_mean),
                     Some(k) => format!("{arm} skills, composed {:.2}", k.success),
                     None => format!("{arm} {}", stage.name()),
-                };
+                });
             }
         }
-        if now.is_empty() {
-            now = if self.finished() { "done".into() } else { "evaluating".into() };
-        }
+        let now = match now.is_empty() {
+            true if self.finished() => "done".into(),
+            true => "evaluating".into(),
+            false => now.join("; "),
+        };
         (done, total.max(1), now)
     }
 }

@@ -17,44 +17,103 @@ use crate::{record, runs};
 const POLL: Duration = Duration::from_millis(20);
 const REFRESH: Duration = Duration::from_secs(1);
 
+/// Watches `run`; a training run whose arms train at once (`train.jobs`) is watched through its
+/// arms' runs, one view after the other at each refresh (one JSON line each with `--json`).
 pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
     let state = runs::live_state(run)?;
-    state.has_own_nodes()?;
-    let domain = sim::Domain::parse(&state.domain).with_context(|| format!("run '{run}': its state.json names no domain (was it started by an older sos?)"))?;
-    let bus = Bus::open(run, &format!("monitor-{}", std::process::id())).with_context(|| format!("attaching to run '{run}'"))?;
-    let metrics = bus.metric_subscriber().context("subscribing to the run's metrics")?;
-    let mut agg = Aggregator::new(&state.task, domain);
-    read_metrics_file(&state.metrics_path, state.metrics_from, &mut agg)?;
+    let names = if state.parts.is_empty() { vec![run.to_string()] } else { state.parts.clone() };
+    let grouped = names.len() > 1 || names[0] != run;
+    // A part that is not running (an arm still queued behind `train.jobs`, or done) is tried
+    // again at each refresh; a plain run must be there from the start.
+    let mut watches: Vec<(String, Option<Watch>)> = Vec::new();
+    for name in &names {
+        let w = match Watch::attach(name) {
+            Ok(w) => Some(w),
+            Err(e) if grouped => {
+                eprintln!("[monitor] {name}: {e:#}");
+                None
+            }
+            Err(e) => return Err(e),
+        };
+        watches.push((name.clone(), w));
+    }
     let mut next_print = Instant::now();
     loop {
-        drain(&metrics, &mut agg)?;
+        for (_, w) in &mut watches {
+            if let Some(w) = w {
+                drain(&w.metrics, &mut w.agg)?;
+            }
+        }
         if Instant::now() >= next_print {
             next_print += REFRESH;
-            let state = match runs::live_state(run) {
-                Ok(s) => s,
-                Err(_) if !once => {
-                    println!("run {run} has ended");
-                    return Ok(());
+            if grouped && !once && runs::live_state(run).is_err() {
+                println!("run {run} has ended");
+                return Ok(());
+            }
+            for (name, slot) in &mut watches {
+                if slot.is_none() {
+                    *slot = Watch::attach(name).ok();
                 }
-                Err(e) => return Err(e),
-            };
-            // What the launcher dropped before this monitor attached, or while it was attached.
-            agg.bad_records = agg.bad_records.max(state.metrics_dropped);
-            let mut snap = agg.snapshot(run, state.nodes, state.last_change_ms);
-            snap.arm = state.arm;
-            if json {
-                println!("{}", serde_json::to_string(&snap)?);
-            } else {
-                print!("{}", view(&snap));
+                let Some(w) = slot else {
+                    if !json {
+                        println!("run {name}: not running\n");
+                    }
+                    continue;
+                };
+                let state = match runs::live_state(name) {
+                    Ok(s) => s,
+                    Err(_) if !once && !grouped => {
+                        println!("run {name} has ended");
+                        return Ok(());
+                    }
+                    Err(_) if grouped => {
+                        *slot = None;
+                        continue;
+                    }
+                    Err(e) => return Err(e),
+                };
+                // What the launcher dropped before this monitor attached, or while it was attached.
+                w.agg.bad_records = w.agg.bad_records.max(state.metrics_dropped);
+                let mut snap = w.agg.snapshot(name, state.nodes, state.last_change_ms);
+                snap.arm = state.arm;
+                if json {
+                    println!("{}", serde_json::to_string(&snap)?);
+                } else {
+                    print!("{}", view(&snap));
+                }
             }
             if once {
                 return Ok(());
             }
         }
         // Returns early on SIGINT / SIGTERM: detach cleanly.
-        if !bus.wait(POLL) {
+        std::thread::sleep(POLL);
+        if !messages::running() {
             return Ok(());
         }
+    }
+}
+
+/// One node set being watched: its bus, its metrics stream, and what it has seen so far.
+struct Watch {
+    // Kept open for the subscription's lifetime.
+    _bus: Bus,
+    metrics: Sub<messages::Metric>,
+    agg: Aggregator,
+}
+
+impl Watch {
+    /// Subscribes to the run's metrics first (nothing published from then on is missed), then
+    /// reads what its metrics file already holds.
+    fn attach(run: &str) -> Result<Watch> {
+        let state = runs::live_state(run)?;
+        state.has_own_nodes()?;
+        let domain = sim::Domain::parse(&state.domain).with_context(|| format!("run '{run}': its state.json names no domain (was it started by an older sos?)"))?;
+        let bus = Bus::open(run, &format!("monitor-{}", std::process::id())).with_context(|| format!("attaching to run '{run}'"))?;
+        let metrics = bus.metric_subscriber().context("subscribing to the run's metrics")?;
+        let mut agg = Aggregator::new(&state.task, domain);
+        read_metrics_file(&state.metrics_path, state.metrics_from, &mut agg)?;
+        Ok(Watch { _bus: bus, metrics, agg })
     }
 }
 

@@ -6,7 +6,8 @@ use clap::Parser;
 #[derive(Parser, Debug)]
 #[command(name = "sos-monitor")]
 struct Args {
-    /// The run (default: the one running under runs/).
+    /// The run (default: the one running under runs/). A training run whose arms train at once
+    /// is shown as its arms' runs, one after the other.
     #[arg(long)]
     run: Option<String>,
     /// Print one snapshot and exit.

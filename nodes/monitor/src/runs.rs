@@ -115,7 +115,8 @@ pub fn live_state(run: &str) -> Result<RunState> {
     Ok(state)
 }
 
-/// `--run` if given; otherwise the one live run under runs/.
+/// `--run` if given; otherwise the one live run under runs/ (the arms' runs of a training run
+/// whose arms train at once count as that run).
 pub fn resolve_run(run: Option<&str>) -> Result<String> {
     if let Some(r) = run {
         messages::check_part_name(r)?;
@@ -124,13 +125,18 @@ pub fn resolve_run(run: Option<&str>) -> Result<String> {
     let mut live = Vec::new();
     for e in std::fs::read_dir(RUNS_DIR).into_iter().flatten().flatten() {
         let name = e.file_name().to_string_lossy().to_string();
-        if read_state(&name).is_ok_and(|s| pid_alive(s.launcher_pid)) {
-            live.push(name);
+        if let Ok(state) = read_state(&name) {
+            if pid_alive(state.launcher_pid) {
+                live.push((name, state.parts));
+            }
         }
     }
-    match live.len() {
-        1 => Ok(live.remove(0)),
+    let parts: std::collections::BTreeSet<&String> = live.iter().flat_map(|(_, p)| p).collect();
+    let mut top: Vec<String> = live.iter().map(|(r, _)| r).filter(|r| !parts.contains(r)).cloned().collect();
+    top.sort();
+    match top.len() {
+        1 => Ok(top.remove(0)),
         0 => bail!("no run is running (start one with `sos run CONFIG`)"),
-        _ => bail!("several runs are running ({}): name one with --run", live.join(", ")),
+        _ => bail!("several runs are running ({}): name one with --run", top.join(", ")),
     }
 }

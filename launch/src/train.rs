@@ -179,6 +179,9 @@ pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCo
         e.checkpoint = std::path::Path::new(&skills.run.state_dir).join("learner").display().to_string();
     }
     (e.epsilon, e.epsilon_start, e.epsilon_decay_steps, e.warmup_random) = (0.0, 0.0, 0, false);
+    if config.high.skill_step_limit > 0 {
+        e.skill_step_limit = config.high.skill_step_limit;
+    }
     c.learner.enabled = false;
     c.high.enabled = true;
     c.validate().map_err(|e| anyhow::anyhow!("arm {arm}, high level: {e}"))?;
@@ -256,5 +259,9 @@ mod tests {
         let high = high_config(&config, Arm::Sos, &dir).unwrap();
         assert_eq!(high.env.tasks().unwrap().len(), 8);
         assert!(!high.env.dist_bonus);
+        assert_eq!(high.executor.skill_step_limit, 50, "unset: the executor's");
+        let capped = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[high]\nskill_step_limit = 20\n", "x", &[]).unwrap();
+        assert_eq!(high_config(&capped, Arm::Sos, &dir).unwrap().executor.skill_step_limit, 20, "the high-level stage's chains");
+        assert_eq!(arm_config(&capped, Arm::Sos, &dir).unwrap().executor.skill_step_limit, 50, "the skill stage keeps the executor's");
     }
 }

@@ -436,6 +436,10 @@ pub struct HighSection {
     /// (0: never) into `<arm>/high/checks.jsonl`, over `check_episodes` episodes per eval task.
     pub check_every_env_steps: u64,
     pub check_episodes: usize,
+    /// In a training run's high-level stage, its checks and `sos eval`: a chain the high level
+    /// chose ends after this many steps if its first skill has not succeeded, and the high
+    /// level chooses again (0: `executor.skill_step_limit`, whose 50 is a Crafting episode).
+    pub skill_step_limit: u32,
     pub restart: RestartPolicy,
 }
 
@@ -465,6 +469,7 @@ impl Default for HighSection {
             warmup_random: true,
             check_every_env_steps: 0,
             check_episodes: 100,
+            skill_step_limit: 0,
             restart: RestartPolicy::OnFailure,
         }
     }

@@ -190,3 +190,29 @@ fn bench_sim_json() {
     assert!(v["crafting_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["table2_seconds"].is_null());
 }
+
+/// `sos high-local` over the exact oracle's skills: a short deterministic run prints its
+/// evaluation per task and writes its checks; a run whose skills are missing, or an arm the
+/// config does not train, is refused by name.
+#[test]
+fn high_local_trains_a_high_level_in_one_process() {
+    let folder = temp_dir("high-local");
+    let out = folder.path().join("checks.jsonl");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting-probes/oracle-high-next.toml");
+    let args = ["high-local", config, "--arm", "sos", "--set", "high.budget_env_steps=3000", "--set", "high.check_episodes=2", "--episodes", "4", "--out", out.to_str().unwrap()];
+    let text = stdout(&sos(&args));
+    assert!(text.contains("greedy, 4 episodes a task") && text.contains("  bed ") && text.contains("  mean "), "{text}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.iter().map(|l| l["kind"].as_str().unwrap()).collect::<Vec<_>>(), ["check", "eval"], "{lines:?}");
+    assert_eq!(lines[1]["per_task"].as_object().unwrap().len(), 8);
+    assert_eq!(text, stdout(&sos(&args)), "a second run repeats the first");
+    let learned = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting.toml");
+    for (args, what) in [
+        (vec!["high-local", learned, "--arm", "sos", "--skills", "no-such-run"], "the skills of run 'no-such-run'"),
+        (vec!["high-local", config, "--arm", "third_order"], "arm third_order is not among train.arms"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_sos")).args(&args).current_dir(folder.path()).output().unwrap();
+        let err = String::from_utf8(o.stderr).unwrap();
+        assert!(!o.status.success() && err.contains(what) && err.trim_end().lines().count() == 1, "{args:?}: {err}");
+    }
+}

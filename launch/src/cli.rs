@@ -37,6 +37,31 @@ pub enum Command {
     /// Train every seed of every domain of an experiment config, then write Table 1 and the
     /// paper's Figures 3, 4 and 5 (resumable: started again, it skips finished runs).
     Experiment(ExperimentArgs),
+    /// Train a config's high level in one process over a finished run's frozen skills,
+    /// deterministically (settings of `[high]` compare on the same episodes), and evaluate it.
+    HighLocal(HighLocalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct HighLocalArgs {
+    /// The training config whose high-level stage runs (its `[high]`, `[env]`, `[train]`).
+    pub config: PathBuf,
+    /// The arm whose skills the high level composes.
+    #[arg(long, value_enum)]
+    pub arm: config::Arm,
+    /// The run under runs/ whose arm's skills are composed (not read with `train.skills =
+    /// "oracle"`).
+    #[arg(long, default_value = "")]
+    pub skills: String,
+    /// section.key=value settings over the config's (e.g. high.replay_frequency=1).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// Evaluation episodes per task (default: the config's train.eval_episodes).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Also write the checks and the evaluation to this file, as JSON lines.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -278,6 +303,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
         Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.host.as_deref(), a.parent_pid),
         Command::Experiment(a) => crate::experiment::experiment(&a),
+        Command::HighLocal(a) => crate::high_local_cmd::run(&a),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
         Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),

@@ -14,6 +14,7 @@ mod control;
 mod env_cmd;
 mod eval_cmd;
 mod experiment;
+mod high_local_cmd;
 mod oracle_cmd;
 mod process;
 mod results;

@@ -22,6 +22,7 @@ pub mod eval;
 pub mod high;
 pub mod learner;
 pub mod local;
+pub mod local_high;
 pub mod net;
 pub mod relabel;
 pub mod replay;

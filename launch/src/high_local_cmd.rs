@@ -1,0 +1,136 @@
+//! `sos high-local CONFIG --arm ARM --skills RUN`: a training config's high-level stage,
+//! trained in one process over the frozen skills of a finished run's arm (or the exact oracle's,
+//! with `train.skills = "oracle"`), by `agent::local_high`. It runs what the bus's stage runs
+//! (the same network, actions, chain rule, ε schedule, table and updates) in one deterministic
+//! loop, so two settings of `[high]` compare on the same episodes; on the bus two runs of one
+//! setting differ by their processes' interleaving. Prints every check and the final
+//! evaluation per task; `--out` also writes them as JSON lines.
+
+use std::io::Write;
+
+use anyhow::{Context, Result};
+use config::{Arm, RunConfig, SkillSource};
+
+use crate::cli::HighLocalArgs;
+
+pub fn run(a: &HighLocalArgs) -> Result<()> {
+    let overrides = config::parse_overrides(&a.set, None).map_err(anyhow::Error::msg)?;
+    let config = RunConfig::load(&a.config, &overrides)?;
+    if !config.train.arms().contains(&a.arm) {
+        anyhow::bail!("{}: arm {} is not among train.arms", a.config.display(), a.arm);
+    }
+    let run_dir = crate::runs::run_dir(&a.skills);
+    let high = crate::train::high_config(&config, a.arm, &run_dir)?;
+    let c = local_config(&config, &high, a.arm)?;
+    let params;
+    let skills = if config.train.skills == SkillSource::Oracle {
+        agent::eval::Skills::Oracle
+    } else {
+        let arm_config = crate::train::arm_config(&config, a.arm, &run_dir)?;
+        let dir = std::path::Path::new(&arm_config.run.state_dir).join("learner");
+        params = agent::learner::load_policy(&dir, &crate::train::node_spec(&arm_config)?)
+            .with_context(|| format!("arm {}: the skills of run '{}' ({})", a.arm, a.skills, dir.display()))?;
+        agent::eval::Skills::Learned(&params)
+    };
+    let mut out = match &a.out {
+        Some(p) => Some(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?),
+        None => None,
+    };
+    let names: Vec<&str> = c.tasks.iter().map(|t| t.name()).collect();
+    eprintln!(
+        "[sos] high level of arm {} over {} for {} env steps, in one process ({} actions, batch {}, an update every {} env steps)",
+        a.arm,
+        if matches!(skills, agent::eval::Skills::Oracle) { "the oracle skills".to_string() } else { format!("run {}'s skills", a.skills) },
+        c.budget_env_steps,
+        c.actions.len(),
+        c.batch,
+        c.replay_frequency
+    );
+    let started = std::time::Instant::now();
+    let mut write_err = None;
+    let learner = agent::local_high::train_high(&c, skills, |k, _| {
+        let per: Vec<String> = names.iter().zip(&k.per_task).map(|(n, p)| format!("{n} {:.2}", p.return_mean)).collect();
+        eprintln!(
+            "[sos] {:>8} env steps, {:>7} updates, {:.0} s: return {:.3} (success {:.2}) | {}",
+            k.env_steps,
+            k.updates,
+            started.elapsed().as_secs_f64(),
+            k.mean.return_mean,
+            k.mean.success,
+            per.join(", ")
+        );
+        if let Some(f) = out.as_mut() {
+            let line = serde_json::json!({"kind": "check", "env_steps": k.env_steps, "updates": k.updates, "return": k.mean.return_mean, "success": k.mean.success,
+                "per_task": names.iter().zip(&k.per_task).map(|(n, p)| (n.to_string(), serde_json::Value::from(p.return_mean))).collect::<serde_json::Map<_, _>>()});
+            if let Err(e) = writeln!(f, "{line}") {
+                write_err.get_or_insert(e);
+            }
+        }
+    })?;
+    if let Some(e) = write_err {
+        return Err(e).context("writing the checks to --out");
+    }
+    let episodes = a.episodes.unwrap_or(config.train.eval_episodes);
+    let (per_task, mean) = agent::local_high::check(&c, skills, &learner.online(), episodes)?;
+    println!(
+        "high level of arm {}, {} env steps, {} updates, {:.0} s; greedy, {episodes} episodes a task:",
+        a.arm,
+        c.budget_env_steps,
+        learner.updates,
+        started.elapsed().as_secs_f64()
+    );
+    for (n, p) in names.iter().zip(&per_task) {
+        println!("  {n:<10} return {:.3} ± {:.3}  success {:.2}  steps {:.1}", p.return_mean, p.return_se, p.success, p.steps_mean);
+    }
+    println!("  {:<10} return {:.3} ± {:.3}  success {:.2}", "mean", mean.return_mean, mean.return_se, mean.success);
+    if let Some(f) = out.as_mut() {
+        let line = serde_json::json!({"kind": "eval", "episodes": episodes, "return": mean.return_mean, "return_se": mean.return_se, "success": mean.success,
+            "per_task": names.iter().zip(&per_task).map(|(n, p)| (n.to_string(), serde_json::Value::from(p.return_mean))).collect::<serde_json::Map<_, _>>()});
+        writeln!(f, "{line}").context("writing the evaluation to --out")?;
+    }
+    Ok(())
+}
+
+/// The bus stage's settings (`high` is the arm's high-level node set, `train::high_config`) as
+/// one loop's.
+fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent::local_high::HighLocalConfig> {
+    let d = high.dqn(true);
+    let h = &high.high;
+    let tasks = crate::train::eval_tasks(config)?;
+    let env = *crate::train::composite_envs(config)?.first().context("no composite task to train on")?;
+    let mut learner = agent::LearnerConfig {
+        gamma: d.gamma,
+        rho: high.executor.rho,
+        grad_clip: d.grad_clip,
+        target_update: (d.target_update / d.replay_frequency).max(1),
+        smdp: true,
+        ..Default::default()
+    };
+    learner.adam.lr = d.lr;
+    if d.budget_env_steps == 0 {
+        anyhow::bail!("arm {arm}: high.budget_env_steps is 0, nothing to train");
+    }
+    Ok(agent::local_high::HighLocalConfig {
+        env,
+        tasks,
+        spec: crate::train::high_spec(high)?,
+        actions: crate::checks::high_actions(high)?,
+        learner,
+        rule: agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit },
+        envs: high.env.envs,
+        batch: d.batch,
+        replay_frequency: d.replay_frequency,
+        capacity: h.capacity,
+        alpha: high.replay.alpha,
+        beta: d.beta,
+        learn_start: h.min_size,
+        epsilon: h.epsilon,
+        epsilon_start: h.epsilon_start,
+        epsilon_decay_steps: h.epsilon_decay_steps,
+        publish_every: d.publish_every,
+        budget_env_steps: d.budget_env_steps,
+        check_every: if h.check_every_env_steps > 0 { h.check_every_env_steps } else { d.budget_env_steps },
+        check_episodes: h.check_episodes,
+        seed: config.run.seed,
+    })
+}

@@ -71,14 +71,9 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
         return Err(e).context("writing the checks to --out");
     }
     let episodes = a.episodes.unwrap_or(config.train.eval_episodes);
+    eprintln!("[sos] trained in {:.0} s; evaluating", started.elapsed().as_secs_f64());
     let (per_task, mean) = agent::local_high::check(&c, skills, &learner.online(), episodes)?;
-    println!(
-        "high level of arm {}, {} env steps, {} updates, {:.0} s; greedy, {episodes} episodes a task:",
-        a.arm,
-        c.budget_env_steps,
-        learner.updates,
-        started.elapsed().as_secs_f64()
-    );
+    println!("high level of arm {}, {} env steps, {} updates; greedy, {episodes} episodes a task:", a.arm, c.budget_env_steps, learner.updates);
     for (n, p) in names.iter().zip(&per_task) {
         println!("  {n:<10} return {:.3} ± {:.3}  success {:.2}  steps {:.1}", p.return_mean, p.return_se, p.success, p.steps_mean);
     }

@@ -61,7 +61,7 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
         );
         if let Some(f) = out.as_mut() {
             let line = serde_json::json!({"kind": "check", "env_steps": k.env_steps, "updates": k.updates, "return": k.mean.return_mean, "success": k.mean.success,
-                "per_task": names.iter().zip(&k.per_task).map(|(n, p)| (n.to_string(), serde_json::Value::from(p.return_mean))).collect::<serde_json::Map<_, _>>()});
+                "per_task": by_task(&names, &k.per_task)});
             if let Err(e) = writeln!(f, "{line}") {
                 write_err.get_or_insert(e);
             }
@@ -80,10 +80,15 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
     println!("  {:<10} return {:.3} ± {:.3}  success {:.2}", "mean", mean.return_mean, mean.return_se, mean.success);
     if let Some(f) = out.as_mut() {
         let line = serde_json::json!({"kind": "eval", "episodes": episodes, "return": mean.return_mean, "return_se": mean.return_se, "success": mean.success,
-            "per_task": names.iter().zip(&per_task).map(|(n, p)| (n.to_string(), serde_json::Value::from(p.return_mean))).collect::<serde_json::Map<_, _>>()});
+            "per_task": by_task(&names, &per_task)});
         writeln!(f, "{line}").context("writing the evaluation to --out")?;
     }
     Ok(())
+}
+
+/// Each task's mean return, by name (the JSON lines' `per_task`).
+fn by_task(names: &[&str], parts: &[agent::eval::Composed]) -> serde_json::Map<String, serde_json::Value> {
+    names.iter().zip(parts).map(|(n, p)| (n.to_string(), p.return_mean.into())).collect()
 }
 
 /// The bus stage's settings (`high` is the arm's high-level node set, `train::high_config`) as
@@ -93,15 +98,6 @@ fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent:
     let h = &high.high;
     let tasks = crate::train::eval_tasks(config)?;
     let env = *crate::train::composite_envs(config)?.first().context("no composite task to train on")?;
-    let mut learner = agent::LearnerConfig {
-        gamma: d.gamma,
-        rho: high.executor.rho,
-        grad_clip: d.grad_clip,
-        target_update: (d.target_update / d.replay_frequency).max(1),
-        smdp: true,
-        ..Default::default()
-    };
-    learner.adam.lr = d.lr;
     if d.budget_env_steps == 0 {
         anyhow::bail!("arm {arm}: high.budget_env_steps is 0, nothing to train");
     }
@@ -110,7 +106,7 @@ fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent:
         tasks,
         spec: crate::train::high_spec(high)?,
         actions: crate::checks::high_actions(high)?,
-        learner,
+        learner: high.learner_config(true),
         rule: agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit },
         envs: high.env.envs,
         batch: d.batch,

@@ -149,7 +149,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
                 chosen.clear();
                 chosen.extend(masks.iter().map(|&m| crate::net::uniform_open(n_actions, m, &mut act_rng) as u8));
             } else {
-                let epsilon = config_anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
+                let epsilon = crate::anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
                 let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
                 policy.act_masked(&batch, &masks, epsilon, &mut act_rng, &mut chosen)?;
             }
@@ -231,14 +231,6 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
         }
     }
     Ok(learner)
-}
-
-/// ε at `steps`: linear from `start` to `end` over `over` steps, then `end`.
-fn config_anneal(start: f64, end: f64, over: u64, steps: u64) -> f64 {
-    if over == 0 || steps >= over {
-        return end;
-    }
-    start + (end - start) * (steps as f64 / over as f64)
 }
 
 #[cfg(test)]

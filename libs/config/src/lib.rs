@@ -39,14 +39,7 @@ pub enum ConfigError {
     Invalid { path: String, message: String },
 }
 
-/// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
-/// steps: `end` throughout).
-pub fn anneal(start: f64, end: f64, over: u64, steps: u64) -> f64 {
-    if over == 0 || steps >= over {
-        return end;
-    }
-    start + (end - start) * (steps as f64 / over as f64)
-}
+pub use agent::anneal;
 
 /// The DQN settings a learner node runs with, from `[learner]` or `[high]` (the network's
 /// shape comes from [`RunConfig::skills_spec`] and [`RunConfig::high_spec`]).
@@ -415,6 +408,30 @@ impl RunConfig {
     /// Whether a learner of either level runs (and so the replay server).
     pub fn learning(&self) -> bool {
         self.learner.enabled || self.high.enabled
+    }
+
+    /// The learner's settings for the skills' network, or with `high` for the high level's
+    /// (SMDP targets, no relabelling): what the learner node and `sos high-local` train with.
+    pub fn learner_config(&self, high: bool) -> agent::LearnerConfig {
+        let l = &self.learner;
+        let d = self.dqn(high);
+        let mut c = agent::LearnerConfig {
+            gamma: d.gamma,
+            rho: self.executor.rho,
+            grad_clip: d.grad_clip,
+            target_update: (d.target_update / d.replay_frequency).max(1),
+            form: l.reward_form,
+            smdp: high,
+            ..Default::default()
+        };
+        if l.relabel.draws() && !high {
+            c.relabel_sample = l.relabel_sample;
+            c.relabel_singles = l.relabel == Relabel::Singles;
+            c.relabel_handovers = l.relabel_handovers;
+        }
+        c.pending_bonus = l.pending_bonus && !high;
+        c.adam.lr = d.lr;
+        c
     }
 
     /// The DQN settings of the skills' learner, or with `high` of the high level's.

@@ -7,14 +7,14 @@ use anyhow::{anyhow, bail, Context, Result};
 use config::RunConfig;
 use messages::{send, Bus, LearnerRecord, NodeDetail, NodeRecord, PendingSample, Record, SampleRequest, SampledTransition, MAX_BATCH};
 
-use crate::{learner_config, spec, LearnerNode, Role};
+use crate::{spec, LearnerNode, Role};
 
 /// A request unanswered this long is sent again (the replay server may have restarted).
 const RESEND_AFTER: Duration = Duration::from_secs(2);
 
 pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let spec = spec(config, role).map_err(anyhow::Error::msg)?;
-    let lc = learner_config(config, role).map_err(anyhow::Error::msg)?;
+    let lc = config.learner_config(role.high());
     let dir = config.state_dir(run).join(role.node());
     let learner = match Learner::resume(&dir, &spec, lc)? {
         Some((l, meta)) => {

@@ -13,7 +13,7 @@
 pub mod io;
 
 use agent::learner::Item;
-use agent::{Chain, Learner, LearnerConfig, Spec, UpdateStats};
+use agent::{Chain, Learner, Spec, UpdateStats};
 use config::{Relabel, RunConfig};
 use messages::{PriorityUpdate, SampledTransition, MAX_BATCH};
 
@@ -58,29 +58,6 @@ pub struct LearnerNode {
     /// Relabel every transition for all of these (empty: its own chain only).
     pub relabel_chains: Vec<Chain>,
     pub updates_pending: Vec<PriorityUpdate>,
-}
-
-pub fn learner_config(config: &RunConfig, role: Role) -> Result<LearnerConfig, String> {
-    let l = &config.learner;
-    let d = config.dqn(role.high());
-    let form = l.reward_form;
-    let mut c = LearnerConfig {
-        gamma: d.gamma,
-        rho: config.executor.rho,
-        grad_clip: d.grad_clip,
-        target_update: (d.target_update / d.replay_frequency).max(1),
-        form,
-        smdp: role.high(),
-        ..Default::default()
-    };
-    if l.relabel.draws() && !role.high() {
-        c.relabel_sample = l.relabel_sample;
-        c.relabel_singles = l.relabel == Relabel::Singles;
-        c.relabel_handovers = l.relabel_handovers;
-    }
-    c.pending_bonus = l.pending_bonus && !role.high();
-    c.adam.lr = d.lr;
-    Ok(c)
 }
 
 /// The network this role trains: the skills' UVFA, or the high level's over the planner's chains.

@@ -21,8 +21,8 @@ const REFRESH: Duration = Duration::from_secs(1);
 /// arms' runs, one view after the other at each refresh (one JSON line each with `--json`).
 pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
     let state = runs::live_state(run)?;
-    let names = if state.parts.is_empty() { vec![run.to_string()] } else { state.parts.clone() };
-    let grouped = names.len() > 1 || names[0] != run;
+    let grouped = !state.parts.is_empty();
+    let names = if grouped { state.parts.clone() } else { vec![run.to_string()] };
     // A part that is not running (an arm still queued behind `train.jobs`, or done) is tried
     // again at each refresh; a plain run must be there from the start.
     let mut watches: Vec<(String, Option<Watch>)> = Vec::new();

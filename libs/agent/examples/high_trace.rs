@@ -21,6 +21,8 @@ fn main() {
             trained: std::env::var("TRAINED")
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
+            // SKETCH_ONLY=1: `high.sketch_only`.
+            sketch_only: std::env::var("SKETCH_ONLY").is_ok_and(|v| v == "1"),
         },
         None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
     };
@@ -55,7 +57,7 @@ fn main() {
                 let mut rows = agent::net::Rows::default();
                 rows.push(&high.spec, &obs, &Chain::single(0));
                 let q = agent::net::q_rows(&high, &rows).unwrap();
-                policy.act_masked(&[(&obs, Chain::single(0))], &[progress.blocked()], 0.0, &mut rng, &mut out).unwrap();
+                policy.act_masked(&[(&obs, Chain::single(0))], &[progress.mask(&actions, task.sketch())], 0.0, &mut rng, &mut out).unwrap();
                 started.clone_from(&obs);
                 let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&labels).map(|(&v, c)| (v, c.clone())).collect();
                 ranked.sort_by(|x, y| y.0.total_cmp(&x.0));

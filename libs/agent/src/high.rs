@@ -19,8 +19,9 @@ pub enum HighActions {
     /// cut to its longest beginning among `trained` (the chains the skills learned; empty: any
     /// chain, as the exact oracle runs every one). Learned skills know only their chain set: a
     /// pair the sketch hands on around a skill already done (axe's workbench → toolshed, with
-    /// the iron held) was never trained and would wander to the step limit.
-    SketchNext { skills: usize, order: usize, trained: Vec<Chain> },
+    /// the iron held) was never trained and would wander to the step limit. With `sketch_only`
+    /// the skills the episode's sketch does not name are not offered ([`HighActions::outside`]).
+    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, sketch_only: bool },
 }
 
 impl HighActions {
@@ -34,6 +35,18 @@ impl HighActions {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Bit a: action a is not offered in an episode whose task has `sketch` (over the next
+    /// skill with `sketch_only`: the skills the sketch does not name; else none).
+    pub fn outside(&self, sketch: &[Skill]) -> u64 {
+        match self {
+            HighActions::SketchNext { skills, sketch_only: true, .. } => {
+                let named = sketch.iter().fold(0u64, |m, s| m | bit(s.0 as usize));
+                (0..*skills).fold(0u64, |m, g| m | bit(g)) & !named
+            }
+            _ => 0,
+        }
     }
 
     /// The chain action `a` runs in an episode whose task has `sketch`, once the sketch
@@ -50,7 +63,7 @@ impl HighActions {
     pub fn resolve(&self, a: usize, sketch: &[Skill], pos: usize, done: u8) -> (Chain, Option<usize>) {
         match self {
             HighActions::Chains(c) => (c[a.min(c.len() - 1)], None),
-            HighActions::SketchNext { skills, order, trained } => {
+            HighActions::SketchNext { skills, order, trained, .. } => {
                 let g = a.min(skills - 1) as u8;
                 let at = sketch.iter().enumerate().skip(pos).find(|(_, s)| s.0 == g).map(|(i, _)| i).or_else(|| sketch[..pos.min(sketch.len())].iter().rposition(|s| s.0 == g));
                 match at {
@@ -71,12 +84,19 @@ impl HighActions {
 /// changed nothing: a chain that ends with the observation as it began (a tool used again with
 /// nothing to make: it "succeeds" at once, in place) is not offered again until the observation
 /// changes, so a greedy high level cannot loop on it for the rest of the episode.
+///
+/// Over the next skill it also keeps which actions' chains ended unfinished (by the high
+/// level's step limit, `high.skill_step_limit`): until a chain next succeeds, such an action runs
+/// its skill alone. A learned pair that does not finish its first skill repeats itself when
+/// chosen again (greedy skills in a deterministic world), while the single skill, trained on
+/// the same states without the look-ahead, is the one that reliably finishes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SketchPos {
     pos: usize,
     running: Option<usize>,
     action: usize,
     blocked: u64,
+    alone: u64,
 }
 
 impl SketchPos {
@@ -98,17 +118,28 @@ impl SketchPos {
         let pos = self.pos.min(sketch.len());
         self.running = entry.filter(|&i| i < pos || sketch[pos..i].iter().all(|s| done & s.bit() != 0));
         self.action = a;
-        chain
+        let alone = matches!(actions, HighActions::SketchNext { .. }) && self.alone & bit(a) != 0;
+        if alone {
+            Chain::single(chain.first())
+        } else {
+            chain
+        }
     }
 
     /// The running chain ended; `succeeded` when by its first skill's success, `unchanged` when
-    /// the observation is the one it started from.
+    /// the observation is the one it started from. Not succeeded: by the step limit (or the
+    /// episode's end, after which [`SketchPos::restart`] clears everything).
     pub fn ended(&mut self, succeeded: bool, unchanged: bool) {
+        if succeeded {
+            self.alone = 0;
+        } else {
+            self.alone |= bit(self.action);
+        }
         if let (true, Some(i)) = (succeeded, self.running.take()) {
             self.pos = self.pos.max(i + 1);
         }
         if unchanged {
-            self.blocked |= 1u64.checked_shl(self.action as u32).unwrap_or(0);
+            self.blocked |= bit(self.action);
         } else {
             self.blocked = 0;
         }
@@ -118,6 +149,16 @@ impl SketchPos {
     pub fn blocked(&self) -> u64 {
         self.blocked
     }
+
+    /// The actions not to be chosen now in an episode whose task has `sketch`: [`SketchPos::blocked`]
+    /// and [`HighActions::outside`].
+    pub fn mask(&self, actions: &HighActions, sketch: &[Skill]) -> u64 {
+        self.blocked | actions.outside(sketch)
+    }
+}
+
+fn bit(a: usize) -> u64 {
+    1u64.checked_shl(a as u32).unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -142,16 +183,16 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
         let shears = sk(&[0, 4, 2, 4]);
-        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new() };
+        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
         assert_eq!(two.len(), 6);
         assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
         assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
         assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
         assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
         assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
-        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new() };
+        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), sketch_only: false };
         assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
-        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new() };
+        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), sketch_only: false };
         assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
         assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
         // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
@@ -164,7 +205,7 @@ mod tests {
         // not hold, so the workbench runs alone.
         let axe = sk(&[0, 4, 2, 3]);
         let pairs = [Chain::new(&[0, 4]).unwrap(), Chain::new(&[4, 2]).unwrap(), Chain::new(&[2, 3]).unwrap()];
-        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect() };
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), sketch_only: false };
         assert_eq!(two.resolve(4, &axe, 1, Skill(2).bit()), (Chain::new(&[4, 3]).unwrap(), Some(1)), "the oracle runs any chain");
         assert_eq!(learned.resolve(4, &axe, 1, Skill(2).bit()), (Chain::single(4), Some(1)));
         assert_eq!(learned.resolve(4, &axe, 1, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
@@ -173,7 +214,7 @@ mod tests {
     #[test]
     fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
         let shears = sk(&[0, 4, 2, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new() };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
         p.ended(false, false);
@@ -211,5 +252,48 @@ mod tests {
         assert_eq!(p.blocked(), 0, "the grass changed the observation");
         p.restart();
         assert_eq!(p.blocked(), 0);
+    }
+
+    /// Bed (wood, toolshed, grass, workbench) at order 2: a wood → toolshed pair cut off by the
+    /// step limit runs as wood alone when chosen again, until a chain succeeds; over chains an
+    /// action stays its chain.
+    #[test]
+    fn a_pair_cut_off_unfinished_runs_its_skill_alone_until_a_chain_succeeds() {
+        let bed = sk(&[0, 3, 1, 4]);
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
+        let mut p = SketchPos::default();
+        let pair = Chain::new(&[0, 3]).unwrap();
+        assert_eq!(p.start(&a, 0, &bed, 0), pair);
+        p.ended(false, false);
+        assert_eq!(p.start(&a, 0, &bed, 0), Chain::single(0), "cut off: wood alone");
+        p.ended(false, false);
+        assert_eq!(p.start(&a, 1, &bed, 0), Chain::new(&[1, 4]).unwrap(), "another action keeps its pair");
+        p.ended(true, false);
+        assert_eq!(p.start(&a, 0, &bed, 0), pair, "a chain succeeded: pairs again");
+        p.ended(false, false);
+        p.restart();
+        assert_eq!(p.start(&a, 0, &bed, 0), pair, "a new episode");
+        let chains = HighActions::Chains(vec![pair]);
+        let mut q = SketchPos::default();
+        q.start(&chains, 0, &bed, 0);
+        q.ended(false, false);
+        assert_eq!(q.start(&chains, 0, &bed, 0), pair, "over chains an action is its chain");
+    }
+
+    /// With `sketch_only`, bed (wood, toolshed, grass, workbench) offers neither iron nor the
+    /// factory; without it, or over chains, nothing is left out.
+    #[test]
+    fn sketch_only_leaves_out_the_skills_the_sketch_does_not_name() {
+        let bed = sk(&[0, 3, 1, 4]);
+        let only = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: true };
+        assert_eq!(only.outside(&bed), 1 << 2 | 1 << 5);
+        assert_eq!(only.outside(&sk(&[0, 4, 2, 4])), 1 << 1 | 1 << 3 | 1 << 5, "shears");
+        let mut p = SketchPos::default();
+        p.start(&only, 4, &bed, 0);
+        p.ended(true, true);
+        assert_eq!(p.mask(&only, &bed), 1 << 2 | 1 << 5 | 1 << 4, "and what changed nothing");
+        let all = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
+        assert_eq!(all.outside(&bed), 0);
+        assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed), 0);
     }
 }

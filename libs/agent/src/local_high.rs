@@ -144,7 +144,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
         }
         if !choose.is_empty() {
             masks.clear();
-            masks.extend(choose.iter().map(|&i| progress[i].blocked()));
+            masks.extend(choose.iter().map(|&i| progress[i].mask(&c.actions, envs[i].task().sketch())));
             if learner.updates == 0 {
                 chosen.clear();
                 chosen.extend(masks.iter().map(|&m| crate::net::uniform_open(n_actions, m, &mut act_rng) as u8));
@@ -246,7 +246,7 @@ mod tests {
         let mut env = EnvConfig::new(task("plank"));
         env.for_composing();
         let tasks = vec![task("plank"), task("cloth")];
-        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new() };
+        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), sketch_only: false };
         let spec = Spec::high(&env, actions.len(), 8, 64).unwrap().with_view(crate::View::Egocentric);
         let mut learner = LearnerConfig { target_update: 1000, ..Default::default() };
         learner.adam.lr = 1e-3;

@@ -161,26 +161,26 @@ impl HighLevel {
         }
         let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
         let n = self.actions.len();
+        let sketch = |o: &EnvObs| sim::Task::from_code(self.domain, o.task).map_or(&[][..], |t| t.sketch());
+        let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].mask(&self.actions, sketch(&obs[i]))).collect();
         let mut chosen = false;
         if trained {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&i| (&obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)], Chain::single(0))).collect();
             let policy = self.policy.as_mut().expect("trained implies a policy");
-            let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].blocked()).collect();
             chosen = policy.act_masked(&batch, &masks, self.epsilon, &mut self.rng, &mut self.chosen).is_ok();
         }
         if !chosen {
             self.chosen.clear();
-            for &i in &self.pending {
-                // Uniform among the actions not blocked (all of them when every one is).
-                self.chosen.push(agent::net::uniform_open(n, self.progress[i].blocked(), &mut self.rng) as u8);
+            for &m in &masks {
+                // Uniform among the actions not masked (all of them when every one is).
+                self.chosen.push(agent::net::uniform_open(n, m, &mut self.rng) as u8);
             }
             self.stats.random_decisions += self.pending.len() as u64;
         }
         for (&i, &a) in self.pending.iter().zip(&self.chosen) {
             let o = &obs[i];
             let action = (a as usize).min(n - 1);
-            let sketch = sim::Task::from_code(self.domain, o.task).map_or(&[][..], |t| t.sketch());
-            let chain = self.progress[i].start(&self.actions, action, sketch, o.skills_done);
+            let chain = self.progress[i].start(&self.actions, action, sketch(o), o.skills_done);
             self.running[i] = Some(Running { episode: o.episode, action, chain, start: o.obs, obs_len: o.obs_len, ret: 0.0, discount: 1.0, steps: 0 });
         }
         self.stats.decisions += self.pending.len() as u64;
@@ -286,7 +286,7 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_episodes_sketch_completes_the_chain() {
         let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new() };
+        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), sketch_only: false };
         let mut seen = [false; 2];
         for seed in 0..20 {
             let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);

@@ -2,7 +2,7 @@
 // exact oracle skills (or, with SKILLS=DIR, the learned skills of that checkpoint folder), with
 // the Q of each action at each choice. ACTIONS is the chain list of `high.actions = "chains"`
 // (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
-//   [SKILLS=ARM_DIR/learner] cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK ACTIONS [EPISODES]
+//   [SKILLS=ARM_DIR/learner] [OFFER=pending] cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK ACTIONS [EPISODES]
 use agent::eval::chain_ends;
 use agent::high::SketchPos;
 use agent::{Chain, HighActions, Policy};
@@ -21,8 +21,12 @@ fn main() {
             trained: std::env::var("TRAINED")
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
-            // SKETCH_ONLY=1: `high.sketch_only`.
-            sketch_only: std::env::var("SKETCH_ONLY").is_ok_and(|v| v == "1"),
+            // OFFER=sketch or OFFER=pending: `high.offer`.
+            offer: match std::env::var("OFFER").as_deref() {
+                Ok("sketch") => agent::Offer::Sketch,
+                Ok("pending") => agent::Offer::Pending,
+                _ => agent::Offer::All,
+            },
         },
         None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
     };

@@ -19,9 +19,24 @@ pub enum HighActions {
     /// cut to its longest beginning among `trained` (the chains the skills learned; empty: any
     /// chain, as the exact oracle runs every one). Learned skills know only their chain set: a
     /// pair the sketch hands on around a skill already done (axe's workbench → toolshed, with
-    /// the iron held) was never trained and would wander to the step limit. With `sketch_only`
-    /// the skills the episode's sketch does not name are not offered ([`HighActions::outside`]).
-    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, sketch_only: bool },
+    /// the iron held) was never trained and would wander to the step limit. `offer` says which
+    /// skills an episode offers ([`HighActions::outside`]).
+    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer },
+}
+
+/// Which skills a high level over the next skill is offered in an episode (`high.offer`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Offer {
+    /// Every skill.
+    #[default]
+    All,
+    /// The skills the episode's sketch names (bed's never iron or the factory).
+    Sketch,
+    /// The skills the sketch names at or after the episode's position ([`SketchPos`]): an entry
+    /// done is not offered again unless the sketch names its skill later (shears' workbench). In
+    /// bed, once the toolshed has made the plank, only grass and the workbench are offered.
+    Pending,
 }
 
 impl HighActions {
@@ -37,15 +52,21 @@ impl HighActions {
         self.len() == 0
     }
 
-    /// Bit a: action a is not offered in an episode whose task has `sketch` (over the next
-    /// skill with `sketch_only`: the skills the sketch does not name; else none).
-    pub fn outside(&self, sketch: &[Skill]) -> u64 {
-        match self {
-            HighActions::SketchNext { skills, sketch_only: true, .. } => {
-                let named = sketch.iter().fold(0u64, |m, s| m | bit(s.0 as usize));
-                (0..*skills).fold(0u64, |m, g| m | bit(g)) & !named
-            }
-            _ => 0,
+    /// Bit a: action a is not offered in an episode whose task has `sketch`, with the entries
+    /// before `pos` done ([`Offer`]; over chains none is left out). None when the sketch offers
+    /// nothing (its entries all done).
+    pub fn outside(&self, sketch: &[Skill], pos: usize) -> u64 {
+        let named = |entries: &[Skill]| entries.iter().fold(0u64, |m, s| m | bit(s.0 as usize));
+        let offered = match self {
+            HighActions::SketchNext { offer: Offer::Sketch, .. } => named(sketch),
+            HighActions::SketchNext { offer: Offer::Pending, .. } => named(&sketch[pos.min(sketch.len())..]),
+            _ => return 0,
+        };
+        let all = (0..self.len()).fold(0u64, |m, g| m | bit(g));
+        if offered & all == 0 {
+            0
+        } else {
+            all & !offered
         }
     }
 
@@ -153,7 +174,7 @@ impl SketchPos {
     /// The actions not to be chosen now in an episode whose task has `sketch`: [`SketchPos::blocked`]
     /// and [`HighActions::outside`].
     pub fn mask(&self, actions: &HighActions, sketch: &[Skill]) -> u64 {
-        self.blocked | actions.outside(sketch)
+        self.blocked | actions.outside(sketch, self.pos)
     }
 }
 
@@ -183,16 +204,16 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
         let shears = sk(&[0, 4, 2, 4]);
-        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
+        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All };
         assert_eq!(two.len(), 6);
         assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
         assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
         assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
         assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
         assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
-        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), sketch_only: false };
+        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All };
         assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
-        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), sketch_only: false };
+        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All };
         assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
         assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
         // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
@@ -205,7 +226,7 @@ mod tests {
         // not hold, so the workbench runs alone.
         let axe = sk(&[0, 4, 2, 3]);
         let pairs = [Chain::new(&[0, 4]).unwrap(), Chain::new(&[4, 2]).unwrap(), Chain::new(&[2, 3]).unwrap()];
-        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), sketch_only: false };
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All };
         assert_eq!(two.resolve(4, &axe, 1, Skill(2).bit()), (Chain::new(&[4, 3]).unwrap(), Some(1)), "the oracle runs any chain");
         assert_eq!(learned.resolve(4, &axe, 1, Skill(2).bit()), (Chain::single(4), Some(1)));
         assert_eq!(learned.resolve(4, &axe, 1, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
@@ -214,7 +235,7 @@ mod tests {
     #[test]
     fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
         let shears = sk(&[0, 4, 2, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
         p.ended(false, false);
@@ -260,7 +281,7 @@ mod tests {
     #[test]
     fn a_pair_cut_off_unfinished_runs_its_skill_alone_until_a_chain_succeeds() {
         let bed = sk(&[0, 3, 1, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All };
         let mut p = SketchPos::default();
         let pair = Chain::new(&[0, 3]).unwrap();
         assert_eq!(p.start(&a, 0, &bed, 0), pair);
@@ -280,20 +301,33 @@ mod tests {
         assert_eq!(q.start(&chains, 0, &bed, 0), pair, "over chains an action is its chain");
     }
 
-    /// With `sketch_only`, bed (wood, toolshed, grass, workbench) offers neither iron nor the
-    /// factory; without it, or over chains, nothing is left out.
+    /// Bed (wood, toolshed, grass, workbench): `sketch` offers neither iron nor the factory;
+    /// `pending` drops the toolshed too once its entry is done, but keeps shears' workbench
+    /// (named again later); `all`, or chains, leave nothing out.
     #[test]
-    fn sketch_only_leaves_out_the_skills_the_sketch_does_not_name() {
+    fn the_offer_leaves_out_what_the_sketch_does_not_name_or_has_done() {
         let bed = sk(&[0, 3, 1, 4]);
-        let only = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: true };
-        assert_eq!(only.outside(&bed), 1 << 2 | 1 << 5);
-        assert_eq!(only.outside(&sk(&[0, 4, 2, 4])), 1 << 1 | 1 << 3 | 1 << 5, "shears");
+        let shears = sk(&[0, 4, 2, 4]);
+        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer };
+        let sketch = next(Offer::Sketch);
+        assert_eq!(sketch.outside(&bed, 0), 1 << 2 | 1 << 5);
+        assert_eq!(sketch.outside(&bed, 2), 1 << 2 | 1 << 5, "the whole sketch, done or not");
+        assert_eq!(sketch.outside(&shears, 0), 1 << 1 | 1 << 3 | 1 << 5);
+        let pending = next(Offer::Pending);
+        assert_eq!(pending.outside(&bed, 0), 1 << 2 | 1 << 5);
+        assert_eq!(pending.outside(&bed, 2), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5, "grass and the workbench left");
+        assert_eq!(pending.outside(&shears, 2), 1 << 0 | 1 << 1 | 1 << 3 | 1 << 5, "iron and the workbench again");
+        assert_eq!(pending.outside(&bed, 4), 0, "nothing left to offer: nothing left out");
         let mut p = SketchPos::default();
-        p.start(&only, 4, &bed, 0);
+        p.start(&pending, 0, &bed, 0);
+        p.ended(true, false);
+        p.start(&pending, 3, &bed, Skill(0).bit());
+        p.ended(true, false);
+        assert_eq!(p.pos(), 2);
+        p.start(&pending, 4, &bed, 0);
         p.ended(true, true);
-        assert_eq!(p.mask(&only, &bed), 1 << 2 | 1 << 5 | 1 << 4, "and what changed nothing");
-        let all = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false };
-        assert_eq!(all.outside(&bed), 0);
-        assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed), 0);
+        assert_eq!(p.mask(&pending, &bed), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5 | 1 << 4, "and what changed nothing");
+        assert_eq!(next(Offer::All).outside(&bed, 2), 0);
+        assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed, 0), 0);
     }
 }

@@ -29,7 +29,7 @@ pub mod replay;
 pub mod snapshot;
 pub mod spec;
 
-pub use high::HighActions;
+pub use high::{HighActions, Offer};
 
 /// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
 /// steps: `end` throughout).

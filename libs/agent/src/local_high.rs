@@ -246,7 +246,7 @@ mod tests {
         let mut env = EnvConfig::new(task("plank"));
         env.for_composing();
         let tasks = vec![task("plank"), task("cloth")];
-        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), sketch_only: false };
+        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: crate::Offer::All };
         let spec = Spec::high(&env, actions.len(), 8, 64).unwrap().with_view(crate::View::Egocentric);
         let mut learner = LearnerConfig { target_update: 1000, ..Default::default() };
         learner.adam.lr = 1e-3;

@@ -127,8 +127,8 @@ impl RunConfig {
         if self.planner.kind == PlannerKind::Dqn && self.executor.skill_step_limit > 255 {
             return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
         }
-        if self.high.sketch_only && self.high.actions != HighActionKind::SketchNext {
-            return Err("high.sketch_only needs high.actions = \"sketch_next\" (it leaves out the skills an episode's sketch does not name)".into());
+        if self.high.offer != agent::Offer::All && self.high.actions != HighActionKind::SketchNext {
+            return Err("high.offer other than \"all\" needs high.actions = \"sketch_next\" (it leaves out skills by the episode's sketch)".into());
         }
         if self.high.enabled && self.planner.kind != PlannerKind::Dqn {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
@@ -302,7 +302,7 @@ impl RunConfig {
                 order: chains.iter().map(Vec::len).max().unwrap_or(1),
                 // The exact oracle runs any chain; learned skills only their own.
                 trained: if self.executor.backend == Backend::Oracle { Vec::new() } else { chains.iter().filter_map(|c| agent::Chain::new(c)).collect() },
-                sketch_only: self.high.sketch_only,
+                offer: self.high.offer,
             },
         })
     }
@@ -650,16 +650,18 @@ mod tests {
         let c = RunConfig::parse(text, "x", &[]).unwrap();
         assert_eq!((c.high_actions().unwrap().len(), c.high_spec().unwrap().actions), (3, 3));
         let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
-        assert_eq!(c.high_actions().unwrap(), agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), sketch_only: false }, "over the oracle, any chain");
+        assert_eq!(c.high_actions().unwrap(), agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All }, "over the oracle, any chain");
         let learned = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("executor.backend".into(), "learned".into())]).unwrap();
         let agent::HighActions::SketchNext { trained, .. } = learned.high_actions().unwrap() else { panic!("sketch_next") };
         assert_eq!(trained.len(), 3, "the learned skills' own chains");
         assert_eq!(c.high_spec().unwrap().actions, 6);
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())]).unwrap_err().to_string();
         assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");
-        let only = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.sketch_only".into(), "true".into())]).unwrap();
-        assert!(matches!(only.high_actions().unwrap(), agent::HighActions::SketchNext { sketch_only: true, .. }));
-        let e = RunConfig::parse(text, "x", &[("high.sketch_only".into(), "true".into())]).unwrap_err().to_string();
-        assert!(e.contains("high.sketch_only") && e.contains("sketch_next"), "{e}");
+        let pending = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "pending".into())]).unwrap();
+        assert!(matches!(pending.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Pending, .. }));
+        let e = RunConfig::parse(text, "x", &[("high.offer".into(), "sketch".into())]).unwrap_err().to_string();
+        assert!(e.contains("high.offer") && e.contains("sketch_next"), "{e}");
+        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "later".into())]).unwrap_err().to_string();
+        assert!(e.contains("offer") && e.contains("pending"), "{e}");
     }
 }

@@ -440,9 +440,10 @@ pub struct HighSection {
     /// chose ends after this many steps if its first skill has not succeeded, and the high
     /// level chooses again (0: `executor.skill_step_limit`, whose 50 is a Crafting episode).
     pub skill_step_limit: u32,
-    /// With `actions = "sketch_next"`: offer only the skills the episode's sketch names (bed's
-    /// high level never chooses iron or the factory), when acting, exploring and evaluating.
-    pub sketch_only: bool,
+    /// With `actions = "sketch_next"`, which skills an episode offers, when the high level acts,
+    /// explores and is evaluated: `all`, `sketch` (the skills its sketch names: bed's never iron
+    /// or the factory) or `pending` (those it names at or after the entries done).
+    pub offer: agent::Offer,
     pub restart: RestartPolicy,
 }
 
@@ -473,7 +474,7 @@ impl Default for HighSection {
             check_every_env_steps: 0,
             check_episodes: 100,
             skill_step_limit: 0,
-            sketch_only: false,
+            offer: agent::Offer::All,
             restart: RestartPolicy::OnFailure,
         }
     }

@@ -286,7 +286,7 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_episodes_sketch_completes_the_chain() {
         let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), sketch_only: false };
+        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::All };
         let mut seen = [false; 2];
         for seed in 0..20 {
             let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);

@@ -21,12 +21,8 @@ fn main() {
             trained: std::env::var("TRAINED")
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
-            // OFFER=sketch or OFFER=pending: `high.offer`.
-            offer: match std::env::var("OFFER").as_deref() {
-                Ok("sketch") => agent::Offer::Sketch,
-                Ok("pending") => agent::Offer::Pending,
-                _ => agent::Offer::All,
-            },
+            // OFFER=all, sketch or pending: `high.offer`, read as the config reads it.
+            offer: std::env::var("OFFER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("OFFER: all, sketch or pending")).unwrap_or_default(),
         },
         None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
     };

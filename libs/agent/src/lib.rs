@@ -30,6 +30,9 @@ pub mod snapshot;
 pub mod spec;
 
 pub use high::{HighActions, Offer};
+pub use learner::{Learner, LearnerConfig, UpdateStats};
+pub use net::{Params, Policy};
+pub use spec::{Chain, Spec, View};
 
 /// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
 /// steps: `end` throughout).
@@ -39,9 +42,6 @@ pub fn anneal(start: f64, end: f64, over: u64, steps: u64) -> f64 {
     }
     start + (end - start) * (steps as f64 / over as f64)
 }
-pub use learner::{Learner, LearnerConfig, UpdateStats};
-pub use net::{Params, Policy};
-pub use spec::{Chain, Spec, View};
 
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {

@@ -272,6 +272,21 @@ pub struct Lookahead {
     /// Layouts where the learned single or pair did not finish g1 within the episode.
     pub single_failed: usize,
     pub pair_failed: usize,
+    /// Where the look-ahead can go wrong, over the layouts where looking ahead pays, comparing
+    /// where the oracle's pair and the oracle's single finish g1 (learned skills only, NaN over
+    /// the oracle's). `g2_ranked`: how often the learned single g2 values the pair's finish above
+    /// the single's (max_a ψ(s, a, g2) at the state after g1 succeeded: the hand-over target of
+    /// g1 → g2). `pair_ranked[i]`: how often the learned pair g1 → g2 values the state
+    /// [`RANK_DEPTHS`]`[i]` steps before the oracle pair's g1 succeeded above the one as many
+    /// steps before the oracle single's did (depth 1: what the hand-over rows teach it; the
+    /// deeper ones what it must carry back to where the two paths part), over the layouts where
+    /// both paths are that long and the two values differ (NaN where none are). `parted_ranked`:
+    /// the same at the first step where the two paths' observations differ, the state each
+    /// reaches by the first action the two oracles choose differently (what the pair's greedy
+    /// choice there needs).
+    pub g2_ranked: f64,
+    pub pair_ranked: [f64; 3],
+    pub parted_ranked: f64,
 }
 
 impl Lookahead {
@@ -292,6 +307,9 @@ impl Lookahead {
             pair_optimal: mean(|l| l.pair_optimal),
             single_failed: sum(|l| l.single_failed),
             pair_failed: sum(|l| l.pair_failed),
+            g2_ranked: mean(|l| l.g2_ranked),
+            pair_ranked: std::array::from_fn(|i| parts.iter().map(|l| l.pair_ranked[i]).sum::<f64>() / n),
+            parted_ranked: mean(|l| l.parted_ranked),
         }
     }
 
@@ -323,7 +341,7 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     // Each chain as the learned network takes it and as the oracle does.
     let single = (Chain::single(g1.0), &[g1][..]);
     let pair = (Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"), &[g1, g2][..]);
-    let mut run = |env: Env, (chain, skills): (Chain, &[Skill]), rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
+    let run = |env: Env, (chain, skills): (Chain, &[Skill]), policy: &mut Option<Policy>, rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
         let runner = match policy.as_mut() {
             Some(p) => G1::Learned(p, chain),
             None => G1::Oracle(oracle, skills),
@@ -332,26 +350,61 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     };
     let mut sums = [0u64; 4];
     let (mut decide, mut single_optimal, mut pair_optimal) = (0usize, 0usize, 0usize);
+    let (mut g2_ranked, mut ranked) = (0usize, 0usize);
+    let (mut pair_ranked, mut pair_compared) = ([0usize; 4], [0usize; 4]);
+    let rate = |k: usize, n: usize| if n == 0 { f64::NAN } else { k as f64 / n as f64 };
     let mut out = Lookahead::default();
+    let mut obs = [vec![0u8; config.obs_len()], vec![0u8; config.obs_len()]];
     for _ in 0..episodes {
         let env = Env::new(config, &mut rng);
         let optimum = finisher.chain_cost(&env, &[g1, g2]);
         let o1 = g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, single.1), &mut rng, &mut finisher)?;
-        let s = run(env.clone(), single, &mut rng, &mut oracle, &mut finisher)?;
-        let p = run(env, pair, &mut rng, &mut oracle, &mut finisher)?;
+        let o2 = match policy {
+            Some(_) => g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, pair.1), &mut rng, &mut finisher)?,
+            None => None,
+        };
+        let s = run(env.clone(), single, &mut policy, &mut rng, &mut oracle, &mut finisher)?;
+        let p = run(env, pair, &mut policy, &mut rng, &mut oracle, &mut finisher)?;
         out.single_failed += s.is_none() as usize;
         out.pair_failed += p.is_none() as usize;
         let (Some(opt), Some(o1), Some(s), Some(p)) = (optimum, o1, s, p) else {
             continue;
         };
-        for (sum, x) in sums.iter_mut().zip([opt, o1, s, p]) {
+        for (sum, x) in sums.iter_mut().zip([opt, o1.steps, s.steps, p.steps]) {
             *sum += x as u64;
         }
         out.layouts += 1;
-        if o1 > opt {
+        if o1.steps > opt {
             decide += 1;
-            single_optimal += (s == opt) as usize;
-            pair_optimal += (p == opt) as usize;
+            single_optimal += (s.steps == opt) as usize;
+            pair_optimal += (p.steps == opt) as usize;
+            if let (Some(policy), Some(o2)) = (policy.as_mut(), o2.filter(|o2| o2.steps == opt)) {
+                // Where the two paths part: ranked after the depths (index 3).
+                let parted = (0..o2.path.len().min(o1.path.len())).find(|&j| {
+                    o2.path[j].write_obs(&mut obs[0]);
+                    o1.path[j].write_obs(&mut obs[1]);
+                    obs[0] != obs[1]
+                });
+                // Greedy values of a chain on the oracle pair's path and the single's.
+                let mut values = |[a, b]: [&Env; 2], chain: Chain| -> Result<[f32; 2]> {
+                    a.write_obs(&mut obs[0]);
+                    b.write_obs(&mut obs[1]);
+                    let v = policy.values(&[(&obs[0], chain), (&obs[1], chain)])?;
+                    Ok([v[0], v[1]])
+                };
+                ranked += 1;
+                let [a, b] = values([&o2.after, &o1.after], Chain::single(g2.0))?;
+                g2_ranked += (a > b) as usize;
+                let at = RANK_DEPTHS.iter().map(|&depth| o2.path.len().checked_sub(depth).zip(o1.path.len().checked_sub(depth))).chain([parted.map(|j| (j, j))]);
+                for (i, at) in at.enumerate() {
+                    let Some((x, y)) = at else { continue };
+                    let [a, b] = values([&o2.path[x], &o1.path[y]], pair.0)?;
+                    if a != b {
+                        pair_compared[i] += 1;
+                        pair_ranked[i] += (a > b) as usize;
+                    }
+                }
+            }
         }
     }
     let n = out.layouts.max(1) as f64;
@@ -359,7 +412,24 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     out.decide = decide as f64 / n;
     out.single_optimal = single_optimal as f64 / decide.max(1) as f64;
     out.pair_optimal = pair_optimal as f64 / decide.max(1) as f64;
+    (out.g2_ranked, out.pair_ranked) = match policy {
+        Some(_) => (rate(g2_ranked, ranked), std::array::from_fn(|i| rate(pair_ranked[i], pair_compared[i]))),
+        None => (f64::NAN, [f64::NAN; 3]),
+    };
+    out.parted_ranked = rate(pair_ranked[3], pair_compared[3]);
     Ok(out)
+}
+
+/// The depths, in steps before g1 succeeded, at which [`Lookahead::pair_ranked`] compares the
+/// pair's values on two paths.
+pub const RANK_DEPTHS: [usize; 3] = [1, 2, 4];
+
+/// How [`g1_then_g2`] ended: the steps of g1 plus the exact steps of g2 from where g1 left the
+/// agent; the state before each of g1's steps, and the state after the last.
+struct Finish {
+    steps: u32,
+    path: Vec<Env>,
+    after: Env,
 }
 
 /// How [`lookahead`] runs g1: a learned chain, or the oracle's skill of a chain.
@@ -370,9 +440,10 @@ enum G1<'a> {
 
 /// The steps until g1 succeeds plus the exact steps g2 needs from there; None when g1 did not
 /// succeed within the episode, or g2 became impossible.
-fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng, finisher: &mut SkillOracle) -> Result<Option<u32>> {
+fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng, finisher: &mut SkillOracle) -> Result<Option<Finish>> {
     let mut obs = vec![0u8; env.config().obs_len()];
     let mut out = Vec::new();
+    let mut path = Vec::new();
     for steps in 1.. {
         let a = match &mut runner {
             G1::Learned(p, chain) => {
@@ -385,9 +456,10 @@ fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng,
                 None => return Ok(None),
             },
         };
+        path.push(env.clone());
         let r = env.step(a);
         if r.skill_success & (1 << g1.0) != 0 {
-            return Ok(finisher.chain_cost(&env, &[g2]).map(|c| steps + c));
+            return Ok(finisher.chain_cost(&env, &[g2]).map(|c| Finish { steps: steps + c, path, after: env }));
         }
         if r.done() {
             return Ok(None);
@@ -414,6 +486,8 @@ mod tests {
         assert_eq!(l.pair_optimal, 1.0, "{l:?}");
         assert!(l.optimum + 0.5 < l.oracle_single && l.decide > 0.25, "looking ahead pays on plank: {l:?}");
         assert!((l.captured() - 1.0).abs() < 0.2, "{l:?}");
+        // The value rankings are the learned networks' own.
+        assert!(l.g2_ranked.is_nan() && l.parted_ranked.is_nan() && l.pair_ranked.iter().all(|x| x.is_nan()), "{l:?}");
         // One sketch entry: nothing to look ahead to.
         assert!(lookahead(Skills::Oracle, &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 1, 3).is_err());
     }

@@ -238,4 +238,31 @@ mod tests {
         let graph = params.forward(&cells, &extra).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         close(&q_rows(&params, &rows).unwrap().values, &graph, "ψ");
     }
+
+    /// `Policy::values` is the greedy value of the candle graph's ψ row by row, and the policy's
+    /// greedy action takes it.
+    #[test]
+    fn the_policys_values_are_the_graphs_row_maxima() {
+        let spec = spec();
+        let mut rng = Rng::new(13);
+        let params = Params::init(&spec, 7).unwrap();
+        let obs: Vec<Vec<u8>> = (0..6).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(NUM_OBJECTS) as u8 } else { rng.below(3) as u8 }).collect()).collect();
+        let batch: Vec<(&[u8], Chain)> = obs.iter().map(|o| (&o[..], Chain::new(&[rng.below(3) as u8, rng.below(3) as u8]).unwrap())).collect();
+        let mut rows = Rows::default();
+        for (o, c) in &batch {
+            rows.push(&spec, o, c);
+        }
+        let (cells, extra) = rows.tensors(&spec).unwrap();
+        let graph = params.forward(&cells, &extra).unwrap().to_vec2::<f32>().unwrap();
+        let mut policy = Policy::new(params, 0);
+        let values = policy.values(&batch).unwrap();
+        let maxima: Vec<f32> = graph.iter().map(|row| row.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect();
+        close(&values, &maxima, "max ψ");
+        let mut actions = Vec::new();
+        policy.act(&batch, 0.0, &mut rng, &mut actions).unwrap();
+        for (j, &a) in actions.iter().enumerate() {
+            assert!((graph[j][a as usize] - maxima[j]).abs() <= 1e-5, "row {j}: greedy action {a} of {:?}", graph[j]);
+        }
+        assert!(policy.values(&[]).unwrap().is_empty());
+    }
 }

@@ -25,18 +25,7 @@ impl Policy {
     /// shorter than the batch: no mask for the rest; a mask of every action: no mask).
     pub fn act_masked(&mut self, batch: &[(&[u8], crate::Chain)], masks: &[u64], epsilon: f64, rng: &mut Rng, out: &mut Vec<u8>) -> Result<()> {
         out.clear();
-        self.rows.clear();
-        for (obs, chain) in batch {
-            self.rows.push(&self.params.spec, obs, chain);
-        }
-        if self.rows.n == 0 {
-            return Ok(());
-        }
-        if self.proj.is_none() {
-            self.proj = Some(self.params.host_projections()?);
-        }
-        let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
-        let q = self.params.q_from_first_layer(pre, self.rows.n)?;
+        let Some(q) = self.q(batch)? else { return Ok(()) };
         for (j, row) in q.rows().enumerate() {
             let mask = masks.get(j).copied().unwrap_or(0);
             let a = if epsilon > 0.0 && rng.chance(epsilon) {
@@ -47,6 +36,28 @@ impl Policy {
             out.push(a as u8);
         }
         Ok(())
+    }
+
+    /// The greedy value max_a ψ(s, a, chain) of each (observation, chain).
+    pub fn values(&mut self, batch: &[(&[u8], crate::Chain)]) -> Result<Vec<f32>> {
+        let Some(q) = self.q(batch)? else { return Ok(Vec::new()) };
+        Ok(q.rows().map(|row| row.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect())
+    }
+
+    /// ψ of every action for each (observation, chain) in one forward; None for an empty batch.
+    fn q(&mut self, batch: &[(&[u8], crate::Chain)]) -> Result<Option<QRows>> {
+        self.rows.clear();
+        for (obs, chain) in batch {
+            self.rows.push(&self.params.spec, obs, chain);
+        }
+        if self.rows.n == 0 {
+            return Ok(None);
+        }
+        if self.proj.is_none() {
+            self.proj = Some(self.params.host_projections()?);
+        }
+        let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
+        Ok(Some(self.params.q_from_first_layer(pre, self.rows.n)?))
     }
 }
 

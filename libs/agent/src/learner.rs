@@ -231,7 +231,14 @@ impl Learner {
                 self.updates + 1
             )));
         }
-        let k = self.adam.begin_step(clip_scale(stats.grad_norm, self.config.grad_clip));
+        self.apply(stats.grad_norm)?;
+        Ok(stats)
+    }
+
+    /// Adam's step on the last backward pass's gradients (clipped to `grad_clip` by their
+    /// norm), then the target sync when one is due.
+    fn apply(&mut self, grad_norm: f64) -> Result<()> {
+        let k = self.adam.begin_step(clip_scale(grad_norm, self.config.grad_clip));
         for (i, (var, g)) in self.vars.iter().zip(&self.grads).enumerate() {
             var.inplace_op1(&AdamInPlace { adam: RefCell::new(&mut self.adam), i, g, k })?;
         }
@@ -239,7 +246,88 @@ impl Learner {
         if self.config.target_update > 0 && self.updates % self.config.target_update == 0 {
             self.sync_target()?;
         }
-        Ok(stats)
+        Ok(())
+    }
+
+    /// Regression instead of TD, for probes of what the network can hold (not the learning
+    /// loop): one step of the same Adam, forward and backward on the mean squared error of ψ
+    /// against `targets`, every action of every row. Each observation is encoded once and
+    /// takes a row for each of its chains; `targets` holds the rows' ψ in that order, row-major.
+    /// Returns the loss before the step.
+    pub fn regress(&mut self, items: &[(&[u8], &[Chain])], targets: &[f32]) -> Result<f64> {
+        let spec = self.spec;
+        self.rows_s.clear();
+        let (mut idx, mut group) = (Vec::with_capacity(items.len() * spec.cells), Vec::new());
+        for (i, (obs, chains)) in items.iter().enumerate() {
+            let Some((head, rest)) = chains.split_first() else { return Err(AgentError::Invalid(format!("item {i} has no chain to regress"))) };
+            let first = self.rows_s.n;
+            spec.encode(obs, head, &mut idx, &mut self.rows_s.extra);
+            self.rows_s.n += 1;
+            group.push(i);
+            for chain in rest {
+                self.rows_s.push_like(&spec, first, chain);
+                group.push(i);
+            }
+        }
+        let (n_rows, n_actions) = (self.rows_s.n, spec.actions);
+        if n_rows == 0 || targets.len() != n_rows * n_actions {
+            return Err(AgentError::Invalid(format!("{} targets for {n_rows} rows of {n_actions} actions", targets.len())));
+        }
+        let online = self.online();
+        let extra = std::mem::take(&mut self.rows_s.extra);
+        let pre = self.first_layer(&online, &idx, &[], &group, &extra);
+        self.rows_s.extra = extra;
+        let pre = pre?;
+        let act = online.forward_host(pre, n_rows)?;
+        let n = targets.len() as f32;
+        let mut g = vec![0f32; targets.len()];
+        let mut loss = 0.0;
+        for ((g, &q), &y) in g.iter_mut().zip(&act.q.values).zip(targets) {
+            loss += ((q - y) * (q - y) / n) as f64;
+            *g = 2.0 * (q - y) / n;
+        }
+        self.backprop(&online, &act, &g, &group, &idx, items.len())?;
+        self.apply(self.grad_norm())?;
+        Ok(loss)
+    }
+
+    /// The online network's first layer for rows `group` over the items' cells `idx`, with the
+    /// projections of the (position, object) pairs `idx` and `also` hold.
+    fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize], extra: &[f32]) -> Result<Vec<f32>> {
+        let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
+        let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
+        for r in idx.iter().chain(also) {
+            self.want[clamp(r)] = true;
+        }
+        online.host_projections_into(Some(&self.want), &mut self.proj)?;
+        for r in idx.iter().chain(also) {
+            self.want[clamp(r)] = false;
+        }
+        online.first_layer_host(&self.proj, idx, Some(group), extra)
+    }
+
+    /// The gradients of every parameter into `grads` from dL/dψ `g` of the rows `group`, whose
+    /// items' cells are `idx`: the layers above the first by hand, then the first layer's dense
+    /// part, and its cells' part with the rows of an item added up (they reach `l1.cells` and
+    /// `embed` through its cells).
+    fn backprop(&mut self, online: &Params, act: &net::Activations, g: &[f32], group: &[usize], idx: &[u32], items: usize) -> Result<()> {
+        let spec = self.spec;
+        let (c, h) = (spec.cells, spec.hidden);
+        let d_pre = online.backward_host(act, g, &mut self.grads)?;
+        self.grads[L1_EXTRA].fill(0.0);
+        net::sparse_product_grad(&self.rows_s.extra, spec.extra(), &d_pre, h, &mut self.grads[L1_EXTRA]);
+        let mut d_item = vec![0f32; items * h];
+        for (j, &i) in group.iter().enumerate() {
+            for (a, &b) in d_item[i * h..(i + 1) * h].iter_mut().zip(&d_pre[j * h..(j + 1) * h]) {
+                *a += b;
+            }
+        }
+        let (low, high) = self.grads.split_at_mut(L1_CELLS);
+        let (d_embed, d_cells) = (&mut low[EMBED], &mut high[0]);
+        d_embed.fill(0.0);
+        self.cells_sq =
+            net::with_values(&self.vars[EMBED], |e| net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)))??;
+        Ok(())
     }
 
     /// The loss statistics and the gradient of every parameter (NAMES order, flat) for one
@@ -261,8 +349,7 @@ impl Learner {
     /// the gradients in `grads`.
     fn backward(&mut self, items: &[Item], chains: &[Chain]) -> Result<UpdateStats> {
         let spec = self.spec;
-        let (c, h) = (spec.cells, spec.hidden);
-        let rows_p = c * crate::spec::NUM_OBJECTS;
+        let c = spec.cells;
         let (form, rho, gamma) = (self.config.form, self.config.rho, self.config.gamma);
         self.rows_s.clear();
         self.rows_n.clear();
@@ -339,15 +426,10 @@ impl Learner {
         }
         let online = self.online();
         // One set of online projections, of the pairs s and s' hold, serves both.
-        let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
-        for r in idx_s.iter().chain(&idx_n) {
-            self.want[clamp(r)] = true;
-        }
-        online.host_projections_into(Some(&self.want), &mut self.proj)?;
-        for r in idx_s.iter().chain(&idx_n) {
-            self.want[clamp(r)] = false;
-        }
-        let g_s = online.first_layer_host(&self.proj, &idx_s, Some(&group), &self.rows_s.extra)?;
+        let extra_s = std::mem::take(&mut self.rows_s.extra);
+        let g_s = self.first_layer(&online, &idx_s, &idx_n, &group, &extra_s);
+        self.rows_s.extra = extra_s;
+        let g_s = g_s?;
         let g_n = online.first_layer_host(&self.proj, &idx_n, Some(&group), &self.rows_n.extra)?;
         if self.target_proj.is_none() {
             self.target_proj = Some(self.target.host_projections()?);
@@ -392,23 +474,7 @@ impl Learner {
             g[j * n_actions + a] = w * huber_grad(delta);
             stats.td_abs[row.item] = stats.td_abs[row.item].max(delta.abs());
         }
-        let d_pre = online.backward_host(&act, &g, &mut self.grads)?;
-        // The first layer: its dense part's gradient, then the rows of an item add up and
-        // reach `l1.cells` and `embed` through its cells.
-        self.grads[L1_EXTRA].fill(0.0);
-        net::sparse_product_grad(&self.rows_s.extra, spec.extra(), &d_pre, h, &mut self.grads[L1_EXTRA]);
-        let mut d_item = vec![0f32; items.len() * h];
-        for (j, &i) in group.iter().enumerate() {
-            for (a, &b) in d_item[i * h..(i + 1) * h].iter_mut().zip(&d_pre[j * h..(j + 1) * h]) {
-                *a += b;
-            }
-        }
-        let (low, high) = self.grads.split_at_mut(L1_CELLS);
-        let (d_embed, d_cells) = (&mut low[EMBED], &mut high[0]);
-        d_embed.fill(0.0);
-        self.cells_sq = net::with_values(&self.vars[EMBED], |e| {
-            net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, &idx_s, e, w1, c, spec.embed, h, d_cells, d_embed))
-        })??;
+        self.backprop(&online, &act, &g, &group, &idx_s, items.len())?;
         Ok(stats)
     }
 
@@ -484,6 +550,39 @@ fn deep_copy(p: &Params) -> Result<Params> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `regress` takes the mean squared error over every action of every row (checked against
+    /// a forward of its own), and its steps fit a fixed batch: two observations, three rows.
+    #[test]
+    fn regression_fits_fixed_targets() {
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let spec = Spec::new(&config, 2, 3, 16).unwrap();
+        let mut learner = Learner::new(spec, LearnerConfig { adam: AdamConfig { lr: 1e-3, ..Default::default() }, ..Default::default() }, 3).unwrap();
+        let mut rng = sim::Rng::new(5);
+        let obs: Vec<Vec<u8>> =
+            (0..2).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(crate::spec::NUM_OBJECTS) as u8 } else { rng.below(2) as u8 }).collect()).collect();
+        let (a, b) = ([Chain::single(0), Chain::new(&[0, 1]).unwrap()], [Chain::new(&[1, 2]).unwrap()]);
+        let items: [(&[u8], &[Chain]); 2] = [(&obs[0], &a), (&obs[1], &b)];
+        let targets: Vec<f32> = (0..3 * spec.actions).map(|_| rng.unit_f64() as f32).collect();
+        let mut rows = Rows::default();
+        for (o, chains) in items {
+            for c in chains {
+                rows.push(&spec, o, c);
+            }
+        }
+        let q = net::q_rows(&learner.online(), &rows).unwrap();
+        let want: f64 = q.values.iter().zip(&targets).map(|(q, y)| ((q - y) as f64).powi(2)).sum::<f64>() / targets.len() as f64;
+        let first = learner.regress(&items, &targets).unwrap();
+        assert!((first - want).abs() <= 1e-6 * want.max(1.0), "loss {first}, by a forward {want}");
+        let mut last = first;
+        for _ in 0..300 {
+            last = learner.regress(&items, &targets).unwrap();
+        }
+        assert!(last < first / 20.0, "loss {first} -> {last}");
+        assert_eq!(learner.updates, 301);
+        assert!(learner.regress(&items, &targets[1..]).is_err(), "a target short");
+        assert!(learner.regress(&[(&obs[0], &[])], &[]).is_err(), "an item without a chain");
+    }
 
     #[test]
     fn sampled_relabelling_takes_the_own_chain_and_distinct_others_repeatably() {

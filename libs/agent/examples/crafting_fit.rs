@@ -1,0 +1,151 @@
+// Can the skills' network hold the look-ahead at all? A probe for `crafting_lookahead`'s
+// finding that learned pairs value where g1 ends right but choose their g1 target little better
+// than chance where the paths part. The same network as a Crafting checkpoint (its spec: view,
+// widths, chain slots), freshly initialised, is fitted by regression (`Learner::regress`: the
+// learner's own Adam, forward and backward, on the squared error), not by TD, to the exact
+// optimal values of the 8 composite tasks' first pairs g1 → g2:
+//   ψ*(s, a, g1 → g2) = γ^(1 + steps the chain still needs after a)
+// (γ^(1 + steps of g2) when a finishes g1; 0 when the chain becomes impossible), and the single
+// g1's likewise (the look-ahead measure runs it beside the pair), on states
+// drawn along the exact oracle's single and pair paths and random walks from each task's start
+// (POOL of them, 100k unless set, drawn before training: the exact values cost more than an
+// update; BATCH states a batch, a pair row and a single row each). Every few thousand updates it runs
+// `agent::eval::lookahead` over the fitted pairs, as `crafting_lookahead` does over a learned
+// checkpoint: if the fit reaches the optimum where looking ahead pays, the network can hold the
+// look-ahead and the TD signal is what falls short; if not, the encoder is.
+//   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR [UPDATES] [EVERY]
+// (env: SEED, BATCH (32), LR (1e-4), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each
+// report), HIDDEN and EMBED (the checkpoint's widths unless set)).
+use agent::adam::AdamConfig;
+use agent::eval::{lookahead, Skills};
+use agent::{Chain, Learner, LearnerConfig};
+use sim::oracle::SkillOracle;
+use sim::{Domain, Env, EnvConfig, Rng, Skill, Task};
+
+fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
+/// The exact ψ* of the chain g1 → g2 (or g1 alone, `g2` None) for every action at `env`.
+fn optimal_values(env: &Env, g1: Skill, g2: Option<Skill>, actions: usize, gamma: f64, oracle: &mut SkillOracle) -> Vec<f32> {
+    (0..actions)
+        .map(|a| {
+            let mut next = env.clone();
+            let r = next.step(a as u8);
+            let rest = match g2 {
+                _ if r.skill_success & (1 << g1.0) != 0 => g2.map_or(Some(0), |g2| oracle.chain_cost(&next, &[g2])),
+                _ if r.done() => None,
+                Some(g2) => oracle.chain_cost(&next, &[g1, g2]),
+                None => oracle.chain_cost(&next, &[g1]),
+            };
+            rest.map_or(0.0, |c| gamma.powi(1 + c as i32) as f32)
+        })
+        .collect()
+}
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let dir = std::path::Path::new(a.get(1).expect("usage: crafting_fit CHECKPOINT_DIR [UPDATES] [EVERY]"));
+    let updates: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(50_000);
+    let every: usize = a.get(3).and_then(|s| s.parse().ok()).unwrap_or(10_000);
+    let (batch, lr, gamma, layouts) = (env("BATCH", 32usize), env("LR", 1e-4), env("GAMMA", 0.9), env("LAYOUTS", 300usize));
+    let (_, saved, _) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
+    let mut spec = saved.spec;
+    (spec.hidden, spec.embed) = (env("HIDDEN", spec.hidden), env("EMBED", spec.embed));
+    let seed = env("SEED", 1u64);
+    let config = LearnerConfig { adam: AdamConfig { lr, ..Default::default() }, ..Default::default() };
+    let mut learner = Learner::new(spec, config, seed).unwrap();
+    let tasks: Vec<(EnvConfig, Skill, Skill)> =
+        Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
+    println!(
+        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} ({} updates of {batch}, lr {lr}, γ {gamma})",
+        tasks.len(),
+        dir.display(),
+        spec.hidden,
+        spec.embed,
+        updates
+    );
+    let mut rng = Rng::new(seed + 1000);
+    let (mut oracle, mut walker) = (SkillOracle::new(), SkillOracle::new());
+    let mut obs = vec![0u8; tasks[0].0.obs_len()];
+    let mut targets = Vec::with_capacity(2 * batch * spec.actions);
+    let started = std::time::Instant::now();
+    let (mut loss_sum, mut losses) = (0.0, 0usize);
+    // The states and their exact values: POOL of them drawn first (the oracle's values cost more
+    // than an update), each batch drawn from the pool.
+    let pool_size = env("POOL", 100_000usize);
+    let mut pool: Vec<(Vec<u8>, [Chain; 2], Vec<f32>)> = Vec::with_capacity(pool_size);
+    while pool.len() < pool_size {
+        let (config, g1, g2) = &tasks[rng.below(tasks.len())];
+        let mut e = Env::new(config, &mut rng);
+        // A state g1 has not finished in yet: up to 5 steps along the oracle's pair, its
+        // single, or at random, from the task's start.
+        let (steps, how) = (rng.below(6), rng.below(3));
+        let mut live = true;
+        for _ in 0..steps {
+            let action = match how {
+                0 => walker.act(&e, &[*g1, *g2], &mut rng),
+                1 => walker.act(&e, &[*g1], &mut rng),
+                _ => Some(rng.below(spec.actions) as u8),
+            };
+            let Some(action) = action else { break };
+            let r = e.step(action);
+            if r.done() || r.skill_success & (1 << g1.0) != 0 {
+                live = false;
+                break;
+            }
+        }
+        if !live {
+            continue;
+        }
+        e.write_obs(&mut obs);
+        let mut values = optimal_values(&e, *g1, Some(*g2), spec.actions, gamma, &mut oracle);
+        values.extend(optimal_values(&e, *g1, None, spec.actions, gamma, &mut oracle));
+        pool.push((obs.clone(), [Chain::new(&[g1.0, g2.0]).unwrap(), Chain::single(g1.0)], values));
+        if pool.len() % 20_000 == 0 {
+            println!("  {} states with their exact values ({:.0} s)", pool.len(), started.elapsed().as_secs_f64());
+        }
+    }
+    let mut items: Vec<(&[u8], &[Chain])> = Vec::with_capacity(batch);
+    for update in 1..=updates {
+        items.clear();
+        targets.clear();
+        for _ in 0..batch {
+            let (obs, chains, values) = &pool[rng.below(pool.len())];
+            items.push((obs, chains));
+            targets.extend_from_slice(values);
+        }
+        loss_sum += learner.regress(&items, &targets).unwrap();
+        losses += 1;
+        if update % every == 0 || update == updates {
+            let fitted = learner.online();
+            let mut parted = Vec::new();
+            let mut line = String::new();
+            for (config, _, _) in &tasks {
+                let l = lookahead(Skills::Learned(&fitted), config, layouts, 11).unwrap();
+                line += &format!(" {} {:.2}/{:.2}", config.task().name(), l.pair_optimal, l.parted_ranked);
+                parted.push(l);
+            }
+            let m = agent::eval::Lookahead::mean_over(&parted);
+            println!(
+                "{update:>7} updates ({:.0} s): mse {:.5}; steps of g1 then g2: fitted single {:.2}, fitted pair {:.2} (oracle single {:.2}, optimum {:.2}; captured {:.2}); the fitted pair optimal {:.2}, ranks where the paths part {:.2}, at depth 1/2/4 {:.2}/{:.2}/{:.2}, g1 unfinished by the pair {}, by the single {} ({} layouts) |{line}",
+                started.elapsed().as_secs_f64(),
+                loss_sum / losses.max(1) as f64,
+                m.single,
+                m.pair,
+                m.oracle_single,
+                m.optimum,
+                m.captured(),
+                m.pair_optimal,
+                m.parted_ranked,
+                m.pair_ranked[0],
+                m.pair_ranked[1],
+                m.pair_ranked[2],
+                m.pair_failed,
+                m.single_failed,
+                m.layouts
+            );
+            (loss_sum, losses) = (0.0, 0);
+        }
+    }
+}

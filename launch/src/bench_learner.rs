@@ -97,7 +97,7 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
                     let (s, n, a, r, c) = &transitions[(i * 7) % transitions.len()];
-                    Item { s, s_next: n, action: *a, skill_rewards: *r, chain: *c, weight: 1.0, steps: 1, reward: 0.0, terminated: false }
+                    Item { s, s_next: n, action: *a, skill_rewards: *r, chain: *c, weight: 1.0, steps: 1, reward: 0.0, terminated: false, next_mask: 0 }
                 })
                 .collect();
             let relabel: &[Chain] = if all { &chains } else { &[] };
@@ -220,6 +220,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
                     steps: 1,
                     reward: 0.0,
                     terminated: false,
+                    next_mask: 0,
                 }
             })
             .collect();
@@ -241,6 +242,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
                     steps,
                     reward,
                     terminated: i % 7 == 0,
+                    next_mask: 0,
                 }
             })
             .collect();
@@ -337,6 +339,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
 fn transition() -> messages::Transition {
     messages::Transition {
         episode: 1,
+        next_mask: 0,
         policy_version: 0,
         step: 1,
         action: 2,

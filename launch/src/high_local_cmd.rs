@@ -122,6 +122,7 @@ fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent:
         budget_env_steps: d.budget_env_steps,
         check_every: if h.check_every_env_steps > 0 { h.check_every_env_steps } else { d.budget_env_steps },
         check_episodes: h.check_episodes,
+        target_mask: h.target_mask,
         seed: config.run.seed,
     })
 }

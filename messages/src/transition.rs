@@ -9,9 +9,12 @@ use crate::{MAX_OBS_LEN, MAX_ORDER, MAX_SKILLS};
 /// needs.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.Transition.v3")]
+#[type_name("sos.Transition.v4")]
 pub struct Transition {
     pub episode: u64,
+    /// High-level transitions: the actions closed at s' where the next chain is chosen (bit a:
+    /// action a; `high.target_mask`), which the learner's target leaves out. 0: none.
+    pub next_mask: u64,
     pub policy_version: u32,
     pub step: u32,
     pub action: u8,
@@ -42,7 +45,8 @@ pub const TABLE_HIGH: u8 = 1;
 pub const TABLE_NAMES: [&str; 2] = ["skills", "high"];
 
 impl Transition {
-    /// Compact bytes for replay snapshots: the fixed fields, then `obs_len` bytes of s and s'.
+    /// Compact bytes for replay snapshots: the fixed fields, `next_mask`, then `obs_len` bytes
+    /// of s and s'.
     pub fn encode(&self, out: &mut Vec<u8>) {
         let n = (self.obs_len as usize).min(MAX_OBS_LEN);
         out.extend_from_slice(&self.episode.to_le_bytes());
@@ -56,11 +60,13 @@ impl Transition {
         for r in &self.skill_rewards {
             out.extend_from_slice(&r.to_le_bytes());
         }
+        out.extend_from_slice(&self.next_mask.to_le_bytes());
         out.extend_from_slice(&self.s[..n]);
         out.extend_from_slice(&self.s_next[..n]);
     }
 
-    /// The inverse of `encode`; None for bytes that are not a whole transition.
+    /// The inverse of `encode`; None for bytes that are not a whole transition. Records of
+    /// snapshots written before `next_mask` (8 bytes shorter) read with it 0.
     pub fn decode(b: &[u8]) -> Option<Transition> {
         const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
         if b.len() < FIXED {
@@ -68,11 +74,16 @@ impl Transition {
         }
         let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap());
         let n = u16::from_le_bytes(b[FIXED - 4 - 4 * MAX_SKILLS - 2..FIXED - 4 - 4 * MAX_SKILLS].try_into().unwrap()) as usize;
-        if n > MAX_OBS_LEN || b.len() != FIXED + 2 * n {
+        let with_mask = b.len() == FIXED + 8 + 2 * n;
+        if n > MAX_OBS_LEN || !(with_mask || b.len() == FIXED + 2 * n) {
             return None;
         }
+        let next_mask = if with_mask { u64::from_le_bytes(b[FIXED..FIXED + 8].try_into().unwrap()) } else { 0 };
+        // Where s starts.
+        let at = if with_mask { FIXED + 8 } else { FIXED };
         let mut t = Transition {
             episode: u64::from_le_bytes(b[0..8].try_into().unwrap()),
+            next_mask,
             policy_version: u32_at(8),
             step: u32_at(12),
             action: b[16],
@@ -91,8 +102,8 @@ impl Transition {
         for (g, r) in t.skill_rewards.iter_mut().enumerate() {
             *r = f32::from_bits(u32_at(27 + MAX_ORDER + 4 * g));
         }
-        t.s[..n].copy_from_slice(&b[FIXED..FIXED + n]);
-        t.s_next[..n].copy_from_slice(&b[FIXED + n..]);
+        t.s[..n].copy_from_slice(&b[at..at + n]);
+        t.s_next[..n].copy_from_slice(&b[at + n..]);
         Some(t)
     }
 }
@@ -105,6 +116,7 @@ mod tests {
     fn transitions_round_trip_through_snapshot_bytes() {
         let mut t = Transition {
             episode: 77,
+            next_mask: 0b101_0000,
             policy_version: 3,
             step: 9,
             action: 4,
@@ -126,6 +138,12 @@ mod tests {
         t.encode(&mut b);
         let r = Transition::decode(&b).unwrap();
         assert_eq!((r.episode, r.action, r.chain, r.chain_len, r.skill_rewards, r.s, r.s_next), (t.episode, t.action, t.chain, t.chain_len, t.skill_rewards, t.s, t.s_next));
+        assert_eq!(r.next_mask, t.next_mask);
+        // A record of a snapshot from before `next_mask` (its 8 bytes missing) reads with none.
+        const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
+        let old = [&b[..FIXED], &b[FIXED + 8..]].concat();
+        let o = Transition::decode(&old).unwrap();
+        assert_eq!((o.next_mask, o.episode, o.skill_rewards, o.s, o.s_next), (0, t.episode, t.skill_rewards, t.s, t.s_next));
         assert_eq!((r.steps, r.reward, r.terminated, r.truncated, r.obs_len), (3, 1.0, 1, 0, 34));
         assert!(Transition::decode(&b[..b.len() - 1]).is_none());
     }

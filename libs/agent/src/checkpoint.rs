@@ -235,7 +235,7 @@ mod tests {
         let mut learner = Learner::new(spec, LearnerConfig::default(), 1).unwrap();
         learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
         let obs = vec![1u8; spec.obs_len()];
-        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: Chain::single(0), weight: 1.0, steps: 1 };
+        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: Chain::single(0), weight: 1.0, steps: 1, next_mask: 0 };
         learner.update(&[item], &[]).unwrap();
         let newest = learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
         let tensors = newest.with_extension("safetensors");

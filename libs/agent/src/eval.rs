@@ -272,18 +272,17 @@ pub struct Lookahead {
     /// Layouts where the learned single or pair did not finish g1 within the episode.
     pub single_failed: usize,
     pub pair_failed: usize,
-    /// Where the look-ahead can go wrong, over the layouts where looking ahead pays, comparing
-    /// where the oracle's pair and the oracle's single finish g1 (learned skills only, NaN over
-    /// the oracle's). `g2_ranked`: how often the learned single g2 values the pair's finish above
-    /// the single's (max_a ψ(s, a, g2) at the state after g1 succeeded: the hand-over target of
-    /// g1 → g2). `pair_ranked[i]`: how often the learned pair g1 → g2 values the state
-    /// [`RANK_DEPTHS`]`[i]` steps before the oracle pair's g1 succeeded above the one as many
-    /// steps before the oracle single's did (depth 1: what the hand-over rows teach it; the
-    /// deeper ones what it must carry back to where the two paths part), over the layouts where
-    /// both paths are that long and the two values differ (NaN where none are). `parted_ranked`:
-    /// the same at the first step where the two paths' observations differ, the state each
-    /// reaches by the first action the two oracles choose differently (what the pair's greedy
-    /// choice there needs).
+    /// Where the look-ahead can go wrong, over the layouts where looking ahead pays: states on
+    /// the oracle pair's path against states on the oracle single's, each pair of states ranked
+    /// right when the learned greedy value is higher where the exact chain cost is lower, over
+    /// the pairs whose costs and values both differ (learned skills only; NaN over the oracle's
+    /// and where no pair is compared). `g2_ranked`: the single g2 at the states after g1
+    /// succeeded (max_a ψ(s, a, g2) there is the hand-over target of g1 → g2).
+    /// `pair_ranked[i]`: the pair g1 → g2 at the states [`RANK_DEPTHS`]`[i]` steps before g1
+    /// succeeded on each path (depth 1: what the hand-over rows teach it; deeper, what it must
+    /// carry back). `parted_ranked`: the pair at the first step where the two paths'
+    /// observations differ, the states the first action the two oracles choose differently
+    /// reaches (what the pair's greedy choice there needs).
     pub g2_ranked: f64,
     pub pair_ranked: [f64; 3],
     pub parted_ranked: f64,
@@ -338,6 +337,9 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     };
     let (mut oracle, mut finisher) = (SkillOracle::new(), SkillOracle::new());
     let mut rng = Rng::new(seed);
+    // The oracle pair's own run (for the rankings) draws its ties from a stream of its own, so
+    // the layouts and the other runs are those of the measure without it.
+    let mut rng_o2 = Rng::new(seed ^ 0x9e37_79b9_7f4a_7c15);
     // Each chain as the learned network takes it and as the oracle does.
     let single = (Chain::single(g1.0), &[g1][..]);
     let pair = (Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"), &[g1, g2][..]);
@@ -360,7 +362,7 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
         let optimum = finisher.chain_cost(&env, &[g1, g2]);
         let o1 = g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, single.1), &mut rng, &mut finisher)?;
         let o2 = match policy {
-            Some(_) => g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, pair.1), &mut rng, &mut finisher)?,
+            Some(_) => g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, pair.1), &mut rng_o2, &mut finisher)?,
             None => None,
         };
         let s = run(env.clone(), single, &mut policy, &mut rng, &mut oracle, &mut finisher)?;
@@ -392,16 +394,23 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
                     let v = policy.values(&[(&obs[0], chain), (&obs[1], chain)])?;
                     Ok([v[0], v[1]])
                 };
-                ranked += 1;
-                let [a, b] = values([&o2.after, &o1.after], Chain::single(g2.0))?;
-                g2_ranked += (a > b) as usize;
+                // Only where the exact costs tell the two states apart; right when the higher
+                // value is the lower cost.
+                let mut rank = |[a, b]: [&Env; 2], rest: &[Skill], chain: Chain| -> Result<Option<bool>> {
+                    let (Some(ca), Some(cb)) = (finisher.chain_cost(a, rest), finisher.chain_cost(b, rest)) else { return Ok(None) };
+                    let [va, vb] = values([a, b], chain)?;
+                    Ok((ca != cb && va != vb).then_some((va > vb) == (ca < cb)))
+                };
+                if let Some(right) = rank([&o2.after, &o1.after], &[g2], Chain::single(g2.0))? {
+                    ranked += 1;
+                    g2_ranked += right as usize;
+                }
                 let at = RANK_DEPTHS.iter().map(|&depth| o2.path.len().checked_sub(depth).zip(o1.path.len().checked_sub(depth))).chain([parted.map(|j| (j, j))]);
                 for (i, at) in at.enumerate() {
                     let Some((x, y)) = at else { continue };
-                    let [a, b] = values([&o2.path[x], &o1.path[y]], pair.0)?;
-                    if a != b {
+                    if let Some(right) = rank([&o2.path[x], &o1.path[y]], &[g1, g2], pair.0)? {
                         pair_compared[i] += 1;
-                        pair_ranked[i] += (a > b) as usize;
+                        pair_ranked[i] += right as usize;
                     }
                 }
             }

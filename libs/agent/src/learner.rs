@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::adam::{clip_scale, Adam, AdamConfig, StepConstants};
 use crate::net::{self, params_of, Params, Rows, EMBED, L1_CELLS, L1_EXTRA};
-use crate::relabel::{base, double_dqn_target, handover_reward, huber, huber_grad, Base, RewardForm};
+use crate::relabel::{base, double_dqn_target, double_dqn_target_open, handover_reward, huber, huber_grad, Base, RewardForm};
 use crate::spec::{Chain, Spec};
 use crate::{AgentError, Result};
 
@@ -109,6 +109,10 @@ pub struct Item<'a> {
     /// all skill rewards 0, `skill_rewards` are the last step's and s' the state after it. For
     /// the high level, the chain's k.
     pub steps: u8,
+    /// The high level's actions closed at s' (bit a: action a; `agent::high::SketchPos::mask`
+    /// where the next chain is chosen), left out of its target's argmax; 0: none (the skills'
+    /// rows take none).
+    pub next_mask: u64,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -459,7 +463,7 @@ impl Learner {
             let k = it.steps.max(1) as i32;
             let y = if smdp {
                 // The SMDP target: the chain's return, then γ^k past its k steps.
-                double_dqn_target(reward, terminal, gamma.powi(k), q_n.row(j), q_t.row(j))
+                double_dqn_target_open(reward, terminal, gamma.powi(k), q_n.row(j), q_t.row(j), it.next_mask)
             } else {
                 // An n-step row: the rewards before its last step are 0, so its target is the
                 // one-step target of its last step, discounted by the steps before it.
@@ -610,7 +614,7 @@ mod tests {
         let spec = Spec::new(&config, 2, 2, 8).unwrap();
         let mut learner = Learner::new(spec, LearnerConfig { relabel_sample: 4, ..Default::default() }, 1).unwrap();
         let obs = vec![1u8; spec.obs_len()];
-        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: own, weight: 1.0, steps: 1 };
+        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: own, weight: 1.0, steps: 1, next_mask: 0 };
         assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 12);
         learner.config.relabel_sample = 0;
         assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 24);
@@ -638,7 +642,18 @@ mod tests {
         let lc = LearnerConfig { relabel_sample: 2, relabel_singles: true, relabel_handovers: true, rho: 0.5, ..Default::default() };
         let mut learner = Learner::new(spec, lc, 1).unwrap();
         let obs = vec![1u8; spec.obs_len()];
-        let mut item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], reward: 0.0, terminated: false, chain: own, weight: 1.0, steps: 1 };
+        let mut item = Item {
+            s: &obs,
+            s_next: &obs,
+            action: 2,
+            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            reward: 0.0,
+            terminated: false,
+            chain: own,
+            weight: 1.0,
+            steps: 1,
+            next_mask: 0,
+        };
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 8);
         item.skill_rewards[0] = 0.025;
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 7);

@@ -241,7 +241,18 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
                     .iter()
                     .map(|s| {
                         let t = table.item(s.slot);
-                        Item { s: &t.s, s_next: &t.s_next, action: t.action, skill_rewards: t.rewards, chain: t.chain, weight: s.weight, steps: 1, reward: 0.0, terminated: false }
+                        Item {
+                            s: &t.s,
+                            s_next: &t.s_next,
+                            action: t.action,
+                            skill_rewards: t.rewards,
+                            chain: t.chain,
+                            weight: s.weight,
+                            steps: 1,
+                            reward: 0.0,
+                            terminated: false,
+                            next_mask: 0,
+                        }
                     })
                     .collect();
                 learner.config.pending_bonus_scale = crate::relabel::fade(c.pending_bonus_fade, steps);

@@ -49,6 +49,9 @@ pub struct HighLocalConfig {
     pub check_every: u64,
     /// Episodes per task in each check.
     pub check_episodes: usize,
+    /// Store each transition's mask at s' (`SketchPos::mask` where the next chain is chosen)
+    /// for the learner's target (`high.target_mask`); false: none.
+    pub target_mask: bool,
     pub seed: u64,
 }
 
@@ -71,6 +74,7 @@ struct Stored {
     reward: f32,
     steps: u8,
     terminated: bool,
+    next_mask: u64,
 }
 
 /// One env's chain in force.
@@ -187,7 +191,9 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
                 let mut next = vec![0u8; obs_len];
                 envs[i].write_obs(&mut next);
                 progress[i].ended(r1 > c.rule.rho, next == run.start);
-                let stored = Stored { s: run.start, s_next: next, action: run.action, reward: run.ret as f32, steps: run.steps.min(255) as u8, terminated: r.terminated };
+                let next_mask = if c.target_mask { progress[i].mask(&c.actions, envs[i].task().sketch()) } else { 0 };
+                let stored =
+                    Stored { s: run.start, s_next: next, action: run.action, reward: run.ret as f32, steps: run.steps.min(255) as u8, terminated: r.terminated, next_mask };
                 table.insert_spanning(stored, run.steps as u64);
             }
             if r.done() {
@@ -211,6 +217,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
                             steps: t.steps,
                             reward: t.reward,
                             terminated: t.terminated,
+                            next_mask: t.next_mask,
                         }
                     })
                     .collect();
@@ -271,6 +278,7 @@ mod tests {
             budget_env_steps: 60_000,
             check_every: 10_000,
             check_episodes: 100,
+            target_mask: false,
             seed: 3,
         };
         let untrained = check(&c, Skills::Oracle, &Learner::new(c.spec, LearnerConfig { smdp: true, ..c.learner }, c.seed).unwrap().online(), 100).unwrap().1;

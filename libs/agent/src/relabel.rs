@@ -84,10 +84,22 @@ pub fn handover_reward(form: RewardForm, rest_q: &[f32], action: usize, gamma: f
 /// Double DQN: y = r + γ(1 − terminal)·ψ̄(s', argmax_a ψ(s', a, c), c). The high level's SMDP
 /// target R + γ^k(1 − terminal)·Q̄(s', argmax Q(s', ·)) is this with γ^k for γ.
 pub fn double_dqn_target(reward: f32, terminal: bool, gamma: f64, q_next_online: &[f32], q_next_target: &[f32]) -> f32 {
+    double_dqn_target_open(reward, terminal, gamma, q_next_online, q_next_target, 0)
+}
+
+/// As [`double_dqn_target`], the online argmax taken only over the actions open at s'
+/// (`net::open_actions` of `next_mask`: every one when it is 0 or masks them all).
+pub fn double_dqn_target_open(reward: f32, terminal: bool, gamma: f64, q_next_online: &[f32], q_next_target: &[f32], next_mask: u64) -> f32 {
     if terminal {
         return reward;
     }
-    let a = crate::net::argmax(q_next_online);
+    let a = if next_mask == 0 {
+        crate::net::argmax(q_next_online)
+    } else {
+        crate::net::open_actions(q_next_online.len(), next_mask)
+            .fold(None, |best: Option<usize>, a| if best.is_none_or(|b| q_next_online[a] > q_next_online[b]) { Some(a) } else { best })
+            .unwrap_or(0)
+    };
     (reward as f64 + gamma * q_next_target[a] as f64) as f32
 }
 
@@ -143,6 +155,13 @@ mod tests {
         let target = [9.0, 2.0, 5.0, 0.0, 0.0, 0.0, 0.0];
         assert_eq!(double_dqn_target(0.5, false, 0.9, &online, &target), 0.5 + 0.9 * 2.0, "target net at the online argmax");
         assert_eq!(double_dqn_target(0.5, true, 0.9, &online, &target), 0.5);
+        // Closed actions at s' are not argmax candidates; a mask of them all closes none.
+        let all = (1u64 << online.len()) - 1;
+        let best = crate::net::argmax(&online) as u32;
+        let second = (0..online.len()).filter(|&a| a as u32 != best).max_by(|&a, &b| online[a].total_cmp(&online[b])).unwrap();
+        assert_eq!(double_dqn_target_open(0.5, false, 0.9, &online, &target, 1 << best), (0.5 + 0.9 * target[second] as f64) as f32);
+        assert_eq!(double_dqn_target_open(0.5, false, 0.9, &online, &target, all), double_dqn_target(0.5, false, 0.9, &online, &target));
+        assert_eq!(double_dqn_target_open(0.5, true, 0.9, &online, &target, 1 << best), 0.5);
         assert_eq!(handover_reward(RewardForm::Paper, &target, 2, 0.9), 5.0);
         assert!((handover_reward(RewardForm::NextState, &target, 2, 0.9) - 8.1).abs() < 1e-6);
         assert_eq!((huber(0.5), huber(-3.0), huber_grad(-3.0)), (0.125, 2.5, -1.0));

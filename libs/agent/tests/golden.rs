@@ -72,9 +72,20 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false },
-        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 0.5, steps: 1, reward: 0.0, terminated: false },
-        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8, steps: 1, reward: 0.0, terminated: false },
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false, next_mask: 0 },
+        Item {
+            s: &obs[2],
+            s_next: &obs[3],
+            action: 4,
+            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            chain: red_blue,
+            weight: 0.5,
+            steps: 1,
+            reward: 0.0,
+            terminated: false,
+            next_mask: 0,
+        },
+        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8, steps: 1, reward: 0.0, terminated: false, next_mask: 0 },
     ];
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();
     close(stats.loss, 0.08730045024829627, "loss");
@@ -123,8 +134,18 @@ fn checkpoints_resume_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
     let obs = grid(17, 11, 12, 2, 0);
-    let items =
-        [Item { s: &obs, s_next: &obs, action: 1, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false }];
+    let items = [Item {
+        s: &obs,
+        s_next: &obs,
+        action: 1,
+        skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        chain: Chain::single(0),
+        weight: 1.0,
+        steps: 1,
+        reward: 0.0,
+        terminated: false,
+        next_mask: 0,
+    }];
     for _ in 0..3 {
         a.update(&items, &[]).unwrap();
     }
@@ -149,8 +170,19 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
     let chains = [Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0, steps: 1, reward: 0.0, terminated: false },
-        Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: chains[2], weight: 0.5, steps: 1, reward: 0.0, terminated: false },
+        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0, steps: 1, reward: 0.0, terminated: false, next_mask: 0 },
+        Item {
+            s: &obs[2],
+            s_next: &obs[3],
+            action: 4,
+            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            chain: chains[2],
+            weight: 0.5,
+            steps: 1,
+            reward: 0.0,
+            terminated: false,
+            next_mask: 0,
+        },
     ];
     let written_out: Vec<Item> = items.iter().flat_map(|it| chains.iter().map(move |&chain| Item { chain, ..*it })).collect();
     for form in [RewardForm::Paper, RewardForm::NextState] {
@@ -186,6 +218,7 @@ fn an_update_is_adams_step_on_the_clipped_gradients() {
         steps: 1,
         reward: 0.0,
         terminated: false,
+        next_mask: 0,
     }];
     // A small clip norm, so that the scale is not 1.
     let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
@@ -223,9 +256,21 @@ fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
                 steps,
                 reward: 0.0,
                 terminated: false,
+                next_mask: 0,
             },
-            Item { s: &obs[2], s_next: &obs[3], action: 4, skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false },
-            Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false },
+            Item {
+                s: &obs[2],
+                s_next: &obs[3],
+                action: 4,
+                skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                chain: red_blue,
+                weight: 1.0,
+                steps,
+                reward: 0.0,
+                terminated: false,
+                next_mask: 0,
+            },
+            Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false, next_mask: 0 },
         ]
     };
     let config = LearnerConfig { form: RewardForm::NextState, ..Default::default() };
@@ -284,6 +329,7 @@ fn the_high_levels_smdp_loss_and_gradients_match_the_reference() {
             chain: Chain::single(0),
             weight,
             steps,
+            next_mask: 0,
         })
         .collect();
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();

@@ -444,6 +444,10 @@ pub struct HighSection {
     /// explores and is evaluated: `all`, `sketch` (the skills its sketch names: bed's never iron
     /// or the factory) or `pending` (those it names at or after the entries done).
     pub offer: agent::Offer,
+    /// The learner's double-DQN target chooses its argmax at s' only among the actions open
+    /// there (those `offer` offers and the no-op rule leaves), as acting does; false: over all
+    /// (an action never open still takes part with whatever value it was never trained off).
+    pub target_mask: bool,
     pub restart: RestartPolicy,
 }
 
@@ -475,6 +479,7 @@ impl Default for HighSection {
             check_episodes: 100,
             skill_step_limit: 0,
             offer: agent::Offer::All,
+            target_mask: false,
             restart: RestartPolicy::OnFailure,
         }
     }

@@ -205,6 +205,7 @@ impl Executor {
 fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
     Transition {
         episode: o.episode,
+        next_mask: 0,
         policy_version: a.policy_version,
         step: o.step,
         action: a.action,

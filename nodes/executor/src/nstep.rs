@@ -65,6 +65,7 @@ mod tests {
     fn step(episode: u64, i: u8, chain: u8, reward: f32, end: bool) -> Transition {
         let mut t = Transition {
             episode,
+            next_mask: 0,
             policy_version: 0,
             step: i as u32,
             action: i,

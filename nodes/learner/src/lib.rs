@@ -97,6 +97,7 @@ impl LearnerNode {
                     steps: t.steps,
                     reward: t.reward,
                     terminated: t.terminated != 0,
+                    next_mask: t.next_mask,
                 }
             })
             .collect();

@@ -65,6 +65,8 @@ pub struct HighLevel {
     pub epsilon: f64,
     /// Choose uniformly until the policy has been trained at least once (version > 1).
     pub warmup_random: bool,
+    /// Each transition carries the actions closed at s' (`high.target_mask`).
+    pub target_mask: bool,
     rng: Rng,
     pending: Vec<usize>,
     /// The actions chosen this tick, one per pending env.
@@ -86,6 +88,7 @@ impl HighLevel {
             policy: None,
             epsilon: 0.0,
             warmup_random: false,
+            target_mask: false,
             rng: Rng::derived(seed, 0x41_6E),
             pending: Vec::new(),
             chosen: Vec::new(),
@@ -122,11 +125,16 @@ impl HighLevel {
             r.steps += 1;
             let chain = r.chain;
             if chain_ends(&chain, o, r.steps, self.rho, self.step_limit) {
-                transitions.push(smdp_transition(r, o, version));
+                let mut t = smdp_transition(r, o, version);
                 let done = o.terminated != 0 || o.truncated != 0;
                 let succeeded = o.skill_rewards.get(chain.first() as usize).is_some_and(|&x| x as f64 > self.rho);
                 let n = (r.obs_len.min(o.obs_len) as usize).min(MAX_OBS_LEN);
                 self.progress[i].ended(succeeded, r.start[..n] == o.obs[..n]);
+                if self.target_mask {
+                    // What the next choice at s' may take (`decide`'s mask).
+                    t.next_mask = self.progress[i].mask(&self.actions, sim::Task::from_code(self.domain, o.task).map_or(&[][..], |t| t.sketch()));
+                }
+                transitions.push(t);
                 if done {
                     self.stats.episode_ends += 1;
                 } else if succeeded {
@@ -193,6 +201,7 @@ fn smdp_transition(r: &Running, o: &EnvObs, version: u64) -> Transition {
     skills[..chain.len as usize].copy_from_slice(chain.skills());
     Transition {
         episode: o.episode,
+        next_mask: 0,
         policy_version: version as u32,
         step: o.step,
         action: r.action as u8,
@@ -303,6 +312,32 @@ mod tests {
             assert_eq!((ts.len(), ts[0].action as usize, &ts[0].chain[..ts[0].chain_len as usize]), (1, g, &chain[..]));
         }
         assert!(seen[0] && seen[1], "both skills were drawn");
+    }
+
+    /// With `target_mask`, a transition carries the actions closed where the next chain is
+    /// chosen: on `both` with `offer = "pending"`, once red has run red → blue and succeeded,
+    /// red (action 0) is closed; without it, nothing is.
+    #[test]
+    fn a_transition_carries_the_mask_of_the_next_choice() {
+        let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
+        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::Pending };
+        let mut checked = 0;
+        for (seed, target_mask) in (0..20).flat_map(|s| [(s, false), (s, true)]) {
+            let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);
+            p.target_mask = target_mask;
+            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
+            p.plan(&[EnvObs { task: both.code(), ..obs(1, 0, true) }], &mut cmds, &mut ts);
+            if cmds[0].chain[0] != 0 {
+                continue;
+            }
+            let mut o = EnvObs { task: both.code(), ..obs(1, 1, false) };
+            o.skill_rewards[0] = 1.0;
+            p.plan(&[o], &mut cmds, &mut ts);
+            assert_eq!(ts[0].next_mask, if target_mask { 0b01 } else { 0 }, "seed {seed}");
+            assert_eq!(cmds[0].chain[..cmds[0].chain_len as usize], [1], "the next choice is blue, the one open");
+            checked += 1;
+        }
+        assert!(checked >= 4, "red was drawn first often enough: {checked}");
     }
 
     #[test]

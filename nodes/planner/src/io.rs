@@ -102,6 +102,7 @@ impl HighNode {
         level.epsilon = if h.enabled { annealed(h, 0) } else { h.epsilon };
         let from_checkpoint = !config.planner.checkpoint.is_empty();
         level.warmup_random = h.warmup_random && !from_checkpoint;
+        level.target_mask = h.target_mask;
         let weights_sub = if from_checkpoint {
             let path = std::path::Path::new(&config.planner.checkpoint);
             let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("planner.checkpoint {}", path.display()))?;

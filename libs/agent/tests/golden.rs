@@ -20,6 +20,11 @@ use agent::net::{param_count, shapes, Params, NAMES};
 use agent::{Chain, Learner, LearnerConfig, Spec};
 use sim::{Domain, EnvConfig, Task};
 
+/// A skill transition (no task reward, not terminal, no high-level mask).
+fn skill_item<'a>(s: &'a [u8], s_next: &'a [u8], action: u8, skill_rewards: [f32; 6], chain: Chain, weight: f32, steps: u8) -> Item<'a> {
+    Item { s, s_next, action, skill_rewards, chain, weight, steps, reward: 0.0, terminated: false, next_mask: 0 }
+}
+
 fn spec() -> Spec {
     let mut config = EnvConfig::new(Task::parse(Domain::Placement, "red").unwrap());
     if let EnvConfig::Placement(c) = &mut config {
@@ -72,20 +77,9 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: Chain::single(0), weight: 1.0, steps: 1, reward: 0.0, terminated: false, next_mask: 0 },
-        Item {
-            s: &obs[2],
-            s_next: &obs[3],
-            action: 4,
-            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            chain: red_blue,
-            weight: 0.5,
-            steps: 1,
-            reward: 0.0,
-            terminated: false,
-            next_mask: 0,
-        },
-        Item { s: &obs[4], s_next: &obs[5], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 0.8, steps: 1, reward: 0.0, terminated: false, next_mask: 0 },
+        skill_item(&obs[0], &obs[1], 2, [0.0; 6], Chain::single(0), 1.0, 1),
+        skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], red_blue, 0.5, 1),
+        skill_item(&obs[4], &obs[5], 0, [0.0; 6], red_blue, 0.8, 1),
     ];
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();
     close(stats.loss, 0.08730045024829627, "loss");
@@ -134,18 +128,7 @@ fn checkpoints_resume_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
     let obs = grid(17, 11, 12, 2, 0);
-    let items = [Item {
-        s: &obs,
-        s_next: &obs,
-        action: 1,
-        skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        chain: Chain::single(0),
-        weight: 1.0,
-        steps: 1,
-        reward: 0.0,
-        terminated: false,
-        next_mask: 0,
-    }];
+    let items = [skill_item(&obs, &obs, 1, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0, 1)];
     for _ in 0..3 {
         a.update(&items, &[]).unwrap();
     }
@@ -169,21 +152,7 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
     let chains = [Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
-    let items = [
-        Item { s: &obs[0], s_next: &obs[1], action: 2, skill_rewards: [0.0; 6], chain: chains[0], weight: 1.0, steps: 1, reward: 0.0, terminated: false, next_mask: 0 },
-        Item {
-            s: &obs[2],
-            s_next: &obs[3],
-            action: 4,
-            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            chain: chains[2],
-            weight: 0.5,
-            steps: 1,
-            reward: 0.0,
-            terminated: false,
-            next_mask: 0,
-        },
-    ];
+    let items = [skill_item(&obs[0], &obs[1], 2, [0.0; 6], chains[0], 1.0, 1), skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chains[2], 0.5, 1)];
     let written_out: Vec<Item> = items.iter().flat_map(|it| chains.iter().map(move |&chain| Item { chain, ..*it })).collect();
     for form in [RewardForm::Paper, RewardForm::NextState] {
         let config = LearnerConfig { form, ..Default::default() };
@@ -208,18 +177,7 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
 fn an_update_is_adams_step_on_the_clipped_gradients() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0)];
-    let items = [Item {
-        s: &obs[0],
-        s_next: &obs[1],
-        action: 3,
-        skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        chain: Chain::single(0),
-        weight: 1.0,
-        steps: 1,
-        reward: 0.0,
-        terminated: false,
-        next_mask: 0,
-    }];
+    let items = [skill_item(&obs[0], &obs[1], 3, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0, 1)];
     // A small clip norm, so that the scale is not 1.
     let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
     let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
@@ -246,31 +204,9 @@ fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = |steps: u8| {
         [
-            Item {
-                s: &obs[0],
-                s_next: &obs[1],
-                action: 2,
-                skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                chain: Chain::single(0),
-                weight: 1.0,
-                steps,
-                reward: 0.0,
-                terminated: false,
-                next_mask: 0,
-            },
-            Item {
-                s: &obs[2],
-                s_next: &obs[3],
-                action: 4,
-                skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                chain: red_blue,
-                weight: 1.0,
-                steps,
-                reward: 0.0,
-                terminated: false,
-                next_mask: 0,
-            },
-            Item { s: &obs[1], s_next: &obs[2], action: 0, skill_rewards: [0.0; 6], chain: red_blue, weight: 1.0, steps, reward: 0.0, terminated: false, next_mask: 0 },
+            skill_item(&obs[0], &obs[1], 2, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0, steps),
+            skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], red_blue, 1.0, steps),
+            skill_item(&obs[1], &obs[2], 0, [0.0; 6], red_blue, 1.0, steps),
         ]
     };
     let config = LearnerConfig { form: RewardForm::NextState, ..Default::default() };

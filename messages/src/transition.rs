@@ -44,6 +44,9 @@ pub const TABLE_SKILLS: u8 = 0;
 pub const TABLE_HIGH: u8 = 1;
 pub const TABLE_NAMES: [&str; 2] = ["skills", "high"];
 
+/// A snapshot record's fixed fields before `next_mask` (the record of [`Transition::encode`]).
+const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
+
 impl Transition {
     /// Compact bytes for replay snapshots: the fixed fields, `next_mask`, then `obs_len` bytes
     /// of s and s'.
@@ -68,7 +71,6 @@ impl Transition {
     /// The inverse of `encode`; None for bytes that are not a whole transition. Records of
     /// snapshots written before `next_mask` (8 bytes shorter) read with it 0.
     pub fn decode(b: &[u8]) -> Option<Transition> {
-        const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
         if b.len() < FIXED {
             return None;
         }
@@ -140,7 +142,6 @@ mod tests {
         assert_eq!((r.episode, r.action, r.chain, r.chain_len, r.skill_rewards, r.s, r.s_next), (t.episode, t.action, t.chain, t.chain_len, t.skill_rewards, t.s, t.s_next));
         assert_eq!(r.next_mask, t.next_mask);
         // A record of a snapshot from before `next_mask` (its 8 bytes missing) reads with none.
-        const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
         let old = [&b[..FIXED], &b[FIXED + 8..]].concat();
         let o = Transition::decode(&old).unwrap();
         assert_eq!((o.next_mask, o.episode, o.skill_rewards, o.s, o.s_next), (0, t.episode, t.skill_rewards, t.s, t.s_next));

@@ -22,9 +22,8 @@ use agent::{Chain, Learner, LearnerConfig};
 use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Skill, Task};
 
-fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
-    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
-}
+mod common;
+use common::env;
 
 /// The exact ψ* of the chain g1 → g2 (or g1 alone, `g2` None) for every action at `env`.
 fn optimal_values(env: &Env, g1: Skill, g2: Option<Skill>, actions: usize, gamma: f64, oracle: &mut SkillOracle) -> Vec<f32> {

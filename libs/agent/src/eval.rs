@@ -421,10 +421,9 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     out.decide = decide as f64 / n;
     out.single_optimal = single_optimal as f64 / decide.max(1) as f64;
     out.pair_optimal = pair_optimal as f64 / decide.max(1) as f64;
-    (out.g2_ranked, out.pair_ranked) = match policy {
-        Some(_) => (rate(g2_ranked, ranked), std::array::from_fn(|i| rate(pair_ranked[i], pair_compared[i]))),
-        None => (f64::NAN, [f64::NAN; 3]),
-    };
+    // Over the oracle's skills nothing was ranked: NaN.
+    out.g2_ranked = rate(g2_ranked, ranked);
+    out.pair_ranked = std::array::from_fn(|i| rate(pair_ranked[i], pair_compared[i]));
     out.parted_ranked = rate(pair_ranked[3], pair_compared[3]);
     Ok(out)
 }

@@ -278,10 +278,7 @@ impl Learner {
             return Err(AgentError::Invalid(format!("{} targets for {n_rows} rows of {n_actions} actions", targets.len())));
         }
         let online = self.online();
-        let extra = std::mem::take(&mut self.rows_s.extra);
-        let pre = self.first_layer(&online, &idx, &[], &group, &extra);
-        self.rows_s.extra = extra;
-        let pre = pre?;
+        let pre = self.first_layer(&online, &idx, &[], &group)?;
         let act = online.forward_host(pre, n_rows)?;
         let n = targets.len() as f32;
         let mut g = vec![0f32; targets.len()];
@@ -295,9 +292,10 @@ impl Learner {
         Ok(loss)
     }
 
-    /// The online network's first layer for rows `group` over the items' cells `idx`, with the
-    /// projections of the (position, object) pairs `idx` and `also` hold.
-    fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize], extra: &[f32]) -> Result<Vec<f32>> {
+    /// The online network's first layer for the rows of `rows_s` (`group`: each row's item) over
+    /// the items' cells `idx`, with the projections of the (position, object) pairs `idx` and
+    /// `also` hold.
+    fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize]) -> Result<Vec<f32>> {
         let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
         let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
         for r in idx.iter().chain(also) {
@@ -307,7 +305,7 @@ impl Learner {
         for r in idx.iter().chain(also) {
             self.want[clamp(r)] = false;
         }
-        online.first_layer_host(&self.proj, idx, Some(group), extra)
+        online.first_layer_host(&self.proj, idx, Some(group), &self.rows_s.extra)
     }
 
     /// The gradients of every parameter into `grads` from dL/dψ `g` of the rows `group`, whose
@@ -430,10 +428,7 @@ impl Learner {
         }
         let online = self.online();
         // One set of online projections, of the pairs s and s' hold, serves both.
-        let extra_s = std::mem::take(&mut self.rows_s.extra);
-        let g_s = self.first_layer(&online, &idx_s, &idx_n, &group, &extra_s);
-        self.rows_s.extra = extra_s;
-        let g_s = g_s?;
+        let g_s = self.first_layer(&online, &idx_s, &idx_n, &group)?;
         let g_n = online.first_layer_host(&self.proj, &idx_n, Some(&group), &self.rows_n.extra)?;
         if self.target_proj.is_none() {
             self.target_proj = Some(self.target.host_projections()?);

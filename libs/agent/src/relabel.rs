@@ -93,13 +93,7 @@ pub fn double_dqn_target_open(reward: f32, terminal: bool, gamma: f64, q_next_on
     if terminal {
         return reward;
     }
-    let a = if next_mask == 0 {
-        crate::net::argmax(q_next_online)
-    } else {
-        crate::net::open_actions(q_next_online.len(), next_mask)
-            .fold(None, |best: Option<usize>, a| if best.is_none_or(|b| q_next_online[a] > q_next_online[b]) { Some(a) } else { best })
-            .unwrap_or(0)
-    };
+    let a = crate::net::argmax_open(q_next_online, next_mask);
     (reward as f64 + gamma * q_next_target[a] as f64) as f32
 }
 

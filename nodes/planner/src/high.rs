@@ -132,7 +132,7 @@ impl HighLevel {
                 self.progress[i].ended(succeeded, r.start[..n] == o.obs[..n]);
                 if self.target_mask {
                     // What the next choice at s' may take (`decide`'s mask).
-                    t.next_mask = self.progress[i].mask(&self.actions, sim::Task::from_code(self.domain, o.task).map_or(&[][..], |t| t.sketch()));
+                    t.next_mask = self.progress[i].mask(&self.actions, sketch(self.domain, o));
                 }
                 transitions.push(t);
                 if done {
@@ -169,8 +169,7 @@ impl HighLevel {
         }
         let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
         let n = self.actions.len();
-        let sketch = |o: &EnvObs| sim::Task::from_code(self.domain, o.task).map_or(&[][..], |t| t.sketch());
-        let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].mask(&self.actions, sketch(&obs[i]))).collect();
+        let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].mask(&self.actions, sketch(self.domain, &obs[i]))).collect();
         let mut chosen = false;
         if trained {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&i| (&obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)], Chain::single(0))).collect();
@@ -188,11 +187,16 @@ impl HighLevel {
         for (&i, &a) in self.pending.iter().zip(&self.chosen) {
             let o = &obs[i];
             let action = (a as usize).min(n - 1);
-            let chain = self.progress[i].start(&self.actions, action, sketch(o), o.skills_done);
+            let chain = self.progress[i].start(&self.actions, action, sketch(self.domain, o), o.skills_done);
             self.running[i] = Some(Running { episode: o.episode, action, chain, start: o.obs, obs_len: o.obs_len, ret: 0.0, discount: 1.0, steps: 0 });
         }
         self.stats.decisions += self.pending.len() as u64;
     }
+}
+
+/// The sketch of the episode's task (none for a code the domain does not know).
+fn sketch(domain: sim::Domain, o: &EnvObs) -> &'static [sim::Skill] {
+    sim::Task::from_code(domain, o.task).map_or(&[][..], |t| t.sketch())
 }
 
 fn smdp_transition(r: &Running, o: &EnvObs, version: u64) -> Transition {

@@ -28,11 +28,7 @@ impl Policy {
         let Some(q) = self.q(batch)? else { return Ok(()) };
         for (j, row) in q.rows().enumerate() {
             let mask = masks.get(j).copied().unwrap_or(0);
-            let a = if epsilon > 0.0 && rng.chance(epsilon) {
-                uniform_open(q.actions, mask, rng)
-            } else {
-                open_actions(q.actions, mask).fold(None, |best: Option<usize>, a| if best.is_none_or(|b| row[a] > row[b]) { Some(a) } else { best }).unwrap_or(0)
-            };
+            let a = if epsilon > 0.0 && rng.chance(epsilon) { uniform_open(q.actions, mask, rng) } else { argmax_open(row, mask) };
             out.push(a as u8);
         }
         Ok(())
@@ -66,6 +62,12 @@ pub fn open_actions(n: usize, mask: u64) -> impl Iterator<Item = usize> + Clone 
     let all = if n >= 64 { u64::MAX } else { (1u64 << n) - 1 };
     let mask = if mask & all == all { 0 } else { mask };
     (0..n).filter(move |&a| a >= 64 || mask & (1 << a) == 0)
+}
+
+/// The first action of `q` with the highest value among [`open_actions`] of `mask` (with mask 0,
+/// [`super::argmax`]).
+pub fn argmax_open(q: &[f32], mask: u64) -> usize {
+    open_actions(q.len(), mask).fold(None, |best: Option<usize>, a| if best.is_none_or(|b| q[a] > q[b]) { Some(a) } else { best }).unwrap_or(0)
 }
 
 /// A uniform draw among [`open_actions`].

@@ -90,10 +90,11 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
             env.reset(&mut rng);
         }
     }
-    for (mode, sample, all) in [("collected", 0, false), ("sampled4", 4, true), ("all", 0, true)] {
+    // `sampled4_context8`: the same with the context encoder of 8 channels (`learner.context`).
+    for (mode, sample, all, context) in [("collected", 0, false, 0), ("sampled4", 4, true, 0), ("all", 0, true, 0), ("sampled4_context8", 4, true, 8)] {
         for batch in [32usize, 128] {
             let config = LearnerConfig { rho: 0.5, relabel_sample: sample, ..Default::default() };
-            let mut learner = Learner::new(spec, config, 1)?;
+            let mut learner = Learner::new(spec.with_context(context), config, 1)?;
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
                     let (s, n, a, r, c) = &transitions[(i * 7) % transitions.len()];

@@ -3,6 +3,7 @@
 // composed success on a composite task, to measure what learns across random layouts.
 //   cargo run --release -p sos-agent --example crafting -- grid|egocentric STEPS [fo|sos]
 // (env: SEED, TASKS (comma list of skill tasks, default all six), BATCH, FREQ, LR, HIDDEN,
+// CONTEXT (channels of the context encoder, default 0: none),
 // CHECK (env steps between checks), COMPOSITE (default plank), RELABEL_ALL (1: every chain, 0:
 // the collected one), SAMPLE (chains per transition, own included; 0: all), SINGLES (1: every
 // single skill among them besides), HANDOVERS (1: a transition that finished a skill takes
@@ -50,6 +51,7 @@ fn main() {
     c.replay_frequency = env("FREQ", c.replay_frequency);
     c.lr = env("LR", c.lr);
     c.hidden = env("HIDDEN", c.hidden);
+    c.context = env("CONTEXT", 0);
     c.check_every = env("CHECK", 50_000);
     c.relabel_sample = env("SAMPLE", 0);
     c.relabel_singles = env("SINGLES", 0) == 1;

@@ -15,7 +15,8 @@
 // look-ahead and the TD signal is what falls short; if not, the encoder is.
 //   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR [UPDATES] [EVERY]
 // (env: SEED, BATCH (32), LR (1e-4), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each
-// report), HIDDEN and EMBED (the checkpoint's widths unless set)).
+// report), HIDDEN and EMBED (the checkpoint's widths unless set), CONTEXT (the context
+// encoder's channels, the checkpoint's unless set)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, Skills};
 use agent::{Chain, Learner, LearnerConfig};
@@ -51,17 +52,19 @@ fn main() {
     let (_, saved, _) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
     let mut spec = saved.spec;
     (spec.hidden, spec.embed) = (env("HIDDEN", spec.hidden), env("EMBED", spec.embed));
+    let spec = spec.with_context(env("CONTEXT", spec.context));
     let seed = env("SEED", 1u64);
     let config = LearnerConfig { adam: AdamConfig { lr, ..Default::default() }, ..Default::default() };
     let mut learner = Learner::new(spec, config, seed).unwrap();
     let tasks: Vec<(EnvConfig, Skill, Skill)> =
         Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
     println!(
-        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} ({} updates of {batch}, lr {lr}, γ {gamma})",
+        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {} ({} updates of {batch}, lr {lr}, γ {gamma})",
         tasks.len(),
         dir.display(),
         spec.hidden,
         spec.embed,
+        spec.context,
         updates
     );
     let mut rng = Rng::new(seed + 1000);

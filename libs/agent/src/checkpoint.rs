@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
 use crate::learner::{Learner, LearnerConfig};
-use crate::net::{self, Params, NAMES};
+use crate::net::{self, Params};
 use crate::spec::Spec;
 use crate::{AgentError, Result};
 
@@ -26,7 +26,7 @@ impl Learner {
         let tensors_path = dir.join(format!("{stem}.safetensors"));
         let mut map: HashMap<String, Tensor> = HashMap::new();
         let online = self.online();
-        for (i, name) in NAMES.iter().enumerate() {
+        for (i, name) in net::names(&self.spec).iter().enumerate() {
             let shape = online.tensors[i].dims();
             map.insert(format!("online.{name}"), online.tensors[i].clone());
             map.insert(format!("target.{name}"), self.target.tensors[i].clone());
@@ -159,7 +159,7 @@ fn load_checkpoint_with(meta_path: &Path, mut meta: CheckpointMeta, spec: &Spec)
     let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
     let shapes = net::shapes(spec);
     let take = |prefix: &str| -> Result<Vec<Tensor>> {
-        NAMES
+        net::names(spec)
             .iter()
             .zip(&shapes)
             .map(|(n, shape)| {
@@ -175,7 +175,7 @@ fn load_checkpoint_with(meta_path: &Path, mut meta: CheckpointMeta, spec: &Spec)
     let online = Params { spec: *spec, tensors: take("online")? };
     let target = Params { spec: *spec, tensors: take("target")? };
     for (which, p) in [("online", &online), ("target", &target)] {
-        for (name, t) in NAMES.iter().zip(&p.tensors) {
+        for (name, t) in net::names(spec).iter().zip(&p.tensors) {
             if !all_finite(t)? {
                 return Err(err(format!("non-finite weights in {which}.{name}")));
             }
@@ -222,6 +222,45 @@ mod tests {
     use super::*;
     use crate::learner::Item;
     use crate::spec::Chain;
+
+    /// The context encoder's weights train, checkpoint and resume with the rest, and a
+    /// checkpoint of a network with one does not load as a network without it.
+    #[test]
+    fn a_context_network_trains_checkpoints_and_resumes() {
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let plain = Spec::new(&config, 2, 2, 8).unwrap();
+        let spec = plain.with_context(3);
+        let dir = std::env::temp_dir().join(format!("sos-ckpt-context-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut learner = Learner::new(spec, LearnerConfig::default(), 1).unwrap();
+        let before = learner.flat_weights();
+        let mut rng = sim::Rng::new(3);
+        let env = sim::Env::new(&config, &mut rng);
+        let mut obs = vec![0u8; config.obs_len()];
+        env.write_obs(&mut obs);
+        let item = Item {
+            s: &obs,
+            s_next: &obs,
+            action: 2,
+            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            reward: 0.0,
+            terminated: false,
+            chain: Chain::single(0),
+            weight: 1.0,
+            steps: 1,
+            next_mask: 0,
+        };
+        learner.update(&[item], &[]).unwrap();
+        let after = learner.flat_weights();
+        let ctx_from = crate::net::param_count(&plain);
+        assert!(before[ctx_from..].iter().zip(&after[ctx_from..]).any(|(a, b)| a != b), "an update moves the context encoder's weights");
+        learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
+        let (resumed, meta) = Learner::resume(&dir, &spec, LearnerConfig::default()).unwrap().expect("the checkpoint");
+        assert_eq!((meta.updates, resumed.flat_weights()), (1, after));
+        let e = load_policy(&dir, &plain).unwrap_err().to_string();
+        assert!(e.contains("does not fit"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     /// A checkpoint whose tensors were overwritten (0xFF: NaN) is refused by its checksum and
     /// resuming falls back to the previous one; with the checksum rewritten to match, its NaN

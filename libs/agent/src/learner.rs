@@ -329,6 +329,9 @@ impl Learner {
         d_embed.fill(0.0);
         self.cells_sq =
             net::with_values(&self.vars[EMBED], |e| net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)))??;
+        if let Some(sq) = online.context_grads(idx, &d_item, &mut self.grads)? {
+            self.cells_sq = sq;
+        }
         Ok(())
     }
 

@@ -119,8 +119,11 @@ pub enum View {
     EgocentricSectors,
 }
 
-/// Object ids the sector summary counts: 4–9, Crafting's six kinds.
-const SECTOR_IDS: std::ops::Range<usize> = 4..NUM_OBJECTS;
+/// Object ids the sector summary counts and the context encoder relates: 4–9, Crafting's six
+/// kinds (Placement's balls and goals).
+pub const SECTOR_IDS: std::ops::Range<usize> = 4..NUM_OBJECTS;
+/// Kinds of object the context encoder relates.
+pub const CONTEXT_KINDS: usize = NUM_OBJECTS - 4;
 /// Dense inputs of the sector summary: per id and quarter, one-hot "1" or "2 or more".
 const SECTOR_INPUTS: usize = (NUM_OBJECTS - 4) * 4 * 2;
 
@@ -174,6 +177,13 @@ pub struct Spec {
     /// Outputs: one Q per low-level action (7) for skills, one per chain for the high level.
     #[serde(default = "low_level_actions")]
     pub actions: usize,
+    /// Channels of the context encoder (0: none, the paper's network). Each object cell (ids
+    /// 4–9) gets `context` features from the other objects around it through one kernel shared
+    /// by every cell, indexed by the two objects' kinds and their offset on the grid (a
+    /// convolution as wide as the grid, taken at the object cells); they add to the cell's
+    /// embedding, which the first layer reads per position ([`crate::net`]).
+    #[serde(default)]
+    pub context: usize,
 }
 
 /// A domain's name, or the flag older checkpoints wrote (true: Crafting, false: Placement).
@@ -220,7 +230,31 @@ impl Spec {
             embed,
             hidden,
             actions: NUM_ACTIONS,
+            context: 0,
         })
+    }
+
+    /// This network with a context encoder of `channels` channels (0: without one).
+    pub fn with_context(self, channels: usize) -> Spec {
+        Spec { context: channels, ..self }
+    }
+
+    /// The side of the square of positions the network's cells lie on as rows × columns: the
+    /// egocentric window's (2M−1) rows of (2M−1), or the grid's H rows of W.
+    pub fn position_grid(&self) -> (usize, usize) {
+        match self.view {
+            View::Grid => (self.height, self.width),
+            View::Egocentric | View::EgocentricSectors => {
+                let side = 2 * self.width.max(self.height) - 1;
+                (side, side)
+            }
+        }
+    }
+
+    /// Offsets the context kernel tells apart per axis: two objects of a W × H layout lie at
+    /// most M − 1 = max(W, H) − 1 apart along either axis of any view, so 2M − 1.
+    pub fn context_span(&self) -> usize {
+        2 * self.width.max(self.height).max(1) - 1
     }
 
     /// This network seeing the grid through `view`.

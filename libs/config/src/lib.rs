@@ -219,6 +219,9 @@ impl RunConfig {
         if l.batch == 0 || l.batch > 256 || l.replay_frequency == 0 || l.embed == 0 || l.hidden == 0 || l.publish_every == 0 || l.checkpoint_every == 0 {
             return Err("learner: batch (1..=256), replay_frequency, embed, hidden, publish_every and checkpoint_every must be positive".into());
         }
+        if l.context > 64 {
+            return Err(format!("learner.context (channels of the context encoder) must be at most 64, got {}", l.context));
+        }
         if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) || !(l.grad_clip > 0.0) {
             return Err("learner: lr and grad_clip must be positive and gamma in [0, 1)".into());
         }
@@ -278,7 +281,7 @@ impl RunConfig {
     pub fn skills_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
         let l = &self.learner;
-        let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view);
+        let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view).with_context(l.context);
         Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
     }
 
@@ -571,6 +574,8 @@ mod tests {
         assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
         let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.n_step"), "{e}");
+        let e = RunConfig::parse("[learner]\ncontext = 65\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.context"), "{e}");
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.beta"), "{e}");
         let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[]).unwrap_err().to_string();

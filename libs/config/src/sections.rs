@@ -343,6 +343,11 @@ pub struct LearnerSection {
     /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
     /// (the same encodings over the grid seen from the agent; see `agent::View`).
     pub view: agent::View,
+    /// Channels of the context encoder (0: none, the paper's network): features of each object
+    /// cell from the objects around it, through one kernel shared by every cell, per (kind,
+    /// kind, offset) — a convolution as wide as the grid taken at the object cells (see
+    /// `agent::net`). At most 64.
+    pub context: usize,
     /// Whether the skills' network sees the composite task (Crafting's sketch slots and task
     /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
     /// skills meet these inputs first inside a composite task; false leaves them at 0.
@@ -379,6 +384,7 @@ impl Default for LearnerSection {
             embed: 8,
             hidden: 256,
             view: agent::View::Grid,
+            context: 0,
             task_inputs: true,
             publish_every: 100,
             checkpoint_every: 5000,

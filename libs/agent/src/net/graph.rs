@@ -10,7 +10,9 @@ impl Params {
     /// ψ(s, ·, chain) for a batch: `cells` holds `rows × spec.cells` gather indices and `extra`
     /// `rows × spec.extra()` dense inputs (both from [`Spec::encode`]). Returns [rows, 7].
     pub fn forward(&self, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
-        let gathered = self.projections()?.apply_op2(&cells.reshape((extra.dim(0)?, self.spec.cells))?, GatherSum)?;
+        let rows = extra.dim(0)?;
+        let gathered = self.projections()?.apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?;
+        let gathered = if self.spec.context > 0 { (gathered + self.context_graph(cells, rows)?)? } else { gathered };
         let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
         let h2 = h1.matmul(self.get("l2.w"))?.broadcast_add(self.get("l2.b"))?.relu()?;
         let value = h2.matmul(self.get("value.w"))?.broadcast_add(self.get("value.b"))?;

@@ -99,7 +99,8 @@ impl Params {
     }
 
     /// The first layer's product (before its bias) from host projections: the gathered cell
-    /// sums plus the dense inputs' part, [rows, hidden]. `idx` holds the gather indices of
+    /// sums, the context features' part ([`Params::add_context`]) and the dense inputs' part,
+    /// [rows, hidden]. `idx` holds the gather indices of
     /// `cells` per group of rows that share their cells (the rows of one transition, one per
     /// chain it is relabelled for), `group[j]` is row j's group (None: a group per row), and
     /// `extra` the rows' dense inputs; each group is gathered once.
@@ -108,6 +109,7 @@ impl Params {
         let (rows_p, h) = (s.cells * NUM_OBJECTS, s.hidden);
         let mut pre = vec![0f32; (idx.len() / s.cells) * h];
         gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
+        self.add_context(idx, &mut pre)?;
         if let Some(group) = group {
             pre = group.iter().flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied()).collect();
         }

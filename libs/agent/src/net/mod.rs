@@ -14,6 +14,7 @@
 //! where only the matrix products are candle ops. A unit test holds the two to the same values
 //! and gradients.
 
+mod context;
 mod graph;
 mod host;
 mod kernels;
@@ -29,11 +30,13 @@ pub use rows::{argmax, q_rows, Rows};
 use candle_core::{Device, Tensor, Var};
 use sim::Rng;
 
-use crate::spec::{Spec, NUM_OBJECTS};
+use crate::spec::{Spec, CONTEXT_KINDS, NUM_OBJECTS};
 use crate::{AgentError, Result};
 
-/// Parameter names, sorted (the order of every flat vector, checkpoint and weights message).
-pub const NAMES: [&str; 10] = ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w"];
+/// Parameter names (the order of every flat vector, checkpoint and weights message): the
+/// paper's network's ten, sorted, then the context encoder's three when the spec has one
+/// ([`names`]), so a network without it keeps the layout it always had.
+pub const NAMES: [&str; 13] = ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "ctx.a", "ctx.b", "ctx.w"];
 /// Positions in NAMES.
 pub const ADV_B: usize = 0;
 pub const ADV_W: usize = 1;
@@ -45,10 +48,31 @@ pub const L2_B: usize = 6;
 pub const L2_W: usize = 7;
 pub const VALUE_B: usize = 8;
 pub const VALUE_W: usize = 9;
+/// The context encoder's (`Spec::context` > 0): the features' map into a cell's embedding, per
+/// kind a bias, and the kernel per (kind, kind around it, offset).
+pub const CTX_A: usize = 10;
+pub const CTX_B: usize = 11;
+pub const CTX_W: usize = 12;
 
-pub fn shapes(spec: &Spec) -> [Vec<usize>; 10] {
+/// The names of the parameters of `spec`'s network, in order.
+pub fn names(spec: &Spec) -> &'static [&'static str] {
+    if spec.context > 0 {
+        &NAMES
+    } else {
+        &NAMES[..CTX_A]
+    }
+}
+
+/// The shapes of the parameters of `spec`'s network, in [`names`] order.
+pub fn shapes(spec: &Spec) -> Vec<Vec<usize>> {
     let (h, a) = (spec.hidden, spec.actions);
-    [vec![a], vec![h, a], vec![NUM_OBJECTS, spec.embed], vec![h], vec![spec.cells, spec.embed, h], vec![spec.extra(), h], vec![h], vec![h, h], vec![1], vec![h, 1]]
+    let mut shapes =
+        vec![vec![a], vec![h, a], vec![NUM_OBJECTS, spec.embed], vec![h], vec![spec.cells, spec.embed, h], vec![spec.extra(), h], vec![h], vec![h, h], vec![1], vec![h, 1]];
+    if spec.context > 0 {
+        let (k, c, span) = (CONTEXT_KINDS, spec.context, spec.context_span());
+        shapes.extend([vec![c, spec.embed], vec![k, c], vec![k, k, span * span, c]]);
+    }
+    shapes
 }
 
 /// Number of parameters of the network of `spec`.
@@ -64,20 +88,23 @@ pub struct Params {
 }
 
 impl Params {
-    /// PyTorch's default initialisation from a seeded RNG, in sorted-name order: Linear weights
-    /// and biases uniform in ±1/√fan_in, embeddings standard normal.
+    /// PyTorch's default initialisation from a seeded RNG, in [`names`] order: Linear weights
+    /// and biases uniform in ±1/√fan_in, embeddings standard normal. The context kernel's fan-in
+    /// is a nominal count of objects around a cell, a quarter of the layout's cells.
     pub fn init(spec: &Spec, seed: u64) -> Result<Params> {
         let mut rng = Rng::derived(seed, 0x5_EE_D0_F4_E7);
         let fan_in_1 = spec.input_width() as f64;
         let h = spec.hidden as f64;
         let mut flat = Vec::with_capacity(param_count(spec));
-        for (name, shape) in NAMES.iter().zip(shapes(spec)) {
+        for (name, shape) in names(spec).iter().zip(shapes(spec)) {
             let n: usize = shape.iter().product();
             match *name {
                 "embed" => flat.extend((0..n).map(|_| normal(&mut rng) as f32)),
                 _ => {
                     let fan_in = match *name {
                         "l1.b" | "l1.cells" | "l1.extra" => fan_in_1,
+                        "ctx.a" => spec.context as f64,
+                        "ctx.b" | "ctx.w" => (spec.width * spec.height / 4).max(1) as f64,
                         _ => h,
                     };
                     let bound = 1.0 / fan_in.sqrt();
@@ -96,7 +123,7 @@ impl Params {
         if let Some(i) = flat.iter().position(|w| !w.is_finite()) {
             return Err(AgentError::Invalid(format!("weight {i} is {}: non-finite weights are refused", flat[i])));
         }
-        let mut tensors = Vec::with_capacity(NAMES.len());
+        let mut tensors = Vec::with_capacity(names(spec).len());
         let mut at = 0;
         for shape in shapes(spec) {
             let n: usize = shape.iter().product();
@@ -197,6 +224,42 @@ mod tests {
         }
     }
 
+    /// With the context encoder: on the grid, and in the egocentric view (whose window has
+    /// positions the kernel's span does not reach from one corner to the other); 5 channels.
+    #[test]
+    fn the_context_encoders_hand_forward_and_backward_match_candle_autograd() {
+        let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::Egocentric);
+        for spec in [spec().with_context(5), high_spec().with_context(5), ego.with_context(5)] {
+            assert_eq!(names(&spec).len(), 13);
+            hand_against_candle(spec);
+        }
+    }
+
+    /// The encoder sees what lies around an object: moving one object changes the features of
+    /// the others, and an observation without two objects gets only the kinds' biases.
+    #[test]
+    fn context_features_depend_on_the_objects_around() {
+        let spec = spec().with_context(4);
+        let params = Params::init(&spec, 9).unwrap();
+        let h = spec.hidden;
+        let ctx = |cells: &[u32]| {
+            let mut pre = vec![0f32; h];
+            params.add_context(cells, &mut pre).unwrap();
+            pre
+        };
+        // Empty cells (id 1) but for a tree (4) at position 0 and a toolshed (7) at 3 or 4.
+        let layout = |objs: &[(usize, u32)]| -> Vec<u32> {
+            let mut v: Vec<u32> = (0..spec.cells).map(|p| (p * NUM_OBJECTS + 1) as u32).collect();
+            for &(p, o) in objs {
+                v[p] = (p * NUM_OBJECTS) as u32 + o;
+            }
+            v
+        };
+        let (a, b) = (ctx(&layout(&[(0, 4), (3, 7)])), ctx(&layout(&[(0, 4), (4, 7)])));
+        assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4), "the toolshed's place changes the features");
+        assert!(ctx(&layout(&[])).iter().all(|&x| x == 0.0), "no objects, no features");
+    }
+
     fn hand_against_candle(spec: Spec) {
         let mut rng = Rng::new(11);
         let params = Params::init(&spec, 5).unwrap();
@@ -220,9 +283,10 @@ mod tests {
         let e = params.tensors[EMBED].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
+        let sq = params.context_grads(&rows.cells, &d_pre, &mut grads).unwrap().unwrap_or(sq);
         let plain: f64 = grads[L1_CELLS].iter().map(|&x| (x as f64) * (x as f64)).sum();
         assert!((sq - plain).abs() <= 1e-4 * plain, "Σ dW1²: {sq} formed with it, {plain} after");
-        for (i, name) in NAMES.iter().enumerate() {
+        for (i, name) in names(&spec).iter().enumerate() {
             let want = store.get(vars[i].as_tensor()).expect("every parameter has a gradient").flatten_all().unwrap().to_vec1::<f32>().unwrap();
             close(&grads[i], &want, &format!("d/d {name}"));
         }

@@ -251,7 +251,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             soft.check(&dir.join("status.json"), write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?));
             if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
                 last_progress = Instant::now();
-                eprintln!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.learner.budget_env_steps));
+                eprintln!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.stage_budget()));
             }
             if let Some(c) = checks.as_mut() {
                 report_check(&run, arm, c.poll(false));

@@ -277,6 +277,17 @@ impl RunConfig {
             .collect()
     }
 
+    /// The env-step budget of the stage this config trains: the skills' learner's, or the high
+    /// level's when only it learns (a training run's high-level stage); 0 when neither ends by
+    /// itself.
+    pub fn stage_budget(&self) -> u64 {
+        match (self.learner.enabled, self.high.enabled) {
+            (true, _) => self.learner.budget_env_steps,
+            (false, true) => self.high.budget_env_steps,
+            (false, false) => 0,
+        }
+    }
+
     /// The skills' network (`[learner]`).
     pub fn skills_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
@@ -535,6 +546,19 @@ mod tests {
         let e = RunConfig::parse("[plannr]\n", "x.toml", &[]).unwrap_err().to_string();
         assert!(e.contains("plannr"), "{e}");
         assert!(!e.contains('\n'));
+    }
+
+    /// The progress line's budget is the training stage's own: the skills' 800k, then the
+    /// high level's 300k once only it learns.
+    #[test]
+    fn a_stage_counts_against_its_own_budget() {
+        let text = "[learner]\nenabled = true\nbudget_env_steps = 800000\n[high]\nbudget_env_steps = 300000\n";
+        let mut c = RunConfig::parse(text, "x", &[]).unwrap();
+        assert_eq!(c.stage_budget(), 800_000);
+        (c.learner.enabled, c.high.enabled) = (false, true);
+        assert_eq!(c.stage_budget(), 300_000);
+        c.high.enabled = false;
+        assert_eq!(c.stage_budget(), 0);
     }
 
     #[test]

@@ -238,18 +238,7 @@ mod tests {
         let env = sim::Env::new(&config, &mut rng);
         let mut obs = vec![0u8; config.obs_len()];
         env.write_obs(&mut obs);
-        let item = Item {
-            s: &obs,
-            s_next: &obs,
-            action: 2,
-            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            reward: 0.0,
-            terminated: false,
-            chain: Chain::single(0),
-            weight: 1.0,
-            steps: 1,
-            next_mask: 0,
-        };
+        let item = Item::skill_step(&obs, 2, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0));
         learner.update(&[item], &[]).unwrap();
         let after = learner.flat_weights();
         let ctx_from = crate::net::param_count(&plain);
@@ -274,7 +263,7 @@ mod tests {
         let mut learner = Learner::new(spec, LearnerConfig::default(), 1).unwrap();
         learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
         let obs = vec![1u8; spec.obs_len()];
-        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: Chain::single(0), weight: 1.0, steps: 1, next_mask: 0 };
+        let item = Item::skill_step(&obs, 2, [0.0; 6], Chain::single(0));
         learner.update(&[item], &[]).unwrap();
         let newest = learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
         let tensors = newest.with_extension("safetensors");

@@ -115,6 +115,15 @@ pub struct Item<'a> {
     pub next_mask: u64,
 }
 
+#[cfg(test)]
+impl<'a> Item<'a> {
+    /// A skill transition for the unit tests: s' = s, no task reward, not terminal, weight 1,
+    /// one step, no mask.
+    pub(crate) fn skill_step(obs: &'a [u8], action: u8, skill_rewards: [f32; sim::MAX_SKILLS], chain: Chain) -> Item<'a> {
+        Item { s: obs, s_next: obs, action, skill_rewards, reward: 0.0, terminated: false, chain, weight: 1.0, steps: 1, next_mask: 0 }
+    }
+}
+
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct UpdateStats {
     /// Weighted Huber loss (mean over rows).
@@ -612,7 +621,7 @@ mod tests {
         let spec = Spec::new(&config, 2, 2, 8).unwrap();
         let mut learner = Learner::new(spec, LearnerConfig { relabel_sample: 4, ..Default::default() }, 1).unwrap();
         let obs = vec![1u8; spec.obs_len()];
-        let item = Item { s: &obs, s_next: &obs, action: 2, skill_rewards: [0.0; 6], reward: 0.0, terminated: false, chain: own, weight: 1.0, steps: 1, next_mask: 0 };
+        let item = Item::skill_step(&obs, 2, [0.0; 6], own);
         assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 12);
         learner.config.relabel_sample = 0;
         assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 24);
@@ -640,18 +649,7 @@ mod tests {
         let lc = LearnerConfig { relabel_sample: 2, relabel_singles: true, relabel_handovers: true, rho: 0.5, ..Default::default() };
         let mut learner = Learner::new(spec, lc, 1).unwrap();
         let obs = vec![1u8; spec.obs_len()];
-        let mut item = Item {
-            s: &obs,
-            s_next: &obs,
-            action: 2,
-            skill_rewards: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            reward: 0.0,
-            terminated: false,
-            chain: own,
-            weight: 1.0,
-            steps: 1,
-            next_mask: 0,
-        };
+        let mut item = Item::skill_step(&obs, 2, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], own);
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 8);
         item.skill_rewards[0] = 0.025;
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 7);

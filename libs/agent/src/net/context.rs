@@ -90,6 +90,14 @@ fn pre_activations(spec: &Spec, w: &[f32], b: &[f32], objs: &[(usize, usize)], z
 }
 
 impl Params {
+    /// Runs `f` on the values of the kernel `ctx.w`, the biases `ctx.b`, the map `ctx.a` and
+    /// the first layer's `l1.cells`, in that order.
+    fn with_context_values<R>(&self, f: impl FnOnce(&[f32], &[f32], &[f32], &[f32]) -> R) -> Result<R> {
+        with_values(&self.tensors[CTX_W], |w| {
+            with_values(&self.tensors[CTX_B], |b| with_values(&self.tensors[CTX_A], |a| with_values(&self.tensors[L1_CELLS], |w1| f(w, b, a, w1))))
+        })???
+    }
+
     /// Adds the context features' first-layer product to `pre` ([groups, hidden]), one group
     /// of `spec.cells` gather indices in `idx` per row of `pre`. Nothing without an encoder.
     pub(crate) fn add_context(&self, idx: &[u32], pre: &mut [f32]) -> Result<()> {
@@ -99,27 +107,21 @@ impl Params {
         }
         let (e, h) = (s.embed, s.hidden);
         let (mut objs, mut z, mut emb) = (Vec::new(), Vec::new(), vec![0f32; e]);
-        with_values(&self.tensors[CTX_W], |w| {
-            with_values(&self.tensors[CTX_B], |b| {
-                with_values(&self.tensors[CTX_A], |a| {
-                    with_values(&self.tensors[L1_CELLS], |w1| {
-                        for (cells, out) in idx.chunks_exact(s.cells).zip(pre.chunks_exact_mut(h)) {
-                            objects(cells, &mut objs);
-                            pre_activations(s, w, b, &objs, &mut z);
-                            for (&(p, _), zp) in objs.iter().zip(z.chunks_exact(s.context)) {
-                                embedding_shift(a, zp, e, &mut emb);
-                                for (j, &v) in emb.iter().enumerate() {
-                                    let row = &w1[(p * e + j) * h..(p * e + j + 1) * h];
-                                    for (o, &x) in out.iter_mut().zip(row) {
-                                        *o += v * x;
-                                    }
-                                }
-                            }
+        self.with_context_values(|w, b, a, w1| {
+            for (cells, out) in idx.chunks_exact(s.cells).zip(pre.chunks_exact_mut(h)) {
+                objects(cells, &mut objs);
+                pre_activations(s, w, b, &objs, &mut z);
+                for (&(p, _), zp) in objs.iter().zip(z.chunks_exact(s.context)) {
+                    embedding_shift(a, zp, e, &mut emb);
+                    for (j, &v) in emb.iter().enumerate() {
+                        let row = &w1[(p * e + j) * h..(p * e + j + 1) * h];
+                        for (o, &x) in out.iter_mut().zip(row) {
+                            *o += v * x;
                         }
-                    })
-                })
-            })
-        })????;
+                    }
+                }
+            }
+        })?;
         Ok(())
     }
 
@@ -141,51 +143,45 @@ impl Params {
             g.fill(0.0);
         }
         let (mut objs, mut z, mut emb, mut d_emb, mut dz) = (Vec::new(), Vec::new(), vec![0f32; e], vec![0f32; e], vec![0f32; c]);
-        with_values(&self.tensors[CTX_W], |w| {
-            with_values(&self.tensors[CTX_B], |b| {
-                with_values(&self.tensors[CTX_A], |a| {
-                    with_values(&self.tensors[L1_CELLS], |w1| {
-                        for (cells, d) in idx.chunks_exact(s.cells).zip(d_pre.chunks_exact(h)) {
-                            objects(cells, &mut objs);
-                            pre_activations(s, w, b, &objs, &mut z);
-                            for (&(p, k), zp) in objs.iter().zip(z.chunks_exact(c)) {
-                                embedding_shift(a, zp, e, &mut emb);
-                                // d(l1.cells)_p += shift ⊗ d; d shift = W1_p·d.
-                                for (j, (&v, de)) in emb.iter().zip(d_emb.iter_mut()).enumerate() {
-                                    let at = (p * e + j) * h;
-                                    for (g, &dh) in d_cells[at..at + h].iter_mut().zip(d) {
-                                        *g += v * dh;
-                                    }
-                                    *de = dot(&w1[at..at + h], d);
-                                }
-                                // shift = Aᵀ ReLU(z): dA = ReLU(z) ⊗ d shift, dz = (A·d shift) where z > 0.
-                                for (ch, (&zc, dzc)) in zp.iter().zip(dz.iter_mut()).enumerate() {
-                                    *dzc = 0.0;
-                                    if zc <= 0.0 {
-                                        continue;
-                                    }
-                                    let row = &a[ch * e..(ch + 1) * e];
-                                    for ((g, &x), &de) in da[ch * e..(ch + 1) * e].iter_mut().zip(row).zip(&d_emb) {
-                                        *g += zc * de;
-                                        *dzc += x * de;
-                                    }
-                                }
-                                for (g, &v) in db[k * c..(k + 1) * c].iter_mut().zip(&dz) {
-                                    *g += v;
-                                }
-                                for &(q, kq) in &objs {
-                                    let Some(off) = offset(s, p, q).filter(|_| q != p) else { continue };
-                                    let from = kernel_at(s, k, kq, off);
-                                    for (g, &v) in dw[from..from + c].iter_mut().zip(&dz) {
-                                        *g += v;
-                                    }
-                                }
-                            }
+        self.with_context_values(|w, b, a, w1| {
+            for (cells, d) in idx.chunks_exact(s.cells).zip(d_pre.chunks_exact(h)) {
+                objects(cells, &mut objs);
+                pre_activations(s, w, b, &objs, &mut z);
+                for (&(p, k), zp) in objs.iter().zip(z.chunks_exact(c)) {
+                    embedding_shift(a, zp, e, &mut emb);
+                    // d(l1.cells)_p += shift ⊗ d; d shift = W1_p·d.
+                    for (j, (&v, de)) in emb.iter().zip(d_emb.iter_mut()).enumerate() {
+                        let at = (p * e + j) * h;
+                        for (g, &dh) in d_cells[at..at + h].iter_mut().zip(d) {
+                            *g += v * dh;
                         }
-                    })
-                })
-            })
-        })????;
+                        *de = dot(&w1[at..at + h], d);
+                    }
+                    // shift = Aᵀ ReLU(z): dA = ReLU(z) ⊗ d shift, dz = (A·d shift) where z > 0.
+                    for (ch, (&zc, dzc)) in zp.iter().zip(dz.iter_mut()).enumerate() {
+                        *dzc = 0.0;
+                        if zc <= 0.0 {
+                            continue;
+                        }
+                        let row = &a[ch * e..(ch + 1) * e];
+                        for ((g, &x), &de) in da[ch * e..(ch + 1) * e].iter_mut().zip(row).zip(&d_emb) {
+                            *g += zc * de;
+                            *dzc += x * de;
+                        }
+                    }
+                    for (g, &v) in db[k * c..(k + 1) * c].iter_mut().zip(&dz) {
+                        *g += v;
+                    }
+                    for &(q, kq) in &objs {
+                        let Some(off) = offset(s, p, q).filter(|_| q != p) else { continue };
+                        let from = kernel_at(s, k, kq, off);
+                        for (g, &v) in dw[from..from + c].iter_mut().zip(&dz) {
+                            *g += v;
+                        }
+                    }
+                }
+            }
+        })?;
         Ok(Some(crate::adam::sum_squares(d_cells)))
     }
 

@@ -49,6 +49,12 @@ fn kernel_at(spec: &Spec, k: usize, kq: usize, off: usize) -> usize {
     ((k * CONTEXT_KINDS + kq) * span2 + off) * spec.context
 }
 
+/// Where the kernel rows of the objects around object (p, k) of `objs` start in `ctx.w`: one
+/// per other object within the kernel's span.
+fn kernel_rows<'a>(spec: &'a Spec, objs: &'a [(usize, usize)], (p, k): (usize, usize)) -> impl Iterator<Item = usize> + 'a {
+    objs.iter().filter(move |&&(q, _)| q != p).filter_map(move |&(q, kq)| offset(spec, p, q).map(|off| kernel_at(spec, k, kq, off)))
+}
+
 /// Σ x·y in eight lanes (one running sum would be a chain of dependent adds).
 fn dot(x: &[f32], y: &[f32]) -> f32 {
     let mut lanes = [0f32; 8];
@@ -79,9 +85,7 @@ fn pre_activations(spec: &Spec, w: &[f32], b: &[f32], objs: &[(usize, usize)], z
     for &(p, k) in objs {
         let at = z.len();
         z.extend_from_slice(&b[k * c..(k + 1) * c]);
-        for &(q, kq) in objs {
-            let Some(off) = offset(spec, p, q).filter(|_| q != p) else { continue };
-            let from = kernel_at(spec, k, kq, off);
+        for from in kernel_rows(spec, objs, (p, k)) {
             for (a, &v) in z[at..].iter_mut().zip(&w[from..from + c]) {
                 *a += v;
             }
@@ -172,9 +176,7 @@ impl Params {
                     for (g, &v) in db[k * c..(k + 1) * c].iter_mut().zip(&dz) {
                         *g += v;
                     }
-                    for &(q, kq) in &objs {
-                        let Some(off) = offset(s, p, q).filter(|_| q != p) else { continue };
-                        let from = kernel_at(s, k, kq, off);
+                    for from in kernel_rows(s, &objs, (p, k)) {
                         for (g, &v) in dw[from..from + c].iter_mut().zip(&dz) {
                             *g += v;
                         }
@@ -205,11 +207,9 @@ impl Params {
                 slot_row.push(r);
                 slot_pos.push(p as u32);
                 slot_kind.push(k as u32);
-                for &(q, kq) in &objs {
-                    if let Some(off) = offset(s, p, q).filter(|_| q != p) {
-                        pair_w.push((kernel_at(s, k, kq, off) / c) as u32);
-                        pair_slot.push(first + i);
-                    }
+                for from in kernel_rows(s, &objs, (p, k)) {
+                    pair_w.push((from / c) as u32);
+                    pair_slot.push(first + i);
                 }
             }
         }

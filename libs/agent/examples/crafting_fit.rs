@@ -14,7 +14,8 @@
 // checkpoint: if the fit reaches the optimum where looking ahead pays, the network can hold the
 // look-ahead and the TD signal is what falls short; if not, the encoder is.
 //   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR [UPDATES] [EVERY]
-// (env: SEED, BATCH (32), LR (1e-4), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each
+// (env: SEED, BATCH (32), LR (1e-4), LR_END (the step size at the last update, reached linearly;
+// LR unless set), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each
 // report), HIDDEN and EMBED (the checkpoint's widths unless set), CONTEXT (the context
 // encoder's channels, the checkpoint's unless set)).
 use agent::adam::AdamConfig;
@@ -59,13 +60,14 @@ fn main() {
     let tasks: Vec<(EnvConfig, Skill, Skill)> =
         Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
     println!(
-        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {} ({} updates of {batch}, lr {lr}, γ {gamma})",
+        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {} ({} updates of {batch}, lr {lr} to {}, γ {gamma})",
         tasks.len(),
         dir.display(),
         spec.hidden,
         spec.embed,
         spec.context,
-        updates
+        updates,
+        env("LR_END", lr)
     );
     let mut rng = Rng::new(seed + 1000);
     let (mut oracle, mut walker) = (SkillOracle::new(), SkillOracle::new());
@@ -109,7 +111,10 @@ fn main() {
         }
     }
     let mut items: Vec<(&[u8], &[Chain])> = Vec::with_capacity(batch);
+    // LR_END: the step size goes linearly from LR to LR_END over the updates (LR_END = LR: constant).
+    let lr_end = env("LR_END", lr);
     for update in 1..=updates {
+        learner.adam.config.lr = lr + (lr_end - lr) * (update - 1) as f64 / updates.max(1) as f64;
         items.clear();
         targets.clear();
         for _ in 0..batch {

@@ -322,6 +322,13 @@ impl Lookahead {
 /// [`Lookahead`] of `skills` on `config`'s composite task over `episodes` layouts. Over the
 /// oracle skills the "learned" single and pair are the oracle's own first- and second-order g1.
 pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
+    lookahead_shaped(skills, config, episodes, seed, false)
+}
+
+/// As [`lookahead`], for pairs trained with `learner.pending_potential`: their values hold the
+/// shaping's −Φ(s) of the first skill (the shaped optimum is ψ* − Φ), which the rankings take
+/// back out before they compare two states. The steps are the greedy runs', whatever the values.
+pub fn lookahead_shaped(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64, potential: bool) -> Result<Lookahead> {
     let sketch = config.task().sketch();
     let order = match skills {
         Skills::Learned(p) => p.spec.max_order,
@@ -357,6 +364,7 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
     let rate = |k: usize, n: usize| if n == 0 { f64::NAN } else { k as f64 / n as f64 };
     let mut out = Lookahead::default();
     let mut obs = [vec![0u8; config.obs_len()], vec![0u8; config.obs_len()]];
+    let grid = config.grid_size();
     for _ in 0..episodes {
         let env = Env::new(config, &mut rng);
         let optimum = finisher.chain_cost(&env, &[g1, g2]);
@@ -392,7 +400,11 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
                     a.write_obs(&mut obs[0]);
                     b.write_obs(&mut obs[1]);
                     let v = policy.values(&[(&obs[0], chain), (&obs[1], chain)])?;
-                    Ok([v[0], v[1]])
+                    let phi = |obs: &[u8]| match potential && chain.order() > 1 {
+                        true => config.domain().skill_potential(obs, grid.0, grid.1, Skill(chain.first())).unwrap_or(0.0),
+                        false => 0.0,
+                    };
+                    Ok([v[0] + phi(&obs[0]), v[1] + phi(&obs[1])])
                 };
                 // Only where the exact costs tell the two states apart; right when the higher
                 // value is the lower cost.

@@ -63,6 +63,13 @@ pub struct LearnerConfig {
     /// not saved with a checkpoint.
     #[serde(skip, default = "one")]
     pub pending_bonus_scale: f32,
+    /// With `pending_bonus`: the pending rows' shaping is the potential-based form of the
+    /// first skill's distance bonus instead of the env's bonus (`relabel::potential_shaping`):
+    /// γΦ(s') − Φ(s), with Φ = 0 past the hand-over. The env's bonus pays for closing in on the
+    /// *nearest* target, which biases a pair toward the myopic choice of g1's target; a
+    /// potential-based one leaves the pair's optimal policies as they are.
+    #[serde(default)]
+    pub pending_potential: bool,
 }
 
 fn one() -> f32 {
@@ -84,6 +91,7 @@ impl Default for LearnerConfig {
             relabel_handovers: false,
             pending_bonus: false,
             pending_bonus_scale: 1.0,
+            pending_potential: false,
         }
     }
 }
@@ -164,6 +172,9 @@ pub struct Learner {
 struct Row {
     item: usize,
     base: Base,
+    /// Added to the row's reward: the potential-based shaping of a higher-order row's first
+    /// skill (`pending_potential`), 0 otherwise.
+    shaping: f32,
 }
 
 impl Learner {
@@ -211,6 +222,36 @@ impl Learner {
         } else {
             0.0
         }
+    }
+
+    /// γΦ(s') − Φ(s) for skill `g`'s potential read from the item's observations, or −Φ(s)
+    /// where `g` succeeded (the hand-over ends the first skill's part: Φ = 0 past it), so that
+    /// the shaping along any path telescopes to −Φ(s₀) (Ng, Harada and Russell 1999).
+    ///
+    /// A hand-over to a higher-order rest also takes back the rest's own shaping: trained the
+    /// same way, its values hold −Φ of its first skill at the state they are read at (s' in the
+    /// next-state form, behind a γ; s in the paper's), which would otherwise favour handing
+    /// over far from the next target.
+    fn potential_shaping(&self, it: &Item, g: u8, base: Base) -> Result<f32> {
+        let spec = &self.spec;
+        if it.steps > 1 {
+            return Err(AgentError::Invalid("learner.pending_potential needs one-step transitions (n_step = 1)".into()));
+        }
+        let phi = |obs: &[u8], g: u8| {
+            spec.domain.skill_potential(obs, spec.width, spec.height, sim::Skill(g)).map(f64::from).ok_or_else(|| {
+                AgentError::Invalid(format!("learner.pending_potential: no skill potential for {} observations of a {}×{} grid", spec.domain.name(), spec.width, spec.height))
+            })
+        };
+        let gamma = self.config.gamma;
+        let shaping = match base {
+            Base::Handover { rest } if rest.order() > 1 => match self.config.form {
+                RewardForm::NextState => gamma * phi(it.s_next, rest.first())? - phi(it.s, g)?,
+                RewardForm::Paper => phi(it.s, rest.first())? - phi(it.s, g)?,
+            },
+            Base::Handover { .. } => -phi(it.s, g)?,
+            _ => gamma * phi(it.s_next, g)? - phi(it.s, g)?,
+        };
+        Ok(shaping as f32)
     }
 
     /// A copy of the online network that later updates leave alone.
@@ -406,11 +447,14 @@ impl Learner {
                     self.rows_s.push_like(&spec, first_s, chain);
                     self.rows_n.push_like(&spec, first_n, chain);
                 }
-                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, self.pending_bonus()) };
+                let potential = !smdp && self.config.pending_potential && chain.order() > 1;
+                let bonus = if potential { 0.0 } else { self.pending_bonus() };
+                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, bonus) };
                 if let Base::Handover { rest } = b {
                     handovers.push((i, rest, first_s, first_n));
                 }
-                rows.push(Row { item: i, base: b });
+                let shaping = if potential { self.pending_bonus() * self.potential_shaping(it, chain.first(), b)? } else { 0.0 };
+                rows.push(Row { item: i, base: b, shaping });
             }
         }
         if rows.is_empty() {
@@ -467,6 +511,7 @@ impl Learner {
                     (r, true)
                 }
             };
+            let reward = reward + row.shaping;
             let k = it.steps.max(1) as i32;
             let y = if smdp {
                 // The SMDP target: the chain's return, then γ^k past its k steps.
@@ -653,5 +698,56 @@ mod tests {
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 8);
         item.skill_rewards[0] = 0.025;
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 7);
+    }
+    /// With `pending_potential`, a pair's pending rows take γΦ(s') − Φ(s) of its first skill's
+    /// potential in place of the env's bonus, and its hand-over row −Φ(s). So along any path
+    /// to g1's success, the discounted shaping sums to −Φ(s₀) = 0.025 × d(s₀), which leaves the
+    /// pair's choice of target to what follows. Checked on real Crafting paths (the oracle's,
+    /// after random steps) against the learner of the paper's eq. 1, whose targets differ
+    /// only by the shaping; the env's bonus sums to more along the paths that close in on the
+    /// nearest wood.
+    #[test]
+    fn potential_shaping_telescopes_along_a_path_to_the_first_skill() {
+        let options = sim::domain::EnvOptions { dist_bonus: true, ..Default::default() };
+        let env_config = sim::EnvConfig::configure(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap(), &options);
+        let spec = Spec::new(&env_config, 2, 2, 8).unwrap();
+        let (gamma, rho) = (0.9, 0.5);
+        let shaped = LearnerConfig { gamma, rho, pending_bonus: true, pending_potential: true, form: RewardForm::NextState, ..Default::default() };
+        let paper = LearnerConfig { pending_bonus: false, pending_potential: false, ..shaped };
+        let (mut a, mut b) = (Learner::new(spec, shaped, 4).unwrap(), Learner::new(spec, paper, 4).unwrap());
+        let pair = Chain::new(&[sim::crafting::WOOD, sim::crafting::TOOLSHED]).unwrap();
+        let (mut rng, mut oracle) = (sim::Rng::new(9), sim::oracle::SkillOracle::new());
+        let mut paths = 0;
+        for layout in 0..12u64 {
+            let mut env = sim::Env::new(&env_config, &mut sim::Rng::new(layout));
+            for _ in 0..layout % 4 {
+                env.step(rng.below(3) as u8);
+            }
+            let sim::Env::Crafting(c) = &env else { panic!("crafting") };
+            let phi0 = -sim::crafting::BONUS_PER_CELL * c.distance_to_kind(c.agent, sim::crafting::WOOD, c.agent) as f64;
+            let (mut s, mut s_next) = (vec![0u8; spec.obs_len()], vec![0u8; spec.obs_len()]);
+            let (mut sum, mut discount, mut done) = (0.0f64, 1.0f64, false);
+            for _ in 0..40 {
+                env.write_obs(&mut s);
+                let Some(action) = oracle.act(&env, &[sim::Skill(sim::crafting::WOOD)], &mut rng) else { break };
+                let r = env.step(action);
+                env.write_obs(&mut s_next);
+                let mut skill_rewards = [0.0; sim::MAX_SKILLS];
+                skill_rewards.iter_mut().zip(&r.skill_rewards).for_each(|(o, &x)| *o = x as f32);
+                let item = Item { s_next: &s_next, ..Item::skill_step(&s, action, skill_rewards, pair) };
+                let (ya, yb) = (a.gradients(&[item], &[]).unwrap().0.targets[0], b.gradients(&[item], &[]).unwrap().0.targets[0]);
+                sum += discount * (ya - yb) as f64;
+                discount *= gamma;
+                if r.skill_success & (1 << sim::crafting::WOOD) != 0 {
+                    done = true;
+                    break;
+                }
+            }
+            if done {
+                assert!((sum + phi0).abs() < 1e-4, "layout {layout}: the shaping sums to {sum}, −Φ(s₀) is {}", -phi0);
+                paths += 1;
+            }
+        }
+        assert!(paths >= 8, "{paths} paths reached the wood");
     }
 }

@@ -34,6 +34,8 @@ pub struct LocalConfig {
     pub pending_bonus: bool,
     /// With `pending_bonus`: the env steps over which it fades to 0 (`relabel::fade`).
     pub pending_bonus_fade: [u64; 2],
+    /// With `pending_bonus`: that shaping in potential-based form (`LearnerConfig::pending_potential`).
+    pub pending_potential: bool,
     pub form: RewardForm,
     pub seed: u64,
     pub envs: usize,
@@ -98,6 +100,7 @@ impl LocalConfig {
             relabel_handovers: false,
             pending_bonus: false,
             pending_bonus_fade: [0, 0],
+            pending_potential: false,
             form: RewardForm::NextState,
             seed,
             envs: 16,
@@ -177,6 +180,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         relabel_singles: c.relabel_singles,
         relabel_handovers: c.relabel_handovers,
         pending_bonus: c.pending_bonus,
+        pending_potential: c.pending_potential,
         ..Default::default()
     };
     lc.adam.lr = c.lr;

@@ -213,6 +213,17 @@ impl RunConfig {
         if fade_end > 0 && (!l.pending_bonus || fade_start > fade_end) {
             return Err(format!("learner.pending_bonus_fade = [{fade_start}, {fade_end}] needs learner.pending_bonus = true and start ≤ end ([0, 0]: no fade)"));
         }
+        if l.pending_potential {
+            let domain = self.env.domain()?;
+            if !l.pending_bonus || l.n_step > 1 || !domain.has_skill_potential() {
+                return Err(format!(
+                    "learner.pending_potential needs learner.pending_bonus = true, learner.n_step = 1 and a domain with a distance bonus (crafting); got pending_bonus = {}, n_step = {}, domain {}",
+                    l.pending_bonus,
+                    l.n_step,
+                    domain.name()
+                ));
+            }
+        }
         if !(1..=MAX_ORDER).contains(&l.max_order) {
             return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
         }
@@ -448,6 +459,7 @@ impl RunConfig {
             c.relabel_handovers = l.relabel_handovers;
         }
         c.pending_bonus = l.pending_bonus && !high;
+        c.pending_potential = l.pending_potential && !high;
         c.adam.lr = d.lr;
         c
     }
@@ -614,6 +626,16 @@ mod tests {
         assert!(e.contains("learner.relabel_handovers"), "{e}");
         assert!(RunConfig::parse("[learner]\nrelabel = \"singles\"\nrelabel_handovers = true\n", "x", &[]).is_ok());
         assert!(RunConfig::parse("[learner]\npending_bonus = true\npending_bonus_fade = [100, 200]\n", "x", &[]).is_ok());
+        let crafting = "[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[learner]\n";
+        RunConfig::parse(&format!("{crafting}pending_bonus = true\npending_potential = true\n"), "x", &[]).unwrap();
+        for bad in [
+            format!("{crafting}pending_potential = true"),
+            format!("{crafting}pending_bonus = true\npending_potential = true\nn_step = 3\nreward_form = \"next_state\""),
+            "[learner]\npending_bonus = true\npending_potential = true".to_string(),
+        ] {
+            let e = RunConfig::parse(&bad, "x", &[]).unwrap_err().to_string();
+            assert!(e.contains("learner.pending_potential"), "{bad}: {e}");
+        }
         for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
             assert!(e.contains("learner.pending_bonus_fade"), "{e}");

@@ -331,6 +331,11 @@ pub struct LearnerSection {
     /// With `pending_bonus`: [start, end] in env steps over which that bonus fades linearly to
     /// 0, the paper's eq. 1 from `end` on; [0, 0] keeps it throughout.
     pub pending_bonus_fade: [u64; 2],
+    /// With `pending_bonus`: that shaping in potential-based form, γΦ(s') − Φ(s) with Φ = −0.025
+    /// × the first skill's bonus distance read from the observation (0 past the hand-over),
+    /// instead of the env's bonus, which pays for closing in on the nearest target only. It
+    /// leaves the pairs' optimal policies as they are (Crafting; one-step returns).
+    pub pending_potential: bool,
     /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
     /// at any skill reward, a chain change and the episode's end; the learner discounts their
     /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
@@ -379,6 +384,7 @@ impl Default for LearnerSection {
             relabel_handovers: false,
             pending_bonus: false,
             pending_bonus_fade: [0, 0],
+            pending_potential: false,
             n_step: 1,
             max_order: 2,
             embed: 8,

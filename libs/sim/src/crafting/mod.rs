@@ -42,6 +42,9 @@ pub const fn skill_bit(s: u8) -> u16 {
     1 << s
 }
 
+/// The distance bonus per cell of Manhattan progress toward a skill's target.
+pub const BONUS_PER_CELL: f64 = 0.025;
+
 /// Observation id of the object of skill kind `s` (wood 4 … factory 9).
 #[inline]
 pub const fn object_id(s: u8) -> u8 {
@@ -349,6 +352,18 @@ impl Crafting {
         best
     }
 
+    /// The distance bonus's d read from an observation of a `width`-wide grid: from the agent's
+    /// cell (the grid shows the agent there, so that cell is left out, as the bonus leaves it
+    /// out) to the nearest cell holding `kind`; 2W when there is none. None without an agent.
+    pub fn observed_distance(obs: &[u8], width: usize, height: usize, kind: u8) -> Option<i32> {
+        let grid = obs.get(..width * height)?;
+        let agent = grid.iter().position(|&g| g == OBS_AGENT)?;
+        let (ax, ay) = ((agent % width) as i32, (agent / width) as i32);
+        let id = object_id(kind);
+        let best = grid.iter().enumerate().filter(|&(_, &g)| g == id).map(|(c, _)| ((c % width) as i32 - ax).abs() + ((c / width) as i32 - ay).abs()).min();
+        Some(best.unwrap_or(2 * width as i32))
+    }
+
     #[inline]
     pub fn step(&mut self, action: u8) -> StepResult {
         self.step_count += 1;
@@ -383,7 +398,7 @@ impl Crafting {
             if self.config.dist_bonus {
                 let d_before = self.distance_to_kind(old_agent, g, self.agent);
                 let d_after = self.distance_to_kind(self.agent, g, self.agent);
-                rg += 0.025 * (d_before - d_after).max(0) as f64;
+                rg += BONUS_PER_CELL * (d_before - d_after).max(0) as f64;
             }
             r.skill_rewards[g as usize] = rg;
         }

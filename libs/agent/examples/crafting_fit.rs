@@ -16,7 +16,7 @@
 //   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR [UPDATES] [EVERY]
 // (env: SEED, BATCH (32), LR (1e-4), LR_END (the step size at the last update, reached linearly;
 // LR unless set), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each
-// report), HIDDEN and EMBED (the checkpoint's widths unless set), CONTEXT (the context
+// report), PAIR_PATHS (0: the pool leaves out the oracle pair's paths), HIDDEN and EMBED (the checkpoint's widths unless set), CONTEXT (the context
 // encoder's channels, the checkpoint's unless set)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, Skills};
@@ -78,13 +78,16 @@ fn main() {
     // The states and their exact values: POOL of them drawn first (the oracle's values cost more
     // than an update), each batch drawn from the pool.
     let pool_size = env("POOL", 100_000usize);
+    // PAIR_PATHS=0: no states along the oracle pair's path, only its single's and random walks
+    // (what a behaviour that never looks ahead would cover).
+    let pair_paths = env("PAIR_PATHS", 1) == 1;
     let mut pool: Vec<(Vec<u8>, [Chain; 2], Vec<f32>)> = Vec::with_capacity(pool_size);
     while pool.len() < pool_size {
         let (config, g1, g2) = &tasks[rng.below(tasks.len())];
         let mut e = Env::new(config, &mut rng);
         // A state g1 has not finished in yet: up to 5 steps along the oracle's pair, its
         // single, or at random, from the task's start.
-        let (steps, how) = (rng.below(6), rng.below(3));
+        let (steps, how) = (rng.below(6), if pair_paths { rng.below(3) } else { 1 + rng.below(2) });
         let mut live = true;
         for _ in 0..steps {
             let action = match how {

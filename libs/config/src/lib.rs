@@ -165,6 +165,9 @@ impl RunConfig {
         if !(0.0..=1.0).contains(&e.epsilon) || !(0.0..=1.0).contains(&e.epsilon_start) {
             return Err("executor.epsilon and executor.epsilon_start must be in [0, 1]".into());
         }
+        if !(e.temperature >= 0.0) || !e.temperature.is_finite() {
+            return Err(format!("executor.temperature (Boltzmann exploration's τ; 0: none) must be a finite number ≥ 0, got {}", e.temperature));
+        }
         if self.env.skill_tasks() && self.planner.kind != PlannerKind::Sampler {
             return Err("env.task 'skills' needs planner.kind 'sampler'".into());
         }
@@ -612,6 +615,8 @@ mod tests {
         assert!(e.contains("learner.n_step"), "{e}");
         let e = RunConfig::parse("[learner]\ncontext = 65\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.context"), "{e}");
+        let e = RunConfig::parse("[executor]\ntemperature = -0.1\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("executor.temperature"), "{e}");
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.beta"), "{e}");
         let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[]).unwrap_err().to_string();

@@ -228,6 +228,10 @@ pub struct ExecutorSection {
     /// continues the schedule). Equal to `epsilon` for a constant ε.
     pub epsilon_start: f64,
     pub epsilon_decay_steps: u64,
+    /// Learned backend: Boltzmann exploration's temperature τ. Where ε draws no uniform action,
+    /// the action is drawn with probability ∝ exp(ψ/τ) instead of taken greedily, so near-tied
+    /// actions are both tried (0: greedy there, the paper's ε-greedy).
+    pub temperature: f64,
     /// Learned backend: a checkpoint file or folder to act from instead of the learner's weights.
     pub checkpoint: String,
     /// Learned backend: act uniformly at random until the learner's first update (the replay's
@@ -247,6 +251,7 @@ impl Default for ExecutorSection {
             epsilon: 0.1,
             epsilon_start: 0.1,
             epsilon_decay_steps: 0,
+            temperature: 0.0,
             checkpoint: String::new(),
             warmup_random: true,
             rho: 0.0,

@@ -48,6 +48,9 @@ pub struct Executor {
     /// Learned backend: the policy in force and its ε.
     pub policy: Option<Policy>,
     pub epsilon: f64,
+    /// Boltzmann exploration's τ where ε draws no uniform action (`Policy::temperature`; 0:
+    /// greedy there).
+    pub temperature: f32,
     /// Act uniformly until the policy has been trained at least once (version > 1).
     pub warmup_random: bool,
     act_rng: Rng,
@@ -73,6 +76,7 @@ impl Executor {
             chain: Vec::new(),
             policy: None,
             epsilon: 0.0,
+            temperature: 0.0,
             warmup_random: false,
             act_rng: Rng::derived(seed, 0xE95),
             pending: Vec::new(),
@@ -138,6 +142,7 @@ impl Executor {
         if !self.pending.is_empty() {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c)).collect();
             let policy = self.policy.as_mut().expect("pending implies a policy");
+            policy.temperature = self.temperature;
             match policy.act(&batch, self.epsilon, &mut self.act_rng, &mut self.learned_actions) {
                 Ok(()) => {
                     for (&(i, _), &a) in self.pending.iter().zip(&self.learned_actions) {

@@ -24,7 +24,7 @@ mod rows;
 pub use host::{Activations, QRows};
 pub(crate) use kernels::{add_sparse_product, projections_into};
 pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
-pub use policy::{argmax_open, open_actions, uniform_open, Policy};
+pub use policy::{argmax_open, open_actions, softmax_open, uniform_open, Policy};
 pub use rows::{argmax, q_rows, Rows};
 
 use candle_core::{Device, Tensor, Var};

@@ -14,10 +14,11 @@
 // checkpoint: if the fit reaches the optimum where looking ahead pays, the network can hold the
 // look-ahead and the TD signal is what falls short; if not, the encoder is.
 //   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR [UPDATES] [EVERY]
-// (env: SEED, BATCH (32), LR (1e-4), LR_END (the step size at the last update, reached linearly;
-// LR unless set), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each
-// report), PAIR_PATHS (0: the pool leaves out the oracle pair's paths), HIDDEN and EMBED (the checkpoint's widths unless set), CONTEXT (the context
-// encoder's channels, the checkpoint's unless set)).
+// (env: SEED, BATCH (32), LR (1e-4), LR_END (the step size at the last update, reached
+// linearly; LR unless set), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each report),
+// PAIR_PATHS (0: the pool leaves out the oracle pair's paths), HIDDEN and EMBED (the
+// checkpoint's widths unless set), CONTEXT (the context encoder's channels, the checkpoint's
+// unless set)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, Skills};
 use agent::{Chain, Learner, LearnerConfig};

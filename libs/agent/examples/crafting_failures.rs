@@ -6,7 +6,9 @@
 // the two visits. Per task: failures, cycles and their lengths, and the first failure's map
 // where its cycle began, with the pair's ψ there and the actions it repeats.
 //   cargo run --release -p sos-agent --example crafting_failures -- CHECKPOINT_DIR [EPISODES]
-// (env: SEED, of the layouts; 11 unless set).
+// (env: SEED, of the layouts; 11 unless set; GUARD=1: the pair never takes an action again from
+// an observation it already took it from, which breaks such cycles; then the table counts the
+// layouts it still leaves unfinished and the steps g1 took).
 mod common;
 
 use std::collections::HashMap;
@@ -22,6 +24,7 @@ fn main() {
     println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::env("SEED", 11u64);
+    let guard = common::env("GUARD", 0) == 1;
     let (mut total, mut total_cycles) = (0usize, 0usize);
     for task in Task::composite_tasks(Domain::Crafting) {
         let config = EnvConfig::new(task);
@@ -30,10 +33,12 @@ fn main() {
         let mut rng = Rng::new(seed);
         let mut obs = vec![0u8; config.obs_len()];
         let (mut failures, mut lengths, mut shown) = (0usize, Vec::new(), false);
+        let (mut g1_steps, mut finished) = (0usize, 0usize);
         let mut out = Vec::new();
         for _ in 0..episodes {
             let mut env = Env::new(&config, &mut rng);
             let mut seen: HashMap<Vec<u8>, usize> = HashMap::new();
+            let mut taken: HashMap<Vec<u8>, u64> = HashMap::new();
             let mut trail: Vec<(Env, u8)> = Vec::new();
             let mut cycle = None;
             let failed = loop {
@@ -45,10 +50,15 @@ fn main() {
                         seen.insert(obs.clone(), trail.len());
                     }
                 }
-                policy.act(&[(&obs, chain)], 0.0, &mut rng, &mut out).expect("a forward");
+                let mask = if guard { taken.get(&obs).copied().unwrap_or(0) } else { 0 };
+                policy.act_masked(&[(&obs, chain)], &[mask], 0.0, &mut rng, &mut out).expect("a forward");
+                if guard {
+                    *taken.entry(obs.clone()).or_default() |= 1 << out[0];
+                }
                 trail.push((env.clone(), out[0]));
                 let r = env.step(out[0]);
                 if r.skill_success & (1 << g1) != 0 {
+                    (g1_steps, finished) = (g1_steps + trail.len(), finished + 1);
                     break false;
                 }
                 if r.done() {
@@ -79,13 +89,14 @@ fn main() {
         lengths.sort_unstable();
         let median = lengths.get(lengths.len() / 2).copied().unwrap_or(0);
         println!(
-            "{:<7} pair {}→{}: g1 unfinished in {failures} of {episodes} layouts, {} of them in a cycle (lengths {}–{}, median {median})",
+            "{:<7} pair {}→{}: g1 unfinished in {failures} of {episodes} layouts, {} of them in a cycle (lengths {}–{}, median {median}); g1 took {:.2} steps where it finished",
             task.name(),
             Domain::Crafting.skill_names()[g1 as usize],
             Domain::Crafting.skill_names()[g2 as usize],
             lengths.len(),
             lengths.first().copied().unwrap_or(0),
-            lengths.last().copied().unwrap_or(0)
+            lengths.last().copied().unwrap_or(0),
+            g1_steps as f64 / finished.max(1) as f64
         );
         total += failures;
         total_cycles += lengths.len();

@@ -400,10 +400,8 @@ pub fn lookahead_shaped(skills: Skills, config: &EnvConfig, episodes: usize, see
                     a.write_obs(&mut obs[0]);
                     b.write_obs(&mut obs[1]);
                     let v = policy.values(&[(&obs[0], chain), (&obs[1], chain)])?;
-                    let phi = |obs: &[u8]| match potential && chain.order() > 1 {
-                        true => config.domain().skill_potential(obs, grid.0, grid.1, Skill(chain.first())).unwrap_or(0.0),
-                        false => 0.0,
-                    };
+                    let shaped = potential && chain.order() > 1;
+                    let phi = |obs: &[u8]| if shaped { config.domain().skill_potential(obs, grid.0, grid.1, Skill(chain.first())).unwrap_or(0.0) } else { 0.0 };
                     Ok([v[0] + phi(&obs[0]), v[1] + phi(&obs[1])])
                 };
                 // Only where the exact costs tell the two states apart; right when the higher

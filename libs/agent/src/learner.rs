@@ -64,7 +64,7 @@ pub struct LearnerConfig {
     #[serde(skip, default = "one")]
     pub pending_bonus_scale: f32,
     /// With `pending_bonus`: the pending rows' shaping is the potential-based form of the
-    /// first skill's distance bonus instead of the env's bonus (`relabel::potential_shaping`):
+    /// first skill's distance bonus instead of the env's bonus (`Learner::potential_shaping`):
     /// γΦ(s') − Φ(s), with Φ = 0 past the hand-over. The env's bonus pays for closing in on the
     /// *nearest* target, which biases a pair toward the myopic choice of g1's target; a
     /// potential-based one leaves the pair's optimal policies as they are.
@@ -699,13 +699,13 @@ mod tests {
         item.skill_rewards[0] = 0.025;
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 7);
     }
+
     /// With `pending_potential`, a pair's pending rows take γΦ(s') − Φ(s) of its first skill's
     /// potential in place of the env's bonus, and its hand-over row −Φ(s). So along any path
     /// to g1's success, the discounted shaping sums to −Φ(s₀) = 0.025 × d(s₀), which leaves the
     /// pair's choice of target to what follows. Checked on real Crafting paths (the oracle's,
     /// after random steps) against the learner of the paper's eq. 1, whose targets differ
-    /// only by the shaping; the env's bonus sums to more along the paths that close in on the
-    /// nearest wood.
+    /// only by the shaping.
     #[test]
     fn potential_shaping_telescopes_along_a_path_to_the_first_skill() {
         let options = sim::domain::EnvOptions { dist_bonus: true, ..Default::default() };

@@ -45,6 +45,19 @@ pub const fn skill_bit(s: u8) -> u16 {
 /// The distance bonus per cell of Manhattan progress toward a skill's target.
 pub const BONUS_PER_CELL: f64 = 0.025;
 
+/// Manhattan distance on a `width`-wide grid from cell `from` to the nearest cell holding `id`,
+/// leaving out cell `excluded`; 2W when there is none.
+fn nearest_distance(grid: &[u8], width: usize, from: usize, id: u8, excluded: usize) -> i32 {
+    let (ax, ay) = ((from % width) as i32, (from / width) as i32);
+    let mut best = 2 * width as i32;
+    for (c, &g) in grid.iter().enumerate() {
+        if g == id && c != excluded {
+            best = best.min(((c % width) as i32 - ax).abs() + ((c / width) as i32 - ay).abs());
+        }
+    }
+    best
+}
+
 /// Observation id of the object of skill kind `s` (wood 4 … factory 9).
 #[inline]
 pub const fn object_id(s: u8) -> u8 {
@@ -339,17 +352,7 @@ impl Crafting {
     /// out the cell `excluded` (2W when there is none): the distance bonus's d. The bonus measures
     /// both distances against one target set, the grid after the step minus the agent's new cell.
     pub fn distance_to_kind(&self, from: u16, kind: u8, excluded: u16) -> i32 {
-        let id = object_id(kind);
-        let (ax, ay) = self.xy(from);
-        let mut best = 2 * self.config.width as i32;
-        for (c, &g) in self.grid.iter().enumerate() {
-            if g == id && c != excluded as usize {
-                let (x, y) = self.xy(c as u16);
-                let d = (x as i32 - ax as i32).abs() + (y as i32 - ay as i32).abs();
-                best = best.min(d);
-            }
-        }
-        best
+        nearest_distance(&self.grid, self.config.width, from as usize, object_id(kind), excluded as usize)
     }
 
     /// The distance bonus's d read from an observation of a `width`-wide grid: from the agent's
@@ -358,10 +361,7 @@ impl Crafting {
     pub fn observed_distance(obs: &[u8], width: usize, height: usize, kind: u8) -> Option<i32> {
         let grid = obs.get(..width * height)?;
         let agent = grid.iter().position(|&g| g == OBS_AGENT)?;
-        let (ax, ay) = ((agent % width) as i32, (agent / width) as i32);
-        let id = object_id(kind);
-        let best = grid.iter().enumerate().filter(|&(_, &g)| g == id).map(|(c, _)| ((c % width) as i32 - ax).abs() + ((c / width) as i32 - ay).abs()).min();
-        Some(best.unwrap_or(2 * width as i32))
+        Some(nearest_distance(grid, width, agent, object_id(kind), agent))
     }
 
     #[inline]

@@ -47,6 +47,8 @@ pub struct Checks {
     composer: Composer,
     order: usize,
     spec: agent::Spec,
+    /// The sketch follower's skills run under the loop guard (`executor.loop_guard`).
+    loop_guard: bool,
     seed: u64,
     learner_dir: PathBuf,
     path: PathBuf,
@@ -108,7 +110,7 @@ impl Checks {
                     Some(agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?).with_context(|| format!("the arm's skills, {}", path.display()))?)
                 };
                 let actions = high_actions(arm_config)?;
-                let rule = agent::eval::ChainRule { rho: e.rho, step_limit: e.skill_step_limit };
+                let rule = agent::eval::ChainRule { rho: e.rho, step_limit: e.skill_step_limit, loop_guard: e.loop_guard.composing() };
                 (Composer::High { skills, actions, rule }, crate::train::high_spec(arm_config)?)
             }
         };
@@ -119,6 +121,7 @@ impl Checks {
             composer,
             order,
             spec,
+            loop_guard: arm_config.executor.loop_guard.composing(),
             seed: config.run.seed ^ 0xC4EC,
             learner_dir: PathBuf::from(&arm_config.run.state_dir).join(stage.learner_node()),
             path: path(&dir),
@@ -149,7 +152,7 @@ impl Checks {
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
             parts.push(match &self.composer {
-                Composer::Sketch { order, trained } => agent::eval::compose_trained(&params, env, Order::N(*order as u8), trained, self.episodes, 16, self.seed)?,
+                Composer::Sketch { order, trained } => agent::eval::compose_trained(&params, env, Order::N(*order as u8), trained, self.loop_guard, self.episodes, 16, self.seed)?,
                 Composer::High { skills, actions, rule } => {
                     let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
                     agent::eval::compose_high(skills, &params, actions, env, *rule, self.episodes, 16, self.seed)?

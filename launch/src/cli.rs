@@ -139,6 +139,10 @@ pub struct EvalArgs {
     pub episodes: Option<usize>,
     #[arg(long)]
     pub json: bool,
+    /// section.key=value settings over the run's config for this evaluation (e.g.
+    /// executor.loop_guard=compose); the report then goes to eval.<settings>.json.
+    #[arg(long = "set")]
+    pub set: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -309,7 +313,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
         Command::Eval(a) => {
             let run = crate::runs::resolve_run(a.run.as_deref())?;
-            crate::eval_cmd::eval(&run, a.episodes, a.json)
+            crate::eval_cmd::eval(&run, a.episodes, a.json, &a.set)
         }
         Command::Monitor(a) => {
             let run = crate::runs::resolve_run(a.run.as_deref())?;

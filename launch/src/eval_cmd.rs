@@ -87,6 +87,10 @@ pub struct EvalReport {
     pub env_steps: u64,
     /// The commit of the `sos` that evaluated (and, in an experiment, trained) the run.
     pub code_version: String,
+    /// `--set` settings over the run's config for this evaluation (then written to
+    /// `eval.<settings>.json`, leaving the run's `eval.json` as it was).
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub settings: Vec<String>,
 }
 
 impl EvalReport {
@@ -96,13 +100,17 @@ impl EvalReport {
     }
 }
 
-pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
+/// Evaluates run `run`; `set`: section.key=value settings over its config (e.g.
+/// executor.loop_guard=compose), which send the report to `eval.<settings>.json`.
+pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> Result<()> {
     let dir = run_dir(run);
     let path = dir.join("config.toml");
     if !path.exists() {
         bail!("no run named '{run}' here ({} is missing)", path.display());
     }
-    let config = RunConfig::load(&path, &[])?;
+    let overrides = config::parse_overrides(set, None).map_err(anyhow::Error::msg)?;
+    let config = RunConfig::load(&path, &overrides)?;
+    let out_name = if set.is_empty() { "eval.json".to_string() } else { format!("eval.{}.json", set.join(",").replace(['/', ' '], "_")) };
     if config.train.arms().is_empty() {
         bail!("run '{run}' has no training arms ([train] arms in its config)");
     }
@@ -122,6 +130,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         third_order: None,
         env_steps: 0,
         code_version: env!("SOS_CODE_VERSION").into(),
+        settings: set.to_vec(),
     };
     let oracle_skills = config.train.skills == SkillSource::Oracle;
     let seed = config.run.seed ^ 0xE7A1;
@@ -146,7 +155,10 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             updates = meta.updates;
             for n in 1..=spec.max_order {
-                let parts = envs.iter().map(|e| agent::eval::compose_trained(&params, e, Order::N(n as u8), &trained, episodes, 16, seed)).collect::<agent::Result<Vec<_>>>()?;
+                let parts = envs
+                    .iter()
+                    .map(|e| agent::eval::compose_trained(&params, e, Order::N(n as u8), &trained, config.executor.loop_guard.composing(), episodes, 16, seed))
+                    .collect::<agent::Result<Vec<_>>>()?;
                 by_order_task.insert(n, parts);
             }
             skills = Some(params);
@@ -166,7 +178,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
             high_env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             high_updates = meta.updates;
             let actions = crate::checks::high_actions(&high)?;
-            let rule = agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit };
+            let rule = agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit, loop_guard: high.executor.loop_guard.composing() };
             let with = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
             let mut parts = Vec::with_capacity(envs.len());
             for (e, slot) in envs.iter().zip(hl_parts.iter_mut()) {
@@ -224,13 +236,16 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         } = Some(arm_report);
     }
     let text = serde_json::to_string_pretty(&report)?;
-    write_atomic(&dir.join("eval.json"), &text)?;
+    write_atomic(&dir.join(&out_name), &text)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
     let over = if names.len() > 1 { format!("the mean over {} tasks", names.len()) } else { format!("'{}'", report.task) };
     println!("run {run}: the high-level DQN over the {} skills on {over} (Table 1), {episodes} episodes per task", config.train.skills);
+    if !set.is_empty() {
+        println!("with {} over the run's config", set.join(", "));
+    }
     println!("{:<12} {:>9} {:>16} {:>12} {:>8}", "skills", "success", "return", "env steps", "updates");
     for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
@@ -280,6 +295,6 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool) -> Result<()> {
         let first = a.first_env_steps_at_0_9.map_or("never reached 0.90".to_string(), |s| format!("first ≥ 0.90 at {s} env steps"));
         println!("{name} composed during training (order {}, {} episodes each): {first}; {}", a.order, a.checks[0].episodes, curve.join(", "));
     }
-    println!("(* the arm's own order; written to {})", dir.join("eval.json").display());
+    println!("(* the arm's own order; written to {})", dir.join(&out_name).display());
     Ok(())
 }

@@ -107,7 +107,7 @@ fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent:
         spec: crate::train::high_spec(high)?,
         actions: crate::checks::high_actions(high)?,
         learner: high.learner_config(true),
-        rule: agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit },
+        rule: agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit, loop_guard: high.executor.loop_guard.composing() },
         envs: high.env.envs,
         batch: d.batch,
         replay_frequency: d.replay_frequency,

@@ -90,7 +90,7 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pi
         return Ok(());
     }
     eprintln!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
-    crate::eval_cmd::eval(&run, None, false)
+    crate::eval_cmd::eval(&run, None, false, &[])
 }
 
 /// Trains one arm's stages in turn, skipping those already trained: its node sets run as

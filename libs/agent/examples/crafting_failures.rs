@@ -6,14 +6,14 @@
 // the two visits. Per task: failures, cycles and their lengths, and the first failure's map
 // where its cycle began, with the pair's ψ there and the actions it repeats.
 //   cargo run --release -p sos-agent --example crafting_failures -- CHECKPOINT_DIR [EPISODES]
-// (env: SEED, of the layouts; 11 unless set; GUARD=1: the pair never takes an action again from
-// an observation it already took it from, which breaks such cycles; then the table counts the
-// layouts it still leaves unfinished and the steps g1 took).
+// (env: SEED, of the layouts; 11 unless set; GUARD=1: the pair runs under the loop guard,
+// `agent::LoopGuard`, as `executor.loop_guard` runs it; then the table counts the layouts it still
+// leaves unfinished and the steps g1 took).
 mod common;
 
 use std::collections::HashMap;
 
-use agent::{Chain, Policy};
+use agent::{Chain, LoopGuard, Policy};
 use sim::{Domain, Env, EnvConfig, Rng, Task, ACTION_NAMES};
 
 fn main() {
@@ -38,7 +38,7 @@ fn main() {
         for _ in 0..episodes {
             let mut env = Env::new(&config, &mut rng);
             let mut seen: HashMap<Vec<u8>, usize> = HashMap::new();
-            let mut taken: HashMap<Vec<u8>, u64> = HashMap::new();
+            let mut taken = LoopGuard::new(1, guard);
             let mut trail: Vec<(Env, u8)> = Vec::new();
             let mut cycle = None;
             let failed = loop {
@@ -50,11 +50,9 @@ fn main() {
                         seen.insert(obs.clone(), trail.len());
                     }
                 }
-                let mask = if guard { taken.get(&obs).copied().unwrap_or(0) } else { 0 };
+                let mask = taken.mask(0, &obs);
                 policy.act_masked(&[(&obs, chain)], &[mask], 0.0, &mut rng, &mut out).expect("a forward");
-                if guard {
-                    *taken.entry(obs.clone()).or_default() |= 1 << out[0];
-                }
+                taken.took(0, out[0]);
                 trail.push((env.clone(), out[0]));
                 let r = env.step(out[0]);
                 if r.skill_success & (1 << g1) != 0 {

@@ -6,6 +6,7 @@
 use sim::oracle::{Order, SketchFollower, SkillOracle};
 use sim::{Env, EnvConfig, Rng, Skill};
 
+use crate::guard::LoopGuard;
 use crate::high::{HighActions, SketchPos};
 use crate::net::{Params, Policy};
 use crate::spec::Chain;
@@ -39,14 +40,16 @@ impl Composed {
 /// Runs `episodes` composite episodes of `config`'s task with the learned skills of `params`
 /// at chain order `order` (capped by the network's maximum order), `k` at a time.
 pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
-    compose_trained(params, config, order, &[], episodes, k, seed)
+    compose_trained(params, config, order, &[], false, episodes, k, seed)
 }
 
 /// As [`compose`], with every chain cut to its longest beginning among `trained` (the chains
 /// the skills learned; empty: none cut). The sketch follower skips entries already done, which
 /// can join two skills the arm never trained together (axe's workbench → toolshed with the
-/// iron held).
-pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, trained: &[Chain], episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+/// iron held). `loop_guard`: the skills run under a [`LoopGuard`], cleared whenever the chain
+/// changes or a skill succeeds.
+#[allow(clippy::too_many_arguments)]
+pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, trained: &[Chain], loop_guard: bool, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
     let task = config.task();
     let max = params.spec.max_order as u8;
     let order = match order {
@@ -64,8 +67,12 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
     let mut batch_chains = Vec::with_capacity(k);
     let mut actions = Vec::with_capacity(k);
     let mut act_rng = Rng::derived(seed, 0xAC7);
+    let mut guard = LoopGuard::new(k, loop_guard);
+    let mut last_chain: Vec<Option<Chain>> = vec![None; k];
+    let mut masks = Vec::with_capacity(k);
     while tally.running() {
         batch_chains.clear();
+        masks.clear();
         for i in 0..k {
             if !tally.active[i] {
                 continue;
@@ -76,16 +83,27 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
             // An empty chain (sketch used up) cannot happen before termination; fall back to
             // the last sketch skill all the same.
             let c = Chain::longest_trained(&skills, trained).unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
+            if last_chain[i] != Some(c) {
+                last_chain[i] = Some(c);
+                guard.clear(i);
+            }
+            masks.push(guard.mask(i, &obs[i]));
             batch_chains.push((i, c));
         }
         let batch: Vec<(&[u8], Chain)> = batch_chains.iter().map(|(i, c)| (obs[*i].as_slice(), *c)).collect();
-        policy.act(&batch, 0.0, &mut act_rng, &mut actions)?;
+        policy.act_masked(&batch, &masks, 0.0, &mut act_rng, &mut actions)?;
         for (&(i, _), &a) in batch_chains.iter().zip(&actions) {
+            guard.took(i, a);
             let r = envs[i].step(a);
             followers[i].observe(&r);
+            if r.skill_success != 0 {
+                guard.clear(i);
+            }
             if tally.count(i, &r) {
                 envs[i].reset(&mut rngs[i]);
                 followers[i].restart(task.sketch());
+                guard.clear(i);
+                last_chain[i] = None;
             }
         }
     }
@@ -113,6 +131,8 @@ pub enum Skills<'a> {
 pub struct ChainRule {
     pub rho: f64,
     pub step_limit: u32,
+    /// The skills run under a [`LoopGuard`], cleared at every chain's start (`executor.loop_guard`).
+    pub loop_guard: bool,
 }
 
 /// Runs `episodes` episodes of `config`'s task with the greedy high-level DQN `high` choosing
@@ -146,6 +166,8 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
     let (mut chosen, mut actions) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let mut act_rng = Rng::derived(seed, 0xAC7);
     let mut skill_chain = Vec::new();
+    let mut guard = LoopGuard::new(k, rule.loop_guard && low_policy.is_some());
+    let mut low_masks = Vec::with_capacity(k);
     while tally.running() {
         choose.clear();
         for i in 0..k {
@@ -163,13 +185,19 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
         for (&i, &c) in choose.iter().zip(&chosen) {
             current[i] = Some((progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()), 0));
             started[i].clone_from(&obs[i]);
+            guard.clear(i);
         }
         act.clear();
         act.extend((0..k).filter(|&i| tally.active[i]));
         match low_policy.as_mut() {
             Some(p) => {
                 let batch: Vec<(&[u8], Chain)> = act.iter().map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0)).collect();
-                p.act(&batch, 0.0, &mut act_rng, &mut actions)?;
+                low_masks.clear();
+                low_masks.extend(act.iter().map(|&i| guard.mask(i, &obs[i])));
+                p.act_masked(&batch, &low_masks, 0.0, &mut act_rng, &mut actions)?;
+                for (&i, &a) in act.iter().zip(&actions) {
+                    guard.took(i, a);
+                }
             }
             None => {
                 actions.clear();

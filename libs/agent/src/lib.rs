@@ -7,6 +7,8 @@
 //!   projections (NOTES.md) so that a batch costs a gather instead of a dense product;
 //! - [`relabel`]: the SOS reward r ← 1[r_g1 > ρ]·ψ̄(s, a, rest of chain), its next-state variant,
 //!   termination on success, n-th order by recursion, and the double-DQN target;
+//! - [`guard`]: the loop guard of greedy skills: no action taken again from an observation
+//!   already met since the chain started;
 //! - [`high`]: what the high level's actions stand for: chains, or the next skill with the
 //!   chain taken from the sketch;
 //! - [`learner`]: one double-DQN step with PER importance weights, a host-side Huber gradient,
@@ -19,6 +21,7 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod eval;
+pub mod guard;
 pub mod high;
 pub mod learner;
 pub mod local;
@@ -29,6 +32,7 @@ pub mod replay;
 pub mod snapshot;
 pub mod spec;
 
+pub use guard::LoopGuard;
 pub use high::{HighActions, Offer};
 pub use learner::{Learner, LearnerConfig, UpdateStats};
 pub use net::{Params, Policy};

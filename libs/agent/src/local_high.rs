@@ -135,6 +135,8 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
     let (mut choose, mut chosen, mut masks, mut actions, mut sampled) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut skill_chain = Vec::new();
     let n_actions = c.actions.len();
+    let mut guard = crate::LoopGuard::new(c.envs, c.rule.loop_guard && low.is_some());
+    let mut low_masks = Vec::with_capacity(c.envs);
     let (mut steps, mut next_check) = (0u64, c.check_every);
     while steps < c.budget_env_steps {
         // Choose a chain wherever none is in force: uniformly until the first update, then
@@ -161,13 +163,19 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
                 let sketch = envs[i].task().sketch();
                 let chain = progress[i].start(&c.actions, (a as usize).min(n_actions - 1), sketch, envs[i].skills_done_mask());
                 running[i] = Some(Running { action: a, chain, start: obs[i].clone(), ret: 0.0, discount: 1.0, steps: 0 });
+                guard.clear(i);
             }
         }
         // The skills act greedily for the chains in force.
         match low.as_mut() {
             Some(p) => {
                 let batch: Vec<(&[u8], Chain)> = (0..c.envs).map(|i| (obs[i].as_slice(), running[i].as_ref().expect("chosen above").chain)).collect();
-                p.act(&batch, 0.0, &mut act_rng, &mut actions)?;
+                low_masks.clear();
+                low_masks.extend((0..c.envs).map(|i| guard.mask(i, &obs[i])));
+                p.act_masked(&batch, &low_masks, 0.0, &mut act_rng, &mut actions)?;
+                for (i, &a) in actions.iter().enumerate() {
+                    guard.took(i, a);
+                }
             }
             None => {
                 actions.clear();
@@ -263,7 +271,7 @@ mod tests {
             spec,
             actions,
             learner,
-            rule: ChainRule { rho: 0.5, step_limit: 50 },
+            rule: ChainRule { rho: 0.5, step_limit: 50, loop_guard: false },
             envs: 16,
             batch: 32,
             replay_frequency: 1,

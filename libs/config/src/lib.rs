@@ -666,6 +666,7 @@ mod tests {
             ("train.sos_pairs", "few", "sketch"),
             ("env.domain", "kitchen", "crafting"),
             ("env.restart", "sometimes", "on-failure"),
+            ("executor.loop_guard", "on", "compose"),
         ] {
             let e = RunConfig::parse("", "x.toml", &[(key.into(), bad.into())]).unwrap_err().to_string();
             let field = key.split('.').nth(1).unwrap();

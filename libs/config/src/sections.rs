@@ -232,6 +232,11 @@ pub struct ExecutorSection {
     /// the action is drawn with probability ∝ exp(ψ/τ) instead of taken greedily, so near-tied
     /// actions are both tried (0: greedy there, the paper's ε-greedy).
     pub temperature: f64,
+    /// Learned backend: the loop guard (`agent::guard`). Within one chain, the skill never
+    /// takes an action again from an observation it already took it from, which breaks the
+    /// one- and two-step cycles a greedy skill falls into where ψ is flat. "compose": in the
+    /// high-level stage, the checks and `sos eval`; "always": in the skill stage's executor too.
+    pub loop_guard: LoopGuardMode,
     /// Learned backend: a checkpoint file or folder to act from instead of the learner's weights.
     pub checkpoint: String,
     /// Learned backend: act uniformly at random until the learner's first update (the replay's
@@ -252,6 +257,7 @@ impl Default for ExecutorSection {
             epsilon_start: 0.1,
             epsilon_decay_steps: 0,
             temperature: 0.0,
+            loop_guard: LoopGuardMode::Off,
             checkpoint: String::new(),
             warmup_random: true,
             rho: 0.0,

@@ -10,7 +10,7 @@
 pub mod io;
 pub mod nstep;
 
-use agent::{Chain, Policy};
+use agent::{Chain, LoopGuard, Policy};
 use messages::{EnvAction, EnvCommand, EnvObs, Transition};
 use nstep::NStep;
 use sim::oracle::SkillOracle;
@@ -55,7 +55,12 @@ pub struct Executor {
     pub warmup_random: bool,
     act_rng: Rng,
     pending: Vec<(usize, Chain)>,
+    pending_masks: Vec<u64>,
     learned_actions: Vec<u8>,
+    /// Learned backend: the loop guard (`executor.loop_guard`; off unless set), cleared per env
+    /// whenever its (episode, chain) changes or its first skill ends.
+    guard: LoopGuard,
+    guard_key: Vec<(u64, [u8; messages::MAX_ORDER], u8)>,
     /// Per env: the n-step windows still open (`learner.n_step`).
     windows: Vec<NStep>,
 }
@@ -80,7 +85,10 @@ impl Executor {
             warmup_random: false,
             act_rng: Rng::derived(seed, 0xE95),
             pending: Vec::new(),
+            pending_masks: Vec::new(),
             learned_actions: Vec::new(),
+            guard: LoopGuard::new(k, false),
+            guard_key: vec![(u64::MAX, [0; messages::MAX_ORDER], 0); k],
             windows: (0..k).map(|_| NStep::new(1)).collect(),
         }
     }
@@ -88,6 +96,12 @@ impl Executor {
     /// Sends transitions spanning up to `n` env steps (n-step returns; 1 by default).
     pub fn set_n_step(&mut self, n: usize) {
         self.windows = (0..self.oracles.len()).map(|_| NStep::new(n)).collect();
+    }
+
+    /// The learned skills never take an action again from an observation they already took it
+    /// from within one chain ([`agent::guard`]).
+    pub fn set_loop_guard(&mut self, on: bool) {
+        self.guard = LoopGuard::new(self.oracles.len(), on);
     }
 
     /// The version of the policy in force (0 without one).
@@ -130,6 +144,12 @@ impl Executor {
             } else if learned {
                 // Chosen below for the whole batch in one forward pass.
                 let chain = Chain::new(&cmd.chain[..cmd.chain_len as usize]).unwrap_or_else(|| Chain::single(0));
+                let key = (o.episode, cmd.chain, cmd.chain_len);
+                if self.guard_key[i] != key {
+                    self.guard_key[i] = key;
+                    self.guard.clear(i);
+                }
+                self.pending_masks.push(self.guard.mask(i, &o.obs[..o.obs_len as usize]));
                 self.pending.push((i, chain));
                 ACTION_DONE
             } else {
@@ -143,15 +163,17 @@ impl Executor {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c)).collect();
             let policy = self.policy.as_mut().expect("pending implies a policy");
             policy.temperature = self.temperature;
-            match policy.act(&batch, self.epsilon, &mut self.act_rng, &mut self.learned_actions) {
+            match policy.act_masked(&batch, &self.pending_masks, self.epsilon, &mut self.act_rng, &mut self.learned_actions) {
                 Ok(()) => {
                     for (&(i, _), &a) in self.pending.iter().zip(&self.learned_actions) {
                         actions[i].action = a;
+                        self.guard.took(i, a);
                     }
                 }
                 Err(_) => self.stats.bad_observations += self.pending.len() as u64,
             }
             self.pending.clear();
+            self.pending_masks.clear();
         }
         for (i, o) in obs.iter().enumerate().take(actions.len()) {
             if o.terminated == 0 && o.truncated == 0 && o.obs_len as usize == self.config.obs_len() {
@@ -175,9 +197,11 @@ impl Executor {
         if o.skill_rewards.get(g1).is_some_and(|&r| r as f64 > self.rho) {
             self.stats.succeeded += 1;
             self.skill_steps[i] = 0;
+            self.guard.clear(i);
         } else if self.skill_steps[i] >= self.skill_step_limit {
             self.stats.timed_out += 1;
             self.skill_steps[i] = 0;
+            self.guard.clear(i);
         }
     }
 
@@ -269,5 +293,58 @@ mod tests {
             exec.act(&[o], &[EnvCommand { episode: 1, chain_len: 1, ..Default::default() }], &mut actions, &mut transitions);
             assert_eq!((exec.stats.bad_observations, actions[0].action), (1, ACTION_DONE), "{backend:?}");
         }
+    }
+
+    /// A greedy learned skill that meets one observation again and again (a toggle into a wall
+    /// changes nothing) repeats its action forever; under the loop guard it takes each of the 7
+    /// actions once, then, all taken, is free again. A new chain starts afresh.
+    #[test]
+    fn the_loop_guard_never_repeats_an_action_from_an_observation_within_a_chain() {
+        let config = EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let env = Env::new(&config, &mut Rng::new(1));
+        let mut o = EnvObs {
+            episode: 1,
+            step: 0,
+            obs_len: config.obs_len() as u16,
+            skills_done: 0,
+            skill_success: 0,
+            terminated: 0,
+            truncated: 0,
+            first: 1,
+            under: 1,
+            task_skill: messages::NO_SKILL,
+            task: 0,
+            _pad: [0; 2],
+            reward: 0.0,
+            skill_rewards: [0.0; messages::MAX_SKILLS],
+            obs: [0; messages::MAX_OBS_LEN],
+        };
+        env.write_obs(&mut o.obs[..config.obs_len()]);
+        let spec = agent::Spec::new(&config, 2, 4, 32).unwrap();
+        let chain = |g: u8| EnvCommand { episode: 1, chain: [g; messages::MAX_ORDER], chain_len: 1, order: 1, _pad: [0; 2] };
+        let run = |guard: bool| -> Vec<u8> {
+            let mut exec = Executor::new(Backend::Learned, config, 0.5, 1000, 1, 3);
+            exec.policy = Some(Policy::new(agent::Params::init(&spec, 4).unwrap(), 2));
+            exec.set_loop_guard(guard);
+            let (mut actions, mut transitions) = (Vec::new(), Vec::new());
+            let mut taken = Vec::new();
+            for tick in 0..10u32 {
+                let mut o = o;
+                o.step = tick;
+                o.first = u8::from(tick == 0);
+                // Skill 0 for 8 ticks, then skill 1.
+                exec.act(&[o], &[chain(u8::from(tick >= 8))], &mut actions, &mut transitions);
+                taken.push(actions[0].action);
+            }
+            taken
+        };
+        let plain = run(false);
+        assert!(plain[..8].iter().all(|&a| a == plain[0]), "greedy on one observation: {plain:?}");
+        let guarded = run(true);
+        let mut first7 = guarded[..7].to_vec();
+        first7.sort_unstable();
+        assert_eq!(first7, (0..NUM_ACTIONS as u8).collect::<Vec<_>>(), "{guarded:?}");
+        assert_eq!(guarded[7], plain[0], "every action taken: none masked");
+        assert_eq!(guarded[8], plain[8], "a new chain starts without a mask");
     }
 }

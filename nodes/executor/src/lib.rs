@@ -256,6 +256,30 @@ fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
 mod tests {
     use super::*;
 
+    /// The first observation of episode 1 of a layout of `config`.
+    fn first_obs(config: &EnvConfig) -> EnvObs {
+        let env = Env::new(config, &mut Rng::new(1));
+        let mut o = EnvObs {
+            episode: 1,
+            step: 0,
+            obs_len: config.obs_len() as u16,
+            skills_done: 0,
+            skill_success: 0,
+            terminated: 0,
+            truncated: 0,
+            first: 1,
+            under: 1,
+            task_skill: messages::NO_SKILL,
+            task: 2,
+            _pad: [0; 2],
+            reward: 0.0,
+            skill_rewards: [0.0; messages::MAX_SKILLS],
+            obs: [0; messages::MAX_OBS_LEN],
+        };
+        env.write_obs(&mut o.obs[..config.obs_len()]);
+        o
+    }
+
     /// Whatever lengths and skill ids arrive, the executor neither panics nor acts on them: it
     /// counts them and sends no chain for that env.
     #[test]
@@ -263,25 +287,7 @@ mod tests {
         let config = EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap());
         for backend in [Backend::Oracle, Backend::Random, Backend::Learned] {
             let mut exec = Executor::new(backend, config, 0.0, 50, 1, 3);
-            let env = Env::new(&config, &mut Rng::new(1));
-            let mut o = EnvObs {
-                episode: 1,
-                step: 0,
-                obs_len: config.obs_len() as u16,
-                skills_done: 0,
-                skill_success: 0,
-                terminated: 0,
-                truncated: 0,
-                first: 1,
-                under: 1,
-                task_skill: messages::NO_SKILL,
-                task: 2,
-                _pad: [0; 2],
-                reward: 0.0,
-                skill_rewards: [0.0; messages::MAX_SKILLS],
-                obs: [0; messages::MAX_OBS_LEN],
-            };
-            env.write_obs(&mut o.obs[..config.obs_len()]);
+            let mut o = first_obs(&config);
             let (mut actions, mut transitions) = (Vec::new(), Vec::new());
             for (len, skill) in [(9u8, 0u8), (1, 200), (4, 1)] {
                 let cmd = EnvCommand { episode: 1, chain: [skill; messages::MAX_ORDER], chain_len: len, order: 1, _pad: [0; 2] };
@@ -301,25 +307,7 @@ mod tests {
     #[test]
     fn the_loop_guard_never_repeats_an_action_from_an_observation_within_a_chain() {
         let config = EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
-        let env = Env::new(&config, &mut Rng::new(1));
-        let mut o = EnvObs {
-            episode: 1,
-            step: 0,
-            obs_len: config.obs_len() as u16,
-            skills_done: 0,
-            skill_success: 0,
-            terminated: 0,
-            truncated: 0,
-            first: 1,
-            under: 1,
-            task_skill: messages::NO_SKILL,
-            task: 0,
-            _pad: [0; 2],
-            reward: 0.0,
-            skill_rewards: [0.0; messages::MAX_SKILLS],
-            obs: [0; messages::MAX_OBS_LEN],
-        };
-        env.write_obs(&mut o.obs[..config.obs_len()]);
+        let o = first_obs(&config);
         let spec = agent::Spec::new(&config, 2, 4, 32).unwrap();
         let chain = |g: u8| EnvCommand { episode: 1, chain: [g; messages::MAX_ORDER], chain_len: 1, order: 1, _pad: [0; 2] };
         let run = |guard: bool| -> Vec<u8> {

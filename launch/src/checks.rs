@@ -33,8 +33,8 @@ pub struct Check {
 /// What a check composes.
 enum Composer {
     /// The sketch follower over the newest skills at the arm's order, over the chains they
-    /// learned.
-    Sketch { order: usize, trained: Vec<agent::Chain> },
+    /// learned, under the loop guard or not (`executor.loop_guard`).
+    Sketch { order: usize, trained: Vec<agent::Chain>, loop_guard: bool },
     /// The newest high-level DQN over the frozen skills.
     High { skills: Option<agent::Params>, actions: agent::HighActions, rule: agent::eval::ChainRule },
 }
@@ -47,8 +47,6 @@ pub struct Checks {
     composer: Composer,
     order: usize,
     spec: agent::Spec,
-    /// The sketch follower's skills run under the loop guard (`executor.loop_guard`).
-    loop_guard: bool,
     seed: u64,
     learner_dir: PathBuf,
     path: PathBuf,
@@ -99,7 +97,7 @@ impl Checks {
         let (composer, spec) = match stage {
             crate::train::Stage::Skills => {
                 let trained = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().filter_map(|c| agent::Chain::new(c)).collect();
-                (Composer::Sketch { order, trained }, crate::train::node_spec(arm_config)?)
+                (Composer::Sketch { order, trained, loop_guard: arm_config.executor.loop_guard.composing() }, crate::train::node_spec(arm_config)?)
             }
             crate::train::Stage::High => {
                 let e = &arm_config.executor;
@@ -121,7 +119,6 @@ impl Checks {
             composer,
             order,
             spec,
-            loop_guard: arm_config.executor.loop_guard.composing(),
             seed: config.run.seed ^ 0xC4EC,
             learner_dir: PathBuf::from(&arm_config.run.state_dir).join(stage.learner_node()),
             path: path(&dir),
@@ -152,7 +149,9 @@ impl Checks {
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
             parts.push(match &self.composer {
-                Composer::Sketch { order, trained } => agent::eval::compose_trained(&params, env, Order::N(*order as u8), trained, self.loop_guard, self.episodes, 16, self.seed)?,
+                Composer::Sketch { order, trained, loop_guard } => {
+                    agent::eval::compose_trained(&params, env, Order::N(*order as u8), trained, *loop_guard, self.episodes, 16, self.seed)?
+                }
                 Composer::High { skills, actions, rule } => {
                     let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
                     agent::eval::compose_high(skills, &params, actions, env, *rule, self.episodes, 16, self.seed)?

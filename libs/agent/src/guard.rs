@@ -33,10 +33,6 @@ impl LoopGuard {
         LoopGuard { envs: on.then(|| vec![Taken::default(); k]) }
     }
 
-    pub fn is_on(&self) -> bool {
-        self.envs.is_some()
-    }
-
     /// Env `i` starts a new chain (or episode): nothing was taken yet.
     pub fn clear(&mut self, i: usize) {
         if let Some(t) = self.envs.as_mut().and_then(|e| e.get_mut(i)) {

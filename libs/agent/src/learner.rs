@@ -70,6 +70,13 @@ pub struct LearnerConfig {
     /// potential-based one leaves the pair's optimal policies as they are.
     #[serde(default)]
     pub pending_potential: bool,
+    /// Advantage learning (Bellemare et al. 2016, "Increasing the action gap"): every row's
+    /// target becomes y − α·(max_b Q̄(s, b) − Q̄(s, a)), with Q̄ the target network at s. The
+    /// greedy values stay those of Q*; the other actions' are pushed down by the gap times
+    /// 1/(1 − α), so approximation errors flip fewer greedy choices where actions nearly tie.
+    /// 0 (the default): plain double DQN, the paper's learner. In [0, 1).
+    #[serde(default)]
+    pub advantage_learning: f64,
 }
 
 fn one() -> f32 {
@@ -92,6 +99,7 @@ impl Default for LearnerConfig {
             pending_bonus: false,
             pending_bonus_scale: 1.0,
             pending_potential: false,
+            advantage_learning: 0.0,
         }
     }
 }
@@ -184,6 +192,9 @@ impl Learner {
 
     pub(crate) fn from_params(online: Params, target: Option<Params>, config: LearnerConfig, adam: Option<Adam>, updates: u64) -> Result<Learner> {
         let spec = online.spec;
+        if !(0.0..1.0).contains(&config.advantage_learning) {
+            return Err(AgentError::Invalid(format!("learner.advantage_learning: {} (α in [0, 1))", config.advantage_learning)));
+        }
         let sizes: Vec<usize> = net::shapes(&spec).iter().map(|s| s.iter().product()).collect();
         let target = match target {
             Some(t) => t,
@@ -493,6 +504,14 @@ impl Learner {
         let act = online.forward_host(g_s, n_rows)?;
         let q_n = online.q_from_first_layer(g_n, n_rows)?;
         let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
+        // Advantage learning needs the target network at s too.
+        let alpha = self.config.advantage_learning as f32;
+        let q_ts = if alpha > 0.0 {
+            let g_ts = self.target.first_layer_host(self.target_proj.as_ref().expect("just computed"), &idx_s, Some(&group), &self.rows_s.extra)?;
+            Some(self.target.q_from_first_layer(g_ts, n_rows)?)
+        } else {
+            None
+        };
 
         let n_actions = spec.actions;
         let mut g = vec![0f32; n_rows * n_actions];
@@ -520,6 +539,13 @@ impl Learner {
                 // An n-step row: the rewards before its last step are 0, so its target is the
                 // one-step target of its last step, discounted by the steps before it.
                 double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j)) * gamma.powi(k - 1) as f32
+            };
+            let y = match &q_ts {
+                Some(q_ts) => {
+                    let row = q_ts.row(j);
+                    y - alpha * (row.iter().copied().fold(f32::NEG_INFINITY, f32::max) - row[a])
+                }
+                None => y,
             };
             let q = act.q.row(j)[a];
             stats.targets.push(y);
@@ -749,5 +775,55 @@ mod tests {
             }
         }
         assert!(paths >= 8, "{paths} paths reached the wood");
+    }
+
+    /// Advantage learning's targets are double DQN's less α × the target network's action gap
+    /// at s, row by row, on real Crafting steps relabelled for a single and a pair; α = 0 and
+    /// α ≥ 1 are what they should be.
+    #[test]
+    fn advantage_learning_subtracts_the_target_networks_action_gap_at_s() {
+        let options = sim::domain::EnvOptions { dist_bonus: true, ..Default::default() };
+        let env_config = sim::EnvConfig::configure(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap(), &options);
+        let spec = Spec::new(&env_config, 2, 2, 8).unwrap();
+        let alpha = 0.5;
+        let plain = LearnerConfig { rho: 0.5, form: RewardForm::NextState, pending_bonus: true, ..Default::default() };
+        let al = LearnerConfig { advantage_learning: alpha, ..plain };
+        assert!(Learner::new(spec, LearnerConfig { advantage_learning: 1.0, ..plain }, 4).is_err(), "α = 1 has no fixed point");
+        let mut a = Learner::new(spec, al, 4).unwrap();
+        let chains = [Chain::single(sim::crafting::WOOD), Chain::new(&[sim::crafting::WOOD, sim::crafting::TOOLSHED]).unwrap()];
+        let mut rng = sim::Rng::new(3);
+        let mut env = sim::Env::new(&env_config, &mut rng);
+        let mut obs = vec![vec![0u8; spec.obs_len()]; 13];
+        let mut actions = Vec::new();
+        env.write_obs(&mut obs[0]);
+        for t in 0..12 {
+            let action = rng.below(7) as u8;
+            env.step(action);
+            env.write_obs(&mut obs[t + 1]);
+            actions.push(action);
+        }
+        let items: Vec<Item> = (0..12).map(|t| Item { s_next: &obs[t + 1], ..Item::skill_step(&obs[t], actions[t], [0.0; sim::MAX_SKILLS], chains[0]) }).collect();
+        // A few updates first, so that the online network is no longer the target (the gap is
+        // the target's); then the plain learner takes the same two networks.
+        for _ in 0..5 {
+            a.update(&items, &chains).unwrap();
+        }
+        let mut b = Learner::with_weights(a.online_copy().unwrap(), deep_copy(&a.target).unwrap(), plain).unwrap();
+        let (ya, yb) = (a.gradients(&items, &chains).unwrap().0.targets, b.gradients(&items, &chains).unwrap().0.targets);
+        assert_eq!((ya.len(), yb.len()), (24, 24), "a row per item and chain");
+        let mut target = crate::Policy::new(a.target.clone(), 0);
+        let (mut gaps, mut wide) = (0.0f32, 0);
+        for (t, it) in items.iter().enumerate() {
+            for (r, chain) in chains.iter().enumerate() {
+                let q = target.q(&[(it.s, *chain)]).unwrap().unwrap();
+                let row = q.row(0);
+                let gap = row.iter().copied().fold(f32::NEG_INFINITY, f32::max) - row[it.action as usize];
+                let j = 2 * t + r;
+                assert!((ya[j] - (yb[j] - alpha as f32 * gap)).abs() < 1e-5, "row {j}: {} against {} − α·{gap}", ya[j], yb[j]);
+                gaps += gap;
+                wide += usize::from(gap > 1e-4);
+            }
+        }
+        assert!(wide >= 12 && gaps > 0.0, "the random actions were mostly not the target's greedy ones: {wide} rows with a gap");
     }
 }

@@ -36,6 +36,8 @@ pub struct LocalConfig {
     pub pending_bonus_fade: [u64; 2],
     /// With `pending_bonus`: that shaping in potential-based form (`LearnerConfig::pending_potential`).
     pub pending_potential: bool,
+    /// Advantage learning's α (`LearnerConfig::advantage_learning`; 0: none).
+    pub advantage_learning: f64,
     pub form: RewardForm,
     pub seed: u64,
     pub envs: usize,
@@ -101,6 +103,7 @@ impl LocalConfig {
             pending_bonus: false,
             pending_bonus_fade: [0, 0],
             pending_potential: false,
+            advantage_learning: 0.0,
             form: RewardForm::NextState,
             seed,
             envs: 16,
@@ -181,6 +184,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         relabel_handovers: c.relabel_handovers,
         pending_bonus: c.pending_bonus,
         pending_potential: c.pending_potential,
+        advantage_learning: c.advantage_learning,
         ..Default::default()
     };
     lc.adam.lr = c.lr;

@@ -227,6 +227,9 @@ impl RunConfig {
                 ));
             }
         }
+        if !(0.0..1.0).contains(&l.advantage_learning) {
+            return Err(format!("learner.advantage_learning: {} (α in [0, 1); 0: plain double DQN)", l.advantage_learning));
+        }
         if !(1..=MAX_ORDER).contains(&l.max_order) {
             return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
         }
@@ -463,6 +466,7 @@ impl RunConfig {
         }
         c.pending_bonus = l.pending_bonus && !high;
         c.pending_potential = l.pending_potential && !high;
+        c.advantage_learning = if high { 0.0 } else { l.advantage_learning };
         c.adam.lr = d.lr;
         c
     }
@@ -613,6 +617,12 @@ mod tests {
         assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
         let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.n_step"), "{e}");
+        for bad in ["1.0", "-0.1"] {
+            let e = RunConfig::parse(&format!("[learner]\nadvantage_learning = {bad}\n"), "x", &[]).unwrap_err().to_string();
+            assert!(e.contains("learner.advantage_learning"), "{bad}: {e}");
+        }
+        let al = RunConfig::parse("[learner]\nadvantage_learning = 0.5\n", "x", &[]).unwrap();
+        assert_eq!((al.learner_config(false).advantage_learning, al.learner_config(true).advantage_learning), (0.5, 0.0), "the skills' learner only");
         let e = RunConfig::parse("[learner]\ncontext = 65\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.context"), "{e}");
         let e = RunConfig::parse("[executor]\ntemperature = -0.1\n", "x", &[]).unwrap_err().to_string();

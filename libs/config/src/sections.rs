@@ -347,6 +347,10 @@ pub struct LearnerSection {
     /// instead of the env's bonus, which pays for closing in on the nearest target only. It
     /// leaves the pairs' optimal policies as they are (Crafting; one-step returns).
     pub pending_potential: bool,
+    /// Advantage learning's α for the skills' learner (`agent::LearnerConfig::advantage_learning`):
+    /// each target loses α × the target network's action gap at s, which widens the gaps
+    /// between near-tied actions. 0, the default: plain double DQN. In [0, 1).
+    pub advantage_learning: f64,
     /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
     /// at any skill reward, a chain change and the episode's end; the learner discounts their
     /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
@@ -396,6 +400,7 @@ impl Default for LearnerSection {
             pending_bonus: false,
             pending_bonus_fade: [0, 0],
             pending_potential: false,
+            advantage_learning: 0.0,
             n_step: 1,
             max_order: 2,
             embed: 8,

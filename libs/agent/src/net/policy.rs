@@ -52,7 +52,7 @@ impl Policy {
     }
 
     /// ψ of every action for each (observation, chain) in one forward; None for an empty batch.
-    fn q(&mut self, batch: &[(&[u8], crate::Chain)]) -> Result<Option<QRows>> {
+    pub(crate) fn q(&mut self, batch: &[(&[u8], crate::Chain)]) -> Result<Option<QRows>> {
         self.rows.clear();
         for (obs, chain) in batch {
             self.rows.push(&self.params.spec, obs, chain);

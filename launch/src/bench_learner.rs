@@ -90,10 +90,14 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
             env.reset(&mut rng);
         }
     }
-    // `sampled4_context8`: the same with the context encoder of 8 channels (`learner.context`).
-    for (mode, sample, all, context) in [("collected", 0, false, 0), ("sampled4", 4, true, 0), ("all", 0, true, 0), ("sampled4_context8", 4, true, 8)] {
+    // `sampled4_context8`: the same with the context encoder of 8 channels (`learner.context`);
+    // `sampled4_al`: with advantage learning (`learner.advantage_learning`), whose targets take
+    // the target network at s as well.
+    let modes =
+        [("collected", 0, false, 0, 0.0), ("sampled4", 4, true, 0, 0.0), ("all", 0, true, 0, 0.0), ("sampled4_context8", 4, true, 8, 0.0), ("sampled4_al", 4, true, 0, 0.5)];
+    for (mode, sample, all, context, advantage_learning) in modes {
         for batch in [32usize, 128] {
-            let config = LearnerConfig { rho: 0.5, relabel_sample: sample, ..Default::default() };
+            let config = LearnerConfig { rho: 0.5, relabel_sample: sample, advantage_learning, ..Default::default() };
             let mut learner = Learner::new(spec.with_context(context), config, 1)?;
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
@@ -322,7 +326,11 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .map(|(b, u)| {
                 let rows = report.crafting_sos_rows[mode][b];
                 let base = report.crafting_sos_updates_per_s["collected"][b];
-                format!("batch {b}: {u:.0} updates/s ({rows} rows, {:.0} rows/s, {:.2}× collected's updates/s)", u * rows as f64, u / base)
+                let sampled = match mode.strip_prefix("sampled4_") {
+                    Some(_) => format!(", {:.2}× sampled4's", u / report.crafting_sos_updates_per_s["sampled4"][b]),
+                    None => String::new(),
+                };
+                format!("batch {b}: {u:.0} updates/s ({rows} rows, {:.0} rows/s, {:.2}× collected's updates/s{sampled})", u * rows as f64, u / base)
             })
             .collect();
         println!("  {mode:<10} {}", line.join("; "));

@@ -326,10 +326,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .map(|(b, u)| {
                 let rows = report.crafting_sos_rows[mode][b];
                 let base = report.crafting_sos_updates_per_s["collected"][b];
-                let sampled = match mode.strip_prefix("sampled4_") {
-                    Some(_) => format!(", {:.2}× sampled4's", u / report.crafting_sos_updates_per_s["sampled4"][b]),
-                    None => String::new(),
-                };
+                let sampled = if mode.starts_with("sampled4_") { format!(", {:.2}× sampled4's", u / report.crafting_sos_updates_per_s["sampled4"][b]) } else { String::new() };
                 format!("batch {b}: {u:.0} updates/s ({rows} rows, {:.0} rows/s, {:.2}× collected's updates/s{sampled})", u * rows as f64, u / base)
             })
             .collect();

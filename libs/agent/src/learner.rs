@@ -778,8 +778,8 @@ mod tests {
     }
 
     /// Advantage learning's targets are double DQN's less α × the target network's action gap
-    /// at s, row by row, on real Crafting steps relabelled for a single and a pair; α = 0 and
-    /// α ≥ 1 are what they should be.
+    /// at s, row by row, on real Crafting steps relabelled for a single and a pair; α = 1 is
+    /// refused.
     #[test]
     fn advantage_learning_subtracts_the_target_networks_action_gap_at_s() {
         let options = sim::domain::EnvOptions { dist_bonus: true, ..Default::default() };

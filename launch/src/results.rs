@@ -259,7 +259,7 @@ fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
             let mut rows = agent::net::Rows::default();
             rows.push(&spec, &obs, &c);
             let q = agent::net::q_rows(&params, &rows)?;
-            Ok(q.row(0).iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64)
+            Ok(agent::net::max(q.row(0)) as f64)
         })?);
     }
     let title = format!("α = wood on two cells, β = the workbench; values at each agent cell, γ = {gamma}");

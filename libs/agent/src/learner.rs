@@ -543,7 +543,7 @@ impl Learner {
             let y = match &q_ts {
                 Some(q_ts) => {
                     let row = q_ts.row(j);
-                    y - alpha * (row.iter().copied().fold(f32::NEG_INFINITY, f32::max) - row[a])
+                    y - alpha * (crate::net::max(row) - row[a])
                 }
                 None => y,
             };
@@ -817,7 +817,7 @@ mod tests {
             for (r, chain) in chains.iter().enumerate() {
                 let q = target.q(&[(it.s, *chain)]).unwrap().unwrap();
                 let row = q.row(0);
-                let gap = row.iter().copied().fold(f32::NEG_INFINITY, f32::max) - row[it.action as usize];
+                let gap = crate::net::max(row) - row[it.action as usize];
                 let j = 2 * t + r;
                 assert!((ya[j] - (yb[j] - alpha as f32 * gap)).abs() < 1e-5, "row {j}: {} against {} − α·{gap}", ya[j], yb[j]);
                 gaps += gap;

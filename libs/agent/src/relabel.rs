@@ -77,7 +77,7 @@ pub fn fade(window: [u64; 2], env_steps: u64) -> f32 {
 pub fn handover_reward(form: RewardForm, rest_q: &[f32], action: usize, gamma: f64) -> f32 {
     match form {
         RewardForm::Paper => rest_q[action.min(rest_q.len() - 1)],
-        RewardForm::NextState => (gamma * rest_q.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64) as f32,
+        RewardForm::NextState => (gamma * crate::net::max(rest_q) as f64) as f32,
     }
 }
 

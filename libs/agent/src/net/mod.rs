@@ -25,7 +25,7 @@ pub use host::{Activations, QRows};
 pub(crate) use kernels::{add_sparse_product, projections_into};
 pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
 pub use policy::{argmax_open, open_actions, softmax_open, uniform_open, Policy};
-pub use rows::{argmax, q_rows, Rows};
+pub use rows::{argmax, max, q_rows, Rows};
 
 use candle_core::{Device, Tensor, Var};
 use sim::Rng;
@@ -320,7 +320,7 @@ mod tests {
         let graph = params.forward(&cells, &extra).unwrap().to_vec2::<f32>().unwrap();
         let mut policy = Policy::new(params, 0);
         let values = policy.values(&batch).unwrap();
-        let maxima: Vec<f32> = graph.iter().map(|row| row.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect();
+        let maxima: Vec<f32> = graph.iter().map(|row| max(row)).collect();
         close(&values, &maxima, "max ψ");
         let mut actions = Vec::new();
         policy.act(&batch, 0.0, &mut rng, &mut actions).unwrap();

@@ -48,7 +48,7 @@ impl Policy {
     /// The greedy value max_a ψ(s, a, chain) of each (observation, chain).
     pub fn values(&mut self, batch: &[(&[u8], crate::Chain)]) -> Result<Vec<f32>> {
         let Some(q) = self.q(batch)? else { return Ok(Vec::new()) };
-        Ok(q.rows().map(|row| row.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect())
+        Ok(q.rows().map(super::max).collect())
     }
 
     /// ψ of every action for each (observation, chain) in one forward; None for an empty batch.

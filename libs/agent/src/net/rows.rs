@@ -59,6 +59,11 @@ pub fn q_rows(params: &Params, rows: &Rows) -> Result<QRows> {
     params.q_from_first_layer(params.first_layer_host(&params.host_projections()?, &rows.cells, None, &rows.extra)?, rows.n)
 }
 
+/// The greedy value of a row of Q-values (−∞ for an empty row).
+pub fn max(q: &[f32]) -> f32 {
+    q.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
 pub fn argmax(q: &[f32]) -> usize {
     let mut best = 0;
     for (i, &v) in q.iter().enumerate() {

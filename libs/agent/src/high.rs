@@ -20,8 +20,24 @@ pub enum HighActions {
     /// chain, as the exact oracle runs every one). Learned skills know only their chain set: a
     /// pair the sketch hands on around a skill already done (axe's workbench → toolshed, with
     /// the iron held) was never trained and would wander to the step limit. `offer` says which
-    /// skills an episode offers ([`HighActions::outside`]).
-    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer },
+    /// skills an episode offers ([`HighActions::outside`]), `hand_over` which entries a skill
+    /// chosen ahead of the sketch's order hands over to.
+    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer, hand_over: HandOver },
+}
+
+/// With the next skill as the high level's action, the entries a chosen skill hands over to
+/// (`high.hand_over`). They differ only for a skill chosen ahead of an entry still pending before
+/// its own, which `offer = "pending"` allows (bed's grass before the wood).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HandOver {
+    /// The entries after its own in the sketch: bed's grass hands over to the workbench, even
+    /// with the wood and the plank still to come.
+    #[default]
+    After,
+    /// The entries still pending from the sketch position, its own left out: bed's grass chosen
+    /// first hands over to the wood. In the sketch's order it is [`HandOver::After`].
+    Pending,
 }
 
 /// Which skills a high level over the next skill is offered in an episode (`high.offer`).
@@ -76,7 +92,8 @@ impl HighActions {
     /// stands for (None when g is not in the sketch: it runs alone).
     ///
     /// The entries after g skip done skills, as the sketch follower's chains do: an oracle
-    /// skill cannot hand over to an item already held.
+    /// skill cannot hand over to an item already held. With [`HandOver::Pending`] a g chosen
+    /// ahead of pending entries hands over to them instead, in the sketch's order.
     ///
     /// The entry is g's first occurrence at or after `pos`, else its last one before `pos` (a
     /// skill chosen again): shears' sketch wood, workbench, iron, workbench hands workbench →
@@ -84,12 +101,13 @@ impl HighActions {
     pub fn resolve(&self, a: usize, sketch: &[Skill], pos: usize, done: u8) -> (Chain, Option<usize>) {
         match self {
             HighActions::Chains(c) => (c[a.min(c.len() - 1)], None),
-            HighActions::SketchNext { skills, order, trained, .. } => {
+            HighActions::SketchNext { skills, order, trained, hand_over, .. } => {
                 let g = a.min(skills - 1) as u8;
                 let at = sketch.iter().enumerate().skip(pos).find(|(_, s)| s.0 == g).map(|(i, _)| i).or_else(|| sketch[..pos.min(sketch.len())].iter().rposition(|s| s.0 == g));
                 match at {
                     Some(i) => {
-                        let rest = sketch[i + 1..].iter().filter(|s| done & s.bit() == 0).map(|s| s.0);
+                        let from = if *hand_over == HandOver::Pending && i >= pos { pos } else { i + 1 };
+                        let rest = sketch.iter().enumerate().skip(from).filter(|&(j, s)| j != i && done & s.bit() == 0).map(|(_, s)| s.0);
                         let skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
                         (Chain::longest_trained(&skills, trained).unwrap_or(Chain::single(g)), Some(i))
                     }
@@ -204,16 +222,16 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
         let shears = sk(&[0, 4, 2, 4]);
-        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All };
+        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
         assert_eq!(two.len(), 6);
         assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
         assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
         assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
         assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
         assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
-        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All };
+        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
         assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
-        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All };
+        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
         assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
         assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
         // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
@@ -226,16 +244,43 @@ mod tests {
         // not hold, so the workbench runs alone.
         let axe = sk(&[0, 4, 2, 3]);
         let pairs = [Chain::new(&[0, 4]).unwrap(), Chain::new(&[4, 2]).unwrap(), Chain::new(&[2, 3]).unwrap()];
-        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All };
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All, hand_over: HandOver::After };
         assert_eq!(two.resolve(4, &axe, 1, Skill(2).bit()), (Chain::new(&[4, 3]).unwrap(), Some(1)), "the oracle runs any chain");
         assert_eq!(learned.resolve(4, &axe, 1, Skill(2).bit()), (Chain::single(4), Some(1)));
         assert_eq!(learned.resolve(4, &axe, 1, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
     }
 
+    /// `hand_over = "pending"`: a skill chosen ahead of entries still pending before its own
+    /// hands over to the first of them; in the sketch's order it hands over as `after` does.
+    #[test]
+    fn a_skill_chosen_ahead_of_the_sketch_hands_over_to_the_entries_still_pending() {
+        let next = |order, hand_over| HighActions::SketchNext { skills: 6, order, trained: Vec::new(), offer: Offer::Pending, hand_over };
+        let (after, pending) = (next(2, HandOver::After), next(2, HandOver::Pending));
+        let bed = sk(&[0, 3, 1, 4]);
+        let wood = Skill(0).bit();
+        assert_eq!(after.resolve(1, &bed, 0, 0), (Chain::new(&[1, 4]).unwrap(), Some(2)), "grass first: the workbench after it");
+        assert_eq!(pending.resolve(1, &bed, 0, 0), (Chain::new(&[1, 0]).unwrap(), Some(2)), "grass first: the wood still to get");
+        assert_eq!(pending.resolve(1, &bed, 0, wood), (Chain::new(&[1, 3]).unwrap(), Some(2)), "the wood held: the toolshed next");
+        assert_eq!(next(3, HandOver::Pending).resolve(1, &bed, 0, 0), (Chain::new(&[1, 0, 3]).unwrap(), Some(2)));
+        for (g, pos, done) in [(0, 0, 0), (3, 0, wood), (3, 1, wood), (1, 2, wood), (4, 3, wood | Skill(1).bit())] {
+            assert_eq!(pending.resolve(g, &bed, pos, done), after.resolve(g, &bed, pos, done), "in the sketch's order: skill {g} at {pos}");
+        }
+        // Axe (wood, workbench, iron, toolshed): the iron first hands over to the wood.
+        let axe = sk(&[0, 4, 2, 3]);
+        assert_eq!(pending.resolve(2, &axe, 0, 0), (Chain::new(&[2, 0]).unwrap(), Some(2)));
+        assert_eq!(after.resolve(2, &axe, 0, 0), (Chain::new(&[2, 3]).unwrap(), Some(2)));
+        // Shears' workbench chosen again once both of its entries are behind the position: as `after`.
+        let shears = sk(&[0, 4, 2, 4]);
+        assert_eq!(pending.resolve(4, &shears, 4, 0), after.resolve(4, &shears, 4, 0));
+        // Learned skills: cut to the longest trained beginning (grass → wood is no sketch's pair).
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).collect(), offer: Offer::Pending, hand_over: HandOver::Pending };
+        assert_eq!(learned.resolve(1, &bed, 0, 0), (Chain::single(1), Some(2)));
+    }
+
     #[test]
     fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
         let shears = sk(&[0, 4, 2, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
         p.ended(false, false);
@@ -281,7 +326,7 @@ mod tests {
     #[test]
     fn a_pair_cut_off_unfinished_runs_its_skill_alone_until_a_chain_succeeds() {
         let bed = sk(&[0, 3, 1, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
         let mut p = SketchPos::default();
         let pair = Chain::new(&[0, 3]).unwrap();
         assert_eq!(p.start(&a, 0, &bed, 0), pair);
@@ -308,7 +353,7 @@ mod tests {
     fn the_offer_leaves_out_what_the_sketch_does_not_name_or_has_done() {
         let bed = sk(&[0, 3, 1, 4]);
         let shears = sk(&[0, 4, 2, 4]);
-        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer };
+        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer, hand_over: HandOver::After };
         let sketch = next(Offer::Sketch);
         assert_eq!(sketch.outside(&bed, 0), 1 << 2 | 1 << 5);
         assert_eq!(sketch.outside(&bed, 2), 1 << 2 | 1 << 5, "the whole sketch, done or not");

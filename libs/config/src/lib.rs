@@ -130,6 +130,9 @@ impl RunConfig {
         if self.high.offer != agent::Offer::All && self.high.actions != HighActionKind::SketchNext {
             return Err("high.offer other than \"all\" needs high.actions = \"sketch_next\" (it leaves out skills by the episode's sketch)".into());
         }
+        if self.high.hand_over != agent::HandOver::After && self.high.actions != HighActionKind::SketchNext {
+            return Err("high.hand_over other than \"after\" needs high.actions = \"sketch_next\" (it says which sketch entries a chosen skill hands over to)".into());
+        }
         if self.high.enabled && self.planner.kind != PlannerKind::Dqn {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
         }
@@ -334,6 +337,7 @@ impl RunConfig {
                 // The exact oracle runs any chain; learned skills only their own.
                 trained: if self.executor.backend == Backend::Oracle { Vec::new() } else { chains.iter().filter_map(|c| agent::Chain::new(c)).collect() },
                 offer: self.high.offer,
+                hand_over: self.high.hand_over,
             },
         })
     }
@@ -717,7 +721,11 @@ mod tests {
         let c = RunConfig::parse(text, "x", &[]).unwrap();
         assert_eq!((c.high_actions().unwrap().len(), c.high_spec().unwrap().actions), (3, 3));
         let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
-        assert_eq!(c.high_actions().unwrap(), agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All }, "over the oracle, any chain");
+        assert_eq!(
+            c.high_actions().unwrap(),
+            agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All, hand_over: agent::HandOver::After },
+            "over the oracle, any chain"
+        );
         let learned = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("executor.backend".into(), "learned".into())]).unwrap();
         let agent::HighActions::SketchNext { trained, .. } = learned.high_actions().unwrap() else { panic!("sketch_next") };
         assert_eq!(trained.len(), 3, "the learned skills' own chains");
@@ -730,5 +738,11 @@ mod tests {
         assert!(e.contains("high.offer") && e.contains("sketch_next"), "{e}");
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "later".into())]).unwrap_err().to_string();
         assert!(e.contains("offer") && e.contains("pending"), "{e}");
+        let pending = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.hand_over".into(), "pending".into())]).unwrap();
+        assert!(matches!(pending.high_actions().unwrap(), agent::HighActions::SketchNext { hand_over: agent::HandOver::Pending, .. }));
+        let e = RunConfig::parse(text, "x", &[("high.hand_over".into(), "pending".into())]).unwrap_err().to_string();
+        assert!(e.contains("high.hand_over") && e.contains("sketch_next"), "{e}");
+        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.hand_over".into(), "before".into())]).unwrap_err().to_string();
+        assert!(e.contains("hand_over") && e.contains("pending"), "{e}");
     }
 }

@@ -472,6 +472,10 @@ pub struct HighSection {
     /// explores and is evaluated: `all`, `sketch` (the skills its sketch names: bed's never iron
     /// or the factory) or `pending` (those it names at or after the entries done).
     pub offer: agent::Offer,
+    /// With `actions = "sketch_next"`, the entries a skill chosen ahead of the sketch's order
+    /// hands over to: `after` (the entries after its own) or `pending` (those still pending from
+    /// the sketch position, its own left out). In the sketch's order the two are the same.
+    pub hand_over: agent::HandOver,
     /// The learner's double-DQN target chooses its argmax at s' only among the actions open
     /// there (those `offer` offers and the no-op rule leaves), as acting does; false: over all
     /// (an action never open still takes part with whatever value it was never trained off).
@@ -507,6 +511,7 @@ impl Default for HighSection {
             check_episodes: 100,
             skill_step_limit: 0,
             offer: agent::Offer::All,
+            hand_over: agent::HandOver::After,
             target_mask: false,
             restart: RestartPolicy::OnFailure,
         }

@@ -64,15 +64,15 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
     let obs_len = config.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; k];
     let mut chain = Vec::<Skill>::new();
-    let mut batch_chains = Vec::with_capacity(k);
+    let (mut idx, mut chains) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let mut actions = Vec::with_capacity(k);
     let mut act_rng = Rng::derived(seed, 0xAC7);
     let mut guard = LoopGuard::new(k, loop_guard);
     let mut last_chain: Vec<Option<Chain>> = vec![None; k];
     let mut masks = Vec::with_capacity(k);
     while tally.running() {
-        batch_chains.clear();
-        masks.clear();
+        idx.clear();
+        chains.clear();
         for i in 0..k {
             if !tally.active[i] {
                 continue;
@@ -87,13 +87,12 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
                 last_chain[i] = Some(c);
                 guard.clear(i);
             }
-            masks.push(guard.mask(i, &obs[i]));
-            batch_chains.push((i, c));
+            idx.push(i);
+            chains.push(c);
         }
-        let batch: Vec<(&[u8], Chain)> = batch_chains.iter().map(|(i, c)| (obs[*i].as_slice(), *c)).collect();
-        policy.act_masked(&batch, &masks, 0.0, &mut act_rng, &mut actions)?;
-        for (&(i, _), &a) in batch_chains.iter().zip(&actions) {
-            guard.took(i, a);
+        let batch: Vec<(&[u8], Chain)> = idx.iter().zip(&chains).map(|(&i, &c)| (obs[i].as_slice(), c)).collect();
+        guard.act(&mut policy, &idx, &batch, &mut act_rng, &mut masks, &mut actions)?;
+        for (&i, &a) in idx.iter().zip(&actions) {
             let r = envs[i].step(a);
             followers[i].observe(&r);
             if r.skill_success != 0 {
@@ -192,12 +191,7 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
         match low_policy.as_mut() {
             Some(p) => {
                 let batch: Vec<(&[u8], Chain)> = act.iter().map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0)).collect();
-                low_masks.clear();
-                low_masks.extend(act.iter().map(|&i| guard.mask(i, &obs[i])));
-                p.act_masked(&batch, &low_masks, 0.0, &mut act_rng, &mut actions)?;
-                for (&i, &a) in act.iter().zip(&actions) {
-                    guard.took(i, a);
-                }
+                guard.act(p, &act, &batch, &mut act_rng, &mut low_masks, &mut actions)?;
             }
             None => {
                 actions.clear();

@@ -13,6 +13,12 @@
 use std::collections::HashMap;
 use std::hash::{Hash, Hasher};
 
+use sim::Rng;
+
+use crate::net::Policy;
+use crate::spec::Chain;
+use crate::Result;
+
 /// Per environment, the actions taken from each observation (by a 64-bit hash of its bytes)
 /// since the last [`LoopGuard::clear`]. Off: every mask is 0 and nothing is stored.
 #[derive(Clone, Debug)]
@@ -57,6 +63,20 @@ impl LoopGuard {
                 *t.by_obs.entry(t.last).or_default() |= 1 << action;
             }
         }
+    }
+
+    /// The greedy actions of `policy` for `batch`, where `batch[j]` is env `envs[j]`'s
+    /// observation and chain: each masked by what that env already took from its observation
+    /// ([`LoopGuard::mask`]), then recorded as taken ([`LoopGuard::took`]). `masks` is scratch.
+    pub fn act(&mut self, policy: &mut Policy, envs: &[usize], batch: &[(&[u8], Chain)], rng: &mut Rng, masks: &mut Vec<u64>, out: &mut Vec<u8>) -> Result<()> {
+        debug_assert_eq!(envs.len(), batch.len());
+        masks.clear();
+        masks.extend(envs.iter().zip(batch).map(|(&i, (obs, _))| self.mask(i, obs)));
+        policy.act_masked(batch, masks, 0.0, rng, out)?;
+        for (&i, &a) in envs.iter().zip(out.iter()) {
+            self.took(i, a);
+        }
+        Ok(())
     }
 }
 

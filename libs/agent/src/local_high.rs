@@ -137,6 +137,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
     let n_actions = c.actions.len();
     let mut guard = crate::LoopGuard::new(c.envs, c.rule.loop_guard && low.is_some());
     let mut low_masks = Vec::with_capacity(c.envs);
+    let all_envs: Vec<usize> = (0..c.envs).collect();
     let (mut steps, mut next_check) = (0u64, c.check_every);
     while steps < c.budget_env_steps {
         // Choose a chain wherever none is in force: uniformly until the first update, then
@@ -170,12 +171,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
         match low.as_mut() {
             Some(p) => {
                 let batch: Vec<(&[u8], Chain)> = (0..c.envs).map(|i| (obs[i].as_slice(), running[i].as_ref().expect("chosen above").chain)).collect();
-                low_masks.clear();
-                low_masks.extend((0..c.envs).map(|i| guard.mask(i, &obs[i])));
-                p.act_masked(&batch, &low_masks, 0.0, &mut act_rng, &mut actions)?;
-                for (i, &a) in actions.iter().enumerate() {
-                    guard.took(i, a);
-                }
+                guard.act(p, &all_envs, &batch, &mut act_rng, &mut low_masks, &mut actions)?;
             }
             None => {
                 actions.clear();

@@ -248,6 +248,13 @@ impl RunConfig {
         if !(0.0..=1.0).contains(&l.beta) {
             return Err(format!("learner.beta (the importance-sampling exponent) must be in [0, 1], got {}", l.beta));
         }
+        let [decay_start, decay_end] = l.lr_decay;
+        if decay_end > 0 && decay_start > decay_end {
+            return Err(format!("learner.lr_decay = [{decay_start}, {decay_end}] must have start ≤ end ([0, 0]: no decay)"));
+        }
+        if decay_end > 0 && !(l.lr_end > 0.0) {
+            return Err(format!("learner.lr_end must be positive with learner.lr_decay = [{decay_start}, {decay_end}], got {}", l.lr_end));
+        }
         if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
             return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());
         }
@@ -654,6 +661,17 @@ mod tests {
         ] {
             let e = RunConfig::parse(&bad, "x", &[]).unwrap_err().to_string();
             assert!(e.contains("learner.pending_potential"), "{bad}: {e}");
+        }
+        let decay = RunConfig::parse("[learner]\nlr = 1e-4\nlr_decay = [100, 300]\nlr_end = 2e-5\n", "x", &[]).unwrap();
+        let lr = |steps| decay.learner.lr_at(steps);
+        assert_eq!((lr(0), lr(100), lr(300), lr(1000)), (1e-4, 1e-4, 2e-5, 2e-5));
+        assert!((lr(200) - 6e-5).abs() < 1e-12, "{}", lr(200));
+        assert_eq!(RunConfig::parse("", "x", &[]).unwrap().learner.lr_at(1 << 40), 1e-4, "no decay by default");
+        for (bad, key) in
+            [("lr_decay = [300, 200]\nlr_end = 1e-5", "learner.lr_decay"), ("lr_decay = [100, 200]", "learner.lr_end"), ("lr_decay = [100, 200]\nlr_end = -1e-5", "learner.lr_end")]
+        {
+            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
+            assert!(e.contains(key), "{bad}: {e}");
         }
         for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();

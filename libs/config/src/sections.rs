@@ -314,6 +314,11 @@ pub struct LearnerSection {
     pub enabled: bool,
     pub batch: usize,
     pub lr: f64,
+    /// [start, end] in env steps over which the skills' learning rate falls linearly from `lr`
+    /// to `lr_end`, and stays there from `end` on ([0, 0]: `lr` throughout).
+    pub lr_decay: [u64; 2],
+    /// With `lr_decay`: the learning rate from its `end` on (positive).
+    pub lr_end: f64,
     /// Discount γ.
     pub gamma: f64,
     pub grad_clip: f64,
@@ -382,12 +387,29 @@ pub struct LearnerSection {
     pub restart: RestartPolicy,
 }
 
+impl LearnerSection {
+    /// The skills' learning rate after `env_steps` (`lr_decay`).
+    pub fn lr_at(&self, env_steps: u64) -> f64 {
+        let [start, end] = self.lr_decay;
+        if end == 0 || env_steps <= start {
+            self.lr
+        } else if env_steps >= end {
+            self.lr_end
+        } else {
+            let done = (env_steps - start) as f64 / (end - start) as f64;
+            self.lr + (self.lr_end - self.lr) * done
+        }
+    }
+}
+
 impl Default for LearnerSection {
     fn default() -> Self {
         LearnerSection {
             enabled: false,
             batch: 32,
             lr: 1e-4,
+            lr_decay: [0, 0],
+            lr_end: 0.0,
             gamma: 0.9,
             grad_clip: 10.0,
             replay_frequency: 4,

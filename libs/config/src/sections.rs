@@ -393,11 +393,8 @@ impl LearnerSection {
         let [start, end] = self.lr_decay;
         if end == 0 || env_steps <= start {
             self.lr
-        } else if env_steps >= end {
-            self.lr_end
         } else {
-            let done = (env_steps - start) as f64 / (end - start) as f64;
-            self.lr + (self.lr_end - self.lr) * done
+            agent::anneal(self.lr, self.lr_end, end - start, env_steps - start)
         }
     }
 }

@@ -50,6 +50,8 @@ pub struct Checks {
     seed: u64,
     learner_dir: PathBuf,
     path: PathBuf,
+    /// `train.keep_checked`: where each checked checkpoint is kept.
+    keep: Option<PathBuf>,
     /// The next check runs on the first checkpoint at or past this many env steps.
     next: u64,
     last_look: Option<Instant>,
@@ -63,6 +65,29 @@ pub fn path(arm_dir: &Path) -> PathBuf {
 /// The high-level stage's checks live in `<arm>/high/`.
 pub fn high_dir(arm_dir: &Path) -> PathBuf {
     arm_dir.join("high")
+}
+
+/// Where `train.keep_checked` keeps the checkpoint a check at `env_steps` composed: a learner
+/// folder of its own (`dir` is the stage's check folder: the arm's, or its `high/`).
+pub fn checked_dir(dir: &Path, env_steps: u64) -> PathBuf {
+    dir.join("checked").join(format!("{env_steps:010}"))
+}
+
+/// Copies the checkpoint of `meta_path` (its tensors, then its metadata, as the learner writes
+/// them) into `into`, and returns the copy's metadata file. A checkpoint the learner removed
+/// meanwhile leaves nothing behind.
+fn keep_checkpoint(meta_path: &Path, into: &Path) -> Result<PathBuf> {
+    let copy = || -> Result<PathBuf> {
+        std::fs::create_dir_all(into).with_context(|| format!("creating {}", into.display()))?;
+        let tensors = meta_path.with_extension("safetensors");
+        let name = |p: &Path| into.join(p.file_name().expect("a checkpoint file"));
+        std::fs::copy(&tensors, name(&tensors)).with_context(|| format!("copying {}", tensors.display()))?;
+        std::fs::copy(meta_path, name(meta_path)).with_context(|| format!("copying {}", meta_path.display()))?;
+        Ok(name(meta_path))
+    };
+    copy().inspect_err(|_| {
+        let _ = std::fs::remove_dir_all(into);
+    })
 }
 
 /// The checks written so far (a run stopped and started again goes on appending).
@@ -91,6 +116,7 @@ impl Checks {
             return Ok(None);
         }
         let dir = if stage.high() { high_dir(arm_dir) } else { arm_dir.to_path_buf() };
+        let keep = config.train.keep_checked.then(|| dir.clone());
         let done = read(&dir);
         let next = done.last().map_or(every, |c| (c.env_steps / every + 1) * every);
         let order = crate::train::own_order(arm_config)?;
@@ -122,6 +148,7 @@ impl Checks {
             seed: config.run.seed ^ 0xC4EC,
             learner_dir: PathBuf::from(&arm_config.run.state_dir).join(stage.learner_node()),
             path: path(&dir),
+            keep,
             next,
             last_look: None,
             last_updates: done.last().map(|c| c.updates),
@@ -144,7 +171,16 @@ impl Checks {
             return Ok(None);
         }
         let start = Instant::now();
-        // The learner keeps its two newest checkpoints: one may go between listing and loading.
+        // The learner keeps its two newest checkpoints: one may go between listing and loading
+        // (or copying; the check then waits for the next one).
+        let meta_path = match &self.keep {
+            Some(dir) => match keep_checkpoint(&meta_path, &checked_dir(dir, env_steps)) {
+                Ok(kept) => kept,
+                Err(_) if !meta_path.exists() => return Ok(None),
+                Err(e) => return Err(e.context("train.keep_checked")),
+            },
+            None => meta_path,
+        };
         let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else { return Ok(None) };
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
@@ -184,10 +220,10 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_check_runs_once_per_threshold_on_the_newest_checkpoint_and_once_at_the_end() {
+    fn a_check_runs_once_per_threshold_on_the_newest_checkpoint_and_once_at_the_end_and_keeps_it() {
         let root = std::env::temp_dir().join(format!("sos-checks-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
-        let text = "[env]\ndomain = \"placement\"\ntask = \"skills\"\ncurriculum = true\n[planner]\nkind = \"sampler\"\n[learner]\nenabled = true\nhidden = 16\n[train]\narms = [\"sos\"]\ncheck_every_env_steps = 1000\ncheck_episodes = 4\n";
+        let text = "[env]\ndomain = \"placement\"\ntask = \"skills\"\ncurriculum = true\n[planner]\nkind = \"sampler\"\n[learner]\nenabled = true\nhidden = 16\n[train]\narms = [\"sos\"]\ncheck_every_env_steps = 1000\ncheck_episodes = 4\nkeep_checked = true\n";
         let path = root.join("config.toml");
         std::fs::create_dir_all(&root).unwrap();
         std::fs::write(&path, text).unwrap();
@@ -221,6 +257,15 @@ mod tests {
         let written = read(&arm_dir);
         assert_eq!(written.iter().map(|c| c.env_steps).collect::<Vec<_>>(), [1800, 2500, 2600]);
         assert!(written.iter().all(|c| c.order == 2 && c.episodes == 4 && (0.0..=1.0).contains(&c.success)));
+        // Each check's checkpoint is kept in a learner folder of its own, the learner's
+        // folder keeping only its two newest.
+        assert_eq!(agent::learner::list_checkpoints(&learner_dir).len(), 2);
+        for (env_steps, updates) in [(1800, 20), (2500, 30), (2600, 31)] {
+            let kept = checked_dir(&arm_dir, env_steps);
+            let (_, meta) = agent::learner::load_policy_with_meta(&kept, &spec).unwrap();
+            assert_eq!((meta.updates, meta.extra["env_steps"].as_u64()), (updates, Some(env_steps)), "{}", kept.display());
+        }
+        assert_eq!(std::fs::read_dir(arm_dir.join("checked")).unwrap().count(), 3, "one folder per check");
         // Started again, the checks go on from the file.
         let again = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir).unwrap().unwrap();
         assert_eq!((again.next, again.last_updates), (3000, Some(31)));

@@ -200,6 +200,9 @@ impl RunConfig {
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
             return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
         }
+        if self.train.keep_checked && self.train.check_every_env_steps == 0 && self.high.check_every_env_steps == 0 {
+            return Err("train.keep_checked keeps the checkpoints the checks compose, but train.check_every_env_steps and high.check_every_env_steps are both 0".into());
+        }
         if !self.train.eval_task.is_empty() {
             for name in self.train.eval_task.split(',').map(str::trim) {
                 let t = Task::parse(self.env.domain()?, name).map_err(|e| format!("train.eval_task: {e}"))?;
@@ -673,6 +676,9 @@ mod tests {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
             assert!(e.contains(key), "{bad}: {e}");
         }
+        assert!(RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n[high]\ncheck_every_env_steps = 1000\n", "x", &[]).is_ok(), "the high stage's checks are on");
+        let e = RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("train.keep_checked"), "{e}");
         for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
             assert!(e.contains("learner.pending_bonus_fade"), "{e}");

@@ -570,6 +570,11 @@ pub struct TrainSection {
     pub check_every_env_steps: u64,
     /// Episodes per check and eval task.
     pub check_episodes: usize,
+    /// Keep the checkpoint every check composed, in `<arm>/checked/<env steps>/` (the high
+    /// stage's in `<arm>/high/checked/`): a learner folder that `sos eval`'s probes and the
+    /// examples read like the arm's own, so any check can be measured again later. About 9 MB
+    /// each for the quick Crafting config. Needs the checks of the stage on.
+    pub keep_checked: bool,
     /// Arms trained at once, each its own node set (1: one after another). Above 1, arm ARM's
     /// node sets run as run `RUN-ARM` (its bus, logs, `sos ps`/`monitor`/`swap`/`stop`); its
     /// checkpoints stay in `runs/RUN/ARM`, and `sos stop --run RUN` stops every arm.
@@ -605,6 +610,7 @@ impl Default for TrainSection {
             eval_episodes: 500,
             check_every_env_steps: 25_000,
             check_episodes: 100,
+            keep_checked: false,
             jobs: 1,
         }
     }

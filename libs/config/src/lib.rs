@@ -676,7 +676,10 @@ mod tests {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
             assert!(e.contains(key), "{bad}: {e}");
         }
-        assert!(RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n[high]\ncheck_every_env_steps = 1000\n", "x", &[]).is_ok(), "the high stage's checks are on");
+        assert!(
+            RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n[high]\ncheck_every_env_steps = 1000\n", "x", &[]).is_ok(),
+            "the high stage's checks are on"
+        );
         let e = RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("train.keep_checked"), "{e}");
         for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {

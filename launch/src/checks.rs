@@ -176,7 +176,8 @@ impl Checks {
         let meta_path = match &self.keep {
             Some(dir) => match keep_checkpoint(&meta_path, &checked_dir(dir, env_steps)) {
                 Ok(kept) => kept,
-                Err(_) if !meta_path.exists() => return Ok(None),
+                // The learner removes the tensors first, then the metadata.
+                Err(_) if !(meta_path.exists() && meta_path.with_extension("safetensors").exists()) => return Ok(None),
                 Err(e) => return Err(e.context("train.keep_checked")),
             },
             None => meta_path,

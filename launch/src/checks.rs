@@ -182,7 +182,13 @@ impl Checks {
             },
             None => meta_path,
         };
-        let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else { return Ok(None) };
+        let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else {
+            // A kept copy that no check composed is not kept.
+            if let Some(dir) = &self.keep {
+                let _ = std::fs::remove_dir_all(checked_dir(dir, env_steps));
+            }
+            return Ok(None);
+        };
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
             parts.push(match &self.composer {

@@ -571,9 +571,9 @@ pub struct TrainSection {
     /// Episodes per check and eval task.
     pub check_episodes: usize,
     /// Keep the checkpoint every check composed, in `<arm>/checked/<env steps>/` (the high
-    /// stage's in `<arm>/high/checked/`): a learner folder that `sos eval`'s probes and the
-    /// examples read like the arm's own, so any check can be measured again later. About 9 MB
-    /// each for the quick Crafting config. Needs the checks of the stage on.
+    /// stage's in `<arm>/high/checked/`): a learner folder that the examples (`crafting_lookahead`,
+    /// …) read like the arm's own, so any check can be measured again later. About 9 MB each for
+    /// the quick Crafting config. Needs the checks of at least one stage on.
     pub keep_checked: bool,
     /// Arms trained at once, each its own node set (1: one after another). Above 1, arm ARM's
     /// node sets run as run `RUN-ARM` (its bus, logs, `sos ps`/`monitor`/`swap`/`stop`); its

@@ -59,7 +59,7 @@ fn main() {
                 let mut rows = agent::net::Rows::default();
                 rows.push(&high.spec, &obs, &Chain::single(0));
                 let q = agent::net::q_rows(&high, &rows).unwrap();
-                policy.act_masked(&[(&obs, Chain::single(0))], &[progress.mask(&actions, task.sketch())], 0.0, &mut rng, &mut out).unwrap();
+                policy.act_masked(&[(&obs, Chain::single(0))], &[progress.mask(&actions, task.sketch(), env.skills_done_mask())], 0.0, &mut rng, &mut out).unwrap();
                 started.clone_from(&obs);
                 let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&labels).map(|(&v, c)| (v, c.clone())).collect();
                 ranked.sort_by(|x, y| y.0.total_cmp(&x.0));

@@ -179,7 +179,7 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
         }
         let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
         masks.clear();
-        masks.extend(choose.iter().map(|&i| progress[i].mask(high_actions, sketch)));
+        masks.extend(choose.iter().map(|&i| progress[i].mask(high_actions, sketch, envs[i].skills_done_mask())));
         high_policy.act_masked(&batch, &masks, 0.0, &mut act_rng, &mut chosen)?;
         for (&i, &c) in choose.iter().zip(&chosen) {
             current[i] = Some((progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()), 0));

@@ -49,9 +49,13 @@ pub enum Offer {
     All,
     /// The skills the episode's sketch names (bed's never iron or the factory).
     Sketch,
-    /// The skills the sketch names at or after the episode's position ([`SketchPos`]): an entry
-    /// done is not offered again unless the sketch names its skill later (shears' workbench). In
-    /// bed, once the toolshed has made the plank, only grass and the workbench are offered.
+    /// The skills the sketch names at or after the episode's position ([`SketchPos`]), less the
+    /// items already held: an entry done is not offered again unless the sketch names its skill
+    /// later (shears' workbench). In bed, once the toolshed has made the plank, only grass and
+    /// the workbench are offered, and the workbench alone once grass is held. A skill to get an
+    /// item held can never succeed (its reward is for the item newly obtained), so chosen it
+    /// would run to the step limit: bed's grass, got ahead of the sketch's order, stays an entry
+    /// after the position until the toolshed is used.
     Pending,
 }
 
@@ -69,13 +73,14 @@ impl HighActions {
     }
 
     /// Bit a: action a is not offered in an episode whose task has `sketch`, with the entries
-    /// before `pos` done ([`Offer`]; over chains none is left out). None when the sketch offers
+    /// before `pos` done and the skills of `done` already done (bit g, as the observation carries
+    /// it: an item held) ([`Offer`]; over chains none is left out). None when the sketch offers
     /// nothing (its entries all done).
-    pub fn outside(&self, sketch: &[Skill], pos: usize) -> u64 {
-        let named = |entries: &[Skill]| entries.iter().fold(0u64, |m, s| m | bit(s.0 as usize));
+    pub fn outside(&self, sketch: &[Skill], pos: usize, done: u8) -> u64 {
+        let named = |entries: &mut dyn Iterator<Item = &Skill>| entries.fold(0u64, |m, s| m | bit(s.0 as usize));
         let offered = match self {
-            HighActions::SketchNext { offer: Offer::Sketch, .. } => named(sketch),
-            HighActions::SketchNext { offer: Offer::Pending, .. } => named(&sketch[pos.min(sketch.len())..]),
+            HighActions::SketchNext { offer: Offer::Sketch, .. } => named(&mut sketch.iter()),
+            HighActions::SketchNext { offer: Offer::Pending, .. } => named(&mut sketch[pos.min(sketch.len())..].iter().filter(|s| done & s.bit() == 0)),
             _ => return 0,
         };
         let all = (0..self.len()).fold(0u64, |m, g| m | bit(g));
@@ -189,10 +194,10 @@ impl SketchPos {
         self.blocked
     }
 
-    /// The actions not to be chosen now in an episode whose task has `sketch`: [`SketchPos::blocked`]
-    /// and [`HighActions::outside`].
-    pub fn mask(&self, actions: &HighActions, sketch: &[Skill]) -> u64 {
-        self.blocked | actions.outside(sketch, self.pos)
+    /// The actions not to be chosen now in an episode whose task has `sketch`, with the skills of
+    /// `done` already done: [`SketchPos::blocked`] and [`HighActions::outside`].
+    pub fn mask(&self, actions: &HighActions, sketch: &[Skill], done: u8) -> u64 {
+        self.blocked | actions.outside(sketch, self.pos, done)
     }
 }
 
@@ -348,21 +353,21 @@ mod tests {
 
     /// Bed (wood, toolshed, grass, workbench): `sketch` offers neither iron nor the factory;
     /// `pending` drops the toolshed too once its entry is done, but keeps shears' workbench
-    /// (named again later); `all`, or chains, leave nothing out.
+    /// (named again later), and drops the items held; `all`, or chains, leave nothing out.
     #[test]
     fn the_offer_leaves_out_what_the_sketch_does_not_name_or_has_done() {
         let bed = sk(&[0, 3, 1, 4]);
         let shears = sk(&[0, 4, 2, 4]);
         let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer, hand_over: HandOver::After };
         let sketch = next(Offer::Sketch);
-        assert_eq!(sketch.outside(&bed, 0), 1 << 2 | 1 << 5);
-        assert_eq!(sketch.outside(&bed, 2), 1 << 2 | 1 << 5, "the whole sketch, done or not");
-        assert_eq!(sketch.outside(&shears, 0), 1 << 1 | 1 << 3 | 1 << 5);
+        assert_eq!(sketch.outside(&bed, 0, 0), 1 << 2 | 1 << 5);
+        assert_eq!(sketch.outside(&bed, 2, 0), 1 << 2 | 1 << 5, "the whole sketch, done or not");
+        assert_eq!(sketch.outside(&shears, 0, 0), 1 << 1 | 1 << 3 | 1 << 5);
         let pending = next(Offer::Pending);
-        assert_eq!(pending.outside(&bed, 0), 1 << 2 | 1 << 5);
-        assert_eq!(pending.outside(&bed, 2), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5, "grass and the workbench left");
-        assert_eq!(pending.outside(&shears, 2), 1 << 0 | 1 << 1 | 1 << 3 | 1 << 5, "iron and the workbench again");
-        assert_eq!(pending.outside(&bed, 4), 0, "nothing left to offer: nothing left out");
+        assert_eq!(pending.outside(&bed, 0, 0), 1 << 2 | 1 << 5);
+        assert_eq!(pending.outside(&bed, 2, 0), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5, "grass and the workbench left");
+        assert_eq!(pending.outside(&shears, 2, 0), 1 << 0 | 1 << 1 | 1 << 3 | 1 << 5, "iron and the workbench again");
+        assert_eq!(pending.outside(&bed, 4, 0), 0, "nothing left to offer: nothing left out");
         let mut p = SketchPos::default();
         p.start(&pending, 0, &bed, 0);
         p.ended(true, false);
@@ -371,8 +376,17 @@ mod tests {
         assert_eq!(p.pos(), 2);
         p.start(&pending, 4, &bed, 0);
         p.ended(true, true);
-        assert_eq!(p.mask(&pending, &bed), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5 | 1 << 4, "and what changed nothing");
-        assert_eq!(next(Offer::All).outside(&bed, 2), 0);
-        assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed, 0), 0);
+        assert_eq!(p.mask(&pending, &bed, 0), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5 | 1 << 4, "and what changed nothing");
+        // An item held is not offered, even at an entry after the position: bed's grass got
+        // ahead of the toolshed leaves the toolshed and the workbench; shears' iron held leaves
+        // the workbench, the wood done and the position past it.
+        let (wood, grass, iron) = (Skill(0).bit(), Skill(1).bit(), Skill(2).bit());
+        assert_eq!(pending.outside(&bed, 0, grass), 1 << 1 | 1 << 2 | 1 << 5);
+        assert_eq!(pending.outside(&bed, 1, wood | grass), 1 << 0 | 1 << 1 | 1 << 2 | 1 << 5, "the toolshed and the workbench");
+        assert_eq!(pending.outside(&shears, 1, wood | iron), 1 << 0 | 1 << 1 | 1 << 2 | 1 << 3 | 1 << 5, "the workbench alone");
+        assert_eq!(sketch.outside(&bed, 1, wood | grass), 1 << 2 | 1 << 5, "the sketch offer keeps what it names");
+        assert_eq!(pending.outside(&sk(&[2, 0]), 0, wood | iron), 0, "a sketch of held items only: nothing left out");
+        assert_eq!(next(Offer::All).outside(&bed, 2, wood | grass), 0);
+        assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed, 0, 0), 0);
     }
 }

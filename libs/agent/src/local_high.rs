@@ -151,7 +151,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
         }
         if !choose.is_empty() {
             masks.clear();
-            masks.extend(choose.iter().map(|&i| progress[i].mask(&c.actions, envs[i].task().sketch())));
+            masks.extend(choose.iter().map(|&i| progress[i].mask(&c.actions, envs[i].task().sketch(), envs[i].skills_done_mask())));
             if learner.updates == 0 {
                 chosen.clear();
                 chosen.extend(masks.iter().map(|&m| crate::net::uniform_open(n_actions, m, &mut act_rng) as u8));
@@ -195,7 +195,7 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
                 let mut next = vec![0u8; obs_len];
                 envs[i].write_obs(&mut next);
                 progress[i].ended(r1 > c.rule.rho, next == run.start);
-                let next_mask = if c.target_mask { progress[i].mask(&c.actions, envs[i].task().sketch()) } else { 0 };
+                let next_mask = if c.target_mask { progress[i].mask(&c.actions, envs[i].task().sketch(), envs[i].skills_done_mask()) } else { 0 };
                 let stored =
                     Stored { s: run.start, s_next: next, action: run.action, reward: run.ret as f32, steps: run.steps.min(255) as u8, terminated: r.terminated, next_mask };
                 table.insert_spanning(stored, run.steps as u64);

@@ -132,7 +132,7 @@ impl HighLevel {
                 self.progress[i].ended(succeeded, r.start[..n] == o.obs[..n]);
                 if self.target_mask {
                     // What the next choice at s' may take (`decide`'s mask).
-                    t.next_mask = self.progress[i].mask(&self.actions, sketch(self.domain, o));
+                    t.next_mask = self.progress[i].mask(&self.actions, sketch(self.domain, o), o.skills_done);
                 }
                 transitions.push(t);
                 if done {
@@ -169,7 +169,7 @@ impl HighLevel {
         }
         let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
         let n = self.actions.len();
-        let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].mask(&self.actions, sketch(self.domain, &obs[i]))).collect();
+        let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].mask(&self.actions, sketch(self.domain, &obs[i]), obs[i].skills_done)).collect();
         let mut chosen = false;
         if trained {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&i| (&obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)], Chain::single(0))).collect();
@@ -342,6 +342,23 @@ mod tests {
             checked += 1;
         }
         assert!(checked >= 4, "red was drawn first often enough: {checked}");
+    }
+
+    /// With `offer = "pending"` an item already held is not offered: in bed (wood, toolshed,
+    /// grass, workbench) with the grass held, got ahead of the sketch's order, the choices are
+    /// among the wood, the toolshed and the workbench. Chosen, the grass could never succeed.
+    #[test]
+    fn an_item_already_held_is_not_offered() {
+        let bed = sim::Task::parse(sim::Domain::Crafting, "bed").unwrap();
+        let actions = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, hand_over: agent::HandOver::After };
+        let mut seen = [false; 6];
+        for seed in 0..40 {
+            let mut p = HighLevel::new(actions.clone(), sim::Domain::Crafting, 0.9, 0.0, 50, 1, seed);
+            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
+            p.plan(&[EnvObs { task: bed.code(), skills_done: 1 << 1, ..obs(1, 0, true) }], &mut cmds, &mut ts);
+            seen[cmds[0].chain[0] as usize] = true;
+        }
+        assert_eq!(seen, [true, false, false, true, true, false], "wood, toolshed and workbench only");
     }
 
     #[test]

@@ -21,10 +21,11 @@ fn main() {
             trained: std::env::var("TRAINED")
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
-            // OFFER=all, sketch or pending: `high.offer`, read as the config reads it.
-            offer: std::env::var("OFFER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("OFFER: all, sketch or pending")).unwrap_or_default(),
+            // OFFER=all, sketch, pending or ready: `high.offer`, read as the config reads it.
+            offer: std::env::var("OFFER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("OFFER: all, sketch, pending or ready")).unwrap_or_default(),
             // HAND_OVER=after or pending: `high.hand_over`.
             hand_over: std::env::var("HAND_OVER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("HAND_OVER: after or pending")).unwrap_or_default(),
+            tools: Domain::Crafting.tools(),
         },
         None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
     };

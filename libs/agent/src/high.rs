@@ -21,8 +21,9 @@ pub enum HighActions {
     /// pair the sketch hands on around a skill already done (axe's workbench → toolshed, with
     /// the iron held) was never trained and would wander to the step limit. `offer` says which
     /// skills an episode offers ([`HighActions::outside`]), `hand_over` which entries a skill
-    /// chosen ahead of the sketch's order hands over to.
-    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer, hand_over: HandOver },
+    /// chosen ahead of the sketch's order hands over to. `tools`: bit g, skill g uses a tool in
+    /// place (`sim::Domain::tools`), which [`Offer::Ready`] holds back.
+    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer, hand_over: HandOver, tools: u8 },
 }
 
 /// With the next skill as the high level's action, the entries a chosen skill hands over to
@@ -57,6 +58,12 @@ pub enum Offer {
     /// would run to the step limit: bed's grass, got ahead of the sketch's order, stays an entry
     /// after the position until the toolshed is used.
     Pending,
+    /// As `pending`, and a tool only once the sketch entries before it from the position are
+    /// done (its ingredients held): used ahead of them, it makes nothing the task needs yet and
+    /// its entry stays to be done (bed's workbench before the plank, plank's toolshed before the
+    /// wood). Items may still be got in any order, and shears' first workbench skipped (with the
+    /// wood and the iron held, one use makes the stick and the shears).
+    Ready,
 }
 
 impl HighActions {
@@ -81,6 +88,11 @@ impl HighActions {
         let offered = match self {
             HighActions::SketchNext { offer: Offer::Sketch, .. } => named(&mut sketch.iter()),
             HighActions::SketchNext { offer: Offer::Pending, .. } => named(&mut sketch[pos.min(sketch.len())..].iter().filter(|s| done & s.bit() == 0)),
+            HighActions::SketchNext { offer: Offer::Ready, tools, .. } => {
+                let rest = &sketch[pos.min(sketch.len())..];
+                let ready = |k: usize| rest[..k].iter().all(|e| done & e.bit() != 0);
+                named(&mut rest.iter().enumerate().filter(|&(k, s)| done & s.bit() == 0 && (tools & s.bit() == 0 || ready(k))).map(|(_, s)| s))
+            }
             _ => return 0,
         };
         let all = (0..self.len()).fold(0u64, |m, g| m | bit(g));
@@ -227,16 +239,16 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
         let shears = sk(&[0, 4, 2, 4]);
-        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
+        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
         assert_eq!(two.len(), 6);
         assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
         assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
         assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
         assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
         assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
-        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
+        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
         assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
-        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
+        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
         assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
         assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
         // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
@@ -249,7 +261,8 @@ mod tests {
         // not hold, so the workbench runs alone.
         let axe = sk(&[0, 4, 2, 3]);
         let pairs = [Chain::new(&[0, 4]).unwrap(), Chain::new(&[4, 2]).unwrap(), Chain::new(&[2, 3]).unwrap()];
-        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All, hand_over: HandOver::After };
+        let learned =
+            HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
         assert_eq!(two.resolve(4, &axe, 1, Skill(2).bit()), (Chain::new(&[4, 3]).unwrap(), Some(1)), "the oracle runs any chain");
         assert_eq!(learned.resolve(4, &axe, 1, Skill(2).bit()), (Chain::single(4), Some(1)));
         assert_eq!(learned.resolve(4, &axe, 1, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
@@ -259,7 +272,7 @@ mod tests {
     /// hands over to the first of them; in the sketch's order it hands over as `after` does.
     #[test]
     fn a_skill_chosen_ahead_of_the_sketch_hands_over_to_the_entries_still_pending() {
-        let next = |order, hand_over| HighActions::SketchNext { skills: 6, order, trained: Vec::new(), offer: Offer::Pending, hand_over };
+        let next = |order, hand_over| HighActions::SketchNext { skills: 6, order, trained: Vec::new(), offer: Offer::Pending, hand_over, tools: 0 };
         let (after, pending) = (next(2, HandOver::After), next(2, HandOver::Pending));
         let bed = sk(&[0, 3, 1, 4]);
         let wood = Skill(0).bit();
@@ -278,14 +291,14 @@ mod tests {
         let shears = sk(&[0, 4, 2, 4]);
         assert_eq!(pending.resolve(4, &shears, 4, 0), after.resolve(4, &shears, 4, 0));
         // Learned skills: cut to the longest trained beginning (grass → wood is no sketch's pair).
-        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).collect(), offer: Offer::Pending, hand_over: HandOver::Pending };
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).collect(), offer: Offer::Pending, hand_over: HandOver::Pending, tools: 0 };
         assert_eq!(learned.resolve(1, &bed, 0, 0), (Chain::single(1), Some(2)));
     }
 
     #[test]
     fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
         let shears = sk(&[0, 4, 2, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
         p.ended(false, false);
@@ -331,7 +344,7 @@ mod tests {
     #[test]
     fn a_pair_cut_off_unfinished_runs_its_skill_alone_until_a_chain_succeeds() {
         let bed = sk(&[0, 3, 1, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
         let mut p = SketchPos::default();
         let pair = Chain::new(&[0, 3]).unwrap();
         assert_eq!(p.start(&a, 0, &bed, 0), pair);
@@ -358,7 +371,7 @@ mod tests {
     fn the_offer_leaves_out_what_the_sketch_does_not_name_or_has_done() {
         let bed = sk(&[0, 3, 1, 4]);
         let shears = sk(&[0, 4, 2, 4]);
-        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer, hand_over: HandOver::After };
+        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer, hand_over: HandOver::After, tools: 0 };
         let sketch = next(Offer::Sketch);
         assert_eq!(sketch.outside(&bed, 0, 0), 1 << 2 | 1 << 5);
         assert_eq!(sketch.outside(&bed, 2, 0), 1 << 2 | 1 << 5, "the whole sketch, done or not");
@@ -388,5 +401,31 @@ mod tests {
         assert_eq!(pending.outside(&sk(&[2, 0]), 0, wood | iron), 0, "a sketch of held items only: nothing left out");
         assert_eq!(next(Offer::All).outside(&bed, 2, wood | grass), 0);
         assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed, 0, 0), 0);
+    }
+
+    /// `ready`: as `pending`, and a tool only once the entries before it from the position are
+    /// done. Plank's toolshed waits for the wood; bed's workbench for the toolshed's entry and
+    /// the grass, while the grass may come first; shears' first workbench is offered once the
+    /// wood is held, with the iron or without it.
+    #[test]
+    fn the_ready_offer_holds_a_tool_back_until_the_entries_before_it_are_done() {
+        let tools = sim::Domain::Crafting.tools();
+        assert_eq!(tools, Skill(3).bit() | Skill(4).bit() | Skill(5).bit());
+        let ready = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Ready, hand_over: HandOver::After, tools };
+        let (wood, grass, iron) = (Skill(0).bit(), Skill(1).bit(), Skill(2).bit());
+        let only = |skills: &[u8]| 0b11_1111 & !skills.iter().fold(0u64, |m, &g| m | 1 << g);
+        let (plank, bed, shears) = (sk(&[0, 3]), sk(&[0, 3, 1, 4]), sk(&[0, 4, 2, 4]));
+        assert_eq!(ready.outside(&plank, 0, 0), only(&[0]), "the wood, not the toolshed");
+        assert_eq!(ready.outside(&plank, 0, wood), only(&[3]));
+        assert_eq!(ready.outside(&bed, 0, 0), only(&[0, 1]), "the wood and the grass");
+        assert_eq!(ready.outside(&bed, 0, wood), only(&[1, 3]));
+        assert_eq!(ready.outside(&bed, 0, wood | grass), only(&[3]), "not the workbench before the plank");
+        assert_eq!(ready.outside(&bed, 2, wood | grass), only(&[4]));
+        assert_eq!(ready.outside(&shears, 0, 0), only(&[0, 2]));
+        assert_eq!(ready.outside(&shears, 1, wood), only(&[2, 4]), "the first workbench, or the iron first");
+        assert_eq!(ready.outside(&shears, 1, wood | iron), only(&[4]), "one use then makes the stick and the shears");
+        assert_eq!(ready.outside(&shears, 3, wood | iron), only(&[4]));
+        let pending = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Pending, hand_over: HandOver::After, tools };
+        assert_eq!(pending.outside(&bed, 0, wood | grass), only(&[3, 4]), "pending offers the tools ahead of their entries");
     }
 }

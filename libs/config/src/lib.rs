@@ -348,6 +348,7 @@ impl RunConfig {
                 trained: if self.executor.backend == Backend::Oracle { Vec::new() } else { chains.iter().filter_map(|c| agent::Chain::new(c)).collect() },
                 offer: self.high.offer,
                 hand_over: self.high.hand_over,
+                tools: self.env.domain()?.tools(),
             },
         })
     }
@@ -750,7 +751,7 @@ mod tests {
         let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
         assert_eq!(
             c.high_actions().unwrap(),
-            agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All, hand_over: agent::HandOver::After },
+            agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All, hand_over: agent::HandOver::After, tools: 0b11_1000 },
             "over the oracle, any chain"
         );
         let learned = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("executor.backend".into(), "learned".into())]).unwrap();
@@ -761,6 +762,8 @@ mod tests {
         assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");
         let pending = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "pending".into())]).unwrap();
         assert!(matches!(pending.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Pending, .. }));
+        let ready = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "ready".into())]).unwrap();
+        assert!(matches!(ready.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Ready, tools: 0b11_1000, .. }), "with Crafting's three tools");
         let e = RunConfig::parse(text, "x", &[("high.offer".into(), "sketch".into())]).unwrap_err().to_string();
         assert!(e.contains("high.offer") && e.contains("sketch_next"), "{e}");
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "later".into())]).unwrap_err().to_string();

@@ -489,8 +489,9 @@ pub struct HighSection {
     pub skill_step_limit: u32,
     /// With `actions = "sketch_next"`, which skills an episode offers, when the high level acts,
     /// explores and is evaluated: `all`, `sketch` (the skills its sketch names: bed's never iron
-    /// or the factory) or `pending` (those it names at or after the entries done, less the items
-    /// already held, whose skills could not succeed).
+    /// or the factory), `pending` (those it names at or after the entries done, less the items
+    /// already held, whose skills could not succeed) or `ready` (as `pending`, and a tool only
+    /// once the entries before it are done: bed's workbench not before the plank).
     pub offer: agent::Offer,
     /// With `actions = "sketch_next"`, the entries a skill chosen ahead of the sketch's order
     /// hands over to: `after` (the entries after its own) or `pending` (those still pending from

@@ -46,6 +46,13 @@ macro_rules! domains {
                 }
             }
 
+            /// Bit g: skill g uses a tool in place ([`DomainModel::TOOLS`]).
+            pub fn tools(self) -> u8 {
+                match self {
+                    $(Domain::$name => <$model as DomainModel>::TOOLS),+
+                }
+            }
+
             /// Whether the domain has a skill potential ([`Domain::skill_potential`]).
             pub fn has_skill_potential(self) -> bool {
                 match self {

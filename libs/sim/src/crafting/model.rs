@@ -24,6 +24,7 @@ impl DomainModel for Crafting {
 
     const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus", "random_inventory"];
     const SKILL_POTENTIAL: bool = true;
+    const TOOLS: u8 = (1 << super::TOOLSHED) | (1 << super::WORKBENCH) | (1 << super::FACTORY);
 
     fn parse_task(name: &str) -> Option<CraftTask> {
         CraftTask::parse(name)

@@ -390,9 +390,9 @@ mod tests {
         p.start(&pending, 4, &bed, 0);
         p.ended(true, true);
         assert_eq!(p.mask(&pending, &bed, 0), 1 << 0 | 1 << 2 | 1 << 3 | 1 << 5 | 1 << 4, "and what changed nothing");
-        // An item held is not offered, even at an entry after the position: bed's grass got
-        // ahead of the toolshed leaves the toolshed and the workbench; shears' iron held leaves
-        // the workbench, the wood done and the position past it.
+        // An item held is not offered, even at an entry after the position: in bed, the grass
+        // got ahead of the toolshed leaves the toolshed and the workbench; in shears, with the
+        // wood done (the position past it) and the iron held, the workbench alone.
         let (wood, grass, iron) = (Skill(0).bit(), Skill(1).bit(), Skill(2).bit());
         assert_eq!(pending.outside(&bed, 0, grass), 1 << 1 | 1 << 2 | 1 << 5);
         assert_eq!(pending.outside(&bed, 1, wood | grass), 1 << 0 | 1 << 1 | 1 << 2 | 1 << 5, "the toolshed and the workbench");

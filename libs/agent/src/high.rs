@@ -84,14 +84,16 @@ impl HighActions {
     /// it: an item held) ([`Offer`]; over chains none is left out). None when the sketch offers
     /// nothing (its entries all done).
     pub fn outside(&self, sketch: &[Skill], pos: usize, done: u8) -> u64 {
-        let named = |entries: &mut dyn Iterator<Item = &Skill>| entries.fold(0u64, |m, s| m | bit(s.0 as usize));
+        fn named<'a>(entries: impl Iterator<Item = &'a Skill>) -> u64 {
+            entries.fold(0u64, |m, s| m | bit(s.0 as usize))
+        }
         let offered = match self {
-            HighActions::SketchNext { offer: Offer::Sketch, .. } => named(&mut sketch.iter()),
-            HighActions::SketchNext { offer: Offer::Pending, .. } => named(&mut sketch[pos.min(sketch.len())..].iter().filter(|s| done & s.bit() == 0)),
-            HighActions::SketchNext { offer: Offer::Ready, tools, .. } => {
+            HighActions::SketchNext { offer: Offer::Sketch, .. } => named(sketch.iter()),
+            HighActions::SketchNext { offer: offer @ (Offer::Pending | Offer::Ready), tools, .. } => {
                 let rest = &sketch[pos.min(sketch.len())..];
-                let ready = |k: usize| rest[..k].iter().all(|e| done & e.bit() != 0);
-                named(&mut rest.iter().enumerate().filter(|&(k, s)| done & s.bit() == 0 && (tools & s.bit() == 0 || ready(k))).map(|(_, s)| s))
+                // `ready` holds a tool back while an entry before it is still to be done.
+                let held_back = |k: usize, s: &Skill| *offer == Offer::Ready && tools & s.bit() != 0 && !all_done(&rest[..k], done);
+                named(rest.iter().enumerate().filter(|&(k, s)| done & s.bit() == 0 && !held_back(k, s)).map(|(_, s)| s))
             }
             _ => return 0,
         };
@@ -172,7 +174,7 @@ impl SketchPos {
     pub fn start(&mut self, actions: &HighActions, a: usize, sketch: &[Skill], done: u8) -> Chain {
         let (chain, entry) = actions.resolve(a, sketch, self.pos, done);
         let pos = self.pos.min(sketch.len());
-        self.running = entry.filter(|&i| i < pos || sketch[pos..i].iter().all(|s| done & s.bit() != 0));
+        self.running = entry.filter(|&i| i < pos || all_done(&sketch[pos..i], done));
         self.action = a;
         let alone = matches!(actions, HighActions::SketchNext { .. }) && self.alone & bit(a) != 0;
         if alone {
@@ -211,6 +213,11 @@ impl SketchPos {
     pub fn mask(&self, actions: &HighActions, sketch: &[Skill], done: u8) -> u64 {
         self.blocked | actions.outside(sketch, self.pos, done)
     }
+}
+
+/// Whether every one of `entries` is done (bit g of `done`: an item held).
+fn all_done(entries: &[Skill], done: u8) -> bool {
+    entries.iter().all(|s| done & s.bit() != 0)
 }
 
 fn bit(a: usize) -> u64 {

@@ -24,7 +24,8 @@ impl DomainModel for Crafting {
 
     const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus", "random_inventory"];
     const SKILL_POTENTIAL: bool = true;
-    const TOOLS: u8 = (1 << super::TOOLSHED) | (1 << super::WORKBENCH) | (1 << super::FACTORY);
+    // The flags' tool-used bits are the tool skills' ids.
+    const TOOLS: u8 = super::TOOL_BITS as u8;
 
     fn parse_task(name: &str) -> Option<CraftTask> {
         CraftTask::parse(name)

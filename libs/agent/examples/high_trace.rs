@@ -13,6 +13,8 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
+    // OFFER=all, sketch, pending or ready: `high.offer`, read as the config reads it.
+    let offer = std::env::var("OFFER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("OFFER: all, sketch, pending or ready")).unwrap_or_default();
     let actions = match a[3].strip_prefix("next:") {
         // Over learned skills, pass their chain set as TRAINED=wood>workbench,... (else any chain).
         Some(n) => HighActions::SketchNext {
@@ -21,16 +23,15 @@ fn main() {
             trained: std::env::var("TRAINED")
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
-            // OFFER=all, sketch, pending or ready: `high.offer`, read as the config reads it.
-            offer: std::env::var("OFFER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("OFFER: all, sketch, pending or ready")).unwrap_or_default(),
+            offer,
             // HAND_OVER=after or pending: `high.hand_over`.
             hand_over: std::env::var("HAND_OVER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("HAND_OVER: after or pending")).unwrap_or_default(),
             tools: Domain::Crafting.tools(),
         },
-        None => HighActions::Chains(a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect()),
+        None => HighActions::Chains { chains: a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect(), offer, tools: Domain::Crafting.tools() },
     };
     let labels: Vec<String> = match &actions {
-        HighActions::Chains(c) => c.iter().map(|c| c.label(Domain::Crafting)).collect(),
+        HighActions::Chains { chains, .. } => chains.iter().map(|c| c.label(Domain::Crafting)).collect(),
         HighActions::SketchNext { .. } => Domain::Crafting.skill_names().iter().map(|n| format!("{n}…")).collect(),
     };
     let episodes: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);

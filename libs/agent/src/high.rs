@@ -13,8 +13,12 @@ use sim::Skill;
 
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum HighActions {
-    /// Action i runs `chains[i]`.
-    Chains(Vec<Chain>),
+    /// Action i runs `chains[i]`. `offer` (other than [`Offer::All`]) leaves out a chain unless
+    /// its first skill is offered now and each skill after it would be once the one before it
+    /// has succeeded (the position and the items held as that success leaves them): in axe
+    /// with nothing held, wood → workbench and iron → wood, not iron → toolshed (the toolshed
+    /// waits for the wood and the workbench). `tools` as for [`HighActions::SketchNext`].
+    Chains { chains: Vec<Chain>, offer: Offer, tools: u8 },
     /// Action g runs skill g followed by the sketch entries after it, `order` skills at most,
     /// cut to its longest beginning among `trained` (the chains the skills learned; empty: any
     /// chain, as the exact oracle runs every one). Learned skills know only their chain set: a
@@ -70,7 +74,7 @@ impl HighActions {
     /// How many actions the high-level network has.
     pub fn len(&self) -> usize {
         match self {
-            HighActions::Chains(c) => c.len(),
+            HighActions::Chains { chains, .. } => chains.len(),
             HighActions::SketchNext { skills, .. } => *skills,
         }
     }
@@ -84,18 +88,15 @@ impl HighActions {
     /// it: an item held) ([`Offer`]; over chains none is left out). None when the sketch offers
     /// nothing (its entries all done).
     pub fn outside(&self, sketch: &[Skill], pos: usize, done: u8) -> u64 {
-        fn named<'a>(entries: impl Iterator<Item = &'a Skill>) -> u64 {
-            entries.fold(0u64, |m, s| m | bit(s.0 as usize))
-        }
         let offered = match self {
-            HighActions::SketchNext { offer: Offer::Sketch, .. } => named(sketch.iter()),
-            HighActions::SketchNext { offer: offer @ (Offer::Pending | Offer::Ready), tools, .. } => {
-                let rest = &sketch[pos.min(sketch.len())..];
-                // `ready` holds a tool back while an entry before it is still to be done.
-                let held_back = |k: usize, s: &Skill| *offer == Offer::Ready && tools & s.bit() != 0 && !all_done(&rest[..k], done);
-                named(rest.iter().enumerate().filter(|&(k, s)| done & s.bit() == 0 && !held_back(k, s)).map(|(_, s)| s))
+            HighActions::SketchNext { offer, tools, .. } => match offered_skills(*offer, *tools, sketch, pos, done) {
+                Some(m) => m,
+                None => return 0,
+            },
+            HighActions::Chains { offer: Offer::All, .. } => return 0,
+            HighActions::Chains { chains, offer, tools } => {
+                chains.iter().enumerate().filter(|(_, c)| chain_offered(c, *offer, *tools, sketch, pos, done)).fold(0u64, |m, (i, _)| m | bit(i))
             }
-            _ => return 0,
         };
         let all = (0..self.len()).fold(0u64, |m, g| m | bit(g));
         if offered & all == 0 {
@@ -108,7 +109,8 @@ impl HighActions {
     /// The chain action `a` runs in an episode whose task has `sketch`, once the sketch
     /// entries before `pos` are done ([`SketchPos`]) and with the skills of `done` already done
     /// (bit g, as the observation carries it); and, over the next skill, the sketch entry it
-    /// stands for (None when g is not in the sketch: it runs alone).
+    /// stands for (None when g is not in the sketch: it runs alone). Over chains, the entry is
+    /// the chain's first skill's, found the same way.
     ///
     /// The entries after g skip done skills, as the sketch follower's chains do: an oracle
     /// skill cannot hand over to an item already held. With [`HandOver::Pending`] a g chosen
@@ -119,11 +121,13 @@ impl HighActions {
     /// iron out at its first use and workbench alone at its second.
     pub fn resolve(&self, a: usize, sketch: &[Skill], pos: usize, done: u8) -> (Chain, Option<usize>) {
         match self {
-            HighActions::Chains(c) => (c[a.min(c.len() - 1)], None),
+            HighActions::Chains { chains, .. } => {
+                let c = chains[a.min(chains.len() - 1)];
+                (c, entry(sketch, pos, c.first()))
+            }
             HighActions::SketchNext { skills, order, trained, hand_over, .. } => {
                 let g = a.min(skills - 1) as u8;
-                let at = sketch.iter().enumerate().skip(pos).find(|(_, s)| s.0 == g).map(|(i, _)| i).or_else(|| sketch[..pos.min(sketch.len())].iter().rposition(|s| s.0 == g));
-                match at {
+                match entry(sketch, pos, g) {
                     Some(i) => {
                         let from = if *hand_over == HandOver::Pending && i >= pos { pos } else { i + 1 };
                         let rest = sketch.iter().enumerate().skip(from).filter(|&(j, s)| j != i && done & s.bit() == 0).map(|(_, s)| s.0);
@@ -173,10 +177,13 @@ impl SketchPos {
     /// "succeeds" as a skill but makes nothing, and must not move the position past them.
     pub fn start(&mut self, actions: &HighActions, a: usize, sketch: &[Skill], done: u8) -> Chain {
         let (chain, entry) = actions.resolve(a, sketch, self.pos, done);
-        let pos = self.pos.min(sketch.len());
-        self.running = entry.filter(|&i| i < pos || all_done(&sketch[pos..i], done));
+        self.running = entry.filter(|&i| stands_for(sketch, self.pos, i, done));
         self.action = a;
-        let alone = matches!(actions, HighActions::SketchNext { .. }) && self.alone & bit(a) != 0;
+        let offered = match actions {
+            HighActions::SketchNext { .. } => true,
+            HighActions::Chains { offer, .. } => *offer != Offer::All,
+        };
+        let alone = offered && self.alone & bit(a) != 0;
         if alone {
             Chain::single(chain.first())
         } else {
@@ -220,6 +227,56 @@ fn all_done(entries: &[Skill], done: u8) -> bool {
     entries.iter().all(|s| done & s.bit() != 0)
 }
 
+/// The sketch entry skill g stands for with the entries before `pos` done: its first
+/// occurrence at or after `pos`, else its last one before `pos` (a skill chosen again).
+fn entry(sketch: &[Skill], pos: usize, g: u8) -> Option<usize> {
+    sketch.iter().enumerate().skip(pos).find(|(_, s)| s.0 == g).map(|(i, _)| i).or_else(|| sketch[..pos.min(sketch.len())].iter().rposition(|s| s.0 == g))
+}
+
+/// Whether a skill's success at entry `i` moves the position past it: every entry before it
+/// from `pos` is done (a tool used ahead of its ingredients makes nothing), or it lies behind.
+fn stands_for(sketch: &[Skill], pos: usize, i: usize, done: u8) -> bool {
+    let pos = pos.min(sketch.len());
+    i < pos || all_done(&sketch[pos..i], done)
+}
+
+/// Bit g: the skills `offer` offers with the entries before `pos` done and the items of `done`
+/// held ([`Offer`]); None for [`Offer::All`] (nothing left out).
+fn offered_skills(offer: Offer, tools: u8, sketch: &[Skill], pos: usize, done: u8) -> Option<u64> {
+    fn named<'a>(entries: impl Iterator<Item = &'a Skill>) -> u64 {
+        entries.fold(0u64, |m, s| m | bit(s.0 as usize))
+    }
+    match offer {
+        Offer::All => None,
+        Offer::Sketch => Some(named(sketch.iter())),
+        Offer::Pending | Offer::Ready => {
+            let rest = &sketch[pos.min(sketch.len())..];
+            // `ready` holds a tool back while an entry before it is still to be done.
+            let held_back = |k: usize, s: &Skill| offer == Offer::Ready && tools & s.bit() != 0 && !all_done(&rest[..k], done);
+            Some(named(rest.iter().enumerate().filter(|&(k, s)| done & s.bit() == 0 && !held_back(k, s)).map(|(_, s)| s)))
+        }
+    }
+}
+
+/// Whether `offer` offers chain `c` ([`HighActions::Chains`]): its first skill now, and each
+/// later one once the skill before it has succeeded. A success moves the position as
+/// [`SketchPos::ended`] does, and an item (a skill not among `tools`) is then held.
+fn chain_offered(c: &Chain, offer: Offer, tools: u8, sketch: &[Skill], mut pos: usize, mut done: u8) -> bool {
+    for &g in c.skills() {
+        let Some(offered) = offered_skills(offer, tools, sketch, pos, done) else { return true };
+        if offered & bit(g as usize) == 0 {
+            return false;
+        }
+        if let Some(i) = entry(sketch, pos, g).filter(|&i| stands_for(sketch, pos, i, done)) {
+            pos = pos.max(i + 1);
+        }
+        if tools & Skill(g).bit() == 0 {
+            done |= Skill(g).bit();
+        }
+    }
+    true
+}
+
 fn bit(a: usize) -> u64 {
     1u64.checked_shl(a as u32).unwrap_or(0)
 }
@@ -235,9 +292,10 @@ mod tests {
     #[test]
     fn over_chains_an_action_is_its_chain() {
         let chains = vec![Chain::single(2), Chain::new(&[0, 3]).unwrap()];
-        let a = HighActions::Chains(chains.clone());
+        let a = HighActions::Chains { chains: chains.clone(), offer: Offer::All, tools: 0 };
         assert_eq!(a.len(), 2);
-        assert_eq!(a.resolve(1, &sk(&[5]), 0, 0), (chains[1], None));
+        assert_eq!(a.resolve(1, &sk(&[5]), 0, 0), (chains[1], None), "skill 0 is not in the sketch");
+        assert_eq!(a.resolve(0, &sk(&[1, 2]), 0, 0), (chains[0], Some(1)), "the entry of its first skill");
     }
 
     /// Shears (wood, workbench, iron, workbench) at order 2: workbench → iron at its first use,
@@ -347,7 +405,7 @@ mod tests {
 
     /// Bed (wood, toolshed, grass, workbench) at order 2: a wood → toolshed pair cut off by the
     /// step limit runs as wood alone when chosen again, until a chain succeeds; over chains an
-    /// action stays its chain.
+    /// action stays its chain, unless an offer applies (the high level over the sketch).
     #[test]
     fn a_pair_cut_off_unfinished_runs_its_skill_alone_until_a_chain_succeeds() {
         let bed = sk(&[0, 3, 1, 4]);
@@ -364,11 +422,16 @@ mod tests {
         p.ended(false, false);
         p.restart();
         assert_eq!(p.start(&a, 0, &bed, 0), pair, "a new episode");
-        let chains = HighActions::Chains(vec![pair]);
+        let chains = HighActions::Chains { chains: vec![pair], offer: Offer::All, tools: 0 };
         let mut q = SketchPos::default();
         q.start(&chains, 0, &bed, 0);
         q.ended(false, false);
         assert_eq!(q.start(&chains, 0, &bed, 0), pair, "over chains an action is its chain");
+        let offered = HighActions::Chains { chains: vec![pair], offer: Offer::Ready, tools: sim::Domain::Crafting.tools() };
+        let mut r = SketchPos::default();
+        r.start(&offered, 0, &bed, 0);
+        r.ended(false, false);
+        assert_eq!(r.start(&offered, 0, &bed, 0), Chain::single(0), "over chains with an offer: cut off, wood alone");
     }
 
     /// Bed (wood, toolshed, grass, workbench): `sketch` offers neither iron nor the factory;
@@ -407,7 +470,7 @@ mod tests {
         assert_eq!(sketch.outside(&bed, 1, wood | grass), 1 << 2 | 1 << 5, "the sketch offer keeps what it names");
         assert_eq!(pending.outside(&sk(&[2, 0]), 0, wood | iron), 0, "a sketch of held items only: nothing left out");
         assert_eq!(next(Offer::All).outside(&bed, 2, wood | grass), 0);
-        assert_eq!(HighActions::Chains(vec![Chain::single(2)]).outside(&bed, 0, 0), 0);
+        assert_eq!(HighActions::Chains { chains: vec![Chain::single(2)], offer: Offer::All, tools: 0 }.outside(&bed, 0, 0), 0);
     }
 
     /// `ready`: as `pending`, and a tool only once the entries before it from the position are
@@ -434,5 +497,37 @@ mod tests {
         assert_eq!(ready.outside(&shears, 3, wood | iron), only(&[4]));
         let pending = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Pending, hand_over: HandOver::After, tools };
         assert_eq!(pending.outside(&bed, 0, wood | grass), only(&[3, 4]), "pending offers the tools ahead of their entries");
+    }
+
+    /// Over chains (an SOS arm's 6 skills and the sketches' 11 pairs), `ready` offers a chain
+    /// when its first skill is offered and its second would be once the first has succeeded:
+    /// axe with nothing held offers iron → wood (bridge's pair), not iron → toolshed; shears
+    /// with the wood held offers iron → workbench, the pair for skipping the first workbench.
+    #[test]
+    fn over_chains_the_offer_follows_each_skill_of_the_chain() {
+        let pairs: [[u8; 2]; 11] = [[0, 3], [0, 4], [1, 5], [1, 3], [2, 0], [0, 5], [3, 1], [1, 4], [4, 2], [2, 3], [2, 4]];
+        let chains: Vec<Chain> = (0..6).map(Chain::single).chain(pairs.iter().map(|p| Chain::new(p).unwrap())).collect();
+        let ready = HighActions::Chains { chains: chains.clone(), offer: Offer::Ready, tools: sim::Domain::Crafting.tools() };
+        let offered = |sketch: &[Skill], pos, done| {
+            let out = ready.outside(sketch, pos, done);
+            let mut v: Vec<Vec<u8>> = (0..chains.len()).filter(|&i| out & 1 << i == 0).map(|i| chains[i].skills().to_vec()).collect();
+            v.sort();
+            v
+        };
+        let (axe, shears, bed) = (sk(&[0, 4, 2, 3]), sk(&[0, 4, 2, 4]), sk(&[0, 3, 1, 4]));
+        let (wood, iron) = (Skill(0).bit(), Skill(2).bit());
+        assert_eq!(offered(&axe, 0, 0), vec![vec![0], vec![0, 4], vec![2], vec![2, 0]]);
+        assert_eq!(offered(&shears, 1, wood), vec![vec![2], vec![2, 4], vec![4], vec![4, 2]]);
+        assert_eq!(offered(&shears, 1, wood | iron), vec![vec![4]], "workbench → iron: the iron is held");
+        assert_eq!(offered(&bed, 0, 0), vec![vec![0], vec![0, 3], vec![1]], "grass → toolshed: the toolshed waits for the wood");
+        assert_eq!(offered(&bed, 2, wood), vec![vec![1], vec![1, 4]]);
+        // The position moves with the chain's first skill, as the sketch's own entry.
+        let mut p = SketchPos::default();
+        let wood_workbench = chains.iter().position(|c| c.skills() == [0, 4]).unwrap();
+        assert_eq!(p.start(&ready, wood_workbench, &axe, 0), chains[wood_workbench]);
+        p.ended(true, false);
+        assert_eq!(p.pos(), 1);
+        let all = HighActions::Chains { chains, offer: Offer::All, tools: 0 };
+        assert_eq!(all.outside(&axe, 0, 0), 0, "all: nothing left out");
     }
 }

@@ -127,9 +127,6 @@ impl RunConfig {
         if self.planner.kind == PlannerKind::Dqn && self.executor.skill_step_limit > 255 {
             return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
         }
-        if self.high.offer != agent::Offer::All && self.high.actions != HighActionKind::SketchNext {
-            return Err("high.offer other than \"all\" needs high.actions = \"sketch_next\" (it leaves out skills by the episode's sketch)".into());
-        }
         if self.high.hand_over != agent::HandOver::After && self.high.actions != HighActionKind::SketchNext {
             return Err("high.hand_over other than \"after\" needs high.actions = \"sketch_next\" (it says which sketch entries a chosen skill hands over to)".into());
         }
@@ -338,9 +335,11 @@ impl RunConfig {
     pub fn high_actions(&self) -> Result<agent::HighActions, String> {
         let chains = self.chain_set(&self.planner.chains)?;
         Ok(match self.high.actions {
-            HighActionKind::Chains => {
-                agent::HighActions::Chains(chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?)
-            }
+            HighActionKind::Chains => agent::HighActions::Chains {
+                chains: chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?,
+                offer: self.high.offer,
+                tools: self.env.domain()?.tools(),
+            },
             HighActionKind::SketchNext => agent::HighActions::SketchNext {
                 skills: self.env.domain()?.num_skills(),
                 order: chains.iter().map(Vec::len).max().unwrap_or(1),
@@ -764,8 +763,8 @@ mod tests {
         assert!(matches!(pending.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Pending, .. }));
         let ready = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "ready".into())]).unwrap();
         assert!(matches!(ready.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Ready, tools: 0b11_1000, .. }), "with Crafting's three tools");
-        let e = RunConfig::parse(text, "x", &[("high.offer".into(), "sketch".into())]).unwrap_err().to_string();
-        assert!(e.contains("high.offer") && e.contains("sketch_next"), "{e}");
+        let chains = RunConfig::parse(text, "x", &[("high.offer".into(), "ready".into())]).unwrap();
+        assert!(matches!(chains.high_actions().unwrap(), agent::HighActions::Chains { offer: agent::Offer::Ready, tools: 0b11_1000, .. }), "over chains too");
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "later".into())]).unwrap_err().to_string();
         assert!(e.contains("offer") && e.contains("pending"), "{e}");
         let pending = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.hand_over".into(), "pending".into())]).unwrap();

@@ -487,11 +487,13 @@ pub struct HighSection {
     /// chose ends after this many steps if its first skill has not succeeded, and the high
     /// level chooses again (0: `executor.skill_step_limit`, whose 50 is a Crafting episode).
     pub skill_step_limit: u32,
-    /// With `actions = "sketch_next"`, which skills an episode offers, when the high level acts,
-    /// explores and is evaluated: `all`, `sketch` (the skills its sketch names: bed's never iron
-    /// or the factory), `pending` (those it names at or after the entries done, less the items
-    /// already held, whose skills could not succeed) or `ready` (as `pending`, and a tool only
-    /// once the entries before it are done: bed's workbench not before the plank).
+    /// Which skills an episode offers, when the high level acts, explores and is evaluated:
+    /// `all`, `sketch` (the skills its sketch names: bed's never iron or the factory), `pending`
+    /// (those it names at or after the entries done, less the items already held, whose skills
+    /// could not succeed) or `ready` (as `pending`, and a tool only once the entries before it
+    /// are done: bed's workbench not before the plank). Over `chains`, a chain is offered when
+    /// its first skill is and each skill after it would be once the one before it succeeded
+    /// (axe with nothing held: iron → wood, not iron → toolshed).
     pub offer: agent::Offer,
     /// With `actions = "sketch_next"`, the entries a skill chosen ahead of the sketch's order
     /// hands over to: `after` (the entries after its own) or `pending` (those still pending from

@@ -235,7 +235,7 @@ mod tests {
 
     fn planner(step_limit: u32) -> HighLevel {
         let chains = vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
-        HighLevel::new(HighActions::Chains(chains), sim::Domain::Placement, 0.9, 0.0, step_limit, 1, 7)
+        HighLevel::new(HighActions::Chains { chains, offer: agent::Offer::All, tools: 0 }, sim::Domain::Placement, 0.9, 0.0, step_limit, 1, 7)
     }
 
     #[test]

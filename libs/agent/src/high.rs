@@ -45,7 +45,8 @@ pub enum HandOver {
     Pending,
 }
 
-/// Which skills a high level over the next skill is offered in an episode (`high.offer`).
+/// Which skills a high level is offered in an episode (`high.offer`); over chains, a chain at a
+/// time ([`HighActions::Chains`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Offer {
@@ -85,8 +86,8 @@ impl HighActions {
 
     /// Bit a: action a is not offered in an episode whose task has `sketch`, with the entries
     /// before `pos` done and the skills of `done` already done (bit g, as the observation carries
-    /// it: an item held) ([`Offer`]; over chains none is left out). None when the sketch offers
-    /// nothing (its entries all done).
+    /// it: an item held) ([`Offer`]; over chains, see [`HighActions::Chains`]). None when the
+    /// sketch offers nothing (its entries all done).
     pub fn outside(&self, sketch: &[Skill], pos: usize, done: u8) -> u64 {
         let offered = match self {
             HighActions::SketchNext { offer, tools, .. } => match offered_skills(*offer, *tools, sketch, pos, done) {
@@ -147,9 +148,9 @@ impl HighActions {
 /// nothing to make: it "succeeds" at once, in place) is not offered again until the observation
 /// changes, so a greedy high level cannot loop on it for the rest of the episode.
 ///
-/// Over the next skill it also keeps which actions' chains ended unfinished (by the high
-/// level's step limit, `high.skill_step_limit`): until a chain next succeeds, such an action runs
-/// its skill alone. A learned pair that does not finish its first skill repeats itself when
+/// Over the next skill, or over chains with an offer, it also keeps which actions' chains ended
+/// unfinished (by the high level's step limit, `high.skill_step_limit`): until a chain next
+/// succeeds, such an action runs its skill alone. A learned pair that does not finish its first skill repeats itself when
 /// chosen again (greedy skills in a deterministic world), while the single skill, trained on
 /// the same states without the look-ahead, is the one that reliably finishes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -436,7 +437,8 @@ mod tests {
 
     /// Bed (wood, toolshed, grass, workbench): `sketch` offers neither iron nor the factory;
     /// `pending` drops the toolshed too once its entry is done, but keeps shears' workbench
-    /// (named again later), and drops the items held; `all`, or chains, leave nothing out.
+    /// (named again later), and drops the items held; `all`, or chains under `all`, leave
+    /// nothing out.
     #[test]
     fn the_offer_leaves_out_what_the_sketch_does_not_name_or_has_done() {
         let bed = sk(&[0, 3, 1, 4]);

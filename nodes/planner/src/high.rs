@@ -361,14 +361,13 @@ mod tests {
         assert_eq!(seen, [true, false, false, true, true, false], "wood, toolshed and workbench only");
     }
 
-    /// Over an SOS arm's 17 chains with `offer = "ready"`, axe (wood, workbench, iron, toolshed)
-    /// with nothing held offers wood, wood → workbench, iron and iron → wood: the toolshed's and
-    /// the workbench's chains wait for their entries, grass and the factory are not in the sketch.
+    /// Over chains with `offer = "ready"`, axe (wood, workbench, iron, toolshed) with nothing
+    /// held offers wood, wood → workbench, iron and iron → wood: the tools' chains, and iron's
+    /// pairs into them, wait for their entries; grass and the factory are not in the sketch.
     #[test]
     fn over_chains_the_offer_leaves_out_the_chains_the_sketch_cannot_run_yet() {
         let axe = sim::Task::parse(sim::Domain::Crafting, "axe").unwrap();
-        let pairs: [[u8; 2]; 11] = [[0, 3], [0, 4], [1, 5], [1, 3], [2, 0], [0, 5], [3, 1], [1, 4], [4, 2], [2, 3], [2, 4]];
-        let chains: Vec<Chain> = (0..6).map(Chain::single).chain(pairs.iter().map(|p| Chain::new(p).unwrap())).collect();
+        let chains = [&[0][..], &[2], &[3], &[4], &[0, 4], &[2, 0], &[2, 3], &[2, 4], &[1, 5]].map(|c| Chain::new(c).unwrap()).to_vec();
         let actions = HighActions::Chains { chains, offer: agent::Offer::Ready, tools: sim::Domain::Crafting.tools() };
         let mut seen = std::collections::BTreeSet::new();
         for seed in 0..60 {

@@ -150,9 +150,10 @@ impl HighActions {
 ///
 /// Over the next skill, or over chains with an offer, it also keeps which actions' chains ended
 /// unfinished (by the high level's step limit, `high.skill_step_limit`): until a chain next
-/// succeeds, such an action runs its skill alone. A learned pair that does not finish its first skill repeats itself when
-/// chosen again (greedy skills in a deterministic world), while the single skill, trained on
-/// the same states without the look-ahead, is the one that reliably finishes.
+/// succeeds, such an action runs its skill alone. A learned pair that does not finish its first
+/// skill repeats itself when chosen again (greedy skills in a deterministic world), while the
+/// single skill, trained on the same states without the look-ahead, is the one that reliably
+/// finishes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SketchPos {
     pos: usize,

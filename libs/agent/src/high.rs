@@ -94,7 +94,6 @@ impl HighActions {
                 Some(m) => m,
                 None => return 0,
             },
-            HighActions::Chains { offer: Offer::All, .. } => return 0,
             HighActions::Chains { chains, offer, tools } => {
                 chains.iter().enumerate().filter(|(_, c)| chain_offered(c, *offer, *tools, sketch, pos, done)).fold(0u64, |m, (i, _)| m | bit(i))
             }
@@ -508,8 +507,14 @@ mod tests {
     /// with the wood held offers iron → workbench, the pair for skipping the first workbench.
     #[test]
     fn over_chains_the_offer_follows_each_skill_of_the_chain() {
-        let pairs: [[u8; 2]; 11] = [[0, 3], [0, 4], [1, 5], [1, 3], [2, 0], [0, 5], [3, 1], [1, 4], [4, 2], [2, 3], [2, 4]];
-        let chains: Vec<Chain> = (0..6).map(Chain::single).chain(pairs.iter().map(|p| Chain::new(p).unwrap())).collect();
+        let mut chains: Vec<Chain> = (0..6).map(Chain::single).collect();
+        for w in sim::Task::composite_tasks(sim::Domain::Crafting).iter().flat_map(|t| t.sketch().windows(2)) {
+            let pair = Chain::new(&[w[0].0, w[1].0]).unwrap();
+            if !chains.contains(&pair) {
+                chains.push(pair);
+            }
+        }
+        assert_eq!(chains.len(), 17, "the 6 skills and the sketches' 11 pairs");
         let ready = HighActions::Chains { chains: chains.clone(), offer: Offer::Ready, tools: sim::Domain::Crafting.tools() };
         let offered = |sketch: &[Skill], pos, done| {
             let out = ready.outside(sketch, pos, done);

@@ -210,17 +210,27 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
     let during =
         actors.wait_for("episodes during the outage", Duration::from_secs(20), |s| counter(s, "env_steps") > steps0 + 5_000 && own_bridge(s)["spooled"].as_u64() > Some(0));
     assert!(own_bridge(&during)["link_up"] == false, "still cut: {during}");
-    // `sos ps` on the actor host says so: the link down and the frames held.
-    let ps = actors.sos(&["ps", "--run", &actors.name]);
-    let ps = String::from_utf8_lossy(&ps.stdout);
-    assert!(ps.contains(": DOWN,") && ps.contains("frames until the link is back"), "sos ps during the outage:\n{ps}");
+    // `sos ps` on the actor host says so: the link down and the frames held. It reads the
+    // launcher's status file, written once a second or so, which can still hold the last
+    // heartbeat from before the cut when the monitor already hears the new one: asked again
+    // until it says so, for at most 10 s.
+    let asked = Instant::now();
+    loop {
+        let ps = actors.sos(&["ps", "--run", &actors.name]);
+        let ps = String::from_utf8_lossy(&ps.stdout).into_owned();
+        if ps.contains(": DOWN,") && ps.contains("frames until the link is back") {
+            break;
+        }
+        assert!(asked.elapsed() < Duration::from_secs(10), "sos ps during the outage, 10 s after the monitor saw the link down:\n{ps}");
+        std::thread::sleep(Duration::from_millis(250));
+    }
     // What was on its way when the link broke reaches the replay (on a loaded machine the
     // learner host's side may still be working through it): the inserts settle, unchanged
     // over 2 s, and then nothing more arrives for the rest of the outage, at least 3 s.
     let inserts = || counter(&learner.snapshot().unwrap()["replay"], "inserts");
-    let (mut inserts0, mut since) = (inserts(), Instant::now());
+    let (mut inserts0, mut since, settling) = (inserts(), Instant::now(), Instant::now());
     while since.elapsed() < Duration::from_secs(2) {
-        assert!(t0.elapsed() < Duration::from_secs(15), "the replay's inserts never settled after the cut");
+        assert!(settling.elapsed() < Duration::from_secs(15), "the replay's inserts never settled after the cut");
         std::thread::sleep(Duration::from_millis(250));
         let now = inserts();
         if now != inserts0 {

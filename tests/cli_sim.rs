@@ -89,6 +89,7 @@ fn bad_input_is_one_line_and_non_zero() {
     rows.extend((0..37).map(|_| format!("#{}#", ".".repeat(38))));
     rows.push("#".repeat(40));
     std::fs::write(&big_map, format!("placement task=both\n{}\n", rows.join("\n"))).unwrap();
+    let placement = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/placement.toml");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["oracle", "--map", big_map.to_str().unwrap()], "would search 12060432400 states"),
         (vec!["env", "sample", "--domain", "kitchen", "--task", "bed"], "unknown domain 'kitchen'"),
@@ -101,6 +102,9 @@ fn bad_input_is_one_line_and_non_zero() {
         (vec!["oracle", "--domain", "crafting", "--orders", "0"], "order must be"),
         (vec!["env", "sample", "--domain", "placement"], "--task"),
         (vec!["run", "/nonexistent/x.toml"], "cannot read /nonexistent/x.toml"),
+        (vec!["run", placement, "--set", "learner.bogus=1"], "bogus"),
+        (vec!["run", placement, "--set", "learner.context_nearest=true"], "learner.context_nearest needs the context encoder"),
+        (vec!["run", placement, "--set", "seed"], "--set expects key=value, got 'seed'"),
         (vec!["swap", "exec", "--run", "x"], "invalid value 'exec'"),
     ];
     for (args, what) in cases {

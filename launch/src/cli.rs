@@ -93,6 +93,11 @@ pub struct RunArgs {
     /// its bridge, as the part `RUN@NAME` (its run folder, `sos monitor --run RUN@NAME`).
     #[arg(long)]
     pub host: Option<String>,
+    /// section.key=value settings over the config's (e.g. run.seed=2, learner.context=8). The
+    /// run's resolved config (runs/RUN/config.toml) holds them; a run resumed with other
+    /// settings trains on with those.
+    #[arg(long = "set")]
+    pub set: Vec<String>,
     /// (Internal: `sos experiment` passes its pid.) The run stops, as on SIGTERM, when the
     /// process that started it ends.
     #[arg(long, hide = true)]
@@ -305,7 +310,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
             n => anyhow::bail!("--hosts {n}: the bench runs on one host (1) or two host parts on loopback (2)"),
         },
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
-        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.host.as_deref(), a.parent_pid),
+        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.host.as_deref(), &a.set, a.parent_pid),
         Command::Experiment(a) => crate::experiment::experiment(&a),
         Command::HighLocal(a) => crate::high_local_cmd::run(&a),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),

@@ -15,7 +15,7 @@ use crate::process::{clean_up_after, lock_run, node_binary, preflight};
 use crate::runs::{self, pid_alive, run_dir, write_atomic};
 use crate::supervise::{supervise, Outcome};
 
-pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pid: Option<u32>) -> Result<()> {
+pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[String], parent_pid: Option<u32>) -> Result<()> {
     if let Some(parent) = parent_pid {
         // Started by `sos experiment`: its end (even kill -9) stops this run as SIGTERM does,
         // from its checkpoints. A parent already gone leaves us re-parented: stop at once.
@@ -28,7 +28,8 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, parent_pi
     // nodes' shared memory are the owner's alone; the nodes inherit the mask.
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
     // Every node's config is checked before any node starts.
-    let overrides: Vec<(String, String)> = host.map(|h| vec![("run.host".to_string(), format!("\"{h}\""))]).unwrap_or_default();
+    let mut overrides = config::parse_overrides(set, None).map_err(anyhow::Error::msg)?;
+    overrides.extend(host.map(|h| ("run.host".to_string(), format!("\"{h}\""))));
     let config = RunConfig::load(config_path, &overrides)?;
     let mut run = match name {
         Some(n) => n.to_string(),

@@ -13,12 +13,13 @@
 // `agent::eval::lookahead` over the fitted pairs, as `crafting_lookahead` does over a learned
 // checkpoint: if the fit reaches the optimum where looking ahead pays, the network can hold the
 // look-ahead and the TD signal is what falls short; if not, the encoder is.
-//   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR [UPDATES] [EVERY]
+//   cargo run --release -p sos-agent --example crafting_fit -- CHECKPOINT_DIR|new [UPDATES] [EVERY]
 // (env: SEED, BATCH (32), LR (1e-4), LR_END (the step size at the last update, reached
 // linearly; LR unless set), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each report),
 // PAIR_PATHS (0: the pool leaves out the oracle pair's paths), HIDDEN and EMBED (the
 // checkpoint's widths unless set), CONTEXT (the context encoder's channels, the checkpoint's
-// unless set)).
+// unless set), NEAREST (1: the context encoder reads per kind only the nearest objects), STEPS
+// (1: the targets are 1 − T/20 for ψ* = γ^T, linear in the steps T)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, Skills};
 use agent::{Chain, Learner, LearnerConfig};
@@ -47,26 +48,33 @@ fn optimal_values(env: &Env, g1: Skill, g2: Option<Skill>, actions: usize, gamma
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
-    let dir = std::path::Path::new(a.get(1).expect("usage: crafting_fit CHECKPOINT_DIR [UPDATES] [EVERY]"));
+    let dir = std::path::Path::new(a.get(1).expect("usage: crafting_fit CHECKPOINT_DIR|new [UPDATES] [EVERY]"));
     let updates: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(50_000);
     let every: usize = a.get(3).and_then(|s| s.parse().ok()).unwrap_or(10_000);
     let (batch, lr, gamma, layouts) = (env("BATCH", 32usize), env("LR", 1e-4), env("GAMMA", 0.9), env("LAYOUTS", 300usize));
-    let (_, saved, _) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
-    let mut spec = saved.spec;
+    // `new`: the quick config's skills network (configs/crafting.toml: the egocentric view with
+    // the sector counts, two chain slots, hidden 256, embed 8), with no checkpoint to read.
+    let mut spec = if dir.as_os_str() == "new" {
+        let wood = EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap());
+        agent::Spec::new(&wood, 2, 8, 256).unwrap().with_view(agent::View::EgocentricSectors)
+    } else {
+        agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}")).1.spec
+    };
     (spec.hidden, spec.embed) = (env("HIDDEN", spec.hidden), env("EMBED", spec.embed));
-    let spec = spec.with_context(env("CONTEXT", spec.context));
+    let spec = spec.with_context(env("CONTEXT", spec.context)).with_context_nearest(env("NEAREST", spec.context_nearest as u8) == 1);
     let seed = env("SEED", 1u64);
     let config = LearnerConfig { adam: AdamConfig { lr, ..Default::default() }, ..Default::default() };
     let mut learner = Learner::new(spec, config, seed).unwrap();
     let tasks: Vec<(EnvConfig, Skill, Skill)> =
         Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
     println!(
-        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {} ({} updates of {batch}, lr {lr} to {}, γ {gamma})",
+        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {}{} ({} updates of {batch}, lr {lr} to {}, γ {gamma})",
         tasks.len(),
         dir.display(),
         spec.hidden,
         spec.embed,
         spec.context,
+        if spec.context_nearest { " (nearest)" } else { "" },
         updates,
         env("LR_END", lr)
     );
@@ -82,6 +90,11 @@ fn main() {
     // PAIR_PATHS=0: no states along the oracle pair's path, only its single's and random walks
     // (what a behaviour that never looks ahead would cover).
     let pair_paths = env("PAIR_PATHS", 1) == 1;
+    // STEPS=1: fit 1 − T/20 instead of ψ* = γ^T (T: the steps the chain needs), a target linear in
+    // the steps with the same greedy actions: whether the network's precision, not what it can
+    // relate, holds the look-ahead back (two targets' values differ by γ^9·(1 − γ) ≈ 0.04, their
+    // steps by 1, 0.05 here).
+    let steps_targets = env("STEPS", 0) == 1;
     let mut pool: Vec<(Vec<u8>, [Chain; 2], Vec<f32>)> = Vec::with_capacity(pool_size);
     while pool.len() < pool_size {
         let (config, g1, g2) = &tasks[rng.below(tasks.len())];
@@ -109,6 +122,14 @@ fn main() {
         e.write_obs(&mut obs);
         let mut values = optimal_values(&e, *g1, Some(*g2), spec.actions, gamma, &mut oracle);
         values.extend(optimal_values(&e, *g1, None, spec.actions, gamma, &mut oracle));
+        if steps_targets {
+            // 1 − T/20 for ψ* = γ^T (T at most 20; an impossible chain is T = 20): linear in the
+            // steps, and greedy on it is greedy on ψ*.
+            for v in &mut values {
+                let t = if *v > 0.0 { ((*v as f64).ln() / gamma.ln()).min(20.0) } else { 20.0 };
+                *v = (1.0 - t / 20.0) as f32;
+            }
+        }
         pool.push((obs.clone(), [Chain::new(&[g1.0, g2.0]).unwrap(), Chain::single(g1.0)], values));
         if pool.len() % 20_000 == 0 {
             println!("  {} states with their exact values ({:.0} s)", pool.len(), started.elapsed().as_secs_f64());

@@ -47,6 +47,8 @@ pub struct LocalConfig {
     pub view: View,
     /// Channels of the context encoder (`Spec::context`; 0: none).
     pub context: usize,
+    /// Whether the context encoder reads only the nearest objects (`Spec::context_nearest`).
+    pub context_nearest: bool,
     /// Whether the network sees the composite task's sketch and id (see `Spec::task_inputs`).
     pub task_inputs: bool,
     pub max_order: usize,
@@ -111,6 +113,7 @@ impl LocalConfig {
             hidden: 256,
             view: View::Grid,
             context: 0,
+            context_nearest: false,
             task_inputs: true,
             max_order: 2,
             batch: 32,
@@ -174,7 +177,8 @@ struct Stored {
 /// Trains to the budget; `on_check` sees every composed check and the weights it checked.
 /// Returns the learner.
 pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
-    let spec = Spec { task_inputs: c.task_inputs, ..Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view).with_context(c.context) };
+    let spec =
+        Spec { task_inputs: c.task_inputs, ..Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view).with_context(c.context).with_context_nearest(c.context_nearest) };
     let mut lc = LearnerConfig {
         target_update: (c.target_update / c.replay_frequency).max(1),
         form: c.form,

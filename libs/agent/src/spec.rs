@@ -184,6 +184,15 @@ pub struct Spec {
     /// embedding, which the first layer reads per position ([`crate::net`]).
     #[serde(default)]
     pub context: usize,
+    /// Which objects around an object cell the context encoder reads (none without one):
+    /// every one (false), or per kind only the nearest, by steps along the rows and columns,
+    /// all of those at the least distance (true). "This tree's nearest workbench lies three
+    /// cells to its left" is then one kernel weight wherever the tree and the other workbenches
+    /// lie, which is what a pair's look-ahead needs of each candidate target (the next skill's
+    /// nearest target from it); summed over every workbench, the nearest one's offset is mixed
+    /// with the rest.
+    #[serde(default)]
+    pub context_nearest: bool,
 }
 
 /// A domain's name, or the flag older checkpoints wrote (true: Crafting, false: Placement).
@@ -231,12 +240,19 @@ impl Spec {
             hidden,
             actions: NUM_ACTIONS,
             context: 0,
+            context_nearest: false,
         })
     }
 
     /// This network with a context encoder of `channels` channels (0: without one).
     pub fn with_context(self, channels: usize) -> Spec {
         Spec { context: channels, ..self }
+    }
+
+    /// This network's context encoder reading per kind only the nearest objects around a cell
+    /// (`nearest`), or every one.
+    pub fn with_context_nearest(self, nearest: bool) -> Spec {
+        Spec { context_nearest: nearest, ..self }
     }
 
     /// The side of the square of positions the network's cells lie on as rows × columns: the

@@ -242,6 +242,9 @@ impl RunConfig {
         if l.context > 64 {
             return Err(format!("learner.context (channels of the context encoder) must be at most 64, got {}", l.context));
         }
+        if l.context_nearest && l.context == 0 {
+            return Err("learner.context_nearest needs the context encoder: set learner.context to its channels (1..=64)".into());
+        }
         if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) || !(l.grad_clip > 0.0) {
             return Err("learner: lr and grad_clip must be positive and gamma in [0, 1)".into());
         }
@@ -319,7 +322,8 @@ impl RunConfig {
     pub fn skills_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
         let l = &self.learner;
-        let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view).with_context(l.context);
+        let spec =
+            agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view).with_context(l.context).with_context_nearest(l.context_nearest);
         Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
     }
 
@@ -639,6 +643,10 @@ mod tests {
         assert_eq!((al.learner_config(false).advantage_learning, al.learner_config(true).advantage_learning), (0.5, 0.0), "the skills' learner only");
         let e = RunConfig::parse("[learner]\ncontext = 65\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.context"), "{e}");
+        let e = RunConfig::parse("[learner]\ncontext_nearest = true\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.context_nearest"), "{e}");
+        let c = RunConfig::parse("[learner]\ncontext = 8\ncontext_nearest = true\n", "x", &[]).unwrap();
+        assert!(c.skills_spec().unwrap().context_nearest);
         let e = RunConfig::parse("[executor]\ntemperature = -0.1\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("executor.temperature"), "{e}");
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();

@@ -373,6 +373,9 @@ pub struct LearnerSection {
     /// kind, offset) — a convolution as wide as the grid taken at the object cells (see
     /// `agent::net`). At most 64.
     pub context: usize,
+    /// Whether the context encoder reads, per kind, only the objects nearest to each object
+    /// cell (`agent::Spec::context_nearest`) rather than every one. Needs `context` > 0.
+    pub context_nearest: bool,
     /// Whether the skills' network sees the composite task (Crafting's sketch slots and task
     /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
     /// skills meet these inputs first inside a composite task; false leaves them at 0.
@@ -426,6 +429,7 @@ impl Default for LearnerSection {
             hidden: 256,
             view: agent::View::Grid,
             context: 0,
+            context_nearest: false,
             task_inputs: true,
             publish_every: 100,
             checkpoint_every: 5000,

@@ -11,6 +11,11 @@
 //! positions on its own. Offsets are along the rows and columns of the network's positions (the
 //! grid's, or the egocentric window's, turning with the agent).
 //!
+//! With `Spec::context_nearest` the sum runs, per kind, over the objects of that kind nearest to
+//! p only (by steps along rows and columns; every one at the least distance): what a pair's
+//! look-ahead needs of each candidate target is where the next skill's nearest target lies from
+//! it, which a sum over every object of that kind mixes with the others.
+//!
 //! A layout holds a dozen objects, so the encoder costs a few thousand multiply-adds per
 //! observation besides an embed × hidden product per object, and a few ten thousand weights;
 //! the learner computes it once per observation as it does the cells' gather
@@ -49,10 +54,25 @@ fn kernel_at(spec: &Spec, k: usize, kq: usize, off: usize) -> usize {
     ((k * CONTEXT_KINDS + kq) * span2 + off) * spec.context
 }
 
+/// Steps between positions p and q along the rows and columns of `Spec::position_grid`.
+fn steps(spec: &Spec, p: usize, q: usize) -> usize {
+    let (_, cols) = spec.position_grid();
+    (p / cols).abs_diff(q / cols) + (p % cols).abs_diff(q % cols)
+}
+
 /// Where the kernel rows of the objects around object (p, k) of `objs` start in `ctx.w`: one
-/// per other object within the kernel's span.
+/// per other object within the kernel's span; with `Spec::context_nearest`, only those of each
+/// kind that lie nearest to p (every one at the least distance).
 fn kernel_rows<'a>(spec: &'a Spec, objs: &'a [(usize, usize)], (p, k): (usize, usize)) -> impl Iterator<Item = usize> + 'a {
-    objs.iter().filter(move |&&(q, _)| q != p).filter_map(move |&(q, kq)| offset(spec, p, q).map(|off| kernel_at(spec, k, kq, off)))
+    let mut nearest = [usize::MAX; CONTEXT_KINDS];
+    if spec.context_nearest {
+        for &(q, kq) in objs.iter().filter(|&&(q, _)| q != p) {
+            nearest[kq] = nearest[kq].min(steps(spec, p, q));
+        }
+    }
+    objs.iter()
+        .filter(move |&&(q, kq)| q != p && (!spec.context_nearest || steps(spec, p, q) == nearest[kq]))
+        .filter_map(move |&(q, kq)| offset(spec, p, q).map(|off| kernel_at(spec, k, kq, off)))
 }
 
 /// Σ x·y in eight lanes (one running sum would be a chain of dependent adds).
@@ -241,5 +261,44 @@ impl Params {
         let weights = self.tensors[L1_CELLS].reshape((s.cells, s.embed * h))?.index_select(&u32s(slot_pos)?, 0)?.reshape((n_slots, s.embed, h))?;
         let per_slot = shift.unsqueeze(1)?.matmul(&weights)?.squeeze(1)?;
         Ok(one_hot(rows, n_slots, &mut slot_row.iter().enumerate().map(|(j, &r)| (r, j)))?.matmul(&per_slot)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sim::{Domain, EnvConfig, Task};
+
+    /// Reading the nearest objects only, an object reads per kind the ones at the least steps
+    /// from it, ties all together; reading every object, it reads them all.
+    #[test]
+    fn the_nearest_context_reads_per_kind_only_the_nearest_objects() {
+        let mut config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap());
+        if let EnvConfig::Crafting(c) = &mut config {
+            c.width = 6;
+            c.height = 5;
+        }
+        let spec = Spec::new(&config, 2, 3, 8).unwrap().with_context(2);
+        // Positions on the 6-wide grid: a tree (kind 0) at 0; toolsheds (kind 3) at 1 (one step),
+        // 4 (four steps) and 6 (one step, below the tree); a workbench (kind 4) at 11.
+        let objs = [(0, 0), (1, 3), (4, 3), (6, 3), (11, 4)];
+        let read = |nearest: bool, at: usize| -> Vec<usize> {
+            let spec = spec.with_context_nearest(nearest);
+            let mut rows: Vec<usize> = kernel_rows(&spec, &objs, objs[at]).collect();
+            rows.sort();
+            rows
+        };
+        let row = |of: usize, q: usize| kernel_at(&spec, objs[of].1, objs[q].1, offset(&spec, objs[of].0, objs[q].0).unwrap());
+        let sorted = |mut v: Vec<usize>| {
+            v.sort();
+            v
+        };
+        // The tree: both toolsheds one step away, and the workbench.
+        assert_eq!(read(true, 0), sorted(vec![row(0, 1), row(0, 3), row(0, 4)]));
+        assert_eq!(read(false, 0), sorted(vec![row(0, 1), row(0, 2), row(0, 3), row(0, 4)]));
+        // The far toolshed: the tree (its only one), the nearest other toolshed (at 1, three
+        // steps; the one at 6 is five), the workbench.
+        assert_eq!(read(true, 2), sorted(vec![row(2, 0), row(2, 1), row(2, 4)]));
+        assert_eq!(read(false, 2).len(), 4);
     }
 }

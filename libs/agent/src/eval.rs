@@ -351,19 +351,62 @@ pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64)
 /// shaping's −Φ(s) of the first skill (the shaped optimum is ψ* − Φ), which the rankings take
 /// back out before they compare two states. The steps are the greedy runs', whatever the values.
 pub fn lookahead_shaped(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64, potential: bool) -> Result<Lookahead> {
+    match skills {
+        Skills::Learned(p) => lookahead_of(p.spec.max_order, Some(Greedy::Policy(Policy::new(p.clone(), 0))), config, episodes, seed, potential),
+        Skills::Oracle => lookahead_of(2, None, config, episodes, seed, potential),
+    }
+}
+
+/// Q-values of skill chains from a network other than [`Params`]'s, such as a probe's: one row
+/// of `spec::NUM_ACTIONS` values per (observation, chain), row after row.
+pub trait ChainValues {
+    /// The chain slots the network takes (its highest order).
+    fn max_order(&self) -> usize;
+    fn q_values(&self, items: &[(&[u8], Chain)]) -> Result<Vec<f32>>;
+}
+
+/// [`lookahead`] of the greedy skills of `net`.
+pub fn lookahead_values(net: &dyn ChainValues, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
+    lookahead_of(net.max_order(), Some(Greedy::Values(net)), config, episodes, seed, false)
+}
+
+/// A greedy learned skill: the UVFA's policy, or another network's values.
+enum Greedy<'a> {
+    Policy(Policy),
+    Values(&'a dyn ChainValues),
+}
+
+impl Greedy<'_> {
+    /// The greedy action at `obs` for `chain` (the policy draws its ties; a network's values,
+    /// the first of them).
+    fn act(&mut self, obs: &[u8], chain: Chain, rng: &mut Rng, out: &mut Vec<u8>) -> Result<u8> {
+        match self {
+            Greedy::Policy(p) => {
+                p.act(&[(obs, chain)], 0.0, rng, out)?;
+                Ok(out[0])
+            }
+            Greedy::Values(net) => {
+                let q = net.q_values(&[(obs, chain)])?;
+                Ok(q.iter().enumerate().fold(0, |best, (a, &v)| if v > q[best] { a } else { best }) as u8)
+            }
+        }
+    }
+
+    /// The greedy value of each (observation, chain).
+    fn values(&mut self, items: &[(&[u8], Chain)]) -> Result<Vec<f32>> {
+        match self {
+            Greedy::Policy(p) => p.values(items),
+            Greedy::Values(net) => Ok(net.q_values(items)?.chunks(crate::spec::NUM_ACTIONS).map(|row| row.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect()),
+        }
+    }
+}
+
+fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, episodes: usize, seed: u64, potential: bool) -> Result<Lookahead> {
     let sketch = config.task().sketch();
-    let order = match skills {
-        Skills::Learned(p) => p.spec.max_order,
-        Skills::Oracle => 2,
-    };
     if sketch.len() < 2 || order < 2 {
         return Err(crate::AgentError::Invalid(format!("look-ahead needs a sketch of two entries or more and second-order skills ({} entries, order {order})", sketch.len())));
     }
     let (g1, g2) = (sketch[0], sketch[1]);
-    let mut policy = match skills {
-        Skills::Learned(p) => Some(Policy::new(p.clone(), 0)),
-        Skills::Oracle => None,
-    };
     let (mut oracle, mut finisher) = (SkillOracle::new(), SkillOracle::new());
     let mut rng = Rng::new(seed);
     // The oracle pair's own run (for the rankings) draws its ties from a stream of its own, so
@@ -372,7 +415,7 @@ pub fn lookahead_shaped(skills: Skills, config: &EnvConfig, episodes: usize, see
     // Each chain as the learned network takes it and as the oracle does.
     let single = (Chain::single(g1.0), &[g1][..]);
     let pair = (Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"), &[g1, g2][..]);
-    let run = |env: Env, (chain, skills): (Chain, &[Skill]), policy: &mut Option<Policy>, rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
+    let run = |env: Env, (chain, skills): (Chain, &[Skill]), policy: &mut Option<Greedy>, rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
         let runner = match policy.as_mut() {
             Some(p) => G1::Learned(p, chain),
             None => G1::Oracle(oracle, skills),
@@ -473,8 +516,8 @@ struct Finish {
 }
 
 /// How [`lookahead`] runs g1: a learned chain, or the oracle's skill of a chain.
-enum G1<'a> {
-    Learned(&'a mut Policy, Chain),
+enum G1<'a, 'n> {
+    Learned(&'a mut Greedy<'n>, Chain),
     Oracle(&'a mut SkillOracle, &'a [Skill]),
 }
 
@@ -488,8 +531,7 @@ fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng,
         let a = match &mut runner {
             G1::Learned(p, chain) => {
                 env.write_obs(&mut obs);
-                p.act(&[(&obs, *chain)], 0.0, rng, &mut out)?;
-                out[0]
+                p.act(&obs, *chain, rng, &mut out)?
             }
             G1::Oracle(o, chain) => match o.act(&env, chain, rng) {
                 Some(a) => a,
@@ -530,5 +572,54 @@ mod tests {
         assert!(l.g2_ranked.is_nan() && l.parted_ranked.is_nan() && l.pair_ranked.iter().all(|x| x.is_nan()), "{l:?}");
         // One sketch entry: nothing to look ahead to.
         assert!(lookahead(Skills::Oracle, &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 1, 3).is_err());
+    }
+
+    /// The exact ψ* of every action, from the state an observation shows (`ChainValues` of a
+    /// network that has learned them all).
+    struct Exact {
+        config: EnvConfig,
+        oracle: std::cell::RefCell<SkillOracle>,
+    }
+
+    impl ChainValues for Exact {
+        fn max_order(&self) -> usize {
+            2
+        }
+
+        fn q_values(&self, items: &[(&[u8], Chain)]) -> Result<Vec<f32>> {
+            let mut oracle = self.oracle.borrow_mut();
+            let mut q = Vec::new();
+            for (obs, chain) in items {
+                let env = Env::from_observation(&self.config, obs, 0, 1).map_err(crate::AgentError::Invalid)?;
+                let skills = chain.to_skills();
+                for a in 0..crate::spec::NUM_ACTIONS {
+                    let mut next = env.clone();
+                    let r = next.step(a as u8);
+                    let rest = if r.skill_success & (1 << skills[0].0) != 0 { Some(&skills[1..]) } else { (!r.done()).then_some(&skills[..]) };
+                    let cost = rest.and_then(|rest| if rest.is_empty() { Some(0) } else { oracle.chain_cost(&next, rest) });
+                    q.push(cost.map_or(0.0, |c| 0.9f32.powi(1 + c as i32)));
+                }
+            }
+            Ok(q)
+        }
+    }
+
+    /// A network's values drive the measure as the learned policy's do: greedy on the exact
+    /// values, the pair takes the optimum and ranks the states right. An observation does not
+    /// show what the agent stands on (`Exact` takes it for an empty cell), so where a path
+    /// crosses an object the values are those of another state: a few runs fail and a few
+    /// rankings go wrong, as they would for a network that had learned the exact values.
+    #[test]
+    fn greedy_on_exact_values_the_pair_is_the_optimum_and_ranks_the_states_right() {
+        let config = EnvConfig::new(Task::parse(Domain::Crafting, "plank").unwrap());
+        let exact = Exact { config, oracle: std::cell::RefCell::new(SkillOracle::new()) };
+        let l = lookahead_values(&exact, &config, 60, 3).unwrap();
+        assert!(l.single_failed + l.pair_failed <= 6 && l.layouts >= 50, "{l:?}");
+        assert_eq!(l.pair, l.optimum, "{l:?}");
+        assert_eq!(l.pair_optimal, 1.0, "{l:?}");
+        assert!(l.decide > 0.2 && (l.captured() - 1.0).abs() < 0.2, "{l:?}");
+        assert!(l.g2_ranked >= 0.9 && l.parted_ranked >= 0.9 && l.pair_ranked.iter().all(|&x| x >= 0.9), "{l:?}");
+        // The single alone, greedy on its exact values, is no better than the oracle's single.
+        assert!(l.single >= l.oracle_single - 0.3, "{l:?}");
     }
 }

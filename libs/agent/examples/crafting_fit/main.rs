@@ -19,14 +19,18 @@
 // PAIR_PATHS (0: the pool leaves out the oracle pair's paths), HIDDEN and EMBED (the
 // checkpoint's widths unless set), CONTEXT (the context encoder's channels, the checkpoint's
 // unless set), NEAREST (1: the context encoder reads per kind only the nearest objects), STEPS
-// (1: the targets are 1 − T/20 for ψ* = γ^T, linear in the steps T)).
+// (1: the targets are 1 − T/20 for ψ* = γ^T, linear in the steps T), NET (objects: the set
+// encoder over the observation's objects of objects.rs instead, OBJ_HIDDEN wide, 128 unless set;
+// OBJ_NEAREST=0 leaves out its features of the steps to each kind's nearest object)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, Skills};
 use agent::{Chain, Learner, LearnerConfig};
 use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Skill, Task};
 
+#[path = "../common/mod.rs"]
 mod common;
+mod objects;
 use common::env;
 
 /// The exact ψ* of the chain g1 → g2 (or g1 alone, `g2` None) for every action at `env`.
@@ -65,6 +69,13 @@ fn main() {
     let seed = env("SEED", 1u64);
     let config = LearnerConfig { adam: AdamConfig { lr, ..Default::default() }, ..Default::default() };
     let mut learner = Learner::new(spec, config, seed).unwrap();
+    // NET=objects: the set encoder of `objects.rs` (hidden OBJ_HIDDEN, 128 unless set; OBJ_NEAREST=0
+    // without the steps to each kind's nearest object) in place of the skills' network, on the
+    // same states and targets.
+    let mut objects = (std::env::var("NET").as_deref() == Ok("objects")).then(|| objects::ObjectNet::new(spec, env("OBJ_HIDDEN", 128usize), env("OBJ_NEAREST", 1) == 1, seed));
+    if let Some(net) = &objects {
+        println!("the network: the object set encoder, {} parameters (not the skills' network the next line names)", net.parameters());
+    }
     let tasks: Vec<(EnvConfig, Skill, Skill)> =
         Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
     println!(
@@ -147,14 +158,23 @@ fn main() {
             items.push((obs, chains));
             targets.extend_from_slice(values);
         }
-        loss_sum += learner.regress(&items, &targets).unwrap();
+        loss_sum += match objects.as_mut() {
+            Some(net) => {
+                let rows: Vec<(&[u8], Chain)> = items.iter().flat_map(|&(obs, chains)| chains.iter().map(move |&c| (obs, c))).collect();
+                net.regress(&rows, &targets, learner.adam.config.lr)
+            }
+            None => learner.regress(&items, &targets).unwrap(),
+        };
         losses += 1;
         if update % every == 0 || update == updates {
             let fitted = learner.online();
             let mut parted = Vec::new();
             let mut line = String::new();
             for (config, _, _) in &tasks {
-                let l = lookahead(Skills::Learned(&fitted), config, layouts, 11).unwrap();
+                let l = match &objects {
+                    Some(net) => agent::eval::lookahead_values(net, config, layouts, 11).unwrap(),
+                    None => lookahead(Skills::Learned(&fitted), config, layouts, 11).unwrap(),
+                };
                 line += &format!(" {} {:.2}/{:.2}", config.task().name(), l.pair_optimal, l.parted_ranked);
                 parted.push(l);
             }

@@ -195,6 +195,6 @@ impl ChainValues for ObjectNet {
 
     fn q_values(&self, items: &[(&[u8], Chain)]) -> agent::Result<Vec<f32>> {
         let q = self.forward(items).map_err(|e| agent::AgentError::Invalid(e.to_string()))?;
-        Ok(q.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| agent::AgentError::Invalid(e.to_string()))?)
+        q.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| agent::AgentError::Invalid(e.to_string()))
     }
 }

@@ -21,9 +21,11 @@
 // unless set), NEAREST (1: the context encoder reads per kind only the nearest objects), STEPS
 // (1: the targets are 1 − T/20 for ψ* = γ^T, linear in the steps T), NET (objects: the set
 // encoder over the observation's objects of objects.rs instead, OBJ_HIDDEN wide, 128 unless set;
-// OBJ_NEAREST=0 leaves out its features of the steps to each kind's nearest object)).
+// OBJ_NEAREST=0 leaves out its features of the steps to each kind's nearest object), TD (1: one-step
+// TD targets from a copy of the network instead of the exact values; TD_SYNC updates between copies)).
 use agent::adam::AdamConfig;
-use agent::eval::{lookahead, Skills};
+use agent::eval::{lookahead, ChainValues, Skills};
+use agent::spec::NUM_ACTIONS;
 use agent::{Chain, Learner, LearnerConfig};
 use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Skill, Task};
@@ -48,6 +50,30 @@ fn optimal_values(env: &Env, g1: Skill, g2: Option<Skill>, actions: usize, gamma
             rest.map_or(0.0, |c| gamma.powi(1 + c as i32) as f32)
         })
         .collect()
+}
+
+/// Where an action leads from a pool state (TD=1): g1 finished there, with the exact value
+/// V*(s', g2) of the next skill; the episode ended; or a state that goes on.
+enum Successor {
+    Finished(f32),
+    Ended,
+    Goes(Vec<u8>),
+}
+
+/// The copy of the network the TD targets are taken from.
+enum Target {
+    Plain(agent::Policy),
+    Objects(objects::ObjectNet),
+}
+
+impl Target {
+    /// The greedy value max_a ψ(s, a, c) of each row.
+    fn values(&mut self, rows: &[(&[u8], Chain)]) -> Vec<f32> {
+        match self {
+            Target::Plain(p) => p.values(rows).unwrap(),
+            Target::Objects(net) => net.q_values(rows).unwrap().chunks(NUM_ACTIONS).map(|r| r.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect(),
+        }
+    }
 }
 
 fn main() {
@@ -106,6 +132,17 @@ fn main() {
     // relate, holds the look-ahead back (two targets' values differ by γ^9·(1 − γ) ≈ 0.04, their
     // steps by 1, 0.05 here).
     let steps_targets = env("STEPS", 0) == 1;
+    // TD=1: the targets are not the exact values but one-step TD targets from a copy of the network
+    // being fitted, taken again every TD_SYNC updates (2000 unless set), on the same states:
+    //   pair g1 → g2:  γ·V*(s', g2) where a finishes g1 (the hand-over, exact: the next skill's
+    //                  values are what the learned pairs already rank right), 0 where the episode
+    //                  ends, else γ·max_a' ψ_target(s', a', g1 → g2);
+    //   single g1:     γ where a finishes g1, 0 where the episode ends, else γ·max_a' ψ_target(s', a', g1).
+    // The fixed point is the exact values: does bootstrapping carry the look-ahead back through
+    // the pair as far as the exact targets do, with this network?
+    let td = env("TD", 0) == 1;
+    let td_sync = env("TD_SYNC", 2000usize).max(1);
+    let mut successors: Vec<[Successor; NUM_ACTIONS]> = Vec::new();
     let mut pool: Vec<(Vec<u8>, [Chain; 2], Vec<f32>)> = Vec::with_capacity(pool_size);
     while pool.len() < pool_size {
         let (config, g1, g2) = &tasks[rng.below(tasks.len())];
@@ -141,22 +178,76 @@ fn main() {
                 *v = (1.0 - t / 20.0) as f32;
             }
         }
+        if td {
+            successors.push(std::array::from_fn(|a| {
+                let mut next = e.clone();
+                let r = next.step(a as u8);
+                if r.skill_success & (1 << g1.0) != 0 {
+                    Successor::Finished(oracle.chain_cost(&next, &[*g2]).map_or(0.0, |c| gamma.powi(c as i32) as f32))
+                } else if r.done() {
+                    Successor::Ended
+                } else {
+                    let mut o = vec![0u8; obs.len()];
+                    next.write_obs(&mut o);
+                    Successor::Goes(o)
+                }
+            }));
+        }
         pool.push((obs.clone(), [Chain::new(&[g1.0, g2.0]).unwrap(), Chain::single(g1.0)], values));
         if pool.len() % 20_000 == 0 {
             println!("  {} states with their exact values ({:.0} s)", pool.len(), started.elapsed().as_secs_f64());
         }
     }
     let mut items: Vec<(&[u8], &[Chain])> = Vec::with_capacity(batch);
+    let mut target_net: Option<Target> = None;
     // LR_END: the step size goes linearly from LR to LR_END over the updates (LR_END = LR: constant).
     let lr_end = env("LR_END", lr);
     for update in 1..=updates {
         learner.adam.config.lr = lr + (lr_end - lr) * (update - 1) as f64 / updates.max(1) as f64;
         items.clear();
         targets.clear();
+        let mut drawn = Vec::with_capacity(batch);
         for _ in 0..batch {
-            let (obs, chains, values) = &pool[rng.below(pool.len())];
+            let i = rng.below(pool.len());
+            let (obs, chains, values) = &pool[i];
             items.push((obs, chains));
             targets.extend_from_slice(values);
+            drawn.push(i);
+        }
+        if td {
+            if (update - 1) % td_sync == 0 {
+                target_net = Some(match &objects {
+                    Some(net) => Target::Objects(net.snapshot()),
+                    None => Target::Plain(agent::Policy::new(learner.online(), 0)),
+                });
+            }
+            let target = target_net.as_mut().expect("taken at the first update");
+            // Every successor that goes on, under both chains.
+            let mut rows: Vec<(&[u8], Chain)> = Vec::new();
+            for (&i, (_, chains)) in drawn.iter().zip(&items) {
+                for succ in &successors[i] {
+                    if let Successor::Goes(o) = succ {
+                        rows.extend(chains.iter().map(|&c| (&o[..], c)));
+                    }
+                }
+            }
+            let v = target.values(&rows);
+            let mut v = v.into_iter();
+            targets.clear();
+            for &i in &drawn {
+                let mut pair = [0f32; NUM_ACTIONS];
+                let mut single = [0f32; NUM_ACTIONS];
+                for (a, succ) in successors[i].iter().enumerate() {
+                    let g = gamma as f32;
+                    (pair[a], single[a]) = match succ {
+                        Successor::Finished(handover) => (g * handover, g),
+                        Successor::Ended => (0.0, 0.0),
+                        Successor::Goes(_) => (g * v.next().unwrap(), g * v.next().unwrap()),
+                    };
+                }
+                targets.extend_from_slice(&pair);
+                targets.extend_from_slice(&single);
+            }
         }
         loss_sum += match objects.as_mut() {
             Some(net) => {

@@ -68,6 +68,12 @@ impl ObjectNet {
         ObjectNet { spec, side, nearest, vars, adam, step: 0 }
     }
 
+    /// A copy of the network's weights as they are now (a target network for TD).
+    pub fn snapshot(&self) -> ObjectNet {
+        let vars = self.vars.iter().map(|v| Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap()).collect();
+        ObjectNet { spec: self.spec, side: self.side, nearest: self.nearest, vars, adam: Vec::new(), step: 0 }
+    }
+
     pub fn parameters(&self) -> usize {
         self.vars.iter().map(|v| v.elem_count()).sum()
     }

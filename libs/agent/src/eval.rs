@@ -385,10 +385,7 @@ impl Greedy<'_> {
                 p.act(&[(obs, chain)], 0.0, rng, out)?;
                 Ok(out[0])
             }
-            Greedy::Values(net) => {
-                let q = net.q_values(&[(obs, chain)])?;
-                Ok(q.iter().enumerate().fold(0, |best, (a, &v)| if v > q[best] { a } else { best }) as u8)
-            }
+            Greedy::Values(net) => Ok(crate::net::argmax(&net.q_values(&[(obs, chain)])?) as u8),
         }
     }
 
@@ -396,7 +393,7 @@ impl Greedy<'_> {
     fn values(&mut self, items: &[(&[u8], Chain)]) -> Result<Vec<f32>> {
         match self {
             Greedy::Policy(p) => p.values(items),
-            Greedy::Values(net) => Ok(net.q_values(items)?.chunks(crate::spec::NUM_ACTIONS).map(|row| row.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect()),
+            Greedy::Values(net) => Ok(net.q_values(items)?.chunks(crate::spec::NUM_ACTIONS).map(crate::net::max).collect()),
         }
     }
 }

@@ -71,7 +71,7 @@ impl Target {
     fn values(&mut self, rows: &[(&[u8], Chain)]) -> Vec<f32> {
         match self {
             Target::Plain(p) => p.values(rows).unwrap(),
-            Target::Objects(net) => net.q_values(rows).unwrap().chunks(NUM_ACTIONS).map(|r| r.iter().copied().fold(f32::NEG_INFINITY, f32::max)).collect(),
+            Target::Objects(net) => net.q_values(rows).unwrap().chunks(NUM_ACTIONS).map(agent::net::max).collect(),
         }
     }
 }
@@ -211,7 +211,9 @@ fn main() {
             let i = rng.below(pool.len());
             let (obs, chains, values) = &pool[i];
             items.push((obs, chains));
-            targets.extend_from_slice(values);
+            if !td {
+                targets.extend_from_slice(values);
+            }
             drawn.push(i);
         }
         if td {
@@ -233,7 +235,6 @@ fn main() {
             }
             let v = target.values(&rows);
             let mut v = v.into_iter();
-            targets.clear();
             for &i in &drawn {
                 let mut pair = [0f32; NUM_ACTIONS];
                 let mut single = [0f32; NUM_ACTIONS];

@@ -14,15 +14,10 @@
 //   Q = V + A − mean(A),  V, A from ReLU(W3 [max; mean; c] + b3).
 // candle's autograd gives the gradients, and a plain Adam steps the variables.
 use agent::eval::ChainValues;
-use agent::spec::NUM_ACTIONS;
+use agent::spec::{CONTEXT_KINDS, NUM_ACTIONS, NUM_OBJECTS, SECTOR_IDS};
 use agent::{Chain, Spec};
 use candle_core::{DType, Device, Tensor, Var, D};
 use sim::Rng;
-
-/// Object kinds (ids 4–9) and the egocentric window's side for the 8 × 8 layouts (2M − 1).
-const KINDS: usize = 6;
-const FIRST_KIND: usize = 4;
-const NUM_OBJECTS: usize = 10;
 
 pub struct ObjectNet {
     spec: Spec,
@@ -38,7 +33,7 @@ pub struct ObjectNet {
 /// Per-object features: kind one-hot, ahead/right one-hot over the window, three scaled
 /// offsets, the steps to the nearest object of each kind.
 fn object_width(side: usize) -> usize {
-    KINDS + 2 * side + 3 + KINDS
+    CONTEXT_KINDS + 2 * side + 3 + CONTEXT_KINDS
 }
 
 impl ObjectNet {
@@ -95,7 +90,7 @@ impl ObjectNet {
                 .enumerate()
                 .filter_map(|(p, &g)| {
                     let o = g as usize % NUM_OBJECTS;
-                    (o >= FIRST_KIND).then(|| ((p / side) as i64 - half, (p % side) as i64 - half, o - FIRST_KIND))
+                    SECTOR_IDS.contains(&o).then(|| ((p / side) as i64 - half, (p % side) as i64 - half, o - SECTOR_IDS.start))
                 })
                 .collect();
             let mut feats = Vec::with_capacity(objs.len() * dx);
@@ -104,17 +99,18 @@ impl ObjectNet {
                 feats.resize(at + dx, 0.0f32);
                 let x = &mut feats[at..];
                 x[k] = 1.0;
-                x[KINDS + (f + half) as usize] = 1.0;
-                x[KINDS + side + (r + half) as usize] = 1.0;
-                let s = &mut x[KINDS + 2 * side..];
+                x[CONTEXT_KINDS + (f + half) as usize] = 1.0;
+                x[CONTEXT_KINDS + side + (r + half) as usize] = 1.0;
+                let s = &mut x[CONTEXT_KINDS + 2 * side..];
                 s[0] = f as f32 / half as f32;
                 s[1] = r as f32 / half as f32;
                 s[2] = (f.abs() + r.abs()) as f32 / (2 * half) as f32;
-                for (kq, d) in s[3..].iter_mut().enumerate().filter(|_| self.nearest) {
-                    let near = objs.iter().filter(|&&(g, h, kk)| kk == kq && (g, h) != (f, r)).map(|&(g, h, _)| (g - f).abs() + (h - r).abs()).min();
-                    *d = near.map_or(1.0, |n| n as f32 / (2 * half) as f32);
-                }
-                if !self.nearest {
+                if self.nearest {
+                    for (kq, d) in s[3..].iter_mut().enumerate() {
+                        let near = objs.iter().filter(|&&(g, h, kk)| kk == kq && (g, h) != (f, r)).map(|&(g, h, _)| (g - f).abs() + (h - r).abs()).min();
+                        *d = near.map_or(1.0, |n| n as f32 / (2 * half) as f32);
+                    }
+                } else {
                     s[3..].fill(1.0);
                 }
             }
@@ -154,11 +150,11 @@ impl ObjectNet {
         let from_c = c.matmul(v[1].as_tensor())?.broadcast_add(v[2].as_tensor())?.unsqueeze(1)?;
         let h1 = per_obj.broadcast_add(&from_c)?.relu()?;
         let h2 = h1.reshape((n * k, hidden))?.matmul(v[3].as_tensor())?.broadcast_add(v[4].as_tensor())?.relu()?.reshape((n, k, hidden))?;
-        let m = mask.unsqueeze(2)?;
         // Padding reads as 0 under the ReLU's outputs (all ≥ 0), so the max is the objects'.
-        let pooled_max = h2.broadcast_mul(&m)?.max(1)?;
+        let masked = h2.broadcast_mul(&mask.unsqueeze(2)?)?;
+        let pooled_max = masked.max(1)?;
         let count = mask.sum_keepdim(1)?.clamp(1.0, f64::MAX)?;
-        let pooled_mean = h2.broadcast_mul(&m)?.sum(1)?.broadcast_div(&count)?;
+        let pooled_mean = masked.sum(1)?.broadcast_div(&count)?;
         let head = Tensor::cat(&[&pooled_max, &pooled_mean, &c], 1)?.matmul(v[5].as_tensor())?.broadcast_add(v[6].as_tensor())?.relu()?;
         let value = head.matmul(v[7].as_tensor())?;
         let adv = head.matmul(v[8].as_tensor())?;

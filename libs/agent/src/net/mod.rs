@@ -225,24 +225,43 @@ mod tests {
     }
 
     /// With the context encoder: on the grid, and in the egocentric view (whose window has
-    /// positions the kernel's span does not reach from one corner to the other); 5 channels.
+    /// positions the kernel's span does not reach from one corner to the other); 5 channels,
+    /// reading every object around a cell and only the nearest of each kind (random layouts
+    /// hold several of each, at ties too).
     #[test]
     fn the_context_encoders_hand_forward_and_backward_match_candle_autograd() {
         let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::Egocentric);
         for spec in [spec().with_context(5), high_spec().with_context(5), ego.with_context(5)] {
             assert_eq!(names(&spec).len(), 13);
-            hand_against_candle(spec);
+            for nearest in [false, true] {
+                hand_against_candle(spec.with_context_nearest(nearest));
+            }
         }
     }
 
-    /// The same with the encoder reading only the nearest objects of each kind (random layouts
-    /// hold several of each, at ties too).
+    /// The encoder sees what lies around an object: moving one object changes the features of
+    /// the others, and an observation without two objects gets only the kinds' biases.
     #[test]
-    fn the_nearest_context_encoders_hand_forward_and_backward_match_candle_autograd() {
-        let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::Egocentric);
-        for spec in [spec().with_context(5), high_spec().with_context(5), ego.with_context(5)] {
-            hand_against_candle(spec.with_context_nearest(true));
-        }
+    fn context_features_depend_on_the_objects_around() {
+        let spec = spec().with_context(4);
+        let params = Params::init(&spec, 9).unwrap();
+        let h = spec.hidden;
+        let ctx = |cells: &[u32]| {
+            let mut pre = vec![0f32; h];
+            params.add_context(cells, &mut pre).unwrap();
+            pre
+        };
+        // Empty cells (id 1) but for a tree (4) at position 0 and a toolshed (7) at 3 or 4.
+        let layout = |objs: &[(usize, u32)]| -> Vec<u32> {
+            let mut v: Vec<u32> = (0..spec.cells).map(|p| (p * NUM_OBJECTS + 1) as u32).collect();
+            for &(p, o) in objs {
+                v[p] = (p * NUM_OBJECTS) as u32 + o;
+            }
+            v
+        };
+        let (a, b) = (ctx(&layout(&[(0, 4), (3, 7)])), ctx(&layout(&[(0, 4), (4, 7)])));
+        assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4), "the toolshed's place changes the features");
+        assert!(ctx(&layout(&[])).iter().all(|&x| x == 0.0), "no objects, no features");
     }
 
     fn hand_against_candle(spec: Spec) {

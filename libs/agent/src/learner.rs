@@ -175,6 +175,9 @@ pub struct Learner {
     /// The gradients of the last backward pass (NAMES order), and Σ d(l1.cells)², formed with it.
     grads: Vec<Vec<f32>>,
     cells_sq: f64,
+    /// The object set encoder's part of the last `first_layer`, as its graph on the online
+    /// weights (None without an encoder), which the backward pass takes its gradients through.
+    objects_out: Option<candle_core::Tensor>,
 }
 
 struct Row {
@@ -214,6 +217,7 @@ impl Learner {
             rows_t: Rows::default(),
             grads: sizes.iter().map(|&n| vec![0.0; n]).collect(),
             cells_sq: 0.0,
+            objects_out: None,
             proj: vec![0.0; rows_p * spec.hidden],
             want: vec![false; rows_p],
         })
@@ -359,6 +363,11 @@ impl Learner {
     fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize]) -> Result<Vec<f32>> {
         let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
         let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
+        if !self.spec.positions {
+            let (pre, objects) = online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
+            self.objects_out = objects;
+            return Ok(pre);
+        }
         for r in idx.iter().chain(also) {
             self.want[clamp(r)] = true;
         }
@@ -366,19 +375,26 @@ impl Learner {
         for r in idx.iter().chain(also) {
             self.want[clamp(r)] = false;
         }
-        online.first_layer_host(&self.proj, idx, Some(group), &self.rows_s.extra)
+        let (pre, objects) = online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
+        self.objects_out = objects;
+        Ok(pre)
     }
 
     /// The gradients of every parameter into `grads` from dL/dψ `g` of the rows `group`, whose
     /// items' cells are `idx`: the layers above the first by hand, then the first layer's dense
-    /// part, and its cells' part with the rows of an item added up (they reach `l1.cells` and
-    /// `embed` through its cells).
+    /// part and the object set encoder's per row, and its cells' part with the rows of an item
+    /// added up (they reach `l1.cells` and `embed` through its cells).
     fn backprop(&mut self, online: &Params, act: &net::Activations, g: &[f32], group: &[usize], idx: &[u32], items: usize) -> Result<()> {
         let spec = self.spec;
         let (c, h) = (spec.cells, spec.hidden);
         let d_pre = online.backward_host(act, g, &mut self.grads)?;
         self.grads[L1_EXTRA].fill(0.0);
         net::sparse_product_grad(&self.rows_s.extra, spec.extra(), &d_pre, h, &mut self.grads[L1_EXTRA]);
+        // The object set encoder reads each row's dense inputs (its chain) with its objects: its
+        // gradients come through the graph `first_layer` kept of these rows.
+        if let Some(out) = self.objects_out.take() {
+            online.object_grads_of(&out, &d_pre, &mut self.grads)?;
+        }
         let mut d_item = vec![0f32; items * h];
         for (j, &i) in group.iter().enumerate() {
             for (a, &b) in d_item[i * h..(i + 1) * h].iter_mut().zip(&d_pre[j * h..(j + 1) * h]) {
@@ -388,6 +404,11 @@ impl Learner {
         let (low, high) = self.grads.split_at_mut(L1_CELLS);
         let (d_embed, d_cells) = (&mut low[EMBED], &mut high[0]);
         d_embed.fill(0.0);
+        if !spec.positions {
+            d_cells.fill(0.0);
+            self.cells_sq = 0.0;
+            return Ok(());
+        }
         self.cells_sq =
             net::with_values(&self.vars[EMBED], |e| net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)))??;
         if let Some(sq) = online.context_grads(idx, &d_item, &mut self.grads)? {
@@ -664,6 +685,60 @@ mod tests {
         assert_eq!(learner.updates, 301);
         assert!(learner.regress(&items, &targets[1..]).is_err(), "a target short");
         assert!(learner.regress(&[(&obs[0], &[])], &[]).is_err(), "an item without a chain");
+    }
+
+    /// With the object set encoder, the rows of one observation share its objects and differ
+    /// in their chain: a regression's gradients over rows grouped by observation are candle
+    /// autograd's through `Params::forward` on the same rows written out one by one.
+    #[test]
+    fn the_object_encoders_grouped_gradients_match_candle_autograd() {
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let spec = Spec::new(&config, 2, 3, 16).unwrap().with_view(crate::spec::View::EgocentricSectors).with_objects(6);
+        for spec in [spec, spec.with_object_layers(2).with_positions(false)] {
+            grouped_gradients_against_candle(spec);
+        }
+    }
+
+    /// One regression step's gradients (`Learner::regress`) against candle autograd of the
+    /// mean squared error of `Params::forward` on the same rows written out.
+    fn grouped_gradients_against_candle(spec: Spec) {
+        let mut learner = Learner::new(spec, LearnerConfig::default(), 4).unwrap();
+        let mut rng = sim::Rng::new(6);
+        // Empty cells and objects of four kinds, the agent somewhere.
+        let mut obs: Vec<Vec<u8>> =
+            (0..3).map(|_| (0..spec.obs_len()).map(|i| if i < spec.grid_cells() { [1, 1, 4, 5, 6, 8][rng.below(6)] } else { rng.below(2) as u8 }).collect()).collect();
+        for o in &mut obs {
+            o[rng.below(spec.grid_cells())] = sim::OBS_AGENT;
+        }
+        let chains = [Chain::single(0), Chain::new(&[0, 3]).unwrap(), Chain::new(&[2, 4]).unwrap()];
+        let items: [(&[u8], &[Chain]); 3] = [(&obs[0], &chains), (&obs[1], &chains[1..]), (&obs[2], &chains[..1])];
+        let mut rows = Rows::default();
+        for (o, cs) in items {
+            for c in cs {
+                rows.push(&spec, o, c);
+            }
+        }
+        let targets: Vec<f32> = (0..rows.n * spec.actions).map(|_| rng.unit_f64() as f32).collect();
+        let vars = net::vars(&learner.online_copy().unwrap()).unwrap();
+        let (cells, extra) = rows.tensors(&spec).unwrap();
+        let q = params_of(&spec, &vars).forward(&cells, &extra).unwrap();
+        let y = candle_core::Tensor::from_slice(&targets, q.shape(), &candle_core::Device::Cpu).unwrap();
+        let store = (q - y).unwrap().sqr().unwrap().mean_all().unwrap().backward().unwrap();
+        learner.regress(&items, &targets).unwrap();
+        for (i, name) in net::names(&spec).iter().enumerate() {
+            let got = &learner.grads[i];
+            let Some(want) = store.get(vars[i].as_tensor()) else {
+                assert!(!spec.positions && (i == net::EMBED || i == net::L1_CELLS), "d/d {name}: no gradient from candle");
+                assert!(got.iter().all(|&g| g == 0.0), "d/d {name}: off the graph, yet the learner moves it");
+                continue;
+            };
+            let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(got.len(), want.len(), "{name}");
+            for (j, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!((g - w).abs() <= 1e-5 + 1e-3 * w.abs(), "d/d {name}[{j}]: learner {g}, candle {w}");
+            }
+        }
+        assert!(learner.grads[net::objects_at(&spec) + 2].iter().any(|&g| g != 0.0), "the pooled units reach the first layer");
     }
 
     #[test]

@@ -49,6 +49,12 @@ pub struct LocalConfig {
     pub context: usize,
     /// Whether the context encoder reads only the nearest objects (`Spec::context_nearest`).
     pub context_nearest: bool,
+    /// Units of the object set encoder (`Spec::objects`; 0: none).
+    pub objects: usize,
+    /// Its layers per object (`Spec::object_layers`).
+    pub object_layers: usize,
+    /// Whether the first layer keeps the per-position encodings (`Spec::positions`).
+    pub positions: bool,
     /// Whether the network sees the composite task's sketch and id (see `Spec::task_inputs`).
     pub task_inputs: bool,
     pub max_order: usize,
@@ -114,6 +120,9 @@ impl LocalConfig {
             view: View::Grid,
             context: 0,
             context_nearest: false,
+            objects: 0,
+            object_layers: 1,
+            positions: true,
             task_inputs: true,
             max_order: 2,
             batch: 32,
@@ -177,8 +186,16 @@ struct Stored {
 /// Trains to the budget; `on_check` sees every composed check and the weights it checked.
 /// Returns the learner.
 pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
-    let spec =
-        Spec { task_inputs: c.task_inputs, ..Spec::new(&c.env, c.max_order, 8, c.hidden)?.with_view(c.view).with_context(c.context).with_context_nearest(c.context_nearest) };
+    let spec = Spec {
+        task_inputs: c.task_inputs,
+        ..Spec::new(&c.env, c.max_order, 8, c.hidden)?
+            .with_view(c.view)
+            .with_context(c.context)
+            .with_context_nearest(c.context_nearest)
+            .with_objects(c.objects)
+            .with_object_layers(c.object_layers)
+            .with_positions(c.positions)
+    };
     let mut lc = LearnerConfig {
         target_update: (c.target_update / c.replay_frequency).max(1),
         form: c.form,

@@ -193,6 +193,25 @@ pub struct Spec {
     /// with the rest.
     #[serde(default)]
     pub context_nearest: bool,
+    /// Units of the object set encoder (0: none, the paper's network; `net/objects.rs`): each
+    /// object of the egocentric view is valued on its own under the row's chain, from its kind,
+    /// its place from the agent and the steps to the nearest object of each kind, and the
+    /// units' max and mean over the objects add to the first layer.
+    #[serde(default)]
+    pub objects: usize,
+    /// Layers of the object set encoder's per-object MLP: 1 (the units that read the chain are
+    /// pooled), or 2 (a second layer of as many units over them, per object and row).
+    #[serde(default = "one_layer")]
+    pub object_layers: usize,
+    /// Whether the first layer reads the paper's per-position encodings of the cells (false:
+    /// only the dense inputs and the object set encoder, which must then be on; `embed` and
+    /// `l1.cells` stay, untrained).
+    #[serde(default = "yes")]
+    pub positions: bool,
+}
+
+fn one_layer() -> usize {
+    1
 }
 
 /// A domain's name, or the flag older checkpoints wrote (true: Crafting, false: Placement).
@@ -241,6 +260,9 @@ impl Spec {
             actions: NUM_ACTIONS,
             context: 0,
             context_nearest: false,
+            objects: 0,
+            object_layers: 1,
+            positions: true,
         })
     }
 
@@ -253,6 +275,21 @@ impl Spec {
     /// (`nearest`), or every one.
     pub fn with_context_nearest(self, nearest: bool) -> Spec {
         Spec { context_nearest: nearest, ..self }
+    }
+
+    /// This network with an object set encoder of `units` units (0: without one).
+    pub fn with_objects(self, units: usize) -> Spec {
+        Spec { objects: units, ..self }
+    }
+
+    /// This network's object set encoder with `layers` layers per object (1 or 2).
+    pub fn with_object_layers(self, layers: usize) -> Spec {
+        Spec { object_layers: layers, ..self }
+    }
+
+    /// This network's first layer with (true) or without the per-position encodings.
+    pub fn with_positions(self, positions: bool) -> Spec {
+        Spec { positions, ..self }
     }
 
     /// The side of the square of positions the network's cells lie on as rows × columns: the

@@ -18,10 +18,13 @@
 // linearly; LR unless set), GAMMA (0.9), POOL (100000), LAYOUTS (300 a task at each report),
 // PAIR_PATHS (0: the pool leaves out the oracle pair's paths), HIDDEN and EMBED (the
 // checkpoint's widths unless set), CONTEXT (the context encoder's channels, the checkpoint's
-// unless set), NEAREST (1: the context encoder reads per kind only the nearest objects), STEPS
+// unless set), NEAREST (1: the context encoder reads per kind only the nearest objects), OBJECTS
+// (the skills' network's object set encoder's units, `learner.objects`; the checkpoint's unless set;
+// OBJECT_LAYERS its layers per object; POSITIONS=0 leaves out the per-position encodings), STEPS
 // (1: the targets are 1 − T/20 for ψ* = γ^T, linear in the steps T), NET (objects: the set
 // encoder over the observation's objects of objects.rs instead, OBJ_HIDDEN wide, 128 unless set;
-// OBJ_NEAREST=0 leaves out its features of the steps to each kind's nearest object), TD (1: one-step
+// OBJ_NEAREST=0 leaves out its features of the steps to each kind's nearest object, OBJ_LAYERS=1
+// pools the objects' first layer directly), TD (1: one-step
 // TD targets from a copy of the network instead of the exact values; TD_SYNC updates between copies)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, ChainValues, Skills};
@@ -91,27 +94,36 @@ fn main() {
         agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}")).1.spec
     };
     (spec.hidden, spec.embed) = (env("HIDDEN", spec.hidden), env("EMBED", spec.embed));
-    let spec = spec.with_context(env("CONTEXT", spec.context)).with_context_nearest(env("NEAREST", spec.context_nearest as u8) == 1);
+    let spec = spec
+        .with_context(env("CONTEXT", spec.context))
+        .with_context_nearest(env("NEAREST", spec.context_nearest as u8) == 1)
+        .with_objects(env("OBJECTS", spec.objects))
+        .with_object_layers(env("OBJECT_LAYERS", spec.object_layers))
+        .with_positions(env("POSITIONS", spec.positions as u8) == 1);
     let seed = env("SEED", 1u64);
     let config = LearnerConfig { adam: AdamConfig { lr, ..Default::default() }, ..Default::default() };
     let mut learner = Learner::new(spec, config, seed).unwrap();
     // NET=objects: the set encoder of `objects.rs` (hidden OBJ_HIDDEN, 128 unless set; OBJ_NEAREST=0
     // without the steps to each kind's nearest object) in place of the skills' network, on the
     // same states and targets.
-    let mut objects = (std::env::var("NET").as_deref() == Ok("objects")).then(|| objects::ObjectNet::new(spec, env("OBJ_HIDDEN", 128usize), env("OBJ_NEAREST", 1) == 1, seed));
+    let mut objects = (std::env::var("NET").as_deref() == Ok("objects"))
+        .then(|| objects::ObjectNet::new(spec, env("OBJ_HIDDEN", 128usize), env("OBJ_NEAREST", 1) == 1, env("OBJ_LAYERS", 2usize), seed));
     if let Some(net) = &objects {
         println!("the network: the object set encoder, {} parameters (not the skills' network the next line names)", net.parameters());
     }
     let tasks: Vec<(EnvConfig, Skill, Skill)> =
         Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
     println!(
-        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {}{} ({} updates of {batch}, lr {lr} to {}, γ {gamma})",
+        "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {}{} objects {}×{}{} ({} updates of {batch}, lr {lr} to {}, γ {gamma})",
         tasks.len(),
         dir.display(),
         spec.hidden,
         spec.embed,
         spec.context,
         if spec.context_nearest { " (nearest)" } else { "" },
+        spec.objects,
+        spec.object_layers,
+        if spec.positions { "" } else { ", no per-position encodings" },
         updates,
         env("LR_END", lr)
     );

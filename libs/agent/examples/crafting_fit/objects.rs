@@ -25,6 +25,9 @@ pub struct ObjectNet {
     /// Whether an object's features hold the steps to the nearest object of each kind (false:
     /// those inputs stay 1, an ablation).
     nearest: bool,
+    /// Layers of the per-object MLP: 2, or 1 (OBJ_LAYERS=1: the objects' first layer, which
+    /// reads the chain, is pooled directly; w2 and b2 stay unused).
+    layers: usize,
     vars: Vec<Var>,
     adam: Vec<(Tensor, Tensor)>,
     step: i32,
@@ -37,7 +40,7 @@ fn object_width(side: usize) -> usize {
 }
 
 impl ObjectNet {
-    pub fn new(spec: Spec, hidden: usize, nearest: bool, seed: u64) -> ObjectNet {
+    pub fn new(spec: Spec, hidden: usize, nearest: bool, layers: usize, seed: u64) -> ObjectNet {
         let (side, _) = spec.position_grid();
         let dx = object_width(side);
         let dc = context_width(&spec);
@@ -60,13 +63,13 @@ impl ObjectNet {
             uniform(2 * hidden, NUM_ACTIONS, 2 * hidden), // advantages
         ];
         let adam = vars.iter().map(|v| (v.zeros_like().unwrap(), v.zeros_like().unwrap())).collect();
-        ObjectNet { spec, side, nearest, vars, adam, step: 0 }
+        ObjectNet { spec, side, nearest, layers, vars, adam, step: 0 }
     }
 
     /// A copy of the network's weights as they are now (a target network for TD).
     pub fn snapshot(&self) -> ObjectNet {
         let vars = self.vars.iter().map(|v| Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap()).collect();
-        ObjectNet { spec: self.spec, side: self.side, nearest: self.nearest, vars, adam: Vec::new(), step: 0 }
+        ObjectNet { spec: self.spec, side: self.side, nearest: self.nearest, layers: self.layers, vars, adam: Vec::new(), step: 0 }
     }
 
     pub fn parameters(&self) -> usize {
@@ -149,7 +152,7 @@ impl ObjectNet {
         let per_obj = x.reshape((n * k, dx))?.matmul(v[0].as_tensor())?.reshape((n, k, hidden))?;
         let from_c = c.matmul(v[1].as_tensor())?.broadcast_add(v[2].as_tensor())?.unsqueeze(1)?;
         let h1 = per_obj.broadcast_add(&from_c)?.relu()?;
-        let h2 = h1.reshape((n * k, hidden))?.matmul(v[3].as_tensor())?.broadcast_add(v[4].as_tensor())?.relu()?.reshape((n, k, hidden))?;
+        let h2 = if self.layers == 1 { h1 } else { h1.reshape((n * k, hidden))?.matmul(v[3].as_tensor())?.broadcast_add(v[4].as_tensor())?.relu()?.reshape((n, k, hidden))? };
         // Padding reads as 0 under the ReLU's outputs (all ≥ 0), so the max is the objects'.
         let masked = h2.broadcast_mul(&mask.unsqueeze(2)?)?;
         let pooled_max = masked.max(1)?;
@@ -174,7 +177,9 @@ impl ObjectNet {
         for (var, (m, s)) in self.vars.iter().zip(self.adam.iter_mut()) {
             // Detached: the gradients carry their graph, and moments built on it would keep
             // every step's graph alive.
-            let g = grads.get(var.as_tensor()).expect("every variable is on the loss's graph").detach();
+            // (w2 and b2 are off the graph with one layer.)
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let g = g.detach();
             *m = ((&*m * b1).unwrap() + (&g * (1.0 - b1)).unwrap()).unwrap().detach();
             *s = ((&*s * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap().detach();
             let step = ((&*m / c1).unwrap() / ((&*s / c2).unwrap().sqrt().unwrap() + eps).unwrap()).unwrap();

@@ -28,7 +28,7 @@ use crate::spec::SECTOR_IDS;
 
 /// The objects of one observation's gather indices (index p·NUM_OBJECTS + o per position):
 /// their positions and kinds (o − 4), in position order.
-fn objects(idx: &[u32], out: &mut Vec<(usize, usize)>) {
+pub(super) fn objects(idx: &[u32], out: &mut Vec<(usize, usize)>) {
     out.clear();
     for (p, &g) in idx.iter().enumerate() {
         let o = g as usize % NUM_OBJECTS;
@@ -55,7 +55,7 @@ fn kernel_at(spec: &Spec, k: usize, kq: usize, off: usize) -> usize {
 }
 
 /// Steps between positions p and q along the rows and columns of `Spec::position_grid`.
-fn steps(spec: &Spec, p: usize, q: usize) -> usize {
+pub(super) fn steps(spec: &Spec, p: usize, q: usize) -> usize {
     let (_, cols) = spec.position_grid();
     (p / cols).abs_diff(q / cols) + (p % cols).abs_diff(q % cols)
 }
@@ -162,7 +162,7 @@ impl Params {
         let (c, e, h) = (s.context, s.embed, s.hidden);
         let (low, high) = grads.split_at_mut(CTX_A);
         let d_cells = &mut low[L1_CELLS];
-        let [da, db, dw] = high else { return Err(crate::AgentError::Invalid("the context encoder has three parameters".into())) };
+        let [da, db, dw, ..] = high else { return Err(crate::AgentError::Invalid("the context encoder has three parameters".into())) };
         for g in [&mut *da, &mut *db, &mut *dw] {
             g.fill(0.0);
         }

@@ -11,8 +11,16 @@ impl Params {
     /// `rows × spec.extra()` dense inputs (both from [`Spec::encode`]). Returns [rows, 7].
     pub fn forward(&self, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
         let rows = extra.dim(0)?;
-        let gathered = self.projections()?.apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?;
+        let gathered = if self.spec.positions {
+            self.projections()?.apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?
+        } else {
+            Tensor::zeros((rows, self.spec.hidden), candle_core::DType::F32, &Device::Cpu)?
+        };
         let gathered = if self.spec.context > 0 { (gathered + self.context_graph(cells, rows)?)? } else { gathered };
+        let gathered = match self.objects_forward(cells, extra)? {
+            Some(objects) => (gathered + objects)?,
+            None => gathered,
+        };
         let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
         let h2 = h1.matmul(self.get("l2.w"))?.broadcast_add(self.get("l2.b"))?.relu()?;
         let value = h2.matmul(self.get("value.w"))?.broadcast_add(self.get("value.b"))?;

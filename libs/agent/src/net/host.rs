@@ -99,22 +99,32 @@ impl Params {
     }
 
     /// The first layer's product (before its bias) from host projections: the gathered cell
-    /// sums, the context features' part ([`Params::add_context`]) and the dense inputs' part,
+    /// sums, the context features' part ([`Params::add_context`]), the dense inputs' part and
+    /// the object set encoder's ([`Params::add_objects`], per row),
     /// [rows, hidden]. `idx` holds the gather indices of
     /// `cells` per group of rows that share their cells (the rows of one transition, one per
     /// chain it is relabelled for), `group[j]` is row j's group (None: a group per row), and
     /// `extra` the rows' dense inputs; each group is gathered once.
     pub fn first_layer_host(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<Vec<f32>> {
+        Ok(self.first_layer_kept(proj, idx, group, extra)?.0)
+    }
+
+    /// As [`Params::first_layer_host`], with the object set encoder's part as the graph it
+    /// came from ([`Params::add_objects`]; None without an encoder).
+    pub(crate) fn first_layer_kept(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<(Vec<f32>, Option<Tensor>)> {
         let s = &self.spec;
         let (rows_p, h) = (s.cells * NUM_OBJECTS, s.hidden);
         let mut pre = vec![0f32; (idx.len() / s.cells) * h];
-        gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
-        self.add_context(idx, &mut pre)?;
+        if s.positions {
+            gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
+            self.add_context(idx, &mut pre)?;
+        }
         if let Some(group) = group {
             pre = group.iter().flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied()).collect();
         }
         with_values(&self.tensors[L1_EXTRA], |w| add_sparse_product(extra, s.extra(), w, h, &mut pre))?;
-        Ok(pre)
+        let objects = self.add_objects(idx, group, extra, &mut pre)?;
+        Ok((pre, objects))
     }
 }
 

@@ -18,12 +18,14 @@ mod context;
 mod graph;
 mod host;
 mod kernels;
+mod objects;
 mod policy;
 mod rows;
 
 pub use host::{Activations, QRows};
 pub(crate) use kernels::{add_sparse_product, projections_into};
 pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
+pub use objects::object_width;
 pub use policy::{argmax_open, open_actions, softmax_open, uniform_open, Policy};
 pub use rows::{argmax, max, q_rows, Rows};
 
@@ -34,9 +36,13 @@ use crate::spec::{Spec, CONTEXT_KINDS, NUM_OBJECTS};
 use crate::{AgentError, Result};
 
 /// Parameter names (the order of every flat vector, checkpoint and weights message): the
-/// paper's network's ten, sorted, then the context encoder's three when the spec has one
-/// ([`names`]), so a network without it keeps the layout it always had.
-pub const NAMES: [&str; 13] = ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "ctx.a", "ctx.b", "ctx.w"];
+/// paper's network's ten, sorted, then the context encoder's three when the spec has one, then
+/// the object set encoder's four when it has one and its second layer's two when it has two
+/// ([`names`]), so a network without them keeps the layout it always had.
+pub const NAMES: [&str; 19] = [
+    "adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "ctx.a", "ctx.b", "ctx.w", "obj.b", "obj.wd", "obj.wp", "obj.wx", "obj.b2",
+    "obj.w2",
+];
 /// Positions in NAMES.
 pub const ADV_B: usize = 0;
 pub const ADV_W: usize = 1;
@@ -53,14 +59,38 @@ pub const VALUE_W: usize = 9;
 pub const CTX_A: usize = 10;
 pub const CTX_B: usize = 11;
 pub const CTX_W: usize = 12;
+/// The object set encoder's (`Spec::objects` > 0; `net/objects.rs`): the units' bias, the map
+/// of the row's dense inputs into them, the pooled units' map into the first layer, the
+/// objects' features' map into the units, then with `Spec::object_layers` = 2 the second
+/// layer's bias and weights. Where they start depends on the context encoder ([`objects_at`]).
+pub const OBJ_NAMES: std::ops::Range<usize> = CTX_W + 1..NAMES.len();
+
+/// How many of the object set encoder's parameters `spec`'s network has.
+pub fn object_params(spec: &Spec) -> usize {
+    match (spec.objects, spec.object_layers) {
+        (0, _) => 0,
+        (_, 2) => 6,
+        _ => 4,
+    }
+}
+
+/// Where the object set encoder's parameters start in [`names`] order.
+pub fn objects_at(spec: &Spec) -> usize {
+    if spec.context > 0 {
+        CTX_W + 1
+    } else {
+        CTX_A
+    }
+}
 
 /// The names of the parameters of `spec`'s network, in order.
-pub fn names(spec: &Spec) -> &'static [&'static str] {
+pub fn names(spec: &Spec) -> Vec<&'static str> {
+    let mut names = NAMES[..CTX_A].to_vec();
     if spec.context > 0 {
-        &NAMES
-    } else {
-        &NAMES[..CTX_A]
+        names.extend_from_slice(&NAMES[CTX_A..=CTX_W]);
     }
+    names.extend_from_slice(&NAMES[OBJ_NAMES][..object_params(spec)]);
+    names
 }
 
 /// The shapes of the parameters of `spec`'s network, in [`names`] order.
@@ -71,6 +101,13 @@ pub fn shapes(spec: &Spec) -> Vec<Vec<usize>> {
     if spec.context > 0 {
         let (k, c, span) = (CONTEXT_KINDS, spec.context, spec.context_span());
         shapes.extend([vec![c, spec.embed], vec![k, c], vec![k, k, span * span, c]]);
+    }
+    if spec.objects > 0 {
+        let u = spec.objects;
+        shapes.extend([vec![u], vec![spec.extra(), u], vec![2 * u, h], vec![objects::object_width(spec), u]]);
+        if object_params(spec) == 6 {
+            shapes.extend([vec![u], vec![u, u]]);
+        }
     }
     shapes
 }
@@ -105,6 +142,9 @@ impl Params {
                         "l1.b" | "l1.cells" | "l1.extra" => fan_in_1,
                         "ctx.a" => spec.context as f64,
                         "ctx.b" | "ctx.w" => (spec.width * spec.height / 4).max(1) as f64,
+                        "obj.b" | "obj.wd" | "obj.wx" => (objects::object_width(spec) + spec.extra()) as f64,
+                        "obj.wp" => (2 * spec.objects) as f64,
+                        "obj.b2" | "obj.w2" => spec.objects as f64,
                         _ => h,
                     };
                     let bound = 1.0 / fan_in.sqrt();
@@ -142,7 +182,7 @@ impl Params {
     }
 
     pub fn get(&self, name: &str) -> &Tensor {
-        &self.tensors[NAMES.iter().position(|n| *n == name).expect("parameter name")]
+        &self.tensors[names(&self.spec).iter().position(|n| *n == name).expect("parameter name")]
     }
 }
 
@@ -239,6 +279,17 @@ mod tests {
         }
     }
 
+    /// With the object set encoder, in the egocentric view and with the context encoder
+    /// beside it; 5 units.
+    #[test]
+    fn the_object_encoders_hand_forward_and_backward_match_candle_autograd() {
+        let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::EgocentricSectors);
+        for spec in [ego.with_objects(5), ego.with_objects(5).with_context(3), ego.with_objects(5).with_object_layers(2), ego.with_objects(5).with_positions(false)] {
+            assert_eq!(names(&spec).len(), 10 + 3 * (spec.context > 0) as usize + 4 + 2 * (spec.object_layers == 2) as usize);
+            hand_against_candle(spec);
+        }
+    }
+
     /// The encoder sees what lies around an object: moving one object changes the features of
     /// the others, and an observation without two objects gets only the kinds' biases.
     #[test]
@@ -288,9 +339,21 @@ mod tests {
         let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
         let sq = params.context_grads(&rows.cells, &d_pre, &mut grads).unwrap().unwrap_or(sq);
+        params.object_grads(&rows.cells, None, &rows.extra, &d_pre, &mut grads).unwrap();
         let plain: f64 = grads[L1_CELLS].iter().map(|&x| (x as f64) * (x as f64)).sum();
         assert!((sq - plain).abs() <= 1e-4 * plain, "Σ dW1²: {sq} formed with it, {plain} after");
+        if !spec.positions {
+            // Without the per-position encodings nothing reads embed and l1.cells: the learner
+            // leaves them at zero gradient (`Learner::backprop`), and candle has none.
+            for i in [EMBED, L1_CELLS] {
+                assert!(store.get(vars[i].as_tensor()).is_none(), "{} is off the graph", names(&spec)[i]);
+                grads[i].fill(0.0);
+            }
+        }
         for (i, name) in names(&spec).iter().enumerate() {
+            if !spec.positions && (i == EMBED || i == L1_CELLS) {
+                continue;
+            }
             let want = store.get(vars[i].as_tensor()).expect("every parameter has a gradient").flatten_all().unwrap().to_vec1::<f32>().unwrap();
             close(&grads[i], &want, &format!("d/d {name}"));
         }

@@ -245,6 +245,18 @@ impl RunConfig {
         if l.context_nearest && l.context == 0 {
             return Err("learner.context_nearest needs the context encoder: set learner.context to its channels (1..=64)".into());
         }
+        if l.objects > 256 {
+            return Err(format!("learner.objects (units of the object set encoder) must be at most 256, got {}", l.objects));
+        }
+        if !(1..=2).contains(&l.object_layers) {
+            return Err(format!("learner.object_layers must be 1 or 2, got {}", l.object_layers));
+        }
+        if l.objects > 0 && l.view == agent::View::Grid {
+            return Err("learner.objects needs an egocentric view: set learner.view to \"egocentric\" or \"egocentric_sectors\"".into());
+        }
+        if !l.positions && (l.objects == 0 || l.context > 0) {
+            return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0 and learner.context = 0".into());
+        }
         if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) || !(l.grad_clip > 0.0) {
             return Err("learner: lr and grad_clip must be positive and gamma in [0, 1)".into());
         }
@@ -322,8 +334,14 @@ impl RunConfig {
     pub fn skills_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
         let l = &self.learner;
-        let spec =
-            agent::Spec::new(&env, l.max_order, l.embed, l.hidden).map_err(|e| e.to_string())?.with_view(l.view).with_context(l.context).with_context_nearest(l.context_nearest);
+        let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden)
+            .map_err(|e| e.to_string())?
+            .with_view(l.view)
+            .with_context(l.context)
+            .with_context_nearest(l.context_nearest)
+            .with_objects(l.objects)
+            .with_object_layers(l.object_layers)
+            .with_positions(l.positions);
         Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
     }
 
@@ -647,6 +665,19 @@ mod tests {
         assert!(e.contains("learner.context_nearest"), "{e}");
         let c = RunConfig::parse("[learner]\ncontext = 8\ncontext_nearest = true\n", "x", &[]).unwrap();
         assert!(c.skills_spec().unwrap().context_nearest);
+        for (bad, key) in [
+            ("objects = 300\nview = \"egocentric_sectors\"", "learner.objects"),
+            ("objects = 64", "learner.objects needs an egocentric view"),
+            ("objects = 64\nview = \"egocentric_sectors\"\nobject_layers = 3", "learner.object_layers"),
+            ("positions = false", "learner.positions"),
+            ("objects = 64\nview = \"egocentric_sectors\"\ncontext = 4\npositions = false", "learner.positions"),
+        ] {
+            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
+            assert!(e.contains(key), "{bad}: {e}");
+        }
+        let c = RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\n", "x", &[]).unwrap();
+        let s = c.skills_spec().unwrap();
+        assert_eq!((s.objects, s.object_layers, s.positions), (64, 2, false));
         let e = RunConfig::parse("[executor]\ntemperature = -0.1\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("executor.temperature"), "{e}");
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();

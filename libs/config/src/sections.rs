@@ -376,6 +376,20 @@ pub struct LearnerSection {
     /// Whether the context encoder reads, per kind, only the objects nearest to each object
     /// cell (`agent::Spec::context_nearest`) rather than every one. Needs `context` > 0.
     pub context_nearest: bool,
+    /// Units of the object set encoder (0: none, the paper's network): every object of the
+    /// egocentric view valued on its own under the row's chain, from its kind, its place from
+    /// the agent and the steps to the nearest object of each kind, then pooled into the first
+    /// layer (`agent::Spec::objects`). Needs an egocentric view; at most 256.
+    pub objects: usize,
+    /// Layers of the object set encoder's per-object MLP: 1 (the units that read the chain are
+    /// pooled) or 2 (a second layer of as many units per object; `agent::Spec::object_layers`).
+    pub object_layers: usize,
+    /// Whether the first layer keeps the paper's per-position encodings (a projection of each
+    /// cell's object at each position; `agent::Spec::positions`). False leaves the object set
+    /// encoder alone to read the view, which in the exact-target fit of Crafting's pairs learns
+    /// faster and further (README, Crafting, session 29). False needs `objects` > 0 and no
+    /// `context`.
+    pub positions: bool,
     /// Whether the skills' network sees the composite task (Crafting's sketch slots and task
     /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
     /// skills meet these inputs first inside a composite task; false leaves them at 0.
@@ -430,6 +444,9 @@ impl Default for LearnerSection {
             view: agent::View::Grid,
             context: 0,
             context_nearest: false,
+            objects: 0,
+            object_layers: 1,
+            positions: true,
             task_inputs: true,
             publish_every: 100,
             checkpoint_every: 5000,

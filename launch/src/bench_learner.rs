@@ -93,12 +93,23 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
     // `sampled4_context8`: the same with the context encoder of 8 channels (`learner.context`);
     // `sampled4_al`: with advantage learning (`learner.advantage_learning`), whose targets take
     // the target network at s as well.
-    let modes =
-        [("collected", 0, false, 0, 0.0), ("sampled4", 4, true, 0, 0.0), ("all", 0, true, 0, 0.0), ("sampled4_context8", 4, true, 8, 0.0), ("sampled4_al", 4, true, 0, 0.5)];
-    for (mode, sample, all, context, advantage_learning) in modes {
+    // `sampled4_objects64` and `…x2`: with the object set encoder of 64 units (`learner.objects`),
+    // one and two layers per object (`learner.object_layers`); `…x2_alone`: the encoder of two
+    // layers without the per-position encodings (`learner.positions = false`).
+    let modes = [
+        ("collected", 0, false, 0.0, spec),
+        ("sampled4", 4, true, 0.0, spec),
+        ("all", 0, true, 0.0, spec),
+        ("sampled4_context8", 4, true, 0.0, spec.with_context(8)),
+        ("sampled4_al", 4, true, 0.5, spec),
+        ("sampled4_objects64", 4, true, 0.0, spec.with_objects(64)),
+        ("sampled4_objects64x2", 4, true, 0.0, spec.with_objects(64).with_object_layers(2)),
+        ("sampled4_objects64x2_alone", 4, true, 0.0, spec.with_objects(64).with_object_layers(2).with_positions(false)),
+    ];
+    for (mode, sample, all, advantage_learning, spec) in modes {
         for batch in [32usize, 128] {
             let config = LearnerConfig { rho: 0.5, relabel_sample: sample, advantage_learning, ..Default::default() };
-            let mut learner = Learner::new(spec.with_context(context), config, 1)?;
+            let mut learner = Learner::new(spec, config, 1)?;
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
                     let (s, n, a, r, c) = &transitions[(i * 7) % transitions.len()];

@@ -42,8 +42,8 @@ impl Params {
 /// index_select followed by a sum costs ~30× more on this CPU.
 struct GatherSum;
 
-fn contiguous<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
-    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("gather-sum needs contiguous inputs".into()))?;
+pub(super) fn contiguous<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
+    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("a custom op needs contiguous inputs".into()))?;
     Ok(&s.as_slice::<T>()?[start..end])
 }
 

@@ -18,7 +18,9 @@
 //! max per row: a few ten thousand operations a row besides the two small products. The graph is
 //! candle's, so its gradients are candle autograd's ([`Params::object_grads`]).
 
-use candle_core::Tensor;
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+
+use super::graph::contiguous;
 
 use super::context::{objects, steps};
 use super::*;
@@ -103,16 +105,12 @@ impl Params {
             return Err(AgentError::Invalid(format!("the object encoder got {} rows of objects for {rows} rows of dense inputs", a.dim(0)?)));
         }
         let d = Tensor::from_slice(extra, (rows, s.extra()), dev)?.matmul(wd)?.broadcast_add(b)?;
-        // Padding reads as 0 after the mask, below or at every object's ReLU output, so the max
-        // is the objects' (0 for a row without objects).
-        let h = a.broadcast_add(&d.unsqueeze(1)?)?.relu()?;
+        let h = a.apply_op2(&d, AddRelu)?;
         let h = match second {
-            Some((b2, w2)) => h.reshape((rows * most, u))?.matmul(w2)?.broadcast_add(b2)?.relu()?.reshape((rows, most, u))?,
+            Some((b2, w2)) => h.reshape((rows * most, u))?.matmul(w2)?.reshape((1, rows * most, u))?.apply_op2(&b2.reshape((1, u))?, AddRelu)?.reshape((rows, most, u))?,
             None => h,
         };
-        let h = h.broadcast_mul(&mask)?;
-        let count = mask.sum(1)?.clamp(1f32, f32::MAX)?;
-        let pooled = Tensor::cat(&[&h.max(1)?, &h.sum(1)?.broadcast_div(&count)?], 1)?;
+        let pooled = h.apply_op2(&mask.reshape((rows, most))?, MaskedPool)?;
         Ok(Some(pooled.matmul(wp)?))
     }
 
@@ -186,6 +184,119 @@ fn object_grads_into(out: &Tensor, w: &[Tensor], d_pre: &[f32], grads: &mut [Vec
     Ok(())
 }
 
+/// out[n, k] = ReLU(a[n, k] + d[n]) for a [N, K, U] and d [N, U], with its backward: candle's
+/// broadcast add and ReLU, and their backward (the ReLU's mask, a product and a sum over the
+/// middle dimension), are several passes each over the encoder's largest tensors.
+struct AddRelu;
+
+impl CustomOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "add-relu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (a, d) = (contiguous::<f32>(s1, l1)?, contiguous::<f32>(s2, l2)?);
+        let (n, k, u) = l1.shape().dims3()?;
+        if l2.shape().dims2()? != (n, u) {
+            return Err(candle_core::Error::Msg(format!("add-relu: {:?} and {:?}", l1.shape(), l2.shape())));
+        }
+        let mut out = vec![0f32; n * k * u];
+        for (i, (o, a)) in out.chunks_exact_mut(k * u).zip(a.chunks_exact(k * u)).enumerate() {
+            let d = &d[i * u..(i + 1) * u];
+            for (o, a) in o.chunks_exact_mut(u).zip(a.chunks_exact(u)) {
+                for ((o, &a), &d) in o.iter_mut().zip(a).zip(d) {
+                    *o = (a + d).max(0.0);
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, k, u))))
+    }
+
+    fn bwd(&self, a: &Tensor, d: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, k, u) = a.dims3()?;
+        let (out, g) = (res.flatten_all()?.to_vec1::<f32>()?, grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?);
+        let mut ga = vec![0f32; n * k * u];
+        let mut gd = vec![0f32; n * u];
+        for (((ga, out), g), gd) in ga.chunks_exact_mut(k * u).zip(out.chunks_exact(k * u)).zip(g.chunks_exact(k * u)).zip(gd.chunks_exact_mut(u)) {
+            for ((ga, out), g) in ga.chunks_exact_mut(u).zip(out.chunks_exact(u)).zip(g.chunks_exact(u)) {
+                for (((ga, &o), &g), gd) in ga.iter_mut().zip(out).zip(g).zip(gd.iter_mut()) {
+                    if o > 0.0 {
+                        *ga = g;
+                        *gd += g;
+                    }
+                }
+            }
+        }
+        Ok((Some(Tensor::from_vec(ga, (n, k, u), a.device())?), Some(Tensor::from_vec(gd, (n, u), d.device())?)))
+    }
+}
+
+/// out[r] = [max over r's objects of h[r, o]; their mean] for h [rows, most, U] and the mask
+/// [rows, most] (1 at an object, 0 at padding); 0 for a row without objects. The gradient of
+/// a max goes to the first object holding it. candle's max and sum over a middle dimension,
+/// the mask's product and the division cost more than the rest of the encoder's elementwise
+/// work together (`perf` on a bus learner, README "The object set encoder in the learner").
+struct MaskedPool;
+
+impl CustomOp2 for MaskedPool {
+    fn name(&self) -> &'static str {
+        "masked-pool"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (h, mask) = (contiguous::<f32>(s1, l1)?, contiguous::<f32>(s2, l2)?);
+        let (rows, most, u) = l1.shape().dims3()?;
+        if l2.shape().dims2()? != (rows, most) {
+            return Err(candle_core::Error::Msg(format!("masked-pool: {:?} and {:?}", l1.shape(), l2.shape())));
+        }
+        let mut out = vec![0f32; rows * 2 * u];
+        for ((o, h), mask) in out.chunks_exact_mut(2 * u).zip(h.chunks_exact(most * u)).zip(mask.chunks_exact(most)) {
+            let (max, mean) = o.split_at_mut(u);
+            let mut n = 0usize;
+            for (v, _) in h.chunks_exact(u).zip(mask).filter(|(_, &m)| m != 0.0) {
+                for ((m, s), &x) in max.iter_mut().zip(mean.iter_mut()).zip(v) {
+                    *m = if n == 0 { x } else { m.max(x) };
+                    *s += x;
+                }
+                n += 1;
+            }
+            let inv = 1.0 / n.max(1) as f32;
+            mean.iter_mut().for_each(|s| *s *= inv);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((rows, 2 * u))))
+    }
+
+    fn bwd(&self, h: &Tensor, mask: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (rows, most, u) = h.dims3()?;
+        let hv = h.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let (mask, out, g) = (mask.flatten_all()?.to_vec1::<f32>()?, res.flatten_all()?.to_vec1::<f32>()?, grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?);
+        let mut gh = vec![0f32; rows * most * u];
+        let mut taken = vec![false; u];
+        for r in 0..rows {
+            let objects: Vec<usize> = (0..most).filter(|&o| mask[r * most + o] != 0.0).collect();
+            if objects.is_empty() {
+                continue;
+            }
+            let (max, g) = (&out[r * 2 * u..r * 2 * u + u], &g[r * 2 * u..(r + 1) * 2 * u]);
+            let (g_max, g_mean) = g.split_at(u);
+            let per = 1.0 / objects.len() as f32;
+            taken.fill(false);
+            for &o in &objects {
+                let at = (r * most + o) * u;
+                for k in 0..u {
+                    let mut x = g_mean[k] * per;
+                    if !taken[k] && hv[at + k] == max[k] {
+                        taken[k] = true;
+                        x += g_max[k];
+                    }
+                    gh[at + k] = x;
+                }
+            }
+        }
+        Ok((Some(Tensor::from_vec(gh, (rows, most, u), h.device())?), None))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -227,5 +338,37 @@ mod tests {
         };
         assert_eq!(to_workbench(&[(at(2, 0), 4), (at(-1, 0), 8)]), 3.0 / scale, "the workbench behind is three steps from it too");
         assert_eq!(to_workbench(&[(at(2, 0), 4), (at(2, 1), 8), (at(-1, 0), 8)]), 1.0 / scale, "the nearest of two");
+    }
+
+    /// The fused ops against candle's own composition of them, values and gradients, on
+    /// inputs without ties: rows with several objects, one, and none.
+    #[test]
+    fn the_fused_add_relu_and_masked_pool_match_candles_composition() {
+        let mut rng = sim::Rng::new(3);
+        let (rows, most, u) = (4, 3, 5);
+        let mut r = |n: usize| -> Vec<f32> { (0..n).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect() };
+        let dev = &Device::Cpu;
+        let (a, d, g) = (Var::from_vec(r(rows * most * u), (rows, most, u), dev).unwrap(), Var::from_vec(r(rows * u), (rows, u), dev).unwrap(), r(rows * 2 * u));
+        let mask: Vec<f32> = vec![1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0];
+        let g = Tensor::from_vec(g, (rows, 2 * u), dev).unwrap();
+        let mask_t = Tensor::from_vec(mask.clone(), (rows, most), dev).unwrap();
+        let fused = a.as_tensor().apply_op2(d.as_tensor(), AddRelu).unwrap().apply_op2(&mask_t, MaskedPool).unwrap();
+        let h = a.as_tensor().broadcast_add(&d.as_tensor().unsqueeze(1).unwrap()).unwrap().relu().unwrap();
+        let m3 = mask_t.unsqueeze(2).unwrap();
+        let h = h.broadcast_mul(&m3).unwrap();
+        let count = m3.sum(1).unwrap().clamp(1f32, f32::MAX).unwrap();
+        let plain = Tensor::cat(&[&h.max(1).unwrap(), &h.sum(1).unwrap().broadcast_div(&count).unwrap()], 1).unwrap();
+        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (j, (x, y)) in values(&fused).iter().zip(&values(&plain)).enumerate() {
+            assert!((x - y).abs() <= 1e-6, "pooled [{j}]: fused {x}, candle {y}");
+        }
+        assert!(values(&fused)[4 * u..6 * u].iter().all(|&x| x == 0.0), "a row without objects pools to 0");
+        let (sf, sp) = ((&fused * &g).unwrap().sum_all().unwrap().backward().unwrap(), (&plain * &g).unwrap().sum_all().unwrap().backward().unwrap());
+        for (name, v) in [("a", &a), ("d", &d)] {
+            let (x, y) = (values(sf.get(v.as_tensor()).unwrap()), values(sp.get(v.as_tensor()).unwrap()));
+            for (j, (x, y)) in x.iter().zip(&y).enumerate() {
+                assert!((x - y).abs() <= 1e-6, "d/d {name}[{j}]: fused {x}, candle {y}");
+            }
+        }
     }
 }

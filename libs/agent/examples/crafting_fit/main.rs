@@ -28,32 +28,16 @@
 // TD targets from a copy of the network instead of the exact values; TD_SYNC updates between copies)).
 use agent::adam::AdamConfig;
 use agent::eval::{lookahead, ChainValues, Skills};
+use agent::fit::{draw_state, first_pairs, optimal_values};
 use agent::spec::NUM_ACTIONS;
 use agent::{Chain, Learner, LearnerConfig};
 use sim::oracle::SkillOracle;
-use sim::{Domain, Env, EnvConfig, Rng, Skill, Task};
+use sim::{Domain, EnvConfig, Rng, Task};
 
 #[path = "../common/mod.rs"]
 mod common;
 mod objects;
 use common::env;
-
-/// The exact ψ* of the chain g1 → g2 (or g1 alone, `g2` None) for every action at `env`.
-fn optimal_values(env: &Env, g1: Skill, g2: Option<Skill>, actions: usize, gamma: f64, oracle: &mut SkillOracle) -> Vec<f32> {
-    (0..actions)
-        .map(|a| {
-            let mut next = env.clone();
-            let r = next.step(a as u8);
-            let rest = match g2 {
-                _ if r.skill_success & (1 << g1.0) != 0 => g2.map_or(Some(0), |g2| oracle.chain_cost(&next, &[g2])),
-                _ if r.done() => None,
-                Some(g2) => oracle.chain_cost(&next, &[g1, g2]),
-                None => oracle.chain_cost(&next, &[g1]),
-            };
-            rest.map_or(0.0, |c| gamma.powi(1 + c as i32) as f32)
-        })
-        .collect()
-}
 
 /// Where an action leads from a pool state (TD=1): g1 finished there, with the exact value
 /// V*(s', g2) of the next skill; the episode ended; or a state that goes on.
@@ -111,8 +95,7 @@ fn main() {
     if let Some(net) = &objects {
         println!("the network: the object set encoder, {} parameters (not the skills' network the next line names)", net.parameters());
     }
-    let tasks: Vec<(EnvConfig, Skill, Skill)> =
-        Task::composite_tasks(Domain::Crafting).into_iter().filter(|t| t.sketch().len() >= 2).map(|t| (EnvConfig::new(t), t.sketch()[0], t.sketch()[1])).collect();
+    let tasks = first_pairs();
     println!(
         "fitting ψ* of the first pairs of {} tasks on {}'s network, hidden {} embed {} context {}{} objects {}×{}{} ({} updates of {batch}, lr {lr} to {}, γ {gamma})",
         tasks.len(),
@@ -157,28 +140,8 @@ fn main() {
     let mut successors: Vec<[Successor; NUM_ACTIONS]> = Vec::new();
     let mut pool: Vec<(Vec<u8>, [Chain; 2], Vec<f32>)> = Vec::with_capacity(pool_size);
     while pool.len() < pool_size {
-        let (config, g1, g2) = &tasks[rng.below(tasks.len())];
-        let mut e = Env::new(config, &mut rng);
-        // A state g1 has not finished in yet: up to 5 steps along the oracle's pair, its
-        // single, or at random, from the task's start.
-        let (steps, how) = (rng.below(6), if pair_paths { rng.below(3) } else { 1 + rng.below(2) });
-        let mut live = true;
-        for _ in 0..steps {
-            let action = match how {
-                0 => walker.act(&e, &[*g1, *g2], &mut rng),
-                1 => walker.act(&e, &[*g1], &mut rng),
-                _ => Some(rng.below(spec.actions) as u8),
-            };
-            let Some(action) = action else { break };
-            let r = e.step(action);
-            if r.done() || r.skill_success & (1 << g1.0) != 0 {
-                live = false;
-                break;
-            }
-        }
-        if !live {
-            continue;
-        }
+        let Some((t, e)) = draw_state(&tasks, pair_paths, spec.actions, &mut rng, &mut walker) else { continue };
+        let (_, g1, g2) = &tasks[t];
         e.write_obs(&mut obs);
         let mut values = optimal_values(&e, *g1, Some(*g2), spec.actions, gamma, &mut oracle);
         values.extend(optimal_values(&e, *g1, None, spec.actions, gamma, &mut oracle));

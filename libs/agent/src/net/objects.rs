@@ -184,6 +184,23 @@ fn object_grads_into(out: &Tensor, w: &[Tensor], d_pre: &[f32], grads: &mut [Vec
     Ok(())
 }
 
+type Dims3 = (usize, usize, usize);
+
+/// A fused op's inputs: a contiguous [N, K, U] tensor and a contiguous 2-d one whose shape
+/// `second` gives from the first's.
+fn fused_inputs<'a>(
+    op: &str,
+    (s1, l1): (&'a CpuStorage, &Layout),
+    (s2, l2): (&'a CpuStorage, &Layout),
+    second: fn(Dims3) -> (usize, usize),
+) -> candle_core::Result<(&'a [f32], &'a [f32], Dims3)> {
+    let dims = l1.shape().dims3()?;
+    if l2.shape().dims2()? != second(dims) {
+        return Err(candle_core::Error::Msg(format!("{op}: inputs {:?} and {:?}", l1.shape(), l2.shape())));
+    }
+    Ok((contiguous::<f32>(s1, l1)?, contiguous::<f32>(s2, l2)?, dims))
+}
+
 /// out[n, k] = ReLU(a[n, k] + d[n]) for a [N, K, U] and d [N, U], with its backward: candle's
 /// broadcast add and ReLU, and their backward (the ReLU's mask, a product and a sum over the
 /// middle dimension), are several passes each over the encoder's largest tensors.
@@ -195,11 +212,7 @@ impl CustomOp2 for AddRelu {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (a, d) = (contiguous::<f32>(s1, l1)?, contiguous::<f32>(s2, l2)?);
-        let (n, k, u) = l1.shape().dims3()?;
-        if l2.shape().dims2()? != (n, u) {
-            return Err(candle_core::Error::Msg(format!("add-relu: {:?} and {:?}", l1.shape(), l2.shape())));
-        }
+        let (a, d, (n, k, u)) = fused_inputs(self.name(), (s1, l1), (s2, l2), |(n, _, u)| (n, u))?;
         let mut out = vec![0f32; n * k * u];
         for (i, (o, a)) in out.chunks_exact_mut(k * u).zip(a.chunks_exact(k * u)).enumerate() {
             let d = &d[i * u..(i + 1) * u];
@@ -244,11 +257,7 @@ impl CustomOp2 for MaskedPool {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (h, mask) = (contiguous::<f32>(s1, l1)?, contiguous::<f32>(s2, l2)?);
-        let (rows, most, u) = l1.shape().dims3()?;
-        if l2.shape().dims2()? != (rows, most) {
-            return Err(candle_core::Error::Msg(format!("masked-pool: {:?} and {:?}", l1.shape(), l2.shape())));
-        }
+        let (h, mask, (rows, most, u)) = fused_inputs(self.name(), (s1, l1), (s2, l2), |(rows, most, _)| (rows, most))?;
         let mut out = vec![0f32; rows * 2 * u];
         for ((o, h), mask) in out.chunks_exact_mut(2 * u).zip(h.chunks_exact(most * u)).zip(mask.chunks_exact(most)) {
             let (max, mean) = o.split_at_mut(u);

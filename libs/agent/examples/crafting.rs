@@ -56,6 +56,7 @@ fn main() {
     c.objects = env("OBJECTS", 0);
     c.object_layers = env("OBJECT_LAYERS", 1);
     c.positions = env("POSITIONS", 1) == 1;
+    c.object_local = env("LOCAL", 0) == 1;
     c.check_every = env("CHECK", 50_000);
     c.relabel_sample = env("SAMPLE", 0);
     c.relabel_singles = env("SINGLES", 0) == 1;

@@ -694,7 +694,7 @@ mod tests {
     fn the_object_encoders_grouped_gradients_match_candle_autograd() {
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
         let spec = Spec::new(&config, 2, 3, 16).unwrap().with_view(crate::spec::View::EgocentricSectors).with_objects(6);
-        for spec in [spec, spec.with_object_layers(2).with_positions(false)] {
+        for spec in [spec, spec.with_object_layers(2).with_positions(false), spec.with_object_layers(2).with_positions(false).with_object_local(true)] {
             grouped_gradients_against_candle(spec);
         }
     }

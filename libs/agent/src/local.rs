@@ -55,6 +55,8 @@ pub struct LocalConfig {
     pub object_layers: usize,
     /// Whether the first layer keeps the per-position encodings (`Spec::positions`).
     pub positions: bool,
+    /// Whether the object set encoder reads the cells around the agent (`Spec::object_local`).
+    pub object_local: bool,
     /// Whether the network sees the composite task's sketch and id (see `Spec::task_inputs`).
     pub task_inputs: bool,
     pub max_order: usize,
@@ -123,6 +125,7 @@ impl LocalConfig {
             objects: 0,
             object_layers: 1,
             positions: true,
+            object_local: false,
             task_inputs: true,
             max_order: 2,
             batch: 32,
@@ -195,6 +198,7 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
             .with_objects(c.objects)
             .with_object_layers(c.object_layers)
             .with_positions(c.positions)
+            .with_object_local(c.object_local)
     };
     let mut lc = LearnerConfig {
         target_update: (c.target_update / c.replay_frequency).max(1),

@@ -208,6 +208,11 @@ pub struct Spec {
     /// `l1.cells` stay, untrained).
     #[serde(default = "yes")]
     pub positions: bool,
+    /// Whether the object set encoder's units also read the cells around the agent (the 3 × 3
+    /// cells of the egocentric window's centre, one-hot): the walls and what lies beside the
+    /// agent, which the objects alone do not show. Meant for `positions` false.
+    #[serde(default)]
+    pub object_local: bool,
 }
 
 fn one_layer() -> usize {
@@ -263,6 +268,7 @@ impl Spec {
             objects: 0,
             object_layers: 1,
             positions: true,
+            object_local: false,
         })
     }
 
@@ -290,6 +296,11 @@ impl Spec {
     /// This network's first layer with (true) or without the per-position encodings.
     pub fn with_positions(self, positions: bool) -> Spec {
         Spec { positions, ..self }
+    }
+
+    /// This network's object set encoder with (true) or without the cells around the agent.
+    pub fn with_object_local(self, local: bool) -> Spec {
+        Spec { object_local: local, ..self }
     }
 
     /// The side of the square of positions the network's cells lie on as rows × columns: the

@@ -254,6 +254,9 @@ impl RunConfig {
         if l.objects > 0 && l.view == agent::View::Grid {
             return Err("learner.objects needs an egocentric view: set learner.view to \"egocentric\" or \"egocentric_sectors\"".into());
         }
+        if l.object_local && l.objects == 0 {
+            return Err("learner.object_local is the object set encoder's input: set learner.objects to its units".into());
+        }
         if !l.positions && (l.objects == 0 || l.context > 0) {
             return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0 and learner.context = 0".into());
         }
@@ -341,7 +344,8 @@ impl RunConfig {
             .with_context_nearest(l.context_nearest)
             .with_objects(l.objects)
             .with_object_layers(l.object_layers)
-            .with_positions(l.positions);
+            .with_positions(l.positions)
+            .with_object_local(l.object_local);
         Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
     }
 
@@ -670,14 +674,15 @@ mod tests {
             ("objects = 64", "learner.objects needs an egocentric view"),
             ("objects = 64\nview = \"egocentric_sectors\"\nobject_layers = 3", "learner.object_layers"),
             ("positions = false", "learner.positions"),
+            ("object_local = true", "learner.object_local"),
             ("objects = 64\nview = \"egocentric_sectors\"\ncontext = 4\npositions = false", "learner.positions"),
         ] {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
             assert!(e.contains(key), "{bad}: {e}");
         }
-        let c = RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\n", "x", &[]).unwrap();
+        let c = RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\nobject_local = true\n", "x", &[]).unwrap();
         let s = c.skills_spec().unwrap();
-        assert_eq!((s.objects, s.object_layers, s.positions), (64, 2, false));
+        assert_eq!((s.objects, s.object_layers, s.positions, s.object_local), (64, 2, false, true));
         let e = RunConfig::parse("[executor]\ntemperature = -0.1\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("executor.temperature"), "{e}");
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();

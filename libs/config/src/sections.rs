@@ -390,6 +390,10 @@ pub struct LearnerSection {
     /// faster and further (README, Crafting, session 29). False needs `objects` > 0 and no
     /// `context`.
     pub positions: bool,
+    /// Whether the object set encoder also reads the 3 × 3 cells around the agent, one-hot
+    /// (`agent::Spec::object_local`): the walls and what lies beside the agent, which the
+    /// objects alone do not show, for `positions = false`. Needs `objects` > 0.
+    pub object_local: bool,
     /// Whether the skills' network sees the composite task (Crafting's sketch slots and task
     /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
     /// skills meet these inputs first inside a composite task; false leaves them at 0.
@@ -447,6 +451,7 @@ impl Default for LearnerSection {
             objects: 0,
             object_layers: 1,
             positions: true,
+            object_local: false,
             task_inputs: true,
             publish_every: 100,
             checkpoint_every: 5000,

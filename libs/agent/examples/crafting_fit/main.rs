@@ -20,7 +20,8 @@
 // checkpoint's widths unless set), CONTEXT (the context encoder's channels, the checkpoint's
 // unless set), NEAREST (1: the context encoder reads per kind only the nearest objects), OBJECTS
 // (the skills' network's object set encoder's units, `learner.objects`; the checkpoint's unless set;
-// OBJECT_LAYERS its layers per object; POSITIONS=0 leaves out the per-position encodings), STEPS
+// OBJECT_LAYERS its layers per object; POSITIONS=0 leaves out the per-position encodings; LOCAL=1
+// lets it read the 3 × 3 cells around the agent, `learner.object_local`), STEPS
 // (1: the targets are 1 − T/20 for ψ* = γ^T, linear in the steps T), NET (objects: the set
 // encoder over the observation's objects of objects.rs instead, OBJ_HIDDEN wide, 128 unless set;
 // OBJ_NEAREST=0 leaves out its features of the steps to each kind's nearest object, OBJ_LAYERS=1
@@ -83,7 +84,8 @@ fn main() {
         .with_context_nearest(env("NEAREST", spec.context_nearest as u8) == 1)
         .with_objects(env("OBJECTS", spec.objects))
         .with_object_layers(env("OBJECT_LAYERS", spec.object_layers))
-        .with_positions(env("POSITIONS", spec.positions as u8) == 1);
+        .with_positions(env("POSITIONS", spec.positions as u8) == 1)
+        .with_object_local(env("LOCAL", spec.object_local as u8) == 1);
     let seed = env("SEED", 1u64);
     let config = LearnerConfig { adam: AdamConfig { lr, ..Default::default() }, ..Default::default() };
     let mut learner = Learner::new(spec, config, seed).unwrap();
@@ -106,7 +108,12 @@ fn main() {
         if spec.context_nearest { " (nearest)" } else { "" },
         spec.objects,
         spec.object_layers,
-        if spec.positions { "" } else { ", no per-position encodings" },
+        match (spec.positions, spec.object_local) {
+            (true, false) => "",
+            (true, true) => ", the cells around the agent",
+            (false, false) => ", no per-position encodings",
+            (false, true) => ", no per-position encodings, the cells around the agent",
+        },
         updates,
         env("LR_END", lr)
     );

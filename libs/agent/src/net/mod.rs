@@ -39,9 +39,9 @@ use crate::{AgentError, Result};
 /// paper's network's ten, sorted, then the context encoder's three when the spec has one, then
 /// the object set encoder's four when it has one and its second layer's two when it has two
 /// ([`names`]), so a network without them keeps the layout it always had.
-pub const NAMES: [&str; 19] = [
+pub const NAMES: [&str; 20] = [
     "adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "ctx.a", "ctx.b", "ctx.w", "obj.b", "obj.wd", "obj.wp", "obj.wx", "obj.b2",
-    "obj.w2",
+    "obj.w2", "obj.wl",
 ];
 /// Positions in NAMES.
 pub const ADV_B: usize = 0;
@@ -62,16 +62,29 @@ pub const CTX_W: usize = 12;
 /// The object set encoder's (`Spec::objects` > 0; `net/objects.rs`): the units' bias, the map
 /// of the row's dense inputs into them, the pooled units' map into the first layer, the
 /// objects' features' map into the units, then with `Spec::object_layers` = 2 the second
-/// layer's bias and weights. Where they start depends on the context encoder ([`objects_at`]).
+/// layer's bias and weights, then with `Spec::object_local` the map of the cells around the
+/// agent into the units. Where they start depends on the context encoder ([`objects_at`]).
 pub const OBJ_NAMES: std::ops::Range<usize> = CTX_W + 1..NAMES.len();
+
+/// The object set encoder's parameters in `spec`'s network, as their names.
+fn object_names(spec: &Spec) -> Vec<&'static str> {
+    if spec.objects == 0 {
+        return Vec::new();
+    }
+    let all = &NAMES[OBJ_NAMES];
+    let mut names = all[..4].to_vec();
+    if spec.object_layers == 2 {
+        names.extend_from_slice(&all[4..6]);
+    }
+    if spec.object_local {
+        names.push(all[6]);
+    }
+    names
+}
 
 /// How many of the object set encoder's parameters `spec`'s network has.
 pub fn object_params(spec: &Spec) -> usize {
-    match (spec.objects, spec.object_layers) {
-        (0, _) => 0,
-        (_, 2) => 6,
-        _ => 4,
-    }
+    object_names(spec).len()
 }
 
 /// Where the object set encoder's parameters start in [`names`] order.
@@ -89,7 +102,7 @@ pub fn names(spec: &Spec) -> Vec<&'static str> {
     if spec.context > 0 {
         names.extend_from_slice(&NAMES[CTX_A..=CTX_W]);
     }
-    names.extend_from_slice(&NAMES[OBJ_NAMES][..object_params(spec)]);
+    names.extend(object_names(spec));
     names
 }
 
@@ -105,8 +118,11 @@ pub fn shapes(spec: &Spec) -> Vec<Vec<usize>> {
     if spec.objects > 0 {
         let u = spec.objects;
         shapes.extend([vec![u], vec![spec.extra(), u], vec![2 * u, h], vec![objects::object_width(spec), u]]);
-        if object_params(spec) == 6 {
+        if spec.object_layers == 2 {
             shapes.extend([vec![u], vec![u, u]]);
+        }
+        if spec.object_local {
+            shapes.push(vec![objects::LOCAL_WIDTH, u]);
         }
     }
     shapes
@@ -142,7 +158,7 @@ impl Params {
                         "l1.b" | "l1.cells" | "l1.extra" => fan_in_1,
                         "ctx.a" => spec.context as f64,
                         "ctx.b" | "ctx.w" => (spec.width * spec.height / 4).max(1) as f64,
-                        "obj.b" | "obj.wd" | "obj.wx" => (objects::object_width(spec) + spec.extra()) as f64,
+                        "obj.b" | "obj.wd" | "obj.wx" | "obj.wl" => (objects::object_width(spec) + spec.extra() + if spec.object_local { objects::LOCAL_WIDTH } else { 0 }) as f64,
                         "obj.wp" => (2 * spec.objects) as f64,
                         "obj.b2" | "obj.w2" => spec.objects as f64,
                         _ => h,
@@ -284,8 +300,16 @@ mod tests {
     #[test]
     fn the_object_encoders_hand_forward_and_backward_match_candle_autograd() {
         let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::EgocentricSectors);
-        for spec in [ego.with_objects(5), ego.with_objects(5).with_context(3), ego.with_objects(5).with_object_layers(2), ego.with_objects(5).with_positions(false)] {
-            assert_eq!(names(&spec).len(), 10 + 3 * (spec.context > 0) as usize + 4 + 2 * (spec.object_layers == 2) as usize);
+        let alone = ego.with_objects(5).with_positions(false).with_object_local(true);
+        for spec in [
+            ego.with_objects(5),
+            ego.with_objects(5).with_context(3),
+            ego.with_objects(5).with_object_layers(2),
+            ego.with_objects(5).with_positions(false),
+            alone,
+            alone.with_object_layers(2),
+        ] {
+            assert_eq!(names(&spec).len(), 10 + 3 * (spec.context > 0) as usize + 4 + 2 * (spec.object_layers == 2) as usize + spec.object_local as usize);
             hand_against_candle(spec);
         }
     }

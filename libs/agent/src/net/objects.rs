@@ -32,6 +32,25 @@ pub fn object_width(spec: &Spec) -> usize {
     CONTEXT_KINDS + 2 * side + 3 + CONTEXT_KINDS
 }
 
+/// The width of the cells around the agent the encoder reads with `Spec::object_local`: the
+/// 3 × 3 cells at the egocentric window's centre, each one-hot over the object ids.
+pub const LOCAL_WIDTH: usize = 9 * NUM_OBJECTS;
+
+/// The cells around the agent of the observations in `idx` (`spec.cells` gather indices each):
+/// [items, LOCAL_WIDTH] row-major, row by row of the 3 × 3 from the window's top left.
+fn local_inputs(spec: &Spec, idx: &[u32]) -> Vec<f32> {
+    let (side, cols) = spec.position_grid();
+    let (r0, c0) = (side / 2, cols / 2);
+    let mut out = vec![0f32; (idx.len() / spec.cells) * LOCAL_WIDTH];
+    for (cells, o) in idx.chunks_exact(spec.cells).zip(out.chunks_exact_mut(LOCAL_WIDTH)) {
+        for (j, (dr, dc)) in (0..3).flat_map(|dr| (0..3).map(move |dc| (dr, dc))).enumerate() {
+            let p = (r0 + dr - 1) * cols + (c0 + dc - 1);
+            o[j * NUM_OBJECTS + cells[p] as usize % NUM_OBJECTS] = 1.0;
+        }
+    }
+    out
+}
+
 /// The object features of the observations in `idx` (`spec.cells` gather indices each), padded
 /// to the most objects any has: [items × most, width] row-major, the mask [items × most] (1 at
 /// an object), and `most` (at least 1).
@@ -86,25 +105,41 @@ impl Params {
         }
         let dev = &Device::Cpu;
         let (items, rows, u, dx) = (idx.len() / s.cells, extra.len() / s.extra(), s.objects, object_width(s));
-        let (b, wd, wp, wx, second) = match w {
-            [b, wd, wp, wx] => (b, wd, wp, wx, None),
-            [b, wd, wp, wx, b2, w2] => (b, wd, wp, wx, Some((b2, w2))),
-            _ => return Err(AgentError::Invalid(format!("the object encoder has 4 or 6 weights, got {}", w.len()))),
+        let wrong = || AgentError::Invalid(format!("the object encoder of this spec has {} weights, got {}", object_params(s), w.len()));
+        let [b, wd, wp, wx, rest @ ..] = w else { return Err(wrong()) };
+        let (second, rest) = match (s.object_layers, rest) {
+            (2, [b2, w2, rest @ ..]) => (Some((b2, w2)), rest),
+            (2, _) => return Err(wrong()),
+            _ => (None, rest),
+        };
+        let local = match (s.object_local, rest) {
+            (true, [wl]) => Some(wl),
+            (false, []) => None,
+            _ => return Err(wrong()),
         };
         let (x, mask, most) = object_inputs(s, idx);
         let a = Tensor::from_vec(x, (items * most, dx), dev)?.matmul(wx)?.reshape((items, most, u))?;
         let mask = Tensor::from_vec(mask, (items, most, 1), dev)?;
-        let (a, mask) = match group {
+        // The cells around the agent, per observation: [items, U].
+        let around = match local {
+            Some(wl) => Some(Tensor::from_vec(local_inputs(s, idx), (items, LOCAL_WIDTH), dev)?.matmul(wl)?),
+            None => None,
+        };
+        let (a, mask, around) = match group {
             Some(g) => {
                 let g = Tensor::from_vec(g.iter().map(|&i| i as u32).collect::<Vec<_>>(), g.len(), dev)?;
-                (a.index_select(&g, 0)?, mask.index_select(&g, 0)?)
+                (a.index_select(&g, 0)?, mask.index_select(&g, 0)?, around.map(|t| t.index_select(&g, 0)).transpose()?)
             }
-            None => (a, mask),
+            None => (a, mask, around),
         };
         if a.dim(0)? != rows {
             return Err(AgentError::Invalid(format!("the object encoder got {} rows of objects for {rows} rows of dense inputs", a.dim(0)?)));
         }
         let d = Tensor::from_slice(extra, (rows, s.extra()), dev)?.matmul(wd)?.broadcast_add(b)?;
+        let d = match around {
+            Some(t) => (d + t)?,
+            None => d,
+        };
         let h = a.apply_op2(&d, AddRelu)?;
         let h = match second {
             Some((b2, w2)) => h.reshape((rows * most, u))?.matmul(w2)?.reshape((1, rows * most, u))?.apply_op2(&b2.reshape((1, u))?, AddRelu)?.reshape((rows, most, u))?,
@@ -347,6 +382,11 @@ mod tests {
         };
         assert_eq!(to_workbench(&[(at(2, 0), 4), (at(-1, 0), 8)]), 3.0 / scale, "the workbench behind is three steps from it too");
         assert_eq!(to_workbench(&[(at(2, 0), 4), (at(2, 1), 8), (at(-1, 0), 8)]), 1.0 / scale, "the nearest of two");
+        // The cells around the agent: a wall (2) one ahead, the agent (3) at the centre, empty
+        // cells (1) elsewhere, whatever lies further.
+        let local = local_inputs(&spec, &layout(&[(at(1, 0), 2), (at(0, 0), 3), (at(2, 0), 4)]));
+        let hot: Vec<(usize, usize)> = local.iter().enumerate().filter(|(_, &v)| v == 1.0).map(|(i, _)| (i / NUM_OBJECTS, i % NUM_OBJECTS)).collect();
+        assert_eq!(hot, vec![(0, 1), (1, 1), (2, 1), (3, 1), (4, 3), (5, 1), (6, 1), (7, 2), (8, 1)]);
     }
 
     /// The fused ops against candle's own composition of them, values and gradients, on

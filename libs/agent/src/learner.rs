@@ -363,11 +363,6 @@ impl Learner {
     fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize]) -> Result<Vec<f32>> {
         let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
         let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
-        if !self.spec.positions {
-            let (pre, objects) = online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
-            self.objects_out = objects;
-            return Ok(pre);
-        }
         for r in idx.iter().chain(also) {
             self.want[clamp(r)] = true;
         }

@@ -93,8 +93,13 @@ impl Params {
 
     /// The projections of the (cell, object) pairs `want` marks (all without it) into `out`, a
     /// table of [`Params::host_projections`]'s shape; other rows are left as they were.
+    /// Without the per-position encodings (`Spec::positions` false) nothing reads them: `out`
+    /// is left as it is.
     pub fn host_projections_into(&self, want: Option<&[bool]>, out: &mut [f32]) -> Result<()> {
         let s = &self.spec;
+        if !s.positions {
+            return Ok(());
+        }
         with_values(&self.tensors[EMBED], |e| with_values(&self.tensors[L1_CELLS], |w1| projections_into(e, w1, want, s.cells, s.embed, s.hidden, out)))?
     }
 

@@ -564,4 +564,32 @@ mod tests {
         assert_eq!(on, [0, 2 * (2 * 4 + 1), 2 * (5 * 4)]);
         assert_eq!(&e3[SECTOR_INPUTS..], &e2[..]);
     }
+
+    #[test]
+    fn without_the_task_inputs_a_composite_tasks_state_reads_as_a_skill_task_shows_it() {
+        // Skill episodes show an empty sketch and task id 0, so a skills' network trained there
+        // never learns the weights of the other values. Inside a composite task they would enter
+        // its first layer untrained (README, "The skills read the composite task"). With
+        // `task_inputs = false` a composite task's observation encodes as the same state in a
+        // skill task, so the skills act as they learned to.
+        let axe = EnvConfig::new(sim::Task::parse(Domain::Crafting, "axe").unwrap());
+        let mut env = sim::Env::new(&axe, &mut sim::Rng::new(3));
+        let mut obs = vec![0u8; axe.obs_len()];
+        env.step(3);
+        env.write_obs(&mut obs);
+        let mut as_skill_task = obs.clone();
+        let n = as_skill_task.len();
+        assert!(obs[n - 5..].iter().all(|&b| b > 0), "axe's four sketch slots and its task id are set");
+        as_skill_task[n - 5..].fill(0);
+        let row = |spec: &Spec, o: &[u8]| {
+            let (mut cells, mut extra) = (Vec::new(), Vec::new());
+            spec.encode(o, &Chain::new(&[0, 4]).unwrap(), &mut cells, &mut extra);
+            (cells, extra)
+        };
+        let reads = Spec::new(&axe, 2, 8, 64).unwrap().with_view(View::EgocentricSectors);
+        assert!(reads.task_inputs, "on by default");
+        assert_ne!(row(&reads, &obs), row(&reads, &as_skill_task));
+        let blind = Spec { task_inputs: false, ..reads };
+        assert_eq!(row(&blind, &obs), row(&blind, &as_skill_task));
+    }
 }

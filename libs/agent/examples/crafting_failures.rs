@@ -17,11 +17,7 @@ use agent::{Chain, LoopGuard, Policy};
 use sim::{Domain, Env, EnvConfig, Rng, Task, ACTION_NAMES};
 
 fn main() {
-    let a: Vec<String> = std::env::args().collect();
-    let dir = std::path::Path::new(a.get(1).expect("usage: crafting_failures CHECKPOINT_DIR [EPISODES]"));
-    let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(300);
-    let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
-    println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
+    let (p, episodes) = common::checkpoint_and_episodes("crafting_failures", 300);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::env("SEED", 11u64);
     let guard = common::env("GUARD", 0) == 1;

@@ -29,11 +29,7 @@ struct Stalls {
 }
 
 fn main() {
-    let a: Vec<String> = std::env::args().collect();
-    let dir = std::path::Path::new(a.get(1).expect("usage: crafting_stalls CHECKPOINT_DIR [EPISODES]"));
-    let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(300);
-    let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
-    println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
+    let (p, episodes) = common::checkpoint_and_episodes("crafting_stalls", 300);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::env("SEED", 11u64);
     let order = Order::N(common::env("ORDER", 2u8).min(p.spec.max_order as u8));

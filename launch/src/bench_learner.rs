@@ -40,20 +40,6 @@ struct LearnerBench {
     crafting_network: String,
 }
 
-/// Crafting's SOS chain set: the 6 skills and the 11 consecutive pairs of the 8 sketches.
-fn crafting_sos_chains() -> Vec<Chain> {
-    let mut chains: Vec<Chain> = (0..6).map(Chain::single).collect();
-    for t in Task::composite_tasks(Domain::Crafting) {
-        for w in t.sketch().windows(2) {
-            let c = Chain::new(&[w[0].0, w[1].0]).expect("a pair");
-            if !chains.contains(&c) {
-                chains.push(c);
-            }
-        }
-    }
-    chains
-}
-
 /// The quick Crafting config's skill network on real transitions of random acting in the six
 /// skill tasks, relabelled three ways.
 fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()> {
@@ -70,7 +56,7 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
         spec.hidden,
         spec.hidden
     );
-    let chains = crafting_sos_chains();
+    let chains = Chain::skills_and_sketch_pairs(Domain::Crafting);
     let mut rng = Rng::new(5);
     let mut env = sim::Env::new(&env_config, &mut rng);
     let mut transitions = Vec::new();

@@ -35,14 +35,7 @@ fn main() {
     let mut chains: Vec<Chain> = skills.iter().map(|&g| Chain::single(g)).collect();
     if sos {
         // The consecutive pairs of the 8 sketches, in order of first appearance (the SOS arm's 11).
-        for task in Task::composite_tasks(Domain::Crafting) {
-            for w in task.sketch().windows(2) {
-                let pair = Chain::new(&[w[0].0, w[1].0]).unwrap();
-                if !chains.contains(&pair) {
-                    chains.push(pair);
-                }
-            }
-        }
+        chains.extend(Chain::skills_and_sketch_pairs(Domain::Crafting).into_iter().filter(|c| c.len == 2));
     }
     let composite: String = env("COMPOSITE", "plank".to_string());
     let mut c = LocalConfig::crafting(chains, &composite, env("SEED", 1), budget).unwrap();

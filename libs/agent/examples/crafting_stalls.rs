@@ -37,16 +37,7 @@ fn main() {
     let blind = common::env("BLIND", 0) == 1;
     let names = Domain::Crafting.skill_names();
     let tasks: Vec<Task> = Task::composite_tasks(Domain::Crafting);
-    // The chains the SOS arm trains: every skill, and the sketches' consecutive pairs.
-    let mut trained: Vec<Chain> = (0..names.len() as u8).map(Chain::single).collect();
-    for t in &tasks {
-        for w in t.sketch().windows(2) {
-            let c = Chain::new(&[w[0].0, w[1].0]).expect("two skills make a chain");
-            if !trained.contains(&c) {
-                trained.push(c);
-            }
-        }
-    }
+    let trained = Chain::skills_and_sketch_pairs(Domain::Crafting);
     let label = |c: Chain| c.skills[..c.len as usize].iter().map(|&g| names[g as usize]).collect::<Vec<_>>().join("→");
     let mut obs = Vec::new();
     let (mut out, mut masks) = (Vec::new(), Vec::new());
@@ -70,9 +61,7 @@ fn main() {
             let finished = loop {
                 env.write_obs(&mut obs);
                 if blind {
-                    // The sketch slots and the task id (the last five bytes) as a skill task shows them.
-                    let l = obs.len();
-                    obs[l - 5..].fill(0);
+                    Domain::Crafting.clear_task_bytes(&mut obs);
                 }
                 follower.chain(&env, &mut sketch);
                 let skills: Vec<u8> = sketch.iter().map(|g| g.0).collect();

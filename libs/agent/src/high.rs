@@ -507,13 +507,7 @@ mod tests {
     /// with the wood held offers iron → workbench, the pair for skipping the first workbench.
     #[test]
     fn over_chains_the_offer_follows_each_skill_of_the_chain() {
-        let mut chains: Vec<Chain> = (0..6).map(Chain::single).collect();
-        for w in sim::Task::composite_tasks(sim::Domain::Crafting).iter().flat_map(|t| t.sketch().windows(2)) {
-            let pair = Chain::new(&[w[0].0, w[1].0]).unwrap();
-            if !chains.contains(&pair) {
-                chains.push(pair);
-            }
-        }
+        let chains = Chain::skills_and_sketch_pairs(sim::Domain::Crafting);
         assert_eq!(chains.len(), 17, "the 6 skills and the sketches' 11 pairs");
         let ready = HighActions::Chains { chains: chains.clone(), offer: Offer::Ready, tools: sim::Domain::Crafting.tools() };
         let offered = |sketch: &[Skill], pos, done| {

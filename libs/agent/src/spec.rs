@@ -28,6 +28,21 @@ pub struct Chain {
 }
 
 impl Chain {
+    /// An SOS arm's chains on `domain`: each single skill, then each consecutive pair of its
+    /// composite tasks' sketches, in order of first appearance (Crafting: 6 and 11).
+    pub fn skills_and_sketch_pairs(domain: Domain) -> Vec<Chain> {
+        let mut chains: Vec<Chain> = (0..domain.num_skills() as u8).map(Chain::single).collect();
+        for task in sim::Task::composite_tasks(domain) {
+            for w in task.sketch().windows(2) {
+                let pair = Chain::new(&[w[0].0, w[1].0]).expect("two skills make a chain");
+                if !chains.contains(&pair) {
+                    chains.push(pair);
+                }
+            }
+        }
+        chains
+    }
+
     /// The longest beginning of `skills` that is among `trained` (the chains a set of learned
     /// skills knows; empty: any chain), at least its first skill. None for no skills.
     pub fn longest_trained(skills: &[u8], trained: &[Chain]) -> Option<Chain> {
@@ -580,7 +595,8 @@ mod tests {
         let mut as_skill_task = obs.clone();
         let n = as_skill_task.len();
         assert!(obs[n - 5..].iter().all(|&b| b > 0), "axe's four sketch slots and its task id are set");
-        as_skill_task[n - 5..].fill(0);
+        Domain::Crafting.clear_task_bytes(&mut as_skill_task);
+        assert!(as_skill_task[n - 5..].iter().all(|&b| b == 0) && as_skill_task[..n - 5] == obs[..n - 5], "only the task's bytes are cleared");
         let row = |spec: &Spec, o: &[u8]| {
             let (mut cells, mut extra) = (Vec::new(), Vec::new());
             spec.encode(o, &Chain::new(&[0, 4]).unwrap(), &mut cells, &mut extra);

@@ -46,6 +46,20 @@ macro_rules! domains {
                 }
             }
 
+            /// Sets the composite task's bytes of an observation (the [`Dense::Task`] ones:
+            /// sketch slots, task id) to 0, as a skill task shows them.
+            ///
+            /// [`Dense::Task`]: crate::domain::Dense::Task
+            pub fn clear_task_bytes(self, obs: &mut [u8]) {
+                let dense = self.dense();
+                let start = obs.len() - dense.len();
+                for (b, d) in obs[start..].iter_mut().zip(dense) {
+                    if matches!(d, crate::domain::Dense::Task(_)) {
+                        *b = 0;
+                    }
+                }
+            }
+
             /// Bit g: skill g uses a tool in place ([`DomainModel::TOOLS`]).
             pub fn tools(self) -> u8 {
                 match self {

@@ -82,6 +82,10 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
     // `sampled4_objects64` and `…x2`: with the object set encoder of 64 units (`learner.objects`),
     // one and two layers per object (`learner.object_layers`); `…x2_alone`: the encoder of two
     // layers without the per-position encodings (`learner.positions = false`).
+    // `sampled4_quick`: configs/crafting.toml's learner: its network (the encoder alone with the
+    // cells around the agent, without the composite task's inputs), and each item's six singles,
+    // its own chain, the hand-overs of a finished skill and others drawn up to 4.
+    let quick = Spec { task_inputs: false, ..spec.with_objects(64).with_object_layers(2).with_positions(false).with_object_local(true) };
     let modes = [
         ("collected", 0, false, 0.0, spec),
         ("sampled4", 4, true, 0.0, spec),
@@ -91,10 +95,15 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
         ("sampled4_objects64", 4, true, 0.0, spec.with_objects(64)),
         ("sampled4_objects64x2", 4, true, 0.0, spec.with_objects(64).with_object_layers(2)),
         ("sampled4_objects64x2_alone", 4, true, 0.0, spec.with_objects(64).with_object_layers(2).with_positions(false)),
+        ("sampled4_quick", 4, true, 0.0, quick),
     ];
-    for (mode, sample, all, advantage_learning, spec) in modes {
+    let wanted = |mode: &str| args.modes.is_empty() || ["collected", "sampled4"].contains(&mode) || args.modes.split(',').any(|m| m.trim() == mode);
+    for (mode, sample, all, advantage_learning, spec) in modes.into_iter().filter(|m| wanted(m.0)) {
         for batch in [32usize, 128] {
-            let config = LearnerConfig { rho: 0.5, relabel_sample: sample, advantage_learning, ..Default::default() };
+            let mut config = LearnerConfig { rho: 0.5, relabel_sample: sample, advantage_learning, ..Default::default() };
+            if mode == "sampled4_quick" {
+                config = LearnerConfig { relabel_singles: true, relabel_handovers: true, pending_bonus: true, form: agent::relabel::RewardForm::NextState, ..config };
+            }
             let mut learner = Learner::new(spec, config, 1)?;
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
@@ -206,6 +215,15 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         crafting_sos_rows: Default::default(),
         crafting_network: String::new(),
     };
+    if !args.modes.is_empty() {
+        crafting_sos(args, &mut report)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else {
+            print_crafting(&report);
+        }
+        return Ok(());
+    }
     for batch in [32usize, 128] {
         let mut learner = Learner::new(spec, LearnerConfig::default(), 1)?;
         let items: Vec<Item> = (0..batch)
@@ -316,6 +334,20 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         let (h, c) = (report.high_updates_per_s[b], report.candle_updates_per_s[b]);
         println!("  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)", h / c);
     }
+    print_crafting(&report);
+    println!(
+        "replay (table of {n}, created with its memory committed in {:.2} s): {:.2} M inserts/s on the first fill, {:.2} M/s when full; prioritized batch of 256 in {:.1} µs",
+        report.replay_create_s,
+        report.replay_first_fill_inserts_per_s / 1e6,
+        report.replay_inserts_per_s / 1e6,
+        report.replay_sample_256_us
+    );
+    Ok(())
+}
+
+/// The Crafting SOS section's lines: updates/s by mode and batch, as ratios to `collected` and
+/// (for the `sampled4_…` modes) to `sampled4` in the same command.
+fn print_crafting(report: &LearnerBench) {
     println!("{}", report.crafting_network);
     for (mode, by_batch) in &report.crafting_sos_updates_per_s {
         let line: Vec<String> = by_batch
@@ -329,14 +361,6 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .collect();
         println!("  {mode:<10} {}", line.join("; "));
     }
-    println!(
-        "replay (table of {n}, created with its memory committed in {:.2} s): {:.2} M inserts/s on the first fill, {:.2} M/s when full; prioritized batch of 256 in {:.1} µs",
-        report.replay_create_s,
-        report.replay_first_fill_inserts_per_s / 1e6,
-        report.replay_inserts_per_s / 1e6,
-        report.replay_sample_256_us
-    );
-    Ok(())
 }
 
 fn transition() -> messages::Transition {

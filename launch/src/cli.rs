@@ -265,6 +265,10 @@ pub struct BenchLearnerArgs {
     /// Also run bench/torch_learner.py (installs torch into bench/.venv on first use).
     #[arg(long)]
     pub torch: bool,
+    /// Comma-separated Crafting SOS modes (e.g. `sampled4_quick`): only the Crafting section,
+    /// these modes beside its baselines `collected` and `sampled4`. Empty: every section.
+    #[arg(long, default_value = "")]
+    pub modes: String,
     #[arg(long)]
     pub json: bool,
 }

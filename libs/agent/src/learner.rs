@@ -175,9 +175,9 @@ pub struct Learner {
     /// The gradients of the last backward pass (NAMES order), and Σ d(l1.cells)², formed with it.
     grads: Vec<Vec<f32>>,
     cells_sq: f64,
-    /// The object set encoder's part of the last `first_layer`, as its graph on the online
-    /// weights (None without an encoder), which the backward pass takes its gradients through.
-    objects_out: Option<candle_core::Tensor>,
+    /// What the object set encoder's backward needs of the last `first_layer` (None without an
+    /// encoder).
+    objects_out: Option<net::ObjectsKept>,
 }
 
 struct Row {
@@ -387,8 +387,8 @@ impl Learner {
         net::sparse_product_grad(&self.rows_s.extra, spec.extra(), &d_pre, h, &mut self.grads[L1_EXTRA]);
         // The object set encoder reads each row's dense inputs (its chain) with its objects: its
         // gradients come through the graph `first_layer` kept of these rows.
-        if let Some(out) = self.objects_out.take() {
-            online.object_grads_of(&out, &d_pre, &mut self.grads)?;
+        if let Some(kept) = self.objects_out.take() {
+            online.object_grads_of(&kept, &d_pre, &mut self.grads)?;
         }
         let mut d_item = vec![0f32; items * h];
         for (j, &i) in group.iter().enumerate() {

@@ -114,9 +114,9 @@ impl Params {
         Ok(self.first_layer_kept(proj, idx, group, extra)?.0)
     }
 
-    /// As [`Params::first_layer_host`], with the object set encoder's part as the graph it
-    /// came from ([`Params::add_objects`]; None without an encoder).
-    pub(crate) fn first_layer_kept(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<(Vec<f32>, Option<Tensor>)> {
+    /// As [`Params::first_layer_host`], with what the object set encoder's backward needs
+    /// ([`Params::add_objects`]; None without an encoder).
+    pub(crate) fn first_layer_kept(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<(Vec<f32>, Option<ObjectsKept>)> {
         let s = &self.spec;
         let (rows_p, h) = (s.cells * NUM_OBJECTS, s.hidden);
         let mut pre = vec![0f32; (idx.len() / s.cells) * h];
@@ -175,7 +175,7 @@ fn set(v: &mut Vec<f32>, x: &[f32]) {
 /// random, and the branch's mispredictions cost more than the rest of the backward's host loops.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-fn relu_grad(d: &mut [f32], y: &[f32]) {
+pub(super) fn relu_grad(d: &mut [f32], y: &[f32]) {
     for (d, &y) in d.iter_mut().zip(y) {
         *d = if y > 0.0 { *d } else { 0.0 };
     }
@@ -184,7 +184,7 @@ fn relu_grad(d: &mut [f32], y: &[f32]) {
 /// Σ over rows of a [rows, w] matrix.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
+pub(super) fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
     let mut s = vec![0f32; w];
     for row in x.chunks_exact(w) {
         for (a, &v) in s.iter_mut().zip(row) {
@@ -197,7 +197,7 @@ fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
 /// x ← max(x + b, 0) row by row.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-fn bias_relu(x: &mut [f32], b: &[f32]) {
+pub(super) fn bias_relu(x: &mut [f32], b: &[f32]) {
     for row in x.chunks_exact_mut(b.len()) {
         for (v, &b) in row.iter_mut().zip(b) {
             *v = (*v + b).max(0.0);

@@ -195,3 +195,29 @@ pub(crate) fn sparse_product_grad(x: &[f32], width: usize, grad: &[f32], h: usiz
         }
     }
 }
+
+/// dst ← op(a)·op(b), or dst ← dst + op(a)·op(b) with `add`: op(a) is [m, k] and op(b) is
+/// [k, n], each given row-major as itself or, with its `…_t` flag, as its transpose ([k, m]
+/// and [n, k] row-major); dst is [m, n] row-major. On one thread, through the `gemm` crate's
+/// kernels (candle's own): the learner is one process among several on the machine's cores.
+#[allow(unsafe_code, clippy::too_many_arguments)]
+pub(crate) fn matmul(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, add: bool) {
+    assert!(dst.len() == m * n && a.len() == m * k && b.len() == k * n, "matmul: [{m}, {k}]·[{k}, {n}] on buffers of {}, {} and {}", a.len(), b.len(), dst.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !add {
+            dst.fill(0.0);
+        }
+        return;
+    }
+    // (column stride, row stride) of each operand as stored.
+    let (a_cs, a_rs) = if a_t { (m as isize, 1) } else { (1, k as isize) };
+    let (b_cs, b_rs) = if b_t { (k as isize, 1) } else { (1, n as isize) };
+    // SAFETY: the three buffers hold the extents the strides reach (asserted above), and dst
+    // does not alias a or b (it is borrowed mutably).
+    unsafe {
+        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, add, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+    }
+}

@@ -19,6 +19,7 @@ mod graph;
 mod host;
 mod kernels;
 mod objects;
+mod objects_host;
 mod policy;
 mod rows;
 
@@ -26,6 +27,7 @@ pub use host::{Activations, QRows};
 pub(crate) use kernels::{add_sparse_product, projections_into};
 pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
 pub use objects::object_width;
+pub(crate) use objects_host::ObjectsKept;
 pub use policy::{argmax_open, open_actions, softmax_open, uniform_open, Policy};
 pub use rows::{argmax, max, q_rows, Rows};
 
@@ -363,7 +365,10 @@ mod tests {
         let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
         let sq = params.context_grads(&rows.cells, &d_pre, &mut grads).unwrap().unwrap_or(sq);
-        params.object_grads(&rows.cells, None, &rows.extra, &d_pre, &mut grads).unwrap();
+        // The object set encoder's host backward, from what its host forward kept.
+        if let (_, Some(kept)) = params.first_layer_kept(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap() {
+            params.object_grads_of(&kept, &d_pre, &mut grads).unwrap();
+        }
         let plain: f64 = grads[L1_CELLS].iter().map(|&x| (x as f64) * (x as f64)).sum();
         assert!((sq - plain).abs() <= 1e-4 * plain, "Σ dW1²: {sq} formed with it, {plain} after");
         if !spec.positions {

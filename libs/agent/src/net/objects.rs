@@ -37,40 +37,48 @@ pub fn object_width(spec: &Spec) -> usize {
 pub const LOCAL_WIDTH: usize = 9 * NUM_OBJECTS;
 
 /// The cells around the agent of the observations in `idx` (`spec.cells` gather indices each):
-/// [items, LOCAL_WIDTH] row-major, row by row of the 3 × 3 from the window's top left.
-fn local_inputs(spec: &Spec, idx: &[u32]) -> Vec<f32> {
+/// per observation, for each of the 3 × 3 cells row by row from the window's top left, the
+/// index of its one-hot entry in [`LOCAL_WIDTH`] ([items × 9]).
+pub(super) fn local_hot(spec: &Spec, idx: &[u32]) -> Vec<usize> {
     let (side, cols) = spec.position_grid();
     let (r0, c0) = (side / 2, cols / 2);
-    let mut out = vec![0f32; (idx.len() / spec.cells) * LOCAL_WIDTH];
-    for (cells, o) in idx.chunks_exact(spec.cells).zip(out.chunks_exact_mut(LOCAL_WIDTH)) {
+    let mut out = Vec::with_capacity(idx.len() / spec.cells * 9);
+    for cells in idx.chunks_exact(spec.cells) {
         for (j, (dr, dc)) in (0..3).flat_map(|dr| (0..3).map(move |dc| (dr, dc))).enumerate() {
             let p = (r0 + dr - 1) * cols + (c0 + dc - 1);
-            o[j * NUM_OBJECTS + cells[p] as usize % NUM_OBJECTS] = 1.0;
+            out.push(j * NUM_OBJECTS + cells[p] as usize % NUM_OBJECTS);
         }
     }
     out
 }
 
-/// The object features of the observations in `idx` (`spec.cells` gather indices each), padded
-/// to the most objects any has: [items × most, width] row-major, the mask [items × most] (1 at
-/// an object), and `most` (at least 1).
-fn object_inputs(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<f32>, usize) {
+/// [`local_hot`] as one-hot rows: [items, LOCAL_WIDTH] row-major.
+fn local_inputs(spec: &Spec, idx: &[u32]) -> Vec<f32> {
+    let hot = local_hot(spec, idx);
+    let mut out = vec![0f32; hot.len() / 9 * LOCAL_WIDTH];
+    for (o, hot) in out.chunks_exact_mut(LOCAL_WIDTH).zip(hot.chunks_exact(9)) {
+        for &j in hot {
+            o[j] = 1.0;
+        }
+    }
+    out
+}
+
+/// The object features of the observations in `idx` (`spec.cells` gather indices each), one
+/// object after another, observation after observation: [objects, width] row-major, and where
+/// each observation's objects start (one more entry than observations, the last the total).
+pub(super) fn object_features(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<usize>) {
     let (side, cols) = spec.position_grid();
     let half = (side / 2) as i64;
     let dx = object_width(spec);
-    let mut per_item = Vec::with_capacity(idx.len() / spec.cells);
+    let scale = (2 * half).max(1) as f32;
+    let (mut x, mut start) = (Vec::new(), vec![0]);
     let mut objs = Vec::new();
     for cells in idx.chunks_exact(spec.cells) {
         objects(cells, &mut objs);
-        per_item.push(objs.clone());
-    }
-    let most = per_item.iter().map(Vec::len).max().unwrap_or(0).max(1);
-    let (mut x, mut mask) = (vec![0f32; per_item.len() * most * dx], vec![0f32; per_item.len() * most]);
-    let scale = (2 * half).max(1) as f32;
-    for (i, objs) in per_item.iter().enumerate() {
-        for (j, &(p, k)) in objs.iter().enumerate() {
-            mask[i * most + j] = 1.0;
-            let v = &mut x[(i * most + j) * dx..(i * most + j + 1) * dx];
+        let at = x.len();
+        x.resize(at + objs.len() * dx, 0.0);
+        for (v, &(p, k)) in x[at..].chunks_exact_mut(dx).zip(&objs) {
             let (f, r) = ((p / cols) as i64 - half, (p % cols) as i64 - half);
             v[k] = 1.0;
             v[CONTEXT_KINDS + (f + half) as usize] = 1.0;
@@ -84,6 +92,23 @@ fn object_inputs(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<f32>, usize) {
                 *d = near.map_or(1.0, |n| n as f32 / scale);
             }
         }
+        start.push(start.last().copied().unwrap_or(0) + objs.len());
+    }
+    (x, start)
+}
+
+/// [`object_features`] padded to the most objects any observation has: [items × most, width]
+/// row-major, the mask [items × most] (1 at an object), and `most` (at least 1).
+fn object_inputs(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<f32>, usize) {
+    let dx = object_width(spec);
+    let (feats, start) = object_features(spec, idx);
+    let items = start.len() - 1;
+    let most = start.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0).max(1);
+    let (mut x, mut mask) = (vec![0f32; items * most * dx], vec![0f32; items * most]);
+    for (i, w) in start.windows(2).enumerate() {
+        let n = w[1] - w[0];
+        x[i * most * dx..(i * most + n) * dx].copy_from_slice(&feats[w[0] * dx..w[1] * dx]);
+        mask[i * most..i * most + n].fill(1.0);
     }
     (x, mask, most)
 }
@@ -98,7 +123,7 @@ impl Params {
     /// weights `w` (`obj.*` in [`names`] order): `idx` holds one observation's gather indices
     /// per group, `group[j]` row j's group (None: a group per row), `extra` the rows' dense
     /// inputs. None without an encoder.
-    fn objects_graph(&self, w: &[Tensor], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<Option<Tensor>> {
+    pub(super) fn objects_graph(&self, w: &[Tensor], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<Option<Tensor>> {
         let s = &self.spec;
         if s.objects == 0 {
             return Ok(None);
@@ -149,26 +174,6 @@ impl Params {
         Ok(Some(pooled.matmul(wp)?))
     }
 
-    /// Adds the set encoder's part of the first layer to `pre` ([rows, hidden]; arguments as
-    /// [`Params::objects_graph`]'s), and returns it as the graph it came from: on a learner's
-    /// online weights (candle variables) [`Params::object_grads_of`] takes its gradients from
-    /// there. None without an encoder.
-    pub(crate) fn add_objects(&self, idx: &[u32], group: Option<&[usize]>, extra: &[f32], pre: &mut [f32]) -> Result<Option<Tensor>> {
-        if self.spec.objects == 0 {
-            return Ok(None);
-        }
-        let at = self.objects_at();
-        let out = self.objects_graph(&self.tensors[at..at + object_params(&self.spec)], idx, group, extra)?;
-        if let Some(t) = &out {
-            with_values(t, |v| {
-                for (p, &x) in pre.iter_mut().zip(v) {
-                    *p += x;
-                }
-            })?;
-        }
-        Ok(out)
-    }
-
     /// The backward pass of [`Params::add_objects`]: from dL/dpre per row (`d_pre`, [rows,
     /// hidden]) the gradients of `obj.*`, written into `grads` ([`names`] order), by candle's
     /// autograd through [`Params::objects_graph`] on copies of the weights as variables.
@@ -185,13 +190,6 @@ impl Params {
         object_grads_into(&out, &w, d_pre, &mut grads[at..at + w.len()])
     }
 
-    /// As [`Params::object_grads`], through `out`, the graph [`Params::add_objects`] returned
-    /// for these weights, which must be candle variables (a learner's online weights).
-    pub(crate) fn object_grads_of(&self, out: &Tensor, d_pre: &[f32], grads: &mut [Vec<f32>]) -> Result<()> {
-        let (at, n) = (self.objects_at(), object_params(&self.spec));
-        object_grads_into(out, &self.tensors[at..at + n], d_pre, &mut grads[at..at + n])
-    }
-
     /// The set encoder's part of the first layer in [`Params::forward`]'s graph (its cells
     /// and dense inputs as tensors). None without an encoder.
     pub(crate) fn objects_forward(&self, cells: &Tensor, extra: &Tensor) -> Result<Option<Tensor>> {
@@ -206,6 +204,7 @@ impl Params {
 
 /// The gradients of Σ(out ⊙ d_pre) for the weights `w` into `grads` (one each), by candle's
 /// autograd; a weight off `out`'s graph (not a variable) is an error.
+#[cfg(test)]
 fn object_grads_into(out: &Tensor, w: &[Tensor], d_pre: &[f32], grads: &mut [Vec<f32>]) -> Result<()> {
     let d = Tensor::from_slice(d_pre, out.shape(), &Device::Cpu)?;
     let store = (out * d)?.sum_all()?.backward()?;

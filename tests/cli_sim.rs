@@ -213,6 +213,8 @@ fn high_local_trains_a_high_level_in_one_process() {
     let learned = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting.toml");
     for (args, what) in [
         (vec!["high-local", learned, "--arm", "sos", "--skills", "no-such-run"], "the skills of run 'no-such-run'"),
+        (vec!["high-local", learned, "--arm", "sos", "--skills", "no-such-run", "--checked", "600000"], "no checked skills in "),
+        (vec!["high-local", config, "--arm", "sos", "--checked", "600000"], "--checked composes a run's checked skills, but train.skills is \"oracle\""),
         (vec!["high-local", config, "--arm", "third_order"], "arm third_order is not among train.arms"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_sos")).args(&args).current_dir(folder.path()).output().unwrap();

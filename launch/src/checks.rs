@@ -73,6 +73,22 @@ pub fn checked_dir(dir: &Path, env_steps: u64) -> PathBuf {
     dir.join("checked").join(format!("{env_steps:010}"))
 }
 
+/// The first checkpoint `train.keep_checked` kept in stage folder `dir` at or past `env_steps`
+/// (a check runs on the first checkpoint past its mark, so its folder is named by the steps it
+/// composed): its env steps and its folder.
+pub fn checked_at_or_past(dir: &Path, env_steps: u64) -> Result<(u64, PathBuf)> {
+    let root = dir.join("checked");
+    let mut kept: Vec<u64> = std::fs::read_dir(&root)
+        .with_context(|| format!("no checked skills in {} (train.keep_checked keeps them)", root.display()))?
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok())
+        .collect();
+    kept.sort_unstable();
+    match kept.iter().find(|&&n| n >= env_steps) {
+        Some(&n) => Ok((n, checked_dir(dir, n))),
+        None => anyhow::bail!("no skills checked at or past {env_steps} env steps in {} (kept: {:?})", root.display(), kept),
+    }
+}
+
 /// Copies the checkpoint of `meta_path` (its tensors, then its metadata, as the learner writes
 /// them) into `into`, and returns the copy's metadata file. A checkpoint the learner removed
 /// meanwhile leaves nothing behind.
@@ -273,6 +289,11 @@ mod tests {
             assert_eq!((meta.updates, meta.extra["env_steps"].as_u64()), (updates, Some(env_steps)), "{}", kept.display());
         }
         assert_eq!(std::fs::read_dir(arm_dir.join("checked")).unwrap().count(), 3, "one folder per check");
+        // `sos high-local --checked N` takes the first kept at or past N.
+        assert_eq!(checked_at_or_past(&arm_dir, 2000).unwrap(), (2500, checked_dir(&arm_dir, 2500)));
+        assert_eq!(checked_at_or_past(&arm_dir, 1800).unwrap().0, 1800);
+        let e = checked_at_or_past(&arm_dir, 2601).unwrap_err().to_string();
+        assert!(e.contains("no skills checked at or past 2601 env steps") && e.contains("[1800, 2500, 2600]"), "{e}");
         // Started again, the checks go on from the file.
         let again = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir).unwrap().unwrap();
         assert_eq!((again.next, again.last_updates), (3000, Some(31)));

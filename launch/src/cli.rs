@@ -53,6 +53,10 @@ pub struct HighLocalArgs {
     /// "oracle"`).
     #[arg(long, default_value = "")]
     pub skills: String,
+    /// Compose the skills that `train.keep_checked` kept at the skill stage's first check at or
+    /// past this many env steps (`runs/RUN/ARM/checked/N/`), rather than the stage's last.
+    #[arg(long)]
+    pub checked: Option<u64>,
     /// section.key=value settings over the config's (e.g. high.replay_frequency=1).
     #[arg(long = "set")]
     pub set: Vec<String>,

@@ -19,6 +19,9 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
     if !config.train.arms().contains(&a.arm) {
         anyhow::bail!("{}: arm {} is not among train.arms", a.config.display(), a.arm);
     }
+    if a.checked.is_some() && config.train.skills == SkillSource::Oracle {
+        anyhow::bail!("{}: --checked composes a run's checked skills, but train.skills is \"oracle\"", a.config.display());
+    }
     let run_dir = crate::runs::run_dir(&a.skills);
     let high = crate::train::high_config(&config, a.arm, &run_dir)?;
     let c = local_config(&config, &high, a.arm)?;
@@ -27,7 +30,15 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
         agent::eval::Skills::Oracle
     } else {
         let arm_config = crate::train::arm_config(&config, a.arm, &run_dir)?;
-        let dir = std::path::Path::new(&arm_config.run.state_dir).join("learner");
+        let arm_dir = std::path::Path::new(&arm_config.run.state_dir);
+        let dir = match a.checked {
+            Some(n) => {
+                let (at, dir) = crate::checks::checked_at_or_past(arm_dir, n).with_context(|| format!("arm {}: the skills of run '{}'", a.arm, a.skills))?;
+                eprintln!("[sos] the skills checked at {at} env steps ({})", dir.display());
+                dir
+            }
+            None => arm_dir.join("learner"),
+        };
         params = agent::learner::load_policy(&dir, &crate::train::node_spec(&arm_config)?)
             .with_context(|| format!("arm {}: the skills of run '{}' ({})", a.arm, a.skills, dir.display()))?;
         agent::eval::Skills::Learned(&params)

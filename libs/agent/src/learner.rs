@@ -218,8 +218,9 @@ impl Learner {
             grads: sizes.iter().map(|&n| vec![0.0; n]).collect(),
             cells_sq: 0.0,
             objects_out: None,
-            proj: vec![0.0; rows_p * spec.hidden],
-            want: vec![false; rows_p],
+            // Without the per-position encodings nothing reads the projections.
+            proj: vec![0.0; if spec.positions { rows_p * spec.hidden } else { 0 }],
+            want: vec![false; if spec.positions { rows_p } else { 0 }],
         })
     }
 
@@ -361,14 +362,16 @@ impl Learner {
     /// the items' cells `idx`, with the projections of the (position, object) pairs `idx` and
     /// `also` hold.
     fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize]) -> Result<Vec<f32>> {
-        let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
-        let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
-        for r in idx.iter().chain(also) {
-            self.want[clamp(r)] = true;
-        }
-        online.host_projections_into(Some(&self.want), &mut self.proj)?;
-        for r in idx.iter().chain(also) {
-            self.want[clamp(r)] = false;
+        if self.spec.positions {
+            let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
+            let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
+            for r in idx.iter().chain(also) {
+                self.want[clamp(r)] = true;
+            }
+            online.host_projections_into(Some(&self.want), &mut self.proj)?;
+            for r in idx.iter().chain(also) {
+                self.want[clamp(r)] = false;
+            }
         }
         let (pre, objects) = online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
         self.objects_out = objects;

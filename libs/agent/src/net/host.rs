@@ -83,10 +83,11 @@ impl Params {
     }
 
     /// The first-layer projections of every (cell, object) pair as a host table (what
-    /// [`Params::projections`] computes, by hand).
+    /// [`Params::projections`] computes, by hand); empty without the per-position encodings
+    /// (`Spec::positions` false), where nothing reads it.
     pub fn host_projections(&self) -> Result<Vec<f32>> {
         let s = &self.spec;
-        let mut out = vec![0f32; s.cells * NUM_OBJECTS * s.hidden];
+        let mut out = vec![0f32; if s.positions { s.cells * NUM_OBJECTS * s.hidden } else { 0 }];
         self.host_projections_into(None, &mut out)?;
         Ok(out)
     }

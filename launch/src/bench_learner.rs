@@ -82,28 +82,28 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
     // `sampled4_objects64` and `…x2`: with the object set encoder of 64 units (`learner.objects`),
     // one and two layers per object (`learner.object_layers`); `…x2_alone`: the encoder of two
     // layers without the per-position encodings (`learner.positions = false`).
-    // `sampled4_quick`: configs/crafting.toml's learner: its network (the encoder alone with the
-    // cells around the agent, without the composite task's inputs), and each item's six singles,
-    // its own chain, the hand-overs of a finished skill and others drawn up to 4.
-    let quick = Spec { task_inputs: false, ..spec.with_objects(64).with_object_layers(2).with_positions(false).with_object_local(true) };
+    // `sampled4_quick`: configs/crafting.toml's learner, read from the config itself: its network
+    // (the encoder alone with the cells around the agent, without the composite task's inputs)
+    // and its relabelling (each item's six singles, its own chain, the hand-overs of a finished
+    // skill and others drawn up to 4).
+    let quick = config::RunConfig::parse(include_str!("../../configs/crafting.toml"), "configs/crafting.toml", &[]).map_err(anyhow::Error::msg)?;
+    let quick_spec = quick.skills_spec().map_err(anyhow::Error::msg)?;
+    anyhow::ensure!(quick_spec.cells == spec.cells, "configs/crafting.toml's skills network sees {} positions, the bench's transitions {}", quick_spec.cells, spec.cells);
+    let drawn = |relabel_sample, advantage_learning| LearnerConfig { rho: 0.5, relabel_sample, advantage_learning, ..Default::default() };
     let modes = [
-        ("collected", 0, false, 0.0, spec),
-        ("sampled4", 4, true, 0.0, spec),
-        ("all", 0, true, 0.0, spec),
-        ("sampled4_context8", 4, true, 0.0, spec.with_context(8)),
-        ("sampled4_al", 4, true, 0.5, spec),
-        ("sampled4_objects64", 4, true, 0.0, spec.with_objects(64)),
-        ("sampled4_objects64x2", 4, true, 0.0, spec.with_objects(64).with_object_layers(2)),
-        ("sampled4_objects64x2_alone", 4, true, 0.0, spec.with_objects(64).with_object_layers(2).with_positions(false)),
-        ("sampled4_quick", 4, true, 0.0, quick),
+        ("collected", false, drawn(0, 0.0), spec),
+        ("sampled4", true, drawn(4, 0.0), spec),
+        ("all", true, drawn(0, 0.0), spec),
+        ("sampled4_context8", true, drawn(4, 0.0), spec.with_context(8)),
+        ("sampled4_al", true, drawn(4, 0.5), spec),
+        ("sampled4_objects64", true, drawn(4, 0.0), spec.with_objects(64)),
+        ("sampled4_objects64x2", true, drawn(4, 0.0), spec.with_objects(64).with_object_layers(2)),
+        ("sampled4_objects64x2_alone", true, drawn(4, 0.0), spec.with_objects(64).with_object_layers(2).with_positions(false)),
+        ("sampled4_quick", true, quick.learner_config(false), quick_spec),
     ];
     let wanted = |mode: &str| args.modes.is_empty() || ["collected", "sampled4"].contains(&mode) || args.modes.split(',').any(|m| m.trim() == mode);
-    for (mode, sample, all, advantage_learning, spec) in modes.into_iter().filter(|m| wanted(m.0)) {
+    for (mode, all, config, spec) in modes.into_iter().filter(|m| wanted(m.0)) {
         for batch in [32usize, 128] {
-            let mut config = LearnerConfig { rho: 0.5, relabel_sample: sample, advantage_learning, ..Default::default() };
-            if mode == "sampled4_quick" {
-                config = LearnerConfig { relabel_singles: true, relabel_handovers: true, pending_bonus: true, form: agent::relabel::RewardForm::NextState, ..config };
-            }
             let mut learner = Learner::new(spec, config, 1)?;
             let items: Vec<Item> = (0..batch)
                 .map(|i| {

@@ -203,7 +203,6 @@ impl Learner {
             Some(t) => t,
             None => deep_copy(&online)?,
         };
-        let rows_p = spec.cells * crate::spec::NUM_OBJECTS;
         Ok(Learner {
             spec,
             config,
@@ -218,9 +217,8 @@ impl Learner {
             grads: sizes.iter().map(|&n| vec![0.0; n]).collect(),
             cells_sq: 0.0,
             objects_out: None,
-            // Without the per-position encodings nothing reads the projections.
-            proj: vec![0.0; if spec.positions { rows_p * spec.hidden } else { 0 }],
-            want: vec![false; if spec.positions { rows_p } else { 0 }],
+            proj: vec![0.0; spec.projection_rows() * spec.hidden],
+            want: vec![false; spec.projection_rows()],
         })
     }
 
@@ -363,7 +361,7 @@ impl Learner {
     /// `also` hold.
     fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize]) -> Result<Vec<f32>> {
         if self.spec.positions {
-            let rows_p = self.spec.cells * crate::spec::NUM_OBJECTS;
+            let rows_p = self.want.len();
             let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
             for r in idx.iter().chain(also) {
                 self.want[clamp(r)] = true;

@@ -382,6 +382,16 @@ impl Spec {
         self.state_extra() + self.max_order * self.num_skills
     }
 
+    /// The rows of the first layer's host projection table, one per (position, object) pair;
+    /// 0 without the per-position encodings (`positions` false), where nothing reads it.
+    pub fn projection_rows(&self) -> usize {
+        if self.positions {
+            self.cells * NUM_OBJECTS
+        } else {
+            0
+        }
+    }
+
     /// The width of the input the flattened-embedding form of the network would see.
     pub fn input_width(&self) -> usize {
         self.cells * self.embed + self.extra()

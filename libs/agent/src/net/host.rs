@@ -83,11 +83,11 @@ impl Params {
     }
 
     /// The first-layer projections of every (cell, object) pair as a host table (what
-    /// [`Params::projections`] computes, by hand); empty without the per-position encodings
-    /// (`Spec::positions` false), where nothing reads it.
+    /// [`Params::projections`] computes, by hand), of [`Spec::projection_rows`] rows: none
+    /// without the per-position encodings, where nothing reads it.
     pub fn host_projections(&self) -> Result<Vec<f32>> {
         let s = &self.spec;
-        let mut out = vec![0f32; if s.positions { s.cells * NUM_OBJECTS * s.hidden } else { 0 }];
+        let mut out = vec![0f32; s.projection_rows() * s.hidden];
         self.host_projections_into(None, &mut out)?;
         Ok(out)
     }

@@ -183,16 +183,21 @@ pub(super) fn relu_grad(d: &mut [f32], y: &[f32]) {
 }
 
 /// Σ over rows of a [rows, w] matrix.
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
 pub(super) fn column_sums(x: &[f32], w: usize) -> Vec<f32> {
     let mut s = vec![0f32; w];
-    for row in x.chunks_exact(w) {
-        for (a, &v) in s.iter_mut().zip(row) {
+    sum_rows_into(&mut s, x);
+    s
+}
+
+/// acc += Σ over the rows of `x` (width u = acc's).
+#[allow(unsafe_code)]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
+pub(super) fn sum_rows_into(acc: &mut [f32], x: &[f32]) {
+    for row in x.chunks_exact(acc.len()) {
+        for (a, &v) in acc.iter_mut().zip(row) {
             *a += v;
         }
     }
-    s
 }
 
 /// x ← max(x + b, 0) row by row.

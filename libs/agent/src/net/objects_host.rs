@@ -18,7 +18,7 @@
 //!             the rows r of observation i of dZ1_{r,o}; db = Σ_r dD_r, dWd = dᵀ·dD, dWl from
 //!             Σ_{r of i} dD_r at each observation's cells, dWx = Xᵀ·dA.
 
-use super::host::{bias_relu, column_sums, relu_grad};
+use super::host::{bias_relu, column_sums, relu_grad, sum_rows_into};
 use super::kernels::{add_sparse_product, matmul, sparse_product_grad};
 use super::objects::{local_hot, object_features, object_width};
 use super::*;
@@ -100,17 +100,6 @@ fn add_to_rows(acc: &mut [f32], x: &[f32]) {
     }
 }
 
-/// acc += Σ over the rows of `x` (width u = acc's).
-#[allow(unsafe_code)]
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-fn sum_rows_into(acc: &mut [f32], x: &[f32]) {
-    for row in x.chunks_exact(acc.len()) {
-        for (a, &v) in acc.iter_mut().zip(row) {
-            *a += v;
-        }
-    }
-}
-
 /// acc += x elementwise.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
@@ -120,21 +109,33 @@ fn add_into(acc: &mut [f32], x: &[f32]) {
     }
 }
 
+/// The encoder's weights' places among its parameters (`obj.*` in [`names`] order): b, wd, wp
+/// and wx, then b2 and w2 with a second layer, then wl with the cells around the agent.
+const B: usize = 0;
+const WD: usize = 1;
+const WP: usize = 2;
+const WX: usize = 3;
+const B2: usize = 4;
+const W2: usize = 5;
+
+/// Where `obj.wl` is among the encoder's parameters.
+fn wl_slot(s: &Spec) -> usize {
+    if s.object_layers == 2 {
+        W2 + 1
+    } else {
+        B2
+    }
+}
+
 impl Params {
     fn object_weights(&self) -> Result<Weights> {
         let s = &self.spec;
         let at = objects_at(s);
         let w = &self.tensors[at..at + object_params(s)];
         let v = |t: &Tensor| with_values(t, <[f32]>::to_vec);
-        let mut k = 4;
-        let second = if s.object_layers == 2 {
-            k += 2;
-            Some((v(&w[4])?, v(&w[5])?))
-        } else {
-            None
-        };
-        let wl = if s.object_local { Some(v(&w[k])?) } else { None };
-        Ok(Weights { b: v(&w[0])?, wd: v(&w[1])?, wp: v(&w[2])?, wx: v(&w[3])?, second, wl })
+        let second = if s.object_layers == 2 { Some((v(&w[B2])?, v(&w[W2])?)) } else { None };
+        let wl = if s.object_local { Some(v(&w[wl_slot(s)])?) } else { None };
+        Ok(Weights { b: v(&w[B])?, wd: v(&w[WD])?, wp: v(&w[WP])?, wx: v(&w[WX])?, second, wl })
     }
 
     /// Adds the set encoder's part of the first layer to `pre` ([rows, hidden]): `idx` holds
@@ -232,8 +233,8 @@ impl Params {
         // The pooling's map into the first layer, then the pooling.
         let mut dp = vec![0f32; rows * 2 * u];
         matmul(rows, 2 * u, h, &mut dp, d_pre, false, &w.wp, true, false);
-        resized(&mut grads[2], 2 * u * h);
-        matmul(2 * u, h, rows, &mut grads[2], &kept.pooled, true, d_pre, false, false);
+        resized(&mut grads[WP], 2 * u * h);
+        matmul(2 * u, h, rows, &mut grads[WP], &kept.pooled, true, d_pre, false, false);
         let n = kept.row_start[rows];
         let mut dt = vec![0f32; n * u];
         for r in 0..rows {
@@ -258,9 +259,9 @@ impl Params {
         // The second layer.
         if let Some((_, w2)) = &w.second {
             relu_grad(&mut dt, &kept.h2);
-            grads[4] = column_sums(&dt, u);
-            resized(&mut grads[5], u * u);
-            matmul(u, u, n, &mut grads[5], &kept.h1, true, &dt, false, false);
+            grads[B2] = column_sums(&dt, u);
+            resized(&mut grads[W2], u * u);
+            matmul(u, u, n, &mut grads[W2], &kept.h1, true, &dt, false, false);
             let mut dh1 = vec![0f32; n * u];
             matmul(n, u, u, &mut dh1, &dt, false, w2, true, false);
             dt = dh1;
@@ -274,13 +275,13 @@ impl Params {
             sum_rows_into(&mut dd[r * u..(r + 1) * u], z);
             add_into(&mut da[kept.start[g] * u..kept.start[g + 1] * u], z);
         }
-        grads[0] = column_sums(&dd, u);
-        resized(&mut grads[1], e * u);
-        sparse_product_grad(&kept.extra, e, &dd, u, &mut grads[1]);
-        resized(&mut grads[3], dx * u);
-        matmul(dx, u, n_obj, &mut grads[3], &kept.x, true, &da, false, false);
+        grads[B] = column_sums(&dd, u);
+        resized(&mut grads[WD], e * u);
+        sparse_product_grad(&kept.extra, e, &dd, u, &mut grads[WD]);
+        resized(&mut grads[WX], dx * u);
+        matmul(dx, u, n_obj, &mut grads[WX], &kept.x, true, &da, false, false);
         if s.object_local {
-            let k = if s.object_layers == 2 { 6 } else { 4 };
+            let k = wl_slot(s);
             let items = kept.start.len() - 1;
             let mut dl = vec![0f32; items * u];
             for (d, &g) in dd.chunks_exact(u).zip(&kept.group) {
@@ -311,7 +312,7 @@ mod tests {
     fn the_host_encoder_matches_its_candle_graph_on_grouped_rows_with_and_without_objects() {
         let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 24).unwrap().with_view(crate::spec::View::EgocentricSectors);
         let mut rng = Rng::new(21);
-        for spec in [ego.with_objects(7), ego.with_objects(7).with_object_layers(2).with_object_local(true).with_positions(false)] {
+        for spec in [ego.with_objects(7), ego.with_objects(7).with_object_local(true), ego.with_objects(7).with_object_layers(2).with_object_local(true).with_positions(false)] {
             // Random weights throughout, so that the units are on and off in both layers.
             let params = Params::from_flat(&spec, &(0..param_count(&spec)).map(|_| (rng.unit_f64() - 0.5) as f32).collect::<Vec<_>>()).unwrap();
             let obs: Vec<Vec<u8>> = (0..4)

@@ -269,6 +269,51 @@ fn two_launchers_of_one_run_started_together_leave_one_running() {
     }
 }
 
+/// A run of the same name started from another folder: its shared memory would be the first
+/// run's (a domain is named by the run's name alone). Its launcher used to remove the first
+/// run's files as stale, then fail on the broken bus (`PublishSubscribeOpenError(
+/// HangsInCreation)`). It now exits non-zero naming the first run's folder, and the first run
+/// goes on; once that stops, its name's lock file is gone.
+#[test]
+fn a_run_of_the_same_name_from_another_folder_is_refused() {
+    let first = Run::start("samename", SWAP_DEMO);
+    let files = messages::domain_files(&first.name);
+    let other = common::test_folder("samename-other");
+    std::fs::write(other.path().join("run.toml"), SWAP_DEMO).unwrap();
+    let log = other.path().join("launcher.log");
+    let mut second = Command::new(sos_bin())
+        .args(["run", "run.toml", "--name", &first.name])
+        .current_dir(other.path())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = second.try_wait().unwrap() {
+            break status;
+        }
+        if start.elapsed() > Duration::from_secs(30) {
+            let _ = Command::new(sos_bin()).args(["stop", "--run", &first.name]).current_dir(other.path()).output();
+            let _ = second.kill();
+            panic!("the second launcher is still running: {}", std::fs::read_to_string(&log).unwrap_or_default());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let err = std::fs::read_to_string(&log).unwrap();
+    let folder = first.dir.join("runs").join(&first.name).canonicalize().unwrap();
+    assert!(!status.success() && err.contains("already running on this machine from") && err.contains(&folder.display().to_string()), "{err}");
+    assert!(!other.path().join("runs").join(&first.name).join("state.json").exists(), "the second launcher wrote a run state");
+    assert!(files.iter().all(|f| f.exists()), "the first run's shared memory is gone");
+    let s = first.snapshot().unwrap();
+    let episodes = s["episodes"].as_u64().unwrap();
+    first.wait_for("more episodes", Duration::from_secs(30), |s| s["episodes"].as_u64().unwrap_or(0) > episodes);
+    let name = first.name.clone();
+    first.stop();
+    assert!(!messages::launcher_lock_path(&name).exists(), "the name's lock file is left");
+}
+
 /// Stopping a run whose name begins another live run's name (`d` and `d_a`) leaves the other
 /// run's shared memory alone: it keeps going and survives a node restart.
 #[test]

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use config::{Backend, Node, PlannerKind, RestartPolicy, RunConfig};
+use nix::fcntl::{Flock, FlockArg};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 
@@ -137,17 +138,71 @@ pub(crate) fn clean_up_after(run: &str, state: &RunState) {
     }
 }
 
-/// Takes the run folder's launcher lock, or says which launcher holds it.
-pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<nix::fcntl::Flock<fs::File>> {
+/// A launcher's hold on a run (or a host part): the run folder's lock, and the machine-wide lock
+/// of the run's name. The kernel drops both when the launcher ends, even on kill -9.
+pub(crate) struct RunLock {
+    _folder: Flock<fs::File>,
+    _name: Flock<fs::File>,
+    name_path: PathBuf,
+}
+
+impl Drop for RunLock {
+    /// The name's file goes while it is still held (the lock goes after, with the fields): a
+    /// launcher that opened it meanwhile finds, once it holds it, that the path no longer names
+    /// it, and takes the path's new file instead.
+    fn drop(&mut self) {
+        let _ = fs::remove_file(&self.name_path);
+    }
+}
+
+/// Takes the run folder's launcher lock, then the machine-wide lock of the run's name, or says
+/// which launcher holds them.
+pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<RunLock> {
     let path = dir.join("launcher.lock");
     let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
-    match nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock) {
-        Ok(lock) => Ok(lock),
+    let folder = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+        Ok(lock) => lock,
         Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
             let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
             bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
         }
-        Err((_, e)) => Err(anyhow::anyhow!("locking {}: {e}", path.display())),
+        Err((_, e)) => bail!("locking {}: {e}", path.display()),
+    };
+    let (name, name_path) = lock_name(run, dir)?;
+    Ok(RunLock { _folder: folder, _name: name, name_path })
+}
+
+/// The machine-wide lock of a run's name (`messages::launcher_lock_path`): a run's shared memory
+/// is named by its name alone, so a launcher of the same name in another folder would share the
+/// bus, then remove its files as stale. The holder writes its pid and run folder into the file.
+fn lock_name(run: &str, dir: &Path) -> Result<(Flock<fs::File>, PathBuf)> {
+    use std::io::{Read, Write};
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    let path = messages::launcher_lock_path(run);
+    loop {
+        let file = fs::OpenOptions::new().create(true).truncate(false).read(true).write(true).mode(0o600).open(&path).with_context(|| format!("opening {}", path.display()))?;
+        match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+            Ok(mut lock) => {
+                // The launcher before this one removes the file as it lets go of it.
+                if fs::metadata(&path).map(|m| m.ino()).ok() != Some(lock.metadata()?.ino()) {
+                    continue;
+                }
+                let folder = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+                lock.set_len(0)?;
+                write!(lock, "{}\n{}\n", std::process::id(), folder.display()).with_context(|| format!("writing {}", path.display()))?;
+                return Ok((lock, path));
+            }
+            Err((mut file, nix::errno::Errno::EWOULDBLOCK)) => {
+                let mut text = String::new();
+                let _ = file.read_to_string(&mut text);
+                let mut lines = text.lines();
+                let (pid, folder) = (lines.next().unwrap_or("?"), lines.next().unwrap_or("?"));
+                bail!(
+                    "run '{run}' is already running on this machine from {folder} (launcher pid {pid}); a run's shared memory is named by its name alone, so give this one another name (--name)"
+                )
+            }
+            Err((_, e)) => bail!("locking {}: {e}", path.display()),
+        }
     }
 }
 

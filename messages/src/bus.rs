@@ -90,6 +90,13 @@ pub fn domain_prefix(part: &str) -> String {
     }
 }
 
+/// The machine-wide lock file of a run's (or a host part's) name, beside its shared memory: the
+/// domain is named by the name alone, so one launcher per name may run on a machine, whatever
+/// folder it runs from. It begins `sos.`, which no domain's prefix does (`sos_`, `sos-`).
+pub fn launcher_lock_path(part: &str) -> std::path::PathBuf {
+    std::path::Path::new("/dev/shm").join(format!("sos.launcher.{part}"))
+}
+
 /// The iceoryx2 domain of a run (or of a host part): its own file prefix, so nothing is shared
 /// with other runs or parts.
 pub fn domain_config(run: &str) -> Result<Config, BusError> {

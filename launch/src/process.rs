@@ -155,18 +155,24 @@ impl Drop for RunLock {
     }
 }
 
+/// An exclusive lock on the file at `path` (created 0600 if missing), held until it is dropped
+/// or this process ends; None when another process holds it.
+fn try_lock(path: &Path) -> Result<Option<Flock<fs::File>>> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let file = fs::OpenOptions::new().create(true).truncate(false).write(true).mode(0o600).open(path).with_context(|| format!("opening {}", path.display()))?;
+    match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+        Ok(lock) => Ok(Some(lock)),
+        Err((_, nix::errno::Errno::EWOULDBLOCK)) => Ok(None),
+        Err((_, e)) => bail!("locking {}: {e}", path.display()),
+    }
+}
+
 /// Takes the run folder's launcher lock, then the machine-wide lock of the run's name, or says
 /// which launcher holds them.
 pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<RunLock> {
-    let path = dir.join("launcher.lock");
-    let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
-    let folder = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-        Ok(lock) => lock,
-        Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
-            let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
-            bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
-        }
-        Err((_, e)) => bail!("locking {}: {e}", path.display()),
+    let Some(folder) = try_lock(&dir.join("launcher.lock"))? else {
+        let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
+        bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
     };
     let (name, name_path) = lock_name(run, dir)?;
     Ok(RunLock { _folder: folder, _name: name, name_path })
@@ -176,33 +182,24 @@ pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<RunLock> {
 /// is named by its name alone, so a launcher of the same name in another folder would share the
 /// bus, then remove its files as stale. The holder writes its pid and run folder into the file.
 fn lock_name(run: &str, dir: &Path) -> Result<(Flock<fs::File>, PathBuf)> {
-    use std::io::{Read, Write};
-    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    use std::io::Write;
+    use std::os::unix::fs::MetadataExt;
     let path = messages::launcher_lock_path(run);
     loop {
-        let file = fs::OpenOptions::new().create(true).truncate(false).read(true).write(true).mode(0o600).open(&path).with_context(|| format!("opening {}", path.display()))?;
-        match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-            Ok(mut lock) => {
-                // The launcher before this one removes the file as it lets go of it.
-                if fs::metadata(&path).map(|m| m.ino()).ok() != Some(lock.metadata()?.ino()) {
-                    continue;
-                }
-                let folder = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
-                lock.set_len(0)?;
-                write!(lock, "{}\n{}\n", std::process::id(), folder.display()).with_context(|| format!("writing {}", path.display()))?;
-                return Ok((lock, path));
-            }
-            Err((mut file, nix::errno::Errno::EWOULDBLOCK)) => {
-                let mut text = String::new();
-                let _ = file.read_to_string(&mut text);
-                let mut lines = text.lines();
-                let (pid, folder) = (lines.next().unwrap_or("?"), lines.next().unwrap_or("?"));
-                bail!(
-                    "run '{run}' is already running on this machine from {folder} (launcher pid {pid}); a run's shared memory is named by its name alone, so give this one another name (--name)"
-                )
-            }
-            Err((_, e)) => bail!("locking {}: {e}", path.display()),
+        let Some(mut lock) = try_lock(&path)? else {
+            let text = fs::read_to_string(&path).unwrap_or_default();
+            let mut lines = text.lines();
+            let (pid, folder) = (lines.next().unwrap_or("?"), lines.next().unwrap_or("?"));
+            bail!("run '{run}' is already running on this machine from {folder} (launcher pid {pid}); a run's shared memory is named by its name alone, so give this one another name (--name)")
+        };
+        // The launcher before this one removes the file as it lets go of it.
+        if fs::metadata(&path).map(|m| m.ino()).ok() != Some(lock.metadata()?.ino()) {
+            continue;
         }
+        let folder = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+        lock.set_len(0)?;
+        write!(lock, "{}\n{}\n", std::process::id(), folder.display()).with_context(|| format!("writing {}", path.display()))?;
+        return Ok((lock, path));
     }
 }
 

@@ -90,11 +90,14 @@ pub fn domain_prefix(part: &str) -> String {
     }
 }
 
+/// Where iceoryx2 keeps a domain's shared-memory files on Linux.
+const SHM: &str = "/dev/shm";
+
 /// The machine-wide lock file of a run's (or a host part's) name, beside its shared memory: the
 /// domain is named by the name alone, so one launcher per name may run on a machine, whatever
 /// folder it runs from. It begins `sos.`, which no domain's prefix does (`sos_`, `sos-`).
 pub fn launcher_lock_path(part: &str) -> std::path::PathBuf {
-    std::path::Path::new("/dev/shm").join(format!("sos.launcher.{part}"))
+    std::path::Path::new(SHM).join(format!("sos.launcher.{part}"))
 }
 
 /// The iceoryx2 domain of a run (or of a host part): its own file prefix, so nothing is shared
@@ -108,7 +111,7 @@ pub fn domain_config(run: &str) -> Result<Config, BusError> {
 
 /// The shared-memory files of a run's domain (for cleanup after the last node is gone).
 pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
-    files_with_prefix(std::path::Path::new("/dev/shm"), &domain_prefix(run))
+    files_with_prefix(std::path::Path::new(SHM), &domain_prefix(run))
 }
 
 fn files_with_prefix(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {

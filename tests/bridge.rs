@@ -139,8 +139,8 @@ fn skills_train_across_two_hosts_and_every_transition_is_accounted_for() {
     let dir = folder.path();
     std::fs::write(dir.join("run.toml"), SPLIT.replace("PORT", &free_port().to_string())).unwrap();
     let name = format!("t{}-split", std::process::id());
-    let learner = Run::spawn_part(dir, &name, "learner");
-    let actors = Run::spawn_part(dir, &name, "actors");
+    let learner = Run::spawn_part(dir, &name, "learner", &[]);
+    let actors = Run::spawn_part(dir, &name, "actors", &[]);
     // The learner host hears the actor host's nodes through the link, and trains.
     let s = learner.wait_for("updates from transitions across the link", Duration::from_secs(120), |s| {
         s["learner"]["updates"].as_u64() > Some(200) && s["replay"]["inserts"].as_u64() > Some(10_000)
@@ -199,8 +199,8 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
         .replace("[bridge]\n", "[bridge]\non_link_loss = \"continue\"\n");
     std::fs::write(dir.join("run.toml"), config).unwrap();
     let name = format!("t{}-cut", std::process::id());
-    let learner = Run::spawn_part(dir, &name, "learner");
-    let actors = Run::spawn_part(dir, &name, "actors");
+    let learner = Run::spawn_part(dir, &name, "learner", &[]);
+    let actors = Run::spawn_part(dir, &name, "actors", &[]);
     learner.wait_for("transitions across the relay", Duration::from_secs(120), |s| s["replay"]["inserts"].as_u64() > Some(10_000));
 
     relay.cut();
@@ -260,6 +260,32 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
 
     let (sent, received, missed) = stop_and_account(actors, learner);
     assert_eq!((received, missed), (sent, 0), "the link's break lost nothing");
+}
+
+/// Host parts of different configs do not join: the actor part's bridge asks the learner
+/// part's for its settings, refuses with the keys that differ named, and its launcher stops the
+/// part with that reason instead of restarting the bridge; nothing reached the replay.
+#[test]
+fn host_parts_of_different_configs_refuse_to_join_naming_the_keys() {
+    let folder = test_folder("splitdiffer");
+    let dir = folder.path();
+    std::fs::write(dir.join("run.toml"), SPLIT.replace("PORT", &free_port().to_string())).unwrap();
+    let name = format!("t{}-differ", std::process::id());
+    let learner = Run::spawn_part(dir, &name, "learner", &[]);
+    let mut actors = Run::spawn_part(dir, &name, "actors", &["env.domain=crafting", "planner.chains=[\"wood\", \"grass\"]", "env.curriculum=false"]);
+    let status = actors.wait_exit(Duration::from_secs(90));
+    let log = actors.log();
+    assert!(!status.success(), "{log}");
+    for says in ["node bridge refused to run as configured", "env.domain: \"crafting\" here, \"placement\" on 'learner'", "planner.chains", "env.curriculum"] {
+        assert!(log.contains(says), "expected '{says}' in:\n{log}");
+    }
+    assert!(!log.contains("restarted as pid"), "a refusal is not restarted:\n{log}");
+    assert!(messages::domain_files(&actors.name).is_empty(), "shared memory left: {:?}", messages::domain_files(&actors.name));
+    let s = learner.snapshot().expect("the learner part runs on");
+    assert_eq!(s["replay"]["inserts"].as_u64().unwrap_or(0), 0, "nothing crossed: {s}");
+    let bridge_log = std::fs::read_to_string(dir.join("runs").join(&learner.name).join("logs").join("bridge.log")).unwrap();
+    assert!(bridge_log.contains("host 'actors' asked to join with a different config"), "{bridge_log}");
+    learner.stop();
 }
 
 /// A host part's config names what is wrong before any node starts.

@@ -211,6 +211,10 @@ fn swapping_a_node_that_does_not_exist_says_so() {
     let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", "kind=psychic"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("planner.kind"));
+    // [env] is the whole set's: `swap env` says how to change it instead of asking for [env].
+    let o = run.sos(&["swap", "env", "--run", &run.name, "--set", "envs=32"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("to change [env], stop the run") && !err.contains("change only [env]"), "{err}");
     // A checkpoint the node could not start from: refused, and the old executor keeps running.
     let before = Run::pid(&run.snapshot().unwrap(), "executor");
     let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", "backend=learned", "--set", "checkpoint=/nonexistent"]);
@@ -389,6 +393,14 @@ fn the_metrics_file_is_rotated_and_the_monitor_still_attaches() {
     }
     let s = run.wait_for("a snapshot after the rotation", Duration::from_secs(30), |s| s["window"]["episodes"] == 50);
     assert!(s["episodes"].as_u64().unwrap() >= 50, "{s}");
+    // Each monitor attaching after the rotation reads both files: the env's steps and ticks,
+    // and no episode records taken for missing.
+    for _ in 0..5 {
+        let s = run.snapshot().unwrap();
+        assert!(s["env_steps"].as_u64() > Some(0) && s["tick"].as_u64() > Some(0), "{s}");
+        assert_eq!(s["episode_records_missed"], 0, "{s}");
+        std::thread::sleep(Duration::from_millis(300));
+    }
     assert!(std::fs::metadata(folder.join("metrics.jsonl")).unwrap().len() <= 2 << 20);
     run.stop();
 }
@@ -452,4 +464,135 @@ fn one_monitor_too_many_is_told_so() {
     }
     run.wait_for("a monitor again after the others left", Duration::from_secs(30), |s| s["episodes"].as_u64() > Some(0));
     run.stop();
+}
+
+/// The run's node pids, as its monitor shows them.
+fn node_pids(s: &Value) -> Vec<u64> {
+    s["nodes"].as_array().unwrap().iter().map(|n| n["pid"].as_u64().unwrap()).collect()
+}
+
+/// A run whose output goes to a pipe that closes (`sos run … 2>&1 | head -1`, a killed `tee`): the
+/// launcher drops what it can no longer print, goes on writing its own log in the run's
+/// folder, and the run keeps going until `sos stop`, which ends it cleanly.
+#[test]
+fn a_closed_output_pipe_does_not_end_the_run() {
+    let (run, output) = Run::spawn_piped("pipe", SWAP_DEMO);
+    let mut output = std::io::BufReader::new(output);
+    let mut first = String::new();
+    std::io::BufRead::read_line(&mut output, &mut first).unwrap();
+    assert!(first.starts_with("[sos]"), "{first}");
+    drop(output);
+    let s = run.wait_for("episodes after the pipe closed", Duration::from_secs(60), |s| s["episodes"].as_u64() > Some(0));
+    // The launcher prints on a swap: with nobody reading, the swap is still served.
+    let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", "order=2"]);
+    assert!(o.status.success(), "swap: {}", String::from_utf8_lossy(&o.stderr));
+    let after = run.wait_for("more episodes after the swap", Duration::from_secs(60), |a| a["episodes"].as_u64() > Some(s["episodes"].as_u64().unwrap() + 100));
+    assert_eq!(Run::pid(&after, "env"), Run::pid(&s, "env"), "the env kept running: {after}");
+    let log = std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("logs").join("launcher.log")).unwrap();
+    assert!(log.contains(&format!("swapped planner (pid {}", Run::pid(&s, "planner"))), "the launcher's own log goes on: {log}");
+    // Commands whose reader left before they wrote (`sos ps | head -0`) end quietly: `sos ps`
+    // with 141 as a tool killed by SIGPIPE, the monitor by detaching; no panic, no error line.
+    for (args, code) in [(["ps", "--run", &run.name], 141), (["monitor", "--run", &run.name], 0)] {
+        let (reader, writer) = nix::unistd::pipe().unwrap();
+        drop(reader);
+        let o = Command::new(sos_bin()).args(args).current_dir(&run.dir).stdout(Stdio::from(writer)).stderr(Stdio::piped()).output().unwrap();
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(o.stderr.is_empty(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    run.stop();
+}
+
+/// A stale `state.json` (its launcher dead) that names another live run's env as its node:
+/// the new launcher cannot prove that process is its run's own, and leaves it alone.
+#[test]
+fn a_stale_pid_that_is_another_runs_node_is_never_signalled() {
+    let victim = Run::start("victim", SWAP_DEMO);
+    let env_pid = Run::pid(&victim.snapshot().unwrap(), "env");
+    let dead = dead_pid();
+    let run = Run::start_prepared("stale", SWAP_DEMO, |dir| {
+        let state = serde_json::json!({
+            "run": format!("t{}-stale", std::process::id()), "launcher_pid": dead, "last_change_ms": 0,
+            "nodes": [{"name": "env", "pid": env_pid, "alive": true, "restarts": 0}],
+        });
+        std::fs::write(dir.join("state.json"), state.to_string()).unwrap();
+    });
+    let v = victim.wait_for("the victim's episodes after the other run started", Duration::from_secs(30), |s| s["episodes"].as_u64() > Some(100));
+    assert_eq!(Run::pid(&v, "env"), env_pid, "the other run's env untouched: {v}");
+    assert!(std::path::Path::new(&format!("/proc/{env_pid}")).exists());
+    assert!(!victim.log().contains("node env exited"), "{}", victim.log());
+    run.stop();
+    victim.stop();
+}
+
+/// A pid that no process has now.
+fn dead_pid() -> u32 {
+    let mut child = Command::new("true").spawn().unwrap();
+    let pid = child.id();
+    child.wait().unwrap();
+    pid
+}
+
+/// A stopped run's `state.json` names a launcher pid that another process has since taken:
+/// the run folder's lock, not the pid, says whether a launcher lives, so the run starts and
+/// `sos stop` stops it.
+#[test]
+fn a_reused_launcher_pid_neither_blocks_the_run_nor_its_stop() {
+    let run = Run::start_prepared("reused", SWAP_DEMO, |dir| {
+        let state = serde_json::json!({"run": format!("t{}-reused", std::process::id()), "launcher_pid": std::process::id(), "last_change_ms": 0, "nodes": []});
+        std::fs::write(dir.join("state.json"), state.to_string()).unwrap();
+    });
+    let ps = run.sos(&["ps", "--run", &run.name]);
+    assert!(ps.status.success(), "{}", String::from_utf8_lossy(&ps.stderr));
+    run.stop();
+}
+
+/// `sos stop` of a launcher stopped with SIGSTOP: it is continued and stops its run in order.
+#[test]
+fn stopping_a_sigstopped_launcher_stops_its_run() {
+    let run = Run::start("sigstop", SWAP_DEMO);
+    Command::new("kill").args(["-STOP", &run.launcher.id().to_string()]).status().unwrap();
+    run.stop();
+}
+
+/// A swap asked for just before a stop: the swap is told the run stopped rather than waiting
+/// out its timeout, and the stop ends the run.
+#[test]
+fn a_swap_just_before_a_stop_is_told_the_run_stopped() {
+    let run = Run::start("swapstop", SWAP_DEMO);
+    let swap = Command::new(sos_bin()).args(["swap", "planner", "--run", &run.name, "--set", "order=2"]).current_dir(&run.dir).stderr(Stdio::piped()).spawn().unwrap();
+    run.stop();
+    let o = swap.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() || err.contains("stopped before its launcher answered"), "{err}");
+    assert!(!err.contains("within"), "the swap waited out its timeout: {err}");
+}
+
+/// SIGHUP (the terminal closed) stops the run as SIGTERM does: nodes, shared memory, the
+/// name's lock file.
+#[test]
+fn a_sighup_stops_the_run_and_leaves_nothing_behind() {
+    let mut run = Run::start("sighup", SWAP_DEMO);
+    let pids = node_pids(&run.snapshot().unwrap());
+    Command::new("kill").args(["-HUP", &run.launcher.id().to_string()]).status().unwrap();
+    let status = run.wait_exit(Duration::from_secs(30));
+    assert!(status.success(), "{status}\n{}", run.log());
+    for pid in pids {
+        assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
+    }
+    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left: {:?}", messages::domain_files(&run.name));
+    assert!(!messages::launcher_lock_path(&run.name).exists(), "the name's lock file left");
+}
+
+/// A launcher that runs out of file descriptors while it starts the nodes ends with an error
+/// and leaves no shared memory or lock file behind.
+#[test]
+fn running_out_of_file_descriptors_leaves_nothing_behind() {
+    let folder = common::test_folder("nofile");
+    let name = format!("t{}-nofile", std::process::id());
+    std::fs::write(folder.path().join("run.toml"), SWAP_DEMO).unwrap();
+    let command = format!("ulimit -n 16 && exec '{}' run run.toml --name {name}", sos_bin().display());
+    let o = Command::new("sh").args(["-c", &command]).current_dir(folder.path()).output().unwrap();
+    assert!(!o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(messages::domain_files(&name).is_empty(), "shared memory left: {:?}", messages::domain_files(&name));
+    assert!(!messages::launcher_lock_path(&name).exists(), "the name's lock file left");
 }

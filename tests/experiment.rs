@@ -142,6 +142,16 @@ fn a_killed_experiment_resumes_and_ends_with_every_row_once() {
     assert!(exp.read("third.log").contains("0 to train"), "{}", exp.read("third.log"));
     assert_eq!(exp.read(&format!("experiments/{}/results.csv", exp.name)), csv);
 
+    // A run whose eval.json was damaged is evaluated again, and its rows come back.
+    let eval = dir.join("runs").join(exp.run(1)).join("eval.json");
+    std::fs::OpenOptions::new().write(true).open(&eval).unwrap().set_len(100).unwrap();
+    exp.start("damaged.log");
+    assert!(exp.wait(Duration::from_secs(180), "damaged.log").success(), "{}", exp.read("damaged.log"));
+    assert!(exp.read("damaged.log").contains("1 to train"), "{}", exp.read("damaged.log"));
+    serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&eval).unwrap()).expect("eval.json written again");
+    let again = exp.read(&format!("experiments/{}/results.csv", exp.name));
+    assert_eq!(again.lines().count(), csv.lines().count(), "{again}");
+
     // A changed experiment does not mix its runs with the old ones.
     std::fs::write(dir.join("placement.toml"), placement().replace("eval_episodes = 200", "eval_episodes = 100")).unwrap();
     exp.start("fourth.log");

@@ -67,14 +67,14 @@ pub fn sim(a: &BenchSimArgs) -> Result<()> {
     let python = 3000.0;
     let report = SimBench { placement_steps_per_s: placement, crafting_steps_per_s: crafting, table2_seconds: table2, python_reference_steps_per_s: python };
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        out!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
-    println!("random-policy steps per second, one thread (16 envs, observation encoding and resets included):");
-    println!("  placement {:>12.0}  ({:.0}x the authors' Python package at its best 3k/s)", placement, placement / python);
-    println!("  crafting  {:>12.0}  ({:.0}x)", crafting, crafting / python);
+    out!("random-policy steps per second, one thread (16 envs, observation encoding and resets included):");
+    out!("  placement {:>12.0}  ({:.0}x the authors' Python package at its best 3k/s)", placement, placement / python);
+    out!("  crafting  {:>12.0}  ({:.0}x)", crafting, crafting / python);
     if let Some(t) = table2 {
-        println!(
+        out!(
             "Table 2 (both domains, orders 1-4 and inf, 10 000 episodes each): {t:.1} s on {} threads (the authors' oracle: 214 s for crafting order 1 alone)",
             crate::oracle_cmd::threads(None)
         );
@@ -141,11 +141,11 @@ pub fn bus(a: &BenchBusArgs) -> Result<()> {
         report.tick_p50_us.insert(k.to_string(), p50);
         report.tick_p99_us.insert(k.to_string(), p99);
         if !a.json {
-            println!("K = {k:>2}: bus {rate:>10.0} env steps/s, in one process {inproc:>12.0} (bus/in-process {:.4}); tick p50 {p50} µs, p99 {p99} µs", rate / inproc);
+            out!("K = {k:>2}: bus {rate:>10.0} env steps/s, in one process {inproc:>12.0} (bus/in-process {:.4}); tick p50 {p50} µs, p99 {p99} µs", rate / inproc);
         }
     }
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        out!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
 }

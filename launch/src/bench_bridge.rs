@@ -254,21 +254,21 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
     drop(bridges);
     let _ = std::fs::remove_dir_all(&dir);
     if a.json {
-        println!("{}", serde_json::to_string(&r)?);
+        out!("{}", serde_json::to_string(&r)?);
         return Ok(());
     }
-    println!("transitions ({PER_SAMPLE} per sample, {obs_len}-byte observations), one sender, as fast as the lossless stream takes them:");
-    println!("  local bus        {:>10.0}/s", r.local_transitions_per_s);
-    println!(
+    out!("transitions ({PER_SAMPLE} per sample, {obs_len}-byte observations), one sender, as fast as the lossless stream takes them:");
+    out!("  local bus        {:>10.0}/s", r.local_transitions_per_s);
+    out!(
         "  across the bridge {:>9.0}/s  (bridge/local {:.3}; {} sent after the last count never arrived)",
         r.bridge_transitions_per_s,
         r.bridge_transitions_per_s / r.local_transitions_per_s,
         r.lost
     );
-    println!("weights ({} floats, {:.1} MB), one every 100 ms, latency p50 / p99:", weights_len, weights_len as f64 * 4.0 / 1e6);
-    println!("  local bus        {:.3} / {:.3} ms", r.local_weights_latency_ms.0, r.local_weights_latency_ms.1);
-    println!("  across the bridge {:.3} / {:.3} ms", r.bridge_weights_latency_ms.0, r.bridge_weights_latency_ms.1);
-    println!(
+    out!("weights ({} floats, {:.1} MB), one every 100 ms, latency p50 / p99:", weights_len, weights_len as f64 * 4.0 / 1e6);
+    out!("  local bus        {:.3} / {:.3} ms", r.local_weights_latency_ms.0, r.local_weights_latency_ms.1);
+    out!("  across the bridge {:.3} / {:.3} ms", r.bridge_weights_latency_ms.0, r.bridge_weights_latency_ms.1);
+    out!(
         "where a transition's {:.0} ns across the bridge go: serialisation {:.0} ns (encode + decode), the local bus {:.0} ns, Zenoh and the bridge's loop {:.0} ns",
         1e9 / r.bridge_transitions_per_s,
         r.serialise_ns,

@@ -218,7 +218,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     if !args.modes.is_empty() {
         crafting_sos(args, &mut report)?;
         if args.json {
-            println!("{}", serde_json::to_string(&report)?);
+            out!("{}", serde_json::to_string(&report)?);
         } else {
             print_crafting(&report);
         }
@@ -315,27 +315,27 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     })?;
     report.replay_sample_256_us = 1e6 / rate;
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        out!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
-    println!("network: {}", report.network);
-    println!("single-core matmul: {:.1} GFLOP/s", report.matmul_gflops);
-    println!("{:<7} {:>16} {:>16} {:>12} {:>12} {:>12}", "batch", "candle upd/s", "torch upd/s", "bound upd/s", "× torch", "of bound");
+    out!("network: {}", report.network);
+    out!("single-core matmul: {:.1} GFLOP/s", report.matmul_gflops);
+    out!("{:<7} {:>16} {:>16} {:>12} {:>12} {:>12}", "batch", "candle upd/s", "torch upd/s", "bound upd/s", "× torch", "of bound");
     for b in ["32", "128"] {
         let c = report.candle_updates_per_s[b];
         let bound = report.bound_updates_per_s[b];
         let torch = report.torch_updates_per_s.as_ref().and_then(|t| t.get(b).copied());
         let ratio = torch.map_or("-".to_string(), |t| format!("{:.2}×", c / t));
         let torch = torch.map_or("(--torch)".to_string(), |t| format!("{t:.0}"));
-        println!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
+        out!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
     }
-    println!("high-level network: {}", report.high_network);
+    out!("high-level network: {}", report.high_network);
     for b in ["32", "128"] {
         let (h, c) = (report.high_updates_per_s[b], report.candle_updates_per_s[b]);
-        println!("  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)", h / c);
+        out!("  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)", h / c);
     }
     print_crafting(&report);
-    println!(
+    out!(
         "replay (table of {n}, created with its memory committed in {:.2} s): {:.2} M inserts/s on the first fill, {:.2} M/s when full; prioritized batch of 256 in {:.1} µs",
         report.replay_create_s,
         report.replay_first_fill_inserts_per_s / 1e6,
@@ -348,7 +348,7 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
 /// The Crafting SOS section's lines: updates/s by mode and batch, as ratios to `collected` and
 /// (for the `sampled4_…` modes) to `sampled4` in the same command.
 fn print_crafting(report: &LearnerBench) {
-    println!("{}", report.crafting_network);
+    out!("{}", report.crafting_network);
     for (mode, by_batch) in &report.crafting_sos_updates_per_s {
         let line: Vec<String> = by_batch
             .iter()
@@ -359,7 +359,7 @@ fn print_crafting(report: &LearnerBench) {
                 format!("batch {b}: {u:.0} updates/s ({rows} rows, {:.0} rows/s, {:.2}× collected's updates/s{sampled})", u * rows as f64, u / base)
             })
             .collect();
-        println!("  {mode:<10} {}", line.join("; "));
+        out!("  {mode:<10} {}", line.join("; "));
     }
 }
 

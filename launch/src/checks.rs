@@ -107,8 +107,25 @@ fn keep_checkpoint(meta_path: &Path, into: &Path) -> Result<PathBuf> {
 }
 
 /// The checks written so far (a run stopped and started again goes on appending).
+/// The checks written so far. A line that does not read as a check (a damaged byte, a line cut
+/// by a crash) is passed over and said, never the lines around it.
 pub fn read(arm_dir: &Path) -> Vec<Check> {
-    std::fs::read_to_string(path(arm_dir)).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+    let file = path(arm_dir);
+    let bytes = std::fs::read(&file).unwrap_or_default();
+    let (mut checks, mut bad) = (Vec::new(), Vec::new());
+    for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
+        if line.iter().all(u8::is_ascii_whitespace) {
+            continue;
+        }
+        match serde_json::from_slice::<Check>(line) {
+            Ok(c) => checks.push(c),
+            Err(_) => bad.push((i + 1).to_string()),
+        }
+    }
+    if !bad.is_empty() {
+        say!("[sos] {}: line {} not read (not a check); the other {} checks are", file.display(), bad.join(", "), checks.len());
+    }
+    checks
 }
 
 /// The env steps of the first check that reached `level`.
@@ -243,10 +260,23 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_damaged_line_of_the_checks_costs_that_line_alone() {
+        let root = std::env::temp_dir().join(format!("sos-checks-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&root).unwrap();
+        let check = |steps: u64| serde_json::to_string(&Check { env_steps: steps, updates: 1, order: 2, episodes: 4, success: 0.5, return_mean: 0.4, seconds: 0.1 }).unwrap();
+        let mut bytes = format!("{}\n{}\n", check(100), check(200)).into_bytes();
+        bytes.extend_from_slice(b"{\"env_steps\": 3\xff00}\n");
+        bytes.extend_from_slice(format!("{}\n{{\"env_st", check(400)).as_bytes());
+        std::fs::write(path(&root), bytes).unwrap();
+        assert_eq!(read(&root).iter().map(|c| c.env_steps).collect::<Vec<_>>(), [100, 200, 400]);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
     fn a_check_runs_once_per_threshold_on_the_newest_checkpoint_and_once_at_the_end_and_keeps_it() {
         let root = std::env::temp_dir().join(format!("sos-checks-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
-        let text = "[env]\ndomain = \"placement\"\ntask = \"skills\"\ncurriculum = true\n[planner]\nkind = \"sampler\"\n[learner]\nenabled = true\nhidden = 16\n[train]\narms = [\"sos\"]\ncheck_every_env_steps = 1000\ncheck_episodes = 4\nkeep_checked = true\n";
+        let text = "[env]\ndomain = \"placement\"\ntask = \"skills\"\ncurriculum = true\n[planner]\nkind = \"sampler\"\n[learner]\nenabled = true\nhidden = 16\nbudget_env_steps = 10000\n[train]\narms = [\"sos\"]\ncheck_every_env_steps = 1000\ncheck_episodes = 4\nkeep_checked = true\n";
         let path = root.join("config.toml");
         std::fs::create_dir_all(&root).unwrap();
         std::fs::write(&path, text).unwrap();

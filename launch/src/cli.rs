@@ -351,6 +351,6 @@ pub fn exit_on_clap_error(e: clap::Error) -> ExitCode {
     }
     let text = e.render().to_string();
     let line: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with("For more information") && !l.starts_with("Usage:")).collect();
-    eprintln!("{}", line.join("; "));
+    say!("{}", line.join("; "));
     ExitCode::from(2)
 }

@@ -5,36 +5,86 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use config::{parse_overrides, RunConfig};
 
-use crate::runs::{self, pid_alive, run_dir, write_atomic};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+
+use crate::runs::{self, run_dir, write_atomic};
 use crate::swap::{SwapReply, SwapRequest};
 
+/// How long `sos stop` waits for the launcher to stop its run before it stops it itself.
+const STOP_WAIT: Duration = Duration::from_secs(30);
+
+/// Asks the launcher to stop (the run folder's stop file) and waits while it holds the run's
+/// lock. A launcher stopped by SIGSTOP is continued first; one that still holds the lock after
+/// [`STOP_WAIT`] is killed, and so are the nodes proven its own, and the run's shared memory goes.
 pub fn stop(run: Option<&str>) -> Result<()> {
     let run = runs::resolve_run(run)?;
     let state = runs::live_state(&run)?;
+    let launcher = state.launcher_pid;
     let control = run_dir(&run).join("control");
     std::fs::create_dir_all(&control)?;
     std::fs::write(control.join("stop"), b"")?;
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while pid_alive(state.launcher_pid) {
+    if process_stopped(launcher) {
+        say!("[sos] {run}: launcher pid {launcher} is stopped (SIGSTOP); continuing it so that it can stop the run");
+        let _ = kill(Pid::from_raw(launcher as i32), Signal::SIGCONT);
+    }
+    let deadline = Instant::now() + STOP_WAIT;
+    while runs::launcher_of(&run).is_some() {
         if Instant::now() > deadline {
-            bail!("run '{run}' did not stop within 30 s (launcher pid {})", state.launcher_pid);
+            return force_stop(&run, launcher);
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    println!("stopped run {run}");
+    out!("stopped run {run}");
     Ok(())
+}
+
+/// A launcher that did not stop its run in time: killed (it holds the run's lock, so it is that
+/// run's), then the nodes its launch started, each proven before it is signalled.
+fn force_stop(run: &str, launcher: u32) -> Result<()> {
+    say!("[sos] {run}: launcher pid {launcher} did not stop the run within {} s; killing it and its nodes", STOP_WAIT.as_secs());
+    let state = runs::read_state(run)?;
+    if runs::launcher_of(run) == Some(launcher) {
+        let _ = kill(Pid::from_raw(launcher as i32), Signal::SIGKILL);
+    }
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while runs::launcher_of(run).is_some() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    if let Some(other) = runs::launcher_of(run) {
+        bail!("run '{run}' is held by launcher pid {other}, which did not die");
+    }
+    let stragglers: Vec<u32> = state.nodes.iter().map(|n| n.pid).filter(|&p| state.owns(p)).collect();
+    for &p in &stragglers {
+        let _ = kill(Pid::from_raw(p as i32), Signal::SIGTERM);
+    }
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while stragglers.iter().any(|&p| state.owns(p)) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for &p in stragglers.iter().filter(|&&p| state.owns(p)) {
+        let _ = kill(Pid::from_raw(p as i32), Signal::SIGKILL);
+    }
+    crate::process::remove_domain_files(run);
+    out!("stopped run {run} (its launcher, pid {launcher}, was killed)");
+    Ok(())
+}
+
+/// Whether `pid` is stopped by a signal (state T in /proc).
+fn process_stopped(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('T')))
 }
 
 pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
     let run = runs::resolve_run(run)?;
     let state = runs::live_state(&run)?;
     if json {
-        println!("{}", serde_json::to_string(&state.nodes)?);
+        out!("{}", serde_json::to_string(&state.nodes)?);
     } else {
-        println!("run {run} (launcher pid {})", state.launcher_pid);
+        out!("run {run} (launcher pid {})", state.launcher_pid);
         let print_nodes = |indent: &str, nodes: &[runs::NodeEntry]| {
             for n in nodes {
-                println!("{indent}{:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
+                out!("{indent}{:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
             }
         };
         print_nodes("  ", &state.nodes);
@@ -42,22 +92,22 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
         for part in &state.parts {
             match runs::live_state(part) {
                 Ok(p) => {
-                    println!("  run {part} (arm {}):", p.arm.as_deref().unwrap_or("?"));
+                    out!("  run {part} (arm {}):", p.arm.as_deref().unwrap_or("?"));
                     print_nodes("    ", &p.nodes);
                 }
-                Err(_) => println!("  run {part}: not running (its arm is done, or waits for a free job)"),
+                Err(_) => out!("  run {part}: not running (its arm is done, or waits for a free job)"),
             }
         }
         // A run split over hosts: the nodes and links the launcher hears of (its status file).
         let status: serde_json::Value = std::fs::read(run_dir(&run).join("status.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
         for n in status["remote_nodes"].as_array().into_iter().flatten() {
-            println!("  {:<9} pid {:<8} on another host (heard {:.0} s ago)", n["name"].as_str().unwrap_or("?"), n["pid"], n["silent_s"].as_f64().unwrap_or(0.0));
+            out!("  {:<9} pid {:<8} on another host (heard {:.0} s ago)", n["name"].as_str().unwrap_or("?"), n["pid"], n["silent_s"].as_f64().unwrap_or(0.0));
         }
         for b in status["bridges"].as_array().into_iter().flatten() {
             let up = if b["link_up"].as_bool() == Some(true) { "up" } else { "DOWN" };
             let spooled = b["spooled"].as_u64().unwrap_or(0);
             let held = if spooled > 0 { format!(", holding {spooled} frames until the link is back") } else { String::new() };
-            println!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}", b["pid"], b["sent"], b["received"], b["gaps"], b["outages"]);
+            out!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}", b["pid"], b["sent"], b["received"], b["gaps"], b["outages"]);
         }
     }
     Ok(())
@@ -78,6 +128,9 @@ pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: 
     let config = RunConfig::load(base, &overrides)?;
     let old = RunConfig::load(&current, &[])?;
     if config.env != old.env {
+        if node == config::Node::Env {
+            bail!("a swap keeps the running set's [env] section, which every node of the set was started with: `swap env` restarts the env with it unchanged; to change [env], stop the run and start it with the new settings");
+        }
         bail!("a swap keeps the [env] section of the running set; change only [{}] settings", node.section());
     }
     let id = format!("{}-{}", std::process::id(), messages::unix_ms());
@@ -86,6 +139,10 @@ pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: 
     let done = req.with_extension("done");
     let deadline = Instant::now() + Duration::from_secs(30);
     while !done.exists() {
+        if runs::launcher_of(&run).is_none() {
+            let _ = std::fs::remove_file(&req);
+            bail!("run '{run}' stopped before its launcher answered the swap");
+        }
         if Instant::now() > deadline {
             let _ = std::fs::remove_file(&req);
             bail!("the launcher of run '{run}' did not answer the swap within 30 s");
@@ -97,6 +154,6 @@ pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: 
     if !reply.ok {
         bail!("{}", reply.message);
     }
-    println!("{}", reply.message);
+    out!("{}", reply.message);
     Ok(())
 }

@@ -38,7 +38,7 @@ pub fn sample(a: &SampleArgs) -> Result<()> {
     let config = EnvConfig::configure(task, &options);
     config.validate().map_err(anyhow::Error::msg)?;
     let env = Env::new(&config, &mut Rng::new(a.seed));
-    print!("{}", textmap::print(&env));
+    crate::say::print(&textmap::print(&env));
     Ok(())
 }
 
@@ -127,9 +127,9 @@ pub fn render(a: &RenderArgs) -> Result<()> {
         Some(path) => {
             let file = fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
             sim::render::png(&env, std::io::BufWriter::new(file)).with_context(|| format!("writing {}", path.display()))?;
-            eprintln!("wrote {}", path.display());
+            say!("wrote {}", path.display());
         }
-        None => print!("{}", sim::render::terminal(&env, std::io::stdout().is_terminal())),
+        None => crate::say::print(&sim::render::terminal(&env, std::io::stdout().is_terminal())),
     }
     Ok(())
 }

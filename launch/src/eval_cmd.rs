@@ -238,24 +238,24 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
     let text = serde_json::to_string_pretty(&report)?;
     write_atomic(&dir.join(&out_name), &text)?;
     if json {
-        println!("{}", serde_json::to_string(&report)?);
+        out!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
     let over = if names.len() > 1 { format!("the mean over {} tasks", names.len()) } else { format!("'{}'", report.task) };
-    println!("run {run}: the high-level DQN over the {} skills on {over} (Table 1), {episodes} episodes per task", config.train.skills);
+    out!("run {run}: the high-level DQN over the {} skills on {over} (Table 1), {episodes} episodes per task", config.train.skills);
     if !set.is_empty() {
-        println!("with {} over the run's config", set.join(", "));
+        out!("with {} over the run's config", set.join(", "));
     }
-    println!("{:<12} {:>9} {:>16} {:>12} {:>8}", "skills", "success", "return", "env steps", "updates");
+    out!("{:<12} {:>9} {:>16} {:>12} {:>8}", "skills", "success", "return", "env steps", "updates");
     for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         match (a.hl_success, a.hl_return_mean, a.hl_return_se) {
-            (Some(s), Some(r), Some(se)) => println!("{:<12} {:>9.3} {:>9.3} ± {:.3} {:>12} {:>8}", name, s, r, se, a.high_env_steps, a.high_updates),
-            _ => println!("{name:<12} (no high-level checkpoint: the high-level stage has not run)"),
+            (Some(s), Some(r), Some(se)) => out!("{:<12} {:>9.3} {:>9.3} ± {:.3} {:>12} {:>8}", name, s, r, se, a.high_env_steps, a.high_updates),
+            _ => out!("{name:<12} (no high-level checkpoint: the high-level stage has not run)"),
         }
     }
     if names.len() > 1 {
-        println!("per task: high-level return (success, steps) | the sketch follower over the same skills | over the oracle skills");
+        out!("per task: high-level return (success, steps) | the sketch follower over the same skills | over the oracle skills");
         for name in &names {
             let cell = |arm: &Option<ArmReport>| -> String {
                 let Some(t) = arm.as_ref().and_then(|a| a.per_task.get(*name)) else { return String::new() };
@@ -266,7 +266,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
                 format!("{hl:>20} | {:.3} | {:.3}", t.sketch_return_mean, t.oracle_sketch_return_mean)
             };
             let cells: Vec<String> = report.arms().into_iter().map(|(arm, a)| format!("{arm} {}", cell(a))).collect();
-            println!("  {name:<9} {}", cells.join("   "));
+            out!("  {name:<9} {}", cells.join("   "));
         }
     }
     for (name, arm) in report.arms() {
@@ -275,15 +275,15 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
             continue;
         }
         let curve: Vec<String> = a.high_checks.iter().map(|c| format!("{}k {:.2}", c.env_steps / 1000, c.return_mean)).collect();
-        println!("{name} high-level return during training ({} episodes each): {}", a.high_checks[0].episodes, curve.join(", "));
+        out!("{name} high-level return during training ({} episodes each): {}", a.high_checks[0].episodes, curve.join(", "));
     }
-    println!("the {} skills composed by the sketch follower:", config.train.skills);
-    println!("{:<12} {:>6} {:>9} {:>16} {:>10} {:>8}", "skills", "order", "success", "return", "env steps", "updates");
+    out!("the {} skills composed by the sketch follower:", config.train.skills);
+    out!("{:<12} {:>6} {:>9} {:>16} {:>10} {:>8}", "skills", "order", "success", "return", "env steps", "updates");
     for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         for (order, r) in &a.by_order {
             let mark = if *order == a.order.to_string() { "*" } else { " " };
-            println!("{:<12} {:>5}{mark} {:>9.3} {:>9.3} ± {:.3} {:>10} {:>8}", name, order, r.success, r.return_mean, r.return_se, a.env_steps, a.updates);
+            out!("{:<12} {:>5}{mark} {:>9.3} {:>9.3} ± {:.3} {:>10} {:>8}", name, order, r.success, r.return_mean, r.return_se, a.env_steps, a.updates);
         }
     }
     for (name, arm) in report.arms() {
@@ -293,8 +293,8 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         }
         let curve: Vec<String> = a.checks.iter().map(|c| format!("{}k {:.2}", c.env_steps / 1000, c.success)).collect();
         let first = a.first_env_steps_at_0_9.map_or("never reached 0.90".to_string(), |s| format!("first ≥ 0.90 at {s} env steps"));
-        println!("{name} composed during training (order {}, {} episodes each): {first}; {}", a.order, a.checks[0].episodes, curve.join(", "));
+        out!("{name} composed during training (order {}, {} episodes each): {first}; {}", a.order, a.checks[0].episodes, curve.join(", "));
     }
-    println!("(* the arm's own order; written to {})", dir.join(&out_name).display());
+    out!("(* the arm's own order; written to {})", dir.join(&out_name).display());
     Ok(())
 }

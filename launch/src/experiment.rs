@@ -20,7 +20,7 @@ use config::{ExperimentConfig, RunConfig};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::cli::ExperimentArgs;
-use crate::runs::{pid_alive, read_state, run_dir, write_atomic};
+use crate::runs::{run_dir, write_atomic};
 use crate::train::{stage_config, stage_done, stages};
 
 /// Where experiments keep their files.
@@ -39,9 +39,10 @@ pub struct Job {
 }
 
 impl Job {
-    /// Every stage of every arm trained, and `sos eval` written.
+    /// Every stage of every arm trained, and `sos eval` written and readable (a damaged one
+    /// makes the run unfinished: starting it again evaluates it again).
     pub fn finished(&self) -> bool {
-        run_dir(&self.run).join("eval.json").exists() && self.stages().iter().all(|(_, c, s)| stage_done(c, *s))
+        crate::results::read_eval(self).is_ok() && self.stages().iter().all(|(_, c, s)| stage_done(c, *s))
     }
 
     /// (arm, stage config, stage) of every arm, in training order.
@@ -138,6 +139,15 @@ impl Experiment {
                 messages::check_run_name(&run)
                     .map_err(|_| anyhow::anyhow!("experiment name '{name}' makes the run name '{run}': names take letters, digits, '-' and '_', 40 at most"))?;
                 let c = d.run_config(seed)?;
+                // Arms trained at once run as RUN-ARM: refused here, before anything starts.
+                if crate::train::arms_at_once(&c) {
+                    for &arm in c.train.arms() {
+                        let part = crate::train::arm_run(&run, &c, arm);
+                        messages::check_run_name(&part).map_err(|_| {
+                            anyhow::anyhow!("experiment name '{name}' makes arm {arm}'s run name '{part}' (train.jobs > 1 runs each arm as RUN-ARM): names take letters, digits, '-' and '_', 40 at most; choose a shorter --name")
+                        })?;
+                    }
+                }
                 jobs.push(Job {
                     entry: d.name.clone(),
                     domain: d.domain,
@@ -153,6 +163,8 @@ impl Experiment {
 }
 
 pub fn experiment(args: &ExperimentArgs) -> Result<()> {
+    // The experiment's runs outlive its output (their starter's end stops them).
+    crate::say::keep_going();
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
     let exp = Experiment::load(&args.config, args.name.as_deref(), args.seeds)?;
     if args.redraw {
@@ -205,7 +217,17 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
     if !failed.is_empty() {
         bail!("{} of {} runs failed: {}; start the experiment again to retry them", failed.len(), exp.jobs.len(), failed.join("; "));
     }
-    println!("experiment {}: every run finished in {:.0} s (this start); results in {}", exp.name, started.elapsed().as_secs_f64(), exp.dir.display());
+    let unfinished: Vec<&str> = exp.jobs.iter().filter(|j| !j.finished()).map(|j| j.run.as_str()).collect();
+    if !unfinished.is_empty() {
+        bail!(
+            "{} of {} runs are not finished after their start: {}; see their logs in {}",
+            unfinished.len(),
+            exp.jobs.len(),
+            unfinished.join(", "),
+            exp.dir.join("logs").display()
+        );
+    }
+    out!("experiment {}: every run finished in {:.0} s (this start); results in {}", exp.name, started.elapsed().as_secs_f64(), exp.dir.display());
     Ok(())
 }
 
@@ -262,12 +284,9 @@ fn schedule(exp: &Experiment, mut todo: VecDeque<&Job>, jobs: usize, out: &Progr
 /// waited for first.
 fn start(exp: &Experiment, job: &Job) -> Result<Child> {
     let waited = Instant::now();
-    while let Ok(state) = read_state(&job.run) {
-        if !pid_alive(state.launcher_pid) {
-            break;
-        }
+    while let Some(pid) = crate::runs::launcher_of(&job.run) {
         if waited.elapsed() > Duration::from_secs(120) {
-            bail!("run {} is running already (launcher pid {}), not under this experiment; stop it with `sos stop --run {}`", job.run, state.launcher_pid, job.run);
+            bail!("run {} is running already (launcher pid {pid}), not under this experiment; stop it with `sos stop --run {}`", job.run, job.run);
         }
         std::thread::sleep(Duration::from_millis(250));
     }
@@ -326,7 +345,7 @@ impl Progress {
             Some((multi, _, _)) => {
                 let _ = multi.println(text);
             }
-            None => println!("[experiment] {text}"),
+            None => out!("[experiment] {text}"),
         }
     }
 
@@ -353,7 +372,7 @@ impl Progress {
                 self.last_lines.set(Instant::now());
                 for j in running {
                     let (d, t, now) = j.progress();
-                    println!("[experiment] {}: {d}/{t} env steps ({:.0}%), {now}", j.run, 100.0 * d as f64 / t as f64);
+                    out!("[experiment] {}: {d}/{t} env steps ({:.0}%), {now}", j.run, 100.0 * d as f64 / t as f64);
                 }
             }
             None => {}

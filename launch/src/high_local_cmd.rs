@@ -34,7 +34,7 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
         let dir = match a.checked {
             Some(n) => {
                 let (at, dir) = crate::checks::checked_at_or_past(arm_dir, n).with_context(|| format!("arm {}: the skills of run '{}'", a.arm, a.skills))?;
-                eprintln!("[sos] the skills checked at {at} env steps ({})", dir.display());
+                say!("[sos] the skills checked at {at} env steps ({})", dir.display());
                 dir
             }
             None => arm_dir.join("learner"),
@@ -48,7 +48,7 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
         None => None,
     };
     let names: Vec<&str> = c.tasks.iter().map(|t| t.name()).collect();
-    eprintln!(
+    say!(
         "[sos] high level of arm {} over {} for {} env steps, in one process ({} actions, batch {}, an update every {} env steps)",
         a.arm,
         if matches!(skills, agent::eval::Skills::Oracle) { "the oracle skills".to_string() } else { format!("run {}'s skills", a.skills) },
@@ -61,7 +61,7 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
     let mut write_err = None;
     let learner = agent::local_high::train_high(&c, skills, |k, _| {
         let per: Vec<String> = names.iter().zip(&k.per_task).map(|(n, p)| format!("{n} {:.2}", p.return_mean)).collect();
-        eprintln!(
+        say!(
             "[sos] {:>8} env steps, {:>7} updates, {:.0} s: return {:.3} (success {:.2}) | {}",
             k.env_steps,
             k.updates,
@@ -82,13 +82,13 @@ pub fn run(a: &HighLocalArgs) -> Result<()> {
         return Err(e).context("writing the checks to --out");
     }
     let episodes = a.episodes.unwrap_or(config.train.eval_episodes);
-    eprintln!("[sos] trained in {:.0} s; evaluating", started.elapsed().as_secs_f64());
+    say!("[sos] trained in {:.0} s; evaluating", started.elapsed().as_secs_f64());
     let (per_task, mean) = agent::local_high::check(&c, skills, &learner.online(), episodes)?;
-    println!("high level of arm {}, {} env steps, {} updates; greedy, {episodes} episodes a task:", a.arm, c.budget_env_steps, learner.updates);
+    out!("high level of arm {}, {} env steps, {} updates; greedy, {episodes} episodes a task:", a.arm, c.budget_env_steps, learner.updates);
     for (n, p) in names.iter().zip(&per_task) {
-        println!("  {n:<10} return {:.3} ± {:.3}  success {:.2}  steps {:.1}", p.return_mean, p.return_se, p.success, p.steps_mean);
+        out!("  {n:<10} return {:.3} ± {:.3}  success {:.2}  steps {:.1}", p.return_mean, p.return_se, p.success, p.steps_mean);
     }
-    println!("  {:<10} return {:.3} ± {:.3}  success {:.2}", "mean", mean.return_mean, mean.return_se, mean.success);
+    out!("  {:<10} return {:.3} ± {:.3}  success {:.2}", "mean", mean.return_mean, mean.return_se, mean.success);
     if let Some(f) = out.as_mut() {
         let line = serde_json::json!({"kind": "eval", "episodes": episodes, "return": mean.return_mean, "return_se": mean.return_se, "success": mean.success,
             "per_task": by_task(&names, &per_task)});

@@ -5,6 +5,9 @@
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+// First: its `say!` is used by the modules after it.
+#[macro_use]
+mod say;
 mod bench;
 mod bench_bridge;
 mod bench_learner;
@@ -40,7 +43,7 @@ fn main() -> ExitCode {
     match cli::dispatch(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            say!("error: {}", format!("{e:#}").replace('\n', " "));
             ExitCode::from(1)
         }
     }

@@ -97,7 +97,7 @@ pub fn run(a: &OracleArgs) -> Result<()> {
         let seconds = started.elapsed().as_secs_f64();
         if a.json {
             for (d, res) in &rows {
-                println!("{}", serde_json::to_string(&to_json(*d, TABLE2_EPISODES, res))?);
+                out!("{}", serde_json::to_string(&to_json(*d, TABLE2_EPISODES, res))?);
             }
         } else {
             print_table2(&rows, seconds);
@@ -144,16 +144,16 @@ pub fn run(a: &OracleArgs) -> Result<()> {
     }
     let results = evaluate(&source, &orders, episodes, a.seed, threads);
     if a.json {
-        println!("{}", serde_json::to_string(&to_json(domain, episodes, &results))?);
+        out!("{}", serde_json::to_string(&to_json(domain, episodes, &results))?);
         return Ok(());
     }
-    println!("{domain}: composite-task oracle, {episodes} episodes, seed {}", a.seed);
+    out!("{domain}: composite-task oracle, {episodes} episodes, seed {}", a.seed);
     for r in &results {
         let label = r.order.map(Order::label).unwrap_or_default();
-        println!("order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}", r.all.return_mean(), r.all.return_se(), 100.0 * r.all.success_rate(), r.all.steps_mean());
+        out!("order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}", r.all.return_mean(), r.all.return_se(), 100.0 * r.all.success_rate(), r.all.steps_mean());
         if r.per_task.len() > 1 {
             for (task, t) in &r.per_task {
-                println!("    {task:<8} return {:.3}  success {:5.1}%  ({} episodes)", t.return_mean(), 100.0 * t.success_rate(), t.episodes);
+                out!("    {task:<8} return {:.3}  success {:5.1}%  ({} episodes)", t.return_mean(), 100.0 * t.success_rate(), t.episodes);
             }
         }
     }
@@ -161,8 +161,8 @@ pub fn run(a: &OracleArgs) -> Result<()> {
 }
 
 fn print_table2(rows: &[(Domain, Vec<OrderResult>)], seconds: f64) {
-    println!("Table 2. n-th order HRL oracle return ({TABLE2_EPISODES} episodes per domain, mean ± standard error)");
-    println!("{:<10}{:>22}{:>22}", "order", "Placement", "Crafting");
+    out!("Table 2. n-th order HRL oracle return ({TABLE2_EPISODES} episodes per domain, mean ± standard error)");
+    out!("{:<10}{:>22}{:>22}", "order", "Placement", "Crafting");
     for (i, order) in TABLE2_ORDERS.iter().enumerate() {
         let label = match order {
             Order::N(1) => "1st".to_string(),
@@ -175,27 +175,27 @@ fn print_table2(rows: &[(Domain, Vec<OrderResult>)], seconds: f64) {
             let t = &rows[d].1[i].all;
             format!("{:.3} ± {:.3}", t.return_mean(), t.return_se())
         };
-        println!("{label:<10}{:>22}{:>22}", cell(0), cell(1));
+        out!("{label:<10}{:>22}{:>22}", cell(0), cell(1));
     }
-    println!("\nsuccess rate");
+    out!("\nsuccess rate");
     for (i, order) in TABLE2_ORDERS.iter().enumerate() {
         let s = |d: usize| format!("{:.1}%", 100.0 * rows[d].1[i].all.success_rate());
-        println!("{:<10}{:>22}{:>22}", order.label(), s(0), s(1));
+        out!("{:<10}{:>22}{:>22}", order.label(), s(0), s(1));
     }
-    println!("\nCrafting per task (return / success):");
+    out!("\nCrafting per task (return / success):");
     let tasks: Vec<&str> = rows[1].1[0].per_task.keys().copied().collect();
-    print!("{:<10}", "order");
+    crate::say::print(&format!("{:<10}", "order"));
     for t in &tasks {
-        print!("{t:>15}");
+        crate::say::print(&format!("{t:>15}"));
     }
-    println!();
+    out!();
     for r in &rows[1].1 {
-        print!("{:<10}", r.order.map(Order::label).unwrap_or_default());
+        crate::say::print(&format!("{:<10}", r.order.map(Order::label).unwrap_or_default()));
         for t in &tasks {
             let x = &r.per_task[t];
-            print!("{:>15}", format!("{:.3} / {:.0}%", x.return_mean(), 100.0 * x.success_rate()));
+            crate::say::print(&format!("{:>15}", format!("{:.3} / {:.0}%", x.return_mean(), 100.0 * x.success_rate())));
         }
-        println!();
+        out!();
     }
-    println!("\n({seconds:.1} s)");
+    out!("\n({seconds:.1} s)");
 }

@@ -14,7 +14,7 @@ use nix::fcntl::{Flock, FlockArg};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 
-use crate::runs::{self, pid_alive, RunState};
+use crate::runs::{self, RunState};
 
 pub(crate) struct Managed {
     pub node: Node,
@@ -50,6 +50,12 @@ pub fn node_binary(node: Node) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// This launcher's launch id (its pid and start time in ns): see `RunState::launch_id`.
+pub(crate) fn launch_id() -> &'static str {
+    static ID: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    ID.get_or_init(|| format!("{}-{}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos())))
+}
+
 pub(crate) fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
     let log = OpenOptions::new().create(true).append(true).open(dir.join("logs").join(format!("{}.log", m.name)))?;
     let child = Command::new(node_binary(m.node)?)
@@ -62,6 +68,7 @@ pub(crate) fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
         .stdout(log.try_clone()?)
         .stderr(log)
         .env("RAYON_NUM_THREADS", "1")
+        .env(runs::LAUNCH_ENV, format!("{run}/{}", launch_id()))
         // Own process group: a terminal's Ctrl-C reaches the launcher, which stops the nodes in order.
         .process_group(0)
         .spawn()
@@ -91,13 +98,13 @@ pub(crate) fn terminate(m: &mut Managed, grace: Duration) -> Option<std::process
     }
 }
 
-/// Removes what dead processes of an earlier run with this name left behind.
+/// Removes what an earlier launch of this run left behind: its nodes still alive, each proven
+/// its own (`RunState::owns`) before it is signalled, and the run's shared memory. The caller
+/// holds the run's locks, so no launcher of it is alive.
 pub(crate) fn clean_stale(run: &str) {
     if let Ok(state) = runs::read_state(run) {
         for n in &state.nodes {
-            let cmdline = fs::read(format!("/proc/{}/cmdline", n.pid)).unwrap_or_default();
-            let ours = String::from_utf8_lossy(&cmdline).contains(&format!("sos-{}", n.name));
-            if ours && pid_alive(n.pid) {
+            if state.owns(n.pid) {
                 let _ = kill(Pid::from_raw(n.pid as i32), Signal::SIGKILL);
             }
         }
@@ -128,13 +135,13 @@ pub(crate) fn owner_only_shared_memory(run: &str) {
 /// (they get SIGTERM when the launcher dies), then its shared-memory files go.
 pub(crate) fn clean_up_after(run: &str, state: &RunState) {
     let deadline = Instant::now() + Duration::from_secs(10);
-    while state.nodes.iter().any(|n| pid_alive(n.pid)) && Instant::now() < deadline {
+    while state.nodes.iter().any(|n| state.owns(n.pid)) && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(50));
     }
     let files = messages::domain_files(run);
     if !files.is_empty() {
         remove_domain_files(run);
-        eprintln!("[sos] {run}: removed {} shared-memory files left by launcher pid {}, which did not stop", files.len(), state.launcher_pid);
+        say!("[sos] {run}: removed {} shared-memory files left by launcher pid {}, which did not stop", files.len(), state.launcher_pid);
     }
 }
 
@@ -171,7 +178,7 @@ fn try_lock(path: &Path) -> Result<Option<Flock<fs::File>>> {
 /// which launcher holds them.
 pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<RunLock> {
     let Some(folder) = try_lock(&dir.join("launcher.lock"))? else {
-        let holder = runs::read_state(run).map(|s| format!(" (launcher pid {})", s.launcher_pid)).unwrap_or_default();
+        let holder = runs::launcher_of(run).map(|p| format!(" (launcher pid {p})")).unwrap_or_default();
         bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
     };
     let (name, name_path) = lock_name(run, dir)?;
@@ -219,9 +226,46 @@ pub fn preflight(node: Node, config: &RunConfig) -> Result<()> {
 /// Failures in a row, each within 5 s of its start, after which a node stops its run.
 pub(crate) const CRASH_LOOP: u32 = 5;
 
-/// The last non-empty line of a node's log (its error, when it failed).
+/// The line of a node's log that says why it failed: its newest line, passing over what Rust
+/// prints after the cause (the backtrace hint, a backtrace), with a panic's location joined to
+/// its message.
 pub(crate) fn last_line(path: &Path) -> Option<String> {
     let text = fs::read(path).ok()?;
-    let tail = &text[text.len().saturating_sub(4096)..];
-    String::from_utf8_lossy(tail).lines().rev().map(str::trim).find(|l| !l.is_empty()).map(str::to_string)
+    failure_line(&String::from_utf8_lossy(&text[text.len().saturating_sub(16384)..]))
+}
+
+fn failure_line(text: &str) -> Option<String> {
+    let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+    // A backtrace's frames ("12: name", "at src/x.rs:1:2") and the lines around them.
+    let noise = |l: &str| {
+        l.starts_with("note: run with `RUST_BACKTRACE")
+            || l.starts_with("note: Some details are omitted")
+            || l == "stack backtrace:"
+            || l.starts_with("at ")
+            || l.split_once(": ").is_some_and(|(n, _)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+    };
+    let i = lines.iter().rposition(|l| !noise(l))?;
+    let cause = lines[i];
+    match i.checked_sub(1).map(|j| lines[j]) {
+        Some(p) if p.starts_with("thread '") && p.contains("panicked at") => Some(format!("{} {cause}", p.trim_end_matches(':'))),
+        _ => Some(cause.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::failure_line;
+
+    #[test]
+    fn a_failures_cause_is_quoted_not_the_backtrace_hint() {
+        let alloc = "INFO replay: starting\nmemory allocation of 1152000000000 bytes failed\nnote: run with `RUST_BACKTRACE=1` environment variable to display a backtrace\n";
+        assert_eq!(failure_line(alloc).unwrap(), "memory allocation of 1152000000000 bytes failed");
+        let panic =
+            "thread 'main' panicked at nodes/learner/src/io.rs:10:5:\nlearning rate is not finite\nnote: run with `RUST_BACKTRACE=1` environment variable to display a backtrace\n";
+        assert_eq!(failure_line(panic).unwrap(), "thread 'main' panicked at nodes/learner/src/io.rs:10:5 learning rate is not finite");
+        let traced = "thread 'main' panicked at src/a.rs:1:2:\nboom\nstack backtrace:\n   0: std::panicking::begin_panic\n             at /rustc/x/library/std/src/panicking.rs:1:2\n   1: main\nnote: Some details are omitted, run with `RUST_BACKTRACE=full` for a verbose backtrace.\n";
+        assert_eq!(failure_line(traced).unwrap(), "thread 'main' panicked at src/a.rs:1:2 boom");
+        assert_eq!(failure_line("ERROR learner: checkpoint does not load\n\n").unwrap(), "ERROR learner: checkpoint does not load");
+        assert_eq!(failure_line(""), None);
+    }
 }

@@ -22,9 +22,21 @@ struct Evaluated<'a> {
     eval: Value,
 }
 
-fn read_eval(job: &Job) -> Option<Value> {
-    let text = std::fs::read_to_string(run_dir(&job.run).join("eval.json")).ok()?;
-    serde_json::from_str(&text).ok()
+/// A run's `eval.json`: Err(None) when it is not there (not evaluated yet), Err(Some(why))
+/// when it is there but cannot be read as an evaluation with every arm of the run.
+pub fn read_eval(job: &Job) -> Result<Value, Option<String>> {
+    let path = run_dir(&job.run).join("eval.json");
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(None),
+        Err(e) => return Err(Some(format!("{}: {e}", path.display()))),
+    };
+    let eval: Value = serde_json::from_slice(&bytes).map_err(|e| Some(format!("{}: {e}", path.display())))?;
+    let have = arms(&eval);
+    if let Some(arm) = job.config.train.arms().iter().find(|a| !have.iter().any(|(h, _)| h == *a)) {
+        return Err(Some(format!("{}: no result for arm {arm}", path.display())));
+    }
+    Ok(eval)
 }
 
 /// The arms of a run's eval, in table order.
@@ -110,14 +122,27 @@ fn capitalised(s: &str) -> String {
 /// Writes everything the finished runs allow, and says what it wrote and what is missing.
 pub fn write(exp: &Experiment) -> Result<()> {
     std::fs::create_dir_all(&exp.dir).with_context(|| format!("creating {}", exp.dir.display()))?;
-    let done: Vec<Evaluated> = exp.jobs.iter().filter_map(|job| Some(Evaluated { job, eval: read_eval(job)? })).collect();
-    let missing: Vec<&str> = exp.jobs.iter().filter(|j| !done.iter().any(|d| d.job.run == j.run)).map(|j| j.run.as_str()).collect();
+    let mut done: Vec<Evaluated> = Vec::new();
+    let (mut missing, mut damaged) = (Vec::new(), Vec::new());
+    for job in &exp.jobs {
+        match read_eval(job) {
+            Ok(eval) => done.push(Evaluated { job, eval }),
+            Err(None) => missing.push(job.run.as_str()),
+            Err(Some(why)) => {
+                say!("[experiment] {}: its evaluation is damaged ({why}); `sos experiment` evaluates it again", job.run);
+                damaged.push(format!("{} ({why})", job.run));
+            }
+        }
+    }
     let rows = rows(&done);
     write_atomic(&exp.dir.join("results.csv"), &report::csv(&rows))?;
     let oracle = oracle_rows(exp)?;
     let mut table = report::table1(&format!("Table 1, experiment {} ({} of {} runs)", exp.name, done.len(), exp.jobs.len()), &rows, &oracle);
     if !missing.is_empty() {
         table += &format!("\nNot finished yet: {}.\n", missing.join(", "));
+    }
+    if !damaged.is_empty() {
+        table += &format!("\nDamaged evaluations, left out (`sos experiment` evaluates them again): {}.\n", damaged.join("; "));
     }
     write_atomic(&exp.dir.join("table1.md"), &table)?;
     let mut wrote = vec!["results.csv", "table1.md"];
@@ -142,10 +167,10 @@ pub fn write(exp: &Experiment) -> Result<()> {
             std::fs::write(exp.dir.join("fig4.png"), png).context("writing fig4.png")?;
             wrote.push("fig4.png");
         }
-        None => eprintln!("[experiment] fig4.png needs a Crafting run's SOS checkpoint; none yet"),
+        None => say!("[experiment] fig4.png needs a Crafting run's SOS checkpoint; none yet"),
     }
-    print!("{table}");
-    println!("wrote {} in {}", wrote.join(", "), exp.dir.display());
+    crate::say::print(&table);
+    out!("wrote {} in {}", wrote.join(", "), exp.dir.display());
     Ok(())
 }
 
@@ -222,13 +247,13 @@ fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
             && crate::train::arm_config(&j.config, Arm::Sos, &run_dir(&j.run))
                 .is_ok_and(|c| !agent::learner::list_checkpoints(&Path::new(&c.run.state_dir).join("learner")).is_empty())
     };
-    let composed = |j: &Job| read_eval(j).and_then(|e| e["sos"]["success"].as_f64()).unwrap_or(-1.0);
+    let composed = |j: &Job| read_eval(j).ok().and_then(|e| e["sos"]["success"].as_f64()).unwrap_or(-1.0f64);
     let Some(job) = exp.jobs.iter().filter(with_checkpoint).max_by(|a, b| composed(a).total_cmp(&composed(b)).then(b.seed.cmp(&a.seed))) else { return Ok(None) };
     let arm_config = crate::train::arm_config(&job.config, Arm::Sos, &run_dir(&job.run))?;
     let learner_dir = Path::new(&arm_config.run.state_dir).join("learner");
     let env_config = arm_config.env.env_config().map_err(anyhow::Error::msg)?;
     let Some((env, cells)) = fig4_map(&env_config) else {
-        eprintln!("[experiment] fig4.png draws the 8×8 Crafting room; {} trains another size", job.run);
+        say!("[experiment] fig4.png draws the 8×8 Crafting room; {} trains another size", job.run);
         return Ok(None);
     };
     let gamma = job.config.learner.gamma;

@@ -12,10 +12,12 @@ use anyhow::{bail, Context, Result};
 use config::{Arm, Node, RunConfig, NODES};
 
 use crate::process::{clean_up_after, lock_run, node_binary, preflight};
-use crate::runs::{self, pid_alive, run_dir, write_atomic};
+use crate::runs::{self, run_dir, write_atomic};
 use crate::supervise::{supervise, Outcome};
 
 pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[String], parent_pid: Option<u32>) -> Result<()> {
+    // A run outlives its output: a closed or full stdout or stderr costs lines, never the run.
+    crate::say::keep_going();
     if let Some(parent) = parent_pid {
         // Started by `sos experiment`: its end (even kill -9) stops this run as SIGTERM does,
         // from its checkpoints. A parent already gone leaves us re-parented: stop at once.
@@ -27,6 +29,8 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
     // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
     // nodes' shared memory are the owner's alone; the nodes inherit the mask.
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
+    // SIGINT, SIGTERM and SIGHUP from here on stop the run in order (nodes, shared memory, locks).
+    messages::running();
     // Every node's config is checked before any node starts.
     let mut overrides = config::parse_overrides(set, None).map_err(anyhow::Error::msg)?;
     overrides.extend(host.map(|h| ("run.host".to_string(), format!("\"{h}\""))));
@@ -37,6 +41,12 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
     };
     messages::check_run_name(&run)?;
     let training = !config.train.arms().is_empty();
+    if training && crate::train::arms_at_once(&config) {
+        for &arm in config.train.arms() {
+            messages::check_run_name(&crate::train::arm_run(&run, &config, arm))
+                .with_context(|| format!("train.jobs = {}: each arm runs as RUN-ARM, so the run's name must be shorter", config.train.jobs))?;
+        }
+    }
     if let Some(host) = host {
         if training {
             bail!("--host starts one host's part of a node set; a training run's arms and stages (train.arms) do not split over hosts yet: run it on one host");
@@ -44,11 +54,12 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
         // This host's part: its own run folder and shared-memory domain, the run's id.
         run = messages::part_name(&run, host);
     } else if !config.hosts.is_empty() {
-        eprintln!(
+        say!(
             "[sos] {run}: the config splits the run over hosts ({}); without --host every node runs here, with no bridge",
             config.hosts.keys().cloned().collect::<Vec<_>>().join(", ")
         );
     }
+    check_memory(&peak_tables(&config, &run_dir(&run))?)?;
     let needed: Vec<Node> = if training { NODES.to_vec() } else { config.nodes() };
     // (`high_learner` is the learner's binary again.)
     for &n in &needed {
@@ -58,11 +69,11 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
     fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     // One launcher per run: an exclusive lock on the run folder, held until this process ends
     // (the kernel drops it even on kill -9), so two launchers started together cannot both run.
+    // Holding them proves no other launcher of this run lives, whatever pid state.json names.
     let _lock = lock_run(&run, &dir)?;
+    fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.join("logs").display()))?;
+    crate::say::log_to(&dir.join("logs").join("launcher.log"));
     if let Ok(state) = runs::read_state(&run) {
-        if pid_alive(state.launcher_pid) && state.launcher_pid != std::process::id() {
-            bail!("run '{run}' is already running (launcher pid {}); stop it with `sos stop --run {run}`", state.launcher_pid);
-        }
         clean_up_after(&run, &state);
     }
     write_atomic(&dir.join("config.toml"), &config.to_toml())?;
@@ -87,10 +98,10 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
         stopped
     };
     if stopped {
-        eprintln!("[sos] {run}: stopped; `sos run` again resumes from its checkpoints");
+        say!("[sos] {run}: stopped; `sos run` again resumes from its checkpoints");
         return Ok(());
     }
-    eprintln!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
+    say!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
     crate::eval_cmd::eval(&run, None, false, &[])
 }
 
@@ -101,19 +112,19 @@ fn train_arm(part: &str, config: &RunConfig, arm: Arm, dir: &Path, part_dir: &Pa
         let arm_config = crate::train::stage_config(config, arm, stage, dir)?;
         let state_dir = PathBuf::from(&arm_config.run.state_dir);
         if crate::train::stage_done(&arm_config, stage) {
-            eprintln!("[sos] {part}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(stage.learner_node()).display());
+            say!("[sos] {part}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(stage.learner_node()).display());
             continue;
         }
         let budget = arm_config.dqn(stage.high()).budget_env_steps;
-        eprintln!("[sos] {part}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
+        say!("[sos] {part}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
         let checks = crate::checks::Checks::new(config, &arm_config, stage, &state_dir)?;
         let stage_started = Instant::now();
         let outcome = supervise(part, &arm_config, part_dir, Some(arm), checks);
         crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
         match outcome? {
-            Outcome::Finished => eprintln!("[sos] {part}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
+            Outcome::Finished => say!("[sos] {part}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
             Outcome::Stopped => {
-                eprintln!("[sos] {part}: stopped during arm {arm} ({})", stage.name());
+                say!("[sos] {part}: stopped during arm {arm} ({})", stage.name());
                 return Ok(true);
             }
         }
@@ -130,7 +141,6 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
     let parts: Vec<String> = arms.iter().map(|&a| crate::train::arm_run(run, config, a)).collect();
     let mut locks = Vec::new();
     for part in &parts {
-        messages::check_run_name(part).with_context(|| format!("train.jobs = {}: each arm runs as RUN-ARM, so the run's name must be shorter", config.train.jobs))?;
         let part_dir = run_dir(part);
         fs::create_dir_all(&part_dir).with_context(|| format!("creating {}", part_dir.display()))?;
         locks.push(lock_run(part, &part_dir)?);
@@ -150,7 +160,7 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
     let stop_file = dir.join("control").join("stop");
     fs::create_dir_all(dir.join("control"))?;
     let _ = fs::remove_file(&stop_file);
-    eprintln!("[sos] {run}: training {} arms at once, as runs {}; `sos stop --run {run}` stops them all", config.train.jobs.min(arms.len()), parts.join(", "));
+    say!("[sos] {run}: training {} arms at once, as runs {}; `sos stop --run {run}` stops them all", config.train.jobs.min(arms.len()), parts.join(", "));
     let queue = Mutex::new(arms.iter().copied().zip(parts.iter().cloned()).collect::<VecDeque<_>>());
     let stop = AtomicBool::new(false);
     let outcomes: Vec<Result<bool>> = std::thread::scope(|s| {
@@ -198,4 +208,56 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
         stopped |= o?;
     }
     Ok(stopped)
+}
+
+/// The replay tables a run holds at once at its peak: a node set's own; in a training run, its
+/// largest stage's, once for every arm trained at the same time.
+fn peak_tables(config: &RunConfig, dir: &Path) -> Result<Vec<(&'static str, usize, u64)>> {
+    let arms = config.train.arms();
+    let Some(&arm) = arms.first() else { return Ok(config.replay_tables()) };
+    let mut peak = Vec::new();
+    for stage in crate::train::stages(config) {
+        let tables = crate::train::stage_config(config, arm, stage, dir)?.replay_tables();
+        if tables.iter().map(|t| t.2).sum::<u64>() > peak.iter().map(|t: &(&str, usize, u64)| t.2).sum::<u64>() {
+            peak = tables;
+        }
+    }
+    let at_once = if crate::train::arms_at_once(config) { config.train.jobs.min(arms.len()) as u64 } else { 1 };
+    Ok(peak.into_iter().map(|(key, capacity, bytes)| (key, capacity, bytes * at_once)).collect())
+}
+
+/// Refuses, before anything starts, replay tables larger than the memory this machine has
+/// available, naming the keys that size them.
+fn check_memory(tables: &[(&str, usize, u64)]) -> Result<()> {
+    let need: u64 = tables.iter().map(|t| t.2).sum();
+    let Some(available) = mem_available() else { return Ok(()) };
+    if need <= available {
+        return Ok(());
+    }
+    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+    let each: Vec<String> = tables.iter().map(|(key, capacity, bytes)| format!("{key} = {capacity} needs {:.1} GiB", gib(*bytes))).collect();
+    bail!("the replay tables do not fit in memory: {}, and this machine has {:.1} GiB available; lower the capacity", each.join(", "), gib(available))
+}
+
+/// `MemAvailable` of /proc/meminfo, in bytes.
+fn mem_available() -> Option<u64> {
+    let text = fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_replay_larger_than_memory_is_refused_naming_its_key() {
+        let mut config = RunConfig::default();
+        config.learner.enabled = true;
+        config.replay.capacity = 2_000_000_000;
+        let e = check_memory(&peak_tables(&config, Path::new("runs/x")).unwrap()).unwrap_err().to_string();
+        assert!(e.contains("replay.capacity = 2000000000 needs") && e.contains("available"), "{e}");
+        config.replay.capacity = 1_000_000;
+        check_memory(&peak_tables(&config, Path::new("runs/x")).unwrap()).unwrap();
+    }
 }

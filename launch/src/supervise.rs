@@ -36,7 +36,8 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
         let _ = fs::remove_file(e.path());
     }
     let resolved = config.to_toml();
-    let mut nodes: Vec<Managed> = Vec::new();
+    let grace = Duration::from_secs_f64(config.run.grace_s);
+    let mut nodes = NodeSet { run: run.clone(), nodes: Vec::new(), grace };
     for n in config.nodes() {
         let path = dir.join("nodes").join(format!("{n}.toml"));
         write_atomic(&path, &resolved)?;
@@ -62,16 +63,17 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     let mut metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     // Where this launcher's records start in the file (0 again after a rotation), and its size.
     let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
+    let first_from = metrics_from.get();
+    let rotations = std::cell::Cell::new(0u64);
     let mut metrics_len = metrics_from.get();
     let soft = SoftWrites::new(&run);
     let mut metrics_lost = 0u64;
     let domain = config.env.domain().map_err(anyhow::Error::msg)?;
     let mut agg = Aggregator::new(&config.env.task, domain);
-    let grace = Duration::from_secs_f64(config.run.grace_s);
     let mut last_change_ms = messages::unix_ms();
     for m in nodes.iter_mut() {
         spawn(&run, m, dir)?;
-        eprintln!("[sos] {run}: started {} (pid {})", m.name, m.pid);
+        say!("[sos] {run}: started {} (pid {})", m.name, m.pid);
     }
     // `metrics_dropped`: the aggregate's count of metric samples no node sends.
     let write_state = |nodes: &[Managed], last_change_ms: u64, metrics_dropped: u64| -> Result<RunState> {
@@ -96,12 +98,15 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             metrics_from: metrics_from.get(),
             metrics_dropped,
             parts: Vec::new(),
+            launch_id: crate::process::launch_id().to_string(),
+            metrics_rotations: rotations.get(),
+            metrics_from_rotated: if rotations.get() == 1 { first_from } else { 0 },
         };
         soft.check(&dir.join("state.json"), write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?));
         Ok(state)
     };
     write_state(&nodes, last_change_ms, agg.bad_records)?;
-    eprintln!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
+    say!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
     let mut last_status = Instant::now();
     let mut last_progress = Instant::now();
     let mut stop_reason = "stopped";
@@ -142,7 +147,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                 }
                 if metrics_lost > 0 {
                     soft.check(&metrics_path, Ok(()));
-                    eprintln!("[sos] {run}: {metrics_lost} metric records could not be written to {} (the monitor counted them)", metrics_path.display());
+                    say!("[sos] {run}: {metrics_lost} metric records could not be written to {} (the monitor counted them)", metrics_path.display());
                     metrics_lost = 0;
                 }
             }
@@ -153,6 +158,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                 fs::rename(&metrics_path, &old).with_context(|| format!("rotating {} to {}", metrics_path.display(), old.display()))?;
                 metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path).with_context(|| format!("opening {}", metrics_path.display()))?;
                 metrics_from.set(0);
+                rotations.set(rotations.get() + 1);
                 metrics_len = 0;
                 write_state(&nodes, last_change_ms, agg.bad_records)?;
             }
@@ -163,7 +169,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             if m.respawn_at.is_some_and(|t| Instant::now() >= t) {
                 m.restarts += 1;
                 spawn(&run, m, dir)?;
-                eprintln!("[sos] {run}: node {} restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                say!("[sos] {run}: node {} restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
                 last_change_ms = messages::unix_ms();
                 changed = true;
                 continue;
@@ -172,7 +178,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             let Some(child) = m.child.as_mut() else { continue };
             if config.run.hang_s > 0.0 && silent > config.run.hang_s {
                 // Hung (stopped, deadlocked): killed here, restarted below by its policy.
-                eprintln!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);
+                say!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);
                 let _ = child.kill();
                 // Once: the kill lands within a tick, and the restart below resets the watch.
                 m.last_beat = Some(Instant::now());
@@ -180,32 +186,37 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;
                 if learners.contains(&m.name) && status.success() && finished_marker(m.name).exists() {
-                    eprintln!("[sos] {run}: {} finished its budget", m.name);
+                    say!("[sos] {run}: {} finished its budget", m.name);
                     finished.push(m.name);
                     continue;
                 }
-                let restart = match m.policy {
-                    RestartPolicy::Always => true,
-                    RestartPolicy::OnFailure => !status.success(),
-                    RestartPolicy::Never => false,
-                };
+                let refused = status.code() == Some(messages::EXIT_REFUSED as i32);
+                let restart = !refused
+                    && match m.policy {
+                        RestartPolicy::Always => true,
+                        RestartPolicy::OnFailure => !status.success(),
+                        RestartPolicy::Never => false,
+                    };
                 let log = dir.join("logs").join(format!("{}.log", m.name));
                 let said = if status.success() { String::new() } else { last_line(&log).map(|l| format!(": {l}")).unwrap_or_default() };
-                if restart {
+                if refused {
+                    crash = Some(format!("node {} refused to run as configured; stopping the run{said}", m.name));
+                    say!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
+                } else if restart {
                     // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts, and
                     // end the run after CRASH_LOOP failures in a row within 5 s of starting.
                     m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) { m.quick_failures + 1 } else { 0 };
                     let delay = Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
                     if m.quick_failures >= CRASH_LOOP {
                         crash = Some(format!("node {} failed {} times in a row within 5 s of starting; stopping the run{said}", m.name, m.quick_failures));
-                        eprintln!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
+                        say!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
                     } else if m.quick_failures == 0 {
                         m.restarts += 1;
                         spawn(&run, m, dir)?;
-                        eprintln!("[sos] {run}: node {} exited ({status}){said}; restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                        say!("[sos] {run}: node {} exited ({status}){said}; restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
                     } else {
                         m.respawn_at = Some(Instant::now() + delay);
-                        eprintln!(
+                        say!(
                             "[sos] {run}: node {} exited ({status}) {:.1} s after start{said}; restarting in {:.1} s (see {})",
                             m.name,
                             m.started.elapsed().as_secs_f64(),
@@ -214,7 +225,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                         );
                     }
                 } else {
-                    eprintln!("[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})", m.name, m.policy);
+                    say!("[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})", m.name, m.policy);
                 }
                 last_change_ms = messages::unix_ms();
                 changed = true;
@@ -233,7 +244,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                 let _ = fs::remove_file(&path);
                 write_atomic(&path.with_extension("done"), &serde_json::to_string(&reply)?)?;
                 if reply.ok {
-                    eprintln!("[sos] {run}: {}", reply.message);
+                    say!("[sos] {run}: {}", reply.message);
                     last_change_ms = messages::unix_ms();
                     changed = true;
                 }
@@ -251,7 +262,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             soft.check(&dir.join("status.json"), write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?));
             if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
                 last_progress = Instant::now();
-                eprintln!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.stage_budget()));
+                say!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.stage_budget()));
             }
             if let Some(c) = checks.as_mut() {
                 report_check(&run, arm, c.poll(false));
@@ -266,7 +277,7 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     }
     for m in nodes.iter_mut().rev() {
         if let Some(status) = terminate(m, grace) {
-            eprintln!("[sos] {run}: stopped {} ({status})", m.name);
+            say!("[sos] {run}: stopped {} ({status})", m.name);
         }
     }
     if let (Some(c), Outcome::Finished) = (checks.as_mut(), &outcome) {
@@ -280,8 +291,40 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     if let Some(why) = crash {
         bail!("run '{run}': {why} (logs in {})", dir.join("logs").display());
     }
-    eprintln!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
+    say!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
     Ok(outcome)
+}
+
+/// A node set's processes. However `supervise` ends (an error on the way included), what is
+/// still running is stopped in reverse start order and the run's shared memory is removed.
+struct NodeSet {
+    run: String,
+    nodes: Vec<Managed>,
+    grace: Duration,
+}
+
+impl std::ops::Deref for NodeSet {
+    type Target = Vec<Managed>;
+    fn deref(&self) -> &Vec<Managed> {
+        &self.nodes
+    }
+}
+
+impl std::ops::DerefMut for NodeSet {
+    fn deref_mut(&mut self) -> &mut Vec<Managed> {
+        &mut self.nodes
+    }
+}
+
+impl Drop for NodeSet {
+    fn drop(&mut self) {
+        for m in self.nodes.iter_mut().rev() {
+            if let Some(status) = terminate(m, self.grace) {
+                say!("[sos] {}: stopped {} ({status})", self.run, m.name);
+            }
+        }
+        remove_domain_files(&self.run);
+    }
 }
 
 /// The files the launcher keeps writing while it supervises (state, status, metrics). One that
@@ -300,11 +343,11 @@ impl SoftWrites {
     fn check(&self, path: &Path, result: Result<()>) {
         let mut failing = self.failing.borrow_mut();
         match result {
-            Ok(()) if failing.remove(path) => eprintln!("[sos] {}: writing {} again", self.run, path.display()),
+            Ok(()) if failing.remove(path) => say!("[sos] {}: writing {} again", self.run, path.display()),
             Ok(()) => {}
             Err(e) => {
                 if failing.insert(path.to_path_buf()) {
-                    eprintln!("[sos] {}: cannot write {}: {e:#}; the run goes on, the file keeps its last good contents", self.run, path.display());
+                    say!("[sos] {}: cannot write {}: {e:#}; the run goes on, the file keeps its last good contents", self.run, path.display());
                 }
             }
         }
@@ -314,11 +357,17 @@ impl SoftWrites {
 fn report_check(run: &str, arm: Option<Arm>, check: Result<Option<Check>>) {
     let arm = arm.map_or("", Arm::name);
     match check {
-        Ok(Some(c)) => eprintln!(
+        Ok(Some(c)) => say!(
             "[sos] {run}/{arm}: composed check at {} env steps (update {}): success {:.2}, return {:.2} over {} episodes at order {} ({:.1} s)",
-            c.env_steps, c.updates, c.success, c.return_mean, c.episodes, c.order, c.seconds
+            c.env_steps,
+            c.updates,
+            c.success,
+            c.return_mean,
+            c.episodes,
+            c.order,
+            c.seconds
         ),
         Ok(None) => {}
-        Err(e) => eprintln!("[sos] {run}/{arm}: composed check failed: {e:#}"),
+        Err(e) => say!("[sos] {run}/{arm}: composed check failed: {e:#}"),
     }
 }

@@ -151,7 +151,7 @@ pub fn add_wall_time(arm_dir: &Path, stage: Stage, seconds: f64) {
     let total = wall.get(key).and_then(|v| v.as_f64()).unwrap_or(0.0) + seconds;
     wall.insert(key.into(), total.into());
     if let Err(e) = crate::runs::write_atomic(&arm_dir.join("wall.json"), &serde_json::Value::Object(wall).to_string()) {
-        eprintln!("[sos] the stage's wall time is not recorded: {e:#}");
+        say!("[sos] the stage's wall time is not recorded: {e:#}");
     }
 }
 
@@ -229,7 +229,7 @@ mod tests {
     #[test]
     fn crafting_arms_default_to_the_sketches_chains() {
         let config = RunConfig::parse(
-            "[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\narms = [\"first_order\", \"sos\", \"third_order\"]\n",
+            "[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[learner]\nbudget_env_steps = 1000\n[train]\narms = [\"first_order\", \"sos\", \"third_order\"]\n",
             "x",
             &[],
         )

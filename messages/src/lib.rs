@@ -43,6 +43,10 @@ pub use sim::{MAX_ORDER, MAX_SKILLS};
 /// At most this many metric records travel in one sample.
 pub const METRICS_PER_SAMPLE: usize = 16;
 
+/// The exit code of a node that refuses to run as configured (a host part whose config differs
+/// from its peers'): restarting it cannot help, so the launcher stops the run and quotes why.
+pub const EXIT_REFUSED: u8 = 3;
+
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     #[error("run name '{0}' must be 1–40 characters of a-z, A-Z, 0-9, - and _")]

@@ -82,25 +82,32 @@ impl Run {
 
     /// Starts `sos run` in `folder`, keeping what is in it.
     fn spawn_in(folder: tempfile::TempDir, test: &str, config: &str) -> Run {
+        let log = std::fs::File::create(folder.path().join("launcher.log")).unwrap();
+        Run::spawn_with(folder, test, config, Stdio::null(), Stdio::from(log))
+    }
+
+    /// Starts `sos run` in a fresh folder with its stdout and stderr one pipe, as `2>&1 | head`
+    /// gives it: the test reads the pipe and may close it.
+    pub fn spawn_piped(test: &str, config: &str) -> (Run, std::fs::File) {
+        let (reader, writer) = nix::unistd::pipe().unwrap();
+        let run = Run::spawn_with(test_folder(test), test, config, Stdio::from(writer.try_clone().unwrap()), Stdio::from(writer));
+        (run, std::fs::File::from(reader))
+    }
+
+    fn spawn_with(folder: tempfile::TempDir, test: &str, config: &str, stdout: Stdio, stderr: Stdio) -> Run {
         let name = format!("t{}-{test}", std::process::id());
         let dir = folder.path().to_path_buf();
         std::fs::write(dir.join("run.toml"), config).unwrap();
-        let launcher = Command::new(sos_bin())
-            .args(["run", "run.toml", "--name", &name])
-            .current_dir(&dir)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.join("launcher.log")).unwrap())
-            .spawn()
-            .unwrap();
+        let launcher = Command::new(sos_bin()).args(["run", "run.toml", "--name", &name]).current_dir(&dir).stdin(Stdio::null()).stdout(stdout).stderr(stderr).spawn().unwrap();
         Run { name, dir, launcher, _folder: Some(folder) }
     }
 
-    /// Starts host `host`'s part of run `run` (`sos run run.toml --name RUN --host HOST`) in
-    /// `dir`, which holds `run.toml`: the Run is the part `RUN@HOST`.
-    pub fn spawn_part(dir: &Path, run: &str, host: &str) -> Run {
+    /// Starts host `host`'s part of run `run` (`sos run run.toml --name RUN --host HOST`, each
+    /// of `set` as `--set`) in `dir`, which holds `run.toml`: the Run is the part `RUN@HOST`.
+    pub fn spawn_part(dir: &Path, run: &str, host: &str, set: &[&str]) -> Run {
         let launcher = Command::new(sos_bin())
             .args(["run", "run.toml", "--name", run, "--host", host])
+            .args(set.iter().flat_map(|s| ["--set", s]))
             .current_dir(dir)
             .stdin(Stdio::null())
             .stdout(Stdio::null())

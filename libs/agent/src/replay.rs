@@ -146,6 +146,14 @@ pub struct Table<T> {
     slots: Vec<usize>,
 }
 
+/// The memory a table of `capacity` items of `T` takes (its items, keys and both trees).
+pub fn table_bytes<T>(capacity: usize) -> u64 {
+    let per_item = (std::mem::size_of::<T>() + std::mem::size_of::<u64>()) as u64;
+    // Each tree: capacity / FANOUT nodes at its widest level, a little over that in all.
+    let tree = (capacity.max(1).div_ceil(FANOUT) as u64 + 1) * std::mem::size_of::<Node>() as u64 * 8 / 7;
+    capacity as u64 * per_item + 2 * tree
+}
+
 impl<T: Clone> Table<T> {
     pub fn new(config: ReplayConfig) -> Table<T> {
         assert!(config.capacity > 0, "replay capacity must be positive");

@@ -92,7 +92,7 @@ fn seeded(path: &Path, overrides: &[(String, String)], seed: u64) -> Result<RunC
 
 impl ExperimentConfig {
     pub fn load(path: &Path) -> Result<ExperimentConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read { path: path.display().to_string(), error })?;
+        let text = crate::read_text(path)?;
         Self::parse(&text, &path.display().to_string())
     }
 

@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use sim::Task;
 
 mod experiment;
+mod ranges;
 mod sections;
 mod settings;
 
@@ -56,6 +57,9 @@ pub struct Dqn {
     pub checkpoint_every: u64,
     pub budget_env_steps: u64,
 }
+
+/// The shortest `run.hang_s` other than 0: three heartbeats.
+pub const MIN_HANG_S: f64 = 3.0;
 
 /// The whole file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
@@ -102,7 +106,7 @@ impl RunConfig {
 
     /// Reads, applies `overrides` (`section.key=value`), parses strictly and validates.
     pub fn load(path: &Path, overrides: &[(String, String)]) -> Result<RunConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read { path: path.display().to_string(), error })?;
+        let text = read_text(path)?;
         Self::parse(&text, &path.display().to_string(), overrides)
     }
 
@@ -120,6 +124,7 @@ impl RunConfig {
     // `!(x > 0.0)` on purpose: NaN must fail every check.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self) -> Result<(), String> {
+        ranges::check(self)?;
         let env = self.env.env_config()?;
         if self.planner.order as usize > MAX_ORDER {
             return Err(format!("planner.order must be 0 (the whole sketch) or 1..={MAX_ORDER}, got {}", self.planner.order));
@@ -133,25 +138,6 @@ impl RunConfig {
         if self.high.enabled && self.planner.kind != PlannerKind::Dqn {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
         }
-        let h = &self.high;
-        if h.batch == 0
-            || h.batch > 256
-            || h.replay_frequency == 0
-            || h.embed == 0
-            || h.hidden == 0
-            || h.publish_every == 0
-            || h.checkpoint_every == 0
-            || h.capacity == 0
-            || h.check_episodes == 0
-        {
-            return Err("high: batch (1..=256), replay_frequency, embed, hidden, publish_every, checkpoint_every, capacity and check_episodes must be positive".into());
-        }
-        if !(h.lr > 0.0) || !(0.0..1.0).contains(&h.gamma) || !(h.grad_clip > 0.0) || !(0.0..=1.0).contains(&h.beta) {
-            return Err("high: lr and grad_clip must be positive, gamma in [0, 1), beta in [0, 1]".into());
-        }
-        if !(0.0..=1.0).contains(&h.epsilon) || !(0.0..=1.0).contains(&h.epsilon_start) {
-            return Err("high.epsilon and high.epsilon_start must be in [0, 1]".into());
-        }
         if self.planner.kind == PlannerKind::Dqn {
             let n = self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?.len();
             if n > MAX_HIGH_CHAINS {
@@ -160,13 +146,6 @@ impl RunConfig {
         }
         if self.planner.kind != PlannerKind::Sampler && !env.task().is_composite() && self.planner.order > 1 {
             return Err("planner.order above 1 needs a composite env.task".into());
-        }
-        let e = &self.executor;
-        if !(0.0..=1.0).contains(&e.epsilon) || !(0.0..=1.0).contains(&e.epsilon_start) {
-            return Err("executor.epsilon and executor.epsilon_start must be in [0, 1]".into());
-        }
-        if !(e.temperature >= 0.0) || !e.temperature.is_finite() {
-            return Err(format!("executor.temperature (Boltzmann exploration's τ; 0: none) must be a finite number ≥ 0, got {}", e.temperature));
         }
         if self.env.skill_tasks() && self.planner.kind != PlannerKind::Sampler {
             return Err("env.task 'skills' needs planner.kind 'sampler'".into());
@@ -182,17 +161,14 @@ impl RunConfig {
             c.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
         }
         let l = &self.learner;
-        if !(1..=32).contains(&l.n_step) {
-            return Err(format!("learner.n_step: {} (1..=32)", l.n_step));
-        }
         if l.n_step > 1 && l.reward_form != RewardForm::NextState {
             return Err(format!(
                 "learner.n_step {} needs learner.reward_form \"next_state\" (the paper's form values the success step, which an n-step transition does not keep)",
                 l.n_step
             ));
         }
-        if self.train.jobs == 0 {
-            return Err("train.jobs must be at least 1 (arms trained at once)".into());
+        if !self.train.arms().is_empty() && self.train.skills == SkillSource::Learned && l.budget_env_steps == 0 {
+            return Err("learner.budget_env_steps must be positive in a training config (train.arms): each arm's skill stage ends at it".into());
         }
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
             return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
@@ -230,26 +206,8 @@ impl RunConfig {
                 ));
             }
         }
-        if !(0.0..1.0).contains(&l.advantage_learning) {
-            return Err(format!("learner.advantage_learning: {} (α in [0, 1); 0: plain double DQN)", l.advantage_learning));
-        }
-        if !(1..=MAX_ORDER).contains(&l.max_order) {
-            return Err(format!("learner.max_order must be in 1..={MAX_ORDER}, got {}", l.max_order));
-        }
-        if l.batch == 0 || l.batch > 256 || l.replay_frequency == 0 || l.embed == 0 || l.hidden == 0 || l.publish_every == 0 || l.checkpoint_every == 0 {
-            return Err("learner: batch (1..=256), replay_frequency, embed, hidden, publish_every and checkpoint_every must be positive".into());
-        }
-        if l.context > 64 {
-            return Err(format!("learner.context (channels of the context encoder) must be at most 64, got {}", l.context));
-        }
         if l.context_nearest && l.context == 0 {
             return Err("learner.context_nearest needs the context encoder: set learner.context to its channels (1..=64)".into());
-        }
-        if l.objects > 256 {
-            return Err(format!("learner.objects (units of the object set encoder) must be at most 256, got {}", l.objects));
-        }
-        if !(1..=2).contains(&l.object_layers) {
-            return Err(format!("learner.object_layers must be 1 or 2, got {}", l.object_layers));
         }
         if l.objects > 0 && l.view == agent::View::Grid {
             return Err("learner.objects needs an egocentric view: set learner.view to \"egocentric\" or \"egocentric_sectors\"".into());
@@ -260,12 +218,6 @@ impl RunConfig {
         if !l.positions && (l.objects == 0 || l.context > 0) {
             return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0 and learner.context = 0".into());
         }
-        if !(l.lr > 0.0) || !(0.0..1.0).contains(&l.gamma) || !(l.grad_clip > 0.0) {
-            return Err("learner: lr and grad_clip must be positive and gamma in [0, 1)".into());
-        }
-        if !(0.0..=1.0).contains(&l.beta) {
-            return Err(format!("learner.beta (the importance-sampling exponent) must be in [0, 1], got {}", l.beta));
-        }
         let [decay_start, decay_end] = l.lr_decay;
         if decay_end > 0 && decay_start > decay_end {
             return Err(format!("learner.lr_decay = [{decay_start}, {decay_end}] must have start ≤ end ([0, 0]: no decay)"));
@@ -273,26 +225,11 @@ impl RunConfig {
         if decay_end > 0 && !(l.lr_end > 0.0) {
             return Err(format!("learner.lr_end must be positive with learner.lr_decay = [{decay_start}, {decay_end}], got {}", l.lr_end));
         }
-        if self.replay.capacity == 0 || !(self.replay.alpha >= 0.0) || self.replay.tolerance_inserts == 0 {
-            return Err("replay: capacity and tolerance_inserts must be positive, alpha ≥ 0".into());
-        }
-        if !(0.0..1.0).contains(&self.replay.success_share) {
-            return Err(format!("replay.success_share (the share of a batch drawn from skill successes) must be in [0, 1), got {}", self.replay.success_share));
-        }
-        if !(self.replay.snapshot_every_s >= 0.0) || !self.replay.snapshot_every_s.is_finite() {
-            return Err(format!("replay.snapshot_every_s must be 0 (never) or a positive number of seconds, got {}", self.replay.snapshot_every_s));
-        }
-        if self.executor.skill_step_limit == 0 {
-            return Err("executor.skill_step_limit must be positive".into());
-        }
-        if self.run.grace_s.is_nan() || self.run.grace_s <= 0.0 {
-            return Err("run.grace_s must be positive".into());
-        }
-        if self.run.metrics_rotate_mb == 0 {
-            return Err("run.metrics_rotate_mb must be at least 1".into());
-        }
-        if !(self.run.hang_s >= 0.0 && self.run.hang_s.is_finite()) {
-            return Err(format!("run.hang_s must be 0 (never) or a positive number of seconds, got {}", self.run.hang_s));
+        if self.run.hang_s > 0.0 && self.run.hang_s < MIN_HANG_S {
+            return Err(format!(
+                "run.hang_s must be 0 (never) or at least {MIN_HANG_S} s: nodes report once a second, so a shorter wait takes a live node for hung; got {}",
+                self.run.hang_s
+            ));
         }
         self.validate_hosts()
     }
@@ -474,10 +411,51 @@ impl RunConfig {
             }
             explicit(&format!("hosts.{name}.connect"), &host.connect)?;
         }
-        if self.bridge.queue == 0 || self.bridge.cache == 0 || self.bridge.spool == 0 {
-            return Err("bridge.queue, bridge.cache and bridge.spool must be positive".into());
-        }
         Ok(())
+    }
+
+    /// The settings every host part of a run split over hosts must share, flattened to
+    /// `section.key = value`: all that shapes what crosses the link and what is learned from it.
+    /// Left out are what each host may set for itself: where its files are, its checkpoints to
+    /// act from, its timings, restart policies and link buffers, and which part it is.
+    pub fn shared_settings(&self) -> std::collections::BTreeMap<String, String> {
+        const OWN: [&str; 9] =
+            ["run.host", "run.state_dir", "run.grace_s", "run.spin_us", "run.hang_s", "run.metrics_rotate_mb", "executor.checkpoint", "planner.checkpoint", "bridge"];
+        let mut out = std::collections::BTreeMap::new();
+        let Ok(table) = toml::Table::try_from(self) else { return out };
+        for (section, value) in table {
+            let Some(fields) = value.as_table() else { continue };
+            for (name, value) in fields {
+                let key = format!("{section}.{name}");
+                if OWN.contains(&key.as_str()) || OWN.contains(&section.as_str()) || name == "restart" {
+                    continue;
+                }
+                match value.as_table() {
+                    // `[hosts.NAME]`: which nodes it runs, not how it reaches the others.
+                    Some(host) => {
+                        out.insert(format!("{key}.nodes"), host.get("nodes").map(|v| v.to_string()).unwrap_or_default());
+                    }
+                    None => {
+                        out.insert(key, value.to_string());
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The replay tables a node set of this config allocates: the key that sizes each, its
+    /// capacity and the bytes it takes.
+    pub fn replay_tables(&self) -> Vec<(&'static str, usize, u64)> {
+        let table = |key, capacity| (key, capacity, agent::replay::table_bytes::<messages::Transition>(capacity));
+        let mut tables = Vec::new();
+        if self.learner.enabled {
+            tables.push(table("replay.capacity", self.replay.capacity));
+        }
+        if self.high.enabled {
+            tables.push(table("high.capacity", self.high.capacity));
+        }
+        tables
     }
 
     /// Whether a learner of either level runs (and so the replay server).
@@ -561,6 +539,27 @@ impl RunConfig {
     }
 }
 
+/// Largest config file read: a config is a few KiB, so more is not one.
+const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// A config file's text: a regular file of at most [`MAX_CONFIG_BYTES`] (a device or a pipe
+/// named by mistake would be read without end).
+pub(crate) fn read_text(path: &Path) -> Result<String, ConfigError> {
+    use std::io::Read;
+    let read = |error| ConfigError::Read { path: path.display().to_string(), error };
+    let invalid = |message: String| ConfigError::Invalid { path: path.display().to_string(), message };
+    let meta = std::fs::metadata(path).map_err(read)?;
+    if !meta.is_file() {
+        return Err(invalid("not a regular file: a config is a TOML file".into()));
+    }
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).map_err(read)?.take(MAX_CONFIG_BYTES + 1).read_to_end(&mut bytes).map_err(read)?;
+    if bytes.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(invalid(format!("over {} KiB: a config is a TOML file of a few KiB", MAX_CONFIG_BYTES >> 10)));
+    }
+    String::from_utf8(bytes).map_err(|e| invalid(format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to())))
+}
+
 fn one_line(s: &str) -> String {
     s.lines().map(str::trim).filter(|l| !l.is_empty() && *l != "|").collect::<Vec<_>>().join(" ")
 }
@@ -597,6 +596,38 @@ pub fn parse_overrides(words: &[String], section: Option<&str>) -> Result<Vec<(S
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn host_parts_share_what_shapes_the_learning_and_keep_their_own_timings() {
+        let split = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/split-placement.toml");
+        let set = |pairs: &[(&str, &str)]| pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<Vec<_>>();
+        let learner = RunConfig::load(&split, &set(&[("run.host", "\"learner\"")])).unwrap();
+        let hosts: Vec<String> = learner.hosts.keys().cloned().collect();
+        let actor_host = hosts.iter().find(|h| learner.learner_host() != Some(h.as_str())).unwrap();
+        let actor = RunConfig::load(&split, &set(&[("run.host", &format!("\"{actor_host}\"")), ("run.spin_us", "10"), ("bridge.spool", "16")])).unwrap();
+        assert_eq!(learner.shared_settings(), actor.shared_settings(), "the part and the timings are a host's own");
+        let crafting =
+            RunConfig::load(&split, &set(&[("env.domain", "\"crafting\""), ("planner.chains", "[\"wood\", \"grass\"]"), ("env.curriculum", "false"), ("learner.lr", "0.001")]))
+                .unwrap();
+        let (a, b) = (learner.shared_settings(), crafting.shared_settings());
+        let differ: Vec<&String> = a.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
+        for key in ["env.domain", "planner.chains", "env.curriculum", "learner.lr"] {
+            assert!(differ.iter().any(|k| *k == key), "{key} not among {differ:?}");
+        }
+    }
+
+    #[test]
+    fn a_device_or_a_huge_file_is_not_read_as_a_config() {
+        let e = RunConfig::load(Path::new("/dev/zero"), &[]).unwrap_err().to_string();
+        assert!(e.starts_with("/dev/zero: not a regular file"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.toml");
+        std::fs::write(&big, vec![b'#'; (MAX_CONFIG_BYTES + 10) as usize]).unwrap();
+        let e = RunConfig::load(&big, &[]).unwrap_err().to_string();
+        assert!(e.contains("over 1024 KiB"), "{e}");
+        let e = ExperimentConfig::load(Path::new("/dev/zero")).unwrap_err().to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+    }
 
     #[test]
     fn unknown_keys_name_the_key_and_file() {
@@ -763,7 +794,9 @@ mod tests {
         assert!(e.contains("train.arms is empty"), "{e}");
         let e = RunConfig::parse("[train]\narms = [\"sos\"]\njobs = 0\n", "x.toml", &[]).unwrap_err().to_string();
         assert!(e.contains("train.jobs"), "{e}");
-        let c = RunConfig::parse("[train]\narms = [\"sos\", \"first_order\"]\n", "x.toml", &[]).unwrap();
+        let e = RunConfig::parse("[train]\narms = [\"sos\"]\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(e.contains("learner.budget_env_steps must be positive in a training config"), "{e}");
+        let c = RunConfig::parse("[train]\narms = [\"sos\", \"first_order\"]\n[learner]\nbudget_env_steps = 1000\n", "x.toml", &[]).unwrap();
         assert_eq!(c.train.arms(), [Arm::Sos, Arm::FirstOrder]);
         assert_eq!(RunConfig::parse(&c.to_toml(), "x", &[]).unwrap(), c);
         assert_eq!(Node::HighLearner.section(), "high");

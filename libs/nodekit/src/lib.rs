@@ -55,7 +55,20 @@ where
 
 /// The whole `main` of a node binary: `sos-<name> --run RUN --config FILE` loads the config
 /// strictly and calls `run`; any error prints as one line and exits non-zero.
-pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunConfig) -> Result<(), E>) -> std::process::ExitCode {
+/// An error that restarting the node cannot mend: the node exits with
+/// [`messages::EXIT_REFUSED`], and the launcher stops the run with this message.
+#[derive(Debug)]
+pub struct Refused(pub String);
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Refused {}
+
+pub fn node_main(name: &str, run: impl FnOnce(&str, &RunConfig) -> anyhow::Result<()>) -> std::process::ExitCode {
     init_logging(name);
     let args: Vec<String> = std::env::args().skip(1).collect();
     let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
@@ -71,14 +84,18 @@ pub fn node_main<E: std::fmt::Display>(name: &str, run: impl FnOnce(&str, &RunCo
         return std::process::ExitCode::FAILURE;
     }
     let result = match RunConfig::load(Path::new(&path), &[]) {
-        Ok(config) => run(&run_name, &config).map_err(|e| format!("{e:#}")),
-        Err(e) => Err(e.to_string()),
+        Ok(config) => run(&run_name, &config),
+        Err(e) => Err(e.into()),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e}");
-            std::process::ExitCode::FAILURE
+            tracing::error!("{e:#}");
+            if e.downcast_ref::<Refused>().is_some() {
+                std::process::ExitCode::from(messages::EXIT_REFUSED)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
 }

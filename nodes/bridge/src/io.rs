@@ -22,7 +22,7 @@
 //! - Weights and the replay status go out with drop congestion control and arrive into a
 //!   one-slot ring: only the newest counts.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -33,6 +33,7 @@ use messages::{send, Bus, Ipc, Metric, NodeDetail, NodeRecord, Pub, Record, Repl
 use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
+use zenoh::query::QueryTarget;
 use zenoh::sample::Sample;
 use zenoh::Wait;
 use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, AdvancedSubscriber, AdvancedSubscriberBuilderExt, CacheConfig, MissDetectionConfig, RecoveryConfig};
@@ -52,6 +53,53 @@ pub fn zenoh_config(endpoint: &str, listen: bool) -> Result<zenoh::Config> {
         c.insert_json5(key, value).map_err(|e| anyhow!("Zenoh setting {key} = {value}: {e}"))?;
     }
     Ok(c)
+}
+
+/// The key under which `host`'s bridge answers with its part's shared settings.
+fn settings_key(run: &str, host: &str) -> String {
+    format!("sos/{run}/settings/{host}")
+}
+
+/// The line of a settings query that names the asking host.
+const ASKING: &str = "asking_host";
+
+/// Shared settings as text, one `key = value` a line ([`RunConfig::shared_settings`]).
+fn settings_text(settings: &BTreeMap<String, String>) -> String {
+    settings.iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
+}
+
+fn parse_settings(text: &str) -> BTreeMap<String, String> {
+    text.lines().filter_map(|l| l.split_once(" = ")).map(|(k, v)| (k.to_string(), v.to_string())).collect()
+}
+
+/// The settings in which `theirs` (host `host`'s) differ from `ours`, one line each.
+fn differences(ours: &BTreeMap<String, String>, theirs: &BTreeMap<String, String>, host: &str) -> Vec<String> {
+    let keys: std::collections::BTreeSet<&String> = ours.keys().chain(theirs.keys()).collect();
+    let none = "(unset)".to_string();
+    keys.into_iter()
+        .filter(|k| ours.get(*k) != theirs.get(*k))
+        .map(|k| format!("{k}: {} here, {} on '{host}'", ours.get(k).unwrap_or(&none), theirs.get(k).unwrap_or(&none)))
+        .collect()
+}
+
+/// An actor host asks the learner host's bridge for its shared settings, sending its own (the
+/// learner host logs a mismatch too). None: no answer yet (the link is not up); Some(lines):
+/// the settings that differ, empty when the parts agree.
+fn ask_learner_host(session: &zenoh::Session, run: &str, host: &str, learner_host: &str, ours: &BTreeMap<String, String>) -> Result<Option<Vec<String>>> {
+    let replies = session
+        .get(settings_key(run, learner_host))
+        .payload(format!("{ASKING} = {host}\n{}", settings_text(ours)))
+        .target(QueryTarget::All)
+        .timeout(Duration::from_millis(500))
+        .wait()
+        .map_err(|e| anyhow!("asking the learner host for its settings: {e}"))?;
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            let theirs = parse_settings(&String::from_utf8_lossy(&sample.payload().to_bytes()));
+            return Ok(Some(differences(ours, &theirs, learner_host)));
+        }
+    }
+    Ok(None)
 }
 
 /// The key of a stream: under the sending host for what actor hosts send.
@@ -355,6 +403,27 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         let s = session.declare_subscriber(key(run, stream, None)).with(RingChannel::new(1)).wait().map_err(|e| anyhow!("declaring the {} subscriber: {e}", stream.name()))?;
         Ok(ZSub::Ring(s))
     };
+    // Every part answers with its shared settings; the learner host also says which actor host
+    // asked with different ones (that host refuses to join).
+    let ours = config.shared_settings();
+    let answer = settings_text(&ours);
+    let (me, answering) = (host.to_string(), ours.clone());
+    let _settings = session
+        .declare_queryable(settings_key(run, host))
+        .callback(move |query| {
+            if let Some(mut theirs) = query.payload().map(|p| parse_settings(&String::from_utf8_lossy(&p.to_bytes()))) {
+                let asking = theirs.remove(ASKING).unwrap_or_else(|| "an actor host".into());
+                let differ = differences(&answering, &theirs, &asking);
+                if !differ.is_empty() {
+                    tracing::error!("host '{me}': host '{asking}' asked to join with a different config, and refuses: {}", differ.join("; "));
+                }
+            }
+            if let Err(e) = query.reply(query.key_expr().clone(), answer.clone()).wait() {
+                tracing::warn!("answering a settings query: {e}");
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow!("declaring the settings queryable: {e}"))?;
     let mut counts = Counts::default();
     let metric_pub = bus.metric_publisher()?;
     let mut buf = Vec::with_capacity(1 << 16);
@@ -422,7 +491,37 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         let mut status = In::<ReplayStatus>::new(Stream::ReplayStatus, newest_sub(Stream::ReplayStatus)?, bus.replay_status_publisher()?, 1, wake_actors);
         // The replay's newest word, and when this bridge last stood in for it.
         let (mut replay_said, mut stood_in): (Option<ReplayStatus>, Instant) = (None, Instant::now());
+        // Nothing crosses until the learner host's part has answered with the same shared
+        // settings, asked again whenever the link comes back (its part may have been restarted).
+        let (mut agreed, mut asked) = (false, Instant::now() - Duration::from_secs(1));
         while bus.alive() {
+            if !agreed {
+                if asked.elapsed() >= Duration::from_millis(500) {
+                    asked = Instant::now();
+                    match ask_learner_host(&session, run, host, learner_host, &ours)? {
+                        Some(differ) if differ.is_empty() => {
+                            agreed = true;
+                            tracing::info!("host '{host}': the learner host '{learner_host}' runs the same settings");
+                        }
+                        Some(differ) => {
+                            return Err(nodekit::Refused(format!(
+                                "host '{host}' refuses to join: its config differs from the learner host's in {} setting(s): {}",
+                                differ.len(),
+                                differ.join("; ")
+                            ))
+                            .into());
+                        }
+                        None => {}
+                    }
+                }
+                if last_beat.elapsed() >= Duration::from_secs(1) {
+                    last_beat = Instant::now();
+                    check_link(&session, &mut link_up, &mut outages, host);
+                    beat(&bus, &metric_pub, &counts, frames, (link_up, outages, 0), (0, 0, 0))?;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            }
             messages::wait(&listener, Duration::ZERO, Duration::from_millis(2));
             frames += transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
             frames += metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
@@ -446,7 +545,13 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             }
             if last_beat.elapsed() >= Duration::from_secs(1) {
                 last_beat = Instant::now();
+                let was_up = link_up;
                 check_link(&session, &mut link_up, &mut outages, host);
+                // Back after an outage: the learner host's part may be another config now. (In
+                // `continue`, the spool holds what the actors send meanwhile.)
+                if link_up && !was_up {
+                    agreed = false;
+                }
                 let spooled = (transitions.spool.len() + metrics.spool.len()) as u32;
                 beat(&bus, &metric_pub, &counts, frames, (link_up, outages, spooled), learner_metrics.gaps())?;
             }

@@ -320,10 +320,14 @@ impl Aggregator {
         let now = messages::unix_ms();
         let recent = |t: u64| now.saturating_sub(t) <= 10_000;
         let silent = |t: u64| now.saturating_sub(t) as f64 / 1000.0;
+        // Only a run split over hosts (a bridge on every host) hears other hosts' nodes, and
+        // there each node but the bridge runs on one host alone: a heartbeat under the name of
+        // a node of this host, from another pid, is that node's before a restart or a swap.
+        let split = nodes.iter().any(|n| n.name == "bridge");
         let remote_nodes = self
             .heard
             .iter()
-            .filter(|((name, pid), (t, _))| recent(*t) && !nodes.iter().any(|n| n.name == *name && n.pid == *pid))
+            .filter(|((name, pid), (t, _))| split && recent(*t) && !nodes.iter().any(|n| n.name == *name && (n.pid == *pid || n.name != "bridge")))
             .map(|((name, pid), (t, _))| RemoteNode { name: name.to_string(), pid: *pid, silent_s: silent(*t) })
             .collect();
         let bridges = self.heard.values().filter(|(t, _)| recent(*t)).filter_map(|(t, b)| b.clone().map(|b| BridgeStats { silent_s: silent(*t), ..b })).collect();
@@ -420,5 +424,30 @@ mod tests {
         a.add(&env_record(11, 105, 1050), 4000);
         a.add(&env_record(11, 105, 1050), 4600);
         assert_eq!(a.rate, 0.0, "no tick for 1.6 s");
+    }
+
+    /// After a swap or a restart the old process's heartbeats are still recent: on one host they
+    /// are this host's past, never a node "on another host"; split over hosts, the other hosts'
+    /// nodes are listed and this host's old ones are not.
+    #[test]
+    fn an_old_pid_of_a_local_node_is_not_taken_for_a_remote_one() {
+        let entry = |name: &str, pid| NodeEntry { name: name.into(), pid, alive: true, restarts: 0, silent_s: None };
+        let mut a = Aggregator::new("both", sim::Domain::Placement);
+        let now = messages::unix_ms();
+        a.add(&env_record(10, 100, 1000), now);
+        a.add(&env_record(11, 5, 50), now);
+        let executor = Record::Node(NodeRecord {
+            pid: 12,
+            tick: 1,
+            ticks: 1,
+            stale: 0,
+            invalid: 0,
+            foreign: 0,
+            detail: NodeDetail::Executor { timed_out: 0, policy_version: 0, held_ticks: 0, without_policy: 0 },
+        });
+        a.add(&executor, now);
+        assert_eq!(a.snapshot("x", vec![entry("env", 11)], 0).remote_nodes, []);
+        let split = a.snapshot("x", vec![entry("env", 11), entry("bridge", 20)], 0);
+        assert_eq!(split.remote_nodes.iter().map(|n| (n.name.as_str(), n.pid)).collect::<Vec<_>>(), [("executor", 12)]);
     }
 }

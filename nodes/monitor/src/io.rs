@@ -4,7 +4,7 @@
 //! `state.json`, with every pid checked now.
 
 use std::fs::File;
-use std::io::{Read, Seek, SeekFrom};
+use std::io::{Read, Seek, SeekFrom, Write};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -16,6 +16,16 @@ use crate::{record, runs};
 /// How often the subscriber is drained: the metrics stream buffers 256 samples per subscriber.
 const POLL: Duration = Duration::from_millis(20);
 const REFRESH: Duration = Duration::from_secs(1);
+
+/// Writes to stdout; false when it is closed (a pipe whose reader left), where nothing more is
+/// worth writing. Never panics, as `print!` does on a closed pipe.
+fn show(text: &str) -> bool {
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Ok(()) => true,
+        Err(e) => e.kind() != std::io::ErrorKind::BrokenPipe,
+    }
+}
 
 /// Watches `run`; a training run whose arms train at once (`train.jobs`) is watched through its
 /// arms' runs, one view after the other at each refresh (one JSON line each with `--json`).
@@ -30,7 +40,7 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
         let w = match Watch::attach(name) {
             Ok(w) => Some(w),
             Err(e) if grouped => {
-                eprintln!("[monitor] {name}: {e:#}");
+                let _ = writeln!(std::io::stderr(), "[monitor] {name}: {e:#}");
                 None
             }
             Err(e) => return Err(e),
@@ -47,7 +57,7 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
         if Instant::now() >= next_print {
             next_print += REFRESH;
             if grouped && !once && runs::live_state(run).is_err() {
-                println!("run {run} has ended");
+                show(&format!("run {run} has ended\n"));
                 return Ok(());
             }
             for (name, slot) in &mut watches {
@@ -55,15 +65,15 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
                     *slot = Watch::attach(name).ok();
                 }
                 let Some(w) = slot else {
-                    if !json {
-                        println!("run {name}: not running\n");
+                    if !json && !show(&format!("run {name}: not running\n\n")) {
+                        return Ok(());
                     }
                     continue;
                 };
                 let state = match runs::live_state(name) {
                     Ok(s) => s,
                     Err(_) if !once && !grouped => {
-                        println!("run {name} has ended");
+                        show(&format!("run {name} has ended\n"));
                         return Ok(());
                     }
                     Err(_) if grouped => {
@@ -76,10 +86,10 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
                 w.agg.bad_records = w.agg.bad_records.max(state.metrics_dropped);
                 let mut snap = w.agg.snapshot(name, state.nodes, state.last_change_ms);
                 snap.arm = state.arm;
-                if json {
-                    println!("{}", serde_json::to_string(&snap)?);
-                } else {
-                    print!("{}", view(&snap));
+                let text = if json { format!("{}\n", serde_json::to_string(&snap)?) } else { view(&snap) };
+                if !show(&text) {
+                    // The reader left (`sos monitor | head`): detach.
+                    return Ok(());
                 }
             }
             if once {
@@ -112,7 +122,7 @@ impl Watch {
         let bus = Bus::open(run, &format!("monitor-{}", std::process::id())).with_context(|| format!("attaching to run '{run}'"))?;
         let metrics = bus.metric_subscriber().context("subscribing to the run's metrics")?;
         let mut agg = Aggregator::new(&state.task, domain);
-        read_metrics_file(&state.metrics_path, state.metrics_from, &mut agg)?;
+        read_metrics_files(&state, &mut agg)?;
         Ok(Watch { _bus: bus, metrics, agg })
     }
 }
@@ -130,25 +140,63 @@ fn drain(metrics: &Sub<messages::Metric>, agg: &mut Aggregator) -> Result<()> {
 /// How much of the run's metrics file a monitor reads when it attaches, from the end.
 const TAIL_BYTES: u64 = 16 << 20;
 
-/// Every complete line this launcher wrote to the metrics file (a line it is still writing is
-/// waited for briefly, then left to the bus).
-fn read_metrics_file(path: &str, from: u64, agg: &mut Aggregator) -> Result<()> {
-    if path.is_empty() {
+/// Every complete line this launcher wrote to the metrics files, oldest first: after a rotation
+/// its older records are in `metrics.1.jsonl` (from `metrics_from_rotated` after the first
+/// rotation; after the second, that file's start is not this launcher's first record, and the
+/// history is partial). At most the newest [`TAIL_BYTES`] of them are read.
+fn read_metrics_files(state: &runs::RunState, agg: &mut Aggregator) -> Result<()> {
+    if state.metrics_path.is_empty() {
         return Ok(());
     }
-    let mut file = File::open(path).with_context(|| format!("opening the run's metrics {path}"))?;
-    // At most the newest TAIL_BYTES: the window, the rates and the newest figures are there
-    // (the episode total then counts what was read, or the env's own count if larger).
+    let current = std::path::PathBuf::from(&state.metrics_path);
+    let mut files = Vec::new();
+    if state.metrics_rotations > 0 {
+        files.push((current.with_extension("1.jsonl"), state.metrics_from_rotated));
+        agg.partial_history |= state.metrics_rotations > 1;
+    }
+    files.push((current, state.metrics_from));
+    let mut budget = TAIL_BYTES;
+    let mut texts = Vec::new();
+    for (path, from) in files.iter().rev() {
+        let (text, cut) = read_metrics_file(path, *from, budget)?;
+        budget = budget.saturating_sub(text.len() as u64);
+        agg.partial_history |= cut;
+        texts.push(text);
+        if cut || budget == 0 {
+            agg.partial_history = true;
+            break;
+        }
+    }
+    for text in texts.iter().rev() {
+        for line in text.split(|&b| b == b'\n') {
+            if let Some((m, at)) = std::str::from_utf8(line).ok().and_then(record::from_json) {
+                agg.add(&m, at);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The complete lines of one metrics file from byte `from`, at most its newest `budget` bytes
+/// (a line still being written is waited for briefly, then left to the bus), and whether the
+/// budget cut lines off. A file that is not there (between a rotation's rename and the new
+/// file) reads as empty.
+fn read_metrics_file(path: &std::path::Path, from: u64, budget: u64) -> Result<(Vec<u8>, bool)> {
+    let mut file = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok((Vec::new(), false)),
+        Err(e) => return Err(e).with_context(|| format!("opening the run's metrics {}", path.display())),
+    };
     let len = file.metadata()?.len();
-    let start = from.max(len.saturating_sub(TAIL_BYTES));
+    let start = from.max(len.saturating_sub(budget));
     file.seek(SeekFrom::Start(start))?;
     let mut text = Vec::new();
-    file.read_to_end(&mut text).with_context(|| format!("reading {path}"))?;
-    if start > from {
-        agg.partial_history = true;
+    file.read_to_end(&mut text).with_context(|| format!("reading {}", path.display()))?;
+    let cut = start > from;
+    if cut {
         // Begin at the first whole line.
-        let cut = text.iter().position(|&b| b == b'\n').map_or(text.len(), |i| i + 1);
-        text.drain(..cut);
+        let at = text.iter().position(|&b| b == b'\n').map_or(text.len(), |i| i + 1);
+        text.drain(..at);
     }
     for _ in 0..10 {
         if text.is_empty() || text.ends_with(b"\n") {
@@ -157,12 +205,7 @@ fn read_metrics_file(path: &str, from: u64, agg: &mut Aggregator) -> Result<()> 
         std::thread::sleep(Duration::from_millis(10));
         file.read_to_end(&mut text)?;
     }
-    for line in text.split(|&b| b == b'\n') {
-        if let Some((m, at)) = std::str::from_utf8(line).ok().and_then(record::from_json) {
-            agg.add(&m, at);
-        }
-    }
-    Ok(())
+    Ok((text, cut))
 }
 
 /// The live text view.

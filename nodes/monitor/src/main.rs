@@ -1,5 +1,7 @@
 //! `sos-monitor [--run RUN] [--once] [--json]` (also `sos monitor`); see lib.rs.
 
+use std::io::Write;
+
 use clap::Parser;
 
 /// Attach to a running node set and show how it does.
@@ -24,7 +26,7 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            let _ = writeln!(std::io::stderr(), "error: {}", format!("{e:#}").replace('\n', " "));
             std::process::ExitCode::from(1)
         }
     }

@@ -59,6 +59,17 @@ pub struct RunState {
     /// as (`RUN-ARM`). Such a run has no nodes of its own.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub parts: Vec<String>,
+    /// This launch of the run (the launcher's pid and start time): every node it starts has
+    /// `SOS_LAUNCH=<run>/<launch_id>` in its environment, which is how a later launcher or
+    /// `sos stop` proves a pid is this run's node before it signals it.
+    #[serde(default)]
+    pub launch_id: String,
+    /// How often the launcher has rotated the metrics file, and where its own records start in
+    /// `metrics.1.jsonl` (its first file's `metrics_from`) after the first rotation.
+    #[serde(default)]
+    pub metrics_rotations: u64,
+    #[serde(default)]
+    pub metrics_from_rotated: u64,
 }
 
 impl RunState {
@@ -70,6 +81,49 @@ impl RunState {
         }
         Ok(())
     }
+}
+
+/// The environment variable that marks a node as one launch's own (see [`RunState::launch_id`]).
+pub const LAUNCH_ENV: &str = "SOS_LAUNCH";
+
+impl RunState {
+    /// Whether `pid` is a live node that this launch of the run started: its environment holds
+    /// `SOS_LAUNCH=<run>/<launch_id>` and its command line `--run <run>`. A pid reused by another
+    /// process, or another run's node named in a stale or edited state file, is not.
+    pub fn owns(&self, pid: u32) -> bool {
+        if self.launch_id.is_empty() || !pid_alive(pid) {
+            return false;
+        }
+        let mark = format!("{LAUNCH_ENV}={}/{}", self.run, self.launch_id);
+        let environ = std::fs::read(format!("/proc/{pid}/environ")).unwrap_or_default();
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let run_arg = [b"--run\0".as_slice(), self.run.as_bytes(), b"\0"].concat();
+        environ.split(|&b| b == 0).any(|v| v == mark.as_bytes()) && cmdline.windows(run_arg.len()).any(|w| w == run_arg)
+    }
+}
+
+/// The pid of the process holding `path`'s exclusive flock, from /proc/locks (None: nobody
+/// holds it, or the file is not there). Looking takes no lock, so it cannot get in the way of a
+/// launcher taking it at the same moment.
+pub fn flock_holder(path: &Path) -> Option<u32> {
+    use std::os::unix::fs::MetadataExt;
+    let meta = std::fs::metadata(path).ok()?;
+    let dev = meta.dev();
+    let (major, minor) = (nix::sys::stat::major(dev), nix::sys::stat::minor(dev));
+    let id = format!("{major:02x}:{minor:02x}:{}", meta.ino());
+    let locks = std::fs::read_to_string("/proc/locks").ok()?;
+    locks.lines().find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        // "1: FLOCK  ADVISORY  WRITE 6424 fe:00:10010787 0 EOF"
+        (f.len() >= 6 && f[1] == "FLOCK" && f[3] == "WRITE" && f[5] == id).then(|| f[4].parse().ok()).flatten()
+    })
+}
+
+/// The pid of the launcher running `run` now: the holder of its run folder's lock. The lock,
+/// not `state.json`'s pid (which may be stale, or reused by another process), says whether a
+/// launcher lives.
+pub fn launcher_of(run: &str) -> Option<u32> {
+    flock_holder(&run_dir(run).join("launcher.lock"))
 }
 
 pub fn pid_alive(pid: u32) -> bool {
@@ -106,9 +160,8 @@ pub fn read_state(run: &str) -> Result<RunState> {
 /// The state of a run whose launcher is alive, with each node's liveness checked now.
 pub fn live_state(run: &str) -> Result<RunState> {
     let mut state = read_state(run)?;
-    if !pid_alive(state.launcher_pid) {
-        bail!("run '{run}' is not running");
-    }
+    let Some(launcher) = launcher_of(run) else { bail!("run '{run}' is not running") };
+    state.launcher_pid = launcher;
     for n in &mut state.nodes {
         n.alive = n.alive && pid_alive(n.pid);
     }
@@ -126,7 +179,7 @@ pub fn resolve_run(run: Option<&str>) -> Result<String> {
     for e in std::fs::read_dir(RUNS_DIR).into_iter().flatten().flatten() {
         let name = e.file_name().to_string_lossy().to_string();
         if let Ok(state) = read_state(&name) {
-            if pid_alive(state.launcher_pid) {
+            if launcher_of(&name).is_some() {
                 live.push((name, state.parts));
             }
         }

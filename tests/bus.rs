@@ -596,3 +596,50 @@ fn running_out_of_file_descriptors_leaves_nothing_behind() {
     assert!(messages::domain_files(&name).is_empty(), "shared memory left: {:?}", messages::domain_files(&name));
     assert!(!messages::launcher_lock_path(&name).exists(), "the name's lock file left");
 }
+
+/// `sos ps` lists every live run; once a run has ended, `sos ps`, `sos monitor --once` and
+/// `sos logs` show it from its files.
+#[test]
+fn every_live_run_is_listed_and_an_ended_run_is_shown_from_its_files() {
+    let mut run = Run::start("inspect", SWAP_DEMO);
+    let other = format!("{}-b", run.name);
+    let mut second =
+        Command::new(sos_bin()).args(["run", "run.toml", "--name", &other]).current_dir(&run.dir).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let listed = |names: &[&str]| {
+        let o = run.sos(&["ps"]);
+        let text = String::from_utf8_lossy(&o.stdout).into_owned();
+        o.status.success() && names.iter().all(|n| text.contains(&format!("run {n} (launcher pid")))
+    };
+    let start = Instant::now();
+    while !listed(&[&run.name, &other]) {
+        assert!(start.elapsed() < Duration::from_secs(30), "sos ps: {}", String::from_utf8_lossy(&run.sos(&["ps"]).stdout));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(run.sos(&["stop", "--run", &other]).status.success());
+    second.wait().unwrap();
+    let name = run.name.clone();
+    let dir = run.dir.clone();
+    let sos = |args: &[&str]| Command::new(sos_bin()).args(args).current_dir(&dir).output().unwrap();
+    let before = run.wait_for("the env's first heartbeat", Duration::from_secs(30), |s| s["env_steps"].as_u64() > Some(0));
+    run.stop_here();
+    let ps = sos(&["ps", "--run", &name]);
+    let text = String::from_utf8_lossy(&ps.stdout);
+    assert!(ps.status.success() && text.contains("not running (ended") && text.contains("env ") && text.contains("ended"), "{text}");
+    let bare = String::from_utf8_lossy(&sos(&["ps"]).stdout).into_owned();
+    assert!(bare.contains("no run is running; ended runs in runs/:") && bare.contains(&name), "{bare}");
+    let m = sos(&["monitor", "--run", &name, "--once", "--json"]);
+    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+    let s: Value = serde_json::from_slice(&m.stdout).unwrap();
+    assert_eq!(s["running"], false, "{s}");
+    assert!(s["episodes"].as_u64() >= before["episodes"].as_u64() && s["env_steps"].as_u64() > Some(0), "{s}");
+    let log = String::from_utf8_lossy(&sos(&["logs", &name]).stdout).into_owned();
+    assert!(log.contains("started env") && log.contains("stopped env"), "{log}");
+    let last = String::from_utf8_lossy(&sos(&["logs", &name, "-n", "1"]).stdout).into_owned();
+    assert!(last.lines().count() == 1 && log.ends_with(&last), "{last}");
+    let env = sos(&["logs", &name, "env"]);
+    assert!(env.status.success(), "{}", String::from_utf8_lossy(&env.stderr));
+    let bad = sos(&["logs", &name, "exector"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("did you mean `executor`?"), "{}", String::from_utf8_lossy(&bad.stderr));
+    // Following an ended run's log prints it and returns.
+    assert!(sos(&["logs", &name, "-f"]).status.success());
+}

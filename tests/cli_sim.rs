@@ -90,6 +90,7 @@ fn bad_input_is_one_line_and_non_zero() {
     rows.push("#".repeat(40));
     std::fs::write(&big_map, format!("placement task=both\n{}\n", rows.join("\n"))).unwrap();
     let placement = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/placement.toml");
+    let experiment = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/experiments/table1.toml");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["oracle", "--map", big_map.to_str().unwrap()], "would search 12060432400 states"),
         (vec!["env", "sample", "--domain", "kitchen", "--task", "bed"], "unknown domain 'kitchen'"),
@@ -100,12 +101,16 @@ fn bad_input_is_one_line_and_non_zero() {
         (vec!["env", "render", "--map", "/nonexistent/x.map"], "cannot read map"),
         (vec!["oracle", "--domain", "kitchen"], "unknown domain"),
         (vec!["oracle", "--domain", "crafting", "--orders", "0"], "order must be"),
-        (vec!["env", "sample", "--domain", "placement"], "--task"),
         (vec!["run", "/nonexistent/x.toml"], "cannot read /nonexistent/x.toml"),
         (vec!["run", placement, "--set", "learner.bogus=1"], "bogus"),
         (vec!["run", placement, "--set", "learner.context_nearest=true"], "learner.context_nearest needs the context encoder"),
         (vec!["run", placement, "--set", "seed"], "--set expects key=value, got 'seed'"),
-        (vec!["swap", "exec", "--run", "x"], "invalid value 'exec'"),
+        (vec!["run", placement, "--set", "learner.bacth=1"], "--set learner.bacth=1: unknown key `learner.bacth`; did you mean `learner.batch`?"),
+        (vec!["run", experiment], "this is an experiment config ([experiment], [[domain]]), not a run config: run it with `sos experiment"),
+        (vec!["experiment", placement], "this is a run config ([env]), not an experiment config: start it with `sos run"),
+        (vec!["oracle", "--domain", "crafting", "--orders", "1,7"], "--orders 7: crafting's longest sketch has"),
+        (vec!["oracle", "--domain", "crafting", "--orders", "1,2,1"], "--orders names order 1 twice"),
+        (vec!["logs", "nosuchrun"], "no run named 'nosuchrun'"),
     ];
     for (args, what) in cases {
         let o = sos(&args);
@@ -116,6 +121,17 @@ fn bad_input_is_one_line_and_non_zero() {
         assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
         // Its cause once: an io error is not printed again as the cause of its own message.
         assert!(err.matches("(os error").count() <= 1, "{args:?}: {err}");
+    }
+    // A usage error keeps clap's message whole: the error, the usage or the possible values and
+    // a tip, and the `--help` hint.
+    for (args, what) in [
+        (vec!["env", "sample", "--domain", "placement"], "Usage: sos env sample"),
+        (vec!["swap", "exec", "--run", "x"], "a similar value exists: 'executor'"),
+    ] {
+        let o = sos(&args);
+        let err = String::from_utf8(o.stderr).unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(what) && err.contains("--help") && err.lines().count() > 2, "{args:?}: {err}");
     }
     // A stdout that cannot be written: one error line, not a panic.
     let o = Command::new(env!("CARGO_BIN_EXE_sos"))
@@ -195,15 +211,15 @@ fn bench_sim_json() {
     assert!(v["table2_seconds"].is_null());
 }
 
-/// `sos high-local` over the exact oracle's skills: a short deterministic run prints its
+/// `sos train-high` over the exact oracle's skills: a short deterministic run prints its
 /// evaluation per task and writes its checks; a run whose skills are missing, or an arm the
 /// config does not train, is refused by name.
 #[test]
 fn high_local_trains_a_high_level_in_one_process() {
-    let folder = temp_dir("high-local");
+    let folder = temp_dir("train-high");
     let out = folder.path().join("checks.jsonl");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting-probes/oracle-high-next.toml");
-    let args = ["high-local", config, "--arm", "sos", "--set", "high.budget_env_steps=3000", "--set", "high.check_episodes=2", "--episodes", "4", "--out", out.to_str().unwrap()];
+    let args = ["train-high", config, "--arm", "sos", "--set", "high.budget_env_steps=3000", "--set", "high.check_episodes=2", "--episodes", "4", "--out", out.to_str().unwrap()];
     let text = stdout(&sos(&args));
     assert!(text.contains("greedy, 4 episodes a task") && text.contains("  bed ") && text.contains("  mean "), "{text}");
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
@@ -212,10 +228,10 @@ fn high_local_trains_a_high_level_in_one_process() {
     assert_eq!(text, stdout(&sos(&args)), "a second run repeats the first");
     let learned = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting.toml");
     for (args, what) in [
-        (vec!["high-local", learned, "--arm", "sos", "--skills", "no-such-run"], "the skills of run 'no-such-run'"),
-        (vec!["high-local", learned, "--arm", "sos", "--skills", "no-such-run", "--checked", "600000"], "no checked skills in "),
-        (vec!["high-local", config, "--arm", "sos", "--checked", "600000"], "--checked composes a run's checked skills, but train.skills is \"oracle\""),
-        (vec!["high-local", config, "--arm", "third_order"], "arm third_order is not among train.arms"),
+        (vec!["train-high", learned, "--arm", "sos", "--skills", "no-such-run"], "the skills of run 'no-such-run'"),
+        (vec!["train-high", learned, "--arm", "sos", "--skills", "no-such-run", "--checked", "600000"], "no checked skills in "),
+        (vec!["train-high", config, "--arm", "sos", "--checked", "600000"], "--checked composes a run's checked skills, but train.skills is \"oracle\""),
+        (vec!["train-high", config, "--arm", "third_order"], "arm third_order is not among train.arms"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_sos")).args(&args).current_dir(folder.path()).output().unwrap();
         let err = String::from_utf8(o.stderr).unwrap();

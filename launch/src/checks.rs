@@ -319,7 +319,7 @@ mod tests {
             assert_eq!((meta.updates, meta.extra["env_steps"].as_u64()), (updates, Some(env_steps)), "{}", kept.display());
         }
         assert_eq!(std::fs::read_dir(arm_dir.join("checked")).unwrap().count(), 3, "one folder per check");
-        // `sos high-local --checked N` takes the first kept at or past N.
+        // `sos train-high --checked N` takes the first kept at or past N.
         assert_eq!(checked_at_or_past(&arm_dir, 2000).unwrap(), (2500, checked_dir(&arm_dir, 2500)));
         assert_eq!(checked_at_or_past(&arm_dir, 1800).unwrap().0, 1800);
         let e = checked_at_or_past(&arm_dir, 2601).unwrap_err().to_string();

@@ -5,8 +5,24 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 
+/// Examples under `sos --help`, in the order a session uses them.
+const EXAMPLES: &str = "Examples:
+  sos run configs/swap-demo.toml                   start a node set (Ctrl-C or `sos stop` ends it)
+  sos monitor                                      watch it: nodes, env steps/s, success per task and order
+  sos swap planner --set order=2                   replace its planner with a new process, live
+  sos logs swap-demo executor -f                   follow one node's log
+  sos run configs/placement.toml --set run.seed=2  train first-order and SOS skills, then compose them
+  sos eval --run placement                         compose a training run's skills again
+  sos experiment configs/experiments/table1.toml --seeds 8   Table 1 and Figures 3-5
+  sos oracle --table2                              the exact oracles' Table 2";
+
 #[derive(Parser, Debug)]
-#[command(name = "sos", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("SOS_CODE_VERSION"), ")"), about = "Second-order skills on a zero-copy message bus")]
+#[command(
+    name = "sos",
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("SOS_CODE_VERSION"), ")"),
+    about = "Second-order skills on a zero-copy message bus",
+    after_help = EXAMPLES
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -14,6 +30,34 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Start a node set from a config and supervise it until Ctrl-C or `sos stop`; a config with
+    /// `[train] arms` trains them and evaluates them.
+    #[command(
+        after_help = "Examples:\n  sos run configs/swap-demo.toml --name demo\n  sos run configs/crafting.toml --name c-s2 --set run.seed=2\n  sos run runs/c-s2/config.toml --name c-s2      resume it with the same settings"
+    )]
+    Run(RunArgs),
+    /// Show how a run does: live while it runs, from its files once it has ended.
+    #[command(after_help = "Examples:\n  sos monitor\n  sos monitor --run demo --once --json")]
+    Monitor(MonitorArgs),
+    /// The nodes of every live run, or of one run (live or ended): name, pid, alive, restarts.
+    Ps(PsArgs),
+    /// Print a run's log: the launcher's, or one node's; `-f` follows it until the run ends.
+    #[command(after_help = "Examples:\n  sos logs demo\n  sos logs demo learner -n 20\n  sos logs demo executor -f")]
+    Logs(LogsArgs),
+    /// Replace one running node with a new process built from changed settings.
+    #[command(after_help = "Examples:\n  sos swap planner --set order=2\n  sos swap executor --set backend=learned --set checkpoint=runs/p/sos/learner")]
+    Swap(SwapArgs),
+    /// Stop a running node set (SIGTERM, grace period, SIGKILL).
+    Stop(RunSel),
+    /// Compose the learned skills of a training run on its composite task, per order and arm.
+    Eval(EvalArgs),
+    /// Train every seed of every domain of an experiment config, then write Table 1 and the
+    /// paper's Figures 3, 4 and 5 (resumable: started again, it skips finished runs).
+    #[command(after_help = "Examples:\n  sos experiment configs/experiments/table1.toml --seeds 8 --jobs 2\n  sos experiment configs/experiments/table1.toml --redraw")]
+    Experiment(ExperimentArgs),
+    /// Train a config's high level in one process over a finished run's frozen skills,
+    /// deterministically (settings of `[high]` compare on the same episodes), and evaluate it.
+    TrainHigh(TrainHighArgs),
     /// Sample, replay and render layouts of the two domains.
     #[command(subcommand)]
     Env(EnvCommand),
@@ -22,28 +66,10 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
-    /// Start a node set from a config and supervise it until Ctrl-C or `sos stop`.
-    Run(RunArgs),
-    /// Stop a running node set (SIGTERM, grace period, SIGKILL).
-    Stop(RunSel),
-    /// The nodes of a running set: name, pid, alive, restarts.
-    Ps(PsArgs),
-    /// Replace one running node with a new process built from changed settings.
-    Swap(SwapArgs),
-    /// Attach to a running set and show how it does.
-    Monitor(MonitorArgs),
-    /// Compose the learned skills of a training run on its composite task, per order and arm.
-    Eval(EvalArgs),
-    /// Train every seed of every domain of an experiment config, then write Table 1 and the
-    /// paper's Figures 3, 4 and 5 (resumable: started again, it skips finished runs).
-    Experiment(ExperimentArgs),
-    /// Train a config's high level in one process over a finished run's frozen skills,
-    /// deterministically (settings of `[high]` compare on the same episodes), and evaluate it.
-    HighLocal(HighLocalArgs),
 }
 
 #[derive(Args, Debug)]
-pub struct HighLocalArgs {
+pub struct TrainHighArgs {
     /// The training config whose high-level stage runs (its `[high]`, `[env]`, `[train]`).
     pub config: PathBuf,
     /// The arm whose skills the high level composes.
@@ -89,6 +115,7 @@ pub struct ExperimentArgs {
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
+    /// The run config (configs/*.toml, or a run's resolved runs/RUN/config.toml).
     pub config: PathBuf,
     /// The run's name (default: the config file's stem).
     #[arg(long)]
@@ -117,8 +144,10 @@ pub struct RunSel {
 
 #[derive(Args, Debug)]
 pub struct PsArgs {
+    /// One run, live or ended (default: every live run).
     #[arg(long)]
     pub run: Option<String>,
+    /// The nodes as JSON (one run: its nodes; several: one object per run).
     #[arg(long)]
     pub json: bool,
 }
@@ -128,6 +157,7 @@ pub struct SwapArgs {
     /// The node to replace with a new process (its settings from `--set` or `--config`).
     #[arg(value_enum)]
     pub node: config::Node,
+    /// The run (default: the one running).
     #[arg(long)]
     pub run: Option<String>,
     /// key=value settings of the node's section (e.g. order=2), or section.key=value.
@@ -140,12 +170,13 @@ pub struct SwapArgs {
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// The training run (default: the only run in runs/).
+    /// The training run (default: the one running, or the only run in runs/).
     #[arg(long)]
     pub run: Option<String>,
     /// Episodes per arm and order (default: the config's train.eval_episodes).
     #[arg(long)]
     pub episodes: Option<usize>,
+    /// The report as one JSON object.
     #[arg(long)]
     pub json: bool,
     /// section.key=value settings over the run's config for this evaluation (e.g.
@@ -155,12 +186,29 @@ pub struct EvalArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct LogsArgs {
+    /// The run (live or ended), as `sos run --name` named it.
+    pub run: String,
+    /// The node whose log to print: env, planner, executor, replay, learner, high_learner,
+    /// bridge (default: the launcher's, what `sos run` said).
+    pub node: Option<String>,
+    /// Keep printing what is appended, until the run ends or Ctrl-C.
+    #[arg(short, long)]
+    pub follow: bool,
+    /// Print only the last N lines.
+    #[arg(short = 'n', long, value_name = "N")]
+    pub lines: Option<usize>,
+}
+
+#[derive(Args, Debug)]
 pub struct MonitorArgs {
+    /// The run (default: the one running, or the only run in runs/).
     #[arg(long)]
     pub run: Option<String>,
     /// Print one snapshot and exit.
     #[arg(long)]
     pub once: bool,
+    /// Snapshots as JSON lines (every figure the view shows, and more).
     #[arg(long)]
     pub json: bool,
 }
@@ -183,6 +231,7 @@ pub struct SampleArgs {
     /// Task name: placement red|blue|both; crafting a skill (wood, …, factory) or a product.
     #[arg(long)]
     pub task: String,
+    /// The layout's seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Placement: the other ball starts in the zone with probability 1/2 (skill tasks).
@@ -204,6 +253,7 @@ pub struct SampleArgs {
 
 #[derive(Args, Debug)]
 pub struct ReplayArgs {
+    /// A text map (`sos env sample` writes one).
     #[arg(long)]
     pub map: PathBuf,
     /// Comma-separated actions 0–6 (left, right, forward, pickup, drop, toggle, done).
@@ -216,6 +266,7 @@ pub struct ReplayArgs {
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {
+    /// A text map (`sos env sample` writes one).
     #[arg(long)]
     pub map: PathBuf,
     /// Write a PNG picture here instead of printing to the terminal.
@@ -228,11 +279,13 @@ pub struct OracleArgs {
     /// placement or crafting (not needed with --table2 or --map).
     #[arg(long)]
     pub domain: Option<String>,
+    /// Episodes per order.
     #[arg(long, default_value_t = 1000)]
     pub episodes: u64,
     /// Comma-separated orders: 1, 2, 3, 4, inf.
     #[arg(long, default_value = "1,2,3,4,inf")]
     pub orders: String,
+    /// The episodes' seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Evaluate from this one layout (its task must be composite) instead of random layouts.
@@ -247,6 +300,7 @@ pub struct OracleArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// One JSON object per domain.
     #[arg(long)]
     pub json: bool,
 }
@@ -273,6 +327,7 @@ pub struct BenchLearnerArgs {
     /// these modes beside its baselines `collected` and `sampled4`. Empty: every section.
     #[arg(long, default_value = "")]
     pub modes: String,
+    /// The figures as one JSON object.
     #[arg(long)]
     pub json: bool,
 }
@@ -289,6 +344,7 @@ pub struct BenchBusArgs {
     /// parts on loopback, against the local bus (1: env steps through one host's bus).
     #[arg(long, default_value_t = 1)]
     pub hosts: usize,
+    /// The figures as one JSON object.
     #[arg(long)]
     pub json: bool,
 }
@@ -301,6 +357,7 @@ pub struct BenchSimArgs {
     /// Skip the Table 2 timing.
     #[arg(long)]
     pub no_table2: bool,
+    /// The figures as one JSON object.
     #[arg(long)]
     pub json: bool,
 }
@@ -320,37 +377,60 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
         Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.host.as_deref(), &a.set, a.parent_pid),
         Command::Experiment(a) => crate::experiment::experiment(&a),
-        Command::HighLocal(a) => crate::high_local_cmd::run(&a),
+        Command::TrainHigh(a) => crate::train_high_cmd::run(&a),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
         Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
         Command::Eval(a) => {
-            let run = crate::runs::resolve_run(a.run.as_deref())?;
+            let run = crate::runs::resolve_any(a.run.as_deref())?;
             crate::eval_cmd::eval(&run, a.episodes, a.json, &a.set)
         }
+        Command::Logs(a) => crate::logs_cmd::logs(&a),
         Command::Monitor(a) => {
-            let run = crate::runs::resolve_run(a.run.as_deref())?;
+            let run = crate::runs::resolve_any(a.run.as_deref())?;
             monitor::io::run(&run, a.once, a.json)
         }
     }
 }
 
-/// Help and version print as usual; a usage error becomes one line on stderr and exit code 2.
+/// Help and version print as usual (exit 0); a usage error prints as clap writes it, with the
+/// usage and the `--help` hint, and exits 2.
 pub fn exit_on_clap_error(e: clap::Error) -> ExitCode {
     use clap::error::ErrorKind;
+    let _ = e.print();
     match e.kind() {
-        ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
-            let _ = e.print();
-            return ExitCode::SUCCESS;
-        }
-        ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
-            let _ = e.print();
-            return ExitCode::from(2);
-        }
-        _ => {}
+        ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => ExitCode::SUCCESS,
+        _ => ExitCode::from(2),
     }
-    let text = e.render().to_string();
-    let line: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with("For more information") && !l.starts_with("Usage:")).collect();
-    say!("{}", line.join("; "));
-    ExitCode::from(2)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every command and every argument says what it is for in `--help`.
+    #[test]
+    fn every_command_and_argument_is_described() {
+        fn walk(c: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            let here = format!("{path} {}", c.get_name());
+            if c.get_about().is_none() {
+                missing.push(here.clone());
+            }
+            for a in c.get_arguments() {
+                if a.is_hide_set() || ["help", "version"].contains(&a.get_id().as_str()) {
+                    continue;
+                }
+                if a.get_help().is_none() {
+                    missing.push(format!("{here} <{}>", a.get_id()));
+                }
+            }
+            for s in c.get_subcommands() {
+                walk(s, &here, missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(&super::Cli::command(), "", &mut missing);
+        assert!(missing.is_empty(), "without a description: {missing:?}");
+        super::Cli::command().debug_assert();
+    }
 }

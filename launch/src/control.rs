@@ -75,40 +75,90 @@ fn process_stopped(pid: u32) -> bool {
     std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('T')))
 }
 
+/// `sos ps`: with `--run`, that run, live or ended; without, every live run.
 pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
-    let run = runs::resolve_run(run)?;
-    let state = runs::live_state(&run)?;
+    let runs = match run {
+        Some(r) => vec![runs::resolve_any(Some(r))?],
+        None => runs::live_runs(),
+    };
+    if runs.is_empty() {
+        let ended = runs::all_runs(true);
+        if json {
+            out!("[]");
+        } else if ended.is_empty() {
+            out!("no run is running (start one with `sos run CONFIG`)");
+        } else {
+            out!("no run is running; ended runs in runs/: {} (`sos ps --run NAME` shows one)", ended.join(", "));
+        }
+        return Ok(());
+    }
     if json {
-        out!("{}", serde_json::to_string(&state.nodes)?);
-    } else {
+        // One run: its nodes, as before; several: one object per run.
+        if run.is_some() || runs.len() == 1 {
+            out!("{}", serde_json::to_string(&runs::any_state(&runs[0])?.0.nodes)?);
+        } else {
+            let all: Vec<serde_json::Value> = runs
+                .iter()
+                .map(|r| runs::any_state(r).map(|(s, live)| serde_json::json!({"run": r, "running": live, "launcher_pid": s.launcher_pid, "nodes": s.nodes})))
+                .collect::<Result<_>>()?;
+            out!("{}", serde_json::to_string(&all)?);
+        }
+        return Ok(());
+    }
+    for (i, run) in runs.iter().enumerate() {
+        if i > 0 {
+            out!();
+        }
+        show_run(run)?;
+    }
+    Ok(())
+}
+
+/// One run's block of `sos ps`.
+fn show_run(run: &str) -> Result<()> {
+    let (state, live) = runs::any_state(run)?;
+    if live {
         out!("run {run} (launcher pid {})", state.launcher_pid);
-        let print_nodes = |indent: &str, nodes: &[runs::NodeEntry]| {
-            for n in nodes {
-                out!("{indent}{:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, if n.alive { "alive" } else { "dead" }, n.restarts);
+    } else {
+        out!("run {run}: not running (ended; its nodes as its launcher, pid {}, left them)", state.launcher_pid);
+    }
+    let print_nodes = |indent: &str, nodes: &[runs::NodeEntry]| {
+        for n in nodes {
+            let life = if n.alive {
+                "alive"
+            } else if live {
+                "dead"
+            } else {
+                "ended"
+            };
+            out!("{indent}{:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, life, n.restarts);
+        }
+    };
+    print_nodes("  ", &state.nodes);
+    // Arms trained at once (`train.jobs`): each arm's node set is a run of its own.
+    for part in &state.parts {
+        match runs::any_state(part) {
+            Ok((p, true)) => {
+                out!("  run {part} (arm {}):", p.arm.as_deref().unwrap_or("?"));
+                print_nodes("    ", &p.nodes);
             }
-        };
-        print_nodes("  ", &state.nodes);
-        // Arms trained at once (`train.jobs`): each arm's node set is a run of its own.
-        for part in &state.parts {
-            match runs::live_state(part) {
-                Ok(p) => {
-                    out!("  run {part} (arm {}):", p.arm.as_deref().unwrap_or("?"));
-                    print_nodes("    ", &p.nodes);
-                }
-                Err(_) => out!("  run {part}: not running (its arm is done, or waits for a free job)"),
-            }
+            Ok((p, false)) => out!("  run {part} (arm {}): not running (its arm is done, stopped, or waits for a free job)", p.arm.as_deref().unwrap_or("?")),
+            Err(_) => out!("  run {part}: not started yet"),
         }
-        // A run split over hosts: the nodes and links the launcher hears of (its status file).
-        let status: serde_json::Value = std::fs::read(run_dir(&run).join("status.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
-        for n in status["remote_nodes"].as_array().into_iter().flatten() {
-            out!("  {:<9} pid {:<8} on another host (heard {:.0} s ago)", n["name"].as_str().unwrap_or("?"), n["pid"], n["silent_s"].as_f64().unwrap_or(0.0));
-        }
-        for b in status["bridges"].as_array().into_iter().flatten() {
-            let up = if b["link_up"].as_bool() == Some(true) { "up" } else { "DOWN" };
-            let spooled = b["spooled"].as_u64().unwrap_or(0);
-            let held = if spooled > 0 { format!(", holding {spooled} frames until the link is back") } else { String::new() };
-            out!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}", b["pid"], b["sent"], b["received"], b["gaps"], b["outages"]);
-        }
+    }
+    if !live {
+        return Ok(());
+    }
+    // A run split over hosts: the nodes and links the launcher hears of (its status file).
+    let status: serde_json::Value = std::fs::read(run_dir(run).join("status.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+    for n in status["remote_nodes"].as_array().into_iter().flatten() {
+        out!("  {:<9} pid {:<8} on another host (heard {:.0} s ago)", n["name"].as_str().unwrap_or("?"), n["pid"], n["silent_s"].as_f64().unwrap_or(0.0));
+    }
+    for b in status["bridges"].as_array().into_iter().flatten() {
+        let up = if b["link_up"].as_bool() == Some(true) { "up" } else { "DOWN" };
+        let spooled = b["spooled"].as_u64().unwrap_or(0);
+        let held = if spooled > 0 { format!(", holding {spooled} frames until the link is back") } else { String::new() };
+        out!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}", b["pid"], b["sent"], b["received"], b["gaps"], b["outages"]);
     }
     Ok(())
 }

@@ -17,7 +17,7 @@ mod control;
 mod env_cmd;
 mod eval_cmd;
 mod experiment;
-mod high_local_cmd;
+mod logs_cmd;
 mod oracle_cmd;
 mod process;
 mod results;
@@ -25,6 +25,7 @@ mod run_cmd;
 mod supervise;
 mod swap;
 mod train;
+mod train_high_cmd;
 
 /// The run folder is the monitor's to read and the launcher's to write.
 use monitor::runs;

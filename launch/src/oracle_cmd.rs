@@ -63,10 +63,24 @@ pub fn to_json(domain: Domain, episodes: u64, results: &[OrderResult]) -> Domain
     }
 }
 
-pub fn parse_orders(s: &str) -> Result<Vec<Order>> {
+/// `--orders`: each once, none beyond Table 2's 4 and the longest sketch of `domain` (an order as
+/// long as the sketch hands a chain the whole remaining sketch: `inf`).
+pub fn parse_orders(s: &str, domain: Domain) -> Result<Vec<Order>> {
     let orders: Vec<Order> = s.split(',').filter(|t| !t.trim().is_empty()).map(Order::parse).collect::<Result<_, _>>().map_err(anyhow::Error::msg)?;
     if orders.is_empty() {
         bail!("--orders names no order");
+    }
+    let longest = Task::composite_tasks(domain).iter().map(|t| t.sketch().len()).max().unwrap_or(1);
+    let limit = longest.max(4);
+    for (i, o) in orders.iter().enumerate() {
+        if orders[..i].contains(o) {
+            bail!("--orders names order {} twice", o.label());
+        }
+        if let Order::N(n) = o {
+            if *n as usize > limit {
+                bail!("--orders {n}: {domain}'s longest sketch has {longest} entries, so every order above {limit} is `inf`; ask for inf");
+            }
+        }
     }
     Ok(orders)
 }
@@ -104,7 +118,6 @@ pub fn run(a: &OracleArgs) -> Result<()> {
         }
         return Ok(());
     }
-    let orders = parse_orders(&a.orders)?;
     let (domain, source, episodes) = match &a.map {
         Some(path) => {
             let env = load_map(path)?;
@@ -142,6 +155,7 @@ pub fn run(a: &OracleArgs) -> Result<()> {
     if episodes == 0 {
         bail!("--episodes must be positive");
     }
+    let orders = parse_orders(&a.orders, domain)?;
     let results = evaluate(&source, &orders, episodes, a.seed, threads);
     if a.json {
         out!("{}", serde_json::to_string(&to_json(domain, episodes, &results))?);

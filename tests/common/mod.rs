@@ -201,6 +201,11 @@ impl Run {
 
     /// `sos stop`, then checks that nothing is left: no launcher, no node, no shared memory.
     pub fn stop(mut self) {
+        self.stop_here();
+    }
+
+    /// As [`Run::stop`], keeping the Run (and its folder) for a look at what the run left.
+    pub fn stop_here(&mut self) {
         let s = self.snapshot().expect("running");
         let pids: Vec<u64> = s["nodes"].as_array().unwrap().iter().map(|n| n["pid"].as_u64().unwrap()).collect();
         let o = self.sos(&["stop", "--run", &self.name]);

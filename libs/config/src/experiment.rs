@@ -98,7 +98,12 @@ impl ExperimentConfig {
 
     pub fn parse(text: &str, path: &str) -> Result<ExperimentConfig, ConfigError> {
         let invalid = |message: String| ConfigError::Invalid { path: path.to_string(), message };
-        let config: ExperimentConfig = toml::from_str(text).map_err(|e| invalid(crate::one_line(&e.to_string())))?;
+        let table: toml::Table = toml::from_str(text).map_err(|e| invalid(crate::one_line(&e.to_string())))?;
+        let run_sections = crate::known_keys().iter().filter_map(|k| k.split('.').next().map(str::to_string)).collect::<std::collections::BTreeSet<_>>();
+        if let Some(s) = table.keys().find(|k| run_sections.contains(*k)) {
+            return Err(invalid(format!("this is a run config ([{s}]), not an experiment config: start it with `sos run {path}`")));
+        }
+        let config: ExperimentConfig = ExperimentConfig::deserialize(table).map_err(|e| invalid(crate::one_line(&e.to_string())))?;
         let e = &config.experiment;
         if e.seeds == 0 {
             return Err(invalid("experiment.seeds must be at least 1".into()));

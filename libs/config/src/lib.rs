@@ -21,11 +21,13 @@ use serde::{Deserialize, Serialize};
 use sim::Task;
 
 mod experiment;
+mod keys;
 mod ranges;
 mod sections;
 mod settings;
 
 pub use experiment::*;
+pub use keys::{known_keys, nearest};
 pub use sections::*;
 pub use settings::*;
 
@@ -113,7 +115,20 @@ impl RunConfig {
     pub fn parse(text: &str, path: &str, overrides: &[(String, String)]) -> Result<RunConfig, ConfigError> {
         let invalid = |message: String| ConfigError::Invalid { path: path.to_string(), message };
         let mut table: toml::Table = toml::from_str(text).map_err(|e| invalid(one_line(&e.to_string())))?;
+        if table.contains_key("experiment") || table.contains_key("domain") {
+            return Err(invalid(format!("this is an experiment config ([experiment], [[domain]]), not a run config: run it with `sos experiment {path}`")));
+        }
+        if let Some(message) = keys::unknown_key(&table) {
+            return Err(invalid(message));
+        }
         for (key, value) in overrides {
+            // An override's own mistakes are its own, not the file's.
+            let blame = |message: String| ConfigError::Invalid { path: format!("--set {key}={value}"), message };
+            let mut alone = toml::Table::new();
+            set_key(&mut alone, key, value).map_err(blame)?;
+            if let Some(message) = keys::unknown_key(&alone) {
+                return Err(blame(message));
+            }
             set_key(&mut table, key, value).map_err(invalid)?;
         }
         let config: RunConfig = RunConfig::deserialize(table).map_err(|e| invalid(one_line(&e.to_string())))?;
@@ -464,7 +479,7 @@ impl RunConfig {
     }
 
     /// The learner's settings for the skills' network, or with `high` for the high level's
-    /// (SMDP targets, no relabelling): what the learner node and `sos high-local` train with.
+    /// (SMDP targets, no relabelling): what the learner node and `sos train-high` train with.
     pub fn learner_config(&self, high: bool) -> agent::LearnerConfig {
         let l = &self.learner;
         let d = self.dqn(high);
@@ -614,6 +629,17 @@ mod tests {
         for key in ["env.domain", "planner.chains", "env.curriculum", "learner.lr"] {
             assert!(differ.iter().any(|k| *k == key), "{key} not among {differ:?}");
         }
+    }
+
+    #[test]
+    fn a_bad_override_is_blamed_on_itself_and_a_config_of_the_wrong_kind_names_its_command() {
+        let set = [("learner.bacth".to_string(), "3".to_string())];
+        let e = RunConfig::parse("[learner]\nbatch = 4\n", "configs/x.toml", &set).unwrap_err().to_string();
+        assert_eq!(e, "--set learner.bacth=3: unknown key `learner.bacth`; did you mean `learner.batch`?");
+        let e = RunConfig::parse("[experiment]\nseeds = 2\n[[domain]]\nconfig = \"a.toml\"\n", "e.toml", &[]).unwrap_err().to_string();
+        assert!(e.contains("experiment config") && e.contains("`sos experiment e.toml`"), "{e}");
+        let e = ExperimentConfig::parse("[run]\nseed = 1\n[env]\ndomain = \"placement\"\n", "r.toml").unwrap_err().to_string();
+        assert!(e.contains("run config") && e.contains("`sos run r.toml`"), "{e}");
     }
 
     #[test]

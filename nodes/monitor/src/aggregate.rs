@@ -54,6 +54,8 @@ pub struct Dropped {
 #[derive(Clone, Debug, Serialize, Default)]
 pub struct Snapshot {
     pub run: String,
+    /// False for a run that has ended: the snapshot is what its files hold.
+    pub running: bool,
     pub task: String,
     pub nodes: Vec<NodeEntry>,
     pub episodes: usize,
@@ -343,6 +345,7 @@ impl Aggregator {
         }
         Snapshot {
             run: run.into(),
+            running: true,
             task: self.task.clone(),
             nodes,
             // A monitor that read only the file's tail has seen fewer records than the env ended.

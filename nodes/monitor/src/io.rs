@@ -30,7 +30,10 @@ fn show(text: &str) -> bool {
 /// Watches `run`; a training run whose arms train at once (`train.jobs`) is watched through its
 /// arms' runs, one view after the other at each refresh (one JSON line each with `--json`).
 pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
-    let state = runs::live_state(run)?;
+    let (state, live) = runs::any_state(run)?;
+    if !live {
+        return ended(&state, json);
+    }
     let grouped = !state.parts.is_empty();
     let names = if grouped { state.parts.clone() } else { vec![run.to_string()] };
     // A part that is not running (an arm still queued behind `train.jobs`, or done) is tried
@@ -102,6 +105,24 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
             return Ok(());
         }
     }
+}
+
+/// A run that has ended, from its files: what its metrics files hold, its nodes as its launcher
+/// left them (the arms' runs of a training run whose arms trained at once, one after the other).
+fn ended(state: &runs::RunState, json: bool) -> Result<()> {
+    let states = if state.parts.is_empty() { vec![state.clone()] } else { state.parts.iter().filter_map(|p| runs::any_state(p).ok().map(|(s, _)| s)).collect() };
+    for s in states {
+        let domain = sim::Domain::parse(&s.domain).with_context(|| format!("run '{}': its state.json names no domain", s.run))?;
+        let mut agg = Aggregator::new(&s.task, domain);
+        read_metrics_files(&s, &mut agg)?;
+        let mut snap = agg.snapshot(&s.run, s.nodes.clone(), s.last_change_ms);
+        (snap.arm, snap.running, snap.env_steps_per_s, snap.remote_nodes) = (s.arm.clone(), false, 0.0, Vec::new());
+        let text = if json { format!("{}\n", serde_json::to_string(&snap)?) } else { format!("run {} has ended; from its files:\n{}", s.run, view(&snap)) };
+        if !show(&text) {
+            break;
+        }
+    }
+    Ok(())
 }
 
 /// One node set being watched: its bus, its metrics stream, and what it has seen so far.

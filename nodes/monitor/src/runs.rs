@@ -168,6 +168,32 @@ pub fn live_state(run: &str) -> Result<RunState> {
     Ok(state)
 }
 
+/// Every run under runs/ with a state file, by name; with `top`, without the arms' runs of a
+/// training run whose arms train at once (they count as that run).
+pub fn all_runs(top: bool) -> Vec<String> {
+    let mut runs: Vec<(String, Vec<String>)> = std::fs::read_dir(RUNS_DIR)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            read_state(&name).ok().map(|s| (name, s.parts))
+        })
+        .collect();
+    if top {
+        let parts: std::collections::BTreeSet<String> = runs.iter().flat_map(|(_, p)| p.clone()).collect();
+        runs.retain(|(r, _)| !parts.contains(r));
+    }
+    let mut names: Vec<String> = runs.into_iter().map(|(r, _)| r).collect();
+    names.sort();
+    names
+}
+
+/// The runs whose launcher lives, by name (arms' runs counted as their training run).
+pub fn live_runs() -> Vec<String> {
+    all_runs(true).into_iter().filter(|r| launcher_of(r).is_some()).collect()
+}
+
 /// `--run` if given; otherwise the one live run under runs/ (the arms' runs of a training run
 /// whose arms train at once count as that run).
 pub fn resolve_run(run: Option<&str>) -> Result<String> {
@@ -175,21 +201,44 @@ pub fn resolve_run(run: Option<&str>) -> Result<String> {
         messages::check_part_name(r)?;
         return Ok(r.to_string());
     }
-    let mut live = Vec::new();
-    for e in std::fs::read_dir(RUNS_DIR).into_iter().flatten().flatten() {
-        let name = e.file_name().to_string_lossy().to_string();
-        if let Ok(state) = read_state(&name) {
-            if launcher_of(&name).is_some() {
-                live.push((name, state.parts));
-            }
-        }
-    }
-    let parts: std::collections::BTreeSet<&String> = live.iter().flat_map(|(_, p)| p).collect();
-    let mut top: Vec<String> = live.iter().map(|(r, _)| r).filter(|r| !parts.contains(r)).cloned().collect();
-    top.sort();
-    match top.len() {
-        1 => Ok(top.remove(0)),
+    let mut live = live_runs();
+    match live.len() {
+        1 => Ok(live.remove(0)),
         0 => bail!("no run is running (start one with `sos run CONFIG`)"),
-        _ => bail!("several runs are running ({}): name one with --run", top.join(", ")),
+        _ => bail!("several runs are running ({}): name one with --run", live.join(", ")),
     }
+}
+
+/// As [`resolve_run`], for commands that also read a finished run from its files: `--run` must
+/// name a run under runs/; without it, the one live run, or with none live the one run there.
+pub fn resolve_any(run: Option<&str>) -> Result<String> {
+    if let Some(r) = run {
+        messages::check_part_name(r)?;
+        read_state(r)?;
+        return Ok(r.to_string());
+    }
+    let live = live_runs();
+    if !live.is_empty() {
+        return resolve_run(None);
+    }
+    let mut all = all_runs(true);
+    match all.len() {
+        1 => Ok(all.remove(0)),
+        0 => bail!("no run in {RUNS_DIR}/ (start one with `sos run CONFIG`)"),
+        _ => bail!("no run is running, and {RUNS_DIR}/ holds {}: name one with --run", all.join(", ")),
+    }
+}
+
+/// A run's state: checked live when its launcher lives, else as its launcher left it, every node
+/// taken for gone (`Ok((state, false))`).
+pub fn any_state(run: &str) -> Result<(RunState, bool)> {
+    if launcher_of(run).is_some() {
+        return Ok((live_state(run)?, true));
+    }
+    let mut state = read_state(run)?;
+    for n in &mut state.nodes {
+        n.alive = false;
+        n.silent_s = None;
+    }
+    Ok((state, false))
 }

@@ -1,4 +1,4 @@
-//! `sos high-local CONFIG --arm ARM --skills RUN`: a training config's high-level stage,
+//! `sos train-high CONFIG --arm ARM --skills RUN`: a training config's high-level stage,
 //! trained in one process over the frozen skills of a finished run's arm (or the exact oracle's,
 //! with `train.skills = "oracle"`), by `agent::local_high`. It runs what the bus's stage runs
 //! (the same network, actions, chain rule, ε schedule, table and updates) in one deterministic
@@ -11,9 +11,9 @@ use std::io::Write;
 use anyhow::{Context, Result};
 use config::{Arm, RunConfig, SkillSource};
 
-use crate::cli::HighLocalArgs;
+use crate::cli::TrainHighArgs;
 
-pub fn run(a: &HighLocalArgs) -> Result<()> {
+pub fn run(a: &TrainHighArgs) -> Result<()> {
     let overrides = config::parse_overrides(&a.set, None).map_err(anyhow::Error::msg)?;
     let config = RunConfig::load(&a.config, &overrides)?;
     if !config.train.arms().contains(&a.arm) {

@@ -124,10 +124,7 @@ fn bad_input_is_one_line_and_non_zero() {
     }
     // A usage error keeps clap's message whole: the error, the usage or the possible values and
     // a tip, and the `--help` hint.
-    for (args, what) in [
-        (vec!["env", "sample", "--domain", "placement"], "Usage: sos env sample"),
-        (vec!["swap", "exec", "--run", "x"], "a similar value exists: 'executor'"),
-    ] {
+    for (args, what) in [(vec!["env", "sample", "--domain", "placement"], "Usage: sos env sample"), (vec!["swap", "exec", "--run", "x"], "a similar value exists: 'executor'")] {
         let o = sos(&args);
         let err = String::from_utf8(o.stderr).unwrap();
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");

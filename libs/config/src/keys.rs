@@ -114,7 +114,10 @@ mod tests {
         assert_eq!(t("[learner]\nbacth = 3\n").unwrap(), "unknown key `learner.bacth`; did you mean `learner.batch`?");
         assert_eq!(t("[planner]\nordr = 2\n").unwrap(), "unknown key `planner.ordr`; did you mean `planner.order`?");
         assert!(t("[lerner]\nbatch = 3\n").unwrap().starts_with("unknown section [lerner]; did you mean `learner`?"));
-        assert_eq!(t("[env]\nbudget_env_steps = 3\n").unwrap(), "unknown key `env.budget_env_steps`; another section takes it: `high.budget_env_steps`, `learner.budget_env_steps`");
+        assert_eq!(
+            t("[env]\nbudget_env_steps = 3\n").unwrap(),
+            "unknown key `env.budget_env_steps`; another section takes it: `high.budget_env_steps`, `learner.budget_env_steps`"
+        );
         assert!(t("[replay]\nzzzzzzzz = 1\n").unwrap().contains("[replay] takes: ") && t("[replay]\nzzzzzzzz = 1\n").unwrap().contains("capacity"));
         assert!(t("[hosts.a]\nnodez = []\n").unwrap().contains("did you mean `nodes`?"));
         assert_eq!(t("[run]\nspin_us = 3\nhost = \"a\"\n[train]\narms = []\n[hosts.a]\nnodes = []\n"), None);

@@ -620,7 +620,8 @@ fn every_live_run_is_listed_and_an_ended_run_is_shown_from_its_files() {
     let name = run.name.clone();
     let dir = run.dir.clone();
     let sos = |args: &[&str]| Command::new(sos_bin()).args(args).current_dir(&dir).output().unwrap();
-    let before = run.wait_for("the env's first heartbeat", Duration::from_secs(30), |s| s["env_steps"].as_u64() > Some(0));
+    // Two heartbeats of the env: its steps and its rate.
+    let before = run.wait_for("the env's rate", Duration::from_secs(30), |s| s["env_steps"].as_u64() > Some(0) && s["env_steps_per_s"].as_f64() > Some(0.0));
     run.stop_here();
     let ps = sos(&["ps", "--run", &name]);
     let text = String::from_utf8_lossy(&ps.stdout);
@@ -642,4 +643,24 @@ fn every_live_run_is_listed_and_an_ended_run_is_shown_from_its_files() {
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("did you mean `executor`?"), "{}", String::from_utf8_lossy(&bad.stderr));
     // Following an ended run's log prints it and returns.
     assert!(sos(&["logs", &name, "-f"]).status.success());
+    // Its metrics exported, read back: the same points as CSV and as a TensorBoard event file.
+    for format in ["csv", "tensorboard"] {
+        let o = sos(&["export", "--run", &name, "--format", format]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let export = dir.join("runs").join(&name).join("export");
+    let csv = std::fs::read_to_string(export.join("scalars.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let returns: Vec<&Vec<&str>> = rows.iter().filter(|r| r[2] == "charts/episodic_return").collect();
+    assert!(returns.len() as u64 >= before["episodes"].as_u64().unwrap() && rows.iter().any(|r| r[2] == "charts/SPS"), "{csv}");
+    let steps: Vec<u64> = returns.iter().map(|r| r[0].parse().unwrap()).collect();
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]) && steps[0] > 0, "global_step grows: {steps:?}");
+    let events = std::fs::read_dir(&export).unwrap().flatten().find(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents.")).expect("an event file");
+    let points = report::tfevents::read_scalars(&std::fs::read(events.path()).unwrap()).unwrap();
+    assert_eq!(points.len(), rows.len());
+    for (p, r) in points.iter().zip(&rows) {
+        assert_eq!((p.step.to_string().as_str(), p.tag.as_str()), (r[0], r[2]));
+        let v: f64 = r[3].parse().unwrap();
+        assert!((p.value as f64 - v).abs() <= 1e-6 * v.abs().max(1.0), "an f32 of the same value: {p:?} {r:?}");
+    }
 }

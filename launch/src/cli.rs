@@ -51,6 +51,12 @@ pub enum Command {
     Stop(RunSel),
     /// Compose the learned skills of a training run on its composite task, per order and arm.
     Eval(EvalArgs),
+    /// Write a run's metrics as scalar series (CleanRL's names against global_step) for
+    /// TensorBoard or as CSV.
+    #[command(
+        after_help = "Examples:\n  sos export --run demo --format tensorboard && tensorboard --logdir runs/demo/export\n  sos export --run demo --format csv --out /tmp/demo"
+    )]
+    Export(ExportArgs),
     /// Train every seed of every domain of an experiment config, then write Table 1 and the
     /// paper's Figures 3, 4 and 5 (resumable: started again, it skips finished runs).
     #[command(after_help = "Examples:\n  sos experiment configs/experiments/table1.toml --seeds 8 --jobs 2\n  sos experiment configs/experiments/table1.toml --redraw")]
@@ -183,6 +189,26 @@ pub struct EvalArgs {
     /// executor.loop_guard=compose); the report then goes to eval.<settings>.json.
     #[arg(long = "set")]
     pub set: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// The run, live or ended (default: the one running, or the only run in runs/).
+    #[arg(long)]
+    pub run: Option<String>,
+    /// csv: one file, scalars.csv (global_step, wall_time, tag, value); tensorboard: an event
+    /// file TensorBoard reads.
+    #[arg(long, value_enum)]
+    pub format: ExportFormat,
+    /// The folder to write to (default: runs/RUN/export).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExportFormat {
+    Csv,
+    Tensorboard,
 }
 
 #[derive(Args, Debug)]
@@ -386,6 +412,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
             crate::eval_cmd::eval(&run, a.episodes, a.json, &a.set)
         }
         Command::Logs(a) => crate::logs_cmd::logs(&a),
+        Command::Export(a) => crate::export_cmd::export(&a),
         Command::Monitor(a) => {
             let run = crate::runs::resolve_any(a.run.as_deref())?;
             monitor::io::run(&run, a.once, a.json)

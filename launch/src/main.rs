@@ -17,6 +17,7 @@ mod control;
 mod env_cmd;
 mod eval_cmd;
 mod experiment;
+mod export_cmd;
 mod logs_cmd;
 mod oracle_cmd;
 mod process;

@@ -80,6 +80,10 @@ pub struct EpisodeRecord {
     pub tick: u64,
     pub start_unix_ms: u64,
     pub end_unix_ms: u64,
+    /// The env node's env steps (over all its environments) when the episode ended, counted
+    /// from the process's start: a restarted env counts from 0 again, as its heartbeats do.
+    #[serde(default)]
+    pub env_step: u64,
 }
 
 /// A node's heartbeat (~1/s): what it processed and dropped, and what only its kind reports.
@@ -232,7 +236,7 @@ impl Record {
                 tick: e.tick,
                 start_unix_ms: e.start_unix_ms,
                 end_unix_ms: e.end_unix_ms,
-                counters: [e.task_skill as u64, 0, 0, 0],
+                counters: [e.task_skill as u64, e.env_step, 0, 0],
                 ..Default::default()
             },
             Record::Node(n) => {
@@ -294,6 +298,7 @@ impl Record {
                 tick: m.tick,
                 start_unix_ms: m.start_unix_ms,
                 end_unix_ms: m.end_unix_ms,
+                env_step: c1,
             }),
             METRIC_NODE => {
                 let detail = match m.node {
@@ -370,7 +375,19 @@ mod tests {
     fn every_record_round_trips_through_the_wire_and_json() {
         let node = |detail| Record::Node(NodeRecord { pid: 10, tick: 77, ticks: 70, stale: 1, invalid: 2, foreign: 3, detail });
         let records = [
-            Record::Episode(EpisodeRecord { pid: 7, episode: 12, order: 2, task_skill: 1, success: true, ret: 0.75, steps: 31, tick: 900, start_unix_ms: 5, end_unix_ms: 9 }),
+            Record::Episode(EpisodeRecord {
+                pid: 7,
+                episode: 12,
+                order: 2,
+                task_skill: 1,
+                success: true,
+                ret: 0.75,
+                steps: 31,
+                tick: 900,
+                start_unix_ms: 5,
+                end_unix_ms: 9,
+                env_step: 14_400,
+            }),
             node(NodeDetail::Env { episodes: 40, tick_p50_us: 40, tick_p99_us: 90 }),
             node(NodeDetail::Planner { timed_out: 4, policy_version: 1 << 40, decisions: 900, random_decisions: 80, epsilon: 0.25 }),
             node(NodeDetail::Executor { timed_out: 5, policy_version: 123_456_789, held_ticks: 17, without_policy: 3 }),

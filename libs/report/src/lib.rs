@@ -5,6 +5,7 @@
 
 mod plot;
 mod table;
+pub mod tfevents;
 
 pub use plot::{fig3, fig4, fig5, skill_checks, Curve, Heatmap, Panel, PlotError};
 pub use table::{arm_label, csv, mean_std, table1, ArmRow, MeanStd, OracleRow};

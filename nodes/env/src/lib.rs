@@ -169,6 +169,7 @@ impl EnvNode {
                 tick: self.tick,
                 start_unix_ms: self.start_ms[i],
                 end_unix_ms: messages::unix_ms(),
+                env_step: self.env_steps,
             });
             self.finished.push(record.encode());
         }

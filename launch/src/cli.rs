@@ -64,6 +64,8 @@ pub enum Command {
     /// Train a config's high level in one process over a finished run's frozen skills,
     /// deterministically (settings of `[high]` compare on the same episodes), and evaluate it.
     TrainHigh(TrainHighArgs),
+    /// Every key a run config takes: its default, the paper's value and what it does.
+    Keys(KeysArgs),
     /// Sample, replay and render layouts of the two domains.
     #[command(subcommand)]
     Env(EnvCommand),
@@ -189,6 +191,15 @@ pub struct EvalArgs {
     /// executor.loop_guard=compose); the report then goes to eval.<settings>.json.
     #[arg(long = "set")]
     pub set: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct KeysArgs {
+    /// Only the keys that begin with this (e.g. `learner.` or `replay.capacity`).
+    pub prefix: Option<String>,
+    /// The whole reference as Markdown (docs/configuration.md).
+    #[arg(long)]
+    pub markdown: bool,
 }
 
 #[derive(Args, Debug)]
@@ -413,6 +424,22 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Logs(a) => crate::logs_cmd::logs(&a),
         Command::Export(a) => crate::export_cmd::export(&a),
+        Command::Keys(a) => {
+            if a.markdown {
+                crate::say::print(&config::reference::markdown());
+                return Ok(());
+            }
+            let keys: Vec<_> = config::reference::keys().into_iter().filter(|k| a.prefix.as_deref().is_none_or(|p| k.key.starts_with(p))).collect();
+            if keys.is_empty() {
+                anyhow::bail!("no key begins with '{}'", a.prefix.unwrap_or_default());
+            }
+            for k in keys {
+                let paper = k.paper.iter().map(|(d, v)| format!("{d} {v}")).collect::<Vec<_>>().join(", ");
+                let paper = if paper.is_empty() { String::new() } else { format!(" (paper: {paper})") };
+                out!("{} = {}{paper}\n    {}", k.key, k.default, k.meaning);
+            }
+            Ok(())
+        }
         Command::Monitor(a) => {
             let run = crate::runs::resolve_any(a.run.as_deref())?;
             monitor::io::run(&run, a.once, a.json)

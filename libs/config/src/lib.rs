@@ -23,6 +23,7 @@ use sim::Task;
 mod experiment;
 mod keys;
 mod ranges;
+pub mod reference;
 mod sections;
 mod settings;
 

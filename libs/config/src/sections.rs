@@ -49,6 +49,8 @@ impl Default for RunSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct HostSection {
+    /// The nodes this host runs (every node of the run on exactly one host; the replay and the
+    /// learners on the same one).
     pub nodes: Vec<Node>,
     /// An actor host's way to the learner host's bridge when it is not `bridge.endpoint` (a
     /// forwarded port, a tunnel); empty: `bridge.endpoint`.
@@ -76,6 +78,7 @@ pub struct BridgeSection {
     /// Frames per stream an actor host's bridge holds while the link is down
     /// (`on_link_loss = "continue"`); full, the actors wait.
     pub spool: usize,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -88,6 +91,7 @@ impl Default for BridgeSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvSection {
+    /// `placement` or `crafting`.
     pub domain: Domain,
     /// The task every environment runs: a skill task, a composite task, `skills` (skill
     /// pre-training: each episode one of the domain's skill tasks, uniformly), `composites`
@@ -98,6 +102,7 @@ pub struct EnvSection {
     pub envs: usize,
     /// Grid width (Crafting: width and height); 0 = the domain's default (8).
     pub size: usize,
+    /// Steps after which an episode ends unfinished.
     pub max_steps: u32,
     /// Placement: balls in the zone cannot be picked up again.
     pub sticky: bool,
@@ -110,6 +115,7 @@ pub struct EnvSection {
     /// Crafting skill tasks: episodes start holding random items (other resources with
     /// probability 1/2, products with 1/4), as skills find themselves inside composite tasks.
     pub random_inventory: bool,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -206,6 +212,7 @@ pub struct PlannerSection {
     /// dqn: a high-level checkpoint file or folder to act from instead of the high-level
     /// learner's weights.
     pub checkpoint: String,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -227,6 +234,7 @@ pub struct ExecutorSection {
     /// `epsilon_decay_steps` env steps (as counted by the replay server, so a restarted executor
     /// continues the schedule). Equal to `epsilon` for a constant ε.
     pub epsilon_start: f64,
+    /// Learned backend: env steps over which ε anneals from `epsilon_start` to `epsilon`.
     pub epsilon_decay_steps: u64,
     /// Learned backend: Boltzmann exploration's temperature τ. Where ε draws no uniform action,
     /// the action is drawn with probability ∝ exp(ψ/τ) instead of taken greedily, so near-tied
@@ -246,6 +254,7 @@ pub struct ExecutorSection {
     pub rho: f64,
     /// …or after this many steps.
     pub skill_step_limit: u32,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -288,6 +297,7 @@ pub struct ReplaySection {
     /// succeeded (a skill reward above `executor.rho`), with importance weight 1; the rest by
     /// priority (0: all by priority, as the paper's PER).
     pub success_share: f64,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -312,7 +322,9 @@ impl Default for ReplaySection {
 pub struct LearnerSection {
     /// Start the replay server and the learner with this node set.
     pub enabled: bool,
+    /// Transitions per update (before relabelling adds rows).
     pub batch: usize,
+    /// Adam's learning rate.
     pub lr: f64,
     /// [start, end] in env steps over which the skills' learning rate falls linearly from `lr`
     /// to `lr_end`, and stays there from `end` on ([0, 0]: `lr` throughout).
@@ -321,6 +333,7 @@ pub struct LearnerSection {
     pub lr_end: f64,
     /// Discount γ.
     pub gamma: f64,
+    /// The gradients' global norm is clipped to this.
     pub grad_clip: f64,
     /// Env steps per update (the samples-per-insert ratio is batch / replay_frequency).
     pub replay_frequency: u64,
@@ -363,7 +376,9 @@ pub struct LearnerSection {
     pub n_step: usize,
     /// Longest chain the network takes (its chain slots).
     pub max_order: usize,
+    /// Width of each cell's learned embedding (the paper's per-cell encodings).
     pub embed: usize,
+    /// Units of the hidden layer.
     pub hidden: usize,
     /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
     /// (the same encodings over the grid seen from the agent; see `agent::View`).
@@ -387,7 +402,7 @@ pub struct LearnerSection {
     /// Whether the first layer keeps the paper's per-position encodings (a projection of each
     /// cell's object at each position; `agent::Spec::positions`). False leaves the object set
     /// encoder alone to read the view, which in the exact-target fit of Crafting's pairs learns
-    /// faster and further (README, Crafting, session 29). False needs `objects` > 0 and no
+    /// faster and further. False needs `objects` > 0 and no
     /// `context`.
     pub positions: bool,
     /// Whether the object set encoder also reads the 3 × 3 cells around the agent, one-hot
@@ -405,6 +420,7 @@ pub struct LearnerSection {
     /// The run's training budget: the learner checkpoints and exits when the replay has seen
     /// this many env steps (0: train until stopped).
     pub budget_env_steps: u64,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -474,10 +490,13 @@ pub struct HighSection {
     /// have spanned this many env steps (0: train until stopped; in a training config, 0 skips
     /// the high-level stage).
     pub budget_env_steps: u64,
+    /// Transitions per update.
     pub batch: usize,
+    /// Adam's learning rate.
     pub lr: f64,
     /// Discount γ (per env step: a chain of k steps is discounted by γ^k).
     pub gamma: f64,
+    /// The gradients' global norm is clipped to this.
     pub grad_clip: f64,
     /// Env steps per update (samples per env step = batch / replay_frequency).
     pub replay_frequency: u64,
@@ -485,7 +504,9 @@ pub struct HighSection {
     pub target_update: u64,
     /// Prioritized replay weight β (α and ε are the replay's).
     pub beta: f64,
+    /// Width of each cell's learned embedding.
     pub embed: usize,
+    /// Units of the hidden layer.
     pub hidden: usize,
     /// How the high-level network sees the grid (as `learner.view`).
     pub view: agent::View,
@@ -493,21 +514,28 @@ pub struct HighSection {
     /// `sketch_next` (action g runs skill g handed the sketch entries after it in the episode's
     /// task, up to the longest of `planner.chains`: one action per skill at every order).
     pub actions: HighActionKind,
+    /// Publish weights to the planner every this many updates.
     pub publish_every: u64,
+    /// Checkpoint every this many updates.
     pub checkpoint_every: u64,
     /// The high-level table: capacity (transitions) and learn start (env steps).
     pub capacity: usize,
+    /// Learn start: updates begin after this many env steps of high-level transitions.
     pub min_size: u64,
     /// ε-greedy over chains: `epsilon_start` annealed to `epsilon` over `epsilon_decay_steps`
     /// env steps; uniformly random chains until the learner's first update when
     /// `warmup_random` (0 and 0 for a greedy planner).
     pub epsilon: f64,
+    /// ε at the first trained policy (see `epsilon`).
     pub epsilon_start: f64,
+    /// Env steps over which ε anneals from `epsilon_start` to `epsilon`.
     pub epsilon_decay_steps: u64,
+    /// Uniformly random chains until the learner's first update.
     pub warmup_random: bool,
     /// In a training run: compose the newest high-level checkpoint every this many env steps
     /// (0: never) into `<arm>/high/checks.jsonl`, over `check_episodes` episodes per eval task.
     pub check_every_env_steps: u64,
+    /// Episodes per eval task of each check.
     pub check_episodes: usize,
     /// In a training run's high-level stage, its checks and `sos eval`: a chain the high level
     /// chose ends after this many steps if its first skill has not succeeded, and the high
@@ -529,6 +557,7 @@ pub struct HighSection {
     /// there (those `offer` offers and the no-op rule leaves), as acting does; false: over all
     /// (an action never open still takes part with whatever value it was never trained off).
     pub target_mask: bool,
+    /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
 
@@ -594,6 +623,7 @@ pub struct TrainSection {
     /// or a comma list (empty: every composite task of the domain). Checks and `sos eval`
     /// report the mean over them, each task weighing the same, and each task's own figures.
     pub eval_task: String,
+    /// Episodes per eval task of `sos eval` at the end of training.
     pub eval_episodes: usize,
     /// While an arm trains, compose its newest checkpoint on the composite tasks every this many
     /// env steps (0: never), to see when the composed skills start to work.

@@ -13,7 +13,7 @@ struct SimBench {
     placement_steps_per_s: f64,
     crafting_steps_per_s: f64,
     table2_seconds: Option<f64>,
-    /// The authors' Python package on this machine (ENVIRONMENTS.md issue figures), for ratios.
+    /// The authors' Python package, measured on this machine, for ratios.
     python_reference_steps_per_s: f64,
 }
 

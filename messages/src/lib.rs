@@ -3,7 +3,7 @@
 //! every QoS knob, so every process opens a service identically (iceoryx2 does not check the
 //! settings an opener leaves out).
 //!
-//! Flows (DESIGN.md): env →obs→ planner, executor; planner →command→ executor;
+//! Flows (docs/architecture.md): env →obs→ planner, executor; planner →command→ executor;
 //! executor →action→ env; executor →transition→ replay; every node →metrics→ launcher/monitor.
 //! Every data service has a wake-up event service per receiving node: a sender notifies the
 //! receiver's `wake/<node>` after sending, so idle nodes block instead of spinning.
@@ -84,7 +84,7 @@ impl TickHeader {
 }
 
 // The payload layouts, pinned: a field added, removed or resized changes one of these, and the
-// type's `type_name` version must change with it (DESIGN.md "Conventions").
+// type's `type_name` version must change with it.
 const _: () = {
     use std::mem::size_of;
     assert!(size_of::<TickHeader>() == 32);

@@ -1,4 +1,4 @@
-//! What the high level's actions stand for (DESIGN.md "High level": a DQN over chains, or over
+//! What the high level's actions stand for (the paper's π_HL: a DQN over chains, or over
 //! the next skill with the chain taken from the sketch).
 //!
 //! Over chains, action i runs the i-th chain of a fixed set: an SOS arm on Crafting chooses among

@@ -1,10 +1,10 @@
-//! Learning second-order skills (paper §3, Algorithm 1; DESIGN.md "The method, precisely"):
+//! Learning second-order skills (paper §3, Algorithm 1):
 //!
 //! - [`spec`]: what the network sees — per-cell object ids, direction, the domain's flags and
 //!   one one-hot slot per chain position — and [`Chain`], a skill chain g1 → … → gn;
 //! - [`net`]: the UVFA Q-network ψ(s, a, chain) in candle: per-cell embeddings, a 3-layer MLP
 //!   and a dueling head, with the first layer computed exactly from per-(cell, object)
-//!   projections (NOTES.md) so that a batch costs a gather instead of a dense product;
+//!   projections so that a batch costs a gather instead of a dense product;
 //! - [`relabel`]: the SOS reward r ← 1[r_g1 > ρ]·ψ̄(s, a, rest of chain), its next-state variant,
 //!   termination on success, n-th order by recursion, and the double-DQN target;
 //! - [`guard`]: the loop guard of greedy skills: no action taken again from an observation

@@ -1,4 +1,4 @@
-//! The SOS relabelling (paper eq. 1, Algorithm 1 lines 20–23; DESIGN.md) and the double-DQN
+//! The SOS relabelling (paper eq. 1, Algorithm 1 lines 20–23) and the double-DQN
 //! target, as host arithmetic the learner applies row by row.
 //!
 //! For a transition relabelled for chain c = g1 → g2 → … → gn:

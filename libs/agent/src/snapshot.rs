@@ -1,4 +1,4 @@
-//! Binary state files behind a header (DESIGN.md "Checkpoints"): magic, format version, payload
+//! Binary state files behind a header: magic, format version, payload
 //! length and CRC-32, so a truncated or foreign file is refused with a clear error and never
 //! half-loaded. Written atomically (temp file + rename).
 

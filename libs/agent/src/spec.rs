@@ -14,7 +14,7 @@ use crate::AgentError;
 
 /// Longest chain a network can take (the wire's limit too).
 pub use sim::MAX_ORDER;
-/// Object ids 0–9 (ENVIRONMENTS.md "Observation"); larger ids are clamped, never indexed.
+/// Object ids 0–9 (docs/environments.md, "What the networks observe"); larger ids are clamped, never indexed.
 pub const NUM_OBJECTS: usize = 10;
 pub const NUM_ACTIONS: usize = sim::NUM_ACTIONS;
 /// Most chains a high-level network chooses among.

@@ -1,6 +1,6 @@
 //! What both domains share: Minigrid's actions and directions, a step's outcome, object ids.
 
-/// Minigrid's action numbering (ENVIRONMENTS.md, "Shared Minigrid mechanics").
+/// Minigrid's action numbering (docs/environments.md, "What both share").
 pub const NUM_ACTIONS: usize = 7;
 pub const ACTION_LEFT: u8 = 0;
 pub const ACTION_RIGHT: u8 = 1;
@@ -24,7 +24,7 @@ pub const DIR_VEC: [(i32, i32); 4] = [(1, 0), (0, 1), (-1, 0), (0, -1)];
 /// The agent as drawn in text maps, indexed by direction.
 pub const AGENT_CHARS: [char; 4] = ['>', 'v', '<', '^'];
 
-/// Observation ids shared by both domains (ENVIRONMENTS.md, "Observation").
+/// Observation ids shared by both domains (docs/environments.md, "What the networks observe").
 pub const OBS_EMPTY: u8 = 1;
 pub const OBS_WALL: u8 = 2;
 pub const OBS_AGENT: u8 = 3;

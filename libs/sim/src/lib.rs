@@ -1,4 +1,4 @@
-//! Placement and Crafting, exactly as `shared/ENVIRONMENTS.md` specifies them (the authors'
+//! Placement and Crafting, exactly as docs/environments.md specifies them (the authors'
 //! Minigrid-with-subtasks package, step for step), with text maps, rendering and the exact
 //! n-th order oracles of the paper's Table 2. Pure domain code: no IPC, no allocation per step.
 //!

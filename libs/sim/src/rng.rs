@@ -1,6 +1,6 @@
 //! A small seeded random number generator (xoshiro256**, seeded through SplitMix64).
 //!
-//! ENVIRONMENTS.md asks for layouts from our own seeded RNG: the distribution must match the
+//! Layouts come from the project's own seeded RNG (docs/environments.md): the distribution must match the
 //! authors' package, the stream need not. Keeping the generator here (no dependency) makes every
 //! run reproducible from its seed on every platform.
 

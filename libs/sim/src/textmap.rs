@@ -1,8 +1,8 @@
-//! Text maps (ENVIRONMENTS.md, "Text maps"): one character a cell, rows top to bottom, after a
+//! Text maps (docs/environments.md, "Text maps"): one character a cell, rows top to bottom, after a
 //! header line naming the domain and `key=value` options. Parsing and printing round-trip every
 //! generated layout and every mid-episode state.
 //!
-//! Beyond the options of ENVIRONMENTS.md the header may carry the state a grid cannot show:
+//! Beyond the options of docs/environments.md the header may carry the state a grid cannot show:
 //! `step=N` (the step counter), `carrying=red|blue` (Placement), `inventory=wood,plank,…` and
 //! `used=toolshed,…` (Crafting: tools used on the last step, which the observation shows) and
 //! `under=w|g|i|T|W|F` (Crafting: the object the agent stands on). They are printed only when

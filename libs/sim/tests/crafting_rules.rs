@@ -1,4 +1,4 @@
-//! Every Crafting rule of ENVIRONMENTS.md, on the real simulator.
+//! Every Crafting rule of docs/environments.md, on the real simulator.
 
 use sim::crafting::*;
 use sim::*;

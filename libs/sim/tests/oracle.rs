@@ -118,7 +118,7 @@ fn placement_first_order_never_solves_the_composite_task_second_order_always() {
 #[test]
 fn crafting_table2_matches_the_authors_oracle() {
     // The authors' oracle on their package, 10 000 episodes: 0.911 ± 0.003 (first order) and
-    // 0.986 ± 0.003 (second order); ENVIRONMENTS.md asks for ours within 0.02 of both, third and
+    // 0.986 ± 0.003 (second order); ours must lie within 0.02 of both, third and
     // fourth order at least second order, and within 0.01 of ∞.
     let res = table(Domain::Crafting, 10_000);
     let m: Vec<f64> = res.iter().map(|r| r.all.return_mean()).collect();

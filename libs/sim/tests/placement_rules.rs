@@ -1,4 +1,4 @@
-//! Every Placement rule of ENVIRONMENTS.md, on the real simulator.
+//! Every Placement rule of docs/environments.md, on the real simulator.
 
 use sim::oracle::SkillOracle;
 use sim::placement::*;

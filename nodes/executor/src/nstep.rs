@@ -4,7 +4,7 @@
 //! non-zero skill reward (included as its last step), at the episode's end, or when the chain
 //! changes (the window then ends at the step before). Inside a window every step but the last
 //! has all skill rewards 0, so the learner's target is the last step's one-step target,
-//! discounted by γ per step before it (DESIGN.md's relabelling, applied at the last step).
+//! discounted by γ per step before it (the SOS relabelling, applied at the last step).
 
 use std::collections::VecDeque;
 

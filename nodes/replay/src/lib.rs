@@ -1,4 +1,4 @@
-//! The replay node: the prioritized experience replay server (DESIGN.md "replay").
+//! The replay node: the prioritized experience replay server (docs/architecture.md).
 //!
 //! Subscribes to `transition` and inserts every one into the table it names: the skills' table
 //! (the executor's transitions) or the high-level table (the planner's decisions, for the

@@ -1,6 +1,6 @@
 //! `sos-replay --run RUN --config FILE`: started by `sos run`; see lib.rs for what it does.
 
-// Small-network training churns allocations; mimalloc measured 1.2–1.8× here (NOTES.md).
+// Small-network training churns allocations; mimalloc measured 1.2–1.8× faster here.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 

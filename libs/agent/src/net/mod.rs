@@ -1,9 +1,9 @@
-//! The UVFA Q-network ψ(s, a, g1 → … → gn) in candle (paper A.5, DESIGN.md).
+//! The UVFA Q-network ψ(s, a, g1 → … → gn) in candle (paper A.5).
 //!
 //! Input: the flattened per-cell object embeddings, then the dense inputs of [`Spec::encode`].
 //! A 3-layer MLP: input → hidden → hidden → dueling head (value + advantage − mean advantage).
 //!
-//! The first layer is computed exactly but cheaply (NOTES.md): with W1 split per cell as W1_p,
+//! The first layer is computed exactly but cheaply: with W1 split per cell as W1_p,
 //! the flattened-embedding product is Σ_p W1_p·E[o_p]; the projections P[p, o] = W1_p·E[o] are
 //! computed once per forward (cells × objects × embed × hidden, independent of the batch) and a
 //! batch gathers and sums its rows. Values and gradients are those of the dense form.

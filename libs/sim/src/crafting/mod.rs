@@ -79,7 +79,7 @@ pub fn is_resource(s: u8) -> bool {
 /// factory).
 pub const OBJECT_COUNTS: [usize; 6] = [3, 5, 2, 1, 1, 1];
 
-/// Sketch and progress items of each product's composite task (ENVIRONMENTS.md table).
+/// Sketch and progress items of each product's composite task (docs/environments.md, "Crafting").
 pub struct Recipe {
     pub sketch: &'static [Skill],
     /// Flag bits whose first appearance earns the progress reward.
@@ -237,7 +237,7 @@ impl Crafting {
         Crafting { config, grid, agent, dir, flags, step_count, free: Vec::new() }
     }
 
-    /// Samples a layout (ENVIRONMENTS.md, Crafting layout): each object on a uniformly random
+    /// Samples a layout (docs/environments.md, "Crafting"): each object on a uniformly random
     /// free cell, then the agent.
     pub fn reset(&mut self, rng: &mut Rng) {
         let (w, h) = (self.config.width, self.config.height);

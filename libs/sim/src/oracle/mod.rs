@@ -1,4 +1,4 @@
-//! Exact n-th order oracles (ENVIRONMENTS.md "Oracles", paper Table 2).
+//! Exact n-th order oracles (docs/environments.md, "The exact oracles"; paper Table 2).
 //!
 //! An n-th order oracle skill for the chain g1 → … → gn acts optimally for the total number of
 //! steps that complete g1 and then g2 … gn in that order, while only g1 is its own goal: it hands

@@ -1,6 +1,6 @@
 //! Exact shortest-path values for a chain of skills on a deterministic transition graph.
 //!
-//! A chain g1 → … → gn is solved backwards (ENVIRONMENTS.md, "Oracles"): V_{n+1} = 0 and
+//! A chain g1 → … → gn is solved backwards (docs/environments.md, "The exact oracles"): V_{n+1} = 0 and
 //! V_k(s) = min_a 1 + (V_{k+1}(s') if the step (s, a) completes g_k, else V_k(s')),
 //! the fewest steps that complete g_k and then g_{k+1} … g_n in that order. Each stage is a
 //! multi-source breadth-first search: the steps that complete g_k are sources with their own

@@ -126,7 +126,7 @@ pub struct PlacementLayout {
 }
 
 impl PlacementLayout {
-    /// The standard layout of ENVIRONMENTS.md: border walls plus (1,1) and (2,1).
+    /// The standard layout (docs/environments.md): border walls plus (1,1) and (2,1).
     pub fn standard(width: usize, sticky: bool) -> Self {
         let mut walls = vec![false; width * HEIGHT];
         for y in 0..HEIGHT {
@@ -235,7 +235,7 @@ impl Placement {
         env
     }
 
-    /// Samples a start state (ENVIRONMENTS.md, Placement layout and curriculum).
+    /// Samples a start state (docs/environments.md, "Placement").
     pub fn reset(&mut self, rng: &mut Rng) {
         let w = self.config.width;
         let l = &self.layout;

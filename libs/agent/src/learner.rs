@@ -58,11 +58,6 @@ pub struct LearnerConfig {
     /// single skills learn from. The paper's eq. 1 gives 0 (false).
     #[serde(default)]
     pub pending_bonus: bool,
-    /// With `pending_bonus`: the share of the bonus kept, set by the caller as training goes
-    /// (`relabel::fade`); 1 keeps it all, 0 is the paper's eq. 1. Derived from the env steps, so
-    /// not saved with a checkpoint.
-    #[serde(skip, default = "one")]
-    pub pending_bonus_scale: f32,
     /// With `pending_bonus`: the pending rows' shaping is the potential-based form of the
     /// first skill's distance bonus instead of the env's bonus (`Learner::potential_shaping`):
     /// γΦ(s') − Φ(s), with Φ = 0 past the hand-over. The env's bonus pays for closing in on the
@@ -79,10 +74,6 @@ pub struct LearnerConfig {
     pub advantage_learning: f64,
 }
 
-fn one() -> f32 {
-    1.0
-}
-
 impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
@@ -97,7 +88,6 @@ impl Default for LearnerConfig {
             relabel_singles: false,
             relabel_handovers: false,
             pending_bonus: false,
-            pending_bonus_scale: 1.0,
             pending_potential: false,
             advantage_learning: 0.0,
         }
@@ -229,10 +219,11 @@ impl Learner {
         params_of(&self.spec, &self.vars)
     }
 
-    /// The share of a pending row's first-skill bonus its reward keeps (0 without `pending_bonus`).
+    /// The share of a pending row's first-skill bonus its reward keeps: all of it with
+    /// `pending_bonus`, none (the paper's eq. 1) without.
     fn pending_bonus(&self) -> f32 {
         if self.config.pending_bonus {
-            self.config.pending_bonus_scale.clamp(0.0, 1.0)
+            1.0
         } else {
             0.0
         }

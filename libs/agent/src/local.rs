@@ -32,8 +32,6 @@ pub struct LocalConfig {
     pub relabel_handovers: bool,
     /// Pending higher-order rows keep the first skill's reward below ρ (its distance bonus).
     pub pending_bonus: bool,
-    /// With `pending_bonus`: the env steps over which it fades to 0 (`relabel::fade`).
-    pub pending_bonus_fade: [u64; 2],
     /// With `pending_bonus`: that shaping in potential-based form (`LearnerConfig::pending_potential`).
     pub pending_potential: bool,
     /// Advantage learning's α (`LearnerConfig::advantage_learning`; 0: none).
@@ -111,7 +109,6 @@ impl LocalConfig {
             relabel_singles: false,
             relabel_handovers: false,
             pending_bonus: false,
-            pending_bonus_fade: [0, 0],
             pending_potential: false,
             advantage_learning: 0.0,
             form: RewardForm::NextState,
@@ -291,7 +288,6 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
                         }
                     })
                     .collect();
-                learner.config.pending_bonus_scale = crate::relabel::fade(c.pending_bonus_fade, steps);
                 let stats = learner.update(&items, relabel)?;
                 for (s, &td) in sampled.iter().zip(&stats.td_abs) {
                     if c.priority_lag {

@@ -59,19 +59,6 @@ pub fn base(chain: &Chain, skill_rewards: &[f32], rho: f64, pending_bonus: f32) 
     }
 }
 
-/// The share of the pending bonus kept after `env_steps`, for a fade over `[start, end]` env
-/// steps: all of it until `start`, none from `end`, linear between (`[0, 0]`: no fade).
-pub fn fade(window: [u64; 2], env_steps: u64) -> f32 {
-    let [start, end] = window;
-    if end == 0 || env_steps <= start {
-        1.0
-    } else if env_steps >= end {
-        0.0
-    } else {
-        1.0 - (env_steps - start) as f32 / (end - start) as f32
-    }
-}
-
 /// The relabelled reward of a hand-over row from ψ̄ of the rest of the chain: at (s, ·) for the
 /// paper's form (taken at the row's action), at (s', ·) for the next-state form.
 pub fn handover_reward(form: RewardForm, rest_q: &[f32], action: usize, gamma: f64) -> f32 {
@@ -130,17 +117,6 @@ mod tests {
         assert_eq!(base(&Chain::single(0), &[0.025], 0.5, 0.0), Base::Plain { reward: 0.025, terminal: false });
         // Third order hands over to a second-order chain.
         assert_eq!(base(&Chain::new(&[0, 1, 2]).unwrap(), &[1.0], 0.5, 0.0), Base::Handover { rest: Chain::new(&[1, 2]).unwrap() });
-    }
-
-    #[test]
-    fn the_pending_bonus_fades_over_its_window() {
-        assert_eq!(fade([0, 0], 10_000_000), 1.0, "no window: no fade");
-        assert_eq!(fade([100, 300], 0), 1.0);
-        assert_eq!(fade([100, 300], 100), 1.0);
-        assert_eq!(fade([100, 300], 200), 0.5);
-        assert_eq!(fade([100, 300], 300), 0.0);
-        assert_eq!(fade([100, 300], 5000), 0.0);
-        assert_eq!(fade([0, 400], 100), 0.75);
     }
 
     #[test]

@@ -207,10 +207,6 @@ impl RunConfig {
         if l.relabel_handovers && !l.relabel.draws() {
             return Err("learner.relabel_handovers needs learner.relabel = \"sampled\" or \"singles\" (the others relabel every chain or none)".into());
         }
-        let [fade_start, fade_end] = l.pending_bonus_fade;
-        if fade_end > 0 && (!l.pending_bonus || fade_start > fade_end) {
-            return Err(format!("learner.pending_bonus_fade = [{fade_start}, {fade_end}] needs learner.pending_bonus = true and start ≤ end ([0, 0]: no fade)"));
-        }
         if l.pending_potential {
             let domain = self.env.domain()?;
             if !l.pending_bonus || l.n_step > 1 || !domain.has_skill_potential() {
@@ -233,13 +229,6 @@ impl RunConfig {
         }
         if !l.positions && (l.objects == 0 || l.context > 0) {
             return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0 and learner.context = 0".into());
-        }
-        let [decay_start, decay_end] = l.lr_decay;
-        if decay_end > 0 && decay_start > decay_end {
-            return Err(format!("learner.lr_decay = [{decay_start}, {decay_end}] must have start ≤ end ([0, 0]: no decay)"));
-        }
-        if decay_end > 0 && !(l.lr_end > 0.0) {
-            return Err(format!("learner.lr_end must be positive with learner.lr_decay = [{decay_start}, {decay_end}], got {}", l.lr_end));
         }
         if self.run.hang_s > 0.0 && self.run.hang_s < MIN_HANG_S {
             return Err(format!(
@@ -741,8 +730,6 @@ mod tests {
         let c = RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\nobject_local = true\n", "x", &[]).unwrap();
         let s = c.skills_spec().unwrap();
         assert_eq!((s.objects, s.object_layers, s.positions, s.object_local), (64, 2, false, true));
-        let e = RunConfig::parse("[executor]\ntemperature = -0.1\n", "x", &[]).unwrap_err().to_string();
-        assert!(e.contains("executor.temperature"), "{e}");
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.beta"), "{e}");
         let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[]).unwrap_err().to_string();
@@ -756,7 +743,6 @@ mod tests {
         let e = RunConfig::parse("[learner]\nrelabel_handovers = true\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.relabel_handovers"), "{e}");
         assert!(RunConfig::parse("[learner]\nrelabel = \"singles\"\nrelabel_handovers = true\n", "x", &[]).is_ok());
-        assert!(RunConfig::parse("[learner]\npending_bonus = true\npending_bonus_fade = [100, 200]\n", "x", &[]).is_ok());
         let crafting = "[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[learner]\n";
         RunConfig::parse(&format!("{crafting}pending_bonus = true\npending_potential = true\n"), "x", &[]).unwrap();
         for bad in [
@@ -767,27 +753,12 @@ mod tests {
             let e = RunConfig::parse(&bad, "x", &[]).unwrap_err().to_string();
             assert!(e.contains("learner.pending_potential"), "{bad}: {e}");
         }
-        let decay = RunConfig::parse("[learner]\nlr = 1e-4\nlr_decay = [100, 300]\nlr_end = 2e-5\n", "x", &[]).unwrap();
-        let lr = |steps| decay.learner.lr_at(steps);
-        assert_eq!((lr(0), lr(100), lr(300), lr(1000)), (1e-4, 1e-4, 2e-5, 2e-5));
-        assert!((lr(200) - 6e-5).abs() < 1e-12, "{}", lr(200));
-        assert_eq!(RunConfig::parse("", "x", &[]).unwrap().learner.lr_at(1 << 40), 1e-4, "no decay by default");
-        for (bad, key) in
-            [("lr_decay = [300, 200]\nlr_end = 1e-5", "learner.lr_decay"), ("lr_decay = [100, 200]", "learner.lr_end"), ("lr_decay = [100, 200]\nlr_end = -1e-5", "learner.lr_end")]
-        {
-            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
-            assert!(e.contains(key), "{bad}: {e}");
-        }
         assert!(
             RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n[high]\ncheck_every_env_steps = 1000\n", "x", &[]).is_ok(),
             "the high stage's checks are on"
         );
         let e = RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("train.keep_checked"), "{e}");
-        for bad in ["pending_bonus = true\npending_bonus_fade = [300, 200]", "pending_bonus_fade = [100, 200]"] {
-            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
-            assert!(e.contains("learner.pending_bonus_fade"), "{e}");
-        }
         let e = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"plank,wood\"\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("mixes"), "{e}");
         let c = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"sketch\"\n", "x", &[]).unwrap();

@@ -33,7 +33,6 @@ const RANGES: &[(&str, B, B)] = &[
     ("executor.epsilon", In(0.0), In(1.0)),
     ("executor.epsilon_start", In(0.0), In(1.0)),
     ("executor.epsilon_decay_steps", In(0.0), In(BIG)),
-    ("executor.temperature", In(0.0), In(1e6)),
     ("executor.rho", In(-1e6), In(1e6)),
     ("executor.skill_step_limit", In(1.0), In(1_000_000.0)),
     ("replay.capacity", In(1.0), In(BIG)),
@@ -46,15 +45,12 @@ const RANGES: &[(&str, B, B)] = &[
     ("replay.success_share", In(0.0), Out(1.0)),
     ("learner.batch", In(1.0), In(256.0)),
     ("learner.lr", Out(0.0), In(1.0)),
-    ("learner.lr_decay", In(0.0), In(BIG)),
-    ("learner.lr_end", In(0.0), In(1.0)),
     ("learner.gamma", In(0.0), Out(1.0)),
     ("learner.grad_clip", Out(0.0), In(1e6)),
     ("learner.replay_frequency", In(1.0), In(1e6)),
     ("learner.target_update", In(1.0), In(BIG)),
     ("learner.beta", In(0.0), In(1.0)),
     ("learner.relabel_sample", In(0.0), In(64.0)),
-    ("learner.pending_bonus_fade", In(0.0), In(BIG)),
     ("learner.advantage_learning", In(0.0), Out(1.0)),
     ("learner.n_step", In(1.0), In(32.0)),
     ("learner.max_order", In(1.0), In(crate::MAX_ORDER as f64)),
@@ -199,7 +195,6 @@ mod tests {
             ("high.gamma=1", "high.gamma"),
             ("executor.rho=-inf", "executor.rho"),
             ("env.max_steps=0", "env.max_steps"),
-            ("learner.pending_bonus_fade=[0, 10000000000000000]", "learner.pending_bonus_fade"),
         ];
         for (set, key) in cases {
             let (k, v) = set.split_once('=').unwrap();

@@ -236,10 +236,6 @@ pub struct ExecutorSection {
     pub epsilon_start: f64,
     /// Learned backend: env steps over which ε anneals from `epsilon_start` to `epsilon`.
     pub epsilon_decay_steps: u64,
-    /// Learned backend: Boltzmann exploration's temperature τ. Where ε draws no uniform action,
-    /// the action is drawn with probability ∝ exp(ψ/τ) instead of taken greedily, so near-tied
-    /// actions are both tried (0: greedy there, the paper's ε-greedy).
-    pub temperature: f64,
     /// Learned backend: the loop guard (`agent::guard`). Within one chain, the skill never
     /// takes an action again from an observation it already took it from, which breaks the
     /// one- and two-step cycles a greedy skill falls into where ψ is flat. "compose": in the
@@ -265,7 +261,6 @@ impl Default for ExecutorSection {
             epsilon: 0.1,
             epsilon_start: 0.1,
             epsilon_decay_steps: 0,
-            temperature: 0.0,
             loop_guard: LoopGuardMode::Off,
             checkpoint: String::new(),
             warmup_random: true,
@@ -326,11 +321,6 @@ pub struct LearnerSection {
     pub batch: usize,
     /// Adam's learning rate.
     pub lr: f64,
-    /// [start, end] in env steps over which the skills' learning rate falls linearly from `lr`
-    /// to `lr_end`, and stays there from `end` on ([0, 0]: `lr` throughout).
-    pub lr_decay: [u64; 2],
-    /// With `lr_decay`: the learning rate from its `end` on (positive).
-    pub lr_end: f64,
     /// Discount γ.
     pub gamma: f64,
     /// The gradients' global norm is clipped to this.
@@ -357,9 +347,6 @@ pub struct LearnerSection {
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
     /// (the distance bonus) instead of the paper's 0.
     pub pending_bonus: bool,
-    /// With `pending_bonus`: [start, end] in env steps over which that bonus fades linearly to
-    /// 0, the paper's eq. 1 from `end` on; [0, 0] keeps it throughout.
-    pub pending_bonus_fade: [u64; 2],
     /// With `pending_bonus`: that shaping in potential-based form, γΦ(s') − Φ(s) with Φ = −0.025
     /// × the first skill's bonus distance read from the observation (0 past the hand-over),
     /// instead of the env's bonus, which pays for closing in on the nearest target only. It
@@ -424,26 +411,12 @@ pub struct LearnerSection {
     pub restart: RestartPolicy,
 }
 
-impl LearnerSection {
-    /// The skills' learning rate after `env_steps` (`lr_decay`).
-    pub fn lr_at(&self, env_steps: u64) -> f64 {
-        let [start, end] = self.lr_decay;
-        if end == 0 || env_steps <= start {
-            self.lr
-        } else {
-            agent::anneal(self.lr, self.lr_end, end - start, env_steps - start)
-        }
-    }
-}
-
 impl Default for LearnerSection {
     fn default() -> Self {
         LearnerSection {
             enabled: false,
             batch: 32,
             lr: 1e-4,
-            lr_decay: [0, 0],
-            lr_end: 0.0,
             gamma: 0.9,
             grad_clip: 10.0,
             replay_frequency: 4,
@@ -454,7 +427,6 @@ impl Default for LearnerSection {
             relabel_sample: 4,
             relabel_handovers: false,
             pending_bonus: false,
-            pending_bonus_fade: [0, 0],
             pending_potential: false,
             advantage_learning: 0.0,
             n_step: 1,

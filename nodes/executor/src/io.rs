@@ -33,7 +33,6 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let wake_replay = bus.wake_notifier("replay")?;
     let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, messages::part_seed(config.run.seed, bus.origin));
     exec.epsilon = config.executor.epsilon;
-    exec.temperature = config.executor.temperature as f32;
     exec.set_loop_guard(config.executor.loop_guard == config::LoopGuardMode::Always);
     exec.set_n_step(n_step);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();

@@ -48,9 +48,6 @@ pub struct Executor {
     /// Learned backend: the policy in force and its ε.
     pub policy: Option<Policy>,
     pub epsilon: f64,
-    /// Boltzmann exploration's τ where ε draws no uniform action (`Policy::temperature`; 0:
-    /// greedy there).
-    pub temperature: f32,
     /// Act uniformly until the policy has been trained at least once (version > 1).
     pub warmup_random: bool,
     act_rng: Rng,
@@ -81,7 +78,6 @@ impl Executor {
             chain: Vec::new(),
             policy: None,
             epsilon: 0.0,
-            temperature: 0.0,
             warmup_random: false,
             act_rng: Rng::derived(seed, 0xE95),
             pending: Vec::new(),
@@ -162,7 +158,6 @@ impl Executor {
         if !self.pending.is_empty() {
             let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c)).collect();
             let policy = self.policy.as_mut().expect("pending implies a policy");
-            policy.temperature = self.temperature;
             match policy.act_masked(&batch, &self.pending_masks, self.epsilon, &mut self.act_rng, &mut self.learned_actions) {
                 Ok(()) => {
                     for (&(i, _), &a) in self.pending.iter().zip(&self.learned_actions) {

@@ -80,12 +80,6 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             // while we compute (its priorities then lag one batch behind).
             pending = Some((request(&client, &mut node, bus.run_id, &mut seq, &l, role)?, Instant::now()));
             let _ = wake_replay.notify();
-            // The pairs' pending bonus, faded over the env steps so far (learner.pending_bonus_fade).
-            node.learner.config.pending_bonus_scale = agent::relabel::fade(config.learner.pending_bonus_fade, inserts);
-            // The skills' learning rate, decayed over the env steps so far (learner.lr_decay).
-            if !role.high() {
-                node.learner.adam.config.lr = config.learner.lr_at(inserts);
-            }
             let stats = node.train(&batch)?;
             window.add(&stats, &batch, table_inserts);
             let updates = node.learner.updates;

@@ -77,8 +77,6 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
         }
     }
     // `sampled4_context8`: the same with the context encoder of 8 channels (`learner.context`);
-    // `sampled4_al`: with advantage learning (`learner.advantage_learning`), whose targets take
-    // the target network at s as well.
     // `sampled4_objects64` and `…x2`: with the object set encoder of 64 units (`learner.objects`),
     // one and two layers per object (`learner.object_layers`); `…x2_alone`: the encoder of two
     // layers without the per-position encodings (`learner.positions = false`).
@@ -89,16 +87,15 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
     let quick = config::RunConfig::parse(include_str!("../../configs/crafting.toml"), "configs/crafting.toml", &[]).map_err(anyhow::Error::msg)?;
     let quick_spec = quick.skills_spec().map_err(anyhow::Error::msg)?;
     anyhow::ensure!(quick_spec.cells == spec.cells, "configs/crafting.toml's skills network sees {} positions, the bench's transitions {}", quick_spec.cells, spec.cells);
-    let drawn = |relabel_sample, advantage_learning| LearnerConfig { rho: 0.5, relabel_sample, advantage_learning, ..Default::default() };
+    let drawn = |relabel_sample| LearnerConfig { rho: 0.5, relabel_sample, ..Default::default() };
     let modes = [
-        ("collected", false, drawn(0, 0.0), spec),
-        ("sampled4", true, drawn(4, 0.0), spec),
-        ("all", true, drawn(0, 0.0), spec),
-        ("sampled4_context8", true, drawn(4, 0.0), spec.with_context(8)),
-        ("sampled4_al", true, drawn(4, 0.5), spec),
-        ("sampled4_objects64", true, drawn(4, 0.0), spec.with_objects(64)),
-        ("sampled4_objects64x2", true, drawn(4, 0.0), spec.with_objects(64).with_object_layers(2)),
-        ("sampled4_objects64x2_alone", true, drawn(4, 0.0), spec.with_objects(64).with_object_layers(2).with_positions(false)),
+        ("collected", false, drawn(0), spec),
+        ("sampled4", true, drawn(4), spec),
+        ("all", true, drawn(0), spec),
+        ("sampled4_context8", true, drawn(4), spec.with_context(8)),
+        ("sampled4_objects64", true, drawn(4), spec.with_objects(64)),
+        ("sampled4_objects64x2", true, drawn(4), spec.with_objects(64).with_object_layers(2)),
+        ("sampled4_objects64x2_alone", true, drawn(4), spec.with_objects(64).with_object_layers(2).with_positions(false)),
         ("sampled4_quick", true, quick.learner_config(false), quick_spec),
     ];
     let wanted = |mode: &str| args.modes.is_empty() || ["collected", "sampled4"].contains(&mode) || args.modes.split(',').any(|m| m.trim() == mode);

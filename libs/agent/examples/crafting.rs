@@ -8,8 +8,7 @@
 // the collected one), SAMPLE (chains per transition, own included; 0: all), SINGLES (1: every
 // single skill among them besides), HANDOVERS (1: a transition that finished a skill takes
 // every pair starting with it among the drawn chains), BONUS (1: a pair's first skill keeps its distance bonus
-// before it succeeds), POTENTIAL (1: that bonus in potential-based form), AL (advantage
-// learning's α, default 0), TASK_INPUTS (1: the
+// before it succeeds), TASK_INPUTS (1: the
 // network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
 // holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus),
 // SINGLE_SHARE (the share of episodes that run their skill alone; default: every chain that
@@ -54,8 +53,6 @@ fn main() {
     c.relabel_singles = env("SINGLES", 0) == 1;
     c.relabel_handovers = env("HANDOVERS", 0) == 1;
     c.pending_bonus = env("BONUS", 0) == 1;
-    c.pending_potential = env("POTENTIAL", 0) == 1;
-    c.advantage_learning = env("AL", 0.0);
     c.relabel_all = env("RELABEL_ALL", 1) == 1;
     c.task_inputs = env("TASK_INPUTS", 1) == 1;
     c.priority_lag = env("PRIORITY_LAG", 0) == 1;

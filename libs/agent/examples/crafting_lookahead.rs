@@ -12,16 +12,13 @@
 // the oracle's single does (the pair's hand-over target), and how often the learned pair values
 // the states 1, 2 and 4 steps before the oracle pair's g1 succeeded above those as many steps
 // before the oracle single's g1 did, and the states where the two oracles' paths part.
-// POTENTIAL=1: the pairs were trained with `learner.pending_potential`; the rankings take the
-// shaping's offset out of their values first.
-use agent::eval::{lookahead_shaped, Skills};
+use agent::eval::{lookahead, Skills};
 use sim::{Domain, EnvConfig, Task};
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
     let dir = std::path::Path::new(&a[1]);
     let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
-    let potential = std::env::var("POTENTIAL").is_ok_and(|v| v == "1");
     let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
     println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
     println!(
@@ -34,7 +31,7 @@ fn main() {
     );
     let mut all = Vec::new();
     for task in Task::composite_tasks(Domain::Crafting) {
-        let l = lookahead_shaped(Skills::Learned(&p), &EnvConfig::new(task), episodes, 11, potential).unwrap();
+        let l = lookahead(Skills::Learned(&p), &EnvConfig::new(task), episodes, 11).unwrap();
         println!(
             "{:<8} {:>9.2} {:>8.2} {:>8.2} {:>8.2} {:>9.2} | {:>6.2} {:>8.2} {:>8.2} | {:>6.2} {:>5.2} {:>5.2} {:>5.2} {:>7.2}   ({} layouts; g1 failed: single {}, pair {})",
             task.name(),

@@ -344,16 +344,9 @@ impl Lookahead {
 /// [`Lookahead`] of `skills` on `config`'s composite task over `episodes` layouts. Over the
 /// oracle skills the "learned" single and pair are the oracle's own first- and second-order g1.
 pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
-    lookahead_shaped(skills, config, episodes, seed, false)
-}
-
-/// As [`lookahead`], for pairs trained with `learner.pending_potential`: their values hold the
-/// shaping's −Φ(s) of the first skill (the shaped optimum is ψ* − Φ), which the rankings take
-/// back out before they compare two states. The steps are the greedy runs', whatever the values.
-pub fn lookahead_shaped(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64, potential: bool) -> Result<Lookahead> {
     match skills {
-        Skills::Learned(p) => lookahead_of(p.spec.max_order, Some(Greedy::Policy(Policy::new(p.clone(), 0))), config, episodes, seed, potential),
-        Skills::Oracle => lookahead_of(2, None, config, episodes, seed, potential),
+        Skills::Learned(p) => lookahead_of(p.spec.max_order, Some(Greedy::Policy(Policy::new(p.clone(), 0))), config, episodes, seed),
+        Skills::Oracle => lookahead_of(2, None, config, episodes, seed),
     }
 }
 
@@ -367,7 +360,7 @@ pub trait ChainValues {
 
 /// [`lookahead`] of the greedy skills of `net`.
 pub fn lookahead_values(net: &dyn ChainValues, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
-    lookahead_of(net.max_order(), Some(Greedy::Values(net)), config, episodes, seed, false)
+    lookahead_of(net.max_order(), Some(Greedy::Values(net)), config, episodes, seed)
 }
 
 /// A greedy learned skill: the UVFA's policy, or another network's values.
@@ -398,7 +391,7 @@ impl Greedy<'_> {
     }
 }
 
-fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, episodes: usize, seed: u64, potential: bool) -> Result<Lookahead> {
+fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
     let sketch = config.task().sketch();
     if sketch.len() < 2 || order < 2 {
         return Err(crate::AgentError::Invalid(format!("look-ahead needs a sketch of two entries or more and second-order skills ({} entries, order {order})", sketch.len())));
@@ -426,7 +419,6 @@ fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, ep
     let rate = |k: usize, n: usize| if n == 0 { f64::NAN } else { k as f64 / n as f64 };
     let mut out = Lookahead::default();
     let mut obs = [vec![0u8; config.obs_len()], vec![0u8; config.obs_len()]];
-    let grid = config.grid_size();
     for _ in 0..episodes {
         let env = Env::new(config, &mut rng);
         let optimum = finisher.chain_cost(&env, &[g1, g2]);
@@ -462,9 +454,7 @@ fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, ep
                     a.write_obs(&mut obs[0]);
                     b.write_obs(&mut obs[1]);
                     let v = policy.values(&[(&obs[0], chain), (&obs[1], chain)])?;
-                    let shaped = potential && chain.order() > 1;
-                    let phi = |obs: &[u8]| if shaped { config.domain().skill_potential(obs, grid.0, grid.1, Skill(chain.first())).unwrap_or(0.0) } else { 0.0 };
-                    Ok([v[0] + phi(&obs[0]), v[1] + phi(&obs[1])])
+                    Ok([v[0], v[1]])
                 };
                 // Only where the exact costs tell the two states apart; right when the higher
                 // value is the lower cost.

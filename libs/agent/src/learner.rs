@@ -58,20 +58,6 @@ pub struct LearnerConfig {
     /// single skills learn from. The paper's eq. 1 gives 0 (false).
     #[serde(default)]
     pub pending_bonus: bool,
-    /// With `pending_bonus`: the pending rows' shaping is the potential-based form of the
-    /// first skill's distance bonus instead of the env's bonus (`Learner::potential_shaping`):
-    /// γΦ(s') − Φ(s), with Φ = 0 past the hand-over. The env's bonus pays for closing in on the
-    /// *nearest* target, which biases a pair toward the myopic choice of g1's target; a
-    /// potential-based one leaves the pair's optimal policies as they are.
-    #[serde(default)]
-    pub pending_potential: bool,
-    /// Advantage learning (Bellemare et al. 2016, "Increasing the action gap"): every row's
-    /// target becomes y − α·(max_b Q̄(s, b) − Q̄(s, a)), with Q̄ the target network at s. The
-    /// greedy values stay those of Q*; the other actions' are pushed down by the gap times
-    /// 1/(1 − α), so approximation errors flip fewer greedy choices where actions nearly tie.
-    /// 0 (the default): plain double DQN, the paper's learner. In [0, 1).
-    #[serde(default)]
-    pub advantage_learning: f64,
 }
 
 impl Default for LearnerConfig {
@@ -88,8 +74,6 @@ impl Default for LearnerConfig {
             relabel_singles: false,
             relabel_handovers: false,
             pending_bonus: false,
-            pending_potential: false,
-            advantage_learning: 0.0,
         }
     }
 }
@@ -173,9 +157,6 @@ pub struct Learner {
 struct Row {
     item: usize,
     base: Base,
-    /// Added to the row's reward: the potential-based shaping of a higher-order row's first
-    /// skill (`pending_potential`), 0 otherwise.
-    shaping: f32,
 }
 
 impl Learner {
@@ -185,9 +166,6 @@ impl Learner {
 
     pub(crate) fn from_params(online: Params, target: Option<Params>, config: LearnerConfig, adam: Option<Adam>, updates: u64) -> Result<Learner> {
         let spec = online.spec;
-        if !(0.0..1.0).contains(&config.advantage_learning) {
-            return Err(AgentError::Invalid(format!("learner.advantage_learning: {} (α in [0, 1))", config.advantage_learning)));
-        }
         let sizes: Vec<usize> = net::shapes(&spec).iter().map(|s| s.iter().product()).collect();
         let target = match target {
             Some(t) => t,
@@ -227,36 +205,6 @@ impl Learner {
         } else {
             0.0
         }
-    }
-
-    /// γΦ(s') − Φ(s) for skill `g`'s potential read from the item's observations, or −Φ(s)
-    /// where `g` succeeded (the hand-over ends the first skill's part: Φ = 0 past it), so that
-    /// the shaping along any path telescopes to −Φ(s₀) (Ng, Harada and Russell 1999).
-    ///
-    /// A hand-over to a higher-order rest also takes back the rest's own shaping: trained the
-    /// same way, its values hold −Φ of its first skill at the state they are read at (s' in the
-    /// next-state form, behind a γ; s in the paper's), which would otherwise favour handing
-    /// over far from the next target.
-    fn potential_shaping(&self, it: &Item, g: u8, base: Base) -> Result<f32> {
-        let spec = &self.spec;
-        if it.steps > 1 {
-            return Err(AgentError::Invalid("learner.pending_potential needs one-step transitions (n_step = 1)".into()));
-        }
-        let phi = |obs: &[u8], g: u8| {
-            spec.domain.skill_potential(obs, spec.width, spec.height, sim::Skill(g)).map(f64::from).ok_or_else(|| {
-                AgentError::Invalid(format!("learner.pending_potential: no skill potential for {} observations of a {}×{} grid", spec.domain.name(), spec.width, spec.height))
-            })
-        };
-        let gamma = self.config.gamma;
-        let shaping = match base {
-            Base::Handover { rest } if rest.order() > 1 => match self.config.form {
-                RewardForm::NextState => gamma * phi(it.s_next, rest.first())? - phi(it.s, g)?,
-                RewardForm::Paper => phi(it.s, rest.first())? - phi(it.s, g)?,
-            },
-            Base::Handover { .. } => -phi(it.s, g)?,
-            _ => gamma * phi(it.s_next, g)? - phi(it.s, g)?,
-        };
-        Ok(shaping as f32)
     }
 
     /// A copy of the online network that later updates leave alone.
@@ -466,14 +414,12 @@ impl Learner {
                     self.rows_s.push_like(&spec, first_s, chain);
                     self.rows_n.push_like(&spec, first_n, chain);
                 }
-                let potential = !smdp && self.config.pending_potential && chain.order() > 1;
-                let bonus = if potential { 0.0 } else { self.pending_bonus() };
+                let bonus = self.pending_bonus();
                 let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, bonus) };
                 if let Base::Handover { rest } = b {
                     handovers.push((i, rest, first_s, first_n));
                 }
-                let shaping = if potential { self.pending_bonus() * self.potential_shaping(it, chain.first(), b)? } else { 0.0 };
-                rows.push(Row { item: i, base: b, shaping });
+                rows.push(Row { item: i, base: b });
             }
         }
         if rows.is_empty() {
@@ -512,14 +458,6 @@ impl Learner {
         let act = online.forward_host(g_s, n_rows)?;
         let q_n = online.q_from_first_layer(g_n, n_rows)?;
         let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
-        // Advantage learning needs the target network at s too.
-        let alpha = self.config.advantage_learning as f32;
-        let q_ts = if alpha > 0.0 {
-            let g_ts = self.target.first_layer_host(self.target_proj.as_ref().expect("just computed"), &idx_s, Some(&group), &self.rows_s.extra)?;
-            Some(self.target.q_from_first_layer(g_ts, n_rows)?)
-        } else {
-            None
-        };
 
         let n_actions = spec.actions;
         let mut g = vec![0f32; n_rows * n_actions];
@@ -538,7 +476,6 @@ impl Learner {
                     (r, true)
                 }
             };
-            let reward = reward + row.shaping;
             let k = it.steps.max(1) as i32;
             let y = if smdp {
                 // The SMDP target: the chain's return, then γ^k past its k steps.
@@ -547,13 +484,6 @@ impl Learner {
                 // An n-step row: the rewards before its last step are 0, so its target is the
                 // one-step target of its last step, discounted by the steps before it.
                 double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j)) * gamma.powi(k - 1) as f32
-            };
-            let y = match &q_ts {
-                Some(q_ts) => {
-                    let row = q_ts.row(j);
-                    y - alpha * (crate::net::max(row) - row[a])
-                }
-                None => y,
             };
             let q = act.q.row(j)[a];
             stats.targets.push(y);
@@ -786,106 +716,5 @@ mod tests {
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 8);
         item.skill_rewards[0] = 0.025;
         assert_eq!(learner.update(&[item], &chains).unwrap().rows, 7);
-    }
-
-    /// With `pending_potential`, a pair's pending rows take γΦ(s') − Φ(s) of its first skill's
-    /// potential in place of the env's bonus, and its hand-over row −Φ(s). So along any path
-    /// to g1's success, the discounted shaping sums to −Φ(s₀) = 0.025 × d(s₀), which leaves the
-    /// pair's choice of target to what follows. Checked on real Crafting paths (the oracle's,
-    /// after random steps) against the learner of the paper's eq. 1, whose targets differ
-    /// only by the shaping.
-    #[test]
-    fn potential_shaping_telescopes_along_a_path_to_the_first_skill() {
-        let options = sim::domain::EnvOptions { dist_bonus: true, ..Default::default() };
-        let env_config = sim::EnvConfig::configure(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap(), &options);
-        let spec = Spec::new(&env_config, 2, 2, 8).unwrap();
-        let (gamma, rho) = (0.9, 0.5);
-        let shaped = LearnerConfig { gamma, rho, pending_bonus: true, pending_potential: true, form: RewardForm::NextState, ..Default::default() };
-        let paper = LearnerConfig { pending_bonus: false, pending_potential: false, ..shaped };
-        let (mut a, mut b) = (Learner::new(spec, shaped, 4).unwrap(), Learner::new(spec, paper, 4).unwrap());
-        let pair = Chain::new(&[sim::crafting::WOOD, sim::crafting::TOOLSHED]).unwrap();
-        let (mut rng, mut oracle) = (sim::Rng::new(9), sim::oracle::SkillOracle::new());
-        let mut paths = 0;
-        for layout in 0..12u64 {
-            let mut env = sim::Env::new(&env_config, &mut sim::Rng::new(layout));
-            for _ in 0..layout % 4 {
-                env.step(rng.below(3) as u8);
-            }
-            let sim::Env::Crafting(c) = &env else { panic!("crafting") };
-            let phi0 = -sim::crafting::BONUS_PER_CELL * c.distance_to_kind(c.agent, sim::crafting::WOOD, c.agent) as f64;
-            let (mut s, mut s_next) = (vec![0u8; spec.obs_len()], vec![0u8; spec.obs_len()]);
-            let (mut sum, mut discount, mut done) = (0.0f64, 1.0f64, false);
-            for _ in 0..40 {
-                env.write_obs(&mut s);
-                let Some(action) = oracle.act(&env, &[sim::Skill(sim::crafting::WOOD)], &mut rng) else { break };
-                let r = env.step(action);
-                env.write_obs(&mut s_next);
-                let mut skill_rewards = [0.0; sim::MAX_SKILLS];
-                skill_rewards.iter_mut().zip(&r.skill_rewards).for_each(|(o, &x)| *o = x as f32);
-                let item = Item { s_next: &s_next, ..Item::skill_step(&s, action, skill_rewards, pair) };
-                let (ya, yb) = (a.gradients(&[item], &[]).unwrap().0.targets[0], b.gradients(&[item], &[]).unwrap().0.targets[0]);
-                sum += discount * (ya - yb) as f64;
-                discount *= gamma;
-                if r.skill_success & (1 << sim::crafting::WOOD) != 0 {
-                    done = true;
-                    break;
-                }
-            }
-            if done {
-                assert!((sum + phi0).abs() < 1e-4, "layout {layout}: the shaping sums to {sum}, −Φ(s₀) is {}", -phi0);
-                paths += 1;
-            }
-        }
-        assert!(paths >= 8, "{paths} paths reached the wood");
-    }
-
-    /// Advantage learning's targets are double DQN's less α × the target network's action gap
-    /// at s, row by row, on real Crafting steps relabelled for a single and a pair; α = 1 is
-    /// refused.
-    #[test]
-    fn advantage_learning_subtracts_the_target_networks_action_gap_at_s() {
-        let options = sim::domain::EnvOptions { dist_bonus: true, ..Default::default() };
-        let env_config = sim::EnvConfig::configure(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap(), &options);
-        let spec = Spec::new(&env_config, 2, 2, 8).unwrap();
-        let alpha = 0.5;
-        let plain = LearnerConfig { rho: 0.5, form: RewardForm::NextState, pending_bonus: true, ..Default::default() };
-        let al = LearnerConfig { advantage_learning: alpha, ..plain };
-        assert!(Learner::new(spec, LearnerConfig { advantage_learning: 1.0, ..plain }, 4).is_err(), "α = 1 has no fixed point");
-        let mut a = Learner::new(spec, al, 4).unwrap();
-        let chains = [Chain::single(sim::crafting::WOOD), Chain::new(&[sim::crafting::WOOD, sim::crafting::TOOLSHED]).unwrap()];
-        let mut rng = sim::Rng::new(3);
-        let mut env = sim::Env::new(&env_config, &mut rng);
-        let mut obs = vec![vec![0u8; spec.obs_len()]; 13];
-        let mut actions = Vec::new();
-        env.write_obs(&mut obs[0]);
-        for t in 0..12 {
-            let action = rng.below(7) as u8;
-            env.step(action);
-            env.write_obs(&mut obs[t + 1]);
-            actions.push(action);
-        }
-        let items: Vec<Item> = (0..12).map(|t| Item { s_next: &obs[t + 1], ..Item::skill_step(&obs[t], actions[t], [0.0; sim::MAX_SKILLS], chains[0]) }).collect();
-        // A few updates first, so that the online network is no longer the target (the gap is
-        // the target's); then the plain learner takes the same two networks.
-        for _ in 0..5 {
-            a.update(&items, &chains).unwrap();
-        }
-        let mut b = Learner::with_weights(a.online_copy().unwrap(), deep_copy(&a.target).unwrap(), plain).unwrap();
-        let (ya, yb) = (a.gradients(&items, &chains).unwrap().0.targets, b.gradients(&items, &chains).unwrap().0.targets);
-        assert_eq!((ya.len(), yb.len()), (24, 24), "a row per item and chain");
-        let mut target = crate::Policy::new(a.target.clone(), 0);
-        let (mut gaps, mut wide) = (0.0f32, 0);
-        for (t, it) in items.iter().enumerate() {
-            for (r, chain) in chains.iter().enumerate() {
-                let q = target.q(&[(it.s, *chain)]).unwrap().unwrap();
-                let row = q.row(0);
-                let gap = crate::net::max(row) - row[it.action as usize];
-                let j = 2 * t + r;
-                assert!((ya[j] - (yb[j] - alpha as f32 * gap)).abs() < 1e-5, "row {j}: {} against {} − α·{gap}", ya[j], yb[j]);
-                gaps += gap;
-                wide += usize::from(gap > 1e-4);
-            }
-        }
-        assert!(wide >= 12 && gaps > 0.0, "the random actions were mostly not the target's greedy ones: {wide} rows with a gap");
     }
 }

@@ -32,10 +32,6 @@ pub struct LocalConfig {
     pub relabel_handovers: bool,
     /// Pending higher-order rows keep the first skill's reward below ρ (its distance bonus).
     pub pending_bonus: bool,
-    /// With `pending_bonus`: that shaping in potential-based form (`LearnerConfig::pending_potential`).
-    pub pending_potential: bool,
-    /// Advantage learning's α (`LearnerConfig::advantage_learning`; 0: none).
-    pub advantage_learning: f64,
     pub form: RewardForm,
     pub seed: u64,
     pub envs: usize,
@@ -109,8 +105,6 @@ impl LocalConfig {
             relabel_singles: false,
             relabel_handovers: false,
             pending_bonus: false,
-            pending_potential: false,
-            advantage_learning: 0.0,
             form: RewardForm::NextState,
             seed,
             envs: 16,
@@ -205,8 +199,6 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         relabel_singles: c.relabel_singles,
         relabel_handovers: c.relabel_handovers,
         pending_bonus: c.pending_bonus,
-        pending_potential: c.pending_potential,
-        advantage_learning: c.advantage_learning,
         ..Default::default()
     };
     lc.adam.lr = c.lr;

@@ -207,17 +207,6 @@ impl RunConfig {
         if l.relabel_handovers && !l.relabel.draws() {
             return Err("learner.relabel_handovers needs learner.relabel = \"sampled\" or \"singles\" (the others relabel every chain or none)".into());
         }
-        if l.pending_potential {
-            let domain = self.env.domain()?;
-            if !l.pending_bonus || l.n_step > 1 || !domain.has_skill_potential() {
-                return Err(format!(
-                    "learner.pending_potential needs learner.pending_bonus = true, learner.n_step = 1 and a domain with a distance bonus (crafting); got pending_bonus = {}, n_step = {}, domain {}",
-                    l.pending_bonus,
-                    l.n_step,
-                    domain.name()
-                ));
-            }
-        }
         if l.context_nearest && l.context == 0 {
             return Err("learner.context_nearest needs the context encoder: set learner.context to its channels (1..=64)".into());
         }
@@ -488,8 +477,6 @@ impl RunConfig {
             c.relabel_handovers = l.relabel_handovers;
         }
         c.pending_bonus = l.pending_bonus && !high;
-        c.pending_potential = l.pending_potential && !high;
-        c.advantage_learning = if high { 0.0 } else { l.advantage_learning };
         c.adam.lr = d.lr;
         c
     }
@@ -704,12 +691,6 @@ mod tests {
         assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
         let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.n_step"), "{e}");
-        for bad in ["1.0", "-0.1"] {
-            let e = RunConfig::parse(&format!("[learner]\nadvantage_learning = {bad}\n"), "x", &[]).unwrap_err().to_string();
-            assert!(e.contains("learner.advantage_learning"), "{bad}: {e}");
-        }
-        let al = RunConfig::parse("[learner]\nadvantage_learning = 0.5\n", "x", &[]).unwrap();
-        assert_eq!((al.learner_config(false).advantage_learning, al.learner_config(true).advantage_learning), (0.5, 0.0), "the skills' learner only");
         let e = RunConfig::parse("[learner]\ncontext = 65\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.context"), "{e}");
         let e = RunConfig::parse("[learner]\ncontext_nearest = true\n", "x", &[]).unwrap_err().to_string();
@@ -743,16 +724,6 @@ mod tests {
         let e = RunConfig::parse("[learner]\nrelabel_handovers = true\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("learner.relabel_handovers"), "{e}");
         assert!(RunConfig::parse("[learner]\nrelabel = \"singles\"\nrelabel_handovers = true\n", "x", &[]).is_ok());
-        let crafting = "[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[learner]\n";
-        RunConfig::parse(&format!("{crafting}pending_bonus = true\npending_potential = true\n"), "x", &[]).unwrap();
-        for bad in [
-            format!("{crafting}pending_potential = true"),
-            format!("{crafting}pending_bonus = true\npending_potential = true\nn_step = 3\nreward_form = \"next_state\""),
-            "[learner]\npending_bonus = true\npending_potential = true".to_string(),
-        ] {
-            let e = RunConfig::parse(&bad, "x", &[]).unwrap_err().to_string();
-            assert!(e.contains("learner.pending_potential"), "{bad}: {e}");
-        }
         assert!(
             RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n[high]\ncheck_every_env_steps = 1000\n", "x", &[]).is_ok(),
             "the high stage's checks are on"

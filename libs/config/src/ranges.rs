@@ -51,7 +51,6 @@ const RANGES: &[(&str, B, B)] = &[
     ("learner.target_update", In(1.0), In(BIG)),
     ("learner.beta", In(0.0), In(1.0)),
     ("learner.relabel_sample", In(0.0), In(64.0)),
-    ("learner.advantage_learning", In(0.0), Out(1.0)),
     ("learner.n_step", In(1.0), In(32.0)),
     ("learner.max_order", In(1.0), In(crate::MAX_ORDER as f64)),
     ("learner.embed", In(1.0), In(1024.0)),

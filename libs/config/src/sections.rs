@@ -347,15 +347,6 @@ pub struct LearnerSection {
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
     /// (the distance bonus) instead of the paper's 0.
     pub pending_bonus: bool,
-    /// With `pending_bonus`: that shaping in potential-based form, γΦ(s') − Φ(s) with Φ = −0.025
-    /// × the first skill's bonus distance read from the observation (0 past the hand-over),
-    /// instead of the env's bonus, which pays for closing in on the nearest target only. It
-    /// leaves the pairs' optimal policies as they are (Crafting; one-step returns).
-    pub pending_potential: bool,
-    /// Advantage learning's α for the skills' learner (`agent::LearnerConfig::advantage_learning`):
-    /// each target loses α × the target network's action gap at s, which widens the gaps
-    /// between near-tied actions. 0, the default: plain double DQN. In [0, 1).
-    pub advantage_learning: f64,
     /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
     /// at any skill reward, a chain change and the episode's end; the learner discounts their
     /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
@@ -427,8 +418,6 @@ impl Default for LearnerSection {
             relabel_sample: 4,
             relabel_handovers: false,
             pending_bonus: false,
-            pending_potential: false,
-            advantage_learning: 0.0,
             n_step: 1,
             max_order: 2,
             embed: 8,

@@ -156,15 +156,6 @@ pub trait DomainModel: Clone + Debug + PartialEq + Sized + 'static {
     fn under_agent(&self) -> u8 {
         OBS_EMPTY
     }
-    /// Whether [`DomainModel::skill_potential`] gives one.
-    const SKILL_POTENTIAL: bool = false;
-    /// A potential Φ(obs) for the skill, read from an observation of its grid (`grid_size`):
-    /// the shaping a skill's distance bonus stands for, in potential-based form (Ng, Harada and
-    /// Russell 1999), so that γΦ(s') − Φ(s) added to a reward leaves the optimal policies as
-    /// they were. None where the domain has no distance bonus.
-    fn skill_potential(_obs: &[u8], _width: usize, _height: usize, _skill: Skill) -> Option<f32> {
-        None
-    }
     /// Rebuilds the state from an observation, the step counter and the object under the agent.
     fn from_observation(config: &Self::Config, obs: &[u8], step_count: u32, under: u8) -> Result<Self, String>;
     /// What the agent carries in its hands (a ball), by name.

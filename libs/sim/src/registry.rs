@@ -67,20 +67,6 @@ macro_rules! domains {
                 }
             }
 
-            /// Whether the domain has a skill potential ([`Domain::skill_potential`]).
-            pub fn has_skill_potential(self) -> bool {
-                match self {
-                    $(Domain::$name => <$model as DomainModel>::SKILL_POTENTIAL),+
-                }
-            }
-
-            /// The skill's shaping potential Φ read from an observation of a W × H grid
-            /// ([`DomainModel::skill_potential`]); None where the domain has no distance bonus.
-            pub fn skill_potential(self, obs: &[u8], width: usize, height: usize, skill: Skill) -> Option<f32> {
-                match self {
-                    $(Domain::$name => <$model as DomainModel>::skill_potential(obs, width, height, skill)),+
-                }
-            }
         }
 
         /// A task of any domain.

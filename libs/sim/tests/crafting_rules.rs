@@ -186,37 +186,6 @@ fn distance_bonus_target_set_is_the_grid_after_the_step_minus_the_agents_cell() 
     assert_eq!((r.reward, r.terminated), (1.0, true), "collecting the last grass: {r:?}");
 }
 
-/// The potential a learner reads from an observation (`Domain::skill_potential`) is −0.025 × the
-/// bonus's d from the agent's cell, on random walks through random layouts, for every skill;
-/// Placement has none.
-#[test]
-fn the_skill_potential_read_from_an_observation_is_the_bonus_distance() {
-    let mut rng = Rng::new(7);
-    let mut checked = 0;
-    for seed in 0..40 {
-        let config = CraftingConfig { task: CraftTask::Skill(WOOD), dist_bonus: true, ..Default::default() };
-        let mut env = Crafting::new(config, &mut Rng::new(seed));
-        let mut obs = vec![0u8; env.obs_len()];
-        for _ in 0..30 {
-            env.write_obs(&mut obs);
-            for kind in 0..6u8 {
-                let d = env.distance_to_kind(env.agent, kind, env.agent);
-                let phi = Domain::Crafting.skill_potential(&obs, 8, 8, Skill(kind)).expect("crafting has a potential");
-                assert!((phi as f64 + BONUS_PER_CELL * d as f64).abs() < 1e-6, "seed {seed}, kind {kind}: Φ {phi} for d {d}");
-                checked += 1;
-            }
-            if env.step(rng.below(5) as u8).done() {
-                break;
-            }
-        }
-    }
-    assert!(checked > 1000, "{checked}");
-    let placement = map("placement task=red\n########\n###.rb.#\n#...^..#\n########\n");
-    let mut obs = vec![0u8; placement.obs_len()];
-    placement.write_obs(&mut obs);
-    assert_eq!(Domain::Placement.skill_potential(&obs, 8, 4, Skill(0)), None);
-}
-
 #[test]
 fn truncation_at_max_steps_vs_termination() {
     let mut env = map("crafting task=plank max_steps=2\n#####\n#>w.#\n#...#\n#..T#\n#####\n");

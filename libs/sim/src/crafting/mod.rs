@@ -355,15 +355,6 @@ impl Crafting {
         nearest_distance(&self.grid, self.config.width, from as usize, object_id(kind), excluded as usize)
     }
 
-    /// The distance bonus's d read from an observation of a `width`-wide grid: from the agent's
-    /// cell (the grid shows the agent there, so that cell is left out, as the bonus leaves it
-    /// out) to the nearest cell holding `kind`; 2W when there is none. None without an agent.
-    pub fn observed_distance(obs: &[u8], width: usize, height: usize, kind: u8) -> Option<i32> {
-        let grid = obs.get(..width * height)?;
-        let agent = grid.iter().position(|&g| g == OBS_AGENT)?;
-        Some(nearest_distance(grid, width, agent, object_id(kind), agent))
-    }
-
     #[inline]
     pub fn step(&mut self, action: u8) -> StepResult {
         self.step_count += 1;

@@ -23,7 +23,6 @@ impl DomainModel for Crafting {
     const DENSE: &'static [Dense] = &[Dense::OneHot(4), F, F, F, F, F, F, F, F, F, F, F, F, F, F, SLOT, SLOT, SLOT, SLOT, Dense::Task(16)];
 
     const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus", "random_inventory"];
-    const SKILL_POTENTIAL: bool = true;
     // The flags' tool-used bits are the tool skills' ids.
     const TOOLS: u8 = super::TOOL_BITS as u8;
 
@@ -71,12 +70,6 @@ impl DomainModel for Crafting {
         } else {
             CraftTask::all_composite().nth((code - skills) as usize)
         }
-    }
-
-    /// −0.025 × the distance bonus's d: the Manhattan distance from the agent to the nearest
-    /// object of the skill's kind (2W when there is none).
-    fn skill_potential(obs: &[u8], width: usize, height: usize, skill: Skill) -> Option<f32> {
-        Crafting::observed_distance(obs, width, height, skill.0).map(|d| (-BONUS_PER_CELL * d as f64) as f32)
     }
 
     fn default_config(task: CraftTask) -> CraftingConfig {

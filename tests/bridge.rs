@@ -203,9 +203,13 @@ fn a_link_that_breaks_and_comes_back_loses_nothing_and_restarts_nothing() {
     let actors = Run::spawn_part(dir, &name, "actors", &[]);
     learner.wait_for("transitions across the relay", Duration::from_secs(120), |s| s["replay"]["inserts"].as_u64() > Some(10_000));
 
+    // The env's steps when the link breaks: the spool takes what follows from then on, before
+    // and after the actor host's bridge reports the link down (a full spool holds the actors,
+    // and at full speed it fills within seconds).
+    let steps0 = counter(&actors.snapshot().unwrap(), "env_steps");
     relay.cut();
-    let down = actors.wait_for("the actor host to see the link down", Duration::from_secs(20), |s| own_bridge(s)["link_up"] == false);
-    let (steps0, t0) = (counter(&down, "env_steps"), Instant::now());
+    actors.wait_for("the actor host to see the link down", Duration::from_secs(20), |s| own_bridge(s)["link_up"] == false);
+    let t0 = Instant::now();
     // The episodes go on into the spool while the link is down.
     let during =
         actors.wait_for("episodes during the outage", Duration::from_secs(20), |s| counter(s, "env_steps") > steps0 + 5_000 && own_bridge(s)["spooled"].as_u64() > Some(0));

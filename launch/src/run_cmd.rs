@@ -29,8 +29,6 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
     // A run's files (configs, logs, replay snapshots, checkpoints, control requests) and its
     // nodes' shared memory are the owner's alone; the nodes inherit the mask.
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
-    // SIGINT, SIGTERM and SIGHUP from here on stop the run in order (nodes, shared memory, locks).
-    messages::running();
     // Every node's config is checked before any node starts.
     let mut overrides = config::parse_overrides(set, None).map_err(anyhow::Error::msg)?;
     overrides.extend(host.map(|h| ("run.host".to_string(), format!("\"{h}\""))));

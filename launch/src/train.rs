@@ -169,7 +169,7 @@ pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCo
     let skills = arm_config(config, arm, run_dir)?;
     let mut c = skills.clone();
     c.env.task = eval_tasks(config)?.iter().map(|t| t.name()).collect::<Vec<_>>().join(",");
-    (c.env.curriculum, c.env.dist_bonus, c.env.random_inventory) = (false, false, false);
+    (c.env.curriculum, c.env.dist_bonus) = (false, false);
     c.planner.kind = PlannerKind::Dqn;
     c.planner.checkpoint.clear();
     let e = &mut c.executor;

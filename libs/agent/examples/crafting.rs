@@ -9,8 +9,7 @@
 // single skill among them besides), HANDOVERS (1: a transition that finished a skill takes
 // every pair starting with it among the drawn chains), BONUS (1: a pair's first skill keeps its distance bonus
 // before it succeeds), TASK_INPUTS (1: the
-// network sees the composite task's sketch and id, 0: not), RANDOM_INV (1: skill episodes start
-// holding random items), PRIORITY_LAG (1: priorities applied a batch late, as on the bus),
+// network sees the composite task's sketch and id, 0: not), PRIORITY_LAG (1: priorities applied a batch late, as on the bus),
 // SINGLE_SHARE (the share of episodes that run their skill alone; default: every chain that
 // fits alike), SUCCESS_SHARE (the share of each batch drawn uniformly from transitions where a
 // skill succeeded; default 0)).
@@ -58,9 +57,6 @@ fn main() {
     c.priority_lag = env("PRIORITY_LAG", 0) == 1;
     c.single_share = env("SINGLE_SHARE", -1.0);
     c.success_share = env("SUCCESS_SHARE", 0.0);
-    if let EnvConfig::Crafting(e) = &mut c.env {
-        e.random_inventory = env("RANDOM_INV", 0) == 1;
-    }
     let composites: Vec<EnvConfig> = Task::composite_tasks(Domain::Crafting).into_iter().map(EnvConfig::new).collect();
     c.check_order = if sos { 2 } else { 1 };
     let t0 = std::time::Instant::now();

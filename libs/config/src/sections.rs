@@ -112,9 +112,6 @@ pub struct EnvSection {
     pub ring: bool,
     /// Crafting: the distance bonus on skill rewards.
     pub dist_bonus: bool,
-    /// Crafting skill tasks: episodes start holding random items (other resources with
-    /// probability 1/2, products with 1/4), as skills find themselves inside composite tasks.
-    pub random_inventory: bool,
     /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
@@ -131,7 +128,6 @@ impl Default for EnvSection {
             curriculum: false,
             ring: true,
             dist_bonus: false,
-            random_inventory: false,
             restart: RestartPolicy::Always,
         }
     }
@@ -169,15 +165,8 @@ impl EnvSection {
     /// sets each episode's task when there are several).
     pub fn env_config(&self) -> Result<EnvConfig, String> {
         let task = self.tasks()?[0];
-        let options = sim::domain::EnvOptions {
-            size: self.size,
-            max_steps: self.max_steps,
-            sticky: self.sticky,
-            curriculum: self.curriculum,
-            ring: self.ring,
-            dist_bonus: self.dist_bonus,
-            random_inventory: self.random_inventory,
-        };
+        let options =
+            sim::domain::EnvOptions { size: self.size, max_steps: self.max_steps, sticky: self.sticky, curriculum: self.curriculum, ring: self.ring, dist_bonus: self.dist_bonus };
         let config = EnvConfig::configure(task, &options);
         config.validate().map_err(|e| format!("env: {e}"))?;
         if config.obs_len() > MAX_OBS_LEN {

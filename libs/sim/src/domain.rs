@@ -64,12 +64,11 @@ pub struct EnvOptions {
     pub curriculum: bool,
     pub ring: bool,
     pub dist_bonus: bool,
-    pub random_inventory: bool,
 }
 
 impl Default for EnvOptions {
     fn default() -> Self {
-        EnvOptions { size: 0, max_steps: 50, sticky: true, curriculum: false, ring: true, dist_bonus: false, random_inventory: false }
+        EnvOptions { size: 0, max_steps: 50, sticky: true, curriculum: false, ring: true, dist_bonus: false }
     }
 }
 

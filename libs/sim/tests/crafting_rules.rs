@@ -210,27 +210,3 @@ fn observation_layout() {
     assert_eq!(&obs[79..83], &[1, 4, 2, 5], "sketch wood, toolshed, grass, workbench as id + 1");
     assert_eq!(obs[83], 6, "task id of bed");
 }
-
-#[test]
-fn random_inventory_holds_other_items_and_never_the_skills_own() {
-    let config = CraftingConfig { task: CraftTask::Skill(WOOD), random_inventory: true, ..Default::default() };
-    let mut rng = Rng::new(3);
-    let mut env = Crafting::new(config, &mut rng);
-    let (mut grass, mut plank, mut empty) = (0, 0, 0);
-    for _ in 0..2000 {
-        env.reset(&mut rng);
-        assert_eq!(env.flags & skill_bit(WOOD), 0, "getting wood must make its flag newly true");
-        grass += (env.flags & skill_bit(GRASS) != 0) as u32;
-        plank += (env.flags & product_bit(PLANK) != 0) as u32;
-        empty += (env.flags == 0) as u32;
-    }
-    assert!((850..1150).contains(&grass), "grass held in about half: {grass}");
-    assert!((400..600).contains(&plank), "plank held in about a quarter: {plank}");
-    assert!(empty > 0);
-    // A composite task starts empty-handed whatever the option says.
-    let mut env = Crafting::new(CraftingConfig { task: CraftTask::Make(BED), random_inventory: true, ..Default::default() }, &mut rng);
-    for _ in 0..100 {
-        env.reset(&mut rng);
-        assert_eq!(env.flags, 0);
-    }
-}

@@ -28,7 +28,7 @@ fn generated_layouts_and_mid_episode_states_round_trip() {
     for name in ["wood", "factory", "plank", "bed", "shears"] {
         let t = CraftTask::parse(name).unwrap();
         configs.push(EnvConfig::Crafting(CraftingConfig { task: t, ..Default::default() }));
-        configs.push(EnvConfig::Crafting(CraftingConfig { task: t, ring: false, dist_bonus: true, width: 10, height: 10, max_steps: 80, ..Default::default() }));
+        configs.push(EnvConfig::Crafting(CraftingConfig { task: t, ring: false, dist_bonus: true, width: 10, height: 10, max_steps: 80 }));
     }
     let mut rng = Rng::new(5);
     for config in &configs {

@@ -158,17 +158,12 @@ pub struct CraftingConfig {
     pub ring: bool,
     /// Skill pre-training shaping: 0.025 per step of Manhattan progress toward the goal kind.
     pub dist_bonus: bool,
-    /// Skill pre-training (ours, not the authors' package): a skill-task episode starts holding
-    /// random items, each of the other resources with probability 1/2 and each product with
-    /// 1/4, as a skill finds itself inside a composite task (its own resource is never held:
-    /// getting it must make its flag newly true). Composite tasks start empty-handed.
-    pub random_inventory: bool,
     pub task: CraftTask,
 }
 
 impl Default for CraftingConfig {
     fn default() -> Self {
-        CraftingConfig { width: 8, height: 8, max_steps: 50, ring: true, dist_bonus: false, random_inventory: false, task: CraftTask::Make(PLANK) }
+        CraftingConfig { width: 8, height: 8, max_steps: 50, ring: true, dist_bonus: false, task: CraftTask::Make(PLANK) }
     }
 }
 
@@ -273,18 +268,6 @@ impl Crafting {
         self.agent = free[rng.below(free.len())];
         self.dir = rng.below(4) as u8;
         self.flags = 0;
-        if let (true, CraftTask::Skill(own)) = (self.config.random_inventory, self.config.task) {
-            for g in (0..3).filter(|&g| g != own) {
-                if rng.chance(0.5) {
-                    self.flags |= skill_bit(g);
-                }
-            }
-            for p in 0..8 {
-                if rng.chance(0.25) {
-                    self.flags |= product_bit(p);
-                }
-            }
-        }
         self.step_count = 0;
         self.free = free;
     }

@@ -22,7 +22,7 @@ impl DomainModel for Crafting {
     /// Direction, the 14 held-item flags, the sketch's 4 slots (skill id + 1) and the task id.
     const DENSE: &'static [Dense] = &[Dense::OneHot(4), F, F, F, F, F, F, F, F, F, F, F, F, F, F, SLOT, SLOT, SLOT, SLOT, Dense::Task(16)];
 
-    const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus", "random_inventory"];
+    const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus"];
     // The flags' tool-used bits are the tool skills' ids.
     const TOOLS: u8 = super::TOOL_BITS as u8;
 
@@ -78,7 +78,7 @@ impl DomainModel for Crafting {
 
     fn configure(task: CraftTask, o: &EnvOptions) -> CraftingConfig {
         let size = if o.size == 0 { 8 } else { o.size };
-        CraftingConfig { width: size, height: size, max_steps: o.max_steps, ring: o.ring, dist_bonus: o.dist_bonus, random_inventory: o.random_inventory, task }
+        CraftingConfig { width: size, height: size, max_steps: o.max_steps, ring: o.ring, dist_bonus: o.dist_bonus, task }
     }
 
     fn config_task(c: &CraftingConfig) -> CraftTask {
@@ -102,7 +102,7 @@ impl DomainModel for Crafting {
     }
 
     fn for_composing(c: &mut CraftingConfig) {
-        (c.dist_bonus, c.random_inventory) = (false, false);
+        c.dist_bonus = false;
     }
 
     fn new(c: &CraftingConfig, rng: &mut Rng) -> Self {

@@ -24,8 +24,6 @@ fn main() {
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
             offer,
-            // HAND_OVER=after or pending: `high.hand_over`.
-            hand_over: std::env::var("HAND_OVER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("HAND_OVER: after or pending")).unwrap_or_default(),
             tools: Domain::Crafting.tools(),
         },
         None => HighActions::Chains { chains: a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect(), offer, tools: Domain::Crafting.tools() },

@@ -24,25 +24,10 @@ pub enum HighActions {
     /// chain, as the exact oracle runs every one). Learned skills know only their chain set: a
     /// pair the sketch hands on around a skill already done (axe's workbench → toolshed, with
     /// the iron held) was never trained and would wander to the step limit. `offer` says which
-    /// skills an episode offers ([`HighActions::outside`]), `hand_over` which entries a skill
-    /// chosen ahead of the sketch's order hands over to. `tools`: bit g, skill g uses a tool in
+    /// skills an episode offers ([`HighActions::outside`]); a skill chosen ahead of the sketch's
+    /// order hands over to the entries after its own. `tools`: bit g, skill g uses a tool in
     /// place (`sim::Domain::tools`), which [`Offer::Ready`] holds back.
-    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer, hand_over: HandOver, tools: u8 },
-}
-
-/// With the next skill as the high level's action, the entries a chosen skill hands over to
-/// (`high.hand_over`). They differ only for a skill chosen ahead of an entry still pending before
-/// its own, which `offer = "pending"` allows (bed's grass before the wood).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum HandOver {
-    /// The entries after its own in the sketch: bed's grass hands over to the workbench, even
-    /// with the wood and the plank still to come.
-    #[default]
-    After,
-    /// The entries still pending from the sketch position, its own left out: bed's grass chosen
-    /// first hands over to the wood. In the sketch's order it is [`HandOver::After`].
-    Pending,
+    SketchNext { skills: usize, order: usize, trained: Vec<Chain>, offer: Offer, tools: u8 },
 }
 
 /// Which skills a high level is offered in an episode (`high.offer`); over chains, a chain at a
@@ -113,8 +98,7 @@ impl HighActions {
     /// the chain's first skill's, found the same way.
     ///
     /// The entries after g skip done skills, as the sketch follower's chains do: an oracle
-    /// skill cannot hand over to an item already held. With [`HandOver::Pending`] a g chosen
-    /// ahead of pending entries hands over to them instead, in the sketch's order.
+    /// skill cannot hand over to an item already held.
     ///
     /// The entry is g's first occurrence at or after `pos`, else its last one before `pos` (a
     /// skill chosen again): shears' sketch wood, workbench, iron, workbench hands workbench →
@@ -125,12 +109,11 @@ impl HighActions {
                 let c = chains[a.min(chains.len() - 1)];
                 (c, entry(sketch, pos, c.first()))
             }
-            HighActions::SketchNext { skills, order, trained, hand_over, .. } => {
+            HighActions::SketchNext { skills, order, trained, .. } => {
                 let g = a.min(skills - 1) as u8;
                 match entry(sketch, pos, g) {
                     Some(i) => {
-                        let from = if *hand_over == HandOver::Pending && i >= pos { pos } else { i + 1 };
-                        let rest = sketch.iter().enumerate().skip(from).filter(|&(j, s)| j != i && done & s.bit() == 0).map(|(_, s)| s.0);
+                        let rest = sketch.iter().enumerate().skip(i + 1).filter(|&(j, s)| j != i && done & s.bit() == 0).map(|(_, s)| s.0);
                         let skills: Vec<u8> = std::iter::once(g).chain(rest.take((*order).max(1) - 1)).collect();
                         (Chain::longest_trained(&skills, trained).unwrap_or(Chain::single(g)), Some(i))
                     }
@@ -305,16 +288,16 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_sketch_supplies_the_rest_of_the_chain() {
         let shears = sk(&[0, 4, 2, 4]);
-        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
+        let two = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, tools: 0 };
         assert_eq!(two.len(), 6);
         assert_eq!(two.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)));
         assert_eq!(two.resolve(4, &shears, 0, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
         assert_eq!(two.resolve(4, &shears, 2, 0), (Chain::single(4), Some(3)));
         assert_eq!(two.resolve(0, &shears, 2, 0), (Chain::new(&[0, 4]).unwrap(), Some(0)), "wood again: its last use before pos");
         assert_eq!(two.resolve(1, &shears, 0, 0), (Chain::single(1), None), "grass is not in shears' sketch");
-        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
+        let one = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: Offer::All, tools: 0 };
         assert_eq!(one.resolve(4, &shears, 0, 0), (Chain::single(4), Some(1)));
-        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
+        let three = HighActions::SketchNext { skills: 6, order: 3, trained: Vec::new(), offer: Offer::All, tools: 0 };
         assert_eq!(three.resolve(0, &shears, 0, 0), (Chain::new(&[0, 4, 2]).unwrap(), Some(0)));
         assert_eq!(three.resolve(2, &shears, 0, 0), (Chain::new(&[2, 4]).unwrap(), Some(2)));
         // Bed (wood, toolshed, grass, workbench) with grass already held: toolshed hands over
@@ -327,44 +310,16 @@ mod tests {
         // not hold, so the workbench runs alone.
         let axe = sk(&[0, 4, 2, 3]);
         let pairs = [Chain::new(&[0, 4]).unwrap(), Chain::new(&[4, 2]).unwrap(), Chain::new(&[2, 3]).unwrap()];
-        let learned =
-            HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
+        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).chain(pairs).collect(), offer: Offer::All, tools: 0 };
         assert_eq!(two.resolve(4, &axe, 1, Skill(2).bit()), (Chain::new(&[4, 3]).unwrap(), Some(1)), "the oracle runs any chain");
         assert_eq!(learned.resolve(4, &axe, 1, Skill(2).bit()), (Chain::single(4), Some(1)));
         assert_eq!(learned.resolve(4, &axe, 1, 0), (Chain::new(&[4, 2]).unwrap(), Some(1)));
     }
 
-    /// `hand_over = "pending"`: a skill chosen ahead of entries still pending before its own
-    /// hands over to the first of them; in the sketch's order it hands over as `after` does.
-    #[test]
-    fn a_skill_chosen_ahead_of_the_sketch_hands_over_to_the_entries_still_pending() {
-        let next = |order, hand_over| HighActions::SketchNext { skills: 6, order, trained: Vec::new(), offer: Offer::Pending, hand_over, tools: 0 };
-        let (after, pending) = (next(2, HandOver::After), next(2, HandOver::Pending));
-        let bed = sk(&[0, 3, 1, 4]);
-        let wood = Skill(0).bit();
-        assert_eq!(after.resolve(1, &bed, 0, 0), (Chain::new(&[1, 4]).unwrap(), Some(2)), "grass first: the workbench after it");
-        assert_eq!(pending.resolve(1, &bed, 0, 0), (Chain::new(&[1, 0]).unwrap(), Some(2)), "grass first: the wood still to get");
-        assert_eq!(pending.resolve(1, &bed, 0, wood), (Chain::new(&[1, 3]).unwrap(), Some(2)), "the wood held: the toolshed next");
-        assert_eq!(next(3, HandOver::Pending).resolve(1, &bed, 0, 0), (Chain::new(&[1, 0, 3]).unwrap(), Some(2)));
-        for (g, pos, done) in [(0, 0, 0), (3, 0, wood), (3, 1, wood), (1, 2, wood), (4, 3, wood | Skill(1).bit())] {
-            assert_eq!(pending.resolve(g, &bed, pos, done), after.resolve(g, &bed, pos, done), "in the sketch's order: skill {g} at {pos}");
-        }
-        // Axe (wood, workbench, iron, toolshed): the iron first hands over to the wood.
-        let axe = sk(&[0, 4, 2, 3]);
-        assert_eq!(pending.resolve(2, &axe, 0, 0), (Chain::new(&[2, 0]).unwrap(), Some(2)));
-        assert_eq!(after.resolve(2, &axe, 0, 0), (Chain::new(&[2, 3]).unwrap(), Some(2)));
-        // Shears' workbench chosen again once both of its entries are behind the position: as `after`.
-        let shears = sk(&[0, 4, 2, 4]);
-        assert_eq!(pending.resolve(4, &shears, 4, 0), after.resolve(4, &shears, 4, 0));
-        // Learned skills: cut to the longest trained beginning (grass → wood is no sketch's pair).
-        let learned = HighActions::SketchNext { skills: 6, order: 2, trained: (0..6).map(Chain::single).collect(), offer: Offer::Pending, hand_over: HandOver::Pending, tools: 0 };
-        assert_eq!(learned.resolve(1, &bed, 0, 0), (Chain::single(1), Some(2)));
-    }
-
     #[test]
     fn progress_moves_past_an_entry_only_when_its_chain_succeeds() {
         let shears = sk(&[0, 4, 2, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, tools: 0 };
         let mut p = SketchPos::default();
         assert_eq!(p.start(&a, 4, &shears, 0), Chain::new(&[4, 2]).unwrap());
         p.ended(false, false);
@@ -410,7 +365,7 @@ mod tests {
     #[test]
     fn a_pair_cut_off_unfinished_runs_its_skill_alone_until_a_chain_succeeds() {
         let bed = sk(&[0, 3, 1, 4]);
-        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, hand_over: HandOver::After, tools: 0 };
+        let a = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::All, tools: 0 };
         let mut p = SketchPos::default();
         let pair = Chain::new(&[0, 3]).unwrap();
         assert_eq!(p.start(&a, 0, &bed, 0), pair);
@@ -443,7 +398,7 @@ mod tests {
     fn the_offer_leaves_out_what_the_sketch_does_not_name_or_has_done() {
         let bed = sk(&[0, 3, 1, 4]);
         let shears = sk(&[0, 4, 2, 4]);
-        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer, hand_over: HandOver::After, tools: 0 };
+        let next = |offer| HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer, tools: 0 };
         let sketch = next(Offer::Sketch);
         assert_eq!(sketch.outside(&bed, 0, 0), 1 << 2 | 1 << 5);
         assert_eq!(sketch.outside(&bed, 2, 0), 1 << 2 | 1 << 5, "the whole sketch, done or not");
@@ -483,7 +438,7 @@ mod tests {
     fn the_ready_offer_holds_a_tool_back_until_the_entries_before_it_are_done() {
         let tools = sim::Domain::Crafting.tools();
         assert_eq!(tools, Skill(3).bit() | Skill(4).bit() | Skill(5).bit());
-        let ready = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Ready, hand_over: HandOver::After, tools };
+        let ready = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Ready, tools };
         let (wood, grass, iron) = (Skill(0).bit(), Skill(1).bit(), Skill(2).bit());
         let only = |skills: &[u8]| 0b11_1111 & !skills.iter().fold(0u64, |m, &g| m | 1 << g);
         let (plank, bed, shears) = (sk(&[0, 3]), sk(&[0, 3, 1, 4]), sk(&[0, 4, 2, 4]));
@@ -497,7 +452,7 @@ mod tests {
         assert_eq!(ready.outside(&shears, 1, wood), only(&[2, 4]), "the first workbench, or the iron first");
         assert_eq!(ready.outside(&shears, 1, wood | iron), only(&[4]), "one use then makes the stick and the shears");
         assert_eq!(ready.outside(&shears, 3, wood | iron), only(&[4]));
-        let pending = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Pending, hand_over: HandOver::After, tools };
+        let pending = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: Offer::Pending, tools };
         assert_eq!(pending.outside(&bed, 0, wood | grass), only(&[3, 4]), "pending offers the tools ahead of their entries");
     }
 

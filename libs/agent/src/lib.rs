@@ -36,7 +36,7 @@ pub mod snapshot;
 pub mod spec;
 
 pub use guard::LoopGuard;
-pub use high::{HandOver, HighActions, Offer};
+pub use high::{HighActions, Offer};
 pub use learner::{Learner, LearnerConfig, UpdateStats};
 pub use net::{Params, Policy};
 pub use spec::{Chain, Spec, View};

@@ -257,7 +257,7 @@ mod tests {
         let mut env = EnvConfig::new(task("plank"));
         env.for_composing();
         let tasks = vec![task("plank"), task("cloth")];
-        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: crate::Offer::All, hand_over: crate::HandOver::After, tools: 0 };
+        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: crate::Offer::All, tools: 0 };
         let spec = Spec::high(&env, actions.len(), 8, 64).unwrap().with_view(crate::View::Egocentric);
         let mut learner = LearnerConfig { target_update: 1000, ..Default::default() };
         learner.adam.lr = 1e-3;

@@ -148,9 +148,6 @@ impl RunConfig {
         if self.planner.kind == PlannerKind::Dqn && self.executor.skill_step_limit > 255 {
             return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
         }
-        if self.high.hand_over != agent::HandOver::After && self.high.actions != HighActionKind::SketchNext {
-            return Err("high.hand_over other than \"after\" needs high.actions = \"sketch_next\" (it says which sketch entries a chosen skill hands over to)".into());
-        }
         if self.high.enabled && self.planner.kind != PlannerKind::Dqn {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
         }
@@ -303,7 +300,6 @@ impl RunConfig {
                 // The exact oracle runs any chain; learned skills only their own.
                 trained: if self.executor.backend == Backend::Oracle { Vec::new() } else { chains.iter().filter_map(|c| agent::Chain::new(c)).collect() },
                 offer: self.high.offer,
-                hand_over: self.high.hand_over,
                 tools: self.env.domain()?.tools(),
             },
         })
@@ -796,7 +792,7 @@ mod tests {
         let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
         assert_eq!(
             c.high_actions().unwrap(),
-            agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All, hand_over: agent::HandOver::After, tools: 0b11_1000 },
+            agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All, tools: 0b11_1000 },
             "over the oracle, any chain"
         );
         let learned = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("executor.backend".into(), "learned".into())]).unwrap();
@@ -813,11 +809,5 @@ mod tests {
         assert!(matches!(chains.high_actions().unwrap(), agent::HighActions::Chains { offer: agent::Offer::Ready, tools: 0b11_1000, .. }), "over chains too");
         let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "later".into())]).unwrap_err().to_string();
         assert!(e.contains("offer") && e.contains("pending"), "{e}");
-        let pending = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.hand_over".into(), "pending".into())]).unwrap();
-        assert!(matches!(pending.high_actions().unwrap(), agent::HighActions::SketchNext { hand_over: agent::HandOver::Pending, .. }));
-        let e = RunConfig::parse(text, "x", &[("high.hand_over".into(), "pending".into())]).unwrap_err().to_string();
-        assert!(e.contains("high.hand_over") && e.contains("sketch_next"), "{e}");
-        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.hand_over".into(), "before".into())]).unwrap_err().to_string();
-        assert!(e.contains("hand_over") && e.contains("pending"), "{e}");
     }
 }

@@ -499,10 +499,6 @@ pub struct HighSection {
     /// its first skill is and each skill after it would be once the one before it succeeded
     /// (axe with nothing held: iron → wood, not iron → toolshed).
     pub offer: agent::Offer,
-    /// With `actions = "sketch_next"`, the entries a skill chosen ahead of the sketch's order
-    /// hands over to: `after` (the entries after its own) or `pending` (those still pending from
-    /// the sketch position, its own left out). In the sketch's order the two are the same.
-    pub hand_over: agent::HandOver,
     /// The learner's double-DQN target chooses its argmax at s' only among the actions open
     /// there (those `offer` offers and the no-op rule leaves), as acting does; false: over all
     /// (an action never open still takes part with whatever value it was never trained off).
@@ -539,7 +535,6 @@ impl Default for HighSection {
             check_episodes: 100,
             skill_step_limit: 0,
             offer: agent::Offer::All,
-            hand_over: agent::HandOver::After,
             target_mask: false,
             restart: RestartPolicy::OnFailure,
         }

@@ -299,7 +299,7 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_episodes_sketch_completes_the_chain() {
         let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::All, hand_over: agent::HandOver::After, tools: 0 };
+        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::All, tools: 0 };
         let mut seen = [false; 2];
         for seed in 0..20 {
             let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);
@@ -324,7 +324,7 @@ mod tests {
     #[test]
     fn a_transition_carries_the_mask_of_the_next_choice() {
         let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, hand_over: agent::HandOver::After, tools: 0 };
+        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, tools: 0 };
         let mut checked = 0;
         for (seed, target_mask) in (0..20).flat_map(|s| [(s, false), (s, true)]) {
             let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);
@@ -350,7 +350,7 @@ mod tests {
     #[test]
     fn an_item_already_held_is_not_offered() {
         let bed = sim::Task::parse(sim::Domain::Crafting, "bed").unwrap();
-        let actions = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, hand_over: agent::HandOver::After, tools: 0 };
+        let actions = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, tools: 0 };
         let mut seen = [false; 6];
         for seed in 0..40 {
             let mut p = HighLevel::new(actions.clone(), sim::Domain::Crafting, 0.9, 0.0, 50, 1, seed);

@@ -103,7 +103,7 @@ fn bad_input_is_one_line_and_non_zero() {
         (vec!["oracle", "--domain", "crafting", "--orders", "0"], "order must be"),
         (vec!["run", "/nonexistent/x.toml"], "cannot read /nonexistent/x.toml"),
         (vec!["run", placement, "--set", "learner.bogus=1"], "bogus"),
-        (vec!["run", placement, "--set", "learner.context_nearest=true"], "learner.context_nearest needs the context encoder"),
+        (vec!["run", placement, "--set", "learner.object_local=true"], "learner.object_local is the object set encoder's input"),
         (vec!["run", placement, "--set", "seed"], "--set expects key=value, got 'seed'"),
         (vec!["run", placement, "--set", "learner.bacth=1"], "--set learner.bacth=1: unknown key `learner.bacth`; did you mean `learner.batch`?"),
         (vec!["run", experiment], "this is an experiment config ([experiment], [[domain]]), not a run config: run it with `sos experiment"),
@@ -215,7 +215,7 @@ fn bench_sim_json() {
 fn high_local_trains_a_high_level_in_one_process() {
     let folder = temp_dir("train-high");
     let out = folder.path().join("checks.jsonl");
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting-probes/oracle-high-next.toml");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/crafting-oracle-high.toml");
     let args = ["train-high", config, "--arm", "sos", "--set", "high.budget_env_steps=3000", "--set", "high.check_episodes=2", "--episodes", "4", "--out", out.to_str().unwrap()];
     let text = stdout(&sos(&args));
     assert!(text.contains("greedy, 4 episodes a task") && text.contains("  bed ") && text.contains("  mean "), "{text}");

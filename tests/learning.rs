@@ -324,8 +324,6 @@ enabled = true
 hidden = 64
 budget_env_steps = 4000
 checkpoint_every = 200
-# n-step transitions through the whole node set (executor windows, replay, learner).
-n_step = 3
 reward_form = "next_state"
 [train]
 arms = ["first_order", "sos"]
@@ -375,18 +373,15 @@ check_episodes = 10
     }
     assert!(run.log().contains("composed check at"), "the checks are printed as they run\n{}", run.log());
     assert!(report["env_steps"].as_u64().unwrap() >= 8000, "{report}");
-    // The replay kept 3-step transitions, and shorter ones where a window was cut (a skill
-    // reward, a chain change, an episode's end), never longer.
+    // The replay's final snapshot reads back: the SOS arm's skill transitions, each one env
+    // step, as many as the learner's budget took.
     let bytes = std::fs::read(dir.join("sos").join("replay").join("skills.snapshot")).expect("the replay's final snapshot");
     let table = agent::replay::Table::restore(&bytes, messages::Transition::decode).unwrap();
-    let mut by_steps = [0usize; 4];
+    assert!(table.len() >= 4000, "{} transitions in the snapshot", table.len());
     for slot in 0..table.len() {
         let t = table.item(slot);
-        assert!((1..=3).contains(&t.steps), "a transition of {} steps", t.steps);
-        by_steps[t.steps as usize] += 1;
+        assert_eq!((t.steps, t.table), (1, messages::TABLE_SKILLS), "slot {slot}");
     }
-    eprintln!("sos arm's replay, transitions by steps spanned: {by_steps:?}");
-    assert!(by_steps[3] > table.len() / 2 && by_steps[1] > 0, "transitions by steps: {by_steps:?}");
     assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
 }
 
@@ -452,11 +447,21 @@ check_every_env_steps = 0
         assert!(!agent::learner::list_checkpoints(&arm_dir.join(arm).join("learner")).is_empty(), "arm {arm} stopped with no checkpoint");
     }
     run.relaunch();
-    both_learning(&run, 0);
+    // Each arm's new learner says it resumed (a monitor may still read the stopped run's files
+    // until the new one writes its own, so its figures alone do not tell the new learner apart).
     for arm in ["first_order", "sos"] {
-        let log = std::fs::read_to_string(run.dir.join("runs").join(format!("{}-{arm}", run.name)).join("logs").join("learner.log")).unwrap_or_default();
-        assert!(log.contains("resumed from update"), "arm {arm}'s learner started over\n{log}");
+        let path = run.dir.join("runs").join(format!("{}-{arm}", run.name)).join("logs").join("learner.log");
+        let deadline = std::time::Instant::now() + Duration::from_secs(120);
+        loop {
+            let log = std::fs::read_to_string(&path).unwrap_or_default();
+            if log.contains("resumed from update") {
+                break;
+            }
+            assert!(std::time::Instant::now() < deadline, "arm {arm}'s learner did not resume from its checkpoint\n{log}\n{}", run.log());
+            std::thread::sleep(Duration::from_millis(200));
+        }
     }
+    both_learning(&run, 0);
     // One arm's run stopped: the other stops with it, and the launcher ends.
     let o = run.sos(&["stop", "--run", &parts[1]]);
     assert!(o.status.success(), "stop {}: {}", parts[1], String::from_utf8_lossy(&o.stderr));

@@ -76,7 +76,6 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
             env.reset(&mut rng);
         }
     }
-    // `sampled4_context8`: the same with the context encoder of 8 channels (`learner.context`);
     // `sampled4_objects64` and `…x2`: with the object set encoder of 64 units (`learner.objects`),
     // one and two layers per object (`learner.object_layers`); `…x2_alone`: the encoder of two
     // layers without the per-position encodings (`learner.positions = false`).
@@ -92,7 +91,6 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
         ("collected", false, drawn(0), spec),
         ("sampled4", true, drawn(4), spec),
         ("all", true, drawn(0), spec),
-        ("sampled4_context8", true, drawn(4), spec.with_context(8)),
         ("sampled4_objects64", true, drawn(4), spec.with_objects(64)),
         ("sampled4_objects64x2", true, drawn(4), spec.with_objects(64).with_object_layers(2)),
         ("sampled4_objects64x2_alone", true, drawn(4), spec.with_objects(64).with_object_layers(2).with_positions(false)),

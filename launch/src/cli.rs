@@ -132,7 +132,7 @@ pub struct RunArgs {
     /// its bridge, as the part `RUN@NAME` (its run folder, `sos monitor --run RUN@NAME`).
     #[arg(long)]
     pub host: Option<String>,
-    /// section.key=value settings over the config's (e.g. run.seed=2, learner.context=8). The
+    /// section.key=value settings over the config's (e.g. run.seed=2, learner.budget_env_steps=600000). The
     /// run's resolved config (runs/RUN/config.toml) holds them; a run resumed with other
     /// settings trains on with those.
     #[arg(long = "set")]

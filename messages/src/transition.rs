@@ -25,10 +25,8 @@ pub struct Transition {
     pub obs_len: u16,
     /// The replay table it goes to (`TABLE_SKILLS`, `TABLE_HIGH`).
     pub table: u8,
-    /// How many env steps it spans (n-step returns, `learner.n_step`): s is the first step's
-    /// observation, `action` its action, s' the observation after the last step, and
-    /// `skill_rewards`, `reward`, `terminated` and `truncated` the last step's (every earlier
-    /// step of the window had all skill rewards 0). 0 reads as 1.
+    /// How many env steps it spans: 1 for a skill's transition, the chain's k for a high-level
+    /// one. 0 reads as 1.
     pub steps: u8,
     pub reward: f32,
     pub skill_rewards: [f32; MAX_SKILLS],

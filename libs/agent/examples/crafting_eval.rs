@@ -1,13 +1,15 @@
 // Evaluates a Crafting skills checkpoint (its network read from the checkpoint's metadata):
 // each skill greedy alone on its skill task, and the sketch follower over the 8 composite
 // tasks at every order the network takes.
-//   cargo run --release -p sos-agent --example crafting_eval -- CHECKPOINT_DIR [EPISODES]
-// (env: EPS, also each skill alone acting ε-greedy with this ε).
+//   target/release/examples/crafting_eval CHECKPOINT_DIR [EPISODES] [--eps=ε]
+// (--eps: also each skill alone acting ε-greedy with this ε).
+mod common;
+
 use sim::oracle::Order;
 use sim::{Domain, EnvConfig, Task};
 
 fn main() {
-    let a: Vec<String> = std::env::args().collect();
+    let a = common::args("crafting_eval CHECKPOINT_DIR [EPISODES] [--eps=ε]", &["eps"], 1);
     let dir = std::path::Path::new(&a[1]);
     let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(100);
     let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
@@ -18,7 +20,7 @@ fn main() {
         .map(|n| format!("{n} {:.2}", agent::eval::compose(&p, &EnvConfig::new(Task::parse(Domain::Crafting, n).unwrap()), Order::N(1), episodes, 16, 7).unwrap().success))
         .collect();
     println!("alone: {}", alone.join(" "));
-    if let Some(eps) = std::env::var("EPS").ok().and_then(|s| s.parse::<f64>().ok()) {
+    if let Some(eps) = common::option("eps").map(|_| common::opt("eps", 0.0f64)) {
         let line: Vec<String> = Domain::Crafting.skill_names().iter().map(|n| format!("{n} {:.2}", alone_with_epsilon(&p, n, eps, episodes))).collect();
         println!("alone, ε = {eps}: {}", line.join(" "));
     }

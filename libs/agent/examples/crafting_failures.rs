@@ -5,8 +5,8 @@
 // policy then repeats itself until the episode ends); the cycle's length is the steps between
 // the two visits. Per task: failures, cycles and their lengths, and the first failure's map
 // where its cycle began, with the pair's ψ there and the actions it repeats.
-//   cargo run --release -p sos-agent --example crafting_failures -- CHECKPOINT_DIR [EPISODES]
-// (env: SEED, of the layouts; 11 unless set; GUARD=1: the pair runs under the loop guard,
+//   target/release/examples/crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N] [--guard]
+// (--seed: of the layouts, 11 unless set; --guard: the pair runs under the loop guard,
 // `agent::LoopGuard`, as `executor.loop_guard` runs it; then the table counts the layouts it still
 // leaves unfinished and the steps g1 took).
 mod common;
@@ -17,10 +17,11 @@ use agent::{Chain, LoopGuard, Policy};
 use sim::{Domain, Env, EnvConfig, Rng, Task, ACTION_NAMES};
 
 fn main() {
-    let (p, episodes) = common::checkpoint_and_episodes("crafting_failures", 300);
+    let a = common::args("crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N] [--guard]", &["seed", "guard"], 1);
+    let (p, episodes) = common::checkpoint_and_episodes(&a, 300);
     let mut policy = Policy::new(p.clone(), 0);
-    let seed = common::env("SEED", 11u64);
-    let guard = common::env("GUARD", 0) == 1;
+    let seed = common::opt("seed", 11u64);
+    let guard = common::opt("guard", 0) == 1;
     let (mut total, mut total_cycles) = (0usize, 0usize);
     for task in Task::composite_tasks(Domain::Crafting) {
         let config = EnvConfig::new(task);

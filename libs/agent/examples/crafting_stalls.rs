@@ -7,9 +7,9 @@
 // end unfinished, the chain in force at the end, how many steps it had run, and whether it met
 // an observation again (a cycle the guard had to break). The first stall of each chain is shown:
 // the map where that chain started, ψ there, and the actions it took.
-//   cargo run --release -p sos-agent --example crafting_stalls -- CHECKPOINT_DIR [EPISODES]
-// (env: SEED, of the layouts, 11 unless set; ORDER, 2 unless set; GUARD=0: no loop guard;
-// BLIND=1: the skills see the composite task's sketch slots and task id as a skill task shows
+//   target/release/examples/crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--guard=0] [--blind]
+// (--seed: of the layouts, 11 unless set; --order: 2 unless set; --guard=0: no loop guard;
+// --blind: the skills see the composite task's sketch slots and task id as a skill task shows
 // them, empty, which is all they ever saw in training.)
 mod common;
 
@@ -29,12 +29,13 @@ struct Stalls {
 }
 
 fn main() {
-    let (p, episodes) = common::checkpoint_and_episodes("crafting_stalls", 300);
+    let a = common::args("crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--guard=0] [--blind]", &["seed", "order", "guard", "blind"], 1);
+    let (p, episodes) = common::checkpoint_and_episodes(&a, 300);
     let mut policy = Policy::new(p.clone(), 0);
-    let seed = common::env("SEED", 11u64);
-    let order = Order::N(common::env("ORDER", 2u8).min(p.spec.max_order as u8));
-    let guard_on = common::env("GUARD", 1) == 1;
-    let blind = common::env("BLIND", 0) == 1;
+    let seed = common::opt("seed", 11u64);
+    let order = Order::N(common::opt("order", 2u8).min(p.spec.max_order as u8));
+    let guard_on = common::opt("guard", 1) == 1;
+    let blind = common::opt("blind", 0) == 1;
     let names = Domain::Crafting.skill_names();
     let tasks: Vec<Task> = Task::composite_tasks(Domain::Crafting);
     let trained = Chain::skills_and_sketch_pairs(Domain::Crafting);

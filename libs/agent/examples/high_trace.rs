@@ -1,8 +1,10 @@
 // Prints the chains a high-level checkpoint chooses in composite Crafting episodes over the
-// exact oracle skills (or, with SKILLS=DIR, the learned skills of that checkpoint folder), with
+// exact oracle skills (or, with --skills=DIR, the learned skills of that checkpoint folder), with
 // the Q of each action at each choice. ACTIONS is the chain list of `high.actions = "chains"`
 // (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
-//   [SKILLS=ARM_DIR/learner] [OFFER=pending] cargo run --release -p sos-agent --example high_trace -- HIGH_DIR TASK ACTIONS [EPISODES]
+//   target/release/examples/high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=ARM_DIR/learner] [--offer=pending] [--trained=CHAINS]
+mod common;
+
 use agent::eval::chain_ends;
 use agent::high::SketchPos;
 use agent::{Chain, HighActions, Policy};
@@ -10,17 +12,17 @@ use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Task};
 
 fn main() {
-    let a: Vec<String> = std::env::args().collect();
+    let a = common::args("high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=DIR] [--offer=OFFER] [--trained=CHAINS]", &["skills", "offer", "trained"], 3);
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
-    // OFFER=all, sketch, pending or ready: `high.offer`, read as the config reads it.
-    let offer = std::env::var("OFFER").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("OFFER: all, sketch, pending or ready")).unwrap_or_default();
+    // --offer=all, sketch, pending or ready: `high.offer`, read as the config reads it.
+    let offer = common::option("offer").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("--offer: all, sketch, pending or ready")).unwrap_or_default();
     let actions = match a[3].strip_prefix("next:") {
-        // Over learned skills, pass their chain set as TRAINED=wood>workbench,... (else any chain).
+        // Over learned skills, pass their chain set as --trained=wood>workbench,... (else any chain).
         Some(n) => HighActions::SketchNext {
             skills: Domain::Crafting.num_skills(),
             order: n.parse().expect("next:N"),
-            trained: std::env::var("TRAINED")
+            trained: common::option("trained")
                 .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
                 .unwrap_or_default(),
             offer,
@@ -39,8 +41,8 @@ fn main() {
     let mut rng = Rng::new(11);
     let mut policy = Policy::new(high.clone(), 0);
     let mut oracle = SkillOracle::new();
-    // The learned skills: greedy, from the newest checkpoint of SKILLS.
-    let mut skills = std::env::var("SKILLS").ok().map(|d| {
+    // The learned skills: greedy, from the newest checkpoint of --skills.
+    let mut skills = common::option("skills").map(|d| {
         let (_, skills, _) = agent::checkpoint::load_newest_as_saved(std::path::Path::new(&d)).unwrap_or_else(|e| panic!("skills: {e}"));
         Policy::new(skills, 0)
     });

@@ -223,14 +223,14 @@ mod tests {
     use crate::learner::Item;
     use crate::spec::Chain;
 
-    /// The context encoder's weights train, checkpoint and resume with the rest, and a
+    /// The object set encoder's weights train, checkpoint and resume with the rest, and a
     /// checkpoint of a network with one does not load as a network without it.
     #[test]
-    fn a_context_network_trains_checkpoints_and_resumes() {
+    fn an_object_encoder_network_trains_checkpoints_and_resumes() {
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
-        let plain = Spec::new(&config, 2, 2, 8).unwrap();
-        let spec = plain.with_context(3);
-        let dir = std::env::temp_dir().join(format!("sos-ckpt-context-{}", std::process::id()));
+        let plain = Spec::new(&config, 2, 2, 8).unwrap().with_view(crate::spec::View::EgocentricSectors);
+        let spec = plain.with_objects(3);
+        let dir = std::env::temp_dir().join(format!("sos-ckpt-objects-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut learner = Learner::new(spec, LearnerConfig::default(), 1).unwrap();
         let before = learner.flat_weights();
@@ -242,7 +242,7 @@ mod tests {
         learner.update(&[item], &[]).unwrap();
         let after = learner.flat_weights();
         let ctx_from = crate::net::param_count(&plain);
-        assert!(before[ctx_from..].iter().zip(&after[ctx_from..]).any(|(a, b)| a != b), "an update moves the context encoder's weights");
+        assert!(before[ctx_from..].iter().zip(&after[ctx_from..]).any(|(a, b)| a != b), "an update moves the object set encoder's weights");
         learner.save_checkpoint(&dir, serde_json::json!({}), 2).unwrap();
         let (resumed, meta) = Learner::resume(&dir, &spec, LearnerConfig::default()).unwrap().expect("the checkpoint");
         assert_eq!((meta.updates, resumed.flat_weights()), (1, after));

@@ -95,9 +95,8 @@ pub struct Item<'a> {
     pub chain: Chain,
     /// PER importance weight.
     pub weight: f32,
-    /// The env steps it spans (n-step returns; 0 reads as 1): every step before the last had
-    /// all skill rewards 0, `skill_rewards` are the last step's and s' the state after it. For
-    /// the high level, the chain's k.
+    /// The env steps it spans: 1 for a skill's transition; for the high level, the chain's k
+    /// (0 reads as 1).
     pub steps: u8,
     /// The high level's actions closed at s' (bit a: action a; `agent::high::SketchPos::mask`
     /// where the next chain is chosen), left out of its target's argmax; 0: none (the skills'
@@ -346,9 +345,6 @@ impl Learner {
         }
         self.cells_sq =
             net::with_values(&self.vars[EMBED], |e| net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)))??;
-        if let Some(sq) = online.context_grads(idx, &d_item, &mut self.grads)? {
-            self.cells_sq = sq;
-        }
         Ok(())
     }
 
@@ -386,11 +382,6 @@ impl Learner {
             return Err(AgentError::Invalid("the high level relabels nothing: no chains to relabel for".into()));
         }
         for (i, it) in items.iter().enumerate() {
-            if it.steps > 1 && form == RewardForm::Paper && !smdp {
-                // The paper's hand-over value ψ̄(s, a, rest) is taken at the success step, which
-                // an n-step transition does not keep.
-                return Err(AgentError::Invalid("n-step transitions need the next_state reward form".into()));
-            }
             let own = [it.chain];
             let sampled;
             let row_chains = if chains.is_empty() {
@@ -476,14 +467,11 @@ impl Learner {
                     (r, true)
                 }
             };
-            let k = it.steps.max(1) as i32;
             let y = if smdp {
                 // The SMDP target: the chain's return, then γ^k past its k steps.
-                double_dqn_target_open(reward, terminal, gamma.powi(k), q_n.row(j), q_t.row(j), it.next_mask)
+                double_dqn_target_open(reward, terminal, gamma.powi(it.steps.max(1) as i32), q_n.row(j), q_t.row(j), it.next_mask)
             } else {
-                // An n-step row: the rewards before its last step are 0, so its target is the
-                // one-step target of its last step, discounted by the steps before it.
-                double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j)) * gamma.powi(k - 1) as f32
+                double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j))
             };
             let q = act.q.row(j)[a];
             stats.targets.push(y);
@@ -655,7 +643,7 @@ mod tests {
                 assert!((g - w).abs() <= 1e-5 + 1e-3 * w.abs(), "d/d {name}[{j}]: learner {g}, candle {w}");
             }
         }
-        assert!(learner.grads[net::objects_at(&spec) + 2].iter().any(|&g| g != 0.0), "the pooled units reach the first layer");
+        assert!(learner.grads[net::OBJ_NAMES.start + 2].iter().any(|&g| g != 0.0), "the pooled units reach the first layer");
     }
 
     #[test]

@@ -15,15 +15,12 @@
 //!   gradient-norm clipping and Adam; checkpoints in safetensors;
 //! - [`replay`]: prioritized replay tables (sum and min trees, FIFO eviction), the
 //!   samples-per-insert rate limiter, and checksummed snapshot framing;
-//! - [`fit`]: the skills' network fitted by regression to Crafting's exact values (can it hold
-//!   the look-ahead before TD has to find it?);
 //! - [`local`]: the same pipeline in one deterministic process, without the bus (the learning
-//!   test, `examples/calibrate.rs`).
+//!   test, `examples/placement_seeds.rs`).
 
 pub mod adam;
 pub mod checkpoint;
 pub mod eval;
-pub mod fit;
 pub mod guard;
 pub mod high;
 pub mod learner;

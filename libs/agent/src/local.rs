@@ -1,7 +1,7 @@
 //! Training skills in one process, without the bus: the nodes' learning pipeline (ε-greedy
 //! acting in one batched forward, a prioritized replay table, double-DQN updates with the SOS
 //! relabelling, composed checks) in a single deterministic loop. It is what the learning test
-//! and `examples/calibrate.rs` run: with a fixed seed a run repeats exactly, which the bus's
+//! and `examples/placement_seeds.rs` run: with a fixed seed a run repeats exactly, which the bus's
 //! interleaving of processes cannot promise.
 
 use sim::oracle::Order;
@@ -39,10 +39,6 @@ pub struct LocalConfig {
     pub hidden: usize,
     /// How the network sees the grid.
     pub view: View,
-    /// Channels of the context encoder (`Spec::context`; 0: none).
-    pub context: usize,
-    /// Whether the context encoder reads only the nearest objects (`Spec::context_nearest`).
-    pub context_nearest: bool,
     /// Units of the object set encoder (`Spec::objects`; 0: none).
     pub objects: usize,
     /// Its layers per object (`Spec::object_layers`).
@@ -111,8 +107,6 @@ impl LocalConfig {
             budget_env_steps,
             hidden: 256,
             view: View::Grid,
-            context: 0,
-            context_nearest: false,
             objects: 0,
             object_layers: 1,
             positions: true,
@@ -184,8 +178,6 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         task_inputs: c.task_inputs,
         ..Spec::new(&c.env, c.max_order, 8, c.hidden)?
             .with_view(c.view)
-            .with_context(c.context)
-            .with_context_nearest(c.context_nearest)
             .with_objects(c.objects)
             .with_object_layers(c.object_layers)
             .with_positions(c.positions)

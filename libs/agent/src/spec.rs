@@ -134,11 +134,11 @@ pub enum View {
     EgocentricSectors,
 }
 
-/// Object ids the sector summary counts and the context encoder relates: 4–9, Crafting's six
+/// Object ids the sector summary counts and the object set encoder reads: 4–9, Crafting's six
 /// kinds (Placement's balls and goals).
 pub const SECTOR_IDS: std::ops::Range<usize> = 4..NUM_OBJECTS;
-/// Kinds of object the context encoder relates.
-pub const CONTEXT_KINDS: usize = NUM_OBJECTS - 4;
+/// Kinds of object the object set encoder tells apart.
+pub const OBJECT_KINDS: usize = NUM_OBJECTS - 4;
 /// Dense inputs of the sector summary: per id and quarter, one-hot "1" or "2 or more".
 const SECTOR_INPUTS: usize = (NUM_OBJECTS - 4) * 4 * 2;
 
@@ -192,22 +192,6 @@ pub struct Spec {
     /// Outputs: one Q per low-level action (7) for skills, one per chain for the high level.
     #[serde(default = "low_level_actions")]
     pub actions: usize,
-    /// Channels of the context encoder (0: none, the paper's network). Each object cell (ids
-    /// 4–9) gets `context` features from the other objects around it through one kernel shared
-    /// by every cell, indexed by the two objects' kinds and their offset on the grid (a
-    /// convolution as wide as the grid, taken at the object cells); they add to the cell's
-    /// embedding, which the first layer reads per position ([`crate::net`]).
-    #[serde(default)]
-    pub context: usize,
-    /// Which objects around an object cell the context encoder reads (none without one):
-    /// every one (false), or per kind only the nearest, by steps along the rows and columns,
-    /// all of those at the least distance (true). "This tree's nearest workbench lies three
-    /// cells to its left" is then one kernel weight wherever the tree and the other workbenches
-    /// lie, which is what a pair's look-ahead needs of each candidate target (the next skill's
-    /// nearest target from it); summed over every workbench, the nearest one's offset is mixed
-    /// with the rest.
-    #[serde(default)]
-    pub context_nearest: bool,
     /// Units of the object set encoder (0: none, the paper's network; `net/objects.rs`): each
     /// object of the egocentric view is valued on its own under the row's chain, from its kind,
     /// its place from the agent and the steps to the nearest object of each kind, and the
@@ -278,24 +262,11 @@ impl Spec {
             embed,
             hidden,
             actions: NUM_ACTIONS,
-            context: 0,
-            context_nearest: false,
             objects: 0,
             object_layers: 1,
             positions: true,
             object_local: false,
         })
-    }
-
-    /// This network with a context encoder of `channels` channels (0: without one).
-    pub fn with_context(self, channels: usize) -> Spec {
-        Spec { context: channels, ..self }
-    }
-
-    /// This network's context encoder reading per kind only the nearest objects around a cell
-    /// (`nearest`), or every one.
-    pub fn with_context_nearest(self, nearest: bool) -> Spec {
-        Spec { context_nearest: nearest, ..self }
     }
 
     /// This network with an object set encoder of `units` units (0: without one).
@@ -328,12 +299,6 @@ impl Spec {
                 (side, side)
             }
         }
-    }
-
-    /// Offsets the context kernel tells apart per axis: two objects of a W × H layout lie at
-    /// most M − 1 = max(W, H) − 1 apart along either axis of any view, so 2M − 1.
-    pub fn context_span(&self) -> usize {
-        2 * self.width.max(self.height).max(1) - 1
     }
 
     /// This network seeing the grid through `view`.
@@ -594,7 +559,7 @@ mod tests {
     fn without_the_task_inputs_a_composite_tasks_state_reads_as_a_skill_task_shows_it() {
         // Skill episodes show an empty sketch and task id 0, so a skills' network trained there
         // never learns the weights of the other values. Inside a composite task they would enter
-        // its first layer untrained (README, "The skills read the composite task"). With
+        // its first layer untrained (docs/findings.md). With
         // `task_inputs = false` a composite task's observation encodes as the same state in a
         // skill task, so the skills act as they learned to.
         let axe = EnvConfig::new(sim::Task::parse(Domain::Crafting, "axe").unwrap());

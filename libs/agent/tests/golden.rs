@@ -21,8 +21,8 @@ use agent::{Chain, Learner, LearnerConfig, Spec};
 use sim::{Domain, EnvConfig, Task};
 
 /// A skill transition (no task reward, not terminal, no high-level mask).
-fn skill_item<'a>(s: &'a [u8], s_next: &'a [u8], action: u8, skill_rewards: [f32; 6], chain: Chain, weight: f32, steps: u8) -> Item<'a> {
-    Item { s, s_next, action, skill_rewards, chain, weight, steps, reward: 0.0, terminated: false, next_mask: 0 }
+fn skill_item<'a>(s: &'a [u8], s_next: &'a [u8], action: u8, skill_rewards: [f32; 6], chain: Chain, weight: f32) -> Item<'a> {
+    Item { s, s_next, action, skill_rewards, chain, weight, steps: 1, reward: 0.0, terminated: false, next_mask: 0 }
 }
 
 fn spec() -> Spec {
@@ -77,9 +77,9 @@ fn loss_gradients_and_relabelled_targets_match_the_reference() {
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0), grid(18, 11, 12, 3, 0), grid(18, 11, 12, 0, 0)];
     let red_blue = Chain::new(&[0, 1]).unwrap();
     let items = [
-        skill_item(&obs[0], &obs[1], 2, [0.0; 6], Chain::single(0), 1.0, 1),
-        skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], red_blue, 0.5, 1),
-        skill_item(&obs[4], &obs[5], 0, [0.0; 6], red_blue, 0.8, 1),
+        skill_item(&obs[0], &obs[1], 2, [0.0; 6], Chain::single(0), 1.0),
+        skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], red_blue, 0.5),
+        skill_item(&obs[4], &obs[5], 0, [0.0; 6], red_blue, 0.8),
     ];
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();
     close(stats.loss, 0.08730045024829627, "loss");
@@ -128,7 +128,7 @@ fn checkpoints_resume_exactly() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut a = Learner::new(spec, LearnerConfig::default(), 9).unwrap();
     let obs = grid(17, 11, 12, 2, 0);
-    let items = [skill_item(&obs, &obs, 1, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0, 1)];
+    let items = [skill_item(&obs, &obs, 1, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0)];
     for _ in 0..3 {
         a.update(&items, &[]).unwrap();
     }
@@ -152,7 +152,7 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
     let chains = [Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
-    let items = [skill_item(&obs[0], &obs[1], 2, [0.0; 6], chains[0], 1.0, 1), skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chains[2], 0.5, 1)];
+    let items = [skill_item(&obs[0], &obs[1], 2, [0.0; 6], chains[0], 1.0), skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], chains[2], 0.5)];
     let written_out: Vec<Item> = items.iter().flat_map(|it| chains.iter().map(move |&chain| Item { chain, ..*it })).collect();
     for form in [RewardForm::Paper, RewardForm::NextState] {
         let config = LearnerConfig { form, ..Default::default() };
@@ -177,7 +177,7 @@ fn relabelling_every_chain_gives_the_gradients_of_the_rows_written_out() {
 fn an_update_is_adams_step_on_the_clipped_gradients() {
     let spec = spec();
     let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0)];
-    let items = [skill_item(&obs[0], &obs[1], 3, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0, 1)];
+    let items = [skill_item(&obs[0], &obs[1], 3, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0)];
     // A small clip norm, so that the scale is not 1.
     let config = LearnerConfig { grad_clip: 0.01, ..Default::default() };
     let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
@@ -191,37 +191,6 @@ fn an_update_is_adams_step_on_the_clipped_gradients() {
         assert_eq!(stats_update.grad_norm, stats.grad_norm);
         assert_eq!(learner.flat_weights(), host.concat());
     }
-}
-
-/// n-step rows (`Item::steps`): every step before the last had all skill rewards 0, so the
-/// target is the last step's one-step target times γ per step before it — for a plain success,
-/// a hand-over and a pending row alike.
-#[test]
-fn an_n_step_row_is_its_last_steps_target_discounted_per_step_before_it() {
-    use agent::relabel::RewardForm;
-    let spec = spec();
-    let obs = [grid(17, 11, 12, 2, 0), grid(16, 11, 12, 2, 0), grid(17, 11, 12, 2, 1), grid(17, 16, 12, 2, 0)];
-    let red_blue = Chain::new(&[0, 1]).unwrap();
-    let items = |steps: u8| {
-        [
-            skill_item(&obs[0], &obs[1], 2, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], Chain::single(0), 1.0, steps),
-            skill_item(&obs[2], &obs[3], 4, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], red_blue, 1.0, steps),
-            skill_item(&obs[1], &obs[2], 0, [0.0; 6], red_blue, 1.0, steps),
-        ]
-    };
-    let config = LearnerConfig { form: RewardForm::NextState, ..Default::default() };
-    let mut learner = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), config).unwrap();
-    let one = learner.gradients(&items(1), &[]).unwrap().0;
-    let three = learner.gradients(&items(3), &[]).unwrap().0;
-    assert_eq!(one.handovers, 1);
-    assert_eq!(one.targets[0], 1.0, "a plain success pays 1");
-    for (row, (y1, y3)) in one.targets.iter().zip(&three.targets).enumerate() {
-        close(*y3 as f64, 0.81 * *y1 as f64, &format!("row {row}: 3-step target against γ² × the one-step one"));
-    }
-    // The paper's form values the success step itself, which an n-step row does not keep.
-    let mut paper = Learner::with_weights(params(&spec, 0.0), params(&spec, 0.7), LearnerConfig::default()).unwrap();
-    assert!(paper.gradients(&items(3), &[]).is_err());
-    assert!(paper.gradients(&items(1), &[]).is_ok());
 }
 
 /// The high level's shape (no chain slots, one output per chain: 3 here) and its SMDP target

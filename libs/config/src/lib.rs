@@ -173,14 +173,7 @@ impl RunConfig {
             c.learner.max_order = c.learner.max_order.max(arm.min_order());
             c.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
         }
-        let l = &self.learner;
-        if l.n_step > 1 && l.reward_form != RewardForm::NextState {
-            return Err(format!(
-                "learner.n_step {} needs learner.reward_form \"next_state\" (the paper's form values the success step, which an n-step transition does not keep)",
-                l.n_step
-            ));
-        }
-        if !self.train.arms().is_empty() && self.train.skills == SkillSource::Learned && l.budget_env_steps == 0 {
+        if !self.train.arms().is_empty() && self.train.skills == SkillSource::Learned && self.learner.budget_env_steps == 0 {
             return Err("learner.budget_env_steps must be positive in a training config (train.arms): each arm's skill stage ends at it".into());
         }
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
@@ -204,17 +197,14 @@ impl RunConfig {
         if l.relabel_handovers && !l.relabel.draws() {
             return Err("learner.relabel_handovers needs learner.relabel = \"sampled\" or \"singles\" (the others relabel every chain or none)".into());
         }
-        if l.context_nearest && l.context == 0 {
-            return Err("learner.context_nearest needs the context encoder: set learner.context to its channels (1..=64)".into());
-        }
         if l.objects > 0 && l.view == agent::View::Grid {
             return Err("learner.objects needs an egocentric view: set learner.view to \"egocentric\" or \"egocentric_sectors\"".into());
         }
         if l.object_local && l.objects == 0 {
             return Err("learner.object_local is the object set encoder's input: set learner.objects to its units".into());
         }
-        if !l.positions && (l.objects == 0 || l.context > 0) {
-            return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0 and learner.context = 0".into());
+        if !l.positions && l.objects == 0 {
+            return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0".into());
         }
         if self.run.hang_s > 0.0 && self.run.hang_s < MIN_HANG_S {
             return Err(format!(
@@ -268,8 +258,6 @@ impl RunConfig {
         let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden)
             .map_err(|e| e.to_string())?
             .with_view(l.view)
-            .with_context(l.context)
-            .with_context_nearest(l.context_nearest)
             .with_objects(l.objects)
             .with_object_layers(l.object_layers)
             .with_positions(l.positions)
@@ -682,24 +670,12 @@ mod tests {
         let e = RunConfig::parse("[env]\nenvs = 65\n", "x", &[]).unwrap_err().to_string();
         assert!(e.contains("env.envs"), "{e}");
         assert_eq!(parse_overrides(&["order=2".into()], Some("planner")).unwrap(), vec![("planner.order".to_string(), "2".to_string())]);
-        let e = RunConfig::parse("[learner]\nn_step = 3\n", "x", &[]).unwrap_err().to_string();
-        assert!(e.contains("learner.n_step") && e.contains("next_state"), "{e}");
-        assert!(RunConfig::parse("[learner]\nn_step = 3\nreward_form = \"next_state\"\n", "x", &[]).is_ok());
-        let e = RunConfig::parse("[learner]\nn_step = 0\n", "x", &[]).unwrap_err().to_string();
-        assert!(e.contains("learner.n_step"), "{e}");
-        let e = RunConfig::parse("[learner]\ncontext = 65\n", "x", &[]).unwrap_err().to_string();
-        assert!(e.contains("learner.context"), "{e}");
-        let e = RunConfig::parse("[learner]\ncontext_nearest = true\n", "x", &[]).unwrap_err().to_string();
-        assert!(e.contains("learner.context_nearest"), "{e}");
-        let c = RunConfig::parse("[learner]\ncontext = 8\ncontext_nearest = true\n", "x", &[]).unwrap();
-        assert!(c.skills_spec().unwrap().context_nearest);
         for (bad, key) in [
             ("objects = 300\nview = \"egocentric_sectors\"", "learner.objects"),
             ("objects = 64", "learner.objects needs an egocentric view"),
             ("objects = 64\nview = \"egocentric_sectors\"\nobject_layers = 3", "learner.object_layers"),
             ("positions = false", "learner.positions"),
             ("object_local = true", "learner.object_local"),
-            ("objects = 64\nview = \"egocentric_sectors\"\ncontext = 4\npositions = false", "learner.positions"),
         ] {
             let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
             assert!(e.contains(key), "{bad}: {e}");

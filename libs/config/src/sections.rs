@@ -336,11 +336,6 @@ pub struct LearnerSection {
     /// A higher-order row whose first skill has not succeeded keeps that skill's reward below ρ
     /// (the distance bonus) instead of the paper's 0.
     pub pending_bonus: bool,
-    /// n-step returns: the executor sends transitions spanning up to this many env steps, cut
-    /// at any skill reward, a chain change and the episode's end; the learner discounts their
-    /// targets by γ per step (1: one-step returns, the paper's). More than 1 needs
-    /// reward_form next_state.
-    pub n_step: usize,
     /// Longest chain the network takes (its chain slots).
     pub max_order: usize,
     /// Width of each cell's learned embedding (the paper's per-cell encodings).
@@ -350,14 +345,6 @@ pub struct LearnerSection {
     /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
     /// (the same encodings over the grid seen from the agent; see `agent::View`).
     pub view: agent::View,
-    /// Channels of the context encoder (0: none, the paper's network): features of each object
-    /// cell from the objects around it, through one kernel shared by every cell, per (kind,
-    /// kind, offset) — a convolution as wide as the grid taken at the object cells (see
-    /// `agent::net`). At most 64.
-    pub context: usize,
-    /// Whether the context encoder reads, per kind, only the objects nearest to each object
-    /// cell (`agent::Spec::context_nearest`) rather than every one. Needs `context` > 0.
-    pub context_nearest: bool,
     /// Units of the object set encoder (0: none, the paper's network): every object of the
     /// egocentric view valued on its own under the row's chain, from its kind, its place from
     /// the agent and the steps to the nearest object of each kind, then pooled into the first
@@ -369,8 +356,7 @@ pub struct LearnerSection {
     /// Whether the first layer keeps the paper's per-position encodings (a projection of each
     /// cell's object at each position; `agent::Spec::positions`). False leaves the object set
     /// encoder alone to read the view, which in the exact-target fit of Crafting's pairs learns
-    /// faster and further. False needs `objects` > 0 and no
-    /// `context`.
+    /// faster and further. False needs `objects` > 0.
     pub positions: bool,
     /// Whether the object set encoder also reads the 3 × 3 cells around the agent, one-hot
     /// (`agent::Spec::object_local`): the walls and what lies beside the agent, which the
@@ -407,13 +393,10 @@ impl Default for LearnerSection {
             relabel_sample: 4,
             relabel_handovers: false,
             pending_bonus: false,
-            n_step: 1,
             max_order: 2,
             embed: 8,
             hidden: 256,
             view: agent::View::Grid,
-            context: 0,
-            context_nearest: false,
             objects: 0,
             object_layers: 1,
             positions: true,

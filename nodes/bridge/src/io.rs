@@ -366,7 +366,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     // This incarnation: a restarted bridge's frames are told from its predecessor's.
     let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
     let k = config.env.envs;
-    let transitions_max = k * config.learner.n_step.max(1);
+    let transitions_max = k;
     let (queue, cache) = (config.bridge.queue, config.bridge.cache);
     let skills_len = if config.learner.enabled { agent::net::param_count(&config.skills_spec().map_err(anyhow::Error::msg)?) } else { 0 };
     let high_len = if config.high.enabled { agent::net::param_count(&config.high_spec().map_err(anyhow::Error::msg)?) } else { 0 };

@@ -24,9 +24,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let obs_sub = bus.obs_subscriber()?;
     let cmd_sub = bus.command_subscriber()?;
     let action_pub = bus.action_publisher(k)?;
-    // A tick closes at most n windows per env (n-step returns).
-    let n_step = config.learner.n_step.max(1);
-    let transition_pub = bus.transition_publisher(k * n_step)?;
+    let transition_pub = bus.transition_publisher(k)?;
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("executor")?;
     let wake_env = bus.wake_notifier("env")?;
@@ -34,7 +32,6 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, messages::part_seed(config.run.seed, bus.origin));
     exec.epsilon = config.executor.epsilon;
     exec.set_loop_guard(config.executor.loop_guard == config::LoopGuardMode::Always);
-    exec.set_n_step(n_step);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
     let spec = config.skills_spec().map_err(anyhow::Error::msg)?;
     let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() { Some(bus.weights_subscriber(false)?) } else { None };

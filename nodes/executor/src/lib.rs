@@ -8,11 +8,9 @@
 //! reported as metrics.
 
 pub mod io;
-pub mod nstep;
 
 use agent::{Chain, LoopGuard, Policy};
 use messages::{EnvAction, EnvCommand, EnvObs, Transition};
-use nstep::NStep;
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
 
@@ -58,8 +56,6 @@ pub struct Executor {
     /// whenever its (episode, chain) changes or its first skill ends.
     guard: LoopGuard,
     guard_key: Vec<(u64, [u8; messages::MAX_ORDER], u8)>,
-    /// Per env: the n-step windows still open (`learner.n_step`).
-    windows: Vec<NStep>,
 }
 
 impl Executor {
@@ -85,13 +81,7 @@ impl Executor {
             learned_actions: Vec::new(),
             guard: LoopGuard::new(k, false),
             guard_key: vec![(u64::MAX, [0; messages::MAX_ORDER], 0); k],
-            windows: (0..k).map(|_| NStep::new(1)).collect(),
         }
-    }
-
-    /// Sends transitions spanning up to `n` env steps (n-step returns; 1 by default).
-    pub fn set_n_step(&mut self, n: usize) {
-        self.windows = (0..self.oracles.len()).map(|_| NStep::new(n)).collect();
     }
 
     /// The learned skills never take an action again from an observation they already took it
@@ -113,7 +103,7 @@ impl Executor {
         for (i, o) in obs.iter().enumerate().take(self.oracles.len()) {
             if let Some((prev, a)) = self.previous[i].take() {
                 if prev.episode == o.episode && o.first == 0 {
-                    self.windows[i].push(transition(&prev, a, o), transitions);
+                    transitions.push(transition(&prev, a, o));
                     self.track_skill(i, &a, o);
                 }
             }

@@ -16,7 +16,6 @@ impl Params {
         } else {
             Tensor::zeros((rows, self.spec.hidden), candle_core::DType::F32, &Device::Cpu)?
         };
-        let gathered = if self.spec.context > 0 { (gathered + self.context_graph(cells, rows)?)? } else { gathered };
         let gathered = match self.objects_forward(cells, extra)? {
             Some(objects) => (gathered + objects)?,
             None => gathered,

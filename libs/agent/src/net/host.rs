@@ -105,8 +105,7 @@ impl Params {
     }
 
     /// The first layer's product (before its bias) from host projections: the gathered cell
-    /// sums, the context features' part ([`Params::add_context`]), the dense inputs' part and
-    /// the object set encoder's ([`Params::add_objects`], per row),
+    /// sums, the dense inputs' part and the object set encoder's ([`Params::add_objects`], per row),
     /// [rows, hidden]. `idx` holds the gather indices of
     /// `cells` per group of rows that share their cells (the rows of one transition, one per
     /// chain it is relabelled for), `group[j]` is row j's group (None: a group per row), and
@@ -123,7 +122,6 @@ impl Params {
         let mut pre = vec![0f32; (idx.len() / s.cells) * h];
         if s.positions {
             gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
-            self.add_context(idx, &mut pre)?;
         }
         if let Some(group) = group {
             pre = group.iter().flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied()).collect();

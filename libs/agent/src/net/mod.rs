@@ -14,7 +14,6 @@
 //! where only the matrix products are candle ops. A unit test holds the two to the same values
 //! and gradients.
 
-mod context;
 mod graph;
 mod host;
 mod kernels;
@@ -34,17 +33,15 @@ pub use rows::{argmax, max, q_rows, Rows};
 use candle_core::{Device, Tensor, Var};
 use sim::Rng;
 
-use crate::spec::{Spec, CONTEXT_KINDS, NUM_OBJECTS};
+use crate::spec::{Spec, NUM_OBJECTS};
 use crate::{AgentError, Result};
 
 /// Parameter names (the order of every flat vector, checkpoint and weights message): the
-/// paper's network's ten, sorted, then the context encoder's three when the spec has one, then
-/// the object set encoder's four when it has one and its second layer's two when it has two
+/// paper's network's ten, sorted, then the object set encoder's four when the spec has one, its
+/// second layer's two when it has two and its local map when it reads the cells around the agent
 /// ([`names`]), so a network without them keeps the layout it always had.
-pub const NAMES: [&str; 20] = [
-    "adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "ctx.a", "ctx.b", "ctx.w", "obj.b", "obj.wd", "obj.wp", "obj.wx", "obj.b2",
-    "obj.w2", "obj.wl",
-];
+pub const NAMES: [&str; 17] =
+    ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "obj.b", "obj.wd", "obj.wp", "obj.wx", "obj.b2", "obj.w2", "obj.wl"];
 /// Positions in NAMES.
 pub const ADV_B: usize = 0;
 pub const ADV_W: usize = 1;
@@ -56,17 +53,12 @@ pub const L2_B: usize = 6;
 pub const L2_W: usize = 7;
 pub const VALUE_B: usize = 8;
 pub const VALUE_W: usize = 9;
-/// The context encoder's (`Spec::context` > 0): the features' map into a cell's embedding, per
-/// kind a bias, and the kernel per (kind, kind around it, offset).
-pub const CTX_A: usize = 10;
-pub const CTX_B: usize = 11;
-pub const CTX_W: usize = 12;
 /// The object set encoder's (`Spec::objects` > 0; `net/objects.rs`): the units' bias, the map
 /// of the row's dense inputs into them, the pooled units' map into the first layer, the
 /// objects' features' map into the units, then with `Spec::object_layers` = 2 the second
 /// layer's bias and weights, then with `Spec::object_local` the map of the cells around the
-/// agent into the units. Where they start depends on the context encoder ([`objects_at`]).
-pub const OBJ_NAMES: std::ops::Range<usize> = CTX_W + 1..NAMES.len();
+/// agent into the units.
+pub const OBJ_NAMES: std::ops::Range<usize> = VALUE_W + 1..NAMES.len();
 
 /// The object set encoder's parameters in `spec`'s network, as their names.
 fn object_names(spec: &Spec) -> Vec<&'static str> {
@@ -89,21 +81,9 @@ pub fn object_params(spec: &Spec) -> usize {
     object_names(spec).len()
 }
 
-/// Where the object set encoder's parameters start in [`names`] order.
-pub fn objects_at(spec: &Spec) -> usize {
-    if spec.context > 0 {
-        CTX_W + 1
-    } else {
-        CTX_A
-    }
-}
-
 /// The names of the parameters of `spec`'s network, in order.
 pub fn names(spec: &Spec) -> Vec<&'static str> {
-    let mut names = NAMES[..CTX_A].to_vec();
-    if spec.context > 0 {
-        names.extend_from_slice(&NAMES[CTX_A..=CTX_W]);
-    }
+    let mut names = NAMES[..OBJ_NAMES.start].to_vec();
     names.extend(object_names(spec));
     names
 }
@@ -113,10 +93,6 @@ pub fn shapes(spec: &Spec) -> Vec<Vec<usize>> {
     let (h, a) = (spec.hidden, spec.actions);
     let mut shapes =
         vec![vec![a], vec![h, a], vec![NUM_OBJECTS, spec.embed], vec![h], vec![spec.cells, spec.embed, h], vec![spec.extra(), h], vec![h], vec![h, h], vec![1], vec![h, 1]];
-    if spec.context > 0 {
-        let (k, c, span) = (CONTEXT_KINDS, spec.context, spec.context_span());
-        shapes.extend([vec![c, spec.embed], vec![k, c], vec![k, k, span * span, c]]);
-    }
     if spec.objects > 0 {
         let u = spec.objects;
         shapes.extend([vec![u], vec![spec.extra(), u], vec![2 * u, h], vec![objects::object_width(spec), u]]);
@@ -144,8 +120,7 @@ pub struct Params {
 
 impl Params {
     /// PyTorch's default initialisation from a seeded RNG, in [`names`] order: Linear weights
-    /// and biases uniform in ±1/√fan_in, embeddings standard normal. The context kernel's fan-in
-    /// is a nominal count of objects around a cell, a quarter of the layout's cells.
+    /// and biases uniform in ±1/√fan_in, embeddings standard normal.
     pub fn init(spec: &Spec, seed: u64) -> Result<Params> {
         let mut rng = Rng::derived(seed, 0x5_EE_D0_F4_E7);
         let fan_in_1 = spec.input_width() as f64;
@@ -158,8 +133,6 @@ impl Params {
                 _ => {
                     let fan_in = match *name {
                         "l1.b" | "l1.cells" | "l1.extra" => fan_in_1,
-                        "ctx.a" => spec.context as f64,
-                        "ctx.b" | "ctx.w" => (spec.width * spec.height / 4).max(1) as f64,
                         "obj.b" | "obj.wd" | "obj.wx" | "obj.wl" => (objects::object_width(spec) + spec.extra() + if spec.object_local { objects::LOCAL_WIDTH } else { 0 }) as f64,
                         "obj.wp" => (2 * spec.objects) as f64,
                         "obj.b2" | "obj.w2" => spec.objects as f64,
@@ -282,63 +255,15 @@ mod tests {
         }
     }
 
-    /// With the context encoder: on the grid, and in the egocentric view (whose window has
-    /// positions the kernel's span does not reach from one corner to the other); 5 channels,
-    /// reading every object around a cell and only the nearest of each kind (random layouts
-    /// hold several of each, at ties too).
-    #[test]
-    fn the_context_encoders_hand_forward_and_backward_match_candle_autograd() {
-        let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::Egocentric);
-        for spec in [spec().with_context(5), high_spec().with_context(5), ego.with_context(5)] {
-            assert_eq!(names(&spec).len(), 13);
-            for nearest in [false, true] {
-                hand_against_candle(spec.with_context_nearest(nearest));
-            }
-        }
-    }
-
-    /// With the object set encoder, in the egocentric view and with the context encoder
-    /// beside it; 5 units.
+    /// With the object set encoder, in the egocentric view; 5 units.
     #[test]
     fn the_object_encoders_hand_forward_and_backward_match_candle_autograd() {
         let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::EgocentricSectors);
         let alone = ego.with_objects(5).with_positions(false).with_object_local(true);
-        for spec in [
-            ego.with_objects(5),
-            ego.with_objects(5).with_context(3),
-            ego.with_objects(5).with_object_layers(2),
-            ego.with_objects(5).with_positions(false),
-            alone,
-            alone.with_object_layers(2),
-        ] {
-            assert_eq!(names(&spec).len(), 10 + 3 * (spec.context > 0) as usize + 4 + 2 * (spec.object_layers == 2) as usize + spec.object_local as usize);
+        for spec in [ego.with_objects(5), ego.with_objects(5).with_object_layers(2), ego.with_objects(5).with_positions(false), alone, alone.with_object_layers(2)] {
+            assert_eq!(names(&spec).len(), 10 + 4 + 2 * (spec.object_layers == 2) as usize + spec.object_local as usize);
             hand_against_candle(spec);
         }
-    }
-
-    /// The encoder sees what lies around an object: moving one object changes the features of
-    /// the others, and an observation without two objects gets only the kinds' biases.
-    #[test]
-    fn context_features_depend_on_the_objects_around() {
-        let spec = spec().with_context(4);
-        let params = Params::init(&spec, 9).unwrap();
-        let h = spec.hidden;
-        let ctx = |cells: &[u32]| {
-            let mut pre = vec![0f32; h];
-            params.add_context(cells, &mut pre).unwrap();
-            pre
-        };
-        // Empty cells (id 1) but for a tree (4) at position 0 and a toolshed (7) at 3 or 4.
-        let layout = |objs: &[(usize, u32)]| -> Vec<u32> {
-            let mut v: Vec<u32> = (0..spec.cells).map(|p| (p * NUM_OBJECTS + 1) as u32).collect();
-            for &(p, o) in objs {
-                v[p] = (p * NUM_OBJECTS) as u32 + o;
-            }
-            v
-        };
-        let (a, b) = (ctx(&layout(&[(0, 4), (3, 7)])), ctx(&layout(&[(0, 4), (4, 7)])));
-        assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4), "the toolshed's place changes the features");
-        assert!(ctx(&layout(&[])).iter().all(|&x| x == 0.0), "no objects, no features");
     }
 
     fn hand_against_candle(spec: Spec) {
@@ -364,7 +289,6 @@ mod tests {
         let e = params.tensors[EMBED].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
-        let sq = params.context_grads(&rows.cells, &d_pre, &mut grads).unwrap().unwrap_or(sq);
         // The object set encoder's host backward, from what its host forward kept.
         if let (_, Some(kept)) = params.first_layer_kept(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap() {
             params.object_grads_of(&kept, &d_pre, &mut grads).unwrap();

@@ -12,7 +12,7 @@
 //! workbench lies three steps further" for wood → workbench and ignore it for wood alone: what a
 //! pair's look-ahead needs of each candidate target, the same wherever the tree lies. The paper's
 //! per-position encodings must learn each pair of positions on its own, and in probes held about
-//! 0.65 of the look-ahead where a set encoder held 0.94 (README, "A set encoder over the objects").
+//! 0.65 of the look-ahead where a set encoder held 0.94 (docs/findings.md).
 //!
 //! Cost: Wx x_o once per observation, Wd d once per row, then objects × units additions and a
 //! max per row: a few ten thousand operations a row besides the two small products. The graph is
@@ -22,14 +22,32 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 
 use super::graph::contiguous;
 
-use super::context::{objects, steps};
 use super::*;
+use crate::spec::{OBJECT_KINDS, SECTOR_IDS};
+
+/// The objects of one observation's gather indices (index p·NUM_OBJECTS + o per position):
+/// their positions and kinds (o − 4), in position order.
+fn objects(idx: &[u32], out: &mut Vec<(usize, usize)>) {
+    out.clear();
+    for (p, &g) in idx.iter().enumerate() {
+        let o = g as usize % NUM_OBJECTS;
+        if SECTOR_IDS.contains(&o) {
+            out.push((p, o - SECTOR_IDS.start));
+        }
+    }
+}
+
+/// Steps between positions p and q along the rows and columns of `Spec::position_grid`.
+fn steps(spec: &Spec, p: usize, q: usize) -> usize {
+    let (_, cols) = spec.position_grid();
+    (p / cols).abs_diff(q / cols) + (p % cols).abs_diff(q % cols)
+}
 
 /// The width of an object's features on the view `spec`: kind, ahead and right one-hot, three
 /// scaled offsets, the steps to the nearest object of each kind.
 pub fn object_width(spec: &Spec) -> usize {
     let (side, _) = spec.position_grid();
-    CONTEXT_KINDS + 2 * side + 3 + CONTEXT_KINDS
+    OBJECT_KINDS + 2 * side + 3 + OBJECT_KINDS
 }
 
 /// The width of the cells around the agent the encoder reads with `Spec::object_local`: the
@@ -81,9 +99,9 @@ pub(super) fn object_features(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<usize>
         for (v, &(p, k)) in x[at..].chunks_exact_mut(dx).zip(&objs) {
             let (f, r) = ((p / cols) as i64 - half, (p % cols) as i64 - half);
             v[k] = 1.0;
-            v[CONTEXT_KINDS + (f + half) as usize] = 1.0;
-            v[CONTEXT_KINDS + side + (r + half) as usize] = 1.0;
-            let s = &mut v[CONTEXT_KINDS + 2 * side..];
+            v[OBJECT_KINDS + (f + half) as usize] = 1.0;
+            v[OBJECT_KINDS + side + (r + half) as usize] = 1.0;
+            let s = &mut v[OBJECT_KINDS + 2 * side..];
             s[0] = f as f32 / half.max(1) as f32;
             s[1] = r as f32 / half.max(1) as f32;
             s[2] = (f.abs() + r.abs()) as f32 / scale;
@@ -114,11 +132,6 @@ fn object_inputs(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<f32>, usize) {
 }
 
 impl Params {
-    /// Where the set encoder's parameters start in [`names`] order.
-    fn objects_at(&self) -> usize {
-        objects_at(&self.spec)
-    }
-
     /// The set encoder's part of the first layer ([rows, hidden]) as a candle graph on the
     /// weights `w` (`obj.*` in [`names`] order): `idx` holds one observation's gather indices
     /// per group, `group[j]` row j's group (None: a group per row), `extra` the rows' dense
@@ -183,7 +196,7 @@ impl Params {
         if self.spec.objects == 0 {
             return Ok(());
         }
-        let at = self.objects_at();
+        let at = OBJ_NAMES.start;
         let vars = self.tensors[at..at + object_params(&self.spec)].iter().map(Var::from_tensor).collect::<candle_core::Result<Vec<_>>>()?;
         let w: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let out = self.objects_graph(&w, idx, group, extra)?.expect("an encoder");
@@ -196,7 +209,7 @@ impl Params {
         if self.spec.objects == 0 {
             return Ok(None);
         }
-        let at = self.objects_at();
+        let at = OBJ_NAMES.start;
         let (idx, extra) = (cells.flatten_all()?.to_vec1::<u32>()?, extra.flatten_all()?.to_vec1::<f32>()?);
         self.objects_graph(&self.tensors[at..at + object_params(&self.spec)], &idx, None, &extra)
     }
@@ -282,7 +295,7 @@ impl CustomOp2 for AddRelu {
 /// [rows, most] (1 at an object, 0 at padding); 0 for a row without objects. The gradient of
 /// a max goes to the first object holding it. candle's max and sum over a middle dimension,
 /// the mask's product and the division cost more than the rest of the encoder's elementwise
-/// work together (`perf` on a bus learner, README "The object set encoder in the learner").
+/// work together (`perf` on a bus learner).
 struct MaskedPool;
 
 impl CustomOp2 for MaskedPool {
@@ -368,8 +381,8 @@ mod tests {
         let tree = &x[..dx];
         let scale = (2 * half) as f32;
         assert_eq!(tree[0], 1.0, "kind: the first object kind");
-        assert_eq!((tree[CONTEXT_KINDS + half + 2], tree[CONTEXT_KINDS + side + half]), (1.0, 1.0), "two ahead, straight on");
-        let s = &tree[CONTEXT_KINDS + 2 * side..];
+        assert_eq!((tree[OBJECT_KINDS + half + 2], tree[OBJECT_KINDS + side + half]), (1.0, 1.0), "two ahead, straight on");
+        let s = &tree[OBJECT_KINDS + 2 * side..];
         assert_eq!(s[2], 2.0 / scale, "two steps from the agent");
         assert_eq!(s[3 + 4], 3.0 / scale, "its nearest workbench three steps away");
         assert_eq!(s[3], 1.0, "no other tree");
@@ -377,7 +390,7 @@ mod tests {
         let to_workbench = |objs: &[(usize, u32)]| {
             let (x, _, _) = object_inputs(&spec, &layout(objs));
             let tree = x.chunks_exact(dx).find(|v| v[0] == 1.0).expect("the tree");
-            tree[CONTEXT_KINDS + 2 * side + 3 + 4]
+            tree[OBJECT_KINDS + 2 * side + 3 + 4]
         };
         assert_eq!(to_workbench(&[(at(2, 0), 4), (at(-1, 0), 8)]), 3.0 / scale, "the workbench behind is three steps from it too");
         assert_eq!(to_workbench(&[(at(2, 0), 4), (at(2, 1), 8), (at(-1, 0), 8)]), 1.0 / scale, "the nearest of two");

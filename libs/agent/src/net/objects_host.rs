@@ -130,7 +130,7 @@ fn wl_slot(s: &Spec) -> usize {
 impl Params {
     fn object_weights(&self) -> Result<Weights> {
         let s = &self.spec;
-        let at = objects_at(s);
+        let at = OBJ_NAMES.start;
         let w = &self.tensors[at..at + object_params(s)];
         let v = |t: &Tensor| with_values(t, <[f32]>::to_vec);
         let second = if s.object_layers == 2 { Some((v(&w[B2])?, v(&w[W2])?)) } else { None };
@@ -225,7 +225,7 @@ impl Params {
             return Err(AgentError::Invalid(format!("the object encoder kept {rows} rows, got the gradient of {}", d_pre.len() / h)));
         }
         let w = self.object_weights()?;
-        let grads = &mut grads[objects_at(s)..objects_at(s) + object_params(s)];
+        let grads = &mut grads[OBJ_NAMES.start..OBJ_NAMES.start + object_params(s)];
         let resized = |g: &mut Vec<f32>, n: usize| {
             g.clear();
             g.resize(n, 0.0);
@@ -351,7 +351,7 @@ mod tests {
             let (rows, h) = (group.len(), spec.hidden);
             let mut pre = vec![0f32; rows * h];
             let kept = params.add_objects(&idx, Some(&group), &extra, &mut pre).unwrap().expect("an encoder");
-            let at = objects_at(&spec);
+            let at = OBJ_NAMES.start;
             let graph = params.objects_graph(&params.tensors[at..at + object_params(&spec)], &idx, Some(&group), &extra).unwrap().unwrap();
             let want = graph.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             for (j, (g, w)) in pre.iter().zip(&want).enumerate() {

@@ -123,7 +123,8 @@ fn curves(figure: &'static str, x_desc: &str, y_desc: &str, panels: &[Panel]) ->
         for (panel, area) in panels.iter().zip(areas) {
             let bands: Vec<Vec<(f64, f64, f64)>> = panel.curves.iter().map(Curve::band).collect();
             let x_max = bands.iter().flatten().map(|b| b.0).fold(1.0, f64::max) / 1000.0;
-            let y_max = bands.iter().flatten().map(|b| b.1 + b.2).fold(1.05, f64::max);
+            // Headroom above the highest band, so that its top stays in view.
+            let y_max = bands.iter().flatten().map(|b| b.1 + b.2).fold(1.0, f64::max) * 1.05;
             let mut chart = ChartBuilder::on(&area)
                 .caption(format!("{figure}: {}", panel.title), (SANS, 20))
                 .margin(12)
@@ -169,7 +170,8 @@ pub fn fig5(title: &str, tasks: &[String], arms: &[(String, Vec<(f64, f64)>)]) -
         return Err(PlotError::Empty("Figure 5"));
     }
     let n = tasks.len();
-    let y_max = arms.iter().flat_map(|a| a.1.iter()).map(|(m, s)| m + s).fold(1.05, f64::max);
+    // Headroom above the highest bar and its interval, so that both stay in view.
+    let y_max = arms.iter().flat_map(|a| a.1.iter()).map(|(m, s)| m + s).fold(1.0, f64::max) * 1.05;
     render("Figure 5", (110 * n as u32).max(560) + 80, 460, |root| {
         let mut chart = ChartBuilder::on(&root)
             .caption(format!("Figure 5: {title}"), (SANS, 20))

@@ -5,11 +5,25 @@
 use std::process::Command;
 
 fn main() {
-    let git = |args: &[&str]| Command::new("git").args(args).output().ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let git = |args: &[&str]| {
+        Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
     let version = match git(&["rev-parse", "--short=10", "HEAD"]) {
         Some(rev) if !rev.is_empty() => {
             // Only the code that goes into the binaries counts: configs, docs and tests do not.
-            let code = ["Cargo.toml", "Cargo.lock", "launch", "libs", "messages", "nodes"];
+            let code = [
+                "Cargo.toml",
+                "Cargo.lock",
+                "launch",
+                "libs",
+                "messages",
+                "nodes",
+            ];
             let mut args = vec!["status", "--porcelain", "--untracked-files=no", "--"];
             let top = git(&["rev-parse", "--show-toplevel"]).unwrap_or_default();
             let paths: Vec<String> = code.iter().map(|p| format!("{top}/{p}")).collect();
@@ -19,7 +33,10 @@ fn main() {
                 _ => rev,
             }
         }
-        _ => format!("v{}", std::env::var("CARGO_PKG_VERSION").unwrap_or_default()),
+        _ => format!(
+            "v{}",
+            std::env::var("CARGO_PKG_VERSION").unwrap_or_default()
+        ),
     };
     println!("cargo:rustc-env=SOS_CODE_VERSION={version}");
     if let Some(dir) = git(&["rev-parse", "--absolute-git-dir"]) {
@@ -28,7 +45,14 @@ fn main() {
             println!("cargo:rerun-if-changed={}", dir.join(f).display());
         }
         // A directory is scanned whole: any edit of the code reruns this, so `-dirty` is current.
-        for p in ["../Cargo.toml", "../Cargo.lock", "src", "../libs", "../messages", "../nodes"] {
+        for p in [
+            "../Cargo.toml",
+            "../Cargo.lock",
+            "src",
+            "../libs",
+            "../messages",
+            "../nodes",
+        ] {
             println!("cargo:rerun-if-changed={p}");
         }
     }

@@ -3,25 +3,40 @@
 use std::process::{Command, Output};
 
 fn sos(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sos")).args(args).output().expect("run sos")
+    Command::new(env!("CARGO_BIN_EXE_sos"))
+        .args(args)
+        .output()
+        .expect("run sos")
 }
 
 fn stdout(o: &Output) -> String {
-    assert!(o.status.success(), "sos failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "sos failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     String::from_utf8(o.stdout.clone()).unwrap()
 }
 
 /// A fresh folder, removed when the guard goes (a test that panics included).
 fn temp_dir(name: &str) -> tempfile::TempDir {
-    tempfile::Builder::new().prefix(&format!("sos-cli-{name}-")).tempdir().unwrap()
+    tempfile::Builder::new()
+        .prefix(&format!("sos-cli-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 #[test]
 fn sample_then_replay_as_json() {
     let folder = temp_dir("replay");
     let dir = folder.path();
-    let map = stdout(&sos(&["env", "sample", "--domain", "crafting", "--task", "plank", "--seed", "4"]));
-    assert!(map.starts_with("crafting task=plank max_steps=50 ring=true dist_bonus=false\n"), "{map}");
+    let map = stdout(&sos(&[
+        "env", "sample", "--domain", "crafting", "--task", "plank", "--seed", "4",
+    ]));
+    assert!(
+        map.starts_with("crafting task=plank max_steps=50 ring=true dist_bonus=false\n"),
+        "{map}"
+    );
     let path = dir.join("plank.map");
     std::fs::write(&path, &map).unwrap();
     // The oracle's own solution (second order), replayed through the CLI, must make the plank.
@@ -29,7 +44,8 @@ fn sample_then_replay_as_json() {
     let mut e = env.clone();
     let mut oracle = sim::oracle::SkillOracle::new();
     let mut rng = sim::Rng::new(0);
-    let mut follower = sim::oracle::SketchFollower::new(env.task().sketch(), sim::oracle::Order::N(2));
+    let mut follower =
+        sim::oracle::SketchFollower::new(env.task().sketch(), sim::oracle::Order::N(2));
     let mut actions = Vec::new();
     let mut chain = Vec::new();
     loop {
@@ -42,8 +58,19 @@ fn sample_then_replay_as_json() {
             break;
         }
     }
-    let out = stdout(&sos(&["env", "replay", "--map", path.to_str().unwrap(), "--actions", &actions.join(","), "--json"]));
-    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let out = stdout(&sos(&[
+        "env",
+        "replay",
+        "--map",
+        path.to_str().unwrap(),
+        "--actions",
+        &actions.join(","),
+        "--json",
+    ]));
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), actions.len());
     let last = lines.last().unwrap();
     assert_eq!(last["terminated"], true);
@@ -51,7 +78,10 @@ fn sample_then_replay_as_json() {
     assert_eq!(last["inventory"], serde_json::json!(["plank", "wood"]));
     let t = last["step"].as_f64().unwrap();
     let want = (-(t - 10.0) / 10.0).exp();
-    assert!((last["reward"].as_f64().unwrap() - want).abs() < 1e-12, "plank at step {t} earns exp(-(t-10)/10): {last}");
+    assert!(
+        (last["reward"].as_f64().unwrap() - want).abs() < 1e-12,
+        "plank at step {t} earns exp(-(t-10)/10): {last}"
+    );
     assert_eq!(last["carrying"], serde_json::Value::Null);
     assert_eq!(last["map"].as_str().unwrap().lines().count(), 8);
     assert_eq!(lines[0]["step"], 1);
@@ -62,9 +92,24 @@ fn replay_stops_at_truncation_and_reports_carrying() {
     let folder = temp_dir("trunc");
     let dir = folder.path();
     let path = dir.join("p.map");
-    std::fs::write(&path, "placement task=both max_steps=3\n########\n###.rb.#\n#...^..#\n########\n").unwrap();
-    let out = stdout(&sos(&["env", "replay", "--map", path.to_str().unwrap(), "--actions", "3,6,6,6,6", "--json"]));
-    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    std::fs::write(
+        &path,
+        "placement task=both max_steps=3\n########\n###.rb.#\n#...^..#\n########\n",
+    )
+    .unwrap();
+    let out = stdout(&sos(&[
+        "env",
+        "replay",
+        "--map",
+        path.to_str().unwrap(),
+        "--actions",
+        "3,6,6,6,6",
+        "--json",
+    ]));
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), 3, "stops after the truncating step");
     assert_eq!(lines[0]["carrying"], "red");
     assert_eq!(lines[0]["agent"], serde_json::json!([4, 2, 3]));
@@ -88,9 +133,16 @@ fn bad_input_is_one_line_and_non_zero() {
     rows.push(format!("#>rb{}#", ".".repeat(35)));
     rows.extend((0..37).map(|_| format!("#{}#", ".".repeat(38))));
     rows.push("#".repeat(40));
-    std::fs::write(&big_map, format!("placement task=both\n{}\n", rows.join("\n"))).unwrap();
+    std::fs::write(
+        &big_map,
+        format!("placement task=both\n{}\n", rows.join("\n")),
+    )
+    .unwrap();
     let placement = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/placement.toml");
-    let experiment = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/experiments/table1.toml");
+    let experiment = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../configs/experiments/table1.toml"
+    );
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["oracle", "--map", big_map.to_str().unwrap()], "would search 12060432400 states"),
         (vec!["env", "sample", "--domain", "kitchen", "--task", "bed"], "unknown domain 'kitchen'"),
@@ -118,37 +170,77 @@ fn bad_input_is_one_line_and_non_zero() {
         let err = String::from_utf8(o.stderr).unwrap();
         assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
         assert!(err.contains(what), "{args:?}: {err}");
-        assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
+        assert!(
+            !err.contains("panicked") && !err.contains("backtrace"),
+            "{err}"
+        );
         // Its cause once: an io error is not printed again as the cause of its own message.
         assert!(err.matches("(os error").count() <= 1, "{args:?}: {err}");
     }
     // A usage error keeps clap's message whole: the error, the usage or the possible values and
     // a tip, and the `--help` hint.
-    for (args, what) in [(vec!["env", "sample", "--domain", "placement"], "Usage: sos env sample"), (vec!["swap", "exec", "--run", "x"], "a similar value exists: 'executor'")] {
+    for (args, what) in [
+        (
+            vec!["env", "sample", "--domain", "placement"],
+            "Usage: sos env sample",
+        ),
+        (
+            vec!["swap", "exec", "--run", "x"],
+            "a similar value exists: 'executor'",
+        ),
+    ] {
         let o = sos(&args);
         let err = String::from_utf8(o.stderr).unwrap();
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
-        assert!(err.contains(what) && err.contains("--help") && err.lines().count() > 2, "{args:?}: {err}");
+        assert!(
+            err.contains(what) && err.contains("--help") && err.lines().count() > 2,
+            "{args:?}: {err}"
+        );
     }
     // A stdout that cannot be written: one error line, not a panic.
     let o = Command::new(env!("CARGO_BIN_EXE_sos"))
         .args(["env", "sample", "--domain", "placement", "--task", "both"])
-        .stdout(std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap())
+        .stdout(
+            std::fs::OpenOptions::new()
+                .write(true)
+                .open("/dev/full")
+                .unwrap(),
+        )
         .output()
         .unwrap();
     let err = String::from_utf8(o.stderr).unwrap();
     assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains("No space left") && err.trim_end().lines().count() == 1 && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("No space left")
+            && err.trim_end().lines().count() == 1
+            && !err.contains("panicked"),
+        "{err}"
+    );
 }
 
 #[test]
 fn oracle_json_on_placement_and_on_one_map() {
-    let out = stdout(&sos(&["oracle", "--domain", "placement", "--episodes", "200", "--orders", "1,2,inf", "--json"]));
+    let out = stdout(&sos(&[
+        "oracle",
+        "--domain",
+        "placement",
+        "--episodes",
+        "200",
+        "--orders",
+        "1,2,inf",
+        "--json",
+    ]));
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["domain"], "placement");
     assert_eq!(v["episodes"], 200);
     let orders = v["orders"].as_array().unwrap();
-    assert_eq!(orders.iter().map(|o| o["order"].as_str().unwrap()).collect::<Vec<_>>(), ["1", "2", "inf"]);
+    assert_eq!(
+        orders
+            .iter()
+            .map(|o| o["order"].as_str().unwrap())
+            .collect::<Vec<_>>(),
+        ["1", "2", "inf"]
+    );
     assert_eq!(orders[0]["success"], 0.0);
     assert_eq!(orders[1]["success"], 1.0);
     assert_eq!(orders[1]["per_task"]["both"]["success"], 1.0);
@@ -159,18 +251,43 @@ fn oracle_json_on_placement_and_on_one_map() {
     let path = dir.join("stick.map");
     // Wood left (far from the workbench) and right (next to it): first order takes either,
     // second order always the right one, so it is faster on average.
-    std::fs::write(&path, "crafting task=stick\n#######\n#w...w#\n#....W#\n#.....#\n#..^..#\n#.....#\n#######\n").unwrap();
-    let out = stdout(&sos(&["oracle", "--map", path.to_str().unwrap(), "--episodes", "300", "--orders", "1,2", "--json"]));
+    std::fs::write(
+        &path,
+        "crafting task=stick\n#######\n#w...w#\n#....W#\n#.....#\n#..^..#\n#.....#\n#######\n",
+    )
+    .unwrap();
+    let out = stdout(&sos(&[
+        "oracle",
+        "--map",
+        path.to_str().unwrap(),
+        "--episodes",
+        "300",
+        "--orders",
+        "1,2",
+        "--json",
+    ]));
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-    let (first, second) = (v["orders"][0]["steps_mean"].as_f64().unwrap(), v["orders"][1]["steps_mean"].as_f64().unwrap());
-    assert!(second < first, "second order {second} steps vs first {first}");
-    assert!(v["orders"][1]["return_mean"].as_f64().unwrap() > v["orders"][0]["return_mean"].as_f64().unwrap());
+    let (first, second) = (
+        v["orders"][0]["steps_mean"].as_f64().unwrap(),
+        v["orders"][1]["steps_mean"].as_f64().unwrap(),
+    );
+    assert!(
+        second < first,
+        "second order {second} steps vs first {first}"
+    );
+    assert!(
+        v["orders"][1]["return_mean"].as_f64().unwrap()
+            > v["orders"][0]["return_mean"].as_f64().unwrap()
+    );
 }
 
 #[test]
 fn table2_json_has_both_domains() {
     let out = stdout(&sos(&["oracle", "--table2", "--json"]));
-    let rows: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let rows: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(rows.len(), 2);
     assert_eq!(rows[0]["domain"], "placement");
     assert_eq!(rows[1]["domain"], "crafting");
@@ -180,9 +297,20 @@ fn table2_json_has_both_domains() {
     }
     assert_eq!(rows[0]["orders"][0]["return_mean"], 0.0);
     assert_eq!(rows[0]["orders"][1]["return_mean"], 1.0);
-    let crafting: Vec<f64> = rows[1]["orders"].as_array().unwrap().iter().map(|o| o["return_mean"].as_f64().unwrap()).collect();
-    assert!((crafting[0] - 0.911).abs() < 0.02 && (crafting[1] - 0.986).abs() < 0.02, "{crafting:?}");
-    assert_eq!(rows[1]["orders"][0]["per_task"].as_object().unwrap().len(), 8);
+    let crafting: Vec<f64> = rows[1]["orders"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| o["return_mean"].as_f64().unwrap())
+        .collect();
+    assert!(
+        (crafting[0] - 0.911).abs() < 0.02 && (crafting[1] - 0.986).abs() < 0.02,
+        "{crafting:?}"
+    );
+    assert_eq!(
+        rows[1]["orders"][0]["per_task"].as_object().unwrap().len(),
+        8
+    );
 }
 
 #[test]
@@ -190,18 +318,46 @@ fn render_writes_a_png() {
     let folder = temp_dir("png");
     let dir = folder.path();
     let map = dir.join("m.map");
-    std::fs::write(&map, stdout(&sos(&["env", "sample", "--domain", "placement", "--task", "both"]))).unwrap();
+    std::fs::write(
+        &map,
+        stdout(&sos(&[
+            "env",
+            "sample",
+            "--domain",
+            "placement",
+            "--task",
+            "both",
+        ])),
+    )
+    .unwrap();
     let png = dir.join("m.png");
-    stdout(&sos(&["env", "render", "--map", map.to_str().unwrap(), "--png", png.to_str().unwrap()]));
+    stdout(&sos(&[
+        "env",
+        "render",
+        "--map",
+        map.to_str().unwrap(),
+        "--png",
+        png.to_str().unwrap(),
+    ]));
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
     let text = stdout(&sos(&["env", "render", "--map", map.to_str().unwrap()]));
-    assert!(text.starts_with("placement task=both"), "plain text when not a terminal");
+    assert!(
+        text.starts_with("placement task=both"),
+        "plain text when not a terminal"
+    );
 }
 
 #[test]
 fn bench_sim_json() {
-    let out = stdout(&sos(&["bench", "sim", "--seconds", "0.2", "--no-table2", "--json"]));
+    let out = stdout(&sos(&[
+        "bench",
+        "sim",
+        "--seconds",
+        "0.2",
+        "--no-table2",
+        "--json",
+    ]));
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert!(v["placement_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["crafting_steps_per_s"].as_f64().unwrap() > 0.0);
@@ -215,23 +371,90 @@ fn bench_sim_json() {
 fn high_local_trains_a_high_level_in_one_process() {
     let folder = temp_dir("train-high");
     let out = folder.path().join("checks.jsonl");
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/crafting-oracle-high.toml");
-    let args = ["train-high", config, "--arm", "sos", "--set", "high.budget_env_steps=3000", "--set", "high.check_episodes=2", "--episodes", "4", "--out", out.to_str().unwrap()];
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../tests/fixtures/crafting-oracle-high.toml"
+    );
+    let args = [
+        "train-high",
+        config,
+        "--arm",
+        "sos",
+        "--set",
+        "high.budget_env_steps=3000",
+        "--set",
+        "high.check_episodes=2",
+        "--episodes",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ];
     let text = stdout(&sos(&args));
-    assert!(text.contains("greedy, 4 episodes a task") && text.contains("  bed ") && text.contains("  mean "), "{text}");
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(lines.iter().map(|l| l["kind"].as_str().unwrap()).collect::<Vec<_>>(), ["check", "eval"], "{lines:?}");
+    assert!(
+        text.contains("greedy, 4 episodes a task")
+            && text.contains("  bed ")
+            && text.contains("  mean "),
+        "{text}"
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(
+        lines
+            .iter()
+            .map(|l| l["kind"].as_str().unwrap())
+            .collect::<Vec<_>>(),
+        ["check", "eval"],
+        "{lines:?}"
+    );
     assert_eq!(lines[1]["per_task"].as_object().unwrap().len(), 8);
     assert_eq!(text, stdout(&sos(&args)), "a second run repeats the first");
     let learned = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/crafting.toml");
     for (args, what) in [
-        (vec!["train-high", learned, "--arm", "sos", "--skills", "no-such-run"], "the skills of run 'no-such-run'"),
-        (vec!["train-high", learned, "--arm", "sos", "--skills", "no-such-run", "--checked", "600000"], "no checked skills in "),
-        (vec!["train-high", config, "--arm", "sos", "--checked", "600000"], "--checked composes a run's checked skills, but train.skills is \"oracle\""),
-        (vec!["train-high", config, "--arm", "third_order"], "arm third_order is not among train.arms"),
+        (
+            vec![
+                "train-high",
+                learned,
+                "--arm",
+                "sos",
+                "--skills",
+                "no-such-run",
+            ],
+            "the skills of run 'no-such-run'",
+        ),
+        (
+            vec![
+                "train-high",
+                learned,
+                "--arm",
+                "sos",
+                "--skills",
+                "no-such-run",
+                "--checked",
+                "600000",
+            ],
+            "no checked skills in ",
+        ),
+        (
+            vec!["train-high", config, "--arm", "sos", "--checked", "600000"],
+            "--checked composes a run's checked skills, but train.skills is \"oracle\"",
+        ),
+        (
+            vec!["train-high", config, "--arm", "third_order"],
+            "arm third_order is not among train.arms",
+        ),
     ] {
-        let o = Command::new(env!("CARGO_BIN_EXE_sos")).args(&args).current_dir(folder.path()).output().unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_sos"))
+            .args(&args)
+            .current_dir(folder.path())
+            .output()
+            .unwrap();
         let err = String::from_utf8(o.stderr).unwrap();
-        assert!(!o.status.success() && err.contains(what) && err.trim_end().lines().count() == 1, "{args:?}: {err}");
+        assert!(
+            !o.status.success() && err.contains(what) && err.trim_end().lines().count() == 1,
+            "{args:?}: {err}"
+        );
     }
 }

@@ -42,16 +42,40 @@ fn a_high_level_dqn_over_oracle_skills_on_crafting_gains_from_order_two() {
     for arm in [first, sos] {
         assert!(arm["high_env_steps"].as_u64().unwrap() >= 150_000, "{arm}");
         assert_eq!(arm["skills"], "oracle");
-        assert!(f(arm, "hl_success") >= 0.9, "the high level completes the sketches: {arm}");
+        assert!(
+            f(arm, "hl_success") >= 0.9,
+            "the high level completes the sketches: {arm}"
+        );
     }
     // The exact compositions, the ceiling of each arm's high level.
-    let (oracle_1, oracle_2) = (f(&sos["by_order"]["1"], "return_mean"), f(&sos["by_order"]["2"], "return_mean"));
-    assert!(oracle_2 >= oracle_1 + 0.07, "the order-2 oracle is ahead by 0.1: {oracle_1} and {oracle_2}");
+    let (oracle_1, oracle_2) = (
+        f(&sos["by_order"]["1"], "return_mean"),
+        f(&sos["by_order"]["2"], "return_mean"),
+    );
+    assert!(
+        oracle_2 >= oracle_1 + 0.07,
+        "the order-2 oracle is ahead by 0.1: {oracle_1} and {oracle_2}"
+    );
     let (hl_1, hl_2) = (f(first, "hl_return_mean"), f(sos, "hl_return_mean"));
-    assert!(hl_2 >= 0.9 * oracle_2, "the SOS high level nears its oracle's composition: {hl_2} against {oracle_2}");
-    assert!(hl_2 >= hl_1 + 0.05, "order two above order one: SOS {hl_2}, first order {hl_1}");
-    let ahead = ["plank", "stick", "cloth", "rope"].iter().filter(|t| f(&sos["per_task"][**t], "hl_return_mean") > f(&first["per_task"][**t], "hl_return_mean")).count();
-    assert!(ahead >= 3, "SOS ahead on {ahead} of the 4 tasks: {sos} against {first}");
+    assert!(
+        hl_2 >= 0.9 * oracle_2,
+        "the SOS high level nears its oracle's composition: {hl_2} against {oracle_2}"
+    );
+    assert!(
+        hl_2 >= hl_1 + 0.05,
+        "order two above order one: SOS {hl_2}, first order {hl_1}"
+    );
+    let ahead = ["plank", "stick", "cloth", "rope"]
+        .iter()
+        .filter(|t| {
+            f(&sos["per_task"][**t], "hl_return_mean")
+                > f(&first["per_task"][**t], "hl_return_mean")
+        })
+        .count();
+    assert!(
+        ahead >= 3,
+        "SOS ahead on {ahead} of the 4 tasks: {sos} against {first}"
+    );
 }
 
 /// The high level over the exact oracle skills on four of Crafting's composite tasks, 150k env
@@ -101,7 +125,11 @@ fn trained_and_evaluated(name: &str, config: &str, timeout_s: u64) -> (Run, Valu
     let status = run.wait_exit(Duration::from_secs(timeout_s));
     assert!(status.success(), "{}", run.log());
     let o = run.sos(&["eval", "--run", &run.name, "--json"]);
-    assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "eval: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     (run, serde_json::from_slice(&o.stdout).unwrap())
 }
 
@@ -111,12 +139,24 @@ fn solves_placement_at_order_two_only(name: &str, config: &str) {
     for arm in [first, sos] {
         assert!(arm["high_env_steps"].as_u64().unwrap() >= 60_000, "{arm}");
         assert_eq!(arm["skills"], "oracle");
-        assert!(!arm["high_checks"].as_array().unwrap().is_empty(), "the high-level checks: {arm}");
+        assert!(
+            !arm["high_checks"].as_array().unwrap().is_empty(),
+            "the high-level checks: {arm}"
+        );
     }
     let hl = |a: &Value| a["hl_success"].as_f64().unwrap();
-    assert!(hl(first) <= 0.05, "first-order skills cannot place both balls: {first}");
-    assert!(hl(sos) >= 0.95, "the high level learns to run red → blue first: {sos}");
-    assert!(sos["per_task"]["both"]["hl_return_mean"].as_f64().unwrap() >= 0.95 * 0.9f64.powi(20), "{sos}");
+    assert!(
+        hl(first) <= 0.05,
+        "first-order skills cannot place both balls: {first}"
+    );
+    assert!(
+        hl(sos) >= 0.95,
+        "the high level learns to run red → blue first: {sos}"
+    );
+    assert!(
+        sos["per_task"]["both"]["hl_return_mean"].as_f64().unwrap() >= 0.95 * 0.9f64.powi(20),
+        "{sos}"
+    );
     // The SMDP transitions went through the replay server's high table (and its snapshot).
     let arm_dir = run.dir.join("runs").join(&run.name).join("sos");
     assert!(arm_dir.join("replay").join("high.snapshot").exists());
@@ -132,14 +172,26 @@ fn checkpoints(root: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let save = |spec: agent::Spec, seed: u64, dir: &Path, updates: u64| {
         let mut l = agent::Learner::new(spec, agent::LearnerConfig::default(), seed).unwrap();
         l.updates = updates;
-        l.save_checkpoint(dir, serde_json::json!({ "env_steps": 0 }), 2).unwrap();
+        l.save_checkpoint(dir, serde_json::json!({ "env_steps": 0 }), 2)
+            .unwrap();
         dir.to_path_buf()
     };
-    (save(skills, 1, &root.join("a").join("learner"), 11), save(skills, 2, &root.join("b").join("learner"), 22), save(high, 3, &root.join("a").join("high_learner"), 33))
+    (
+        save(skills, 1, &root.join("a").join("learner"), 11),
+        save(skills, 2, &root.join("b").join("learner"), 22),
+        save(high, 3, &root.join("a").join("high_learner"), 33),
+    )
 }
 
 fn node_log(run: &Run, node: &str) -> String {
-    std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("logs").join(format!("{node}.log"))).unwrap_or_default()
+    std::fs::read_to_string(
+        run.dir
+            .join("runs")
+            .join(&run.name)
+            .join("logs")
+            .join(format!("{node}.log")),
+    )
+    .unwrap_or_default()
 }
 
 /// A node's log once `ok` holds of it, or after 60 s: a swapped-in node logs its checkpoint when
@@ -189,13 +241,34 @@ epsilon = 0.0
     );
     let run = Run::start("hlswap", &config);
     let before = run.snapshot().unwrap();
-    assert!(node_log(&run, "planner").contains("(update 33)"), "{}", node_log(&run, "planner"));
+    assert!(
+        node_log(&run, "planner").contains("(update 33)"),
+        "{}",
+        node_log(&run, "planner")
+    );
     assert!(node_log(&run, "executor").contains("(update 11)"));
-    let o = run.sos(&["swap", "executor", "--run", &run.name, "--set", &format!("checkpoint={}", b.display())]);
-    assert!(o.status.success(), "swap: {}", String::from_utf8_lossy(&o.stderr));
+    let o = run.sos(&[
+        "swap",
+        "executor",
+        "--run",
+        &run.name,
+        "--set",
+        &format!("checkpoint={}", b.display()),
+    ]);
+    assert!(
+        o.status.success(),
+        "swap: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let swapped = run.snapshot().unwrap();
-    let after = run.wait_for("episodes after the swap", Duration::from_secs(60), |s| episodes(s) > episodes(&swapped) + 20);
-    assert_ne!(Run::pid(&after, "executor"), Run::pid(&before, "executor"), "a new executor");
+    let after = run.wait_for("episodes after the swap", Duration::from_secs(60), |s| {
+        episodes(s) > episodes(&swapped) + 20
+    });
+    assert_ne!(
+        Run::pid(&after, "executor"),
+        Run::pid(&before, "executor"),
+        "a new executor"
+    );
     for n in ["env", "planner"] {
         assert_eq!(Run::pid(&after, n), Run::pid(&before, n), "{n} untouched");
     }
@@ -205,13 +278,32 @@ epsilon = 0.0
     // The planner: to the sketch follower and back to the high-level DQN, the env untouched.
     for kind in ["sketch", "dqn"] {
         let at = run.snapshot().unwrap();
-        let o = run.sos(&["swap", "planner", "--run", &run.name, "--set", &format!("kind={kind}")]);
-        assert!(o.status.success(), "swap to {kind}: {}", String::from_utf8_lossy(&o.stderr));
-        let s = run.wait_for("episodes after the planner swap", Duration::from_secs(60), |s| episodes(s) > episodes(&at) + 20);
+        let o = run.sos(&[
+            "swap",
+            "planner",
+            "--run",
+            &run.name,
+            "--set",
+            &format!("kind={kind}"),
+        ]);
+        assert!(
+            o.status.success(),
+            "swap to {kind}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let s = run.wait_for(
+            "episodes after the planner swap",
+            Duration::from_secs(60),
+            |s| episodes(s) > episodes(&at) + 20,
+        );
         assert_eq!(Run::pid(&s, "env"), Run::pid(&before, "env"));
         assert_ne!(Run::pid(&s, "planner"), Run::pid(&at, "planner"));
     }
     let log = log_when(&run, "planner", |l| l.matches("(update 33)").count() >= 2);
-    assert_eq!(log.matches("(update 33)").count(), 2, "the dqn planner came back with its checkpoint:\n{log}");
+    assert_eq!(
+        log.matches("(update 33)").count(),
+        2,
+        "the dqn planner came back with its checkpoint:\n{log}"
+    );
     run.stop();
 }

@@ -50,35 +50,82 @@ backend = "learned"
 }
 
 fn learner(s: &Value) -> (u64, u64) {
-    (s["learner"]["updates"].as_u64().unwrap_or(0), s["learner"]["env_steps"].as_u64().unwrap_or(0))
+    (
+        s["learner"]["updates"].as_u64().unwrap_or(0),
+        s["learner"]["env_steps"].as_u64().unwrap_or(0),
+    )
 }
 
 fn node_log(run: &Run, node: &str) -> String {
-    std::fs::read_to_string(run.dir.join("runs").join(&run.name).join("logs").join(format!("{node}.log"))).unwrap_or_default()
+    std::fs::read_to_string(
+        run.dir
+            .join("runs")
+            .join(&run.name)
+            .join("logs")
+            .join(format!("{node}.log")),
+    )
+    .unwrap_or_default()
 }
 
 fn kill9(pid: u64) {
-    assert!(Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap().success());
+    assert!(Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
 }
 
 #[test]
 fn a_killed_learner_resumes_from_its_checkpoint() {
     let run = Run::start("learner", &fast());
-    let s = run.wait_for("250 updates and a checkpoint", Duration::from_secs(120), |s| learner(s).0 >= 250);
+    let s = run.wait_for(
+        "250 updates and a checkpoint",
+        Duration::from_secs(120),
+        |s| learner(s).0 >= 250,
+    );
     let ckpt_dir = run.dir.join("runs").join(&run.name).join("learner");
-    assert!(!agent::learner::list_checkpoints(&ckpt_dir).is_empty(), "no checkpoint in {}", ckpt_dir.display());
+    assert!(
+        !agent::learner::list_checkpoints(&ckpt_dir).is_empty(),
+        "no checkpoint in {}",
+        ckpt_dir.display()
+    );
     let pid = Run::pid(&s, "learner");
     let before = learner(&run.snapshot().unwrap()).0;
     kill9(pid);
     // Past the dead learner's last count: only the restarted one can report that.
-    let after = run.wait_for("a restarted learner that trains on", Duration::from_secs(120), |a| {
-        Run::pid(a, "learner") != pid && node_log(&run, "learner").contains("resumed from update") && learner(a).0 > before + 50
-    });
+    let after = run.wait_for(
+        "a restarted learner that trains on",
+        Duration::from_secs(120),
+        |a| {
+            Run::pid(a, "learner") != pid
+                && node_log(&run, "learner").contains("resumed from update")
+                && learner(a).0 > before + 50
+        },
+    );
     let log = node_log(&run, "learner");
-    let resumed: u64 = log.split("resumed from update ").nth(1).and_then(|t| t.split_whitespace().next()).and_then(|n| n.parse().ok()).expect("resume line");
-    assert!(resumed >= 100, "resumed at update {resumed}: the checkpoints were not used\n{log}");
-    assert!(learner(&after).0 > resumed, "updates go on from the checkpoint: {after}");
-    assert_eq!(after["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "learner").unwrap()["restarts"], 1);
+    let resumed: u64 = log
+        .split("resumed from update ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .expect("resume line");
+    assert!(
+        resumed >= 100,
+        "resumed at update {resumed}: the checkpoints were not used\n{log}"
+    );
+    assert!(
+        learner(&after).0 > resumed,
+        "updates go on from the checkpoint: {after}"
+    );
+    assert_eq!(
+        after["nodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|n| n["name"] == "learner")
+            .unwrap()["restarts"],
+        1
+    );
     run.stop();
 }
 
@@ -95,25 +142,66 @@ fn a_full_disk_pauses_the_files_not_the_run() {
     let run = Run::start_prepared("fulldisk", &fast(), |dir| {
         for updates in [100, 200, 300] {
             // (The tensors go through a temporary file of the safetensors crate's own.)
-            full(dir.join("learner").join(format!("ckpt-{updates:010}.json.tmp")));
+            full(
+                dir.join("learner")
+                    .join(format!("ckpt-{updates:010}.json.tmp")),
+            );
         }
         full(dir.join("replay").join("skills.tmp"));
     });
     let said = |node: &str, what: &str| node_log(&run, node).contains(what);
-    let s = run.wait_for("the writers to fail and recover", Duration::from_secs(120), |s| {
-        learner(s).0 >= 400 && said("learner", "checkpoints written again") && said("replay", "replay snapshots written again")
-    });
+    let s = run.wait_for(
+        "the writers to fail and recover",
+        Duration::from_secs(120),
+        |s| {
+            learner(s).0 >= 400
+                && said("learner", "checkpoints written again")
+                && said("replay", "replay snapshots written again")
+        },
+    );
     let log = node_log(&run, "learner");
-    assert_eq!(log.matches("cannot write checkpoint").count(), 1, "said once per run of failures:\n{log}");
-    assert!(log.contains("ckpt-0000000100.json.tmp") && log.contains("No space left on device"), "names the file and the cause:\n{log}");
-    assert!(node_log(&run, "replay").contains("skills.snapshot: No space left on device"), "{}", node_log(&run, "replay"));
+    assert_eq!(
+        log.matches("cannot write checkpoint").count(),
+        1,
+        "said once per run of failures:\n{log}"
+    );
+    assert!(
+        log.contains("ckpt-0000000100.json.tmp") && log.contains("No space left on device"),
+        "names the file and the cause:\n{log}"
+    );
+    assert!(
+        node_log(&run, "replay").contains("skills.snapshot: No space left on device"),
+        "{}",
+        node_log(&run, "replay")
+    );
     let dir = run.dir.join("runs").join(&run.name);
-    assert!(!dir.join("learner").join("ckpt-0000000100.safetensors").exists(), "no tensors without their metadata");
+    assert!(
+        !dir.join("learner")
+            .join("ckpt-0000000100.safetensors")
+            .exists(),
+        "no tensors without their metadata"
+    );
     let ckpts = agent::learner::list_checkpoints(&dir.join("learner"));
-    assert!(!ckpts.is_empty() && ckpts.iter().all(|c| !c.to_string_lossy().contains("0000000100")), "{ckpts:?}");
+    assert!(
+        !ckpts.is_empty()
+            && ckpts
+                .iter()
+                .all(|c| !c.to_string_lossy().contains("0000000100")),
+        "{ckpts:?}"
+    );
     let (updates, episodes) = (learner(&s).0, s["episodes"].as_u64().unwrap());
-    let after = run.wait_for("learning and acting on", Duration::from_secs(120), |a| learner(a).0 > updates + 100 && a["episodes"].as_u64().unwrap() > episodes + 50);
-    assert!(after["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "no node died: {after}\n{}", run.log());
+    let after = run.wait_for("learning and acting on", Duration::from_secs(120), |a| {
+        learner(a).0 > updates + 100 && a["episodes"].as_u64().unwrap() > episodes + 50
+    });
+    assert!(
+        after["nodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|n| n["restarts"] == 0 && n["alive"] == true),
+        "no node died: {after}\n{}",
+        run.log()
+    );
     let temporary = || {
         let mut found = Vec::new();
         let mut dirs = vec![dir.clone()];
@@ -133,7 +221,10 @@ fn a_full_disk_pauses_the_files_not_the_run() {
     // unchanged (a snapshot's next write reuses its name, with a newer time).
     let first = temporary();
     std::thread::sleep(Duration::from_secs(1));
-    let left: Vec<_> = temporary().into_iter().filter(|p| first.contains(p)).collect();
+    let left: Vec<_> = temporary()
+        .into_iter()
+        .filter(|p| first.contains(p))
+        .collect();
     assert!(left.is_empty(), "half-written files left: {left:?}");
     run.stop();
 }
@@ -172,16 +263,40 @@ impl Bits {
 fn malformed_payloads_on_every_service_are_dropped_and_counted() {
     use messages::*;
     let run = Run::start("malformed", &fast());
-    run.wait_for("learning", Duration::from_secs(120), |s| learner(s).0 >= 100);
+    run.wait_for("learning", Duration::from_secs(120), |s| {
+        learner(s).0 >= 100
+    });
     let bus = Bus::open(&run.name, "intruder").unwrap();
-    let (obs, cmds, acts, trans) = (bus.obs_publisher(64).unwrap(), bus.command_publisher(64).unwrap(), bus.action_publisher(64).unwrap(), bus.transition_publisher(64).unwrap());
-    let (status, weights, metrics, client) =
-        (bus.replay_status_publisher().unwrap(), bus.weights_publisher(false, 4096).unwrap(), bus.metric_publisher().unwrap(), bus.sample_client().unwrap());
-    let wake: Vec<_> = ["env", "planner", "executor", "replay"].iter().map(|n| bus.wake_notifier(n).unwrap()).collect();
+    let (obs, cmds, acts, trans) = (
+        bus.obs_publisher(64).unwrap(),
+        bus.command_publisher(64).unwrap(),
+        bus.action_publisher(64).unwrap(),
+        bus.transition_publisher(64).unwrap(),
+    );
+    let (status, weights, metrics, client) = (
+        bus.replay_status_publisher().unwrap(),
+        bus.weights_publisher(false, 4096).unwrap(),
+        bus.metric_publisher().unwrap(),
+        bus.sample_client().unwrap(),
+    );
+    let wake: Vec<_> = ["env", "planner", "executor", "replay"]
+        .iter()
+        .map(|n| bus.wake_notifier(n).unwrap())
+        .collect();
     let mut r = Bits(0x9E37_79B9_7F4A_7C15);
     for _ in 0..400 {
-        let run_id = if r.next() % 4 == 0 { r.next() } else { bus.run_id };
-        let header = TickHeader { tick: r.next() % 4 * (r.next() >> 8), run_id, policy_version: r.next(), sender_pid: r.next() as u32, origin: 0 };
+        let run_id = if r.next() % 4 == 0 {
+            r.next()
+        } else {
+            bus.run_id
+        };
+        let header = TickHeader {
+            tick: r.next() % 4 * (r.next() >> 8),
+            run_id,
+            policy_version: r.next(),
+            sender_pid: r.next() as u32,
+            origin: 0,
+        };
         let n = 1 + (r.next() % 64) as usize;
         let o: Vec<EnvObs> = (0..n)
             .map(|_| EnvObs {
@@ -203,10 +318,26 @@ fn malformed_payloads_on_every_service_are_dropped_and_counted() {
             })
             .collect();
         send(&obs, header, &o).unwrap();
-        let c: Vec<EnvCommand> = (0..n).map(|_| EnvCommand { episode: r.next(), chain: r.bytes(), chain_len: r.byte(), order: r.byte(), _pad: [0; 2] }).collect();
+        let c: Vec<EnvCommand> = (0..n)
+            .map(|_| EnvCommand {
+                episode: r.next(),
+                chain: r.bytes(),
+                chain_len: r.byte(),
+                order: r.byte(),
+                _pad: [0; 2],
+            })
+            .collect();
         send(&cmds, header, &c).unwrap();
         let a: Vec<EnvAction> = (0..n)
-            .map(|_| EnvAction { episode: r.next(), action: r.byte(), order: r.byte(), chain_len: r.byte(), chain: r.bytes(), _pad: 0, policy_version: r.next() as u32 })
+            .map(|_| EnvAction {
+                episode: r.next(),
+                action: r.byte(),
+                order: r.byte(),
+                chain_len: r.byte(),
+                chain: r.bytes(),
+                _pad: 0,
+                policy_version: r.next() as u32,
+            })
             .collect();
         send(&acts, header, &a).unwrap();
         let t: Vec<Transition> = (0..n)
@@ -230,13 +361,36 @@ fn malformed_payloads_on_every_service_are_dropped_and_counted() {
             })
             .collect();
         send(&trans, header, &t).unwrap();
-        let st = ReplayStatus { inserts: r.next(), samples: r.next(), size: r.next(), unix_ms: r.next(), high_env_steps: r.next(), accepting: r.byte() | 2, _pad: [0; 7] };
+        let st = ReplayStatus {
+            inserts: r.next(),
+            samples: r.next(),
+            size: r.next(),
+            unix_ms: r.next(),
+            high_env_steps: r.next(),
+            accepting: r.byte() | 2,
+            _pad: [0; 7],
+        };
         send(&status, header, &[st]).unwrap();
         let w: Vec<f32> = (0..(r.next() % 4096) as usize).map(|_| r.float()).collect();
-        send(&weights, TickHeader { policy_version: u64::MAX, ..header }, &w).unwrap();
+        send(
+            &weights,
+            TickHeader {
+                policy_version: u64::MAX,
+                ..header
+            },
+            &w,
+        )
+        .unwrap();
         // Kinds and node ids no node sends.
-        let m =
-            Metric { kind: r.byte() % 8, node: 6 + r.byte() % 200, pid: r.next() as u32, tick: r.next(), counters: [r.next(); 4], values: [r.float(); 4], ..Default::default() };
+        let m = Metric {
+            kind: r.byte() % 8,
+            node: 6 + r.byte() % 200,
+            pid: r.next() as u32,
+            tick: r.next(),
+            counters: [r.next(); 4],
+            values: [r.float(); 4],
+            ..Default::default()
+        };
         send(&metrics, header, &[m]).unwrap();
         let mut req = SampleRequest {
             run_id,
@@ -249,7 +403,11 @@ fn malformed_payloads_on_every_service_are_dropped_and_counted() {
             updates: [Default::default(); MAX_BATCH],
         };
         for u in req.updates.iter_mut() {
-            *u = PriorityUpdate { key: r.next(), slot: r.next() as u32 % 128, td_abs: -r.float().abs() };
+            *u = PriorityUpdate {
+                key: r.next(),
+                slot: r.next() as u32 % 128,
+                td_abs: -r.float().abs(),
+            };
         }
         let _pending = client.send_copy(req).unwrap();
         for w in &wake {
@@ -257,41 +415,83 @@ fn malformed_payloads_on_every_service_are_dropped_and_counted() {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    drop((obs, cmds, acts, trans, status, weights, metrics, client, wake, bus));
+    drop((
+        obs, cmds, acts, trans, status, weights, metrics, client, wake, bus,
+    ));
     let s = run.snapshot().unwrap();
     let (updates, episodes) = (learner(&s).0, s["episodes"].as_u64().unwrap());
-    let after = run.wait_for("the drops shown and the run going on", Duration::from_secs(120), |a| {
-        let d = |n: &str, k: &str| a["dropped"][n][k].as_u64().unwrap_or(0);
-        learner(a).0 > updates + 200
-            && a["episodes"].as_u64().unwrap() > episodes + 100
-            && d("env", "invalid") + d("env", "stale") > 0
-            && d("planner", "invalid") > 0
-            && d("executor", "invalid") > 0
-            && d("replay", "invalid") > 0
-            && d("replay", "foreign") > 0
-            && d("metrics", "invalid") > 0
-    });
-    assert!(after["nodes"].as_array().unwrap().iter().all(|n| n["restarts"] == 0 && n["alive"] == true), "every node stayed up: {after}\n{}", run.log());
-    assert!(after["learner"]["td_loss"].as_f64().is_some_and(f64::is_finite), "nothing non-finite was trained on: {after}");
+    let after = run.wait_for(
+        "the drops shown and the run going on",
+        Duration::from_secs(120),
+        |a| {
+            let d = |n: &str, k: &str| a["dropped"][n][k].as_u64().unwrap_or(0);
+            learner(a).0 > updates + 200
+                && a["episodes"].as_u64().unwrap() > episodes + 100
+                && d("env", "invalid") + d("env", "stale") > 0
+                && d("planner", "invalid") > 0
+                && d("executor", "invalid") > 0
+                && d("replay", "invalid") > 0
+                && d("replay", "foreign") > 0
+                && d("metrics", "invalid") > 0
+        },
+    );
+    assert!(
+        after["nodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|n| n["restarts"] == 0 && n["alive"] == true),
+        "every node stayed up: {after}\n{}",
+        run.log()
+    );
+    assert!(
+        after["learner"]["td_loss"]
+            .as_f64()
+            .is_some_and(f64::is_finite),
+        "nothing non-finite was trained on: {after}"
+    );
     run.stop();
 }
 
 #[test]
 fn a_killed_replay_server_restores_its_snapshot() {
     let run = Run::start("replay", &fast());
-    let s = run.wait_for("3000 transitions in the replay", Duration::from_secs(120), |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 3000);
-    let snap = run.dir.join("runs").join(&run.name).join("replay").join("skills.snapshot");
+    let s = run.wait_for(
+        "3000 transitions in the replay",
+        Duration::from_secs(120),
+        |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 3000,
+    );
+    let snap = run
+        .dir
+        .join("runs")
+        .join(&run.name)
+        .join("replay")
+        .join("skills.snapshot");
     let saved = wait_for_snapshot(&snap);
     assert!(saved >= 1000, "the snapshot holds {saved} inserts");
     let pid = Run::pid(&s, "replay");
     kill9(pid);
-    let after = run.wait_for("a restarted replay server", Duration::from_secs(60), |a| Run::pid(a, "replay") != pid && node_log(&run, "replay").contains("restored"));
+    let after = run.wait_for("a restarted replay server", Duration::from_secs(60), |a| {
+        Run::pid(a, "replay") != pid && node_log(&run, "replay").contains("restored")
+    });
     let log = node_log(&run, "replay");
-    let restored: u64 = log.split("restored ").nth(1).and_then(|t| t.split_whitespace().next()).and_then(|n| n.parse().ok()).expect("restore line");
-    assert!(restored >= saved.min(100_000), "restored {restored} transitions, the snapshot read before the kill had {saved}\n{log}");
+    let restored: u64 = log
+        .split("restored ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .expect("restore line");
+    assert!(
+        restored >= saved.min(100_000),
+        "restored {restored} transitions, the snapshot read before the kill had {saved}\n{log}"
+    );
     // And the node set goes on: new transitions arrive and the learner keeps learning.
     let (updates, _) = learner(&after);
-    run.wait_for("learning after the restart", Duration::from_secs(120), |a| learner(a).0 > updates + 50);
+    run.wait_for(
+        "learning after the restart",
+        Duration::from_secs(120),
+        |a| learner(a).0 > updates + 50,
+    );
     run.stop();
 }
 
@@ -299,7 +499,10 @@ fn a_killed_replay_server_restores_its_snapshot() {
 fn wait_for_snapshot(path: &Path) -> u64 {
     for _ in 0..100 {
         if let Ok(bytes) = std::fs::read(path) {
-            if let Ok(t) = agent::replay::Table::<messages::Transition>::restore(&bytes, messages::Transition::decode) {
+            if let Ok(t) = agent::replay::Table::<messages::Transition>::restore(
+                &bytes,
+                messages::Transition::decode,
+            ) {
                 return t.inserts;
             }
         }
@@ -340,49 +543,109 @@ check_episodes = 10
     let dir = run.dir.join("runs").join(&run.name);
     // The two arms' skill stages overlapped: both learners started before either stage ended.
     let log = run.log();
-    let at = |what: String| log.find(&what).unwrap_or_else(|| panic!("no '{what}' in the launcher's log\n{log}"));
-    let first_done = at(format!("{}-first_order: arm first_order, skills done", run.name)).min(at(format!("{}-sos: arm sos, skills done", run.name)));
+    let at = |what: String| {
+        log.find(&what)
+            .unwrap_or_else(|| panic!("no '{what}' in the launcher's log\n{log}"))
+    };
+    let first_done = at(format!(
+        "{}-first_order: arm first_order, skills done",
+        run.name
+    ))
+    .min(at(format!("{}-sos: arm sos, skills done", run.name)));
     for arm in ["first_order", "sos"] {
-        assert!(at(format!("{}-{arm}: started learner", run.name)) < first_done, "arm {arm} started after the other ended\n{log}");
+        assert!(
+            at(format!("{}-{arm}: started learner", run.name)) < first_done,
+            "arm {arm} started after the other ended\n{log}"
+        );
         let part = format!("{}-{arm}", run.name);
-        assert!(messages::domain_files(&part).is_empty(), "shared memory of {part} left behind");
+        assert!(
+            messages::domain_files(&part).is_empty(),
+            "shared memory of {part} left behind"
+        );
     }
     for arm in ["first_order", "sos"] {
-        let finished: Value = serde_json::from_str(&std::fs::read_to_string(dir.join(arm).join("learner").join("finished.json")).unwrap()).unwrap();
-        assert!(finished["env_steps"].as_u64().unwrap() >= 4000, "{arm}: {finished}");
+        let finished: Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(arm).join("learner").join("finished.json")).unwrap(),
+        )
+        .unwrap();
+        assert!(
+            finished["env_steps"].as_u64().unwrap() >= 4000,
+            "{arm}: {finished}"
+        );
     }
     let o = run.sos(&["eval", "--run", &run.name, "--episodes", "20", "--json"]);
-    assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "eval: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let report: Value = serde_json::from_slice(&o.stdout).unwrap();
     for arm in ["first_order", "sos"] {
         let success = report[arm]["success"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&success), "{report}");
         assert!(report[arm]["return_mean"].is_number(), "{report}");
     }
-    assert_eq!(report["sos"]["order"], 2, "the SOS arm composes at its own order: {report}");
+    assert_eq!(
+        report["sos"]["order"], 2,
+        "the SOS arm composes at its own order: {report}"
+    );
     // The composed checks during training (how many periodic ones fit depends on the
     // machine's speed; the final checkpoint's is always there).
     for (arm, order) in [("first_order", 1), ("sos", 2)] {
-        let checks = report[arm]["checks"].as_array().unwrap_or_else(|| panic!("{arm}: no checks in {report}"));
-        let steps: Vec<u64> = checks.iter().map(|c| c["env_steps"].as_u64().unwrap()).collect();
-        assert!(!steps.is_empty() && steps.windows(2).all(|w| w[0] < w[1]) && steps[0] >= 1500 && *steps.last().unwrap() >= 4000, "{arm}: checks at {steps:?}");
+        let checks = report[arm]["checks"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{arm}: no checks in {report}"));
+        let steps: Vec<u64> = checks
+            .iter()
+            .map(|c| c["env_steps"].as_u64().unwrap())
+            .collect();
+        assert!(
+            !steps.is_empty()
+                && steps.windows(2).all(|w| w[0] < w[1])
+                && steps[0] >= 1500
+                && *steps.last().unwrap() >= 4000,
+            "{arm}: checks at {steps:?}"
+        );
         for c in checks {
-            assert_eq!((c["order"].as_u64(), c["episodes"].as_u64()), (Some(order), Some(10)), "{arm}: {c}");
-            assert!((0.0..=1.0).contains(&c["success"].as_f64().unwrap()), "{arm}: {c}");
+            assert_eq!(
+                (c["order"].as_u64(), c["episodes"].as_u64()),
+                (Some(order), Some(10)),
+                "{arm}: {c}"
+            );
+            assert!(
+                (0.0..=1.0).contains(&c["success"].as_f64().unwrap()),
+                "{arm}: {c}"
+            );
         }
     }
-    assert!(run.log().contains("composed check at"), "the checks are printed as they run\n{}", run.log());
+    assert!(
+        run.log().contains("composed check at"),
+        "the checks are printed as they run\n{}",
+        run.log()
+    );
     assert!(report["env_steps"].as_u64().unwrap() >= 8000, "{report}");
     // The replay's final snapshot reads back: the SOS arm's skill transitions, each one env
     // step, as many as the learner's budget took.
-    let bytes = std::fs::read(dir.join("sos").join("replay").join("skills.snapshot")).expect("the replay's final snapshot");
+    let bytes = std::fs::read(dir.join("sos").join("replay").join("skills.snapshot"))
+        .expect("the replay's final snapshot");
     let table = agent::replay::Table::restore(&bytes, messages::Transition::decode).unwrap();
-    assert!(table.len() >= 4000, "{} transitions in the snapshot", table.len());
+    assert!(
+        table.len() >= 4000,
+        "{} transitions in the snapshot",
+        table.len()
+    );
     for slot in 0..table.len() {
         let t = table.item(slot);
-        assert_eq!((t.steps, t.table), (1, messages::TABLE_SKILLS), "slot {slot}");
+        assert_eq!(
+            (t.steps, t.table),
+            (1, messages::TABLE_SKILLS),
+            "slot {slot}"
+        );
     }
-    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left behind");
+    assert!(
+        messages::domain_files(&run.name).is_empty(),
+        "shared memory left behind"
+    );
 }
 
 /// Arms trained at once (`train.jobs = 2`) run as two runs under one launcher: `sos ps` of the
@@ -411,18 +674,28 @@ check_every_env_steps = 0
 "#,
     );
     let mut run = Run::spawn("jobs", &config);
-    let parts = [format!("{}-first_order", run.name), format!("{}-sos", run.name)];
+    let parts = [
+        format!("{}-first_order", run.name),
+        format!("{}-sos", run.name),
+    ];
     let arm_dir = run.dir.join("runs").join(&run.name);
     let both_learning = |run: &Run, least: u64| {
         for part in &parts {
             let deadline = std::time::Instant::now() + Duration::from_secs(120);
             loop {
                 let o = run.sos(&["monitor", "--run", part, "--once", "--json"]);
-                let s: Option<Value> = o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap());
+                let s: Option<Value> = o
+                    .status
+                    .success()
+                    .then(|| serde_json::from_slice(&o.stdout).unwrap());
                 if s.as_ref().is_some_and(|s| learner(s).0 > least) {
                     break;
                 }
-                assert!(std::time::Instant::now() < deadline, "{part} did not pass {least} updates: {s:?}\n{}", run.log());
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "{part} did not pass {least} updates: {s:?}\n{}",
+                    run.log()
+                );
                 std::thread::sleep(Duration::from_millis(300));
             }
         }
@@ -430,43 +703,95 @@ check_every_env_steps = 0
     both_learning(&run, 100);
     let ps = run.sos(&["ps", "--run", &run.name]);
     let text = String::from_utf8_lossy(&ps.stdout);
-    assert!(ps.status.success() && parts.iter().all(|p| text.contains(&format!("run {p}"))) && text.matches("learner").count() >= 2, "ps:\n{text}");
+    assert!(
+        ps.status.success()
+            && parts.iter().all(|p| text.contains(&format!("run {p}")))
+            && text.matches("learner").count() >= 2,
+        "ps:\n{text}"
+    );
     // The training run's monitor, named or found alone, shows both arms' runs.
-    for args in [&["monitor", "--run", &run.name, "--once", "--json"][..], &["monitor", "--once", "--json"]] {
+    for args in [
+        &["monitor", "--run", &run.name, "--once", "--json"][..],
+        &["monitor", "--once", "--json"],
+    ] {
         let o = run.sos(args);
         let text = String::from_utf8_lossy(&o.stdout);
-        let snaps: Vec<Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        let snaps: Vec<Value> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect();
         let arms: Vec<&str> = snaps.iter().filter_map(|s| s["arm"].as_str()).collect();
-        assert!(o.status.success() && arms == ["first_order", "sos"] && snaps.iter().all(|s| learner(s).0 > 0), "{args:?}: {text}{}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success()
+                && arms == ["first_order", "sos"]
+                && snaps.iter().all(|s| learner(s).0 > 0),
+            "{args:?}: {text}{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
     let o = run.sos(&["stop", "--run", &run.name]);
-    assert!(o.status.success(), "stop: {}", String::from_utf8_lossy(&o.stderr));
-    assert!(run.wait_exit(Duration::from_secs(30)).success(), "{}", run.log());
+    assert!(
+        o.status.success(),
+        "stop: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        run.wait_exit(Duration::from_secs(30)).success(),
+        "{}",
+        run.log()
+    );
     for (part, arm) in parts.iter().zip(["first_order", "sos"]) {
-        assert!(messages::domain_files(part).is_empty(), "shared memory of {part} left behind");
-        assert!(!agent::learner::list_checkpoints(&arm_dir.join(arm).join("learner")).is_empty(), "arm {arm} stopped with no checkpoint");
+        assert!(
+            messages::domain_files(part).is_empty(),
+            "shared memory of {part} left behind"
+        );
+        assert!(
+            !agent::learner::list_checkpoints(&arm_dir.join(arm).join("learner")).is_empty(),
+            "arm {arm} stopped with no checkpoint"
+        );
     }
     run.relaunch();
     // Each arm's new learner says it resumed (a monitor may still read the stopped run's files
     // until the new one writes its own, so its figures alone do not tell the new learner apart).
     for arm in ["first_order", "sos"] {
-        let path = run.dir.join("runs").join(format!("{}-{arm}", run.name)).join("logs").join("learner.log");
+        let path = run
+            .dir
+            .join("runs")
+            .join(format!("{}-{arm}", run.name))
+            .join("logs")
+            .join("learner.log");
         let deadline = std::time::Instant::now() + Duration::from_secs(120);
         loop {
             let log = std::fs::read_to_string(&path).unwrap_or_default();
             if log.contains("resumed from update") {
                 break;
             }
-            assert!(std::time::Instant::now() < deadline, "arm {arm}'s learner did not resume from its checkpoint\n{log}\n{}", run.log());
+            assert!(
+                std::time::Instant::now() < deadline,
+                "arm {arm}'s learner did not resume from its checkpoint\n{log}\n{}",
+                run.log()
+            );
             std::thread::sleep(Duration::from_millis(200));
         }
     }
     both_learning(&run, 0);
     // One arm's run stopped: the other stops with it, and the launcher ends.
     let o = run.sos(&["stop", "--run", &parts[1]]);
-    assert!(o.status.success(), "stop {}: {}", parts[1], String::from_utf8_lossy(&o.stderr));
-    assert!(run.wait_exit(Duration::from_secs(30)).success(), "{}", run.log());
-    assert!(parts.iter().all(|p| messages::domain_files(p).is_empty()), "shared memory left behind");
+    assert!(
+        o.status.success(),
+        "stop {}: {}",
+        parts[1],
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        run.wait_exit(Duration::from_secs(30)).success(),
+        "{}",
+        run.log()
+    );
+    assert!(
+        parts.iter().all(|p| messages::domain_files(p).is_empty()),
+        "shared memory left behind"
+    );
 }
 
 /// Every checkpoint damaged (tensors overwritten with 0xFF, i.e. NaN): the restarted learner
@@ -475,33 +800,57 @@ check_every_env_steps = 0
 #[test]
 fn a_learner_whose_checkpoints_are_all_damaged_stops_the_run_saying_why() {
     let mut run = Run::start("damaged", &fast());
-    let s = run.wait_for("250 updates and a checkpoint", Duration::from_secs(120), |s| learner(s).0 >= 250);
+    let s = run.wait_for(
+        "250 updates and a checkpoint",
+        Duration::from_secs(120),
+        |s| learner(s).0 >= 250,
+    );
     let ckpt_dir = run.dir.join("runs").join(&run.name).join("learner");
-    damaged_stops_the_run(&mut run, Run::pid(&s, "learner"), "learner", "can be resumed", || {
-        let metas = agent::learner::list_checkpoints(&ckpt_dir);
-        assert!(!metas.is_empty());
-        for meta in &metas {
-            let tensors = meta.with_extension("safetensors");
-            let mut bytes = std::fs::read(&tensors).unwrap();
-            let n = bytes.len();
-            bytes[n / 2..].fill(0xFF);
-            std::fs::write(&tensors, bytes).unwrap();
-        }
-    });
-    assert!(node_log(&run, "learner").contains("checksum"), "{}", node_log(&run, "learner"));
+    damaged_stops_the_run(
+        &mut run,
+        Run::pid(&s, "learner"),
+        "learner",
+        "can be resumed",
+        || {
+            let metas = agent::learner::list_checkpoints(&ckpt_dir);
+            assert!(!metas.is_empty());
+            for meta in &metas {
+                let tensors = meta.with_extension("safetensors");
+                let mut bytes = std::fs::read(&tensors).unwrap();
+                let n = bytes.len();
+                bytes[n / 2..].fill(0xFF);
+                std::fs::write(&tensors, bytes).unwrap();
+            }
+        },
+    );
+    assert!(
+        node_log(&run, "learner").contains("checksum"),
+        "{}",
+        node_log(&run, "learner")
+    );
 }
 
 /// Stops `node` (SIGSTOP, so it writes nothing more), runs `damage` on its files, kills it, and
 /// checks that the launcher stops the run after its restarts fail, with `said` from its log.
 fn damaged_stops_the_run(run: &mut Run, pid: u64, node: &str, said: &str, damage: impl FnOnce()) {
-    assert!(Command::new("kill").args(["-STOP", &pid.to_string()]).status().unwrap().success());
+    assert!(Command::new("kill")
+        .args(["-STOP", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
     damage();
     kill9(pid);
     let status = run.wait_exit(Duration::from_secs(60));
     assert!(!status.success());
     let log = run.log();
-    assert!(log.contains(&format!("node {node} failed 5 times")) && log.contains(said), "{log}");
-    assert!(messages::domain_files(&run.name).is_empty(), "shared memory left");
+    assert!(
+        log.contains(&format!("node {node} failed 5 times")) && log.contains(said),
+        "{log}"
+    );
+    assert!(
+        messages::domain_files(&run.name).is_empty(),
+        "shared memory left"
+    );
 }
 
 /// A damaged replay snapshot: the restarted replay server refuses it by its checksum each time,
@@ -509,13 +858,28 @@ fn damaged_stops_the_run(run: &mut Run, pid: u64, node: &str, said: &str, damage
 #[test]
 fn a_damaged_replay_snapshot_stops_the_run_saying_why() {
     let mut run = Run::start("badsnap", &fast());
-    let s = run.wait_for("2000 transitions in the replay", Duration::from_secs(120), |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 2000);
-    let snap = run.dir.join("runs").join(&run.name).join("replay").join("skills.snapshot");
+    let s = run.wait_for(
+        "2000 transitions in the replay",
+        Duration::from_secs(120),
+        |s| s["replay"]["size"].as_u64().unwrap_or(0) >= 2000,
+    );
+    let snap = run
+        .dir
+        .join("runs")
+        .join(&run.name)
+        .join("replay")
+        .join("skills.snapshot");
     wait_for_snapshot(&snap);
-    damaged_stops_the_run(&mut run, Run::pid(&s, "replay"), "replay", "skills.snapshot", || {
-        let mut bytes = std::fs::read(&snap).unwrap();
-        let n = bytes.len();
-        bytes[n / 2] ^= 0xFF;
-        std::fs::write(&snap, bytes).unwrap();
-    });
+    damaged_stops_the_run(
+        &mut run,
+        Run::pid(&s, "replay"),
+        "replay",
+        "skills.snapshot",
+        || {
+            let mut bytes = std::fs::read(&snap).unwrap();
+            let n = bytes.len();
+            bytes[n / 2] ^= 0xFF;
+            std::fs::write(&snap, bytes).unwrap();
+        },
+    );
 }

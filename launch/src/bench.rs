@@ -65,14 +65,27 @@ pub fn sim(a: &BenchSimArgs) -> Result<()> {
         Some(started.elapsed().as_secs_f64())
     };
     let python = 3000.0;
-    let report = SimBench { placement_steps_per_s: placement, crafting_steps_per_s: crafting, table2_seconds: table2, python_reference_steps_per_s: python };
+    let report = SimBench {
+        placement_steps_per_s: placement,
+        crafting_steps_per_s: crafting,
+        table2_seconds: table2,
+        python_reference_steps_per_s: python,
+    };
     if a.json {
         out!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
     out!("random-policy steps per second, one thread (16 envs, observation encoding and resets included):");
-    out!("  placement {:>12.0}  ({:.0}x the authors' Python package at its best 3k/s)", placement, placement / python);
-    out!("  crafting  {:>12.0}  ({:.0}x)", crafting, crafting / python);
+    out!(
+        "  placement {:>12.0}  ({:.0}x the authors' Python package at its best 3k/s)",
+        placement,
+        placement / python
+    );
+    out!(
+        "  crafting  {:>12.0}  ({:.0}x)",
+        crafting,
+        crafting / python
+    );
     if let Some(t) = table2 {
         out!(
             "Table 2 (both domains, orders 1-4 and inf, 10 000 episodes each): {t:.1} s on {} threads (the authors' oracle: 214 s for crafting order 1 alone)",
@@ -93,14 +106,27 @@ struct BusBench {
 /// Starts a real node set (Placement composite task, random executor) for each K, reads the
 /// env node's step counter and tick percentiles from the run's snapshot, and stops it.
 pub fn bus(a: &BenchBusArgs) -> Result<()> {
-    let ks: Vec<usize> = a.envs.split(',').map(|t| t.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--envs takes whole numbers like 1,16,64"))?;
+    let ks: Vec<usize> = a
+        .envs
+        .split(',')
+        .map(|t| t.trim().parse())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--envs takes whole numbers like 1,16,64"))?;
     if let Some(k) = ks.iter().find(|&&k| !(1..=messages::MAX_ENVS).contains(&k)) {
-        anyhow::bail!("--envs: {k} environments; each count must be in 1..={}", messages::MAX_ENVS);
+        anyhow::bail!(
+            "--envs: {k} environments; each count must be in 1..={}",
+            messages::MAX_ENVS
+        );
     }
     if !(a.seconds > 0.0 && a.seconds.is_finite()) {
         anyhow::bail!("--seconds must be a positive number, got {}", a.seconds);
     }
-    let mut report = BusBench { in_process_steps_per_s: Default::default(), bus_steps_per_s: Default::default(), tick_p50_us: Default::default(), tick_p99_us: Default::default() };
+    let mut report = BusBench {
+        in_process_steps_per_s: Default::default(),
+        bus_steps_per_s: Default::default(),
+        tick_p50_us: Default::default(),
+        tick_p99_us: Default::default(),
+    };
     let exe = std::env::current_exe()?;
     for &k in &ks {
         let inproc = in_process(Domain::Placement, k, a.seconds.min(2.0));
@@ -115,12 +141,16 @@ pub fn bus(a: &BenchBusArgs) -> Result<()> {
             .stderr(std::process::Stdio::null())
             .spawn()?;
         let status = dir.join("runs").join(&name).join("status.json");
-        let read = || -> Option<serde_json::Value> { serde_json::from_str(&std::fs::read_to_string(&status).ok()?).ok() };
+        let read = || -> Option<serde_json::Value> {
+            serde_json::from_str(&std::fs::read_to_string(&status).ok()?).ok()
+        };
         let steps = |v: &serde_json::Value| v["env_steps"].as_u64().unwrap_or(0);
         let warm = Instant::now();
         let mut first = None;
         while warm.elapsed().as_secs_f64() < 30.0 {
-            if let Some(v) = read().filter(|v| steps(v) > 0 && v["tick_p50_us"].as_u64().unwrap_or(0) > 0) {
+            if let Some(v) =
+                read().filter(|v| steps(v) > 0 && v["tick_p50_us"].as_u64().unwrap_or(0) > 0)
+            {
                 first = Some((Instant::now(), steps(&v)));
                 break;
             }
@@ -130,12 +160,21 @@ pub fn bus(a: &BenchBusArgs) -> Result<()> {
             std::thread::sleep(std::time::Duration::from_secs_f64(a.seconds));
             let v = read().unwrap_or_default();
             let rate = (steps(&v).saturating_sub(s0)) as f64 / t0.elapsed().as_secs_f64();
-            (rate, v["tick_p50_us"].as_u64().unwrap_or(0) as u32, v["tick_p99_us"].as_u64().unwrap_or(0) as u32)
+            (
+                rate,
+                v["tick_p50_us"].as_u64().unwrap_or(0) as u32,
+                v["tick_p99_us"].as_u64().unwrap_or(0) as u32,
+            )
         });
-        let _ = std::process::Command::new(&exe).args(["stop", "--run", &name]).current_dir(&dir).output();
+        let _ = std::process::Command::new(&exe)
+            .args(["stop", "--run", &name])
+            .current_dir(&dir)
+            .output();
         let _ = launcher.wait();
         let _ = std::fs::remove_dir_all(&dir);
-        let (rate, p50, p99) = result.ok_or_else(|| anyhow::anyhow!("the node set for K = {k} produced no steps within 30 s"))?;
+        let (rate, p50, p99) = result.ok_or_else(|| {
+            anyhow::anyhow!("the node set for K = {k} produced no steps within 30 s")
+        })?;
         report.in_process_steps_per_s.insert(k.to_string(), inproc);
         report.bus_steps_per_s.insert(k.to_string(), rate);
         report.tick_p50_us.insert(k.to_string(), p50);

@@ -67,11 +67,18 @@ fn transition(obs_len: usize, i: u64) -> Transition {
 
 /// Publishes transitions on `from` until `stop`, as fast as the lossless stream takes them;
 /// returns how many went out.
-fn flood(from: String, obs_len: usize, stop: Arc<AtomicBool>, sent: Arc<std::sync::atomic::AtomicU64>) -> Result<()> {
+fn flood(
+    from: String,
+    obs_len: usize,
+    stop: Arc<AtomicBool>,
+    sent: Arc<std::sync::atomic::AtomicU64>,
+) -> Result<()> {
     let bus = Bus::open(&from, "bench_tx")?;
     let publisher = bus.transition_publisher(PER_SAMPLE)?;
     let wake = bus.wake_notifier("replay")?;
-    let items: Vec<Transition> = (0..PER_SAMPLE as u64).map(|i| transition(obs_len, i)).collect();
+    let items: Vec<Transition> = (0..PER_SAMPLE as u64)
+        .map(|i| transition(obs_len, i))
+        .collect();
     let mut tick = 0u64;
     while !stop.load(Ordering::Relaxed) && bus.alive() {
         tick += 1;
@@ -99,7 +106,10 @@ fn throughput(from: &str, to: &str, obs_len: usize, seconds: f64) -> Result<(f64
         if !bus.alive() {
             bail!("interrupted");
         }
-        while let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("receiving: {e:?}"))? {
+        while let Some(s) = sub
+            .receive()
+            .map_err(|e| anyhow::anyhow!("receiving: {e:?}"))?
+        {
             *received += s.payload().len() as u64;
         }
         Ok(())
@@ -114,7 +124,8 @@ fn throughput(from: &str, to: &str, obs_len: usize, seconds: f64) -> Result<(f64
     }
     let rate = (received - r0) as f64 / t0.elapsed().as_secs_f64();
     stop.store(true, Ordering::Relaxed);
-    tx.join().map_err(|_| anyhow::anyhow!("the sender thread panicked"))??;
+    tx.join()
+        .map_err(|_| anyhow::anyhow!("the sender thread panicked"))??;
     let done = Instant::now();
     while done.elapsed() < Duration::from_secs(2) && received < sent.load(Ordering::Relaxed) {
         drain(&mut received)?;
@@ -135,10 +146,20 @@ fn weights_latency(from: &str, to: &str, len: usize, n: usize) -> Result<(f64, f
     // The first vectors set the route up; they are not counted.
     for i in 0..n + 3 {
         let sent_ns = epoch.elapsed().as_nanos() as u64;
-        send(&publisher, TickHeader { policy_version: sent_ns, ..tx.header(i as u64, 0) }, &weights)?;
+        send(
+            &publisher,
+            TickHeader {
+                policy_version: sent_ns,
+                ..tx.header(i as u64, 0)
+            },
+            &weights,
+        )?;
         let deadline = Instant::now() + Duration::from_millis(100);
         while Instant::now() < deadline {
-            if let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("receiving: {e:?}"))? {
+            if let Some(s) = sub
+                .receive()
+                .map_err(|e| anyhow::anyhow!("receiving: {e:?}"))?
+            {
                 let at = epoch.elapsed().as_nanos() as u64;
                 if i >= 3 && s.user_header().policy_version == sent_ns {
                     latencies.push((at - sent_ns) as f64 / 1e6);
@@ -148,7 +169,10 @@ fn weights_latency(from: &str, to: &str, len: usize, n: usize) -> Result<(f64, f
         }
     }
     if latencies.len() < n / 2 {
-        bail!("only {} of {n} weight vectors arrived within 100 ms", latencies.len());
+        bail!(
+            "only {} of {n} weight vectors arrived within 100 ms",
+            latencies.len()
+        );
     }
     latencies.sort_by(f64::total_cmp);
     let at = |q: f64| latencies[((latencies.len() - 1) as f64 * q).round() as usize];
@@ -157,7 +181,9 @@ fn weights_latency(from: &str, to: &str, len: usize, n: usize) -> Result<(f64, f
 
 /// Nanoseconds per transition to encode a frame of `PER_SAMPLE` and decode it again.
 fn serialise_ns(obs_len: usize) -> f64 {
-    let items: Vec<Transition> = (0..PER_SAMPLE as u64).map(|i| transition(obs_len, i)).collect();
+    let items: Vec<Transition> = (0..PER_SAMPLE as u64)
+        .map(|i| transition(obs_len, i))
+        .collect();
     let header = TickHeader::default();
     let (mut buf, mut out) = (Vec::new(), Vec::new());
     let started = Instant::now();
@@ -165,7 +191,8 @@ fn serialise_ns(obs_len: usize) -> f64 {
     while started.elapsed() < Duration::from_millis(500) {
         for _ in 0..100 {
             frame::encode(&mut buf, Stream::Transition, 1, rounds, &header, &items);
-            frame::decode::<Transition>(&buf, Stream::Transition, &mut out).expect("a frame just written");
+            frame::decode::<Transition>(&buf, Stream::Transition, &mut out)
+                .expect("a frame just written");
             rounds += 1;
         }
     }
@@ -183,7 +210,10 @@ struct Bridges(Vec<Child>, String);
 impl Drop for Bridges {
     fn drop(&mut self) {
         for c in &mut self.0 {
-            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(c.id() as i32), nix::sys::signal::Signal::SIGTERM);
+            let _ = nix::sys::signal::kill(
+                nix::unistd::Pid::from_raw(c.id() as i32),
+                nix::sys::signal::Signal::SIGTERM,
+            );
         }
         for c in &mut self.0 {
             let _ = c.wait();
@@ -201,7 +231,9 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
         bail!("--seconds must be a positive number, got {}", a.seconds);
     }
     let run = format!("benchbridge{}", std::process::id());
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
     let dir = std::env::temp_dir().join(format!("sos-bench-bridge-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let text = format!(
@@ -211,7 +243,11 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
     let path = dir.join("bench.toml");
     std::fs::write(&path, &text)?;
     let config = config::RunConfig::load(&path, &[])?;
-    let obs_len = config.env.env_config().map_err(anyhow::Error::msg)?.obs_len();
+    let obs_len = config
+        .env
+        .env_config()
+        .map_err(anyhow::Error::msg)?
+        .obs_len();
     let weights_len = agent::net::param_count(&config.skills_spec().map_err(anyhow::Error::msg)?);
     let bin = crate::process::node_binary(config::Node::Bridge)?;
     let mut bridges = Bridges(Vec::new(), run.clone());
@@ -227,7 +263,10 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
             .context("starting a bridge")?;
         bridges.0.push(child);
     }
-    let (learner, actors) = (messages::part_name(&run, "learner"), messages::part_name(&run, "actors"));
+    let (learner, actors) = (
+        messages::part_name(&run, "learner"),
+        messages::part_name(&run, "actors"),
+    );
     let local = baseline(&run);
     // The link is up once transitions cross (Zenoh's session start and connect take seconds).
     let up = Instant::now();
@@ -237,10 +276,16 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
             break;
         }
         if up.elapsed() > Duration::from_secs(60) {
-            bail!("the bridges did not link within 60 s (logs in {})", dir.display());
+            bail!(
+                "the bridges did not link within 60 s (logs in {})",
+                dir.display()
+            );
         }
     }
-    let mut r = BridgeBench { weights_floats: weights_len, ..Default::default() };
+    let mut r = BridgeBench {
+        weights_floats: weights_len,
+        ..Default::default()
+    };
     let (local_rate, _) = throughput(&local, &local, obs_len, a.seconds)?;
     let (bridge_rate, lost) = throughput(&actors, &learner, obs_len, a.seconds)?;
     r.local_transitions_per_s = local_rate;
@@ -265,9 +310,21 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
         r.bridge_transitions_per_s / r.local_transitions_per_s,
         r.lost
     );
-    out!("weights ({} floats, {:.1} MB), one every 100 ms, latency p50 / p99:", weights_len, weights_len as f64 * 4.0 / 1e6);
-    out!("  local bus        {:.3} / {:.3} ms", r.local_weights_latency_ms.0, r.local_weights_latency_ms.1);
-    out!("  across the bridge {:.3} / {:.3} ms", r.bridge_weights_latency_ms.0, r.bridge_weights_latency_ms.1);
+    out!(
+        "weights ({} floats, {:.1} MB), one every 100 ms, latency p50 / p99:",
+        weights_len,
+        weights_len as f64 * 4.0 / 1e6
+    );
+    out!(
+        "  local bus        {:.3} / {:.3} ms",
+        r.local_weights_latency_ms.0,
+        r.local_weights_latency_ms.1
+    );
+    out!(
+        "  across the bridge {:.3} / {:.3} ms",
+        r.bridge_weights_latency_ms.0,
+        r.bridge_weights_latency_ms.1
+    );
     out!(
         "where a transition's {:.0} ns across the bridge go: serialisation {:.0} ns (encode + decode), the local bus {:.0} ns, Zenoh and the bridge's loop {:.0} ns",
         1e9 / r.bridge_transitions_per_s,

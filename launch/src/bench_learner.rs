@@ -35,15 +35,18 @@ struct LearnerBench {
     network: String,
     /// The quick Crafting config's SOS arm: updates per second and rows per update by
     /// relabelling mode ("collected", "sampled4", "all") and batch, on real observations.
-    crafting_sos_updates_per_s: std::collections::BTreeMap<String, std::collections::BTreeMap<String, f64>>,
-    crafting_sos_rows: std::collections::BTreeMap<String, std::collections::BTreeMap<String, usize>>,
+    crafting_sos_updates_per_s:
+        std::collections::BTreeMap<String, std::collections::BTreeMap<String, f64>>,
+    crafting_sos_rows:
+        std::collections::BTreeMap<String, std::collections::BTreeMap<String, usize>>,
     crafting_network: String,
 }
 
 /// The quick Crafting config's skill network on real transitions of random acting in the six
 /// skill tasks, relabelled three ways.
 fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()> {
-    let mut env_config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
+    let mut env_config =
+        EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
     if let EnvConfig::Crafting(c) = &mut env_config {
         c.dist_bonus = true;
     }
@@ -83,34 +86,88 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
     // (the encoder alone with the cells around the agent, without the composite task's inputs)
     // and its relabelling (each item's six singles, its own chain, the hand-overs of a finished
     // skill and others drawn up to 4).
-    let quick = config::RunConfig::parse(include_str!("../../configs/crafting.toml"), "configs/crafting.toml", &[]).map_err(anyhow::Error::msg)?;
+    let quick = config::RunConfig::parse(
+        include_str!("../../configs/crafting.toml"),
+        "configs/crafting.toml",
+        &[],
+    )
+    .map_err(anyhow::Error::msg)?;
     let quick_spec = quick.skills_spec().map_err(anyhow::Error::msg)?;
-    anyhow::ensure!(quick_spec.cells == spec.cells, "configs/crafting.toml's skills network sees {} positions, the bench's transitions {}", quick_spec.cells, spec.cells);
-    let drawn = |relabel_sample| LearnerConfig { rho: 0.5, relabel_sample, ..Default::default() };
+    anyhow::ensure!(
+        quick_spec.cells == spec.cells,
+        "configs/crafting.toml's skills network sees {} positions, the bench's transitions {}",
+        quick_spec.cells,
+        spec.cells
+    );
+    let drawn = |relabel_sample| LearnerConfig {
+        rho: 0.5,
+        relabel_sample,
+        ..Default::default()
+    };
     let modes = [
         ("collected", false, drawn(0), spec),
         ("sampled4", true, drawn(4), spec),
         ("all", true, drawn(0), spec),
         ("sampled4_objects64", true, drawn(4), spec.with_objects(64)),
-        ("sampled4_objects64x2", true, drawn(4), spec.with_objects(64).with_object_layers(2)),
-        ("sampled4_objects64x2_alone", true, drawn(4), spec.with_objects(64).with_object_layers(2).with_positions(false)),
-        ("sampled4_quick", true, quick.learner_config(false), quick_spec),
+        (
+            "sampled4_objects64x2",
+            true,
+            drawn(4),
+            spec.with_objects(64).with_object_layers(2),
+        ),
+        (
+            "sampled4_objects64x2_alone",
+            true,
+            drawn(4),
+            spec.with_objects(64)
+                .with_object_layers(2)
+                .with_positions(false),
+        ),
+        (
+            "sampled4_quick",
+            true,
+            quick.learner_config(false),
+            quick_spec,
+        ),
     ];
-    let wanted = |mode: &str| args.modes.is_empty() || ["collected", "sampled4"].contains(&mode) || args.modes.split(',').any(|m| m.trim() == mode);
+    let wanted = |mode: &str| {
+        args.modes.is_empty()
+            || ["collected", "sampled4"].contains(&mode)
+            || args.modes.split(',').any(|m| m.trim() == mode)
+    };
     for (mode, all, config, spec) in modes.into_iter().filter(|m| wanted(m.0)) {
         for batch in [32usize, 128] {
             let mut learner = Learner::new(spec, config, 1)?;
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
                     let (s, n, a, r, c) = &transitions[(i * 7) % transitions.len()];
-                    Item { s, s_next: n, action: *a, skill_rewards: *r, chain: *c, weight: 1.0, steps: 1, reward: 0.0, terminated: false, next_mask: 0 }
+                    Item {
+                        s,
+                        s_next: n,
+                        action: *a,
+                        skill_rewards: *r,
+                        chain: *c,
+                        weight: 1.0,
+                        steps: 1,
+                        reward: 0.0,
+                        terminated: false,
+                        next_mask: 0,
+                    }
                 })
                 .collect();
             let relabel: &[Chain] = if all { &chains } else { &[] };
             let rows = learner.update(&items, relabel)?.rows;
             let rate = updates_per_s(args.seconds, &mut learner, &items, relabel)?;
-            report.crafting_sos_updates_per_s.entry(mode.to_string()).or_default().insert(batch.to_string(), rate);
-            report.crafting_sos_rows.entry(mode.to_string()).or_default().insert(batch.to_string(), rows);
+            report
+                .crafting_sos_updates_per_s
+                .entry(mode.to_string())
+                .or_default()
+                .insert(batch.to_string(), rate);
+            report
+                .crafting_sos_rows
+                .entry(mode.to_string())
+                .or_default()
+                .insert(batch.to_string(), rows);
         }
     }
     Ok(())
@@ -120,7 +177,8 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
 const HIGH_CHAINS: usize = 17;
 
 fn paper_env() -> Result<EnvConfig> {
-    let mut config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
+    let mut config =
+        EnvConfig::new(Task::parse(Domain::Crafting, "wood").map_err(anyhow::Error::msg)?);
     if let EnvConfig::Crafting(c) = &mut config {
         c.width = 10;
         c.height = 10;
@@ -145,7 +203,12 @@ fn timed(seconds: f64, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 }
 
 /// Updates per second of `learner` on one batch, relabelled for `chains`.
-fn updates_per_s(seconds: f64, learner: &mut Learner, items: &[Item], chains: &[Chain]) -> Result<f64> {
+fn updates_per_s(
+    seconds: f64,
+    learner: &mut Learner,
+    items: &[Item],
+    chains: &[Chain],
+) -> Result<f64> {
     timed(seconds, || {
         learner.update(items, chains)?;
         Ok(())
@@ -167,7 +230,10 @@ fn matmul_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
 /// FLOPs of one dense update (the flattened-embedding form): three forwards (online on s with
 /// gradients, online on s', target on s') and a backward pass of twice a forward.
 fn dense_update_flops(spec: &Spec, batch: usize) -> f64 {
-    let forward = 2.0 * (spec.input_width() * spec.hidden + spec.hidden * spec.hidden + spec.hidden * (sim::NUM_ACTIONS + 1)) as f64;
+    let forward = 2.0
+        * (spec.input_width() * spec.hidden
+            + spec.hidden * spec.hidden
+            + spec.hidden * (sim::NUM_ACTIONS + 1)) as f64;
     5.0 * forward * batch as f64
 }
 
@@ -175,7 +241,19 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let spec = paper_spec()?;
     let mut rng = Rng::new(3);
-    let obs: Vec<Vec<u8>> = (0..256).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(10) as u8 } else { rng.below(2) as u8 }).collect()).collect();
+    let obs: Vec<Vec<u8>> = (0..256)
+        .map(|_| {
+            (0..spec.obs_len())
+                .map(|i| {
+                    if i < spec.cells {
+                        rng.below(10) as u8
+                    } else {
+                        rng.below(2) as u8
+                    }
+                })
+                .collect()
+        })
+        .collect();
     let high_spec = Spec::high(&paper_env()?, HIGH_CHAINS, spec.embed, spec.hidden)?;
     let mut report = LearnerBench {
         candle_updates_per_s: Default::default(),
@@ -241,8 +319,14 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
             .collect();
         let rate = updates_per_s(args.seconds, &mut learner, &items, &[])?;
         report.candle_updates_per_s.insert(batch.to_string(), rate);
-        report.bound_updates_per_s.insert(batch.to_string(), report.matmul_gflops * 1e9 / dense_update_flops(&spec, batch));
-        let config = LearnerConfig { smdp: true, ..Default::default() };
+        report.bound_updates_per_s.insert(
+            batch.to_string(),
+            report.matmul_gflops * 1e9 / dense_update_flops(&spec, batch),
+        );
+        let config = LearnerConfig {
+            smdp: true,
+            ..Default::default()
+        };
         let mut high = Learner::new(high_spec, config, 1)?;
         let items: Vec<Item> = (0..batch)
             .map(|i| {
@@ -266,16 +350,47 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     }
     crafting_sos(args, &mut report)?;
     if args.torch {
-        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_learner.py");
+        let script =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_learner.py");
         let out = std::process::Command::new("python3")
             .arg(&script)
-            .args(["--cells", &spec.cells.to_string(), "--objects", "10", "--embed", &spec.embed.to_string(), "--extra", &spec.extra().to_string()])
-            .args(["--hidden", &spec.hidden.to_string(), "--batches", "32,128", "--seconds", &args.seconds.to_string()])
+            .args([
+                "--cells",
+                &spec.cells.to_string(),
+                "--objects",
+                "10",
+                "--embed",
+                &spec.embed.to_string(),
+                "--extra",
+                &spec.extra().to_string(),
+            ])
+            .args([
+                "--hidden",
+                &spec.hidden.to_string(),
+                "--batches",
+                "32,128",
+                "--seconds",
+                &args.seconds.to_string(),
+            ])
             .env("OMP_NUM_THREADS", "1")
             .output()
             .with_context(|| format!("running {}", script.display()))?;
-        anyhow::ensure!(out.status.success(), "{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
-        let v: serde_json::Value = serde_json::from_slice(out.stdout.split(|&b| b == b'\n').rfind(|l| !l.is_empty()).unwrap_or(b"{}")).context("torch script output")?;
+        anyhow::ensure!(
+            out.status.success(),
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        );
+        let v: serde_json::Value = serde_json::from_slice(
+            out.stdout
+                .split(|&b| b == b'\n')
+                .rfind(|l| !l.is_empty())
+                .unwrap_or(b"{}"),
+        )
+        .context("torch script output")?;
         report.torch_updates_per_s = serde_json::from_value(v["torch_updates_per_s"].clone()).ok();
     }
     // Replay: a table of a million real-sized transitions. Creating it commits its memory (the
@@ -283,7 +398,11 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     // full table, FIFO eviction) where a server spends a long run.
     let n = 1_000_000;
     let start = Instant::now();
-    let mut table: Table<messages::Transition> = Table::new(ReplayConfig { capacity: n, alpha: 0.5, eps: 1e-6 });
+    let mut table: Table<messages::Transition> = Table::new(ReplayConfig {
+        capacity: n,
+        alpha: 0.5,
+        eps: 1e-6,
+    });
     report.replay_create_s = start.elapsed().as_secs_f64();
     let t = transition();
     let start = Instant::now();
@@ -301,7 +420,10 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         // Insert k went to slot k mod n; a slot holds the newest such insert.
         let (s, n64) = (slot as u64, n as u64);
         let key = s + n64 * ((table.inserts - 1 - s) / n64);
-        assert!(table.update(slot, key, rng.unit_f64() * 2.0), "slot {slot} holds insert {key}");
+        assert!(
+            table.update(slot, key, rng.unit_f64() * 2.0),
+            "slot {slot} holds insert {key}"
+        );
     }
     let mut out = Vec::new();
     let rate = timed(args.seconds, || {
@@ -315,19 +437,36 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     }
     out!("network: {}", report.network);
     out!("single-core matmul: {:.1} GFLOP/s", report.matmul_gflops);
-    out!("{:<7} {:>16} {:>16} {:>12} {:>12} {:>12}", "batch", "candle upd/s", "torch upd/s", "bound upd/s", "× torch", "of bound");
+    out!(
+        "{:<7} {:>16} {:>16} {:>12} {:>12} {:>12}",
+        "batch",
+        "candle upd/s",
+        "torch upd/s",
+        "bound upd/s",
+        "× torch",
+        "of bound"
+    );
     for b in ["32", "128"] {
         let c = report.candle_updates_per_s[b];
         let bound = report.bound_updates_per_s[b];
-        let torch = report.torch_updates_per_s.as_ref().and_then(|t| t.get(b).copied());
+        let torch = report
+            .torch_updates_per_s
+            .as_ref()
+            .and_then(|t| t.get(b).copied());
         let ratio = torch.map_or("-".to_string(), |t| format!("{:.2}×", c / t));
         let torch = torch.map_or("(--torch)".to_string(), |t| format!("{t:.0}"));
-        out!("{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%", 100.0 * c / bound);
+        out!(
+            "{b:<7} {c:>16.0} {torch:>16} {bound:>12.0} {ratio:>12} {:>11.0}%",
+            100.0 * c / bound
+        );
     }
     out!("high-level network: {}", report.high_network);
     for b in ["32", "128"] {
         let (h, c) = (report.high_updates_per_s[b], report.candle_updates_per_s[b]);
-        out!("  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)", h / c);
+        out!(
+            "  batch {b}: {h:.0} updates/s ({:.2}× the skills' network at one chain per row)",
+            h / c
+        );
     }
     print_crafting(&report);
     out!(

@@ -34,9 +34,17 @@ pub struct Check {
 enum Composer {
     /// The sketch follower over the newest skills at the arm's order, over the chains they
     /// learned, under the loop guard or not (`executor.loop_guard`).
-    Sketch { order: usize, trained: Vec<agent::Chain>, loop_guard: bool },
+    Sketch {
+        order: usize,
+        trained: Vec<agent::Chain>,
+        loop_guard: bool,
+    },
     /// The newest high-level DQN over the frozen skills.
-    High { skills: Option<agent::Params>, actions: agent::HighActions, rule: agent::eval::ChainRule },
+    High {
+        skills: Option<agent::Params>,
+        actions: agent::HighActions,
+        rule: agent::eval::ChainRule,
+    },
 }
 
 pub struct Checks {
@@ -79,13 +87,22 @@ pub fn checked_dir(dir: &Path, env_steps: u64) -> PathBuf {
 pub fn checked_at_or_past(dir: &Path, env_steps: u64) -> Result<(u64, PathBuf)> {
     let root = dir.join("checked");
     let mut kept: Vec<u64> = std::fs::read_dir(&root)
-        .with_context(|| format!("no checked skills in {} (train.keep_checked keeps them)", root.display()))?
+        .with_context(|| {
+            format!(
+                "no checked skills in {} (train.keep_checked keeps them)",
+                root.display()
+            )
+        })?
         .filter_map(|e| e.ok()?.file_name().to_str()?.parse().ok())
         .collect();
     kept.sort_unstable();
     match kept.iter().find(|&&n| n >= env_steps) {
         Some(&n) => Ok((n, checked_dir(dir, n))),
-        None => anyhow::bail!("no skills checked at or past {env_steps} env steps in {} (kept: {:?})", root.display(), kept),
+        None => anyhow::bail!(
+            "no skills checked at or past {env_steps} env steps in {} (kept: {:?})",
+            root.display(),
+            kept
+        ),
     }
 }
 
@@ -97,8 +114,10 @@ fn keep_checkpoint(meta_path: &Path, into: &Path) -> Result<PathBuf> {
         std::fs::create_dir_all(into).with_context(|| format!("creating {}", into.display()))?;
         let tensors = meta_path.with_extension("safetensors");
         let name = |p: &Path| into.join(p.file_name().expect("a checkpoint file"));
-        std::fs::copy(&tensors, name(&tensors)).with_context(|| format!("copying {}", tensors.display()))?;
-        std::fs::copy(meta_path, name(meta_path)).with_context(|| format!("copying {}", meta_path.display()))?;
+        std::fs::copy(&tensors, name(&tensors))
+            .with_context(|| format!("copying {}", tensors.display()))?;
+        std::fs::copy(meta_path, name(meta_path))
+            .with_context(|| format!("copying {}", meta_path.display()))?;
         Ok(name(meta_path))
     };
     copy().inspect_err(|_| {
@@ -123,14 +142,22 @@ pub fn read(arm_dir: &Path) -> Vec<Check> {
         }
     }
     if !bad.is_empty() {
-        say!("[sos] {}: line {} not read (not a check); the other {} checks are", file.display(), bad.join(", "), checks.len());
+        say!(
+            "[sos] {}: line {} not read (not a check); the other {} checks are",
+            file.display(),
+            bad.join(", "),
+            checks.len()
+        );
     }
     checks
 }
 
 /// The env steps of the first check that reached `level`.
 pub fn first_reaching(checks: &[Check], level: f64) -> Option<u64> {
-    checks.iter().find(|c| c.success >= level).map(|c| c.env_steps)
+    checks
+        .iter()
+        .find(|c| c.success >= level)
+        .map(|c| c.env_steps)
 }
 
 /// What a node set's dqn planner's actions stand for.
@@ -140,23 +167,52 @@ pub fn high_actions(config: &RunConfig) -> Result<agent::HighActions> {
 
 impl Checks {
     /// The checks of one arm, or None when `train.check_every_env_steps` is 0.
-    pub fn new(config: &RunConfig, arm_config: &RunConfig, stage: crate::train::Stage, arm_dir: &Path) -> Result<Option<Checks>> {
+    pub fn new(
+        config: &RunConfig,
+        arm_config: &RunConfig,
+        stage: crate::train::Stage,
+        arm_dir: &Path,
+    ) -> Result<Option<Checks>> {
         let (every, episodes) = match stage {
-            crate::train::Stage::Skills => (config.train.check_every_env_steps, config.train.check_episodes),
-            crate::train::Stage::High => (config.high.check_every_env_steps, config.high.check_episodes),
+            crate::train::Stage::Skills => (
+                config.train.check_every_env_steps,
+                config.train.check_episodes,
+            ),
+            crate::train::Stage::High => (
+                config.high.check_every_env_steps,
+                config.high.check_episodes,
+            ),
         };
         if every == 0 {
             return Ok(None);
         }
-        let dir = if stage.high() { high_dir(arm_dir) } else { arm_dir.to_path_buf() };
+        let dir = if stage.high() {
+            high_dir(arm_dir)
+        } else {
+            arm_dir.to_path_buf()
+        };
         let keep = config.train.keep_checked.then(|| dir.clone());
         let done = read(&dir);
-        let next = done.last().map_or(every, |c| (c.env_steps / every + 1) * every);
+        let next = done
+            .last()
+            .map_or(every, |c| (c.env_steps / every + 1) * every);
         let order = crate::train::own_order(arm_config)?;
         let (composer, spec) = match stage {
             crate::train::Stage::Skills => {
-                let trained = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().filter_map(|c| agent::Chain::new(c)).collect();
-                (Composer::Sketch { order, trained, loop_guard: arm_config.executor.loop_guard.composing() }, crate::train::node_spec(arm_config)?)
+                let trained = arm_config
+                    .chain_set(&arm_config.planner.chains)
+                    .map_err(anyhow::Error::msg)?
+                    .iter()
+                    .filter_map(|c| agent::Chain::new(c))
+                    .collect();
+                (
+                    Composer::Sketch {
+                        order,
+                        trained,
+                        loop_guard: arm_config.executor.loop_guard.composing(),
+                    },
+                    crate::train::node_spec(arm_config)?,
+                )
             }
             crate::train::Stage::High => {
                 let e = &arm_config.executor;
@@ -164,11 +220,25 @@ impl Checks {
                     None
                 } else {
                     let path = Path::new(&e.checkpoint);
-                    Some(agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?).with_context(|| format!("the arm's skills, {}", path.display()))?)
+                    Some(
+                        agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?)
+                            .with_context(|| format!("the arm's skills, {}", path.display()))?,
+                    )
                 };
                 let actions = high_actions(arm_config)?;
-                let rule = agent::eval::ChainRule { rho: e.rho, step_limit: e.skill_step_limit, loop_guard: e.loop_guard.composing() };
-                (Composer::High { skills, actions, rule }, crate::train::high_spec(arm_config)?)
+                let rule = agent::eval::ChainRule {
+                    rho: e.rho,
+                    step_limit: e.skill_step_limit,
+                    loop_guard: e.loop_guard.composing(),
+                };
+                (
+                    Composer::High {
+                        skills,
+                        actions,
+                        rule,
+                    },
+                    crate::train::high_spec(arm_config)?,
+                )
             }
         };
         Ok(Some(Checks {
@@ -192,13 +262,26 @@ impl Checks {
     /// every 0.5 s), or with `last` on the newest checkpoint not checked yet (the arm's final
     /// one), and returns it.
     pub fn poll(&mut self, last: bool) -> Result<Option<Check>> {
-        if !last && self.last_look.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
+        if !last
+            && self
+                .last_look
+                .is_some_and(|t| t.elapsed() < Duration::from_millis(500))
+        {
             return Ok(None);
         }
         self.last_look = Some(Instant::now());
-        let Some(meta_path) = agent::learner::list_checkpoints(&self.learner_dir).into_iter().next() else { return Ok(None) };
-        let Ok(text) = std::fs::read(&meta_path) else { return Ok(None) };
-        let Ok(meta) = serde_json::from_slice::<agent::learner::CheckpointMeta>(&text) else { return Ok(None) };
+        let Some(meta_path) = agent::learner::list_checkpoints(&self.learner_dir)
+            .into_iter()
+            .next()
+        else {
+            return Ok(None);
+        };
+        let Ok(text) = std::fs::read(&meta_path) else {
+            return Ok(None);
+        };
+        let Ok(meta) = serde_json::from_slice::<agent::learner::CheckpointMeta>(&text) else {
+            return Ok(None);
+        };
         let env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
         if (!last && env_steps < self.next) || self.last_updates == Some(meta.updates) {
             return Ok(None);
@@ -210,12 +293,18 @@ impl Checks {
             Some(dir) => match keep_checkpoint(&meta_path, &checked_dir(dir, env_steps)) {
                 Ok(kept) => kept,
                 // The learner removes the tensors first, then the metadata.
-                Err(_) if !(meta_path.exists() && meta_path.with_extension("safetensors").exists()) => return Ok(None),
+                Err(_)
+                    if !(meta_path.exists()
+                        && meta_path.with_extension("safetensors").exists()) =>
+                {
+                    return Ok(None)
+                }
                 Err(e) => return Err(e.context("train.keep_checked")),
             },
             None => meta_path,
         };
-        let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec) else {
+        let Ok((params, meta)) = agent::learner::load_policy_with_meta(&meta_path, &self.spec)
+        else {
             // A kept copy that no check composed is not kept.
             if let Some(dir) = &self.keep {
                 let _ = std::fs::remove_dir_all(checked_dir(dir, env_steps));
@@ -225,12 +314,38 @@ impl Checks {
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
             parts.push(match &self.composer {
-                Composer::Sketch { order, trained, loop_guard } => {
-                    agent::eval::compose_trained(&params, env, Order::N(*order as u8), trained, *loop_guard, self.episodes, 16, self.seed)?
-                }
-                Composer::High { skills, actions, rule } => {
-                    let skills = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
-                    agent::eval::compose_high(skills, &params, actions, env, *rule, self.episodes, 16, self.seed)?
+                Composer::Sketch {
+                    order,
+                    trained,
+                    loop_guard,
+                } => agent::eval::compose_trained(
+                    &params,
+                    env,
+                    Order::N(*order as u8),
+                    trained,
+                    *loop_guard,
+                    self.episodes,
+                    16,
+                    self.seed,
+                )?,
+                Composer::High {
+                    skills,
+                    actions,
+                    rule,
+                } => {
+                    let skills = skills
+                        .as_ref()
+                        .map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
+                    agent::eval::compose_high(
+                        skills,
+                        &params,
+                        actions,
+                        env,
+                        *rule,
+                        self.episodes,
+                        16,
+                        self.seed,
+                    )?
                 }
             });
         }
@@ -247,7 +362,11 @@ impl Checks {
         if let Some(dir) = self.path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.path)
+            .with_context(|| format!("opening {}", self.path.display()))?;
         writeln!(f, "{}", serde_json::to_string(&check)?)?;
         self.next = (env_steps / self.every + 1) * self.every;
         self.last_updates = Some(meta.updates);
@@ -263,12 +382,26 @@ mod tests {
     fn a_damaged_line_of_the_checks_costs_that_line_alone() {
         let root = std::env::temp_dir().join(format!("sos-checks-bad-{}", std::process::id()));
         std::fs::create_dir_all(&root).unwrap();
-        let check = |steps: u64| serde_json::to_string(&Check { env_steps: steps, updates: 1, order: 2, episodes: 4, success: 0.5, return_mean: 0.4, seconds: 0.1 }).unwrap();
+        let check = |steps: u64| {
+            serde_json::to_string(&Check {
+                env_steps: steps,
+                updates: 1,
+                order: 2,
+                episodes: 4,
+                success: 0.5,
+                return_mean: 0.4,
+                seconds: 0.1,
+            })
+            .unwrap()
+        };
         let mut bytes = format!("{}\n{}\n", check(100), check(200)).into_bytes();
         bytes.extend_from_slice(b"{\"env_steps\": 3\xff00}\n");
         bytes.extend_from_slice(format!("{}\n{{\"env_st", check(400)).as_bytes());
         std::fs::write(path(&root), bytes).unwrap();
-        assert_eq!(read(&root).iter().map(|c| c.env_steps).collect::<Vec<_>>(), [100, 200, 400]);
+        assert_eq!(
+            read(&root).iter().map(|c| c.env_steps).collect::<Vec<_>>(),
+            [100, 200, 400]
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 
@@ -286,10 +419,18 @@ mod tests {
         let learner_dir = arm_dir.join("learner");
         let spec = crate::train::node_spec(&arm_config).unwrap();
         let mut learner = agent::Learner::new(spec, agent::LearnerConfig::default(), 1).unwrap();
-        let mut checks = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir).unwrap().expect("checks are on");
+        let mut checks = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir)
+            .unwrap()
+            .expect("checks are on");
         let checkpoint = |learner: &mut agent::Learner, updates: u64, env_steps: u64| {
             learner.updates = updates;
-            learner.save_checkpoint(&learner_dir, serde_json::json!({ "env_steps": env_steps }), 2).unwrap();
+            learner
+                .save_checkpoint(
+                    &learner_dir,
+                    serde_json::json!({ "env_steps": env_steps }),
+                    2,
+                )
+                .unwrap();
         };
         let poll = |checks: &mut Checks, last: bool| {
             checks.last_look = None;
@@ -305,27 +446,54 @@ mod tests {
         assert_eq!(poll(&mut checks, false), Some((2500, 30)));
         checkpoint(&mut learner, 31, 2600);
         assert_eq!(poll(&mut checks, false), None);
-        assert_eq!(poll(&mut checks, true), Some((2600, 31)), "the final checkpoint is checked");
+        assert_eq!(
+            poll(&mut checks, true),
+            Some((2600, 31)),
+            "the final checkpoint is checked"
+        );
         assert_eq!(poll(&mut checks, true), None, "but only once");
         let written = read(&arm_dir);
-        assert_eq!(written.iter().map(|c| c.env_steps).collect::<Vec<_>>(), [1800, 2500, 2600]);
-        assert!(written.iter().all(|c| c.order == 2 && c.episodes == 4 && (0.0..=1.0).contains(&c.success)));
+        assert_eq!(
+            written.iter().map(|c| c.env_steps).collect::<Vec<_>>(),
+            [1800, 2500, 2600]
+        );
+        assert!(written
+            .iter()
+            .all(|c| c.order == 2 && c.episodes == 4 && (0.0..=1.0).contains(&c.success)));
         // Each check's checkpoint is kept in a learner folder of its own, the learner's
         // folder keeping only its two newest.
         assert_eq!(agent::learner::list_checkpoints(&learner_dir).len(), 2);
         for (env_steps, updates) in [(1800, 20), (2500, 30), (2600, 31)] {
             let kept = checked_dir(&arm_dir, env_steps);
             let (_, meta) = agent::learner::load_policy_with_meta(&kept, &spec).unwrap();
-            assert_eq!((meta.updates, meta.extra["env_steps"].as_u64()), (updates, Some(env_steps)), "{}", kept.display());
+            assert_eq!(
+                (meta.updates, meta.extra["env_steps"].as_u64()),
+                (updates, Some(env_steps)),
+                "{}",
+                kept.display()
+            );
         }
-        assert_eq!(std::fs::read_dir(arm_dir.join("checked")).unwrap().count(), 3, "one folder per check");
+        assert_eq!(
+            std::fs::read_dir(arm_dir.join("checked")).unwrap().count(),
+            3,
+            "one folder per check"
+        );
         // `sos train-high --checked N` takes the first kept at or past N.
-        assert_eq!(checked_at_or_past(&arm_dir, 2000).unwrap(), (2500, checked_dir(&arm_dir, 2500)));
+        assert_eq!(
+            checked_at_or_past(&arm_dir, 2000).unwrap(),
+            (2500, checked_dir(&arm_dir, 2500))
+        );
         assert_eq!(checked_at_or_past(&arm_dir, 1800).unwrap().0, 1800);
         let e = checked_at_or_past(&arm_dir, 2601).unwrap_err().to_string();
-        assert!(e.contains("no skills checked at or past 2601 env steps") && e.contains("[1800, 2500, 2600]"), "{e}");
+        assert!(
+            e.contains("no skills checked at or past 2601 env steps")
+                && e.contains("[1800, 2500, 2600]"),
+            "{e}"
+        );
         // Started again, the checks go on from the file.
-        let again = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir).unwrap().unwrap();
+        let again = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir)
+            .unwrap()
+            .unwrap();
         assert_eq!((again.next, again.last_updates), (3000, Some(31)));
         let _ = std::fs::remove_dir_all(&root);
     }

@@ -42,10 +42,14 @@ pub enum Command {
     /// The nodes of every live run, or of one run (live or ended): name, pid, alive, restarts.
     Ps(PsArgs),
     /// Print a run's log: the launcher's, or one node's; `-f` follows it until the run ends.
-    #[command(after_help = "Examples:\n  sos logs demo\n  sos logs demo learner -n 20\n  sos logs demo executor -f")]
+    #[command(
+        after_help = "Examples:\n  sos logs demo\n  sos logs demo learner -n 20\n  sos logs demo executor -f"
+    )]
     Logs(LogsArgs),
     /// Replace one running node with a new process built from changed settings.
-    #[command(after_help = "Examples:\n  sos swap planner --set order=2\n  sos swap executor --set backend=learned --set checkpoint=runs/p/sos/learner")]
+    #[command(
+        after_help = "Examples:\n  sos swap planner --set order=2\n  sos swap executor --set backend=learned --set checkpoint=runs/p/sos/learner"
+    )]
     Swap(SwapArgs),
     /// Stop a running node set (SIGTERM, grace period, SIGKILL).
     Stop(RunSel),
@@ -59,7 +63,9 @@ pub enum Command {
     Export(ExportArgs),
     /// Train every seed of every domain of an experiment config, then write Table 1 and the
     /// paper's Figures 3, 4 and 5 (resumable: started again, it skips finished runs).
-    #[command(after_help = "Examples:\n  sos experiment configs/experiments/table1.toml --seeds 8 --jobs 2\n  sos experiment configs/experiments/table1.toml --redraw")]
+    #[command(
+        after_help = "Examples:\n  sos experiment configs/experiments/table1.toml --seeds 8 --jobs 2\n  sos experiment configs/experiments/table1.toml --redraw"
+    )]
     Experiment(ExperimentArgs),
     /// Train a config's high level in one process over a finished run's frozen skills,
     /// deterministically (settings of `[high]` compare on the same episodes), and evaluate it.
@@ -409,15 +415,25 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Bus(a)) => match a.hosts {
             1 => crate::bench::bus(&a),
             2 => crate::bench_bridge::run(&a),
-            n => anyhow::bail!("--hosts {n}: the bench runs on one host (1) or two host parts on loopback (2)"),
+            n => anyhow::bail!(
+                "--hosts {n}: the bench runs on one host (1) or two host parts on loopback (2)"
+            ),
         },
         Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
-        Command::Run(a) => crate::run_cmd::run(&a.config, a.name.as_deref(), a.host.as_deref(), &a.set, a.parent_pid),
+        Command::Run(a) => crate::run_cmd::run(
+            &a.config,
+            a.name.as_deref(),
+            a.host.as_deref(),
+            &a.set,
+            a.parent_pid,
+        ),
         Command::Experiment(a) => crate::experiment::experiment(&a),
         Command::TrainHigh(a) => crate::train_high_cmd::run(&a),
         Command::Stop(a) => crate::control::stop(a.run.as_deref()),
         Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
-        Command::Swap(a) => crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref()),
+        Command::Swap(a) => {
+            crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref())
+        }
         Command::Eval(a) => {
             let run = crate::runs::resolve_any(a.run.as_deref())?;
             crate::eval_cmd::eval(&run, a.episodes, a.json, &a.set)
@@ -429,13 +445,25 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 crate::say::print(&config::reference::markdown());
                 return Ok(());
             }
-            let keys: Vec<_> = config::reference::keys().into_iter().filter(|k| a.prefix.as_deref().is_none_or(|p| k.key.starts_with(p))).collect();
+            let keys: Vec<_> = config::reference::keys()
+                .into_iter()
+                .filter(|k| a.prefix.as_deref().is_none_or(|p| k.key.starts_with(p)))
+                .collect();
             if keys.is_empty() {
                 anyhow::bail!("no key begins with '{}'", a.prefix.unwrap_or_default());
             }
             for k in keys {
-                let paper = k.paper.iter().map(|(d, v)| format!("{d} {v}")).collect::<Vec<_>>().join(", ");
-                let paper = if paper.is_empty() { String::new() } else { format!(" (paper: {paper})") };
+                let paper = k
+                    .paper
+                    .iter()
+                    .map(|(d, v)| format!("{d} {v}"))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                let paper = if paper.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (paper: {paper})")
+                };
                 out!("{} = {}{paper}\n    {}", k.key, k.default, k.meaning);
             }
             Ok(())

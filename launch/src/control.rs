@@ -54,7 +54,12 @@ fn force_stop(run: &str, launcher: u32) -> Result<()> {
     if let Some(other) = runs::launcher_of(run) {
         bail!("run '{run}' is held by launcher pid {other}, which did not die");
     }
-    let stragglers: Vec<u32> = state.nodes.iter().map(|n| n.pid).filter(|&p| state.owns(p)).collect();
+    let stragglers: Vec<u32> = state
+        .nodes
+        .iter()
+        .map(|n| n.pid)
+        .filter(|&p| state.owns(p))
+        .collect();
     for &p in &stragglers {
         let _ = kill(Pid::from_raw(p as i32), Signal::SIGTERM);
     }
@@ -72,7 +77,11 @@ fn force_stop(run: &str, launcher: u32) -> Result<()> {
 
 /// Whether `pid` is stopped by a signal (state T in /proc).
 fn process_stopped(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('T')))
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('T'))
+    })
 }
 
 /// `sos ps`: with `--run`, that run, live or ended; without, every live run.
@@ -88,14 +97,20 @@ pub fn ps(run: Option<&str>, json: bool) -> Result<()> {
         } else if ended.is_empty() {
             out!("no run is running (start one with `sos run CONFIG`)");
         } else {
-            out!("no run is running; ended runs in runs/: {} (`sos ps --run NAME` shows one)", ended.join(", "));
+            out!(
+                "no run is running; ended runs in runs/: {} (`sos ps --run NAME` shows one)",
+                ended.join(", ")
+            );
         }
         return Ok(());
     }
     if json {
         // One run: its nodes, as before; several: one object per run.
         if run.is_some() || runs.len() == 1 {
-            out!("{}", serde_json::to_string(&runs::any_state(&runs[0])?.0.nodes)?);
+            out!(
+                "{}",
+                serde_json::to_string(&runs::any_state(&runs[0])?.0.nodes)?
+            );
         } else {
             let all: Vec<serde_json::Value> = runs
                 .iter()
@@ -120,7 +135,10 @@ fn show_run(run: &str) -> Result<()> {
     if live {
         out!("run {run} (launcher pid {})", state.launcher_pid);
     } else {
-        out!("run {run}: not running (ended; its nodes as its launcher, pid {}, left them)", state.launcher_pid);
+        out!(
+            "run {run}: not running (ended; its nodes as its launcher, pid {}, left them)",
+            state.launcher_pid
+        );
     }
     let print_nodes = |indent: &str, nodes: &[runs::NodeEntry]| {
         for n in nodes {
@@ -131,7 +149,13 @@ fn show_run(run: &str) -> Result<()> {
             } else {
                 "ended"
             };
-            out!("{indent}{:<9} pid {:<8} {:<5} restarts {}", n.name, n.pid, life, n.restarts);
+            out!(
+                "{indent}{:<9} pid {:<8} {:<5} restarts {}",
+                n.name,
+                n.pid,
+                life,
+                n.restarts
+            );
         }
     };
     print_nodes("  ", &state.nodes);
@@ -150,26 +174,57 @@ fn show_run(run: &str) -> Result<()> {
         return Ok(());
     }
     // A run split over hosts: the nodes and links the launcher hears of (its status file).
-    let status: serde_json::Value = std::fs::read(run_dir(run).join("status.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+    let status: serde_json::Value = std::fs::read(run_dir(run).join("status.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
     for n in status["remote_nodes"].as_array().into_iter().flatten() {
-        out!("  {:<9} pid {:<8} on another host (heard {:.0} s ago)", n["name"].as_str().unwrap_or("?"), n["pid"], n["silent_s"].as_f64().unwrap_or(0.0));
+        out!(
+            "  {:<9} pid {:<8} on another host (heard {:.0} s ago)",
+            n["name"].as_str().unwrap_or("?"),
+            n["pid"],
+            n["silent_s"].as_f64().unwrap_or(0.0)
+        );
     }
     for b in status["bridges"].as_array().into_iter().flatten() {
-        let up = if b["link_up"].as_bool() == Some(true) { "up" } else { "DOWN" };
+        let up = if b["link_up"].as_bool() == Some(true) {
+            "up"
+        } else {
+            "DOWN"
+        };
         let spooled = b["spooled"].as_u64().unwrap_or(0);
-        let held = if spooled > 0 { format!(", holding {spooled} frames until the link is back") } else { String::new() };
-        out!("  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}", b["pid"], b["sent"], b["received"], b["gaps"], b["outages"]);
+        let held = if spooled > 0 {
+            format!(", holding {spooled} frames until the link is back")
+        } else {
+            String::new()
+        };
+        out!(
+            "  link of bridge pid {}: {up}, {} sent, {} received, {} missing, {} outages{held}",
+            b["pid"],
+            b["sent"],
+            b["received"],
+            b["gaps"],
+            b["outages"]
+        );
     }
     Ok(())
 }
 
-pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: Option<&std::path::Path>) -> Result<()> {
+pub fn swap(
+    node: config::Node,
+    run: Option<&str>,
+    set: &[String],
+    config_file: Option<&std::path::Path>,
+) -> Result<()> {
     let run = runs::resolve_run(run)?;
     let state = runs::live_state(&run)?;
     state.has_own_nodes()?;
     if !state.nodes.iter().any(|n| n.name == node.name()) {
         let names: Vec<&str> = state.nodes.iter().map(|n| n.name.as_str()).collect();
-        bail!("run '{run}' has no node named '{node}' (nodes: {})", names.join(", "));
+        bail!(
+            "run '{run}' has no node named '{node}' (nodes: {})",
+            names.join(", ")
+        );
     }
     let overrides = parse_overrides(set, Some(node.section())).map_err(anyhow::Error::msg)?;
     let dir = run_dir(&run);
@@ -181,11 +236,20 @@ pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: 
         if node == config::Node::Env {
             bail!("a swap keeps the running set's [env] section, which every node of the set was started with: `swap env` restarts the env with it unchanged; to change [env], stop the run and start it with the new settings");
         }
-        bail!("a swap keeps the [env] section of the running set; change only [{}] settings", node.section());
+        bail!(
+            "a swap keeps the [env] section of the running set; change only [{}] settings",
+            node.section()
+        );
     }
     let id = format!("{}-{}", std::process::id(), messages::unix_ms());
     let req = dir.join("control").join(format!("swap-{id}.req"));
-    write_atomic(&req, &serde_json::to_string(&SwapRequest { node: node.name().into(), config: config.to_toml() })?)?;
+    write_atomic(
+        &req,
+        &serde_json::to_string(&SwapRequest {
+            node: node.name().into(),
+            config: config.to_toml(),
+        })?,
+    )?;
     let done = req.with_extension("done");
     let deadline = Instant::now() + Duration::from_secs(30);
     while !done.exists() {
@@ -199,7 +263,8 @@ pub fn swap(node: config::Node, run: Option<&str>, set: &[String], config_file: 
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let reply: SwapReply = serde_json::from_str(&std::fs::read_to_string(&done)?).context("reading the swap reply")?;
+    let reply: SwapReply =
+        serde_json::from_str(&std::fs::read_to_string(&done)?).context("reading the swap reply")?;
     let _ = std::fs::remove_file(&done);
     if !reply.ok {
         bail!("{}", reply.message);

@@ -11,16 +11,28 @@ use sim::{textmap, Domain, Env, EnvConfig, Rng, Task, NUM_ACTIONS};
 use crate::cli::{RenderArgs, ReplayArgs, SampleArgs};
 
 pub fn parse_domain(name: &str) -> Result<Domain> {
-    Domain::parse(name).with_context(|| format!("unknown domain '{name}' (expected one of {})", Domain::names()))
+    Domain::parse(name).with_context(|| {
+        format!(
+            "unknown domain '{name}' (expected one of {})",
+            Domain::names()
+        )
+    })
 }
 
 pub fn sample(a: &SampleArgs) -> Result<()> {
     let domain = parse_domain(&a.domain)?;
     let task = Task::parse(domain, &a.task).map_err(anyhow::Error::msg)?;
-    let given = [("curriculum", a.curriculum, "--curriculum"), ("dist_bonus", a.dist_bonus, "--dist-bonus"), ("ring", a.no_ring, "--no-ring")];
+    let given = [
+        ("curriculum", a.curriculum, "--curriculum"),
+        ("dist_bonus", a.dist_bonus, "--dist-bonus"),
+        ("ring", a.no_ring, "--no-ring"),
+    ];
     for (option, set, flag) in given {
         if set && !domain.options().contains(&option) {
-            bail!("{flag} is not a {domain} option ({domain} takes: {})", domain.options().join(", "));
+            bail!(
+                "{flag} is not a {domain} option ({domain} takes: {})",
+                domain.options().join(", ")
+            );
         }
     }
     if a.size == Some(0) {
@@ -43,7 +55,8 @@ pub fn sample(a: &SampleArgs) -> Result<()> {
 }
 
 pub fn load_map(path: &Path) -> Result<Env> {
-    let text = fs::read_to_string(path).with_context(|| format!("cannot read map {}", path.display()))?;
+    let text =
+        fs::read_to_string(path).with_context(|| format!("cannot read map {}", path.display()))?;
     textmap::parse(&text).with_context(|| format!("{}", path.display()))
 }
 
@@ -125,11 +138,16 @@ pub fn render(a: &RenderArgs) -> Result<()> {
     let env = load_map(&a.map)?;
     match &a.png {
         Some(path) => {
-            let file = fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-            sim::render::png(&env, std::io::BufWriter::new(file)).with_context(|| format!("writing {}", path.display()))?;
+            let file = fs::File::create(path)
+                .with_context(|| format!("cannot create {}", path.display()))?;
+            sim::render::png(&env, std::io::BufWriter::new(file))
+                .with_context(|| format!("writing {}", path.display()))?;
             say!("wrote {}", path.display());
         }
-        None => crate::say::print(&sim::render::terminal(&env, std::io::stdout().is_terminal())),
+        None => crate::say::print(&sim::render::terminal(
+            &env,
+            std::io::stdout().is_terminal(),
+        )),
     }
     Ok(())
 }

@@ -60,9 +60,18 @@ pub struct ArmReport {
 }
 
 /// The exact oracle's sketch-following composition at order `n` (oracle skills' reference).
-fn oracle_composition(env: &sim::EnvConfig, n: usize, episodes: usize, seed: u64) -> agent::eval::Composed {
-    let source = sim::oracle::EvalSource::Random { config: *env, tasks: vec![env.task()] };
-    let r = sim::oracle::evaluate(&source, &[Order::N(n as u8)], episodes as u64, seed, 1).remove(0);
+fn oracle_composition(
+    env: &sim::EnvConfig,
+    n: usize,
+    episodes: usize,
+    seed: u64,
+) -> agent::eval::Composed {
+    let source = sim::oracle::EvalSource::Random {
+        config: *env,
+        tasks: vec![env.task()],
+    };
+    let r =
+        sim::oracle::evaluate(&source, &[Order::N(n as u8)], episodes as u64, seed, 1).remove(0);
     agent::eval::Composed {
         episodes: episodes.max(1),
         success: r.all.success_rate(),
@@ -96,7 +105,14 @@ pub struct EvalReport {
 impl EvalReport {
     /// The arms trained, in table order.
     fn arms(&self) -> Vec<(&'static str, &Option<ArmReport>)> {
-        [(Arm::FirstOrder.name(), &self.first_order), (Arm::Sos.name(), &self.sos), (Arm::ThirdOrder.name(), &self.third_order)].into_iter().filter(|(_, a)| a.is_some()).collect()
+        [
+            (Arm::FirstOrder.name(), &self.first_order),
+            (Arm::Sos.name(), &self.sos),
+            (Arm::ThirdOrder.name(), &self.third_order),
+        ]
+        .into_iter()
+        .filter(|(_, a)| a.is_some())
+        .collect()
     }
 }
 
@@ -110,7 +126,11 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
     }
     let overrides = config::parse_overrides(set, None).map_err(anyhow::Error::msg)?;
     let config = RunConfig::load(&path, &overrides)?;
-    let out_name = if set.is_empty() { "eval.json".to_string() } else { format!("eval.{}.json", set.join(",").replace(['/', ' '], "_")) };
+    let out_name = if set.is_empty() {
+        "eval.json".to_string()
+    } else {
+        format!("eval.{}.json", set.join(",").replace(['/', ' '], "_"))
+    };
     if config.train.arms().is_empty() {
         bail!("run '{run}' has no training arms ([train] arms in its config)");
     }
@@ -139,31 +159,64 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         let spec = crate::train::node_spec(&arm_config)?;
         let own_order = crate::train::own_order(&arm_config)?;
         // The chains the arm's skills learned: the sketch follower runs no other.
-        let trained: Vec<agent::Chain> = arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().filter_map(|c| agent::Chain::new(c)).collect();
+        let trained: Vec<agent::Chain> = arm_config
+            .chain_set(&arm_config.planner.chains)
+            .map_err(anyhow::Error::msg)?
+            .iter()
+            .filter_map(|c| agent::Chain::new(c))
+            .collect();
         // Per order, per task: the sketch follower over the arm's skills.
         let mut by_order_task: BTreeMap<usize, Vec<agent::eval::Composed>> = BTreeMap::new();
         let (mut skills, mut env_steps, mut updates) = (None, 0, 0);
-        let oracle_own: Vec<agent::eval::Composed> = envs.iter().map(|e| oracle_composition(e, own_order, episodes, seed)).collect();
+        let oracle_own: Vec<agent::eval::Composed> = envs
+            .iter()
+            .map(|e| oracle_composition(e, own_order, episodes, seed))
+            .collect();
         if oracle_skills {
             for n in 1..=own_order {
-                by_order_task.insert(n, if n == own_order { oracle_own.clone() } else { envs.iter().map(|e| oracle_composition(e, n, episodes, seed)).collect() });
+                by_order_task.insert(
+                    n,
+                    if n == own_order {
+                        oracle_own.clone()
+                    } else {
+                        envs.iter()
+                            .map(|e| oracle_composition(e, n, episodes, seed))
+                            .collect()
+                    },
+                );
             }
         } else {
             let learner_dir = dir.join(arm.name()).join("learner");
-            let (params, meta) =
-                agent::learner::load_policy_with_meta(&learner_dir, &spec).with_context(|| format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)"))?;
+            let (params, meta) = agent::learner::load_policy_with_meta(&learner_dir, &spec)
+                .with_context(|| {
+                    format!("arm {arm}: no checkpoint to evaluate (train it with `sos run`)")
+                })?;
             env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             updates = meta.updates;
             for n in 1..=spec.max_order {
                 let parts = envs
                     .iter()
-                    .map(|e| agent::eval::compose_trained(&params, e, Order::N(n as u8), &trained, config.executor.loop_guard.composing(), episodes, 16, seed))
+                    .map(|e| {
+                        agent::eval::compose_trained(
+                            &params,
+                            e,
+                            Order::N(n as u8),
+                            &trained,
+                            config.executor.loop_guard.composing(),
+                            episodes,
+                            16,
+                            seed,
+                        )
+                    })
                     .collect::<agent::Result<Vec<_>>>()?;
                 by_order_task.insert(n, parts);
             }
             skills = Some(params);
         }
-        let by_order: BTreeMap<String, agent::eval::Composed> = by_order_task.iter().map(|(n, parts)| (n.to_string(), agent::eval::Composed::mean_over(parts))).collect();
+        let by_order: BTreeMap<String, agent::eval::Composed> = by_order_task
+            .iter()
+            .map(|(n, parts)| (n.to_string(), agent::eval::Composed::mean_over(parts)))
+            .collect();
         let own = by_order[&own_order.to_string()];
         let sketch_own = &by_order_task[&own_order];
         let checks = crate::checks::read(&dir.join(arm.name()));
@@ -173,16 +226,30 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         let (mut hl, mut high_env_steps, mut high_updates) = (None, 0, 0);
         let mut hl_parts: Vec<Option<agent::eval::Composed>> = vec![None; envs.len()];
         if !agent::learner::list_checkpoints(&high_dir).is_empty() {
-            let (params, meta) = agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?)
-                .with_context(|| format!("arm {arm}: the high-level checkpoint in {}", high_dir.display()))?;
+            let (params, meta) =
+                agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?)
+                    .with_context(|| {
+                        format!(
+                            "arm {arm}: the high-level checkpoint in {}",
+                            high_dir.display()
+                        )
+                    })?;
             high_env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             high_updates = meta.updates;
             let actions = crate::checks::high_actions(&high)?;
-            let rule = agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit, loop_guard: high.executor.loop_guard.composing() };
-            let with = skills.as_ref().map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
+            let rule = agent::eval::ChainRule {
+                rho: high.executor.rho,
+                step_limit: high.executor.skill_step_limit,
+                loop_guard: high.executor.loop_guard.composing(),
+            };
+            let with = skills
+                .as_ref()
+                .map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
             let mut parts = Vec::with_capacity(envs.len());
             for (e, slot) in envs.iter().zip(hl_parts.iter_mut()) {
-                let r = agent::eval::compose_high(with, &params, &actions, e, rule, episodes, 16, seed)?;
+                let r = agent::eval::compose_high(
+                    with, &params, &actions, e, rule, episodes, 16, seed,
+                )?;
                 *slot = Some(r);
                 parts.push(r);
             }
@@ -241,16 +308,35 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         out!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
-    let over = if names.len() > 1 { format!("the mean over {} tasks", names.len()) } else { format!("'{}'", report.task) };
+    let over = if names.len() > 1 {
+        format!("the mean over {} tasks", names.len())
+    } else {
+        format!("'{}'", report.task)
+    };
     out!("run {run}: the high-level DQN over the {} skills on {over} (Table 1), {episodes} episodes per task", config.train.skills);
     if !set.is_empty() {
         out!("with {} over the run's config", set.join(", "));
     }
-    out!("{:<12} {:>9} {:>16} {:>12} {:>8}", "skills", "success", "return", "env steps", "updates");
+    out!(
+        "{:<12} {:>9} {:>16} {:>12} {:>8}",
+        "skills",
+        "success",
+        "return",
+        "env steps",
+        "updates"
+    );
     for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         match (a.hl_success, a.hl_return_mean, a.hl_return_se) {
-            (Some(s), Some(r), Some(se)) => out!("{:<12} {:>9.3} {:>9.3} ± {:.3} {:>12} {:>8}", name, s, r, se, a.high_env_steps, a.high_updates),
+            (Some(s), Some(r), Some(se)) => out!(
+                "{:<12} {:>9.3} {:>9.3} ± {:.3} {:>12} {:>8}",
+                name,
+                s,
+                r,
+                se,
+                a.high_env_steps,
+                a.high_updates
+            ),
             _ => out!("{name:<12} (no high-level checkpoint: the high-level stage has not run)"),
         }
     }
@@ -258,14 +344,23 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         out!("per task: high-level return (success, steps) | the sketch follower over the same skills | over the oracle skills");
         for name in &names {
             let cell = |arm: &Option<ArmReport>| -> String {
-                let Some(t) = arm.as_ref().and_then(|a| a.per_task.get(*name)) else { return String::new() };
+                let Some(t) = arm.as_ref().and_then(|a| a.per_task.get(*name)) else {
+                    return String::new();
+                };
                 let hl = match (t.hl_return_mean, t.hl_success, t.hl_steps_mean) {
                     (Some(r), Some(s), Some(n)) => format!("{r:.3} ({s:.2}, {n:.1})"),
                     _ => "-".into(),
                 };
-                format!("{hl:>20} | {:.3} | {:.3}", t.sketch_return_mean, t.oracle_sketch_return_mean)
+                format!(
+                    "{hl:>20} | {:.3} | {:.3}",
+                    t.sketch_return_mean, t.oracle_sketch_return_mean
+                )
             };
-            let cells: Vec<String> = report.arms().into_iter().map(|(arm, a)| format!("{arm} {}", cell(a))).collect();
+            let cells: Vec<String> = report
+                .arms()
+                .into_iter()
+                .map(|(arm, a)| format!("{arm} {}", cell(a)))
+                .collect();
             out!("  {name:<9} {}", cells.join("   "));
         }
     }
@@ -274,16 +369,48 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         if a.high_checks.is_empty() {
             continue;
         }
-        let curve: Vec<String> = a.high_checks.iter().map(|c| format!("{}k {:.2}", c.env_steps / 1000, c.return_mean)).collect();
-        out!("{name} high-level return during training ({} episodes each): {}", a.high_checks[0].episodes, curve.join(", "));
+        let curve: Vec<String> = a
+            .high_checks
+            .iter()
+            .map(|c| format!("{}k {:.2}", c.env_steps / 1000, c.return_mean))
+            .collect();
+        out!(
+            "{name} high-level return during training ({} episodes each): {}",
+            a.high_checks[0].episodes,
+            curve.join(", ")
+        );
     }
-    out!("the {} skills composed by the sketch follower:", config.train.skills);
-    out!("{:<12} {:>6} {:>9} {:>16} {:>10} {:>8}", "skills", "order", "success", "return", "env steps", "updates");
+    out!(
+        "the {} skills composed by the sketch follower:",
+        config.train.skills
+    );
+    out!(
+        "{:<12} {:>6} {:>9} {:>16} {:>10} {:>8}",
+        "skills",
+        "order",
+        "success",
+        "return",
+        "env steps",
+        "updates"
+    );
     for (name, arm) in report.arms() {
         let Some(a) = arm else { continue };
         for (order, r) in &a.by_order {
-            let mark = if *order == a.order.to_string() { "*" } else { " " };
-            out!("{:<12} {:>5}{mark} {:>9.3} {:>9.3} ± {:.3} {:>10} {:>8}", name, order, r.success, r.return_mean, r.return_se, a.env_steps, a.updates);
+            let mark = if *order == a.order.to_string() {
+                "*"
+            } else {
+                " "
+            };
+            out!(
+                "{:<12} {:>5}{mark} {:>9.3} {:>9.3} ± {:.3} {:>10} {:>8}",
+                name,
+                order,
+                r.success,
+                r.return_mean,
+                r.return_se,
+                a.env_steps,
+                a.updates
+            );
         }
     }
     for (name, arm) in report.arms() {
@@ -291,10 +418,26 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         if a.checks.is_empty() {
             continue;
         }
-        let curve: Vec<String> = a.checks.iter().map(|c| format!("{}k {:.2}", c.env_steps / 1000, c.success)).collect();
-        let first = a.first_env_steps_at_0_9.map_or("never reached 0.90".to_string(), |s| format!("first ≥ 0.90 at {s} env steps"));
-        out!("{name} composed during training (order {}, {} episodes each): {first}; {}", a.order, a.checks[0].episodes, curve.join(", "));
+        let curve: Vec<String> = a
+            .checks
+            .iter()
+            .map(|c| format!("{}k {:.2}", c.env_steps / 1000, c.success))
+            .collect();
+        let first = a
+            .first_env_steps_at_0_9
+            .map_or("never reached 0.90".to_string(), |s| {
+                format!("first ≥ 0.90 at {s} env steps")
+            });
+        out!(
+            "{name} composed during training (order {}, {} episodes each): {first}; {}",
+            a.order,
+            a.checks[0].episodes,
+            curve.join(", ")
+        );
     }
-    out!("(* the arm's own order; written to {})", dir.join(&out_name).display());
+    out!(
+        "(* the arm's own order; written to {})",
+        dir.join(&out_name).display()
+    );
     Ok(())
 }

@@ -42,7 +42,8 @@ impl Job {
     /// Every stage of every arm trained, and `sos eval` written and readable (a damaged one
     /// makes the run unfinished: starting it again evaluates it again).
     pub fn finished(&self) -> bool {
-        crate::results::read_eval(self).is_ok() && self.stages().iter().all(|(_, c, s)| stage_done(c, *s))
+        crate::results::read_eval(self).is_ok()
+            && self.stages().iter().all(|(_, c, s)| stage_done(c, *s))
     }
 
     /// (arm, stage config, stage) of every arm, in training order.
@@ -73,15 +74,27 @@ impl Job {
                 continue;
             }
             let learner_dir = Path::new(&c.run.state_dir).join(stage.learner_node());
-            let live = live_steps(&crate::train::arm_run(&self.run, &self.config, arm), arm, stage);
+            let live = live_steps(
+                &crate::train::arm_run(&self.run, &self.config, arm),
+                arm,
+                stage,
+            );
             let steps = newest_checkpoint_steps(&learner_dir).max(live);
             done += steps.min(budget);
-            if now.is_empty() || (at_once && !arms_now.contains(&arm) && arms_now.len() < self.config.train.jobs) {
+            if now.is_empty()
+                || (at_once && !arms_now.contains(&arm) && arms_now.len() < self.config.train.jobs)
+            {
                 arms_now.push(arm);
                 let arm_dir = Path::new(&c.run.state_dir);
-                let checks = crate::checks::read(&if stage.high() { crate::checks::high_dir(arm_dir) } else { arm_dir.to_path_buf() });
+                let checks = crate::checks::read(&if stage.high() {
+                    crate::checks::high_dir(arm_dir)
+                } else {
+                    arm_dir.to_path_buf()
+                });
                 now.push(match checks.last() {
-                    Some(k) if stage.high() => format!("{arm} high level, return {:.2}", k.return_mean),
+                    Some(k) if stage.high() => {
+                        format!("{arm} high level, return {:.2}", k.return_mean)
+                    }
                     Some(k) => format!("{arm} skills, composed {:.2}", k.success),
                     None => format!("{arm} {}", stage.name()),
                 });
@@ -97,19 +110,38 @@ impl Job {
 }
 
 fn newest_checkpoint_steps(learner_dir: &Path) -> u64 {
-    let Some(meta) = agent::learner::list_checkpoints(learner_dir).into_iter().next() else { return 0 };
-    fs::read(&meta).ok().and_then(|t| serde_json::from_slice::<agent::learner::CheckpointMeta>(&t).ok()).and_then(|m| m.extra["env_steps"].as_u64()).unwrap_or(0)
+    let Some(meta) = agent::learner::list_checkpoints(learner_dir)
+        .into_iter()
+        .next()
+    else {
+        return 0;
+    };
+    fs::read(&meta)
+        .ok()
+        .and_then(|t| serde_json::from_slice::<agent::learner::CheckpointMeta>(&t).ok())
+        .and_then(|m| m.extra["env_steps"].as_u64())
+        .unwrap_or(0)
 }
 
 /// The env steps of the stage now running, from the launcher's status of the run its arm runs
 /// as (0 if another stage runs there).
 fn live_steps(run: &str, arm: config::Arm, stage: crate::train::Stage) -> u64 {
-    let Ok(text) = fs::read_to_string(run_dir(run).join("status.json")) else { return 0 };
-    let Ok(snap) = serde_json::from_str::<serde_json::Value>(&text) else { return 0 };
+    let Ok(text) = fs::read_to_string(run_dir(run).join("status.json")) else {
+        return 0;
+    };
+    let Ok(snap) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return 0;
+    };
     if snap["arm"].as_str() != Some(arm.name()) {
         return 0;
     }
-    snap[if stage.high() { "high_learner" } else { "learner" }]["env_steps"].as_u64().unwrap_or(0)
+    snap[if stage.high() {
+        "high_learner"
+    } else {
+        "learner"
+    }]["env_steps"]
+        .as_u64()
+        .unwrap_or(0)
 }
 
 /// The experiment's name, folder and jobs.
@@ -129,7 +161,10 @@ impl Experiment {
         }
         let name = match name {
             Some(n) => n.to_string(),
-            None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "experiment".into()),
+            None => config_path
+                .file_stem()
+                .map(|s| s.to_string_lossy().replace('.', "_"))
+                .unwrap_or_else(|| "experiment".into()),
         };
         let domains = config.domains(config_path)?;
         let mut jobs = Vec::new();
@@ -152,13 +187,21 @@ impl Experiment {
                     entry: d.name.clone(),
                     domain: d.domain,
                     seed,
-                    config_path: Path::new(EXPERIMENTS_DIR).join(&name).join("configs").join(format!("{run}.toml")),
+                    config_path: Path::new(EXPERIMENTS_DIR)
+                        .join(&name)
+                        .join("configs")
+                        .join(format!("{run}.toml")),
                     run,
                     config: c,
                 });
             }
         }
-        Ok(Experiment { dir: Path::new(EXPERIMENTS_DIR).join(&name), name, config, jobs })
+        Ok(Experiment {
+            dir: Path::new(EXPERIMENTS_DIR).join(&name),
+            name,
+            config,
+            jobs,
+        })
     }
 }
 
@@ -175,12 +218,23 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
         bail!("--jobs must be at least 1");
     }
     for sub in ["configs", "logs"] {
-        fs::create_dir_all(exp.dir.join(sub)).with_context(|| format!("creating {}", exp.dir.join(sub).display()))?;
+        fs::create_dir_all(exp.dir.join(sub))
+            .with_context(|| format!("creating {}", exp.dir.join(sub).display()))?;
     }
     // One experiment command at a time: a second would start the same runs.
-    let lock_file = OpenOptions::new().create(true).truncate(false).write(true).open(exp.dir.join("experiment.lock"))?;
+    let lock_file = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(exp.dir.join("experiment.lock"))?;
     let _lock = nix::fcntl::Flock::lock(lock_file, nix::fcntl::FlockArg::LockExclusiveNonblock)
-        .map_err(|_| anyhow::anyhow!("experiment '{}' is already running (another `sos experiment` holds {})", exp.name, exp.dir.join("experiment.lock").display()))?;
+        .map_err(|_| {
+            anyhow::anyhow!(
+                "experiment '{}' is already running (another `sos experiment` holds {})",
+                exp.name,
+                exp.dir.join("experiment.lock").display()
+            )
+        })?;
     // A run keeps the config it started with: a changed experiment is a new experiment.
     // (Compared as configs, not as text: a setting added to the code since, at its default,
     // changes nothing.)
@@ -206,7 +260,11 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
         "experiment {}: {} runs ({} configs × {} seeds), {} to train, {jobs} at a time; logs in {}",
         exp.name,
         exp.jobs.len(),
-        exp.jobs.iter().map(|j| &j.entry).collect::<std::collections::BTreeSet<_>>().len(),
+        exp.jobs
+            .iter()
+            .map(|j| &j.entry)
+            .collect::<std::collections::BTreeSet<_>>()
+            .len(),
         exp.config.seeds(args.seeds).len(),
         todo.len(),
         exp.dir.join("logs").display()
@@ -215,9 +273,19 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
     out.finish();
     crate::results::write(&exp)?;
     if !failed.is_empty() {
-        bail!("{} of {} runs failed: {}; start the experiment again to retry them", failed.len(), exp.jobs.len(), failed.join("; "));
+        bail!(
+            "{} of {} runs failed: {}; start the experiment again to retry them",
+            failed.len(),
+            exp.jobs.len(),
+            failed.join("; ")
+        );
     }
-    let unfinished: Vec<&str> = exp.jobs.iter().filter(|j| !j.finished()).map(|j| j.run.as_str()).collect();
+    let unfinished: Vec<&str> = exp
+        .jobs
+        .iter()
+        .filter(|j| !j.finished())
+        .map(|j| j.run.as_str())
+        .collect();
     if !unfinished.is_empty() {
         bail!(
             "{} of {} runs are not finished after their start: {}; see their logs in {}",
@@ -227,13 +295,23 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
             exp.dir.join("logs").display()
         );
     }
-    out!("experiment {}: every run finished in {:.0} s (this start); results in {}", exp.name, started.elapsed().as_secs_f64(), exp.dir.display());
+    out!(
+        "experiment {}: every run finished in {:.0} s (this start); results in {}",
+        exp.name,
+        started.elapsed().as_secs_f64(),
+        exp.dir.display()
+    );
     Ok(())
 }
 
 /// Runs the jobs, `jobs` at a time, until every one has ended. Returns the failures, each with
 /// the last line of its log.
-fn schedule(exp: &Experiment, mut todo: VecDeque<&Job>, jobs: usize, out: &Progress) -> Result<Vec<String>> {
+fn schedule(
+    exp: &Experiment,
+    mut todo: VecDeque<&Job>,
+    jobs: usize,
+    out: &Progress,
+) -> Result<Vec<String>> {
     let mut running: Vec<(&Job, Child)> = Vec::new();
     let mut failed = Vec::new();
     let mut last_progress = Instant::now() - Duration::from_secs(3600);
@@ -261,7 +339,8 @@ fn schedule(exp: &Experiment, mut todo: VecDeque<&Job>, jobs: usize, out: &Progr
                         out.done(job);
                     } else {
                         let log = exp.dir.join("logs").join(format!("{}.log", job.run));
-                        let why = crate::process::last_line(&log).unwrap_or_else(|| format!("exited with {status}"));
+                        let why = crate::process::last_line(&log)
+                            .unwrap_or_else(|| format!("exited with {status}"));
                         out.line(&format!("{}: failed ({status}): {why}", job.run));
                         failed.push(format!("{}: {why}", job.run));
                     }
@@ -290,7 +369,10 @@ fn start(exp: &Experiment, job: &Job) -> Result<Child> {
         }
         std::thread::sleep(Duration::from_millis(250));
     }
-    let log = OpenOptions::new().create(true).append(true).open(exp.dir.join("logs").join(format!("{}.log", job.run)))?;
+    let log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(exp.dir.join("logs").join(format!("{}.log", job.run)))?;
     let exe = std::env::current_exe().context("locating the sos binary")?;
     Command::new(exe)
         .arg("run")
@@ -322,22 +404,39 @@ impl Progress {
         let all: Vec<Job> = exp.jobs.clone();
         let last_lines = std::cell::Cell::new(Instant::now());
         if !std::io::stdout().is_terminal() {
-            return Progress { bars: None, all, last_lines };
+            return Progress {
+                bars: None,
+                all,
+                last_lines,
+            };
         }
         let multi = MultiProgress::with_draw_target(ProgressDrawTarget::stdout());
         let style = ProgressStyle::with_template("{prefix:>24} [{bar:30}] {percent:>3}% {human_pos}/{human_len} steps, eta {eta} | {msg}").unwrap().progress_chars("=> ");
         let total: u64 = all.iter().map(|j| j.progress().1).sum();
-        let overall = multi.add(ProgressBar::new(total).with_style(style.clone()).with_prefix(format!("experiment {}", exp.name)));
+        let overall = multi.add(
+            ProgressBar::new(total)
+                .with_style(style.clone())
+                .with_prefix(format!("experiment {}", exp.name)),
+        );
         let bars = todo
             .iter()
             .map(|j| {
                 let (done, len, now) = j.progress();
-                let bar = multi.add(ProgressBar::new(len).with_style(style.clone()).with_prefix(j.run.clone()).with_message(now));
+                let bar = multi.add(
+                    ProgressBar::new(len)
+                        .with_style(style.clone())
+                        .with_prefix(j.run.clone())
+                        .with_message(now),
+                );
                 bar.set_position(done);
                 (j.run.clone(), bar)
             })
             .collect();
-        Progress { bars: Some((multi, overall, bars)), all, last_lines }
+        Progress {
+            bars: Some((multi, overall, bars)),
+            all,
+            last_lines,
+        }
     }
 
     fn line(&self, text: &str) {
@@ -372,7 +471,11 @@ impl Progress {
                 self.last_lines.set(Instant::now());
                 for j in running {
                     let (d, t, now) = j.progress();
-                    out!("[experiment] {}: {d}/{t} env steps ({:.0}%), {now}", j.run, 100.0 * d as f64 / t as f64);
+                    out!(
+                        "[experiment] {}: {d}/{t} env steps ({:.0}%), {now}",
+                        j.run,
+                        100.0 * d as f64 / t as f64
+                    );
                 }
             }
             None => {}

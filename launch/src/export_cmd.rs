@@ -40,12 +40,19 @@ pub fn export(a: &ExportArgs) -> Result<()> {
     let mut files = vec![dir.join("metrics.1.jsonl"), dir.join("metrics.jsonl")];
     files.retain(|f| f.exists());
     if files.is_empty() {
-        bail!("run '{run}' has no metrics file yet ({})", dir.join("metrics.jsonl").display());
+        bail!(
+            "run '{run}' has no metrics file yet ({})",
+            dir.join("metrics.jsonl").display()
+        );
     }
     let mut lines = Vec::new();
     for f in &files {
         let bytes = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
-        lines.extend(bytes.split(|&b| b == b'\n').filter_map(|l| std::str::from_utf8(l).ok().and_then(monitor::record::from_json)));
+        lines.extend(bytes.split(|&b| b == b'\n').filter_map(|l| {
+            std::str::from_utf8(l)
+                .ok()
+                .and_then(monitor::record::from_json)
+        }));
     }
     let points = series(&lines);
     let out = a.out.clone().unwrap_or_else(|| dir.join("export"));
@@ -55,7 +62,13 @@ pub fn export(a: &ExportArgs) -> Result<()> {
         ExportFormat::Tensorboard => write_events(&points, &out)?,
     };
     let tags: std::collections::BTreeSet<&str> = points.iter().map(|p| p.tag).collect();
-    out!("wrote {} points of {} series ({}) to {}", points.len(), tags.len(), tags.into_iter().collect::<Vec<_>>().join(", "), path.display());
+    out!(
+        "wrote {} points of {} series ({}) to {}",
+        points.len(),
+        tags.len(),
+        tags.into_iter().collect::<Vec<_>>().join(", "),
+        path.display()
+    );
     Ok(())
 }
 
@@ -89,7 +102,14 @@ pub fn series(records: &[(Record, u64)]) -> Vec<Point> {
     let mut steps = EnvSteps::default();
     // Each env process's previous heartbeat: (its count, when it arrived).
     let mut beats: HashMap<u32, (u64, u64)> = HashMap::new();
-    let mut push = |tag, step, value: f64, at: u64| points.push(Point { tag, step, value, wall_time: at as f64 / 1000.0 });
+    let mut push = |tag, step, value: f64, at: u64| {
+        points.push(Point {
+            tag,
+            step,
+            value,
+            wall_time: at as f64 / 1000.0,
+        })
+    };
     for &(ref record, at) in records {
         match record {
             Record::Episode(e) => {
@@ -99,11 +119,18 @@ pub fn series(records: &[(Record, u64)]) -> Vec<Point> {
                 push("charts/success", step, e.success as u8 as f64, at);
             }
             Record::Node(n) => {
-                let NodeDetail::Env { .. } = n.detail else { continue };
+                let NodeDetail::Env { .. } = n.detail else {
+                    continue;
+                };
                 let step = steps.at(n.pid, n.ticks);
                 if let Some(&(ticks0, at0)) = beats.get(&n.pid) {
                     if at > at0 && n.ticks >= ticks0 {
-                        push("charts/SPS", step, (n.ticks - ticks0) as f64 * 1000.0 / (at - at0) as f64, at);
+                        push(
+                            "charts/SPS",
+                            step,
+                            (n.ticks - ticks0) as f64 * 1000.0 / (at - at0) as f64,
+                            at,
+                        );
                     }
                 }
                 beats.insert(n.pid, (n.ticks, at));
@@ -137,7 +164,9 @@ fn write_events(points: &[Point], out: &std::path::Path) -> Result<PathBuf> {
     let started = points.first().map_or(0.0, |p| p.wall_time);
     let path = out.join(format!("events.out.tfevents.{}.sos", started as u64));
     let tmp = path.with_extension("tmp");
-    let file = std::io::BufWriter::new(std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?);
+    let file = std::io::BufWriter::new(
+        std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?,
+    );
     let write = || -> std::io::Result<()> {
         let mut w = report::tfevents::EventWriter::new(file, started)?;
         for p in points {
@@ -157,11 +186,30 @@ mod tests {
     use super::*;
 
     fn episode(pid: u32, env_step: u64, ret: f32) -> Record {
-        Record::Episode(EpisodeRecord { pid, env_step, ret, steps: 10, success: ret > 0.0, ..Default::default() })
+        Record::Episode(EpisodeRecord {
+            pid,
+            env_step,
+            ret,
+            steps: 10,
+            success: ret > 0.0,
+            ..Default::default()
+        })
     }
 
     fn env(pid: u32, ticks: u64) -> Record {
-        Record::Node(NodeRecord { pid, tick: ticks, ticks, stale: 0, invalid: 0, foreign: 0, detail: NodeDetail::Env { episodes: 0, tick_p50_us: 0, tick_p99_us: 0 } })
+        Record::Node(NodeRecord {
+            pid,
+            tick: ticks,
+            ticks,
+            stale: 0,
+            invalid: 0,
+            foreign: 0,
+            detail: NodeDetail::Env {
+                episodes: 0,
+                tick_p50_us: 0,
+                tick_p99_us: 0,
+            },
+        })
     }
 
     /// A restarted env counts from 0 again: its episodes' global_step goes on from the old
@@ -180,9 +228,22 @@ mod tests {
             updates_per_s: 5.0,
             sample_age: 0.0,
         });
-        let records = [(env(1, 0), 0), (episode(1, 100, 1.0), 500), (env(1, 200), 1000), (learner, 1000), (env(2, 0), 2000), (episode(2, 50, 0.0), 2500)];
+        let records = [
+            (env(1, 0), 0),
+            (episode(1, 100, 1.0), 500),
+            (env(1, 200), 1000),
+            (learner, 1000),
+            (env(2, 0), 2000),
+            (episode(2, 50, 0.0), 2500),
+        ];
         let points = series(&records);
-        let at = |tag: &str| points.iter().filter(|p| p.tag == tag).map(|p| (p.step, p.value)).collect::<Vec<_>>();
+        let at = |tag: &str| {
+            points
+                .iter()
+                .filter(|p| p.tag == tag)
+                .map(|p| (p.step, p.value))
+                .collect::<Vec<_>>()
+        };
         assert_eq!(at("charts/episodic_return"), [(100, 1.0), (250, 0.0)]);
         assert_eq!(at("charts/success"), [(100, 1.0), (250, 0.0)]);
         assert_eq!(at("charts/SPS"), [(200, 200.0)]);

@@ -16,24 +16,50 @@ pub fn logs(a: &LogsArgs) -> Result<()> {
     let node = a.node.as_deref().unwrap_or("launcher");
     let path = dir.join(format!("{node}.log"));
     if !path.exists() {
-        let mut have: Vec<String> =
-            std::fs::read_dir(&dir).into_iter().flatten().flatten().filter_map(|e| e.file_name().to_string_lossy().strip_suffix(".log").map(str::to_string)).collect();
+        let mut have: Vec<String> = std::fs::read_dir(&dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .strip_suffix(".log")
+                    .map(str::to_string)
+            })
+            .collect();
         have.sort();
         let state = runs::read_state(&run)?;
         if !state.parts.is_empty() {
             bail!("run '{run}' trained its arms at once, each as a run of its own with its logs: `sos logs` one of {}", state.parts.join(", "));
         }
-        let near = config::nearest(node, have.iter().map(String::as_str)).map(|n| format!("did you mean `{n}`? ")).unwrap_or_default();
-        bail!("run '{run}' has no log of '{node}' ({near}logs: {})", if have.is_empty() { "none yet".to_string() } else { have.join(", ") });
+        let near = config::nearest(node, have.iter().map(String::as_str))
+            .map(|n| format!("did you mean `{n}`? "))
+            .unwrap_or_default();
+        bail!(
+            "run '{run}' has no log of '{node}' ({near}logs: {})",
+            if have.is_empty() {
+                "none yet".to_string()
+            } else {
+                have.join(", ")
+            }
+        );
     }
-    let mut file = std::fs::File::open(&path).with_context(|| format!("opening {}", path.display()))?;
+    let mut file =
+        std::fs::File::open(&path).with_context(|| format!("opening {}", path.display()))?;
     let mut text = Vec::new();
-    file.read_to_end(&mut text).with_context(|| format!("reading {}", path.display()))?;
+    file.read_to_end(&mut text)
+        .with_context(|| format!("reading {}", path.display()))?;
     let mut start = 0;
     if let Some(n) = a.lines {
         // The last n lines (a last line without its newline counts as one).
         let body = text.strip_suffix(b"\n").unwrap_or(&text);
-        start = body.iter().enumerate().rev().filter(|(_, &b)| b == b'\n').nth(n.saturating_sub(1)).map_or(0, |(i, _)| i + 1);
+        start = body
+            .iter()
+            .enumerate()
+            .rev()
+            .filter(|(_, &b)| b == b'\n')
+            .nth(n.saturating_sub(1))
+            .map_or(0, |(i, _)| i + 1);
         if n == 0 {
             start = text.len();
         }
@@ -53,7 +79,8 @@ fn follow(run: &str, path: PathBuf, mut file: std::fs::File, mut at: u64) -> Res
         let len = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
         if len < at {
             // Written afresh (a run started again under its name): from its start.
-            file = std::fs::File::open(&path).with_context(|| format!("opening {}", path.display()))?;
+            file = std::fs::File::open(&path)
+                .with_context(|| format!("opening {}", path.display()))?;
             at = 0;
         }
         if len > at {

@@ -15,7 +15,13 @@ use crate::env_cmd::{load_map, parse_domain};
 const MAX_ORACLE_STATES: u64 = 10_000_000;
 
 pub const TABLE2_EPISODES: u64 = 10_000;
-pub const TABLE2_ORDERS: [Order; 5] = [Order::N(1), Order::N(2), Order::N(3), Order::N(4), Order::Inf];
+pub const TABLE2_ORDERS: [Order; 5] = [
+    Order::N(1),
+    Order::N(2),
+    Order::N(3),
+    Order::N(4),
+    Order::Inf,
+];
 
 #[derive(Serialize, Debug)]
 pub struct TaskJson {
@@ -42,7 +48,11 @@ pub struct DomainJson {
 }
 
 fn tally_json(t: &Tally) -> TaskJson {
-    TaskJson { return_mean: t.return_mean(), success: t.success_rate(), episodes: t.episodes }
+    TaskJson {
+        return_mean: t.return_mean(),
+        success: t.success_rate(),
+        episodes: t.episodes,
+    }
 }
 
 pub fn to_json(domain: Domain, episodes: u64, results: &[OrderResult]) -> DomainJson {
@@ -57,7 +67,11 @@ pub fn to_json(domain: Domain, episodes: u64, results: &[OrderResult]) -> Domain
                 return_se: r.all.return_se(),
                 success: r.all.success_rate(),
                 steps_mean: r.all.steps_mean(),
-                per_task: r.per_task.iter().map(|(k, v)| (k.to_string(), tally_json(v))).collect(),
+                per_task: r
+                    .per_task
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), tally_json(v)))
+                    .collect(),
             })
             .collect(),
     }
@@ -66,11 +80,20 @@ pub fn to_json(domain: Domain, episodes: u64, results: &[OrderResult]) -> Domain
 /// `--orders`: each once, none beyond Table 2's 4 and the longest sketch of `domain` (an order as
 /// long as the sketch hands a chain the whole remaining sketch: `inf`).
 pub fn parse_orders(s: &str, domain: Domain) -> Result<Vec<Order>> {
-    let orders: Vec<Order> = s.split(',').filter(|t| !t.trim().is_empty()).map(Order::parse).collect::<Result<_, _>>().map_err(anyhow::Error::msg)?;
+    let orders: Vec<Order> = s
+        .split(',')
+        .filter(|t| !t.trim().is_empty())
+        .map(Order::parse)
+        .collect::<Result<_, _>>()
+        .map_err(anyhow::Error::msg)?;
     if orders.is_empty() {
         bail!("--orders names no order");
     }
-    let longest = Task::composite_tasks(domain).iter().map(|t| t.sketch().len()).max().unwrap_or(1);
+    let longest = Task::composite_tasks(domain)
+        .iter()
+        .map(|t| t.sketch().len())
+        .max()
+        .unwrap_or(1);
     let limit = longest.max(4);
     for (i, o) in orders.iter().enumerate() {
         if orders[..i].contains(o) {
@@ -92,12 +115,30 @@ pub fn threads(requested: Option<usize>) -> usize {
 /// The composite tasks of a domain with default settings, drawn uniformly per episode.
 pub fn composite_source(domain: Domain) -> EvalSource {
     let tasks = Task::composite_tasks(domain);
-    EvalSource::Random { config: EnvConfig::new(tasks[0]), tasks }
+    EvalSource::Random {
+        config: EnvConfig::new(tasks[0]),
+        tasks,
+    }
 }
 
 /// Table 2 for both domains: what `sos oracle --table2` prints and `sos bench sim` times.
 pub fn table2(seed: u64, threads: usize) -> Vec<(Domain, Vec<OrderResult>)> {
-    Domain::ALL.iter().copied().map(|d| (d, evaluate(&composite_source(d), &TABLE2_ORDERS, TABLE2_EPISODES, seed, threads))).collect()
+    Domain::ALL
+        .iter()
+        .copied()
+        .map(|d| {
+            (
+                d,
+                evaluate(
+                    &composite_source(d),
+                    &TABLE2_ORDERS,
+                    TABLE2_EPISODES,
+                    seed,
+                    threads,
+                ),
+            )
+        })
+        .collect()
 }
 
 pub fn run(a: &OracleArgs) -> Result<()> {
@@ -111,7 +152,10 @@ pub fn run(a: &OracleArgs) -> Result<()> {
         let seconds = started.elapsed().as_secs_f64();
         if a.json {
             for (d, res) in &rows {
-                out!("{}", serde_json::to_string(&to_json(*d, TABLE2_EPISODES, res))?);
+                out!(
+                    "{}",
+                    serde_json::to_string(&to_json(*d, TABLE2_EPISODES, res))?
+                );
             }
         } else {
             print_table2(&rows, seconds);
@@ -128,7 +172,11 @@ pub fn run(a: &OracleArgs) -> Result<()> {
                 }
             }
             if !env.task().is_composite() {
-                bail!("{}: task {} is a skill task; the oracle evaluates composite tasks", path.display(), env.task().name());
+                bail!(
+                    "{}: task {} is a skill task; the oracle evaluates composite tasks",
+                    path.display(),
+                    env.task().name()
+                );
             }
             if let Some(d) = &a.domain {
                 if parse_domain(d)? != env.domain() {
@@ -138,14 +186,21 @@ pub fn run(a: &OracleArgs) -> Result<()> {
             (env.domain(), EvalSource::Fixed(env), a.episodes)
         }
         None => {
-            let d = parse_domain(a.domain.as_deref().context("--domain is required (or --map, or --table2)")?)?;
+            let d = parse_domain(
+                a.domain
+                    .as_deref()
+                    .context("--domain is required (or --map, or --table2)")?,
+            )?;
             let source = match &a.task {
                 Some(t) => {
                     let task = Task::parse(d, t).map_err(anyhow::Error::msg)?;
                     if !task.is_composite() {
                         bail!("task {t} is a skill task; the oracle evaluates composite tasks");
                     }
-                    EvalSource::Random { config: EnvConfig::new(task), tasks: vec![task] }
+                    EvalSource::Random {
+                        config: EnvConfig::new(task),
+                        tasks: vec![task],
+                    }
                 }
                 None => composite_source(d),
             };
@@ -158,16 +213,33 @@ pub fn run(a: &OracleArgs) -> Result<()> {
     let orders = parse_orders(&a.orders, domain)?;
     let results = evaluate(&source, &orders, episodes, a.seed, threads);
     if a.json {
-        out!("{}", serde_json::to_string(&to_json(domain, episodes, &results))?);
+        out!(
+            "{}",
+            serde_json::to_string(&to_json(domain, episodes, &results))?
+        );
         return Ok(());
     }
-    out!("{domain}: composite-task oracle, {episodes} episodes, seed {}", a.seed);
+    out!(
+        "{domain}: composite-task oracle, {episodes} episodes, seed {}",
+        a.seed
+    );
     for r in &results {
         let label = r.order.map(Order::label).unwrap_or_default();
-        out!("order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}", r.all.return_mean(), r.all.return_se(), 100.0 * r.all.success_rate(), r.all.steps_mean());
+        out!(
+            "order {label:>3}: return {:.3} ± {:.3}  success {:5.1}%  steps {:.1}",
+            r.all.return_mean(),
+            r.all.return_se(),
+            100.0 * r.all.success_rate(),
+            r.all.steps_mean()
+        );
         if r.per_task.len() > 1 {
             for (task, t) in &r.per_task {
-                out!("    {task:<8} return {:.3}  success {:5.1}%  ({} episodes)", t.return_mean(), 100.0 * t.success_rate(), t.episodes);
+                out!(
+                    "    {task:<8} return {:.3}  success {:5.1}%  ({} episodes)",
+                    t.return_mean(),
+                    100.0 * t.success_rate(),
+                    t.episodes
+                );
             }
         }
     }
@@ -204,10 +276,16 @@ fn print_table2(rows: &[(Domain, Vec<OrderResult>)], seconds: f64) {
     }
     out!();
     for r in &rows[1].1 {
-        crate::say::print(&format!("{:<10}", r.order.map(Order::label).unwrap_or_default()));
+        crate::say::print(&format!(
+            "{:<10}",
+            r.order.map(Order::label).unwrap_or_default()
+        ));
         for t in &tasks {
             let x = &r.per_task[t];
-            crate::say::print(&format!("{:>15}", format!("{:.3} / {:.0}%", x.return_mean(), 100.0 * x.success_rate())));
+            crate::say::print(&format!(
+                "{:>15}",
+                format!("{:.3} / {:.0}%", x.return_mean(), 100.0 * x.success_rate())
+            ));
         }
         out!();
     }

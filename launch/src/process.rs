@@ -36,7 +36,10 @@ impl Managed {
     /// Seconds since this process's last heartbeat, or since its start before its first one:
     /// what the monitor shows as silent and the hang watch acts on.
     pub(crate) fn silent_s(&self) -> f64 {
-        self.last_beat.unwrap_or(self.started).elapsed().as_secs_f64()
+        self.last_beat
+            .unwrap_or(self.started)
+            .elapsed()
+            .as_secs_f64()
     }
 }
 
@@ -45,7 +48,10 @@ pub fn node_binary(node: Node) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the sos binary")?;
     let path = exe.with_file_name(config::node_program(node).0);
     if !path.exists() {
-        bail!("node binary {} not found (build the workspace: cargo build --release)", path.display());
+        bail!(
+            "node binary {} not found (build the workspace: cargo build --release)",
+            path.display()
+        );
     }
     Ok(path)
 }
@@ -53,11 +59,22 @@ pub fn node_binary(node: Node) -> Result<PathBuf> {
 /// This launcher's launch id (its pid and start time in ns): see `RunState::launch_id`.
 pub(crate) fn launch_id() -> &'static str {
     static ID: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    ID.get_or_init(|| format!("{}-{}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos())))
+    ID.get_or_init(|| {
+        format!(
+            "{}-{}",
+            std::process::id(),
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos())
+        )
+    })
 }
 
 pub(crate) fn spawn(run: &str, m: &mut Managed, dir: &Path) -> Result<()> {
-    let log = OpenOptions::new().create(true).append(true).open(dir.join("logs").join(format!("{}.log", m.name)))?;
+    let log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("logs").join(format!("{}.log", m.name)))?;
     let child = Command::new(node_binary(m.node)?)
         .args(config::node_program(m.node).1)
         .arg("--run")
@@ -166,7 +183,13 @@ impl Drop for RunLock {
 /// or this process ends; None when another process holds it.
 fn try_lock(path: &Path) -> Result<Option<Flock<fs::File>>> {
     use std::os::unix::fs::OpenOptionsExt;
-    let file = fs::OpenOptions::new().create(true).truncate(false).write(true).mode(0o600).open(path).with_context(|| format!("opening {}", path.display()))?;
+    let file = fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .mode(0o600)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
     match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
         Ok(lock) => Ok(Some(lock)),
         Err((_, nix::errno::Errno::EWOULDBLOCK)) => Ok(None),
@@ -178,11 +201,17 @@ fn try_lock(path: &Path) -> Result<Option<Flock<fs::File>>> {
 /// which launcher holds them.
 pub(crate) fn lock_run(run: &str, dir: &Path) -> Result<RunLock> {
     let Some(folder) = try_lock(&dir.join("launcher.lock"))? else {
-        let holder = runs::launcher_of(run).map(|p| format!(" (launcher pid {p})")).unwrap_or_default();
+        let holder = runs::launcher_of(run)
+            .map(|p| format!(" (launcher pid {p})"))
+            .unwrap_or_default();
         bail!("run '{run}' is already running{holder}; stop it with `sos stop --run {run}`")
     };
     let (name, name_path) = lock_name(run, dir)?;
-    Ok(RunLock { _folder: folder, _name: name, name_path })
+    Ok(RunLock {
+        _folder: folder,
+        _name: name,
+        name_path,
+    })
 }
 
 /// The machine-wide lock of a run's name (`messages::launcher_lock_path`): a run's shared memory
@@ -205,7 +234,8 @@ fn lock_name(run: &str, dir: &Path) -> Result<(Flock<fs::File>, PathBuf)> {
         }
         let folder = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
         lock.set_len(0)?;
-        write!(lock, "{}\n{}\n", std::process::id(), folder.display()).with_context(|| format!("writing {}", path.display()))?;
+        write!(lock, "{}\n{}\n", std::process::id(), folder.display())
+            .with_context(|| format!("writing {}", path.display()))?;
         return Ok((lock, path));
     }
 }
@@ -214,12 +244,22 @@ fn lock_name(run: &str, dir: &Path) -> Result<(Flock<fs::File>, PathBuf)> {
 /// learned executor or the dqn planner is told to act from must load into its network.
 pub fn preflight(node: Node, config: &RunConfig) -> Result<()> {
     let (path, spec) = match node {
-        Node::Executor if config.executor.backend == Backend::Learned && !config.executor.checkpoint.is_empty() => (&config.executor.checkpoint, config.skills_spec()),
-        Node::Planner if config.planner.kind == PlannerKind::Dqn && !config.planner.checkpoint.is_empty() => (&config.planner.checkpoint, config.high_spec()),
+        Node::Executor
+            if config.executor.backend == Backend::Learned
+                && !config.executor.checkpoint.is_empty() =>
+        {
+            (&config.executor.checkpoint, config.skills_spec())
+        }
+        Node::Planner
+            if config.planner.kind == PlannerKind::Dqn && !config.planner.checkpoint.is_empty() =>
+        {
+            (&config.planner.checkpoint, config.high_spec())
+        }
         _ => return Ok(()),
     };
     let spec = spec.map_err(anyhow::Error::msg)?;
-    agent::learner::load_policy(Path::new(path), &spec).with_context(|| format!("{node}.checkpoint"))?;
+    agent::learner::load_policy(Path::new(path), &spec)
+        .with_context(|| format!("{node}.checkpoint"))?;
     Ok(())
 }
 
@@ -231,23 +271,32 @@ pub(crate) const CRASH_LOOP: u32 = 5;
 /// its message.
 pub(crate) fn last_line(path: &Path) -> Option<String> {
     let text = fs::read(path).ok()?;
-    failure_line(&String::from_utf8_lossy(&text[text.len().saturating_sub(16384)..]))
+    failure_line(&String::from_utf8_lossy(
+        &text[text.len().saturating_sub(16384)..],
+    ))
 }
 
 fn failure_line(text: &str) -> Option<String> {
-    let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+    let lines: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
     // A backtrace's frames ("12: name", "at src/x.rs:1:2") and the lines around them.
     let noise = |l: &str| {
         l.starts_with("note: run with `RUST_BACKTRACE")
             || l.starts_with("note: Some details are omitted")
             || l == "stack backtrace:"
             || l.starts_with("at ")
-            || l.split_once(": ").is_some_and(|(n, _)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+            || l.split_once(": ")
+                .is_some_and(|(n, _)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
     };
     let i = lines.iter().rposition(|l| !noise(l))?;
     let cause = lines[i];
     match i.checked_sub(1).map(|j| lines[j]) {
-        Some(p) if p.starts_with("thread '") && p.contains("panicked at") => Some(format!("{} {cause}", p.trim_end_matches(':'))),
+        Some(p) if p.starts_with("thread '") && p.contains("panicked at") => {
+            Some(format!("{} {cause}", p.trim_end_matches(':')))
+        }
         _ => Some(cause.to_string()),
     }
 }
@@ -259,13 +308,25 @@ mod tests {
     #[test]
     fn a_failures_cause_is_quoted_not_the_backtrace_hint() {
         let alloc = "INFO replay: starting\nmemory allocation of 1152000000000 bytes failed\nnote: run with `RUST_BACKTRACE=1` environment variable to display a backtrace\n";
-        assert_eq!(failure_line(alloc).unwrap(), "memory allocation of 1152000000000 bytes failed");
+        assert_eq!(
+            failure_line(alloc).unwrap(),
+            "memory allocation of 1152000000000 bytes failed"
+        );
         let panic =
             "thread 'main' panicked at nodes/learner/src/io.rs:10:5:\nlearning rate is not finite\nnote: run with `RUST_BACKTRACE=1` environment variable to display a backtrace\n";
-        assert_eq!(failure_line(panic).unwrap(), "thread 'main' panicked at nodes/learner/src/io.rs:10:5 learning rate is not finite");
+        assert_eq!(
+            failure_line(panic).unwrap(),
+            "thread 'main' panicked at nodes/learner/src/io.rs:10:5 learning rate is not finite"
+        );
         let traced = "thread 'main' panicked at src/a.rs:1:2:\nboom\nstack backtrace:\n   0: std::panicking::begin_panic\n             at /rustc/x/library/std/src/panicking.rs:1:2\n   1: main\nnote: Some details are omitted, run with `RUST_BACKTRACE=full` for a verbose backtrace.\n";
-        assert_eq!(failure_line(traced).unwrap(), "thread 'main' panicked at src/a.rs:1:2 boom");
-        assert_eq!(failure_line("ERROR learner: checkpoint does not load\n\n").unwrap(), "ERROR learner: checkpoint does not load");
+        assert_eq!(
+            failure_line(traced).unwrap(),
+            "thread 'main' panicked at src/a.rs:1:2 boom"
+        );
+        assert_eq!(
+            failure_line("ERROR learner: checkpoint does not load\n\n").unwrap(),
+            "ERROR learner: checkpoint does not load"
+        );
         assert_eq!(failure_line(""), None);
     }
 }

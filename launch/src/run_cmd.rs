@@ -15,13 +15,20 @@ use crate::process::{clean_up_after, lock_run, node_binary, preflight};
 use crate::runs::{self, run_dir, write_atomic};
 use crate::supervise::{supervise, Outcome};
 
-pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[String], parent_pid: Option<u32>) -> Result<()> {
+pub fn run(
+    config_path: &Path,
+    name: Option<&str>,
+    host: Option<&str>,
+    set: &[String],
+    parent_pid: Option<u32>,
+) -> Result<()> {
     // A run outlives its output: a closed or full stdout or stderr costs lines, never the run.
     crate::say::keep_going();
     if let Some(parent) = parent_pid {
         // Started by `sos experiment`: its end (even kill -9) stops this run as SIGTERM does,
         // from its checkpoints. A parent already gone leaves us re-parented: stop at once.
-        nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM).context("asking for the parent's end")?;
+        nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM)
+            .context("asking for the parent's end")?;
         if nix::unistd::getppid().as_raw() as u32 != parent {
             bail!("the experiment that started this run (pid {parent}) is gone");
         }
@@ -35,7 +42,10 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
     let config = RunConfig::load(config_path, &overrides)?;
     let mut run = match name {
         Some(n) => n.to_string(),
-        None => config_path.file_stem().map(|s| s.to_string_lossy().replace('.', "_")).unwrap_or_else(|| "run".into()),
+        None => config_path
+            .file_stem()
+            .map(|s| s.to_string_lossy().replace('.', "_"))
+            .unwrap_or_else(|| "run".into()),
     };
     messages::check_run_name(&run)?;
     let training = !config.train.arms().is_empty();
@@ -58,7 +68,11 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
         );
     }
     check_memory(&peak_tables(&config, &run_dir(&run))?)?;
-    let needed: Vec<Node> = if training { NODES.to_vec() } else { config.nodes() };
+    let needed: Vec<Node> = if training {
+        NODES.to_vec()
+    } else {
+        config.nodes()
+    };
     // (`high_learner` is the learner's binary again.)
     for &n in &needed {
         node_binary(n)?;
@@ -69,7 +83,8 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
     // (the kernel drops it even on kill -9), so two launchers started together cannot both run.
     // Holding them proves no other launcher of this run lives, whatever pid state.json names.
     let _lock = lock_run(&run, &dir)?;
-    fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.join("logs").display()))?;
+    fs::create_dir_all(dir.join("logs"))
+        .with_context(|| format!("creating {}", dir.join("logs").display()))?;
     crate::say::log_to(&dir.join("logs").join("launcher.log"));
     if let Ok(state) = runs::read_state(&run) {
         clean_up_after(&run, &state);
@@ -99,28 +114,49 @@ pub fn run(config_path: &Path, name: Option<&str>, host: Option<&str>, set: &[St
         say!("[sos] {run}: stopped; `sos run` again resumes from its checkpoints");
         return Ok(());
     }
-    say!("[sos] {run}: training done in {:.0} s; evaluating", started.elapsed().as_secs_f64());
+    say!(
+        "[sos] {run}: training done in {:.0} s; evaluating",
+        started.elapsed().as_secs_f64()
+    );
     crate::eval_cmd::eval(&run, None, false, &[])
 }
 
 /// Trains one arm's stages in turn, skipping those already trained: its node sets run as
 /// `part` in folder `part_dir`, its checkpoints go to `<run dir>/<arm>`. True if it was stopped.
-fn train_arm(part: &str, config: &RunConfig, arm: Arm, dir: &Path, part_dir: &Path) -> Result<bool> {
+fn train_arm(
+    part: &str,
+    config: &RunConfig,
+    arm: Arm,
+    dir: &Path,
+    part_dir: &Path,
+) -> Result<bool> {
     for stage in crate::train::stages(config) {
         let arm_config = crate::train::stage_config(config, arm, stage, dir)?;
         let state_dir = PathBuf::from(&arm_config.run.state_dir);
         if crate::train::stage_done(&arm_config, stage) {
-            say!("[sos] {part}: arm {arm}, {} already trained ({}); skipping", stage.name(), state_dir.join(stage.learner_node()).display());
+            say!(
+                "[sos] {part}: arm {arm}, {} already trained ({}); skipping",
+                stage.name(),
+                state_dir.join(stage.learner_node()).display()
+            );
             continue;
         }
         let budget = arm_config.dqn(stage.high()).budget_env_steps;
-        say!("[sos] {part}: arm {arm}, {} (chains {}) for {budget} env steps", stage.name(), arm_config.planner.chains.join(", "));
+        say!(
+            "[sos] {part}: arm {arm}, {} (chains {}) for {budget} env steps",
+            stage.name(),
+            arm_config.planner.chains.join(", ")
+        );
         let checks = crate::checks::Checks::new(config, &arm_config, stage, &state_dir)?;
         let stage_started = Instant::now();
         let outcome = supervise(part, &arm_config, part_dir, Some(arm), checks);
         crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
         match outcome? {
-            Outcome::Finished => say!("[sos] {part}: arm {arm}, {} done in {:.0} s", stage.name(), stage_started.elapsed().as_secs_f64()),
+            Outcome::Finished => say!(
+                "[sos] {part}: arm {arm}, {} done in {:.0} s",
+                stage.name(),
+                stage_started.elapsed().as_secs_f64()
+            ),
             Outcome::Stopped => {
                 say!("[sos] {part}: stopped during arm {arm} ({})", stage.name());
                 return Ok(true);
@@ -136,11 +172,15 @@ fn train_arm(part: &str, config: &RunConfig, arm: Arm, dir: &Path, part_dir: &Pa
 /// its checkpoints. True if stopped.
 fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool> {
     let arms = config.train.arms();
-    let parts: Vec<String> = arms.iter().map(|&a| crate::train::arm_run(run, config, a)).collect();
+    let parts: Vec<String> = arms
+        .iter()
+        .map(|&a| crate::train::arm_run(run, config, a))
+        .collect();
     let mut locks = Vec::new();
     for part in &parts {
         let part_dir = run_dir(part);
-        fs::create_dir_all(&part_dir).with_context(|| format!("creating {}", part_dir.display()))?;
+        fs::create_dir_all(&part_dir)
+            .with_context(|| format!("creating {}", part_dir.display()))?;
         locks.push(lock_run(part, &part_dir)?);
         if let Ok(state) = runs::read_state(part) {
             clean_up_after(part, &state);
@@ -154,12 +194,24 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
         parts: parts.clone(),
         ..Default::default()
     };
-    write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?)?;
+    write_atomic(
+        &dir.join("state.json"),
+        &serde_json::to_string_pretty(&state)?,
+    )?;
     let stop_file = dir.join("control").join("stop");
     fs::create_dir_all(dir.join("control"))?;
     let _ = fs::remove_file(&stop_file);
-    say!("[sos] {run}: training {} arms at once, as runs {}; `sos stop --run {run}` stops them all", config.train.jobs.min(arms.len()), parts.join(", "));
-    let queue = Mutex::new(arms.iter().copied().zip(parts.iter().cloned()).collect::<VecDeque<_>>());
+    say!(
+        "[sos] {run}: training {} arms at once, as runs {}; `sos stop --run {run}` stops them all",
+        config.train.jobs.min(arms.len()),
+        parts.join(", ")
+    );
+    let queue = Mutex::new(
+        arms.iter()
+            .copied()
+            .zip(parts.iter().cloned())
+            .collect::<VecDeque<_>>(),
+    );
     let stop = AtomicBool::new(false);
     let outcomes: Vec<Result<bool>> = std::thread::scope(|s| {
         let workers: Vec<_> = (0..config.train.jobs.min(arms.len()))
@@ -169,7 +221,9 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
                         if stop.load(Ordering::SeqCst) {
                             return Ok(true);
                         }
-                        let Some((arm, part)) = queue.lock().unwrap().pop_front() else { return Ok(false) };
+                        let Some((arm, part)) = queue.lock().unwrap().pop_front() else {
+                            return Ok(false);
+                        };
                         let outcome = train_arm(&part, config, arm, dir, &run_dir(&part));
                         if !matches!(outcome, Ok(false)) {
                             stop.store(true, Ordering::SeqCst);
@@ -194,7 +248,13 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
             }
             std::thread::sleep(Duration::from_millis(100));
         }
-        workers.into_iter().map(|w| w.join().unwrap_or_else(|_| Err(anyhow::anyhow!("an arm's thread panicked")))).collect()
+        workers
+            .into_iter()
+            .map(|w| {
+                w.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an arm's thread panicked")))
+            })
+            .collect()
     });
     let _ = fs::remove_file(&stop_file);
     for part in &parts {
@@ -212,28 +272,44 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
 /// largest stage's, once for every arm trained at the same time.
 fn peak_tables(config: &RunConfig, dir: &Path) -> Result<Vec<(&'static str, usize, u64)>> {
     let arms = config.train.arms();
-    let Some(&arm) = arms.first() else { return Ok(config.replay_tables()) };
+    let Some(&arm) = arms.first() else {
+        return Ok(config.replay_tables());
+    };
     let mut peak = Vec::new();
     for stage in crate::train::stages(config) {
         let tables = crate::train::stage_config(config, arm, stage, dir)?.replay_tables();
-        if tables.iter().map(|t| t.2).sum::<u64>() > peak.iter().map(|t: &(&str, usize, u64)| t.2).sum::<u64>() {
+        if tables.iter().map(|t| t.2).sum::<u64>()
+            > peak.iter().map(|t: &(&str, usize, u64)| t.2).sum::<u64>()
+        {
             peak = tables;
         }
     }
-    let at_once = if crate::train::arms_at_once(config) { config.train.jobs.min(arms.len()) as u64 } else { 1 };
-    Ok(peak.into_iter().map(|(key, capacity, bytes)| (key, capacity, bytes * at_once)).collect())
+    let at_once = if crate::train::arms_at_once(config) {
+        config.train.jobs.min(arms.len()) as u64
+    } else {
+        1
+    };
+    Ok(peak
+        .into_iter()
+        .map(|(key, capacity, bytes)| (key, capacity, bytes * at_once))
+        .collect())
 }
 
 /// Refuses, before anything starts, replay tables larger than the memory this machine has
 /// available, naming the keys that size them.
 fn check_memory(tables: &[(&str, usize, u64)]) -> Result<()> {
     let need: u64 = tables.iter().map(|t| t.2).sum();
-    let Some(available) = mem_available() else { return Ok(()) };
+    let Some(available) = mem_available() else {
+        return Ok(());
+    };
     if need <= available {
         return Ok(());
     }
     let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
-    let each: Vec<String> = tables.iter().map(|(key, capacity, bytes)| format!("{key} = {capacity} needs {:.1} GiB", gib(*bytes))).collect();
+    let each: Vec<String> = tables
+        .iter()
+        .map(|(key, capacity, bytes)| format!("{key} = {capacity} needs {:.1} GiB", gib(*bytes)))
+        .collect();
     bail!("the replay tables do not fit in memory: {}, and this machine has {:.1} GiB available; lower the capacity", each.join(", "), gib(available))
 }
 
@@ -253,8 +329,13 @@ mod tests {
         let mut config = RunConfig::default();
         config.learner.enabled = true;
         config.replay.capacity = 2_000_000_000;
-        let e = check_memory(&peak_tables(&config, Path::new("runs/x")).unwrap()).unwrap_err().to_string();
-        assert!(e.contains("replay.capacity = 2000000000 needs") && e.contains("available"), "{e}");
+        let e = check_memory(&peak_tables(&config, Path::new("runs/x")).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("replay.capacity = 2000000000 needs") && e.contains("available"),
+            "{e}"
+        );
         config.replay.capacity = 1_000_000;
         check_memory(&peak_tables(&config, Path::new("runs/x")).unwrap()).unwrap();
     }

@@ -17,7 +17,10 @@ struct Sink {
     log: Option<File>,
 }
 
-static SINK: Mutex<Sink> = Mutex::new(Sink { stderr: true, log: None });
+static SINK: Mutex<Sink> = Mutex::new(Sink {
+    stderr: true,
+    log: None,
+});
 
 /// False once stdout failed in a command that goes on without it ([`keep_going`]).
 static STDOUT: AtomicBool = AtomicBool::new(true);
@@ -40,7 +43,12 @@ pub fn print(text: &str) {
         return;
     }
     let mut stdout = std::io::stdout().lock();
-    let Err(e) = stdout.write_all(text.as_bytes()).and_then(|()| stdout.flush()) else { return };
+    let Err(e) = stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    else {
+        return;
+    };
     drop(stdout);
     if KEEP_GOING.load(Ordering::Relaxed) {
         STDOUT.store(false, Ordering::Relaxed);
@@ -56,10 +64,16 @@ pub fn print(text: &str) {
 /// Also writes every line from now on to `path` (appended; created if missing). A log that
 /// cannot be opened is said, and stderr alone goes on.
 pub fn log_to(path: &Path) {
-    let file = std::fs::OpenOptions::new().create(true).append(true).open(path);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path);
     match file {
         Ok(f) => lock().log = Some(f),
-        Err(e) => line(&format!("[sos] cannot write the launcher's log {}: {e}; its lines go to stderr only", path.display())),
+        Err(e) => line(&format!(
+            "[sos] cannot write the launcher's log {}: {e}; its lines go to stderr only",
+            path.display()
+        )),
     }
 }
 

@@ -13,7 +13,10 @@ use messages::Bus;
 use monitor::Aggregator;
 
 use crate::checks::{Check, Checks};
-use crate::process::{clean_stale, last_line, owner_only_shared_memory, remove_domain_files, spawn, terminate, Managed, CRASH_LOOP};
+use crate::process::{
+    clean_stale, last_line, owner_only_shared_memory, remove_domain_files, spawn, terminate,
+    Managed, CRASH_LOOP,
+};
 use crate::runs::{write_atomic, NodeEntry, RunState};
 use crate::swap::serve_swap;
 
@@ -26,18 +29,29 @@ pub enum Outcome {
 }
 
 /// Runs one node set until it is stopped or its budget is spent.
-pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<Arm>, mut checks: Option<Checks>) -> Result<Outcome> {
+pub(crate) fn supervise(
+    run: &str,
+    config: &RunConfig,
+    dir: &Path,
+    arm: Option<Arm>,
+    mut checks: Option<Checks>,
+) -> Result<Outcome> {
     let run = run.to_string();
     clean_stale(&run);
     for sub in ["logs", "nodes", "control"] {
-        fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
+        fs::create_dir_all(dir.join(sub))
+            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
     }
     for e in fs::read_dir(dir.join("control"))?.flatten() {
         let _ = fs::remove_file(e.path());
     }
     let resolved = config.to_toml();
     let grace = Duration::from_secs_f64(config.run.grace_s);
-    let mut nodes = NodeSet { run: run.clone(), nodes: Vec::new(), grace };
+    let mut nodes = NodeSet {
+        run: run.clone(),
+        nodes: Vec::new(),
+        grace,
+    };
     for n in config.nodes() {
         let path = dir.join("nodes").join(format!("{n}.toml"));
         write_atomic(&path, &resolved)?;
@@ -60,7 +74,10 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     let bus = Bus::open(&run, "launcher").context("opening the bus")?;
     let metrics = bus.metric_subscriber()?;
     let metrics_path = std::env::current_dir()?.join(state_dir.join("metrics.jsonl"));
-    let mut metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path)?;
+    let mut metrics_file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)?;
     // Where this launcher's records start in the file (0 again after a rotation), and its size.
     let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
     let first_from = metrics_from.get();
@@ -76,35 +93,43 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
         say!("[sos] {run}: started {} (pid {})", m.name, m.pid);
     }
     // `metrics_dropped`: the aggregate's count of metric samples no node sends.
-    let write_state = |nodes: &[Managed], last_change_ms: u64, metrics_dropped: u64| -> Result<RunState> {
-        let state = RunState {
-            run: run.clone(),
-            launcher_pid: std::process::id(),
-            nodes: nodes
-                .iter()
-                .map(|m| NodeEntry {
-                    name: m.name.into(),
-                    pid: m.pid,
-                    alive: m.child.is_some(),
-                    restarts: m.restarts,
-                    silent_s: Some(m.silent_s()).filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
-                })
-                .collect(),
-            last_change_ms,
-            domain: config.env.domain.name().into(),
-            task: config.env.task.clone(),
-            arm: arm.map(|a| a.name().to_string()),
-            metrics_path: metrics_path.display().to_string(),
-            metrics_from: metrics_from.get(),
-            metrics_dropped,
-            parts: Vec::new(),
-            launch_id: crate::process::launch_id().to_string(),
-            metrics_rotations: rotations.get(),
-            metrics_from_rotated: if rotations.get() == 1 { first_from } else { 0 },
+    let write_state =
+        |nodes: &[Managed], last_change_ms: u64, metrics_dropped: u64| -> Result<RunState> {
+            let state = RunState {
+                run: run.clone(),
+                launcher_pid: std::process::id(),
+                nodes: nodes
+                    .iter()
+                    .map(|m| NodeEntry {
+                        name: m.name.into(),
+                        pid: m.pid,
+                        alive: m.child.is_some(),
+                        restarts: m.restarts,
+                        silent_s: Some(m.silent_s())
+                            .filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
+                    })
+                    .collect(),
+                last_change_ms,
+                domain: config.env.domain.name().into(),
+                task: config.env.task.clone(),
+                arm: arm.map(|a| a.name().to_string()),
+                metrics_path: metrics_path.display().to_string(),
+                metrics_from: metrics_from.get(),
+                metrics_dropped,
+                parts: Vec::new(),
+                launch_id: crate::process::launch_id().to_string(),
+                metrics_rotations: rotations.get(),
+                metrics_from_rotated: if rotations.get() == 1 { first_from } else { 0 },
+            };
+            soft.check(
+                &dir.join("state.json"),
+                write_atomic(
+                    &dir.join("state.json"),
+                    &serde_json::to_string_pretty(&state)?,
+                ),
+            );
+            Ok(state)
         };
-        soft.check(&dir.join("state.json"), write_atomic(&dir.join("state.json"), &serde_json::to_string_pretty(&state)?));
-        Ok(state)
-    };
     write_state(&nodes, last_change_ms, agg.bad_records)?;
     say!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
     let mut last_status = Instant::now();
@@ -112,7 +137,12 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     let mut stop_reason = "stopped";
     let mut outcome = Outcome::Stopped;
     // A node set with learners is finished when each of them has spent its budget.
-    let learners: Vec<&str> = config.nodes().into_iter().filter(|n| matches!(n, Node::Learner | Node::HighLearner)).map(Node::name).collect();
+    let learners: Vec<&str> = config
+        .nodes()
+        .into_iter()
+        .filter(|n| matches!(n, Node::Learner | Node::HighLearner))
+        .map(Node::name)
+        .collect();
     let finished_marker = |node: &str| state_dir.join(node).join("finished.json");
     let mut finished: Vec<&str> = Vec::new();
     // A node that keeps failing at once stops the run with its error (set below).
@@ -128,10 +158,15 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             let here = sample.user_header().origin == bus.origin;
             for m in sample.payload() {
                 // A sample no node sends is counted by the aggregate and not written.
-                let Some(record) = agg.add_metric(m, now) else { continue };
+                let Some(record) = agg.add_metric(m, now) else {
+                    continue;
+                };
                 if let (true, messages::Record::Node(beat)) = (here, &record) {
                     let name = messages::NODE_NAMES[beat.detail.node() as usize];
-                    if let Some(n) = nodes.iter_mut().find(|n| n.name == name && n.pid == beat.pid) {
+                    if let Some(n) = nodes
+                        .iter_mut()
+                        .find(|n| n.name == name && n.pid == beat.pid)
+                    {
                         n.last_beat = Some(Instant::now());
                     }
                 }
@@ -141,7 +176,12 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                     Ok(()) => metrics_len += line.len() as u64 + 1,
                     Err(e) => {
                         metrics_lost += 1;
-                        soft.check(&metrics_path, Err(anyhow::Error::from(e).context(format!("{metrics_lost} metric records not written so far"))));
+                        soft.check(
+                            &metrics_path,
+                            Err(anyhow::Error::from(e).context(format!(
+                                "{metrics_lost} metric records not written so far"
+                            ))),
+                        );
                         continue;
                     }
                 }
@@ -155,8 +195,14 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                 // The newest records stay in metrics.jsonl, the ones before in metrics.1.jsonl
                 // (replacing older ones): a long run at K = 64 writes ~1.6 MB/s.
                 let old = metrics_path.with_extension("1.jsonl");
-                fs::rename(&metrics_path, &old).with_context(|| format!("rotating {} to {}", metrics_path.display(), old.display()))?;
-                metrics_file = OpenOptions::new().create(true).append(true).open(&metrics_path).with_context(|| format!("opening {}", metrics_path.display()))?;
+                fs::rename(&metrics_path, &old).with_context(|| {
+                    format!("rotating {} to {}", metrics_path.display(), old.display())
+                })?;
+                metrics_file = OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(&metrics_path)
+                    .with_context(|| format!("opening {}", metrics_path.display()))?;
                 metrics_from.set(0);
                 rotations.set(rotations.get() + 1);
                 metrics_len = 0;
@@ -169,13 +215,20 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             if m.respawn_at.is_some_and(|t| Instant::now() >= t) {
                 m.restarts += 1;
                 spawn(&run, m, dir)?;
-                say!("[sos] {run}: node {} restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+                say!(
+                    "[sos] {run}: node {} restarted as pid {} (restart {})",
+                    m.name,
+                    m.pid,
+                    m.restarts
+                );
                 last_change_ms = messages::unix_ms();
                 changed = true;
                 continue;
             }
             let silent = m.silent_s();
-            let Some(child) = m.child.as_mut() else { continue };
+            let Some(child) = m.child.as_mut() else {
+                continue;
+            };
             if config.run.hang_s > 0.0 && silent > config.run.hang_s {
                 // Hung (stopped, deadlocked): killed here, restarted below by its policy.
                 say!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);
@@ -185,7 +238,10 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             }
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;
-                if learners.contains(&m.name) && status.success() && finished_marker(m.name).exists() {
+                if learners.contains(&m.name)
+                    && status.success()
+                    && finished_marker(m.name).exists()
+                {
                     say!("[sos] {run}: {} finished its budget", m.name);
                     finished.push(m.name);
                     continue;
@@ -198,15 +254,29 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                         RestartPolicy::Never => false,
                     };
                 let log = dir.join("logs").join(format!("{}.log", m.name));
-                let said = if status.success() { String::new() } else { last_line(&log).map(|l| format!(": {l}")).unwrap_or_default() };
+                let said = if status.success() {
+                    String::new()
+                } else {
+                    last_line(&log)
+                        .map(|l| format!(": {l}"))
+                        .unwrap_or_default()
+                };
                 if refused {
-                    crash = Some(format!("node {} refused to run as configured; stopping the run{said}", m.name));
+                    crash = Some(format!(
+                        "node {} refused to run as configured; stopping the run{said}",
+                        m.name
+                    ));
                     say!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
                 } else if restart {
                     // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts, and
                     // end the run after CRASH_LOOP failures in a row within 5 s of starting.
-                    m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) { m.quick_failures + 1 } else { 0 };
-                    let delay = Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
+                    m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) {
+                        m.quick_failures + 1
+                    } else {
+                        0
+                    };
+                    let delay =
+                        Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
                     if m.quick_failures >= CRASH_LOOP {
                         crash = Some(format!("node {} failed {} times in a row within 5 s of starting; stopping the run{said}", m.name, m.quick_failures));
                         say!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
@@ -225,7 +295,11 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
                         );
                     }
                 } else {
-                    say!("[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})", m.name, m.policy);
+                    say!(
+                        "[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})",
+                        m.name,
+                        m.policy
+                    );
                 }
                 last_change_ms = messages::unix_ms();
                 changed = true;
@@ -242,7 +316,10 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             if path.extension().is_some_and(|x| x == "req") {
                 let reply = serve_swap(&run, &path, &mut nodes, dir, grace);
                 let _ = fs::remove_file(&path);
-                write_atomic(&path.with_extension("done"), &serde_json::to_string(&reply)?)?;
+                write_atomic(
+                    &path.with_extension("done"),
+                    &serde_json::to_string(&reply)?,
+                )?;
                 if reply.ok {
                     say!("[sos] {run}: {}", reply.message);
                     last_change_ms = messages::unix_ms();
@@ -259,10 +336,17 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
             let state = write_state(&nodes, last_change_ms, agg.bad_records)?;
             let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
             snap.arm = arm.map(|a| a.name().to_string());
-            soft.check(&dir.join("status.json"), write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?));
+            soft.check(
+                &dir.join("status.json"),
+                write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?),
+            );
             if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
                 last_progress = Instant::now();
-                say!("[sos] {run}/{}: {}", arm.map_or("", Arm::name), monitor::progress_line(&snap, config.stage_budget()));
+                say!(
+                    "[sos] {run}/{}: {}",
+                    arm.map_or("", Arm::name),
+                    monitor::progress_line(&snap, config.stage_budget())
+                );
             }
             if let Some(c) = checks.as_mut() {
                 report_check(&run, arm, c.poll(false));
@@ -289,9 +373,15 @@ pub(crate) fn supervise(run: &str, config: &RunConfig, dir: &Path, arm: Option<A
     remove_domain_files(&run);
     let _ = fs::remove_file(dir.join("control").join("stop"));
     if let Some(why) = crash {
-        bail!("run '{run}': {why} (logs in {})", dir.join("logs").display());
+        bail!(
+            "run '{run}': {why} (logs in {})",
+            dir.join("logs").display()
+        );
     }
-    say!("[sos] {run}: {stop_reason}; logs and metrics in {}", dir.display());
+    say!(
+        "[sos] {run}: {stop_reason}; logs and metrics in {}",
+        dir.display()
+    );
     Ok(outcome)
 }
 
@@ -337,13 +427,18 @@ struct SoftWrites {
 
 impl SoftWrites {
     fn new(run: &str) -> Self {
-        SoftWrites { run: run.into(), failing: Default::default() }
+        SoftWrites {
+            run: run.into(),
+            failing: Default::default(),
+        }
     }
 
     fn check(&self, path: &Path, result: Result<()>) {
         let mut failing = self.failing.borrow_mut();
         match result {
-            Ok(()) if failing.remove(path) => say!("[sos] {}: writing {} again", self.run, path.display()),
+            Ok(()) if failing.remove(path) => {
+                say!("[sos] {}: writing {} again", self.run, path.display())
+            }
             Ok(()) => {}
             Err(e) => {
                 if failing.insert(path.to_path_buf()) {

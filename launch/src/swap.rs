@@ -26,14 +26,32 @@ pub struct SwapReply {
     pub new_pid: u32,
 }
 
-pub(crate) fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir: &Path, grace: Duration) -> SwapReply {
-    let fail = |message: String| SwapReply { ok: false, message, old_pid: 0, new_pid: 0 };
-    let req: SwapRequest = match fs::read_to_string(req_path).ok().and_then(|t| serde_json::from_str(&t).ok()) {
+pub(crate) fn serve_swap(
+    run: &str,
+    req_path: &Path,
+    nodes: &mut [Managed],
+    dir: &Path,
+    grace: Duration,
+) -> SwapReply {
+    let fail = |message: String| SwapReply {
+        ok: false,
+        message,
+        old_pid: 0,
+        new_pid: 0,
+    };
+    let req: SwapRequest = match fs::read_to_string(req_path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+    {
         Some(r) => r,
         None => return fail("unreadable swap request".into()),
     };
     let Some(m) = nodes.iter_mut().find(|m| m.name == req.node) else {
-        return fail(format!("run '{run}' has no node named '{}' (it runs {})", req.node, nodes.iter().map(|m| m.name).collect::<Vec<_>>().join(", ")));
+        return fail(format!(
+            "run '{run}' has no node named '{}' (it runs {})",
+            req.node,
+            nodes.iter().map(|m| m.name).collect::<Vec<_>>().join(", ")
+        ));
     };
     match RunConfig::parse(&req.config, &format!("swap of {}", req.node), &[]) {
         Err(e) => return fail(e.to_string()),
@@ -55,5 +73,10 @@ pub(crate) fn serve_swap(run: &str, req_path: &Path, nodes: &mut [Managed], dir:
     if let Err(e) = spawn(run, m, dir) {
         return fail(format!("{e:#}"));
     }
-    SwapReply { ok: true, message: format!("swapped {} (pid {old_pid} → {})", m.name, m.pid), old_pid, new_pid: m.pid }
+    SwapReply {
+        ok: true,
+        message: format!("swapped {} (pid {old_pid} → {})", m.name, m.pid),
+        old_pid,
+        new_pid: m.pid,
+    }
 }

@@ -21,7 +21,11 @@ pub fn arm_chains(config: &RunConfig, arm: Arm) -> Result<Vec<String>> {
     }
     let mut chains: Vec<String> = names.iter().map(|n| n.to_string()).collect();
     let mut add = |skills: &[usize]| {
-        let c = skills.iter().map(|&g| names[g]).collect::<Vec<_>>().join(">");
+        let c = skills
+            .iter()
+            .map(|&g| names[g])
+            .collect::<Vec<_>>()
+            .join(">");
         if skills.windows(2).all(|w| w[0] != w[1]) && !chains.contains(&c) {
             chains.push(c);
         }
@@ -56,7 +60,12 @@ pub fn eval_tasks(config: &RunConfig) -> Result<Vec<Task>> {
     if config.train.eval_task.is_empty() {
         return Ok(Task::composite_tasks(domain));
     }
-    config.train.eval_task.split(',').map(|n| Task::parse(domain, n.trim()).map_err(|e| anyhow::anyhow!("train.eval_task: {e}"))).collect()
+    config
+        .train
+        .eval_task
+        .split(',')
+        .map(|n| Task::parse(domain, n.trim()).map_err(|e| anyhow::anyhow!("train.eval_task: {e}")))
+        .collect()
 }
 
 /// The node set of one arm: skill tasks, the sampler over the arm's chains, the learned
@@ -73,7 +82,8 @@ pub fn arm_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCon
     c.learner.enabled = true;
     let dir = std::env::current_dir()?.join(run_dir).join(arm.name());
     c.run.state_dir = dir.display().to_string();
-    c.validate().map_err(|e| anyhow::anyhow!("arm {arm}: {e}"))?;
+    c.validate()
+        .map_err(|e| anyhow::anyhow!("arm {arm}: {e}"))?;
     Ok(c)
 }
 
@@ -135,13 +145,19 @@ pub fn stages(config: &RunConfig) -> Vec<Stage> {
 
 /// Whether an arm's stage has spent its budget (its learner wrote `finished.json`).
 pub fn stage_done(stage_config: &RunConfig, stage: Stage) -> bool {
-    Path::new(&stage_config.run.state_dir).join(stage.learner_node()).join("finished.json").exists()
+    Path::new(&stage_config.run.state_dir)
+        .join(stage.learner_node())
+        .join("finished.json")
+        .exists()
 }
 
 /// The wall seconds an arm's stages took, summed over the starts of the run
 /// (`<arm>/wall.json`: {"skills": s, "high": s}).
 pub fn wall_time(arm_dir: &Path) -> serde_json::Map<String, serde_json::Value> {
-    std::fs::read_to_string(arm_dir.join("wall.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default()
+    std::fs::read_to_string(arm_dir.join("wall.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default()
 }
 
 /// Adds `seconds` to the stage's wall time (a failure to write is said, never fatal).
@@ -150,12 +166,20 @@ pub fn add_wall_time(arm_dir: &Path, stage: Stage, seconds: f64) {
     let key = if stage.high() { "high" } else { "skills" };
     let total = wall.get(key).and_then(|v| v.as_f64()).unwrap_or(0.0) + seconds;
     wall.insert(key.into(), total.into());
-    if let Err(e) = crate::runs::write_atomic(&arm_dir.join("wall.json"), &serde_json::Value::Object(wall).to_string()) {
+    if let Err(e) = crate::runs::write_atomic(
+        &arm_dir.join("wall.json"),
+        &serde_json::Value::Object(wall).to_string(),
+    ) {
         say!("[sos] the stage's wall time is not recorded: {e:#}");
     }
 }
 
-pub fn stage_config(config: &RunConfig, arm: Arm, stage: Stage, run_dir: &Path) -> Result<RunConfig> {
+pub fn stage_config(
+    config: &RunConfig,
+    arm: Arm,
+    stage: Stage,
+    run_dir: &Path,
+) -> Result<RunConfig> {
     match stage {
         Stage::Skills => arm_config(config, arm, run_dir),
         Stage::High => high_config(config, arm, run_dir),
@@ -168,7 +192,11 @@ pub fn stage_config(config: &RunConfig, arm: Arm, stage: Stage, run_dir: &Path) 
 pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunConfig> {
     let skills = arm_config(config, arm, run_dir)?;
     let mut c = skills.clone();
-    c.env.task = eval_tasks(config)?.iter().map(|t| t.name()).collect::<Vec<_>>().join(",");
+    c.env.task = eval_tasks(config)?
+        .iter()
+        .map(|t| t.name())
+        .collect::<Vec<_>>()
+        .join(",");
     (c.env.curriculum, c.env.dist_bonus) = (false, false);
     c.planner.kind = PlannerKind::Dqn;
     c.planner.checkpoint.clear();
@@ -176,9 +204,17 @@ pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCo
     if config.train.skills == SkillSource::Oracle {
         e.backend = Backend::Oracle;
     } else {
-        e.checkpoint = std::path::Path::new(&skills.run.state_dir).join("learner").display().to_string();
+        e.checkpoint = std::path::Path::new(&skills.run.state_dir)
+            .join("learner")
+            .display()
+            .to_string();
     }
-    (e.epsilon, e.epsilon_start, e.epsilon_decay_steps, e.warmup_random) = (0.0, 0.0, 0, false);
+    (
+        e.epsilon,
+        e.epsilon_start,
+        e.epsilon_decay_steps,
+        e.warmup_random,
+    ) = (0.0, 0.0, 0, false);
     // The high stage composes the skills: "compose" guards its executor.
     if e.loop_guard.composing() {
         e.loop_guard = LoopGuardMode::Always;
@@ -188,7 +224,8 @@ pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCo
     }
     c.learner.enabled = false;
     c.high.enabled = true;
-    c.validate().map_err(|e| anyhow::anyhow!("arm {arm}, high level: {e}"))?;
+    c.validate()
+        .map_err(|e| anyhow::anyhow!("arm {arm}, high level: {e}"))?;
     Ok(c)
 }
 
@@ -209,7 +246,13 @@ pub fn composite_envs(config: &RunConfig) -> Result<Vec<EnvConfig>> {
 
 /// The chain order an arm trains for: its longest chain (first order: 1; SOS: 2).
 pub fn own_order(arm_config: &RunConfig) -> Result<usize> {
-    Ok(arm_config.chain_set(&arm_config.planner.chains).map_err(anyhow::Error::msg)?.iter().map(Vec::len).max().unwrap_or(1))
+    Ok(arm_config
+        .chain_set(&arm_config.planner.chains)
+        .map_err(anyhow::Error::msg)?
+        .iter()
+        .map(Vec::len)
+        .max()
+        .unwrap_or(1))
 }
 
 /// The high-level network of a node set (its dqn planner's chains).
@@ -234,9 +277,16 @@ mod tests {
             &[],
         )
         .unwrap();
-        assert_eq!(eval_tasks(&config).unwrap().len(), 8, "no eval_task: all 8 composite tasks");
+        assert_eq!(
+            eval_tasks(&config).unwrap().len(),
+            8,
+            "no eval_task: all 8 composite tasks"
+        );
         let fo = arm_chains(&config, Arm::FirstOrder).unwrap();
-        assert_eq!(fo, ["wood", "grass", "iron", "toolshed", "workbench", "factory"]);
+        assert_eq!(
+            fo,
+            ["wood", "grass", "iron", "toolshed", "workbench", "factory"]
+        );
         let sos = arm_chains(&config, Arm::Sos).unwrap();
         let pairs = [
             "wood>toolshed",
@@ -252,21 +302,51 @@ mod tests {
             "iron>workbench",
         ];
         assert_eq!(sos.len(), 17);
-        assert!(pairs.iter().all(|p| sos.contains(&p.to_string())), "{sos:?}");
+        assert!(
+            pairs.iter().all(|p| sos.contains(&p.to_string())),
+            "{sos:?}"
+        );
         let third = arm_chains(&config, Arm::ThirdOrder).unwrap();
         assert_eq!(third.len(), 23, "{third:?}");
-        assert!(third.contains(&"workbench>iron>workbench".to_string()) && third.contains(&"iron>wood>factory".to_string()));
+        assert!(
+            third.contains(&"workbench>iron>workbench".to_string())
+                && third.contains(&"iron>wood>factory".to_string())
+        );
         let dir = std::env::temp_dir().join(format!("sos-train-{}", std::process::id()));
-        assert_eq!(arm_config(&config, Arm::ThirdOrder, &dir).unwrap().learner.max_order, 3);
+        assert_eq!(
+            arm_config(&config, Arm::ThirdOrder, &dir)
+                .unwrap()
+                .learner
+                .max_order,
+            3
+        );
         let all = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[train]\nsos_pairs = \"all\"\n", "x", &[]).unwrap();
-        assert_eq!(arm_chains(&all, Arm::Sos).unwrap().len(), 36, "6 skills and the 30 ordered pairs");
+        assert_eq!(
+            arm_chains(&all, Arm::Sos).unwrap().len(),
+            36,
+            "6 skills and the 30 ordered pairs"
+        );
         let high = high_config(&config, Arm::Sos, &dir).unwrap();
         assert_eq!(high.env.tasks().unwrap().len(), 8);
         assert!(!high.env.dist_bonus);
         assert_eq!(high.executor.skill_step_limit, 50, "unset: the executor's");
         let capped = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[high]\nskill_step_limit = 20\n", "x", &[]).unwrap();
-        assert_eq!(high_config(&capped, Arm::Sos, &dir).unwrap().executor.skill_step_limit, 20, "the high-level stage's chains");
-        assert_eq!(arm_config(&capped, Arm::Sos, &dir).unwrap().executor.skill_step_limit, 50, "the skill stage keeps the executor's");
+        assert_eq!(
+            high_config(&capped, Arm::Sos, &dir)
+                .unwrap()
+                .executor
+                .skill_step_limit,
+            20,
+            "the high-level stage's chains"
+        );
+        assert_eq!(
+            arm_config(&capped, Arm::Sos, &dir)
+                .unwrap()
+                .executor
+                .skill_step_limit,
+            50,
+            "the skill stage keeps the executor's"
+        );
     }
 
     /// `executor.loop_guard = "compose"` guards the high stage's executor and leaves the skill
@@ -274,13 +354,29 @@ mod tests {
     #[test]
     fn the_composing_loop_guard_reaches_the_high_stage_only() {
         let dir = std::env::temp_dir().join(format!("sos-train-guard-{}", std::process::id()));
-        for (mode, skills, high) in
-            [("off", LoopGuardMode::Off, LoopGuardMode::Off), ("compose", LoopGuardMode::Compose, LoopGuardMode::Always), ("always", LoopGuardMode::Always, LoopGuardMode::Always)]
-        {
+        for (mode, skills, high) in [
+            ("off", LoopGuardMode::Off, LoopGuardMode::Off),
+            ("compose", LoopGuardMode::Compose, LoopGuardMode::Always),
+            ("always", LoopGuardMode::Always, LoopGuardMode::Always),
+        ] {
             let text = format!("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[executor]\nbackend = \"learned\"\nloop_guard = \"{mode}\"\n");
             let config = RunConfig::parse(&text, "x", &[]).unwrap();
-            assert_eq!(arm_config(&config, Arm::Sos, &dir).unwrap().executor.loop_guard, skills, "{mode}: the skill stage");
-            assert_eq!(high_config(&config, Arm::Sos, &dir).unwrap().executor.loop_guard, high, "{mode}: the high stage");
+            assert_eq!(
+                arm_config(&config, Arm::Sos, &dir)
+                    .unwrap()
+                    .executor
+                    .loop_guard,
+                skills,
+                "{mode}: the skill stage"
+            );
+            assert_eq!(
+                high_config(&config, Arm::Sos, &dir)
+                    .unwrap()
+                    .executor
+                    .loop_guard,
+                high,
+                "{mode}: the high stage"
+            );
         }
     }
 }

@@ -17,10 +17,17 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
     let overrides = config::parse_overrides(&a.set, None).map_err(anyhow::Error::msg)?;
     let config = RunConfig::load(&a.config, &overrides)?;
     if !config.train.arms().contains(&a.arm) {
-        anyhow::bail!("{}: arm {} is not among train.arms", a.config.display(), a.arm);
+        anyhow::bail!(
+            "{}: arm {} is not among train.arms",
+            a.config.display(),
+            a.arm
+        );
     }
     if a.checked.is_some() && config.train.skills == SkillSource::Oracle {
-        anyhow::bail!("{}: --checked composes a run's checked skills, but train.skills is \"oracle\"", a.config.display());
+        anyhow::bail!(
+            "{}: --checked composes a run's checked skills, but train.skills is \"oracle\"",
+            a.config.display()
+        );
     }
     let run_dir = crate::runs::run_dir(&a.skills);
     let high = crate::train::high_config(&config, a.arm, &run_dir)?;
@@ -33,18 +40,31 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
         let arm_dir = std::path::Path::new(&arm_config.run.state_dir);
         let dir = match a.checked {
             Some(n) => {
-                let (at, dir) = crate::checks::checked_at_or_past(arm_dir, n).with_context(|| format!("arm {}: the skills of run '{}'", a.arm, a.skills))?;
-                say!("[sos] the skills checked at {at} env steps ({})", dir.display());
+                let (at, dir) = crate::checks::checked_at_or_past(arm_dir, n)
+                    .with_context(|| format!("arm {}: the skills of run '{}'", a.arm, a.skills))?;
+                say!(
+                    "[sos] the skills checked at {at} env steps ({})",
+                    dir.display()
+                );
                 dir
             }
             None => arm_dir.join("learner"),
         };
         params = agent::learner::load_policy(&dir, &crate::train::node_spec(&arm_config)?)
-            .with_context(|| format!("arm {}: the skills of run '{}' ({})", a.arm, a.skills, dir.display()))?;
+            .with_context(|| {
+                format!(
+                    "arm {}: the skills of run '{}' ({})",
+                    a.arm,
+                    a.skills,
+                    dir.display()
+                )
+            })?;
         agent::eval::Skills::Learned(&params)
     };
     let mut out = match &a.out {
-        Some(p) => Some(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?),
+        Some(p) => {
+            Some(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?)
+        }
         None => None,
     };
     let names: Vec<&str> = c.tasks.iter().map(|t| t.name()).collect();
@@ -60,7 +80,11 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let mut write_err = None;
     let learner = agent::local_high::train_high(&c, skills, |k, _| {
-        let per: Vec<String> = names.iter().zip(&k.per_task).map(|(n, p)| format!("{n} {:.2}", p.return_mean)).collect();
+        let per: Vec<String> = names
+            .iter()
+            .zip(&k.per_task)
+            .map(|(n, p)| format!("{n} {:.2}", p.return_mean))
+            .collect();
         say!(
             "[sos] {:>8} env steps, {:>7} updates, {:.0} s: return {:.3} (success {:.2}) | {}",
             k.env_steps,
@@ -82,13 +106,33 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
         return Err(e).context("writing the checks to --out");
     }
     let episodes = a.episodes.unwrap_or(config.train.eval_episodes);
-    say!("[sos] trained in {:.0} s; evaluating", started.elapsed().as_secs_f64());
+    say!(
+        "[sos] trained in {:.0} s; evaluating",
+        started.elapsed().as_secs_f64()
+    );
     let (per_task, mean) = agent::local_high::check(&c, skills, &learner.online(), episodes)?;
-    out!("high level of arm {}, {} env steps, {} updates; greedy, {episodes} episodes a task:", a.arm, c.budget_env_steps, learner.updates);
+    out!(
+        "high level of arm {}, {} env steps, {} updates; greedy, {episodes} episodes a task:",
+        a.arm,
+        c.budget_env_steps,
+        learner.updates
+    );
     for (n, p) in names.iter().zip(&per_task) {
-        out!("  {n:<10} return {:.3} ± {:.3}  success {:.2}  steps {:.1}", p.return_mean, p.return_se, p.success, p.steps_mean);
+        out!(
+            "  {n:<10} return {:.3} ± {:.3}  success {:.2}  steps {:.1}",
+            p.return_mean,
+            p.return_se,
+            p.success,
+            p.steps_mean
+        );
     }
-    out!("  {:<10} return {:.3} ± {:.3}  success {:.2}", "mean", mean.return_mean, mean.return_se, mean.success);
+    out!(
+        "  {:<10} return {:.3} ± {:.3}  success {:.2}",
+        "mean",
+        mean.return_mean,
+        mean.return_se,
+        mean.success
+    );
     if let Some(f) = out.as_mut() {
         let line = serde_json::json!({"kind": "eval", "episodes": episodes, "return": mean.return_mean, "return_se": mean.return_se, "success": mean.success,
             "per_task": by_task(&names, &per_task)});
@@ -98,17 +142,30 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
 }
 
 /// Each task's mean return, by name (the JSON lines' `per_task`).
-fn by_task(names: &[&str], parts: &[agent::eval::Composed]) -> serde_json::Map<String, serde_json::Value> {
-    names.iter().zip(parts).map(|(n, p)| (n.to_string(), p.return_mean.into())).collect()
+fn by_task(
+    names: &[&str],
+    parts: &[agent::eval::Composed],
+) -> serde_json::Map<String, serde_json::Value> {
+    names
+        .iter()
+        .zip(parts)
+        .map(|(n, p)| (n.to_string(), p.return_mean.into()))
+        .collect()
 }
 
 /// The bus stage's settings (`high` is the arm's high-level node set, `train::high_config`) as
 /// one loop's.
-fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent::local_high::HighLocalConfig> {
+fn local_config(
+    config: &RunConfig,
+    high: &RunConfig,
+    arm: Arm,
+) -> Result<agent::local_high::HighLocalConfig> {
     let d = high.dqn(true);
     let h = &high.high;
     let tasks = crate::train::eval_tasks(config)?;
-    let env = *crate::train::composite_envs(config)?.first().context("no composite task to train on")?;
+    let env = *crate::train::composite_envs(config)?
+        .first()
+        .context("no composite task to train on")?;
     if d.budget_env_steps == 0 {
         anyhow::bail!("arm {arm}: high.budget_env_steps is 0, nothing to train");
     }
@@ -118,7 +175,11 @@ fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent:
         spec: crate::train::high_spec(high)?,
         actions: crate::checks::high_actions(high)?,
         learner: high.learner_config(true),
-        rule: agent::eval::ChainRule { rho: high.executor.rho, step_limit: high.executor.skill_step_limit, loop_guard: high.executor.loop_guard.composing() },
+        rule: agent::eval::ChainRule {
+            rho: high.executor.rho,
+            step_limit: high.executor.skill_step_limit,
+            loop_guard: high.executor.loop_guard.composing(),
+        },
         envs: high.env.envs,
         batch: d.batch,
         replay_frequency: d.replay_frequency,
@@ -131,7 +192,11 @@ fn local_config(config: &RunConfig, high: &RunConfig, arm: Arm) -> Result<agent:
         epsilon_decay_steps: h.epsilon_decay_steps,
         publish_every: d.publish_every,
         budget_env_steps: d.budget_env_steps,
-        check_every: if h.check_every_env_steps > 0 { h.check_every_env_steps } else { d.budget_env_steps },
+        check_every: if h.check_every_env_steps > 0 {
+            h.check_every_env_steps
+        } else {
+            d.budget_env_steps
+        },
         check_episodes: h.check_episodes,
         target_mask: h.target_mask,
         seed: config.run.seed,

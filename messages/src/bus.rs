@@ -17,11 +17,17 @@ use crate::*;
 
 /// Hash of a run name (FNV-1a): carried in every header to catch messages from other runs.
 pub fn run_id(run: &str) -> u64 {
-    run.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    run.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 pub fn check_run_name(run: &str) -> Result<(), BusError> {
-    let ok = !run.is_empty() && run.len() <= 40 && run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    let ok = !run.is_empty()
+        && run.len() <= 40
+        && run
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
     if ok {
         Ok(())
     } else {
@@ -115,7 +121,13 @@ pub fn domain_files(run: &str) -> Vec<std::path::PathBuf> {
 }
 
 fn files_with_prefix(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {
-    std::fs::read_dir(dir).into_iter().flatten().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(prefix)).map(|e| e.path()).collect()
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .map(|e| e.path())
+        .collect()
 }
 
 fn weights_service(high: bool) -> &'static str {
@@ -144,10 +156,24 @@ fn qos(service: &str) -> (usize, usize) {
     }
 }
 
-pub type SampleClient = iceoryx2::port::client::Client<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
-pub type SampleServer = iceoryx2::port::server::Server<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
-pub type PendingSample = iceoryx2::pending_response::PendingResponse<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
-pub type ActiveSample = iceoryx2::active_request::ActiveRequest<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
+pub type SampleClient =
+    iceoryx2::port::client::Client<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
+pub type SampleServer =
+    iceoryx2::port::server::Server<Ipc, SampleRequest, (), [SampledTransition], TickHeader>;
+pub type PendingSample = iceoryx2::pending_response::PendingResponse<
+    Ipc,
+    SampleRequest,
+    (),
+    [SampledTransition],
+    TickHeader,
+>;
+pub type ActiveSample = iceoryx2::active_request::ActiveRequest<
+    Ipc,
+    SampleRequest,
+    (),
+    [SampledTransition],
+    TickHeader,
+>;
 pub type Pub<T> = Publisher<Ipc, [T], TickHeader>;
 pub type Sub<T> = Subscriber<Ipc, [T], TickHeader>;
 
@@ -168,7 +194,11 @@ impl Bus {
         set_log_level(LogLevel::Error);
         let config = domain_config(run)?;
         let name = NodeName::new(node_name).map_err(ipc("node name"))?;
-        let node = NodeBuilder::new().name(&name).config(&config).create::<Ipc>().map_err(ipc("node"))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .create::<Ipc>()
+            .map_err(ipc("node"))?;
         // iceoryx2 installs its signal capture on first use: let it, then chain ours after it.
         let interrupted = node.wait(Duration::ZERO).is_err();
         let flag = termination_flag();
@@ -178,7 +208,12 @@ impl Bus {
         // Dead nodes of an earlier process (kill -9) leave resources behind: clean them now.
         let _ = node.try_cleanup_dead_nodes();
         let name = split_part(run).0;
-        Ok(Bus { node, run: name.to_string(), run_id: run_id(name), origin: origin(run) })
+        Ok(Bus {
+            node,
+            run: name.to_string(),
+            run_id: run_id(name),
+            origin: origin(run),
+        })
     }
 
     fn service_name(&self, what: &str) -> Result<ServiceName, BusError> {
@@ -191,7 +226,10 @@ impl Bus {
     fn data<T: std::fmt::Debug + ZeroCopySend + 'static>(
         &self,
         what: &str,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [T], TickHeader>, BusError> {
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [T], TickHeader>,
+        BusError,
+    > {
         self.node
             .service_builder(&self.service_name(what)?)
             .publish_subscribe::<[T]>()
@@ -208,14 +246,31 @@ impl Bus {
             .map_err(ipc(what))
     }
 
-    fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str, max_len: usize) -> Result<Pub<T>, BusError> {
+    fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        what: &str,
+        max_len: usize,
+    ) -> Result<Pub<T>, BusError> {
         use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
-        let strategy = if lossless(what) { BackpressureStrategy::RetryUntilDelivered } else { BackpressureStrategy::DiscardData };
+        let strategy = if lossless(what) {
+            BackpressureStrategy::RetryUntilDelivered
+        } else {
+            BackpressureStrategy::DiscardData
+        };
         let factory = self.data::<T>(what)?;
-        factory.publisher_builder().initial_max_slice_len(max_len).max_loaned_samples(2).backpressure_strategy(strategy).create().map_err(ipc(what))
+        factory
+            .publisher_builder()
+            .initial_max_slice_len(max_len)
+            .max_loaned_samples(2)
+            .backpressure_strategy(strategy)
+            .create()
+            .map_err(ipc(what))
     }
 
-    fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(&self, what: &str) -> Result<Sub<T>, BusError> {
+    fn subscriber<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        what: &str,
+    ) -> Result<Sub<T>, BusError> {
         // A lossless stream's history is a sample its readers already had (or another reader
         // took): a new reader starts with what comes next.
         let history = if lossless(what) { 0 } else { 1 };
@@ -276,7 +331,18 @@ impl Bus {
     }
 
     /// The one place the batch service's settings are chosen (learner ↔ replay, same host).
-    fn sampling(&self) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, SampleRequest, (), [SampledTransition], TickHeader>, BusError> {
+    fn sampling(
+        &self,
+    ) -> Result<
+        iceoryx2::service::port_factory::request_response::PortFactory<
+            Ipc,
+            SampleRequest,
+            (),
+            [SampledTransition],
+            TickHeader,
+        >,
+        BusError,
+    > {
         self.node
             .service_builder(&self.service_name("sample")?)
             .request_response::<SampleRequest, [SampledTransition]>()
@@ -294,29 +360,58 @@ impl Bus {
     }
 
     pub fn sample_client(&self) -> Result<SampleClient, BusError> {
-        self.sampling()?.client_builder().create().map_err(ipc("sample client"))
+        self.sampling()?
+            .client_builder()
+            .create()
+            .map_err(ipc("sample client"))
     }
 
     pub fn sample_server(&self) -> Result<SampleServer, BusError> {
-        self.sampling()?.server_builder().initial_max_slice_len(MAX_BATCH).create().map_err(ipc("sample server"))
+        self.sampling()?
+            .server_builder()
+            .initial_max_slice_len(MAX_BATCH)
+            .create()
+            .map_err(ipc("sample server"))
     }
 
-    fn wake(&self, node: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
-        self.node.service_builder(&self.service_name(&format!("wake/{node}"))?).event().max_notifiers(8).max_listeners(4).max_nodes(16).open_or_create().map_err(ipc("wake"))
+    fn wake(
+        &self,
+        node: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
+        self.node
+            .service_builder(&self.service_name(&format!("wake/{node}"))?)
+            .event()
+            .max_notifiers(8)
+            .max_listeners(4)
+            .max_nodes(16)
+            .open_or_create()
+            .map_err(ipc("wake"))
     }
 
     /// The listener a node blocks on.
     pub fn wake_listener(&self, node: &str) -> Result<Listener<Ipc>, BusError> {
-        self.wake(node)?.listener_builder().create().map_err(ipc("listener"))
+        self.wake(node)?
+            .listener_builder()
+            .create()
+            .map_err(ipc("listener"))
     }
 
     /// Wakes `node` after sending it something.
     pub fn wake_notifier(&self, node: &str) -> Result<Notifier<Ipc>, BusError> {
-        self.wake(node)?.notifier_builder().create().map_err(ipc("notifier"))
+        self.wake(node)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("notifier"))
     }
 
     pub fn header(&self, tick: u64, policy_version: u64) -> TickHeader {
-        TickHeader { tick, run_id: self.run_id, policy_version, sender_pid: std::process::id(), origin: self.origin }
+        TickHeader {
+            tick,
+            run_id: self.run_id,
+            policy_version,
+            sender_pid: std::process::id(),
+            origin: self.origin,
+        }
     }
 
     /// False once SIGTERM or SIGINT arrived (the node's shutdown path), and from then on.
@@ -338,8 +433,14 @@ impl Bus {
 }
 
 /// Sends `items` as one sample with `header`. Returns how many subscribers got it.
-pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(publisher: &Pub<T>, header: TickHeader, items: &[T]) -> Result<usize, BusError> {
-    let mut sample = publisher.loan_slice_uninit(items.len()).map_err(ipc("loan"))?;
+pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    publisher: &Pub<T>,
+    header: TickHeader,
+    items: &[T],
+) -> Result<usize, BusError> {
+    let mut sample = publisher
+        .loan_slice_uninit(items.len())
+        .map_err(ipc("loan"))?;
     *sample.user_header_mut() = header;
     let sample = sample.write_from_slice(items);
     sample.send().map_err(ipc("send"))
@@ -347,7 +448,12 @@ pub fn send<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(publisher: &Pub<
 
 /// Drains `sub`, keeping the newest sample of this run in `out`: returns its header when one
 /// arrived, and counts samples of other runs in `foreign` (they are dropped).
-pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(sub: &Sub<T>, run_id: u64, out: &mut Vec<T>, foreign: &mut u64) -> Result<Option<TickHeader>, BusError> {
+pub fn receive_newest<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    sub: &Sub<T>,
+    run_id: u64,
+    out: &mut Vec<T>,
+    foreign: &mut u64,
+) -> Result<Option<TickHeader>, BusError> {
     let mut invalid = 0;
     receive_newest_valid(sub, run_id, out, foreign, &mut invalid, |_| true)
 }
@@ -405,7 +511,9 @@ pub fn wait(listener: &Listener<Ipc>, spin: Duration, timeout: Duration) {
 }
 
 pub fn unix_ms() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
 
 #[cfg(test)]
@@ -423,7 +531,10 @@ mod tests {
         let _pa = a.metric_publisher().unwrap();
         let _pb = b.metric_publisher().unwrap();
         let (fa, fb) = (domain_files(&short), domain_files(&long));
-        assert!(!fa.is_empty() && !fb.is_empty(), "each domain has shared memory: {fa:?} {fb:?}");
+        assert!(
+            !fa.is_empty() && !fb.is_empty(),
+            "each domain has shared memory: {fa:?} {fb:?}"
+        );
         let overlap = fa.iter().any(|f| fb.contains(f));
         drop((_pa, _pb, a, b));
         for f in domain_files(&short).into_iter().chain(domain_files(&long)) {

@@ -21,6 +21,12 @@ impl EnvCommand {
     /// Whether a sample is one tick of this run's planner: a command per environment, each a
     /// chain of at most MAX_ORDER of the domain's `skills`.
     pub fn tick_fits(items: &[EnvCommand], envs: usize, skills: usize) -> bool {
-        items.len() == envs && items.iter().all(|c| (c.chain_len as usize) <= MAX_ORDER && c.chain[..c.chain_len as usize].iter().all(|&g| (g as usize) < skills))
+        items.len() == envs
+            && items.iter().all(|c| {
+                (c.chain_len as usize) <= MAX_ORDER
+                    && c.chain[..c.chain_len as usize]
+                        .iter()
+                        .all(|&g| (g as usize) < skills)
+            })
     }
 }

@@ -29,7 +29,13 @@ pub enum Stream {
 }
 
 impl Stream {
-    pub const ALL: [Stream; 5] = [Stream::Transition, Stream::Metrics, Stream::Weights, Stream::HighWeights, Stream::ReplayStatus];
+    pub const ALL: [Stream; 5] = [
+        Stream::Transition,
+        Stream::Metrics,
+        Stream::Weights,
+        Stream::HighWeights,
+        Stream::ReplayStatus,
+    ];
 
     /// The stream's name in Zenoh keys and messages.
     pub fn name(self) -> &'static str {
@@ -126,7 +132,15 @@ impl Item for Metric {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.extend_from_slice(&self.ret.to_le_bytes());
-        for v in [self.episode, self.tick, self.start_unix_ms, self.end_unix_ms].into_iter().chain(self.counters) {
+        for v in [
+            self.episode,
+            self.tick,
+            self.start_unix_ms,
+            self.end_unix_ms,
+        ]
+        .into_iter()
+        .chain(self.counters)
+        {
             out.extend_from_slice(&v.to_le_bytes());
         }
         for v in [self.tick_p50_us, self.tick_p99_us] {
@@ -162,7 +176,13 @@ impl Item for Metric {
 
 impl Item for ReplayStatus {
     fn put(&self, out: &mut Vec<u8>) {
-        for v in [self.inserts, self.samples, self.size, self.unix_ms, self.high_env_steps] {
+        for v in [
+            self.inserts,
+            self.samples,
+            self.size,
+            self.unix_ms,
+            self.high_env_steps,
+        ] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.push(self.accepting);
@@ -170,7 +190,15 @@ impl Item for ReplayStatus {
 
     fn take(b: &[u8]) -> Option<(Self, usize)> {
         let mut r = Reader(b, 0);
-        let s = ReplayStatus { inserts: r.u64()?, samples: r.u64()?, size: r.u64()?, unix_ms: r.u64()?, high_env_steps: r.u64()?, accepting: r.u8()?, _pad: [0; 7] };
+        let s = ReplayStatus {
+            inserts: r.u64()?,
+            samples: r.u64()?,
+            size: r.u64()?,
+            unix_ms: r.u64()?,
+            high_env_steps: r.u64()?,
+            accepting: r.u8()?,
+            _pad: [0; 7],
+        };
         Some((s, r.1))
     }
 }
@@ -188,12 +216,25 @@ pub struct FrameHead {
 }
 
 /// Writes a frame of `items` into `out` (cleared first).
-pub fn encode<T: Item>(out: &mut Vec<u8>, stream: Stream, epoch: u64, seq: u64, header: &TickHeader, items: &[T]) {
+pub fn encode<T: Item>(
+    out: &mut Vec<u8>,
+    stream: Stream,
+    epoch: u64,
+    seq: u64,
+    header: &TickHeader,
+    items: &[T],
+) {
     out.clear();
     out.extend_from_slice(&MAGIC.to_le_bytes());
     out.extend_from_slice(&VERSION.to_le_bytes());
     out.extend_from_slice(&[stream as u8, 0]);
-    for v in [epoch, seq, header.tick, header.run_id, header.policy_version] {
+    for v in [
+        epoch,
+        seq,
+        header.tick,
+        header.run_id,
+        header.policy_version,
+    ] {
         out.extend_from_slice(&v.to_le_bytes());
     }
     for v in [header.sender_pid, header.origin, items.len() as u32] {
@@ -219,7 +260,11 @@ pub enum FrameError {
 
 /// Reads a frame of stream `want`: its header, with its items appended to `items` (cleared
 /// first). A frame that does not read whole leaves `items` empty.
-pub fn decode<T: Item>(b: &[u8], want: Stream, items: &mut Vec<T>) -> Result<FrameHead, FrameError> {
+pub fn decode<T: Item>(
+    b: &[u8],
+    want: Stream,
+    items: &mut Vec<T>,
+) -> Result<FrameHead, FrameError> {
     items.clear();
     let mut r = Reader(b, 0);
     if b.len() < FRAME_HEADER || r.u32() != Some(MAGIC) {
@@ -230,11 +275,24 @@ pub fn decode<T: Item>(b: &[u8], want: Stream, items: &mut Vec<T>) -> Result<Fra
         return Err(FrameError::Version(version));
     }
     let code = r.u8().ok_or(FrameError::NotAFrame)?;
-    let stream = Stream::from_u8(code).filter(|s| *s == want).ok_or(FrameError::WrongStream { want, got: code })?;
+    let stream = Stream::from_u8(code)
+        .filter(|s| *s == want)
+        .ok_or(FrameError::WrongStream { want, got: code })?;
     let _pad = r.u8();
-    let (epoch, seq) = (r.u64().ok_or(FrameError::NotAFrame)?, r.u64().ok_or(FrameError::NotAFrame)?);
-    let (tick, run_id, policy_version) = (r.u64().ok_or(FrameError::NotAFrame)?, r.u64().ok_or(FrameError::NotAFrame)?, r.u64().ok_or(FrameError::NotAFrame)?);
-    let (sender_pid, origin, count) = (r.u32().ok_or(FrameError::NotAFrame)?, r.u32().ok_or(FrameError::NotAFrame)?, r.u32().ok_or(FrameError::NotAFrame)? as usize);
+    let (epoch, seq) = (
+        r.u64().ok_or(FrameError::NotAFrame)?,
+        r.u64().ok_or(FrameError::NotAFrame)?,
+    );
+    let (tick, run_id, policy_version) = (
+        r.u64().ok_or(FrameError::NotAFrame)?,
+        r.u64().ok_or(FrameError::NotAFrame)?,
+        r.u64().ok_or(FrameError::NotAFrame)?,
+    );
+    let (sender_pid, origin, count) = (
+        r.u32().ok_or(FrameError::NotAFrame)?,
+        r.u32().ok_or(FrameError::NotAFrame)?,
+        r.u32().ok_or(FrameError::NotAFrame)? as usize,
+    );
     let mut at = r.1;
     for _ in 0..count {
         let Some((item, n)) = T::take(&b[at..]) else {
@@ -248,7 +306,19 @@ pub fn decode<T: Item>(b: &[u8], want: Stream, items: &mut Vec<T>) -> Result<Fra
         items.clear();
         return Err(FrameError::Items);
     }
-    Ok(FrameHead { stream, epoch, seq, header: TickHeader { tick, run_id, policy_version, sender_pid, origin }, count })
+    Ok(FrameHead {
+        stream,
+        epoch,
+        seq,
+        header: TickHeader {
+            tick,
+            run_id,
+            policy_version,
+            sender_pid,
+            origin,
+        },
+        count,
+    })
 }
 
 /// What the receiving side makes of a frame's sequence number.
@@ -330,7 +400,13 @@ mod tests {
     use super::*;
 
     fn header() -> TickHeader {
-        TickHeader { tick: 41, run_id: 0xabc, policy_version: 7, sender_pid: 1234, origin: 99 }
+        TickHeader {
+            tick: 41,
+            run_id: 0xabc,
+            policy_version: 7,
+            sender_pid: 1234,
+            origin: 99,
+        }
     }
 
     /// Every stream's items come back as they went, with the tick header and sequence.
@@ -360,7 +436,16 @@ mod tests {
         encode(&mut buf, Stream::Transition, 77, 3, &header(), &[t, t]);
         let mut back: Vec<Transition> = Vec::new();
         let head = decode(&buf, Stream::Transition, &mut back).unwrap();
-        assert_eq!(head, FrameHead { stream: Stream::Transition, epoch: 77, seq: 3, header: header(), count: 2 });
+        assert_eq!(
+            head,
+            FrameHead {
+                stream: Stream::Transition,
+                epoch: 77,
+                seq: 3,
+                header: header(),
+                count: 2
+            }
+        );
         assert_eq!(back.len(), 2);
         let (mut a, mut b) = (Vec::new(), Vec::new());
         t.encode(&mut a);
@@ -389,7 +474,15 @@ mod tests {
         decode(&buf, Stream::Metrics, &mut ms).unwrap();
         assert_eq!(ms, vec![m]);
 
-        let s = ReplayStatus { inserts: 10, samples: 20, size: 30, unix_ms: 40, high_env_steps: 50, accepting: 1, _pad: [0; 7] };
+        let s = ReplayStatus {
+            inserts: 10,
+            samples: 20,
+            size: 30,
+            unix_ms: 40,
+            high_env_steps: 50,
+            accepting: 1,
+            _pad: [0; 7],
+        };
         encode(&mut buf, Stream::ReplayStatus, 1, 1, &header(), &[s]);
         let mut ss: Vec<ReplayStatus> = Vec::new();
         decode(&buf, Stream::ReplayStatus, &mut ss).unwrap();
@@ -410,18 +503,39 @@ mod tests {
         let mut buf = Vec::new();
         encode(&mut buf, Stream::Weights, 1, 1, &header(), &w);
         let mut out: Vec<f32> = Vec::new();
-        assert_eq!(decode(&buf[..buf.len() - 1], Stream::Weights, &mut out), Err(FrameError::Items));
+        assert_eq!(
+            decode(&buf[..buf.len() - 1], Stream::Weights, &mut out),
+            Err(FrameError::Items)
+        );
         assert!(out.is_empty());
-        assert_eq!(decode(&buf[..10], Stream::Weights, &mut out), Err(FrameError::NotAFrame));
-        assert_eq!(decode(&buf, Stream::HighWeights, &mut out), Err(FrameError::WrongStream { want: Stream::HighWeights, got: Stream::Weights as u8 }));
+        assert_eq!(
+            decode(&buf[..10], Stream::Weights, &mut out),
+            Err(FrameError::NotAFrame)
+        );
+        assert_eq!(
+            decode(&buf, Stream::HighWeights, &mut out),
+            Err(FrameError::WrongStream {
+                want: Stream::HighWeights,
+                got: Stream::Weights as u8
+            })
+        );
         let mut longer = buf.clone();
         longer.push(0);
-        assert_eq!(decode(&longer, Stream::Weights, &mut out), Err(FrameError::Items));
+        assert_eq!(
+            decode(&longer, Stream::Weights, &mut out),
+            Err(FrameError::Items)
+        );
         let mut other = buf.clone();
         other[4] = 9;
-        assert_eq!(decode(&other, Stream::Weights, &mut out), Err(FrameError::Version(9)));
+        assert_eq!(
+            decode(&other, Stream::Weights, &mut out),
+            Err(FrameError::Version(9))
+        );
         other[0] ^= 1;
-        assert_eq!(decode(&other, Stream::Weights, &mut out), Err(FrameError::NotAFrame));
+        assert_eq!(
+            decode(&other, Stream::Weights, &mut out),
+            Err(FrameError::NotAFrame)
+        );
     }
 
     /// Gaps, late arrivals and duplicates are told apart and counted exactly; a new epoch
@@ -429,7 +543,11 @@ mod tests {
     #[test]
     fn sequence_accounting() {
         let mut s = Sequence::default();
-        assert_eq!(s.arrive(5, 10), Arrival::InOrder, "a receiver that joins late starts where it joins");
+        assert_eq!(
+            s.arrive(5, 10),
+            Arrival::InOrder,
+            "a receiver that joins late starts where it joins"
+        );
         assert_eq!(s.arrive(5, 11), Arrival::InOrder);
         assert_eq!(s.arrive(5, 15), Arrival::InOrder);
         assert_eq!(s.gaps, 3);
@@ -442,6 +560,10 @@ mod tests {
         assert_eq!(s.arrive(5, 16), Arrival::Duplicate);
         assert_eq!(s.stale, 1);
         assert_eq!(s.arrive(6, 2), Arrival::InOrder);
-        assert_eq!((s.gaps, s.duplicates, s.reorders), (2, 2, 1), "counts carry over epochs");
+        assert_eq!(
+            (s.gaps, s.duplicates, s.reorders),
+            (2, 2, 1),
+            "counts carry over epochs"
+        );
     }
 }

@@ -19,7 +19,15 @@ pub const NODE_REPLAY: u8 = 3;
 pub const NODE_LEARNER: u8 = 4;
 pub const NODE_HIGH_LEARNER: u8 = 5;
 pub const NODE_BRIDGE: u8 = 6;
-pub const NODE_NAMES: [&str; 7] = ["env", "planner", "executor", "replay", "learner", "high_learner", "bridge"];
+pub const NODE_NAMES: [&str; 7] = [
+    "env",
+    "planner",
+    "executor",
+    "replay",
+    "learner",
+    "high_learner",
+    "bridge",
+];
 
 /// A metric record on the wire: an episode's end (from env) or a node's figures (every node,
 /// ~1/s). Its slots mean different things by kind: nodes write and readers read a [`Record`],
@@ -240,20 +248,85 @@ impl Record {
                 ..Default::default()
             },
             Record::Node(n) => {
-                let mut m = Metric { kind: METRIC_NODE, node: n.detail.node(), pid: n.pid, tick: n.tick, counters: [n.ticks, n.stale, n.invalid, n.foreign], ..Default::default() };
+                let mut m = Metric {
+                    kind: METRIC_NODE,
+                    node: n.detail.node(),
+                    pid: n.pid,
+                    tick: n.tick,
+                    counters: [n.ticks, n.stale, n.invalid, n.foreign],
+                    ..Default::default()
+                };
                 match n.detail {
-                    NodeDetail::Env { episodes, tick_p50_us, tick_p99_us } => (m.episode, m.tick_p50_us, m.tick_p99_us) = (episodes, tick_p50_us, tick_p99_us),
-                    NodeDetail::Planner { timed_out, policy_version, decisions, random_decisions, epsilon } => {
-                        (m.steps, m.episode, m.start_unix_ms, m.end_unix_ms, m.values[0]) = (timed_out, policy_version, decisions, random_decisions, epsilon)
+                    NodeDetail::Env {
+                        episodes,
+                        tick_p50_us,
+                        tick_p99_us,
+                    } => {
+                        (m.episode, m.tick_p50_us, m.tick_p99_us) =
+                            (episodes, tick_p50_us, tick_p99_us)
                     }
-                    NodeDetail::Executor { timed_out, policy_version, held_ticks, without_policy } => {
-                        (m.steps, m.episode, m.start_unix_ms, m.end_unix_ms) = (timed_out, policy_version, held_ticks, without_policy)
+                    NodeDetail::Planner {
+                        timed_out,
+                        policy_version,
+                        decisions,
+                        random_decisions,
+                        epsilon,
+                    } => {
+                        (
+                            m.steps,
+                            m.episode,
+                            m.start_unix_ms,
+                            m.end_unix_ms,
+                            m.values[0],
+                        ) = (
+                            timed_out,
+                            policy_version,
+                            decisions,
+                            random_decisions,
+                            epsilon,
+                        )
                     }
-                    NodeDetail::Replay { missed_ticks, received_ticks } => (m.episode, m.start_unix_ms) = (missed_ticks, received_ticks),
+                    NodeDetail::Executor {
+                        timed_out,
+                        policy_version,
+                        held_ticks,
+                        without_policy,
+                    } => {
+                        (m.steps, m.episode, m.start_unix_ms, m.end_unix_ms) =
+                            (timed_out, policy_version, held_ticks, without_policy)
+                    }
+                    NodeDetail::Replay {
+                        missed_ticks,
+                        received_ticks,
+                    } => (m.episode, m.start_unix_ms) = (missed_ticks, received_ticks),
                     NodeDetail::Learner | NodeDetail::HighLearner => {}
-                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders, spooled } => {
-                        (m.success, m.steps, m.episode, m.start_unix_ms, m.end_unix_ms, m.tick_p50_us, m.tick_p99_us) =
-                            (link_up as u8, outages, sent, received, gaps, duplicates, reorders);
+                    NodeDetail::Bridge {
+                        link_up,
+                        outages,
+                        sent,
+                        received,
+                        gaps,
+                        duplicates,
+                        reorders,
+                        spooled,
+                    } => {
+                        (
+                            m.success,
+                            m.steps,
+                            m.episode,
+                            m.start_unix_ms,
+                            m.end_unix_ms,
+                            m.tick_p50_us,
+                            m.tick_p99_us,
+                        ) = (
+                            link_up as u8,
+                            outages,
+                            sent,
+                            received,
+                            gaps,
+                            duplicates,
+                            reorders,
+                        );
                         // A spool holds far fewer than 2^24 frames: exact in an f32.
                         m.values[0] = spooled as f32;
                     }
@@ -262,7 +335,11 @@ impl Record {
             }
             Record::Learner(l) => Metric {
                 kind: METRIC_LEARNER,
-                node: if l.node == LearnerNode::HighLearner { NODE_HIGH_LEARNER } else { NODE_LEARNER },
+                node: if l.node == LearnerNode::HighLearner {
+                    NODE_HIGH_LEARNER
+                } else {
+                    NODE_LEARNER
+                },
                 pid: l.pid,
                 tick: l.env_steps,
                 counters: [l.updates, l.env_steps, l.policy_version, l.handovers],
@@ -302,12 +379,28 @@ impl Record {
             }),
             METRIC_NODE => {
                 let detail = match m.node {
-                    NODE_ENV => NodeDetail::Env { episodes: m.episode, tick_p50_us: m.tick_p50_us, tick_p99_us: m.tick_p99_us },
-                    NODE_PLANNER => {
-                        NodeDetail::Planner { timed_out: m.steps, policy_version: m.episode, decisions: m.start_unix_ms, random_decisions: m.end_unix_ms, epsilon: m.values[0] }
-                    }
-                    NODE_EXECUTOR => NodeDetail::Executor { timed_out: m.steps, policy_version: m.episode, held_ticks: m.start_unix_ms, without_policy: m.end_unix_ms },
-                    NODE_REPLAY => NodeDetail::Replay { missed_ticks: m.episode, received_ticks: m.start_unix_ms },
+                    NODE_ENV => NodeDetail::Env {
+                        episodes: m.episode,
+                        tick_p50_us: m.tick_p50_us,
+                        tick_p99_us: m.tick_p99_us,
+                    },
+                    NODE_PLANNER => NodeDetail::Planner {
+                        timed_out: m.steps,
+                        policy_version: m.episode,
+                        decisions: m.start_unix_ms,
+                        random_decisions: m.end_unix_ms,
+                        epsilon: m.values[0],
+                    },
+                    NODE_EXECUTOR => NodeDetail::Executor {
+                        timed_out: m.steps,
+                        policy_version: m.episode,
+                        held_ticks: m.start_unix_ms,
+                        without_policy: m.end_unix_ms,
+                    },
+                    NODE_REPLAY => NodeDetail::Replay {
+                        missed_ticks: m.episode,
+                        received_ticks: m.start_unix_ms,
+                    },
                     NODE_LEARNER => NodeDetail::Learner,
                     NODE_HIGH_LEARNER => NodeDetail::HighLearner,
                     NODE_BRIDGE => NodeDetail::Bridge {
@@ -322,7 +415,15 @@ impl Record {
                     },
                     _ => return None,
                 };
-                Record::Node(NodeRecord { pid: m.pid, tick: m.tick, ticks: c0, stale: c1, invalid: c2, foreign: c3, detail })
+                Record::Node(NodeRecord {
+                    pid: m.pid,
+                    tick: m.tick,
+                    ticks: c0,
+                    stale: c1,
+                    invalid: c2,
+                    foreign: c3,
+                    detail,
+                })
             }
             METRIC_LEARNER => Record::Learner(LearnerRecord {
                 node: match m.node {
@@ -373,7 +474,17 @@ mod tests {
     /// lost; a sample no node sends decodes to nothing.
     #[test]
     fn every_record_round_trips_through_the_wire_and_json() {
-        let node = |detail| Record::Node(NodeRecord { pid: 10, tick: 77, ticks: 70, stale: 1, invalid: 2, foreign: 3, detail });
+        let node = |detail| {
+            Record::Node(NodeRecord {
+                pid: 10,
+                tick: 77,
+                ticks: 70,
+                stale: 1,
+                invalid: 2,
+                foreign: 3,
+                detail,
+            })
+        };
         let records = [
             Record::Episode(EpisodeRecord {
                 pid: 7,
@@ -388,13 +499,40 @@ mod tests {
                 end_unix_ms: 9,
                 env_step: 14_400,
             }),
-            node(NodeDetail::Env { episodes: 40, tick_p50_us: 40, tick_p99_us: 90 }),
-            node(NodeDetail::Planner { timed_out: 4, policy_version: 1 << 40, decisions: 900, random_decisions: 80, epsilon: 0.25 }),
-            node(NodeDetail::Executor { timed_out: 5, policy_version: 123_456_789, held_ticks: 17, without_policy: 3 }),
-            node(NodeDetail::Replay { missed_ticks: 6, received_ticks: 60 }),
+            node(NodeDetail::Env {
+                episodes: 40,
+                tick_p50_us: 40,
+                tick_p99_us: 90,
+            }),
+            node(NodeDetail::Planner {
+                timed_out: 4,
+                policy_version: 1 << 40,
+                decisions: 900,
+                random_decisions: 80,
+                epsilon: 0.25,
+            }),
+            node(NodeDetail::Executor {
+                timed_out: 5,
+                policy_version: 123_456_789,
+                held_ticks: 17,
+                without_policy: 3,
+            }),
+            node(NodeDetail::Replay {
+                missed_ticks: 6,
+                received_ticks: 60,
+            }),
             node(NodeDetail::Learner),
             node(NodeDetail::HighLearner),
-            node(NodeDetail::Bridge { link_up: true, outages: 2, sent: 1 << 40, received: 77, gaps: 3, duplicates: 4, reorders: 5, spooled: 8192 }),
+            node(NodeDetail::Bridge {
+                link_up: true,
+                outages: 2,
+                sent: 1 << 40,
+                received: 77,
+                gaps: 3,
+                duplicates: 4,
+                reorders: 5,
+                spooled: 8192,
+            }),
             Record::Learner(LearnerRecord {
                 node: LearnerNode::HighLearner,
                 pid: 11,
@@ -421,18 +559,43 @@ mod tests {
         ];
         for r in records {
             assert_eq!(Record::decode(&r.encode()).as_ref(), Some(&r));
-            let line = RecordLine { unix_ms: 1234, record: r };
+            let line = RecordLine {
+                unix_ms: 1234,
+                record: r,
+            };
             let text = serde_json::to_string(&line).unwrap();
-            assert_eq!(serde_json::from_str::<RecordLine>(&text).unwrap(), line, "{text}");
+            assert_eq!(
+                serde_json::from_str::<RecordLine>(&text).unwrap(),
+                line,
+                "{text}"
+            );
         }
         for bad in [
-            Metric { kind: 0, ..Default::default() },
-            Metric { kind: METRIC_NODE, node: 9, ..Default::default() },
-            Metric { kind: METRIC_LEARNER, node: NODE_ENV, ..Default::default() },
-            Metric { kind: METRIC_EPISODE, node: NODE_PLANNER, ..Default::default() },
+            Metric {
+                kind: 0,
+                ..Default::default()
+            },
+            Metric {
+                kind: METRIC_NODE,
+                node: 9,
+                ..Default::default()
+            },
+            Metric {
+                kind: METRIC_LEARNER,
+                node: NODE_ENV,
+                ..Default::default()
+            },
+            Metric {
+                kind: METRIC_EPISODE,
+                node: NODE_PLANNER,
+                ..Default::default()
+            },
         ] {
             assert_eq!(Record::decode(&bad), None);
         }
-        assert!(serde_json::from_str::<RecordLine>("{\"kind\": \"episode\"").is_err(), "half a line is not a record");
+        assert!(
+            serde_json::from_str::<RecordLine>("{\"kind\": \"episode\"").is_err(),
+            "half a line is not a record"
+        );
     }
 }

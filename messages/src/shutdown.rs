@@ -9,7 +9,11 @@ pub(crate) fn termination_flag() -> &'static std::sync::Arc<AtomicBool> {
     static FLAG: std::sync::OnceLock<std::sync::Arc<AtomicBool>> = std::sync::OnceLock::new();
     FLAG.get_or_init(|| {
         let flag = std::sync::Arc::new(AtomicBool::new(false));
-        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP] {
+        for signal in [
+            signal_hook::consts::SIGINT,
+            signal_hook::consts::SIGTERM,
+            signal_hook::consts::SIGHUP,
+        ] {
             // Chains to the handler installed before (iceoryx2's), which keeps working.
             if let Err(e) = signal_hook::flag::register(signal, flag.clone()) {
                 tracing::warn!("cannot watch signal {signal}: {e}");

@@ -73,12 +73,20 @@ impl Transition {
             return None;
         }
         let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap());
-        let n = u16::from_le_bytes(b[FIXED - 4 - 4 * MAX_SKILLS - 2..FIXED - 4 - 4 * MAX_SKILLS].try_into().unwrap()) as usize;
+        let n = u16::from_le_bytes(
+            b[FIXED - 4 - 4 * MAX_SKILLS - 2..FIXED - 4 - 4 * MAX_SKILLS]
+                .try_into()
+                .unwrap(),
+        ) as usize;
         let with_mask = b.len() == FIXED + 8 + 2 * n;
         if n > MAX_OBS_LEN || !(with_mask || b.len() == FIXED + 2 * n) {
             return None;
         }
-        let next_mask = if with_mask { u64::from_le_bytes(b[FIXED..FIXED + 8].try_into().unwrap()) } else { 0 };
+        let next_mask = if with_mask {
+            u64::from_le_bytes(b[FIXED..FIXED + 8].try_into().unwrap())
+        } else {
+            0
+        };
         // Where s starts.
         let at = if with_mask { FIXED + 8 } else { FIXED };
         let mut t = Transition {
@@ -137,13 +145,38 @@ mod tests {
         let mut b = Vec::new();
         t.encode(&mut b);
         let r = Transition::decode(&b).unwrap();
-        assert_eq!((r.episode, r.action, r.chain, r.chain_len, r.skill_rewards, r.s, r.s_next), (t.episode, t.action, t.chain, t.chain_len, t.skill_rewards, t.s, t.s_next));
+        assert_eq!(
+            (
+                r.episode,
+                r.action,
+                r.chain,
+                r.chain_len,
+                r.skill_rewards,
+                r.s,
+                r.s_next
+            ),
+            (
+                t.episode,
+                t.action,
+                t.chain,
+                t.chain_len,
+                t.skill_rewards,
+                t.s,
+                t.s_next
+            )
+        );
         assert_eq!(r.next_mask, t.next_mask);
         // A record of a snapshot from before `next_mask` (its 8 bytes missing) reads with none.
         let old = [&b[..FIXED], &b[FIXED + 8..]].concat();
         let o = Transition::decode(&old).unwrap();
-        assert_eq!((o.next_mask, o.episode, o.skill_rewards, o.s, o.s_next), (0, t.episode, t.skill_rewards, t.s, t.s_next));
-        assert_eq!((r.steps, r.reward, r.terminated, r.truncated, r.obs_len), (3, 1.0, 1, 0, 34));
+        assert_eq!(
+            (o.next_mask, o.episode, o.skill_rewards, o.s, o.s_next),
+            (0, t.episode, t.skill_rewards, t.s, t.s_next)
+        );
+        assert_eq!(
+            (r.steps, r.reward, r.terminated, r.truncated, r.obs_len),
+            (3, 1.0, 1, 0, 34)
+        );
         assert!(Transition::decode(&b[..b.len() - 1]).is_none());
     }
 }

@@ -48,7 +48,11 @@ pub fn sos_bin() -> PathBuf {
     let p = PathBuf::from(env!("CARGO_BIN_EXE_sos"));
     for n in config::NODES {
         let node = p.with_file_name(config::node_program(n).0);
-        assert!(node.exists(), "{} missing: build the node binaries first (cargo build --release --workspace --bins)", node.display());
+        assert!(
+            node.exists(),
+            "{} missing: build the node binaries first (cargo build --release --workspace --bins)",
+            node.display()
+        );
     }
     p
 }
@@ -64,14 +68,19 @@ pub struct Run {
 
 /// A fresh folder for a test, removed when the returned guard goes (also on a panic).
 pub fn test_folder(test: &str) -> tempfile::TempDir {
-    tempfile::Builder::new().prefix(&format!("sos-e2e-{test}-")).tempdir().expect("a temporary folder")
+    tempfile::Builder::new()
+        .prefix(&format!("sos-e2e-{test}-"))
+        .tempdir()
+        .expect("a temporary folder")
 }
 
 impl Run {
     /// Starts `sos run` and waits for the first finished episodes.
     pub fn start(test: &str, config: &str) -> Run {
         let run = Run::spawn(test, config);
-        run.wait_for("the first episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
+        run.wait_for("the first episodes", Duration::from_secs(60), |s| {
+            s["episodes"].as_u64().unwrap_or(0) > 0
+        });
         run
     }
 
@@ -90,16 +99,40 @@ impl Run {
     /// gives it: the test reads the pipe and may close it.
     pub fn spawn_piped(test: &str, config: &str) -> (Run, std::fs::File) {
         let (reader, writer) = nix::unistd::pipe().unwrap();
-        let run = Run::spawn_with(test_folder(test), test, config, Stdio::from(writer.try_clone().unwrap()), Stdio::from(writer));
+        let run = Run::spawn_with(
+            test_folder(test),
+            test,
+            config,
+            Stdio::from(writer.try_clone().unwrap()),
+            Stdio::from(writer),
+        );
         (run, std::fs::File::from(reader))
     }
 
-    fn spawn_with(folder: tempfile::TempDir, test: &str, config: &str, stdout: Stdio, stderr: Stdio) -> Run {
+    fn spawn_with(
+        folder: tempfile::TempDir,
+        test: &str,
+        config: &str,
+        stdout: Stdio,
+        stderr: Stdio,
+    ) -> Run {
         let name = format!("t{}-{test}", std::process::id());
         let dir = folder.path().to_path_buf();
         std::fs::write(dir.join("run.toml"), config).unwrap();
-        let launcher = Command::new(sos_bin()).args(["run", "run.toml", "--name", &name]).current_dir(&dir).stdin(Stdio::null()).stdout(stdout).stderr(stderr).spawn().unwrap();
-        Run { name, dir, launcher, _folder: Some(folder) }
+        let launcher = Command::new(sos_bin())
+            .args(["run", "run.toml", "--name", &name])
+            .current_dir(&dir)
+            .stdin(Stdio::null())
+            .stdout(stdout)
+            .stderr(stderr)
+            .spawn()
+            .unwrap();
+        Run {
+            name,
+            dir,
+            launcher,
+            _folder: Some(folder),
+        }
     }
 
     /// Starts host `host`'s part of run `run` (`sos run run.toml --name RUN --host HOST`, each
@@ -114,18 +147,28 @@ impl Run {
             .stderr(std::fs::File::create(dir.join(format!("launcher-{host}.log"))).unwrap())
             .spawn()
             .unwrap();
-        Run { name: messages::part_name(run, host), dir: dir.to_path_buf(), launcher, _folder: None }
+        Run {
+            name: messages::part_name(run, host),
+            dir: dir.to_path_buf(),
+            launcher,
+            _folder: None,
+        }
     }
 
     /// Starts `sos run` in a fresh folder after `prepare` has had the run's folder
     /// (`runs/<name>`, created empty), and waits for the first episodes.
     pub fn start_prepared(test: &str, config: &str, prepare: impl FnOnce(&Path)) -> Run {
         let folder = test_folder(test);
-        let run_dir = folder.path().join("runs").join(format!("t{}-{test}", std::process::id()));
+        let run_dir = folder
+            .path()
+            .join("runs")
+            .join(format!("t{}-{test}", std::process::id()));
         std::fs::create_dir_all(&run_dir).unwrap();
         prepare(&run_dir);
         let run = Run::spawn_in(folder, test, config);
-        run.wait_for("the first episodes", Duration::from_secs(60), |s| s["episodes"].as_u64().unwrap_or(0) > 0);
+        run.wait_for("the first episodes", Duration::from_secs(60), |s| {
+            s["episodes"].as_u64().unwrap_or(0) > 0
+        });
         run
     }
 
@@ -136,7 +179,12 @@ impl Run {
             .current_dir(&self.dir)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(std::fs::OpenOptions::new().append(true).open(self.dir.join("launcher.log")).unwrap())
+            .stderr(
+                std::fs::OpenOptions::new()
+                    .append(true)
+                    .open(self.dir.join("launcher.log"))
+                    .unwrap(),
+            )
             .spawn()
             .unwrap();
     }
@@ -156,12 +204,18 @@ impl Run {
     }
 
     pub fn sos(&self, args: &[&str]) -> Output {
-        Command::new(sos_bin()).args(args).current_dir(&self.dir).output().unwrap()
+        Command::new(sos_bin())
+            .args(args)
+            .current_dir(&self.dir)
+            .output()
+            .unwrap()
     }
 
     pub fn snapshot(&self) -> Option<Value> {
         let o = self.sos(&["monitor", "--run", &self.name, "--once", "--json"]);
-        o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap())
+        o.status
+            .success()
+            .then(|| serde_json::from_slice(&o.stdout).unwrap())
     }
 
     pub fn wait_for(&self, what: &str, timeout: Duration, ok: impl Fn(&Value) -> bool) -> Value {
@@ -172,7 +226,10 @@ impl Run {
                     return s;
                 }
                 if start.elapsed() > timeout {
-                    panic!("timed out waiting for {what}; last snapshot {s}\n{}", self.log());
+                    panic!(
+                        "timed out waiting for {what}; last snapshot {s}\n{}",
+                        self.log()
+                    );
                 }
             } else if start.elapsed() > timeout {
                 panic!("timed out waiting for {what}: no snapshot\n{}", self.log());
@@ -191,12 +248,24 @@ impl Run {
 
     /// The newest record of `node` (`kind` "node") in the run's metrics file.
     pub fn last_node_record(&self, node: &str) -> Option<Value> {
-        let text = std::fs::read_to_string(self.dir.join("runs").join(&self.name).join("metrics.jsonl")).ok()?;
-        text.lines().rev().filter_map(|l| serde_json::from_str::<Value>(l).ok()).find(|v| v["kind"] == "node" && v["node"] == node)
+        let text =
+            std::fs::read_to_string(self.dir.join("runs").join(&self.name).join("metrics.jsonl"))
+                .ok()?;
+        text.lines()
+            .rev()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .find(|v| v["kind"] == "node" && v["node"] == node)
     }
 
     pub fn pid(s: &Value, node: &str) -> u64 {
-        s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == node).unwrap()["pid"].as_u64().unwrap()
+        s["nodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|n| n["name"] == node)
+            .unwrap()["pid"]
+            .as_u64()
+            .unwrap()
     }
 
     /// `sos stop`, then checks that nothing is left: no launcher, no node, no shared memory.
@@ -207,22 +276,41 @@ impl Run {
     /// As [`Run::stop`], keeping the Run (and its folder) for a look at what the run left.
     pub fn stop_here(&mut self) {
         let s = self.snapshot().expect("running");
-        let pids: Vec<u64> = s["nodes"].as_array().unwrap().iter().map(|n| n["pid"].as_u64().unwrap()).collect();
+        let pids: Vec<u64> = s["nodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|n| n["pid"].as_u64().unwrap())
+            .collect();
         let o = self.sos(&["stop", "--run", &self.name]);
-        assert!(o.status.success(), "stop: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "stop: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         let status = self.launcher.wait().unwrap();
         assert!(status.success(), "launcher exit {status}\n{}", self.log());
         for pid in pids {
-            assert!(!Path::new(&format!("/proc/{pid}")).exists(), "node pid {pid} still running");
+            assert!(
+                !Path::new(&format!("/proc/{pid}")).exists(),
+                "node pid {pid} still running"
+            );
         }
-        assert!(messages::domain_files(&self.name).is_empty(), "shared memory left: {:?}", messages::domain_files(&self.name));
+        assert!(
+            messages::domain_files(&self.name).is_empty(),
+            "shared memory left: {:?}",
+            messages::domain_files(&self.name)
+        );
     }
 }
 
 impl Drop for Run {
     fn drop(&mut self) {
         if let Ok(None) = self.launcher.try_wait() {
-            let _ = Command::new(sos_bin()).args(["stop", "--run", &self.name]).current_dir(&self.dir).output();
+            let _ = Command::new(sos_bin())
+                .args(["stop", "--run", &self.name])
+                .current_dir(&self.dir)
+                .output();
             let _ = self.launcher.kill();
             let _ = self.launcher.wait();
         }

@@ -17,7 +17,11 @@ use agent::{Chain, LoopGuard, Policy};
 use sim::{Domain, Env, EnvConfig, Rng, Task, ACTION_NAMES};
 
 fn main() {
-    let a = common::args("crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N] [--guard]", &["seed", "guard"], 1);
+    let a = common::args(
+        "crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N] [--guard]",
+        &["seed", "guard"],
+        1,
+    );
     let (p, episodes) = common::checkpoint_and_episodes(&a, 300);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::opt("seed", 11u64);
@@ -48,7 +52,9 @@ fn main() {
                     }
                 }
                 let mask = taken.mask(0, &obs);
-                policy.act_masked(&[(&obs, chain)], &[mask], 0.0, &mut rng, &mut out).expect("a forward");
+                policy
+                    .act_masked(&[(&obs, chain)], &[mask], 0.0, &mut rng, &mut out)
+                    .expect("a forward");
                 taken.took(0, out[0]);
                 trail.push((env.clone(), out[0]));
                 let r = env.step(out[0]);
@@ -71,9 +77,23 @@ fn main() {
                     let (at, _) = &trail[start];
                     at.write_obs(&mut obs);
                     let q = policy_q(&p, &obs, chain);
-                    let actions: Vec<&str> = trail[start..start + len].iter().map(|(_, a)| ACTION_NAMES[*a as usize]).collect();
-                    println!("  {}: first failure, a cycle of {len} steps from step {start}: {}", task.name(), actions.join(", "));
-                    println!("  ψ there: {}", q.iter().enumerate().map(|(a, v)| format!("{} {v:.3}", ACTION_NAMES[a])).collect::<Vec<_>>().join(", "));
+                    let actions: Vec<&str> = trail[start..start + len]
+                        .iter()
+                        .map(|(_, a)| ACTION_NAMES[*a as usize])
+                        .collect();
+                    println!(
+                        "  {}: first failure, a cycle of {len} steps from step {start}: {}",
+                        task.name(),
+                        actions.join(", ")
+                    );
+                    println!(
+                        "  ψ there: {}",
+                        q.iter()
+                            .enumerate()
+                            .map(|(a, v)| format!("{} {v:.3}", ACTION_NAMES[a]))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
                     for row in sim::textmap::rows(at) {
                         println!("    {row}");
                     }

@@ -19,15 +19,44 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let dir = std::path::Path::new(&a[1]);
     let episodes: usize = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
-    let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
-    println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
+    let (newest, p, meta) =
+        agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
+    println!(
+        "{} (update {}, {} env steps)",
+        newest.display(),
+        meta.updates,
+        meta.extra["env_steps"]
+    );
     println!(
         "{:<8} {:>9} {:>8} {:>8} {:>8} {:>9} | {:>6} {:>8} {:>8} | {:>6} {:>23}",
-        "task", "pair", "oracle 1", "single", "pair", "captured", "decide", "single", "pair", "g2", "pair ranks, at depth  parted"
+        "task",
+        "pair",
+        "oracle 1",
+        "single",
+        "pair",
+        "captured",
+        "decide",
+        "single",
+        "pair",
+        "g2",
+        "pair ranks, at depth  parted"
     );
     println!(
         "{:<8} {:>9} {:>8} {:>8} {:>8} {:>9} | {:>6} {:>8} {:>8} | {:>6} {:>5} {:>5} {:>5} {:>7}",
-        "", "(optimum)", "", "learned", "learned", "", "share", "optimal", "optimal", "ranks", 1, 2, 4, ""
+        "",
+        "(optimum)",
+        "",
+        "learned",
+        "learned",
+        "",
+        "share",
+        "optimal",
+        "optimal",
+        "ranks",
+        1,
+        2,
+        4,
+        ""
     );
     let mut all = Vec::new();
     for task in Task::composite_tasks(Domain::Crafting) {

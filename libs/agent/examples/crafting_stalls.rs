@@ -29,7 +29,11 @@ struct Stalls {
 }
 
 fn main() {
-    let a = common::args("crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--guard=0] [--blind]", &["seed", "order", "guard", "blind"], 1);
+    let a = common::args(
+        "crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--guard=0] [--blind]",
+        &["seed", "order", "guard", "blind"],
+        1,
+    );
     let (p, episodes) = common::checkpoint_and_episodes(&a, 300);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::opt("seed", 11u64);
@@ -39,7 +43,13 @@ fn main() {
     let names = Domain::Crafting.skill_names();
     let tasks: Vec<Task> = Task::composite_tasks(Domain::Crafting);
     let trained = Chain::skills_and_sketch_pairs(Domain::Crafting);
-    let label = |c: Chain| c.skills[..c.len as usize].iter().map(|&g| names[g as usize]).collect::<Vec<_>>().join("→");
+    let label = |c: Chain| {
+        c.skills[..c.len as usize]
+            .iter()
+            .map(|&g| names[g as usize])
+            .collect::<Vec<_>>()
+            .join("→")
+    };
     let mut obs = Vec::new();
     let (mut out, mut masks) = (Vec::new(), Vec::new());
     let mut sketch = Vec::<Skill>::new();
@@ -57,7 +67,8 @@ fn main() {
             let mut guard = LoopGuard::new(1, guard_on);
             let mut current: Option<Chain> = None;
             // The chain in force: where it started, the actions it took, the observations it met.
-            let (mut start, mut taken, mut seen) = (env.clone(), Vec::<u8>::new(), HashSet::<Vec<u8>>::new());
+            let (mut start, mut taken, mut seen) =
+                (env.clone(), Vec::<u8>::new(), HashSet::<Vec<u8>>::new());
             let (mut cycled, mut steps, mut ret) = (false, 0usize, 0.0f64);
             let finished = loop {
                 env.write_obs(&mut obs);
@@ -66,7 +77,8 @@ fn main() {
                 }
                 follower.chain(&env, &mut sketch);
                 let skills: Vec<u8> = sketch.iter().map(|g| g.0).collect();
-                let c = Chain::longest_trained(&skills, &trained).unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
+                let c = Chain::longest_trained(&skills, &trained)
+                    .unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
                 if current != Some(c) {
                     current = Some(c);
                     guard.clear(0);
@@ -75,7 +87,16 @@ fn main() {
                     seen.clear();
                 }
                 cycled |= !seen.insert(obs.clone());
-                guard.act(&mut policy, &[0], &[(&obs, c)], &mut act_rng, &mut masks, &mut out).expect("a forward");
+                guard
+                    .act(
+                        &mut policy,
+                        &[0],
+                        &[(&obs, c)],
+                        &mut act_rng,
+                        &mut masks,
+                        &mut out,
+                    )
+                    .expect("a forward");
                 taken.push(out[0]);
                 let r = env.step(out[0]);
                 steps += 1;
@@ -103,16 +124,31 @@ fn main() {
                 s.shown = true;
                 start.write_obs(&mut obs);
                 let q = policy_q(&p, &obs, c);
-                let acts: Vec<&str> = taken.iter().take(40).map(|&a| ACTION_NAMES[a as usize]).collect();
+                let acts: Vec<&str> = taken
+                    .iter()
+                    .take(40)
+                    .map(|&a| ACTION_NAMES[a as usize])
+                    .collect();
                 println!(
                     "  {}: first stall in {}, {} steps, {}: {}",
                     task.name(),
                     label(c),
                     taken.len(),
-                    if cycled { "met an observation again" } else { "no observation met twice" },
+                    if cycled {
+                        "met an observation again"
+                    } else {
+                        "no observation met twice"
+                    },
                     acts.join(" ")
                 );
-                println!("  ψ where it started: {}", q.iter().enumerate().map(|(a, v)| format!("{} {v:.3}", ACTION_NAMES[a])).collect::<Vec<_>>().join(", "));
+                println!(
+                    "  ψ where it started: {}",
+                    q.iter()
+                        .enumerate()
+                        .map(|(a, v)| format!("{} {v:.3}", ACTION_NAMES[a]))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
                 for row in sim::textmap::rows(&start) {
                     println!("    {row}");
                 }
@@ -120,7 +156,12 @@ fn main() {
             }
         }
         all_success += success;
-        let sketch_label = task.sketch().iter().map(|g| names[g.0 as usize]).collect::<Vec<_>>().join(", ");
+        let sketch_label = task
+            .sketch()
+            .iter()
+            .map(|g| names[g.0 as usize])
+            .collect::<Vec<_>>()
+            .join(", ");
         println!(
             "{:<7} [{sketch_label}]: return {:.3}, success {success} of {episodes}, {:.1} steps where it succeeded",
             task.name(),
@@ -137,7 +178,11 @@ fn main() {
             );
         }
     }
-    println!("all tasks: return {:.3}, success {all_success} of {}", all_return / tasks.len() as f64, episodes * tasks.len());
+    println!(
+        "all tasks: return {:.3}, success {all_success} of {}",
+        all_return / tasks.len() as f64,
+        episodes * tasks.len()
+    );
 }
 
 /// ψ(s, ·, chain) of every action.

@@ -16,34 +16,66 @@ fn main() {
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
     // --offer=all, sketch, pending or ready: `high.offer`, read as the config reads it.
-    let offer = common::option("offer").map(|v| serde_json::from_value(serde_json::Value::String(v)).expect("--offer: all, sketch, pending or ready")).unwrap_or_default();
+    let offer = common::option("offer")
+        .map(|v| {
+            serde_json::from_value(serde_json::Value::String(v))
+                .expect("--offer: all, sketch, pending or ready")
+        })
+        .unwrap_or_default();
     let actions = match a[3].strip_prefix("next:") {
         // Over learned skills, pass their chain set as --trained=wood>workbench,... (else any chain).
         Some(n) => HighActions::SketchNext {
             skills: Domain::Crafting.num_skills(),
             order: n.parse().expect("next:N"),
             trained: common::option("trained")
-                .map(|t| (0..6).map(Chain::single).chain(t.split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap())).collect())
+                .map(|t| {
+                    (0..6)
+                        .map(Chain::single)
+                        .chain(
+                            t.split(',')
+                                .map(|c| Chain::parse(Domain::Crafting, c).unwrap()),
+                        )
+                        .collect()
+                })
                 .unwrap_or_default(),
             offer,
             tools: Domain::Crafting.tools(),
         },
-        None => HighActions::Chains { chains: a[3].split(',').map(|c| Chain::parse(Domain::Crafting, c).unwrap()).collect(), offer, tools: Domain::Crafting.tools() },
+        None => HighActions::Chains {
+            chains: a[3]
+                .split(',')
+                .map(|c| Chain::parse(Domain::Crafting, c).unwrap())
+                .collect(),
+            offer,
+            tools: Domain::Crafting.tools(),
+        },
     };
     let labels: Vec<String> = match &actions {
-        HighActions::Chains { chains, .. } => chains.iter().map(|c| c.label(Domain::Crafting)).collect(),
-        HighActions::SketchNext { .. } => Domain::Crafting.skill_names().iter().map(|n| format!("{n}…")).collect(),
+        HighActions::Chains { chains, .. } => {
+            chains.iter().map(|c| c.label(Domain::Crafting)).collect()
+        }
+        HighActions::SketchNext { .. } => Domain::Crafting
+            .skill_names()
+            .iter()
+            .map(|n| format!("{n}…"))
+            .collect(),
     };
     let episodes: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
-    let (_, high, _) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(high.spec.actions, actions.len(), "the checkpoint's action count");
+    let (_, high, _) =
+        agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        high.spec.actions,
+        actions.len(),
+        "the checkpoint's action count"
+    );
     let config = EnvConfig::new(task);
     let mut rng = Rng::new(11);
     let mut policy = Policy::new(high.clone(), 0);
     let mut oracle = SkillOracle::new();
     // The learned skills: greedy, from the newest checkpoint of --skills.
     let mut skills = common::option("skills").map(|d| {
-        let (_, skills, _) = agent::checkpoint::load_newest_as_saved(std::path::Path::new(&d)).unwrap_or_else(|e| panic!("skills: {e}"));
+        let (_, skills, _) = agent::checkpoint::load_newest_as_saved(std::path::Path::new(&d))
+            .unwrap_or_else(|e| panic!("skills: {e}"));
         Policy::new(skills, 0)
     });
     let mut low = Vec::new();
@@ -61,17 +93,44 @@ fn main() {
                 let mut rows = agent::net::Rows::default();
                 rows.push(&high.spec, &obs, &Chain::single(0));
                 let q = agent::net::q_rows(&high, &rows).unwrap();
-                policy.act_masked(&[(&obs, Chain::single(0))], &[progress.mask(&actions, task.sketch(), env.skills_done_mask())], 0.0, &mut rng, &mut out).unwrap();
+                policy
+                    .act_masked(
+                        &[(&obs, Chain::single(0))],
+                        &[progress.mask(&actions, task.sketch(), env.skills_done_mask())],
+                        0.0,
+                        &mut rng,
+                        &mut out,
+                    )
+                    .unwrap();
                 started.clone_from(&obs);
-                let mut ranked: Vec<(f32, String)> = q.row(0).iter().zip(&labels).map(|(&v, c)| (v, c.clone())).collect();
+                let mut ranked: Vec<(f32, String)> = q
+                    .row(0)
+                    .iter()
+                    .zip(&labels)
+                    .map(|(&v, c)| (v, c.clone()))
+                    .collect();
                 ranked.sort_by(|x, y| y.0.total_cmp(&x.0));
-                let top: Vec<String> = ranked.iter().take(4).map(|(v, c)| format!("{c} {v:.3}")).collect();
+                let top: Vec<String> = ranked
+                    .iter()
+                    .take(4)
+                    .map(|(v, c)| format!("{c} {v:.3}"))
+                    .collect();
                 let flags = match &env {
                     Env::Crafting(c) => c.flags,
                     _ => 0,
                 };
-                let chain = progress.start(&actions, out[0] as usize, task.sketch(), env.skills_done_mask());
-                println!("  step {:>2} flags {flags:014b}: chooses {} | top {}", env.step_count(), chain.label(Domain::Crafting), top.join(", "));
+                let chain = progress.start(
+                    &actions,
+                    out[0] as usize,
+                    task.sketch(),
+                    env.skills_done_mask(),
+                );
+                println!(
+                    "  step {:>2} flags {flags:014b}: chooses {} | top {}",
+                    env.step_count(),
+                    chain.label(Domain::Crafting),
+                    top.join(", ")
+                );
                 current = Some(chain);
                 n = 0;
             }
@@ -82,18 +141,33 @@ fn main() {
                     p.act(&[(&obs, chain)], 0.0, &mut rng, &mut low).unwrap();
                     low[0]
                 }
-                None => oracle.act(&env, &chain.to_skills(), &mut rng).unwrap_or(sim::ACTION_DONE),
+                None => oracle
+                    .act(&env, &chain.to_skills(), &mut rng)
+                    .unwrap_or(sim::ACTION_DONE),
             };
             let r = env.step(action);
             ret += r.reward;
             n += 1;
-            if chain_ends(r.skill_rewards[chain.first() as usize], r.done(), n, 0.5, 50) {
+            if chain_ends(
+                r.skill_rewards[chain.first() as usize],
+                r.done(),
+                n,
+                0.5,
+                50,
+            ) {
                 current = None;
                 env.write_obs(&mut obs);
-                progress.ended(r.skill_rewards[chain.first() as usize] > 0.5, obs == started);
+                progress.ended(
+                    r.skill_rewards[chain.first() as usize] > 0.5,
+                    obs == started,
+                );
             }
             if r.done() {
-                println!("  end at step {}: return {ret:.3}, terminated {}", env.step_count(), r.terminated);
+                println!(
+                    "  end at step {}: return {ret:.3}, terminated {}",
+                    env.step_count(),
+                    r.terminated
+                );
                 break;
             }
         }

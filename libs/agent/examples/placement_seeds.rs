@@ -18,11 +18,39 @@ fn main() {
                 .iter()
                 .map(|&seed| {
                     s.spawn(move || {
-                        let sos = LocalConfig::placement(vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()], seed, budget).unwrap();
+                        let sos = LocalConfig::placement(
+                            vec![
+                                Chain::single(0),
+                                Chain::single(1),
+                                Chain::new(&[0, 1]).unwrap(),
+                            ],
+                            seed,
+                            budget,
+                        )
+                        .unwrap();
                         let net = train(&sos, |_, _| {}).unwrap().online();
-                        let alone =
-                            |name: &str| agent::eval::compose(&net, &EnvConfig::new(Task::parse(Domain::Placement, name).unwrap()), Order::N(1), 200, 16, 6).unwrap().success;
-                        let both = agent::eval::compose(&net, &EnvConfig::new(Task::parse(Domain::Placement, "both").unwrap()), Order::N(2), 200, 16, 5).unwrap().success;
+                        let alone = |name: &str| {
+                            agent::eval::compose(
+                                &net,
+                                &EnvConfig::new(Task::parse(Domain::Placement, name).unwrap()),
+                                Order::N(1),
+                                200,
+                                16,
+                                6,
+                            )
+                            .unwrap()
+                            .success
+                        };
+                        let both = agent::eval::compose(
+                            &net,
+                            &EnvConfig::new(Task::parse(Domain::Placement, "both").unwrap()),
+                            Order::N(2),
+                            200,
+                            16,
+                            5,
+                        )
+                        .unwrap()
+                        .success;
                         (seed, alone("red"), alone("blue"), both)
                     })
                 })

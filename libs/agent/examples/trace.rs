@@ -23,7 +23,16 @@ fn main() {
         rows.push(&p.spec, &obs, &c);
         let q = agent::net::q_rows(&p, &rows).unwrap();
         policy.act(&[(&obs, c)], 0.0, &mut rng, &mut acts).unwrap();
-        println!("{}chain {:?} q {:?} -> {}", sim::textmap::print(&env), c.skills(), q.row(0).iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>(), acts[0]);
+        println!(
+            "{}chain {:?} q {:?} -> {}",
+            sim::textmap::print(&env),
+            c.skills(),
+            q.row(0)
+                .iter()
+                .map(|v| (v * 1000.0).round() / 1000.0)
+                .collect::<Vec<_>>(),
+            acts[0]
+        );
         let r = env.step(acts[0]);
         f.observe(&r);
         if r.done() {

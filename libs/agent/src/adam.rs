@@ -13,7 +13,12 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        AdamConfig { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        AdamConfig {
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
@@ -27,7 +32,12 @@ pub struct Adam {
 
 impl Adam {
     pub fn new(config: AdamConfig, sizes: &[usize]) -> Adam {
-        Adam { config, t: 0, m: sizes.iter().map(|&n| vec![0.0; n]).collect(), v: sizes.iter().map(|&n| vec![0.0; n]).collect() }
+        Adam {
+            config,
+            t: 0,
+            m: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+            v: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+        }
     }
 
     /// One step on every parameter: `grads` scaled by `scale` (gradient-norm clipping).
@@ -45,12 +55,25 @@ impl Adam {
         let c = self.config;
         let bc1 = 1.0 - c.beta1.powi(self.t as i32);
         let bc2 = 1.0 - c.beta2.powi(self.t as i32);
-        StepConstants([scale, c.beta1 as f32, c.beta2 as f32, (c.lr / bc1) as f32, 1.0 / bc2.sqrt() as f32, c.eps as f32])
+        StepConstants([
+            scale,
+            c.beta1 as f32,
+            c.beta2 as f32,
+            (c.lr / bc1) as f32,
+            1.0 / bc2.sqrt() as f32,
+            c.eps as f32,
+        ])
     }
 
     /// Parameter `i`'s part of the step begun by [`Adam::begin_step`].
     pub fn update(&mut self, i: usize, p: &mut [f32], g: &[f32], k: StepConstants) {
-        assert!(p.len() == g.len() && p.len() == self.m[i].len(), "parameter {i}: {} values, {} gradients, {} moments", p.len(), g.len(), self.m[i].len());
+        assert!(
+            p.len() == g.len() && p.len() == self.m[i].len(),
+            "parameter {i}: {} values, {} gradients, {} moments",
+            p.len(),
+            g.len(),
+            self.m[i].len()
+        );
         adam_update(p, g, &mut self.m[i], &mut self.v[i], k.0);
     }
 }
@@ -74,7 +97,12 @@ const TINY_GRAD: f32 = 1e-15;
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
 fn adam_update(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 6]) {
     let [scale, b1, b2, step, inv_bc2, eps] = k;
-    for (((p, &g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
+    for (((p, &g), m), v) in p
+        .iter_mut()
+        .zip(g.iter())
+        .zip(m.iter_mut())
+        .zip(v.iter_mut())
+    {
         let g = flush(g * scale, TINY_GRAD);
         *m = flush(b1 * *m + (1.0 - b1) * g, TINY_MOMENT);
         *v = flush(b2 * *v + (1.0 - b2) * g * g, TINY_MOMENT);
@@ -124,16 +152,30 @@ mod tests {
     fn first_steps_match_pytorch() {
         // torch.optim.Adam([p], lr=0.1) on p = [1.0, -2.0] with grads [0.5, -1.0] then [0.1, 0.3]:
         // step 1 moves each coordinate by lr against the sign of its gradient: [0.9, -1.9].
-        let mut adam = Adam::new(AdamConfig { lr: 0.1, ..Default::default() }, &[2]);
+        let mut adam = Adam::new(
+            AdamConfig {
+                lr: 0.1,
+                ..Default::default()
+            },
+            &[2],
+        );
         let mut p = vec![vec![1.0f32, -2.0]];
         adam.step(&mut p, &[vec![0.5, -1.0]], 1.0);
-        assert!((p[0][0] - 0.9).abs() < 1e-6 && (p[0][1] + 1.9).abs() < 1e-6, "{:?}", p);
+        assert!(
+            (p[0][0] - 0.9).abs() < 1e-6 && (p[0][1] + 1.9).abs() < 1e-6,
+            "{:?}",
+            p
+        );
         adam.step(&mut p, &[vec![0.1, 0.3]], 1.0);
         // Step 2 from the bias-corrected moments, written out independently of `step`:
         let m0 = (0.9 * 0.05 + 0.01) / (1.0 - 0.81);
         let v0 = (0.999 * 0.00025 + 0.00001) / (1.0 - 0.998001);
         let expect0 = 0.9 - 0.1 * m0 / (f64::sqrt(v0) + 1e-8);
-        assert!((p[0][0] as f64 - expect0).abs() < 1e-5, "{} vs {expect0}", p[0][0]);
+        assert!(
+            (p[0][0] as f64 - expect0).abs() < 1e-5,
+            "{} vs {expect0}",
+            p[0][0]
+        );
     }
 
     #[test]
@@ -146,15 +188,23 @@ mod tests {
         for step in 0..100_000 {
             adam.step(&mut p, &[vec![0.0]], 1.0);
             let (m, v) = (adam.m[0][0], adam.v[0][0]);
-            assert!(!m.is_subnormal() && !v.is_subnormal(), "step {step}: m {m:e}, v {v:e}");
+            assert!(
+                !m.is_subnormal() && !v.is_subnormal(),
+                "step {step}: m {m:e}, v {v:e}"
+            );
         }
         assert_eq!((adam.m[0][0], adam.v[0][0]), (0.0, 0.0));
-        assert!(p[0][0] < moved, "the momentum went on moving the parameter before it vanished");
+        assert!(
+            p[0][0] < moved,
+            "the momentum went on moving the parameter before it vanished"
+        );
     }
 
     #[test]
     fn sum_of_squares_matches_the_plain_sum() {
-        let x: Vec<f32> = (0..1003).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.01).collect();
+        let x: Vec<f32> = (0..1003)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.01)
+            .collect();
         let plain: f64 = x.iter().map(|&v| (v as f64) * (v as f64)).sum();
         assert!((sum_squares(&x) - plain).abs() < 1e-9 * plain);
     }

@@ -31,7 +31,12 @@ impl Composed {
             episodes: parts.iter().map(|c| c.episodes).sum(),
             success: mean(|c| c.success),
             return_mean: mean(|c| c.return_mean),
-            return_se: parts.iter().map(|c| c.return_se * c.return_se).sum::<f64>().sqrt() / n,
+            return_se: parts
+                .iter()
+                .map(|c| c.return_se * c.return_se)
+                .sum::<f64>()
+                .sqrt()
+                / n,
             steps_mean: mean(|c| c.steps_mean),
         }
     }
@@ -39,7 +44,14 @@ impl Composed {
 
 /// Runs `episodes` composite episodes of `config`'s task with the learned skills of `params`
 /// at chain order `order` (capped by the network's maximum order), `k` at a time.
-pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+pub fn compose(
+    params: &Params,
+    config: &EnvConfig,
+    order: Order,
+    episodes: usize,
+    k: usize,
+    seed: u64,
+) -> Result<Composed> {
     compose_trained(params, config, order, &[], false, episodes, k, seed)
 }
 
@@ -49,7 +61,16 @@ pub fn compose(params: &Params, config: &EnvConfig, order: Order, episodes: usiz
 /// iron held). `loop_guard`: the skills run under a [`LoopGuard`], cleared whenever the chain
 /// changes or a skill succeeds.
 #[allow(clippy::too_many_arguments)]
-pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, trained: &[Chain], loop_guard: bool, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+pub fn compose_trained(
+    params: &Params,
+    config: &EnvConfig,
+    order: Order,
+    trained: &[Chain],
+    loop_guard: bool,
+    episodes: usize,
+    k: usize,
+    seed: u64,
+) -> Result<Composed> {
     let task = config.task();
     let max = params.spec.max_order as u8;
     let order = match order {
@@ -59,7 +80,9 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
     let mut policy = Policy::new(params.clone(), 0);
     let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
     let mut envs: Vec<Env> = rngs.iter_mut().map(|r| Env::new(config, r)).collect();
-    let mut followers: Vec<SketchFollower> = (0..k).map(|_| SketchFollower::new(task.sketch(), order)).collect();
+    let mut followers: Vec<SketchFollower> = (0..k)
+        .map(|_| SketchFollower::new(task.sketch(), order))
+        .collect();
     let mut tally = Tally::new(episodes, k);
     let obs_len = config.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; k];
@@ -82,7 +105,8 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
             let skills: Vec<u8> = chain.iter().map(|g| g.0).collect();
             // An empty chain (sketch used up) cannot happen before termination; fall back to
             // the last sketch skill all the same.
-            let c = Chain::longest_trained(&skills, trained).unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
+            let c = Chain::longest_trained(&skills, trained)
+                .unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
             if last_chain[i] != Some(c) {
                 last_chain[i] = Some(c);
                 guard.clear(i);
@@ -90,8 +114,19 @@ pub fn compose_trained(params: &Params, config: &EnvConfig, order: Order, traine
             idx.push(i);
             chains.push(c);
         }
-        let batch: Vec<(&[u8], Chain)> = idx.iter().zip(&chains).map(|(&i, &c)| (obs[i].as_slice(), c)).collect();
-        guard.act(&mut policy, &idx, &batch, &mut act_rng, &mut masks, &mut actions)?;
+        let batch: Vec<(&[u8], Chain)> = idx
+            .iter()
+            .zip(&chains)
+            .map(|(&i, &c)| (obs[i].as_slice(), c))
+            .collect();
+        guard.act(
+            &mut policy,
+            &idx,
+            &batch,
+            &mut act_rng,
+            &mut masks,
+            &mut actions,
+        )?;
         for (&i, &a) in idx.iter().zip(&actions) {
             let r = envs[i].step(a);
             followers[i].observe(&r);
@@ -138,9 +173,22 @@ pub struct ChainRule {
 /// one of `high_actions` whenever a chain ends ([`chain_ends`]) and `skills` executing the chain in
 /// force, `k` environments at a time, one forward per step for each network: Table 1's figure.
 #[allow(clippy::too_many_arguments)]
-pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, config: &EnvConfig, rule: ChainRule, episodes: usize, k: usize, seed: u64) -> Result<Composed> {
+pub fn compose_high(
+    skills: Skills,
+    high: &Params,
+    high_actions: &HighActions,
+    config: &EnvConfig,
+    rule: ChainRule,
+    episodes: usize,
+    k: usize,
+    seed: u64,
+) -> Result<Composed> {
     if high_actions.len() != high.spec.actions {
-        return Err(crate::AgentError::Invalid(format!("the high-level network chooses among {} actions, {} given", high.spec.actions, high_actions.len())));
+        return Err(crate::AgentError::Invalid(format!(
+            "the high-level network chooses among {} actions, {} given",
+            high.spec.actions,
+            high_actions.len()
+        )));
     }
     let sketch = config.task().sketch();
     let mut progress = vec![SketchPos::default(); k];
@@ -177,12 +225,22 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
                 }
             }
         }
-        let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
+        let batch: Vec<(&[u8], Chain)> = choose
+            .iter()
+            .map(|&i| (obs[i].as_slice(), Chain::single(0)))
+            .collect();
         masks.clear();
-        masks.extend(choose.iter().map(|&i| progress[i].mask(high_actions, sketch, envs[i].skills_done_mask())));
+        masks.extend(
+            choose
+                .iter()
+                .map(|&i| progress[i].mask(high_actions, sketch, envs[i].skills_done_mask())),
+        );
         high_policy.act_masked(&batch, &masks, 0.0, &mut act_rng, &mut chosen)?;
         for (&i, &c) in choose.iter().zip(&chosen) {
-            current[i] = Some((progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()), 0));
+            current[i] = Some((
+                progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()),
+                0,
+            ));
             started[i].clone_from(&obs[i]);
             guard.clear(i);
         }
@@ -190,7 +248,10 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
         act.extend((0..k).filter(|&i| tally.active[i]));
         match low_policy.as_mut() {
             Some(p) => {
-                let batch: Vec<(&[u8], Chain)> = act.iter().map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0)).collect();
+                let batch: Vec<(&[u8], Chain)> = act
+                    .iter()
+                    .map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0))
+                    .collect();
                 guard.act(p, &act, &batch, &mut act_rng, &mut low_masks, &mut actions)?;
             }
             None => {
@@ -198,7 +259,11 @@ pub fn compose_high(skills: Skills, high: &Params, high_actions: &HighActions, c
                 for &i in &act {
                     skill_chain.clear();
                     skill_chain.extend(current[i].expect("chosen above").0.to_skills());
-                    actions.push(oracles[i].act(&envs[i], &skill_chain, &mut rngs[i]).unwrap_or(sim::ACTION_DONE));
+                    actions.push(
+                        oracles[i]
+                            .act(&envs[i], &skill_chain, &mut rngs[i])
+                            .unwrap_or(sim::ACTION_DONE),
+                    );
                 }
             }
         }
@@ -238,7 +303,15 @@ struct Tally {
 impl Tally {
     fn new(episodes: usize, k: usize) -> Tally {
         let started = k.min(episodes);
-        Tally { episodes, started, active: (0..k).map(|i| i < started).collect(), rets: vec![0.0; k], returns: Vec::with_capacity(episodes), successes: 0, steps: 0 }
+        Tally {
+            episodes,
+            started,
+            active: (0..k).map(|i| i < started).collect(),
+            rets: vec![0.0; k],
+            returns: Vec::with_capacity(episodes),
+            successes: 0,
+            steps: 0,
+        }
     }
 
     fn running(&self) -> bool {
@@ -268,7 +341,13 @@ impl Tally {
         let n = self.returns.len() as f64;
         let mean = self.returns.iter().sum::<f64>() / n;
         let var = self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-        Composed { episodes: self.returns.len(), success: self.successes as f64 / n, return_mean: mean, return_se: (var / n).sqrt(), steps_mean: self.steps as f64 / n }
+        Composed {
+            episodes: self.returns.len(),
+            success: self.successes as f64 / n,
+            return_mean: mean,
+            return_se: (var / n).sqrt(),
+            steps_mean: self.steps as f64 / n,
+        }
     }
 }
 
@@ -329,7 +408,9 @@ impl Lookahead {
             single_failed: sum(|l| l.single_failed),
             pair_failed: sum(|l| l.pair_failed),
             g2_ranked: mean(|l| l.g2_ranked),
-            pair_ranked: std::array::from_fn(|i| parts.iter().map(|l| l.pair_ranked[i]).sum::<f64>() / n),
+            pair_ranked: std::array::from_fn(|i| {
+                parts.iter().map(|l| l.pair_ranked[i]).sum::<f64>() / n
+            }),
             parted_ranked: mean(|l| l.parted_ranked),
         }
     }
@@ -343,9 +424,20 @@ impl Lookahead {
 
 /// [`Lookahead`] of `skills` on `config`'s composite task over `episodes` layouts. Over the
 /// oracle skills the "learned" single and pair are the oracle's own first- and second-order g1.
-pub fn lookahead(skills: Skills, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
+pub fn lookahead(
+    skills: Skills,
+    config: &EnvConfig,
+    episodes: usize,
+    seed: u64,
+) -> Result<Lookahead> {
     match skills {
-        Skills::Learned(p) => lookahead_of(p.spec.max_order, Some(Greedy::Policy(Policy::new(p.clone(), 0))), config, episodes, seed),
+        Skills::Learned(p) => lookahead_of(
+            p.spec.max_order,
+            Some(Greedy::Policy(Policy::new(p.clone(), 0))),
+            config,
+            episodes,
+            seed,
+        ),
         Skills::Oracle => lookahead_of(2, None, config, episodes, seed),
     }
 }
@@ -359,8 +451,19 @@ pub trait ChainValues {
 }
 
 /// [`lookahead`] of the greedy skills of `net`.
-pub fn lookahead_values(net: &dyn ChainValues, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
-    lookahead_of(net.max_order(), Some(Greedy::Values(net)), config, episodes, seed)
+pub fn lookahead_values(
+    net: &dyn ChainValues,
+    config: &EnvConfig,
+    episodes: usize,
+    seed: u64,
+) -> Result<Lookahead> {
+    lookahead_of(
+        net.max_order(),
+        Some(Greedy::Values(net)),
+        config,
+        episodes,
+        seed,
+    )
 }
 
 /// A greedy learned skill: the UVFA's policy, or another network's values.
@@ -386,12 +489,22 @@ impl Greedy<'_> {
     fn values(&mut self, items: &[(&[u8], Chain)]) -> Result<Vec<f32>> {
         match self {
             Greedy::Policy(p) => p.values(items),
-            Greedy::Values(net) => Ok(net.q_values(items)?.chunks(crate::spec::NUM_ACTIONS).map(crate::net::max).collect()),
+            Greedy::Values(net) => Ok(net
+                .q_values(items)?
+                .chunks(crate::spec::NUM_ACTIONS)
+                .map(crate::net::max)
+                .collect()),
         }
     }
 }
 
-fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, episodes: usize, seed: u64) -> Result<Lookahead> {
+fn lookahead_of(
+    order: usize,
+    mut policy: Option<Greedy>,
+    config: &EnvConfig,
+    episodes: usize,
+    seed: u64,
+) -> Result<Lookahead> {
     let sketch = config.task().sketch();
     if sketch.len() < 2 || order < 2 {
         return Err(crate::AgentError::Invalid(format!("look-ahead needs a sketch of two entries or more and second-order skills ({} entries, order {order})", sketch.len())));
@@ -404,8 +517,16 @@ fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, ep
     let mut rng_o2 = Rng::new(seed ^ 0x9e37_79b9_7f4a_7c15);
     // Each chain as the learned network takes it and as the oracle does.
     let single = (Chain::single(g1.0), &[g1][..]);
-    let pair = (Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"), &[g1, g2][..]);
-    let run = |env: Env, (chain, skills): (Chain, &[Skill]), policy: &mut Option<Greedy>, rng: &mut Rng, oracle: &mut SkillOracle, finisher: &mut SkillOracle| {
+    let pair = (
+        Chain::new(&[g1.0, g2.0]).expect("two skills make a chain"),
+        &[g1, g2][..],
+    );
+    let run = |env: Env,
+               (chain, skills): (Chain, &[Skill]),
+               policy: &mut Option<Greedy>,
+               rng: &mut Rng,
+               oracle: &mut SkillOracle,
+               finisher: &mut SkillOracle| {
         let runner = match policy.as_mut() {
             Some(p) => G1::Learned(p, chain),
             None => G1::Oracle(oracle, skills),
@@ -416,18 +537,45 @@ fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, ep
     let (mut decide, mut single_optimal, mut pair_optimal) = (0usize, 0usize, 0usize);
     let (mut g2_ranked, mut ranked) = (0usize, 0usize);
     let (mut pair_ranked, mut pair_compared) = ([0usize; 4], [0usize; 4]);
-    let rate = |k: usize, n: usize| if n == 0 { f64::NAN } else { k as f64 / n as f64 };
+    let rate = |k: usize, n: usize| {
+        if n == 0 {
+            f64::NAN
+        } else {
+            k as f64 / n as f64
+        }
+    };
     let mut out = Lookahead::default();
     let mut obs = [vec![0u8; config.obs_len()], vec![0u8; config.obs_len()]];
     for _ in 0..episodes {
         let env = Env::new(config, &mut rng);
         let optimum = finisher.chain_cost(&env, &[g1, g2]);
-        let o1 = g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, single.1), &mut rng, &mut finisher)?;
+        let o1 = g1_then_g2(
+            env.clone(),
+            g1,
+            g2,
+            G1::Oracle(&mut oracle, single.1),
+            &mut rng,
+            &mut finisher,
+        )?;
         let o2 = match policy {
-            Some(_) => g1_then_g2(env.clone(), g1, g2, G1::Oracle(&mut oracle, pair.1), &mut rng_o2, &mut finisher)?,
+            Some(_) => g1_then_g2(
+                env.clone(),
+                g1,
+                g2,
+                G1::Oracle(&mut oracle, pair.1),
+                &mut rng_o2,
+                &mut finisher,
+            )?,
             None => None,
         };
-        let s = run(env.clone(), single, &mut policy, &mut rng, &mut oracle, &mut finisher)?;
+        let s = run(
+            env.clone(),
+            single,
+            &mut policy,
+            &mut rng,
+            &mut oracle,
+            &mut finisher,
+        )?;
         let p = run(env, pair, &mut policy, &mut rng, &mut oracle, &mut finisher)?;
         out.single_failed += s.is_none() as usize;
         out.pair_failed += p.is_none() as usize;
@@ -458,16 +606,29 @@ fn lookahead_of(order: usize, mut policy: Option<Greedy>, config: &EnvConfig, ep
                 };
                 // Only where the exact costs tell the two states apart; right when the higher
                 // value is the lower cost.
-                let mut rank = |[a, b]: [&Env; 2], rest: &[Skill], chain: Chain| -> Result<Option<bool>> {
-                    let (Some(ca), Some(cb)) = (finisher.chain_cost(a, rest), finisher.chain_cost(b, rest)) else { return Ok(None) };
-                    let [va, vb] = values([a, b], chain)?;
-                    Ok((ca != cb && va != vb).then_some((va > vb) == (ca < cb)))
-                };
+                let mut rank =
+                    |[a, b]: [&Env; 2], rest: &[Skill], chain: Chain| -> Result<Option<bool>> {
+                        let (Some(ca), Some(cb)) =
+                            (finisher.chain_cost(a, rest), finisher.chain_cost(b, rest))
+                        else {
+                            return Ok(None);
+                        };
+                        let [va, vb] = values([a, b], chain)?;
+                        Ok((ca != cb && va != vb).then_some((va > vb) == (ca < cb)))
+                    };
                 if let Some(right) = rank([&o2.after, &o1.after], &[g2], Chain::single(g2.0))? {
                     ranked += 1;
                     g2_ranked += right as usize;
                 }
-                let at = RANK_DEPTHS.iter().map(|&depth| o2.path.len().checked_sub(depth).zip(o1.path.len().checked_sub(depth))).chain([parted.map(|j| (j, j))]);
+                let at = RANK_DEPTHS
+                    .iter()
+                    .map(|&depth| {
+                        o2.path
+                            .len()
+                            .checked_sub(depth)
+                            .zip(o1.path.len().checked_sub(depth))
+                    })
+                    .chain([parted.map(|j| (j, j))]);
                 for (i, at) in at.enumerate() {
                     let Some((x, y)) = at else { continue };
                     if let Some(right) = rank([&o2.path[x], &o1.path[y]], &[g1, g2], pair.0)? {
@@ -510,7 +671,14 @@ enum G1<'a, 'n> {
 
 /// The steps until g1 succeeds plus the exact steps g2 needs from there; None when g1 did not
 /// succeed within the episode, or g2 became impossible.
-fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng, finisher: &mut SkillOracle) -> Result<Option<Finish>> {
+fn g1_then_g2(
+    mut env: Env,
+    g1: Skill,
+    g2: Skill,
+    mut runner: G1,
+    rng: &mut Rng,
+    finisher: &mut SkillOracle,
+) -> Result<Option<Finish>> {
     let mut obs = vec![0u8; env.config().obs_len()];
     let mut out = Vec::new();
     let mut path = Vec::new();
@@ -528,7 +696,11 @@ fn g1_then_g2(mut env: Env, g1: Skill, g2: Skill, mut runner: G1, rng: &mut Rng,
         path.push(env.clone());
         let r = env.step(a);
         if r.skill_success & (1 << g1.0) != 0 {
-            return Ok(finisher.chain_cost(&env, &[g2]).map(|c| Finish { steps: steps + c, path, after: env }));
+            return Ok(finisher.chain_cost(&env, &[g2]).map(|c| Finish {
+                steps: steps + c,
+                path,
+                after: env,
+            }));
         }
         if r.done() {
             return Ok(None);
@@ -553,12 +725,26 @@ mod tests {
         assert!(l.layouts >= 190, "{l:?}");
         assert_eq!(l.pair, l.optimum, "{l:?}");
         assert_eq!(l.pair_optimal, 1.0, "{l:?}");
-        assert!(l.optimum + 0.5 < l.oracle_single && l.decide > 0.25, "looking ahead pays on plank: {l:?}");
+        assert!(
+            l.optimum + 0.5 < l.oracle_single && l.decide > 0.25,
+            "looking ahead pays on plank: {l:?}"
+        );
         assert!((l.captured() - 1.0).abs() < 0.2, "{l:?}");
         // The value rankings are the learned networks' own.
-        assert!(l.g2_ranked.is_nan() && l.parted_ranked.is_nan() && l.pair_ranked.iter().all(|x| x.is_nan()), "{l:?}");
+        assert!(
+            l.g2_ranked.is_nan()
+                && l.parted_ranked.is_nan()
+                && l.pair_ranked.iter().all(|x| x.is_nan()),
+            "{l:?}"
+        );
         // One sketch entry: nothing to look ahead to.
-        assert!(lookahead(Skills::Oracle, &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 1, 3).is_err());
+        assert!(lookahead(
+            Skills::Oracle,
+            &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()),
+            1,
+            3
+        )
+        .is_err());
     }
 
     /// The exact ψ* of every action, from the state an observation shows (`ChainValues` of a
@@ -577,13 +763,24 @@ mod tests {
             let mut oracle = self.oracle.borrow_mut();
             let mut q = Vec::new();
             for (obs, chain) in items {
-                let env = Env::from_observation(&self.config, obs, 0, 1).map_err(crate::AgentError::Invalid)?;
+                let env = Env::from_observation(&self.config, obs, 0, 1)
+                    .map_err(crate::AgentError::Invalid)?;
                 let skills = chain.to_skills();
                 for a in 0..crate::spec::NUM_ACTIONS {
                     let mut next = env.clone();
                     let r = next.step(a as u8);
-                    let rest = if r.skill_success & (1 << skills[0].0) != 0 { Some(&skills[1..]) } else { (!r.done()).then_some(&skills[..]) };
-                    let cost = rest.and_then(|rest| if rest.is_empty() { Some(0) } else { oracle.chain_cost(&next, rest) });
+                    let rest = if r.skill_success & (1 << skills[0].0) != 0 {
+                        Some(&skills[1..])
+                    } else {
+                        (!r.done()).then_some(&skills[..])
+                    };
+                    let cost = rest.and_then(|rest| {
+                        if rest.is_empty() {
+                            Some(0)
+                        } else {
+                            oracle.chain_cost(&next, rest)
+                        }
+                    });
                     q.push(cost.map_or(0.0, |c| 0.9f32.powi(1 + c as i32)));
                 }
             }
@@ -599,13 +796,22 @@ mod tests {
     #[test]
     fn greedy_on_exact_values_the_pair_is_the_optimum_and_ranks_the_states_right() {
         let config = EnvConfig::new(Task::parse(Domain::Crafting, "plank").unwrap());
-        let exact = Exact { config, oracle: std::cell::RefCell::new(SkillOracle::new()) };
+        let exact = Exact {
+            config,
+            oracle: std::cell::RefCell::new(SkillOracle::new()),
+        };
         let l = lookahead_values(&exact, &config, 60, 3).unwrap();
-        assert!(l.single_failed + l.pair_failed <= 6 && l.layouts >= 50, "{l:?}");
+        assert!(
+            l.single_failed + l.pair_failed <= 6 && l.layouts >= 50,
+            "{l:?}"
+        );
         assert_eq!(l.pair, l.optimum, "{l:?}");
         assert_eq!(l.pair_optimal, 1.0, "{l:?}");
         assert!(l.decide > 0.2 && (l.captured() - 1.0).abs() < 0.2, "{l:?}");
-        assert!(l.g2_ranked >= 0.9 && l.parted_ranked >= 0.9 && l.pair_ranked.iter().all(|&x| x >= 0.9), "{l:?}");
+        assert!(
+            l.g2_ranked >= 0.9 && l.parted_ranked >= 0.9 && l.pair_ranked.iter().all(|&x| x >= 0.9),
+            "{l:?}"
+        );
         // The single alone, greedy on its exact values, is no better than the oracle's single.
         assert!(l.single >= l.oracle_single - 0.3, "{l:?}");
     }

@@ -36,7 +36,9 @@ struct Taken {
 impl LoopGuard {
     /// A guard over `k` environments; `on = false`: a guard that masks nothing.
     pub fn new(k: usize, on: bool) -> LoopGuard {
-        LoopGuard { envs: on.then(|| vec![Taken::default(); k]) }
+        LoopGuard {
+            envs: on.then(|| vec![Taken::default(); k]),
+        }
     }
 
     /// Env `i` starts a new chain (or episode): nothing was taken yet.
@@ -49,7 +51,9 @@ impl LoopGuard {
     /// The actions env `i` already took from `obs` since its chain started (a bit per action).
     /// The action then taken is recorded with [`LoopGuard::took`].
     pub fn mask(&mut self, i: usize, obs: &[u8]) -> u64 {
-        let Some(t) = self.envs.as_mut().and_then(|e| e.get_mut(i)) else { return 0 };
+        let Some(t) = self.envs.as_mut().and_then(|e| e.get_mut(i)) else {
+            return 0;
+        };
         let mut h = std::collections::hash_map::DefaultHasher::new();
         obs.hash(&mut h);
         t.last = h.finish();
@@ -68,10 +72,22 @@ impl LoopGuard {
     /// The greedy actions of `policy` for `batch`, where `batch[j]` is env `envs[j]`'s
     /// observation and chain: each masked by what that env already took from its observation
     /// ([`LoopGuard::mask`]), then recorded as taken ([`LoopGuard::took`]). `masks` is scratch.
-    pub fn act(&mut self, policy: &mut Policy, envs: &[usize], batch: &[(&[u8], Chain)], rng: &mut Rng, masks: &mut Vec<u64>, out: &mut Vec<u8>) -> Result<()> {
+    pub fn act(
+        &mut self,
+        policy: &mut Policy,
+        envs: &[usize],
+        batch: &[(&[u8], Chain)],
+        rng: &mut Rng,
+        masks: &mut Vec<u64>,
+        out: &mut Vec<u8>,
+    ) -> Result<()> {
         debug_assert_eq!(envs.len(), batch.len());
         masks.clear();
-        masks.extend(envs.iter().zip(batch).map(|(&i, (obs, _))| self.mask(i, obs)));
+        masks.extend(
+            envs.iter()
+                .zip(batch)
+                .map(|(&i, (obs, _))| self.mask(i, obs)),
+        );
         policy.act_masked(batch, masks, 0.0, rng, out)?;
         for (&i, &a) in envs.iter().zip(out.iter()) {
             self.took(i, a);

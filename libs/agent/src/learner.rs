@@ -17,11 +17,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::adam::{clip_scale, Adam, AdamConfig, StepConstants};
 use crate::net::{self, params_of, Params, Rows, EMBED, L1_CELLS, L1_EXTRA};
-use crate::relabel::{base, double_dqn_target, double_dqn_target_open, handover_reward, huber, huber_grad, Base, RewardForm};
+use crate::relabel::{
+    base, double_dqn_target, double_dqn_target_open, handover_reward, huber, huber_grad, Base,
+    RewardForm,
+};
 use crate::spec::{Chain, Spec};
 use crate::{AgentError, Result};
 
-pub use crate::checkpoint::{list_checkpoints, load_policy, load_policy_with_meta, CheckpointMeta, CHECKPOINT_FORMAT};
+pub use crate::checkpoint::{
+    list_checkpoints, load_policy, load_policy_with_meta, CheckpointMeta, CHECKPOINT_FORMAT,
+};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LearnerConfig {
@@ -108,8 +113,24 @@ pub struct Item<'a> {
 impl<'a> Item<'a> {
     /// A skill transition for the unit tests: s' = s, no task reward, not terminal, weight 1,
     /// one step, no mask.
-    pub(crate) fn skill_step(obs: &'a [u8], action: u8, skill_rewards: [f32; sim::MAX_SKILLS], chain: Chain) -> Item<'a> {
-        Item { s: obs, s_next: obs, action, skill_rewards, reward: 0.0, terminated: false, chain, weight: 1.0, steps: 1, next_mask: 0 }
+    pub(crate) fn skill_step(
+        obs: &'a [u8],
+        action: u8,
+        skill_rewards: [f32; sim::MAX_SKILLS],
+        chain: Chain,
+    ) -> Item<'a> {
+        Item {
+            s: obs,
+            s_next: obs,
+            action,
+            skill_rewards,
+            reward: 0.0,
+            terminated: false,
+            chain,
+            weight: 1.0,
+            steps: 1,
+            next_mask: 0,
+        }
     }
 }
 
@@ -163,9 +184,18 @@ impl Learner {
         Learner::from_params(Params::init(&spec, seed)?, None, config, None, 0)
     }
 
-    pub(crate) fn from_params(online: Params, target: Option<Params>, config: LearnerConfig, adam: Option<Adam>, updates: u64) -> Result<Learner> {
+    pub(crate) fn from_params(
+        online: Params,
+        target: Option<Params>,
+        config: LearnerConfig,
+        adam: Option<Adam>,
+        updates: u64,
+    ) -> Result<Learner> {
         let spec = online.spec;
-        let sizes: Vec<usize> = net::shapes(&spec).iter().map(|s| s.iter().product()).collect();
+        let sizes: Vec<usize> = net::shapes(&spec)
+            .iter()
+            .map(|s| s.iter().product())
+            .collect();
         let target = match target {
             Some(t) => t,
             None => deep_copy(&online)?,
@@ -215,7 +245,8 @@ impl Learner {
     pub fn flat_weights(&self) -> Vec<f32> {
         let mut flat = Vec::with_capacity(net::param_count(&self.spec));
         for v in &self.vars {
-            net::with_values(v, |x| flat.extend_from_slice(x)).expect("the online weights are f32 CPU tensors");
+            net::with_values(v, |x| flat.extend_from_slice(x))
+                .expect("the online weights are f32 CPU tensors");
         }
         flat
     }
@@ -244,9 +275,16 @@ impl Learner {
     /// Adam's step on the last backward pass's gradients (clipped to `grad_clip` by their
     /// norm), then the target sync when one is due.
     fn apply(&mut self, grad_norm: f64) -> Result<()> {
-        let k = self.adam.begin_step(clip_scale(grad_norm, self.config.grad_clip));
+        let k = self
+            .adam
+            .begin_step(clip_scale(grad_norm, self.config.grad_clip));
         for (i, (var, g)) in self.vars.iter().zip(&self.grads).enumerate() {
-            var.inplace_op1(&AdamInPlace { adam: RefCell::new(&mut self.adam), i, g, k })?;
+            var.inplace_op1(&AdamInPlace {
+                adam: RefCell::new(&mut self.adam),
+                i,
+                g,
+                k,
+            })?;
         }
         self.updates += 1;
         if self.config.target_update > 0 && self.updates % self.config.target_update == 0 {
@@ -265,7 +303,11 @@ impl Learner {
         self.rows_s.clear();
         let (mut idx, mut group) = (Vec::with_capacity(items.len() * spec.cells), Vec::new());
         for (i, (obs, chains)) in items.iter().enumerate() {
-            let Some((head, rest)) = chains.split_first() else { return Err(AgentError::Invalid(format!("item {i} has no chain to regress"))) };
+            let Some((head, rest)) = chains.split_first() else {
+                return Err(AgentError::Invalid(format!(
+                    "item {i} has no chain to regress"
+                )));
+            };
             let first = self.rows_s.n;
             spec.encode(obs, head, &mut idx, &mut self.rows_s.extra);
             self.rows_s.n += 1;
@@ -277,7 +319,10 @@ impl Learner {
         }
         let (n_rows, n_actions) = (self.rows_s.n, spec.actions);
         if n_rows == 0 || targets.len() != n_rows * n_actions {
-            return Err(AgentError::Invalid(format!("{} targets for {n_rows} rows of {n_actions} actions", targets.len())));
+            return Err(AgentError::Invalid(format!(
+                "{} targets for {n_rows} rows of {n_actions} actions",
+                targets.len()
+            )));
         }
         let online = self.online();
         let pre = self.first_layer(&online, &idx, &[], &group)?;
@@ -297,7 +342,13 @@ impl Learner {
     /// The online network's first layer for the rows of `rows_s` (`group`: each row's item) over
     /// the items' cells `idx`, with the projections of the (position, object) pairs `idx` and
     /// `also` hold.
-    fn first_layer(&mut self, online: &Params, idx: &[u32], also: &[u32], group: &[usize]) -> Result<Vec<f32>> {
+    fn first_layer(
+        &mut self,
+        online: &Params,
+        idx: &[u32],
+        also: &[u32],
+        group: &[usize],
+    ) -> Result<Vec<f32>> {
         if self.spec.positions {
             let rows_p = self.want.len();
             let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
@@ -309,7 +360,8 @@ impl Learner {
                 self.want[clamp(r)] = false;
             }
         }
-        let (pre, objects) = online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
+        let (pre, objects) =
+            online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
         self.objects_out = objects;
         Ok(pre)
     }
@@ -318,12 +370,26 @@ impl Learner {
     /// items' cells are `idx`: the layers above the first by hand, then the first layer's dense
     /// part and the object set encoder's per row, and its cells' part with the rows of an item
     /// added up (they reach `l1.cells` and `embed` through its cells).
-    fn backprop(&mut self, online: &Params, act: &net::Activations, g: &[f32], group: &[usize], idx: &[u32], items: usize) -> Result<()> {
+    fn backprop(
+        &mut self,
+        online: &Params,
+        act: &net::Activations,
+        g: &[f32],
+        group: &[usize],
+        idx: &[u32],
+        items: usize,
+    ) -> Result<()> {
         let spec = self.spec;
         let (c, h) = (spec.cells, spec.hidden);
         let d_pre = online.backward_host(act, g, &mut self.grads)?;
         self.grads[L1_EXTRA].fill(0.0);
-        net::sparse_product_grad(&self.rows_s.extra, spec.extra(), &d_pre, h, &mut self.grads[L1_EXTRA]);
+        net::sparse_product_grad(
+            &self.rows_s.extra,
+            spec.extra(),
+            &d_pre,
+            h,
+            &mut self.grads[L1_EXTRA],
+        );
         // The object set encoder reads each row's dense inputs (its chain) with its objects: its
         // gradients come through the graph `first_layer` kept of these rows.
         if let Some(kept) = self.objects_out.take() {
@@ -331,7 +397,10 @@ impl Learner {
         }
         let mut d_item = vec![0f32; items * h];
         for (j, &i) in group.iter().enumerate() {
-            for (a, &b) in d_item[i * h..(i + 1) * h].iter_mut().zip(&d_pre[j * h..(j + 1) * h]) {
+            for (a, &b) in d_item[i * h..(i + 1) * h]
+                .iter_mut()
+                .zip(&d_pre[j * h..(j + 1) * h])
+            {
                 *a += b;
             }
         }
@@ -343,14 +412,21 @@ impl Learner {
             self.cells_sq = 0.0;
             return Ok(());
         }
-        self.cells_sq =
-            net::with_values(&self.vars[EMBED], |e| net::with_values(&self.vars[L1_CELLS], |w1| net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)))??;
+        self.cells_sq = net::with_values(&self.vars[EMBED], |e| {
+            net::with_values(&self.vars[L1_CELLS], |w1| {
+                net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)
+            })
+        })??;
         Ok(())
     }
 
     /// The loss statistics and the gradient of every parameter (NAMES order, flat) for one
     /// batch, without changing anything.
-    pub fn gradients(&mut self, items: &[Item], chains: &[Chain]) -> Result<(UpdateStats, Vec<Vec<f32>>)> {
+    pub fn gradients(
+        &mut self,
+        items: &[Item],
+        chains: &[Chain],
+    ) -> Result<(UpdateStats, Vec<Vec<f32>>)> {
         let mut stats = self.backward(items, chains)?;
         stats.grad_norm = self.grad_norm();
         Ok((stats, self.grads.clone()))
@@ -359,7 +435,18 @@ impl Learner {
     /// The L2 norm of the last backward pass's gradients (that of `l1.cells` was summed as it
     /// was formed).
     fn grad_norm(&self) -> f64 {
-        self.grads.iter().enumerate().map(|(i, g)| if i == L1_CELLS { self.cells_sq } else { crate::adam::sum_squares(g) }).sum::<f64>().sqrt()
+        self.grads
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                if i == L1_CELLS {
+                    self.cells_sq
+                } else {
+                    crate::adam::sum_squares(g)
+                }
+            })
+            .sum::<f64>()
+            .sqrt()
     }
 
     /// The forward and backward pass of one batch, by hand (the golden test checks every
@@ -376,10 +463,15 @@ impl Learner {
         // idx_n, one row of indices per item) are computed once for all of them.
         let mut rows = Vec::new();
         let mut handovers = Vec::new();
-        let (mut idx_s, mut idx_n) = (Vec::with_capacity(items.len() * c), Vec::with_capacity(items.len() * c));
+        let (mut idx_s, mut idx_n) = (
+            Vec::with_capacity(items.len() * c),
+            Vec::with_capacity(items.len() * c),
+        );
         let smdp = self.config.smdp;
         if smdp && !chains.is_empty() {
-            return Err(AgentError::Invalid("the high level relabels nothing: no chains to relabel for".into()));
+            return Err(AgentError::Invalid(
+                "the high level relabels nothing: no chains to relabel for".into(),
+            ));
         }
         for (i, it) in items.iter().enumerate() {
             let own = [it.chain];
@@ -387,8 +479,20 @@ impl Learner {
             let row_chains = if chains.is_empty() {
                 &own[..]
             } else if (1..chains.len()).contains(&self.config.relabel_sample) {
-                let finished = if self.config.relabel_handovers { succeeded(&it.skill_rewards, rho) } else { 0 };
-                sampled = sample_chains(it.chain, chains, self.config.relabel_sample, self.config.relabel_singles, finished, self.updates, i);
+                let finished = if self.config.relabel_handovers {
+                    succeeded(&it.skill_rewards, rho)
+                } else {
+                    0
+                };
+                sampled = sample_chains(
+                    it.chain,
+                    chains,
+                    self.config.relabel_sample,
+                    self.config.relabel_singles,
+                    finished,
+                    self.updates,
+                    i,
+                );
                 &sampled[..]
             } else {
                 chains
@@ -397,7 +501,12 @@ impl Learner {
             // dense inputs into the first row; the item's other rows copy them under their chain.
             let (first_s, first_n) = (self.rows_s.n, self.rows_n.n);
             spec.encode(it.s, &row_chains[0], &mut idx_s, &mut self.rows_s.extra);
-            spec.encode(it.s_next, &row_chains[0], &mut idx_n, &mut self.rows_n.extra);
+            spec.encode(
+                it.s_next,
+                &row_chains[0],
+                &mut idx_n,
+                &mut self.rows_n.extra,
+            );
             self.rows_s.n += 1;
             self.rows_n.n += 1;
             for (r, chain) in row_chains.iter().enumerate() {
@@ -406,7 +515,14 @@ impl Learner {
                     self.rows_n.push_like(&spec, first_n, chain);
                 }
                 let bonus = self.pending_bonus();
-                let b = if smdp { Base::Plain { reward: it.reward, terminal: it.terminated } } else { base(chain, &it.skill_rewards, rho, bonus) };
+                let b = if smdp {
+                    Base::Plain {
+                        reward: it.reward,
+                        terminal: it.terminated,
+                    }
+                } else {
+                    base(chain, &it.skill_rewards, rho, bonus)
+                };
                 if let Base::Handover { rest } = b {
                     handovers.push((i, rest, first_s, first_n));
                 }
@@ -414,7 +530,9 @@ impl Learner {
             }
         }
         if rows.is_empty() {
-            return Err(AgentError::Invalid("an update needs at least one item".into()));
+            return Err(AgentError::Invalid(
+                "an update needs at least one item".into(),
+            ));
         }
         let n_rows = rows.len();
         let group: Vec<usize> = rows.iter().map(|r| r.item).collect();
@@ -445,14 +563,23 @@ impl Learner {
         if self.target_proj.is_none() {
             self.target_proj = Some(self.target.host_projections()?);
         }
-        let g_t = self.target.first_layer_host(self.target_proj.as_ref().expect("just computed"), &idx_t, Some(&group_t), &self.rows_t.extra)?;
+        let g_t = self.target.first_layer_host(
+            self.target_proj.as_ref().expect("just computed"),
+            &idx_t,
+            Some(&group_t),
+            &self.rows_t.extra,
+        )?;
         let act = online.forward_host(g_s, n_rows)?;
         let q_n = online.q_from_first_layer(g_n, n_rows)?;
         let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
 
         let n_actions = spec.actions;
         let mut g = vec![0f32; n_rows * n_actions];
-        let mut stats = UpdateStats { rows: n_rows, td_abs: vec![0.0; items.len()], ..Default::default() };
+        let mut stats = UpdateStats {
+            rows: n_rows,
+            td_abs: vec![0.0; items.len()],
+            ..Default::default()
+        };
         let mut next_handover = n_rows;
         for (j, row) in rows.iter().enumerate() {
             let it = &items[row.item];
@@ -469,7 +596,14 @@ impl Learner {
             };
             let y = if smdp {
                 // The SMDP target: the chain's return, then γ^k past its k steps.
-                double_dqn_target_open(reward, terminal, gamma.powi(it.steps.max(1) as i32), q_n.row(j), q_t.row(j), it.next_mask)
+                double_dqn_target_open(
+                    reward,
+                    terminal,
+                    gamma.powi(it.steps.max(1) as i32),
+                    q_n.row(j),
+                    q_t.row(j),
+                    it.next_mask,
+                )
             } else {
                 double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j))
             };
@@ -512,20 +646,31 @@ impl InplaceOp1 for AdamInPlace<'_> {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
-        let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("Adam needs a contiguous parameter".into()))?;
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("Adam needs a contiguous parameter".into()))?;
         match storage {
             CpuStorage::F32(p) => {
-                self.adam.borrow_mut().update(self.i, &mut p[start..end], self.g, self.k);
+                self.adam
+                    .borrow_mut()
+                    .update(self.i, &mut p[start..end], self.g, self.k);
                 Ok(())
             }
-            _ => Err(candle_core::Error::Msg("Adam runs on f32 parameters".into())),
+            _ => Err(candle_core::Error::Msg(
+                "Adam runs on f32 parameters".into(),
+            )),
         }
     }
 }
 
 /// The skills whose reward passed ρ on this transition, as a bit mask.
 fn succeeded(skill_rewards: &[f32], rho: f64) -> u32 {
-    skill_rewards.iter().take(32).enumerate().filter(|(_, &r)| r as f64 > rho).fold(0, |m, (g, _)| m | 1 << g)
+    skill_rewards
+        .iter()
+        .take(32)
+        .enumerate()
+        .filter(|(_, &r)| r as f64 > rho)
+        .fold(0, |m, (g, _)| m | 1 << g)
 }
 
 /// The item's own chain and `m` − 1 others of `chains`, drawn without replacement by a stream
@@ -534,17 +679,39 @@ fn succeeded(skill_rewards: &[f32], rho: f64) -> u32 {
 /// `m` − 1 others are drawn from the rest. Every higher-order chain whose first skill is in
 /// `finished` (a bit mask) is taken before the draw, as one of the `m` − 1 (all of them, even
 /// when they are more).
-fn sample_chains(own: Chain, chains: &[Chain], m: usize, singles: bool, finished: u32, update: u64, item: usize) -> Vec<Chain> {
+fn sample_chains(
+    own: Chain,
+    chains: &[Chain],
+    m: usize,
+    singles: bool,
+    finished: u32,
+    update: u64,
+    item: usize,
+) -> Vec<Chain> {
     let mut rng = sim::Rng::derived(update ^ 0x5A_3D_1E, item as u64);
     let mut out = vec![own];
     if singles {
-        out.extend(chains.iter().copied().filter(|c| c.order() == 1 && *c != own));
+        out.extend(
+            chains
+                .iter()
+                .copied()
+                .filter(|c| c.order() == 1 && *c != own),
+        );
     }
     let target = out.len() + m.saturating_sub(1);
     if finished != 0 {
-        out.extend(chains.iter().copied().filter(|c| c.order() > 1 && finished >> c.first() & 1 == 1 && *c != own));
+        out.extend(
+            chains
+                .iter()
+                .copied()
+                .filter(|c| c.order() > 1 && finished >> c.first() & 1 == 1 && *c != own),
+        );
     }
-    let mut rest: Vec<Chain> = chains.iter().copied().filter(|c| !out.contains(c)).collect();
+    let mut rest: Vec<Chain> = chains
+        .iter()
+        .copied()
+        .filter(|c| !out.contains(c))
+        .collect();
     while out.len() < target && !rest.is_empty() {
         out.push(rest.swap_remove(rng.below(rest.len())));
     }
@@ -552,7 +719,14 @@ fn sample_chains(own: Chain, chains: &[Chain], m: usize, singles: bool, finished
 }
 
 fn deep_copy(p: &Params) -> Result<Params> {
-    Ok(Params { spec: p.spec, tensors: p.tensors.iter().map(|t| t.copy()).collect::<candle_core::Result<_>>()? })
+    Ok(Params {
+        spec: p.spec,
+        tensors: p
+            .tensors
+            .iter()
+            .map(|t| t.copy())
+            .collect::<candle_core::Result<_>>()?,
+    })
 }
 
 #[cfg(test)]
@@ -565,13 +739,40 @@ mod tests {
     fn regression_fits_fixed_targets() {
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
         let spec = Spec::new(&config, 2, 3, 16).unwrap();
-        let mut learner = Learner::new(spec, LearnerConfig { adam: AdamConfig { lr: 1e-3, ..Default::default() }, ..Default::default() }, 3).unwrap();
+        let mut learner = Learner::new(
+            spec,
+            LearnerConfig {
+                adam: AdamConfig {
+                    lr: 1e-3,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            3,
+        )
+        .unwrap();
         let mut rng = sim::Rng::new(5);
-        let obs: Vec<Vec<u8>> =
-            (0..2).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(crate::spec::NUM_OBJECTS) as u8 } else { rng.below(2) as u8 }).collect()).collect();
-        let (a, b) = ([Chain::single(0), Chain::new(&[0, 1]).unwrap()], [Chain::new(&[1, 2]).unwrap()]);
+        let obs: Vec<Vec<u8>> = (0..2)
+            .map(|_| {
+                (0..spec.obs_len())
+                    .map(|i| {
+                        if i < spec.cells {
+                            rng.below(crate::spec::NUM_OBJECTS) as u8
+                        } else {
+                            rng.below(2) as u8
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let (a, b) = (
+            [Chain::single(0), Chain::new(&[0, 1]).unwrap()],
+            [Chain::new(&[1, 2]).unwrap()],
+        );
         let items: [(&[u8], &[Chain]); 2] = [(&obs[0], &a), (&obs[1], &b)];
-        let targets: Vec<f32> = (0..3 * spec.actions).map(|_| rng.unit_f64() as f32).collect();
+        let targets: Vec<f32> = (0..3 * spec.actions)
+            .map(|_| rng.unit_f64() as f32)
+            .collect();
         let mut rows = Rows::default();
         for (o, chains) in items {
             for c in chains {
@@ -579,17 +780,32 @@ mod tests {
             }
         }
         let q = net::q_rows(&learner.online(), &rows).unwrap();
-        let want: f64 = q.values.iter().zip(&targets).map(|(q, y)| ((q - y) as f64).powi(2)).sum::<f64>() / targets.len() as f64;
+        let want: f64 = q
+            .values
+            .iter()
+            .zip(&targets)
+            .map(|(q, y)| ((q - y) as f64).powi(2))
+            .sum::<f64>()
+            / targets.len() as f64;
         let first = learner.regress(&items, &targets).unwrap();
-        assert!((first - want).abs() <= 1e-6 * want.max(1.0), "loss {first}, by a forward {want}");
+        assert!(
+            (first - want).abs() <= 1e-6 * want.max(1.0),
+            "loss {first}, by a forward {want}"
+        );
         let mut last = first;
         for _ in 0..300 {
             last = learner.regress(&items, &targets).unwrap();
         }
         assert!(last < first / 20.0, "loss {first} -> {last}");
         assert_eq!(learner.updates, 301);
-        assert!(learner.regress(&items, &targets[1..]).is_err(), "a target short");
-        assert!(learner.regress(&[(&obs[0], &[])], &[]).is_err(), "an item without a chain");
+        assert!(
+            learner.regress(&items, &targets[1..]).is_err(),
+            "a target short"
+        );
+        assert!(
+            learner.regress(&[(&obs[0], &[])], &[]).is_err(),
+            "an item without a chain"
+        );
     }
 
     /// With the object set encoder, the rows of one observation share its objects and differ
@@ -598,8 +814,17 @@ mod tests {
     #[test]
     fn the_object_encoders_grouped_gradients_match_candle_autograd() {
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
-        let spec = Spec::new(&config, 2, 3, 16).unwrap().with_view(crate::spec::View::EgocentricSectors).with_objects(6);
-        for spec in [spec, spec.with_object_layers(2).with_positions(false), spec.with_object_layers(2).with_positions(false).with_object_local(true)] {
+        let spec = Spec::new(&config, 2, 3, 16)
+            .unwrap()
+            .with_view(crate::spec::View::EgocentricSectors)
+            .with_objects(6);
+        for spec in [
+            spec,
+            spec.with_object_layers(2).with_positions(false),
+            spec.with_object_layers(2)
+                .with_positions(false)
+                .with_object_local(true),
+        ] {
             grouped_gradients_against_candle(spec);
         }
     }
@@ -610,45 +835,91 @@ mod tests {
         let mut learner = Learner::new(spec, LearnerConfig::default(), 4).unwrap();
         let mut rng = sim::Rng::new(6);
         // Empty cells and objects of four kinds, the agent somewhere.
-        let mut obs: Vec<Vec<u8>> =
-            (0..3).map(|_| (0..spec.obs_len()).map(|i| if i < spec.grid_cells() { [1, 1, 4, 5, 6, 8][rng.below(6)] } else { rng.below(2) as u8 }).collect()).collect();
+        let mut obs: Vec<Vec<u8>> = (0..3)
+            .map(|_| {
+                (0..spec.obs_len())
+                    .map(|i| {
+                        if i < spec.grid_cells() {
+                            [1, 1, 4, 5, 6, 8][rng.below(6)]
+                        } else {
+                            rng.below(2) as u8
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
         for o in &mut obs {
             o[rng.below(spec.grid_cells())] = sim::OBS_AGENT;
         }
-        let chains = [Chain::single(0), Chain::new(&[0, 3]).unwrap(), Chain::new(&[2, 4]).unwrap()];
-        let items: [(&[u8], &[Chain]); 3] = [(&obs[0], &chains), (&obs[1], &chains[1..]), (&obs[2], &chains[..1])];
+        let chains = [
+            Chain::single(0),
+            Chain::new(&[0, 3]).unwrap(),
+            Chain::new(&[2, 4]).unwrap(),
+        ];
+        let items: [(&[u8], &[Chain]); 3] = [
+            (&obs[0], &chains),
+            (&obs[1], &chains[1..]),
+            (&obs[2], &chains[..1]),
+        ];
         let mut rows = Rows::default();
         for (o, cs) in items {
             for c in cs {
                 rows.push(&spec, o, c);
             }
         }
-        let targets: Vec<f32> = (0..rows.n * spec.actions).map(|_| rng.unit_f64() as f32).collect();
+        let targets: Vec<f32> = (0..rows.n * spec.actions)
+            .map(|_| rng.unit_f64() as f32)
+            .collect();
         let vars = net::vars(&learner.online_copy().unwrap()).unwrap();
         let (cells, extra) = rows.tensors(&spec).unwrap();
         let q = params_of(&spec, &vars).forward(&cells, &extra).unwrap();
-        let y = candle_core::Tensor::from_slice(&targets, q.shape(), &candle_core::Device::Cpu).unwrap();
-        let store = (q - y).unwrap().sqr().unwrap().mean_all().unwrap().backward().unwrap();
+        let y = candle_core::Tensor::from_slice(&targets, q.shape(), &candle_core::Device::Cpu)
+            .unwrap();
+        let store = (q - y)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         learner.regress(&items, &targets).unwrap();
         for (i, name) in net::names(&spec).iter().enumerate() {
             let got = &learner.grads[i];
             let Some(want) = store.get(vars[i].as_tensor()) else {
-                assert!(!spec.positions && (i == net::EMBED || i == net::L1_CELLS), "d/d {name}: no gradient from candle");
-                assert!(got.iter().all(|&g| g == 0.0), "d/d {name}: off the graph, yet the learner moves it");
+                assert!(
+                    !spec.positions && (i == net::EMBED || i == net::L1_CELLS),
+                    "d/d {name}: no gradient from candle"
+                );
+                assert!(
+                    got.iter().all(|&g| g == 0.0),
+                    "d/d {name}: off the graph, yet the learner moves it"
+                );
                 continue;
             };
             let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             assert_eq!(got.len(), want.len(), "{name}");
             for (j, (g, w)) in got.iter().zip(&want).enumerate() {
-                assert!((g - w).abs() <= 1e-5 + 1e-3 * w.abs(), "d/d {name}[{j}]: learner {g}, candle {w}");
+                assert!(
+                    (g - w).abs() <= 1e-5 + 1e-3 * w.abs(),
+                    "d/d {name}[{j}]: learner {g}, candle {w}"
+                );
             }
         }
-        assert!(learner.grads[net::OBJ_NAMES.start + 2].iter().any(|&g| g != 0.0), "the pooled units reach the first layer");
+        assert!(
+            learner.grads[net::OBJ_NAMES.start + 2]
+                .iter()
+                .any(|&g| g != 0.0),
+            "the pooled units reach the first layer"
+        );
     }
 
     #[test]
     fn sampled_relabelling_takes_the_own_chain_and_distinct_others_repeatably() {
-        let chains: Vec<Chain> = (0..6).map(Chain::single).chain([Chain::new(&[0, 3]).unwrap(), Chain::new(&[1, 4]).unwrap()]).collect();
+        let chains: Vec<Chain> = (0..6)
+            .map(Chain::single)
+            .chain([Chain::new(&[0, 3]).unwrap(), Chain::new(&[1, 4]).unwrap()])
+            .collect();
         let own = Chain::new(&[0, 3]).unwrap();
         let picked = sample_chains(own, &chains, 4, false, 0, 17, 2);
         assert_eq!(picked.len(), 4);
@@ -658,36 +929,70 @@ mod tests {
         distinct.dedup();
         assert_eq!(distinct.len(), 4, "{picked:?}");
         assert!(picked.iter().all(|c| chains.contains(c)));
-        assert_eq!(picked, sample_chains(own, &chains, 4, false, 0, 17, 2), "fixed by (update, item)");
-        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50).map(|u| sample_chains(own, &chains, 4, false, 0, u, 2)).collect();
+        assert_eq!(
+            picked,
+            sample_chains(own, &chains, 4, false, 0, 17, 2),
+            "fixed by (update, item)"
+        );
+        let draws: std::collections::BTreeSet<Vec<Chain>> = (0..50)
+            .map(|u| sample_chains(own, &chains, 4, false, 0, u, 2))
+            .collect();
         // With the singles: the own pair, all six singles, and one other pair.
         let with = sample_chains(own, &chains, 2, true, 0, 17, 2);
         assert_eq!(with.len(), 8, "{with:?}");
         assert_eq!(with[0], own);
         assert!((0..6).all(|g| with.contains(&Chain::single(g))), "{with:?}");
-        assert_eq!(with.iter().filter(|c| c.order() == 2).count(), 2, "the own pair and one drawn: {with:?}");
+        assert_eq!(
+            with.iter().filter(|c| c.order() == 2).count(),
+            2,
+            "the own pair and one drawn: {with:?}"
+        );
         assert!(draws.len() > 10, "drawn afresh every update");
         // An update over these items trains 4 rows per item, not 8.
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
         let spec = Spec::new(&config, 2, 2, 8).unwrap();
-        let mut learner = Learner::new(spec, LearnerConfig { relabel_sample: 4, ..Default::default() }, 1).unwrap();
+        let mut learner = Learner::new(
+            spec,
+            LearnerConfig {
+                relabel_sample: 4,
+                ..Default::default()
+            },
+            1,
+        )
+        .unwrap();
         let obs = vec![1u8; spec.obs_len()];
         let item = Item::skill_step(&obs, 2, [0.0; 6], own);
-        assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 12);
+        assert_eq!(
+            learner.update(&[item, item, item], &chains).unwrap().rows,
+            12
+        );
         learner.config.relabel_sample = 0;
-        assert_eq!(learner.update(&[item, item, item], &chains).unwrap().rows, 24);
+        assert_eq!(
+            learner.update(&[item, item, item], &chains).unwrap().rows,
+            24
+        );
     }
 
     #[test]
     fn a_finished_skill_takes_every_pair_it_starts_before_the_draw() {
         let pair = |a, b| Chain::new(&[a, b]).unwrap();
-        let chains: Vec<Chain> = (0..6).map(Chain::single).chain([pair(0, 3), pair(0, 4), pair(1, 4)]).collect();
+        let chains: Vec<Chain> = (0..6)
+            .map(Chain::single)
+            .chain([pair(0, 3), pair(0, 4), pair(1, 4)])
+            .collect();
         let own = Chain::single(0);
-        assert_eq!(succeeded(&[1.0, 0.025, 0.0, 1.0, 0.0, 0.0], 0.5), 0b1001, "the bonus is no success");
+        assert_eq!(
+            succeeded(&[1.0, 0.025, 0.0, 1.0, 0.0, 0.0], 0.5),
+            0b1001,
+            "the bonus is no success"
+        );
         // Two hand-over pairs for one draw: both, nothing drawn.
         let with = sample_chains(own, &chains, 2, true, 0b1, 17, 2);
         assert_eq!(with.len(), 8, "{with:?}");
-        assert!(with.contains(&pair(0, 3)) && with.contains(&pair(0, 4)) && !with.contains(&pair(1, 4)), "{with:?}");
+        assert!(
+            with.contains(&pair(0, 3)) && with.contains(&pair(0, 4)) && !with.contains(&pair(1, 4)),
+            "{with:?}"
+        );
         // They count among the draws: three draws, two taken, one drawn from the rest.
         let with = sample_chains(own, &chains, 4, true, 0b1, 17, 2);
         assert_eq!(with.len(), 9, "{with:?}");
@@ -697,7 +1002,13 @@ mod tests {
         // Through an update: a wood success trains both wood pairs' hand-overs.
         let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
         let spec = Spec::new(&config, 2, 2, 8).unwrap();
-        let lc = LearnerConfig { relabel_sample: 2, relabel_singles: true, relabel_handovers: true, rho: 0.5, ..Default::default() };
+        let lc = LearnerConfig {
+            relabel_sample: 2,
+            relabel_singles: true,
+            relabel_handovers: true,
+            rho: 0.5,
+            ..Default::default()
+        };
         let mut learner = Learner::new(spec, lc, 1).unwrap();
         let obs = vec![1u8; spec.obs_len()];
         let mut item = Item::skill_step(&obs, 2, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], own);

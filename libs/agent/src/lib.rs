@@ -74,7 +74,9 @@ pub(crate) fn prefetch<T>(value: &T) {
     // SAFETY: a prefetch is a hint that reads nothing; the pointer comes from a live reference
     // and SSE is part of the x86_64 baseline.
     unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(value as *const T as *const i8)
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            value as *const T as *const i8,
+        )
     };
     #[cfg(not(target_arch = "x86_64"))]
     let _ = value;

@@ -86,7 +86,8 @@ pub struct LocalConfig {
 impl LocalConfig {
     /// The quick config's settings (`configs/placement.toml`) for these chains.
     pub fn placement(chains: Vec<Chain>, seed: u64, budget_env_steps: u64) -> Result<LocalConfig> {
-        let task = |name: &str| Task::parse(sim::Domain::Placement, name).map_err(AgentError::Invalid);
+        let task =
+            |name: &str| Task::parse(sim::Domain::Placement, name).map_err(AgentError::Invalid);
         let mut env = EnvConfig::new(task("red")?);
         if let EnvConfig::Placement(c) = &mut env {
             c.curriculum = true;
@@ -138,13 +139,23 @@ impl LocalConfig {
 impl LocalConfig {
     /// Crafting's skill stage (`configs/crafting.toml`): the six skill tasks with the distance
     /// bonus and ring placement, ρ = 0.5, checked on `composite` (a composite task).
-    pub fn crafting(chains: Vec<Chain>, composite: &str, seed: u64, budget_env_steps: u64) -> Result<LocalConfig> {
-        let task = |name: &str| Task::parse(sim::Domain::Crafting, name).map_err(AgentError::Invalid);
+    pub fn crafting(
+        chains: Vec<Chain>,
+        composite: &str,
+        seed: u64,
+        budget_env_steps: u64,
+    ) -> Result<LocalConfig> {
+        let task =
+            |name: &str| Task::parse(sim::Domain::Crafting, name).map_err(AgentError::Invalid);
         let mut env = EnvConfig::new(task("wood")?);
         if let EnvConfig::Crafting(c) = &mut env {
             c.dist_bonus = true;
         }
-        let tasks = sim::Domain::Crafting.skill_names().iter().map(|n| task(n)).collect::<Result<Vec<_>>>()?;
+        let tasks = sim::Domain::Crafting
+            .skill_names()
+            .iter()
+            .map(|n| task(n))
+            .collect::<Result<Vec<_>>>()?;
         let mut c = LocalConfig::placement(chains, seed, budget_env_steps)?;
         c.env = env;
         c.tasks = tasks;
@@ -173,7 +184,10 @@ struct Stored {
 
 /// Trains to the budget; `on_check` sees every composed check and the weights it checked.
 /// Returns the learner.
-pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Params)) -> Result<Learner> {
+pub fn train(
+    c: &LocalConfig,
+    mut on_check: impl FnMut(&LocalCheck, &crate::Params),
+) -> Result<Learner> {
     let spec = Spec {
         task_inputs: c.task_inputs,
         ..Spec::new(&c.env, c.max_order, 8, c.hidden)?
@@ -195,7 +209,11 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
     };
     lc.adam.lr = c.lr;
     let mut learner = Learner::new(spec, lc, c.seed)?;
-    let mut table: Table<Stored> = Table::new(ReplayConfig { capacity: c.capacity, alpha: 0.5, eps: 1e-6 });
+    let mut table: Table<Stored> = Table::new(ReplayConfig {
+        capacity: c.capacity,
+        alpha: 0.5,
+        eps: 1e-6,
+    });
     let mut rng = Rng::new(c.seed);
     let mut envs: Vec<Env> = (0..c.envs).map(|_| Env::new(&c.env, &mut rng)).collect();
     let pick = |env: &mut Env, rng: &mut Rng| -> Result<Chain> {
@@ -204,7 +222,12 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         env.reset(rng);
         let g = t.sketch()[0].0;
         let done = env.skills_done_mask();
-        let ok: Vec<Chain> = c.chains.iter().copied().filter(|ch| sim::chain_fits(ch.skills(), Some(g), done)).collect();
+        let ok: Vec<Chain> = c
+            .chains
+            .iter()
+            .copied()
+            .filter(|ch| sim::chain_fits(ch.skills(), Some(g), done))
+            .collect();
         let single = Chain::single(g);
         if c.single_share >= 0.0 && ok.contains(&single) && ok.len() > 1 {
             if rng.unit_f64() < c.single_share {
@@ -213,7 +236,11 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
             let others: Vec<Chain> = ok.iter().copied().filter(|ch| *ch != single).collect();
             return Ok(rng.choose(&others));
         }
-        Ok(if ok.is_empty() { single } else { rng.choose(&ok) })
+        Ok(if ok.is_empty() {
+            single
+        } else {
+            rng.choose(&ok)
+        })
     };
     let mut chains = Vec::with_capacity(c.envs);
     for env in envs.iter_mut() {
@@ -236,7 +263,11 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
             let f = ((steps - c.learn_start) as f64 / c.epsilon_decay_steps.max(1) as f64).min(1.0);
             c.epsilon_start + (c.epsilon - c.epsilon_start) * f
         };
-        let batch: Vec<(&[u8], Chain)> = obs.iter().zip(&chains).map(|(o, &ch)| (o.as_slice(), ch)).collect();
+        let batch: Vec<(&[u8], Chain)> = obs
+            .iter()
+            .zip(&chains)
+            .map(|(o, &ch)| (o.as_slice(), ch))
+            .collect();
         policy.act(&batch, epsilon, &mut rng, &mut actions)?;
         for i in 0..c.envs {
             let r = envs[i].step(actions[i]);
@@ -247,7 +278,17 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
                 *x = y as f32;
             }
             let success = c.success_share > 0.0 && rewards.iter().any(|&r| r as f64 > c.rho);
-            table.insert_marked(Stored { s: std::mem::replace(&mut obs[i], next), s_next: obs[i].clone(), action: actions[i], rewards, chain: chains[i] }, 1, success);
+            table.insert_marked(
+                Stored {
+                    s: std::mem::replace(&mut obs[i], next),
+                    s_next: obs[i].clone(),
+                    action: actions[i],
+                    rewards,
+                    chain: chains[i],
+                },
+                1,
+                success,
+            );
             steps += 1;
             if steps >= c.learn_start && steps % c.replay_frequency == 0 {
                 table.sample_mixed(c.batch, c.success_share, 0.4, &mut rng, &mut sampled);
@@ -291,8 +332,22 @@ pub fn train(c: &LocalConfig, mut on_check: impl FnMut(&LocalCheck, &crate::Para
         if steps >= next_check || steps >= c.budget_env_steps {
             next_check += c.check_every;
             let params = learner.online();
-            let composed = compose(&params, &c.composite, Order::N(c.check_order as u8), c.check_episodes, 16, c.seed ^ 0xC4EC)?;
-            on_check(&LocalCheck { env_steps: steps, updates: learner.updates, composed }, &params);
+            let composed = compose(
+                &params,
+                &c.composite,
+                Order::N(c.check_order as u8),
+                c.check_episodes,
+                16,
+                c.seed ^ 0xC4EC,
+            )?;
+            on_check(
+                &LocalCheck {
+                    env_steps: steps,
+                    updates: learner.updates,
+                    composed,
+                },
+                &params,
+            );
         }
     }
     Ok(learner)

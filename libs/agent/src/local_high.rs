@@ -88,12 +88,26 @@ struct Running {
 }
 
 /// The greedy composition of `high` over `skills` on each task, `episodes` a task.
-pub fn check(c: &HighLocalConfig, skills: Skills, high: &Params, episodes: usize) -> Result<(Vec<Composed>, Composed)> {
+pub fn check(
+    c: &HighLocalConfig,
+    skills: Skills,
+    high: &Params,
+    episodes: usize,
+) -> Result<(Vec<Composed>, Composed)> {
     let mut parts = Vec::with_capacity(c.tasks.len());
     for &t in &c.tasks {
         let mut env = c.env;
         env.set_task(t).map_err(AgentError::Invalid)?;
-        parts.push(compose_high(skills, high, &c.actions, &env, c.rule, episodes, 16, c.seed ^ 0xC4EC)?);
+        parts.push(compose_high(
+            skills,
+            high,
+            &c.actions,
+            &env,
+            c.rule,
+            episodes,
+            16,
+            c.seed ^ 0xC4EC,
+        )?);
     }
     let mean = Composed::mean_over(&parts);
     Ok((parts, mean))
@@ -101,21 +115,39 @@ pub fn check(c: &HighLocalConfig, skills: Skills, high: &Params, episodes: usize
 
 /// Trains to the budget; `on_check` sees every check and the weights it checked. Returns the
 /// learner.
-pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(&HighCheck, &Params)) -> Result<Learner> {
+pub fn train_high(
+    c: &HighLocalConfig,
+    skills: Skills,
+    mut on_check: impl FnMut(&HighCheck, &Params),
+) -> Result<Learner> {
     if c.actions.len() != c.spec.actions {
-        return Err(AgentError::Invalid(format!("the high-level network chooses among {} actions, {} given", c.spec.actions, c.actions.len())));
+        return Err(AgentError::Invalid(format!(
+            "the high-level network chooses among {} actions, {} given",
+            c.spec.actions,
+            c.actions.len()
+        )));
     }
     if c.tasks.is_empty() || c.envs == 0 || c.replay_frequency == 0 {
-        return Err(AgentError::Invalid("train_high needs tasks, environments and a positive replay frequency".into()));
+        return Err(AgentError::Invalid(
+            "train_high needs tasks, environments and a positive replay frequency".into(),
+        ));
     }
-    let lc = LearnerConfig { smdp: true, ..c.learner };
+    let lc = LearnerConfig {
+        smdp: true,
+        ..c.learner
+    };
     let mut learner = Learner::new(c.spec, lc, c.seed)?;
-    let mut table: Table<Stored> = Table::new(ReplayConfig { capacity: c.capacity, alpha: c.alpha, eps: 1e-6 });
+    let mut table: Table<Stored> = Table::new(ReplayConfig {
+        capacity: c.capacity,
+        alpha: c.alpha,
+        eps: 1e-6,
+    });
     let mut rng = Rng::new(c.seed);
     let mut act_rng = Rng::derived(c.seed, 0xAC7);
     let mut envs: Vec<Env> = (0..c.envs).map(|_| Env::new(&c.env, &mut rng)).collect();
     let new_episode = |env: &mut Env, rng: &mut Rng| -> Result<()> {
-        env.set_task(rng.choose(&c.tasks)).map_err(AgentError::Invalid)?;
+        env.set_task(rng.choose(&c.tasks))
+            .map_err(AgentError::Invalid)?;
         env.reset(rng);
         Ok(())
     };
@@ -132,7 +164,8 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
     let mut policy = Policy::new(learner.online_copy()?, 1);
     let obs_len = c.env.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; c.envs];
-    let (mut choose, mut chosen, mut masks, mut actions, mut sampled) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut choose, mut chosen, mut masks, mut actions, mut sampled) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut skill_chain = Vec::new();
     let n_actions = c.actions.len();
     let mut guard = crate::LoopGuard::new(c.envs, c.rule.loop_guard && low.is_some());
@@ -151,34 +184,79 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
         }
         if !choose.is_empty() {
             masks.clear();
-            masks.extend(choose.iter().map(|&i| progress[i].mask(&c.actions, envs[i].task().sketch(), envs[i].skills_done_mask())));
+            masks.extend(choose.iter().map(|&i| {
+                progress[i].mask(
+                    &c.actions,
+                    envs[i].task().sketch(),
+                    envs[i].skills_done_mask(),
+                )
+            }));
             if learner.updates == 0 {
                 chosen.clear();
-                chosen.extend(masks.iter().map(|&m| crate::net::uniform_open(n_actions, m, &mut act_rng) as u8));
+                chosen.extend(
+                    masks
+                        .iter()
+                        .map(|&m| crate::net::uniform_open(n_actions, m, &mut act_rng) as u8),
+                );
             } else {
-                let epsilon = crate::anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
-                let batch: Vec<(&[u8], Chain)> = choose.iter().map(|&i| (obs[i].as_slice(), Chain::single(0))).collect();
+                let epsilon =
+                    crate::anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
+                let batch: Vec<(&[u8], Chain)> = choose
+                    .iter()
+                    .map(|&i| (obs[i].as_slice(), Chain::single(0)))
+                    .collect();
                 policy.act_masked(&batch, &masks, epsilon, &mut act_rng, &mut chosen)?;
             }
             for (&i, &a) in choose.iter().zip(&chosen) {
                 let sketch = envs[i].task().sketch();
-                let chain = progress[i].start(&c.actions, (a as usize).min(n_actions - 1), sketch, envs[i].skills_done_mask());
-                running[i] = Some(Running { action: a, chain, start: obs[i].clone(), ret: 0.0, discount: 1.0, steps: 0 });
+                let chain = progress[i].start(
+                    &c.actions,
+                    (a as usize).min(n_actions - 1),
+                    sketch,
+                    envs[i].skills_done_mask(),
+                );
+                running[i] = Some(Running {
+                    action: a,
+                    chain,
+                    start: obs[i].clone(),
+                    ret: 0.0,
+                    discount: 1.0,
+                    steps: 0,
+                });
                 guard.clear(i);
             }
         }
         // The skills act greedily for the chains in force.
         match low.as_mut() {
             Some(p) => {
-                let batch: Vec<(&[u8], Chain)> = (0..c.envs).map(|i| (obs[i].as_slice(), running[i].as_ref().expect("chosen above").chain)).collect();
-                guard.act(p, &all_envs, &batch, &mut act_rng, &mut low_masks, &mut actions)?;
+                let batch: Vec<(&[u8], Chain)> = (0..c.envs)
+                    .map(|i| {
+                        (
+                            obs[i].as_slice(),
+                            running[i].as_ref().expect("chosen above").chain,
+                        )
+                    })
+                    .collect();
+                guard.act(
+                    p,
+                    &all_envs,
+                    &batch,
+                    &mut act_rng,
+                    &mut low_masks,
+                    &mut actions,
+                )?;
             }
             None => {
                 actions.clear();
                 for i in 0..c.envs {
                     skill_chain.clear();
-                    skill_chain.extend(running[i].as_ref().expect("chosen above").chain.to_skills());
-                    actions.push(oracles[i].act(&envs[i], &skill_chain, &mut rng).unwrap_or(sim::ACTION_DONE));
+                    skill_chain
+                        .extend(running[i].as_ref().expect("chosen above").chain.to_skills());
+                    actions.push(
+                        oracles[i]
+                            .act(&envs[i], &skill_chain, &mut rng)
+                            .unwrap_or(sim::ACTION_DONE),
+                    );
                 }
             }
         }
@@ -195,9 +273,24 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
                 let mut next = vec![0u8; obs_len];
                 envs[i].write_obs(&mut next);
                 progress[i].ended(r1 > c.rule.rho, next == run.start);
-                let next_mask = if c.target_mask { progress[i].mask(&c.actions, envs[i].task().sketch(), envs[i].skills_done_mask()) } else { 0 };
-                let stored =
-                    Stored { s: run.start, s_next: next, action: run.action, reward: run.ret as f32, steps: run.steps.min(255) as u8, terminated: r.terminated, next_mask };
+                let next_mask = if c.target_mask {
+                    progress[i].mask(
+                        &c.actions,
+                        envs[i].task().sketch(),
+                        envs[i].skills_done_mask(),
+                    )
+                } else {
+                    0
+                };
+                let stored = Stored {
+                    s: run.start,
+                    s_next: next,
+                    action: run.action,
+                    reward: run.ret as f32,
+                    steps: run.steps.min(255) as u8,
+                    terminated: r.terminated,
+                    next_mask,
+                };
                 table.insert_spanning(stored, run.steps as u64);
             }
             if r.done() {
@@ -238,7 +331,15 @@ pub fn train_high(c: &HighLocalConfig, skills: Skills, mut on_check: impl FnMut(
             next_check += c.check_every.max(1);
             let params = learner.online();
             let (per_task, mean) = check(c, skills, &params, c.check_episodes)?;
-            on_check(&HighCheck { env_steps: steps, updates: learner.updates, per_task, mean }, &params);
+            on_check(
+                &HighCheck {
+                    env_steps: steps,
+                    updates: learner.updates,
+                    per_task,
+                    mean,
+                },
+                &params,
+            );
         }
     }
     Ok(learner)
@@ -257,9 +358,20 @@ mod tests {
         let mut env = EnvConfig::new(task("plank"));
         env.for_composing();
         let tasks = vec![task("plank"), task("cloth")];
-        let actions = HighActions::SketchNext { skills: 6, order: 1, trained: Vec::new(), offer: crate::Offer::All, tools: 0 };
-        let spec = Spec::high(&env, actions.len(), 8, 64).unwrap().with_view(crate::View::Egocentric);
-        let mut learner = LearnerConfig { target_update: 1000, ..Default::default() };
+        let actions = HighActions::SketchNext {
+            skills: 6,
+            order: 1,
+            trained: Vec::new(),
+            offer: crate::Offer::All,
+            tools: 0,
+        };
+        let spec = Spec::high(&env, actions.len(), 8, 64)
+            .unwrap()
+            .with_view(crate::View::Egocentric);
+        let mut learner = LearnerConfig {
+            target_update: 1000,
+            ..Default::default()
+        };
         learner.adam.lr = 1e-3;
         let c = HighLocalConfig {
             env,
@@ -267,7 +379,11 @@ mod tests {
             spec,
             actions,
             learner,
-            rule: ChainRule { rho: 0.5, step_limit: 50, loop_guard: false },
+            rule: ChainRule {
+                rho: 0.5,
+                step_limit: 50,
+                loop_guard: false,
+            },
             envs: 16,
             batch: 32,
             replay_frequency: 1,
@@ -285,17 +401,39 @@ mod tests {
             target_mask: false,
             seed: 3,
         };
-        let untrained = check(&c, Skills::Oracle, &Learner::new(c.spec, LearnerConfig { smdp: true, ..c.learner }, c.seed).unwrap().online(), 100).unwrap().1;
+        let untrained = check(
+            &c,
+            Skills::Oracle,
+            &Learner::new(
+                c.spec,
+                LearnerConfig {
+                    smdp: true,
+                    ..c.learner
+                },
+                c.seed,
+            )
+            .unwrap()
+            .online(),
+            100,
+        )
+        .unwrap()
+        .1;
         let run = |c: &HighLocalConfig| {
             let mut checks = Vec::new();
-            let learner = train_high(c, Skills::Oracle, |k, _| checks.push(k.mean.return_mean)).unwrap();
+            let learner =
+                train_high(c, Skills::Oracle, |k, _| checks.push(k.mean.return_mean)).unwrap();
             (checks, learner.updates)
         };
         let (checks, updates) = run(&c);
         let last = *checks.last().unwrap();
         assert!(last > untrained.return_mean + 0.5 && last > 0.8, "the high level over oracle skills on plank and cloth, every 10k steps: {checks:?} (untrained {untrained:?})");
         assert_eq!(updates, 59_001, "an update a step from step 1000 to 60 000");
-        let short = HighLocalConfig { budget_env_steps: 4000, check_every: 4000, check_episodes: 20, ..c.clone() };
+        let short = HighLocalConfig {
+            budget_env_steps: 4000,
+            check_every: 4000,
+            check_episodes: 20,
+            ..c.clone()
+        };
         assert_eq!(run(&short), run(&short), "a seeded run repeats");
     }
 }

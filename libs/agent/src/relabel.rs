@@ -50,12 +50,20 @@ pub enum Base {
 /// Classifies a row of chain `chain` for a transition with these per-skill rewards. A pending
 /// row keeps `pending_bonus` × its first skill's reward (0: the paper's eq. 1).
 pub fn base(chain: &Chain, skill_rewards: &[f32], rho: f64, pending_bonus: f32) -> Base {
-    let r1 = skill_rewards.get(chain.first() as usize).copied().unwrap_or(0.0);
+    let r1 = skill_rewards
+        .get(chain.first() as usize)
+        .copied()
+        .unwrap_or(0.0);
     let success = r1 as f64 > rho;
     match chain.rest() {
-        None => Base::Plain { reward: r1, terminal: success },
+        None => Base::Plain {
+            reward: r1,
+            terminal: success,
+        },
         Some(rest) if success => Base::Handover { rest },
-        Some(_) => Base::Pending { reward: pending_bonus * r1 },
+        Some(_) => Base::Pending {
+            reward: pending_bonus * r1,
+        },
     }
 }
 
@@ -70,13 +78,26 @@ pub fn handover_reward(form: RewardForm, rest_q: &[f32], action: usize, gamma: f
 
 /// Double DQN: y = r + γ(1 − terminal)·ψ̄(s', argmax_a ψ(s', a, c), c). The high level's SMDP
 /// target R + γ^k(1 − terminal)·Q̄(s', argmax Q(s', ·)) is this with γ^k for γ.
-pub fn double_dqn_target(reward: f32, terminal: bool, gamma: f64, q_next_online: &[f32], q_next_target: &[f32]) -> f32 {
+pub fn double_dqn_target(
+    reward: f32,
+    terminal: bool,
+    gamma: f64,
+    q_next_online: &[f32],
+    q_next_target: &[f32],
+) -> f32 {
     double_dqn_target_open(reward, terminal, gamma, q_next_online, q_next_target, 0)
 }
 
 /// As [`double_dqn_target`], the online argmax taken only over the actions open at s'
 /// (`net::open_actions` of `next_mask`: every one when it is 0 or masks them all).
-pub fn double_dqn_target_open(reward: f32, terminal: bool, gamma: f64, q_next_online: &[f32], q_next_target: &[f32], next_mask: u64) -> f32 {
+pub fn double_dqn_target_open(
+    reward: f32,
+    terminal: bool,
+    gamma: f64,
+    q_next_online: &[f32],
+    q_next_target: &[f32],
+    next_mask: u64,
+) -> f32 {
     if terminal {
         return reward;
     }
@@ -104,36 +125,88 @@ mod tests {
     #[test]
     fn rows_are_classified_by_the_first_skill() {
         let rb = Chain::new(&[0, 1]).unwrap();
-        assert_eq!(base(&rb, &[0.0, 1.0], 0.0, 0.0), Base::Pending { reward: 0.0 }, "blue's reward does not finish red → blue");
+        assert_eq!(
+            base(&rb, &[0.0, 1.0], 0.0, 0.0),
+            Base::Pending { reward: 0.0 },
+            "blue's reward does not finish red → blue"
+        );
         // The first skill's distance bonus (under ρ) is 0 in the paper's form, kept with pending_bonus.
         let wt = Chain::new(&[0, 3]).unwrap();
         assert_eq!(base(&wt, &[0.025], 0.5, 0.0), Base::Pending { reward: 0.0 });
-        assert_eq!(base(&wt, &[0.025], 0.5, 1.0), Base::Pending { reward: 0.025 });
-        assert_eq!(base(&wt, &[0.025], 0.5, 0.5), Base::Pending { reward: 0.0125 });
-        assert_eq!(base(&rb, &[1.0, 0.0], 0.0, 1.0), Base::Handover { rest: Chain::single(1) }, "a success hands over whatever the bonus");
-        assert_eq!(base(&Chain::single(1), &[1.0, 0.0], 0.0, 0.0), Base::Plain { reward: 0.0, terminal: false });
+        assert_eq!(
+            base(&wt, &[0.025], 0.5, 1.0),
+            Base::Pending { reward: 0.025 }
+        );
+        assert_eq!(
+            base(&wt, &[0.025], 0.5, 0.5),
+            Base::Pending { reward: 0.0125 }
+        );
+        assert_eq!(
+            base(&rb, &[1.0, 0.0], 0.0, 1.0),
+            Base::Handover {
+                rest: Chain::single(1)
+            },
+            "a success hands over whatever the bonus"
+        );
+        assert_eq!(
+            base(&Chain::single(1), &[1.0, 0.0], 0.0, 0.0),
+            Base::Plain {
+                reward: 0.0,
+                terminal: false
+            }
+        );
         // Crafting's distance bonus is reward but not success under ρ = 0.5, and a single
         // skill keeps all of it whatever the pending share.
-        assert_eq!(base(&Chain::single(0), &[0.025], 0.5, 0.0), Base::Plain { reward: 0.025, terminal: false });
+        assert_eq!(
+            base(&Chain::single(0), &[0.025], 0.5, 0.0),
+            Base::Plain {
+                reward: 0.025,
+                terminal: false
+            }
+        );
         // Third order hands over to a second-order chain.
-        assert_eq!(base(&Chain::new(&[0, 1, 2]).unwrap(), &[1.0], 0.5, 0.0), Base::Handover { rest: Chain::new(&[1, 2]).unwrap() });
+        assert_eq!(
+            base(&Chain::new(&[0, 1, 2]).unwrap(), &[1.0], 0.5, 0.0),
+            Base::Handover {
+                rest: Chain::new(&[1, 2]).unwrap()
+            }
+        );
     }
 
     #[test]
     fn targets() {
         let online = [0.0, 3.0, 1.0, 0.0, 0.0, 0.0, 0.0];
         let target = [9.0, 2.0, 5.0, 0.0, 0.0, 0.0, 0.0];
-        assert_eq!(double_dqn_target(0.5, false, 0.9, &online, &target), 0.5 + 0.9 * 2.0, "target net at the online argmax");
+        assert_eq!(
+            double_dqn_target(0.5, false, 0.9, &online, &target),
+            0.5 + 0.9 * 2.0,
+            "target net at the online argmax"
+        );
         assert_eq!(double_dqn_target(0.5, true, 0.9, &online, &target), 0.5);
         // Closed actions at s' are not argmax candidates; a mask of them all closes none.
         let all = (1u64 << online.len()) - 1;
         let best = crate::net::argmax(&online) as u32;
-        let second = (0..online.len()).filter(|&a| a as u32 != best).max_by(|&a, &b| online[a].total_cmp(&online[b])).unwrap();
-        assert_eq!(double_dqn_target_open(0.5, false, 0.9, &online, &target, 1 << best), (0.5 + 0.9 * target[second] as f64) as f32);
-        assert_eq!(double_dqn_target_open(0.5, false, 0.9, &online, &target, all), double_dqn_target(0.5, false, 0.9, &online, &target));
-        assert_eq!(double_dqn_target_open(0.5, true, 0.9, &online, &target, 1 << best), 0.5);
+        let second = (0..online.len())
+            .filter(|&a| a as u32 != best)
+            .max_by(|&a, &b| online[a].total_cmp(&online[b]))
+            .unwrap();
+        assert_eq!(
+            double_dqn_target_open(0.5, false, 0.9, &online, &target, 1 << best),
+            (0.5 + 0.9 * target[second] as f64) as f32
+        );
+        assert_eq!(
+            double_dqn_target_open(0.5, false, 0.9, &online, &target, all),
+            double_dqn_target(0.5, false, 0.9, &online, &target)
+        );
+        assert_eq!(
+            double_dqn_target_open(0.5, true, 0.9, &online, &target, 1 << best),
+            0.5
+        );
         assert_eq!(handover_reward(RewardForm::Paper, &target, 2, 0.9), 5.0);
         assert!((handover_reward(RewardForm::NextState, &target, 2, 0.9) - 8.1).abs() < 1e-6);
-        assert_eq!((huber(0.5), huber(-3.0), huber_grad(-3.0)), (0.125, 2.5, -1.0));
+        assert_eq!(
+            (huber(0.5), huber(-3.0), huber_grad(-3.0)),
+            (0.125, 2.5, -1.0)
+        );
     }
 }

@@ -80,7 +80,11 @@ impl Tree {
         let depth = self.levels.len();
         for l in (0..depth).rev() {
             let level = &self.levels[l];
-            let below_level = if l > 0 { Some(&self.levels[l - 1]) } else { None };
+            let below_level = if l > 0 {
+                Some(&self.levels[l - 1])
+            } else {
+                None
+            };
             for (mass, node) in masses.iter_mut().zip(slots.iter_mut()) {
                 let c = &level[*node].0;
                 // Prefix sums in a shallow tree of additions, then branch-free: the child is the
@@ -91,7 +95,10 @@ impl Tree {
                 let s05 = s03 + s45;
                 let prefix = [0.0, c[0], s01, s01 + c[2], s03, s03 + c[4], s05, s05 + c[6]];
                 let m = *mass;
-                let child = prefix[1..].iter().map(|&p| (m >= p) as usize).sum::<usize>();
+                let child = prefix[1..]
+                    .iter()
+                    .map(|&p| (m >= p) as usize)
+                    .sum::<usize>();
                 let below = prefix[child];
                 *mass -= below;
                 *node = *node * FANOUT + child;
@@ -150,7 +157,8 @@ pub struct Table<T> {
 pub fn table_bytes<T>(capacity: usize) -> u64 {
     let per_item = (std::mem::size_of::<T>() + std::mem::size_of::<u64>()) as u64;
     // Each tree: capacity / FANOUT nodes at its widest level, a little over that in all.
-    let tree = (capacity.max(1).div_ceil(FANOUT) as u64 + 1) * std::mem::size_of::<Node>() as u64 * 8 / 7;
+    let tree =
+        (capacity.max(1).div_ceil(FANOUT) as u64 + 1) * std::mem::size_of::<Node>() as u64 * 8 / 7;
     capacity as u64 * per_item + 2 * tree
 }
 
@@ -159,7 +167,10 @@ impl<T: Clone> Table<T> {
         assert!(config.capacity > 0, "replay capacity must be positive");
         // Reserved and committed up front: growing by doubling would copy the whole table
         // several times while it fills, and first touches of fresh pages would slow the fill.
-        let (mut items, mut keys) = (Vec::with_capacity(config.capacity), Vec::with_capacity(config.capacity));
+        let (mut items, mut keys) = (
+            Vec::with_capacity(config.capacity),
+            Vec::with_capacity(config.capacity),
+        );
         commit_memory(&mut items);
         commit_memory(&mut keys);
         Table {
@@ -228,7 +239,13 @@ impl<T: Clone> Table<T> {
     /// Marks every item `pred` holds for, in key order (after a restore: marks are not part of
     /// the snapshot, they follow from the items).
     pub fn mark_where(&mut self, pred: impl Fn(&T) -> bool) {
-        let mut keys: Vec<u64> = self.items.iter().zip(&self.keys).filter(|(it, _)| pred(it)).map(|(_, &k)| k).collect();
+        let mut keys: Vec<u64> = self
+            .items
+            .iter()
+            .zip(&self.keys)
+            .filter(|(it, _)| pred(it))
+            .map(|(_, &k)| k)
+            .collect();
         keys.sort_unstable();
         self.marked = keys.into();
     }
@@ -246,15 +263,33 @@ impl<T: Clone> Table<T> {
     /// importance weight 1, the largest `sample` gives; the rest by priority, as `sample` draws.
     /// A stratum of rare items (a skill's successes) then reaches every batch, whatever their
     /// priorities.
-    pub fn sample_mixed(&mut self, n: usize, share: f64, beta: f64, rng: &mut Rng, out: &mut Vec<Sampled>) {
+    pub fn sample_mixed(
+        &mut self,
+        n: usize,
+        share: f64,
+        beta: f64,
+        rng: &mut Rng,
+        out: &mut Vec<Sampled>,
+    ) {
         let marked = self.marked();
-        let k = if marked == 0 { 0 } else { ((n as f64 * share).round() as usize).min(n) };
+        let k = if marked == 0 {
+            0
+        } else {
+            ((n as f64 * share).round() as usize).min(n)
+        };
         self.sample(n - k, beta, rng, out);
         for _ in 0..k {
             let key = self.marked[rng.below(marked)];
             let slot = (key % self.config.capacity as u64) as usize;
-            debug_assert_eq!(self.keys[slot], key, "a live key sits at its insert number modulo the capacity");
-            out.push(Sampled { slot, key, weight: 1.0 });
+            debug_assert_eq!(
+                self.keys[slot], key,
+                "a live key sits at its insert number modulo the capacity"
+            );
+            out.push(Sampled {
+                slot,
+                key,
+                weight: 1.0,
+            });
         }
         self.samples += k as u64;
     }
@@ -275,7 +310,9 @@ impl<T: Clone> Table<T> {
         let segment = total / n as f64;
         let max_w = (len as f64 * self.min.root() / total).powf(-beta);
         self.masses.clear();
-        self.masses.extend((0..n).map(|i| ((i as f64 + rng.unit_f64()) * segment).min(total * (1.0 - 1e-12))));
+        self.masses.extend(
+            (0..n).map(|i| ((i as f64 + rng.unit_f64()) * segment).min(total * (1.0 - 1e-12))),
+        );
         self.slots.resize(n, 0);
         self.sum.find_many(&mut self.masses, &mut self.slots);
         for &slot in &self.slots {
@@ -285,7 +322,11 @@ impl<T: Clone> Table<T> {
             let slot = slot.min(len - 1);
             let p = self.sum.get(slot);
             let w = (len as f64 * p / total).powf(-beta) / max_w;
-            out.push(Sampled { slot, key: self.keys[slot], weight: w as f32 });
+            out.push(Sampled {
+                slot,
+                key: self.keys[slot],
+                weight: w as f32,
+            });
         }
         self.samples += n as u64;
     }
@@ -326,19 +367,29 @@ impl<T: Clone> Table<T> {
             offsets,
             records,
         };
-        let payload = bincode::serde::encode_to_vec(&state, bincode::config::standard()).expect("replay state encodes");
+        let payload = bincode::serde::encode_to_vec(&state, bincode::config::standard())
+            .expect("replay state encodes");
         snapshot::frame(MAGIC, FORMAT, &payload)
     }
 
     /// Restores a snapshot; `decode` reads one item from its bytes.
-    pub fn restore(bytes: &[u8], decode: impl Fn(&[u8]) -> Option<T>) -> Result<Table<T>, SnapshotError> {
+    pub fn restore(
+        bytes: &[u8],
+        decode: impl Fn(&[u8]) -> Option<T>,
+    ) -> Result<Table<T>, SnapshotError> {
         let decode_err = |e: bincode::error::DecodeError| SnapshotError::Decode(e.to_string());
         let state: TableState = match snapshot::unframe(MAGIC, FORMAT, bytes) {
-            Ok(payload) => bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(decode_err)?.0,
+            Ok(payload) => {
+                bincode::serde::decode_from_slice(payload, bincode::config::standard())
+                    .map_err(decode_err)?
+                    .0
+            }
             // Format 2 had no env-step count: every item spanned one step then.
             Err(SnapshotError::Version { found: 2, .. }) => {
                 let payload = snapshot::unframe(MAGIC, 2, bytes)?;
-                let (v2, _): (TableStateV2, usize) = bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(decode_err)?;
+                let (v2, _): (TableStateV2, usize) =
+                    bincode::serde::decode_from_slice(payload, bincode::config::standard())
+                        .map_err(decode_err)?;
                 TableState {
                     config: v2.config,
                     next: v2.next,
@@ -361,9 +412,18 @@ impl<T: Clone> Table<T> {
         let mut t = Table::new(state.config);
         for i in 0..n {
             let start = state.offsets[i] as usize;
-            let end = state.offsets.get(i + 1).map_or(state.records.len(), |&e| e as usize);
-            let rec = state.records.get(start..end).ok_or_else(|| SnapshotError::Decode(format!("record {i} out of range")))?;
-            t.items.push(decode(rec).ok_or_else(|| SnapshotError::Decode(format!("record {i} undecodable")))?);
+            let end = state
+                .offsets
+                .get(i + 1)
+                .map_or(state.records.len(), |&e| e as usize);
+            let rec = state
+                .records
+                .get(start..end)
+                .ok_or_else(|| SnapshotError::Decode(format!("record {i} out of range")))?;
+            t.items.push(
+                decode(rec)
+                    .ok_or_else(|| SnapshotError::Decode(format!("record {i} undecodable")))?,
+            );
             t.sum.set(i, state.priorities[i]);
             t.min.set(i, state.priorities[i]);
         }
@@ -452,7 +512,11 @@ mod tests {
     use super::*;
 
     fn table(capacity: usize) -> Table<u32> {
-        Table::new(ReplayConfig { capacity, alpha: 0.5, eps: 1e-6 })
+        Table::new(ReplayConfig {
+            capacity,
+            alpha: 0.5,
+            eps: 1e-6,
+        })
     }
 
     #[test]
@@ -462,7 +526,11 @@ mod tests {
         for i in 0..250u32 {
             t.insert_marked(i, 1, i % 10 == 0);
         }
-        assert_eq!(t.marked(), 10, "the marks of the 150 evicted items are gone");
+        assert_eq!(
+            t.marked(),
+            10,
+            "the marks of the 150 evicted items are gone"
+        );
         let mut rng = Rng::new(9);
         let mut out = Vec::new();
         let mut from_marked = 0;
@@ -472,7 +540,10 @@ mod tests {
             for (j, s) in out.iter().enumerate() {
                 assert_eq!(t.keys[s.slot], s.key);
                 if j >= 24 {
-                    assert!(*t.item(s.slot) % 10 == 0 && s.weight == 1.0, "the last 8 are marked: {s:?}");
+                    assert!(
+                        *t.item(s.slot) % 10 == 0 && s.weight == 1.0,
+                        "the last 8 are marked: {s:?}"
+                    );
                     from_marked += 1;
                 }
             }
@@ -481,7 +552,8 @@ mod tests {
         assert_eq!(t.samples, 32_000);
         // Restored, the table marks its items again from what they are.
         let bytes = t.snapshot(|it, out| out.extend_from_slice(&it.to_le_bytes()));
-        let mut r: Table<u32> = Table::restore(&bytes, |b| Some(u32::from_le_bytes(b.try_into().ok()?))).unwrap();
+        let mut r: Table<u32> =
+            Table::restore(&bytes, |b| Some(u32::from_le_bytes(b.try_into().ok()?))).unwrap();
         assert_eq!(r.marked(), 0);
         r.mark_where(|it| it % 10 == 0);
         assert_eq!(r.marked(), 10);
@@ -514,7 +586,8 @@ mod tests {
             for s in &out {
                 counts[s.slot] += 1;
                 // w = (N·P)^-β / max w, max at the smallest priority.
-                let expect = ((4.0 * (s.slot as f64 + 1.0) / 10.0).powf(-0.4) / (0.4f64).powf(-0.4)) as f32;
+                let expect =
+                    ((4.0 * (s.slot as f64 + 1.0) / 10.0).powf(-0.4) / (0.4f64).powf(-0.4)) as f32;
                 assert!((s.weight - expect).abs() < 1e-4);
             }
         }
@@ -535,18 +608,27 @@ mod tests {
             for _ in 0..3 * capacity {
                 let slot = rng.below(capacity);
                 // Some zeros: a slot of no mass must never be drawn.
-                let v = if rng.below(5) == 0 { 0.0 } else { rng.unit_f64() * 3.0 };
+                let v = if rng.below(5) == 0 {
+                    0.0
+                } else {
+                    rng.unit_f64() * 3.0
+                };
                 p[slot] = v;
                 sum.set(slot, v);
                 min.set(slot, v);
             }
             let total: f64 = p.iter().sum();
-            assert!((sum.root() - total).abs() < 1e-9 * total.max(1.0), "capacity {capacity}");
+            assert!(
+                (sum.root() - total).abs() < 1e-9 * total.max(1.0),
+                "capacity {capacity}"
+            );
             assert_eq!(min.root(), p.iter().copied().fold(f64::INFINITY, f64::min));
             if total == 0.0 {
                 continue;
             }
-            let mut masses: Vec<f64> = (0..64).map(|_| rng.unit_f64() * total * (1.0 - 1e-12)).collect();
+            let mut masses: Vec<f64> = (0..64)
+                .map(|_| rng.unit_f64() * total * (1.0 - 1e-12))
+                .collect();
             let expect: Vec<usize> = masses
                 .iter()
                 .map(|&m| {
@@ -562,7 +644,10 @@ mod tests {
             let mut slots = vec![0; masses.len()];
             sum.find_many(&mut masses, &mut slots);
             for (got, want) in slots.iter().zip(&expect) {
-                assert!(got == want || (p[*got] > 0.0 && got.abs_diff(*want) <= 1), "capacity {capacity}: slot {got}, scan {want}");
+                assert!(
+                    got == want || (p[*got] > 0.0 && got.abs_diff(*want) <= 1),
+                    "capacity {capacity}: slot {got}, scan {want}"
+                );
                 assert!(p[*got] > 0.0, "a slot of no mass was drawn");
             }
         }
@@ -575,8 +660,15 @@ mod tests {
             t.insert(i);
         }
         assert_eq!(t.len(), 3);
-        assert_eq!((*t.item(0), *t.item(1), *t.item(2)), (3, 4, 2), "the oldest went first");
-        assert!(!t.update(0, 0, 1.0), "item 0 was evicted: its update is dropped");
+        assert_eq!(
+            (*t.item(0), *t.item(1), *t.item(2)),
+            (3, 4, 2),
+            "the oldest went first"
+        );
+        assert!(
+            !t.update(0, 0, 1.0),
+            "item 0 was evicted: its update is dropped"
+        );
         assert!(t.update(0, 3, 1.0));
     }
 
@@ -589,18 +681,35 @@ mod tests {
         t.insert_spanning(77, 5);
         t.update(2, 10, 3.0);
         let bytes = t.snapshot(|x, out| out.extend_from_slice(&x.to_le_bytes()));
-        let r = Table::<u32>::restore(&bytes, |b| b.try_into().ok().map(u32::from_le_bytes)).unwrap();
-        assert_eq!((r.len(), r.inserts, r.env_steps, r.priority(2), *r.item(2)), (8, 12, 16, t.priority(2), 70));
+        let r =
+            Table::<u32>::restore(&bytes, |b| b.try_into().ok().map(u32::from_le_bytes)).unwrap();
+        assert_eq!(
+            (r.len(), r.inserts, r.env_steps, r.priority(2), *r.item(2)),
+            (8, 12, 16, t.priority(2), 70)
+        );
         assert!(Table::<u32>::restore(&bytes[..bytes.len() - 3], |_| Some(0)).is_err());
     }
 
     #[test]
     fn rate_limiter_blocks_whichever_side_runs_ahead() {
-        let rl = RateLimiter { samples_per_insert: 8.0, min_size: 100, tolerance: 64.0 };
-        assert!(rl.can_insert(50, 0) && !rl.can_sample(50, 0, 32), "before min_size: inserts only");
+        let rl = RateLimiter {
+            samples_per_insert: 8.0,
+            min_size: 100,
+            tolerance: 64.0,
+        };
+        assert!(
+            rl.can_insert(50, 0) && !rl.can_sample(50, 0, 32),
+            "before min_size: inserts only"
+        );
         assert!(rl.can_insert(100, 0) && rl.can_sample(100, 0, 32));
-        assert!(!rl.can_insert(120, 0), "20 inserts = 160 samples owed > tolerance: actors wait");
-        assert!(!rl.can_sample(104, 32 * 3, 32), "sampling ahead of inserts: learner waits");
+        assert!(
+            !rl.can_insert(120, 0),
+            "20 inserts = 160 samples owed > tolerance: actors wait"
+        );
+        assert!(
+            !rl.can_sample(104, 32 * 3, 32),
+            "sampling ahead of inserts: learner waits"
+        );
         // A whole run keeps the ratio: interleave greedily and count.
         let (mut ins, mut smp) = (0u64, 0u64);
         for _ in 0..100_000 {

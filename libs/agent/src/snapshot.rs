@@ -30,19 +30,34 @@ pub fn frame(magic: &[u8; 8], version: u32, payload: &[u8]) -> Vec<u8> {
     out
 }
 
-pub fn unframe<'a>(magic: &[u8; 8], version: u32, bytes: &'a [u8]) -> Result<&'a [u8], SnapshotError> {
-    let name = String::from_utf8_lossy(magic).trim_end_matches('\0').to_string();
+pub fn unframe<'a>(
+    magic: &[u8; 8],
+    version: u32,
+    bytes: &'a [u8],
+) -> Result<&'a [u8], SnapshotError> {
+    let name = String::from_utf8_lossy(magic)
+        .trim_end_matches('\0')
+        .to_string();
     if bytes.len() < HEADER || &bytes[..8] != magic {
-        return Err(SnapshotError::Magic { expected: name, found: String::from_utf8_lossy(&bytes[..bytes.len().min(8)]).into_owned() });
+        return Err(SnapshotError::Magic {
+            expected: name,
+            found: String::from_utf8_lossy(&bytes[..bytes.len().min(8)]).into_owned(),
+        });
     }
     let found = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
     if found != version {
-        return Err(SnapshotError::Version { expected: version, found });
+        return Err(SnapshotError::Version {
+            expected: version,
+            found,
+        });
     }
     let len = u64::from_le_bytes(bytes[12..20].try_into().unwrap());
     let payload = &bytes[HEADER..];
     if payload.len() as u64 != len {
-        return Err(SnapshotError::Truncated { expected: len, found: payload.len() as u64 });
+        return Err(SnapshotError::Truncated {
+            expected: len,
+            found: payload.len() as u64,
+        });
     }
     if crc32fast::hash(payload) != u32::from_le_bytes(bytes[20..24].try_into().unwrap()) {
         return Err(SnapshotError::Checksum);
@@ -83,9 +98,18 @@ mod tests {
     fn damaged_files_are_refused() {
         let f = frame(b"SOSTEST\0", 3, b"hello");
         assert_eq!(unframe(b"SOSTEST\0", 3, &f).unwrap(), b"hello");
-        assert!(matches!(unframe(b"SOSTEST\0", 3, &f[..f.len() - 1]), Err(SnapshotError::Truncated { .. })));
-        assert!(matches!(unframe(b"SOSTEST\0", 4, &f), Err(SnapshotError::Version { .. })));
-        assert!(matches!(unframe(b"OTHER\0\0\0", 3, &f), Err(SnapshotError::Magic { .. })));
+        assert!(matches!(
+            unframe(b"SOSTEST\0", 3, &f[..f.len() - 1]),
+            Err(SnapshotError::Truncated { .. })
+        ));
+        assert!(matches!(
+            unframe(b"SOSTEST\0", 4, &f),
+            Err(SnapshotError::Version { .. })
+        ));
+        assert!(matches!(
+            unframe(b"OTHER\0\0\0", 3, &f),
+            Err(SnapshotError::Magic { .. })
+        ));
         let mut bad = f.clone();
         *bad.last_mut().unwrap() ^= 1;
         assert_eq!(unframe(b"SOSTEST\0", 3, &bad), Err(SnapshotError::Checksum));

@@ -46,7 +46,10 @@ impl Chain {
     /// The longest beginning of `skills` that is among `trained` (the chains a set of learned
     /// skills knows; empty: any chain), at least its first skill. None for no skills.
     pub fn longest_trained(skills: &[u8], trained: &[Chain]) -> Option<Chain> {
-        (1..=skills.len()).rev().filter_map(|n| Chain::new(&skills[..n])).find(|c| c.len == 1 || trained.is_empty() || trained.contains(c))
+        (1..=skills.len())
+            .rev()
+            .filter_map(|n| Chain::new(&skills[..n]))
+            .find(|c| c.len == 1 || trained.is_empty() || trained.contains(c))
     }
 
     /// The chain of these skills with consecutive repeats removed (g → g is g); `None` when
@@ -98,14 +101,24 @@ impl Chain {
         let mut skills = Vec::new();
         for name in text.split('>') {
             let name = name.trim();
-            let g = domain.skill(name).ok_or_else(|| format!("unknown {domain} skill '{name}' in chain '{text}' (known: {})", domain.skill_names().join(", ")))?;
+            let g = domain.skill(name).ok_or_else(|| {
+                format!(
+                    "unknown {domain} skill '{name}' in chain '{text}' (known: {})",
+                    domain.skill_names().join(", ")
+                )
+            })?;
             skills.push(g.0);
         }
-        Chain::new(&skills).ok_or_else(|| format!("chain '{text}' must have 1 to {MAX_ORDER} skills"))
+        Chain::new(&skills)
+            .ok_or_else(|| format!("chain '{text}' must have 1 to {MAX_ORDER} skills"))
     }
 
     pub fn label(&self, domain: Domain) -> String {
-        self.skills().iter().map(|&g| domain.skill_names().get(g as usize).copied().unwrap_or("?")).collect::<Vec<_>>().join(">")
+        self.skills()
+            .iter()
+            .map(|&g| domain.skill_names().get(g as usize).copied().unwrap_or("?"))
+            .collect::<Vec<_>>()
+            .join(">")
     }
 
     pub fn to_skills(&self) -> Vec<Skill> {
@@ -114,7 +127,9 @@ impl Chain {
 }
 
 /// How the network sees the grid.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum View {
     /// The paper's (A.5): one learned encoding per (cell, object) of the W × H grid.
@@ -148,7 +163,9 @@ impl View {
             "grid" => Ok(View::Grid),
             "egocentric" => Ok(View::Egocentric),
             "egocentric_sectors" => Ok(View::EgocentricSectors),
-            _ => Err(format!("unknown view '{text}' (known: grid, egocentric, egocentric_sectors)")),
+            _ => Err(format!(
+                "unknown view '{text}' (known: grid, egocentric, egocentric_sectors)"
+            )),
         }
     }
 
@@ -242,12 +259,21 @@ fn low_level_actions() -> usize {
 }
 
 impl Spec {
-    pub fn new(config: &EnvConfig, max_order: usize, embed: usize, hidden: usize) -> Result<Spec, AgentError> {
+    pub fn new(
+        config: &EnvConfig,
+        max_order: usize,
+        embed: usize,
+        hidden: usize,
+    ) -> Result<Spec, AgentError> {
         if max_order == 0 || max_order > MAX_ORDER {
-            return Err(AgentError::Invalid(format!("max_order must be 1..{MAX_ORDER}, got {max_order}")));
+            return Err(AgentError::Invalid(format!(
+                "max_order must be 1..{MAX_ORDER}, got {max_order}"
+            )));
         }
         if embed == 0 || hidden == 0 {
-            return Err(AgentError::Invalid("embed and hidden must be positive".into()));
+            return Err(AgentError::Invalid(
+                "embed and hidden must be positive".into(),
+            ));
         }
         let (width, height) = config.grid_size();
         Ok(Spec {
@@ -271,12 +297,18 @@ impl Spec {
 
     /// This network with an object set encoder of `units` units (0: without one).
     pub fn with_objects(self, units: usize) -> Spec {
-        Spec { objects: units, ..self }
+        Spec {
+            objects: units,
+            ..self
+        }
     }
 
     /// This network's object set encoder with `layers` layers per object (1 or 2).
     pub fn with_object_layers(self, layers: usize) -> Spec {
-        Spec { object_layers: layers, ..self }
+        Spec {
+            object_layers: layers,
+            ..self
+        }
     }
 
     /// This network's first layer with (true) or without the per-position encodings.
@@ -286,7 +318,10 @@ impl Spec {
 
     /// This network's object set encoder with (true) or without the cells around the agent.
     pub fn with_object_local(self, local: bool) -> Spec {
-        Spec { object_local: local, ..self }
+        Spec {
+            object_local: local,
+            ..self
+        }
     }
 
     /// The side of the square of positions the network's cells lie on as rows × columns: the
@@ -310,7 +345,11 @@ impl Spec {
                 side * side
             }
         };
-        Spec { cells, view, ..self }
+        Spec {
+            cells,
+            view,
+            ..self
+        }
     }
 
     /// Grid cells of an observation (W × H).
@@ -323,12 +362,23 @@ impl Spec {
 
     /// The high-level network over `chains` chains (paper §3, "nth-Order HRL"): the skills'
     /// observation encoding without chain slots, one output per chain.
-    pub fn high(config: &EnvConfig, chains: usize, embed: usize, hidden: usize) -> Result<Spec, AgentError> {
+    pub fn high(
+        config: &EnvConfig,
+        chains: usize,
+        embed: usize,
+        hidden: usize,
+    ) -> Result<Spec, AgentError> {
         if chains == 0 || chains > MAX_HIGH_ACTIONS {
-            return Err(AgentError::Invalid(format!("the high level needs 1..={MAX_HIGH_ACTIONS} chains, got {chains}")));
+            return Err(AgentError::Invalid(format!(
+                "the high level needs 1..={MAX_HIGH_ACTIONS} chains, got {chains}"
+            )));
         }
         let low = Spec::new(config, 1, embed, hidden)?;
-        Ok(Spec { max_order: 0, actions: chains, ..low })
+        Ok(Spec {
+            max_order: 0,
+            actions: chains,
+            ..low
+        })
     }
 
     pub fn domain(&self) -> Domain {
@@ -338,7 +388,11 @@ impl Spec {
     /// Dense inputs before the chain slots: the domain's `Domain::dense` layout (direction, then
     /// carrying on Placement; flags, sketch slots and task id on Crafting).
     fn state_extra(&self) -> usize {
-        let sectors = if self.view == View::EgocentricSectors { SECTOR_INPUTS } else { 0 };
+        let sectors = if self.view == View::EgocentricSectors {
+            SECTOR_INPUTS
+        } else {
+            0
+        };
         sectors + self.domain.dense().iter().map(|d| d.width()).sum::<usize>()
     }
 
@@ -369,7 +423,13 @@ impl Spec {
 
     /// Appends one row: the grid's gather indices (cell p holding object o → p·NUM_OBJECTS + o)
     /// and the dense inputs. Short observations and out-of-range ids are clamped, not trusted.
-    pub fn encode(&self, obs: &[u8], chain: &Chain, cells_out: &mut Vec<u32>, extra_out: &mut Vec<f32>) {
+    pub fn encode(
+        &self,
+        obs: &[u8],
+        chain: &Chain,
+        cells_out: &mut Vec<u32>,
+        extra_out: &mut Vec<f32>,
+    ) {
         let byte = |i: usize| obs.get(i).copied().unwrap_or(0) as usize;
         let n = self.grid_cells();
         let mut counts = [0u8; SECTOR_INPUTS / 2];
@@ -380,7 +440,9 @@ impl Spec {
                 }
             }
             View::Egocentric => self.encode_egocentric(obs, byte(n) & 3, cells_out, None),
-            View::EgocentricSectors => self.encode_egocentric(obs, byte(n) & 3, cells_out, Some(&mut counts)),
+            View::EgocentricSectors => {
+                self.encode_egocentric(obs, byte(n) & 3, cells_out, Some(&mut counts))
+            }
         }
         let start = extra_out.len();
         extra_out.resize(start + self.extra(), 0.0);
@@ -426,11 +488,20 @@ impl Spec {
     /// The egocentric view's gather indices: position (f, r), f ahead and r to the right of the
     /// agent, at index (f + M − 1)·(2M − 1) + (r + M − 1); and, when given, into `counts` (per id of
     /// SECTOR_IDS, then per quarter: ahead, right, behind, left) the objects around the agent.
-    fn encode_egocentric(&self, obs: &[u8], dir: usize, cells_out: &mut Vec<u32>, mut counts: Option<&mut [u8; SECTOR_INPUTS / 2]>) {
+    fn encode_egocentric(
+        &self,
+        obs: &[u8],
+        dir: usize,
+        cells_out: &mut Vec<u32>,
+        mut counts: Option<&mut [u8; SECTOR_INPUTS / 2]>,
+    ) {
         let (w, h) = (self.width as i64, self.height as i64);
         let grid = &obs[..(self.grid_cells()).min(obs.len())];
         // The agent's cell (drawn over what lies under it); the centre if the bytes have none.
-        let at = grid.iter().position(|&id| id == sim::OBS_AGENT).unwrap_or((h / 2 * w + w / 2) as usize) as i64;
+        let at = grid
+            .iter()
+            .position(|&id| id == sim::OBS_AGENT)
+            .unwrap_or((h / 2 * w + w / 2) as usize) as i64;
         let (ax, ay) = (at % w, at / w);
         let (fx, fy) = [(1, 0), (0, 1), (-1, 0), (0, -1)][dir];
         let (rx, ry) = (-fy, fx);
@@ -440,12 +511,16 @@ impl Spec {
                 let p = ((f + m - 1) * (2 * m - 1) + (r + m - 1)) as usize;
                 let (x, y) = (ax + f * fx + r * rx, ay + f * fy + r * ry);
                 let o = if (0..w).contains(&x) && (0..h).contains(&y) {
-                    grid.get((y * w + x) as usize).map_or(0, |&b| (b as usize).min(NUM_OBJECTS - 1))
+                    grid.get((y * w + x) as usize)
+                        .map_or(0, |&b| (b as usize).min(NUM_OBJECTS - 1))
                 } else {
                     sim::OBS_WALL as usize
                 };
                 cells_out.push((p * NUM_OBJECTS + o) as u32);
-                if let Some(counts) = counts.as_deref_mut().filter(|_| SECTOR_IDS.contains(&o) && (f, r) != (0, 0)) {
+                if let Some(counts) = counts
+                    .as_deref_mut()
+                    .filter(|_| SECTOR_IDS.contains(&o) && (f, r) != (0, 0))
+                {
                     // Quarters by the larger offset; on a diagonal, ahead or behind.
                     let quarter = if f.abs() >= r.abs() {
                         if f > 0 {
@@ -479,9 +554,16 @@ mod tests {
         let mut old = json.as_object().unwrap().clone();
         old.remove("domain");
         old.insert("domain_crafting".into(), true.into());
-        assert_eq!(serde_json::from_value::<Spec>(old.clone().into()).unwrap(), spec, "domain_crafting: true is Crafting");
+        assert_eq!(
+            serde_json::from_value::<Spec>(old.clone().into()).unwrap(),
+            spec,
+            "domain_crafting: true is Crafting"
+        );
         old.insert("domain_crafting".into(), false.into());
-        assert_eq!(serde_json::from_value::<Spec>(old.into()).unwrap().domain, Domain::Placement);
+        assert_eq!(
+            serde_json::from_value::<Spec>(old.into()).unwrap().domain,
+            Domain::Placement
+        );
         // The dense inputs follow the domain's layout: direction, 14 flags, 4 sketch slots of 7
         // and a task id of 16.
         assert_eq!(spec.extra(), 4 + 14 + 4 * 7 + 16 + 2 * 6);
@@ -491,11 +573,16 @@ mod tests {
     #[test]
     fn chains_normalise_and_parse() {
         let c = Chain::parse(Domain::Placement, "red>blue").unwrap();
-        assert_eq!((c.skills(), c.rest().unwrap().skills()), (&[0u8, 1][..], &[1u8][..]));
+        assert_eq!(
+            (c.skills(), c.rest().unwrap().skills()),
+            (&[0u8, 1][..], &[1u8][..])
+        );
         assert_eq!(Chain::new(&[1, 1]).unwrap(), Chain::single(1));
         assert_eq!(Chain::single(1).rest(), None);
         assert_eq!(c.slot(3), 1, "a shorter chain repeats its last skill");
-        assert!(Chain::parse(Domain::Placement, "red>green").unwrap_err().contains("green"));
+        assert!(Chain::parse(Domain::Placement, "red>green")
+            .unwrap_err()
+            .contains("green"));
     }
 
     #[test]
@@ -507,14 +594,21 @@ mod tests {
         obs[spec.cells] = 2; // west
         obs[spec.cells + 1] = 1; // carrying red
         let (mut cells, mut extra) = (Vec::new(), Vec::new());
-        spec.encode(&obs, &Chain::parse(Domain::Placement, "red>blue").unwrap(), &mut cells, &mut extra);
+        spec.encode(
+            &obs,
+            &Chain::parse(Domain::Placement, "red>blue").unwrap(),
+            &mut cells,
+            &mut extra,
+        );
         assert_eq!(cells.len(), 32);
         assert_eq!((cells[0], cells[1]), (2, 11));
         assert_eq!(extra, vec![0., 0., 1., 0., 0., 1., 0., 1., 0., 0., 1.]);
         // Garbage never indexes out of range.
         let (mut cells, mut extra) = (Vec::new(), Vec::new());
         spec.encode(&[255u8; 3], &Chain::single(1), &mut cells, &mut extra);
-        assert!(cells.iter().all(|&i| (i as usize) < spec.cells * NUM_OBJECTS));
+        assert!(cells
+            .iter()
+            .all(|&i| (i as usize) < spec.cells * NUM_OBJECTS));
     }
 
     #[test]
@@ -531,22 +625,42 @@ mod tests {
         if let EnvConfig::Crafting(c) = &mut config {
             (c.width, c.height) = (6, 6);
         }
-        let spec = Spec::new(&config, 1, 4, 8).unwrap().with_view(View::Egocentric);
-        assert_eq!((spec.cells, spec.grid_cells(), spec.obs_len()), (121, 36, obs.len()));
+        let spec = Spec::new(&config, 1, 4, 8)
+            .unwrap()
+            .with_view(View::Egocentric);
+        assert_eq!(
+            (spec.cells, spec.grid_cells(), spec.obs_len()),
+            (121, 36, obs.len())
+        );
         let (mut cells, mut extra) = (Vec::new(), Vec::new());
         spec.encode(&obs, &Chain::single(0), &mut cells, &mut extra);
         let at = |f: i64, r: i64| cells[((f + 5) * 11 + (r + 5)) as usize] as usize % NUM_OBJECTS;
         assert_eq!(at(0, 0), sim::OBS_AGENT as usize);
-        assert_eq!((at(1, 0), at(0, 1), at(2, -1)), (4, 6, 9), "wood ahead, iron right, factory ahead-left");
-        assert_eq!((at(3, 0), at(5, 5), at(-1, 0)), (2, 2, 1), "the border, beyond the grid, and an empty cell behind");
-        assert!(cells.iter().enumerate().all(|(p, &i)| i as usize / NUM_OBJECTS == p));
+        assert_eq!(
+            (at(1, 0), at(0, 1), at(2, -1)),
+            (4, 6, 9),
+            "wood ahead, iron right, factory ahead-left"
+        );
+        assert_eq!(
+            (at(3, 0), at(5, 5), at(-1, 0)),
+            (2, 2, 1),
+            "the border, beyond the grid, and an empty cell behind"
+        );
+        assert!(cells
+            .iter()
+            .enumerate()
+            .all(|(p, &i)| i as usize / NUM_OBJECTS == p));
         // The dense inputs are the grid view's.
         let (mut c2, mut e2) = (Vec::new(), Vec::new());
-        Spec::new(&config, 1, 4, 8).unwrap().encode(&obs, &Chain::single(0), &mut c2, &mut e2);
+        Spec::new(&config, 1, 4, 8)
+            .unwrap()
+            .encode(&obs, &Chain::single(0), &mut c2, &mut e2);
         assert_eq!(extra, e2);
         // The sector summary: wood (id 4) ahead, iron (6) to the right, the factory (9) ahead
         // (two ahead, one left), one of each; then the grid view's dense inputs.
-        let sectors = Spec::new(&config, 1, 4, 8).unwrap().with_view(View::EgocentricSectors);
+        let sectors = Spec::new(&config, 1, 4, 8)
+            .unwrap()
+            .with_view(View::EgocentricSectors);
         let (mut c3, mut e3) = (Vec::new(), Vec::new());
         sectors.encode(&obs, &Chain::single(0), &mut c3, &mut e3);
         assert_eq!(c3, cells);
@@ -569,18 +683,30 @@ mod tests {
         env.write_obs(&mut obs);
         let mut as_skill_task = obs.clone();
         let n = as_skill_task.len();
-        assert!(obs[n - 5..].iter().all(|&b| b > 0), "axe's four sketch slots and its task id are set");
+        assert!(
+            obs[n - 5..].iter().all(|&b| b > 0),
+            "axe's four sketch slots and its task id are set"
+        );
         Domain::Crafting.clear_task_bytes(&mut as_skill_task);
-        assert!(as_skill_task[n - 5..].iter().all(|&b| b == 0) && as_skill_task[..n - 5] == obs[..n - 5], "only the task's bytes are cleared");
+        assert!(
+            as_skill_task[n - 5..].iter().all(|&b| b == 0)
+                && as_skill_task[..n - 5] == obs[..n - 5],
+            "only the task's bytes are cleared"
+        );
         let row = |spec: &Spec, o: &[u8]| {
             let (mut cells, mut extra) = (Vec::new(), Vec::new());
             spec.encode(o, &Chain::new(&[0, 4]).unwrap(), &mut cells, &mut extra);
             (cells, extra)
         };
-        let reads = Spec::new(&axe, 2, 8, 64).unwrap().with_view(View::EgocentricSectors);
+        let reads = Spec::new(&axe, 2, 8, 64)
+            .unwrap()
+            .with_view(View::EgocentricSectors);
         assert!(reads.task_inputs, "on by default");
         assert_ne!(row(&reads, &obs), row(&reads, &as_skill_task));
-        let blind = Spec { task_inputs: false, ..reads };
+        let blind = Spec {
+            task_inputs: false,
+            ..reads
+        };
         assert_eq!(row(&blind, &obs), row(&blind, &as_skill_task));
     }
 }

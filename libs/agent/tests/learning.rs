@@ -14,7 +14,8 @@ use sim::{Domain, EnvConfig, Task};
 
 fn task_env(base: &EnvConfig, name: &str) -> EnvConfig {
     let mut e = *base;
-    e.set_task(Task::parse(Domain::Placement, name).unwrap()).unwrap();
+    e.set_task(Task::parse(Domain::Placement, name).unwrap())
+        .unwrap();
     e
 }
 
@@ -22,17 +23,38 @@ fn task_env(base: &EnvConfig, name: &str) -> EnvConfig {
 fn skills_learned_with_sos_compose_and_first_order_skills_do_not() {
     let budget = 300_000;
     let fo = LocalConfig::placement(vec![Chain::single(0), Chain::single(1)], 1, budget).unwrap();
-    let sos = LocalConfig::placement(vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()], 1, budget).unwrap();
+    let sos = LocalConfig::placement(
+        vec![
+            Chain::single(0),
+            Chain::single(1),
+            Chain::new(&[0, 1]).unwrap(),
+        ],
+        1,
+        budget,
+    )
+    .unwrap();
     let (fo_net, sos_net) = std::thread::scope(|s| {
         let a = s.spawn(|| train(&fo, |_, _| {}).unwrap().online());
         let b = s.spawn(|| train(&sos, |_, _| {}).unwrap().online());
         (a.join().unwrap(), b.join().unwrap())
     });
     let both = EnvConfig::new(Task::parse(Domain::Placement, "both").unwrap());
-    let composed = |p: &agent::Params, order: u8| agent::eval::compose(p, &both, Order::N(order), 200, 16, 5).unwrap().success;
+    let composed = |p: &agent::Params, order: u8| {
+        agent::eval::compose(p, &both, Order::N(order), 200, 16, 5)
+            .unwrap()
+            .success
+    };
     // A skill task's sketch is the skill itself: composing it measures the skill alone.
-    let alone = |p: &agent::Params, name: &str| agent::eval::compose(p, &task_env(&fo.env, name), Order::N(1), 200, 16, 6).unwrap().success;
-    let (fo_red, fo_blue, fo_both) = (alone(&fo_net, "red"), alone(&fo_net, "blue"), composed(&fo_net, 1));
+    let alone = |p: &agent::Params, name: &str| {
+        agent::eval::compose(p, &task_env(&fo.env, name), Order::N(1), 200, 16, 6)
+            .unwrap()
+            .success
+    };
+    let (fo_red, fo_blue, fo_both) = (
+        alone(&fo_net, "red"),
+        alone(&fo_net, "blue"),
+        composed(&fo_net, 1),
+    );
     let sos_both = composed(&sos_net, 2);
     eprintln!("first order: red {fo_red:.2}, blue {fo_blue:.2}, composed {fo_both:.2}; SOS composed at order 2: {sos_both:.2}");
     assert!(fo_red >= 0.6 && fo_blue >= 0.6, "the first-order skills must be learned for the comparison to mean anything: red {fo_red}, blue {fo_blue}");
@@ -50,12 +72,29 @@ fn skills_learned_with_sos_compose_and_first_order_skills_do_not() {
 fn crafting_skills_learn_across_random_layouts_with_the_egocentric_view() {
     let chains = vec![Chain::single(0), Chain::single(1)];
     let mut c = LocalConfig::crafting(chains, "plank", 1, 120_000).unwrap();
-    c.tasks = ["wood", "grass"].iter().map(|n| Task::parse(Domain::Crafting, n).unwrap()).collect();
+    c.tasks = ["wood", "grass"]
+        .iter()
+        .map(|n| Task::parse(Domain::Crafting, n).unwrap())
+        .collect();
     c.view = agent::View::Egocentric;
     c.check_every = u64::MAX / 2;
     let net = train(&c, |_, _| {}).unwrap().online();
-    let alone = |name: &str| agent::eval::compose(&net, &EnvConfig::new(Task::parse(Domain::Crafting, name).unwrap()), Order::N(1), 200, 16, 6).unwrap().success;
+    let alone = |name: &str| {
+        agent::eval::compose(
+            &net,
+            &EnvConfig::new(Task::parse(Domain::Crafting, name).unwrap()),
+            Order::N(1),
+            200,
+            16,
+            6,
+        )
+        .unwrap()
+        .success
+    };
     let (wood, grass) = (alone("wood"), alone("grass"));
     eprintln!("crafting, egocentric view, 120k env steps: wood {wood:.2}, grass {grass:.2}");
-    assert!(wood >= 0.9 && grass >= 0.9, "get wood {wood}, get grass {grass} (each ≥ 0.9)");
+    assert!(
+        wood >= 0.9 && grass >= 0.9,
+        "get wood {wood}, get grass {grass} (each ≥ 0.9)"
+    );
 }

@@ -38,7 +38,9 @@ fn distance(a: &str, b: &str) -> usize {
     for i in 1..=a.len() {
         for j in 1..=b.len() {
             let cost = usize::from(a[i - 1] != b[j - 1]);
-            d[i][j] = (d[i - 1][j] + 1).min(d[i][j - 1] + 1).min(d[i - 1][j - 1] + cost);
+            d[i][j] = (d[i - 1][j] + 1)
+                .min(d[i][j - 1] + 1)
+                .min(d[i - 1][j - 1] + cost);
             if i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1] {
                 d[i][j] = d[i][j].min(d[i - 2][j - 2] + 1);
             }
@@ -49,13 +51,18 @@ fn distance(a: &str, b: &str) -> usize {
 
 /// The candidate nearest to `word`, when it is near enough to be what was meant.
 pub fn nearest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
-    let (best, d) = candidates.into_iter().map(|c| (c, distance(word, c))).min_by_key(|&(_, d)| d)?;
+    let (best, d) = candidates
+        .into_iter()
+        .map(|c| (c, distance(word, c)))
+        .min_by_key(|&(_, d)| d)?;
     (d <= (word.chars().count() / 3).max(2)).then_some(best)
 }
 
 /// ", did you mean `x`?" or nothing.
 fn suggestion(word: &str, candidates: &[&str]) -> String {
-    nearest(word, candidates.iter().copied()).map(|n| format!("; did you mean `{n}`?")).unwrap_or_default()
+    nearest(word, candidates.iter().copied())
+        .map(|n| format!("; did you mean `{n}`?"))
+        .unwrap_or_default()
 }
 
 /// The first key of `table` that a run config does not take, as a sentence naming it, the
@@ -63,33 +70,53 @@ fn suggestion(word: &str, candidates: &[&str]) -> String {
 pub fn unknown_key(table: &toml::Table) -> Option<String> {
     let known = known_keys();
     let sections: Vec<&str> = {
-        let mut s: Vec<&str> = known.iter().map(|k| k.split('.').next().unwrap_or(k)).collect();
+        let mut s: Vec<&str> = known
+            .iter()
+            .map(|k| k.split('.').next().unwrap_or(k))
+            .collect();
         s.dedup();
         s
     };
     for (section, value) in table {
         if !sections.contains(&section.as_str()) {
-            return Some(format!("unknown section [{section}]{} (sections: {})", suggestion(section, &sections), sections.join(", ")));
+            return Some(format!(
+                "unknown section [{section}]{} (sections: {})",
+                suggestion(section, &sections),
+                sections.join(", ")
+            ));
         }
-        let Some(fields) = value.as_table() else { continue };
+        let Some(fields) = value.as_table() else {
+            continue;
+        };
         if section == "hosts" {
             for (host, fields) in fields {
                 for field in fields.as_table().into_iter().flat_map(|t| t.keys()) {
                     if !HOST_FIELDS.contains(&field.as_str()) {
-                        return Some(format!("unknown key `hosts.{host}.{field}`{} (a host takes: {})", suggestion(field, &HOST_FIELDS), HOST_FIELDS.join(", ")));
+                        return Some(format!(
+                            "unknown key `hosts.{host}.{field}`{} (a host takes: {})",
+                            suggestion(field, &HOST_FIELDS),
+                            HOST_FIELDS.join(", ")
+                        ));
                     }
                 }
             }
             continue;
         }
-        let in_section: Vec<&str> = known.iter().filter_map(|k| k.strip_prefix(section.as_str())?.strip_prefix('.')).collect();
+        let in_section: Vec<&str> = known
+            .iter()
+            .filter_map(|k| k.strip_prefix(section.as_str())?.strip_prefix('.'))
+            .collect();
         for field in fields.keys() {
             if !in_section.contains(&field.as_str()) {
                 let hint = match nearest(field, in_section.iter().copied()) {
                     Some(n) => format!("; did you mean `{section}.{n}`?"),
                     None => {
                         // A key of another section, or nothing near: say where it is, or list the section's.
-                        let elsewhere: Vec<String> = known.iter().filter(|k| k.rsplit('.').next() == Some(field.as_str())).map(|k| format!("`{k}`")).collect();
+                        let elsewhere: Vec<String> = known
+                            .iter()
+                            .filter(|k| k.rsplit('.').next() == Some(field.as_str()))
+                            .map(|k| format!("`{k}`"))
+                            .collect();
                         if elsewhere.is_empty() {
                             format!(" ([{section}] takes: {})", in_section.join(", "))
                         } else {
@@ -111,16 +138,34 @@ mod tests {
     #[test]
     fn an_unknown_key_is_named_with_the_nearest_known_one() {
         let t = |text: &str| unknown_key(&toml::from_str(text).unwrap());
-        assert_eq!(t("[learner]\nbacth = 3\n").unwrap(), "unknown key `learner.bacth`; did you mean `learner.batch`?");
-        assert_eq!(t("[planner]\nordr = 2\n").unwrap(), "unknown key `planner.ordr`; did you mean `planner.order`?");
-        assert!(t("[lerner]\nbatch = 3\n").unwrap().starts_with("unknown section [lerner]; did you mean `learner`?"));
+        assert_eq!(
+            t("[learner]\nbacth = 3\n").unwrap(),
+            "unknown key `learner.bacth`; did you mean `learner.batch`?"
+        );
+        assert_eq!(
+            t("[planner]\nordr = 2\n").unwrap(),
+            "unknown key `planner.ordr`; did you mean `planner.order`?"
+        );
+        assert!(t("[lerner]\nbatch = 3\n")
+            .unwrap()
+            .starts_with("unknown section [lerner]; did you mean `learner`?"));
         assert_eq!(
             t("[env]\nbudget_env_steps = 3\n").unwrap(),
             "unknown key `env.budget_env_steps`; another section takes it: `high.budget_env_steps`, `learner.budget_env_steps`"
         );
-        assert!(t("[replay]\nzzzzzzzz = 1\n").unwrap().contains("[replay] takes: ") && t("[replay]\nzzzzzzzz = 1\n").unwrap().contains("capacity"));
-        assert!(t("[hosts.a]\nnodez = []\n").unwrap().contains("did you mean `nodes`?"));
-        assert_eq!(t("[run]\nspin_us = 3\nhost = \"a\"\n[train]\narms = []\n[hosts.a]\nnodes = []\n"), None);
+        assert!(
+            t("[replay]\nzzzzzzzz = 1\n")
+                .unwrap()
+                .contains("[replay] takes: ")
+                && t("[replay]\nzzzzzzzz = 1\n").unwrap().contains("capacity")
+        );
+        assert!(t("[hosts.a]\nnodez = []\n")
+            .unwrap()
+            .contains("did you mean `nodes`?"));
+        assert_eq!(
+            t("[run]\nspin_us = 3\nhost = \"a\"\n[train]\narms = []\n[hosts.a]\nnodes = []\n"),
+            None
+        );
         assert_eq!(nearest("xyz", ["batch", "order"]), None);
     }
 }

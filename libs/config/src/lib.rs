@@ -84,7 +84,15 @@ pub struct RunConfig {
 }
 
 /// The node kinds a run can start, in start order (the bridge first: it stops last).
-pub const NODES: [Node; 7] = [Node::Bridge, Node::Env, Node::Planner, Node::Executor, Node::Replay, Node::Learner, Node::HighLearner];
+pub const NODES: [Node; 7] = [
+    Node::Bridge,
+    Node::Env,
+    Node::Planner,
+    Node::Executor,
+    Node::Replay,
+    Node::Learner,
+    Node::HighLearner,
+];
 
 /// The program a node runs and its role arguments: the high-level learner is the learner
 /// binary in its high role.
@@ -113,9 +121,17 @@ impl RunConfig {
         Self::parse(&text, &path.display().to_string(), overrides)
     }
 
-    pub fn parse(text: &str, path: &str, overrides: &[(String, String)]) -> Result<RunConfig, ConfigError> {
-        let invalid = |message: String| ConfigError::Invalid { path: path.to_string(), message };
-        let mut table: toml::Table = toml::from_str(text).map_err(|e| invalid(one_line(&e.to_string())))?;
+    pub fn parse(
+        text: &str,
+        path: &str,
+        overrides: &[(String, String)],
+    ) -> Result<RunConfig, ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid {
+            path: path.to_string(),
+            message,
+        };
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| invalid(one_line(&e.to_string())))?;
         if table.contains_key("experiment") || table.contains_key("domain") {
             return Err(invalid(format!("this is an experiment config ([experiment], [[domain]]), not a run config: run it with `sos experiment {path}`")));
         }
@@ -124,7 +140,10 @@ impl RunConfig {
         }
         for (key, value) in overrides {
             // An override's own mistakes are its own, not the file's.
-            let blame = |message: String| ConfigError::Invalid { path: format!("--set {key}={value}"), message };
+            let blame = |message: String| ConfigError::Invalid {
+                path: format!("--set {key}={value}"),
+                message,
+            };
             let mut alone = toml::Table::new();
             set_key(&mut alone, key, value).map_err(blame)?;
             if let Some(message) = keys::unknown_key(&alone) {
@@ -132,7 +151,8 @@ impl RunConfig {
             }
             set_key(&mut table, key, value).map_err(invalid)?;
         }
-        let config: RunConfig = RunConfig::deserialize(table).map_err(|e| invalid(one_line(&e.to_string())))?;
+        let config: RunConfig =
+            RunConfig::deserialize(table).map_err(|e| invalid(one_line(&e.to_string())))?;
         config.validate().map_err(invalid)?;
         Ok(config)
     }
@@ -143,7 +163,10 @@ impl RunConfig {
         ranges::check(self)?;
         let env = self.env.env_config()?;
         if self.planner.order as usize > MAX_ORDER {
-            return Err(format!("planner.order must be 0 (the whole sketch) or 1..={MAX_ORDER}, got {}", self.planner.order));
+            return Err(format!(
+                "planner.order must be 0 (the whole sketch) or 1..={MAX_ORDER}, got {}",
+                self.planner.order
+            ));
         }
         if self.planner.kind == PlannerKind::Dqn && self.executor.skill_step_limit > 255 {
             return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
@@ -152,18 +175,25 @@ impl RunConfig {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());
         }
         if self.planner.kind == PlannerKind::Dqn {
-            let n = self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?.len();
+            let n = self
+                .chain_set(&self.planner.chains)
+                .map_err(|e| format!("planner.chains: {e}"))?
+                .len();
             if n > MAX_HIGH_CHAINS {
                 return Err(format!("planner.chains: the dqn planner takes at most {MAX_HIGH_CHAINS} chains, got {n}"));
             }
         }
-        if self.planner.kind != PlannerKind::Sampler && !env.task().is_composite() && self.planner.order > 1 {
+        if self.planner.kind != PlannerKind::Sampler
+            && !env.task().is_composite()
+            && self.planner.order > 1
+        {
             return Err("planner.order above 1 needs a composite env.task".into());
         }
         if self.env.skill_tasks() && self.planner.kind != PlannerKind::Sampler {
             return Err("env.task 'skills' needs planner.kind 'sampler'".into());
         }
-        self.chain_set(&self.planner.chains).map_err(|e| format!("planner.chains: {e}"))?;
+        self.chain_set(&self.planner.chains)
+            .map_err(|e| format!("planner.chains: {e}"))?;
         if self.train.arms.as_ref().is_some_and(Vec::is_empty) {
             return Err("train.arms is empty: name at least one arm (first_order, sos, third_order), or leave the key out for a plain node set".into());
         }
@@ -171,20 +201,30 @@ impl RunConfig {
             let chains = self.train.chains(arm);
             let mut c = self.clone();
             c.learner.max_order = c.learner.max_order.max(arm.min_order());
-            c.chain_set(chains).map_err(|e| format!("train.{arm}_chains: {e}"))?;
+            c.chain_set(chains)
+                .map_err(|e| format!("train.{arm}_chains: {e}"))?;
         }
-        if !self.train.arms().is_empty() && self.train.skills == SkillSource::Learned && self.learner.budget_env_steps == 0 {
+        if !self.train.arms().is_empty()
+            && self.train.skills == SkillSource::Learned
+            && self.learner.budget_env_steps == 0
+        {
             return Err("learner.budget_env_steps must be positive in a training config (train.arms): each arm's skill stage ends at it".into());
         }
         if self.train.check_every_env_steps > 0 && self.train.check_episodes == 0 {
-            return Err("train.check_episodes must be positive when train.check_every_env_steps is".into());
+            return Err(
+                "train.check_episodes must be positive when train.check_every_env_steps is".into(),
+            );
         }
-        if self.train.keep_checked && self.train.check_every_env_steps == 0 && self.high.check_every_env_steps == 0 {
+        if self.train.keep_checked
+            && self.train.check_every_env_steps == 0
+            && self.high.check_every_env_steps == 0
+        {
             return Err("train.keep_checked keeps the checkpoints the checks compose, but train.check_every_env_steps and high.check_every_env_steps are both 0".into());
         }
         if !self.train.eval_task.is_empty() {
             for name in self.train.eval_task.split(',').map(str::trim) {
-                let t = Task::parse(self.env.domain()?, name).map_err(|e| format!("train.eval_task: {e}"))?;
+                let t = Task::parse(self.env.domain()?, name)
+                    .map_err(|e| format!("train.eval_task: {e}"))?;
                 if !t.is_composite() {
                     return Err(format!("train.eval_task: '{name}' is not a composite task"));
                 }
@@ -226,14 +266,22 @@ impl RunConfig {
             .map(|text| {
                 let mut out: Vec<u8> = Vec::new();
                 for name in text.split('>') {
-                    let g =
-                        domain.skill(name.trim()).ok_or_else(|| format!("unknown {domain} skill '{}' in '{text}' (known: {})", name.trim(), domain.skill_names().join(", ")))?;
+                    let g = domain.skill(name.trim()).ok_or_else(|| {
+                        format!(
+                            "unknown {domain} skill '{}' in '{text}' (known: {})",
+                            name.trim(),
+                            domain.skill_names().join(", ")
+                        )
+                    })?;
                     if out.last() != Some(&g.0) {
                         out.push(g.0);
                     }
                 }
                 if out.len() > self.learner.max_order {
-                    return Err(format!("chain '{text}' is longer than learner.max_order = {}", self.learner.max_order));
+                    return Err(format!(
+                        "chain '{text}' is longer than learner.max_order = {}",
+                        self.learner.max_order
+                    ));
                 }
                 Ok(out)
             })
@@ -262,7 +310,10 @@ impl RunConfig {
             .with_object_layers(l.object_layers)
             .with_positions(l.positions)
             .with_object_local(l.object_local);
-        Ok(agent::Spec { task_inputs: l.task_inputs, ..spec })
+        Ok(agent::Spec {
+            task_inputs: l.task_inputs,
+            ..spec
+        })
     }
 
     /// The high-level network (`[high]`) over its actions.
@@ -270,7 +321,9 @@ impl RunConfig {
         let env = self.env.env_config()?;
         let actions = self.high_actions()?.len();
         let h = &self.high;
-        Ok(agent::Spec::high(&env, actions, h.embed, h.hidden).map_err(|e| e.to_string())?.with_view(h.view))
+        Ok(agent::Spec::high(&env, actions, h.embed, h.hidden)
+            .map_err(|e| e.to_string())?
+            .with_view(h.view))
     }
 
     /// What the high level's actions stand for, over the planner's chains (`high.actions`).
@@ -278,7 +331,13 @@ impl RunConfig {
         let chains = self.chain_set(&self.planner.chains)?;
         Ok(match self.high.actions {
             HighActionKind::Chains => agent::HighActions::Chains {
-                chains: chains.iter().map(|c| agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))).collect::<Result<_, _>>()?,
+                chains: chains
+                    .iter()
+                    .map(|c| {
+                        agent::Chain::new(c)
+                            .ok_or_else(|| format!("chain {c:?} is empty or too long"))
+                    })
+                    .collect::<Result<_, _>>()?,
                 offer: self.high.offer,
                 tools: self.env.domain()?.tools(),
             },
@@ -286,7 +345,11 @@ impl RunConfig {
                 skills: self.env.domain()?.num_skills(),
                 order: chains.iter().map(Vec::len).max().unwrap_or(1),
                 // The exact oracle runs any chain; learned skills only their own.
-                trained: if self.executor.backend == Backend::Oracle { Vec::new() } else { chains.iter().filter_map(|c| agent::Chain::new(c)).collect() },
+                trained: if self.executor.backend == Backend::Oracle {
+                    Vec::new()
+                } else {
+                    chains.iter().filter_map(|c| agent::Chain::new(c)).collect()
+                },
                 offer: self.high.offer,
                 tools: self.env.domain()?.tools(),
             },
@@ -330,34 +393,72 @@ impl RunConfig {
 
     /// The host whose part runs the replay server (and the learners): None on one host.
     pub fn learner_host(&self) -> Option<&str> {
-        self.hosts.iter().find(|(_, h)| h.nodes.contains(&Node::Replay)).map(|(name, _)| name.as_str())
+        self.hosts
+            .iter()
+            .find(|(_, h)| h.nodes.contains(&Node::Replay))
+            .map(|(name, _)| name.as_str())
     }
 
     /// The host parts' checks: names, every node on exactly one host, the replay with the
     /// learners, an explicit endpoint.
     fn validate_hosts(&self) -> Result<(), String> {
         if self.hosts.is_empty() {
-            return if self.run.host.is_empty() { Ok(()) } else { Err(format!("run.host '{}' needs a [hosts] section naming it", self.run.host)) };
+            return if self.run.host.is_empty() {
+                Ok(())
+            } else {
+                Err(format!(
+                    "run.host '{}' needs a [hosts] section naming it",
+                    self.run.host
+                ))
+            };
         }
         for (name, host) in &self.hosts {
             messages::check_host_name(name).map_err(|e| format!("hosts.{name}: {e}"))?;
             if host.nodes.contains(&Node::Bridge) {
-                return Err(format!("hosts.{name}.nodes: the bridge is started on every host; leave it out"));
+                return Err(format!(
+                    "hosts.{name}.nodes: the bridge is started on every host; leave it out"
+                ));
             }
         }
         if !self.run.host.is_empty() && !self.hosts.contains_key(&self.run.host) {
-            return Err(format!("run.host '{}' is not one of [hosts]: {}", self.run.host, self.hosts.keys().cloned().collect::<Vec<_>>().join(", ")));
+            return Err(format!(
+                "run.host '{}' is not one of [hosts]: {}",
+                self.run.host,
+                self.hosts.keys().cloned().collect::<Vec<_>>().join(", ")
+            ));
         }
-        let all = RunConfig { hosts: Default::default(), run: RunSection { host: String::new(), ..self.run.clone() }, ..self.clone() }.nodes();
+        let all = RunConfig {
+            hosts: Default::default(),
+            run: RunSection {
+                host: String::new(),
+                ..self.run.clone()
+            },
+            ..self.clone()
+        }
+        .nodes();
         for n in &all {
-            let on: Vec<&str> = self.hosts.iter().filter(|(_, h)| h.nodes.contains(n)).map(|(k, _)| k.as_str()).collect();
+            let on: Vec<&str> = self
+                .hosts
+                .iter()
+                .filter(|(_, h)| h.nodes.contains(n))
+                .map(|(k, _)| k.as_str())
+                .collect();
             if on.len() != 1 {
-                return Err(format!("hosts: node {n} must run on exactly one host, found on {}", if on.is_empty() { "none".into() } else { on.join(" and ") }));
+                return Err(format!(
+                    "hosts: node {n} must run on exactly one host, found on {}",
+                    if on.is_empty() {
+                        "none".into()
+                    } else {
+                        on.join(" and ")
+                    }
+                ));
             }
         }
         for (name, host) in &self.hosts {
             if let Some(n) = host.nodes.iter().find(|n| !all.contains(n)) {
-                return Err(format!("hosts.{name}.nodes: {n} does not run in this config"));
+                return Err(format!(
+                    "hosts.{name}.nodes: {n} does not run in this config"
+                ));
             }
         }
         if !self.learning() {
@@ -370,9 +471,12 @@ impl RunConfig {
             }
         }
         let explicit = |key: &str, e: &str| {
-            let ok = e
-                .split_once('/')
-                .is_some_and(|(proto, addr)| !proto.is_empty() && addr.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok_and(|p| p > 0)));
+            let ok = e.split_once('/').is_some_and(|(proto, addr)| {
+                !proto.is_empty()
+                    && addr.rsplit_once(':').is_some_and(|(h, p)| {
+                        !h.is_empty() && p.parse::<u16>().is_ok_and(|p| p > 0)
+                    })
+            });
             if ok {
                 Ok(())
             } else {
@@ -397,21 +501,40 @@ impl RunConfig {
     /// Left out are what each host may set for itself: where its files are, its checkpoints to
     /// act from, its timings, restart policies and link buffers, and which part it is.
     pub fn shared_settings(&self) -> std::collections::BTreeMap<String, String> {
-        const OWN: [&str; 9] =
-            ["run.host", "run.state_dir", "run.grace_s", "run.spin_us", "run.hang_s", "run.metrics_rotate_mb", "executor.checkpoint", "planner.checkpoint", "bridge"];
+        const OWN: [&str; 9] = [
+            "run.host",
+            "run.state_dir",
+            "run.grace_s",
+            "run.spin_us",
+            "run.hang_s",
+            "run.metrics_rotate_mb",
+            "executor.checkpoint",
+            "planner.checkpoint",
+            "bridge",
+        ];
         let mut out = std::collections::BTreeMap::new();
-        let Ok(table) = toml::Table::try_from(self) else { return out };
+        let Ok(table) = toml::Table::try_from(self) else {
+            return out;
+        };
         for (section, value) in table {
-            let Some(fields) = value.as_table() else { continue };
+            let Some(fields) = value.as_table() else {
+                continue;
+            };
             for (name, value) in fields {
                 let key = format!("{section}.{name}");
-                if OWN.contains(&key.as_str()) || OWN.contains(&section.as_str()) || name == "restart" {
+                if OWN.contains(&key.as_str())
+                    || OWN.contains(&section.as_str())
+                    || name == "restart"
+                {
                     continue;
                 }
                 match value.as_table() {
                     // `[hosts.NAME]`: which nodes it runs, not how it reaches the others.
                     Some(host) => {
-                        out.insert(format!("{key}.nodes"), host.get("nodes").map(|v| v.to_string()).unwrap_or_default());
+                        out.insert(
+                            format!("{key}.nodes"),
+                            host.get("nodes").map(|v| v.to_string()).unwrap_or_default(),
+                        );
                     }
                     None => {
                         out.insert(key, value.to_string());
@@ -425,7 +548,13 @@ impl RunConfig {
     /// The replay tables a node set of this config allocates: the key that sizes each, its
     /// capacity and the bytes it takes.
     pub fn replay_tables(&self) -> Vec<(&'static str, usize, u64)> {
-        let table = |key, capacity| (key, capacity, agent::replay::table_bytes::<messages::Transition>(capacity));
+        let table = |key, capacity| {
+            (
+                key,
+                capacity,
+                agent::replay::table_bytes::<messages::Transition>(capacity),
+            )
+        };
         let mut tables = Vec::new();
         if self.learner.enabled {
             tables.push(table("replay.capacity", self.replay.capacity));
@@ -522,44 +651,83 @@ const MAX_CONFIG_BYTES: u64 = 1 << 20;
 /// named by mistake would be read without end).
 pub(crate) fn read_text(path: &Path) -> Result<String, ConfigError> {
     use std::io::Read;
-    let read = |error| ConfigError::Read { path: path.display().to_string(), error };
-    let invalid = |message: String| ConfigError::Invalid { path: path.display().to_string(), message };
+    let read = |error| ConfigError::Read {
+        path: path.display().to_string(),
+        error,
+    };
+    let invalid = |message: String| ConfigError::Invalid {
+        path: path.display().to_string(),
+        message,
+    };
     let meta = std::fs::metadata(path).map_err(read)?;
     if !meta.is_file() {
-        return Err(invalid("not a regular file: a config is a TOML file".into()));
+        return Err(invalid(
+            "not a regular file: a config is a TOML file".into(),
+        ));
     }
     let mut bytes = Vec::new();
-    std::fs::File::open(path).map_err(read)?.take(MAX_CONFIG_BYTES + 1).read_to_end(&mut bytes).map_err(read)?;
+    std::fs::File::open(path)
+        .map_err(read)?
+        .take(MAX_CONFIG_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(read)?;
     if bytes.len() as u64 > MAX_CONFIG_BYTES {
-        return Err(invalid(format!("over {} KiB: a config is a TOML file of a few KiB", MAX_CONFIG_BYTES >> 10)));
+        return Err(invalid(format!(
+            "over {} KiB: a config is a TOML file of a few KiB",
+            MAX_CONFIG_BYTES >> 10
+        )));
     }
-    String::from_utf8(bytes).map_err(|e| invalid(format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to())))
+    String::from_utf8(bytes).map_err(|e| {
+        invalid(format!(
+            "not UTF-8 text (byte {})",
+            e.utf8_error().valid_up_to()
+        ))
+    })
 }
 
 fn one_line(s: &str) -> String {
-    s.lines().map(str::trim).filter(|l| !l.is_empty() && *l != "|").collect::<Vec<_>>().join(" ")
+    s.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && *l != "|")
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Sets `section.key` (or `key` at the top) to `value`, read as a TOML value where it parses
 /// (numbers, booleans) and as a string otherwise.
 pub fn set_key(table: &mut toml::Table, key: &str, value: &str) -> Result<(), String> {
-    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
     let mut parts: Vec<&str> = key.split('.').collect();
-    let last = parts.pop().filter(|k| !k.is_empty()).ok_or_else(|| format!("bad key '{key}'"))?;
+    let last = parts
+        .pop()
+        .filter(|k| !k.is_empty())
+        .ok_or_else(|| format!("bad key '{key}'"))?;
     let mut t = table;
     for p in parts {
-        t = t.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default())).as_table_mut().ok_or_else(|| format!("'{p}' in '{key}' is not a section"))?;
+        t = t
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .ok_or_else(|| format!("'{p}' in '{key}' is not a section"))?;
     }
     t.insert(last.to_string(), parsed);
     Ok(())
 }
 
 /// Parses `key=value` words (the `--set` flags).
-pub fn parse_overrides(words: &[String], section: Option<&str>) -> Result<Vec<(String, String)>, String> {
+pub fn parse_overrides(
+    words: &[String],
+    section: Option<&str>,
+) -> Result<Vec<(String, String)>, String> {
     words
         .iter()
         .map(|w| {
-            let (k, v) = w.split_once('=').ok_or_else(|| format!("--set expects key=value, got '{w}'"))?;
+            let (k, v) = w
+                .split_once('=')
+                .ok_or_else(|| format!("--set expects key=value, got '{w}'"))?;
             let k = match section {
                 Some(s) if !k.contains('.') => format!("{s}.{k}"),
                 _ => k.to_string(),
@@ -575,52 +743,119 @@ mod tests {
 
     #[test]
     fn host_parts_share_what_shapes_the_learning_and_keep_their_own_timings() {
-        let split = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/split-placement.toml");
-        let set = |pairs: &[(&str, &str)]| pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<Vec<_>>();
+        let split =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/split-placement.toml");
+        let set = |pairs: &[(&str, &str)]| {
+            pairs
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect::<Vec<_>>()
+        };
         let learner = RunConfig::load(&split, &set(&[("run.host", "\"learner\"")])).unwrap();
         let hosts: Vec<String> = learner.hosts.keys().cloned().collect();
-        let actor_host = hosts.iter().find(|h| learner.learner_host() != Some(h.as_str())).unwrap();
-        let actor = RunConfig::load(&split, &set(&[("run.host", &format!("\"{actor_host}\"")), ("run.spin_us", "10"), ("bridge.spool", "16")])).unwrap();
-        assert_eq!(learner.shared_settings(), actor.shared_settings(), "the part and the timings are a host's own");
-        let crafting =
-            RunConfig::load(&split, &set(&[("env.domain", "\"crafting\""), ("planner.chains", "[\"wood\", \"grass\"]"), ("env.curriculum", "false"), ("learner.lr", "0.001")]))
-                .unwrap();
+        let actor_host = hosts
+            .iter()
+            .find(|h| learner.learner_host() != Some(h.as_str()))
+            .unwrap();
+        let actor = RunConfig::load(
+            &split,
+            &set(&[
+                ("run.host", &format!("\"{actor_host}\"")),
+                ("run.spin_us", "10"),
+                ("bridge.spool", "16"),
+            ]),
+        )
+        .unwrap();
+        assert_eq!(
+            learner.shared_settings(),
+            actor.shared_settings(),
+            "the part and the timings are a host's own"
+        );
+        let crafting = RunConfig::load(
+            &split,
+            &set(&[
+                ("env.domain", "\"crafting\""),
+                ("planner.chains", "[\"wood\", \"grass\"]"),
+                ("env.curriculum", "false"),
+                ("learner.lr", "0.001"),
+            ]),
+        )
+        .unwrap();
         let (a, b) = (learner.shared_settings(), crafting.shared_settings());
         let differ: Vec<&String> = a.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
-        for key in ["env.domain", "planner.chains", "env.curriculum", "learner.lr"] {
-            assert!(differ.iter().any(|k| *k == key), "{key} not among {differ:?}");
+        for key in [
+            "env.domain",
+            "planner.chains",
+            "env.curriculum",
+            "learner.lr",
+        ] {
+            assert!(
+                differ.iter().any(|k| *k == key),
+                "{key} not among {differ:?}"
+            );
         }
     }
 
     #[test]
     fn a_bad_override_is_blamed_on_itself_and_a_config_of_the_wrong_kind_names_its_command() {
         let set = [("learner.bacth".to_string(), "3".to_string())];
-        let e = RunConfig::parse("[learner]\nbatch = 4\n", "configs/x.toml", &set).unwrap_err().to_string();
-        assert_eq!(e, "--set learner.bacth=3: unknown key `learner.bacth`; did you mean `learner.batch`?");
-        let e = RunConfig::parse("[experiment]\nseeds = 2\n[[domain]]\nconfig = \"a.toml\"\n", "e.toml", &[]).unwrap_err().to_string();
-        assert!(e.contains("experiment config") && e.contains("`sos experiment e.toml`"), "{e}");
-        let e = ExperimentConfig::parse("[run]\nseed = 1\n[env]\ndomain = \"placement\"\n", "r.toml").unwrap_err().to_string();
-        assert!(e.contains("run config") && e.contains("`sos run r.toml`"), "{e}");
+        let e = RunConfig::parse("[learner]\nbatch = 4\n", "configs/x.toml", &set)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "--set learner.bacth=3: unknown key `learner.bacth`; did you mean `learner.batch`?"
+        );
+        let e = RunConfig::parse(
+            "[experiment]\nseeds = 2\n[[domain]]\nconfig = \"a.toml\"\n",
+            "e.toml",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("experiment config") && e.contains("`sos experiment e.toml`"),
+            "{e}"
+        );
+        let e =
+            ExperimentConfig::parse("[run]\nseed = 1\n[env]\ndomain = \"placement\"\n", "r.toml")
+                .unwrap_err()
+                .to_string();
+        assert!(
+            e.contains("run config") && e.contains("`sos run r.toml`"),
+            "{e}"
+        );
     }
 
     #[test]
     fn a_device_or_a_huge_file_is_not_read_as_a_config() {
-        let e = RunConfig::load(Path::new("/dev/zero"), &[]).unwrap_err().to_string();
+        let e = RunConfig::load(Path::new("/dev/zero"), &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("/dev/zero: not a regular file"), "{e}");
         let dir = tempfile::tempdir().unwrap();
         let big = dir.path().join("big.toml");
         std::fs::write(&big, vec![b'#'; (MAX_CONFIG_BYTES + 10) as usize]).unwrap();
         let e = RunConfig::load(&big, &[]).unwrap_err().to_string();
         assert!(e.contains("over 1024 KiB"), "{e}");
-        let e = ExperimentConfig::load(Path::new("/dev/zero")).unwrap_err().to_string();
+        let e = ExperimentConfig::load(Path::new("/dev/zero"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not a regular file"), "{e}");
     }
 
     #[test]
     fn unknown_keys_name_the_key_and_file() {
-        let e = RunConfig::parse("[planner]\nordr = 2\n", "configs/x.toml", &[]).unwrap_err().to_string();
-        assert!(e.starts_with("configs/x.toml: ") && e.contains("ordr"), "{e}");
-        let e = RunConfig::parse("[plannr]\n", "x.toml", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[planner]\nordr = 2\n", "configs/x.toml", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("configs/x.toml: ") && e.contains("ordr"),
+            "{e}"
+        );
+        let e = RunConfig::parse("[plannr]\n", "x.toml", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("plannr"), "{e}");
         assert!(!e.contains('\n'));
     }
@@ -647,7 +882,9 @@ mod tests {
                 let path = entry.path();
                 if path.is_dir() {
                     dirs.push(path);
-                } else if path.extension().is_some_and(|x| x == "toml") && dir.ends_with("experiments") {
+                } else if path.extension().is_some_and(|x| x == "toml")
+                    && dir.ends_with("experiments")
+                {
                     // An experiment: its own format, and every domain's run config loads.
                     let e = ExperimentConfig::load(&path).unwrap_or_else(|e| panic!("{e}"));
                     e.domains(&path).unwrap_or_else(|e| panic!("{e}"));
@@ -663,48 +900,112 @@ mod tests {
 
     #[test]
     fn overrides_and_validation() {
-        let c = RunConfig::parse("[planner]\norder = 1\n", "x", &[("planner.order".into(), "2".into())]).unwrap();
+        let c = RunConfig::parse(
+            "[planner]\norder = 1\n",
+            "x",
+            &[("planner.order".into(), "2".into())],
+        )
+        .unwrap();
         assert_eq!(c.planner.order, 2);
-        let e = RunConfig::parse("", "x", &[("planner.kind".into(), "psychic".into())]).unwrap_err().to_string();
+        let e = RunConfig::parse("", "x", &[("planner.kind".into(), "psychic".into())])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("planner.kind"), "{e}");
-        let e = RunConfig::parse("[env]\nenvs = 65\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[env]\nenvs = 65\n", "x", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("env.envs"), "{e}");
-        assert_eq!(parse_overrides(&["order=2".into()], Some("planner")).unwrap(), vec![("planner.order".to_string(), "2".to_string())]);
+        assert_eq!(
+            parse_overrides(&["order=2".into()], Some("planner")).unwrap(),
+            vec![("planner.order".to_string(), "2".to_string())]
+        );
         for (bad, key) in [
-            ("objects = 300\nview = \"egocentric_sectors\"", "learner.objects"),
+            (
+                "objects = 300\nview = \"egocentric_sectors\"",
+                "learner.objects",
+            ),
             ("objects = 64", "learner.objects needs an egocentric view"),
-            ("objects = 64\nview = \"egocentric_sectors\"\nobject_layers = 3", "learner.object_layers"),
+            (
+                "objects = 64\nview = \"egocentric_sectors\"\nobject_layers = 3",
+                "learner.object_layers",
+            ),
             ("positions = false", "learner.positions"),
             ("object_local = true", "learner.object_local"),
         ] {
-            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[]).unwrap_err().to_string();
+            let e = RunConfig::parse(&format!("[learner]\n{bad}\n"), "x", &[])
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(key), "{bad}: {e}");
         }
         let c = RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\nobject_local = true\n", "x", &[]).unwrap();
         let s = c.skills_spec().unwrap();
-        assert_eq!((s.objects, s.object_layers, s.positions, s.object_local), (64, 2, false, true));
-        let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[]).unwrap_err().to_string();
+        assert_eq!(
+            (s.objects, s.object_layers, s.positions, s.object_local),
+            (64, 2, false, true)
+        );
+        let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("learner.beta"), "{e}");
-        let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[replay]\nsnapshot_every_s = -5\n", "x", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("replay.snapshot_every_s"), "{e}");
-        let e = RunConfig::parse("[replay]\nsuccess_share = 1.0\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[replay]\nsuccess_share = 1.0\n", "x", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("replay.success_share"), "{e}");
-        let e = RunConfig::parse("[learner]\nview = \"fisheye\"\n", "x", &[]).unwrap_err().to_string();
-        assert!(e.contains("view") && e.contains("fisheye") && e.contains("egocentric"), "{e}");
-        let e = RunConfig::parse("[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[learner]\nview = \"fisheye\"\n", "x", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("view") && e.contains("fisheye") && e.contains("egocentric"),
+            "{e}"
+        );
+        let e = RunConfig::parse(
+            "[learner]\nrelabel = \"sampled\"\nrelabel_sample = 0\n",
+            "x",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("learner.relabel_sample"), "{e}");
-        let e = RunConfig::parse("[learner]\nrelabel_handovers = true\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[learner]\nrelabel_handovers = true\n", "x", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("learner.relabel_handovers"), "{e}");
-        assert!(RunConfig::parse("[learner]\nrelabel = \"singles\"\nrelabel_handovers = true\n", "x", &[]).is_ok());
+        assert!(RunConfig::parse(
+            "[learner]\nrelabel = \"singles\"\nrelabel_handovers = true\n",
+            "x",
+            &[]
+        )
+        .is_ok());
         assert!(
             RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n[high]\ncheck_every_env_steps = 1000\n", "x", &[]).is_ok(),
             "the high stage's checks are on"
         );
-        let e = RunConfig::parse("[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse(
+            "[train]\nkeep_checked = true\ncheck_every_env_steps = 0\n",
+            "x",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("train.keep_checked"), "{e}");
-        let e = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"plank,wood\"\n", "x", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse(
+            "[env]\ndomain = \"crafting\"\ntask = \"plank,wood\"\n",
+            "x",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("mixes"), "{e}");
-        let c = RunConfig::parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"sketch\"\n", "x", &[]).unwrap();
+        let c = RunConfig::parse(
+            "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"sketch\"\n",
+            "x",
+            &[],
+        )
+        .unwrap();
         assert_eq!(c.env.tasks().unwrap().len(), 8);
         let round = RunConfig::parse(&RunConfig::default().to_toml(), "x", &[]).unwrap();
         assert_eq!(round, RunConfig::default());
@@ -725,24 +1026,50 @@ mod tests {
             ("env.restart", "sometimes", "on-failure"),
             ("executor.loop_guard", "on", "compose"),
         ] {
-            let e = RunConfig::parse("", "x.toml", &[(key.into(), bad.into())]).unwrap_err().to_string();
+            let e = RunConfig::parse("", "x.toml", &[(key.into(), bad.into())])
+                .unwrap_err()
+                .to_string();
             let field = key.split('.').nth(1).unwrap();
-            assert!(e.contains(field) && e.contains(bad) && e.contains(choice), "{key}: {e}");
+            assert!(
+                e.contains(field) && e.contains(bad) && e.contains(choice),
+                "{key}: {e}"
+            );
         }
-        let e = RunConfig::parse("[train]\narms = [\"second\"]\n", "x.toml", &[]).unwrap_err().to_string();
-        assert!(e.contains("arms") && e.contains("second") && e.contains("third_order"), "{e}");
-        let e = RunConfig::parse("[train]\narms = []\n", "x.toml", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[train]\narms = [\"second\"]\n", "x.toml", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("arms") && e.contains("second") && e.contains("third_order"),
+            "{e}"
+        );
+        let e = RunConfig::parse("[train]\narms = []\n", "x.toml", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("train.arms is empty"), "{e}");
-        let e = RunConfig::parse("[train]\narms = [\"sos\"]\njobs = 0\n", "x.toml", &[]).unwrap_err().to_string();
+        let e = RunConfig::parse("[train]\narms = [\"sos\"]\njobs = 0\n", "x.toml", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("train.jobs"), "{e}");
-        let e = RunConfig::parse("[train]\narms = [\"sos\"]\n", "x.toml", &[]).unwrap_err().to_string();
-        assert!(e.contains("learner.budget_env_steps must be positive in a training config"), "{e}");
-        let c = RunConfig::parse("[train]\narms = [\"sos\", \"first_order\"]\n[learner]\nbudget_env_steps = 1000\n", "x.toml", &[]).unwrap();
+        let e = RunConfig::parse("[train]\narms = [\"sos\"]\n", "x.toml", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("learner.budget_env_steps must be positive in a training config"),
+            "{e}"
+        );
+        let c = RunConfig::parse(
+            "[train]\narms = [\"sos\", \"first_order\"]\n[learner]\nbudget_env_steps = 1000\n",
+            "x.toml",
+            &[],
+        )
+        .unwrap();
         assert_eq!(c.train.arms(), [Arm::Sos, Arm::FirstOrder]);
         assert_eq!(RunConfig::parse(&c.to_toml(), "x", &[]).unwrap(), c);
         assert_eq!(Node::HighLearner.section(), "high");
         // `name()` is the name clap and serde take (both derive it from the variant).
-        fn named_as_clap<T: clap::ValueEnum + Serialize + PartialEq + std::fmt::Debug + Copy>(name: fn(T) -> &'static str) {
+        fn named_as_clap<T: clap::ValueEnum + Serialize + PartialEq + std::fmt::Debug + Copy>(
+            name: fn(T) -> &'static str,
+        ) {
             for &v in T::value_variants() {
                 assert_eq!(T::from_str(name(v), false), Ok(v), "{}", name(v));
                 assert_eq!(toml::Value::try_from(v).unwrap().as_str(), Some(name(v)));
@@ -755,7 +1082,9 @@ mod tests {
         named_as_clap(SkillSource::name);
         named_as_clap(SosPairs::name);
         named_as_clap(Node::name);
-        assert!(NODES.iter().all(|n| <Node as clap::ValueEnum>::value_variants().contains(n)));
+        assert!(NODES
+            .iter()
+            .all(|n| <Node as clap::ValueEnum>::value_variants().contains(n)));
     }
 
     /// Over chains the high level has one action per chain; over the next skill one per skill,
@@ -764,26 +1093,102 @@ mod tests {
     fn the_high_levels_actions() {
         let text = "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"dqn\"\nchains = [\"wood\", \"wood>toolshed\", \"iron\"]\n[learner]\nmax_order = 2\n";
         let c = RunConfig::parse(text, "x", &[]).unwrap();
-        assert_eq!((c.high_actions().unwrap().len(), c.high_spec().unwrap().actions), (3, 3));
-        let c = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
+        assert_eq!(
+            (
+                c.high_actions().unwrap().len(),
+                c.high_spec().unwrap().actions
+            ),
+            (3, 3)
+        );
+        let c =
+            RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
         assert_eq!(
             c.high_actions().unwrap(),
-            agent::HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::All, tools: 0b11_1000 },
+            agent::HighActions::SketchNext {
+                skills: 6,
+                order: 2,
+                trained: Vec::new(),
+                offer: agent::Offer::All,
+                tools: 0b11_1000
+            },
             "over the oracle, any chain"
         );
-        let learned = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("executor.backend".into(), "learned".into())]).unwrap();
-        let agent::HighActions::SketchNext { trained, .. } = learned.high_actions().unwrap() else { panic!("sketch_next") };
+        let learned = RunConfig::parse(
+            text,
+            "x",
+            &[
+                ("high.actions".into(), "sketch_next".into()),
+                ("executor.backend".into(), "learned".into()),
+            ],
+        )
+        .unwrap();
+        let agent::HighActions::SketchNext { trained, .. } = learned.high_actions().unwrap() else {
+            panic!("sketch_next")
+        };
         assert_eq!(trained.len(), 3, "the learned skills' own chains");
         assert_eq!(c.high_spec().unwrap().actions, 6);
-        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())]).unwrap_err().to_string();
+        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");
-        let pending = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "pending".into())]).unwrap();
-        assert!(matches!(pending.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Pending, .. }));
-        let ready = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "ready".into())]).unwrap();
-        assert!(matches!(ready.high_actions().unwrap(), agent::HighActions::SketchNext { offer: agent::Offer::Ready, tools: 0b11_1000, .. }), "with Crafting's three tools");
+        let pending = RunConfig::parse(
+            text,
+            "x",
+            &[
+                ("high.actions".into(), "sketch_next".into()),
+                ("high.offer".into(), "pending".into()),
+            ],
+        )
+        .unwrap();
+        assert!(matches!(
+            pending.high_actions().unwrap(),
+            agent::HighActions::SketchNext {
+                offer: agent::Offer::Pending,
+                ..
+            }
+        ));
+        let ready = RunConfig::parse(
+            text,
+            "x",
+            &[
+                ("high.actions".into(), "sketch_next".into()),
+                ("high.offer".into(), "ready".into()),
+            ],
+        )
+        .unwrap();
+        assert!(
+            matches!(
+                ready.high_actions().unwrap(),
+                agent::HighActions::SketchNext {
+                    offer: agent::Offer::Ready,
+                    tools: 0b11_1000,
+                    ..
+                }
+            ),
+            "with Crafting's three tools"
+        );
         let chains = RunConfig::parse(text, "x", &[("high.offer".into(), "ready".into())]).unwrap();
-        assert!(matches!(chains.high_actions().unwrap(), agent::HighActions::Chains { offer: agent::Offer::Ready, tools: 0b11_1000, .. }), "over chains too");
-        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into()), ("high.offer".into(), "later".into())]).unwrap_err().to_string();
+        assert!(
+            matches!(
+                chains.high_actions().unwrap(),
+                agent::HighActions::Chains {
+                    offer: agent::Offer::Ready,
+                    tools: 0b11_1000,
+                    ..
+                }
+            ),
+            "over chains too"
+        );
+        let e = RunConfig::parse(
+            text,
+            "x",
+            &[
+                ("high.actions".into(), "sketch_next".into()),
+                ("high.offer".into(), "later".into()),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("offer") && e.contains("pending"), "{e}");
     }
 }

@@ -115,16 +115,23 @@ fn within(v: f64, lo: B, hi: B) -> bool {
 /// The range of `key` as a sentence's end: "in (0, 1]".
 fn range_text(lo: B, hi: B) -> String {
     let open = if matches!(lo, In(_)) { "[" } else { "(" };
-    let close = if matches!(hi, In(_)) && show(hi) != "∞" { "]" } else { ")" };
+    let close = if matches!(hi, In(_)) && show(hi) != "∞" {
+        "]"
+    } else {
+        ")"
+    };
     format!("{open}{}, {}{close}", show(lo), show(hi))
 }
 
 /// Every numeric setting in its range and every float finite, naming the first key that is not.
 pub fn check(config: &RunConfig) -> Result<(), String> {
-    let table = toml::Table::try_from(config).map_err(|e| format!("the config does not serialise: {e}"))?;
+    let table =
+        toml::Table::try_from(config).map_err(|e| format!("the config does not serialise: {e}"))?;
     for (section, value) in &table {
         // `[hosts.NAME]` hold names and endpoints only.
-        let (Some(fields), false) = (value.as_table(), section == "hosts") else { continue };
+        let (Some(fields), false) = (value.as_table(), section == "hosts") else {
+            continue;
+        };
         for (name, value) in fields {
             let key = format!("{section}.{name}");
             let values: Vec<&toml::Value> = match value {
@@ -141,7 +148,15 @@ pub fn check(config: &RunConfig) -> Result<(), String> {
                     return Err(format!("{key} has no range to check it against (a setting the config checks do not know yet)"));
                 };
                 if !x.is_finite() || !within(x, lo, hi) {
-                    return Err(format!("{key} must be in {}, got {}", range_text(lo, hi), if v.is_float() { format!("{x}") } else { v.to_string() }));
+                    return Err(format!(
+                        "{key} must be in {}, got {}",
+                        range_text(lo, hi),
+                        if v.is_float() {
+                            format!("{x}")
+                        } else {
+                            v.to_string()
+                        }
+                    ));
                 }
             }
         }
@@ -166,16 +181,27 @@ mod tests {
             .filter_map(|(s, v)| Some((s, v.as_table()?)))
             .flat_map(|(s, t)| {
                 t.iter()
-                    .filter(|(_, v)| v.is_integer() || v.is_float() || v.as_array().is_some_and(|a| a.iter().any(|x| x.is_integer() || x.is_float())))
+                    .filter(|(_, v)| {
+                        v.is_integer()
+                            || v.is_float()
+                            || v.as_array()
+                                .is_some_and(|a| a.iter().any(|x| x.is_integer() || x.is_float()))
+                    })
                     .map(move |(k, _)| format!("{s}.{k}"))
             })
             .collect();
         assert!(numeric.len() > 60, "{numeric:?}");
         for key in &numeric {
-            assert!(RANGES.iter().any(|(k, _, _)| k == key), "{key} has no range");
+            assert!(
+                RANGES.iter().any(|(k, _, _)| k == key),
+                "{key} has no range"
+            );
         }
         for (k, _, _) in RANGES {
-            assert!(numeric.contains(&k.to_string()), "the range of {k} names no setting");
+            assert!(
+                numeric.contains(&k.to_string()),
+                "the range of {k} names no setting"
+            );
         }
     }
 
@@ -195,11 +221,23 @@ mod tests {
         ];
         for (set, key) in cases {
             let (k, v) = set.split_once('=').unwrap();
-            let e = RunConfig::parse("", "x.toml", &[(k.into(), v.into())]).unwrap_err().to_string();
+            let e = RunConfig::parse("", "x.toml", &[(k.into(), v.into())])
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(&format!("{key} must be in")), "{set}: {e}");
         }
-        let e = RunConfig::parse("", "x.toml", &[("replay.eps".into(), "-1".into())]).unwrap_err().to_string();
+        let e = RunConfig::parse("", "x.toml", &[("replay.eps".into(), "-1".into())])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("(0, 1]") && e.contains("got -1"), "{e}");
-        RunConfig::parse("", "x.toml", &[("replay.eps".into(), "1e-9".into()), ("run.grace_s".into(), "600".into())]).unwrap();
+        RunConfig::parse(
+            "",
+            "x.toml",
+            &[
+                ("replay.eps".into(), "1e-9".into()),
+                ("run.grace_s".into(), "600".into()),
+            ],
+        )
+        .unwrap();
     }
 }

@@ -10,7 +10,16 @@ use crate::RunConfig;
 /// The sections' source, whose field doc comments are the keys' meanings.
 const SECTIONS_RS: &str = include_str!("sections.rs");
 /// The paper's settings (Tables 3 and 4) as the project's paper configs write them.
-const PAPER: [(&str, &str); 2] = [("placement", include_str!("../../../configs/paper/placement.toml")), ("crafting", include_str!("../../../configs/paper/crafting.toml"))];
+const PAPER: [(&str, &str); 2] = [
+    (
+        "placement",
+        include_str!("../../../configs/paper/placement.toml"),
+    ),
+    (
+        "crafting",
+        include_str!("../../../configs/paper/crafting.toml"),
+    ),
+];
 
 /// Each struct's section in a config file.
 const SECTIONS: [(&str, &str); 10] = [
@@ -42,12 +51,23 @@ fn field_docs() -> Vec<(String, String)> {
     let (mut section, mut doc): (Option<&str>, Vec<&str>) = (None, Vec::new());
     for line in SECTIONS_RS.lines() {
         let s = line.trim();
-        if let Some(name) = s.strip_prefix("pub struct ").and_then(|r| r.split_whitespace().next()) {
-            section = SECTIONS.iter().find(|(st, _)| *st == name).map(|(_, sec)| *sec);
+        if let Some(name) = s
+            .strip_prefix("pub struct ")
+            .and_then(|r| r.split_whitespace().next())
+        {
+            section = SECTIONS
+                .iter()
+                .find(|(st, _)| *st == name)
+                .map(|(_, sec)| *sec);
             doc.clear();
         } else if let Some(d) = s.strip_prefix("///") {
             doc.push(d.trim());
-        } else if let (Some(sec), Some(field)) = (section, s.strip_prefix("pub ").and_then(|r| r.split_once(':')).map(|(f, _)| f)) {
+        } else if let (Some(sec), Some(field)) = (
+            section,
+            s.strip_prefix("pub ")
+                .and_then(|r| r.split_once(':'))
+                .map(|(f, _)| f),
+        ) {
             if line.starts_with("    pub ") {
                 out.push((format!("{sec}.{field}"), doc.join(" ")));
             }
@@ -71,8 +91,12 @@ fn show(v: &toml::Value) -> String {
 
 /// Every key, in the order the sections declare them.
 pub fn keys() -> Vec<KeyDoc> {
-    let defaults = toml::Table::try_from(RunConfig::default()).expect("a RunConfig always serialises");
-    let paper: Vec<(&str, toml::Table)> = PAPER.iter().map(|(d, text)| (*d, toml::from_str(text).expect("the paper configs parse"))).collect();
+    let defaults =
+        toml::Table::try_from(RunConfig::default()).expect("a RunConfig always serialises");
+    let paper: Vec<(&str, toml::Table)> = PAPER
+        .iter()
+        .map(|(d, text)| (*d, toml::from_str(text).expect("the paper configs parse")))
+        .collect();
     let get = |t: &toml::Table, key: &str| -> Option<String> {
         let (section, field) = key.split_once('.')?;
         t.get(section)?.as_table()?.get(field).map(show)
@@ -86,8 +110,16 @@ pub fn keys() -> Vec<KeyDoc> {
                 k if k.starts_with("hosts.") => "—".to_string(),
                 k => get(&defaults, k).unwrap_or_else(|| "\"\"".into()),
             };
-            let paper = paper.iter().filter_map(|(d, t)| get(t, &key).map(|v| (d.to_string(), v))).collect();
-            KeyDoc { key, default, paper, meaning }
+            let paper = paper
+                .iter()
+                .filter_map(|(d, t)| get(t, &key).map(|v| (d.to_string(), v)))
+                .collect();
+            KeyDoc {
+                key,
+                default,
+                paper,
+                meaning,
+            }
         })
         .collect()
 }
@@ -97,7 +129,10 @@ pub fn markdown() -> String {
     let mut by_section: BTreeMap<usize, Vec<KeyDoc>> = BTreeMap::new();
     for k in keys() {
         let section = k.key.rsplit_once('.').map_or("", |(s, _)| s).to_string();
-        let i = SECTIONS.iter().position(|(_, s)| *s == section).unwrap_or(SECTIONS.len());
+        let i = SECTIONS
+            .iter()
+            .position(|(_, s)| *s == section)
+            .unwrap_or(SECTIONS.len());
         by_section.entry(i).or_default().push(k);
     }
     let mut out = String::from(
@@ -110,11 +145,22 @@ pub fn markdown() -> String {
     );
     for (i, keys) in by_section {
         let section = SECTIONS.get(i).map_or("other", |(_, s)| s);
-        out += &format!("\n## [{section}]\n\n| key | default | paper | meaning |\n|---|---|---|---|\n");
+        out += &format!(
+            "\n## [{section}]\n\n| key | default | paper | meaning |\n|---|---|---|---|\n"
+        );
         for k in keys {
             let field = k.key.rsplit_once('.').map_or(k.key.as_str(), |(_, f)| f);
-            let paper = k.paper.iter().map(|(d, v)| format!("{d}: `{v}`")).collect::<Vec<_>>().join("<br>");
-            out += &format!("| `{field}` | `{}` | {paper} | {} |\n", k.default.replace('|', "\\|"), k.meaning.replace('|', "\\|"));
+            let paper = k
+                .paper
+                .iter()
+                .map(|(d, v)| format!("{d}: `{v}`"))
+                .collect::<Vec<_>>()
+                .join("<br>");
+            out += &format!(
+                "| `{field}` | `{}` | {paper} | {} |\n",
+                k.default.replace('|', "\\|"),
+                k.meaning.replace('|', "\\|")
+            );
         }
     }
     out
@@ -130,20 +176,36 @@ mod tests {
         let keys = keys();
         let documented: Vec<&str> = keys.iter().map(|k| k.key.as_str()).collect();
         for key in crate::known_keys().iter().filter(|k| *k != "hosts") {
-            assert!(documented.contains(&key.as_str()), "{key} is not in the reference");
+            assert!(
+                documented.contains(&key.as_str()),
+                "{key} is not in the reference"
+            );
         }
         for k in &keys {
-            assert!(!k.meaning.is_empty(), "{} has no doc comment in sections.rs", k.key);
+            assert!(
+                !k.meaning.is_empty(),
+                "{} has no doc comment in sections.rs",
+                k.key
+            );
         }
-        assert!(documented.contains(&"hosts.NAME.nodes") && documented.contains(&"hosts.NAME.connect"));
+        assert!(
+            documented.contains(&"hosts.NAME.nodes") && documented.contains(&"hosts.NAME.connect")
+        );
         let lr = keys.iter().find(|k| k.key == "learner.lr").unwrap();
-        assert_eq!((lr.default.as_str(), lr.paper.first().map(|(d, v)| (d.as_str(), v.as_str()))), ("0.0001", Some(("placement", "0.0001"))));
+        assert_eq!(
+            (
+                lr.default.as_str(),
+                lr.paper.first().map(|(d, v)| (d.as_str(), v.as_str()))
+            ),
+            ("0.0001", Some(("placement", "0.0001")))
+        );
     }
 
     /// `docs/configuration.md` is what the types say now.
     #[test]
     fn docs_configuration_md_is_fresh() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/configuration.md");
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/configuration.md");
         let on_disk = std::fs::read_to_string(&path).unwrap_or_default();
         assert!(on_disk == markdown(), "{} is stale: regenerate it with `target/release/sos keys --markdown > docs/configuration.md`", path.display());
     }

@@ -39,7 +39,16 @@ pub struct RunSection {
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { seed: 0, grace_s: 3.0, max_env_steps: 0, state_dir: String::new(), spin_us: None, hang_s: 60.0, metrics_rotate_mb: 64, host: String::new() }
+        RunSection {
+            seed: 0,
+            grace_s: 3.0,
+            max_env_steps: 0,
+            state_dir: String::new(),
+            spin_us: None,
+            hang_s: 60.0,
+            metrics_rotate_mb: 64,
+            host: String::new(),
+        }
     }
 }
 
@@ -84,7 +93,14 @@ pub struct BridgeSection {
 
 impl Default for BridgeSection {
     fn default() -> Self {
-        BridgeSection { endpoint: "tcp/127.0.0.1:7447".into(), queue: 256, cache: 4096, on_link_loss: LinkLoss::Pause, spool: 8192, restart: RestartPolicy::Always }
+        BridgeSection {
+            endpoint: "tcp/127.0.0.1:7447".into(),
+            queue: 256,
+            cache: 4096,
+            on_link_loss: LinkLoss::Pause,
+            spool: 8192,
+            restart: RestartPolicy::Always,
+        }
     }
 }
 
@@ -148,15 +164,26 @@ impl EnvSection {
     pub fn tasks(&self) -> Result<Vec<Task>, String> {
         let domain = self.domain()?;
         let tasks = match self.task.as_str() {
-            "skills" => domain.skill_names().iter().map(|n| Task::parse(domain, n)).collect::<Result<Vec<_>, _>>()?,
+            "skills" => domain
+                .skill_names()
+                .iter()
+                .map(|n| Task::parse(domain, n))
+                .collect::<Result<Vec<_>, _>>()?,
             "composites" => Task::composite_tasks(domain),
             list => list
                 .split(',')
-                .map(|n| Task::parse(domain, n.trim()).map_err(|e| format!("env.task: {e} (or 'skills', 'composites', or a comma list)")))
+                .map(|n| {
+                    Task::parse(domain, n.trim()).map_err(|e| {
+                        format!("env.task: {e} (or 'skills', 'composites', or a comma list)")
+                    })
+                })
                 .collect::<Result<Vec<_>, _>>()?,
         };
         if tasks.iter().any(|t| t.is_composite()) && tasks.iter().any(|t| !t.is_composite()) {
-            return Err(format!("env.task '{}' mixes skill and composite tasks", self.task));
+            return Err(format!(
+                "env.task '{}' mixes skill and composite tasks",
+                self.task
+            ));
         }
         Ok(tasks)
     }
@@ -165,15 +192,27 @@ impl EnvSection {
     /// sets each episode's task when there are several).
     pub fn env_config(&self) -> Result<EnvConfig, String> {
         let task = self.tasks()?[0];
-        let options =
-            sim::domain::EnvOptions { size: self.size, max_steps: self.max_steps, sticky: self.sticky, curriculum: self.curriculum, ring: self.ring, dist_bonus: self.dist_bonus };
+        let options = sim::domain::EnvOptions {
+            size: self.size,
+            max_steps: self.max_steps,
+            sticky: self.sticky,
+            curriculum: self.curriculum,
+            ring: self.ring,
+            dist_bonus: self.dist_bonus,
+        };
         let config = EnvConfig::configure(task, &options);
         config.validate().map_err(|e| format!("env: {e}"))?;
         if config.obs_len() > MAX_OBS_LEN {
-            return Err(format!("env: observations of {} bytes exceed the bus limit of {MAX_OBS_LEN}", config.obs_len()));
+            return Err(format!(
+                "env: observations of {} bytes exceed the bus limit of {MAX_OBS_LEN}",
+                config.obs_len()
+            ));
         }
         if !(1..=MAX_ENVS).contains(&self.envs) {
-            return Err(format!("env.envs must be in 1..={MAX_ENVS}, got {}", self.envs));
+            return Err(format!(
+                "env.envs must be in 1..={MAX_ENVS}, got {}",
+                self.envs
+            ));
         }
         Ok(config)
     }
@@ -207,7 +246,13 @@ pub struct PlannerSection {
 
 impl Default for PlannerSection {
     fn default() -> Self {
-        PlannerSection { kind: PlannerKind::Sketch, order: 1, chains: Vec::new(), checkpoint: String::new(), restart: RestartPolicy::Always }
+        PlannerSection {
+            kind: PlannerKind::Sketch,
+            order: 1,
+            chains: Vec::new(),
+            checkpoint: String::new(),
+            restart: RestartPolicy::Always,
+        }
     }
 }
 

@@ -20,17 +20,31 @@ use tracing_subscriber::Layer;
 /// Zenoh session logs its own start-up and links at info: those lines show only at debug and
 /// trace, its warnings and errors always.
 pub fn init_logging(name: &str) {
-    let level = std::env::var("SOS_LOG").ok().and_then(|l| l.parse::<tracing::Level>().ok()).unwrap_or(tracing::Level::INFO);
-    let layer =
-        tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_ansi(false).event_format(NodeFormat { name: format!("sos-{name}") }).with_filter(log_filter(level));
+    let level = std::env::var("SOS_LOG")
+        .ok()
+        .and_then(|l| l.parse::<tracing::Level>().ok())
+        .unwrap_or(tracing::Level::INFO);
+    let layer = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .event_format(NodeFormat {
+            name: format!("sos-{name}"),
+        })
+        .with_filter(log_filter(level));
     let _ = tracing_subscriber::registry().with(layer).try_init();
 }
 
 /// What shows at `level`: everything up to it, Zenoh's crates (targets `zenoh…`) up to warn
 /// unless `level` is debug or trace.
 fn log_filter(level: tracing::Level) -> Targets {
-    let zenoh = if level > tracing::Level::INFO { level } else { level.min(tracing::Level::WARN) };
-    Targets::new().with_default(level).with_target("zenoh", zenoh)
+    let zenoh = if level > tracing::Level::INFO {
+        level
+    } else {
+        level.min(tracing::Level::WARN)
+    };
+    Targets::new()
+        .with_default(level)
+        .with_target("zenoh", zenoh)
 }
 
 /// One line per event: the time, the level, the node, the message and its fields.
@@ -43,11 +57,24 @@ where
     S: tracing::Subscriber + for<'a> LookupSpan<'a>,
     N: for<'a> FormatFields<'a> + 'static,
 {
-    fn format_event(&self, ctx: &FmtContext<'_, S, N>, mut writer: Writer<'_>, event: &tracing::Event<'_>) -> std::fmt::Result {
-        let ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_millis();
+    fn format_event(
+        &self,
+        ctx: &FmtContext<'_, S, N>,
+        mut writer: Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        let ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_millis();
         let (secs, ms) = ((ms / 1000) as u64, ms % 1000);
         let (h, m, s) = (secs / 3600 % 24, secs / 60 % 60, secs % 60);
-        write!(writer, "{h:02}:{m:02}:{s:02}.{ms:03}Z {:>5} {}: ", event.metadata().level(), self.name)?;
+        write!(
+            writer,
+            "{h:02}:{m:02}:{s:02}.{ms:03}Z {:>5} {}: ",
+            event.metadata().level(),
+            self.name
+        )?;
         ctx.field_format().format_fields(writer.by_ref(), event)?;
         writeln!(writer)
     }
@@ -68,10 +95,18 @@ impl std::fmt::Display for Refused {
 
 impl std::error::Error for Refused {}
 
-pub fn node_main(name: &str, run: impl FnOnce(&str, &RunConfig) -> anyhow::Result<()>) -> std::process::ExitCode {
+pub fn node_main(
+    name: &str,
+    run: impl FnOnce(&str, &RunConfig) -> anyhow::Result<()>,
+) -> std::process::ExitCode {
     init_logging(name);
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
     let (Some(run_name), Some(path)) = (value("--run"), value("--config")) else {
         tracing::error!("usage: sos-{name} --run RUN --config FILE (started by `sos run`)");
         return std::process::ExitCode::from(2);
@@ -110,14 +145,23 @@ mod tests {
     fn zenoh_info_lines_show_only_when_asked_for() {
         let info = log_filter(Level::INFO);
         assert!(info.would_enable("sos_node_bridge::io", &Level::INFO));
-        assert!(!info.would_enable("zenoh::net::runtime", &Level::INFO), "zenoh's start-up lines");
+        assert!(
+            !info.would_enable("zenoh::net::runtime", &Level::INFO),
+            "zenoh's start-up lines"
+        );
         assert!(!info.would_enable("zenoh_transport::unicast", &Level::INFO));
-        assert!(info.would_enable("zenoh_transport::unicast", &Level::WARN), "zenoh's warnings always");
+        assert!(
+            info.would_enable("zenoh_transport::unicast", &Level::WARN),
+            "zenoh's warnings always"
+        );
         let debug = log_filter(Level::DEBUG);
         assert!(debug.would_enable("zenoh::net::runtime", &Level::DEBUG));
         assert!(!debug.would_enable("zenoh::net::runtime", &Level::TRACE));
         let error = log_filter(Level::ERROR);
-        assert!(!error.would_enable("zenoh::net::runtime", &Level::WARN), "never more than asked for");
+        assert!(
+            !error.would_enable("zenoh::net::runtime", &Level::WARN),
+            "never more than asked for"
+        );
         assert!(!error.would_enable("sos_node_bridge::io", &Level::WARN));
     }
 }

@@ -26,7 +26,10 @@ pub struct ArmRow {
 impl ArmRow {
     /// The high-level return on `task`.
     pub fn task(&self, task: &str) -> Option<f64> {
-        self.per_task.iter().find(|(t, _)| t == task).map(|(_, r)| *r)
+        self.per_task
+            .iter()
+            .find(|(t, _)| t == task)
+            .map(|(_, r)| *r)
     }
 }
 
@@ -63,13 +66,25 @@ pub fn csv(rows: &[ArmRow]) -> String {
             }
         }
     }
-    let mut out = String::from("domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success");
+    let mut out =
+        String::from("domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success");
     for t in &tasks {
         let _ = write!(out, ",return_{t}");
     }
     out.push_str(",wall_s,code_version\n");
     for r in rows {
-        let _ = write!(out, "{},{},{},{},{},{},{},{:.4}", r.domain, r.config, r.arm, r.seed, r.env_steps, opt(r.hl_return), opt(r.hl_success), r.sketch_success);
+        let _ = write!(
+            out,
+            "{},{},{},{},{},{},{},{:.4}",
+            r.domain,
+            r.config,
+            r.arm,
+            r.seed,
+            r.env_steps,
+            opt(r.hl_return),
+            opt(r.hl_success),
+            r.sketch_success
+        );
         for t in &tasks {
             let _ = write!(out, ",{}", opt(r.task(t)));
         }
@@ -99,7 +114,11 @@ pub fn mean_std(xs: &[f64]) -> Option<MeanStd> {
     let n = xs.len() as f64;
     let mean = xs.iter().sum::<f64>() / n;
     let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-    Some(MeanStd { mean, std: var.sqrt(), n: xs.len() })
+    Some(MeanStd {
+        mean,
+        std: var.sqrt(),
+        n: xs.len(),
+    })
 }
 
 /// The paper's Table 1 (8 seeds), by arm and domain.
@@ -134,7 +153,11 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
     // A column pair per experiment entry: (entry, its domain).
     let mut columns: Vec<(&str, &str)> = Vec::new();
     let mut arms: Vec<&str> = Vec::new();
-    for (config, domain) in rows.iter().map(|r| (&r.config, &r.domain)).chain(oracle.iter().map(|o| (&o.config, &o.domain))) {
+    for (config, domain) in rows
+        .iter()
+        .map(|r| (&r.config, &r.domain))
+        .chain(oracle.iter().map(|o| (&o.config, &o.domain)))
+    {
         if !columns.iter().any(|c| c.0 == config.as_str()) {
             columns.push((config, domain));
         }
@@ -145,11 +168,21 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         }
     }
     let mut out = format!("# {title}\n\nThe high-level DQN's return over the greedy skills (mean ± std over seeds; seeds in brackets), beside the paper's Table 1 (8 seeds).\n\n");
-    header(&mut out, "| |", columns.iter().flat_map(|(c, d)| [c.to_string(), format!("{d} (paper)")]));
+    header(
+        &mut out,
+        "| |",
+        columns
+            .iter()
+            .flat_map(|(c, d)| [c.to_string(), format!("{d} (paper)")]),
+    );
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
         for (c, d) in &columns {
-            let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.config == *c).filter_map(|r| r.hl_return).collect();
+            let xs: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.arm == *arm && r.config == *c)
+                .filter_map(|r| r.hl_return)
+                .collect();
             let ours = mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n));
             let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
         }
@@ -158,7 +191,10 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
     if !oracle.is_empty() {
         out.push_str("| Oracle ∞-order |");
         for (c, d) in &columns {
-            let ours = oracle.iter().find(|o| o.config == *c).map_or("–".to_string(), |o| format!("{:.2}", o.return_mean));
+            let ours = oracle
+                .iter()
+                .find(|o| o.config == *c)
+                .map_or("–".to_string(), |o| format!("{:.2}", o.return_mean));
             let _ = write!(out, " {ours} | {} |", paper("oracle", d).unwrap_or("–"));
         }
         out.push('\n');
@@ -169,8 +205,16 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
         for (c, _) in &columns {
-            let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.config == *c).map(|r| r.sketch_success).collect();
-            let _ = write!(out, " {} |", mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n)));
+            let xs: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.arm == *arm && r.config == *c)
+                .map(|r| r.sketch_success)
+                .collect();
+            let _ = write!(
+                out,
+                " {} |",
+                mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n))
+            );
         }
         out.push('\n');
     }
@@ -188,8 +232,16 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         for (c, t) in &tasks {
             let _ = write!(out, "| {c} {t} |");
             for arm in &arms {
-                let xs: Vec<f64> = rows.iter().filter(|r| r.arm == *arm && r.config == *c).filter_map(|r| r.task(t)).collect();
-                let _ = write!(out, " {} |", mean_std(&xs).map_or("–".to_string(), |m| m.to_string()));
+                let xs: Vec<f64> = rows
+                    .iter()
+                    .filter(|r| r.arm == *arm && r.config == *c)
+                    .filter_map(|r| r.task(t))
+                    .collect();
+                let _ = write!(
+                    out,
+                    " {} |",
+                    mean_std(&xs).map_or("–".to_string(), |m| m.to_string())
+                );
             }
             out.push('\n');
         }
@@ -219,12 +271,21 @@ mod tests {
 
     #[test]
     fn the_csv_has_one_column_per_task_and_leaves_missing_ones_empty() {
-        let rows = [row("placement", "sos", 1, 1.0, &[("both", 1.0)]), row("crafting", "sos", 1, 0.8, &[("axe", 0.5), ("bed", 0.25)])];
+        let rows = [
+            row("placement", "sos", 1, 1.0, &[("both", 1.0)]),
+            row("crafting", "sos", 1, 0.8, &[("axe", 0.5), ("bed", 0.25)]),
+        ];
         let text = csv(&rows);
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(lines[0], "domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
-        assert_eq!(lines[1], "placement,placement,sos,1,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123");
-        assert_eq!(lines[2], "crafting,crafting,sos,1,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123");
+        assert_eq!(
+            lines[1],
+            "placement,placement,sos,1,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123"
+        );
+        assert_eq!(
+            lines[2],
+            "crafting,crafting,sos,1,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123"
+        );
         assert_eq!(lines.len(), 3);
         assert!(lines.iter().all(|l| l.split(',').count() == 13));
     }
@@ -240,22 +301,53 @@ mod tests {
             row("crafting", "sos", 2, 0.9, &[("axe", 0.6), ("bed", 0.6)]),
         ];
         let oracle = [
-            OracleRow { config: "placement".into(), domain: "placement".into(), return_mean: 1.0 },
-            OracleRow { config: "crafting".into(), domain: "crafting".into(), return_mean: 1.0188 },
+            OracleRow {
+                config: "placement".into(),
+                domain: "placement".into(),
+                return_mean: 1.0,
+            },
+            OracleRow {
+                config: "crafting".into(),
+                domain: "crafting".into(),
+                return_mean: 1.0188,
+            },
         ];
         let t = table1("Table 1", &rows, &oracle);
-        assert!(t.contains("| DQN 1st-order | 0.00 ± 0.00 (2) | 0 ± 0 | – | 0.67 ± 0.04 |"), "{t}");
-        assert!(t.contains("| DQN 2nd-order | 1.00 ± 0.00 (2) | 1 ± 0 | 0.80 ± 0.10 (2) | 0.82 ± 0.03 |"), "{t}");
-        assert!(t.contains("| Oracle ∞-order | 1.00 | 1 | 1.02 | 1.02 |"), "{t}");
+        assert!(
+            t.contains("| DQN 1st-order | 0.00 ± 0.00 (2) | 0 ± 0 | – | 0.67 ± 0.04 |"),
+            "{t}"
+        );
+        assert!(
+            t.contains(
+                "| DQN 2nd-order | 1.00 ± 0.00 (2) | 1 ± 0 | 0.80 ± 0.10 (2) | 0.82 ± 0.03 |"
+            ),
+            "{t}"
+        );
+        assert!(
+            t.contains("| Oracle ∞-order | 1.00 | 1 | 1.02 | 1.02 |"),
+            "{t}"
+        );
         assert!(t.contains("| crafting axe | – | 0.50 ± 0.10 |"), "{t}");
-        assert!(t.contains("| DQN 2nd-order | 0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) |"), "the sketch follower's block: {t}");
-        assert!(!t.contains("placement both"), "a one-task domain has no per-task rows: {t}");
+        assert!(
+            t.contains("| DQN 2nd-order | 0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) |"),
+            "the sketch follower's block: {t}"
+        );
+        assert!(
+            !t.contains("placement both"),
+            "a one-task domain has no per-task rows: {t}"
+        );
         // Two configs of one domain side by side, each beside the paper's figure.
         let mut paper_settings = rows[2].clone();
         (paper_settings.config, paper_settings.hl_return) = ("placement-paper".into(), Some(0.0));
         let t = table1("Table 1", &[rows[2].clone(), paper_settings], &[]);
-        assert!(t.contains("| | placement | placement (paper) | placement-paper | placement (paper) |"), "{t}");
-        assert!(t.contains("| DQN 2nd-order | 1.00 ± 0.00 (1) | 1 ± 0 | 0.00 ± 0.00 (1) | 1 ± 0 |"), "{t}");
+        assert!(
+            t.contains("| | placement | placement (paper) | placement-paper | placement (paper) |"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| DQN 2nd-order | 1.00 ± 0.00 (1) | 1 ± 0 | 0.00 ± 0.00 (1) | 1 ± 0 |"),
+            "{t}"
+        );
         assert_eq!(mean_std(&[]), None);
     }
 }

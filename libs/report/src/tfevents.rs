@@ -17,7 +17,11 @@ pub fn crc32c(bytes: &[u8]) -> u32 {
             let mut c = i as u32;
             let mut k = 0;
             while k < 8 {
-                c = if c & 1 != 0 { 0x82F6_3B78 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0x82F6_3B78 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
                 k += 1;
             }
             t[i] = c;
@@ -25,7 +29,9 @@ pub fn crc32c(bytes: &[u8]) -> u32 {
         }
         t
     };
-    !bytes.iter().fold(!0u32, |c, &b| TABLE[((c ^ b as u32) & 0xff) as usize] ^ (c >> 8))
+    !bytes.iter().fold(!0u32, |c, &b| {
+        TABLE[((c ^ b as u32) & 0xff) as usize] ^ (c >> 8)
+    })
 }
 
 /// TFRecord's masked CRC: rotated right by 15 bits, plus a constant.
@@ -89,8 +95,17 @@ impl<W: Write> EventWriter<W> {
     }
 
     /// One scalar point of series `tag`.
-    pub fn scalar(&mut self, tag: &str, step: i64, value: f32, wall_time: f64) -> std::io::Result<()> {
-        frame(&mut self.out, &event(wall_time, step, EventBody::Scalar(tag, value)))
+    pub fn scalar(
+        &mut self,
+        tag: &str,
+        step: i64,
+        value: f32,
+        wall_time: f64,
+    ) -> std::io::Result<()> {
+        frame(
+            &mut self.out,
+            &event(wall_time, step, EventBody::Scalar(tag, value)),
+        )
     }
 
     pub fn finish(mut self) -> std::io::Result<W> {
@@ -123,14 +138,25 @@ pub fn read_scalars(bytes: &[u8]) -> Result<Vec<ScalarPoint>, String> {
     let mut points = Vec::new();
     let mut first = true;
     while at < bytes.len() {
-        let head = bytes.get(at..at + 12).ok_or(format!("frame at byte {at}: cut short"))?;
-        let (len_bytes, len_crc) = (&head[..8], u32::from_le_bytes(head[8..12].try_into().unwrap()));
+        let head = bytes
+            .get(at..at + 12)
+            .ok_or(format!("frame at byte {at}: cut short"))?;
+        let (len_bytes, len_crc) = (
+            &head[..8],
+            u32::from_le_bytes(head[8..12].try_into().unwrap()),
+        );
         if masked_crc(len_bytes) != len_crc {
-            return Err(format!("frame at byte {at}: its length's checksum is wrong"));
+            return Err(format!(
+                "frame at byte {at}: its length's checksum is wrong"
+            ));
         }
         let len = u64::from_le_bytes(len_bytes.try_into().unwrap()) as usize;
-        let data = bytes.get(at + 12..at + 12 + len).ok_or(format!("frame at byte {at}: cut short"))?;
-        let crc = bytes.get(at + 12 + len..at + 16 + len).ok_or(format!("frame at byte {at}: cut short"))?;
+        let data = bytes
+            .get(at + 12..at + 12 + len)
+            .ok_or(format!("frame at byte {at}: cut short"))?;
+        let crc = bytes
+            .get(at + 12 + len..at + 16 + len)
+            .ok_or(format!("frame at byte {at}: cut short"))?;
         if masked_crc(data) != u32::from_le_bytes(crc.try_into().unwrap()) {
             return Err(format!("frame at byte {at}: its data's checksum is wrong"));
         }
@@ -139,7 +165,12 @@ pub fn read_scalars(bytes: &[u8]) -> Result<Vec<ScalarPoint>, String> {
             return Err("the first event does not name the file version brain.Event:2".into());
         }
         first = false;
-        points.extend(e.scalars.into_iter().map(|(tag, value)| ScalarPoint { tag, step: e.step, value, wall_time: e.wall_time }));
+        points.extend(e.scalars.into_iter().map(|(tag, value)| ScalarPoint {
+            tag,
+            step: e.step,
+            value,
+            wall_time: e.wall_time,
+        }));
         at += 16 + len;
     }
     Ok(points)
@@ -180,7 +211,9 @@ fn fields(mut b: &[u8]) -> Result<Vec<(u32, Field<'_>)>, String> {
             }
             2 => {
                 let len = read_varint(&mut b)? as usize;
-                let (v, rest) = b.split_at_checked(len).ok_or("a length-delimited field cut short")?;
+                let (v, rest) = b
+                    .split_at_checked(len)
+                    .ok_or("a length-delimited field cut short")?;
                 b = rest;
                 Field::Bytes(v)
             }
@@ -212,7 +245,9 @@ fn decode_event(data: &[u8]) -> Result<Decoded, String> {
             (3, Field::Bytes(v)) => e.file_version = Some(String::from_utf8_lossy(v).into_owned()),
             (5, Field::Bytes(summary)) => {
                 for (f, value) in fields(summary)? {
-                    let (1, Field::Bytes(v)) = (f, value) else { continue };
+                    let (1, Field::Bytes(v)) = (f, value) else {
+                        continue;
+                    };
                     let (mut tag, mut simple) = (String::new(), None);
                     for (f, value) in fields(v)? {
                         match (f, value) {
@@ -221,7 +256,8 @@ fn decode_event(data: &[u8]) -> Result<Decoded, String> {
                             _ => {}
                         }
                     }
-                    e.scalars.push((tag, simple.ok_or("a summary value without simple_value")?));
+                    e.scalars
+                        .push((tag, simple.ok_or("a summary value without simple_value")?));
                 }
             }
             _ => {}
@@ -246,20 +282,34 @@ mod tests {
     #[test]
     fn scalars_written_are_read_back_and_a_damaged_frame_is_named() {
         let mut w = EventWriter::new(Vec::new(), 1.5e9).unwrap();
-        w.scalar("charts/episodic_return", 100, 0.5, 1.5e9 + 1.0).unwrap();
-        w.scalar("losses/td_loss", 300_000_000_000, -2.25, 1.5e9 + 2.0).unwrap();
+        w.scalar("charts/episodic_return", 100, 0.5, 1.5e9 + 1.0)
+            .unwrap();
+        w.scalar("losses/td_loss", 300_000_000_000, -2.25, 1.5e9 + 2.0)
+            .unwrap();
         let bytes = w.finish().unwrap();
         let points = read_scalars(&bytes).unwrap();
         assert_eq!(
             points,
             [
-                ScalarPoint { tag: "charts/episodic_return".into(), step: 100, value: 0.5, wall_time: 1.5e9 + 1.0 },
-                ScalarPoint { tag: "losses/td_loss".into(), step: 300_000_000_000, value: -2.25, wall_time: 1.5e9 + 2.0 },
+                ScalarPoint {
+                    tag: "charts/episodic_return".into(),
+                    step: 100,
+                    value: 0.5,
+                    wall_time: 1.5e9 + 1.0
+                },
+                ScalarPoint {
+                    tag: "losses/td_loss".into(),
+                    step: 300_000_000_000,
+                    value: -2.25,
+                    wall_time: 1.5e9 + 2.0
+                },
             ]
         );
         let mut bad = bytes.clone();
         let n = bad.len();
         bad[n - 6] ^= 1;
-        assert!(read_scalars(&bad).unwrap_err().contains("checksum is wrong"));
+        assert!(read_scalars(&bad)
+            .unwrap_err()
+            .contains("checksum is wrong"));
     }
 }

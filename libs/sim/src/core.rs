@@ -10,7 +10,9 @@ pub const ACTION_DROP: u8 = 4;
 pub const ACTION_TOGGLE: u8 = 5;
 pub const ACTION_DONE: u8 = 6;
 
-pub const ACTION_NAMES: [&str; NUM_ACTIONS] = ["left", "right", "forward", "pickup", "drop", "toggle", "done"];
+pub const ACTION_NAMES: [&str; NUM_ACTIONS] = [
+    "left", "right", "forward", "pickup", "drop", "toggle", "done",
+];
 
 /// The largest number of skills a domain has (Crafting: 6); sizes the per-skill reward vector.
 pub const MAX_SKILLS: usize = 6;

@@ -68,7 +68,14 @@ pub struct EnvOptions {
 
 impl Default for EnvOptions {
     fn default() -> Self {
-        EnvOptions { size: 0, max_steps: 50, sticky: true, curriculum: false, ring: true, dist_bonus: false }
+        EnvOptions {
+            size: 0,
+            max_steps: 50,
+            sticky: true,
+            curriculum: false,
+            ring: true,
+            dist_bonus: false,
+        }
     }
 }
 
@@ -156,7 +163,12 @@ pub trait DomainModel: Clone + Debug + PartialEq + Sized + 'static {
         OBS_EMPTY
     }
     /// Rebuilds the state from an observation, the step counter and the object under the agent.
-    fn from_observation(config: &Self::Config, obs: &[u8], step_count: u32, under: u8) -> Result<Self, String>;
+    fn from_observation(
+        config: &Self::Config,
+        obs: &[u8],
+        step_count: u32,
+        under: u8,
+    ) -> Result<Self, String>;
     /// What the agent carries in its hands (a ball), by name.
     fn carrying(&self) -> Option<&'static str> {
         None
@@ -188,7 +200,13 @@ pub trait DomainModel: Clone + Debug + PartialEq + Sized + 'static {
     // The exact oracle.
     /// The optimal action for `chain` (normalised, g1 first), ties broken by `rng`; None when
     /// g1 cannot complete from here.
-    fn oracle_act(cache: &mut Self::Oracle, scratch: &mut OracleScratch, env: &Self, chain: &[Skill], rng: &mut Rng) -> Option<u8>;
+    fn oracle_act(
+        cache: &mut Self::Oracle,
+        scratch: &mut OracleScratch,
+        env: &Self,
+        chain: &[Skill],
+        rng: &mut Rng,
+    ) -> Option<u8>;
     /// The steps the chain just planned by `oracle_act` needs from this state.
     fn oracle_steps(cache: &Self::Oracle, env: &Self, chain: &[Skill]) -> u32;
 }

@@ -19,7 +19,12 @@ impl VecEnv {
     pub fn new(config: &EnvConfig, k: usize, seed: u64) -> VecEnv {
         let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
         let envs = rngs.iter_mut().map(|r| Env::new(config, r)).collect();
-        VecEnv { envs, rngs, episode: vec![0; k], obs_len: config.obs_len() }
+        VecEnv {
+            envs,
+            rngs,
+            episode: vec![0; k],
+            obs_len: config.obs_len(),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -44,8 +49,15 @@ impl VecEnv {
     /// Steps every environment with its action, resets finished ones, and writes the results
     /// and the next observations. No allocation.
     pub fn step(&mut self, actions: &[u8], results: &mut [StepResult], obs: &mut [u8]) {
-        let it = self.envs.iter_mut().zip(self.rngs.iter_mut()).zip(self.episode.iter_mut());
-        for ((((env, rng), episode), (&a, r)), out) in it.zip(actions.iter().zip(results.iter_mut())).zip(obs.chunks_exact_mut(self.obs_len)) {
+        let it = self
+            .envs
+            .iter_mut()
+            .zip(self.rngs.iter_mut())
+            .zip(self.episode.iter_mut());
+        for ((((env, rng), episode), (&a, r)), out) in it
+            .zip(actions.iter().zip(results.iter_mut()))
+            .zip(obs.chunks_exact_mut(self.obs_len))
+        {
             *r = env.step(a);
             if r.done() {
                 env.reset(rng);
@@ -60,14 +72,17 @@ impl VecEnv {
 /// skill (`first`; None: any), and none of its later skills is done yet (`done`, a
 /// [`Env::skills_done_mask`]). The sampler planner's rule, and `agent::local`'s.
 pub fn chain_fits(chain: &[u8], first: Option<u8>, done: u8) -> bool {
-    chain.first().is_some_and(|&g| first.is_none_or(|f| f == g)) && chain[1..].iter().all(|&h| done & (1 << h) == 0)
+    chain.first().is_some_and(|&g| first.is_none_or(|f| f == g))
+        && chain[1..].iter().all(|&h| done & (1 << h) == 0)
 }
 
 impl Env {
     /// Bit g set when skill g's goal already holds (Placement: the ball is in the zone;
     /// Crafting: the resource is held).
     pub fn skills_done_mask(&self) -> u8 {
-        (0..self.domain().num_skills() as u8).filter(|&g| self.skill_done(Skill(g))).fold(0, |m, g| m | (1 << g))
+        (0..self.domain().num_skills() as u8)
+            .filter(|&g| self.skill_done(Skill(g)))
+            .fold(0, |m, g| m | (1 << g))
     }
 }
 
@@ -79,7 +94,9 @@ mod tests {
     fn every_task_has_a_code_that_names_it_back() {
         for domain in [Domain::Placement, Domain::Crafting] {
             let all = Task::all(domain);
-            assert!(Task::composite_tasks(domain).iter().all(|t| all.contains(t)));
+            assert!(Task::composite_tasks(domain)
+                .iter()
+                .all(|t| all.contains(t)));
             for (i, &t) in all.iter().enumerate() {
                 assert_eq!(t.code() as usize, i, "{}: its index in Task::all", t.name());
                 assert_eq!(Task::from_code(domain, t.code()), Some(t), "{}", t.name());

@@ -401,7 +401,11 @@ impl Domain {
 
     /// The registered domains' names, for messages.
     pub fn names() -> String {
-        Domain::ALL.iter().map(|d| d.name()).collect::<Vec<_>>().join(", ")
+        Domain::ALL
+            .iter()
+            .map(|d| d.name())
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 
     pub fn num_skills(self) -> usize {
@@ -410,7 +414,10 @@ impl Domain {
 
     /// The skill with this name in this domain.
     pub fn skill(self, name: &str) -> Option<Skill> {
-        self.skill_names().iter().position(|n| *n == name).map(|i| Skill(i as u8))
+        self.skill_names()
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| Skill(i as u8))
     }
 }
 
@@ -424,13 +431,19 @@ impl Task {
     pub fn parse(domain: Domain, name: &str) -> Result<Task, String> {
         Task::parse_in(domain, name).ok_or_else(|| {
             let known: Vec<&str> = Task::all(domain).iter().map(|t| t.name()).collect();
-            format!("unknown {domain} task '{name}' (known: {})", known.join(", "))
+            format!(
+                "unknown {domain} task '{name}' (known: {})",
+                known.join(", ")
+            )
         })
     }
 
     /// All composite tasks of a domain.
     pub fn composite_tasks(domain: Domain) -> Vec<Task> {
-        Task::all(domain).into_iter().filter(|t| t.is_composite()).collect()
+        Task::all(domain)
+            .into_iter()
+            .filter(|t| t.is_composite())
+            .collect()
     }
 }
 
@@ -463,14 +476,26 @@ mod tests {
         for &d in Domain::ALL {
             assert_eq!(Domain::parse(d.name()), Some(d));
             let json = serde_json::to_string(&d).unwrap();
-            assert_eq!(json, format!("\"{}\"", d.name()), "the registered variant, lower-cased, is the model's NAME");
+            assert_eq!(
+                json,
+                format!("\"{}\"", d.name()),
+                "the registered variant, lower-cased, is the model's NAME"
+            );
             for &t in &Task::all(d) {
-                assert_eq!(EnvConfig::configure(t, &EnvOptions::default()), EnvConfig::new(t), "the default options are {d}'s defaults");
+                assert_eq!(
+                    EnvConfig::configure(t, &EnvOptions::default()),
+                    EnvConfig::new(t),
+                    "the default options are {d}'s defaults"
+                );
             }
             let config = EnvConfig::new(Task::all(d)[0]);
             let (w, h) = config.grid_size();
             let dense: usize = d.dense().len();
-            assert_eq!(config.obs_len(), w * h + dense, "{d}: the grid, then one byte per dense entry");
+            assert_eq!(
+                config.obs_len(),
+                w * h + dense,
+                "{d}: the grid, then one byte per dense entry"
+            );
         }
     }
 }

@@ -52,7 +52,11 @@ struct Canvas {
 
 impl Canvas {
     fn new(w: usize, h: usize) -> Self {
-        Canvas { w, h, px: vec![0; w * h * 3] }
+        Canvas {
+            w,
+            h,
+            px: vec![0; w * h * 3],
+        }
     }
 
     fn put(&mut self, x: usize, y: usize, c: Rgb) {
@@ -84,7 +88,9 @@ impl Canvas {
     }
 
     fn circle(&mut self, x0: usize, y0: usize, s: usize, r: f32, c: Rgb) {
-        self.shape(x0, y0, s, c, |u, v| (u - 0.5).powi(2) + (v - 0.5).powi(2) <= r * r);
+        self.shape(x0, y0, s, c, |u, v| {
+            (u - 0.5).powi(2) + (v - 0.5).powi(2) <= r * r
+        });
     }
 
     fn agent(&mut self, x0: usize, y0: usize, s: usize, dir: u8) {
@@ -114,7 +120,13 @@ pub fn png<W: Write>(env: &Env, out: W) -> Result<(), png::EncodingError> {
             let glyph = env.glyph(ch, x, y);
             let zone = glyph != Glyph::Wall && env.is_zone(x, y);
             cv.rect(x0, y0, S, S, GRID_LINE);
-            cv.rect(x0 + 1, y0 + 1, S - 1, S - 1, if zone { ZONE } else { FLOOR });
+            cv.rect(
+                x0 + 1,
+                y0 + 1,
+                S - 1,
+                S - 1,
+                if zone { ZONE } else { FLOOR },
+            );
             match glyph {
                 Glyph::Wall => cv.rect(x0, y0, S, S, WALL),
                 Glyph::Disc(c) => cv.circle(x0, y0, S, 0.3, c),

@@ -25,8 +25,16 @@ pub struct MapError {
 /// The longest side of a text map, as of any environment a config builds.
 pub const MAX_SIDE: usize = 64;
 
-pub(crate) fn err<T>(line: usize, column: usize, message: impl Into<String>) -> Result<T, MapError> {
-    Err(MapError { line, column, message: message.into() })
+pub(crate) fn err<T>(
+    line: usize,
+    column: usize,
+    message: impl Into<String>,
+) -> Result<T, MapError> {
+    Err(MapError {
+        line,
+        column,
+        message: message.into(),
+    })
 }
 
 pub(crate) fn parse_bool(v: &str) -> Option<bool> {
@@ -90,7 +98,11 @@ pub(crate) fn check_steps(max_steps: u32, step: u32) -> Result<(), MapError> {
         return err(1, 1, "max_steps must be positive");
     }
     if step >= max_steps {
-        return err(1, 1, format!("step {step} is past the episode's end (max_steps {max_steps})"));
+        return err(
+            1,
+            1,
+            format!("step {step} is past the episode's end (max_steps {max_steps})"),
+        );
     }
     Ok(())
 }
@@ -104,7 +116,10 @@ struct Header<'a> {
 fn parse_header(line: &str) -> Result<Header<'_>, MapError> {
     let mut words = Vec::new();
     let mut start = None;
-    for (i, ch) in line.char_indices().chain(std::iter::once((line.len(), ' '))) {
+    for (i, ch) in line
+        .char_indices()
+        .chain(std::iter::once((line.len(), ' ')))
+    {
         match (ch == ' ' || ch == '\t', start) {
             (false, None) => start = Some(i),
             (true, Some(s)) => {
@@ -115,10 +130,24 @@ fn parse_header(line: &str) -> Result<Header<'_>, MapError> {
         }
     }
     let Some(&(first, _)) = words.first() else {
-        return err(1, 1, format!("empty header: expected a domain ({}) and options", Domain::names()));
+        return err(
+            1,
+            1,
+            format!(
+                "empty header: expected a domain ({}) and options",
+                Domain::names()
+            ),
+        );
     };
     let Some(domain) = Domain::parse(first) else {
-        return err(1, 1, format!("unknown domain '{first}' (expected one of {})", Domain::names()));
+        return err(
+            1,
+            1,
+            format!(
+                "unknown domain '{first}' (expected one of {})",
+                Domain::names()
+            ),
+        );
     };
     let mut options = Vec::new();
     for &(w, c) in &words[1..] {
@@ -149,7 +178,11 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
     for (y, r) in rows.iter().enumerate() {
         let n = r.chars().count();
         if n != width {
-            return err(y + 2, n.min(width) + 1, format!("row has {n} cells, the first row has {width}"));
+            return err(
+                y + 2,
+                n.min(width) + 1,
+                format!("row has {n} cells, the first row has {width}"),
+            );
         }
     }
     if width < 3 {
@@ -158,7 +191,11 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
     let height = rows.len();
     // The limits every config and `env sample` apply; a cell index must also fit in a u16.
     if width > MAX_SIDE || height > MAX_SIDE {
-        return err(2, 1, format!("a map is at most {MAX_SIDE}×{MAX_SIDE} cells, this one is {width}×{height}"));
+        return err(
+            2,
+            1,
+            format!("a map is at most {MAX_SIDE}×{MAX_SIDE} cells, this one is {width}×{height}"),
+        );
     }
     let mut agent = None;
     let mut cells = Vec::with_capacity(width * height);
@@ -171,14 +208,22 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
                     return err(line, column, "a second agent");
                 }
                 if border {
-                    return err(line, column, "the agent stands on the border, which must be wall '#'");
+                    return err(
+                        line,
+                        column,
+                        "the agent stands on the border, which must be wall '#'",
+                    );
                 }
                 agent = Some(((y * width + x) as u16, dir as u8));
                 cells.push('.');
                 continue;
             }
             if border && ch != '#' {
-                return err(line, column, format!("the border must be wall '#', got '{ch}'"));
+                return err(
+                    line,
+                    column,
+                    format!("the border must be wall '#', got '{ch}'"),
+                );
             }
             cells.push(ch);
         }
@@ -186,14 +231,29 @@ pub fn parse(text: &str) -> Result<Env, MapError> {
     let Some((agent, dir)) = agent else {
         return err(2, 1, "no agent (one of > v < ^)");
     };
-    let parts = MapParts { width, height, cells, agent, dir, options: &header.options };
+    let parts = MapParts {
+        width,
+        height,
+        cells,
+        agent,
+        dir,
+        options: &header.options,
+    };
     Env::from_map(header.domain, &parts)
 }
 
 pub(crate) fn parse_num<T: std::str::FromStr>(v: &str, column: usize) -> Result<T, MapError> {
-    v.parse().map_err(|_| MapError { line: 1, column, message: format!("expected a whole number, got '{v}'") })
+    v.parse().map_err(|_| MapError {
+        line: 1,
+        column,
+        message: format!("expected a whole number, got '{v}'"),
+    })
 }
 
 pub(crate) fn bad_bool(k: &str, v: &str, column: usize) -> MapError {
-    MapError { line: 1, column, message: format!("{k} must be true or false, got '{v}'") }
+    MapError {
+        line: 1,
+        column,
+        message: format!("{k} must be true or false, got '{v}'"),
+    }
 }

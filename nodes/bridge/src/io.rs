@@ -29,14 +29,20 @@ use anyhow::{anyhow, bail, Context, Result};
 use config::{LinkLoss, RunConfig};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use messages::{send, Bus, Ipc, Metric, NodeDetail, NodeRecord, Pub, Record, ReplayStatus, Sub, TickHeader, Transition};
+use messages::{
+    send, Bus, Ipc, Metric, NodeDetail, NodeRecord, Pub, Record, ReplayStatus, Sub, TickHeader,
+    Transition,
+};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
 use zenoh::query::QueryTarget;
 use zenoh::sample::Sample;
 use zenoh::Wait;
-use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, AdvancedSubscriber, AdvancedSubscriberBuilderExt, CacheConfig, MissDetectionConfig, RecoveryConfig};
+use zenoh_ext::{
+    AdvancedPublisher, AdvancedPublisherBuilderExt, AdvancedSubscriber,
+    AdvancedSubscriberBuilderExt, CacheConfig, MissDetectionConfig, RecoveryConfig,
+};
 
 use messages::frame::{self as wire, Arrival, Item, Sequence, Stream};
 
@@ -46,11 +52,20 @@ use messages::frame::{self as wire, Arrival, Item, Sequence, Stream};
 pub fn zenoh_config(endpoint: &str, listen: bool) -> Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     let endpoints = format!("[\"{endpoint}\"]");
-    let (listen_on, connect_to) = if listen { (endpoints.as_str(), "[]") } else { ("[]", endpoints.as_str()) };
-    for (key, value) in
-        [("mode", "\"peer\""), ("listen/endpoints", listen_on), ("connect/endpoints", connect_to), ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")]
-    {
-        c.insert_json5(key, value).map_err(|e| anyhow!("Zenoh setting {key} = {value}: {e}"))?;
+    let (listen_on, connect_to) = if listen {
+        (endpoints.as_str(), "[]")
+    } else {
+        ("[]", endpoints.as_str())
+    };
+    for (key, value) in [
+        ("mode", "\"peer\""),
+        ("listen/endpoints", listen_on),
+        ("connect/endpoints", connect_to),
+        ("scouting/multicast/enabled", "false"),
+        ("scouting/gossip/enabled", "false"),
+    ] {
+        c.insert_json5(key, value)
+            .map_err(|e| anyhow!("Zenoh setting {key} = {value}: {e}"))?;
     }
     Ok(c)
 }
@@ -65,27 +80,49 @@ const ASKING: &str = "asking_host";
 
 /// Shared settings as text, one `key = value` a line ([`RunConfig::shared_settings`]).
 fn settings_text(settings: &BTreeMap<String, String>) -> String {
-    settings.iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
+    settings
+        .iter()
+        .map(|(k, v)| format!("{k} = {v}\n"))
+        .collect()
 }
 
 fn parse_settings(text: &str) -> BTreeMap<String, String> {
-    text.lines().filter_map(|l| l.split_once(" = ")).map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    text.lines()
+        .filter_map(|l| l.split_once(" = "))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
 }
 
 /// The settings in which `theirs` (host `host`'s) differ from `ours`, one line each.
-fn differences(ours: &BTreeMap<String, String>, theirs: &BTreeMap<String, String>, host: &str) -> Vec<String> {
+fn differences(
+    ours: &BTreeMap<String, String>,
+    theirs: &BTreeMap<String, String>,
+    host: &str,
+) -> Vec<String> {
     let keys: std::collections::BTreeSet<&String> = ours.keys().chain(theirs.keys()).collect();
     let none = "(unset)".to_string();
     keys.into_iter()
         .filter(|k| ours.get(*k) != theirs.get(*k))
-        .map(|k| format!("{k}: {} here, {} on '{host}'", ours.get(k).unwrap_or(&none), theirs.get(k).unwrap_or(&none)))
+        .map(|k| {
+            format!(
+                "{k}: {} here, {} on '{host}'",
+                ours.get(k).unwrap_or(&none),
+                theirs.get(k).unwrap_or(&none)
+            )
+        })
         .collect()
 }
 
 /// An actor host asks the learner host's bridge for its shared settings, sending its own (the
 /// learner host logs a mismatch too). None: no answer yet (the link is not up); Some(lines):
 /// the settings that differ, empty when the parts agree.
-fn ask_learner_host(session: &zenoh::Session, run: &str, host: &str, learner_host: &str, ours: &BTreeMap<String, String>) -> Result<Option<Vec<String>>> {
+fn ask_learner_host(
+    session: &zenoh::Session,
+    run: &str,
+    host: &str,
+    learner_host: &str,
+    ours: &BTreeMap<String, String>,
+) -> Result<Option<Vec<String>>> {
     let replies = session
         .get(settings_key(run, learner_host))
         .payload(format!("{ASKING} = {host}\n{}", settings_text(ours)))
@@ -194,12 +231,25 @@ impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<
     /// A stream from frame 1 whose other side is looked for at the first pump; a lossless one
     /// spools up to `spool_max` frames while the other side is away.
     fn new(stream: Stream, local: Sub<T>, zpub: ZPub, spool_max: usize) -> Self {
-        Out { stream, local, zpub, seq: 0, matching: (false, Instant::now() - Duration::from_secs(1)), spool: VecDeque::new(), spool_items: 0, spool_max, origin: None }
+        Out {
+            stream,
+            local,
+            zpub,
+            seq: 0,
+            matching: (false, Instant::now() - Duration::from_secs(1)),
+            spool: VecDeque::new(),
+            spool_items: 0,
+            spool_max,
+            origin: None,
+        }
     }
 
     /// The same, forwarding only the samples of this host part's own nodes.
     fn own(self, origin: u32) -> Self {
-        Out { origin: Some(origin), ..self }
+        Out {
+            origin: Some(origin),
+            ..self
+        }
     }
 
     /// Whether the other side of a lossless stream is there (looked at every 50 ms).
@@ -217,9 +267,21 @@ impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<
 
     /// The next sample of this run on the local stream, encoded as the next frame into `buf`,
     /// with its item count.
-    fn next_frame(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<Option<usize>> {
+    fn next_frame(
+        &mut self,
+        run_id: u64,
+        epoch: u64,
+        buf: &mut Vec<u8>,
+        counts: &mut Counts,
+    ) -> Result<Option<usize>> {
         loop {
-            let Some(s) = self.local.receive().map_err(|e| anyhow!("receiving {}: {e:?}", self.stream.name()))? else { return Ok(None) };
+            let Some(s) = self
+                .local
+                .receive()
+                .map_err(|e| anyhow!("receiving {}: {e:?}", self.stream.name()))?
+            else {
+                return Ok(None);
+            };
             let header: TickHeader = *s.user_header();
             if header.run_id != run_id {
                 counts.foreign += 1;
@@ -237,12 +299,20 @@ impl<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> Out<
     /// Forwards what the local stream holds. While nobody on the other side of a lossless
     /// stream listens, its samples wait on the bus, or go to the spool while it has room; the
     /// spool goes out first once the other side is back. Returns how many frames were handled.
-    fn pump(&mut self, run_id: u64, epoch: u64, buf: &mut Vec<u8>, counts: &mut Counts) -> Result<usize> {
+    fn pump(
+        &mut self,
+        run_id: u64,
+        epoch: u64,
+        buf: &mut Vec<u8>,
+        counts: &mut Counts,
+    ) -> Result<usize> {
         let mut n = 0;
         if self.stream.lossless() {
             if !self.other_side() {
                 while n < BATCH && self.spool_has_room() {
-                    let Some(items) = self.next_frame(run_id, epoch, buf, counts)? else { break };
+                    let Some(items) = self.next_frame(run_id, epoch, buf, counts)? else {
+                        break;
+                    };
                     self.spool.push_back(std::mem::take(buf));
                     self.spool_items += items as u64;
                     n += 1;
@@ -289,8 +359,23 @@ struct In<T: Item + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>
 }
 
 impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static> In<T> {
-    fn new(stream: Stream, zsub: ZSub, local: Pub<T>, max_len: usize, wake: Vec<Notifier<Ipc>>) -> Self {
-        In { stream, zsub, local, max_len, sequences: HashMap::new(), items: Vec::new(), newest: None, wake }
+    fn new(
+        stream: Stream,
+        zsub: ZSub,
+        local: Pub<T>,
+        max_len: usize,
+        wake: Vec<Notifier<Ipc>>,
+    ) -> Self {
+        In {
+            stream,
+            zsub,
+            local,
+            max_len,
+            sequences: HashMap::new(),
+            items: Vec::new(),
+            newest: None,
+            wake,
+        }
     }
 
     fn deliver(&mut self, sample: Sample, run_id: u64, counts: &mut Counts) -> Result<()> {
@@ -299,7 +384,11 @@ impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'stati
             Ok(h) => h,
             Err(e) => {
                 counts.bad_frames += 1;
-                tracing::warn!("dropped a {} frame from {}: {e}", self.stream.name(), sample.key_expr());
+                tracing::warn!(
+                    "dropped a {} frame from {}: {e}",
+                    self.stream.name(),
+                    sample.key_expr()
+                );
                 return Ok(());
             }
         };
@@ -308,13 +397,27 @@ impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'stati
             return Ok(());
         }
         if self.stream.lossless() {
-            let seq = self.sequences.entry(sample.key_expr().to_string()).or_default();
+            let seq = self
+                .sequences
+                .entry(sample.key_expr().to_string())
+                .or_default();
             let joined = seq.epoch() != Some(head.epoch);
             match seq.arrive(head.epoch, head.seq) {
                 Arrival::Duplicate => return Ok(()),
-                Arrival::Late => tracing::info!("{} frame {} from {} arrived late (recovered)", self.stream.name(), head.seq, sample.key_expr()),
+                Arrival::Late => tracing::info!(
+                    "{} frame {} from {} arrived late (recovered)",
+                    self.stream.name(),
+                    head.seq,
+                    sample.key_expr()
+                ),
                 Arrival::InOrder if joined => {
-                    tracing::info!("receiving {} from {} (its bridge's epoch {}, from frame {})", self.stream.name(), sample.key_expr(), head.epoch, head.seq)
+                    tracing::info!(
+                        "receiving {} from {} (its bridge's epoch {}, from frame {})",
+                        self.stream.name(),
+                        sample.key_expr(),
+                        head.epoch,
+                        head.seq
+                    )
                 }
                 Arrival::InOrder => {}
             }
@@ -329,7 +432,8 @@ impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'stati
             );
             return Ok(());
         }
-        send(&self.local, head.header, &self.items).map_err(|e| anyhow!("publishing {}: {e}", self.stream.name()))?;
+        send(&self.local, head.header, &self.items)
+            .map_err(|e| anyhow!("publishing {}: {e}", self.stream.name()))?;
         self.newest = self.items.last().copied().or(self.newest);
         for w in &self.wake {
             let _ = w.notify();
@@ -341,7 +445,9 @@ impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'stati
     fn drain(&mut self, run_id: u64, counts: &mut Counts) -> Result<usize> {
         let mut n = 0;
         while n < 256 {
-            let Some(sample) = self.zsub.try_recv() else { break };
+            let Some(sample) = self.zsub.try_recv() else {
+                break;
+            };
             self.deliver(sample, run_id, counts)?;
             n += 1;
         }
@@ -349,7 +455,9 @@ impl<T: Item + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'stati
     }
 
     fn gaps(&self) -> (u64, u64, u64) {
-        self.sequences.values().fold((0, 0, 0), |(g, d, r), s| (g + s.gaps, d + s.duplicates + s.stale, r + s.reorders))
+        self.sequences.values().fold((0, 0, 0), |(g, d, r), s| {
+            (g + s.gaps, d + s.duplicates + s.stale, r + s.reorders)
+        })
     }
 }
 
@@ -357,19 +465,41 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     let (run, Some(host)) = messages::split_part(part) else {
         bail!("the bridge runs in one host's part of a run split over hosts (--run RUN@HOST), not in '{part}'");
     };
-    let learner_host = config.learner_host().context("no host of [hosts] runs the replay")?;
+    let learner_host = config
+        .learner_host()
+        .context("no host of [hosts] runs the replay")?;
     let learner_side = host == learner_host;
     let endpoint = config.bridge_endpoint(host);
     let bus = Bus::open(part, "bridge").context("opening the bus")?;
-    let session = zenoh::open(zenoh_config(endpoint, learner_side)?).wait().map_err(|e| anyhow!("opening Zenoh on {endpoint}: {e}"))?;
-    tracing::info!("{} host '{host}': Zenoh {} {endpoint}", if learner_side { "learner" } else { "actor" }, if learner_side { "listening on" } else { "connecting to" });
+    let session = zenoh::open(zenoh_config(endpoint, learner_side)?)
+        .wait()
+        .map_err(|e| anyhow!("opening Zenoh on {endpoint}: {e}"))?;
+    tracing::info!(
+        "{} host '{host}': Zenoh {} {endpoint}",
+        if learner_side { "learner" } else { "actor" },
+        if learner_side {
+            "listening on"
+        } else {
+            "connecting to"
+        }
+    );
     // This incarnation: a restarted bridge's frames are told from its predecessor's.
-    let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+    let epoch = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_nanos() as u64);
     let k = config.env.envs;
     let transitions_max = k;
     let (queue, cache) = (config.bridge.queue, config.bridge.cache);
-    let skills_len = if config.learner.enabled { agent::net::param_count(&config.skills_spec().map_err(anyhow::Error::msg)?) } else { 0 };
-    let high_len = if config.high.enabled { agent::net::param_count(&config.high_spec().map_err(anyhow::Error::msg)?) } else { 0 };
+    let skills_len = if config.learner.enabled {
+        agent::net::param_count(&config.skills_spec().map_err(anyhow::Error::msg)?)
+    } else {
+        0
+    };
+    let high_len = if config.high.enabled {
+        agent::net::param_count(&config.high_spec().map_err(anyhow::Error::msg)?)
+    } else {
+        0
+    };
 
     let lossless_pub = |stream: Stream| -> Result<ZPub> {
         let p = session
@@ -400,7 +530,11 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         Ok(ZSub::Advanced(s))
     };
     let newest_sub = |stream: Stream| -> Result<ZSub> {
-        let s = session.declare_subscriber(key(run, stream, None)).with(RingChannel::new(1)).wait().map_err(|e| anyhow!("declaring the {} subscriber: {e}", stream.name()))?;
+        let s = session
+            .declare_subscriber(key(run, stream, None))
+            .with(RingChannel::new(1))
+            .wait()
+            .map_err(|e| anyhow!("declaring the {} subscriber: {e}", stream.name()))?;
         Ok(ZSub::Ring(s))
     };
     // Every part answers with its shared settings; the learner host also says which actor host
@@ -432,14 +566,45 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     let mut frames = 0u64;
     if learner_side {
         // Out: weights and the replay's status. In: transitions (woken: the replay) and metrics.
-        let mut weights =
-            config.learner.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::Weights, bus.weights_subscriber(false)?, newest_pub(Stream::Weights)?, 0))).transpose()?;
-        let mut high_weights =
-            config.high.enabled.then(|| Ok::<_, anyhow::Error>(Out::new(Stream::HighWeights, bus.weights_subscriber(true)?, newest_pub(Stream::HighWeights)?, 0))).transpose()?;
-        let mut status = Out::<ReplayStatus>::new(Stream::ReplayStatus, bus.replay_status_subscriber()?, newest_pub(Stream::ReplayStatus)?, 0);
+        let mut weights = config
+            .learner
+            .enabled
+            .then(|| {
+                Ok::<_, anyhow::Error>(Out::new(
+                    Stream::Weights,
+                    bus.weights_subscriber(false)?,
+                    newest_pub(Stream::Weights)?,
+                    0,
+                ))
+            })
+            .transpose()?;
+        let mut high_weights = config
+            .high
+            .enabled
+            .then(|| {
+                Ok::<_, anyhow::Error>(Out::new(
+                    Stream::HighWeights,
+                    bus.weights_subscriber(true)?,
+                    newest_pub(Stream::HighWeights)?,
+                    0,
+                ))
+            })
+            .transpose()?;
+        let mut status = Out::<ReplayStatus>::new(
+            Stream::ReplayStatus,
+            bus.replay_status_subscriber()?,
+            newest_pub(Stream::ReplayStatus)?,
+            0,
+        );
         // This host's nodes' metrics go to the actor hosts too (their monitors show every host),
         // dropping rather than holding this bridge when a link is slow.
-        let mut own_metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, newest_pub(Stream::Metrics)?, 0).own(bus.origin);
+        let mut own_metrics = Out::<Metric>::new(
+            Stream::Metrics,
+            bus.metric_subscriber()?,
+            newest_pub(Stream::Metrics)?,
+            0,
+        )
+        .own(bus.origin);
         let mut transitions = In::<Transition>::new(
             Stream::Transition,
             lossless_sub(Stream::Transition)?,
@@ -447,7 +612,13 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             transitions_max,
             vec![bus.wake_notifier("replay")?],
         );
-        let mut metrics = In::<Metric>::new(Stream::Metrics, lossless_sub(Stream::Metrics)?, bus.metric_publisher()?, messages::METRICS_PER_SAMPLE, Vec::new());
+        let mut metrics = In::<Metric>::new(
+            Stream::Metrics,
+            lossless_sub(Stream::Metrics)?,
+            bus.metric_publisher()?,
+            messages::METRICS_PER_SAMPLE,
+            Vec::new(),
+        );
         while bus.alive() {
             // Block briefly on the busiest stream: transitions.
             if let Some(s) = transitions.zsub.recv_timeout(Duration::from_millis(2)) {
@@ -455,7 +626,10 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             }
             frames += transitions.drain(bus.run_id, &mut counts)? as u64;
             frames += metrics.drain(bus.run_id, &mut counts)? as u64;
-            for out in [weights.as_mut(), high_weights.as_mut()].into_iter().flatten() {
+            for out in [weights.as_mut(), high_weights.as_mut()]
+                .into_iter()
+                .flatten()
+            {
                 frames += out.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
             }
             frames += status.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
@@ -465,32 +639,82 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 let (g1, d1, r1) = transitions.gaps();
                 let (g2, d2, r2) = metrics.gaps();
                 check_link(&session, &mut link_up, &mut outages, host);
-                beat(&bus, &metric_pub, &counts, frames, (link_up, outages, 0), (g1 + g2, d1 + d2, r1 + r2))?;
+                beat(
+                    &bus,
+                    &metric_pub,
+                    &counts,
+                    frames,
+                    (link_up, outages, 0),
+                    (g1 + g2, d1 + d2, r1 + r2),
+                )?;
             }
         }
     } else {
         // Out: transitions (woken as the replay would be) and metrics. In: weights, status.
         let listener: Listener<Ipc> = bus.wake_listener("replay")?;
-        let spool = if config.bridge.on_link_loss == LinkLoss::Continue { config.bridge.spool } else { 0 };
-        let mut transitions = Out::<Transition>::new(Stream::Transition, bus.transition_subscriber()?, lossless_pub(Stream::Transition)?, spool);
-        let mut metrics = Out::<Metric>::new(Stream::Metrics, bus.metric_subscriber()?, lossless_pub(Stream::Metrics)?, spool).own(bus.origin);
+        let spool = if config.bridge.on_link_loss == LinkLoss::Continue {
+            config.bridge.spool
+        } else {
+            0
+        };
+        let mut transitions = Out::<Transition>::new(
+            Stream::Transition,
+            bus.transition_subscriber()?,
+            lossless_pub(Stream::Transition)?,
+            spool,
+        );
+        let mut metrics = Out::<Metric>::new(
+            Stream::Metrics,
+            bus.metric_subscriber()?,
+            lossless_pub(Stream::Metrics)?,
+            spool,
+        )
+        .own(bus.origin);
         let learner_metrics = session
             .declare_subscriber(key(run, Stream::Metrics, None))
             .with(FifoChannel::new(queue))
             .wait()
             .map_err(|e| anyhow!("declaring the learner host's metrics subscriber: {e}"))?;
-        let mut learner_metrics = In::<Metric>::new(Stream::Metrics, ZSub::Fifo(learner_metrics), bus.metric_publisher()?, messages::METRICS_PER_SAMPLE, Vec::new());
+        let mut learner_metrics = In::<Metric>::new(
+            Stream::Metrics,
+            ZSub::Fifo(learner_metrics),
+            bus.metric_publisher()?,
+            messages::METRICS_PER_SAMPLE,
+            Vec::new(),
+        );
         let mut inbound_f32 = Vec::new();
         if config.learner.enabled {
-            inbound_f32.push(In::<f32>::new(Stream::Weights, newest_sub(Stream::Weights)?, bus.weights_publisher(false, skills_len)?, skills_len, Vec::new()));
+            inbound_f32.push(In::<f32>::new(
+                Stream::Weights,
+                newest_sub(Stream::Weights)?,
+                bus.weights_publisher(false, skills_len)?,
+                skills_len,
+                Vec::new(),
+            ));
         }
         if config.high.enabled {
-            inbound_f32.push(In::<f32>::new(Stream::HighWeights, newest_sub(Stream::HighWeights)?, bus.weights_publisher(true, high_len)?, high_len, Vec::new()));
+            inbound_f32.push(In::<f32>::new(
+                Stream::HighWeights,
+                newest_sub(Stream::HighWeights)?,
+                bus.weights_publisher(true, high_len)?,
+                high_len,
+                Vec::new(),
+            ));
         }
-        let wake_actors = vec![bus.wake_notifier("executor")?, bus.wake_notifier("planner")?];
-        let mut status = In::<ReplayStatus>::new(Stream::ReplayStatus, newest_sub(Stream::ReplayStatus)?, bus.replay_status_publisher()?, 1, wake_actors);
+        let wake_actors = vec![
+            bus.wake_notifier("executor")?,
+            bus.wake_notifier("planner")?,
+        ];
+        let mut status = In::<ReplayStatus>::new(
+            Stream::ReplayStatus,
+            newest_sub(Stream::ReplayStatus)?,
+            bus.replay_status_publisher()?,
+            1,
+            wake_actors,
+        );
         // The replay's newest word, and when this bridge last stood in for it.
-        let (mut replay_said, mut stood_in): (Option<ReplayStatus>, Instant) = (None, Instant::now());
+        let (mut replay_said, mut stood_in): (Option<ReplayStatus>, Instant) =
+            (None, Instant::now());
         // Nothing crosses until the learner host's part has answered with the same shared
         // settings, asked again whenever the link comes back (its part may have been restarted).
         let (mut agreed, mut asked) = (false, Instant::now() - Duration::from_secs(1));
@@ -517,7 +741,14 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                 if last_beat.elapsed() >= Duration::from_secs(1) {
                     last_beat = Instant::now();
                     check_link(&session, &mut link_up, &mut outages, host);
-                    beat(&bus, &metric_pub, &counts, frames, (link_up, outages, 0), (0, 0, 0))?;
+                    beat(
+                        &bus,
+                        &metric_pub,
+                        &counts,
+                        frames,
+                        (link_up, outages, 0),
+                        (0, 0, 0),
+                    )?;
                 }
                 std::thread::sleep(Duration::from_millis(20));
                 continue;
@@ -532,11 +763,19 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             frames += learner_metrics.drain(bus.run_id, &mut counts)? as u64;
             replay_said = status.newest.or(replay_said);
             // Continuing through an outage: the replay's status, as this bridge's spool allows.
-            if spool > 0 && !transitions.matching.0 && stood_in.elapsed() >= Duration::from_millis(100) {
+            if spool > 0
+                && !transitions.matching.0
+                && stood_in.elapsed() >= Duration::from_millis(100)
+            {
                 if let Some(said) = replay_said {
                     stood_in = Instant::now();
                     let accepting = transitions.spool_has_room() && metrics.spool_has_room();
-                    let word = ReplayStatus { inserts: said.inserts + transitions.spool_items, unix_ms: messages::unix_ms(), accepting: accepting as u8, ..said };
+                    let word = ReplayStatus {
+                        inserts: said.inserts + transitions.spool_items,
+                        unix_ms: messages::unix_ms(),
+                        accepting: accepting as u8,
+                        ..said
+                    };
                     send(&status.local, bus.header(word.inserts, 0), &[word])?;
                     for w in &status.wake {
                         let _ = w.notify();
@@ -553,15 +792,30 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                     agreed = false;
                 }
                 let spooled = (transitions.spool.len() + metrics.spool.len()) as u32;
-                beat(&bus, &metric_pub, &counts, frames, (link_up, outages, spooled), learner_metrics.gaps())?;
+                beat(
+                    &bus,
+                    &metric_pub,
+                    &counts,
+                    frames,
+                    (link_up, outages, spooled),
+                    learner_metrics.gaps(),
+                )?;
             }
         }
         // Stopping (the launcher stops the bridge last): what the actors sent before they
         // stopped, their last heartbeats included, still goes out.
         let deadline = Instant::now() + Duration::from_secs(2);
-        beat(&bus, &metric_pub, &counts, frames, (link_up, outages, 0), (0, 0, 0))?;
+        beat(
+            &bus,
+            &metric_pub,
+            &counts,
+            frames,
+            (link_up, outages, 0),
+            (0, 0, 0),
+        )?;
         while Instant::now() < deadline && transitions.other_side() {
-            let n = transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)? + metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)?;
+            let n = transitions.pump(bus.run_id, epoch, &mut buf, &mut counts)?
+                + metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)?;
             if n == 0 {
                 break;
             }
@@ -570,7 +824,11 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
         if unsent > 0 {
             tracing::warn!("stopping with the link down: {unsent} spooled frames ({} transitions) never went out", transitions.spool_items);
         }
-        tracing::info!("stopping: {} messages sent, {} received", counts.sent, counts.received);
+        tracing::info!(
+            "stopping: {} messages sent, {} received",
+            counts.sent,
+            counts.received
+        );
         // Puts return once queued: give the link's queue a moment to empty before the session goes.
         std::thread::sleep(Duration::from_millis(300));
     }
@@ -593,7 +851,14 @@ fn check_link(session: &zenoh::Session, up: &mut bool, outages: &mut u32, host: 
 }
 
 /// The bridge's heartbeat: what crossed and what went wrong.
-fn beat(bus: &Bus, metric_pub: &Pub<Metric>, c: &Counts, frames: u64, (link_up, outages, spooled): (bool, u32, u32), (gaps, duplicates, reorders): (u64, u64, u64)) -> Result<()> {
+fn beat(
+    bus: &Bus,
+    metric_pub: &Pub<Metric>,
+    c: &Counts,
+    frames: u64,
+    (link_up, outages, spooled): (bool, u32, u32),
+    (gaps, duplicates, reorders): (u64, u64, u64),
+) -> Result<()> {
     let m = Record::Node(NodeRecord {
         pid: std::process::id(),
         tick: 0,
@@ -601,7 +866,16 @@ fn beat(bus: &Bus, metric_pub: &Pub<Metric>, c: &Counts, frames: u64, (link_up, 
         stale: duplicates,
         invalid: c.bad_frames + c.oversized,
         foreign: c.foreign,
-        detail: NodeDetail::Bridge { link_up, outages, sent: c.sent, received: c.received, gaps, duplicates: duplicates as u32, reorders: reorders as u32, spooled },
+        detail: NodeDetail::Bridge {
+            link_up,
+            outages,
+            sent: c.sent,
+            received: c.received,
+            gaps,
+            duplicates: duplicates as u32,
+            reorders: reorders as u32,
+            spooled,
+        },
     });
     send(metric_pub, bus.header(0, 0), &[m.encode()])?;
     Ok(())

@@ -16,11 +16,20 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let metric_pub = bus.metric_publisher()?;
     let actions = bus.action_subscriber()?;
     let listener = bus.wake_listener("env")?;
-    let wake = [bus.wake_notifier("planner")?, bus.wake_notifier("executor")?];
+    let wake = [
+        bus.wake_notifier("planner")?,
+        bus.wake_notifier("executor")?,
+    ];
     let tasks = config.env.tasks().map_err(anyhow::Error::msg)?;
     let tasks = if tasks.len() > 1 { tasks } else { Vec::new() };
     // On a host part of a run split over hosts: its own seed and its own range of episode ids.
-    let mut node = EnvNode::with_tasks(env_config, tasks, k, messages::part_seed(config.run.seed, bus.origin), bus.run_id);
+    let mut node = EnvNode::with_tasks(
+        env_config,
+        tasks,
+        k,
+        messages::part_seed(config.run.seed, bus.origin),
+        bus.run_id,
+    );
     node.number_episodes_from(messages::first_episode(bus.origin));
     let mut obs = Vec::with_capacity(k);
     let mut publish = |node: &EnvNode| -> Result<()> {
@@ -56,7 +65,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             published_at = Instant::now();
         } else {
             // Late joiners receive the newest observation from the history.
-            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&obs_pub);
+            let _ =
+                iceoryx2::port::update_connections::UpdateConnections::update_connections(&obs_pub);
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
@@ -77,7 +87,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 stale: d.stale,
                 invalid: d.invalid,
                 foreign: d.foreign,
-                detail: NodeDetail::Env { episodes: episodes_ended, tick_p50_us, tick_p99_us },
+                detail: NodeDetail::Env {
+                    episodes: episodes_ended,
+                    tick_p50_us,
+                    tick_p99_us,
+                },
             });
             send(&metric_pub, bus.header(node.tick, 0), &[m.encode()])?;
         }

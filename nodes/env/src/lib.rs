@@ -56,14 +56,21 @@ impl EnvNode {
 
     /// An env node whose every episode runs one of `tasks`, uniformly (none: always the
     /// config's task).
-    pub fn with_tasks(config: EnvConfig, tasks: Vec<Task>, k: usize, seed: u64, run_id: u64) -> Self {
+    pub fn with_tasks(
+        config: EnvConfig,
+        tasks: Vec<Task>,
+        k: usize,
+        seed: u64,
+        run_id: u64,
+    ) -> Self {
         let mut rngs: Vec<Rng> = (0..k as u64).map(|i| Rng::derived(seed, i)).collect();
         let envs = rngs
             .iter_mut()
             .map(|r| {
                 let mut env = Env::new(&config, r);
                 if !tasks.is_empty() {
-                    env.set_task(r.choose(&tasks)).expect("tasks of the config's domain");
+                    env.set_task(r.choose(&tasks))
+                        .expect("tasks of the config's domain");
                     env.reset(r);
                 }
                 env
@@ -136,7 +143,9 @@ impl EnvNode {
         if self.pending_reset[i] {
             if !self.tasks.is_empty() {
                 let task = self.rngs[i].choose(&self.tasks);
-                self.envs[i].set_task(task).expect("tasks of the config's domain");
+                self.envs[i]
+                    .set_task(task)
+                    .expect("tasks of the config's domain");
             }
             self.envs[i].reset(&mut self.rngs[i]);
             self.pending_reset[i] = false;
@@ -223,26 +232,58 @@ mod tests {
     use super::*;
 
     fn node() -> EnvNode {
-        EnvNode::new(EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap()), 2, 0, 7)
+        EnvNode::new(
+            EnvConfig::new(sim::Task::parse(sim::Domain::Placement, "both").unwrap()),
+            2,
+            0,
+            7,
+        )
     }
 
     fn header(tick: u64, run_id: u64) -> TickHeader {
-        TickHeader { tick, run_id, ..Default::default() }
+        TickHeader {
+            tick,
+            run_id,
+            ..Default::default()
+        }
     }
 
     fn act(episode: u64, action: u8) -> EnvAction {
-        EnvAction { episode, action, ..Default::default() }
+        EnvAction {
+            episode,
+            action,
+            ..Default::default()
+        }
     }
 
     #[test]
     fn stale_foreign_and_out_of_range_actions_are_dropped_and_counted() {
         let mut n = node();
-        assert!(!n.apply(&header(5, 7), &[act(0, 2), act(1, 2)]), "stale tick");
-        assert!(!n.apply(&header(0, 8), &[act(0, 2), act(1, 2)]), "other run");
-        assert!(!n.apply(&header(0, 7), &[act(0, 9), act(1, 200)]), "out of range");
-        assert_eq!(n.drops, Drops { stale: 1, invalid: 2, foreign: 1 });
+        assert!(
+            !n.apply(&header(5, 7), &[act(0, 2), act(1, 2)]),
+            "stale tick"
+        );
+        assert!(
+            !n.apply(&header(0, 8), &[act(0, 2), act(1, 2)]),
+            "other run"
+        );
+        assert!(
+            !n.apply(&header(0, 7), &[act(0, 9), act(1, 200)]),
+            "out of range"
+        );
+        assert_eq!(
+            n.drops,
+            Drops {
+                stale: 1,
+                invalid: 2,
+                foreign: 1
+            }
+        );
         assert_eq!((n.tick, n.env_steps), (0, 0), "nothing acted on");
-        assert!(n.apply(&header(0, 7), &[act(0, 0), act(5, 0)]), "env 0 acts, env 1 has the wrong episode");
+        assert!(
+            n.apply(&header(0, 7), &[act(0, 0), act(5, 0)]),
+            "env 0 acts, env 1 has the wrong episode"
+        );
         assert_eq!((n.tick, n.env_steps, n.drops.stale), (1, 1, 2));
         assert_eq!(n.observation(0).step, 1);
         assert_eq!(n.observation(1).step, 0);
@@ -251,7 +292,10 @@ mod tests {
     #[test]
     fn skill_pretraining_draws_each_episodes_task() {
         let d = sim::Domain::Placement;
-        let tasks = vec![sim::Task::parse(d, "red").unwrap(), sim::Task::parse(d, "blue").unwrap()];
+        let tasks = vec![
+            sim::Task::parse(d, "red").unwrap(),
+            sim::Task::parse(d, "blue").unwrap(),
+        ];
         let mut n = EnvNode::with_tasks(EnvConfig::new(tasks[0]), tasks, 8, 3, 7);
         let mut seen = [0usize; 2];
         for t in 0..400 {

@@ -29,21 +29,41 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let listener = bus.wake_listener("executor")?;
     let wake_env = bus.wake_notifier("env")?;
     let wake_replay = bus.wake_notifier("replay")?;
-    let mut exec = Executor::new(backend, env_config, config.executor.rho, config.executor.skill_step_limit, k, messages::part_seed(config.run.seed, bus.origin));
+    let mut exec = Executor::new(
+        backend,
+        env_config,
+        config.executor.rho,
+        config.executor.skill_step_limit,
+        k,
+        messages::part_seed(config.run.seed, bus.origin),
+    );
     exec.epsilon = config.executor.epsilon;
     exec.set_loop_guard(config.executor.loop_guard == config::LoopGuardMode::Always);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
     let spec = config.skills_spec().map_err(anyhow::Error::msg)?;
-    let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() { Some(bus.weights_subscriber(false)?) } else { None };
+    let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() {
+        Some(bus.weights_subscriber(false)?)
+    } else {
+        None
+    };
     if backend == Backend::Learned && !config.executor.checkpoint.is_empty() {
         let path = std::path::Path::new(&config.executor.checkpoint);
-        let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("executor.checkpoint {}", path.display()))?;
-        tracing::info!("acting from checkpoint {} (update {})", path.display(), meta.updates);
+        let (params, meta) = agent::learner::load_policy_with_meta(path, &spec)
+            .with_context(|| format!("executor.checkpoint {}", path.display()))?;
+        tracing::info!(
+            "acting from checkpoint {} (update {})",
+            path.display(),
+            meta.updates
+        );
         exec.policy = Some(agent::Policy::new(params, 1));
     }
     // With a learner of either level the replay's rate limiter paces the actors; only the
     // skills' learner takes the executor's transitions.
-    let status_sub = if config.learning() { Some(bus.replay_status_subscriber()?) } else { None };
+    let status_sub = if config.learning() {
+        Some(bus.replay_status_subscriber()?)
+    } else {
+        None
+    };
     let sends_transitions = config.learner.enabled;
     let mut status: Option<ReplayStatus> = None;
     // When the replay's word last changed here (None until a second word: the first one a new
@@ -61,22 +81,54 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut acted_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let needs_commands = backend != Backend::Random;
     let mut last_stats = Instant::now();
-    let send_heartbeat = |exec: &Executor, acted_tick: Option<u64>, ticks, bad, foreign, held_ticks| {
-        send(&metric_pub, bus.header(acted_tick.unwrap_or(0), 0), &[heartbeat(exec, acted_tick, ticks, bad, foreign, held_ticks).encode()])
-    };
+    let send_heartbeat =
+        |exec: &Executor, acted_tick: Option<u64>, ticks, bad, foreign, held_ticks| {
+            send(
+                &metric_pub,
+                bus.header(acted_tick.unwrap_or(0), 0),
+                &[heartbeat(exec, acted_tick, ticks, bad, foreign, held_ticks).encode()],
+            )
+        };
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
         let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, obs_len);
-        if let Some(t) = messages::receive_newest_valid(&obs_sub, bus.run_id, &mut obs, &mut foreign, &mut bad_samples, fits)?.map(|h| h.tick) {
+        if let Some(t) = messages::receive_newest_valid(
+            &obs_sub,
+            bus.run_id,
+            &mut obs,
+            &mut foreign,
+            &mut bad_samples,
+            fits,
+        )?
+        .map(|h| h.tick)
+        {
             obs_tick = Some(t);
         }
         let fits = |c: &[EnvCommand]| EnvCommand::tick_fits(c, k, skills);
-        if let Some(t) = messages::receive_newest_valid(&cmd_sub, bus.run_id, &mut cmds, &mut foreign, &mut bad_samples, fits)?.map(|h| h.tick) {
+        if let Some(t) = messages::receive_newest_valid(
+            &cmd_sub,
+            bus.run_id,
+            &mut cmds,
+            &mut foreign,
+            &mut bad_samples,
+            fits,
+        )?
+        .map(|h| h.tick)
+        {
             cmd_tick = Some(t);
         }
         if let Some(sub) = &weights_sub {
             let fits = |w: &[f32]| w.len() == weights_len;
-            if let Some(version) = messages::receive_newest_valid(sub, bus.run_id, &mut weights, &mut foreign, &mut bad_weights, fits)?.map(|h| h.policy_version) {
+            if let Some(version) = messages::receive_newest_valid(
+                sub,
+                bus.run_id,
+                &mut weights,
+                &mut foreign,
+                &mut bad_weights,
+                fits,
+            )?
+            .map(|h| h.policy_version)
+            {
                 if version > exec.policy_version() || exec.policy.is_none() {
                     match agent::Params::from_flat(&spec, &weights) {
                         Ok(p) => exec.policy = Some(agent::Policy::new(p, version)),
@@ -86,7 +138,16 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             }
         }
         if let Some(sub) = &status_sub {
-            if messages::receive_newest_valid(sub, bus.run_id, &mut statuses, &mut foreign, &mut bad_samples, ReplayStatus::plausible)?.is_some() {
+            if messages::receive_newest_valid(
+                sub,
+                bus.run_id,
+                &mut statuses,
+                &mut foreign,
+                &mut bad_samples,
+                ReplayStatus::plausible,
+            )?
+            .is_some()
+            {
                 let new = statuses.last().copied();
                 if status.is_some() && new != status {
                     status_changed = Some(Instant::now());
@@ -96,9 +157,13 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         }
         // With a learner, act only while the replay takes inserts (its rate limiter) and is alive
         // (it republishes its word, with its own time in it, at least every 200 ms).
-        let replay_ok = status_sub.is_none() || (status.is_some_and(|s| s.accepting != 0) && status_changed.is_some_and(|t| t.elapsed() < STATUS_FRESH));
+        let replay_ok = status_sub.is_none()
+            || (status.is_some_and(|s| s.accepting != 0)
+                && status_changed.is_some_and(|t| t.elapsed() < STATUS_FRESH));
         // Commands of an older tick never serve a newer observation: wait for this tick's.
-        let ready = obs_tick.is_some() && obs_tick != acted_tick && (!needs_commands || cmd_tick == obs_tick);
+        let ready = obs_tick.is_some()
+            && obs_tick != acted_tick
+            && (!needs_commands || cmd_tick == obs_tick);
         if ready && !replay_ok {
             held_ticks += 1;
         }
@@ -122,20 +187,43 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             acted_tick = obs_tick;
             ticks += 1;
         } else {
-            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&action_pub);
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                &action_pub,
+            );
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            send_heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks)?;
+            send_heartbeat(
+                &exec,
+                acted_tick,
+                ticks,
+                bad_weights + bad_samples,
+                foreign,
+                held_ticks,
+            )?;
         }
     }
     // The last word: every tick acted on is counted (the replay's tally of the ticks it received
     // and missed is checked against it).
-    send_heartbeat(&exec, acted_tick, ticks, bad_weights + bad_samples, foreign, held_ticks)?;
+    send_heartbeat(
+        &exec,
+        acted_tick,
+        ticks,
+        bad_weights + bad_samples,
+        foreign,
+        held_ticks,
+    )?;
     Ok(())
 }
 
-fn heartbeat(exec: &Executor, acted_tick: Option<u64>, ticks: u64, bad: u64, foreign: u64, held_ticks: u64) -> Record {
+fn heartbeat(
+    exec: &Executor,
+    acted_tick: Option<u64>,
+    ticks: u64,
+    bad: u64,
+    foreign: u64,
+    held_ticks: u64,
+) -> Record {
     let st = exec.stats;
     Record::Node(NodeRecord {
         pid: std::process::id(),
@@ -144,7 +232,12 @@ fn heartbeat(exec: &Executor, acted_tick: Option<u64>, ticks: u64, bad: u64, for
         stale: st.stale_commands,
         invalid: st.bad_observations + st.bad_commands + bad,
         foreign,
-        detail: NodeDetail::Executor { timed_out: st.timed_out as u32, policy_version: exec.policy_version(), held_ticks, without_policy: st.without_policy },
+        detail: NodeDetail::Executor {
+            timed_out: st.timed_out as u32,
+            policy_version: exec.policy_version(),
+            held_ticks,
+            without_policy: st.without_policy,
+        },
     })
 }
 

@@ -59,14 +59,23 @@ pub struct Executor {
 }
 
 impl Executor {
-    pub fn new(backend: Backend, config: EnvConfig, rho: f64, skill_step_limit: u32, k: usize, seed: u64) -> Self {
+    pub fn new(
+        backend: Backend,
+        config: EnvConfig,
+        rho: f64,
+        skill_step_limit: u32,
+        k: usize,
+        seed: u64,
+    ) -> Self {
         Executor {
             backend,
             config,
             rho,
             skill_step_limit,
             oracles: (0..k).map(|_| SkillOracle::new()).collect(),
-            rngs: (0..k as u64).map(|i| Rng::derived(seed ^ 0xE_C0DE, i)).collect(),
+            rngs: (0..k as u64)
+                .map(|i| Rng::derived(seed ^ 0xE_C0DE, i))
+                .collect(),
             previous: vec![None; k],
             skill_steps: vec![0; k],
             skill_key: vec![(u64::MAX, [0; messages::MAX_ORDER], 0); k],
@@ -97,7 +106,13 @@ impl Executor {
 
     /// Acts on one tick: `obs` and `commands` of the same tick. Writes the actions and the
     /// transitions completed by these observations.
-    pub fn act(&mut self, obs: &[EnvObs], commands: &[EnvCommand], actions: &mut Vec<EnvAction>, transitions: &mut Vec<Transition>) {
+    pub fn act(
+        &mut self,
+        obs: &[EnvObs],
+        commands: &[EnvCommand],
+        actions: &mut Vec<EnvAction>,
+        transitions: &mut Vec<Transition>,
+    ) {
         actions.clear();
         transitions.clear();
         for (i, o) in obs.iter().enumerate().take(self.oracles.len()) {
@@ -116,39 +131,65 @@ impl Executor {
             let len = cmd.chain_len as usize;
             if len > cmd.chain.len() || cmd.chain[..len].iter().any(|&g| g as usize >= skills) {
                 self.stats.bad_commands += 1;
-                cmd = EnvCommand { episode: cmd.episode, ..Default::default() };
+                cmd = EnvCommand {
+                    episode: cmd.episode,
+                    ..Default::default()
+                };
             }
             let bad_obs = o.obs_len as usize != self.config.obs_len();
             if bad_obs {
                 self.stats.bad_observations += 1;
             }
             let done = o.terminated != 0 || o.truncated != 0 || bad_obs;
-            let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
+            let trained = self
+                .policy
+                .as_ref()
+                .is_some_and(|p| !self.warmup_random || p.version > 1);
             let learned = self.backend == Backend::Learned && trained && !done;
             let action = if done {
                 ACTION_DONE
             } else if learned {
                 // Chosen below for the whole batch in one forward pass.
-                let chain = Chain::new(&cmd.chain[..cmd.chain_len as usize]).unwrap_or_else(|| Chain::single(0));
+                let chain = Chain::new(&cmd.chain[..cmd.chain_len as usize])
+                    .unwrap_or_else(|| Chain::single(0));
                 let key = (o.episode, cmd.chain, cmd.chain_len);
                 if self.guard_key[i] != key {
                     self.guard_key[i] = key;
                     self.guard.clear(i);
                 }
-                self.pending_masks.push(self.guard.mask(i, &o.obs[..o.obs_len as usize]));
+                self.pending_masks
+                    .push(self.guard.mask(i, &o.obs[..o.obs_len as usize]));
                 self.pending.push((i, chain));
                 ACTION_DONE
             } else {
                 self.choose(i, o, &cmd)
             };
             let version = self.policy_version() as u32;
-            let a = EnvAction { episode: o.episode, action, order: cmd.order, chain_len: cmd.chain_len, chain: cmd.chain, policy_version: version, ..Default::default() };
+            let a = EnvAction {
+                episode: o.episode,
+                action,
+                order: cmd.order,
+                chain_len: cmd.chain_len,
+                chain: cmd.chain,
+                policy_version: version,
+                ..Default::default()
+            };
             actions.push(a);
         }
         if !self.pending.is_empty() {
-            let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c)).collect();
+            let batch: Vec<(&[u8], Chain)> = self
+                .pending
+                .iter()
+                .map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c))
+                .collect();
             let policy = self.policy.as_mut().expect("pending implies a policy");
-            match policy.act_masked(&batch, &self.pending_masks, self.epsilon, &mut self.act_rng, &mut self.learned_actions) {
+            match policy.act_masked(
+                &batch,
+                &self.pending_masks,
+                self.epsilon,
+                &mut self.act_rng,
+                &mut self.learned_actions,
+            ) {
                 Ok(()) => {
                     for (&(i, _), &a) in self.pending.iter().zip(&self.learned_actions) {
                         actions[i].action = a;
@@ -161,7 +202,8 @@ impl Executor {
             self.pending_masks.clear();
         }
         for (i, o) in obs.iter().enumerate().take(actions.len()) {
-            if o.terminated == 0 && o.truncated == 0 && o.obs_len as usize == self.config.obs_len() {
+            if o.terminated == 0 && o.truncated == 0 && o.obs_len as usize == self.config.obs_len()
+            {
                 self.previous[i] = Some((*o, actions[i]));
             }
         }
@@ -179,7 +221,10 @@ impl Executor {
             self.skill_steps[i] = 0;
         }
         self.skill_steps[i] += 1;
-        if o.skill_rewards.get(g1).is_some_and(|&r| r as f64 > self.rho) {
+        if o.skill_rewards
+            .get(g1)
+            .is_some_and(|&r| r as f64 > self.rho)
+        {
             self.stats.succeeded += 1;
             self.skill_steps[i] = 0;
             self.guard.clear(i);
@@ -202,10 +247,21 @@ impl Executor {
                     return ACTION_DONE;
                 }
                 self.chain.clear();
-                self.chain.extend(cmd.chain[..cmd.chain_len as usize].iter().map(|&g| Skill(g)));
+                self.chain.extend(
+                    cmd.chain[..cmd.chain_len as usize]
+                        .iter()
+                        .map(|&g| Skill(g)),
+                );
                 let n = o.obs_len as usize;
-                match Env::from_observation(&self.config, &o.obs[..n.min(o.obs.len())], o.step, o.under) {
-                    Ok(env) => self.oracles[i].act(&env, &self.chain, &mut self.rngs[i]).unwrap_or(ACTION_DONE),
+                match Env::from_observation(
+                    &self.config,
+                    &o.obs[..n.min(o.obs.len())],
+                    o.step,
+                    o.under,
+                ) {
+                    Ok(env) => self.oracles[i]
+                        .act(&env, &self.chain, &mut self.rngs[i])
+                        .unwrap_or(ACTION_DONE),
                     Err(_) => {
                         self.stats.bad_observations += 1;
                         ACTION_DONE
@@ -275,14 +331,33 @@ mod tests {
             let mut o = first_obs(&config);
             let (mut actions, mut transitions) = (Vec::new(), Vec::new());
             for (len, skill) in [(9u8, 0u8), (1, 200), (4, 1)] {
-                let cmd = EnvCommand { episode: 1, chain: [skill; messages::MAX_ORDER], chain_len: len, order: 1, _pad: [0; 2] };
+                let cmd = EnvCommand {
+                    episode: 1,
+                    chain: [skill; messages::MAX_ORDER],
+                    chain_len: len,
+                    order: 1,
+                    _pad: [0; 2],
+                };
                 exec.act(&[o], &[cmd], &mut actions, &mut transitions);
                 assert_eq!(actions.len(), 1);
             }
             assert_eq!(exec.stats.bad_commands, 2, "{backend:?}");
             o.obs_len = 999;
-            exec.act(&[o], &[EnvCommand { episode: 1, chain_len: 1, ..Default::default() }], &mut actions, &mut transitions);
-            assert_eq!((exec.stats.bad_observations, actions[0].action), (1, ACTION_DONE), "{backend:?}");
+            exec.act(
+                &[o],
+                &[EnvCommand {
+                    episode: 1,
+                    chain_len: 1,
+                    ..Default::default()
+                }],
+                &mut actions,
+                &mut transitions,
+            );
+            assert_eq!(
+                (exec.stats.bad_observations, actions[0].action),
+                (1, ACTION_DONE),
+                "{backend:?}"
+            );
         }
     }
 
@@ -294,7 +369,13 @@ mod tests {
         let config = EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
         let o = first_obs(&config);
         let spec = agent::Spec::new(&config, 2, 4, 32).unwrap();
-        let chain = |g: u8| EnvCommand { episode: 1, chain: [g; messages::MAX_ORDER], chain_len: 1, order: 1, _pad: [0; 2] };
+        let chain = |g: u8| EnvCommand {
+            episode: 1,
+            chain: [g; messages::MAX_ORDER],
+            chain_len: 1,
+            order: 1,
+            _pad: [0; 2],
+        };
         let run = |guard: bool| -> Vec<u8> {
             let mut exec = Executor::new(Backend::Learned, config, 0.5, 1000, 1, 3);
             exec.policy = Some(Policy::new(agent::Params::init(&spec, 4).unwrap(), 2));
@@ -306,17 +387,29 @@ mod tests {
                 o.step = tick;
                 o.first = u8::from(tick == 0);
                 // Skill 0 for 8 ticks, then skill 1.
-                exec.act(&[o], &[chain(u8::from(tick >= 8))], &mut actions, &mut transitions);
+                exec.act(
+                    &[o],
+                    &[chain(u8::from(tick >= 8))],
+                    &mut actions,
+                    &mut transitions,
+                );
                 taken.push(actions[0].action);
             }
             taken
         };
         let plain = run(false);
-        assert!(plain[..8].iter().all(|&a| a == plain[0]), "greedy on one observation: {plain:?}");
+        assert!(
+            plain[..8].iter().all(|&a| a == plain[0]),
+            "greedy on one observation: {plain:?}"
+        );
         let guarded = run(true);
         let mut first7 = guarded[..7].to_vec();
         first7.sort_unstable();
-        assert_eq!(first7, (0..NUM_ACTIONS as u8).collect::<Vec<_>>(), "{guarded:?}");
+        assert_eq!(
+            first7,
+            (0..NUM_ACTIONS as u8).collect::<Vec<_>>(),
+            "{guarded:?}"
+        );
         assert_eq!(guarded[7], plain[0], "every action taken: none masked");
         assert_eq!(guarded[8], plain[8], "a new chain starts without a mask");
     }

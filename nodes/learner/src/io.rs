@@ -5,7 +5,10 @@ use std::time::{Duration, Instant};
 use agent::Learner;
 use anyhow::{anyhow, bail, Context, Result};
 use config::RunConfig;
-use messages::{send, Bus, LearnerRecord, NodeDetail, NodeRecord, PendingSample, Record, SampleRequest, SampledTransition, MAX_BATCH};
+use messages::{
+    send, Bus, LearnerRecord, NodeDetail, NodeRecord, PendingSample, Record, SampleRequest,
+    SampledTransition, MAX_BATCH,
+};
 
 use crate::{spec, LearnerNode, Role};
 
@@ -41,7 +44,11 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let wake_actor = bus.wake_notifier(role.actor())?;
     let publish = |node: &LearnerNode| -> Result<()> {
         let version = node.learner.updates + 1;
-        send(&weights_pub, bus.header(node.learner.updates, version), &node.learner.flat_weights())?;
+        send(
+            &weights_pub,
+            bus.header(node.learner.updates, version),
+            &node.learner.flat_weights(),
+        )?;
         let _ = wake_actor.notify();
         Ok(())
     };
@@ -56,14 +63,23 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let mut last_publish_seen = Instant::now();
     let mut finished = false;
     while bus.alive() {
-        if pending.as_ref().is_none_or(|(_, at)| at.elapsed() >= RESEND_AFTER) {
-            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, &l, role)?, Instant::now()));
+        if pending
+            .as_ref()
+            .is_none_or(|(_, at)| at.elapsed() >= RESEND_AFTER)
+        {
+            pending = Some((
+                request(&client, &mut node, bus.run_id, &mut seq, &l, role)?,
+                Instant::now(),
+            ));
             let _ = wake_replay.notify();
         }
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
         let mut got = false;
         if let Some((p, _)) = &pending {
-            while let Some(resp) = p.receive().map_err(|e| anyhow!("receiving a batch: {e:?}"))? {
+            while let Some(resp) = p
+                .receive()
+                .map_err(|e| anyhow!("receiving a batch: {e:?}"))?
+            {
                 batch.clear();
                 batch.extend_from_slice(resp.payload());
                 inserts = resp.user_header().tick;
@@ -78,7 +94,10 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             }
             // Ask for the next batch before training on this one: the replay server samples
             // while we compute (its priorities then lag one batch behind).
-            pending = Some((request(&client, &mut node, bus.run_id, &mut seq, &l, role)?, Instant::now()));
+            pending = Some((
+                request(&client, &mut node, bus.run_id, &mut seq, &l, role)?,
+                Instant::now(),
+            ));
             let _ = wake_replay.notify();
             let stats = node.train(&batch)?;
             window.add(&stats, &batch, table_inserts);
@@ -92,17 +111,35 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             }
         } else if last_publish_seen.elapsed() >= Duration::from_millis(500) {
             // Late joiners (a restarted executor) get the newest weights from the history.
-            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&weights_pub);
+            let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                &weights_pub,
+            );
             last_publish_seen = Instant::now();
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             let dt = last_stats.elapsed().as_secs_f64();
             last_stats = Instant::now();
-            let detail = if role.high() { NodeDetail::HighLearner } else { NodeDetail::Learner };
-            let beat = Record::Node(NodeRecord { pid: std::process::id(), tick: inserts, ticks: node.learner.updates, stale: 0, invalid: 0, foreign: 0, detail });
+            let detail = if role.high() {
+                NodeDetail::HighLearner
+            } else {
+                NodeDetail::Learner
+            };
+            let beat = Record::Node(NodeRecord {
+                pid: std::process::id(),
+                tick: inserts,
+                ticks: node.learner.updates,
+                stale: 0,
+                invalid: 0,
+                foreign: 0,
+                detail,
+            });
             let [td_loss, mean_q, updates_per_s, sample_age] = window.take(dt);
             let progress = Record::Learner(LearnerRecord {
-                node: if role.high() { messages::LearnerNode::HighLearner } else { messages::LearnerNode::Learner },
+                node: if role.high() {
+                    messages::LearnerNode::HighLearner
+                } else {
+                    messages::LearnerNode::Learner
+                },
                 pid: std::process::id(),
                 updates: node.learner.updates,
                 env_steps: inserts,
@@ -113,7 +150,11 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
                 updates_per_s,
                 sample_age,
             });
-            send(&metric_pub, bus.header(inserts, 0), &[beat.encode(), progress.encode()])?;
+            send(
+                &metric_pub,
+                bus.header(inserts, 0),
+                &[beat.encode(), progress.encode()],
+            )?;
         }
     }
     // The last checkpoint must land: a full disk gets a few more tries before the node fails
@@ -128,10 +169,22 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     }
     publish(&node)?;
     if finished {
-        tracing::info!("budget of {} env steps spent after {} updates; final checkpoint in {}", l.budget_env_steps, node.learner.updates, dir.display());
+        tracing::info!(
+            "budget of {} env steps spent after {} updates; final checkpoint in {}",
+            l.budget_env_steps,
+            node.learner.updates,
+            dir.display()
+        );
         let path = dir.join("finished.json");
-        agent::snapshot::write_atomic(&path, format!("{{\"updates\": {}, \"env_steps\": {inserts}}}\n", node.learner.updates).as_bytes())
-            .with_context(|| format!("writing {}", path.display()))?;
+        agent::snapshot::write_atomic(
+            &path,
+            format!(
+                "{{\"updates\": {}, \"env_steps\": {inserts}}}\n",
+                node.learner.updates
+            )
+            .as_bytes(),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -142,11 +195,22 @@ const FINAL_TRIES: u32 = 5;
 /// Writes a checkpoint. One that cannot be written (a full disk: the error names the file) is
 /// skipped, said once per run of failures, and training goes on: the next one tries again.
 /// Non-finite weights are an error. Returns whether it was written.
-fn checkpoint(node: &LearnerNode, dir: &std::path::Path, inserts: u64, failing: &mut bool) -> Result<bool> {
-    match node.learner.save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2) {
+fn checkpoint(
+    node: &LearnerNode,
+    dir: &std::path::Path,
+    inserts: u64,
+    failing: &mut bool,
+) -> Result<bool> {
+    match node
+        .learner
+        .save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2)
+    {
         Ok(_) => {
             if std::mem::take(failing) {
-                tracing::info!("checkpoints written again (update {})", node.learner.updates);
+                tracing::info!(
+                    "checkpoints written again (update {})",
+                    node.learner.updates
+                );
             }
             Ok(true)
         }
@@ -176,27 +240,56 @@ impl Window {
         self.loss += s.loss;
         self.q += s.mean_q;
         self.handovers += s.handovers as u64;
-        self.age += batch.iter().map(|b| inserts.saturating_sub(b.key) as f64).sum::<f64>() / batch.len().max(1) as f64;
+        self.age += batch
+            .iter()
+            .map(|b| inserts.saturating_sub(b.key) as f64)
+            .sum::<f64>()
+            / batch.len().max(1) as f64;
     }
 
     /// [td loss, mean Q, updates per second, mean sample age], and starts over.
     fn take(&mut self, dt: f64) -> [f32; 4] {
         let n = self.updates.max(1) as f64;
-        let v = [(self.loss / n) as f32, (self.q / n) as f32, (self.updates as f64 / dt) as f32, (self.age / n) as f32];
+        let v = [
+            (self.loss / n) as f32,
+            (self.q / n) as f32,
+            (self.updates as f64 / dt) as f32,
+            (self.age / n) as f32,
+        ];
         let handovers = self.handovers;
-        *self = Window { handovers, ..Default::default() };
+        *self = Window {
+            handovers,
+            ..Default::default()
+        };
         v
     }
 }
 
 /// Sends a sample request carrying the priorities of the last trained batch.
-fn request(client: &messages::SampleClient, node: &mut LearnerNode, run_id: u64, seq: &mut u64, l: &config::Dqn, role: Role) -> Result<PendingSample> {
-    let mut req =
-        SampleRequest { run_id, seq: *seq, batch: l.batch as u32, n_updates: 0, beta: l.beta as f32, table: role.table(), _pad: [0; 3], updates: [Default::default(); MAX_BATCH] };
+fn request(
+    client: &messages::SampleClient,
+    node: &mut LearnerNode,
+    run_id: u64,
+    seq: &mut u64,
+    l: &config::Dqn,
+    role: Role,
+) -> Result<PendingSample> {
+    let mut req = SampleRequest {
+        run_id,
+        seq: *seq,
+        batch: l.batch as u32,
+        n_updates: 0,
+        beta: l.beta as f32,
+        table: role.table(),
+        _pad: [0; 3],
+        updates: [Default::default(); MAX_BATCH],
+    };
     let n = node.updates_pending.len().min(MAX_BATCH);
     req.n_updates = n as u32;
     req.updates[..n].copy_from_slice(&node.updates_pending[..n]);
     node.updates_pending.clear();
     *seq += 1;
-    client.send_copy(req).map_err(|e| anyhow!("sending a sample request: {e:?}"))
+    client
+        .send_copy(req)
+        .map_err(|e| anyhow!("sending a sample request: {e:?}"))
 }

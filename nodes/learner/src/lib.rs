@@ -70,12 +70,21 @@ pub fn spec(config: &RunConfig, role: Role) -> Result<Spec, String> {
 
 impl LearnerNode {
     pub fn new(learner: Learner, config: &RunConfig, role: Role) -> Result<Self, String> {
-        let relabel_chains = if config.learner.relabel != Relabel::Collected && role == Role::Skills {
-            config.chain_set(&config.planner.chains)?.iter().map(|c| Chain::new(c).expect("validated chain")).collect()
+        let relabel_chains = if config.learner.relabel != Relabel::Collected && role == Role::Skills
+        {
+            config
+                .chain_set(&config.planner.chains)?
+                .iter()
+                .map(|c| Chain::new(c).expect("validated chain"))
+                .collect()
         } else {
             Vec::new()
         };
-        Ok(LearnerNode { learner, relabel_chains, updates_pending: Vec::new() })
+        Ok(LearnerNode {
+            learner,
+            relabel_chains,
+            updates_pending: Vec::new(),
+        })
     }
 
     /// One update on a batch as the replay served it; keeps its new priorities for the next
@@ -86,7 +95,8 @@ impl LearnerNode {
             .map(|b| {
                 let t = &b.transition;
                 let n = (t.obs_len as usize).min(t.s.len());
-                let chain = Chain::new(&t.chain[..(t.chain_len as usize).min(t.chain.len())]).unwrap_or_else(|| Chain::single(0));
+                let chain = Chain::new(&t.chain[..(t.chain_len as usize).min(t.chain.len())])
+                    .unwrap_or_else(|| Chain::single(0));
                 Item {
                     s: &t.s[..n],
                     s_next: &t.s_next[..n],
@@ -103,7 +113,18 @@ impl LearnerNode {
             .collect();
         let stats = self.learner.update(&items, &self.relabel_chains)?;
         self.updates_pending.clear();
-        self.updates_pending.extend(batch.iter().zip(&stats.td_abs).take(MAX_BATCH).map(|(b, &td)| PriorityUpdate { key: b.key, slot: b.slot, td_abs: td }));
+        self.updates_pending
+            .extend(
+                batch
+                    .iter()
+                    .zip(&stats.td_abs)
+                    .take(MAX_BATCH)
+                    .map(|(b, &td)| PriorityUpdate {
+                        key: b.key,
+                        slot: b.slot,
+                        td_abs: td,
+                    }),
+            );
         Ok(stats)
     }
 }

@@ -40,7 +40,11 @@ impl Stats {
             r += e.ret as f64;
         }
         let d = n.max(1) as f64;
-        Stats { episodes: n, success_rate: s as f64 / d, return_mean: r / d }
+        Stats {
+            episodes: n,
+            success_rate: s as f64 / d,
+            return_mean: r / d,
+        }
     }
 }
 
@@ -230,7 +234,14 @@ impl Aggregator {
                 }
                 self.total_episodes += 1;
                 *self.received.entry(e.pid).or_default() += 1;
-                self.episodes.push_back(EpisodeRec { key, start_ms: e.start_unix_ms, ret: e.ret, success: e.success, order: e.order, task_skill: e.task_skill });
+                self.episodes.push_back(EpisodeRec {
+                    key,
+                    start_ms: e.start_unix_ms,
+                    ret: e.ret,
+                    success: e.success,
+                    order: e.order,
+                    task_skill: e.task_skill,
+                });
                 if self.episodes.len() > 20_000 {
                     if let Some(old) = self.episodes.pop_front() {
                         self.seen.remove(&old.key);
@@ -239,11 +250,36 @@ impl Aggregator {
             }
             Record::Node(n) => {
                 let name = NODE_NAMES[n.detail.node() as usize];
-                self.dropped.insert(name.into(), Dropped { stale: n.stale, invalid: n.invalid, foreign: n.foreign });
+                self.dropped.insert(
+                    name.into(),
+                    Dropped {
+                        stale: n.stale,
+                        invalid: n.invalid,
+                        foreign: n.foreign,
+                    },
+                );
                 let bridge = match n.detail {
-                    NodeDetail::Bridge { link_up, outages, sent, received, gaps, duplicates, reorders, spooled } => {
-                        Some(BridgeStats { pid: n.pid, link_up, outages, sent, received, gaps, duplicates, reorders, spooled, silent_s: 0.0 })
-                    }
+                    NodeDetail::Bridge {
+                        link_up,
+                        outages,
+                        sent,
+                        received,
+                        gaps,
+                        duplicates,
+                        reorders,
+                        spooled,
+                    } => Some(BridgeStats {
+                        pid: n.pid,
+                        link_up,
+                        outages,
+                        sent,
+                        received,
+                        gaps,
+                        duplicates,
+                        reorders,
+                        spooled,
+                        silent_s: 0.0,
+                    }),
                     _ => None,
                 };
                 if self.heard.len() > 256 {
@@ -252,7 +288,14 @@ impl Aggregator {
                     self.heard.retain(|_, (t, _)| *t >= cutoff);
                 }
                 self.heard.insert((name, n.pid), (now_ms, bridge));
-                let NodeDetail::Env { episodes, tick_p50_us, tick_p99_us } = n.detail else { return };
+                let NodeDetail::Env {
+                    episodes,
+                    tick_p50_us,
+                    tick_p99_us,
+                } = n.detail
+                else {
+                    return;
+                };
                 if n.pid != self.env_reported.0 {
                     // A restarted env: its steps and ticks count from 0 again.
                     if self.env_reported.0 != 0 {
@@ -276,7 +319,11 @@ impl Aggregator {
                     if tick_p50_us > 0 {
                         self.tick_us = (tick_p50_us, tick_p99_us);
                     }
-                } else if n.tick == self.tick && self.last_rate_sample.is_some_and(|(t0, _)| now_ms >= t0 + 1500) {
+                } else if n.tick == self.tick
+                    && self
+                        .last_rate_sample
+                        .is_some_and(|(t0, _)| now_ms >= t0 + 1500)
+                {
                     // The env reports, but its tick has not moved for 1.5 s: it steps nothing.
                     self.rate = 0.0;
                 }
@@ -329,13 +376,39 @@ impl Aggregator {
         let remote_nodes = self
             .heard
             .iter()
-            .filter(|((name, pid), (t, _))| split && recent(*t) && !nodes.iter().any(|n| n.name == *name && (n.pid == *pid || n.name != "bridge")))
-            .map(|((name, pid), (t, _))| RemoteNode { name: name.to_string(), pid: *pid, silent_s: silent(*t) })
+            .filter(|((name, pid), (t, _))| {
+                split
+                    && recent(*t)
+                    && !nodes
+                        .iter()
+                        .any(|n| n.name == *name && (n.pid == *pid || n.name != "bridge"))
+            })
+            .map(|((name, pid), (t, _))| RemoteNode {
+                name: name.to_string(),
+                pid: *pid,
+                silent_s: silent(*t),
+            })
             .collect();
-        let bridges = self.heard.values().filter(|(t, _)| recent(*t)).filter_map(|(t, b)| b.clone().map(|b| BridgeStats { silent_s: silent(*t), ..b })).collect();
+        let bridges = self
+            .heard
+            .values()
+            .filter(|(t, _)| recent(*t))
+            .filter_map(|(t, b)| {
+                b.clone().map(|b| BridgeStats {
+                    silent_s: silent(*t),
+                    ..b
+                })
+            })
+            .collect();
         // A silent env (the launcher's heartbeat watch) steps nothing: its last rate is stale.
-        let env_silent = nodes.iter().any(|n| n.name == "env" && n.silent_s.is_some());
-        let recent: Vec<&EpisodeRec> = self.episodes.iter().filter(|e| e.start_ms > last_change_ms).collect();
+        let env_silent = nodes
+            .iter()
+            .any(|n| n.name == "env" && n.silent_s.is_some());
+        let recent: Vec<&EpisodeRec> = self
+            .episodes
+            .iter()
+            .filter(|e| e.start_ms > last_change_ms)
+            .collect();
         let window: Vec<&EpisodeRec> = recent[recent.len().saturating_sub(WINDOW)..].to_vec();
         let mut by_order: BTreeMap<String, Vec<&EpisodeRec>> = BTreeMap::new();
         let mut by_task: BTreeMap<String, Vec<&EpisodeRec>> = BTreeMap::new();
@@ -349,25 +422,48 @@ impl Aggregator {
             task: self.task.clone(),
             nodes,
             // A monitor that read only the file's tail has seen fewer records than the env ended.
-            episodes: self.total_episodes.max((self.env_episodes_base + self.env_reported.1) as usize),
+            episodes: self
+                .total_episodes
+                .max((self.env_episodes_base + self.env_reported.1) as usize),
             env_steps: self.env_steps,
             env_steps_per_s: if env_silent { 0.0 } else { self.rate },
             tick: self.tick,
             tick_p50_us: self.tick_us.0,
             tick_p99_us: self.tick_us.1,
             window: Stats::of(window.iter().copied()),
-            by_task: by_task.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
-            by_order: by_order.into_iter().map(|(k, v)| (k, Stats::of(v.into_iter()))).collect(),
+            by_task: by_task
+                .into_iter()
+                .map(|(k, v)| (k, Stats::of(v.into_iter())))
+                .collect(),
+            by_order: by_order
+                .into_iter()
+                .map(|(k, v)| (k, Stats::of(v.into_iter())))
+                .collect(),
             dropped: {
                 let mut d = self.dropped.clone();
                 if self.bad_records > 0 {
-                    d.insert("metrics".into(), Dropped { invalid: self.bad_records, ..Default::default() });
+                    d.insert(
+                        "metrics".into(),
+                        Dropped {
+                            invalid: self.bad_records,
+                            ..Default::default()
+                        },
+                    );
                 }
                 d
             },
             last_change_ms,
             // Unknown (0) when the history was read only in part.
-            episode_records_missed: if self.partial_history { 0 } else { self.env_reported.1.saturating_sub(self.received.get(&self.env_reported.0).copied().unwrap_or(0)) },
+            episode_records_missed: if self.partial_history {
+                0
+            } else {
+                self.env_reported.1.saturating_sub(
+                    self.received
+                        .get(&self.env_reported.0)
+                        .copied()
+                        .unwrap_or(0),
+                )
+            },
             arm: None,
             learner: self.learner.clone(),
             high_learner: self.high_learner.clone(),
@@ -383,18 +479,33 @@ impl Aggregator {
 pub fn progress_line(s: &Snapshot, budget: u64) -> String {
     let learner = s.learner.as_ref().or(s.high_learner.as_ref());
     let steps = learner.map_or(s.env_steps, |l| l.env_steps.max(s.env_steps));
-    let pct = if budget > 0 { format!(" ({:.0}%)", 100.0 * steps as f64 / budget as f64) } else { String::new() };
+    let pct = if budget > 0 {
+        format!(" ({:.0}%)", 100.0 * steps as f64 / budget as f64)
+    } else {
+        String::new()
+    };
     let mut line = format!(
         "{steps} env steps{pct}, {:.0}/s, {} episodes, success {:.2}, return {:.2} (last {})",
-        s.env_steps_per_s, s.episodes, s.window.success_rate, s.window.return_mean, s.window.episodes
+        s.env_steps_per_s,
+        s.episodes,
+        s.window.success_rate,
+        s.window.return_mean,
+        s.window.episodes
     );
     for (name, l) in [("", &s.learner), ("high level ", &s.high_learner)] {
         if let Some(l) = l {
-            line += &format!(", {name}{} updates ({:.0}/s), td loss {:.5}, mean Q {:.3}", l.updates, l.updates_per_s, l.td_loss, l.mean_q);
+            line += &format!(
+                ", {name}{} updates ({:.0}/s), td loss {:.5}, mean Q {:.3}",
+                l.updates, l.updates_per_s, l.td_loss, l.mean_q
+            );
         }
     }
     if let Some(r) = &s.replay {
-        line += &format!(", replay {} (actors held {:.0}%)", r.size, 100.0 * r.actor_blocked);
+        line += &format!(
+            ", replay {} (actors held {:.0}%)",
+            r.size,
+            100.0 * r.actor_blocked
+        );
         if r.high_size > 0 {
             line += &format!(", high-level table {}", r.high_size);
         }
@@ -408,7 +519,19 @@ mod tests {
     use messages::NodeRecord;
 
     fn env_record(pid: u32, tick: u64, steps: u64) -> Record {
-        Record::Node(NodeRecord { pid, tick, ticks: steps, stale: 0, invalid: 0, foreign: 0, detail: NodeDetail::Env { episodes: 0, tick_p50_us: 0, tick_p99_us: 0 } })
+        Record::Node(NodeRecord {
+            pid,
+            tick,
+            ticks: steps,
+            stale: 0,
+            invalid: 0,
+            foreign: 0,
+            detail: NodeDetail::Env {
+                episodes: 0,
+                tick_p50_us: 0,
+                tick_p99_us: 0,
+            },
+        })
     }
 
     /// A restarted env counts its steps and ticks from 0 again: the total goes on from the old
@@ -421,9 +544,16 @@ mod tests {
         a.add(&env_record(10, 200, 2000), 1000);
         assert_eq!((a.env_steps, a.rate), (2000, 1000.0));
         a.add(&env_record(11, 5, 50), 2000);
-        assert_eq!(a.env_steps, 2050, "the new process's steps add to the old one's");
+        assert_eq!(
+            a.env_steps, 2050,
+            "the new process's steps add to the old one's"
+        );
         a.add(&env_record(11, 105, 1050), 3000);
-        assert_eq!((a.env_steps, a.rate), (3050, 1000.0), "the rate of the new process, without waiting for its tick to pass the old one's");
+        assert_eq!(
+            (a.env_steps, a.rate),
+            (3050, 1000.0),
+            "the rate of the new process, without waiting for its tick to pass the old one's"
+        );
         a.add(&env_record(11, 105, 1050), 4000);
         a.add(&env_record(11, 105, 1050), 4600);
         assert_eq!(a.rate, 0.0, "no tick for 1.6 s");
@@ -434,7 +564,13 @@ mod tests {
     /// nodes are listed and this host's old ones are not.
     #[test]
     fn an_old_pid_of_a_local_node_is_not_taken_for_a_remote_one() {
-        let entry = |name: &str, pid| NodeEntry { name: name.into(), pid, alive: true, restarts: 0, silent_s: None };
+        let entry = |name: &str, pid| NodeEntry {
+            name: name.into(),
+            pid,
+            alive: true,
+            restarts: 0,
+            silent_s: None,
+        };
         let mut a = Aggregator::new("both", sim::Domain::Placement);
         let now = messages::unix_ms();
         a.add(&env_record(10, 100, 1000), now);
@@ -446,11 +582,23 @@ mod tests {
             stale: 0,
             invalid: 0,
             foreign: 0,
-            detail: NodeDetail::Executor { timed_out: 0, policy_version: 0, held_ticks: 0, without_policy: 0 },
+            detail: NodeDetail::Executor {
+                timed_out: 0,
+                policy_version: 0,
+                held_ticks: 0,
+                without_policy: 0,
+            },
         });
         a.add(&executor, now);
         assert_eq!(a.snapshot("x", vec![entry("env", 11)], 0).remote_nodes, []);
         let split = a.snapshot("x", vec![entry("env", 11), entry("bridge", 20)], 0);
-        assert_eq!(split.remote_nodes.iter().map(|n| (n.name.as_str(), n.pid)).collect::<Vec<_>>(), [("executor", 12)]);
+        assert_eq!(
+            split
+                .remote_nodes
+                .iter()
+                .map(|n| (n.name.as_str(), n.pid))
+                .collect::<Vec<_>>(),
+            [("executor", 12)]
+        );
     }
 }

@@ -35,7 +35,11 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
         return ended(&state, json);
     }
     let grouped = !state.parts.is_empty();
-    let names = if grouped { state.parts.clone() } else { vec![run.to_string()] };
+    let names = if grouped {
+        state.parts.clone()
+    } else {
+        vec![run.to_string()]
+    };
     // A part that is not running (an arm still queued behind `train.jobs`, or done) is tried
     // again at each refresh; a plain run must be there from the start.
     let mut watches: Vec<(String, Option<Watch>)> = Vec::new();
@@ -89,7 +93,11 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
                 w.agg.bad_records = w.agg.bad_records.max(state.metrics_dropped);
                 let mut snap = w.agg.snapshot(name, state.nodes, state.last_change_ms);
                 snap.arm = state.arm;
-                let text = if json { format!("{}\n", serde_json::to_string(&snap)?) } else { view(&snap) };
+                let text = if json {
+                    format!("{}\n", serde_json::to_string(&snap)?)
+                } else {
+                    view(&snap)
+                };
                 if !show(&text) {
                     // The reader left (`sos monitor | head`): detach.
                     return Ok(());
@@ -110,14 +118,32 @@ pub fn run(run: &str, once: bool, json: bool) -> Result<()> {
 /// A run that has ended, from its files: what its metrics files hold, its nodes as its launcher
 /// left them (the arms' runs of a training run whose arms trained at once, one after the other).
 fn ended(state: &runs::RunState, json: bool) -> Result<()> {
-    let states = if state.parts.is_empty() { vec![state.clone()] } else { state.parts.iter().filter_map(|p| runs::any_state(p).ok().map(|(s, _)| s)).collect() };
+    let states = if state.parts.is_empty() {
+        vec![state.clone()]
+    } else {
+        state
+            .parts
+            .iter()
+            .filter_map(|p| runs::any_state(p).ok().map(|(s, _)| s))
+            .collect()
+    };
     for s in states {
-        let domain = sim::Domain::parse(&s.domain).with_context(|| format!("run '{}': its state.json names no domain", s.run))?;
+        let domain = sim::Domain::parse(&s.domain)
+            .with_context(|| format!("run '{}': its state.json names no domain", s.run))?;
         let mut agg = Aggregator::new(&s.task, domain);
         read_metrics_files(&s, &mut agg)?;
         let mut snap = agg.snapshot(&s.run, s.nodes.clone(), s.last_change_ms);
-        (snap.arm, snap.running, snap.env_steps_per_s, snap.remote_nodes) = (s.arm.clone(), false, 0.0, Vec::new());
-        let text = if json { format!("{}\n", serde_json::to_string(&snap)?) } else { format!("run {} has ended; from its files:\n{}", s.run, view(&snap)) };
+        (
+            snap.arm,
+            snap.running,
+            snap.env_steps_per_s,
+            snap.remote_nodes,
+        ) = (s.arm.clone(), false, 0.0, Vec::new());
+        let text = if json {
+            format!("{}\n", serde_json::to_string(&snap)?)
+        } else {
+            format!("run {} has ended; from its files:\n{}", s.run, view(&snap))
+        };
         if !show(&text) {
             break;
         }
@@ -139,12 +165,21 @@ impl Watch {
     fn attach(run: &str) -> Result<Watch> {
         let state = runs::live_state(run)?;
         state.has_own_nodes()?;
-        let domain = sim::Domain::parse(&state.domain).with_context(|| format!("run '{run}': its state.json names no domain (was it started by an older sos?)"))?;
-        let bus = Bus::open(run, &format!("monitor-{}", std::process::id())).with_context(|| format!("attaching to run '{run}'"))?;
-        let metrics = bus.metric_subscriber().context("subscribing to the run's metrics")?;
+        let domain = sim::Domain::parse(&state.domain).with_context(|| {
+            format!("run '{run}': its state.json names no domain (was it started by an older sos?)")
+        })?;
+        let bus = Bus::open(run, &format!("monitor-{}", std::process::id()))
+            .with_context(|| format!("attaching to run '{run}'"))?;
+        let metrics = bus
+            .metric_subscriber()
+            .context("subscribing to the run's metrics")?;
         let mut agg = Aggregator::new(&state.task, domain);
         read_metrics_files(&state, &mut agg)?;
-        Ok(Watch { _bus: bus, metrics, agg })
+        Ok(Watch {
+            _bus: bus,
+            metrics,
+            agg,
+        })
     }
 }
 
@@ -172,7 +207,10 @@ fn read_metrics_files(state: &runs::RunState, agg: &mut Aggregator) -> Result<()
     let current = std::path::PathBuf::from(&state.metrics_path);
     let mut files = Vec::new();
     if state.metrics_rotations > 0 {
-        files.push((current.with_extension("1.jsonl"), state.metrics_from_rotated));
+        files.push((
+            current.with_extension("1.jsonl"),
+            state.metrics_from_rotated,
+        ));
         agg.partial_history |= state.metrics_rotations > 1;
     }
     files.push((current, state.metrics_from));
@@ -206,17 +244,23 @@ fn read_metrics_file(path: &std::path::Path, from: u64, budget: u64) -> Result<(
     let mut file = match File::open(path) {
         Ok(f) => f,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok((Vec::new(), false)),
-        Err(e) => return Err(e).with_context(|| format!("opening the run's metrics {}", path.display())),
+        Err(e) => {
+            return Err(e).with_context(|| format!("opening the run's metrics {}", path.display()))
+        }
     };
     let len = file.metadata()?.len();
     let start = from.max(len.saturating_sub(budget));
     file.seek(SeekFrom::Start(start))?;
     let mut text = Vec::new();
-    file.read_to_end(&mut text).with_context(|| format!("reading {}", path.display()))?;
+    file.read_to_end(&mut text)
+        .with_context(|| format!("reading {}", path.display()))?;
     let cut = start > from;
     if cut {
         // Begin at the first whole line.
-        let at = text.iter().position(|&b| b == b'\n').map_or(text.len(), |i| i + 1);
+        let at = text
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(text.len(), |i| i + 1);
         text.drain(..at);
     }
     for _ in 0..10 {
@@ -233,17 +277,29 @@ fn read_metrics_file(path: &std::path::Path, from: u64, budget: u64) -> Result<(
 pub fn view(s: &Snapshot) -> String {
     use std::fmt::Write;
     let mut out = String::new();
-    let _ = writeln!(out, "run {}  task {}  tick {}  env steps {} ({:.0}/s)  episodes {}", s.run, s.task, s.tick, s.env_steps, s.env_steps_per_s, s.episodes);
+    let _ = writeln!(
+        out,
+        "run {}  task {}  tick {}  env steps {} ({:.0}/s)  episodes {}",
+        s.run, s.task, s.tick, s.env_steps, s.env_steps_per_s, s.episodes
+    );
     for n in &s.nodes {
         let life = match (n.alive, n.silent_s) {
             (false, _) => "DEAD ".to_string(),
             (true, Some(s)) => format!("SILENT {s:.0} s (stopped or hung)"),
             (true, None) => "alive".to_string(),
         };
-        let _ = writeln!(out, "  {:<9} pid {:<8} {life}  restarts {}", n.name, n.pid, n.restarts);
+        let _ = writeln!(
+            out,
+            "  {:<9} pid {:<8} {life}  restarts {}",
+            n.name, n.pid, n.restarts
+        );
     }
     for n in &s.remote_nodes {
-        let _ = writeln!(out, "  {:<9} pid {:<8} on another host, heard {:.0} s ago", n.name, n.pid, n.silent_s);
+        let _ = writeln!(
+            out,
+            "  {:<9} pid {:<8} on another host, heard {:.0} s ago",
+            n.name, n.pid, n.silent_s
+        );
     }
     for b in &s.bridges {
         let _ = writeln!(
@@ -259,25 +315,55 @@ pub fn view(s: &Snapshot) -> String {
             b.reorders
         );
         if b.spooled > 0 {
-            let _ = writeln!(out, "    holding {} frames until the link is back", b.spooled);
+            let _ = writeln!(
+                out,
+                "    holding {} frames until the link is back",
+                b.spooled
+            );
         }
     }
     let w = &s.window;
-    let _ = writeln!(out, "  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}", w.episodes, 100.0 * w.success_rate, w.return_mean);
+    let _ = writeln!(
+        out,
+        "  window (last {} episodes since the newest swap/restart): success {:.1}%  return {:.3}",
+        w.episodes,
+        100.0 * w.success_rate,
+        w.return_mean
+    );
     for (order, st) in &s.by_order {
-        let _ = writeln!(out, "    order {order:<4} {} episodes  success {:.1}%  return {:.3}", st.episodes, 100.0 * st.success_rate, st.return_mean);
+        let _ = writeln!(
+            out,
+            "    order {order:<4} {} episodes  success {:.1}%  return {:.3}",
+            st.episodes,
+            100.0 * st.success_rate,
+            st.return_mean
+        );
     }
     if s.by_task.len() > 1 {
         for (task, st) in &s.by_task {
-            let _ = writeln!(out, "    task {task:<10} {} episodes  success {:.1}%  return {:.3}", st.episodes, 100.0 * st.success_rate, st.return_mean);
+            let _ = writeln!(
+                out,
+                "    task {task:<10} {} episodes  success {:.1}%  return {:.3}",
+                st.episodes,
+                100.0 * st.success_rate,
+                st.return_mean
+            );
         }
     }
     if s.tick_p50_us > 0 {
-        let _ = writeln!(out, "  tick round trip: p50 {} µs, p99 {} µs", s.tick_p50_us, s.tick_p99_us);
+        let _ = writeln!(
+            out,
+            "  tick round trip: p50 {} µs, p99 {} µs",
+            s.tick_p50_us, s.tick_p99_us
+        );
     }
     for (node, d) in &s.dropped {
         if d.stale + d.invalid + d.foreign > 0 {
-            let _ = writeln!(out, "  {node} dropped: {} stale, {} invalid, {} from another run", d.stale, d.invalid, d.foreign);
+            let _ = writeln!(
+                out,
+                "  {node} dropped: {} stale, {} invalid, {} from another run",
+                d.stale, d.invalid, d.foreign
+            );
         }
     }
     if let Some(arm) = &s.arm {
@@ -296,7 +382,11 @@ pub fn view(s: &Snapshot) -> String {
             "  high-level learner: {} updates ({:.0}/s) over {} env steps, policy v{}, td loss {:.5}, mean Q {:.3}",
             l.updates, l.updates_per_s, l.env_steps, l.policy_version, l.td_loss, l.mean_q
         );
-        let _ = writeln!(out, "  high-level return over the window: {:.3} (success {:.2}, {} episodes)", s.window.return_mean, s.window.success_rate, s.window.episodes);
+        let _ = writeln!(
+            out,
+            "  high-level return over the window: {:.3} (success {:.2}, {} episodes)",
+            s.window.return_mean, s.window.success_rate, s.window.episodes
+        );
     }
     if let Some(r) = &s.replay {
         let _ = writeln!(
@@ -308,7 +398,11 @@ pub fn view(s: &Snapshot) -> String {
             100.0 * r.actor_blocked
         );
         if r.high_size > 0 {
-            let _ = writeln!(out, "  replay, high-level table: {} transitions", r.high_size);
+            let _ = writeln!(
+                out,
+                "  replay, high-level table: {} transitions",
+                r.high_size
+            );
         }
     }
     out.push('\n');

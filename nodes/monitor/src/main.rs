@@ -22,11 +22,16 @@ struct Args {
 
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
-    let result = monitor_node::runs::resolve_any(args.run.as_deref()).and_then(|run| monitor_node::io::run(&run, args.once, args.json));
+    let result = monitor_node::runs::resolve_any(args.run.as_deref())
+        .and_then(|run| monitor_node::io::run(&run, args.once, args.json));
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            let _ = writeln!(std::io::stderr(), "error: {}", format!("{e:#}").replace('\n', " "));
+            let _ = writeln!(
+                std::io::stderr(),
+                "error: {}",
+                format!("{e:#}").replace('\n', " ")
+            );
             std::process::ExitCode::from(1)
         }
     }

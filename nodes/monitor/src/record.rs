@@ -8,10 +8,16 @@ use messages::{Record, RecordLine};
 /// One record as a JSON line; `unix_ms` is when it arrived (the rate of env steps is computed
 /// from arrival times).
 pub fn to_json(record: &Record, unix_ms: u64) -> String {
-    serde_json::to_string(&RecordLine { unix_ms, record: record.clone() }).expect("a record serialises")
+    serde_json::to_string(&RecordLine {
+        unix_ms,
+        record: record.clone(),
+    })
+    .expect("a record serialises")
 }
 
 /// A record of `to_json` back, with its arrival time (None for a line that is not one).
 pub fn from_json(line: &str) -> Option<(Record, u64)> {
-    serde_json::from_str::<RecordLine>(line).ok().map(|l| (l.record, l.unix_ms))
+    serde_json::from_str::<RecordLine>(line)
+        .ok()
+        .map(|l| (l.record, l.unix_ms))
 }

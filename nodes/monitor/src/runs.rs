@@ -98,7 +98,8 @@ impl RunState {
         let environ = std::fs::read(format!("/proc/{pid}/environ")).unwrap_or_default();
         let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
         let run_arg = [b"--run\0".as_slice(), self.run.as_bytes(), b"\0"].concat();
-        environ.split(|&b| b == 0).any(|v| v == mark.as_bytes()) && cmdline.windows(run_arg.len()).any(|w| w == run_arg)
+        environ.split(|&b| b == 0).any(|v| v == mark.as_bytes())
+            && cmdline.windows(run_arg.len()).any(|w| w == run_arg)
     }
 }
 
@@ -115,7 +116,9 @@ pub fn flock_holder(path: &Path) -> Option<u32> {
     locks.lines().find_map(|l| {
         let f: Vec<&str> = l.split_whitespace().collect();
         // "1: FLOCK  ADVISORY  WRITE 6424 fe:00:10010787 0 EOF"
-        (f.len() >= 6 && f[1] == "FLOCK" && f[3] == "WRITE" && f[5] == id).then(|| f[4].parse().ok()).flatten()
+        (f.len() >= 6 && f[1] == "FLOCK" && f[3] == "WRITE" && f[5] == id)
+            .then(|| f[4].parse().ok())
+            .flatten()
     })
 }
 
@@ -131,7 +134,11 @@ pub fn pid_alive(pid: u32) -> bool {
 }
 
 fn is_zombie(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z')))
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z'))
+    })
 }
 
 /// Writes a file atomically (temp file + rename) so readers never see half of it.
@@ -139,7 +146,9 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
     let tmp = path.with_extension("tmp");
     let result = std::fs::write(&tmp, text)
         .with_context(|| format!("writing {}", tmp.display()))
-        .and_then(|()| std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display())));
+        .and_then(|()| {
+            std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+        });
     if result.is_err() {
         // The last good file stays; no half-written one is left.
         let _ = std::fs::remove_file(&tmp);
@@ -151,7 +160,9 @@ pub fn read_state(run: &str) -> Result<RunState> {
     let path = run_dir(run).join("state.json");
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => anyhow::bail!("no run named '{run}' (no {})", path.display()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            anyhow::bail!("no run named '{run}' (no {})", path.display())
+        }
         Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
     };
     serde_json::from_str(&text).with_context(|| format!("{} is not a run state", path.display()))
@@ -160,7 +171,9 @@ pub fn read_state(run: &str) -> Result<RunState> {
 /// The state of a run whose launcher is alive, with each node's liveness checked now.
 pub fn live_state(run: &str) -> Result<RunState> {
     let mut state = read_state(run)?;
-    let Some(launcher) = launcher_of(run) else { bail!("run '{run}' is not running") };
+    let Some(launcher) = launcher_of(run) else {
+        bail!("run '{run}' is not running")
+    };
     state.launcher_pid = launcher;
     for n in &mut state.nodes {
         n.alive = n.alive && pid_alive(n.pid);
@@ -181,7 +194,8 @@ pub fn all_runs(top: bool) -> Vec<String> {
         })
         .collect();
     if top {
-        let parts: std::collections::BTreeSet<String> = runs.iter().flat_map(|(_, p)| p.clone()).collect();
+        let parts: std::collections::BTreeSet<String> =
+            runs.iter().flat_map(|(_, p)| p.clone()).collect();
         runs.retain(|(r, _)| !parts.contains(r));
     }
     let mut names: Vec<String> = runs.into_iter().map(|(r, _)| r).collect();
@@ -191,7 +205,10 @@ pub fn all_runs(top: bool) -> Vec<String> {
 
 /// The runs whose launcher lives, by name (arms' runs counted as their training run).
 pub fn live_runs() -> Vec<String> {
-    all_runs(true).into_iter().filter(|r| launcher_of(r).is_some()).collect()
+    all_runs(true)
+        .into_iter()
+        .filter(|r| launcher_of(r).is_some())
+        .collect()
 }
 
 /// `--run` if given; otherwise the one live run under runs/ (the arms' runs of a training run
@@ -205,7 +222,10 @@ pub fn resolve_run(run: Option<&str>) -> Result<String> {
     match live.len() {
         1 => Ok(live.remove(0)),
         0 => bail!("no run is running (start one with `sos run CONFIG`)"),
-        _ => bail!("several runs are running ({}): name one with --run", live.join(", ")),
+        _ => bail!(
+            "several runs are running ({}): name one with --run",
+            live.join(", ")
+        ),
     }
 }
 
@@ -225,7 +245,10 @@ pub fn resolve_any(run: Option<&str>) -> Result<String> {
     match all.len() {
         1 => Ok(all.remove(0)),
         0 => bail!("no run in {RUNS_DIR}/ (start one with `sos run CONFIG`)"),
-        _ => bail!("no run is running, and {RUNS_DIR}/ holds {}: name one with --run", all.join(", ")),
+        _ => bail!(
+            "no run is running, and {RUNS_DIR}/ holds {}: name one with --run",
+            all.join(", ")
+        ),
     }
 }
 

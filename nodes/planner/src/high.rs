@@ -18,8 +18,18 @@ use sim::Rng;
 /// When a running chain ends ([`agent::eval::chain_ends`]), given the observation after its
 /// k-th step.
 pub fn chain_ends(chain: &Chain, o: &EnvObs, k: u32, rho: f64, step_limit: u32) -> bool {
-    let r1 = o.skill_rewards.get(chain.first() as usize).copied().unwrap_or(0.0);
-    agent::eval::chain_ends(r1 as f64, o.terminated != 0 || o.truncated != 0, k, rho, step_limit)
+    let r1 = o
+        .skill_rewards
+        .get(chain.first() as usize)
+        .copied()
+        .unwrap_or(0.0);
+    agent::eval::chain_ends(
+        r1 as f64,
+        o.terminated != 0 || o.truncated != 0,
+        k,
+        rho,
+        step_limit,
+    )
 }
 
 /// One environment's running chain.
@@ -76,7 +86,15 @@ pub struct HighLevel {
 
 impl HighLevel {
     #[allow(clippy::too_many_arguments)]
-    pub fn new(actions: HighActions, domain: sim::Domain, gamma: f64, rho: f64, step_limit: u32, k: usize, seed: u64) -> HighLevel {
+    pub fn new(
+        actions: HighActions,
+        domain: sim::Domain,
+        gamma: f64,
+        rho: f64,
+        step_limit: u32,
+        k: usize,
+        seed: u64,
+    ) -> HighLevel {
         HighLevel {
             actions,
             domain,
@@ -102,13 +120,21 @@ impl HighLevel {
 
     /// One tick: closes the chains these observations end (their SMDP transitions go to
     /// `transitions`), chooses new chains where needed, and writes every env's command.
-    pub fn plan(&mut self, obs: &[EnvObs], out: &mut Vec<EnvCommand>, transitions: &mut Vec<Transition>) {
+    pub fn plan(
+        &mut self,
+        obs: &[EnvObs],
+        out: &mut Vec<EnvCommand>,
+        transitions: &mut Vec<Transition>,
+    ) {
         out.clear();
         transitions.clear();
         self.pending.clear();
         let version = self.policy_version();
         for (i, o) in obs.iter().enumerate().take(self.running.len()) {
-            let same_episode = o.first == 0 && self.running[i].as_ref().is_some_and(|r| r.episode == o.episode);
+            let same_episode = o.first == 0
+                && self.running[i]
+                    .as_ref()
+                    .is_some_and(|r| r.episode == o.episode);
             if !same_episode {
                 if self.running[i].take().is_some() {
                     self.stats.abandoned += 1;
@@ -127,12 +153,16 @@ impl HighLevel {
             if chain_ends(&chain, o, r.steps, self.rho, self.step_limit) {
                 let mut t = smdp_transition(r, o, version);
                 let done = o.terminated != 0 || o.truncated != 0;
-                let succeeded = o.skill_rewards.get(chain.first() as usize).is_some_and(|&x| x as f64 > self.rho);
+                let succeeded = o
+                    .skill_rewards
+                    .get(chain.first() as usize)
+                    .is_some_and(|&x| x as f64 > self.rho);
                 let n = (r.obs_len.min(o.obs_len) as usize).min(MAX_OBS_LEN);
                 self.progress[i].ended(succeeded, r.start[..n] == o.obs[..n]);
                 if self.target_mask {
                     // What the next choice at s' may take (`decide`'s mask).
-                    t.next_mask = self.progress[i].mask(&self.actions, sketch(self.domain, o), o.skills_done);
+                    t.next_mask =
+                        self.progress[i].mask(&self.actions, sketch(self.domain, o), o.skills_done);
                 }
                 transitions.push(t);
                 if done {
@@ -150,7 +180,11 @@ impl HighLevel {
         }
         self.decide(obs);
         for (i, o) in obs.iter().enumerate().take(self.running.len()) {
-            let mut cmd = EnvCommand { episode: o.episode, order: 0, ..Default::default() };
+            let mut cmd = EnvCommand {
+                episode: o.episode,
+                order: 0,
+                ..Default::default()
+            };
             if let Some(r) = &self.running[i] {
                 let chain = r.chain;
                 cmd.chain_len = chain.len;
@@ -167,28 +201,73 @@ impl HighLevel {
         if self.pending.is_empty() {
             return;
         }
-        let trained = self.policy.as_ref().is_some_and(|p| !self.warmup_random || p.version > 1);
+        let trained = self
+            .policy
+            .as_ref()
+            .is_some_and(|p| !self.warmup_random || p.version > 1);
         let n = self.actions.len();
-        let masks: Vec<u64> = self.pending.iter().map(|&i| self.progress[i].mask(&self.actions, sketch(self.domain, &obs[i]), obs[i].skills_done)).collect();
+        let masks: Vec<u64> = self
+            .pending
+            .iter()
+            .map(|&i| {
+                self.progress[i].mask(
+                    &self.actions,
+                    sketch(self.domain, &obs[i]),
+                    obs[i].skills_done,
+                )
+            })
+            .collect();
         let mut chosen = false;
         if trained {
-            let batch: Vec<(&[u8], Chain)> = self.pending.iter().map(|&i| (&obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)], Chain::single(0))).collect();
+            let batch: Vec<(&[u8], Chain)> = self
+                .pending
+                .iter()
+                .map(|&i| {
+                    (
+                        &obs[i].obs[..(obs[i].obs_len as usize).min(MAX_OBS_LEN)],
+                        Chain::single(0),
+                    )
+                })
+                .collect();
             let policy = self.policy.as_mut().expect("trained implies a policy");
-            chosen = policy.act_masked(&batch, &masks, self.epsilon, &mut self.rng, &mut self.chosen).is_ok();
+            chosen = policy
+                .act_masked(
+                    &batch,
+                    &masks,
+                    self.epsilon,
+                    &mut self.rng,
+                    &mut self.chosen,
+                )
+                .is_ok();
         }
         if !chosen {
             self.chosen.clear();
             for &m in &masks {
                 // Uniform among the actions not masked (all of them when every one is).
-                self.chosen.push(agent::net::uniform_open(n, m, &mut self.rng) as u8);
+                self.chosen
+                    .push(agent::net::uniform_open(n, m, &mut self.rng) as u8);
             }
             self.stats.random_decisions += self.pending.len() as u64;
         }
         for (&i, &a) in self.pending.iter().zip(&self.chosen) {
             let o = &obs[i];
             let action = (a as usize).min(n - 1);
-            let chain = self.progress[i].start(&self.actions, action, sketch(self.domain, o), o.skills_done);
-            self.running[i] = Some(Running { episode: o.episode, action, chain, start: o.obs, obs_len: o.obs_len, ret: 0.0, discount: 1.0, steps: 0 });
+            let chain = self.progress[i].start(
+                &self.actions,
+                action,
+                sketch(self.domain, o),
+                o.skills_done,
+            );
+            self.running[i] = Some(Running {
+                episode: o.episode,
+                action,
+                chain,
+                start: o.obs,
+                obs_len: o.obs_len,
+                ret: 0.0,
+                discount: 1.0,
+                steps: 0,
+            });
         }
         self.stats.decisions += self.pending.len() as u64;
     }
@@ -228,14 +307,33 @@ mod tests {
     use super::*;
 
     fn obs(episode: u64, step: u32, first: bool) -> EnvObs {
-        let mut o = EnvObs { obs_len: 4, ..crate::test_obs(episode, step, first) };
+        let mut o = EnvObs {
+            obs_len: 4,
+            ..crate::test_obs(episode, step, first)
+        };
         o.obs[0] = step as u8;
         o
     }
 
     fn planner(step_limit: u32) -> HighLevel {
-        let chains = vec![Chain::single(0), Chain::single(1), Chain::new(&[0, 1]).unwrap()];
-        HighLevel::new(HighActions::Chains { chains, offer: agent::Offer::All, tools: 0 }, sim::Domain::Placement, 0.9, 0.0, step_limit, 1, 7)
+        let chains = vec![
+            Chain::single(0),
+            Chain::single(1),
+            Chain::new(&[0, 1]).unwrap(),
+        ];
+        HighLevel::new(
+            HighActions::Chains {
+                chains,
+                offer: agent::Offer::All,
+                tools: 0,
+            },
+            sim::Domain::Placement,
+            0.9,
+            0.0,
+            step_limit,
+            1,
+            7,
+        )
     }
 
     #[test]
@@ -244,9 +342,15 @@ mod tests {
         let mut o = obs(1, 3, false);
         assert!(!chain_ends(&red, &o, 3, 0.0, 10));
         o.skill_rewards[1] = 1.0;
-        assert!(!chain_ends(&red, &o, 3, 0.0, 10), "only the first skill's reward ends its chain");
+        assert!(
+            !chain_ends(&red, &o, 3, 0.0, 10),
+            "only the first skill's reward ends its chain"
+        );
         o.skill_rewards[0] = 0.025;
-        assert!(!chain_ends(&red, &o, 3, 0.5, 10), "a distance bonus under ρ is no success");
+        assert!(
+            !chain_ends(&red, &o, 3, 0.5, 10),
+            "a distance bonus under ρ is no success"
+        );
         assert!(chain_ends(&red, &o, 3, 0.0, 10));
         let o = obs(1, 3, false);
         assert!(chain_ends(&red, &o, 10, 0.0, 10), "the step limit");
@@ -270,7 +374,11 @@ mod tests {
             o.reward = reward;
             p.plan(&[o], &mut cmds, &mut ts);
             assert!(ts.is_empty(), "the chain runs on at step {step}");
-            assert_eq!(cmds[0].chain[..cmds[0].chain_len as usize], *chain.skills(), "the same chain stays in force");
+            assert_eq!(
+                cmds[0].chain[..cmds[0].chain_len as usize],
+                *chain.skills(),
+                "the same chain stays in force"
+            );
         }
         let mut o = obs(5, 3, false);
         o.reward = 2.0;
@@ -278,16 +386,35 @@ mod tests {
         p.plan(&[o], &mut cmds, &mut ts);
         assert_eq!(ts.len(), 1);
         let t = &ts[0];
-        assert!((t.reward - (0.5 + 0.81 * 2.0)).abs() < 1e-6, "R = {}", t.reward);
-        assert_eq!((t.steps, t.s[0], t.s_next[0], t.terminated, t.table), (3, 0, 3, 0, TABLE_HIGH));
+        assert!(
+            (t.reward - (0.5 + 0.81 * 2.0)).abs() < 1e-6,
+            "R = {}",
+            t.reward
+        );
+        assert_eq!(
+            (t.steps, t.s[0], t.s_next[0], t.terminated, t.table),
+            (3, 0, 3, 0, TABLE_HIGH)
+        );
         assert_eq!(p.stats.succeeded, 1);
-        assert!(cmds[0].chain_len >= 1, "a new chain is chosen where the old one ended");
+        assert!(
+            cmds[0].chain_len >= 1,
+            "a new chain is chosen where the old one ended"
+        );
         // The next chain ends with the episode: terminated, and nothing chosen after it.
         let mut o = obs(5, 4, false);
         o.terminated = 1;
         o.reward = 1.0;
         p.plan(&[o], &mut cmds, &mut ts);
-        assert_eq!((ts.len(), ts[0].steps, ts[0].terminated, ts[0].s[0], ts[0].reward), (1, 1, 1, 3, 1.0));
+        assert_eq!(
+            (
+                ts.len(),
+                ts[0].steps,
+                ts[0].terminated,
+                ts[0].s[0],
+                ts[0].reward
+            ),
+            (1, 1, 1, 3, 1.0)
+        );
         assert_eq!(cmds[0].chain_len, 0);
         // A new episode starts a new chain; no transition spans episodes.
         p.plan(&[obs(6, 0, true)], &mut cmds, &mut ts);
@@ -299,21 +426,48 @@ mod tests {
     #[test]
     fn over_the_next_skill_the_episodes_sketch_completes_the_chain() {
         let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::All, tools: 0 };
+        let actions = HighActions::SketchNext {
+            skills: 2,
+            order: 2,
+            trained: Vec::new(),
+            offer: agent::Offer::All,
+            tools: 0,
+        };
         let mut seen = [false; 2];
         for seed in 0..20 {
-            let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);
+            let mut p = HighLevel::new(
+                actions.clone(),
+                sim::Domain::Placement,
+                0.9,
+                0.0,
+                50,
+                1,
+                seed,
+            );
             let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            let first = EnvObs { task: both.code(), ..obs(1, 0, true) };
+            let first = EnvObs {
+                task: both.code(),
+                ..obs(1, 0, true)
+            };
             p.plan(&[first], &mut cmds, &mut ts);
             let chain = cmds[0].chain[..cmds[0].chain_len as usize].to_vec();
             let g = chain[0] as usize;
             seen[g] = true;
             assert_eq!(chain, if g == 0 { vec![0, 1] } else { vec![1] });
-            let mut o = EnvObs { task: both.code(), ..obs(1, 1, false) };
+            let mut o = EnvObs {
+                task: both.code(),
+                ..obs(1, 1, false)
+            };
             o.skill_rewards[g] = 1.0;
             p.plan(&[o], &mut cmds, &mut ts);
-            assert_eq!((ts.len(), ts[0].action as usize, &ts[0].chain[..ts[0].chain_len as usize]), (1, g, &chain[..]));
+            assert_eq!(
+                (
+                    ts.len(),
+                    ts[0].action as usize,
+                    &ts[0].chain[..ts[0].chain_len as usize]
+                ),
+                (1, g, &chain[..])
+            );
         }
         assert!(seen[0] && seen[1], "both skills were drawn");
     }
@@ -324,21 +478,53 @@ mod tests {
     #[test]
     fn a_transition_carries_the_mask_of_the_next_choice() {
         let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext { skills: 2, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, tools: 0 };
+        let actions = HighActions::SketchNext {
+            skills: 2,
+            order: 2,
+            trained: Vec::new(),
+            offer: agent::Offer::Pending,
+            tools: 0,
+        };
         let mut checked = 0;
         for (seed, target_mask) in (0..20).flat_map(|s| [(s, false), (s, true)]) {
-            let mut p = HighLevel::new(actions.clone(), sim::Domain::Placement, 0.9, 0.0, 50, 1, seed);
+            let mut p = HighLevel::new(
+                actions.clone(),
+                sim::Domain::Placement,
+                0.9,
+                0.0,
+                50,
+                1,
+                seed,
+            );
             p.target_mask = target_mask;
             let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            p.plan(&[EnvObs { task: both.code(), ..obs(1, 0, true) }], &mut cmds, &mut ts);
+            p.plan(
+                &[EnvObs {
+                    task: both.code(),
+                    ..obs(1, 0, true)
+                }],
+                &mut cmds,
+                &mut ts,
+            );
             if cmds[0].chain[0] != 0 {
                 continue;
             }
-            let mut o = EnvObs { task: both.code(), ..obs(1, 1, false) };
+            let mut o = EnvObs {
+                task: both.code(),
+                ..obs(1, 1, false)
+            };
             o.skill_rewards[0] = 1.0;
             p.plan(&[o], &mut cmds, &mut ts);
-            assert_eq!(ts[0].next_mask, if target_mask { 0b01 } else { 0 }, "seed {seed}");
-            assert_eq!(cmds[0].chain[..cmds[0].chain_len as usize], [1], "the next choice is blue, the one open");
+            assert_eq!(
+                ts[0].next_mask,
+                if target_mask { 0b01 } else { 0 },
+                "seed {seed}"
+            );
+            assert_eq!(
+                cmds[0].chain[..cmds[0].chain_len as usize],
+                [1],
+                "the next choice is blue, the one open"
+            );
             checked += 1;
         }
         assert!(checked >= 4, "red was drawn first often enough: {checked}");
@@ -350,15 +536,41 @@ mod tests {
     #[test]
     fn an_item_already_held_is_not_offered() {
         let bed = sim::Task::parse(sim::Domain::Crafting, "bed").unwrap();
-        let actions = HighActions::SketchNext { skills: 6, order: 2, trained: Vec::new(), offer: agent::Offer::Pending, tools: 0 };
+        let actions = HighActions::SketchNext {
+            skills: 6,
+            order: 2,
+            trained: Vec::new(),
+            offer: agent::Offer::Pending,
+            tools: 0,
+        };
         let mut seen = [false; 6];
         for seed in 0..40 {
-            let mut p = HighLevel::new(actions.clone(), sim::Domain::Crafting, 0.9, 0.0, 50, 1, seed);
+            let mut p = HighLevel::new(
+                actions.clone(),
+                sim::Domain::Crafting,
+                0.9,
+                0.0,
+                50,
+                1,
+                seed,
+            );
             let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            p.plan(&[EnvObs { task: bed.code(), skills_done: 1 << 1, ..obs(1, 0, true) }], &mut cmds, &mut ts);
+            p.plan(
+                &[EnvObs {
+                    task: bed.code(),
+                    skills_done: 1 << 1,
+                    ..obs(1, 0, true)
+                }],
+                &mut cmds,
+                &mut ts,
+            );
             seen[cmds[0].chain[0] as usize] = true;
         }
-        assert_eq!(seen, [true, false, false, true, true, false], "wood, toolshed and workbench only");
+        assert_eq!(
+            seen,
+            [true, false, false, true, true, false],
+            "wood, toolshed and workbench only"
+        );
     }
 
     /// Over chains with `offer = "ready"`, axe (wood, workbench, iron, toolshed) with nothing
@@ -367,16 +579,50 @@ mod tests {
     #[test]
     fn over_chains_the_offer_leaves_out_the_chains_the_sketch_cannot_run_yet() {
         let axe = sim::Task::parse(sim::Domain::Crafting, "axe").unwrap();
-        let chains = [&[0][..], &[2], &[3], &[4], &[0, 4], &[2, 0], &[2, 3], &[2, 4], &[1, 5]].map(|c| Chain::new(c).unwrap()).to_vec();
-        let actions = HighActions::Chains { chains, offer: agent::Offer::Ready, tools: sim::Domain::Crafting.tools() };
+        let chains = [
+            &[0][..],
+            &[2],
+            &[3],
+            &[4],
+            &[0, 4],
+            &[2, 0],
+            &[2, 3],
+            &[2, 4],
+            &[1, 5],
+        ]
+        .map(|c| Chain::new(c).unwrap())
+        .to_vec();
+        let actions = HighActions::Chains {
+            chains,
+            offer: agent::Offer::Ready,
+            tools: sim::Domain::Crafting.tools(),
+        };
         let mut seen = std::collections::BTreeSet::new();
         for seed in 0..60 {
-            let mut p = HighLevel::new(actions.clone(), sim::Domain::Crafting, 0.9, 0.0, 50, 1, seed);
+            let mut p = HighLevel::new(
+                actions.clone(),
+                sim::Domain::Crafting,
+                0.9,
+                0.0,
+                50,
+                1,
+                seed,
+            );
             let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            p.plan(&[EnvObs { task: axe.code(), ..obs(1, 0, true) }], &mut cmds, &mut ts);
+            p.plan(
+                &[EnvObs {
+                    task: axe.code(),
+                    ..obs(1, 0, true)
+                }],
+                &mut cmds,
+                &mut ts,
+            );
             seen.insert(cmds[0].chain[..cmds[0].chain_len as usize].to_vec());
         }
-        assert_eq!(seen.into_iter().collect::<Vec<_>>(), vec![vec![0], vec![0, 4], vec![2], vec![2, 0]]);
+        assert_eq!(
+            seen.into_iter().collect::<Vec<_>>(),
+            vec![vec![0], vec![0, 4], vec![2], vec![2, 0]]
+        );
     }
 
     #[test]
@@ -387,7 +633,10 @@ mod tests {
         p.plan(&[obs(1, 1, false)], &mut cmds, &mut ts);
         assert!(ts.is_empty());
         p.plan(&[obs(1, 2, false)], &mut cmds, &mut ts);
-        assert_eq!((ts.len(), ts[0].steps, ts[0].reward, p.stats.timed_out), (1, 2, 0.0, 1));
+        assert_eq!(
+            (ts.len(), ts[0].steps, ts[0].reward, p.stats.timed_out),
+            (1, 2, 0.0, 1)
+        );
         assert_eq!(p.stats.decisions, 2);
         // An episode that vanished without its last observation leaves no transition.
         p.plan(&[obs(9, 0, true)], &mut cmds, &mut ts);

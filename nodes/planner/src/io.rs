@@ -19,11 +19,23 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let metric_pub = bus.metric_publisher()?;
     let listener = bus.wake_listener("planner")?;
     let wake_executor = bus.wake_notifier("executor")?;
-    let chains = config.chain_set(&config.planner.chains).map_err(anyhow::Error::msg)?;
-    let mut planner =
-        Planner::new(kind, env_config.task(), order_from_config(config.planner.order), k, messages::part_seed(config.run.seed, bus.origin)).with_chains(chains.clone());
+    let chains = config
+        .chain_set(&config.planner.chains)
+        .map_err(anyhow::Error::msg)?;
+    let mut planner = Planner::new(
+        kind,
+        env_config.task(),
+        order_from_config(config.planner.order),
+        k,
+        messages::part_seed(config.run.seed, bus.origin),
+    )
+    .with_chains(chains.clone());
     let obs_len = env_config.obs_len();
-    let mut high = if kind == Kind::Dqn { Some(HighNode::open(&bus, config)?) } else { None };
+    let mut high = if kind == Kind::Dqn {
+        Some(HighNode::open(&bus, config)?)
+    } else {
+        None
+    };
     let mut commands = Vec::with_capacity(k);
     let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
@@ -34,24 +46,41 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             h.receive(&bus, &mut foreign)?;
         }
         let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, obs_len);
-        match messages::receive_newest_valid(&obs_sub, bus.run_id, &mut obs, &mut foreign, &mut planner.invalid_obs, fits)?.map(|h| h.tick) {
+        match messages::receive_newest_valid(
+            &obs_sub,
+            bus.run_id,
+            &mut obs,
+            &mut foreign,
+            &mut planner.invalid_obs,
+            fits,
+        )?
+        .map(|h| h.tick)
+        {
             Some(tick) if last_tick != Some(tick) => {
                 match high.as_mut() {
                     Some(h) => h.plan(&bus, tick, &obs, &mut commands)?,
                     None => planner.plan(&obs, &mut commands),
                 }
-                send(&cmd_pub, bus.header(tick, high.as_ref().map_or(0, |h| h.level.policy_version())), &commands)?;
+                send(
+                    &cmd_pub,
+                    bus.header(tick, high.as_ref().map_or(0, |h| h.level.policy_version())),
+                    &commands,
+                )?;
                 let _ = wake_executor.notify();
                 last_tick = Some(tick);
                 ticks += 1;
             }
             _ => {
-                let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(&cmd_pub);
+                let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                    &cmd_pub,
+                );
             }
         }
         if last_stats.elapsed() >= Duration::from_secs(1) {
             last_stats = Instant::now();
-            let (s, version, epsilon) = high.as_ref().map_or((Default::default(), 0, 0.0), |h| (h.level.stats, h.level.policy_version(), h.level.epsilon));
+            let (s, version, epsilon) = high.as_ref().map_or((Default::default(), 0, 0.0), |h| {
+                (h.level.stats, h.level.policy_version(), h.level.epsilon)
+            });
             let m = Record::Node(NodeRecord {
                 pid: std::process::id(),
                 tick: last_tick.unwrap_or(0),
@@ -67,7 +96,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                     epsilon: epsilon as f32,
                 },
             });
-            send(&metric_pub, bus.header(last_tick.unwrap_or(0), 0), &[m.encode()])?;
+            send(
+                &metric_pub,
+                bus.header(last_tick.unwrap_or(0), 0),
+                &[m.encode()],
+            )?;
         }
     }
     Ok(())
@@ -97,16 +130,28 @@ impl HighNode {
         let spec = config.high_spec().map_err(anyhow::Error::msg)?;
         let actions = config.high_actions().map_err(anyhow::Error::msg)?;
         let domain = config.env.domain().map_err(anyhow::Error::msg)?;
-        let mut level =
-            HighLevel::new(actions, domain, h.gamma, config.executor.rho, config.executor.skill_step_limit, config.env.envs, messages::part_seed(config.run.seed, bus.origin));
+        let mut level = HighLevel::new(
+            actions,
+            domain,
+            h.gamma,
+            config.executor.rho,
+            config.executor.skill_step_limit,
+            config.env.envs,
+            messages::part_seed(config.run.seed, bus.origin),
+        );
         level.epsilon = if h.enabled { annealed(h, 0) } else { h.epsilon };
         let from_checkpoint = !config.planner.checkpoint.is_empty();
         level.warmup_random = h.warmup_random && !from_checkpoint;
         level.target_mask = h.target_mask;
         let weights_sub = if from_checkpoint {
             let path = std::path::Path::new(&config.planner.checkpoint);
-            let (params, meta) = agent::learner::load_policy_with_meta(path, &spec).with_context(|| format!("planner.checkpoint {}", path.display()))?;
-            tracing::info!("choosing chains from checkpoint {} (update {})", path.display(), meta.updates);
+            let (params, meta) = agent::learner::load_policy_with_meta(path, &spec)
+                .with_context(|| format!("planner.checkpoint {}", path.display()))?;
+            tracing::info!(
+                "choosing chains from checkpoint {} (update {})",
+                path.display(),
+                meta.updates
+            );
             level.policy = Some(agent::Policy::new(params, 1));
             None
         } else {
@@ -117,8 +162,16 @@ impl HighNode {
             level,
             spec,
             weights_sub,
-            status_sub: if learning { Some(bus.replay_status_subscriber()?) } else { None },
-            transition_pub: if learning { Some(bus.transition_publisher(config.env.envs)?) } else { None },
+            status_sub: if learning {
+                Some(bus.replay_status_subscriber()?)
+            } else {
+                None
+            },
+            transition_pub: if learning {
+                Some(bus.transition_publisher(config.env.envs)?)
+            } else {
+                None
+            },
             wake_replay: bus.wake_notifier("replay")?,
             high: h.clone(),
             status: None,
@@ -133,7 +186,16 @@ impl HighNode {
     fn receive(&mut self, bus: &Bus, foreign: &mut u64) -> Result<()> {
         if let Some(sub) = &self.weights_sub {
             let n = agent::net::param_count(&self.spec);
-            if let Some(version) = messages::receive_newest_valid(sub, bus.run_id, &mut self.weights, foreign, &mut self.bad_weights, |w| w.len() == n)?.map(|h| h.policy_version) {
+            if let Some(version) = messages::receive_newest_valid(
+                sub,
+                bus.run_id,
+                &mut self.weights,
+                foreign,
+                &mut self.bad_weights,
+                |w| w.len() == n,
+            )?
+            .map(|h| h.policy_version)
+            {
                 if version > self.level.policy_version() || self.level.policy.is_none() {
                     match agent::Params::from_flat(&self.spec, &self.weights) {
                         Ok(p) => self.level.policy = Some(agent::Policy::new(p, version)),
@@ -143,7 +205,16 @@ impl HighNode {
             }
         }
         if let Some(sub) = &self.status_sub {
-            if messages::receive_newest_valid(sub, bus.run_id, &mut self.statuses, foreign, &mut self.bad_weights, ReplayStatus::plausible)?.is_some() {
+            if messages::receive_newest_valid(
+                sub,
+                bus.run_id,
+                &mut self.statuses,
+                foreign,
+                &mut self.bad_weights,
+                ReplayStatus::plausible,
+            )?
+            .is_some()
+            {
                 self.status = self.statuses.last().copied();
             }
         }
@@ -152,13 +223,23 @@ impl HighNode {
 
     /// Plans one tick and sends its SMDP transitions (one sample every tick, empty or not, so
     /// the replay can count ticks it never got).
-    fn plan(&mut self, bus: &Bus, tick: u64, obs: &[EnvObs], commands: &mut Vec<messages::EnvCommand>) -> Result<()> {
+    fn plan(
+        &mut self,
+        bus: &Bus,
+        tick: u64,
+        obs: &[EnvObs],
+        commands: &mut Vec<messages::EnvCommand>,
+    ) -> Result<()> {
         if let Some(s) = self.status {
             self.level.epsilon = annealed(&self.high, s.high_env_steps);
         }
         self.level.plan(obs, commands, &mut self.transitions);
         if let Some(p) = &self.transition_pub {
-            send(p, bus.header(tick, self.level.policy_version()), &self.transitions)?;
+            send(
+                p,
+                bus.header(tick, self.level.policy_version()),
+                &self.transitions,
+            )?;
             let _ = self.wake_replay.notify();
         }
         Ok(())

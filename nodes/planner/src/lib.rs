@@ -52,7 +52,9 @@ impl Planner {
             episodes: vec![None; k],
             rng: Rng::derived(seed, 0x9_1A77),
             chain: Vec::new(),
-            chains: (0..task.domain().num_skills() as u8).map(|g| vec![g]).collect(),
+            chains: (0..task.domain().num_skills() as u8)
+                .map(|g| vec![g])
+                .collect(),
             invalid_obs: 0,
         }
     }
@@ -77,16 +79,24 @@ impl Planner {
         let fits = |c: &&Vec<u8>| sim::chain_fits(c, first, done);
         let candidates: Vec<&Vec<u8>> = self.chains.iter().filter(fits).collect();
         if candidates.is_empty() {
-            let g = if g == messages::NO_SKILL { self.rng.below(self.task.domain().num_skills()) as u8 } else { g };
+            let g = if g == messages::NO_SKILL {
+                self.rng.below(self.task.domain().num_skills()) as u8
+            } else {
+                g
+            };
             return vec![Skill(g)];
         }
-        candidates[self.rng.below(candidates.len())].iter().map(|&h| Skill(h)).collect()
+        candidates[self.rng.below(candidates.len())]
+            .iter()
+            .map(|&h| Skill(h))
+            .collect()
     }
 
     /// Whether an observation's skill task is within the domain (a malformed one gets an empty
     /// chain and is counted).
     fn valid(&self, o: &EnvObs) -> bool {
-        o.task_skill == messages::NO_SKILL || (o.task_skill as usize) < self.task.domain().num_skills()
+        o.task_skill == messages::NO_SKILL
+            || (o.task_skill as usize) < self.task.domain().num_skills()
     }
 
     /// The chain of every environment for this tick's observations.
@@ -96,7 +106,10 @@ impl Planner {
             if !self.valid(o) {
                 self.invalid_obs += 1;
                 self.episodes[i] = None;
-                out.push(EnvCommand { episode: o.episode, ..Default::default() });
+                out.push(EnvCommand {
+                    episode: o.episode,
+                    ..Default::default()
+                });
                 continue;
             }
             if o.first != 0 || self.episodes[i] != Some(o.episode) {
@@ -108,11 +121,18 @@ impl Planner {
                 f.restart(&sketch);
                 self.episodes[i] = Some(o.episode);
             } else {
-                self.followers[i].observe(&sim::StepResult { skill_success: o.skill_success, ..Default::default() });
+                self.followers[i].observe(&sim::StepResult {
+                    skill_success: o.skill_success,
+                    ..Default::default()
+                });
             }
             let f = &mut self.followers[i];
             f.chain_from_mask(o.skills_done, &mut self.chain);
-            let mut cmd = EnvCommand { episode: o.episode, order: order_byte(self.order), ..Default::default() };
+            let mut cmd = EnvCommand {
+                episode: o.episode,
+                order: order_byte(self.order),
+                ..Default::default()
+            };
             for (slot, g) in cmd.chain.iter_mut().zip(self.chain.iter().take(MAX_ORDER)) {
                 *slot = g.0;
             }
@@ -163,7 +183,11 @@ mod tests {
     use super::*;
 
     fn obs(episode: u64, first: bool, done: u8, success: u8) -> EnvObs {
-        EnvObs { skills_done: done, skill_success: success, ..test_obs(episode, 0, first) }
+        EnvObs {
+            skills_done: done,
+            skill_success: success,
+            ..test_obs(episode, 0, first)
+        }
     }
 
     #[test]
@@ -172,9 +196,16 @@ mod tests {
         let mut p = Planner::new(Kind::Sketch, task, Order::N(2), 1, 0);
         let mut out = Vec::new();
         p.plan(&[obs(0, true, 0, 0)], &mut out);
-        assert_eq!((out[0].chain_len, &out[0].chain[..2], out[0].order), (2, &[0u8, 1][..], 2));
+        assert_eq!(
+            (out[0].chain_len, &out[0].chain[..2], out[0].order),
+            (2, &[0u8, 1][..], 2)
+        );
         p.plan(&[obs(0, false, 1, 1)], &mut out);
-        assert_eq!((out[0].chain_len, out[0].chain[0]), (1, 1), "red placed: blue alone");
+        assert_eq!(
+            (out[0].chain_len, out[0].chain[0]),
+            (1, 1),
+            "red placed: blue alone"
+        );
         let mut p = Planner::new(Kind::Sketch, task, Order::N(1), 1, 0);
         p.plan(&[obs(0, true, 0, 0)], &mut out);
         assert_eq!(out[0].chain_len, 1);
@@ -183,7 +214,11 @@ mod tests {
     #[test]
     fn sampler_chains_start_with_the_episodes_skill_and_skip_done_ones() {
         let task = Task::parse(sim::Domain::Placement, "red").unwrap();
-        let mut p = Planner::new(Kind::Sampler, task, Order::N(1), 1, 0).with_chains(vec![vec![0], vec![1], vec![0, 1]]);
+        let mut p = Planner::new(Kind::Sampler, task, Order::N(1), 1, 0).with_chains(vec![
+            vec![0],
+            vec![1],
+            vec![0, 1],
+        ]);
         let mut out = Vec::new();
         let (mut pairs, mut singles) = (0, 0);
         for e in 0..200 {

@@ -30,7 +30,8 @@ pub struct Slot {
 impl Slot {
     /// Whether the limiter allows the next insert (limiters count env steps).
     pub fn accepting(&self) -> bool {
-        self.limiter.can_insert(self.table.env_steps, self.table.samples)
+        self.limiter
+            .can_insert(self.table.env_steps, self.table.samples)
     }
 }
 
@@ -47,7 +48,11 @@ pub struct Shape {
 impl Shape {
     pub fn fits(&self, t: &Transition) -> bool {
         let len = t.chain_len as usize;
-        let actions = if t.table == messages::TABLE_HIGH { self.high_actions } else { sim::NUM_ACTIONS };
+        let actions = if t.table == messages::TABLE_HIGH {
+            self.high_actions
+        } else {
+            sim::NUM_ACTIONS
+        };
         t.obs_len as usize == self.obs_len
             && (1..=t.chain.len()).contains(&len)
             && t.chain[..len].iter().all(|&g| (g as usize) < self.skills)
@@ -86,7 +91,14 @@ pub struct ReplayServer {
 impl ReplayServer {
     /// One table per (config, limiter), in table-id order.
     pub fn new(tables: &[(ReplayConfig, RateLimiter)], seed: u64) -> Self {
-        let tables: Vec<Slot> = tables.iter().map(|&(config, limiter)| Slot { table: Table::new(config), limiter, over_inserts: 0 }).collect();
+        let tables: Vec<Slot> = tables
+            .iter()
+            .map(|&(config, limiter)| Slot {
+                table: Table::new(config),
+                limiter,
+                over_inserts: 0,
+            })
+            .collect();
         let active = vec![true; tables.len()];
         ReplayServer {
             tables,
@@ -113,7 +125,9 @@ impl ReplayServer {
 
     /// Whether `t` is a skill success, for the skills' table's stratum.
     fn success(&self, t: &Transition) -> bool {
-        self.success_share > 0.0 && t.table == TABLE_SKILLS && t.skill_rewards.iter().any(|&r| r > self.rho)
+        self.success_share > 0.0
+            && t.table == TABLE_SKILLS
+            && t.skill_rewards.iter().any(|&r| r > self.rho)
     }
 
     /// Marks which tables a learner samples (the default: every table).
@@ -148,21 +162,34 @@ impl ReplayServer {
             slot.over_inserts += 1;
         }
         // A high-level transition spans the k env steps of its chain.
-        let span = if t.table == messages::TABLE_HIGH { t.steps.max(1) as u64 } else { 1 };
+        let span = if t.table == messages::TABLE_HIGH {
+            t.steps.max(1) as u64
+        } else {
+            1
+        };
         let success = self.success(t);
-        self.tables[t.table as usize].table.insert_marked(*t, span, success);
+        self.tables[t.table as usize]
+            .table
+            .insert_marked(*t, span, success);
     }
 
     /// Whether actors may go on: every table a learner samples allows the next insert.
     pub fn accepting(&self) -> bool {
-        self.tables.iter().zip(&self.active).all(|(slot, &active)| !active || slot.accepting())
+        self.tables
+            .iter()
+            .zip(&self.active)
+            .all(|(slot, &active)| !active || slot.accepting())
     }
 
     pub fn apply_updates(&mut self, req: &SampleRequest) {
         let Some(slot) = self.tables.get_mut(req.table as usize) else {
             return;
         };
-        for u in req.updates.iter().take((req.n_updates as usize).min(req.updates.len())) {
+        for u in req
+            .updates
+            .iter()
+            .take((req.n_updates as usize).min(req.updates.len()))
+        {
             if !(u.td_abs >= 0.0 && u.td_abs.is_finite()) {
                 self.malformed += 1;
             } else if !slot.table.update(u.slot as usize, u.key, u.td_abs as f64) {
@@ -186,13 +213,28 @@ impl ReplayServer {
         let Some(slot) = self.tables.get_mut(req.table as usize) else {
             return false;
         };
-        if slot.table.is_empty() || !slot.limiter.can_sample(slot.table.env_steps, slot.table.samples, n as u64) {
+        if slot.table.is_empty()
+            || !slot
+                .limiter
+                .can_sample(slot.table.env_steps, slot.table.samples, n as u64)
+        {
             return false;
         }
         // Only the skills table holds marked items (`success`), and with none marked this is `sample`.
-        slot.table.sample_mixed(n, self.success_share, req.beta as f64, &mut self.rng, &mut self.sampled);
+        slot.table.sample_mixed(
+            n,
+            self.success_share,
+            req.beta as f64,
+            &mut self.rng,
+            &mut self.sampled,
+        );
         out.clear();
-        out.extend(self.sampled.iter().map(|s| SampledTransition { key: s.key, slot: s.slot as u32, weight: s.weight, transition: *slot.table.item(s.slot) }));
+        out.extend(self.sampled.iter().map(|s| SampledTransition {
+            key: s.key,
+            slot: s.slot as u32,
+            weight: s.weight,
+            transition: *slot.table.item(s.slot),
+        }));
         true
     }
 
@@ -202,11 +244,18 @@ impl ReplayServer {
 
     /// Replaces a table with a snapshot's; a damaged or foreign file is an error, never
     /// half-loaded.
-    pub fn restore(&mut self, table: usize, bytes: &[u8]) -> Result<(), agent::snapshot::SnapshotError> {
+    pub fn restore(
+        &mut self,
+        table: usize,
+        bytes: &[u8],
+    ) -> Result<(), agent::snapshot::SnapshotError> {
         let mut t = Table::restore(bytes, Transition::decode)?;
         let slot = &mut self.tables[table];
         if t.config.capacity != slot.table.config.capacity {
-            return Err(agent::snapshot::SnapshotError::Decode(format!("snapshot capacity {} differs from the configured {}", t.config.capacity, slot.table.config.capacity)));
+            return Err(agent::snapshot::SnapshotError::Decode(format!(
+                "snapshot capacity {} differs from the configured {}",
+                t.config.capacity, slot.table.config.capacity
+            )));
         }
         // Snapshot bytes do not carry the table id: it is the file's.
         for i in 0..t.len() {
@@ -220,7 +269,9 @@ impl ReplayServer {
 
 /// `<state dir>/replay/<table>.snapshot`.
 pub fn snapshot_path(state_dir: &Path, table: usize) -> PathBuf {
-    state_dir.join("replay").join(format!("{}.snapshot", TABLE_NAMES[table]))
+    state_dir
+        .join("replay")
+        .join(format!("{}.snapshot", TABLE_NAMES[table]))
 }
 
 #[cfg(test)]
@@ -249,24 +300,54 @@ mod tests {
     }
 
     fn request(batch: u32) -> SampleRequest {
-        SampleRequest { run_id: 0, seq: 0, batch, n_updates: 0, beta: 0.4, table: 0, _pad: [0; 3], updates: [Default::default(); messages::MAX_BATCH] }
+        SampleRequest {
+            run_id: 0,
+            seq: 0,
+            batch,
+            n_updates: 0,
+            beta: 0.4,
+            table: 0,
+            _pad: [0; 3],
+            updates: [Default::default(); messages::MAX_BATCH],
+        }
     }
 
     #[test]
     fn serves_batches_at_the_configured_ratio_and_restores_snapshots() {
-        let limiter = RateLimiter { samples_per_insert: 8.0, min_size: 10, tolerance: 32.0 };
-        let tables = [(ReplayConfig { capacity: 100, alpha: 0.5, eps: 1e-6 }, limiter)];
+        let limiter = RateLimiter {
+            samples_per_insert: 8.0,
+            min_size: 10,
+            tolerance: 32.0,
+        };
+        let tables = [(
+            ReplayConfig {
+                capacity: 100,
+                alpha: 0.5,
+                eps: 1e-6,
+            },
+            limiter,
+        )];
         let mut r = ReplayServer::new(&tables, 1);
         let mut out = Vec::new();
         for i in 0..10 {
-            assert!(!r.try_sample(&request(32), &mut out), "nothing before min_size");
+            assert!(
+                !r.try_sample(&request(32), &mut out),
+                "nothing before min_size"
+            );
             r.insert(&transition(i));
         }
         assert!(r.try_sample(&request(32), &mut out) && out.len() == 32);
-        assert!(!r.try_sample(&request(32), &mut out), "one batch of 32 is owed 4 inserts first");
+        assert!(
+            !r.try_sample(&request(32), &mut out),
+            "one batch of 32 is owed 4 inserts first"
+        );
         let mut req = request(32);
         req.n_updates = 1;
-        req.updates[0] = messages::PriorityUpdate { key: out[0].key, slot: out[0].slot, td_abs: 5.0 };
+        req.updates[0] = messages::PriorityUpdate {
+            key: out[0].key,
+            slot: out[0].slot,
+            td_abs: 5.0,
+        };
         r.apply_updates(&req);
         let bytes = r.snapshot(0);
         let mut back = ReplayServer::new(&tables, 2);
@@ -276,13 +357,27 @@ mod tests {
         let slot = out[0].slot as usize;
         assert_eq!(b.priority(slot), t.priority(slot));
         assert_eq!(b.item(slot).episode, t.item(slot).episode);
-        assert!(back.restore(0, &bytes[..bytes.len() / 2]).is_err(), "a truncated snapshot is refused");
+        assert!(
+            back.restore(0, &bytes[..bytes.len() / 2]).is_err(),
+            "a truncated snapshot is refused"
+        );
     }
 
     #[test]
     fn skill_successes_reach_every_batch_at_their_share_and_after_a_restore() {
-        let limiter = RateLimiter { samples_per_insert: 100.0, min_size: 10, tolerance: 1e9 };
-        let tables = [(ReplayConfig { capacity: 1000, alpha: 0.5, eps: 1e-6 }, limiter)];
+        let limiter = RateLimiter {
+            samples_per_insert: 100.0,
+            min_size: 10,
+            tolerance: 1e9,
+        };
+        let tables = [(
+            ReplayConfig {
+                capacity: 1000,
+                alpha: 0.5,
+                eps: 1e-6,
+            },
+            limiter,
+        )];
         let mut r = ReplayServer::new(&tables, 1).with_success_share(0.25, 0.5);
         for i in 0..200 {
             let mut t = transition(i);
@@ -291,14 +386,25 @@ mod tests {
             r.insert(&t);
         }
         let mut out = Vec::new();
-        let success = |o: &[SampledTransition]| o.iter().filter(|s| s.transition.skill_rewards[3] > 0.5).count();
+        let success = |o: &[SampledTransition]| {
+            o.iter()
+                .filter(|s| s.transition.skill_rewards[3] > 0.5)
+                .count()
+        };
         assert!(r.try_sample(&request(32), &mut out));
-        assert!(success(&out) >= 8, "8 of 32 from the 4 successes, besides any by priority: {}", success(&out));
+        assert!(
+            success(&out) >= 8,
+            "8 of 32 from the 4 successes, besides any by priority: {}",
+            success(&out)
+        );
         let bytes = r.snapshot(0);
         let mut back = ReplayServer::new(&tables, 2).with_success_share(0.25, 0.5);
         back.restore(0, &bytes).unwrap();
         assert!(back.try_sample(&request(32), &mut out));
-        assert!(success(&out) >= 8, "the restored table finds its successes again");
+        assert!(
+            success(&out) >= 8,
+            "the restored table finds its successes again"
+        );
         // Without the share, successes come by priority alone: about 2 % of a batch here.
         let mut plain = ReplayServer::new(&tables, 3);
         plain.restore(0, &bytes).unwrap();
@@ -307,14 +413,29 @@ mod tests {
             assert!(plain.try_sample(&request(32), &mut out));
             n += success(&out);
         }
-        assert!(n < 8 * 20 / 2, "{n} successes in 20 batches of 32 by priority");
+        assert!(
+            n < 8 * 20 / 2,
+            "{n} successes in 20 batches of 32 by priority"
+        );
     }
 
     #[test]
     fn each_table_takes_its_own_transitions_and_keeps_its_own_pace() {
-        let config = ReplayConfig { capacity: 100, alpha: 0.5, eps: 1e-6 };
-        let skills = RateLimiter { samples_per_insert: 8.0, min_size: 10, tolerance: 32.0 };
-        let high = RateLimiter { samples_per_insert: 1.0, min_size: 2, tolerance: 4.0 };
+        let config = ReplayConfig {
+            capacity: 100,
+            alpha: 0.5,
+            eps: 1e-6,
+        };
+        let skills = RateLimiter {
+            samples_per_insert: 8.0,
+            min_size: 10,
+            tolerance: 32.0,
+        };
+        let high = RateLimiter {
+            samples_per_insert: 1.0,
+            min_size: 2,
+            tolerance: 4.0,
+        };
         let mut r = ReplayServer::new(&[(config, skills), (config, high)], 1);
         for i in 0..10 {
             r.insert(&transition(i));
@@ -327,20 +448,42 @@ mod tests {
         let mut bad = transition(999);
         bad.table = 7;
         r.insert(&bad);
-        assert_eq!((r.tables[0].table.len(), r.tables[1].table.len(), r.unknown_table), (10, 3, 1));
+        assert_eq!(
+            (
+                r.tables[0].table.len(),
+                r.tables[1].table.len(),
+                r.unknown_table
+            ),
+            (10, 3, 1)
+        );
         let mut out = Vec::new();
         let mut req = request(4);
         req.table = messages::TABLE_HIGH;
         assert!(r.try_sample(&req, &mut out));
-        assert!(out.iter().all(|s| s.transition.episode >= 100), "a high-level batch holds only high-level transitions");
-        assert_eq!((r.tables[0].table.samples, r.tables[1].table.samples), (0, 4));
-        assert!(!r.try_sample(&req, &mut out), "the high table's limiter: 4 samples for 3 inserts past min_size 2 is its limit");
-        assert!(r.try_sample(&request(32), &mut out), "the skills table is paced on its own");
+        assert!(
+            out.iter().all(|s| s.transition.episode >= 100),
+            "a high-level batch holds only high-level transitions"
+        );
+        assert_eq!(
+            (r.tables[0].table.samples, r.tables[1].table.samples),
+            (0, 4)
+        );
+        assert!(
+            !r.try_sample(&req, &mut out),
+            "the high table's limiter: 4 samples for 3 inserts past min_size 2 is its limit"
+        );
+        assert!(
+            r.try_sample(&request(32), &mut out),
+            "the skills table is paced on its own"
+        );
         req.table = 9;
         assert!(!r.knows(&req) && r.unknown_table == 2);
         let bytes = r.snapshot(1);
         let mut back = ReplayServer::new(&[(config, skills), (config, high)], 2);
         back.restore(1, &bytes).unwrap();
-        assert!(back.tables[1].table.len() == 3 && back.tables[1].table.item(0).table == messages::TABLE_HIGH);
+        assert!(
+            back.tables[1].table.len() == 3
+                && back.tables[1].table.item(0).table == messages::TABLE_HIGH
+        );
     }
 }

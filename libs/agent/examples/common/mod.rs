@@ -12,7 +12,15 @@ pub fn args(usage: &str, known: &[&str], needed: usize) -> Vec<String> {
         if !known.contains(&name) {
             exit(&format!(
                 "unknown option --{name} (this example takes {})\nusage: {usage}",
-                if known.is_empty() { "none".into() } else { known.iter().map(|k| format!("--{k}")).collect::<Vec<_>>().join(", ") }
+                if known.is_empty() {
+                    "none".into()
+                } else {
+                    known
+                        .iter()
+                        .map(|k| format!("--{k}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                }
             ));
         }
     }
@@ -29,7 +37,9 @@ pub fn args(usage: &str, known: &[&str], needed: usize) -> Vec<String> {
 pub fn opt<T: std::str::FromStr>(name: &str, default: T) -> T {
     match option(name) {
         None => default,
-        Some(v) => v.parse().unwrap_or_else(|_| exit(&format!("--{name}={v}: not a valid value"))),
+        Some(v) => v
+            .parse()
+            .unwrap_or_else(|_| exit(&format!("--{name}={v}: not a valid value"))),
     }
 }
 
@@ -56,8 +66,17 @@ fn exit(message: &str) -> ! {
 #[allow(dead_code)]
 pub fn checkpoint_and_episodes(a: &[String], default_episodes: usize) -> (agent::Params, usize) {
     let dir = std::path::Path::new(&a[1]);
-    let episodes = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(default_episodes);
-    let (newest, p, meta) = agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
-    println!("{} (update {}, {} env steps)", newest.display(), meta.updates, meta.extra["env_steps"]);
+    let episodes = a
+        .get(2)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default_episodes);
+    let (newest, p, meta) =
+        agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
+    println!(
+        "{} (update {}, {} env steps)",
+        newest.display(),
+        meta.updates,
+        meta.extra["env_steps"]
+    );
     (p, episodes)
 }

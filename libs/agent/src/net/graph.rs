@@ -12,27 +12,49 @@ impl Params {
     pub fn forward(&self, cells: &Tensor, extra: &Tensor) -> Result<Tensor> {
         let rows = extra.dim(0)?;
         let gathered = if self.spec.positions {
-            self.projections()?.apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?
+            self.projections()?
+                .apply_op2(&cells.reshape((rows, self.spec.cells))?, GatherSum)?
         } else {
-            Tensor::zeros((rows, self.spec.hidden), candle_core::DType::F32, &Device::Cpu)?
+            Tensor::zeros(
+                (rows, self.spec.hidden),
+                candle_core::DType::F32,
+                &Device::Cpu,
+            )?
         };
         let gathered = match self.objects_forward(cells, extra)? {
             Some(objects) => (gathered + objects)?,
             None => gathered,
         };
-        let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?.broadcast_add(self.get("l1.b"))?.relu()?;
-        let h2 = h1.matmul(self.get("l2.w"))?.broadcast_add(self.get("l2.b"))?.relu()?;
-        let value = h2.matmul(self.get("value.w"))?.broadcast_add(self.get("value.b"))?;
-        let adv = h2.matmul(self.get("adv.w"))?.broadcast_add(self.get("adv.b"))?;
-        let q = adv.broadcast_sub(&adv.mean_keepdim(1)?)?.broadcast_add(&value)?;
+        let h1 = (gathered + extra.matmul(self.get("l1.extra"))?)?
+            .broadcast_add(self.get("l1.b"))?
+            .relu()?;
+        let h2 = h1
+            .matmul(self.get("l2.w"))?
+            .broadcast_add(self.get("l2.b"))?
+            .relu()?;
+        let value = h2
+            .matmul(self.get("value.w"))?
+            .broadcast_add(self.get("value.b"))?;
+        let adv = h2
+            .matmul(self.get("adv.w"))?
+            .broadcast_add(self.get("adv.b"))?;
+        let q = adv
+            .broadcast_sub(&adv.mean_keepdim(1)?)?
+            .broadcast_add(&value)?;
         Ok(q)
     }
 
     /// P[p·NUM_OBJECTS + o] = W1_p · E[o]: [cells × objects, hidden].
     fn projections(&self) -> Result<Tensor> {
         let s = &self.spec;
-        let emb = self.get("embed").unsqueeze(0)?.broadcast_as((s.cells, NUM_OBJECTS, s.embed))?.contiguous()?;
-        Ok(emb.matmul(self.get("l1.cells"))?.reshape((s.cells * NUM_OBJECTS, s.hidden))?)
+        let emb = self
+            .get("embed")
+            .unsqueeze(0)?
+            .broadcast_as((s.cells, NUM_OBJECTS, s.embed))?
+            .contiguous()?;
+        Ok(emb
+            .matmul(self.get("l1.cells"))?
+            .reshape((s.cells * NUM_OBJECTS, s.hidden))?)
     }
 }
 
@@ -41,8 +63,13 @@ impl Params {
 /// index_select followed by a sum costs ~30× more on this CPU.
 struct GatherSum;
 
-pub(super) fn contiguous<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
-    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("a custom op needs contiguous inputs".into()))?;
+pub(super) fn contiguous<'a, T: candle_core::WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+) -> candle_core::Result<&'a [T]> {
+    let (start, end) = l
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("a custom op needs contiguous inputs".into()))?;
     Ok(&s.as_slice::<T>()?[start..end])
 }
 
@@ -51,7 +78,13 @@ impl CustomOp2 for GatherSum {
         "gather-sum"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let table = contiguous::<f32>(s1, l1)?;
         let idx = contiguous::<u32>(s2, l2)?;
         let (rows_t, h) = l1.shape().dims2()?;
@@ -61,14 +94,23 @@ impl CustomOp2 for GatherSum {
         Ok((CpuStorage::F32(out), Shape::from((b, h))))
     }
 
-    fn bwd(&self, table: &Tensor, idx: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        table: &Tensor,
+        idx: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (rows_t, h) = table.dims2()?;
         let (_, cells) = idx.dims2()?;
         let idx = idx.flatten_all()?.to_vec1::<u32>()?;
         let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let mut gt = vec![0f32; rows_t * h];
         scatter_sum(&g, &idx, rows_t, h, cells, &mut gt);
-        Ok((Some(Tensor::from_vec(gt, (rows_t, h), table.device())?), None))
+        Ok((
+            Some(Tensor::from_vec(gt, (rows_t, h), table.device())?),
+            None,
+        ))
     }
 }
 
@@ -83,7 +125,14 @@ impl CustomOp2 for GatherSum {
 /// table, a megabyte for the paper's 10 × 10 grid, would be read from L3.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn gather_sum(table: &[f32], idx: &[u32], rows_t: usize, h: usize, cells: usize, out: &mut [f32]) {
+pub(crate) fn gather_sum(
+    table: &[f32],
+    idx: &[u32],
+    rows_t: usize,
+    h: usize,
+    cells: usize,
+    out: &mut [f32],
+) {
     const B: usize = 64;
     let mut at = 0;
     while at + B <= h {

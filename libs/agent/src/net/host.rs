@@ -21,13 +21,20 @@ impl Params {
         let h2 = Tensor::from_vec(h2, (rows, h), &Device::Cpu)?;
         // One product for both heads: [value.w | adv.w], [hidden, 1 + actions].
         let heads = Tensor::cat(&[&self.tensors[VALUE_W], &self.tensors[ADV_W]], 1)?;
-        let (vb, ab) = (with_values(&self.tensors[VALUE_B], |b| b[0])?, with_values(&self.tensors[ADV_B], <[f32]>::to_vec)?);
+        let (vb, ab) = (
+            with_values(&self.tensors[VALUE_B], |b| b[0])?,
+            with_values(&self.tensors[ADV_B], <[f32]>::to_vec)?,
+        );
         let n = self.spec.actions;
-        let mut q = QRows { actions: n, values: Vec::with_capacity(rows * n) };
+        let mut q = QRows {
+            actions: n,
+            values: Vec::with_capacity(rows * n),
+        };
         with_values(&h2.matmul(&heads)?, |o| {
             for r in o.chunks_exact(1 + n) {
                 let at = q.values.len();
-                q.values.extend(r[1..].iter().zip(&ab).map(|(&x, &b)| x + b));
+                q.values
+                    .extend(r[1..].iter().zip(&ab).map(|(&x, &b)| x + b));
                 let adv = &mut q.values[at..];
                 let mean = adv.iter().sum::<f32>() / n as f32;
                 for a in adv.iter_mut() {
@@ -47,7 +54,12 @@ impl Params {
     /// ([rows, actions]), derived by hand: the gradients of `l1.b`, `l2.*`, `value.*` and
     /// `adv.*` go into `grads` (NAMES order; the others are left alone), and dL/d`pre` is
     /// returned. ReLU passes the gradient where its output is positive, as PyTorch's does.
-    pub fn backward_host(&self, act: &Activations, g: &[f32], grads: &mut [Vec<f32>]) -> Result<Vec<f32>> {
+    pub fn backward_host(
+        &self,
+        act: &Activations,
+        g: &[f32],
+        grads: &mut [Vec<f32>],
+    ) -> Result<Vec<f32>> {
         let (rows, h, n) = (act.q.len(), self.spec.hidden, self.spec.actions);
         let k = 1 + n;
         // ψ = v + a − mean(a): dv = Σ_a g, da = g − mean(g).
@@ -67,7 +79,10 @@ impl Params {
         set(&mut grads[ADV_B], &d_ab);
         let d_out = Tensor::from_vec(d_out, (rows, k), &Device::Cpu)?;
         with_values(&act.h2.t()?.matmul(&d_out)?, |dh| {
-            set(&mut grads[VALUE_W], &dh.chunks_exact(k).map(|r| r[0]).collect::<Vec<_>>());
+            set(
+                &mut grads[VALUE_W],
+                &dh.chunks_exact(k).map(|r| r[0]).collect::<Vec<_>>(),
+            );
             grads[ADV_W].clear();
             grads[ADV_W].extend(dh.chunks_exact(k).flat_map(|r| r[1..].iter().copied()));
         })?;
@@ -101,7 +116,11 @@ impl Params {
         if !s.positions {
             return Ok(());
         }
-        with_values(&self.tensors[EMBED], |e| with_values(&self.tensors[L1_CELLS], |w1| projections_into(e, w1, want, s.cells, s.embed, s.hidden, out)))?
+        with_values(&self.tensors[EMBED], |e| {
+            with_values(&self.tensors[L1_CELLS], |w1| {
+                projections_into(e, w1, want, s.cells, s.embed, s.hidden, out)
+            })
+        })?
     }
 
     /// The first layer's product (before its bias) from host projections: the gathered cell
@@ -110,13 +129,25 @@ impl Params {
     /// `cells` per group of rows that share their cells (the rows of one transition, one per
     /// chain it is relabelled for), `group[j]` is row j's group (None: a group per row), and
     /// `extra` the rows' dense inputs; each group is gathered once.
-    pub fn first_layer_host(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<Vec<f32>> {
+    pub fn first_layer_host(
+        &self,
+        proj: &[f32],
+        idx: &[u32],
+        group: Option<&[usize]>,
+        extra: &[f32],
+    ) -> Result<Vec<f32>> {
         Ok(self.first_layer_kept(proj, idx, group, extra)?.0)
     }
 
     /// As [`Params::first_layer_host`], with what the object set encoder's backward needs
     /// ([`Params::add_objects`]; None without an encoder).
-    pub(crate) fn first_layer_kept(&self, proj: &[f32], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<(Vec<f32>, Option<ObjectsKept>)> {
+    pub(crate) fn first_layer_kept(
+        &self,
+        proj: &[f32],
+        idx: &[u32],
+        group: Option<&[usize]>,
+        extra: &[f32],
+    ) -> Result<(Vec<f32>, Option<ObjectsKept>)> {
         let s = &self.spec;
         let (rows_p, h) = (s.cells * NUM_OBJECTS, s.hidden);
         let mut pre = vec![0f32; (idx.len() / s.cells) * h];
@@ -124,9 +155,14 @@ impl Params {
             gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
         }
         if let Some(group) = group {
-            pre = group.iter().flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied()).collect();
+            pre = group
+                .iter()
+                .flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied())
+                .collect();
         }
-        with_values(&self.tensors[L1_EXTRA], |w| add_sparse_product(extra, s.extra(), w, h, &mut pre))?;
+        with_values(&self.tensors[L1_EXTRA], |w| {
+            add_sparse_product(extra, s.extra(), w, h, &mut pre)
+        })?;
         let objects = self.add_objects(idx, group, extra, &mut pre)?;
         Ok((pre, objects))
     }

@@ -19,7 +19,15 @@ const BLOCK: usize = 64;
 /// `out` are left as they were.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn projections_into(e: &[f32], w1: &[f32], want: Option<&[bool]>, cells: usize, embed: usize, h: usize, out: &mut [f32]) {
+pub(crate) fn projections_into(
+    e: &[f32],
+    w1: &[f32],
+    want: Option<&[bool]>,
+    cells: usize,
+    embed: usize,
+    h: usize,
+    out: &mut [f32],
+) {
     let fused = multiversion::target::target_cfg_f!(target_feature = "fma");
     for p in 0..cells {
         let w1p = &w1[p * embed * h..(p + 1) * embed * h];
@@ -48,7 +56,17 @@ pub(crate) fn projections_into(e: &[f32], w1: &[f32], want: Option<&[bool]>, cel
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn first_layer_grads(d_rows: &[f32], idx: &[u32], e: &[f32], w1: &[f32], cells: usize, embed: usize, h: usize, d_w1: &mut [f32], d_e: &mut [f32]) -> f64 {
+pub(crate) fn first_layer_grads(
+    d_rows: &[f32],
+    idx: &[u32],
+    e: &[f32],
+    w1: &[f32],
+    cells: usize,
+    embed: usize,
+    h: usize,
+    d_w1: &mut [f32],
+    d_e: &mut [f32],
+) -> f64 {
     let fused = multiversion::target::target_cfg_f!(target_feature = "fma");
     let rows = d_rows.len() / h;
     let mut dp = vec![0f32; NUM_OBJECTS * h];
@@ -79,7 +97,10 @@ pub(crate) fn first_layer_grads(d_rows: &[f32], idx: &[u32], e: &[f32], w1: &[f3
         let w1p = &w1[p * embed * h..(p + 1) * embed * h];
         let mut sq_p = [0f32; BLOCK];
         let mut sq_tail = 0f32;
-        for (k, dw) in d_w1[p * embed * h..(p + 1) * embed * h].chunks_exact_mut(h).enumerate() {
+        for (k, dw) in d_w1[p * embed * h..(p + 1) * embed * h]
+            .chunks_exact_mut(h)
+            .enumerate()
+        {
             for at in (0..full).step_by(BLOCK) {
                 let mut acc = [0f32; BLOCK];
                 for &o in objs {
@@ -105,7 +126,10 @@ pub(crate) fn first_layer_grads(d_rows: &[f32], idx: &[u32], e: &[f32], w1: &[f3
             for k in 0..embed {
                 let w = &w1p[k * h..(k + 1) * h];
                 let mut acc = de_lanes[o * embed + k];
-                for (wb, db) in w[..full].chunks_exact(BLOCK).zip(d[..full].chunks_exact(BLOCK)) {
+                for (wb, db) in w[..full]
+                    .chunks_exact(BLOCK)
+                    .zip(d[..full].chunks_exact(BLOCK))
+                {
                     for ((a, &w), &d) in acc.iter_mut().zip(wb).zip(db) {
                         *a = madd(fused, w, d, *a);
                     }
@@ -169,7 +193,13 @@ fn blocks(h: usize, mut f: impl FnMut(usize, usize)) {
 /// row additions where a matrix product would multiply mostly zeros.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn add_sparse_product(x: &[f32], width: usize, table: &[f32], h: usize, out: &mut [f32]) {
+pub(crate) fn add_sparse_product(
+    x: &[f32],
+    width: usize,
+    table: &[f32],
+    h: usize,
+    out: &mut [f32],
+) {
     for (xj, o) in x.chunks_exact(width).zip(out.chunks_exact_mut(h)) {
         for (m, &v) in xj.iter().enumerate() {
             if v != 0.0 {
@@ -184,7 +214,13 @@ pub(crate) fn add_sparse_product(x: &[f32], width: usize, table: &[f32], h: usiz
 /// grad_table[m] += Σ_j x[j, m]·grad[j]: the backward of [`add_sparse_product`] for its table.
 #[allow(unsafe_code)]
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn sparse_product_grad(x: &[f32], width: usize, grad: &[f32], h: usize, grad_table: &mut [f32]) {
+pub(crate) fn sparse_product_grad(
+    x: &[f32],
+    width: usize,
+    grad: &[f32],
+    h: usize,
+    grad_table: &mut [f32],
+) {
     for (xj, g) in x.chunks_exact(width).zip(grad.chunks_exact(h)) {
         for (m, &v) in xj.iter().enumerate() {
             if v != 0.0 {
@@ -201,8 +237,24 @@ pub(crate) fn sparse_product_grad(x: &[f32], width: usize, grad: &[f32], h: usiz
 /// and [n, k] row-major); dst is [m, n] row-major. On one thread, through the `gemm` crate's
 /// kernels (candle's own): the learner is one process among several on the machine's cores.
 #[allow(unsafe_code, clippy::too_many_arguments)]
-pub(crate) fn matmul(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, add: bool) {
-    assert!(dst.len() == m * n && a.len() == m * k && b.len() == k * n, "matmul: [{m}, {k}]·[{k}, {n}] on buffers of {}, {} and {}", a.len(), b.len(), dst.len());
+pub(crate) fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    add: bool,
+) {
+    assert!(
+        dst.len() == m * n && a.len() == m * k && b.len() == k * n,
+        "matmul: [{m}, {k}]·[{k}, {n}] on buffers of {}, {} and {}",
+        a.len(),
+        b.len(),
+        dst.len()
+    );
     if m == 0 || n == 0 {
         return;
     }
@@ -213,11 +265,39 @@ pub(crate) fn matmul(m: usize, n: usize, k: usize, dst: &mut [f32], a: &[f32], a
         return;
     }
     // (column stride, row stride) of each operand as stored.
-    let (a_cs, a_rs) = if a_t { (m as isize, 1) } else { (1, k as isize) };
-    let (b_cs, b_rs) = if b_t { (k as isize, 1) } else { (1, n as isize) };
+    let (a_cs, a_rs) = if a_t {
+        (m as isize, 1)
+    } else {
+        (1, k as isize)
+    };
+    let (b_cs, b_rs) = if b_t {
+        (k as isize, 1)
+    } else {
+        (1, n as isize)
+    };
     // SAFETY: the three buffers hold the extents the strides reach (asserted above), and dst
     // does not alias a or b (it is borrowed mutably).
     unsafe {
-        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, add, a.as_ptr(), a_cs, a_rs, b.as_ptr(), b_cs, b_rs, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            add,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
     }
 }

@@ -40,8 +40,10 @@ use crate::{AgentError, Result};
 /// paper's network's ten, sorted, then the object set encoder's four when the spec has one, its
 /// second layer's two when it has two and its local map when it reads the cells around the agent
 /// ([`names`]), so a network without them keeps the layout it always had.
-pub const NAMES: [&str; 17] =
-    ["adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b", "value.w", "obj.b", "obj.wd", "obj.wp", "obj.wx", "obj.b2", "obj.w2", "obj.wl"];
+pub const NAMES: [&str; 17] = [
+    "adv.b", "adv.w", "embed", "l1.b", "l1.cells", "l1.extra", "l2.b", "l2.w", "value.b",
+    "value.w", "obj.b", "obj.wd", "obj.wp", "obj.wx", "obj.b2", "obj.w2", "obj.wl",
+];
 /// Positions in NAMES.
 pub const ADV_B: usize = 0;
 pub const ADV_W: usize = 1;
@@ -91,11 +93,26 @@ pub fn names(spec: &Spec) -> Vec<&'static str> {
 /// The shapes of the parameters of `spec`'s network, in [`names`] order.
 pub fn shapes(spec: &Spec) -> Vec<Vec<usize>> {
     let (h, a) = (spec.hidden, spec.actions);
-    let mut shapes =
-        vec![vec![a], vec![h, a], vec![NUM_OBJECTS, spec.embed], vec![h], vec![spec.cells, spec.embed, h], vec![spec.extra(), h], vec![h], vec![h, h], vec![1], vec![h, 1]];
+    let mut shapes = vec![
+        vec![a],
+        vec![h, a],
+        vec![NUM_OBJECTS, spec.embed],
+        vec![h],
+        vec![spec.cells, spec.embed, h],
+        vec![spec.extra(), h],
+        vec![h],
+        vec![h, h],
+        vec![1],
+        vec![h, 1],
+    ];
     if spec.objects > 0 {
         let u = spec.objects;
-        shapes.extend([vec![u], vec![spec.extra(), u], vec![2 * u, h], vec![objects::object_width(spec), u]]);
+        shapes.extend([
+            vec![u],
+            vec![spec.extra(), u],
+            vec![2 * u, h],
+            vec![objects::object_width(spec), u],
+        ]);
         if spec.object_layers == 2 {
             shapes.extend([vec![u], vec![u, u]]);
         }
@@ -108,7 +125,10 @@ pub fn shapes(spec: &Spec) -> Vec<Vec<usize>> {
 
 /// Number of parameters of the network of `spec`.
 pub fn param_count(spec: &Spec) -> usize {
-    shapes(spec).iter().map(|s| s.iter().product::<usize>()).sum()
+    shapes(spec)
+        .iter()
+        .map(|s| s.iter().product::<usize>())
+        .sum()
 }
 
 /// A full set of parameter values (online, target or a received policy), in NAMES order.
@@ -133,7 +153,15 @@ impl Params {
                 _ => {
                     let fan_in = match *name {
                         "l1.b" | "l1.cells" | "l1.extra" => fan_in_1,
-                        "obj.b" | "obj.wd" | "obj.wx" | "obj.wl" => (objects::object_width(spec) + spec.extra() + if spec.object_local { objects::LOCAL_WIDTH } else { 0 }) as f64,
+                        "obj.b" | "obj.wd" | "obj.wx" | "obj.wl" => {
+                            (objects::object_width(spec)
+                                + spec.extra()
+                                + if spec.object_local {
+                                    objects::LOCAL_WIDTH
+                                } else {
+                                    0
+                                }) as f64
+                        }
                         "obj.wp" => (2 * spec.objects) as f64,
                         "obj.b2" | "obj.w2" => spec.objects as f64,
                         _ => h,
@@ -149,10 +177,17 @@ impl Params {
     /// Builds the tensors from a flat vector in NAMES order; a wrong length is an error.
     pub fn from_flat(spec: &Spec, flat: &[f32]) -> Result<Params> {
         if flat.len() != param_count(spec) {
-            return Err(AgentError::Invalid(format!("weights have {} values, the network of this config needs {}", flat.len(), param_count(spec))));
+            return Err(AgentError::Invalid(format!(
+                "weights have {} values, the network of this config needs {}",
+                flat.len(),
+                param_count(spec)
+            )));
         }
         if let Some(i) = flat.iter().position(|w| !w.is_finite()) {
-            return Err(AgentError::Invalid(format!("weight {i} is {}: non-finite weights are refused", flat[i])));
+            return Err(AgentError::Invalid(format!(
+                "weight {i} is {}: non-finite weights are refused",
+                flat[i]
+            )));
         }
         let mut tensors = Vec::with_capacity(names(spec).len());
         let mut at = 0;
@@ -161,7 +196,10 @@ impl Params {
             tensors.push(Tensor::from_slice(&flat[at..at + n], shape, &Device::Cpu)?);
             at += n;
         }
-        Ok(Params { spec: *spec, tensors })
+        Ok(Params {
+            spec: *spec,
+            tensors,
+        })
     }
 
     pub fn to_flat(&self) -> Result<Vec<f32>> {
@@ -173,17 +211,27 @@ impl Params {
     }
 
     pub fn get(&self, name: &str) -> &Tensor {
-        &self.tensors[names(&self.spec).iter().position(|n| *n == name).expect("parameter name")]
+        &self.tensors[names(&self.spec)
+            .iter()
+            .position(|n| *n == name)
+            .expect("parameter name")]
     }
 }
 
 /// Trainable copies of a parameter set.
 pub fn vars(params: &Params) -> Result<Vec<Var>> {
-    Ok(params.tensors.iter().map(Var::from_tensor).collect::<candle_core::Result<Vec<_>>>()?)
+    Ok(params
+        .tensors
+        .iter()
+        .map(Var::from_tensor)
+        .collect::<candle_core::Result<Vec<_>>>()?)
 }
 
 pub fn params_of(spec: &Spec, vars: &[Var]) -> Params {
-    Params { spec: *spec, tensors: vars.iter().map(|v| v.as_tensor().clone()).collect() }
+    Params {
+        spec: *spec,
+        tensors: vars.iter().map(|v| v.as_tensor().clone()).collect(),
+    }
 }
 
 fn normal(rng: &mut Rng) -> f64 {
@@ -200,7 +248,9 @@ pub fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
         return with_values(&t.contiguous()?, f);
     }
     let (storage, layout) = t.storage_and_layout();
-    let (start, end) = layout.contiguous_offsets().ok_or_else(|| AgentError::Invalid("a contiguous tensor without contiguous offsets".into()))?;
+    let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
+        AgentError::Invalid("a contiguous tensor without contiguous offsets".into())
+    })?;
     match &*storage {
         candle_core::Storage::Cpu(cpu) => Ok(f(&cpu.as_slice::<f32>()?[start..end])),
         _ => Err(AgentError::Invalid("the learner runs on the CPU".into())),
@@ -227,7 +277,15 @@ mod tests {
     fn batch(spec: &Spec, n: usize, rng: &mut Rng) -> Rows {
         let mut rows = Rows::default();
         for _ in 0..n {
-            let obs: Vec<u8> = (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(NUM_OBJECTS) as u8 } else { rng.below(3) as u8 }).collect();
+            let obs: Vec<u8> = (0..spec.obs_len())
+                .map(|i| {
+                    if i < spec.cells {
+                        rng.below(NUM_OBJECTS) as u8
+                    } else {
+                        rng.below(3) as u8
+                    }
+                })
+                .collect();
             let chain = Chain::new(&[rng.below(3) as u8, rng.below(3) as u8]).unwrap();
             rows.push(spec, &obs, &chain);
         }
@@ -237,7 +295,10 @@ mod tests {
     fn close(got: &[f32], want: &[f32], what: &str) {
         assert_eq!(got.len(), want.len(), "{what}");
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "{what}[{i}]: by hand {g}, candle {w}");
+            assert!(
+                (g - w).abs() <= 1e-5 + 1e-4 * w.abs(),
+                "{what}[{i}]: by hand {g}, candle {w}"
+            );
         }
     }
 
@@ -245,7 +306,11 @@ mod tests {
     /// odd count).
     fn high_spec() -> Spec {
         let low = spec();
-        Spec { max_order: 0, actions: 5, ..low }
+        Spec {
+            max_order: 0,
+            actions: 5,
+            ..low
+        }
     }
 
     #[test]
@@ -258,10 +323,29 @@ mod tests {
     /// With the object set encoder, in the egocentric view; 5 units.
     #[test]
     fn the_object_encoders_hand_forward_and_backward_match_candle_autograd() {
-        let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 70).unwrap().with_view(crate::spec::View::EgocentricSectors);
-        let alone = ego.with_objects(5).with_positions(false).with_object_local(true);
-        for spec in [ego.with_objects(5), ego.with_objects(5).with_object_layers(2), ego.with_objects(5).with_positions(false), alone, alone.with_object_layers(2)] {
-            assert_eq!(names(&spec).len(), 10 + 4 + 2 * (spec.object_layers == 2) as usize + spec.object_local as usize);
+        let ego = Spec::new(
+            &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()),
+            2,
+            3,
+            70,
+        )
+        .unwrap()
+        .with_view(crate::spec::View::EgocentricSectors);
+        let alone = ego
+            .with_objects(5)
+            .with_positions(false)
+            .with_object_local(true);
+        for spec in [
+            ego.with_objects(5),
+            ego.with_objects(5).with_object_layers(2),
+            ego.with_objects(5).with_positions(false),
+            alone,
+            alone.with_object_layers(2),
+        ] {
+            assert_eq!(
+                names(&spec).len(),
+                10 + 4 + 2 * (spec.object_layers == 2) as usize + spec.object_local as usize
+            );
             hand_against_candle(spec);
         }
     }
@@ -276,30 +360,93 @@ mod tests {
         let (cells, extra) = rows.tensors(&spec).unwrap();
         let q = params_of(&spec, &vars).forward(&cells, &extra).unwrap();
         let a = spec.actions;
-        let g: Vec<f32> = (0..n * a).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
-        let store = (&q * Tensor::from_slice(&g, (n, a), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        let g: Vec<f32> = (0..n * a)
+            .map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32)
+            .collect();
+        let store = (&q * Tensor::from_slice(&g, (n, a), &Device::Cpu).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         // By hand.
-        let pre = params.first_layer_host(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap();
+        let pre = params
+            .first_layer_host(
+                &params.host_projections().unwrap(),
+                &rows.cells,
+                None,
+                &rows.extra,
+            )
+            .unwrap();
         let act = params.forward_host(pre, n).unwrap();
-        close(&act.q.values, &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "ψ");
-        let mut grads: Vec<Vec<f32>> = shapes(&spec).iter().map(|s| vec![0.0; s.iter().product()]).collect();
+        close(
+            &act.q.values,
+            &q.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            "ψ",
+        );
+        let mut grads: Vec<Vec<f32>> = shapes(&spec)
+            .iter()
+            .map(|s| vec![0.0; s.iter().product()])
+            .collect();
         let d_pre = params.backward_host(&act, &g, &mut grads).unwrap();
-        sparse_product_grad(&rows.extra, spec.extra(), &d_pre, spec.hidden, &mut grads[L1_EXTRA]);
+        sparse_product_grad(
+            &rows.extra,
+            spec.extra(),
+            &d_pre,
+            spec.hidden,
+            &mut grads[L1_EXTRA],
+        );
         let (low, high) = grads.split_at_mut(L1_CELLS);
-        let e = params.tensors[EMBED].flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let w1 = params.tensors[L1_CELLS].flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let sq = first_layer_grads(&d_pre, &rows.cells, &e, &w1, spec.cells, spec.embed, spec.hidden, &mut high[0], &mut low[EMBED]);
+        let e = params.tensors[EMBED]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let w1 = params.tensors[L1_CELLS]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let sq = first_layer_grads(
+            &d_pre,
+            &rows.cells,
+            &e,
+            &w1,
+            spec.cells,
+            spec.embed,
+            spec.hidden,
+            &mut high[0],
+            &mut low[EMBED],
+        );
         // The object set encoder's host backward, from what its host forward kept.
-        if let (_, Some(kept)) = params.first_layer_kept(&params.host_projections().unwrap(), &rows.cells, None, &rows.extra).unwrap() {
+        if let (_, Some(kept)) = params
+            .first_layer_kept(
+                &params.host_projections().unwrap(),
+                &rows.cells,
+                None,
+                &rows.extra,
+            )
+            .unwrap()
+        {
             params.object_grads_of(&kept, &d_pre, &mut grads).unwrap();
         }
-        let plain: f64 = grads[L1_CELLS].iter().map(|&x| (x as f64) * (x as f64)).sum();
-        assert!((sq - plain).abs() <= 1e-4 * plain, "Σ dW1²: {sq} formed with it, {plain} after");
+        let plain: f64 = grads[L1_CELLS]
+            .iter()
+            .map(|&x| (x as f64) * (x as f64))
+            .sum();
+        assert!(
+            (sq - plain).abs() <= 1e-4 * plain,
+            "Σ dW1²: {sq} formed with it, {plain} after"
+        );
         if !spec.positions {
             // Without the per-position encodings nothing reads embed and l1.cells: the learner
             // leaves them at zero gradient (`Learner::backprop`), and candle has none.
             for i in [EMBED, L1_CELLS] {
-                assert!(store.get(vars[i].as_tensor()).is_none(), "{} is off the graph", names(&spec)[i]);
+                assert!(
+                    store.get(vars[i].as_tensor()).is_none(),
+                    "{} is off the graph",
+                    names(&spec)[i]
+                );
                 grads[i].fill(0.0);
             }
         }
@@ -307,7 +454,13 @@ mod tests {
             if !spec.positions && (i == EMBED || i == L1_CELLS) {
                 continue;
             }
-            let want = store.get(vars[i].as_tensor()).expect("every parameter has a gradient").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let want = store
+                .get(vars[i].as_tensor())
+                .expect("every parameter has a gradient")
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
             close(&grads[i], &want, &format!("d/d {name}"));
         }
     }
@@ -319,7 +472,13 @@ mod tests {
         let params = Params::init(&spec, 6).unwrap();
         let rows = batch(&spec, 7, &mut rng);
         let (cells, extra) = rows.tensors(&spec).unwrap();
-        let graph = params.forward(&cells, &extra).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let graph = params
+            .forward(&cells, &extra)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         close(&q_rows(&params, &rows).unwrap().values, &graph, "ψ");
     }
 
@@ -330,14 +489,38 @@ mod tests {
         let spec = spec();
         let mut rng = Rng::new(13);
         let params = Params::init(&spec, 7).unwrap();
-        let obs: Vec<Vec<u8>> = (0..6).map(|_| (0..spec.obs_len()).map(|i| if i < spec.cells { rng.below(NUM_OBJECTS) as u8 } else { rng.below(3) as u8 }).collect()).collect();
-        let batch: Vec<(&[u8], Chain)> = obs.iter().map(|o| (&o[..], Chain::new(&[rng.below(3) as u8, rng.below(3) as u8]).unwrap())).collect();
+        let obs: Vec<Vec<u8>> = (0..6)
+            .map(|_| {
+                (0..spec.obs_len())
+                    .map(|i| {
+                        if i < spec.cells {
+                            rng.below(NUM_OBJECTS) as u8
+                        } else {
+                            rng.below(3) as u8
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let batch: Vec<(&[u8], Chain)> = obs
+            .iter()
+            .map(|o| {
+                (
+                    &o[..],
+                    Chain::new(&[rng.below(3) as u8, rng.below(3) as u8]).unwrap(),
+                )
+            })
+            .collect();
         let mut rows = Rows::default();
         for (o, c) in &batch {
             rows.push(&spec, o, c);
         }
         let (cells, extra) = rows.tensors(&spec).unwrap();
-        let graph = params.forward(&cells, &extra).unwrap().to_vec2::<f32>().unwrap();
+        let graph = params
+            .forward(&cells, &extra)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         let mut policy = Policy::new(params, 0);
         let values = policy.values(&batch).unwrap();
         let maxima: Vec<f32> = graph.iter().map(|row| max(row)).collect();
@@ -345,7 +528,11 @@ mod tests {
         let mut actions = Vec::new();
         policy.act(&batch, 0.0, &mut rng, &mut actions).unwrap();
         for (j, &a) in actions.iter().enumerate() {
-            assert!((graph[j][a as usize] - maxima[j]).abs() <= 1e-5, "row {j}: greedy action {a} of {:?}", graph[j]);
+            assert!(
+                (graph[j][a as usize] - maxima[j]).abs() <= 1e-5,
+                "row {j}: greedy action {a} of {:?}",
+                graph[j]
+            );
         }
         assert!(policy.values(&[]).unwrap().is_empty());
     }

@@ -62,7 +62,10 @@ pub(super) fn local_hot(spec: &Spec, idx: &[u32]) -> Vec<usize> {
     let (r0, c0) = (side / 2, cols / 2);
     let mut out = Vec::with_capacity(idx.len() / spec.cells * 9);
     for cells in idx.chunks_exact(spec.cells) {
-        for (j, (dr, dc)) in (0..3).flat_map(|dr| (0..3).map(move |dc| (dr, dc))).enumerate() {
+        for (j, (dr, dc)) in (0..3)
+            .flat_map(|dr| (0..3).map(move |dc| (dr, dc)))
+            .enumerate()
+        {
             let p = (r0 + dr - 1) * cols + (c0 + dc - 1);
             out.push(j * NUM_OBJECTS + cells[p] as usize % NUM_OBJECTS);
         }
@@ -106,7 +109,11 @@ pub(super) fn object_features(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<usize>
             s[1] = r as f32 / half.max(1) as f32;
             s[2] = (f.abs() + r.abs()) as f32 / scale;
             for (kq, d) in s[3..].iter_mut().enumerate() {
-                let near = objs.iter().filter(|&&(q, kk)| kk == kq && q != p).map(|&(q, _)| steps(spec, p, q)).min();
+                let near = objs
+                    .iter()
+                    .filter(|&&(q, kk)| kk == kq && q != p)
+                    .map(|&(q, _)| steps(spec, p, q))
+                    .min();
                 *d = near.map_or(1.0, |n| n as f32 / scale);
             }
         }
@@ -121,7 +128,12 @@ fn object_inputs(spec: &Spec, idx: &[u32]) -> (Vec<f32>, Vec<f32>, usize) {
     let dx = object_width(spec);
     let (feats, start) = object_features(spec, idx);
     let items = start.len() - 1;
-    let most = start.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0).max(1);
+    let most = start
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .max()
+        .unwrap_or(0)
+        .max(1);
     let (mut x, mut mask) = (vec![0f32; items * most * dx], vec![0f32; items * most]);
     for (i, w) in start.windows(2).enumerate() {
         let n = w[1] - w[0];
@@ -136,15 +148,34 @@ impl Params {
     /// weights `w` (`obj.*` in [`names`] order): `idx` holds one observation's gather indices
     /// per group, `group[j]` row j's group (None: a group per row), `extra` the rows' dense
     /// inputs. None without an encoder.
-    pub(super) fn objects_graph(&self, w: &[Tensor], idx: &[u32], group: Option<&[usize]>, extra: &[f32]) -> Result<Option<Tensor>> {
+    pub(super) fn objects_graph(
+        &self,
+        w: &[Tensor],
+        idx: &[u32],
+        group: Option<&[usize]>,
+        extra: &[f32],
+    ) -> Result<Option<Tensor>> {
         let s = &self.spec;
         if s.objects == 0 {
             return Ok(None);
         }
         let dev = &Device::Cpu;
-        let (items, rows, u, dx) = (idx.len() / s.cells, extra.len() / s.extra(), s.objects, object_width(s));
-        let wrong = || AgentError::Invalid(format!("the object encoder of this spec has {} weights, got {}", object_params(s), w.len()));
-        let [b, wd, wp, wx, rest @ ..] = w else { return Err(wrong()) };
+        let (items, rows, u, dx) = (
+            idx.len() / s.cells,
+            extra.len() / s.extra(),
+            s.objects,
+            object_width(s),
+        );
+        let wrong = || {
+            AgentError::Invalid(format!(
+                "the object encoder of this spec has {} weights, got {}",
+                object_params(s),
+                w.len()
+            ))
+        };
+        let [b, wd, wp, wx, rest @ ..] = w else {
+            return Err(wrong());
+        };
         let (second, rest) = match (s.object_layers, rest) {
             (2, [b2, w2, rest @ ..]) => (Some((b2, w2)), rest),
             (2, _) => return Err(wrong()),
@@ -156,31 +187,53 @@ impl Params {
             _ => return Err(wrong()),
         };
         let (x, mask, most) = object_inputs(s, idx);
-        let a = Tensor::from_vec(x, (items * most, dx), dev)?.matmul(wx)?.reshape((items, most, u))?;
+        let a = Tensor::from_vec(x, (items * most, dx), dev)?
+            .matmul(wx)?
+            .reshape((items, most, u))?;
         let mask = Tensor::from_vec(mask, (items, most, 1), dev)?;
         // The cells around the agent, per observation: [items, U].
         let around = match local {
-            Some(wl) => Some(Tensor::from_vec(local_inputs(s, idx), (items, LOCAL_WIDTH), dev)?.matmul(wl)?),
+            Some(wl) => Some(
+                Tensor::from_vec(local_inputs(s, idx), (items, LOCAL_WIDTH), dev)?.matmul(wl)?,
+            ),
             None => None,
         };
         let (a, mask, around) = match group {
             Some(g) => {
-                let g = Tensor::from_vec(g.iter().map(|&i| i as u32).collect::<Vec<_>>(), g.len(), dev)?;
-                (a.index_select(&g, 0)?, mask.index_select(&g, 0)?, around.map(|t| t.index_select(&g, 0)).transpose()?)
+                let g = Tensor::from_vec(
+                    g.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+                    g.len(),
+                    dev,
+                )?;
+                (
+                    a.index_select(&g, 0)?,
+                    mask.index_select(&g, 0)?,
+                    around.map(|t| t.index_select(&g, 0)).transpose()?,
+                )
             }
             None => (a, mask, around),
         };
         if a.dim(0)? != rows {
-            return Err(AgentError::Invalid(format!("the object encoder got {} rows of objects for {rows} rows of dense inputs", a.dim(0)?)));
+            return Err(AgentError::Invalid(format!(
+                "the object encoder got {} rows of objects for {rows} rows of dense inputs",
+                a.dim(0)?
+            )));
         }
-        let d = Tensor::from_slice(extra, (rows, s.extra()), dev)?.matmul(wd)?.broadcast_add(b)?;
+        let d = Tensor::from_slice(extra, (rows, s.extra()), dev)?
+            .matmul(wd)?
+            .broadcast_add(b)?;
         let d = match around {
             Some(t) => (d + t)?,
             None => d,
         };
         let h = a.apply_op2(&d, AddRelu)?;
         let h = match second {
-            Some((b2, w2)) => h.reshape((rows * most, u))?.matmul(w2)?.reshape((1, rows * most, u))?.apply_op2(&b2.reshape((1, u))?, AddRelu)?.reshape((rows, most, u))?,
+            Some((b2, w2)) => h
+                .reshape((rows * most, u))?
+                .matmul(w2)?
+                .reshape((1, rows * most, u))?
+                .apply_op2(&b2.reshape((1, u))?, AddRelu)?
+                .reshape((rows, most, u))?,
             None => h,
         };
         let pooled = h.apply_op2(&mask.reshape((rows, most))?, MaskedPool)?;
@@ -192,14 +245,26 @@ impl Params {
     /// autograd through [`Params::objects_graph`] on copies of the weights as variables.
     /// Nothing without an encoder. (The tests' hand path; the learner keeps its graph.)
     #[cfg(test)]
-    pub(crate) fn object_grads(&self, idx: &[u32], group: Option<&[usize]>, extra: &[f32], d_pre: &[f32], grads: &mut [Vec<f32>]) -> Result<()> {
+    pub(crate) fn object_grads(
+        &self,
+        idx: &[u32],
+        group: Option<&[usize]>,
+        extra: &[f32],
+        d_pre: &[f32],
+        grads: &mut [Vec<f32>],
+    ) -> Result<()> {
         if self.spec.objects == 0 {
             return Ok(());
         }
         let at = OBJ_NAMES.start;
-        let vars = self.tensors[at..at + object_params(&self.spec)].iter().map(Var::from_tensor).collect::<candle_core::Result<Vec<_>>>()?;
+        let vars = self.tensors[at..at + object_params(&self.spec)]
+            .iter()
+            .map(Var::from_tensor)
+            .collect::<candle_core::Result<Vec<_>>>()?;
         let w: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-        let out = self.objects_graph(&w, idx, group, extra)?.expect("an encoder");
+        let out = self
+            .objects_graph(&w, idx, group, extra)?
+            .expect("an encoder");
         object_grads_into(&out, &w, d_pre, &mut grads[at..at + w.len()])
     }
 
@@ -210,19 +275,37 @@ impl Params {
             return Ok(None);
         }
         let at = OBJ_NAMES.start;
-        let (idx, extra) = (cells.flatten_all()?.to_vec1::<u32>()?, extra.flatten_all()?.to_vec1::<f32>()?);
-        self.objects_graph(&self.tensors[at..at + object_params(&self.spec)], &idx, None, &extra)
+        let (idx, extra) = (
+            cells.flatten_all()?.to_vec1::<u32>()?,
+            extra.flatten_all()?.to_vec1::<f32>()?,
+        );
+        self.objects_graph(
+            &self.tensors[at..at + object_params(&self.spec)],
+            &idx,
+            None,
+            &extra,
+        )
     }
 }
 
 /// The gradients of Σ(out ⊙ d_pre) for the weights `w` into `grads` (one each), by candle's
 /// autograd; a weight off `out`'s graph (not a variable) is an error.
 #[cfg(test)]
-fn object_grads_into(out: &Tensor, w: &[Tensor], d_pre: &[f32], grads: &mut [Vec<f32>]) -> Result<()> {
+fn object_grads_into(
+    out: &Tensor,
+    w: &[Tensor],
+    d_pre: &[f32],
+    grads: &mut [Vec<f32>],
+) -> Result<()> {
     let d = Tensor::from_slice(d_pre, out.shape(), &Device::Cpu)?;
     let store = (out * d)?.sum_all()?.backward()?;
     for (t, g) in w.iter().zip(grads) {
-        let dt = store.get(t).ok_or_else(|| AgentError::Invalid("the object encoder's weights are not on the graph: only variables get gradients".into()))?;
+        let dt = store.get(t).ok_or_else(|| {
+            AgentError::Invalid(
+                "the object encoder's weights are not on the graph: only variables get gradients"
+                    .into(),
+            )
+        })?;
         with_values(dt, |v| {
             g.clear();
             g.extend_from_slice(v);
@@ -243,7 +326,11 @@ fn fused_inputs<'a>(
 ) -> candle_core::Result<(&'a [f32], &'a [f32], Dims3)> {
     let dims = l1.shape().dims3()?;
     if l2.shape().dims2()? != second(dims) {
-        return Err(candle_core::Error::Msg(format!("{op}: inputs {:?} and {:?}", l1.shape(), l2.shape())));
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: inputs {:?} and {:?}",
+            l1.shape(),
+            l2.shape()
+        )));
     }
     Ok((contiguous::<f32>(s1, l1)?, contiguous::<f32>(s2, l2)?, dims))
 }
@@ -258,10 +345,20 @@ impl CustomOp2 for AddRelu {
         "add-relu"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (a, d, (n, k, u)) = fused_inputs(self.name(), (s1, l1), (s2, l2), |(n, _, u)| (n, u))?;
         let mut out = vec![0f32; n * k * u];
-        for (i, (o, a)) in out.chunks_exact_mut(k * u).zip(a.chunks_exact(k * u)).enumerate() {
+        for (i, (o, a)) in out
+            .chunks_exact_mut(k * u)
+            .zip(a.chunks_exact(k * u))
+            .enumerate()
+        {
             let d = &d[i * u..(i + 1) * u];
             for (o, a) in o.chunks_exact_mut(u).zip(a.chunks_exact(u)) {
                 for ((o, &a), &d) in o.iter_mut().zip(a).zip(d) {
@@ -272,13 +369,31 @@ impl CustomOp2 for AddRelu {
         Ok((CpuStorage::F32(out), Shape::from((n, k, u))))
     }
 
-    fn bwd(&self, a: &Tensor, d: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        a: &Tensor,
+        d: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, k, u) = a.dims3()?;
-        let (out, g) = (res.flatten_all()?.to_vec1::<f32>()?, grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?);
+        let (out, g) = (
+            res.flatten_all()?.to_vec1::<f32>()?,
+            grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
+        );
         let mut ga = vec![0f32; n * k * u];
         let mut gd = vec![0f32; n * u];
-        for (((ga, out), g), gd) in ga.chunks_exact_mut(k * u).zip(out.chunks_exact(k * u)).zip(g.chunks_exact(k * u)).zip(gd.chunks_exact_mut(u)) {
-            for ((ga, out), g) in ga.chunks_exact_mut(u).zip(out.chunks_exact(u)).zip(g.chunks_exact(u)) {
+        for (((ga, out), g), gd) in ga
+            .chunks_exact_mut(k * u)
+            .zip(out.chunks_exact(k * u))
+            .zip(g.chunks_exact(k * u))
+            .zip(gd.chunks_exact_mut(u))
+        {
+            for ((ga, out), g) in ga
+                .chunks_exact_mut(u)
+                .zip(out.chunks_exact(u))
+                .zip(g.chunks_exact(u))
+            {
                 for (((ga, &o), &g), gd) in ga.iter_mut().zip(out).zip(g).zip(gd.iter_mut()) {
                     if o > 0.0 {
                         *ga = g;
@@ -287,7 +402,10 @@ impl CustomOp2 for AddRelu {
                 }
             }
         }
-        Ok((Some(Tensor::from_vec(ga, (n, k, u), a.device())?), Some(Tensor::from_vec(gd, (n, u), d.device())?)))
+        Ok((
+            Some(Tensor::from_vec(ga, (n, k, u), a.device())?),
+            Some(Tensor::from_vec(gd, (n, u), d.device())?),
+        ))
     }
 }
 
@@ -303,10 +421,23 @@ impl CustomOp2 for MaskedPool {
         "masked-pool"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (h, mask, (rows, most, u)) = fused_inputs(self.name(), (s1, l1), (s2, l2), |(rows, most, _)| (rows, most))?;
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (h, mask, (rows, most, u)) =
+            fused_inputs(self.name(), (s1, l1), (s2, l2), |(rows, most, _)| {
+                (rows, most)
+            })?;
         let mut out = vec![0f32; rows * 2 * u];
-        for ((o, h), mask) in out.chunks_exact_mut(2 * u).zip(h.chunks_exact(most * u)).zip(mask.chunks_exact(most)) {
+        for ((o, h), mask) in out
+            .chunks_exact_mut(2 * u)
+            .zip(h.chunks_exact(most * u))
+            .zip(mask.chunks_exact(most))
+        {
             let (max, mean) = o.split_at_mut(u);
             let mut n = 0usize;
             for (v, _) in h.chunks_exact(u).zip(mask).filter(|(_, &m)| m != 0.0) {
@@ -322,10 +453,20 @@ impl CustomOp2 for MaskedPool {
         Ok((CpuStorage::F32(out), Shape::from((rows, 2 * u))))
     }
 
-    fn bwd(&self, h: &Tensor, mask: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        h: &Tensor,
+        mask: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (rows, most, u) = h.dims3()?;
         let hv = h.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let (mask, out, g) = (mask.flatten_all()?.to_vec1::<f32>()?, res.flatten_all()?.to_vec1::<f32>()?, grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?);
+        let (mask, out, g) = (
+            mask.flatten_all()?.to_vec1::<f32>()?,
+            res.flatten_all()?.to_vec1::<f32>()?,
+            grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
+        );
         let mut gh = vec![0f32; rows * most * u];
         let mut taken = vec![false; u];
         for r in 0..rows {
@@ -333,7 +474,10 @@ impl CustomOp2 for MaskedPool {
             if objects.is_empty() {
                 continue;
             }
-            let (max, g) = (&out[r * 2 * u..r * 2 * u + u], &g[r * 2 * u..(r + 1) * 2 * u]);
+            let (max, g) = (
+                &out[r * 2 * u..r * 2 * u + u],
+                &g[r * 2 * u..(r + 1) * 2 * u],
+            );
             let (g_max, g_mean) = g.split_at(u);
             let per = 1.0 / objects.len() as f32;
             taken.fill(false);
@@ -349,7 +493,10 @@ impl CustomOp2 for MaskedPool {
                 }
             }
         }
-        Ok((Some(Tensor::from_vec(gh, (rows, most, u), h.device())?), None))
+        Ok((
+            Some(Tensor::from_vec(gh, (rows, most, u), h.device())?),
+            None,
+        ))
     }
 }
 
@@ -363,12 +510,17 @@ mod tests {
     #[test]
     fn an_objects_features_hold_its_place_and_the_nearest_of_each_kind() {
         let config = EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap());
-        let spec = Spec::new(&config, 2, 3, 8).unwrap().with_view(crate::spec::View::Egocentric).with_objects(4);
+        let spec = Spec::new(&config, 2, 3, 8)
+            .unwrap()
+            .with_view(crate::spec::View::Egocentric)
+            .with_objects(4);
         let (side, _) = spec.position_grid();
         let half = side / 2;
         let at = |f: i64, r: i64| ((f + half as i64) as usize) * side + (r + half as i64) as usize;
         let layout = |objs: &[(usize, u32)]| -> Vec<u32> {
-            let mut v: Vec<u32> = (0..spec.cells).map(|p| (p * NUM_OBJECTS + 1) as u32).collect();
+            let mut v: Vec<u32> = (0..spec.cells)
+                .map(|p| (p * NUM_OBJECTS + 1) as u32)
+                .collect();
             for &(p, o) in objs {
                 v[p] = (p * NUM_OBJECTS) as u32 + o;
             }
@@ -381,10 +533,21 @@ mod tests {
         let tree = &x[..dx];
         let scale = (2 * half) as f32;
         assert_eq!(tree[0], 1.0, "kind: the first object kind");
-        assert_eq!((tree[OBJECT_KINDS + half + 2], tree[OBJECT_KINDS + side + half]), (1.0, 1.0), "two ahead, straight on");
+        assert_eq!(
+            (
+                tree[OBJECT_KINDS + half + 2],
+                tree[OBJECT_KINDS + side + half]
+            ),
+            (1.0, 1.0),
+            "two ahead, straight on"
+        );
         let s = &tree[OBJECT_KINDS + 2 * side..];
         assert_eq!(s[2], 2.0 / scale, "two steps from the agent");
-        assert_eq!(s[3 + 4], 3.0 / scale, "its nearest workbench three steps away");
+        assert_eq!(
+            s[3 + 4],
+            3.0 / scale,
+            "its nearest workbench three steps away"
+        );
         assert_eq!(s[3], 1.0, "no other tree");
         // The tree's steps to its nearest workbench, wherever it lies among the objects.
         let to_workbench = |objs: &[(usize, u32)]| {
@@ -392,13 +555,42 @@ mod tests {
             let tree = x.chunks_exact(dx).find(|v| v[0] == 1.0).expect("the tree");
             tree[OBJECT_KINDS + 2 * side + 3 + 4]
         };
-        assert_eq!(to_workbench(&[(at(2, 0), 4), (at(-1, 0), 8)]), 3.0 / scale, "the workbench behind is three steps from it too");
-        assert_eq!(to_workbench(&[(at(2, 0), 4), (at(2, 1), 8), (at(-1, 0), 8)]), 1.0 / scale, "the nearest of two");
+        assert_eq!(
+            to_workbench(&[(at(2, 0), 4), (at(-1, 0), 8)]),
+            3.0 / scale,
+            "the workbench behind is three steps from it too"
+        );
+        assert_eq!(
+            to_workbench(&[(at(2, 0), 4), (at(2, 1), 8), (at(-1, 0), 8)]),
+            1.0 / scale,
+            "the nearest of two"
+        );
         // The cells around the agent: a wall (2) one ahead, the agent (3) at the centre, empty
         // cells (1) elsewhere, whatever lies further.
-        let local = local_inputs(&spec, &layout(&[(at(1, 0), 2), (at(0, 0), 3), (at(2, 0), 4)]));
-        let hot: Vec<(usize, usize)> = local.iter().enumerate().filter(|(_, &v)| v == 1.0).map(|(i, _)| (i / NUM_OBJECTS, i % NUM_OBJECTS)).collect();
-        assert_eq!(hot, vec![(0, 1), (1, 1), (2, 1), (3, 1), (4, 3), (5, 1), (6, 1), (7, 2), (8, 1)]);
+        let local = local_inputs(
+            &spec,
+            &layout(&[(at(1, 0), 2), (at(0, 0), 3), (at(2, 0), 4)]),
+        );
+        let hot: Vec<(usize, usize)> = local
+            .iter()
+            .enumerate()
+            .filter(|(_, &v)| v == 1.0)
+            .map(|(i, _)| (i / NUM_OBJECTS, i % NUM_OBJECTS))
+            .collect();
+        assert_eq!(
+            hot,
+            vec![
+                (0, 1),
+                (1, 1),
+                (2, 1),
+                (3, 1),
+                (4, 3),
+                (5, 1),
+                (6, 1),
+                (7, 2),
+                (8, 1)
+            ]
+        );
     }
 
     /// The fused ops against candle's own composition of them, values and gradients, on
@@ -407,28 +599,75 @@ mod tests {
     fn the_fused_add_relu_and_masked_pool_match_candles_composition() {
         let mut rng = sim::Rng::new(3);
         let (rows, most, u) = (4, 3, 5);
-        let mut r = |n: usize| -> Vec<f32> { (0..n).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect() };
+        let mut r = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32)
+                .collect()
+        };
         let dev = &Device::Cpu;
-        let (a, d, g) = (Var::from_vec(r(rows * most * u), (rows, most, u), dev).unwrap(), Var::from_vec(r(rows * u), (rows, u), dev).unwrap(), r(rows * 2 * u));
+        let (a, d, g) = (
+            Var::from_vec(r(rows * most * u), (rows, most, u), dev).unwrap(),
+            Var::from_vec(r(rows * u), (rows, u), dev).unwrap(),
+            r(rows * 2 * u),
+        );
         let mask: Vec<f32> = vec![1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0];
         let g = Tensor::from_vec(g, (rows, 2 * u), dev).unwrap();
         let mask_t = Tensor::from_vec(mask.clone(), (rows, most), dev).unwrap();
-        let fused = a.as_tensor().apply_op2(d.as_tensor(), AddRelu).unwrap().apply_op2(&mask_t, MaskedPool).unwrap();
-        let h = a.as_tensor().broadcast_add(&d.as_tensor().unsqueeze(1).unwrap()).unwrap().relu().unwrap();
+        let fused = a
+            .as_tensor()
+            .apply_op2(d.as_tensor(), AddRelu)
+            .unwrap()
+            .apply_op2(&mask_t, MaskedPool)
+            .unwrap();
+        let h = a
+            .as_tensor()
+            .broadcast_add(&d.as_tensor().unsqueeze(1).unwrap())
+            .unwrap()
+            .relu()
+            .unwrap();
         let m3 = mask_t.unsqueeze(2).unwrap();
         let h = h.broadcast_mul(&m3).unwrap();
         let count = m3.sum(1).unwrap().clamp(1f32, f32::MAX).unwrap();
-        let plain = Tensor::cat(&[&h.max(1).unwrap(), &h.sum(1).unwrap().broadcast_div(&count).unwrap()], 1).unwrap();
+        let plain = Tensor::cat(
+            &[
+                &h.max(1).unwrap(),
+                &h.sum(1).unwrap().broadcast_div(&count).unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
         let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (j, (x, y)) in values(&fused).iter().zip(&values(&plain)).enumerate() {
             assert!((x - y).abs() <= 1e-6, "pooled [{j}]: fused {x}, candle {y}");
         }
-        assert!(values(&fused)[4 * u..6 * u].iter().all(|&x| x == 0.0), "a row without objects pools to 0");
-        let (sf, sp) = ((&fused * &g).unwrap().sum_all().unwrap().backward().unwrap(), (&plain * &g).unwrap().sum_all().unwrap().backward().unwrap());
+        assert!(
+            values(&fused)[4 * u..6 * u].iter().all(|&x| x == 0.0),
+            "a row without objects pools to 0"
+        );
+        let (sf, sp) = (
+            (&fused * &g)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap(),
+            (&plain * &g)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap(),
+        );
         for (name, v) in [("a", &a), ("d", &d)] {
-            let (x, y) = (values(sf.get(v.as_tensor()).unwrap()), values(sp.get(v.as_tensor()).unwrap()));
+            let (x, y) = (
+                values(sf.get(v.as_tensor()).unwrap()),
+                values(sp.get(v.as_tensor()).unwrap()),
+            );
             for (j, (x, y)) in x.iter().zip(&y).enumerate() {
-                assert!((x - y).abs() <= 1e-6, "d/d {name}[{j}]: fused {x}, candle {y}");
+                assert!(
+                    (x - y).abs() <= 1e-6,
+                    "d/d {name}[{j}]: fused {x}, candle {y}"
+                );
             }
         }
     }

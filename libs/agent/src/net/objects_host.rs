@@ -78,7 +78,12 @@ fn pool_rows(h: &[f32], max: &mut [f32], arg: &mut [u32], mean: &mut [f32]) {
     mean.copy_from_slice(&h[..u]);
     arg.fill(0);
     for (o, v) in h.chunks_exact(u).enumerate().skip(1) {
-        for (((m, a), s), &x) in max.iter_mut().zip(arg.iter_mut()).zip(mean.iter_mut()).zip(v) {
+        for (((m, a), s), &x) in max
+            .iter_mut()
+            .zip(arg.iter_mut())
+            .zip(mean.iter_mut())
+            .zip(v)
+        {
             let more = x > *m;
             *m = if more { x } else { *m };
             *a = if more { o as u32 } else { *a };
@@ -133,16 +138,37 @@ impl Params {
         let at = OBJ_NAMES.start;
         let w = &self.tensors[at..at + object_params(s)];
         let v = |t: &Tensor| with_values(t, <[f32]>::to_vec);
-        let second = if s.object_layers == 2 { Some((v(&w[B2])?, v(&w[W2])?)) } else { None };
-        let wl = if s.object_local { Some(v(&w[wl_slot(s)])?) } else { None };
-        Ok(Weights { b: v(&w[B])?, wd: v(&w[WD])?, wp: v(&w[WP])?, wx: v(&w[WX])?, second, wl })
+        let second = if s.object_layers == 2 {
+            Some((v(&w[B2])?, v(&w[W2])?))
+        } else {
+            None
+        };
+        let wl = if s.object_local {
+            Some(v(&w[wl_slot(s)])?)
+        } else {
+            None
+        };
+        Ok(Weights {
+            b: v(&w[B])?,
+            wd: v(&w[WD])?,
+            wp: v(&w[WP])?,
+            wx: v(&w[WX])?,
+            second,
+            wl,
+        })
     }
 
     /// Adds the set encoder's part of the first layer to `pre` ([rows, hidden]): `idx` holds
     /// one observation's gather indices per group, `group[j]` row j's group (None: a group per
     /// row), `extra` the rows' dense inputs. Returns what [`Params::object_grads_of`] needs;
     /// None without an encoder.
-    pub(crate) fn add_objects(&self, idx: &[u32], group: Option<&[usize]>, extra: &[f32], pre: &mut [f32]) -> Result<Option<ObjectsKept>> {
+    pub(crate) fn add_objects(
+        &self,
+        idx: &[u32],
+        group: Option<&[usize]>,
+        extra: &[f32],
+        pre: &mut [f32],
+    ) -> Result<Option<ObjectsKept>> {
         let s = &self.spec;
         if s.objects == 0 {
             return Ok(None);
@@ -191,7 +217,11 @@ impl Params {
         let n = row_start[rows];
         let mut h1 = vec![0f32; n * u];
         for (r, &g) in group.iter().enumerate() {
-            add_relu_rows(&mut h1[row_start[r] * u..row_start[r + 1] * u], &a[start[g] * u..start[g + 1] * u], &d[r * u..(r + 1) * u]);
+            add_relu_rows(
+                &mut h1[row_start[r] * u..row_start[r + 1] * u],
+                &a[start[g] * u..start[g + 1] * u],
+                &d[r * u..(r + 1) * u],
+            );
         }
         let h2 = match &w.second {
             Some((b2, w2)) => {
@@ -207,22 +237,46 @@ impl Params {
         for r in 0..rows {
             if row_start[r + 1] > row_start[r] {
                 let (max, mean) = pooled[r * 2 * u..(r + 1) * 2 * u].split_at_mut(u);
-                pool_rows(&top[row_start[r] * u..row_start[r + 1] * u], max, &mut argmax[r * u..(r + 1) * u], mean);
+                pool_rows(
+                    &top[row_start[r] * u..row_start[r + 1] * u],
+                    max,
+                    &mut argmax[r * u..(r + 1) * u],
+                    mean,
+                );
             }
         }
         matmul(rows, h, 2 * u, pre, &pooled, false, &w.wp, false, true);
-        Ok(Some(ObjectsKept { x, start, group, extra: extra.to_vec(), local, row_start, h1, h2, argmax, pooled }))
+        Ok(Some(ObjectsKept {
+            x,
+            start,
+            group,
+            extra: extra.to_vec(),
+            local,
+            row_start,
+            h1,
+            h2,
+            argmax,
+            pooled,
+        }))
     }
 
     /// The backward pass of [`Params::add_objects`]: from dL/dpre per row (`d_pre`, [rows,
     /// hidden]) the gradients of `obj.*`, written into `grads` ([`names`] order), for the
     /// weights `kept` came from.
-    pub(crate) fn object_grads_of(&self, kept: &ObjectsKept, d_pre: &[f32], grads: &mut [Vec<f32>]) -> Result<()> {
+    pub(crate) fn object_grads_of(
+        &self,
+        kept: &ObjectsKept,
+        d_pre: &[f32],
+        grads: &mut [Vec<f32>],
+    ) -> Result<()> {
         let s = &self.spec;
         let (u, h, e, dx) = (s.objects, s.hidden, s.extra(), object_width(s));
         let rows = kept.group.len();
         if d_pre.len() != rows * h {
-            return Err(AgentError::Invalid(format!("the object encoder kept {rows} rows, got the gradient of {}", d_pre.len() / h)));
+            return Err(AgentError::Invalid(format!(
+                "the object encoder kept {rows} rows, got the gradient of {}",
+                d_pre.len() / h
+            )));
         }
         let w = self.object_weights()?;
         let grads = &mut grads[OBJ_NAMES.start..OBJ_NAMES.start + object_params(s)];
@@ -234,7 +288,17 @@ impl Params {
         let mut dp = vec![0f32; rows * 2 * u];
         matmul(rows, 2 * u, h, &mut dp, d_pre, false, &w.wp, true, false);
         resized(&mut grads[WP], 2 * u * h);
-        matmul(2 * u, h, rows, &mut grads[WP], &kept.pooled, true, d_pre, false, false);
+        matmul(
+            2 * u,
+            h,
+            rows,
+            &mut grads[WP],
+            &kept.pooled,
+            true,
+            d_pre,
+            false,
+            false,
+        );
         let n = kept.row_start[rows];
         let mut dt = vec![0f32; n * u];
         for r in 0..rows {
@@ -252,7 +316,11 @@ impl Params {
             for row in rest.chunks_exact_mut(u) {
                 row.copy_from_slice(first);
             }
-            for (k, (&o, &g)) in kept.argmax[r * u..(r + 1) * u].iter().zip(d_max).enumerate() {
+            for (k, (&o, &g)) in kept.argmax[r * u..(r + 1) * u]
+                .iter()
+                .zip(d_max)
+                .enumerate()
+            {
                 block[o as usize * u + k] += g;
             }
         }
@@ -279,7 +347,17 @@ impl Params {
         resized(&mut grads[WD], e * u);
         sparse_product_grad(&kept.extra, e, &dd, u, &mut grads[WD]);
         resized(&mut grads[WX], dx * u);
-        matmul(dx, u, n_obj, &mut grads[WX], &kept.x, true, &da, false, false);
+        matmul(
+            dx,
+            u,
+            n_obj,
+            &mut grads[WX],
+            &kept.x,
+            true,
+            &da,
+            false,
+            false,
+        );
         if s.object_local {
             let k = wl_slot(s);
             let items = kept.start.len() - 1;
@@ -310,11 +388,31 @@ mod tests {
     /// around the agent.
     #[test]
     fn the_host_encoder_matches_its_candle_graph_on_grouped_rows_with_and_without_objects() {
-        let ego = Spec::new(&EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()), 2, 3, 24).unwrap().with_view(crate::spec::View::EgocentricSectors);
+        let ego = Spec::new(
+            &EnvConfig::new(Task::parse(Domain::Crafting, "wood").unwrap()),
+            2,
+            3,
+            24,
+        )
+        .unwrap()
+        .with_view(crate::spec::View::EgocentricSectors);
         let mut rng = Rng::new(21);
-        for spec in [ego.with_objects(7), ego.with_objects(7).with_object_local(true), ego.with_objects(7).with_object_layers(2).with_object_local(true).with_positions(false)] {
+        for spec in [
+            ego.with_objects(7),
+            ego.with_objects(7).with_object_local(true),
+            ego.with_objects(7)
+                .with_object_layers(2)
+                .with_object_local(true)
+                .with_positions(false),
+        ] {
             // Random weights throughout, so that the units are on and off in both layers.
-            let params = Params::from_flat(&spec, &(0..param_count(&spec)).map(|_| (rng.unit_f64() - 0.5) as f32).collect::<Vec<_>>()).unwrap();
+            let params = Params::from_flat(
+                &spec,
+                &(0..param_count(&spec))
+                    .map(|_| (rng.unit_f64() - 0.5) as f32)
+                    .collect::<Vec<_>>(),
+            )
+            .unwrap();
             let obs: Vec<Vec<u8>> = (0..4)
                 .map(|k| {
                     let mut o: Vec<u8> = (0..spec.obs_len())
@@ -338,7 +436,11 @@ mod tests {
                     o
                 })
                 .collect();
-            let chains = [Chain::single(0), Chain::new(&[0, 3]).unwrap(), Chain::new(&[2, 4]).unwrap()];
+            let chains = [
+                Chain::single(0),
+                Chain::new(&[0, 3]).unwrap(),
+                Chain::new(&[2, 4]).unwrap(),
+            ];
             let (mut idx, mut extra, mut group) = (Vec::new(), Vec::new(), Vec::new());
             for (i, (o, n)) in obs.iter().zip([3, 2, 0, 1]).enumerate() {
                 let mut e = Vec::new();
@@ -350,24 +452,53 @@ mod tests {
             }
             let (rows, h) = (group.len(), spec.hidden);
             let mut pre = vec![0f32; rows * h];
-            let kept = params.add_objects(&idx, Some(&group), &extra, &mut pre).unwrap().expect("an encoder");
+            let kept = params
+                .add_objects(&idx, Some(&group), &extra, &mut pre)
+                .unwrap()
+                .expect("an encoder");
             let at = OBJ_NAMES.start;
-            let graph = params.objects_graph(&params.tensors[at..at + object_params(&spec)], &idx, Some(&group), &extra).unwrap().unwrap();
+            let graph = params
+                .objects_graph(
+                    &params.tensors[at..at + object_params(&spec)],
+                    &idx,
+                    Some(&group),
+                    &extra,
+                )
+                .unwrap()
+                .unwrap();
             let want = graph.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             for (j, (g, w)) in pre.iter().zip(&want).enumerate() {
-                assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "out[{j}]: host {g}, candle {w}");
+                assert!(
+                    (g - w).abs() <= 1e-5 + 1e-4 * w.abs(),
+                    "out[{j}]: host {g}, candle {w}"
+                );
             }
-            let d_pre: Vec<f32> = (0..rows * h).map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32).collect();
-            let fresh = || shapes(&spec).iter().map(|s| vec![0f32; s.iter().product()]).collect::<Vec<_>>();
+            let d_pre: Vec<f32> = (0..rows * h)
+                .map(|_| (rng.unit_f64() * 2.0 - 1.0) as f32)
+                .collect();
+            let fresh = || {
+                shapes(&spec)
+                    .iter()
+                    .map(|s| vec![0f32; s.iter().product()])
+                    .collect::<Vec<_>>()
+            };
             let (mut host, mut candle) = (fresh(), fresh());
             params.object_grads_of(&kept, &d_pre, &mut host).unwrap();
-            params.object_grads(&idx, Some(&group), &extra, &d_pre, &mut candle).unwrap();
+            params
+                .object_grads(&idx, Some(&group), &extra, &d_pre, &mut candle)
+                .unwrap();
             for i in at..at + object_params(&spec) {
                 let name = names(&spec)[i];
                 assert_eq!(host[i].len(), candle[i].len(), "{name}");
-                assert!(host[i].iter().any(|&g| g != 0.0), "d/d {name} is not all zero");
+                assert!(
+                    host[i].iter().any(|&g| g != 0.0),
+                    "d/d {name} is not all zero"
+                );
                 for (j, (g, w)) in host[i].iter().zip(&candle[i]).enumerate() {
-                    assert!((g - w).abs() <= 1e-5 + 1e-4 * w.abs(), "d/d {name}[{j}]: host {g}, candle {w}");
+                    assert!(
+                        (g - w).abs() <= 1e-5 + 1e-4 * w.abs(),
+                        "d/d {name}[{j}]: host {g}, candle {w}"
+                    );
                 }
             }
         }

@@ -13,22 +13,46 @@ pub struct Policy {
 
 impl Policy {
     pub fn new(params: Params, version: u64) -> Policy {
-        Policy { params, version, rows: Rows::default(), proj: None }
+        Policy {
+            params,
+            version,
+            rows: Rows::default(),
+            proj: None,
+        }
     }
 
     /// One action per (observation, chain); with probability `epsilon` a uniform one.
-    pub fn act(&mut self, batch: &[(&[u8], crate::Chain)], epsilon: f64, rng: &mut Rng, out: &mut Vec<u8>) -> Result<()> {
+    pub fn act(
+        &mut self,
+        batch: &[(&[u8], crate::Chain)],
+        epsilon: f64,
+        rng: &mut Rng,
+        out: &mut Vec<u8>,
+    ) -> Result<()> {
         self.act_masked(batch, &[], epsilon, rng, out)
     }
 
     /// As [`Policy::act`], never choosing an action whose bit is set in the row's mask (`masks`
     /// shorter than the batch: no mask for the rest; a mask of every action: no mask).
-    pub fn act_masked(&mut self, batch: &[(&[u8], crate::Chain)], masks: &[u64], epsilon: f64, rng: &mut Rng, out: &mut Vec<u8>) -> Result<()> {
+    pub fn act_masked(
+        &mut self,
+        batch: &[(&[u8], crate::Chain)],
+        masks: &[u64],
+        epsilon: f64,
+        rng: &mut Rng,
+        out: &mut Vec<u8>,
+    ) -> Result<()> {
         out.clear();
-        let Some(q) = self.q(batch)? else { return Ok(()) };
+        let Some(q) = self.q(batch)? else {
+            return Ok(());
+        };
         for (j, row) in q.rows().enumerate() {
             let mask = masks.get(j).copied().unwrap_or(0);
-            let a = if epsilon > 0.0 && rng.chance(epsilon) { uniform_open(q.actions, mask, rng) } else { argmax_open(row, mask) };
+            let a = if epsilon > 0.0 && rng.chance(epsilon) {
+                uniform_open(q.actions, mask, rng)
+            } else {
+                argmax_open(row, mask)
+            };
             out.push(a as u8);
         }
         Ok(())
@@ -36,7 +60,9 @@ impl Policy {
 
     /// The greedy value max_a ψ(s, a, chain) of each (observation, chain).
     pub fn values(&mut self, batch: &[(&[u8], crate::Chain)]) -> Result<Vec<f32>> {
-        let Some(q) = self.q(batch)? else { return Ok(Vec::new()) };
+        let Some(q) = self.q(batch)? else {
+            return Ok(Vec::new());
+        };
         Ok(q.rows().map(super::max).collect())
     }
 
@@ -52,7 +78,12 @@ impl Policy {
         if self.proj.is_none() {
             self.proj = Some(self.params.host_projections()?);
         }
-        let pre = self.params.first_layer_host(self.proj.as_deref().expect("just computed"), &self.rows.cells, None, &self.rows.extra)?;
+        let pre = self.params.first_layer_host(
+            self.proj.as_deref().expect("just computed"),
+            &self.rows.cells,
+            None,
+            &self.rows.extra,
+        )?;
         Ok(Some(self.params.q_from_first_layer(pre, self.rows.n)?))
     }
 }
@@ -67,7 +98,15 @@ pub fn open_actions(n: usize, mask: u64) -> impl Iterator<Item = usize> + Clone 
 /// The first action of `q` with the highest value among [`open_actions`] of `mask` (with mask 0,
 /// [`super::argmax`]).
 pub fn argmax_open(q: &[f32], mask: u64) -> usize {
-    open_actions(q.len(), mask).fold(None, |best: Option<usize>, a| if best.is_none_or(|b| q[a] > q[b]) { Some(a) } else { best }).unwrap_or(0)
+    open_actions(q.len(), mask)
+        .fold(None, |best: Option<usize>, a| {
+            if best.is_none_or(|b| q[a] > q[b]) {
+                Some(a)
+            } else {
+                best
+            }
+        })
+        .unwrap_or(0)
 }
 
 /// A uniform draw among [`open_actions`].

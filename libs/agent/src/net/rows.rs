@@ -38,7 +38,8 @@ impl Rows {
     /// Appends the dense inputs of another set's row `row` under `chain` (no cells).
     pub fn push_from(&mut self, spec: &Spec, other: &Rows, row: usize, chain: &crate::Chain) {
         let e = spec.extra();
-        self.extra.extend_from_slice(&other.extra[row * e..(row + 1) * e]);
+        self.extra
+            .extend_from_slice(&other.extra[row * e..(row + 1) * e]);
         let at = self.extra.len() - e;
         spec.set_chain(&mut self.extra[at..], chain);
         self.n += 1;
@@ -54,9 +55,15 @@ impl Rows {
 /// Q values of a batch as host rows.
 pub fn q_rows(params: &Params, rows: &Rows) -> Result<QRows> {
     if rows.n == 0 {
-        return Ok(QRows { actions: params.spec.actions, values: Vec::new() });
+        return Ok(QRows {
+            actions: params.spec.actions,
+            values: Vec::new(),
+        });
     }
-    params.q_from_first_layer(params.first_layer_host(&params.host_projections()?, &rows.cells, None, &rows.extra)?, rows.n)
+    params.q_from_first_layer(
+        params.first_layer_host(&params.host_projections()?, &rows.cells, None, &rows.extra)?,
+        rows.n,
+    )
 }
 
 /// The greedy value of a row of Q-values (−∞ for an empty row).

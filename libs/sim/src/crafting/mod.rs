@@ -17,7 +17,9 @@ pub const WORKBENCH: u8 = 4;
 pub const FACTORY: u8 = 5;
 
 /// Product names in task-id order (task id = index + 1 in the observation).
-pub const PRODUCT_NAMES: [&str; 8] = ["plank", "stick", "cloth", "rope", "bridge", "bed", "axe", "shears"];
+pub const PRODUCT_NAMES: [&str; 8] = [
+    "plank", "stick", "cloth", "rope", "bridge", "bed", "axe", "shears",
+];
 pub const PLANK: u8 = 0;
 pub const STICK: u8 = 1;
 pub const CLOTH: u8 = 2;
@@ -91,14 +93,38 @@ const fn s(i: u8) -> Skill {
 }
 
 pub const RECIPES: [Recipe; 8] = [
-    Recipe { sketch: &[s(WOOD), s(TOOLSHED)], progress: skill_bit(WOOD) },
-    Recipe { sketch: &[s(WOOD), s(WORKBENCH)], progress: skill_bit(WOOD) },
-    Recipe { sketch: &[s(GRASS), s(FACTORY)], progress: skill_bit(GRASS) },
-    Recipe { sketch: &[s(GRASS), s(TOOLSHED)], progress: skill_bit(GRASS) },
-    Recipe { sketch: &[s(IRON), s(WOOD), s(FACTORY)], progress: skill_bit(IRON) | skill_bit(WOOD) },
-    Recipe { sketch: &[s(WOOD), s(TOOLSHED), s(GRASS), s(WORKBENCH)], progress: skill_bit(WOOD) | product_bit(PLANK) | skill_bit(GRASS) },
-    Recipe { sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(TOOLSHED)], progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON) },
-    Recipe { sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(WORKBENCH)], progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON) },
+    Recipe {
+        sketch: &[s(WOOD), s(TOOLSHED)],
+        progress: skill_bit(WOOD),
+    },
+    Recipe {
+        sketch: &[s(WOOD), s(WORKBENCH)],
+        progress: skill_bit(WOOD),
+    },
+    Recipe {
+        sketch: &[s(GRASS), s(FACTORY)],
+        progress: skill_bit(GRASS),
+    },
+    Recipe {
+        sketch: &[s(GRASS), s(TOOLSHED)],
+        progress: skill_bit(GRASS),
+    },
+    Recipe {
+        sketch: &[s(IRON), s(WOOD), s(FACTORY)],
+        progress: skill_bit(IRON) | skill_bit(WOOD),
+    },
+    Recipe {
+        sketch: &[s(WOOD), s(TOOLSHED), s(GRASS), s(WORKBENCH)],
+        progress: skill_bit(WOOD) | product_bit(PLANK) | skill_bit(GRASS),
+    },
+    Recipe {
+        sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(TOOLSHED)],
+        progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON),
+    },
+    Recipe {
+        sketch: &[s(WOOD), s(WORKBENCH), s(IRON), s(WORKBENCH)],
+        progress: skill_bit(WOOD) | product_bit(STICK) | skill_bit(IRON),
+    },
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -114,7 +140,10 @@ impl CraftTask {
         if let Some(i) = SKILL_NAMES.iter().position(|n| *n == name) {
             return Some(CraftTask::Skill(i as u8));
         }
-        PRODUCT_NAMES.iter().position(|n| *n == name).map(|i| CraftTask::Make(i as u8))
+        PRODUCT_NAMES
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| CraftTask::Make(i as u8))
     }
 
     pub fn name(self) -> &'static str {
@@ -163,14 +192,24 @@ pub struct CraftingConfig {
 
 impl Default for CraftingConfig {
     fn default() -> Self {
-        CraftingConfig { width: 8, height: 8, max_steps: 50, ring: true, dist_bonus: false, task: CraftTask::Make(PLANK) }
+        CraftingConfig {
+            width: 8,
+            height: 8,
+            max_steps: 50,
+            ring: true,
+            dist_bonus: false,
+            task: CraftTask::Make(PLANK),
+        }
     }
 }
 
 impl CraftingConfig {
     pub fn validate(&self) -> Result<(), String> {
         if !(6..=64).contains(&self.width) || !(6..=64).contains(&self.height) {
-            return Err(format!("crafting width and height must be in 6..=64, got {}x{}", self.width, self.height));
+            return Err(format!(
+                "crafting width and height must be in 6..=64, got {}x{}",
+                self.width, self.height
+            ));
         }
         if self.max_steps == 0 {
             return Err("max_steps must be positive".into());
@@ -183,7 +222,11 @@ impl CraftingConfig {
                 "a {}x{} grid{} has {cells} cells for {objects} objects and the agent",
                 self.width,
                 self.height,
-                if self.ring { " with ring placement" } else { "" }
+                if self.ring {
+                    " with ring placement"
+                } else {
+                    ""
+                }
             ));
         }
         Ok(())
@@ -222,14 +265,37 @@ pub struct Crafting {
 impl Crafting {
     pub fn new(config: CraftingConfig, rng: &mut Rng) -> Self {
         let grid = vec![OBS_EMPTY; config.width * config.height];
-        let mut env = Crafting { config, grid, agent: 0, dir: 0, flags: 0, step_count: 0, free: Vec::new() };
+        let mut env = Crafting {
+            config,
+            grid,
+            agent: 0,
+            dir: 0,
+            flags: 0,
+            step_count: 0,
+            free: Vec::new(),
+        };
         env.reset(rng);
         env
     }
 
     /// An environment in a given state (text maps).
-    pub fn from_parts(config: CraftingConfig, grid: Vec<u8>, agent: u16, dir: u8, flags: u16, step_count: u32) -> Self {
-        Crafting { config, grid, agent, dir, flags, step_count, free: Vec::new() }
+    pub fn from_parts(
+        config: CraftingConfig,
+        grid: Vec<u8>,
+        agent: u16,
+        dir: u8,
+        flags: u16,
+        step_count: u32,
+    ) -> Self {
+        Crafting {
+            config,
+            grid,
+            agent,
+            dir,
+            flags,
+            step_count,
+            free: Vec::new(),
+        }
     }
 
     /// Samples a layout (docs/environments.md, "Crafting"): each object on a uniformly random
@@ -263,7 +329,11 @@ impl Crafting {
             }
         }
         if free.is_empty() {
-            free.extend((0..w * h).filter(|&c| self.grid[c] == OBS_EMPTY).map(|c| c as u16));
+            free.extend(
+                (0..w * h)
+                    .filter(|&c| self.grid[c] == OBS_EMPTY)
+                    .map(|c| c as u16),
+            );
         }
         self.agent = free[rng.below(free.len())];
         self.dir = rng.below(4) as u8;
@@ -279,7 +349,10 @@ impl Crafting {
 
     #[inline]
     pub fn xy(&self, cell: u16) -> (usize, usize) {
-        (cell as usize % self.config.width, cell as usize / self.config.width)
+        (
+            cell as usize % self.config.width,
+            cell as usize / self.config.width,
+        )
     }
 
     /// The front cell of an agent at `cell` facing `dir` (the border keeps it on the grid).
@@ -335,7 +408,13 @@ impl Crafting {
     /// out the cell `excluded` (2W when there is none): the distance bonus's d. The bonus measures
     /// both distances against one target set, the grid after the step minus the agent's new cell.
     pub fn distance_to_kind(&self, from: u16, kind: u8, excluded: u16) -> i32 {
-        nearest_distance(&self.grid, self.config.width, from as usize, object_id(kind), excluded as usize)
+        nearest_distance(
+            &self.grid,
+            self.config.width,
+            from as usize,
+            object_id(kind),
+            excluded as usize,
+        )
     }
 
     #[inline]
@@ -366,7 +445,10 @@ impl Crafting {
             _ => {} // nothing can be picked up or dropped; done is a no-op
         }
         let gained = self.flags & !before;
-        let mut r = StepResult { skill_success: (gained & 0x3f) as u8, ..Default::default() };
+        let mut r = StepResult {
+            skill_success: (gained & 0x3f) as u8,
+            ..Default::default()
+        };
         for g in 0..6u8 {
             let mut rg = if gained & skill_bit(g) != 0 { 1.0 } else { 0.0 };
             if self.config.dist_bonus {
@@ -426,8 +508,15 @@ impl Crafting {
 
     /// Items held, sorted by name (wood, grass, iron and the products; tools are not items).
     pub fn inventory(&self) -> Vec<&'static str> {
-        let mut items: Vec<&str> = (0..3).filter(|&g| self.flags & skill_bit(g) != 0).map(|g| SKILL_NAMES[g as usize]).collect();
-        items.extend((0..8).filter(|&p| self.flags & product_bit(p) != 0).map(|p| PRODUCT_NAMES[p as usize]));
+        let mut items: Vec<&str> = (0..3)
+            .filter(|&g| self.flags & skill_bit(g) != 0)
+            .map(|g| SKILL_NAMES[g as usize])
+            .collect();
+        items.extend(
+            (0..8)
+                .filter(|&p| self.flags & product_bit(p) != 0)
+                .map(|p| PRODUCT_NAMES[p as usize]),
+        );
         items.sort_unstable();
         items
     }
@@ -441,14 +530,31 @@ impl Crafting {
         self.grid
             .chunks(w)
             .enumerate()
-            .map(|(y, row)| row.iter().enumerate().map(|(x, &id)| if y * w + x == self.agent as usize { AGENT_CHARS[self.dir as usize] } else { crafting_char(id) }).collect())
+            .map(|(y, row)| {
+                row.iter()
+                    .enumerate()
+                    .map(|(x, &id)| {
+                        if y * w + x == self.agent as usize {
+                            AGENT_CHARS[self.dir as usize]
+                        } else {
+                            crafting_char(id)
+                        }
+                    })
+                    .collect()
+            })
             .collect()
     }
 
     /// The header line: the options, and the state the grid cannot show.
     pub(crate) fn map_header(&self) -> String {
         let c = &self.config;
-        let mut h = format!("crafting task={} max_steps={} ring={} dist_bonus={}", c.task.name(), c.max_steps, c.ring, c.dist_bonus);
+        let mut h = format!(
+            "crafting task={} max_steps={} ring={} dist_bonus={}",
+            c.task.name(),
+            c.max_steps,
+            c.ring,
+            c.dist_bonus
+        );
         if self.step_count > 0 {
             h.push_str(&format!(" step={}", self.step_count));
         }
@@ -456,7 +562,10 @@ impl Crafting {
         if !inv.is_empty() {
             h.push_str(&format!(" inventory={}", inv.join(",")));
         }
-        let used: Vec<&str> = (3..6u8).filter(|&g| self.flags & skill_bit(g) != 0).map(|g| SKILL_NAMES[g as usize]).collect();
+        let used: Vec<&str> = (3..6u8)
+            .filter(|&g| self.flags & skill_bit(g) != 0)
+            .map(|g| SKILL_NAMES[g as usize])
+            .collect();
         if !used.is_empty() {
             h.push_str(&format!(" used={}", used.join(",")));
         }
@@ -471,7 +580,11 @@ impl Crafting {
     pub(crate) fn from_map(m: &MapParts) -> Result<Crafting, MapError> {
         let (width, height, agent, dir, cells) = (m.width, m.height, m.agent, m.dir, &m.cells);
         let at = |cell: usize| m.at(cell);
-        let mut config = CraftingConfig { width, height, ..Default::default() };
+        let mut config = CraftingConfig {
+            width,
+            height,
+            ..Default::default()
+        };
         let mut step_count = 0;
         let mut flags = 0u16;
         let mut under = OBS_EMPTY;
@@ -522,11 +635,21 @@ impl Crafting {
             let (line, column) = at(i);
             match crafting_id(ch) {
                 Some(id) => grid.push(id),
-                None => return err(line, column, format!("unknown crafting cell '{ch}' (expected # . w g i T W F or > v < ^)")),
+                None => {
+                    return err(
+                        line,
+                        column,
+                        format!(
+                            "unknown crafting cell '{ch}' (expected # . w g i T W F or > v < ^)"
+                        ),
+                    )
+                }
             }
         }
         grid[agent as usize] = under;
-        Ok(Crafting::from_parts(config, grid, agent, dir, flags, step_count))
+        Ok(Crafting::from_parts(
+            config, grid, agent, dir, flags, step_count,
+        ))
     }
 }
 

@@ -5,7 +5,14 @@ use super::*;
 use crate::domain::{Dense, DomainModel, EnvOptions, Glyph, OracleScratch, Rgb};
 
 /// Wood, grass, iron, toolshed, workbench, factory.
-const CRAFT_RGB: [Rgb; 6] = [[139, 90, 43], [60, 200, 60], [190, 190, 200], [230, 140, 30], [150, 70, 200], [210, 200, 40]];
+const CRAFT_RGB: [Rgb; 6] = [
+    [139, 90, 43],
+    [60, 200, 60],
+    [190, 190, 200],
+    [230, 140, 30],
+    [150, 70, 200],
+    [210, 200, 40],
+];
 /// Products, for the inventory strip.
 const PRODUCT_RGB: Rgb = [240, 240, 240];
 
@@ -20,7 +27,28 @@ impl DomainModel for Crafting {
     const NAME: &'static str = "crafting";
     const SKILL_NAMES: &'static [&'static str] = &SKILL_NAMES;
     /// Direction, the 14 held-item flags, the sketch's 4 slots (skill id + 1) and the task id.
-    const DENSE: &'static [Dense] = &[Dense::OneHot(4), F, F, F, F, F, F, F, F, F, F, F, F, F, F, SLOT, SLOT, SLOT, SLOT, Dense::Task(16)];
+    const DENSE: &'static [Dense] = &[
+        Dense::OneHot(4),
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        F,
+        SLOT,
+        SLOT,
+        SLOT,
+        SLOT,
+        Dense::Task(16),
+    ];
 
     const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus"];
     // The flags' tool-used bits are the tool skills' ids.
@@ -53,7 +81,10 @@ impl DomainModel for Crafting {
     }
 
     fn tasks() -> Vec<CraftTask> {
-        (0..SKILL_NAMES.len() as u8).map(CraftTask::Skill).chain(CraftTask::all_composite()).collect()
+        (0..SKILL_NAMES.len() as u8)
+            .map(CraftTask::Skill)
+            .chain(CraftTask::all_composite())
+            .collect()
     }
 
     fn task_code(task: CraftTask) -> u8 {
@@ -73,12 +104,22 @@ impl DomainModel for Crafting {
     }
 
     fn default_config(task: CraftTask) -> CraftingConfig {
-        CraftingConfig { task, ..Default::default() }
+        CraftingConfig {
+            task,
+            ..Default::default()
+        }
     }
 
     fn configure(task: CraftTask, o: &EnvOptions) -> CraftingConfig {
         let size = if o.size == 0 { 8 } else { o.size };
-        CraftingConfig { width: size, height: size, max_steps: o.max_steps, ring: o.ring, dist_bonus: o.dist_bonus, task }
+        CraftingConfig {
+            width: size,
+            height: size,
+            max_steps: o.max_steps,
+            ring: o.ring,
+            dist_bonus: o.dist_bonus,
+            task,
+        }
     }
 
     fn config_task(c: &CraftingConfig) -> CraftTask {
@@ -147,10 +188,18 @@ impl DomainModel for Crafting {
         self.grid[self.agent as usize]
     }
 
-    fn from_observation(c: &CraftingConfig, obs: &[u8], step_count: u32, under: u8) -> Result<Self, String> {
+    fn from_observation(
+        c: &CraftingConfig,
+        obs: &[u8],
+        step_count: u32,
+        under: u8,
+    ) -> Result<Self, String> {
         let n = c.width * c.height;
         let mut grid = obs[..n].to_vec();
-        let agent = grid.iter().position(|&id| id == OBS_AGENT).ok_or("no agent in the observation")?;
+        let agent = grid
+            .iter()
+            .position(|&id| id == OBS_AGENT)
+            .ok_or("no agent in the observation")?;
         if grid.iter().any(|&id| id == 0 || id > 9) {
             return Err("unknown crafting object id".into());
         }
@@ -161,7 +210,14 @@ impl DomainModel for Crafting {
                 flags |= 1 << i;
             }
         }
-        Ok(Crafting::from_parts(*c, grid, agent as u16, obs[n] & 3, flags, step_count))
+        Ok(Crafting::from_parts(
+            *c,
+            grid,
+            agent as u16,
+            obs[n] & 3,
+            flags,
+            step_count,
+        ))
     }
 
     fn inventory(&self) -> Vec<&'static str> {
@@ -190,15 +246,29 @@ impl DomainModel for Crafting {
     }
 
     fn inventory_colors(&self) -> Vec<Rgb> {
-        let resources = (0..3u8).filter(|&g| self.flags & skill_bit(g) != 0).map(|g| CRAFT_RGB[g as usize]);
-        resources.chain((0..8u8).filter(|&p| self.flags & product_bit(p) != 0).map(|_| PRODUCT_RGB)).collect()
+        let resources = (0..3u8)
+            .filter(|&g| self.flags & skill_bit(g) != 0)
+            .map(|g| CRAFT_RGB[g as usize]);
+        resources
+            .chain(
+                (0..8u8)
+                    .filter(|&p| self.flags & product_bit(p) != 0)
+                    .map(|_| PRODUCT_RGB),
+            )
+            .collect()
     }
 
     fn under_agent_color(&self) -> Option<Rgb> {
         object_kind(self.grid[self.agent as usize]).map(|k| CRAFT_RGB[k as usize])
     }
 
-    fn oracle_act(cache: &mut Self::Oracle, scratch: &mut OracleScratch, env: &Self, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
+    fn oracle_act(
+        cache: &mut Self::Oracle,
+        scratch: &mut OracleScratch,
+        env: &Self,
+        chain: &[Skill],
+        rng: &mut Rng,
+    ) -> Option<u8> {
         oracle::act(cache, scratch, env, chain, rng)
     }
 

@@ -72,13 +72,21 @@ pub struct CraftingOracle {
     key: (Vec<u8>, u16),
 }
 
-pub fn act(cache: &mut CraftingOracle, scratch: &mut OracleScratch, env: &Crafting, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
+pub fn act(
+    cache: &mut CraftingOracle,
+    scratch: &mut OracleScratch,
+    env: &Crafting,
+    chain: &[Skill],
+    rng: &mut Rng,
+) -> Option<u8> {
     let flags = env.flags & !TOOL_BITS;
     let fresh = cache.values.chain == chain && cache.key.1 == flags && cache.key.0 == env.grid;
     if !fresh {
         build_graph(env, &mut cache.graph);
         impossible_stages(env, chain, &mut scratch.impossible);
-        scratch.solver.solve(&cache.graph, chain, &scratch.impossible, &mut cache.values);
+        scratch
+            .solver
+            .solve(&cache.graph, chain, &scratch.impossible, &mut cache.values);
         cache.key.0.clear();
         cache.key.0.extend_from_slice(&env.grid);
         cache.key.1 = flags;

@@ -77,7 +77,13 @@ pub enum EvalSource {
 /// Evaluates each order on the same `episodes` episodes (same layouts and tasks for every order,
 /// so orders are compared on common random numbers). Episode i draws its task and layout from
 /// `Rng::derived(seed, i)` and breaks ties from a stream of its own.
-pub fn evaluate(source: &EvalSource, orders: &[Order], episodes: u64, seed: u64, threads: usize) -> Vec<OrderResult> {
+pub fn evaluate(
+    source: &EvalSource,
+    orders: &[Order],
+    episodes: u64,
+    seed: u64,
+    threads: usize,
+) -> Vec<OrderResult> {
     let threads = threads.clamp(1, 64).min(episodes.max(1) as usize);
     let chunk = episodes.div_ceil(threads as u64);
     let parts: Vec<Vec<OrderResult>> = std::thread::scope(|scope| {
@@ -87,9 +93,18 @@ pub fn evaluate(source: &EvalSource, orders: &[Order], episodes: u64, seed: u64,
                 scope.spawn(move || run_range(source, orders, range, seed))
             })
             .collect();
-        handles.into_iter().map(|h| h.join().expect("evaluation thread panicked")).collect()
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("evaluation thread panicked"))
+            .collect()
     });
-    let mut total: Vec<OrderResult> = orders.iter().map(|&o| OrderResult { order: Some(o), ..Default::default() }).collect();
+    let mut total: Vec<OrderResult> = orders
+        .iter()
+        .map(|&o| OrderResult {
+            order: Some(o),
+            ..Default::default()
+        })
+        .collect();
     for part in parts {
         for (t, p) in total.iter_mut().zip(part) {
             t.all.merge(&p.all);
@@ -101,8 +116,19 @@ pub fn evaluate(source: &EvalSource, orders: &[Order], episodes: u64, seed: u64,
     total
 }
 
-fn run_range(source: &EvalSource, orders: &[Order], range: std::ops::Range<u64>, seed: u64) -> Vec<OrderResult> {
-    let mut results: Vec<OrderResult> = orders.iter().map(|&o| OrderResult { order: Some(o), ..Default::default() }).collect();
+fn run_range(
+    source: &EvalSource,
+    orders: &[Order],
+    range: std::ops::Range<u64>,
+    seed: u64,
+) -> Vec<OrderResult> {
+    let mut results: Vec<OrderResult> = orders
+        .iter()
+        .map(|&o| OrderResult {
+            order: Some(o),
+            ..Default::default()
+        })
+        .collect();
     let mut oracle = SkillOracle::new();
     for i in range {
         let mut layout_rng = Rng::derived(seed, i);
@@ -111,7 +137,8 @@ fn run_range(source: &EvalSource, orders: &[Order], range: std::ops::Range<u64>,
             EvalSource::Random { config, tasks } => {
                 let mut c = *config;
                 let task = tasks[layout_rng.below(tasks.len())];
-                c.set_task(task).expect("tasks belong to the config's domain");
+                c.set_task(task)
+                    .expect("tasks belong to the config's domain");
                 Env::new(&c, &mut layout_rng)
             }
         };
@@ -120,7 +147,10 @@ fn run_range(source: &EvalSource, orders: &[Order], range: std::ops::Range<u64>,
             let mut tie_rng = Rng::derived(seed ^ 0x05EE_D0F0_CA1E, i * 16 + k as u64);
             let ep = run_composite(&mut env, order, &mut oracle, &mut tie_rng);
             res.all.add(&ep);
-            res.per_task.entry(start.task().name()).or_default().add(&ep);
+            res.per_task
+                .entry(start.task().name())
+                .or_default()
+                .add(&ep);
         }
     }
     results

@@ -26,7 +26,9 @@ impl Order {
             "inf" | "∞" => Ok(Order::Inf),
             t => match t.parse::<u8>() {
                 Ok(n) if n >= 1 => Ok(Order::N(n)),
-                _ => Err(format!("order must be a positive whole number or 'inf', got '{t}'")),
+                _ => Err(format!(
+                    "order must be a positive whole number or 'inf', got '{t}'"
+                )),
             },
         }
     }
@@ -83,7 +85,11 @@ impl SkillOracle {
     pub fn act(&mut self, env: &Env, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
         let mut c = std::mem::take(&mut self.chain);
         normalize_chain(chain, &mut c);
-        let action = if c.is_empty() { None } else { self.caches.act(&mut self.scratch, env, &c, rng) };
+        let action = if c.is_empty() {
+            None
+        } else {
+            self.caches.act(&mut self.scratch, env, &c, rng)
+        };
         self.chain = c;
         action
     }
@@ -107,7 +113,11 @@ pub struct SketchFollower {
 
 impl SketchFollower {
     pub fn new(sketch: &[Skill], order: Order) -> Self {
-        SketchFollower { sketch: sketch.to_vec(), position: 0, order }
+        SketchFollower {
+            sketch: sketch.to_vec(),
+            position: 0,
+            order,
+        }
     }
 
     pub fn order(&self) -> Order {
@@ -139,7 +149,10 @@ impl SketchFollower {
             self.position += 1;
         }
         out.clear();
-        let rest = self.sketch[self.position..].iter().copied().filter(|&g| !is_done(g));
+        let rest = self.sketch[self.position..]
+            .iter()
+            .copied()
+            .filter(|&g| !is_done(g));
         let remaining = rest.clone().count();
         out.extend(rest.take(self.order.len(remaining)));
     }
@@ -163,7 +176,12 @@ pub struct Episode {
 }
 
 /// Runs the composite oracle of `order` on `env` from its current state to the episode's end.
-pub fn run_composite(env: &mut Env, order: Order, oracle: &mut SkillOracle, rng: &mut Rng) -> Episode {
+pub fn run_composite(
+    env: &mut Env,
+    order: Order,
+    oracle: &mut SkillOracle,
+    rng: &mut Rng,
+) -> Episode {
     let mut follower = SketchFollower::new(env.task().oracle_sketch(), order);
     let mut chain = Vec::new();
     let mut ep = Episode::default();

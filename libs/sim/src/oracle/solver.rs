@@ -85,7 +85,13 @@ pub struct Solver {
 impl Solver {
     /// Solves every stage of `chain`; `impossible[k]` marks a stage that can never complete
     /// from here (a resource already held), whose values are all unreachable.
-    pub fn solve(&mut self, graph: &Graph, chain: &[Skill], impossible: &[bool], out: &mut ChainValues) {
+    pub fn solve(
+        &mut self,
+        graph: &Graph,
+        chain: &[Skill],
+        impossible: &[bool],
+        out: &mut ChainValues,
+    ) {
         let n = graph.len();
         out.chain.clear();
         out.chain.extend_from_slice(chain);
@@ -166,7 +172,11 @@ pub fn best_action(graph: &Graph, cv: &ChainValues, s: usize, rng: &mut Rng) -> 
     let bit = cv.chain[0].bit();
     let mut costs = [UNREACHABLE as u32; NUM_ACTIONS];
     for ((cost, &t), &ev) in costs.iter_mut().zip(&graph.next[s]).zip(&graph.events[s]) {
-        let rest = if ev & bit != 0 { cv.values.get(1).map_or(0, |l| l[t as usize]) } else { cv.values[0][t as usize] };
+        let rest = if ev & bit != 0 {
+            cv.values.get(1).map_or(0, |l| l[t as usize])
+        } else {
+            cv.values[0][t as usize]
+        };
         if rest != UNREACHABLE {
             *cost = rest as u32 + 1;
         }

@@ -75,20 +75,31 @@ pub struct PlacementConfig {
 
 impl Default for PlacementConfig {
     fn default() -> Self {
-        PlacementConfig { width: 8, max_steps: 50, sticky: true, curriculum: false, task: PlacementTask::Both }
+        PlacementConfig {
+            width: 8,
+            max_steps: 50,
+            sticky: true,
+            curriculum: false,
+            task: PlacementTask::Both,
+        }
     }
 }
 
 impl PlacementConfig {
     pub fn validate(&self) -> Result<(), String> {
         if self.width < MIN_WIDTH || self.width > 64 {
-            return Err(format!("placement width must be in {MIN_WIDTH}..=64, got {}", self.width));
+            return Err(format!(
+                "placement width must be in {MIN_WIDTH}..=64, got {}",
+                self.width
+            ));
         }
         if self.max_steps == 0 {
             return Err("max_steps must be positive".into());
         }
         if self.curriculum && self.task.is_composite() {
-            return Err("the curriculum option applies to the skill tasks red and blue, not to both".into());
+            return Err(
+                "the curriculum option applies to the skill tasks red and blue, not to both".into(),
+            );
         }
         Ok(())
     }
@@ -138,7 +149,12 @@ impl PlacementLayout {
         }
         walls[width + 1] = true;
         walls[width + 2] = true;
-        PlacementLayout { width, height: HEIGHT, walls, sticky }
+        PlacementLayout {
+            width,
+            height: HEIGHT,
+            walls,
+            sticky,
+        }
     }
 
     #[inline]
@@ -229,8 +245,17 @@ impl Placement {
     /// A new environment with a freshly sampled layout.
     pub fn new(config: PlacementConfig, rng: &mut Rng) -> Self {
         let layout = PlacementLayout::standard(config.width, config.sticky);
-        let state = PlacementState { agent: 0, dir: 2, balls: [0, 0] };
-        let mut env = Placement { config, layout, state, step_count: 0 };
+        let state = PlacementState {
+            agent: 0,
+            dir: 2,
+            balls: [0, 0],
+        };
+        let mut env = Placement {
+            config,
+            layout,
+            state,
+            step_count: 0,
+        };
         env.reset(rng);
         env
     }
@@ -248,7 +273,11 @@ impl Placement {
             }
         }
         let agent = l.cell(3 + rng.below(w - 5), 2);
-        self.state = PlacementState { agent, dir: 2, balls };
+        self.state = PlacementState {
+            agent,
+            dir: 2,
+            balls,
+        };
         self.step_count = 0;
     }
 
@@ -257,7 +286,10 @@ impl Placement {
         self.step_count += 1;
         let before_both = self.both_in_goal();
         let success = self.layout.step(&mut self.state, action);
-        let mut r = StepResult { skill_success: success, ..Default::default() };
+        let mut r = StepResult {
+            skill_success: success,
+            ..Default::default()
+        };
         for b in 0..2 {
             if success & (1 << b) != 0 {
                 r.skill_rewards[b] = 1.0;
@@ -347,7 +379,12 @@ impl Placement {
     /// The header line: the options, and the state the grid cannot show.
     pub(crate) fn map_header(&self) -> String {
         let c = &self.config;
-        let mut h = format!("placement task={} max_steps={} sticky={}", c.task.name(), c.max_steps, c.sticky);
+        let mut h = format!(
+            "placement task={} max_steps={} sticky={}",
+            c.task.name(),
+            c.max_steps,
+            c.sticky
+        );
         if c.curriculum {
             h.push_str(" curriculum=true");
         }
@@ -364,7 +401,10 @@ impl Placement {
     pub(crate) fn from_map(m: &MapParts) -> Result<Placement, MapError> {
         let (width, height, agent, dir, cells) = (m.width, m.height, m.agent, m.dir, &m.cells);
         let at = |cell: usize| m.at(cell);
-        let mut config = PlacementConfig { width, ..Default::default() };
+        let mut config = PlacementConfig {
+            width,
+            ..Default::default()
+        };
         let mut step_count = 0;
         let mut carrying = None;
         for &(k, v, c) in m.options {
@@ -402,22 +442,56 @@ impl Placement {
                     }
                     balls[b] = Some(i as u16);
                 }
-                _ => return err(line, column, format!("unknown placement cell '{ch}' (expected # . r b or > v < ^)")),
+                _ => {
+                    return err(
+                        line,
+                        column,
+                        format!("unknown placement cell '{ch}' (expected # . r b or > v < ^)"),
+                    )
+                }
             }
         }
-        let mut state = PlacementState { agent, dir, balls: [CARRIED, CARRIED] };
+        let mut state = PlacementState {
+            agent,
+            dir,
+            balls: [CARRIED, CARRIED],
+        };
         for (b, &ball) in balls.iter().enumerate() {
             match (ball, carrying == Some(b)) {
                 (Some(cell), false) => state.balls[b] = cell,
                 (None, true) => {}
                 (Some(cell), true) => {
                     let (line, column) = at(cell as usize);
-                    return err(line, column, format!("the {} ball is on the grid and carried", SKILL_NAMES[b]));
+                    return err(
+                        line,
+                        column,
+                        format!("the {} ball is on the grid and carried", SKILL_NAMES[b]),
+                    );
                 }
-                (None, false) => return err(2, 1, format!("no {} ball ('{}')", SKILL_NAMES[b], if b == 0 { 'r' } else { 'b' })),
+                (None, false) => {
+                    return err(
+                        2,
+                        1,
+                        format!(
+                            "no {} ball ('{}')",
+                            SKILL_NAMES[b],
+                            if b == 0 { 'r' } else { 'b' }
+                        ),
+                    )
+                }
             }
         }
-        let layout = PlacementLayout { width, height, walls, sticky: config.sticky };
-        Ok(Placement { config, layout, state, step_count })
+        let layout = PlacementLayout {
+            width,
+            height,
+            walls,
+            sticky: config.sticky,
+        };
+        Ok(Placement {
+            config,
+            layout,
+            state,
+            step_count,
+        })
     }
 }

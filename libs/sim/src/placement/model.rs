@@ -7,7 +7,11 @@ use crate::domain::{Dense, DomainModel, EnvOptions, Glyph, OracleScratch, Rgb};
 const RED_RGB: Rgb = [230, 30, 30];
 const BLUE_RGB: Rgb = [40, 80, 240];
 
-const TASKS: [PlacementTask; 3] = [PlacementTask::Ball(RED), PlacementTask::Ball(BLUE), PlacementTask::Both];
+const TASKS: [PlacementTask; 3] = [
+    PlacementTask::Ball(RED),
+    PlacementTask::Ball(BLUE),
+    PlacementTask::Both,
+];
 
 impl DomainModel for Placement {
     type Task = PlacementTask;
@@ -53,11 +57,20 @@ impl DomainModel for Placement {
     }
 
     fn default_config(task: PlacementTask) -> PlacementConfig {
-        PlacementConfig { task, ..Default::default() }
+        PlacementConfig {
+            task,
+            ..Default::default()
+        }
     }
 
     fn configure(task: PlacementTask, o: &EnvOptions) -> PlacementConfig {
-        PlacementConfig { width: if o.size == 0 { 8 } else { o.size }, max_steps: o.max_steps, sticky: o.sticky, curriculum: o.curriculum, task }
+        PlacementConfig {
+            width: if o.size == 0 { 8 } else { o.size },
+            max_steps: o.max_steps,
+            sticky: o.sticky,
+            curriculum: o.curriculum,
+            task,
+        }
     }
 
     fn config_task(c: &PlacementConfig) -> PlacementTask {
@@ -122,11 +135,20 @@ impl DomainModel for Placement {
         (x, y, self.state.dir)
     }
 
-    fn from_observation(c: &PlacementConfig, obs: &[u8], step_count: u32, _under: u8) -> Result<Self, String> {
+    fn from_observation(
+        c: &PlacementConfig,
+        obs: &[u8],
+        step_count: u32,
+        _under: u8,
+    ) -> Result<Self, String> {
         let (w, h) = (c.width, HEIGHT);
         let n = w * h;
         let mut walls = vec![false; n];
-        let mut state = PlacementState { agent: u16::MAX, dir: obs[n] & 3, balls: [CARRIED, CARRIED] };
+        let mut state = PlacementState {
+            agent: u16::MAX,
+            dir: obs[n] & 3,
+            balls: [CARRIED, CARRIED],
+        };
         for (i, &id) in obs[..n].iter().enumerate() {
             match id {
                 OBS_WALL => walls[i] = true,
@@ -146,8 +168,18 @@ impl DomainModel for Placement {
                 return Err(format!("ball {b} neither on the grid nor carried"));
             }
         }
-        let layout = PlacementLayout { width: w, height: h, walls, sticky: c.sticky };
-        Ok(Placement { config: *c, layout, state, step_count })
+        let layout = PlacementLayout {
+            width: w,
+            height: h,
+            walls,
+            sticky: c.sticky,
+        };
+        Ok(Placement {
+            config: *c,
+            layout,
+            state,
+            step_count,
+        })
     }
 
     fn carrying(&self) -> Option<&'static str> {
@@ -180,10 +212,20 @@ impl DomainModel for Placement {
     }
 
     fn inventory_colors(&self) -> Vec<Rgb> {
-        self.state.carrying().map(|b| if b == RED { RED_RGB } else { BLUE_RGB }).into_iter().collect()
+        self.state
+            .carrying()
+            .map(|b| if b == RED { RED_RGB } else { BLUE_RGB })
+            .into_iter()
+            .collect()
     }
 
-    fn oracle_act(cache: &mut Self::Oracle, scratch: &mut OracleScratch, env: &Self, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
+    fn oracle_act(
+        cache: &mut Self::Oracle,
+        scratch: &mut OracleScratch,
+        env: &Self,
+        chain: &[Skill],
+        rng: &mut Rng,
+    ) -> Option<u8> {
         oracle::act(cache, scratch, env, chain, rng)
     }
 

@@ -26,7 +26,9 @@ impl PlacementSpace {
     }
 
     pub fn new(layout: &PlacementLayout) -> Self {
-        let free: Vec<u16> = (0..layout.walls.len() as u16).filter(|&c| !layout.walls[c as usize]).collect();
+        let free: Vec<u16> = (0..layout.walls.len() as u16)
+            .filter(|&c| !layout.walls[c as usize])
+            .collect();
         let mut ball_places: Vec<u16> = free.clone();
         ball_places.push(CARRIED);
         let mut states = Vec::new();
@@ -38,12 +40,20 @@ impl PlacementSpace {
                         continue;
                     }
                     for dir in 0..4 {
-                        states.push(PlacementState { agent, dir, balls: [red, blue] });
+                        states.push(PlacementState {
+                            agent,
+                            dir,
+                            balls: [red, blue],
+                        });
                     }
                 }
             }
         }
-        let index: HashMap<PlacementState, u32> = states.iter().enumerate().map(|(i, s)| (*s, i as u32)).collect();
+        let index: HashMap<PlacementState, u32> = states
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (*s, i as u32))
+            .collect();
         let mut graph = Graph::default();
         graph.reset(states.len());
         for (i, s) in states.iter().enumerate() {
@@ -55,7 +65,11 @@ impl PlacementSpace {
             }
         }
         graph.finish();
-        PlacementSpace { layout: layout.clone(), graph, index }
+        PlacementSpace {
+            layout: layout.clone(),
+            graph,
+            index,
+        }
     }
 
     pub fn state_index(&self, s: &PlacementState) -> usize {
@@ -70,7 +84,13 @@ pub struct PlacementOracle {
     values: HashMap<Vec<Skill>, ChainValues>,
 }
 
-pub fn act(cache: &mut PlacementOracle, scratch: &mut OracleScratch, env: &Placement, chain: &[Skill], rng: &mut Rng) -> Option<u8> {
+pub fn act(
+    cache: &mut PlacementOracle,
+    scratch: &mut OracleScratch,
+    env: &Placement,
+    chain: &[Skill],
+    rng: &mut Rng,
+) -> Option<u8> {
     if cache.space.as_ref().is_none_or(|p| p.layout != env.layout) {
         cache.space = Some(PlacementSpace::new(&env.layout));
         cache.values.clear();
@@ -80,11 +100,18 @@ pub fn act(cache: &mut PlacementOracle, scratch: &mut OracleScratch, env: &Place
         let mut cv = ChainValues::default();
         scratch.impossible.clear();
         scratch.impossible.resize(chain.len(), false);
-        scratch.solver.solve(&space.graph, chain, &scratch.impossible, &mut cv);
+        scratch
+            .solver
+            .solve(&space.graph, chain, &scratch.impossible, &mut cv);
         scratch.plans += 1;
         cache.values.insert(chain.to_vec(), cv);
     }
-    solver::best_action(&space.graph, &cache.values[chain], space.state_index(&env.state), rng)
+    solver::best_action(
+        &space.graph,
+        &cache.values[chain],
+        space.state_index(&env.state),
+        rng,
+    )
 }
 
 pub fn steps(cache: &PlacementOracle, env: &Placement, chain: &[Skill]) -> u32 {

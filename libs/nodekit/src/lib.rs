@@ -165,3 +165,60 @@ mod tests {
         assert!(!error.would_enable("sos_node_bridge::io", &Level::WARN));
     }
 }
+
+/// How often a node sends its heartbeat (its `NodeRecord` on the metrics service): the launcher
+/// counts a node silent, and then hung, from the heartbeats it misses.
+pub const HEARTBEAT: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// A node loop's heartbeat clock: [`Heartbeat::due`] once every [`HEARTBEAT`].
+pub struct Heartbeat {
+    last: std::time::Instant,
+}
+
+impl Heartbeat {
+    /// A clock whose first heartbeat is due one [`HEARTBEAT`] from now.
+    pub fn new() -> Heartbeat {
+        Heartbeat {
+            last: std::time::Instant::now(),
+        }
+    }
+
+    /// A clock whose first heartbeat is due at once.
+    pub fn due_now() -> Heartbeat {
+        Heartbeat {
+            last: std::time::Instant::now() - HEARTBEAT,
+        }
+    }
+
+    /// When a heartbeat is due, the seconds since the last one (the clock then starts again);
+    /// None before.
+    pub fn due(&mut self) -> Option<f64> {
+        let elapsed = self.last.elapsed();
+        if elapsed < HEARTBEAT {
+            return None;
+        }
+        self.last = std::time::Instant::now();
+        Some(elapsed.as_secs_f64())
+    }
+}
+
+impl Default for Heartbeat {
+    fn default() -> Heartbeat {
+        Heartbeat::new()
+    }
+}
+
+#[cfg(test)]
+mod heartbeat_tests {
+    use super::*;
+
+    #[test]
+    fn a_heartbeat_is_due_once_a_period_and_reports_the_time_since_the_last() {
+        let mut beat = Heartbeat::due_now();
+        let first = beat.due().expect("due at once");
+        assert!(first >= HEARTBEAT.as_secs_f64());
+        assert!(beat.due().is_none(), "not again until a period has passed");
+        let mut fresh = Heartbeat::new();
+        assert!(fresh.due().is_none());
+    }
+}

@@ -562,7 +562,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
     let metric_pub = bus.metric_publisher()?;
     let mut buf = Vec::with_capacity(1 << 16);
     let (mut link_up, mut outages) = (false, 0u32);
-    let mut last_beat = Instant::now();
+    let mut beats = nodekit::Heartbeat::new();
     let mut frames = 0u64;
     if learner_side {
         // Out: weights and the replay's status. In: transitions (woken: the replay) and metrics.
@@ -634,8 +634,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
             }
             frames += status.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
             frames += own_metrics.pump(bus.run_id, epoch, &mut buf, &mut counts)? as u64;
-            if last_beat.elapsed() >= Duration::from_secs(1) {
-                last_beat = Instant::now();
+            if beats.due().is_some() {
                 let (g1, d1, r1) = transitions.gaps();
                 let (g2, d2, r2) = metrics.gaps();
                 check_link(&session, &mut link_up, &mut outages, host);
@@ -738,8 +737,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                         None => {}
                     }
                 }
-                if last_beat.elapsed() >= Duration::from_secs(1) {
-                    last_beat = Instant::now();
+                if beats.due().is_some() {
                     check_link(&session, &mut link_up, &mut outages, host);
                     beat(
                         &bus,
@@ -782,8 +780,7 @@ pub fn run(part: &str, config: &RunConfig) -> Result<()> {
                     }
                 }
             }
-            if last_beat.elapsed() >= Duration::from_secs(1) {
-                last_beat = Instant::now();
+            if beats.due().is_some() {
                 let was_up = link_up;
                 check_link(&session, &mut link_up, &mut outages, host);
                 // Back after an outage: the learner host's part may be another config now. (In

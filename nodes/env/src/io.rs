@@ -44,7 +44,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     publish(&node)?;
     let mut published_at = Instant::now();
     let mut tick_us: Vec<u32> = Vec::with_capacity(1 << 16);
-    let mut last_stats = Instant::now();
+    let mut beats = nodekit::Heartbeat::new();
     let mut episodes_ended = 0u64;
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
@@ -68,8 +68,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             let _ =
                 iceoryx2::port::update_connections::UpdateConnections::update_connections(&obs_pub);
         }
-        if last_stats.elapsed() >= Duration::from_secs(1) {
-            last_stats = Instant::now();
+        if beats.due().is_some() {
             let (mut tick_p50_us, mut tick_p99_us) = (0, 0);
             if !tick_us.is_empty() {
                 tick_us.sort_unstable();

@@ -80,7 +80,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut actions, mut transitions) = (Vec::new(), Vec::new());
     let (mut acted_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
     let needs_commands = backend != Backend::Random;
-    let mut last_stats = Instant::now();
+    let mut beats = nodekit::Heartbeat::new();
     let send_heartbeat =
         |exec: &Executor, acted_tick: Option<u64>, ticks, bad, foreign, held_ticks| {
             send(
@@ -191,8 +191,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 &action_pub,
             );
         }
-        if last_stats.elapsed() >= Duration::from_secs(1) {
-            last_stats = Instant::now();
+        if beats.due().is_some() {
             send_heartbeat(
                 &exec,
                 acted_tick,

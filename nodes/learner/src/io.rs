@@ -59,7 +59,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let mut pending: Option<(PendingSample, Instant)> = None;
     let mut batch: Vec<SampledTransition> = Vec::with_capacity(MAX_BATCH);
     let mut window = Window::default();
-    let mut last_stats = Instant::now();
+    let mut beats = nodekit::Heartbeat::new();
     let mut last_publish_seen = Instant::now();
     let mut finished = false;
     while bus.alive() {
@@ -116,9 +116,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             );
             last_publish_seen = Instant::now();
         }
-        if last_stats.elapsed() >= Duration::from_secs(1) {
-            let dt = last_stats.elapsed().as_secs_f64();
-            last_stats = Instant::now();
+        if let Some(dt) = beats.due() {
             let detail = if role.high() {
                 NodeDetail::HighLearner
             } else {

@@ -1,6 +1,6 @@
 //! The planner node's only iceoryx2 code.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Context, Result};
 use config::RunConfig;
@@ -39,7 +39,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut commands = Vec::with_capacity(k);
     let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
-    let mut last_stats = Instant::now();
+    let mut beats = nodekit::Heartbeat::new();
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
         if let Some(h) = high.as_mut() {
@@ -76,8 +76,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 );
             }
         }
-        if last_stats.elapsed() >= Duration::from_secs(1) {
-            last_stats = Instant::now();
+        if beats.due().is_some() {
             let (s, version, epsilon) = high.as_ref().map_or((Default::default(), 0, 0.0), |h| {
                 (h.level.stats, h.level.policy_version(), h.level.epsilon)
             });

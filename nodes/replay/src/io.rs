@@ -95,11 +95,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let (mut foreign, mut last_accepting) = (0u64, None);
     let mut last_status = Instant::now() - Duration::from_secs(1);
     let (mut last_snapshot, mut snapshot_failing) = (Instant::now(), false);
-    let mut last_stats = (
-        Instant::now(),
-        server.skills().table.inserts,
-        server.skills().table.samples,
-    );
+    let mut beats = nodekit::Heartbeat::new();
+    let mut last_stats = (server.skills().table.inserts, server.skills().table.samples);
     let (mut held, mut polls) = (0u64, 0u64);
     // Ticks whose transitions never arrived: each sender (the executor; the dqn planner) sends
     // one sample per tick it acts on.
@@ -223,9 +220,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             last_snapshot = Instant::now();
             last_accepting = None;
         }
-        let (t0, i0, s0) = last_stats;
-        if t0.elapsed() >= Duration::from_secs(1) {
-            let dt = t0.elapsed().as_secs_f64();
+        if let Some(dt) = beats.due() {
+            let (i0, s0) = last_stats;
             let s = server.skills();
             let beat = Record::Node(NodeRecord {
                 pid: std::process::id(),
@@ -255,7 +251,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 bus.header(s.table.inserts, 0),
                 &[beat.encode(), figures.encode()],
             )?;
-            last_stats = (Instant::now(), s.table.inserts, s.table.samples);
+            last_stats = (s.table.inserts, s.table.samples);
             (held, polls) = (0, 0);
         }
     }

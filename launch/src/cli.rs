@@ -468,10 +468,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Monitor(a) => {
-            let run = crate::runs::resolve_any(a.run.as_deref())?;
-            monitor::io::run(&run, a.once, a.json)
-        }
+        Command::Monitor(a) => crate::process::exec_monitor(a.run.as_deref(), a.once, a.json),
     }
 }
 

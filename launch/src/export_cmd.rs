@@ -51,7 +51,7 @@ pub fn export(a: &ExportArgs) -> Result<()> {
         lines.extend(bytes.split(|&b| b == b'\n').filter_map(|l| {
             std::str::from_utf8(l)
                 .ok()
-                .and_then(monitor::record::from_json)
+                .and_then(runfolder::record::from_json)
         }));
     }
     let points = series(&lines);

@@ -29,7 +29,7 @@ mod train;
 mod train_high_cmd;
 
 /// The run folder is the monitor's to read and the launcher's to write.
-use monitor::runs;
+use runfolder::runs;
 
 use std::io::Write;
 use std::process::ExitCode;

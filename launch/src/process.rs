@@ -56,6 +56,32 @@ pub fn node_binary(node: Node) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// `sos monitor`: the monitor node's own program (`sos-monitor`, beside `sos`) in this process's
+/// place, with the same arguments; it returns only when that program cannot start.
+pub fn exec_monitor(run: Option<&str>, once: bool, json: bool) -> Result<()> {
+    use std::os::unix::process::CommandExt;
+    let exe = std::env::current_exe().context("locating the sos binary")?;
+    let path = exe.with_file_name("sos-monitor");
+    if !path.exists() {
+        bail!(
+            "the monitor's program {} not found (build the workspace: cargo build --release)",
+            path.display()
+        );
+    }
+    let mut command = std::process::Command::new(&path);
+    if let Some(run) = run {
+        command.args(["--run", run]);
+    }
+    if once {
+        command.arg("--once");
+    }
+    if json {
+        command.arg("--json");
+    }
+    let e = command.exec();
+    Err(anyhow::anyhow!("starting {}: {e}", path.display()))
+}
+
 /// This launcher's launch id (its pid and start time in ns): see `RunState::launch_id`.
 pub(crate) fn launch_id() -> &'static str {
     static ID: std::sync::OnceLock<String> = std::sync::OnceLock::new();

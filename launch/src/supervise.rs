@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use config::{Arm, Node, RestartPolicy, RunConfig};
 use messages::Bus;
-use monitor::Aggregator;
+use runfolder::Aggregator;
 
 use crate::checks::{Check, Checks};
 use crate::process::{
@@ -106,7 +106,7 @@ pub(crate) fn supervise(
                         alive: m.child.is_some(),
                         restarts: m.restarts,
                         silent_s: Some(m.silent_s())
-                            .filter(|&s| m.child.is_some() && s > monitor::runs::SILENT_S),
+                            .filter(|&s| m.child.is_some() && s > runfolder::runs::SILENT_S),
                     })
                     .collect(),
                 last_change_ms,
@@ -170,7 +170,7 @@ pub(crate) fn supervise(
                         n.last_beat = Some(Instant::now());
                     }
                 }
-                let line = monitor::record::to_json(&record, now);
+                let line = runfolder::record::to_json(&record, now);
                 // A full disk loses records from the file (counted), not the run.
                 match writeln!(metrics_file, "{line}") {
                     Ok(()) => metrics_len += line.len() as u64 + 1,
@@ -345,7 +345,7 @@ pub(crate) fn supervise(
                 say!(
                     "[sos] {run}/{}: {}",
                     arm.map_or("", Arm::name),
-                    monitor::progress_line(&snap, config.stage_budget())
+                    runfolder::progress_line(&snap, config.stage_budget())
                 );
             }
             if let Some(c) = checks.as_mut() {

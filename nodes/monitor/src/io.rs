@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use messages::{Bus, Sub};
 
-use crate::aggregate::{Aggregator, Snapshot};
-use crate::{record, runs};
+use runfolder::aggregate::{Aggregator, Snapshot};
+use runfolder::{record, runs};
 
 /// How often the subscriber is drained: the metrics stream buffers 256 samples per subscriber.
 const POLL: Duration = Duration::from_millis(20);

@@ -7,14 +7,8 @@
 //! happened before it attached it reads from the run's metrics file, which the launcher appends
 //! every record to; the two overlap and episodes are counted once.
 //!
-//! - `aggregate`: records → snapshot (also used by the launcher for `status.json`);
-//! - `record`: the metrics file's JSON lines;
-//! - `runs`: the run folder (node table, paths) shared with the launcher;
-//! - `io`: the attach loop and the text view.
+//! What it reads and how it aggregates it (the run folder, the metrics file's records, the
+//! snapshot) is the `runfolder` library's, shared with the launcher; `io` is the attach loop and
+//! the text view.
 
-pub mod aggregate;
 pub mod io;
-pub mod record;
-pub mod runs;
-
-pub use aggregate::{progress_line, Aggregator, Snapshot};

@@ -22,7 +22,7 @@ struct Args {
 
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
-    let result = monitor_node::runs::resolve_any(args.run.as_deref())
+    let result = runfolder::runs::resolve_any(args.run.as_deref())
         .and_then(|run| monitor_node::io::run(&run, args.once, args.json));
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

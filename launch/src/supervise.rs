@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use config::{Arm, Node, RestartPolicy, RunConfig};
-use messages::Bus;
+use messages::{Bus, Metric, Sub};
 use runfolder::Aggregator;
 
 use crate::checks::{Check, Checks};
@@ -34,136 +34,222 @@ pub(crate) fn supervise(
     config: &RunConfig,
     dir: &Path,
     arm: Option<Arm>,
-    mut checks: Option<Checks>,
+    checks: Option<Checks>,
 ) -> Result<Outcome> {
-    let run = run.to_string();
-    clean_stale(&run);
-    for sub in ["logs", "nodes", "control"] {
-        fs::create_dir_all(dir.join(sub))
-            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
-    }
-    for e in fs::read_dir(dir.join("control"))?.flatten() {
-        let _ = fs::remove_file(e.path());
-    }
-    let resolved = config.to_toml();
-    let grace = Duration::from_secs_f64(config.run.grace_s);
-    let mut nodes = NodeSet {
-        run: run.clone(),
-        nodes: Vec::new(),
-        grace,
-    };
-    for n in config.nodes() {
-        let path = dir.join("nodes").join(format!("{n}.toml"));
-        write_atomic(&path, &resolved)?;
-        nodes.push(Managed {
-            node: n,
-            name: n.name(),
-            child: None,
-            pid: 0,
-            restarts: 0,
-            policy: config.restart_policy(n),
-            config_path: path,
-            started: Instant::now(),
-            quick_failures: 0,
-            respawn_at: None,
-            last_beat: None,
-        });
-    }
-    let state_dir = config.state_dir(&run);
-    fs::create_dir_all(&state_dir).with_context(|| format!("creating {}", state_dir.display()))?;
-    let bus = Bus::open(&run, "launcher").context("opening the bus")?;
-    let metrics = bus.metric_subscriber()?;
-    let metrics_path = std::env::current_dir()?.join(state_dir.join("metrics.jsonl"));
-    let mut metrics_file = OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)?;
-    // Where this launcher's records start in the file (0 again after a rotation), and its size.
-    let metrics_from = std::cell::Cell::new(metrics_file.metadata()?.len());
-    let first_from = metrics_from.get();
-    let rotations = std::cell::Cell::new(0u64);
-    let mut metrics_len = metrics_from.get();
-    let soft = SoftWrites::new(&run);
-    let mut metrics_lost = 0u64;
-    let domain = config.env.domain().map_err(anyhow::Error::msg)?;
-    let mut agg = Aggregator::new(&config.env.task, domain);
-    let mut last_change_ms = messages::unix_ms();
-    for m in nodes.iter_mut() {
-        spawn(&run, m, dir)?;
-        say!("[sos] {run}: started {} (pid {})", m.name, m.pid);
-    }
-    // `metrics_dropped`: the aggregate's count of metric samples no node sends.
-    let write_state =
-        |nodes: &[Managed], last_change_ms: u64, metrics_dropped: u64| -> Result<RunState> {
-            let state = RunState {
-                run: run.clone(),
-                launcher_pid: std::process::id(),
-                nodes: nodes
-                    .iter()
-                    .map(|m| NodeEntry {
-                        name: m.name.into(),
-                        pid: m.pid,
-                        alive: m.child.is_some(),
-                        restarts: m.restarts,
-                        silent_s: Some(m.silent_s())
-                            .filter(|&s| m.child.is_some() && s > runfolder::runs::SILENT_S),
-                    })
-                    .collect(),
-                last_change_ms,
-                domain: config.env.domain.name().into(),
-                task: config.env.task.clone(),
-                arm: arm.map(|a| a.name().to_string()),
-                metrics_path: metrics_path.display().to_string(),
-                metrics_from: metrics_from.get(),
-                metrics_dropped,
-                parts: Vec::new(),
-                launch_id: crate::process::launch_id().to_string(),
-                metrics_rotations: rotations.get(),
-                metrics_from_rotated: if rotations.get() == 1 { first_from } else { 0 },
-            };
-            soft.check(
-                &dir.join("state.json"),
-                write_atomic(
-                    &dir.join("state.json"),
-                    &serde_json::to_string_pretty(&state)?,
-                ),
-            );
-            Ok(state)
-        };
-    write_state(&nodes, last_change_ms, agg.bad_records)?;
-    say!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
-    let mut last_status = Instant::now();
-    let mut last_progress = Instant::now();
-    let mut stop_reason = "stopped";
-    let mut outcome = Outcome::Stopped;
-    // A node set with learners is finished when each of them has spent its budget.
-    let learners: Vec<&str> = config
-        .nodes()
-        .into_iter()
-        .filter(|n| matches!(n, Node::Learner | Node::HighLearner))
-        .map(Node::name)
-        .collect();
-    let finished_marker = |node: &str| state_dir.join(node).join("finished.json");
-    let mut finished: Vec<&str> = Vec::new();
-    // A node that keeps failing at once stops the run with its error (set below).
-    let mut crash: Option<String> = None;
-    loop {
-        if !bus.alive() || dir.join("control").join("stop").exists() || crash.is_some() {
-            break;
+    Supervisor::start(run, config, dir, arm, checks)?.run()
+}
+
+/// The launcher's side of one node set: its processes, its bus, the metrics file and the run
+/// folder's state and status, and the figures aggregated from the metrics.
+struct Supervisor<'a> {
+    run: String,
+    config: &'a RunConfig,
+    dir: &'a Path,
+    arm: Option<Arm>,
+    checks: Option<Checks>,
+    grace: Duration,
+    /// Before the bus: a port goes before its node.
+    metrics: Sub<Metric>,
+    bus: Bus,
+    file: MetricsFile,
+    soft: SoftWrites,
+    agg: Aggregator,
+    /// When a node last started, stopped or was swapped (unix ms).
+    last_change_ms: u64,
+    /// The learners: the node set is finished when each has spent its budget.
+    learners: Vec<&'static str>,
+    finished: Vec<&'static str>,
+    state_dir: PathBuf,
+    /// A node that keeps failing at once stops the run with its error.
+    crash: Option<String>,
+    /// Last: dropped after the bus, so that its drop stops what still runs and removes the
+    /// run's shared memory once nothing holds it.
+    nodes: NodeSet,
+}
+
+impl<'a> Supervisor<'a> {
+    /// Prepares the run folder, opens the bus and the metrics file, and starts every node.
+    fn start(
+        run: &str,
+        config: &'a RunConfig,
+        dir: &'a Path,
+        arm: Option<Arm>,
+        checks: Option<Checks>,
+    ) -> Result<Supervisor<'a>> {
+        let run = run.to_string();
+        clean_stale(&run);
+        for sub in ["logs", "nodes", "control"] {
+            fs::create_dir_all(dir.join(sub))
+                .with_context(|| format!("creating {}", dir.join(sub).display()))?;
         }
-        // Metrics: into the run folder and the monitor's aggregate.
-        while let Some(sample) = metrics.receive()? {
+        for e in fs::read_dir(dir.join("control"))?.flatten() {
+            let _ = fs::remove_file(e.path());
+        }
+        let resolved = config.to_toml();
+        let grace = Duration::from_secs_f64(config.run.grace_s);
+        let mut nodes = NodeSet {
+            run: run.clone(),
+            nodes: Vec::new(),
+            grace,
+        };
+        for n in config.nodes() {
+            let path = dir.join("nodes").join(format!("{n}.toml"));
+            write_atomic(&path, &resolved)?;
+            nodes.push(Managed {
+                node: n,
+                name: n.name(),
+                child: None,
+                pid: 0,
+                restarts: 0,
+                policy: config.restart_policy(n),
+                config_path: path,
+                started: Instant::now(),
+                quick_failures: 0,
+                respawn_at: None,
+                last_beat: None,
+            });
+        }
+        let state_dir = config.state_dir(&run);
+        fs::create_dir_all(&state_dir)
+            .with_context(|| format!("creating {}", state_dir.display()))?;
+        let bus = Bus::open(&run, "launcher").context("opening the bus")?;
+        let metrics = bus.metric_subscriber()?;
+        let file =
+            MetricsFile::open(std::env::current_dir()?.join(state_dir.join("metrics.jsonl")))?;
+        let domain = config.env.domain().map_err(anyhow::Error::msg)?;
+        let agg = Aggregator::new(&config.env.task, domain);
+        for m in nodes.iter_mut() {
+            spawn(&run, m, dir)?;
+            say!("[sos] {run}: started {} (pid {})", m.name, m.pid);
+        }
+        let learners = config
+            .nodes()
+            .into_iter()
+            .filter(|n| matches!(n, Node::Learner | Node::HighLearner))
+            .map(Node::name)
+            .collect();
+        let s = Supervisor {
+            soft: SoftWrites::new(&run),
+            run,
+            config,
+            dir,
+            arm,
+            checks,
+            grace,
+            metrics,
+            bus,
+            file,
+            agg,
+            last_change_ms: messages::unix_ms(),
+            learners,
+            finished: Vec::new(),
+            state_dir,
+            crash: None,
+            nodes,
+        };
+        s.write_state()?;
+        let run = &s.run;
+        say!("[sos] {run}: running; `sos monitor --run {run}` to watch, `sos stop --run {run}` or Ctrl-C to stop");
+        Ok(s)
+    }
+
+    /// Supervises until the run is stopped, a node crash-loops or refuses, or the budget is
+    /// spent; then stops every node.
+    fn run(mut self) -> Result<Outcome> {
+        let mut last_status = Instant::now();
+        let mut last_progress = Instant::now();
+        let mut ended = ("stopped", Outcome::Stopped);
+        loop {
+            let stop = self.dir.join("control").join("stop");
+            if !self.bus.alive() || stop.exists() || self.crash.is_some() {
+                break;
+            }
+            self.drain_metrics()?;
+            let mut changed = self.watch_nodes()?;
+            if !self.learners.is_empty() && self.learners.iter().all(|l| self.finished.contains(l))
+            {
+                ended = ("finished its training budget", Outcome::Finished);
+                break;
+            }
+            changed |= self.serve_swaps()?;
+            if changed {
+                self.write_state()?;
+            }
+            if last_status.elapsed() >= Duration::from_millis(200) {
+                last_status = Instant::now();
+                let progress = last_progress.elapsed() >= Duration::from_secs(10);
+                if progress {
+                    last_progress = Instant::now();
+                }
+                if self.publish_status(progress)? {
+                    ended = ("finished its env-step budget", Outcome::Finished);
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self.finish(ended.0, ended.1)
+    }
+
+    /// Writes `state.json`: the node table and where this launcher's metrics are.
+    fn write_state(&self) -> Result<RunState> {
+        let state = RunState {
+            run: self.run.clone(),
+            launcher_pid: std::process::id(),
+            nodes: self
+                .nodes
+                .iter()
+                .map(|m| NodeEntry {
+                    name: m.name.into(),
+                    pid: m.pid,
+                    alive: m.child.is_some(),
+                    restarts: m.restarts,
+                    silent_s: Some(m.silent_s())
+                        .filter(|&s| m.child.is_some() && s > runfolder::runs::SILENT_S),
+                })
+                .collect(),
+            last_change_ms: self.last_change_ms,
+            domain: self.config.env.domain.name().into(),
+            task: self.config.env.task.clone(),
+            arm: self.arm.map(|a| a.name().to_string()),
+            metrics_path: self.file.path.display().to_string(),
+            metrics_from: self.file.from,
+            // The aggregate's count of metric samples no node sends.
+            metrics_dropped: self.agg.bad_records,
+            parts: Vec::new(),
+            launch_id: crate::process::launch_id().to_string(),
+            metrics_rotations: self.file.rotations,
+            metrics_from_rotated: if self.file.rotations == 1 {
+                self.file.first_from
+            } else {
+                0
+            },
+        };
+        let path = self.dir.join("state.json");
+        self.soft.check(
+            &path,
+            write_atomic(&path, &serde_json::to_string_pretty(&state)?),
+        );
+        Ok(state)
+    }
+
+    /// Metrics: into the run folder's file and the monitor's aggregate; heartbeats mark their
+    /// nodes alive.
+    fn drain_metrics(&mut self) -> Result<()> {
+        let run = &self.run;
+        while let Some(sample) = self.metrics.receive()? {
             let now = messages::unix_ms();
             // Another host's node may have a local node's name and pid: only this part's count.
-            let here = sample.user_header().origin == bus.origin;
+            let here = sample.user_header().origin == self.bus.origin;
             for m in sample.payload() {
                 // A sample no node sends is counted by the aggregate and not written.
-                let Some(record) = agg.add_metric(m, now) else {
+                let Some(record) = self.agg.add_metric(m, now) else {
                     continue;
                 };
                 if let (true, messages::Record::Node(beat)) = (here, &record) {
                     let name = messages::NODE_NAMES[beat.detail.node() as usize];
-                    if let Some(n) = nodes
+                    if let Some(n) = self
+                        .nodes
                         .iter_mut()
                         .find(|n| n.name == name && n.pid == beat.pid)
                     {
@@ -171,57 +257,33 @@ pub(crate) fn supervise(
                     }
                 }
                 let line = runfolder::record::to_json(&record, now);
-                // A full disk loses records from the file (counted), not the run.
-                match writeln!(metrics_file, "{line}") {
-                    Ok(()) => metrics_len += line.len() as u64 + 1,
-                    Err(e) => {
-                        metrics_lost += 1;
-                        soft.check(
-                            &metrics_path,
-                            Err(anyhow::Error::from(e).context(format!(
-                                "{metrics_lost} metric records not written so far"
-                            ))),
-                        );
-                        continue;
-                    }
-                }
-                if metrics_lost > 0 {
-                    soft.check(&metrics_path, Ok(()));
-                    say!("[sos] {run}: {metrics_lost} metric records could not be written to {} (the monitor counted them)", metrics_path.display());
-                    metrics_lost = 0;
-                }
+                self.file.write(&line, &self.soft, run);
             }
-            if metrics_len > config.run.metrics_rotate_mb << 20 {
-                // The newest records stay in metrics.jsonl, the ones before in metrics.1.jsonl
-                // (replacing older ones): a long run at K = 64 writes ~1.6 MB/s.
-                let old = metrics_path.with_extension("1.jsonl");
-                fs::rename(&metrics_path, &old).with_context(|| {
-                    format!("rotating {} to {}", metrics_path.display(), old.display())
-                })?;
-                metrics_file = OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(&metrics_path)
-                    .with_context(|| format!("opening {}", metrics_path.display()))?;
-                metrics_from.set(0);
-                rotations.set(rotations.get() + 1);
-                metrics_len = 0;
-                write_state(&nodes, last_change_ms, agg.bad_records)?;
+            if self.file.len > self.config.run.metrics_rotate_mb << 20 {
+                self.file.rotate()?;
+                self.write_state()?;
             }
         }
-        // Supervision.
+        Ok(())
+    }
+
+    /// Restarts due, hung nodes killed, exits handled by each node's policy. Returns whether a
+    /// node started or stopped.
+    fn watch_nodes(&mut self) -> Result<bool> {
         let mut changed = false;
-        for m in nodes.iter_mut() {
+        for i in 0..self.nodes.len() {
+            let m = &mut self.nodes[i];
             if m.respawn_at.is_some_and(|t| Instant::now() >= t) {
                 m.restarts += 1;
-                spawn(&run, m, dir)?;
+                spawn(&self.run, m, self.dir)?;
                 say!(
-                    "[sos] {run}: node {} restarted as pid {} (restart {})",
+                    "[sos] {}: node {} restarted as pid {} (restart {})",
+                    self.run,
                     m.name,
                     m.pid,
                     m.restarts
                 );
-                last_change_ms = messages::unix_ms();
+                self.last_change_ms = messages::unix_ms();
                 changed = true;
                 continue;
             }
@@ -229,160 +291,257 @@ pub(crate) fn supervise(
             let Some(child) = m.child.as_mut() else {
                 continue;
             };
-            if config.run.hang_s > 0.0 && silent > config.run.hang_s {
+            let hang_s = self.config.run.hang_s;
+            if hang_s > 0.0 && silent > hang_s {
                 // Hung (stopped, deadlocked): killed here, restarted below by its policy.
-                say!("[sos] {run}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {}); killing it as hung", m.name, m.pid, config.run.hang_s);
+                say!("[sos] {}: node {} (pid {}) sent no heartbeat for {silent:.0} s (run.hang_s {hang_s}); killing it as hung", self.run, m.name, m.pid);
                 let _ = child.kill();
                 // Once: the kill lands within a tick, and the restart below resets the watch.
                 m.last_beat = Some(Instant::now());
             }
             if let Ok(Some(status)) = child.try_wait() {
                 m.child = None;
-                if learners.contains(&m.name)
-                    && status.success()
-                    && finished_marker(m.name).exists()
-                {
-                    say!("[sos] {run}: {} finished its budget", m.name);
-                    finished.push(m.name);
-                    continue;
+                if self.node_exited(i, status)? {
+                    self.last_change_ms = messages::unix_ms();
+                    changed = true;
                 }
-                let refused = status.code() == Some(messages::EXIT_REFUSED as i32);
-                let restart = !refused
-                    && match m.policy {
-                        RestartPolicy::Always => true,
-                        RestartPolicy::OnFailure => !status.success(),
-                        RestartPolicy::Never => false,
-                    };
-                let log = dir.join("logs").join(format!("{}.log", m.name));
-                let said = if status.success() {
-                    String::new()
-                } else {
-                    last_line(&log)
-                        .map(|l| format!(": {l}"))
-                        .unwrap_or_default()
-                };
-                if refused {
-                    crash = Some(format!(
-                        "node {} refused to run as configured; stopping the run{said}",
-                        m.name
-                    ));
-                    say!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
-                } else if restart {
-                    // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts, and
-                    // end the run after CRASH_LOOP failures in a row within 5 s of starting.
-                    m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) {
-                        m.quick_failures + 1
-                    } else {
-                        0
-                    };
-                    let delay =
-                        Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
-                    if m.quick_failures >= CRASH_LOOP {
-                        crash = Some(format!("node {} failed {} times in a row within 5 s of starting; stopping the run{said}", m.name, m.quick_failures));
-                        say!("[sos] {run}: {}", crash.as_deref().unwrap_or_default());
-                    } else if m.quick_failures == 0 {
-                        m.restarts += 1;
-                        spawn(&run, m, dir)?;
-                        say!("[sos] {run}: node {} exited ({status}){said}; restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
-                    } else {
-                        m.respawn_at = Some(Instant::now() + delay);
-                        say!(
-                            "[sos] {run}: node {} exited ({status}) {:.1} s after start{said}; restarting in {:.1} s (see {})",
-                            m.name,
-                            m.started.elapsed().as_secs_f64(),
-                            delay.as_secs_f64(),
-                            log.display()
-                        );
-                    }
-                } else {
-                    say!(
-                        "[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})",
-                        m.name,
-                        m.policy
-                    );
-                }
-                last_change_ms = messages::unix_ms();
-                changed = true;
             }
         }
-        if !learners.is_empty() && learners.iter().all(|l| finished.contains(l)) {
-            stop_reason = "finished its training budget";
-            outcome = Outcome::Finished;
-            break;
+        Ok(changed)
+    }
+
+    /// Node `i` exited with `status`: a learner done with its budget is finished; otherwise it
+    /// is restarted by its policy, at once or after a crash loop's back-off, or ends the run when
+    /// it refused its config or keeps failing. Returns whether the node table changed.
+    fn node_exited(&mut self, i: usize, status: std::process::ExitStatus) -> Result<bool> {
+        let (run, dir) = (&self.run, self.dir);
+        let m = &mut self.nodes[i];
+        if self.learners.contains(&m.name)
+            && status.success()
+            && self.state_dir.join(m.name).join("finished.json").exists()
+        {
+            say!("[sos] {run}: {} finished its budget", m.name);
+            self.finished.push(m.name);
+            return Ok(false);
         }
-        // Swap requests.
-        for e in fs::read_dir(dir.join("control"))?.flatten() {
+        let refused = status.code() == Some(messages::EXIT_REFUSED as i32);
+        let restart = !refused
+            && match m.policy {
+                RestartPolicy::Always => true,
+                RestartPolicy::OnFailure => !status.success(),
+                RestartPolicy::Never => false,
+            };
+        let log = dir.join("logs").join(format!("{}.log", m.name));
+        let said = if status.success() {
+            String::new()
+        } else {
+            last_line(&log)
+                .map(|l| format!(": {l}"))
+                .unwrap_or_default()
+        };
+        if refused {
+            let why = format!(
+                "node {} refused to run as configured; stopping the run{said}",
+                m.name
+            );
+            say!("[sos] {run}: {why}");
+            self.crash = Some(why);
+        } else if restart {
+            // Crash loops back off: 0.1 s, 0.2 s, … up to 5 s between attempts, and end the
+            // run after CRASH_LOOP failures in a row within 5 s of starting.
+            m.quick_failures = if m.started.elapsed() < Duration::from_secs(5) {
+                m.quick_failures + 1
+            } else {
+                0
+            };
+            let delay = Duration::from_millis((100u64 << m.quick_failures.min(6)).min(5000));
+            if m.quick_failures >= CRASH_LOOP {
+                let why = format!("node {} failed {} times in a row within 5 s of starting; stopping the run{said}", m.name, m.quick_failures);
+                say!("[sos] {run}: {why}");
+                self.crash = Some(why);
+            } else if m.quick_failures == 0 {
+                m.restarts += 1;
+                spawn(run, m, dir)?;
+                say!("[sos] {run}: node {} exited ({status}){said}; restarted as pid {} (restart {})", m.name, m.pid, m.restarts);
+            } else {
+                m.respawn_at = Some(Instant::now() + delay);
+                say!(
+                    "[sos] {run}: node {} exited ({status}) {:.1} s after start{said}; restarting in {:.1} s (see {})",
+                    m.name,
+                    m.started.elapsed().as_secs_f64(),
+                    delay.as_secs_f64(),
+                    log.display()
+                );
+            }
+        } else {
+            say!(
+                "[sos] {run}: node {} exited ({status}){said}; not restarted (policy {:?})",
+                m.name,
+                m.policy
+            );
+        }
+        Ok(true)
+    }
+
+    /// Serves the swap requests `sos swap` left in the control folder. Returns whether a node
+    /// was swapped.
+    fn serve_swaps(&mut self) -> Result<bool> {
+        let mut changed = false;
+        for e in fs::read_dir(self.dir.join("control"))?.flatten() {
             let path = e.path();
             if path.extension().is_some_and(|x| x == "req") {
-                let reply = serve_swap(&run, &path, &mut nodes, dir, grace);
+                let reply = serve_swap(&self.run, &path, &mut self.nodes, self.dir, self.grace);
                 let _ = fs::remove_file(&path);
                 write_atomic(
                     &path.with_extension("done"),
                     &serde_json::to_string(&reply)?,
                 )?;
                 if reply.ok {
-                    say!("[sos] {run}: {}", reply.message);
-                    last_change_ms = messages::unix_ms();
+                    say!("[sos] {}: {}", self.run, reply.message);
+                    self.last_change_ms = messages::unix_ms();
                     changed = true;
                 }
             }
         }
-        if changed {
-            write_state(&nodes, last_change_ms, agg.bad_records)?;
-        }
-        if last_status.elapsed() >= Duration::from_millis(200) {
-            last_status = Instant::now();
-            owner_only_shared_memory(&run);
-            let state = write_state(&nodes, last_change_ms, agg.bad_records)?;
-            let mut snap = agg.snapshot(&run, state.nodes, last_change_ms);
-            snap.arm = arm.map(|a| a.name().to_string());
-            soft.check(
-                &dir.join("status.json"),
-                write_atomic(&dir.join("status.json"), &serde_json::to_string(&snap)?),
-            );
-            if arm.is_some() && last_progress.elapsed() >= Duration::from_secs(10) {
-                last_progress = Instant::now();
-                say!(
-                    "[sos] {run}/{}: {}",
-                    arm.map_or("", Arm::name),
-                    runfolder::progress_line(&snap, config.stage_budget())
-                );
-            }
-            if let Some(c) = checks.as_mut() {
-                report_check(&run, arm, c.poll(false));
-            }
-            if config.run.max_env_steps > 0 && snap.env_steps >= config.run.max_env_steps {
-                stop_reason = "finished its env-step budget";
-                outcome = Outcome::Finished;
-                break;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(20));
+        Ok(changed)
     }
-    for m in nodes.iter_mut().rev() {
-        if let Some(status) = terminate(m, grace) {
-            say!("[sos] {run}: stopped {} ({status})", m.name);
-        }
-    }
-    if let (Some(c), Outcome::Finished) = (checks.as_mut(), &outcome) {
-        report_check(&run, arm, c.poll(true));
-    }
-    write_state(&nodes, last_change_ms, agg.bad_records)?;
-    drop(metrics);
-    drop(bus);
-    remove_domain_files(&run);
-    let _ = fs::remove_file(dir.join("control").join("stop"));
-    if let Some(why) = crash {
-        bail!(
-            "run '{run}': {why} (logs in {})",
-            dir.join("logs").display()
+
+    /// The status snapshot (every 200 ms): `state.json`, `status.json`, a progress line when
+    /// `progress`, the composed checks. Returns whether the env-step budget is spent.
+    fn publish_status(&mut self, progress: bool) -> Result<bool> {
+        let run = &self.run;
+        owner_only_shared_memory(run);
+        let state = self.write_state()?;
+        let mut snap = self.agg.snapshot(run, state.nodes, self.last_change_ms);
+        snap.arm = self.arm.map(|a| a.name().to_string());
+        let status = self.dir.join("status.json");
+        self.soft.check(
+            &status,
+            write_atomic(&status, &serde_json::to_string(&snap)?),
         );
+        if self.arm.is_some() && progress {
+            say!(
+                "[sos] {run}/{}: {}",
+                self.arm.map_or("", Arm::name),
+                runfolder::progress_line(&snap, self.config.stage_budget())
+            );
+        }
+        if let Some(c) = self.checks.as_mut() {
+            report_check(run, self.arm, c.poll(false));
+        }
+        let max = self.config.run.max_env_steps;
+        Ok(max > 0 && snap.env_steps >= max)
     }
-    say!(
-        "[sos] {run}: {stop_reason}; logs and metrics in {}",
-        dir.display()
-    );
-    Ok(outcome)
+
+    /// Stops every node (reverse start order), runs the last check of a finished stage, writes
+    /// the final state and removes the run's shared memory.
+    fn finish(mut self, reason: &str, outcome: Outcome) -> Result<Outcome> {
+        for m in self.nodes.iter_mut().rev() {
+            if let Some(status) = terminate(m, self.grace) {
+                say!("[sos] {}: stopped {} ({status})", self.run, m.name);
+            }
+        }
+        if let (Some(c), Outcome::Finished) = (self.checks.as_mut(), &outcome) {
+            report_check(&self.run, self.arm, c.poll(true));
+        }
+        self.write_state()?;
+        let Supervisor {
+            run,
+            dir,
+            bus,
+            metrics,
+            crash,
+            nodes,
+            ..
+        } = self;
+        drop(metrics);
+        drop(bus);
+        remove_domain_files(&run);
+        let _ = fs::remove_file(dir.join("control").join("stop"));
+        drop(nodes);
+        if let Some(why) = crash {
+            bail!(
+                "run '{run}': {why} (logs in {})",
+                dir.join("logs").display()
+            );
+        }
+        say!(
+            "[sos] {run}: {reason}; logs and metrics in {}",
+            dir.display()
+        );
+        Ok(outcome)
+    }
+}
+
+/// The run's metrics file `metrics.jsonl`, appended to as records arrive and rotated to
+/// `metrics.1.jsonl` past `run.metrics_rotate_mb`.
+struct MetricsFile {
+    path: PathBuf,
+    file: fs::File,
+    /// Where this launcher's records start in the file (0 again after a rotation).
+    from: u64,
+    /// Where they started before the first rotation.
+    first_from: u64,
+    rotations: u64,
+    /// The file's size.
+    len: u64,
+    /// Records not written since the last one that was (a full disk).
+    lost: u64,
+}
+
+impl MetricsFile {
+    fn open(path: PathBuf) -> Result<MetricsFile> {
+        let file = OpenOptions::new().create(true).append(true).open(&path)?;
+        let len = file.metadata()?.len();
+        Ok(MetricsFile {
+            path,
+            file,
+            from: len,
+            first_from: len,
+            rotations: 0,
+            len,
+            lost: 0,
+        })
+    }
+
+    /// Appends one record's line. A full disk loses records from the file (counted and said),
+    /// not the run.
+    fn write(&mut self, line: &str, soft: &SoftWrites, run: &str) {
+        match writeln!(self.file, "{line}") {
+            Ok(()) => self.len += line.len() as u64 + 1,
+            Err(e) => {
+                self.lost += 1;
+                soft.check(
+                    &self.path,
+                    Err(anyhow::Error::from(e)
+                        .context(format!("{} metric records not written so far", self.lost))),
+                );
+                return;
+            }
+        }
+        if self.lost > 0 {
+            soft.check(&self.path, Ok(()));
+            say!("[sos] {run}: {} metric records could not be written to {} (the monitor counted them)", self.lost, self.path.display());
+            self.lost = 0;
+        }
+    }
+
+    /// The newest records stay in metrics.jsonl, the ones before in metrics.1.jsonl (replacing
+    /// older ones): a long run at K = 64 writes ~1.6 MB/s.
+    fn rotate(&mut self) -> Result<()> {
+        let old = self.path.with_extension("1.jsonl");
+        fs::rename(&self.path, &old)
+            .with_context(|| format!("rotating {} to {}", self.path.display(), old.display()))?;
+        self.file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.path)
+            .with_context(|| format!("opening {}", self.path.display()))?;
+        self.from = 0;
+        self.rotations += 1;
+        self.len = 0;
+        Ok(())
+    }
 }
 
 /// A node set's processes. However `supervise` ends (an error on the way included), what is

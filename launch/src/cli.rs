@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 
-/// Examples under `sos --help`, in the order a session uses them.
+/// Examples under `sos --help`, in the order a user meets them.
 const EXAMPLES: &str = "Examples:
   sos run configs/swap-demo.toml                   start a node set (Ctrl-C or `sos stop` ends it)
   sos monitor                                      watch it: nodes, env steps/s, success per task and order

@@ -1,12 +1,12 @@
 //! The loop guard of greedy skills. Where ψ is nearly flat across the actions (0.48–0.50 in the
 //! Crafting pairs that fail), a greedy skill can take an action that leaves its observation as it
 //! was (toggle a wall, step into one, drop nothing) or undo its last step, and then repeats itself
-//! until the episode ends: every unfinished first skill of the Crafting pairs measured in session
-//! 20 was such a one- or two-step cycle. The guard remembers, per environment, which actions the
-//! skill already took from each observation since its chain started, and masks them when it
-//! meets that observation again ([`crate::Policy::act_masked`]). A deterministic policy in a
-//! deterministic environment that meets an observation again is in a cycle, so the guard changes
-//! nothing on a path without one. When every action was taken from an observation, none is
+//! until the episode ends: every unfinished first skill of the Crafting pairs measured with
+//! `crafting_failures` was such a one- or two-step cycle. The guard remembers, per environment,
+//! which actions the skill already took from each observation since its chain started, and masks
+//! them when it meets that observation again ([`crate::Policy::act_masked`]). A deterministic
+//! policy in a deterministic environment that meets an observation again is in a cycle, so the
+//! guard changes nothing on a path without one. When every action was taken from an observation, none is
 //! masked (the mask of [`crate::net::open_actions`]). The high level's rule that a chain which
 //! changed nothing is not offered again (`SketchPos::blocked`) is the same rule one level up.
 

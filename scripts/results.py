@@ -3,8 +3,9 @@
 
     python3 scripts/results.py [--experiments placement,crafting-oracle-skills] [--note TEXT]
 
-Runs `sos oracle --table2`, `sos bench sim`, `sos bench bus` and `sos bench learner --torch`
-(about 3 minutes; the learner bench installs torch into bench/.venv on first use), and gathers
+Runs `sos oracle --table2`, `sos bench sim --python`, `sos bench bus` and `sos bench learner
+--torch` (about 3 minutes; the Python baselines install minigrid and torch into bench/.venv on
+first use), and gathers
 each named experiment from experiments/<NAME>/ (run `sos experiment configs/experiments/<NAME>.toml`
 first): its table, its per-run rows and its figures. Every section says the command that made it
 and the commit it ran on. `--note` records what else ran on the machine. Build first:
@@ -70,7 +71,7 @@ def table2():
 
 
 def benches():
-    sim = json.loads(run(["bench", "sim", "--json"]))
+    sim = json.loads(run(["bench", "sim", "--python", "--json"]))
     bus = json.loads(run(["bench", "bus", "--json"]))
     learner = json.loads(run(["bench", "learner", "--torch", "--json"]))
     return sim, bus, learner
@@ -148,11 +149,14 @@ def main():
     ks = sorted(bus["bus_steps_per_s"], key=int)
     md += ["## Benchmarks", "",
            "### The simulators", "",
-           "Command: `sos bench sim` (random policy, one core, observation encoding and resets included).", "",
-           "| | env steps/s |", "|---|---|",
-           f"| Placement | {sim['placement_steps_per_s'] / 1e6:.1f} M |",
-           f"| Crafting | {sim['crafting_steps_per_s'] / 1e6:.1f} M |",
-           f"| the whole Table 2 | {sim['table2_seconds']:.2f} s |", "",
+           "Command: `sos bench sim --python` (random policy, one core, observation encoding and resets included; "
+           "the baseline is Minigrid in Python, `MiniGrid-Empty-8x8-v0`, the library the authors' domains build on, "
+           "stepped by `bench/minigrid_steps.py` in the same command).", "",
+           "| | env steps/s | against Minigrid |", "|---|---|---|",
+           f"| Placement | {sim['placement_steps_per_s'] / 1e6:.1f} M | {sim['placement_steps_per_s'] / sim['minigrid_steps_per_s']:,.0f}× |",
+           f"| Crafting | {sim['crafting_steps_per_s'] / 1e6:.1f} M | {sim['crafting_steps_per_s'] / sim['minigrid_steps_per_s']:,.0f}× |",
+           f"| Minigrid in Python | {sim['minigrid_steps_per_s']:,.0f} | 1× |", "",
+           f"The whole Table 2 (both domains, orders 1–4 and ∞, 10 000 episodes each): {sim['table2_seconds']:.2f} s.", "",
            "### The bus", "",
            "Command: `sos bench bus` (real node sets on Placement's composite task with a random executor, beside the same loop in one process).", "",
            "| K | bus env steps/s | in one process | ratio | tick p50 / p99 |", "|---|---|---|---|---|"]

@@ -362,6 +362,10 @@ fn bench_sim_json() {
     assert!(v["placement_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["crafting_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(v["table2_seconds"].is_null());
+    assert!(
+        v["minigrid_steps_per_s"].is_null(),
+        "no Python baseline without --python"
+    );
 }
 
 /// `sos train-high` over the exact oracle's skills: a short deterministic run prints its

@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use serde::Serialize;
 use sim::{Domain, EnvConfig, Rng, StepResult, Task, VecEnv, NUM_ACTIONS};
 
@@ -13,8 +13,33 @@ struct SimBench {
     placement_steps_per_s: f64,
     crafting_steps_per_s: f64,
     table2_seconds: Option<f64>,
-    /// The authors' Python package, measured on this machine, for ratios.
-    python_reference_steps_per_s: f64,
+    /// Minigrid in Python (the library the authors' domains build on), random policy, one
+    /// core, measured in the same command with `--python` (bench/minigrid_steps.py).
+    minigrid_steps_per_s: Option<f64>,
+}
+
+/// Runs bench/minigrid_steps.py (it installs minigrid into bench/.venv on first use) for
+/// `seconds` and returns its steps per second.
+fn minigrid_steps_per_s(seconds: f64) -> Result<f64> {
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/minigrid_steps.py");
+    let out = std::process::Command::new("python3")
+        .arg(&script)
+        .args(["--seconds", &seconds.to_string()])
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .with_context(|| format!("running {}", script.display()))?;
+    anyhow::ensure!(
+        out.status.success(),
+        "{} failed: {}",
+        script.display(),
+        String::from_utf8_lossy(&out.stderr).trim()
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .with_context(|| format!("reading {}'s output", script.display()))?;
+    v["minigrid_steps_per_s"]
+        .as_f64()
+        .with_context(|| format!("{} printed no minigrid_steps_per_s", script.display()))
 }
 
 /// Steps a VecEnv of 16 environments with uniformly random actions for `seconds`, one thread,
@@ -64,28 +89,32 @@ pub fn sim(a: &BenchSimArgs) -> Result<()> {
         std::hint::black_box(&rows);
         Some(started.elapsed().as_secs_f64())
     };
-    let python = 3000.0;
+    let python = if a.python {
+        Some(minigrid_steps_per_s(a.seconds)?)
+    } else {
+        None
+    };
     let report = SimBench {
         placement_steps_per_s: placement,
         crafting_steps_per_s: crafting,
         table2_seconds: table2,
-        python_reference_steps_per_s: python,
+        minigrid_steps_per_s: python,
     };
     if a.json {
         out!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
     out!("random-policy steps per second, one thread (16 envs, observation encoding and resets included):");
-    out!(
-        "  placement {:>12.0}  ({:.0}x the authors' Python package at its best 3k/s)",
-        placement,
-        placement / python
-    );
-    out!(
-        "  crafting  {:>12.0}  ({:.0}x)",
-        crafting,
-        crafting / python
-    );
+    let ratio = |x: f64| {
+        python.map_or(String::new(), |p| {
+            format!("  ({:.0}x Minigrid in Python)", x / p)
+        })
+    };
+    out!("  placement {:>12.0}{}", placement, ratio(placement));
+    out!("  crafting  {:>12.0}{}", crafting, ratio(crafting));
+    if let Some(p) = python {
+        out!("  Minigrid, Python, MiniGrid-Empty-8x8-v0: {p:.0} (bench/minigrid_steps.py)");
+    }
     if let Some(t) = table2 {
         out!(
             "Table 2 (both domains, orders 1-4 and inf, 10 000 episodes each): {t:.1} s on {} threads (the authors' oracle: 214 s for crafting order 1 alone)",

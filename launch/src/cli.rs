@@ -400,6 +400,10 @@ pub struct BenchSimArgs {
     /// Skip the Table 2 timing.
     #[arg(long)]
     pub no_table2: bool,
+    /// Also step Minigrid in Python (bench/minigrid_steps.py, which installs minigrid into
+    /// bench/.venv on first use) and report ours as ratios against it.
+    #[arg(long)]
+    pub python: bool,
     /// The figures as one JSON object.
     #[arg(long)]
     pub json: bool,

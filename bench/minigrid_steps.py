@@ -7,28 +7,9 @@ Installs minigrid into bench/.venv on first use (not a test dependency). Prints 
 {"minigrid_steps_per_s": ..., "env": ..., "minigrid_version": ...}.
 Usage: bench/minigrid_steps.py [--env MiniGrid-Empty-8x8-v0] [--seconds 2]
 """
-import argparse, json, os, subprocess, sys, time
+import argparse, json, time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-VENV = os.path.join(HERE, ".venv")
-
-
-def ensure_minigrid():
-    try:
-        import minigrid  # noqa: F401
-        return
-    except ImportError:
-        pass
-    py = os.path.join(VENV, "bin", "python")
-    if os.path.abspath(sys.executable) != os.path.abspath(py):
-        if not os.path.exists(py):
-            print("bench/minigrid_steps.py: creating bench/.venv and installing minigrid (once)", file=sys.stderr)
-            subprocess.check_call([sys.executable, "-m", "venv", VENV])
-        r = subprocess.run([py, "-c", "import minigrid"], capture_output=True)
-        if r.returncode != 0:
-            subprocess.check_call([py, "-m", "pip", "install", "--quiet", "minigrid"])
-        os.execv(py, [py] + sys.argv)
-    raise SystemExit("minigrid is not importable in bench/.venv")
+from bench_venv import ensure
 
 
 def main():
@@ -36,7 +17,7 @@ def main():
     p.add_argument("--env", default="MiniGrid-Empty-8x8-v0")
     p.add_argument("--seconds", type=float, default=2.0)
     a = p.parse_args()
-    ensure_minigrid()
+    ensure("minigrid", "minigrid", "bench/minigrid_steps.py")
     import gymnasium as gym
     import minigrid
 

@@ -8,28 +8,9 @@ Installs torch into bench/.venv on first use (not a test dependency). Prints one
 Usage: bench/torch_learner.py --cells 100 --objects 10 --embed 8 --extra 74 --hidden 256 \
        --batches 32,128 --seconds 3
 """
-import argparse, json, os, subprocess, sys, time
+import argparse, json, time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-VENV = os.path.join(HERE, ".venv")
-
-
-def ensure_torch():
-    try:
-        import torch  # noqa: F401
-        return
-    except ImportError:
-        pass
-    py = os.path.join(VENV, "bin", "python")
-    if os.path.abspath(sys.executable) != os.path.abspath(py):
-        if not os.path.exists(py):
-            print("bench/torch_learner.py: creating bench/.venv and installing torch (once)", file=sys.stderr)
-            subprocess.check_call([sys.executable, "-m", "venv", VENV])
-        r = subprocess.run([py, "-c", "import torch"], capture_output=True)
-        if r.returncode != 0:
-            subprocess.check_call([py, "-m", "pip", "install", "--quiet", "torch"])
-        os.execv(py, [py] + sys.argv)
-    raise SystemExit("torch is not importable in bench/.venv")
+from bench_venv import ensure
 
 
 def main():
@@ -43,7 +24,7 @@ def main():
     p.add_argument("--batches", default="32,128")
     p.add_argument("--seconds", type=float, default=3.0)
     a = p.parse_args()
-    ensure_torch()
+    ensure("torch", "torch", "bench/torch_learner.py")
     import torch
     import torch.nn as nn
     import torch.nn.functional as F

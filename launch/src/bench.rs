@@ -18,14 +18,15 @@ struct SimBench {
     minigrid_steps_per_s: Option<f64>,
 }
 
-/// Runs bench/minigrid_steps.py (it installs minigrid into bench/.venv on first use) for
-/// `seconds` and returns its steps per second.
-fn minigrid_steps_per_s(seconds: f64) -> Result<f64> {
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/minigrid_steps.py");
+/// Runs the Python baseline `bench/<script>` with `args` on one thread (it installs what it
+/// needs into bench/.venv on first use) and returns the JSON object of its last output line.
+pub(crate) fn python_baseline(script: &str, args: &[&str]) -> Result<serde_json::Value> {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../bench")
+        .join(script);
     let out = std::process::Command::new("python3")
         .arg(&script)
-        .args(["--seconds", &seconds.to_string()])
+        .args(args)
         .env("OMP_NUM_THREADS", "1")
         .output()
         .with_context(|| format!("running {}", script.display()))?;
@@ -33,13 +34,18 @@ fn minigrid_steps_per_s(seconds: f64) -> Result<f64> {
         out.status.success(),
         "{} failed: {}",
         script.display(),
-        String::from_utf8_lossy(&out.stderr).trim()
+        String::from_utf8_lossy(&out.stderr)
+            .lines()
+            .last()
+            .unwrap_or("")
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
-        .with_context(|| format!("reading {}'s output", script.display()))?;
-    v["minigrid_steps_per_s"]
-        .as_f64()
-        .with_context(|| format!("{} printed no minigrid_steps_per_s", script.display()))
+    serde_json::from_slice(
+        out.stdout
+            .split(|&b| b == b'\n')
+            .rfind(|l| !l.is_empty())
+            .unwrap_or(b"{}"),
+    )
+    .with_context(|| format!("reading {}'s output", script.display()))
 }
 
 /// Steps a VecEnv of 16 environments with uniformly random actions for `seconds`, one thread,
@@ -90,7 +96,12 @@ pub fn sim(a: &BenchSimArgs) -> Result<()> {
         Some(started.elapsed().as_secs_f64())
     };
     let python = if a.python {
-        Some(minigrid_steps_per_s(a.seconds)?)
+        let v = python_baseline("minigrid_steps.py", &["--seconds", &a.seconds.to_string()])?;
+        Some(
+            v["minigrid_steps_per_s"]
+                .as_f64()
+                .context("bench/minigrid_steps.py printed no minigrid_steps_per_s")?,
+        )
     } else {
         None
     };

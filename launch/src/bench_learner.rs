@@ -11,7 +11,7 @@ use std::time::Instant;
 use agent::learner::Item;
 use agent::replay::{ReplayConfig, Table};
 use agent::{Chain, Learner, LearnerConfig, Spec};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use sim::{Domain, EnvConfig, Rng, Task};
@@ -350,47 +350,31 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
     }
     crafting_sos(args, &mut report)?;
     if args.torch {
-        let script =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_learner.py");
-        let out = std::process::Command::new("python3")
-            .arg(&script)
-            .args([
+        let (cells, embed, extra) = (
+            spec.cells.to_string(),
+            spec.embed.to_string(),
+            spec.extra().to_string(),
+        );
+        let (hidden, seconds) = (spec.hidden.to_string(), args.seconds.to_string());
+        let v = crate::bench::python_baseline(
+            "torch_learner.py",
+            &[
                 "--cells",
-                &spec.cells.to_string(),
+                &cells,
                 "--objects",
                 "10",
                 "--embed",
-                &spec.embed.to_string(),
+                &embed,
                 "--extra",
-                &spec.extra().to_string(),
-            ])
-            .args([
+                &extra,
                 "--hidden",
-                &spec.hidden.to_string(),
+                &hidden,
                 "--batches",
                 "32,128",
                 "--seconds",
-                &args.seconds.to_string(),
-            ])
-            .env("OMP_NUM_THREADS", "1")
-            .output()
-            .with_context(|| format!("running {}", script.display()))?;
-        anyhow::ensure!(
-            out.status.success(),
-            "{} failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        );
-        let v: serde_json::Value = serde_json::from_slice(
-            out.stdout
-                .split(|&b| b == b'\n')
-                .rfind(|l| !l.is_empty())
-                .unwrap_or(b"{}"),
-        )
-        .context("torch script output")?;
+                &seconds,
+            ],
+        )?;
         report.torch_updates_per_s = serde_json::from_value(v["torch_updates_per_s"].clone()).ok();
     }
     // Replay: a table of a million real-sized transitions. Creating it commits its memory (the

@@ -183,13 +183,6 @@ impl Heartbeat {
         }
     }
 
-    /// A clock whose first heartbeat is due at once.
-    pub fn due_now() -> Heartbeat {
-        Heartbeat {
-            last: std::time::Instant::now() - HEARTBEAT,
-        }
-    }
-
     /// When a heartbeat is due, the seconds since the last one (the clock then starts again);
     /// None before.
     pub fn due(&mut self) -> Option<f64> {
@@ -214,7 +207,9 @@ mod heartbeat_tests {
 
     #[test]
     fn a_heartbeat_is_due_once_a_period_and_reports_the_time_since_the_last() {
-        let mut beat = Heartbeat::due_now();
+        let mut beat = Heartbeat {
+            last: std::time::Instant::now() - HEARTBEAT,
+        };
         let first = beat.due().expect("due at once");
         assert!(first >= HEARTBEAT.as_secs_f64());
         assert!(beat.due().is_none(), "not again until a period has passed");

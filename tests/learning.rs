@@ -883,3 +883,122 @@ fn a_damaged_replay_snapshot_stops_the_run_saying_why() {
         },
     );
 }
+
+/// Every file a run's learners wrote (checkpoints, finished marks), by path under the run folder,
+/// with its bytes' hash.
+fn learner_files(run: &Run) -> std::collections::BTreeMap<String, u64> {
+    use std::hash::{Hash, Hasher};
+    let root = run.dir.join("runs").join(&run.name);
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![root.clone()];
+    while let Some(dir) = stack.pop() {
+        for e in std::fs::read_dir(&dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.components().any(|c| {
+                let c = c.as_os_str();
+                c == "learner" || c == "high_learner"
+            }) {
+                let mut h = std::collections::hash_map::DefaultHasher::new();
+                std::fs::read(&p).unwrap().hash(&mut h);
+                let rel = p.strip_prefix(&root).unwrap().display().to_string();
+                out.insert(rel, h.finish());
+            }
+        }
+    }
+    out
+}
+
+/// `eval.json` and the checks without what names the run or times it.
+fn outcome(run: &Run) -> Value {
+    let root = run.dir.join("runs").join(&run.name);
+    let mut eval: Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("eval.json")).unwrap()).unwrap();
+    eval.as_object_mut().unwrap().remove("run");
+    fn untimed(v: &mut Value) {
+        match v {
+            Value::Object(m) => {
+                m.remove("seconds");
+                m.values_mut().for_each(untimed);
+            }
+            Value::Array(a) => a.iter_mut().for_each(untimed),
+            _ => {}
+        }
+    }
+    untimed(&mut eval);
+    eval
+}
+
+/// `run.deterministic`: two training runs of one seed, skills and high level, the second beside
+/// a busy loop on every core, write the same checkpoints byte for byte and the same
+/// `eval.json` (its checks included).
+#[test]
+fn deterministic_runs_of_one_seed_are_identical_under_load() {
+    let config = with_skill_pretraining(
+        r#"
+[run]
+seed = 7
+deterministic = true
+[planner]
+kind = "sampler"
+[replay]
+capacity = 50000
+min_size = 1000
+[learner]
+enabled = true
+hidden = 64
+publish_every = 20
+budget_env_steps = 6000
+checkpoint_every = 200
+reward_form = "next_state"
+[high]
+budget_env_steps = 3000
+min_size = 500
+hidden = 32
+publish_every = 10
+checkpoint_every = 100
+check_every_env_steps = 1000
+check_episodes = 5
+[train]
+arms = ["sos"]
+eval_episodes = 20
+check_every_env_steps = 2000
+check_episodes = 10
+"#,
+    );
+    let train = |name: &str| {
+        let mut run = Run::spawn(name, &config);
+        let status = run.wait_exit(Duration::from_secs(300));
+        assert!(status.success(), "{name} failed\n{}", run.log());
+        run
+    };
+    let alone = train("deta");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let busy: Vec<_> = (0..2)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let loaded = train("detb");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    busy.into_iter().for_each(|t| t.join().unwrap());
+    let (a, b) = (learner_files(&alone), learner_files(&loaded));
+    assert!(
+        a.keys().any(|k| k.contains("high_learner")),
+        "the high stage checkpointed: {a:?}"
+    );
+    assert_eq!(a, b, "the learners' files differ");
+    let (ea, eb) = (outcome(&alone), outcome(&loaded));
+    assert!(
+        ea["sos"]["high_updates"].as_u64().unwrap_or(0) > 0,
+        "the high level trained: {ea}"
+    );
+    assert_eq!(ea, eb, "eval.json differs");
+}

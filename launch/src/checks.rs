@@ -64,6 +64,9 @@ pub struct Checks {
     next: u64,
     last_look: Option<Instant>,
     last_updates: Option<u64>,
+    /// `run.deterministic`: each check composes the first checkpoint past its mark (the oldest
+    /// kept), not the newest, so that which one it is does not depend on when the launcher looks.
+    first_past_mark: bool,
 }
 
 pub fn path(arm_dir: &Path) -> PathBuf {
@@ -255,6 +258,7 @@ impl Checks {
             next,
             last_look: None,
             last_updates: done.last().map(|c| c.updates),
+            first_past_mark: arm_config.run.deterministic,
         }))
     }
 
@@ -262,7 +266,15 @@ impl Checks {
     /// every 0.5 s), or with `last` on the newest checkpoint not checked yet (the arm's final
     /// one), and returns it.
     pub fn poll(&mut self, last: bool) -> Result<Option<Check>> {
-        if !last
+        if last && self.first_past_mark {
+            // Every mark passed gets its check before the final one.
+            while self.check(false, true)?.is_some() {}
+        }
+        self.check(last, last)
+    }
+
+    fn check(&mut self, last: bool, now: bool) -> Result<Option<Check>> {
+        if !now
             && self
                 .last_look
                 .is_some_and(|t| t.elapsed() < Duration::from_millis(500))
@@ -270,19 +282,26 @@ impl Checks {
             return Ok(None);
         }
         self.last_look = Some(Instant::now());
-        let Some(meta_path) = agent::learner::list_checkpoints(&self.learner_dir)
-            .into_iter()
-            .next()
-        else {
+        let read = |path: &Path| -> Option<agent::learner::CheckpointMeta> {
+            serde_json::from_slice(&std::fs::read(path).ok()?).ok()
+        };
+        let steps_of =
+            |m: &agent::learner::CheckpointMeta| m.extra["env_steps"].as_u64().unwrap_or(0);
+        let listed = agent::learner::list_checkpoints(&self.learner_dir);
+        let picked = if self.first_past_mark && !last {
+            // Newest first: the oldest at or past the mark.
+            listed.iter().rev().find_map(|p| {
+                read(p)
+                    .filter(|m| steps_of(m) >= self.next)
+                    .map(|m| (p.clone(), m))
+            })
+        } else {
+            listed.first().and_then(|p| read(p).map(|m| (p.clone(), m)))
+        };
+        let Some((meta_path, meta)) = picked else {
             return Ok(None);
         };
-        let Ok(text) = std::fs::read(&meta_path) else {
-            return Ok(None);
-        };
-        let Ok(meta) = serde_json::from_slice::<agent::learner::CheckpointMeta>(&text) else {
-            return Ok(None);
-        };
-        let env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
+        let env_steps = steps_of(&meta);
         if (!last && env_steps < self.next) || self.last_updates == Some(meta.updates) {
             return Ok(None);
         }

@@ -72,6 +72,12 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
                 domain: e.job.domain.name().into(),
                 arm: arm.name().into(),
                 seed: e.job.seed,
+                mode: if e.job.config.run.deterministic {
+                    "deterministic"
+                } else {
+                    "free-running"
+                }
+                .into(),
                 env_steps: a["env_steps"].as_u64().unwrap_or(0)
                     + a["high_env_steps"].as_u64().unwrap_or(0),
                 hl_return: f("hl_return_mean"),

@@ -22,6 +22,7 @@ use sim::Task;
 
 mod experiment;
 mod keys;
+mod lockstep;
 mod ranges;
 pub mod reference;
 mod sections;
@@ -29,6 +30,7 @@ mod settings;
 
 pub use experiment::*;
 pub use keys::{known_keys, nearest};
+pub use lockstep::Lockstep;
 pub use sections::*;
 pub use settings::*;
 
@@ -170,6 +172,9 @@ impl RunConfig {
         }
         if self.planner.kind == PlannerKind::Dqn && self.executor.skill_step_limit > 255 {
             return Err(format!("executor.skill_step_limit {} over 255: a high-level transition counts its steps in a byte", self.executor.skill_step_limit));
+        }
+        if self.run.deterministic && !self.hosts.is_empty() {
+            return Err("run.deterministic runs on one host: a run split over [hosts] has links whose timing it cannot hold in lockstep".into());
         }
         if self.high.enabled && self.planner.kind != PlannerKind::Dqn {
             return Err("high.enabled needs planner.kind \"dqn\" (the high-level learner trains the dqn planner)".into());

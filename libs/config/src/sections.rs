@@ -14,6 +14,11 @@ pub struct RunSection {
     pub grace_s: f64,
     /// Stop the run after this many env steps in all (0: run until stopped).
     pub max_env_steps: u64,
+    /// Lockstep between the actors and the learners ([`crate::Lockstep`]): every checkpoint,
+    /// `eval.json` and episode record is a function of the config and the seed alone, under any
+    /// load. Off, the actors run as fast as the replay's rate limiter lets them and the weights
+    /// they act with depend on timing. One host only.
+    pub deterministic: bool,
     /// Where the learner's checkpoints and the replay's snapshots live ("" = the run folder;
     /// `sos run` sets it for each training arm).
     pub state_dir: String,
@@ -43,6 +48,7 @@ impl Default for RunSection {
             seed: 0,
             grace_s: 3.0,
             max_env_steps: 0,
+            deterministic: false,
             state_dir: String::new(),
             spin_us: None,
             hang_s: 60.0,

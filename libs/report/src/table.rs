@@ -10,6 +10,9 @@ pub struct ArmRow {
     pub domain: String,
     pub arm: String,
     pub seed: u64,
+    /// `deterministic` (`run.deterministic`: the row is a function of its config and seed) or
+    /// `free-running`.
+    pub mode: String,
     /// Env steps of the arm's two stages together.
     pub env_steps: u64,
     /// The greedy high-level DQN over the greedy skills (Table 1); None without a high level.
@@ -67,7 +70,7 @@ pub fn csv(rows: &[ArmRow]) -> String {
         }
     }
     let mut out =
-        String::from("domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success");
+        String::from("domain,config,arm,seed,mode,env_steps,hl_return,hl_success,sketch_success");
     for t in &tasks {
         let _ = write!(out, ",return_{t}");
     }
@@ -75,11 +78,12 @@ pub fn csv(rows: &[ArmRow]) -> String {
     for r in rows {
         let _ = write!(
             out,
-            "{},{},{},{},{},{},{},{:.4}",
+            "{},{},{},{},{},{},{},{},{:.4}",
             r.domain,
             r.config,
             r.arm,
             r.seed,
+            r.mode,
             r.env_steps,
             opt(r.hl_return),
             opt(r.hl_success),
@@ -91,6 +95,17 @@ pub fn csv(rows: &[ArmRow]) -> String {
         let _ = writeln!(out, ",{:.0},{}", r.wall_s, r.code_version.replace(',', ";"));
     }
     out
+}
+
+/// What the spread over seeds is made of: deterministic runs give the same row for the same
+/// seed whatever the machine's load; free-running ones also vary with it.
+fn modes(rows: &[ArmRow]) -> String {
+    let det = rows.iter().filter(|r| r.mode == "deterministic").count();
+    match (det, rows.len() - det) {
+        (_, 0) => "Every run is deterministic (`run.deterministic`): the spread is over seeds alone.".into(),
+        (0, _) => "Every run is free-running: the spread is over seeds and over how the processes interleaved.".into(),
+        (d, f) => format!("{d} rows are deterministic (`run.deterministic`), {f} free-running (their spread includes how the processes interleaved)."),
+    }
 }
 
 /// Mean and (population) standard deviation over seeds.
@@ -167,7 +182,7 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
             arms.push(&r.arm);
         }
     }
-    let mut out = format!("# {title}\n\nThe high-level DQN's return over the greedy skills (mean ± std over seeds; seeds in brackets), beside the paper's Table 1 (8 seeds).\n\n");
+    let mut out = format!("# {title}\n\nThe high-level DQN's return over the greedy skills (mean ± std over seeds; seeds in brackets), beside the paper's Table 1 (8 seeds). {}\n\n", modes(rows));
     header(
         &mut out,
         "| |",
@@ -259,6 +274,7 @@ mod tests {
             domain: domain.into(),
             arm: arm.into(),
             seed,
+            mode: "deterministic".into(),
             env_steps: 500_000,
             hl_return: Some(ret),
             hl_success: Some(ret.min(1.0)),
@@ -277,17 +293,17 @@ mod tests {
         ];
         let text = csv(&rows);
         let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines[0], "domain,config,arm,seed,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
+        assert_eq!(lines[0], "domain,config,arm,seed,mode,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
         assert_eq!(
             lines[1],
-            "placement,placement,sos,1,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123"
+            "placement,placement,sos,1,deterministic,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123"
         );
         assert_eq!(
             lines[2],
-            "crafting,crafting,sos,1,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123"
+            "crafting,crafting,sos,1,deterministic,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123"
         );
         assert_eq!(lines.len(), 3);
-        assert!(lines.iter().all(|l| l.split(',').count() == 13));
+        assert!(lines.iter().all(|l| l.split(',').count() == 14));
     }
 
     #[test]
@@ -313,6 +329,13 @@ mod tests {
             },
         ];
         let t = table1("Table 1", &rows, &oracle);
+        assert!(t.contains("Every run is deterministic"), "{t}");
+        let mut free = rows.to_vec();
+        free[0].mode = "free-running".into();
+        assert!(
+            table1("Table 1", &free, &oracle).contains("5 rows are deterministic"),
+            "the table says how many rows vary with the machine's load"
+        );
         assert!(
             t.contains("| DQN 1st-order | 0.00 ± 0.00 (2) | 0 ± 0 | – | 0.67 ± 0.04 |"),
             "{t}"

@@ -29,6 +29,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let listener = bus.wake_listener("executor")?;
     let wake_env = bus.wake_notifier("env")?;
     let wake_replay = bus.wake_notifier("replay")?;
+    let wake_learner = bus.wake_notifier("learner")?;
     let mut exec = Executor::new(
         backend,
         env_config,
@@ -65,6 +66,14 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         None
     };
     let sends_transitions = config.learner.enabled;
+    // The deterministic mode ([`config::Lockstep`]): act after `sent` env steps with the weights
+    // of exactly `acting` updates, the next version held until the schedule reaches it.
+    let mut lockstep = (config.run.deterministic && weights_sub.is_some())
+        .then(|| config::Lockstep::of(config, false));
+    // `switched`: a new version is in force and not yet acted with (the learner waits for it
+    // before it publishes the next one, so the schedule moves on only after it is).
+    let (mut sent, mut acting, mut switched) = (0u64, 0u64, false);
+    let mut next_policy: Option<agent::Policy> = None;
     let mut status: Option<ReplayStatus> = None;
     // When the replay's word last changed here (None until a second word: the first one a new
     // subscriber gets is the stream's history, which a dead replay leaves behind).
@@ -129,10 +138,30 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             )?
             .map(|h| h.policy_version)
             {
-                if version > exec.policy_version() || exec.policy.is_none() {
+                let held = next_policy.as_ref().map_or(0, |p| p.version);
+                if lockstep.is_some() && version < exec.policy_version() {
+                    // A restarted learner: its schedule no longer meets this one's.
+                    tracing::warn!("deterministic mode: the learner restarted (version {version} after {}); acting free-running from here", exec.policy_version());
+                    (lockstep, next_policy) = (None, None);
+                }
+                if lockstep.is_some() && exec.policy.is_some() {
+                    if version > exec.policy_version() && version != held {
+                        match agent::Params::from_flat(&spec, &weights) {
+                            Ok(p) => next_policy = Some(agent::Policy::new(p, version)),
+                            Err(_) => bad_weights += 1,
+                        }
+                    }
+                } else if version > exec.policy_version() || exec.policy.is_none() {
                     match agent::Params::from_flat(&spec, &weights) {
                         Ok(p) => exec.policy = Some(agent::Policy::new(p, version)),
                         Err(_) => bad_weights += 1,
+                    }
+                    if lockstep.is_some() && version > 1 {
+                        // A restarted executor joins the schedule where the learner stands:
+                        // the run goes on, no longer identical to another of its seed.
+                        acting = version - 1;
+                        sent = status.map_or(0, |s| s.inserts);
+                        tracing::warn!("deterministic mode: joined at update {acting} after {sent} env steps; from here the run is not identical to another run of its seed");
                     }
                 }
             }
@@ -149,6 +178,14 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             .is_some()
             {
                 let new = statuses.last().copied();
+                if lockstep.is_some()
+                    && status
+                        .zip(new)
+                        .is_some_and(|(old, new)| new.inserts < old.inserts)
+                {
+                    tracing::warn!("deterministic mode: the replay restarted from a snapshot; acting free-running from here");
+                    (lockstep, next_policy) = (None, None);
+                }
                 if status.is_some() && new != status {
                     status_changed = Some(Instant::now());
                 }
@@ -156,24 +193,55 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             }
         }
         // With a learner, act only while the replay takes inserts (its rate limiter) and is alive
-        // (it republishes its word, with its own time in it, at least every 200 ms).
+        // (it republishes its word, with its own time in it, at least every 200 ms). In the
+        // deterministic mode the weights pace the actors instead.
         let replay_ok = status_sub.is_none()
-            || (status.is_some_and(|s| s.accepting != 0)
+            || ((lockstep.is_some() || status.is_some_and(|s| s.accepting != 0))
                 && status_changed.is_some_and(|t| t.elapsed() < STATUS_FRESH));
+        let weights_ok = match &lockstep {
+            None => true,
+            Some(l) => {
+                let need = if switched {
+                    acting
+                } else {
+                    l.next_acting(acting, sent)
+                };
+                if need > acting && next_policy.as_ref().is_some_and(|p| p.version == need + 1) {
+                    exec.policy = next_policy.take();
+                    (acting, switched) = (need, true);
+                    // The learner publishes the next version once it sees this one acted with.
+                    let _ = wake_learner.notify();
+                } else if let Some(p) = next_policy
+                    .as_ref()
+                    .filter(|p| need > acting && p.version > need + 1)
+                {
+                    anyhow::bail!("deterministic mode: the weights of update {need} were never received (version {} arrived first); the run is no longer in lockstep", p.version);
+                }
+                need == acting && exec.policy_version() == acting + 1
+            }
+        };
         // Commands of an older tick never serve a newer observation: wait for this tick's.
         let ready = obs_tick.is_some()
             && obs_tick != acted_tick
             && (!needs_commands || cmd_tick == obs_tick);
+        let ready = ready && weights_ok;
         if ready && !replay_ok {
             held_ticks += 1;
         }
         if ready && replay_ok {
-            let steps = status.map_or(ticks * k as u64, |s| s.inserts);
-            exec.epsilon = annealed_epsilon(&config.executor, steps);
+            // ε counts the env steps the replay took in; in the deterministic mode those this
+            // executor sent (the same count, free of the status word's timing).
+            let steps = if lockstep.is_some() {
+                sent
+            } else {
+                status.map_or(ticks * k as u64, |s| s.inserts)
+            };
+            exec.epsilon = annealed_epsilon(&config.executor, config.replay.min_size, steps);
             if !needs_commands {
                 cmds.clear();
             }
             exec.act(&obs, &cmds, &mut actions, &mut transitions);
+            switched = false;
             let tick = obs_tick.unwrap();
             let version = exec.policy_version();
             send(&action_pub, bus.header(tick, version), &actions)?;
@@ -182,6 +250,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             // started), so that the replay can count ticks it never received.
             if sends_transitions {
                 send(&transition_pub, bus.header(tick, version), &transitions)?;
+                sent += transitions.len() as u64;
                 let _ = wake_replay.notify();
             }
             acted_tick = obs_tick;
@@ -240,7 +309,13 @@ fn heartbeat(
     })
 }
 
-/// ε after `steps` env steps: linear from `epsilon_start` to `epsilon` over `epsilon_decay_steps`.
-pub fn annealed_epsilon(e: &config::ExecutorSection, steps: u64) -> f64 {
-    config::anneal(e.epsilon_start, e.epsilon, e.epsilon_decay_steps, steps)
+/// ε after `steps` env steps: `epsilon_start` until learning starts (`learn_start`, the replay's
+/// `min_size`), then linear to `epsilon` over `epsilon_decay_steps`, as in Dopamine's DQN.
+pub fn annealed_epsilon(e: &config::ExecutorSection, learn_start: u64, steps: u64) -> f64 {
+    config::anneal(
+        e.epsilon_start,
+        e.epsilon,
+        e.epsilon_decay_steps,
+        steps.saturating_sub(learn_start),
+    )
 }

@@ -42,7 +42,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let listener = bus.wake_listener(role.node())?;
     let wake_replay = bus.wake_notifier("replay")?;
     let wake_actor = bus.wake_notifier(role.actor())?;
-    let publish = |node: &LearnerNode| -> Result<()> {
+    let publish = |node: &LearnerNode| -> Result<u64> {
         let version = node.learner.updates + 1;
         send(
             &weights_pub,
@@ -50,9 +50,22 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             &node.learner.flat_weights(),
         )?;
         let _ = wake_actor.notify();
-        Ok(())
+        Ok(version)
     };
-    publish(&node)?;
+    // The deterministic mode ([`config::Lockstep`]): a batch's priorities go with the request
+    // after it (no batch is asked for while one trains), and a version is published only once
+    // the actor has acted with the one before (the version in its actions' or commands'
+    // headers), so that none it needs is overwritten unread.
+    let deterministic = config.run.deterministic;
+    let watch = if deterministic {
+        Some(ActorWatch::open(&bus, role)?)
+    } else {
+        None
+    };
+    let (mut published, mut acted, mut hold_publish) = (publish(&node)?, 0u64, false);
+    // Checkpoints kept: the checks compose the first one past each mark, which in the
+    // deterministic mode must still be there when the launcher looks.
+    let keep = if deterministic { 8 } else { 2 };
     // The replay's counts with the last batch: env steps its table took in, and its inserts.
     let (mut seq, mut inserts, mut table_inserts) = (0u64, 0u64, 0u64);
     let mut failing = false;
@@ -63,10 +76,19 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let mut last_publish_seen = Instant::now();
     let mut finished = false;
     while bus.alive() {
-        if pending
-            .as_ref()
-            .is_none_or(|(_, at)| at.elapsed() >= RESEND_AFTER)
-        {
+        if let Some(w) = &watch {
+            acted = acted.max(w.newest_version(bus.run_id)?);
+        }
+        if hold_publish && acted >= published {
+            published = publish(&node)?;
+            hold_publish = false;
+        }
+        // A request unanswered for long is sent again; in the deterministic mode only to a
+        // replay that went away (a batch drawn for the old one must not be lost).
+        let resend = |(p, at): &(PendingSample, Instant)| {
+            at.elapsed() >= RESEND_AFTER && (!deterministic || !p.is_connected())
+        };
+        if !hold_publish && pending.as_ref().is_none_or(resend) {
             pending = Some((
                 request(&client, &mut node, bus.run_id, &mut seq, &l, role)?,
                 Instant::now(),
@@ -92,22 +114,31 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
                 finished = true;
                 break;
             }
-            // Ask for the next batch before training on this one: the replay server samples
-            // while we compute (its priorities then lag one batch behind).
-            pending = Some((
-                request(&client, &mut node, bus.run_id, &mut seq, &l, role)?,
-                Instant::now(),
-            ));
-            let _ = wake_replay.notify();
+            if deterministic {
+                // The next request, with this batch's priorities, goes after training.
+                pending = None;
+            } else {
+                // Ask for the next batch before training on this one: the replay server samples
+                // while we compute (its priorities then lag one batch behind).
+                pending = Some((
+                    request(&client, &mut node, bus.run_id, &mut seq, &l, role)?,
+                    Instant::now(),
+                ));
+                let _ = wake_replay.notify();
+            }
             let stats = node.train(&batch)?;
             window.add(&stats, &batch, table_inserts);
             let updates = node.learner.updates;
             if updates % l.publish_every == 0 {
-                publish(&node)?;
+                if deterministic && acted < published {
+                    hold_publish = true;
+                } else {
+                    published = publish(&node)?;
+                }
                 last_publish_seen = Instant::now();
             }
             if updates % l.checkpoint_every == 0 {
-                checkpoint(&node, &dir, inserts, &mut failing)?;
+                checkpoint(&node, &dir, inserts, keep, &mut failing)?;
             }
         } else if last_publish_seen.elapsed() >= Duration::from_millis(500) {
             // Late joiners (a restarted executor) get the newest weights from the history.
@@ -158,7 +189,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     // The last checkpoint must land: a full disk gets a few more tries before the node fails
     // (with the path in its error; the previous checkpoints stay whole).
     let mut tries = 0;
-    while !checkpoint(&node, &dir, inserts, &mut failing)? {
+    while !checkpoint(&node, &dir, inserts, keep, &mut failing)? {
         tries += 1;
         if tries >= FINAL_TRIES {
             bail!("the final checkpoint could not be written to {} after {tries} tries (is the disk full?); the newest complete one is kept", dir.display());
@@ -187,6 +218,42 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     Ok(())
 }
 
+/// The version the actor acts with, from the headers of what it sends: the executor's actions
+/// (skills) or the planner's commands (high level).
+enum ActorWatch {
+    Executor(messages::Sub<messages::EnvAction>),
+    Planner(messages::Sub<messages::EnvCommand>),
+}
+
+impl ActorWatch {
+    fn open(bus: &Bus, role: Role) -> Result<ActorWatch> {
+        Ok(match role {
+            Role::Skills => ActorWatch::Executor(bus.action_subscriber()?),
+            Role::High => ActorWatch::Planner(bus.command_subscriber()?),
+        })
+    }
+
+    /// The newest version acted with among the samples that arrived (0 if none).
+    fn newest_version(&self, run_id: u64) -> Result<u64> {
+        fn newest<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+            sub: &messages::Sub<T>,
+            run_id: u64,
+        ) -> Result<u64> {
+            let mut v = 0;
+            while let Some(s) = sub.receive().map_err(|e| anyhow!("receiving: {e:?}"))? {
+                if s.user_header().run_id == run_id {
+                    v = v.max(s.user_header().policy_version);
+                }
+            }
+            Ok(v)
+        }
+        match self {
+            ActorWatch::Executor(sub) => newest(sub, run_id),
+            ActorWatch::Planner(sub) => newest(sub, run_id),
+        }
+    }
+}
+
 /// Tries of the final checkpoint, 2 s apart.
 const FINAL_TRIES: u32 = 5;
 
@@ -197,11 +264,12 @@ fn checkpoint(
     node: &LearnerNode,
     dir: &std::path::Path,
     inserts: u64,
+    keep: usize,
     failing: &mut bool,
 ) -> Result<bool> {
     match node
         .learner
-        .save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), 2)
+        .save_checkpoint(dir, serde_json::json!({ "env_steps": inserts }), keep)
     {
         Ok(_) => {
             if std::mem::take(failing) {

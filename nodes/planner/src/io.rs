@@ -39,6 +39,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut commands = Vec::with_capacity(k);
     let mut obs: Vec<EnvObs> = Vec::with_capacity(k);
     let (mut last_tick, mut ticks, mut foreign) = (None, 0u64, 0u64);
+    let mut obs_tick: Option<u64> = None;
     let mut beats = nodekit::Heartbeat::new();
     while bus.alive() {
         messages::wait(&listener, config.spin(), Duration::from_millis(100));
@@ -46,7 +47,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             h.receive(&bus, &mut foreign)?;
         }
         let fits = |o: &[EnvObs]| EnvObs::tick_fits(o, k, obs_len);
-        match messages::receive_newest_valid(
+        if let Some(tick) = messages::receive_newest_valid(
             &obs_sub,
             bus.run_id,
             &mut obs,
@@ -56,7 +57,14 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         )?
         .map(|h| h.tick)
         {
-            Some(tick) if last_tick != Some(tick) => {
+            obs_tick = Some(tick);
+        }
+        let weights_ok = match high.as_mut() {
+            Some(h) => h.weights_ready()?,
+            None => true,
+        };
+        match obs_tick {
+            Some(tick) if last_tick != Some(tick) && weights_ok => {
                 match high.as_mut() {
                     Some(h) => h.plan(&bus, tick, &obs, &mut commands)?,
                     None => planner.plan(&obs, &mut commands),
@@ -121,6 +129,15 @@ struct HighNode {
     transitions: Vec<messages::Transition>,
     /// Weights and statuses dropped as malformed.
     bad_weights: u64,
+    /// The deterministic mode ([`config::Lockstep`]): plan after `sent` high-level env steps
+    /// with the weights of exactly `acting` updates, the next version held until then.
+    lockstep: Option<config::Lockstep>,
+    sent: u64,
+    acting: u64,
+    /// A new version is in force and not yet planned with (the learner waits for it).
+    switched: bool,
+    next_policy: Option<agent::Policy>,
+    wake_learner: iceoryx2::port::notifier::Notifier<messages::Ipc>,
 }
 
 impl HighNode {
@@ -172,6 +189,13 @@ impl HighNode {
                 None
             },
             wake_replay: bus.wake_notifier("replay")?,
+            lockstep: (config.run.deterministic && learning && !from_checkpoint)
+                .then(|| config::Lockstep::of(config, true)),
+            sent: 0,
+            acting: 0,
+            switched: false,
+            next_policy: None,
+            wake_learner: bus.wake_notifier("high_learner")?,
             high: h.clone(),
             status: None,
             weights: Vec::new(),
@@ -195,10 +219,28 @@ impl HighNode {
             )?
             .map(|h| h.policy_version)
             {
-                if version > self.level.policy_version() || self.level.policy.is_none() {
+                let held = self.next_policy.as_ref().map_or(0, |p| p.version);
+                if self.lockstep.is_some() && version < self.level.policy_version() {
+                    tracing::warn!("deterministic mode: the high-level learner restarted (version {version} after {}); planning free-running from here", self.level.policy_version());
+                    (self.lockstep, self.next_policy) = (None, None);
+                }
+                if self.lockstep.is_some() && self.level.policy.is_some() {
+                    if version > self.level.policy_version() && version != held {
+                        match agent::Params::from_flat(&self.spec, &self.weights) {
+                            Ok(p) => self.next_policy = Some(agent::Policy::new(p, version)),
+                            Err(_) => self.bad_weights += 1,
+                        }
+                    }
+                } else if version > self.level.policy_version() || self.level.policy.is_none() {
                     match agent::Params::from_flat(&self.spec, &self.weights) {
                         Ok(p) => self.level.policy = Some(agent::Policy::new(p, version)),
                         Err(_) => self.bad_weights += 1,
+                    }
+                    if self.lockstep.is_some() && version > 1 {
+                        // A restarted planner joins the schedule where the learner stands.
+                        self.acting = version - 1;
+                        self.sent = self.status.map_or(0, |s| s.high_env_steps);
+                        tracing::warn!("deterministic mode: joined at update {} after {} env steps; from here the run is not identical to another run of its seed", self.acting, self.sent);
                     }
                 }
             }
@@ -220,6 +262,36 @@ impl HighNode {
         Ok(())
     }
 
+    /// Whether the weights the deterministic schedule asks for next are in force (always
+    /// outside it): takes the held version when its turn comes.
+    fn weights_ready(&mut self) -> Result<bool> {
+        let Some(l) = self.lockstep else {
+            return Ok(true);
+        };
+        let need = if self.switched {
+            self.acting
+        } else {
+            l.next_acting(self.acting, self.sent)
+        };
+        if need > self.acting
+            && self
+                .next_policy
+                .as_ref()
+                .is_some_and(|p| p.version == need + 1)
+        {
+            self.level.policy = self.next_policy.take();
+            (self.acting, self.switched) = (need, true);
+            let _ = self.wake_learner.notify();
+        } else if let Some(p) = self
+            .next_policy
+            .as_ref()
+            .filter(|p| need > self.acting && p.version > need + 1)
+        {
+            anyhow::bail!("deterministic mode: the high-level weights of update {need} were never received (version {} arrived first); the run is no longer in lockstep", p.version);
+        }
+        Ok(need == self.acting && self.level.policy_version() == self.acting + 1)
+    }
+
     /// Plans one tick and sends its SMDP transitions (one sample every tick, empty or not, so
     /// the replay can count ticks it never got).
     fn plan(
@@ -229,10 +301,19 @@ impl HighNode {
         obs: &[EnvObs],
         commands: &mut Vec<messages::EnvCommand>,
     ) -> Result<()> {
-        if let Some(s) = self.status {
+        if self.lockstep.is_some() {
+            self.level.epsilon = annealed(&self.high, self.sent);
+        } else if let Some(s) = self.status {
             self.level.epsilon = annealed(&self.high, s.high_env_steps);
         }
         self.level.plan(obs, commands, &mut self.transitions);
+        self.switched = false;
+        // Env steps as the replay counts them: each SMDP transition spans its chain's steps.
+        self.sent += self
+            .transitions
+            .iter()
+            .map(|t| t.steps.max(1) as u64)
+            .sum::<u64>();
         if let Some(p) = &self.transition_pub {
             send(
                 p,

@@ -48,6 +48,15 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut server = ReplayServer::new(&tables, config.run.seed)
         .with_active(&active)
         .with_success_share(rc.success_share, config.executor.rho as f32);
+    if config.run.deterministic {
+        let gate = |on: bool, high: bool, batch: usize| {
+            on.then(|| (config::Lockstep::of(config, high), batch as u64))
+        };
+        server = server.with_lockstep(&[
+            gate(active[0], false, l.batch),
+            gate(active[1], true, h.batch),
+        ]);
+    }
     let env = config.env.env_config().map_err(anyhow::Error::msg)?;
     let high_actions = if config.planner.kind == config::PlannerKind::Dqn {
         config.high_actions().map_err(anyhow::Error::msg)?.len()

@@ -15,7 +15,10 @@ pub mod io;
 
 use std::path::{Path, PathBuf};
 
+use std::collections::VecDeque;
+
 use agent::replay::{RateLimiter, ReplayConfig, Sampled, Table};
+use config::Lockstep;
 use messages::{SampleRequest, SampledTransition, Transition, TABLE_NAMES, TABLE_SKILLS};
 use sim::Rng;
 
@@ -25,6 +28,37 @@ pub struct Slot {
     pub limiter: RateLimiter,
     /// Inserts that arrived while the limiter asked actors to wait (actors stop within a tick).
     pub over_inserts: u64,
+    /// The deterministic mode's hold on this table (`run.deterministic`), or None.
+    pub gate: Option<Gate>,
+}
+
+/// Transitions a table queues in the deterministic mode before it asks actors to wait: far more
+/// than the lockstep lets in flight (a few publish steps of updates).
+pub const QUEUE_BOUND: usize = 1 << 16;
+
+/// In the deterministic mode a table takes its transitions in the order they were sent and
+/// stops taking them while a batch is due and not drawn: each batch is drawn from the table as
+/// it stands after exactly the env steps its update is due at ([`Lockstep`]).
+pub struct Gate {
+    pub lockstep: Lockstep,
+    /// Items per batch: `samples / batch` is the update the next batch serves.
+    pub batch: u64,
+    /// Transitions received and not yet taken in.
+    pub queue: VecDeque<Transition>,
+}
+
+impl Slot {
+    /// The update the table's next batch serves, in the deterministic mode.
+    fn next_update(&self, gate: &Gate) -> u64 {
+        self.table.samples / gate.batch.max(1)
+    }
+
+    /// Deterministic mode: whether the batch of the next update is due (and so inserts wait).
+    pub fn batch_due(&self) -> bool {
+        self.gate
+            .as_ref()
+            .is_some_and(|g| g.lockstep.updates_due(self.table.env_steps) > self.next_update(g))
+    }
 }
 
 impl Slot {
@@ -86,6 +120,7 @@ pub struct ReplayServer {
     /// (`replay.success_share`), and the reward a success passes (`executor.rho`).
     pub success_share: f64,
     pub rho: f32,
+    seed: u64,
 }
 
 impl ReplayServer {
@@ -97,6 +132,7 @@ impl ReplayServer {
                 table: Table::new(config),
                 limiter,
                 over_inserts: 0,
+                gate: None,
             })
             .collect();
         let active = vec![true; tables.len()];
@@ -112,7 +148,35 @@ impl ReplayServer {
             active,
             success_share: 0.0,
             rho: 0.5,
+            seed,
         }
+    }
+
+    /// The deterministic mode: each table with a learner takes its transitions in lockstep with
+    /// that learner's updates (`gates[table]`: its schedule and batch size).
+    pub fn with_lockstep(mut self, gates: &[Option<(Lockstep, u64)>]) -> Self {
+        for (slot, gate) in self.tables.iter_mut().zip(gates) {
+            slot.gate = gate.map(|(lockstep, batch)| Gate {
+                lockstep,
+                batch,
+                queue: VecDeque::new(),
+            });
+        }
+        self
+    }
+
+    /// Whether the tables run in the deterministic mode.
+    pub fn deterministic(&self) -> bool {
+        self.tables.iter().any(|s| s.gate.is_some())
+    }
+
+    /// Transitions received and not yet taken in (deterministic mode).
+    pub fn queued(&self) -> usize {
+        self.tables
+            .iter()
+            .filter_map(|s| s.gate.as_ref())
+            .map(|g| g.queue.len())
+            .sum()
     }
 
     /// Batches of the skills' table draw `share` of their items from its skill successes, those
@@ -158,9 +222,18 @@ impl ReplayServer {
             self.malformed += 1;
             return;
         }
+        if let Some(gate) = slot.gate.as_mut() {
+            gate.queue.push_back(*t);
+            self.take_queued(t.table as usize);
+            return;
+        }
         if !slot.accepting() {
             slot.over_inserts += 1;
         }
+        self.put(t);
+    }
+
+    fn put(&mut self, t: &Transition) {
         // A high-level transition spans the k env steps of its chain.
         let span = if t.table == messages::TABLE_HIGH {
             t.steps.max(1) as u64
@@ -173,12 +246,31 @@ impl ReplayServer {
             .insert_marked(*t, span, success);
     }
 
-    /// Whether actors may go on: every table a learner samples allows the next insert.
+    /// Deterministic mode: takes in a table's queued transitions up to the next due batch.
+    fn take_queued(&mut self, table: usize) {
+        while !self.tables[table].batch_due() {
+            let Some(t) = self.tables[table]
+                .gate
+                .as_mut()
+                .and_then(|g| g.queue.pop_front())
+            else {
+                break;
+            };
+            self.put(&t);
+        }
+    }
+
+    /// Whether actors may go on: every table a learner samples allows the next insert. In the
+    /// deterministic mode the weights they wait for pace them and the tables queue; an actor
+    /// that left the lockstep (a restart) obeys this, and the queue's bound holds it.
     pub fn accepting(&self) -> bool {
-        self.tables
-            .iter()
-            .zip(&self.active)
-            .all(|(slot, &active)| !active || slot.accepting())
+        self.tables.iter().zip(&self.active).all(|(slot, &active)| {
+            !active
+                || match &slot.gate {
+                    Some(g) => g.queue.len() < QUEUE_BOUND,
+                    None => slot.accepting(),
+                }
+        })
     }
 
     pub fn apply_updates(&mut self, req: &SampleRequest) {
@@ -210,22 +302,39 @@ impl ReplayServer {
     /// A batch for `req` if its table's limiter allows it now.
     pub fn try_sample(&mut self, req: &SampleRequest, out: &mut Vec<SampledTransition>) -> bool {
         let n = (req.batch as usize).clamp(1, messages::MAX_BATCH);
-        let Some(slot) = self.tables.get_mut(req.table as usize) else {
+        let table = req.table as usize;
+        let Some(slot) = self.tables.get_mut(table) else {
             return false;
         };
-        if slot.table.is_empty()
-            || !slot
-                .limiter
-                .can_sample(slot.table.env_steps, slot.table.samples, n as u64)
-        {
-            return false;
-        }
+        let mut seeded;
+        let rng = match &slot.gate {
+            Some(gate) => {
+                if slot.table.is_empty() || !slot.batch_due() {
+                    return false;
+                }
+                // Each update's draw has its own stream: the same batch whatever was drawn
+                // from the other tables in between.
+                let update = slot.next_update(gate);
+                seeded = Rng::derived(self.seed ^ (0x5A3F_0000 + table as u64), update);
+                &mut seeded
+            }
+            None => {
+                if slot.table.is_empty()
+                    || !slot
+                        .limiter
+                        .can_sample(slot.table.env_steps, slot.table.samples, n as u64)
+                {
+                    return false;
+                }
+                &mut self.rng
+            }
+        };
         // Only the skills table holds marked items (`success`), and with none marked this is `sample`.
         slot.table.sample_mixed(
             n,
             self.success_share,
             req.beta as f64,
-            &mut self.rng,
+            rng,
             &mut self.sampled,
         );
         out.clear();
@@ -235,6 +344,9 @@ impl ReplayServer {
             weight: s.weight,
             transition: *slot.table.item(s.slot),
         }));
+        if slot.gate.is_some() {
+            self.take_queued(table);
+        }
         true
     }
 

@@ -66,7 +66,8 @@ impl Experiment {
     }
 
     fn run(&self, seed: u64) -> String {
-        format!("{}-placement-s{seed}", self.name)
+        // One entry: NAME-sSEED.
+        format!("{}-s{seed}", self.name)
     }
 }
 

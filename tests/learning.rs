@@ -930,6 +930,66 @@ fn outcome(run: &Run) -> Value {
     eval
 }
 
+/// Threads spinning on every core until the returned flag is set (then joined by `stop`).
+struct BusyLoop {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl BusyLoop {
+    fn start() -> BusyLoop {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let threads = (0..std::thread::available_parallelism().map_or(2, |n| n.get()))
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut x = 0u64;
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        x = std::hint::black_box(
+                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
+                        );
+                    }
+                })
+            })
+            .collect();
+        BusyLoop { stop, threads }
+    }
+
+    fn stop(self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.threads.into_iter().for_each(|t| t.join().unwrap());
+    }
+}
+
+/// The free-running mode beside a busy loop on every core: the quick Placement config's SOS arm
+/// (its skill stage, 400k env steps, as `sos run configs/placement.toml` trains it) composes at
+/// order 2. Its old failure, a run in four to six composing nothing, was the blue skill never
+/// found while ε was wide (docs/findings.md).
+#[test]
+fn a_free_running_sos_arm_beside_a_busy_loop_composes() {
+    let busy = BusyLoop::start();
+    let mut run = Run::spawn_set(
+        "freebusy",
+        include_str!("../configs/placement.toml"),
+        &[
+            "run.deterministic=false",
+            "train.arms=[\"sos\"]",
+            "high.budget_env_steps=0",
+            "train.eval_episodes=200",
+            "train.check_every_env_steps=0",
+        ],
+    );
+    let status = run.wait_exit(Duration::from_secs(900));
+    busy.stop();
+    assert!(status.success(), "training run failed\n{}", run.log());
+    let eval = outcome(&run);
+    let composed = eval["sos"]["by_order"]["2"]["success"].as_f64().unwrap();
+    assert!(
+        composed >= 0.95,
+        "the SOS arm composed {composed} at order 2 beside a busy loop: {eval}"
+    );
+}
+
 /// `run.deterministic`: two training runs of one seed, skills and high level, the second beside
 /// a busy loop on every core, write the same checkpoints byte for byte and the same
 /// `eval.json` (its checks included).
@@ -974,21 +1034,9 @@ check_episodes = 10
         run
     };
     let alone = train("deta");
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let busy: Vec<_> = (0..2)
-        .map(|_| {
-            let stop = stop.clone();
-            std::thread::spawn(move || {
-                let mut x = 0u64;
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
-                }
-            })
-        })
-        .collect();
+    let busy = BusyLoop::start();
     let loaded = train("detb");
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    busy.into_iter().for_each(|t| t.join().unwrap());
+    busy.stop();
     let (a, b) = (learner_files(&alone), learner_files(&loaded));
     assert!(
         a.keys().any(|k| k.contains("high_learner")),

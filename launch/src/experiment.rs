@@ -170,7 +170,12 @@ impl Experiment {
         let mut jobs = Vec::new();
         for d in &domains {
             for seed in config.seeds(seeds) {
-                let run = format!("{name}-{}-s{seed}", d.name);
+                // NAME-ENTRY-sSEED; an experiment of one entry leaves the entry out.
+                let run = if domains.len() == 1 {
+                    format!("{name}-s{seed}")
+                } else {
+                    format!("{name}-{}-s{seed}", d.name)
+                };
                 messages::check_run_name(&run)
                     .map_err(|_| anyhow::anyhow!("experiment name '{name}' makes the run name '{run}': names take letters, digits, '-' and '_', 40 at most"))?;
                 let c = d.run_config(seed)?;

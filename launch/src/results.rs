@@ -84,7 +84,7 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
                 hl_success: f("hl_success"),
                 sketch_success: f("sketch_success").unwrap_or(0.0),
                 per_task,
-                wall_s: wall.values().filter_map(Value::as_f64).sum(),
+                wall_s: crate::train::stage_seconds(&wall),
                 code_version: e.eval["code_version"].as_str().unwrap_or("unknown").into(),
             });
         }

@@ -118,6 +118,13 @@ pub fn run(
         "[sos] {run}: training done in {:.0} s; evaluating",
         started.elapsed().as_secs_f64()
     );
+    // Where the wall time went: each arm's stages, and how much of them waited on a learner.
+    for &arm in config.train.arms() {
+        let line = crate::train::wall_line(&dir.join(arm.name()));
+        if !line.is_empty() {
+            say!("[sos] {run}: arm {arm}: {line}");
+        }
+    }
     crate::eval_cmd::eval(&run, None, false, &[])
 }
 
@@ -153,9 +160,10 @@ fn train_arm(
         crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
         match outcome? {
             Outcome::Finished => say!(
-                "[sos] {part}: arm {arm}, {} done in {:.0} s",
+                "[sos] {part}: arm {arm}, {} done in {:.0} s ({})",
                 stage.name(),
-                stage_started.elapsed().as_secs_f64()
+                stage_started.elapsed().as_secs_f64(),
+                crate::train::wall_line(&state_dir)
             ),
             Outcome::Stopped => {
                 say!("[sos] {part}: stopped during arm {arm} ({})", stage.name());

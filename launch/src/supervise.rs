@@ -444,6 +444,14 @@ impl<'a> Supervisor<'a> {
         if let (Some(c), Outcome::Finished) = (self.checks.as_mut(), &outcome) {
             report_check(&self.run, self.arm, c.poll(true));
         }
+        if self.arm.is_some() {
+            let stage = if self.config.high.enabled {
+                crate::train::Stage::High
+            } else {
+                crate::train::Stage::Skills
+            };
+            crate::train::add_held_time(&self.state_dir, stage, self.agg.held_s);
+        }
         self.write_state()?;
         let Supervisor {
             run,

@@ -151,8 +151,9 @@ pub fn stage_done(stage_config: &RunConfig, stage: Stage) -> bool {
         .exists()
 }
 
-/// The wall seconds an arm's stages took, summed over the starts of the run
-/// (`<arm>/wall.json`: {"skills": s, "high": s}).
+/// The wall seconds an arm's stages took, summed over the starts of the run, and the seconds of
+/// them the actors waited on the learner (`<arm>/wall.json`: {"skills": s, "high": s,
+/// "skills_held": s, "high_held": s}).
 pub fn wall_time(arm_dir: &Path) -> serde_json::Map<String, serde_json::Value> {
     std::fs::read_to_string(arm_dir.join("wall.json"))
         .ok()
@@ -160,10 +161,56 @@ pub fn wall_time(arm_dir: &Path) -> serde_json::Map<String, serde_json::Value> {
         .unwrap_or_default()
 }
 
+/// The wall seconds of an arm's stages, both together.
+pub fn stage_seconds(wall: &serde_json::Map<String, serde_json::Value>) -> f64 {
+    ["skills", "high"]
+        .iter()
+        .filter_map(|k| wall.get(*k).and_then(|v| v.as_f64()))
+        .sum()
+}
+
 /// Adds `seconds` to the stage's wall time (a failure to write is said, never fatal).
 pub fn add_wall_time(arm_dir: &Path, stage: Stage, seconds: f64) {
+    add_seconds(
+        arm_dir,
+        if stage.high() { "high" } else { "skills" },
+        seconds,
+    );
+}
+
+/// Adds `seconds` to the time the stage's actors waited on its learner.
+pub fn add_held_time(arm_dir: &Path, stage: Stage, seconds: f64) {
+    add_seconds(
+        arm_dir,
+        if stage.high() {
+            "high_held"
+        } else {
+            "skills_held"
+        },
+        seconds,
+    );
+}
+
+/// Where an arm's wall time went, in a line: each stage's seconds and the share of them its
+/// actors waited on the learner.
+pub fn wall_line(arm_dir: &Path) -> String {
+    let wall = wall_time(arm_dir);
+    let f = |k: &str| wall.get(k).and_then(|v| v.as_f64());
+    ["skills", "high"]
+        .iter()
+        .filter_map(|&stage| {
+            let s = f(stage)?;
+            let held = f(&format!("{stage}_held")).map_or(String::new(), |h| {
+                format!(", learner-bound {:.0}%", 100.0 * (h / s.max(1e-9)).min(1.0))
+            });
+            Some(format!("{stage} {s:.0} s{held}"))
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
+fn add_seconds(arm_dir: &Path, key: &str, seconds: f64) {
     let mut wall = wall_time(arm_dir);
-    let key = if stage.high() { "high" } else { "skills" };
     let total = wall.get(key).and_then(|v| v.as_f64()).unwrap_or(0.0) + seconds;
     wall.insert(key.into(), total.into());
     if let Err(e) = crate::runs::write_atomic(

@@ -136,8 +136,10 @@ pub enum NodeDetail {
         /// Skills cut by the step limit.
         timed_out: u32,
         policy_version: u64,
-        /// Ticks held back by the replay's rate limiter.
-        held_ticks: u64,
+        /// Microseconds, since the executor started, that a tick ready to act on waited: on the
+        /// replay's rate limiter, or in the deterministic mode on the weights the schedule names
+        /// (the actors waiting on the learner).
+        held_us: u64,
         /// Actions chosen before any policy arrived.
         without_policy: u64,
     },
@@ -289,11 +291,11 @@ impl Record {
                     NodeDetail::Executor {
                         timed_out,
                         policy_version,
-                        held_ticks,
+                        held_us,
                         without_policy,
                     } => {
                         (m.steps, m.episode, m.start_unix_ms, m.end_unix_ms) =
-                            (timed_out, policy_version, held_ticks, without_policy)
+                            (timed_out, policy_version, held_us, without_policy)
                     }
                     NodeDetail::Replay {
                         missed_ticks,
@@ -394,7 +396,7 @@ impl Record {
                     NODE_EXECUTOR => NodeDetail::Executor {
                         timed_out: m.steps,
                         policy_version: m.episode,
-                        held_ticks: m.start_unix_ms,
+                        held_us: m.start_unix_ms,
                         without_policy: m.end_unix_ms,
                     },
                     NODE_REPLAY => NodeDetail::Replay {
@@ -514,7 +516,7 @@ mod tests {
             node(NodeDetail::Executor {
                 timed_out: 5,
                 policy_version: 123_456_789,
-                held_ticks: 17,
+                held_us: 17,
                 without_policy: 3,
             }),
             node(NodeDetail::Replay {

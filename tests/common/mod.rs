@@ -109,10 +109,28 @@ impl Run {
         (run, std::fs::File::from(reader))
     }
 
+    /// Starts `sos run` in a fresh folder with each of `set` as `--set`.
+    pub fn spawn_set(test: &str, config: &str, set: &[&str]) -> Run {
+        let folder = test_folder(test);
+        let log = std::fs::File::create(folder.path().join("launcher.log")).unwrap();
+        Run::spawn_args(folder, test, config, set, Stdio::null(), Stdio::from(log))
+    }
+
     fn spawn_with(
         folder: tempfile::TempDir,
         test: &str,
         config: &str,
+        stdout: Stdio,
+        stderr: Stdio,
+    ) -> Run {
+        Run::spawn_args(folder, test, config, &[], stdout, stderr)
+    }
+
+    fn spawn_args(
+        folder: tempfile::TempDir,
+        test: &str,
+        config: &str,
+        set: &[&str],
         stdout: Stdio,
         stderr: Stdio,
     ) -> Run {
@@ -121,6 +139,7 @@ impl Run {
         std::fs::write(dir.join("run.toml"), config).unwrap();
         let launcher = Command::new(sos_bin())
             .args(["run", "run.toml", "--name", &name])
+            .args(set.iter().flat_map(|s| ["--set", s]))
             .current_dir(&dir)
             .stdin(Stdio::null())
             .stdout(stdout)

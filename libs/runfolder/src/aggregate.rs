@@ -69,6 +69,9 @@ pub struct Snapshot {
     /// Env tick round trip over the last second (µs).
     pub tick_p50_us: u32,
     pub tick_p99_us: u32,
+    /// The share of the last second the executor's ready ticks waited (on the replay's rate
+    /// limiter, or in the deterministic mode on the weights): the actors waiting on the learner.
+    pub actors_held: Option<f32>,
     pub window: Stats,
     pub by_task: BTreeMap<String, Stats>,
     pub by_order: BTreeMap<String, Stats>,
@@ -176,6 +179,12 @@ pub struct Aggregator {
     /// Every node heard (name, pid): when its newest heartbeat arrived (unix ms), and a
     /// bridge's figures.
     heard: BTreeMap<(&'static str, u32), (u64, Option<BridgeStats>)>,
+    /// The executor's newest word on its waits: (pid, held µs, when it arrived, unix ms).
+    executor_held: Option<(u32, u64, u64)>,
+    /// The share of the last interval between executor heartbeats its ticks waited.
+    actors_held: Option<f32>,
+    /// Seconds the executor's ticks waited, over every executor process heard.
+    pub held_s: f64,
 }
 
 fn order_label(o: u8) -> String {
@@ -210,6 +219,9 @@ impl Aggregator {
             partial_history: false,
             bad_records: 0,
             heard: BTreeMap::new(),
+            executor_held: None,
+            actors_held: None,
+            held_s: 0.0,
         }
     }
 
@@ -288,6 +300,23 @@ impl Aggregator {
                     self.heard.retain(|_, (t, _)| *t >= cutoff);
                 }
                 self.heard.insert((name, n.pid), (now_ms, bridge));
+                if let NodeDetail::Executor { held_us, .. } = n.detail {
+                    // Its count is the process's own: a new pid starts from 0.
+                    let base = match self.executor_held {
+                        Some((pid, us, _)) if pid == n.pid && held_us >= us => us,
+                        Some((pid, _, _)) if pid == n.pid => return,
+                        _ => 0,
+                    };
+                    let dt = held_us - base;
+                    if let Some((pid, _, t0)) = self.executor_held {
+                        if pid == n.pid && now_ms > t0 {
+                            self.actors_held =
+                                Some((dt as f64 / 1000.0 / (now_ms - t0) as f64).min(1.0) as f32);
+                        }
+                    }
+                    self.held_s += dt as f64 / 1e6;
+                    self.executor_held = Some((n.pid, held_us, now_ms));
+                }
                 let NodeDetail::Env {
                     episodes,
                     tick_p50_us,
@@ -430,6 +459,7 @@ impl Aggregator {
             tick: self.tick,
             tick_p50_us: self.tick_us.0,
             tick_p99_us: self.tick_us.1,
+            actors_held: self.actors_held,
             window: Stats::of(window.iter().copied()),
             by_task: by_task
                 .into_iter()
@@ -504,7 +534,7 @@ pub fn progress_line(s: &Snapshot, budget: u64) -> String {
         line += &format!(
             ", replay {} (actors held {:.0}%)",
             r.size,
-            100.0 * r.actor_blocked
+            100.0 * s.actors_held.unwrap_or(r.actor_blocked)
         );
         if r.high_size > 0 {
             line += &format!(", high-level table {}", r.high_size);
@@ -585,7 +615,7 @@ mod tests {
             detail: NodeDetail::Executor {
                 timed_out: 0,
                 policy_version: 0,
-                held_ticks: 0,
+                held_us: 0,
                 without_policy: 0,
             },
         });

@@ -81,7 +81,9 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let mut statuses = Vec::new();
     let mut weights = Vec::new();
     // Samples dropped as malformed before they could hide a good one of the same stream.
-    let (mut bad_weights, mut bad_samples, mut held_ticks) = (0u64, 0u64, 0u64);
+    let (mut bad_weights, mut bad_samples, mut held_us) = (0u64, 0u64, 0u64);
+    // Since when a tick ready to act on has waited (None: it has not).
+    let mut held_since: Option<Instant> = None;
     let (obs_len, skills) = (env_config.obs_len(), env_config.domain().num_skills());
     let weights_len = agent::net::param_count(&spec);
     let (mut obs, mut obs_tick): (Vec<EnvObs>, Option<u64>) = (Vec::new(), None);
@@ -91,11 +93,11 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     let needs_commands = backend != Backend::Random;
     let mut beats = nodekit::Heartbeat::new();
     let send_heartbeat =
-        |exec: &Executor, acted_tick: Option<u64>, ticks, bad, foreign, held_ticks| {
+        |exec: &Executor, acted_tick: Option<u64>, ticks, bad, foreign, held_us| {
             send(
                 &metric_pub,
                 bus.header(acted_tick.unwrap_or(0), 0),
-                &[heartbeat(exec, acted_tick, ticks, bad, foreign, held_ticks).encode()],
+                &[heartbeat(exec, acted_tick, ticks, bad, foreign, held_us).encode()],
             )
         };
     while bus.alive() {
@@ -224,11 +226,14 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         let ready = obs_tick.is_some()
             && obs_tick != acted_tick
             && (!needs_commands || cmd_tick == obs_tick);
-        let ready = ready && weights_ok;
-        if ready && !replay_ok {
-            held_ticks += 1;
+        if ready && !(replay_ok && weights_ok) {
+            held_since.get_or_insert_with(Instant::now);
         }
+        let ready = ready && weights_ok;
         if ready && replay_ok {
+            if let Some(t) = held_since.take() {
+                held_us += t.elapsed().as_micros() as u64;
+            }
             // ε counts the env steps the replay took in; in the deterministic mode those this
             // executor sent (the same count, free of the status word's timing).
             let steps = if lockstep.is_some() {
@@ -267,7 +272,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 ticks,
                 bad_weights + bad_samples,
                 foreign,
-                held_ticks,
+                held_us,
             )?;
         }
     }
@@ -279,7 +284,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         ticks,
         bad_weights + bad_samples,
         foreign,
-        held_ticks,
+        held_us,
     )?;
     Ok(())
 }
@@ -290,7 +295,7 @@ fn heartbeat(
     ticks: u64,
     bad: u64,
     foreign: u64,
-    held_ticks: u64,
+    held_us: u64,
 ) -> Record {
     let st = exec.stats;
     Record::Node(NodeRecord {
@@ -303,7 +308,7 @@ fn heartbeat(
         detail: NodeDetail::Executor {
             timed_out: st.timed_out as u32,
             policy_version: exec.policy_version(),
-            held_ticks,
+            held_us,
             without_policy: st.without_policy,
         },
     })

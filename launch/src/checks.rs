@@ -233,6 +233,7 @@ impl Checks {
                     rho: e.rho,
                     step_limit: e.skill_step_limit,
                     loop_guard: e.loop_guard.composing(),
+                    block_unchanged: arm_config.high.block_unchanged,
                 };
                 (
                     Composer::High {

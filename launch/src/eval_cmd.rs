@@ -241,6 +241,7 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
                 rho: high.executor.rho,
                 step_limit: high.executor.skill_step_limit,
                 loop_guard: high.executor.loop_guard.composing(),
+                block_unchanged: high.high.block_unchanged,
             };
             let with = skills
                 .as_ref()

@@ -179,6 +179,7 @@ fn local_config(
             rho: high.executor.rho,
             step_limit: high.executor.skill_step_limit,
             loop_guard: high.executor.loop_guard.composing(),
+            block_unchanged: high.high.block_unchanged,
         },
         envs: high.env.envs,
         batch: d.batch,

@@ -167,6 +167,9 @@ pub struct ChainRule {
     pub step_limit: u32,
     /// The skills run under a [`LoopGuard`], cleared at every chain's start (`executor.loop_guard`).
     pub loop_guard: bool,
+    /// A chain that ended where it began is not offered again until the observation changes
+    /// (`high.block_unchanged`).
+    pub block_unchanged: bool,
 }
 
 /// Runs `episodes` episodes of `config`'s task with the greedy high-level DQN `high` choosing
@@ -275,7 +278,7 @@ pub fn compose_high(
             if chain_ends(r1, r.done(), *n, rule.rho, rule.step_limit) {
                 current[i] = None;
                 envs[i].write_obs(&mut obs[i]);
-                progress[i].ended(r1 > rule.rho, obs[i] == started[i]);
+                progress[i].ended(r1 > rule.rho, rule.block_unchanged && obs[i] == started[i]);
             }
             if tally.count(i, &r) {
                 envs[i].reset(&mut rngs[i]);

@@ -272,7 +272,7 @@ pub fn train_high(
                 let run = running[i].take().expect("just used");
                 let mut next = vec![0u8; obs_len];
                 envs[i].write_obs(&mut next);
-                progress[i].ended(r1 > c.rule.rho, next == run.start);
+                progress[i].ended(r1 > c.rule.rho, c.rule.block_unchanged && next == run.start);
                 let next_mask = if c.target_mask {
                     progress[i].mask(
                         &c.actions,
@@ -383,6 +383,7 @@ mod tests {
                 rho: 0.5,
                 step_limit: 50,
                 loop_guard: false,
+                block_unchanged: true,
             },
             envs: 16,
             batch: 32,

@@ -537,6 +537,11 @@ pub struct HighSection {
     /// there (those `offer` offers and the no-op rule leaves), as acting does; false: over all
     /// (an action never open still takes part with whatever value it was never trained off).
     pub target_mask: bool,
+    /// A chain that ended on the observation it began from (a tool used again in place, a
+    /// pickup with nothing there) is not offered again until the observation changes, in
+    /// training, the checks and `sos eval`. Not in the paper, whose high level may choose every
+    /// chain every time: false poses its problem.
+    pub block_unchanged: bool,
     /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
@@ -570,6 +575,7 @@ impl Default for HighSection {
             skill_step_limit: 0,
             offer: agent::Offer::All,
             target_mask: false,
+            block_unchanged: true,
             restart: RestartPolicy::OnFailure,
         }
     }

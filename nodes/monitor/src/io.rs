@@ -395,7 +395,7 @@ pub fn view(s: &Snapshot) -> String {
             r.size,
             r.inserts_per_s,
             r.samples_per_s,
-            100.0 * r.actor_blocked
+            100.0 * s.actors_held.unwrap_or(r.actor_blocked)
         );
         if r.high_size > 0 {
             let _ = writeln!(

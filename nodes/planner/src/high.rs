@@ -77,6 +77,9 @@ pub struct HighLevel {
     pub warmup_random: bool,
     /// Each transition carries the actions closed at s' (`high.target_mask`).
     pub target_mask: bool,
+    /// A chain that ended where it began is not offered again until the observation changes
+    /// (`high.block_unchanged`).
+    pub block_unchanged: bool,
     rng: Rng,
     pending: Vec<usize>,
     /// The actions chosen this tick, one per pending env.
@@ -107,6 +110,7 @@ impl HighLevel {
             epsilon: 0.0,
             warmup_random: false,
             target_mask: false,
+            block_unchanged: true,
             rng: Rng::derived(seed, 0x41_6E),
             pending: Vec::new(),
             chosen: Vec::new(),
@@ -158,7 +162,10 @@ impl HighLevel {
                     .get(chain.first() as usize)
                     .is_some_and(|&x| x as f64 > self.rho);
                 let n = (r.obs_len.min(o.obs_len) as usize).min(MAX_OBS_LEN);
-                self.progress[i].ended(succeeded, r.start[..n] == o.obs[..n]);
+                self.progress[i].ended(
+                    succeeded,
+                    self.block_unchanged && r.start[..n] == o.obs[..n],
+                );
                 if self.target_mask {
                     // What the next choice at s' may take (`decide`'s mask).
                     t.next_mask =

@@ -159,6 +159,7 @@ impl HighNode {
         let from_checkpoint = !config.planner.checkpoint.is_empty();
         level.warmup_random = h.warmup_random && !from_checkpoint;
         level.target_mask = h.target_mask;
+        level.block_unchanged = h.block_unchanged;
         let weights_sub = if from_checkpoint {
             let path = std::path::Path::new(&config.planner.checkpoint);
             let (params, meta) = agent::learner::load_policy_with_meta(path, &spec)

@@ -30,7 +30,7 @@ mod settings;
 
 pub use experiment::*;
 pub use keys::{known_keys, nearest};
-pub use lockstep::Lockstep;
+pub use lockstep::{Follower, Lockstep};
 pub use sections::*;
 pub use settings::*;
 

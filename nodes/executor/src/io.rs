@@ -66,14 +66,10 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         None
     };
     let sends_transitions = config.learner.enabled;
-    // The deterministic mode ([`config::Lockstep`]): act after `sent` env steps with the weights
-    // of exactly `acting` updates, the next version held until the schedule reaches it.
-    let mut lockstep = (config.run.deterministic && weights_sub.is_some())
-        .then(|| config::Lockstep::of(config, false));
-    // `switched`: a new version is in force and not yet acted with (the learner waits for it
-    // before it publishes the next one, so the schedule moves on only after it is).
-    let (mut sent, mut acting, mut switched) = (0u64, 0u64, false);
-    let mut next_policy: Option<agent::Policy> = None;
+    // The deterministic mode ([`config::Lockstep`]): act with the weights the schedule names.
+    let mut lockstep: Option<config::Follower<agent::Policy>> = (config.run.deterministic
+        && weights_sub.is_some())
+    .then(|| config::Follower::new(config::Lockstep::of(config, false)));
     let mut status: Option<ReplayStatus> = None;
     // When the replay's word last changed here (None until a second word: the first one a new
     // subscriber gets is the stream's history, which a dead replay leaves behind).
@@ -140,30 +136,31 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             )?
             .map(|h| h.policy_version)
             {
-                let held = next_policy.as_ref().map_or(0, |p| p.version);
-                if lockstep.is_some() && version < exec.policy_version() {
+                let in_force = exec.policy_version();
+                if lockstep.is_some() && version < in_force {
                     // A restarted learner: its schedule no longer meets this one's.
-                    tracing::warn!("deterministic mode: the learner restarted (version {version} after {}); acting free-running from here", exec.policy_version());
-                    (lockstep, next_policy) = (None, None);
+                    tracing::warn!("deterministic mode: the learner restarted (version {version} after {in_force}); acting free-running from here");
+                    lockstep = None;
                 }
-                if lockstep.is_some() && exec.policy.is_some() {
-                    if version > exec.policy_version() && version != held {
+                let holding = lockstep.is_some() && exec.policy.is_some();
+                if holding {
+                    let f = lockstep.as_mut().expect("holding implies the lockstep");
+                    if f.wants(version, in_force) {
                         match agent::Params::from_flat(&spec, &weights) {
-                            Ok(p) => next_policy = Some(agent::Policy::new(p, version)),
+                            Ok(p) => f.hold(version, agent::Policy::new(p, version)),
                             Err(_) => bad_weights += 1,
                         }
                     }
-                } else if version > exec.policy_version() || exec.policy.is_none() {
+                } else if version > in_force || exec.policy.is_none() {
                     match agent::Params::from_flat(&spec, &weights) {
                         Ok(p) => exec.policy = Some(agent::Policy::new(p, version)),
                         Err(_) => bad_weights += 1,
                     }
-                    if lockstep.is_some() && version > 1 {
+                    if let Some(f) = lockstep.as_mut().filter(|_| version > 1) {
                         // A restarted executor joins the schedule where the learner stands:
                         // the run goes on, no longer identical to another of its seed.
-                        acting = version - 1;
-                        sent = status.map_or(0, |s| s.inserts);
-                        tracing::warn!("deterministic mode: joined at update {acting} after {sent} env steps; from here the run is not identical to another run of its seed");
+                        f.join(version, status.map_or(0, |s| s.inserts));
+                        tracing::warn!("deterministic mode: joined at update {} after {} env steps; from here the run is not identical to another run of its seed", f.acting, f.sent);
                     }
                 }
             }
@@ -186,7 +183,7 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                         .is_some_and(|(old, new)| new.inserts < old.inserts)
                 {
                     tracing::warn!("deterministic mode: the replay restarted from a snapshot; acting free-running from here");
-                    (lockstep, next_policy) = (None, None);
+                    lockstep = None;
                 }
                 if status.is_some() && new != status {
                     status_changed = Some(Instant::now());
@@ -200,26 +197,18 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         let replay_ok = status_sub.is_none()
             || ((lockstep.is_some() || status.is_some_and(|s| s.accepting != 0))
                 && status_changed.is_some_and(|t| t.elapsed() < STATUS_FRESH));
-        let weights_ok = match &lockstep {
+        let weights_ok = match lockstep.as_mut() {
             None => true,
-            Some(l) => {
-                let need = if switched {
-                    acting
-                } else {
-                    l.next_acting(acting, sent)
-                };
-                if need > acting && next_policy.as_ref().is_some_and(|p| p.version == need + 1) {
-                    exec.policy = next_policy.take();
-                    (acting, switched) = (need, true);
+            Some(f) => {
+                let (taken, ready) = f
+                    .advance(exec.policy_version())
+                    .map_err(anyhow::Error::msg)?;
+                if taken.is_some() {
+                    exec.policy = taken;
                     // The learner publishes the next version once it sees this one acted with.
                     let _ = wake_learner.notify();
-                } else if let Some(p) = next_policy
-                    .as_ref()
-                    .filter(|p| need > acting && p.version > need + 1)
-                {
-                    anyhow::bail!("deterministic mode: the weights of update {need} were never received (version {} arrived first); the run is no longer in lockstep", p.version);
                 }
-                need == acting && exec.policy_version() == acting + 1
+                ready
             }
         };
         // Commands of an older tick never serve a newer observation: wait for this tick's.
@@ -236,8 +225,8 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             }
             // ε counts the env steps the replay took in; in the deterministic mode those this
             // executor sent (the same count, free of the status word's timing).
-            let steps = if lockstep.is_some() {
-                sent
+            let steps = if let Some(f) = &lockstep {
+                f.sent
             } else {
                 status.map_or(ticks * k as u64, |s| s.inserts)
             };
@@ -246,7 +235,6 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
                 cmds.clear();
             }
             exec.act(&obs, &cmds, &mut actions, &mut transitions);
-            switched = false;
             let tick = obs_tick.unwrap();
             let version = exec.policy_version();
             send(&action_pub, bus.header(tick, version), &actions)?;
@@ -255,8 +243,14 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
             // started), so that the replay can count ticks it never received.
             if sends_transitions {
                 send(&transition_pub, bus.header(tick, version), &transitions)?;
-                sent += transitions.len() as u64;
                 let _ = wake_replay.notify();
+            }
+            if let Some(f) = lockstep.as_mut() {
+                f.acted(if sends_transitions {
+                    transitions.len() as u64
+                } else {
+                    0
+                });
             }
             acted_tick = obs_tick;
             ticks += 1;

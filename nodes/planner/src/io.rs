@@ -129,14 +129,8 @@ struct HighNode {
     transitions: Vec<messages::Transition>,
     /// Weights and statuses dropped as malformed.
     bad_weights: u64,
-    /// The deterministic mode ([`config::Lockstep`]): plan after `sent` high-level env steps
-    /// with the weights of exactly `acting` updates, the next version held until then.
-    lockstep: Option<config::Lockstep>,
-    sent: u64,
-    acting: u64,
-    /// A new version is in force and not yet planned with (the learner waits for it).
-    switched: bool,
-    next_policy: Option<agent::Policy>,
+    /// The deterministic mode ([`config::Lockstep`]): plan with the weights the schedule names.
+    lockstep: Option<config::Follower<agent::Policy>>,
     wake_learner: iceoryx2::port::notifier::Notifier<messages::Ipc>,
 }
 
@@ -191,11 +185,7 @@ impl HighNode {
             },
             wake_replay: bus.wake_notifier("replay")?,
             lockstep: (config.run.deterministic && learning && !from_checkpoint)
-                .then(|| config::Lockstep::of(config, true)),
-            sent: 0,
-            acting: 0,
-            switched: false,
-            next_policy: None,
+                .then(|| config::Follower::new(config::Lockstep::of(config, true))),
             wake_learner: bus.wake_notifier("high_learner")?,
             high: h.clone(),
             status: None,
@@ -220,28 +210,33 @@ impl HighNode {
             )?
             .map(|h| h.policy_version)
             {
-                let held = self.next_policy.as_ref().map_or(0, |p| p.version);
-                if self.lockstep.is_some() && version < self.level.policy_version() {
-                    tracing::warn!("deterministic mode: the high-level learner restarted (version {version} after {}); planning free-running from here", self.level.policy_version());
-                    (self.lockstep, self.next_policy) = (None, None);
+                let in_force = self.level.policy_version();
+                if self.lockstep.is_some() && version < in_force {
+                    tracing::warn!("deterministic mode: the high-level learner restarted (version {version} after {in_force}); planning free-running from here");
+                    self.lockstep = None;
                 }
-                if self.lockstep.is_some() && self.level.policy.is_some() {
-                    if version > self.level.policy_version() && version != held {
+                let holding = self.lockstep.is_some() && self.level.policy.is_some();
+                if holding {
+                    let f = self
+                        .lockstep
+                        .as_mut()
+                        .expect("holding implies the lockstep");
+                    if f.wants(version, in_force) {
                         match agent::Params::from_flat(&self.spec, &self.weights) {
-                            Ok(p) => self.next_policy = Some(agent::Policy::new(p, version)),
+                            Ok(p) => f.hold(version, agent::Policy::new(p, version)),
                             Err(_) => self.bad_weights += 1,
                         }
                     }
-                } else if version > self.level.policy_version() || self.level.policy.is_none() {
+                } else if version > in_force || self.level.policy.is_none() {
                     match agent::Params::from_flat(&self.spec, &self.weights) {
                         Ok(p) => self.level.policy = Some(agent::Policy::new(p, version)),
                         Err(_) => self.bad_weights += 1,
                     }
-                    if self.lockstep.is_some() && version > 1 {
+                    let sent = self.status.map_or(0, |s| s.high_env_steps);
+                    if let Some(f) = self.lockstep.as_mut().filter(|_| version > 1) {
                         // A restarted planner joins the schedule where the learner stands.
-                        self.acting = version - 1;
-                        self.sent = self.status.map_or(0, |s| s.high_env_steps);
-                        tracing::warn!("deterministic mode: joined at update {} after {} env steps; from here the run is not identical to another run of its seed", self.acting, self.sent);
+                        f.join(version, sent);
+                        tracing::warn!("deterministic mode: joined at update {} after {} env steps; from here the run is not identical to another run of its seed", f.acting, f.sent);
                     }
                 }
             }
@@ -266,31 +261,17 @@ impl HighNode {
     /// Whether the weights the deterministic schedule asks for next are in force (always
     /// outside it): takes the held version when its turn comes.
     fn weights_ready(&mut self) -> Result<bool> {
-        let Some(l) = self.lockstep else {
+        let Some(f) = self.lockstep.as_mut() else {
             return Ok(true);
         };
-        let need = if self.switched {
-            self.acting
-        } else {
-            l.next_acting(self.acting, self.sent)
-        };
-        if need > self.acting
-            && self
-                .next_policy
-                .as_ref()
-                .is_some_and(|p| p.version == need + 1)
-        {
-            self.level.policy = self.next_policy.take();
-            (self.acting, self.switched) = (need, true);
+        let (taken, ready) = f
+            .advance(self.level.policy_version())
+            .map_err(|e| anyhow::anyhow!("high level: {e}"))?;
+        if taken.is_some() {
+            self.level.policy = taken;
             let _ = self.wake_learner.notify();
-        } else if let Some(p) = self
-            .next_policy
-            .as_ref()
-            .filter(|p| need > self.acting && p.version > need + 1)
-        {
-            anyhow::bail!("deterministic mode: the high-level weights of update {need} were never received (version {} arrived first); the run is no longer in lockstep", p.version);
         }
-        Ok(need == self.acting && self.level.policy_version() == self.acting + 1)
+        Ok(ready)
     }
 
     /// Plans one tick and sends its SMDP transitions (one sample every tick, empty or not, so
@@ -302,19 +283,16 @@ impl HighNode {
         obs: &[EnvObs],
         commands: &mut Vec<messages::EnvCommand>,
     ) -> Result<()> {
-        if self.lockstep.is_some() {
-            self.level.epsilon = annealed(&self.high, self.sent);
+        if let Some(f) = &self.lockstep {
+            self.level.epsilon = annealed(&self.high, f.sent);
         } else if let Some(s) = self.status {
             self.level.epsilon = annealed(&self.high, s.high_env_steps);
         }
         self.level.plan(obs, commands, &mut self.transitions);
-        self.switched = false;
-        // Env steps as the replay counts them: each SMDP transition spans its chain's steps.
-        self.sent += self
-            .transitions
-            .iter()
-            .map(|t| t.steps.max(1) as u64)
-            .sum::<u64>();
+        if let Some(f) = self.lockstep.as_mut() {
+            // Env steps as the replay counts them: each SMDP transition spans its chain's steps.
+            f.acted(self.transitions.iter().map(|t| t.steps.max(1) as u64).sum());
+        }
         if let Some(p) = &self.transition_pub {
             send(
                 p,

@@ -13,9 +13,8 @@
 
 pub mod io;
 
-use std::path::{Path, PathBuf};
-
 use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 
 use agent::replay::{RateLimiter, ReplayConfig, Sampled, Table};
 use config::Lockstep;
@@ -59,9 +58,7 @@ impl Slot {
             .as_ref()
             .is_some_and(|g| g.lockstep.updates_due(self.table.env_steps) > self.next_update(g))
     }
-}
 
-impl Slot {
     /// Whether the limiter allows the next insert (limiters count env steps).
     pub fn accepting(&self) -> bool {
         self.limiter
@@ -163,20 +160,6 @@ impl ReplayServer {
             });
         }
         self
-    }
-
-    /// Whether the tables run in the deterministic mode.
-    pub fn deterministic(&self) -> bool {
-        self.tables.iter().any(|s| s.gate.is_some())
-    }
-
-    /// Transitions received and not yet taken in (deterministic mode).
-    pub fn queued(&self) -> usize {
-        self.tables
-            .iter()
-            .filter_map(|s| s.gate.as_ref())
-            .map(|g| g.queue.len())
-            .sum()
     }
 
     /// Batches of the skills' table draw `share` of their items from its skill successes, those

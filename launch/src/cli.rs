@@ -72,6 +72,9 @@ pub enum Command {
     TrainHigh(TrainHighArgs),
     /// Every key a run config takes: its default, the paper's value and what it does.
     Keys(KeysArgs),
+    /// Read run configs as a run reads them (every default filled in).
+    #[command(subcommand)]
+    Config(ConfigCommand),
     /// Sample, replay and render layouts of the two domains.
     #[command(subcommand)]
     Env(EnvCommand),
@@ -106,6 +109,10 @@ pub struct TrainHighArgs {
     /// Also write the checks and the evaluation to this file, as JSON lines.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also write the trained high level's checkpoint into this folder (what `planner.checkpoint`
+    /// and the `high_trace` example read).
+    #[arg(long)]
+    pub save: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -206,6 +213,24 @@ pub struct KeysArgs {
     /// The whole reference as Markdown (docs/configuration.md).
     #[arg(long)]
     pub markdown: bool,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ConfigCommand {
+    /// Every key whose value differs between two configs, as the runs read them.
+    #[command(
+        after_help = "Example:\n  sos config diff configs/paper/crafting.toml configs/crafting.toml"
+    )]
+    Diff(ConfigDiffArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ConfigDiffArgs {
+    pub a: PathBuf,
+    pub b: PathBuf,
+    /// section.key=value settings applied to both (e.g. train.skills=oracle).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -444,6 +469,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Logs(a) => crate::logs_cmd::logs(&a),
         Command::Export(a) => crate::export_cmd::export(&a),
+        Command::Config(ConfigCommand::Diff(a)) => crate::config_cmd::diff(&a),
         Command::Keys(a) => {
             if a.markdown {
                 crate::say::print(&config::reference::markdown());

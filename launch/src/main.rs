@@ -13,6 +13,7 @@ mod bench_bridge;
 mod bench_learner;
 mod checks;
 mod cli;
+mod config_cmd;
 mod control;
 mod env_cmd;
 mod eval_cmd;

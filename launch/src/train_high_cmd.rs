@@ -105,6 +105,16 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
     if let Some(e) = write_err {
         return Err(e).context("writing the checks to --out");
     }
+    if let Some(dir) = &a.save {
+        let path = learner
+            .save_checkpoint(
+                dir,
+                serde_json::json!({"arm": a.arm.to_string(), "env_steps": c.budget_env_steps}),
+                1,
+            )
+            .with_context(|| format!("saving the high level into {}", dir.display()))?;
+        say!("[sos] the high level saved as {}", path.display());
+    }
     let episodes = a.episodes.unwrap_or(config.train.eval_episodes);
     say!(
         "[sos] trained in {:.0} s; evaluating",

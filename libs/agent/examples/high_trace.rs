@@ -2,7 +2,8 @@
 // exact oracle skills (or, with --skills=DIR, the learned skills of that checkpoint folder), with
 // the Q of each action at each choice. ACTIONS is the chain list of `high.actions = "chains"`
 // (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
-//   target/release/examples/high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=ARM_DIR/learner] [--offer=pending] [--trained=CHAINS]
+//   target/release/examples/high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=ARM_DIR/learner] [--offer=pending] [--trained=CHAINS] [--block=false]
+// (--block=false: a chain that changed nothing may be chosen again, `high.block_unchanged = false`).
 mod common;
 
 use agent::eval::chain_ends;
@@ -12,7 +13,7 @@ use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Task};
 
 fn main() {
-    let a = common::args("high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=DIR] [--offer=OFFER] [--trained=CHAINS]", &["skills", "offer", "trained"], 3);
+    let a = common::args("high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=DIR] [--offer=OFFER] [--trained=CHAINS] [--block=false]", &["skills", "offer", "trained", "block"], 3);
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
     // --offer=all, sketch, pending or ready: `high.offer`, read as the config reads it.
@@ -60,6 +61,7 @@ fn main() {
             .map(|n| format!("{n}…"))
             .collect(),
     };
+    let block = common::option("block").is_none_or(|v| v != "false");
     let episodes: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
     let (_, high, _) =
         agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
@@ -159,7 +161,7 @@ fn main() {
                 env.write_obs(&mut obs);
                 progress.ended(
                     r.skill_rewards[chain.first() as usize] > 0.5,
-                    obs == started,
+                    block && obs == started,
                 );
             }
             if r.done() {

@@ -229,6 +229,82 @@ pub struct Spec {
     /// agent, which the objects alone do not show. Meant for `positions` false.
     #[serde(default)]
     pub object_local: bool,
+    /// The high level's head (`high.head`): each chain's parent action, whose advantage its own
+    /// adds to (none: the dueling head of every action alone; [`Spec::with_shared_first`]).
+    #[serde(default, skip_serializing_if = "Parents::is_none")]
+    pub parents: Parents,
+}
+
+/// Per action, the action whose advantage its own adds to: ψ(s, a) = V(s) + u_a − mean(u), with
+/// u_a = A_a + A_parent(a) (A_a alone for an action without one). Over chains, a chain's parent
+/// is its first skill alone: ψ(s, g1 → g2) = V(s) + A(s, g1) + A(s, g1 → g2), so every chain
+/// starting with g1 moves the value they share. The same function class as the plain dueling
+/// head (a fixed linear map of the advantages); what it changes is what one update teaches.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct Parents([u8; MAX_HIGH_ACTIONS]);
+
+impl Default for Parents {
+    fn default() -> Self {
+        Parents([0; MAX_HIGH_ACTIONS])
+    }
+}
+
+impl Parents {
+    /// Action a's parent.
+    pub fn of(&self, a: usize) -> Option<usize> {
+        self.0
+            .get(a)
+            .and_then(|&p| p.checked_sub(1))
+            .map(usize::from)
+    }
+
+    pub fn is_none(&self) -> bool {
+        self.0.iter().all(|&p| p == 0)
+    }
+
+    /// Each of `chains` longer than one skill takes as parent the chain of its first skill alone,
+    /// when the set has it.
+    pub fn first_skills(chains: &[Chain]) -> Parents {
+        let mut p = Parents::default();
+        for (a, c) in chains.iter().enumerate().take(MAX_HIGH_ACTIONS) {
+            if c.len > 1 {
+                if let Some(s) = chains.iter().position(|x| *x == Chain::single(c.first())) {
+                    p.0[a] = s as u8 + 1;
+                }
+            }
+        }
+        p
+    }
+}
+
+impl std::fmt::Debug for Parents {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n = self.0.iter().rposition(|&p| p != 0).map_or(0, |i| i + 1);
+        f.debug_list().entries((0..n).map(|a| self.of(a))).finish()
+    }
+}
+
+impl serde::Serialize for Parents {
+    /// As the list of each action's 1 + parent (0: none), to the last action that has one.
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        let n = self.0.iter().rposition(|&p| p != 0).map_or(0, |i| i + 1);
+        self.0[..n].serialize(s)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Parents {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let v = Vec::<u8>::deserialize(d)?;
+        if v.len() > MAX_HIGH_ACTIONS {
+            return Err(serde::de::Error::custom(format!(
+                "{} parents: at most {MAX_HIGH_ACTIONS} actions",
+                v.len()
+            )));
+        }
+        let mut p = Parents::default();
+        p.0[..v.len()].copy_from_slice(&v);
+        Ok(p)
+    }
 }
 
 fn one_layer() -> usize {
@@ -292,6 +368,7 @@ impl Spec {
             object_layers: 1,
             positions: true,
             object_local: false,
+            parents: Parents::default(),
         })
     }
 
@@ -333,6 +410,15 @@ impl Spec {
                 let side = 2 * self.width.max(self.height) - 1;
                 (side, side)
             }
+        }
+    }
+
+    /// This high-level network with the head that adds each chain's advantage to its first
+    /// skill's ([`Parents`]).
+    pub fn with_shared_first(self, chains: &[Chain]) -> Spec {
+        Spec {
+            parents: Parents::first_skills(chains),
+            ..self
         }
     }
 

@@ -251,6 +251,16 @@ impl RunConfig {
         if !l.positions && l.objects == 0 {
             return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0".into());
         }
+        let h = &self.high;
+        if h.objects > 0 && h.view == agent::View::Grid {
+            return Err("high.objects needs an egocentric view: set high.view to \"egocentric\" or \"egocentric_sectors\"".into());
+        }
+        if h.object_local && h.objects == 0 {
+            return Err("high.object_local is the object set encoder's input: set high.objects to its units".into());
+        }
+        if !h.positions && h.objects == 0 {
+            return Err("high.positions = false leaves the object set encoder alone to read the view: it needs high.objects > 0".into());
+        }
         if self.run.hang_s > 0.0 && self.run.hang_s < MIN_HANG_S {
             return Err(format!(
                 "run.hang_s must be 0 (never) or at least {MIN_HANG_S} s: nodes report once a second, so a shorter wait takes a live node for hung; got {}",
@@ -324,11 +334,26 @@ impl RunConfig {
     /// The high-level network (`[high]`) over its actions.
     pub fn high_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
-        let actions = self.high_actions()?.len();
+        let actions = self.high_actions()?;
         let h = &self.high;
-        Ok(agent::Spec::high(&env, actions, h.embed, h.hidden)
+        let spec = agent::Spec::high(&env, actions.len(), h.embed, h.hidden)
             .map_err(|e| e.to_string())?
-            .with_view(h.view))
+            .with_view(h.view)
+            .with_objects(h.objects)
+            .with_object_layers(h.object_layers)
+            .with_positions(h.positions)
+            .with_object_local(h.object_local);
+        Ok(match (h.head, &actions) {
+            (HighHead::Dueling, _) => spec,
+            (HighHead::SharedFirst, agent::HighActions::Chains { chains, .. }) => {
+                spec.with_shared_first(chains)
+            }
+            (HighHead::SharedFirst, agent::HighActions::SketchNext { .. }) => {
+                return Err(
+                    "high.head = \"shared_first\" shares a first skill's value among the chains the high level chooses from: it needs high.actions = \"chains\"".into(),
+                )
+            }
+        })
     }
 
     /// What the high level's actions stand for, over the planner's chains (`high.actions`).

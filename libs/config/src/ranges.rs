@@ -80,6 +80,8 @@ const RANGES: &[(&str, B, B)] = &[
     ("high.check_episodes", In(1.0), In(1e6)),
     // A high-level transition counts a chain's steps in a byte.
     ("high.skill_step_limit", In(0.0), In(255.0)),
+    ("high.objects", In(0.0), In(256.0)),
+    ("high.object_layers", In(1.0), In(2.0)),
     ("train.eval_episodes", In(1.0), In(1e7)),
     ("train.check_every_env_steps", In(0.0), In(BIG)),
     ("train.check_episodes", In(0.0), In(1e6)),

@@ -494,10 +494,23 @@ pub struct HighSection {
     pub hidden: usize,
     /// How the high-level network sees the grid (as `learner.view`).
     pub view: agent::View,
+    /// The skills' object set encoder in the high-level network, as `learner.objects`: units
+    /// (0: none, the paper's network), with `object_layers`, `positions` and `object_local` as
+    /// the learner's keys of those names. Its units read the objects under the task, the sketch
+    /// and the items held. Not in the paper.
+    pub objects: usize,
+    pub object_layers: usize,
+    pub positions: bool,
+    pub object_local: bool,
     /// What its actions stand for: `chains` (action i runs the i-th of `planner.chains`) or
     /// `sketch_next` (action g runs skill g handed the sketch entries after it in the episode's
     /// task, up to the longest of `planner.chains`: one action per skill at every order).
     pub actions: HighActionKind,
+    /// The network's head: `dueling` (every action's advantage on its own) or `shared_first`
+    /// (over chains: ψ(s, g1 → g2) = V(s) + A(s, g1) + A(s, g1 → g2), a chain's advantage added
+    /// to its first skill's). Both are dueling heads of the same function class; the paper does
+    /// not say which its high level has.
+    pub head: HighHead,
     /// Publish weights to the planner every this many updates.
     pub publish_every: u64,
     /// Checkpoint every this many updates.
@@ -562,6 +575,11 @@ impl Default for HighSection {
             hidden: 256,
             view: agent::View::Grid,
             actions: HighActionKind::Chains,
+            head: HighHead::Dueling,
+            objects: 0,
+            object_layers: 1,
+            positions: true,
+            object_local: false,
             publish_every: 100,
             checkpoint_every: 1000,
             capacity: 100_000,

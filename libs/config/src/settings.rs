@@ -188,6 +188,19 @@ pub enum RestartPolicy {
     Never,
 }
 
+/// The high-level network's head (`high.head`; `agent::spec::Parents`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HighHead {
+    /// ψ(s, a) = V(s) + A(s, a) − mean A: every action's advantage on its own.
+    #[default]
+    Dueling,
+    /// ψ(s, g1 → g2) = V(s) + A(s, g1) + A(s, g1 → g2) − mean: a chain's advantage adds to its
+    /// first skill's alone, so what is learned of one chain moves every chain sharing its first
+    /// skill (over `actions = "chains"`).
+    SharedFirst,
+}
+
 /// What the high level's actions stand for (`high.actions`; [`agent::HighActions`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

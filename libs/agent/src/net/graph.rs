@@ -35,9 +35,22 @@ impl Params {
         let value = h2
             .matmul(self.get("value.w"))?
             .broadcast_add(self.get("value.b"))?;
-        let adv = h2
+        let mut adv = h2
             .matmul(self.get("adv.w"))?
             .broadcast_add(self.get("adv.b"))?;
+        let parents = self.spec.parents;
+        if !parents.is_none() {
+            // u = A·(I + P), P[parent(a), a] = 1.
+            let n = self.spec.actions;
+            let mut m = vec![0f32; n * n];
+            for a in 0..n {
+                m[a * n + a] = 1.0;
+                if let Some(p) = parents.of(a) {
+                    m[p * n + a] += 1.0;
+                }
+            }
+            adv = adv.matmul(&Tensor::from_vec(m, (n, n), adv.device())?)?;
+        }
         let q = adv
             .broadcast_sub(&adv.mean_keepdim(1)?)?
             .broadcast_add(&value)?;

@@ -30,12 +30,25 @@ impl Params {
             actions: n,
             values: Vec::with_capacity(rows * n),
         };
+        let parents = self.spec.parents;
+        let shared = !parents.is_none();
+        let mut raw = Vec::with_capacity(if shared { n } else { 0 });
         with_values(&h2.matmul(&heads)?, |o| {
             for r in o.chunks_exact(1 + n) {
                 let at = q.values.len();
                 q.values
                     .extend(r[1..].iter().zip(&ab).map(|(&x, &b)| x + b));
                 let adv = &mut q.values[at..];
+                if shared {
+                    // u_a = A_a + A_parent(a).
+                    raw.clear();
+                    raw.extend_from_slice(adv);
+                    for (a, u) in adv.iter_mut().enumerate() {
+                        if let Some(p) = parents.of(a) {
+                            *u += raw[p];
+                        }
+                    }
+                }
                 let mean = adv.iter().sum::<f32>() / n as f32;
                 for a in adv.iter_mut() {
                     *a += r[0] + vb - mean;
@@ -62,17 +75,27 @@ impl Params {
     ) -> Result<Vec<f32>> {
         let (rows, h, n) = (act.q.len(), self.spec.hidden, self.spec.actions);
         let k = 1 + n;
-        // ψ = v + a − mean(a): dv = Σ_a g, da = g − mean(g).
+        // ψ = v + u − mean(u), u_a = A_a + A_parent(a): dv = Σ_a g, du = g − mean(g), and
+        // dA_a = du_a + Σ of du over the actions whose parent a is.
         let mut d_out = vec![0f32; rows * k];
         let (mut d_vb, mut d_ab) = (0f32, vec![0f32; n]);
+        let parents = self.spec.parents;
+        let shared = !parents.is_none();
         for (gj, dj) in g.chunks_exact(n).zip(d_out.chunks_exact_mut(k)) {
             let dv: f32 = gj.iter().sum();
             let mean = dv / n as f32;
             dj[0] = dv;
             d_vb += dv;
             for (a, &ga) in gj.iter().enumerate() {
-                dj[1 + a] = ga - mean;
-                d_ab[a] += ga - mean;
+                dj[1 + a] += ga - mean;
+                if shared {
+                    if let Some(p) = parents.of(a) {
+                        dj[1 + p] += ga - mean;
+                    }
+                }
+            }
+            for (d, x) in d_ab.iter_mut().zip(&dj[1..]) {
+                *d += x;
             }
         }
         set(&mut grads[VALUE_B], &[d_vb]);

@@ -315,7 +315,20 @@ mod tests {
 
     #[test]
     fn the_hand_forward_and_backward_match_candle_autograd() {
-        for spec in [spec(), high_spec()] {
+        // Chains 3 and 4 start with skill 0, chain 2 with skill 1 (the actions 0 and 1 alone).
+        let chains = [
+            Chain::single(0),
+            Chain::single(1),
+            Chain::new(&[1, 0]).unwrap(),
+            Chain::new(&[0, 1]).unwrap(),
+            Chain::new(&[0, 2]).unwrap(),
+        ];
+        let shared = high_spec().with_shared_first(&chains);
+        assert_eq!(
+            (0..5).map(|a| shared.parents.of(a)).collect::<Vec<_>>(),
+            [None, None, Some(1), Some(0), Some(0)]
+        );
+        for spec in [spec(), high_spec(), shared] {
             hand_against_candle(spec);
         }
     }

@@ -27,20 +27,20 @@ fn over_the_next_skill_the_sketch_completes_the_chain_on_the_bus() {
     solves_placement_at_order_two_only("table1next", &config);
 }
 
-/// Table 1's experiment on Crafting, over the exact oracle skills, on the four short composite
-/// tasks (plank, stick, cloth, rope), in about two minutes. Both arms choose among the same six
-/// skills (`sketch_next`); the SOS arm's chosen skill is handed the sketch's next entry, so its
-/// oracle gathers wood or grass where the next tool is near. Over first-order skills every task
-/// is solved too, only in more steps: the arms' oracle compositions differ by 0.08 to 0.12 in
-/// return per task (1.135 against 1.235 over the four). The high level must learn the sketch's
-/// order in both arms; order two must then score above order one, task by task.
+/// Table 1's experiment on Crafting as the paper poses it, over the exact oracle skills, on the
+/// four short composite tasks (plank, stick, cloth, rope): each arm's high level chooses among
+/// every chain of its arm (first order the 6 skills, SOS the 6 skills and the sketches' 4 pairs),
+/// nothing masked, guarded or completed, from the task reward alone. Over first-order skills
+/// every task is solved too, only in more steps: the arms' oracle compositions differ by 0.08 to
+/// 0.12 in return per task (1.135 against 1.235 over the four). The SOS high level must find the
+/// pairs among its ten chains, and score above the first-order one, task by task.
 #[test]
 fn a_high_level_dqn_over_oracle_skills_on_crafting_gains_from_order_two() {
-    let (_, report) = trained_and_evaluated("craftinghigh", CRAFTING_ORACLE_HIGH, 600);
+    let (_, report) = trained_and_evaluated("craftinghigh", CRAFTING_ORACLE_HIGH, 900);
     let (first, sos) = (&report["first_order"], &report["sos"]);
     let f = |a: &Value, k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k}: {a}"));
     for arm in [first, sos] {
-        assert!(arm["high_env_steps"].as_u64().unwrap() >= 150_000, "{arm}");
+        assert!(arm["high_env_steps"].as_u64().unwrap() >= 100_000, "{arm}");
         assert_eq!(arm["skills"], "oracle");
         assert!(
             f(arm, "hl_success") >= 0.9,
@@ -78,12 +78,10 @@ fn a_high_level_dqn_over_oracle_skills_on_crafting_gains_from_order_two() {
     );
 }
 
-/// The high level over the exact oracle skills on four of Crafting's composite tasks, 150k env
-/// steps an arm at an update every 2 (about 1 min each). At 100k steps and an update every step,
-/// one CI run left the SOS arm 0.06 below its oracle's composition while the first-order arm
-/// reached its own, and the margin fell to 0.044; at these settings both arms end within 0.01 of
-/// their oracles (four runs, two at a time: margins 0.097, 0.095, 0.101, and 0.103 at 150k steps
-/// with an update every step).
+/// The high level over the exact oracle skills on four of Crafting's composite tasks, 100k env
+/// steps an arm at an update every 2, with the quick config's kind of high-level network (the
+/// object set encoder, the head shared by a first skill's chains), smaller. In one process
+/// (`sos train-high`, the same settings) the arms reach 1.133 and 1.228.
 const CRAFTING_ORACLE_HIGH: &str = r#"
 [run]
 seed = 1
@@ -99,18 +97,23 @@ rho = 0.5
 [replay]
 snapshot_every_s = 5.0
 [high]
-budget_env_steps = 150000
+budget_env_steps = 100000
 min_size = 2000
+view = "egocentric_sectors"
+objects = 32
+object_layers = 2
+positions = false
+object_local = true
 hidden = 64
-view = "egocentric"
+head = "shared_first"
+block_unchanged = false
 replay_frequency = 2
 target_update = 2000
 epsilon = 0.1
 epsilon_start = 1.0
 epsilon_decay_steps = 15000
 checkpoint_every = 2000
-actions = "sketch_next"
-check_every_env_steps = 75000
+check_every_env_steps = 50000
 check_episodes = 20
 [train]
 arms = ["first_order", "sos"]

@@ -86,6 +86,7 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
                 per_task,
                 wall_s: crate::train::stage_seconds(&wall),
                 code_version: e.eval["code_version"].as_str().unwrap_or("unknown").into(),
+                assisted: e.job.config.task_knowledge(),
             });
         }
     }
@@ -183,6 +184,7 @@ pub fn write(exp: &Experiment) -> Result<()> {
     }
     let rows = rows(&done);
     write_atomic(&exp.dir.join("results.csv"), &report::csv(&rows))?;
+    write_atomic(&exp.dir.join("summary.csv"), &report::summary_csv(&rows))?;
     let oracle = oracle_rows(exp)?;
     let mut table = report::table1(
         &format!(
@@ -204,7 +206,7 @@ pub fn write(exp: &Experiment) -> Result<()> {
         );
     }
     write_atomic(&exp.dir.join("table1.md"), &table)?;
-    let mut wrote = vec!["results.csv", "table1.md"];
+    let mut wrote = vec!["results.csv", "summary.csv", "table1.md"];
     let figures = [
         (
             "fig3.png",

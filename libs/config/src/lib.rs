@@ -331,6 +331,36 @@ impl RunConfig {
         })
     }
 
+    /// The task knowledge this config gives its high level beyond the paper's (which chooses
+    /// among every chain of its arm from the task reward alone): each aid it sets, as a phrase
+    /// naming its key. Empty: the paper's problem. `table1.md` labels a run with any as
+    /// assisted, never as Table 1.
+    pub fn task_knowledge(&self) -> Vec<String> {
+        let h = &self.high;
+        let mut aids = Vec::new();
+        if h.actions == HighActionKind::SketchNext {
+            aids.push("the sketch's next entry (high.actions = \"sketch_next\")".to_string());
+        }
+        if h.offer != agent::Offer::All {
+            aids.push(format!(
+                "an offer mask (high.offer = \"{}\")",
+                format!("{:?}", h.offer).to_lowercase()
+            ));
+        }
+        if h.target_mask {
+            aids.push("a target mask (high.target_mask)".to_string());
+        }
+        if h.block_unchanged {
+            aids.push(
+                "no second try of a chain that changed nothing (high.block_unchanged)".to_string(),
+            );
+        }
+        if self.executor.loop_guard.composing() {
+            aids.push("a loop guard (executor.loop_guard)".to_string());
+        }
+        aids
+    }
+
     /// The high-level network (`[high]`) over its actions.
     pub fn high_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
@@ -1119,6 +1149,30 @@ mod tests {
 
     /// Over chains the high level has one action per chain; over the next skill one per skill,
     /// at the order of the longest chain.
+    /// The headline Crafting config poses the paper's problem to its high level: the arm's
+    /// chains as its actions, nothing masking, guarding or completing them, no shaping of the
+    /// pairs beyond Eq. 1, in training, the checks and `sos eval` alike (they read these keys).
+    #[test]
+    fn the_crafting_headline_gives_its_high_level_no_task_knowledge() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/crafting.toml");
+        let c = RunConfig::load(std::path::Path::new(path), &[]).unwrap();
+        let h = &c.high;
+        assert_eq!(h.actions, HighActionKind::Chains, "every chain of the arm");
+        assert_eq!(h.offer, agent::Offer::All, "no offer mask");
+        assert!(!h.target_mask, "no target mask");
+        assert!(!h.block_unchanged, "no no-op block");
+        assert_eq!(c.executor.loop_guard, LoopGuardMode::Off, "no loop guard");
+        assert!(!c.learner.pending_bonus, "Eq. 1's reward for the pairs");
+        assert!(
+            c.planner.chains.is_empty() && c.train.chains(Arm::Sos).is_empty(),
+            "the arms' chains are the sketches'"
+        );
+        match c.high_actions().unwrap() {
+            agent::HighActions::Chains { offer, .. } => assert_eq!(offer, agent::Offer::All),
+            other => panic!("{other:?}"),
+        }
+    }
+
     #[test]
     fn the_high_levels_actions() {
         let text = "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"dqn\"\nchains = [\"wood\", \"wood>toolshed\", \"iron\"]\n[learner]\nmax_order = 2\n";

@@ -494,13 +494,18 @@ pub struct HighSection {
     pub hidden: usize,
     /// How the high-level network sees the grid (as `learner.view`).
     pub view: agent::View,
-    /// The skills' object set encoder in the high-level network, as `learner.objects`: units
-    /// (0: none, the paper's network), with `object_layers`, `positions` and `object_local` as
-    /// the learner's keys of those names. Its units read the objects under the task, the sketch
-    /// and the items held. Not in the paper.
+    /// Units of an object set encoder in the high-level network, as the skills'
+    /// `learner.objects` (0: none, the paper's network): each object of the egocentric view is
+    /// valued on its own under the task, the sketch and the items held, then pooled. Not in the
+    /// paper.
     pub objects: usize,
+    /// Layers of its per-object MLP (1 or 2), as `learner.object_layers`.
     pub object_layers: usize,
+    /// Whether the first layer reads the paper's per-position encodings of the cells (false:
+    /// only the dense inputs and the object set encoder), as `learner.positions`.
     pub positions: bool,
+    /// Whether the encoder's units also read the 3 × 3 cells around the agent, as
+    /// `learner.object_local`.
     pub object_local: bool,
     /// What its actions stand for: `chains` (action i runs the i-th of `planner.chains`) or
     /// `sketch_next` (action g runs skill g handed the sketch entries after it in the episode's

@@ -8,4 +8,7 @@ mod table;
 pub mod tfevents;
 
 pub use plot::{fig3, fig4, fig5, skill_checks, Curve, Heatmap, Panel, PlotError};
-pub use table::{arm_label, csv, mean_std, table1, ArmRow, MeanStd, OracleRow};
+pub use table::{
+    arm_label, csv, interquartile_mean, iqm, mean_std, summary_csv, table1, ArmRow, Iqm, MeanStd,
+    OracleRow,
+};

@@ -24,6 +24,10 @@ pub struct ArmRow {
     pub per_task: Vec<(String, f64)>,
     pub wall_s: f64,
     pub code_version: String,
+    /// The task knowledge the run's config gives its high level (`RunConfig::task_knowledge`:
+    /// the sketch's next entry, masks, guards); empty when it poses the paper's problem. A row
+    /// with any is an assisted variant, never Table 1.
+    pub assisted: Vec<String>,
 }
 
 impl ArmRow {
@@ -74,7 +78,7 @@ pub fn csv(rows: &[ArmRow]) -> String {
     for t in &tasks {
         let _ = write!(out, ",return_{t}");
     }
-    out.push_str(",wall_s,code_version\n");
+    out.push_str(",wall_s,code_version,assisted\n");
     for r in rows {
         let _ = write!(
             out,
@@ -92,7 +96,13 @@ pub fn csv(rows: &[ArmRow]) -> String {
         for t in &tasks {
             let _ = write!(out, ",{}", opt(r.task(t)));
         }
-        let _ = writeln!(out, ",{:.0},{}", r.wall_s, r.code_version.replace(',', ";"));
+        let _ = writeln!(
+            out,
+            ",{:.0},{},{}",
+            r.wall_s,
+            r.code_version.replace(',', ";"),
+            r.assisted.join(";").replace(',', ";")
+        );
     }
     out
 }
@@ -134,6 +144,149 @@ pub fn mean_std(xs: &[f64]) -> Option<MeanStd> {
         std: var.sqrt(),
         n: xs.len(),
     })
+}
+
+/// The interquartile mean and its 95 % interval by the stratified bootstrap (Agarwal et al.,
+/// "Deep RL at the edge of the statistical precipice", 2021, the method of rliable): the mean of
+/// the middle half of every (run, task) score, and the 2.5th and 97.5th percentiles of the same
+/// statistic over `BOOTSTRAP_REPS` resamplings that draw the runs with replacement within each
+/// task separately.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Iqm {
+    pub iqm: f64,
+    pub lo: f64,
+    pub hi: f64,
+    /// Runs (seeds) and tasks it is over.
+    pub runs: usize,
+    pub tasks: usize,
+}
+
+impl std::fmt::Display for Iqm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:.2} [{:.2}, {:.2}]", self.iqm, self.lo, self.hi)
+    }
+}
+
+/// Resamplings of [`iqm`]'s interval (rliable's default).
+pub const BOOTSTRAP_REPS: usize = 2000;
+
+/// The mean of the middle half of `xs`: a quarter (rounded down) of the sorted scores left out
+/// at each end, as `scipy.stats.trim_mean(xs, 0.25)`.
+pub fn interquartile_mean(xs: &[f64]) -> Option<f64> {
+    if xs.is_empty() {
+        return None;
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let cut = v.len() / 4;
+    let mid = &v[cut..v.len() - cut];
+    Some(mid.iter().sum::<f64>() / mid.len() as f64)
+}
+
+/// [`Iqm`] of `scores[run][task]` (every run has every task), its interval from a fixed seed so
+/// that a table is written the same every time.
+pub fn iqm(scores: &[Vec<f64>]) -> Option<Iqm> {
+    let tasks = scores.first()?.len();
+    if tasks == 0 || scores.iter().any(|r| r.len() != tasks) {
+        return None;
+    }
+    let runs = scores.len();
+    let all: Vec<f64> = scores.iter().flatten().copied().collect();
+    let point = interquartile_mean(&all)?;
+    // SplitMix64: the resampling needs no more than a fixed, well-mixed stream.
+    let mut state = 0x5EED_1B0D_u64;
+    let mut next = move || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let mut stats = Vec::with_capacity(BOOTSTRAP_REPS);
+    let mut draw = Vec::with_capacity(all.len());
+    for _ in 0..BOOTSTRAP_REPS {
+        draw.clear();
+        for t in 0..tasks {
+            for _ in 0..runs {
+                draw.push(scores[(next() % runs as u64) as usize][t]);
+            }
+        }
+        stats.push(interquartile_mean(&draw)?);
+    }
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| {
+        stats[((q * (BOOTSTRAP_REPS - 1) as f64).round() as usize).min(BOOTSTRAP_REPS - 1)]
+    };
+    Some(Iqm {
+        iqm: point,
+        lo: at(0.025),
+        hi: at(0.975),
+        runs,
+        tasks,
+    })
+}
+
+/// The (run, task) scores of `arm` in entry `config`: each run's per-task returns, or its
+/// overall return where it has no tasks (None when the runs' tasks differ).
+fn scores(rows: &[ArmRow], arm: &str, config: &str) -> Vec<Vec<f64>> {
+    rows.iter()
+        .filter(|r| r.arm == arm && r.config == config)
+        .filter_map(|r| {
+            if r.per_task.is_empty() {
+                r.hl_return.map(|x| vec![x])
+            } else {
+                Some(r.per_task.iter().map(|(_, x)| *x).collect())
+            }
+        })
+        .collect()
+}
+
+/// One line per (entry, arm): runs, mean ± std of the runs' returns, and the IQM with its
+/// interval over (run, task) scores (`summary.csv`).
+pub fn summary_csv(rows: &[ArmRow]) -> String {
+    let mut out = String::from("domain,config,arm,runs,mean,std,iqm,iqm_lo,iqm_hi,tasks\n");
+    let mut seen: Vec<(&str, &str)> = Vec::new();
+    for r in rows {
+        if seen.contains(&(r.config.as_str(), r.arm.as_str())) {
+            continue;
+        }
+        seen.push((&r.config, &r.arm));
+        let xs: Vec<f64> = rows
+            .iter()
+            .filter(|x| x.arm == r.arm && x.config == r.config)
+            .filter_map(|x| x.hl_return)
+            .collect();
+        let Some(m) = mean_std(&xs) else { continue };
+        let q = iqm(&scores(rows, &r.arm, &r.config));
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{:.4},{:.4},{},{},{},{}",
+            r.domain,
+            r.config,
+            r.arm,
+            m.n,
+            m.mean,
+            m.std,
+            opt(q.map(|q| q.iqm)),
+            opt(q.map(|q| q.lo)),
+            opt(q.map(|q| q.hi)),
+            q.map_or(0, |q| q.tasks)
+        );
+    }
+    out
+}
+
+/// The task knowledge any run of entry `config` gives its high level.
+fn assisted<'a>(rows: &'a [ArmRow], config: &str) -> Vec<&'a str> {
+    let mut aids: Vec<&str> = Vec::new();
+    for r in rows.iter().filter(|r| r.config == config) {
+        for a in &r.assisted {
+            if !aids.contains(&a.as_str()) {
+                aids.push(a);
+            }
+        }
+    }
+    aids
 }
 
 /// The paper's Table 1 (8 seeds), by arm and domain.
@@ -199,7 +352,11 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
                 .filter_map(|r| r.hl_return)
                 .collect();
             let ours = mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n));
-            let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
+            if assisted(rows, c).is_empty() {
+                let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
+            } else {
+                let _ = write!(out, " {ours}, assisted (task knowledge) | not Table 1 |");
+            }
         }
         out.push('\n');
     }
@@ -211,6 +368,30 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
                 .find(|o| o.config == *c)
                 .map_or("–".to_string(), |o| format!("{:.2}", o.return_mean));
             let _ = write!(out, " {ours} | {} |", paper("oracle", d).unwrap_or("–"));
+        }
+        out.push('\n');
+    }
+    for (c, _) in &columns {
+        let aids = assisted(rows, c);
+        if !aids.is_empty() {
+            let _ = write!(
+                out,
+                "\n{c}: assisted (task knowledge), not the paper's problem: its high level is given {}.\n",
+                aids.join(", ")
+            );
+        }
+    }
+    // The same runs as the field now reports them (rliable): the IQM over (seed, task) scores
+    // with its stratified bootstrap interval.
+    out.push_str("\nThe same, as the interquartile mean over every (seed, task) return with its 95 % stratified bootstrap interval (rliable's method, 2 000 resamplings):\n\n");
+    header(&mut out, "| |", columns.iter().map(|(c, _)| c.to_string()));
+    for arm in &arms {
+        let _ = write!(out, "| {} |", arm_label(arm));
+        for (c, _) in &columns {
+            let cell = iqm(&scores(rows, arm, c)).map_or("–".to_string(), |q| {
+                format!("{q} ({}×{})", q.runs, q.tasks)
+            });
+            let _ = write!(out, " {cell} |");
         }
         out.push('\n');
     }
@@ -282,7 +463,39 @@ mod tests {
             per_task: tasks.iter().map(|(t, r)| (t.to_string(), *r)).collect(),
             wall_s: 60.4,
             code_version: "abc123".into(),
+            assisted: Vec::new(),
         }
+    }
+
+    #[test]
+    fn the_iqm_trims_a_quarter_at_each_end_and_its_interval_holds_it() {
+        assert_eq!(
+            interquartile_mean(&[0.0, 1.0, 2.0, 3.0, 100.0, -50.0, 4.0, 5.0]),
+            Some(2.5)
+        );
+        assert_eq!(
+            interquartile_mean(&[1.0, 2.0, 3.0]),
+            Some(2.0),
+            "under 4 scores: the mean"
+        );
+        let scores = vec![
+            vec![0.9, 0.5, 1.1],
+            vec![0.8, 0.4, 1.0],
+            vec![1.0, 0.6, 1.2],
+        ];
+        let q = iqm(&scores).unwrap();
+        assert!((q.iqm - interquartile_mean(&scores.concat()).unwrap()).abs() < 1e-12);
+        assert!(q.lo <= q.iqm && q.iqm <= q.hi && q.lo < q.hi, "{q:?}");
+        assert!(q.lo >= 0.4 && q.hi <= 1.2, "within the scores: {q:?}");
+        assert_eq!(iqm(&scores), Some(q), "a fixed resampling");
+        let same = vec![vec![0.7, 0.7]; 3];
+        let q = iqm(&same).unwrap();
+        assert_eq!((q.iqm, q.lo, q.hi), (0.7, 0.7, 0.7), "no spread, no width");
+        assert_eq!(
+            iqm(&[vec![1.0], vec![1.0, 2.0]]),
+            None,
+            "runs with different tasks"
+        );
     }
 
     #[test]
@@ -293,17 +506,17 @@ mod tests {
         ];
         let text = csv(&rows);
         let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines[0], "domain,config,arm,seed,mode,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
+        assert_eq!(lines[0], "domain,config,arm,seed,mode,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version,assisted");
         assert_eq!(
             lines[1],
-            "placement,placement,sos,1,deterministic,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123"
+            "placement,placement,sos,1,deterministic,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123,"
         );
         assert_eq!(
             lines[2],
-            "crafting,crafting,sos,1,deterministic,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123"
+            "crafting,crafting,sos,1,deterministic,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123,"
         );
         assert_eq!(lines.len(), 3);
-        assert!(lines.iter().all(|l| l.split(',').count() == 14));
+        assert!(lines.iter().all(|l| l.split(',').count() == 15));
     }
 
     #[test]
@@ -370,6 +583,26 @@ mod tests {
         assert!(
             t.contains("| DQN 2nd-order | 1.00 ± 0.00 (1) | 1 ± 0 | 0.00 ± 0.00 (1) | 1 ± 0 |"),
             "{t}"
+        );
+        // A config that gives its high level task knowledge is labelled, never Table 1.
+        let mut aided = rows[4].clone();
+        aided.assisted = vec!["the sketch's next entry (high.actions = \"sketch_next\")".into()];
+        let t = table1("Table 1", &[aided.clone()], &[]);
+        assert!(
+            t.contains(
+                "| DQN 2nd-order | 0.70 ± 0.00 (1), assisted (task knowledge) | not Table 1 |"
+            ),
+            "{t}"
+        );
+        assert!(t.contains("crafting: assisted (task knowledge), not the paper's problem: its high level is given the sketch's next entry"), "{t}");
+        assert!(csv(&[aided])
+            .lines()
+            .nth(1)
+            .unwrap()
+            .ends_with(",the sketch's next entry (high.actions = \"sketch_next\")"));
+        assert!(
+            t.contains("| DQN 2nd-order | 0.50 [0.50, 0.50] (1×2) |"),
+            "the IQM block: {t}"
         );
         assert_eq!(mean_std(&[]), None);
     }

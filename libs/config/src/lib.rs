@@ -66,6 +66,28 @@ pub struct Dqn {
 /// The shortest `run.hang_s` other than 0: three heartbeats.
 pub const MIN_HANG_S: f64 = 3.0;
 
+/// The object set encoder's settings of section `s` (`learner` or `high`) hold together.
+fn encoder_settings(
+    s: &str,
+    view: agent::View,
+    objects: usize,
+    object_local: bool,
+    positions: bool,
+) -> Result<(), String> {
+    if objects > 0 && view == agent::View::Grid {
+        return Err(format!("{s}.objects needs an egocentric view: set {s}.view to \"egocentric\" or \"egocentric_sectors\""));
+    }
+    if object_local && objects == 0 {
+        return Err(format!(
+            "{s}.object_local is the object set encoder's input: set {s}.objects to its units"
+        ));
+    }
+    if !positions && objects == 0 {
+        return Err(format!("{s}.positions = false leaves the object set encoder alone to read the view: it needs {s}.objects > 0"));
+    }
+    Ok(())
+}
+
 /// The whole file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -242,25 +264,9 @@ impl RunConfig {
         if l.relabel_handovers && !l.relabel.draws() {
             return Err("learner.relabel_handovers needs learner.relabel = \"sampled\" or \"singles\" (the others relabel every chain or none)".into());
         }
-        if l.objects > 0 && l.view == agent::View::Grid {
-            return Err("learner.objects needs an egocentric view: set learner.view to \"egocentric\" or \"egocentric_sectors\"".into());
-        }
-        if l.object_local && l.objects == 0 {
-            return Err("learner.object_local is the object set encoder's input: set learner.objects to its units".into());
-        }
-        if !l.positions && l.objects == 0 {
-            return Err("learner.positions = false leaves the object set encoder alone to read the view: it needs learner.objects > 0".into());
-        }
         let h = &self.high;
-        if h.objects > 0 && h.view == agent::View::Grid {
-            return Err("high.objects needs an egocentric view: set high.view to \"egocentric\" or \"egocentric_sectors\"".into());
-        }
-        if h.object_local && h.objects == 0 {
-            return Err("high.object_local is the object set encoder's input: set high.objects to its units".into());
-        }
-        if !h.positions && h.objects == 0 {
-            return Err("high.positions = false leaves the object set encoder alone to read the view: it needs high.objects > 0".into());
-        }
+        encoder_settings("learner", l.view, l.objects, l.object_local, l.positions)?;
+        encoder_settings("high", h.view, h.objects, h.object_local, h.positions)?;
         if self.run.hang_s > 0.0 && self.run.hang_s < MIN_HANG_S {
             return Err(format!(
                 "run.hang_s must be 0 (never) or at least {MIN_HANG_S} s: nodes report once a second, so a shorter wait takes a live node for hung; got {}",

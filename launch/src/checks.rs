@@ -41,7 +41,7 @@ enum Composer {
     },
     /// The newest high-level DQN over the frozen skills.
     High {
-        skills: Option<agent::Params>,
+        skills: Option<Box<agent::Params>>,
         actions: agent::HighActions,
         rule: agent::eval::ChainRule,
     },
@@ -223,10 +223,10 @@ impl Checks {
                     None
                 } else {
                     let path = Path::new(&e.checkpoint);
-                    Some(
+                    Some(Box::new(
                         agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?)
                             .with_context(|| format!("the arm's skills, {}", path.display()))?,
-                    )
+                    ))
                 };
                 let actions = high_actions(arm_config)?;
                 let rule = agent::eval::ChainRule {
@@ -354,7 +354,7 @@ impl Checks {
                     rule,
                 } => {
                     let skills = skills
-                        .as_ref()
+                        .as_deref()
                         .map_or(agent::eval::Skills::Oracle, agent::eval::Skills::Learned);
                     agent::eval::compose_high(
                         skills,

@@ -226,7 +226,9 @@ pub enum ConfigCommand {
 
 #[derive(Args, Debug)]
 pub struct ConfigDiffArgs {
+    /// The config read first (its values on the left).
     pub a: PathBuf,
+    /// The config compared with it (its values on the right).
     pub b: PathBuf,
     /// section.key=value settings applied to both (e.g. train.skills=oracle).
     #[arg(long = "set")]

@@ -90,8 +90,8 @@ mod tests {
             flatten("", &serde_json::to_value(&c).unwrap(), &mut m);
             m
         };
-        let a = parse("[env]\ndomain = \"crafting\"\n[high]\nobjects = 0\n");
-        let b = parse("[env]\ndomain = \"crafting\"\n[high]\nview = \"egocentric\"\nobjects = 16\nblock_unchanged = false\n");
+        let a = parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[high]\nobjects = 0\n");
+        let b = parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[high]\nview = \"egocentric\"\nobjects = 16\nblock_unchanged = false\n");
         let rows = differing(&a, &b);
         assert_eq!(
             rows,

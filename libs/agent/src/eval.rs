@@ -436,7 +436,7 @@ pub fn lookahead(
     match skills {
         Skills::Learned(p) => lookahead_of(
             p.spec.max_order,
-            Some(Greedy::Policy(Policy::new(p.clone(), 0))),
+            Some(Greedy::Policy(Box::new(Policy::new(p.clone(), 0)))),
             config,
             episodes,
             seed,
@@ -471,7 +471,7 @@ pub fn lookahead_values(
 
 /// A greedy learned skill: the UVFA's policy, or another network's values.
 enum Greedy<'a> {
-    Policy(Policy),
+    Policy(Box<Policy>),
     Values(&'a dyn ChainValues),
 }
 

@@ -202,13 +202,17 @@ pub fn iqm(scores: &[Vec<f64>]) -> Option<Iqm> {
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)
     };
+    // Per task, its runs' scores: each resampling draws the runs within each task on its own.
+    let by_task: Vec<Vec<f64>> = (0..tasks)
+        .map(|t| scores.iter().map(|r| r[t]).collect())
+        .collect();
     let mut stats = Vec::with_capacity(BOOTSTRAP_REPS);
     let mut draw = Vec::with_capacity(all.len());
     for _ in 0..BOOTSTRAP_REPS {
         draw.clear();
-        for t in 0..tasks {
+        for column in &by_task {
             for _ in 0..runs {
-                draw.push(scores[(next() % runs as u64) as usize][t]);
+                draw.push(column[(next() % runs as u64) as usize]);
             }
         }
         stats.push(interquartile_mean(&draw)?);

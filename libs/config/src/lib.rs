@@ -1153,8 +1153,6 @@ mod tests {
             .all(|n| <Node as clap::ValueEnum>::value_variants().contains(n)));
     }
 
-    /// Over chains the high level has one action per chain; over the next skill one per skill,
-    /// at the order of the longest chain.
     /// The headline Crafting config poses the paper's problem to its high level: the arm's
     /// chains as its actions, nothing masking, guarding or completing them, no shaping of the
     /// pairs beyond Eq. 1, in training, the checks and `sos eval` alike (they read these keys).
@@ -1179,6 +1177,8 @@ mod tests {
         }
     }
 
+    /// Over chains the high level has one action per chain; over the next skill one per skill,
+    /// at the order of the longest chain.
     #[test]
     fn the_high_levels_actions() {
         let text = "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"dqn\"\nchains = [\"wood\", \"wood>toolshed\", \"iron\"]\n[learner]\nmax_order = 2\n";

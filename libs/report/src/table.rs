@@ -230,11 +230,16 @@ pub fn iqm(scores: &[Vec<f64>]) -> Option<Iqm> {
     })
 }
 
-/// The (run, task) scores of `arm` in entry `config`: each run's per-task returns, or its
-/// overall return where it has no tasks (None when the runs' tasks differ).
-fn scores(rows: &[ArmRow], arm: &str, config: &str) -> Vec<Vec<f64>> {
+/// The rows of `arm` in experiment entry `config`, one per seed.
+fn of<'a>(rows: &'a [ArmRow], arm: &'a str, config: &'a str) -> impl Iterator<Item = &'a ArmRow> {
     rows.iter()
-        .filter(|r| r.arm == arm && r.config == config)
+        .filter(move |r| r.arm == arm && r.config == config)
+}
+
+/// The (run, task) scores of `arm` in entry `config`: each run's per-task returns, or its
+/// overall return where it has no tasks ([`iqm`] refuses runs whose tasks differ).
+fn scores(rows: &[ArmRow], arm: &str, config: &str) -> Vec<Vec<f64>> {
+    of(rows, arm, config)
         .filter_map(|r| {
             if r.per_task.is_empty() {
                 r.hl_return.map(|x| vec![x])
@@ -255,9 +260,7 @@ pub fn summary_csv(rows: &[ArmRow]) -> String {
             continue;
         }
         seen.push((&r.config, &r.arm));
-        let xs: Vec<f64> = rows
-            .iter()
-            .filter(|x| x.arm == r.arm && x.config == r.config)
+        let xs: Vec<f64> = of(rows, &r.arm, &r.config)
             .filter_map(|x| x.hl_return)
             .collect();
         let Some(m) = mean_std(&xs) else { continue };
@@ -347,16 +350,14 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
             .iter()
             .flat_map(|(c, d)| [c.to_string(), format!("{d} (paper)")]),
     );
+    // Per column, the task knowledge its runs give their high level (none: the paper's problem).
+    let aids: Vec<Vec<&str>> = columns.iter().map(|(c, _)| assisted(rows, c)).collect();
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
-        for (c, d) in &columns {
-            let xs: Vec<f64> = rows
-                .iter()
-                .filter(|r| r.arm == *arm && r.config == *c)
-                .filter_map(|r| r.hl_return)
-                .collect();
+        for ((c, d), aids) in columns.iter().zip(&aids) {
+            let xs: Vec<f64> = of(rows, arm, c).filter_map(|r| r.hl_return).collect();
             let ours = mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n));
-            if assisted(rows, c).is_empty() {
+            if aids.is_empty() {
                 let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
             } else {
                 let _ = write!(out, " {ours}, assisted (task knowledge) | not Table 1 |");
@@ -375,8 +376,7 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         }
         out.push('\n');
     }
-    for (c, _) in &columns {
-        let aids = assisted(rows, c);
+    for ((c, _), aids) in columns.iter().zip(&aids) {
         if !aids.is_empty() {
             let _ = write!(
                 out,
@@ -387,7 +387,7 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
     }
     // The same runs as the field now reports them (rliable): the IQM over (seed, task) scores
     // with its stratified bootstrap interval.
-    out.push_str("\nThe same, as the interquartile mean over every (seed, task) return with its 95 % stratified bootstrap interval (rliable's method, 2 000 resamplings):\n\n");
+    let _ = write!(out, "\nThe same, as the interquartile mean over every (seed, task) return with its 95 % stratified bootstrap interval (rliable's method, {BOOTSTRAP_REPS} resamplings):\n\n");
     header(&mut out, "| |", columns.iter().map(|(c, _)| c.to_string()));
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
@@ -405,11 +405,7 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
         for (c, _) in &columns {
-            let xs: Vec<f64> = rows
-                .iter()
-                .filter(|r| r.arm == *arm && r.config == *c)
-                .map(|r| r.sketch_success)
-                .collect();
+            let xs: Vec<f64> = of(rows, arm, c).map(|r| r.sketch_success).collect();
             let _ = write!(
                 out,
                 " {} |",
@@ -432,11 +428,7 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
         for (c, t) in &tasks {
             let _ = write!(out, "| {c} {t} |");
             for arm in &arms {
-                let xs: Vec<f64> = rows
-                    .iter()
-                    .filter(|r| r.arm == *arm && r.config == *c)
-                    .filter_map(|r| r.task(t))
-                    .collect();
+                let xs: Vec<f64> = of(rows, arm, c).filter_map(|r| r.task(t)).collect();
                 let _ = write!(
                     out,
                     " {} |",

@@ -210,17 +210,9 @@ fn a_killed_experiment_resumes_and_ends_with_every_row_once() {
             _ => assert!(hl >= 0.95, "second-order skills can: {csv}"),
         }
     }
-    // The config keeps the default no-op block (`high.block_unchanged`), task knowledge the
-    // paper's high level lacks: the table labels its rows so, never as Table 1.
     let table = exp.read(&format!("experiments/{}/table1.md", exp.name));
     assert!(
-        table.contains(
-            "| DQN 2nd-order | 1.00 ± 0.00 (2), assisted (task knowledge) | not Table 1 |"
-        ),
-        "{table}"
-    );
-    assert!(
-        table.contains("its high level is given no second try of a chain that changed nothing (high.block_unchanged)"),
+        table.contains("| DQN 2nd-order | 1.00 ± 0.00 (2) | 1 ± 0 |"),
         "{table}"
     );
     assert!(

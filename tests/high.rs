@@ -17,16 +17,6 @@ fn a_high_level_dqn_over_oracle_skills_solves_placement_at_order_two_only() {
     solves_placement_at_order_two_only("table1", ORACLE_TABLE1);
 }
 
-/// The same over the next skill (`high.actions = "sketch_next"`): both arms choose between red
-/// and blue, and the planner reads the episode's task off each observation to hand the SOS
-/// arm's red its sketch successor, blue.
-#[test]
-fn over_the_next_skill_the_sketch_completes_the_chain_on_the_bus() {
-    let config = ORACLE_TABLE1.replace("[high]\n", "[high]\nactions = \"sketch_next\"\n");
-    assert!(config.contains("sketch_next"));
-    solves_placement_at_order_two_only("table1next", &config);
-}
-
 /// Table 1's experiment on Crafting as the paper poses it, over the exact oracle skills, on the
 /// four short composite tasks (plank, stick, cloth, rope): each arm's high level chooses among
 /// every chain of its arm (first order the 6 skills, SOS the 6 skills and the sketches' 4 pairs),
@@ -106,7 +96,6 @@ positions = false
 object_local = true
 hidden = 64
 head = "shared_first"
-block_unchanged = false
 replay_frequency = 2
 target_update = 2000
 epsilon = 0.1

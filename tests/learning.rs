@@ -343,7 +343,6 @@ fn malformed_payloads_on_every_service_are_dropped_and_counted() {
         let t: Vec<Transition> = (0..n)
             .map(|_| Transition {
                 episode: r.next(),
-                next_mask: r.next(),
                 policy_version: r.next() as u32,
                 step: r.next() as u32,
                 action: r.byte(),

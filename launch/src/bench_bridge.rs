@@ -42,7 +42,6 @@ pub struct BridgeBench {
 fn transition(obs_len: usize, i: u64) -> Transition {
     let mut t = Transition {
         episode: i,
-        next_mask: 0,
         policy_version: 1,
         step: (i % 100) as u32,
         action: (i % 7) as u8,

@@ -151,7 +151,6 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
                         steps: 1,
                         reward: 0.0,
                         terminated: false,
-                        next_mask: 0,
                     }
                 })
                 .collect();
@@ -313,7 +312,6 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
                     steps: 1,
                     reward: 0.0,
                     terminated: false,
-                    next_mask: 0,
                 }
             })
             .collect();
@@ -341,7 +339,6 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
                     steps,
                     reward,
                     terminated: i % 7 == 0,
-                    next_mask: 0,
                 }
             })
             .collect();
@@ -484,7 +481,6 @@ fn print_crafting(report: &LearnerBench) {
 fn transition() -> messages::Transition {
     messages::Transition {
         episode: 1,
-        next_mask: 0,
         policy_version: 0,
         step: 1,
         action: 2,

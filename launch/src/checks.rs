@@ -33,11 +33,10 @@ pub struct Check {
 /// What a check composes.
 enum Composer {
     /// The sketch follower over the newest skills at the arm's order, over the chains they
-    /// learned, under the loop guard or not (`executor.loop_guard`).
+    /// learned.
     Sketch {
         order: usize,
         trained: Vec<agent::Chain>,
-        loop_guard: bool,
     },
     /// The newest high-level DQN over the frozen skills.
     High {
@@ -209,11 +208,7 @@ impl Checks {
                     .filter_map(|c| agent::Chain::new(c))
                     .collect();
                 (
-                    Composer::Sketch {
-                        order,
-                        trained,
-                        loop_guard: arm_config.executor.loop_guard.composing(),
-                    },
+                    Composer::Sketch { order, trained },
                     crate::train::node_spec(arm_config)?,
                 )
             }
@@ -232,8 +227,6 @@ impl Checks {
                 let rule = agent::eval::ChainRule {
                     rho: e.rho,
                     step_limit: e.skill_step_limit,
-                    loop_guard: e.loop_guard.composing(),
-                    block_unchanged: arm_config.high.block_unchanged,
                 };
                 (
                     Composer::High {
@@ -334,16 +327,11 @@ impl Checks {
         let mut parts = Vec::with_capacity(self.envs.len());
         for env in &self.envs {
             parts.push(match &self.composer {
-                Composer::Sketch {
-                    order,
-                    trained,
-                    loop_guard,
-                } => agent::eval::compose_trained(
+                Composer::Sketch { order, trained } => agent::eval::compose_trained(
                     &params,
                     env,
                     Order::N(*order as u8),
                     trained,
-                    *loop_guard,
                     self.episodes,
                     16,
                     self.seed,

@@ -201,7 +201,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub json: bool,
     /// section.key=value settings over the run's config for this evaluation (e.g.
-    /// executor.loop_guard=compose); the report then goes to eval.<settings>.json.
+    /// executor.skill_step_limit=100); the report then goes to eval.<settings>.json.
     #[arg(long = "set")]
     pub set: Vec<String>,
 }

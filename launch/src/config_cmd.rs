@@ -91,15 +91,15 @@ mod tests {
             m
         };
         let a = parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[high]\nobjects = 0\n");
-        let b = parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[high]\nview = \"egocentric\"\nobjects = 16\nblock_unchanged = false\n");
+        let b = parse("[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[high]\nview = \"egocentric\"\nobjects = 16\nhead = \"shared_first\"\n");
         let rows = differing(&a, &b);
         assert_eq!(
             rows,
             [
                 (
-                    "high.block_unchanged".to_string(),
-                    "true".to_string(),
-                    "false".to_string()
+                    "high.head".to_string(),
+                    "\"dueling\"".to_string(),
+                    "\"shared_first\"".to_string()
                 ),
                 (
                     "high.objects".to_string(),

@@ -117,7 +117,7 @@ impl EvalReport {
 }
 
 /// Evaluates run `run`; `set`: section.key=value settings over its config (e.g.
-/// executor.loop_guard=compose), which send the report to `eval.<settings>.json`.
+/// executor.skill_step_limit=100), which send the report to `eval.<settings>.json`.
 pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> Result<()> {
     let dir = run_dir(run);
     let path = dir.join("config.toml");
@@ -202,7 +202,6 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
                             e,
                             Order::N(n as u8),
                             &trained,
-                            config.executor.loop_guard.composing(),
                             episodes,
                             16,
                             seed,
@@ -240,8 +239,6 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
             let rule = agent::eval::ChainRule {
                 rho: high.executor.rho,
                 step_limit: high.executor.skill_step_limit,
-                loop_guard: high.executor.loop_guard.composing(),
-                block_unchanged: high.high.block_unchanged,
             };
             let with = skills
                 .as_ref()

@@ -86,7 +86,6 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
                 per_task,
                 wall_s: crate::train::stage_seconds(&wall),
                 code_version: e.eval["code_version"].as_str().unwrap_or("unknown").into(),
-                assisted: e.job.config.task_knowledge(),
             });
         }
     }

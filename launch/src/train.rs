@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use anyhow::Result;
-use config::{Arm, Backend, LoopGuardMode, PlannerKind, RunConfig, SkillSource, SosPairs};
+use config::{Arm, Backend, PlannerKind, RunConfig, SkillSource, SosPairs};
 use sim::{EnvConfig, Task};
 
 /// The chain set of an arm: the configured one, or by default every single skill (first
@@ -262,10 +262,6 @@ pub fn high_config(config: &RunConfig, arm: Arm, run_dir: &Path) -> Result<RunCo
         e.epsilon_decay_steps,
         e.warmup_random,
     ) = (0.0, 0.0, 0, false);
-    // The high stage composes the skills: "compose" guards its executor.
-    if e.loop_guard.composing() {
-        e.loop_guard = LoopGuardMode::Always;
-    }
     if config.high.skill_step_limit > 0 {
         e.skill_step_limit = config.high.skill_step_limit;
     }
@@ -394,36 +390,5 @@ mod tests {
             50,
             "the skill stage keeps the executor's"
         );
-    }
-
-    /// `executor.loop_guard = "compose"` guards the high stage's executor and leaves the skill
-    /// stage's ε-greedy training as it was; "always" guards both.
-    #[test]
-    fn the_composing_loop_guard_reaches_the_high_stage_only() {
-        let dir = std::env::temp_dir().join(format!("sos-train-guard-{}", std::process::id()));
-        for (mode, skills, high) in [
-            ("off", LoopGuardMode::Off, LoopGuardMode::Off),
-            ("compose", LoopGuardMode::Compose, LoopGuardMode::Always),
-            ("always", LoopGuardMode::Always, LoopGuardMode::Always),
-        ] {
-            let text = format!("[env]\ndomain = \"crafting\"\ntask = \"skills\"\n[planner]\nkind = \"sampler\"\n[executor]\nbackend = \"learned\"\nloop_guard = \"{mode}\"\n");
-            let config = RunConfig::parse(&text, "x", &[]).unwrap();
-            assert_eq!(
-                arm_config(&config, Arm::Sos, &dir)
-                    .unwrap()
-                    .executor
-                    .loop_guard,
-                skills,
-                "{mode}: the skill stage"
-            );
-            assert_eq!(
-                high_config(&config, Arm::Sos, &dir)
-                    .unwrap()
-                    .executor
-                    .loop_guard,
-                high,
-                "{mode}: the high stage"
-            );
-        }
     }
 }

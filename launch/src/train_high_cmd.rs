@@ -188,8 +188,6 @@ fn local_config(
         rule: agent::eval::ChainRule {
             rho: high.executor.rho,
             step_limit: high.executor.skill_step_limit,
-            loop_guard: high.executor.loop_guard.composing(),
-            block_unchanged: high.high.block_unchanged,
         },
         envs: high.env.envs,
         batch: d.batch,
@@ -209,7 +207,6 @@ fn local_config(
             d.budget_env_steps
         },
         check_episodes: h.check_episodes,
-        target_mask: h.target_mask,
         seed: config.run.seed,
     })
 }

@@ -414,7 +414,6 @@ mod tests {
     fn frames_round_trip() {
         let mut t = Transition {
             episode: 5 << 32 | 3,
-            next_mask: 0,
             policy_version: 2,
             step: 9,
             action: 4,

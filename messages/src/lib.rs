@@ -91,10 +91,10 @@ const _: () = {
     assert!(size_of::<EnvObs>() == 312);
     assert!(size_of::<EnvCommand>() == 16);
     assert!(size_of::<EnvAction>() == 24);
-    assert!(size_of::<Transition>() == 576);
+    assert!(size_of::<Transition>() == 568);
     assert!(size_of::<ReplayStatus>() == 48);
     assert!(size_of::<PriorityUpdate>() == 16);
     assert!(size_of::<SampleRequest>() == 4128);
-    assert!(size_of::<SampledTransition>() == 592);
+    assert!(size_of::<SampledTransition>() == 584);
     assert!(size_of::<Metric>() == 104);
 };

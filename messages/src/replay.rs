@@ -55,7 +55,7 @@ pub struct SampleRequest {
 /// replay → learner: one sampled transition, where it lives and its importance weight.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.SampledTransition.v2")]
+#[type_name("sos.SampledTransition.v3")]
 pub struct SampledTransition {
     pub key: u64,
     pub slot: u32,

@@ -9,12 +9,9 @@ use crate::{MAX_OBS_LEN, MAX_ORDER, MAX_SKILLS};
 /// needs.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("sos.Transition.v4")]
+#[type_name("sos.Transition.v5")]
 pub struct Transition {
     pub episode: u64,
-    /// High-level transitions: the actions closed at s' where the next chain is chosen (bit a:
-    /// action a; `high.target_mask`), which the learner's target leaves out. 0: none.
-    pub next_mask: u64,
     pub policy_version: u32,
     pub step: u32,
     pub action: u8,
@@ -42,12 +39,12 @@ pub const TABLE_SKILLS: u8 = 0;
 pub const TABLE_HIGH: u8 = 1;
 pub const TABLE_NAMES: [&str; 2] = ["skills", "high"];
 
-/// A snapshot record's fixed fields before `next_mask` (the record of [`Transition::encode`]).
+/// A snapshot record's fixed fields, before s and s' (the record of [`Transition::encode`]).
+/// Records written with an action mask after them (8 bytes, no longer kept) still read.
 const FIXED: usize = 8 + 4 + 4 + 1 + MAX_ORDER + 4 + 2 + 4 + 4 * MAX_SKILLS;
 
 impl Transition {
-    /// Compact bytes for replay snapshots: the fixed fields, `next_mask`, then `obs_len` bytes
-    /// of s and s'.
+    /// Compact bytes for replay snapshots: the fixed fields, then `obs_len` bytes of s and s'.
     pub fn encode(&self, out: &mut Vec<u8>) {
         let n = (self.obs_len as usize).min(MAX_OBS_LEN);
         out.extend_from_slice(&self.episode.to_le_bytes());
@@ -61,13 +58,13 @@ impl Transition {
         for r in &self.skill_rewards {
             out.extend_from_slice(&r.to_le_bytes());
         }
-        out.extend_from_slice(&self.next_mask.to_le_bytes());
         out.extend_from_slice(&self.s[..n]);
         out.extend_from_slice(&self.s_next[..n]);
     }
 
-    /// The inverse of `encode`; None for bytes that are not a whole transition. Records of
-    /// snapshots written before `next_mask` (8 bytes shorter) read with it 0.
+    /// The inverse of `encode`; None for bytes that are not a whole transition. A record with
+    /// the 8 bytes of an action mask after the fixed fields (snapshots of earlier versions)
+    /// reads with them skipped.
     pub fn decode(b: &[u8]) -> Option<Transition> {
         if b.len() < FIXED {
             return None;
@@ -82,16 +79,10 @@ impl Transition {
         if n > MAX_OBS_LEN || !(with_mask || b.len() == FIXED + 2 * n) {
             return None;
         }
-        let next_mask = if with_mask {
-            u64::from_le_bytes(b[FIXED..FIXED + 8].try_into().unwrap())
-        } else {
-            0
-        };
         // Where s starts.
         let at = if with_mask { FIXED + 8 } else { FIXED };
         let mut t = Transition {
             episode: u64::from_le_bytes(b[0..8].try_into().unwrap()),
-            next_mask,
             policy_version: u32_at(8),
             step: u32_at(12),
             action: b[16],
@@ -124,7 +115,6 @@ mod tests {
     fn transitions_round_trip_through_snapshot_bytes() {
         let mut t = Transition {
             episode: 77,
-            next_mask: 0b101_0000,
             policy_version: 3,
             step: 9,
             action: 4,
@@ -165,13 +155,12 @@ mod tests {
                 t.s_next
             )
         );
-        assert_eq!(r.next_mask, t.next_mask);
-        // A record of a snapshot from before `next_mask` (its 8 bytes missing) reads with none.
-        let old = [&b[..FIXED], &b[FIXED + 8..]].concat();
+        // A record with an action mask after the fixed fields (earlier snapshots) reads the same.
+        let old = [&b[..FIXED], &[0xFF; 8][..], &b[FIXED..]].concat();
         let o = Transition::decode(&old).unwrap();
         assert_eq!(
-            (o.next_mask, o.episode, o.skill_rewards, o.s, o.s_next),
-            (0, t.episode, t.skill_rewards, t.s, t.s_next)
+            (o.episode, o.skill_rewards, o.s, o.s_next),
+            (t.episode, t.skill_rewards, t.s, t.s_next)
         );
         assert_eq!(
             (r.steps, r.reward, r.terminated, r.truncated, r.obs_len),

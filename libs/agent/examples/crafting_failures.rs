@@ -5,27 +5,24 @@
 // policy then repeats itself until the episode ends); the cycle's length is the steps between
 // the two visits. Per task: failures, cycles and their lengths, and the first failure's map
 // where its cycle began, with the pair's ψ there and the actions it repeats.
-//   target/release/examples/crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N] [--guard]
-// (--seed: of the layouts, 11 unless set; --guard: the pair runs under the loop guard,
-// `agent::LoopGuard`, as `executor.loop_guard` runs it; then the table counts the layouts it still
-// leaves unfinished and the steps g1 took).
+//   target/release/examples/crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N]
+// (--seed: of the layouts, 11 unless set).
 mod common;
 
 use std::collections::HashMap;
 
-use agent::{Chain, LoopGuard, Policy};
+use agent::{Chain, Policy};
 use sim::{Domain, Env, EnvConfig, Rng, Task, ACTION_NAMES};
 
 fn main() {
     let a = common::args(
-        "crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N] [--guard]",
-        &["seed", "guard"],
+        "crafting_failures CHECKPOINT_DIR [EPISODES] [--seed=N]",
+        &["seed"],
         1,
     );
     let (p, episodes) = common::checkpoint_and_episodes(&a, 300);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::opt("seed", 11u64);
-    let guard = common::opt("guard", 0) == 1;
     let (mut total, mut total_cycles) = (0usize, 0usize);
     for task in Task::composite_tasks(Domain::Crafting) {
         let config = EnvConfig::new(task);
@@ -39,7 +36,6 @@ fn main() {
         for _ in 0..episodes {
             let mut env = Env::new(&config, &mut rng);
             let mut seen: HashMap<Vec<u8>, usize> = HashMap::new();
-            let mut taken = LoopGuard::new(1, guard);
             let mut trail: Vec<(Env, u8)> = Vec::new();
             let mut cycle = None;
             let failed = loop {
@@ -51,11 +47,9 @@ fn main() {
                         seen.insert(obs.clone(), trail.len());
                     }
                 }
-                let mask = taken.mask(0, &obs);
                 policy
-                    .act_masked(&[(&obs, chain)], &[mask], 0.0, &mut rng, &mut out)
+                    .act(&[(&obs, chain)], 0.0, &mut rng, &mut out)
                     .expect("a forward");
-                taken.took(0, out[0]);
                 trail.push((env.clone(), out[0]));
                 let r = env.step(out[0]);
                 if r.skill_success & (1 << g1) != 0 {

@@ -2,20 +2,20 @@
 // not only its first pair (that is `crafting_failures`). Each task runs as `sos eval` runs its
 // sketch follower: the greedy skills at chain order ORDER over the next sketch entries, every
 // chain cut to its longest beginning among the chains the SOS arm trains (the sketches'
-// consecutive pairs and the six skills), under the loop guard unless GUARD=0. Per task: the
+// consecutive pairs and the six skills). Per task: the
 // return (the sum of its rewards, as `sos eval` counts it), success, and for the episodes that
 // end unfinished, the chain in force at the end, how many steps it had run, and whether it met
-// an observation again (a cycle the guard had to break). The first stall of each chain is shown:
+// an observation again (a cycle: greedy skills then repeat themselves). The first stall of each chain is shown:
 // the map where that chain started, ψ there, and the actions it took.
-//   target/release/examples/crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--guard=0] [--blind]
-// (--seed: of the layouts, 11 unless set; --order: 2 unless set; --guard=0: no loop guard;
+//   target/release/examples/crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--blind]
+// (--seed: of the layouts, 11 unless set; --order: 2 unless set;
 // --blind: the skills see the composite task's sketch slots and task id as a skill task shows
 // them, empty, which is all they ever saw in training.)
 mod common;
 
 use std::collections::{BTreeMap, HashSet};
 
-use agent::{Chain, LoopGuard, Policy};
+use agent::{Chain, Policy};
 use sim::oracle::{Order, SketchFollower};
 use sim::{Domain, Env, EnvConfig, Rng, Skill, Task, ACTION_NAMES};
 
@@ -30,15 +30,14 @@ struct Stalls {
 
 fn main() {
     let a = common::args(
-        "crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--guard=0] [--blind]",
-        &["seed", "order", "guard", "blind"],
+        "crafting_stalls CHECKPOINT_DIR [EPISODES] [--seed=N] [--order=N] [--blind]",
+        &["seed", "order", "blind"],
         1,
     );
     let (p, episodes) = common::checkpoint_and_episodes(&a, 300);
     let mut policy = Policy::new(p.clone(), 0);
     let seed = common::opt("seed", 11u64);
     let order = Order::N(common::opt("order", 2u8).min(p.spec.max_order as u8));
-    let guard_on = common::opt("guard", 1) == 1;
     let blind = common::opt("blind", 0) == 1;
     let names = Domain::Crafting.skill_names();
     let tasks: Vec<Task> = Task::composite_tasks(Domain::Crafting);
@@ -51,7 +50,7 @@ fn main() {
             .join("→")
     };
     let mut obs = Vec::new();
-    let (mut out, mut masks) = (Vec::new(), Vec::new());
+    let mut out = Vec::new();
     let mut sketch = Vec::<Skill>::new();
     let (mut all_success, mut all_return) = (0usize, 0.0f64);
     for &task in &tasks {
@@ -64,7 +63,6 @@ fn main() {
         for _ in 0..episodes {
             let mut env = Env::new(&config, &mut rng);
             let mut follower = SketchFollower::new(task.sketch(), order);
-            let mut guard = LoopGuard::new(1, guard_on);
             let mut current: Option<Chain> = None;
             // The chain in force: where it started, the actions it took, the observations it met.
             let (mut start, mut taken, mut seen) =
@@ -81,30 +79,19 @@ fn main() {
                     .unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
                 if current != Some(c) {
                     current = Some(c);
-                    guard.clear(0);
                     (start, cycled) = (env.clone(), false);
                     taken.clear();
                     seen.clear();
                 }
                 cycled |= !seen.insert(obs.clone());
-                guard
-                    .act(
-                        &mut policy,
-                        &[0],
-                        &[(&obs, c)],
-                        &mut act_rng,
-                        &mut masks,
-                        &mut out,
-                    )
+                policy
+                    .act(&[(&obs, c)], 0.0, &mut act_rng, &mut out)
                     .expect("a forward");
                 taken.push(out[0]);
                 let r = env.step(out[0]);
                 steps += 1;
                 ret += r.reward;
                 follower.observe(&r);
-                if r.skill_success != 0 {
-                    guard.clear(0);
-                }
                 if r.done() {
                     break r.terminated;
                 }

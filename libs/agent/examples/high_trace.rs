@@ -1,67 +1,33 @@
 // Prints the chains a high-level checkpoint chooses in composite Crafting episodes over the
 // exact oracle skills (or, with --skills=DIR, the learned skills of that checkpoint folder), with
-// the Q of each action at each choice. ACTIONS is the chain list of `high.actions = "chains"`
-// (wood,wood>toolshed,...) or `next:N` for `"sketch_next"` at order N.
-//   target/release/examples/high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=ARM_DIR/learner] [--offer=pending] [--trained=CHAINS] [--block=false]
-// (--block=false: a chain that changed nothing may be chosen again, `high.block_unchanged = false`).
+// the Q of each action at each choice. ACTIONS is the high level's chain list
+// (wood,wood>toolshed,...), in the order of its actions.
+//   target/release/examples/high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=ARM_DIR/learner]
 mod common;
 
 use agent::eval::chain_ends;
-use agent::high::SketchPos;
 use agent::{Chain, HighActions, Policy};
 use sim::oracle::SkillOracle;
 use sim::{Domain, Env, EnvConfig, Rng, Task};
 
 fn main() {
-    let a = common::args("high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=DIR] [--offer=OFFER] [--trained=CHAINS] [--block=false]", &["skills", "offer", "trained", "block"], 3);
+    let a = common::args(
+        "high_trace HIGH_DIR TASK ACTIONS [EPISODES] [--skills=DIR]",
+        &["skills"],
+        3,
+    );
     let dir = std::path::Path::new(&a[1]);
     let task = Task::parse(Domain::Crafting, &a[2]).unwrap();
-    // --offer=all, sketch, pending or ready: `high.offer`, read as the config reads it.
-    let offer = common::option("offer")
-        .map(|v| {
-            serde_json::from_value(serde_json::Value::String(v))
-                .expect("--offer: all, sketch, pending or ready")
-        })
-        .unwrap_or_default();
-    let actions = match a[3].strip_prefix("next:") {
-        // Over learned skills, pass their chain set as --trained=wood>workbench,... (else any chain).
-        Some(n) => HighActions::SketchNext {
-            skills: Domain::Crafting.num_skills(),
-            order: n.parse().expect("next:N"),
-            trained: common::option("trained")
-                .map(|t| {
-                    (0..6)
-                        .map(Chain::single)
-                        .chain(
-                            t.split(',')
-                                .map(|c| Chain::parse(Domain::Crafting, c).unwrap()),
-                        )
-                        .collect()
-                })
-                .unwrap_or_default(),
-            offer,
-            tools: Domain::Crafting.tools(),
-        },
-        None => HighActions::Chains {
-            chains: a[3]
-                .split(',')
-                .map(|c| Chain::parse(Domain::Crafting, c).unwrap())
-                .collect(),
-            offer,
-            tools: Domain::Crafting.tools(),
-        },
-    };
-    let labels: Vec<String> = match &actions {
-        HighActions::Chains { chains, .. } => {
-            chains.iter().map(|c| c.label(Domain::Crafting)).collect()
-        }
-        HighActions::SketchNext { .. } => Domain::Crafting
-            .skill_names()
-            .iter()
-            .map(|n| format!("{n}…"))
+    let actions = HighActions::new(
+        a[3].split(',')
+            .map(|c| Chain::parse(Domain::Crafting, c).unwrap())
             .collect(),
-    };
-    let block = common::option("block").is_none_or(|v| v != "false");
+    );
+    let labels: Vec<String> = actions
+        .chains
+        .iter()
+        .map(|c| c.label(Domain::Crafting))
+        .collect();
     let episodes: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
     let (_, high, _) =
         agent::checkpoint::load_newest_as_saved(dir).unwrap_or_else(|e| panic!("{e}"));
@@ -82,12 +48,10 @@ fn main() {
     });
     let mut low = Vec::new();
     let mut obs = vec![0u8; config.obs_len()];
-    let mut started = Vec::new();
     let mut out = Vec::new();
     for e in 0..episodes {
         let mut env = Env::new(&config, &mut rng);
         let (mut ret, mut current, mut n) = (0.0, None::<Chain>, 0u32);
-        let mut progress = SketchPos::default();
         println!("episode {e}: {}", sim::textmap::print(&env));
         loop {
             env.write_obs(&mut obs);
@@ -96,15 +60,8 @@ fn main() {
                 rows.push(&high.spec, &obs, &Chain::single(0));
                 let q = agent::net::q_rows(&high, &rows).unwrap();
                 policy
-                    .act_masked(
-                        &[(&obs, Chain::single(0))],
-                        &[progress.mask(&actions, task.sketch(), env.skills_done_mask())],
-                        0.0,
-                        &mut rng,
-                        &mut out,
-                    )
+                    .act(&[(&obs, Chain::single(0))], 0.0, &mut rng, &mut out)
                     .unwrap();
-                started.clone_from(&obs);
                 let mut ranked: Vec<(f32, String)> = q
                     .row(0)
                     .iter()
@@ -121,12 +78,7 @@ fn main() {
                     Env::Crafting(c) => c.flags,
                     _ => 0,
                 };
-                let chain = progress.start(
-                    &actions,
-                    out[0] as usize,
-                    task.sketch(),
-                    env.skills_done_mask(),
-                );
+                let chain = actions.chain(out[0] as usize);
                 println!(
                     "  step {:>2} flags {flags:014b}: chooses {} | top {}",
                     env.step_count(),
@@ -158,11 +110,6 @@ fn main() {
                 50,
             ) {
                 current = None;
-                env.write_obs(&mut obs);
-                progress.ended(
-                    r.skill_rewards[chain.first() as usize] > 0.5,
-                    block && obs == started,
-                );
             }
             if r.done() {
                 println!(

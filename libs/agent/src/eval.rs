@@ -6,8 +6,7 @@
 use sim::oracle::{Order, SketchFollower, SkillOracle};
 use sim::{Env, EnvConfig, Rng, Skill};
 
-use crate::guard::LoopGuard;
-use crate::high::{HighActions, SketchPos};
+use crate::high::HighActions;
 use crate::net::{Params, Policy};
 use crate::spec::Chain;
 use crate::Result;
@@ -52,21 +51,19 @@ pub fn compose(
     k: usize,
     seed: u64,
 ) -> Result<Composed> {
-    compose_trained(params, config, order, &[], false, episodes, k, seed)
+    compose_trained(params, config, order, &[], episodes, k, seed)
 }
 
 /// As [`compose`], with every chain cut to its longest beginning among `trained` (the chains
 /// the skills learned; empty: none cut). The sketch follower skips entries already done, which
 /// can join two skills the arm never trained together (axe's workbench → toolshed with the
-/// iron held). `loop_guard`: the skills run under a [`LoopGuard`], cleared whenever the chain
-/// changes or a skill succeeds.
+/// iron held).
 #[allow(clippy::too_many_arguments)]
 pub fn compose_trained(
     params: &Params,
     config: &EnvConfig,
     order: Order,
     trained: &[Chain],
-    loop_guard: bool,
     episodes: usize,
     k: usize,
     seed: u64,
@@ -90,9 +87,6 @@ pub fn compose_trained(
     let (mut idx, mut chains) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let mut actions = Vec::with_capacity(k);
     let mut act_rng = Rng::derived(seed, 0xAC7);
-    let mut guard = LoopGuard::new(k, loop_guard);
-    let mut last_chain: Vec<Option<Chain>> = vec![None; k];
-    let mut masks = Vec::with_capacity(k);
     while tally.running() {
         idx.clear();
         chains.clear();
@@ -107,10 +101,6 @@ pub fn compose_trained(
             // the last sketch skill all the same.
             let c = Chain::longest_trained(&skills, trained)
                 .unwrap_or_else(|| Chain::single(task.sketch().last().map_or(0, |g| g.0)));
-            if last_chain[i] != Some(c) {
-                last_chain[i] = Some(c);
-                guard.clear(i);
-            }
             idx.push(i);
             chains.push(c);
         }
@@ -119,25 +109,13 @@ pub fn compose_trained(
             .zip(&chains)
             .map(|(&i, &c)| (obs[i].as_slice(), c))
             .collect();
-        guard.act(
-            &mut policy,
-            &idx,
-            &batch,
-            &mut act_rng,
-            &mut masks,
-            &mut actions,
-        )?;
+        policy.act(&batch, 0.0, &mut act_rng, &mut actions)?;
         for (&i, &a) in idx.iter().zip(&actions) {
             let r = envs[i].step(a);
             followers[i].observe(&r);
-            if r.skill_success != 0 {
-                guard.clear(i);
-            }
             if tally.count(i, &r) {
                 envs[i].reset(&mut rngs[i]);
                 followers[i].restart(task.sketch());
-                guard.clear(i);
-                last_chain[i] = None;
             }
         }
     }
@@ -165,16 +143,12 @@ pub enum Skills<'a> {
 pub struct ChainRule {
     pub rho: f64,
     pub step_limit: u32,
-    /// The skills run under a [`LoopGuard`], cleared at every chain's start (`executor.loop_guard`).
-    pub loop_guard: bool,
-    /// A chain that ended where it began is not offered again until the observation changes
-    /// (`high.block_unchanged`).
-    pub block_unchanged: bool,
 }
 
 /// Runs `episodes` episodes of `config`'s task with the greedy high-level DQN `high` choosing
 /// one of `high_actions` whenever a chain ends ([`chain_ends`]) and `skills` executing the chain in
 /// force, `k` environments at a time, one forward per step for each network: Table 1's figure.
+/// Every action is open at every choice.
 #[allow(clippy::too_many_arguments)]
 pub fn compose_high(
     skills: Skills,
@@ -193,8 +167,6 @@ pub fn compose_high(
             high_actions.len()
         )));
     }
-    let sketch = config.task().sketch();
-    let mut progress = vec![SketchPos::default(); k];
     let mut high_policy = Policy::new(high.clone(), 0);
     let mut low_policy = match skills {
         Skills::Learned(p) => Some(Policy::new(p.clone(), 0)),
@@ -206,18 +178,12 @@ pub fn compose_high(
     let mut tally = Tally::new(episodes, k);
     // Per env: the chain in force (None: choose one now) and its steps.
     let mut current: Vec<Option<(Chain, u32)>> = vec![None; k];
-    // Per env: the observation its chain started from (a chain that changes nothing is not
-    // offered again until something changes: `SketchPos::blocked`).
-    let mut started: Vec<Vec<u8>> = vec![Vec::new(); k];
-    let mut masks = Vec::with_capacity(k);
     let obs_len = config.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; k];
     let (mut choose, mut act) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let (mut chosen, mut actions) = (Vec::with_capacity(k), Vec::with_capacity(k));
     let mut act_rng = Rng::derived(seed, 0xAC7);
     let mut skill_chain = Vec::new();
-    let mut guard = LoopGuard::new(k, rule.loop_guard && low_policy.is_some());
-    let mut low_masks = Vec::with_capacity(k);
     while tally.running() {
         choose.clear();
         for i in 0..k {
@@ -232,20 +198,9 @@ pub fn compose_high(
             .iter()
             .map(|&i| (obs[i].as_slice(), Chain::single(0)))
             .collect();
-        masks.clear();
-        masks.extend(
-            choose
-                .iter()
-                .map(|&i| progress[i].mask(high_actions, sketch, envs[i].skills_done_mask())),
-        );
-        high_policy.act_masked(&batch, &masks, 0.0, &mut act_rng, &mut chosen)?;
+        high_policy.act(&batch, 0.0, &mut act_rng, &mut chosen)?;
         for (&i, &c) in choose.iter().zip(&chosen) {
-            current[i] = Some((
-                progress[i].start(high_actions, c as usize, sketch, envs[i].skills_done_mask()),
-                0,
-            ));
-            started[i].clone_from(&obs[i]);
-            guard.clear(i);
+            current[i] = Some((high_actions.chain(c as usize), 0));
         }
         act.clear();
         act.extend((0..k).filter(|&i| tally.active[i]));
@@ -255,7 +210,7 @@ pub fn compose_high(
                     .iter()
                     .map(|&i| (obs[i].as_slice(), current[i].expect("chosen above").0))
                     .collect();
-                guard.act(p, &act, &batch, &mut act_rng, &mut low_masks, &mut actions)?;
+                p.act(&batch, 0.0, &mut act_rng, &mut actions)?;
             }
             None => {
                 actions.clear();
@@ -277,12 +232,9 @@ pub fn compose_high(
             let r1 = r.skill_rewards[chain.first() as usize];
             if chain_ends(r1, r.done(), *n, rule.rho, rule.step_limit) {
                 current[i] = None;
-                envs[i].write_obs(&mut obs[i]);
-                progress[i].ended(r1 > rule.rho, rule.block_unchanged && obs[i] == started[i]);
             }
             if tally.count(i, &r) {
                 envs[i].reset(&mut rngs[i]);
-                progress[i].restart();
             }
         }
     }

@@ -18,8 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{clip_scale, Adam, AdamConfig, StepConstants};
 use crate::net::{self, params_of, Params, Rows, EMBED, L1_CELLS, L1_EXTRA};
 use crate::relabel::{
-    base, double_dqn_target, double_dqn_target_open, handover_reward, huber, huber_grad, Base,
-    RewardForm,
+    base, double_dqn_target, handover_reward, huber, huber_grad, Base, RewardForm,
 };
 use crate::spec::{Chain, Spec};
 use crate::{AgentError, Result};
@@ -103,16 +102,12 @@ pub struct Item<'a> {
     /// The env steps it spans: 1 for a skill's transition; for the high level, the chain's k
     /// (0 reads as 1).
     pub steps: u8,
-    /// The high level's actions closed at s' (bit a: action a; `agent::high::SketchPos::mask`
-    /// where the next chain is chosen), left out of its target's argmax; 0: none (the skills'
-    /// rows take none).
-    pub next_mask: u64,
 }
 
 #[cfg(test)]
 impl<'a> Item<'a> {
     /// A skill transition for the unit tests: s' = s, no task reward, not terminal, weight 1,
-    /// one step, no mask.
+    /// one step.
     pub(crate) fn skill_step(
         obs: &'a [u8],
         action: u8,
@@ -129,7 +124,6 @@ impl<'a> Item<'a> {
             chain,
             weight: 1.0,
             steps: 1,
-            next_mask: 0,
         }
     }
 }
@@ -596,13 +590,12 @@ impl Learner {
             };
             let y = if smdp {
                 // The SMDP target: the chain's return, then γ^k past its k steps.
-                double_dqn_target_open(
+                double_dqn_target(
                     reward,
                     terminal,
                     gamma.powi(it.steps.max(1) as i32),
                     q_n.row(j),
                     q_t.row(j),
-                    it.next_mask,
                 )
             } else {
                 double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j))

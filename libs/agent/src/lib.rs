@@ -7,10 +7,7 @@
 //!   projections so that a batch costs a gather instead of a dense product;
 //! - [`relabel`]: the SOS reward r ← 1[r_g1 > ρ]·ψ̄(s, a, rest of chain), its next-state variant,
 //!   termination on success, n-th order by recursion, and the double-DQN target;
-//! - [`guard`]: the loop guard of greedy skills: no action taken again from an observation
-//!   already met since the chain started;
-//! - [`high`]: what the high level's actions stand for: chains, or the next skill with the
-//!   chain taken from the sketch;
+//! - [`high`]: what the high level's actions stand for: the chains it chooses among;
 //! - [`learner`]: one double-DQN step with PER importance weights, a host-side Huber gradient,
 //!   gradient-norm clipping and Adam; checkpoints in safetensors;
 //! - [`replay`]: prioritized replay tables (sum and min trees, FIFO eviction), the
@@ -21,7 +18,6 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod eval;
-pub mod guard;
 pub mod high;
 pub mod learner;
 pub mod local;
@@ -32,8 +28,7 @@ pub mod replay;
 pub mod snapshot;
 pub mod spec;
 
-pub use guard::LoopGuard;
-pub use high::{HighActions, Offer};
+pub use high::HighActions;
 pub use learner::{Learner, LearnerConfig, UpdateStats};
 pub use net::{Params, Policy};
 pub use spec::{Chain, Spec, View};

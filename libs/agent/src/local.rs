@@ -309,7 +309,6 @@ pub fn train(
                             steps: 1,
                             reward: 0.0,
                             terminated: false,
-                            next_mask: 0,
                         }
                     })
                     .collect();

@@ -6,14 +6,12 @@
 //! episodes, where two runs of the bus's stage differ by their processes' interleaving.
 //!
 //! The rules are the planner node's: a chain ends by [`chain_ends`]; its transition is s where
-//! it started, the action, R = Σ_{t<k} γ^t r_{t+1}, s' where it ended, k and terminated; the
-//! sketch position and the actions that changed nothing are kept by [`SketchPos`].
+//! it started, the action, R = Σ_{t<k} γ^t r_{t+1}, s' where it ended, k and terminated.
 
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Task};
 
 use crate::eval::{chain_ends, compose_high, ChainRule, Composed, Skills};
-use crate::high::SketchPos;
 use crate::learner::Item;
 use crate::replay::{ReplayConfig, Table};
 use crate::{AgentError, Chain, HighActions, Learner, LearnerConfig, Params, Policy, Result, Spec};
@@ -49,9 +47,6 @@ pub struct HighLocalConfig {
     pub check_every: u64,
     /// Episodes per task in each check.
     pub check_episodes: usize,
-    /// Store each transition's mask at s' (`SketchPos::mask` where the next chain is chosen)
-    /// for the learner's target (`high.target_mask`); false: none.
-    pub target_mask: bool,
     pub seed: u64,
 }
 
@@ -74,7 +69,6 @@ struct Stored {
     reward: f32,
     steps: u8,
     terminated: bool,
-    next_mask: u64,
 }
 
 /// One env's chain in force.
@@ -154,7 +148,6 @@ pub fn train_high(
     for env in envs.iter_mut() {
         new_episode(env, &mut rng)?;
     }
-    let mut progress = vec![SketchPos::default(); c.envs];
     let mut running: Vec<Option<Running>> = (0..c.envs).map(|_| None).collect();
     let mut low = match skills {
         Skills::Learned(p) => Some(Policy::new(p.clone(), 0)),
@@ -164,17 +157,14 @@ pub fn train_high(
     let mut policy = Policy::new(learner.online_copy()?, 1);
     let obs_len = c.env.obs_len();
     let mut obs = vec![vec![0u8; obs_len]; c.envs];
-    let (mut choose, mut chosen, mut masks, mut actions, mut sampled) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut choose, mut chosen, mut actions, mut sampled) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut skill_chain = Vec::new();
     let n_actions = c.actions.len();
-    let mut guard = crate::LoopGuard::new(c.envs, c.rule.loop_guard && low.is_some());
-    let mut low_masks = Vec::with_capacity(c.envs);
-    let all_envs: Vec<usize> = (0..c.envs).collect();
     let (mut steps, mut next_check) = (0u64, c.check_every);
     while steps < c.budget_env_steps {
         // Choose a chain wherever none is in force: uniformly until the first update, then
-        // ε-greedy; never an action that changed nothing since the observation last changed.
+        // ε-greedy, among every action.
         choose.clear();
         for (i, (env, o)) in envs.iter().zip(obs.iter_mut()).enumerate() {
             env.write_obs(o);
@@ -183,21 +173,9 @@ pub fn train_high(
             }
         }
         if !choose.is_empty() {
-            masks.clear();
-            masks.extend(choose.iter().map(|&i| {
-                progress[i].mask(
-                    &c.actions,
-                    envs[i].task().sketch(),
-                    envs[i].skills_done_mask(),
-                )
-            }));
             if learner.updates == 0 {
                 chosen.clear();
-                chosen.extend(
-                    masks
-                        .iter()
-                        .map(|&m| crate::net::uniform_open(n_actions, m, &mut act_rng) as u8),
-                );
+                chosen.extend(choose.iter().map(|_| act_rng.below(n_actions) as u8));
             } else {
                 let epsilon =
                     crate::anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
@@ -205,25 +183,17 @@ pub fn train_high(
                     .iter()
                     .map(|&i| (obs[i].as_slice(), Chain::single(0)))
                     .collect();
-                policy.act_masked(&batch, &masks, epsilon, &mut act_rng, &mut chosen)?;
+                policy.act(&batch, epsilon, &mut act_rng, &mut chosen)?;
             }
             for (&i, &a) in choose.iter().zip(&chosen) {
-                let sketch = envs[i].task().sketch();
-                let chain = progress[i].start(
-                    &c.actions,
-                    (a as usize).min(n_actions - 1),
-                    sketch,
-                    envs[i].skills_done_mask(),
-                );
                 running[i] = Some(Running {
                     action: a,
-                    chain,
+                    chain: c.actions.chain(a as usize),
                     start: obs[i].clone(),
                     ret: 0.0,
                     discount: 1.0,
                     steps: 0,
                 });
-                guard.clear(i);
             }
         }
         // The skills act greedily for the chains in force.
@@ -237,14 +207,7 @@ pub fn train_high(
                         )
                     })
                     .collect();
-                guard.act(
-                    p,
-                    &all_envs,
-                    &batch,
-                    &mut act_rng,
-                    &mut low_masks,
-                    &mut actions,
-                )?;
+                p.act(&batch, 0.0, &mut act_rng, &mut actions)?;
             }
             None => {
                 actions.clear();
@@ -272,16 +235,6 @@ pub fn train_high(
                 let run = running[i].take().expect("just used");
                 let mut next = vec![0u8; obs_len];
                 envs[i].write_obs(&mut next);
-                progress[i].ended(r1 > c.rule.rho, c.rule.block_unchanged && next == run.start);
-                let next_mask = if c.target_mask {
-                    progress[i].mask(
-                        &c.actions,
-                        envs[i].task().sketch(),
-                        envs[i].skills_done_mask(),
-                    )
-                } else {
-                    0
-                };
                 let stored = Stored {
                     s: run.start,
                     s_next: next,
@@ -289,13 +242,11 @@ pub fn train_high(
                     reward: run.ret as f32,
                     steps: run.steps.min(255) as u8,
                     terminated: r.terminated,
-                    next_mask,
                 };
                 table.insert_spanning(stored, run.steps as u64);
             }
             if r.done() {
                 running[i] = None;
-                progress[i].restart();
                 new_episode(&mut envs[i], &mut rng)?;
             }
             if steps >= c.learn_start && steps % c.replay_frequency == 0 && !table.is_empty() {
@@ -314,7 +265,6 @@ pub fn train_high(
                             steps: t.steps,
                             reward: t.reward,
                             terminated: t.terminated,
-                            next_mask: t.next_mask,
                         }
                     })
                     .collect();
@@ -350,24 +300,24 @@ mod tests {
     use super::*;
 
     /// Over the exact oracle skills on two of Crafting's short tasks (plank, cloth: the oracle's
-    /// composition returns 1.12 and 1.16), 60k env steps lift the greedy high level from the
-    /// untrained network's 0.01 to above 0.8 (0.94 when written), and a run repeats exactly.
+    /// composition returns 1.12 and 1.16), every one of the 6 skills open at every choice, 60k
+    /// env steps lift the greedy high level (the object set encoder) from the untrained
+    /// network's 0 to above 1.0 (1.07–1.11 at every check when written), and a run repeats
+    /// exactly.
     #[test]
     fn the_high_level_learns_over_oracle_skills_and_repeats() {
         let task = |name: &str| Task::parse(sim::Domain::Crafting, name).unwrap();
         let mut env = EnvConfig::new(task("plank"));
         env.for_composing();
         let tasks = vec![task("plank"), task("cloth")];
-        let actions = HighActions::SketchNext {
-            skills: 6,
-            order: 1,
-            trained: Vec::new(),
-            offer: crate::Offer::All,
-            tools: 0,
-        };
+        let actions = HighActions::new((0..6).map(Chain::single).collect());
         let spec = Spec::high(&env, actions.len(), 8, 64)
             .unwrap()
-            .with_view(crate::View::Egocentric);
+            .with_view(crate::View::EgocentricSectors)
+            .with_objects(32)
+            .with_object_layers(2)
+            .with_positions(false)
+            .with_object_local(true);
         let mut learner = LearnerConfig {
             target_update: 1000,
             ..Default::default()
@@ -382,8 +332,6 @@ mod tests {
             rule: ChainRule {
                 rho: 0.5,
                 step_limit: 50,
-                loop_guard: false,
-                block_unchanged: true,
             },
             envs: 16,
             batch: 32,
@@ -399,7 +347,6 @@ mod tests {
             budget_env_steps: 60_000,
             check_every: 10_000,
             check_episodes: 100,
-            target_mask: false,
             seed: 3,
         };
         let untrained = check(
@@ -427,7 +374,7 @@ mod tests {
         };
         let (checks, updates) = run(&c);
         let last = *checks.last().unwrap();
-        assert!(last > untrained.return_mean + 0.5 && last > 0.8, "the high level over oracle skills on plank and cloth, every 10k steps: {checks:?} (untrained {untrained:?})");
+        assert!(last > untrained.return_mean + 0.5 && last > 1.0, "the high level over oracle skills on plank and cloth, every 10k steps: {checks:?} (untrained {untrained:?})");
         assert_eq!(updates, 59_001, "an update a step from step 1000 to 60 000");
         let short = HighLocalConfig {
             budget_env_steps: 4000,

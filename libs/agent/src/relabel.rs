@@ -85,23 +85,10 @@ pub fn double_dqn_target(
     q_next_online: &[f32],
     q_next_target: &[f32],
 ) -> f32 {
-    double_dqn_target_open(reward, terminal, gamma, q_next_online, q_next_target, 0)
-}
-
-/// As [`double_dqn_target`], the online argmax taken only over the actions open at s'
-/// (`net::open_actions` of `next_mask`: every one when it is 0 or masks them all).
-pub fn double_dqn_target_open(
-    reward: f32,
-    terminal: bool,
-    gamma: f64,
-    q_next_online: &[f32],
-    q_next_target: &[f32],
-    next_mask: u64,
-) -> f32 {
     if terminal {
         return reward;
     }
-    let a = crate::net::argmax_open(q_next_online, next_mask);
+    let a = crate::net::argmax(q_next_online);
     (reward as f64 + gamma * q_next_target[a] as f64) as f32
 }
 
@@ -183,25 +170,6 @@ mod tests {
             "target net at the online argmax"
         );
         assert_eq!(double_dqn_target(0.5, true, 0.9, &online, &target), 0.5);
-        // Closed actions at s' are not argmax candidates; a mask of them all closes none.
-        let all = (1u64 << online.len()) - 1;
-        let best = crate::net::argmax(&online) as u32;
-        let second = (0..online.len())
-            .filter(|&a| a as u32 != best)
-            .max_by(|&a, &b| online[a].total_cmp(&online[b]))
-            .unwrap();
-        assert_eq!(
-            double_dqn_target_open(0.5, false, 0.9, &online, &target, 1 << best),
-            (0.5 + 0.9 * target[second] as f64) as f32
-        );
-        assert_eq!(
-            double_dqn_target_open(0.5, false, 0.9, &online, &target, all),
-            double_dqn_target(0.5, false, 0.9, &online, &target)
-        );
-        assert_eq!(
-            double_dqn_target_open(0.5, true, 0.9, &online, &target, 1 << best),
-            0.5
-        );
         assert_eq!(handover_reward(RewardForm::Paper, &target, 2, 0.9), 5.0);
         assert!((handover_reward(RewardForm::NextState, &target, 2, 0.9) - 8.1).abs() < 1e-6);
         assert_eq!(

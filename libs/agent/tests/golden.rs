@@ -39,7 +39,6 @@ fn skill_item<'a>(
         steps: 1,
         reward: 0.0,
         terminated: false,
-        next_mask: 0,
     }
 }
 
@@ -412,7 +411,6 @@ fn the_high_levels_smdp_loss_and_gradients_match_the_reference() {
             chain: Chain::single(0),
             weight,
             steps,
-            next_mask: 0,
         })
         .collect();
     let (stats, grads) = learner.gradients(&items, &[]).unwrap();

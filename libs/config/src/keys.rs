@@ -24,6 +24,90 @@ pub fn known_keys() -> Vec<String> {
     keys
 }
 
+/// Keys a run config took once and takes no longer: each with the value under which it meant
+/// what the code does now, and what became of it. The task knowledge the high level was once
+/// given went with them (docs/findings.md, "Task knowledge for the high level").
+const RETIRED: [(&str, Neutral, &str); 5] = [
+    (
+        "high.actions",
+        Neutral::Str("chains"),
+        "the high level chooses among its chains; \"sketch_next\" is gone",
+    ),
+    (
+        "high.offer",
+        Neutral::Str("all"),
+        "every chain is open at every choice",
+    ),
+    (
+        "high.target_mask",
+        Neutral::Bool(false),
+        "the learner's target takes every action",
+    ),
+    (
+        "high.block_unchanged",
+        Neutral::Bool(false),
+        "a chain that changed nothing may be chosen again",
+    ),
+    (
+        "executor.loop_guard",
+        Neutral::Str("off"),
+        "the skills act greedily, unguarded",
+    ),
+];
+
+#[derive(Clone, Copy)]
+enum Neutral {
+    Str(&'static str),
+    Bool(bool),
+}
+
+impl Neutral {
+    fn holds(self, v: &toml::Value) -> bool {
+        match self {
+            Neutral::Str(s) => v.as_str() == Some(s),
+            Neutral::Bool(b) => v.as_bool() == Some(b),
+        }
+    }
+
+    fn show(self) -> String {
+        match self {
+            Neutral::Str(s) => format!("\"{s}\""),
+            Neutral::Bool(b) => b.to_string(),
+        }
+    }
+}
+
+/// Whether `section.key` is a retired key: None if not; Some(Ok) when `value` is its neutral
+/// value (a config written before, e.g. a run folder's, reads as without it); Some(Err) naming
+/// it otherwise.
+pub fn retired(key: &str, value: &toml::Value) -> Option<Result<(), String>> {
+    let &(_, neutral, now) = RETIRED.iter().find(|(k, _, _)| *k == key)?;
+    Some(if neutral.holds(value) {
+        Ok(())
+    } else {
+        Err(format!(
+            "`{key}` = {value} is no longer a setting: {now} (only {} reads, as a no-op)",
+            neutral.show()
+        ))
+    })
+}
+
+/// Takes the retired keys out of `table` ([`retired`]); the first one set otherwise than its
+/// neutral value is an error naming it.
+pub fn drop_retired(table: &mut toml::Table) -> Result<(), String> {
+    for (key, _, _) in RETIRED {
+        let (section, field) = key.split_once('.').expect("section.key");
+        let Some(fields) = table.get_mut(section).and_then(|v| v.as_table_mut()) else {
+            continue;
+        };
+        if let Some(value) = fields.get(field) {
+            retired(key, value).expect("a retired key")?;
+            fields.remove(field);
+        }
+    }
+    Ok(())
+}
+
 /// The edit distance between two words (insertions, deletions, substitutions, and swaps of
 /// neighbours, each 1).
 fn distance(a: &str, b: &str) -> usize {
@@ -134,6 +218,24 @@ pub fn unknown_key(table: &toml::Table) -> Option<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A retired key at its neutral value reads as absent (a run folder's config written
+    /// before); at any other value it is refused, naming the key and what became of it.
+    #[test]
+    fn a_retired_key_reads_at_its_neutral_value_only() {
+        let mut t: toml::Table =
+            toml::from_str("[high]\nblock_unchanged = false\noffer = \"all\"\nbatch = 32\n")
+                .unwrap();
+        drop_retired(&mut t).unwrap();
+        assert_eq!(t["high"].as_table().unwrap().len(), 1, "{t:?}");
+        let mut t: toml::Table = toml::from_str("[high]\nblock_unchanged = true\n").unwrap();
+        let e = drop_retired(&mut t).unwrap_err();
+        assert!(
+            e.contains("high.block_unchanged") && e.contains("may be chosen again"),
+            "{e}"
+        );
+        assert_eq!(retired("high.batch", &toml::Value::Integer(32)), None);
+    }
 
     #[test]
     fn an_unknown_key_is_named_with_the_nearest_known_one() {

@@ -159,6 +159,7 @@ impl RunConfig {
         if table.contains_key("experiment") || table.contains_key("domain") {
             return Err(invalid(format!("this is an experiment config ([experiment], [[domain]]), not a run config: run it with `sos experiment {path}`")));
         }
+        keys::drop_retired(&mut table).map_err(invalid)?;
         if let Some(message) = keys::unknown_key(&table) {
             return Err(invalid(message));
         }
@@ -170,6 +171,14 @@ impl RunConfig {
             };
             let mut alone = toml::Table::new();
             set_key(&mut alone, key, value).map_err(blame)?;
+            keys::drop_retired(&mut alone).map_err(blame)?;
+            if alone
+                .values()
+                .all(|v| v.as_table().is_some_and(|t| t.is_empty()))
+            {
+                // A retired key at its neutral value: nothing to set.
+                continue;
+            }
             if let Some(message) = keys::unknown_key(&alone) {
                 return Err(blame(message));
             }
@@ -337,36 +346,6 @@ impl RunConfig {
         })
     }
 
-    /// The task knowledge this config gives its high level beyond the paper's (which chooses
-    /// among every chain of its arm from the task reward alone): each aid it sets, as a phrase
-    /// naming its key. Empty: the paper's problem. `table1.md` labels a run with any as
-    /// assisted, never as Table 1.
-    pub fn task_knowledge(&self) -> Vec<String> {
-        let h = &self.high;
-        let mut aids = Vec::new();
-        if h.actions == HighActionKind::SketchNext {
-            aids.push("the sketch's next entry (high.actions = \"sketch_next\")".to_string());
-        }
-        if h.offer != agent::Offer::All {
-            aids.push(format!(
-                "an offer mask (high.offer = \"{}\")",
-                format!("{:?}", h.offer).to_lowercase()
-            ));
-        }
-        if h.target_mask {
-            aids.push("a target mask (high.target_mask)".to_string());
-        }
-        if h.block_unchanged {
-            aids.push(
-                "no second try of a chain that changed nothing (high.block_unchanged)".to_string(),
-            );
-        }
-        if self.executor.loop_guard.composing() {
-            aids.push("a loop guard (executor.loop_guard)".to_string());
-        }
-        aids
-    }
-
     /// The high-level network (`[high]`) over its actions.
     pub fn high_spec(&self) -> Result<agent::Spec, String> {
         let env = self.env.env_config()?;
@@ -379,47 +358,24 @@ impl RunConfig {
             .with_object_layers(h.object_layers)
             .with_positions(h.positions)
             .with_object_local(h.object_local);
-        Ok(match (h.head, &actions) {
-            (HighHead::Dueling, _) => spec,
-            (HighHead::SharedFirst, agent::HighActions::Chains { chains, .. }) => {
-                spec.with_shared_first(chains)
-            }
-            (HighHead::SharedFirst, agent::HighActions::SketchNext { .. }) => {
-                return Err(
-                    "high.head = \"shared_first\" shares a first skill's value among the chains the high level chooses from: it needs high.actions = \"chains\"".into(),
-                )
-            }
+        Ok(match h.head {
+            HighHead::Dueling => spec,
+            HighHead::SharedFirst => spec.with_shared_first(&actions.chains),
         })
     }
 
-    /// What the high level's actions stand for, over the planner's chains (`high.actions`).
+    /// The high level's actions: one per chain of the planner's set (`planner.chains`, or the
+    /// arm's own).
     pub fn high_actions(&self) -> Result<agent::HighActions, String> {
         let chains = self.chain_set(&self.planner.chains)?;
-        Ok(match self.high.actions {
-            HighActionKind::Chains => agent::HighActions::Chains {
-                chains: chains
-                    .iter()
-                    .map(|c| {
-                        agent::Chain::new(c)
-                            .ok_or_else(|| format!("chain {c:?} is empty or too long"))
-                    })
-                    .collect::<Result<_, _>>()?,
-                offer: self.high.offer,
-                tools: self.env.domain()?.tools(),
-            },
-            HighActionKind::SketchNext => agent::HighActions::SketchNext {
-                skills: self.env.domain()?.num_skills(),
-                order: chains.iter().map(Vec::len).max().unwrap_or(1),
-                // The exact oracle runs any chain; learned skills only their own.
-                trained: if self.executor.backend == Backend::Oracle {
-                    Vec::new()
-                } else {
-                    chains.iter().filter_map(|c| agent::Chain::new(c)).collect()
-                },
-                offer: self.high.offer,
-                tools: self.env.domain()?.tools(),
-            },
-        })
+        Ok(agent::HighActions::new(
+            chains
+                .iter()
+                .map(|c| {
+                    agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))
+                })
+                .collect::<Result<_, _>>()?,
+        ))
     }
 
     /// Where the learner and the replay keep their files.
@@ -1090,7 +1046,6 @@ mod tests {
             ("train.sos_pairs", "few", "sketch"),
             ("env.domain", "kitchen", "crafting"),
             ("env.restart", "sometimes", "on-failure"),
-            ("executor.loop_guard", "on", "compose"),
         ] {
             let e = RunConfig::parse("", "x.toml", &[(key.into(), bad.into())])
                 .unwrap_err()
@@ -1154,31 +1109,21 @@ mod tests {
     }
 
     /// The headline Crafting config poses the paper's problem to its high level: the arm's
-    /// chains as its actions, nothing masking, guarding or completing them, no shaping of the
-    /// pairs beyond Eq. 1, in training, the checks and `sos eval` alike (they read these keys).
+    /// chains as its actions (the sketches' for SOS), every one open at every choice, no shaping
+    /// of the pairs beyond Eq. 1.
     #[test]
-    fn the_crafting_headline_gives_its_high_level_no_task_knowledge() {
+    fn the_crafting_headline_gives_its_high_level_every_chain_of_its_arm() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/crafting.toml");
         let c = RunConfig::load(std::path::Path::new(path), &[]).unwrap();
-        let h = &c.high;
-        assert_eq!(h.actions, HighActionKind::Chains, "every chain of the arm");
-        assert_eq!(h.offer, agent::Offer::All, "no offer mask");
-        assert!(!h.target_mask, "no target mask");
-        assert!(!h.block_unchanged, "no no-op block");
-        assert_eq!(c.executor.loop_guard, LoopGuardMode::Off, "no loop guard");
         assert!(!c.learner.pending_bonus, "Eq. 1's reward for the pairs");
         assert!(
             c.planner.chains.is_empty() && c.train.chains(Arm::Sos).is_empty(),
             "the arms' chains are the sketches'"
         );
-        match c.high_actions().unwrap() {
-            agent::HighActions::Chains { offer, .. } => assert_eq!(offer, agent::Offer::All),
-            other => panic!("{other:?}"),
-        }
     }
 
-    /// Over chains the high level has one action per chain; over the next skill one per skill,
-    /// at the order of the longest chain.
+    /// The high level has one action per chain of the planner's set; the keys of the aids that
+    /// once gave it task knowledge read only at their neutral values.
     #[test]
     fn the_high_levels_actions() {
         let text = "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"dqn\"\nchains = [\"wood\", \"wood>toolshed\", \"iron\"]\n[learner]\nmax_order = 2\n";
@@ -1190,95 +1135,27 @@ mod tests {
             ),
             (3, 3)
         );
-        let c =
-            RunConfig::parse(text, "x", &[("high.actions".into(), "sketch_next".into())]).unwrap();
         assert_eq!(
-            c.high_actions().unwrap(),
-            agent::HighActions::SketchNext {
-                skills: 6,
-                order: 2,
-                trained: Vec::new(),
-                offer: agent::Offer::All,
-                tools: 0b11_1000
-            },
-            "over the oracle, any chain"
+            c.high_actions().unwrap().chain(1),
+            agent::Chain::new(&[0, 3]).unwrap()
         );
-        let learned = RunConfig::parse(
-            text,
-            "x",
-            &[
-                ("high.actions".into(), "sketch_next".into()),
-                ("executor.backend".into(), "learned".into()),
-            ],
-        )
-        .unwrap();
-        let agent::HighActions::SketchNext { trained, .. } = learned.high_actions().unwrap() else {
-            panic!("sketch_next")
-        };
-        assert_eq!(trained.len(), 3, "the learned skills' own chains");
-        assert_eq!(c.high_spec().unwrap().actions, 6);
-        let e = RunConfig::parse(text, "x", &[("high.actions".into(), "options".into())])
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("actions") && e.contains("sketch_next"), "{e}");
-        let pending = RunConfig::parse(
-            text,
-            "x",
-            &[
-                ("high.actions".into(), "sketch_next".into()),
-                ("high.offer".into(), "pending".into()),
-            ],
-        )
-        .unwrap();
-        assert!(matches!(
-            pending.high_actions().unwrap(),
-            agent::HighActions::SketchNext {
-                offer: agent::Offer::Pending,
-                ..
-            }
-        ));
-        let ready = RunConfig::parse(
-            text,
-            "x",
-            &[
-                ("high.actions".into(), "sketch_next".into()),
-                ("high.offer".into(), "ready".into()),
-            ],
-        )
-        .unwrap();
-        assert!(
-            matches!(
-                ready.high_actions().unwrap(),
-                agent::HighActions::SketchNext {
-                    offer: agent::Offer::Ready,
-                    tools: 0b11_1000,
-                    ..
-                }
-            ),
-            "with Crafting's three tools"
+        for key in [
+            "high.actions",
+            "high.offer",
+            "high.target_mask",
+            "high.block_unchanged",
+            "executor.loop_guard",
+        ] {
+            let e = RunConfig::parse(text, "x", &[(key.into(), "true".into())])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key) && e.contains("no longer"), "{key}: {e}");
+        }
+        let old = format!("{text}[high]\nblock_unchanged = false\nactions = \"chains\"\n");
+        assert_eq!(
+            RunConfig::parse(&old, "x", &[("executor.loop_guard".into(), "off".into())]).unwrap(),
+            c,
+            "a config written before reads the same"
         );
-        let chains = RunConfig::parse(text, "x", &[("high.offer".into(), "ready".into())]).unwrap();
-        assert!(
-            matches!(
-                chains.high_actions().unwrap(),
-                agent::HighActions::Chains {
-                    offer: agent::Offer::Ready,
-                    tools: 0b11_1000,
-                    ..
-                }
-            ),
-            "over chains too"
-        );
-        let e = RunConfig::parse(
-            text,
-            "x",
-            &[
-                ("high.actions".into(), "sketch_next".into()),
-                ("high.offer".into(), "later".into()),
-            ],
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("offer") && e.contains("pending"), "{e}");
     }
 }

@@ -276,11 +276,6 @@ pub struct ExecutorSection {
     pub epsilon_start: f64,
     /// Learned backend: env steps over which ε anneals from `epsilon_start` to `epsilon`.
     pub epsilon_decay_steps: u64,
-    /// Learned backend: the loop guard (`agent::guard`). Within one chain, the skill never
-    /// takes an action again from an observation it already took it from, which breaks the
-    /// one- and two-step cycles a greedy skill falls into where ψ is flat. "compose": in the
-    /// high-level stage, the checks and `sos eval`; "always": in the skill stage's executor too.
-    pub loop_guard: LoopGuardMode,
     /// Learned backend: a checkpoint file or folder to act from instead of the learner's weights.
     pub checkpoint: String,
     /// Learned backend: act uniformly at random until the learner's first update (the replay's
@@ -301,7 +296,6 @@ impl Default for ExecutorSection {
             epsilon: 0.1,
             epsilon_start: 0.1,
             epsilon_decay_steps: 0,
-            loop_guard: LoopGuardMode::Off,
             checkpoint: String::new(),
             warmup_random: true,
             rho: 0.0,
@@ -507,12 +501,8 @@ pub struct HighSection {
     /// Whether the encoder's units also read the 3 × 3 cells around the agent, as
     /// `learner.object_local`.
     pub object_local: bool,
-    /// What its actions stand for: `chains` (action i runs the i-th of `planner.chains`) or
-    /// `sketch_next` (action g runs skill g handed the sketch entries after it in the episode's
-    /// task, up to the longest of `planner.chains`: one action per skill at every order).
-    pub actions: HighActionKind,
     /// The network's head: `dueling` (every action's advantage on its own) or `shared_first`
-    /// (over chains: ψ(s, g1 → g2) = V(s) + A(s, g1) + A(s, g1 → g2), a chain's advantage added
+    /// (ψ(s, g1 → g2) = V(s) + A(s, g1) + A(s, g1 → g2), a chain's advantage added
     /// to its first skill's). Both are dueling heads of the same function class; the paper does
     /// not say which its high level has.
     pub head: HighHead,
@@ -543,23 +533,6 @@ pub struct HighSection {
     /// chose ends after this many steps if its first skill has not succeeded, and the high
     /// level chooses again (0: `executor.skill_step_limit`, whose 50 is a Crafting episode).
     pub skill_step_limit: u32,
-    /// Which skills an episode offers, when the high level acts, explores and is evaluated:
-    /// `all`, `sketch` (the skills its sketch names: bed's never iron or the factory), `pending`
-    /// (those it names at or after the entries done, less the items already held, whose skills
-    /// could not succeed) or `ready` (as `pending`, and a tool only once the entries before it
-    /// are done: bed's workbench not before the plank). Over `chains`, a chain is offered when
-    /// its first skill is and each skill after it would be once the one before it succeeded
-    /// (axe with nothing held: iron → wood, not iron → toolshed).
-    pub offer: agent::Offer,
-    /// The learner's double-DQN target chooses its argmax at s' only among the actions open
-    /// there (those `offer` offers and the no-op rule leaves), as acting does; false: over all
-    /// (an action never open still takes part with whatever value it was never trained off).
-    pub target_mask: bool,
-    /// A chain that ended on the observation it began from (a tool used again in place, a
-    /// pickup with nothing there) is not offered again until the observation changes, in
-    /// training, the checks and `sos eval`. Not in the paper, whose high level may choose every
-    /// chain every time: false poses its problem.
-    pub block_unchanged: bool,
     /// What the launcher does when the node exits: `always` restart it, `on_failure` (a non-zero exit) or `never`.
     pub restart: RestartPolicy,
 }
@@ -579,7 +552,6 @@ impl Default for HighSection {
             embed: 8,
             hidden: 256,
             view: agent::View::Grid,
-            actions: HighActionKind::Chains,
             head: HighHead::Dueling,
             objects: 0,
             object_layers: 1,
@@ -596,9 +568,6 @@ impl Default for HighSection {
             check_every_env_steps: 0,
             check_episodes: 100,
             skill_step_limit: 0,
-            offer: agent::Offer::All,
-            target_mask: false,
-            block_unchanged: true,
             restart: RestartPolicy::OnFailure,
         }
     }

@@ -146,36 +146,6 @@ impl Arm {
     }
 }
 
-setting! {
-    /// Where the learned skills run under the loop guard (`executor.loop_guard`;
-    /// `agent::guard`): within one chain a skill never takes an action again from an
-    /// observation it already took it from.
-    LoopGuardMode {
-        /// Nowhere (the paper's greedy skills).
-        Off => "off",
-        /// Wherever the skills are composed greedily: the high-level stage's executor, the
-        /// checks and `sos eval`; not the skill stage's ε-greedy training.
-        Compose => "compose",
-        /// Also in the skill stage's executor.
-        Always => "always",
-    }
-}
-
-// (By hand: the `setting!` enums derive no Default.)
-#[allow(clippy::derivable_impls)]
-impl Default for LoopGuardMode {
-    fn default() -> Self {
-        LoopGuardMode::Off
-    }
-}
-
-impl LoopGuardMode {
-    /// Whether compositions of the skills (checks, `sos eval`, the high stage) run guarded.
-    pub fn composing(self) -> bool {
-        self != LoopGuardMode::Off
-    }
-}
-
 /// What a node does when its process exits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -197,15 +167,6 @@ pub enum HighHead {
     Dueling,
     /// ψ(s, g1 → g2) = V(s) + A(s, g1) + A(s, g1 → g2) − mean: a chain's advantage adds to its
     /// first skill's alone, so what is learned of one chain moves every chain sharing its first
-    /// skill (over `actions = "chains"`).
+    /// skill.
     SharedFirst,
-}
-
-/// What the high level's actions stand for (`high.actions`; [`agent::HighActions`]).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum HighActionKind {
-    #[default]
-    Chains,
-    SketchNext,
 }

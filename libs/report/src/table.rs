@@ -24,10 +24,6 @@ pub struct ArmRow {
     pub per_task: Vec<(String, f64)>,
     pub wall_s: f64,
     pub code_version: String,
-    /// The task knowledge the run's config gives its high level (`RunConfig::task_knowledge`:
-    /// the sketch's next entry, masks, guards); empty when it poses the paper's problem. A row
-    /// with any is an assisted variant, never Table 1.
-    pub assisted: Vec<String>,
 }
 
 impl ArmRow {
@@ -78,7 +74,7 @@ pub fn csv(rows: &[ArmRow]) -> String {
     for t in &tasks {
         let _ = write!(out, ",return_{t}");
     }
-    out.push_str(",wall_s,code_version,assisted\n");
+    out.push_str(",wall_s,code_version\n");
     for r in rows {
         let _ = write!(
             out,
@@ -96,13 +92,7 @@ pub fn csv(rows: &[ArmRow]) -> String {
         for t in &tasks {
             let _ = write!(out, ",{}", opt(r.task(t)));
         }
-        let _ = writeln!(
-            out,
-            ",{:.0},{},{}",
-            r.wall_s,
-            r.code_version.replace(',', ";"),
-            r.assisted.join(";").replace(',', ";")
-        );
+        let _ = writeln!(out, ",{:.0},{}", r.wall_s, r.code_version.replace(',', ";"));
     }
     out
 }
@@ -283,19 +273,6 @@ pub fn summary_csv(rows: &[ArmRow]) -> String {
     out
 }
 
-/// The task knowledge any run of entry `config` gives its high level.
-fn assisted<'a>(rows: &'a [ArmRow], config: &str) -> Vec<&'a str> {
-    let mut aids: Vec<&str> = Vec::new();
-    for r in rows.iter().filter(|r| r.config == config) {
-        for a in &r.assisted {
-            if !aids.contains(&a.as_str()) {
-                aids.push(a);
-            }
-        }
-    }
-    aids
-}
-
 /// The paper's Table 1 (8 seeds), by arm and domain.
 fn paper(arm: &str, domain: &str) -> Option<&'static str> {
     Some(match (arm, domain) {
@@ -350,18 +327,12 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
             .iter()
             .flat_map(|(c, d)| [c.to_string(), format!("{d} (paper)")]),
     );
-    // Per column, the task knowledge its runs give their high level (none: the paper's problem).
-    let aids: Vec<Vec<&str>> = columns.iter().map(|(c, _)| assisted(rows, c)).collect();
     for arm in &arms {
         let _ = write!(out, "| {} |", arm_label(arm));
-        for ((c, d), aids) in columns.iter().zip(&aids) {
+        for (c, d) in &columns {
             let xs: Vec<f64> = of(rows, arm, c).filter_map(|r| r.hl_return).collect();
             let ours = mean_std(&xs).map_or("–".to_string(), |m| format!("{m} ({})", m.n));
-            if aids.is_empty() {
-                let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
-            } else {
-                let _ = write!(out, " {ours}, assisted (task knowledge) | not Table 1 |");
-            }
+            let _ = write!(out, " {ours} | {} |", paper(arm, d).unwrap_or("–"));
         }
         out.push('\n');
     }
@@ -375,15 +346,6 @@ pub fn table1(title: &str, rows: &[ArmRow], oracle: &[OracleRow]) -> String {
             let _ = write!(out, " {ours} | {} |", paper("oracle", d).unwrap_or("–"));
         }
         out.push('\n');
-    }
-    for ((c, _), aids) in columns.iter().zip(&aids) {
-        if !aids.is_empty() {
-            let _ = write!(
-                out,
-                "\n{c}: assisted (task knowledge), not the paper's problem: its high level is given {}.\n",
-                aids.join(", ")
-            );
-        }
     }
     // The same runs as the field now reports them (rliable): the IQM over (seed, task) scores
     // with its stratified bootstrap interval.
@@ -459,7 +421,6 @@ mod tests {
             per_task: tasks.iter().map(|(t, r)| (t.to_string(), *r)).collect(),
             wall_s: 60.4,
             code_version: "abc123".into(),
-            assisted: Vec::new(),
         }
     }
 
@@ -502,17 +463,17 @@ mod tests {
         ];
         let text = csv(&rows);
         let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines[0], "domain,config,arm,seed,mode,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version,assisted");
+        assert_eq!(lines[0], "domain,config,arm,seed,mode,env_steps,hl_return,hl_success,sketch_success,return_both,return_axe,return_bed,wall_s,code_version");
         assert_eq!(
             lines[1],
-            "placement,placement,sos,1,deterministic,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123,"
+            "placement,placement,sos,1,deterministic,500000,1.0000,1.0000,0.5000,1.0000,,,60,abc123"
         );
         assert_eq!(
             lines[2],
-            "crafting,crafting,sos,1,deterministic,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123,"
+            "crafting,crafting,sos,1,deterministic,500000,0.8000,0.8000,0.5000,,0.5000,0.2500,60,abc123"
         );
         assert_eq!(lines.len(), 3);
-        assert!(lines.iter().all(|l| l.split(',').count() == 15));
+        assert!(lines.iter().all(|l| l.split(',').count() == 14));
     }
 
     #[test]
@@ -580,22 +541,7 @@ mod tests {
             t.contains("| DQN 2nd-order | 1.00 ± 0.00 (1) | 1 ± 0 | 0.00 ± 0.00 (1) | 1 ± 0 |"),
             "{t}"
         );
-        // A config that gives its high level task knowledge is labelled, never Table 1.
-        let mut aided = rows[4].clone();
-        aided.assisted = vec!["the sketch's next entry (high.actions = \"sketch_next\")".into()];
-        let t = table1("Table 1", &[aided.clone()], &[]);
-        assert!(
-            t.contains(
-                "| DQN 2nd-order | 0.70 ± 0.00 (1), assisted (task knowledge) | not Table 1 |"
-            ),
-            "{t}"
-        );
-        assert!(t.contains("crafting: assisted (task knowledge), not the paper's problem: its high level is given the sketch's next entry"), "{t}");
-        assert!(csv(&[aided])
-            .lines()
-            .nth(1)
-            .unwrap()
-            .ends_with(",the sketch's next entry (high.actions = \"sketch_next\")"));
+        let t = table1("Table 1", &[rows[4].clone()], &[]);
         assert!(
             t.contains("| DQN 2nd-order | 0.50 [0.50, 0.50] (1×2) |"),
             "the IQM block: {t}"

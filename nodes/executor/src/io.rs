@@ -39,7 +39,6 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
         messages::part_seed(config.run.seed, bus.origin),
     );
     exec.epsilon = config.executor.epsilon;
-    exec.set_loop_guard(config.executor.loop_guard == config::LoopGuardMode::Always);
     exec.warmup_random = config.executor.warmup_random && config.executor.checkpoint.is_empty();
     let spec = config.skills_spec().map_err(anyhow::Error::msg)?;
     let weights_sub = if backend == Backend::Learned && config.executor.checkpoint.is_empty() {

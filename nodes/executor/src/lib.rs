@@ -9,7 +9,7 @@
 
 pub mod io;
 
-use agent::{Chain, LoopGuard, Policy};
+use agent::{Chain, Policy};
 use messages::{EnvAction, EnvCommand, EnvObs, Transition};
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Skill, ACTION_DONE, NUM_ACTIONS};
@@ -50,12 +50,7 @@ pub struct Executor {
     pub warmup_random: bool,
     act_rng: Rng,
     pending: Vec<(usize, Chain)>,
-    pending_masks: Vec<u64>,
     learned_actions: Vec<u8>,
-    /// Learned backend: the loop guard (`executor.loop_guard`; off unless set), cleared per env
-    /// whenever its (episode, chain) changes or its first skill ends.
-    guard: LoopGuard,
-    guard_key: Vec<(u64, [u8; messages::MAX_ORDER], u8)>,
 }
 
 impl Executor {
@@ -86,17 +81,8 @@ impl Executor {
             warmup_random: false,
             act_rng: Rng::derived(seed, 0xE95),
             pending: Vec::new(),
-            pending_masks: Vec::new(),
             learned_actions: Vec::new(),
-            guard: LoopGuard::new(k, false),
-            guard_key: vec![(u64::MAX, [0; messages::MAX_ORDER], 0); k],
         }
-    }
-
-    /// The learned skills never take an action again from an observation they already took it
-    /// from within one chain ([`agent::guard`]).
-    pub fn set_loop_guard(&mut self, on: bool) {
-        self.guard = LoopGuard::new(self.oracles.len(), on);
     }
 
     /// The version of the policy in force (0 without one).
@@ -152,13 +138,6 @@ impl Executor {
                 // Chosen below for the whole batch in one forward pass.
                 let chain = Chain::new(&cmd.chain[..cmd.chain_len as usize])
                     .unwrap_or_else(|| Chain::single(0));
-                let key = (o.episode, cmd.chain, cmd.chain_len);
-                if self.guard_key[i] != key {
-                    self.guard_key[i] = key;
-                    self.guard.clear(i);
-                }
-                self.pending_masks
-                    .push(self.guard.mask(i, &o.obs[..o.obs_len as usize]));
                 self.pending.push((i, chain));
                 ACTION_DONE
             } else {
@@ -183,9 +162,8 @@ impl Executor {
                 .map(|&(i, c)| (&obs[i].obs[..obs[i].obs_len as usize], c))
                 .collect();
             let policy = self.policy.as_mut().expect("pending implies a policy");
-            match policy.act_masked(
+            match policy.act(
                 &batch,
-                &self.pending_masks,
                 self.epsilon,
                 &mut self.act_rng,
                 &mut self.learned_actions,
@@ -193,13 +171,11 @@ impl Executor {
                 Ok(()) => {
                     for (&(i, _), &a) in self.pending.iter().zip(&self.learned_actions) {
                         actions[i].action = a;
-                        self.guard.took(i, a);
                     }
                 }
                 Err(_) => self.stats.bad_observations += self.pending.len() as u64,
             }
             self.pending.clear();
-            self.pending_masks.clear();
         }
         for (i, o) in obs.iter().enumerate().take(actions.len()) {
             if o.terminated == 0 && o.truncated == 0 && o.obs_len as usize == self.config.obs_len()
@@ -227,11 +203,9 @@ impl Executor {
         {
             self.stats.succeeded += 1;
             self.skill_steps[i] = 0;
-            self.guard.clear(i);
         } else if self.skill_steps[i] >= self.skill_step_limit {
             self.stats.timed_out += 1;
             self.skill_steps[i] = 0;
-            self.guard.clear(i);
         }
     }
 
@@ -275,7 +249,6 @@ impl Executor {
 fn transition(prev: &EnvObs, a: EnvAction, o: &EnvObs) -> Transition {
     Transition {
         episode: o.episode,
-        next_mask: 0,
         policy_version: a.policy_version,
         step: o.step,
         action: a.action,
@@ -359,58 +332,5 @@ mod tests {
                 "{backend:?}"
             );
         }
-    }
-
-    /// A greedy learned skill that meets one observation again and again (a toggle into a wall
-    /// changes nothing) repeats its action forever; under the loop guard it takes each of the 7
-    /// actions once, then, all taken, is free again. A new chain starts afresh.
-    #[test]
-    fn the_loop_guard_never_repeats_an_action_from_an_observation_within_a_chain() {
-        let config = EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
-        let o = first_obs(&config);
-        let spec = agent::Spec::new(&config, 2, 4, 32).unwrap();
-        let chain = |g: u8| EnvCommand {
-            episode: 1,
-            chain: [g; messages::MAX_ORDER],
-            chain_len: 1,
-            order: 1,
-            _pad: [0; 2],
-        };
-        let run = |guard: bool| -> Vec<u8> {
-            let mut exec = Executor::new(Backend::Learned, config, 0.5, 1000, 1, 3);
-            exec.policy = Some(Policy::new(agent::Params::init(&spec, 4).unwrap(), 2));
-            exec.set_loop_guard(guard);
-            let (mut actions, mut transitions) = (Vec::new(), Vec::new());
-            let mut taken = Vec::new();
-            for tick in 0..10u32 {
-                let mut o = o;
-                o.step = tick;
-                o.first = u8::from(tick == 0);
-                // Skill 0 for 8 ticks, then skill 1.
-                exec.act(
-                    &[o],
-                    &[chain(u8::from(tick >= 8))],
-                    &mut actions,
-                    &mut transitions,
-                );
-                taken.push(actions[0].action);
-            }
-            taken
-        };
-        let plain = run(false);
-        assert!(
-            plain[..8].iter().all(|&a| a == plain[0]),
-            "greedy on one observation: {plain:?}"
-        );
-        let guarded = run(true);
-        let mut first7 = guarded[..7].to_vec();
-        first7.sort_unstable();
-        assert_eq!(
-            first7,
-            (0..NUM_ACTIONS as u8).collect::<Vec<_>>(),
-            "{guarded:?}"
-        );
-        assert_eq!(guarded[7], plain[0], "every action taken: none masked");
-        assert_eq!(guarded[8], plain[8], "a new chain starts without a mask");
     }
 }

@@ -107,7 +107,6 @@ impl LearnerNode {
                     steps: t.steps,
                     reward: t.reward,
                     terminated: t.terminated != 0,
-                    next_mask: t.next_mask,
                 }
             })
             .collect();

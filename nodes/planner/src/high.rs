@@ -1,7 +1,6 @@
 //! The `dqn` planner: the learned high-level policy π_HL(g1 → … → gn | s) over a configured set
-//! of chains, or over the next skill with the rest of the chain taken from the episode's sketch
-//! ([`agent::HighActions`]; paper §3 "nth-Order HRL", §4.3), ε-greedy for all K environments in
-//! one forward pass, and the SMDP transitions it learns from.
+//! of chains ([`agent::HighActions`]; paper §3 "nth-Order HRL", §4.3), ε-greedy among every
+//! chain for all K environments in one forward pass, and the SMDP transitions it learns from.
 //!
 //! A chain runs until it *ends*: its first skill's reward exceeds ρ (the skill's termination,
 //! paper eq. 2), the episode ends, or it has run `skill_step_limit` steps (the executor's limit,
@@ -10,7 +9,6 @@
 //! steps (the task's reward), s' where it ended, k, terminated, truncated; and, unless the
 //! episode is over, the planner chooses the next chain at s'.
 
-use agent::high::SketchPos;
 use agent::{Chain, HighActions, Policy};
 use messages::{EnvCommand, EnvObs, Transition, MAX_OBS_LEN, MAX_ORDER, TABLE_HIGH};
 use sim::Rng;
@@ -64,9 +62,6 @@ pub struct HighStats {
 
 pub struct HighLevel {
     actions: HighActions,
-    domain: sim::Domain,
-    /// Per env: the episode's progress through its sketch (for [`HighActions::SketchNext`]).
-    progress: Vec<SketchPos>,
     gamma: f64,
     rho: f64,
     step_limit: u32,
@@ -75,11 +70,6 @@ pub struct HighLevel {
     pub epsilon: f64,
     /// Choose uniformly until the policy has been trained at least once (version > 1).
     pub warmup_random: bool,
-    /// Each transition carries the actions closed at s' (`high.target_mask`).
-    pub target_mask: bool,
-    /// A chain that ended where it began is not offered again until the observation changes
-    /// (`high.block_unchanged`).
-    pub block_unchanged: bool,
     rng: Rng,
     pending: Vec<usize>,
     /// The actions chosen this tick, one per pending env.
@@ -88,10 +78,8 @@ pub struct HighLevel {
 }
 
 impl HighLevel {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         actions: HighActions,
-        domain: sim::Domain,
         gamma: f64,
         rho: f64,
         step_limit: u32,
@@ -100,8 +88,6 @@ impl HighLevel {
     ) -> HighLevel {
         HighLevel {
             actions,
-            domain,
-            progress: vec![SketchPos::default(); k],
             gamma,
             rho,
             step_limit,
@@ -109,8 +95,6 @@ impl HighLevel {
             policy: None,
             epsilon: 0.0,
             warmup_random: false,
-            target_mask: false,
-            block_unchanged: true,
             rng: Rng::derived(seed, 0x41_6E),
             pending: Vec::new(),
             chosen: Vec::new(),
@@ -143,7 +127,6 @@ impl HighLevel {
                 if self.running[i].take().is_some() {
                     self.stats.abandoned += 1;
                 }
-                self.progress[i].restart();
                 if o.terminated == 0 && o.truncated == 0 {
                     self.pending.push(i);
                 }
@@ -155,22 +138,12 @@ impl HighLevel {
             r.steps += 1;
             let chain = r.chain;
             if chain_ends(&chain, o, r.steps, self.rho, self.step_limit) {
-                let mut t = smdp_transition(r, o, version);
+                let t = smdp_transition(r, o, version);
                 let done = o.terminated != 0 || o.truncated != 0;
                 let succeeded = o
                     .skill_rewards
                     .get(chain.first() as usize)
                     .is_some_and(|&x| x as f64 > self.rho);
-                let n = (r.obs_len.min(o.obs_len) as usize).min(MAX_OBS_LEN);
-                self.progress[i].ended(
-                    succeeded,
-                    self.block_unchanged && r.start[..n] == o.obs[..n],
-                );
-                if self.target_mask {
-                    // What the next choice at s' may take (`decide`'s mask).
-                    t.next_mask =
-                        self.progress[i].mask(&self.actions, sketch(self.domain, o), o.skills_done);
-                }
                 transitions.push(t);
                 if done {
                     self.stats.episode_ends += 1;
@@ -213,17 +186,6 @@ impl HighLevel {
             .as_ref()
             .is_some_and(|p| !self.warmup_random || p.version > 1);
         let n = self.actions.len();
-        let masks: Vec<u64> = self
-            .pending
-            .iter()
-            .map(|&i| {
-                self.progress[i].mask(
-                    &self.actions,
-                    sketch(self.domain, &obs[i]),
-                    obs[i].skills_done,
-                )
-            })
-            .collect();
         let mut chosen = false;
         if trained {
             let batch: Vec<(&[u8], Chain)> = self
@@ -238,33 +200,20 @@ impl HighLevel {
                 .collect();
             let policy = self.policy.as_mut().expect("trained implies a policy");
             chosen = policy
-                .act_masked(
-                    &batch,
-                    &masks,
-                    self.epsilon,
-                    &mut self.rng,
-                    &mut self.chosen,
-                )
+                .act(&batch, self.epsilon, &mut self.rng, &mut self.chosen)
                 .is_ok();
         }
         if !chosen {
             self.chosen.clear();
-            for &m in &masks {
-                // Uniform among the actions not masked (all of them when every one is).
-                self.chosen
-                    .push(agent::net::uniform_open(n, m, &mut self.rng) as u8);
+            for _ in &self.pending {
+                self.chosen.push(self.rng.below(n) as u8);
             }
             self.stats.random_decisions += self.pending.len() as u64;
         }
         for (&i, &a) in self.pending.iter().zip(&self.chosen) {
             let o = &obs[i];
             let action = (a as usize).min(n - 1);
-            let chain = self.progress[i].start(
-                &self.actions,
-                action,
-                sketch(self.domain, o),
-                o.skills_done,
-            );
+            let chain = self.actions.chain(action);
             self.running[i] = Some(Running {
                 episode: o.episode,
                 action,
@@ -280,18 +229,12 @@ impl HighLevel {
     }
 }
 
-/// The sketch of the episode's task (none for a code the domain does not know).
-fn sketch(domain: sim::Domain, o: &EnvObs) -> &'static [sim::Skill] {
-    sim::Task::from_code(domain, o.task).map_or(&[][..], |t| t.sketch())
-}
-
 fn smdp_transition(r: &Running, o: &EnvObs, version: u64) -> Transition {
     let chain = &r.chain;
     let mut skills = [0u8; MAX_ORDER];
     skills[..chain.len as usize].copy_from_slice(chain.skills());
     Transition {
         episode: o.episode,
-        next_mask: 0,
         policy_version: version as u32,
         step: o.step,
         action: r.action as u8,
@@ -328,19 +271,7 @@ mod tests {
             Chain::single(1),
             Chain::new(&[0, 1]).unwrap(),
         ];
-        HighLevel::new(
-            HighActions::Chains {
-                chains,
-                offer: agent::Offer::All,
-                tools: 0,
-            },
-            sim::Domain::Placement,
-            0.9,
-            0.0,
-            step_limit,
-            1,
-            7,
-        )
+        HighLevel::new(HighActions::new(chains), 0.9, 0.0, step_limit, 1, 7)
     }
 
     #[test]
@@ -426,210 +357,6 @@ mod tests {
         // A new episode starts a new chain; no transition spans episodes.
         p.plan(&[obs(6, 0, true)], &mut cmds, &mut ts);
         assert!(ts.is_empty() && cmds[0].chain_len >= 1);
-    }
-
-    /// Over the next skill on Placement's `both` (sketch red, blue) at order 2: red runs red →
-    /// blue, blue runs blue alone; the transition names the skill chosen and the chain run.
-    #[test]
-    fn over_the_next_skill_the_episodes_sketch_completes_the_chain() {
-        let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext {
-            skills: 2,
-            order: 2,
-            trained: Vec::new(),
-            offer: agent::Offer::All,
-            tools: 0,
-        };
-        let mut seen = [false; 2];
-        for seed in 0..20 {
-            let mut p = HighLevel::new(
-                actions.clone(),
-                sim::Domain::Placement,
-                0.9,
-                0.0,
-                50,
-                1,
-                seed,
-            );
-            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            let first = EnvObs {
-                task: both.code(),
-                ..obs(1, 0, true)
-            };
-            p.plan(&[first], &mut cmds, &mut ts);
-            let chain = cmds[0].chain[..cmds[0].chain_len as usize].to_vec();
-            let g = chain[0] as usize;
-            seen[g] = true;
-            assert_eq!(chain, if g == 0 { vec![0, 1] } else { vec![1] });
-            let mut o = EnvObs {
-                task: both.code(),
-                ..obs(1, 1, false)
-            };
-            o.skill_rewards[g] = 1.0;
-            p.plan(&[o], &mut cmds, &mut ts);
-            assert_eq!(
-                (
-                    ts.len(),
-                    ts[0].action as usize,
-                    &ts[0].chain[..ts[0].chain_len as usize]
-                ),
-                (1, g, &chain[..])
-            );
-        }
-        assert!(seen[0] && seen[1], "both skills were drawn");
-    }
-
-    /// With `target_mask`, a transition carries the actions closed where the next chain is
-    /// chosen: on `both` with `offer = "pending"`, once red has run red → blue and succeeded,
-    /// red (action 0) is closed; without it, nothing is.
-    #[test]
-    fn a_transition_carries_the_mask_of_the_next_choice() {
-        let both = sim::Task::parse(sim::Domain::Placement, "both").unwrap();
-        let actions = HighActions::SketchNext {
-            skills: 2,
-            order: 2,
-            trained: Vec::new(),
-            offer: agent::Offer::Pending,
-            tools: 0,
-        };
-        let mut checked = 0;
-        for (seed, target_mask) in (0..20).flat_map(|s| [(s, false), (s, true)]) {
-            let mut p = HighLevel::new(
-                actions.clone(),
-                sim::Domain::Placement,
-                0.9,
-                0.0,
-                50,
-                1,
-                seed,
-            );
-            p.target_mask = target_mask;
-            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            p.plan(
-                &[EnvObs {
-                    task: both.code(),
-                    ..obs(1, 0, true)
-                }],
-                &mut cmds,
-                &mut ts,
-            );
-            if cmds[0].chain[0] != 0 {
-                continue;
-            }
-            let mut o = EnvObs {
-                task: both.code(),
-                ..obs(1, 1, false)
-            };
-            o.skill_rewards[0] = 1.0;
-            p.plan(&[o], &mut cmds, &mut ts);
-            assert_eq!(
-                ts[0].next_mask,
-                if target_mask { 0b01 } else { 0 },
-                "seed {seed}"
-            );
-            assert_eq!(
-                cmds[0].chain[..cmds[0].chain_len as usize],
-                [1],
-                "the next choice is blue, the one open"
-            );
-            checked += 1;
-        }
-        assert!(checked >= 4, "red was drawn first often enough: {checked}");
-    }
-
-    /// With `offer = "pending"` an item already held is not offered: in bed (wood, toolshed,
-    /// grass, workbench) with the grass held, got ahead of the sketch's order, the choices are
-    /// among the wood, the toolshed and the workbench. Chosen, the grass could never succeed.
-    #[test]
-    fn an_item_already_held_is_not_offered() {
-        let bed = sim::Task::parse(sim::Domain::Crafting, "bed").unwrap();
-        let actions = HighActions::SketchNext {
-            skills: 6,
-            order: 2,
-            trained: Vec::new(),
-            offer: agent::Offer::Pending,
-            tools: 0,
-        };
-        let mut seen = [false; 6];
-        for seed in 0..40 {
-            let mut p = HighLevel::new(
-                actions.clone(),
-                sim::Domain::Crafting,
-                0.9,
-                0.0,
-                50,
-                1,
-                seed,
-            );
-            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            p.plan(
-                &[EnvObs {
-                    task: bed.code(),
-                    skills_done: 1 << 1,
-                    ..obs(1, 0, true)
-                }],
-                &mut cmds,
-                &mut ts,
-            );
-            seen[cmds[0].chain[0] as usize] = true;
-        }
-        assert_eq!(
-            seen,
-            [true, false, false, true, true, false],
-            "wood, toolshed and workbench only"
-        );
-    }
-
-    /// Over chains with `offer = "ready"`, axe (wood, workbench, iron, toolshed) with nothing
-    /// held offers wood, wood → workbench, iron and iron → wood: the tools' chains, and iron's
-    /// pairs into them, wait for their entries; grass and the factory are not in the sketch.
-    #[test]
-    fn over_chains_the_offer_leaves_out_the_chains_the_sketch_cannot_run_yet() {
-        let axe = sim::Task::parse(sim::Domain::Crafting, "axe").unwrap();
-        let chains = [
-            &[0][..],
-            &[2],
-            &[3],
-            &[4],
-            &[0, 4],
-            &[2, 0],
-            &[2, 3],
-            &[2, 4],
-            &[1, 5],
-        ]
-        .map(|c| Chain::new(c).unwrap())
-        .to_vec();
-        let actions = HighActions::Chains {
-            chains,
-            offer: agent::Offer::Ready,
-            tools: sim::Domain::Crafting.tools(),
-        };
-        let mut seen = std::collections::BTreeSet::new();
-        for seed in 0..60 {
-            let mut p = HighLevel::new(
-                actions.clone(),
-                sim::Domain::Crafting,
-                0.9,
-                0.0,
-                50,
-                1,
-                seed,
-            );
-            let (mut cmds, mut ts) = (Vec::new(), Vec::new());
-            p.plan(
-                &[EnvObs {
-                    task: axe.code(),
-                    ..obs(1, 0, true)
-                }],
-                &mut cmds,
-                &mut ts,
-            );
-            seen.insert(cmds[0].chain[..cmds[0].chain_len as usize].to_vec());
-        }
-        assert_eq!(
-            seen.into_iter().collect::<Vec<_>>(),
-            vec![vec![0], vec![0, 4], vec![2], vec![2, 0]]
-        );
     }
 
     #[test]

@@ -139,10 +139,8 @@ impl HighNode {
         let h = &config.high;
         let spec = config.high_spec().map_err(anyhow::Error::msg)?;
         let actions = config.high_actions().map_err(anyhow::Error::msg)?;
-        let domain = config.env.domain().map_err(anyhow::Error::msg)?;
         let mut level = HighLevel::new(
             actions,
-            domain,
             h.gamma,
             config.executor.rho,
             config.executor.skill_step_limit,
@@ -152,8 +150,6 @@ impl HighNode {
         level.epsilon = if h.enabled { annealed(h, 0) } else { h.epsilon };
         let from_checkpoint = !config.planner.checkpoint.is_empty();
         level.warmup_random = h.warmup_random && !from_checkpoint;
-        level.target_mask = h.target_mask;
-        level.block_unchanged = h.block_unchanged;
         let weights_sub = if from_checkpoint {
             let path = std::path::Path::new(&config.planner.checkpoint);
             let (params, meta) = agent::learner::load_policy_with_meta(path, &spec)

@@ -376,7 +376,6 @@ mod tests {
     fn transition(i: u64) -> Transition {
         Transition {
             episode: i,
-            next_mask: i << 3,
             policy_version: 0,
             step: 1,
             action: (i % 7) as u8,

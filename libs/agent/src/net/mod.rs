@@ -27,7 +27,7 @@ pub(crate) use kernels::{add_sparse_product, projections_into};
 pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
 pub use objects::object_width;
 pub(crate) use objects_host::ObjectsKept;
-pub use policy::{argmax_open, open_actions, uniform_open, Policy};
+pub use policy::Policy;
 pub use rows::{argmax, max, q_rows, Rows};
 
 use candle_core::{Device, Tensor, Var};

@@ -9,6 +9,7 @@
 //! and subscriber on one domain, without a bridge, is the baseline. The frames' encoding and
 //! decoding is timed alone, so the cost splits into the bus's copies, serialisation and Zenoh.
 
+use agent::RunSetup;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

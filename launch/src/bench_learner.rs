@@ -6,6 +6,7 @@
 //! grid, no chain slots, 17 outputs: Crafting's SOS chain set) on SMDP batches, against the skills'
 //! network in the same run.
 
+use agent::RunSetup;
 use std::time::Instant;
 
 use agent::learner::Item;

@@ -7,6 +7,7 @@
 //! into `<run>/<arm>/high/checks.jsonl`: the high-level return against env steps (the paper's
 //! Figure 3).
 
+use agent::RunSetup;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

@@ -2,6 +2,7 @@
 //! a grace period, SIGKILL), what a node must pass before it starts, and the shared memory and
 //! lock a run holds.
 
+use agent::RunSetup;
 use std::fs::{self, OpenOptions};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};

@@ -1,6 +1,7 @@
 //! `sos run CONFIG`: check every node's config, then run one node set, or a training run's arms
 //! and stages in turn (each a node set, `supervise`), resuming what is already trained.
 
+use agent::RunSetup;
 use std::collections::VecDeque;
 use std::fs;
 use std::path::{Path, PathBuf};

@@ -3,6 +3,7 @@
 //! chains on the composite task, with the arm's skills frozen (greedy from their checkpoint, or
 //! the exact oracle with `train.skills = "oracle"`, which skips stage 1). Then `sos eval`.
 
+use agent::RunSetup;
 use std::path::Path;
 
 use anyhow::Result;

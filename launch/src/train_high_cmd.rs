@@ -6,6 +6,7 @@
 //! setting differ by their processes' interleaving. Prints every check and the final
 //! evaluation per task; `--out` also writes them as JSON lines.
 
+use agent::RunSetup;
 use std::io::Write;
 
 use anyhow::{Context, Result};

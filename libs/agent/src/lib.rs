@@ -25,22 +25,17 @@ pub mod local_high;
 pub mod net;
 pub mod relabel;
 pub mod replay;
+pub mod setup;
 pub mod snapshot;
 pub mod spec;
 
 pub use high::HighActions;
 pub use learner::{Learner, LearnerConfig, UpdateStats};
 pub use net::{Params, Policy};
+pub use setup::RunSetup;
 pub use spec::{Chain, Spec, View};
 
-/// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
-/// steps: `end` throughout).
-pub fn anneal(start: f64, end: f64, over: u64, steps: u64) -> f64 {
-    if over == 0 || steps >= over {
-        return end;
-    }
-    start + (end - start) * (steps as f64 / over as f64)
-}
+pub use config::anneal;
 
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {

@@ -11,28 +11,9 @@
 //!
 //! Truncation never makes a row terminal (the episode could have continued).
 
-use serde::{Deserialize, Serialize};
-
 use crate::spec::Chain;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RewardForm {
-    /// r ← 1[r_g1 > ρ]·ψ̄(s, a, rest): the paper's Algorithm 1.
-    Paper,
-    /// r ← 1[r_g1 > ρ]·γ·max_a' ψ̄(s', a', rest): values the state the next skill starts from.
-    NextState,
-}
-
-impl RewardForm {
-    pub fn parse(s: &str) -> Option<RewardForm> {
-        match s {
-            "paper" => Some(RewardForm::Paper),
-            "next_state" => Some(RewardForm::NextState),
-            _ => None,
-        }
-    }
-}
+pub use config::RewardForm;
 
 /// What a row's reward is before any network is asked.
 #[derive(Clone, Copy, Debug, PartialEq)]

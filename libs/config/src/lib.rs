@@ -34,8 +34,6 @@ pub use lockstep::{Follower, Lockstep};
 pub use sections::*;
 pub use settings::*;
 
-pub use agent::relabel::RewardForm;
-
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// (The io error is in the message, not a `source`: a cause chain would print it twice.)
@@ -45,10 +43,17 @@ pub enum ConfigError {
     Invalid { path: String, message: String },
 }
 
-pub use agent::anneal;
+/// An ε schedule: linear from `start` to `end` over the first `over` steps, then `end` (0
+/// steps: `end` throughout).
+pub fn anneal(start: f64, end: f64, over: u64, steps: u64) -> f64 {
+    if over == 0 || steps >= over {
+        return end;
+    }
+    start + (end - start) * (steps as f64 / over as f64)
+}
 
 /// The DQN settings a learner node runs with, from `[learner]` or `[high]` (the network's
-/// shape comes from [`RunConfig::skills_spec`] and [`RunConfig::high_spec`]).
+/// shape comes from `agent::RunSetup`'s `skills_spec` and `high_spec`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Dqn {
     pub batch: usize,
@@ -69,12 +74,12 @@ pub const MIN_HANG_S: f64 = 3.0;
 /// The object set encoder's settings of section `s` (`learner` or `high`) hold together.
 fn encoder_settings(
     s: &str,
-    view: agent::View,
+    view: View,
     objects: usize,
     object_local: bool,
     positions: bool,
 ) -> Result<(), String> {
-    if objects > 0 && view == agent::View::Grid {
+    if objects > 0 && view == View::Grid {
         return Err(format!("{s}.objects needs an egocentric view: set {s}.view to \"egocentric\" or \"egocentric_sectors\""));
     }
     if object_local && objects == 0 {
@@ -329,55 +334,6 @@ impl RunConfig {
         }
     }
 
-    /// The skills' network (`[learner]`).
-    pub fn skills_spec(&self) -> Result<agent::Spec, String> {
-        let env = self.env.env_config()?;
-        let l = &self.learner;
-        let spec = agent::Spec::new(&env, l.max_order, l.embed, l.hidden)
-            .map_err(|e| e.to_string())?
-            .with_view(l.view)
-            .with_objects(l.objects)
-            .with_object_layers(l.object_layers)
-            .with_positions(l.positions)
-            .with_object_local(l.object_local);
-        Ok(agent::Spec {
-            task_inputs: l.task_inputs,
-            ..spec
-        })
-    }
-
-    /// The high-level network (`[high]`) over its actions.
-    pub fn high_spec(&self) -> Result<agent::Spec, String> {
-        let env = self.env.env_config()?;
-        let actions = self.high_actions()?;
-        let h = &self.high;
-        let spec = agent::Spec::high(&env, actions.len(), h.embed, h.hidden)
-            .map_err(|e| e.to_string())?
-            .with_view(h.view)
-            .with_objects(h.objects)
-            .with_object_layers(h.object_layers)
-            .with_positions(h.positions)
-            .with_object_local(h.object_local);
-        Ok(match h.head {
-            HighHead::Dueling => spec,
-            HighHead::SharedFirst => spec.with_shared_first(&actions.chains),
-        })
-    }
-
-    /// The high level's actions: one per chain of the planner's set (`planner.chains`, or the
-    /// arm's own).
-    pub fn high_actions(&self) -> Result<agent::HighActions, String> {
-        let chains = self.chain_set(&self.planner.chains)?;
-        Ok(agent::HighActions::new(
-            chains
-                .iter()
-                .map(|c| {
-                    agent::Chain::new(c).ok_or_else(|| format!("chain {c:?} is empty or too long"))
-                })
-                .collect::<Result<_, _>>()?,
-        ))
-    }
-
     /// Where the learner and the replay keep their files.
     pub fn state_dir(&self, run: &str) -> std::path::PathBuf {
         if self.run.state_dir.is_empty() {
@@ -567,53 +523,9 @@ impl RunConfig {
         out
     }
 
-    /// The replay tables a node set of this config allocates: the key that sizes each, its
-    /// capacity and the bytes it takes.
-    pub fn replay_tables(&self) -> Vec<(&'static str, usize, u64)> {
-        let table = |key, capacity| {
-            (
-                key,
-                capacity,
-                agent::replay::table_bytes::<messages::Transition>(capacity),
-            )
-        };
-        let mut tables = Vec::new();
-        if self.learner.enabled {
-            tables.push(table("replay.capacity", self.replay.capacity));
-        }
-        if self.high.enabled {
-            tables.push(table("high.capacity", self.high.capacity));
-        }
-        tables
-    }
-
     /// Whether a learner of either level runs (and so the replay server).
     pub fn learning(&self) -> bool {
         self.learner.enabled || self.high.enabled
-    }
-
-    /// The learner's settings for the skills' network, or with `high` for the high level's
-    /// (SMDP targets, no relabelling): what the learner node and `sos train-high` train with.
-    pub fn learner_config(&self, high: bool) -> agent::LearnerConfig {
-        let l = &self.learner;
-        let d = self.dqn(high);
-        let mut c = agent::LearnerConfig {
-            gamma: d.gamma,
-            rho: self.executor.rho,
-            grad_clip: d.grad_clip,
-            target_update: (d.target_update / d.replay_frequency).max(1),
-            form: l.reward_form,
-            smdp: high,
-            ..Default::default()
-        };
-        if l.relabel.draws() && !high {
-            c.relabel_sample = l.relabel_sample;
-            c.relabel_singles = l.relabel == Relabel::Singles;
-            c.relabel_handovers = l.relabel_handovers;
-        }
-        c.pending_bonus = l.pending_bonus && !high;
-        c.adam.lr = d.lr;
-        c
     }
 
     /// The DQN settings of the skills' learner, or with `high` of the high level's.
@@ -959,12 +871,7 @@ mod tests {
                 .to_string();
             assert!(e.contains(key), "{bad}: {e}");
         }
-        let c = RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\nobject_local = true\n", "x", &[]).unwrap();
-        let s = c.skills_spec().unwrap();
-        assert_eq!(
-            (s.objects, s.object_layers, s.positions, s.object_local),
-            (64, 2, false, true)
-        );
+        RunConfig::parse("[learner]\nview = \"egocentric_sectors\"\nobjects = 64\nobject_layers = 2\npositions = false\nobject_local = true\n", "x", &[]).unwrap();
         let e = RunConfig::parse("[learner]\nbeta = 7\n", "x", &[])
             .unwrap_err()
             .to_string();
@@ -1122,23 +1029,12 @@ mod tests {
         );
     }
 
-    /// The high level has one action per chain of the planner's set; the keys of the aids that
-    /// once gave it task knowledge read only at their neutral values.
+    /// The keys of the aids that once gave the high level task knowledge read only at their
+    /// neutral values.
     #[test]
-    fn the_high_levels_actions() {
+    fn the_task_knowledge_keys_read_only_at_their_neutral_values() {
         let text = "[env]\ndomain = \"crafting\"\ntask = \"composites\"\n[planner]\nkind = \"dqn\"\nchains = [\"wood\", \"wood>toolshed\", \"iron\"]\n[learner]\nmax_order = 2\n";
         let c = RunConfig::parse(text, "x", &[]).unwrap();
-        assert_eq!(
-            (
-                c.high_actions().unwrap().len(),
-                c.high_spec().unwrap().actions
-            ),
-            (3, 3)
-        );
-        assert_eq!(
-            c.high_actions().unwrap().chain(1),
-            agent::Chain::new(&[0, 3]).unwrap()
-        );
         for key in [
             "high.actions",
             "high.offer",

@@ -388,8 +388,8 @@ pub struct LearnerSection {
     /// Units of the hidden layer.
     pub hidden: usize,
     /// How the network sees the grid: "grid" (the paper's per-cell encodings) or "egocentric"
-    /// (the same encodings over the grid seen from the agent; see `agent::View`).
-    pub view: agent::View,
+    /// (the same encodings over the grid seen from the agent; see `View`).
+    pub view: View,
     /// Units of the object set encoder (0: none, the paper's network): every object of the
     /// egocentric view valued on its own under the row's chain, from its kind, its place from
     /// the agent and the steps to the nearest object of each kind, then pooled into the first
@@ -441,7 +441,7 @@ impl Default for LearnerSection {
             max_order: 2,
             embed: 8,
             hidden: 256,
-            view: agent::View::Grid,
+            view: View::Grid,
             objects: 0,
             object_layers: 1,
             positions: true,
@@ -487,7 +487,7 @@ pub struct HighSection {
     /// Units of the hidden layer.
     pub hidden: usize,
     /// How the high-level network sees the grid (as `learner.view`).
-    pub view: agent::View,
+    pub view: View,
     /// Units of an object set encoder in the high-level network, as the skills'
     /// `learner.objects` (0: none, the paper's network): each object of the egocentric view is
     /// valued on its own under the task, the sketch and the items held, then pooled. Not in the
@@ -551,7 +551,7 @@ impl Default for HighSection {
             beta: 0.4,
             embed: 8,
             hidden: 256,
-            view: agent::View::Grid,
+            view: View::Grid,
             head: HighHead::Dueling,
             objects: 0,
             object_layers: 1,

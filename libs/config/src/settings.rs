@@ -170,3 +170,65 @@ pub enum HighHead {
     /// skill.
     SharedFirst,
 }
+
+/// How the network sees the grid.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum View {
+    /// The paper's (A.5): one learned encoding per (cell, object) of the W × H grid.
+    #[default]
+    Grid,
+    /// The same per-(position, object) encodings over the grid seen from the agent: position
+    /// (f, r) holds what lies f cells ahead and r to the right, over a (2M−1)² window with
+    /// M = max(W, H), so the whole grid is in view from anywhere; cells beyond the grid read
+    /// as wall. "Facing wood" is one input wherever the agent stands, so what a skill learns in
+    /// one layout holds in every other. Nothing is lost: with the direction (still a dense
+    /// input) and the walls in view, the allocentric grid follows.
+    Egocentric,
+    /// The egocentric view plus, in the dense inputs, how many objects of each kind (ids 4–9)
+    /// lie in each quarter around the agent (ahead, right, behind, left: one-hot 1 or ≥ 2):
+    /// a summary that holds the same wherever in the window the objects are, which the
+    /// per-position encodings have to learn position by position.
+    EgocentricSectors,
+}
+
+impl View {
+    pub fn parse(text: &str) -> std::result::Result<View, String> {
+        match text {
+            "grid" => Ok(View::Grid),
+            "egocentric" => Ok(View::Egocentric),
+            "egocentric_sectors" => Ok(View::EgocentricSectors),
+            _ => Err(format!(
+                "unknown view '{text}' (known: grid, egocentric, egocentric_sectors)"
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            View::Grid => "grid",
+            View::Egocentric => "egocentric",
+            View::EgocentricSectors => "egocentric_sectors",
+        }
+    }
+}
+
+/// The hand-over reward of a pair's row once its first skill succeeds (`learner.reward_form`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardForm {
+    /// r ← 1[r_g1 > ρ]·ψ̄(s, a, rest): the paper's Algorithm 1.
+    Paper,
+    /// r ← 1[r_g1 > ρ]·γ·max_a' ψ̄(s', a', rest): values the state the next skill starts from.
+    NextState,
+}
+
+impl RewardForm {
+    pub fn parse(s: &str) -> Option<RewardForm> {
+        match s {
+            "paper" => Some(RewardForm::Paper),
+            "next_state" => Some(RewardForm::NextState),
+            _ => None,
+        }
+    }
+}

@@ -22,6 +22,7 @@
 //! - Weights and the replay status go out with drop congestion control and arrive into a
 //!   one-slot ring: only the newest counts.
 
+use agent::RunSetup;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
 

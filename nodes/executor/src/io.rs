@@ -2,6 +2,7 @@
 //! same tick are both in (and, when a learner runs, while the replay's rate limiter accepts
 //! inserts); take the newest weights whenever they arrive.
 
+use agent::RunSetup;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};

@@ -1,5 +1,6 @@
 //! The learner node's only iceoryx2 code.
 
+use agent::RunSetup;
 use std::time::{Duration, Instant};
 
 use agent::Learner;

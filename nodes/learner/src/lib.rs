@@ -13,6 +13,7 @@
 pub mod io;
 
 use agent::learner::Item;
+use agent::RunSetup;
 use agent::{Chain, Learner, Spec, UpdateStats};
 use config::{Relabel, RunConfig};
 use messages::{PriorityUpdate, SampledTransition, MAX_BATCH};

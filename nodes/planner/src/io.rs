@@ -1,5 +1,6 @@
 //! The planner node's only iceoryx2 code.
 
+use agent::RunSetup;
 use std::time::Duration;
 
 use anyhow::{Context, Result};

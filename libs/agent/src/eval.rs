@@ -58,7 +58,6 @@ pub fn compose(
 /// the skills learned; empty: none cut). The sketch follower skips entries already done, which
 /// can join two skills the arm never trained together (axe's workbench → toolshed with the
 /// iron held).
-#[allow(clippy::too_many_arguments)]
 pub fn compose_trained(
     params: &Params,
     config: &EnvConfig,

@@ -99,10 +99,6 @@ pub trait DomainModel: Clone + Debug + PartialEq + Sized + 'static {
     /// The name configs, text maps and commands use (the lower-cased `domains!` variant).
     const NAME: &'static str;
     const SKILL_NAMES: &'static [&'static str];
-    /// Bit g: skill g uses a tool where it stands rather than getting something held, so
-    /// [`DomainModel::skill_done`] is never true for it, and its use makes what the ingredients
-    /// held make (Crafting's toolshed, workbench and factory).
-    const TOOLS: u8 = 0;
     /// The observation bytes after the grid, as the network reads them.
     const DENSE: &'static [Dense];
     /// The [`EnvOptions`] this domain takes besides `size` and `max_steps` (by field name).

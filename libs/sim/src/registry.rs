@@ -59,14 +59,6 @@ macro_rules! domains {
                     }
                 }
             }
-
-            /// Bit g: skill g uses a tool in place ([`DomainModel::TOOLS`]).
-            pub fn tools(self) -> u8 {
-                match self {
-                    $(Domain::$name => <$model as DomainModel>::TOOLS),+
-                }
-            }
-
         }
 
         /// A task of any domain.

@@ -51,8 +51,6 @@ impl DomainModel for Crafting {
     ];
 
     const OPTIONS: &'static [&'static str] = &["ring", "dist_bonus"];
-    // The flags' tool-used bits are the tool skills' ids.
-    const TOOLS: u8 = super::TOOL_BITS as u8;
 
     fn parse_task(name: &str) -> Option<CraftTask> {
         CraftTask::parse(name)

@@ -491,7 +491,7 @@ fn two_launchers_of_one_run_started_together_leave_one_running() {
 #[test]
 fn a_run_of_the_same_name_from_another_folder_is_refused() {
     let first = Run::start("samename", SWAP_DEMO);
-    let files = messages::domain_files(&first.name);
+    let files = common::service_files(&first.name);
     let other = common::test_folder("samename-other");
     std::fs::write(other.path().join("run.toml"), SWAP_DEMO).unwrap();
     let log = other.path().join("launcher.log");
@@ -567,7 +567,7 @@ fn stopping_a_run_leaves_a_run_whose_name_it_prefixes_alone() {
     let long = Run::start("pfx_a", SWAP_DEMO);
     let short = Run::start("pfx", SWAP_DEMO);
     assert!(long.name.starts_with(&short.name));
-    let files = messages::domain_files(&long.name);
+    let files = common::service_files(&long.name);
     short.stop();
     assert!(
         files.iter().all(|f| f.exists()),

@@ -66,6 +66,21 @@ pub struct Run {
     _folder: Option<tempfile::TempDir>,
 }
 
+/// A run's service files in shared memory: one `.dynamic` segment per service, alive as long as
+/// the service is. The per-connection and per-port segments beside them come and go with the
+/// ports (a monitor attaching, a node restarting), so they say nothing about a run's survival.
+pub fn service_files(run: &str) -> Vec<std::path::PathBuf> {
+    let files: Vec<_> = messages::domain_files(run)
+        .into_iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "dynamic"))
+        .collect();
+    assert!(
+        !files.is_empty(),
+        "run {run} has no service in shared memory"
+    );
+    files
+}
+
 /// A fresh folder for a test, removed when the returned guard goes (also on a panic).
 pub fn test_folder(test: &str) -> tempfile::TempDir {
     tempfile::Builder::new()

@@ -41,6 +41,44 @@ struct LearnerBench {
     crafting_sos_rows:
         std::collections::BTreeMap<String, std::collections::BTreeMap<String, usize>>,
     crafting_network: String,
+    /// PyTorch running the same update as `crafting_sos_updates_per_s`'s `sampled4_quick` at
+    /// batch 32 (bench/torch_objects.py, one thread, the same sizes), with --torch.
+    torch_crafting_sos_updates_per_s: Option<f64>,
+    /// The matrix products' bound on `sampled4_quick`'s updates per second by batch: the
+    /// update's matrix-product FLOPs at this CPU's single-core rate on its largest product.
+    crafting_sos_bound_updates_per_s: std::collections::BTreeMap<String, f64>,
+}
+
+/// The matrix-product FLOPs of one update of the object set encoder's network (no
+/// per-position encodings) on `rows` rows of s, their s' and `rows_t` target rows, whose
+/// items hold `objects_s` and `objects_n` objects: three forwards and the backward on s
+/// (twice its forward). The dense inputs' products are sparse and left out.
+fn objects_update_flops(
+    spec: &Spec,
+    rows_per_item: &[usize],
+    objects_s: &[usize],
+    objects_n: &[usize],
+    handovers: usize,
+) -> f64 {
+    let (u, h, a) = (spec.objects, spec.hidden, spec.actions);
+    let dx = agent::net::object_width(spec);
+    let forward = |objects: &[usize], extra_rows: usize| {
+        let rows: usize = rows_per_item.iter().sum::<usize>() + extra_rows;
+        let pairs: usize = rows_per_item
+            .iter()
+            .zip(objects)
+            .map(|(r, o)| r * o)
+            .sum::<usize>()
+            + extra_rows * objects.iter().max().copied().unwrap_or(0);
+        let per_object: usize = objects.iter().sum::<usize>() * dx * u;
+        let layers = if spec.object_layers == 2 {
+            pairs * u * u
+        } else {
+            0
+        };
+        2.0 * (per_object + layers + rows * (2 * u * h + h * h + h * (1 + a))) as f64
+    };
+    3.0 * forward(objects_s, 0) + forward(objects_n, 0) + forward(objects_n, handovers)
 }
 
 /// The quick Crafting config's skill network on real transitions of random acting in the six
@@ -105,16 +143,25 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
         relabel_sample,
         ..Default::default()
     };
+    // `sampled4_quick_2threads`: the same update with its two shards on two threads (the
+    // learner's `learner.threads = 2`; the same numbers as on one).
     let modes = [
-        ("collected", false, drawn(0), spec),
-        ("sampled4", true, drawn(4), spec),
-        ("all", true, drawn(0), spec),
-        ("sampled4_objects64", true, drawn(4), spec.with_objects(64)),
+        ("collected", false, drawn(0), spec, 1),
+        ("sampled4", true, drawn(4), spec, 1),
+        ("all", true, drawn(0), spec, 1),
+        (
+            "sampled4_objects64",
+            true,
+            drawn(4),
+            spec.with_objects(64),
+            1,
+        ),
         (
             "sampled4_objects64x2",
             true,
             drawn(4),
             spec.with_objects(64).with_object_layers(2),
+            1,
         ),
         (
             "sampled4_objects64x2_alone",
@@ -123,22 +170,35 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
             spec.with_objects(64)
                 .with_object_layers(2)
                 .with_positions(false),
+            1,
         ),
         (
             "sampled4_quick",
             true,
             quick.learner_config(false),
             quick_spec,
+            1,
+        ),
+        (
+            "sampled4_quick_2threads",
+            true,
+            quick.learner_config(false),
+            quick_spec,
+            2,
         ),
     ];
     let wanted = |mode: &str| {
         args.modes.is_empty()
             || ["collected", "sampled4"].contains(&mode)
-            || args.modes.split(',').any(|m| m.trim() == mode)
+            || args.modes.split(',').any(|m| {
+                let m = m.trim();
+                m == mode || mode.strip_suffix("_2threads") == Some(m)
+            })
     };
-    for (mode, all, config, spec) in modes.into_iter().filter(|m| wanted(m.0)) {
+    for (mode, all, config, spec, threads) in modes.into_iter().filter(|m| wanted(m.0)) {
         for batch in [32usize, 128] {
             let mut learner = Learner::new(spec, config, 1)?;
+            learner.set_threads(threads);
             let items: Vec<Item> = (0..batch)
                 .map(|i| {
                     let (s, n, a, r, c) = &transitions[(i * 7) % transitions.len()];
@@ -156,7 +216,75 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
                 })
                 .collect();
             let relabel: &[Chain] = if all { &chains } else { &[] };
-            let rows = learner.update(&items, relabel)?.rows;
+            let per_item = learner.rows_per_item(&items, relabel);
+            let first = learner.update(&items, relabel)?;
+            let rows = first.rows;
+            if mode == "sampled4_quick" {
+                let objects = |s: &[u8]| {
+                    s[..spec.grid_cells()]
+                        .iter()
+                        .filter(|&&o| agent::spec::SECTOR_IDS.contains(&(o as usize)))
+                        .count()
+                };
+                let objects_s: Vec<usize> = items.iter().map(|it| objects(it.s)).collect();
+                let objects_n: Vec<usize> = items.iter().map(|it| objects(it.s_next)).collect();
+                let flops =
+                    objects_update_flops(&spec, &per_item, &objects_s, &objects_n, first.handovers);
+                report.crafting_sos_bound_updates_per_s.insert(
+                    batch.to_string(),
+                    objects_gflops(&spec, args.seconds)? * 1e9 / flops,
+                );
+                if args.torch && batch == 32 {
+                    let list = |v: &[usize]| {
+                        v.iter()
+                            .map(|x| x.to_string())
+                            .collect::<Vec<_>>()
+                            .join(",")
+                    };
+                    let sizes = [
+                        spec.extra(),
+                        agent::net::object_width(&spec),
+                        agent::net::LOCAL_WIDTH,
+                        spec.objects,
+                        spec.hidden,
+                        spec.actions,
+                        first.handovers,
+                    ]
+                    .map(|x| x.to_string());
+                    let seconds = args.seconds.to_string();
+                    let (per_item, objects_s, objects_n) =
+                        (list(&per_item), list(&objects_s), list(&objects_n));
+                    let v = crate::bench::python_baseline(
+                        "torch_objects.py",
+                        &[
+                            "--extra",
+                            &sizes[0],
+                            "--width",
+                            &sizes[1],
+                            "--local",
+                            &sizes[2],
+                            "--units",
+                            &sizes[3],
+                            "--hidden",
+                            &sizes[4],
+                            "--actions",
+                            &sizes[5],
+                            "--handovers",
+                            &sizes[6],
+                            "--rows-per-item",
+                            &per_item,
+                            "--objects-s",
+                            &objects_s,
+                            "--objects-n",
+                            &objects_n,
+                            "--seconds",
+                            &seconds,
+                        ],
+                    )?;
+                    report.torch_crafting_sos_updates_per_s =
+                        v["torch_crafting_sos_updates_per_s"].as_f64();
+                }
+            }
             let rate = updates_per_s(args.seconds, &mut learner, &items, relabel)?;
             report
                 .crafting_sos_updates_per_s
@@ -227,6 +355,19 @@ fn matmul_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
     Ok(rate * 2.0 * (m * k * n) as f64 / 1e9)
 }
 
+/// Single-core f32 matrix-multiply speed on the object set encoder's network's largest
+/// product: the hidden layer over a batch of 32's rows ([320, hidden] · [hidden, hidden]).
+fn objects_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
+    let (m, k, n) = (320, spec.hidden, spec.hidden);
+    let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), &Device::Cpu)?;
+    let rate = timed(seconds, || {
+        a.matmul(&b)?;
+        Ok(())
+    })?;
+    Ok(rate * 2.0 * (m * k * n) as f64 / 1e9)
+}
+
 /// FLOPs of one dense update (the flattened-embedding form): three forwards (online on s with
 /// gradients, online on s', target on s') and a backward pass of twice a forward.
 fn dense_update_flops(spec: &Spec, batch: usize) -> f64 {
@@ -287,6 +428,8 @@ pub fn run(args: &BenchLearnerArgs) -> Result<()> {
         crafting_sos_updates_per_s: Default::default(),
         crafting_sos_rows: Default::default(),
         crafting_network: String::new(),
+        torch_crafting_sos_updates_per_s: None,
+        crafting_sos_bound_updates_per_s: Default::default(),
     };
     if !args.modes.is_empty() {
         crafting_sos(args, &mut report)?;
@@ -476,6 +619,26 @@ fn print_crafting(report: &LearnerBench) {
             })
             .collect();
         out!("  {mode:<10} {}", line.join("; "));
+    }
+    let quick = report.crafting_sos_updates_per_s.get("sampled4_quick");
+    for (b, bound) in &report.crafting_sos_bound_updates_per_s {
+        let Some(&u) = quick.and_then(|q| q.get(b)) else {
+            continue;
+        };
+        let two = report
+            .crafting_sos_updates_per_s
+            .get("sampled4_quick_2threads")
+            .and_then(|q| q.get(b))
+            .map_or(String::new(), |t| {
+                format!("; on two threads {t:.0} ({:.2}× one)", t / u)
+            });
+        out!("  sampled4_quick batch {b}: {u:.0} updates/s on one thread, {:.0}% of the matrix products' single-core bound {bound:.0}{two}", 100.0 * u / bound);
+    }
+    if let (Some(t), Some(&u)) = (
+        report.torch_crafting_sos_updates_per_s,
+        quick.and_then(|q| q.get("32")),
+    ) {
+        out!("  sampled4_quick batch 32 against PyTorch (bench/torch_objects.py, one thread, the same sizes): {u:.0} against {t:.0} updates/s ({:.2}×)", u / t);
     }
 }
 

@@ -157,20 +157,286 @@ pub struct Learner {
     want: Vec<bool>,
     pub adam: Adam,
     pub updates: u64,
-    rows_s: Rows,
-    rows_n: Rows,
-    rows_t: Rows,
+    /// The workspaces of a batch's shards ([`SHARDS`]).
+    work: Vec<Work>,
+    /// Threads the shards run on (1: one after another on the caller's).
+    threads: usize,
     /// The gradients of the last backward pass (NAMES order), and Σ d(l1.cells)², formed with it.
     grads: Vec<Vec<f32>>,
     cells_sq: f64,
-    /// What the object set encoder's backward needs of the last `first_layer` (None without an
-    /// encoder).
-    objects_out: Option<net::ObjectsKept>,
 }
+
+/// An update's items are cut in this many shards (contiguous, the first the larger): each
+/// shard's forward and backward run on their own, and their gradients are summed in shard
+/// order. The cut depends on the batch alone, so an update's numbers are the same whether the
+/// shards run on one thread or on several ([`Learner::set_threads`]).
+pub const SHARDS: usize = 2;
 
 struct Row {
     item: usize,
     base: Base,
+}
+
+/// One shard's workspace: its items' rows, gathers and groups, what its forward kept for the
+/// backward, and its gradients (all but `l1.cells` and `embed`, which are formed once from
+/// every shard's per-item sums).
+#[derive(Default)]
+struct Work {
+    /// The shard's first item in the batch.
+    lo: usize,
+    rows_s: Rows,
+    rows_n: Rows,
+    rows_t: Rows,
+    rows: Vec<Row>,
+    /// (item, the rest of its chain, its row in `rows_s`, in `rows_n`) of each hand-over row.
+    handovers: Vec<(usize, Chain, usize, usize)>,
+    idx_s: Vec<u32>,
+    idx_n: Vec<u32>,
+    idx_t: Vec<u32>,
+    group: Vec<usize>,
+    group_t: Vec<usize>,
+    objects_out: Option<net::ObjectsKept>,
+    grads: Vec<Vec<f32>>,
+    /// [items, hidden]: dL/d(first layer) summed over each item's rows.
+    d_item: Vec<f32>,
+    part: Partial,
+}
+
+/// A shard's share of an update's statistics.
+#[derive(Default)]
+struct Partial {
+    loss: f64,
+    mean_q: f64,
+    handovers: usize,
+    td_abs: Vec<f32>,
+    targets: Vec<f32>,
+}
+
+/// What every shard's forward and backward read.
+struct Shared<'a> {
+    spec: Spec,
+    config: LearnerConfig,
+    online: &'a Params,
+    target: &'a Params,
+    proj: &'a [f32],
+    target_proj: &'a [f32],
+    /// Rows of the whole batch (each row's loss weighs 1/rows of it).
+    rows: usize,
+}
+
+impl Work {
+    fn new(sizes: &[usize]) -> Work {
+        Work {
+            grads: sizes
+                .iter()
+                .enumerate()
+                .map(|(k, &n)| {
+                    if k == L1_CELLS || k == EMBED {
+                        Vec::new()
+                    } else {
+                        vec![0.0; n]
+                    }
+                })
+                .collect(),
+            ..Default::default()
+        }
+    }
+
+    /// Encodes the items `lo..lo + items.len()` of a batch into the shard's rows: each item's
+    /// own chain or its relabelled ones (drawn by (update, item in the batch)), the rows on s
+    /// and s', and the target rows (s' for every row, then each hand-over row's rest of its
+    /// chain, on s' or in the paper's form on s).
+    fn prepare(
+        &mut self,
+        spec: &Spec,
+        config: &LearnerConfig,
+        items: &[Item],
+        lo: usize,
+        chains: &[Chain],
+        update: u64,
+    ) {
+        let c = spec.cells;
+        self.lo = lo;
+        for r in [&mut self.rows_s, &mut self.rows_n, &mut self.rows_t] {
+            r.clear();
+        }
+        for v in [&mut self.idx_s, &mut self.idx_n, &mut self.idx_t] {
+            v.clear();
+        }
+        self.rows.clear();
+        self.handovers.clear();
+        let bonus = if config.pending_bonus { 1.0 } else { 0.0 };
+        for (i, it) in items.iter().enumerate() {
+            let row_chains = row_chains(config, it, lo + i, chains, update);
+            // Each observation is encoded once: its cells into the item's gather indices, its
+            // dense inputs into the first row; the item's other rows copy them under their chain.
+            let (first_s, first_n) = (self.rows_s.n, self.rows_n.n);
+            spec.encode(
+                it.s,
+                &row_chains[0],
+                &mut self.idx_s,
+                &mut self.rows_s.extra,
+            );
+            spec.encode(
+                it.s_next,
+                &row_chains[0],
+                &mut self.idx_n,
+                &mut self.rows_n.extra,
+            );
+            self.rows_s.n += 1;
+            self.rows_n.n += 1;
+            for (r, chain) in row_chains.iter().enumerate() {
+                if r > 0 {
+                    self.rows_s.push_like(spec, first_s, chain);
+                    self.rows_n.push_like(spec, first_n, chain);
+                }
+                let b = if config.smdp {
+                    Base::Plain {
+                        reward: it.reward,
+                        terminal: it.terminated,
+                    }
+                } else {
+                    base(chain, &it.skill_rewards, config.rho, bonus)
+                };
+                if let Base::Handover { rest } = b {
+                    self.handovers.push((i, rest, first_s, first_n));
+                }
+                self.rows.push(Row { item: i, base: b });
+            }
+        }
+        self.group.clear();
+        self.group.extend(self.rows.iter().map(|r| r.item));
+        // ψ̄ on s' for every row, then on the hand-over rows (s' or, in the paper's form, s).
+        self.rows_t.extra.extend_from_slice(&self.rows_n.extra);
+        self.rows_t.n = self.rows_n.n;
+        self.idx_t.extend_from_slice(&self.idx_n);
+        self.group_t.clear();
+        self.group_t.extend_from_slice(&self.group);
+        let mut s_group: Vec<Option<usize>> = vec![None; items.len()];
+        for &(i, rest, row_s, row_n) in &self.handovers {
+            if config.form == RewardForm::Paper {
+                self.rows_t.push_from(spec, &self.rows_s, row_s, &rest);
+                let g = *s_group[i].get_or_insert_with(|| {
+                    self.idx_t
+                        .extend_from_slice(&self.idx_s[i * c..(i + 1) * c]);
+                    self.idx_t.len() / c - 1
+                });
+                self.group_t.push(g);
+            } else {
+                self.rows_t.push_from(spec, &self.rows_n, row_n, &rest);
+                self.group_t.push(i);
+            }
+        }
+    }
+
+    /// The shard's forward passes, its rows' losses and targets, and its backward pass into
+    /// `grads` and `d_item`.
+    fn compute(&mut self, items: &[Item], sh: &Shared) -> Result<()> {
+        let (spec, online) = (&sh.spec, sh.online);
+        let (form, gamma) = (sh.config.form, sh.config.gamma);
+        let n_rows = self.rows.len();
+        let (pre, kept) =
+            online.first_layer_kept(sh.proj, &self.idx_s, Some(&self.group), &self.rows_s.extra)?;
+        self.objects_out = kept;
+        let g_n =
+            online.first_layer_host(sh.proj, &self.idx_n, Some(&self.group), &self.rows_n.extra)?;
+        let g_t = sh.target.first_layer_host(
+            sh.target_proj,
+            &self.idx_t,
+            Some(&self.group_t),
+            &self.rows_t.extra,
+        )?;
+        let act = online.forward_host(pre, n_rows)?;
+        let q_n = online.q_from_first_layer(g_n, n_rows)?;
+        let q_t = sh.target.q_from_first_layer(g_t, self.rows_t.n)?;
+
+        let n_actions = spec.actions;
+        let mut g = vec![0f32; n_rows * n_actions];
+        let part = &mut self.part;
+        *part = Partial {
+            td_abs: vec![0.0; items.len()],
+            targets: Vec::with_capacity(n_rows),
+            ..Default::default()
+        };
+        let mut next_handover = n_rows;
+        for (j, row) in self.rows.iter().enumerate() {
+            let it = &items[row.item];
+            let a = (it.action as usize).min(n_actions - 1);
+            let (reward, terminal) = match row.base {
+                Base::Plain { reward, terminal } => (reward, terminal),
+                Base::Pending { reward } => (reward, false),
+                Base::Handover { .. } => {
+                    let r = handover_reward(form, q_t.row(next_handover), a, gamma);
+                    next_handover += 1;
+                    part.handovers += 1;
+                    (r, true)
+                }
+            };
+            let y = if sh.config.smdp {
+                // The SMDP target: the chain's return, then γ^k past its k steps.
+                double_dqn_target(
+                    reward,
+                    terminal,
+                    gamma.powi(it.steps.max(1) as i32),
+                    q_n.row(j),
+                    q_t.row(j),
+                )
+            } else {
+                double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j))
+            };
+            let q = act.q.row(j)[a];
+            part.targets.push(y);
+            let delta = q - y;
+            let w = it.weight / sh.rows as f32;
+            part.loss += (w * huber(delta)) as f64;
+            part.mean_q += q as f64 / sh.rows as f64;
+            g[j * n_actions + a] = w * huber_grad(delta);
+            part.td_abs[row.item] = part.td_abs[row.item].max(delta.abs());
+        }
+        self.backprop(spec, online, &act, &g, items.len())
+    }
+
+    /// The gradients of every parameter but `l1.cells` and `embed` into `grads` from dL/dψ `g`
+    /// of the shard's rows on s: the layers above the first by hand, then the first layer's
+    /// dense part and the object set encoder's per row; and dL/d(first layer) summed over each
+    /// of the `items` items' rows into `d_item` (what reaches `l1.cells` and `embed`).
+    fn backprop(
+        &mut self,
+        spec: &Spec,
+        online: &Params,
+        act: &net::Activations,
+        g: &[f32],
+        items: usize,
+    ) -> Result<()> {
+        let h = spec.hidden;
+        let d_pre = online.backward_host(act, g, &mut self.grads)?;
+        self.grads[L1_EXTRA].fill(0.0);
+        net::sparse_product_grad(
+            &self.rows_s.extra,
+            spec.extra(),
+            &d_pre,
+            h,
+            &mut self.grads[L1_EXTRA],
+        );
+        // The object set encoder reads each row's dense inputs (its chain) with its objects: its
+        // gradients come through what the forward kept of these rows.
+        if let Some(kept) = self.objects_out.take() {
+            online.object_grads_of(&kept, &d_pre, &mut self.grads)?;
+        }
+        self.d_item.clear();
+        if spec.positions {
+            self.d_item.resize(items * h, 0.0);
+            for (j, &i) in self.group.iter().enumerate() {
+                for (a, &b) in self.d_item[i * h..(i + 1) * h]
+                    .iter_mut()
+                    .zip(&d_pre[j * h..(j + 1) * h])
+                {
+                    *a += b;
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Learner {
@@ -202,15 +468,29 @@ impl Learner {
             target_proj: None,
             adam: adam.unwrap_or_else(|| Adam::new(config.adam, &sizes)),
             updates,
-            rows_s: Rows::default(),
-            rows_n: Rows::default(),
-            rows_t: Rows::default(),
+            work: (0..SHARDS).map(|_| Work::new(&sizes)).collect(),
+            threads: 1,
             grads: sizes.iter().map(|&n| vec![0.0; n]).collect(),
             cells_sq: 0.0,
-            objects_out: None,
             proj: vec![0.0; spec.projection_rows() * spec.hidden],
             want: vec![false; spec.projection_rows()],
         })
+    }
+
+    /// Runs an update's shards on up to `threads` threads (at least 1; more than [`SHARDS`]
+    /// use no more). The numbers are the same on any count: only the wall time changes.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.clamp(1, SHARDS);
+    }
+
+    /// The rows each of `items` would train on at the next update (its chains, as
+    /// [`Learner::update`] relabels them).
+    pub fn rows_per_item(&self, items: &[Item], chains: &[Chain]) -> Vec<usize> {
+        items
+            .iter()
+            .enumerate()
+            .map(|(i, it)| row_chains(&self.config, it, i, chains, self.updates).len())
+            .collect()
     }
 
     /// The online network's current values. The tensors are shared with the learner, whose
@@ -218,16 +498,6 @@ impl Learner {
     /// [`Learner::online_copy`].
     pub fn online(&self) -> Params {
         params_of(&self.spec, &self.vars)
-    }
-
-    /// The share of a pending row's first-skill bonus its reward keeps: all of it with
-    /// `pending_bonus`, none (the paper's eq. 1) without.
-    fn pending_bonus(&self) -> f32 {
-        if self.config.pending_bonus {
-            1.0
-        } else {
-            0.0
-        }
     }
 
     /// A copy of the online network that later updates leave alone.
@@ -267,12 +537,18 @@ impl Learner {
     }
 
     /// Adam's step on the last backward pass's gradients (clipped to `grad_clip` by their
-    /// norm), then the target sync when one is due.
+    /// norm), then the target sync when one is due. Without the per-position encodings,
+    /// `l1.cells` and `embed` are read by nothing and their gradients are always zero: Adam
+    /// would leave them as they are (zero moments, zero steps), so it skips them.
     fn apply(&mut self, grad_norm: f64) -> Result<()> {
         let k = self
             .adam
             .begin_step(clip_scale(grad_norm, self.config.grad_clip));
+        let positions = self.spec.positions;
         for (i, (var, g)) in self.vars.iter().zip(&self.grads).enumerate() {
+            if !positions && (i == L1_CELLS || i == EMBED) {
+                continue;
+            }
             var.inplace_op1(&AdamInPlace {
                 adam: RefCell::new(&mut self.adam),
                 i,
@@ -294,108 +570,96 @@ impl Learner {
     /// Returns the loss before the step.
     pub fn regress(&mut self, items: &[(&[u8], &[Chain])], targets: &[f32]) -> Result<f64> {
         let spec = self.spec;
-        self.rows_s.clear();
-        let (mut idx, mut group) = (Vec::with_capacity(items.len() * spec.cells), Vec::new());
+        let mut work = std::mem::take(&mut self.work[0]);
+        work.rows_s.clear();
+        work.idx_s.clear();
+        work.group.clear();
         for (i, (obs, chains)) in items.iter().enumerate() {
             let Some((head, rest)) = chains.split_first() else {
+                self.work[0] = work;
                 return Err(AgentError::Invalid(format!(
                     "item {i} has no chain to regress"
                 )));
             };
-            let first = self.rows_s.n;
-            spec.encode(obs, head, &mut idx, &mut self.rows_s.extra);
-            self.rows_s.n += 1;
-            group.push(i);
+            let first = work.rows_s.n;
+            spec.encode(obs, head, &mut work.idx_s, &mut work.rows_s.extra);
+            work.rows_s.n += 1;
+            work.group.push(i);
             for chain in rest {
-                self.rows_s.push_like(&spec, first, chain);
-                group.push(i);
+                work.rows_s.push_like(&spec, first, chain);
+                work.group.push(i);
             }
         }
-        let (n_rows, n_actions) = (self.rows_s.n, spec.actions);
+        let (n_rows, n_actions) = (work.rows_s.n, spec.actions);
         if n_rows == 0 || targets.len() != n_rows * n_actions {
+            self.work[0] = work;
             return Err(AgentError::Invalid(format!(
                 "{} targets for {n_rows} rows of {n_actions} actions",
                 targets.len()
             )));
         }
         let online = self.online();
-        let pre = self.first_layer(&online, &idx, &[], &group)?;
-        let act = online.forward_host(pre, n_rows)?;
-        let n = targets.len() as f32;
-        let mut g = vec![0f32; targets.len()];
-        let mut loss = 0.0;
-        for ((g, &q), &y) in g.iter_mut().zip(&act.q.values).zip(targets) {
-            loss += ((q - y) * (q - y) / n) as f64;
-            *g = 2.0 * (q - y) / n;
-        }
-        self.backprop(&online, &act, &g, &group, &idx, items.len())?;
+        let result = (|| {
+            self.want_projections(&online, &[&work.idx_s])?;
+            let (pre, kept) = online.first_layer_kept(
+                &self.proj,
+                &work.idx_s,
+                Some(&work.group),
+                &work.rows_s.extra,
+            )?;
+            work.objects_out = kept;
+            let act = online.forward_host(pre, n_rows)?;
+            let n = targets.len() as f32;
+            let mut g = vec![0f32; targets.len()];
+            let mut loss = 0.0;
+            for ((g, &q), &y) in g.iter_mut().zip(&act.q.values).zip(targets) {
+                loss += ((q - y) * (q - y) / n) as f64;
+                *g = 2.0 * (q - y) / n;
+            }
+            work.backprop(&spec, &online, &act, &g, items.len())?;
+            Ok::<_, AgentError>(loss)
+        })();
+        self.work[0] = work;
+        let loss = result?;
+        self.merge(1)?;
         self.apply(self.grad_norm())?;
         Ok(loss)
     }
 
-    /// The online network's first layer for the rows of `rows_s` (`group`: each row's item) over
-    /// the items' cells `idx`, with the projections of the (position, object) pairs `idx` and
-    /// `also` hold.
-    fn first_layer(
-        &mut self,
-        online: &Params,
-        idx: &[u32],
-        also: &[u32],
-        group: &[usize],
-    ) -> Result<Vec<f32>> {
-        if self.spec.positions {
-            let rows_p = self.want.len();
-            let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
-            for r in idx.iter().chain(also) {
-                self.want[clamp(r)] = true;
-            }
-            online.host_projections_into(Some(&self.want), &mut self.proj)?;
-            for r in idx.iter().chain(also) {
-                self.want[clamp(r)] = false;
-            }
+    /// The online network's projections of the (position, object) pairs the gathers in `idx`
+    /// hold, into `proj` (nothing without the per-position encodings).
+    fn want_projections(&mut self, online: &Params, idx: &[&[u32]]) -> Result<()> {
+        if !self.spec.positions {
+            return Ok(());
         }
-        let (pre, objects) =
-            online.first_layer_kept(&self.proj, idx, Some(group), &self.rows_s.extra)?;
-        self.objects_out = objects;
-        Ok(pre)
+        let rows_p = self.want.len();
+        let clamp = |r: &u32| (*r as usize).min(rows_p - 1);
+        for r in idx.iter().flat_map(|v| v.iter()) {
+            self.want[clamp(r)] = true;
+        }
+        online.host_projections_into(Some(&self.want), &mut self.proj)?;
+        for r in idx.iter().flat_map(|v| v.iter()) {
+            self.want[clamp(r)] = false;
+        }
+        Ok(())
     }
 
-    /// The gradients of every parameter into `grads` from dL/dψ `g` of the rows `group`, whose
-    /// items' cells are `idx`: the layers above the first by hand, then the first layer's dense
-    /// part and the object set encoder's per row, and its cells' part with the rows of an item
-    /// added up (they reach `l1.cells` and `embed` through its cells).
-    fn backprop(
-        &mut self,
-        online: &Params,
-        act: &net::Activations,
-        g: &[f32],
-        group: &[usize],
-        idx: &[u32],
-        items: usize,
-    ) -> Result<()> {
+    /// The gradients of the first `shards` workspaces summed in shard order into `grads`, then
+    /// `l1.cells` and `embed` from every item's dL/d(first layer) (zero without the
+    /// per-position encodings).
+    fn merge(&mut self, shards: usize) -> Result<()> {
         let spec = self.spec;
         let (c, h) = (spec.cells, spec.hidden);
-        let d_pre = online.backward_host(act, g, &mut self.grads)?;
-        self.grads[L1_EXTRA].fill(0.0);
-        net::sparse_product_grad(
-            &self.rows_s.extra,
-            spec.extra(),
-            &d_pre,
-            h,
-            &mut self.grads[L1_EXTRA],
-        );
-        // The object set encoder reads each row's dense inputs (its chain) with its objects: its
-        // gradients come through the graph `first_layer` kept of these rows.
-        if let Some(kept) = self.objects_out.take() {
-            online.object_grads_of(&kept, &d_pre, &mut self.grads)?;
-        }
-        let mut d_item = vec![0f32; items * h];
-        for (j, &i) in group.iter().enumerate() {
-            for (a, &b) in d_item[i * h..(i + 1) * h]
-                .iter_mut()
-                .zip(&d_pre[j * h..(j + 1) * h])
-            {
-                *a += b;
+        let work = &self.work[..shards];
+        for (k, g) in self.grads.iter_mut().enumerate() {
+            if k == L1_CELLS || k == EMBED {
+                continue;
+            }
+            g.copy_from_slice(&work[0].grads[k]);
+            for w in &work[1..] {
+                for (a, &b) in g.iter_mut().zip(&w.grads[k]) {
+                    *a += b;
+                }
             }
         }
         let (low, high) = self.grads.split_at_mut(L1_CELLS);
@@ -406,9 +670,17 @@ impl Learner {
             self.cells_sq = 0.0;
             return Ok(());
         }
+        let (d_item, idx): (Vec<f32>, Vec<u32>) = if shards == 1 {
+            (work[0].d_item.clone(), work[0].idx_s.clone())
+        } else {
+            (
+                work.iter().flat_map(|w| w.d_item.iter().copied()).collect(),
+                work.iter().flat_map(|w| w.idx_s.iter().copied()).collect(),
+            )
+        };
         self.cells_sq = net::with_values(&self.vars[EMBED], |e| {
             net::with_values(&self.vars[L1_CELLS], |w1| {
-                net::first_layer_grads(&d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)
+                net::first_layer_grads(&d_item, &idx, e, w1, c, spec.embed, h, d_cells, d_embed)
             })
         })??;
         Ok(())
@@ -444,172 +716,88 @@ impl Learner {
     }
 
     /// The forward and backward pass of one batch, by hand (the golden test checks every
-    /// gradient against PyTorch's autograd): the statistics (all but the gradient norm), and
-    /// the gradients in `grads`.
+    /// gradient against PyTorch's autograd), shard by shard ([`SHARDS`]): the statistics (all
+    /// but the gradient norm), and the gradients in `grads`.
     fn backward(&mut self, items: &[Item], chains: &[Chain]) -> Result<UpdateStats> {
-        let spec = self.spec;
-        let c = spec.cells;
-        let (form, rho, gamma) = (self.config.form, self.config.rho, self.config.gamma);
-        self.rows_s.clear();
-        self.rows_n.clear();
-        self.rows_t.clear();
-        // The rows of one item share their cells, whatever the chain: its gathers (idx_s and
-        // idx_n, one row of indices per item) are computed once for all of them.
-        let mut rows = Vec::new();
-        let mut handovers = Vec::new();
-        let (mut idx_s, mut idx_n) = (
-            Vec::with_capacity(items.len() * c),
-            Vec::with_capacity(items.len() * c),
-        );
-        let smdp = self.config.smdp;
-        if smdp && !chains.is_empty() {
-            return Err(AgentError::Invalid(
-                "the high level relabels nothing: no chains to relabel for".into(),
-            ));
-        }
-        for (i, it) in items.iter().enumerate() {
-            let own = [it.chain];
-            let sampled;
-            let row_chains = if chains.is_empty() {
-                &own[..]
-            } else if (1..chains.len()).contains(&self.config.relabel_sample) {
-                let finished = if self.config.relabel_handovers {
-                    succeeded(&it.skill_rewards, rho)
-                } else {
-                    0
-                };
-                sampled = sample_chains(
-                    it.chain,
-                    chains,
-                    self.config.relabel_sample,
-                    self.config.relabel_singles,
-                    finished,
-                    self.updates,
-                    i,
-                );
-                &sampled[..]
-            } else {
-                chains
-            };
-            // Each observation is encoded once: its cells into the item's gather indices, its
-            // dense inputs into the first row; the item's other rows copy them under their chain.
-            let (first_s, first_n) = (self.rows_s.n, self.rows_n.n);
-            spec.encode(it.s, &row_chains[0], &mut idx_s, &mut self.rows_s.extra);
-            spec.encode(
-                it.s_next,
-                &row_chains[0],
-                &mut idx_n,
-                &mut self.rows_n.extra,
-            );
-            self.rows_s.n += 1;
-            self.rows_n.n += 1;
-            for (r, chain) in row_chains.iter().enumerate() {
-                if r > 0 {
-                    self.rows_s.push_like(&spec, first_s, chain);
-                    self.rows_n.push_like(&spec, first_n, chain);
-                }
-                let bonus = self.pending_bonus();
-                let b = if smdp {
-                    Base::Plain {
-                        reward: it.reward,
-                        terminal: it.terminated,
-                    }
-                } else {
-                    base(chain, &it.skill_rewards, rho, bonus)
-                };
-                if let Base::Handover { rest } = b {
-                    handovers.push((i, rest, first_s, first_n));
-                }
-                rows.push(Row { item: i, base: b });
-            }
-        }
-        if rows.is_empty() {
+        if items.is_empty() {
             return Err(AgentError::Invalid(
                 "an update needs at least one item".into(),
             ));
         }
-        let n_rows = rows.len();
-        let group: Vec<usize> = rows.iter().map(|r| r.item).collect();
-        // ψ̄ on s' for every row, then on the hand-over rows (s' or, in the paper's form, s).
-        self.rows_t.extra.extend_from_slice(&self.rows_n.extra);
-        self.rows_t.n = self.rows_n.n;
-        let (mut idx_t, mut group_t) = (idx_n.clone(), group.clone());
-        let mut s_group: Vec<Option<usize>> = vec![None; items.len()];
-        for &(i, rest, row_s, row_n) in &handovers {
-            if form == RewardForm::Paper {
-                self.rows_t.push_from(&spec, &self.rows_s, row_s, &rest);
-            } else {
-                self.rows_t.push_from(&spec, &self.rows_n, row_n, &rest);
-            }
-            group_t.push(if form == RewardForm::Paper {
-                *s_group[i].get_or_insert_with(|| {
-                    idx_t.extend_from_slice(&idx_s[i * c..(i + 1) * c]);
-                    idx_t.len() / c - 1
-                })
-            } else {
-                i
-            });
+        if self.config.smdp && !chains.is_empty() {
+            return Err(AgentError::Invalid(
+                "the high level relabels nothing: no chains to relabel for".into(),
+            ));
+        }
+        let shards = SHARDS.min(items.len());
+        let per = items.len().div_ceil(shards);
+        let mut work = std::mem::take(&mut self.work);
+        for (k, w) in work.iter_mut().take(shards).enumerate() {
+            let lo = k * per;
+            let hi = (lo + per).min(items.len());
+            w.prepare(
+                &self.spec,
+                &self.config,
+                &items[lo..hi],
+                lo,
+                chains,
+                self.updates,
+            );
         }
         let online = self.online();
-        // One set of online projections, of the pairs s and s' hold, serves both.
-        let g_s = self.first_layer(&online, &idx_s, &idx_n, &group)?;
-        let g_n = online.first_layer_host(&self.proj, &idx_n, Some(&group), &self.rows_n.extra)?;
-        if self.target_proj.is_none() {
-            self.target_proj = Some(self.target.host_projections()?);
-        }
-        let g_t = self.target.first_layer_host(
-            self.target_proj.as_ref().expect("just computed"),
-            &idx_t,
-            Some(&group_t),
-            &self.rows_t.extra,
-        )?;
-        let act = online.forward_host(g_s, n_rows)?;
-        let q_n = online.q_from_first_layer(g_n, n_rows)?;
-        let q_t = self.target.q_from_first_layer(g_t, self.rows_t.n)?;
-
-        let n_actions = spec.actions;
-        let mut g = vec![0f32; n_rows * n_actions];
+        let result = (|| {
+            // One set of online projections, of the pairs every shard's s and s' hold.
+            let idx: Vec<&[u32]> = work[..shards]
+                .iter()
+                .flat_map(|w| [&w.idx_s[..], &w.idx_n[..]])
+                .collect();
+            self.want_projections(&online, &idx)?;
+            if self.target_proj.is_none() {
+                self.target_proj = Some(self.target.host_projections()?);
+            }
+            let shared = Shared {
+                spec: self.spec,
+                config: self.config,
+                online: &online,
+                target: &self.target,
+                proj: &self.proj,
+                target_proj: self.target_proj.as_deref().expect("just computed"),
+                rows: work[..shards].iter().map(|w| w.rows.len()).sum(),
+            };
+            let slice = |lo: usize| &items[lo..(lo + per).min(items.len())];
+            match &mut work[..shards] {
+                [a, b] if self.threads > 1 => std::thread::scope(|scope| {
+                    let (ia, ib) = (slice(a.lo), slice(b.lo));
+                    let other = scope.spawn(|| b.compute(ib, &shared));
+                    let first = a.compute(ia, &shared);
+                    let second = other
+                        .join()
+                        .map_err(|_| AgentError::Invalid("a shard's thread panicked".into()))?;
+                    first.and(second)
+                }),
+                all => all.iter_mut().try_for_each(|w| {
+                    let items = slice(w.lo);
+                    w.compute(items, &shared)
+                }),
+            }
+        })();
+        self.work = work;
+        result?;
+        self.merge(shards)?;
         let mut stats = UpdateStats {
-            rows: n_rows,
-            td_abs: vec![0.0; items.len()],
+            rows: 0,
+            td_abs: Vec::with_capacity(items.len()),
             ..Default::default()
         };
-        let mut next_handover = n_rows;
-        for (j, row) in rows.iter().enumerate() {
-            let it = &items[row.item];
-            let a = (it.action as usize).min(n_actions - 1);
-            let (reward, terminal) = match row.base {
-                Base::Plain { reward, terminal } => (reward, terminal),
-                Base::Pending { reward } => (reward, false),
-                Base::Handover { .. } => {
-                    let r = handover_reward(form, q_t.row(next_handover), a, gamma);
-                    next_handover += 1;
-                    stats.handovers += 1;
-                    (r, true)
-                }
-            };
-            let y = if smdp {
-                // The SMDP target: the chain's return, then γ^k past its k steps.
-                double_dqn_target(
-                    reward,
-                    terminal,
-                    gamma.powi(it.steps.max(1) as i32),
-                    q_n.row(j),
-                    q_t.row(j),
-                )
-            } else {
-                double_dqn_target(reward, terminal, gamma, q_n.row(j), q_t.row(j))
-            };
-            let q = act.q.row(j)[a];
-            stats.targets.push(y);
-            let delta = q - y;
-            let w = it.weight / n_rows as f32;
-            stats.loss += (w * huber(delta)) as f64;
-            stats.mean_q += q as f64 / n_rows as f64;
-            g[j * n_actions + a] = w * huber_grad(delta);
-            stats.td_abs[row.item] = stats.td_abs[row.item].max(delta.abs());
+        for w in &mut self.work[..shards] {
+            let p = std::mem::take(&mut w.part);
+            stats.rows += w.rows.len();
+            stats.loss += p.loss;
+            stats.mean_q += p.mean_q;
+            stats.handovers += p.handovers;
+            stats.td_abs.extend(p.td_abs);
+            stats.targets.extend(p.targets);
         }
-        self.backprop(&online, &act, &g, &group, &idx_s, items.len())?;
         Ok(stats)
     }
 
@@ -653,6 +841,37 @@ impl InplaceOp1 for AdamInPlace<'_> {
                 "Adam runs on f32 parameters".into(),
             )),
         }
+    }
+}
+
+/// The chains item `i` of a batch trains on at update `update`: its own without `chains`,
+/// else its own and those drawn ([`sample_chains`]) or all of `chains`.
+fn row_chains(
+    config: &LearnerConfig,
+    it: &Item,
+    i: usize,
+    chains: &[Chain],
+    update: u64,
+) -> Vec<Chain> {
+    if chains.is_empty() {
+        vec![it.chain]
+    } else if (1..chains.len()).contains(&config.relabel_sample) {
+        let finished = if config.relabel_handovers {
+            succeeded(&it.skill_rewards, config.rho)
+        } else {
+            0
+        };
+        sample_chains(
+            it.chain,
+            chains,
+            config.relabel_sample,
+            config.relabel_singles,
+            finished,
+            update,
+            i,
+        )
+    } else {
+        chains.to_vec()
     }
 }
 
@@ -905,6 +1124,125 @@ mod tests {
                 .any(|&g| g != 0.0),
             "the pooled units reach the first layer"
         );
+    }
+
+    /// Observations of an 8×8 Crafting grid: empty cells and objects of four kinds, the agent
+    /// somewhere.
+    fn crafting_obs(spec: &Spec, n: usize, rng: &mut sim::Rng) -> Vec<Vec<u8>> {
+        (0..n)
+            .map(|_| {
+                let mut o: Vec<u8> = (0..spec.obs_len())
+                    .map(|i| {
+                        if i < spec.grid_cells() {
+                            [1, 1, 1, 4, 5, 6, 8][rng.below(7)]
+                        } else {
+                            rng.below(2) as u8
+                        }
+                    })
+                    .collect();
+                o[rng.below(spec.grid_cells())] = sim::OBS_AGENT;
+                o
+            })
+            .collect()
+    }
+
+    /// A batch's items are cut in shards whose gradients are summed: with one row an item
+    /// (no relabelling), the batch's gradients are the mean of each item's alone, for the
+    /// object set encoder and the per-position network; and an update gives the same weights,
+    /// to the bit, whether its shards run on one thread or two.
+    #[test]
+    fn shards_sum_to_the_batchs_gradients_on_one_thread_or_two() {
+        let config = sim::EnvConfig::new(sim::Task::parse(sim::Domain::Crafting, "wood").unwrap());
+        let base = Spec::new(&config, 2, 3, 16)
+            .unwrap()
+            .with_view(crate::spec::View::EgocentricSectors);
+        let chains = [
+            Chain::single(0),
+            Chain::single(2),
+            Chain::new(&[0, 3]).unwrap(),
+            Chain::new(&[2, 4]).unwrap(),
+        ];
+        for spec in [
+            base,
+            base.with_objects(6)
+                .with_object_layers(2)
+                .with_positions(false)
+                .with_object_local(true),
+        ] {
+            let mut rng = sim::Rng::new(11);
+            let obs = crafting_obs(&spec, 10, &mut rng);
+            let items: Vec<Item> = (0..5)
+                .map(|i| {
+                    let mut rewards = [0f32; sim::MAX_SKILLS];
+                    rewards[i % 3] = if i == 3 { 1.0 } else { 0.01 };
+                    Item {
+                        s_next: &obs[2 * i + 1],
+                        weight: 0.5 + 0.1 * i as f32,
+                        ..Item::skill_step(&obs[2 * i], (i % 7) as u8, rewards, chains[i % 4])
+                    }
+                })
+                .collect();
+            let config = LearnerConfig {
+                rho: 0.5,
+                form: RewardForm::NextState,
+                ..Default::default()
+            };
+            let mut learner = Learner::new(spec, config, 3).unwrap();
+            let (stats, batch) = learner.gradients(&items, &[]).unwrap();
+            assert_eq!(stats.rows, 5);
+            let mut mean: Vec<Vec<f32>> = batch.iter().map(|g| vec![0.0; g.len()]).collect();
+            for it in &items {
+                let (_, one) = learner.gradients(std::slice::from_ref(it), &[]).unwrap();
+                for (m, g) in mean.iter_mut().zip(&one) {
+                    for (m, g) in m.iter_mut().zip(g) {
+                        *m += g / items.len() as f32;
+                    }
+                }
+            }
+            for (name, (got, want)) in net::names(&spec).iter().zip(batch.iter().zip(&mean)) {
+                for (j, (g, w)) in got.iter().zip(want).enumerate() {
+                    assert!(
+                        (g - w).abs() <= 1e-6 + 1e-4 * w.abs(),
+                        "d/d {name}[{j}]: batch {g}, mean of items {w}"
+                    );
+                }
+            }
+            assert!(
+                batch[net::L2_W].iter().any(|&g| g != 0.0),
+                "the batch moves the network"
+            );
+            let mut one = Learner::new(
+                spec,
+                LearnerConfig {
+                    relabel_sample: 3,
+                    ..config
+                },
+                3,
+            )
+            .unwrap();
+            let mut two = Learner::new(
+                spec,
+                LearnerConfig {
+                    relabel_sample: 3,
+                    ..config
+                },
+                3,
+            )
+            .unwrap();
+            two.set_threads(2);
+            for _ in 0..3 {
+                let (a, b) = (
+                    one.update(&items, &chains).unwrap(),
+                    two.update(&items, &chains).unwrap(),
+                );
+                assert_eq!(a, b, "the statistics on one thread and two");
+            }
+            assert_eq!(
+                one.flat_weights(),
+                two.flat_weights(),
+                "the weights on one thread and two"
+            );
+        }
     }
 
     #[test]

@@ -209,6 +209,8 @@ pub fn train(
     };
     lc.adam.lr = c.lr;
     let mut learner = Learner::new(spec, lc, c.seed)?;
+    // Both halves of a batch at once where a second core is free; the numbers are the same.
+    learner.set_threads(crate::learner::SHARDS);
     let mut table: Table<Stored> = Table::new(ReplayConfig {
         capacity: c.capacity,
         alpha: 0.5,

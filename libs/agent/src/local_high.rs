@@ -131,6 +131,8 @@ pub fn train_high(
         ..c.learner
     };
     let mut learner = Learner::new(c.spec, lc, c.seed)?;
+    // Both halves of a batch at once where a second core is free; the numbers are the same.
+    learner.set_threads(crate::learner::SHARDS);
     let mut table: Table<Stored> = Table::new(ReplayConfig {
         capacity: c.capacity,
         alpha: c.alpha,

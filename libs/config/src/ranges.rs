@@ -56,6 +56,7 @@ const RANGES: &[(&str, B, B)] = &[
     ("learner.hidden", In(1.0), In(8192.0)),
     ("learner.objects", In(0.0), In(256.0)),
     ("learner.object_layers", In(1.0), In(2.0)),
+    ("learner.threads", In(1.0), In(2.0)),
     ("learner.publish_every", In(1.0), In(BIG)),
     ("learner.checkpoint_every", In(1.0), In(BIG)),
     ("learner.budget_env_steps", In(0.0), In(BIG)),

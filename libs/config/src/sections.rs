@@ -411,6 +411,11 @@ pub struct LearnerSection {
     /// id, as the paper's A.5 concatenates the sketch). Skill tasks have an empty sketch, so
     /// skills meet these inputs first inside a composite task; false leaves them at 0.
     pub task_inputs: bool,
+    /// Threads an update runs on, the skills' learner's and the high level's (1 or 2): a
+    /// batch's items are cut in two halves whose forward and backward passes run on their own
+    /// and whose gradients are summed, so the numbers are the same on 1 and 2. Not in the
+    /// paper; 2 takes a second core when one is free.
+    pub threads: usize,
     /// Publish weights to the executor every this many updates.
     pub publish_every: u64,
     /// Checkpoint every this many updates.
@@ -447,6 +452,7 @@ impl Default for LearnerSection {
             positions: true,
             object_local: false,
             task_inputs: true,
+            threads: 2,
             publish_every: 100,
             checkpoint_every: 5000,
             budget_env_steps: 0,

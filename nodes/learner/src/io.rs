@@ -20,7 +20,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
     let spec = spec(config, role).map_err(anyhow::Error::msg)?;
     let lc = config.learner_config(role.high());
     let dir = config.state_dir(run).join(role.node());
-    let learner = match Learner::resume(&dir, &spec, lc)? {
+    let mut learner = match Learner::resume(&dir, &spec, lc)? {
         Some((l, meta)) => {
             tracing::info!("resumed from update {} ({})", meta.updates, dir.display());
             l
@@ -34,6 +34,7 @@ pub fn run(run: &str, config: &RunConfig, role: Role) -> Result<()> {
             Learner::new(spec, lc, config.run.seed)?
         }
     };
+    learner.set_threads(config.learner.threads);
     let mut node = LearnerNode::new(learner, config, role).map_err(anyhow::Error::msg)?;
     let l = config.dqn(role.high());
     let bus = Bus::open(run, role.node()).context("opening the bus")?;

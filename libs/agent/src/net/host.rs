@@ -173,16 +173,23 @@ impl Params {
     ) -> Result<(Vec<f32>, Option<ObjectsKept>)> {
         let s = &self.spec;
         let (rows_p, h) = (s.cells * NUM_OBJECTS, s.hidden);
-        let mut pre = vec![0f32; (idx.len() / s.cells) * h];
-        if s.positions {
+        let mut pre = if s.positions {
+            let mut pre = vec![0f32; (idx.len() / s.cells) * h];
             gather_sum(proj, idx, rows_p, h, s.cells, &mut pre);
-        }
-        if let Some(group) = group {
-            pre = group
-                .iter()
-                .flat_map(|&g| pre[g * h..(g + 1) * h].iter().copied())
-                .collect();
-        }
+            match group {
+                Some(group) => {
+                    let mut rows = Vec::with_capacity(group.len() * h);
+                    for &g in group {
+                        rows.extend_from_slice(&pre[g * h..(g + 1) * h]);
+                    }
+                    rows
+                }
+                None => pre,
+            }
+        } else {
+            // Nothing gathered: the rows start at zero.
+            vec![0f32; group.map_or(idx.len() / s.cells, <[usize]>::len) * h]
+        };
         with_values(&self.tensors[L1_EXTRA], |w| {
             add_sparse_product(extra, s.extra(), w, h, &mut pre)
         })?;

@@ -25,7 +25,7 @@ mod rows;
 pub use host::{Activations, QRows};
 pub(crate) use kernels::{add_sparse_product, projections_into};
 pub(crate) use kernels::{first_layer_grads, sparse_product_grad};
-pub use objects::object_width;
+pub use objects::{object_width, LOCAL_WIDTH};
 pub(crate) use objects_host::ObjectsKept;
 pub use policy::Policy;
 pub use rows::{argmax, max, q_rows, Rows};

@@ -62,6 +62,37 @@ fn skills_learned_with_sos_compose_and_first_order_skills_do_not() {
     assert!(sos_both >= 0.9, "second-order skills composed: {sos_both}");
 }
 
+/// The Crafting skill stage of the test below: Placement's quick learner settings on "get wood"
+/// and "get grass" with the distance bonus, ρ = 0.5, the egocentric view; no checks.
+const CRAFTING_SKILLS: &str = r#"
+[run]
+seed = 1
+[env]
+domain = "crafting"
+task = "wood,grass"
+envs = 16
+dist_bonus = true
+[planner]
+kind = "sampler"
+[executor]
+backend = "learned"
+epsilon = 0.1
+epsilon_start = 1.0
+epsilon_decay_steps = 100000
+rho = 0.5
+[replay]
+capacity = 500000
+min_size = 20000
+[learner]
+enabled = true
+relabel = "all"
+reward_form = "next_state"
+view = "egocentric"
+budget_env_steps = 120000
+[train]
+check_every_env_steps = 1000000000
+"#;
+
 /// Crafting's skills, learned across random layouts: "get wood" and "get grass" with the
 /// distance bonus and ring placement, ρ = 0.5, one network with the egocentric view (the quick
 /// config's lever; the paper's per-cell grid network is still at 0.05–0.09 for wood alone at
@@ -71,13 +102,8 @@ fn skills_learned_with_sos_compose_and_first_order_skills_do_not() {
 #[test]
 fn crafting_skills_learn_across_random_layouts_with_the_egocentric_view() {
     let chains = vec![Chain::single(0), Chain::single(1)];
-    let mut c = LocalConfig::crafting(chains, "plank", 1, 120_000).unwrap();
-    c.tasks = ["wood", "grass"]
-        .iter()
-        .map(|n| Task::parse(Domain::Crafting, n).unwrap())
-        .collect();
-    c.view = agent::View::Egocentric;
-    c.check_every = u64::MAX / 2;
+    let run = config::RunConfig::parse(CRAFTING_SKILLS, "crafting skills", &[]).unwrap();
+    let c = LocalConfig::new(run, chains).unwrap();
     let net = train(&c, |_, _| {}).unwrap().online();
     let alone = |name: &str| {
         agent::eval::compose(

@@ -10,8 +10,9 @@
 //! - [`high`]: what the high level's actions stand for: the chains it chooses among;
 //! - [`learner`]: one double-DQN step with PER importance weights, a host-side Huber gradient,
 //!   gradient-norm clipping and Adam; checkpoints in safetensors;
-//! - [`replay`]: prioritized replay tables (sum and min trees, FIFO eviction), the
-//!   samples-per-insert rate limiter, and checksummed snapshot framing;
+//! - [`replay`] (the `sos-replay-table` crate, re-exported): prioritized replay tables (sum and
+//!   min trees, FIFO eviction), the samples-per-insert rate limiter, and checksummed snapshot
+//!   framing;
 //! - [`local`]: the same pipeline in one deterministic process, without the bus (the learning
 //!   test, `examples/placement_seeds.rs`).
 
@@ -24,9 +25,7 @@ pub mod local;
 pub mod local_high;
 pub mod net;
 pub mod relabel;
-pub mod replay;
 pub mod setup;
-pub mod snapshot;
 pub mod spec;
 
 pub use high::HighActions;
@@ -36,6 +35,7 @@ pub use setup::RunSetup;
 pub use spec::{Chain, Spec, View};
 
 pub use config::anneal;
+pub use replay::{self, snapshot};
 
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
@@ -55,19 +55,3 @@ impl From<candle_core::Error> for AgentError {
 }
 
 pub type Result<T> = std::result::Result<T, AgentError>;
-
-/// Asks for a value's cache line ahead of its use.
-#[inline(always)]
-#[allow(unsafe_code)]
-pub(crate) fn prefetch<T>(value: &T) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: a prefetch is a hint that reads nothing; the pointer comes from a live reference
-    // and SSE is part of the x86_64 baseline.
-    unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-            value as *const T as *const i8,
-        )
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = value;
-}

@@ -1,14 +1,13 @@
 //! The replay node's only iceoryx2 code.
 
-use agent::RunSetup;
 use std::time::{Duration, Instant};
 
-use agent::replay::{RateLimiter, ReplayConfig};
 use anyhow::{Context, Result};
 use config::RunConfig;
 use messages::{
     send, ActiveSample, Bus, NodeDetail, NodeRecord, Record, ReplayRecord, ReplayStatus,
 };
+use replay::{RateLimiter, ReplayConfig};
 
 use crate::{snapshot_path, ReplayServer};
 
@@ -60,7 +59,10 @@ pub fn run(run: &str, config: &RunConfig) -> Result<()> {
     }
     let env = config.env.env_config().map_err(anyhow::Error::msg)?;
     let high_actions = if config.planner.kind == config::PlannerKind::Dqn {
-        config.high_actions().map_err(anyhow::Error::msg)?.len()
+        config
+            .chain_set(&config.planner.chains)
+            .map_err(anyhow::Error::msg)?
+            .len()
     } else {
         0
     };
@@ -301,7 +303,7 @@ fn write_snapshots(server: &ReplayServer, state_dir: &std::path::Path, was_faili
         let written = path
             .parent()
             .map_or(Ok(()), std::fs::create_dir_all)
-            .and_then(|()| agent::snapshot::write_atomic(&path, &server.snapshot(table)));
+            .and_then(|()| replay::snapshot::write_atomic(&path, &server.snapshot(table)));
         if let Err(e) = written {
             if !was_failing {
                 tracing::warn!("cannot write the replay snapshot {}: {e}; the previous one is kept, the next try is in replay.snapshot_every_s", path.display());

@@ -16,9 +16,9 @@ pub mod io;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
-use agent::replay::{RateLimiter, ReplayConfig, Sampled, Table};
 use config::Lockstep;
 use messages::{SampleRequest, SampledTransition, Transition, TABLE_NAMES, TABLE_SKILLS};
+use replay::{RateLimiter, ReplayConfig, Sampled, Table};
 use sim::Rng;
 
 /// One table and the limiter that paces it.
@@ -343,11 +343,11 @@ impl ReplayServer {
         &mut self,
         table: usize,
         bytes: &[u8],
-    ) -> Result<(), agent::snapshot::SnapshotError> {
+    ) -> Result<(), replay::snapshot::SnapshotError> {
         let mut t = Table::restore(bytes, Transition::decode)?;
         let slot = &mut self.tables[table];
         if t.config.capacity != slot.table.config.capacity {
-            return Err(agent::snapshot::SnapshotError::Decode(format!(
+            return Err(replay::snapshot::SnapshotError::Decode(format!(
                 "snapshot capacity {} differs from the configured {}",
                 t.config.capacity, slot.table.config.capacity
             )));

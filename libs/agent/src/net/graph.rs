@@ -156,7 +156,7 @@ pub(crate) fn gather_sum(
                 if let Some(&ahead) = idx.get(j + 8) {
                     let a = (ahead as usize).min(rows_t - 1) * h + at;
                     for line in (0..B).step_by(16) {
-                        crate::prefetch(&table[a + line]);
+                        replay::prefetch(&table[a + line]);
                     }
                 }
                 let r = (r as usize).min(rows_t - 1);

@@ -3,12 +3,34 @@
 //! min tree (the largest importance weight), importance weights w = (N·P(i))^−β / max w; and the
 //! samples-per-insert rate limiter (Reverb's SampleToInsertRatio) that blocks whichever side runs
 //! ahead, so a run performs the configured number of updates per env step on any machine.
+//! [`snapshot`]: the checksummed framing of its state files (the learner's checkpoints use it
+//! too).
+//!
+//! The replay node and the in-process trainers use it; it needs no network, so the replay
+//! node does not link candle.
+
+pub mod snapshot;
 
 use serde::{Deserialize, Serialize};
 use sim::Rng;
 
-use crate::prefetch;
-use crate::snapshot::{self, SnapshotError};
+use snapshot::SnapshotError;
+
+/// Asks for a value's cache line ahead of its use.
+#[inline(always)]
+#[allow(unsafe_code)]
+pub fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint that reads nothing; the pointer comes from a live reference
+    // and SSE is part of the x86_64 baseline.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            value as *const T as *const i8,
+        )
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
+}
 
 /// Children per node of the priority trees: eight f64 are one cache line, so a descent or an
 /// update touches one line per level (7 levels for a million slots, against 20 for a binary tree).

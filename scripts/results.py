@@ -176,7 +176,21 @@ def main():
     for mode, r in learner["crafting_sos_updates_per_s"].items():
         rows = learner["crafting_sos_rows"][mode]
         md.append(f"| {mode} | {rows['32']} | {r['32']:.0f} | {rows['128']} | {r['128']:.0f} |")
-    md += ["", "`sampled4_quick` is `configs/crafting.toml`'s learner: the object set encoder and its relabelling.", "",
+    md += ["", "`sampled4_quick` is `configs/crafting.toml`'s learner: the object set encoder and its relabelling; "
+           "`sampled4_quick_2threads` the same update with its batch's two shards on two threads (`learner.threads = 2`, the same numbers).", "",
+           "That learner against PyTorch (`bench/torch_objects.py`: the same update at the same sizes, one thread) and against its matrix products' "
+           "single-core bound (the update's matrix-product FLOPs at the rate measured on its hidden layer's product):", "",
+           "| batch | one thread | two threads | PyTorch | ratio | matrix-product bound | of bound |", "|---|---|---|---|---|---|---|"]
+    quick = learner["crafting_sos_updates_per_s"].get("sampled4_quick", {})
+    two = learner["crafting_sos_updates_per_s"].get("sampled4_quick_2threads", {})
+    for b in ["32", "128"]:
+        if b not in quick:
+            continue
+        c, bound = quick[b], learner["crafting_sos_bound_updates_per_s"][b]
+        t = learner.get("torch_crafting_sos_updates_per_s") if b == "32" else None
+        torch_cells = f"{t:.0f} | {c / t:.2f}×" if t else "- | -"
+        md.append(f"| {b} | {c:.0f} | {two.get(b, 0):.0f} | {torch_cells} | {bound:.0f} | {100 * c / bound:.0f} % |")
+    md += ["",
            "The replay table:", "",
            f"- {learner['replay_inserts_per_s'] / 1e6:.1f} M inserts/s when full, {learner['replay_first_fill_inserts_per_s'] / 1e6:.1f} M/s on its first fill, "
            f"{learner['replay_create_s']:.2f} s to create a table of 1 M transitions;",

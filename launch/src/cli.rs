@@ -445,12 +445,12 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Sim(a)) => crate::bench::sim(&a),
         Command::Bench(BenchCommand::Bus(a)) => match a.hosts {
             1 => crate::bench::bus(&a),
-            2 => crate::bench_bridge::run(&a),
+            2 => crate::bench::bridge::run(&a),
             n => anyhow::bail!(
                 "--hosts {n}: the bench runs on one host (1) or two host parts on loopback (2)"
             ),
         },
-        Command::Bench(BenchCommand::Learner(a)) => crate::bench_learner::run(&a),
+        Command::Bench(BenchCommand::Learner(a)) => crate::bench::learner::run(&a),
         Command::Run(a) => crate::run_cmd::run(
             &a.config,
             a.name.as_deref(),
@@ -458,12 +458,12 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
             &a.set,
             a.parent_pid,
         ),
-        Command::Experiment(a) => crate::experiment::experiment(&a),
+        Command::Experiment(a) => crate::training::experiment::experiment(&a),
         Command::TrainHigh(a) => crate::train_high_cmd::run(&a),
-        Command::Stop(a) => crate::control::stop(a.run.as_deref()),
-        Command::Ps(a) => crate::control::ps(a.run.as_deref(), a.json),
+        Command::Stop(a) => crate::nodeset::control::stop(a.run.as_deref()),
+        Command::Ps(a) => crate::nodeset::control::ps(a.run.as_deref(), a.json),
         Command::Swap(a) => {
-            crate::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref())
+            crate::nodeset::control::swap(a.node, a.run.as_deref(), &a.set, a.config.as_deref())
         }
         Command::Eval(a) => {
             let run = crate::runs::resolve_any(a.run.as_deref())?;
@@ -500,7 +500,9 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Monitor(a) => crate::process::exec_monitor(a.run.as_deref(), a.once, a.json),
+        Command::Monitor(a) => {
+            crate::nodeset::process::exec_monitor(a.run.as_deref(), a.once, a.json)
+        }
     }
 }
 

@@ -39,7 +39,7 @@ pub struct ArmReport {
     /// The high-level stage's env steps and updates, and its checks (the return against env steps).
     pub high_env_steps: u64,
     pub high_updates: u64,
-    pub high_checks: Vec<crate::checks::Check>,
+    pub high_checks: Vec<crate::training::checks::Check>,
     /// The skills: "learned" or "oracle".
     pub skills: String,
     /// The sketch follower's composition at the arm's own order (= `success`).
@@ -56,7 +56,7 @@ pub struct ArmReport {
     /// arm's own order), if any did.
     pub first_env_steps_at_0_9: Option<u64>,
     /// The composed checks during training (`train.check_every_env_steps`).
-    pub checks: Vec<crate::checks::Check>,
+    pub checks: Vec<crate::training::checks::Check>,
 }
 
 /// The exact oracle's sketch-following composition at order `n` (oracle skills' reference).
@@ -138,8 +138,8 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
         anyhow::bail!("--episodes must be at least 1");
     }
     let episodes = episodes.unwrap_or(config.train.eval_episodes).max(1);
-    let tasks = crate::train::eval_tasks(&config)?;
-    let envs = crate::train::composite_envs(&config)?;
+    let tasks = crate::training::train::eval_tasks(&config)?;
+    let envs = crate::training::train::composite_envs(&config)?;
     let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
     let mut report = EvalReport {
         run: run.into(),
@@ -155,9 +155,9 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
     let oracle_skills = config.train.skills == SkillSource::Oracle;
     let seed = config.run.seed ^ 0xE7A1;
     for &arm in config.train.arms() {
-        let arm_config = crate::train::arm_config(&config, arm, &dir)?;
-        let spec = crate::train::node_spec(&arm_config)?;
-        let own_order = crate::train::own_order(&arm_config)?;
+        let arm_config = crate::training::train::arm_config(&config, arm, &dir)?;
+        let spec = crate::training::train::node_spec(&arm_config)?;
+        let own_order = crate::training::train::own_order(&arm_config)?;
         // The chains the arm's skills learned: the sketch follower runs no other.
         let trained: Vec<agent::Chain> = arm_config
             .chain_set(&arm_config.planner.chains)
@@ -218,24 +218,26 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
             .collect();
         let own = by_order[&own_order.to_string()];
         let sketch_own = &by_order_task[&own_order];
-        let checks = crate::checks::read(&dir.join(arm.name()));
-        let first_env_steps_at_0_9 = crate::checks::first_reaching(&checks, 0.9);
-        let high = crate::train::high_config(&config, arm, &dir)?;
+        let checks = crate::training::checks::read(&dir.join(arm.name()));
+        let first_env_steps_at_0_9 = crate::training::checks::first_reaching(&checks, 0.9);
+        let high = crate::training::train::high_config(&config, arm, &dir)?;
         let high_dir = dir.join(arm.name()).join("high_learner");
         let (mut hl, mut high_env_steps, mut high_updates) = (None, 0, 0);
         let mut hl_parts: Vec<Option<agent::eval::Composed>> = vec![None; envs.len()];
         if !agent::learner::list_checkpoints(&high_dir).is_empty() {
-            let (params, meta) =
-                agent::learner::load_policy_with_meta(&high_dir, &crate::train::high_spec(&high)?)
-                    .with_context(|| {
-                        format!(
-                            "arm {arm}: the high-level checkpoint in {}",
-                            high_dir.display()
-                        )
-                    })?;
+            let (params, meta) = agent::learner::load_policy_with_meta(
+                &high_dir,
+                &crate::training::train::high_spec(&high)?,
+            )
+            .with_context(|| {
+                format!(
+                    "arm {arm}: the high-level checkpoint in {}",
+                    high_dir.display()
+                )
+            })?;
             high_env_steps = meta.extra["env_steps"].as_u64().unwrap_or(0);
             high_updates = meta.updates;
-            let actions = crate::checks::high_actions(&high)?;
+            let actions = crate::training::checks::high_actions(&high)?;
             let rule = agent::eval::ChainRule {
                 rho: high.executor.rho,
                 step_limit: high.executor.skill_step_limit,
@@ -272,7 +274,9 @@ pub fn eval(run: &str, episodes: Option<usize>, json: bool, set: &[String]) -> R
                 (name.to_string(), report)
             })
             .collect();
-        let high_checks = crate::checks::read(&crate::checks::high_dir(&dir.join(arm.name())));
+        let high_checks = crate::training::checks::read(&crate::training::checks::high_dir(
+            &dir.join(arm.name()),
+        ));
         let arm_report = ArmReport {
             hl_return_mean: hl.map(|r| r.return_mean),
             hl_return_se: hl.map(|r| r.return_se),

@@ -9,25 +9,17 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[macro_use]
 mod say;
 mod bench;
-mod bench_bridge;
-mod bench_learner;
-mod checks;
 mod cli;
 mod config_cmd;
-mod control;
 mod env_cmd;
 mod eval_cmd;
-mod experiment;
 mod export_cmd;
 mod logs_cmd;
+mod nodeset;
 mod oracle_cmd;
-mod process;
-mod results;
 mod run_cmd;
-mod supervise;
-mod swap;
-mod train;
 mod train_high_cmd;
+mod training;
 
 /// The run folder is the monitor's to read and the launcher's to write.
 use runfolder::runs;

@@ -12,9 +12,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use config::{Arm, Node, RunConfig, NODES};
 
-use crate::process::{clean_up_after, lock_run, node_binary, preflight};
+use crate::nodeset::process::{clean_up_after, lock_run, node_binary, preflight};
+use crate::nodeset::supervise::{supervise, Outcome};
 use crate::runs::{self, run_dir, write_atomic};
-use crate::supervise::{supervise, Outcome};
 
 pub fn run(
     config_path: &Path,
@@ -50,9 +50,9 @@ pub fn run(
     };
     messages::check_run_name(&run)?;
     let training = !config.train.arms().is_empty();
-    if training && crate::train::arms_at_once(&config) {
+    if training && crate::training::train::arms_at_once(&config) {
         for &arm in config.train.arms() {
-            messages::check_run_name(&crate::train::arm_run(&run, &config, arm))
+            messages::check_run_name(&crate::training::train::arm_run(&run, &config, arm))
                 .with_context(|| format!("train.jobs = {}: each arm runs as RUN-ARM, so the run's name must be shorter", config.train.jobs))?;
         }
     }
@@ -99,7 +99,7 @@ pub fn run(
         return Ok(());
     }
     let started = Instant::now();
-    let stopped = if crate::train::arms_at_once(&config) {
+    let stopped = if crate::training::train::arms_at_once(&config) {
         train_arms_at_once(&run, &config, &dir)?
     } else {
         let mut stopped = false;
@@ -121,7 +121,7 @@ pub fn run(
     );
     // Where the wall time went: each arm's stages, and how much of them waited on a learner.
     for &arm in config.train.arms() {
-        let line = crate::train::wall_line(&dir.join(arm.name()));
+        let line = crate::training::train::wall_line(&dir.join(arm.name()));
         if !line.is_empty() {
             say!("[sos] {run}: arm {arm}: {line}");
         }
@@ -138,10 +138,10 @@ fn train_arm(
     dir: &Path,
     part_dir: &Path,
 ) -> Result<bool> {
-    for stage in crate::train::stages(config) {
-        let arm_config = crate::train::stage_config(config, arm, stage, dir)?;
+    for stage in crate::training::train::stages(config) {
+        let arm_config = crate::training::train::stage_config(config, arm, stage, dir)?;
         let state_dir = PathBuf::from(&arm_config.run.state_dir);
-        if crate::train::stage_done(&arm_config, stage) {
+        if crate::training::train::stage_done(&arm_config, stage) {
             say!(
                 "[sos] {part}: arm {arm}, {} already trained ({}); skipping",
                 stage.name(),
@@ -155,16 +155,20 @@ fn train_arm(
             stage.name(),
             arm_config.planner.chains.join(", ")
         );
-        let checks = crate::checks::Checks::new(config, &arm_config, stage, &state_dir)?;
+        let checks = crate::training::checks::Checks::new(config, &arm_config, stage, &state_dir)?;
         let stage_started = Instant::now();
         let outcome = supervise(part, &arm_config, part_dir, Some(arm), checks);
-        crate::train::add_wall_time(&state_dir, stage, stage_started.elapsed().as_secs_f64());
+        crate::training::train::add_wall_time(
+            &state_dir,
+            stage,
+            stage_started.elapsed().as_secs_f64(),
+        );
         match outcome? {
             Outcome::Finished => say!(
                 "[sos] {part}: arm {arm}, {} done in {:.0} s ({})",
                 stage.name(),
                 stage_started.elapsed().as_secs_f64(),
-                crate::train::wall_line(&state_dir)
+                crate::training::train::wall_line(&state_dir)
             ),
             Outcome::Stopped => {
                 say!("[sos] {part}: stopped during arm {arm} ({})", stage.name());
@@ -183,7 +187,7 @@ fn train_arms_at_once(run: &str, config: &RunConfig, dir: &Path) -> Result<bool>
     let arms = config.train.arms();
     let parts: Vec<String> = arms
         .iter()
-        .map(|&a| crate::train::arm_run(run, config, a))
+        .map(|&a| crate::training::train::arm_run(run, config, a))
         .collect();
     let mut locks = Vec::new();
     for part in &parts {
@@ -285,15 +289,15 @@ fn peak_tables(config: &RunConfig, dir: &Path) -> Result<Vec<(&'static str, usiz
         return Ok(config.replay_tables());
     };
     let mut peak = Vec::new();
-    for stage in crate::train::stages(config) {
-        let tables = crate::train::stage_config(config, arm, stage, dir)?.replay_tables();
+    for stage in crate::training::train::stages(config) {
+        let tables = crate::training::train::stage_config(config, arm, stage, dir)?.replay_tables();
         if tables.iter().map(|t| t.2).sum::<u64>()
             > peak.iter().map(|t: &(&str, usize, u64)| t.2).sum::<u64>()
         {
             peak = tables;
         }
     }
-    let at_once = if crate::train::arms_at_once(config) {
+    let at_once = if crate::training::train::arms_at_once(config) {
         config.train.jobs.min(arms.len()) as u64
     } else {
         1

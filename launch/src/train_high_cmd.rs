@@ -31,17 +31,17 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
         );
     }
     let run_dir = crate::runs::run_dir(&a.skills);
-    let high = crate::train::high_config(&config, a.arm, &run_dir)?;
+    let high = crate::training::train::high_config(&config, a.arm, &run_dir)?;
     let c = local_config(&config, &high, a.arm)?;
     let params;
     let skills = if config.train.skills == SkillSource::Oracle {
         agent::eval::Skills::Oracle
     } else {
-        let arm_config = crate::train::arm_config(&config, a.arm, &run_dir)?;
+        let arm_config = crate::training::train::arm_config(&config, a.arm, &run_dir)?;
         let arm_dir = std::path::Path::new(&arm_config.run.state_dir);
         let dir = match a.checked {
             Some(n) => {
-                let (at, dir) = crate::checks::checked_at_or_past(arm_dir, n)
+                let (at, dir) = crate::training::checks::checked_at_or_past(arm_dir, n)
                     .with_context(|| format!("arm {}: the skills of run '{}'", a.arm, a.skills))?;
                 say!(
                     "[sos] the skills checked at {at} env steps ({})",
@@ -51,15 +51,16 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
             }
             None => arm_dir.join("learner"),
         };
-        params = agent::learner::load_policy(&dir, &crate::train::node_spec(&arm_config)?)
-            .with_context(|| {
-                format!(
-                    "arm {}: the skills of run '{}' ({})",
-                    a.arm,
-                    a.skills,
-                    dir.display()
-                )
-            })?;
+        params =
+            agent::learner::load_policy(&dir, &crate::training::train::node_spec(&arm_config)?)
+                .with_context(|| {
+                    format!(
+                        "arm {}: the skills of run '{}' ({})",
+                        a.arm,
+                        a.skills,
+                        dir.display()
+                    )
+                })?;
         agent::eval::Skills::Learned(&params)
     };
     let mut out = match &a.out {
@@ -173,8 +174,8 @@ fn local_config(
 ) -> Result<agent::local_high::HighLocalConfig> {
     let d = high.dqn(true);
     let h = &high.high;
-    let tasks = crate::train::eval_tasks(config)?;
-    let env = *crate::train::composite_envs(config)?
+    let tasks = crate::training::train::eval_tasks(config)?;
+    let env = *crate::training::train::composite_envs(config)?
         .first()
         .context("no composite task to train on")?;
     if d.budget_env_steps == 0 {
@@ -183,8 +184,8 @@ fn local_config(
     Ok(agent::local_high::HighLocalConfig {
         env,
         tasks,
-        spec: crate::train::high_spec(high)?,
-        actions: crate::checks::high_actions(high)?,
+        spec: crate::training::train::high_spec(high)?,
+        actions: crate::training::checks::high_actions(high)?,
         learner: high.learner_config(true),
         rule: agent::eval::ChainRule {
             rho: high.executor.rho,

@@ -1,4 +1,9 @@
-//! `sos bench sim`: random-policy simulator throughput per core, and the wall time of Table 2.
+//! `sos bench`: the simulators (`sos bench sim`: random-policy throughput per core, and the
+//! wall time of Table 2), the bus (`sos bench bus`), the learner ([`learner`]) and the bridge
+//! between host parts ([`bridge`]), each against its baseline in the same command.
+
+pub mod bridge;
+pub mod learner;
 
 use std::time::Instant;
 

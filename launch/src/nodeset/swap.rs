@@ -8,7 +8,7 @@ use std::time::Duration;
 use config::RunConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::process::{preflight, spawn, terminate, Managed};
+use crate::nodeset::process::{preflight, spawn, terminate, Managed};
 use crate::runs::write_atomic;
 
 /// A swap request left in `control/` by `sos swap`.

@@ -173,15 +173,15 @@ impl Checks {
     pub fn new(
         config: &RunConfig,
         arm_config: &RunConfig,
-        stage: crate::train::Stage,
+        stage: crate::training::train::Stage,
         arm_dir: &Path,
     ) -> Result<Option<Checks>> {
         let (every, episodes) = match stage {
-            crate::train::Stage::Skills => (
+            crate::training::train::Stage::Skills => (
                 config.train.check_every_env_steps,
                 config.train.check_episodes,
             ),
-            crate::train::Stage::High => (
+            crate::training::train::Stage::High => (
                 config.high.check_every_env_steps,
                 config.high.check_episodes,
             ),
@@ -199,9 +199,9 @@ impl Checks {
         let next = done
             .last()
             .map_or(every, |c| (c.env_steps / every + 1) * every);
-        let order = crate::train::own_order(arm_config)?;
+        let order = crate::training::train::own_order(arm_config)?;
         let (composer, spec) = match stage {
-            crate::train::Stage::Skills => {
+            crate::training::train::Stage::Skills => {
                 let trained = arm_config
                     .chain_set(&arm_config.planner.chains)
                     .map_err(anyhow::Error::msg)?
@@ -210,18 +210,21 @@ impl Checks {
                     .collect();
                 (
                     Composer::Sketch { order, trained },
-                    crate::train::node_spec(arm_config)?,
+                    crate::training::train::node_spec(arm_config)?,
                 )
             }
-            crate::train::Stage::High => {
+            crate::training::train::Stage::High => {
                 let e = &arm_config.executor;
                 let skills = if e.backend == Backend::Oracle {
                     None
                 } else {
                     let path = Path::new(&e.checkpoint);
                     Some(Box::new(
-                        agent::learner::load_policy(path, &crate::train::node_spec(arm_config)?)
-                            .with_context(|| format!("the arm's skills, {}", path.display()))?,
+                        agent::learner::load_policy(
+                            path,
+                            &crate::training::train::node_spec(arm_config)?,
+                        )
+                        .with_context(|| format!("the arm's skills, {}", path.display()))?,
                     ))
                 };
                 let actions = high_actions(arm_config)?;
@@ -235,14 +238,14 @@ impl Checks {
                         actions,
                         rule,
                     },
-                    crate::train::high_spec(arm_config)?,
+                    crate::training::train::high_spec(arm_config)?,
                 )
             }
         };
         Ok(Some(Checks {
             every,
             episodes,
-            envs: crate::train::composite_envs(config)?,
+            envs: crate::training::train::composite_envs(config)?,
             composer,
             order,
             spec,
@@ -423,14 +426,20 @@ mod tests {
         std::fs::create_dir_all(&root).unwrap();
         std::fs::write(&path, text).unwrap();
         let config = RunConfig::load(&path, &[]).unwrap();
-        let arm_config = crate::train::arm_config(&config, config::Arm::Sos, &root).unwrap();
+        let arm_config =
+            crate::training::train::arm_config(&config, config::Arm::Sos, &root).unwrap();
         let arm_dir = PathBuf::from(&arm_config.run.state_dir);
         let learner_dir = arm_dir.join("learner");
-        let spec = crate::train::node_spec(&arm_config).unwrap();
+        let spec = crate::training::train::node_spec(&arm_config).unwrap();
         let mut learner = agent::Learner::new(spec, agent::LearnerConfig::default(), 1).unwrap();
-        let mut checks = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir)
-            .unwrap()
-            .expect("checks are on");
+        let mut checks = Checks::new(
+            &config,
+            &arm_config,
+            crate::training::train::Stage::Skills,
+            &arm_dir,
+        )
+        .unwrap()
+        .expect("checks are on");
         let checkpoint = |learner: &mut agent::Learner, updates: u64, env_steps: u64| {
             learner.updates = updates;
             learner
@@ -500,9 +509,14 @@ mod tests {
             "{e}"
         );
         // Started again, the checks go on from the file.
-        let again = Checks::new(&config, &arm_config, crate::train::Stage::Skills, &arm_dir)
-            .unwrap()
-            .unwrap();
+        let again = Checks::new(
+            &config,
+            &arm_config,
+            crate::training::train::Stage::Skills,
+            &arm_dir,
+        )
+        .unwrap()
+        .unwrap();
         assert_eq!((again.next, again.last_updates), (3000, Some(31)));
         let _ = std::fs::remove_dir_all(&root);
     }

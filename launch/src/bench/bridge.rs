@@ -219,10 +219,10 @@ impl Drop for Bridges {
             let _ = c.wait();
         }
         for part in ["learner", "actors"] {
-            crate::process::remove_domain_files(&messages::part_name(&self.1, part));
+            crate::nodeset::process::remove_domain_files(&messages::part_name(&self.1, part));
         }
         // The local baseline's domain too, however the bench ended.
-        crate::process::remove_domain_files(&baseline(&self.1));
+        crate::nodeset::process::remove_domain_files(&baseline(&self.1));
     }
 }
 
@@ -249,7 +249,7 @@ pub fn run(a: &BenchBusArgs) -> Result<()> {
         .map_err(anyhow::Error::msg)?
         .obs_len();
     let weights_len = agent::net::param_count(&config.skills_spec().map_err(anyhow::Error::msg)?);
-    let bin = crate::process::node_binary(config::Node::Bridge)?;
+    let bin = crate::nodeset::process::node_binary(config::Node::Bridge)?;
     let mut bridges = Bridges(Vec::new(), run.clone());
     for host in ["learner", "actors"] {
         let log = std::fs::File::create(dir.join(format!("bridge-{host}.log")))?;

@@ -8,8 +8,8 @@ use config::{parse_overrides, RunConfig};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 
+use crate::nodeset::swap::{SwapReply, SwapRequest};
 use crate::runs::{self, run_dir, write_atomic};
-use crate::swap::{SwapReply, SwapRequest};
 
 /// How long `sos stop` waits for the launcher to stop its run before it stops it itself.
 const STOP_WAIT: Duration = Duration::from_secs(30);
@@ -70,7 +70,7 @@ fn force_stop(run: &str, launcher: u32) -> Result<()> {
     for &p in stragglers.iter().filter(|&&p| state.owns(p)) {
         let _ = kill(Pid::from_raw(p as i32), Signal::SIGKILL);
     }
-    crate::process::remove_domain_files(run);
+    crate::nodeset::process::remove_domain_files(run);
     out!("stopped run {run} (its launcher, pid {launcher}, was killed)");
     Ok(())
 }

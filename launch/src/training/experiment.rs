@@ -21,7 +21,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::cli::ExperimentArgs;
 use crate::runs::{run_dir, write_atomic};
-use crate::train::{stage_config, stage_done, stages};
+use crate::training::train::{stage_config, stage_done, stages};
 
 /// Where experiments keep their files.
 pub const EXPERIMENTS_DIR: &str = "experiments";
@@ -42,12 +42,12 @@ impl Job {
     /// Every stage of every arm trained, and `sos eval` written and readable (a damaged one
     /// makes the run unfinished: starting it again evaluates it again).
     pub fn finished(&self) -> bool {
-        crate::results::read_eval(self).is_ok()
+        crate::training::results::read_eval(self).is_ok()
             && self.stages().iter().all(|(_, c, s)| stage_done(c, *s))
     }
 
     /// (arm, stage config, stage) of every arm, in training order.
-    fn stages(&self) -> Vec<(config::Arm, RunConfig, crate::train::Stage)> {
+    fn stages(&self) -> Vec<(config::Arm, RunConfig, crate::training::train::Stage)> {
         let dir = run_dir(&self.run);
         let mut out = Vec::new();
         for &arm in self.config.train.arms() {
@@ -64,7 +64,7 @@ impl Job {
     /// unfinished stage, or each arm's when the arms train at once.
     fn progress(&self) -> (u64, u64, String) {
         let (mut done, mut total, mut now) = (0, 0, Vec::<String>::new());
-        let at_once = crate::train::arms_at_once(&self.config);
+        let at_once = crate::training::train::arms_at_once(&self.config);
         let mut arms_now = Vec::new();
         for (arm, c, stage) in self.stages() {
             let budget = c.dqn(stage.high()).budget_env_steps;
@@ -75,7 +75,7 @@ impl Job {
             }
             let learner_dir = Path::new(&c.run.state_dir).join(stage.learner_node());
             let live = live_steps(
-                &crate::train::arm_run(&self.run, &self.config, arm),
+                &crate::training::train::arm_run(&self.run, &self.config, arm),
                 arm,
                 stage,
             );
@@ -86,8 +86,8 @@ impl Job {
             {
                 arms_now.push(arm);
                 let arm_dir = Path::new(&c.run.state_dir);
-                let checks = crate::checks::read(&if stage.high() {
-                    crate::checks::high_dir(arm_dir)
+                let checks = crate::training::checks::read(&if stage.high() {
+                    crate::training::checks::high_dir(arm_dir)
                 } else {
                     arm_dir.to_path_buf()
                 });
@@ -125,7 +125,7 @@ fn newest_checkpoint_steps(learner_dir: &Path) -> u64 {
 
 /// The env steps of the stage now running, from the launcher's status of the run its arm runs
 /// as (0 if another stage runs there).
-fn live_steps(run: &str, arm: config::Arm, stage: crate::train::Stage) -> u64 {
+fn live_steps(run: &str, arm: config::Arm, stage: crate::training::train::Stage) -> u64 {
     let Ok(text) = fs::read_to_string(run_dir(run).join("status.json")) else {
         return 0;
     };
@@ -180,9 +180,9 @@ impl Experiment {
                     .map_err(|_| anyhow::anyhow!("experiment name '{name}' makes the run name '{run}': names take letters, digits, '-' and '_', 40 at most"))?;
                 let c = d.run_config(seed)?;
                 // Arms trained at once run as RUN-ARM: refused here, before anything starts.
-                if crate::train::arms_at_once(&c) {
+                if crate::training::train::arms_at_once(&c) {
                     for &arm in c.train.arms() {
-                        let part = crate::train::arm_run(&run, &c, arm);
+                        let part = crate::training::train::arm_run(&run, &c, arm);
                         messages::check_run_name(&part).map_err(|_| {
                             anyhow::anyhow!("experiment name '{name}' makes arm {arm}'s run name '{part}' (train.jobs > 1 runs each arm as RUN-ARM): names take letters, digits, '-' and '_', 40 at most; choose a shorter --name")
                         })?;
@@ -216,7 +216,7 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
     nix::sys::stat::umask(nix::sys::stat::Mode::from_bits_truncate(0o077));
     let exp = Experiment::load(&args.config, args.name.as_deref(), args.seeds)?;
     if args.redraw {
-        return crate::results::write(&exp);
+        return crate::training::results::write(&exp);
     }
     let jobs = args.jobs.unwrap_or(exp.config.experiment.jobs);
     if jobs == 0 {
@@ -276,7 +276,7 @@ pub fn experiment(args: &ExperimentArgs) -> Result<()> {
     ));
     let failed = schedule(&exp, todo, jobs, &out)?;
     out.finish();
-    crate::results::write(&exp)?;
+    crate::training::results::write(&exp)?;
     if !failed.is_empty() {
         bail!(
             "{} of {} runs failed: {}; start the experiment again to retry them",
@@ -344,7 +344,7 @@ fn schedule(
                         out.done(job);
                     } else {
                         let log = exp.dir.join("logs").join(format!("{}.log", job.run));
-                        let why = crate::process::last_line(&log)
+                        let why = crate::nodeset::process::last_line(&log)
                             .unwrap_or_else(|| format!("exited with {status}"));
                         out.line(&format!("{}: failed ({status}): {why}", job.run));
                         failed.push(format!("{}: {why}", job.run));

@@ -126,7 +126,7 @@ fn crafting_sos(args: &BenchLearnerArgs, report: &mut LearnerBench) -> Result<()
     // and its relabelling (each item's six singles, its own chain, the hand-overs of a finished
     // skill and others drawn up to 4).
     let quick = config::RunConfig::parse(
-        include_str!("../../configs/crafting.toml"),
+        include_str!("../../../configs/crafting.toml"),
         "configs/crafting.toml",
         &[],
     )

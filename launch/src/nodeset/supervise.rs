@@ -12,13 +12,13 @@ use config::{Arm, Node, RestartPolicy, RunConfig};
 use messages::{Bus, Metric, Sub};
 use runfolder::Aggregator;
 
-use crate::checks::{Check, Checks};
-use crate::process::{
+use crate::nodeset::process::{
     clean_stale, last_line, owner_only_shared_memory, remove_domain_files, spawn, terminate,
     Managed, CRASH_LOOP,
 };
+use crate::nodeset::swap::serve_swap;
 use crate::runs::{write_atomic, NodeEntry, RunState};
-use crate::swap::serve_swap;
+use crate::training::checks::{Check, Checks};
 
 /// How a node set ended.
 pub enum Outcome {
@@ -217,7 +217,7 @@ impl<'a> Supervisor<'a> {
             // The aggregate's count of metric samples no node sends.
             metrics_dropped: self.agg.bad_records,
             parts: Vec::new(),
-            launch_id: crate::process::launch_id().to_string(),
+            launch_id: crate::nodeset::process::launch_id().to_string(),
             metrics_rotations: self.file.rotations,
             metrics_from_rotated: if self.file.rotations == 1 {
                 self.file.first_from
@@ -446,11 +446,11 @@ impl<'a> Supervisor<'a> {
         }
         if self.arm.is_some() {
             let stage = if self.config.high.enabled {
-                crate::train::Stage::High
+                crate::training::train::Stage::High
             } else {
-                crate::train::Stage::Skills
+                crate::training::train::Stage::Skills
             };
-            crate::train::add_held_time(&self.state_dir, stage, self.agg.held_s);
+            crate::training::train::add_held_time(&self.state_dir, stage, self.agg.held_s);
         }
         self.write_state()?;
         let Supervisor {

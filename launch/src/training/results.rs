@@ -13,8 +13,8 @@ use serde_json::Value;
 use sim::oracle::{Order, SkillOracle};
 use sim::{Env, EnvConfig, Skill};
 
-use crate::experiment::{Experiment, Job};
 use crate::runs::{run_dir, write_atomic};
+use crate::training::experiment::{Experiment, Job};
 
 /// A finished run's evaluation, and its checks per arm.
 struct Evaluated<'a> {
@@ -57,7 +57,7 @@ fn arms(eval: &Value) -> Vec<(Arm, &Value)> {
 fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
     let mut out = Vec::new();
     for e in done {
-        let order: Vec<String> = crate::train::eval_tasks(&e.job.config)
+        let order: Vec<String> = crate::training::train::eval_tasks(&e.job.config)
             .map(|t| t.iter().map(|t| t.name().to_string()).collect())
             .unwrap_or_default();
         for (arm, a) in arms(&e.eval) {
@@ -66,7 +66,7 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
                 .iter()
                 .filter_map(|t| Some((t.clone(), a["per_task"][&t]["hl_return_mean"].as_f64()?)))
                 .collect();
-            let wall = crate::train::wall_time(&run_dir(&e.job.run).join(arm.name()));
+            let wall = crate::training::train::wall_time(&run_dir(&e.job.run).join(arm.name()));
             out.push(ArmRow {
                 config: e.job.entry.clone(),
                 domain: e.job.domain.name().into(),
@@ -84,7 +84,7 @@ fn rows(done: &[Evaluated]) -> Vec<ArmRow> {
                 hl_success: f("hl_success"),
                 sketch_success: f("sketch_success").unwrap_or(0.0),
                 per_task,
-                wall_s: crate::train::stage_seconds(&wall),
+                wall_s: crate::training::train::stage_seconds(&wall),
                 code_version: e.eval["code_version"].as_str().unwrap_or("unknown").into(),
             });
         }
@@ -105,8 +105,8 @@ fn oracle_rows(exp: &Experiment) -> Result<Vec<OracleRow>> {
             continue;
         }
         if !cache.contains_key(&job.entry) {
-            let envs = crate::train::composite_envs(&job.config)?;
-            let tasks = crate::train::eval_tasks(&job.config)?;
+            let envs = crate::training::train::composite_envs(&job.config)?;
+            let tasks = crate::training::train::eval_tasks(&job.config)?;
             let source = sim::oracle::EvalSource::Random {
                 config: envs[0],
                 tasks,
@@ -247,12 +247,12 @@ pub fn write(exp: &Experiment) -> Result<()> {
 fn fig5(done: &[Evaluated], rows: &[ArmRow]) -> Result<Option<Vec<u8>>> {
     let Some(e) = done
         .iter()
-        .find(|e| crate::train::eval_tasks(&e.job.config).is_ok_and(|t| t.len() > 1))
+        .find(|e| crate::training::train::eval_tasks(&e.job.config).is_ok_and(|t| t.len() > 1))
     else {
         return Ok(None);
     };
     let entry = &e.job.entry;
-    let tasks: Vec<String> = crate::train::eval_tasks(&e.job.config)?
+    let tasks: Vec<String> = crate::training::train::eval_tasks(&e.job.config)?
         .iter()
         .map(|t| t.name().to_string())
         .collect();
@@ -363,10 +363,12 @@ fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
     let with_checkpoint = |j: &&Job| {
         j.domain == sim::Domain::Crafting
             && j.config.train.arms().contains(&Arm::Sos)
-            && crate::train::arm_config(&j.config, Arm::Sos, &run_dir(&j.run)).is_ok_and(|c| {
-                !agent::learner::list_checkpoints(&Path::new(&c.run.state_dir).join("learner"))
-                    .is_empty()
-            })
+            && crate::training::train::arm_config(&j.config, Arm::Sos, &run_dir(&j.run)).is_ok_and(
+                |c| {
+                    !agent::learner::list_checkpoints(&Path::new(&c.run.state_dir).join("learner"))
+                        .is_empty()
+                },
+            )
     };
     let composed = |j: &Job| {
         read_eval(j)
@@ -381,7 +383,7 @@ fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
     }) else {
         return Ok(None);
     };
-    let arm_config = crate::train::arm_config(&job.config, Arm::Sos, &run_dir(&job.run))?;
+    let arm_config = crate::training::train::arm_config(&job.config, Arm::Sos, &run_dir(&job.run))?;
     let learner_dir = Path::new(&arm_config.run.state_dir).join("learner");
     let env_config = arm_config.env.env_config().map_err(anyhow::Error::msg)?;
     let Some((env, cells)) = fig4_map(&env_config) else {
@@ -406,7 +408,7 @@ fn fig4(exp: &Experiment) -> Result<Option<Vec<u8>>> {
                 .map_or(0.0, |n| gamma.powi(n as i32 - 1)))
         })?);
     }
-    let spec = crate::train::node_spec(&arm_config)?;
+    let spec = crate::training::train::node_spec(&arm_config)?;
     let params = agent::learner::load_policy(&learner_dir, &spec)?;
     let mut learned = Vec::new();
     let mut obs = vec![0u8; env_config.obs_len()];

@@ -24,3 +24,16 @@ def ensure(module, package, script):
             subprocess.check_call([py, "-m", "pip", "install", "--quiet", package])
         os.execv(py, [py] + sys.argv)
     raise SystemExit(f"{module} is not importable in bench/.venv")
+
+
+def rate(step, seconds, warmup):
+    """Calls of `step` per second over `seconds`, after `warmup` calls."""
+    import time
+
+    for _ in range(warmup):
+        step()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        step()
+        n += 1
+    return n / (time.perf_counter() - t0)

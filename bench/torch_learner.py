@@ -8,9 +8,9 @@ Installs torch into bench/.venv on first use (not a test dependency). Prints one
 Usage: bench/torch_learner.py --cells 100 --objects 10 --embed 8 --extra 74 --hidden 256 \
        --batches 32,128 --seconds 3
 """
-import argparse, json, time
+import argparse, json
 
-from bench_venv import ensure
+from bench_venv import ensure, rate
 
 
 def main():
@@ -71,13 +71,7 @@ def main():
             nn.utils.clip_grad_norm_(online.parameters(), 10.0)
             opt.step()
 
-        for _ in range(20):
-            update()
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < a.seconds:
-            update()
-            n += 1
-        out[str(b)] = n / (time.perf_counter() - t0)
+        out[str(b)] = rate(update, a.seconds, 20)
     print(json.dumps({"torch_updates_per_s": out, "torch_version": torch.__version__}))
 
 

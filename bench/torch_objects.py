@@ -17,9 +17,9 @@ Usage: bench/torch_objects.py --extra 122 --width 45 --local 90 --units 64 --hid
        --actions 7 --rows-per-item 10,9,... --objects-s 12,13,... --objects-n 12,12,... \
        --handovers 3 --seconds 3
 """
-import argparse, json, time
+import argparse, json
 
-from bench_venv import ensure
+from bench_venv import ensure, rate
 
 
 def ints(s):
@@ -115,12 +115,10 @@ def main():
     rows = sum(a.rows_per_item)
     s = batch(a.objects_s, a.rows_per_item)
     # ψ̄'s rows: s' under every row's chain, then the hand-over rows' rest of their chain on
-    # s' (the next-state form), a row more for as many items as there are hand-overs.
-    extra_rows = list(a.rows_per_item)
-    for i in range(a.handovers):
-        extra_rows[i % items] += 1
+    # s' (the next-state form), each reading its item's objects.
     n = batch(a.objects_n, a.rows_per_item)
-    t = batch(a.objects_n, extra_rows)
+    handed = [a.objects_n[i % items] for i in range(a.handovers)]
+    t = batch(a.objects_n + handed, a.rows_per_item + [1] * a.handovers)
     actions = torch.randint(0, a.actions, (rows,))
     rewards = (torch.rand(rows) < 0.05).float()
     done = (torch.rand(rows) < 0.05).float()
@@ -142,16 +140,10 @@ def main():
         nn.utils.clip_grad_norm_(online.parameters(), 10.0)
         opt.step()
 
-    for _ in range(10):
-        update()
-    k, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < a.seconds:
-        update()
-        k += 1
     print(
         json.dumps(
             {
-                "torch_crafting_sos_updates_per_s": k / (time.perf_counter() - t0),
+                "torch_crafting_sos_updates_per_s": rate(update, a.seconds, 10),
                 "torch_version": torch.__version__,
             }
         )

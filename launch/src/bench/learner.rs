@@ -343,9 +343,8 @@ fn updates_per_s(
     })
 }
 
-/// Single-core f32 matrix-multiply speed on the first layer's shape (batch × input × hidden).
-fn matmul_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
-    let (m, k, n) = (128, spec.input_width(), spec.hidden);
+/// Single-core f32 matrix-multiply speed, in GFLOP/s, on [m, k] · [k, n].
+fn gemm_gflops((m, k, n): (usize, usize, usize), seconds: f64) -> Result<f64> {
     let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
     let b = Tensor::randn(0f32, 1.0, (k, n), &Device::Cpu)?;
     let rate = timed(seconds, || {
@@ -355,17 +354,15 @@ fn matmul_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
     Ok(rate * 2.0 * (m * k * n) as f64 / 1e9)
 }
 
-/// Single-core f32 matrix-multiply speed on the object set encoder's network's largest
-/// product: the hidden layer over a batch of 32's rows ([320, hidden] · [hidden, hidden]).
+/// The paper's network's: on its first layer's shape (batch × input × hidden).
+fn matmul_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
+    gemm_gflops((128, spec.input_width(), spec.hidden), seconds)
+}
+
+/// The object set encoder's network's: on its largest product, the hidden layer over a batch
+/// of 32's rows ([320, hidden] · [hidden, hidden]).
 fn objects_gflops(spec: &Spec, seconds: f64) -> Result<f64> {
-    let (m, k, n) = (320, spec.hidden, spec.hidden);
-    let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
-    let b = Tensor::randn(0f32, 1.0, (k, n), &Device::Cpu)?;
-    let rate = timed(seconds, || {
-        a.matmul(&b)?;
-        Ok(())
-    })?;
-    Ok(rate * 2.0 * (m * k * n) as f64 / 1e9)
+    gemm_gflops((320, spec.hidden, spec.hidden), seconds)
 }
 
 /// FLOPs of one dense update (the flattened-embedding form): three forwards (online on s with

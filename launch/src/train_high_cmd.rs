@@ -1,6 +1,6 @@
 //! `sos train-high CONFIG --arm ARM --skills RUN`: a training config's high-level stage,
 //! trained in one process over the frozen skills of a finished run's arm (or the exact oracle's,
-//! with `train.skills = "oracle"`), by `agent::local_high`. It runs what the bus's stage runs
+//! with `train.skills = "oracle"`), by `inprocess::high`. It runs what the bus's stage runs
 //! (the same network, actions, chain rule, ε schedule, table and updates) in one deterministic
 //! loop, so two settings of `[high]` compare on the same episodes; on the bus two runs of one
 //! setting differ by their processes' interleaving. Prints every check and the final
@@ -81,7 +81,7 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
     );
     let started = std::time::Instant::now();
     let mut write_err = None;
-    let learner = agent::local_high::train_high(&c, skills, |k, _| {
+    let learner = inprocess::high::train_high(&c, skills, |k, _| {
         let per: Vec<String> = names
             .iter()
             .zip(&k.per_task)
@@ -122,7 +122,7 @@ pub fn run(a: &TrainHighArgs) -> Result<()> {
         "[sos] trained in {:.0} s; evaluating",
         started.elapsed().as_secs_f64()
     );
-    let (per_task, mean) = agent::local_high::check(&c, skills, &learner.online(), episodes)?;
+    let (per_task, mean) = inprocess::high::check(&c, skills, &learner.online(), episodes)?;
     out!(
         "high level of arm {}, {} env steps, {} updates; greedy, {episodes} episodes a task:",
         a.arm,
@@ -171,7 +171,7 @@ fn local_config(
     config: &RunConfig,
     high: &RunConfig,
     arm: Arm,
-) -> Result<agent::local_high::HighLocalConfig> {
+) -> Result<inprocess::high::HighLocalConfig> {
     let d = high.dqn(true);
     let h = &high.high;
     let tasks = crate::training::train::eval_tasks(config)?;
@@ -181,7 +181,7 @@ fn local_config(
     if d.budget_env_steps == 0 {
         anyhow::bail!("arm {arm}: high.budget_env_steps is 0, nothing to train");
     }
-    Ok(agent::local_high::HighLocalConfig {
+    Ok(inprocess::high::HighLocalConfig {
         env,
         tasks,
         spec: crate::training::train::high_spec(high)?,

@@ -13,16 +13,15 @@
 //! - [`replay`] (the `sos-replay-table` crate, re-exported): prioritized replay tables (sum and
 //!   min trees, FIFO eviction), the samples-per-insert rate limiter, and checksummed snapshot
 //!   framing;
-//! - [`local`]: the same pipeline in one deterministic process, without the bus (the learning
-//!   test, `examples/placement_seeds.rs`).
+//!
+//! The same pipeline in one deterministic process, without the bus, is the `sos-inprocess`
+//! crate (`libs/inprocess`).
 
 pub mod adam;
 pub mod checkpoint;
 pub mod eval;
 pub mod high;
 pub mod learner;
-pub mod local;
-pub mod local_high;
 pub mod net;
 pub mod relabel;
 pub mod setup;

@@ -70,7 +70,7 @@ impl VecEnv {
 
 /// Whether skill-task training may run `chain` for an episode: it starts with the episode's
 /// skill (`first`; None: any), and none of its later skills is done yet (`done`, a
-/// [`Env::skills_done_mask`]). The sampler planner's rule, and `agent::local`'s.
+/// [`Env::skills_done_mask`]). The sampler planner's rule, and `inprocess::skills`'s.
 pub fn chain_fits(chain: &[u8], first: Option<u8>, done: u8) -> bool {
     chain.first().is_some_and(|&g| first.is_none_or(|f| f == g))
         && chain[1..].iter().all(|&h| done & (1 << h) == 0)

@@ -1,14 +1,14 @@
 //! The method's claim, as a test: on Placement, skills learned with the SOS relabelling compose
 //! into the composite task, and first-order skills, learned as well, do not (paper Table 1: 1
 //! and 0). The quick config's settings and network, in one deterministic process
-//! (`agent::local`), both arms on their own thread: ~1.5 min on two cores.
+//! (`inprocess::skills`), both arms on their own thread: ~1.5 min on two cores.
 //!
 //! With seed 1 the SOS arm composes at 1.00 from 200k env steps on (and seed 2 too), so the
 //! 300k budget leaves room for the small differences in float rounding between CPUs (the hot
 //! loops pick AVX-512 or AVX2 at run time).
 
-use agent::local::{train, LocalConfig};
 use agent::Chain;
+use inprocess::skills::{train, LocalConfig};
 use sim::oracle::Order;
 use sim::{Domain, EnvConfig, Task};
 

@@ -1,15 +1,15 @@
 //! Training skills in one process, without the bus: the nodes' learning pipeline (ε-greedy
 //! acting in one batched forward, a prioritized replay table, double-DQN updates with the SOS
 //! relabelling, composed checks) in a single deterministic loop, on a run config's settings. It
-//! is what the learning test and `examples/placement_seeds.rs` run.
+//! is what the learning test (`tests/learning.rs`) and `examples/placement_seeds.rs` run.
 
 use sim::oracle::Order;
 use sim::{Env, EnvConfig, Rng, Task};
 
-use crate::eval::{compose, Composed};
-use crate::learner::Item;
-use crate::replay::{ReplayConfig, Table};
-use crate::{AgentError, Chain, Learner, Policy, Result, RunSetup};
+use agent::eval::{compose, Composed};
+use agent::learner::Item;
+use agent::replay::{ReplayConfig, Table};
+use agent::{AgentError, Chain, Learner, Policy, Result, RunSetup};
 use config::RunConfig;
 
 /// An in-process run: a run config's skill stage for one arm's chains, with composed checks.
@@ -102,7 +102,7 @@ struct Stored {
 /// Returns the learner.
 pub fn train(
     c: &LocalConfig,
-    mut on_check: impl FnMut(&LocalCheck, &crate::Params),
+    mut on_check: impl FnMut(&LocalCheck, &agent::Params),
 ) -> Result<Learner> {
     let run = &c.run;
     let (l, x) = (&run.learner, &run.executor);

@@ -1,7 +1,7 @@
 //! Training the high level in one process over frozen skills, without the bus: the high-level
 //! stage's pipeline (the `dqn` planner's ε-greedy choice among its actions whenever a chain
 //! ends, the greedy skills executing the chain, the SMDP transitions in a prioritized table,
-//! double-DQN updates, composed checks) in one deterministic loop, as [`crate::local`] is for
+//! double-DQN updates, composed checks) in one deterministic loop, as [`crate::skills`] is for
 //! the skills. With a fixed seed a run repeats exactly, so two settings compare on the same
 //! episodes, where two runs of the bus's stage differ by their processes' interleaving.
 //!
@@ -11,10 +11,10 @@
 use sim::oracle::SkillOracle;
 use sim::{Env, EnvConfig, Rng, Task};
 
-use crate::eval::{chain_ends, compose_high, ChainRule, Composed, Skills};
-use crate::learner::Item;
-use crate::replay::{ReplayConfig, Table};
-use crate::{AgentError, Chain, HighActions, Learner, LearnerConfig, Params, Policy, Result, Spec};
+use agent::eval::{chain_ends, compose_high, ChainRule, Composed, Skills};
+use agent::learner::Item;
+use agent::replay::{ReplayConfig, Table};
+use agent::{AgentError, Chain, HighActions, Learner, LearnerConfig, Params, Policy, Result, Spec};
 
 #[derive(Clone, Debug)]
 pub struct HighLocalConfig {
@@ -132,7 +132,7 @@ pub fn train_high(
     };
     let mut learner = Learner::new(c.spec, lc, c.seed)?;
     // Both halves of a batch at once where a second core is free; the numbers are the same.
-    learner.set_threads(crate::learner::SHARDS);
+    learner.set_threads(agent::learner::SHARDS);
     let mut table: Table<Stored> = Table::new(ReplayConfig {
         capacity: c.capacity,
         alpha: c.alpha,
@@ -180,7 +180,7 @@ pub fn train_high(
                 chosen.extend(choose.iter().map(|_| act_rng.below(n_actions) as u8));
             } else {
                 let epsilon =
-                    crate::anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
+                    agent::anneal(c.epsilon_start, c.epsilon, c.epsilon_decay_steps, steps);
                 let batch: Vec<(&[u8], Chain)> = choose
                     .iter()
                     .map(|&i| (obs[i].as_slice(), Chain::single(0)))
@@ -315,7 +315,7 @@ mod tests {
         let actions = HighActions::new((0..6).map(Chain::single).collect());
         let spec = Spec::high(&env, actions.len(), 8, 64)
             .unwrap()
-            .with_view(crate::View::EgocentricSectors)
+            .with_view(agent::View::EgocentricSectors)
             .with_objects(32)
             .with_object_layers(2)
             .with_positions(false)

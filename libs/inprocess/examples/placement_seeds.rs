@@ -1,9 +1,9 @@
-// The quick Placement config's SOS arm in one deterministic process (`agent::local`, as the
+// The quick Placement config's SOS arm in one deterministic process (`inprocess::skills`, as the
 // learning test trains it) over several seeds, two at a time: each skill greedy alone and the
 // composite task at order 2, to tell how often a seed's skills fail to learn.
-//   cargo run --release -p sos-agent --example placement_seeds -- FIRST_SEED LAST_SEED [BUDGET]
-use agent::local::{train, LocalConfig};
+//   cargo run --release -p sos-inprocess --example placement_seeds -- FIRST_SEED LAST_SEED [BUDGET]
 use agent::Chain;
+use inprocess::skills::{train, LocalConfig};
 use sim::oracle::Order;
 use sim::{Domain, EnvConfig, Task};
 

@@ -106,7 +106,7 @@ def experiment(name, figures_dir):
     out = [f"## Experiment `{name}`", ""]
     out += [" ".join(l for l in about if l) if about else ""]
     out += ["", f"Command: `sos experiment {config}`; the runs' code: {', '.join('`' + v + '`' for v in versions)}; "
-            f"{len(rows)} arm rows, {wall / 60:.0f} min of training in all.", ""]
+            f"{len(rows)} arm rows, {wall / 60:.0f} min of training summed over the arms (a seed's arms may train at once).", ""]
     out += table
     out += ["", "| domain | config | arm | seed | env steps | hl return | hl success | sketch success | wall |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

@@ -187,6 +187,7 @@ fn local_config(
         spec: crate::training::train::high_spec(high)?,
         actions: crate::training::checks::high_actions(high)?,
         learner: high.learner_config(true),
+        threads: high.learner.threads,
         rule: agent::eval::ChainRule {
             rho: high.executor.rho,
             step_limit: high.executor.skill_step_limit,

@@ -199,12 +199,12 @@ struct Work {
     grads: Vec<Vec<f32>>,
     /// [items, hidden]: dL/d(first layer) summed over each item's rows.
     d_item: Vec<f32>,
-    part: Partial,
 }
 
 /// A shard's share of an update's statistics.
 #[derive(Default)]
 struct Partial {
+    rows: usize,
     loss: f64,
     mean_q: f64,
     handovers: usize,
@@ -329,9 +329,9 @@ impl Work {
         }
     }
 
-    /// The shard's forward passes, its rows' losses and targets, and its backward pass into
-    /// `grads` and `d_item`.
-    fn compute(&mut self, items: &[Item], sh: &Shared) -> Result<()> {
+    /// The shard's forward passes, its rows' losses and targets (its statistics), and its
+    /// backward pass into `grads` and `d_item`.
+    fn compute(&mut self, items: &[Item], sh: &Shared) -> Result<Partial> {
         let (spec, online) = (&sh.spec, sh.online);
         let (form, gamma) = (sh.config.form, sh.config.gamma);
         let n_rows = self.rows.len();
@@ -352,8 +352,8 @@ impl Work {
 
         let n_actions = spec.actions;
         let mut g = vec![0f32; n_rows * n_actions];
-        let part = &mut self.part;
-        *part = Partial {
+        let mut part = Partial {
+            rows: n_rows,
             td_abs: vec![0.0; items.len()],
             targets: Vec::with_capacity(n_rows),
             ..Default::default()
@@ -393,7 +393,8 @@ impl Work {
             g[j * n_actions + a] = w * huber_grad(delta);
             part.td_abs[row.item] = part.td_abs[row.item].max(delta.abs());
         }
-        self.backprop(spec, online, &act, &g, items.len())
+        self.backprop(spec, online, &act, &g, items.len())?;
+        Ok(part)
     }
 
     /// The gradients of every parameter but `l1.cells` and `embed` into `grads` from dL/dψ `g`
@@ -670,17 +671,21 @@ impl Learner {
             self.cells_sq = 0.0;
             return Ok(());
         }
-        let (d_item, idx): (Vec<f32>, Vec<u32>) = if shards == 1 {
-            (work[0].d_item.clone(), work[0].idx_s.clone())
-        } else {
-            (
-                work.iter().flat_map(|w| w.d_item.iter().copied()).collect(),
-                work.iter().flat_map(|w| w.idx_s.iter().copied()).collect(),
-            )
+        // Every item's sums and gathers, in batch order: one shard's as they are.
+        let joined: (Vec<f32>, Vec<u32>);
+        let (d_item, idx): (&[f32], &[u32]) = match work {
+            [w] => (&w.d_item, &w.idx_s),
+            _ => {
+                joined = (
+                    work.iter().flat_map(|w| w.d_item.iter().copied()).collect(),
+                    work.iter().flat_map(|w| w.idx_s.iter().copied()).collect(),
+                );
+                (&joined.0, &joined.1)
+            }
         };
         self.cells_sq = net::with_values(&self.vars[EMBED], |e| {
             net::with_values(&self.vars[L1_CELLS], |w1| {
-                net::first_layer_grads(&d_item, &idx, e, w1, c, spec.embed, h, d_cells, d_embed)
+                net::first_layer_grads(d_item, idx, e, w1, c, spec.embed, h, d_cells, d_embed)
             })
         })??;
         Ok(())
@@ -773,25 +778,27 @@ impl Learner {
                     let second = other
                         .join()
                         .map_err(|_| AgentError::Invalid("a shard's thread panicked".into()))?;
-                    first.and(second)
+                    Ok(vec![first?, second?])
                 }),
-                all => all.iter_mut().try_for_each(|w| {
-                    let items = slice(w.lo);
-                    w.compute(items, &shared)
-                }),
+                all => all
+                    .iter_mut()
+                    .map(|w| {
+                        let items = slice(w.lo);
+                        w.compute(items, &shared)
+                    })
+                    .collect(),
             }
         })();
         self.work = work;
-        result?;
+        let parts = result?;
         self.merge(shards)?;
         let mut stats = UpdateStats {
             rows: 0,
             td_abs: Vec::with_capacity(items.len()),
             ..Default::default()
         };
-        for w in &mut self.work[..shards] {
-            let p = std::mem::take(&mut w.part);
-            stats.rows += w.rows.len();
+        for p in parts {
+            stats.rows += p.rows;
             stats.loss += p.loss;
             stats.mean_q += p.mean_q;
             stats.handovers += p.handovers;

@@ -27,6 +27,8 @@ pub struct HighLocalConfig {
     pub actions: HighActions,
     /// The learner's settings (`smdp` is set here).
     pub learner: LearnerConfig,
+    /// Threads an update's shards run on (`learner.threads`; the numbers are the same on any).
+    pub threads: usize,
     pub rule: ChainRule,
     pub envs: usize,
     pub batch: usize,
@@ -131,8 +133,7 @@ pub fn train_high(
         ..c.learner
     };
     let mut learner = Learner::new(c.spec, lc, c.seed)?;
-    // Both halves of a batch at once where a second core is free; the numbers are the same.
-    learner.set_threads(agent::learner::SHARDS);
+    learner.set_threads(c.threads);
     let mut table: Table<Stored> = Table::new(ReplayConfig {
         capacity: c.capacity,
         alpha: c.alpha,
@@ -331,6 +332,7 @@ mod tests {
             spec,
             actions,
             learner,
+            threads: 2,
             rule: ChainRule {
                 rho: 0.5,
                 step_limit: 50,

@@ -108,7 +108,6 @@ pub fn train(
     let (l, x) = (&run.learner, &run.executor);
     let spec = run.skills_spec().map_err(AgentError::Invalid)?;
     let mut learner = Learner::new(spec, run.learner_config(false), run.run.seed)?;
-    // Both halves of a batch at once where a second core is free; the numbers are the same.
     learner.set_threads(l.threads);
     let mut table: Table<Stored> = Table::new(ReplayConfig {
         capacity: run.replay.capacity,
